@@ -1,0 +1,46 @@
+"""env3d-torch: batched PyTorch depth-frame pipeline for hybrid 3-D environment models.
+
+Documented entry points: :class:`Frames`, :func:`unproject`, :func:`project`, the synthetic
+renderer (:mod:`env3d_torch.data.synthetic`), :class:`TumSequence`, :mod:`env3d_torch.eval`.
+"""
+from .types import SurfaceClass, Segment, SegmentationResult
+from .frames import Frames
+from .camera import (
+    pixel_rays, unproject, unproject_depth, project, transform_points, pose_to_tum, tum_to_pose,
+    quat_to_rotmat, rotmat_to_quat, invert_pose,
+)
+from .data.io import data_root
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "SurfaceClass", "Segment", "SegmentationResult", "Frames", "pixel_rays", "unproject", "unproject_depth", "project", "transform_points",
+    "pose_to_tum", "tum_to_pose", "quat_to_rotmat", "rotmat_to_quat", "invert_pose", "data_root",
+]
+
+# Later stages register themselves here as they land (lazy, so a missing optional stage never
+# breaks `import env3d_torch`).
+_LAZY = {
+    "TumSequence": ("env3d_torch.data.tum", "TumSequence"),
+    "normals": ("env3d_torch.normals", "normals"),
+    "filter_depth": ("env3d_torch.filters", "filter_depth"),
+    "register": ("env3d_torch.registration", "register"),
+    "segment": ("env3d_torch.segmentation", "segment"),
+    "refine_primitives": ("env3d_torch.primitives.refine", "refine_primitives"),
+    "Pipeline": ("env3d_torch.pipeline", "Pipeline"),
+    "render_scene": ("env3d_torch.data.synthetic", "render_scene"),
+    "make_preset": ("env3d_torch.data.synthetic", "make_preset"),
+}
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        mod, attr = _LAZY[name]
+        return getattr(importlib.import_module(mod), attr)
+    if name == "eval":
+        import importlib
+
+        return importlib.import_module("env3d_torch.eval")
+    raise AttributeError(f"module 'env3d_torch' has no attribute {name!r}")
