@@ -1,0 +1,229 @@
+"""The whole chain of SPEC 3 as one configurable object.
+
+preprocessing -> registration -> point-map update -> segmentation -> [refinement]
+-> geometric-map update -> differential transfer.
+
+Per-frame stages run batched over a chunk of consecutive frames; pose chaining and map
+integration run in frame order. Every stage is timed (wall clock, ms) so the Table 7.2
+analogue can be printed.
+"""
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping
+
+import numpy as np
+import torch
+
+from .frames import Frames
+
+__all__ = ["Pipeline", "FrameOutput"]
+
+ALL_STAGES = ("filters", "registration", "point_map", "segmentation", "refine", "map", "transfer")
+
+
+@dataclass
+class FrameOutput:
+    """What the pipeline produced for one frame."""
+
+    index: int
+    timestamp: float
+    T_wc: np.ndarray  # (4,4) float64 camera-to-world
+    registration: dict = field(default_factory=dict)
+    segmentation: Any = None  # SegmentationResult or None
+    transfer_bytes: int = 0
+
+
+def _kw(cfg: Mapping | None, drop: tuple[str, ...] = ()) -> dict:
+    if cfg is None:
+        return {}
+    try:
+        from omegaconf import OmegaConf
+
+        if OmegaConf.is_config(cfg):
+            cfg = OmegaConf.to_container(cfg, resolve=True)
+    except ImportError:  # pragma: no cover
+        pass
+    return {k: v for k, v in dict(cfg).items() if k not in drop and not str(k).startswith("_")}
+
+
+class Pipeline:
+    """Run frames through every enabled stage and keep the hybrid map.
+
+    Args:
+        filters, registration, segmentation, refine, map: keyword dicts of the stages (the hydra
+            groups of the same name; keys are the stage functions' keyword arguments).
+        stages: enabled stages, a subset of ``ALL_STAGES`` (order is fixed by SPEC 3).
+        segment_every: segment / update the geometric map every N-th frame.
+        transfer_hz: rate at which map changes are encoded for the operator (A7).
+        upstream: optional ``torch.nn.Module`` applied to the depth ``(B,1,H,W)`` before
+            everything (e.g. a learned depth correction); gradients flow through it when enabled.
+
+    Use :meth:`process` with consecutive batches; read :attr:`poses`, :attr:`point_map`,
+    :attr:`geometric_map`, :meth:`timing_table`.
+    """
+
+    def __init__(
+        self,
+        filters: Mapping | None = None,
+        registration: Mapping | None = None,
+        segmentation: Mapping | None = None,
+        refine: Mapping | None = None,
+        map: Mapping | None = None,
+        normals: Mapping | None = None,
+        stages: tuple[str, ...] | list[str] = ("filters", "registration", "point_map", "segmentation", "map", "transfer"),
+        segment_every: int = 1,
+        transfer_hz: float = 2.0,
+        upstream: torch.nn.Module | None = None,
+        initial_pose: np.ndarray | None = None,
+    ) -> None:
+        bad = [s for s in stages if s not in ALL_STAGES]
+        if bad:
+            raise ValueError(f"stages: unknown stage(s) {bad}; choose from {ALL_STAGES}")
+        if int(segment_every) < 1:
+            raise ValueError(f"segment_every must be >= 1, got {segment_every}")
+        self.stages = tuple(s for s in ALL_STAGES if s in stages)
+        self.filters_cfg = _kw(filters)
+        self.registration_cfg = _kw(registration)
+        self.segmentation_cfg = _kw(segmentation)
+        self.refine_cfg = _kw(refine)
+        self.map_cfg = _kw(map)
+        self.segment_every = int(segment_every)
+        self.transfer_period = 1.0 / float(transfer_hz) if transfer_hz else 0.0
+        self.upstream = upstream
+        self.times: dict[str, float] = defaultdict(float)
+        self.n_frames = 0
+        self.poses: list[np.ndarray] = []
+        self.timestamps: list[float] = []
+        self._prev: Frames | None = None
+        self._T = np.asarray(initial_pose, np.float64) if initial_pose is not None else np.eye(4)
+        self.point_map = None
+        self.geometric_map = None
+        self.transfer_log: list[dict] = []
+        self._last_sent_version = 0
+        self._last_sent_time: float | None = None
+        if "point_map" in self.stages:
+            from .maps import PointMap
+
+            self.point_map = PointMap(**_kw(self.map_cfg.get("point_map")))
+        if "map" in self.stages:
+            from .maps import GeometricMap
+
+            self.geometric_map = GeometricMap(**_kw(self.map_cfg.get("geometric_map")))
+
+    # ----------------------------------------------------------------- timing
+    @contextmanager
+    def _timed(self, name: str):
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.times[name] += (time.perf_counter() - t) * 1e3
+
+    def timing_table(self) -> dict[str, float]:
+        """Mean milliseconds per frame for every stage and the total."""
+        n = max(self.n_frames, 1)
+        out = {k: v / n for k, v in self.times.items()}
+        out["total"] = sum(self.times.values()) / n
+        return out
+
+    # -------------------------------------------------------------- the work
+    def process(self, frames: Frames) -> list[FrameOutput]:
+        """Process ``B`` consecutive frames (in time order) and update the maps."""
+        if not isinstance(frames, Frames):
+            raise TypeError(f"frames must be Frames, got {type(frames).__name__}")
+        B = frames.B
+        if self.upstream is not None:
+            with self._timed("upstream"):
+                frames = frames.with_depth(self.upstream(frames.depth).clamp_min(0))
+        if "filters" in self.stages:
+            from .filters import filter_depth
+
+            with self._timed("filters"):
+                cfg = dict(self.filters_cfg)
+                cascade = cfg.pop("cascade", "structured_light")
+                frames, _ = filter_depth(frames, cascade=cascade, **cfg)
+
+        # registration of each frame against its predecessor, all pairs of the chunk at once
+        rel = [np.eye(4) for _ in range(B)]
+        reg_info: list[dict] = [{} for _ in range(B)]
+        if "registration" in self.stages:
+            from .registration import register
+
+            with self._timed("registration"):
+                if self._prev is not None:
+                    a = Frames.cat([self._prev, frames[0 : B - 1]]) if B > 1 else self._prev
+                    b = frames
+                    first = 0
+                else:
+                    a, b, first = (frames[0 : B - 1], frames[1:B], 1) if B > 1 else (None, None, 1)
+                if a is not None:
+                    with torch.no_grad():
+                        res = register(a.detach(), b.detach(), **self.registration_cfg)
+                    T = res.T_ab.detach().cpu().double().numpy()
+                    for k in range(T.shape[0]):
+                        rel[first + k] = T[k]
+                        reg_info[first + k] = {
+                            f: (bool(getattr(res, f)[k]) if getattr(res, f).dtype == torch.bool else float(getattr(res, f)[k]))
+                            for f in ("converged", "degenerate", "n_corr", "iterations")
+                            if hasattr(res, f) and getattr(res, f) is not None
+                        }
+        outs: list[FrameOutput] = []
+        for k in range(B):
+            if self.n_frames + k > 0:
+                self._T = self._T @ rel[k]
+            ts = float(frames.timestamps[k]) if frames.timestamps is not None else float(self.n_frames + k) / 30.0
+            outs.append(FrameOutput(index=self.n_frames + k, timestamp=ts, T_wc=self._T.copy(), registration=reg_info[k]))
+            self.poses.append(self._T.copy())
+            self.timestamps.append(ts)
+
+        if self.point_map is not None:
+            with self._timed("point_map"):
+                with torch.no_grad():
+                    for k in range(B):
+                        Tk = torch.as_tensor(outs[k].T_wc, dtype=torch.float64)
+                        self.point_map.integrate_frame(frames[k].detach(), Tk)
+
+        if "segmentation" in self.stages:
+            from .segmentation import segment
+
+            idx = [k for k in range(B) if (self.n_frames + k) % self.segment_every == 0]
+            if idx:
+                sub = frames[torch.tensor(idx)] if len(idx) < B else frames
+                with self._timed("segmentation"):
+                    segs = segment(sub, **self.segmentation_cfg)
+                if "refine" in self.stages:
+                    from .primitives.refine import refine_primitives
+
+                    with self._timed("refine"):
+                        segs = refine_primitives(sub, segs, **self.refine_cfg)
+                for j, k in enumerate(idx):
+                    outs[k].segmentation = segs[j]
+                if self.geometric_map is not None:
+                    with self._timed("map"):
+                        for k in idx:
+                            self.geometric_map.insert(outs[k].segmentation.segments, outs[k].T_wc, timestamp=outs[k].timestamp)
+        if "transfer" in self.stages and self.geometric_map is not None:
+            with self._timed("transfer"):
+                for o in outs:
+                    due = self._last_sent_time is None or o.timestamp - self._last_sent_time >= self.transfer_period - 1e-9
+                    if due:
+                        blob = self.geometric_map.encode_changes(self._last_sent_version)
+                        self._last_sent_version = self.geometric_map.version
+                        self._last_sent_time = o.timestamp
+                        o.transfer_bytes = len(blob)
+                        self.transfer_log.append({"t": o.timestamp, "bytes": len(blob)})
+        self._prev = frames[B - 1].detach()
+        self.n_frames += B
+        return outs
+
+    # --------------------------------------------------------------- summary
+    def transfer_rate(self) -> float:
+        """Mean bytes per second of the differential geometric-map stream."""
+        if len(self.transfer_log) < 2:
+            return float(sum(x["bytes"] for x in self.transfer_log))
+        dt = self.transfer_log[-1]["t"] - self.transfer_log[0]["t"]
+        return float(sum(x["bytes"] for x in self.transfer_log[1:]) / max(dt, 1e-9))

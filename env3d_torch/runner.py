@@ -1,0 +1,207 @@
+"""Run a configured sequence through the :class:`~env3d_torch.pipeline.Pipeline` and write the
+output folder (used by ``env3d demo`` / ``env3d run``).
+
+Output folder:
+    config.yaml            the composed config that was run
+    trajectory.txt         TUM format, camera to world
+    point_map.ply          the point map (voxel centroids, colour when present)
+    geometric_map.json     the geometric map (entries with parameters, hulls, colour, weight)
+    geometric_map.bin      its compact binary encoding (see docs/transfer_format.md)
+    geometric_map.ply      a triangle mesh of the geometric map for viewers
+    map.png                a rendered picture of the geometric map
+    labels_XXXX.png, normals_XXXX.png   segmentation / normal images of a few frames
+    summary.json           ms_per_frame, per-stage ms per frame, map sizes (bytes), entry counts
+    tb/                    TensorBoard events
+"""
+from __future__ import annotations
+
+import json
+import pathlib
+import time
+from typing import Iterator
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from .frames import Frames
+from .pipeline import Pipeline
+
+__all__ = ["run_sequence", "iter_batches", "build_pipeline"]
+
+
+def _c(cfg, key, default=None):
+    v = OmegaConf.select(cfg, key, default=default) if isinstance(cfg, DictConfig) else cfg.get(key, default)
+    return default if v is None else v
+
+
+def iter_batches(cfg: DictConfig) -> tuple[Iterator[Frames], dict]:
+    """Frames of the configured dataset in batches of ``pipeline.batch_size``, plus info
+    (ground-truth poses where known)."""
+    name = str(_c(cfg, "data.name", "synthetic"))
+    bs = int(_c(cfg, "pipeline.batch_size", 8))
+    dev = str(_c(cfg, "device", "cpu"))
+    if name == "synthetic":
+        from .data import synthetic as syn
+
+        g = torch.Generator().manual_seed(int(_c(cfg, "seed", 0)))
+        scene = syn.make_preset(str(_c(cfg, "data.preset", "kitchen")), view=str(_c(cfg, "data.view", "near")),
+                                seed=int(_c(cfg, "seed", 0)))
+        H, W = _c(cfg, "data.height", None), _c(cfg, "data.width", None)
+        if H and W:
+            scene.H, scene.W = int(H), int(W)
+            scene.K = syn.default_K(int(H), int(W))
+        frames, gt = syn.render_sequence(
+            scene,
+            kind=str(_c(cfg, "data.trajectory", "pan_tilt")),
+            n=int(_c(cfg, "data.n_frames", 30)),
+            sensor=_c(cfg, "data.sensor", "structured_light"),
+            generator=g,
+            batch=bs,
+        )
+        frames = frames.to(dev)
+        info = {"name": "synthetic", "gt_T_wc": np.asarray(gt["T_wc"], np.float64), "timestamps": np.asarray(gt["timestamps"])}
+
+        def gen():
+            for s in range(0, frames.B, bs):
+                yield frames[s : s + bs]
+
+        return gen(), info
+    if name == "tum":
+        from .data.tum import TumSequence
+
+        path = _c(cfg, "data.path", None)
+        if not path:
+            raise ValueError("data.path must name a TUM-layout folder (data=tum data.path=PATH)")
+        intr = _c(cfg, "data.intrinsics", None)
+        if intr is not None and not isinstance(intr, str):
+            intr = tuple(float(x) for x in intr)
+        seq = TumSequence(
+            str(path),
+            depth_scale=float(_c(cfg, "data.depth_scale", 5000.0)),
+            intrinsics=intr,
+            max_difference=float(_c(cfg, "data.max_difference", 0.02)),
+            max_frames=_c(cfg, "data.max_frames", None),
+            with_color=bool(_c(cfg, "data.with_color", False)),
+        )
+        info = {"name": "tum", "gt_T_wc": getattr(seq, "gt_poses", None), "timestamps": np.asarray(seq.timestamps)}
+
+        def gen():
+            for s in range(0, len(seq), bs):
+                yield seq.frames(s, min(s + bs, len(seq))).to(dev)
+
+        return gen(), info
+    raise ValueError(f"data.name: unknown dataset {name!r} (synthetic | tum)")
+
+
+def build_pipeline(cfg: DictConfig, initial_pose=None) -> Pipeline:
+    p = cfg.pipeline
+    return Pipeline(
+        filters=cfg.get("filters"),
+        registration=cfg.get("registration"),
+        segmentation=cfg.get("segmentation"),
+        refine=cfg.get("refine"),
+        map=cfg.get("map"),
+        stages=list(p.stages),
+        segment_every=int(p.get("segment_every", 1)),
+        transfer_hz=float(p.get("transfer_hz", 2.0)),
+        initial_pose=initial_pose,
+    )
+
+
+def _save_images(out: pathlib.Path, o, frames: Frames, k: int) -> None:
+    import cv2
+
+    seg = o.segmentation
+    if seg is None:
+        return
+    lab = seg.labels.detach().cpu().numpy() if torch.is_tensor(seg.labels) else np.asarray(seg.labels)
+    rng = np.random.default_rng(1)
+    pal = rng.integers(40, 255, size=(max(int(lab.max()) + 2, 2), 3), dtype=np.uint8)
+    img = np.where(lab[..., None] >= 0, pal[np.clip(lab, 0, None)], 0).astype(np.uint8)
+    cv2.imwrite(str(out / f"labels_{o.index:04d}.png"), img[..., ::-1])
+    if seg.normals is not None:
+        n = seg.normals.detach().cpu().numpy() if torch.is_tensor(seg.normals) else np.asarray(seg.normals)
+        nimg = ((np.transpose(n, (1, 2, 0)) * -0.5 + 0.5) * 255 * (np.abs(n).sum(0)[..., None] > 0)).astype(np.uint8)
+        cv2.imwrite(str(out / f"normals_{o.index:04d}.png"), nimg[..., ::-1])
+
+
+def run_sequence(cfg: DictConfig) -> dict:
+    """Run the configured data through the pipeline and write the output folder; returns the summary."""
+    out = pathlib.Path(str(cfg.out))
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
+    torch.manual_seed(int(_c(cfg, "seed", 0)))
+    batches, info = iter_batches(cfg)
+    gt = info.get("gt_T_wc")
+    pipe = build_pipeline(cfg, initial_pose=None if gt is None else gt[0])
+    writer = None
+    if bool(_c(cfg, "pipeline.tensorboard", True)):
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            writer = SummaryWriter(str(out / "tb"))
+        except Exception:  # tensorboard missing: logging is optional
+            writer = None
+    n_img = int(_c(cfg, "pipeline.save_images", 4))
+    saved = 0
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        for frames in batches:
+            outs = pipe.process(frames)
+            for k, o in enumerate(outs):
+                if saved < n_img and o.segmentation is not None and o.index % max(1, pipe.segment_every) == 0:
+                    _save_images(out, o, frames, k)
+                    saved += 1
+                if writer is not None and o.segmentation is not None:
+                    writer.add_scalar("segments/count", len(o.segmentation.segments), o.index)
+                if writer is not None and o.transfer_bytes:
+                    writer.add_scalar("transfer/bytes", o.transfer_bytes, o.index)
+    wall = (time.perf_counter() - t0) * 1e3
+    n = max(pipe.n_frames, 1)
+    from .data.tum import write_tum_trajectory
+
+    write_tum_trajectory(out / "trajectory.txt", np.asarray(pipe.timestamps), np.stack(pipe.poses))
+    summary: dict = {
+        "data": info["name"],
+        "n_frames": pipe.n_frames,
+        "ms_per_frame": wall / n,
+        "stages_ms_per_frame": pipe.timing_table(),
+    }
+    sizes: dict = {}
+    if pipe.point_map is not None:
+        pipe.point_map.export_ply(out / "point_map.ply")
+        sizes["point_map_ply"] = (out / "point_map.ply").stat().st_size
+        summary["point_map_voxels"] = int(pipe.point_map.num_voxels)
+    if pipe.geometric_map is not None:
+        gm = pipe.geometric_map
+        (out / "geometric_map.json").write_text(gm.to_json())
+        blob = gm.encode_changes(0)
+        (out / "geometric_map.bin").write_bytes(blob)
+        sizes["geometric_map_json"] = (out / "geometric_map.json").stat().st_size
+        sizes["geometric_map_bin"] = len(blob)
+        try:
+            gm.export_mesh(out / "geometric_map.ply")
+            gm.render_png(out / "map.png")
+        except Exception as e:  # viewer exports are best effort, the JSON is the product
+            summary["export_warning"] = f"{type(e).__name__}: {e}"
+        summary["entries_by_class"] = gm.counts_by_class()
+        summary["transfer_bytes_per_s"] = pipe.transfer_rate()
+    summary["sizes_bytes"] = sizes
+    if gt is not None and len(gt) >= pipe.n_frames:
+        from .eval import absolute_trajectory_error
+
+        try:
+            summary["ate"] = absolute_trajectory_error(gt[: pipe.n_frames], np.stack(pipe.poses))
+        except Exception as e:
+            summary["ate_error"] = str(e)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+    if writer is not None:
+        for k, v in summary["stages_ms_per_frame"].items():
+            writer.add_scalar(f"timing_ms/{k}", v, 0)
+        writer.close()
+    tbl = summary["stages_ms_per_frame"]
+    print("stage            ms/frame")
+    for k, v in tbl.items():
+        print(f"{k:<16} {v:8.2f}")
+    return summary
