@@ -1,0 +1,1 @@
+"""Threshold tuning from labelled scenes."""
