@@ -1,0 +1,637 @@
+"""Differentiable robust refinement of the plane and cylinder segments of a segmentation.
+
+:func:`refine_primitives` takes frames and their :class:`~env3d_torch.SegmentationResult` records,
+gathers the points of every plane / cylinder segment of every frame into one padded tensor
+``(S, N, 3)`` (deterministic subsample to ``max_points`` per segment), and runs a fixed number of
+robust Levenberg-Marquardt steps (IRLS weights, Huber or Cauchy) on geometric residuals:
+
+* plane ``n . x + d`` with ``n`` updated in its tangent plane and renormalised (2 + 1 dof);
+* cylinder ``||(I - a a^T)(x - o)|| - r`` with the axis ``a`` updated in its tangent plane,
+  the origin moved perpendicular to the axis, and the radius (2 + 2 + 1 dof).
+
+Residuals are normalised by a per-point noise model (structured light: ``sigma ~ z^2``) times a
+robust per-segment scale (MAD of the normalised residuals each iteration, or a fixed ``scale``).
+
+Modes: ``"unrolled"`` keeps every step in the autograd graph (refined parameters are
+differentiable w.r.t. depth and K through the unprojection); ``"implicit"`` solves without a graph
+and then takes one differentiable Gauss-Newton step from the detached optimum, which gives the
+implicit-function-theorem gradient ``d theta*/dx = -H^-1 d g/dx`` at the optimum (GN Hessian,
+robust weights and scale held fixed) at the cost of one step.
+
+Degenerate segments (fewer than ``min_points`` valid points, collinear points, a cylinder arc
+below ``min_arc``, non-finite or implausible results) keep their input parameters and get
+``extra["degenerate"] = True``; nothing is ever NaN.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+from typing import Callable, Sequence
+
+import torch
+from torch import Tensor
+
+from ..camera import unproject
+from ..frames import Frames
+from ..types import SegmentationResult, Segment, SurfaceClass
+from .._checks import check_int, check_positive
+from .cylinder import angular_coverage, cylinder_residuals, fit_circle
+from .losses import KINECT_SIGMA, mad_scale, masked_mean, robust_rho, robust_weight
+from .plane import fit_plane, plane_residuals, tangent_basis, weighted_mean, weighted_scatter
+
+__all__ = ["refine_primitives", "gather_segment_points", "refine_planes", "refine_cylinders"]
+
+_MODES = ("unrolled", "implicit")
+_LOSSES = ("huber", "cauchy", "l2")
+_SIGMA_MODELS = ("kinect", "constant")
+
+
+# ----------------------------------------------------------------------------- point gathering
+def gather_segment_points(
+    points: Tensor,
+    labels: Tensor,
+    seg_frame: Tensor,
+    seg_label: Tensor,
+    max_points: int = 2048,
+    seed: int = 0,
+    valid: Tensor | None = None,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Gather the points of many segments of many frames into one padded tensor.
+
+    Args:
+        points: ``(B, 3, H, W)`` camera-frame points (metres), differentiable.
+        labels: ``(B, H, W)`` int64 segment ids (``-1`` = none).
+        seg_frame: ``(S,)`` int64 frame index of each wanted segment.
+        seg_label: ``(S,)`` int64 label id of each wanted segment.
+        max_points: cap per segment; larger segments are subsampled with a fixed per-pixel random
+            field drawn from ``seed`` (the same for every frame, so a batch gives exactly the
+            selection of its frames run one by one).
+        seed: seed of that field.
+        valid: optional ``(B, 1, H, W)`` or ``(B, H, W)`` bool; invalid pixels are skipped.
+
+    Returns:
+        ``pts (S, N, 3)`` (zeros in the padding, graph kept), ``mask (S, N)`` bool,
+        ``count (S,)`` int64 number of valid pixels of each segment (before subsampling),
+        ``pix (P, 2)`` int64 ``(segment, flat pixel index b*H*W + v*W + u)`` of *all* valid
+        pixels of the wanted segments (for full-resolution statistics such as heights).
+    """
+    B, _, H, W = points.shape
+    dev = points.device
+    S = int(seg_frame.shape[0])
+    labels = labels.to(dev).long()
+    if valid is not None:
+        valid = valid.reshape(B, H, W)
+        labels = torch.where(valid, labels, torch.full_like(labels, -1))
+    if S == 0:
+        return (points.new_zeros(0, 1, 3), torch.zeros(0, 1, dtype=torch.bool, device=dev),
+                torch.zeros(0, dtype=torch.long, device=dev), torch.zeros(0, 2, dtype=torch.long, device=dev))
+    L = int(max(int(labels.max()), int(seg_label.max()))) + 1
+    table = torch.full((B * L,), -1, dtype=torch.long, device=dev)
+    table[seg_frame.to(dev) * L + seg_label.to(dev)] = torch.arange(S, device=dev)
+    flat = labels.reshape(-1)
+    fb = torch.arange(B, device=dev).repeat_interleave(H * W)
+    sidx = torch.where(flat >= 0, table[(fb * L + flat.clamp_min(0))], torch.full_like(flat, -1))
+    pix_all = torch.nonzero(sidx >= 0).squeeze(1)
+    s_all = sidx[pix_all]
+    count = torch.bincount(s_all, minlength=S)
+    # subsample: keep a pixel when its field value < p_s (~1.2 * max_points kept), then cap by rank
+    g = torch.Generator(device="cpu").manual_seed(int(seed))
+    field = torch.rand(H * W, generator=g, dtype=torch.float64).to(dev)
+    p = (1.2 * max_points / count.clamp_min(1).double()).clamp(max=1.0)
+    keep = field[pix_all % (H * W)] < p[s_all]
+    pix_k, s_k = pix_all[keep], s_all[keep]
+    order = torch.sort(s_k, stable=True).indices
+    pix_k, s_k = pix_k[order], s_k[order]
+    kcount = torch.bincount(s_k, minlength=S)
+    start = torch.cumsum(kcount, 0) - kcount
+    rank = torch.arange(s_k.shape[0], device=dev) - start[s_k]
+    sel = rank < max_points
+    pix_k, s_k, rank = pix_k[sel], s_k[sel], rank[sel]
+    N = int(min(max_points, int(kcount.max()) if S else 1))
+    N = max(N, 1)
+    xyz = points.permute(0, 2, 3, 1).reshape(B * H * W, 3)
+    pts = points.new_zeros(S, N, 3).index_put((s_k, rank), xyz[pix_k])
+    mask = torch.zeros(S, N, dtype=torch.bool, device=dev)
+    mask[s_k, rank] = True
+    return pts, mask, count, torch.stack([s_all, pix_all], 1)
+
+
+# ----------------------------------------------------------------------------- generic robust LM
+def _sigma_rel(x: Tensor, sigma_model: str) -> Tensor:
+    """Relative per-point residual std ``(S, N)`` (detached): ``z^2`` (kinect) or ``1``."""
+    if sigma_model == "kinect":
+        z = x[..., 2].detach().abs()
+        return (z * z).clamp_min(1e-4)
+    return torch.ones_like(x[..., 0]).detach()
+
+
+def _robust_lm(
+    theta: tuple,
+    resjac: Callable,
+    retract: Callable,
+    x: Tensor,
+    mask: Tensor,
+    active: Tensor,
+    *,
+    iterations: int,
+    loss: str,
+    loss_k: float | None,
+    scale: float | None,
+    sigma_model: str,
+    lr: float,
+    damping: float,
+    recenter: Callable | None,
+    detach_weights: bool,
+    tol: float,
+) -> tuple[tuple, Tensor, Tensor]:
+    """Batched robust LM on ``S`` problems. Returns ``(theta, converged (S,), scale (S,))``.
+
+    ``resjac(theta, x) -> (r (S,N), J (S,N,P))``; ``retract(theta, delta (S,P)) -> theta``.
+    """
+    S = x.shape[0]
+    dt = x.dtype
+    srel = _sigma_rel(x, sigma_model)
+    m = mask & active[:, None]
+    mf = m.to(dt)
+    lam = torch.full((S,), damping, dtype=dt, device=x.device)
+    converged = torch.zeros(S, dtype=torch.bool, device=x.device)
+    sc = torch.ones(S, dtype=dt, device=x.device)
+    for _ in range(iterations):
+        r, J = resjac(theta, x)
+        rn = r / srel
+        if scale is None:
+            sc = mad_scale(rn.detach() if detach_weights else rn, m, floor=1e-6)
+        else:
+            sc = torch.full((S,), float(scale), dtype=dt, device=x.device)
+        sig = sc[:, None] * srel
+        u = r / sig
+        w = robust_weight(u, loss, loss_k)
+        if detach_weights:
+            w = w.detach()
+        w = w * mf / (sig * sig)
+        Jw = J * w[..., None]
+        Hm = Jw.transpose(1, 2) @ J  # (S,P,P)
+        g = (Jw * r[..., None]).sum(1)  # (S,P)
+        P = Hm.shape[-1]
+        eye = torch.eye(P, dtype=dt, device=x.device)
+        diag = Hm.diagonal(dim1=-2, dim2=-1)
+        Hd = Hm + (lam[:, None] * diag + 1e-12 * diag.sum(-1, keepdim=True) + 1e-30)[..., None] * eye
+        Hd = torch.where(active[:, None, None], Hd, eye.expand_as(Hd))
+        g = torch.where(active[:, None], g, torch.zeros_like(g))
+        delta = -lr * torch.linalg.solve(Hd, g[..., None])[..., 0]
+        cand = retract(theta, delta)
+        cost0 = (robust_rho(u.detach(), loss, loss_k) * mf).sum(1)
+        r1, _ = resjac(cand, x, need_jac=False)
+        cost1 = (robust_rho((r1 / sig).detach(), loss, loss_k) * mf).sum(1)
+        acc = (cost1 <= cost0) & active & torch.isfinite(cost1)
+        theta = tuple(torch.where(acc.view(-1, *([1] * (c.dim() - 1))), c, t) for c, t in zip(cand, theta))
+        lam = torch.where(acc, (lam * 0.3).clamp_min(1e-7), (lam * 10).clamp_max(1e7))
+        step = delta.detach().abs().amax(-1)
+        tiny = (cost0 - cost1).abs() <= 1e-7 * cost0.abs().clamp_min(1e-30)
+        converged = (step < tol) | tiny
+        if recenter is not None:
+            theta = recenter(theta, x, m)
+    return theta, converged, sc
+
+
+def _implicit_step(theta, resjac, retract, x, mask, active, *, loss, loss_k, scale, sigma_model, sc_hat):
+    """One differentiable Gauss-Newton step from a detached optimum (IFT gradient)."""
+    dt = x.dtype
+    srel = _sigma_rel(x, sigma_model)
+    mf = (mask & active[:, None]).to(dt)
+    theta = tuple(t.detach() for t in theta)
+    r, J = resjac(theta, x)
+    sig = (sc_hat.detach()[:, None] * srel)
+    w = robust_weight((r / sig).detach(), loss, loss_k) * mf / (sig * sig)
+    Jw = J * w[..., None]
+    Hm = Jw.transpose(1, 2) @ J
+    g = (Jw * r[..., None]).sum(1)
+    P = Hm.shape[-1]
+    eye = torch.eye(P, dtype=dt, device=x.device)
+    diag = Hm.diagonal(dim1=-2, dim2=-1)
+    Hd = Hm + (1e-12 * diag.sum(-1, keepdim=True) + 1e-30)[..., None] * eye
+    Hd = torch.where(active[:, None, None], Hd, eye.expand_as(Hd))
+    g = torch.where(active[:, None], g, torch.zeros_like(g))
+    delta = -torch.linalg.solve(Hd, g[..., None])[..., 0]
+    return retract(theta, delta)
+
+
+def _normalize(v: Tensor) -> Tensor:
+    return v / torch.sqrt((v * v).sum(-1, keepdim=True) + 1e-30)
+
+
+# ----------------------------------------------------------------------------- planes
+def _plane_fns(c: Tensor):
+    def resjac(theta, x, need_jac=True):
+        n, e = theta
+        p = x - c[:, None]
+        r = (p * n[:, None]).sum(-1) + e[:, None]
+        if not need_jac:
+            return r, None
+        Bn = tangent_basis(n)
+        J = torch.cat([p @ Bn, torch.ones_like(r)[..., None]], -1)
+        return r, J
+
+    def retract(theta, delta):
+        n, e = theta
+        Bn = tangent_basis(n)
+        return _normalize(n + (Bn @ delta[:, :2, None])[..., 0]), e + delta[:, 2]
+
+    return resjac, retract
+
+
+def refine_planes(
+    points: Tensor,
+    mask: Tensor,
+    normal: Tensor,
+    d: Tensor,
+    active: Tensor | None = None,
+    *,
+    iterations: int = 10,
+    mode: str = "unrolled",
+    loss: str = "huber",
+    loss_k: float | None = None,
+    scale: float | None = None,
+    sigma_model: str = "kinect",
+    lr: float = 1.0,
+    damping: float = 1e-3,
+    tol: float = 1e-7,
+) -> tuple[Tensor, Tensor, dict]:
+    """Robust LM refinement of ``S`` planes.
+
+    Args:
+        points: ``(S, N, 3)`` metres; mask ``(S, N)`` bool.
+        normal: ``(S, 3)`` unit initial normals; d: ``(S,)`` metres (``n . x + d = 0``).
+        active: ``(S,)`` bool, problems to solve (others are returned unchanged).
+        (other keywords: see :func:`refine_primitives`)
+
+    Returns:
+        ``normal (S, 3)`` (towards the camera), ``d (S,)``, info dict with ``converged (S,)``,
+        ``rms (S,)`` metres (plain RMS of the residuals over the fitted points), ``scale (S,)``.
+    """
+    S = points.shape[0]
+    active = torch.ones(S, dtype=torch.bool, device=points.device) if active is None else active
+    c = weighted_mean(points, mask=mask)
+    n0 = _normalize(normal)
+    e0 = (n0 * c).sum(-1) + d
+    resjac, retract = _plane_fns(c)
+    kw = dict(loss=loss, loss_k=loss_k, scale=scale, sigma_model=sigma_model)
+    if mode == "implicit":
+        with torch.no_grad():
+            th, conv, sc = _robust_lm((n0.detach(), e0.detach()), resjac, retract, points.detach(), mask, active,
+                                      iterations=iterations, lr=lr, damping=damping, recenter=None,
+                                      detach_weights=True, tol=tol, **kw)
+        th = _implicit_step(th, resjac, retract, points, mask, active, sc_hat=sc, **kw)
+    else:
+        th, conv, sc = _robust_lm((n0, e0), resjac, retract, points, mask, active, iterations=iterations, lr=lr,
+                                  damping=damping, recenter=None, detach_weights=False, tol=tol, **kw)
+    n, e = th
+    # orientation towards the camera (the fit may flip the sign freely)
+    flip = ((n * c).sum(-1) - 0 > 0)
+    s = torch.where(flip, -1.0, 1.0).to(n.dtype)
+    n = n * s[:, None]
+    e = e * s
+    dd = e - (n * c).sum(-1)
+    r = plane_residuals(points, n, dd)
+    rms = torch.sqrt(masked_mean(r.detach() ** 2, mask))
+    return n, dd, {"converged": conv, "rms": rms, "scale": sc}
+
+
+# ----------------------------------------------------------------------------- cylinders
+def _cyl_resjac(theta, x, need_jac=True):
+    a, o, R = theta
+    p = x - o[:, None]
+    t = (p * a[:, None]).sum(-1)
+    q = p - t[..., None] * a[:, None]
+    rho = torch.sqrt((q * q).sum(-1) + 1e-20)
+    r = rho - R[:, None]
+    if not need_jac:
+        return r, None
+    Ba = tangent_basis(a)
+    qb = (q / rho[..., None]) @ Ba  # (S,N,2)
+    J = torch.cat([-t[..., None] * qb, -qb, -torch.ones_like(r)[..., None]], -1)
+    return r, J
+
+
+def _cyl_retract(theta, delta):
+    a, o, R = theta
+    Ba = tangent_basis(a)
+    a1 = _normalize(a + (Ba @ delta[:, 0:2, None])[..., 0])
+    o1 = o + (Ba @ delta[:, 2:4, None])[..., 0]
+    return a1, o1, R + delta[:, 4]
+
+
+def _cyl_recenter(theta, x, m):
+    """Slide the origin along the axis to the points' mean (same cylinder, better conditioning)."""
+    a, o, R = theta
+    t = ((x - o[:, None]) * a[:, None]).sum(-1)
+    tm = masked_mean(t, m)
+    return a, o + tm[:, None] * a, R
+
+
+def refine_cylinders(
+    points: Tensor,
+    mask: Tensor,
+    axis: Tensor,
+    origin: Tensor,
+    radius: Tensor,
+    active: Tensor | None = None,
+    *,
+    iterations: int = 10,
+    mode: str = "unrolled",
+    loss: str = "huber",
+    loss_k: float | None = None,
+    scale: float | None = None,
+    sigma_model: str = "kinect",
+    lr: float = 1.0,
+    damping: float = 1e-3,
+    tol: float = 1e-7,
+) -> tuple[Tensor, Tensor, Tensor, dict]:
+    """Robust LM refinement of ``S`` cylinders (axis, origin and radius jointly).
+
+    Args:
+        points: ``(S, N, 3)`` metres; mask ``(S, N)`` bool.
+        axis: ``(S, 3)`` initial unit axes; origin ``(S, 3)`` points on the axes; radius ``(S,)``.
+        active: ``(S,)`` bool.
+
+    Returns:
+        ``axis (S, 3)``, ``origin (S, 3)`` (the point of the refined axis nearest the input
+        origin), ``radius (S,)``, info dict (``converged``, ``rms``, ``scale``).
+    """
+    S = points.shape[0]
+    active = torch.ones(S, dtype=torch.bool, device=points.device) if active is None else active
+    a0 = _normalize(axis)
+    th0 = _cyl_recenter((a0, origin, radius), points.detach(), mask)
+    kw = dict(loss=loss, loss_k=loss_k, scale=scale, sigma_model=sigma_model)
+    if mode == "implicit":
+        with torch.no_grad():
+            th, conv, sc = _robust_lm(tuple(t.detach() for t in th0), _cyl_resjac, _cyl_retract, points.detach(), mask,
+                                      active, iterations=iterations, lr=lr, damping=damping, recenter=_cyl_recenter,
+                                      detach_weights=True, tol=tol, **kw)
+        th = _implicit_step(th, _cyl_resjac, _cyl_retract, points, mask, active, sc_hat=sc, **kw)
+    else:
+        th, conv, sc = _robust_lm(th0, _cyl_resjac, _cyl_retract, points, mask, active, iterations=iterations, lr=lr,
+                                  damping=damping, recenter=_cyl_recenter, detach_weights=False, tol=tol, **kw)
+    a, o, R = th
+    # keep the caller's origin convention: the point of the new axis closest to the input origin
+    o = o + ((origin - o) * a).sum(-1, keepdim=True) * a
+    r = cylinder_residuals(points, a, o, R)
+    rms = torch.sqrt(masked_mean(r.detach() ** 2, mask))
+    return a, o, R, {"converged": conv, "rms": rms, "scale": sc}
+
+
+# ----------------------------------------------------------------------------- public entry
+def _as_param(v, dtype, device, shape: tuple) -> Tensor:
+    t = v if isinstance(v, Tensor) else torch.as_tensor(v)
+    t = t.to(device=device, dtype=dtype)
+    return t.reshape(shape)
+
+
+def _seg_cls(s: Segment) -> SurfaceClass | None:
+    try:
+        return SurfaceClass.parse(s.cls)
+    except (ValueError, KeyError, TypeError):
+        return None
+
+
+def refine_primitives(
+    frames: Frames,
+    segmentation: Sequence[SegmentationResult],
+    iterations: int = 10,
+    mode: str = "unrolled",
+    loss: str = "huber",
+    scale: float | None = None,
+    lr: float = 1.0,
+    min_points: int = 30,
+    max_points: int = 2048,
+    sigma_model: str = "kinect",
+    loss_k: float | None = None,
+    damping: float = 1e-3,
+    tol: float = 1e-7,
+    reinit: bool = True,
+    collinear_th: float = 1e-4,
+    min_arc: float = 0.35,
+    max_radius: float = 5.0,
+    seed: int = 0,
+) -> list[SegmentationResult]:
+    """Refine the plane and cylinder parameters of segmentation results by robust geometric fitting.
+
+    Args:
+        frames: :class:`Frames` batch (``B`` frames); the points are ``unproject(frames)``, so the
+            result is differentiable w.r.t. ``frames.depth`` and ``frames.K``.
+        segmentation: ``B`` :class:`SegmentationResult` (e.g. from :func:`env3d_torch.segment`);
+            label images ``(H, W)``; segments of class PLANE (``params`` ``normal``, ``d``) and
+            CYLINDER (``axis``, ``origin``, ``radius``, ``height``) are refined, others copied.
+        iterations: number of LM steps (fixed; unrolled in the graph in ``"unrolled"`` mode).
+        mode: ``"unrolled"`` (differentiate through all steps) or ``"implicit"`` (solve without
+            graph, then one differentiable GN step: implicit-function gradient at the optimum).
+        loss: robust loss, ``"huber"`` (k = 1.345), ``"cauchy"`` (c = 2.3849) or ``"l2"``.
+        scale: robust residual scale. With ``sigma_model="kinect"``: sigma at 1 m depth in metres
+            (sensor: 1.425e-3); with ``"constant"``: sigma in metres. ``None`` (default): MAD
+            estimate of the normalised residuals per segment and iteration.
+        lr: step length factor of the LM step (1 = full step).
+        min_points: fewer valid points than this -> degenerate.
+        max_points: at most this many points per segment are fitted (seeded subsample).
+        sigma_model: per-point noise model, ``"kinect"`` (``sigma ~ z^2``) or ``"constant"``.
+        loss_k: threshold of the robust loss in units of the scale (default per loss).
+        damping: initial LM damping (Marquardt, relative to diag(H)).
+        tol: step size (rad / m) below which a segment counts as converged.
+        reinit: also start from a closed-form fit of the gathered points (plane PCA; Kasa circle
+            along the input axis) and keep whichever start has the lower median residual.
+        collinear_th: ratio of the two largest eigenvalues of the point scatter below which the
+            points count as collinear (degenerate).
+        min_arc: cylinders whose points span less than this arc (radians) around the axis are
+            degenerate (radius not observable).
+        max_radius: refined radii above this (metres) are rejected as degenerate.
+        seed: seed of the deterministic subsample.
+
+    Returns:
+        ``B`` new :class:`SegmentationResult` with the same labels and segments, refined
+        ``params`` (tensors; cylinder ``height`` recomputed over all segment pixels) and
+        ``extra["converged"]``, ``extra["degenerate"]``, ``extra["rms"]`` (metres),
+        ``extra["n_fit"]`` (points used). ``meta["refine_ms"]`` holds the wall time.
+
+    Raises:
+        TypeError: ``frames`` not :class:`Frames`, ``segmentation`` not a sequence of results.
+        ValueError: length mismatch, label image of wrong size, bad ``mode``/``loss``/numbers.
+    """
+    t0 = time.perf_counter()
+    if not isinstance(frames, Frames):
+        raise TypeError(f"frames must be env3d_torch.Frames, got {type(frames).__name__}")
+    if isinstance(segmentation, SegmentationResult):
+        segmentation = [segmentation]
+    if not isinstance(segmentation, (list, tuple)) or not all(isinstance(s, SegmentationResult) for s in segmentation):
+        raise TypeError("segmentation must be a list of SegmentationResult (one per frame)")
+    B, H, W = frames.B, frames.H, frames.W
+    if len(segmentation) != B:
+        raise ValueError(f"segmentation has {len(segmentation)} results but frames has batch size {B}")
+    iterations = check_int(iterations, "iterations", 0)
+    min_points = check_int(min_points, "min_points", 3)
+    max_points = check_int(max_points, "max_points", 3)
+    if mode not in _MODES:
+        raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
+    if loss not in _LOSSES:
+        raise ValueError(f"loss must be one of {_LOSSES}, got {loss!r}")
+    if sigma_model not in _SIGMA_MODELS:
+        raise ValueError(f"sigma_model must be one of {_SIGMA_MODELS}, got {sigma_model!r}")
+    if scale is not None:
+        scale = check_positive(scale, "scale")
+    check_positive(lr, "lr")
+    check_positive(damping, "damping", allow_zero=True)
+    check_positive(min_arc, "min_arc", allow_zero=True)
+    check_positive(max_radius, "max_radius")
+    if loss_k is not None:
+        check_positive(loss_k, "loss_k")
+
+    dev, dt = frames.device, frames.dtype
+    labels = []
+    for b, res in enumerate(segmentation):
+        lab = res.labels if isinstance(res.labels, Tensor) else torch.as_tensor(res.labels)
+        if lab.dim() == 3 and lab.shape[0] == 1:
+            lab = lab[0]
+        if tuple(lab.shape) != (H, W):
+            raise ValueError(f"segmentation[{b}].labels must have shape ({H}, {W}), got {tuple(lab.shape)}")
+        labels.append(lab.to(dev).long())
+    labels_t = torch.stack(labels) if B else torch.zeros(0, H, W, dtype=torch.long, device=dev)
+
+    # ---- collect the segments to refine
+    planes, cyls = [], []  # (b, index in res.segments)
+    for b, res in enumerate(segmentation):
+        for i, s in enumerate(res.segments):
+            c = _seg_cls(s)
+            p = s.params or {}
+            if c == SurfaceClass.PLANE and "normal" in p and "d" in p:
+                planes.append((b, i))
+            elif c == SurfaceClass.CYLINDER and all(k in p for k in ("axis", "origin", "radius")):
+                cyls.append((b, i))
+    allsegs = planes + cyls
+    S, SP = len(allsegs), len(planes)
+    out_extra: dict[tuple[int, int], tuple[dict, dict]] = {}
+
+    if S:
+        points = unproject(frames)
+        seg_frame = torch.tensor([b for b, _ in allsegs], dtype=torch.long, device=dev)
+        seg_label = torch.tensor([int(segmentation[b].segments[i].id) for b, i in allsegs], dtype=torch.long, device=dev)
+        pts, mask, count, pix = gather_segment_points(points, labels_t, seg_frame, seg_label, max_points, seed, frames.valid)
+        nfit = mask.sum(1)
+        # degeneracy of the point sets (collinear / too few)
+        with torch.no_grad():
+            _, C = weighted_scatter(pts.detach(), mask=mask)
+            ev = torch.linalg.eigvalsh(C)
+            collinear = ev[:, 1] < collinear_th * ev[:, 2].clamp_min(1e-30)
+            few = nfit < min_points
+        ok_pts = ~(collinear | few)
+
+        results_p = results_c = None
+        if SP:
+            segp = [segmentation[b].segments[i] for b, i in planes]
+            n_in = torch.stack([_as_param(s.params["normal"], dt, dev, (3,)) for s in segp])
+            d_in = torch.stack([_as_param(s.params["d"], dt, dev, ()) for s in segp])
+            P_pts, P_mask = pts[:SP], mask[:SP]
+            finite_in = torch.isfinite(n_in).all(-1) & torch.isfinite(d_in) & (n_in.norm(dim=-1) > 1e-9)
+            act = ok_pts[:SP] & finite_in
+            n0 = torch.where(finite_in[:, None], n_in, torch.tensor([0.0, 0.0, -1.0], dtype=dt, device=dev))
+            n0 = _normalize(n0)
+            d0 = torch.where(finite_in, d_in, torch.zeros_like(d_in))
+            if reinit:
+                nf, df, _ = fit_plane(P_pts, mask=P_mask)
+                with torch.no_grad():
+                    med_in = _masked_abs_median(plane_residuals(P_pts.detach(), n0.detach(), d0.detach()), P_mask)
+                    med_f = _masked_abs_median(plane_residuals(P_pts.detach(), nf.detach(), df.detach()), P_mask)
+                    use_f = (med_f < med_in) | ~finite_in
+                n0 = torch.where(use_f[:, None], nf, n0)
+                d0 = torch.where(use_f, df, d0)
+            n_r, d_r, info = refine_planes(P_pts, P_mask, n0, d0, act, iterations=iterations, mode=mode, loss=loss,
+                                           loss_k=loss_k, scale=scale, sigma_model=sigma_model, lr=lr, damping=damping, tol=tol)
+            good = act & torch.isfinite(n_r).all(-1) & torch.isfinite(d_r)
+            results_p = (n_r, d_r, info, good, act)
+        if S - SP:
+            segc = [segmentation[b].segments[i] for b, i in cyls]
+            a_in = torch.stack([_as_param(s.params["axis"], dt, dev, (3,)) for s in segc])
+            o_in = torch.stack([_as_param(s.params["origin"], dt, dev, (3,)) for s in segc])
+            r_in = torch.stack([_as_param(s.params["radius"], dt, dev, ()) for s in segc])
+            C_pts, C_mask = pts[SP:], mask[SP:]
+            finite_in = (torch.isfinite(a_in).all(-1) & torch.isfinite(o_in).all(-1) & torch.isfinite(r_in)
+                         & (a_in.norm(dim=-1) > 1e-9) & (r_in > 0))
+            a0 = _normalize(torch.where(finite_in[:, None], a_in, torch.tensor([0.0, 1.0, 0.0], dtype=dt, device=dev)))
+            o0 = torch.where(finite_in[:, None], o_in, weighted_mean(C_pts, mask=C_mask))
+            r0 = torch.where(finite_in, r_in, torch.full_like(r_in, 0.05))
+            if reinit:
+                cf = weighted_mean(C_pts, mask=C_mask)
+                Ba = tangent_basis(a0)
+                ctr, rf = fit_circle((C_pts - cf[:, None]) @ Ba, mask=C_mask)
+                of = cf + (Ba @ ctr[..., None])[..., 0]
+                with torch.no_grad():
+                    med_in = _masked_abs_median(cylinder_residuals(C_pts.detach(), a0.detach(), o0.detach(), r0.detach()), C_mask)
+                    med_f = _masked_abs_median(cylinder_residuals(C_pts.detach(), a0.detach(), of.detach(), rf.detach()), C_mask)
+                    use_f = ((med_f < med_in) | ~finite_in) & torch.isfinite(rf) & (rf > 0) & (rf < max_radius)
+                o0 = torch.where(use_f[:, None], of, o0)
+                r0 = torch.where(use_f, rf, r0)
+            with torch.no_grad():
+                arc = angular_coverage(C_pts.detach(), a0.detach(), o0.detach(), C_mask)
+            act = ok_pts[SP:] & finite_in & (arc >= min_arc)
+            a_r, o_r, R_r, info = refine_cylinders(C_pts, C_mask, a0, o0, r0, act, iterations=iterations, mode=mode,
+                                                   loss=loss, loss_k=loss_k, scale=scale, sigma_model=sigma_model,
+                                                   lr=lr, damping=damping, tol=tol)
+            good = (act & torch.isfinite(a_r).all(-1) & torch.isfinite(o_r).all(-1) & torch.isfinite(R_r)
+                    & (R_r > 0) & (R_r < max_radius))
+            # heights over all pixels of each cylinder segment (full resolution, differentiable)
+            sel = pix[:, 0] >= SP
+            cs, cp = pix[sel, 0] - SP, pix[sel, 1]
+            xyz = points.permute(0, 2, 3, 1).reshape(-1, 3)[cp]
+            a_h = torch.where(good[:, None], a_r, a0)
+            o_h = torch.where(good[:, None], o_r, o0)
+            tt = ((xyz - o_h[cs]) * a_h[cs]).sum(-1)
+            nc = S - SP
+            big = torch.finfo(dt).max
+            hmin = torch.full((nc,), big, dtype=dt, device=dev).scatter_reduce(0, cs, tt, "amin")
+            hmax = torch.full((nc,), -big, dtype=dt, device=dev).scatter_reduce(0, cs, tt, "amax")
+            hgood = (hmin < hmax)
+            height = torch.stack([torch.where(hgood, hmin, torch.zeros_like(hmin)), torch.where(hgood, hmax, torch.zeros_like(hmax))], -1)
+            results_c = (a_r, o_r, R_r, height, info, good, act, arc)
+
+        # ---- python bookkeeping (one sync)
+        nfit_l = nfit.tolist()
+        if results_p is not None:
+            n_r, d_r, info, good, act = results_p
+            gl, cl, rl = good.tolist(), info["converged"].tolist(), info["rms"].tolist()
+            for j, (b, i) in enumerate(planes):
+                ex = {"converged": bool(cl[j] and gl[j]), "degenerate": not gl[j], "rms": float(rl[j]) if gl[j] else -1.0,
+                      "n_fit": int(nfit_l[j])}
+                if gl[j]:
+                    params = dict(segmentation[b].segments[i].params)
+                    params.update(normal=n_r[j], d=d_r[j])
+                else:
+                    params = dict(segmentation[b].segments[i].params)
+                out_extra[(b, i)] = (params, ex)
+        if results_c is not None:
+            a_r, o_r, R_r, height, info, good, act, arc = results_c
+            gl, cl, rl, al = good.tolist(), info["converged"].tolist(), info["rms"].tolist(), arc.tolist()
+            for j, (b, i) in enumerate(cyls):
+                ex = {"converged": bool(cl[j] and gl[j]), "degenerate": not gl[j], "rms": float(rl[j]) if gl[j] else -1.0,
+                      "n_fit": int(nfit_l[SP + j]), "arc": float(al[j])}
+                params = dict(segmentation[b].segments[i].params)
+                if gl[j]:
+                    params.update(axis=a_r[j], origin=o_r[j], radius=R_r[j], height=height[j])
+                out_extra[(b, i)] = (params, ex)
+
+    out = []
+    ms = (time.perf_counter() - t0) * 1e3
+    for b, res in enumerate(segmentation):
+        segs = []
+        for i, s in enumerate(res.segments):
+            if (b, i) in out_extra:
+                params, ex = out_extra[(b, i)]
+                segs.append(replace(s, params=params, extra={**(s.extra or {}), **ex}))
+            else:
+                segs.append(replace(s, extra=dict(s.extra or {})))
+        meta = dict(res.meta or {})
+        meta["refine_ms"] = ms
+        out.append(SegmentationResult(labels=res.labels, segments=segs, normals=res.normals, meta=meta))
+    return out
+
+
+def _masked_abs_median(r: Tensor, mask: Tensor) -> Tensor:
+    from .losses import masked_median
+
+    return masked_median(r.abs(), mask)
