@@ -1,0 +1,503 @@
+"""Point map (PK): a sparse voxel grid in torch with dynamic update (A1, A4) and deltas (A7).
+
+Voxels are addressed by hashed ``int64`` keys: integer voxel indices ``(ix, iy, iz) =
+floor(p / voxel)`` are offset by ``2**20`` and packed into 21 bits each (``ix`` highest,
+``iz`` lowest), so the grid spans ``+-2**20`` voxels per axis (about +-10 km at 1 cm).
+The map keeps its keys sorted; every update is a vectorised ``torch.unique`` /
+``index_add_`` / ``searchsorted`` over the keys (no Python loop over points or voxels).
+
+Per voxel the map stores the number of points that fell into it, the running sum of those
+points (float64, so the centroid stays exact over long runs), the running sum of colours,
+a miss counter for carving and the map version at which the voxel was (re)created.
+"""
+from __future__ import annotations
+
+import pathlib
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from .._checks import check_float, check_int, check_positive, check_shape, check_tensor
+
+__all__ = ["PointMap", "pack_keys", "unpack_keys", "voxelize"]
+
+_BITS = 21
+_OFF = 1 << (_BITS - 1)
+_MASK = (1 << _BITS) - 1
+
+
+def pack_keys(idx: Tensor) -> Tensor:
+    """Integer voxel indices ``(N, 3)`` int64 -> packed keys ``(N,)`` int64.
+
+    Raises:
+        ValueError: an index outside ``[-2**20, 2**20)``.
+    """
+    check_tensor(idx, "idx")
+    check_shape(idx, "idx", (None, 3))
+    idx = idx.to(torch.int64)
+    if idx.numel() and (idx.min() < -_OFF or idx.max() >= _OFF):
+        raise ValueError(f"idx: voxel indices must lie in [-{_OFF}, {_OFF}) (point too far from the origin)")
+    u = idx + _OFF
+    return (u[:, 0] << (2 * _BITS)) | (u[:, 1] << _BITS) | u[:, 2]
+
+
+def unpack_keys(keys: Tensor) -> Tensor:
+    """Packed keys ``(N,)`` int64 -> integer voxel indices ``(N, 3)`` int64."""
+    check_tensor(keys, "keys")
+    keys = keys.to(torch.int64)
+    ix = (keys >> (2 * _BITS)) & _MASK
+    iy = (keys >> _BITS) & _MASK
+    iz = keys & _MASK
+    return torch.stack([ix, iy, iz], -1) - _OFF
+
+
+def _keys_of(points: Tensor, voxel: float) -> Tensor:
+    return pack_keys(torch.floor(points.detach().to(torch.float64) / voxel).to(torch.int64))
+
+
+def voxelize(points: Tensor, voxel: float = 0.01, colors: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+    """Functional voxel-grid downsampling (one frame), differentiable w.r.t. ``points``.
+
+    Args:
+        points: ``(N, 3)`` float, metres (non-finite rows are dropped).
+        voxel: edge length in metres.
+        colors: optional ``(N, 3)`` RGB in ``[0, 1]``.
+
+    Returns:
+        ``keys (V,)`` int64 sorted, ``centroids (V, 3)`` (dtype of ``points``, keeps the graph),
+        ``counts (V,)`` int64, ``mean colours (V, 3)`` or ``None``.
+    """
+    check_float(points, "points")
+    check_shape(points, "points", (None, 3))
+    voxel = check_positive(voxel, "voxel")
+    ok = torch.isfinite(points).all(-1)
+    if not bool(ok.all()):
+        points = points[ok]
+        colors = colors[ok] if colors is not None else None
+    keys = _keys_of(points, voxel)
+    uk, inv, cnt = torch.unique(keys, sorted=True, return_inverse=True, return_counts=True)
+    sums = torch.zeros(uk.shape[0], 3, dtype=points.dtype, device=points.device).index_add(0, inv, points)
+    cent = sums / cnt.to(points.dtype)[:, None]
+    col = None
+    if colors is not None:
+        col = torch.zeros(uk.shape[0], 3, dtype=colors.dtype, device=colors.device).index_add(0, inv, colors)
+        col = col / cnt.to(colors.dtype)[:, None]
+    return uk, cent, cnt, col
+
+
+class PointMap:
+    """Sparse voxel point map with carving and versioned deltas.
+
+    Args:
+        voxel: voxel edge length, metres (SPEC 4.8: 1 cm).
+        carve_margin: a voxel loses support when it lies more than this many metres in front
+            of the measured depth of the pixel it projects to (the ray passed through it).
+        miss_limit: number of such misses after which a voxel is removed (a voxel seen again
+            on a surface, ``|z - depth| <= carve_margin``, has its misses reset).
+        carve_window: odd window (pixels) over which the smallest valid measured depth is used
+            by :meth:`carve`, so voxels at depth edges are not carved by their background.
+        max_range: points farther than this from the camera are not integrated, metres
+            (SPEC 3: passthrough z < 5 m).
+        device: torch device of the map state (default CPU).
+        dtype: float dtype of the returned points (state sums are float64).
+    """
+
+    def __init__(
+        self,
+        voxel: float = 0.01,
+        carve_margin: float = 0.05,
+        miss_limit: int = 2,
+        carve_window: int = 3,
+        max_range: float = 5.0,
+        device: torch.device | str | None = None,
+        dtype: torch.dtype = torch.float32,
+    ) -> None:
+        self.voxel = check_positive(voxel, "voxel")
+        self.carve_margin = check_positive(carve_margin, "carve_margin", allow_zero=True)
+        self.miss_limit = check_int(miss_limit, "miss_limit", minimum=1)
+        self.carve_window = check_int(carve_window, "carve_window", minimum=1)
+        if self.carve_window % 2 != 1:
+            raise ValueError(f"carve_window must be odd, got {carve_window}")
+        self.max_range = check_positive(max_range, "max_range")
+        if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+            raise TypeError(f"dtype must be a floating torch.dtype, got {dtype}")
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self.dtype = dtype
+        dev = self.device
+        self._keys = torch.zeros(0, dtype=torch.int64, device=dev)
+        self._count = torch.zeros(0, dtype=torch.int64, device=dev)
+        self._sum = torch.zeros(0, 3, dtype=torch.float64, device=dev)
+        self._csum = torch.zeros(0, 3, dtype=torch.float64, device=dev)
+        self._ccount = torch.zeros(0, dtype=torch.int64, device=dev)
+        self._miss = torch.zeros(0, dtype=torch.int64, device=dev)
+        self._born = torch.zeros(0, dtype=torch.int64, device=dev)
+        self._removed: list[tuple[int, Tensor]] = []
+        self.version = 0
+        self.remote_version = 0  # last version of the peer applied here (operator side)
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def num_voxels(self) -> int:
+        """Number of occupied voxels."""
+        return int(self._keys.shape[0])
+
+    @property
+    def keys(self) -> Tensor:
+        """``(V,)`` int64 sorted packed voxel keys (a copy)."""
+        return self._keys.clone()
+
+    def __len__(self) -> int:
+        return self.num_voxels
+
+    def __repr__(self) -> str:
+        return f"PointMap(voxel={self.voxel}, num_voxels={self.num_voxels}, version={self.version})"
+
+    # ------------------------------------------------------------------ integration
+    def integrate(self, points: Any, T_wc: Tensor | None = None, colors: Tensor | None = None) -> int:
+        """Add points to the map.
+
+        Args:
+            points: world points ``(N, 3)`` (metres), or a :class:`~env3d_torch.Frames` batch
+                (then ``T_wc`` is required), or camera points ``(B, 3, H, W)`` with ``T_wc``.
+            T_wc: ``(4, 4)`` or ``(B, 4, 4)`` camera-to-world poses (with frames / camera points).
+                With world points ``(N, 3)`` it must be ``None``.
+            colors: ``(N, 3)`` RGB in ``[0,1]`` for world points; frames use their own colour.
+
+        Returns:
+            The new map version.
+
+        Raises:
+            TypeError / ValueError: wrong types, shapes or batch sizes.
+        """
+        from ..frames import Frames
+
+        if isinstance(points, Frames):
+            from ..camera import unproject
+
+            pts = unproject(points)
+            valid = points.valid
+            col = points.color if colors is None else colors
+            return self._integrate_camera(pts, valid, T_wc, col)
+        check_float(points, "points")
+        if points.dim() == 4:
+            check_points(points)
+            valid = (points != 0).any(1, keepdim=True)
+            return self._integrate_camera(points, valid, T_wc, colors)
+        check_shape(points, "points", (None, 3))
+        if T_wc is not None:
+            raise TypeError("T_wc must be None when points are world points (N, 3); pass camera images (B,3,H,W) or Frames instead")
+        if colors is not None:
+            check_float(colors, "colors")
+            check_shape(colors, "colors", (points.shape[0], 3))
+        return self._add(points, colors)
+
+    def _integrate_camera(self, pts: Tensor, valid: Tensor, T_wc: Tensor | None, colors: Tensor | None) -> int:
+        if T_wc is None:
+            raise TypeError("T_wc is required with camera-frame input (Frames or (B,3,H,W) points)")
+        T = _as_poses(T_wc, pts.shape[0])
+        B = pts.shape[0]
+        flat = pts.detach().reshape(B, 3, -1).to(torch.float64)
+        v = valid.reshape(B, -1) & (flat.norm(dim=1) < self.max_range) & torch.isfinite(flat).all(1)
+        world = (T[:, :3, :3].to(flat.device) @ flat + T[:, :3, 3:4].to(flat.device)).transpose(1, 2)  # (B, HW, 3)
+        P = world[v]
+        C = None
+        if colors is not None:
+            check_float(colors, "colors")
+            if colors.dim() != 4 or colors.shape[0] != B or colors.shape[1] != 3 or colors.shape[2:] != pts.shape[2:]:
+                raise ValueError(f"colors must have shape {(B, 3) + tuple(pts.shape[2:])}, got {tuple(colors.shape)}")
+            C = colors.detach().reshape(B, 3, -1).transpose(1, 2)[v]
+        return self._add(P, C)
+
+    def _add(self, P: Tensor, C: Tensor | None) -> int:
+        self.version += 1
+        P = P.detach().to(self.device, torch.float64)
+        ok = torch.isfinite(P).all(-1)
+        if C is not None:
+            C = C.detach().to(self.device, torch.float64)
+            ok &= torch.isfinite(C).all(-1)
+        P = P[ok]
+        C = C[ok] if C is not None else None
+        if P.shape[0] == 0:
+            return self.version
+        keys = _keys_of(P, self.voxel)
+        uk, inv, cnt = torch.unique(keys, sorted=True, return_inverse=True, return_counts=True)
+        s = torch.zeros(uk.shape[0], 3, dtype=torch.float64, device=self.device).index_add_(0, inv, P)
+        if C is not None:
+            cs = torch.zeros_like(s).index_add_(0, inv, C)
+            cc = cnt.clone()
+        else:
+            cs = torch.zeros_like(s)
+            cc = torch.zeros_like(cnt)
+        self._merge(uk, cnt, s, cs, cc)
+        return self.version
+
+    def _merge(self, uk: Tensor, cnt: Tensor, s: Tensor, cs: Tensor, cc: Tensor) -> None:
+        """Merge sorted unique keys with their sums into the map (vectorised)."""
+        n_old = self._keys.shape[0]
+        if n_old:
+            pos = torch.searchsorted(self._keys, uk)
+            posc = pos.clamp(max=n_old - 1)
+            found = self._keys[posc] == uk
+        else:
+            found = torch.zeros_like(uk, dtype=torch.bool)
+            posc = torch.zeros_like(uk)
+        if bool(found.any()):
+            i = posc[found]
+            self._count[i] += cnt[found]
+            self._sum[i] += s[found]
+            self._csum[i] += cs[found]
+            self._ccount[i] += cc[found]
+            self._miss[i] = 0
+        new = ~found
+        if bool(new.any()):
+            nk = uk[new]
+            keys = torch.cat([self._keys, nk])
+            order = torch.argsort(keys)
+            self._keys = keys[order]
+            self._count = torch.cat([self._count, cnt[new]])[order]
+            self._sum = torch.cat([self._sum, s[new]])[order]
+            self._csum = torch.cat([self._csum, cs[new]])[order]
+            self._ccount = torch.cat([self._ccount, cc[new]])[order]
+            self._miss = torch.cat([self._miss, torch.zeros_like(nk)])[order]
+            self._born = torch.cat([self._born, torch.full_like(nk, self.version)])[order]
+
+    # ------------------------------------------------------------------ carving (A4)
+    def carve(self, depth: Tensor, K: Tensor, T_wc: Tensor) -> int:
+        """Dynamic update: remove voxels that a new depth image sees through.
+
+        A voxel whose centroid projects into the image at a pixel with valid depth ``d`` (the
+        smallest valid depth over a ``carve_window`` neighbourhood) and lies at camera depth
+        ``z < d - carve_margin`` was passed by the ray: it gets a miss. A voxel with
+        ``|z - d| <= carve_margin`` is confirmed (misses reset). Voxels with
+        ``miss_limit`` misses are removed.
+
+        Args:
+            depth: ``(H, W)``, ``(1, H, W)`` or ``(1, 1, H, W)`` metres, ``0`` = invalid.
+            K: ``(3, 3)`` or ``(1, 3, 3)`` intrinsics.
+            T_wc: ``(4, 4)`` or ``(1, 4, 4)`` camera-to-world pose.
+
+        Returns:
+            Number of voxels removed.
+        """
+        check_float(depth, "depth")
+        if depth.dim() == 4 and depth.shape[:2] == (1, 1):
+            depth = depth[0, 0]
+        elif depth.dim() == 3 and depth.shape[0] == 1:
+            depth = depth[0]
+        if depth.dim() != 2:
+            raise ValueError(f"depth must have shape (H, W), (1, H, W) or (1, 1, H, W), got {tuple(depth.shape)}")
+        check_float(K, "K")
+        if K.dim() == 3 and K.shape[0] == 1:
+            K = K[0]
+        check_shape(K, "K", (3, 3))
+        if not torch.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise ValueError("K must be finite with positive focal lengths")
+        T = _as_poses(T_wc, 1)[0]
+        self.version += 1
+        if self.num_voxels == 0:
+            return 0
+        H, W = depth.shape
+        d = depth.detach().to(self.device, torch.float64)
+        d = torch.where(torch.isfinite(d) & (d > 0), d, torch.zeros_like(d))
+        if self.carve_window > 1:
+            big = torch.where(d > 0, d, torch.full_like(d, float("inf")))
+            r = self.carve_window // 2
+            dmin = -F.max_pool2d(-big[None, None], self.carve_window, stride=1, padding=r)[0, 0]
+            d = torch.where(d > 0, dmin, d)
+        cent = self._sum / self._count[:, None].to(torch.float64)
+        T = T.to(self.device, torch.float64)
+        Kd = K.detach().to(self.device, torch.float64)
+        pc = (cent - T[:3, 3]) @ T[:3, :3]  # R^T (p - t)
+        z = pc[:, 2]
+        front = z > 1e-6
+        zs = torch.where(front, z, torch.ones_like(z))
+        u = torch.round(Kd[0, 0] * pc[:, 0] / zs + Kd[0, 1] * pc[:, 1] / zs + Kd[0, 2])
+        v = torch.round(Kd[1, 1] * pc[:, 1] / zs + Kd[1, 2])
+        inside = front & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+        ui = u.clamp(0, W - 1).to(torch.int64)
+        vi = v.clamp(0, H - 1).to(torch.int64)
+        meas = d[vi, ui]
+        seen = inside & (meas > 0)
+        miss = seen & (z < meas - self.carve_margin)
+        hit = seen & ((z - meas).abs() <= self.carve_margin)
+        self._miss = torch.where(miss, self._miss + 1, torch.where(hit, torch.zeros_like(self._miss), self._miss))
+        drop = self._miss >= self.miss_limit
+        n = int(drop.sum())
+        if n:
+            self._removed.append((self.version, self._keys[drop].clone()))
+            keep = ~drop
+            for name in ("_keys", "_count", "_sum", "_csum", "_ccount", "_miss", "_born"):
+                setattr(self, name, getattr(self, name)[keep])
+        return n
+
+    def remove_keys(self, keys: Tensor) -> int:
+        """Remove voxels by packed key (operator edits / applying deltas). Returns how many."""
+        check_tensor(keys, "keys")
+        keys = keys.to(self.device, torch.int64).reshape(-1)
+        self.version += 1
+        if self.num_voxels == 0 or keys.numel() == 0:
+            return 0
+        drop = torch.isin(self._keys, keys)
+        n = int(drop.sum())
+        if n:
+            self._removed.append((self.version, self._keys[drop].clone()))
+            keep = ~drop
+            for name in ("_keys", "_count", "_sum", "_csum", "_ccount", "_miss", "_born"):
+                setattr(self, name, getattr(self, name)[keep])
+        return n
+
+    # ------------------------------------------------------------------ queries
+    def points(self) -> Tensor:
+        """``(V, 3)`` voxel centroids in world metres (map ``dtype``), sorted by key."""
+        if self.num_voxels == 0:
+            return torch.zeros(0, 3, dtype=self.dtype, device=self.device)
+        return (self._sum / self._count[:, None].to(torch.float64)).to(self.dtype)
+
+    def colors(self) -> Tensor | None:
+        """``(V, 3)`` mean RGB in ``[0, 1]`` per voxel, or ``None`` if no colour was ever given
+        (voxels without colour are ``0.5`` grey)."""
+        if self.num_voxels == 0 or not bool((self._ccount > 0).any()):
+            return None
+        cc = self._ccount[:, None].to(torch.float64)
+        c = torch.where(cc > 0, self._csum / cc.clamp(min=1), torch.full_like(self._csum, 0.5))
+        return c.to(self.dtype)
+
+    def counts(self) -> Tensor:
+        """``(V,)`` int64 number of points integrated per voxel."""
+        return self._count.clone()
+
+    def voxel_centers(self, keys: Tensor | None = None) -> Tensor:
+        """Centres of the voxels ``keys`` (default: all) as ``(V, 3)`` world metres."""
+        k = self._keys if keys is None else keys.to(self.device, torch.int64)
+        return ((unpack_keys(k).to(torch.float64) + 0.5) * self.voxel).to(self.dtype)
+
+    def occupied(self, points: Tensor) -> Tensor:
+        """Collision query: is the voxel containing each point occupied?
+
+        Args:
+            points: ``(M, 3)`` world points, metres.
+
+        Returns:
+            ``(M,)`` bool (``False`` for non-finite points).
+        """
+        check_float(points, "points")
+        check_shape(points, "points", (None, 3))
+        M = points.shape[0]
+        out = torch.zeros(M, dtype=torch.bool, device=points.device)
+        if M == 0 or self.num_voxels == 0:
+            return out
+        p = points.detach().to(self.device, torch.float64)
+        fin = torch.isfinite(p).all(-1)
+        idx = torch.floor(p[fin] / self.voxel).to(torch.int64)
+        inr = ((idx >= -_OFF) & (idx < _OFF)).all(-1)
+        k = pack_keys(idx.clamp(-_OFF, _OFF - 1))
+        pos = torch.searchsorted(self._keys, k).clamp(max=self.num_voxels - 1)
+        hit = (self._keys[pos] == k) & inr
+        res = torch.zeros(M, dtype=torch.bool, device=self.device)
+        res[fin] = hit
+        return res.to(points.device)
+
+    # ------------------------------------------------------------------ deltas (A7)
+    def delta_since(self, version: int) -> tuple[Tensor, Tensor]:
+        """Voxel keys added and removed since ``version``.
+
+        Returns:
+            ``added (A,)`` int64 sorted keys present now and (re)created after ``version``;
+            ``removed (R,)`` int64 sorted keys removed after ``version`` and absent now.
+        """
+        version = check_int(version, "version", minimum=0)
+        added = self._keys[self._born > version]
+        rem = [k for ver, k in self._removed if ver > version]
+        if rem:
+            r = torch.unique(torch.cat(rem))
+            r = r[~torch.isin(r, self._keys)]
+        else:
+            r = torch.zeros(0, dtype=torch.int64, device=self.device)
+        return added.clone(), r
+
+    def colors_of(self, keys: Tensor) -> Tensor | None:
+        """Mean colours ``(A, 3)`` of existing voxels ``keys`` (sorted subset), or ``None``."""
+        col = self.colors()
+        if col is None or keys.numel() == 0:
+            return None
+        pos = torch.searchsorted(self._keys, keys.to(self.device))
+        return col[pos.clamp(max=self.num_voxels - 1)]
+
+    def apply_delta(self, added: Tensor, removed: Tensor, colors: Tensor | None = None) -> None:
+        """Operator side: insert voxels ``added`` (at their centres, count 1) and drop ``removed``.
+
+        Existing voxels in ``added`` are left as they are (idempotent).
+        """
+        check_tensor(added, "added")
+        check_tensor(removed, "removed")
+        added = added.to(self.device, torch.int64).reshape(-1)
+        removed = removed.to(self.device, torch.int64).reshape(-1)
+        if removed.numel():
+            self.remove_keys(removed)
+        self.version += 1
+        if added.numel() == 0:
+            return
+        uk, first = _unique_first(added)
+        cen = (unpack_keys(uk).to(torch.float64) + 0.5) * self.voxel
+        cnt = torch.ones_like(uk)
+        if colors is not None:
+            cs = colors.to(self.device, torch.float64).reshape(-1, 3)[first]
+            cc = torch.ones_like(uk)
+        else:
+            cs = torch.zeros_like(cen)
+            cc = torch.zeros_like(uk)
+        if self.num_voxels:
+            pos = torch.searchsorted(self._keys, uk).clamp(max=self.num_voxels - 1)
+            new = self._keys[pos] != uk
+            uk, cnt, cen, cs, cc = uk[new], cnt[new], cen[new], cs[new], cc[new]
+        self._merge(uk, cnt, cen, cs, cc)
+
+    # ------------------------------------------------------------------ export
+    def to_open3d(self):
+        """The map as an ``open3d.geometry.PointCloud`` (float64)."""
+        import open3d as o3d
+
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.points().double().cpu().numpy()))
+        col = self.colors()
+        if col is not None:
+            pc.colors = o3d.utility.Vector3dVector(col.double().clamp(0, 1).cpu().numpy())
+        return pc
+
+    def export_ply(self, path: str | pathlib.Path) -> pathlib.Path:
+        """Write the voxel centroids (and colours) as a PLY point cloud via Open3D."""
+        import open3d as o3d
+
+        path = pathlib.Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if not o3d.io.write_point_cloud(str(path), self.to_open3d(), write_ascii=False):
+            raise OSError(f"path: could not write {path}")
+        return path
+
+
+def _unique_first(x: Tensor) -> tuple[Tensor, Tensor]:
+    """Sorted unique values of ``x`` and the index of one occurrence of each."""
+    uk, inv = torch.unique(x, sorted=True, return_inverse=True)
+    first = torch.full((uk.shape[0],), x.shape[0], dtype=torch.int64, device=x.device)
+    first = first.scatter_reduce(0, inv, torch.arange(x.shape[0], device=x.device), reduce="amin")
+    return uk, first
+
+
+def check_points(points: Tensor) -> Tensor:
+    from .._checks import check_points as cp
+
+    return cp(points)
+
+
+def _as_poses(T_wc: Any, B: int) -> Tensor:
+    check_float(T_wc, "T_wc")
+    if T_wc.dim() == 2:
+        check_shape(T_wc, "T_wc", (4, 4))
+        T_wc = T_wc[None].expand(B, 4, 4)
+    check_shape(T_wc, "T_wc", (None, 4, 4))
+    if T_wc.shape[0] != B:
+        raise ValueError(f"T_wc has batch size {T_wc.shape[0]} but the input has {B}")
+    if not torch.isfinite(T_wc).all():
+        raise ValueError("T_wc must be finite")
+    return T_wc.detach().to(torch.float64)
