@@ -1,0 +1,174 @@
+"""Range-image segmentation comparison of Hoover et al. (PAMI 1996), as used on SegComp ABW.
+
+Each ground-truth (GT) region and machine-segmented (MS) region is put into one class at overlap
+tolerance ``T`` (``0.5 < T <= 1``), with ``O_mn`` the number of pixels shared by GT region ``m``
+(``|m|`` pixels) and MS region ``n`` (``|n|`` pixels), counted on the pixels of GT regions only:
+
+* correct detection: ``O_mn >= T |m|`` and ``O_mn >= T |n|``;
+* over-segmentation of ``m`` into ``n_1..n_k`` (``k >= 2``): every ``O_mn_i >= T |n_i|`` and
+  ``sum_i O_mn_i >= T |m|``;
+* under-segmentation of ``m_1..m_k`` into ``n`` (``k >= 2``): every ``O_m_i n >= T |m_i|`` and
+  ``sum_i O_m_i n >= T |n|``;
+* missed: GT regions in none of these; noise: MS regions in none of these.
+
+Regions already classified are not used again, in the order correct, over, under. For ``T > 0.5``
+every condition has at most one partner per region, so the classification is a set of independent
+matrix tests (vectorised here) and agrees with the sequential protocol of ``checks/common.py``.
+"""
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+__all__ = ["overlap_matrix", "hoover_compare", "hoover_sweep", "HOOVER_KEYS"]
+
+HOOVER_KEYS = ("gt_regions", "seg_regions", "correct", "over", "under", "missed", "noise")
+
+
+def _labels(x: Any, name: str) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        x = x.detach().cpu().numpy()
+    elif not isinstance(x, np.ndarray):
+        try:
+            x = np.asarray(x)
+        except Exception:
+            raise TypeError(f"{name} must be a NumPy array or torch.Tensor, got {type(x).__name__}") from None
+    if x.dtype == bool or not (np.issubdtype(x.dtype, np.integer) or np.issubdtype(x.dtype, np.floating)):
+        raise TypeError(f"{name} must hold integer labels, got dtype {x.dtype}")
+    if np.issubdtype(x.dtype, np.floating):
+        if not np.isfinite(x).all() or (x != np.round(x)).any():
+            raise TypeError(f"{name} must hold integer labels (got non-integer floats)")
+    return x.astype(np.int64, copy=False)
+
+
+def overlap_matrix(gt: Any, seg: Any, ignore_below: int = 10) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Overlap counts of one image.
+
+    Args:
+        gt: ``(H, W)`` GT labels; labels ``< ignore_below`` are not regions and their pixels are
+            ignored (ABW: 0 = no data, 1 / 2 = unlabelled, regions from 10).
+        seg: ``(H, W)`` segment ids, ``< 0`` = no segment.
+
+    Returns:
+        ``(O (M, N) int64, gt_sizes (M,), seg_sizes (N,), gt_ids (M,), seg_ids (N,))``; sizes count
+        pixels inside GT regions only.
+    """
+    g = _labels(gt, "gt")
+    s = _labels(seg, "seg")
+    if g.shape != s.shape:
+        raise ValueError(f"gt and seg must have the same shape, got {g.shape} and {s.shape}")
+    keep = g >= ignore_below
+    g, s = g[keep], s[keep]
+    gids, gi = np.unique(g, return_inverse=True)
+    vs = s >= 0
+    sids, si = np.unique(s[vs], return_inverse=True)
+    M, N = len(gids), len(sids)
+    O = np.bincount(gi[vs] * N + si, minlength=M * N).reshape(M, N) if M and N else np.zeros((M, N), np.int64)
+    return O.astype(np.int64), np.bincount(gi, minlength=M), O.sum(0), gids, sids
+
+
+def _classify(O: np.ndarray, gs: np.ndarray, ss: np.ndarray, T: float) -> dict:
+    M, N = O.shape
+    gT = T * gs
+    sT = T * ss
+    pos = O > 0
+    row_ok = pos & (O >= gT[:, None])       # O_mn >= T |m|
+    col_ok = pos & (O >= sT[None, :])       # O_mn >= T |n|
+    C = row_ok & col_ok
+    used_g = C.any(1)
+    used_s = C.any(0)
+    correct = int(C.sum())
+    # over-segmentation: GT m split into >= 2 unused MS regions that each lie (>= T) inside m
+    A = col_ok & ~used_g[:, None] & ~used_s[None, :]
+    over_m = (A.sum(1) >= 2) & ((O * A).sum(1) >= gT)
+    used_g = used_g | over_m
+    used_s = used_s | A[over_m].any(0)
+    # under-segmentation: MS n covering >= 2 unused GT regions that each lie (>= T) inside n
+    B = row_ok & ~used_g[:, None] & ~used_s[None, :]
+    under_n = (B.sum(0) >= 2) & ((O * B).sum(0) >= sT)
+    used_s = used_s | under_n
+    used_g = used_g | B[:, under_n].any(1)
+    return dict(gt_regions=M, seg_regions=N, correct=correct, over=int(over_m.sum()), under=int(under_n.sum()),
+                missed=int((~used_g).sum()), noise=int((~used_s).sum()))
+
+
+def _check_T(T: float) -> float:
+    T = float(T)
+    if not (0.5 < T <= 1.0):
+        raise ValueError(f"T must be in (0.5, 1] (Hoover et al.'s tolerance), got {T}")
+    return T
+
+
+def _images(gt: Any, seg: Any) -> tuple[list, list, bool]:
+    if isinstance(gt, (list, tuple)) or isinstance(seg, (list, tuple)):
+        if not isinstance(gt, (list, tuple)) or not isinstance(seg, (list, tuple)) or len(gt) != len(seg):
+            raise ValueError("gt and seg lists must have the same length")
+        return list(gt), list(seg), True
+    g = _labels(gt, "gt")
+    s = _labels(seg, "seg")
+    if g.shape != s.shape:
+        raise ValueError(f"gt and seg must have the same shape, got {g.shape} and {s.shape}")
+    if g.ndim == 2:
+        return [g], [s], False
+    if g.ndim == 3:
+        return list(g), list(s), True
+    raise ValueError(f"gt must have shape (H, W) or (B, H, W), got {g.shape}")
+
+
+def _finish(d: dict) -> dict:
+    d["correct_rate"] = d["correct"] / d["gt_regions"] if d["gt_regions"] else 0.0
+    return d
+
+
+def hoover_compare(gt: Any, seg: Any, T: float = 0.8, ignore_below: int = 10) -> dict:
+    """Hoover et al. comparison of machine segmentation ``seg`` against ``gt`` at tolerance ``T``.
+
+    Args:
+        gt: ``(H, W)`` or ``(B, H, W)`` (or a list of images) GT labels, NumPy or torch; labels
+            ``< ignore_below`` are not regions (ABW ``.gt-seg``: 0, 1, 2) and their pixels are ignored.
+            For labels in the library convention (``-1`` = none, ids ``>= 0``) pass ``ignore_below=0``.
+        seg: same shape, segment ids (``< 0`` = no segment).
+        T: overlap tolerance, ``0.5 < T <= 1`` (usually 0.8).
+        ignore_below: smallest GT label that is a region.
+
+    Returns:
+        dict of counts ``gt_regions, seg_regions, correct, over, under, missed, noise`` and
+        ``correct_rate = correct / gt_regions`` (0 without GT regions). For a batch the counts are summed
+        and ``per_image`` lists the per-image dicts.
+
+    Raises:
+        ValueError: shapes differ or ``T`` is outside ``(0.5, 1]``.  TypeError: non-integer labels.
+    """
+    T = _check_T(T)
+    gl, sl, batched = _images(gt, seg)
+    per = [_finish(_classify(*overlap_matrix(g, s, ignore_below)[:3], T)) for g, s in zip(gl, sl)]
+    if not batched:
+        return per[0]
+    tot = {k: sum(p[k] for p in per) for k in HOOVER_KEYS}
+    tot = _finish(tot)
+    tot["per_image"] = per
+    return tot
+
+
+def hoover_sweep(gt: Any, seg: Any, T: Sequence[float] | np.ndarray = (0.51, 0.6, 0.7, 0.8, 0.9, 0.95),
+                 ignore_below: int = 10) -> dict:
+    """Hoover counts over a range of tolerances (SegComp plots them against ``T``).
+
+    The overlap matrices are computed once per image. ``gt``/``seg`` as in :func:`hoover_compare`
+    (one image, a batch or lists; counts are summed over images). Returns a dict with ``T (K,)`` and one
+    ``(K,)`` int array per count (float array for ``correct_rate``).
+    """
+    Ts = [_check_T(t) for t in np.atleast_1d(np.asarray(T, dtype=np.float64))]
+    gl, sl, _ = _images(gt, seg)
+    mats = [overlap_matrix(g, s, ignore_below)[:3] for g, s in zip(gl, sl)]
+    out = {k: np.zeros(len(Ts), np.int64) for k in HOOVER_KEYS}
+    for a, t in enumerate(Ts):
+        for m in mats:
+            c = _classify(*m, t)
+            for k in HOOVER_KEYS:
+                out[k][a] += c[k]
+    out["correct_rate"] = np.where(out["gt_regions"] > 0, out["correct"] / np.maximum(out["gt_regions"], 1), 0.0)
+    out["T"] = np.asarray(Ts)
+    return out
