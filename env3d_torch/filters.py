@@ -1,0 +1,606 @@
+"""Depth-image noise filters (SPEC 4.3, dissertation 6.3) and the filter cascade.
+
+Every filter takes a batched depth image ``(B, 1, H, W)`` in metres (``0`` = invalid) and
+returns ``(filtered_depth, removed)``:
+
+* ``filtered_depth``: ``(B, 1, H, W)``, same dtype/device as the input, ``0`` where a pixel was
+  removed; it keeps the autograd graph (kept pixels carry the input's gradient).
+* ``removed``: ``(B, 1, H, W)`` bool, ``True`` where the pixel was valid and is now ``0``.
+
+Filters
+-------
+* :func:`passthrough_filter` -- drop ``z`` outside ``[z_min, z_max]`` (structured light: 5 m).
+* :func:`amplitude_filter` -- ToF, eq. 6.2: drop ``A < a_th``.
+* :func:`jump_edge_filter` -- ToF flying pixels, eq. 6.3 over the 8 neighbours.
+* :func:`speckle_filter` -- the source's Algorithm 2: 4-connected regions joined where the
+  Euclidean 3-D distance of neighbours is ``< d_th``; regions with ``< s_min`` pixels dropped.
+  Exact, computed as connected components of a "split" grid with OpenCV (or scipy / a pure
+  torch label propagation for other devices).
+* :func:`statistical_outlier_filter` -- baseline, eq. 4.18-4.19 on the ordered (pixel)
+  neighbourhood.
+
+Cascade
+-------
+:func:`filter_depth` runs a cascade on :class:`~env3d_torch.Frames` (ToF: jump edge ->
+amplitude -> speckle, 6.3.3; structured light: passthrough 5 m, 7.x) and returns new frames plus
+the union of the removed masks. :class:`DepthFilter` is a thin ``nn.Module`` holding a cascade.
+"""
+from __future__ import annotations
+
+import math
+import warnings
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from ._checks import check_depth, check_float, check_int, check_K, check_positive, check_shape
+from .camera import unproject_depth
+
+__all__ = [
+    "passthrough_filter",
+    "amplitude_filter",
+    "jump_edge_angle",
+    "jump_edge_filter",
+    "speckle_labels",
+    "speckle_filter",
+    "mean_neighbor_distance",
+    "statistical_outlier_filter",
+    "filter_depth",
+    "DepthFilter",
+    "CASCADES",
+    "FILTERS",
+]
+
+#: Source default for the jump-edge threshold: 170 deg (the source group's ToF filter setting,
+#: ``upper_angle_deg = 170``), in radians.
+XI_TH_DEFAULT = math.radians(170.0)
+
+
+# --------------------------------------------------------------------------- helpers
+def _apply(depth: Tensor, removed: Tensor) -> Tensor:
+    """Zero removed pixels, keeping the graph for the others."""
+    return torch.where(removed, torch.zeros((), dtype=depth.dtype, device=depth.device), depth)
+
+
+def _check_K_for(depth: Tensor, K: Tensor) -> Tensor:
+    check_K(K, "K", batch=depth.shape[0])
+    if (K[:, 0, 0] <= 0).any() or (K[:, 1, 1] <= 0).any():
+        raise ValueError("K must have positive focal lengths fx, fy")
+    return K
+
+
+def _points(depth: Tensor, K: Tensor) -> Tensor:
+    """``(B,3,H,W)`` camera points of the (detached) depth; ``0`` where invalid."""
+    return unproject_depth(depth.detach(), K.detach().to(depth.dtype))
+
+
+def _pair_slices(dy: int, dx: int, H: int, W: int) -> tuple[tuple[slice, slice], tuple[slice, slice]]:
+    """Slices ``(a, b)`` so that pixel ``a[i]`` and ``b[i]`` are neighbours at offset (dy, dx)."""
+    def rng(d: int, n: int) -> tuple[slice, slice]:
+        if d >= 0:
+            return slice(0, n - d), slice(d, n)
+        return slice(-d, n), slice(0, n + d)
+
+    ya, yb = rng(dy, H)
+    xa, xb = rng(dx, W)
+    return (ya, xa), (yb, xb)
+
+
+# --------------------------------------------------------------------------- passthrough
+def passthrough_filter(depth: Tensor, z_min: float = 0.0, z_max: float = 5.0) -> tuple[Tensor, Tensor]:
+    """Drop pixels whose depth ``z`` lies outside ``[z_min, z_max]`` (SPEC 4.3, source 7.x).
+
+    Args:
+        depth: ``(B, 1, H, W)`` float, metres, ``0`` = invalid.
+        z_min: m, smallest kept depth (source: 0, i.e. keep everything near).
+        z_max: m, largest kept depth (source: 5 m for structured-light cameras, whose far
+            values are extremely noisy).
+
+    Returns:
+        ``(filtered_depth (B,1,H,W), removed (B,1,H,W) bool)``.
+    """
+    check_depth(depth)
+    z_min = check_positive(z_min, "z_min", allow_zero=True)
+    z_max = check_positive(z_max, "z_max")
+    if z_max < z_min:
+        raise ValueError(f"z_max must be >= z_min, got z_min={z_min}, z_max={z_max}")
+    d = depth.detach()
+    removed = (d > 0) & ((d < z_min) | (d > z_max))
+    return _apply(depth, removed), removed
+
+
+# --------------------------------------------------------------------------- amplitude
+def amplitude_filter(depth: Tensor, amplitude: Tensor | None, a_th: float = 0.03) -> tuple[Tensor, Tensor]:
+    """ToF amplitude filter (eq. 6.2): drop pixels with amplitude ``A < a_th``.
+
+    Args:
+        depth: ``(B, 1, H, W)`` float, metres.
+        amplitude: ``(B, 1, H, W)`` float amplitude (sensor units; the source's threshold is for
+            amplitudes normalised to ``[0, 1]``). Required: ``None`` raises ``ValueError``.
+        a_th: amplitude threshold (source optimum 0.03: ~100 % of amplitude noise removed,
+            < 5 % false removals).
+
+    Returns:
+        ``(filtered_depth, removed)``, both ``(B, 1, H, W)``.
+    """
+    check_depth(depth)
+    if amplitude is None:
+        raise ValueError("amplitude is required for the amplitude filter (frames carry no amplitude)")
+    check_float(amplitude, "amplitude")
+    check_shape(amplitude, "amplitude", tuple(depth.shape))
+    a_th = float(a_th)
+    if not math.isfinite(a_th):
+        raise ValueError(f"a_th must be finite, got {a_th}")
+    a = amplitude.detach().to(depth.device)
+    removed = (depth.detach() > 0) & ~(a >= a_th)  # NaN amplitude counts as too low
+    return _apply(depth, removed), removed
+
+
+# --------------------------------------------------------------------------- jump edge
+# The 4 "forward" neighbour offsets; the other 4 of the 8-neighbourhood are their reverses.
+_FWD8 = ((0, 1), (1, 0), (1, 1), (1, -1))
+
+
+def _jump_edge_cos2(depth: Tensor, K: Tensor) -> Tensor:
+    """Largest ``cos^2`` of the triangle angle at ``p`` over its valid 8 neighbours.
+
+    For pixel ``p`` and neighbour ``q`` the angle ``theta`` at ``p`` in the triangle (optical
+    centre O, p, q) has, by the law of sines, ``sin(theta) = ||q|| sin(phi) / ||q - p||``
+    (eq. 6.3, phi = angle between the two pixel rays). It is computed here through
+    ``cos(theta) = -p . (q - p) / (||p|| ||q - p||)`` (dot products only, no trigonometry).
+    Returns ``(B, 1, H, W)`` in ``[0, 1]``; ``0`` (no edge) where invalid or without valid
+    neighbours.
+    """
+    B, _, H, W = depth.shape
+    P = _points(depth, K)
+    valid = depth.detach() > 0
+    n2 = (P * P).sum(1, keepdim=True)
+    out = torch.zeros_like(depth.detach())
+    tiny = torch.finfo(P.dtype).tiny
+    for dy, dx in _FWD8:
+        a, b = _pair_slices(dy, dx, H, W)
+        pa, pb = P[:, :, a[0], a[1]], P[:, :, b[0], b[1]]
+        both = valid[:, :, a[0], a[1]] & valid[:, :, b[0], b[1]]
+        diff = pb - pa
+        e2 = (diff * diff).sum(1, keepdim=True)
+        for sl, pt in ((a, pa), (b, pb)):
+            dot = (pt * diff).sum(1, keepdim=True)
+            den = n2[:, :, sl[0], sl[1]] * e2
+            c2 = torch.where(both & (den > 0), dot * dot / den.clamp_min(tiny), torch.zeros_like(dot))
+            out[:, :, sl[0], sl[1]] = torch.maximum(out[:, :, sl[0], sl[1]], c2.clamp(max=1.0))
+    return out
+
+
+def jump_edge_angle(depth: Tensor, K: Tensor) -> Tensor:
+    """Jump-edge angle ``xi`` per pixel (eq. 6.3), radians, ``(B, 1, H, W)``.
+
+    Eq. 6.3's ``arcsin(||q_k|| / ||q_k - p|| sin phi)`` is the triangle angle at ``p`` between the
+    viewing ray and the line to neighbour ``q_k``, folded to ``[0, pi/2]``: ~90 deg on a surface
+    facing the camera, ~0 for a flying pixel whose neighbour lies along its ray. This library
+    reports the obtuse side, ``xi = max_k (pi - arcsin(...))`` in ``[pi/2, pi]``, so that the
+    source's rule "remove if ``xi > xi_th``" with its setting ``xi_th = 170 deg`` removes pixels
+    whose connecting line to some neighbour is within 10 deg of the viewing ray, and a larger
+    ``xi_th`` is more conservative (SPEC 4.3). ``pi/2`` where invalid / no valid neighbour.
+    """
+    check_depth(depth)
+    _check_K_for(depth, K)
+    return math.pi - torch.acos(_jump_edge_cos2(depth, K).sqrt())
+
+
+def jump_edge_filter(depth: Tensor, K: Tensor, xi_th: float = XI_TH_DEFAULT) -> tuple[Tensor, Tensor]:
+    """ToF jump-edge ("flying pixel") filter, eq. 6.3 over the 8 neighbours.
+
+    A valid pixel is removed if ``xi > xi_th`` (see :func:`jump_edge_angle` for the definition of
+    ``xi``), i.e. if the line to some valid 8-neighbour makes an angle smaller than
+    ``pi - xi_th`` with the pixel's viewing ray. Pixels directly on the edge are removed too
+    (as in the source). Invalid neighbours and neighbours outside the image are ignored.
+
+    Args:
+        depth: ``(B, 1, H, W)`` float, metres.
+        K: ``(B, 3, 3)`` intrinsics.
+        xi_th: radians in ``[pi/2, pi]``; source setting 170 deg (2.967 rad). Larger = more
+            conservative (``pi`` removes nothing).
+
+    Returns:
+        ``(filtered_depth, removed)``, both ``(B, 1, H, W)``.
+    """
+    check_depth(depth)
+    _check_K_for(depth, K)
+    xi_th = float(xi_th)
+    if not (math.pi / 2 <= xi_th <= math.pi):
+        raise ValueError(f"xi_th must be in [pi/2, pi] radians, got {xi_th}")
+    c2 = _jump_edge_cos2(depth, K)
+    removed = (depth.detach() > 0) & (c2 > math.cos(xi_th) ** 2)
+    if xi_th >= math.pi:
+        removed = torch.zeros_like(removed)
+    return _apply(depth, removed), removed
+
+
+# --------------------------------------------------------------------------- speckle
+def _speckle_joins(depth: Tensor, K: Tensor, d_th: float) -> tuple[Tensor, Tensor, Tensor]:
+    """Valid mask ``(B,H,W)``, horizontal joins ``(B,H,W-1)``, vertical joins ``(B,H-1,W)``."""
+    P = _points(depth, K)
+    valid = depth.detach()[:, 0] > 0
+    d2 = d_th * d_th
+    jh = valid[:, :, :-1] & valid[:, :, 1:] & (((P[:, :, :, 1:] - P[:, :, :, :-1]) ** 2).sum(1) < d2)
+    jv = valid[:, :-1, :] & valid[:, 1:, :] & (((P[:, :, 1:, :] - P[:, :, :-1, :]) ** 2).sum(1) < d2)
+    return valid, jh, jv
+
+
+def _split_grid(valid: Tensor, jh: Tensor, jv: Tensor) -> np.ndarray:
+    """``(B*2H, 2W-1)`` uint8 image: even/even cells = valid pixels, cells between two
+    4-neighbours = 1 iff joined, odd/odd cells 0; a zero row separates frames. Its 4-connected
+    components are exactly the speckle regions."""
+    B, H, W = valid.shape
+    g = torch.zeros((B, 2 * H, 2 * W - 1), dtype=torch.uint8)
+    g[:, 0::2, 0::2] = valid.cpu()
+    g[:, 0::2, 1::2] = jh.cpu()
+    g[:, 1:2 * H - 1:2, 0::2] = jv.cpu()
+    return g.view(B * 2 * H, 2 * W - 1).numpy()
+
+
+def _cc_opencv(valid: Tensor, jh: Tensor, jv: Tensor) -> np.ndarray:
+    import cv2
+
+    B, H, W = valid.shape
+    _, lab = cv2.connectedComponents(_split_grid(valid, jh, jv), connectivity=4, ltype=cv2.CV_32S)
+    return lab.reshape(B, 2 * H, 2 * W - 1)[:, 0::2, 0::2]
+
+
+def _cc_scipy(valid: Tensor, jh: Tensor, jv: Tensor) -> np.ndarray:
+    from scipy import ndimage
+
+    B, H, W = valid.shape
+    lab, _ = ndimage.label(_split_grid(valid, jh, jv))  # default structure = 4-connectivity
+    return lab.reshape(B, 2 * H, 2 * W - 1)[:, 0::2, 0::2]
+
+
+def _cc_torch(valid: Tensor, jh: Tensor, jv: Tensor, max_iter: int | None = None) -> Tensor:
+    """Device-agnostic connected components: min-label propagation over the joins with pointer
+    jumping (labels are flat pixel indices; invalid pixels get ``-1``)."""
+    B, H, W = valid.shape
+    n = B * H * W
+    idx = torch.arange(n, device=valid.device).view(B, H, W)
+    big = torch.full_like(idx, n)
+    lab = torch.where(valid, idx, big)
+    max_iter = max_iter or (H * W + 1)
+    for _ in range(max_iter):
+        new = lab.clone()
+        l_, r_ = lab[:, :, :-1], lab[:, :, 1:]
+        new[:, :, :-1] = torch.where(jh, torch.minimum(new[:, :, :-1], r_), new[:, :, :-1])
+        new[:, :, 1:] = torch.where(jh, torch.minimum(new[:, :, 1:], l_), new[:, :, 1:])
+        u_, d_ = lab[:, :-1, :], lab[:, 1:, :]
+        new[:, :-1, :] = torch.where(jv, torch.minimum(new[:, :-1, :], d_), new[:, :-1, :])
+        new[:, 1:, :] = torch.where(jv, torch.minimum(new[:, 1:, :], u_), new[:, 1:, :])
+        # pointer jumping: follow label -> label of that pixel until stable
+        flat = new.view(-1)
+        for _ in range(64):
+            jumped = torch.where(flat < n, flat[flat.clamp(max=n - 1)], flat)
+            if torch.equal(jumped, flat):
+                break
+            flat = jumped
+        new = flat.view(B, H, W)
+        if torch.equal(new, lab):
+            break
+        lab = new
+    return torch.where(valid, lab, torch.full_like(lab, -1))
+
+
+def speckle_labels(depth: Tensor, K: Tensor, d_th: float = 0.2, backend: str = "auto") -> tuple[Tensor, Tensor]:
+    """Speckle regions (Algorithm 2): 4-connected regions of valid pixels where neighbours are
+    joined if their Euclidean 3-D distance is ``< d_th``.
+
+    Args:
+        depth: ``(B, 1, H, W)`` float, metres.
+        K: ``(B, 3, 3)`` intrinsics.
+        d_th: m, join distance (source optimum 0.2 m).
+        backend: ``"opencv"`` (exact, ``cv2.connectedComponents`` on a split grid, the fastest on
+            CPU), ``"scipy"`` (same grid, ``scipy.ndimage.label``), ``"torch"`` (label propagation
+            with pointer jumping, runs on the input's device) or ``"auto"`` (opencv for CPU
+            inputs, torch otherwise).
+
+    Returns:
+        ``labels`` ``(B, H, W)`` int64 region ids (arbitrary, unique over the batch; ``-1`` where
+        invalid) and ``sizes`` ``(B, 1, H, W)`` int64 pixel count of each pixel's region
+        (``0`` where invalid). Both on the input's device.
+    """
+    check_depth(depth)
+    _check_K_for(depth, K)
+    d_th = check_positive(d_th, "d_th")
+    if backend not in ("auto", "opencv", "scipy", "torch"):
+        raise ValueError(f"backend must be 'auto', 'opencv', 'scipy' or 'torch', got {backend!r}")
+    if backend == "auto":
+        backend = "opencv" if depth.device.type == "cpu" else "torch"
+    B, _, H, W = depth.shape
+    dev = depth.device
+    valid, jh, jv = _speckle_joins(depth, K, d_th)
+    if B * H * W == 0:
+        return torch.full((B, H, W), -1, dtype=torch.long, device=dev), torch.zeros_like(depth, dtype=torch.long)
+    if backend == "torch":
+        lab = _cc_torch(valid, jh, jv)
+        lab_c = torch.where(lab >= 0, lab, torch.full_like(lab, B * H * W))
+        sizes = torch.bincount(lab_c.view(-1), minlength=B * H * W + 1)
+        sz = torch.where(lab >= 0, sizes[lab_c], torch.zeros_like(lab))
+        return lab, sz[:, None]
+    lab_np = _cc_opencv(valid, jh, jv) if backend == "opencv" else _cc_scipy(valid, jh, jv)
+    lab_np = np.ascontiguousarray(lab_np)
+    sizes = np.bincount(lab_np.ravel())
+    sizes[0] = 0  # background (invalid pixels)
+    sz = torch.from_numpy(sizes[lab_np].astype(np.int64)).to(dev)
+    lab = torch.from_numpy(lab_np.astype(np.int64)).to(dev) - 1
+    return lab, sz[:, None]
+
+
+def speckle_filter(
+    depth: Tensor, K: Tensor, d_th: float = 0.2, s_min: int = 50, backend: str = "auto"
+) -> tuple[Tensor, Tensor]:
+    """Speckle filter (the source's Algorithm 2): remove 4-connected regions (neighbours joined
+    when their Euclidean 3-D distance is ``< d_th``) with fewer than ``s_min`` pixels.
+
+    Args:
+        depth: ``(B, 1, H, W)`` float, metres.
+        K: ``(B, 3, 3)`` intrinsics.
+        d_th: m, join distance (source optimum 0.2 m for a wall with sigma = 5 cm noise).
+        s_min: pixels, smallest kept region (source setting 50 pixels; ``<= 1`` removes nothing).
+        backend: connected-components backend, see :func:`speckle_labels`.
+
+    Returns:
+        ``(filtered_depth, removed)``, both ``(B, 1, H, W)``.
+    """
+    s_min = check_int(s_min, "s_min", minimum=0)
+    _, sizes = speckle_labels(depth, K, d_th=d_th, backend=backend)
+    removed = (depth.detach() > 0) & (sizes < s_min)
+    return _apply(depth, removed), removed
+
+
+# --------------------------------------------------------------------------- statistical outlier
+def mean_neighbor_distance(depth: Tensor, K: Tensor, k: int = 8) -> Tensor:
+    """Mean 3-D distance to the ``k`` nearest valid pixels of the ordered neighbourhood (eq. 4.18).
+
+    The neighbourhood is the smallest square window with at least ``k`` neighbours
+    (``k <= 8``: 3x3, ``<= 24``: 5x5, ...); among its valid pixels the ``k`` nearest are averaged
+    (fewer if fewer are valid). Returns ``(B, 1, H, W)`` metres; ``inf`` for a valid pixel with no
+    valid neighbour, ``0`` where invalid.
+    """
+    check_depth(depth)
+    _check_K_for(depth, K)
+    k = check_int(k, "k", minimum=1)
+    r = 1
+    while (2 * r + 1) ** 2 - 1 < k:
+        r += 1
+    B, _, H, W = depth.shape
+    P = _points(depth, K)
+    valid = depth.detach() > 0
+    inf = torch.tensor(float("inf"), dtype=P.dtype, device=P.device)
+    Pp = torch.nn.functional.pad(P, (r, r, r, r))
+    Vp = torch.nn.functional.pad(valid, (r, r, r, r))
+    dists = []
+    for dy in range(-r, r + 1):
+        for dx in range(-r, r + 1):
+            if dy == 0 and dx == 0:
+                continue
+            q = Pp[:, :, r + dy:r + dy + H, r + dx:r + dx + W]
+            vq = Vp[:, :, r + dy:r + dy + H, r + dx:r + dx + W]
+            dists.append(torch.where(vq, (q - P).norm(dim=1, keepdim=True), inf))
+    D = torch.cat(dists, dim=1)  # (B, M, H, W)
+    if k < D.shape[1]:
+        D = torch.topk(D, k, dim=1, largest=False).values
+    fin = torch.isfinite(D)
+    cnt = fin.sum(1, keepdim=True)
+    mean = torch.where(fin, D, torch.zeros((), dtype=D.dtype, device=D.device)).sum(1, keepdim=True) / cnt.clamp_min(1)
+    mean = torch.where(cnt > 0, mean, inf)
+    return torch.where(valid, mean, torch.zeros((), dtype=D.dtype, device=D.device))
+
+
+def statistical_outlier_filter(
+    depth: Tensor, K: Tensor, k: int = 8, std_ratio: float = 1.0, d_th: float | None = None
+) -> tuple[Tensor, Tensor]:
+    """Statistical outlier filter (baseline, eq. 4.18-4.19) on the ordered pixel neighbourhood.
+
+    ``d(p)`` is the mean distance to the ``k`` nearest valid neighbours in the pixel window
+    (:func:`mean_neighbor_distance`). A valid pixel is removed if
+
+    * ``d_th is None`` (default, PCL/Open3D style): ``d(p) > mean + std_ratio * std``, with mean
+      and std of ``d`` over the frame's valid pixels (global per frame);
+    * ``d_th`` given (the source's eq. 4.19): ``d(p) > d_th`` metres (source optimum 0.2 m).
+
+    Valid pixels without any valid neighbour are always removed.
+
+    Args:
+        depth: ``(B, 1, H, W)`` float, metres.
+        K: ``(B, 3, 3)`` intrinsics.
+        k: number of nearest neighbours (default 8 = the 3x3 window).
+        std_ratio: multiples of the per-frame std above the mean (used when ``d_th`` is None).
+        d_th: m, absolute threshold of eq. 4.19 (replaces the statistical rule when given).
+
+    Returns:
+        ``(filtered_depth, removed)``, both ``(B, 1, H, W)``.
+    """
+    std_ratio = float(std_ratio)
+    if not math.isfinite(std_ratio):
+        raise ValueError(f"std_ratio must be finite, got {std_ratio}")
+    if d_th is not None:
+        d_th = check_positive(d_th, "d_th")
+    d = mean_neighbor_distance(depth, K, k=k)
+    valid = depth.detach() > 0
+    fin = valid & torch.isfinite(d)
+    if d_th is not None:
+        removed = valid & ~(d <= d_th)
+    else:
+        dz = torch.where(fin, d, torch.zeros((), dtype=d.dtype, device=d.device))
+        n = fin.sum((1, 2, 3), keepdim=True).clamp_min(1).to(d.dtype)
+        mu = dz.sum((1, 2, 3), keepdim=True) / n
+        var = (torch.where(fin, d - mu, torch.zeros((), dtype=d.dtype, device=d.device)) ** 2).sum(
+            (1, 2, 3), keepdim=True
+        ) / (n - 1).clamp_min(1)
+        thr = mu + std_ratio * var.sqrt()
+        removed = valid & ~(d <= thr)
+    return _apply(depth, removed), removed
+
+
+# --------------------------------------------------------------------------- cascade
+#: Filter short names -> (function, needs K, needs amplitude).
+FILTERS: dict[str, Any] = {
+    "passthrough": passthrough_filter,
+    "amplitude": amplitude_filter,
+    "jump_edge": jump_edge_filter,
+    "speckle": speckle_filter,
+    "statistical_outlier": statistical_outlier_filter,
+}
+
+#: Named cascades: ToF = jump edge -> amplitude -> speckle (6.3.3); structured light =
+#: passthrough 5 m (7.x: "no filtering needed, but a passthrough filter at 5 m").
+CASCADES: dict[str, list[tuple[str, dict]]] = {
+    "tof": [("jump_edge", {}), ("amplitude", {}), ("speckle", {})],
+    "structured_light": [("passthrough", {})],
+    "none": [],
+}
+
+
+def _canon(name: str) -> str:
+    if not isinstance(name, str):
+        raise TypeError(f"filter name must be a str, got {type(name).__name__}")
+    n = name.lower().strip()
+    if n.endswith("_filter"):
+        n = n[: -len("_filter")]
+    n = {"jumpedge": "jump_edge", "sor": "statistical_outlier", "statistical": "statistical_outlier"}.get(n, n)
+    if n not in FILTERS:
+        raise ValueError(f"unknown filter {name!r}; choose from {sorted(FILTERS)}")
+    return n
+
+
+def _resolve_cascade(cascade: Any, has_amplitude: bool) -> tuple[list[tuple[str, dict]], bool]:
+    """-> (steps, named). ``named`` True for a preset name (amplitude then optional)."""
+    if isinstance(cascade, str):
+        c = cascade.lower()
+        if c == "auto":
+            c = "tof" if has_amplitude else "structured_light"
+        if c not in CASCADES:
+            raise ValueError(f"cascade must be 'auto', one of {sorted(CASCADES)} or a list of (name, kwargs), got {cascade!r}")
+        return [(n, dict(kw)) for n, kw in CASCADES[c]], True
+    if isinstance(cascade, Mapping) or not isinstance(cascade, Iterable):
+        raise TypeError(f"cascade must be a str or a list of (name, kwargs), got {type(cascade).__name__}")
+    steps = []
+    for i, step in enumerate(cascade):
+        if isinstance(step, str):
+            name, kw = step, {}
+        elif isinstance(step, Mapping):
+            kw = dict(step)
+            if "name" not in kw:
+                raise ValueError(f"cascade[{i}] must have a 'name' key, got {sorted(kw)}")
+            name = kw.pop("name")
+        elif isinstance(step, Sequence) and len(step) == 2:
+            name, kw = step[0], dict(step[1] or {})
+        else:
+            raise TypeError(f"cascade[{i}] must be a name, a (name, kwargs) pair or a mapping with 'name'")
+        steps.append((_canon(name), kw))
+    return steps, False
+
+
+def filter_depth(
+    frames,
+    cascade: str | Sequence[Any] = "auto",
+    *,
+    passthrough: Mapping[str, Any] | None = None,
+    amplitude: Mapping[str, Any] | None = None,
+    jump_edge: Mapping[str, Any] | None = None,
+    speckle: Mapping[str, Any] | None = None,
+    statistical_outlier: Mapping[str, Any] | None = None,
+):
+    """Run a filter cascade on :class:`~env3d_torch.Frames` (SPEC 4.3, source 6.3.3).
+
+    Args:
+        frames: a ``Frames`` batch (depth ``(B,1,H,W)``, ``K``, optional ``amplitude``).
+        cascade: ``"auto"`` (``"tof"`` if the frames carry amplitude, else
+            ``"structured_light"``), ``"tof"`` (jump edge -> amplitude -> speckle),
+            ``"structured_light"`` (passthrough 5 m), ``"none"``, or a list of steps, each a
+            filter name, a ``(name, kwargs)`` pair or a mapping ``{"name": ..., **kwargs}``.
+            Names: ``passthrough``, ``amplitude``, ``jump_edge``, ``speckle``,
+            ``statistical_outlier`` (a ``_filter`` suffix is accepted).
+        passthrough, amplitude, jump_edge, speckle, statistical_outlier: per-filter keyword
+            overrides, e.g. ``speckle={"d_th": 0.1}``; applied on top of the source defaults and
+            of any kwargs in the cascade list, to every step of that filter. Overrides for filters
+            not in the cascade are ignored.
+
+    Amplitude: the preset cascades (``"tof"``/``"auto"``) skip the amplitude step with a
+    ``UserWarning`` when the frames carry no amplitude; an explicit list naming ``amplitude``
+    raises ``ValueError`` instead.
+
+    Returns:
+        ``(filtered_frames, removed)``: new ``Frames`` (``frames.with_depth(...)``, ``valid``
+        recomputed) and the ``(B, 1, H, W)`` bool union of the pixels removed by all steps.
+    """
+    from .frames import Frames
+
+    if not isinstance(frames, Frames):
+        raise TypeError(f"frames must be env3d_torch.Frames, got {type(frames).__name__}")
+    overrides = {
+        "passthrough": passthrough,
+        "amplitude": amplitude,
+        "jump_edge": jump_edge,
+        "speckle": speckle,
+        "statistical_outlier": statistical_outlier,
+    }
+    for key, ov in overrides.items():
+        if ov is not None and not isinstance(ov, Mapping):
+            raise TypeError(f"{key} must be a mapping of keyword overrides, got {type(ov).__name__}")
+    has_amp = frames.amplitude is not None
+    steps, named = _resolve_cascade(cascade, has_amp)
+    depth = frames.depth
+    removed = torch.zeros_like(frames.valid)
+    for name, kw in steps:
+        kw = {**kw, **dict(overrides[name] or {})}
+        fn = FILTERS[name]
+        if name == "amplitude":
+            if not has_amp:
+                if named:
+                    warnings.warn("filter_depth: frames carry no amplitude; skipping the amplitude step", UserWarning)
+                    continue
+                raise ValueError("cascade names the amplitude filter but frames carry no amplitude")
+            depth, rm = fn(depth, frames.amplitude, **kw)
+        elif name == "passthrough":
+            depth, rm = fn(depth, **kw)
+        else:
+            depth, rm = fn(depth, frames.K, **kw)
+        removed = removed | rm
+    return frames.with_depth(depth), removed
+
+
+class DepthFilter(nn.Module):
+    """Thin module holding a filter cascade; ``forward(frames) -> (frames, removed)``.
+
+    Args:
+        cascade: as in :func:`filter_depth`.
+        **overrides: per-filter keyword dicts as in :func:`filter_depth`
+            (``DepthFilter("tof", speckle={"d_th": 0.1})``).
+    """
+
+    def __init__(self, cascade: str | Sequence[Any] = "auto", **overrides: Mapping[str, Any] | None) -> None:
+        super().__init__()
+        for key in overrides:
+            if _canon(key) != key:
+                raise ValueError(f"unknown override {key!r}; use one of {sorted(FILTERS)}")
+        self.cascade = cascade
+        self.overrides = {k: (dict(v) if v is not None else None) for k, v in overrides.items()}
+
+    @classmethod
+    def from_config(cls, cfg: Mapping[str, Any]) -> "DepthFilter":
+        """From a ``configs/filters/*.yaml`` mapping (hydra/omegaconf ``DictConfig`` or dict)."""
+        try:
+            from omegaconf import OmegaConf
+
+            if OmegaConf.is_config(cfg):
+                cfg = OmegaConf.to_container(cfg, resolve=True)
+        except ImportError:  # pragma: no cover
+            pass
+        cfg = dict(cfg)
+        cascade = cfg.pop("cascade", "auto")
+        return cls(cascade, **cfg)
+
+    def forward(self, frames):
+        return filter_depth(frames, self.cascade, **self.overrides)
+
+    def extra_repr(self) -> str:
+        return f"cascade={self.cascade!r}, overrides={self.overrides!r}"
