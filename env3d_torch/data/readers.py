@@ -400,7 +400,7 @@ def read_cape(path: str | os.PathLike, index: int = 0, depth_scale: float = 1000
 
 
 # ------------------------------------------------------------------------------ dispatch
-def open_dataset(name: str, **kw: Any):
+def open_dataset(name: str, /, **kw: Any):
     """Open a dataset by config name: ``"tum"`` -> :class:`~env3d_torch.data.tum.TumSequence`,
     ``"pcl"`` -> :func:`read_pcl_organized`, ``"open3d_rgbd"`` -> :func:`read_open3d_rgbd`, ``"abw"`` ->
     :func:`read_abw`, ``"cape"`` -> :func:`read_cape`. ``kw`` are the keys of ``configs/data/<name>.yaml``."""
