@@ -212,13 +212,11 @@ def _entry_mesh(e: MapEntry, m: GeometricMap | None) -> tuple[np.ndarray, np.nda
         quads = np.stack([i00, i00 + 1, i00 + nb + 1, i00 + nb], 1)
         cb = (bb[:-1, :-1] + bb[1:, 1:]).ravel() / 2
         ch = (hh[:-1, :-1] + hh[1:, 1:]).ravel() / 2
-        signed = [(q if _shoelace_sign(q) > 0 else q, []) for q, _ in polys]
         keep = _inside_union(np.stack([cb, ch], 1), sets[0])
         quads = quads[keep]
         T = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
         Vs.append(V)
         Ts.append(T)
-        del signed
     if not Vs:
         return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
     return np.concatenate(Vs), np.concatenate(Ts).astype(np.int64)

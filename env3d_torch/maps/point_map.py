@@ -101,7 +101,8 @@ class PointMap:
         max_range: points farther than this from the camera are not integrated, metres
             (SPEC 3: passthrough z < 5 m).
         device: torch device of the map state (default CPU).
-        dtype: float dtype of the returned points (state sums are float64).
+        dtype: float dtype (or its name, e.g. ``"float32"``) of the returned points (state sums
+            are float64).
     """
 
     def __init__(
@@ -121,6 +122,8 @@ class PointMap:
         if self.carve_window % 2 != 1:
             raise ValueError(f"carve_window must be odd, got {carve_window}")
         self.max_range = check_positive(max_range, "max_range")
+        if isinstance(dtype, str):
+            dtype = getattr(torch, dtype.replace("torch.", ""), None)
         if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
             raise TypeError(f"dtype must be a floating torch.dtype, got {dtype}")
         self.device = torch.device(device) if device is not None else torch.device("cpu")

@@ -1,0 +1,24 @@
+# Hybrid map (SPEC 4.7, 4.8). Keys are exactly the keyword arguments of
+# env3d_torch.maps.PointMap(...) and env3d_torch.maps.GeometricMap(...).
+point_map:
+  voxel: 0.01          # m, voxel edge length (source: 1 cm grid)
+  carve_margin: 0.05   # m, a voxel this far in front of the measured depth was seen through (not in source; A4 reading)
+  miss_limit: 2        # count, misses before a voxel is removed (not in source)
+  carve_window: 3      # px (odd), min valid depth over this window protects voxels at depth edges
+  max_range: 5.0       # m, points farther from the camera are not integrated (source passthrough z < 5 m)
+  device: null         # torch device of the map state (null = cpu)
+  dtype: float32       # dtype of returned points (state sums are float64)
+geometric_map:
+  alpha_th: 0.97       # cosine, normals / cylinder axes agree (source alpha_th = 0.97, read as a cosine)
+  d_th: 0.05           # m, centroid-to-plane distance both ways (sound reading of 6.61; source beta_th = 0.05)
+  beta_th: null        # rad, optional angle form of 6.61 (offset nearly in the plane); null = off
+  margin: 0.02         # m, hulls closer than this merge (closing of the union); not in source
+  r_th: 0.1            # m, cylinder radius difference (source 0.1 m)
+  o_th: 0.1            # m, cylinder origins within r + o_th (source o_th = r + 0.1 m)
+  gamma_th: 0.97       # cosine, origin offset along the axis (source 0.97)
+  p_th: 0.05           # m, new origin within this distance of the map axis (addition, not in source)
+  simplify_eps: 0.005  # m, Douglas-Peucker tolerance of united hulls
+  hull_tol: 0.01       # fraction, union growth below this keeps the old hull (saves bandwidth)
+  arc_step: 0.15       # rad, largest angle between rolled-back cylinder hull points
+  min_area: 0.0001     # m^2, smaller polygons / holes are dropped
+  id_start: 1          # first entry id (use another range for operator-side maps)
