@@ -665,6 +665,9 @@ class GeometricMap:
         return new.id
 
     def _take_id(self) -> int:
+        # ids are never reused, and ids received from a peer (another range) are skipped
+        while self._next_id in self._entries or self._next_id in self._removed:
+            self._next_id += 1
         i = self._next_id
         self._next_id += 1
         return i
@@ -824,8 +827,6 @@ class GeometricMap:
             e.id = self._take_id()
         elif e.id in self._entries:
             raise ValueError(f"entry: id {e.id} is already in the map")
-        else:
-            self._next_id = max(self._next_id, e.id + 1)
         self.version += 1
         e.version = e.hull_version = e.created_version = self.version
         self._removed.pop(e.id, None)
@@ -848,7 +849,6 @@ class GeometricMap:
         e.version = self.version
         self._removed.pop(e.id, None)
         self._entries[e.id] = e
-        self._next_id = max(self._next_id, e.id + 1)
         self._sync(e)
 
     # ------------------------------------------------------------------ versions (A7)

@@ -238,13 +238,13 @@ def _dec_entry(d: Any, name: str, has_hull_required: bool) -> tuple[MapEntry, bo
     return e, has_hull
 
 
-def _apply_gk(m: GeometricMap, pl: dict) -> dict:
+def _apply_gk(m: GeometricMap, pl: dict, strict: bool) -> dict:
     frm = _need(pl, "from", int, "payload")
     to = _need(pl, "to", int, "payload")
     add = _need(pl, "add", list, "payload")
     chg = _need(pl, "chg", list, "payload")
     rm = _need(pl, "rm", list, "payload")
-    if frm > m.remote_version:
+    if strict and frm > m.remote_version:
         raise ValueError(f"data: the update starts at version {frm} but this map has applied only up to {m.remote_version}; request changes since {m.remote_version}")
     if to < frm:
         raise ValueError("data: 'to' version precedes 'from'")
@@ -299,7 +299,7 @@ def encode_point_delta(pm: PointMap, since: int = 0, colors: bool = True) -> byt
     return _frame(KIND_PK, payload, compress=False)
 
 
-def _apply_pk(pm: PointMap, pl: dict) -> dict:
+def _apply_pk(pm: PointMap, pl: dict, strict: bool) -> dict:
     frm = _need(pl, "from", int, "payload")
     to = _need(pl, "to", int, "payload")
     vox = _need(pl, "voxel", float, "payload")
@@ -309,7 +309,7 @@ def _apply_pk(pm: PointMap, pl: dict) -> dict:
         raise ValueError("data: bad voxel counts")
     if abs(vox - pm.voxel) > 1e-9 * max(1.0, pm.voxel):
         raise ValueError(f"data: voxel size {vox} differs from this map's {pm.voxel}")
-    if frm > pm.remote_version:
+    if strict and frm > pm.remote_version:
         raise ValueError(f"data: the update starts at version {frm} but this map has applied only up to {pm.remote_version}")
     added = _dec_keys(_need(pl, "a", bytes, "payload"), na, "payload.a")
     removed = _dec_keys(_need(pl, "r", bytes, "payload"), nr, "payload.r")
@@ -329,9 +329,14 @@ def _apply_pk(pm: PointMap, pl: dict) -> dict:
 
 
 # ============================================================================ entry point
-def apply_changes(target: GeometricMap | PointMap, data: bytes) -> dict:
+def apply_changes(target: GeometricMap | PointMap, data: bytes, strict: bool = True) -> dict:
     """Apply a message from :func:`encode_changes` (to a :class:`GeometricMap`) or
     :func:`encode_point_delta` (to a :class:`PointMap`) on the receiving side.
+
+    With ``strict`` (default) an update whose ``from`` version is newer than the last version
+    applied from that sender (``target.remote_version``) is a gap and is refused. Pass
+    ``strict=False`` on a return channel where the sender's versions start from a state the
+    receiver already holds (operator edits made on top of a map received from the robot).
 
     Returns a small summary dict. Raises ``ValueError`` (map unchanged) for corrupt, truncated
     or out-of-order messages and for a message of the other kind.
@@ -340,9 +345,9 @@ def apply_changes(target: GeometricMap | PointMap, data: bytes) -> dict:
     if isinstance(target, GeometricMap):
         if kind != KIND_GK:
             raise ValueError("data: a point-map delta cannot be applied to a GeometricMap")
-        return _apply_gk(target, pl)
+        return _apply_gk(target, pl, strict)
     if isinstance(target, PointMap):
         if kind != KIND_PK:
             raise ValueError("data: geometric-map changes cannot be applied to a PointMap")
-        return _apply_pk(target, pl)
+        return _apply_pk(target, pl, strict)
     raise TypeError(f"target must be a GeometricMap or PointMap, got {type(target).__name__}")
