@@ -205,6 +205,9 @@ class Plane(_Primitive):
     def _surfaces(self):
         return [(0, SurfaceClass.PLANE, {"normal": self.normal, "d": self.d}, "plane")]
 
+    def _bounding_sphere(self):
+        return None
+
 
 @dataclass(eq=False)
 class Rect(_Primitive):
@@ -233,6 +236,9 @@ class Rect(_Primitive):
             raise ValueError(f"size_uv must be positive, got {s.tolist()}")
         self.size_uv = s
         self._init_common(self.color, self.reflectivity)
+
+    def _bounding_sphere(self):
+        return self.center, float(self.size_uv.norm()) / 2 * 1.001 + 1e-6
 
     def _dev(self, dev):
         return (self.center.to(dev), self.normal.to(dev), self.u_axis.to(dev), self.v_axis.to(dev), self.size_uv.to(dev))
@@ -335,6 +341,9 @@ class Box(_Primitive):
         qc = torch.where(ax_oh, face_coord, qc)
         return (q - qc).norm(dim=1)
 
+    def _bounding_sphere(self):
+        return self.center, float(self.size.norm()) / 2 * 1.001 + 1e-6
+
     def faces(self) -> list[Rect]:
         """The six faces as :class:`Rect` (same order as the instance ids)."""
         out = []
@@ -410,6 +419,9 @@ class Cylinder(_Primitive):
                 face = torch.where(better, torch.full_like(face, f), face)
         return best, face
 
+    def _bounding_sphere(self):
+        return self.base_center + self.axis * (self.height / 2), math.hypot(self.radius, self.height / 2) * 1.001 + 1e-6
+
     def _normals(self, p, face):
         b, a = self.base_center.to(p.device), self.axis.to(p.device)
         q = p - b
@@ -471,6 +483,9 @@ class Sphere(_Primitive):
         t2 = (-Bq + sq) / (2 * A)
         t = torch.where(ok & (t1 > _EPS_T), t1, torch.where(ok & (t2 > _EPS_T), t2, inf))
         return t, torch.zeros_like(t, dtype=torch.long)
+
+    def _bounding_sphere(self):
+        return self.center, self.radius * 1.001 + 1e-6
 
     def _normals(self, p, face):
         q = p - self.center.to(p.device)
@@ -744,16 +759,28 @@ def render(
     o = T[:, None, :3, 3].expand(B, N, 3).reshape(B * N, 3)
 
     M = B * N
-    inf = torch.full((M,), math.inf, dtype=_F64, device=device)
-    best_t = inf.clone()
-    best_g = torch.full((M,), -1, dtype=torch.long, device=device)
-    best_f = torch.zeros((M,), dtype=torch.long, device=device)
+    best_t = torch.full((B, H, W), math.inf, dtype=_F64, device=device)
+    best_g = torch.full((B, H, W), -1, dtype=torch.long, device=device)
+    best_f = torch.zeros((B, H, W), dtype=torch.long, device=device)
+    o4 = o.reshape(B, H, W, 3)
+    d4 = d.reshape(B, H, W, 3)
+    windows = _screen_windows(scene, T, Kt, H, W)
     for g, prim in enumerate(scene.primitives):
-        t, face = prim._intersect(o, d)
-        better = t < best_t
-        best_t = torch.where(better, t, best_t)
-        best_g = torch.where(better, torch.full_like(best_g, g), best_g)
-        best_f = torch.where(better, face, best_f)
+        for b, win in enumerate(windows[g]):
+            if win is None:
+                continue
+            y0, y1, x0, x1 = win
+            sub = (b, slice(y0, y1), slice(x0, x1))
+            oo, dd = o4[sub].reshape(-1, 3), d4[sub].reshape(-1, 3)
+            t, face = prim._intersect(oo, dd)
+            shp = (y1 - y0, x1 - x0)
+            t, face = t.reshape(shp), face.reshape(shp)
+            bt = best_t[sub]
+            better = t < bt
+            best_t[sub] = torch.where(better, t, bt)
+            best_g[sub] = torch.where(better, torch.full_like(face, g), best_g[sub])
+            best_f[sub] = torch.where(better, face, best_f[sub])
+    best_t, best_g, best_f = best_t.reshape(M), best_g.reshape(M), best_f.reshape(M)
 
     hit = torch.isfinite(best_t)
     tz = torch.where(hit, best_t, torch.zeros_like(best_t))
@@ -834,6 +861,40 @@ def render(
 render_scene = render
 
 
+def _screen_windows(scene: Scene, T: Tensor, K: Tensor, H: int, W: int) -> list:
+    """Per primitive and frame the pixel window ``(y0, y1, x0, x1)`` that can see it (``None``: off
+    screen). Conservative: the projected corners of a camera-aligned cube around the primitive's
+    bounding sphere; infinite planes and spheres crossing the image plane get the whole image."""
+    B = T.shape[0]
+    Tcw = torch.linalg.inv(T)
+    full = (0, H, 0, W)
+    out = []
+    fx, fy, cx, cy = K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]
+    for prim in scene.primitives:
+        bs = prim._bounding_sphere()
+        if bs is None:
+            out.append([full] * B)
+            continue
+        c, rad = bs
+        cc = Tcw[:, :3, :3] @ c.to(T.device) + Tcw[:, :3, 3]  # (B,3)
+        wins = []
+        for b in range(B):
+            x, y, z = (float(v) for v in cc[b])
+            if z + rad <= _EPS_T:
+                wins.append(None)
+                continue
+            if z - rad <= 1e-3:
+                wins.append(full)
+                continue
+            us = [float(fx[b]) * (x + sx * rad) / (z + sz * rad) + float(cx[b]) for sx in (-1, 1) for sz in (-1, 1)]
+            vs = [float(fy[b]) * (y + sy * rad) / (z + sz * rad) + float(cy[b]) for sy in (-1, 1) for sz in (-1, 1)]
+            x0, x1 = max(0, math.floor(min(us)) - 1), min(W, math.ceil(max(us)) + 2)
+            y0, y1 = max(0, math.floor(min(vs)) - 1), min(H, math.ceil(max(vs)) + 2)
+            wins.append((y0, y1, x0, x1) if (x0 < x1 and y0 < y1) else None)
+        out.append(wins)
+    return out
+
+
 def _crease_labels(scene, inst, group, face, pw, z, K, cls_img, band_px, tol_px):
     """EDGE within ``band_px`` of image boundaries between instances that meet in 3-D; CORNER where the
     crease bands of >= 3 instances overlap."""
@@ -880,17 +941,21 @@ def _crease_labels(scene, inst, group, face, pw, z, K, cls_img, band_px, tol_px)
     ids = torch.unique(torch.cat([ia, ib]))
     count = torch.zeros((B, H, W), dtype=torch.int32, device=dev)
     any_seed = torch.zeros((B, H, W), dtype=torch.bool, device=dev)
+    rad = k // 2
     for i in ids.tolist():
-        m = torch.zeros((B, H, W), dtype=torch.float32, device=dev)
-        sa = ia == i
-        m[bi[sa], ya[sa], xa[sa]] = 1
-        sb = ib == i
-        m[bi[sb], yb[sb], xb[sb]] = 1
+        sa, sb = ia == i, ib == i
+        bs = torch.cat([bi[sa], bi[sb]])
+        ys = torch.cat([ya[sa], yb[sb]])
+        xs = torch.cat([xa[sa], xb[sb]])
+        y0, y1 = max(0, int(ys.min()) - rad), min(H, int(ys.max()) + rad + 1)
+        x0, x1 = max(0, int(xs.min()) - rad), min(W, int(xs.max()) + rad + 1)
+        m = torch.zeros((B, y1 - y0, x1 - x0), dtype=torch.float32, device=dev)
+        m[bs, ys - y0, xs - x0] = 1
         if k > 1:
-            m = F.max_pool2d(m[:, None], k, stride=1, padding=k // 2)[:, 0]
+            m = F.max_pool2d(m[:, None], k, stride=1, padding=rad)[:, 0]
         mb = m > 0
-        count += mb.int()
-        any_seed |= mb
+        count[:, y0:y1, x0:x1] += mb.int()
+        any_seed[:, y0:y1, x0:x1] |= mb
     valid = inst >= 0
     out = torch.where(any_seed & valid, torch.full_like(cls_img, int(SurfaceClass.EDGE)), cls_img)
     out = torch.where((count >= 3) & valid, torch.full_like(cls_img, int(SurfaceClass.CORNER)), out)
