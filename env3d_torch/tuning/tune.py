@@ -52,11 +52,13 @@ def _synthetic_scene(spec: str, H: int, W: int, seed: int) -> LabelledScene:
     return LabelledScene(f"{preset}/{view}", fr, gt, 10)
 
 
-def _abw_scene(i: int) -> LabelledScene:
+def _abw_scene(path, i: int) -> LabelledScene:
     from ..data.readers import read_abw
 
-    fr, gt = read_abw(i)
-    return LabelledScene(f"abw{i}", fr, np.asarray(gt, np.int64), 10)
+    fr, gt = read_abw(path, [i])
+    if gt is None:
+        raise FileNotFoundError(f"ABW image {i} in {path} has no .gt-seg ground truth")
+    return LabelledScene(f"abw{i}", fr, gt[0].numpy().astype(np.int64), 10)
 
 
 def labelled_scenes(cfg: DictConfig, which: str) -> list[LabelledScene]:
@@ -65,7 +67,7 @@ def labelled_scenes(cfg: DictConfig, which: str) -> list[LabelledScene]:
     t = cfg.tune
     if data == "abw":
         idx = t.abw_tune if which == "tune" else t.abw_holdout
-        return [_abw_scene(int(i)) for i in idx]
+        return [_abw_scene(str(cfg.data.path), int(i)) for i in idx]
     if data != "synthetic":
         raise ValueError(f"env3d tune needs labelled scenes: data=synthetic or data=abw, got data={data}")
     specs = t.tune_scenes if which == "tune" else t.holdout_scenes
