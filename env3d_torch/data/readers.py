@@ -47,6 +47,17 @@ def _need_dir(path: Any, what: str = "folder") -> pathlib.Path:
 
 
 # ------------------------------------------------------------------------------ PCL organized
+def _line_fit(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    """Least squares ``b = f a + c`` (centred normal equations, well conditioned)."""
+    am, bm = a.mean(), b.mean()
+    da = a - am
+    den = float(da @ da)
+    if not den > 0:
+        raise ValueError("cannot fit intrinsics: all valid points lie on one image row / column ray")
+    f = float(da @ (b - bm)) / den
+    return f, float(bm - f * am)
+
+
 def fit_intrinsics(xyz: Any, min_points: int = 16) -> tuple[tuple[float, float, float, float], float]:
     """Pinhole intrinsics of an organized cloud by linear least squares.
 
@@ -71,8 +82,8 @@ def fit_intrinsics(xyz: Any, min_points: int = 16) -> tuple[tuple[float, float, 
     v, u = np.nonzero(m)
     p = a[m]
     xz, yz = p[:, 0] / p[:, 2], p[:, 1] / p[:, 2]
-    fx, cx = np.linalg.lstsq(np.stack([xz, np.ones_like(xz)], 1), u.astype(np.float64), rcond=None)[0]
-    fy, cy = np.linalg.lstsq(np.stack([yz, np.ones_like(yz)], 1), v.astype(np.float64), rcond=None)[0]
+    fx, cx = _line_fit(xz, u.astype(np.float64))
+    fy, cy = _line_fit(yz, v.astype(np.float64))
     if not (fx > 0 and fy > 0):
         raise ValueError(f"fitted focal lengths are not positive (fx={fx:.3g}, fy={fy:.3g}): not a pinhole cloud")
     res = np.concatenate([fx * xz + cx - u, fy * yz + cy - v])

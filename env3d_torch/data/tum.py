@@ -299,6 +299,31 @@ def interpolate_poses(ts: Tensor, gt_ts: Tensor, gt_T: Tensor) -> tuple[Tensor, 
 
 
 # ---------------------------------------------------------------------------- the sequence
+def frames_from_raw(depth: np.ndarray, K: Tensor, depth_scale: float, color: np.ndarray | None = None,
+                    timestamps: Tensor | None = None) -> Frames:
+    """Batch of raw integer depth ``(B, H, W)`` (sensor units, ``0`` = missing) and optional uint8 RGB
+    ``(B, H, W, 3)`` -> :class:`Frames` (float32 metres, colour in ``[0, 1]``).
+
+    Same values as ``Frames.from_depth(depth, K, depth_scale, color=...)``; integer depth cannot hold
+    NaN or inf, so the conversion runs in NumPy without the float sanitising pass (several times
+    faster on 640x480 batches)."""
+    if not np.issubdtype(depth.dtype, np.integer) or depth.ndim != 3:
+        raise ValueError(f"depth must be an integer (B, H, W) array, got {depth.dtype} {depth.shape}")
+    d = depth.astype(np.float32)
+    np.maximum(d, 0, out=d)
+    d /= np.float32(depth_scale)
+    dt = torch.from_numpy(d)[:, None]
+    B = dt.shape[0]
+    col = None
+    if color is not None:
+        c = color.astype(np.float32)
+        c /= np.float32(255.0)
+        col = torch.from_numpy(c).permute(0, 3, 1, 2).contiguous()
+    Kb = K.to(torch.float32)[None].expand(B, 3, 3).clone()
+    return Frames(depth=dt, K=Kb, valid=dt > 0, color=col, timestamps=timestamps)
+
+
+
 class TumSequence:
     """A TUM-layout RGB-D folder as batches of :class:`~env3d_torch.Frames`.
 
@@ -436,7 +461,7 @@ class TumSequence:
             if {c.shape[:2] for c in cols} != {D.shape[1:]}:
                 raise ValueError(f"{self.path}: colour and depth images differ in size")
             C = np.stack(cols)
-        fr = Frames.from_depth(D, self.K, depth_scale=self.depth_scale, color=C, timestamps=self.timestamps[idx])
+        fr = frames_from_raw(D, self.K, self.depth_scale, C, self.timestamps.index_select(0, torch.as_tensor(idx)))
         fr.meta.update(sequence=self.path.name, indices=list(idx))
         return fr
 

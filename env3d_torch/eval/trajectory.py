@@ -122,7 +122,8 @@ def chain_relative(rel: Any, T0: Any = None):
 
 
 def _relatives(P: Tensor, i: Tensor, j: Tensor) -> Tensor:
-    return _rigid_inv(P[i]) @ P[j]
+    # index_select: torch's advanced indexing is orders of magnitude slower for small batches on CPU
+    return _rigid_inv(P.index_select(0, i)) @ P.index_select(0, j)
 
 
 def e_rel(Q: Any, P: Any, relative: bool = False, d_bar: float = D_BAR) -> dict:
@@ -219,7 +220,7 @@ def _closest_index(ts: Tensor, targets: Tensor) -> Tensor:
     j = torch.searchsorted(ts, targets)
     jl = (j - 1).clamp(0, n - 1)
     jr = j.clamp(0, n - 1)
-    take_l = (targets - ts[jl]).abs() < (ts[jr] - targets).abs()
+    take_l = (targets - ts.index_select(0, jl)).abs() < (ts.index_select(0, jr) - targets).abs()
     return torch.where(take_l, jl, jr)
 
 
@@ -299,7 +300,7 @@ def relative_pose_error(
     tr = torch.linalg.vector_norm(E[..., :3, 3], dim=-1)
     rot = rotation_angle(E)
     rot_deg = rot * (180.0 / math.pi)
-    dts = (ts[j.cpu()] - ts[i.cpu()]) if ts is not None else None
+    dts = (ts.index_select(0, j.cpu()) - ts.index_select(0, i.cpu())) if ts is not None else None
     nn = gn and en
     summ = {f"trans_{k}": v for k, v in _stats(tr).items() if k != "n"}
     summ.update({f"rot_deg_{k}": v for k, v in _stats(rot_deg).items() if k != "n"})
