@@ -685,6 +685,7 @@ def render(
     shade: bool = True,
     dtype: torch.dtype = torch.float32,
     device: torch.device | str | None = None,
+    num_threads: int | None = 1,
 ) -> Rendered:
     """Ray-cast ``scene`` from ``B`` camera poses (exact depth, labels, normals).
 
@@ -700,10 +701,27 @@ def render(
         shade: Lambert-like shading of the colour (``0.35 + 0.65 |cos incidence|``).
         dtype: float dtype of the outputs (computation is float64).
         device: output device (default: that of ``T_wc``/``K`` if tensors, else CPU).
+        num_threads: torch CPU threads while rendering (restored afterwards); ``None`` leaves the
+            setting alone. The ray caster runs a few hundred medium-sized ops; on a shared CPU one
+            thread was 5-25x faster than two (see ``docs/results_synthetic.md``).
 
     Returns:
         :class:`Rendered`.
     """
+    if num_threads is None:
+        return _render(scene, T_wc, K, H, W, band_px, crease_tol_px, shade, dtype, device)
+    num_threads = check_int(num_threads, "num_threads", 1)
+    old = torch.get_num_threads()
+    if old == num_threads:
+        return _render(scene, T_wc, K, H, W, band_px, crease_tol_px, shade, dtype, device)
+    torch.set_num_threads(num_threads)
+    try:
+        return _render(scene, T_wc, K, H, W, band_px, crease_tol_px, shade, dtype, device)
+    finally:
+        torch.set_num_threads(old)
+
+
+def _render(scene, T_wc, K, H, W, band_px, crease_tol_px, shade, dtype, device) -> Rendered:
     if not isinstance(scene, Scene):
         raise TypeError(f"scene must be a Scene, got {type(scene).__name__}")
     if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
