@@ -222,9 +222,12 @@ def _entry_mesh(e: MapEntry, m: GeometricMap | None) -> tuple[np.ndarray, np.nda
     return np.concatenate(Vs), np.concatenate(Ts).astype(np.int64)
 
 
+from .geometric_map import _nxt  # noqa: E402
+
+
 def _shoelace_sign(q: np.ndarray) -> float:
     x, y = q[:, 0], q[:, 1]
-    return float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+    return float(np.dot(x, _nxt(y)) - np.dot(y, _nxt(x)))
 
 
 def _inside_union(q: np.ndarray, paths: list) -> np.ndarray:

@@ -157,12 +157,20 @@ def fuse_cylinders(axes: Tensor, origins: Tensor, radii: Tensor, weights: Tensor
 # ============================================================================ 2-D polygon helpers
 def plane_basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Deterministic in-plane axes ``u, v`` (``u x v = n``) for a unit normal ``n``."""
-    e = np.zeros(3)
-    e[int(np.argmin(np.abs(n)))] = 1.0
-    u = np.cross(n, e)
-    u /= np.linalg.norm(u)
-    v = np.cross(n, u)
-    return u, v
+    n0, n1, n2 = float(n[0]), float(n[1]), float(n[2])
+    a = (abs(n0), abs(n1), abs(n2))
+    k = a.index(min(a))
+    # u = n x e_k, v = n x u (written out: np.cross is slow for single vectors)
+    if k == 0:
+        u = (0.0, n2, -n1)
+    elif k == 1:
+        u = (-n2, 0.0, n0)
+    else:
+        u = (n1, -n0, 0.0)
+    s = math.sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2])
+    u = (u[0] / s, u[1] / s, u[2] / s)
+    v = (n1 * u[2] - n2 * u[1], n2 * u[0] - n0 * u[2], n0 * u[1] - n1 * u[0])
+    return np.array(u), np.array(v)
 
 
 def _path(xy: np.ndarray, positive: bool) -> list:
@@ -270,9 +278,14 @@ def _union(path_sets: Sequence[list], margin: float, simplify_eps: float, min_ar
     return res
 
 
+def _nxt(a: np.ndarray) -> np.ndarray:
+    """``a`` shifted by one row (like ``numpy.roll(a, -1, 0)``, without its overhead)."""
+    return np.concatenate([a[1:], a[:1]])
+
+
 def _shoelace(xy: np.ndarray) -> float:
     x, y = xy[:, 0], xy[:, 1]
-    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+    return 0.5 * float(np.dot(x, _nxt(y)) - np.dot(y, _nxt(x)))
 
 
 def _polys_area(polys: list) -> float:
@@ -286,7 +299,7 @@ def _polys_centroid(polys: list) -> np.ndarray:
     for o, hs in polys:
         for ring, sgn in [(o, 1.0)] + [(h, -1.0) for h in hs]:
             x, y = ring[:, 0], ring[:, 1]
-            x1, y1 = np.roll(x, -1), np.roll(y, -1)
+            x1, y1 = _nxt(x), _nxt(y)
             cr = x * y1 - x1 * y
             a = 0.5 * cr.sum()
             if abs(a) < 1e-18:
@@ -604,7 +617,7 @@ class GeometricMap:
     def _roll(self, bh: np.ndarray, a: Tensor, o: Tensor, r: float, ref: Tensor) -> Tensor:
         """Roll a ``(b, h)`` ring back onto the cylinder, densified to ``arc_step``."""
         step = self.arc_step * r
-        nxt = np.roll(bh, -1, 0)
+        nxt = _nxt(bh)
         db = np.abs(nxt[:, 0] - bh[:, 0])
         k = np.maximum(1, np.ceil(db / step).astype(np.int64))
         idx = np.repeat(np.arange(bh.shape[0]), k)

@@ -201,10 +201,15 @@ class PointMap:
             raise TypeError("T_wc is required with camera-frame input (Frames or (B,3,H,W) points)")
         T = _as_poses(T_wc, pts.shape[0])
         B = pts.shape[0]
-        flat = pts.detach().reshape(B, 3, -1).to(torch.float64)
-        v = valid.reshape(B, -1) & (flat.norm(dim=1) < self.max_range) & torch.isfinite(flat).all(1)
-        world = (T[:, :3, :3].to(flat.device) @ flat + T[:, :3, 3:4].to(flat.device)).transpose(1, 2)  # (B, HW, 3)
-        P = world[v]
+        flat = pts.detach().reshape(B, 3, -1)
+        v = valid.reshape(B, -1) & ((flat * flat).sum(1) < self.max_range**2) & torch.isfinite(flat).all(1)
+        bidx = torch.nonzero(v)  # (M, 2): frame, pixel
+        pc = flat.permute(0, 2, 1)[v].to(torch.float64)  # (M, 3) camera points
+        Tm = T.to(pc.device)[bidx[:, 0]] if B > 1 else T.to(pc.device).expand(1, 4, 4)
+        if B > 1:
+            P = (Tm[:, :3, :3] @ pc[:, :, None])[:, :, 0] + Tm[:, :3, 3]
+        else:
+            P = pc @ Tm[0, :3, :3].T + Tm[0, :3, 3]
         C = None
         if colors is not None:
             check_float(colors, "colors")
@@ -255,16 +260,26 @@ class PointMap:
             self._miss[i] = 0
         new = ~found
         if bool(new.any()):
+            # merge two sorted key lists without a full sort: final slots from searchsorted
             nk = uk[new]
-            keys = torch.cat([self._keys, nk])
-            order = torch.argsort(keys)
-            self._keys = keys[order]
-            self._count = torch.cat([self._count, cnt[new]])[order]
-            self._sum = torch.cat([self._sum, s[new]])[order]
-            self._csum = torch.cat([self._csum, cs[new]])[order]
-            self._ccount = torch.cat([self._ccount, cc[new]])[order]
-            self._miss = torch.cat([self._miss, torch.zeros_like(nk)])[order]
-            self._born = torch.cat([self._born, torch.full_like(nk, self.version)])[order]
+            m = nk.shape[0]
+            dev = nk.device
+            slot_new = torch.searchsorted(self._keys, nk) + torch.arange(m, device=dev)
+            slot_old = torch.arange(n_old, device=dev) + torch.searchsorted(nk, self._keys)
+
+            def merged(old: Tensor, add: Tensor) -> Tensor:
+                out = torch.empty((n_old + m,) + tuple(old.shape[1:]), dtype=old.dtype, device=dev)
+                out[slot_old] = old
+                out[slot_new] = add
+                return out
+
+            self._keys = merged(self._keys, nk)
+            self._count = merged(self._count, cnt[new])
+            self._sum = merged(self._sum, s[new])
+            self._csum = merged(self._csum, cs[new])
+            self._ccount = merged(self._ccount, cc[new])
+            self._miss = merged(self._miss, torch.zeros_like(nk))
+            self._born = merged(self._born, torch.full_like(nk, self.version))
 
     # ------------------------------------------------------------------ carving (A4)
     def carve(self, depth: Tensor, K: Tensor, T_wc: Tensor) -> int:
