@@ -25,6 +25,7 @@ NNB (eq. 6.1, with the pairing of SPEC 4.2's note)
 """
 from __future__ import annotations
 
+import contextlib
 import inspect
 import math
 import sys
@@ -35,7 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ._checks import check_int, check_points, check_positive
+from ._checks import check_K, check_int, check_points, check_positive
 from .neighborhood import _check_valid, pad_image, search_mask, shifted
 
 __all__ = ["normals", "normals_nnb", "normals_integral", "normals_pca", "orient_towards_camera", "METHODS"]
@@ -48,7 +49,9 @@ def orient_towards_camera(n: Tensor, points: Tensor) -> Tensor:
     return torch.where(s > 0, -n, n)
 
 
-def _finish(N: Tensor, points: Tensor, ok: Tensor, eps_rel: Tensor | float | None = None) -> tuple[Tensor, Tensor]:
+def _finish(
+    N: Tensor, points: Tensor, ok: Tensor, eps_rel: Tensor | float | None = None, orient: bool = True
+) -> tuple[Tensor, Tensor]:
     """Normalise area vectors ``N`` where ``ok`` and non-degenerate, orient, zero elsewhere."""
     nn2 = (N * N).sum(1, keepdim=True)
     ok = ok & (nn2 > 0)
@@ -57,8 +60,9 @@ def _finish(N: Tensor, points: Tensor, ok: Tensor, eps_rel: Tensor | float | Non
     zero = torch.zeros((), dtype=N.dtype, device=N.device)
     # safe norm: gradient-free where not ok
     inv = torch.where(ok, torch.rsqrt(torch.where(ok, nn2, torch.ones_like(nn2))), zero)
-    n = N * inv
-    n = orient_towards_camera(n, points)
+    n = torch.where(ok, N, zero) * inv
+    if orient:
+        n = orient_towards_camera(n, points)
     return n, ok
 
 
@@ -68,75 +72,288 @@ def _check_common(points: Tensor, valid) -> Tensor:
 
 
 # --------------------------------------------------------------------------- NNB
-def _nnb_dense(points: Tensor, valid: Tensor, offs: list[tuple[int, int]], r: int, z_th: float) -> tuple[Tensor, Tensor]:
-    """Exact gated ``U, V`` sums on the dense grid (loop over the mask's opposite pairs)."""
+def _cross(a: Tensor, b: Tensor) -> Tensor:
+    """Cross product along dim 1 of ``(B,3,H,W)`` tensors (faster than ``linalg.cross`` here)."""
+    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
+    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
+    return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], 1)
+
+
+def _win_max(x: Tensor, n: int, s: int, dim: int) -> Tensor:
+    """Max over windows of ``n`` taps ``s`` apart along ``dim`` (output shorter by ``(n-1) s``),
+    by doubling (``O(log n)`` passes)."""
+    L = x.shape[dim]
+    w = 1
+    y = x
+    while 2 * w <= n:
+        k = w * s
+        y = torch.maximum(y.narrow(dim, 0, y.shape[dim] - k), y.narrow(dim, k, y.shape[dim] - k))
+        w *= 2
+    if w < n:
+        k = (n - w) * s
+        y = torch.maximum(y.narrow(dim, 0, y.shape[dim] - k), y.narrow(dim, k, y.shape[dim] - k))
+    assert y.shape[dim] == L - (n - 1) * s
+    return y
+
+
+def _clean_mask(z: Tensor, valid: Tensor, r: int, s_f: int, s_p: int, z_th: float) -> tuple[Tensor, int]:
+    """Pixels whose whole (bounding) mask window lies in the image, is valid and within ``z_th``
+    of ``z_p``: there the depth gate keeps every neighbour and the ungated sums are exact.
+
+    Returns ``(clean (B,1,H,W) bool, rr)`` with ``rr`` the radius of the window used.
+    """
+    B, _, H, W = z.shape
+    sep = s_f == s_p
+    step = s_f if sep else 1
+    m = r // step
+    rr = m * step
+    clean = torch.zeros_like(valid)
+    if H <= 2 * rr or W <= 2 * rr:
+        return clean, rr
+    with torch.no_grad():
+        zd = z.detach()
+        big = torch.finfo(zd.dtype).max / 4
+        n = 2 * m + 1
+        zmax = _win_max(_win_max(zd, n, step, 3), n, step, 2)
+        zneg = torch.where(valid, -zd, torch.full_like(zd, big))
+        zmin = -_win_max(_win_max(zneg, n, step, 3), n, step, 2)
+        zc = zd[..., rr : H - rr, rr : W - rr]
+        clean[..., rr : H - rr, rr : W - rr] = valid[..., rr : H - rr, rr : W - rr] & (zmax - zc < z_th) & (zc - zmin < z_th)
+    return clean, rr
+
+
+def _sep_moments(Zp: Tensor, r: int, s: int, H: int, W: int) -> tuple[Tensor, ...]:
+    """Ungated lattice-mask moments of depth from ``Zp`` (``(B,1,H+2r,W+2r)``, padded by ``r``):
+    ``a = sum du z``, ``b = sum dv z``, ``C = sum du^2 z``, ``D = sum dv^2 z``, ``E = sum du dv z``
+    over offsets ``(du, dv) in {(i s, j s)}``, ``|i|, |j| <= r // s`` (ramp/box/square separable
+    filters, ``O(r / s)`` passes)."""
+    m = r // s
+    # horizontal pass over all padded rows
+    hr = hq = None
+    hb = Zp[..., :, r : r + W]
+    for i in range(1, m + 1):
+        o = i * s
+        zp_, zm_ = Zp[..., :, r + o : r + o + W], Zp[..., :, r - o : r - o + W]
+        d = zp_ - zm_
+        sm = zp_ + zm_
+        hr = d * o if hr is None else hr.add_(d, alpha=o)
+        hq = sm * (o * o) if hq is None else hq.add_(sm, alpha=o * o)
+        hb = hb + sm
+    # vertical pass
+    c0 = slice(r, r + H)
+    a = hr[..., c0, :].clone()
+    C = hq[..., c0, :].clone()
+    E = b = D = None
+    for j in range(1, m + 1):
+        o = j * s
+        up, dn = slice(r + o, r + o + H), slice(r - o, r - o + H)
+        a.add_(hr[..., up, :]).add_(hr[..., dn, :])
+        C.add_(hq[..., up, :]).add_(hq[..., dn, :])
+        dr = hr[..., up, :] - hr[..., dn, :]
+        E = dr * o if E is None else E.add_(dr, alpha=o)
+        db = hb[..., up, :] - hb[..., dn, :]
+        b = db * o if b is None else b.add_(db, alpha=o)
+        sb = hb[..., up, :] + hb[..., dn, :]
+        D = sb * (o * o) if D is None else D.add_(sb, alpha=o * o)
+    return a, b, C, D, E
+
+
+def _pixel_index(idx: Tensor, H: int, W: int, offs_t: Tensor) -> tuple[Tensor, Tensor]:
+    """Flat neighbour indices ``(M, K)`` (clamped) and in-image mask for flat pixels ``idx``."""
+    HW = H * W
+    b = idx // HW
+    rem = idx % HW
+    v = rem // W
+    u = rem % W
+    uu = u.view(-1, 1) + offs_t[:, 0].view(1, -1)
+    vv = v.view(-1, 1) + offs_t[:, 1].view(1, -1)
+    inb = (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
+    nidx = b.view(-1, 1) * HW + vv.clamp(0, H - 1) * W + uu.clamp(0, W - 1)
+    return nidx, inb
+
+
+def _offset_weights(offs_t: Tensor, dtype) -> Tensor:
+    du = offs_t[:, 0].to(dtype)
+    dv = offs_t[:, 1].to(dtype)
+    return torch.stack([du, dv, du * du, dv * dv, du * dv], 1)  # (K, 5)
+
+
+def _moments_sparse(zpad: Tensor, pidx: Tensor, off_flat: Tensor, Wt: Tensor, z_th: float) -> tuple[Tensor, ...]:
+    """Exact gated depth moments ``a, b, C, D, E`` and the pixel-offset determinant ``det`` of
+    the gated mask (each ``(M,)``) for pixels ``pidx``, flat indices into the padded depth
+    ``zpad`` (invalid and outside pixels hold ``-inf``-like values, so they fail the gate),
+    by one gather of ``(M, K)`` depths. ``off_flat`` ``(K,)`` are the offsets as flat steps and
+    ``Wt`` ``(K, 5)`` the weights ``(du, dv, du^2, dv^2, du dv)``."""
+    zf = zpad.reshape(-1)
+    zp = zf[pidx]
+    dz = zf.take(pidx.unsqueeze(1) + off_flat.unsqueeze(0)) - zp.unsqueeze(1)  # (M, K)
+    g = dz.abs() < z_th
+    gdz = torch.where(g, dz, 0.0)
+    M1 = gdz @ Wt  # (M, 5)
+    M2 = g.to(zpad.dtype) @ Wt[:, 2:]  # (M, 3): sum du^2 g, dv^2 g, du dv g
+    a = M1[:, 0]
+    b = M1[:, 1]
+    C = zp * M2[:, 0] + M1[:, 2]
+    D = zp * M2[:, 1] + M1[:, 3]
+    E = zp * M2[:, 2] + M1[:, 4]
+    det = M2[:, 0] * M2[:, 1] - M2[:, 2] * M2[:, 2]
+    return a, b, C, D, E, det
+
+
+def _padded_index(mask: Tensor, r: int, offs_t: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Flat indices of ``mask`` pixels in the ``r``-padded grid, their flat indices in the unpadded
+    grid, and the mask offsets as flat steps in the padded grid."""
+    B, _, H, W = mask.shape
+    Wp = W + 2 * r
+    idx = torch.nonzero(mask.reshape(-1)).squeeze(1)
+    mp = pad_image(mask, r)
+    pidx = torch.nonzero(mp.reshape(-1)).squeeze(1)
+    off_flat = offs_t[:, 1] * Wp + offs_t[:, 0]
+    return idx, pidx, off_flat
+
+
+def _nnb_pinhole(z: Tensor, valid: Tensor, K: Tensor, offs, offs_t: Tensor, r: int, s_f: int, s_p: int, z_th: float):
+    """NNB area vectors from depth with pinhole intrinsics (single-channel filters).
+
+    With rays ``r(u, v) = ((u - cx)/fx, (v - cy)/fy, 1)`` affine in the pixel, ``q_o - p`` is linear
+    in the neighbour depths, and ``U x V`` reduces to the five depth moments ``a, b, C, D, E``::
+
+        n1 = (E b - D a) / fy,  n2 = (E a - C b) / fx,  n3 = (C D - E^2) / (fx fy)
+        N  = (n1, n2, n3 - x n1 - y n2),     n . p = z n3
+
+    Returns ``(N (B,3,H,W), ok (B,1,H,W))``.
+    """
+    B, _, H, W = z.shape
+    clean, rr = _clean_mask(z, valid, r, s_f, s_p, z_th)
+    with torch.no_grad():
+        idx, pidx, off_flat = _padded_index(valid & ~clean, r, offs_t)
+    if s_f == s_p:
+        a, b, C, D, E = _sep_moments(pad_image(z, rr), rr, s_f, H, W)
+    else:
+        Zp = pad_image(z, r)
+        a = torch.zeros_like(z)
+        b, C, D, E = (torch.zeros_like(z) for _ in range(4))
+        for du, dv in offs:
+            q = shifted(Zp, r, du, dv, H, W)
+            if du:
+                a = a + du * q
+                C = C + (du * du) * q
+            if dv:
+                b = b + dv * q
+                D = D + (dv * dv) * q
+            if du and dv:
+                E = E + (du * dv) * q
+    ok = clean.clone()
+    if idx.numel():
+        far = torch.finfo(z.dtype).max / 4
+        zgate = pad_image(torch.where(valid, z, far), r, far)
+        sa, sb, sC, sD, sE, det = _moments_sparse(zgate, pidx, off_flat, _offset_weights(offs_t, z.dtype), z_th)
+
+        def put(X, rows):
+            return X.reshape(-1).index_copy(0, idx, rows).view(X.shape)
+
+        a, b, C, D, E = put(a, sa), put(b, sb), put(C, sC), put(D, sD), put(E, sE)
+        ok.view(-1)[idx] = det > 0.5
+    fx = K[:, 0, 0].view(B, 1, 1, 1).to(z.dtype)
+    fy = K[:, 1, 1].view(B, 1, 1, 1).to(z.dtype)
+    cx = K[:, 0, 2].view(B, 1, 1, 1).to(z.dtype)
+    cy = K[:, 1, 2].view(B, 1, 1, 1).to(z.dtype)
+    x = (torch.arange(W, device=z.device, dtype=z.dtype).view(1, 1, 1, W) - cx) / fx
+    y = (torch.arange(H, device=z.device, dtype=z.dtype).view(1, 1, H, 1) - cy) / fy
+    n1 = (E * b - D * a) / fy
+    n2 = (E * a - C * b) / fx
+    n3 = (C * D - E * E) / (fx * fy)
+    N = torch.cat([n1, n2, n3 - x * n1 - y * n2], 1)
+    N = torch.where(n3 > 0, -N, N)  # towards the camera: n . p = z n3 < 0
+    return N, ok
+
+
+def _nnb_dense(points: Tensor, valid: Tensor, offs: list[tuple[int, int]], r: int, z_th: float):
+    """Exact gated ``U, V`` sums and gated-offset determinant on the dense grid (reference)."""
     B, _, H, W = points.shape
     Pp = pad_image(points, r)
     Vp = pad_image(valid, r)
     z = points[:, 2:3]
     U = torch.zeros_like(points)
     V = torch.zeros_like(points)
-    half = [(du, dv) for du, dv in offs if (dv > 0) or (dv == 0 and du > 0)]
-    for du, dv in half:
-        q1 = shifted(Pp, r, du, dv, H, W)
-        q2 = shifted(Pp, r, -du, -dv, H, W)
-        g1 = shifted(Vp, r, du, dv, H, W) & ((q1[:, 2:3] - z).abs() < z_th)
-        g2 = shifted(Vp, r, -du, -dv, H, W) & ((q2[:, 2:3] - z).abs() < z_th)
-        d = torch.where(g1, q1 - points, 0.0) - torch.where(g2, q2 - points, 0.0)
+    m2 = [torch.zeros_like(z) for _ in range(3)]
+    for du, dv in offs:
+        q = shifted(Pp, r, du, dv, H, W)
+        g = shifted(Vp, r, du, dv, H, W) & ((q[:, 2:3] - z).abs() < z_th)
+        d = torch.where(g, q - points, 0.0)
+        gf = g.to(points.dtype)
         if du:
             U = U + du * d
         if dv:
             V = V + dv * d
-    return U, V
+        m2[0] = m2[0] + du * du * gf
+        m2[1] = m2[1] + dv * dv * gf
+        m2[2] = m2[2] + du * dv * gf
+    det = m2[0] * m2[1] - m2[2] * m2[2]
+    return U, V, det > 0.5
 
 
-def _nnb_sparse(points: Tensor, valid: Tensor, idx: Tensor, offs_t: Tensor, z_th: float) -> tuple[Tensor, Tensor]:
-    """Exact gated ``U, V`` for the flat pixel indices ``idx`` (into ``B*H*W``) by gathers.
-
-    Returns ``(M, 3)`` tensors.
-    """
+def _nnb_sparse(points: Tensor, valid: Tensor, idx: Tensor, offs_t: Tensor, z_th: float):
+    """Exact gated ``U, V`` ``(M, 3)`` and offset-determinant test ``(M,)`` for flat pixels ``idx``."""
     B, _, H, W = points.shape
-    HW = H * W
-    Pf = points.permute(0, 2, 3, 1).reshape(B * HW, 3)
-    Vf = valid.reshape(B * HW)
-    b = idx // HW
-    rem = idx % HW
-    v = rem // W
-    u = rem % W
-    du = offs_t[:, 0].view(1, -1)
-    dv = offs_t[:, 1].view(1, -1)
-    uu = u.view(-1, 1) + du
-    vv = v.view(-1, 1) + dv
-    inb = (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
-    nidx = b.view(-1, 1) * HW + vv.clamp(0, H - 1) * W + uu.clamp(0, W - 1)  # (M, K)
+    Pf = points.permute(0, 2, 3, 1).reshape(-1, 3)
+    vf = valid.reshape(-1)
+    nidx, inb = _pixel_index(idx, H, W, offs_t)
+    zf = points[:, 2].reshape(-1)
+    p = Pf[idx]  # (M, 3)
+    g = inb & vf[nidx] & ((zf[nidx] - p[:, 2:3]).abs() < z_th)
+    gf = g.to(points.dtype)
+    Wt = _offset_weights(offs_t, points.dtype)
+    gw = gf.unsqueeze(-1) * Wt[:, :2].unsqueeze(0)  # (M, K, 2)
     q = Pf[nidx]  # (M, K, 3)
-    p = Pf[idx].unsqueeze(1)  # (M, 1, 3)
-    g = inb & Vf[nidx] & ((q[..., 2] - p[..., 2]).abs() < z_th)
-    d = torch.where(g.unsqueeze(-1), q - p, 0.0)
-    w_u = du.to(points.dtype).view(1, -1, 1)
-    w_v = dv.to(points.dtype).view(1, -1, 1)
-    U = (d * w_u).sum(1)
-    V = (d * w_v).sum(1)
-    return U, V
+    UV = torch.einsum("mkc,mkj->mjc", q, gw) - gw.sum(1).unsqueeze(-1) * p.unsqueeze(1)  # (M, 2, 3)
+    M2 = gf @ Wt[:, 2:]
+    det = M2[:, 0] * M2[:, 1] - M2[:, 2] * M2[:, 2]
+    return UV[:, 0], UV[:, 1], det > 0.5
+
+
+def _nnb_generic(points, valid, offs, offs_t, r, s_f, s_p, z_th):
+    """``U, V`` for arbitrary organised points: ungated separable sums on clean pixels, gathers
+    elsewhere."""
+    B, _, H, W = points.shape
+    clean, rr = _clean_mask(points[:, 2:3], valid, r, s_f, s_p, z_th)
+    with torch.no_grad():
+        idx = torch.nonzero((valid & ~clean).reshape(-1)).squeeze(1)
+    if s_f == s_p:
+        U, V = _box_lattice_sep(pad_image(points, rr), rr, s_f, H, W)
+    else:
+        Pp = pad_image(points, r)
+        U = torch.zeros_like(points)
+        V = torch.zeros_like(points)
+        for du, dv in offs:
+            if (dv > 0) or (dv == 0 and du > 0):
+                d = shifted(Pp, r, du, dv, H, W) - shifted(Pp, r, -du, -dv, H, W)
+                if du:
+                    U = U + du * d
+                if dv:
+                    V = V + dv * d
+    ok = clean.clone()
+    if idx.numel():
+        Us, Vs, oks = _nnb_sparse(points, valid, idx, offs_t, z_th)
+        U = _scatter_rows(U, idx, Us)
+        V = _scatter_rows(V, idx, Vs)
+        ok.view(-1)[idx] = oks
+    return U, V, ok
 
 
 def _box_lattice_sep(Pp: Tensor, r: int, s: int, H: int, W: int) -> tuple[Tensor, Tensor]:
     """Ungated ``U = sum du q``, ``V = sum dv q`` over the lattice mask ``{(a s, b s)}`` of radius
     ``r`` (ramp x box separable filters) from the ``r``-padded points ``Pp``."""
     m = r // s
-    Hp, Wp = H + 2 * r, W + 2 * r
-    # horizontal ramp on all padded rows, output columns r..r+W
     A = None
     for a in range(1, m + 1):
         o = a * s
         t = Pp[..., :, r + o : r + o + W] - Pp[..., :, r - o : r - o + W]
         A = t * o if A is None else A.add_(t, alpha=o)
-    # vertical box of A over rows v + b s
     U = A[..., r : r + H, :].clone()
     for b_ in range(1, m + 1):
         o = b_ * s
         U.add_(A[..., r + o : r + o + H, :]).add_(A[..., r - o : r - o + H, :])
-    # vertical ramp on all padded columns
     Bv = None
     for b_ in range(1, m + 1):
         o = b_ * s
@@ -156,20 +373,24 @@ def normals_nnb(
     s_f: int = 1,
     s_p: int = 1,
     z_th: float = 0.05,
+    K: Tensor | None = None,
     exact: bool = False,
 ) -> tuple[Tensor, Tensor]:
     """NNB normals: consistently paired, area-weighted sum of neighbour cross products (eq. 6.1).
 
     See the module docstring for the pairing. A normal is defined where the point is valid and
-    its gated neighbours span two directions (``|U x V| > 1e-6 |U| |V|``).
+    its depth-gated neighbours are not all on one image line through ``p`` (so they span two
+    directions).
 
     Args:
         points: ``(B, 3, H, W)`` camera-frame points, metres.
         valid: ``(B, 1, H, W)`` bool (default ``z > 0``).
-        radius: search radius ``r`` of the mask in pixels (Algorithm 1).
-        s_f: frame step in pixels.
-        s_p: point step in pixels along a frame.
+        radius: search radius ``r`` of the mask in pixels (Algorithm 1). Default 3 (7x7 window).
+        s_f: frame step in pixels (default 1).
+        s_p: point step in pixels along a frame (default 1).
         z_th: depth gate in metres (neighbours with ``|z_q - z_p| >= z_th`` are dropped).
+        K: optional ``(B, 3, 3)`` intrinsics the points were unprojected with (zero skew): then the
+            single-channel depth formulation is used (same result, about 3x less work).
         exact: evaluate every pixel with the dense gated loop (reference; slower).
 
     Returns:
@@ -184,60 +405,21 @@ def normals_nnb(
     B, _, H, W = points.shape
     if B * H * W == 0:
         return torch.zeros_like(points), valid.clone()
+    offs_t = offs_t.to(points.device)
+    if K is not None and not exact:
+        check_K(K, "K", B)
+        if bool((K[:, 0, 1] != 0).any()):
+            K = None  # skewed camera: rays are not axis-aligned affine; use the generic path
     if exact:
-        U, V = _nnb_dense(points, valid, offs, r, z_th)
+        U, V, ok = _nnb_dense(points, valid, offs, r, z_th)
+        N = _cross(U, V)
+    elif K is not None:
+        N, ok = _nnb_pinhole(points[:, 2:3], valid, K, offs, offs_t, r, int(s_f), int(s_p), z_th)
+        return _finish(N, points, valid & ok, orient=False)
     else:
-        U, V = _nnb_fast(points, valid, offs, offs_t.to(points.device), r, int(s_f), int(s_p), z_th)
-    N = torch.linalg.cross(U, V, dim=1)
-    uu = (U * U).sum(1, keepdim=True)
-    vv = (V * V).sum(1, keepdim=True)
-    return _finish(N, points, valid, 1e-12 * uu * vv)
-
-
-def _nnb_fast(points, valid, offs, offs_t, r, s_f, s_p, z_th):
-    B, _, H, W = points.shape
-    z = points[:, 2:3]
-    # clean pixels: whole (bounding) window inside the image, valid and within z_th of p
-    step = s_f if s_f == s_p else 1
-    m = r // step
-    rr = m * step  # effective radius of the lattice (the mask never reaches beyond it)
-    if s_f != s_p:
-        rr = r
-    if H <= 2 * rr or W <= 2 * rr:
-        return _nnb_dense(points, valid, offs, r, z_th)
-    with torch.no_grad():
-        zd = z.detach()
-        big = torch.finfo(zd.dtype).max / 4
-        zmin_in = torch.where(valid, zd, torch.full_like(zd, -big))
-        k = 2 * m + 1 if s_f == s_p else 2 * r + 1
-        dil = step if s_f == s_p else 1
-        zmax = F.max_pool2d(zd, k, stride=1, dilation=dil)
-        zmin = -F.max_pool2d(-zmin_in, k, stride=1, dilation=dil)
-        clean = torch.zeros_like(valid)
-        zc = zd[..., rr : H - rr, rr : W - rr]
-        clean[..., rr : H - rr, rr : W - rr] = valid[..., rr : H - rr, rr : W - rr] & (zmax - zc < z_th) & (zc - zmin < z_th)
-        dirty = valid & ~clean
-        idx = torch.nonzero(dirty.reshape(-1)).squeeze(1)
-    if s_f == s_p:
-        Pp = pad_image(points, rr)
-        U, V = _box_lattice_sep(Pp, rr, step, H, W)
-    else:
-        # ungated sums; only clean pixels use them, where all neighbours are in, valid, gated-in
-        Pp = pad_image(points, r)
-        U = torch.zeros_like(points)
-        V = torch.zeros_like(points)
-        for du, dv in offs:
-            if (dv > 0) or (dv == 0 and du > 0):
-                d = shifted(Pp, r, du, dv, H, W) - shifted(Pp, r, -du, -dv, H, W)
-                if du:
-                    U = U + du * d
-                if dv:
-                    V = V + dv * d
-    if idx.numel():
-        Us, Vs = _nnb_sparse(points, valid, idx, offs_t, z_th)
-        U = _scatter_rows(U, idx, Us)
-        V = _scatter_rows(V, idx, Vs)
-    return U, V
+        U, V, ok = _nnb_generic(points, valid, offs, offs_t, r, int(s_f), int(s_p), z_th)
+        N = _cross(U, V)
+    return _finish(N, points, valid & ok)
 
 
 def _scatter_rows(X: Tensor, idx: Tensor, rows: Tensor) -> Tensor:
@@ -323,7 +505,7 @@ def normals_integral(
     # S[..., i, j] is the box mean centred at original pixel (i - h, j - h)
     tu = S[..., h : h + H, 2 * h : 2 * h + W] - S[..., h : h + H, 0:W]
     tv = S[..., 2 * h : 2 * h + H, h : h + W] - S[..., 0:H, h : h + W]
-    N = torch.linalg.cross(tu, tv, dim=1)
+    N = _cross(tu, tv)
     return _finish(N, points, ok, 1e-12 * (tu * tu).sum(1, keepdim=True) * (tv * tv).sum(1, keepdim=True))
 
 
@@ -423,8 +605,11 @@ def normals_pca(
     C = s2 / cnt
     mx, my, mz = m[:, 0], m[:, 1], m[:, 2]
     C = C - torch.stack([mx * mx, my * my, mz * mz, mx * my, mx * mz, my * mz], 1)
-    lam, e3 = sym3_eig(C.permute(0, 2, 3, 1))
     ok = valid & (cnt >= min_neighbors + 1)
+    # undefined pixels get a harmless matrix (distinct eigenvalues) so no NaN enters the graph
+    dummy = torch.tensor([3.0, 2.0, 1.0, 0.0, 0.0, 0.0], dtype=C.dtype, device=C.device).view(1, 6, 1, 1)
+    C = torch.where(ok, C, dummy)
+    lam, e3 = sym3_eig(C.permute(0, 2, 3, 1))
     n, ok = _finish(e3.permute(0, 3, 1, 2), points, ok)
     if not return_curvature:
         return n, ok
@@ -438,13 +623,35 @@ def normals_pca(
 METHODS = {"nnb": normals_nnb, "integral": normals_integral, "pca": normals_pca}
 
 
-def normals(frames: Any, method: str = "nnb", **overrides) -> tuple[Tensor, Tensor]:
+@contextlib.contextmanager
+def _threads(n: int | None):
+    """Temporarily set torch's intra-op threads (``None``: leave as is)."""
+    if n is None:
+        yield
+        return
+    n = check_int(n, "num_threads", 1)
+    old = torch.get_num_threads()
+    if old == n:
+        yield
+        return
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
+def normals(frames: Any, method: str = "nnb", num_threads: int | None = 1, **overrides) -> tuple[Tensor, Tensor]:
     """Normals of a batch of frames.
 
     Args:
         frames: :class:`~env3d_torch.Frames` (points are unprojected from its depth and ``K``), or
             a ``(B, 3, H, W)`` points tensor (validity ``z > 0``).
         method: ``"nnb"`` (default), ``"integral"`` or ``"pca"``.
+        num_threads: torch intra-op threads while computing (restored afterwards); ``None``
+            leaves torch's setting. Default 1: these passes are memory-bound, and on a shared
+            CPU a second OpenMP thread that gets descheduled makes every pass wait (measured
+            5-20x slower on the 2-core development machine under load).
         **overrides: keyword arguments of :func:`normals_nnb` / :func:`normals_integral` /
             :func:`normals_pca` (e.g. ``radius=4``); an unknown name raises ``TypeError``.
 
@@ -470,7 +677,10 @@ def normals(frames: Any, method: str = "nnb", **overrides) -> tuple[Tensor, Tens
         valid = None
     else:
         raise TypeError(f"frames must be Frames or a (B,3,H,W) points tensor, got {type(frames).__name__}")
-    out = fn(points, valid, **overrides)
+    if method == "nnb" and isinstance(frames, Frames):
+        overrides.setdefault("K", frames.K)
+    with _threads(num_threads):
+        out = fn(points, valid, **overrides)
     return out[0], out[1]
 
 
