@@ -51,7 +51,7 @@ def fit_circle(xy: Tensor, weights: Tensor | None = None, mask: Tensor | None = 
     M = Aw.transpose(-1, -2) @ A
     rhs = (Aw * b[..., None]).sum(-2)
     tr = M.diagonal(dim1=-2, dim2=-1).sum(-1).clamp_min(1e-30)
-    M = M + torch.eye(3, dtype=M.dtype, device=M.device) * (tr * 1e-12)[..., None, None]
+    M = M + torch.eye(3, dtype=M.dtype, device=M.device) * (tr * 10 * torch.finfo(M.dtype).eps)[..., None, None]
     sol = torch.linalg.solve(M, rhs[..., None])[..., 0]
     D, E, F = sol.unbind(-1)
     center = torch.stack([-D / 2, -E / 2], -1)

@@ -77,7 +77,7 @@ def tangent_basis(v: Tensor) -> Tensor:
     """
     a = v.detach().abs()
     idx = a.argmin(-1)
-    e = torch.nn.functional.one_hot(idx, 3).to(v.dtype)
+    e = torch.zeros_like(v).scatter_(-1, idx[..., None], 1.0)
     b1 = torch.linalg.cross(v, e)
     b1 = b1 / b1.norm(dim=-1, keepdim=True).clamp_min(1e-30)
     b2 = torch.linalg.cross(v, b1)

@@ -79,24 +79,24 @@ def gather_segment_points(
     dev = points.device
     S = int(seg_frame.shape[0])
     labels = labels.to(dev).long()
-    if valid is not None:
-        valid = valid.reshape(B, H, W)
-        labels = torch.where(valid, labels, torch.full_like(labels, -1))
     if S == 0:
         return (points.new_zeros(0, 1, 3), torch.zeros(0, 1, dtype=torch.bool, device=dev),
                 torch.zeros(0, dtype=torch.long, device=dev), torch.zeros(0, 2, dtype=torch.long, device=dev))
     L = int(max(int(labels.max()), int(seg_label.max()))) + 1
-    table = torch.full((B * L,), -1, dtype=torch.long, device=dev)
+    table = torch.full((B * L + 1,), -1, dtype=torch.long, device=dev)
     table[seg_frame.to(dev) * L + seg_label.to(dev)] = torch.arange(S, device=dev)
-    flat = labels.reshape(-1)
-    fb = torch.arange(B, device=dev).repeat_interleave(H * W)
-    sidx = torch.where(flat >= 0, table[(fb * L + flat.clamp_min(0))], torch.full_like(flat, -1))
+    # key of every pixel: b * L + label, or the sentinel B * L (-> -1) for unlabelled/invalid pixels
+    key = labels + (torch.arange(B, device=dev) * L).view(B, 1, 1)
+    bad = labels < 0
+    if valid is not None:
+        bad = bad | ~valid.reshape(B, H, W)
+    key = key.masked_fill_(bad, B * L).reshape(-1)
+    sidx = table[key]
     pix_all = torch.nonzero(sidx >= 0).squeeze(1)
     s_all = sidx[pix_all]
     count = torch.bincount(s_all, minlength=S)
     # subsample: keep a pixel when its field value < p_s (~1.2 * max_points kept), then cap by rank
-    g = torch.Generator(device="cpu").manual_seed(int(seed))
-    field = torch.rand(H * W, generator=g, dtype=torch.float64).to(dev)
+    field = _random_field(H * W, int(seed), dev)
     p = (1.2 * max_points / count.clamp_min(1).double()).clamp(max=1.0)
     keep = field[pix_all % (H * W)] < p[s_all]
     pix_k, s_k = pix_all[keep], s_all[keep]
@@ -107,20 +107,38 @@ def gather_segment_points(
     rank = torch.arange(s_k.shape[0], device=dev) - start[s_k]
     sel = rank < max_points
     pix_k, s_k, rank = pix_k[sel], s_k[sel], rank[sel]
-    N = int(min(max_points, int(kcount.max()) if S else 1))
-    N = max(N, 1)
-    xyz = points.permute(0, 2, 3, 1).reshape(B * H * W, 3)
-    pts = points.new_zeros(S, N, 3).index_put((s_k, rank), xyz[pix_k])
+    N = max(int(min(max_points, int(kcount.max()))), 1)
+    xyz = points.reshape(B, 3, H * W)[pix_k // (H * W), :, pix_k % (H * W)]  # (n, 3), no full copy
+    pts = points.new_zeros(S, N, 3).index_put((s_k, rank), xyz)
     mask = torch.zeros(S, N, dtype=torch.bool, device=dev)
     mask[s_k, rank] = True
     return pts, mask, count, torch.stack([s_all, pix_all], 1)
 
 
+_FIELD_CACHE: dict = {}
+
+
+def _random_field(n: int, seed: int, device) -> Tensor:
+    """Fixed uniform field of ``n`` values in [0, 1) for ``seed`` (cached)."""
+    key = (n, seed, str(device))
+    f = _FIELD_CACHE.get(key)
+    if f is None:
+        g = torch.Generator(device="cpu").manual_seed(seed)
+        f = torch.rand(n, generator=g, dtype=torch.float64).to(device)
+        if len(_FIELD_CACHE) > 8:
+            _FIELD_CACHE.clear()
+        _FIELD_CACHE[key] = f
+    return f
+
+
 # ----------------------------------------------------------------------------- generic robust LM
 def _sigma_rel(x: Tensor, sigma_model: str) -> Tensor:
-    """Relative per-point residual std ``(S, N)`` (detached): ``z^2`` (kinect) or ``1``."""
+    """Relative per-point residual std ``(S, N)``: ``z^2`` (kinect) or ``1`` (constant).
+
+    Kept in the graph (the weights are a smooth function of the depth), so unrolled gradients
+    and finite differences agree."""
     if sigma_model == "kinect":
-        z = x[..., 2].detach().abs()
+        z = x[..., 2]
         return (z * z).clamp_min(1e-4)
     return torch.ones_like(x[..., 0]).detach()
 
@@ -143,6 +161,8 @@ def _robust_lm(
     recenter: Callable | None,
     detach_weights: bool,
     tol: float,
+    scale_cap: float | None = None,
+    mad_points: int = 512,
 ) -> tuple[tuple, Tensor, Tensor]:
     """Batched robust LM on ``S`` problems. Returns ``(theta, converged (S,), scale (S,))``.
 
@@ -160,7 +180,11 @@ def _robust_lm(
         r, J = resjac(theta, x)
         rn = r / srel
         if scale is None:
-            sc = mad_scale(rn.detach() if detach_weights else rn, m, floor=1e-6)
+            # MAD over the first mad_points entries (the subsample is random, so this is a random subset)
+            rs = rn.detach() if detach_weights else rn
+            sc = mad_scale(rs[:, :mad_points], m[:, :mad_points], floor=1e-6)
+            if scale_cap is not None:  # a bad start inflates the MAD; the sensor bounds the noise
+                sc = sc.clamp(max=scale_cap)
         else:
             sc = torch.full((S,), float(scale), dtype=dt, device=x.device)
         sig = sc[:, None] * srel
@@ -183,7 +207,9 @@ def _robust_lm(
         cost0 = (robust_rho(u.detach(), loss, loss_k) * mf).sum(1)
         r1, _ = resjac(cand, x, need_jac=False)
         cost1 = (robust_rho((r1 / sig).detach(), loss, loss_k) * mf).sum(1)
-        acc = (cost1 <= cost0) & active & torch.isfinite(cost1)
+        # accept non-increasing steps; near convergence (|change| at rounding level) always accept, so the
+        # unrolled map stays smooth (a flipping accept/reject decision would make its derivative jump)
+        acc = (cost1 <= cost0 + 1e-6 * cost0.abs() + 1e-30) & active & torch.isfinite(cost1)
         theta = tuple(torch.where(acc.view(-1, *([1] * (c.dim() - 1))), c, t) for c, t in zip(cand, theta))
         lam = torch.where(acc, (lam * 0.3).clamp_min(1e-7), (lam * 10).clamp_max(1e7))
         step = delta.detach().abs().amax(-1)
@@ -195,25 +221,46 @@ def _robust_lm(
 
 
 def _implicit_step(theta, resjac, retract, x, mask, active, *, loss, loss_k, scale, sigma_model, sc_hat):
-    """One differentiable Gauss-Newton step from a detached optimum (IFT gradient)."""
+    """One differentiable Newton step from a detached optimum ``theta`` (implicit-function gradient).
+
+    With ``c(delta; x) = sum rho(r(theta (+) delta; x) / sigma)`` (robust cost in tangent
+    coordinates), the step is ``delta* = -H^-1 g(x)`` with ``g = dc/d delta`` kept in the graph
+    and the exact Hessian ``H = d^2 c / d delta^2`` (autograd, detached). At the optimum ``g = 0``
+    so the values do not move, and ``d delta*/dx = -H^-1 dg/dx`` is the implicit-function
+    theorem's derivative of the optimum. The robust scale is held fixed (its dependence on the
+    data is ignored).
+    """
     dt = x.dtype
-    srel = _sigma_rel(x, sigma_model)
     mf = (mask & active[:, None]).to(dt)
     theta = tuple(t.detach() for t in theta)
-    r, J = resjac(theta, x)
-    sig = (sc_hat.detach()[:, None] * srel)
-    w = robust_weight((r / sig).detach(), loss, loss_k) * mf / (sig * sig)
-    Jw = J * w[..., None]
-    Hm = Jw.transpose(1, 2) @ J
-    g = (Jw * r[..., None]).sum(1)
-    P = Hm.shape[-1]
+    S = x.shape[0]
+    r0, J0 = resjac(theta, x.detach())
+    P = J0.shape[-1]
+    delta = torch.zeros(S, P, dtype=dt, device=x.device, requires_grad=True)
+
+    def cost(xx, dl):
+        th = retract(theta, dl)
+        r, _ = resjac(th, xx, need_jac=False)
+        sig = sc_hat.detach()[:, None] * _sigma_rel(xx, sigma_model)
+        return (robust_rho(r / sig, loss, loss_k) * mf).sum()
+
+    with torch.enable_grad():
+        # exact Hessian on detached data (segments are independent: P backward passes give all blocks)
+        (g0,) = torch.autograd.grad(cost(x.detach(), delta), delta, create_graph=True)
+        rows = [torch.autograd.grad(g0[:, p].sum(), delta, retain_graph=p < P - 1)[0] for p in range(P)]
+        Hm = torch.stack(rows, 1).detach()  # (S, P, P)
+        # gradient w.r.t. delta at delta = 0, differentiable w.r.t. the data
+        d0 = torch.zeros(S, P, dtype=dt, device=x.device, requires_grad=True)
+        (g,) = torch.autograd.grad(cost(x, d0), d0, create_graph=x.requires_grad)
     eye = torch.eye(P, dtype=dt, device=x.device)
+    Hm = 0.5 * (Hm + Hm.transpose(1, 2))
     diag = Hm.diagonal(dim1=-2, dim2=-1)
-    Hd = Hm + (1e-12 * diag.sum(-1, keepdim=True) + 1e-30)[..., None] * eye
-    Hd = torch.where(active[:, None, None], Hd, eye.expand_as(Hd))
-    g = torch.where(active[:, None], g, torch.zeros_like(g))
-    delta = -torch.linalg.solve(Hd, g[..., None])[..., 0]
-    return retract(theta, delta)
+    Hd = Hm + (1e-12 * diag.abs().sum(-1, keepdim=True) + 1e-30)[..., None] * eye
+    ok = active & torch.isfinite(Hd).all(-1).all(-1)
+    Hd = torch.where(ok[:, None, None], Hd, eye.expand_as(Hd))
+    g = torch.where(ok[:, None], g, torch.zeros_like(g))
+    step = -torch.linalg.solve(Hd, g[..., None])[..., 0]
+    return retract(theta, step)
 
 
 def _normalize(v: Tensor) -> Tensor:
@@ -256,6 +303,7 @@ def refine_planes(
     lr: float = 1.0,
     damping: float = 1e-3,
     tol: float = 1e-7,
+    scale_cap: float | None = None,
 ) -> tuple[Tensor, Tensor, dict]:
     """Robust LM refinement of ``S`` planes.
 
@@ -280,11 +328,11 @@ def refine_planes(
         with torch.no_grad():
             th, conv, sc = _robust_lm((n0.detach(), e0.detach()), resjac, retract, points.detach(), mask, active,
                                       iterations=iterations, lr=lr, damping=damping, recenter=None,
-                                      detach_weights=True, tol=tol, **kw)
+                                      detach_weights=True, tol=tol, scale_cap=scale_cap, **kw)
         th = _implicit_step(th, resjac, retract, points, mask, active, sc_hat=sc, **kw)
     else:
         th, conv, sc = _robust_lm((n0, e0), resjac, retract, points, mask, active, iterations=iterations, lr=lr,
-                                  damping=damping, recenter=None, detach_weights=False, tol=tol, **kw)
+                                  damping=damping, recenter=None, detach_weights=False, tol=tol, scale_cap=scale_cap, **kw)
     n, e = th
     # orientation towards the camera (the fit may flip the sign freely)
     flip = ((n * c).sum(-1) - 0 > 0)
@@ -346,6 +394,7 @@ def refine_cylinders(
     lr: float = 1.0,
     damping: float = 1e-3,
     tol: float = 1e-7,
+    scale_cap: float | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, dict]:
     """Robust LM refinement of ``S`` cylinders (axis, origin and radius jointly).
 
@@ -361,17 +410,17 @@ def refine_cylinders(
     S = points.shape[0]
     active = torch.ones(S, dtype=torch.bool, device=points.device) if active is None else active
     a0 = _normalize(axis)
-    th0 = _cyl_recenter((a0, origin, radius), points.detach(), mask)
+    th0 = _cyl_recenter((a0, origin, radius), points if mode != "implicit" else points.detach(), mask)
     kw = dict(loss=loss, loss_k=loss_k, scale=scale, sigma_model=sigma_model)
     if mode == "implicit":
         with torch.no_grad():
             th, conv, sc = _robust_lm(tuple(t.detach() for t in th0), _cyl_resjac, _cyl_retract, points.detach(), mask,
                                       active, iterations=iterations, lr=lr, damping=damping, recenter=_cyl_recenter,
-                                      detach_weights=True, tol=tol, **kw)
+                                      detach_weights=True, tol=tol, scale_cap=scale_cap, **kw)
         th = _implicit_step(th, _cyl_resjac, _cyl_retract, points, mask, active, sc_hat=sc, **kw)
     else:
         th, conv, sc = _robust_lm(th0, _cyl_resjac, _cyl_retract, points, mask, active, iterations=iterations, lr=lr,
-                                  damping=damping, recenter=_cyl_recenter, detach_weights=False, tol=tol, **kw)
+                                  damping=damping, recenter=_cyl_recenter, detach_weights=False, tol=tol, scale_cap=scale_cap, **kw)
     a, o, R = th
     # keep the caller's origin convention: the point of the new axis closest to the input origin
     o = o + ((origin - o) * a).sum(-1, keepdim=True) * a
@@ -403,15 +452,18 @@ def refine_primitives(
     scale: float | None = None,
     lr: float = 1.0,
     min_points: int = 30,
-    max_points: int = 2048,
+    max_points: int = 1024,
     sigma_model: str = "kinect",
     loss_k: float | None = None,
     damping: float = 1e-3,
     tol: float = 1e-7,
-    reinit: bool = True,
+    reinit: bool = False,
+    reinit_ratio: float = 0.5,
     collinear_th: float = 1e-4,
     min_arc: float = 0.35,
     max_radius: float = 5.0,
+    sensor_sigma: float = KINECT_SIGMA,
+    max_scale_factor: float = 3.0,
     seed: int = 0,
 ) -> list[SegmentationResult]:
     """Refine the plane and cylinder parameters of segmentation results by robust geometric fitting.
@@ -437,12 +489,18 @@ def refine_primitives(
         damping: initial LM damping (Marquardt, relative to diag(H)).
         tol: step size (rad / m) below which a segment counts as converged.
         reinit: also start from a closed-form fit of the gathered points (plane PCA; Kasa circle
-            along the input axis) and keep whichever start has the lower median residual.
+            along the input axis, with Cauchy weights from the input's residuals) and start from it
+            when its median residual is below ``reinit_ratio`` times the input's.
+        reinit_ratio: see ``reinit``.
         collinear_th: ratio of the two largest eigenvalues of the point scatter below which the
             points count as collinear (degenerate).
         min_arc: cylinders whose points span less than this arc (radians) around the axis are
             degenerate (radius not observable).
         max_radius: refined radii above this (metres) are rejected as degenerate.
+        sensor_sigma: noise coefficient of the sensor (m at 1 m depth; Kinect 1.425e-3).
+        max_scale_factor: with ``sigma_model="kinect"`` and ``scale=None``, the MAD scale is
+            capped at ``max_scale_factor * sensor_sigma`` (a poor start inflates the MAD and lets
+            outliers win; the sensor bounds the true noise).
         seed: seed of the deterministic subsample.
 
     Returns:
@@ -482,6 +540,9 @@ def refine_primitives(
     check_positive(max_radius, "max_radius")
     if loss_k is not None:
         check_positive(loss_k, "loss_k")
+    check_positive(sensor_sigma, "sensor_sigma")
+    check_positive(max_scale_factor, "max_scale_factor")
+    scale_cap = sensor_sigma * max_scale_factor if sigma_model == "kinect" else None
 
     dev, dt = frames.device, frames.dtype
     labels = []
@@ -534,15 +595,19 @@ def refine_primitives(
             n0 = _normalize(n0)
             d0 = torch.where(finite_in, d_in, torch.zeros_like(d_in))
             if reinit:
-                nf, df, _ = fit_plane(P_pts, mask=P_mask)
+                # (weights kept in the graph: the restart is a smooth function of the data)
+                r_in = plane_residuals(P_pts, n0, d0)
+                w_in = _reinit_weights(r_in, _masked_abs_median(r_in, P_mask), finite_in)
+                med_in = _masked_abs_median(r_in.detach(), P_mask)
+                nf, df, _ = fit_plane(P_pts, weights=w_in, mask=P_mask)
                 with torch.no_grad():
-                    med_in = _masked_abs_median(plane_residuals(P_pts.detach(), n0.detach(), d0.detach()), P_mask)
                     med_f = _masked_abs_median(plane_residuals(P_pts.detach(), nf.detach(), df.detach()), P_mask)
-                    use_f = (med_f < med_in) | ~finite_in
+                    use_f = (med_f < reinit_ratio * med_in) | ~finite_in
                 n0 = torch.where(use_f[:, None], nf, n0)
                 d0 = torch.where(use_f, df, d0)
             n_r, d_r, info = refine_planes(P_pts, P_mask, n0, d0, act, iterations=iterations, mode=mode, loss=loss,
-                                           loss_k=loss_k, scale=scale, sigma_model=sigma_model, lr=lr, damping=damping, tol=tol)
+                                           loss_k=loss_k, scale=scale, sigma_model=sigma_model, lr=lr, damping=damping, tol=tol,
+                                           scale_cap=scale_cap)
             good = act & torch.isfinite(n_r).all(-1) & torch.isfinite(d_r)
             results_p = (n_r, d_r, info, good, act)
         if S - SP:
@@ -556,29 +621,31 @@ def refine_primitives(
             a0 = _normalize(torch.where(finite_in[:, None], a_in, torch.tensor([0.0, 1.0, 0.0], dtype=dt, device=dev)))
             o0 = torch.where(finite_in[:, None], o_in, weighted_mean(C_pts, mask=C_mask))
             r0 = torch.where(finite_in, r_in, torch.full_like(r_in, 0.05))
+            with torch.no_grad():  # arc seen around the input axis (before any restart)
+                arc = angular_coverage(C_pts.detach(), a0.detach(), o0.detach(), C_mask)
             if reinit:
-                cf = weighted_mean(C_pts, mask=C_mask)
+                r_in = cylinder_residuals(C_pts, a0, o0, r0)
+                w_in = _reinit_weights(r_in, _masked_abs_median(r_in, C_mask), finite_in)
+                med_in = _masked_abs_median(r_in.detach(), C_mask)
+                cf = weighted_mean(C_pts, w_in, mask=C_mask)
                 Ba = tangent_basis(a0)
-                ctr, rf = fit_circle((C_pts - cf[:, None]) @ Ba, mask=C_mask)
+                ctr, rf = fit_circle((C_pts - cf[:, None]) @ Ba, w_in, mask=C_mask)
                 of = cf + (Ba @ ctr[..., None])[..., 0]
                 with torch.no_grad():
-                    med_in = _masked_abs_median(cylinder_residuals(C_pts.detach(), a0.detach(), o0.detach(), r0.detach()), C_mask)
                     med_f = _masked_abs_median(cylinder_residuals(C_pts.detach(), a0.detach(), of.detach(), rf.detach()), C_mask)
-                    use_f = ((med_f < med_in) | ~finite_in) & torch.isfinite(rf) & (rf > 0) & (rf < max_radius)
+                    use_f = ((med_f < reinit_ratio * med_in) | ~finite_in) & torch.isfinite(rf) & (rf > 0) & (rf < max_radius)
                 o0 = torch.where(use_f[:, None], of, o0)
                 r0 = torch.where(use_f, rf, r0)
-            with torch.no_grad():
-                arc = angular_coverage(C_pts.detach(), a0.detach(), o0.detach(), C_mask)
             act = ok_pts[SP:] & finite_in & (arc >= min_arc)
             a_r, o_r, R_r, info = refine_cylinders(C_pts, C_mask, a0, o0, r0, act, iterations=iterations, mode=mode,
                                                    loss=loss, loss_k=loss_k, scale=scale, sigma_model=sigma_model,
-                                                   lr=lr, damping=damping, tol=tol)
+                                                   lr=lr, damping=damping, tol=tol, scale_cap=scale_cap)
             good = (act & torch.isfinite(a_r).all(-1) & torch.isfinite(o_r).all(-1) & torch.isfinite(R_r)
                     & (R_r > 0) & (R_r < max_radius))
             # heights over all pixels of each cylinder segment (full resolution, differentiable)
             sel = pix[:, 0] >= SP
             cs, cp = pix[sel, 0] - SP, pix[sel, 1]
-            xyz = points.permute(0, 2, 3, 1).reshape(-1, 3)[cp]
+            xyz = points.reshape(B, 3, H * W)[cp // (H * W), :, cp % (H * W)]
             a_h = torch.where(good[:, None], a_r, a0)
             o_h = torch.where(good[:, None], o_r, o0)
             tt = ((xyz - o_h[cs]) * a_h[cs]).sum(-1)
@@ -629,6 +696,14 @@ def refine_primitives(
         meta["refine_ms"] = ms
         out.append(SegmentationResult(labels=res.labels, segments=segs, normals=res.normals, meta=meta))
     return out
+
+
+def _reinit_weights(r: Tensor, med: Tensor, finite_in: Tensor) -> Tensor:
+    """Cauchy weights of the input model's residuals (scale 2.5 x 1.4826 MAD) for the closed-form
+    restart, so gross outliers of the segment do not spoil it; all ones where the input is unusable."""
+    s = (2.5 * 1.4826 * med).clamp_min(1e-6)[:, None]
+    w = 1.0 / (1.0 + (r / s) ** 2)
+    return torch.where(finite_in[:, None] & torch.isfinite(w), w, torch.ones_like(w))
 
 
 def _masked_abs_median(r: Tensor, mask: Tensor) -> Tensor:
