@@ -389,3 +389,14 @@ def test_bad_inputs():
         tof_sensor(torch.zeros(1, 1, 4, 4))
     with pytest.raises(ValueError, match="sensor"):
         render_sequence(sc, sensor="lidar")
+
+
+def test_screen_window_culling_is_exact(monkeypatch):
+    import env3d_torch.data.scene as S
+
+    sc = make_preset("table", "near", 3, H=48, W=64)
+    T, _ = trajectory("random_walk", 3, generator=torch.Generator().manual_seed(1), T0=sc.T_wc, max_speed=3, max_rot=6)
+    a = render(sc, T_wc=T)
+    monkeypatch.setattr(S, "_screen_windows", lambda scene, T, K, H, W: [[(0, H, 0, W)] * T.shape[0] for _ in scene.primitives])
+    b = render(sc, T_wc=T)
+    assert torch.equal(a.depth, b.depth) and torch.equal(a.instance, b.instance) and torch.equal(a.surface_class, b.surface_class)

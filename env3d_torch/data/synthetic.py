@@ -168,14 +168,16 @@ def make_preset(name: str, view: str = "near", seed: int = 0, H: int = 480, W: i
         for ex in (-1, 1):  # side panels
             prims.append(Box((ex * 0.68, (top_y + 0.03) / 2, dz), (0.03, -top_y - 0.03, 0.68), color=_WOOD))
         # monitor (thin box on a foot) and boxes on the desk
-        prims.append(Box((rng.u(-0.2, 0.2), top_y - 0.25, dz + 0.2), (0.55, 0.33, 0.03), color=(0.1, 0.1, 0.12)))
+        mx = rng.u(-0.2, 0.2)
+        prims.append(Box((mx, top_y - 0.25, dz + 0.2), (0.55, 0.33, 0.03), color=(0.1, 0.1, 0.12)))
+        prims.append(Box((mx, top_y - 0.0425, dz + 0.2), (0.08, 0.085, 0.06), color=(0.2, 0.2, 0.22)))  # its stand
         for x, z, r in _place(rng, rng.i(1, 2), (-0.65, 0.65), (dz - 0.33, dz + 0.05), (0.06, 0.12)):
             hb = rng.u(0.05, 0.2)
             prims.append(Box((x, top_y - hb / 2, z), (1.4 * r, hb, 1.2 * r), R=rot_y(rng.u(-0.5, 0.5)), color=rng.color()))
         # floor box and bin (cylinder)
         fb = rng.u(0.25, 0.4)
-        prims.append(Box((rng.u(0.75, 0.95) if view == "far" else rng.u(0.35, 0.45), -fb / 2, zw - 0.5), (0.35, fb, 0.3), R=rot_y(rng.u(-0.3, 0.3)), color=rng.color()))
-        bx = rng.u(-0.95, -0.8) if view == "far" else rng.u(-0.4, -0.3)
+        prims.append(Box((rng.u(0.95, 1.1) if view == "far" else rng.u(0.25, 0.35), -fb / 2, zw - 0.5), (0.35, fb, 0.3), R=rot_y(rng.u(-0.3, 0.3)), color=rng.color()))
+        bx = rng.u(-1.1, -0.95) if view == "far" else rng.u(-0.4, -0.3)
         prims.append(Cylinder((bx, 0.0, zw - rng.u(0.3, 0.5)), (0, -1, 0), rng.u(0.12, 0.15), rng.u(0.3, 0.35),
                               color=rng.color()))
     else:  # cupboard
