@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections import OrderedDict
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
@@ -36,7 +37,7 @@ import torch
 from torch import Tensor, nn
 
 from ._checks import check_depth, check_float, check_int, check_K, check_positive, check_shape
-from .camera import unproject_depth
+from .camera import pixel_rays
 
 __all__ = [
     "passthrough_filter",
@@ -71,11 +72,6 @@ def _check_K_for(depth: Tensor, K: Tensor) -> Tensor:
     return K
 
 
-def _points(depth: Tensor, K: Tensor) -> Tensor:
-    """``(B,3,H,W)`` camera points of the (detached) depth; ``0`` where invalid."""
-    return unproject_depth(depth.detach(), K.detach().to(depth.dtype))
-
-
 def _pair_slices(dy: int, dx: int, H: int, W: int) -> tuple[tuple[slice, slice], tuple[slice, slice]]:
     """Slices ``(a, b)`` so that pixel ``a[i]`` and ``b[i]`` are neighbours at offset (dy, dx)."""
     def rng(d: int, n: int) -> tuple[slice, slice]:
@@ -86,6 +82,55 @@ def _pair_slices(dy: int, dx: int, H: int, W: int) -> tuple[tuple[slice, slice],
     ya, yb = rng(dy, H)
     xa, xb = rng(dx, W)
     return (ya, xa), (yb, xb)
+
+
+_GEOM_CACHE: "OrderedDict[tuple, tuple[Tensor, dict]]" = OrderedDict()
+_GEOM_CACHE_SIZE = 16
+
+
+def _forward_offsets(r: int) -> list[tuple[int, int]]:
+    """Half of the (2r+1)^2 - 1 window offsets; the other half are their negatives."""
+    return [(dy, dx) for dy in range(0, r + 1) for dx in range(-r, r + 1) if dy > 0 or dx > 0]
+
+
+def _ray_geometry(K: Tensor, H: int, W: int, r: int, dtype: torch.dtype) -> tuple[Tensor, dict]:
+    """Depth-independent ray geometry, cached per camera.
+
+    Returns ``ray_norm`` ``(B,1,H,W)`` (range = depth * ray_norm) and, for every forward offset
+    ``(dy, dx)`` of the radius-``r`` window, ``(sin^2 phi, 4 sin^2(phi/2))`` on the overlap of the
+    pixel pairs (``phi`` = angle between the two pixel rays), computed in float64.
+    """
+    Kd = K.detach()
+    key = (Kd.device, dtype, H, W, r, tuple(Kd[:, :2, :].reshape(-1).tolist()))
+    hit = _GEOM_CACHE.get(key)
+    if hit is not None:
+        _GEOM_CACHE.move_to_end(key)
+        return hit
+    rays = pixel_rays(Kd.to(torch.float64), H, W)
+    nrm = rays.norm(dim=1, keepdim=True)
+    u = rays / nrm
+    pairs = {}
+    for dy, dx in _forward_offsets(r):
+        a, b = _pair_slices(dy, dx, H, W)
+        ua, ub = u[:, :, a[0], a[1]], u[:, :, b[0], b[1]]
+        sin2 = torch.linalg.cross(ua, ub, dim=1).pow(2).sum(1, keepdim=True)
+        half = (ub - ua).pow(2).sum(1, keepdim=True)  # |ua - ub|^2 = 4 sin^2(phi / 2), no cancellation
+        pairs[(dy, dx)] = (sin2.to(dtype), half.to(dtype))
+    out = (nrm.to(dtype), pairs)
+    _GEOM_CACHE[key] = out
+    if len(_GEOM_CACHE) > _GEOM_CACHE_SIZE:
+        _GEOM_CACHE.popitem(last=False)
+    return out
+
+
+def _pair_terms(rng: Tensor, half: Tensor, a, b) -> tuple[Tensor, Tensor, Tensor]:
+    """Ranges ``r_p``, ``r_q`` and ``||q - p||^2`` of the pixel pairs ``(a, b)`` (law of cosines,
+    written as ``(r_q - r_p)^2 + r_p r_q 4 sin^2(phi/2)`` to avoid cancellation)."""
+    ra, rb = rng[:, :, a[0], a[1]], rng[:, :, b[0], b[1]]
+    e2 = rb - ra
+    e2.mul_(e2)  # in-place: ~5x faster than the out-of-place expression on strided views
+    e2.addcmul_(ra * rb, half)
+    return ra, rb, e2
 
 
 # --------------------------------------------------------------------------- passthrough
@@ -139,38 +184,45 @@ def amplitude_filter(depth: Tensor, amplitude: Tensor | None, a_th: float = 0.03
 
 
 # --------------------------------------------------------------------------- jump edge
-# The 4 "forward" neighbour offsets; the other 4 of the 8-neighbourhood are their reverses.
-_FWD8 = ((0, 1), (1, 0), (1, 1), (1, -1))
-
-
-def _jump_edge_cos2(depth: Tensor, K: Tensor) -> Tensor:
-    """Largest ``cos^2`` of the triangle angle at ``p`` over its valid 8 neighbours.
+def _jump_edge_sin2(depth: Tensor, K: Tensor, s2_th: float | None = None):
+    """Eq. 6.3 over the 8 neighbours, from ranges and the cached ray angles.
 
     For pixel ``p`` and neighbour ``q`` the angle ``theta`` at ``p`` in the triangle (optical
-    centre O, p, q) has, by the law of sines, ``sin(theta) = ||q|| sin(phi) / ||q - p||``
-    (eq. 6.3, phi = angle between the two pixel rays). It is computed here through
-    ``cos(theta) = -p . (q - p) / (||p|| ||q - p||)`` (dot products only, no trigonometry).
-    Returns ``(B, 1, H, W)`` in ``[0, 1]``; ``0`` (no edge) where invalid or without valid
-    neighbours.
+    centre O, p, q) obeys the law of sines ``sin(theta) = ||q|| sin(phi) / ||q - p||`` (eq. 6.3,
+    ``phi`` = angle between the two pixel rays); ``||q - p||`` follows from the law of cosines.
+    With ``s2_th`` given, returns the bool mask ``min_k sin^2(theta_k) < s2_th`` (``(B,1,H,W)``,
+    valid pixels only); otherwise the ``(B,1,H,W)`` minimum of ``sin^2(theta_k)`` over the valid
+    neighbours (``1`` where invalid or without valid neighbours).
     """
     B, _, H, W = depth.shape
-    P = _points(depth, K)
-    valid = depth.detach() > 0
-    n2 = (P * P).sum(1, keepdim=True)
-    out = torch.zeros_like(depth.detach())
-    tiny = torch.finfo(P.dtype).tiny
-    for dy, dx in _FWD8:
+    z = depth.detach()
+    valid = z > 0
+    nrm, pairs = _ray_geometry(K, H, W, 1, z.dtype)
+    inf = torch.tensor(float("inf"), dtype=z.dtype, device=z.device)
+    # invalid pixels get an infinite range: every pair test with them is then False (inf < inf or
+    # NaN), except for an invalid p with a valid q, which the final ``& valid`` drops.
+    rng = torch.where(valid, z * nrm, inf)
+    if s2_th is not None:
+        out = torch.zeros_like(valid)
+    else:
+        out = torch.ones_like(z)
+    for (dy, dx), (sin2, half) in pairs.items():
         a, b = _pair_slices(dy, dx, H, W)
-        pa, pb = P[:, :, a[0], a[1]], P[:, :, b[0], b[1]]
-        both = valid[:, :, a[0], a[1]] & valid[:, :, b[0], b[1]]
-        diff = pb - pa
-        e2 = (diff * diff).sum(1, keepdim=True)
-        for sl, pt in ((a, pa), (b, pb)):
-            dot = (pt * diff).sum(1, keepdim=True)
-            den = n2[:, :, sl[0], sl[1]] * e2
-            c2 = torch.where(both & (den > 0), dot * dot / den.clamp_min(tiny), torch.zeros_like(dot))
-            out[:, :, sl[0], sl[1]] = torch.maximum(out[:, :, sl[0], sl[1]], c2.clamp(max=1.0))
-    return out
+        ra, rb, e2 = _pair_terms(rng, half, a, b)
+        if s2_th is not None:
+            lim = e2 * s2_th  # sin^2(theta) < s2_th  <=>  r_other^2 sin^2(phi) < s2_th ||q - p||^2
+            out[:, :, a[0], a[1]] |= rb * rb * sin2 < lim
+            out[:, :, b[0], b[1]] |= ra * ra * sin2 < lim
+        else:
+            va, vb = valid[:, :, a[0], a[1]], valid[:, :, b[0], b[1]]
+            both = va & vb & (e2 > 0)
+            one = torch.ones_like(e2)
+            inv = 1.0 / torch.where(both, e2, one)
+            sa = torch.where(both, (rb * rb * sin2 * inv).clamp(max=1.0), one)
+            sb = torch.where(both, (ra * ra * sin2 * inv).clamp(max=1.0), one)
+            out[:, :, a[0], a[1]] = torch.minimum(out[:, :, a[0], a[1]], sa)
+            out[:, :, b[0], b[1]] = torch.minimum(out[:, :, b[0], b[1]], sb)
+    return out & valid if s2_th is not None else out
 
 
 def jump_edge_angle(depth: Tensor, K: Tensor) -> Tensor:
@@ -186,7 +238,7 @@ def jump_edge_angle(depth: Tensor, K: Tensor) -> Tensor:
     """
     check_depth(depth)
     _check_K_for(depth, K)
-    return math.pi - torch.acos(_jump_edge_cos2(depth, K).sqrt())
+    return math.pi - torch.asin(_jump_edge_sin2(depth, K).sqrt())
 
 
 def jump_edge_filter(depth: Tensor, K: Tensor, xi_th: float = XI_TH_DEFAULT) -> tuple[Tensor, Tensor]:
@@ -211,22 +263,30 @@ def jump_edge_filter(depth: Tensor, K: Tensor, xi_th: float = XI_TH_DEFAULT) -> 
     xi_th = float(xi_th)
     if not (math.pi / 2 <= xi_th <= math.pi):
         raise ValueError(f"xi_th must be in [pi/2, pi] radians, got {xi_th}")
-    c2 = _jump_edge_cos2(depth, K)
-    removed = (depth.detach() > 0) & (c2 > math.cos(xi_th) ** 2)
     if xi_th >= math.pi:
-        removed = torch.zeros_like(removed)
+        removed = torch.zeros_like(depth, dtype=torch.bool)
+    else:
+        removed = _jump_edge_sin2(depth, K, s2_th=math.sin(xi_th) ** 2)
     return _apply(depth, removed), removed
 
 
 # --------------------------------------------------------------------------- speckle
 def _speckle_joins(depth: Tensor, K: Tensor, d_th: float) -> tuple[Tensor, Tensor, Tensor]:
-    """Valid mask ``(B,H,W)``, horizontal joins ``(B,H,W-1)``, vertical joins ``(B,H-1,W)``."""
-    P = _points(depth, K)
-    valid = depth.detach()[:, 0] > 0
+    """Valid mask ``(B,H,W)``, horizontal joins ``(B,H,W-1)``, vertical joins ``(B,H-1,W)``:
+    both pixels valid and Euclidean 3-D distance ``< d_th``."""
+    B, _, H, W = depth.shape
+    z = depth.detach()
+    valid = z > 0
+    nrm, pairs = _ray_geometry(K, H, W, 1, z.dtype)
+    # invalid pixels get an infinite range, so that any pair with one is never joined (inf or NaN)
+    rng = torch.where(valid, z * nrm, torch.tensor(float("inf"), dtype=z.dtype, device=z.device))
     d2 = d_th * d_th
-    jh = valid[:, :, :-1] & valid[:, :, 1:] & (((P[:, :, :, 1:] - P[:, :, :, :-1]) ** 2).sum(1) < d2)
-    jv = valid[:, :-1, :] & valid[:, 1:, :] & (((P[:, :, 1:, :] - P[:, :, :-1, :]) ** 2).sum(1) < d2)
-    return valid, jh, jv
+    joins = []
+    for off in ((0, 1), (1, 0)):
+        a, b = _pair_slices(*off, H, W)
+        _, _, e2 = _pair_terms(rng, pairs[off][1], a, b)
+        joins.append(e2[:, 0] < d2)
+    return valid[:, 0], joins[0], joins[1]
 
 
 def _split_grid(valid: Tensor, jh: Tensor, jv: Tensor) -> np.ndarray:
@@ -245,7 +305,7 @@ def _cc_opencv(valid: Tensor, jh: Tensor, jv: Tensor) -> np.ndarray:
     import cv2
 
     B, H, W = valid.shape
-    _, lab = cv2.connectedComponents(_split_grid(valid, jh, jv), connectivity=4, ltype=cv2.CV_32S)
+    _, lab = cv2.connectedComponents(_split_grid(valid, jh, jv), connectivity=8, ltype=cv2.CV_32S)  # exact on the split grid, faster
     return lab.reshape(B, 2 * H, 2 * W - 1)[:, 0::2, 0::2]
 
 
@@ -306,6 +366,20 @@ def speckle_labels(depth: Tensor, K: Tensor, d_th: float = 0.2, backend: str = "
         invalid) and ``sizes`` ``(B, 1, H, W)`` int64 pixel count of each pixel's region
         (``0`` where invalid). Both on the input's device.
     """
+    lab, sizes, _ = _speckle_components(depth, K, d_th, backend)
+    dev = depth.device
+    if isinstance(lab, np.ndarray):
+        sz = torch.from_numpy(sizes[lab].astype(np.int64)).to(dev)
+        lab = torch.from_numpy(lab.astype(np.int64)).to(dev) - 1
+    else:
+        sz = torch.where(lab >= 0, sizes[lab.clamp_min(0)], torch.zeros_like(lab))
+    return lab, sz[:, None]
+
+
+def _speckle_components(depth: Tensor, K: Tensor, d_th: float, backend: str):
+    """-> (labels, sizes, kind): OpenCV/scipy give NumPy ``(B,H,W)`` int32 labels with ``0`` =
+    invalid and ``sizes[label]`` (``sizes[0] = 0``); torch gives ``(B,H,W)`` int64 labels with
+    ``-1`` = invalid and ``sizes`` indexed by label."""
     check_depth(depth)
     _check_K_for(depth, K)
     d_th = check_positive(d_th, "d_th")
@@ -314,23 +388,20 @@ def speckle_labels(depth: Tensor, K: Tensor, d_th: float = 0.2, backend: str = "
     if backend == "auto":
         backend = "opencv" if depth.device.type == "cpu" else "torch"
     B, _, H, W = depth.shape
-    dev = depth.device
     valid, jh, jv = _speckle_joins(depth, K, d_th)
     if B * H * W == 0:
-        return torch.full((B, H, W), -1, dtype=torch.long, device=dev), torch.zeros_like(depth, dtype=torch.long)
+        backend = "torch"
     if backend == "torch":
         lab = _cc_torch(valid, jh, jv)
-        lab_c = torch.where(lab >= 0, lab, torch.full_like(lab, B * H * W))
-        sizes = torch.bincount(lab_c.view(-1), minlength=B * H * W + 1)
-        sz = torch.where(lab >= 0, sizes[lab_c], torch.zeros_like(lab))
-        return lab, sz[:, None]
-    lab_np = _cc_opencv(valid, jh, jv) if backend == "opencv" else _cc_scipy(valid, jh, jv)
-    lab_np = np.ascontiguousarray(lab_np)
-    sizes = np.bincount(lab_np.ravel())
+        n = B * H * W
+        lab_c = torch.where(lab >= 0, lab, torch.full_like(lab, n))
+        sizes = torch.bincount(lab_c.view(-1), minlength=n + 1)[:n]
+        return lab, sizes, "torch"
+    lab = _cc_opencv(valid, jh, jv) if backend == "opencv" else _cc_scipy(valid, jh, jv)
+    lab = np.ascontiguousarray(lab)
+    sizes = np.bincount(lab.ravel())
     sizes[0] = 0  # background (invalid pixels)
-    sz = torch.from_numpy(sizes[lab_np].astype(np.int64)).to(dev)
-    lab = torch.from_numpy(lab_np.astype(np.int64)).to(dev) - 1
-    return lab, sz[:, None]
+    return lab, sizes, "numpy"
 
 
 def speckle_filter(
@@ -350,8 +421,14 @@ def speckle_filter(
         ``(filtered_depth, removed)``, both ``(B, 1, H, W)``.
     """
     s_min = check_int(s_min, "s_min", minimum=0)
-    _, sizes = speckle_labels(depth, K, d_th=d_th, backend=backend)
-    removed = (depth.detach() > 0) & (sizes < s_min)
+    lab, sizes, kind = _speckle_components(depth, K, d_th, backend)
+    if kind == "numpy":
+        small = sizes < s_min
+        small[0] = False  # invalid pixels are not removed (they are 0 already)
+        removed = torch.from_numpy(small[lab]).to(depth.device)[:, None]
+    else:
+        removed = (lab >= 0) & (sizes[lab.clamp_min(0)] < s_min)
+        removed = removed[:, None]
     return _apply(depth, removed), removed
 
 
@@ -371,27 +448,28 @@ def mean_neighbor_distance(depth: Tensor, K: Tensor, k: int = 8) -> Tensor:
     while (2 * r + 1) ** 2 - 1 < k:
         r += 1
     B, _, H, W = depth.shape
-    P = _points(depth, K)
-    valid = depth.detach() > 0
-    inf = torch.tensor(float("inf"), dtype=P.dtype, device=P.device)
-    Pp = torch.nn.functional.pad(P, (r, r, r, r))
-    Vp = torch.nn.functional.pad(valid, (r, r, r, r))
-    dists = []
-    for dy in range(-r, r + 1):
-        for dx in range(-r, r + 1):
-            if dy == 0 and dx == 0:
-                continue
-            q = Pp[:, :, r + dy:r + dy + H, r + dx:r + dx + W]
-            vq = Vp[:, :, r + dy:r + dy + H, r + dx:r + dx + W]
-            dists.append(torch.where(vq, (q - P).norm(dim=1, keepdim=True), inf))
-    D = torch.cat(dists, dim=1)  # (B, M, H, W)
-    if k < D.shape[1]:
-        D = torch.topk(D, k, dim=1, largest=False).values
+    z = depth.detach()
+    valid = z > 0
+    nrm, pairs = _ray_geometry(K, H, W, r, z.dtype)
+    rng = z * nrm
+    offs = list(pairs)
+    M = 2 * len(offs)
+    D = torch.full((B, M, H, W), float("inf"), dtype=z.dtype, device=z.device)
+    for i, off in enumerate(offs):
+        a, b = _pair_slices(*off, H, W)
+        ra, rb, e2 = _pair_terms(rng, pairs[off][1], a, b)
+        both = valid[:, :, a[0], a[1]] & valid[:, :, b[0], b[1]]
+        dist = torch.where(both, e2.clamp_min(0).sqrt(), torch.full_like(e2, float("inf")))
+        D[:, i:i + 1, a[0], a[1]] = dist  # p -> q at offset +off
+        D[:, len(offs) + i:len(offs) + i + 1, b[0], b[1]] = dist  # q -> p at offset -off
+    if k < M:
+        D = torch.topk(D, k, dim=1, largest=False, sorted=False).values
     fin = torch.isfinite(D)
     cnt = fin.sum(1, keepdim=True)
-    mean = torch.where(fin, D, torch.zeros((), dtype=D.dtype, device=D.device)).sum(1, keepdim=True) / cnt.clamp_min(1)
-    mean = torch.where(cnt > 0, mean, inf)
-    return torch.where(valid, mean, torch.zeros((), dtype=D.dtype, device=D.device))
+    zero = torch.zeros((), dtype=D.dtype, device=D.device)
+    mean = torch.where(fin, D, zero).sum(1, keepdim=True) / cnt.clamp_min(1)
+    mean = torch.where(cnt > 0, mean, torch.full_like(mean, float("inf")))
+    return torch.where(valid, mean, zero)
 
 
 def statistical_outlier_filter(

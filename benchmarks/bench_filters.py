@@ -1,0 +1,181 @@
+"""Filter timings (SPEC 4.3; source Fig. 6.7, 6.10, 6.3.3), median of repeated runs.
+
+1. time vs cloud size 40k-400k points (O(n) check, fitted exponent) for every filter, side by side
+   with Open3D ``remove_statistical_outlier`` (the SAF of the source);
+2. speckle filter vs Open3D SOR on the same 640x480 frame (speedup; target >= 50x), with the
+   connected-components backends (OpenCV, scipy.ndimage, torch label propagation) and the same
+   split grid labelled by kornia's ``connected_components`` as a torch peer;
+3. ToF cascade (jump edge -> amplitude -> speckle) at 204x204 for B = 1/4/8 (per frame; target
+   <= 5 ms, B=8 per frame no worse than B=1); speckle at 640x480 for B = 1/4/8.
+
+The CPU is shared with other jobs while this runs: timings can be 2-4x pessimistic.
+
+Usage: ``.venv/bin/python benchmarks/bench_filters.py [--repeats 7] [--threads 2]``; prints tables and
+writes ``benchmarks/results/filters.json``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import pathlib
+import statistics
+import sys
+import time
+
+import numpy as np
+import torch
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "scripts"))
+
+from env3d_torch.filters import (  # noqa: E402
+    _speckle_joins,
+    _split_grid,
+    amplitude_filter,
+    filter_depth,
+    jump_edge_filter,
+    passthrough_filter,
+    speckle_filter,
+    statistical_outlier_filter,
+)
+from env3d_torch.frames import Frames  # noqa: E402
+from eval_filters import o3d_sor, rates, tof_room, wall_speckle_scene  # noqa: E402
+
+
+def timeit(fn, repeats: int, warmup: int = 1) -> float:
+    """Median wall time in ms."""
+    for _ in range(warmup):
+        fn()
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return 1e3 * statistics.median(ts)
+
+
+def o3d_sor_timer(depth, K, nb=20, ratio=2.0):
+    import open3d as o3d
+
+    from env3d_torch.camera import unproject_depth
+
+    P = unproject_depth(depth, K)[0].permute(1, 2, 0).reshape(-1, 3)
+    P = P[(depth[0, 0] > 0).reshape(-1)].double().numpy()
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+    return lambda: pc.remove_statistical_outlier(nb_neighbors=nb, std_ratio=ratio)
+
+
+def kornia_cc_timer(depth, K):
+    """kornia.contrib.connected_components on the same split grid (8-connectivity is exact on it:
+    diagonal cells of the grid are always 0 or share a joined pixel)."""
+    import kornia
+
+    v, jh, jv = _speckle_joins(depth, K, 0.2)
+    g = torch.from_numpy(_split_grid(v, jh, jv)).float()[None, None]
+    it = int(max(g.shape[-2:]) * 2)
+    return lambda: kornia.contrib.connected_components(g, num_iterations=it)
+
+
+def table(title, rows, cols):
+    print(f"\n{title}")
+    print("  ".join(f"{c:>14}" for c in cols))
+    for r in rows:
+        print("  ".join(f"{r[c]:>14.4g}" if isinstance(r[c], float) else f"{str(r[c]):>14}" for c in cols))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--threads", type=int, default=2, help="torch / OpenCV threads")
+    ap.add_argument("--no-kornia", action="store_true", help="skip the (slow) kornia CC peer")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "filters.json"))
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    try:
+        import cv2
+
+        cv2.setNumThreads(args.threads)
+    except ImportError:  # pragma: no cover
+        pass
+    R = args.repeats
+    out: dict = {"threads": args.threads, "repeats": R, "note": "shared 2-core CPU; timings noisy (2-4x pessimistic)"}
+
+    # ------------------------------------------------------------- 1. time vs cloud size
+    rows = []
+    for n in (40_000, 100_000, 200_000, 300_000, 400_000):
+        W = int(round(math.sqrt(n * 4 / 3)))
+        H = int(round(n / W))
+        d, K, _ = wall_speckle_scene(H, W, seed=1)
+        amp = torch.full_like(d, 0.5)
+        row = {"n": H * W, "size": f"{W}x{H}"}
+        row["passthrough"] = timeit(lambda: passthrough_filter(d), R)
+        row["amplitude"] = timeit(lambda: amplitude_filter(d, amp), R)
+        row["jump_edge"] = timeit(lambda: jump_edge_filter(d, K), R)
+        row["speckle"] = timeit(lambda: speckle_filter(d, K), R)
+        row["sor_ordered"] = timeit(lambda: statistical_outlier_filter(d, K), max(3, R // 2))
+        row["open3d_sor"] = timeit(o3d_sor_timer(d, K), 3)
+        rows.append(row)
+        print(f"  n={H * W}: speckle {row['speckle']:.1f} ms, open3d {row['open3d_sor']:.1f} ms", flush=True)
+    cols = ["n", "size", "passthrough", "amplitude", "jump_edge", "speckle", "sor_ordered", "open3d_sor"]
+    table("time [ms] vs cloud size (median)", rows, cols)
+    ns = np.array([r["n"] for r in rows], dtype=float)
+    expo = {}
+    for c in cols[2:]:
+        ts = np.array([r[c] for r in rows])
+        expo[c] = float(np.polyfit(np.log(ns), np.log(ts), 1)[0])
+    print("fitted exponent t ~ n^a: " + ", ".join(f"{c} {a:.2f}" for c, a in expo.items()))
+    out["vs_size"] = {"rows": rows, "exponent": expo}
+
+    # ------------------------------------------------------------- 2. speckle vs Open3D, 640x480
+    d, K, noise = wall_speckle_scene(480, 640, seed=0)
+    valid = d > 0
+    r2 = {}
+    r2["speckle_opencv"] = timeit(lambda: speckle_filter(d, K, backend="opencv"), R)
+    r2["speckle_scipy"] = timeit(lambda: speckle_filter(d, K, backend="scipy"), R)
+    r2["speckle_torch"] = timeit(lambda: speckle_filter(d, K, backend="torch"), 3)
+    r2["sor_ordered_k8"] = timeit(lambda: statistical_outlier_filter(d, K), 3)
+    r2["open3d_sor_nb20"] = timeit(o3d_sor_timer(d, K, 20, 2.0), 3)
+    r2["open3d_sor_nb8"] = timeit(o3d_sor_timer(d, K, 8, 1.0), 3)
+    if not args.no_kornia:
+        try:
+            r2["kornia_cc_split_grid"] = timeit(kornia_cc_timer(d, K), 1, warmup=0)
+        except Exception as e:  # pragma: no cover
+            print(f"kornia peer skipped: {e}")
+    acc = {
+        "speckle d_th=0.1": rates(speckle_filter(d, K, d_th=0.1)[1], noise, valid),
+        "speckle d_th=0.2": rates(speckle_filter(d, K, d_th=0.2)[1], noise, valid),
+        "open3d nb20 r1.0": rates(o3d_sor(d, K, 20, 1.0)[0], noise, valid),
+        "open3d nb20 r2.0": rates(o3d_sor(d, K, 20, 2.0)[0], noise, valid),
+    }
+    speedup = r2["open3d_sor_nb20"] / r2["speckle_opencv"]
+    table("640x480 frame: time [ms] (median)", [{"method": k, "ms": v} for k, v in r2.items()], ["method", "ms"])
+    table("640x480 frame: accuracy on the same frame", [{"method": k, **v} for k, v in acc.items()], ["method", "tp", "fp"])
+    print(f"speckle (opencv) vs Open3D SOR nb20: {speedup:.0f}x faster (target >= 50x)")
+    out["frame_640x480"] = {"ms": r2, "accuracy": acc, "speedup_vs_open3d_nb20": speedup}
+
+    # ------------------------------------------------------------- 3. batches
+    fr, _, _ = tof_room(frames=8, seed=0)
+    rows3 = []
+    for B in (1, 4, 8):
+        f = fr[slice(0, B)]
+        ms = timeit(lambda: filter_depth(f, "tof"), R)
+        rows3.append({"what": "tof cascade 204x204", "B": B, "ms_total": ms, "ms_per_frame": ms / B})
+    d8 = torch.cat([wall_speckle_scene(480, 640, seed=s)[0] for s in range(8)])
+    K8 = K.expand(8, 3, 3)
+    for B in (1, 4, 8):
+        ms = timeit(lambda: speckle_filter(d8[:B], K8[:B]), R)
+        rows3.append({"what": "speckle 640x480", "B": B, "ms_total": ms, "ms_per_frame": ms / B})
+    table("batches: time [ms] (median)", rows3, ["what", "B", "ms_total", "ms_per_frame"])
+    out["batches"] = rows3
+
+    p = pathlib.Path(args.out)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(json.dumps(out, indent=1))
+    print(f"\nwrote {p}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
