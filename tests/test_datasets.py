@@ -174,6 +174,19 @@ def test_tiny_errors(tiny, tmp_path):
         seq.frames()
 
 
+def test_associations_file_folder(tiny):
+    # an ICL-NUIM-like folder: no depth.txt / rgb.txt, only associate.py output "t_rgb rgb t_depth depth"
+    (tiny / "depth.txt").unlink()
+    (tiny / "rgb.txt").unlink()
+    (tiny / "associations.txt").write_text("1.020000 rgb/1.020000.png 1.008000 depth/1.008000.png\n"
+                                           "1.006000 rgb/1.006000.png 1.000000 depth/1.000000.png\n")
+    seq = TumSequence(tiny, with_color=True)
+    assert seq.timestamps.tolist() == [1.0, 1.008] and seq.color_timestamps.tolist() == [1.006, 1.02]
+    fr = seq.frames()
+    assert torch.allclose(fr.depth[:, 0, 2, 2], torch.tensor([1.0, 2.0])) and fr.color[1, 1, 0, 0].item() == pytest.approx(10 / 255)
+    assert len(TumSequence(tiny)) == 2
+
+
 def test_empty_sequence_and_no_groundtruth(tmp_path):
     root = tmp_path / "seq"
     root.mkdir()

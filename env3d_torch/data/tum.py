@@ -299,6 +299,41 @@ def interpolate_poses(ts: Tensor, gt_ts: Tensor, gt_T: Tensor) -> tuple[Tensor, 
 
 
 # ---------------------------------------------------------------------------- the sequence
+_ASSOC_NAMES = ("associations.txt", "association.txt", "associate.txt", "assoc.txt")
+
+
+def _association_file(root: pathlib.Path) -> pathlib.Path | None:
+    for n in _ASSOC_NAMES:
+        if (root / n).is_file():
+            return root / n
+    return None
+
+
+def _read_association_file(p: pathlib.Path) -> tuple[np.ndarray, list, np.ndarray, list]:
+    """``t_a file_a t_b file_b`` lines (associate.py output). The depth pair is the one whose file
+    names contain ``depth`` (else the second pair, the usual ``rgb depth`` order). Returns depth stamps,
+    depth files, colour stamps, colour files (sorted by depth stamp)."""
+    rows = []
+    for n, line in enumerate(p.read_text().replace(",", " ").replace("\t", " ").split("\n"), 1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        f = line.split()
+        if len(f) < 4:
+            raise ValueError(f"{p}:{n}: association lines need 4 fields 't_a file_a t_b file_b'")
+        try:
+            rows.append((float(f[0]), f[1], float(f[2]), f[3]))
+        except ValueError:
+            raise ValueError(f"{p}:{n}: timestamp is not a number") from None
+    if not rows:
+        return np.zeros(0), [], np.zeros(0), []
+    first_is_depth = "depth" in rows[0][1].lower() and "depth" not in rows[0][3].lower()
+    d = [(r[0], r[1], r[2], r[3]) if first_is_depth else (r[2], r[3], r[0], r[1]) for r in rows]
+    d.sort(key=lambda r: r[0])
+    root = p.parent
+    return (np.array([r[0] for r in d], np.float64), [root / r[1] for r in d],
+            np.array([r[2] for r in d], np.float64), [root / r[3] for r in d])
+
+
 def frames_from_raw(depth: np.ndarray, K: Tensor, depth_scale: float, color: np.ndarray | None = None,
                     timestamps: Tensor | None = None) -> Frames:
     """Batch of raw integer depth ``(B, H, W)`` (sensor units, ``0`` = missing) and optional uint8 RGB
@@ -328,7 +363,9 @@ class TumSequence:
     """A TUM-layout RGB-D folder as batches of :class:`~env3d_torch.Frames`.
 
     Args:
-        path: folder with ``depth.txt`` (and ``rgb.txt`` for colour, ``groundtruth.txt`` for poses).
+        path: folder with ``depth.txt`` (and ``rgb.txt`` for colour, ``groundtruth.txt`` for poses); a
+            folder without ``depth.txt`` but with an ``associations.txt`` (``t_rgb rgb/.. t_depth depth/..``,
+            associate.py output, e.g. ICL-NUIM) uses those pairs.
         depth_scale: raw depth units per metre (TUM: 5000).
         intrinsics: ``"fr1" | "fr2" | "fr3" | "default"``, ``(fx, fy, cx, cy)`` pixels, or ``None``:
             the preset named by the folder (``fr1`` in ``tum_fr1_rpy``, ``freiburg2`` ...), else
@@ -390,20 +427,27 @@ class TumSequence:
         self.invalid_value = None if invalid_value is None else float(invalid_value)
         self.K = intrinsics_matrix(*self.intrinsics)
 
-        dl = read_file_list(self.path / "depth.txt")
-        d_ts = np.array([t for t, _ in dl], np.float64)
-        d_files = [self.path / f[0] for _, f in dl]
-        # keep file order sorted by time (TUM lists are already sorted)
-        o = np.argsort(d_ts, kind="stable")
-        d_ts, d_files = d_ts[o], [d_files[k] for k in o]
         c_files = None
-        if self.with_color:
-            cl = read_file_list(self.path / "rgb.txt")
-            c_ts = np.array([t for t, _ in cl], np.float64)
-            i, j = associate(d_ts, c_ts, md)
-            c_files = [self.path / cl[k][1][0] for k in j.tolist()]
-            d_ts, d_files = d_ts[i], [d_files[k] for k in i.tolist()]
-            self.color_timestamps = torch.as_tensor(c_ts[j])
+        if not (self.path / "depth.txt").is_file() and _association_file(self.path) is not None:
+            # no depth.txt but an associate.py output (e.g. ICL-NUIM's associations.txt): use its pairs
+            d_ts, d_files, c_ts_a, c_files_a = _read_association_file(_association_file(self.path))
+            if self.with_color:
+                c_files = c_files_a
+                self.color_timestamps = torch.as_tensor(c_ts_a)
+        else:
+            dl = read_file_list(self.path / "depth.txt")
+            d_ts = np.array([t for t, _ in dl], np.float64)
+            d_files = [self.path / f[0] for _, f in dl]
+            # keep file order sorted by time (TUM lists are already sorted)
+            o = np.argsort(d_ts, kind="stable")
+            d_ts, d_files = d_ts[o], [d_files[k] for k in o]
+            if self.with_color:
+                cl = read_file_list(self.path / "rgb.txt")
+                c_ts = np.array([t for t, _ in cl], np.float64)
+                i, j = associate(d_ts, c_ts, md)
+                c_files = [self.path / cl[k][1][0] for k in j.tolist()]
+                d_ts, d_files = d_ts[i], [d_files[k] for k in i.tolist()]
+                self.color_timestamps = torch.as_tensor(c_ts[j])
         if max_frames is not None:
             d_ts, d_files = d_ts[:max_frames], d_files[:max_frames]
             c_files = c_files[:max_frames] if c_files is not None else None
