@@ -205,7 +205,7 @@ class Plane(_Primitive):
     def _surfaces(self):
         return [(0, SurfaceClass.PLANE, {"normal": self.normal, "d": self.d}, "plane")]
 
-    def _bounding_sphere(self):
+    def _hull(self):
         return None
 
 
@@ -237,8 +237,9 @@ class Rect(_Primitive):
         self.size_uv = s
         self._init_common(self.color, self.reflectivity)
 
-    def _bounding_sphere(self):
-        return self.center, float(self.size_uv.norm()) / 2 * 1.001 + 1e-6
+    def _hull(self):
+        c, u, v, (su, sv) = self.center, self.u_axis, self.v_axis, self.size_uv.tolist()
+        return torch.stack([c + a * u * su / 2 + b * v * sv / 2 for a in (-1, 1) for b in (-1, 1)])
 
     def _dev(self, dev):
         return (self.center.to(dev), self.normal.to(dev), self.u_axis.to(dev), self.v_axis.to(dev), self.size_uv.to(dev))
@@ -341,8 +342,10 @@ class Box(_Primitive):
         qc = torch.where(ax_oh, face_coord, qc)
         return (q - qc).norm(dim=1)
 
-    def _bounding_sphere(self):
-        return self.center, float(self.size.norm()) / 2 * 1.001 + 1e-6
+    def _hull(self):
+        h = self.size / 2
+        sg = torch.tensor([[a, b, c] for a in (-1, 1) for b in (-1, 1) for c in (-1, 1)], dtype=_F64)
+        return self.center + (sg * h) @ self.R.T
 
     def faces(self) -> list[Rect]:
         """The six faces as :class:`Rect` (same order as the instance ids)."""
@@ -419,8 +422,11 @@ class Cylinder(_Primitive):
                 face = torch.where(better, torch.full_like(face, f), face)
         return best, face
 
-    def _bounding_sphere(self):
-        return self.base_center + self.axis * (self.height / 2), math.hypot(self.radius, self.height / 2) * 1.001 + 1e-6
+    def _hull(self):
+        u, v = _orthonormal_basis(self.axis)
+        r = self.radius
+        return torch.stack([self.base_center + s * self.height * self.axis + a * r * u + b * r * v
+                            for s in (0, 1) for a in (-1, 1) for b in (-1, 1)])
 
     def _normals(self, p, face):
         b, a = self.base_center.to(p.device), self.axis.to(p.device)
@@ -484,8 +490,9 @@ class Sphere(_Primitive):
         t = torch.where(ok & (t1 > _EPS_T), t1, torch.where(ok & (t2 > _EPS_T), t2, inf))
         return t, torch.zeros_like(t, dtype=torch.long)
 
-    def _bounding_sphere(self):
-        return self.center, self.radius * 1.001 + 1e-6
+    def _hull(self):
+        r = self.radius
+        return self.center + r * torch.tensor([[a, b, c] for a in (-1, 1) for b in (-1, 1) for c in (-1, 1)], dtype=_F64)
 
     def _normals(self, p, face):
         q = p - self.center.to(p.device)
@@ -881,34 +888,40 @@ render_scene = render
 
 def _screen_windows(scene: Scene, T: Tensor, K: Tensor, H: int, W: int) -> list:
     """Per primitive and frame the pixel window ``(y0, y1, x0, x1)`` that can see it (``None``: off
-    screen). Conservative: the projected corners of a camera-aligned cube around the primitive's
-    bounding sphere; infinite planes and spheres crossing the image plane get the whole image."""
+    screen). Conservative: the bounding box of the projected corners of a convex hull of the
+    primitive (box corners, a rectangle's corners, the box around a cylinder or sphere), padded by
+    2 pixels; infinite planes and hulls reaching behind the camera get the whole image."""
     B = T.shape[0]
     Tcw = torch.linalg.inv(T)
     full = (0, H, 0, W)
     out = []
-    fx, fy, cx, cy = K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]
+    Kc = K.cpu()
+    fx, fy, cx, cy = Kc[:, 0, 0, None], Kc[:, 1, 1, None], Kc[:, 0, 2, None], Kc[:, 1, 2, None]
+    Rcw, tcw = Tcw[:, :3, :3].cpu(), Tcw[:, :3, 3].cpu()
     for prim in scene.primitives:
-        bs = prim._bounding_sphere()
-        if bs is None:
+        hull = prim._hull()
+        if hull is None:
             out.append([full] * B)
             continue
-        c, rad = bs
-        cc = Tcw[:, :3, :3] @ c.to(T.device) + Tcw[:, :3, 3]  # (B,3)
+        pc = hull[None] @ Rcw.transpose(1, 2) + tcw[:, None]  # (B, n, 3)
+        z = pc[..., 2]
+        front = z > 1e-3
+        zs = torch.where(front, z, torch.ones_like(z))
+        u = fx * pc[..., 0] / zs + cx
+        v = fy * pc[..., 1] / zs + cy
+        umin, umax = u.min(1).values.tolist(), u.max(1).values.tolist()
+        vmin, vmax = v.min(1).values.tolist(), v.max(1).values.tolist()
+        all_front, none_front = front.all(1).tolist(), (z <= _EPS_T).all(1).tolist()
         wins = []
         for b in range(B):
-            x, y, z = (float(v) for v in cc[b])
-            if z + rad <= _EPS_T:
+            if none_front[b]:
                 wins.append(None)
-                continue
-            if z - rad <= 1e-3:
+            elif not all_front[b]:
                 wins.append(full)
-                continue
-            us = [float(fx[b]) * (x + sx * rad) / (z + sz * rad) + float(cx[b]) for sx in (-1, 1) for sz in (-1, 1)]
-            vs = [float(fy[b]) * (y + sy * rad) / (z + sz * rad) + float(cy[b]) for sy in (-1, 1) for sz in (-1, 1)]
-            x0, x1 = max(0, math.floor(min(us)) - 1), min(W, math.ceil(max(us)) + 2)
-            y0, y1 = max(0, math.floor(min(vs)) - 1), min(H, math.ceil(max(vs)) + 2)
-            wins.append((y0, y1, x0, x1) if (x0 < x1 and y0 < y1) else None)
+            else:
+                x0, x1 = max(0, math.floor(umin[b]) - 2), min(W, math.ceil(umax[b]) + 3)
+                y0, y1 = max(0, math.floor(vmin[b]) - 2), min(H, math.ceil(vmax[b]) + 3)
+                wins.append((y0, y1, x0, x1) if (x0 < x1 and y0 < y1) else None)
         out.append(wins)
     return out
 

@@ -4,6 +4,7 @@ Both are vectorised torch, seeded through ``torch.Generator`` and keep the input
 """
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any
 
@@ -11,11 +12,33 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .._checks import check_depth, check_float, check_K, check_positive, check_shape, check_tensor
+from .._checks import check_depth, check_float, check_int, check_K, check_positive, check_shape
 
 __all__ = ["structured_light_noise", "tof_sensor", "KINECT_SIGMA_COEF"]
 
 KINECT_SIGMA_COEF = 1.425e-3  # sigma(z) = 1.425e-3 * z^2 metres (Kinect depth noise model used by the source)
+
+
+def _limit_threads(fn):
+    """Run ``fn`` on ``num_threads`` torch CPU threads (keyword, default 1; ``None`` = unchanged),
+    restoring the setting afterwards: on a shared CPU one thread is several times faster for these
+    few-op image passes (see docs/results_synthetic.md)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, num_threads: int | None = 1, **kw):
+        if num_threads is None:
+            return fn(*args, **kw)
+        num_threads = check_int(num_threads, "num_threads", 1)
+        old = torch.get_num_threads()
+        if old == num_threads:
+            return fn(*args, **kw)
+        torch.set_num_threads(num_threads)
+        try:
+            return fn(*args, **kw)
+        finally:
+            torch.set_num_threads(old)
+
+    return wrapper
 
 
 def _randn(shape, generator, dtype, device) -> Tensor:
@@ -29,6 +52,7 @@ def _rand(shape, generator, dtype, device) -> Tensor:
     return torch.rand(shape, generator=generator, dtype=dtype, device=gdev).to(device)
 
 
+@_limit_threads
 def structured_light_noise(
     depth: Tensor,
     generator: torch.Generator | None = None,
@@ -62,6 +86,8 @@ def structured_light_noise(
         quant_mode: ``"depth"`` (round to ``1/quant`` m) or ``"disparity"`` (Kinect-like: round the
             disparity ``fx * b / z`` to ``disparity_step`` pixels; needs ``K``; uses ``baseline`` or 0.075 m).
         disparity_step: disparity quantisation step in pixels (Kinect: 1/8).
+        num_threads: torch CPU threads used (keyword only, default 1, restored afterwards; ``None``
+            leaves the setting alone).
 
     Returns:
         ``(B,1,H,W)`` noisy depth (same dtype/device), ``0`` where no return.
@@ -131,6 +157,7 @@ def structured_light_noise(
     return torch.where(keep, zn, torch.zeros_like(zn))
 
 
+@_limit_threads
 def tof_sensor(
     rendered: Any,
     generator: torch.Generator | None = None,
@@ -157,6 +184,7 @@ def tof_sensor(
     Args:
         rendered: a ``Rendered`` (needs ``depth``, ``points``, ``normals``, ``reflectivity``).
         generator: ``torch.Generator`` for reproducible noise.
+        num_threads: torch CPU threads used (keyword only, default 1, restored afterwards).
 
     Returns:
         ``depth (B,1,H,W)`` metres (``0`` no return), ``amplitude (B,1,H,W)`` and ``noise_mask (B,1,H,W)``
