@@ -320,6 +320,11 @@ def test_trajectories():
     dR = P[:-1, :3, :3].transpose(1, 2) @ P[1:, :3, :3]
     ang = torch.arccos(((dR.diagonal(dim1=1, dim2=2).sum(1) - 1) / 2).clamp(-1, 1)) * 30
     assert ang.max() <= 2 * math.pi * (0.4 / 12 + 0.15 / 9) + 1e-6
+    # the pan turns about the world's gravity axis: no roll for a tilted base pose
+    from env3d_torch.data.synthetic import camera_pose
+
+    Pt, _ = trajectory("pan_tilt", 90, T0=camera_pose(1.2, 0.5), pan_amp=0.8, pan_period=3.0)
+    assert Pt[:, 1, 0].abs().max() < 1e-12 and torch.allclose(Pt[:, :3, 3], camera_pose(1.2, 0.5)[:3, 3].expand(90, 3))
     O, _ = trajectory("orbit", 30, center=(0, 0.5, 1.5), radius=1.0, height=0.5)
     assert torch.allclose((O[:, :3, 3] - torch.tensor([0, 0.5, 1.5], dtype=torch.float64))[:, [0, 2]].norm(dim=1),
                           torch.ones(30, dtype=torch.float64))

@@ -121,7 +121,7 @@ def trajectory(
         for i, t in enumerate(times.tolist()):  # n small: a loop over poses, not pixels
             pan = pa * math.sin(2 * math.pi * t / pp)
             tilt = t00 + ta * math.sin(2 * math.pi * t / tp)
-            Tm[i, :3, :3] = Tb[:3, :3] @ rot_y(pan) @ rot_x(tilt)
+            Tm[i, :3, :3] = rot_y(pan) @ Tb[:3, :3] @ rot_x(tilt)  # pan about world gravity, tilt about camera x
             Tm[i, :3, 3] = Tb[:3, 3]
             Tm[i, 3, 3] = 1
     elif kind == "orbit":
