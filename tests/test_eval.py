@@ -12,7 +12,8 @@ import torch
 from env3d_torch import data_root
 from env3d_torch.eval import (
     absolute_trajectory_error, chain_relative, classification_scores, confusion_matrix, e_abs, e_rel, e_rot,
-    e_trans, error_transform, hoover_compare, hoover_sweep, relative_pose_error, rotation_angle,
+    e_trans, error_transform, hoover_angle_error, hoover_compare, hoover_sweep, region_adjacency,
+    relative_pose_error, rotation_angle,
 )
 
 CHECKS = pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "checks"
@@ -258,6 +259,36 @@ def test_hoover_batch_sweep_and_torch():
     assert sw["correct"].tolist() == [3, 3, 3] and sw["T"].tolist() == [0.6, 0.8, 0.95]
     for t in (0.6, 0.8, 0.95):
         assert hoover_compare([GT, GT], [GT, S], T=t)["over"] == 1
+
+
+def test_region_adjacency_by_hand():
+    L = grid(["10 10 1 11 11", "10 10 1 11 11", "0 0 0 0 0", "12 12 12 12 12"])
+    # 10 and 11 are 2 px apart across the edge band (label 1); 12 is 2 rows below 10 and 11
+    assert region_adjacency(L, radius=1).tolist() == []
+    assert region_adjacency(L, radius=2).tolist() == [[10, 11], [10, 12], [11, 12]]
+    assert region_adjacency(np.zeros((3, 3), np.int64)).shape == (0, 2)
+
+
+def test_hoover_angle_error():
+    # region 10: plane z = 1 (cols 0-5); region 11: plane z = 1 + (x - x0) (45 deg), cols 6-11
+    H, W = 6, 12
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    x = (u - 5.5) * 0.01
+    z = np.where(u < 6, 1.0, 1.0 + (x - x[0, 6]))
+    P = np.stack([x, (v - 2.5) * 0.01, z], -1)
+    G = np.where(u < 6, 10, 11)
+    r = hoover_angle_error(P, G, G)
+    assert r["pairs"] == 1 and r["mean_deg"] == pytest.approx(0.0, abs=1e-6)
+    # segment 11' takes one column of region 10 (still correct at T = 0.8: 6/7 and 5/6): its plane tilts
+    S = G.copy()
+    S[:, 5] = 11
+    assert hoover_compare(G, S)["correct"] == 2
+    r = hoover_angle_error(torch.as_tensor(P).permute(2, 0, 1), G, S)
+    assert r["pairs"] == 1 and 0.5 < r["mean_deg"] < 45
+    # no correct detection -> no pair, zeros
+    assert hoover_angle_error(P, G, np.zeros_like(G))["pairs"] == 0
+    with pytest.raises(ValueError, match="points"):
+        hoover_angle_error(P[:3], G, G)
 
 
 def _checks_hoover_agree(common, G, S, Ts=(0.51, 0.6, 0.7, 0.8, 0.9, 0.95)):

@@ -4,11 +4,13 @@ from .trajectory import (  # noqa: F401
     D_BAR, error_transform, e_trans, e_rot, rotation_angle, e_rel, e_abs, relative_pose_error,
     absolute_trajectory_error, umeyama_alignment, chain_relative, RPEResult, ATEResult,
 )
-from .segmentation import overlap_matrix, hoover_compare, hoover_sweep, HOOVER_KEYS  # noqa: F401
+from .segmentation import (  # noqa: F401
+    overlap_matrix, hoover_compare, hoover_sweep, hoover_angle_error, region_adjacency, HOOVER_KEYS,
+)
 from .classification import confusion_matrix, classification_scores  # noqa: F401
 
 __all__ = [
     "D_BAR", "error_transform", "e_trans", "e_rot", "rotation_angle", "e_rel", "e_abs", "relative_pose_error",
     "absolute_trajectory_error", "umeyama_alignment", "chain_relative", "RPEResult", "ATEResult",
-    "overlap_matrix", "hoover_compare", "hoover_sweep", "HOOVER_KEYS", "confusion_matrix", "classification_scores",
+    "overlap_matrix", "hoover_compare", "hoover_sweep", "hoover_angle_error", "region_adjacency", "HOOVER_KEYS", "confusion_matrix", "classification_scores",
 ]

@@ -22,7 +22,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-__all__ = ["overlap_matrix", "hoover_compare", "hoover_sweep", "HOOVER_KEYS"]
+__all__ = ["overlap_matrix", "hoover_compare", "hoover_sweep", "hoover_angle_error", "region_adjacency", "HOOVER_KEYS"]
 
 HOOVER_KEYS = ("gt_regions", "seg_regions", "correct", "over", "under", "missed", "noise")
 
@@ -69,7 +69,7 @@ def overlap_matrix(gt: Any, seg: Any, ignore_below: int = 10) -> tuple[np.ndarra
     return O.astype(np.int64), np.bincount(gi, minlength=M), O.sum(0), gids, sids
 
 
-def _classify(O: np.ndarray, gs: np.ndarray, ss: np.ndarray, T: float) -> dict:
+def _classify(O: np.ndarray, gs: np.ndarray, ss: np.ndarray, T: float, return_pairs: bool = False) -> dict:
     M, N = O.shape
     gT = T * gs
     sT = T * ss
@@ -90,8 +90,11 @@ def _classify(O: np.ndarray, gs: np.ndarray, ss: np.ndarray, T: float) -> dict:
     under_n = (B.sum(0) >= 2) & ((O * B).sum(0) >= sT)
     used_s = used_s | under_n
     used_g = used_g | B[:, under_n].any(1)
-    return dict(gt_regions=M, seg_regions=N, correct=correct, over=int(over_m.sum()), under=int(under_n.sum()),
-                missed=int((~used_g).sum()), noise=int((~used_s).sum()))
+    out = dict(gt_regions=M, seg_regions=N, correct=correct, over=int(over_m.sum()), under=int(under_n.sum()),
+               missed=int((~used_g).sum()), noise=int((~used_s).sum()))
+    if return_pairs:
+        out["correct_pairs"] = np.argwhere(C)  # (correct, 2) indices into gt_ids / seg_ids
+    return out
 
 
 def _check_T(T: float) -> float:
@@ -172,3 +175,97 @@ def hoover_sweep(gt: Any, seg: Any, T: Sequence[float] | np.ndarray = (0.51, 0.6
     out["correct_rate"] = np.where(out["gt_regions"] > 0, out["correct"] / np.maximum(out["gt_regions"], 1), 0.0)
     out["T"] = np.asarray(Ts)
     return out
+
+
+def region_adjacency(labels: Any, ignore_below: int = 10, radius: int = 3) -> np.ndarray:
+    """Pairs of regions closer than ``radius`` pixels (Chebyshev) in a ``(H, W)`` label image.
+
+    ABW ground truth separates regions by a thin band of edge labels, hence the radius. Labels
+    ``< ignore_below`` are not regions. Returns ``(P, 2)`` int64 label pairs ``(a, b)`` with ``a < b``.
+    """
+    L = _labels(labels, "labels")
+    if L.ndim != 2:
+        raise ValueError(f"labels must have shape (H, W), got {L.shape}")
+    H, W = L.shape
+    r = int(radius)
+    if r < 1:
+        raise ValueError(f"radius must be >= 1 pixel, got {radius}")
+    P = np.full((H + 2 * r, W + 2 * r), ignore_below - 1, np.int64)
+    P[r:r + H, r:r + W] = L
+    pairs = []
+    for dy in range(0, r + 1):  # half of the window suffices (pairs are symmetric)
+        for dx in range(-r, r + 1):
+            if dy == 0 and dx <= 0:
+                continue
+            A = L
+            B = P[r + dy:r + dy + H, r + dx:r + dx + W]
+            m = (A >= ignore_below) & (B >= ignore_below) & (A != B)
+            if m.any():
+                a, b = A[m], B[m]
+                pairs.append(np.stack([np.minimum(a, b), np.maximum(a, b)], 1))
+    if not pairs:
+        return np.zeros((0, 2), np.int64)
+    return np.unique(np.concatenate(pairs), axis=0)
+
+
+def _plane_normals(points: np.ndarray, labels: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """Least-squares plane normal ``(len(ids), 3)`` of the points of every label id (batched PCA)."""
+    idx = np.searchsorted(ids, labels)
+    ok = (idx < len(ids)) & (ids[np.minimum(idx, len(ids) - 1)] == labels)
+    k, X = idx[ok], points[ok]
+    n = np.bincount(k, minlength=len(ids)).astype(np.float64)
+    S1 = np.stack([np.bincount(k, X[:, a], len(ids)) for a in range(3)], 1)
+    S2 = np.stack([np.stack([np.bincount(k, X[:, a] * X[:, b], len(ids)) for b in range(3)], 1) for a in range(3)], 1)
+    nn = np.maximum(n, 1)[:, None, None]
+    mu = S1 / nn[:, :, 0]
+    cov = S2 / nn - mu[:, :, None] * mu[:, None, :]
+    w, V = np.linalg.eigh(cov)
+    return V[:, :, 0]
+
+
+def hoover_angle_error(points: Any, gt: Any, seg: Any, T: float = 0.8, ignore_below: int = 10, radius: int = 3) -> dict:
+    """Hoover et al.'s angle measure: for every pair of adjacent GT regions that are both correctly
+    detected at tolerance ``T``, the absolute difference between the angle of the two GT planes and the
+    angle of the two matching segment planes (planes fitted by least squares to the pixels' points).
+
+    Args:
+        points: ``(3, H, W)`` or ``(H, W, 3)`` camera-frame points (m), e.g. ``unproject(frames)[0]``.
+        gt, seg: ``(H, W)`` labels as in :func:`hoover_compare`.
+        radius: GT regions closer than this many pixels are adjacent (ABW has edge bands between them).
+
+    Returns:
+        dict ``mean_deg``, ``std_deg``, ``max_deg``, ``pairs`` (0 and zeros when no pair qualifies).
+    """
+    T = _check_T(T)
+    P = points.detach().cpu().numpy() if isinstance(points, torch.Tensor) else np.asarray(points)
+    if P.ndim == 3 and P.shape[0] == 3 and P.shape[-1] != 3:
+        P = np.moveaxis(P, 0, -1)
+    g = _labels(gt, "gt")
+    s = _labels(seg, "seg")
+    if P.shape != (*g.shape, 3) or g.shape != s.shape:
+        raise ValueError(f"points must be (3, H, W) or (H, W, 3) and gt, seg (H, W) of one size; got {P.shape}, {g.shape}, {s.shape}")
+    P = P.astype(np.float64)
+    O, gs, ss, gids, sids = overlap_matrix(g, s, ignore_below)
+    c = _classify(O, gs, ss, T, return_pairs=True)["correct_pairs"]
+    zero = dict(mean_deg=0.0, std_deg=0.0, max_deg=0.0, pairs=0)
+    if len(c) < 2:
+        return zero
+    match = {int(gids[m]): int(sids[n]) for m, n in c}
+    adj = region_adjacency(g, ignore_below, radius)
+    adj = adj[np.array([a in match and b in match for a, b in adj.tolist()], bool)] if len(adj) else adj
+    if len(adj) == 0:
+        return zero
+    valid = np.isfinite(P).all(-1) & (P[..., 2] > 0)
+    keep_g = valid & (g >= ignore_below)
+    ng = _plane_normals(P[keep_g], g[keep_g], gids)
+    keep_s = valid & (s >= 0) & (g >= ignore_below)
+    ns = _plane_normals(P[keep_s], s[keep_s], sids)
+    gi = np.searchsorted(gids, adj)
+    si = np.searchsorted(sids, np.vectorize(match.get)(adj))
+
+    def angle(N, ij):
+        cosv = np.abs((N[ij[:, 0]] * N[ij[:, 1]]).sum(1)).clip(0, 1)  # planes: normal sign is arbitrary
+        return np.degrees(np.arccos(cosv))
+
+    d = np.abs(angle(ng, gi) - angle(ns, si))
+    return dict(mean_deg=float(d.mean()), std_deg=float(d.std()), max_deg=float(d.max()), pairs=int(len(d)))
