@@ -1,0 +1,130 @@
+"""Registration of consecutive depth frames: FRIR (the source's method), projective point-to-plane
+ICP, their combination, the weighted rigid fit, and odometry over sequences.
+
+Entry point: :func:`register` (``T_ab`` maps points of frame b into frame a).
+"""
+from __future__ import annotations
+
+import contextlib
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from ..frames import Frames
+from .rigid import RegistrationResult, rigid_fit, se3_exp, so3_exp, pose_delta
+from .icp import icp_register
+from .frir import frir_register, information_points
+
+__all__ = ["register", "RegistrationResult", "rigid_fit", "icp_register", "frir_register", "information_points",
+           "odometry", "se3_exp", "so3_exp", "pose_delta"]
+
+METHODS = ("frir", "icp", "frir+icp")
+
+
+@contextlib.contextmanager
+def _threads(n: int | None):
+    """Temporarily set torch's intra-op threads (``None``: leave as is)."""
+    if n is None:
+        yield
+        return
+    old = torch.get_num_threads()
+    if old == n:
+        yield
+        return
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
+def _check_pair(frames_a: Any, frames_b: Any) -> None:
+    for name, f in (("frames_a", frames_a), ("frames_b", frames_b)):
+        if not isinstance(f, Frames):
+            raise TypeError(f"{name} must be env3d_torch.Frames, got {type(f).__name__}")
+    if frames_a.depth.shape[0] != frames_b.depth.shape[0]:
+        raise ValueError(f"frames_a and frames_b must have the same batch size, got {frames_a.depth.shape[0]} and {frames_b.depth.shape[0]}")
+    if frames_a.depth.shape[-2:] != frames_b.depth.shape[-2:]:
+        raise ValueError(f"frames_a and frames_b must have the same image size, got {tuple(frames_a.depth.shape[-2:])} and {tuple(frames_b.depth.shape[-2:])}")
+    if frames_a.depth.dtype != frames_b.depth.dtype:
+        raise TypeError(f"frames_a and frames_b must have the same dtype, got {frames_a.depth.dtype} and {frames_b.depth.dtype}")
+    Ka, Kb = frames_a.K, frames_b.K.to(frames_a.K.dtype)
+    if not torch.allclose(Ka, Kb, rtol=1e-5, atol=1e-6):
+        raise ValueError("frames_a and frames_b must have the same intrinsics K (one camera)")
+
+
+def _check_init(init: Any, B: int, like: Tensor) -> Tensor | None:
+    if init is None:
+        return None
+    if not isinstance(init, Tensor):
+        raise TypeError(f"init must be a torch.Tensor (B,4,4) or None, got {type(init).__name__}")
+    if init.dim() == 2:
+        init = init.expand(B, 4, 4)
+    if tuple(init.shape) != (B, 4, 4):
+        raise ValueError(f"init must have shape ({B}, 4, 4), got {tuple(init.shape)}")
+    if not torch.isfinite(init).all():
+        raise ValueError("init must be finite")
+    return init.to(dtype=like.dtype, device=like.device)
+
+
+def register(
+    frames_a: Frames,
+    frames_b: Frames,
+    method: str = "icp",
+    init: Tensor | None = None,
+    *,
+    threads: int | None = 1,
+    frir: dict | None = None,
+    icp: dict | None = None,
+    **overrides: Any,
+) -> RegistrationResult:
+    """Register each current frame of ``frames_b`` against the previous frame of ``frames_a``.
+
+    Args:
+        frames_a: ``B`` previous frames (targets).
+        frames_b: ``B`` current frames (sources), same size and intrinsics.
+        method: ``"icp"`` (default: projective point-to-plane ICP, the winner on TUM fr1_rpy, see
+            ``docs/results_registration.md``), ``"frir"`` (the source's FRIR) or ``"frir+icp"``
+            (FRIR result seeds ICP).
+        init: optional ``(B, 4, 4)`` (or ``(4, 4)``) initial ``T_ab``. Without one, and when both
+            batches carry ``pose_guess`` (camera to world), ``init = pose_a^-1 pose_b``.
+        threads: torch intra-op threads while registering (1 is fastest on a shared/busy CPU;
+            ``None`` keeps the global setting).
+        frir, icp: keyword overrides for the two stages of ``"frir+icp"``.
+        **overrides: keyword arguments of :func:`frir_register` / :func:`icp_register` for the
+            single-stage methods (defaults in ``configs/registration/{frir,icp}.yaml``).
+
+    Returns:
+        :class:`RegistrationResult` with ``T_ab (B,4,4)`` mapping points of frame b into frame a.
+    """
+    _check_pair(frames_a, frames_b)
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+        raise ValueError(f"threads must be a positive int or None, got {threads!r}")
+    B = frames_a.depth.shape[0]
+    da, db, K = frames_a.depth, frames_b.depth, frames_a.K.to(frames_a.depth.dtype)
+    init = _check_init(init, B, da)
+    if init is None and frames_a.pose_guess is not None and frames_b.pose_guess is not None:
+        from ..camera import invert_pose
+
+        init = (invert_pose(frames_a.pose_guess.double()) @ frames_b.pose_guess.double()).to(da.dtype)
+    with _threads(threads):
+        if method == "icp":
+            return icp_register(da, db, K, init, **overrides)
+        if method == "frir":
+            return frir_register(da, db, K, init, **overrides)
+        if overrides:
+            raise TypeError(f"method 'frir+icp' takes stage overrides as frir={{...}}, icp={{...}}; got {sorted(overrides)}")
+        r1 = frir_register(da, db, K, init, **(frir or {}))
+        r2 = icp_register(da, db, K, r1.T_ab, **(icp or {}))
+        return RegistrationResult(T_ab=r2.T_ab, n_info=r1.n_info, n_corr=r2.n_corr, iterations=r1.iterations + r2.iterations,
+                                  converged=r2.converged, degenerate=r1.degenerate & r2.degenerate, rmse=r2.rmse)
+
+
+def odometry(*args, **kwargs):
+    """See :func:`env3d_torch.registration.odometry.odometry`."""
+    from .odometry import odometry as _odo
+
+    return _odo(*args, **kwargs)

@@ -1,0 +1,309 @@
+"""Projective-association point-to-plane ICP (KinectFusion style), batched over frame pairs.
+
+Coarse-to-fine over a depth pyramid built by validity-aware 2x2 block averaging (blocks that
+straddle a depth jump are dropped). Each level: target vertex and normal maps (normals from
+central-difference cross products), source points transformed by the current estimate and
+projected into the target image (projective data association), distance and normal
+compatibility gates, Huber weights, and a batched 6x6 Gauss-Newton solve with
+``torch.linalg.solve`` for all ``B`` pairs at once. Everything is vectorised torch; the
+graph to the input depth is kept (gather indices are piecewise constant).
+"""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from .rigid import RegistrationResult, se3_exp
+
+__all__ = ["icp_register", "depth_pyramid", "vertex_normal_maps"]
+
+
+def _down2(depth: Tensor, jump_th: float) -> Tensor:
+    """Validity-aware 2x2 mean of ``(B,1,H,W)`` depth (0 = invalid). A block whose mean differs
+    from its valid maximum by more than ``jump_th * mean`` (it straddles a depth jump) is
+    invalid."""
+    s = F.avg_pool2d(depth, 2)
+    c = F.avg_pool2d((depth > 0).to(depth.dtype), 2)
+    mean = s / c.clamp_min(0.25)
+    mx = F.max_pool2d(depth, 2)
+    return torch.where(mx - mean <= jump_th * mean, mean, torch.zeros_like(mean))
+
+
+def depth_pyramid(depth: Tensor, K: Tensor, n_levels: int, finest: int = 1, jump_th: float = 0.05,
+                  first: str = "subsample") -> list[tuple[Tensor, Tensor]]:
+    """Depth pyramid, finest first.
+
+    Args:
+        depth: ``(B, 1, H, W)`` metres, 0 = invalid.
+        K: ``(B, 3, 3)`` intrinsics of ``depth``.
+        n_levels: number of levels returned.
+        finest: the finest returned level is downsampled by ``2**finest``.
+        jump_th: relative depth spread (unitless) above which a 2x2 block is invalid.
+        first: how the finest level is made: ``"subsample"`` (every ``2**finest``-th pixel, one
+            cheap strided copy; nothing else touches the full-resolution image) or ``"mean"``
+            (repeated validity-aware 2x2 means). Coarser levels always use the 2x2 mean.
+
+    Returns:
+        list of ``(depth_l (B,1,H/2^l,W/2^l), K_l (B,3,3))`` for ``l = finest .. finest+n_levels-1``.
+    """
+    if first not in ("subsample", "mean"):
+        raise ValueError(f"first must be 'subsample' or 'mean', got {first!r}")
+    out = []
+    f = 1.0  # level pixel x_l maps to full-resolution pixel f * x_l + off
+    off = 0.0
+    d = depth
+    if first == "subsample" and finest > 0:
+        s = 2 ** finest
+        d = depth[:, :, ::s, ::s].contiguous()
+        f = float(s)
+        start = finest
+    else:
+        start = 0
+    for lvl in range(start, finest + n_levels):
+        if lvl > start:
+            d = _down2(d, jump_th)
+            off = off + 0.5 * f  # centre of a 2x2 block: old pixel 2i + 0.5
+            f = f * 2
+        if lvl >= finest:
+            Kl = K.clone()
+            Kl[:, 0, 0] = K[:, 0, 0] / f
+            Kl[:, 1, 1] = K[:, 1, 1] / f
+            Kl[:, 0, 2] = (K[:, 0, 2] - off) / f
+            Kl[:, 1, 2] = (K[:, 1, 2] - off) / f
+            out.append((d, Kl))
+    return out
+
+
+def _finest_level(depth: Tensor, K: Tensor, finest: int, mode: str, jump_th: float) -> tuple[Tensor, Tensor]:
+    """The finest pyramid level (downsampled by ``2**finest``) and its intrinsics."""
+    lv = depth_pyramid(depth, K, 1, finest, jump_th, mode)
+    return lv[0]
+
+
+def _ray_xy(K: Tensor, h: int, w: int) -> tuple[Tensor, Tensor]:
+    v = torch.arange(h, dtype=K.dtype, device=K.device).view(1, h, 1)
+    u = torch.arange(w, dtype=K.dtype, device=K.device).view(1, 1, w)
+    rx = (u - K[:, 0, 2, None, None]) / K[:, 0, 0, None, None]
+    ry = (v - K[:, 1, 2, None, None]) / K[:, 1, 1, None, None]
+    return rx, ry
+
+
+def vertex_normal_maps(depth: Tensor, K: Tensor, jump_th: float = 0.05) -> tuple[Tensor, Tensor]:
+    """Vertex map and central-difference normals.
+
+    Args:
+        depth: ``(B, 1, h, w)`` metres (0 = invalid); K: ``(B, 3, 3)``.
+        jump_th: relative depth difference (unitless) between the two neighbours of a central
+            difference above which no normal is made.
+
+    Returns:
+        points ``(B, 3, h, w)`` and normals ``(B, 3, h, w)`` (unit, ``n . p < 0``; 0 where
+        undefined: invalid pixel or neighbour, depth jump, image border).
+    """
+    B, _, h, w = depth.shape
+    z = depth[:, 0]
+    rx, ry = _ray_xy(K, h, w)
+    X = z * rx
+    Y = z * ry
+    P = torch.stack([X, Y, z], 1)
+    c = (slice(None), slice(1, -1), slice(1, -1))
+    L = (slice(None), slice(1, -1), slice(0, -2))
+    Rr = (slice(None), slice(1, -1), slice(2, None))
+    U = (slice(None), slice(0, -2), slice(1, -1))
+    D = (slice(None), slice(2, None), slice(1, -1))
+    ax, ay, az = X[Rr] - X[L], Y[Rr] - Y[L], z[Rr] - z[L]
+    bx, by, bz = X[D] - X[U], Y[D] - Y[U], z[D] - z[U]
+    # n = b x a (y-difference cross x-difference) points towards the camera
+    nx = by * az - bz * ay
+    ny = bz * ax - bx * az
+    nz = bx * ay - by * ax
+    zc = z[c]
+    lim = (2 * jump_th) * zc
+    ok = (z[L] * z[Rr] * z[U] * z[D] * zc > 0) & (az.abs() < lim) & (bz.abs() < lim)
+    nn = torch.sqrt(nx * nx + ny * ny + nz * nz)
+    ok = ok & (nn > 0)
+    s = torch.where(ok, 1 / nn.clamp_min(1e-30), torch.zeros_like(nn))
+    s = torch.where(nx * X[c] + ny * Y[c] + nz * zc > 0, -s, s)
+    N = torch.zeros(B, 3, h, w, dtype=depth.dtype, device=depth.device)
+    N[:, :, 1:-1, 1:-1] = torch.stack([nx * s, ny * s, nz * s], 1)
+    return P, N
+
+
+def _as_tuple(x, n: int, name: str) -> tuple:
+    if isinstance(x, (int, float)):
+        return (x,) * n
+    x = tuple(x)
+    if len(x) != n:
+        raise ValueError(f"{name} must have one entry per pyramid level ({n}), got {len(x)}")
+    return x
+
+
+def icp_register(
+    depth_a: Tensor,
+    depth_b: Tensor,
+    K: Tensor,
+    init: Tensor | None = None,
+    *,
+    n_levels: int = 3,
+    finest_level: int = 2,
+    iterations: Sequence[int] = (3, 6, 8),
+    d_max: Sequence[float] = (0.05, 0.1, 0.2),
+    alpha_th: float = 30.0,
+    huber_delta: float = 0.003,
+    jump_th: float = 0.05,
+    z_max: float = 5.0,
+    pyramid_first: str = "subsample",
+    eps: float = 1e-6,
+    damping: float = 1e-6,
+    min_corr: int = 30,
+    degenerate_th: float = 1e-3,
+    depth_weight_pow: float = 4.0,
+    huber_scaled: bool = True,
+) -> RegistrationResult:
+    """Point-to-plane ICP with projective association on a depth pyramid, batched over pairs.
+
+    Args:
+        depth_a: ``(B, 1, H, W)`` target (previous) depth, metres, 0 = invalid.
+        depth_b: ``(B, 1, H, W)`` source (current) depth.
+        K: ``(B, 3, 3)`` intrinsics (shared by a and b of a pair).
+        init: optional ``(B, 4, 4)`` initial ``T_ab``.
+        n_levels: pyramid levels used (coarsest = ``finest_level + n_levels - 1``).
+        finest_level: finest level is the input downsampled by ``2**finest_level``
+            (2: 160x120 for 640x480).
+        iterations: Gauss-Newton iterations per level, finest first.
+        d_max: correspondence distance gate per level, finest first (metres; the source's ICP
+            baseline uses 0.2 m).
+        alpha_th: normal compatibility gate, degrees between target normal and rotated source normal.
+        huber_delta: Huber scale of the point-to-plane residual (metres).
+        jump_th: relative depth jump (unitless) that breaks pyramid blocks and normals.
+        z_max: depth beyond which points are ignored (metres; passthrough of the source).
+        pyramid_first: first halving, ``"subsample"`` or ``"mean"`` (see :func:`depth_pyramid`).
+        eps: convergence threshold on the final update ``|xi|`` (rad / m).
+        damping: Levenberg damping added to the 6x6 normal equations (relative to their trace).
+        min_corr: fewer correspondences than this -> no update (and ``degenerate``).
+        degenerate_th: smallest / largest eigenvalue of the (depth-scaled) 6x6 information
+            matrix below which the pair is ``degenerate`` (result = ``init``).
+        depth_weight_pow: residuals are weighted by ``z^-depth_weight_pow`` (inverse variance of
+            a depth noise growing like ``z^(pow/2)``; structured light: ``sigma ~ z^2`` -> 4; 0 = off).
+        huber_scaled: scale ``huber_delta`` with the same noise model (``delta * z^(pow/2)``).
+
+    Returns:
+        :class:`RegistrationResult` (``n_info``: valid source points at the finest level).
+    """
+    B, _, H, W = depth_a.shape
+    dt, dev = depth_a.dtype, depth_a.device
+    iterations = _as_tuple(iterations, n_levels, "iterations")
+    d_max = _as_tuple(d_max, n_levels, "d_max")
+    if not 0 <= alpha_th < 90:
+        raise ValueError(f"alpha_th must be in [0, 90) degrees, got {alpha_th}")
+    eye = torch.eye(4, dtype=dt, device=dev).expand(B, 4, 4)
+    T0 = eye.clone() if init is None else init.to(dt)
+    T = T0
+    # finest level of both batches; consecutive-pair batches (b[k] == a[k+1], as in odometry)
+    # share one pyramid and one set of normal maps.
+    fa, Kf = _finest_level(depth_a, K, finest_level, pyramid_first, jump_th)
+    fb, _ = _finest_level(depth_b, K, finest_level, pyramid_first, jump_th)
+    if z_max is not None and z_max > 0:  # passthrough
+        fa = torch.where(fa <= z_max, fa, torch.zeros_like(fa))
+        fb = torch.where(fb <= z_max, fb, torch.zeros_like(fb))
+    shared = B > 1 and not depth_a.requires_grad and not depth_b.requires_grad and torch.equal(fb[:-1], fa[1:]) \
+        and torch.equal(K[1:], K[:-1])
+    if shared:
+        pyr_u = depth_pyramid(torch.cat([fa[:1], fb]), torch.cat([Kf[:1], Kf]), n_levels, 0, jump_th, "mean")
+    else:
+        pyr_a = depth_pyramid(fa, Kf, n_levels, 0, jump_th, "mean")
+        pyr_b = depth_pyramid(fb, Kf, n_levels, 0, jump_th, "mean")
+    cos_th = math.cos(math.radians(alpha_th))
+    n_iter = torch.zeros(B, dtype=torch.int64, device=dev)
+    last_step = torch.full((B,), float("inf"), dtype=dt, device=dev)
+    n_corr = torch.zeros(B, dtype=torch.int64, device=dev)
+    rmse = torch.zeros(B, dtype=dt, device=dev)
+    Hm = torch.zeros(B, 6, 6, dtype=dt, device=dev)
+    n_src = torch.zeros(B, dtype=torch.int64, device=dev)
+    I6 = torch.eye(6, dtype=dt, device=dev)
+    last_level = min((li for li in range(n_levels) if iterations[li] > 0), default=0)
+    for li in reversed(range(n_levels)):
+        if iterations[li] <= 0:
+            continue
+        if shared:
+            du, Kl = pyr_u[li]
+            Pu, Nu = vertex_normal_maps(du, Kl, jump_th)
+            Kl = Kl[1:]
+            Pa, Na, Pb, Nb = Pu[:-1], Nu[:-1], Pu[1:], Nu[1:]
+        else:
+            (da, Kl), (db, _) = pyr_a[li], pyr_b[li]
+            Pa, Na = vertex_normal_maps(da, Kl, jump_th)
+            Pb, Nb = vertex_normal_maps(db, Kl, jump_th)
+        h, w = Pa.shape[-2:]
+        # target (B,6,h*w); its 1-pixel border and invalid pixels have n = 0, so points projected
+        # outside (clamped onto the border) and invalid source points (n_b = 0) fail the normal gate.
+        tgt = torch.cat([Pa, Na], 1).reshape(B, 6, -1)
+        Pb = Pb.reshape(B, 3, -1)
+        Nb = Nb.reshape(B, 3, -1)
+        if li == last_level:
+            n_src = (Nb[:, 2] != 0).sum(1)
+        fx, fy = Kl[:, 0, 0, None], Kl[:, 1, 1, None]
+        cx, cy = Kl[:, 0, 2, None], Kl[:, 1, 2, None]
+        dm2 = d_max[li] ** 2
+        Np = Pb.shape[-1]
+        J = torch.empty(B, 6, Np, dtype=dt, device=dev)
+        for it in range(iterations[li]):
+            R, t = T[:, :3, :3], T[:, :3, 3:]
+            p = torch.baddbmm(t, R, Pb)
+            nbr = R @ Nb
+            px, py, pz = p.unbind(1)
+            iz = 1 / pz.clamp_min(1e-6)
+            u = torch.round(torch.addcmul(cx, px * iz, fx)).clamp_(0, w - 1)
+            v = torch.round(torch.addcmul(cy, py * iz, fy)).clamp_(0, h - 1)
+            idx = torch.addcmul(u, v, torch.full_like(v, float(w))).long()
+            g6 = tgt.gather(2, idx[:, None].expand(-1, 6, -1))
+            q, n = g6[:, :3], g6[:, 3:]
+            diff = p - q
+            r = (n * diff).sum(1)
+            m = ((diff * diff).sum(1) < dm2) & ((n * nbr).sum(1) > cos_th)
+            ar = r.abs()
+            if depth_weight_pow:
+                zq = q[:, 2].clamp_min(0.3)
+                sig = zq * zq if depth_weight_pow == 4 else zq ** (depth_weight_pow / 2)  # noise scale vs 1 m
+                if huber_scaled:  # w = (delta/max(|r|,delta)) / sig^2 with delta = huber_delta * sig
+                    wgt = huber_delta / (sig * torch.maximum(ar, huber_delta * sig))
+                else:
+                    wgt = huber_delta / (sig * sig * ar.clamp_min(huber_delta))
+            else:
+                wgt = huber_delta / ar.clamp_min(huber_delta)
+            wgt = torch.where(m, wgt, torch.zeros_like(wgt))
+            nx, ny, nz = n.unbind(1)
+            torch.mul(py, nz, out=J[:, 0]).addcmul_(pz, ny, value=-1)
+            torch.mul(pz, nx, out=J[:, 1]).addcmul_(px, nz, value=-1)
+            torch.mul(px, ny, out=J[:, 2]).addcmul_(py, nx, value=-1)
+            J[:, 3:] = n
+            Jw = J * wgt[:, None]
+            Hm = Jw @ J.transpose(1, 2)
+            g = Jw @ r[..., None]
+            cnt = m.sum(1)
+            tr = Hm.diagonal(dim1=1, dim2=2).sum(-1).clamp_min(1e-12)
+            xi = -torch.linalg.solve(Hm + (damping * tr)[:, None, None] * I6, g)[..., 0]
+            good = cnt >= min_corr
+            xi = torch.where(good[:, None], xi, torch.zeros_like(xi))
+            T = se3_exp(xi) @ T
+            last_step = xi.detach().norm(dim=1)
+            n_iter = n_iter + 1
+            n_corr = cnt
+            if li == last_level and it == iterations[li] - 1:
+                rmse = torch.sqrt((r * r * m).sum(1) / cnt.clamp_min(1))
+    # degeneracy from the finest level's information matrix (rotation block scaled by depth)
+    with torch.no_grad():
+        zbar = (fa.sum((1, 2, 3)) / (fa > 0).sum((1, 2, 3)).clamp_min(1)).clamp_min(0.1)
+        S = torch.ones(B, 6, dtype=dt, device=dev)
+        S[:, :3] = 1 / zbar[:, None]
+        Hs = Hm.detach() * S[:, :, None] * S[:, None, :]
+        ev = torch.linalg.eigvalsh(Hs)
+        ratio = ev[:, 0] / ev[:, -1].clamp_min(1e-30)
+        degenerate = (n_corr < min_corr) | (ratio < degenerate_th) | ~torch.isfinite(T).all(-1).all(-1)
+    T = torch.where(degenerate[:, None, None], T0, T)
+    converged = (last_step < eps) & ~degenerate
+    return RegistrationResult(T_ab=T, n_info=n_src, n_corr=n_corr, iterations=n_iter, converged=converged, degenerate=degenerate, rmse=rmse)
