@@ -27,7 +27,7 @@ from env3d_torch import data_root, unproject  # noqa: E402
 from env3d_torch.data import readers  # noqa: E402
 from env3d_torch.data.tum import TumSequence, associate, read_file_list  # noqa: E402
 from env3d_torch.eval import (  # noqa: E402
-    absolute_trajectory_error, e_abs, e_rel, hoover_compare, relative_pose_error,
+    absolute_trajectory_error, e_abs, e_rel, hoover_angle_error, hoover_compare, relative_pose_error,
 )
 
 
@@ -114,6 +114,8 @@ def main() -> int:
             S[S == ids[1]] = ids[0]
             S[rng.random(S.shape) < 0.05] = -1
             S[200:260, 100:180] = 900
+            ang = hoover_angle_error(P[b], G, S, T=0.8)
+            tot.setdefault("degraded_angle", []).append((ang["mean_deg"], ang["pairs"]))
             for name, seg in (("perfect", G), ("degraded", S)):
                 ours = hoover_compare(G, seg, T=0.8)
                 for k in ("gt_regions", "correct", "over", "under", "missed", "noise"):
@@ -121,10 +123,15 @@ def main() -> int:
                 if common is not None:
                     ref = common.hoover_compare(G, seg, T=0.8)
                     agree &= all(ref[k] == ours[k] for k in ref)
-        res["hoover_abw"] = dict(tot, agrees_with_checks=bool(agree) if common is not None else None)
+        angs = tot.pop("degraded_angle")
+        npairs = sum(p for _, p in angs)
+        mean_ang = sum(a * p for a, p in angs) / max(npairs, 1)
+        res["hoover_abw"] = dict(tot, degraded_angle_error_deg=mean_ang, degraded_angle_pairs=npairs,
+                                 agrees_with_checks=bool(agree) if common is not None else None)
         rows.append(("Hoover ABW 0-14 T=0.8 (GT as seg)", f"{tot['perfect']['correct']}/{tot['perfect']['gt_regions']} correct"))
         rows.append(("Hoover ABW 0-14 T=0.8 (degraded)", ", ".join(f"{k} {v}" for k, v in tot["degraded"].items())
-                     + f"; identical to checks/common.py: {agree if common is not None else 'n/a'}"))
+                     + f"; identical to checks/common.py: {agree if common is not None else 'n/a'}; "
+                     f"angle error {mean_ang:.2f} deg over {npairs} adjacent correct pairs"))
 
     o3d_dir = data / "open3d_rgbd"
     if (o3d_dir / "odometry.log").is_file():
