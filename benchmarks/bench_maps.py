@@ -84,22 +84,25 @@ def gk_insert_times(sizes=(10, 100, 500), repeats: int = 15) -> list[dict]:
         def ins(seg):
             gm.timings.update(candidates=0.0, clip=0.0, n=0, total=0.0)
             t0 = time.perf_counter()
+            c0 = time.process_time()
             ids = gm.insert([seg], I4)
+            c = time.process_time() - c0
             t = time.perf_counter() - t0
-            return t, gm.timings["candidates"], gm.timings["clip"], ids[0]
+            return t, gm.timings["candidates"], gm.timings["clip"], c, ids[0]
 
         res = {"merge": [], "new": []}
         for _ in range(repeats):
-            res["merge"].append(ins(merge_seg)[:3])
+            res["merge"].append(ins(merge_seg)[:4])
             t = ins(far)
-            res["new"].append(t[:3])
-            gm.delete(t[3])  # keep the map size
+            res["new"].append(t[:4])
+            gm.delete(t[4])  # keep the map size
         row = {"entries": len(gm)}
         for k, v in res.items():
             arr = np.array(v) * 1e3
             row[f"{k}_ms"] = float(np.median(arr[:, 0]))
             row[f"{k}_candidates_ms"] = float(np.median(arr[:, 1]))
             row[f"{k}_clip_ms"] = float(np.median(arr[:, 2]))
+            row[f"{k}_cpu_ms"] = float(np.median(arr[:, 3]))
         rows.append(row)
     return rows
 
@@ -148,19 +151,25 @@ def main(argv=None) -> dict:
     ap.add_argument("--sizes", type=int, nargs="+", default=[10, 100, 500])
     ap.add_argument("--out", default=str(ROOT / "benchmarks/results/maps.json"))
     a = ap.parse_args(argv)
-    torch.set_num_threads(max(1, torch.get_num_threads()))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny tensors: threads only add overhead on the shared CPU
     gk = gk_insert_times(a.sizes, a.repeats)
-    pk = pk_times(max(3, a.repeats // 2))
+    pk = {f"threads_{n}": None for n in sorted({1, threads})}
+    for n in sorted({1, threads}):
+        torch.set_num_threads(n)
+        pk[f"threads_{n}"] = pk_times(max(3, a.repeats // 2))
+    torch.set_num_threads(threads)
     print("GK insertion per segment (ms, median)")
-    print(f"{'entries':>8} {'merge':>8} {'cand.':>8} {'clip':>8} {'new':>8} {'cand.':>8}")
+    print(f"{'entries':>8} {'merge':>8} {'cand.':>8} {'clip':>8} {'cpu':>8} {'new':>8} {'cand.':>8} {'cpu':>8}")
     for r in gk:
-        print(f"{r['entries']:>8} {r['merge_ms']:>8.3f} {r['merge_candidates_ms']:>8.3f} {r['merge_clip_ms']:>8.3f} "
-              f"{r['new_ms']:>8.3f} {r['new_candidates_ms']:>8.3f}")
-    print("\nPK per 640x480 frame (ms, median)")
-    for k, v in pk.items():
-        print(f"  {k:32s} {v:10.2f}" if isinstance(v, float) else f"  {k:32s} {v:10d}")
-    out = {"gk_insert": gk, "pk": pk, "torch_threads": torch.get_num_threads(),
-           "note": "shared 2-core CPU: timings noisy (2-4x pessimistic)"}
+        print(f"{r['entries']:>8} {r['merge_ms']:>8.3f} {r['merge_candidates_ms']:>8.3f} {r['merge_clip_ms']:>8.3f} {r['merge_cpu_ms']:>8.3f} "
+              f"{r['new_ms']:>8.3f} {r['new_candidates_ms']:>8.3f} {r['new_cpu_ms']:>8.3f}")
+    for name, d in pk.items():
+        print(f"\nPK per 640x480 frame (ms, median), torch {name}")
+        for k, v in d.items():
+            print(f"  {k:32s} {v:10.2f}" if isinstance(v, float) else f"  {k:32s} {v:10d}")
+    out = {"gk_insert": gk, "pk": pk, "gk_torch_threads": 1,
+           "note": "shared 2-core CPU: wall timings noisy (2-4x pessimistic); *_cpu_ms = process CPU time"}
     p = pathlib.Path(a.out)
     p.parent.mkdir(parents=True, exist_ok=True)
     p.write_text(json.dumps(out, indent=2))

@@ -288,7 +288,7 @@ def render_png(
     m: GeometricMap,
     path,
     size: tuple[int, int] = (960, 720),
-    view: Sequence[float] = (0.5, 0.8, 1.0),
+    view: Sequence[float] = (0.4, -0.8, -1.0),
     up: Sequence[float] = (0.0, -1.0, 0.0),
     labels: bool = True,
 ) -> pathlib.Path:
@@ -297,7 +297,8 @@ def render_png(
     Args:
         path: output file.
         size: ``(width, height)`` pixels.
-        view: direction from the scene towards the viewer (world frame).
+        view: direction from the scene towards the viewer (world frame; the default looks from
+            behind and above a camera-like world: x right, y down, z forward).
         up: world up (drawn upwards in the picture).
         labels: write entry ids at the entry centroids.
     """
