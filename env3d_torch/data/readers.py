@@ -13,7 +13,6 @@ the dataset has:
 from __future__ import annotations
 
 import json
-import math
 import os
 import pathlib
 import re
