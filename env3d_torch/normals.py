@@ -529,8 +529,10 @@ def sym3_eig(C: Tensor, eps: float | None = None) -> tuple[Tensor, Tensor]:
     p1 = a01 * a01 + a02 * a02 + a12 * a12
     p2 = b00 * b00 + b11 * b11 + b22 * b22 + 2 * p1
     p = torch.sqrt((p2 / 6).clamp_min(tiny * tiny))
-    det = (b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02))
-    rr = (det / (2 * p * p * p)).clamp(-1 + 1e-7 if dt == torch.float64 else -1 + 1e-6, 1 - 1e-7 if dt == torch.float64 else 1 - 1e-6)
+    ip = 1.0 / p
+    c00, c11, c22, c01, c02, c12 = b00 * ip, b11 * ip, b22 * ip, a01 * ip, a02 * ip, a12 * ip
+    det = c00 * (c11 * c22 - c12 * c12) - c01 * (c01 * c22 - c12 * c02) + c02 * (c01 * c12 - c11 * c02)
+    rr = (det / 2).clamp(-1 + 1e-7 if dt == torch.float64 else -1 + 1e-6, 1 - 1e-7 if dt == torch.float64 else 1 - 1e-6)
     phi = torch.acos(rr) / 3
     l1 = q + 2 * p * torch.cos(phi)
     l3 = q + 2 * p * torch.cos(phi + 2 * math.pi / 3)
