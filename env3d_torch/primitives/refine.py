@@ -462,6 +462,8 @@ def refine_primitives(
     collinear_th: float = 1e-4,
     min_arc: float = 0.35,
     max_radius: float = 5.0,
+    max_turn: float = 0.5,
+    planar_th: float = 0.1,
     sensor_sigma: float = KINECT_SIGMA,
     max_scale_factor: float = 3.0,
     seed: int = 0,
@@ -497,6 +499,10 @@ def refine_primitives(
         min_arc: cylinders whose points span less than this arc (radians) around the axis are
             degenerate (radius not observable).
         max_radius: refined radii above this (metres) are rejected as degenerate.
+        max_turn: a refined normal / axis turning more than this (radians) from the input is
+            rejected (the fit ran off, e.g. on a segment made of two surfaces).
+        planar_th: planes whose point scatter has ``lambda_min / lambda_mid`` above this (a thin
+            sliver seen edge-on, or not planar) do not determine a normal: degenerate.
         sensor_sigma: noise coefficient of the sensor (m at 1 m depth; Kinect 1.425e-3).
         max_scale_factor: with ``sigma_model="kinect"`` and ``scale=None``, the MAD scale is
             capped at ``max_scale_factor * sensor_sigma`` (a poor start inflates the MAD and lets
@@ -538,6 +544,8 @@ def refine_primitives(
     check_positive(damping, "damping", allow_zero=True)
     check_positive(min_arc, "min_arc", allow_zero=True)
     check_positive(max_radius, "max_radius")
+    check_positive(max_turn, "max_turn")
+    check_positive(planar_th, "planar_th")
     if loss_k is not None:
         check_positive(loss_k, "loss_k")
     check_positive(sensor_sigma, "sensor_sigma")
@@ -578,7 +586,7 @@ def refine_primitives(
         # degeneracy of the point sets (collinear / too few)
         with torch.no_grad():
             _, C = weighted_scatter(pts.detach(), mask=mask)
-            ev = torch.linalg.eigvalsh(C)
+            ev = torch.linalg.eigvalsh(C)  # ascending
             collinear = ev[:, 1] < collinear_th * ev[:, 2].clamp_min(1e-30)
             few = nfit < min_points
         ok_pts = ~(collinear | few)
@@ -608,7 +616,13 @@ def refine_primitives(
             n_r, d_r, info = refine_planes(P_pts, P_mask, n0, d0, act, iterations=iterations, mode=mode, loss=loss,
                                            loss_k=loss_k, scale=scale, sigma_model=sigma_model, lr=lr, damping=damping, tol=tol,
                                            scale_cap=scale_cap)
-            good = act & torch.isfinite(n_r).all(-1) & torch.isfinite(d_r)
+            with torch.no_grad():
+                # thick point sets (lambda_min / lambda_mid large: a sliver seen edge-on, or not a plane)
+                # do not determine a normal; a refined normal turning far from the input means the fit
+                # ran off (e.g. a segment made of two surfaces): keep the input in both cases
+                thick = ev[:SP, 0] > planar_th * ev[:SP, 1].clamp_min(1e-30)
+                turn = torch.acos((n_r.detach() * n0.detach()).sum(-1).abs().clamp(max=1.0))
+            good = act & ~thick & (turn <= max_turn) & torch.isfinite(n_r).all(-1) & torch.isfinite(d_r)
             results_p = (n_r, d_r, info, good, act)
         if S - SP:
             segc = [segmentation[b].segments[i] for b, i in cyls]
@@ -640,8 +654,11 @@ def refine_primitives(
             a_r, o_r, R_r, info = refine_cylinders(C_pts, C_mask, a0, o0, r0, act, iterations=iterations, mode=mode,
                                                    loss=loss, loss_k=loss_k, scale=scale, sigma_model=sigma_model,
                                                    lr=lr, damping=damping, tol=tol, scale_cap=scale_cap)
+            with torch.no_grad():
+                turn = torch.acos((a_r.detach() * a0.detach()).sum(-1).abs().clamp(max=1.0))
+                arc_r = angular_coverage(C_pts.detach(), a_r.detach(), o_r.detach(), C_mask)
             good = (act & torch.isfinite(a_r).all(-1) & torch.isfinite(o_r).all(-1) & torch.isfinite(R_r)
-                    & (R_r > 0) & (R_r < max_radius))
+                    & (R_r > 0) & (R_r < max_radius) & (turn <= max_turn) & (arc_r >= min_arc))
             # heights over all pixels of each cylinder segment (full resolution, differentiable)
             sel = pix[:, 0] >= SP
             cs, cp = pix[sel, 0] - SP, pix[sel, 1]
