@@ -27,10 +27,17 @@ __all__ = [
 ]
 
 _EPS_T = 1e-6  # minimum ray parameter (m) counted as a hit in front of the camera
+_CHUNK_PIXELS = 1 << 19  # render() works on at most this many rays at once (whole frames)
 _F64 = torch.float64
 
 
 # --------------------------------------------------------------------------- small helpers
+def _vnorm(x: Tensor, dim: int, keepdim: bool = False) -> Tensor:
+    """Euclidean norm along ``dim`` (sqrt of a sum of squares: much faster than ``linalg.vector_norm``
+    over the channel dim of ``(B,3,H,W)`` on CPU)."""
+    return torch.sqrt((x * x).sum(dim, keepdim=keepdim))
+
+
 def default_K(H: int = 480, W: int = 640, dtype: torch.dtype = torch.float32) -> Tensor:
     """Kinect intrinsics 525/525/319.5/239.5 for 640x480, scaled to ``H x W``.
 
@@ -262,7 +269,7 @@ class Rect(_Primitive):
         q = p - c
         a = (q @ u).clamp(-s[0] / 2, s[0] / 2)
         b = (q @ v).clamp(-s[1] / 2, s[1] / 2)
-        return (q - a[:, None] * u - b[:, None] * v).norm(dim=1)
+        return _vnorm(q - a[:, None] * u - b[:, None] * v, 1)
 
     def _surfaces(self):
         return [(0, SurfaceClass.PLANE, {"normal": self.normal, "d": float(-(self.normal @ self.center)),
@@ -340,7 +347,7 @@ class Box(_Primitive):
         ax_oh = F.one_hot(axis, 3).bool()
         face_coord = (sign[:, None] * h.expand_as(q))
         qc = torch.where(ax_oh, face_coord, qc)
-        return (q - qc).norm(dim=1)
+        return _vnorm(q - qc, 1)
 
     def _hull(self):
         h = self.size / 2
@@ -432,7 +439,7 @@ class Cylinder(_Primitive):
         b, a = self.base_center.to(p.device), self.axis.to(p.device)
         q = p - b
         radial = q - (q @ a)[:, None] * a
-        rn = radial.norm(dim=1, keepdim=True).clamp_min(1e-300)
+        rn = _vnorm(radial, 1, True).clamp_min(1e-300)
         side = radial / rn
         axn = a.expand_as(p)
         return torch.where((face == 0)[:, None], side, axn)
@@ -442,7 +449,7 @@ class Cylinder(_Primitive):
         r, hgt = self.radius, self.height
         q = p - b
         s = q @ a
-        rho = (q - s[:, None] * a).norm(dim=1)
+        rho = _vnorm(q - s[:, None] * a, 1)
         # side: radial offset and overshoot beyond the height range
         ds = torch.sqrt((rho - r) ** 2 + (torch.clamp(-s, min=0) + torch.clamp(s - hgt, min=0)) ** 2)
         # caps: disk at s=0 (face 1) or s=h (face 2)
@@ -496,10 +503,10 @@ class Sphere(_Primitive):
 
     def _normals(self, p, face):
         q = p - self.center.to(p.device)
-        return q / q.norm(dim=1, keepdim=True).clamp_min(1e-300)
+        return q / _vnorm(q, 1, True).clamp_min(1e-300)
 
     def _distance(self, p, face):
-        return ((p - self.center.to(p.device)).norm(dim=1) - self.radius).abs()
+        return (_vnorm(p - self.center.to(p.device), 1) - self.radius).abs()
 
     def _surfaces(self):
         return [(0, SurfaceClass.SPHERE, {"center": self.center, "radius": self.radius}, "sphere")]
@@ -776,6 +783,11 @@ def _render(scene, T_wc, K, H, W, band_px, crease_tol_px, shade, dtype, device) 
         raise ValueError("K must be finite with positive focal lengths")
     Kt = Kt.contiguous()
     T = T.contiguous()
+    chunk = max(1, _CHUNK_PIXELS // (H * W))
+    if B > chunk:  # large batches: render in chunks (the temporaries of a whole batch thrash the cache)
+        parts = [_render(scene, T[s: s + chunk], Kt[s: s + chunk], H, W, band_px, crease_tol_px, shade, dtype, device)
+                 for s in range(0, B, chunk)]
+        return _cat_rendered(parts)
 
     N = H * W
     rays_c = pixel_rays(Kt, H, W).reshape(B, 3, N)  # float64, z = 1
@@ -826,7 +838,7 @@ def _render(scene, T_wc, K, H, W, band_px, crease_tol_px, shade, dtype, device) 
     nc = (Rwc.transpose(1, 2) @ nw.reshape(B, N, 3).transpose(1, 2)).reshape(B, 3, H, W)
     flip = (nc * pts64).sum(1, keepdim=True) > 0
     nc = torch.where(flip, -nc, nc)
-    nc = nc / nc.norm(dim=1, keepdim=True).clamp_min(1e-300)
+    nc = nc / _vnorm(nc, 1, True).clamp_min(1e-300)
     valid = hit.reshape(B, 1, H, W)
     nc = torch.where(valid, nc, torch.zeros_like(nc))
 
@@ -852,7 +864,7 @@ def _render(scene, T_wc, K, H, W, band_px, crease_tol_px, shade, dtype, device) 
                                  depth64[:, 0], Kt, cls_img, band_px, crease_tol_px)
 
     # colour and reflectivity
-    cosi = (-(nc * pts64).sum(1, keepdim=True) / pts64.norm(dim=1, keepdim=True).clamp_min(1e-300)).abs()
+    cosi = (-(nc * pts64).sum(1, keepdim=True) / _vnorm(pts64, 1, True).clamp_min(1e-300)).abs()
     col = colors[safe].permute(0, 3, 1, 2)
     if shade:
         col = col * (0.35 + 0.65 * cosi)
@@ -884,6 +896,17 @@ def _render(scene, T_wc, K, H, W, band_px, crease_tol_px, shade, dtype, device) 
 
 
 render_scene = render
+
+
+def _cat_rendered(parts: list) -> Rendered:
+    cat = lambda name: None if getattr(parts[0], name) is None else torch.cat([getattr(p, name) for p in parts])  # noqa: E731
+    inst = []
+    for p in parts:
+        inst += p.instances
+    return Rendered(depth=cat("depth"), valid=cat("valid"), instance=cat("instance"), group=cat("group"),
+                    surface_class=cat("surface_class"), normals=cat("normals"), points=cat("points"), K=cat("K"),
+                    T_wc=cat("T_wc"), instances=inst, color=cat("color"), reflectivity=cat("reflectivity"),
+                    amplitude=cat("amplitude"), timestamps=cat("timestamps"))
 
 
 def _screen_windows(scene: Scene, T: Tensor, K: Tensor, H: int, W: int) -> list:

@@ -12,6 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from .scene import _vnorm
 from .._checks import check_depth, check_float, check_int, check_K, check_positive, check_shape
 
 __all__ = ["structured_light_noise", "tof_sensor", "KINECT_SIGMA_COEF"]
@@ -126,7 +127,7 @@ def structured_light_noise(
 
             points = unproject_depth(depth, K)
         p = points.to(depth.dtype)
-        cosi = -(normals.to(depth.dtype) * p).sum(1, keepdim=True) / p.norm(dim=1, keepdim=True).clamp_min(1e-12)
+        cosi = -(normals.to(depth.dtype) * p).sum(1, keepdim=True) / _vnorm(p, 1, True).clamp_min(1e-12)
         hole |= cosi.abs() < math.cos(math.radians(grazing_deg))
     # projector shadows: a pixel is lit iff no pixel to its right in the row maps to a smaller projector column
     if baseline is not None:
@@ -211,7 +212,7 @@ def tof_sensor(
     valid = z > 0
     p = rendered.points.to(dt)
     n = rendered.normals.to(dt)
-    rng_ = p.norm(dim=1, keepdim=True)  # range along the ray
+    rng_ = _vnorm(p, 1, True)  # range along the ray
     scale = torch.where(valid, rng_ / z.clamp_min(1e-12), torch.ones_like(z))  # range per unit depth
     refl = rendered.reflectivity if getattr(rendered, "reflectivity", None) is not None else valid.to(dt)
     cosi = (-(n * p).sum(1, keepdim=True) / rng_.clamp_min(1e-12)).abs()
