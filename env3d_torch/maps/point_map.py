@@ -202,31 +202,36 @@ class PointMap:
         T = _as_poses(T_wc, pts.shape[0])
         B = pts.shape[0]
         flat = pts.detach().reshape(B, 3, -1)
+        HW = flat.shape[2]
         v = valid.reshape(B, -1) & ((flat * flat).sum(1) < self.max_range**2) & torch.isfinite(flat).all(1)
-        bidx = torch.nonzero(v)  # (M, 2): frame, pixel
-        pc = flat.permute(0, 2, 1)[v].to(torch.float64)  # (M, 3) camera points
-        Tm = T.to(pc.device)[bidx[:, 0]] if B > 1 else T.to(pc.device).expand(1, 4, 4)
+        idx = torch.nonzero(v.reshape(-1)).flatten()  # frame * HW + pixel
+        pc = flat.transpose(1, 2).reshape(-1, 3).index_select(0, idx).to(torch.float64)  # (M, 3) camera points
+        Tt = T.to(pc.device)
         if B > 1:
+            Tm = Tt.index_select(0, idx // HW)
             P = (Tm[:, :3, :3] @ pc[:, :, None])[:, :, 0] + Tm[:, :3, 3]
         else:
-            P = pc @ Tm[0, :3, :3].T + Tm[0, :3, 3]
+            P = torch.addmm(Tt[0, :3, 3], pc, Tt[0, :3, :3].T)
         C = None
         if colors is not None:
             check_float(colors, "colors")
             if colors.dim() != 4 or colors.shape[0] != B or colors.shape[1] != 3 or colors.shape[2:] != pts.shape[2:]:
                 raise ValueError(f"colors must have shape {(B, 3) + tuple(pts.shape[2:])}, got {tuple(colors.shape)}")
-            C = colors.detach().reshape(B, 3, -1).transpose(1, 2)[v]
-        return self._add(P, C)
+            C = colors.detach().reshape(B, 3, -1).transpose(1, 2).reshape(-1, 3).index_select(0, idx)
+        return self._add(P, C, checked=True)
 
-    def _add(self, P: Tensor, C: Tensor | None) -> int:
+    def _add(self, P: Tensor, C: Tensor | None, checked: bool = False) -> int:
         self.version += 1
         P = P.detach().to(self.device, torch.float64)
-        ok = torch.isfinite(P).all(-1)
         if C is not None:
             C = C.detach().to(self.device, torch.float64)
-            ok &= torch.isfinite(C).all(-1)
-        P = P[ok]
-        C = C[ok] if C is not None else None
+        if not checked or C is not None:
+            ok = torch.isfinite(P).all(-1)
+            if C is not None:
+                ok &= torch.isfinite(C).all(-1)
+            if not bool(ok.all()):
+                P = P[ok]
+                C = C[ok] if C is not None else None
         if P.shape[0] == 0:
             return self.version
         keys = _keys_of(P, self.voxel)
@@ -251,17 +256,19 @@ class PointMap:
         else:
             found = torch.zeros_like(uk, dtype=torch.bool)
             posc = torch.zeros_like(uk)
-        if bool(found.any()):
-            i = posc[found]
-            self._count[i] += cnt[found]
-            self._sum[i] += s[found]
-            self._csum[i] += cs[found]
-            self._ccount[i] += cc[found]
-            self._miss[i] = 0
-        new = ~found
-        if bool(new.any()):
+        fidx = torch.nonzero(found).flatten()
+        if fidx.numel():
+            i = posc.index_select(0, fidx)
+            self._count.index_add_(0, i, cnt.index_select(0, fidx))
+            self._sum.index_add_(0, i, s.index_select(0, fidx))
+            self._csum.index_add_(0, i, cs.index_select(0, fidx))
+            self._ccount.index_add_(0, i, cc.index_select(0, fidx))
+            self._miss.index_fill_(0, i, 0)
+        nidx = torch.nonzero(~found).flatten()
+        if nidx.numel():
             # merge two sorted key lists without a full sort: final slots from searchsorted
-            nk = uk[new]
+            nk = uk.index_select(0, nidx)
+            cnt, s, cs, cc = (x.index_select(0, nidx) for x in (cnt, s, cs, cc))
             m = nk.shape[0]
             dev = nk.device
             slot_new = torch.searchsorted(self._keys, nk) + torch.arange(m, device=dev)
@@ -274,10 +281,10 @@ class PointMap:
                 return out
 
             self._keys = merged(self._keys, nk)
-            self._count = merged(self._count, cnt[new])
-            self._sum = merged(self._sum, s[new])
-            self._csum = merged(self._csum, cs[new])
-            self._ccount = merged(self._ccount, cc[new])
+            self._count = merged(self._count, cnt)
+            self._sum = merged(self._sum, s)
+            self._csum = merged(self._csum, cs)
+            self._ccount = merged(self._ccount, cc)
             self._miss = merged(self._miss, torch.zeros_like(nk))
             self._born = merged(self._born, torch.full_like(nk, self.version))
 
