@@ -199,6 +199,23 @@ def test_ate_gradcheck():
     assert torch.autograd.gradcheck(lambda e: absolute_trajectory_error(gt, e).errors.sum(), (est,))
 
 
+def test_evaluate_tum_files(tmp_path):
+    from env3d_torch.data.tum import write_tum_trajectory
+    from env3d_torch.eval import evaluate_tum_files
+
+    gt = np.stack([pose(2 * k, (0.1 * k, 0, 0)) for k in range(40)])
+    ts = np.arange(40) / 10.0
+    write_tum_trajectory(tmp_path / "gt.txt", ts, gt)
+    est = gt.copy()
+    est[:, 1, 3] += 0.05                  # constant offset: ATE 0 after alignment, RPE 0
+    write_tum_trajectory(tmp_path / "est.txt", ts[::2] + 0.004, est[::2])  # every 2nd pose, 4 ms late
+    r = evaluate_tum_files(tmp_path / "gt.txt", tmp_path / "est.txt")
+    assert r["pairs"] == 20 and r["ate_rmse"] < 1e-6 and r["rpe_trans_mean"] < 1e-6 and r["e_abs_t"] < 1e-6
+    assert r["rpe_per_second_pairs"] > 0
+    with pytest.raises(ValueError, match="associate"):
+        evaluate_tum_files(tmp_path / "gt.txt", tmp_path / "est.txt", offset=5.0)
+
+
 def test_chain_relative():
     rel = np.stack([pose(90, (1, 0, 0)), pose(0, (1, 0, 0))])
     P = chain_relative(rel)

@@ -509,13 +509,14 @@ class TumSequence:
         fr.meta.update(sequence=self.path.name, indices=list(idx))
         return fr
 
-    def frames(self, start: int = 0, stop: int | None = None, step: int = 1) -> Frames:
+    def frames(self, start: int = 0, stop: int | None = None, step: int = 1, device: Any = None) -> Frames:
         """Frames ``start:stop:step`` as one batch (``depth (B,1,H,W)`` metres, ``K (B,3,3)``, timestamps,
-        colour if ``with_color``). Raises ValueError for an empty selection."""
+        colour if ``with_color``) on ``device`` (default CPU). Raises ValueError for an empty selection."""
         idx = list(range(len(self)))[slice(start, stop, step)]
         if not idx:
             raise ValueError(f"frames({start}, {stop}, {step}) selects no frames of {len(self)}")
-        return self._load(idx)
+        fr = self._load(idx)
+        return fr if device is None else fr.to(device)
 
     def __getitem__(self, i: int) -> Frames:
         """One frame as a batch of 1."""
@@ -526,13 +527,15 @@ class TumSequence:
             raise IndexError(f"frame index {i} out of range for {n} frames")
         return self._load([int(i) % n])
 
-    def batches(self, batch_size: int, start: int = 0, stop: int | None = None, step: int = 1) -> Iterator[Frames]:
-        """Yield consecutive batches of up to ``batch_size`` frames of ``start:stop:step``."""
+    def batches(self, batch_size: int, start: int = 0, stop: int | None = None, step: int = 1,
+                device: Any = None) -> Iterator[Frames]:
+        """Yield consecutive batches of up to ``batch_size`` frames of ``start:stop:step`` (on ``device``)."""
         if isinstance(batch_size, bool) or int(batch_size) != batch_size or batch_size < 1:
             raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
         idx = list(range(len(self)))[slice(start, stop, step)]
         for s in range(0, len(idx), int(batch_size)):
-            yield self._load(idx[s:s + int(batch_size)])
+            fr = self._load(idx[s:s + int(batch_size)])
+            yield fr if device is None else fr.to(device)
 
     def __iter__(self) -> Iterator[Frames]:
         return self.batches(1)

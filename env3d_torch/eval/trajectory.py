@@ -20,7 +20,7 @@ from torch import Tensor
 __all__ = [
     "D_BAR", "error_transform", "e_trans", "e_rot", "rotation_angle", "e_rel", "e_abs",
     "relative_pose_error", "absolute_trajectory_error", "umeyama_alignment", "chain_relative",
-    "RPEResult", "ATEResult",
+    "RPEResult", "ATEResult", "evaluate_tum_files",
 ]
 
 #: ``d_bar`` of (6.25): mean distance of the points from the rotation centre in the source's scenes (m).
@@ -413,3 +413,30 @@ def absolute_trajectory_error(gt: Any, est: Any, with_scale: bool = False, align
     cv = (lambda x: x.detach().cpu().numpy()) if is_np else (lambda x: x)
     return ATEResult(errors=cv(err), rmse=st["rmse"], mean=st["mean"], median=st["median"], std=st["std"],
                      max=st["max"], min=st["min"], R=cv(R), t=cv(t), scale=cv(s), T_align=cv(Ta))
+
+
+def evaluate_tum_files(gt_file: Any, est_file: Any, max_difference: float = 0.02, offset: float = 0.0,
+                       with_scale: bool = False, d_bar: float = D_BAR) -> dict:
+    """Score a TUM trajectory file against a ground-truth file, as TUM's tools do: stamps associated
+    by :func:`~env3d_torch.data.tum.associate` (``|t_est - (t_gt + offset)| < max_difference`` s), then
+    ATE (Umeyama, rigid unless ``with_scale``), RPE per frame pair and per second, and the source's
+    ``e_rel`` / ``e_abs`` (``d_bar`` m). Returns a dict of floats (m, deg) with ``pairs`` (associated
+    poses); ``ValueError`` when fewer than 2 poses associate."""
+    from ..data.tum import associate, read_tum_trajectory
+
+    gt_t, gt_T = read_tum_trajectory(gt_file)
+    es_t, es_T = read_tum_trajectory(est_file)
+    i, j = associate(es_t, gt_t, max_difference, offset)
+    if len(i) < 2:
+        raise ValueError(f"only {len(i)} poses of {est_file} associate with {gt_file} within {max_difference} s")
+    ii, jj = torch.as_tensor(i), torch.as_tensor(j)
+    E, G, ts = es_T.index_select(0, ii), gt_T.index_select(0, jj), es_t.index_select(0, ii)
+    ate = absolute_trajectory_error(G, E, with_scale=with_scale)
+    rpe = relative_pose_error(G, E, timestamps=ts)
+    rps = relative_pose_error(G, E, timestamps=ts, per_second=True)
+    er, ea = e_rel(G, E, d_bar=d_bar), e_abs(G, E, d_bar=d_bar)
+    return dict(pairs=int(len(i)), ate_rmse=ate.rmse, ate_mean=ate.mean, ate_median=ate.median, ate_max=ate.max,
+                rpe_trans_mean=rpe.summary["trans_mean"], rpe_trans_rmse=rpe.summary["trans_rmse"],
+                rpe_rot_deg_mean=rpe.summary["rot_deg_mean"], rpe_per_second_trans_rmse=rps.summary["trans_rmse"],
+                rpe_per_second_rot_deg_rmse=rps.summary["rot_deg_rmse"], rpe_per_second_pairs=rps.summary["pairs"],
+                e_rel_t=er["e_t_mean"], e_rel_r=er["e_r_mean"], e_abs_t=float(ea["e_t"]), e_abs_r=float(ea["e_r"]))
