@@ -4,10 +4,10 @@
 defaults:
   - data: synthetic          # synthetic | tum | ...
   - filters: structured_light  # structured_light | tof | default
-  - normals: default
-  - registration: default
-  - segmentation: default
-  - refine: default
+  - optional normals: default
+  - optional registration: default
+  - optional segmentation: default
+  - optional refine: default
   - map: default
   - pipeline: default
   - tune: default

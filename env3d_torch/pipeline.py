@@ -185,7 +185,10 @@ class Pipeline:
                 with torch.no_grad():
                     for k in range(B):
                         Tk = torch.as_tensor(outs[k].T_wc, dtype=torch.float64)
-                        self.point_map.integrate_frame(frames[k].detach(), Tk)
+                        fk = frames[k].detach()
+                        if self.point_map.num_voxels:
+                            self.point_map.carve(fk.depth, fk.K, Tk)  # dynamic update (A4)
+                        self.point_map.integrate(fk, Tk)
 
         if "segmentation" in self.stages:
             from .segmentation import segment
@@ -207,11 +210,13 @@ class Pipeline:
                         for k in idx:
                             self.geometric_map.insert(outs[k].segmentation.segments, outs[k].T_wc, timestamp=outs[k].timestamp)
         if "transfer" in self.stages and self.geometric_map is not None:
+            from .maps import encode_changes
+
             with self._timed("transfer"):
                 for o in outs:
                     due = self._last_sent_time is None or o.timestamp - self._last_sent_time >= self.transfer_period - 1e-9
                     if due:
-                        blob = self.geometric_map.encode_changes(self._last_sent_version)
+                        blob = encode_changes(self.geometric_map, self._last_sent_version)
                         self._last_sent_version = self.geometric_map.version
                         self._last_sent_time = o.timestamp
                         o.transfer_bytes = len(blob)

@@ -176,7 +176,9 @@ def run_sequence(cfg: DictConfig) -> dict:
     if pipe.geometric_map is not None:
         gm = pipe.geometric_map
         (out / "geometric_map.json").write_text(gm.to_json())
-        blob = gm.encode_changes(0)
+        from .maps import encode_changes
+
+        blob = encode_changes(gm, 0)
         (out / "geometric_map.bin").write_bytes(blob)
         sizes["geometric_map_json"] = (out / "geometric_map.json").stat().st_size
         sizes["geometric_map_bin"] = len(blob)
@@ -185,14 +187,19 @@ def run_sequence(cfg: DictConfig) -> dict:
             gm.render_png(out / "map.png")
         except Exception as e:  # viewer exports are best effort, the JSON is the product
             summary["export_warning"] = f"{type(e).__name__}: {e}"
-        summary["entries_by_class"] = gm.counts_by_class()
+        counts: dict = {}
+        for e in gm.entries:
+            counts[str(e.cls)] = counts.get(str(e.cls), 0) + 1
+        summary["entries_by_class"] = counts
+        summary["geometric_map_entries"] = len(gm)
         summary["transfer_bytes_per_s"] = pipe.transfer_rate()
     summary["sizes_bytes"] = sizes
     if gt is not None and len(gt) >= pipe.n_frames:
         from .eval import absolute_trajectory_error
 
         try:
-            summary["ate"] = absolute_trajectory_error(gt[: pipe.n_frames], np.stack(pipe.poses))
+            a = absolute_trajectory_error(np.asarray(gt[: pipe.n_frames]), np.stack(pipe.poses))
+            summary["ate_m"] = {k: float(getattr(a, k)) for k in ("rmse", "mean", "median", "max")}
         except Exception as e:
             summary["ate_error"] = str(e)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
