@@ -252,14 +252,15 @@ def write_tum_trajectory(path: str | os.PathLike, timestamps: Any, T_wc: Any) ->
 
 
 def nearest_poses(ts: Tensor, gt_ts: Tensor, gt_T: Tensor) -> tuple[Tensor, Tensor]:
-    """Pose of the nearest ground-truth stamp for every ``ts`` (ties: the earlier stamp).
+    """Pose of the nearest ground-truth stamp for every ``ts`` (ties: the later stamp, as the
+    checks' ``interp_pose``).
 
     Returns ``(T (N, 4, 4), |dt| (N,))`` float64."""
     order = torch.argsort(gt_ts)
     g = gt_ts[order]
     i = torch.searchsorted(g, ts).clamp(1, max(g.numel() - 1, 1)) if g.numel() > 1 else torch.zeros_like(ts, dtype=torch.long)
     if g.numel() > 1:
-        left = (ts - g[i - 1]).abs() <= (g[i] - ts).abs()
+        left = (ts - g[i - 1]).abs() < (g[i] - ts).abs()
         i = torch.where(left, i - 1, i)
     idx = order[i]
     return gt_T[idx], (gt_ts[idx] - ts).abs()
