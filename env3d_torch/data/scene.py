@@ -991,16 +991,19 @@ def _crease_labels(scene, inst, group, face, pw, z, K, cls_img, band_px, tol_px)
     if bi.numel() == 0:
         return cls_img
     k = 2 * (band_px - 1) + 1
-    # per-instance seed masks (only instances taking part in a crease)
-    ids = torch.unique(torch.cat([ia, ib]))
-    count = torch.zeros((B, H, W), dtype=torch.int32, device=dev)
-    any_seed = torch.zeros((B, H, W), dtype=torch.bool, device=dev)
+    # one band per crease pair (i, j): its seed pixels on both sides, dilated
     rad = k // 2
-    for i in ids.tolist():
-        sa, sb = ia == i, ib == i
-        bs = torch.cat([bi[sa], bi[sb]])
-        ys = torch.cat([ya[sa], yb[sb]])
-        xs = torch.cat([xa[sa], xb[sb]])
+    lo, hi = torch.minimum(ia, ib), torch.maximum(ia, ib)
+    n_id = int(hi.max()) + 1
+    pair_key = lo * n_id + hi
+    keys = torch.unique(pair_key)
+    any_seed = torch.zeros((B, H, W), dtype=torch.bool, device=dev)
+    deg: dict[int, Tensor] = {}  # instance -> (B,H,W) number of its crease pairs covering a pixel
+    for key in keys.tolist():
+        sel = pair_key == key
+        bs = torch.cat([bi[sel], bi[sel]])
+        ys = torch.cat([ya[sel], yb[sel]])
+        xs = torch.cat([xa[sel], xb[sel]])
         y0, y1 = max(0, int(ys.min()) - rad), min(H, int(ys.max()) + rad + 1)
         x0, x1 = max(0, int(xs.min()) - rad), min(W, int(xs.max()) + rad + 1)
         m = torch.zeros((B, y1 - y0, x1 - x0), dtype=torch.float32, device=dev)
@@ -1008,8 +1011,16 @@ def _crease_labels(scene, inst, group, face, pw, z, K, cls_img, band_px, tol_px)
         if k > 1:
             m = F.max_pool2d(m[:, None], k, stride=1, padding=rad)[:, 0]
         mb = m > 0
-        count[:, y0:y1, x0:x1] += mb.int()
         any_seed[:, y0:y1, x0:x1] |= mb
+        for i in (key // n_id, key % n_id):
+            if i not in deg:
+                deg[i] = torch.zeros((B, H, W), dtype=torch.uint8, device=dev)
+            deg[i][:, y0:y1, x0:x1] += mb.to(torch.uint8)
+    # CORNER: >= 3 instances each in >= 2 crease pairs here (three surfaces meeting pairwise, e.g. a
+    # box corner), not just two parallel creases close together (a thin face between two others)
+    count = torch.zeros((B, H, W), dtype=torch.int32, device=dev)
+    for dm in deg.values():
+        count += (dm >= 2).int()
     valid = inst >= 0
     out = torch.where(any_seed & valid, torch.full_like(cls_img, int(SurfaceClass.EDGE)), cls_img)
     out = torch.where((count >= 3) & valid, torch.full_like(cls_img, int(SurfaceClass.CORNER)), out)
