@@ -226,3 +226,31 @@ def test_config_keys_match_signatures():
             if k in ("device", "dtype", "id_start"):
                 continue
             assert getattr(obj, k) == v
+
+
+def test_hybrid_map_update_and_save(tmp_path: pathlib.Path):
+    import json
+
+    import yaml
+
+    from env3d_torch import Segment, SurfaceClass
+    from env3d_torch.maps import HybridMap
+
+    cfg = yaml.safe_load(pathlib.Path(__file__).resolve().parents[1].joinpath("configs/map/default.yaml").read_text())
+    hm = HybridMap(**cfg)
+    K = K_small()
+    hull = torch.tensor([[-0.5, -0.4, 2.0], [0.5, -0.4, 2.0], [0.5, 0.4, 2.0], [-0.5, 0.4, 2.0]])
+    seg = Segment(id=0, cls=SurfaceClass.PLANE, n_pixels=1200, centroid=torch.tensor([0, 0, 2.0]),
+                  params={"normal": torch.tensor([0, 0, -1.0]), "d": torch.tensor(2.0)}, hull=hull)
+    ids = hm.update(Frames.from_depth(wall_depth(box=(8, 20, 12, 28, 1.0)), K), torch.eye(4, dtype=F64), [seg], 0.0)
+    assert ids == [1] and hm.pk.num_voxels > 0
+    for _ in range(2):
+        hm.update(Frames.from_depth(wall_depth(), K), torch.eye(4, dtype=F64), [seg], 1.0)
+    assert len(hm.gk) == 1 and hm.gk.get(1).n_fusions == 3
+    box = torch.tensor([[0.0125, 0.0125, 1.0], [0.0375, -0.0125, 1.0]], dtype=F64)  # pixel centres on the box
+    assert not hm.pk.occupied(box).any()  # the box was carved
+    paths = hm.save(tmp_path)
+    assert json.loads(paths["geometric_map"].read_text())["entries"][0]["id"] == 1
+    assert all(pathlib.Path(p).stat().st_size > 0 for p in paths.values())
+    with pytest.raises(ValueError, match="frames"):
+        hm.update(Frames.from_depth(torch.ones(2, 1, 4, 4), K_small(4, 4)), torch.eye(4, dtype=F64))
