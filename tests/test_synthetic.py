@@ -405,3 +405,18 @@ def test_screen_window_culling_is_exact(monkeypatch):
     monkeypatch.setattr(S, "_screen_windows", lambda scene, T, K, H, W: [[(0, H, 0, W)] * T.shape[0] for _ in scene.primitives])
     b = render(sc, T_wc=T)
     assert torch.equal(a.depth, b.depth) and torch.equal(a.instance, b.instance) and torch.equal(a.surface_class, b.surface_class)
+
+
+def test_corner_needs_three_pairwise_creases():
+    # a thin panel (2 cm) on a wall, seen obliquely: its side face is a strip between two creases -> EDGE,
+    # CORNER only near the panel's top/bottom vertices where three faces meet
+    wall = Plane((0, 0, 1), -2.0)
+    panel = Box((0.0, 0.0, 1.99), (0.4, 0.4, 0.02))
+    sc = Scene([wall, panel], H=120, W=160, T_wc=look_at((0.9, 0.0, 0.6), (0.0, 0.0, 2.0)))
+    r = render(sc, band_px=3)
+    cls, inst = r.surface_class[0], r.instance[0]
+    rows = (inst >= 1).any(1).nonzero()[:, 0]
+    mid = slice(int(rows.min()) + 8, int(rows.max()) - 8)
+    assert ((cls[mid] == int(SurfaceClass.EDGE)).sum() > 20)
+    assert not (cls[mid] == int(SurfaceClass.CORNER)).any()
+    assert (cls == int(SurfaceClass.CORNER)).any()
