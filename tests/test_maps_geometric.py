@@ -317,6 +317,11 @@ def test_bad_input():
         gm.insert([s], torch.eye(4, dtype=torch.int64))
     with pytest.raises(TypeError, match="segments"):
         gm.insert(["nope"], I4)
+    with pytest.raises(TypeError, match="segments"):
+        gm.insert(s, I4)
+    from env3d_torch import SegmentationResult
+
+    assert gm.insert(SegmentationResult(labels=None, segments=[s]), I4) == [1]
     bad = plane_seg(I4, N_WALL, 2.0, rect_xy(0, 1, 0, 1))
     del bad.params["normal"]
     with pytest.raises(ValueError, match="normal"):

@@ -469,7 +469,8 @@ class GeometricMap:
 
         Args:
             segments: :class:`~env3d_torch.Segment` records in the camera frame (PLANE and
-                CYLINDER are used; other classes and segments without a hull are skipped).
+                CYLINDER are used; other classes and segments without a hull are skipped), or a
+                :class:`~env3d_torch.SegmentationResult`.
             T_wc: ``(4, 4)`` camera-to-world pose (float64 preferred).
             timestamp: seconds.
 
@@ -478,7 +479,14 @@ class GeometricMap:
         """
         import time
 
+        from ..types import SegmentationResult
+
+        if isinstance(segments, SegmentationResult):
+            segments = segments.segments
+        if segments is None or isinstance(segments, (Segment, str, bytes)):
+            raise TypeError(f"segments must be a list of Segment records (or a SegmentationResult), got {type(segments).__name__}")
         segments = list(segments)
+        check_tensor(T_wc, "T_wc")
         check_float(T_wc, "T_wc")
         if T_wc.dim() == 3 and T_wc.shape[0] == 1:
             T_wc = T_wc[0]
