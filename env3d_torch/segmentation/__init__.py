@@ -1,0 +1,145 @@
+"""GRG segmentation of depth frames into planes, cylinders and other segments.
+
+Entry point: :func:`segment` (``env3d_torch.segment``). Stages: :mod:`.cells` (block moments),
+:mod:`.grg` (parallel growing), :mod:`.graph` (segment graph and refinement merges),
+:mod:`.classify` (normal PCA classes, curved surfaces), :mod:`.describe` (records),
+:mod:`.contours` (hull polygons), :mod:`.ransac` (circle / plane fits), :mod:`.reference`
+(sequential Algorithm 9 for small images), :mod:`.baselines` (ERS, Open3D).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Any
+
+import torch
+
+from ..types import SegmentationResult
+from .grg import GRGParams, grg_frames, fast_normals
+
+__all__ = ["segment", "GRGParams", "grg_segment", "DEFAULTS"]
+
+#: keyword arguments of :func:`segment` and their defaults (the hydra group
+#: ``configs/segmentation/default.yaml`` has exactly these keys)
+DEFAULTS: dict[str, Any] = {f.name: f.default for f in dataclasses.fields(GRGParams)}
+DEFAULTS.update({"mode": "full", "hulls": True, "colors": True, "return_normals": False, "eps_px": 1.5, "num_threads": 1})
+
+_INT = {"s_min", "s_min_plane", "cell", "cell_iters", "fill_iters", "seed", "num_threads"}
+_BOOL = {"classify", "hulls", "colors", "return_normals"}
+
+
+def _check(kw: dict) -> dict:
+    for k, v in kw.items():
+        if k not in DEFAULTS:
+            raise TypeError(f"segment() got an unknown keyword argument {k!r}; known: {sorted(DEFAULTS)}")
+        if k == "mode":
+            if v not in ("full", "planes"):
+                raise ValueError(f"mode must be 'full' or 'planes', got {v!r}")
+            continue
+        if k in _BOOL:
+            if not isinstance(v, bool):
+                raise TypeError(f"{k} must be a bool, got {type(v).__name__}")
+            continue
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise TypeError(f"{k} must be a number, got {type(v).__name__}")
+        if k in _INT and int(v) != v:
+            raise TypeError(f"{k} must be an int, got {v!r}")
+        if not math.isfinite(float(v)):
+            raise ValueError(f"{k} must be finite, got {v}")
+    out = dict(DEFAULTS)
+    out.update(kw)
+    lim = {"alpha_th": (0, math.pi), "s_th": (0, 1), "d_th": (-1, 1)}
+    for k, (lo, hi) in lim.items():
+        if not lo <= float(out[k]) <= hi:
+            raise ValueError(f"{k} must lie in [{lo}, {hi}], got {out[k]}")
+    for k in ("k_rms", "k_px", "k_merge", "k_fill", "jump_k", "eps_px", "plane_ratio", "cyl_ratio"):
+        if float(out[k]) <= 0:
+            raise ValueError(f"{k} must be > 0, got {out[k]}")
+    for k in ("sigma_a", "sigma_0", "s_min", "s_min_plane", "cell_iters", "fill_iters", "seed", "num_threads"):
+        if float(out[k]) < 0:
+            raise ValueError(f"{k} must be >= 0, got {out[k]}")
+    if int(out["cell"]) < 2:
+        raise ValueError(f"cell must be >= 2 pixels, got {out['cell']}")
+    if float(out["sigma_a"]) == 0 and float(out["sigma_0"]) == 0:
+        raise ValueError("sigma_a and sigma_0 must not both be 0")
+    for k in _INT:
+        out[k] = int(out[k])
+    return out
+
+
+def grg_segment(points: torch.Tensor, valid: torch.Tensor, K: torch.Tensor, color: torch.Tensor | None = None,
+                **overrides) -> list[SegmentationResult]:
+    """GRG on point images: ``points (B,3,H,W)`` metres, ``valid (B,1,H,W)`` bool, ``K (B,3,3)``,
+    optional ``color (B,3,H,W)``. Same keywords and result as :func:`segment`."""
+    from .._checks import check_points, check_K, check_shape
+    from .describe import describe_frame
+
+    check_points(points)
+    B, _, H, W = points.shape
+    check_shape(valid, "valid", (B, 1, H, W))
+    if valid.dtype != torch.bool:
+        raise TypeError(f"valid must be a bool tensor, got {valid.dtype}")
+    check_K(K, batch=B)
+    o = _check(overrides)
+    fields = {f.name for f in dataclasses.fields(GRGParams)}
+    prm = GRGParams(**{k: v for k, v in o.items() if k in fields})
+    if o["mode"] == "planes":
+        prm.classify = False
+    nt_old = torch.get_num_threads()
+    if o["num_threads"] > 0:
+        # the stages are many small tensor ops: intra-op threading costs more than it gains,
+        # and on a shared CPU it is much slower (measured, docs/results_segmentation.md)
+        torch.set_num_threads(o["num_threads"])
+    try:
+        t0 = time.perf_counter()
+        fs = grg_frames(points, valid, K.to(points.dtype), prm)
+        t1 = time.perf_counter()
+        nrm = fast_normals(points.detach(), valid, max(2, prm.cell // 2))[0] if o["return_normals"] else None
+        out = []
+        for b, f in enumerate(fs):
+            segs = describe_frame(f, points[b], K[b].to(points.dtype), color[b] if (color is not None and o["colors"]) else None,
+                                  hulls=o["hulls"], eps_px=float(o["eps_px"]))
+            meta = dict(f.meta)
+            meta["params"] = {k: o[k] for k in DEFAULTS}
+            out.append(SegmentationResult(labels=f.labels, segments=segs, normals=None if nrm is None else nrm[b], meta=meta))
+        t2 = time.perf_counter()
+    finally:
+        torch.set_num_threads(nt_old)
+    for r in out:
+        r.meta["time_ms"] = {"grg": (t1 - t0) * 1e3 / B, "describe": (t2 - t1) * 1e3 / B}
+    return out
+
+
+def segment(frames, **overrides) -> list[SegmentationResult]:
+    """Segment a batch of depth frames into planes, cylinders and other segments (GRG).
+
+    Args:
+        frames: :class:`env3d_torch.Frames` (depth ``(B,1,H,W)`` metres, ``K (B,3,3)``, optional
+            colour).
+        **overrides: thresholds, see :data:`DEFAULTS` and ``configs/segmentation/default.yaml``:
+            ``alpha_th`` (rad, 0.611) mean-normal angle (6.53); ``s_th`` (share, 0.873) of smooth
+            border pairs for a merge (6.55); ``d_th`` (cosine, 0.9) smooth normal pair (6.54,
+            reference implementation); ``s_min`` (px, 150) minimum segment; ``s_min_plane`` (px, 30)
+            minimum for a verified plane; ``cell`` (px, 8) block size; ``k_rms``/``k_px``/
+            ``k_merge``/``k_fill`` noise multiples; ``sigma_a`` (1/m, 1.425e-3), ``sigma_0`` (m, 2e-4)
+            depth-noise model; ``jump_k`` depth-jump threshold in pixel footprints; ``mode``
+            ("full" | "planes"), ``classify``, ``hulls``, ``colors``, ``return_normals``.
+
+    Returns:
+        one :class:`~env3d_torch.types.SegmentationResult` per frame: ``labels (H,W)`` int64
+        (``-1`` none), ``segments`` (:class:`~env3d_torch.types.Segment`), ``normals`` when
+        requested, ``meta`` (noise scale, timings, parameters).
+
+    Raises:
+        TypeError: ``frames`` is not :class:`Frames`, an unknown keyword, a wrong type.
+        ValueError: a threshold out of range.
+    """
+    from ..frames import Frames
+    from ..camera import unproject
+
+    if not isinstance(frames, Frames):
+        raise TypeError(f"frames must be env3d_torch.Frames, got {type(frames).__name__}")
+    _check(overrides)
+    points = unproject(frames) * frames.valid
+    return grg_segment(points, frames.valid, frames.K, frames.color, **overrides)

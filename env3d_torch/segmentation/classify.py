@@ -1,0 +1,253 @@
+"""Classification of segments by the PCA of their normals (source: Algorithm 9, CLASSIFY), and
+the curved-surface stage of GRG (components no plane explains -> plane / cylinder / other).
+
+Normal scatter ``M = 1/N sum n n^T`` with eigenvalues ``l1 <= l2 <= l3``:
+
+* plane: normals concentrated, ``l2 / l3 < plane_ratio`` (the source's ratios ``l3/l2``, ``l3/l1``
+  above a threshold);
+* cylinder: normals on a great circle, ``l1 / l2 < cyl_ratio``; the axis is the eigenvector of
+  ``l1`` and the circle fit of the points projected along the axis must explain the points within
+  the noise;
+* otherwise other ("complex").
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .cells import sigma_model
+
+__all__ = ["normal_scatter", "classify_normals", "leftovers", "fit_cylinder"]
+
+
+def normal_scatter(normals: Tensor) -> tuple[Tensor, Tensor]:
+    """Eigen-decomposition (ascending) of ``1/N sum n n^T`` for ``normals (N,3)``."""
+    M = normals.T @ normals / max(normals.shape[0], 1)
+    return torch.linalg.eigh(M)
+
+
+def classify_normals(normals: Tensor, plane_ratio: float = 0.02, cyl_ratio: float = 0.25) -> tuple[int, dict]:
+    """Class from the normals' PCA: 0 plane, 1 cylinder, 5 other; plus the eigenvalue ratios."""
+    if normals.shape[0] < 3:
+        return 5, {}
+    lam, _ = normal_scatter(normals)
+    lam = lam.clamp_min(0)
+    r_plane = float(lam[1] / lam[2].clamp_min(1e-12))
+    r_cyl = float(lam[0] / lam[1].clamp_min(1e-12))
+    info = {"ratio_plane": r_plane, "ratio_cyl": r_cyl}
+    if r_plane < plane_ratio:
+        return 0, info
+    if r_cyl < cyl_ratio:
+        return 1, info
+    return 5, info
+
+
+def fit_cylinder(pts: Tensor, normals: Tensor, tol: float, generator: torch.Generator | None = None):
+    """Cylinder from points ``(N,3)`` and their normals ``(M,3)``: axis = smallest-eigenvalue
+    eigenvector of the normals' scatter, radius/origin by RANSAC circle + least squares on the
+    points projected along the axis. Returns ``axis (3,), origin (3,), radius (), inliers (N,)``."""
+    from .ransac import ransac_circle
+
+    lam, vec = normal_scatter(normals)
+    a = vec[:, 0]
+    tmp = torch.tensor([1.0, 0.0, 0.0], dtype=pts.dtype, device=pts.device)
+    if float(a[0].abs()) > 0.9:
+        tmp = torch.tensor([0.0, 1.0, 0.0], dtype=pts.dtype, device=pts.device)
+    e1 = torch.linalg.cross(a, tmp)
+    e1 = e1 / e1.norm()
+    e2 = torch.linalg.cross(a, e1)
+    c0 = pts.mean(0)
+    q = pts - c0
+    xy = torch.stack([q @ e1, q @ e2], -1)
+    cc, r, inl = ransac_circle(xy, tol, generator=generator)
+    o = c0 + cc[0] * e1 + cc[1] * e2
+    return a, o, r, inl
+
+
+def _component_normals(P: Tensor, comp: Tensor, idx: Tensor, H: int, W: int, r: int = 3) -> Tensor:
+    """Normals at pixels ``idx`` of one component from differences over ``r`` pixels inside it."""
+    cid = comp[idx]
+    rr, cc = idx // W, idx % W
+    ok = (cc >= r) & (cc < W - r) & (rr >= r) & (rr < H - r)
+    idx, cid = idx[ok], cid[ok]
+    ok = (comp[idx - r] == cid) & (comp[idx + r] == cid) & (comp[idx - r * W] == cid) & (comp[idx + r * W] == cid)
+    idx = idx[ok]
+    du = P[:, idx + r] - P[:, idx - r]
+    dv = P[:, idx + r * W] - P[:, idx - r * W]
+    n = torch.linalg.cross(dv.T, du.T)
+    n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-20)
+    flip = (n * P[:, idx].T).sum(-1, keepdim=True) > 0
+    return torch.where(flip, -n, n)
+
+
+def _moments(pts: Tensor):
+    return (torch.tensor(float(pts.shape[0]), dtype=torch.float64, device=pts.device), pts.sum(0), pts.T @ pts)
+
+
+def _bin_moments(cid: Tensor, pts: Tensor, R: int):
+    """Per-component counts, sums and raw second moments by bincount (``pts (3,N)`` float64)."""
+    m0 = torch.bincount(cid, minlength=R).to(pts.dtype)
+    m1 = torch.stack([torch.bincount(cid, weights=pts[i], minlength=R) for i in range(3)], -1)
+    m2 = torch.zeros(R, 3, 3, dtype=pts.dtype, device=pts.device)
+    for i in range(3):
+        for j in range(i, 3):
+            v = torch.bincount(cid, weights=pts[i] * pts[j], minlength=R)
+            m2[:, i, j] = v
+            m2[:, j, i] = v
+    return m0, m1, m2
+
+
+def _cyl_residual(pts: Tensor, a: Tensor, o: Tensor, r: Tensor) -> Tensor:
+    q = pts - o
+    al = q @ a
+    w = q - al[:, None] * a
+    return ((w * w) @ torch.ones(3, dtype=w.dtype, device=w.device)).sqrt().sub(r).abs()
+
+
+def leftovers(L: Tensor, P: Tensor, V: Tensor, models, nu: float, sig: Tensor, jump: Tensor, prm, b: int) -> Tensor:
+    """Curved-surface stage on one frame: connected components of unlabelled pixels (cut at depth
+    jumps) become small planes, cylinders or "other" segments (added to ``models``).
+
+    Args:
+        L: ``(H,W)`` labels; P: ``(3,H,W)`` points; V: ``(H,W)`` valid; nu: noise scale;
+        sig, jump: ``(H,W)`` noise bound and depth-jump threshold (m). Returns the updated labels.
+    """
+    import cv2
+    from .grg import PLANE, CYL, OTHER, plane_from_moments
+
+    H, W = L.shape
+    dev = L.device
+    z = P[2]
+    jh = (z[:, 1:] - z[:, :-1]).abs() > jump[:, 1:]
+    jv = (z[1:, :] - z[:-1, :]).abs() > jump[1:, :]
+    cut = torch.zeros(H, W, dtype=torch.bool, device=dev)
+    cut[:, 1:] |= jh
+    cut[:, :-1] |= jh
+    cut[1:, :] |= jv
+    cut[:-1, :] |= jv
+    free = V & (L < 0)
+    M = free & ~cut
+    ncomp, comp, stats, _ = cv2.connectedComponentsWithStats(M.cpu().numpy().astype(np.uint8), connectivity=4)
+    if ncomp <= 1:
+        return L
+    areas_np = stats[1:, cv2.CC_STAT_AREA].astype(np.int64)
+    big_np = areas_np >= prm.s_min_plane
+    if not big_np.any():
+        return L
+    areas = torch.from_numpy(areas_np).to(dev)
+    big = torch.from_numpy(big_np).to(dev)
+    comp_t = torch.from_numpy(comp).to(dev).view(-1)
+    Lf = L.reshape(-1).clone()
+    R = ncomp - 1
+    # all components at once: moments by bincount, plane fits by batched PCA
+    compf = comp.reshape(-1)
+    sel_np = np.flatnonzero(np.concatenate([[False], big_np])[compf])
+    sel = torch.from_numpy(sel_np).to(dev)
+    cid = torch.from_numpy(compf[sel_np].astype(np.int64) - 1).to(dev)
+    # only the free pixels go to float64 (moments need it); the full image stays in its dtype
+    Pf = P.reshape(3, -1)
+    pts = Pf[:, sel].to(torch.float64)
+    sigf = torch.zeros(H * W, dtype=torch.float64, device=dev)
+    sigf[sel] = sig.reshape(-1)[sel].to(torch.float64)
+    m0, m1, m2 = _bin_moments(cid, pts, R)
+    pn, pd, pmu, lam = plane_from_moments(m0, m1, m2)
+    rms = lam[:, 0].sqrt()
+    s_c = nu * sigma_model(pmu[:, 2], prm.sigma_a, prm.sigma_0)
+    planar = big & (rms <= prm.k_rms * s_c)
+    # planes: accept pixels within k_px sigma of their component plane
+    res = pn[:, 0][cid] * pts[0] + pn[:, 1][cid] * pts[1] + pn[:, 2][cid] * pts[2] + pd[cid]
+    inl = planar[cid] & (res.abs() <= prm.k_px * torch.maximum(sigf[sel], rms[cid]))
+    pidx = torch.nonzero(planar).squeeze(1)
+    base = len(models)
+    if pidx.numel():
+        newid = torch.full((R,), -1, dtype=torch.long, device=dev)
+        newid[pidx] = torch.arange(base, base + pidx.numel(), device=dev)
+        models.type = torch.cat([models.type, torch.full((pidx.numel(),), PLANE, dtype=torch.long, device=dev)])
+        models.n = torch.cat([models.n, pn[pidx]])
+        models.d = torch.cat([models.d, pd[pidx]])
+        models.o = torch.cat([models.o, pmu[pidx]])
+        models.r = torch.cat([models.r, torch.zeros(pidx.numel(), dtype=torch.float64, device=dev)])
+        models.m0 = torch.cat([models.m0, m0[pidx]])
+        models.m1 = torch.cat([models.m1, m1[pidx]])
+        models.m2 = torch.cat([models.m2, m2[pidx]])
+        models.s = torch.cat([models.s, rms[pidx]])
+        Lf[sel[inl]] = newid[cid[inl]]
+    # curved candidates: the few large non-planar components, one by one
+    cand = torch.nonzero(big & ~planar & (areas >= prm.s_min)).squeeze(1)
+    if cand.numel() == 0:
+        return Lf.view(H, W)
+    cand = cand[torch.argsort(-areas[cand])][:64]
+    gen = torch.Generator().manual_seed(int(prm.seed) + b)
+    zero = torch.zeros((), dtype=torch.float64, device=dev)
+    for k in cand.tolist():
+        idx = sel[cid == k]
+        pk = Pf[:, idx].T.to(torch.float64)
+        s_med = float(sigf[idx].median())
+        if prm.classify:
+            nn = _component_normals(Pf, comp_t, idx, H, W).to(torch.float64)
+            if nn.shape[0] >= 20:
+                cls, info = classify_normals(nn, prm.plane_ratio, prm.cyl_ratio)
+                if cls == 1:
+                    a, o, r, _ = fit_cylinder(pk, nn, 2.0 * s_med, generator=gen)
+                    res = _cyl_residual(pk, a, o, r)
+                    ok = res <= prm.k_px * sigf[idx]
+                    ni = int(ok.sum())
+                    rr = float(res[ok].pow(2).mean().sqrt()) if ni else float("inf")
+                    if 0.003 < float(r) < 2.0 and ni >= prm.s_min and rr <= prm.k_rms * s_med:
+                        # absorb free pixels (incl. those next to depth jumps) around the component
+                        rows, cols = idx // W, idx % W
+                        r0, r1 = int(rows.min()) - 3, int(rows.max()) + 4
+                        c0, c1 = int(cols.min()) - 3, int(cols.max()) + 4
+                        r0, c0, r1, c1 = max(r0, 0), max(c0, 0), min(r1, H), min(c1, W)
+                        box = torch.zeros(H, W, dtype=torch.bool, device=dev)
+                        box[r0:r1, c0:c1] = True
+                        box &= free
+                        bidx = torch.nonzero(box.view(-1)).squeeze(1)
+                        bp = Pf[:, bidx].T.to(torch.float64)
+                        bres = _cyl_residual(bp, a, o, r)
+                        bidx = bidx[bres <= prm.k_px * sig.reshape(-1)[bidx].to(torch.float64)]
+                        bidx = bidx[Lf[bidx] < 0]
+                        allp = Pf[:, bidx].T.to(torch.float64)
+                        a, o, r = refine_cylinder(allp, a, o, r)
+                        sid = models.add(CYL, a, zero, o, r, *_moments(allp), s=_cyl_residual(allp, a, o, r).pow(2).mean().sqrt())
+                        Lf[bidx] = sid
+                        continue
+        sid = models.add(OTHER, torch.zeros(3, dtype=torch.float64, device=dev), zero, pmu[k], zero, m0[k], m1[k], m2[k])
+        Lf[idx] = sid
+    return Lf.view(H, W)
+
+
+def refine_cylinder(pts: Tensor, a: Tensor, o: Tensor, r: Tensor, iters: int = 6) -> tuple[Tensor, Tensor, Tensor]:
+    """Gauss-Newton refit of a cylinder (axis, origin, radius) to points ``(N,3)``.
+
+    The axis is parametrised by two small rotations about axes perpendicular to it, the origin by
+    two offsets perpendicular to it; the residual is ``|dist(p, axis)| - r``."""
+    tmp = torch.tensor([1.0, 0.0, 0.0], dtype=pts.dtype, device=pts.device)
+    if float(a[0].abs()) > 0.9:
+        tmp = torch.tensor([0.0, 1.0, 0.0], dtype=pts.dtype, device=pts.device)
+    for _ in range(iters):
+        e1 = torch.linalg.cross(a, tmp)
+        e1 = e1 / e1.norm()
+        e2 = torch.linalg.cross(a, e1)
+
+        q = pts - o
+        al = q @ a
+        w = q - al[:, None] * a
+        rho = ((w * w) @ torch.ones(3, dtype=w.dtype, device=w.device)).sqrt().clamp_min(1e-12)
+        u = w / rho[:, None]
+        ue1, ue2 = u @ e1, u @ e2
+        J = torch.stack([-al * ue1, -al * ue2, -ue1, -ue2, -torch.ones_like(rho)], 1)
+        f0 = rho - r
+        Hm = J.T @ J + 1e-9 * torch.eye(5, dtype=pts.dtype, device=pts.device)
+        step = -torch.linalg.solve(Hm, J.T @ f0)
+        a = a + step[0] * e1 + step[1] * e2
+        a = a / a.norm()
+        o = o + step[2] * e1 + step[3] * e2
+        r = r + step[4]
+        if float(step.abs().max()) < 1e-7:
+            break
+    # keep the origin as the foot of the points' centroid on the axis
+    c = pts.mean(0)
+    o = o + ((c - o) @ a) * a
+    return a, o, r

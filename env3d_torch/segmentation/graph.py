@@ -1,0 +1,104 @@
+"""Segment adjacency graph from a label image and the refinement merge (6.54-6.55).
+
+Border pixel pairs are the 4-neighbour pairs with different labels (both labelled and
+depth-continuous), found with tensor ops on the flat label image. Graph edges are the unique
+label pairs with their pair counts. Refinement: a border pair is *smooth* when both pixels fit
+the model of the union of the two segments (the union plane, recomputed from the two segments'
+own points only, as the source recomputes border normals from same-segment neighbours); two
+segments merge when their union is one plane within the noise and the share of smooth border
+pairs exceeds ``s_th`` (6.55). Merging repeats to a fixed point (connected components of the
+accepted edges, SciPy).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+__all__ = ["border_pairs", "segment_graph", "merge_cell_regions"]
+
+
+def border_pairs(L: Tensor, H: int, W: int, z: Tensor | None = None, jump: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """Border pixel pairs of a flat label image ``L (H*W,)``.
+
+    Returns ``(pa, pb)`` flat pixel indices with ``L[pa] != L[pb]``, both ``>= 0`` (and
+    ``|z[pa]-z[pb]| <= jump[pa]`` when ``z``/``jump`` are given).
+    """
+    idx = torch.arange(H * W, device=L.device).view(H, W)
+    a = torch.cat([idx[:, :-1].reshape(-1), idx[:-1, :].reshape(-1)])
+    b = torch.cat([idx[:, 1:].reshape(-1), idx[1:, :].reshape(-1)])
+    la, lb = L[a], L[b]
+    m = (la != lb) & (la >= 0) & (lb >= 0)
+    if z is not None and jump is not None:
+        m &= (z[a] - z[b]).abs() <= jump[a]
+    return a[m], b[m]
+
+
+def segment_graph(L: Tensor, H: int, W: int, z: Tensor | None = None, jump: Tensor | None = None) -> dict:
+    """Graph of touching segments: ``edges (E,2)`` (lo, hi labels), ``count (E,)`` border pairs,
+    and the pair list with ``edge_of_pair`` (index into edges)."""
+    pa, pb = border_pairs(L, H, W, z, jump)
+    la, lb = L[pa], L[pb]
+    lo, hi = torch.minimum(la, lb), torch.maximum(la, lb)
+    R = int(L.max().item()) + 1 if L.numel() else 0
+    key = lo * max(R, 1) + hi
+    uk, inv, cnt = torch.unique(key, return_inverse=True, return_counts=True)
+    edges = torch.stack([uk // max(R, 1), uk % max(R, 1)], 1)
+    return {"edges": edges, "count": cnt, "pa": pa, "pb": pb, "edge_of_pair": inv}
+
+
+def _cell_border_pairs(Lc: Tensor) -> tuple[Tensor, Tensor]:
+    """Flat indices of 4-neighbour cell pairs with different labels, both ``>= 0``."""
+    Hc, Wc = Lc.shape
+    idx = torch.arange(Hc * Wc, device=Lc.device).view(Hc, Wc)
+    a = torch.cat([idx[:, :-1].reshape(-1), idx[:-1, :].reshape(-1)])
+    b = torch.cat([idx[:, 1:].reshape(-1), idx[1:, :].reshape(-1)])
+    Lf = Lc.reshape(-1)
+    la, lb = Lf[a], Lf[b]
+    m = (la != lb) & (la >= 0) & (lb >= 0)
+    return a[m], b[m]
+
+
+def merge_cell_regions(Lc: Tensor, ms, cmu: Tensor, sig_c: Tensor, nu: float, prm, max_rounds: int = 8) -> Tensor:
+    """Refinement (6.54-6.55) on the cell grid: touching regions whose union is one plane within
+    the noise and whose border cell pairs are smooth (both cells fit the union plane; share
+    ``> s_th``) are merged; repeated to a fixed point. Returns relabelled ``Lc`` (consecutive ids).
+    """
+    from .grg import _region_fit, plane_from_moments
+    from .cells import sigma_model
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n, s1, s2 = ms
+    for _ in range(max_rounds):
+        R = int(Lc.max()) + 1 if Lc.numel() else 0
+        if R < 2:
+            break
+        pa, pb = _cell_border_pairs(Lc)
+        if pa.numel() == 0:
+            break
+        Lf = Lc.reshape(-1)
+        la, lb = Lf[pa], Lf[pb]
+        lo, hi = torch.minimum(la, lb), torch.maximum(la, lb)
+        key = lo * R + hi
+        uk, inv, cnt = torch.unique(key, return_inverse=True, return_counts=True)
+        E0, E1 = uk // R, uk % R
+        m0, m1, m2, _, _, _, rlam = _region_fit(Lc, n, s1, s2, R)
+        rrms = rlam[:, 0].sqrt()
+        nrm, d, mu, lam = plane_from_moments(m0[E0] + m0[E1], m1[E0] + m1[E1], m2[E0] + m2[E1])
+        rms = lam[:, 0].sqrt()
+        sig = nu * sigma_model(mu[:, 2], prm.sigma_a, prm.sigma_0)
+        plane_ok = rms <= torch.maximum(prm.k_rms * sig, prm.k_merge * torch.maximum(rrms[E0], rrms[E1]))
+        muf = cmu.reshape(-1, 3)
+        sgf = sig_c.reshape(-1)
+        ra = ((muf[pa] * nrm[inv]).sum(-1) + d[inv]).abs() <= prm.k_px * torch.maximum(sgf[pa], rms[inv])
+        rb = ((muf[pb] * nrm[inv]).sum(-1) + d[inv]).abs() <= prm.k_px * torch.maximum(sgf[pb], rms[inv])
+        smooth = torch.zeros(uk.shape[0], dtype=torch.float64, device=Lc.device).index_add_(0, inv, (ra & rb).double())
+        acc = plane_ok & (smooth / cnt.double() > prm.s_th)
+        if not bool(acc.any()):
+            break
+        A = coo_matrix((np.ones(int(acc.sum())), (E0[acc].cpu().numpy(), E1[acc].cpu().numpy())), shape=(R, R))
+        _, comp = connected_components(A, directed=False)
+        comp_t = torch.from_numpy(comp.astype(np.int64)).to(Lc.device)
+        Lc = torch.where(Lc >= 0, comp_t[Lc.clamp_min(0)], Lc)
+    return Lc

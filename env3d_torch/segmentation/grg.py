@@ -1,0 +1,435 @@
+"""GRG segmentation (Algorithm 9), parallel tensor formulation.
+
+The source grows one segment at a time, pixel by pixel, best first (smallest angle between the
+pixel normal and the segment's mean normal, 6.53), then merges segments across smooth borders
+(6.54-6.55) and classifies them by the PCA of their normals. Run literally, that is a sequential
+wavefront over 300k pixels (see :mod:`.reference`). Here the same ideas run as tensor stages:
+
+1. **Cells** (CAPE/PEAC style): ``cell x cell`` pixel blocks with their point moments and a
+   plane PCA (batched 3x3 eigen-decompositions). The frame's noise level is estimated from the
+   block residuals: ``sigma_eff(z) = nu (sigma_0 + sigma_a z^2)``.
+2. **Seeds = homogeneous areas first**: a block is *interior* when its whole 3x3 block
+   neighbourhood is one plane within the noise; connected interior blocks are the seeds
+   (SciPy ``ndimage.label``). This is the best-first order of the source: segments first fill
+   the homogeneous areas, borders come last.
+3. **Parallel growing on the block grid**: every free planar block next to a segment joins the
+   neighbouring segment whose plane it fits best (normal within ``alpha_th`` of the segment mean
+   normal, 6.53, and centroid within ``k_px sigma_eff`` of the plane); segment planes are refitted
+   from the summed moments after every ring (the running mean of the source).
+4. **Graph refinement** (:mod:`.graph`): touching segments whose union is one plane within the
+   noise and whose border pairs are smooth (share ``> s_th``, 6.55) merge, to a fixed point.
+5. **Pixel-level borders**: in every block on a segment border each pixel takes, among the
+   segments of the 3x3 block neighbourhood, the one whose model it fits best (or none).
+6. **Curved surfaces** (:mod:`.classify`): the pixels no plane explains, cut at depth jumps,
+   form connected components (OpenCV); each is a small plane, a cylinder (axis from the PCA of
+   its normals, radius by a seeded RANSAC circle + least squares) or "other".
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from .cells import cell_stats, box_moments, sigma_model
+
+__all__ = ["GRGParams", "grg_frames", "fast_normals", "FrameSeg", "PLANE", "CYL", "OTHER"]
+
+PLANE, CYL, OTHER = 0, 1, 5
+
+
+@dataclass
+class GRGParams:
+    """Thresholds of :func:`env3d_torch.segment` (see ``configs/segmentation/default.yaml``)."""
+
+    alpha_th: float = 0.611
+    s_th: float = 0.873
+    d_th: float = 0.9
+    s_min: int = 150
+    s_min_plane: int = 30
+    cell: int = 8
+    k_rms: float = 2.0
+    k_px: float = 3.0
+    k_merge: float = 1.2
+    k_fill: float = 3.0
+    fill_iters: int = 4
+    sigma_a: float = 1.425e-3
+    sigma_0: float = 2e-4
+    jump_k: float = 8.0
+    cell_iters: int = 20
+    plane_ratio: float = 0.02
+    cyl_ratio: float = 0.5
+    classify: bool = True
+    seed: int = 0
+
+
+# ------------------------------------------------------------------------------------- normals
+def _box_mean(x: Tensor, w: Tensor, r: int) -> tuple[Tensor, Tensor]:
+    k = 2 * r + 1
+    num = torch.cat([x * w, w], 1)
+    num = F.avg_pool2d(num, (1, k), stride=1, padding=(0, r))
+    num = F.avg_pool2d(num, (k, 1), stride=1, padding=(r, 0))
+    return num[:, :-1] / num[:, -1:].clamp_min(1e-12), num[:, -1:]
+
+
+def fast_normals(points: Tensor, valid: Tensor, r: int = 3) -> tuple[Tensor, Tensor]:
+    """Normals from box-smoothed points (window ``2r+1``) and central differences over ``r``.
+
+    Args:
+        points: ``(B,3,H,W)`` metres; valid: ``(B,1,H,W)`` bool.
+    Returns:
+        ``normals (B,3,H,W)`` towards the camera (0 where undefined) and ``ok (B,1,H,W)``.
+        Differentiable w.r.t. ``points``.
+    """
+    w = valid.to(points.dtype)
+    m, cnt = _box_mean(points, w, r)
+    s = max(1, r)
+    du = torch.zeros_like(m)
+    dv = torch.zeros_like(m)
+    du[..., :, s:-s] = m[..., :, 2 * s:] - m[..., :, : -2 * s]
+    dv[..., s:-s, :] = m[..., 2 * s:, :] - m[..., : -2 * s, :]
+    n = torch.cross(dv, du, dim=1)
+    nn = n.norm(dim=1, keepdim=True)
+    n = n / nn.clamp_min(1e-20)
+    flip = (n * points).sum(1, keepdim=True) > 0
+    n = torch.where(flip, -n, n)
+    ok = valid & (cnt > 0.999) & (nn > 0)
+    ok[..., :, :s] = False
+    ok[..., :, -s:] = False
+    ok[..., :s, :] = False
+    ok[..., -s:, :] = False
+    return n * ok, ok
+
+
+# ------------------------------------------------------------------------------------ helpers
+def plane_from_moments(n: Tensor, s1: Tensor, s2: Tensor):
+    """Plane fits from counts ``(R,)``, sums ``(R,3)`` and raw second moments ``(R,3,3)``
+    (float64). Returns normal ``(R,3)`` towards the camera, ``d (R,)``, centroid, eigenvalues."""
+    mu = s1 / n.clamp_min(1e-12)[:, None]
+    C = s2 / n.clamp_min(1e-12)[:, None, None] - mu[:, :, None] * mu[:, None, :]
+    C = 0.5 * (C + C.transpose(-1, -2)) + 1e-18 * torch.eye(3, dtype=C.dtype, device=C.device)
+    lam, vec = torch.linalg.eigh(C)
+    nrm = vec[..., 0]
+    nrm = torch.where(((nrm * mu).sum(-1, keepdim=True) > 0), -nrm, nrm)
+    d = -(nrm * mu).sum(-1)
+    return nrm, d, mu, lam.clamp_min(0)
+
+
+def _shift(x: Tensor, dy: int, dx: int, fill) -> Tensor:
+    """``out[i, j] = x[i + dy, j + dx]`` (``fill`` outside)."""
+    H, W = x.shape[-2:]
+    out = torch.full_like(x, fill)
+    ys, yd = (slice(dy, H), slice(0, H - dy)) if dy >= 0 else (slice(0, H + dy), slice(-dy, H))
+    xs, xd = (slice(dx, W), slice(0, W - dx)) if dx >= 0 else (slice(0, W + dx), slice(-dx, W))
+    out[..., yd, xd] = x[..., ys, xs]
+    return out
+
+
+_N4 = ((0, 1), (0, -1), (1, 0), (-1, 0))
+
+
+@dataclass
+class FrameSeg:
+    """Result of the GRG stages for one frame (label image plus per-segment models).
+
+    ``labels (H,W)`` long, ``-1`` none; models indexed by label: ``type (S,)`` (0 plane,
+    1 cylinder, 5 other), ``n (S,3)`` plane normal or cylinder axis, ``d (S,)``, ``o (S,3)``
+    cylinder origin, ``r (S,)`` radius (float64, detached); ``meta`` diagnostics.
+    """
+
+    labels: Tensor
+    type: Tensor
+    n: Tensor
+    d: Tensor
+    o: Tensor
+    r: Tensor
+    meta: dict
+
+
+class _Models:
+    """Per-frame table of segment models (float64) with moment sums for refits and merges."""
+
+    def __init__(self, dev):
+        z = lambda *s: torch.zeros(*s, dtype=torch.float64, device=dev)  # noqa: E731
+        self.dev = dev
+        self.type = torch.zeros(0, dtype=torch.long, device=dev)
+        self.n, self.d, self.o, self.r = z(0, 3), z(0), z(0, 3), z(0)
+        self.m0, self.m1, self.m2 = z(0), z(0, 3), z(0, 3, 3)
+        self.s = z(0)  # RMS residual of the segment's own fit (m)
+
+    def __len__(self):
+        return int(self.type.shape[0])
+
+    def add(self, typ, n, d, o, r, m0, m1, m2, s=None) -> int:
+        s = torch.zeros((), dtype=torch.float64, device=self.dev) if s is None else s
+        self.s = torch.cat([self.s, torch.as_tensor(s, dtype=torch.float64, device=self.dev).reshape(1)])
+        self.type = torch.cat([self.type, torch.tensor([typ], dtype=torch.long, device=self.dev)])
+        self.n = torch.cat([self.n, n.reshape(1, 3)])
+        self.d = torch.cat([self.d, d.reshape(1)])
+        self.o = torch.cat([self.o, o.reshape(1, 3)])
+        self.r = torch.cat([self.r, r.reshape(1)])
+        self.m0 = torch.cat([self.m0, m0.reshape(1)])
+        self.m1 = torch.cat([self.m1, m1.reshape(1, 3)])
+        self.m2 = torch.cat([self.m2, m2.reshape(1, 3, 3)])
+        return len(self) - 1
+
+
+def _cell_moments(st, b: int):
+    """Raw moments of every cell of frame ``b``: n ``(Hc,Wc)``, s1 ``(Hc,Wc,3)``, s2 ``(Hc,Wc,3,3)``."""
+    n = st.n[b] * st.ok[b]
+    s1 = st.mu[b] * n[..., None]
+    s2 = (st.cov[b] + st.mu[b][..., :, None] * st.mu[b][..., None, :]) * n[..., None, None]
+    return n, s1, s2
+
+
+def _region_fit(Lc: Tensor, n: Tensor, s1: Tensor, s2: Tensor, R: int):
+    """Summed moments and plane fits of cell regions ``Lc (Hc,Wc)`` in [-1, R)."""
+    sel = Lc >= 0
+    lab = Lc[sel]
+    dev = Lc.device
+    m0 = torch.zeros(R, dtype=torch.float64, device=dev).index_add_(0, lab, n[sel])
+    m1 = torch.zeros(R, 3, dtype=torch.float64, device=dev).index_add_(0, lab, s1[sel])
+    m2 = torch.zeros(R, 9, dtype=torch.float64, device=dev).index_add_(0, lab, s2[sel].reshape(-1, 9)).view(R, 3, 3)
+    nrm, d, mu, lam = plane_from_moments(m0, m1, m2)
+    return m0, m1, m2, nrm, d, mu, lam
+
+
+def _frame_noise(st, b: int, prm: GRGParams) -> float:
+    ok = st.ok[b] & (st.n[b] > 0)
+    if not bool(ok.any()):
+        return 1.0
+    z = st.mu[b][..., 2][ok]
+    ratio = st.rms[b][ok] / sigma_model(z, prm.sigma_a, prm.sigma_0)
+    q = float(torch.quantile(ratio, 0.4))
+    return float(min(max(q, 0.05), 4.0))
+
+
+# ------------------------------------------------------------------------------ cell stages
+def _grow_cells(Lc, planar, cn, cmu, cnrm, sig_c, ms, prm: GRGParams):
+    """Parallel ring-by-ring growing of cell regions (steps 3 of the module doc)."""
+    R = int(Lc.max()) + 1
+    cos_a = math.cos(prm.alpha_th)
+    n, s1, s2 = ms
+    for it in range(prm.cell_iters):
+        if it % 3 == 0:  # running mean: refit the segment planes every few rings
+            _, _, _, pn, pd, _, lam = _region_fit(Lc, n, s1, s2, R)
+            rrms = lam[:, 0].sqrt()
+        free = planar & (Lc < 0)
+        if not bool(free.any()):
+            break
+        best_r = torch.full(Lc.shape, float("inf"), dtype=torch.float64, device=Lc.device)
+        best_l = torch.full_like(Lc, -1)
+        for dy, dx in _N4:
+            ln = _shift(Lc, dy, dx, -1)
+            l0 = ln.clamp_min(0)
+            res = ((pn[l0] * cmu).sum(-1) + pd[l0]).abs()
+            cosang = (pn[l0] * cnrm).sum(-1)
+            ok = free & (ln >= 0) & (res <= prm.k_px * torch.maximum(sig_c, rrms[l0])) & (cosang > cos_a)
+            better = ok & (res < best_r)
+            best_r = torch.where(better, res, best_r)
+            best_l = torch.where(better, ln, best_l)
+        got = best_l >= 0
+        if not bool(got.any()):
+            break
+        Lc = torch.where(got, best_l, Lc)
+    return Lc
+
+
+# --------------------------------------------------------------------------- pixel borders
+def _pixel_borders(Lc: Tensor, models: _Models, Pb: Tensor, Vb: Tensor, sigb: Tensor, prm: GRGParams) -> Tensor:
+    """Pixel labels from cell labels, with per-pixel decisions in border cells.
+
+    ``Pb (Hc,Wc,3,c*c)`` block points, ``Vb (Hc,Wc,c*c)`` validity, ``sigb`` noise per pixel.
+    Returns ``(Hc,Wc,c*c)`` labels.
+    """
+    Hc, Wc = Lc.shape
+    cc = Pb.shape[-1]
+    offs = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
+    nb = torch.stack([_shift(Lc, dy, dx, -1) for dy, dx in offs], -1)  # (Hc,Wc,9)
+    border = (nb != Lc[..., None]).any(-1) & (nb >= 0).any(-1)
+    Lp = torch.where(Vb, Lc[..., None].expand(Hc, Wc, cc), torch.full_like(Vb, -1, dtype=torch.long))
+    idx = torch.nonzero(border.view(-1)).squeeze(1)
+    if idx.numel() == 0 or len(models) == 0:
+        return Lp
+    cand = nb.view(-1, 9)[idx]  # (Nb,9)
+    p = Pb.view(-1, 3, cc)[idx]  # (Nb,3,cc)
+    dt = p.dtype
+    c0 = cand.clamp_min(0)
+    typ = models.type[c0]
+    nn = models.n.to(dt)[c0]  # (Nb,9,3)
+    x, y, z = p[:, None, 0], p[:, None, 1], p[:, None, 2]
+    rp = (nn[..., 0:1] * x + nn[..., 1:2] * y + nn[..., 2:3] * z + models.d.to(dt)[c0][..., None]).abs()
+    res = rp
+    if bool((typ == CYL).any()):
+        o = models.o.to(dt)[c0]
+        qx, qy, qz = x - o[..., 0:1], y - o[..., 1:2], z - o[..., 2:3]
+        al = nn[..., 0:1] * qx + nn[..., 1:2] * qy + nn[..., 2:3] * qz
+        rx, ry, rz = qx - al * nn[..., 0:1], qy - al * nn[..., 1:2], qz - al * nn[..., 2:3]
+        rc = ((rx * rx + ry * ry + rz * rz).sqrt() - models.r.to(dt)[c0][..., None]).abs()
+        res = torch.where((typ == CYL)[..., None], rc, rp)
+    tol = prm.k_px * torch.maximum(sigb.view(-1, cc)[idx][:, None, :], models.s.to(dt)[c0][..., None])
+    bad = (cand < 0)[..., None] | (typ == OTHER)[..., None] | (res > tol)
+    res = torch.where(bad, torch.full_like(res, float("inf")), res)
+    best, arg = res.min(1)
+    lab = torch.gather(cand, 1, arg)
+    lab = torch.where(torch.isfinite(best) & Vb.view(-1, cc)[idx], lab, torch.full_like(lab, -1))
+    Lp.view(-1, cc)[idx] = lab
+    return Lp
+
+
+def _model_residual(models: _Models, lab: Tensor, p: Tensor) -> Tensor:
+    """Distance of points ``p (N,3)`` to the models ``lab (N,)`` (inf for "other")."""
+    t = models.type[lab]
+    nx, ny, nz = models.n[:, 0][lab], models.n[:, 1][lab], models.n[:, 2][lab]
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    rp = (nx * x + ny * y + nz * z + models.d[lab]).abs()
+    out = rp
+    if bool((models.type == CYL).any()):
+        qx, qy, qz = x - models.o[:, 0][lab], y - models.o[:, 1][lab], z - models.o[:, 2][lab]
+        a = nx * qx + ny * qy + nz * qz
+        wx, wy, wz = qx - a * nx, qy - a * ny, qz - a * nz
+        rc = ((wx * wx + wy * wy + wz * wz).sqrt() - models.r[lab]).abs()
+        out = torch.where(t == CYL, rc, rp)
+    return torch.where(t == OTHER, torch.full_like(out, float("inf")), out)
+
+
+def _fill(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump: Tensor, prm: GRGParams) -> Tensor:
+    """Final border fill: free valid pixels join a depth-continuous 4-neighbour segment whose model
+    they fit within ``k_fill * k_px`` noise units (smallest residual wins), ``fill_iters`` rings."""
+    if len(models) == 0 or prm.fill_iters <= 0:
+        return L
+    H, W = L.shape
+    Lf = L.reshape(-1).clone()
+    Pf = P.reshape(3, -1)
+    zf = Pf[2]
+    cand = torch.nonzero(V.reshape(-1) & (Lf < 0)).squeeze(1)
+    for _ in range(prm.fill_iters):
+        if cand.numel() == 0:
+            break
+        r, c = cand // W, cand % W
+        nb = torch.stack([cand - 1, cand + 1, cand - W, cand + W], 1)
+        inb = torch.stack([c > 0, c < W - 1, r > 0, r < H - 1], 1)
+        nb = nb.clamp(0, H * W - 1)
+        ln = Lf[nb]
+        use = inb & (ln >= 0) & ((zf[nb] - zf[cand, None]).abs() <= jump.reshape(-1)[cand, None])
+        front = use.any(1)
+        if not bool(front.any()):
+            break
+        ci, ln, use = cand[front], ln[front], use[front]
+        p = Pf[:, ci].T.to(torch.float64)
+        best_r = torch.full((ci.shape[0],), float("inf"), dtype=torch.float64, device=L.device)
+        best_l = torch.full((ci.shape[0],), -1, dtype=torch.long, device=L.device)
+        tol0 = sig.reshape(-1)[ci].to(torch.float64)
+        for k in range(4):
+            lk = ln[:, k].clamp_min(0)
+            res = _model_residual(models, lk, p)
+            tol = prm.k_fill * prm.k_px * torch.maximum(tol0, models.s[lk])
+            ok = use[:, k] & (res <= tol) & (res < best_r)
+            best_r = torch.where(ok, res, best_r)
+            best_l = torch.where(ok, lk, best_l)
+        got = best_l >= 0
+        if not bool(got.any()):
+            break
+        Lf[ci[got]] = best_l[got]
+        cand = cand[Lf[cand] < 0]
+    return Lf.view(H, W)
+
+
+# ------------------------------------------------------------------------------ the pipeline
+def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list[FrameSeg]:
+    """Run the GRG stages on a batch.
+
+    Args:
+        points: ``(B,3,H,W)`` camera-frame points (m); valid: ``(B,1,H,W)`` bool; K ``(B,3,3)``.
+        prm: thresholds.
+    Returns:
+        one :class:`FrameSeg` per frame.
+    """
+    from scipy import ndimage
+    from .graph import merge_cell_regions
+    from .classify import leftovers
+
+    B, _, H, W = points.shape
+    dev = points.device
+    c = prm.cell
+    t0 = time.perf_counter()
+    st = cell_stats(points, valid, c)
+    _, bmu, bcov = box_moments(st)
+    brms = torch.linalg.eigvalsh(bcov + 1e-18 * torch.eye(3, dtype=bcov.dtype, device=dev))[..., 0].clamp_min(0).sqrt()
+    Hc, Wc = st.n.shape[1:]
+    Hp, Wp = Hc * c, Wc * c
+    Pp = F.pad(points.detach(), (0, Wp - W, 0, Hp - H))
+    Vp = F.pad(valid, (0, Wp - W, 0, Hp - H))
+    t_cells = (time.perf_counter() - t0) * 1e3
+    out = []
+    for b in range(B):
+        tm = {"cells": t_cells / B}
+        t0 = time.perf_counter()
+
+        def tick(name):
+            nonlocal t0
+            t1 = time.perf_counter()
+            tm[name] = tm.get(name, 0.0) + (t1 - t0) * 1e3
+            t0 = t1
+
+        nu = _frame_noise(st, b, prm)
+        zc = st.mu[b][..., 2]
+        sig_c = nu * sigma_model(zc, prm.sigma_a, prm.sigma_0)
+        planar = st.ok[b] & (st.rms[b] <= prm.k_rms * sig_c)
+        allp = F.avg_pool2d(planar.to(torch.float64)[None, None], 3, stride=1, padding=1, count_include_pad=True)[0, 0] > 0.999
+        sig_b = nu * sigma_model(bmu[b][..., 2], prm.sigma_a, prm.sigma_0)
+        interior = planar & allp & (brms[b] <= prm.k_rms * sig_b)
+        seeds, ns = ndimage.label(interior.cpu().numpy(), structure=[[0, 1, 0], [1, 1, 1], [0, 1, 0]])
+        Lc = torch.from_numpy(seeds.astype(np.int64)).to(dev) - 1
+        ms = _cell_moments(st, b)
+        models = _Models(dev)
+        tick("seeds")
+        if ns > 0:
+            Lc = _grow_cells(Lc, planar, st.n[b], st.mu[b], st.normal[b], sig_c, ms, prm)
+            tick("grow")
+            Lc = merge_cell_regions(Lc, ms, st.mu[b], sig_c, nu, prm)
+            tick("merge")
+            R = int(Lc.max()) + 1
+            m0, m1, m2, pn, pd, pmu, plam = _region_fit(Lc, *ms, R)
+            models.s = plam[:, 0].sqrt()
+            models.type = torch.zeros(R, dtype=torch.long, device=dev)
+            models.n, models.d, models.o, models.r = pn, pd, pmu, torch.zeros(R, dtype=torch.float64, device=dev)
+            models.m0, models.m1, models.m2 = m0, m1, m2
+        # pixel stage: blocks
+        Pb = Pp[b].view(3, Hc, c, Wc, c).permute(1, 3, 0, 2, 4).reshape(Hc, Wc, 3, c * c)
+        Vb = Vp[b, 0].view(Hc, c, Wc, c).permute(0, 2, 1, 3).reshape(Hc, Wc, c * c)
+        zb = Pb[:, :, 2]
+        sigb = nu * sigma_model(zb, prm.sigma_a, prm.sigma_0)
+        Lp = _pixel_borders(Lc, models, Pb, Vb, sigb, prm)
+        L = Lp.view(Hc, Wc, c, c).permute(0, 2, 1, 3).reshape(Hp, Wp)[:H, :W].contiguous()
+        tick("pixels")
+        zpix = points[b, 2].detach()
+        sigp = nu * sigma_model(zpix, prm.sigma_a, prm.sigma_0)
+        jump = prm.jump_k * zpix / float(K[b, 0, 0]) + 6.0 * sigp
+        L = leftovers(L, points[b].detach(), valid[b, 0], models, nu, sigp, jump, prm, b)
+        tick("curved")
+        L = _fill(L, points[b].detach(), valid[b, 0], models, sigp, jump, prm)
+        tick("fill")
+        # size filter and compaction
+        sel = L >= 0
+        R = len(models)
+        if R:
+            cnt = torch.bincount(L[sel], minlength=R)
+            keep = (cnt >= prm.s_min) | ((models.type == PLANE) & (cnt >= prm.s_min_plane))
+            newid = torch.cumsum(keep.long(), 0) - 1
+            newid = torch.where(keep, newid, torch.full_like(newid, -1))
+            L = torch.where(sel, newid[L.clamp_min(0)], L)
+            kk = keep
+            fs = FrameSeg(L, models.type[kk], models.n[kk], models.d[kk], models.o[kk], models.r[kk], {})
+            fs.rms = models.s[kk]
+        else:
+            e = torch.zeros(0, dtype=torch.float64, device=dev)
+            fs = FrameSeg(L, torch.zeros(0, dtype=torch.long, device=dev), e.view(0, 3), e, e.view(0, 3), e, {})
+        tick("finish")
+        fs.meta = {"noise_scale": nu, "n_seeds": int(ns), "times_ms": tm}
+        out.append(fs)
+    return out
