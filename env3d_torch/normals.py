@@ -115,7 +115,7 @@ def _clean_mask(z: Tensor, valid: Tensor, r: int, s_f: int, s_p: int, z_th: floa
         big = torch.finfo(zd.dtype).max / 4
         n = 2 * m + 1
         zmax = _win_max(_win_max(zd, n, step, 3), n, step, 2)
-        zneg = torch.where(valid, -zd, torch.full_like(zd, big))
+        zneg = torch.where(valid, -zd, big)
         zmin = -_win_max(_win_max(zneg, n, step, 3), n, step, 2)
         zc = zd[..., rr : H - rr, rr : W - rr]
         clean[..., rr : H - rr, rr : W - rr] = valid[..., rr : H - rr, rr : W - rr] & (zmax - zc < z_th) & (zc - zmin < z_th)
@@ -141,14 +141,16 @@ def _sep_moments(Zp: Tensor, r: int, s: int, H: int, W: int) -> tuple[Tensor, ..
         hb = hb + sm
     # vertical pass
     c0 = slice(r, r + H)
-    a = hr[..., c0, :].clone()
-    C = hq[..., c0, :].clone()
-    E = b = D = None
+    a = C = E = b = D = None
     for j in range(1, m + 1):
         o = j * s
         up, dn = slice(r + o, r + o + H), slice(r - o, r - o + H)
-        a.add_(hr[..., up, :]).add_(hr[..., dn, :])
-        C.add_(hq[..., up, :]).add_(hq[..., dn, :])
+        if a is None:
+            a = (hr[..., c0, :] + hr[..., up, :]).add_(hr[..., dn, :])
+            C = (hq[..., c0, :] + hq[..., up, :]).add_(hq[..., dn, :])
+        else:
+            a.add_(hr[..., up, :]).add_(hr[..., dn, :])
+            C.add_(hq[..., up, :]).add_(hq[..., dn, :])
         dr = hr[..., up, :] - hr[..., dn, :]
         E = dr * o if E is None else E.add_(dr, alpha=o)
         db = hb[..., up, :] - hb[..., dn, :]
@@ -212,8 +214,24 @@ def _padded_index(mask: Tensor, r: int, offs_t: Tensor) -> tuple[Tensor, Tensor,
     return idx, pidx, off_flat
 
 
-def _nnb_pinhole(z: Tensor, valid: Tensor, K: Tensor, offs, offs_t: Tensor, r: int, s_f: int, s_p: int, z_th: float):
-    """NNB area vectors from depth with pinhole intrinsics (single-channel filters).
+def _compose_unit(a, b, C, D, E, fx, fy, x, y):
+    """Unit NNB normals (oriented towards the camera) from the depth moments, plus the
+    non-degeneracy mask. Works on ``(B,1,h,W)`` maps and on ``(M,)`` vectors alike (then
+    ``dim=1`` stacking is replaced by the caller)."""
+    n1 = (E * b - D * a) / fy
+    n2 = (E * a - C * b) / fx
+    n3 = (C * D - E * E) / (fx * fy)
+    nz = n3 - x * n1 - y * n2
+    nn2 = n1 * n1 + n2 * n2 + nz * nz
+    good = nn2 > 0
+    inv = torch.rsqrt(torch.where(good, nn2, torch.ones_like(nn2)))
+    inv = torch.where(n3 > 0, -inv, inv)  # towards the camera: n . p = z n3 < 0
+    return n1 * inv, n2 * inv, nz * inv, good
+
+
+def _nnb_pinhole(z: Tensor, valid: Tensor, K: Tensor, offs, offs_t: Tensor, r: int, s_f: int, s_p: int, z_th: float,
+                 strip_rows: int | None = None):
+    """Unit NNB normals from depth with pinhole intrinsics (single-channel filters).
 
     With rays ``r(u, v) = ((u - cx)/fx, (v - cy)/fy, 1)`` affine in the pixel, ``q_o - p`` is linear
     in the neighbour depths, and ``U x V`` reduces to the five depth moments ``a, b, C, D, E``::
@@ -221,50 +239,68 @@ def _nnb_pinhole(z: Tensor, valid: Tensor, K: Tensor, offs, offs_t: Tensor, r: i
         n1 = (E b - D a) / fy,  n2 = (E a - C b) / fx,  n3 = (C D - E^2) / (fx fy)
         N  = (n1, n2, n3 - x n1 - y n2),     n . p = z n3
 
-    Returns ``(N (B,3,H,W), ok (B,1,H,W))``.
+    Clean pixels are processed in strips of ``strip_rows`` rows (intermediates stay in the CPU
+    cache: the passes are memory-bound), the others by one gather.
+
+    Returns ``(normals (B,3,H,W) unit or 0, ok (B,1,H,W))``.
     """
     B, _, H, W = z.shape
+    dt = z.dtype
     clean, rr = _clean_mask(z, valid, r, s_f, s_p, z_th)
     with torch.no_grad():
         idx, pidx, off_flat = _padded_index(valid & ~clean, r, offs_t)
-    if s_f == s_p:
-        a, b, C, D, E = _sep_moments(pad_image(z, rr), rr, s_f, H, W)
-    else:
-        Zp = pad_image(z, r)
-        a = torch.zeros_like(z)
-        b, C, D, E = (torch.zeros_like(z) for _ in range(4))
-        for du, dv in offs:
-            q = shifted(Zp, r, du, dv, H, W)
-            if du:
-                a = a + du * q
-                C = C + (du * du) * q
-            if dv:
-                b = b + dv * q
-                D = D + (dv * dv) * q
-            if du and dv:
-                E = E + (du * dv) * q
+    fx = K[:, 0, 0].view(B, 1, 1, 1).to(dt)
+    fy = K[:, 1, 1].view(B, 1, 1, 1).to(dt)
+    cx = K[:, 0, 2].view(B, 1, 1, 1).to(dt)
+    cy = K[:, 1, 2].view(B, 1, 1, 1).to(dt)
+    x = (torch.arange(W, device=z.device, dtype=dt).view(1, 1, 1, W) - cx) / fx
+    y = (torch.arange(H, device=z.device, dtype=dt).view(1, 1, H, 1) - cy) / fy
+    N = z.new_zeros(B, 3, H, W)
     ok = clean.clone()
+    if True:
+        if s_f == s_p:
+            Zp = pad_image(z, rr)
+            h = strip_rows or max(16, 64 // B)
+            for y0 in range(0, H, h):
+                hh = min(h, H - y0)
+                cl = clean[..., y0 : y0 + hh, :]
+                a, b, C, D, E = _sep_moments(Zp[..., y0 : y0 + hh + 2 * rr, :], rr, s_f, hh, W)
+                n1, n2, n3, good = _compose_unit(a, b, C, D, E, fx, fy, x, y[..., y0 : y0 + hh, :])
+                m = cl & good
+                ok[..., y0 : y0 + hh, :] = m
+                N[..., y0 : y0 + hh, :] = torch.where(m, torch.cat([n1, n2, n3], 1), 0.0)
+        else:
+            Zp = pad_image(z, r)
+            a = torch.zeros_like(z)
+            b, C, D, E = (torch.zeros_like(z) for _ in range(4))
+            for du, dv in offs:
+                q = shifted(Zp, r, du, dv, H, W)
+                if du:
+                    a = a + du * q
+                    C = C + (du * du) * q
+                if dv:
+                    b = b + dv * q
+                    D = D + (dv * dv) * q
+                if du and dv:
+                    E = E + (du * dv) * q
+            n1, n2, n3, good = _compose_unit(a, b, C, D, E, fx, fy, x, y)
+            ok = clean & good
+            N = torch.where(ok, torch.cat([n1, n2, n3], 1), 0.0)
     if idx.numel():
-        far = torch.finfo(z.dtype).max / 4
+        far = torch.finfo(dt).max / 4
         zgate = pad_image(torch.where(valid, z, far), r, far)
-        sa, sb, sC, sD, sE, det = _moments_sparse(zgate, pidx, off_flat, _offset_weights(offs_t, z.dtype), z_th)
-
-        def put(X, rows):
-            return X.reshape(-1).index_copy(0, idx, rows).view(X.shape)
-
-        a, b, C, D, E = put(a, sa), put(b, sb), put(C, sC), put(D, sD), put(E, sE)
-        ok.view(-1)[idx] = det > 0.5
-    fx = K[:, 0, 0].view(B, 1, 1, 1).to(z.dtype)
-    fy = K[:, 1, 1].view(B, 1, 1, 1).to(z.dtype)
-    cx = K[:, 0, 2].view(B, 1, 1, 1).to(z.dtype)
-    cy = K[:, 1, 2].view(B, 1, 1, 1).to(z.dtype)
-    x = (torch.arange(W, device=z.device, dtype=z.dtype).view(1, 1, 1, W) - cx) / fx
-    y = (torch.arange(H, device=z.device, dtype=z.dtype).view(1, 1, H, 1) - cy) / fy
-    n1 = (E * b - D * a) / fy
-    n2 = (E * a - C * b) / fx
-    n3 = (C * D - E * E) / (fx * fy)
-    N = torch.cat([n1, n2, n3 - x * n1 - y * n2], 1)
-    N = torch.where(n3 > 0, -N, N)  # towards the camera: n . p = z n3 < 0
+        sa, sb, sC, sD, sE, det = _moments_sparse(zgate, pidx, off_flat, _offset_weights(offs_t, dt), z_th)
+        HW = H * W
+        bi = idx // HW
+        hw = idx % HW
+        xs = x.reshape(B, W)[bi, hw % W] if B > 0 else x
+        ys = y.reshape(B, H)[bi, hw // W]
+        n1, n2, n3, good = _compose_unit(sa, sb, sC, sD, sE, fx.view(B)[bi], fy.view(B)[bi], xs, ys)
+        m = good & (det > 0.5)
+        vals = torch.where(m.unsqueeze(1), torch.stack([n1, n2, n3], 1), 0.0)  # (M, 3)
+        flat3 = (bi * (3 * HW) + hw).unsqueeze(0) + (torch.arange(3, device=z.device) * HW).unsqueeze(1)  # (3, M)
+        N = N.reshape(-1).index_put((flat3.reshape(-1),), vals.t().reshape(-1)).view(B, 3, H, W)
+        ok.view(-1)[idx] = m
     return N, ok
 
 
@@ -414,8 +450,7 @@ def normals_nnb(
         U, V, ok = _nnb_dense(points, valid, offs, r, z_th)
         N = _cross(U, V)
     elif K is not None:
-        N, ok = _nnb_pinhole(points[:, 2:3], valid, K, offs, offs_t, r, int(s_f), int(s_p), z_th)
-        return _finish(N, points, valid & ok, orient=False)
+        return _nnb_pinhole(points[:, 2:3], valid, K, offs, offs_t, r, int(s_f), int(s_p), z_th)
     else:
         U, V, ok = _nnb_generic(points, valid, offs, offs_t, r, int(s_f), int(s_p), z_th)
         N = _cross(U, V)
