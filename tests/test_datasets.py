@@ -354,6 +354,13 @@ def test_abw_depth_and_labels():
         readers.read_abw(root, indices=[99])
 
 
+def test_abw_segment_labels():
+    L = readers.abw_segment_labels(np.array([[0, 1, 2, 10, 25]]))
+    assert L.tolist() == [[-1, -1, -1, 10, 25]] and L.dtype == torch.int64
+    with pytest.raises(TypeError, match="labels"):
+        readers.abw_segment_labels(np.array([0.5]))
+
+
 def test_abw_to_depth_formula():
     R = np.array([[0, 100]], np.uint8)
     z = readers.abw_to_depth(R, 1)

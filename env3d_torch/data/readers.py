@@ -29,7 +29,7 @@ from .tum import INTRINSICS, intrinsics_matrix, resolve_intrinsics
 __all__ = [
     "KINECT_INTRINSICS", "fit_intrinsics", "read_pcl_organized", "read_log_trajectory", "read_open3d_rgbd",
     "read_open3d_single", "ABW_CALIBRATION", "abw_calibration", "abw_to_depth", "read_abw", "read_cape_calibration",
-    "read_cape", "open_dataset",
+    "read_cape", "open_dataset", "abw_segment_labels",
 ]
 
 #: Kinect / PrimeSense defaults ``(fx, fy, cx, cy)`` (Open3D's ``PrimeSenseDefault``).
@@ -346,6 +346,16 @@ def read_abw(path: str | os.PathLike, indices: Sequence[int] | None = None) -> t
     fr.meta.update(indices=idx, files=[str(f) for f in files])
     labels = torch.as_tensor(np.stack(L)) if all(x is not None for x in L) else None
     return fr, labels
+
+
+def abw_segment_labels(labels: Any, ignore_below: int = 10) -> Tensor:
+    """Raw ABW ``.gt-seg`` labels -> the library's label convention ``(B, H, W)`` int64: region ids
+    (``>= ignore_below``) kept, everything else (no data, unlabelled, edge) ``-1``."""
+    L = labels if isinstance(labels, Tensor) else torch.as_tensor(np.asarray(labels))
+    if L.is_floating_point() or L.dtype == torch.bool:
+        raise TypeError(f"labels must be integer, got {L.dtype}")
+    L = L.to(torch.int64)
+    return torch.where(L >= ignore_below, L, torch.full_like(L, -1))
 
 
 # ------------------------------------------------------------------------------ CAPE example
