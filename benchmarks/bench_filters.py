@@ -10,7 +10,7 @@
 
 The CPU is shared with other jobs while this runs: timings can be 2-4x pessimistic.
 
-Usage: ``.venv/bin/python benchmarks/bench_filters.py [--repeats 7] [--threads 2]``; prints tables and
+Usage: ``.venv/bin/python benchmarks/bench_filters.py [--repeats 7] [--threads 1]``; prints tables and
 writes ``benchmarks/results/filters.json``.
 """
 from __future__ import annotations
@@ -44,8 +44,12 @@ from env3d_torch.frames import Frames  # noqa: E402
 from eval_filters import o3d_sor, rates, tof_room, wall_speckle_scene  # noqa: E402
 
 
-def timeit(fn, repeats: int, warmup: int = 1) -> float:
-    """Median wall time in ms."""
+MINS: dict = {}
+
+
+def timeit(fn, repeats: int, warmup: int = 1, key: str | None = None) -> float:
+    """Median wall time in ms (the minimum goes to ``MINS[key]``: on a loaded CPU it is the
+    better estimate of the cost, the median includes time slices lost to other jobs)."""
     for _ in range(warmup):
         fn()
     ts = []
@@ -53,6 +57,8 @@ def timeit(fn, repeats: int, warmup: int = 1) -> float:
         t = time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t)
+    if key is not None:
+        MINS[key] = 1e3 * min(ts)
     return 1e3 * statistics.median(ts)
 
 
@@ -88,7 +94,7 @@ def table(title, rows, cols):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeats", type=int, default=7)
-    ap.add_argument("--threads", type=int, default=2, help="torch / OpenCV threads")
+    ap.add_argument("--threads", type=int, default=1, help="torch / OpenCV threads (1: on a loaded shared CPU, 2 threads spin-wait and inflate times up to 100x)")
     ap.add_argument("--no-kornia", action="store_true", help="skip the (slow) kornia CC peer")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "filters.json"))
     args = ap.parse_args(argv)
@@ -103,46 +109,47 @@ def main(argv=None) -> int:
     out: dict = {"threads": args.threads, "repeats": R, "note": "shared 2-core CPU; timings noisy (2-4x pessimistic)"}
 
     # ------------------------------------------------------------- 1. time vs cloud size
-    rows = []
+    rows, mrows = [], []
     for n in (40_000, 100_000, 200_000, 300_000, 400_000):
         W = int(round(math.sqrt(n * 4 / 3)))
         H = int(round(n / W))
         d, K, _ = wall_speckle_scene(H, W, seed=1)
         amp = torch.full_like(d, 0.5)
         row = {"n": H * W, "size": f"{W}x{H}"}
-        row["passthrough"] = timeit(lambda: passthrough_filter(d), R)
-        row["amplitude"] = timeit(lambda: amplitude_filter(d, amp), R)
-        row["jump_edge"] = timeit(lambda: jump_edge_filter(d, K), R)
-        row["speckle"] = timeit(lambda: speckle_filter(d, K), R)
-        row["sor_ordered"] = timeit(lambda: statistical_outlier_filter(d, K), max(3, R // 2))
-        row["open3d_sor"] = timeit(o3d_sor_timer(d, K), 3)
+        row["passthrough"] = timeit(lambda: passthrough_filter(d), R, key="passthrough")
+        row["amplitude"] = timeit(lambda: amplitude_filter(d, amp), R, key="amplitude")
+        row["jump_edge"] = timeit(lambda: jump_edge_filter(d, K), R, key="jump_edge")
+        row["speckle"] = timeit(lambda: speckle_filter(d, K), R, key="speckle")
+        row["sor_ordered"] = timeit(lambda: statistical_outlier_filter(d, K), max(3, R // 2), key="sor_ordered")
+        row["open3d_sor"] = timeit(o3d_sor_timer(d, K), 3, key="open3d_sor")
         rows.append(row)
+        mrows.append({"n": row["n"], "size": row["size"], **dict(MINS)})
         print(f"  n={H * W}: speckle {row['speckle']:.1f} ms, open3d {row['open3d_sor']:.1f} ms", flush=True)
     cols = ["n", "size", "passthrough", "amplitude", "jump_edge", "speckle", "sor_ordered", "open3d_sor"]
     table("time [ms] vs cloud size (median)", rows, cols)
+    table("time [ms] vs cloud size (minimum of the repeats)", mrows, cols)
     ns = np.array([r["n"] for r in rows], dtype=float)
-    expo = {}
+    expo, expo_min = {}, {}
     for c in cols[2:]:
-        ts = np.array([r[c] for r in rows])
-        expo[c] = float(np.polyfit(np.log(ns), np.log(ts), 1)[0])
-    print("fitted exponent t ~ n^a: " + ", ".join(f"{c} {a:.2f}" for c, a in expo.items()))
-    out["vs_size"] = {"rows": rows, "exponent": expo}
+        expo[c] = float(np.polyfit(np.log(ns), np.log(np.array([r[c] for r in rows])), 1)[0])
+        expo_min[c] = float(np.polyfit(np.log(ns), np.log(np.array([r[c] for r in mrows])), 1)[0])
+    print("fitted exponent t ~ n^a (median): " + ", ".join(f"{c} {a:.2f}" for c, a in expo.items()))
+    print("fitted exponent t ~ n^a (min):    " + ", ".join(f"{c} {a:.2f}" for c, a in expo_min.items()))
+    out["vs_size"] = {"rows": rows, "rows_min": mrows, "exponent": expo, "exponent_min": expo_min}
 
     # ------------------------------------------------------------- 2. speckle vs Open3D, 640x480
     d, K, noise = wall_speckle_scene(480, 640, seed=0)
     valid = d > 0
     r2 = {}
-    r2["speckle_opencv"] = timeit(lambda: speckle_filter(d, K, backend="opencv"), R)
-    r2["speckle_scipy"] = timeit(lambda: speckle_filter(d, K, backend="scipy"), R)
-    r2["speckle_torch"] = timeit(lambda: speckle_filter(d, K, backend="torch"), 3)
-    r2["sor_ordered_k8"] = timeit(lambda: statistical_outlier_filter(d, K), 3)
-    r2["open3d_sor_nb20"] = timeit(o3d_sor_timer(d, K, 20, 2.0), 3)
-    r2["open3d_sor_nb8"] = timeit(o3d_sor_timer(d, K, 8, 1.0), 3)
-    if not args.no_kornia:
-        try:
-            r2["kornia_cc_split_grid"] = timeit(kornia_cc_timer(d, K), 1, warmup=0)
-        except Exception as e:  # pragma: no cover
-            print(f"kornia peer skipped: {e}")
+    MINS.clear()
+    r2["speckle_opencv"] = timeit(lambda: speckle_filter(d, K, backend="opencv"), 3 * R, key="speckle_opencv")
+    r2["speckle_scipy"] = timeit(lambda: speckle_filter(d, K, backend="scipy"), R, key="speckle_scipy")
+    r2["speckle_torch"] = timeit(lambda: speckle_filter(d, K, backend="torch"), 3, key="speckle_torch")
+    r2["jump_edge"] = timeit(lambda: jump_edge_filter(d, K), R, key="jump_edge")
+    r2["sor_ordered_k8"] = timeit(lambda: statistical_outlier_filter(d, K), 3, key="sor_ordered_k8")
+    r2["open3d_sor_nb20"] = timeit(o3d_sor_timer(d, K, 20, 2.0), 5, key="open3d_sor_nb20")
+    r2["open3d_sor_nb8"] = timeit(o3d_sor_timer(d, K, 8, 1.0), 5, key="open3d_sor_nb8")
+    m2 = dict(MINS)
     acc = {
         "speckle d_th=0.1": rates(speckle_filter(d, K, d_th=0.1)[1], noise, valid),
         "speckle d_th=0.2": rates(speckle_filter(d, K, d_th=0.2)[1], noise, valid),
@@ -150,24 +157,39 @@ def main(argv=None) -> int:
         "open3d nb20 r2.0": rates(o3d_sor(d, K, 20, 2.0)[0], noise, valid),
     }
     speedup = r2["open3d_sor_nb20"] / r2["speckle_opencv"]
-    table("640x480 frame: time [ms] (median)", [{"method": k, "ms": v} for k, v in r2.items()], ["method", "ms"])
+    speedup_min = m2["open3d_sor_nb20"] / m2["speckle_opencv"]
+    table("640x480 frame: time [ms]", [{"method": k, "median_ms": v, "min_ms": m2[k]} for k, v in r2.items()],
+          ["method", "median_ms", "min_ms"])
     table("640x480 frame: accuracy on the same frame", [{"method": k, **v} for k, v in acc.items()], ["method", "tp", "fp"])
-    print(f"speckle (opencv) vs Open3D SOR nb20: {speedup:.0f}x faster (target >= 50x)")
-    out["frame_640x480"] = {"ms": r2, "accuracy": acc, "speedup_vs_open3d_nb20": speedup}
+    print(f"speckle (opencv) vs Open3D SOR nb20: {speedup:.0f}x faster by medians, {speedup_min:.0f}x by minima (target >= 50x)")
+    out["frame_640x480"] = {"ms": r2, "min_ms": m2, "accuracy": acc, "speedup_vs_open3d_nb20": speedup,
+                            "speedup_vs_open3d_nb20_min": speedup_min}
 
     # ------------------------------------------------------------- 3. batches
     fr, _, _ = tof_room(frames=8, seed=0)
     rows3 = []
     for B in (1, 4, 8):
         f = fr[slice(0, B)]
-        ms = timeit(lambda: filter_depth(f, "tof"), R)
-        rows3.append({"what": "tof cascade 204x204", "B": B, "ms_total": ms, "ms_per_frame": ms / B})
+        ms = timeit(lambda: filter_depth(f, "tof"), 3 * R, key="c")
+        rows3.append({"what": "tof cascade 204x204", "B": B, "ms_total": ms, "ms_per_frame": ms / B,
+                      "min_per_frame": MINS["c"] / B})
+    if not args.no_kornia:  # torch peer for the labelling step, same split grid, 204x204 frame
+        try:
+            ms = timeit(kornia_cc_timer(fr.depth[:1], fr.K[:1]), 1, warmup=0, key="c")
+            rows3.append({"what": "kornia CC (split grid) 204x204", "B": 1, "ms_total": ms, "ms_per_frame": ms,
+                          "min_per_frame": MINS["c"]})
+            ms = timeit(lambda: speckle_filter(fr.depth[:1], fr.K[:1], backend="torch"), 3, key="c")
+            rows3.append({"what": "speckle torch backend 204x204", "B": 1, "ms_total": ms, "ms_per_frame": ms,
+                          "min_per_frame": MINS["c"]})
+        except Exception as e:  # pragma: no cover
+            print(f"kornia peer skipped: {e}")
     d8 = torch.cat([wall_speckle_scene(480, 640, seed=s)[0] for s in range(8)])
     K8 = K.expand(8, 3, 3)
     for B in (1, 4, 8):
-        ms = timeit(lambda: speckle_filter(d8[:B], K8[:B]), R)
-        rows3.append({"what": "speckle 640x480", "B": B, "ms_total": ms, "ms_per_frame": ms / B})
-    table("batches: time [ms] (median)", rows3, ["what", "B", "ms_total", "ms_per_frame"])
+        ms = timeit(lambda: speckle_filter(d8[:B], K8[:B]), R, key="c")
+        rows3.append({"what": "speckle 640x480", "B": B, "ms_total": ms, "ms_per_frame": ms / B,
+                      "min_per_frame": MINS["c"] / B})
+    table("batches: time [ms] (median; min per frame)", rows3, ["what", "B", "ms_total", "ms_per_frame", "min_per_frame"])
     out["batches"] = rows3
 
     p = pathlib.Path(args.out)

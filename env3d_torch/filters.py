@@ -128,8 +128,10 @@ def _pair_terms(rng: Tensor, half: Tensor, a, b) -> tuple[Tensor, Tensor, Tensor
     written as ``(r_q - r_p)^2 + r_p r_q 4 sin^2(phi/2)`` to avoid cancellation)."""
     ra, rb = rng[:, :, a[0], a[1]], rng[:, :, b[0], b[1]]
     e2 = rb - ra
-    e2.mul_(e2)  # in-place: ~5x faster than the out-of-place expression on strided views
-    e2.addcmul_(ra * rb, half)
+    e2.mul_(e2)  # in-place ops: several times faster than the out-of-place expression on strided views
+    t = ra * rb
+    t.mul_(half)
+    e2.add_(t)
     return ra, rb, e2
 
 
@@ -198,10 +200,9 @@ def _jump_edge_sin2(depth: Tensor, K: Tensor, s2_th: float | None = None):
     z = depth.detach()
     valid = z > 0
     nrm, pairs = _ray_geometry(K, H, W, 1, z.dtype)
-    inf = torch.tensor(float("inf"), dtype=z.dtype, device=z.device)
     # invalid pixels get an infinite range: every pair test with them is then False (inf < inf or
     # NaN), except for an invalid p with a valid q, which the final ``& valid`` drops.
-    rng = torch.where(valid, z * nrm, inf)
+    rng = (z * nrm).masked_fill_(~valid, float("inf"))
     if s2_th is not None:
         out = torch.zeros_like(valid)
     else:
@@ -279,7 +280,7 @@ def _speckle_joins(depth: Tensor, K: Tensor, d_th: float) -> tuple[Tensor, Tenso
     valid = z > 0
     nrm, pairs = _ray_geometry(K, H, W, 1, z.dtype)
     # invalid pixels get an infinite range, so that any pair with one is never joined (inf or NaN)
-    rng = torch.where(valid, z * nrm, torch.tensor(float("inf"), dtype=z.dtype, device=z.device))
+    rng = (z * nrm).masked_fill_(~valid, float("inf"))
     d2 = d_th * d_th
     joins = []
     for off in ((0, 1), (1, 0)):
@@ -294,11 +295,11 @@ def _split_grid(valid: Tensor, jh: Tensor, jv: Tensor) -> np.ndarray:
     4-neighbours = 1 iff joined, odd/odd cells 0; a zero row separates frames. Its 4-connected
     components are exactly the speckle regions."""
     B, H, W = valid.shape
-    g = torch.zeros((B, 2 * H, 2 * W - 1), dtype=torch.uint8)
-    g[:, 0::2, 0::2] = valid.cpu()
-    g[:, 0::2, 1::2] = jh.cpu()
-    g[:, 1:2 * H - 1:2, 0::2] = jv.cpu()
-    return g.view(B * 2 * H, 2 * W - 1).numpy()
+    g = np.zeros((B, 2 * H, 2 * W - 1), dtype=np.uint8)
+    g[:, 0::2, 0::2] = valid.cpu().numpy()
+    g[:, 0::2, 1::2] = jh.cpu().numpy()
+    g[:, 1:2 * H - 1:2, 0::2] = jv.cpu().numpy()
+    return g.reshape(B * 2 * H, 2 * W - 1)
 
 
 def _cc_opencv(valid: Tensor, jh: Tensor, jv: Tensor) -> np.ndarray:
@@ -356,10 +357,11 @@ def speckle_labels(depth: Tensor, K: Tensor, d_th: float = 0.2, backend: str = "
         depth: ``(B, 1, H, W)`` float, metres.
         K: ``(B, 3, 3)`` intrinsics.
         d_th: m, join distance (source optimum 0.2 m).
-        backend: ``"opencv"`` (exact, ``cv2.connectedComponents`` on a split grid, the fastest on
-            CPU), ``"scipy"`` (same grid, ``scipy.ndimage.label``), ``"torch"`` (label propagation
-            with pointer jumping, runs on the input's device) or ``"auto"`` (opencv for CPU
-            inputs, torch otherwise).
+        backend: ``"opencv"`` (``cv2.connectedComponents`` on the split grid, the fastest; the
+            bool join masks go to the CPU and the result comes back to the input's device),
+            ``"scipy"`` (same grid, ``scipy.ndimage.label``), ``"torch"`` (min-label propagation
+            with pointer jumping, stays on the input's device; slower on CPU, worst case
+            O(region diameter) iterations) or ``"auto"`` (= opencv). All give the same regions.
 
     Returns:
         ``labels`` ``(B, H, W)`` int64 region ids (arbitrary, unique over the batch; ``-1`` where
@@ -386,7 +388,7 @@ def _speckle_components(depth: Tensor, K: Tensor, d_th: float, backend: str):
     if backend not in ("auto", "opencv", "scipy", "torch"):
         raise ValueError(f"backend must be 'auto', 'opencv', 'scipy' or 'torch', got {backend!r}")
     if backend == "auto":
-        backend = "opencv" if depth.device.type == "cpu" else "torch"
+        backend = "opencv"
     B, _, H, W = depth.shape
     valid, jh, jv = _speckle_joins(depth, K, d_th)
     if B * H * W == 0:
@@ -399,7 +401,7 @@ def _speckle_components(depth: Tensor, K: Tensor, d_th: float, backend: str):
         return lab, sizes, "torch"
     lab = _cc_opencv(valid, jh, jv) if backend == "opencv" else _cc_scipy(valid, jh, jv)
     lab = np.ascontiguousarray(lab)
-    sizes = np.bincount(lab.ravel())
+    sizes = torch.bincount(torch.from_numpy(lab).view(-1)).numpy()  # faster than np.bincount on int32
     sizes[0] = 0  # background (invalid pixels)
     return lab, sizes, "numpy"
 
@@ -425,7 +427,7 @@ def speckle_filter(
     if kind == "numpy":
         small = sizes < s_min
         small[0] = False  # invalid pixels are not removed (they are 0 already)
-        removed = torch.from_numpy(small[lab]).to(depth.device)[:, None]
+        removed = torch.from_numpy(np.take(small, lab)).to(depth.device)[:, None]
     else:
         removed = (lab >= 0) & (sizes[lab.clamp_min(0)] < s_min)
         removed = removed[:, None]

@@ -151,6 +151,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "eval_filters.json"))
     args = ap.parse_args(argv)
     torch.manual_seed(args.seed)
+    torch.set_num_threads(1)  # the times printed here are indicative only (see bench_filters.py)
     out: dict = {"setup": __doc__.split("Usage")[0].strip()}
 
     # ---------------------------------------------------------------- wall + speckles (Fig. 6.9)
