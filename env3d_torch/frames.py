@@ -184,7 +184,10 @@ class Frames:
         d = _batch_images(d, "depth", 1)
         if depth_scale is not None:
             d = d / float(depth_scale)
-        d = _sanitize_depth(d)
+        if is_int:  # integers cannot be NaN/inf: only negative values need clearing
+            d = d.clamp_min(0)
+        else:
+            d = _sanitize_depth(d)
         B = d.shape[0]
 
         Kt = _as_tensor(K, "K", dev).to(dev)

@@ -208,7 +208,11 @@ class Pipeline:
                 if self.geometric_map is not None:
                     with self._timed("map"):
                         for k in idx:
-                            self.geometric_map.insert(outs[k].segmentation.segments, outs[k].T_wc, timestamp=outs[k].timestamp)
+                            self.geometric_map.insert(
+                                outs[k].segmentation.segments,
+                                torch.as_tensor(outs[k].T_wc, dtype=torch.float64),
+                                timestamp=outs[k].timestamp,
+                            )
         if "transfer" in self.stages and self.geometric_map is not None:
             from .maps import encode_changes
 

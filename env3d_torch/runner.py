@@ -76,14 +76,9 @@ def iter_batches(cfg: DictConfig) -> tuple[Iterator[Frames], dict]:
         intr = _c(cfg, "data.intrinsics", None)
         if intr is not None and not isinstance(intr, str):
             intr = tuple(float(x) for x in intr)
-        seq = TumSequence(
-            str(path),
-            depth_scale=float(_c(cfg, "data.depth_scale", 5000.0)),
-            intrinsics=intr,
-            max_difference=float(_c(cfg, "data.max_difference", 0.02)),
-            max_frames=_c(cfg, "data.max_frames", None),
-            with_color=bool(_c(cfg, "data.with_color", False)),
-        )
+        kw = {k: v for k, v in OmegaConf.to_container(cfg.data, resolve=True).items() if k != "name"}
+        kw["intrinsics"] = intr
+        seq = TumSequence(**kw)
         info = {"name": "tum", "gt_T_wc": getattr(seq, "gt_poses", None), "timestamps": np.asarray(seq.timestamps)}
 
         def gen():
@@ -91,7 +86,22 @@ def iter_batches(cfg: DictConfig) -> tuple[Iterator[Frames], dict]:
                 yield seq.frames(s, min(s + bs, len(seq))).to(dev)
 
         return gen(), info
-    raise ValueError(f"data.name: unknown dataset {name!r} (synthetic | tum)")
+    from .data.readers import open_dataset
+
+    kw = {k: v for k, v in OmegaConf.to_container(cfg.data, resolve=True).items() if k != "name"}
+    got = open_dataset(name, **kw)
+    frames = got[0] if isinstance(got, tuple) else got
+    gt_poses = None
+    if isinstance(got, tuple) and isinstance(got[1], dict):
+        gt_poses = got[1].get("T_wc")
+    frames = frames.to(dev)
+    info = {"name": name, "gt_T_wc": None if gt_poses is None else np.asarray(gt_poses, np.float64)}
+
+    def gen_other():
+        for s in range(0, frames.B, bs):
+            yield frames[s : s + bs]
+
+    return gen_other(), info
 
 
 def build_pipeline(cfg: DictConfig, initial_pose=None) -> Pipeline:
