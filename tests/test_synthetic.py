@@ -420,3 +420,31 @@ def test_corner_needs_three_pairwise_creases():
     assert ((cls[mid] == int(SurfaceClass.EDGE)).sum() > 20)
     assert not (cls[mid] == int(SurfaceClass.CORNER)).any()
     assert (cls == int(SurfaceClass.CORNER)).any()
+
+
+def test_look_at_is_a_proper_camera():
+    assert torch.allclose(look_at((0, 0, 0), (0, 0, 1)), torch.eye(4, dtype=torch.float64))
+    T = look_at((0.0, -1.0, 0.0), (0.5, 0.0, 2.0))
+    R = T[:3, :3]
+    assert abs(float(torch.det(R)) - 1) < 1e-12 and float(R[1, 1]) > 0 and abs(float(R[1, 0])) < 1e-12  # y down, no roll
+
+
+def test_gradcheck_depth_points_normals_wrt_pose():
+    from env3d_torch.data.trajectories import so3_exp
+    from env3d_torch.data.synthetic import rot_y
+
+    sc = Scene([Plane((0, 0, -1), 2.5), Sphere((0.1, 0.05, 1.5), 0.3), Box((-0.3, 0.2, 1.2), (0.3, 0.3, 0.3), R=rot_y(0.4)),
+                Cylinder((0.35, 0.4, 1.4), (0, -1, 0), 0.1, 0.5)], H=6, W=8)
+    T0 = look_at((0.02, -0.01, 0.0), (0.0, 0.05, 1.5))
+
+    def f(xi):
+        top = torch.cat([so3_exp(xi[:3]) @ T0[:3, :3], (T0[:3, 3] + xi[3:])[:, None]], 1)
+        r = render(sc, T_wc=torch.cat([top, T0[3:]], 0), dtype=torch.float64, band_px=0)
+        return r.depth, r.points, r.normals
+
+    xi = torch.tensor([1e-3, 2e-3, -1e-3, 0.01, -0.02, 0.005], dtype=torch.float64, requires_grad=True)
+    assert len(render(sc, T_wc=T0).instances[0]) >= 4
+    assert torch.autograd.gradcheck(f, (xi,), eps=1e-6, atol=1e-5)
+    d, _, _ = f(xi)
+    d.sum().backward()
+    assert torch.isfinite(xi.grad).all() and xi.grad.abs().sum() > 0

@@ -128,7 +128,7 @@ def look_at(eye: Any, target: Any, up: Any = (0.0, -1.0, 0.0)) -> Tensor:
     if z.norm() < 1e-12:
         raise ValueError("target must differ from eye")
     z = z / z.norm()
-    x = torch.linalg.cross(z, -u)  # right = forward x down
+    x = torch.linalg.cross(-u, z)  # right = down x forward (x = y x z)
     if x.norm() < 1e-9:
         raise ValueError("viewing direction is parallel to up")
     x = x / x.norm()
@@ -405,7 +405,7 @@ class Cylinder(_Primitive):
         C = (wp * wp).sum(1) - r * r
         disc = Bq * Bq - 4 * A * C
         ok = (disc >= 0) & (A > 1e-18)
-        sq = torch.sqrt(disc.clamp_min(0))
+        sq = torch.sqrt(torch.where(ok, disc, torch.ones_like(disc)))  # safe: no NaN gradients at misses
         As = torch.where(ok, A, torch.ones_like(A))
         inf = torch.full_like(A, math.inf)
         best = inf
@@ -439,7 +439,8 @@ class Cylinder(_Primitive):
         b, a = self.base_center.to(p.device), self.axis.to(p.device)
         q = p - b
         radial = q - (q @ a)[:, None] * a
-        rn = _vnorm(radial, 1, True).clamp_min(1e-300)
+        r2 = (radial * radial).sum(1, keepdim=True)
+        rn = torch.sqrt(torch.where(r2 > 1e-300, r2, torch.ones_like(r2)))
         side = radial / rn
         axn = a.expand_as(p)
         return torch.where((face == 0)[:, None], side, axn)
@@ -490,7 +491,7 @@ class Sphere(_Primitive):
         C = (w * w).sum(1) - self.radius ** 2
         disc = Bq * Bq - 4 * A * C
         ok = disc >= 0
-        sq = torch.sqrt(disc.clamp_min(0))
+        sq = torch.sqrt(torch.where(ok, disc, torch.ones_like(disc)))  # safe: no NaN gradients at misses
         inf = torch.full_like(A, math.inf)
         t1 = (-Bq - sq) / (2 * A)
         t2 = (-Bq + sq) / (2 * A)
@@ -638,7 +639,7 @@ class Rendered:
 # --------------------------------------------------------------------------- renderer
 def _batch_pose(T_wc, B_hint: int | None, name="T_wc") -> Tensor:
     if isinstance(T_wc, Tensor):
-        T = T_wc.detach().to(_F64)
+        T = T_wc.to(_F64) if T_wc.requires_grad else T_wc.detach().to(_F64)
     else:
         try:
             T = torch.as_tensor(T_wc, dtype=_F64)
@@ -648,9 +649,9 @@ def _batch_pose(T_wc, B_hint: int | None, name="T_wc") -> Tensor:
         T = T[None]
     if T.dim() != 3 or T.shape[1:] != (4, 4):
         raise ValueError(f"{name} must have shape (4,4) or (B,4,4), got {tuple(T.shape)}")
-    if not torch.isfinite(T).all():
+    if not torch.isfinite(T.detach()).all():
         raise ValueError(f"{name} must be finite")
-    R = T[:, :3, :3]
+    R = T.detach()[:, :3, :3]
     if (R.transpose(1, 2) @ R - torch.eye(3, dtype=_F64, device=T.device)).abs().max() > 1e-5:
         raise ValueError(f"{name} rotation part must be orthonormal")
     return T
@@ -761,7 +762,7 @@ def _render(scene, T_wc, K, H, W, band_px, crease_tol_px, shade, dtype, device) 
     else:
         Kt = K
     if isinstance(Kt, Tensor):
-        Kt = Kt.detach().to(_F64)
+        Kt = Kt.to(_F64) if Kt.requires_grad else Kt.detach().to(_F64)
     else:
         try:
             Kt = torch.as_tensor(Kt, dtype=_F64)
@@ -838,7 +839,8 @@ def _render(scene, T_wc, K, H, W, band_px, crease_tol_px, shade, dtype, device) 
     nc = (Rwc.transpose(1, 2) @ nw.reshape(B, N, 3).transpose(1, 2)).reshape(B, 3, H, W)
     flip = (nc * pts64).sum(1, keepdim=True) > 0
     nc = torch.where(flip, -nc, nc)
-    nc = nc / _vnorm(nc, 1, True).clamp_min(1e-300)
+    nn2 = (nc * nc).sum(1, keepdim=True)
+    nc = nc / torch.sqrt(torch.where(nn2 > 1e-300, nn2, torch.ones_like(nn2)))
     valid = hit.reshape(B, 1, H, W)
     nc = torch.where(valid, nc, torch.zeros_like(nc))
 
@@ -860,11 +862,13 @@ def _render(scene, T_wc, K, H, W, band_px, crease_tol_px, shade, dtype, device) 
 
     # ---- creases (EDGE / CORNER)
     if band_px > 0 and scene.n_instances > 1:
-        cls_img = _crease_labels(scene, inst_img, group_img, best_f.reshape(B, H, W), pw.reshape(B, H, W, 3),
+        with torch.no_grad():
+            cls_img = _crease_labels(scene, inst_img, group_img, best_f.reshape(B, H, W), pw.reshape(B, H, W, 3),
                                  depth64[:, 0], Kt, cls_img, band_px, crease_tol_px)
 
     # colour and reflectivity
-    cosi = (-(nc * pts64).sum(1, keepdim=True) / _vnorm(pts64, 1, True).clamp_min(1e-300)).abs()
+    pp2 = (pts64 * pts64).sum(1, keepdim=True)
+    cosi = (-(nc * pts64).sum(1, keepdim=True) / torch.sqrt(torch.where(pp2 > 1e-300, pp2, torch.ones_like(pp2)))).abs()
     col = colors[safe].permute(0, 3, 1, 2)
     if shade:
         col = col * (0.35 + 0.65 * cosi)
@@ -875,7 +879,7 @@ def _render(scene, T_wc, K, H, W, band_px, crease_tol_px, shade, dtype, device) 
     counts = torch.zeros((B, n_inst), dtype=torch.long, device=device)
     counts.scatter_add_(1, safe.reshape(B, -1), (inst_img >= 0).reshape(B, -1).long())
     counts = counts.cpu()
-    Tcw = torch.linalg.inv(T).cpu()
+    Tcw = torch.linalg.inv(T.detach()).cpu()
     instances = []
     for b in range(B):
         R, t = Tcw[b, :3, :3], Tcw[b, :3, 3]
@@ -915,7 +919,7 @@ def _screen_windows(scene: Scene, T: Tensor, K: Tensor, H: int, W: int) -> list:
     primitive (box corners, a rectangle's corners, the box around a cylinder or sphere), padded by
     2 pixels; infinite planes and hulls reaching behind the camera get the whole image."""
     B = T.shape[0]
-    Tcw = torch.linalg.inv(T)
+    Tcw = torch.linalg.inv(T.detach())
     full = (0, H, 0, W)
     out = []
     Kc = K.cpu()
