@@ -316,7 +316,7 @@ def kitchen_sweep(n_frames: int = 24, H: int = 240, W: int = 320, seed: int = 0)
     t_render = time.perf_counter() - t0
     gm = GeometricMap()
     pm = PointMap(voxel=0.01)
-    gk_diff, pk_diff, n_seg, t_gk = [], [], [], []
+    gk_diff, pk_diff, n_seg, t_gk, c_gk = [], [], [], [], []
     v_gk = v_pk = 0
     raw_points = 0
     for k in range(n_frames):
@@ -328,7 +328,9 @@ def kitchen_sweep(n_frames: int = 24, H: int = 240, W: int = 320, seed: int = 0)
                                        color=frames.color[k], normals=gt["normals"][k])
         n_seg.append(len(segs))
         t1 = time.perf_counter()
+        c1 = time.process_time()
         gm.insert(segs, T, float(gt["timestamps"][k]))
+        c_gk.append((time.process_time() - c1) / max(len(segs), 1))
         t_gk.append((time.perf_counter() - t1) / max(len(segs), 1))
         gk_diff.append(len(encode_changes(gm, v_gk)))
         pk_diff.append(len(encode_point_delta(pm, v_pk)))
@@ -351,6 +353,7 @@ def kitchen_sweep(n_frames: int = 24, H: int = 240, W: int = 320, seed: int = 0)
         "gk_diff_bytes_per_update": stats(gk_diff), "gk_diff_kB_per_s_at_2Hz": float(np.mean(gk_diff[1:] or gk_diff)) * 2 / 1e3,
         "pk_diff_bytes_per_update": stats(pk_diff), "pk_diff_kB_per_s_at_2Hz": float(np.mean(pk_diff[1:] or pk_diff)) * 2 / 1e3,
         "gk_insert_ms_per_segment": stats(np.array(t_gk) * 1e3),
+        "gk_insert_cpu_ms_per_segment": stats(np.array(c_gk) * 1e3),
     }
 
 
@@ -434,7 +437,7 @@ def main(argv=None) -> dict:
         print(f"  geom. map  {k['gk_entries']:>4d} entries ({k['gk_planes']} planes, {k['gk_cylinders']} cylinders), {k['gk_hull_points']} hull points: "
               f"binary {k['gk_binary_bytes'] / 1e3:.2f} kB, JSON {k['gk_json_bytes'] / 1e3:.2f} kB ({100 * k['gk_binary_bytes'] / k['raw_bytes']:.4f} %)")
         print(f"  differential at 2 Hz: GK {k['gk_diff_kB_per_s_at_2Hz']:.2f} kB/s, PK {k['pk_diff_kB_per_s_at_2Hz']:.1f} kB/s; "
-              f"GK insert {k['gk_insert_ms_per_segment']['mean']:.2f} ms/segment")
+              f"GK insert {k['gk_insert_ms_per_segment']['mean']:.2f} ms/segment wall, {k['gk_insert_cpu_ms_per_segment']['mean']:.2f} ms CPU")
     t = tum_pk(a.tum_frames)
     if t is not None:
         out["tum_fr1_rpy_pk"] = t
