@@ -1,0 +1,168 @@
+"""Benchmark of the normal estimators (SPEC 4.2, Table 6.2) against Open3D and kornia.
+
+Three parts, all medians of repeated runs in the same process:
+
+1. one real 640x480 TUM frame (fr1_rpy, frame 200): NNB / integral / PCA vs Open3D
+   ``estimate_normals`` (KNN 30) and kornia ``depth_to_normals``, with ratios;
+2. time vs cloud size, 40k-400k points (the TUM frame resized, nearest): must grow O(n);
+3. per-frame time of NNB at batch sizes 1, 4 and 8.
+
+Prints a table and writes ``benchmarks/results/normals.json``. The CPU is shared with other jobs
+while this runs: ``load_avg`` is recorded, and figures can be 2-4x pessimistic.
+
+    .venv/bin/python benchmarks/bench_normals.py [--reps 7] [--quick]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import platform
+import sys
+import time
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from env3d_torch import Frames, data_root, unproject  # noqa: E402
+from env3d_torch.normals import normals  # noqa: E402
+
+TUM_K = (517.3, 516.5, 318.6, 255.3)
+
+
+def median_time(f, reps: int, warm: int = 1) -> float:
+    for _ in range(warm):
+        f()
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        f()
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts))
+
+
+def load_frame(index: int = 200) -> tuple[np.ndarray, np.ndarray, str]:
+    """Depth (metres) and K of a TUM frame, or a synthetic room when the data is absent."""
+    root = data_root() / "tum_fr1_rpy"
+    K = np.array([[TUM_K[0], 0, TUM_K[2]], [0, TUM_K[1], TUM_K[3]], [0, 0, 1]], np.float32)
+    if (root / "depth.txt").exists():
+        from PIL import Image
+
+        rows = [l.split() for l in (root / "depth.txt").read_text().splitlines() if l.strip() and not l.startswith("#")]
+        z = np.array(Image.open(root / rows[index][1])).astype(np.float32) / 5000.0
+        return z, K, f"tum_fr1_rpy frame {index}"
+    from env3d_torch.data.synthetic import make_preset, render, structured_light_noise
+
+    r = render(make_preset("office", "near", seed=0), H=480, W=640)
+    z = structured_light_noise(r.depth, torch.Generator().manual_seed(0))[0, 0].numpy()
+    return z, r.K[0].numpy().astype(np.float32), "synthetic office (TUM data absent)"
+
+
+def o3d_cloud(z: np.ndarray, K: np.ndarray):
+    import open3d as o3d
+
+    H, W = z.shape
+    v, u = np.mgrid[0:H, 0:W]
+    X = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1)[z > 0]
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(X.astype(np.float64)))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--reps", type=int, default=7)
+    ap.add_argument("--o3d-reps", type=int, default=3)
+    ap.add_argument("--quick", action="store_true", help="fewer sizes and repetitions")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "normals.json"))
+    A = ap.parse_args()
+    import kornia
+    import open3d as o3d
+
+    reps = 3 if A.quick else A.reps
+    z, K, src = load_frame()
+    fr = Frames.from_depth(z[None], K[None])
+    res: dict = {
+        "source": src, "torch": torch.__version__, "open3d": o3d.__version__, "kornia": kornia.__version__,
+        "machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+        "torch_threads_default": torch.get_num_threads(), "load_avg_start": os.getloadavg(),
+    }
+
+    # ---- 1. one 640x480 frame, side by side
+    pc = o3d_cloud(z, K)
+    Kt = fr.K
+    rows = {}
+    rows["nnb"] = median_time(lambda: normals(fr, method="nnb"), reps)
+    rows["nnb (2 threads)"] = median_time(lambda: normals(fr, method="nnb", num_threads=2), max(3, reps // 2))
+    rows["integral"] = median_time(lambda: normals(fr, method="integral"), reps)
+    rows["pca"] = median_time(lambda: normals(fr, method="pca"), max(3, reps // 2))
+
+    def kornia_run():
+        old = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            kornia.geometry.depth.depth_to_normals(fr.depth, Kt)
+        finally:
+            torch.set_num_threads(old)
+
+    rows["kornia depth_to_normals (1 thread)"] = median_time(kornia_run, reps)
+    rows["kornia depth_to_normals"] = median_time(lambda: kornia.geometry.depth.depth_to_normals(fr.depth, Kt), max(3, reps // 2))
+    rows["open3d estimate_normals KNN30"] = median_time(lambda: pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(30)), A.o3d_reps)
+    t_o3d = rows["open3d estimate_normals KNN30"]
+    res["frame_640x480"] = {k: {"ms": v * 1e3, "open3d_over_this": t_o3d / v} for k, v in rows.items()}
+    res["n_points_valid"] = int((z > 0).sum())
+
+    # ---- 2. time vs size (nearest-resized frame)
+    sizes = [(180, 240), (300, 400), (480, 640), (548, 730)] if not A.quick else [(180, 240), (480, 640)]
+    sweep = []
+    zt = torch.from_numpy(z)[None, None]
+    for (h, w) in sizes:
+        zs = F.interpolate(zt, size=(h, w), mode="nearest")[0, 0].numpy()
+        Ks = K.copy()
+        Ks[0] *= w / 640
+        Ks[1] *= h / 480
+        frs = Frames.from_depth(zs[None], Ks[None])
+        pcs = o3d_cloud(zs, Ks)
+        row = {"H": h, "W": w, "n": h * w}
+        row["nnb_ms"] = median_time(lambda: normals(frs, method="nnb"), reps) * 1e3
+        row["integral_ms"] = median_time(lambda: normals(frs, method="integral"), max(3, reps // 2)) * 1e3
+        row["pca_ms"] = median_time(lambda: normals(frs, method="pca"), 3) * 1e3
+        row["open3d_ms"] = median_time(lambda: pcs.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(30)), A.o3d_reps) * 1e3
+        sweep.append(row)
+    res["size_sweep"] = sweep
+    ns = np.array([r["n"] for r in sweep], float)
+    for key in ("nnb_ms", "integral_ms", "pca_ms", "open3d_ms"):
+        ts = np.array([r[key] for r in sweep])
+        res.setdefault("scaling_exponent", {})[key] = float(np.polyfit(np.log(ns), np.log(ts), 1)[0])
+
+    # ---- 3. batch sizes
+    batch = []
+    for Bn in (1, 4, 8):
+        frb = Frames.from_depth(np.repeat(z[None], Bn, 0), K[None])
+        t = median_time(lambda: normals(frb, method="nnb"), max(3, reps // 2))
+        batch.append({"B": Bn, "ms_per_frame": t * 1e3 / Bn})
+    res["batch"] = batch
+    res["load_avg_end"] = os.getloadavg()
+
+    # ---- report
+    print(f"normals benchmark on {src} ({res['n_points_valid']} valid points), load avg {res['load_avg_start'][0]:.1f}")
+    print(f"{'method':40s} {'ms':>9s} {'Open3D/this':>12s}")
+    for k, v in res["frame_640x480"].items():
+        print(f"{k:40s} {v['ms']:9.1f} {v['open3d_over_this']:12.1f}")
+    print("\nsize sweep (ms):")
+    print(f"{'H x W':>10s} {'points':>8s} {'nnb':>8s} {'integral':>9s} {'pca':>8s} {'open3d':>8s}")
+    for r in sweep:
+        print(f"{r['H']:4d}x{r['W']:<5d} {r['n']:8d} {r['nnb_ms']:8.1f} {r['integral_ms']:9.1f} {r['pca_ms']:8.1f} {r['open3d_ms']:8.1f}")
+    print("log-log slope (1 = O(n)):", {k: round(v, 2) for k, v in res["scaling_exponent"].items()})
+    print("\nbatch:", ", ".join(f"B={b['B']}: {b['ms_per_frame']:.1f} ms/frame" for b in batch))
+    out = pathlib.Path(A.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(res, indent=2))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
