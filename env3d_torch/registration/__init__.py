@@ -17,7 +17,7 @@ from .icp import icp_register
 from .frir import frir_register, information_points
 
 __all__ = ["register", "RegistrationResult", "rigid_fit", "icp_register", "frir_register", "information_points",
-           "odometry", "se3_exp", "so3_exp", "pose_delta"]
+           "odometry", "chain_poses", "write_trajectory", "se3_exp", "so3_exp", "pose_delta"]
 
 METHODS = ("frir", "icp", "frir+icp")
 
@@ -59,7 +59,7 @@ def _check_init(init: Any, B: int, like: Tensor) -> Tensor | None:
         return None
     if not isinstance(init, Tensor):
         raise TypeError(f"init must be a torch.Tensor (B,4,4) or None, got {type(init).__name__}")
-    if init.dim() == 2:
+    if init.dim() == 2 and tuple(init.shape) == (4, 4):
         init = init.expand(B, 4, 4)
     if tuple(init.shape) != (B, 4, 4):
         raise ValueError(f"init must have shape ({B}, 4, 4), got {tuple(init.shape)}")
@@ -123,8 +123,4 @@ def register(
                                   converged=r2.converged, degenerate=r1.degenerate & r2.degenerate, rmse=r2.rmse)
 
 
-def odometry(*args, **kwargs):
-    """See :func:`env3d_torch.registration.odometry.odometry`."""
-    from .odometry import odometry as _odo
-
-    return _odo(*args, **kwargs)
+from .odometry import odometry, chain_poses, write_trajectory  # noqa: E402

@@ -1,4 +1,276 @@
-def frir_register(*a, **k):
-    raise NotImplementedError
-def information_points(*a, **k):
-    raise NotImplementedError
+"""FRIR -- Fast Range Image Registration (SPEC 4.4, dissertation Algorithms 3 and 4), batched.
+
+Algorithm 3 (information points):
+  differential image ``f_i = ||a_i - b_i|| > d_th`` (6.10) over pixels valid in both frames;
+  edge weight ``w_i`` = number of ``f = 0`` pixels in the ``(2 d_r + 1)^2`` window (6.11; the
+  source's ``w_min = 1``, ``w_max = 17`` are counts); edge points ``w_min < w_i < w_max`` (6.12);
+  for each edge point the window of A (and of B) is searched for a depth jump larger than
+  ``d_th_t`` (6.13); points with a jump in A form ``I^A``, with a jump in B ``I^B`` (6.14, 6.15).
+  A point on the *back* side of the jump is moved to the nearest-depth ("front") pixel of the window.
+
+Algorithm 4 (correspondences and transform), iterated:
+  candidates ``(i, j)`` satisfy the translation bound ``| ||a_i|| - ||b_j|| | <= d_max^t`` (6.6)
+  and the rotation bound ``s' = ||b_j - a_i|| - d_max^t <= chord(d_max^r) = 2 ||a_i|| sin(d_max^r/2)``
+  (6.7, 6.8); weights ``w_ij = 1 / min(|C_i^A|, |C_j^B|)`` (6.9); weighted Arun SVD
+  (:func:`rigid_fit`); B is moved by the result, both bounds are halved (6.21, 6.22), until the
+  update is below ``eps``.
+
+The candidate search never builds the ``|I^A| x |I^B|`` matrix: ``I^B`` (moved by the current
+estimate) is splatted into an index image of A's camera, and each ``a_i`` looks only at the
+``(2 r + 1)^2`` pixel window that can hold points within the current bounds (``r`` from the bound
+and the focal length, capped by ``r_max``). Per frame at most ``n_max`` information points are kept
+(uniform thinning in raster order).
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from .rigid import RegistrationResult, rigid_fit
+
+__all__ = ["frir_register", "information_points"]
+
+
+def _rays_norm(K: Tensor, H: int, W: int) -> tuple[Tensor, Tensor, Tensor]:
+    v = torch.arange(H, dtype=K.dtype, device=K.device).view(1, H, 1)
+    u = torch.arange(W, dtype=K.dtype, device=K.device).view(1, 1, W)
+    rx = ((u - K[:, 0, 2, None, None]) / K[:, 0, 0, None, None]).expand(-1, H, W)
+    ry = ((v - K[:, 1, 2, None, None]) / K[:, 1, 1, None, None]).expand(-1, H, W)
+    return rx, ry, torch.sqrt(rx * rx + ry * ry + 1)
+
+
+def _compact(mask: Tensor, n_max: int) -> Tensor:
+    """``(B, M)`` bool -> ``(B, n_max)`` int64 indices of True entries (uniformly thinned in raster
+    order when there are more than ``n_max``), ``-1`` padded."""
+    B, M = mask.shape
+    nz = mask.nonzero()
+    out = torch.full((B, n_max), -1, dtype=torch.int64, device=mask.device)
+    if nz.shape[0] == 0:
+        return out
+    b, pix = nz[:, 0], nz[:, 1]
+    counts = torch.bincount(b, minlength=B)
+    start = torch.cumsum(counts, 0) - counts
+    rank = torch.arange(nz.shape[0], device=mask.device) - start[b]
+    step = ((counts + n_max - 1) // n_max).clamp_min(1)
+    keep = (rank % step[b]) == 0
+    slot = rank // step[b]
+    out[b[keep], slot[keep]] = pix[keep]
+    return out
+
+
+def _window_offsets(r: int, W: int, device) -> tuple[Tensor, Tensor]:
+    d = torch.arange(-r, r + 1, device=device)
+    dy, dx = torch.meshgrid(d, d, indexing="ij")
+    return dy.reshape(-1), dx.reshape(-1)
+
+
+def _dedupe(idx: Tensor) -> Tensor:
+    """``(B, n)`` indices with ``-1`` padding -> same with repeated indices per row set to ``-1``."""
+    s, _ = torch.sort(idx, dim=1)
+    dup = torch.zeros_like(s, dtype=torch.bool)
+    dup[:, 1:] = s[:, 1:] == s[:, :-1]
+    return torch.where(dup, torch.full_like(s, -1), s)
+
+
+def information_points(
+    depth_a: Tensor,
+    depth_b: Tensor,
+    K: Tensor,
+    *,
+    d_th: float = 0.02,
+    d_r: int = 2,
+    w_min: float = 1,
+    w_max: float = 17,
+    d_th_t: float = 0.05,
+    n_max: int = 2048,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Algorithm 3: information points of A and B.
+
+    Args:
+        depth_a, depth_b: ``(B, 1, H, W)`` metres (0 = invalid); K: ``(B, 3, 3)``.
+        d_th: differential-image threshold on ``||a_i - b_i||`` (metres, 6.10).
+        d_r: window radius in pixels for the edge weight and the front-edge search.
+        w_min, w_max: edge-weight bounds (counts of ``f = 0`` pixels in the window, 6.12).
+        d_th_t: depth jump that makes a window contain an edge (metres, 6.13).
+        n_max: most information points kept per frame and image.
+
+    Returns:
+        ``idx_a (B, n_max)``, ``idx_b (B, n_max)`` int64 flat pixel indices of ``I^A`` / ``I^B``
+        (after the back-to-front correction, duplicates removed, ``-1`` = empty slot), and the
+        unprojected points ``pts_a (B, n_max, 3)``, ``pts_b (B, n_max, 3)`` (0 in empty slots).
+    """
+    B, _, H, W = depth_a.shape
+    za, zb = depth_a[:, 0], depth_b[:, 0]
+    rx, ry, rn = _rays_norm(K, H, W)
+    both = (za > 0) & (zb > 0)
+    f = both & ((za - zb).abs() * rn > d_th)
+    f0 = (both & ~f).to(za.dtype)[:, None]
+    k = 2 * d_r + 1
+    w = F.avg_pool2d(f0, k, stride=1, padding=d_r, count_include_pad=True)[:, 0] * (k * k)
+    E = f & (w > w_min) & (w < w_max)
+    e = _compact(E.reshape(B, -1), n_max)  # (B, n)
+    ve = e >= 0
+    ec = e.clamp_min(0)
+    dy, dx = _window_offsets(d_r, W, depth_a.device)
+    uu = (ec % W)[..., None] + dx
+    vv = (ec // W)[..., None] + dy
+    inb = (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
+    nb = (vv.clamp(0, H - 1) * W + uu.clamp(0, W - 1)).reshape(B, -1)  # (B, n*k*k)
+
+    def side(z: Tensor) -> tuple[Tensor, Tensor]:
+        zf = z.reshape(B, -1)
+        zn = zf.gather(1, nb).reshape(B, -1, k * k)
+        ok = inb & (zn > 0)
+        zc = zf.gather(1, ec)
+        zmin, amin = torch.where(ok, zn, torch.full_like(zn, float("inf"))).min(-1)
+        zmax = torch.where(ok, zn, torch.zeros_like(zn)).amax(-1)
+        front = (zmax - zc > d_th_t) & (zc > 0)  # e lies on the near side of a jump
+        back = (zc - zmin > d_th_t) | ((zc <= 0) & torch.isfinite(zmin))  # e behind a jump (or a hole)
+        has = ve & (front | back)
+        moved = nb.reshape(B, -1, k * k).gather(2, amin[..., None])[..., 0]
+        idx = torch.where(back & ~front, moved, ec)
+        idx = torch.where(has, idx, torch.full_like(idx, -1))
+        idx = _dedupe(idx)
+        ic = idx.clamp_min(0)
+        zz = zf.gather(1, ic)
+        good = (idx >= 0) & (zz > 0)
+        idx = torch.where(good, idx, torch.full_like(idx, -1))
+        zz = torch.where(good, zz, torch.zeros_like(zz))
+        pts = torch.stack([zz * rx.reshape(B, -1).gather(1, ic), zz * ry.reshape(B, -1).gather(1, ic), zz], -1)
+        return idx, pts
+
+    ia, pa = side(za)
+    ib, pb = side(zb)
+    return ia, ib, pa, pb
+
+
+def frir_register(
+    depth_a: Tensor,
+    depth_b: Tensor,
+    K: Tensor,
+    init: Tensor | None = None,
+    *,
+    v_max_t: float = 0.1,
+    v_max_r: float = 0.1,
+    frame_dt: float = 1 / 30,
+    d_th: float = 0.02,
+    d_r: int = 2,
+    w_min: float = 1,
+    w_max: float = 17,
+    d_th_t: float = 0.05,
+    n_max: int = 2048,
+    r_max: int = 6,
+    eps: float = 1e-5,
+    max_iter: int = 20,
+    min_info: int = 20,
+    min_corr: int = 10,
+) -> RegistrationResult:
+    """FRIR (Algorithms 3 and 4), batched over ``B`` pairs.
+
+    Args:
+        depth_a: ``(B, 1, H, W)`` previous frame (metres, 0 = invalid); depth_b: current frame.
+        K: ``(B, 3, 3)`` intrinsics.
+        init: optional ``(B, 4, 4)`` initial ``T_ab`` (e.g. from a pose guess).
+        v_max_t: maximal camera speed (m/s); ``d_max^t = v_max_t * frame_dt`` (source: 0.1 m/s).
+        v_max_r: maximal angular speed (rad/s); ``d_max^r = v_max_r * frame_dt`` (source: 0.1 rad/s).
+        frame_dt: time between the frames (s; 30 Hz sensor).
+        d_th, d_r, w_min, w_max, d_th_t, n_max: see :func:`information_points`.
+        r_max: cap of the candidate-search pixel radius.
+        eps: convergence on the update (rotation angle in rad + translation in m).
+        max_iter: most iterations.
+        min_info: fewer information points in A or B (or fewer correspondences) -> ``degenerate``,
+            result = ``init`` (identity): standstill and featureless scenes.
+        min_corr: fewer candidate pairs than this end the iteration (and, before any accepted
+            step, make the pair ``degenerate``). Updates larger than the current bounds are rejected.
+
+    Returns:
+        :class:`RegistrationResult` (``n_info = |I^A| + |I^B|``, ``rmse`` point-to-point of the
+        last candidate set, weighted).
+    """
+    B, _, H, W = depth_a.shape
+    dt, dev = depth_a.dtype, depth_a.device
+    eye = torch.eye(4, dtype=dt, device=dev).expand(B, 4, 4)
+    T0 = eye.clone() if init is None else init.to(dt)
+    ia, ib, pa, pb = information_points(depth_a, depth_b, K, d_th=d_th, d_r=d_r, w_min=w_min, w_max=w_max,
+                                        d_th_t=d_th_t, n_max=n_max)
+    va, vb = ia >= 0, ib >= 0
+    na, nbn = va.sum(1), vb.sum(1)
+    n = pa.shape[1]
+    ra = pa.norm(dim=-1)  # ||a_i||
+    fx, fy = K[:, 0, 0, None], K[:, 1, 1, None]
+    cx, cy = K[:, 0, 2, None], K[:, 1, 2, None]
+    grid = torch.full((B, H * W + 1), -1, dtype=torch.int64, device=dev)  # last slot: dump
+    zlo = torch.where(va, pa[..., 2], torch.full_like(ra, float("inf"))).amin(1).clamp_min(0.3)
+    f_max = float(torch.maximum(fx, fy).max())
+    dmt, dmr = v_max_t * frame_dt, v_max_r * frame_dt
+    T = T0
+    iters = torch.zeros(B, dtype=torch.int64, device=dev)
+    converged = torch.zeros(B, dtype=torch.bool, device=dev)
+    n_corr = torch.zeros(B, dtype=torch.int64, device=dev)
+    rmse = torch.zeros(B, dtype=dt, device=dev)
+    active = (na >= min_info) & (nbn >= min_info)
+    for it in range(max_iter):
+        if not bool((active & ~converged).any()):
+            break
+        bq = (pb @ T[:, :3, :3].transpose(1, 2)) + T[:, None, :3, 3]  # B moved by the estimate
+        rb = bq.norm(dim=-1)
+        z = bq[..., 2]
+        ok_b = vb & (z > 1e-6)
+        zs = torch.where(ok_b, z, torch.ones_like(z))
+        u = torch.round(fx * bq[..., 0] / zs + cx)
+        v = torch.round(fy * bq[..., 1] / zs + cy)
+        ok_b = ok_b & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        cell = torch.where(ok_b, v * W + u, torch.full_like(u, H * W)).long()
+        jj = torch.arange(n, device=dev).expand(B, n)
+        grid.scatter_reduce_(1, cell, torch.where(ok_b, jj, torch.full_like(jj, -1)), reduce="amax")
+        # search radius (pixels) that can hold points within the current bounds
+        rho = dmt + 2 * float(ra.max() if n else 0) * math.sin(dmr / 2)
+        r = int(min(r_max, max(1, math.ceil(f_max * rho / float(zlo.min())))))
+        wy, wx = _window_offsets(r, W, dev)
+        ua = torch.round(fx * pa[..., 0] / pa[..., 2].clamp_min(1e-6) + cx)
+        vaa = torch.round(fy * pa[..., 1] / pa[..., 2].clamp_min(1e-6) + cy)
+        uu = ua[..., None] + wx
+        vv = vaa[..., None] + wy
+        inb = (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H) & va[..., None]
+        cidx = torch.where(inb, vv * W + uu, torch.full_like(uu, H * W)).long().reshape(B, -1)
+        j = grid.gather(1, cidx).reshape(B, n, -1)  # candidate j per (i, window pixel)
+        grid.scatter_(1, cell, -1)  # reset the touched cells
+        jc = j.clamp_min(0)
+        bj = bq.gather(1, jc.reshape(B, -1, 1).expand(-1, -1, 3)).reshape(B, n, -1, 3)
+        rbj = rb.gather(1, jc.reshape(B, -1)).reshape(B, n, -1)
+        dist = (bj - pa[:, :, None]).norm(dim=-1)
+        chord = 2 * ra[..., None] * math.sin(dmr / 2)
+        cand = (j >= 0) & ((ra[..., None] - rbj).abs() <= dmt) & (dist - dmt <= chord)  # (6.6), (6.7)-(6.8)
+        cA = cand.sum(-1)  # |C_i^A|
+        cB = torch.zeros(B, n + 1, dtype=torch.int64, device=dev)
+        cB.scatter_add_(1, torch.where(cand, j, torch.full_like(j, n)).reshape(B, -1), cand.reshape(B, -1).long())
+        cBj = cB.gather(1, jc.reshape(B, -1)).reshape(B, n, -1)
+        mn = torch.minimum(cA[..., None].expand_as(cBj), cBj).clamp_min(1)
+        wij = torch.where(cand, 1.0 / mn.to(dt), torch.zeros((), dtype=dt, device=dev))
+        ncand = cand.sum((1, 2))
+        A_ = pa[:, :, None].expand_as(bj).reshape(B, -1, 3)
+        dT = rigid_fit(A_, bj.reshape(B, -1, 3), weights=wij.reshape(B, -1))
+        rot = torch.arccos(((dT[:, 0, 0] + dT[:, 1, 1] + dT[:, 2, 2] - 1) / 2).clamp(-1, 1))
+        tn = dT[:, :3, 3].norm(dim=-1)
+        upd = rot + tn
+        # an update larger than the motion bounds allow is not a solution (too few / collinear
+        # candidates): stop there
+        plaus = (rot.detach() <= 2 * dmr + 1e-9) & (tn.detach() <= 2 * (dmt + float(ra.max() if n else 0) * dmr) + 1e-9)
+        step_ok = active & ~converged & (ncand >= min_corr) & plaus
+        dT = torch.where(step_ok[:, None, None], dT, torch.eye(4, dtype=dt, device=dev).expand(B, 4, 4))
+        T = dT @ T
+        iters = iters + step_ok.long()
+        ws = wij.sum((1, 2)).clamp_min(1e-30)
+        res = (wij * dist * dist).sum((1, 2)) / ws
+        rmse = torch.where(step_ok, res.sqrt(), rmse)
+        n_corr = torch.where(step_ok, ncand, n_corr)
+        converged = converged | (step_ok & (upd.detach() < eps)) | (active & ~step_ok)
+        dmt, dmr = dmt / 2, dmr / 2  # (6.21), (6.22)
+    degenerate = ~active | (n_corr < min_corr)
+    T = torch.where(degenerate[:, None, None], T0, T)
+    converged = converged & ~degenerate
+    return RegistrationResult(T_ab=T, n_info=na + nbn, n_corr=n_corr, iterations=iters, converged=converged,
+                              degenerate=degenerate, rmse=rmse)

@@ -92,13 +92,15 @@ def _ray_xy(K: Tensor, h: int, w: int) -> tuple[Tensor, Tensor]:
     return rx, ry
 
 
-def vertex_normal_maps(depth: Tensor, K: Tensor, jump_th: float = 0.05) -> tuple[Tensor, Tensor]:
+def vertex_normal_maps(depth: Tensor, K: Tensor, jump_th: float = 0.05, curv_th: float | None = None) -> tuple[Tensor, Tensor]:
     """Vertex map and central-difference normals.
 
     Args:
         depth: ``(B, 1, h, w)`` metres (0 = invalid); K: ``(B, 3, 3)``.
         jump_th: relative depth difference (unitless) between the two neighbours of a central
             difference above which no normal is made.
+        curv_th: optional relative second difference ``|z_l + z_r - 2 z| / z`` (per image axis)
+            above which no normal is made (creases, where a central difference mixes two faces).
 
     Returns:
         points ``(B, 3, h, w)`` and normals ``(B, 3, h, w)`` (unit, ``n . p < 0``; 0 where
@@ -124,8 +126,11 @@ def vertex_normal_maps(depth: Tensor, K: Tensor, jump_th: float = 0.05) -> tuple
     zc = z[c]
     lim = (2 * jump_th) * zc
     ok = (z[L] * z[Rr] * z[U] * z[D] * zc > 0) & (az.abs() < lim) & (bz.abs() < lim)
-    nn = torch.sqrt(nx * nx + ny * ny + nz * nz)
-    ok = ok & (nn > 0)
+    if curv_th is not None and curv_th > 0:
+        cl = curv_th * zc
+        ok = ok & ((z[L] + z[Rr] - 2 * zc).abs() < cl) & ((z[U] + z[D] - 2 * zc).abs() < cl)
+    nn = torch.sqrt((nx * nx + ny * ny + nz * nz).clamp_min(1e-30))
+    ok = ok & (nn > 1e-15)
     s = torch.where(ok, 1 / nn.clamp_min(1e-30), torch.zeros_like(nn))
     s = torch.where(nx * X[c] + ny * Y[c] + nz * zc > 0, -s, s)
     N = torch.zeros(B, 3, h, w, dtype=depth.dtype, device=depth.device)
@@ -137,9 +142,9 @@ def _as_tuple(x, n: int, name: str) -> tuple:
     if isinstance(x, (int, float)):
         return (x,) * n
     x = tuple(x)
-    if len(x) != n:
-        raise ValueError(f"{name} must have one entry per pyramid level ({n}), got {len(x)}")
-    return x
+    if len(x) < n:
+        raise ValueError(f"{name} must have one entry per pyramid level ({n}, finest first), got {len(x)}")
+    return x[:n]
 
 
 def icp_register(
@@ -155,6 +160,7 @@ def icp_register(
     alpha_th: float = 30.0,
     huber_delta: float = 0.003,
     jump_th: float = 0.05,
+    curv_th: float | None = None,
     z_max: float = 5.0,
     pyramid_first: str = "subsample",
     eps: float = 1e-6,
@@ -180,6 +186,8 @@ def icp_register(
         alpha_th: normal compatibility gate, degrees between target normal and rotated source normal.
         huber_delta: Huber scale of the point-to-plane residual (metres).
         jump_th: relative depth jump (unitless) that breaks pyramid blocks and normals.
+        curv_th: relative second depth difference (unitless) above which a pixel gets no normal
+            (creases); ``None`` = off. See :func:`vertex_normal_maps`.
         z_max: depth beyond which points are ignored (metres; passthrough of the source).
         pyramid_first: first halving, ``"subsample"`` or ``"mean"`` (see :func:`depth_pyramid`).
         eps: convergence threshold on the final update ``|xi|`` (rad / m).
@@ -231,13 +239,13 @@ def icp_register(
             continue
         if shared:
             du, Kl = pyr_u[li]
-            Pu, Nu = vertex_normal_maps(du, Kl, jump_th)
+            Pu, Nu = vertex_normal_maps(du, Kl, jump_th, curv_th)
             Kl = Kl[1:]
             Pa, Na, Pb, Nb = Pu[:-1], Nu[:-1], Pu[1:], Nu[1:]
         else:
             (da, Kl), (db, _) = pyr_a[li], pyr_b[li]
-            Pa, Na = vertex_normal_maps(da, Kl, jump_th)
-            Pb, Nb = vertex_normal_maps(db, Kl, jump_th)
+            Pa, Na = vertex_normal_maps(da, Kl, jump_th, curv_th)
+            Pb, Nb = vertex_normal_maps(db, Kl, jump_th, curv_th)
         h, w = Pa.shape[-2:]
         # target (B,6,h*w); its 1-pixel border and invalid pixels have n = 0, so points projected
         # outside (clamped onto the border) and invalid source points (n_b = 0) fail the normal gate.
@@ -250,7 +258,8 @@ def icp_register(
         cx, cy = Kl[:, 0, 2, None], Kl[:, 1, 2, None]
         dm2 = d_max[li] ** 2
         Np = Pb.shape[-1]
-        J = torch.empty(B, 6, Np, dtype=dt, device=dev)
+        grad = torch.is_grad_enabled() and (Pb.requires_grad or tgt.requires_grad or T.requires_grad)
+        J = None if grad else torch.empty(B, 6, Np, dtype=dt, device=dev)
         for it in range(iterations[li]):
             R, t = T[:, :3, :3], T[:, :3, 3:]
             p = torch.baddbmm(t, R, Pb)
@@ -277,10 +286,13 @@ def icp_register(
                 wgt = huber_delta / ar.clamp_min(huber_delta)
             wgt = torch.where(m, wgt, torch.zeros_like(wgt))
             nx, ny, nz = n.unbind(1)
-            torch.mul(py, nz, out=J[:, 0]).addcmul_(pz, ny, value=-1)
-            torch.mul(pz, nx, out=J[:, 1]).addcmul_(px, nz, value=-1)
-            torch.mul(px, ny, out=J[:, 2]).addcmul_(py, nx, value=-1)
-            J[:, 3:] = n
+            if grad:  # autograd path
+                J = torch.stack([py * nz - pz * ny, pz * nx - px * nz, px * ny - py * nx, nx, ny, nz], 1)
+            else:  # in-place into a preallocated buffer (fewer passes over memory)
+                torch.mul(py, nz, out=J[:, 0]).addcmul_(pz, ny, value=-1)
+                torch.mul(pz, nx, out=J[:, 1]).addcmul_(px, nz, value=-1)
+                torch.mul(px, ny, out=J[:, 2]).addcmul_(py, nx, value=-1)
+                J[:, 3:] = n
             Jw = J * wgt[:, None]
             Hm = Jw @ J.transpose(1, 2)
             g = Jw @ r[..., None]
@@ -294,7 +306,7 @@ def icp_register(
             n_iter = n_iter + 1
             n_corr = cnt
             if li == last_level and it == iterations[li] - 1:
-                rmse = torch.sqrt((r * r * m).sum(1) / cnt.clamp_min(1))
+                rmse = torch.sqrt(((r * r * m).sum(1) / cnt.clamp_min(1)).clamp_min(1e-30)) * (cnt > 0)
     # degeneracy from the finest level's information matrix (rotation block scaled by depth)
     with torch.no_grad():
         zbar = (fa.sum((1, 2, 3)) / (fa > 0).sum((1, 2, 3)).clamp_min(1)).clamp_min(0.1)

@@ -1,0 +1,6 @@
+# register(frames_a, frames_b, method, init, threads, frir, icp) -- env3d_torch.registration.register
+method: icp      # "icp" (default: wins on TUM fr1_rpy, docs/results_registration.md), "frir" (the source's FRIR), "frir+icp"
+init: null       # optional (B,4,4) initial T_ab; null: pose_a^-1 pose_b from Frames.pose_guess if both have one, else identity
+threads: 1       # torch intra-op threads while registering (1: fastest on a shared CPU); null keeps the global setting
+frir: null       # keyword overrides of the FRIR stage for method "frir+icp" (keys of frir.yaml)
+icp: null        # keyword overrides of the ICP stage for method "frir+icp" (keys of icp.yaml)

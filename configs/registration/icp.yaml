@@ -1,0 +1,18 @@
+# icp_register(depth_a, depth_b, K, init, ...) -- projective point-to-plane ICP (KinectFusion style)
+init: null                  # optional (B,4,4) initial T_ab (identity when null)
+n_levels: 3                 # pyramid levels used (coarsest = finest_level + n_levels - 1)
+finest_level: 2             # finest level = input / 2**finest_level (2: 160x120 for 640x480)
+iterations: [3, 6, 8]       # Gauss-Newton iterations per level, finest first
+d_max: [0.05, 0.1, 0.2]     # correspondence distance gate per level, finest first (m; source's ICP baseline: 0.2 m)
+alpha_th: 30.0              # normal compatibility gate (deg between target normal and rotated source normal), < 90
+huber_delta: 0.003          # Huber scale of the point-to-plane residual (m, at 1 m depth when huber_scaled)
+jump_th: 0.05               # relative depth jump (unitless) breaking pyramid blocks and normals
+curv_th: null               # relative second depth difference (unitless) above which no normal (creases); null = off
+z_max: 5.0                  # passthrough: depth beyond this is ignored (m; source: 5 m for structured light)
+pyramid_first: subsample    # finest level by "subsample" (strided, cheap) or "mean" (validity-aware 2x2 means)
+eps: 1.0e-06                # convergence threshold on the last update |xi| (rad / m)
+damping: 1.0e-06            # Levenberg damping of the 6x6 normal equations (relative to their trace)
+min_corr: 30                # fewer correspondences -> no update and degenerate (count)
+degenerate_th: 0.001        # smallest/largest eigenvalue of the depth-scaled 6x6 information matrix below which the pair is degenerate
+depth_weight_pow: 4.0       # residual weight z^-pow (inverse variance of sigma ~ z^(pow/2); structured light sigma ~ z^2 -> 4; 0 = off)
+huber_scaled: true          # scale huber_delta with the same noise model (delta * z^(pow/2))
