@@ -148,6 +148,18 @@ def test_carving_keeps_occluded_and_out_of_view_voxels():
     # a voxel on the measured surface survives
     pm.integrate(torch.tensor([[0.0, 0.0, 2.0]], dtype=F64))
     assert pm.carve(wall_depth()[0, 0], K, T) == 0
+    # a voxel 4 cm in front of the wall: kept with the default margin, carved with a tighter one
+    pm.integrate(torch.tensor([[0.0125, 0.0125, 1.96]], dtype=F64))
+    assert pm.carve(wall_depth()[0, 0], K, T) == 0
+    assert pm.carve(wall_depth()[0, 0], K, T, margin=0.02) == 1
+    with pytest.raises(ValueError, match="margin"):
+        pm.carve(wall_depth()[0, 0], K, T, margin=-1.0)
+
+
+def test_float64_points():
+    pm = PointMap(voxel=0.05, dtype="float64")
+    pm.integrate(torch.rand(50, 3, dtype=F64))
+    assert pm.points().dtype == torch.float64
 
 
 def test_delta_roundtrip_on_operator_side():

@@ -289,7 +289,7 @@ class PointMap:
             self._born = merged(self._born, torch.full_like(nk, self.version))
 
     # ------------------------------------------------------------------ carving (A4)
-    def carve(self, depth: Tensor, K: Tensor, T_wc: Tensor) -> int:
+    def carve(self, depth: Tensor, K: Tensor, T_wc: Tensor, margin: float | None = None, miss_limit: int | None = None) -> int:
         """Dynamic update: remove voxels that a new depth image sees through.
 
         A voxel whose centroid projects into the image at a pixel with valid depth ``d`` (the
@@ -302,10 +302,14 @@ class PointMap:
             depth: ``(H, W)``, ``(1, H, W)`` or ``(1, 1, H, W)`` metres, ``0`` = invalid.
             K: ``(3, 3)`` or ``(1, 3, 3)`` intrinsics.
             T_wc: ``(4, 4)`` or ``(1, 4, 4)`` camera-to-world pose.
+            margin: overrides ``carve_margin`` (metres) for this call.
+            miss_limit: overrides ``miss_limit`` for this call.
 
         Returns:
             Number of voxels removed.
         """
+        margin = self.carve_margin if margin is None else check_positive(margin, "margin", allow_zero=True)
+        limit = self.miss_limit if miss_limit is None else check_int(miss_limit, "miss_limit", minimum=1)
         check_float(depth, "depth")
         if depth.dim() == 4 and depth.shape[:2] == (1, 1):
             depth = depth[0, 0]
@@ -345,10 +349,10 @@ class PointMap:
         vi = v.clamp(0, H - 1).to(torch.int64)
         meas = d[vi, ui]
         seen = inside & (meas > 0)
-        miss = seen & (z < meas - self.carve_margin)
-        hit = seen & ((z - meas).abs() <= self.carve_margin)
+        miss = seen & (z < meas - margin)
+        hit = seen & ((z - meas).abs() <= margin)
         self._miss = torch.where(miss, self._miss + 1, torch.where(hit, torch.zeros_like(self._miss), self._miss))
-        drop = self._miss >= self.miss_limit
+        drop = self._miss >= limit
         n = int(drop.sum())
         if n:
             self._removed.append((self.version, self._keys[drop].clone()))
