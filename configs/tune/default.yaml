@@ -9,15 +9,17 @@ tune_scenes: [kitchen/near, table/near, office/far]      # scenes the search see
 holdout_scenes: [cupboard/near, kitchen/far, table/far]  # scenes only used to report the result
 abw_tune: [0, 1, 2, 3, 4]       # data=abw: ABW image indices for the search
 abw_holdout: [5, 6, 7, 8, 9]    # data=abw: held-out ABW images
-# search space: dotted config key -> [low, high] (uniform) ; ints are sampled as ints
+# search space: dotted config key -> [low, high] (uniform); ints are sampled as ints
 space:
-  segmentation.alpha_th: [0.05, 0.8]     # rad, region-growing angle to the segment mean normal
-  segmentation.s_th: [0.3, 0.99]         # share of smooth border pairs needed to merge
-  segmentation.d_th: [0.8, 0.999]        # cosine threshold of a smooth border pair
-  segmentation.min_size: [20, 400]       # px, minimum segment size
-# the deliberately poor starting point (trial 0)
+  segmentation.alpha_th: [0.1, 0.9]      # rad, region-growing angle to the segment mean normal (source 0.611)
+  segmentation.s_th: [0.3, 0.99]         # share of smooth border pairs needed to merge (source 0.873)
+  segmentation.k_rms: [0.8, 4.0]         # noise multiples, plane test of a block / segment
+  segmentation.k_px: [1.0, 6.0]          # noise multiples, pixel-to-model distance for growing
+  segmentation.s_min: [20, 400]          # px, minimum segment size (source 150)
+# the deliberately poor starting point (trial 0): tight noise gates, huge minimum size
 start:
-  segmentation.alpha_th: 0.75
-  segmentation.s_th: 0.35
-  segmentation.d_th: 0.8
-  segmentation.min_size: 400
+  segmentation.alpha_th: 0.15
+  segmentation.s_th: 0.99
+  segmentation.k_rms: 0.8
+  segmentation.k_px: 1.0
+  segmentation.s_min: 400
