@@ -39,7 +39,7 @@ from .cylinder import angular_coverage, cylinder_residuals, fit_circle
 from .losses import KINECT_SIGMA, mad_scale, masked_mean, robust_rho, robust_weight
 from .plane import fit_plane, plane_residuals, tangent_basis, weighted_mean, weighted_scatter
 
-__all__ = ["refine_primitives", "gather_segment_points", "refine_planes", "refine_cylinders"]
+__all__ = ["refine_primitives", "gather_segment_points", "refine_planes", "refine_cylinders", "primitive_residuals"]
 
 _MODES = ("unrolled", "implicit")
 _LOSSES = ("huber", "cauchy", "l2")
@@ -72,8 +72,8 @@ def gather_segment_points(
     Returns:
         ``pts (S, N, 3)`` (zeros in the padding, graph kept), ``mask (S, N)`` bool,
         ``count (S,)`` int64 number of valid pixels of each segment (before subsampling),
-        ``pix (P, 2)`` int64 ``(segment, flat pixel index b*H*W + v*W + u)`` of *all* valid
-        pixels of the wanted segments (for full-resolution statistics such as heights).
+        ``sidx (B*H*W,)`` int64 segment index of every pixel (flat ``b*H*W + v*W + u``; ``-1`` =
+        none), for full-resolution statistics such as heights.
     """
     B, _, H, W = points.shape
     dev = points.device
@@ -81,7 +81,7 @@ def gather_segment_points(
     labels = labels.to(dev).long()
     if S == 0:
         return (points.new_zeros(0, 1, 3), torch.zeros(0, 1, dtype=torch.bool, device=dev),
-                torch.zeros(0, dtype=torch.long, device=dev), torch.zeros(0, 2, dtype=torch.long, device=dev))
+                torch.zeros(0, dtype=torch.long, device=dev), torch.full((B * H * W,), -1, dtype=torch.long, device=dev))
     L = int(max(int(labels.max()), int(seg_label.max()))) + 1
     table = torch.full((B * L + 1,), -1, dtype=torch.long, device=dev)
     table[seg_frame.to(dev) * L + seg_label.to(dev)] = torch.arange(S, device=dev)
@@ -91,15 +91,16 @@ def gather_segment_points(
     if valid is not None:
         bad = bad | ~valid.reshape(B, H, W)
     key = key.masked_fill_(bad, B * L).reshape(-1)
-    sidx = table[key]
-    pix_all = torch.nonzero(sidx >= 0).squeeze(1)
-    s_all = sidx[pix_all]
-    count = torch.bincount(s_all, minlength=S)
-    # subsample: keep a pixel when its field value < p_s (~1.2 * max_points kept), then cap by rank
+    sidx = table[key]  # (B*H*W,) segment index of every pixel, -1 = none
+    count = torch.bincount(sidx + 1, minlength=S + 1)[1:]
+    # subsample: keep a pixel when a fixed per-pixel random value < p_s (~1.2 * max_points kept per
+    # segment), then cap by rank; decided on the full image without listing all segment pixels
     field = _random_field(H * W, int(seed), dev)
-    p = (1.2 * max_points / count.clamp_min(1).double()).clamp(max=1.0)
-    keep = field[pix_all % (H * W)] < p[s_all]
-    pix_k, s_k = pix_all[keep], s_all[keep]
+    p = torch.cat([torch.zeros(1, dtype=field.dtype, device=dev),
+                   (1.2 * max_points / count.clamp_min(1).to(field.dtype)).clamp(max=1.0)])
+    keep = field.repeat(B) < p[sidx + 1]
+    pix_k = torch.nonzero(keep).squeeze(1)
+    s_k = sidx[pix_k]
     order = torch.sort(s_k, stable=True).indices
     pix_k, s_k = pix_k[order], s_k[order]
     kcount = torch.bincount(s_k, minlength=S)
@@ -112,7 +113,7 @@ def gather_segment_points(
     pts = points.new_zeros(S, N, 3).index_put((s_k, rank), xyz)
     mask = torch.zeros(S, N, dtype=torch.bool, device=dev)
     mask[s_k, rank] = True
-    return pts, mask, count, torch.stack([s_all, pix_all], 1)
+    return pts, mask, count, sidx
 
 
 _FIELD_CACHE: dict = {}
@@ -195,7 +196,7 @@ def _robust_lm(
         w = w * mf / (sig * sig)
         Jw = J * w[..., None]
         Hm = Jw.transpose(1, 2) @ J  # (S,P,P)
-        g = (Jw * r[..., None]).sum(1)  # (S,P)
+        g = (Jw.transpose(1, 2) @ r[..., None])[..., 0]  # (S,P)
         P = Hm.shape[-1]
         eye = torch.eye(P, dtype=dt, device=x.device)
         diag = Hm.diagonal(dim1=-2, dim2=-1)
@@ -272,7 +273,7 @@ def _plane_fns(c: Tensor):
     def resjac(theta, x, need_jac=True):
         n, e = theta
         p = x - c[:, None]
-        r = (p * n[:, None]).sum(-1) + e[:, None]
+        r = (p @ n[:, :, None])[..., 0] + e[:, None]
         if not need_jac:
             return r, None
         Bn = tangent_basis(n)
@@ -349,7 +350,7 @@ def refine_planes(
 def _cyl_resjac(theta, x, need_jac=True):
     a, o, R = theta
     p = x - o[:, None]
-    t = (p * a[:, None]).sum(-1)
+    t = (p @ a[:, :, None])[..., 0]
     q = p - t[..., None] * a[:, None]
     rho = torch.sqrt((q * q).sum(-1) + 1e-20)
     r = rho - R[:, None]
@@ -372,7 +373,7 @@ def _cyl_retract(theta, delta):
 def _cyl_recenter(theta, x, m):
     """Slide the origin along the axis to the points' mean (same cylinder, better conditioning)."""
     a, o, R = theta
-    t = ((x - o[:, None]) * a[:, None]).sum(-1)
+    t = (x @ a[:, :, None])[..., 0] - (o * a).sum(-1, keepdim=True)
     tm = masked_mean(t, m)
     return a, o + tm[:, None] * a, R
 
@@ -581,7 +582,7 @@ def refine_primitives(
         points = unproject(frames)
         seg_frame = torch.tensor([b for b, _ in allsegs], dtype=torch.long, device=dev)
         seg_label = torch.tensor([int(segmentation[b].segments[i].id) for b, i in allsegs], dtype=torch.long, device=dev)
-        pts, mask, count, pix = gather_segment_points(points, labels_t, seg_frame, seg_label, max_points, seed, frames.valid)
+        pts, mask, count, sidx_pix = gather_segment_points(points, labels_t, seg_frame, seg_label, max_points, seed, frames.valid)
         nfit = mask.sum(1)
         # degeneracy of the point sets (collinear / too few)
         with torch.no_grad():
@@ -660,8 +661,8 @@ def refine_primitives(
             good = (act & torch.isfinite(a_r).all(-1) & torch.isfinite(o_r).all(-1) & torch.isfinite(R_r)
                     & (R_r > 0) & (R_r < max_radius) & (turn <= max_turn) & (arc_r >= min_arc))
             # heights over all pixels of each cylinder segment (full resolution, differentiable)
-            sel = pix[:, 0] >= SP
-            cs, cp = pix[sel, 0] - SP, pix[sel, 1]
+            cp = torch.nonzero(sidx_pix >= SP).squeeze(1)
+            cs = sidx_pix[cp] - SP
             xyz = points.reshape(B, 3, H * W)[cp // (H * W), :, cp % (H * W)]
             a_h = torch.where(good[:, None], a_r, a0)
             o_h = torch.where(good[:, None], o_r, o0)
@@ -727,3 +728,63 @@ def _masked_abs_median(r: Tensor, mask: Tensor) -> Tensor:
     from .losses import masked_median
 
     return masked_median(r.abs(), mask)
+
+
+def primitive_residuals(
+    frames: Frames,
+    segmentation: Sequence[SegmentationResult],
+    max_points: int = 1024,
+    seed: int = 0,
+    classes: Sequence[SurfaceClass] = (SurfaceClass.PLANE, SurfaceClass.CYLINDER),
+) -> tuple[Tensor, Tensor, Tensor, list[tuple[int, int]]]:
+    """Point-to-primitive residuals of the segments' points (e.g. to refined primitives), batched.
+
+    The learning signal of "planarity / cylindricity": differentiable w.r.t. the depth and K
+    (through the points) and w.r.t. the primitive parameters.
+
+    Args:
+        frames: ``B`` frames.
+        segmentation: ``B`` results (typically from :func:`refine_primitives`); segments flagged
+            ``extra["degenerate"]`` are skipped.
+        max_points: seeded subsample per segment (as in :func:`refine_primitives`).
+        classes: which classes to include.
+
+    Returns:
+        ``r (S, N)`` signed residuals (metres), ``mask (S, N)``, ``z (S, N)`` depth of each point
+        (for normalisation, e.g. ``r / z**2`` for the Kinect model), and the ``(frame, index in
+        segments)`` of each row.
+    """
+    if not isinstance(frames, Frames):
+        raise TypeError(f"frames must be env3d_torch.Frames, got {type(frames).__name__}")
+    if len(segmentation) != frames.B:
+        raise ValueError(f"segmentation has {len(segmentation)} results but frames has batch size {frames.B}")
+    dev, dt = frames.device, frames.dtype
+    rows = []
+    for b, res in enumerate(segmentation):
+        for i, s in enumerate(res.segments):
+            c = _seg_cls(s)
+            if c in classes and c in (SurfaceClass.PLANE, SurfaceClass.CYLINDER) and not (s.extra or {}).get("degenerate", False):
+                rows.append((b, i))
+    labels_t = torch.stack([torch.as_tensor(r.labels).to(dev).long().reshape(frames.H, frames.W) for r in segmentation])
+    if not rows:
+        z = torch.zeros(0, 1, dtype=dt, device=dev)
+        return z, z.bool(), z, rows
+    points = unproject(frames)
+    seg_frame = torch.tensor([b for b, _ in rows], dtype=torch.long, device=dev)
+    seg_label = torch.tensor([int(segmentation[b].segments[i].id) for b, i in rows], dtype=torch.long, device=dev)
+    pts, mask, _, _ = gather_segment_points(points, labels_t, seg_frame, seg_label, max_points, seed, frames.valid)
+    res_rows = []
+    for j, (b, i) in enumerate(rows):
+        s = segmentation[b].segments[i]
+        p = s.params
+        if _seg_cls(s) == SurfaceClass.PLANE:
+            n = _as_param(p["normal"], dt, dev, (3,))
+            d = _as_param(p["d"], dt, dev, ())
+            res_rows.append(plane_residuals(pts[j:j + 1], n[None], d[None])[0])
+        else:
+            a = _normalize(_as_param(p["axis"], dt, dev, (3,)))
+            o = _as_param(p["origin"], dt, dev, (3,))
+            R = _as_param(p["radius"], dt, dev, ())
+            res_rows.append(cylinder_residuals(pts[j:j + 1], a[None], o[None], R[None])[0])
+    r = torch.stack(res_rows) * mask
+    return r, mask, pts[..., 2], rows
