@@ -164,8 +164,8 @@ def _ray_plane(o: Tensor, d: Tensor, n: Tensor, dist: float) -> Tensor:
     den = d @ n
     num = -(o @ n + dist)
     ok = den.abs() > 1e-12
-    t = torch.where(ok, num / torch.where(ok, den, torch.ones_like(den)), torch.full_like(den, math.inf))
-    return torch.where(t > _EPS_T, t, torch.full_like(t, math.inf))
+    t = torch.where(ok, num / torch.where(ok, den, torch.ones_like(den)), math.inf)
+    return torch.where(t > _EPS_T, t, math.inf)
 
 
 class _Primitive:
@@ -255,10 +255,10 @@ class Rect(_Primitive):
         c, n, u, v, s = self._dev(o.device)
         t = _ray_plane(o, d, n, float(-(n @ c)))
         fin = torch.isfinite(t)
-        p = o + torch.where(fin, t, torch.zeros_like(t))[:, None] * d
+        p = o + torch.where(fin, t, 0.0)[:, None] * d
         q = p - c
         inside = ((q @ u).abs() <= s[0] / 2) & ((q @ v).abs() <= s[1] / 2)
-        t = torch.where(fin & inside, t, torch.full_like(t, math.inf))
+        t = torch.where(fin & inside, t, math.inf)
         return t, torch.zeros_like(t, dtype=torch.long)
 
     def _normals(self, p, face):
@@ -312,19 +312,19 @@ class Box(_Primitive):
         ol = (o - c) @ R  # local coordinates
         dl = d @ R
         small = dl.abs() < 1e-15
-        dls = torch.where(small, torch.full_like(dl, 1e-15), dl)
+        dls = torch.where(small, 1e-15, dl)
         t1 = (-h - ol) / dls
         t2 = (h - ol) / dls
         tn = torch.minimum(t1, t2)
         tf = torch.maximum(t1, t2)
         # rays parallel to a slab: inside the slab -> unbounded, outside -> miss
         inside_slab = ol.abs() <= h
-        tn = torch.where(small, torch.where(inside_slab, torch.full_like(tn, -math.inf), torch.full_like(tn, math.inf)), tn)
-        tf = torch.where(small, torch.where(inside_slab, torch.full_like(tf, math.inf), torch.full_like(tf, -math.inf)), tf)
+        tn = torch.where(small, torch.where(inside_slab, -math.inf, math.inf), tn)
+        tf = torch.where(small, torch.where(inside_slab, math.inf, -math.inf), tf)
         tmin, axis = tn.max(dim=1)
         tmax = tf.min(dim=1).values
         hit = (tmin <= tmax) & (tmin > _EPS_T) & torch.isfinite(tmin)
-        t = torch.where(hit, tmin, torch.full_like(tmin, math.inf))
+        t = torch.where(hit, tmin, math.inf)
         dax = dl.gather(1, axis[:, None])[:, 0]
         face = axis * 2 + (dax < 0).long()  # entering through -side when moving +: face 2a; else 2a+1
         return t, face
@@ -407,8 +407,8 @@ class Cylinder(_Primitive):
         ok = (disc >= 0) & (A > 1e-18)
         sq = torch.sqrt(torch.where(ok, disc, torch.ones_like(disc)))  # safe: no NaN gradients at misses
         As = torch.where(ok, A, torch.ones_like(A))
-        inf = torch.full_like(A, math.inf)
-        best = inf
+        inf = math.inf
+        best = torch.full_like(A, math.inf)
         for sgn in (-1.0, 1.0):
             # numerically stable roots
             tr = (-Bq + sgn * sq) / (2 * As)
@@ -421,12 +421,12 @@ class Cylinder(_Primitive):
                 c = b + off * a
                 tc = _ray_plane(o, d, a, float(-(a @ c)))
                 fin = torch.isfinite(tc)
-                p = o + torch.where(fin, tc, torch.zeros_like(tc))[:, None] * d - c
+                p = o + torch.where(fin, tc, 0.0)[:, None] * d - c
                 rho2 = (p * p).sum(1) - (p @ a) ** 2
                 tc = torch.where(fin & (rho2 <= r * r), tc, inf)
                 better = tc < best
                 best = torch.where(better, tc, best)
-                face = torch.where(better, torch.full_like(face, f), face)
+                face = torch.where(better, f, face)
         return best, face
 
     def _hull(self):
@@ -454,7 +454,7 @@ class Cylinder(_Primitive):
         # side: radial offset and overshoot beyond the height range
         ds = torch.sqrt((rho - r) ** 2 + (torch.clamp(-s, min=0) + torch.clamp(s - hgt, min=0)) ** 2)
         # caps: disk at s=0 (face 1) or s=h (face 2)
-        s0 = torch.where(face == 2, torch.full_like(s, hgt), torch.zeros_like(s))
+        s0 = torch.where(face == 2, torch.full_like(s, hgt), 0.0)
         dc = torch.sqrt((s - s0) ** 2 + torch.clamp(rho - r, min=0) ** 2)
         return torch.where(face == 0, ds, dc)
 
@@ -492,7 +492,7 @@ class Sphere(_Primitive):
         disc = Bq * Bq - 4 * A * C
         ok = disc >= 0
         sq = torch.sqrt(torch.where(ok, disc, torch.ones_like(disc)))  # safe: no NaN gradients at misses
-        inf = torch.full_like(A, math.inf)
+        inf = math.inf
         t1 = (-Bq - sq) / (2 * A)
         t2 = (-Bq + sq) / (2 * A)
         t = torch.where(ok & (t1 > _EPS_T), t1, torch.where(ok & (t2 > _EPS_T), t2, inf))
@@ -816,12 +816,12 @@ def _render(scene, T_wc, K, H, W, band_px, crease_tol_px, shade, dtype, device) 
             bt = best_t[sub]
             better = t < bt
             best_t[sub] = torch.where(better, t, bt)
-            best_g[sub] = torch.where(better, torch.full_like(face, g), best_g[sub])
+            best_g[sub] = torch.where(better, g, best_g[sub])
             best_f[sub] = torch.where(better, face, best_f[sub])
     best_t, best_g, best_f = best_t.reshape(M), best_g.reshape(M), best_f.reshape(M)
 
     hit = torch.isfinite(best_t)
-    tz = torch.where(hit, best_t, torch.zeros_like(best_t))
+    tz = torch.where(hit, best_t, 0.0)
     pw = o + tz[:, None] * d
     nw = torch.zeros_like(pw)
     inst = torch.full((M,), -1, dtype=torch.long, device=device)
@@ -842,10 +842,10 @@ def _render(scene, T_wc, K, H, W, band_px, crease_tol_px, shade, dtype, device) 
     nn2 = (nc * nc).sum(1, keepdim=True)
     nc = nc / torch.sqrt(torch.where(nn2 > 1e-300, nn2, torch.ones_like(nn2)))
     valid = hit.reshape(B, 1, H, W)
-    nc = torch.where(valid, nc, torch.zeros_like(nc))
+    nc = torch.where(valid, nc, 0.0)
 
     inst_img = inst.reshape(B, H, W)
-    group_img = torch.where(hit, best_g, torch.full_like(best_g, -1)).reshape(B, H, W)
+    group_img = torch.where(hit, best_g, -1).reshape(B, H, W)
 
     # per-instance lookup tables
     tab = scene.instance_table
@@ -858,7 +858,7 @@ def _render(scene, T_wc, K, H, W, band_px, crease_tol_px, shade, dtype, device) 
         colors[e["id"]] = e["color"].to(device)
         refl[e["id"]] = e["reflectivity"]
     safe = inst_img.clamp_min(0)
-    cls_img = torch.where(inst_img >= 0, base_cls[safe], torch.full_like(inst_img, -1))
+    cls_img = torch.where(inst_img >= 0, base_cls[safe], -1)
 
     # ---- creases (EDGE / CORNER)
     if band_px > 0 and scene.n_instances > 1:
@@ -872,8 +872,8 @@ def _render(scene, T_wc, K, H, W, band_px, crease_tol_px, shade, dtype, device) 
     col = colors[safe].permute(0, 3, 1, 2)
     if shade:
         col = col * (0.35 + 0.65 * cosi)
-    col = torch.where(valid, col, torch.zeros_like(col)).clamp(0, 1)
-    refl_img = torch.where(valid, refl[safe][:, None], torch.zeros_like(depth64))
+    col = torch.where(valid, col, 0.0).clamp(0, 1)
+    refl_img = torch.where(valid, refl[safe][:, None], 0.0)
 
     # per-frame instance dicts (camera frame)
     counts = torch.zeros((B, n_inst), dtype=torch.long, device=device)
@@ -1026,6 +1026,6 @@ def _crease_labels(scene, inst, group, face, pw, z, K, cls_img, band_px, tol_px)
     for dm in deg.values():
         count += (dm >= 2).int()
     valid = inst >= 0
-    out = torch.where(any_seed & valid, torch.full_like(cls_img, int(SurfaceClass.EDGE)), cls_img)
-    out = torch.where((count >= 3) & valid, torch.full_like(cls_img, int(SurfaceClass.CORNER)), out)
+    out = torch.where(any_seed & valid, int(SurfaceClass.EDGE), cls_img)
+    out = torch.where((count >= 3) & valid, int(SurfaceClass.CORNER), out)
     return out
