@@ -32,7 +32,6 @@ sys.path.insert(0, str(ROOT / "scripts"))
 
 from env3d_torch.filters import (  # noqa: E402
     _speckle_joins,
-    _split_grid,
     amplitude_filter,
     filter_depth,
     jump_edge_filter,
@@ -78,8 +77,8 @@ def kornia_cc_timer(depth, K):
     diagonal cells of the grid are always 0 or share a joined pixel)."""
     import kornia
 
-    v, jh, jv = _speckle_joins(depth, K, 0.2)
-    g = torch.from_numpy(_split_grid(v, jh, jv)).float()[None, None]
+    G = _speckle_joins(depth, K, 0.2)[0]
+    g = G[:1].float()[:, None]
     it = int(max(g.shape[-2:]) * 2)
     return lambda: kornia.contrib.connected_components(g, num_iterations=it)
 

@@ -28,6 +28,7 @@ the union of the removed masks. :class:`DepthFilter` is a thin ``nn.Module`` hol
 from __future__ import annotations
 
 import math
+import threading
 import warnings
 from collections import OrderedDict
 from typing import Any, Iterable, Mapping, Sequence
@@ -272,50 +273,68 @@ def jump_edge_filter(depth: Tensor, K: Tensor, xi_th: float = XI_TH_DEFAULT) -> 
 
 
 # --------------------------------------------------------------------------- speckle
-def _speckle_joins(depth: Tensor, K: Tensor, d_th: float) -> tuple[Tensor, Tensor, Tensor]:
-    """Valid mask ``(B,H,W)``, horizontal joins ``(B,H,W-1)``, vertical joins ``(B,H-1,W)``:
-    both pixels valid and Euclidean 3-D distance ``< d_th``."""
+def _speckle_joins(depth: Tensor, K: Tensor, d_th: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Split grid ``G`` ``(B, 2H, 2W-1)`` bool on the input's device, plus its views: valid mask
+    ``(B,H,W)`` (even/even cells), horizontal joins ``(B,H,W-1)`` (even/odd cells) and vertical
+    joins ``(B,H-1,W)`` (odd/even cells). A pair is joined iff both pixels are valid and their
+    Euclidean 3-D distance is ``< d_th``. Odd/odd cells and each frame's last row stay ``False``.
+
+    The 4-connected components of ``G`` are exactly the speckle regions; so are its 8-connected
+    ones (a diagonal step in ``G`` joins a horizontal and a vertical join cell that share a
+    pixel, or touches an always-empty odd/odd cell).
+    """
     B, _, H, W = depth.shape
     z = depth.detach()
-    valid = z > 0
+    G = torch.zeros((B, 2 * H, max(2 * W - 1, 0)), dtype=torch.bool, device=z.device)
+    valid = G[:, 0::2, 0::2]
+    jh = G[:, 0::2, 1::2]
+    jv = G[:, 1:max(2 * H - 1, 0):2, 0::2]
+    if B * H * W == 0:
+        return G, valid, jh, jv
+    torch.gt(z[:, 0], 0, out=valid)
     nrm, pairs = _ray_geometry(K, H, W, 1, z.dtype)
     # invalid pixels get an infinite range, so that any pair with one is never joined (inf or NaN)
-    rng = (z * nrm).masked_fill_(~valid, float("inf"))
+    rng = (z * nrm).masked_fill_(z <= 0, float("inf"))
     d2 = d_th * d_th
-    joins = []
-    for off in ((0, 1), (1, 0)):
+    for off, out in (((0, 1), jh), ((1, 0), jv)):
         a, b = _pair_slices(*off, H, W)
         _, _, e2 = _pair_terms(rng, pairs[off][1], a, b)
-        joins.append(e2[:, 0] < d2)
-    return valid[:, 0], joins[0], joins[1]
+        torch.lt(e2[:, 0], d2, out=out)  # written straight into the grid
+    return G, valid, jh, jv
 
 
-def _split_grid(valid: Tensor, jh: Tensor, jv: Tensor) -> np.ndarray:
-    """``(B*2H, 2W-1)`` uint8 image: even/even cells = valid pixels, cells between two
-    4-neighbours = 1 iff joined, odd/odd cells 0; a zero row separates frames. Its 4-connected
-    components are exactly the speckle regions."""
-    B, H, W = valid.shape
-    g = np.zeros((B, 2 * H, 2 * W - 1), dtype=np.uint8)
-    g[:, 0::2, 0::2] = valid.cpu().numpy()
-    g[:, 0::2, 1::2] = jh.cpu().numpy()
-    g[:, 1:2 * H - 1:2, 0::2] = jv.cpu().numpy()
-    return g.reshape(B * 2 * H, 2 * W - 1)
+def _grid_numpy(G: Tensor) -> np.ndarray:
+    """``(B*2H, 2W-1)`` uint8 view of the split grid for OpenCV / scipy (zero copy on CPU)."""
+    B, H2, W2 = G.shape
+    return G.cpu().numpy().view(np.uint8).reshape(B * H2, W2)
 
 
-def _cc_opencv(valid: Tensor, jh: Tensor, jv: Tensor) -> np.ndarray:
+_TLS = threading.local()
+
+
+def _cc_opencv(G: Tensor) -> np.ndarray:
+    """Even/even cells of the OpenCV labels of ``G``: ``(B,H,W)`` int32, ``0`` = invalid.
+    The returned array is a fresh copy (the label image is a reused per-thread buffer, which
+    saves the page faults of a new multi-MB allocation per call)."""
     import cv2
 
-    B, H, W = valid.shape
-    _, lab = cv2.connectedComponents(_split_grid(valid, jh, jv), connectivity=8, ltype=cv2.CV_32S)  # exact on the split grid, faster
-    return lab.reshape(B, 2 * H, 2 * W - 1)[:, 0::2, 0::2]
+    B, H2, W2 = G.shape
+    img = _grid_numpy(G)
+    buf = getattr(_TLS, "cc_labels", None)
+    if buf is None or buf.shape != img.shape:
+        buf = np.empty(img.shape, dtype=np.int32)
+        _TLS.cc_labels = buf
+    # 8-connectivity is exact on the split grid (see _speckle_joins) and faster in OpenCV
+    _, lab = cv2.connectedComponents(img, labels=buf, connectivity=8, ltype=cv2.CV_32S)
+    return np.ascontiguousarray(lab.reshape(B, H2, W2)[:, 0::2, 0::2])
 
 
-def _cc_scipy(valid: Tensor, jh: Tensor, jv: Tensor) -> np.ndarray:
+def _cc_scipy(G: Tensor) -> np.ndarray:
     from scipy import ndimage
 
-    B, H, W = valid.shape
-    lab, _ = ndimage.label(_split_grid(valid, jh, jv))  # default structure = 4-connectivity
-    return lab.reshape(B, 2 * H, 2 * W - 1)[:, 0::2, 0::2]
+    B, H2, W2 = G.shape
+    lab, _ = ndimage.label(_grid_numpy(G))  # default structure = 4-connectivity
+    return lab.reshape(B, H2, W2)[:, 0::2, 0::2]
 
 
 def _cc_torch(valid: Tensor, jh: Tensor, jv: Tensor, max_iter: int | None = None) -> Tensor:
@@ -390,7 +409,7 @@ def _speckle_components(depth: Tensor, K: Tensor, d_th: float, backend: str):
     if backend == "auto":
         backend = "opencv"
     B, _, H, W = depth.shape
-    valid, jh, jv = _speckle_joins(depth, K, d_th)
+    G, valid, jh, jv = _speckle_joins(depth, K, d_th)
     if B * H * W == 0:
         backend = "torch"
     if backend == "torch":
@@ -399,7 +418,7 @@ def _speckle_components(depth: Tensor, K: Tensor, d_th: float, backend: str):
         lab_c = torch.where(lab >= 0, lab, torch.full_like(lab, n))
         sizes = torch.bincount(lab_c.view(-1), minlength=n + 1)[:n]
         return lab, sizes, "torch"
-    lab = _cc_opencv(valid, jh, jv) if backend == "opencv" else _cc_scipy(valid, jh, jv)
+    lab = _cc_opencv(G) if backend == "opencv" else _cc_scipy(G)
     lab = np.ascontiguousarray(lab)
     sizes = torch.bincount(torch.from_numpy(lab).view(-1)).numpy()  # faster than np.bincount on int32
     sizes[0] = 0  # background (invalid pixels)
