@@ -10,8 +10,9 @@ primitives. No ground-truth depth is used for training -- only the fact that flo
 boards and cylinders are planes and cylinders. Segment labels come from the renderer (they are
 discrete; a segmenter run under ``torch.no_grad`` on the raw depth serves the same purpose).
 
-Measured before/after on held-back frames: depth RMSE against the true depth, plane residual
-RMS, cylinder radius error, and the recovered coefficients.
+Measured before/after on held-back frames: depth RMSE against the true depth (includes the
+sensor noise), its systematic part (distortion x correction - 1 on noise-free depth), plane
+residual RMS, cylinder radius error, and the recovered coefficients.
 
 Usage: .venv/bin/python scripts/learn_depth_correction.py [--steps 60] [--train 6] [--test 6]
 Writes benchmarks/results/eval_learning.json.
@@ -86,11 +87,19 @@ def fit_loss(model, depth_raw, K, labels, prims_all, iterations):
     return per_seg.mean(), fr, seg, ref
 
 
+A_DIST = (0.0, 0.0)  # the synthetic distortion (set in main), for the systematic-error metric
+
+
 def evaluate(model, depth_raw, depth_true, K, labels, prims_all, iterations):
     with torch.no_grad():
         loss, fr, seg, ref = fit_loss(model, depth_raw, K, labels, prims_all, iterations)
         valid = (depth_true > 0) & (fr.depth > 0)
         rmse = float(torch.sqrt(((fr.depth - depth_true) ** 2)[valid].mean()))
+        # systematic part: the depth error the (distortion o correction) leaves on noise-free depth
+        dist = 1 + A_DIST[0] * model.rho2 + A_DIST[1] * model.rho2 ** 2
+        corr = 1 + model.c[0] * model.rho2 + model.c[1] * model.rho2 ** 2
+        sys_err = depth_true * (dist * corr - 1)
+        sys_rmse = float(torch.sqrt((sys_err ** 2)[valid].mean()))
         plane_rms, rad_err = [], []
         for b in range(fr.B):
             for s in ref[b].segments:
@@ -101,7 +110,7 @@ def evaluate(model, depth_raw, depth_true, K, labels, prims_all, iterations):
                     plane_rms.append(s.extra["rms"])
                 else:
                     rad_err.append(abs(float(s.params["radius"]) - p["radius"]))
-    return {"loss": float(loss), "depth_rmse_mm": rmse * 1e3, "plane_rms_mm": float(np.mean(plane_rms)) * 1e3,
+    return {"loss": float(loss), "depth_rmse_mm": rmse * 1e3, "systematic_depth_rmse_mm": sys_rmse * 1e3, "plane_rms_mm": float(np.mean(plane_rms)) * 1e3,
             "radius_err_mm": float(np.mean(rad_err)) * 1e3 if rad_err else float("nan")}
 
 
@@ -111,7 +120,7 @@ def main() -> None:
     ap.add_argument("--W", type=int, default=160)
     ap.add_argument("--train", type=int, default=6)
     ap.add_argument("--test", type=int, default=6)
-    ap.add_argument("--steps", type=int, default=80)
+    ap.add_argument("--steps", type=int, default=60)
     ap.add_argument("--lr", type=float, default=0.01)
     ap.add_argument("--iterations", type=int, default=5)
     ap.add_argument("--noise", type=float, default=1.0)
@@ -125,6 +134,8 @@ def main() -> None:
     H, W = A.H, A.W
     K = kinect_K(H, W)
     a = (A.a1, A.a2)
+    global A_DIST
+    A_DIST = a
     tr = make_frames(range(100, 100 + A.train), H, W, K, a, A.noise)
     te = make_frames(range(500, 500 + A.test), H, W, K, a, A.noise)
     model = RadialDepthCorrection(rho2(K, H, W))

@@ -317,3 +317,30 @@ def test_radius_loss_backprops_to_depth_and_K():
     loss.backward()
     for g in (zt.grad, Kt.grad):
         assert g is not None and torch.isfinite(g).all() and g.abs().sum() > 0
+
+
+def test_config_keys_are_the_keyword_arguments():
+    import inspect
+    import pathlib
+
+    import yaml
+
+    cfg = yaml.safe_load((pathlib.Path(__file__).resolve().parents[1] / "configs/refine/default.yaml").read_text())
+    sig = inspect.signature(refine_primitives).parameters
+    kws = {k: v.default for k, v in sig.items() if k not in ("frames", "segmentation")}
+    assert set(cfg) == set(kws)
+    assert all(cfg[k] == kws[k] for k in kws)
+
+
+def test_primitive_residuals_zero_on_truth_and_differentiable():
+    from env3d_torch.primitives import primitive_residuals
+
+    z, K, lab, prims = _single_cylinder_frames(H=24, W=32)
+    zt = z.clone()[None].requires_grad_(True)
+    fr = Frames.from_depth(zt, K[None])
+    ref = refine_primitives(fr, [_perturbed_seg(lab, prims)], iterations=15)
+    r, m, zz, rows = primitive_residuals(fr, ref)
+    assert r.shape == m.shape == zz.shape and len(rows) == 2
+    assert float(r.detach().abs().max()) < 1e-6
+    (r ** 2).sum().backward()
+    assert torch.isfinite(zt.grad).all()
