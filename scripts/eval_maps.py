@@ -14,8 +14,9 @@
    (``make_preset("kitchen", "near")``, ``render_sequence`` pan/tilt at 2 Hz, structured-light
    noise); segments are built from the exact instance masks with parameters fitted to the noisy
    points; raw clouds vs point map vs geometric map bytes and the differential update sizes.
-   Optionally the real TUM fr1/rpy sequence (point map only, ground-truth poses) when the data
-   is present.
+   Optionally the real TUM fr1/rpy sequence when the data is present: point map with
+   ground-truth poses, and the geometric map through the project's segmentation
+   (``env3d_torch.segment``) when that stage is available.
 
     .venv/bin/python scripts/eval_maps.py [--frames 60] [--kitchen-frames 24] [--kitchen-size 240 320] [--tum-frames 30]
 
@@ -390,6 +391,44 @@ def tum_pk(n_frames: int = 30, step: int = 15) -> dict | None:
             "integrate_ms": stats(np.array(t_int) * 1e3), "carve_ms": stats(np.array(t_carve) * 1e3)}
 
 
+def tum_gk(n_frames: int = 30, step: int = 15) -> dict | None:
+    """Geometric map of TUM fr1/rpy through the project's segmentation (``env3d_torch.segment``)
+    with ground-truth poses, one update per 2 Hz frame."""
+    from env3d_torch import data_root
+
+    root = data_root() / "tum_fr1_rpy"
+    if not (root / "depth.txt").exists():
+        return None
+    try:
+        from env3d_torch import segment
+    except Exception:  # stage not available
+        return None
+    from env3d_torch.data.tum import TumSequence
+
+    seq = TumSequence(root)
+    gm = GeometricMap()
+    diffs, nseg, c_gk, v = [], [], [], 0
+    for i in range(0, min(len(seq), n_frames * step), step):
+        fr = seq[i]
+        res = segment(fr)[0]
+        c0 = time.process_time()
+        gm.insert(res, seq.gt_poses[i], float(seq.timestamps[i]))
+        c_gk.append((time.process_time() - c0) / max(len(res.segments), 1))
+        nseg.append(len(res.segments))
+        diffs.append(len(encode_changes(gm, v)))
+        v = gm.version
+    big = sorted(gm.entries, key=lambda e: -e.area)
+    try:
+        gm.render_png(ROOT / "benchmarks/results/eval_maps_tum_gk.png", up=(0.0, 0.0, 1.0), view=(0.3, -0.6, 0.8))
+    except Exception as ex:
+        print("render_png failed:", ex)
+    return {"frames": len(diffs), "segments_per_frame": stats(nseg), "gk_entries": len(gm),
+            "gk_entries_over_0.05m2": sum(e.area > 0.05 for e in big), "largest_areas_m2": [round(e.area, 3) for e in big[:8]],
+            "gk_hull_points": gm.num_hull_points(), "gk_binary_bytes": len(encode_changes(gm, 0)), "gk_json_bytes": len(gm.to_json()),
+            "gk_diff_bytes_per_update": stats(diffs), "gk_diff_kB_per_s_at_2Hz": float(np.mean(diffs[1:] or diffs)) * 2 / 1e3,
+            "gk_insert_cpu_ms_per_segment": stats(np.array(c_gk) * 1e3)}
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=60)
@@ -398,6 +437,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--tum-frames", type=int, default=30)
     ap.add_argument("--sizes", type=int, nargs="+", default=[10, 50, 100, 200, 500])
     ap.add_argument("--skip-kitchen", action="store_true")
+    ap.add_argument("--skip-tum-gk", action="store_true")
     ap.add_argument("--out", default=str(ROOT / "benchmarks/results/eval_maps.json"))
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -444,6 +484,14 @@ def main(argv=None) -> dict:
         print(f"\nTUM fr1/rpy, {t['frames']} frames at 2 Hz, GT poses: raw {t['raw_points']} points ({t['raw_bytes'] / 1e6:.1f} MB) -> "
               f"PK {t['pk_voxels']} voxels ({t['pk_bytes_xyz_float32'] / 1e6:.2f} MB); PK delta {t['pk_diff_kB_per_s_at_2Hz']:.0f} kB/s; "
               f"integrate {t['integrate_ms']['mean']:.0f} ms, carve {t['carve_ms']['mean']:.0f} ms per frame")
+    if not a.skip_tum_gk:
+        t = tum_gk(a.tum_frames)
+        if t is not None:
+            out["tum_fr1_rpy_gk"] = t
+            print(f"TUM fr1/rpy GK via env3d_torch.segment: {t['frames']} frames, {t['segments_per_frame']['mean']:.0f} segments/frame -> "
+                  f"{t['gk_entries']} entries ({t['gk_entries_over_0.05m2']} over 0.05 m^2), {t['gk_hull_points']} hull points, "
+                  f"{t['gk_binary_bytes'] / 1e3:.1f} kB binary / {t['gk_json_bytes'] / 1e3:.1f} kB JSON; diff {t['gk_diff_kB_per_s_at_2Hz']:.1f} kB/s; "
+                  f"{t['gk_insert_cpu_ms_per_segment']['mean']:.2f} ms CPU per segment")
     p = pathlib.Path(a.out)
     p.parent.mkdir(parents=True, exist_ok=True)
     p.write_text(json.dumps(out, indent=2))

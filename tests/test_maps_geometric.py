@@ -300,8 +300,12 @@ def test_empty_and_skipped_segments():
     no_hull = plane_seg(I4, N_WALL, 2.0, rect_xy(0, 1, 0, 1))
     no_hull.hull = None
     tiny = plane_seg(I4, N_WALL, 2.0, rect_xy(0, 1, 0, 1)[:2])
-    assert gm.insert([other, no_hull, tiny], I4) == [None, None, None]
-    assert len(gm) == 0
+    bad_r = cyl_seg(I4, (0, 0, 1.0), 0.05, cyl_hull((0, 0, 1.0), 0.05, -2, -1, 0, 0.1))
+    bad_r.params["radius"] = torch.tensor(-582.0)
+    nan_n = plane_seg(I4, N_WALL, 2.0, rect_xy(0, 1, 0, 1))
+    nan_n.params["normal"] = torch.tensor([float("nan"), 0, 1.0])
+    assert gm.insert([other, no_hull, tiny, bad_r, nan_n], I4) == [None] * 5
+    assert len(gm) == 0 and gm.skipped == 2
     assert gm.horizontal_planes() == [] and gm.near(torch.zeros(3), 1.0) == []
     a, c, r = gm.changes_since(0)
     assert a == c == r == []

@@ -374,6 +374,7 @@ class GeometricMap:
         self.version = 0
         self.remote_version = 0  # last version of the peer applied here (see transfer.apply_changes)
         self.timings: dict[str, float] = {"candidates": 0.0, "clip": 0.0, "n": 0}
+        self.skipped = 0  # segments with non-physical parameters (non-finite, radius <= 0, zero normal)
         # per-entry arrays for the vectorised candidate test
         self._cap = 0
         self._row: dict[int, int] = {}
@@ -475,7 +476,13 @@ class GeometricMap:
             timestamp: seconds.
 
         Returns:
-            For each segment the id of the entry it went into (new or merged), or ``None``.
+            For each segment the id of the entry it went into (new or merged), or ``None``
+            (skipped: other class, no hull, degenerate hull, or non-physical parameters such as
+            a non-finite value or a radius <= 0 — counted in :attr:`skipped`).
+
+        Raises:
+            TypeError / ValueError: malformed input (not a Segment, missing parameters, wrong
+                shapes, bad ``T_wc``).
         """
         import time
 
@@ -533,9 +540,13 @@ class GeometricMap:
         if cls == SurfaceClass.PLANE:
             n = _param(p, "normal", (3,), name)
             d = _param(p, "d", (), name)
+            if not (torch.isfinite(n).all() and torch.isfinite(d)):
+                self.skipped += 1
+                return None
             nn = n.norm()
             if not (nn > 1e-9):
-                raise ValueError(f"{name}.params['normal'] must be non-zero")
+                self.skipped += 1
+                return None
             n, d = n / nn, d / nn
             nw = R @ n
             dw = d - nw @ t
@@ -551,11 +562,16 @@ class GeometricMap:
             a = _param(p, "axis", (3,), name)
             o = _param(p, "origin", (3,), name)
             r = _param(p, "radius", (), name)
+            if not (torch.isfinite(a).all() and torch.isfinite(o).all() and torch.isfinite(r)):
+                self.skipped += 1
+                return None
             an = a.norm()
             if not (an > 1e-9):
-                raise ValueError(f"{name}.params['axis'] must be non-zero")
-            if not (r > 0):
-                raise ValueError(f"{name}.params['radius'] must be > 0, got {float(r)}")
+                self.skipped += 1
+                return None
+            if not (r > 0):  # a non-physical fit from upstream: skip the segment, count it
+                self.skipped += 1
+                return None
             a = R @ (a / an)
             o = R @ o + t
             ref = _perp_ref(a, o, hull_w)
@@ -1086,8 +1102,6 @@ def _param(p: dict, key: str, shape: tuple, name: str) -> Tensor:
             t = t.reshape(shape)
         else:
             raise ValueError(f"{name}.params[{key!r}] must have shape {shape}, got {tuple(t.shape)}")
-    if not torch.isfinite(t).all():
-        raise ValueError(f"{name}.params[{key!r}] must be finite")
     return t
 
 
