@@ -448,3 +448,21 @@ def test_gradcheck_depth_points_normals_wrt_pose():
     d, _, _ = f(xi)
     d.sum().backward()
     assert torch.isfinite(xi.grad).all() and xi.grad.abs().sum() > 0
+
+
+def test_presets_have_no_coplanar_touching_planes():
+    """Adjacent plane instances of a preset are never coplanar (else no segmenter could separate them)."""
+    for name in PRESETS:
+        for view in ("near", "far"):
+            r = render(make_preset(name, view, seed=0, H=96, W=128), band_px=0)
+            inst, pars = r.instance[0], r.instances[0]
+            pairs = set()
+            for a, b in ((inst[:, 1:], inst[:, :-1]), (inst[1:], inst[:-1])):
+                m = (a != b) & (a >= 0) & (b >= 0)
+                pairs |= {tuple(sorted(p)) for p in torch.stack([a[m], b[m]], 1).tolist()}
+            for i, j in pairs:
+                if pars[i]["cls"] != SurfaceClass.PLANE or pars[j]["cls"] != SurfaceClass.PLANE:
+                    continue
+                ni, nj = pars[i]["params"]["normal"], pars[j]["params"]["normal"]
+                same = float(ni @ nj) > math.cos(math.radians(1)) and abs(pars[i]["params"]["d"] - pars[j]["params"]["d"]) < 0.005
+                assert not same, (name, view, i, j, pars[i]["kind"], pars[j]["kind"])

@@ -149,12 +149,12 @@ def make_preset(name: str, view: str = "near", seed: int = 0, H: int = 480, W: i
         depth = 0.6
         cz = zw - depth / 2
         prims.append(Box((0.1, top / 2 + 0.02, cz), (2.2, -top - 0.04, depth), color=_WHITE))  # counter body
-        prims.append(Box((0.1, top + 0.02, cz - 0.01), (2.24, 0.04, depth + 0.02), color=_WOOD))  # worktop
+        prims.append(Box((0.1, top + 0.02, cz - 0.015), (2.24, 0.04, depth + 0.03), color=_WOOD))  # worktop (3 cm overhang)
         ndoor = 4
         wdoor = 2.2 / ndoor
         for k in range(ndoor):  # cupboard doors on the counter front
             x = 0.1 - 1.1 + wdoor * (k + 0.5)
-            prims.append(Box((x, (top + 0.04) / 2 + 0.02 + 0.03, zw - depth - 0.01), (wdoor - 0.01, -top - 0.18, 0.02),
+            prims.append(Box((x, (top + 0.04) / 2 + 0.02 + 0.03, zw - depth - 0.01), (wdoor - 0.04, -top - 0.18, 0.02),
                              color=rng.color()))
         # wall cabinets (visible in the far view)
         prims.append(Box((0.1, -1.85, zw - 0.175), (1.6, 0.7, 0.35), color=_WHITE))
@@ -166,7 +166,7 @@ def make_preset(name: str, view: str = "near", seed: int = 0, H: int = 480, W: i
         dz = zw - 0.1 - 0.35
         prims.append(Box((0.0, top_y + 0.015, dz), (1.4, 0.03, 0.7), color=_WOOD))  # desk top
         for ex in (-1, 1):  # side panels
-            prims.append(Box((ex * 0.68, (top_y + 0.03) / 2, dz), (0.03, -top_y - 0.03, 0.68), color=_WOOD))
+            prims.append(Box((ex * 0.66, (top_y + 0.03) / 2, dz), (0.03, -top_y - 0.03, 0.66), color=_WOOD))
         # monitor (thin box on a foot) and boxes on the desk
         mx = rng.u(-0.2, 0.2)
         prims.append(Box((mx, top_y - 0.25, dz + 0.2), (0.55, 0.33, 0.03), color=(0.1, 0.1, 0.12)))
@@ -190,7 +190,7 @@ def make_preset(name: str, view: str = "near", seed: int = 0, H: int = 480, W: i
             prims.append(Box((ex * (width / 2 + 0.01), -hgt / 2, cz), (0.02, hgt, sd), color=_WOOD))
         shelves = [-0.05, -0.45, -0.85, -1.25, -1.65]
         for y in shelves:
-            prims.append(Box((0.0, y - 0.01, cz), (width, 0.02, sd), color=_WOOD))
+            prims.append(Box((0.0, y - 0.01, cz + 0.01), (width, 0.02, sd - 0.02), color=_WOOD))  # 2 cm behind the sides
         for y in shelves[1:4]:
             for x, z, r in _place(rng, rng.i(1, 3), (-width / 2, width / 2), (zw - sd + 0.02, zw - 0.02), (0.03, 0.08)):
                 if rng.u(0, 1) < 0.5:
