@@ -21,4 +21,5 @@ geometric_map:
   hull_tol: 0.01       # fraction, union growth below this keeps the old hull (saves bandwidth)
   arc_step: 0.15       # rad, largest angle between rolled-back cylinder hull points
   min_area: 0.0001     # m^2, smaller polygons / holes are dropped
+  min_segment_area: 0.002  # m^2, smaller segments are not inserted (clutter); not in source
   id_start: 1          # first entry id (use another range for operator-side maps)

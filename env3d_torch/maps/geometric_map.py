@@ -337,6 +337,8 @@ class GeometricMap:
             hull (only parameters change; saves transfer bandwidth).
         arc_step: largest angle between rolled-back cylinder hull points, radians.
         min_area: polygons (and holes) smaller than this are dropped, m^2.
+        min_segment_area: segments whose hull area is below this are not inserted, m^2
+            (clutter; 0.002 m^2 keeps a 3 cm can seen over 10 cm of height).
         id_start: first id handed out (give operator-side maps a separate range).
     """
 
@@ -354,6 +356,7 @@ class GeometricMap:
         hull_tol: float = 0.01,
         arc_step: float = 0.15,
         min_area: float = 1e-4,
+        min_segment_area: float = 0.002,
         id_start: int = 1,
     ) -> None:
         self.alpha_th = _check_cos(alpha_th, "alpha_th")
@@ -368,6 +371,7 @@ class GeometricMap:
         self.hull_tol = check_positive(hull_tol, "hull_tol", allow_zero=True)
         self.arc_step = check_positive(arc_step, "arc_step")
         self.min_area = check_positive(min_area, "min_area", allow_zero=True)
+        self.min_segment_area = check_positive(min_segment_area, "min_segment_area", allow_zero=True)
         self._next_id = check_int(id_start, "id_start", minimum=0)
         self._entries: dict[int, MapEntry] = {}
         self._removed: dict[int, tuple[int, int]] = {}  # id -> (created_version, removed_version)
@@ -583,6 +587,8 @@ class GeometricMap:
             if not polys2d:
                 return None
             self._set_cyl_geometry(e, a, o, float(r), ref, polys2d)
+        if e.area < self.min_segment_area:
+            return None
         e.weight = e.n_fusions * e.area
         return e
 
