@@ -27,7 +27,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from env3d_torch.data.synthetic import (  # noqa: E402
-    Box, Cylinder, Plane, Rect, Scene, Sphere, make_preset, render, render_sequence, structured_light_noise, tof_sensor,
+    Box, Cylinder, Plane, Rect, Scene, make_preset, render, render_sequence, structured_light_noise, tof_sensor,
 )
 
 

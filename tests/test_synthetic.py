@@ -194,7 +194,7 @@ def test_batch_equals_one_by_one_and_dtype():
     assert rb.depth.dtype == torch.float32 and rb.T_wc.dtype == torch.float64 and rb.instance.dtype == torch.int64
     r64 = render(sc, dtype=torch.float64)
     assert r64.depth.dtype == torch.float64 and r64.points.dtype == torch.float64
-    assert render_scene is render
+    assert render_scene is render and isinstance(rb, Rendered)
     f = rb.frames()
     assert isinstance(f, Frames) and f.depth.shape == (3, 1, H, W) and f.color.shape == (3, 3, H, W)
     assert torch.equal(rb[1].depth, rb.depth[1:2])

@@ -15,8 +15,6 @@ Example::
 from __future__ import annotations
 
 import math
-from typing import Any
-
 import torch
 from torch import Tensor
 
@@ -31,7 +29,7 @@ from .trajectories import trajectory, so3_exp, TRAJECTORY_KINDS  # noqa: F401
 __all__ = [
     "Rect", "Plane", "Box", "Cylinder", "Sphere", "Scene", "Rendered", "render", "render_scene", "make_preset",
     "PRESETS", "VIEWS", "structured_light_noise", "tof_sensor", "trajectory", "render_sequence", "default_K",
-    "look_at", "rot_x", "rot_y", "rot_z", "camera_pose",
+    "look_at", "rot_x", "rot_y", "rot_z", "camera_pose", "so3_exp", "TRAJECTORY_KINDS", "KINECT_SIGMA_COEF",
 ]
 
 PRESETS = ("kitchen", "table", "office", "cupboard")
