@@ -95,6 +95,16 @@ def test_integrate_frames_with_pose_and_batch_consistency():
     assert c.counts().sum() == 30 * 40
 
 
+def test_stride_subsamples_pixels():
+    K = K_small()
+    fr = Frames.from_depth(wall_depth(), K, color=torch.rand(1, 3, 30, 40))
+    a = PointMap(voxel=0.001, stride=2)
+    a.integrate(fr, torch.eye(4, dtype=F64))
+    assert int(a.counts().sum()) == 15 * 20
+    with pytest.raises(ValueError, match="stride"):
+        PointMap(stride=0)
+
+
 def test_empty_and_invalid_frames():
     K = K_small()
     pm = PointMap()

@@ -6,6 +6,7 @@ point_map:
   miss_limit: 2        # count, misses before a voxel is removed (not in source)
   carve_window: 3      # px (odd), min valid depth over this window protects voxels at depth edges
   max_range: 5.0       # m, points farther from the camera are not integrated (source passthrough z < 5 m)
+  stride: 1            # px, integrate every stride-th row/column (speed; 2-4 keeps 1 cm voxels dense)
   device: null         # torch device of the map state (null = cpu)
   dtype: float32       # dtype of returned points (state sums are float64)
 geometric_map:

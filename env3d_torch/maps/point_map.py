@@ -100,6 +100,8 @@ class PointMap:
             by :meth:`carve`, so voxels at depth edges are not carved by their background.
         max_range: points farther than this from the camera are not integrated, metres
             (SPEC 3: passthrough z < 5 m).
+        stride: integrate every ``stride``-th pixel row and column of image input (speed; the
+            pixel footprint ``z / f`` is 2 mm at 1 m for a Kinect, so 2–4 keeps 1 cm voxels dense).
         device: torch device of the map state (default CPU).
         dtype: float dtype (or its name, e.g. ``"float32"``) of the returned points (state sums
             are float64).
@@ -112,6 +114,7 @@ class PointMap:
         miss_limit: int = 2,
         carve_window: int = 3,
         max_range: float = 5.0,
+        stride: int = 1,
         device: torch.device | str | None = None,
         dtype: torch.dtype = torch.float32,
     ) -> None:
@@ -122,6 +125,7 @@ class PointMap:
         if self.carve_window % 2 != 1:
             raise ValueError(f"carve_window must be odd, got {carve_window}")
         self.max_range = check_positive(max_range, "max_range")
+        self.stride = check_int(stride, "stride", minimum=1)
         if isinstance(dtype, str):
             dtype = getattr(torch, dtype.replace("torch.", ""), None)
         if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
@@ -199,6 +203,11 @@ class PointMap:
     def _integrate_camera(self, pts: Tensor, valid: Tensor, T_wc: Tensor | None, colors: Tensor | None) -> int:
         if T_wc is None:
             raise TypeError("T_wc is required with camera-frame input (Frames or (B,3,H,W) points)")
+        if self.stride > 1:
+            s = self.stride
+            pts, valid = pts[..., ::s, ::s], valid[..., ::s, ::s]
+            if colors is not None and colors.dim() == 4:
+                colors = colors[..., ::s, ::s]
         T = _as_poses(T_wc, pts.shape[0])
         B = pts.shape[0]
         flat = pts.detach().reshape(B, 3, -1)
