@@ -466,3 +466,21 @@ def test_presets_have_no_coplanar_touching_planes():
                 ni, nj = pars[i]["params"]["normal"], pars[j]["params"]["normal"]
                 same = float(ni @ nj) > math.cos(math.radians(1)) and abs(pars[i]["params"]["d"] - pars[j]["params"]["d"]) < 0.005
                 assert not same, (name, view, i, j, pars[i]["kind"], pars[j]["kind"])
+
+
+def test_gt_segments():
+    from env3d_torch import Segment
+    from env3d_torch.data.synthetic import gt_segments
+
+    r = render(make_preset("table", "near", 0, H=H, W=W))
+    segs = gt_segments(r, 0)
+    assert segs and all(isinstance(s, Segment) for s in segs)
+    assert {s.id for s in segs} == set(r.instances[0])
+    for s in segs:
+        assert s.n_pixels == int((r.instance[0] == s.id).sum()) and s.centroid.shape == (3,)
+        if s.cls == SurfaceClass.PLANE:
+            assert abs(float(s.centroid.double() @ s.params["normal"].double() + s.params["d"])) < 1e-4
+        if s.cls == SurfaceClass.CYLINDER:
+            assert s.params["height"].shape == (2,) and float(s.params["radius"]) > 0
+    with pytest.raises(ValueError, match="b"):
+        gt_segments(r, 3)

@@ -29,7 +29,7 @@ from .trajectories import trajectory, so3_exp, TRAJECTORY_KINDS  # noqa: F401
 __all__ = [
     "Rect", "Plane", "Box", "Cylinder", "Sphere", "Scene", "Rendered", "render", "render_scene", "make_preset",
     "PRESETS", "VIEWS", "structured_light_noise", "tof_sensor", "trajectory", "render_sequence", "default_K",
-    "look_at", "rot_x", "rot_y", "rot_z", "camera_pose", "so3_exp", "TRAJECTORY_KINDS", "KINECT_SIGMA_COEF",
+    "look_at", "rot_x", "rot_y", "rot_z", "camera_pose", "gt_segments", "so3_exp", "TRAJECTORY_KINDS", "KINECT_SIGMA_COEF",
 ]
 
 PRESETS = ("kitchen", "table", "office", "cupboard")
@@ -197,6 +197,33 @@ def make_preset(name: str, view: str = "near", seed: int = 0, H: int = 480, W: i
                     hb = rng.u(0.08, 0.25)
                     prims.append(Box((x, y - 0.02 - hb / 2, z), (1.6 * r, hb, 1.4 * r), color=rng.color()))
     return Scene(prims, K=None, H=H, W=W, T_wc=camera_pose(h, tilt, z=0.0), name=f"{name}/{view}/{seed}")
+
+
+def gt_segments(rendered: Rendered, b: int = 0) -> list:
+    """Ground truth of frame ``b`` as :class:`env3d_torch.Segment` records (the segmentation output
+    format): ``id`` = instance id, ``cls``, ``n_pixels``, ``centroid (3,)`` of the visible points and the
+    exact camera-frame ``params`` (planes ``normal``/``d``, cylinders ``axis``/``origin``/``radius``/
+    ``height (2,)``, spheres ``center``/``radius``; tensors in the rendered dtype), ``extra`` holding
+    ``group`` and ``kind``."""
+    from ..types import Segment
+
+    if not isinstance(rendered, Rendered):
+        raise TypeError(f"rendered must be a Rendered, got {type(rendered).__name__}")
+    b = check_int(b, "b", 0)
+    if b >= rendered.B:
+        raise ValueError(f"b must be < {rendered.B}, got {b}")
+    dt = rendered.depth.dtype
+    inst = rendered.instance[b].reshape(-1)
+    pts = rendered.points[b].reshape(3, -1)
+    out = []
+    for i, e in sorted(rendered.instances[b].items()):
+        m = inst == i
+        params = {}
+        for k, v in e["params"].items():
+            params[k] = v.to(dt) if isinstance(v, Tensor) else torch.tensor(v, dtype=dt)
+        out.append(Segment(id=int(i), cls=e["cls"], n_pixels=int(e["n_pixels"]), centroid=pts[:, m].mean(1),
+                           params=params, extra={"group": e["group"], "kind": e["kind"]}))
+    return out
 
 
 def render_sequence(
