@@ -13,12 +13,100 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["CellStats", "cell_stats", "sigma_model", "box_moments"]
+__all__ = ["CellStats", "cell_stats", "sigma_model", "box_moments", "sym3_eig", "NoiseModel", "estimate_noise"]
+
+
+def sym3_eig(C: Tensor) -> tuple[Tensor, Tensor]:
+    """Closed-form eigenvalues (ascending, ``(...,3)``) and the smallest-eigenvalue eigenvector
+    ``(...,3)`` of symmetric 3x3 matrices (trigonometric solution; vectorised, float64 advised).
+    Much faster than ``torch.linalg.eigh`` for many tiny matrices."""
+    a00, a11, a22 = C[..., 0, 0], C[..., 1, 1], C[..., 2, 2]
+    a01, a02, a12 = C[..., 0, 1], C[..., 0, 2], C[..., 1, 2]
+    q = (a00 + a11 + a22) / 3
+    p1 = a01 * a01 + a02 * a02 + a12 * a12
+    b00, b11, b22 = a00 - q, a11 - q, a22 - q
+    p2 = b00 * b00 + b11 * b11 + b22 * b22 + 2 * p1
+    p = (p2 / 6).clamp_min(1e-300).sqrt()
+    det = b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02)
+    r = (det / (2 * p ** 3)).clamp(-1, 1)
+    phi = torch.acos(r) / 3
+    lmax = q + 2 * p * torch.cos(phi)
+    lmin = q + 2 * p * torch.cos(phi + 2 * torch.pi / 3)
+    lmid = 3 * q - lmax - lmin
+    lam = torch.stack([lmin, lmid, lmax], -1)
+    # eigenvector of lmin: cross products of rows of (C - lmin I)
+    r0 = torch.stack([a00 - lmin, a01, a02], -1)
+    r1 = torch.stack([a01, a11 - lmin, a12], -1)
+    r2 = torch.stack([a02, a12, a22 - lmin], -1)
+    c01, c02, c12 = torch.linalg.cross(r0, r1), torch.linalg.cross(r0, r2), torch.linalg.cross(r1, r2)
+    n01, n02, n12 = (c01 * c01).sum(-1), (c02 * c02).sum(-1), (c12 * c12).sum(-1)
+    v = torch.where((n01 >= n02)[..., None] & (n01 >= n12)[..., None], c01, torch.where((n02 >= n12)[..., None], c02, c12))
+    nv = v.norm(dim=-1, keepdim=True)
+    fallback = torch.zeros_like(v)
+    fallback[..., 2] = 1
+    v = torch.where(nv > 0, v / nv.clamp_min(1e-300), fallback)
+    return lam, v
+
+
+def cos_incidence(n: Tensor, p: Tensor, floor: float = 0.2) -> Tensor:
+    """``|n . p| / |p|`` (cosine between a surface normal and the viewing ray), at least ``floor``:
+    depth noise ``sigma_z`` appears as ``sigma_z * cos`` perpendicular to a plane."""
+    return ((n * p).sum(-1).abs() / p.norm(dim=-1).clamp_min(1e-12)).clamp_min(floor)
 
 
 def sigma_model(z: Tensor, sigma_a: float, sigma_0: float) -> Tensor:
     """Structured-light depth noise bound ``sigma(z) = sigma_0 + sigma_a z^2`` (metres)."""
     return sigma_0 + sigma_a * z * z
+
+
+class NoiseModel:
+    """Per-frame depth noise ``sigma_eff(z) = nu(z) (sigma_0 + sigma_a z^2)`` with ``nu(z)``
+    piecewise linear between depth bins (estimated from the block residuals of the frame)."""
+
+    def __init__(self, zk: Tensor, nuk: Tensor, sigma_a: float, sigma_0: float):
+        self.zk, self.nuk = zk, nuk
+        self.sigma_a, self.sigma_0 = sigma_a, sigma_0
+
+    @property
+    def scale(self) -> float:
+        return float(self.nuk.median())
+
+    def nu(self, z: Tensor) -> Tensor:
+        zk, nk = self.zk.to(z.dtype), self.nuk.to(z.dtype)
+        if zk.numel() == 1:
+            return nk[0].expand_as(z)
+        i = torch.searchsorted(zk, z.contiguous()).clamp(1, zk.numel() - 1)
+        z0, z1 = zk[i - 1], zk[i]
+        w = ((z - z0) / (z1 - z0).clamp_min(1e-12)).clamp(0, 1)
+        return nk[i - 1] * (1 - w) + nk[i] * w
+
+    def __call__(self, z: Tensor) -> Tensor:
+        return self.nu(z) * sigma_model(z, self.sigma_a, self.sigma_0)
+
+
+def estimate_noise(st: "CellStats", b: int, sigma_a: float, sigma_0: float, q: float = 0.4, n_bins: int = 4,
+                   lo: float = 0.05, hi: float = 4.0) -> NoiseModel:
+    """Noise model of frame ``b``: in each depth-quantile bin of the filled blocks, the ``q``-quantile
+    of ``rms / sigma_model(z)`` (planar blocks dominate the low quantiles)."""
+    ok = st.ok[b] & (st.n[b] > 0)
+    dev = st.n.device
+    if not bool(ok.any()):
+        one = torch.ones(1, dtype=torch.float64, device=dev)
+        return NoiseModel(one, one, sigma_a, sigma_0)
+    z = st.mu[b][..., 2][ok]
+    mu = st.mu[b][ok]
+    # the plane residual is perpendicular; depth noise projects onto the normal by |cos(incidence)|
+    cos_i = ((st.normal[b][ok] * mu).sum(-1).abs() / mu.norm(dim=-1).clamp_min(1e-12)).clamp_min(0.2)
+    ratio = st.rms[b][ok] / (sigma_model(z, sigma_a, sigma_0) * cos_i)
+    nb = n_bins if z.numel() >= 40 * n_bins else 1
+    if nb == 1:
+        return NoiseModel(z.median().reshape(1), torch.quantile(ratio, q).clamp(lo, hi).reshape(1), sigma_a, sigma_0)
+    zs, order = torch.sort(z)
+    rs = ratio[order]
+    chunks_z, chunks_r = torch.tensor_split(zs, nb), torch.tensor_split(rs, nb)
+    zk = torch.stack([c.median() for c in chunks_z])
+    nuk = torch.stack([torch.quantile(c, q) for c in chunks_r]).clamp(lo, hi)
+    return NoiseModel(zk, nuk, sigma_a, sigma_0)
 
 
 @dataclass
@@ -75,8 +163,7 @@ def cell_stats(points: Tensor, valid: Tensor, cell: int, min_fill: float = 0.75)
     ok = n >= min_fill * cell * cell
     eye = torch.eye(3, dtype=cov.dtype, device=cov.device)
     cov_safe = torch.where(ok[..., None, None], cov, eye)
-    lam, vec = torch.linalg.eigh(cov_safe)
-    nrm = vec[..., 0]
+    lam, nrm = sym3_eig(cov_safe)
     mu_c = mu.permute(0, 2, 3, 1)
     sgn = torch.where((nrm * mu_c).sum(-1, keepdim=True) > 0, -1.0, 1.0)
     nrm = nrm * sgn

@@ -12,6 +12,8 @@ Normal scatter ``M = 1/N sum n n^T`` with eigenvalues ``l1 <= l2 <= l3``:
 """
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import torch
 from torch import Tensor
@@ -105,12 +107,12 @@ def _cyl_residual(pts: Tensor, a: Tensor, o: Tensor, r: Tensor) -> Tensor:
     return ((w * w) @ torch.ones(3, dtype=w.dtype, device=w.device)).sqrt().sub(r).abs()
 
 
-def leftovers(L: Tensor, P: Tensor, V: Tensor, models, nu: float, sig: Tensor, jump: Tensor, prm, b: int) -> Tensor:
+def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump: Tensor, prm, b: int, depth: int = 0) -> Tensor:
     """Curved-surface stage on one frame: connected components of unlabelled pixels (cut at depth
     jumps) become small planes, cylinders or "other" segments (added to ``models``).
 
     Args:
-        L: ``(H,W)`` labels; P: ``(3,H,W)`` points; V: ``(H,W)`` valid; nu: noise scale;
+        L: ``(H,W)`` labels; P: ``(3,H,W)`` points; V: ``(H,W)`` valid; noise: :class:`.cells.NoiseModel`;
         sig, jump: ``(H,W)`` noise bound and depth-jump threshold (m). Returns the updated labels.
     """
     import cv2
@@ -153,8 +155,25 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, nu: float, sig: Tensor, j
     m0, m1, m2 = _bin_moments(cid, pts, R)
     pn, pd, pmu, lam = plane_from_moments(m0, m1, m2)
     rms = lam[:, 0].sqrt()
-    s_c = nu * sigma_model(pmu[:, 2], prm.sigma_a, prm.sigma_0)
+    from .cells import cos_incidence
+
+    s_c = noise(pmu[:, 2]) * cos_incidence(pn, pmu)
     planar = big & (rms <= prm.k_rms * s_c)
+    if prm.classify:
+        # a component flat within the noise can still be a small cylinder: if its normals lie on a
+        # great circle and a cylinder explains it clearly better than the plane, it is curved
+        chk = torch.nonzero(planar & (areas >= prm.s_min)).squeeze(1).tolist()[:16]
+        g0 = torch.Generator().manual_seed(int(prm.seed) + 7919 * b)
+        for k in chk:
+            idx = sel[cid == k]
+            nn = _component_normals(P.reshape(3, -1), comp_t, idx, H, W).to(torch.float64)
+            if nn.shape[0] < 20 or classify_normals(nn, prm.plane_ratio, prm.cyl_ratio)[0] != 1:
+                continue
+            pk = P.reshape(3, -1)[:, idx].T.to(torch.float64)
+            a, o, r, _ = fit_cylinder(pk, nn, 2.0 * float(sigf[idx].median()), generator=g0)
+            crms = float(_cyl_residual(pk, a, o, r).pow(2).mean().sqrt())
+            if float(r) < 1.0 and crms < 0.8 * float(rms[k]):
+                planar[k] = False
     # planes: accept pixels within k_px sigma of their component plane
     res = pn[:, 0][cid] * pts[0] + pn[:, 1][cid] * pts[1] + pn[:, 2][cid] * pts[2] + pd[cid]
     inl = planar[cid] & (res.abs() <= prm.k_px * torch.maximum(sigf[sel], rms[cid]))
@@ -213,6 +232,30 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, nu: float, sig: Tensor, j
                         sid = models.add(CYL, a, zero, o, r, *_moments(allp), s=_cyl_residual(allp, a, o, r).pow(2).mean().sqrt())
                         Lf[bidx] = sid
                         continue
+        # not one plane, not a cylinder: split it with the plane stage at half the block size
+        if prm.cell >= 4 and depth < 1:
+            rows, cols = idx // W, idx % W
+            r0, r1, c0, c1 = int(rows.min()), int(rows.max()) + 1, int(cols.min()), int(cols.max()) + 1
+            from .grg import plane_stage
+
+            Vc = torch.zeros(r1 - r0, c1 - c0, dtype=torch.bool, device=dev)
+            Vc[rows - r0, cols - c0] = True
+            Pc = P[:, r0:r1, c0:c1] * Vc
+            sub = dataclasses.replace(prm, cell=max(2, prm.cell // 2))
+            Lc, mc, _, _, _ = plane_stage(Pc, Vc, sub, sub.cell, noise=noise)
+            if len(mc):
+                off = models.extend(mc)
+                lab = Lc[rows - r0, cols - c0]
+                got = lab >= 0
+                Lf[idx[got]] = lab[got] + off
+                idx = idx[~got]
+                if idx.numel() < prm.s_min:
+                    continue
+                pk = Pf[:, idx].T.to(torch.float64)
+                m0k, m1k, m2k = _moments(pk)
+                sid = models.add(OTHER, torch.zeros(3, dtype=torch.float64, device=dev), zero, pk.mean(0), zero, m0k, m1k, m2k)
+                Lf[idx] = sid
+                continue
         sid = models.add(OTHER, torch.zeros(3, dtype=torch.float64, device=dev), zero, pmu[k], zero, m0[k], m1[k], m2[k])
         Lf[idx] = sid
     return Lf.view(H, W)

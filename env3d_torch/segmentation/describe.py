@@ -43,7 +43,7 @@ def dominant_color(rgb: Tensor, n_bins: int = 18) -> Tensor:
 
 
 def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, hulls: bool = True,
-                   eps_px: float = 1.5) -> list[Segment]:
+                   eps_px: float = 1.5, min_hole_px: float = 25.0) -> list[Segment]:
     """Records for one frame from a :class:`~.grg.FrameSeg`.
 
     Args:
@@ -65,6 +65,7 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
     cnts = np.bincount(key, minlength=S + 1)
     starts = (np.cumsum(cnts) - cnts)[1:].tolist() + [int(cnts.sum())]
     sel = torch.from_numpy(order_np.astype(np.int64)).to(L.device)
+    rows_all, cols_all = np.divmod(order_np, W) if hulls else (None, None)
     Pf = points.reshape(3, -1)
     Ln = L.cpu().numpy() if hulls else None
     out = []
@@ -90,19 +91,22 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
             params = {}
         hull, holes = None, []
         if hulls:
-            rows, cols = (idx // W).cpu().numpy(), (idx % W).cpu().numpy()
+            rows, cols = rows_all[starts[k]: starts[k + 1]], cols_all[starts[k]: starts[k + 1]]
             r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
             mask = np.zeros((r1 - r0 + 2, c1 - c0 + 2), np.uint8)
             mask[1:-1, 1:-1] = Ln[r0:r1, c0:c1] == k
-            poly, hls = mask_polygons(mask, eps_px)
+            poly, hls = mask_polygons(mask, eps_px, min_area_px=min_hole_px)
             if poly is not None:
                 off = np.array([c0 - 1, r0 - 1])
+                polys = [poly] + hls
+                sizes = [len(q) for q in polys]
+                uv = np.concatenate(polys) + off
                 if typ == 0:
-                    hull = lift_plane(poly + off, K, params["normal"], params["d"])
-                    holes = [lift_plane(h + off, K, params["normal"], params["d"]) for h in hls]
+                    xyz = lift_plane(uv, K, params["normal"], params["d"])
                 else:
-                    hull = lift_points(np.clip(poly + off, 0, [W - 1, H - 1]), points)
-                    holes = [lift_points(np.clip(h + off, 0, [W - 1, H - 1]), points) for h in hls]
+                    xyz = lift_points(np.clip(uv, 0, [W - 1, H - 1]), points)
+                parts = list(torch.split(xyz, sizes))
+                hull, holes = parts[0], parts[1:]
         col = None
         if color is not None:
             col = dominant_color(color.reshape(3, -1)[:, idx].T.detach())

@@ -59,7 +59,7 @@ def _cell_border_pairs(Lc: Tensor) -> tuple[Tensor, Tensor]:
     return a[m], b[m]
 
 
-def merge_cell_regions(Lc: Tensor, ms, cmu: Tensor, sig_c: Tensor, nu: float, prm, max_rounds: int = 8) -> Tensor:
+def merge_cell_regions(Lc: Tensor, ms, cmu: Tensor, sig_c: Tensor, noise, prm, max_rounds: int = 8) -> Tensor:
     """Refinement (6.54-6.55) on the cell grid: touching regions whose union is one plane within
     the noise and whose border cell pairs are smooth (both cells fit the union plane; share
     ``> s_th``) are merged; repeated to a fixed point. Returns relabelled ``Lc`` (consecutive ids).
@@ -87,8 +87,12 @@ def merge_cell_regions(Lc: Tensor, ms, cmu: Tensor, sig_c: Tensor, nu: float, pr
         rrms = rlam[:, 0].sqrt()
         nrm, d, mu, lam = plane_from_moments(m0[E0] + m0[E1], m1[E0] + m1[E1], m2[E0] + m2[E1])
         rms = lam[:, 0].sqrt()
-        sig = nu * sigma_model(mu[:, 2], prm.sigma_a, prm.sigma_0)
-        plane_ok = rms <= torch.maximum(prm.k_rms * sig, prm.k_merge * torch.maximum(rrms[E0], rrms[E1]))
+        from .cells import cos_incidence
+
+        sig = noise(mu[:, 2]) * cos_incidence(nrm, mu)
+        # union within the noise, or not much worse than its parts when these are planar themselves
+        worse = torch.minimum(torch.maximum(rrms[E0], rrms[E1]), prm.k_rms * sig)
+        plane_ok = rms <= torch.maximum(prm.k_rms * sig, prm.k_merge * worse)
         muf = cmu.reshape(-1, 3)
         sgf = sig_c.reshape(-1)
         ra = ((muf[pa] * nrm[inv]).sum(-1) + d[inv]).abs() <= prm.k_px * torch.maximum(sgf[pa], rms[inv])

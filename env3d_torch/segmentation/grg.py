@@ -35,7 +35,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .cells import cell_stats, box_moments, sigma_model
+from .cells import cell_stats, box_moments, sigma_model, sym3_eig, estimate_noise, cos_incidence
 
 __all__ = ["GRGParams", "grg_frames", "fast_normals", "FrameSeg", "PLANE", "CYL", "OTHER"]
 
@@ -164,6 +164,13 @@ class _Models:
     def __len__(self):
         return int(self.type.shape[0])
 
+    def extend(self, other: "_Models") -> int:
+        """Append another table; returns the id offset of its entries."""
+        off = len(self)
+        for k in ("type", "n", "d", "o", "r", "m0", "m1", "m2", "s"):
+            setattr(self, k, torch.cat([getattr(self, k), getattr(other, k)]))
+        return off
+
     def add(self, typ, n, d, o, r, m0, m1, m2, s=None) -> int:
         s = torch.zeros((), dtype=torch.float64, device=self.dev) if s is None else s
         self.s = torch.cat([self.s, torch.as_tensor(s, dtype=torch.float64, device=self.dev).reshape(1)])
@@ -228,7 +235,7 @@ def _grow_cells(Lc, planar, cn, cmu, cnrm, sig_c, ms, prm: GRGParams):
             l0 = ln.clamp_min(0)
             res = ((pn[l0] * cmu).sum(-1) + pd[l0]).abs()
             cosang = (pn[l0] * cnrm).sum(-1)
-            ok = free & (ln >= 0) & (res <= prm.k_px * torch.maximum(sig_c, rrms[l0])) & (cosang > cos_a)
+            ok = free & (ln >= 0) & (res <= prm.k_px * sig_c) & (cosang > cos_a)
             better = ok & (res < best_r)
             best_r = torch.where(better, res, best_r)
             best_l = torch.where(better, ln, best_l)
@@ -262,7 +269,9 @@ def _pixel_borders(Lc: Tensor, models: _Models, Pb: Tensor, Vb: Tensor, sigb: Te
     typ = models.type[c0]
     nn = models.n.to(dt)[c0]  # (Nb,9,3)
     x, y, z = p[:, None, 0], p[:, None, 1], p[:, None, 2]
-    rp = (nn[..., 0:1] * x + nn[..., 1:2] * y + nn[..., 2:3] * z + models.d.to(dt)[c0][..., None]).abs()
+    ndot = nn[..., 0:1] * x + nn[..., 1:2] * y + nn[..., 2:3] * z
+    rp = (ndot + models.d.to(dt)[c0][..., None]).abs()
+    cos_i = (ndot.abs() / (x * x + y * y + z * z).sqrt().clamp_min(1e-12)).clamp_min(0.2)
     res = rp
     if bool((typ == CYL).any()):
         o = models.o.to(dt)[c0]
@@ -271,7 +280,9 @@ def _pixel_borders(Lc: Tensor, models: _Models, Pb: Tensor, Vb: Tensor, sigb: Te
         rx, ry, rz = qx - al * nn[..., 0:1], qy - al * nn[..., 1:2], qz - al * nn[..., 2:3]
         rc = ((rx * rx + ry * ry + rz * rz).sqrt() - models.r.to(dt)[c0][..., None]).abs()
         res = torch.where((typ == CYL)[..., None], rc, rp)
-    tol = prm.k_px * torch.maximum(sigb.view(-1, cc)[idx][:, None, :], models.s.to(dt)[c0][..., None])
+    sgi = sigb.view(-1, cc)[idx][:, None, :]
+    sgi = torch.where((typ == PLANE)[..., None], sgi * cos_i, sgi)
+    tol = prm.k_px * torch.maximum(sgi, models.s.to(dt)[c0][..., None])
     bad = (cand < 0)[..., None] | (typ == OTHER)[..., None] | (res > tol)
     res = torch.where(bad, torch.full_like(res, float("inf")), res)
     best, arg = res.min(1)
@@ -327,7 +338,8 @@ def _fill(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump: T
         for k in range(4):
             lk = ln[:, k].clamp_min(0)
             res = _model_residual(models, lk, p)
-            tol = prm.k_fill * prm.k_px * torch.maximum(tol0, models.s[lk])
+            ci_ = torch.where(models.type[lk] == PLANE, cos_incidence(models.n[lk], p), torch.ones_like(tol0))
+            tol = prm.k_fill * prm.k_px * torch.maximum(tol0 * ci_, models.s[lk])
             ok = use[:, k] & (res <= tol) & (res < best_r)
             best_r = torch.where(ok, res, best_r)
             best_l = torch.where(ok, lk, best_l)
@@ -337,6 +349,69 @@ def _fill(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump: T
         Lf[ci[got]] = best_l[got]
         cand = cand[Lf[cand] < 0]
     return Lf.view(H, W)
+
+
+def plane_stage(P: Tensor, V: Tensor, prm: GRGParams, c: int, noise=None, tick=None):
+    """Stages 1-5 on one frame (or a crop): cells, seeds, parallel growing, refinement merges,
+    pixel borders. ``P (3,H,W)``, ``V (H,W)``. Returns labels ``(H,W)``, the model table, the
+    noise model, the number of seeds and the per-pixel noise bound ``(H,W)``."""
+    from scipy import ndimage
+    from .graph import merge_cell_regions
+
+    tick = tick or (lambda name: None)
+    H, W = P.shape[-2:]
+    dev = P.device
+    st = cell_stats(P[None], V[None, None], c)
+    _, bmu, bcov = box_moments(st)
+    blam, bvec = sym3_eig(bcov)
+    brms = blam[..., 0].clamp_min(0).sqrt()
+    Hc, Wc = st.n.shape[1:]
+    Hp, Wp = Hc * c, Wc * c
+    Pp = F.pad(P, (0, Wp - W, 0, Hp - H))
+    Vp = F.pad(V, (0, Wp - W, 0, Hp - H))
+    tick("cells")
+    if noise is None:
+        noise = estimate_noise(st, 0, prm.sigma_a, prm.sigma_0)
+    zc = st.mu[0][..., 2]
+    sig_c = noise(zc) * cos_incidence(st.normal[0], st.mu[0])
+    planar = st.ok[0] & (st.rms[0] <= prm.k_rms * sig_c)
+    allp = F.avg_pool2d(planar.to(torch.float64)[None, None], 3, stride=1, padding=1, count_include_pad=True)[0, 0] > 0.999
+    sig_b = noise(bmu[0][..., 2]) * cos_incidence(bvec[0], bmu[0])
+    interior = planar & allp & (brms[0] <= prm.k_rms * sig_b)
+    # homogeneous normals too: every 4-neighbour block normal within 3 predicted normal errors
+    # (delta_n = sigma / sqrt(n * lambda_mid)) of this block's normal (rejects curved surfaces
+    # whose blocks are flat within the noise)
+    dn = sig_c / (st.n[0] * st.lam[0][..., 1]).clamp_min(1e-18).sqrt()
+    th = (3.0 * dn).clamp(math.radians(2.0), math.radians(15.0))
+    cos_th = torch.cos(th)
+    nrm0 = st.normal[0]
+    for dy, dx in _N4:
+        nb_n = _shift(nrm0.permute(2, 0, 1), dy, dx, 0.0).permute(1, 2, 0)
+        interior &= (nb_n * nrm0).sum(-1) >= cos_th
+    seeds, ns = ndimage.label(interior.cpu().numpy(), structure=[[0, 1, 0], [1, 1, 1], [0, 1, 0]])
+    Lc = torch.from_numpy(seeds.astype(np.int64)).to(dev) - 1
+    ms = _cell_moments(st, 0)
+    models = _Models(dev)
+    tick("seeds")
+    if ns > 0:
+        Lc = _grow_cells(Lc, planar, st.n[0], st.mu[0], st.normal[0], sig_c, ms, prm)
+        tick("grow")
+        Lc = merge_cell_regions(Lc, ms, st.mu[0], sig_c, noise, prm)
+        tick("merge")
+        R = int(Lc.max()) + 1
+        m0, m1, m2, pn, pd, pmu, plam = _region_fit(Lc, *ms, R)
+        models.s = plam[:, 0].sqrt()
+        models.type = torch.zeros(R, dtype=torch.long, device=dev)
+        models.n, models.d, models.o, models.r = pn, pd, pmu, torch.zeros(R, dtype=torch.float64, device=dev)
+        models.m0, models.m1, models.m2 = m0, m1, m2
+    Pb = Pp.view(3, Hc, c, Wc, c).permute(1, 3, 0, 2, 4).reshape(Hc, Wc, 3, c * c)
+    Vb = Vp.view(Hc, c, Wc, c).permute(0, 2, 1, 3).reshape(Hc, Wc, c * c)
+    sig_pad = noise(Pp[2])
+    sigb = sig_pad.view(Hc, c, Wc, c).permute(0, 2, 1, 3).reshape(Hc, Wc, c * c)
+    Lp = _pixel_borders(Lc, models, Pb, Vb, sigb, prm)
+    L = Lp.view(Hc, Wc, c, c).permute(0, 2, 1, 3).reshape(Hp, Wp)[:H, :W].contiguous()
+    tick("pixels")
+    return L, models, noise, int(ns), sig_pad[:H, :W]
 
 
 # ------------------------------------------------------------------------------ the pipeline
@@ -355,19 +430,9 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
 
     B, _, H, W = points.shape
     dev = points.device
-    c = prm.cell
-    t0 = time.perf_counter()
-    st = cell_stats(points, valid, c)
-    _, bmu, bcov = box_moments(st)
-    brms = torch.linalg.eigvalsh(bcov + 1e-18 * torch.eye(3, dtype=bcov.dtype, device=dev))[..., 0].clamp_min(0).sqrt()
-    Hc, Wc = st.n.shape[1:]
-    Hp, Wp = Hc * c, Wc * c
-    Pp = F.pad(points.detach(), (0, Wp - W, 0, Hp - H))
-    Vp = F.pad(valid, (0, Wp - W, 0, Hp - H))
-    t_cells = (time.perf_counter() - t0) * 1e3
     out = []
     for b in range(B):
-        tm = {"cells": t_cells / B}
+        tm = {}
         t0 = time.perf_counter()
 
         def tick(name):
@@ -376,53 +441,24 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
             tm[name] = tm.get(name, 0.0) + (t1 - t0) * 1e3
             t0 = t1
 
-        nu = _frame_noise(st, b, prm)
-        zc = st.mu[b][..., 2]
-        sig_c = nu * sigma_model(zc, prm.sigma_a, prm.sigma_0)
-        planar = st.ok[b] & (st.rms[b] <= prm.k_rms * sig_c)
-        allp = F.avg_pool2d(planar.to(torch.float64)[None, None], 3, stride=1, padding=1, count_include_pad=True)[0, 0] > 0.999
-        sig_b = nu * sigma_model(bmu[b][..., 2], prm.sigma_a, prm.sigma_0)
-        interior = planar & allp & (brms[b] <= prm.k_rms * sig_b)
-        seeds, ns = ndimage.label(interior.cpu().numpy(), structure=[[0, 1, 0], [1, 1, 1], [0, 1, 0]])
-        Lc = torch.from_numpy(seeds.astype(np.int64)).to(dev) - 1
-        ms = _cell_moments(st, b)
-        models = _Models(dev)
-        tick("seeds")
-        if ns > 0:
-            Lc = _grow_cells(Lc, planar, st.n[b], st.mu[b], st.normal[b], sig_c, ms, prm)
-            tick("grow")
-            Lc = merge_cell_regions(Lc, ms, st.mu[b], sig_c, nu, prm)
-            tick("merge")
-            R = int(Lc.max()) + 1
-            m0, m1, m2, pn, pd, pmu, plam = _region_fit(Lc, *ms, R)
-            models.s = plam[:, 0].sqrt()
-            models.type = torch.zeros(R, dtype=torch.long, device=dev)
-            models.n, models.d, models.o, models.r = pn, pd, pmu, torch.zeros(R, dtype=torch.float64, device=dev)
-            models.m0, models.m1, models.m2 = m0, m1, m2
-        # pixel stage: blocks
-        Pb = Pp[b].view(3, Hc, c, Wc, c).permute(1, 3, 0, 2, 4).reshape(Hc, Wc, 3, c * c)
-        Vb = Vp[b, 0].view(Hc, c, Wc, c).permute(0, 2, 1, 3).reshape(Hc, Wc, c * c)
-        zb = Pb[:, :, 2]
-        sigb = nu * sigma_model(zb, prm.sigma_a, prm.sigma_0)
-        Lp = _pixel_borders(Lc, models, Pb, Vb, sigb, prm)
-        L = Lp.view(Hc, Wc, c, c).permute(0, 2, 1, 3).reshape(Hp, Wp)[:H, :W].contiguous()
-        tick("pixels")
+        L, models, noise, ns, sig_pad = plane_stage(points[b].detach(), valid[b, 0], prm, prm.cell, tick=tick)
+        nu = noise.scale
         zpix = points[b, 2].detach()
-        sigp = nu * sigma_model(zpix, prm.sigma_a, prm.sigma_0)
+        sigp = sig_pad
         jump = prm.jump_k * zpix / float(K[b, 0, 0]) + 6.0 * sigp
-        L = leftovers(L, points[b].detach(), valid[b, 0], models, nu, sigp, jump, prm, b)
+        L = leftovers(L, points[b].detach(), valid[b, 0], models, noise, sigp, jump, prm, b)
         tick("curved")
         L = _fill(L, points[b].detach(), valid[b, 0], models, sigp, jump, prm)
         tick("fill")
         # size filter and compaction
-        sel = L >= 0
         R = len(models)
         if R:
-            cnt = torch.bincount(L[sel], minlength=R)
+            cnt = torch.bincount((L + 1).view(-1), minlength=R + 1)[1:]
             keep = (cnt >= prm.s_min) | ((models.type == PLANE) & (cnt >= prm.s_min_plane))
             newid = torch.cumsum(keep.long(), 0) - 1
             newid = torch.where(keep, newid, torch.full_like(newid, -1))
-            L = torch.where(sel, newid[L.clamp_min(0)], L)
+            lut = torch.cat([torch.full((1,), -1, dtype=torch.long, device=dev), newid])
+            L = lut[L + 1]
             kk = keep
             fs = FrameSeg(L, models.type[kk], models.n[kk], models.d[kk], models.o[kk], models.r[kk], {})
             fs.rms = models.s[kk]
@@ -430,6 +466,6 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
             e = torch.zeros(0, dtype=torch.float64, device=dev)
             fs = FrameSeg(L, torch.zeros(0, dtype=torch.long, device=dev), e.view(0, 3), e, e.view(0, 3), e, {})
         tick("finish")
-        fs.meta = {"noise_scale": nu, "n_seeds": int(ns), "times_ms": tm}
+        fs.meta = {"noise_scale": nu, "noise_bins": (noise.zk.tolist(), noise.nuk.tolist()), "n_seeds": int(ns), "times_ms": tm}
         out.append(fs)
     return out

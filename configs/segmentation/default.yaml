@@ -1,0 +1,26 @@
+# GRG segmentation (env3d_torch.segment); keys = the keyword arguments of segment().
+alpha_th: 0.611      # rad; mean-normal angle criterion (6.53); source 0.611
+s_th: 0.873          # share of smooth border pairs for a merge (6.55); source 0.873 (printed as rad, read as share)
+d_th: 0.9            # cosine; smooth normal pair in the sequential reference (6.54); source: not given
+s_min: 150           # px; minimum segment size; source 150 (at 640x480)
+s_min_plane: 30      # px; minimum size of a plane verified by its residual (small clean faces); not in source
+cell: 8              # px; block size of the coarse stage (CAPE uses 20, PEAC 10); not in source
+k_rms: 2.0           # noise multiples; plane test of a block / segment (RMS residual <= k_rms sigma_eff)
+k_px: 3.0            # noise multiples; pixel-to-model distance for growing / borders
+k_merge: 1.2         # ratio; union RMS may exceed the worse part's RMS by this factor in a merge
+k_fill: 3.0          # factor on k_px for the final border fill
+sigma_a: 1.425e-3    # 1/m; depth noise model sigma(z) = sigma_0 + sigma_a z^2 (Kinect, Khoshelham)
+sigma_0: 2.0e-4      # m; depth noise floor (quantisation)
+jump_k: 8.0          # pixel footprints (z/f); depth jump threshold is jump_k z/f + 6 sigma_eff(z)
+cell_iters: 20       # rings of parallel block growing
+fill_iters: 4        # rings of the final border fill
+plane_ratio: 0.02    # normal PCA: plane if l2/l3 < plane_ratio
+cyl_ratio: 0.5       # normal PCA: cylinder candidate if l1/l2 < cyl_ratio (the circle fit decides)
+classify: true       # false = planes only
+seed: 0              # RANSAC seed (torch.Generator)
+mode: full           # "full" (planes, cylinders, other) or "planes"
+hulls: true          # contour polygons with holes
+colors: true         # dominant colour when the frames carry colour
+return_normals: false  # also return per-pixel normals (B,3,H,W) (costs ~10 ms per frame)
+eps_px: 1.5          # px; Douglas-Peucker tolerance of the contour polygons
+num_threads: 1       # torch intra-op threads while segmenting (0 = leave torch's setting)

@@ -1,0 +1,307 @@
+"""GRG segmentation: accuracy on exact synthetic scenes, batch/determinism, errors, empty input."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import env3d_torch
+from env3d_torch import Frames, SurfaceClass
+from env3d_torch.segmentation import segment, DEFAULTS
+
+
+# ------------------------------------------------------------------ tiny exact ray caster
+def _rays(H, W, f):
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    cx, cy = (W - 1) / 2, (H - 1) / 2
+    return np.stack([(u - cx) / f, (v - cy) / f, np.ones_like(u)], -1), np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
+
+
+def _cast(H, W, f, planes=(), cylinders=(), noise=0.0, seed=0):
+    """planes: (n, d, inside(x)->bool mask or None, id); cylinders: (axis, origin, r, hmin, hmax, id).
+    Returns depth, K, label image (-1 background)."""
+    r, K = _rays(H, W, f)
+    t = np.full((H, W), np.inf)
+    lab = np.full((H, W), -1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for n, d, inside, k in planes:
+            n = np.asarray(n, float)
+            den = r @ n
+            tt = -d / den
+            x = r * tt[..., None]
+            ok = (tt > 0) & np.isfinite(tt)
+            if inside is not None:
+                ok &= inside(x)
+            better = ok & (tt < t)
+            t, lab = np.where(better, tt, t), np.where(better, k, lab)
+        for a, o, rad, h0, h1, k in cylinders:
+            a, o = np.asarray(a, float), np.asarray(o, float)
+            rp = r - (r @ a)[..., None] * a
+            op = -o + (o @ a) * a
+            A = (rp * rp).sum(-1)
+            B = 2 * (rp * op).sum(-1)
+            C = (op * op).sum() - rad * rad
+            disc = B * B - 4 * A * C
+            tt = (-B - np.sqrt(np.maximum(disc, 0))) / (2 * A)
+            h = (r * tt[..., None] - o) @ a
+            ok = (disc > 0) & (tt > 0) & (h > h0) & (h < h1)
+            better = ok & (tt < t)
+            t, lab = np.where(better, tt, t), np.where(better, k, lab)
+    z = np.where(np.isfinite(t), t, 0.0)  # ray z component is 1 -> t is depth
+    if noise > 0:
+        z = np.where(z > 0, z + np.random.default_rng(seed).normal(0, noise, z.shape), 0.0)
+    return z.astype(np.float32), K.astype(np.float32), lab
+
+
+def _rot(yaw, pitch):
+    cy, sy, cp, sp = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch)
+    Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    Rx = np.array([[1, 0, 0], [0, cp, -sp], [0, sp, cp]])
+    return Rx @ Ry
+
+
+def box_scene(H=120, W=160, f=150.0, noise=5e-4, seed=0):
+    """A 0.5 m cube at 1.6 m, turned so that 3 faces are visible, in front of a far wall."""
+    R = _rot(math.radians(35), math.radians(-30))
+    c = np.array([0.0, 0.0, 1.6])
+    h = 0.25
+    planes, truth = [], {}
+    for k in range(3):
+        for s in (-1, 1):
+            n = s * R[:, k]
+            p0 = c + h * n
+            d = -n @ p0
+            if n @ p0 >= 0:  # face turned away from the camera
+                continue
+
+            def inside(x, k=k):
+                q = (x - c) @ R  # box coordinates
+                return np.all(np.abs(np.delete(q, k, -1)) <= h, -1)
+
+            fid = len(truth)
+            planes.append((n, d, inside, fid))
+            truth[fid] = (n, d)
+    planes.append(((0, 0, -1.0), 4.0, None, 9))  # wall at z = 4
+    z, K, lab = _cast(H, W, f, planes, noise=noise, seed=seed)
+    return z, K, lab, truth
+
+
+def can_scene(H=120, W=160, f=220.0, r=0.05, noise=5e-4, seed=0):
+    """An upright can (r, 0.3 m tall) 0.9 m ahead, a wall at 1.4 m behind it."""
+    z, K, lab = _cast(H, W, f, planes=[((0, 0, -1.0), 1.4, None, 9)],
+                      cylinders=[((0, 1.0, 0), (0.0, 0.0, 0.9), r, -0.15, 0.15, 1)], noise=noise, seed=seed)
+    return z, K, lab
+
+
+def _frames(z, K, **kw):
+    return Frames.from_depth(torch.from_numpy(z)[None], torch.from_numpy(K)[None], **kw)
+
+
+def _best(labels, gt):
+    L = labels.numpy()
+    ids, cnt = np.unique(L[gt & (L >= 0)], return_counts=True)
+    if len(ids) == 0:
+        return -1, 0.0, 0.0
+    sid = ids[cnt.argmax()]
+    return int(sid), cnt.max() / gt.sum(), cnt.max() / (L == sid).sum()
+
+
+def _angle(a, b):
+    a = np.asarray(a, float) / np.linalg.norm(a)
+    b = np.asarray(b, float) / np.linalg.norm(b)
+    return math.degrees(math.acos(min(1.0, abs(float(a @ b)))))
+
+
+# ------------------------------------------------------------------------------ accuracy
+def test_box_three_faces_are_planes_with_correct_parameters():
+    z, K, lab, truth = box_scene()
+    res = segment(_frames(z, K))[0]
+    assert res.labels.shape == z.shape and res.labels.dtype == torch.int64
+    found = 0
+    for fid, (n, d) in truth.items():
+        sid, cover, purity = _best(res.labels, lab == fid)
+        assert cover > 0.85 and purity > 0.95, (fid, cover, purity)
+        sg = res.by_id(sid)
+        assert sg.cls == SurfaceClass.PLANE
+        nn = sg.params["normal"].numpy()
+        assert _angle(nn, n) < 1.0
+        assert float(nn @ sg.centroid.numpy()) < 0  # towards the camera
+        # same orientation convention -> d comparable
+        assert abs(float(sg.params["d"]) - d) < 3e-3
+        assert sg.hull is not None and sg.hull.shape[1] == 3
+        found += 1
+    assert found == 3
+
+
+def test_can_is_one_cylinder_with_radius_and_axis():
+    z, K, lab = can_scene()
+    res = segment(_frames(z, K))[0]
+    sid, cover, purity = _best(res.labels, lab == 1)
+    assert cover > 0.7 and purity > 0.9
+    sg = res.by_id(sid)
+    assert sg.cls == SurfaceClass.CYLINDER and "cyl" in str(sg.cls)
+    assert abs(float(sg.params["radius"]) - 0.05) < 3e-3
+    assert _angle(sg.params["axis"].numpy(), (0, 1, 0)) < 3.0
+    h = sg.params["height"]
+    assert h.shape == (2,) and float(h[1] - h[0]) > 0.2
+
+
+def test_two_coplanar_touching_rectangles_merge():
+    # two rectangles of one plane (tilted), touching along x = 0; a far wall behind
+    n = np.array([0.0, -0.3, -1.0])
+    n /= np.linalg.norm(n)
+    d = 1.2
+    left = (n, d, lambda x: (x[..., 0] > -0.35) & (x[..., 0] <= 0.0) & (np.abs(x[..., 1]) < 0.2), 0)
+    right = (n, d, lambda x: (x[..., 0] > 0.0) & (x[..., 0] < 0.35) & (np.abs(x[..., 1]) < 0.2), 1)
+    z, K, lab = _cast(120, 160, 150.0, [left, right, ((0, 0, -1.0), 3.0, None, 9)], noise=5e-4)
+    res = segment(_frames(z, K))[0]
+    sl, cl, _ = _best(res.labels, lab == 0)
+    sr, cr, _ = _best(res.labels, lab == 1)
+    assert sl == sr and cl > 0.85 and cr > 0.85
+
+
+def test_bent_surface_is_not_one_plane():
+    # two planes meeting at a 25 degree crease along x = 0
+    a = math.radians(12.5)
+    n1 = np.array([math.sin(a), 0, -math.cos(a)])
+    n2 = np.array([-math.sin(a), 0, -math.cos(a)])
+    p0 = np.array([0, 0, 1.5])
+    pl1 = (n1, -n1 @ p0, lambda x: x[..., 0] <= 0, 0)
+    pl2 = (n2, -n2 @ p0, lambda x: x[..., 0] > 0, 1)
+    z, K, lab = _cast(120, 160, 150.0, [pl1, pl2], noise=5e-4)
+    res = segment(_frames(z, K))[0]
+    s1, c1, p1 = _best(res.labels, lab == 0)
+    s2, c2, p2 = _best(res.labels, lab == 1)
+    assert s1 != s2 and p1 > 0.9 and p2 > 0.9
+    for s, n in ((s1, n1), (s2, n2)):
+        assert _angle(res.by_id(s).params["normal"].numpy(), n) < 1.5
+
+
+def test_planes_mode_has_no_cylinders():
+    z, K, lab = can_scene()
+    res = segment(_frames(z, K), mode="planes")[0]
+    assert all(s.cls != SurfaceClass.CYLINDER for s in res.segments)
+
+
+# ----------------------------------------------------------------------- batch / determinism
+def test_batch_equals_one_by_one_and_is_deterministic():
+    z1, K1, _, _ = box_scene()
+    z2, K2, _ = can_scene()
+    fr = Frames.from_depth(torch.from_numpy(np.stack([z1, z2])), torch.from_numpy(np.stack([K1, K2])))
+    both = segment(fr)
+    one = [segment(fr[0])[0], segment(fr[1])[0]]
+    again = segment(fr)
+    for a, b, c in zip(both, one, again):
+        assert torch.equal(a.labels, b.labels) and torch.equal(a.labels, c.labels)
+        assert len(a.segments) == len(b.segments)
+        for sa, sb in zip(a.segments, b.segments):
+            assert sa.cls == sb.cls and sa.n_pixels == sb.n_pixels
+            for k in sa.params:
+                assert torch.allclose(sa.params[k], sb.params[k])
+
+
+def test_float64_and_gradients_flow_to_depth():
+    z, K, lab, truth = box_scene(H=60, W=80, f=75.0)
+    depth = torch.from_numpy(z.astype(np.float64))[None, None].requires_grad_(True)
+    fr = Frames(depth=depth, K=torch.from_numpy(K.astype(np.float64))[None], valid=depth.detach() > 0)
+    res = segment(fr, s_min=50)[0]
+    planes = [s for s in res.segments if s.cls == SurfaceClass.PLANE]
+    assert planes and planes[0].params["normal"].dtype == torch.float64
+    loss = sum(s.params["d"] + s.params["normal"].sum() + s.centroid.sum() for s in planes)
+    loss.backward()
+    assert depth.grad is not None and torch.isfinite(depth.grad).all() and depth.grad.abs().sum() > 0
+
+
+def test_plane_fit_gradcheck():
+    from env3d_torch.segmentation.ransac import fit_plane_pca
+
+    g = torch.Generator().manual_seed(0)
+    pts = torch.rand(12, 3, generator=g, dtype=torch.float64)
+    pts[:, 2] = 1.0 + 0.2 * pts[:, 0] - 0.1 * pts[:, 1] + 0.01 * torch.rand(12, generator=g, dtype=torch.float64)
+    pts.requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda p: torch.cat([fit_plane_pca(p)[0], fit_plane_pca(p)[1][None]]), (pts,))
+
+
+def test_circle_refit_gradcheck():
+    from env3d_torch.segmentation.ransac import fit_circle_kasa, refine_circle
+
+    th = torch.linspace(0, 2.5, 15, dtype=torch.float64)
+    xy = torch.stack([0.1 + 0.05 * th.cos(), -0.2 + 0.05 * th.sin()], -1)
+    xy = xy + 1e-3 * torch.randn(xy.shape, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    xy.requires_grad_(True)
+
+    def f(p):
+        c, r = fit_circle_kasa(p)
+        c, r = refine_circle(p, c, r, iters=3)
+        return torch.cat([c, r[None]])
+
+    assert torch.autograd.gradcheck(f, (xy,))
+
+
+# ---------------------------------------------------------------------------- bad input / empty
+def test_bad_input_raises_naming_the_argument():
+    z, K, _, _ = box_scene(H=32, W=40, f=40.0)
+    fr = _frames(z, K)
+    with pytest.raises(TypeError, match="frames"):
+        segment(torch.zeros(1, 1, 8, 8))
+    with pytest.raises(TypeError, match="bogus"):
+        segment(fr, bogus=1)
+    with pytest.raises(ValueError, match="alpha_th"):
+        segment(fr, alpha_th=-0.1)
+    with pytest.raises(ValueError, match="cell"):
+        segment(fr, cell=1)
+    with pytest.raises(TypeError, match="s_min"):
+        segment(fr, s_min="many")
+    with pytest.raises(ValueError, match="mode"):
+        segment(fr, mode="spheres")
+
+
+@pytest.mark.parametrize("shape", [(1, 1, 48, 64), (2, 1, 31, 45)])
+def test_empty_and_all_invalid_frames(shape):
+    depth = torch.zeros(shape)
+    K = torch.tensor([[50.0, 0, 20], [0, 50.0, 15], [0, 0, 1]]).expand(shape[0], 3, 3)
+    out = segment(Frames.from_depth(depth, K))
+    assert len(out) == shape[0]
+    for r in out:
+        assert r.segments == [] and bool((r.labels == -1).all())
+    # NaN / inf depth becomes invalid at the boundary -> still empty
+    bad = torch.full(shape, float("nan"))
+    out = segment(Frames.from_depth(bad, K))
+    assert all(r.segments == [] for r in out)
+
+
+def test_tiny_image_and_single_valid_pixel():
+    depth = torch.zeros(1, 1, 5, 7)
+    depth[0, 0, 2, 3] = 1.0
+    K = torch.tensor([[5.0, 0, 3], [0, 5.0, 2], [0, 0, 1]])
+    r = segment(Frames.from_depth(depth, K))[0]
+    assert r.segments == [] and r.labels.shape == (5, 7)
+
+
+def test_colour_and_normals_outputs():
+    z, K, lab, truth = box_scene()
+    col = np.zeros((3,) + z.shape, np.float32)
+    col[0] = 0.8  # reddish everything
+    col[1] = 0.1
+    col[2] = 0.1
+    fr = Frames.from_depth(torch.from_numpy(z)[None], torch.from_numpy(K)[None], color=torch.from_numpy(col)[None])
+    res = segment(fr, return_normals=True)[0]
+    assert res.normals.shape == (3,) + z.shape
+    c = res.segments[0].color
+    assert c.shape == (3,) and float(c[0]) > 0.6 and float(c[1]) < 0.3
+
+
+def test_config_file_matches_keywords():
+    import pathlib
+
+    yaml = pytest.importorskip("yaml")
+    p = pathlib.Path(__file__).resolve().parents[1] / "configs" / "segmentation" / "default.yaml"
+    cfg = yaml.safe_load(p.read_text())
+    assert set(cfg) == set(DEFAULTS)
+    assert all(cfg[k] == DEFAULTS[k] for k in cfg)
+
+
+def test_lazy_export():
+    assert env3d_torch.segment is segment
