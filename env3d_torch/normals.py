@@ -208,25 +208,40 @@ def _padded_index(mask: Tensor, r: int, offs_t: Tensor) -> tuple[Tensor, Tensor,
     B, _, H, W = mask.shape
     Wp = W + 2 * r
     idx = torch.nonzero(mask.reshape(-1)).squeeze(1)
-    mp = pad_image(mask, r)
-    pidx = torch.nonzero(mp.reshape(-1)).squeeze(1)
+    HW = H * W
+    rem = idx % HW
+    pidx = (idx // HW) * ((H + 2 * r) * Wp) + (rem // W + r) * Wp + (rem % W + r)
     off_flat = offs_t[:, 1] * Wp + offs_t[:, 0]
     return idx, pidx, off_flat
 
 
-def _compose_unit(a, b, C, D, E, fx, fy, x, y):
-    """Unit NNB normals (oriented towards the camera) from the depth moments, plus the
-    non-degeneracy mask. Works on ``(B,1,h,W)`` maps and on ``(M,)`` vectors alike (then
-    ``dim=1`` stacking is replaced by the caller)."""
-    n1 = (E * b - D * a) / fy
-    n2 = (E * a - C * b) / fx
-    n3 = (C * D - E * E) / (fx * fy)
-    nz = n3 - x * n1 - y * n2
-    nn2 = n1 * n1 + n2 * n2 + nz * nz
+def _compose_unit(a, b, C, D, E, fx, fy, xu, yv, out: Tensor | None = None, keep: Tensor | None = None):
+    """Unit NNB normals (towards the camera) from the depth moments.
+
+    ``xu = u - cx``, ``yv = v - cy`` (pixels). The area vector scaled by ``fx fy`` is
+    ``(fx t1, fy t2, t3 - xu t1 - yv t2)`` with ``t1 = E b - D a``, ``t2 = E a - C b``,
+    ``t3 = C D - E^2`` (and ``n . p`` has the sign of ``t3``). Works on ``(B,1,h,W)`` maps and on
+    ``(M,)`` vectors. Returns ``(n1, n2, nz, good)``; with ``out`` (a ``(B,3,h,W)`` view, no-grad
+    only) the unit normals, zeroed where not ``keep & good``, are written there instead.
+    """
+    t1 = E * b - D * a
+    t2 = E * a - C * b
+    t3 = torch.addcmul(C * D, E, E, value=-1)
+    n1 = fx * t1
+    n2 = fy * t2
+    nz = torch.addcmul(torch.addcmul(t3, xu, t1, value=-1), yv, t2, value=-1)
+    nn2 = torch.addcmul(torch.addcmul(n1 * n1, n2, n2), nz, nz)
     good = nn2 > 0
-    inv = torch.rsqrt(torch.where(good, nn2, torch.ones_like(nn2)))
-    inv = torch.where(n3 > 0, -inv, inv)  # towards the camera: n . p = z n3 < 0
-    return n1 * inv, n2 * inv, nz * inv, good
+    m = good if keep is None else keep & good
+    inv = torch.rsqrt(torch.where(m, nn2, 1.0))
+    inv = torch.where(t3 > 0, -inv, inv)  # towards the camera: n . p = z t3 / (fx fy) < 0
+    inv = torch.where(m, inv, 0.0)
+    if out is not None:
+        torch.mul(n1, inv, out=out[:, 0:1])
+        torch.mul(n2, inv, out=out[:, 1:2])
+        torch.mul(nz, inv, out=out[:, 2:3])
+        return None, None, None, m
+    return n1 * inv, n2 * inv, nz * inv, m
 
 
 def _nnb_pinhole(z: Tensor, valid: Tensor, K: Tensor, offs, offs_t: Tensor, r: int, s_f: int, s_p: int, z_th: float,
@@ -253,39 +268,41 @@ def _nnb_pinhole(z: Tensor, valid: Tensor, K: Tensor, offs, offs_t: Tensor, r: i
     fy = K[:, 1, 1].view(B, 1, 1, 1).to(dt)
     cx = K[:, 0, 2].view(B, 1, 1, 1).to(dt)
     cy = K[:, 1, 2].view(B, 1, 1, 1).to(dt)
-    x = (torch.arange(W, device=z.device, dtype=dt).view(1, 1, 1, W) - cx) / fx
-    y = (torch.arange(H, device=z.device, dtype=dt).view(1, 1, H, 1) - cy) / fy
+    xu = torch.arange(W, device=z.device, dtype=dt).view(1, 1, 1, W) - cx
+    yv = torch.arange(H, device=z.device, dtype=dt).view(1, 1, H, 1) - cy
+    grad = torch.is_grad_enabled() and (z.requires_grad or K.requires_grad)
     N = z.new_zeros(B, 3, H, W)
     ok = clean.clone()
-    if True:
-        if s_f == s_p:
-            Zp = pad_image(z, rr)
-            h = strip_rows or max(16, 64 // B)
-            for y0 in range(0, H, h):
-                hh = min(h, H - y0)
-                cl = clean[..., y0 : y0 + hh, :]
-                a, b, C, D, E = _sep_moments(Zp[..., y0 : y0 + hh + 2 * rr, :], rr, s_f, hh, W)
-                n1, n2, n3, good = _compose_unit(a, b, C, D, E, fx, fy, x, y[..., y0 : y0 + hh, :])
-                m = cl & good
-                ok[..., y0 : y0 + hh, :] = m
-                N[..., y0 : y0 + hh, :] = torch.where(m, torch.cat([n1, n2, n3], 1), 0.0)
-        else:
-            Zp = pad_image(z, r)
-            a = torch.zeros_like(z)
-            b, C, D, E = (torch.zeros_like(z) for _ in range(4))
-            for du, dv in offs:
-                q = shifted(Zp, r, du, dv, H, W)
-                if du:
-                    a = a + du * q
-                    C = C + (du * du) * q
-                if dv:
-                    b = b + dv * q
-                    D = D + (dv * dv) * q
-                if du and dv:
-                    E = E + (du * dv) * q
-            n1, n2, n3, good = _compose_unit(a, b, C, D, E, fx, fy, x, y)
-            ok = clean & good
-            N = torch.where(ok, torch.cat([n1, n2, n3], 1), 0.0)
+    if s_f == s_p:
+        Zp = pad_image(z, rr)
+        h = strip_rows or max(16, 64 // B)
+        for y0 in range(0, H, h):
+            hh = min(h, H - y0)
+            rows = slice(y0, y0 + hh)
+            a, b, C, D, E = _sep_moments(Zp[..., y0 : y0 + hh + 2 * rr, :], rr, s_f, hh, W)
+            if grad:
+                n1, n2, n3, m = _compose_unit(a, b, C, D, E, fx, fy, xu, yv[..., rows, :], keep=clean[..., rows, :])
+                N[..., rows, :] = torch.cat([n1, n2, n3], 1)
+            else:
+                _, _, _, m = _compose_unit(a, b, C, D, E, fx, fy, xu, yv[..., rows, :], out=N[..., rows, :],
+                                           keep=clean[..., rows, :])
+            ok[..., rows, :] = m
+    else:
+        Zp = pad_image(z, r)
+        a = torch.zeros_like(z)
+        b, C, D, E = (torch.zeros_like(z) for _ in range(4))
+        for du, dv in offs:
+            q = shifted(Zp, r, du, dv, H, W)
+            if du:
+                a = a + du * q
+                C = C + (du * du) * q
+            if dv:
+                b = b + dv * q
+                D = D + (dv * dv) * q
+            if du and dv:
+                E = E + (du * dv) * q
+        n1, n2, n3, ok = _compose_unit(a, b, C, D, E, fx, fy, xu, yv, keep=clean)
+        N = torch.cat([n1, n2, n3], 1)
     if idx.numel():
         far = torch.finfo(dt).max / 4
         zgate = pad_image(torch.where(valid, z, far), r, far)
@@ -293,11 +310,10 @@ def _nnb_pinhole(z: Tensor, valid: Tensor, K: Tensor, offs, offs_t: Tensor, r: i
         HW = H * W
         bi = idx // HW
         hw = idx % HW
-        xs = x.reshape(B, W)[bi, hw % W] if B > 0 else x
-        ys = y.reshape(B, H)[bi, hw // W]
-        n1, n2, n3, good = _compose_unit(sa, sb, sC, sD, sE, fx.view(B)[bi], fy.view(B)[bi], xs, ys)
-        m = good & (det > 0.5)
-        vals = torch.where(m.unsqueeze(1), torch.stack([n1, n2, n3], 1), 0.0)  # (M, 3)
+        xs = xu.reshape(B, W)[bi, hw % W]
+        ys = yv.reshape(B, H)[bi, hw // W]
+        n1, n2, n3, m = _compose_unit(sa, sb, sC, sD, sE, fx.view(B)[bi], fy.view(B)[bi], xs, ys, keep=det > 0.5)
+        vals = torch.stack([n1, n2, n3], 1)  # (M, 3)
         flat3 = (bi * (3 * HW) + hw).unsqueeze(0) + (torch.arange(3, device=z.device) * HW).unsqueeze(1)  # (3, M)
         N = N.reshape(-1).index_put((flat3.reshape(-1),), vals.t().reshape(-1)).view(B, 3, H, W)
         ok.view(-1)[idx] = m
@@ -455,6 +471,27 @@ def normals_nnb(
         U, V, ok = _nnb_generic(points, valid, offs, offs_t, r, int(s_f), int(s_p), z_th)
         N = _cross(U, V)
     return _finish(N, points, valid & ok)
+
+
+def _nnb_depth(depth: Tensor, valid: Tensor, K: Tensor, radius: int = 3, s_f: int = 1, s_p: int = 1,
+               z_th: float = 0.05) -> tuple[Tensor, Tensor]:
+    """:func:`normals_nnb` of ``unproject(depth, K)`` computed from the depth alone."""
+    from ._checks import check_depth
+
+    check_depth(depth)
+    B, _, H, W = depth.shape
+    valid = _check_valid(valid, depth.expand(B, 3, H, W))
+    offs_t = search_mask(radius, s_f, s_p)
+    z_th = check_positive(z_th, "z_th")
+    check_K(K, "K", B)
+    if B * H * W == 0:
+        return depth.new_zeros(B, 3, H, W), valid.clone()
+    if bool((K[:, 0, 1] != 0).any()):
+        from .camera import unproject_depth
+
+        return normals_nnb(unproject_depth(depth, K), valid, radius, s_f, s_p, z_th)
+    offs = [tuple(o) for o in offs_t.tolist()]
+    return _nnb_pinhole(depth, valid, K, offs, offs_t.to(depth.device), int(radius), int(s_f), int(s_p), z_th)
 
 
 def _scatter_rows(X: Tensor, idx: Tensor, rows: Tensor) -> Tensor:
@@ -706,6 +743,12 @@ def normals(frames: Any, method: str = "nnb", num_threads: int | None = 1, **ove
     for k in overrides:
         if k not in allowed:
             raise TypeError(f"normals(method={method!r}) got an unexpected keyword argument {k!r}; allowed: {allowed}")
+    if (method == "nnb" and isinstance(frames, Frames) and overrides.get("K", frames.K) is not None
+            and not overrides.get("exact", False)):
+        # pinhole NNB needs only the depth: skip the unprojection
+        kw = {k: v for k, v in overrides.items() if k != "K"}
+        with _threads(num_threads):
+            return _nnb_depth(frames.depth, frames.valid, overrides.get("K", frames.K), **kw)
     if isinstance(frames, Frames):
         points = unproject(frames)
         valid = frames.valid
