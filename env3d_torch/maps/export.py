@@ -290,7 +290,7 @@ def render_png(
     size: tuple[int, int] = (960, 720),
     view: Sequence[float] = (0.4, -0.8, -1.0),
     up: Sequence[float] = (0.0, -1.0, 0.0),
-    labels: bool = True,
+    labels: bool | int = 40,
 ) -> pathlib.Path:
     """Render the map orthographically to a PNG with OpenCV.
 
@@ -300,7 +300,8 @@ def render_png(
         view: direction from the scene towards the viewer (world frame; the default looks from
             behind and above a camera-like world: x right, y down, z forward).
         up: world up (drawn upwards in the picture).
-        labels: write entry ids at the entry centroids.
+        labels: write entry ids at the centroids of the ``labels`` largest entries (``True``:
+            all, ``False`` / ``0``: none).
     """
     import cv2
 
@@ -326,7 +327,7 @@ def render_png(
         shade = 0.35 + 0.65 * np.abs(nrm @ d)
         tris.append(P)
         cols.append(base[None] * shade[:, None])
-        cents.append((e.id, V.mean(0)))
+        cents.append((e.area, e.id, V.mean(0)))
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if tris:
@@ -345,8 +346,9 @@ def render_png(
         for i in order:
             bgr = tuple(int(255 * c) for c in C[i][::-1].clip(0, 1))
             cv2.fillConvexPoly(img, pts[i], bgr, lineType=cv2.LINE_AA, shift=4)
-        if labels:
-            for eid, cen in cents:
+        nlab = len(cents) if labels is True else int(labels)
+        if nlab > 0:
+            for _, eid, cen in sorted(cents, key=lambda c: -c[0])[:nlab]:
                 q = ((cen @ x - c0[0]) * s + W / 2, H / 2 - (cen @ y - c0[1]) * s)
                 cv2.putText(img, str(eid), (int(q[0]), int(q[1])), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
     if not cv2.imwrite(str(path), img):

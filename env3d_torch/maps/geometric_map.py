@@ -734,13 +734,16 @@ class GeometricMap:
         allE = group + [new]
         w = torch.tensor([x.weight for x in allE], dtype=_F64)
         n, d = fuse_planes(torch.stack([x.params["normal"] for x in allE]), torch.stack([x.params["d"] for x in allE]), w)
-        sets, o, u, v = self._plane_polys([x.hull for x in allE], n, d)
         old_area = sum(c.area for c in group)
         if len(group) == 1:
-            growth = _area(pyclipper_union(sets)) - main.area
+            # growth of the union, measured in the candidate's frame (the area hardly depends on
+            # the small tilt between the candidate and the fused plane)
+            growth = _area(pyclipper_union([hit[0][1], hit[0][2]])) - main.area
         else:
             growth = float("inf")
         keep_hull = len(group) == 1 and growth <= self.hull_tol * max(main.area, 1e-12)
+        if not keep_hull:
+            sets, o, u, v = self._plane_polys([x.hull for x in allE], n, d)
         if keep_hull:
             # parameters move, the hull stays: project the stored hull onto the fused plane
             polys2d = None
