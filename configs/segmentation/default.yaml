@@ -12,7 +12,7 @@ k_fill: 3.0          # factor on k_px for the final border fill
 sigma_a: 1.425e-3    # 1/m; depth noise model sigma(z) = sigma_0 + sigma_a z^2 (Kinect, Khoshelham)
 sigma_0: 2.0e-4      # m; depth noise floor (quantisation)
 jump_k: 8.0          # pixel footprints (z/f); depth jump threshold is jump_k z/f + 6 sigma_eff(z)
-cell_iters: 20       # rings of parallel block growing
+cell_iters: 8         # rings of parallel block growing (the pixel stages do the rest)
 fill_iters: 4        # rings of the final border fill
 plane_ratio: 0.02    # normal PCA: plane if l2/l3 < plane_ratio
 cyl_ratio: 0.5       # normal PCA: cylinder candidate if l1/l2 < cyl_ratio (the circle fit decides)

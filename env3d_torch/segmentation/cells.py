@@ -74,7 +74,7 @@ class NoiseModel:
     def nu(self, z: Tensor) -> Tensor:
         zk, nk = self.zk.to(z.dtype), self.nuk.to(z.dtype)
         if zk.numel() == 1:
-            return nk[0].expand_as(z)
+            return nk[0]
         i = torch.searchsorted(zk, z.contiguous()).clamp(1, zk.numel() - 1)
         z0, z1 = zk[i - 1], zk[i]
         w = ((z - z0) / (z1 - z0).clamp_min(1e-12)).clamp(0, 1)
@@ -106,6 +106,8 @@ def estimate_noise(st: "CellStats", b: int, sigma_a: float, sigma_0: float, q: f
     chunks_z, chunks_r = torch.tensor_split(zs, nb), torch.tensor_split(rs, nb)
     zk = torch.stack([c.median() for c in chunks_z])
     nuk = torch.stack([torch.quantile(c, q) for c in chunks_r]).clamp(lo, hi)
+    if float(nuk.max() / nuk.min()) < 1.3:  # one scale explains all depths: keep it simple (and fast)
+        return NoiseModel(z.median().reshape(1), torch.quantile(ratio, q).clamp(lo, hi).reshape(1), sigma_a, sigma_0)
     return NoiseModel(zk, nuk, sigma_a, sigma_0)
 
 

@@ -163,7 +163,8 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
         # a component flat within the noise can still be a small cylinder: if its normals lie on a
         # great circle and a cylinder explains it clearly better than the plane, it is curved
         chk = torch.nonzero(planar & (areas >= prm.s_min)).squeeze(1).tolist()[:16]
-        g0 = torch.Generator().manual_seed(int(prm.seed) + 7919 * b)
+        cache = {}
+        g0 = torch.Generator().manual_seed(int(prm.seed) + 7919)
         for k in chk:
             idx = sel[cid == k]
             nn = _component_normals(P.reshape(3, -1), comp_t, idx, H, W).to(torch.float64)
@@ -174,6 +175,9 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
             crms = float(_cyl_residual(pk, a, o, r).pow(2).mean().sqrt())
             if float(r) < 1.0 and crms < 0.8 * float(rms[k]):
                 planar[k] = False
+                cache[k] = (nn, (a, o, r))
+    else:
+        cache = {}
     # planes: accept pixels within k_px sigma of their component plane
     res = pn[:, 0][cid] * pts[0] + pn[:, 1][cid] * pts[1] + pn[:, 2][cid] * pts[2] + pd[cid]
     inl = planar[cid] & (res.abs() <= prm.k_px * torch.maximum(sigf[sel], rms[cid]))
@@ -197,18 +201,20 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
     if cand.numel() == 0:
         return Lf.view(H, W)
     cand = cand[torch.argsort(-areas[cand])][:64]
-    gen = torch.Generator().manual_seed(int(prm.seed) + b)
+    gen = torch.Generator().manual_seed(int(prm.seed))
     zero = torch.zeros((), dtype=torch.float64, device=dev)
     for k in cand.tolist():
         idx = sel[cid == k]
         pk = Pf[:, idx].T.to(torch.float64)
         s_med = float(sigf[idx].median())
         if prm.classify:
-            nn = _component_normals(Pf, comp_t, idx, H, W).to(torch.float64)
+            nn, fit = cache.get(k, (None, None))
+            if nn is None:
+                nn = _component_normals(Pf, comp_t, idx, H, W).to(torch.float64)
             if nn.shape[0] >= 20:
-                cls, info = classify_normals(nn, prm.plane_ratio, prm.cyl_ratio)
+                cls = 1 if fit is not None else classify_normals(nn, prm.plane_ratio, prm.cyl_ratio)[0]
                 if cls == 1:
-                    a, o, r, _ = fit_cylinder(pk, nn, 2.0 * s_med, generator=gen)
+                    a, o, r = fit if fit is not None else fit_cylinder(pk, nn, 2.0 * s_med, generator=gen)[:3]
                     res = _cyl_residual(pk, a, o, r)
                     ok = res <= prm.k_px * sigf[idx]
                     ni = int(ok.sum())

@@ -60,7 +60,7 @@ class GRGParams:
     sigma_a: float = 1.425e-3
     sigma_0: float = 2e-4
     jump_k: float = 8.0
-    cell_iters: int = 20
+    cell_iters: int = 8
     plane_ratio: float = 0.02
     cyl_ratio: float = 0.5
     classify: bool = True
@@ -255,14 +255,15 @@ def _pixel_borders(Lc: Tensor, models: _Models, Pb: Tensor, Vb: Tensor, sigb: Te
     """
     Hc, Wc = Lc.shape
     cc = Pb.shape[-1]
-    offs = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
-    nb = torch.stack([_shift(Lc, dy, dx, -1) for dy, dx in offs], -1)  # (Hc,Wc,9)
+    offs = [(0, 0), (0, 1), (0, -1), (1, 0), (-1, 0)]
+    nb = torch.stack([_shift(Lc, dy, dx, -1) for dy, dx in offs], -1)  # (Hc,Wc,5)
     border = (nb != Lc[..., None]).any(-1) & (nb >= 0).any(-1)
+    K_ = nb.shape[-1]
     Lp = torch.where(Vb, Lc[..., None].expand(Hc, Wc, cc), torch.full_like(Vb, -1, dtype=torch.long))
     idx = torch.nonzero(border.view(-1)).squeeze(1)
     if idx.numel() == 0 or len(models) == 0:
         return Lp
-    cand = nb.view(-1, 9)[idx]  # (Nb,9)
+    cand = nb.view(-1, K_)[idx]  # (Nb,5)
     p = Pb.view(-1, 3, cc)[idx]  # (Nb,3,cc)
     dt = p.dtype
     c0 = cand.clamp_min(0)
@@ -382,7 +383,7 @@ def plane_stage(P: Tensor, V: Tensor, prm: GRGParams, c: int, noise=None, tick=N
     # (delta_n = sigma / sqrt(n * lambda_mid)) of this block's normal (rejects curved surfaces
     # whose blocks are flat within the noise)
     dn = sig_c / (st.n[0] * st.lam[0][..., 1]).clamp_min(1e-18).sqrt()
-    th = (3.0 * dn).clamp(math.radians(2.0), math.radians(15.0))
+    th = (4.0 * dn).clamp(math.radians(3.0), math.radians(20.0))
     cos_th = torch.cos(th)
     nrm0 = st.normal[0]
     for dy, dx in _N4:
