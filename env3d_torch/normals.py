@@ -275,18 +275,21 @@ def _nnb_pinhole(z: Tensor, valid: Tensor, K: Tensor, offs, offs_t: Tensor, r: i
     ok = clean.clone()
     if s_f == s_p:
         Zp = pad_image(z, rr)
-        h = strip_rows or max(16, 64 // B)
-        for y0 in range(0, H, h):
-            hh = min(h, H - y0)
-            rows = slice(y0, y0 + hh)
-            a, b, C, D, E = _sep_moments(Zp[..., y0 : y0 + hh + 2 * rr, :], rr, s_f, hh, W)
-            if grad:
-                n1, n2, n3, m = _compose_unit(a, b, C, D, E, fx, fy, xu, yv[..., rows, :], keep=clean[..., rows, :])
-                N[..., rows, :] = torch.cat([n1, n2, n3], 1)
-            else:
-                _, _, _, m = _compose_unit(a, b, C, D, E, fx, fy, xu, yv[..., rows, :], out=N[..., rows, :],
-                                           keep=clean[..., rows, :])
-            ok[..., rows, :] = m
+        h = strip_rows or 64
+        # strips of h rows of one frame at a time: the intermediates stay in the CPU cache
+        for i in range(B):
+            bs = slice(i, i + 1)
+            for y0 in range(0, H, h):
+                hh = min(h, H - y0)
+                rows = slice(y0, y0 + hh)
+                a, b, C, D, E = _sep_moments(Zp[bs, :, y0 : y0 + hh + 2 * rr, :], rr, s_f, hh, W)
+                args = (a, b, C, D, E, fx[bs], fy[bs], xu[bs] if xu.shape[0] > 1 else xu, yv[bs, :, rows, :])
+                if grad:
+                    n1, n2, n3, m = _compose_unit(*args, keep=clean[bs, :, rows, :])
+                    N[bs, :, rows, :] = torch.cat([n1, n2, n3], 1)
+                else:
+                    _, _, _, m = _compose_unit(*args, out=N[bs, :, rows, :], keep=clean[bs, :, rows, :])
+                ok[bs, :, rows, :] = m
     else:
         Zp = pad_image(z, r)
         a = torch.zeros_like(z)
@@ -306,7 +309,10 @@ def _nnb_pinhole(z: Tensor, valid: Tensor, K: Tensor, offs, offs_t: Tensor, r: i
     if idx.numel():
         far = torch.finfo(dt).max / 4
         zgate = pad_image(torch.where(valid, z, far), r, far)
-        sa, sb, sC, sD, sE, det = _moments_sparse(zgate, pidx, off_flat, _offset_weights(offs_t, dt), z_th)
+        Wt = _offset_weights(offs_t, dt)
+        chunk = 16384  # bounded (chunk, K) temporaries: they stay in the CPU cache for any batch size
+        parts = [_moments_sparse(zgate, pidx[c : c + chunk], off_flat, Wt, z_th) for c in range(0, pidx.numel(), chunk)]
+        sa, sb, sC, sD, sE, det = (torch.cat(t) if len(parts) > 1 else t[0] for t in zip(*parts))
         HW = H * W
         bi = idx // HW
         hw = idx % HW
