@@ -44,6 +44,7 @@ from eval_filters import o3d_sor, rates, tof_room, wall_speckle_scene  # noqa: E
 
 
 MINS: dict = {}
+CPU: dict = {}  # minimum process CPU time (all threads) per key, ms
 
 
 def timeit(fn, repeats: int, warmup: int = 1, key: str | None = None) -> float:
@@ -51,13 +52,16 @@ def timeit(fn, repeats: int, warmup: int = 1, key: str | None = None) -> float:
     better estimate of the cost, the median includes time slices lost to other jobs)."""
     for _ in range(warmup):
         fn()
-    ts = []
+    ts, cs = [], []
     for _ in range(repeats):
+        c = time.process_time()
         t = time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t)
+        cs.append(time.process_time() - c)
     if key is not None:
         MINS[key] = 1e3 * min(ts)
+        CPU[key] = 1e3 * min(cs)
     return 1e3 * statistics.median(ts)
 
 
@@ -108,7 +112,7 @@ def main(argv=None) -> int:
     out: dict = {"threads": args.threads, "repeats": R, "note": "shared 2-core CPU; timings noisy (2-4x pessimistic)"}
 
     # ------------------------------------------------------------- 1. time vs cloud size
-    rows, mrows = [], []
+    rows, mrows, crows = [], [], []
     for n in (40_000, 100_000, 200_000, 300_000, 400_000):
         W = int(round(math.sqrt(n * 4 / 3)))
         H = int(round(n / W))
@@ -123,18 +127,23 @@ def main(argv=None) -> int:
         row["open3d_sor"] = timeit(o3d_sor_timer(d, K), 3, key="open3d_sor")
         rows.append(row)
         mrows.append({"n": row["n"], "size": row["size"], **dict(MINS)})
+        crows.append({"n": row["n"], "size": row["size"], **dict(CPU)})
         print(f"  n={H * W}: speckle {row['speckle']:.1f} ms, open3d {row['open3d_sor']:.1f} ms", flush=True)
     cols = ["n", "size", "passthrough", "amplitude", "jump_edge", "speckle", "sor_ordered", "open3d_sor"]
     table("time [ms] vs cloud size (median)", rows, cols)
     table("time [ms] vs cloud size (minimum of the repeats)", mrows, cols)
+    table("CPU time [ms] vs cloud size (minimum process time, all threads)", crows, cols)
     ns = np.array([r["n"] for r in rows], dtype=float)
-    expo, expo_min = {}, {}
+    expo, expo_min, expo_cpu = {}, {}, {}
     for c in cols[2:]:
+        expo_cpu[c] = float(np.polyfit(np.log(ns), np.log(np.array([r[c] for r in crows])), 1)[0])
         expo[c] = float(np.polyfit(np.log(ns), np.log(np.array([r[c] for r in rows])), 1)[0])
         expo_min[c] = float(np.polyfit(np.log(ns), np.log(np.array([r[c] for r in mrows])), 1)[0])
     print("fitted exponent t ~ n^a (median): " + ", ".join(f"{c} {a:.2f}" for c, a in expo.items()))
     print("fitted exponent t ~ n^a (min):    " + ", ".join(f"{c} {a:.2f}" for c, a in expo_min.items()))
-    out["vs_size"] = {"rows": rows, "rows_min": mrows, "exponent": expo, "exponent_min": expo_min}
+    print("fitted exponent t ~ n^a (cpu):    " + ", ".join(f"{c} {a:.2f}" for c, a in expo_cpu.items()))
+    out["vs_size"] = {"rows": rows, "rows_min": mrows, "rows_cpu": crows, "exponent": expo, "exponent_min": expo_min,
+                      "exponent_cpu": expo_cpu}
 
     # ------------------------------------------------------------- 2. speckle vs Open3D, 640x480
     d, K, noise = wall_speckle_scene(480, 640, seed=0)
@@ -149,20 +158,57 @@ def main(argv=None) -> int:
     r2["open3d_sor_nb20"] = timeit(o3d_sor_timer(d, K, 20, 2.0), 5, key="open3d_sor_nb20")
     r2["open3d_sor_nb8"] = timeit(o3d_sor_timer(d, K, 8, 1.0), 5, key="open3d_sor_nb8")
     m2 = dict(MINS)
+    c2 = dict(CPU)
     acc = {
+        "speckle d_th=0.05": rates(speckle_filter(d, K, d_th=0.05)[1], noise, valid),
         "speckle d_th=0.1": rates(speckle_filter(d, K, d_th=0.1)[1], noise, valid),
         "speckle d_th=0.2": rates(speckle_filter(d, K, d_th=0.2)[1], noise, valid),
+        "open3d nb20 r0.5": rates(o3d_sor(d, K, 20, 0.5)[0], noise, valid),
         "open3d nb20 r1.0": rates(o3d_sor(d, K, 20, 1.0)[0], noise, valid),
         "open3d nb20 r2.0": rates(o3d_sor(d, K, 20, 2.0)[0], noise, valid),
     }
     speedup = r2["open3d_sor_nb20"] / r2["speckle_opencv"]
     speedup_min = m2["open3d_sor_nb20"] / m2["speckle_opencv"]
-    table("640x480 frame: time [ms]", [{"method": k, "median_ms": v, "min_ms": m2[k]} for k, v in r2.items()],
-          ["method", "median_ms", "min_ms"])
+    speedup_cpu = c2["open3d_sor_nb20"] / c2["speckle_opencv"]
+    table("640x480 frame: time [ms] (wall median, wall min, min process CPU time over all threads)",
+          [{"method": k, "median_ms": v, "min_ms": m2[k], "cpu_ms": c2[k]} for k, v in r2.items()],
+          ["method", "median_ms", "min_ms", "cpu_ms"])
     table("640x480 frame: accuracy on the same frame", [{"method": k, **v} for k, v in acc.items()], ["method", "tp", "fp"])
-    print(f"speckle (opencv) vs Open3D SOR nb20: {speedup:.0f}x faster by medians, {speedup_min:.0f}x by minima (target >= 50x)")
-    out["frame_640x480"] = {"ms": r2, "min_ms": m2, "accuracy": acc, "speedup_vs_open3d_nb20": speedup,
-                            "speedup_vs_open3d_nb20_min": speedup_min}
+    print(f"speckle (opencv) vs Open3D SOR nb20: {speedup:.0f}x faster by wall medians, {speedup_min:.0f}x by wall "
+          f"minima, {speedup_cpu:.0f}x by CPU time (target >= 50x)")
+    out["frame_640x480"] = {"ms": r2, "min_ms": m2, "cpu_ms": c2, "accuracy": acc, "speedup_vs_open3d_nb20": speedup,
+                            "speedup_vs_open3d_nb20_min": speedup_min, "speedup_vs_open3d_nb20_cpu": speedup_cpu}
+
+    # ------------------------------------------------------------- 2b. a real Kinect frame (TUM fr1/rpy), if present
+    try:
+        from env3d_torch import data_root
+
+        droot = data_root()
+        pngs = sorted((droot / "tum_fr1_rpy" / "depth").glob("*.png")) if droot is not None else []
+    except Exception:  # pragma: no cover
+        pngs = []
+    if pngs:
+        import cv2
+
+        raw = cv2.imread(str(pngs[200 if len(pngs) > 200 else 0]), cv2.IMREAD_UNCHANGED)
+        Kt = torch.tensor([[517.3, 0, 318.6], [0, 516.5, 255.3], [0, 0, 1]])
+        ft = Frames.from_depth(raw, Kt, depth_scale=5000.0)
+        MINS.clear()
+        CPU.clear()
+        rt = {
+            "speckle": timeit(lambda: speckle_filter(ft.depth, ft.K), 3 * R, key="speckle"),
+            "passthrough": timeit(lambda: passthrough_filter(ft.depth), R, key="passthrough"),
+            "open3d_sor_nb20": timeit(o3d_sor_timer(ft.depth, ft.K, 20, 2.0), 5, key="open3d_sor_nb20"),
+        }
+        frac = {
+            "speckle": float(speckle_filter(ft.depth, ft.K)[1].sum()) / max(1, int(ft.valid.sum())),
+            "open3d_sor_nb20": float(o3d_sor(ft.depth, ft.K, 20, 2.0)[0].sum()) / max(1, int(ft.valid.sum())),
+        }
+        table(f"real TUM frame {pngs[200 if len(pngs) > 200 else 0].name} ({int(ft.valid.sum())} points): time [ms]",
+              [{"method": k, "median_ms": v, "min_ms": MINS[k], "cpu_ms": CPU[k], "removed": frac.get(k, float("nan"))}
+               for k, v in rt.items()], ["method", "median_ms", "min_ms", "cpu_ms", "removed"])
+        out["tum_frame"] = {"file": pngs[200 if len(pngs) > 200 else 0].name, "ms": rt, "min_ms": dict(MINS),
+                            "cpu_ms": dict(CPU), "removed_fraction": frac}
 
     # ------------------------------------------------------------- 3. batches
     fr, _, _ = tof_room(frames=8, seed=0)

@@ -136,6 +136,24 @@ def _pair_terms(rng: Tensor, half: Tensor, a, b) -> tuple[Tensor, Tensor, Tensor
     return ra, rb, e2
 
 
+#: On CPU, frames are processed in chunks of at most this many pixels (whole frames, at least
+#: one): a batch then runs at about the per-frame speed of a single frame instead of losing the
+#: CPU caches on multi-MB temporaries (B=8 at 640x480 was ~20-40 % slower per frame unchunked).
+#: Results are identical; other devices get the whole batch at once.
+CHUNK_PIXELS = 1 << 17
+
+
+def _chunked(fn, depth: Tensor, *per_frame: Tensor) -> tuple[Tensor, Tensor]:
+    """Run ``fn(depth_chunk, *per_frame_chunks) -> (filtered, removed)`` over frame chunks, or
+    ``None`` when the batch fits in one chunk."""
+    B, _, H, W = depth.shape
+    step = max(1, CHUNK_PIXELS // max(1, H * W))
+    if B <= step or depth.device.type != "cpu":  # accelerators want the whole batch at once
+        return None
+    outs = [fn(depth[i:i + step], *(t[i:i + step] for t in per_frame)) for i in range(0, B, step)]
+    return torch.cat([o[0] for o in outs]), torch.cat([o[1] for o in outs])
+
+
 # --------------------------------------------------------------------------- passthrough
 def passthrough_filter(depth: Tensor, z_min: float = 0.0, z_max: float = 5.0) -> tuple[Tensor, Tensor]:
     """Drop pixels whose depth ``z`` lies outside ``[z_min, z_max]`` (SPEC 4.3, source 7.x).
@@ -265,6 +283,9 @@ def jump_edge_filter(depth: Tensor, K: Tensor, xi_th: float = XI_TH_DEFAULT) -> 
     xi_th = float(xi_th)
     if not (math.pi / 2 <= xi_th <= math.pi):
         raise ValueError(f"xi_th must be in [pi/2, pi] radians, got {xi_th}")
+    res = _chunked(lambda d, k: jump_edge_filter(d, k, xi_th=xi_th), depth, K)
+    if res is not None:
+        return res
     if xi_th >= math.pi:
         removed = torch.zeros_like(depth, dtype=torch.bool)
     else:
@@ -442,6 +463,11 @@ def speckle_filter(
         ``(filtered_depth, removed)``, both ``(B, 1, H, W)``.
     """
     s_min = check_int(s_min, "s_min", minimum=0)
+    check_depth(depth)
+    _check_K_for(depth, K)
+    res = _chunked(lambda d, k: speckle_filter(d, k, d_th=d_th, s_min=s_min, backend=backend), depth, K)
+    if res is not None:
+        return res
     lab, sizes, kind = _speckle_components(depth, K, d_th, backend)
     if kind == "numpy":
         small = sizes < s_min
@@ -522,6 +548,11 @@ def statistical_outlier_filter(
         raise ValueError(f"std_ratio must be finite, got {std_ratio}")
     if d_th is not None:
         d_th = check_positive(d_th, "d_th")
+    check_depth(depth)
+    _check_K_for(depth, K)
+    res = _chunked(lambda x, kk: statistical_outlier_filter(x, kk, k=k, std_ratio=std_ratio, d_th=d_th), depth, K)
+    if res is not None:
+        return res
     d = mean_neighbor_distance(depth, K, k=k)
     valid = depth.detach() > 0
     fin = valid & torch.isfinite(d)

@@ -425,3 +425,23 @@ def test_configs_match_signature_and_run():
         assert torch.equal(rm, mod_rm)
         if name in ("tof", "default"):
             assert rm[fly].all() and rm[spk].all() and rm[dark].all()
+
+
+def test_chunked_batches_equal_whole_batch(monkeypatch):
+    import env3d_torch.filters as F
+
+    g = torch.Generator().manual_seed(7)
+    B, H, W = 5, 12, 14
+    d = 1.5 + 0.4 * torch.rand(B, 1, H, W, generator=g)
+    d[torch.rand(d.shape, generator=g) < 0.1] = 0
+    K = torch.cat([_K(1, H, W, f=40.0 + 5 * i) for i in range(B)])
+    a = torch.rand(B, 1, H, W, generator=g) * 0.1
+    whole = _all_filters(d, K, a)
+    monkeypatch.setattr(F, "CHUNK_PIXELS", 2 * H * W)  # chunks of 2 frames
+    chunked = _all_filters(d, K, a)
+    for name in whole:
+        assert torch.equal(whole[name][0], chunked[name][0]) and torch.equal(whole[name][1], chunked[name][1]), name
+    x = d.double().requires_grad_(True)
+    fd, _ = F.speckle_filter(x, K.double(), s_min=3)
+    fd.sum().backward()
+    assert torch.equal(x.grad, (fd.detach() > 0).double())
