@@ -166,7 +166,7 @@ def test_icp_default_settings_and_float64():
     fa, fb = pair(T_true, H=240, W=320, f=260.0)
     r = register(fa, fb)  # defaults (finest level 80x60 here)
     assert rot_err_deg(r.T_ab, T_true[None]).item() < 0.2
-    assert trans_err(r.T_ab, T_true[None]).item() < 3e-3
+    assert trans_err(r.T_ab, T_true[None]).item() < 5e-3
     fa64 = Frames.from_depth(fa.depth.double(), fa.K.double())
     fb64 = Frames.from_depth(fb.depth.double(), fb.K.double())
     r64 = register(fa64, fb64, **ICP_EXACT)

@@ -10,9 +10,10 @@ jump_th: 0.05               # relative depth jump (unitless) breaking pyramid bl
 curv_th: null               # relative second depth difference (unitless) above which no normal (creases); null = off
 z_max: 5.0                  # passthrough: depth beyond this is ignored (m; source: 5 m for structured light)
 pyramid_first: subsample    # finest level by "subsample" (strided, cheap) or "mean" (validity-aware 2x2 means)
-eps: 1.0e-06                # convergence threshold on the last update |xi| (rad / m)
+eps: 1.0e-05                # convergence threshold on the update |xi| (rad / m); a level ends early when all pairs are below
 damping: 1.0e-06            # Levenberg damping of the 6x6 normal equations (relative to their trace)
 min_corr: 30                # fewer correspondences -> no update and degenerate (count)
 degenerate_th: 0.001        # smallest/largest eigenvalue of the depth-scaled 6x6 information matrix below which the pair is degenerate
 depth_weight_pow: 4.0       # residual weight z^-pow (inverse variance of sigma ~ z^(pow/2); structured light sigma ~ z^2 -> 4; 0 = off)
 huber_scaled: true          # scale huber_delta with the same noise model (delta * z^(pow/2))
+src_stride: 2               # finest level: every src_stride-th source pixel per axis is associated (target stays dense)

@@ -163,12 +163,13 @@ def icp_register(
     curv_th: float | None = None,
     z_max: float = 5.0,
     pyramid_first: str = "subsample",
-    eps: float = 1e-6,
+    eps: float = 1e-5,
     damping: float = 1e-6,
     min_corr: int = 30,
     degenerate_th: float = 1e-3,
     depth_weight_pow: float = 4.0,
     huber_scaled: bool = True,
+    src_stride: int = 2,
 ) -> RegistrationResult:
     """Point-to-plane ICP with projective association on a depth pyramid, batched over pairs.
 
@@ -190,7 +191,8 @@ def icp_register(
             (creases); ``None`` = off. See :func:`vertex_normal_maps`.
         z_max: depth beyond which points are ignored (metres; passthrough of the source).
         pyramid_first: first halving, ``"subsample"`` or ``"mean"`` (see :func:`depth_pyramid`).
-        eps: convergence threshold on the final update ``|xi|`` (rad / m).
+        eps: convergence threshold on the update ``|xi|`` (rad / m); a level ends early when every
+            pair of the batch is below it.
         damping: Levenberg damping added to the 6x6 normal equations (relative to their trace).
         min_corr: fewer correspondences than this -> no update (and ``degenerate``).
         degenerate_th: smallest / largest eigenvalue of the (depth-scaled) 6x6 information
@@ -198,6 +200,8 @@ def icp_register(
         depth_weight_pow: residuals are weighted by ``z^-depth_weight_pow`` (inverse variance of
             a depth noise growing like ``z^(pow/2)``; structured light: ``sigma ~ z^2`` -> 4; 0 = off).
         huber_scaled: scale ``huber_delta`` with the same noise model (``delta * z^(pow/2)``).
+        src_stride: on the finest level only every ``src_stride``-th source pixel (per axis) is
+            associated; the target stays dense (cost / ``src_stride^2``).
 
     Returns:
         :class:`RegistrationResult` (``n_info``: valid source points at the finest level).
@@ -249,14 +253,17 @@ def icp_register(
         h, w = Pa.shape[-2:]
         # target (B,6,h*w); its 1-pixel border and invalid pixels have n = 0, so points projected
         # outside (clamped onto the border) and invalid source points (n_b = 0) fail the normal gate.
-        tgt = torch.cat([Pa, Na], 1).reshape(B, 6, -1)
+        # gathered per target pixel: normal, plane offset n.q and depth (5 channels; 0 where invalid)
+        tgt = torch.cat([Na, (Na * Pa).sum(1, keepdim=True), Pa[:, 2:]], 1).reshape(B, 5, -1)
+        if li == 0 and src_stride > 1:  # sparser source on the finest level (target stays dense)
+            Pb = Pb[:, :, ::src_stride, ::src_stride]
+            Nb = Nb[:, :, ::src_stride, ::src_stride]
         Pb = Pb.reshape(B, 3, -1)
         Nb = Nb.reshape(B, 3, -1)
         if li == last_level:
             n_src = (Nb[:, 2] != 0).sum(1)
         fx, fy = Kl[:, 0, 0, None], Kl[:, 1, 1, None]
         cx, cy = Kl[:, 0, 2, None], Kl[:, 1, 2, None]
-        dm2 = d_max[li] ** 2
         Np = Pb.shape[-1]
         grad = torch.is_grad_enabled() and (Pb.requires_grad or tgt.requires_grad or T.requires_grad)
         J = None if grad else torch.empty(B, 6, Np, dtype=dt, device=dev)
@@ -269,14 +276,15 @@ def icp_register(
             u = torch.round(torch.addcmul(cx, px * iz, fx)).clamp_(0, w - 1)
             v = torch.round(torch.addcmul(cy, py * iz, fy)).clamp_(0, h - 1)
             idx = torch.addcmul(u, v, torch.full_like(v, float(w))).long()
-            g6 = tgt.gather(2, idx[:, None].expand(-1, 6, -1))
-            q, n = g6[:, :3], g6[:, 3:]
-            diff = p - q
-            r = (n * diff).sum(1)
-            m = ((diff * diff).sum(1) < dm2) & ((n * nbr).sum(1) > cos_th)
+            g5 = tgt.gather(2, idx[:, None].expand(-1, 5, -1))
+            nx, ny, nz, dq, qz = g5.unbind(1)
+            n = g5[:, :3]
+            r = nx * px + ny * py + nz * pz - dq  # n . (p - q)
+            # projective association: p and q lie on one pixel ray, |p - q| ~ depth difference
+            m = ((pz - qz).abs() < d_max[li]) & (nx * nbr[:, 0] + ny * nbr[:, 1] + nz * nbr[:, 2] > cos_th)
             ar = r.abs()
             if depth_weight_pow:
-                zq = q[:, 2].clamp_min(0.3)
+                zq = qz.clamp_min(0.3)
                 sig = zq * zq if depth_weight_pow == 4 else zq ** (depth_weight_pow / 2)  # noise scale vs 1 m
                 if huber_scaled:  # w = (delta/max(|r|,delta)) / sig^2 with delta = huber_delta * sig
                     wgt = huber_delta / (sig * torch.maximum(ar, huber_delta * sig))
@@ -285,7 +293,6 @@ def icp_register(
             else:
                 wgt = huber_delta / ar.clamp_min(huber_delta)
             wgt = torch.where(m, wgt, torch.zeros_like(wgt))
-            nx, ny, nz = n.unbind(1)
             if grad:  # autograd path
                 J = torch.stack([py * nz - pz * ny, pz * nx - px * nz, px * ny - py * nx, nx, ny, nz], 1)
             else:  # in-place into a preallocated buffer (fewer passes over memory)
@@ -305,8 +312,11 @@ def icp_register(
             last_step = xi.detach().norm(dim=1)
             n_iter = n_iter + 1
             n_corr = cnt
-            if li == last_level and it == iterations[li] - 1:
+            done = bool((last_step < eps).all())
+            if li == last_level and (it == iterations[li] - 1 or done):
                 rmse = torch.sqrt(((r * r * m).sum(1) / cnt.clamp_min(1)).clamp_min(1e-30)) * (cnt > 0)
+            if done:  # every pair of the batch converged on this level
+                break
     # degeneracy from the finest level's information matrix (rotation block scaled by depth)
     with torch.no_grad():
         zbar = (fa.sum((1, 2, 3)) / (fa > 0).sum((1, 2, 3)).clamp_min(1)).clamp_min(0.1)
