@@ -442,6 +442,6 @@ def test_chunked_batches_equal_whole_batch(monkeypatch):
     for name in whole:
         assert torch.equal(whole[name][0], chunked[name][0]) and torch.equal(whole[name][1], chunked[name][1]), name
     x = d.double().requires_grad_(True)
-    fd, _ = F.speckle_filter(x, K.double(), s_min=3)
+    fd, rm = F.speckle_filter(x, K.double(), s_min=3)
     fd.sum().backward()
-    assert torch.equal(x.grad, (fd.detach() > 0).double())
+    assert rm.any() and torch.equal(x.grad, (~rm).double())  # kept pixels pass the gradient
