@@ -794,13 +794,12 @@ def _render(scene, T_wc, K, H, W, band_px, crease_tol_px, shade, dtype, device) 
     rays_c = pixel_rays(Kt, H, W).reshape(B, 3, N)  # float64, z = 1
     Rwc = T[:, :3, :3]
     d = (Rwc @ rays_c).transpose(1, 2).reshape(B * N, 3)
-    o = T[:, None, :3, 3].expand(B, N, 3).reshape(B * N, 3)
+    o_b = T[:, :3, 3]  # (B, 3) ray origins (one per frame, broadcast over its rays)
 
     M = B * N
     best_t = torch.full((B, H, W), math.inf, dtype=_F64, device=device)
     best_g = torch.full((B, H, W), -1, dtype=torch.long, device=device)
     best_f = torch.zeros((B, H, W), dtype=torch.long, device=device)
-    o4 = o.reshape(B, H, W, 3)
     d4 = d.reshape(B, H, W, 3)
     windows = _screen_windows(scene, T, Kt, H, W)
     for g, prim in enumerate(scene.primitives):
@@ -809,7 +808,7 @@ def _render(scene, T_wc, K, H, W, band_px, crease_tol_px, shade, dtype, device) 
                 continue
             y0, y1, x0, x1 = win
             sub = (b, slice(y0, y1), slice(x0, x1))
-            oo, dd = o4[sub].reshape(-1, 3), d4[sub].reshape(-1, 3)
+            oo, dd = o_b[b: b + 1], d4[sub].reshape(-1, 3)
             t, face = prim._intersect(oo, dd)
             shp = (y1 - y0, x1 - x0)
             t, face = t.reshape(shp), face.reshape(shp)
@@ -822,7 +821,7 @@ def _render(scene, T_wc, K, H, W, band_px, crease_tol_px, shade, dtype, device) 
 
     hit = torch.isfinite(best_t)
     tz = torch.where(hit, best_t, 0.0)
-    pw = o + tz[:, None] * d
+    pw = (o_b[:, None, :] + tz.view(B, N, 1) * d.view(B, N, 3)).reshape(M, 3)
     nw = torch.zeros_like(pw)
     inst = torch.full((M,), -1, dtype=torch.long, device=device)
     first = torch.tensor(scene._first_id + [scene.n_instances], dtype=torch.long, device=device)
