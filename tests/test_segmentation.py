@@ -305,3 +305,27 @@ def test_config_file_matches_keywords():
 
 def test_lazy_export():
     assert env3d_torch.segment is segment
+
+
+def test_parallel_agrees_with_sequential_reference():
+    from env3d_torch.segmentation.reference import grg_reference
+    from env3d_torch.eval import hoover_compare
+
+    # a 60 degree crease and a far wall, small image (the reference is pure Python)
+    a = math.radians(30)
+    n1, n2 = np.array([math.sin(a), 0, -math.cos(a)]), np.array([-math.sin(a), 0, -math.cos(a)])
+    p0 = np.array([0, 0, 1.2])
+    inside = lambda x: (np.abs(x[..., 1]) < 0.25) & (np.abs(x[..., 0]) < 0.35)  # noqa: E731
+    pl1 = (n1, -n1 @ p0, lambda x: (x[..., 0] <= 0) & inside(x), 0)
+    pl2 = (n2, -n2 @ p0, lambda x: (x[..., 0] > 0) & inside(x), 1)
+    z, K, lab = _cast(60, 80, 70.0, [pl1, pl2, ((0, 0, -1.0), 2.5, None, 2)], noise=3e-4)
+    v, u = np.mgrid[0:60, 0:80].astype(np.float64)
+    P = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1)
+    ref = grg_reference(P, z > 0, s_min=60)
+    par = segment(_frames(z, K), s_min=60)[0].labels.numpy()
+    gt = np.where(lab >= 0, lab + 10, 0)
+    for seg in (ref, par):
+        assert hoover_compare(gt, seg, T=0.7)["correct"] == 3
+    # label agreement (Hoover of one against the other)
+    agree = hoover_compare(np.where(ref >= 0, ref + 10, 0), par, T=0.7)
+    assert agree["correct"] == agree["gt_regions"]

@@ -248,7 +248,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
             Vc[rows - r0, cols - c0] = True
             Pc = P[:, r0:r1, c0:c1] * Vc
             sub = dataclasses.replace(prm, cell=max(2, prm.cell // 2))
-            Lc, mc, _, _, _ = plane_stage(Pc, Vc, sub, sub.cell, noise=noise)
+            Lc, mc, _, _, _ = plane_stage(Pc, Vc, sub, sub.cell, noise=None)  # noise of the crop itself
             if len(mc):
                 off = models.extend(mc)
                 lab = Lc[rows - r0, cols - c0]
