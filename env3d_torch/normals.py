@@ -180,19 +180,17 @@ def _offset_weights(offs_t: Tensor, dtype) -> Tensor:
     return torch.stack([du, dv, du * du, dv * dv, du * dv], 1)  # (K, 5)
 
 
-def _moments_sparse(zpad: Tensor, pidx: Tensor, off_flat: Tensor, Wt: Tensor, z_th: float) -> tuple[Tensor, ...]:
+def _moments_sparse(zq: Tensor, zp: Tensor, Wt: Tensor, z_th: float) -> tuple[Tensor, ...]:
     """Exact gated depth moments ``a, b, C, D, E`` and the pixel-offset determinant ``det`` of
-    the gated mask (each ``(M,)``) for pixels ``pidx``, flat indices into the padded depth
-    ``zpad`` (invalid and outside pixels hold ``-inf``-like values, so they fail the gate),
-    by one gather of ``(M, K)`` depths. ``off_flat`` ``(K,)`` are the offsets as flat steps and
-    ``Wt`` ``(K, 5)`` the weights ``(du, dv, du^2, dv^2, du dv)``."""
-    zf = zpad.reshape(-1)
-    zp = zf[pidx]
-    dz = zf.take(pidx.unsqueeze(1) + off_flat.unsqueeze(0)) - zp.unsqueeze(1)  # (M, K)
+    the gated mask (each ``(M,)``) from the neighbour depths ``zq`` ``(M, P)`` (invalid and
+    outside pixels hold huge values, so they fail the gate) and the pixels' depths ``zp`` ``(M,)``.
+    ``Wt`` ``(P, 5)`` holds the weights ``(du, dv, du^2, dv^2, du dv)`` per patch position (zero
+    rows for positions outside the mask, e.g. the centre)."""
+    dz = zq - zp.unsqueeze(1)
     g = dz.abs() < z_th
     gdz = torch.where(g, dz, 0.0)
     M1 = gdz @ Wt  # (M, 5)
-    M2 = g.to(zpad.dtype) @ Wt[:, 2:]  # (M, 3): sum du^2 g, dv^2 g, du dv g
+    M2 = g.to(zq.dtype) @ Wt[:, 2:]  # (M, 3): sum du^2 g, dv^2 g, du dv g
     a = M1[:, 0]
     b = M1[:, 1]
     C = zp * M2[:, 0] + M1[:, 2]
@@ -202,17 +200,28 @@ def _moments_sparse(zpad: Tensor, pidx: Tensor, off_flat: Tensor, Wt: Tensor, z_
     return a, b, C, D, E, det
 
 
-def _padded_index(mask: Tensor, r: int, offs_t: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Flat indices of ``mask`` pixels in the ``r``-padded grid, their flat indices in the unpadded
-    grid, and the mask offsets as flat steps in the padded grid."""
-    B, _, H, W = mask.shape
-    Wp = W + 2 * r
-    idx = torch.nonzero(mask.reshape(-1)).squeeze(1)
-    HW = H * W
-    rem = idx % HW
-    pidx = (idx // HW) * ((H + 2 * r) * Wp) + (rem // W + r) * Wp + (rem % W + r)
-    off_flat = offs_t[:, 1] * Wp + offs_t[:, 0]
-    return idx, pidx, off_flat
+def _patch_weights(offs: list[tuple[int, int]], n: int, step: int, dtype, device) -> Tensor:
+    """``(n*n, 5)`` moment weights of the patch grid positions (offsets ``(j - n//2) step``,
+    ``(i - n//2) step``); rows of positions outside the mask are zero."""
+    m = n // 2
+    inmask = set(offs)
+    rows = []
+    for i in range(n):
+        for j in range(n):
+            du, dv = (j - m) * step, (i - m) * step
+            rows.append((du, dv, du * du, dv * dv, du * dv) if (du, dv) in inmask else (0, 0, 0, 0, 0))
+    return torch.tensor(rows, dtype=dtype, device=device)
+
+
+def _patches(zgate: Tensor, r: int, n: int, step: int, H: int, W: int) -> Tensor:
+    """Strided view ``(B, H, W, n, n)`` of the ``r``-padded ``zgate``: the ``n x n`` lattice patch
+    (step ``step``) centred at every pixel (no copy)."""
+    B = zgate.shape[0]
+    zg = zgate.contiguous()
+    Hp, Wp = zg.shape[-2], zg.shape[-1]
+    half = (n // 2) * step
+    off = zg.storage_offset() + (r - half) * Wp + (r - half)
+    return zg.as_strided((B, H, W, n, n), (zg.stride(0), Wp, 1, step * Wp, step), off)
 
 
 def _compose_unit(a, b, C, D, E, fx, fy, xu, yv, out: Tensor | None = None, keep: Tensor | None = None):
@@ -263,7 +272,7 @@ def _nnb_pinhole(z: Tensor, valid: Tensor, K: Tensor, offs, offs_t: Tensor, r: i
     dt = z.dtype
     clean, rr = _clean_mask(z, valid, r, s_f, s_p, z_th)
     with torch.no_grad():
-        idx, pidx, off_flat = _padded_index(valid & ~clean, r, offs_t)
+        idx = torch.nonzero((valid & ~clean).reshape(-1)).squeeze(1)
     fx = K[:, 0, 0].view(B, 1, 1, 1).to(dt)
     fy = K[:, 1, 1].view(B, 1, 1, 1).to(dt)
     cx = K[:, 0, 2].view(B, 1, 1, 1).to(dt)
@@ -309,13 +318,19 @@ def _nnb_pinhole(z: Tensor, valid: Tensor, K: Tensor, offs, offs_t: Tensor, r: i
     if idx.numel():
         far = torch.finfo(dt).max / 4
         zgate = pad_image(torch.where(valid, z, far), r, far)
-        Wt = _offset_weights(offs_t, dt)
-        chunk = 16384  # bounded (chunk, K) temporaries: they stay in the CPU cache for any batch size
-        parts = [_moments_sparse(zgate, pidx[c : c + chunk], off_flat, Wt, z_th) for c in range(0, pidx.numel(), chunk)]
-        sa, sb, sC, sD, sE, det = (torch.cat(t) if len(parts) > 1 else t[0] for t in zip(*parts))
+        step = s_f if s_f == s_p else 1
+        n = 2 * (r // step) + 1
+        Pt = _patches(zgate, r, n, step, H, W)
+        Wt = _patch_weights(offs, n, step, dt, z.device)
         HW = H * W
         bi = idx // HW
         hw = idx % HW
+        vi, ui = hw // W, hw % W
+        zp = z.reshape(-1)[idx]
+        chunk = 16384  # bounded (chunk, n*n) temporaries: they stay in the CPU cache for any batch size
+        parts = [_moments_sparse(Pt[bi[c : c + chunk], vi[c : c + chunk], ui[c : c + chunk]].reshape(-1, n * n), zp[c : c + chunk], Wt, z_th)
+                 for c in range(0, idx.numel(), chunk)]
+        sa, sb, sC, sD, sE, det = (torch.cat(t) if len(parts) > 1 else t[0] for t in zip(*parts))
         xs = xu.reshape(B, W)[bi, hw % W]
         ys = yv.reshape(B, H)[bi, hw // W]
         n1, n2, n3, m = _compose_unit(sa, sb, sC, sD, sE, fx.view(B)[bi], fy.view(B)[bi], xs, ys, keep=det > 0.5)
