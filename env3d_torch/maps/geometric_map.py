@@ -526,67 +526,61 @@ class GeometricMap:
         return out
 
     def _entry_from_segment(self, s: Segment, cls: SurfaceClass, T: Tensor, ts: float, name: str) -> MapEntry | None:
-        R, t = T[:3, :3], T[:3, 3]
-        hull = _as_pts(s.hull, f"{name}.hull")
-        holes = [_as_pts(h, f"{name}.holes[{j}]") for j, h in enumerate(s.holes or [])]
+        # small per-segment geometry: NumPy (torch's per-op overhead dominates at this size)
+        Tn = T.numpy()
+        R, t = Tn[:3, :3], Tn[:3, 3]
+        hull = _as_np(s.hull, f"{name}.hull")
+        holes = [_as_np(h, f"{name}.holes[{j}]") for j, h in enumerate(s.holes or [])]
         if hull.shape[0] < 3:
             return None
-        hull_w = hull @ R.T + t
-        holes_w = [h @ R.T + t for h in holes if h.shape[0] >= 3]
+        hull_w = torch.from_numpy(hull @ R.T + t)
+        holes_w = [torch.from_numpy(h @ R.T + t) for h in holes if h.shape[0] >= 3]
         col = None
         if s.color is not None:
-            col = torch.as_tensor(s.color).detach().to(_F64).reshape(-1)
-            if col.numel() != 3:
-                raise ValueError(f"{name}.color must have 3 values, got {col.numel()}")
-            if not torch.isfinite(col).all():
-                col = None
+            c = np.asarray(s.color.detach().cpu() if isinstance(s.color, Tensor) else s.color, dtype=np.float64).reshape(-1)
+            if c.size != 3:
+                raise ValueError(f"{name}.color must have 3 values, got {c.size}")
+            col = torch.from_numpy(c.copy()) if np.isfinite(c).all() else None
         p = s.params or {}
         if cls == SurfaceClass.PLANE:
-            n = _param(p, "normal", (3,), name)
-            d = _param(p, "d", (), name)
-            if not (torch.isfinite(n).all() and torch.isfinite(d)):
-                self.skipped += 1
-                return None
-            nn = n.norm()
-            if not (nn > 1e-9):
+            n = _param_np(p, "normal", (3,), name)
+            d = float(_param_np(p, "d", (), name))
+            nn = float(np.sqrt(n @ n))
+            if not (np.isfinite(n).all() and math.isfinite(d) and nn > 1e-9):
                 self.skipped += 1
                 return None
             n, d = n / nn, d / nn
             nw = R @ n
-            dw = d - nw @ t
-            params = {"normal": nw, "d": dw}
-            e = MapEntry(id=-1, cls=cls, params=params, hull=[Polygon3D(hull_w, holes_w)], color=col,
+            nw_t = torch.from_numpy(nw)
+            dw = torch.tensor(d - float(nw @ t), dtype=_F64)
+            e = MapEntry(id=-1, cls=cls, params={"normal": nw_t, "d": dw}, hull=[Polygon3D(hull_w, holes_w)], color=col,
                          n_fusions=1, first_seen=ts, last_seen=ts)
-            sets, o, u, v = self._plane_polys([e.hull], nw, dw)
+            sets, o, u, v = self._plane_polys([e.hull], nw_t, dw)
             polys2d = _union(sets, 0.0, self.simplify_eps, self.min_area)
             if not polys2d:
                 return None
-            self._set_plane_geometry(e, nw, dw, sets, o, u, v, polys2d)
+            self._set_plane_geometry(e, nw_t, dw, sets, o, u, v, polys2d)
         else:
-            a = _param(p, "axis", (3,), name)
-            o = _param(p, "origin", (3,), name)
-            r = _param(p, "radius", (), name)
-            if not (torch.isfinite(a).all() and torch.isfinite(o).all() and torch.isfinite(r)):
+            a = _param_np(p, "axis", (3,), name)
+            o = _param_np(p, "origin", (3,), name)
+            r = float(_param_np(p, "radius", (), name))
+            an = float(np.sqrt(a @ a))
+            # non-physical fits from upstream (non-finite, zero axis, radius <= 0): skip, count
+            if not (np.isfinite(a).all() and np.isfinite(o).all() and math.isfinite(r) and an > 1e-9 and r > 0):
                 self.skipped += 1
                 return None
-            an = a.norm()
-            if not (an > 1e-9):
-                self.skipped += 1
-                return None
-            if not (r > 0):  # a non-physical fit from upstream: skip the segment, count it
-                self.skipped += 1
-                return None
-            a = R @ (a / an)
-            o = R @ o + t
+            a = torch.from_numpy(R @ (a / an))
+            o = torch.from_numpy(R @ o + t)
+            rt = torch.tensor(r, dtype=_F64)
             ref = _perp_ref(a, o, hull_w)
-            e = MapEntry(id=-1, cls=cls, params={"axis": a, "origin": o, "radius": r.clone(), "ref": ref},
+            e = MapEntry(id=-1, cls=cls, params={"axis": a, "origin": o, "radius": rt, "ref": ref},
                          hull=[Polygon3D(hull_w, holes_w)], color=col, n_fusions=1, first_seen=ts, last_seen=ts)
-            sets = self._unroll([e.hull], a, o, r, ref)
+            sets = self._unroll([e.hull], a, o, rt, ref)
             polys2d = _union(sets, 0.0, self.simplify_eps, self.min_area)
-            polys2d = _wrap(polys2d, float(r), self.margin, self.simplify_eps, self.min_area)
+            polys2d = _wrap(polys2d, r, self.margin, self.simplify_eps, self.min_area)
             if not polys2d:
                 return None
-            self._set_cyl_geometry(e, a, o, float(r), ref, polys2d)
+            self._set_cyl_geometry(e, a, o, r, ref, polys2d)
         if e.area < self.min_segment_area:
             return None
         e.weight = e.n_fusions * e.area
@@ -1091,27 +1085,34 @@ def _perp_ref(a: Tensor, o: Tensor, pts: Tensor) -> Tensor:
     return x / x.norm()
 
 
-def _as_pts(x: Any, name: str) -> Tensor:
-    t = torch.as_tensor(x) if not isinstance(x, Tensor) else x
-    if not t.is_floating_point():
-        raise TypeError(f"{name} must be a float array of points (N, 3), got dtype {t.dtype}")
-    t = t.detach().to(_F64).cpu()
-    if t.dim() != 2 or t.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (N, 3), got {tuple(t.shape)}")
-    t = t[torch.isfinite(t).all(1)]
-    return t
+def _as_np(x: Any, name: str) -> np.ndarray:
+    """Points ``(N, 3)`` (tensor or array, any float dtype/device) -> finite float64 NumPy rows."""
+    if isinstance(x, Tensor):
+        if not x.is_floating_point():
+            raise TypeError(f"{name} must be a float array of points (N, 3), got dtype {x.dtype}")
+        a = x.detach().cpu().numpy()
+    else:
+        a = np.asarray(x)
+        if not np.issubdtype(a.dtype, np.floating):
+            raise TypeError(f"{name} must be a float array of points (N, 3), got dtype {a.dtype}")
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3), got {tuple(a.shape)}")
+    a = a.astype(np.float64, copy=False)
+    ok = np.isfinite(a).all(1)
+    return a if ok.all() else a[ok]
 
 
-def _param(p: dict, key: str, shape: tuple, name: str) -> Tensor:
+def _param_np(p: dict, key: str, shape: tuple, name: str) -> np.ndarray:
     if key not in p:
         raise ValueError(f"{name}.params is missing {key!r}")
-    t = torch.as_tensor(p[key]).detach().to(_F64).cpu()
-    if tuple(t.shape) != shape:
-        if t.numel() == int(np.prod(shape)) if shape else t.numel() == 1:
-            t = t.reshape(shape)
+    v = p[key]
+    a = (v.detach().cpu().numpy() if isinstance(v, Tensor) else np.asarray(v)).astype(np.float64)
+    if a.shape != shape:
+        if a.size == (int(np.prod(shape)) if shape else 1):
+            a = a.reshape(shape)
         else:
-            raise ValueError(f"{name}.params[{key!r}] must have shape {shape}, got {tuple(t.shape)}")
-    return t
+            raise ValueError(f"{name}.params[{key!r}] must have shape {shape}, got {tuple(a.shape)}")
+    return a
 
 
 def _check_cos(v: float, name: str) -> float:
