@@ -4,7 +4,8 @@ test and polygon clipping apart, cf. dissertation Fig. 6.43), PK integration and
 
     .venv/bin/python benchmarks/bench_maps.py [--repeats 15] [--sizes 10 100 500]
 
-Prints a table and writes ``benchmarks/results/maps.json``. Medians of repeated runs.
+Prints a table and writes ``benchmarks/results/maps.json``. Medians of repeated runs (plus process
+CPU time and the best run, which the shared machine's other load disturbs least).
 """
 from __future__ import annotations
 
@@ -103,6 +104,7 @@ def gk_insert_times(sizes=(10, 100, 500), repeats: int = 15) -> list[dict]:
             row[f"{k}_candidates_ms"] = float(np.median(arr[:, 1]))
             row[f"{k}_clip_ms"] = float(np.median(arr[:, 2]))
             row[f"{k}_cpu_ms"] = float(np.median(arr[:, 3]))
+            row[f"{k}_min_ms"] = float(arr[:, 0].min())  # best of the repeats: least disturbed by other load
         rows.append(row)
     return rows
 
@@ -160,10 +162,10 @@ def main(argv=None) -> dict:
         pk[f"threads_{n}"] = pk_times(max(3, a.repeats // 2))
     torch.set_num_threads(threads)
     print("GK insertion per segment (ms, median)")
-    print(f"{'entries':>8} {'merge':>8} {'cand.':>8} {'clip':>8} {'cpu':>8} {'new':>8} {'cand.':>8} {'cpu':>8}")
+    print(f"{'entries':>8} {'merge':>8} {'cand.':>8} {'clip':>8} {'cpu':>8} {'min':>8} {'new':>8} {'cand.':>8} {'cpu':>8} {'min':>8}")
     for r in gk:
         print(f"{r['entries']:>8} {r['merge_ms']:>8.3f} {r['merge_candidates_ms']:>8.3f} {r['merge_clip_ms']:>8.3f} {r['merge_cpu_ms']:>8.3f} "
-              f"{r['new_ms']:>8.3f} {r['new_candidates_ms']:>8.3f} {r['new_cpu_ms']:>8.3f}")
+              f"{r['merge_min_ms']:>8.3f} {r['new_ms']:>8.3f} {r['new_candidates_ms']:>8.3f} {r['new_cpu_ms']:>8.3f} {r['new_min_ms']:>8.3f}")
     for name, d in pk.items():
         print(f"\nPK per 640x480 frame (ms, median), torch {name}")
         for k, v in d.items():

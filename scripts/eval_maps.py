@@ -464,9 +464,10 @@ def main(argv=None) -> dict:
     bm = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bm)
     out["insert_time_vs_size"] = bm.gk_insert_times(a.sizes, repeats=9)
-    print("\nGK insertion time vs map size (ms per segment, median): entries merge(cand/clip) new(cand)")
+    print("\nGK insertion time vs map size (ms per segment, median [best]): entries merge(cand/clip) new(cand)")
     for r in out["insert_time_vs_size"]:
-        print(f"  {r['entries']:>5} {r['merge_ms']:.3f} ({r['merge_candidates_ms']:.3f}/{r['merge_clip_ms']:.3f})  {r['new_ms']:.3f} ({r['new_candidates_ms']:.3f})")
+        print(f"  {r['entries']:>5} {r['merge_ms']:.3f} [{r['merge_min_ms']:.3f}] ({r['merge_candidates_ms']:.3f}/{r['merge_clip_ms']:.3f})  "
+              f"{r['new_ms']:.3f} [{r['new_min_ms']:.3f}] ({r['new_candidates_ms']:.3f})")
 
     if not a.skip_kitchen:
         H, W = a.kitchen_size
