@@ -1,0 +1,181 @@
+"""Evaluation of GRG segmentation (Tables 6.7, 6.9, 6.11, 6.12 of the source, and ABW).
+
+* synthetic labelled presets (kitchen/table/office/cupboard x near/far, structured-light noise):
+  Hoover correct / over / under at T=0.8 (6.7), class micro/macro R, P, F on correctly segmented
+  regions (6.9), planes found %, normal error mean/median vs. the Open3D baselines (6.11), times (6.12);
+* ABW images 0-14 (SegComp): Hoover at T=0.8 and the sweep 0.51-0.95 beside published results.
+
+Prints tables and writes benchmarks/results/eval_segmentation.json.
+
+    .venv/bin/python scripts/eval_segmentation.py [--no-synthetic] [--no-abw] [--H 240 --W 320]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import pathlib
+import time
+
+import numpy as np
+import torch
+
+PUBLISHED_ABW_T08 = {"UE": 0.881, "UFPR": 0.855, "UB": 0.842, "PEAC": 0.842, "USF": 0.835, "Holz&Behnke 2012": 0.801,
+                     "Oehler 2011": 0.730, "WSU": 0.638}
+
+
+def _match(gt: np.ndarray, seg: np.ndarray, T: float = 0.8):
+    """Pairs (gt id, seg id) of correctly detected regions (mutual overlap >= T)."""
+    out = []
+    for g in np.unique(gt[gt >= 0]):
+        m = gt == g
+        ids, cnt = np.unique(seg[m & (seg >= 0)], return_counts=True)
+        if not len(ids):
+            continue
+        s = ids[cnt.argmax()]
+        if cnt.max() >= T * m.sum() and cnt.max() >= T * (seg == s).sum():
+            out.append((int(g), int(s)))
+    return out
+
+
+def synthetic(H, W, seeds=(0,)):
+    import env3d_torch
+    from env3d_torch.data.synthetic import make_preset, render, structured_light_noise, gt_segments, PRESETS
+    from env3d_torch.eval import hoover_compare
+    from env3d_torch.segmentation.baselines import o3d_plane_loop, ers_segment
+
+    rows = []
+    conf = np.zeros((3, 3), np.int64)  # true (plane, cylinder, other) x predicted
+    cls_idx = {0: 0, 1: 1}
+    for name in PRESETS:
+        for view in ("near", "far"):
+            for seed in seeds:
+                r = render(make_preset(name, view, seed=seed), H=H, W=W)
+                depth = structured_light_noise(r.depth, torch.Generator().manual_seed(seed), normals=r.normals, points=r.points)
+                fr = r.frames(depth=depth)
+                t0 = time.perf_counter()
+                res = env3d_torch.segment(fr)[0]
+                t_grg = time.perf_counter() - t0
+                t0 = time.perf_counter()
+                env3d_torch.segment(fr, mode="planes")
+                t_pl = time.perf_counter() - t0
+                inst = r.instance[0].numpy()
+                L = res.labels.numpy()
+                gt = np.where(inst >= 0, inst + 10, 0)
+                c = hoover_compare(gt, L, T=0.8)
+                gts = {g.id: g for g in gt_segments(r, 0)}
+                # classification on correctly segmented regions
+                for g, s in _match(inst, L):
+                    tc = cls_idx.get(int(gts[g].cls), 2)
+                    pc = cls_idx.get(int(res.by_id(s).cls), 2)
+                    conf[tc, pc] += 1
+                # planes: found and normal error
+                planes = [g for g in gts.values() if int(g.cls) == 0 and g.n_pixels >= 150]
+                found, errs = 0, []
+                pairs = dict(_match(inst, L, T=0.5))
+                for g in planes:
+                    if g.id in pairs and int(res.by_id(pairs[g.id]).cls) == 0:
+                        found += 1
+                        n1 = res.by_id(pairs[g.id]).params["normal"].double()
+                        n2 = g.params["normal"].double()
+                        errs.append(math.acos(min(1.0, abs(float(n1 @ n2)))))
+                P = (env3d_torch.unproject(fr) * fr.valid)[0].permute(1, 2, 0).numpy()
+                V = fr.valid[0, 0].numpy()
+                base = {}
+                for bname, f in (("open3d_plane_loop", o3d_plane_loop), ("ers", ers_segment)):
+                    t0 = time.perf_counter()
+                    Lb = f(P, V)
+                    tb = time.perf_counter() - t0
+                    pb = dict(_match(inst, Lb, T=0.5))
+                    base[bname] = {"planes_found": sum(g.id in pb for g in planes) / max(len(planes), 1), "time_s": tb}
+                rows.append({"scene": f"{name} {view}", "gt_regions": c["gt_regions"], "correct": c["correct"], "over": c["over"],
+                             "under": c["under"], "R": c["correct"] / max(c["gt_regions"], 1),
+                             "planes_found": found / max(len(planes), 1),
+                             "normal_err_mean": float(np.mean(errs)) if errs else None,
+                             "normal_err_median": float(np.median(errs)) if errs else None,
+                             "cyl_radius_err_mm": _cyl_err(res, gts, inst, L),
+                             "t_grg_s": t_grg, "t_planes_s": t_pl, "baselines": base})
+    R = np.diag(conf) / np.maximum(conf.sum(1), 1)
+    Pm = np.diag(conf) / np.maximum(conf.sum(0), 1)
+    present = conf.sum(1) > 0
+    Rmac, Pmac = float(R[present].mean()), float(Pm[present].mean())
+    cls = {"confusion (true P,C,O x pred)": conf.tolist(), "R_mic": float(np.trace(conf) / max(conf.sum(), 1)),
+           "R_mac": Rmac, "P_mac": Pmac, "F_mac": 2 * Pmac * Rmac / max(Pmac + Rmac, 1e-12)}
+    return rows, cls
+
+
+def _cyl_err(res, gts, inst, L):
+    out = []
+    for g, s in _match(inst, L, T=0.5):
+        if int(gts[g].cls) == 1 and int(res.by_id(s).cls) == 1:
+            out.append(abs(float(res.by_id(s).params["radius"]) - float(gts[g].params["radius"])) * 1e3)
+    return out
+
+
+def abw(root):
+    from PIL import Image
+    import env3d_torch
+    from env3d_torch.eval import hoover_compare
+
+    Ts = [0.51, 0.6, 0.7, 0.8, 0.9, 0.95]
+    tot = {T: dict(gt_regions=0, correct=0, over=0, under=0, missed=0, noise=0) for T in Ts}
+    times = []
+    for i in range(15):
+        R = np.array(Image.open(root / f"abw.test.{i}.range")).astype(np.float64)
+        G = np.array(Image.open(root / f"abw.test.{i}.gt-seg")).astype(np.int64)
+        OFF, SCAL, F, C = (785.410786, 0.773545, 1610.981722, 1.4508) if i in (0, 19, 21, 25, 27, 28, 29) else (
+            771.016866, 0.791686, 1586.072821, 1.4508)
+        z = np.where(R > 0, (R / SCAL + OFF) / 1000.0, 0.0).astype(np.float32)
+        K = np.array([[F, 0, 255], [0, C * F, 255], [0, 0, 1]], np.float32)
+        fr = env3d_torch.Frames.from_depth(z[None], K[None])
+        t0 = time.perf_counter()
+        L = env3d_torch.segment(fr)[0].labels.numpy()
+        times.append(time.perf_counter() - t0)
+        for T in Ts:
+            c = hoover_compare(G, L, T=T)
+            for k in tot[T]:
+                tot[T][k] += c[k]
+    return {str(T): dict(v, rate=v["correct"] / v["gt_regions"]) for T, v in tot.items()}, float(np.median(times))
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--H", type=int, default=480)
+    ap.add_argument("--W", type=int, default=640)
+    ap.add_argument("--no-synthetic", action="store_true")
+    ap.add_argument("--no-abw", action="store_true")
+    ap.add_argument("--out", default=str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "eval_segmentation.json"))
+    A = ap.parse_args()
+    import env3d_torch
+
+    out = {}
+    if not A.no_synthetic:
+        rows, cls = synthetic(A.H, A.W)
+        out["synthetic"] = rows
+        out["classification"] = cls
+        print(f"{'scene':16s} {'GT':>4s} {'ok':>4s} {'over':>5s} {'under':>5s} {'R':>6s} {'planes':>7s} {'dn_mean':>8s} {'dn_med':>7s} "
+              f"{'o3d':>6s} {'ERS':>6s} {'t_grg':>6s} {'t_pl':>6s}")
+        for r in rows:
+            f = lambda x: "   -   " if x is None else f"{x:7.3f}"  # noqa: E731
+            print(f"{r['scene']:16s} {r['gt_regions']:4d} {r['correct']:4d} {r['over']:5d} {r['under']:5d} {r['R']:6.1%} "
+                  f"{r['planes_found']:7.1%} {f(r['normal_err_mean'])} {f(r['normal_err_median'])} "
+                  f"{r['baselines']['open3d_plane_loop']['planes_found']:6.1%} {r['baselines']['ers']['planes_found']:6.1%} "
+                  f"{r['t_grg_s']:6.2f} {r['t_planes_s']:6.2f}")
+        print("classification:", json.dumps(cls))
+    if not A.no_abw:
+        root = env3d_torch.data_root() / "abw"
+        if (root / "abw.test.0.range").exists():
+            sweep, t = abw(root)
+            out["abw"] = {"sweep": sweep, "median_time_s": t, "published_T0.8": PUBLISHED_ABW_T08}
+            print(f"ABW 0-14: {'T':>5s} {'correct':>8s} {'rate':>6s} {'over':>5s} {'under':>6s} {'missed':>7s} {'noise':>6s}")
+            for T, v in sweep.items():
+                print(f"          {T:>5s} {v['correct']:4d}/{v['gt_regions']:3d} {v['rate']:6.1%} {v['over']:5d} {v['under']:6d} {v['missed']:7d} {v['noise']:6d}")
+            print("published at T=0.8:", PUBLISHED_ABW_T08)
+        else:
+            print("ABW data missing, skipped")
+    pathlib.Path(A.out).parent.mkdir(parents=True, exist_ok=True)
+    pathlib.Path(A.out).write_text(json.dumps(out, indent=1, default=float))
+
+
+if __name__ == "__main__":
+    main()
