@@ -187,10 +187,10 @@ def _moments_sparse(zq: Tensor, zp: Tensor, Wt: Tensor, z_th: float) -> tuple[Te
     ``Wt`` ``(P, 5)`` holds the weights ``(du, dv, du^2, dv^2, du dv)`` per patch position (zero
     rows for positions outside the mask, e.g. the centre)."""
     dz = zq - zp.unsqueeze(1)
-    g = dz.abs() < z_th
-    gdz = torch.where(g, dz, 0.0)
+    g = (dz.abs() < z_th).to(zq.dtype)
+    gdz = dz * g  # (dz is finite everywhere; a product is much faster than torch.where on CPU)
     M1 = gdz @ Wt  # (M, 5)
-    M2 = g.to(zq.dtype) @ Wt[:, 2:]  # (M, 3): sum du^2 g, dv^2 g, du dv g
+    M2 = g @ Wt[:, 2:]  # (M, 3): sum du^2 g, dv^2 g, du dv g
     a = M1[:, 0]
     b = M1[:, 1]
     C = zp * M2[:, 0] + M1[:, 2]
@@ -242,9 +242,9 @@ def _compose_unit(a, b, C, D, E, fx, fy, xu, yv, out: Tensor | None = None, keep
     nn2 = torch.addcmul(torch.addcmul(n1 * n1, n2, n2), nz, nz)
     good = nn2 > 0
     m = good if keep is None else keep & good
-    inv = torch.rsqrt(torch.where(m, nn2, 1.0))
-    inv = torch.where(t3 > 0, -inv, inv)  # towards the camera: n . p = z t3 / (fx fy) < 0
-    inv = torch.where(m, inv, 0.0)
+    # masks as products (all operands finite): much faster than torch.where on CPU
+    inv = torch.rsqrt(nn2 + (~m).to(nn2.dtype)) * m
+    inv = -torch.copysign(inv, t3)  # towards the camera: n . p = z t3 / (fx fy) < 0
     if out is not None:
         torch.mul(n1, inv, out=out[:, 0:1])
         torch.mul(n2, inv, out=out[:, 1:2])
@@ -317,7 +317,7 @@ def _nnb_pinhole(z: Tensor, valid: Tensor, K: Tensor, offs, offs_t: Tensor, r: i
         N = torch.cat([n1, n2, n3], 1)
     if idx.numel():
         far = torch.finfo(dt).max / 4
-        zgate = pad_image(torch.where(valid, z, far), r, far)
+        zgate = pad_image(z + (~valid).to(dt) * far, r, far)
         step = s_f if s_f == s_p else 1
         n = 2 * (r // step) + 1
         Pt = _patches(zgate, r, n, step, H, W)
