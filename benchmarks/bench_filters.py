@@ -217,15 +217,15 @@ def main(argv=None) -> int:
         f = fr[slice(0, B)]
         ms = timeit(lambda: filter_depth(f, "tof"), 3 * R, key="c")
         rows3.append({"what": "tof cascade 204x204", "B": B, "ms_total": ms, "ms_per_frame": ms / B,
-                      "min_per_frame": MINS["c"] / B})
+                      "min_per_frame": MINS["c"] / B, "cpu_per_frame": CPU["c"] / B})
     if not args.no_kornia:  # torch peer for the labelling step, same split grid, 204x204 frame
         try:
             ms = timeit(kornia_cc_timer(fr.depth[:1], fr.K[:1]), 1, warmup=0, key="c")
             rows3.append({"what": "kornia CC (split grid) 204x204", "B": 1, "ms_total": ms, "ms_per_frame": ms,
-                          "min_per_frame": MINS["c"]})
+                          "min_per_frame": MINS["c"], "cpu_per_frame": CPU["c"]})
             ms = timeit(lambda: speckle_filter(fr.depth[:1], fr.K[:1], backend="torch"), 3, key="c")
             rows3.append({"what": "speckle torch backend 204x204", "B": 1, "ms_total": ms, "ms_per_frame": ms,
-                          "min_per_frame": MINS["c"]})
+                          "min_per_frame": MINS["c"], "cpu_per_frame": CPU["c"]})
         except Exception as e:  # pragma: no cover
             print(f"kornia peer skipped: {e}")
     d8 = torch.cat([wall_speckle_scene(480, 640, seed=s)[0] for s in range(8)])
@@ -233,8 +233,9 @@ def main(argv=None) -> int:
     for B in (1, 4, 8):
         ms = timeit(lambda: speckle_filter(d8[:B], K8[:B]), R, key="c")
         rows3.append({"what": "speckle 640x480", "B": B, "ms_total": ms, "ms_per_frame": ms / B,
-                      "min_per_frame": MINS["c"] / B})
-    table("batches: time [ms] (median; min per frame)", rows3, ["what", "B", "ms_total", "ms_per_frame", "min_per_frame"])
+                      "min_per_frame": MINS["c"] / B, "cpu_per_frame": CPU["c"] / B})
+    table("batches: time [ms] (wall median; wall min and min CPU time per frame)", rows3,
+          ["what", "B", "ms_total", "ms_per_frame", "min_per_frame", "cpu_per_frame"])
     out["batches"] = rows3
 
     p = pathlib.Path(args.out)
