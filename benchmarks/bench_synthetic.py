@@ -134,6 +134,13 @@ def main() -> None:
                                   "ours_batch8_per_frame": t_ours8 * 1e3, "open3d_raycast": t_o3d * 1e3}
         rows.append((f"render {key} ({len(sc.primitives)} prims)", t_ours * 1e3, t_ours_nb * 1e3, t_ours8 * 1e3, t_o3d * 1e3))
 
+    # ---- one thread (default) vs torch's thread setting
+    sc = make_preset("kitchen", "near", seed=0, H=H, W=W)
+    t1 = median_time(lambda: render(sc, num_threads=1), n)
+    tn = median_time(lambda: render(sc, num_threads=None), n)
+    res["timings_ms"]["kitchen/near threads"] = {"one_thread": t1 * 1e3, f"{torch.get_num_threads()}_threads": tn * 1e3}
+    rows.append((f"kitchen/near 1 vs {torch.get_num_threads()} threads", t1 * 1e3, float("nan"), float("nan"), tn * 1e3))
+
     # ---- sensors
     sc = make_preset("kitchen", "far", seed=0, H=H, W=W)
     r = render(sc)
@@ -172,7 +179,7 @@ def main() -> None:
                         "cylinder_radius_max_err_m": {"ours": rad_ours, "open3d_res20": rad_o3d[20], "open3d_res100": rad_o3d[100]}}
 
     print(f"{H}x{W}, torch threads {torch.get_num_threads()} (shared CPU: timings noisy, 2-4x pessimistic)")
-    print(f"{'case':38s} {'ours ms':>9s} {'no edges':>9s} {'batch8/fr':>9s} {'Open3D ms':>10s}")
+    print(f"{'case':38s} {'ours ms':>9s} {'no edges':>9s} {'batch8/fr':>9s} {'Open3D ms':>10s}  (threads row: last = ours, torch threads)")
     for row in rows:
         print(f"{row[0]:38s} {row[1]:9.0f} {row[2]:9.0f} {row[3]:9.0f} {row[4]:10.0f}")
     print(f"structured_light_noise (shadows+grazing): {t_sl*1e3:.1f} ms   tof_sensor: {t_tof*1e3:.1f} ms   "
