@@ -340,9 +340,12 @@ def test_render_sequence():
     assert gt["T_wc"].shape == (5, 4, 4) and gt["instance"].shape == (5, H, W) and len(gt["instances"]) == 5
     assert torch.equal(gt["T_wc"][0], sc.T_wc)
     fr2, gt2 = render_sequence(sc, "pan_tilt", n=5, sensor="structured_light", generator=torch.Generator().manual_seed(0), batch=5)
-    assert torch.equal(fr.depth, fr2.depth) or True  # noise draw order differs with the batch split
-    ft, gtt = render_sequence(sc, "standstill", n=2, sensor="tof", generator=torch.Generator().manual_seed(0))
-    assert ft.amplitude is not None and gtt["noise_mask"].shape == (2, 1, H, W)
+    assert torch.equal(fr.depth, fr2.depth) and torch.equal(fr.color, fr2.color)  # independent of the batch split
+    ft, gtt = render_sequence(sc, "standstill", n=3, sensor="tof", generator=torch.Generator().manual_seed(0), batch=2)
+    ft2, gtt2 = render_sequence(sc, "standstill", n=3, sensor="tof", generator=torch.Generator().manual_seed(0), batch=3)
+    assert ft.amplitude is not None and gtt["noise_mask"].shape == (3, 1, H, W)
+    assert torch.equal(ft.depth, ft2.depth) and torch.equal(gtt["noise_mask"], gtt2["noise_mask"])
+    assert not torch.equal(ft.depth[0], ft.depth[1])  # fresh noise every frame
     fe, _ = render_sequence(sc, "standstill", n=2, sensor=None)
     assert torch.equal(fe.depth[0], fe.depth[1])
 

@@ -248,7 +248,8 @@ def render_sequence(
         n: number of frames.
         sensor: ``"structured_light"`` (:func:`structured_light_noise` with shadows, baseline 7.5 cm),
             ``"tof"`` (:func:`tof_sensor`) or ``None`` (exact depth).
-        generator: seeds trajectory and sensor noise.
+        generator: seeds the trajectory and the sensor noise (one derived generator per frame, so the
+            result does not depend on ``batch``).
         batch: frames rendered at once (memory: ~ 0.5 GB per 640x480 frame batch of 8).
         sensor_kw: extra keyword arguments for the sensor function.
 
@@ -270,16 +271,22 @@ def render_sequence(
     T, ts = trajectory(kind, n, rate_hz=rate_hz, generator=generator, **traj_kw)
     skw = dict(sensor_kw or {})
     depth, color, amp, inst, cls, nrm, exact, masks, instances, Ks = [], [], [], [], [], [], [], [], [], []
+    # one noise generator per frame, seeded from `generator`: the result does not depend on `batch`
+    seeds = torch.randint(0, 2**62, (n,), generator=generator).tolist()
     for s in range(0, n, batch):
         r = render(scene, T_wc=T[s: s + batch], H=H, W=W, dtype=dtype)
         exact.append(r.depth)
+        gens = [torch.Generator().manual_seed(int(x)) for x in seeds[s: s + batch]]
         if sensor == "structured_light":
             kw = {"baseline": 0.075, **skw}
-            d = structured_light_noise(r.depth, generator, normals=r.normals, points=r.points, K=r.K.to(dtype), **kw)
+            Kd = r.K.to(dtype)
+            d = torch.cat([structured_light_noise(r.depth[k: k + 1], gens[k], normals=r.normals[k: k + 1],
+                                                  points=r.points[k: k + 1], K=Kd[k: k + 1], **kw) for k in range(r.B)])
         elif sensor == "tof":
-            d, a, m = tof_sensor(r, generator, **skw)
-            amp.append(a)
-            masks.append(m)
+            outs = [tof_sensor(r[k], gens[k], **skw) for k in range(r.B)]
+            d = torch.cat([o[0] for o in outs])
+            amp.append(torch.cat([o[1] for o in outs]))
+            masks.append(torch.cat([o[2] for o in outs]))
         else:
             d = r.depth
         depth.append(d)
