@@ -198,6 +198,7 @@ def test_batch_equals_one_by_one_and_dtype():
     f = rb.frames()
     assert isinstance(f, Frames) and f.depth.shape == (3, 1, H, W) and f.color.shape == (3, 3, H, W)
     assert torch.equal(rb[1].depth, rb.depth[1:2])
+    assert torch.equal(rb.to("cpu").instance, rb.instance) and rb[-1].B == 1
 
 
 def test_presets_near_far():

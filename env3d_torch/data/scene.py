@@ -626,6 +626,13 @@ class Rendered:
         return Frames.from_depth(self.depth if depth is None else depth, self.K.to(self.depth.dtype),
                                  color=self.color if color else None, amplitude=amp, timestamps=self.timestamps)
 
+    def to(self, device) -> "Rendered":
+        """All tensors on ``device`` (the per-frame ``instances`` parameters stay on the CPU)."""
+        mv = lambda x: None if x is None else x.to(device)  # noqa: E731
+        return Rendered(mv(self.depth), mv(self.valid), mv(self.instance), mv(self.group), mv(self.surface_class),
+                        mv(self.normals), mv(self.points), mv(self.K), mv(self.T_wc), self.instances, mv(self.color),
+                        mv(self.reflectivity), mv(self.amplitude), mv(self.timestamps))
+
     def __getitem__(self, idx) -> "Rendered":
         """Frames ``idx`` (int or slice) as a new :class:`Rendered`."""
         if isinstance(idx, int):
