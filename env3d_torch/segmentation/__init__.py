@@ -95,7 +95,14 @@ def grg_segment(points: torch.Tensor, valid: torch.Tensor, K: torch.Tensor, colo
         t0 = time.perf_counter()
         fs = grg_frames(points, valid, K.to(points.dtype), prm)
         t1 = time.perf_counter()
-        nrm = fast_normals(points.detach(), valid, max(2, prm.cell // 2))[0] if o["return_normals"] else None
+        nrm = None
+        if o["return_normals"]:
+            try:  # the project's NNB normals (env3d_torch.normals), else the private box-filter ones
+                from ..normals import normals as _normals
+
+                nrm = _normals(points.detach() * valid, method="nnb", num_threads=None)[0]
+            except Exception:  # pragma: no cover - only if the normals stage is unavailable
+                nrm = fast_normals(points.detach(), valid, max(2, prm.cell // 2))[0]
         out = []
         for b, f in enumerate(fs):
             segs = describe_frame(f, points[b], K[b].to(points.dtype), color[b] if (color is not None and o["colors"]) else None,

@@ -240,9 +240,12 @@ def _grow_cells(Lc, planar, cn, cmu, cnrm, sig_c, ms, prm: GRGParams):
             best_r = torch.where(better, res, best_r)
             best_l = torch.where(better, ln, best_l)
         got = best_l >= 0
-        if not bool(got.any()):
+        ng = int(got.sum())
+        if ng == 0:
             break
         Lc = torch.where(got, best_l, Lc)
+        if ng < 3:  # the rest is border work for the pixel stage
+            break
     return Lc
 
 
