@@ -6,6 +6,7 @@ Entry point: :func:`register` (``T_ab`` maps points of frame b into frame a).
 from __future__ import annotations
 
 import contextlib
+import inspect
 from typing import Any
 
 import torch
@@ -86,7 +87,8 @@ def register(
         frames_b: ``B`` current frames (sources), same size and intrinsics.
         method: ``"icp"`` (default: projective point-to-plane ICP, the winner on TUM fr1_rpy, see
             ``docs/results_registration.md``), ``"frir"`` (the source's FRIR) or ``"frir+icp"``
-            (FRIR result seeds ICP).
+            (FRIR result seeds ICP; where FRIR finds (almost) no information points -- its implicit
+            standstill detection -- the FRIR result, i.e. ``init``/identity, is kept).
         init: optional ``(B, 4, 4)`` (or ``(4, 4)``) initial ``T_ab``. Without one, and when both
             batches carry ``pose_guess`` (camera to world), ``init = pose_a^-1 pose_b``.
         threads: torch intra-op threads while registering (1 is fastest on a shared/busy CPU;
@@ -117,10 +119,17 @@ def register(
             return frir_register(da, db, K, init, **overrides)
         if overrides:
             raise TypeError(f"method 'frir+icp' takes stage overrides as frir={{...}}, icp={{...}}; got {sorted(overrides)}")
-        r1 = frir_register(da, db, K, init, **(frir or {}))
+        fkw = dict(frir or {})
+        r1 = frir_register(da, db, K, init, **fkw)
         r2 = icp_register(da, db, K, r1.T_ab, **(icp or {}))
-        return RegistrationResult(T_ab=r2.T_ab, n_info=r1.n_info, n_corr=r2.n_corr, iterations=r1.iterations + r2.iterations,
-                                  converged=r2.converged, degenerate=r1.degenerate & r2.degenerate, rmse=r2.rmse)
+        # FRIR's implicit standstill detection: (almost) no information points -> keep its result
+        min_info = fkw.get("min_info", inspect.signature(frir_register).parameters["min_info"].default)
+        still = r1.n_info < 2 * min_info
+        pick = lambda x1, x2: torch.where(still.reshape(-1, *([1] * (x1.dim() - 1))), x1, x2)  # noqa: E731
+        return RegistrationResult(T_ab=pick(r1.T_ab, r2.T_ab), n_info=r1.n_info, n_corr=pick(r1.n_corr, r2.n_corr),
+                                  iterations=r1.iterations + torch.where(still, torch.zeros_like(r2.iterations), r2.iterations),
+                                  converged=pick(r1.converged, r2.converged), degenerate=pick(r1.degenerate, r2.degenerate),
+                                  rmse=pick(r1.rmse, r2.rmse))
 
 
 from .odometry import odometry, chain_poses, write_trajectory  # noqa: E402

@@ -29,22 +29,41 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .rigid import RegistrationResult, rigid_fit
+from .rigid import RegistrationResult
 
 __all__ = ["frir_register", "information_points"]
 
 
+_RAYS: dict = {}
+
+
 def _rays_norm(K: Tensor, H: int, W: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Pixel rays (x, y components, z = 1) and their norms, ``(B, H, W)`` each (cached per camera)."""
+    key = None
+    if not K.requires_grad:
+        key = (K.device, K.dtype, H, W, tuple(K[:, :2].reshape(-1).tolist()))
+        hit = _RAYS.get(key)
+        if hit is not None:
+            return hit
+    out = _rays_norm_make(K, H, W)
+    if key is not None:
+        if len(_RAYS) > 8:
+            _RAYS.clear()
+        _RAYS[key] = out
+    return out
+
+
+def _rays_norm_make(K: Tensor, H: int, W: int) -> tuple[Tensor, Tensor, Tensor]:
     v = torch.arange(H, dtype=K.dtype, device=K.device).view(1, H, 1)
     u = torch.arange(W, dtype=K.dtype, device=K.device).view(1, 1, W)
     rx = ((u - K[:, 0, 2, None, None]) / K[:, 0, 0, None, None]).expand(-1, H, W)
     ry = ((v - K[:, 1, 2, None, None]) / K[:, 1, 1, None, None]).expand(-1, H, W)
-    return rx, ry, torch.sqrt(rx * rx + ry * ry + 1)
+    return rx.contiguous(), ry.contiguous(), torch.sqrt(rx * rx + ry * ry + 1)
 
 
 def _compact(mask: Tensor, n_max: int) -> Tensor:
-    """``(B, M)`` bool -> ``(B, n_max)`` int64 indices of True entries (uniformly thinned in raster
-    order when there are more than ``n_max``), ``-1`` padded."""
+    """``(B, M)`` bool -> ``(B, n)`` int64 indices of True entries (uniformly thinned in raster
+    order when there are more than ``n_max``), ``-1`` padded; ``n <= n_max`` is the largest count."""
     B, M = mask.shape
     nz = mask.nonzero()
     out = torch.full((B, n_max), -1, dtype=torch.int64, device=mask.device)
@@ -52,6 +71,8 @@ def _compact(mask: Tensor, n_max: int) -> Tensor:
         return out
     b, pix = nz[:, 0], nz[:, 1]
     counts = torch.bincount(b, minlength=B)
+    n_max = int(min(n_max, int(counts.max())))  # pad only to the largest count of the batch
+    out = out[:, :n_max]
     start = torch.cumsum(counts, 0) - counts
     rank = torch.arange(nz.shape[0], device=mask.device) - start[b]
     step = ((counts + n_max - 1) // n_max).clamp_min(1)
@@ -73,6 +94,35 @@ def _dedupe(idx: Tensor) -> Tensor:
     dup = torch.zeros_like(s, dtype=torch.bool)
     dup[:, 1:] = s[:, 1:] == s[:, :-1]
     return torch.where(dup, torch.full_like(s, -1), s)
+
+
+def _rigid_fit_segments(a: Tensor, b: Tensor, w: Tensor, seg: Tensor, B: int) -> Tensor:
+    """:func:`rigid_fit` for a flat list of weighted pairs ``a, b (M, 3)``, ``w (M,)`` belonging to
+    batch entries ``seg (M,)``: per-entry weighted centroids and cross-covariance by
+    ``index_add``, then the same SVD solution."""
+    dt, dev = a.dtype, a.device
+    sw = torch.zeros(B, dtype=dt, device=dev).index_add(0, seg, w)
+    ok = sw > 0
+    swc = torch.where(ok, sw, torch.ones_like(sw))
+    ab = torch.zeros(B, 3, dtype=dt, device=dev).index_add(0, seg, w[:, None] * a) / swc[:, None]
+    bb = torch.zeros(B, 3, dtype=dt, device=dev).index_add(0, seg, w[:, None] * b) / swc[:, None]
+    ac = a - ab[seg]
+    bc = b - bb[seg]
+    Hm = torch.zeros(B, 9, dtype=dt, device=dev).index_add(0, seg, ((w[:, None] * bc)[:, :, None] * ac[:, None, :]).reshape(-1, 9))
+    Hm = Hm.reshape(B, 3, 3) / swc[:, None, None]
+    U, S, Vh = torch.linalg.svd(Hm)
+    V = Vh.transpose(1, 2)
+    d = torch.sign(torch.linalg.det(V @ U.transpose(1, 2)).detach())
+    d = torch.where(d == 0, torch.ones_like(d), d)
+    D = torch.cat([torch.ones(B, 2, dtype=dt, device=dev), d[:, None]], 1)
+    R = V @ (D[..., None] * U.transpose(1, 2))
+    t = ab - (R @ bb[..., None])[..., 0]
+    eye = torch.eye(3, dtype=dt, device=dev).expand(B, 3, 3)
+    R = torch.where(ok[:, None, None], R, eye)
+    t = torch.where(ok[:, None], t, torch.zeros_like(t))
+    T = torch.zeros(B, 4, 4, dtype=dt, device=dev)
+    T = torch.cat([torch.cat([R, t[..., None]], 2), torch.tensor([0, 0, 0, 1], dtype=dt, device=dev).expand(B, 1, 4)], 1)
+    return T
 
 
 def information_points(
@@ -98,18 +148,21 @@ def information_points(
         n_max: most information points kept per frame and image.
 
     Returns:
-        ``idx_a (B, n_max)``, ``idx_b (B, n_max)`` int64 flat pixel indices of ``I^A`` / ``I^B``
+        ``idx_a (B, n)``, ``idx_b (B, n)`` (``n <= n_max``) int64 flat pixel indices of ``I^A`` / ``I^B``
         (after the back-to-front correction, duplicates removed, ``-1`` = empty slot), and the
-        unprojected points ``pts_a (B, n_max, 3)``, ``pts_b (B, n_max, 3)`` (0 in empty slots).
+        unprojected points ``pts_a (B, n, 3)``, ``pts_b (B, n, 3)`` (0 in empty slots).
     """
     B, _, H, W = depth_a.shape
     za, zb = depth_a[:, 0], depth_b[:, 0]
     rx, ry, rn = _rays_norm(K, H, W)
+    # (6.10): ||a_i - b_i|| = |z_a - z_b| * ||ray_i|| for points on one pixel ray
     both = (za > 0) & (zb > 0)
     f = both & ((za - zb).abs() * rn > d_th)
     f0 = (both & ~f).to(za.dtype)[:, None]
     k = 2 * d_r + 1
-    w = F.avg_pool2d(f0, k, stride=1, padding=d_r, count_include_pad=True)[:, 0] * (k * k)
+    # (6.11) as a count: separable box sum over the (2 d_r + 1)^2 window
+    w = F.avg_pool2d(F.avg_pool2d(f0, (1, k), stride=1, padding=(0, d_r), count_include_pad=True), (k, 1), stride=1,
+                     padding=(d_r, 0), count_include_pad=True)[:, 0] * (k * k)
     E = f & (w > w_min) & (w < w_max)
     e = _compact(E.reshape(B, -1), n_max)  # (B, n)
     ve = e >= 0
@@ -212,11 +265,14 @@ def frir_register(
     n_corr = torch.zeros(B, dtype=torch.int64, device=dev)
     rmse = torch.zeros(B, dtype=dt, device=dev)
     active = (na >= min_info) & (nbn >= min_info)
+    ua = torch.round(fx * pa[..., 0] / pa[..., 2].clamp_min(1e-6) + cx)
+    vaa = torch.round(fy * pa[..., 1] / pa[..., 2].clamp_min(1e-6) + cy)
+    jj = torch.arange(n, device=dev).expand(B, n)
+    boff = (torch.arange(B, device=dev) * n)[:, None]
     for it in range(max_iter):
         if not bool((active & ~converged).any()):
             break
         bq = (pb @ T[:, :3, :3].transpose(1, 2)) + T[:, None, :3, 3]  # B moved by the estimate
-        rb = bq.norm(dim=-1)
         z = bq[..., 2]
         ok_b = vb & (z > 1e-6)
         zs = torch.where(ok_b, z, torch.ones_like(z))
@@ -224,35 +280,34 @@ def frir_register(
         v = torch.round(fy * bq[..., 1] / zs + cy)
         ok_b = ok_b & (u >= 0) & (u < W) & (v >= 0) & (v < H)
         cell = torch.where(ok_b, v * W + u, torch.full_like(u, H * W)).long()
-        jj = torch.arange(n, device=dev).expand(B, n)
         grid.scatter_reduce_(1, cell, torch.where(ok_b, jj, torch.full_like(jj, -1)), reduce="amax")
-        # search radius (pixels) that can hold points within the current bounds
+        # pixel radius that can hold points within the current bounds (6.6)-(6.8)
         rho = dmt + 2 * float(ra.max() if n else 0) * math.sin(dmr / 2)
         r = int(min(r_max, max(1, math.ceil(f_max * rho / float(zlo.min())))))
         wy, wx = _window_offsets(r, W, dev)
-        ua = torch.round(fx * pa[..., 0] / pa[..., 2].clamp_min(1e-6) + cx)
-        vaa = torch.round(fy * pa[..., 1] / pa[..., 2].clamp_min(1e-6) + cy)
         uu = ua[..., None] + wx
         vv = vaa[..., None] + wy
         inb = (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H) & va[..., None]
         cidx = torch.where(inb, vv * W + uu, torch.full_like(uu, H * W)).long().reshape(B, -1)
-        j = grid.gather(1, cidx).reshape(B, n, -1)  # candidate j per (i, window pixel)
+        jw = grid.gather(1, cidx)  # (B, n * window): candidate j or -1
         grid.scatter_(1, cell, -1)  # reset the touched cells
-        jc = j.clamp_min(0)
-        bj = bq.gather(1, jc.reshape(B, -1, 1).expand(-1, -1, 3)).reshape(B, n, -1, 3)
-        rbj = rb.gather(1, jc.reshape(B, -1)).reshape(B, n, -1)
-        dist = (bj - pa[:, :, None]).norm(dim=-1)
-        chord = 2 * ra[..., None] * math.sin(dmr / 2)
-        cand = (j >= 0) & ((ra[..., None] - rbj).abs() <= dmt) & (dist - dmt <= chord)  # (6.6), (6.7)-(6.8)
-        cA = cand.sum(-1)  # |C_i^A|
-        cB = torch.zeros(B, n + 1, dtype=torch.int64, device=dev)
-        cB.scatter_add_(1, torch.where(cand, j, torch.full_like(j, n)).reshape(B, -1), cand.reshape(B, -1).long())
-        cBj = cB.gather(1, jc.reshape(B, -1)).reshape(B, n, -1)
-        mn = torch.minimum(cA[..., None].expand_as(cBj), cBj).clamp_min(1)
-        wij = torch.where(cand, 1.0 / mn.to(dt), torch.zeros((), dtype=dt, device=dev))
-        ncand = cand.sum((1, 2))
-        A_ = pa[:, :, None].expand_as(bj).reshape(B, -1, 3)
-        dT = rigid_fit(A_, bj.reshape(B, -1, 3), weights=wij.reshape(B, -1))
+        # compact list of (batch, i, j) hits -- the window is mostly empty
+        hb, hs = (jw >= 0).nonzero(as_tuple=True)
+        hi = hs // wx.numel()
+        hj = jw[hb, hs]
+        A_ = pa[hb, hi]
+        Bj = bq[hb, hj]
+        ra_i = ra[hb, hi]
+        dist = (Bj - A_).norm(dim=-1)
+        chord = 2 * ra_i * math.sin(dmr / 2)
+        cand = ((ra_i - Bj.norm(dim=-1)).abs() <= dmt) & (dist - dmt <= chord)  # (6.6), (6.7)-(6.8)
+        hb, hi, hj, A_, Bj, dist = hb[cand], hi[cand], hj[cand], A_[cand], Bj[cand], dist[cand]
+        gi, gj = hb * n + hi, hb * n + hj
+        cA = torch.bincount(gi, minlength=B * n)  # |C_i^A|
+        cB = torch.bincount(gj, minlength=B * n)  # |C_j^B|
+        wij = 1.0 / torch.minimum(cA[gi], cB[gj]).clamp_min(1).to(dt)  # (6.9)
+        ncand = torch.bincount(hb, minlength=B)
+        dT = _rigid_fit_segments(A_, Bj, wij, hb, B)
         rot = torch.arccos(((dT[:, 0, 0] + dT[:, 1, 1] + dT[:, 2, 2] - 1) / 2).clamp(-1, 1))
         tn = dT[:, :3, 3].norm(dim=-1)
         upd = rot + tn
@@ -263,9 +318,9 @@ def frir_register(
         dT = torch.where(step_ok[:, None, None], dT, torch.eye(4, dtype=dt, device=dev).expand(B, 4, 4))
         T = dT @ T
         iters = iters + step_ok.long()
-        ws = wij.sum((1, 2)).clamp_min(1e-30)
-        res = (wij * dist * dist).sum((1, 2)) / ws
-        rmse = torch.where(step_ok, res.sqrt(), rmse)
+        ws = torch.zeros(B, dtype=dt, device=dev).index_add_(0, hb, wij).clamp_min(1e-30)
+        res = torch.zeros(B, dtype=dt, device=dev).index_add_(0, hb, wij * dist * dist) / ws
+        rmse = torch.where(step_ok, res.clamp_min(0).sqrt(), rmse)
         n_corr = torch.where(step_ok, ncand, n_corr)
         converged = converged | (step_ok & (upd.detach() < eps)) | (active & ~step_ok)
         dmt, dmr = dmt / 2, dmr / 2  # (6.21), (6.22)
