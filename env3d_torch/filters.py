@@ -571,7 +571,7 @@ def statistical_outlier_filter(
 
 
 # --------------------------------------------------------------------------- cascade
-#: Filter short names -> (function, needs K, needs amplitude).
+#: Filter short names -> functions (the names used in cascades and overrides).
 FILTERS: dict[str, Any] = {
     "passthrough": passthrough_filter,
     "amplitude": amplitude_filter,
