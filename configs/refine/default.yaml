@@ -19,6 +19,7 @@ min_arc: 0.35           # cylinders spanning a smaller arc around the axis are d
 max_radius: 5.0         # refined radii above this are rejected (m)
 max_turn: 0.5           # refined normal/axis turning further than this from the input is rejected (rad)
 planar_th: 0.1          # lambda_min/lambda_mid of a plane's point scatter above this -> degenerate (dimensionless)
+cos_min: 0.1            # cylinders: residuals along the viewing rays (depth units); incidence cosine clamp of the Jacobian; null = orthogonal distances (dimensionless)
 sensor_sigma: 1.425e-03 # sensor: Kinect depth noise sigma = 1.425e-3 z^2 (m at 1 m)
 max_scale_factor: 3.0   # MAD scale capped at this x sensor_sigma (kinect model only; dimensionless)
 seed: 0                 # seed of the deterministic point subsample

@@ -347,19 +347,66 @@ def refine_planes(
 
 
 # ----------------------------------------------------------------------------- cylinders
-def _cyl_resjac(theta, x, need_jac=True):
-    a, o, R = theta
-    p = x - o[:, None]
-    t = (p @ a[:, :, None])[..., 0]
-    q = p - t[..., None] * a[:, None]
-    rho = torch.sqrt((q * q).sum(-1) + 1e-20)
-    r = rho - R[:, None]
-    if not need_jac:
-        return r, None
-    Ba = tangent_basis(a)
-    qb = (q / rho[..., None]) @ Ba  # (S,N,2)
-    J = torch.cat([-t[..., None] * qb, -qb, -torch.ones_like(r)[..., None]], -1)
-    return r, J
+def _cyl_fns(cos_min: float | None):
+    """Cylinder residual/Jacobian.
+
+    ``cos_min=None``: orthogonal distances ``||(I - a a^T)(x - o)|| - r``.
+    Otherwise residuals along the viewing rays, in depth units: ``z_obs - z_model`` where
+    ``z_model`` is the depth of the ray through the point at its (near) intersection with the
+    cylinder. Depth noise runs along the rays; the orthogonal fit of a partially seen cylinder under
+    such noise underestimates the radius (about -1 to -2 mm at 4-7 cm radius and 1.5x Kinect noise
+    at 1.5 m), the ray fit does not. Rays that miss the current cylinder fall back to
+    ``r_orth / cos_min``; the Jacobian's incidence factor is clamped at ``cos_min``.
+    Jacobian by implicit differentiation of ``|(y - o)_perp|^2 = r^2`` at ``y = s * ray``.
+    """
+
+    def resjac(theta, x, need_jac=True):
+        a, o, R = theta
+        p = x - o[:, None]
+        t = (p @ a[:, :, None])[..., 0]
+        q = p - t[..., None] * a[:, None]
+        rho = torch.sqrt((q * q).sum(-1) + 1e-20)
+        qh = q / rho[..., None]
+        r_orth = rho - R[:, None]
+        if cos_min is None:
+            r = r_orth
+        else:
+            xn = torch.sqrt((x * x).sum(-1) + 1e-20)
+            d = x / xn[..., None]
+            da = (d @ a[:, :, None])[..., 0]
+            dp = d - da[..., None] * a[:, None]
+            op = o - (o * a).sum(-1, keepdim=True) * a
+            A = (dp * dp).sum(-1).clamp_min(1e-20)
+            Bq = -2 * (dp @ op[:, :, None])[..., 0]
+            C = (op * op).sum(-1, keepdim=True) - R[:, None] ** 2
+            disc = Bq * Bq - 4 * A * C
+            hit = disc > 0
+            sq = torch.sqrt(torch.where(hit, disc, torch.ones_like(disc)))
+            s_ = (-Bq - sq) / (2 * A)
+            r_ray = (xn - s_) * d[..., 2]
+            r = torch.where(hit, r_ray, r_orth / cos_min)
+        if not need_jac:
+            return r, None
+        Ba = tangent_basis(a)
+        qb = qh @ Ba  # (S,N,2)
+        J = torch.cat([-t[..., None] * qb, -qb, -torch.ones_like(rho)[..., None]], -1)  # orthogonal
+        if cos_min is not None:
+            # ray: y = s d on the surface; dF = 2 q_y . dq_y etc.; dr = d_z dF / (2 q_y . d)
+            y = s_[..., None] * d
+            py = y - o[:, None]
+            ty = (py @ a[:, :, None])[..., 0]
+            qy = py - ty[..., None] * a[:, None]
+            den = (qy * d).sum(-1)  # < 0 on the near side; |den| = r cos(incidence)
+            lim = (cos_min * R[:, None]).clamp_min(1e-12)
+            den = torch.where(den.abs() < lim, -lim, den)
+            qyb = qy @ Ba
+            dz = d[..., 2]
+            fac = (dz / den)[..., None]
+            J_ray = torch.cat([-ty[..., None] * qyb * fac, -qyb * fac, -(R[:, None] * dz / den)[..., None]], -1)
+            J = torch.where(hit[..., None], J_ray, J / cos_min)
+        return r, J
+
+    return resjac
 
 
 def _cyl_retract(theta, delta):
@@ -396,6 +443,7 @@ def refine_cylinders(
     damping: float = 1e-3,
     tol: float = 1e-7,
     scale_cap: float | None = None,
+    cos_min: float | None = 0.1,
 ) -> tuple[Tensor, Tensor, Tensor, dict]:
     """Robust LM refinement of ``S`` cylinders (axis, origin and radius jointly).
 
@@ -403,6 +451,8 @@ def refine_cylinders(
         points: ``(S, N, 3)`` metres; mask ``(S, N)`` bool.
         axis: ``(S, 3)`` initial unit axes; origin ``(S, 3)`` points on the axes; radius ``(S,)``.
         active: ``(S,)`` bool.
+        cos_min: residuals along the viewing rays (depth units), the incidence cosine of the
+            Jacobian clamped at this (``None``: orthogonal point-to-surface distances).
 
     Returns:
         ``axis (S, 3)``, ``origin (S, 3)`` (the point of the refined axis nearest the input
@@ -412,6 +462,7 @@ def refine_cylinders(
     active = torch.ones(S, dtype=torch.bool, device=points.device) if active is None else active
     a0 = _normalize(axis)
     th0 = _cyl_recenter((a0, origin, radius), points if mode != "implicit" else points.detach(), mask)
+    _cyl_resjac = _cyl_fns(cos_min)
     kw = dict(loss=loss, loss_k=loss_k, scale=scale, sigma_model=sigma_model)
     if mode == "implicit":
         with torch.no_grad():
@@ -465,6 +516,7 @@ def refine_primitives(
     max_radius: float = 5.0,
     max_turn: float = 0.5,
     planar_th: float = 0.1,
+    cos_min: float | None = 0.1,
     sensor_sigma: float = KINECT_SIGMA,
     max_scale_factor: float = 3.0,
     seed: int = 0,
@@ -504,6 +556,10 @@ def refine_primitives(
             rejected (the fit ran off, e.g. on a segment made of two surfaces).
         planar_th: planes whose point scatter has ``lambda_min / lambda_mid`` above this (a thin
             sliver seen edge-on, or not planar) do not determine a normal: degenerate.
+        cos_min: cylinder residuals are depth differences along the viewing rays (depth noise
+            runs along them; orthogonal distances bias the radius low); ``cos_min`` clamps the
+            incidence cosine of their Jacobian and scales the fallback for rays that miss the
+            cylinder. ``None`` = orthogonal distances.
         sensor_sigma: noise coefficient of the sensor (m at 1 m depth; Kinect 1.425e-3).
         max_scale_factor: with ``sigma_model="kinect"`` and ``scale=None``, the MAD scale is
             capped at ``max_scale_factor * sensor_sigma`` (a poor start inflates the MAD and lets
@@ -547,6 +603,8 @@ def refine_primitives(
     check_positive(max_radius, "max_radius")
     check_positive(max_turn, "max_turn")
     check_positive(planar_th, "planar_th")
+    if cos_min is not None:
+        cos_min = check_positive(cos_min, "cos_min")
     if loss_k is not None:
         check_positive(loss_k, "loss_k")
     check_positive(sensor_sigma, "sensor_sigma")
@@ -654,7 +712,7 @@ def refine_primitives(
             act = ok_pts[SP:] & finite_in & (arc >= min_arc)
             a_r, o_r, R_r, info = refine_cylinders(C_pts, C_mask, a0, o0, r0, act, iterations=iterations, mode=mode,
                                                    loss=loss, loss_k=loss_k, scale=scale, sigma_model=sigma_model,
-                                                   lr=lr, damping=damping, tol=tol, scale_cap=scale_cap)
+                                                   lr=lr, damping=damping, tol=tol, scale_cap=scale_cap, cos_min=cos_min)
             with torch.no_grad():
                 turn = torch.acos((a_r.detach() * a0.detach()).sum(-1).abs().clamp(max=1.0))
                 arc_r = angular_coverage(C_pts.detach(), a_r.detach(), o_r.detach(), C_mask)
