@@ -30,6 +30,15 @@ _LAZY = {
     "Pipeline": ("env3d_torch.pipeline", "Pipeline"),
     "render_scene": ("env3d_torch.data.synthetic", "render_scene"),
     "make_preset": ("env3d_torch.data.synthetic", "make_preset"),
+    "render_sequence": ("env3d_torch.data.synthetic", "render_sequence"),
+    "structured_light_noise": ("env3d_torch.data.synthetic", "structured_light_noise"),
+    "write_tum_trajectory": ("env3d_torch.data.tum", "write_tum_trajectory"),
+    "read_tum_trajectory": ("env3d_torch.data.tum", "read_tum_trajectory"),
+    "PointMap": ("env3d_torch.maps", "PointMap"),
+    "GeometricMap": ("env3d_torch.maps", "GeometricMap"),
+    "HybridMap": ("env3d_torch.maps", "HybridMap"),
+    "encode_changes": ("env3d_torch.maps", "encode_changes"),
+    "apply_changes": ("env3d_torch.maps", "apply_changes"),
 }
 
 
