@@ -445,3 +445,22 @@ def test_chunked_batches_equal_whole_batch(monkeypatch):
     fd, rm = F.speckle_filter(x, K.double(), s_min=3)
     fd.sum().backward()
     assert rm.any() and torch.equal(x.grad, (~rm).double())  # kept pixels pass the gradient
+
+
+def test_real_tum_frame_structured_light():
+    """Real Kinect frame (TUM fr1/rpy): the structured-light cascade only drops z > 5 m, and the
+    speckle filter keeps nearly everything of this clean sensor (skips without the data)."""
+    cv2 = pytest.importorskip("cv2")
+    from env3d_torch import data_root
+
+    root = data_root()
+    pngs = sorted((root / "tum_fr1_rpy" / "depth").glob("*.png")) if root is not None else []
+    if not pngs:
+        pytest.skip("TUM fr1/rpy data not available (set ENV3D_DATA)")
+    raw = cv2.imread(str(pngs[0]), cv2.IMREAD_UNCHANGED)
+    K = torch.tensor([[517.3, 0, 318.6], [0, 516.5, 255.3], [0, 0, 1]])
+    fr = Frames.from_depth(raw[::2, ::2].copy(), K * torch.tensor([[0.5], [0.5], [1.0]]), depth_scale=5000.0)
+    out, rm = filter_depth(fr, "structured_light")
+    assert torch.equal(rm, fr.valid & (fr.depth > 5.0))
+    _, rs = speckle_filter(fr.depth, fr.K)
+    assert float(rs.sum()) / float(fr.valid.sum()) < 0.01
