@@ -217,36 +217,42 @@ def _frame_noise(st, b: int, prm: GRGParams) -> float:
 
 # ------------------------------------------------------------------------------ cell stages
 def _grow_cells(Lc, planar, cn, cmu, cnrm, sig_c, ms, prm: GRGParams):
-    """Parallel ring-by-ring growing of cell regions (steps 3 of the module doc)."""
+    """Parallel ring-by-ring growing of cell regions (step 3 of the module doc). The 4 neighbour
+    directions are handled as one stacked tensor; work is restricted to the free planar blocks."""
     R = int(Lc.max()) + 1
     cos_a = math.cos(prm.alpha_th)
     n, s1, s2 = ms
+    Hc, Wc = Lc.shape
+    fidx = torch.nonzero((planar & (Lc < 0)).view(-1)).squeeze(1)  # candidate blocks (flat)
+    if fidx.numel() == 0:
+        return Lc
+    rr, cc = fidx // Wc, fidx % Wc
+    nb = torch.stack([fidx + 1, fidx - 1, fidx + Wc, fidx - Wc], 1)
+    inb = torch.stack([cc < Wc - 1, cc > 0, rr < Hc - 1, rr > 0], 1)
+    nb = nb.clamp(0, Hc * Wc - 1)
+    mu_f, n_f, tol_f = cmu.reshape(-1, 3)[fidx], cnrm.reshape(-1, 3)[fidx], prm.k_px * sig_c.reshape(-1)[fidx]
+    Lf = Lc.reshape(-1).clone()
     for it in range(prm.cell_iters):
         if it % 3 == 0:  # running mean: refit the segment planes every few rings
-            _, _, _, pn, pd, _, lam = _region_fit(Lc, n, s1, s2, R)
-            rrms = lam[:, 0].sqrt()
-        free = planar & (Lc < 0)
-        if not bool(free.any()):
-            break
-        best_r = torch.full(Lc.shape, float("inf"), dtype=torch.float64, device=Lc.device)
-        best_l = torch.full_like(Lc, -1)
-        for dy, dx in _N4:
-            ln = _shift(Lc, dy, dx, -1)
-            l0 = ln.clamp_min(0)
-            res = ((pn[l0] * cmu).sum(-1) + pd[l0]).abs()
-            cosang = (pn[l0] * cnrm).sum(-1)
-            ok = free & (ln >= 0) & (res <= prm.k_px * sig_c) & (cosang > cos_a)
-            better = ok & (res < best_r)
-            best_r = torch.where(better, res, best_r)
-            best_l = torch.where(better, ln, best_l)
-        got = best_l >= 0
+            _, _, _, pn, pd, _, _ = _region_fit(Lf.view(Hc, Wc), n, s1, s2, R)
+        ln = torch.where(inb, Lf[nb], torch.full_like(nb, -1))  # (F,4)
+        l0 = ln.clamp_min(0)
+        pl = pn[l0]  # (F,4,3)
+        res = (pl[..., 0] * mu_f[:, None, 0] + pl[..., 1] * mu_f[:, None, 1] + pl[..., 2] * mu_f[:, None, 2] + pd[l0]).abs()
+        cosang = pl[..., 0] * n_f[:, None, 0] + pl[..., 1] * n_f[:, None, 1] + pl[..., 2] * n_f[:, None, 2]
+        ok = (ln >= 0) & (res <= tol_f[:, None]) & (cosang > cos_a)
+        res = torch.where(ok, res, torch.full_like(res, float("inf")))
+        best, k = res.min(1)
+        got = torch.isfinite(best)
         ng = int(got.sum())
         if ng == 0:
             break
-        Lc = torch.where(got, best_l, Lc)
-        if ng < 3:  # the rest is border work for the pixel stage
+        Lf[fidx[got]] = torch.gather(ln, 1, k[:, None])[:, 0][got]
+        keep = ~got
+        fidx, nb, inb, mu_f, n_f, tol_f = fidx[keep], nb[keep], inb[keep], mu_f[keep], n_f[keep], tol_f[keep]
+        if ng < 3 or fidx.numel() == 0:  # the rest is border work for the pixel stage
             break
-    return Lc
+    return Lf.view(Hc, Wc)
 
 
 # --------------------------------------------------------------------------- pixel borders
