@@ -94,13 +94,7 @@ def main() -> None:
     # ---- 1. one 640x480 frame, side by side
     pc = o3d_cloud(z, K)
     Kt = fr.K
-    rows = {}
-    rows["nnb"] = median_time(lambda: normals(fr, method="nnb"), reps)
-    rows["nnb (2 threads)"] = median_time(lambda: normals(fr, method="nnb", num_threads=2), max(3, reps // 2))
-    rows["integral"] = median_time(lambda: normals(fr, method="integral"), reps)
-    rows["pca"] = median_time(lambda: normals(fr, method="pca"), max(3, reps // 2))
-
-    def kornia_run():
+    def kornia_1t():
         old = torch.get_num_threads()
         torch.set_num_threads(1)
         try:
@@ -108,9 +102,28 @@ def main() -> None:
         finally:
             torch.set_num_threads(old)
 
-    rows["kornia depth_to_normals (1 thread)"] = median_time(kornia_run, reps)
-    rows["kornia depth_to_normals"] = median_time(lambda: kornia.geometry.depth.depth_to_normals(fr.depth, Kt), max(3, reps // 2))
-    rows["open3d estimate_normals KNN30"] = median_time(lambda: pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(30)), A.o3d_reps)
+    runs = {
+        "nnb": lambda: normals(fr, method="nnb"),
+        "nnb (2 threads)": lambda: normals(fr, method="nnb", num_threads=2),
+        "integral": lambda: normals(fr, method="integral"),
+        "pca": lambda: normals(fr, method="pca"),
+        "kornia depth_to_normals (1 thread)": kornia_1t,
+        "kornia depth_to_normals": lambda: kornia.geometry.depth.depth_to_normals(fr.depth, Kt),
+        "open3d estimate_normals KNN30": lambda: pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(30)),
+    }
+    slow = {"pca", "open3d estimate_normals KNN30", "nnb (2 threads)", "kornia depth_to_normals"}
+    # interleaved rounds: every method sees the same (drifting) machine load
+    times: dict = {k: [] for k in runs}
+    for f in runs.values():
+        f()
+    for i in range(reps):
+        for k, f in runs.items():
+            if k in slow and i >= max(3, A.o3d_reps):
+                continue
+            t = time.perf_counter()
+            f()
+            times[k].append(time.perf_counter() - t)
+    rows = {k: float(np.median(v)) for k, v in times.items()}
     t_o3d = rows["open3d estimate_normals KNN30"]
     res["frame_640x480"] = {k: {"ms": v * 1e3, "open3d_over_this": t_o3d / v} for k, v in rows.items()}
     res["n_points_valid"] = int((z > 0).sum())
