@@ -243,7 +243,7 @@ def _compose_unit(a, b, C, D, E, fx, fy, xu, yv, out: Tensor | None = None, keep
     good = nn2 > 0
     m = good if keep is None else keep & good
     # masks as products (all operands finite): much faster than torch.where on CPU
-    inv = torch.rsqrt(nn2 + (~m).to(nn2.dtype)) * m
+    inv = torch.rsqrt(nn2.clamp_min(torch.finfo(nn2.dtype).tiny)) * m
     inv = -torch.copysign(inv, t3)  # towards the camera: n . p = z t3 / (fx fy) < 0
     if out is not None:
         torch.mul(n1, inv, out=out[:, 0:1])
