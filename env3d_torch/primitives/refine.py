@@ -269,16 +269,35 @@ def _normalize(v: Tensor) -> Tensor:
 
 
 # ----------------------------------------------------------------------------- planes
-def _plane_fns(c: Tensor):
+def _plane_fns(c: Tensor, cos_min: float | None = None):
+    """Plane residual/Jacobian in centred coordinates (``r = n . (x - c) + e``).
+
+    With ``cos_min``: the residual along the viewing ray in depth units,
+    ``r_orth * ray_z / (n . ray)`` (exact for planes; ``|n . ray|`` clamped at ``cos_min``), the
+    maximum-likelihood residual under depth noise. Exact Jacobian.
+    """
+
     def resjac(theta, x, need_jac=True):
         n, e = theta
         p = x - c[:, None]
         r = (p @ n[:, :, None])[..., 0] + e[:, None]
+        if cos_min is not None:
+            d = x / torch.sqrt((x * x).sum(-1, keepdim=True) + 1e-20)
+            nd = (d @ n[:, :, None])[..., 0]
+            nd = torch.where(nd.abs() < cos_min, torch.where(nd < 0, -cos_min, cos_min) + 0 * nd, nd)
+            fac = -d[..., 2] / nd  # > 0 for normals facing the camera
+            r_out = r * fac
+        else:
+            r_out = r
         if not need_jac:
-            return r, None
+            return r_out, None
         Bn = tangent_basis(n)
-        J = torch.cat([p @ Bn, torch.ones_like(r)[..., None]], -1)
-        return r, J
+        pb = p @ Bn
+        if cos_min is None:
+            return r_out, torch.cat([pb, torch.ones_like(r)[..., None]], -1)
+        db = d @ Bn
+        J = torch.cat([(pb - (r / nd)[..., None] * db) * fac[..., None], fac[..., None]], -1)
+        return r_out, J
 
     def retract(theta, delta):
         n, e = theta
@@ -305,6 +324,7 @@ def refine_planes(
     damping: float = 1e-3,
     tol: float = 1e-7,
     scale_cap: float | None = None,
+    cos_min: float | None = 0.1,
 ) -> tuple[Tensor, Tensor, dict]:
     """Robust LM refinement of ``S`` planes.
 
@@ -312,6 +332,7 @@ def refine_planes(
         points: ``(S, N, 3)`` metres; mask ``(S, N)`` bool.
         normal: ``(S, 3)`` unit initial normals; d: ``(S,)`` metres (``n . x + d = 0``).
         active: ``(S,)`` bool, problems to solve (others are returned unchanged).
+        cos_min: residuals along the viewing rays in depth units (``None``: orthogonal).
         (other keywords: see :func:`refine_primitives`)
 
     Returns:
@@ -323,7 +344,7 @@ def refine_planes(
     c = weighted_mean(points, mask=mask)
     n0 = _normalize(normal)
     e0 = (n0 * c).sum(-1) + d
-    resjac, retract = _plane_fns(c)
+    resjac, retract = _plane_fns(c, cos_min)
     kw = dict(loss=loss, loss_k=loss_k, scale=scale, sigma_model=sigma_model)
     if mode == "implicit":
         with torch.no_grad():
@@ -556,10 +577,11 @@ def refine_primitives(
             rejected (the fit ran off, e.g. on a segment made of two surfaces).
         planar_th: planes whose point scatter has ``lambda_min / lambda_mid`` above this (a thin
             sliver seen edge-on, or not planar) do not determine a normal: degenerate.
-        cos_min: cylinder residuals are depth differences along the viewing rays (depth noise
-            runs along them; orthogonal distances bias the radius low); ``cos_min`` clamps the
-            incidence cosine of their Jacobian and scales the fallback for rays that miss the
-            cylinder. ``None`` = orthogonal distances.
+        cos_min: residuals are depth differences along the viewing rays (depth noise runs along
+            them; orthogonal distances bias a partially seen cylinder's radius low); ``cos_min``
+            clamps the incidence cosine (planes: of the residual; cylinders: of the Jacobian, and
+            it scales the fallback for rays that miss the cylinder). ``None`` = orthogonal
+            distances.
         sensor_sigma: noise coefficient of the sensor (m at 1 m depth; Kinect 1.425e-3).
         max_scale_factor: with ``sigma_model="kinect"`` and ``scale=None``, the MAD scale is
             capped at ``max_scale_factor * sensor_sigma`` (a poor start inflates the MAD and lets
@@ -674,7 +696,7 @@ def refine_primitives(
                 d0 = torch.where(use_f, df, d0)
             n_r, d_r, info = refine_planes(P_pts, P_mask, n0, d0, act, iterations=iterations, mode=mode, loss=loss,
                                            loss_k=loss_k, scale=scale, sigma_model=sigma_model, lr=lr, damping=damping, tol=tol,
-                                           scale_cap=scale_cap)
+                                           scale_cap=scale_cap, cos_min=cos_min)
             with torch.no_grad():
                 # thick point sets (lambda_min / lambda_mid large: a sliver seen edge-on, or not a plane)
                 # do not determine a normal; a refined normal turning far from the input means the fit
