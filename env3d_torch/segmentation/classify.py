@@ -239,7 +239,10 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
                         Lf[bidx] = sid
                         continue
         # not one plane, not a cylinder: split it with the plane stage at half the block size
-        if prm.cell >= 4 and depth < 1:
+        from .grg import scaled_cell
+
+        c_now = scaled_cell(prm.cell, H, W)
+        if c_now >= 4 and depth < 1:
             rows, cols = idx // W, idx % W
             r0, r1, c0, c1 = int(rows.min()), int(rows.max()) + 1, int(cols.min()), int(cols.max()) + 1
             from .grg import plane_stage
@@ -247,7 +250,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
             Vc = torch.zeros(r1 - r0, c1 - c0, dtype=torch.bool, device=dev)
             Vc[rows - r0, cols - c0] = True
             Pc = P[:, r0:r1, c0:c1] * Vc
-            sub = dataclasses.replace(prm, cell=max(2, prm.cell // 2))
+            sub = dataclasses.replace(prm, cell=max(2, c_now // 2))
             Lc, mc, _, _, _ = plane_stage(Pc, Vc, sub, sub.cell, noise=None)  # noise of the crop itself
             if len(mc):
                 off = models.extend(mc)

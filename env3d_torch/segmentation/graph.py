@@ -11,6 +11,8 @@ accepted edges, SciPy).
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 from torch import Tensor
@@ -83,8 +85,16 @@ def merge_cell_regions(Lc: Tensor, ms, cmu: Tensor, sig_c: Tensor, noise, prm, m
         key = lo * R + hi
         uk, inv, cnt = torch.unique(key, return_inverse=True, return_counts=True)
         E0, E1 = uk // R, uk % R
-        m0, m1, m2, _, _, _, rlam = _region_fit(Lc, n, s1, s2, R)
+        m0, m1, m2, rn, _, rmu, rlam = _region_fit(Lc, n, s1, s2, R)
         rrms = rlam[:, 0].sqrt()
+        # normal agreement of the two parts (mean-normal criterion, 6.53), within alpha_th and
+        # within 3 predicted normal errors (sigma / sqrt(n * lambda_mid)) + 2 degrees
+        from .cells import cos_incidence as _ci
+
+        rsig = noise(rmu[:, 2]) * _ci(rn, rmu)
+        dn = rsig / (m0 * rlam[:, 1]).clamp_min(1e-18).sqrt()
+        th = (3.0 * (dn[E0] ** 2 + dn[E1] ** 2).sqrt() + math.radians(2.0)).clamp(max=prm.alpha_th)
+        normal_ok = (rn[E0] * rn[E1]).sum(-1) >= torch.cos(th)
         nrm, d, mu, lam = plane_from_moments(m0[E0] + m0[E1], m1[E0] + m1[E1], m2[E0] + m2[E1])
         rms = lam[:, 0].sqrt()
         from .cells import cos_incidence
@@ -98,11 +108,27 @@ def merge_cell_regions(Lc: Tensor, ms, cmu: Tensor, sig_c: Tensor, noise, prm, m
         ra = ((muf[pa] * nrm[inv]).sum(-1) + d[inv]).abs() <= prm.k_px * torch.maximum(sgf[pa], rms[inv])
         rb = ((muf[pb] * nrm[inv]).sum(-1) + d[inv]).abs() <= prm.k_px * torch.maximum(sgf[pb], rms[inv])
         smooth = torch.zeros(uk.shape[0], dtype=torch.float64, device=Lc.device).index_add_(0, inv, (ra & rb).double())
-        acc = plane_ok & (smooth / cnt.double() > prm.s_th)
+        acc = plane_ok & normal_ok & (smooth / cnt.double() > prm.s_th)
         if not bool(acc.any()):
             break
         A = coo_matrix((np.ones(int(acc.sum())), (E0[acc].cpu().numpy(), E1[acc].cpu().numpy())), shape=(R, R))
         _, comp = connected_components(A, directed=False)
         comp_t = torch.from_numpy(comp.astype(np.int64)).to(Lc.device)
+        # chains of accepted pairs must still be one plane: components that are not keep their parts
+        nc = int(comp_t.max()) + 1
+        c0 = torch.zeros(nc, dtype=torch.float64, device=Lc.device).index_add_(0, comp_t, m0)
+        c1 = torch.zeros(nc, 3, dtype=torch.float64, device=Lc.device).index_add_(0, comp_t, m1)
+        c2 = torch.zeros(nc, 3, 3, dtype=torch.float64, device=Lc.device).index_add_(0, comp_t, m2)
+        cn_, _, cmu_, clam = plane_from_moments(c0, c1, c2)
+        csig = noise(cmu_[:, 2]) * _ci(cn_, cmu_)
+        cworst = torch.zeros(nc, dtype=torch.float64, device=Lc.device).scatter_reduce_(0, comp_t, rrms, "amax", include_self=True)
+        cok = clam[:, 0].sqrt() <= torch.maximum(prm.k_rms * csig, prm.k_merge * torch.minimum(cworst, prm.k_rms * csig))
+        if not bool(cok.all()):
+            if not bool(cok.any()):
+                break
+            # keep the good components' merges; regions of bad components keep their own id
+            ok_r = cok[comp_t]
+            newid = torch.where(ok_r, comp_t, nc + torch.arange(R, device=Lc.device))
+            _, comp_t = torch.unique(newid, return_inverse=True)
         Lc = torch.where(Lc >= 0, comp_t[Lc.clamp_min(0)], Lc)
     return Lc

@@ -51,7 +51,7 @@ class GRGParams:
     d_th: float = 0.9
     s_min: int = 150
     s_min_plane: int = 30
-    cell: int = 8
+    cell: int = 10
     k_rms: float = 2.0
     k_px: float = 3.0
     k_merge: float = 1.2
@@ -361,6 +361,13 @@ def _fill(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump: T
     return Lf.view(H, W)
 
 
+def scaled_cell(cell: int, H: int, W: int) -> int:
+    """Block size for an ``H x W`` image: ``cell`` is the size at 640x480, scaled with the square
+    root of the pixel count, at least 4 (and at least 2 for tiny images)."""
+    c = int(round(cell * math.sqrt(H * W / 307200.0)))
+    return max(min(4, cell), c, 2)
+
+
 def plane_stage(P: Tensor, V: Tensor, prm: GRGParams, c: int, noise=None, tick=None):
     """Stages 1-5 on one frame (or a crop): cells, seeds, parallel growing, refinement merges,
     pixel borders. ``P (3,H,W)``, ``V (H,W)``. Returns labels ``(H,W)``, the model table, the
@@ -451,7 +458,7 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
             tm[name] = tm.get(name, 0.0) + (t1 - t0) * 1e3
             t0 = t1
 
-        L, models, noise, ns, sig_pad = plane_stage(points[b].detach(), valid[b, 0], prm, prm.cell, tick=tick)
+        L, models, noise, ns, sig_pad = plane_stage(points[b].detach(), valid[b, 0], prm, scaled_cell(prm.cell, H, W), tick=tick)
         nu = noise.scale
         zpix = points[b, 2].detach()
         sigp = sig_pad
