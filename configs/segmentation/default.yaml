@@ -3,7 +3,7 @@ alpha_th: 0.611      # rad; mean-normal angle criterion (6.53); source 0.611
 s_th: 0.873          # share of smooth border pairs for a merge (6.55); source 0.873 (printed as rad, read as share)
 d_th: 0.9            # cosine; smooth normal pair in the sequential reference (6.54); source: not given
 s_min: 150           # px; minimum segment size; source 150 (at 640x480)
-s_min_plane: 30      # px; minimum size of a plane verified by its residual (small clean faces); not in source
+s_min_plane: 150     # px; minimum size of a plane verified by its residual (lower it, e.g. 30, for clean scanners); source 150
 cell: 10             # px; block size at 640x480 (scaled with sqrt(pixel count), >= 4); CAPE 20, PEAC 10; not in source
 k_rms: 2.0           # noise multiples; plane test of a block / segment (RMS residual <= k_rms sigma_eff)
 k_px: 3.0            # noise multiples; pixel-to-model distance for growing / borders

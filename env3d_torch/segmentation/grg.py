@@ -50,7 +50,7 @@ class GRGParams:
     s_th: float = 0.873
     d_th: float = 0.9
     s_min: int = 150
-    s_min_plane: int = 30
+    s_min_plane: int = 150
     cell: int = 10
     k_rms: float = 2.0
     k_px: float = 3.0
