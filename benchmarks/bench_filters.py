@@ -238,6 +238,32 @@ def main(argv=None) -> int:
           ["what", "B", "ms_total", "ms_per_frame", "min_per_frame", "cpu_per_frame"])
     out["batches"] = rows3
 
+    # interleaved: one batched call vs the same B frames one by one, alternating, so that both
+    # see the same machine load (the sequential table above is biased by load changes)
+    def interleave(batched, singles, n):
+        wb, ws, cb, cs = [], [], [], []
+        for _ in range(n):
+            for fn, w, c in ((batched, wb, cb), (singles, ws, cs)):
+                c0, t0 = time.process_time(), time.perf_counter()
+                fn()
+                w.append(time.perf_counter() - t0)
+                c.append(time.process_time() - c0)
+        return wb, ws, cb, cs
+
+    rows4 = []
+    for what, B, batched, singles, n in (
+        ("tof cascade 204x204", 8, lambda: filter_depth(fr, "tof"), lambda: [filter_depth(fr[i], "tof") for i in range(8)], 5 * R),
+        ("speckle 640x480", 8, lambda: speckle_filter(d8, K8), lambda: [speckle_filter(d8[i:i + 1], K8[i:i + 1]) for i in range(8)], 2 * R),
+    ):
+        batched(), singles()
+        wb, ws, cb, cs = interleave(batched, singles, n)
+        rows4.append({"what": what, "B": B,
+                      "batched_med": 1e3 * statistics.median(wb) / B, "one_by_one_med": 1e3 * statistics.median(ws) / B,
+                      "batched_cpu": 1e3 * min(cb) / B, "one_by_one_cpu": 1e3 * min(cs) / B})
+    table("batch of 8 vs the same 8 frames one by one, interleaved: ms per frame (wall median; min CPU)", rows4,
+          ["what", "B", "batched_med", "one_by_one_med", "batched_cpu", "one_by_one_cpu"])
+    out["batch_vs_single_interleaved"] = rows4
+
     p = pathlib.Path(args.out)
     p.parent.mkdir(parents=True, exist_ok=True)
     p.write_text(json.dumps(out, indent=1))
