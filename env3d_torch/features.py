@@ -14,6 +14,10 @@ step is a vectorised torch op, batched over ``(B, ., H, W)``.
   -> ``r_min``, ``r_max`` (metres, capped at ``plane_radius``).
 - :func:`fpfh` (Algorithm 7): Darboux-frame angles, 3 x 11 bins, SPFH + weighted neighbour SPFHs.
 - :func:`classify_points`: thresholds of Table 6.4 -> :class:`~env3d_torch.types.SurfaceClass`.
+
+Every public function takes ``num_threads`` (default 1): torch's intra-op threads during the call,
+restored afterwards (``None`` leaves the setting). On the shared development CPU even tiny ops took
+~15 ms with two threads (a descheduled OpenMP worker stalls each op) and microseconds with one.
 """
 from __future__ import annotations
 
@@ -161,6 +165,7 @@ def principal_curvatures(
     pixel_step: int | None = None,
     max_pixel_radius: int = 12,
     min_neighbors: int = 3,
+    num_threads: int | None = 1,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Principal curvatures (Algorithm 6, 6.35-6.38).
 
@@ -177,34 +182,35 @@ def principal_curvatures(
         projected normals, dimensionless), ``direction`` ``(B,3,H,W)`` unit direction of max
         curvature, ``ok`` ``(B,1,H,W)`` bool. Zeros where not ok. Differentiable.
     """
-    valid = _check_inputs(points, normals, valid)
-    r_f = check_positive(r_f, "r_f")
-    offs, R = feature_mask(points, valid, r_f, _fx(K), pixel_radius, pixel_step, max_pixel_radius)
-    B, _, H, W = points.shape
-    n = normals
-    cnt = valid.to(points.dtype)  # the point itself: m = (I - n n^T) n = 0
-    s1 = torch.zeros_like(points)
-    s2 = points.new_zeros(B, 6, H, W)
-    for _, _, q, m, d, g in _neighbors(points, normals, valid, offs, R, r_f):
-        proj = m - _dot(n, m) * n
-        proj = torch.where(g, proj, 0.0)
-        cnt = cnt + g.to(points.dtype)
-        s1 = s1 + proj
-        x, y, z = proj[:, 0], proj[:, 1], proj[:, 2]
-        s2 = s2 + torch.stack([x * x, y * y, z * z, x * y, x * z, y * z], 1)
-    ok = valid & (cnt >= min_neighbors + 1)
-    c = cnt.clamp_min(1)
-    mu = s1 / c
-    C = s2 / c - torch.stack([mu[:, 0] ** 2, mu[:, 1] ** 2, mu[:, 2] ** 2, mu[:, 0] * mu[:, 1], mu[:, 0] * mu[:, 2], mu[:, 1] * mu[:, 2]], 1)
-    dummy = torch.tensor([3.0, 2.0, 1.0, 0.0, 0.0, 0.0], dtype=C.dtype, device=C.device).view(1, 6, 1, 1)
-    C = torch.where(ok, C, dummy)
-    Cl = C.permute(0, 2, 3, 1)
-    lam, _ = sym3_eig(Cl)
-    d1 = _eigvec(Cl, lam[..., 0]).permute(0, 3, 1, 2)
-    zero = torch.zeros((), dtype=points.dtype, device=points.device)
-    c_max = torch.where(ok, lam[..., 0].unsqueeze(1).clamp_min(0), zero)
-    c_min = torch.where(ok, lam[..., 1].unsqueeze(1).clamp_min(0), zero)
-    return c_max, c_min, torch.where(ok, d1, zero), ok
+    with _threads(num_threads):
+        valid = _check_inputs(points, normals, valid)
+        r_f = check_positive(r_f, "r_f")
+        offs, R = feature_mask(points, valid, r_f, _fx(K), pixel_radius, pixel_step, max_pixel_radius)
+        B, _, H, W = points.shape
+        n = normals
+        cnt = valid.to(points.dtype)  # the point itself: m = (I - n n^T) n = 0
+        s1 = torch.zeros_like(points)
+        s2 = points.new_zeros(B, 6, H, W)
+        for _, _, q, m, d, g in _neighbors(points, normals, valid, offs, R, r_f):
+            proj = m - _dot(n, m) * n
+            proj = torch.where(g, proj, 0.0)
+            cnt = cnt + g.to(points.dtype)
+            s1 = s1 + proj
+            x, y, z = proj[:, 0], proj[:, 1], proj[:, 2]
+            s2 = s2 + torch.stack([x * x, y * y, z * z, x * y, x * z, y * z], 1)
+        ok = valid & (cnt >= min_neighbors + 1)
+        c = cnt.clamp_min(1)
+        mu = s1 / c
+        C = s2 / c - torch.stack([mu[:, 0] ** 2, mu[:, 1] ** 2, mu[:, 2] ** 2, mu[:, 0] * mu[:, 1], mu[:, 0] * mu[:, 2], mu[:, 1] * mu[:, 2]], 1)
+        dummy = torch.tensor([3.0, 2.0, 1.0, 0.0, 0.0, 0.0], dtype=C.dtype, device=C.device).view(1, 6, 1, 1)
+        C = torch.where(ok, C, dummy)
+        Cl = C.permute(0, 2, 3, 1)
+        lam, _ = sym3_eig(Cl)
+        d1 = _eigvec(Cl, lam[..., 0]).permute(0, 3, 1, 2)
+        zero = torch.zeros((), dtype=points.dtype, device=points.device)
+        c_max = torch.where(ok, lam[..., 0].unsqueeze(1).clamp_min(0), zero)
+        c_min = torch.where(ok, lam[..., 1].unsqueeze(1).clamp_min(0), zero)
+        return c_max, c_min, torch.where(ok, d1, zero), ok
 
 
 # --------------------------------------------------------------------------- RSD
@@ -220,6 +226,7 @@ def rsd(
     pixel_step: int | None = None,
     max_pixel_radius: int = 12,
     min_neighbors: int = 3,
+    num_threads: int | None = 1,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Radius-based surface descriptor (Algorithm 5, 6.32-6.34).
 
@@ -240,41 +247,42 @@ def rsd(
         ``r_min``, ``r_max`` ``(B, 1, H, W)`` metres (``plane_radius`` where flat, 0 where not
         ok) and ``ok`` ``(B, 1, H, W)``.
     """
-    valid = _check_inputs(points, normals, valid)
-    r_f = check_positive(r_f, "r_f")
-    n_bins = check_int(n_bins, "n_bins", 1)
-    plane_radius = check_positive(plane_radius, "plane_radius")
-    offs, R = feature_mask(points, valid, r_f, _fx(K), pixel_radius, pixel_step, max_pixel_radius)
-    B, _, H, W = points.shape
-    big = torch.full((B, n_bins, H, W), 10.0, dtype=points.dtype, device=points.device)
-    amin = big
-    amax = torch.full_like(big, -1.0)
-    cnt = torch.zeros_like(points[:, :1])
-    bins = torch.arange(n_bins, device=points.device).view(1, -1, 1, 1)
-    for _, _, q, m, d, g in _neighbors(points, normals, valid, offs, R, r_f):
-        c = _dot(normals, m).clamp(-1 + 1e-7, 1 - 1e-7)
-        alpha = torch.acos(c)
-        dist = (d * d).sum(1, keepdim=True).clamp_min(1e-30).sqrt()
-        b = (dist * (n_bins / r_f)).floor().long().clamp(0, n_bins - 1)
-        hit = g & (b == bins)  # (B, n_bins, H, W)
-        amin = torch.where(hit, torch.minimum(amin, alpha), amin)
-        amax = torch.where(hit, torch.maximum(amax, alpha), amax)
-        cnt = cnt + g.to(points.dtype)
-    occ = amax >= 0
-    dm = (bins.to(points.dtype) + 0.5) * (r_f / n_bins)
-    zero = torch.zeros((), dtype=points.dtype, device=points.device)
+    with _threads(num_threads):
+        valid = _check_inputs(points, normals, valid)
+        r_f = check_positive(r_f, "r_f")
+        n_bins = check_int(n_bins, "n_bins", 1)
+        plane_radius = check_positive(plane_radius, "plane_radius")
+        offs, R = feature_mask(points, valid, r_f, _fx(K), pixel_radius, pixel_step, max_pixel_radius)
+        B, _, H, W = points.shape
+        big = torch.full((B, n_bins, H, W), 10.0, dtype=points.dtype, device=points.device)
+        amin = big
+        amax = torch.full_like(big, -1.0)
+        cnt = torch.zeros_like(points[:, :1])
+        bins = torch.arange(n_bins, device=points.device).view(1, -1, 1, 1)
+        for _, _, q, m, d, g in _neighbors(points, normals, valid, offs, R, r_f):
+            c = _dot(normals, m).clamp(-1 + 1e-7, 1 - 1e-7)
+            alpha = torch.acos(c)
+            dist = (d * d).sum(1, keepdim=True).clamp_min(1e-30).sqrt()
+            b = (dist * (n_bins / r_f)).floor().long().clamp(0, n_bins - 1)
+            hit = g & (b == bins)  # (B, n_bins, H, W)
+            amin = torch.where(hit, torch.minimum(amin, alpha), amin)
+            amax = torch.where(hit, torch.maximum(amax, alpha), amax)
+            cnt = cnt + g.to(points.dtype)
+        occ = amax >= 0
+        dm = (bins.to(points.dtype) + 0.5) * (r_f / n_bins)
+        zero = torch.zeros((), dtype=points.dtype, device=points.device)
 
-    def radius(a):
-        a = torch.where(occ, a, zero)
-        num = (dm * a).sum(1, keepdim=True)
-        den = (a * a).sum(1, keepdim=True)
-        r = torch.where(den > 0, num / torch.where(den > 0, den, torch.ones_like(den)), torch.full_like(den, plane_radius))
-        return r.clamp(max=plane_radius)
+        def radius(a):
+            a = torch.where(occ, a, zero)
+            num = (dm * a).sum(1, keepdim=True)
+            den = (a * a).sum(1, keepdim=True)
+            r = torch.where(den > 0, num / torch.where(den > 0, den, torch.ones_like(den)), torch.full_like(den, plane_radius))
+            return r.clamp(max=plane_radius)
 
-    ok = valid & (cnt >= min_neighbors)
-    r_min = torch.where(ok, radius(amax), zero)
-    r_max = torch.where(ok, radius(amin), zero)
-    return r_min, r_max, ok
+        ok = valid & (cnt >= min_neighbors)
+        r_min = torch.where(ok, radius(amax), zero)
+        r_max = torch.where(ok, radius(amin), zero)
+        return r_min, r_max, ok
 
 
 # --------------------------------------------------------------------------- FPFH
@@ -310,6 +318,7 @@ def fpfh(
     max_pixel_radius: int = 12,
     weight_power: int = 1,
     normalize: bool = False,
+    num_threads: int | None = 1,
 ) -> tuple[Tensor, Tensor]:
     """Fast point feature histograms (Algorithm 7, 6.39-6.46): ``(B, 33, H, W)`` and ``ok``.
 
@@ -320,45 +329,46 @@ def fpfh(
     Open3D's ``compute_fpfh_feature`` convention (used by the tests as the reference).
     Histograms are counts (no gradient).
     """
-    valid = _check_inputs(points, normals, valid)
-    r_f = check_positive(r_f, "r_f")
-    weight_power = check_int(weight_power, "weight_power", 0)
-    offs, R = feature_mask(points, valid, r_f, _fx(K), pixel_radius, pixel_step, max_pixel_radius)
-    B, _, H, W = points.shape
-    with torch.no_grad():
-        P, N = points.detach(), normals.detach()
-        spfh = P.new_zeros(B, 33, H, W)
-        cnt = P.new_zeros(B, 1, H, W)
-        gates = []
-        for _, _, q, m, d, g in _neighbors(P, N, valid, offs, R, r_f):
-            f0, f1, f2 = _pair_features(P, N, q, m)
-            i0 = (11 * (f0 + math.pi) / (2 * math.pi)).floor().clamp(0, 10).long()
-            i1 = (11 * (f1 + 1) * 0.5).floor().clamp(0, 10).long() + 11
-            i2 = (11 * (f2 + 1) * 0.5).floor().clamp(0, 10).long() + 22
-            gf = g.to(P.dtype)
-            for idx in (i0, i1, i2):
-                spfh.scatter_add_(1, idx, gf)
-            cnt += gf
-            gates.append(g)
-        spfh = spfh * torch.where(cnt > 0, 100.0 / cnt.clamp_min(1), torch.zeros_like(cnt))
-        Sp = pad_image(spfh, R)
-        acc = torch.zeros_like(spfh)
-        Pp = pad_image(P, R)
-        for (du, dv), g in zip(offs, gates):
-            d = shifted(Pp, R, du, dv, H, W) - P
-            dist = (d * d).sum(1, keepdim=True)
-            w = dist.clamp_min(1e-30) ** (weight_power / 2.0)
-            acc += torch.where(g & (dist > 0), shifted(Sp, R, du, dv, H, W) / w, 0.0)
-        if normalize:
-            blocks = acc.view(B, 3, 11, H, W)
-            s = blocks.sum(2, keepdim=True)
-            acc = (blocks * torch.where(s > 0, 100.0 / s.clamp_min(1e-30), torch.zeros_like(s))).view(B, 33, H, W)
-        else:
-            acc = acc / cnt.clamp_min(1)
-        out = spfh + acc
-        ok = valid & (cnt > 0)
-        out = torch.where(ok, out, 0.0)
-    return out, ok
+    with _threads(num_threads):
+        valid = _check_inputs(points, normals, valid)
+        r_f = check_positive(r_f, "r_f")
+        weight_power = check_int(weight_power, "weight_power", 0)
+        offs, R = feature_mask(points, valid, r_f, _fx(K), pixel_radius, pixel_step, max_pixel_radius)
+        B, _, H, W = points.shape
+        with torch.no_grad():
+            P, N = points.detach(), normals.detach()
+            spfh = P.new_zeros(B, 33, H, W)
+            cnt = P.new_zeros(B, 1, H, W)
+            gates = []
+            for _, _, q, m, d, g in _neighbors(P, N, valid, offs, R, r_f):
+                f0, f1, f2 = _pair_features(P, N, q, m)
+                i0 = (11 * (f0 + math.pi) / (2 * math.pi)).floor().clamp(0, 10).long()
+                i1 = (11 * (f1 + 1) * 0.5).floor().clamp(0, 10).long() + 11
+                i2 = (11 * (f2 + 1) * 0.5).floor().clamp(0, 10).long() + 22
+                gf = g.to(P.dtype)
+                for idx in (i0, i1, i2):
+                    spfh.scatter_add_(1, idx, gf)
+                cnt += gf
+                gates.append(g)
+            spfh = spfh * torch.where(cnt > 0, 100.0 / cnt.clamp_min(1), torch.zeros_like(cnt))
+            Sp = pad_image(spfh, R)
+            acc = torch.zeros_like(spfh)
+            Pp = pad_image(P, R)
+            for (du, dv), g in zip(offs, gates):
+                d = shifted(Pp, R, du, dv, H, W) - P
+                dist = (d * d).sum(1, keepdim=True)
+                w = dist.clamp_min(1e-30) ** (weight_power / 2.0)
+                acc += torch.where(g & (dist > 0), shifted(Sp, R, du, dv, H, W) / w, 0.0)
+            if normalize:
+                blocks = acc.view(B, 3, 11, H, W)
+                s = blocks.sum(2, keepdim=True)
+                acc = (blocks * torch.where(s > 0, 100.0 / s.clamp_min(1e-30), torch.zeros_like(s))).view(B, 33, H, W)
+            else:
+                acc = acc / cnt.clamp_min(1)
+            out = spfh + acc
+            ok = valid & (cnt > 0)
+            out = torch.where(ok, out, 0.0)
+        return out, ok
 
 
 # --------------------------------------------------------------------------- classification
@@ -446,14 +456,14 @@ def classify_points(
             rpx = int(min(12, max(1, round(params["r_n"] * float(K[:, 0, 0].max()) / max(zmed, 1e-6)))))
             step = max(1, math.ceil(rpx / 4))
             rpx = (rpx // step) * step
-            normals, nv = normals_nnb(points, v0, radius=rpx, s_f=step, s_p=step, K=K)
+            normals, nv = normals_nnb(points, v0, radius=rpx, s_f=step, s_p=step, K=K, num_threads=None)
             v0 = v0 & nv
         if method == "pc":
-            c_max, c_min, _, ok = principal_curvatures(points, normals, v0, r_f=params["r_f"], K=K, **mask_kw)
+            c_max, c_min, _, ok = principal_curvatures(points, normals, v0, r_f=params["r_f"], K=K, num_threads=None, **mask_kw)
             ratio = c_max / c_min.clamp_min(1e-12)
             lab = _classify(c_max, ratio, ok, params["c_min_low"], params["c_min_high"], params["x_cy_s"], params["x_e_co"], False)
         else:
-            r_min, r_max, ok = rsd(points, normals, v0, r_f=params["r_f"], K=K, **mask_kw)
+            r_min, r_max, ok = rsd(points, normals, v0, r_f=params["r_f"], K=K, num_threads=None, **mask_kw)
             ratio = r_max / r_min.clamp_min(1e-12)
             lab = _classify(r_min, ratio, ok, params["r_min_low"], params["r_min_high"], params["x_cy_s"], params["x_e_co"], True)
     return lab[:, 0]

@@ -13,6 +13,7 @@ Offsets are ``(du, dv)``: ``du`` along image columns (u, x right), ``dv`` along 
 """
 from __future__ import annotations
 
+import contextlib
 from functools import lru_cache
 
 import torch
@@ -70,6 +71,24 @@ def shifted(xp: Tensor, r: int, du: int, dv: int, H: int, W: int) -> Tensor:
     return xp[..., r + dv : r + dv + H, r + du : r + du + W]
 
 
+@contextlib.contextmanager
+def _threads(n: int | None):
+    """Temporarily set torch's intra-op threads (``None``: leave as is)."""
+    if n is None:
+        yield
+        return
+    n = check_int(n, "num_threads", 1)
+    old = torch.get_num_threads()
+    if old == n:
+        yield
+        return
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
 def _check_valid(valid, points: Tensor) -> Tensor:
     B, _, H, W = points.shape
     if valid is None:
@@ -88,6 +107,7 @@ def ordered_neighbors(
     s_f: int = 1,
     s_p: int = 1,
     z_th: float = 0.05,
+    num_threads: int | None = 1,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Gather the ordered neighbourhood of every pixel (Algorithm 1).
 
@@ -99,6 +119,7 @@ def ordered_neighbors(
         s_p: point step in pixels along a frame.
         z_th: depth gate in metres: neighbour ``q`` of ``p`` is kept only if
             ``|z_q - z_p| < z_th``.
+        num_threads: torch threads during the call (restored afterwards; ``None``: leave as is).
 
     Returns:
         ``offsets`` ``(K, 2)`` int64 ``(du, dv)``; ``values`` ``(B, K, 3, H, W)`` neighbour points
@@ -106,19 +127,20 @@ def ordered_neighbors(
         passes the depth gate and the query pixel itself is valid.
         ``values`` keeps the autograd graph to ``points``.
     """
-    check_points(points)
-    valid = _check_valid(valid, points)
-    z_th = check_positive(z_th, "z_th")
-    offs = search_mask(radius, s_f, s_p)
-    B, _, H, W = points.shape
-    r = int(radius)
-    Pp = pad_image(points, r)
-    Vp = pad_image(valid, r)
-    z = points[:, 2:3]
-    vals, nv = [], []
-    for du, dv in offs.tolist():
-        q = shifted(Pp, r, du, dv, H, W)
-        g = shifted(Vp, r, du, dv, H, W) & valid & ((q[:, 2:3] - z).abs() < z_th)
-        vals.append(q)
-        nv.append(g)
-    return offs.to(points.device), torch.stack(vals, 1), torch.stack(nv, 1)
+    with _threads(num_threads):
+        check_points(points)
+        valid = _check_valid(valid, points)
+        z_th = check_positive(z_th, "z_th")
+        offs = search_mask(radius, s_f, s_p)
+        B, _, H, W = points.shape
+        r = int(radius)
+        Pp = pad_image(points, r)
+        Vp = pad_image(valid, r)
+        z = points[:, 2:3]
+        vals, nv = [], []
+        for du, dv in offs.tolist():
+            q = shifted(Pp, r, du, dv, H, W)
+            g = shifted(Vp, r, du, dv, H, W) & valid & ((q[:, 2:3] - z).abs() < z_th)
+            vals.append(q)
+            nv.append(g)
+        return offs.to(points.device), torch.stack(vals, 1), torch.stack(nv, 1)

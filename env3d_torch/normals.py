@@ -22,6 +22,10 @@ NNB (eq. 6.1, with the pairing of SPEC 4.2's note)
     pixels, almost all of a frame), ``U`` and ``V`` are separable ramp x box filters (for
     ``s_f == s_p``), computed with strided shifts; the remaining pixels are evaluated exactly by
     gathers.
+
+Every public function takes ``num_threads`` (default 1): torch's intra-op threads during the call,
+restored afterwards (``None`` leaves the setting). These passes are memory-bound; on the shared
+development CPU a second OpenMP thread that gets descheduled made every pass wait (5-20x slower).
 """
 from __future__ import annotations
 
@@ -37,7 +41,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ._checks import check_K, check_int, check_points, check_positive
-from .neighborhood import _check_valid, pad_image, search_mask, shifted
+from .neighborhood import _check_valid, _threads, pad_image, search_mask, shifted
 
 __all__ = ["normals", "normals_nnb", "normals_integral", "normals_pca", "orient_towards_camera", "METHODS"]
 
@@ -448,6 +452,7 @@ def normals_nnb(
     z_th: float = 0.05,
     K: Tensor | None = None,
     exact: bool = False,
+    num_threads: int | None = 1,
 ) -> tuple[Tensor, Tensor]:
     """NNB normals: consistently paired, area-weighted sum of neighbour cross products (eq. 6.1).
 
@@ -470,28 +475,29 @@ def normals_nnb(
         ``normals`` ``(B, 3, H, W)`` unit, towards the camera, 0 where undefined; ``valid``
         ``(B, 1, H, W)`` bool.
     """
-    valid = _check_common(points, valid)
-    offs_t = search_mask(radius, s_f, s_p)
-    z_th = check_positive(z_th, "z_th")
-    r = int(radius)
-    offs = [tuple(o) for o in offs_t.tolist()]
-    B, _, H, W = points.shape
-    if B * H * W == 0:
-        return torch.zeros_like(points), valid.clone()
-    offs_t = offs_t.to(points.device)
-    if K is not None and not exact:
-        check_K(K, "K", B)
-        if bool((K[:, 0, 1] != 0).any()):
-            K = None  # skewed camera: rays are not axis-aligned affine; use the generic path
-    if exact:
-        U, V, ok = _nnb_dense(points, valid, offs, r, z_th)
-        N = _cross(U, V)
-    elif K is not None:
-        return _nnb_pinhole(points[:, 2:3], valid, K, offs, offs_t, r, int(s_f), int(s_p), z_th)
-    else:
-        U, V, ok = _nnb_generic(points, valid, offs, offs_t, r, int(s_f), int(s_p), z_th)
-        N = _cross(U, V)
-    return _finish(N, points, valid & ok)
+    with _threads(num_threads):
+        valid = _check_common(points, valid)
+        offs_t = search_mask(radius, s_f, s_p)
+        z_th = check_positive(z_th, "z_th")
+        r = int(radius)
+        offs = [tuple(o) for o in offs_t.tolist()]
+        B, _, H, W = points.shape
+        if B * H * W == 0:
+            return torch.zeros_like(points), valid.clone()
+        offs_t = offs_t.to(points.device)
+        if K is not None and not exact:
+            check_K(K, "K", B)
+            if bool((K[:, 0, 1] != 0).any()):
+                K = None  # skewed camera: rays are not axis-aligned affine; use the generic path
+        if exact:
+            U, V, ok = _nnb_dense(points, valid, offs, r, z_th)
+            N = _cross(U, V)
+        elif K is not None:
+            return _nnb_pinhole(points[:, 2:3], valid, K, offs, offs_t, r, int(s_f), int(s_p), z_th)
+        else:
+            U, V, ok = _nnb_generic(points, valid, offs, offs_t, r, int(s_f), int(s_p), z_th)
+            N = _cross(U, V)
+        return _finish(N, points, valid & ok)
 
 
 def _nnb_depth(depth: Tensor, valid: Tensor, K: Tensor, radius: int = 3, s_f: int = 1, s_p: int = 1,
@@ -542,6 +548,7 @@ def normals_integral(
     valid: Tensor | None = None,
     window: int = 7,
     depth_change_factor: float = 0.02,
+    num_threads: int | None = 1,
 ) -> tuple[Tensor, Tensor]:
     """Integral-image normals (NIB, Holz et al. 2012, "average 3-D gradient").
 
@@ -562,44 +569,45 @@ def normals_integral(
     Returns:
         ``(normals (B,3,H,W), valid (B,1,H,W))``.
     """
-    valid = _check_common(points, valid)
-    window = check_int(window, "window", 3)
-    if window % 2 == 0:
-        raise ValueError(f"window must be odd, got {window}")
-    f = check_positive(depth_change_factor, "depth_change_factor")
-    B, _, H, W = points.shape
-    h = window // 2
-    R = 2 * h  # support half size
-    if H <= 2 * R or W <= 2 * R or B * H * W == 0:
-        return torch.zeros_like(points), torch.zeros_like(valid)
-    z = points[:, 2:3]
-    with torch.no_grad():
-        zd = z.detach()
-        jump = torch.zeros_like(valid)
-        dzu = (zd[..., :, 1:] - zd[..., :, :-1]).abs() > f * zd[..., :, :-1]
-        dzv = (zd[..., 1:, :] - zd[..., :-1, :]).abs() > f * zd[..., :-1, :]
-        jump[..., :, :-1] |= dzu
-        jump[..., :-1, :] |= dzv
-        bad = (~valid) | jump
-        Ib = _integral(pad_image(bad.to(points.dtype), R, 1.0))
-        nbad = _box_sum(Ib, R, H, W)
-        ok = valid & (nbad < 0.5)
-        ok[..., :R, :] = False
-        ok[..., H - R :, :] = False
-        ok[..., :, :R] = False
-        ok[..., :, W - R :] = False
-    Pm = torch.where(valid, points, 0.0)
-    Ip = _integral(pad_image(Pm, h + h))  # pad by R so shifted boxes stay in range
-    # box sums centred at every pixel of the R-padded grid window [h, h + H + 2h)
-    k = 2 * h + 1
-    Hs, Ws = H + 2 * h, W + 2 * h
-    S = (Ip[..., k : k + Hs, k : k + Ws] - Ip[..., 0:Hs, k : k + Ws] - Ip[..., k : k + Hs, 0:Ws] + Ip[..., 0:Hs, 0:Ws])
-    S = S.to(points.dtype) / float(k * k)  # (B,3,H+2h,W+2h): smoothed point at (v-h+..)
-    # S[..., i, j] is the box mean centred at original pixel (i - h, j - h)
-    tu = S[..., h : h + H, 2 * h : 2 * h + W] - S[..., h : h + H, 0:W]
-    tv = S[..., 2 * h : 2 * h + H, h : h + W] - S[..., 0:H, h : h + W]
-    N = _cross(tu, tv)
-    return _finish(N, points, ok, 1e-12 * (tu * tu).sum(1, keepdim=True) * (tv * tv).sum(1, keepdim=True))
+    with _threads(num_threads):
+        valid = _check_common(points, valid)
+        window = check_int(window, "window", 3)
+        if window % 2 == 0:
+            raise ValueError(f"window must be odd, got {window}")
+        f = check_positive(depth_change_factor, "depth_change_factor")
+        B, _, H, W = points.shape
+        h = window // 2
+        R = 2 * h  # support half size
+        if H <= 2 * R or W <= 2 * R or B * H * W == 0:
+            return torch.zeros_like(points), torch.zeros_like(valid)
+        z = points[:, 2:3]
+        with torch.no_grad():
+            zd = z.detach()
+            jump = torch.zeros_like(valid)
+            dzu = (zd[..., :, 1:] - zd[..., :, :-1]).abs() > f * zd[..., :, :-1]
+            dzv = (zd[..., 1:, :] - zd[..., :-1, :]).abs() > f * zd[..., :-1, :]
+            jump[..., :, :-1] |= dzu
+            jump[..., :-1, :] |= dzv
+            bad = (~valid) | jump
+            Ib = _integral(pad_image(bad.to(points.dtype), R, 1.0))
+            nbad = _box_sum(Ib, R, H, W)
+            ok = valid & (nbad < 0.5)
+            ok[..., :R, :] = False
+            ok[..., H - R :, :] = False
+            ok[..., :, :R] = False
+            ok[..., :, W - R :] = False
+        Pm = torch.where(valid, points, 0.0)
+        Ip = _integral(pad_image(Pm, h + h))  # pad by R so shifted boxes stay in range
+        # box sums centred at every pixel of the R-padded grid window [h, h + H + 2h)
+        k = 2 * h + 1
+        Hs, Ws = H + 2 * h, W + 2 * h
+        S = (Ip[..., k : k + Hs, k : k + Ws] - Ip[..., 0:Hs, k : k + Ws] - Ip[..., k : k + Hs, 0:Ws] + Ip[..., 0:Hs, 0:Ws])
+        S = S.to(points.dtype) / float(k * k)  # (B,3,H+2h,W+2h): smoothed point at (v-h+..)
+        # S[..., i, j] is the box mean centred at original pixel (i - h, j - h)
+        tu = S[..., h : h + H, 2 * h : 2 * h + W] - S[..., h : h + H, 0:W]
+        tv = S[..., 2 * h : 2 * h + H, h : h + W] - S[..., 0:H, h : h + W]
+        N = _cross(tu, tv)
+        return _finish(N, points, ok, 1e-12 * (tu * tu).sum(1, keepdim=True) * (tv * tv).sum(1, keepdim=True))
 
 
 # --------------------------------------------------------------------------- PCA
@@ -658,6 +666,7 @@ def normals_pca(
     z_th: float = 0.05,
     min_neighbors: int = 3,
     return_curvature: bool = False,
+    num_threads: int | None = 1,
 ) -> tuple[Tensor, Tensor] | tuple[Tensor, Tensor, Tensor]:
     """PCA normals (NPCA, 4.14-4.16) over the ordered, depth-gated neighbourhood incl. ``p``.
 
@@ -676,64 +685,47 @@ def normals_pca(
     Returns:
         ``(normals, valid)`` or ``(normals, valid, curvature)``.
     """
-    valid = _check_common(points, valid)
-    offs = search_mask(radius, s_f, s_p).tolist()
-    z_th = check_positive(z_th, "z_th")
-    min_neighbors = check_int(min_neighbors, "min_neighbors", 2)
-    r = int(radius)
-    B, _, H, W = points.shape
-    Pp = pad_image(points, r)
-    Vp = pad_image(valid, r)
-    z = points[:, 2:3]
-    cnt = torch.ones_like(z)
-    s1 = torch.zeros_like(points)
-    s2 = points.new_zeros(B, 6, H, W)
-    for du, dv in offs:
-        q = shifted(Pp, r, du, dv, H, W)
-        g = shifted(Vp, r, du, dv, H, W) & ((q[:, 2:3] - z).abs() < z_th)
-        d = torch.where(g, q - points, 0.0)
-        cnt = cnt + g.to(points.dtype)
-        s1 = s1 + d
-        dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
-        s2 = s2 + torch.stack([dx * dx, dy * dy, dz * dz, dx * dy, dx * dz, dy * dz], 1)
-    m = s1 / cnt
-    C = s2 / cnt
-    mx, my, mz = m[:, 0], m[:, 1], m[:, 2]
-    C = C - torch.stack([mx * mx, my * my, mz * mz, mx * my, mx * mz, my * mz], 1)
-    ok = valid & (cnt >= min_neighbors + 1)
-    # undefined pixels get a harmless matrix (distinct eigenvalues) so no NaN enters the graph
-    dummy = torch.tensor([3.0, 2.0, 1.0, 0.0, 0.0, 0.0], dtype=C.dtype, device=C.device).view(1, 6, 1, 1)
-    C = torch.where(ok, C, dummy)
-    lam, e3 = sym3_eig(C.permute(0, 2, 3, 1))
-    n, ok = _finish(e3.permute(0, 3, 1, 2), points, ok)
-    if not return_curvature:
-        return n, ok
-    tot = lam.sum(-1).unsqueeze(1)
-    l3 = lam[..., 2].unsqueeze(1).clamp_min(0)
-    curv = torch.where(ok & (tot > 0), l3 / torch.where(tot > 0, tot, torch.ones_like(tot)), 0.0)
-    return n, ok, curv
+    with _threads(num_threads):
+        valid = _check_common(points, valid)
+        offs = search_mask(radius, s_f, s_p).tolist()
+        z_th = check_positive(z_th, "z_th")
+        min_neighbors = check_int(min_neighbors, "min_neighbors", 2)
+        r = int(radius)
+        B, _, H, W = points.shape
+        Pp = pad_image(points, r)
+        Vp = pad_image(valid, r)
+        z = points[:, 2:3]
+        cnt = torch.ones_like(z)
+        s1 = torch.zeros_like(points)
+        s2 = points.new_zeros(B, 6, H, W)
+        for du, dv in offs:
+            q = shifted(Pp, r, du, dv, H, W)
+            g = shifted(Vp, r, du, dv, H, W) & ((q[:, 2:3] - z).abs() < z_th)
+            d = torch.where(g, q - points, 0.0)
+            cnt = cnt + g.to(points.dtype)
+            s1 = s1 + d
+            dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
+            s2 = s2 + torch.stack([dx * dx, dy * dy, dz * dz, dx * dy, dx * dz, dy * dz], 1)
+        m = s1 / cnt
+        C = s2 / cnt
+        mx, my, mz = m[:, 0], m[:, 1], m[:, 2]
+        C = C - torch.stack([mx * mx, my * my, mz * mz, mx * my, mx * mz, my * mz], 1)
+        ok = valid & (cnt >= min_neighbors + 1)
+        # undefined pixels get a harmless matrix (distinct eigenvalues) so no NaN enters the graph
+        dummy = torch.tensor([3.0, 2.0, 1.0, 0.0, 0.0, 0.0], dtype=C.dtype, device=C.device).view(1, 6, 1, 1)
+        C = torch.where(ok, C, dummy)
+        lam, e3 = sym3_eig(C.permute(0, 2, 3, 1))
+        n, ok = _finish(e3.permute(0, 3, 1, 2), points, ok)
+        if not return_curvature:
+            return n, ok
+        tot = lam.sum(-1).unsqueeze(1)
+        l3 = lam[..., 2].unsqueeze(1).clamp_min(0)
+        curv = torch.where(ok & (tot > 0), l3 / torch.where(tot > 0, tot, torch.ones_like(tot)), 0.0)
+        return n, ok, curv
 
 
 # --------------------------------------------------------------------------- entry point
 METHODS = {"nnb": normals_nnb, "integral": normals_integral, "pca": normals_pca}
-
-
-@contextlib.contextmanager
-def _threads(n: int | None):
-    """Temporarily set torch's intra-op threads (``None``: leave as is)."""
-    if n is None:
-        yield
-        return
-    n = check_int(n, "num_threads", 1)
-    old = torch.get_num_threads()
-    if old == n:
-        yield
-        return
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old)
 
 
 def normals(frames: Any, method: str = "nnb", num_threads: int | None = 1, **overrides) -> tuple[Tensor, Tensor]:
@@ -760,7 +752,7 @@ def normals(frames: Any, method: str = "nnb", num_threads: int | None = 1, **ove
     if not isinstance(method, str) or method not in METHODS:
         raise ValueError(f"method must be one of {sorted(METHODS)}, got {method!r}")
     fn = METHODS[method]
-    allowed = [p for p in inspect.signature(fn).parameters if p not in ("points", "valid", "return_curvature")]
+    allowed = [p for p in inspect.signature(fn).parameters if p not in ("points", "valid", "return_curvature", "num_threads")]
     for k in overrides:
         if k not in allowed:
             raise TypeError(f"normals(method={method!r}) got an unexpected keyword argument {k!r}; allowed: {allowed}")
@@ -781,7 +773,7 @@ def normals(frames: Any, method: str = "nnb", num_threads: int | None = 1, **ove
     if method == "nnb" and isinstance(frames, Frames):
         overrides.setdefault("K", frames.K)
     with _threads(num_threads):
-        out = fn(points, valid, **overrides)
+        out = fn(points, valid, num_threads=None, **overrides)
     return out[0], out[1]
 
 
