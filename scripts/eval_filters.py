@@ -159,6 +159,7 @@ def main(argv=None) -> int:
     valid = d > 0
     print(f"wall+speckle scene 640x480: {int(valid.sum())} points, {int(noise.sum())} noise ({noise.float().mean():.1%})")
     d_ths = [0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.75, 1.0]
+    speckle_filter(d, K), statistical_outlier_filter(d, K)  # warm-up (imports, ray-geometry cache)
     rows = []
     for dth in d_ths:
         t = time.perf_counter()
