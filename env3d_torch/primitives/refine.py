@@ -9,8 +9,12 @@ robust Levenberg-Marquardt steps (IRLS weights, Huber or Cauchy) on geometric re
 * cylinder ``||(I - a a^T)(x - o)|| - r`` with the axis ``a`` updated in its tangent plane,
   the origin moved perpendicular to the axis, and the radius (2 + 2 + 1 dof).
 
-Residuals are normalised by a per-point noise model (structured light: ``sigma ~ z^2``) times a
-robust per-segment scale (MAD of the normalised residuals each iteration, or a fixed ``scale``).
+By default (``cos_min``) both residuals are taken along the viewing rays, in depth units
+(observed depth minus the depth of the ray's intersection with the primitive): depth noise runs
+along the rays, and the orthogonal fit of a partially seen cylinder under such noise biases the
+radius low by 1-2 mm at Kinect noise levels. Residuals are normalised by a per-point noise model
+(structured light: ``sigma_z ~ z^2``) times a robust per-segment scale (MAD of the normalised
+residuals each iteration, capped at a multiple of the sensor's coefficient, or a fixed ``scale``).
 
 Modes: ``"unrolled"`` keeps every step in the autograd graph (refined parameters are
 differentiable w.r.t. depth and K through the unprojection); ``"implicit"`` solves without a graph

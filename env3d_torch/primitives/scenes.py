@@ -181,7 +181,6 @@ def point_normals(points: Tensor, valid: Tensor) -> Tensor:
     """Normals ``(B, 3, H, W)`` for the closed-form baseline: the project's ``env3d_torch.normals``
     when available, else central differences of box-filtered points."""
     try:
-        from ..normals import normals_nnb  # noqa: F401
         from .. import normals as _nm
 
         n, _ = _nm.normals(points)
