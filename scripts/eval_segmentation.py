@@ -138,17 +138,59 @@ def abw(root):
     return {str(T): dict(v, rate=v["correct"] / v["gt_regions"]) for T, v in tot.items()}, float(np.median(times))
 
 
+def overlays(out_dir: pathlib.Path) -> list:
+    """Qualitative PNGs: a TUM fr1/rpy frame and a PCL organized cloud, segments coloured by class
+    (planes blue-ish, cylinders green, other red; -1 black) over the depth image."""
+    import cv2
+    import env3d_torch
+
+    root = env3d_torch.data_root()
+    K = torch.tensor([[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]])
+    jobs = []
+    tum = sorted((root / "tum_fr1_rpy" / "depth").glob("*.png"))
+    if tum:
+        jobs.append(("seg_tum_fr1_rpy.png", env3d_torch.Frames.from_files([tum[min(200, len(tum) - 1)]],
+                     torch.tensor([[517.3, 0, 318.6], [0, 516.5, 255.3], [0, 0, 1]]), depth_scale=5000)))
+    pcd = root / "pcl_organized" / "table_scene_mug_stereo_textured.pcd"
+    if pcd.exists():
+        jobs.append(("seg_pcl_table_mug.png", env3d_torch.Frames.from_files([pcd], K)))
+    written = []
+    rng = np.random.default_rng(0)
+    for name, fr in jobs:
+        res = env3d_torch.segment(fr)[0]
+        L = res.labels.numpy()
+        d = fr.depth[0, 0].numpy()
+        g = np.clip(d / max(float(d.max()), 1e-6) * 255, 0, 255).astype(np.uint8)
+        img = np.stack([g, g, g], -1).astype(np.float32)
+        col = np.zeros((max(int(L.max()) + 1, 1), 3), np.float32)
+        for s_ in res.segments:
+            base = {"plane": (60, 120, 255), "cylinder": (40, 220, 40)}.get(str(s_.cls), (230, 40, 40))
+            col[s_.id] = np.clip(np.array(base) + rng.integers(-50, 50, 3), 0, 255)
+        m = L >= 0
+        img[m] = 0.35 * img[m] + 0.65 * col[L[m]]
+        out_dir.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(out_dir / name), img[..., ::-1].astype(np.uint8))
+        written.append({"file": str(out_dir / name), "segments": len(res.segments),
+                        "classes": {c: sum(str(s_.cls) == c for s_ in res.segments) for c in ("plane", "cylinder", "other")}})
+    return written
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--H", type=int, default=480)
     ap.add_argument("--W", type=int, default=640)
     ap.add_argument("--no-synthetic", action="store_true")
     ap.add_argument("--no-abw", action="store_true")
+    ap.add_argument("--overlays-only", action="store_true")
     ap.add_argument("--out", default=str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "eval_segmentation.json"))
     A = ap.parse_args()
     import env3d_torch
 
     out = {}
+    img_dir = pathlib.Path(__file__).resolve().parents[1] / "docs" / "img"
+    if A.overlays_only:
+        print(json.dumps(overlays(img_dir), indent=1))
+        return
     if not A.no_synthetic:
         rows, cls = synthetic(A.H, A.W)
         out["synthetic"] = rows
@@ -173,6 +215,7 @@ def main():
             print("published at T=0.8:", PUBLISHED_ABW_T08)
         else:
             print("ABW data missing, skipped")
+    out["overlays"] = overlays(img_dir)
     pathlib.Path(A.out).parent.mkdir(parents=True, exist_ok=True)
     pathlib.Path(A.out).write_text(json.dumps(out, indent=1, default=float))
 
