@@ -257,6 +257,26 @@ def _compose_unit(a, b, C, D, E, fx, fy, xu, yv, out: Tensor | None = None, keep
     return n1 * inv, n2 * inv, nz * inv, m
 
 
+_POOL: list = []
+
+
+def _strip_pool():
+    """Opt-in worker threads for the NNB strips (env ``ENV3D_NORMALS_WORKERS``, default 1 = off).
+    Each worker runs single-threaded torch ops on its own strips, so a worker that gets descheduled
+    does not stall the others (unlike an OpenMP team). On the loaded 2-core development VM one
+    worker was fastest (33.9 vs 37.1 ms with 2); try 2 on an idle multi-core machine."""
+    import os
+
+    n = int(os.environ.get("ENV3D_NORMALS_WORKERS", 1))
+    if n <= 1:
+        return None
+    if not _POOL or _POOL[0][0] != n:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL[:] = [(n, ThreadPoolExecutor(max_workers=n, thread_name_prefix="env3d-nnb"))]
+    return _POOL[0][1]
+
+
 def _nnb_pinhole(z: Tensor, valid: Tensor, K: Tensor, offs, offs_t: Tensor, r: int, s_f: int, s_p: int, z_th: float,
                  strip_rows: int | None = None):
     """Unit NNB normals from depth with pinhole intrinsics (single-channel filters).
@@ -289,20 +309,30 @@ def _nnb_pinhole(z: Tensor, valid: Tensor, K: Tensor, offs, offs_t: Tensor, r: i
     if s_f == s_p:
         Zp = pad_image(z, rr)
         h = strip_rows or 64
-        # strips of h rows of one frame at a time: the intermediates stay in the CPU cache
-        for i in range(B):
+
+        def strip(task):
+            i, y0 = task
             bs = slice(i, i + 1)
-            for y0 in range(0, H, h):
-                hh = min(h, H - y0)
-                rows = slice(y0, y0 + hh)
-                a, b, C, D, E = _sep_moments(Zp[bs, :, y0 : y0 + hh + 2 * rr, :], rr, s_f, hh, W)
-                args = (a, b, C, D, E, fx[bs], fy[bs], xu[bs] if xu.shape[0] > 1 else xu, yv[bs, :, rows, :])
-                if grad:
-                    n1, n2, n3, m = _compose_unit(*args, keep=clean[bs, :, rows, :])
-                    N[bs, :, rows, :] = torch.cat([n1, n2, n3], 1)
-                else:
-                    _, _, _, m = _compose_unit(*args, out=N[bs, :, rows, :], keep=clean[bs, :, rows, :])
-                ok[bs, :, rows, :] = m
+            hh = min(h, H - y0)
+            rows = slice(y0, y0 + hh)
+            a, b, C, D, E = _sep_moments(Zp[bs, :, y0 : y0 + hh + 2 * rr, :], rr, s_f, hh, W)
+            args = (a, b, C, D, E, fx[bs], fy[bs], xu[bs] if xu.shape[0] > 1 else xu, yv[bs, :, rows, :])
+            if grad:
+                n1, n2, n3, m = _compose_unit(*args, keep=clean[bs, :, rows, :])
+                N[bs, :, rows, :] = torch.cat([n1, n2, n3], 1)
+            else:
+                _, _, _, m = _compose_unit(*args, out=N[bs, :, rows, :], keep=clean[bs, :, rows, :])
+            ok[bs, :, rows, :] = m
+
+        # strips of h rows of one frame at a time: the intermediates stay in the CPU cache; without
+        # autograd they run on worker threads (disjoint outputs, torch ops release the GIL)
+        tasks = [(i, y0) for i in range(B) for y0 in range(0, H, h)]
+        pool = _strip_pool() if not grad and len(tasks) > 1 else None
+        if pool is None:
+            for t in tasks:
+                strip(t)
+        else:
+            list(pool.map(strip, tasks))
     else:
         Zp = pad_image(z, r)
         a = torch.zeros_like(z)
