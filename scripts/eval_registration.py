@@ -88,11 +88,14 @@ def table(title: str, rows: dict, keys: list[str]) -> None:
 
 # ----------------------------------------------------------------------------- our methods
 
+ICP_FINE = dict(finest_level=1, n_levels=4, iterations=(3, 3, 6, 8), d_max=(0.05, 0.05, 0.1, 0.2), src_stride=1)
 METHODS = {
     "icp (default)": dict(method="icp"),
     "frir (source defaults)": dict(method="frir"),
     "frir (bounds 0.5 m/s, 1.5 rad/s)": dict(method="frir", v_max_t=0.5, v_max_r=1.5),
     "frir+icp": dict(method="frir+icp", frir=dict(v_max_t=0.5, v_max_r=1.5)),
+    "icp fine (320x240 target, 4 levels)": dict(method="icp", **ICP_FINE),
+    "frir+icp fine": dict(method="frir+icp", frir=dict(v_max_t=0.5, v_max_r=1.5), icp=ICP_FINE),
 }
 
 
@@ -276,7 +279,7 @@ def eval_synthetic(args, out: dict) -> None:
                 est, ms = run_ours(fr, mk)
             s = summarize(gt_T, est, 30.0)
             s["ms_per_pair"] = ms
-            rows[f"{title} | {name}"] = s
+            rows[f"{title} / {name}"] = s
     table(f"synthetic kitchen ({args.H}x{args.W}), {args.synthetic_n} frames: absolute error at the end", rows,
           ["E_abs_end_t_mm", "E_abs_end_r_deg", "rpe_frame_mm", "rpe_frame_deg", "ate_mm", "ms_per_pair"])
     out["synthetic"] = rows
