@@ -230,3 +230,14 @@ def test_pca_curvature():
     fr = Frames.from_depth(torch.tensor(z)[None], torch.tensor(KM)[None])
     n, v, c = normals_pca(unproject(fr), fr.valid, return_curvature=True)
     assert c.shape == (1, 1, H, W) and c[v].max() < 1e-8
+
+
+def test_worker_threads_give_the_same_normals(monkeypatch):
+    rng = np.random.default_rng(3)
+    z = plane_depth(N_TILT, 1.2) + rng.normal(0, 0.002, (H, W))
+    z[rng.random((H, W)) < 0.05] = 0
+    fr = Frames.from_depth(torch.tensor(z, dtype=torch.float32)[None].repeat(2, 1, 1), torch.tensor(KM, dtype=torch.float32))
+    n1, v1 = normals(fr)
+    monkeypatch.setenv("ENV3D_NORMALS_WORKERS", "2")
+    n2, v2 = normals(fr)
+    assert torch.equal(v1, v2) and torch.equal(n1, n2)
