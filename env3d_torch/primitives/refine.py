@@ -355,7 +355,8 @@ def refine_planes(
             th, conv, sc = _robust_lm((n0.detach(), e0.detach()), resjac, retract, points.detach(), mask, active,
                                       iterations=iterations, lr=lr, damping=damping, recenter=None,
                                       detach_weights=True, tol=tol, scale_cap=scale_cap, **kw)
-        th = _implicit_step(th, resjac, retract, points, mask, active, sc_hat=sc, **kw)
+        if torch.is_grad_enabled() and points.requires_grad:  # no graph wanted: the optimum is the answer
+            th = _implicit_step(th, resjac, retract, points, mask, active, sc_hat=sc, **kw)
     else:
         th, conv, sc = _robust_lm((n0, e0), resjac, retract, points, mask, active, iterations=iterations, lr=lr,
                                   damping=damping, recenter=None, detach_weights=False, tol=tol, scale_cap=scale_cap, **kw)
@@ -494,7 +495,8 @@ def refine_cylinders(
             th, conv, sc = _robust_lm(tuple(t.detach() for t in th0), _cyl_resjac, _cyl_retract, points.detach(), mask,
                                       active, iterations=iterations, lr=lr, damping=damping, recenter=_cyl_recenter,
                                       detach_weights=True, tol=tol, scale_cap=scale_cap, **kw)
-        th = _implicit_step(th, _cyl_resjac, _cyl_retract, points, mask, active, sc_hat=sc, **kw)
+        if torch.is_grad_enabled() and points.requires_grad:
+            th = _implicit_step(th, _cyl_resjac, _cyl_retract, points, mask, active, sc_hat=sc, **kw)
     else:
         th, conv, sc = _robust_lm(th0, _cyl_resjac, _cyl_retract, points, mask, active, iterations=iterations, lr=lr,
                                   damping=damping, recenter=_cyl_recenter, detach_weights=False, tol=tol, scale_cap=scale_cap, **kw)
