@@ -84,7 +84,7 @@ class NoiseModel:
         return self.nu(z) * sigma_model(z, self.sigma_a, self.sigma_0)
 
 
-def estimate_noise(st: "CellStats", b: int, sigma_a: float, sigma_0: float, q: float = 0.4, n_bins: int = 4,
+def estimate_noise(st: "CellStats", b: int, sigma_a: float, sigma_0: float, q: float = 0.6, n_bins: int = 4,
                    lo: float = 0.05, hi: float = 4.0) -> NoiseModel:
     """Noise model of frame ``b``: in each depth-quantile bin of the filled blocks, the ``q``-quantile
     of ``rms / sigma_model(z)`` (planar blocks dominate the low quantiles)."""
