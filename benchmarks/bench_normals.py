@@ -29,7 +29,7 @@ import torch.nn.functional as F
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from env3d_torch import Frames, data_root, unproject  # noqa: E402
+from env3d_torch import Frames, data_root  # noqa: E402
 from env3d_torch.normals import normals  # noqa: E402
 
 TUM_K = (517.3, 516.5, 318.6, 255.3)

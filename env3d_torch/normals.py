@@ -29,7 +29,6 @@ development CPU a second OpenMP thread that gets descheduled made every pass wai
 """
 from __future__ import annotations
 
-import contextlib
 import inspect
 import math
 import sys
@@ -222,7 +221,7 @@ def _patches(zgate: Tensor, r: int, n: int, step: int, H: int, W: int) -> Tensor
     (step ``step``) centred at every pixel (no copy)."""
     B = zgate.shape[0]
     zg = zgate.contiguous()
-    Hp, Wp = zg.shape[-2], zg.shape[-1]
+    Wp = zg.shape[-1]
     half = (n // 2) * step
     off = zg.storage_offset() + (r - half) * Wp + (r - half)
     return zg.as_strided((B, H, W, n, n), (zg.stride(0), Wp, 1, step * Wp, step), off)

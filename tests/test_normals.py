@@ -6,7 +6,7 @@ import torch
 
 import env3d_torch
 from env3d_torch import Frames, unproject
-from env3d_torch.normals import normals, normals_integral, normals_nnb, normals_pca, sym3_eig
+from env3d_torch.normals import normals, normals_nnb, normals_pca, sym3_eig
 
 H, W = 40, 48
 KM = np.array([[60.0, 0, 23.5], [0, 60.0, 19.5], [0, 0, 1]])
