@@ -57,7 +57,10 @@ class Pipeline:
         filters, registration, segmentation, refine, map: keyword dicts of the stages (the hydra
             groups of the same name; keys are the stage functions' keyword arguments).
         stages: enabled stages, a subset of ``ALL_STAGES`` (order is fixed by SPEC 3).
-        segment_every: segment / update the geometric map every N-th frame.
+        segment_every: segment / update the geometric map every N-th frame (A6 asks for a
+            whole-model update every 0.5 s: 15 at 30 Hz).
+        carve_every: carve the point map with every N-th frame (A4; 0 = never). Carving projects
+            every voxel, so its cost grows with the map; integration runs every frame (A3).
         transfer_hz: rate at which map changes are encoded for the operator (A7).
         upstream: optional ``torch.nn.Module`` applied to the depth ``(B,1,H,W)`` before
             everything (e.g. a learned depth correction); gradients flow through it when enabled.
@@ -76,6 +79,7 @@ class Pipeline:
         normals: Mapping | None = None,
         stages: tuple[str, ...] | list[str] = ("filters", "registration", "point_map", "segmentation", "map", "transfer"),
         segment_every: int = 1,
+        carve_every: int = 1,
         transfer_hz: float = 2.0,
         upstream: torch.nn.Module | None = None,
         initial_pose: np.ndarray | None = None,
@@ -92,6 +96,9 @@ class Pipeline:
         self.refine_cfg = _kw(refine)
         self.map_cfg = _kw(map)
         self.segment_every = int(segment_every)
+        if int(carve_every) < 0:
+            raise ValueError(f"carve_every must be >= 0 (0 = never carve), got {carve_every}")
+        self.carve_every = int(carve_every)
         self.transfer_period = 1.0 / float(transfer_hz) if transfer_hz else 0.0
         self.upstream = upstream
         self.times: dict[str, float] = defaultdict(float)
@@ -124,10 +131,11 @@ class Pipeline:
             self.times[name] += (time.perf_counter() - t) * 1e3
 
     def timing_table(self) -> dict[str, float]:
-        """Mean milliseconds per frame for every stage and the total."""
+        """Mean milliseconds per frame for every stage and the total (sub-timings such as
+        ``point_map.carve`` are part of their stage and not added again)."""
         n = max(self.n_frames, 1)
         out = {k: v / n for k, v in self.times.items()}
-        out["total"] = sum(self.times.values()) / n
+        out["total"] = sum(v for k, v in self.times.items() if "." not in k) / n
         return out
 
     # -------------------------------------------------------------- the work
@@ -183,12 +191,7 @@ class Pipeline:
         if self.point_map is not None:
             with self._timed("point_map"):
                 with torch.no_grad():
-                    for k in range(B):
-                        Tk = torch.as_tensor(outs[k].T_wc, dtype=torch.float64)
-                        fk = frames[k].detach()
-                        if self.point_map.num_voxels:
-                            self.point_map.carve(fk.depth, fk.K, Tk)  # dynamic update (A4)
-                        self.point_map.integrate(fk, Tk)
+                    self._update_point_map(frames.detach(), outs)
 
         if "segmentation" in self.stages:
             from .segmentation import segment
@@ -228,6 +231,26 @@ class Pipeline:
         self._prev = frames[B - 1].detach()
         self.n_frames += B
         return outs
+
+    def _update_point_map(self, frames: Frames, outs: list[FrameOutput]) -> None:
+        """Carve with every ``carve_every``-th frame (absolute index) and integrate the runs of
+        frames between carving frames in one call each: the map operations and their order are
+        the same for any batch size (only float64 summation order differs)."""
+        pm = self.point_map
+        B = frames.B
+        T = torch.as_tensor(np.stack([o.T_wc for o in outs]), dtype=torch.float64)
+        start = 0
+        for k in range(B):
+            g = self.n_frames + k
+            if self.carve_every and g % self.carve_every == 0:
+                if k > start:
+                    pm.integrate(frames[start:k], T[start:k])
+                    start = k
+                if pm.num_voxels:
+                    with self._timed("point_map.carve"):
+                        pm.carve(frames.depth[k], frames.K[k], T[k])  # dynamic update (A4)
+        if B > start:
+            pm.integrate(frames[start:B], T[start:B])
 
     # --------------------------------------------------------------- summary
     def transfer_rate(self) -> float:

@@ -104,6 +104,34 @@ def iter_batches(cfg: DictConfig) -> tuple[Iterator[Frames], dict]:
     return gen_other(), info
 
 
+def _prefetched(batches: Iterator[Frames], prefetch: bool, pipe: Pipeline) -> Iterator[Frames]:
+    """Yield the batches; with ``prefetch`` the next one is loaded in a background thread while
+    the caller processes the current one (image decoding releases the GIL). The time spent
+    waiting for a batch is added to ``pipe.times["load"]``."""
+    import concurrent.futures as cf
+
+    it = iter(batches)
+    nxt = lambda: next(it, None)  # noqa: E731
+    if not prefetch:
+        while True:
+            t = time.perf_counter()
+            b = nxt()
+            pipe.times["load"] += (time.perf_counter() - t) * 1e3
+            if b is None:
+                return
+            yield b
+    with cf.ThreadPoolExecutor(1) as ex:
+        fut = ex.submit(nxt)
+        while True:
+            t = time.perf_counter()
+            b = fut.result()
+            pipe.times["load"] += (time.perf_counter() - t) * 1e3
+            if b is None:
+                return
+            fut = ex.submit(nxt)
+            yield b
+
+
 def build_pipeline(cfg: DictConfig, initial_pose=None) -> Pipeline:
     p = cfg.pipeline
     return Pipeline(
@@ -114,6 +142,7 @@ def build_pipeline(cfg: DictConfig, initial_pose=None) -> Pipeline:
         map=cfg.get("map"),
         stages=list(p.stages),
         segment_every=int(p.get("segment_every", 1)),
+        carve_every=int(p.get("carve_every", 1)),
         transfer_hz=float(p.get("transfer_hz", 2.0)),
         initial_pose=initial_pose,
     )
@@ -157,7 +186,7 @@ def run_sequence(cfg: DictConfig) -> dict:
     saved = 0
     t0 = time.perf_counter()
     with torch.no_grad():
-        for frames in batches:
+        for frames in _prefetched(batches, bool(_c(cfg, "pipeline.prefetch", True)), pipe):
             outs = pipe.process(frames)
             for k, o in enumerate(outs):
                 if saved < n_img and o.segmentation is not None and o.index % max(1, pipe.segment_every) == 0:

@@ -6,7 +6,7 @@ point_map:
   miss_limit: 2        # count, misses before a voxel is removed (not in source)
   carve_window: 3      # px (odd), min valid depth over this window protects voxels at depth edges
   max_range: 5.0       # m, points farther from the camera are not integrated (source passthrough z < 5 m)
-  stride: 1            # px, integrate every stride-th row/column (speed; 2-4 keeps 1 cm voxels dense)
+  stride: 2            # px, integrate every stride-th row/column (4x fewer points; pixel spacing 2 z/f = 4 mm at 1 m, 1 cm at 2.5 m, so 1 cm voxels stay dense; source: every pixel)
   device: null         # torch device of the map state (null = cpu)
   dtype: float32       # dtype of returned points (state sums are float64)
 geometric_map:

@@ -1,7 +1,11 @@
-# Which stages run and how frames are batched (SPEC 3).
+# Which stages run and how frames are batched (SPEC 3). Keys: env3d_torch.Pipeline(...) keyword
+# arguments (stages, segment_every, carve_every, transfer_hz) plus the runner's batch_size,
+# save_images, tensorboard, prefetch.
 stages: [filters, registration, point_map, segmentation, map, transfer]  # refinement: add "refine"
 batch_size: 8               # frames per batch for the per-frame stages (offline mode)
-segment_every: 1            # run segmentation + geometric-map update every N frames
-transfer_hz: 2.0            # rate of differential geometric-map transfer (A7), Hz
-save_images: 4              # number of frames whose label/normal PNGs are written
+segment_every: 15           # frames; segmentation + geometric-map update every N frames (A6: whole model every 0.5 s = 15 at 30 Hz; source 0.222 s)
+carve_every: 5              # frames; carve the point map (A4) with every N-th frame, 0 = never (not in source; integration runs every frame, A3)
+transfer_hz: 2.0            # Hz, rate of differential geometric-map transfer (A7, source 2 Hz)
+save_images: 4              # count, frames whose label/normal PNGs are written
 tensorboard: true           # write TensorBoard events (timings, map sizes, label overlays) to out/tb
+prefetch: true              # load the next batch in a background thread while this one is processed

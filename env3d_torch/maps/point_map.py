@@ -15,6 +15,7 @@ from __future__ import annotations
 import pathlib
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -26,6 +27,7 @@ __all__ = ["PointMap", "pack_keys", "unpack_keys", "voxelize"]
 _BITS = 21
 _OFF = 1 << (_BITS - 1)
 _MASK = (1 << _BITS) - 1
+_STATE = ("_keys", "_count", "_sum", "_csum", "_ccount", "_miss", "_born", "_cent")
 
 
 def pack_keys(idx: Tensor) -> Tensor:
@@ -140,6 +142,8 @@ class PointMap:
         self._ccount = torch.zeros(0, dtype=torch.int64, device=dev)
         self._miss = torch.zeros(0, dtype=torch.int64, device=dev)
         self._born = torch.zeros(0, dtype=torch.int64, device=dev)
+        self._cent = torch.zeros(0, 3, dtype=torch.float32, device=dev)  # centroid cache (carving)
+        self._carves = 0
         self._removed: list[tuple[int, Tensor]] = []
         self.version = 0
         self.remote_version = 0  # last version of the peer applied here (operator side)
@@ -181,12 +185,18 @@ class PointMap:
         from ..frames import Frames
 
         if isinstance(points, Frames):
-            from ..camera import unproject
+            from ..camera import pixel_rays
 
-            pts = unproject(points)
-            valid = points.valid
+            s = self.stride
+            depth = points.depth.detach()
+            rays = pixel_rays(points.K.detach().to(depth.dtype), depth.shape[2], depth.shape[3])
+            if s > 1:  # subsample before unprojecting: the cost scales with the kept pixels
+                depth, rays = depth[..., ::s, ::s], rays[..., ::s, ::s]
+            valid = points.valid[..., ::s, ::s] if s > 1 else points.valid
             col = points.color if colors is None else colors
-            return self._integrate_camera(pts, valid, T_wc, col)
+            if col is not None and col.dim() == 4 and s > 1:
+                col = col[..., ::s, ::s]
+            return self._integrate_camera(depth * rays, valid, T_wc, col, subsampled=True, finite=True)
         check_float(points, "points")
         if points.dim() == 4:
             check_points(points)
@@ -200,40 +210,59 @@ class PointMap:
             check_shape(colors, "colors", (points.shape[0], 3))
         return self._add(points, colors)
 
-    def _integrate_camera(self, pts: Tensor, valid: Tensor, T_wc: Tensor | None, colors: Tensor | None) -> int:
+    def _integrate_camera(
+        self, pts: Tensor, valid: Tensor, T_wc: Tensor | None, colors: Tensor | None,
+        subsampled: bool = False, finite: bool = False,
+    ) -> int:
+        """Camera points ``(B,3,H,W)`` + ``valid (B,1,H,W)`` + poses -> one sparse update.
+
+        One pass in the input dtype (float32 by default): mask, rigid transform of all frames
+        with one batched matmul, voxel keys, grouping (``np.unique`` on CPU, ``torch.unique``
+        elsewhere), float64 sums, merge.
+        """
         if T_wc is None:
             raise TypeError("T_wc is required with camera-frame input (Frames or (B,3,H,W) points)")
-        if self.stride > 1:
+        if self.stride > 1 and not subsampled:
             s = self.stride
             pts, valid = pts[..., ::s, ::s], valid[..., ::s, ::s]
             if colors is not None and colors.dim() == 4:
                 colors = colors[..., ::s, ::s]
-        T = _as_poses(T_wc, pts.shape[0])
         B = pts.shape[0]
-        flat = pts.detach().reshape(B, 3, -1)
-        HW = flat.shape[2]
-        v = valid.reshape(B, -1) & ((flat * flat).sum(1) < self.max_range**2) & torch.isfinite(flat).all(1)
-        idx = torch.nonzero(v.reshape(-1)).flatten()  # frame * HW + pixel
-        pc = flat.transpose(1, 2).reshape(-1, 3).index_select(0, idx).to(torch.float64)  # (M, 3) camera points
-        Tt = T.to(pc.device)
-        if B > 1:
-            Tm = Tt.index_select(0, idx // HW)
-            P = (Tm[:, :3, :3] @ pc[:, :, None])[:, :, 0] + Tm[:, :3, 3]
-        else:
-            P = torch.addmm(Tt[0, :3, 3], pc, Tt[0, :3, :3].T)
-        C = None
+        T = _as_poses(T_wc, B).to(pts.device)
         if colors is not None:
             check_float(colors, "colors")
             if colors.dim() != 4 or colors.shape[0] != B or colors.shape[1] != 3 or colors.shape[2:] != pts.shape[2:]:
                 raise ValueError(f"colors must have shape {(B, 3) + tuple(pts.shape[2:])}, got {tuple(colors.shape)}")
-            C = colors.detach().reshape(B, 3, -1).transpose(1, 2).reshape(-1, 3).index_select(0, idx)
-        return self._add(P, C, checked=True)
-
-    def _add(self, P: Tensor, C: Tensor | None, checked: bool = False) -> int:
         self.version += 1
-        P = P.detach().to(self.device, torch.float64)
+        flat = pts.detach().reshape(B, 3, -1)
+        v = valid.reshape(B, -1) & ((flat * flat).sum(1) < self.max_range**2)
+        if not finite:
+            v &= torch.isfinite(flat).all(1)
+        R = T[:, :3, :3].to(flat.dtype)
+        t = T[:, :3, 3:].to(flat.dtype)
+        Pw = torch.baddbmm(t, R, flat)  # (B, 3, HW) world points, input dtype
+        idx = torch.nonzero(v.reshape(-1)).flatten()  # frame * HW + pixel
+        if idx.numel() == 0:
+            return self.version
+        # rows x, y, z of the kept points: (3, M), contiguous per coordinate
+        P3 = (Pw[0] if B == 1 else Pw.transpose(0, 1).reshape(3, -1)).index_select(1, idx)
+        C3 = None
+        if colors is not None:
+            c = colors.detach().reshape(B, 3, -1)
+            C3 = (c[0] if B == 1 else c.transpose(0, 1).reshape(3, -1)).index_select(1, idx)
+            ok = torch.isfinite(C3).all(0)
+            if not bool(ok.all()):
+                P3, C3 = P3[:, ok], C3[:, ok]
+        keys = _pack_rows(P3, self.voxel)
+        self._add_keys(keys, P3, C3)
+        return self.version
+
+    def _add(self, P: Tensor, C: Tensor | None, checked: bool = False, bump: bool = True) -> int:
+        if bump:
+            self.version += 1
+        P = P.detach().to(self.device)
         if C is not None:
-            C = C.detach().to(self.device, torch.float64)
+            C = C.detach().to(self.device)
         if not checked or C is not None:
             ok = torch.isfinite(P).all(-1)
             if C is not None:
@@ -243,17 +272,33 @@ class PointMap:
                 C = C[ok] if C is not None else None
         if P.shape[0] == 0:
             return self.version
-        keys = _keys_of(P, self.voxel)
-        uk, inv, cnt = torch.unique(keys, sorted=True, return_inverse=True, return_counts=True)
-        s = torch.zeros(uk.shape[0], 3, dtype=torch.float64, device=self.device).index_add_(0, inv, P)
-        if C is not None:
-            cs = torch.zeros_like(s).index_add_(0, inv, C)
+        keys = _pack_rows(P.T, self.voxel)
+        self._add_keys(keys, P.T, None if C is None else C.T)
+        return self.version
+
+    def _add_keys(self, keys: Tensor, P3: Tensor, C3: Tensor | None) -> None:
+        """Group points ``P3 (3, M)`` (colours ``C3 (3, M)``) by their keys ``(M,)`` and merge."""
+        uk, inv, cnt = _group(keys)
+        U = uk.shape[0]
+        if self.device.type == "cpu":  # np.bincount: float64 sums straight from float32 rows
+            iv = inv.numpy()
+
+            def sums(X: Tensor) -> Tensor:
+                Xn = X.numpy()
+                return torch.from_numpy(np.stack([np.bincount(iv, weights=Xn[j], minlength=U) for j in range(3)], 1))
+        else:
+
+            def sums(X: Tensor) -> Tensor:
+                return torch.zeros(U, 3, dtype=torch.float64, device=self.device).index_add_(0, inv, X.T.to(torch.float64))
+
+        s = sums(P3)
+        if C3 is not None:
+            cs = sums(C3)
             cc = cnt.clone()
         else:
             cs = torch.zeros_like(s)
             cc = torch.zeros_like(cnt)
         self._merge(uk, cnt, s, cs, cc)
-        return self.version
 
     def _merge(self, uk: Tensor, cnt: Tensor, s: Tensor, cs: Tensor, cc: Tensor) -> None:
         """Merge sorted unique keys with their sums into the map (vectorised)."""
@@ -273,6 +318,7 @@ class PointMap:
             self._csum.index_add_(0, i, cs.index_select(0, fidx))
             self._ccount.index_add_(0, i, cc.index_select(0, fidx))
             self._miss.index_fill_(0, i, 0)
+            self._cent.index_copy_(0, i, (self._sum.index_select(0, i) / self._count.index_select(0, i)[:, None]).float())
         nidx = torch.nonzero(~found).flatten()
         if nidx.numel():
             # merge two sorted key lists without a full sort: final slots from searchsorted
@@ -296,6 +342,7 @@ class PointMap:
             self._ccount = merged(self._ccount, cc)
             self._miss = merged(self._miss, torch.zeros_like(nk))
             self._born = merged(self._born, torch.full_like(nk, self.version))
+            self._cent = merged(self._cent, (s / cnt[:, None]).float())
 
     # ------------------------------------------------------------------ carving (A4)
     def carve(self, depth: Tensor, K: Tensor, T_wc: Tensor, margin: float | None = None, miss_limit: int | None = None) -> int:
@@ -337,36 +384,45 @@ class PointMap:
         if self.num_voxels == 0:
             return 0
         H, W = depth.shape
-        d = depth.detach().to(self.device, torch.float64)
+        f32 = torch.float32
+        d = depth.detach().to(self.device, f32)
         d = torch.where(torch.isfinite(d) & (d > 0), d, torch.zeros_like(d))
         if self.carve_window > 1:
             big = torch.where(d > 0, d, torch.full_like(d, float("inf")))
-            r = self.carve_window // 2
-            dmin = -F.max_pool2d(-big[None, None], self.carve_window, stride=1, padding=r)[0, 0]
+            dmin = _min_filter(big, self.carve_window)
             d = torch.where(d > 0, dmin, d)
-        cent = self._sum / self._count[:, None].to(torch.float64)
+        # project the cached float32 centroids: pixel (u, v) and depth z in one (V,3)x(3,3) product
         T = T.to(self.device, torch.float64)
         Kd = K.detach().to(self.device, torch.float64)
-        pc = (cent - T[:3, 3]) @ T[:3, :3]  # R^T (p - t)
-        z = pc[:, 2]
+        M = Kd @ T[:3, :3].T  # rows: K R^T
+        off = -(M @ T[:3, 3])
+        uvz = torch.addmm(off.to(f32), self._cent, M.T.to(f32))  # (V, 3) = K R^T (p - t)
+        z = uvz[:, 2]
         front = z > 1e-6
         zs = torch.where(front, z, torch.ones_like(z))
-        u = torch.round(Kd[0, 0] * pc[:, 0] / zs + Kd[0, 1] * pc[:, 1] / zs + Kd[0, 2])
-        v = torch.round(Kd[1, 1] * pc[:, 1] / zs + Kd[1, 2])
+        u = torch.round(uvz[:, 0] / zs)
+        v = torch.round(uvz[:, 1] / zs)
         inside = front & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
-        ui = u.clamp(0, W - 1).to(torch.int64)
-        vi = v.clamp(0, H - 1).to(torch.int64)
-        meas = d[vi, ui]
-        seen = inside & (meas > 0)
-        miss = seen & (z < meas - margin)
-        hit = seen & ((z - meas).abs() <= margin)
-        self._miss = torch.where(miss, self._miss + 1, torch.where(hit, torch.zeros_like(self._miss), self._miss))
-        drop = self._miss >= limit
-        n = int(drop.sum())
+        cand = torch.nonzero(inside).flatten()  # only voxels in the view frustum are tested
+        if cand.numel() == 0:
+            return 0
+        pix = v.index_select(0, cand).to(torch.int64) * W + u.index_select(0, cand).to(torch.int64)
+        meas = d.reshape(-1).index_select(0, pix)
+        zc = z.index_select(0, cand)
+        seen = meas > 0
+        miss = seen & (zc < meas - margin)
+        hit = seen & ((zc - meas).abs() <= margin)
+        m_old = self._miss.index_select(0, cand)
+        m_new = torch.where(miss, m_old + 1, torch.where(hit, torch.zeros_like(m_old), m_old))
+        self._miss.index_copy_(0, cand, m_new)
+        dc = m_new >= limit
+        n = int(dc.sum())
         if n:
+            drop = torch.zeros(self.num_voxels, dtype=torch.bool, device=self.device)
+            drop[cand[dc]] = True
             self._removed.append((self.version, self._keys[drop].clone()))
             keep = ~drop
-            for name in ("_keys", "_count", "_sum", "_csum", "_ccount", "_miss", "_born"):
+            for name in _STATE:
                 setattr(self, name, getattr(self, name)[keep])
         return n
 
@@ -382,7 +438,7 @@ class PointMap:
         if n:
             self._removed.append((self.version, self._keys[drop].clone()))
             keep = ~drop
-            for name in ("_keys", "_count", "_sum", "_csum", "_ccount", "_miss", "_born"):
+            for name in _STATE:
                 setattr(self, name, getattr(self, name)[keep])
         return n
 
@@ -512,6 +568,39 @@ class PointMap:
         if not o3d.io.write_point_cloud(str(path), self.to_open3d(), write_ascii=False):
             raise OSError(f"path: could not write {path}")
         return path
+
+
+def _pack_rows(P3: Tensor, voxel: float) -> Tensor:
+    """Packed keys ``(M,)`` of points given as rows ``(3, M)`` (any float dtype)."""
+    if P3.shape[1]:
+        lo, hi = torch.aminmax(P3)
+        if float(lo) < -_OFF * voxel or float(hi) >= (_OFF - 1) * voxel:
+            raise ValueError(f"points: voxel indices must lie in [-{_OFF}, {_OFF}) (point too far from the origin)")
+    q = torch.floor(P3 * (1.0 / voxel)).to(torch.int64) + _OFF
+    return (q[0] << (2 * _BITS)) | (q[1] << _BITS) | q[2]
+
+
+def _min_filter(img: Tensor, w: int) -> Tensor:
+    """Minimum over ``w x w`` windows of ``(H, W)`` float32 (OpenCV erosion on CPU, ~30x faster
+    than ``max_pool2d`` there; pooling elsewhere). Outside the image counts as ``+inf``."""
+    if img.device.type == "cpu":
+        import cv2
+
+        out = cv2.erode(img.contiguous().numpy(), np.ones((w, w), np.uint8), borderType=cv2.BORDER_CONSTANT,
+                        borderValue=float("inf"))
+        return torch.from_numpy(out)
+    return -F.max_pool2d(-img[None, None], w, stride=1, padding=w // 2)[0, 0]
+
+
+def _group(keys: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Sorted unique keys, inverse indices and counts. On CPU ``np.unique`` (about 2x faster
+    than ``torch.unique(return_inverse=True)`` for 10^4-10^6 int64 keys, measured in
+    ``benchmarks/bench_maps.py``); ``torch.unique`` on other devices."""
+    if keys.device.type == "cpu":
+        uk, inv, cnt = np.unique(keys.numpy(), return_inverse=True, return_counts=True)
+        return (torch.from_numpy(uk), torch.from_numpy(np.ascontiguousarray(inv.reshape(-1), dtype=np.int64)),
+                torch.from_numpy(cnt.astype(np.int64, copy=False)))
+    return torch.unique(keys, sorted=True, return_inverse=True, return_counts=True)
 
 
 def _unique_first(x: Tensor) -> tuple[Tensor, Tensor]:
