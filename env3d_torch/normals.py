@@ -815,3 +815,6 @@ class _CallableModule(types.ModuleType):
 
 
 sys.modules[__name__].__class__ = _CallableModule
+# ``from env3d_torch import normals`` gives the function before the submodule is imported and the
+# module afterwards; ``normals.normals(...)`` works in both cases.
+normals.normals = normals  # type: ignore[attr-defined]

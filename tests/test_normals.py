@@ -241,3 +241,11 @@ def test_worker_threads_give_the_same_normals(monkeypatch):
     monkeypatch.setenv("ENV3D_NORMALS_WORKERS", "2")
     n2, v2 = normals(fr)
     assert torch.equal(v1, v2) and torch.equal(n1, n2)
+
+
+def test_import_forms():
+    import importlib
+
+    from env3d_torch import normals as f
+
+    assert callable(f) and f.normals is importlib.import_module("env3d_torch.normals").normals
