@@ -30,6 +30,7 @@ development CPU a second OpenMP thread that gets descheduled made every pass wai
 from __future__ import annotations
 
 import inspect
+from functools import lru_cache
 import math
 import sys
 import types
@@ -203,7 +204,8 @@ def _moments_sparse(zq: Tensor, zp: Tensor, Wt: Tensor, z_th: float) -> tuple[Te
     return a, b, C, D, E, det
 
 
-def _patch_weights(offs: list[tuple[int, int]], n: int, step: int, dtype, device) -> Tensor:
+@lru_cache(maxsize=32)
+def _patch_weights(offs: tuple[tuple[int, int], ...], n: int, step: int, dtype, device) -> Tensor:
     """``(n*n, 5)`` moment weights of the patch grid positions (offsets ``(j - n//2) step``,
     ``(i - n//2) step``); rows of positions outside the mask are zero."""
     m = n // 2
@@ -303,7 +305,7 @@ def _nnb_pinhole(z: Tensor, valid: Tensor, K: Tensor, offs, offs_t: Tensor, r: i
     xu = torch.arange(W, device=z.device, dtype=dt).view(1, 1, 1, W) - cx
     yv = torch.arange(H, device=z.device, dtype=dt).view(1, 1, H, 1) - cy
     grad = torch.is_grad_enabled() and (z.requires_grad or K.requires_grad)
-    N = z.new_zeros(B, 3, H, W)
+    N = z.new_empty(B, 3, H, W) if s_f == s_p else z.new_zeros(B, 3, H, W)  # the strips write every pixel
     ok = clean.clone()
     if s_f == s_p:
         Zp = pad_image(z, rr)
@@ -350,11 +352,11 @@ def _nnb_pinhole(z: Tensor, valid: Tensor, K: Tensor, offs, offs_t: Tensor, r: i
         N = torch.cat([n1, n2, n3], 1)
     if idx.numel():
         far = torch.finfo(dt).max / 4
-        zgate = pad_image(z + (~valid).to(dt) * far, r, far)
+        zgate = pad_image(torch.where(valid, z, far), r, far)
         step = s_f if s_f == s_p else 1
         n = 2 * (r // step) + 1
         Pt = _patches(zgate, r, n, step, H, W)
-        Wt = _patch_weights(offs, n, step, dt, z.device)
+        Wt = _patch_weights(tuple(offs), n, step, dt, z.device)
         HW = H * W
         bi = idx // HW
         hw = idx % HW
@@ -369,7 +371,10 @@ def _nnb_pinhole(z: Tensor, valid: Tensor, K: Tensor, offs, offs_t: Tensor, r: i
         n1, n2, n3, m = _compose_unit(sa, sb, sC, sD, sE, fx.view(B)[bi], fy.view(B)[bi], xs, ys, keep=det > 0.5)
         vals = torch.stack([n1, n2, n3], 1)  # (M, 3)
         flat3 = (bi * (3 * HW) + hw).unsqueeze(0) + (torch.arange(3, device=z.device) * HW).unsqueeze(1)  # (3, M)
-        N = N.reshape(-1).index_put((flat3.reshape(-1),), vals.t().reshape(-1)).view(B, 3, H, W)
+        if grad:
+            N = N.reshape(-1).index_put((flat3.reshape(-1),), vals.t().reshape(-1)).view(B, 3, H, W)
+        else:
+            N.view(-1).index_put_((flat3.reshape(-1),), vals.t().reshape(-1))
         ok.view(-1)[idx] = m
     return N, ok
 
