@@ -326,13 +326,18 @@ class PointMap:
             cnt, s, cs, cc = (x.index_select(0, nidx) for x in (cnt, s, cs, cc))
             m = nk.shape[0]
             dev = nk.device
-            slot_new = torch.searchsorted(self._keys, nk) + torch.arange(m, device=dev)
-            slot_old = torch.arange(n_old, device=dev) + torch.searchsorted(nk, self._keys)
+            # the new keys' insertion points (from the lookup above) fix every final slot;
+            # index_copy_ is ~2x faster than index_put_ here and needs one searchsorted only
+            base = pos.index_select(0, nidx) if n_old else torch.zeros_like(nk)
+            slot_new = base + torch.arange(m, device=dev)
+            is_old = torch.ones(n_old + m, dtype=torch.bool, device=dev)
+            is_old[slot_new] = False
+            slot_old = torch.nonzero(is_old).flatten()
 
             def merged(old: Tensor, add: Tensor) -> Tensor:
                 out = torch.empty((n_old + m,) + tuple(old.shape[1:]), dtype=old.dtype, device=dev)
-                out[slot_old] = old
-                out[slot_new] = add
+                out.index_copy_(0, slot_old, old)
+                out.index_copy_(0, slot_new, add)
                 return out
 
             self._keys = merged(self._keys, nk)
