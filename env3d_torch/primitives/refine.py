@@ -281,14 +281,22 @@ def _plane_fns(c: Tensor, cos_min: float | None = None):
     maximum-likelihood residual under depth noise. Exact Jacobian.
     """
 
+    cache: dict = {}
+
+    def rays(x):
+        # unit viewing rays, computed once per point tensor (they do not depend on the parameters)
+        if cache.get("x") is not x:
+            cache["x"], cache["d"] = x, x / torch.sqrt((x * x).sum(-1, keepdim=True) + 1e-20)
+        return cache["d"]
+
     def resjac(theta, x, need_jac=True):
         n, e = theta
         p = x - c[:, None]
         r = (p @ n[:, :, None])[..., 0] + e[:, None]
         if cos_min is not None:
-            d = x / torch.sqrt((x * x).sum(-1, keepdim=True) + 1e-20)
+            d = rays(x)
             nd = (d @ n[:, :, None])[..., 0]
-            nd = torch.where(nd.abs() < cos_min, torch.where(nd < 0, -cos_min, cos_min) + 0 * nd, nd)
+            nd = torch.copysign(nd.abs().clamp_min(cos_min), nd)
             fac = -d[..., 2] / nd  # > 0 for normals facing the camera
             r_out = r * fac
         else:
