@@ -295,13 +295,14 @@ def main() -> None:
     ap.add_argument("--W", type=int, default=640)
     ap.add_argument("--skip-tum", action="store_true")
     ap.add_argument("--skip-synthetic", action="store_true")
+    ap.add_argument("--out", default="eval_registration.json", help="file name under benchmarks/results/")
     args = ap.parse_args()
     out = {"args": vars(args), "note": "timings on a shared 2-core CPU (noisy, 2-4x pessimistic)"}
     if not args.skip_synthetic:
         eval_synthetic(args, out)
     if not args.skip_tum:
         eval_tum(args, out)
-    p = ROOT / "benchmarks" / "results" / "eval_registration.json"
+    p = ROOT / "benchmarks" / "results" / args.out
     p.parent.mkdir(parents=True, exist_ok=True)
     p.write_text(json.dumps(out, indent=1))
     print(f"\nwrote {p}")

@@ -4,3 +4,5 @@ init: null       # optional (B,4,4) initial T_ab; null: pose_a^-1 pose_b from Fr
 threads: 1       # torch intra-op threads while registering (1: fastest on a shared CPU); null keeps the global setting
 frir: null       # keyword overrides of the FRIR stage for method "frir+icp" (keys of frir.yaml)
 icp: null        # keyword overrides of the ICP stage for method "frir+icp" (keys of icp.yaml)
+still_t: 0.0005  # frir+icp: keep FRIR's standstill result where it found (almost) no information points and ICP moved < still_t (m)
+still_r: 0.00035 # ... and < still_r (rad, 0.02 deg)

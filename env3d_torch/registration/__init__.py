@@ -78,6 +78,8 @@ def register(
     threads: int | None = 1,
     frir: dict | None = None,
     icp: dict | None = None,
+    still_t: float = 5e-4,
+    still_r: float = 3.5e-4,
     **overrides: Any,
 ) -> RegistrationResult:
     """Register each current frame of ``frames_b`` against the previous frame of ``frames_a``.
@@ -87,13 +89,15 @@ def register(
         frames_b: ``B`` current frames (sources), same size and intrinsics.
         method: ``"icp"`` (default: projective point-to-plane ICP, the winner on TUM fr1_rpy, see
             ``docs/results_registration.md``), ``"frir"`` (the source's FRIR) or ``"frir+icp"``
-            (FRIR result seeds ICP; where FRIR finds (almost) no information points -- its implicit
-            standstill detection -- the FRIR result, i.e. ``init``/identity, is kept).
+            (FRIR result seeds ICP; FRIR's implicit standstill detection is kept, see ``still_t``).
         init: optional ``(B, 4, 4)`` (or ``(4, 4)``) initial ``T_ab``. Without one, and when both
             batches carry ``pose_guess`` (camera to world), ``init = pose_a^-1 pose_b``.
         threads: torch intra-op threads while registering (1 is fastest on a shared/busy CPU;
             ``None`` keeps the global setting).
         frir, icp: keyword overrides for the two stages of ``"frir+icp"``.
+        still_t, still_r: ``"frir+icp"`` keeps the FRIR result (standstill) where FRIR finds
+            (almost) no information points and ICP moved less than ``still_t`` metres and
+            ``still_r`` radians (defaults 0.5 mm, 0.02 deg: below the sensor noise).
         **overrides: keyword arguments of :func:`frir_register` / :func:`icp_register` for the
             single-stage methods (defaults in ``configs/registration/{frir,icp}.yaml``).
 
@@ -123,8 +127,11 @@ def register(
         r1 = frir_register(da, db, K, init, **fkw)
         r2 = icp_register(da, db, K, r1.T_ab, **(icp or {}))
         # FRIR's implicit standstill detection: (almost) no information points -> keep its result
+        # ... but only where ICP agrees that the motion is below the noise level (slow motion
+        # also gives few differential points)
         min_info = fkw.get("min_info", inspect.signature(frir_register).parameters["min_info"].default)
-        still = r1.n_info < 2 * min_info
+        ang, tn = pose_delta(r1.T_ab, r2.T_ab)
+        still = (r1.n_info < 2 * min_info) & (ang < still_r) & (tn < still_t)
         pick = lambda x1, x2: torch.where(still.reshape(-1, *([1] * (x1.dim() - 1))), x1, x2)  # noqa: E731
         return RegistrationResult(T_ab=pick(r1.T_ab, r2.T_ab), n_info=r1.n_info, n_corr=pick(r1.n_corr, r2.n_corr),
                                   iterations=r1.iterations + torch.where(still, torch.zeros_like(r2.iterations), r2.iterations),
