@@ -15,17 +15,22 @@ def mask_polygons(mask: np.ndarray, eps_px: float = 1.5, min_area_px: float = 4.
     import cv2
 
     m = np.ascontiguousarray(mask.astype(np.uint8))
+    # a 3x3 closing removes the one-pixel noise holes (and speeds up the contour bookkeeping)
+    m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
     cs, hier = cv2.findContours(m, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
     if not cs:
         return None, []
     hier = hier[0]
     outer = [i for i in range(len(cs)) if hier[i][3] < 0]
-    best = max(outer, key=lambda i: cv2.contourArea(cs[i]))
+    best = outer[0] if len(outer) == 1 else max(outer, key=lambda i: cv2.contourArea(cs[i]))
     poly = cv2.approxPolyDP(cs[best], eps_px, True)[:, 0, :]
     holes = []
-    for i in range(len(cs)):
-        if hier[i][3] == best and cv2.contourArea(cs[i]) >= min_area_px:
-            holes.append(cv2.approxPolyDP(cs[i], eps_px, True)[:, 0, :])
+    child = hier[best][2]
+    while child >= 0:  # the holes of the chosen outer contour (siblings linked by 'next')
+        c = cs[child]
+        if len(c) >= 4 and cv2.contourArea(c) >= min_area_px:
+            holes.append(cv2.approxPolyDP(c, eps_px, True)[:, 0, :])
+        child = hier[child][0]
     return poly, holes
 
 
