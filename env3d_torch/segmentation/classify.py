@@ -270,7 +270,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
     return Lf.view(H, W)
 
 
-def refine_cylinder(pts: Tensor, a: Tensor, o: Tensor, r: Tensor, iters: int = 6) -> tuple[Tensor, Tensor, Tensor]:
+def refine_cylinder(pts: Tensor, a: Tensor, o: Tensor, r: Tensor, iters: int = 4) -> tuple[Tensor, Tensor, Tensor]:
     """Gauss-Newton refit of a cylinder (axis, origin, radius) to points ``(N,3)``.
 
     The axis is parametrised by two small rotations about axes perpendicular to it, the origin by

@@ -56,7 +56,7 @@ def _dist(xy: Tensor, c: Tensor) -> Tensor:
 def ransac_circle(
     xy: Tensor,
     tol: float,
-    n_hyp: int = 64,
+    n_hyp: int = 48,
     generator: torch.Generator | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """RANSAC circle fit on ``xy (N, 2)`` (3-point hypotheses, scored by inlier count within ``tol``),
@@ -72,8 +72,8 @@ def ransac_circle(
     tri = xy.detach()[idx]  # (n_hyp,3,2)
     c, r = fit_circle_kasa(tri)
     sub = xy.detach()
-    if N > 512:
-        sel = torch.randint(0, N, (512,), generator=generator, device="cpu").to(dev)
+    if N > 384:
+        sel = torch.randint(0, N, (384,), generator=generator, device="cpu").to(dev)
         sub = sub[sel]
     dx = sub[None, :, 0] - c[:, None, 0]
     dy = sub[None, :, 1] - c[:, None, 1]
@@ -86,10 +86,10 @@ def ransac_circle(
     if int(inl.sum()) < 3:
         inl = torch.ones(N, dtype=torch.bool, device=dev)
     ci, ri = fit_circle_kasa(xy[inl])
-    ci, ri = refine_circle(xy[inl], ci, ri)
+    ci, ri = refine_circle(xy[inl], ci, ri, iters=4)
     inl = (_dist(xy.detach(), ci.detach()) - ri.detach()).abs() < 2.5 * tol
     if int(inl.sum()) >= 3:
-        ci, ri = refine_circle(xy[inl], ci, ri, iters=3)
+        ci, ri = refine_circle(xy[inl], ci, ri, iters=2)
     return ci, ri, inl
 
 
