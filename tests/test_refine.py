@@ -1,6 +1,7 @@
 """Tests of env3d_torch.primitives: closed forms, robust refinement, degeneracy, gradients."""
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -128,12 +129,17 @@ def test_refine_noise_free_recovers_ground_truth():
     assert float(s_p.params["normal"] @ torch.tensor([0.0, 0.0, 1.5], dtype=torch.float64)) < 0  # towards camera
 
 
+@functools.lru_cache(maxsize=None)
+def _noisy_case(seed):
+    fr, lab, prims = _scene(seed)
+    return fr, prims, closed_form_segmentation(fr, lab[None], [[p["cls"] for p in prims]])
+
+
 @pytest.mark.parametrize("loss", ["huber", "cauchy"])
 def test_refine_beats_closed_form_on_noisy_scenes(loss):
     errs = {k: [] for k in ("pn0", "pn1", "r0", "r1", "a0", "a1")}
     for seed in range(3):
-        fr, lab, prims = _scene(seed)
-        seg = closed_form_segmentation(fr, lab[None], [[p["cls"] for p in prims]])
+        fr, prims, seg = _noisy_case(seed)
         ref = refine_primitives(fr, seg, iterations=10, loss=loss)
         for s0, s1 in zip(seg[0].segments, ref[0].segments):
             p = prims[s0.id]
