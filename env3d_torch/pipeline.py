@@ -106,6 +106,7 @@ class Pipeline:
         self.poses: list[np.ndarray] = []
         self.timestamps: list[float] = []
         self._prev: Frames | None = None
+        self.last_frames: Frames | None = None
         self._T = np.asarray(initial_pose, np.float64) if initial_pose is not None else np.eye(4)
         self.point_map = None
         self.geometric_map = None
@@ -228,6 +229,7 @@ class Pipeline:
                         self._last_sent_time = o.timestamp
                         o.transfer_bytes = len(blob)
                         self.transfer_log.append({"t": o.timestamp, "bytes": len(blob)})
+        self.last_frames = frames  # preprocessed batch (keeps the upstream graph in grad mode)
         self._prev = frames[B - 1].detach()
         self.n_frames += B
         return outs

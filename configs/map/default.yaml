@@ -7,6 +7,7 @@ point_map:
   carve_window: 3      # px (odd), min valid depth over this window protects voxels at depth edges
   max_range: 5.0       # m, points farther from the camera are not integrated (source passthrough z < 5 m)
   stride: 2            # px, integrate every stride-th row/column (4x fewer points; pixel spacing 2 z/f = 4 mm at 1 m, 1 cm at 2.5 m, so 1 cm voxels stay dense; source: every pixel)
+  carve_subsample: 4   # count, each carve tests every 4th voxel, cycling (speed; a voxel is tested every 4 carves; 1 = all; not in source)
   device: null         # torch device of the map state (null = cpu)
   dtype: float32       # dtype of returned points (state sums are float64)
 geometric_map:
@@ -24,3 +25,5 @@ geometric_map:
   min_area: 0.0001     # m^2, smaller polygons / holes are dropped
   min_segment_area: 0.002  # m^2, smaller segments are not inserted (clutter); not in source
   id_start: 1          # first entry id (use another range for operator-side maps)
+  min_fusions: 2       # count, segments fused into an entry before it is confirmed (not in source; 1 = all confirmed)
+  prune_after: 1.0     # s, unconfirmed entries first seen longer ago are removed (two 2-Hz updates; not in source); null = never

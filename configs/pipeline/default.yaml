@@ -4,7 +4,7 @@
 stages: [filters, registration, point_map, segmentation, map, transfer]  # refinement: add "refine"
 batch_size: 8               # frames per batch for the per-frame stages (offline mode)
 segment_every: 15           # frames; segmentation + geometric-map update every N frames (A6: whole model every 0.5 s = 15 at 30 Hz; source 0.222 s)
-carve_every: 5              # frames; carve the point map (A4) with every N-th frame, 0 = never (not in source; integration runs every frame, A3)
+carve_every: 8              # frames; carve the point map (A4) with every N-th frame, 0 = never (= batch_size: one PK merge per batch; not in source; integration runs every frame, A3)
 transfer_hz: 2.0            # Hz, rate of differential geometric-map transfer (A7, source 2 Hz)
 save_images: 4              # count, frames whose label/normal PNGs are written
 tensorboard: true           # write TensorBoard events (timings, map sizes, label overlays) to out/tb

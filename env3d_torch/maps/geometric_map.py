@@ -340,6 +340,11 @@ class GeometricMap:
         min_segment_area: segments whose hull area is below this are not inserted, m^2
             (clutter; 0.002 m^2 keeps a 3 cm can seen over 10 cm of height).
         id_start: first id handed out (give operator-side maps a separate range).
+        min_fusions: an entry is *confirmed* once this many segments were fused into it
+            (1 = every entry is confirmed; not in source).
+        prune_after: unconfirmed entries whose first sighting is more than this many seconds
+            older than the current insert are removed (clutter and one-off segmentation
+            artefacts; removals are transferred like any other); ``None`` = never prune.
     """
 
     def __init__(
@@ -358,6 +363,8 @@ class GeometricMap:
         min_area: float = 1e-4,
         min_segment_area: float = 0.002,
         id_start: int = 1,
+        min_fusions: int = 1,
+        prune_after: float | None = None,
     ) -> None:
         self.alpha_th = _check_cos(alpha_th, "alpha_th")
         self.d_th = check_positive(d_th, "d_th")
@@ -373,6 +380,9 @@ class GeometricMap:
         self.min_area = check_positive(min_area, "min_area", allow_zero=True)
         self.min_segment_area = check_positive(min_segment_area, "min_segment_area", allow_zero=True)
         self._next_id = check_int(id_start, "id_start", minimum=0)
+        self.min_fusions = check_int(min_fusions, "min_fusions", minimum=1)
+        self.prune_after = None if prune_after is None else check_positive(prune_after, "prune_after", allow_zero=True)
+        self.pruned = 0  # entries removed by prune() (never confirmed)
         self._entries: dict[int, MapEntry] = {}
         self._removed: dict[int, tuple[int, int]] = {}  # id -> (created_version, removed_version)
         self.version = 0
@@ -523,7 +533,25 @@ class GeometricMap:
             out.append(self._insert_entry(new))
             self.timings["n"] += 1
             self.timings["total"] = self.timings.get("total", 0.0) + time.perf_counter() - t0
+        if self.prune_after is not None:
+            self.prune(timestamp)
         return out
+
+    def prune(self, now: float, min_fusions: int | None = None, prune_after: float | None = None) -> list[int]:
+        """Remove entries with fewer than ``min_fusions`` fused segments first seen more than
+        ``prune_after`` seconds before ``now`` (defaults: the map's settings). Returns their ids."""
+        mf = self.min_fusions if min_fusions is None else check_int(min_fusions, "min_fusions", minimum=1)
+        pa = self.prune_after if prune_after is None else check_positive(prune_after, "prune_after", allow_zero=True)
+        if pa is None or mf <= 1:
+            return []
+        now = float(now)
+        ids = [e.id for e in self._entries.values() if e.n_fusions < mf and now - e.first_seen > pa]
+        if ids:
+            self.version += 1
+        for i in ids:
+            self._drop(i)
+        self.pruned += len(ids)
+        return ids
 
     def _entry_from_segment(self, s: Segment, cls: SurfaceClass, T: Tensor, ts: float, name: str) -> MapEntry | None:
         # small per-segment geometry: NumPy (torch's per-op overhead dominates at this size)

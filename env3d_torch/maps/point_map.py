@@ -104,6 +104,10 @@ class PointMap:
             (SPEC 3: passthrough z < 5 m).
         stride: integrate every ``stride``-th pixel row and column of image input (speed; the
             pixel footprint ``z / f`` is 2 mm at 1 m for a Kinect, so 2–4 keeps 1 cm voxels dense).
+        carve_subsample: each :meth:`carve` call tests every ``carve_subsample``-th voxel (in key
+            order, i.e. a uniform spatial subsample; the offset cycles from call to call), so a
+            voxel is tested once per ``carve_subsample`` calls and carving costs ``V /
+            carve_subsample`` projections (speed; 1 = every voxel every call).
         device: torch device of the map state (default CPU).
         dtype: float dtype (or its name, e.g. ``"float32"``) of the returned points (state sums
             are float64).
@@ -117,6 +121,7 @@ class PointMap:
         carve_window: int = 3,
         max_range: float = 5.0,
         stride: int = 1,
+        carve_subsample: int = 1,
         device: torch.device | str | None = None,
         dtype: torch.dtype = torch.float32,
     ) -> None:
@@ -128,6 +133,7 @@ class PointMap:
             raise ValueError(f"carve_window must be odd, got {carve_window}")
         self.max_range = check_positive(max_range, "max_range")
         self.stride = check_int(stride, "stride", minimum=1)
+        self.carve_subsample = check_int(carve_subsample, "carve_subsample", minimum=1)
         if isinstance(dtype, str):
             dtype = getattr(torch, dtype.replace("torch.", ""), None)
         if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
@@ -401,7 +407,13 @@ class PointMap:
         Kd = K.detach().to(self.device, torch.float64)
         M = Kd @ T[:3, :3].T  # rows: K R^T
         off = -(M @ T[:3, 3])
-        uvz = torch.addmm(off.to(f32), self._cent, M.T.to(f32))  # (V, 3) = K R^T (p - t)
+        sub = None
+        cent = self._cent
+        if self.carve_subsample > 1:  # round robin over a uniform (key-order) voxel subsample
+            sub = torch.arange(self._carves % self.carve_subsample, self.num_voxels, self.carve_subsample, device=self.device)
+            cent = cent.index_select(0, sub)
+        self._carves += 1
+        uvz = torch.addmm(off.to(f32), cent, M.T.to(f32))  # (V, 3) = K R^T (p - t)
         z = uvz[:, 2]
         front = z > 1e-6
         zs = torch.where(front, z, torch.ones_like(z))
@@ -411,9 +423,14 @@ class PointMap:
         cand = torch.nonzero(inside).flatten()  # only voxels in the view frustum are tested
         if cand.numel() == 0:
             return 0
-        pix = v.index_select(0, cand).to(torch.int64) * W + u.index_select(0, cand).to(torch.int64)
+        if sub is not None:
+            u, v, z = u.index_select(0, cand), v.index_select(0, cand), z.index_select(0, cand)
+            cand, local = sub.index_select(0, cand), torch.arange(cand.numel(), device=self.device)
+        else:
+            local = cand
+        pix = v.index_select(0, local).to(torch.int64) * W + u.index_select(0, local).to(torch.int64)
         meas = d.reshape(-1).index_select(0, pix)
-        zc = z.index_select(0, cand)
+        zc = z.index_select(0, local)
         seen = meas > 0
         miss = seen & (zc < meas - margin)
         hit = seen & ((zc - meas).abs() <= margin)
