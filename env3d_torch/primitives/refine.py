@@ -172,9 +172,12 @@ def _robust_lm(
     """Batched robust LM on ``S`` problems. Returns ``(theta, converged (S,), scale (S,))``.
 
     ``resjac(theta, x) -> (r (S,N), J (S,N,P))``; ``retract(theta, delta (S,P)) -> theta``.
+    Without a graph (no_grad or data that does not require grad) the loop stops early once every
+    problem has converged; with a graph it always runs ``iterations`` steps.
     """
     S = x.shape[0]
     dt = x.dtype
+    early_exit = not (torch.is_grad_enabled() and x.requires_grad)
     srel = _sigma_rel(x, sigma_model)
     m = mask & active[:, None]
     mf = m.to(dt)
@@ -222,6 +225,8 @@ def _robust_lm(
         converged = (step < tol) | tiny
         if recenter is not None:
             theta = recenter(theta, x, m)
+        if early_exit and bool((converged | ~active).all()):
+            break  # inference only (no graph): every problem has converged
     return theta, converged, sc
 
 
