@@ -256,24 +256,31 @@ def _grow_cells(Lc, planar, cn, cmu, cnrm, sig_c, ms, prm: GRGParams):
 
 
 # --------------------------------------------------------------------------- pixel borders
-def _pixel_borders(Lc: Tensor, models: _Models, Pb: Tensor, Vb: Tensor, sigb: Tensor, prm: GRGParams) -> Tensor:
-    """Pixel labels from cell labels, with per-pixel decisions in border cells.
+def _pixel_borders(Lc: Tensor, models: _Models, Pp: Tensor, Vp: Tensor, sig_pad: Tensor, c: int, prm: GRGParams) -> Tensor:
+    """Pixel labels ``(Hp,Wp)`` from block labels ``Lc (Hc,Wc)``, with per-pixel decisions in the
+    border blocks only (gathered by index, no full-image block copies).
 
-    ``Pb (Hc,Wc,3,c*c)`` block points, ``Vb (Hc,Wc,c*c)`` validity, ``sigb`` noise per pixel.
-    Returns ``(Hc,Wc,c*c)`` labels.
+    ``Pp (3,Hp,Wp)`` points, ``Vp (Hp,Wp)`` validity, ``sig_pad (Hp,Wp)`` noise bound.
     """
     Hc, Wc = Lc.shape
-    cc = Pb.shape[-1]
+    Hp, Wp = Hc * c, Wc * c
+    cc = c * c
     offs = [(0, 0), (0, 1), (0, -1), (1, 0), (-1, 0)]
     nb = torch.stack([_shift(Lc, dy, dx, -1) for dy, dx in offs], -1)  # (Hc,Wc,5)
     border = (nb != Lc[..., None]).any(-1) & (nb >= 0).any(-1)
     K_ = nb.shape[-1]
-    Lp = torch.where(Vb, Lc[..., None].expand(Hc, Wc, cc), torch.full_like(Vb, -1, dtype=torch.long))
+    Lp = Lc.repeat_interleave(c, 0).repeat_interleave(c, 1)
+    Lp = torch.where(Vp, Lp, torch.full_like(Lp, -1))
     idx = torch.nonzero(border.view(-1)).squeeze(1)
     if idx.numel() == 0 or len(models) == 0:
         return Lp
     cand = nb.view(-1, K_)[idx]  # (Nb,5)
-    p = Pb.view(-1, 3, cc)[idx]  # (Nb,3,cc)
+    dy = torch.arange(c, device=Lc.device).repeat_interleave(c)
+    dx = torch.arange(c, device=Lc.device).repeat(c)
+    pix = ((idx // Wc)[:, None] * c + dy[None]) * Wp + (idx % Wc)[:, None] * c + dx[None]  # (Nb,cc)
+    Pf = Pp.reshape(3, -1)
+    p = torch.stack([Pf[0][pix], Pf[1][pix], Pf[2][pix]], 1)  # (Nb,3,cc)
+    Vsel = Vp.reshape(-1)[pix]
     dt = p.dtype
     c0 = cand.clamp_min(0)
     typ = models.type[c0]
@@ -290,15 +297,15 @@ def _pixel_borders(Lc: Tensor, models: _Models, Pb: Tensor, Vb: Tensor, sigb: Te
         rx, ry, rz = qx - al * nn[..., 0:1], qy - al * nn[..., 1:2], qz - al * nn[..., 2:3]
         rc = ((rx * rx + ry * ry + rz * rz).sqrt() - models.r.to(dt)[c0][..., None]).abs()
         res = torch.where((typ == CYL)[..., None], rc, rp)
-    sgi = sigb.view(-1, cc)[idx][:, None, :]
+    sgi = sig_pad.reshape(-1)[pix][:, None, :]
     sgi = torch.where((typ == PLANE)[..., None], sgi * cos_i, sgi)
     tol = prm.k_px * torch.maximum(sgi, models.s.to(dt)[c0][..., None])
     bad = (cand < 0)[..., None] | (typ == OTHER)[..., None] | (res > tol)
     res = torch.where(bad, torch.full_like(res, float("inf")), res)
     best, arg = res.min(1)
     lab = torch.gather(cand, 1, arg)
-    lab = torch.where(torch.isfinite(best) & Vb.view(-1, cc)[idx], lab, torch.full_like(lab, -1))
-    Lp.view(-1, cc)[idx] = lab
+    lab = torch.where(torch.isfinite(best) & Vsel, lab, torch.full_like(lab, -1))
+    Lp.view(-1)[pix.reshape(-1)] = lab.reshape(-1)
     return Lp
 
 
@@ -421,12 +428,11 @@ def plane_stage(P: Tensor, V: Tensor, prm: GRGParams, c: int, noise=None, tick=N
         models.type = torch.zeros(R, dtype=torch.long, device=dev)
         models.n, models.d, models.o, models.r = pn, pd, pmu, torch.zeros(R, dtype=torch.float64, device=dev)
         models.m0, models.m1, models.m2 = m0, m1, m2
-    Pb = Pp.view(3, Hc, c, Wc, c).permute(1, 3, 0, 2, 4).reshape(Hc, Wc, 3, c * c)
-    Vb = Vp.view(Hc, c, Wc, c).permute(0, 2, 1, 3).reshape(Hc, Wc, c * c)
     sig_pad = noise(Pp[2])
-    sigb = sig_pad.view(Hc, c, Wc, c).permute(0, 2, 1, 3).reshape(Hc, Wc, c * c)
-    Lp = _pixel_borders(Lc, models, Pb, Vb, sigb, prm)
-    L = Lp.view(Hc, Wc, c, c).permute(0, 2, 1, 3).reshape(Hp, Wp)[:H, :W].contiguous()
+    if not isinstance(sig_pad, Tensor) or sig_pad.dim() == 0:
+        sig_pad = torch.as_tensor(sig_pad).expand(Hp, Wp)
+    Lp = _pixel_borders(Lc, models, Pp, Vp, sig_pad, c, prm)
+    L = Lp[:H, :W].contiguous()
     tick("pixels")
     return L, models, noise, int(ns), sig_pad[:H, :W]
 
