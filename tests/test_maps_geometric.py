@@ -382,3 +382,23 @@ def test_triangulate_polygon_with_hole():
     a, b = P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]
     area = 0.5 * np.abs(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]).sum()
     assert area == pytest.approx(3.0)
+
+
+def test_prune_unconfirmed_entries():
+    gm = GeometricMap(min_fusions=2, prune_after=1.0)
+    a = gm.insert([plane_seg(I4, N_WALL, 2.0, rect_xy(0, 1, 0, 1))], I4, 0.0)[0]
+    b = gm.insert([plane_seg(I4, N_WALL, 2.0, rect_xy(3, 4, 0, 1))], I4, 0.5)[0]  # seen once only
+    v = gm.version
+    gm.insert([plane_seg(I4, N_WALL, 2.0, rect_xy(0.5, 1.5, 0, 1))], I4, 1.0)  # confirms a
+    assert a in gm and b in gm  # b is 0.5 s old: not yet due
+    gm.insert([], I4, 1.6)
+    assert a in gm and b not in gm and gm.pruned == 1
+    assert b in gm.changes_since(v)[2]  # the removal is transferred like an operator delete
+    keep = GeometricMap()  # default: nothing is pruned
+    keep.insert([plane_seg(I4, N_WALL, 2.0, rect_xy(0, 1, 0, 1))], I4, 0.0)
+    keep.insert([], I4, 100.0)
+    assert len(keep) == 1
+    with pytest.raises(ValueError, match="min_fusions"):
+        GeometricMap(min_fusions=0)
+    with pytest.raises(ValueError, match="prune_after"):
+        GeometricMap(prune_after=-1.0)

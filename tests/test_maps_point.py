@@ -276,3 +276,32 @@ def test_hybrid_map_update_and_save(tmp_path: pathlib.Path):
     assert all(pathlib.Path(p).stat().st_size > 0 for p in paths.values())
     with pytest.raises(ValueError, match="frames"):
         hm.update(Frames.from_depth(torch.ones(2, 1, 4, 4), K_small(4, 4)), torch.eye(4, dtype=F64))
+
+
+def test_carve_subsample_round_robin_reaches_every_voxel():
+    K = K_small()
+    T = torch.eye(4, dtype=F64)
+    full = PointMap(voxel=0.02, miss_limit=1)
+    sub = PointMap(voxel=0.02, miss_limit=1, carve_subsample=3)
+    for pm in (full, sub):
+        pm.integrate(Frames.from_depth(wall_depth(box=(8, 20, 12, 28, 1.0)), K), T)
+    n_box = int((full.points()[:, 2] < 1.5).sum())
+    assert full.carve(wall_depth()[0, 0], K, T) == n_box
+    got = [sub.carve(wall_depth()[0, 0], K, T) for _ in range(3)]
+    assert all(0 < g < n_box for g in got) and sum(got) == n_box  # a third per call, all after 3
+    assert torch.equal(full.keys, sub.keys)
+    with pytest.raises(ValueError, match="carve_subsample"):
+        PointMap(carve_subsample=0)
+
+
+def test_batched_frames_equal_one_by_one_float32_fast_path():
+    K = K_small()
+    d = [wall_depth(z=2.0 + 0.1 * k) for k in range(3)]
+    Ts = torch.stack([pose((0.03 * k, 0.0, 0.0)) for k in range(3)])
+    a, b = PointMap(voxel=0.02, stride=2), PointMap(voxel=0.02, stride=2)
+    a.integrate(Frames.from_depth(torch.cat(d), K), Ts)
+    for k in range(3):
+        b.integrate(Frames.from_depth(d[k], K), Ts[k])
+    assert torch.equal(a.keys, b.keys) and torch.equal(a.counts(), b.counts())
+    torch.testing.assert_close(a.points(), b.points())
+    assert a.counts().sum() == 3 * 15 * 20  # every 2nd row / column of 30 x 40

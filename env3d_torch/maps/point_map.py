@@ -27,7 +27,15 @@ __all__ = ["PointMap", "pack_keys", "unpack_keys", "voxelize"]
 _BITS = 21
 _OFF = 1 << (_BITS - 1)
 _MASK = (1 << _BITS) - 1
-_STATE = ("_keys", "_count", "_sum", "_csum", "_ccount", "_miss", "_born", "_cent")
+_STATE = ("_keys", "_count", "_sum", "_csum", "_ccount", "_miss", "_born", "_cent", "_slot")
+_SLOTS = 64  # number of carving slots (carve_subsample <= _SLOTS)
+
+
+def _slot_of(keys: Tensor) -> Tensor:
+    """A per-voxel pseudo-random slot in ``[0, 64)`` (int16) from the key: stable across
+    insertions and removals, so round-robin carving reaches every voxel."""
+    h = (keys * 0x9E3779B1) & 0x7FFFFFFFFFFF
+    return ((h >> 20) % _SLOTS).to(torch.int16)
 
 
 def pack_keys(idx: Tensor) -> Tensor:
@@ -104,8 +112,9 @@ class PointMap:
             (SPEC 3: passthrough z < 5 m).
         stride: integrate every ``stride``-th pixel row and column of image input (speed; the
             pixel footprint ``z / f`` is 2 mm at 1 m for a Kinect, so 2–4 keeps 1 cm voxels dense).
-        carve_subsample: each :meth:`carve` call tests every ``carve_subsample``-th voxel (in key
-            order, i.e. a uniform spatial subsample; the offset cycles from call to call), so a
+        carve_subsample: each :meth:`carve` call tests one of ``carve_subsample`` fixed voxel
+            subsets (pseudo-random by key hash, stable under insertions/removals; the subset
+            cycles from call to call, <= 64), so a
             voxel is tested once per ``carve_subsample`` calls and carving costs ``V /
             carve_subsample`` projections (speed; 1 = every voxel every call).
         device: torch device of the map state (default CPU).
@@ -134,6 +143,8 @@ class PointMap:
         self.max_range = check_positive(max_range, "max_range")
         self.stride = check_int(stride, "stride", minimum=1)
         self.carve_subsample = check_int(carve_subsample, "carve_subsample", minimum=1)
+        if self.carve_subsample > _SLOTS:
+            raise ValueError(f"carve_subsample must be <= {_SLOTS}, got {carve_subsample}")
         if isinstance(dtype, str):
             dtype = getattr(torch, dtype.replace("torch.", ""), None)
         if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
@@ -149,6 +160,7 @@ class PointMap:
         self._miss = torch.zeros(0, dtype=torch.int64, device=dev)
         self._born = torch.zeros(0, dtype=torch.int64, device=dev)
         self._cent = torch.zeros(0, 3, dtype=torch.float32, device=dev)  # centroid cache (carving)
+        self._slot = torch.zeros(0, dtype=torch.int16, device=dev)  # round-robin carving slot
         self._carves = 0
         self._removed: list[tuple[int, Tensor]] = []
         self.version = 0
@@ -354,6 +366,7 @@ class PointMap:
             self._miss = merged(self._miss, torch.zeros_like(nk))
             self._born = merged(self._born, torch.full_like(nk, self.version))
             self._cent = merged(self._cent, (s / cnt[:, None]).float())
+            self._slot = merged(self._slot, _slot_of(nk))
 
     # ------------------------------------------------------------------ carving (A4)
     def carve(self, depth: Tensor, K: Tensor, T_wc: Tensor, margin: float | None = None, miss_limit: int | None = None) -> int:
@@ -410,7 +423,7 @@ class PointMap:
         sub = None
         cent = self._cent
         if self.carve_subsample > 1:  # round robin over a uniform (key-order) voxel subsample
-            sub = torch.arange(self._carves % self.carve_subsample, self.num_voxels, self.carve_subsample, device=self.device)
+            sub = torch.nonzero(self._slot % self.carve_subsample == self._carves % self.carve_subsample).flatten()
             cent = cent.index_select(0, sub)
         self._carves += 1
         uvz = torch.addmm(off.to(f32), cent, M.T.to(f32))  # (V, 3) = K R^T (p - t)
