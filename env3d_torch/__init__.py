@@ -10,6 +10,9 @@ from .camera import (
     quat_to_rotmat, rotmat_to_quat, invert_pose,
 )
 from .data.io import data_root
+# eager: the function `normals` shadows its submodule of the same name (import env3d_torch.normals
+# still gives the module through sys.modules)
+from .normals import normals, normals_nnb, normals_integral, normals_pca
 
 __version__ = "0.1.0"
 
@@ -22,7 +25,12 @@ __all__ = [
 # breaks `import env3d_torch`).
 _LAZY = {
     "TumSequence": ("env3d_torch.data.tum", "TumSequence"),
-    "normals": ("env3d_torch.normals", "normals"),
+    "classify_points": ("env3d_torch.features", "classify_points"),
+    "principal_curvatures": ("env3d_torch.features", "principal_curvatures"),
+    "rsd": ("env3d_torch.features", "rsd"),
+    "fpfh": ("env3d_torch.features", "fpfh"),
+    "ordered_neighbors": ("env3d_torch.neighborhood", "ordered_neighbors"),
+    "search_mask": ("env3d_torch.neighborhood", "search_mask"),
     "filter_depth": ("env3d_torch.filters", "filter_depth"),
     "DepthFilter": ("env3d_torch.filters", "DepthFilter"),
     "speckle_filter": ("env3d_torch.filters", "speckle_filter"),
@@ -33,6 +41,7 @@ _LAZY = {
     "register": ("env3d_torch.registration", "register"),
     "segment": ("env3d_torch.segmentation", "segment"),
     "refine_primitives": ("env3d_torch.primitives.refine", "refine_primitives"),
+    "primitive_residuals": ("env3d_torch.primitives.refine", "primitive_residuals"),
     "Pipeline": ("env3d_torch.pipeline", "Pipeline"),
     "render_scene": ("env3d_torch.data.synthetic", "render_scene"),
     "make_preset": ("env3d_torch.data.synthetic", "make_preset"),

@@ -32,8 +32,6 @@ from __future__ import annotations
 import inspect
 from functools import lru_cache
 import math
-import sys
-import types
 from typing import Any
 
 import torch
@@ -809,17 +807,3 @@ def normals(frames: Any, method: str = "nnb", num_threads: int | None = 1, **ove
     with _threads(num_threads):
         out = fn(points, valid, num_threads=None, **overrides)
     return out[0], out[1]
-
-
-class _CallableModule(types.ModuleType):
-    """``env3d_torch.normals`` resolves to this module once it is imported (the package's lazy
-    export and the submodule share the name); calling the module calls :func:`normals`."""
-
-    def __call__(self, *args, **kwargs):
-        return normals(*args, **kwargs)
-
-
-sys.modules[__name__].__class__ = _CallableModule
-# ``from env3d_torch import normals`` gives the function before the submodule is imported and the
-# module afterwards; ``normals.normals(...)`` works in both cases.
-normals.normals = normals  # type: ignore[attr-defined]

@@ -246,6 +246,10 @@ def test_worker_threads_give_the_same_normals(monkeypatch):
 def test_import_forms():
     import importlib
 
+    import env3d_torch
     from env3d_torch import normals as f
 
-    assert callable(f) and f.normals is importlib.import_module("env3d_torch.normals").normals
+    # the package attribute is the function (it shadows the submodule of the same name) ...
+    assert callable(f) and f is env3d_torch.normals
+    # ... and the submodule stays importable
+    assert importlib.import_module("env3d_torch.normals").normals is f
