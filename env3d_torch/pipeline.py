@@ -62,6 +62,9 @@ class Pipeline:
         carve_every: carve the point map with every N-th frame (A4; 0 = never). Carving projects
             every voxel, so its cost grows with the map; integration runs every frame (A3).
         transfer_hz: rate at which map changes are encoded for the operator (A7).
+        num_threads: torch intra-op threads while :meth:`process` runs (restored afterwards);
+            1 is fastest on a shared CPU (2 threads were up to 10x slower for the map stage under
+            contention); 0 leaves torch's setting.
         upstream: optional ``torch.nn.Module`` applied to the depth ``(B,1,H,W)`` before
             everything (e.g. a learned depth correction); gradients flow through it when enabled.
 
@@ -83,10 +86,14 @@ class Pipeline:
         transfer_hz: float = 2.0,
         upstream: torch.nn.Module | None = None,
         initial_pose: np.ndarray | None = None,
+        num_threads: int = 1,
     ) -> None:
         bad = [s for s in stages if s not in ALL_STAGES]
         if bad:
             raise ValueError(f"stages: unknown stage(s) {bad}; choose from {ALL_STAGES}")
+        if int(num_threads) < 0:
+            raise ValueError(f"num_threads must be >= 0 (0 = leave torch's setting), got {num_threads}")
+        self.num_threads = int(num_threads)
         if int(segment_every) < 1:
             raise ValueError(f"segment_every must be >= 1, got {segment_every}")
         self.stages = tuple(s for s in ALL_STAGES if s in stages)
@@ -144,6 +151,16 @@ class Pipeline:
         """Process ``B`` consecutive frames (in time order) and update the maps."""
         if not isinstance(frames, Frames):
             raise TypeError(f"frames must be Frames, got {type(frames).__name__}")
+        if not self.num_threads:
+            return self._process(frames)
+        old = torch.get_num_threads()
+        torch.set_num_threads(self.num_threads)
+        try:
+            return self._process(frames)
+        finally:
+            torch.set_num_threads(old)
+
+    def _process(self, frames: Frames) -> list[FrameOutput]:
         B = frames.B
         if self.upstream is not None:
             with self._timed("upstream"):

@@ -144,6 +144,7 @@ def build_pipeline(cfg: DictConfig, initial_pose=None) -> Pipeline:
         segment_every=int(p.get("segment_every", 1)),
         carve_every=int(p.get("carve_every", 1)),
         transfer_hz=float(p.get("transfer_hz", 2.0)),
+        num_threads=int(p.get("num_threads", 1)),
         initial_pose=initial_pose,
     )
 
@@ -184,9 +185,12 @@ def run_sequence(cfg: DictConfig) -> dict:
             writer = None
     n_img = int(_c(cfg, "pipeline.save_images", 4))
     saved = 0
+    raw_points = 0
     t0 = time.perf_counter()
+    c0 = time.process_time()
     with torch.no_grad():
         for frames in _prefetched(batches, bool(_c(cfg, "pipeline.prefetch", True)), pipe):
+            raw_points += int(frames.valid.sum())
             outs = pipe.process(frames)
             for k, o in enumerate(outs):
                 if saved < n_img and o.segmentation is not None and o.index % max(1, pipe.segment_every) == 0:
@@ -197,6 +201,7 @@ def run_sequence(cfg: DictConfig) -> dict:
                 if writer is not None and o.transfer_bytes:
                     writer.add_scalar("transfer/bytes", o.transfer_bytes, o.index)
     wall = (time.perf_counter() - t0) * 1e3
+    cpu = (time.process_time() - c0) * 1e3
     n = max(pipe.n_frames, 1)
     from .data.tum import write_tum_trajectory
 
@@ -205,6 +210,8 @@ def run_sequence(cfg: DictConfig) -> dict:
         "data": info["name"],
         "n_frames": pipe.n_frames,
         "ms_per_frame": wall / n,
+        "cpu_ms_per_frame": cpu / n,  # process CPU time (all threads, incl. the loader)
+        "raw_points": raw_points,  # valid depth pixels read (raw clouds: 12 bytes each as float32)
         "stages_ms_per_frame": pipe.timing_table(),
     }
     sizes: dict = {}
@@ -232,6 +239,7 @@ def run_sequence(cfg: DictConfig) -> dict:
         summary["entries_by_class"] = counts
         summary["geometric_map_entries"] = len(gm)
         summary["transfer_bytes_per_s"] = pipe.transfer_rate()
+        summary["geometric_map_pruned"] = int(getattr(gm, "pruned", 0))
     summary["sizes_bytes"] = sizes
     if gt is not None and len(gt) >= pipe.n_frames:
         from .eval import absolute_trajectory_error
@@ -245,6 +253,9 @@ def run_sequence(cfg: DictConfig) -> dict:
     if writer is not None:
         for k, v in summary["stages_ms_per_frame"].items():
             writer.add_scalar(f"timing_ms/{k}", v, 0)
+        writer.add_scalar("timing_ms/ms_per_frame", summary["ms_per_frame"], 0)
+        for k, v in sizes.items():
+            writer.add_scalar(f"size_bytes/{k}", v, 0)
         writer.close()
     tbl = summary["stages_ms_per_frame"]
     print("stage            ms/frame")

@@ -107,8 +107,10 @@ def test_upstream_gets_gradients(kitchen):
             return d * self.s
 
     up = Scale()
-    p = Pipeline(stages=["filters", "registration", "point_map"], upstream=up)
+    n_before = torch.get_num_threads()
+    p = Pipeline(stages=["filters", "registration", "point_map"], upstream=up, num_threads=1)
     p.process(fr[0:2])
+    assert torch.get_num_threads() == n_before  # restored after process()
     p.last_frames.depth.sum().backward()
     assert up.s.grad is not None and torch.isfinite(up.s.grad) and up.s.grad.abs() > 0
     # without grad mode the pipeline keeps nothing
@@ -133,5 +135,7 @@ def test_bad_input():
         Pipeline(segment_every=0)
     with pytest.raises(ValueError, match="carve_every"):
         Pipeline(carve_every=-1)
+    with pytest.raises(ValueError, match="num_threads"):
+        Pipeline(num_threads=-1)
     with pytest.raises(TypeError, match="frames"):
         Pipeline(stages=["point_map"]).process(torch.zeros(1, 1, 8, 8))
