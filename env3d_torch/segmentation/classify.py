@@ -18,7 +18,6 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .cells import sigma_model
 
 __all__ = ["normal_scatter", "classify_normals", "leftovers", "fit_cylinder"]
 

@@ -67,7 +67,6 @@ def merge_cell_regions(Lc: Tensor, ms, cmu: Tensor, sig_c: Tensor, noise, prm, m
     ``> s_th``) are merged; repeated to a fixed point. Returns relabelled ``Lc`` (consecutive ids).
     """
     from .grg import _region_fit, plane_from_moments
-    from .cells import sigma_model
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 

@@ -35,7 +35,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .cells import cell_stats, box_moments, sigma_model, sym3_eig, estimate_noise, cos_incidence
+from .cells import cell_stats, box_moments, sym3_eig, estimate_noise, cos_incidence
 
 __all__ = ["GRGParams", "grg_frames", "fast_normals", "FrameSeg", "PLANE", "CYL", "OTHER"]
 
@@ -205,16 +205,6 @@ def _region_fit(Lc: Tensor, n: Tensor, s1: Tensor, s2: Tensor, R: int):
     return m0, m1, m2, nrm, d, mu, lam
 
 
-def _frame_noise(st, b: int, prm: GRGParams) -> float:
-    ok = st.ok[b] & (st.n[b] > 0)
-    if not bool(ok.any()):
-        return 1.0
-    z = st.mu[b][..., 2][ok]
-    ratio = st.rms[b][ok] / sigma_model(z, prm.sigma_a, prm.sigma_0)
-    q = float(torch.quantile(ratio, 0.4))
-    return float(min(max(q, 0.05), 4.0))
-
-
 # ------------------------------------------------------------------------------ cell stages
 def _grow_cells(Lc, planar, cn, cmu, cnrm, sig_c, ms, prm: GRGParams):
     """Parallel ring-by-ring growing of cell regions (step 3 of the module doc). The 4 neighbour
@@ -263,8 +253,7 @@ def _pixel_borders(Lc: Tensor, models: _Models, Pp: Tensor, Vp: Tensor, sig_pad:
     ``Pp (3,Hp,Wp)`` points, ``Vp (Hp,Wp)`` validity, ``sig_pad (Hp,Wp)`` noise bound.
     """
     Hc, Wc = Lc.shape
-    Hp, Wp = Hc * c, Wc * c
-    cc = c * c
+    Wp = Wc * c
     offs = [(0, 0), (0, 1), (0, -1), (1, 0), (-1, 0)]
     nb = torch.stack([_shift(Lc, dy, dx, -1) for dy, dx in offs], -1)  # (Hc,Wc,5)
     border = (nb != Lc[..., None]).any(-1) & (nb >= 0).any(-1)
@@ -447,8 +436,6 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
     Returns:
         one :class:`FrameSeg` per frame.
     """
-    from scipy import ndimage
-    from .graph import merge_cell_regions
     from .classify import leftovers
 
     B, _, H, W = points.shape
