@@ -224,10 +224,8 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
                         r0, r1 = int(rows.min()) - 3, int(rows.max()) + 4
                         c0, c1 = int(cols.min()) - 3, int(cols.max()) + 4
                         r0, c0, r1, c1 = max(r0, 0), max(c0, 0), min(r1, H), min(c1, W)
-                        box = torch.zeros(H, W, dtype=torch.bool, device=dev)
-                        box[r0:r1, c0:c1] = True
-                        box &= free
-                        bidx = torch.nonzero(box.view(-1)).squeeze(1)
+                        sub = torch.nonzero(free[r0:r1, c0:c1])
+                        bidx = (sub[:, 0] + r0) * W + sub[:, 1] + c0
                         bp = Pf[:, bidx].T.to(torch.float64)
                         bres = _cyl_residual(bp, a, o, r)
                         bidx = bidx[bres <= prm.k_px * sig.reshape(-1)[bidx].to(torch.float64)]

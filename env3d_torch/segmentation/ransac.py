@@ -56,7 +56,7 @@ def _dist(xy: Tensor, c: Tensor) -> Tensor:
 def ransac_circle(
     xy: Tensor,
     tol: float,
-    n_hyp: int = 48,
+    n_hyp: int = 32,
     generator: torch.Generator | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """RANSAC circle fit on ``xy (N, 2)`` (3-point hypotheses, scored by inlier count within ``tol``),
