@@ -68,12 +68,12 @@ def _batch_images(x: Tensor, name: str, channels: int) -> Tensor:
     raise ValueError(f"{name} must have shape (B,{channels},H,W) or (B,H,W,{channels}), got {tuple(x.shape)}")
 
 
-def _sanitize_depth(depth: Tensor) -> Tensor:
-    """NaN, +-inf and negative values -> 0 (invalid). Keeps the autograd graph."""
-    bad = ~torch.isfinite(depth) | (depth < 0)
-    if bool(bad.any()):
-        depth = torch.where(bad, torch.zeros((), dtype=depth.dtype, device=depth.device), depth)
-    return depth
+def _sanitize_depth(depth: Tensor) -> tuple[Tensor, Tensor]:
+    """NaN, +-inf and negative values -> 0 (invalid), in one pass. Keeps the autograd graph.
+
+    Returns the depth and its validity mask ``depth > 0`` (NaN compares false)."""
+    ok = (depth > 0) & (depth < float("inf"))
+    return torch.where(ok, depth, torch.zeros((), dtype=depth.dtype, device=depth.device)), ok
 
 
 @dataclass
@@ -186,8 +186,9 @@ class Frames:
             d = d / float(depth_scale)
         if is_int:  # integers cannot be NaN/inf: only negative values need clearing
             d = d.clamp_min(0)
+            valid = d > 0
         else:
-            d = _sanitize_depth(d)
+            d, valid = _sanitize_depth(d)
         B = d.shape[0]
 
         Kt = _as_tensor(K, "K", dev).to(dev)
@@ -241,7 +242,7 @@ class Frames:
             if t.shape[0] != B:
                 raise ValueError(f"timestamps has {t.shape[0]} entries but depth has batch size {B}")
             ts = t
-        return cls(depth=d, K=Kt, valid=d > 0, color=col, amplitude=amp, pose_guess=pg, timestamps=ts)
+        return cls(depth=d, K=Kt, valid=valid, color=col, amplitude=amp, pose_guess=pg, timestamps=ts)
 
     @classmethod
     def from_uint16(cls, depth: Any, K: Any, depth_scale: float, **kw) -> "Frames":
