@@ -19,11 +19,11 @@ geometric_map:
   o_th: 0.1            # m, cylinder origins within r + o_th (source o_th = r + 0.1 m)
   gamma_th: 0.97       # cosine, origin offset along the axis (source 0.97)
   p_th: 0.05           # m, new origin within this distance of the map axis (addition, not in source)
-  simplify_eps: 0.005  # m, Douglas-Peucker tolerance of united hulls
+  simplify_eps: 0.02   # m, Douglas-Peucker tolerance of united hulls (2 voxels, ~ Kinect noise at 3 m; class default 0.005; TUM fr1/rpy 200 frames: GK binary 36 -> 21 kB, JSON 138 -> 77 kB; not in source)
   hull_tol: 0.01       # fraction, union growth below this keeps the old hull (saves bandwidth)
   arc_step: 0.15       # rad, largest angle between rolled-back cylinder hull points
   min_area: 0.0001     # m^2, smaller polygons / holes are dropped
-  min_segment_area: 0.002  # m^2, smaller segments are not inserted (clutter); not in source
+  min_segment_area: 0.002  # m^2, smaller segments are not inserted (clutter; 0.002 keeps the kitchen cans, 0.005 lost one; not in source)
   id_start: 1          # first entry id (use another range for operator-side maps)
   min_fusions: 2       # count, segments fused into an entry before it is confirmed (not in source; 1 = all confirmed)
   prune_after: 1.0     # s, unconfirmed entries first seen longer ago are removed (two 2-Hz updates; not in source); null = never
