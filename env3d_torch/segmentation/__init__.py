@@ -8,6 +8,7 @@ Entry point: :func:`segment` (``env3d_torch.segment``). Stages: :mod:`.cells` (b
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import time
@@ -68,6 +69,19 @@ def _check(kw: dict) -> dict:
     return out
 
 
+@contextlib.contextmanager
+def _threads(n: int):
+    """Run with ``n`` torch intra-op threads (``0``: leave the setting), restored afterwards."""
+    old = torch.get_num_threads()
+    if n > 0 and n != old:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != old:
+            torch.set_num_threads(old)
+
+
 def grg_segment(points: torch.Tensor, valid: torch.Tensor, K: torch.Tensor, color: torch.Tensor | None = None,
                 **overrides) -> list[SegmentationResult]:
     """GRG on point images: ``points (B,3,H,W)`` metres, ``valid (B,1,H,W)`` bool, ``K (B,3,3)``,
@@ -86,12 +100,9 @@ def grg_segment(points: torch.Tensor, valid: torch.Tensor, K: torch.Tensor, colo
     prm = GRGParams(**{k: v for k, v in o.items() if k in fields})
     if o["mode"] == "planes":
         prm.classify = False
-    nt_old = torch.get_num_threads()
-    if o["num_threads"] > 0:
-        # the stages are many small tensor ops: intra-op threading costs more than it gains,
-        # and on a shared CPU it is much slower (measured, docs/results_segmentation.md)
-        torch.set_num_threads(o["num_threads"])
-    try:
+    # the stages are many small tensor ops: intra-op threading costs more than it gains,
+    # and on a shared CPU it is much slower (measured, docs/results_segmentation.md)
+    with _threads(o["num_threads"]):
         t0 = time.perf_counter()
         fs = grg_frames(points, valid, K.to(points.dtype), prm)
         t1 = time.perf_counter()
@@ -111,8 +122,6 @@ def grg_segment(points: torch.Tensor, valid: torch.Tensor, K: torch.Tensor, colo
             meta["params"] = {k: o[k] for k in DEFAULTS}
             out.append(SegmentationResult(labels=f.labels, segments=segs, normals=None if nrm is None else nrm[b], meta=meta))
         t2 = time.perf_counter()
-    finally:
-        torch.set_num_threads(nt_old)
     for r in out:
         r.meta["time_ms"] = {"grg": (t1 - t0) * 1e3 / B, "describe": (t2 - t1) * 1e3 / B}
     return out
@@ -147,6 +156,7 @@ def segment(frames, **overrides) -> list[SegmentationResult]:
 
     if not isinstance(frames, Frames):
         raise TypeError(f"frames must be env3d_torch.Frames, got {type(frames).__name__}")
-    _check(overrides)
-    points = unproject(frames) * frames.valid
-    return grg_segment(points, frames.valid, frames.K, frames.color, **overrides)
+    o = _check(overrides)
+    with _threads(o["num_threads"]):  # the unprojection too (a full-image op: 6x slower on 2 threads)
+        points = unproject(frames) * frames.valid
+        return grg_segment(points, frames.valid, frames.K, frames.color, **overrides)
