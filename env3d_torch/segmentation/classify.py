@@ -44,14 +44,19 @@ def classify_normals(normals: Tensor, plane_ratio: float = 0.02, cyl_ratio: floa
     return 5, info
 
 
-def fit_cylinder(pts: Tensor, normals: Tensor, tol: float, generator: torch.Generator | None = None):
+def fit_cylinder(pts: Tensor, normals: Tensor | None, tol: float, generator: torch.Generator | None = None,
+                 axis: Tensor | None = None):
     """Cylinder from points ``(N,3)`` and their normals ``(M,3)``: axis = smallest-eigenvalue
-    eigenvector of the normals' scatter, radius/origin by RANSAC circle + least squares on the
-    points projected along the axis. Returns ``axis (3,), origin (3,), radius (), inliers (N,)``."""
+    eigenvector of the normals' scatter (or the given ``axis (3,)``), radius/origin by RANSAC circle
+    + least squares on the points projected along the axis. Returns ``axis (3,), origin (3,),
+    radius (), inliers (N,)``."""
     from .ransac import ransac_circle
 
-    lam, vec = normal_scatter(normals)
-    a = vec[:, 0]
+    if axis is None:
+        lam, vec = normal_scatter(normals)
+        a = vec[:, 0]
+    else:
+        a = axis / axis.norm()
     tmp = torch.tensor([1.0, 0.0, 0.0], dtype=pts.dtype, device=pts.device)
     if float(a[0].abs()) > 0.9:
         tmp = torch.tensor([0.0, 1.0, 0.0], dtype=pts.dtype, device=pts.device)
@@ -97,6 +102,45 @@ def _bin_moments(cid: Tensor, pts: Tensor, R: int):
             m2[:, i, j] = v
             m2[:, j, i] = v
     return m0, m1, m2
+
+
+def quadric_test(cid: Tensor, pts: Tensor, R: int, pn: Tensor, pmu: Tensor):
+    """Second-order surface test of point groups (principal curvatures, all groups at once).
+
+    In the local frame of each group's plane (tangents ``e1, e2``, normal ``n``) the offsets
+    ``w = (p - mu) . n`` are fitted by ``w = a u^2 + b uv + c v^2 + d u + e v + f`` (linear least
+    squares from per-group moments). Args: ``cid (N,)`` group ids in ``[0,R)``, ``pts (3,N)``
+    float64 metres, plane normals ``pn (R,3)`` and centroids ``pmu (R,3)``.
+
+    Returns ``rss_plane (R,)``, ``rss_quad (R,)`` (m^2), principal curvatures ``k (R,2)`` (1/m,
+    ``|k[:,0]| <= |k[:,1]|``) and the direction of the smaller curvature ``t (R,3)`` (the axis of a
+    cylinder)."""
+    dt, dev = pts.dtype, pts.device
+    ex = torch.tensor([1.0, 0.0, 0.0], dtype=dt, device=dev).expand(R, 3)
+    ey = torch.tensor([0.0, 1.0, 0.0], dtype=dt, device=dev).expand(R, 3)
+    tmp = torch.where((pn[:, :1].abs() > 0.9), ey, ex)
+    e1 = torch.linalg.cross(pn, tmp)
+    e1 = e1 / e1.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    e2 = torch.linalg.cross(pn, e1)
+    q = pts.T - pmu[cid]
+    u = (q * e1[cid]).sum(-1)
+    v = (q * e2[cid]).sum(-1)
+    w = (q * pn[cid]).sum(-1)
+    X = torch.stack([u * u, u * v, v * v, u, v, torch.ones_like(u)], -1)  # (N,6)
+    A = torch.zeros(R, 36, dtype=dt, device=dev).index_add_(0, cid, (X[:, :, None] * X[:, None, :]).reshape(-1, 36)).view(R, 6, 6)
+    bv = torch.zeros(R, 6, dtype=dt, device=dev).index_add_(0, cid, X * w[:, None])
+    ww = torch.zeros(R, dtype=dt, device=dev).index_add_(0, cid, w * w)
+    sc = torch.diagonal(A, dim1=-2, dim2=-1).clamp_min(1e-30).sqrt()  # column scaling (u^2 ~ 1e-3 m^2)
+    As = A / (sc[:, :, None] * sc[:, None, :]) + 1e-9 * torch.eye(6, dtype=dt, device=dev)
+    sol = torch.linalg.solve(As, (bv / sc)[..., None])[..., 0] / sc
+    rss_q = (ww - (sol * bv).sum(-1)).clamp_min(0)
+    Hs = torch.stack([torch.stack([2 * sol[:, 0], sol[:, 1]], -1), torch.stack([sol[:, 1], 2 * sol[:, 2]], -1)], -2)
+    kk, vv = torch.linalg.eigh(Hs)
+    order = kk.abs().argsort(-1)
+    kk = torch.gather(kk, 1, order)
+    v0 = torch.gather(vv, 2, order[:, None, :].expand(R, 2, 2))[:, :, 0]
+    t = v0[:, :1] * e1 + v0[:, 1:] * e2
+    return ww, rss_q, kk, t
 
 
 def _cyl_residual(pts: Tensor, a: Tensor, o: Tensor, r: Tensor) -> Tensor:
@@ -158,25 +202,28 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
 
     s_c = noise(pmu[:, 2]) * cos_incidence(pn, pmu)
     planar = big & (rms <= prm.k_rms * s_c)
+    cache = {}
+    curved = torch.zeros(R, dtype=torch.bool, device=dev)
     if prm.classify:
-        # a component flat within the noise can still be a small cylinder: if its normals lie on a
-        # great circle and a cylinder explains it clearly better than the plane, it is curved
-        chk = torch.nonzero(planar & (areas >= prm.s_min)).squeeze(1).tolist()[:16]
-        cache = {}
+        # second-order test on the points (principal curvatures): a component is curved when a
+        # quadric explains it clearly (RMS <= 0.8x the plane's) and significantly (BIC, 3 more
+        # parameters) better than its plane. Noise-robust where difference normals are not (thin,
+        # far cylinders at Kinect noise), and it gives the cylinder axis (zero-curvature direction).
+        rss_p, rss_q, _, t_q = quadric_test(cid, pts, R, pn, pmu)
+        nq = m0.clamp_min(7)
+        curved = big & (areas >= prm.s_min) & (rss_q < 0.64 * rss_p) & (nq * torch.log(rss_p.clamp_min(1e-30) / rss_q.clamp_min(1e-30)) > 3 * torch.log(nq))
+        # a component flat within the noise can still be a small cylinder: if a cylinder explains it
+        # clearly better than the plane (RMS <= 0.8x), it is curved
+        chk = torch.nonzero(planar & curved).squeeze(1).tolist()[:16]
         g0 = torch.Generator().manual_seed(int(prm.seed) + 7919)
         for k in chk:
             idx = sel[cid == k]
-            nn = _component_normals(P.reshape(3, -1), comp_t, idx, H, W).to(torch.float64)
-            if nn.shape[0] < 20 or classify_normals(nn, prm.plane_ratio, prm.cyl_ratio)[0] != 1:
-                continue
             pk = P.reshape(3, -1)[:, idx].T.to(torch.float64)
-            a, o, r, _ = fit_cylinder(pk, nn, 2.0 * float(sigf[idx].median()), generator=g0)
+            a, o, r, _ = fit_cylinder(pk, None, 2.0 * float(sigf[idx].median()), generator=g0, axis=t_q[k])
             crms = float(_cyl_residual(pk, a, o, r).pow(2).mean().sqrt())
             if float(r) < 1.0 and crms < 0.8 * float(rms[k]):
                 planar[k] = False
-                cache[k] = (nn, (a, o, r))
-    else:
-        cache = {}
+                cache[k] = (None, (a, o, r))
     # planes: accept pixels within k_px sigma of their component plane
     res = pn[:, 0][cid] * pts[0] + pn[:, 1][cid] * pts[1] + pn[:, 2][cid] * pts[2] + pd[cid]
     inl = planar[cid] & (res.abs() <= prm.k_px * torch.maximum(sigf[sel], rms[cid]))
@@ -208,33 +255,39 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
         s_med = float(sigf[idx].median())
         if prm.classify:
             nn, fit = cache.get(k, (None, None))
-            if nn is None:
+            cls = 5
+            if fit is not None:
+                cls = 1
+            elif bool(curved[k]):  # curved by the quadric test: cylinder axis from the curvatures
+                cls = 1
+                fit = fit_cylinder(pk, None, 2.0 * s_med, generator=gen, axis=t_q[k])[:3]
+            else:
                 nn = _component_normals(Pf, comp_t, idx, H, W).to(torch.float64)
-            if nn.shape[0] >= 20:
-                cls = 1 if fit is not None else classify_normals(nn, prm.plane_ratio, prm.cyl_ratio)[0]
-                if cls == 1:
-                    a, o, r = fit if fit is not None else fit_cylinder(pk, nn, 2.0 * s_med, generator=gen)[:3]
-                    res = _cyl_residual(pk, a, o, r)
-                    ok = res <= prm.k_px * sigf[idx]
-                    ni = int(ok.sum())
-                    rr = float(res[ok].pow(2).mean().sqrt()) if ni else float("inf")
-                    if 0.003 < float(r) < 2.0 and ni >= prm.s_min and rr <= prm.k_rms * s_med:
-                        # absorb free pixels (incl. those next to depth jumps) around the component
-                        rows, cols = idx // W, idx % W
-                        r0, r1 = int(rows.min()) - 3, int(rows.max()) + 4
-                        c0, c1 = int(cols.min()) - 3, int(cols.max()) + 4
-                        r0, c0, r1, c1 = max(r0, 0), max(c0, 0), min(r1, H), min(c1, W)
-                        sub = torch.nonzero(free[r0:r1, c0:c1])
-                        bidx = (sub[:, 0] + r0) * W + sub[:, 1] + c0
-                        bp = Pf[:, bidx].T.to(torch.float64)
-                        bres = _cyl_residual(bp, a, o, r)
-                        bidx = bidx[bres <= prm.k_px * sig.reshape(-1)[bidx].to(torch.float64)]
-                        bidx = bidx[Lf[bidx] < 0]
-                        allp = Pf[:, bidx].T.to(torch.float64)
-                        a, o, r = refine_cylinder(allp, a, o, r)
-                        sid = models.add(CYL, a, zero, o, r, *_moments(allp), s=_cyl_residual(allp, a, o, r).pow(2).mean().sqrt())
-                        Lf[bidx] = sid
-                        continue
+                if nn.shape[0] >= 20:
+                    cls = classify_normals(nn, prm.plane_ratio, prm.cyl_ratio)[0]
+            if cls == 1:
+                a, o, r = fit if fit is not None else fit_cylinder(pk, nn, 2.0 * s_med, generator=gen)[:3]
+                res = _cyl_residual(pk, a, o, r)
+                ok = res <= prm.k_px * sigf[idx]
+                ni = int(ok.sum())
+                rr = float(res[ok].pow(2).mean().sqrt()) if ni else float("inf")
+                if 0.003 < float(r) < 2.0 and ni >= prm.s_min and rr <= prm.k_rms * s_med:
+                    # absorb free pixels (incl. those next to depth jumps) around the component
+                    rows, cols = idx // W, idx % W
+                    r0, r1 = int(rows.min()) - 3, int(rows.max()) + 4
+                    c0, c1 = int(cols.min()) - 3, int(cols.max()) + 4
+                    r0, c0, r1, c1 = max(r0, 0), max(c0, 0), min(r1, H), min(c1, W)
+                    sub = torch.nonzero(free[r0:r1, c0:c1])
+                    bidx = (sub[:, 0] + r0) * W + sub[:, 1] + c0
+                    bp = Pf[:, bidx].T.to(torch.float64)
+                    bres = _cyl_residual(bp, a, o, r)
+                    bidx = bidx[bres <= prm.k_px * sig.reshape(-1)[bidx].to(torch.float64)]
+                    bidx = bidx[Lf[bidx] < 0]
+                    allp = Pf[:, bidx].T.to(torch.float64)
+                    a, o, r = refine_cylinder(allp, a, o, r)
+                    sid = models.add(CYL, a, zero, o, r, *_moments(allp), s=_cyl_residual(allp, a, o, r).pow(2).mean().sqrt())
+                    Lf[bidx] = sid
+                    continue
         # not one plane, not a cylinder: split it with the plane stage at half the block size
         from .grg import scaled_cell
 
