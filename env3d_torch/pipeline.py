@@ -68,8 +68,12 @@ class Pipeline:
         upstream: optional ``torch.nn.Module`` applied to the depth ``(B,1,H,W)`` before
             everything (e.g. a learned depth correction); gradients flow through it when enabled.
 
+        initial_pose: ``(4, 4)`` camera-to-world pose of the first frame (default identity).
+
     Use :meth:`process` with consecutive batches; read :attr:`poses`, :attr:`point_map`,
-    :attr:`geometric_map`, :meth:`timing_table`.
+    :attr:`geometric_map`, :meth:`timing_table` (ms per frame per stage; ``point_map.carve`` is
+    a part of ``point_map``), :attr:`last_frames` (the preprocessed last batch; it keeps the
+    graph through ``upstream`` outside ``torch.no_grad()``).
     """
 
     def __init__(
