@@ -137,7 +137,6 @@ def o3d_pairs(Z: np.ndarray, K: np.ndarray, pairs: list[int], rgb: dict | None =
         tms["o3d RGB-D odometry (rgb)"] = []
     gray = o3d.geometry.Image(np.full((H, W), 0.5, np.float32))
     for k in pairs:
-        src, tgt = cloud(Z[k + 1]), cloud(Z[k])
         for name, est in (("o3d point-to-point", reg.TransformationEstimationPointToPoint()),
                           ("o3d point-to-plane", reg.TransformationEstimationPointToPlane())):
             t = time.perf_counter()

@@ -1,14 +1,13 @@
 """Tests of env3d_torch.registration: rigid fit, ICP, FRIR, register(), odometry."""
 from __future__ import annotations
 
-import math
 
 import pytest
 import torch
 
 from env3d_torch import Frames
-from env3d_torch.registration import (RegistrationResult, frir_register, icp_register, information_points, odometry,
-                                      register, rigid_fit, se3_exp, pose_delta)
+from env3d_torch.registration import (RegistrationResult, icp_register, information_points, odometry,
+                                      register, rigid_fit, se3_exp)
 
 # ----------------------------------------------------------------------------- analytic scene
 

@@ -120,7 +120,6 @@ def _rigid_fit_segments(a: Tensor, b: Tensor, w: Tensor, seg: Tensor, B: int) ->
     eye = torch.eye(3, dtype=dt, device=dev).expand(B, 3, 3)
     R = torch.where(ok[:, None, None], R, eye)
     t = torch.where(ok[:, None], t, torch.zeros_like(t))
-    T = torch.zeros(B, 4, 4, dtype=dt, device=dev)
     T = torch.cat([torch.cat([R, t[..., None]], 2), torch.tensor([0, 0, 0, 1], dtype=dt, device=dev).expand(B, 1, 4)], 1)
     return T
 
@@ -268,7 +267,6 @@ def frir_register(
     ua = torch.round(fx * pa[..., 0] / pa[..., 2].clamp_min(1e-6) + cx)
     vaa = torch.round(fy * pa[..., 1] / pa[..., 2].clamp_min(1e-6) + cy)
     jj = torch.arange(n, device=dev).expand(B, n)
-    boff = (torch.arange(B, device=dev) * n)[:, None]
     for it in range(max_iter):
         if not bool((active & ~converged).any()):
             break

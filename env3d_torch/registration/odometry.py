@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import pathlib
-from typing import Any, Iterable
+from typing import Any
 
 import torch
 from torch import Tensor

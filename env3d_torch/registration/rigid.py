@@ -84,7 +84,6 @@ def se3_exp(xi: Tensor) -> Tensor:
     """
     B = xi.shape[0]
     T = torch.zeros(B, 4, 4, dtype=xi.dtype, device=xi.device)
-    T = T.clone()
     T[:, :3, :3] = so3_exp(xi[:, :3])
     T[:, :3, 3] = xi[:, 3:]
     T[:, 3, 3] = 1
@@ -141,7 +140,6 @@ def rigid_fit(a: Tensor, b: Tensor, weights: Tensor | None = None, mask: Tensor 
     ac = a - ab[:, None]
     bc = b - bb[:, None]
     H = (bc * wn[..., None]).transpose(1, 2) @ ac  # (B,3,3)
-    # A tiny isotropic jitter keeps the SVD (and its gradient) defined for exactly degenerate input.
     U, S, Vh = torch.linalg.svd(H)
     V = Vh.transpose(1, 2)
     d = torch.sign(torch.linalg.det(V @ U.transpose(1, 2)).detach())
