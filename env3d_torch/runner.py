@@ -149,17 +149,35 @@ def build_pipeline(cfg: DictConfig, initial_pose=None) -> Pipeline:
     )
 
 
-def _save_images(out: pathlib.Path, o, frames: Frames, k: int) -> None:
+def _normals_cfg(cfg) -> tuple[str, dict]:
+    nc = OmegaConf.to_container(cfg.normals, resolve=True) if cfg.get("normals") is not None else {}
+    method = str(nc.get("method", "nnb"))
+    kw = dict(nc.get(method) or {})
+    if nc.get("num_threads") is not None:
+        kw["num_threads"] = nc["num_threads"]
+    return method, kw
+
+
+def _save_images(out: pathlib.Path, o, frames: Frames, k: int, cfg=None, writer=None) -> None:
+    """Label and normal PNGs of one frame (normals from the ``normals`` stage config when the
+    segmentation did not return them); the label overlay also goes to TensorBoard."""
     import cv2
 
     seg = o.segmentation
     if seg is None:
         return
+    if seg.normals is None and cfg is not None:
+        from .normals import normals as normals_fn
+
+        method, kw = _normals_cfg(cfg)
+        seg.normals = normals_fn(frames[k], method=method, **kw)[0][0]
     lab = seg.labels.detach().cpu().numpy() if torch.is_tensor(seg.labels) else np.asarray(seg.labels)
     rng = np.random.default_rng(1)
     pal = rng.integers(40, 255, size=(max(int(lab.max()) + 2, 2), 3), dtype=np.uint8)
     img = np.where(lab[..., None] >= 0, pal[np.clip(lab, 0, None)], 0).astype(np.uint8)
     cv2.imwrite(str(out / f"labels_{o.index:04d}.png"), img[..., ::-1])
+    if writer is not None:
+        writer.add_image("labels", img, o.index, dataformats="HWC")
     if seg.normals is not None:
         n = seg.normals.detach().cpu().numpy() if torch.is_tensor(seg.normals) else np.asarray(seg.normals)
         nimg = ((np.transpose(n, (1, 2, 0)) * -0.5 + 0.5) * 255 * (np.abs(n).sum(0)[..., None] > 0)).astype(np.uint8)
@@ -194,7 +212,7 @@ def run_sequence(cfg: DictConfig) -> dict:
             outs = pipe.process(frames)
             for k, o in enumerate(outs):
                 if saved < n_img and o.segmentation is not None and o.index % max(1, pipe.segment_every) == 0:
-                    _save_images(out, o, frames, k)
+                    _save_images(out, o, frames, k, cfg, writer)
                     saved += 1
                 if writer is not None and o.segmentation is not None:
                     writer.add_scalar("segments/count", len(o.segmentation.segments), o.index)

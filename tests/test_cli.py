@@ -45,7 +45,7 @@ def test_demo_tiny(tmp_path):
     assert traj.shape == (6, 8)
     # trajectory close to the synthetic ground truth (pan/tilt sweep, exact start pose)
     assert s["ate_m"]["max"] < 0.05
-    assert list(out.glob("labels_*.png"))
+    assert list(out.glob("labels_*.png")) and list(out.glob("normals_*.png"))
 
 
 def test_pipeline_rejects_bad_stage():
