@@ -43,6 +43,7 @@ _LAZY = {
     "refine_primitives": ("env3d_torch.primitives.refine", "refine_primitives"),
     "primitive_residuals": ("env3d_torch.primitives.refine", "primitive_residuals"),
     "Pipeline": ("env3d_torch.pipeline", "Pipeline"),
+    "FrameOutput": ("env3d_torch.pipeline", "FrameOutput"),
     "render_scene": ("env3d_torch.data.synthetic", "render_scene"),
     "make_preset": ("env3d_torch.data.synthetic", "make_preset"),
     "render_sequence": ("env3d_torch.data.synthetic", "render_sequence"),
