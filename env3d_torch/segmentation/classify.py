@@ -19,6 +19,12 @@ import torch
 from torch import Tensor
 
 
+#: a cylinder hypothesis must explain (within ``k_px`` noise) this share of its component, like a
+#: plane must (a crease of two planes or a narrow strip is only partly a cylinder)
+CYL_SHARE = 0.9
+#: share of a cylinder's points whose radial direction faces the camera: only the outside of a
+#: cylinder is visible, so a real one has ~all (the rest: noise at the silhouette)
+CYL_CONVEX = 0.95
 __all__ = ["normal_scatter", "classify_normals", "leftovers", "fit_cylinder"]
 
 
@@ -143,6 +149,22 @@ def quadric_test(cid: Tensor, pts: Tensor, R: int, pn: Tensor, pmu: Tensor):
     return ww, rss_q, kk, t
 
 
+def _cylinder_explains(pk: Tensor, a: Tensor, o: Tensor, r: Tensor, sig: Tensor, s_med: float, prm) -> bool:
+    """Does the cylinder ``(a, o, r)`` explain the component ``pk (N,3)``? Plausible radius, at least
+    ``CYL_SHARE`` of the points within ``k_px sigma`` (``sig (N,)``) with an inlier RMS within
+    ``k_rms`` noise, and seen from outside (``CYL_CONVEX`` of the radial directions face the camera)."""
+    res = _cyl_residual(pk, a, o, r)
+    ok = res <= prm.k_px * sig
+    ni = int(ok.sum())
+    if not (0.003 < float(r) < 2.0) or ni < max(prm.s_min, int(CYL_SHARE * pk.shape[0])):
+        return False
+    if float(res[ok].pow(2).mean().sqrt()) > prm.k_rms * s_med:
+        return False
+    q = pk - o
+    w = q - (q @ a)[:, None] * a
+    return float(((w * pk).sum(-1) < 0).to(torch.float64).mean()) >= CYL_CONVEX
+
+
 def _cyl_residual(pts: Tensor, a: Tensor, o: Tensor, r: Tensor) -> Tensor:
     q = pts - o
     al = q @ a
@@ -221,7 +243,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
             pk = P.reshape(3, -1)[:, idx].T.to(torch.float64)
             a, o, r, _ = fit_cylinder(pk, None, 2.0 * float(sigf[idx].median()), generator=g0, axis=t_q[k])
             crms = float(_cyl_residual(pk, a, o, r).pow(2).mean().sqrt())
-            if float(r) < 1.0 and crms < 0.8 * float(rms[k]):
+            if float(r) < 1.0 and crms < 0.8 * float(rms[k]) and _cylinder_explains(pk, a, o, r, sigf[idx], float(sigf[idx].median()), prm):
                 planar[k] = False
                 cache[k] = (None, (a, o, r))
     # planes: accept pixels within k_px sigma of their component plane
@@ -258,7 +280,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
             cls = 5
             if fit is not None:
                 cls = 1
-            elif bool(curved[k]):  # curved by the quadric test: cylinder axis from the curvatures
+            elif bool(curved[k]):  # curved by the quadric test: axis from the curvatures
                 cls = 1
                 fit = fit_cylinder(pk, None, 2.0 * s_med, generator=gen, axis=t_q[k])[:3]
             else:
@@ -267,11 +289,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
                     cls = classify_normals(nn, prm.plane_ratio, prm.cyl_ratio)[0]
             if cls == 1:
                 a, o, r = fit if fit is not None else fit_cylinder(pk, nn, 2.0 * s_med, generator=gen)[:3]
-                res = _cyl_residual(pk, a, o, r)
-                ok = res <= prm.k_px * sigf[idx]
-                ni = int(ok.sum())
-                rr = float(res[ok].pow(2).mean().sqrt()) if ni else float("inf")
-                if 0.003 < float(r) < 2.0 and ni >= prm.s_min and rr <= prm.k_rms * s_med:
+                if _cylinder_explains(pk, a, o, r, sigf[idx], s_med, prm):
                     # absorb free pixels (incl. those next to depth jumps) around the component
                     rows, cols = idx // W, idx % W
                     r0, r1 = int(rows.min()) - 3, int(rows.max()) + 4
