@@ -2,7 +2,7 @@
 init: null                  # optional (B,4,4) initial T_ab (identity when null)
 n_levels: 3                 # pyramid levels used (coarsest = finest_level + n_levels - 1)
 finest_level: 2             # finest level = input / 2**finest_level (2: 160x120 for 640x480)
-iterations: [3, 6, 8]       # Gauss-Newton iterations per level, finest first
+iterations: [3, 4, 6]       # Gauss-Newton iterations per level, finest first
 d_max: [0.05, 0.1, 0.2]     # correspondence distance gate per level, finest first (m; source's ICP baseline: 0.2 m)
 alpha_th: 30.0              # normal compatibility gate (deg between target normal and rotated source normal), < 90
 huber_delta: 0.003          # Huber scale of the point-to-plane residual (m, at 1 m depth when huber_scaled)

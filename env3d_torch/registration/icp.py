@@ -155,7 +155,7 @@ def icp_register(
     *,
     n_levels: int = 3,
     finest_level: int = 2,
-    iterations: Sequence[int] = (3, 6, 8),
+    iterations: Sequence[int] = (3, 4, 6),
     d_max: Sequence[float] = (0.05, 0.1, 0.2),
     alpha_th: float = 30.0,
     huber_delta: float = 0.003,
