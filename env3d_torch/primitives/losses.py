@@ -63,8 +63,7 @@ def robust_weight(u: Tensor, loss: str = "huber", k: float | None = None) -> Ten
     """IRLS weight ``w(u) = rho'(u) / u`` in ``(0, 1]`` for normalised residuals ``u``."""
     if loss == "huber":
         k = HUBER_K if k is None else k
-        a = u.abs()
-        return torch.where(a <= k, torch.ones_like(u), k / a.clamp_min(1e-30))
+        return (k / u.abs().clamp_min(1e-30)).clamp(max=1.0)  # = 1 for |u| <= k, else k / |u|
     if loss == "cauchy":
         c = CAUCHY_C if k is None else k
         return 1.0 / (1.0 + (u / c) ** 2)

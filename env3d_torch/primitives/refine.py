@@ -90,33 +90,40 @@ def gather_segment_points(
     table = torch.full((B * L + 1,), -1, dtype=torch.long, device=dev)
     table[seg_frame.to(dev) * L + seg_label.to(dev)] = torch.arange(S, device=dev)
     # key of every pixel: b * L + label, or the sentinel B * L (-> -1) for unlabelled/invalid pixels
-    key = labels + (torch.arange(B, device=dev) * L).view(B, 1, 1)
+    # (index_select / take rather than advanced indexing: ~10x faster for these full-frame lookups)
+    key = labels + (torch.arange(B, device=dev) * L).view(B, 1, 1) if B > 1 else labels.clone()
     bad = labels < 0
     if valid is not None:
         bad = bad | ~valid.reshape(B, H, W)
     key = key.masked_fill_(bad, B * L).reshape(-1)
-    sidx = table[key]  # (B*H*W,) segment index of every pixel, -1 = none
-    count = torch.bincount(sidx + 1, minlength=S + 1)[1:]
+    sidx1 = (table + 1).index_select(0, key)  # (B*H*W,) segment index + 1 of every pixel, 0 = none
+    count = torch.bincount(sidx1, minlength=S + 1)[1:]
     # subsample: keep a pixel when a fixed per-pixel random value < p_s (~1.2 * max_points kept per
     # segment), then cap by rank; decided on the full image without listing all segment pixels
     field = _random_field(H * W, int(seed), dev)
     p = torch.cat([torch.zeros(1, dtype=field.dtype, device=dev),
                    (1.2 * max_points / count.clamp_min(1).to(field.dtype)).clamp(max=1.0)])
-    keep = field.repeat(B) < p[sidx + 1]
+    keep = (field if B == 1 else field.repeat(B)) < p.index_select(0, sidx1)
     pix_k = torch.nonzero(keep).squeeze(1)
-    s_k = sidx[pix_k]
-    order = torch.sort(s_k, stable=True).indices
-    pix_k, s_k = pix_k[order], s_k[order]
+    s_k = sidx1.index_select(0, pix_k) - 1
+    # stable sort by segment (raster order within each); narrow keys sort several times faster
+    kdt = torch.uint8 if S < 256 else (torch.int16 if S < 32768 else torch.long)
+    order = torch.sort(s_k.to(kdt), stable=True).indices
+    pix_k, s_k = pix_k.index_select(0, order), s_k.index_select(0, order)
     kcount = torch.bincount(s_k, minlength=S)
     start = torch.cumsum(kcount, 0) - kcount
-    rank = torch.arange(s_k.shape[0], device=dev) - start[s_k]
-    sel = rank < max_points
-    pix_k, s_k, rank = pix_k[sel], s_k[sel], rank[sel]
+    rank = torch.arange(s_k.shape[0], device=dev) - start.index_select(0, s_k)
+    sel = torch.nonzero(rank < max_points).squeeze(1)
+    pix_k, s_k, rank = pix_k.index_select(0, sel), s_k.index_select(0, sel), rank.index_select(0, sel)
     N = max(int(min(max_points, int(kcount.max()))), 1)
-    xyz = points.reshape(B, 3, H * W)[pix_k // (H * W), :, pix_k % (H * W)]  # (n, 3), no full copy
-    pts = points.new_zeros(S, N, 3).index_put((s_k, rank), xyz)
-    mask = torch.zeros(S, N, dtype=torch.bool, device=dev)
-    mask[s_k, rank] = True
+    # flat element index of (b, c, pixel) in points (B, 3, H*W): no full-frame copy, graph kept
+    HW = H * W
+    fidx = ((pix_k // HW) * (3 * HW) + pix_k % HW)[:, None] + torch.arange(3, device=dev) * HW
+    xyz = points.reshape(-1).index_select(0, fidx.reshape(-1)).view(-1, 3)
+    slot = s_k * N + rank
+    pts = points.new_zeros(S * N, 3).index_copy(0, slot, xyz).view(S, N, 3)
+    mask = torch.zeros(S * N, dtype=torch.bool, device=dev).index_fill_(0, slot, True).view(S, N)
+    sidx = sidx1 - 1
     return pts, mask, count, sidx
 
 
@@ -129,7 +136,7 @@ def _random_field(n: int, seed: int, device) -> Tensor:
     f = _FIELD_CACHE.get(key)
     if f is None:
         g = torch.Generator(device="cpu").manual_seed(seed)
-        f = torch.rand(n, generator=g, dtype=torch.float64).to(device)
+        f = torch.rand(n, generator=g, dtype=torch.float32).to(device)
         if len(_FIELD_CACHE) > 8:
             _FIELD_CACHE.clear()
         _FIELD_CACHE[key] = f
@@ -184,8 +191,10 @@ def _robust_lm(
     lam = torch.full((S,), damping, dtype=dt, device=x.device)
     converged = torch.zeros(S, dtype=torch.bool, device=x.device)
     sc = torch.ones(S, dtype=dt, device=x.device)
-    for _ in range(iterations):
-        r, J = resjac(theta, x)
+    r, J = resjac(theta, x) if iterations else (None, None)
+    eye = None
+    for it in range(iterations):
+        last = it == iterations - 1
         rn = r / srel
         if scale is None:
             # MAD over the first mad_points entries (the subsample is random, so this is a random subset)
@@ -205,26 +214,31 @@ def _robust_lm(
         Hm = Jw.transpose(1, 2) @ J  # (S,P,P)
         g = (Jw.transpose(1, 2) @ r[..., None])[..., 0]  # (S,P)
         P = Hm.shape[-1]
-        eye = torch.eye(P, dtype=dt, device=x.device)
+        if eye is None:
+            eye = torch.eye(P, dtype=dt, device=x.device)
         diag = Hm.diagonal(dim1=-2, dim2=-1)
         Hd = Hm + (lam[:, None] * diag + 1e-12 * diag.sum(-1, keepdim=True) + 1e-30)[..., None] * eye
         Hd = torch.where(active[:, None, None], Hd, eye.expand_as(Hd))
         g = torch.where(active[:, None], g, torch.zeros_like(g))
         delta = -lr * torch.linalg.solve(Hd, g[..., None])[..., 0]
         cand = retract(theta, delta)
+        if recenter is not None:  # (a re-parametrisation of the same primitive: residuals unchanged)
+            cand = recenter(cand, x, m)
         cost0 = (robust_rho(u.detach(), loss, loss_k) * mf).sum(1)
-        r1, _ = resjac(cand, x, need_jac=False)
+        # residuals and Jacobian at the candidate, reused by the next iteration when it is accepted
+        r1, J1 = resjac(cand, x, need_jac=not last)
         cost1 = (robust_rho((r1 / sig).detach(), loss, loss_k) * mf).sum(1)
         # accept non-increasing steps; near convergence (|change| at rounding level) always accept, so the
         # unrolled map stays smooth (a flipping accept/reject decision would make its derivative jump)
         acc = (cost1 <= cost0 + 1e-6 * cost0.abs() + 1e-30) & active & torch.isfinite(cost1)
         theta = tuple(torch.where(acc.view(-1, *([1] * (c.dim() - 1))), c, t) for c, t in zip(cand, theta))
+        if not last:
+            r = torch.where(acc[:, None], r1, r)
+            J = torch.where(acc[:, None, None], J1, J)
         lam = torch.where(acc, (lam * 0.3).clamp_min(1e-7), (lam * 10).clamp_max(1e7))
         step = delta.detach().abs().amax(-1)
         tiny = (cost0 - cost1).abs() <= 1e-7 * cost0.abs().clamp_min(1e-30)
         converged = (step < tol) | tiny
-        if recenter is not None:
-            theta = recenter(theta, x, m)
         if early_exit and bool((converged | ~active).all()):
             break  # inference only (no graph): every problem has converged
     return theta, converged, sc
@@ -324,6 +338,116 @@ def _plane_fns(c: Tensor, cos_min: float | None = None):
     return resjac, retract
 
 
+# ----------------------------------------------------------------------------- planes: inverse-depth fast path
+def _plane_ray_fns(cos_min: float):
+    """Plane ray residual in inverse-depth parameters ``m = -n / d`` (3 dof, no manifold).
+
+    A pixel's ray ``q = x / z`` (``q_z = 1``) meets the plane ``n . x + d = 0`` at depth
+    ``1 / (m . q)``, so the ray residual (model depth minus observed depth) is
+    ``r = (1 - z s) / s_c`` with ``s = m . q`` and ``s_c = s`` clamped to
+    ``|s_c| >= cos_min |q| |m|`` (the incidence cosine clamp of the viewing ray). Exactly the
+    residual of :func:`_plane_fns`; ``m`` is sign-free (``(n, d)`` and ``(-n, -d)`` give one ``m``).
+    Jacobian ``dr/dm = -q / s^2`` (clamped rays: ``-z q / s_c``).
+    """
+
+    def resjac(theta, x, need_jac=True):
+        (m,) = theta
+        pos = x[..., 2] > 1e-6  # padding (zeros): a dummy ray at depth 1
+        z = torch.where(pos, x[..., 2], torch.ones_like(x[..., 2]))
+        q = torch.where(pos[..., None], x / z[..., None], torch.tensor([0.0, 0.0, 1.0], dtype=x.dtype, device=x.device))
+        s = (q @ m[:, :, None])[..., 0]
+        lim = cos_min * torch.sqrt((q * q).sum(-1) * (m * m).sum(-1, keepdim=True) + 1e-30)
+        clamped = s.abs() < lim
+        s_c = torch.where(clamped, torch.copysign(lim, s), s)
+        r = (1 - z * s) / s_c
+        if not need_jac:
+            return r, None
+        f = torch.where(clamped, z / s_c, 1 / (s_c * s_c))
+        return r, -q * f[..., None]
+
+    def retract(theta, delta):
+        return (theta[0] + delta,)
+
+    return resjac, retract
+
+
+def _plane_ray_irls(
+    m: Tensor,
+    x: Tensor,
+    mask: Tensor,
+    active: Tensor,
+    *,
+    iterations: int,
+    loss: str,
+    loss_k: float | None,
+    scale: float | None,
+    sigma_model: str,
+    lr: float,
+    damping: float,
+    tol: float,
+    cos_min: float,
+    scale_cap: float | None,
+    mad_stride: int = 4,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Robust Gauss-Newton (IRLS) on the inverse-depth plane parameters ``m (S, 3)``.
+
+    Per iteration: one pass over the points for the residuals ``r = 1/s - z`` (``s = m . q``),
+    the robust weights ``w`` and the weighted moments of the rays' features
+    ``(qx^2, qx qy, qy^2, qx, qy, 1)`` under ``w f^2`` and ``w f r`` (``f = 1/s^2``), all in one
+    ``(S, 2, N) @ (S, N, 6)`` product. They give the ``3 x 3`` Gauss-Newton matrix
+    ``sum w f^2 q q^T`` and the gradient ``-sum w f r q`` (``q = (qx, qy, 1)``). Inverse depth is
+    linear in ``m`` (``1/z = m . q``), so the problem is nearly linear and needs no accept/reject
+    test (a damped GN step, Marquardt ``damping`` relative to ``diag(H)``). The MAD scale is taken
+    over every ``mad_stride``-th point (spread over the segment). Returns
+    ``(m, converged (S,), scale (S,))``; without a graph it stops once all have converged.
+    """
+    S, dt, dev = x.shape[0], x.dtype, x.device
+    early_exit = not (torch.is_grad_enabled() and (x.requires_grad or m.requires_grad))
+    mf = (mask & active[:, None]).to(dt)
+    z = torch.where(mask, x[..., 2], torch.ones_like(x[..., 2]))  # padding: a dummy ray at depth 1
+    qx = torch.where(mask, x[..., 0] / z, torch.zeros_like(z))
+    qy = torch.where(mask, x[..., 1] / z, torch.zeros_like(z))
+    one = torch.ones_like(z)
+    feat = torch.stack([qx * qx, qx * qy, qy * qy, qx, qy, one], -1)  # (S, N, 6)
+    qn = torch.sqrt(qx * qx + qy * qy + 1)
+    iw = mf / _sigma_rel(x, sigma_model).square()  # (S, N) mask / sigma_rel^2
+    isrel = 1.0 / _sigma_rel(x, sigma_model)
+    m_mad = mask[:, ::mad_stride].contiguous()
+    converged = torch.zeros(S, dtype=torch.bool, device=dev)
+    sc = torch.full((S,), 1.0 if scale is None else float(scale), dtype=dt, device=dev)
+    eye = torch.eye(3, dtype=dt, device=dev)
+    # feature index of H[i, j] (q = (qx, qy, 1)): [[0,1,3],[1,2,4],[3,4,5]]
+    hidx = torch.tensor([[0, 1, 3], [1, 2, 4], [3, 4, 5]], device=dev)
+    for _ in range(iterations):
+        s = qx * m[:, 0:1] + qy * m[:, 1:2] + m[:, 2:3]
+        lim = qn * (cos_min * torch.sqrt((m * m).sum(-1, keepdim=True) + 1e-30))
+        s_c = torch.copysign(torch.maximum(s.abs(), lim), s)
+        inv = 1.0 / s_c
+        r = (1 - z * s) * inv
+        if scale is None:
+            sc = mad_scale((r * isrel)[:, ::mad_stride].contiguous(), m_mad, floor=1e-6)
+            if scale_cap is not None:
+                sc = sc.clamp(max=scale_cap)
+        isc = 1.0 / sc[:, None]
+        w = robust_weight(r * (isrel * isc), loss, loss_k) * iw * (isc * isc)
+        f = inv * inv  # dr/dm = -f q (exact where the ray is not clamped; grazing rays are rare)
+        wf = w * f
+        mom = torch.stack([wf * f, wf * r], 1) @ feat  # (S, 2, 6)
+        Hm = mom[:, 0][:, hidx]  # (S, 3, 3)
+        g = -mom[:, 1, 3:]  # (S, 3)
+        diag = Hm.diagonal(dim1=-2, dim2=-1)
+        Hd = Hm + (damping * diag + 1e-12 * diag.sum(-1, keepdim=True) + 1e-30)[..., None] * eye
+        Hd = torch.where(active[:, None, None], Hd, eye.expand_as(Hd))
+        g = torch.where(active[:, None], g, torch.zeros_like(g))
+        delta = -lr * torch.linalg.solve(Hd, g[..., None])[..., 0]
+        delta = torch.where((torch.isfinite(delta).all(-1) & active)[:, None], delta, torch.zeros_like(delta))
+        m = m + delta
+        converged = (delta.detach().norm(dim=-1) < tol * m.detach().norm(dim=-1)) | ~active
+        if early_exit and bool(converged.all()):
+            break
+    return m, converged, sc
+
+
 def refine_planes(
     points: Tensor,
     mask: Tensor,
@@ -361,8 +485,11 @@ def refine_planes(
     c = weighted_mean(points, mask=mask)
     n0 = _normalize(normal)
     e0 = (n0 * c).sum(-1) + d
-    resjac, retract = _plane_fns(c, cos_min)
     kw = dict(loss=loss, loss_k=loss_k, scale=scale, sigma_model=sigma_model)
+    if cos_min is not None:
+        return _refine_planes_ray(points, mask, n0, d, active, c, mode=mode, iterations=iterations, lr=lr,
+                                  damping=damping, tol=tol, scale_cap=scale_cap, cos_min=cos_min, **kw)
+    resjac, retract = _plane_fns(c, cos_min)
     if mode == "implicit":
         with torch.no_grad():
             th, conv, sc = _robust_lm((n0.detach(), e0.detach()), resjac, retract, points.detach(), mask, active,
@@ -385,6 +512,35 @@ def refine_planes(
     return n, dd, {"converged": conv, "rms": rms, "scale": sc}
 
 
+def _refine_planes_ray(points, mask, n0, d, active, c, *, mode, iterations, lr, damping, tol, scale_cap, cos_min,
+                       loss, loss_k, scale, sigma_model):
+    """:func:`refine_planes` with ray residuals: IRLS on ``m = -n / d`` (see :func:`_plane_ray_irls`)."""
+    dt = points.dtype
+    # planes through the camera centre (d ~ 0) are seen edge-on: no inverse-depth form, not refined
+    d_ok = d.detach().abs() > 1e-6
+    active = active & d_ok
+    m0 = -n0 / torch.where(d_ok, d, torch.ones_like(d))[:, None]
+    kw = dict(loss=loss, loss_k=loss_k, scale=scale, sigma_model=sigma_model)
+    lm = dict(iterations=iterations, lr=lr, damping=damping, tol=tol, cos_min=cos_min, scale_cap=scale_cap, **kw)
+    if mode == "implicit":
+        with torch.no_grad():
+            m, conv, sc = _plane_ray_irls(m0.detach(), points.detach(), mask, active, **lm)
+        if torch.is_grad_enabled() and points.requires_grad:
+            resjac, retract = _plane_ray_fns(cos_min)
+            (m,) = _implicit_step((m,), resjac, retract, points, mask, active, sc_hat=sc, **kw)
+    else:
+        m, conv, sc = _plane_ray_irls(m0, points, mask, active, **lm)
+    mn = torch.sqrt((m * m).sum(-1) + 1e-30)
+    n = -m / mn[:, None]  # d = 1 / |m| > 0: the normal faces the camera
+    dd = 1.0 / mn
+    n = torch.where(active[:, None], n, n0)
+    dd = torch.where(active, dd, d)
+    r = plane_residuals(points, n, dd)
+    rms = torch.sqrt(masked_mean(r.detach() ** 2, mask))
+    del dt
+    return n, dd, {"converged": conv, "rms": rms, "scale": sc}
+
+
 # ----------------------------------------------------------------------------- cylinders
 def _cyl_fns(cos_min: float | None):
     """Cylinder residual/Jacobian.
@@ -399,49 +555,57 @@ def _cyl_fns(cos_min: float | None):
     Jacobian by implicit differentiation of ``|(y - o)_perp|^2 = r^2`` at ``y = s * ray``.
     """
 
+    cache: dict = {}
+
+    def rays(x):
+        # |x|, the unit viewing rays and their z, once per point tensor (independent of the parameters)
+        if cache.get("x") is not x:
+            xn = torch.sqrt((x * x).sum(-1) + 1e-20)
+            cache["x"], cache["xn"], cache["d"] = x, xn, x / xn[..., None]
+        return cache["xn"], cache["d"]
+
     def resjac(theta, x, need_jac=True):
+        # everything in the frame (a, b1, b2) with (b1, b2) = tangent_basis(a): the cross-section is a
+        # circle of radius R around oB = (o . b1, o . b2); a point's offset from the axis is x_B - oB
         a, o, R = theta
-        p = x - o[:, None]
-        t = (p @ a[:, :, None])[..., 0]
-        q = p - t[..., None] * a[:, None]
-        rho = torch.sqrt((q * q).sum(-1) + 1e-20)
-        qh = q / rho[..., None]
+        Ba = tangent_basis(a)
+        F = torch.cat([a[:, :, None], Ba], -1)  # (S, 3, 3)
+        oF = (o[:, None] @ F)[:, 0]  # (S, 3): o . a, o . b1, o . b2
+        oa, oB = oF[:, :1], oF[:, None, 1:]
+        xF = x @ F  # (S, N, 3)
+        t = xF[..., 0] - oa
+        pB = xF[..., 1:] - oB  # (S, N, 2) offset from the axis
+        rho = torch.sqrt((pB * pB).sum(-1) + 1e-20)
         r_orth = rho - R[:, None]
         if cos_min is None:
             r = r_orth
         else:
-            xn = torch.sqrt((x * x).sum(-1) + 1e-20)
-            d = x / xn[..., None]
-            da = (d @ a[:, :, None])[..., 0]
-            dp = d - da[..., None] * a[:, None]
-            op = o - (o * a).sum(-1, keepdim=True) * a
-            A = (dp * dp).sum(-1).clamp_min(1e-20)
-            Bq = -2 * (dp @ op[:, :, None])[..., 0]
-            C = (op * op).sum(-1, keepdim=True) - R[:, None] ** 2
+            xn, d = rays(x)
+            dF = d @ F
+            da, dB = dF[..., 0], dF[..., 1:]
+            # ray s * d meets the circle: A s^2 + Bq s + C = 0 in the cross-section
+            A = (dB * dB).sum(-1).clamp_min(1e-20)
+            Bq = -2 * (dB * oB).sum(-1)
+            C = (oB * oB).sum(-1) - (R * R)[:, None]
             disc = Bq * Bq - 4 * A * C
             hit = disc > 0
-            sq = torch.sqrt(torch.where(hit, disc, torch.ones_like(disc)))
-            s_ = (-Bq - sq) / (2 * A)
-            r_ray = (xn - s_) * d[..., 2]
-            r = torch.where(hit, r_ray, r_orth / cos_min)
+            s_ = (-Bq - torch.sqrt(torch.where(hit, disc, torch.ones_like(disc)))) / (2 * A)
+            dz = d[..., 2]
+            r = torch.where(hit, (xn - s_) * dz, r_orth / cos_min)
         if not need_jac:
             return r, None
-        Ba = tangent_basis(a)
-        qb = qh @ Ba  # (S,N,2)
+        qb = pB / rho[..., None]
         J = torch.cat([-t[..., None] * qb, -qb, -torch.ones_like(rho)[..., None]], -1)  # orthogonal
         if cos_min is not None:
-            # ray: y = s d on the surface; dF = 2 q_y . dq_y etc.; dr = d_z dF / (2 q_y . d)
-            y = s_[..., None] * d
-            py = y - o[:, None]
-            ty = (py @ a[:, :, None])[..., 0]
-            qy = py - ty[..., None] * a[:, None]
-            den = (qy * d).sum(-1)  # < 0 on the near side; |den| = r cos(incidence)
+            # ray: y = s d on the surface; implicit differentiation of |(y - o)_perp|^2 = R^2 at fixed pixel
+            ty = s_ * da - oa
+            qyb = s_[..., None] * dB - oB
+            den = (qyb * dB).sum(-1)  # < 0 on the near side; |den| = R cos(incidence)
             lim = (cos_min * R[:, None]).clamp_min(1e-12)
             den = torch.where(den.abs() < lim, -lim, den)
-            qyb = qy @ Ba
-            dz = d[..., 2]
-            fac = (dz / den)[..., None]
-            J_ray = torch.cat([-ty[..., None] * qyb * fac, -qyb * fac, -(R[:, None] * dz / den)[..., None]], -1)
+            fac = dz / den
+            qf = qyb * fac[..., None]
+            J_ray = torch.cat([-ty[..., None] * qf, -qf, -(R[:, None] * fac)[..., None]], -1)
             J = torch.where(hit[..., None], J_ray, J / cos_min)
         return r, J
 
