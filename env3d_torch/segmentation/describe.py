@@ -8,7 +8,6 @@ from torch import Tensor
 
 from ..types import Segment, SurfaceClass
 from .contours import mask_polygons, lift_plane, lift_points
-from .ransac import fit_plane_pca
 
 __all__ = ["describe_frame", "dominant_color"]
 
@@ -40,6 +39,17 @@ def dominant_color(rgb: Tensor, n_bins: int = 18) -> Tensor:
     p, q, t = V * (1 - S), V * (1 - f * S), V * (1 - (1 - f) * S)
     out = [(V, t, p), (q, V, p), (p, V, t), (p, q, V), (t, p, V), (V, p, q)][i]
     return torch.stack([torch.as_tensor(x, dtype=rgb.dtype) for x in out])
+
+
+def _plane_pca3(pts3: Tensor, cen: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Plane ``n . x + d = 0`` by PCA of ``pts3 (3,N)`` with centroid ``cen (3,)``; normal towards
+    the camera; returns ``n (3,)``, ``d ()``, eigenvalues ``(3,)`` ascending. Differentiable."""
+    D = pts3 - cen[:, None]
+    C = D @ D.T / pts3.shape[1]
+    lam, vec = torch.linalg.eigh(C)
+    n = vec[:, 0]
+    n = torch.where((n * cen).sum() > 0, -n, n)
+    return n, -(n * cen).sum(), lam
 
 
 def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, hulls: bool = True,
@@ -74,18 +84,18 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
         n_pix = int(idx.numel())
         if n_pix == 0:
             continue
-        pts = Pf[:, idx].T
-        cen = pts.mean(0)
+        pts3 = Pf.index_select(1, idx)  # (3,N) contiguous: the PCA below is one BLAS product
+        cen = pts3.mean(1)
         typ = int(fs.type[k])
         extra = {"rms": float(fs.rms[k]) if hasattr(fs, "rms") else None}
         if typ == 0:
-            n, d, _, lam = fit_plane_pca(pts)
+            n, d, lam = _plane_pca3(pts3, cen)
             params = {"normal": n, "d": d}
             extra["plane_eig"] = lam.detach()
         elif typ == 1:
             a = fs.n[k].to(dt)
             o = fs.o[k].to(dt)
-            hts = (pts - o) @ a
+            hts = a @ (pts3 - o[:, None])
             params = {"axis": a, "origin": o, "radius": fs.r[k].to(dt), "height": torch.stack([hts.min(), hts.max()])}
         else:
             params = {}
