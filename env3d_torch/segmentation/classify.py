@@ -25,6 +25,8 @@ CYL_SHARE = 0.9
 #: share of a cylinder's points whose radial direction faces the camera: only the outside of a
 #: cylinder is visible, so a real one has ~all (the rest: noise at the silhouette)
 CYL_CONVEX = 0.95
+#: the cylinder fits (RANSAC circle, Gauss-Newton) use a regular subsample of at most this many points
+_FIT_MAX = 2048
 __all__ = ["normal_scatter", "classify_normals", "leftovers", "fit_cylinder"]
 
 
@@ -71,9 +73,11 @@ def fit_cylinder(pts: Tensor, normals: Tensor | None, tol: float, generator: tor
     e2 = torch.linalg.cross(a, e1)
     c0 = pts.mean(0)
     q = pts - c0
-    xy = torch.stack([q @ e1, q @ e2], -1)
-    cc, r, inl = ransac_circle(xy, tol, generator=generator)
+    st = -(-pts.shape[0] // _FIT_MAX)  # the circle from at most _FIT_MAX points (a regular subsample)
+    xy = torch.stack([q[::st] @ e1, q[::st] @ e2], -1)
+    cc, r, _ = ransac_circle(xy, tol, generator=generator)
     o = c0 + cc[0] * e1 + cc[1] * e2
+    inl = _cyl_residual(pts, a, o, r) < 2.5 * tol
     return a, o, r, inl
 
 
@@ -346,6 +350,8 @@ def refine_cylinder(pts: Tensor, a: Tensor, o: Tensor, r: Tensor, iters: int = 4
     tmp = torch.tensor([1.0, 0.0, 0.0], dtype=pts.dtype, device=pts.device)
     if float(a[0].abs()) > 0.9:
         tmp = torch.tensor([0.0, 1.0, 0.0], dtype=pts.dtype, device=pts.device)
+    c = pts.mean(0)
+    pts = pts[:: -(-pts.shape[0] // (2 * _FIT_MAX))]  # a regular subsample of at most 2 _FIT_MAX points
     for _ in range(iters):
         e1 = torch.linalg.cross(a, tmp)
         e1 = e1 / e1.norm()
@@ -368,6 +374,5 @@ def refine_cylinder(pts: Tensor, a: Tensor, o: Tensor, r: Tensor, iters: int = 4
         if float(step.abs().max()) < 1e-7:
             break
     # keep the origin as the foot of the points' centroid on the axis
-    c = pts.mean(0)
     o = o + ((c - o) @ a) * a
     return a, o, r
