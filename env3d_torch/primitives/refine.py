@@ -35,7 +35,7 @@ from typing import Callable, Sequence
 import torch
 from torch import Tensor
 
-from ..camera import unproject
+from ..camera import pixel_rays, unproject
 from ..frames import Frames
 from ..types import SegmentationResult, Segment, SurfaceClass
 from .._checks import check_int, check_positive
@@ -80,32 +80,76 @@ def gather_segment_points(
         none), for full-resolution statistics such as heights.
     """
     B, _, H, W = points.shape
-    dev = points.device
+    sel = _select_pixels(labels.to(points.device), seg_frame, seg_label, max_points, seed, valid)
+    pix_k, slot, N, count, sidx1 = sel[:5]
+    sidx = sidx1 - 1
     S = int(seg_frame.shape[0])
-    labels = labels.to(dev).long()
+    # flat element index of (b, c, pixel) in points (B, 3, H*W): no full-frame copy, graph kept
+    xyz = _fetch_points(points.reshape(B, 3, H * W), pix_k)
+    pts = points.new_zeros(S * N, 3).index_copy(0, slot, xyz).view(S, N, 3)
+    mask = torch.zeros(S * N, dtype=torch.bool, device=points.device).index_fill_(0, slot, True).view(S, N)
+    return pts, mask, count, sidx
+
+
+def _fetch_points(flat: Tensor, pix: Tensor) -> Tensor:
+    """``(n, C)`` values of ``flat (B, C, P)`` at the flat pixel indices ``pix = b * P + p`` (index_select)."""
+    B, C, P = flat.shape
+    if C == 1:
+        return flat.reshape(-1).index_select(0, pix)[:, None]
+    base = pix if B == 1 else (pix // P) * (C * P) + pix % P
+    if C == 3 and B == 1:
+        return torch.stack([flat[0, 0].index_select(0, pix), flat[0, 1].index_select(0, pix), flat[0, 2].index_select(0, pix)], -1)
+    fidx = base[:, None] + torch.arange(C, device=flat.device) * P
+    return flat.reshape(-1).index_select(0, fidx.reshape(-1)).view(-1, C)
+
+
+def _select_pixels(labels: Tensor, seg_frame: Tensor, seg_label: Tensor, max_points: int, seed: int,
+                   valid: Tensor | None, all_from: int | None = None):
+    """Pixel selection of :func:`gather_segment_points` (integer work only).
+
+    Returns ``pix (n,)`` flat pixel indices ``b*H*W + v*W + u`` of the selected points, their
+    ``slot (n,)`` in the padded ``(S * N)`` layout (segment-major, raster order within), ``N``,
+    ``count (S,)``, ``sidx1 (B*H*W,)`` (segment index + 1 of every pixel, 0 = none) and, with
+    ``all_from``, ``(pix_all, seg_all)``: every pixel of the segments ``>= all_from`` (for
+    full-resolution statistics), taken from the same full-frame pass.
+    """
+    B, H, W = labels.shape
+    dev = labels.device
+    S = int(seg_frame.shape[0])
+    labels = labels.long()
     if S == 0:
-        return (points.new_zeros(0, 1, 3), torch.zeros(0, 1, dtype=torch.bool, device=dev),
-                torch.zeros(0, dtype=torch.long, device=dev), torch.full((B * H * W,), -1, dtype=torch.long, device=dev))
-    L = int(max(int(labels.max()), int(seg_label.max()))) + 1
-    table = torch.full((B * L + 1,), -1, dtype=torch.long, device=dev)
-    table[seg_frame.to(dev) * L + seg_label.to(dev)] = torch.arange(S, device=dev)
-    # key of every pixel: b * L + label, or the sentinel B * L (-> -1) for unlabelled/invalid pixels
-    # (index_select / take rather than advanced indexing: ~10x faster for these full-frame lookups)
-    key = labels + (torch.arange(B, device=dev) * L).view(B, 1, 1) if B > 1 else labels.clone()
-    bad = labels < 0
-    if valid is not None:
-        bad = bad | ~valid.reshape(B, H, W)
-    key = key.masked_fill_(bad, B * L).reshape(-1)
-    sidx1 = (table + 1).index_select(0, key)  # (B*H*W,) segment index + 1 of every pixel, 0 = none
+        e = torch.zeros(0, dtype=torch.long, device=dev)
+        return e, e, 1, e, torch.zeros(B * H * W, dtype=torch.long, device=dev), (e, e)
+    # key of every pixel: b * (L + 1) + label + 1 (0 = unlabelled or invalid); table: key -> segment + 1
+    # (index_select rather than advanced indexing: ~10x faster for these full-frame lookups)
+    L = int(max(int(labels.max()), int(seg_label.max()))) + 2
+    table = torch.zeros(B * L, dtype=torch.long, device=dev)
+    table[seg_frame.to(dev) * L + seg_label.to(dev) + 1] = torch.arange(1, S + 1, device=dev)
+    key = labels.clamp_min(-1) if valid is None else torch.where(valid.reshape(B, H, W).to(dev), labels, -1)
+    key = key + 1 if B == 1 else key + (torch.arange(B, device=dev) * L + 1).view(B, 1, 1)
+    sidx1 = table.index_select(0, key.reshape(-1))  # (B*H*W,) segment index + 1 of every pixel, 0 = none
     count = torch.bincount(sidx1, minlength=S + 1)[1:]
     # subsample: keep a pixel when a fixed per-pixel random value < p_s (~1.2 * max_points kept per
     # segment), then cap by rank; decided on the full image without listing all segment pixels
     field = _random_field(H * W, int(seed), dev)
     p = torch.cat([torch.zeros(1, dtype=field.dtype, device=dev),
                    (1.2 * max_points / count.clamp_min(1).to(field.dtype)).clamp(max=1.0)])
-    keep = (field if B == 1 else field.repeat(B)) < p.index_select(0, sidx1)
-    pix_k = torch.nonzero(keep).squeeze(1)
-    s_k = sidx1.index_select(0, pix_k) - 1
+    if all_from is not None:
+        p_all = p.clone()
+        p_all[all_from + 1:] = 2.0  # every pixel of these segments passes the full-frame test
+        pix_k = torch.nonzero((field if B == 1 else field.repeat(B)) < p_all.index_select(0, sidx1)).squeeze(1)
+        s_k = sidx1.index_select(0, pix_k) - 1
+        isall = s_k >= all_from
+        alls = torch.nonzero(isall).squeeze(1)
+        pix_all, seg_all = pix_k.index_select(0, alls), s_k.index_select(0, alls) - all_from
+        # the subsample of those segments: the same field test, on their pixels only
+        keep = ~isall | (field.index_select(0, pix_k if B == 1 else pix_k % (H * W)) < p.index_select(0, s_k + 1))
+        kk = torch.nonzero(keep).squeeze(1)
+        pix_k, s_k = pix_k.index_select(0, kk), s_k.index_select(0, kk)
+    else:
+        pix_k = torch.nonzero((field if B == 1 else field.repeat(B)) < p.index_select(0, sidx1)).squeeze(1)
+        s_k = sidx1.index_select(0, pix_k) - 1
+        pix_all = seg_all = None
     # stable sort by segment (raster order within each); narrow keys sort several times faster
     kdt = torch.uint8 if S < 256 else (torch.int16 if S < 32768 else torch.long)
     order = torch.sort(s_k.to(kdt), stable=True).indices
@@ -115,16 +159,8 @@ def gather_segment_points(
     rank = torch.arange(s_k.shape[0], device=dev) - start.index_select(0, s_k)
     sel = torch.nonzero(rank < max_points).squeeze(1)
     pix_k, s_k, rank = pix_k.index_select(0, sel), s_k.index_select(0, sel), rank.index_select(0, sel)
-    N = max(int(min(max_points, int(kcount.max()))), 1)
-    # flat element index of (b, c, pixel) in points (B, 3, H*W): no full-frame copy, graph kept
-    HW = H * W
-    fidx = ((pix_k // HW) * (3 * HW) + pix_k % HW)[:, None] + torch.arange(3, device=dev) * HW
-    xyz = points.reshape(-1).index_select(0, fidx.reshape(-1)).view(-1, 3)
-    slot = s_k * N + rank
-    pts = points.new_zeros(S * N, 3).index_copy(0, slot, xyz).view(S, N, 3)
-    mask = torch.zeros(S * N, dtype=torch.bool, device=dev).index_fill_(0, slot, True).view(S, N)
-    sidx = sidx1 - 1
-    return pts, mask, count, sidx
+    N = max(int(min(max_points, int(kcount.max()) if kcount.numel() else 1)), 1)
+    return pix_k, s_k * N + rank, N, count, sidx1, (pix_all, seg_all)
 
 
 _FIELD_CACHE: dict = {}
@@ -842,10 +878,19 @@ def refine_primitives(
     out_extra: dict[tuple[int, int], tuple[dict, dict]] = {}
 
     if S:
-        points = unproject(frames)
         seg_frame = torch.tensor([b for b, _ in allsegs], dtype=torch.long, device=dev)
         seg_label = torch.tensor([int(segmentation[b].segments[i].id) for b, i in allsegs], dtype=torch.long, device=dev)
-        pts, mask, count, sidx_pix = gather_segment_points(points, labels_t, seg_frame, seg_label, max_points, seed, frames.valid)
+        # only the selected pixels are unprojected (depth * ray, exactly as unproject(frames)): no full-frame pass
+        pix_k, slot, N, count, _, (pix_all, seg_all) = _select_pixels(
+            labels_t, seg_frame, seg_label, max_points, seed, frames.valid, all_from=SP)
+        rays = pixel_rays(frames.K.to(dt), H, W).reshape(B, 3, H * W)
+        depth_flat = frames.depth.reshape(B, 1, H * W)
+
+        def fetch(pix):
+            return _fetch_points(depth_flat, pix) * _fetch_points(rays, pix)
+
+        pts = frames.depth.new_zeros(S * N, 3).index_copy(0, slot, fetch(pix_k)).view(S, N, 3)
+        mask = torch.zeros(S * N, dtype=torch.bool, device=dev).index_fill_(0, slot, True).view(S, N)
         nfit = mask.sum(1)
         # degeneracy of the point sets (collinear / too few)
         with torch.no_grad():
@@ -924,9 +969,8 @@ def refine_primitives(
             good = (act & torch.isfinite(a_r).all(-1) & torch.isfinite(o_r).all(-1) & torch.isfinite(R_r)
                     & (R_r > 0) & (R_r < max_radius) & (turn <= max_turn) & (arc_r >= min_arc))
             # heights over all pixels of each cylinder segment (full resolution, differentiable)
-            cp = torch.nonzero(sidx_pix >= SP).squeeze(1)
-            cs = sidx_pix[cp] - SP
-            xyz = points.reshape(B, 3, H * W)[cp // (H * W), :, cp % (H * W)]
+            cs = seg_all
+            xyz = fetch(pix_all)
             a_h = torch.where(good[:, None], a_r, a0)
             o_h = torch.where(good[:, None], o_r, o0)
             tt = ((xyz - o_h[cs]) * a_h[cs]).sum(-1)
