@@ -350,3 +350,39 @@ def test_primitive_residuals_zero_on_truth_and_differentiable():
     assert float(r.detach().abs().max()) < 1e-6
     (r ** 2).sum().backward()
     assert torch.isfinite(zt.grad).all()
+
+
+def test_plane_fast_path_matches_generic_lm():
+    """The inverse-depth IRLS fast path minimises the same ray-residual cost as the generic LM on
+    (n, d): same optimum on noisy planes (float64, fixed scale, both run to convergence)."""
+    from env3d_torch.primitives.refine import _plane_fns, _robust_lm, refine_planes
+
+    g = torch.Generator().manual_seed(0)
+    S, N = 3, 400
+    n_true = torch.tensor([[0.0, 0.3, -0.95], [0.5, -0.2, -0.84], [0.0, -0.9, -0.44]], dtype=torch.float64)
+    n_true = n_true / n_true.norm(dim=-1, keepdim=True)
+    d_true = torch.tensor([2.0, 1.5, 1.0], dtype=torch.float64)
+    q = torch.cat([torch.rand(S, N, 2, generator=g, dtype=torch.float64) - 0.5, torch.ones(S, N, 1, dtype=torch.float64)], -1)
+    z = -d_true[:, None] / (q @ n_true[..., None])[..., 0]
+    z = z + 1.425e-3 * z * z * torch.randn(S, N, generator=g, dtype=torch.float64)
+    x = q * z[..., None]
+    mask = torch.ones(S, N, dtype=torch.bool)
+    mask[2, 300:] = False
+    x[2, 300:] = 0.0
+    n0 = n_true + 0.05 * torch.randn(S, 3, generator=g, dtype=torch.float64)
+    n0 = n0 / n0.norm(dim=-1, keepdim=True)
+    kw = dict(iterations=40, scale=1.425e-3, tol=1e-12)
+    n_f, d_f, info = refine_planes(x, mask, n0, d_true + 0.02, **kw)
+    c = (x * mask[..., None]).sum(1) / mask.sum(1, keepdim=True)
+    resjac, retract = _plane_fns(c, 0.1)
+    e0 = (n0 * c).sum(-1) + d_true + 0.02
+    (n_g, e_g), _, _ = _robust_lm((n0, e0), resjac, retract, x, mask, torch.ones(S, dtype=torch.bool), loss="huber", loss_k=None,
+                                  sigma_model="kinect", lr=1.0, damping=1e-3, recenter=None, detach_weights=False, **kw)
+    n_g = n_g * torch.where((n_g * c).sum(-1, keepdim=True) > 0, -1.0, 1.0)
+    # planes 0, 1: identical optimum; plane 2 is seen at grazing incidence at one edge (|cos| < cos_min,
+    # clamped residuals), where the fast path's Jacobian is the unclamped one: optimum within 1e-4 rad
+    assert torch.allclose(n_f[:2], n_g[:2], atol=1e-7)
+    assert torch.allclose(d_f[:2], (e_g - (n_g * c).sum(-1))[:2], atol=1e-7)
+    assert _ang(n_f[2], n_g[2]) < 1e-4
+    assert all(_ang(n_f[i], n_true[i]) < 5e-3 for i in range(S))
+    assert bool(info["converged"].all())
