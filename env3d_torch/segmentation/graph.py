@@ -131,3 +131,110 @@ def merge_cell_regions(Lc: Tensor, ms, cmu: Tensor, sig_c: Tensor, noise, prm, m
             _, comp_t = torch.unique(newid, return_inverse=True)
         Lc = torch.where(Lc >= 0, comp_t[Lc.clamp_min(0)], Lc)
     return Lc
+
+
+def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, noise, prm, first_new: int = 0,
+                   max_rounds: int = 4) -> Tensor:
+    """Refinement (6.54-6.55) on the final pixel labels: touching *plane* segments from different
+    stages (cell growing, the curved stage's small planes, the half-block re-split) merge when their
+    planes agree within their uncertainty and the union is one plane within the noise (the tests of
+    :func:`merge_cell_regions`, on the segments' moment sums), and the share of smooth border pixel
+    pairs (both pixels fit the union plane) exceeds ``s_th``. Merged segments keep the lowest id; the
+    model table is updated in place (moments summed, plane refitted), other ids are left unused.
+
+    Only pairs with at least one segment ``>= first_new`` are tested (the cell-stage segments
+    below it were already tested against each other by :func:`merge_cell_regions`).
+
+    Args: ``L (H,W)`` labels, ``models`` the segment table, ``P (3,H,W)`` points, ``sig (H,W)`` noise
+    bound, ``jump (H,W)`` depth-jump threshold (m). Returns the id map ``lut (R,)`` (old id -> merged
+    id; apply it as ``lut[L]`` on the labelled pixels).
+    """
+    from .grg import plane_from_moments, PLANE
+    from .cells import cos_incidence
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    H, W = L.shape
+    R = len(models)
+    dev = L.device
+    if R < 2:
+        return torch.arange(R, device=dev)
+    Pf = P.reshape(3, -1)
+    z = P[2]
+    is_pl = models.type == PLANE
+    # border pixel pairs between two plane segments, depth-continuous (computed once; later rounds
+    # relabel the pairs through the id map ``lut``)
+    dh = (L[:, 1:] != L[:, :-1]) & (L[:, 1:] >= 0) & (L[:, :-1] >= 0)
+    dv = (L[1:, :] != L[:-1, :]) & (L[1:, :] >= 0) & (L[:-1, :] >= 0)
+    ih = torch.nonzero(dh.reshape(-1)).squeeze(1)
+    iv = torch.nonzero(dv.reshape(-1)).squeeze(1)
+    pa0 = torch.cat([(ih // (W - 1)) * W + ih % (W - 1), iv])
+    pb0 = torch.cat([(ih // (W - 1)) * W + ih % (W - 1) + 1, iv + W])
+    Lf = L.reshape(-1)
+    zf = Pf[2]
+    la0, lb0 = Lf[pa0], Lf[pb0]
+    m = (torch.maximum(la0, lb0) >= first_new) & is_pl[la0] & is_pl[lb0] & ((zf[pa0] - zf[pb0]).abs() <= jump.reshape(-1)[pa0])
+    pa0, pb0, la0, lb0 = pa0[m], pb0[m], la0[m], lb0[m]
+    lut = torch.arange(R, device=dev)
+    for _ in range(max_rounds):
+        la, lb = lut[la0], lut[lb0]
+        m = la != lb
+        pa0, pb0, la0, lb0, la, lb = pa0[m], pb0[m], la0[m], lb0[m], la[m], lb[m]
+        if pa0.numel() == 0:
+            break
+        lo, hi = torch.minimum(la, lb), torch.maximum(la, lb)
+        uk, inv, cnt = torch.unique(lo * R + hi, return_inverse=True, return_counts=True)
+        E0, E1 = uk // R, uk % R
+        ep = (models.m0[E0] > 0) & (models.m0[E1] > 0)
+        m0, m1, m2 = models.m0, models.m1, models.m2
+        rn, _, rmu, rlam = plane_from_moments(m0, m1, m2)
+        rrms = rlam[:, 0].sqrt()
+        rsig = noise(rmu[:, 2]) * cos_incidence(rn, rmu)
+        dn = rsig / (m0 * rlam[:, 1]).clamp_min(1e-18).sqrt()
+        th = (3.0 * (dn[E0] ** 2 + dn[E1] ** 2).sqrt() + math.radians(2.0)).clamp(max=prm.alpha_th)
+        normal_ok = (rn[E0] * rn[E1]).sum(-1).abs() >= torch.cos(th)
+        nrm, d, mu, lam = plane_from_moments(m0[E0] + m0[E1], m1[E0] + m1[E1], m2[E0] + m2[E1])
+        rms = lam[:, 0].sqrt()
+        usig = noise(mu[:, 2]) * cos_incidence(nrm, mu)
+        worse = torch.minimum(torch.maximum(rrms[E0], rrms[E1]), prm.k_rms * usig)
+        plane_ok = rms <= torch.maximum(prm.k_rms * usig, prm.k_merge * worse)
+        ep = ep & plane_ok & normal_ok  # the cheap edge tests first: pixel pairs of candidates only
+        if not bool(ep.any()):
+            break
+        keep = ep[inv]
+        pa, pb, inv = pa0[keep], pb0[keep], inv[keep]
+        nt, dt_ = nrm.to(Pf.dtype), d.to(Pf.dtype)
+        tol = prm.k_px * torch.maximum(sig.reshape(-1)[pa], rms.to(Pf.dtype)[inv])
+        ra = ((Pf[:, pa].T * nt[inv]).sum(-1) + dt_[inv]).abs() <= tol
+        rb = ((Pf[:, pb].T * nt[inv]).sum(-1) + dt_[inv]).abs() <= tol
+        smooth = torch.zeros(E0.shape[0], dtype=torch.float64, device=dev).index_add_(0, inv, (ra & rb).double())
+        acc = ep & (smooth / cnt.double() > prm.s_th)
+        if not bool(acc.any()):
+            break
+        A = coo_matrix((np.ones(int(acc.sum())), (E0[acc].cpu().numpy(), E1[acc].cpu().numpy())), shape=(R, R))
+        _, comp = connected_components(A, directed=False)
+        comp_t = torch.from_numpy(comp.astype(np.int64)).to(dev)
+        nc = int(comp_t.max()) + 1
+        c0 = torch.zeros(nc, dtype=torch.float64, device=dev).index_add_(0, comp_t, m0)
+        c1 = torch.zeros(nc, 3, dtype=torch.float64, device=dev).index_add_(0, comp_t, m1)
+        c2 = torch.zeros(nc, 3, 3, dtype=torch.float64, device=dev).index_add_(0, comp_t, m2)
+        cn_, cd_, cmu_, clam = plane_from_moments(c0, c1, c2)
+        csig = noise(cmu_[:, 2]) * cos_incidence(cn_, cmu_)
+        cworst = torch.zeros(nc, dtype=torch.float64, device=dev).scatter_reduce_(0, comp_t, rrms, "amax", include_self=True)
+        csize = torch.bincount(comp_t, minlength=nc)
+        cok = (csize > 1) & (clam[:, 0].sqrt() <= torch.maximum(prm.k_rms * csig, prm.k_merge * torch.minimum(cworst, prm.k_rms * csig)))
+        if not bool(cok.any()):
+            break
+        # the representative of every good component: its lowest id; refit its model from the sums
+        ids = torch.arange(R, device=dev)
+        rep = torch.full((nc,), R, dtype=torch.long, device=dev).scatter_reduce_(0, comp_t, ids, "amin")
+        target = torch.where(cok[comp_t], rep[comp_t], ids)
+        r_ok = torch.nonzero(cok).squeeze(1)
+        t = rep[r_ok]
+        models.m0[t], models.m1[t], models.m2[t] = c0[r_ok], c1[r_ok], c2[r_ok]
+        models.n[t], models.d[t], models.o[t] = cn_[r_ok], cd_[r_ok], cmu_[r_ok]
+        models.s[t] = clam[r_ok, 0].sqrt()
+        gone = target != ids
+        models.m0 = torch.where(gone, torch.zeros_like(models.m0), models.m0)  # merged away: unused
+        lut = target[lut]
+    return lut

@@ -437,6 +437,7 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
         one :class:`FrameSeg` per frame.
     """
     from .classify import leftovers
+    from .graph import merge_segments
 
     B, _, H, W = points.shape
     dev = points.device
@@ -456,18 +457,23 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
         zpix = points[b, 2].detach()
         sigp = sig_pad
         jump = prm.jump_k * zpix / float(K[b, 0, 0]) + 6.0 * sigp
+        n_cells = len(models)
         L = leftovers(L, points[b].detach(), valid[b, 0], models, noise, sigp, jump, prm, b)
         tick("curved")
         L = _fill(L, points[b].detach(), valid[b, 0], models, sigp, jump, prm)
         tick("fill")
-        # size filter and compaction
         R = len(models)
+        # final refinement merge of touching plane segments (an id map, applied with the compaction)
+        mlut = merge_segments(L, models, points[b].detach(), sigp, jump, noise, prm, first_new=n_cells) if R else None
+        tick("merge_final")
+        # size filter and compaction
         if R:
-            cnt = torch.bincount((L + 1).view(-1), minlength=R + 1)[1:]
+            cnt0 = torch.bincount((L + 1).view(-1), minlength=R + 1)[1:]
+            cnt = torch.zeros_like(cnt0).index_add_(0, mlut, cnt0)
             keep = (cnt >= prm.s_min) | ((models.type == PLANE) & (cnt >= prm.s_min_plane))
             newid = torch.cumsum(keep.long(), 0) - 1
             newid = torch.where(keep, newid, torch.full_like(newid, -1))
-            lut = torch.cat([torch.full((1,), -1, dtype=torch.long, device=dev), newid])
+            lut = torch.cat([torch.full((1,), -1, dtype=torch.long, device=dev), newid[mlut]])
             L = lut[L + 1]
             kk = keep
             fs = FrameSeg(L, models.type[kk], models.n[kk], models.d[kk], models.o[kk], models.r[kk], {})
