@@ -235,8 +235,9 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
         # quadric explains it clearly (RMS <= 0.8x the plane's) and significantly (BIC, 3 more
         # parameters) better than its plane. Noise-robust where difference normals are not (thin,
         # far cylinders at Kinect noise), and it gives the cylinder axis (zero-curvature direction).
-        rss_p, rss_q, _, t_q = quadric_test(cid, pts, R, pn, pmu)
-        nq = m0.clamp_min(7)
+        st_q = max(1, cid.numel() // 16384)  # a regular pixel subsample is enough for the test
+        rss_p, rss_q, _, t_q = quadric_test(cid[::st_q], pts[:, ::st_q], R, pn, pmu)
+        nq = (m0 / st_q).clamp_min(7)
         curved = big & (areas >= prm.s_min) & (rss_q < 0.64 * rss_p) & (nq * torch.log(rss_p.clamp_min(1e-30) / rss_q.clamp_min(1e-30)) > 3 * torch.log(nq))
         # a component flat within the noise can still be a small cylinder: if a cylinder explains it
         # clearly better than the plane (RMS <= 0.8x), it is curved

@@ -72,10 +72,21 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
     # counting sort of the pixels by label (NumPy's stable sort is a radix sort for 16-bit keys)
     key = (Ln_all + 1).astype(np.int16 if S < 32000 else np.int32)
     order_np = np.argsort(key, kind="stable")
-    cnts = np.bincount(key, minlength=S + 1)
-    starts = (np.cumsum(cnts) - cnts)[1:].tolist() + [int(cnts.sum())]
+    cnts = getattr(fs, "counts", None)  # pixel counts per label from the GRG stage (index -1 first)
+    cnts = np.bincount(key, minlength=S + 1) if cnts is None else np.asarray(cnts)
+    st_np = np.cumsum(cnts) - cnts
+    starts = st_np[1:].tolist() + [int(cnts.sum())]
     sel = torch.from_numpy(order_np.astype(np.int64)).to(L.device)
-    rows_all, cols_all = np.divmod(order_np, W) if hulls else (None, None)
+    if hulls:  # bounding boxes of all labels at once (pixels of a label are in raster order)
+        nz = cnts[1:] > 0
+        s_nz = st_np[1:][nz]
+        cols_all = order_np % W
+        bb = np.zeros((S, 4), np.int64)
+        bb[nz, 0] = order_np[s_nz] // W
+        bb[nz, 1] = order_np[s_nz + cnts[1:][nz] - 1] // W + 1
+        bb[nz, 2] = np.minimum.reduceat(cols_all, s_nz) if s_nz.size else 0
+        bb[nz, 3] = np.maximum.reduceat(cols_all, s_nz) + 1 if s_nz.size else 0
+        bbox = bb.tolist()
     Pf = points.reshape(3, -1)
     Ln = L.cpu().numpy() if hulls else None
     out = []
@@ -101,8 +112,7 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
             params = {}
         hull, holes = None, []
         if hulls:
-            rows, cols = rows_all[starts[k]: starts[k + 1]], cols_all[starts[k]: starts[k + 1]]
-            r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
+            r0, r1, c0, c1 = bbox[k]
             mask = np.zeros((r1 - r0 + 2, c1 - c0 + 2), np.uint8)
             mask[1:-1, 1:-1] = Ln[r0:r1, c0:c1] == k
             poly, hls = mask_polygons(mask, eps_px, min_area_px=min_hole_px)

@@ -478,6 +478,8 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
             kk = keep
             fs = FrameSeg(L, models.type[kk], models.n[kk], models.d[kk], models.o[kk], models.r[kk], {})
             fs.rms = models.s[kk]
+            cnt_k = cnt[kk]
+            fs.counts = torch.cat([(L < 0).sum().reshape(1), cnt_k]).cpu().numpy()
         else:
             e = torch.zeros(0, dtype=torch.float64, device=dev)
             fs = FrameSeg(L, torch.zeros(0, dtype=torch.long, device=dev), e.view(0, 3), e, e.view(0, 3), e, {})
