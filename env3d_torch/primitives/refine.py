@@ -267,10 +267,13 @@ def _robust_lm(
         # accept non-increasing steps; near convergence (|change| at rounding level) always accept, so the
         # unrolled map stays smooth (a flipping accept/reject decision would make its derivative jump)
         acc = (cost1 <= cost0 + 1e-6 * cost0.abs() + 1e-30) & active & torch.isfinite(cost1)
-        theta = tuple(torch.where(acc.view(-1, *([1] * (c.dim() - 1))), c, t) for c, t in zip(cand, theta))
-        if not last:
-            r = torch.where(acc[:, None], r1, r)
-            J = torch.where(acc[:, None, None], J1, J)
+        if bool(acc.all()):  # (the common case; keeps the candidate tensors, and their cached bases)
+            theta, r, J = cand, r1, J1
+        else:
+            theta = tuple(torch.where(acc.view(-1, *([1] * (c.dim() - 1))), c, t) for c, t in zip(cand, theta))
+            if not last:
+                r = torch.where(acc[:, None], r1, r)
+                J = torch.where(acc[:, None, None], J1, J)
         lam = torch.where(acc, (lam * 0.3).clamp_min(1e-7), (lam * 10).clamp_max(1e7))
         step = delta.detach().abs().amax(-1)
         tiny = (cost0 - cost1).abs() <= 1e-7 * cost0.abs().clamp_min(1e-30)
@@ -604,7 +607,7 @@ def _cyl_fns(cos_min: float | None):
         # everything in the frame (a, b1, b2) with (b1, b2) = tangent_basis(a): the cross-section is a
         # circle of radius R around oB = (o . b1, o . b2); a point's offset from the axis is x_B - oB
         a, o, R = theta
-        Ba = tangent_basis(a)
+        Ba = _tangent_basis_cached(a)
         F = torch.cat([a[:, :, None], Ba], -1)  # (S, 3, 3)
         oF = (o[:, None] @ F)[:, 0]  # (S, 3): o . a, o . b1, o . b2
         oa, oB = oF[:, :1], oF[:, None, 1:]
@@ -648,9 +651,25 @@ def _cyl_fns(cos_min: float | None):
     return resjac
 
 
+_TB_CACHE: list = []
+
+
+def _tangent_basis_cached(a: Tensor) -> Tensor:
+    """:func:`tangent_basis` of ``a``, remembered for the last few tensors (by identity): the LM
+    evaluates the residuals at a candidate and retracts from it in the next step."""
+    for t, b in _TB_CACHE:
+        if t is a:
+            return b
+    b = tangent_basis(a)
+    _TB_CACHE.append((a, b))
+    if len(_TB_CACHE) > 4:
+        _TB_CACHE.pop(0)
+    return b
+
+
 def _cyl_retract(theta, delta):
     a, o, R = theta
-    Ba = tangent_basis(a)
+    Ba = _tangent_basis_cached(a)
     a1 = _normalize(a + (Ba @ delta[:, 0:2, None])[..., 0])
     o1 = o + (Ba @ delta[:, 2:4, None])[..., 0]
     return a1, o1, R + delta[:, 4]
@@ -713,6 +732,7 @@ def refine_cylinders(
     else:
         th, conv, sc = _robust_lm(th0, _cyl_resjac, _cyl_retract, points, mask, active, iterations=iterations, lr=lr,
                                   damping=damping, recenter=_cyl_recenter, detach_weights=False, tol=tol, scale_cap=scale_cap, **kw)
+    _TB_CACHE.clear()
     a, o, R = th
     # keep the caller's origin convention: the point of the new axis closest to the input origin
     o = o + ((origin - o) * a).sum(-1, keepdim=True) * a
