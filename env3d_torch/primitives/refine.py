@@ -426,7 +426,7 @@ def _plane_ray_irls(
     tol: float,
     cos_min: float,
     scale_cap: float | None,
-    mad_stride: int = 4,
+    mad_stride: int | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Robust Gauss-Newton (IRLS) on the inverse-depth plane parameters ``m (S, 3)``.
 
@@ -437,7 +437,7 @@ def _plane_ray_irls(
     ``sum w f^2 q q^T`` and the gradient ``-sum w f r q`` (``q = (qx, qy, 1)``). Inverse depth is
     linear in ``m`` (``1/z = m . q``), so the problem is nearly linear and needs no accept/reject
     test (a damped GN step, Marquardt ``damping`` relative to ``diag(H)``). The MAD scale is taken
-    over every ``mad_stride``-th point (spread over the segment). Returns
+    over every ``mad_stride``-th point (spread over the segment; default: about 128 points). Returns
     ``(m, converged (S,), scale (S,))``; without a graph it stops once all have converged.
     """
     S, dt, dev = x.shape[0], x.dtype, x.device
@@ -451,6 +451,8 @@ def _plane_ray_irls(
     qn = torch.sqrt(qx * qx + qy * qy + 1)
     iw = mf / _sigma_rel(x, sigma_model).square()  # (S, N) mask / sigma_rel^2
     isrel = 1.0 / _sigma_rel(x, sigma_model)
+    if mad_stride is None:  # about 128 points per segment for the MAD
+        mad_stride = max(1, x.shape[1] // 128)
     m_mad = mask[:, ::mad_stride].contiguous()
     converged = torch.zeros(S, dtype=torch.bool, device=dev)
     sc = torch.full((S,), 1.0 if scale is None else float(scale), dtype=dt, device=dev)
@@ -458,17 +460,18 @@ def _plane_ray_irls(
     # feature index of H[i, j] (q = (qx, qy, 1)): [[0,1,3],[1,2,4],[3,4,5]]
     hidx = torch.tensor([[0, 1, 3], [1, 2, 4], [3, 4, 5]], device=dev)
     for _ in range(iterations):
-        s = qx * m[:, 0:1] + qy * m[:, 1:2] + m[:, 2:3]
+        s = torch.addcmul(torch.addcmul(m[:, 2:3], qx, m[:, 0:1]), qy, m[:, 1:2])  # m . q
         lim = qn * (cos_min * torch.sqrt((m * m).sum(-1, keepdim=True) + 1e-30))
         s_c = torch.copysign(torch.maximum(s.abs(), lim), s)
         inv = 1.0 / s_c
-        r = (1 - z * s) * inv
+        r = torch.addcmul(inv, z, s * inv, value=-1.0)  # (1 - z s) / s_c
+        rn = r * isrel
         if scale is None:
-            sc = mad_scale((r * isrel)[:, ::mad_stride].contiguous(), m_mad, floor=1e-6)
+            sc = mad_scale(rn[:, ::mad_stride].contiguous(), m_mad, floor=1e-6)
             if scale_cap is not None:
                 sc = sc.clamp(max=scale_cap)
         isc = 1.0 / sc[:, None]
-        w = robust_weight(r * (isrel * isc), loss, loss_k) * iw * (isc * isc)
+        w = robust_weight(rn * isc, loss, loss_k) * (iw * (isc * isc))
         f = inv * inv  # dr/dm = -f q (exact where the ray is not clamped; grazing rays are rare)
         wf = w * f
         mom = torch.stack([wf * f, wf * r], 1) @ feat  # (S, 2, 6)
