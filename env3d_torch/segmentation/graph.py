@@ -102,6 +102,11 @@ def merge_cell_regions(Lc: Tensor, ms, cmu: Tensor, sig_c: Tensor, noise, prm, m
         # union within the noise, or not much worse than its parts when these are planar themselves
         worse = torch.minimum(torch.maximum(rrms[E0], rrms[E1]), prm.k_rms * sig)
         plane_ok = rms <= torch.maximum(prm.k_rms * sig, prm.k_merge * worse)
+        # a union that is one plane within the predicted noise passes with the source's mean-normal
+        # criterion alone (alpha_th, 6.53): the parts' normals then differ by no more than the
+        # sensor's systematic, spatially correlated errors bend a plane (Kinect), which the
+        # independent-noise prediction above does not cover
+        normal_ok = normal_ok | ((rms <= prm.k_rms * sig) & ((rn[E0] * rn[E1]).sum(-1).abs() >= math.cos(prm.alpha_th)))
         muf = cmu.reshape(-1, 3)
         sgf = sig_c.reshape(-1)
         ra = ((muf[pa] * nrm[inv]).sum(-1) + d[inv]).abs() <= prm.k_px * torch.maximum(sgf[pa], rms[inv])
@@ -198,6 +203,7 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
         usig = noise(mu[:, 2]) * cos_incidence(nrm, mu)
         worse = torch.minimum(torch.maximum(rrms[E0], rrms[E1]), prm.k_rms * usig)
         plane_ok = rms <= torch.maximum(prm.k_rms * usig, prm.k_merge * worse)
+        normal_ok = normal_ok | ((rms <= prm.k_rms * usig) & ((rn[E0] * rn[E1]).sum(-1).abs() >= math.cos(prm.alpha_th)))
         ep = ep & plane_ok & normal_ok  # the cheap edge tests first: pixel pairs of candidates only
         if not bool(ep.any()):
             break
