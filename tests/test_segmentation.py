@@ -329,3 +329,41 @@ def test_parallel_agrees_with_sequential_reference():
     # label agreement (Hoover of one against the other)
     agree = hoover_compare(np.where(ref >= 0, ref + 10, 0), par, T=0.7)
     assert agree["correct"] == agree["gt_regions"]
+
+
+def test_thin_far_cylinder_at_kinect_noise_is_one_cylinder():
+    # 3.5 cm radius at 1.75 m with 6.5 mm depth noise: flat within the noise for the block test and
+    # too noisy for difference normals; the quadric (principal curvature) test must find it
+    z, K, lab = _cast(480, 640, 525.0, planes=[((0, 0, -1.0), 2.6, None, 9)],
+                      cylinders=[((0, 1.0, 0), (0.05, 0.0, 1.75), 0.035, -0.3, 0.3, 1)], noise=6.5e-3, seed=3)
+    res = segment(_frames(z, K))[0]
+    sid, cover, purity = _best(res.labels, lab == 1)
+    assert cover > 0.8 and purity > 0.9, (cover, purity)
+    sg = res.by_id(sid)
+    assert sg.cls == SurfaceClass.CYLINDER
+    assert abs(float(sg.params["radius"]) - 0.035) < 5e-3
+    assert _angle(sg.params["axis"].numpy(), (0, 1, 0)) < 3.0
+    wall = res.by_id(_best(res.labels, lab == 9)[0])
+    assert wall.cls == SurfaceClass.PLANE
+
+
+def test_quadric_test_curvatures():
+    from env3d_torch.segmentation.classify import quadric_test
+
+    g = torch.Generator().manual_seed(0)
+    # group 0: cylinder patch (axis y, radius 0.1, +-17 deg), group 1: plane z = 1; both seen along z
+    th = (torch.rand(3000, generator=g, dtype=torch.float64) - 0.5) * 0.6
+    y = (torch.rand(3000, generator=g, dtype=torch.float64) - 0.5) * 0.2
+    cyl = torch.stack([0.1 * torch.sin(th), y, 1.0 - 0.1 * torch.cos(th)])
+    pl = torch.stack([(torch.rand(3000, generator=g, dtype=torch.float64) - 0.5) * 0.2, y, torch.ones(3000, dtype=torch.float64)])
+    pts = torch.cat([cyl, pl], 1)
+    cid = torch.cat([torch.zeros(3000, dtype=torch.long), torch.ones(3000, dtype=torch.long)])
+    from env3d_torch.segmentation.grg import plane_from_moments
+    from env3d_torch.segmentation.classify import _bin_moments
+
+    pn, _, pmu, _ = plane_from_moments(*_bin_moments(cid, pts, 2))
+    rss_p, rss_q, k, t = quadric_test(cid, pts, 2, pn, pmu)
+    assert float(rss_q[0]) < 0.05 * float(rss_p[0])  # the quadric explains the cylinder patch
+    assert abs(abs(float(k[0, 1])) - 10.0) < 0.5 and abs(float(k[0, 0])) < 0.2  # curvatures 1/r and 0
+    assert _angle(t[0].numpy(), (0, 1, 0)) < 2.0  # zero-curvature direction = axis
+    assert float(rss_p[1]) < 1e-20 and float(rss_q[1]) < 1e-20
