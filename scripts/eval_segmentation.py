@@ -175,6 +175,39 @@ def overlays(out_dir: pathlib.Path) -> list:
     return written
 
 
+def cylinder_robustness(seeds=range(10), noise=1.5):
+    """The refinement check's scenes (``/work/shared/checks``: one upright cylinder, x ~ U(-0.4, 0.4),
+    z ~ U(1.2, 1.8), r ~ U(3, 8) cm, floor and wall, Kinect noise x1.5): is the cylinder ONE segment
+    classed cylinder? Uses the checks' scene generator when it is there (not copied here)."""
+    import sys
+    import env3d_torch
+
+    here = pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "checks"
+    if not (here / "common.py").exists():
+        return None
+    sys.path.insert(0, str(here))
+    from common import cylinder_scene  # noqa: E402
+
+    rows = []
+    for seed in seeds:
+        rng = np.random.default_rng(seed)
+        cyl = (rng.uniform(-0.4, 0.4), rng.uniform(1.2, 1.8), rng.uniform(0.03, 0.08), 0.45)
+        z, K, lab, _ = cylinder_scene(rng, cyls=[cyl], box=False, noise=noise)
+        res = env3d_torch.segment(env3d_torch.Frames.from_depth(torch.as_tensor(z)[None], torch.as_tensor(K)[None]))[0]
+        L = res.labels.numpy()
+        gt = lab == 2
+        ids, cnt = np.unique(L[gt & (L >= 0)], return_counts=True)
+        row = {"seed": seed, "x": cyl[0], "z": cyl[1], "r": cyl[2], "cls": None, "cover": 0.0, "r_err_mm": None}
+        if len(ids):
+            sg = res.by_id(int(ids[cnt.argmax()]))
+            row["cls"] = str(sg.cls)
+            row["cover"] = float(cnt.max() / gt.sum())
+            if "cyl" in row["cls"]:
+                row["r_err_mm"] = abs(float(sg.params["radius"]) - cyl[2]) * 1e3
+        rows.append(row)
+    return rows
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--H", type=int, default=480)
@@ -182,6 +215,7 @@ def main():
     ap.add_argument("--no-synthetic", action="store_true")
     ap.add_argument("--no-abw", action="store_true")
     ap.add_argument("--overlays-only", action="store_true")
+    ap.add_argument("--no-cylinders", action="store_true")
     ap.add_argument("--out", default=str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "eval_segmentation.json"))
     A = ap.parse_args()
     import env3d_torch
@@ -215,6 +249,15 @@ def main():
             print("published at T=0.8:", PUBLISHED_ABW_T08)
         else:
             print("ABW data missing, skipped")
+    if not A.no_cylinders:
+        cr = cylinder_robustness()
+        if cr is not None:
+            out["cylinder_scenes"] = cr
+            ok = sum(r["cls"] == "cylinder" for r in cr)
+            print(f"cylinder scenes (refine check, noise x1.5): {ok}/{len(cr)} one cylinder segment")
+            for r in cr:
+                e_ = "-" if r["r_err_mm"] is None else f"{r['r_err_mm']:.1f}"
+                print(f"  seed {r['seed']}: r {r['r']*100:.1f} cm at z {r['z']:.2f} m -> {r['cls']}, cover {r['cover']:.0%}, radius err {e_} mm")
     out["overlays"] = overlays(img_dir)
     pathlib.Path(A.out).parent.mkdir(parents=True, exist_ok=True)
     pathlib.Path(A.out).write_text(json.dumps(out, indent=1, default=float))
