@@ -264,6 +264,15 @@ def _pixel_borders(Lc: Tensor, models: _Models, Pp: Tensor, Vp: Tensor, sig_pad:
     if idx.numel() == 0 or len(models) == 0:
         return Lp
     cand = nb.view(-1, K_)[idx]  # (Nb,5)
+    # distinct candidates only (a border block mostly sees 2-3 segments): duplicates -> -1, sorted
+    # to the end, columns beyond the largest distinct count dropped
+    cand, _ = cand.sort(1, descending=True)
+    dup = torch.zeros_like(cand, dtype=torch.bool)
+    dup[:, 1:] = cand[:, 1:] == cand[:, :-1]
+    cand = torch.where(dup, torch.full_like(cand, -1), cand)
+    cand, _ = cand.sort(1, descending=True)
+    k_eff = max(1, int((cand >= 0).sum(1).max()))
+    cand = cand[:, :k_eff].contiguous()
     dy = torch.arange(c, device=Lc.device).repeat_interleave(c)
     dx = torch.arange(c, device=Lc.device).repeat(c)
     pix = ((idx // Wc)[:, None] * c + dy[None]) * Wp + (idx % Wc)[:, None] * c + dx[None]  # (Nb,cc)
