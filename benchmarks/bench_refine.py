@@ -8,7 +8,8 @@ parameters; unrolled and implicit modes. Peers in the same run: Open3D ``segment
 per plane segment) and SciPy ``least_squares`` (robust geometric cylinder fit, per cylinder),
 with their accuracy on the same segments.
 
-Usage: .venv/bin/python benchmarks/bench_refine.py [--repeats 7] [--threads 1]
+Usage: .venv/bin/python benchmarks/bench_refine.py [--repeats 7] [--threads 1] [--baseline REV]
+(``--baseline 3ac1805`` also times the refinement code of that revision in the same run.)
 Writes benchmarks/results/refine.json. The CPU is shared: timings can be 2-4x pessimistic.
 """
 from __future__ import annotations
@@ -84,6 +85,30 @@ def tiled_scene(seed: int, H: int, W: int, tile: int, noise: float):
     return zn, K, new, gt, cls
 
 
+def load_baseline(rev: str):
+    """``env3d_torch/primitives`` as of git revision ``rev``, imported as ``env3d_torch.primitives_<rev>``
+    (a temporary copy; it uses the current rest of the package)."""
+    import importlib.util
+    import subprocess
+    import tempfile
+
+    d = pathlib.Path(tempfile.mkdtemp()) / "primitives"
+    d.mkdir()
+    names = subprocess.run(["git", "ls-tree", "--name-only", f"{rev}:env3d_torch/primitives"], cwd=ROOT,
+                           capture_output=True, text=True, check=True).stdout.split()
+    for n in names:
+        if n.endswith(".py"):
+            txt = subprocess.run(["git", "show", f"{rev}:env3d_torch/primitives/{n}"], cwd=ROOT, capture_output=True,
+                                 text=True, check=True).stdout
+            (d / n).write_text(txt)
+    name = f"env3d_torch.primitives_{rev}"
+    spec = importlib.util.spec_from_file_location(name, d / "__init__.py", submodule_search_locations=[str(d)])
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--H", type=int, default=480)
@@ -92,6 +117,8 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--iterations", type=int, default=10)
+    ap.add_argument("--baseline", default=None, metavar="REV",
+                    help="also time env3d_torch/primitives at this git revision in the same run (e.g. 3ac1805)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks/results/refine.json"))
     A = ap.parse_args()
     torch.set_num_threads(A.threads)
@@ -101,6 +128,12 @@ def main() -> None:
     S = len(seg[0].segments)
     n_cyl = sum(c == "cylinder" for c in cls)
     rows = {}
+    if A.baseline:
+        base = load_baseline(A.baseline)
+        for mode in ("unrolled", "implicit"):
+            key = f"baseline {A.baseline}: refine {mode}, no_grad"
+            with torch.no_grad():
+                rows[key] = median_ms(lambda: base.refine_primitives(fr, seg, iterations=A.iterations, mode=mode), A.repeats, key=key)
     for mode in ("unrolled", "implicit"):
         with torch.no_grad():
             rows[f"refine {mode}, no_grad"] = median_ms(lambda: refine_primitives(fr, seg, iterations=A.iterations, mode=mode), A.repeats, key=f"refine {mode}, no_grad")

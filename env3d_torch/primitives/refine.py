@@ -5,7 +5,10 @@ gathers the points of every plane / cylinder segment of every frame into one pad
 ``(S, N, 3)`` (deterministic subsample to ``max_points`` per segment), and runs a fixed number of
 robust Levenberg-Marquardt steps (IRLS weights, Huber or Cauchy) on geometric residuals:
 
-* plane ``n . x + d`` with ``n`` updated in its tangent plane and renormalised (2 + 1 dof);
+* plane ``n . x + d`` with ``n`` updated in its tangent plane and renormalised (2 + 1 dof); with
+  ray residuals (the default) in inverse-depth parameters ``m = -n / d`` instead (``1/z = m . q``
+  for the pixel ray ``q``): 3 free dof, one pass per iteration that builds the ``3 x 3``
+  Gauss-Newton matrix from weighted moments of the rays (:func:`_plane_ray_irls`);
 * cylinder ``||(I - a a^T)(x - o)|| - r`` with the axis ``a`` updated in its tangent plane,
   the origin moved perpendicular to the axis, and the radius (2 + 2 + 1 dof).
 
@@ -233,7 +236,7 @@ def _robust_lm(
         last = it == iterations - 1
         rn = r / srel
         if scale is None:
-            # MAD over the first mad_points entries (the subsample is random, so this is a random subset)
+            # MAD over the first mad_points entries (a random subsample, in raster order within the segment)
             rs = rn.detach() if detach_weights else rn
             sc = mad_scale(rs[:, :mad_points], m[:, :mad_points], floor=1e-6)
             if scale_cap is not None:  # a bad start inflates the MAD; the sensor bounds the noise
