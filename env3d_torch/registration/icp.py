@@ -33,6 +33,26 @@ def _down2(depth: Tensor, jump_th: float) -> Tensor:
     return torch.where(mx - mean <= jump_th * mean, mean, torch.zeros_like(mean))
 
 
+def _block_mean(depth: Tensor, k: int, jump_th: float) -> Tensor:
+    """Validity-aware ``k x k`` block mean of ``(B,1,H,W)`` depth (0 = invalid): three ``k x k``
+    average poolings (depth, validity, depth^2; the fastest CPU formulation measured). A block
+    whose depth standard deviation exceeds ``jump_th / 2`` times its mean is invalid (a block split
+    evenly across a depth step of ``jump_th * mean`` has exactly that spread)."""
+    kk = (k, k)
+    s = F.avg_pool2d(depth, kk)
+    c = F.avg_pool2d(torch.sign(depth.detach()), kk)  # share of valid pixels (depth >= 0)
+    q = F.avg_pool2d(depth.detach() * depth.detach(), kk)
+    cc = c.clamp_min(1.0 / (kk[0] * kk[1]))
+    mean = s / cc
+    md = mean.detach()
+    var = q / cc - md * md
+    ok = (c > 0) & (var <= (0.5 * jump_th) ** 2 * md * md)
+    return torch.where(ok, mean, torch.zeros_like(mean))
+
+
+PYRAMID_FIRST = ("subsample", "mean", "block", "sub_mean")
+
+
 def depth_pyramid(depth: Tensor, K: Tensor, n_levels: int, finest: int = 1, jump_th: float = 0.05,
                   first: str = "subsample") -> list[tuple[Tensor, Tensor]]:
     """Depth pyramid, finest first.
@@ -41,39 +61,51 @@ def depth_pyramid(depth: Tensor, K: Tensor, n_levels: int, finest: int = 1, jump
         depth: ``(B, 1, H, W)`` metres, 0 = invalid.
         K: ``(B, 3, 3)`` intrinsics of ``depth``.
         n_levels: number of levels returned.
-        finest: the finest returned level is downsampled by ``2**finest``.
-        jump_th: relative depth spread (unitless) above which a 2x2 block is invalid.
-        first: how the finest level is made: ``"subsample"`` (every ``2**finest``-th pixel, one
-            cheap strided copy; nothing else touches the full-resolution image) or ``"mean"``
-            (repeated validity-aware 2x2 means). Coarser levels always use the 2x2 mean.
+        finest: the finest returned level is downsampled by ``s = 2**finest``.
+        jump_th: relative depth spread (unitless) above which a block is invalid.
+        first: how the finest level is made: ``"subsample"`` (every ``s``-th pixel, one cheap
+            strided copy; nothing else touches the full-resolution image; the noise of single
+            pixels is kept), ``"mean"`` (repeated validity-aware 2x2 means: the noise averaged over
+            ``s x s`` pixels, slowest), ``"block"`` (one validity-aware ``s x s`` block mean, see
+            :func:`_block_mean`; noise averaged like ``"mean"`` at ~1/4 of its cost) or ``"sub_mean"`` (every ``s/2``-th
+            pixel, then one validity-aware 2x2 mean: 4 samples per block, reads 1/4 of the image).
+            Coarser levels always use the 2x2 mean.
 
     Returns:
         list of ``(depth_l (B,1,H/2^l,W/2^l), K_l (B,3,3))`` for ``l = finest .. finest+n_levels-1``.
     """
-    if first not in ("subsample", "mean"):
-        raise ValueError(f"first must be 'subsample' or 'mean', got {first!r}")
+    if first not in PYRAMID_FIRST:
+        raise ValueError(f"first must be one of {PYRAMID_FIRST}, got {first!r}")
     out = []
-    f = 1.0  # level pixel x_l maps to full-resolution pixel f * x_l + off
-    off = 0.0
+    f = 1.0  # level pixel (x_l, y_l) maps to full-resolution pixel (f * x_l + off, f * y_l + off_y)
+    off = off_y = 0.0
     d = depth
-    if first == "subsample" and finest > 0:
+    start = 0
+    if finest > 0 and first != "mean":
         s = 2 ** finest
-        d = depth[:, :, ::s, ::s].contiguous()
-        f = float(s)
+        if first == "subsample":
+            d = depth[:, :, ::s, ::s].contiguous()
+            f = float(s)
+        elif first == "block":
+            d = _block_mean(depth, s, jump_th)
+            f, off, off_y = float(s), 0.5 * (s - 1), 0.5 * (s - 1)
+        else:  # sub_mean
+            h = s // 2
+            d = _down2(depth[:, :, ::h, ::h] if h > 1 else depth, jump_th)
+            f, off, off_y = float(s), 0.5 * h, 0.5 * h
         start = finest
-    else:
-        start = 0
     for lvl in range(start, finest + n_levels):
         if lvl > start:
             d = _down2(d, jump_th)
             off = off + 0.5 * f  # centre of a 2x2 block: old pixel 2i + 0.5
+            off_y = off_y + 0.5 * f
             f = f * 2
         if lvl >= finest:
             Kl = K.clone()
             Kl[:, 0, 0] = K[:, 0, 0] / f
             Kl[:, 1, 1] = K[:, 1, 1] / f
             Kl[:, 0, 2] = (K[:, 0, 2] - off) / f
-            Kl[:, 1, 2] = (K[:, 1, 2] - off) / f
+            Kl[:, 1, 2] = (K[:, 1, 2] - off_y) / f
             out.append((d, Kl))
     return out
 
@@ -92,15 +124,18 @@ def _ray_xy(K: Tensor, h: int, w: int) -> tuple[Tensor, Tensor]:
     return rx, ry
 
 
-def vertex_normal_maps(depth: Tensor, K: Tensor, jump_th: float = 0.05, curv_th: float | None = None) -> tuple[Tensor, Tensor]:
+def vertex_normal_maps(depth: Tensor, K: Tensor, jump_th: float = 0.05, curv_th: float | None = None,
+                       curv_pow: float = 1.0) -> tuple[Tensor, Tensor]:
     """Vertex map and central-difference normals.
 
     Args:
         depth: ``(B, 1, h, w)`` metres (0 = invalid); K: ``(B, 3, 3)``.
         jump_th: relative depth difference (unitless) between the two neighbours of a central
             difference above which no normal is made.
-        curv_th: optional relative second difference ``|z_l + z_r - 2 z| / z`` (per image axis)
+        curv_th: optional second difference ``|z_l + z_r - 2 z| / z^curv_pow`` (per image axis)
             above which no normal is made (creases, where a central difference mixes two faces).
+        curv_pow: depth exponent of the ``curv_th`` bound (1: relative to depth; 2: follows the
+            structured-light noise ``sigma ~ z^2``, so far noisy pixels are not dropped).
 
     Returns:
         points ``(B, 3, h, w)`` and normals ``(B, 3, h, w)`` (unit, ``n . p < 0``; 0 where
@@ -127,7 +162,7 @@ def vertex_normal_maps(depth: Tensor, K: Tensor, jump_th: float = 0.05, curv_th:
     lim = (2 * jump_th) * zc
     ok = (z[L] * z[Rr] * z[U] * z[D] * zc > 0) & (az.abs() < lim) & (bz.abs() < lim)
     if curv_th is not None and curv_th > 0:
-        cl = curv_th * zc
+        cl = curv_th * zc if curv_pow == 1 else curv_th * zc ** curv_pow
         ok = ok & ((z[L] + z[Rr] - 2 * zc).abs() < cl) & ((z[U] + z[D] - 2 * zc).abs() < cl)
     nn = torch.sqrt((nx * nx + ny * ny + nz * nz).clamp_min(1e-30))
     ok = ok & (nn > 1e-15)
@@ -155,14 +190,15 @@ def icp_register(
     *,
     n_levels: int = 3,
     finest_level: int = 2,
-    iterations: Sequence[int] = (3, 4, 6),
+    iterations: Sequence[int] = (2, 1, 4),
     d_max: Sequence[float] = (0.05, 0.1, 0.2),
     alpha_th: float = 30.0,
     huber_delta: float = 0.003,
     jump_th: float = 0.05,
-    curv_th: float | None = None,
+    curv_th: float | None = 0.015,
+    curv_pow: float = 3.0,
     z_max: float = 5.0,
-    pyramid_first: str = "subsample",
+    pyramid_first: str = "block",
     eps: float = 1e-5,
     damping: float = 1e-6,
     min_corr: int = 30,
@@ -187,10 +223,17 @@ def icp_register(
         alpha_th: normal compatibility gate, degrees between target normal and rotated source normal.
         huber_delta: Huber scale of the point-to-plane residual (metres).
         jump_th: relative depth jump (unitless) that breaks pyramid blocks and normals.
-        curv_th: relative second depth difference (unitless) above which a pixel gets no normal
-            (creases); ``None`` = off. See :func:`vertex_normal_maps`.
+        curv_th: second depth difference bound ``|z_l + z_r - 2 z| < curv_th * z^curv_pow``
+            (metres, per image axis) above which a pixel gets no normal (creases, where a central
+            difference mixes two faces and biases the point-to-plane residuals); ``None`` = off.
+            See :func:`vertex_normal_maps`. Default 0.015 with ``curv_pow = 3`` (1.5 cm at 1 m,
+            12 cm at 2 m: far Kinect pixels, whose disparity steps look like creases, are kept).
+        curv_pow: depth exponent of the ``curv_th`` bound (unitless).
         z_max: depth beyond which points are ignored (metres; passthrough of the source).
-        pyramid_first: first halving, ``"subsample"`` or ``"mean"`` (see :func:`depth_pyramid`).
+        pyramid_first: how the finest level is made: ``"block"`` (default: validity-aware
+            ``2**finest_level`` block means; averaging the depth noise removes the normal-noise
+            bias of single-pixel subsampling), ``"subsample"`` (cheapest, the former default),
+            ``"mean"`` or ``"sub_mean"`` (see :func:`depth_pyramid`).
         eps: convergence threshold on the update ``|xi|`` (rad / m); a level ends early when every
             pair of the batch is below it.
         damping: Levenberg damping added to the 6x6 normal equations (relative to their trace).
@@ -216,9 +259,14 @@ def icp_register(
     T0 = eye.clone() if init is None else init.to(dt)
     T = T0
     # finest level of both batches; consecutive-pair batches (b[k] == a[k+1], as in odometry)
-    # share one pyramid and one set of normal maps.
-    fa, Kf = _finest_level(depth_a, K, finest_level, pyramid_first, jump_th)
-    fb, _ = _finest_level(depth_b, K, finest_level, pyramid_first, jump_th)
+    # share one pyramid and one set of normal maps. Consecutive pairs (depth_b[k] == depth_a[k+1]): the finest level of each frame is made once
+    if B > 1 and pyramid_first != "subsample" and not depth_a.requires_grad and not depth_b.requires_grad \
+            and torch.equal(K[1:], K[:-1]) and torch.equal(depth_b[:-1], depth_a[1:]):
+        fb, Kf = _finest_level(depth_b, K, finest_level, pyramid_first, jump_th)
+        fa = torch.cat([_finest_level(depth_a[:1], K[:1], finest_level, pyramid_first, jump_th)[0], fb[:-1]])
+    else:
+        fa, Kf = _finest_level(depth_a, K, finest_level, pyramid_first, jump_th)
+        fb, _ = _finest_level(depth_b, K, finest_level, pyramid_first, jump_th)
     if z_max is not None and z_max > 0:  # passthrough
         fa = torch.where(fa <= z_max, fa, torch.zeros_like(fa))
         fb = torch.where(fb <= z_max, fb, torch.zeros_like(fb))
@@ -243,13 +291,13 @@ def icp_register(
             continue
         if shared:
             du, Kl = pyr_u[li]
-            Pu, Nu = vertex_normal_maps(du, Kl, jump_th, curv_th)
+            Pu, Nu = vertex_normal_maps(du, Kl, jump_th, curv_th, curv_pow)
             Kl = Kl[1:]
             Pa, Na, Pb, Nb = Pu[:-1], Nu[:-1], Pu[1:], Nu[1:]
         else:
             (da, Kl), (db, _) = pyr_a[li], pyr_b[li]
-            Pa, Na = vertex_normal_maps(da, Kl, jump_th, curv_th)
-            Pb, Nb = vertex_normal_maps(db, Kl, jump_th, curv_th)
+            Pa, Na = vertex_normal_maps(da, Kl, jump_th, curv_th, curv_pow)
+            Pb, Nb = vertex_normal_maps(db, Kl, jump_th, curv_th, curv_pow)
         h, w = Pa.shape[-2:]
         # target (B,6,h*w); its 1-pixel border and invalid pixels have n = 0, so points projected
         # outside (clamped onto the border) and invalid source points (n_b = 0) fail the normal gate.
