@@ -61,6 +61,16 @@ def _cell_border_pairs(Lc: Tensor) -> tuple[Tensor, Tensor]:
     return a[m], b[m]
 
 
+def _mutual_best(E0: Tensor, E1: Tensor, acc: Tensor, score: Tensor, R: int) -> Tensor:
+    """Accepted edges that are the best-scoring (lowest ``score``) accepted edge of *both* of their
+    nodes: disjoint pairs, each tested on its own (used where a chain of accepted edges is not one
+    plane as a whole)."""
+    sc = torch.where(acc, score, torch.full_like(score, float("inf")))
+    best = torch.full((R,), float("inf"), dtype=sc.dtype, device=sc.device)
+    best = best.scatter_reduce(0, E0, sc, "amin").scatter_reduce(0, E1, sc, "amin")
+    return acc & (sc <= best[E0]) & (sc <= best[E1]) & torch.isfinite(sc)
+
+
 def merge_cell_regions(Lc: Tensor, ms, cmu: Tensor, sig_c: Tensor, noise, prm, max_rounds: int = 8) -> Tensor:
     """Refinement (6.54-6.55) on the cell grid: touching regions whose union is one plane within
     the noise and whose border cell pairs are smooth (both cells fit the union plane; share
@@ -217,18 +227,27 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
         acc = ep & (smooth / cnt.double() > prm.s_th)
         if not bool(acc.any()):
             break
-        A = coo_matrix((np.ones(int(acc.sum())), (E0[acc].cpu().numpy(), E1[acc].cpu().numpy())), shape=(R, R))
-        _, comp = connected_components(A, directed=False)
-        comp_t = torch.from_numpy(comp.astype(np.int64)).to(dev)
-        nc = int(comp_t.max()) + 1
-        c0 = torch.zeros(nc, dtype=torch.float64, device=dev).index_add_(0, comp_t, m0)
-        c1 = torch.zeros(nc, 3, dtype=torch.float64, device=dev).index_add_(0, comp_t, m1)
-        c2 = torch.zeros(nc, 3, 3, dtype=torch.float64, device=dev).index_add_(0, comp_t, m2)
-        cn_, cd_, cmu_, clam = plane_from_moments(c0, c1, c2)
-        csig = noise(cmu_[:, 2]) * cos_incidence(cn_, cmu_)
-        cworst = torch.zeros(nc, dtype=torch.float64, device=dev).scatter_reduce_(0, comp_t, rrms, "amax", include_self=True)
-        csize = torch.bincount(comp_t, minlength=nc)
-        cok = (csize > 1) & (clam[:, 0].sqrt() <= torch.maximum(prm.k_rms * csig, prm.k_merge * torch.minimum(cworst, prm.k_rms * csig)))
+        score = rms / (prm.k_rms * usig).clamp_min(1e-12)
+        for attempt in range(2):
+            A = coo_matrix((np.ones(int(acc.sum())), (E0[acc].cpu().numpy(), E1[acc].cpu().numpy())), shape=(R, R))
+            _, comp = connected_components(A, directed=False)
+            comp_t = torch.from_numpy(comp.astype(np.int64)).to(dev)
+            nc = int(comp_t.max()) + 1
+            c0 = torch.zeros(nc, dtype=torch.float64, device=dev).index_add_(0, comp_t, m0)
+            c1 = torch.zeros(nc, 3, dtype=torch.float64, device=dev).index_add_(0, comp_t, m1)
+            c2 = torch.zeros(nc, 3, 3, dtype=torch.float64, device=dev).index_add_(0, comp_t, m2)
+            cn_, cd_, cmu_, clam = plane_from_moments(c0, c1, c2)
+            csig = noise(cmu_[:, 2]) * cos_incidence(cn_, cmu_)
+            cworst = torch.zeros(nc, dtype=torch.float64, device=dev).scatter_reduce_(0, comp_t, rrms, "amax", include_self=True)
+            csize = torch.bincount(comp_t, minlength=nc)
+            cok = (csize > 1) & (clam[:, 0].sqrt() <= torch.maximum(prm.k_rms * csig, prm.k_merge * torch.minimum(cworst, prm.k_rms * csig)))
+            if bool(cok.all() | (csize <= 1).all()) or attempt == 1:
+                break
+            # chains that are not one plane as a whole: keep the good components, and in the others
+            # only the mutually best pairs (each pair passed the tests on its own)
+            bad_c = (~cok) & (csize > 1)
+            in_bad = bad_c[comp_t[E0]]
+            acc = (acc & ~in_bad) | _mutual_best(E0, E1, acc & in_bad, score, R)
         if not bool(cok.any()):
             break
         # the representative of every good component: its lowest id; refit its model from the sums
