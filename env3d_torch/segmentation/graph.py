@@ -125,18 +125,26 @@ def merge_cell_regions(Lc: Tensor, ms, cmu: Tensor, sig_c: Tensor, noise, prm, m
         acc = plane_ok & normal_ok & (smooth / cnt.double() > prm.s_th)
         if not bool(acc.any()):
             break
-        A = coo_matrix((np.ones(int(acc.sum())), (E0[acc].cpu().numpy(), E1[acc].cpu().numpy())), shape=(R, R))
-        _, comp = connected_components(A, directed=False)
-        comp_t = torch.from_numpy(comp.astype(np.int64)).to(Lc.device)
-        # chains of accepted pairs must still be one plane: components that are not keep their parts
-        nc = int(comp_t.max()) + 1
-        c0 = torch.zeros(nc, dtype=torch.float64, device=Lc.device).index_add_(0, comp_t, m0)
-        c1 = torch.zeros(nc, 3, dtype=torch.float64, device=Lc.device).index_add_(0, comp_t, m1)
-        c2 = torch.zeros(nc, 3, 3, dtype=torch.float64, device=Lc.device).index_add_(0, comp_t, m2)
-        cn_, _, cmu_, clam = plane_from_moments(c0, c1, c2)
-        csig = noise(cmu_[:, 2]) * _ci(cn_, cmu_)
-        cworst = torch.zeros(nc, dtype=torch.float64, device=Lc.device).scatter_reduce_(0, comp_t, rrms, "amax", include_self=True)
-        cok = clam[:, 0].sqrt() <= torch.maximum(prm.k_rms * csig, prm.k_merge * torch.minimum(cworst, prm.k_rms * csig))
+        score = rms / (prm.k_rms * sig).clamp_min(1e-12)
+        for attempt in range(2):
+            A = coo_matrix((np.ones(int(acc.sum())), (E0[acc].cpu().numpy(), E1[acc].cpu().numpy())), shape=(R, R))
+            _, comp = connected_components(A, directed=False)
+            comp_t = torch.from_numpy(comp.astype(np.int64)).to(Lc.device)
+            # chains of accepted pairs must still be one plane: components that are not keep their parts
+            nc = int(comp_t.max()) + 1
+            c0 = torch.zeros(nc, dtype=torch.float64, device=Lc.device).index_add_(0, comp_t, m0)
+            c1 = torch.zeros(nc, 3, dtype=torch.float64, device=Lc.device).index_add_(0, comp_t, m1)
+            c2 = torch.zeros(nc, 3, 3, dtype=torch.float64, device=Lc.device).index_add_(0, comp_t, m2)
+            cn_, _, cmu_, clam = plane_from_moments(c0, c1, c2)
+            csig = noise(cmu_[:, 2]) * _ci(cn_, cmu_)
+            cworst = torch.zeros(nc, dtype=torch.float64, device=Lc.device).scatter_reduce_(0, comp_t, rrms, "amax", include_self=True)
+            cok = clam[:, 0].sqrt() <= torch.maximum(prm.k_rms * csig, prm.k_merge * torch.minimum(cworst, prm.k_rms * csig))
+            csize = torch.bincount(comp_t, minlength=nc)
+            if bool(cok.all()) or attempt == 1:
+                break
+            # in the components that are not one plane as a whole, only the mutually best pairs
+            in_bad = ((~cok) & (csize > 1))[comp_t[E0]]
+            acc = (acc & ~in_bad) | _mutual_best(E0, E1, acc & in_bad, score, R)
         if not bool(cok.all()):
             if not bool(cok.any()):
                 break
