@@ -240,6 +240,59 @@ def test_icp_gradient_flows_to_depth():
     assert da.grad is not None and torch.isfinite(da.grad).all() and da.grad.abs().sum() > 0
 
 
+def test_icp_gradient_flows_to_depth_through_block_level():
+    T_true = pose(0.01, 0.0, 0.0, 0.0, 0.005, 0.0)
+    fa, fb = pair(T_true, H=120, W=160, f=130.0)
+    db = fb.depth.double().requires_grad_(True)
+    r = icp_register(fa.depth.double(), db, fa.K.double(), finest_level=1, n_levels=2, iterations=(2, 2), pyramid_first="block")
+    r.T_ab[:, :3, 3].sum().backward()
+    assert db.grad is not None and torch.isfinite(db.grad).all() and db.grad.abs().sum() > 0
+
+
+def test_depth_pyramid_block_level():
+    from env3d_torch.registration.icp import depth_pyramid
+
+    g = torch.Generator().manual_seed(0)
+    z = 1.0 + 0.5 * torch.rand(2, 1, 48, 64, generator=g, dtype=torch.float64)  # smooth enough: no jumps
+    K = torch.tensor([[60.0, 0, 31.5], [0, 61.0, 23.5], [0, 0, 1]], dtype=torch.float64).expand(2, 3, 3)
+    blk = depth_pyramid(z, K, 2, 2, jump_th=0.5, first="block")
+    ref = depth_pyramid(z, K, 2, 2, jump_th=0.5, first="mean")  # repeated 2x2 means: same 4x4 block centres
+    assert [d.shape for d, _ in blk] == [(2, 1, 12, 16), (2, 1, 6, 8)]
+    for (d1, K1), (d2, K2) in zip(blk, ref):
+        assert torch.allclose(d1, d2, atol=1e-12) and torch.allclose(K1, K2)
+    # invalid pixels are left out of the mean; a block across a depth step is dropped; empty stays 0
+    z = torch.full((1, 1, 8, 8), 2.0, dtype=torch.float64)
+    z[0, 0, 0, :2] = 0.0
+    z[0, 0, 4:, 4:] = 0.0
+    z[0, 0, 0:4, 4:6] = 3.0
+    d = depth_pyramid(z, K[:1], 1, 2, jump_th=0.05, first="block")[0][0][0, 0]
+    assert torch.equal(d, torch.tensor([[2.0, 0.0], [2.0, 0.0]], dtype=torch.float64))
+    with pytest.raises(ValueError, match="first"):
+        depth_pyramid(z, K[:1], 1, 2, first="median")
+
+
+def _kinect_noise(z: torch.Tensor, seed: int) -> torch.Tensor:
+    """Structured-light depth noise sigma = 1.425e-3 z^2 m, rounded to 1/5000 m (TUM units)."""
+    g = torch.Generator().manual_seed(seed)
+    n = z + 1.425e-3 * z * z * torch.randn(z.shape, generator=g)
+    return torch.where(z > 0, torch.round(n * 5000) / 5000, torch.zeros_like(z))
+
+
+def test_icp_noisy_standstill_below_noise():
+    """Issue #4 target: standstill error < 0.3 mm per pair with independent sensor noise in both
+    frames (640x480). The default block-mean finest level averages the noise; single-pixel
+    subsampling (the former default) is several times worse."""
+    z, K = box_room_depth(pose(0.05, -0.1, 0.02, 0.1, -0.05, 0.0)[None], 480, 640, 520.0)
+    za = torch.cat([_kinect_noise(z, 0), _kinect_noise(z, 2)])
+    zb = torch.cat([_kinect_noise(z, 1), _kinect_noise(z, 3)])
+    fa, fb = Frames.from_depth(za, K.expand(2, 3, 3)), Frames.from_depth(zb, K.expand(2, 3, 3))
+    r = register(fa, fb)
+    e = trans_err(r.T_ab, torch.eye(4).expand(2, 4, 4))
+    assert (e < 3e-4).all() and (rot_err_deg(r.T_ab, torch.eye(4).expand(2, 4, 4)) < 0.02).all()
+    e_sub = trans_err(register(fa, fb, pyramid_first="subsample").T_ab, torch.eye(4).expand(2, 4, 4))
+    assert e.mean() < 0.5 * e_sub.mean()
+
+
 def test_init_and_pose_guess():
     T_true = pose(0.02, -0.01, 0.0, 0.01, 0.0, 0.0)
     base = pose(0.05, -0.1, 0.02, 0.1, -0.05, 0.0)
