@@ -27,7 +27,7 @@ CYL_SHARE = 0.9
 CYL_CONVEX = 0.95
 #: the cylinder fits (RANSAC circle, Gauss-Newton) use a regular subsample of at most this many points
 _FIT_MAX = 2048
-__all__ = ["normal_scatter", "classify_normals", "leftovers", "fit_cylinder"]
+__all__ = ["normal_scatter", "classify_normals", "leftovers", "fit_cylinder", "quadric_test"]
 
 
 def normal_scatter(normals: Tensor) -> tuple[Tensor, Tensor]:

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["border_pairs", "segment_graph", "merge_cell_regions"]
+__all__ = ["border_pairs", "segment_graph", "merge_cell_regions", "merge_segments"]
 
 
 def border_pairs(L: Tensor, H: int, W: int, z: Tensor | None = None, jump: Tensor | None = None) -> tuple[Tensor, Tensor]:
@@ -183,7 +183,6 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
     if R < 2:
         return torch.arange(R, device=dev)
     Pf = P.reshape(3, -1)
-    z = P[2]
     is_pl = models.type == PLANE
     # border pixel pairs between two plane segments, depth-continuous (computed once; later rounds
     # relabel the pairs through the id map ``lut``)
