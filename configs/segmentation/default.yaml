@@ -16,6 +16,9 @@ cell_iters: 8         # rings of parallel block growing (the pixel stages do the
 fill_iters: 4        # rings of the final border fill
 plane_ratio: 0.02    # normal PCA: plane if l2/l3 < plane_ratio
 cyl_ratio: 0.5       # normal PCA: cylinder candidate if l1/l2 < cyl_ratio (the circle fit decides)
+cyl_share: 0.9      # share of a curved component a cylinder must explain within k_px noise; not in source
+cyl_convex: 0.95    # share of cylinder points whose radial direction faces the camera (only the outside is visible); not in source
+curved_rms_ratio: 0.8  # a curved (quadric/cylinder) fit replaces the plane only if its RMS < this x the plane RMS; not in source
 classify: true       # false = planes only
 seed: 0              # RANSAC seed (torch.Generator)
 mode: full           # "full" (planes, cylinders, other) or "planes"

@@ -19,12 +19,13 @@ import torch
 from torch import Tensor
 
 
-#: a cylinder hypothesis must explain (within ``k_px`` noise) this share of its component, like a
-#: plane must (a crease of two planes or a narrow strip is only partly a cylinder)
-CYL_SHARE = 0.9
-#: share of a cylinder's points whose radial direction faces the camera: only the outside of a
-#: cylinder is visible, so a real one has ~all (the rest: noise at the silhouette)
-CYL_CONVEX = 0.95
+# Cylinder tests (keyword arguments of segment(), see configs/segmentation/default.yaml):
+# ``cyl_share``: a cylinder hypothesis must explain (within ``k_px`` noise) this share of its
+# component, like a plane must (a crease of two planes or a narrow strip is only partly a cylinder);
+# ``cyl_convex``: share of a cylinder's points whose radial direction faces the camera (only the
+# outside of a cylinder is visible, so a real one has ~all; the rest is silhouette noise);
+# ``curved_rms_ratio``: a curved fit replaces the plane only when its RMS is below this share of
+# the plane's.
 #: the cylinder fits (RANSAC circle, Gauss-Newton) use a regular subsample of at most this many points
 _FIT_MAX = 2048
 __all__ = ["normal_scatter", "classify_normals", "leftovers", "fit_cylinder", "quadric_test"]
@@ -155,18 +156,18 @@ def quadric_test(cid: Tensor, pts: Tensor, R: int, pn: Tensor, pmu: Tensor):
 
 def _cylinder_explains(pk: Tensor, a: Tensor, o: Tensor, r: Tensor, sig: Tensor, s_med: float, prm) -> bool:
     """Does the cylinder ``(a, o, r)`` explain the component ``pk (N,3)``? Plausible radius, at least
-    ``CYL_SHARE`` of the points within ``k_px sigma`` (``sig (N,)``) with an inlier RMS within
-    ``k_rms`` noise, and seen from outside (``CYL_CONVEX`` of the radial directions face the camera)."""
+    ``prm.cyl_share`` of the points within ``k_px sigma`` (``sig (N,)``) with an inlier RMS within
+    ``k_rms`` noise, and seen from outside (``prm.cyl_convex`` of the radial directions face the camera)."""
     res = _cyl_residual(pk, a, o, r)
     ok = res <= prm.k_px * sig
     ni = int(ok.sum())
-    if not (0.003 < float(r) < 2.0) or ni < max(prm.s_min, int(CYL_SHARE * pk.shape[0])):
+    if not (0.003 < float(r) < 2.0) or ni < max(prm.s_min, int(prm.cyl_share * pk.shape[0])):
         return False
     if float(res[ok].pow(2).mean().sqrt()) > prm.k_rms * s_med:
         return False
     q = pk - o
     w = q - (q @ a)[:, None] * a
-    return float(((w * pk).sum(-1) < 0).to(torch.float64).mean()) >= CYL_CONVEX
+    return float(((w * pk).sum(-1) < 0).to(torch.float64).mean()) >= prm.cyl_convex
 
 
 def _cyl_residual(pts: Tensor, a: Tensor, o: Tensor, r: Tensor) -> Tensor:
@@ -248,7 +249,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
             pk = P.reshape(3, -1)[:, idx].T.to(torch.float64)
             a, o, r, _ = fit_cylinder(pk, None, 2.0 * float(sigf[idx].median()), generator=g0, axis=t_q[k])
             crms = float(_cyl_residual(pk, a, o, r).pow(2).mean().sqrt())
-            if float(r) < 1.0 and crms < 0.8 * float(rms[k]) and _cylinder_explains(pk, a, o, r, sigf[idx], float(sigf[idx].median()), prm):
+            if float(r) < 1.0 and crms < prm.curved_rms_ratio * float(rms[k]) and _cylinder_explains(pk, a, o, r, sigf[idx], float(sigf[idx].median()), prm):
                 planar[k] = False
                 cache[k] = (None, (a, o, r))
     # planes: accept pixels within k_px sigma of their component plane

@@ -63,6 +63,9 @@ class GRGParams:
     cell_iters: int = 8
     plane_ratio: float = 0.02
     cyl_ratio: float = 0.5
+    cyl_share: float = 0.9
+    cyl_convex: float = 0.95
+    curved_rms_ratio: float = 0.8
     classify: bool = True
     seed: int = 0
 
