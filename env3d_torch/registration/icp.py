@@ -35,12 +35,13 @@ def _down2(depth: Tensor, jump_th: float) -> Tensor:
 
 def _block_mean(depth: Tensor, k: int, jump_th: float) -> Tensor:
     """Validity-aware ``k x k`` block mean of ``(B,1,H,W)`` depth (0 = invalid): three ``k x k``
-    average poolings (depth, validity, depth^2; the fastest CPU formulation measured). A block
+    average poolings (depth, validity, depth^2; ~2 ms per 640x480 frame on one CPU thread, on par
+    with a strided-slice sum/max and ~3.5x faster than two validity-aware 2x2 means). A block
     whose depth standard deviation exceeds ``jump_th / 2`` times its mean is invalid (a block split
     evenly across a depth step of ``jump_th * mean`` has exactly that spread)."""
     kk = (k, k)
     s = F.avg_pool2d(depth, kk)
-    c = F.avg_pool2d(torch.sign(depth.detach()), kk)  # share of valid pixels (depth >= 0)
+    c = F.avg_pool2d(torch.sign(depth.detach()), kk)  # share of valid pixels (depth > 0; never < 0)
     q = F.avg_pool2d(depth.detach() * depth.detach(), kk)
     cc = c.clamp_min(1.0 / (kk[0] * kk[1]))
     mean = s / cc
@@ -67,8 +68,9 @@ def depth_pyramid(depth: Tensor, K: Tensor, n_levels: int, finest: int = 1, jump
             strided copy; nothing else touches the full-resolution image; the noise of single
             pixels is kept), ``"mean"`` (repeated validity-aware 2x2 means: the noise averaged over
             ``s x s`` pixels, slowest), ``"block"`` (one validity-aware ``s x s`` block mean, see
-            :func:`_block_mean`; noise averaged like ``"mean"`` at ~1/4 of its cost) or ``"sub_mean"`` (every ``s/2``-th
-            pixel, then one validity-aware 2x2 mean: 4 samples per block, reads 1/4 of the image).
+            :func:`_block_mean`; noise averaged like ``"mean"`` at ~1/3 of its cost) or
+            ``"sub_mean"`` (every ``s/2``-th pixel, then one validity-aware 2x2 mean: 4 samples
+            per block, reads 1/4 of the image).
             Coarser levels always use the 2x2 mean.
 
     Returns:
@@ -259,7 +261,8 @@ def icp_register(
     T0 = eye.clone() if init is None else init.to(dt)
     T = T0
     # finest level of both batches; consecutive-pair batches (b[k] == a[k+1], as in odometry)
-    # share one pyramid and one set of normal maps. Consecutive pairs (depth_b[k] == depth_a[k+1]): the finest level of each frame is made once
+    # share one pyramid and one set of normal maps; with an averaging finest level, also that
+    # level is made once per frame (the full-resolution equality test costs ~0.6 ms per pair)
     if B > 1 and pyramid_first != "subsample" and not depth_a.requires_grad and not depth_b.requires_grad \
             and torch.equal(K[1:], K[:-1]) and torch.equal(depth_b[:-1], depth_a[1:]):
         fb, Kf = _finest_level(depth_b, K, finest_level, pyramid_first, jump_th)
