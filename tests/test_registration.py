@@ -146,6 +146,7 @@ def test_rigid_fit_bad_input():
 # ----------------------------------------------------------------------------- ICP
 
 ICP_EXACT = dict(finest_level=0, n_levels=3, iterations=(8, 8, 10))
+ICP_BLOCK = dict(pyramid_first="block", curv_th=0.015, curv_pow=3.0, iterations=(2, 1, 4), degenerate_th=1e-4)  # icp_block.yaml
 
 
 @pytest.mark.parametrize("T_true", [pose(0.01, -0.02, 0.005, 0.01, -0.005, 0.008), pose(-0.03, 0.01, 0.0, 0.0, 0.02, -0.01)])
@@ -260,13 +261,14 @@ def test_depth_pyramid_block_level():
     assert [d.shape for d, _ in blk] == [(2, 1, 12, 16), (2, 1, 6, 8)]
     for (d1, K1), (d2, K2) in zip(blk, ref):
         assert torch.allclose(d1, d2, atol=1e-12) and torch.allclose(K1, K2)
-    # invalid pixels are left out of the mean; a block across a depth step is dropped; empty stays 0
+    # invalid pixels are left out of the mean; a block across a depth step keeps its pixel (1, 1);
+    # an empty block stays 0
     z = torch.full((1, 1, 8, 8), 2.0, dtype=torch.float64)
     z[0, 0, 0, :2] = 0.0
     z[0, 0, 4:, 4:] = 0.0
     z[0, 0, 0:4, 4:6] = 3.0
     d = depth_pyramid(z, K[:1], 1, 2, jump_th=0.05, first="block")[0][0][0, 0]
-    assert torch.equal(d, torch.tensor([[2.0, 0.0], [2.0, 0.0]], dtype=torch.float64))
+    assert torch.equal(d, torch.tensor([[2.0, 3.0], [2.0, 0.0]], dtype=torch.float64))
     with pytest.raises(ValueError, match="first"):
         depth_pyramid(z, K[:1], 1, 2, first="median")
 
@@ -280,16 +282,16 @@ def _kinect_noise(z: torch.Tensor, seed: int) -> torch.Tensor:
 
 def test_icp_noisy_standstill_below_noise():
     """Issue #4 target: standstill error < 0.3 mm per pair with independent sensor noise in both
-    frames (640x480). The default block-mean finest level averages the noise; single-pixel
-    subsampling (the former default) is several times worse."""
+    frames (640x480). The block-mean finest level (configs/registration/icp_block.yaml) averages
+    the noise; single-pixel subsampling (the default) is several times worse."""
     z, K = box_room_depth(pose(0.05, -0.1, 0.02, 0.1, -0.05, 0.0)[None], 480, 640, 520.0)
     za = torch.cat([_kinect_noise(z, 0), _kinect_noise(z, 2)])
     zb = torch.cat([_kinect_noise(z, 1), _kinect_noise(z, 3)])
     fa, fb = Frames.from_depth(za, K.expand(2, 3, 3)), Frames.from_depth(zb, K.expand(2, 3, 3))
-    r = register(fa, fb)
+    r = register(fa, fb, **ICP_BLOCK)
     e = trans_err(r.T_ab, torch.eye(4).expand(2, 4, 4))
     assert (e < 3e-4).all() and (rot_err_deg(r.T_ab, torch.eye(4).expand(2, 4, 4)) < 0.02).all()
-    e_sub = trans_err(register(fa, fb, pyramid_first="subsample").T_ab, torch.eye(4).expand(2, 4, 4))
+    e_sub = trans_err(register(fa, fb).T_ab, torch.eye(4).expand(2, 4, 4))
     assert e.mean() < 0.5 * e_sub.mean()
 
 

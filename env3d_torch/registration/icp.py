@@ -37,8 +37,9 @@ def _block_mean(depth: Tensor, k: int, jump_th: float) -> Tensor:
     """Validity-aware ``k x k`` block mean of ``(B,1,H,W)`` depth (0 = invalid): three ``k x k``
     average poolings (depth, validity, depth^2; ~2 ms per 640x480 frame on one CPU thread, on par
     with a strided-slice sum/max and ~3.5x faster than two validity-aware 2x2 means). A block
-    whose depth standard deviation exceeds ``jump_th / 2`` times its mean is invalid (a block split
-    evenly across a depth step of ``jump_th * mean`` has exactly that spread)."""
+    whose depth standard deviation exceeds ``jump_th / 2`` times its mean (a block split evenly
+    across a depth step of ``jump_th * mean`` has exactly that spread) takes the depth of its pixel
+    ``(1, 1)`` instead (a real measurement, no phantom point between two surfaces)."""
     kk = (k, k)
     s = F.avg_pool2d(depth, kk)
     c = F.avg_pool2d(torch.sign(depth.detach()), kk)  # share of valid pixels (depth > 0; never < 0)
@@ -48,7 +49,9 @@ def _block_mean(depth: Tensor, k: int, jump_th: float) -> Tensor:
     md = mean.detach()
     var = q / cc - md * md
     ok = (c > 0) & (var <= (0.5 * jump_th) ** 2 * md * md)
-    return torch.where(ok, mean, torch.zeros_like(mean))
+    # a block across a depth step (or a steep slope at low resolution) keeps one real sample
+    # (pixel (1, 1) of the block, 0.5 px from its centre) instead of a phantom mean
+    return torch.where(ok, mean, depth[:, :, 1::k, 1::k][..., :mean.shape[-2], :mean.shape[-1]] if k > 1 else depth)
 
 
 PYRAMID_FIRST = ("subsample", "mean", "block", "sub_mean")
@@ -134,8 +137,10 @@ def vertex_normal_maps(depth: Tensor, K: Tensor, jump_th: float = 0.05, curv_th:
         depth: ``(B, 1, h, w)`` metres (0 = invalid); K: ``(B, 3, 3)``.
         jump_th: relative depth difference (unitless) between the two neighbours of a central
             difference above which no normal is made.
-        curv_th: optional second difference ``|z_l + z_r - 2 z| / z^curv_pow`` (per image axis)
-            above which no normal is made (creases, where a central difference mixes two faces).
+        curv_th: optional bound on the relative second difference of inverse depth
+            ``|z / z_l + z / z_r - 2| < curv_th * z^(curv_pow - 1)`` (per image axis; ~
+            ``|z_l + z_r - 2 z| / z``, but exactly 0 on any plane) above which no normal is made
+            (creases, where a central difference mixes two faces).
         curv_pow: depth exponent of the ``curv_th`` bound (1: relative to depth; 2: follows the
             structured-light noise ``sigma ~ z^2``, so far noisy pixels are not dropped).
 
@@ -164,8 +169,18 @@ def vertex_normal_maps(depth: Tensor, K: Tensor, jump_th: float = 0.05, curv_th:
     lim = (2 * jump_th) * zc
     ok = (z[L] * z[Rr] * z[U] * z[D] * zc > 0) & (az.abs() < lim) & (bz.abs() < lim)
     if curv_th is not None and curv_th > 0:
-        cl = curv_th * zc if curv_pow == 1 else curv_th * zc ** curv_pow
-        ok = ok & ((z[L] + z[Rr] - 2 * zc).abs() < cl) & ((z[U] + z[D] - 2 * zc).abs() < cl)
+        # second difference of inverse depth (linear in pixel coordinates on any plane, so a plane
+        # passes at every slope and resolution), relative: |z/z_l + z/z_r - 2| ~ |z_l + z_r - 2z| / z
+        with torch.no_grad():
+            zd = zc.detach()
+            cl = curv_th * zd ** (curv_pow - 1)
+            zs = [z[S].detach().clamp_min(1e-6) for S in (L, Rr, U, D)]
+            okc = ok & ((zd / zs[0] + zd / zs[1] - 2).abs() < cl) & ((zd / zs[2] + zd / zs[3] - 2).abs() < cl)
+            # at low resolution most pixels are near a crease: the gate is skipped per image where
+            # it would remove more than a quarter of the normals (640x480 input: ~5 % at 160x120,
+            # 15-20 % at 80x60, 15-40 % at 40x30)
+            keep = okc.sum((1, 2)) * 4 >= ok.sum((1, 2)) * 3
+            ok = torch.where(keep[:, None, None], okc, ok)
     nn = torch.sqrt((nx * nx + ny * ny + nz * nz).clamp_min(1e-30))
     ok = ok & (nn > 1e-15)
     s = torch.where(ok, 1 / nn.clamp_min(1e-30), torch.zeros_like(nn))
@@ -192,15 +207,15 @@ def icp_register(
     *,
     n_levels: int = 3,
     finest_level: int = 2,
-    iterations: Sequence[int] = (2, 1, 4),
+    iterations: Sequence[int] = (3, 4, 6),
     d_max: Sequence[float] = (0.05, 0.1, 0.2),
     alpha_th: float = 30.0,
     huber_delta: float = 0.003,
     jump_th: float = 0.05,
-    curv_th: float | None = 0.015,
+    curv_th: float | None = None,
     curv_pow: float = 3.0,
     z_max: float = 5.0,
-    pyramid_first: str = "block",
+    pyramid_first: str = "subsample",
     eps: float = 1e-5,
     damping: float = 1e-6,
     min_corr: int = 30,
@@ -225,17 +240,19 @@ def icp_register(
         alpha_th: normal compatibility gate, degrees between target normal and rotated source normal.
         huber_delta: Huber scale of the point-to-plane residual (metres).
         jump_th: relative depth jump (unitless) that breaks pyramid blocks and normals.
-        curv_th: second depth difference bound ``|z_l + z_r - 2 z| < curv_th * z^curv_pow``
-            (metres, per image axis) above which a pixel gets no normal (creases, where a central
+        curv_th: crease bound ``|z / z_l + z / z_r - 2| < curv_th * z^(curv_pow - 1)`` (inverse-depth
+            second difference, ~ ``|z_l + z_r - 2 z| / z``, 0 on planes at any slope; per image
+            axis) above which a pixel gets no normal (creases, where a central
             difference mixes two faces and biases the point-to-plane residuals); ``None`` = off.
-            See :func:`vertex_normal_maps`. Default 0.015 with ``curv_pow = 3`` (1.5 cm at 1 m,
-            12 cm at 2 m: far Kinect pixels, whose disparity steps look like creases, are kept).
+            See :func:`vertex_normal_maps`. ``icp_block.yaml``: 0.015 with ``curv_pow = 3`` (far
+            Kinect pixels, whose disparity steps look like creases, are kept).
         curv_pow: depth exponent of the ``curv_th`` bound (unitless).
         z_max: depth beyond which points are ignored (metres; passthrough of the source).
-        pyramid_first: how the finest level is made: ``"block"`` (default: validity-aware
-            ``2**finest_level`` block means; averaging the depth noise removes the normal-noise
-            bias of single-pixel subsampling), ``"subsample"`` (cheapest, the former default),
-            ``"mean"`` or ``"sub_mean"`` (see :func:`depth_pyramid`).
+        pyramid_first: how the finest level is made: ``"subsample"`` (default, cheapest),
+            ``"block"`` (validity-aware ``2**finest_level`` block means; averaging the depth noise
+            removes the normal-noise bias of single-pixel subsampling: the issue #4 synthetic
+            targets are met with ``configs/registration/icp_block.yaml``), ``"mean"`` or
+            ``"sub_mean"`` (see :func:`depth_pyramid`).
         eps: convergence threshold on the update ``|xi|`` (rad / m); a level ends early when every
             pair of the batch is below it.
         damping: Levenberg damping added to the 6x6 normal equations (relative to their trace).
