@@ -13,10 +13,11 @@ Offsets are ``(du, dv)``: ``du`` along image columns (u, x right), ``dv`` along 
 """
 from __future__ import annotations
 
-import contextlib
 from functools import lru_cache
 
 import torch
+
+from ._threads import torch_threads
 import torch.nn.functional as F
 from torch import Tensor
 
@@ -71,22 +72,7 @@ def shifted(xp: Tensor, r: int, du: int, dv: int, H: int, W: int) -> Tensor:
     return xp[..., r + dv : r + dv + H, r + du : r + du + W]
 
 
-@contextlib.contextmanager
-def _threads(n: int | None):
-    """Temporarily set torch's intra-op threads (``None``: leave as is)."""
-    if n is None:
-        yield
-        return
-    n = check_int(n, "num_threads", 1)
-    old = torch.get_num_threads()
-    if old == n:
-        yield
-        return
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old)
+_threads = torch_threads  # shared context manager (env3d_torch/_threads.py)
 
 
 def _check_valid(valid, points: Tensor) -> Tensor:

@@ -5,11 +5,12 @@ Entry point: :func:`register` (``T_ab`` maps points of frame b into frame a).
 """
 from __future__ import annotations
 
-import contextlib
 import inspect
 from typing import Any
 
 import torch
+
+from .._threads import torch_threads
 from torch import Tensor
 
 from ..frames import Frames
@@ -23,21 +24,7 @@ __all__ = ["register", "RegistrationResult", "rigid_fit", "icp_register", "frir_
 METHODS = ("frir", "icp", "frir+icp")
 
 
-@contextlib.contextmanager
-def _threads(n: int | None):
-    """Temporarily set torch's intra-op threads (``None``: leave as is)."""
-    if n is None:
-        yield
-        return
-    old = torch.get_num_threads()
-    if old == n:
-        yield
-        return
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old)
+_threads = torch_threads  # shared context manager (env3d_torch/_threads.py)
 
 
 def _check_pair(frames_a: Any, frames_b: Any) -> None:

@@ -8,13 +8,14 @@ Entry point: :func:`segment` (``env3d_torch.segment``). Stages: :mod:`.cells` (b
 """
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import math
 import time
 from typing import Any
 
 import torch
+
+from .._threads import torch_threads
 
 from ..types import SegmentationResult
 from .grg import GRGParams, grg_frames, fast_normals
@@ -69,17 +70,7 @@ def _check(kw: dict) -> dict:
     return out
 
 
-@contextlib.contextmanager
-def _threads(n: int):
-    """Run with ``n`` torch intra-op threads (``0``: leave the setting), restored afterwards."""
-    old = torch.get_num_threads()
-    if n > 0 and n != old:
-        torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        if torch.get_num_threads() != old:
-            torch.set_num_threads(old)
+_threads = torch_threads  # shared context manager (env3d_torch/_threads.py)
 
 
 def grg_segment(points: torch.Tensor, valid: torch.Tensor, K: torch.Tensor, color: torch.Tensor | None = None,
