@@ -23,22 +23,14 @@ import time
 
 import numpy as np
 
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+from _timing import median_time  # noqa: E402
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from env3d_torch import data_root  # noqa: E402
 from env3d_torch.data.tum import TumSequence, associate, read_file_list  # noqa: E402
-
-
-def median_time(f, n: int, warm: int = 1) -> float:
-    for _ in range(warm):
-        f()
-    ts = []
-    for _ in range(n):
-        t = time.perf_counter()
-        f()
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts))
 
 
 def reference_associate(first: dict, second: dict, max_difference: float):

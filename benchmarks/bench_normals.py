@@ -23,6 +23,9 @@ import sys
 import time
 
 import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+from _timing import median_time  # noqa: E402
 import torch
 import torch.nn.functional as F
 
@@ -33,17 +36,6 @@ from env3d_torch import Frames, data_root  # noqa: E402
 from env3d_torch.normals import normals  # noqa: E402
 
 TUM_K = (517.3, 516.5, 318.6, 255.3)
-
-
-def median_time(f, reps: int, warm: int = 1) -> float:
-    for _ in range(warm):
-        f()
-    ts = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        f()
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts))
 
 
 def load_frame(index: int = 200) -> tuple[np.ndarray, np.ndarray, str]:

@@ -9,21 +9,19 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
+import sys
 import time
 
 import numpy as np
 import torch
 
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+from _timing import median_time as _median_s  # noqa: E402
+
 
 def median_time(f, reps, warm=1):
-    for _ in range(warm):
-        f()
-    ts = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        f()
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts)) * 1e3
+    """Median wall time in ms."""
+    return _median_s(f, reps, warm) * 1e3
 
 
 def main():

@@ -21,6 +21,9 @@ import sys
 import time
 
 import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+from _timing import median_time  # noqa: E402
 import torch
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -29,17 +32,6 @@ sys.path.insert(0, str(ROOT))
 from env3d_torch.data.synthetic import (  # noqa: E402
     Box, Cylinder, Plane, Rect, Scene, make_preset, render, render_sequence, structured_light_noise, tof_sensor,
 )
-
-
-def median_time(f, n: int, warm: int = 1) -> float:
-    for _ in range(warm):
-        f()
-    ts = []
-    for _ in range(n):
-        t = time.perf_counter()
-        f()
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts))
 
 
 # --------------------------------------------------------------------------- Open3D mesh version
