@@ -10,9 +10,7 @@ import argparse
 import json
 import pathlib
 import sys
-import time
 
-import numpy as np
 import torch
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
