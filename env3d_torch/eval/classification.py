@@ -18,24 +18,14 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-import torch
+
+from ._arrays import int_array
 
 __all__ = ["confusion_matrix", "classification_scores"]
 
 
 def _ints(x: Any, name: str) -> np.ndarray:
-    if isinstance(x, torch.Tensor):
-        x = x.detach().cpu().numpy()
-    elif not isinstance(x, np.ndarray):
-        try:
-            x = np.asarray(x)
-        except Exception:
-            raise TypeError(f"{name} must be a NumPy array or torch.Tensor, got {type(x).__name__}") from None
-    if x.dtype == bool or not (np.issubdtype(x.dtype, np.integer) or np.issubdtype(x.dtype, np.floating)):
-        raise TypeError(f"{name} must hold integer class ids, got dtype {x.dtype}")
-    if np.issubdtype(x.dtype, np.floating) and (~np.isfinite(x) | (x != np.round(x))).any():
-        raise TypeError(f"{name} must hold integer class ids (got non-integer floats)")
-    return x.astype(np.int64, copy=False)
+    return int_array(x, name, "integer class ids")
 
 
 def confusion_matrix(gt: Any, pred: Any, n_classes: int | None = None, ignore: int | None = -1,

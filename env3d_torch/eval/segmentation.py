@@ -22,25 +22,15 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
+from ._arrays import int_array
+
 __all__ = ["overlap_matrix", "hoover_compare", "hoover_sweep", "hoover_angle_error", "region_adjacency", "HOOVER_KEYS"]
 
 HOOVER_KEYS = ("gt_regions", "seg_regions", "correct", "over", "under", "missed", "noise")
 
 
 def _labels(x: Any, name: str) -> np.ndarray:
-    if isinstance(x, torch.Tensor):
-        x = x.detach().cpu().numpy()
-    elif not isinstance(x, np.ndarray):
-        try:
-            x = np.asarray(x)
-        except Exception:
-            raise TypeError(f"{name} must be a NumPy array or torch.Tensor, got {type(x).__name__}") from None
-    if x.dtype == bool or not (np.issubdtype(x.dtype, np.integer) or np.issubdtype(x.dtype, np.floating)):
-        raise TypeError(f"{name} must hold integer labels, got dtype {x.dtype}")
-    if np.issubdtype(x.dtype, np.floating):
-        if not np.isfinite(x).all() or (x != np.round(x)).any():
-            raise TypeError(f"{name} must hold integer labels (got non-integer floats)")
-    return x.astype(np.int64, copy=False)
+    return int_array(x, name, "integer labels")
 
 
 def overlap_matrix(gt: Any, seg: Any, ignore_below: int = 10) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
