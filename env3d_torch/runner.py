@@ -26,6 +26,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from .frames import Frames
 from .pipeline import Pipeline
+from .viz import label_image, normal_image
 
 __all__ = ["run_sequence", "iter_batches", "build_pipeline"]
 
@@ -171,16 +172,12 @@ def _save_images(out: pathlib.Path, o, frames: Frames, k: int, cfg=None, writer=
 
         method, kw = _normals_cfg(cfg)
         seg.normals = normals_fn(frames[k], method=method, **kw)[0][0]
-    lab = seg.labels.detach().cpu().numpy() if torch.is_tensor(seg.labels) else np.asarray(seg.labels)
-    rng = np.random.default_rng(1)
-    pal = rng.integers(40, 255, size=(max(int(lab.max()) + 2, 2), 3), dtype=np.uint8)
-    img = np.where(lab[..., None] >= 0, pal[np.clip(lab, 0, None)], 0).astype(np.uint8)
+    img = label_image(seg.labels)
     cv2.imwrite(str(out / f"labels_{o.index:04d}.png"), img[..., ::-1])
     if writer is not None:
         writer.add_image("labels", img, o.index, dataformats="HWC")
     if seg.normals is not None:
-        n = seg.normals.detach().cpu().numpy() if torch.is_tensor(seg.normals) else np.asarray(seg.normals)
-        nimg = ((np.transpose(n, (1, 2, 0)) * -0.5 + 0.5) * 255 * (np.abs(n).sum(0)[..., None] > 0)).astype(np.uint8)
+        nimg = normal_image(seg.normals)
         cv2.imwrite(str(out / f"normals_{o.index:04d}.png"), nimg[..., ::-1])
 
 

@@ -24,6 +24,8 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from ..viz import label_image
+
 __all__ = ["LabelledScene", "labelled_scenes", "score_config", "run_tune", "sample_params"]
 
 
@@ -115,12 +117,6 @@ def score_config(cfg: DictConfig, scenes: list[LabelledScene], metric: str = "ho
     return (correct / total if total else 0.0), labels
 
 
-def _overlay(lab: np.ndarray) -> np.ndarray:
-    rng = np.random.default_rng(3)
-    pal = rng.integers(40, 255, size=(max(int(lab.max()) + 2, 2), 3), dtype=np.uint8)
-    return np.where(lab[..., None] >= 0, pal[np.clip(lab, 0, None)], 0).astype(np.uint8)
-
-
 def run_tune(cfg: DictConfig) -> dict:
     """Run the search described by ``cfg.tune``; writes the output folder ``cfg.out``."""
     t = cfg.tune
@@ -154,7 +150,7 @@ def run_tune(cfg: DictConfig) -> dict:
         if best is None or score > best["score"]:
             best = {"trial": trial, "score": score, "params": params}
             if writer is not None and labels:
-                writer.add_image("best/labels", _overlay(labels[0]), trial, dataformats="HWC")
+                writer.add_image("best/labels", label_image(labels[0], seed=3), trial, dataformats="HWC")
     with open(out / "trials.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0].keys()))
         w.writeheader()
