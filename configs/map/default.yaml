@@ -7,7 +7,7 @@ point_map:
   carve_window: 3      # px (odd), min valid depth over this window protects voxels at depth edges
   max_range: 5.0       # m, points farther from the camera are not integrated (source passthrough z < 5 m)
   stride: 2            # px, integrate every stride-th row/column (4x fewer points; pixel spacing 2 z/f = 4 mm at 1 m, 1 cm at 2.5 m, so 1 cm voxels stay dense; source: every pixel)
-  carve_subsample: 4   # count, each carve tests one quarter of the voxels (hash subsets, cycling; a voxel is tested every 4th carve; 1 = all, <= 64; not in source)
+  carve_subsample: 2   # count, each carve tests one half of the voxels (hash subsets, cycling; a voxel is tested every 2nd carve, i.e. every 32 frames with carve_every 16; 1 = all, <= 64; not in source)
   device: null         # torch device of the map state (null = cpu)
   dtype: float32       # dtype of returned points (state sums are float64)
 geometric_map:
