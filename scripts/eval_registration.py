@@ -89,11 +89,11 @@ def table(title: str, rows: dict, keys: list[str]) -> None:
 # ----------------------------------------------------------------------------- our methods
 
 ICP_FINE = dict(finest_level=1, n_levels=4, iterations=(3, 3, 6, 8), d_max=(0.05, 0.05, 0.1, 0.2), src_stride=1)
-# configs/registration/icp_block.yaml: block-mean finest level + crease gate (issue #4 synthetic targets)
-ICP_BLOCK = dict(pyramid_first="block", curv_th=0.015, curv_pow=3.0, iterations=(2, 1, 4), degenerate_th=1e-4)
+# configs/registration/icp_subsample.yaml: the former default (strided finest level, no crease gate)
+ICP_SUBSAMPLE = dict(pyramid_first="subsample", curv_th=None, iterations=(3, 4, 6), degenerate_th=1e-3)
 METHODS = {
     "icp (default)": dict(method="icp"),
-    "icp block (icp_block.yaml)": dict(method="icp", **ICP_BLOCK),
+    "icp subsample (icp_subsample.yaml, former default)": dict(method="icp", **ICP_SUBSAMPLE),
     "frir (source defaults)": dict(method="frir"),
     "frir (bounds 0.5 m/s, 1.5 rad/s)": dict(method="frir", v_max_t=0.5, v_max_r=1.5),
     "frir+icp": dict(method="frir+icp", frir=dict(v_max_t=0.5, v_max_r=1.5)),

@@ -146,7 +146,8 @@ def test_rigid_fit_bad_input():
 # ----------------------------------------------------------------------------- ICP
 
 ICP_EXACT = dict(finest_level=0, n_levels=3, iterations=(8, 8, 10))
-ICP_BLOCK = dict(pyramid_first="block", curv_th=0.015, curv_pow=3.0, iterations=(2, 1, 4), degenerate_th=1e-4)  # icp_block.yaml
+# the former default (configs/registration/icp_subsample.yaml): strided finest level, no crease gate
+ICP_SUBSAMPLE = dict(pyramid_first="subsample", curv_th=None, iterations=(3, 4, 6), degenerate_th=1e-3)
 
 
 @pytest.mark.parametrize("T_true", [pose(0.01, -0.02, 0.005, 0.01, -0.005, 0.008), pose(-0.03, 0.01, 0.0, 0.0, 0.02, -0.01)])
@@ -164,7 +165,7 @@ def test_icp_recovers_known_transform(T_true):
 def test_icp_default_settings_and_float64():
     T_true = pose(0.02, 0.01, -0.01, 0.005, 0.01, 0.0)
     fa, fb = pair(T_true, H=240, W=320, f=260.0)
-    r = register(fa, fb)  # defaults (finest level 80x60 here)
+    r = register(fa, fb)  # defaults (finest level 160x120 here: min_level_width)
     assert rot_err_deg(r.T_ab, T_true[None]).item() < 0.2
     assert trans_err(r.T_ab, T_true[None]).item() < 5e-3
     fa64 = Frames.from_depth(fa.depth.double(), fa.K.double())
@@ -282,17 +283,30 @@ def _kinect_noise(z: torch.Tensor, seed: int) -> torch.Tensor:
 
 def test_icp_noisy_standstill_below_noise():
     """Issue #4 target: standstill error < 0.3 mm per pair with independent sensor noise in both
-    frames (640x480). The block-mean finest level (configs/registration/icp_block.yaml) averages
-    the noise; single-pixel subsampling (the default) is several times worse."""
+    frames (640x480). The default block-mean finest level averages the noise; single-pixel
+    subsampling (configs/registration/icp_subsample.yaml) is several times worse."""
     z, K = box_room_depth(pose(0.05, -0.1, 0.02, 0.1, -0.05, 0.0)[None], 480, 640, 520.0)
     za = torch.cat([_kinect_noise(z, 0), _kinect_noise(z, 2)])
     zb = torch.cat([_kinect_noise(z, 1), _kinect_noise(z, 3)])
     fa, fb = Frames.from_depth(za, K.expand(2, 3, 3)), Frames.from_depth(zb, K.expand(2, 3, 3))
-    r = register(fa, fb, **ICP_BLOCK)
+    r = register(fa, fb)
     e = trans_err(r.T_ab, torch.eye(4).expand(2, 4, 4))
     assert (e < 3e-4).all() and (rot_err_deg(r.T_ab, torch.eye(4).expand(2, 4, 4)) < 0.02).all()
-    e_sub = trans_err(register(fa, fb).T_ab, torch.eye(4).expand(2, 4, 4))
+    e_sub = trans_err(register(fa, fb, **ICP_SUBSAMPLE).T_ab, torch.eye(4).expand(2, 4, 4))
     assert e.mean() < 0.5 * e_sub.mean()
+
+
+def test_min_level_width_small_images_full_resolution():
+    """The finest level is not coarsened below ``min_level_width`` pixels: a 160-wide pair runs at
+    full resolution by default (same result as ``finest_level=0``), 0 turns the bound off."""
+    T_true = pose(0.01, -0.01, 0.0, 0.004, 0.0, 0.002)
+    fa, fb = pair(T_true)  # 120x160
+    r = register(fa, fb)
+    r0 = register(fa, fb, finest_level=0)
+    assert torch.equal(r.T_ab, r0.T_ab)
+    r2 = register(fa, fb, min_level_width=0)  # 40x30 finest level
+    assert not torch.equal(r.T_ab, r2.T_ab)
+    assert trans_err(r.T_ab, T_true[None]).item() < 5e-4 and rot_err_deg(r.T_ab, T_true[None]).item() < 0.05
 
 
 def test_init_and_pose_guess():

@@ -1,7 +1,8 @@
 """Projective-association point-to-plane ICP (KinectFusion style), batched over frame pairs.
 
-Coarse-to-fine over a depth pyramid built by validity-aware 2x2 block averaging (blocks that
-straddle a depth jump are dropped). Each level: target vertex and normal maps (normals from
+Coarse-to-fine over a depth pyramid: the finest level (160x120 for 640x480 input) is a
+validity-aware 4x4 block mean of the input (averages the structured-light noise), coarser levels
+are validity-aware 2x2 means (blocks that straddle a depth jump are dropped). Each level: target vertex and normal maps (normals from
 central-difference cross products), source points transformed by the current estimate and
 projected into the target image (projective data association), distance and normal
 compatibility gates, Huber weights, and a batched 6x6 Gauss-Newton solve with
@@ -207,22 +208,23 @@ def icp_register(
     *,
     n_levels: int = 3,
     finest_level: int = 2,
-    iterations: Sequence[int] = (3, 4, 6),
+    iterations: Sequence[int] = (2, 1, 4),
     d_max: Sequence[float] = (0.05, 0.1, 0.2),
     alpha_th: float = 30.0,
     huber_delta: float = 0.003,
     jump_th: float = 0.05,
-    curv_th: float | None = None,
+    curv_th: float | None = 0.015,
     curv_pow: float = 3.0,
     z_max: float = 5.0,
-    pyramid_first: str = "subsample",
+    pyramid_first: str = "block",
     eps: float = 1e-5,
     damping: float = 1e-6,
     min_corr: int = 30,
-    degenerate_th: float = 1e-3,
+    degenerate_th: float = 1e-4,
     depth_weight_pow: float = 4.0,
     huber_scaled: bool = True,
     src_stride: int = 2,
+    min_level_width: int = 160,
 ) -> RegistrationResult:
     """Point-to-plane ICP with projective association on a depth pyramid, batched over pairs.
 
@@ -233,7 +235,7 @@ def icp_register(
         init: optional ``(B, 4, 4)`` initial ``T_ab``.
         n_levels: pyramid levels used (coarsest = ``finest_level + n_levels - 1``).
         finest_level: finest level is the input downsampled by ``2**finest_level``
-            (2: 160x120 for 640x480).
+            (2: 160x120 for 640x480); an upper bound, see ``min_level_width``.
         iterations: Gauss-Newton iterations per level, finest first.
         d_max: correspondence distance gate per level, finest first (metres; the source's ICP
             baseline uses 0.2 m).
@@ -244,15 +246,16 @@ def icp_register(
             second difference, ~ ``|z_l + z_r - 2 z| / z``, 0 on planes at any slope; per image
             axis) above which a pixel gets no normal (creases, where a central
             difference mixes two faces and biases the point-to-plane residuals); ``None`` = off.
-            See :func:`vertex_normal_maps`. ``icp_block.yaml``: 0.015 with ``curv_pow = 3`` (far
+            See :func:`vertex_normal_maps`. Default 0.015 with ``curv_pow = 3`` (far
             Kinect pixels, whose disparity steps look like creases, are kept).
         curv_pow: depth exponent of the ``curv_th`` bound (unitless).
         z_max: depth beyond which points are ignored (metres; passthrough of the source).
-        pyramid_first: how the finest level is made: ``"subsample"`` (default, cheapest),
-            ``"block"`` (validity-aware ``2**finest_level`` block means; averaging the depth noise
-            removes the normal-noise bias of single-pixel subsampling: the issue #4 synthetic
-            targets are met with ``configs/registration/icp_block.yaml``), ``"mean"`` or
-            ``"sub_mean"`` (see :func:`depth_pyramid`).
+        pyramid_first: how the finest level is made: ``"block"`` (default: validity-aware
+            ``2**finest_level`` block means; averaging the depth noise removes the normal-noise
+            bias of single-pixel subsampling, which drifts 10.9 mm over the 60-frame synthetic
+            slow walk), ``"subsample"`` (cheapest, ~1.5 ms/pair less;
+            ``configs/registration/icp_subsample.yaml``), ``"mean"`` or ``"sub_mean"`` (see
+            :func:`depth_pyramid`).
         eps: convergence threshold on the update ``|xi|`` (rad / m); a level ends early when every
             pair of the batch is below it.
         damping: Levenberg damping added to the 6x6 normal equations (relative to their trace).
@@ -264,12 +267,19 @@ def icp_register(
         huber_scaled: scale ``huber_delta`` with the same noise model (``delta * z^(pow/2)``).
         src_stride: on the finest level only every ``src_stride``-th source pixel (per axis) is
             associated; the target stays dense (cost / ``src_stride^2``).
+        min_level_width: the finest level is downsampled only as far as its width stays
+            ``>= min_level_width`` pixels (640 wide: level 2, 160 px; 320: level 1; 128: level 0,
+            full resolution), so small images are not registered on a 32x24 level; 0 = off
+            (``finest_level`` as given).
 
     Returns:
         :class:`RegistrationResult` (``n_info``: valid source points at the finest level).
     """
     B, _, H, W = depth_a.shape
     dt, dev = depth_a.dtype, depth_a.device
+    if min_level_width and min_level_width > 0:
+        cap = int(math.floor(math.log2(W / min_level_width))) if W >= min_level_width else 0
+        finest_level = max(0, min(finest_level, cap))
     iterations = _as_tuple(iterations, n_levels, "iterations")
     d_max = _as_tuple(d_max, n_levels, "d_max")
     if not 0 <= alpha_th < 90:
