@@ -28,3 +28,59 @@ def test_tune_rejects_unlabelled_data(tmp_path):
         run_tune(load_config(["data=tum", "tune.trials=1", f"out={tmp_path}"]))
     with pytest.raises(ValueError, match="trials"):
         run_tune(load_config(["tune.trials=0", f"out={tmp_path}"]))
+
+
+def test_surrogate_improves_soft_and_hard_score(tmp_path):
+    """tune.method=surrogate (tiny images, few steps): the soft score rises and the hard score of the
+    result is not below the poor start's; best.yaml loads."""
+    import json
+
+    out = tmp_path / "sur"
+    rc = main(["tune", "data=synthetic", "tune.method=surrogate", "tune.height=120", "tune.width=160",
+               "tune.surrogate.steps=40", "tune.surrogate.checkpoints=2",
+               "tune.tune_scenes=[table/near,kitchen/near]", "tune.holdout_scenes=[office/near]", f"out={out}"])
+    assert rc == 0
+    rows = list(csv.DictReader(open(out / "trials.csv")))
+    assert len(rows) == 3 and {"score", "soft_score", "step"} <= set(rows[0])
+    soft = [float(r["soft_score"]) for r in rows]
+    hard = [float(r["score"]) for r in rows]
+    assert max(soft[1:]) > soft[0]
+    assert max(hard) > hard[0]
+    res = json.loads((out / "result.json").read_text())
+    assert res["method"] == "surrogate" and res["tune_score_best"] >= res["tune_score_start"]
+    cfg = load_config([f"extra_config={out / 'best.yaml'}"])
+    best = rows[hard.index(max(hard))]
+    assert abs(float(cfg.segmentation.k_px) - float(best["segmentation.k_px"])) < 1e-9
+
+
+def test_soft_score_is_differentiable_and_tracks_decisions():
+    """The soft score has finite, non-zero gradients w.r.t. every threshold; a threshold setting that
+    merges nothing scores below the source defaults on a labelled scene."""
+    import numpy as np
+    import pytest
+    import torch
+
+    from env3d_torch.tuning.surrogate import SURROGATE_KEYS, scene_features, soft_score, tune_surrogate
+    from env3d_torch.tuning.tune import _synthetic_scene
+
+    sc = _synthetic_scene("table/near", 96, 128, 3)
+    f = scene_features(sc.frames, sc.gt_labels, sc.ignore_below)
+    assert f.G > 0 and f.e.shape[0] == f.angle.shape[0] > 0
+    dflt = dict(alpha_th=0.611, s_th=0.873, k_rms=2.0, k_px=3.0, s_min=150.0)
+    th = {k: torch.tensor(v, dtype=torch.float64, requires_grad=True) for k, v in dflt.items()}
+    s, per = soft_score(f, th, 1.0)
+    assert 0 < float(s) <= 1 and per.shape == (f.G,)
+    s.backward()
+    for k in SURROGATE_KEYS:
+        g = th[k].grad
+        assert g is not None and torch.isfinite(g) and float(g) != 0.0, k
+    none = {k: torch.tensor(v, dtype=torch.float64) for k, v in dict(alpha_th=0.01, s_th=0.999, k_rms=0.3, k_px=0.3, s_min=150.0).items()}
+    assert float(soft_score(f, none, 1.0)[0]) < float(s)
+    with pytest.raises(ValueError, match="features"):
+        tune_surrogate([], {"alpha_th": 0.3})
+    with pytest.raises(ValueError, match="gt_labels"):
+        scene_features(sc.frames, np.zeros((3, 3), np.int64))
+    # empty ground truth: zero score, no NaN
+    f0 = scene_features(sc.frames, np.zeros_like(sc.gt_labels), sc.ignore_below)
+    s0, _ = soft_score(f0, th, 1.0)
+    assert f0.G == 0 and float(s0) == 0.0

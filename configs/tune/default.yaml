@@ -1,5 +1,6 @@
 # `env3d tune`: random search over stage thresholds on labelled scenes (SPEC 4.6, issue 7).
-trials: 20              # number of trials; trial 0 evaluates `start` (a deliberately poor config)
+method: random          # random (seeded random search) | surrogate (gradient ascent on a soft Hoover score, env3d_torch.tuning.surrogate)
+trials: 20              # number of trials (method=random); trial 0 evaluates `start` (a deliberately poor config)
 seed: 0                 # seed of the sampler and of the synthetic scenes
 metric: hoover_correct  # hoover_correct (share of GT regions correct at tolerance T) | f_macro
 tolerance: 0.8          # Hoover overlap tolerance T
@@ -23,3 +24,10 @@ start:
   segmentation.k_rms: 0.8
   segmentation.k_px: 1.0
   segmentation.s_min: 400
+# method=surrogate: soft-threshold relaxation of alpha_th, s_th, k_rms, k_px, s_min (other keys keep `start`)
+surrogate:
+  steps: 120              # Adam steps on the soft score (each costs a few ms: no segmentation inside)
+  lr: 0.15                # Adam learning rate on the logit coordinates of the search box
+  temperature: 3.0        # sigmoid width factor at the first step (base widths: 0.03 rad, 0.03, 0.25 noise units, 25 px)
+  final_temperature: 0.5  # ... at the last step (geometric schedule)
+  checkpoints: 3          # evenly spaced trajectory points scored by the real segmenter (the trials after trial 0)

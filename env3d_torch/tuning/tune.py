@@ -26,7 +26,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from ..viz import label_image
 
-__all__ = ["LabelledScene", "labelled_scenes", "score_config", "run_tune", "sample_params"]
+__all__ = ["LabelledScene", "labelled_scenes", "score_config", "run_tune", "sample_params", "surrogate_features"]
 
 
 @dataclass
@@ -117,28 +117,20 @@ def score_config(cfg: DictConfig, scenes: list[LabelledScene], metric: str = "ho
     return (correct / total if total else 0.0), labels
 
 
-def run_tune(cfg: DictConfig) -> dict:
-    """Run the search described by ``cfg.tune``; writes the output folder ``cfg.out``."""
-    t = cfg.tune
-    n = int(t.trials)
-    if n < 1:
-        raise ValueError(f"tune.trials must be >= 1, got {n}")
-    out = pathlib.Path(str(cfg.out))
-    out.mkdir(parents=True, exist_ok=True)
-    space = OmegaConf.to_container(t.space, resolve=True)
-    start = OmegaConf.to_container(t.start, resolve=True)
-    rng = np.random.default_rng(int(t.seed))
-    tune_sc = labelled_scenes(cfg, "tune")
-    writer = None
+def _writer(out: pathlib.Path):
     try:
         from torch.utils.tensorboard import SummaryWriter
 
-        writer = SummaryWriter(str(out / "tb"))
-    except Exception:
-        pass
+        return SummaryWriter(str(out / "tb"))
+    except Exception:  # noqa: BLE001 (TensorBoard is optional)
+        return None
+
+
+def _random_trials(cfg: DictConfig, tune_sc, start: dict, space: dict, writer) -> tuple[list, dict]:
+    t = cfg.tune
+    rng = np.random.default_rng(int(t.seed))
     rows, best = [], None
-    t0 = time.perf_counter()
-    for trial in range(n):
+    for trial in range(int(t.trials)):
         params = dict(start) if trial == 0 else sample_params(space, rng)
         score, labels = score_config(_apply(cfg, params), tune_sc, str(t.metric), float(t.tolerance))
         rows.append({"trial": trial, "score": score, **params})
@@ -151,6 +143,88 @@ def run_tune(cfg: DictConfig) -> dict:
             best = {"trial": trial, "score": score, "params": params}
             if writer is not None and labels:
                 writer.add_image("best/labels", label_image(labels[0], seed=3), trial, dataformats="HWC")
+    return rows, best
+
+
+def surrogate_features(cfg: DictConfig, scenes: list[LabelledScene]) -> list:
+    """:func:`~env3d_torch.tuning.surrogate.scene_features` of ``scenes`` with the segmenter settings
+    of ``cfg.segmentation`` (``cell``, ``sigma_a``, ``sigma_0``, ``jump_k``)."""
+    from .surrogate import scene_features
+
+    seg = cfg.get("segmentation") or {}
+    kw = {k: float(seg[k]) for k in ("sigma_a", "sigma_0", "jump_k") if k in seg}
+    if "cell" in seg:
+        kw["cell"] = int(seg["cell"])
+    return [scene_features(sc.frames, sc.gt_labels, sc.ignore_below, **kw) for sc in scenes]
+
+
+def _surrogate_trials(cfg: DictConfig, tune_sc, start: dict, space: dict, writer) -> tuple[list, dict]:
+    """``tune.method=surrogate``: gradient ascent on the soft Hoover score, then the hard segmenter
+    scores the start and ``tune.surrogate.checkpoints`` points of the trajectory (the trials)."""
+    from .surrogate import tune_surrogate
+
+    t = cfg.tune
+    so = OmegaConf.to_container(t.surrogate, resolve=True) if t.get("surrogate") is not None else {}
+    feats = surrogate_features(cfg, tune_sc)
+    km = cfg.segmentation.get("k_merge") if cfg.get("segmentation") is not None else None
+    labels_of: dict = {}
+
+    def hard(params):
+        score, labels = score_config(_apply(cfg, params), tune_sc, str(t.metric), float(t.tolerance))
+        labels_of[id(params)] = labels
+        return score
+
+    s0, lab0 = score_config(_apply(cfg, start), tune_sc, str(t.metric), float(t.tolerance))
+    res = tune_surrogate(feats, start, space, hard_score=hard, k_merge=None if km is None else float(km),
+                         steps=int(so.get("steps", 120)), lr=float(so.get("lr", 0.15)),
+                         temperature=float(so.get("temperature", 3.0)),
+                         final_temperature=float(so.get("final_temperature", 0.5)),
+                         checkpoints=int(so.get("checkpoints", 3)))
+    if writer is not None:
+        for h in res["history"]:
+            writer.add_scalar("surrogate/soft_score", h["soft_score"], h["step"])
+    rows = [{"trial": 0, "score": s0, "soft_score": res["soft_start"], "step": 0, **start}]
+    best = {"trial": 0, "score": s0, "params": dict(start)}
+    print(f"trial   0  score {s0:.3f}  soft {res['soft_start']:.3g}  (start)")
+    for k, cp in enumerate(res["checkpoints"], 1):
+        rows.append({"trial": k, "score": cp["score"], "soft_score": cp["soft_score"], "step": cp["step"], **cp["params"]})
+        print(f"trial {k:3d}  score {cp['score']:.3f}  soft {cp['soft_score']:.3f}  step {cp['step']}  "
+              + "  ".join(f"{kk.split('.')[-1]}={v:.4g}" for kk, v in cp["params"].items()))
+        if writer is not None:
+            writer.add_scalar("tune/score", cp["score"], k)
+        if cp["score"] > best["score"]:
+            best = {"trial": k, "score": cp["score"], "params": cp["params"]}
+            labels = labels_of.get(id(cp["params"]))
+            if writer is not None and labels:
+                writer.add_image("best/labels", label_image(labels[0], seed=3), k, dataformats="HWC")
+    return rows, best
+
+
+def run_tune(cfg: DictConfig) -> dict:
+    """Run the search described by ``cfg.tune``; writes the output folder ``cfg.out``.
+
+    ``tune.method``: ``random`` (seeded random search, ``tune.trials`` trials) or ``surrogate``
+    (gradient ascent on the differentiable soft score of :mod:`env3d_torch.tuning.surrogate`,
+    settings in ``tune.surrogate``; its checkpoints are the trials)."""
+    t = cfg.tune
+    n = int(t.trials)
+    if n < 1:
+        raise ValueError(f"tune.trials must be >= 1, got {n}")
+    method = str(t.get("method", "random"))
+    if method not in ("random", "surrogate"):
+        raise ValueError(f"tune.method must be 'random' or 'surrogate', got {method!r}")
+    out = pathlib.Path(str(cfg.out))
+    out.mkdir(parents=True, exist_ok=True)
+    space = OmegaConf.to_container(t.space, resolve=True)
+    start = OmegaConf.to_container(t.start, resolve=True)
+    tune_sc = labelled_scenes(cfg, "tune")
+    writer = _writer(out)
+    t0 = time.perf_counter()
+    if method == "random":
+        rows, best = _random_trials(cfg, tune_sc, start, space, writer)
+    else:
+        rows, best = _surrogate_trials(cfg, tune_sc, start, space, writer)
+    seconds = time.perf_counter() - t0
     with open(out / "trials.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0].keys()))
         w.writeheader()
@@ -171,14 +245,15 @@ def run_tune(cfg: DictConfig) -> dict:
     hold_best, _ = score_config(_apply(cfg, best["params"]), hold, str(t.metric), float(t.tolerance))
     result = {
         "metric": str(t.metric),
-        "trials": n,
+        "method": method,
+        "trials": len(rows),
         "tune_score_start": rows[0]["score"],
         "tune_score_best": best["score"],
         "holdout_score_start": hold_start,
         "holdout_score_best": hold_best,
         "best_trial": best["trial"],
         "best_params": best["params"],
-        "seconds": time.perf_counter() - t0,
+        "seconds": seconds,
     }
     (out / "result.json").write_text(json.dumps(result, indent=2))
     if writer is not None:
