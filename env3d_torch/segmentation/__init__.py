@@ -27,7 +27,7 @@ __all__ = ["segment", "GRGParams", "grg_segment", "DEFAULTS"]
 DEFAULTS: dict[str, Any] = {f.name: f.default for f in dataclasses.fields(GRGParams)}
 DEFAULTS.update({"mode": "full", "hulls": True, "colors": True, "return_normals": False, "eps_px": 1.5, "num_threads": 1})
 
-_INT = {"s_min", "s_min_plane", "cell", "cell_iters", "fill_iters", "seed", "num_threads"}
+_INT = {"s_min", "s_min_plane", "cell", "cell_iters", "fill_iters", "reclaim_iters", "seed", "num_threads"}
 _BOOL = {"classify", "hulls", "colors", "return_normals"}
 
 
@@ -58,7 +58,7 @@ def _check(kw: dict) -> dict:
     for k in ("k_rms", "k_px", "k_merge", "k_fill", "jump_k", "eps_px", "plane_ratio", "cyl_ratio"):
         if float(out[k]) <= 0:
             raise ValueError(f"{k} must be > 0, got {out[k]}")
-    for k in ("sigma_a", "sigma_0", "s_min", "s_min_plane", "cell_iters", "fill_iters", "seed", "num_threads"):
+    for k in ("sigma_a", "sigma_0", "s_min", "s_min_plane", "cell_iters", "fill_iters", "reclaim_iters", "seed", "num_threads"):
         if float(out[k]) < 0:
             raise ValueError(f"{k} must be >= 0, got {out[k]}")
     if int(out["cell"]) < 2:

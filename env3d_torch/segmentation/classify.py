@@ -28,7 +28,9 @@ from torch import Tensor
 # the plane's.
 #: the cylinder fits (RANSAC circle, Gauss-Newton) use a regular subsample of at most this many points
 _FIT_MAX = 2048
-__all__ = ["normal_scatter", "classify_normals", "leftovers", "fit_cylinder", "quadric_test"]
+#: at most this many planes per frame are taken from complex components by sequential RANSAC
+_RANSAC_PLANES = 24
+__all__ = ["normal_scatter", "classify_normals", "leftovers", "fit_cylinder", "quadric_test", "ransac_planes"]
 
 
 def normal_scatter(normals: Tensor) -> tuple[Tensor, Tensor]:
@@ -276,6 +278,8 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
         return Lf.view(H, W)
     cand = cand[torch.argsort(-areas[cand])][:64]
     gen = torch.Generator().manual_seed(int(prm.seed))
+    gen_r = torch.Generator().manual_seed(int(prm.seed) + 104729)
+    budget = [_RANSAC_PLANES]  # RANSAC planes per frame (a bound on the time)
     zero = torch.zeros((), dtype=torch.float64, device=dev)
     for k in cand.tolist():
         idx = sel[cid == k]
@@ -332,6 +336,14 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
                 got = lab >= 0
                 Lf[idx[got]] = lab[got] + off
                 idx = idx[~got]
+            # what the block stage left: planes by seeded sequential RANSAC (largest connected inlier set)
+            if idx.numel() >= prm.s_min_plane and budget[0] > 0:
+                for pidx_, pl in ransac_planes(idx, Pf, sigf, H, W, prm, gen_r, budget):
+                    pk_ = Pf[:, pidx_].T.to(torch.float64)
+                    sid = models.add(PLANE, pl[0], pl[1], pk_.mean(0), zero, *_moments(pk_), s=pl[2])
+                    Lf[pidx_] = sid
+                idx = idx[Lf[idx] < 0]
+            if len(mc) or idx.numel() < m0[k]:
                 if idx.numel() < prm.s_min:
                     continue
                 pk = Pf[:, idx].T.to(torch.float64)
@@ -342,6 +354,77 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
         sid = models.add(OTHER, torch.zeros(3, dtype=torch.float64, device=dev), zero, pmu[k], zero, m0[k], m1[k], m2[k])
         Lf[idx] = sid
     return Lf.view(H, W)
+
+
+def ransac_planes(idx: Tensor, Pf: Tensor, sigf: Tensor, H: int, W: int, prm, generator: torch.Generator,
+                  budget: list | None = None, n_hyp: int = 128, n_score: int = 1024, max_planes: int = 8):
+    """Sequential RANSAC planes in a complex component (what the block stages could not split).
+
+    ``idx (N,)`` flat pixel indices, ``Pf (3,H*W)`` points, ``sigf (H*W,)`` float64 noise bound.
+    Repeatedly: ``n_hyp`` seeded 3-point hypotheses scored on a regular subsample; the best one's
+    inliers (``|n.p + d| <= k_px sigma cos``) are cut to their largest 4-connected set (OpenCV),
+    the plane is refitted (PCA) and the set recollected; kept while it has ``s_min_plane`` pixels
+    and an RMS within ``k_rms`` noise. Returns a list of ``(pixels (M,), (n (3,), d (), rms ()))``
+    (float64, detached); ``budget[0]`` (planes left for the frame) is decremented."""
+    import cv2
+    from .cells import cos_incidence
+    from .grg import plane_from_moments
+
+    out = []
+    rem = idx
+    while rem.numel() >= prm.s_min_plane and len(out) < max_planes and (budget is None or budget[0] > 0):
+        p = Pf[:, rem].T.to(torch.float64)
+        N = p.shape[0]
+        tol0 = prm.k_px * sigf[rem]
+        st = max(1, N // n_score)
+        ps, ts = p[::st], tol0[::st]
+        tri = torch.randint(0, N, (n_hyp, 3), generator=generator).to(rem.device)
+        a, b, c = p[tri[:, 0]], p[tri[:, 1]], p[tri[:, 2]]
+        nh = torch.linalg.cross(b - a, c - a)
+        nn = nh.norm(dim=1)
+        good = nn > 1e-9
+        nh = nh / nn.clamp_min(1e-30)[:, None]
+        dh = -(nh * a).sum(1)
+        dot = ps @ nh.T  # (n, h)
+        ci = (dot.abs() / ps.norm(dim=1, keepdim=True).clamp_min(1e-12)).clamp_min(0.2)
+        score = ((dot + dh).abs() <= ts[:, None] * ci).sum(0)
+        score = torch.where(good, score, torch.full_like(score, -1))
+        h = int(score.argmax())
+        if int(score[h]) * st < prm.s_min_plane:
+            break
+        n_, d_ = nh[h], dh[h]
+        comp_sel = None
+        for _ in range(2):  # inliers -> largest connected set -> refit
+            inl = ((p @ n_ + d_).abs() <= tol0 * cos_incidence(n_[None], p))
+            ii = rem[inl]
+            if ii.numel() < prm.s_min_plane:
+                comp_sel = None
+                break
+            rr, cc = ii // W, ii % W
+            r0, c0 = int(rr.min()), int(cc.min())
+            m = np.zeros((int(rr.max()) - r0 + 1, int(cc.max()) - c0 + 1), np.uint8)
+            m[(rr - r0).cpu().numpy(), (cc - c0).cpu().numpy()] = 1
+            nc, lab = cv2.connectedComponents(m, connectivity=4)
+            lab_t = torch.from_numpy(lab.astype(np.int64)).to(rem.device)[rr - r0, cc - c0]
+            big = int(torch.bincount(lab_t, minlength=nc)[1:].argmax()) + 1
+            comp_sel = ii[lab_t == big]
+            q = Pf[:, comp_sel].T.to(torch.float64)
+            n0 = torch.tensor(float(q.shape[0]), dtype=torch.float64, device=q.device)
+            n_, d_, mu, lam = plane_from_moments(n0[None], q.sum(0)[None], (q.T @ q)[None])
+            n_, d_, rms = n_[0], d_[0], lam[0, 0].sqrt()
+        if comp_sel is None or comp_sel.numel() < prm.s_min_plane:
+            break
+        q = Pf[:, comp_sel].T.to(torch.float64)
+        s_med = float((sigf[comp_sel] * cos_incidence(n_[None], q)).median())
+        if float(rms) > prm.k_rms * s_med:
+            break
+        out.append((comp_sel, (n_, d_, rms)))
+        if budget is not None:
+            budget[0] -= 1
+        keep = torch.ones(Pf.shape[1], dtype=torch.bool, device=rem.device)
+        keep[comp_sel] = False
+        rem = rem[keep[rem]]
+    return out
 
 
 def refine_cylinder(pts: Tensor, a: Tensor, o: Tensor, r: Tensor, iters: int = 4) -> tuple[Tensor, Tensor, Tensor]:

@@ -57,6 +57,7 @@ class GRGParams:
     k_merge: float = 1.2
     k_fill: float = 3.0
     fill_iters: int = 4
+    reclaim_iters: int = 8
     sigma_a: float = 1.425e-3
     sigma_0: float = 2e-4
     jump_k: float = 8.0
@@ -369,6 +370,122 @@ def _fill(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump: T
     return Lf.view(H, W)
 
 
+def _refit_planes(Lf: Tensor, Pf: Tensor, models: _Models, take: Tensor, step: int = 3) -> None:
+    """Refit the plane models ``take (R,)`` bool from their current pixels (flat labels ``Lf``,
+    points ``Pf (3,N)``; a regular subsample, every ``step``-th pixel); moments by ``index_add``,
+    the model table is updated in place."""
+    R = len(models)
+    Ls = Lf[::step]
+    sel = torch.nonzero((Ls >= 0) & take[Ls.clamp_min(0)]).squeeze(1)
+    if sel.numel() == 0:
+        return
+    lab = Ls[sel]
+    p = Pf[:, ::step][:, sel].to(torch.float64)
+    dev = Lf.device
+    ones = torch.ones_like(p[0])
+    pp = torch.stack([ones, p[0], p[1], p[2], p[0] * p[0], p[0] * p[1], p[0] * p[2], p[1] * p[1], p[1] * p[2], p[2] * p[2]], 1)
+    q = torch.zeros(R, 10, dtype=torch.float64, device=dev).index_add_(0, lab, pp)
+    m0, m1 = q[:, 0], q[:, 1:4]
+    m2 = q[:, [4, 5, 6, 5, 7, 8, 6, 8, 9]].view(R, 3, 3)
+    ok = take & (m0 >= 3)
+    nrm, d, mu, lam = plane_from_moments(m0, m1, m2)
+    k = ok[:, None]
+    models.n = torch.where(k, nrm, models.n)
+    models.d = torch.where(ok, d, models.d)
+    models.o = torch.where(k, mu, models.o)
+    models.s = torch.where(ok, lam[:, 0].sqrt(), models.s)
+    # moments in pixel units again (the subsample counts every step-th pixel)
+    models.m0 = torch.where(ok, m0 * step, models.m0)
+    models.m1 = torch.where(k, m1 * step, models.m1)
+    models.m2 = torch.where(ok[:, None, None], m2 * step, models.m2)
+
+
+def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump: Tensor, prm: GRGParams,
+             iters: int = 8) -> Tensor:
+    """Boundary reclamation: iterative label propagation restricted by the point-to-plane distance.
+
+    The plane segments (at least ``s_min_plane`` pixels) are refitted from their final pixels; then,
+    ring by ring, every pixel next to a plane segment other than its own (free, of an "other" or a
+    too small segment, or of another plane) takes the depth-continuous 4-neighbour plane that it
+    fits best in noise units, ``|n.p + d| / (k_px max(sigma cos, rms)) <= 1``, when that beats its
+    own plane. Border bands left unlabelled or given to a neighbour go back to the face they lie on;
+    cylinder pixels stay. Only the pixels next to last ring's changes are revisited (a front).
+    ``L (H,W)`` labels, ``P (3,H,W)``, ``V (H,W)``, ``sig``/``jump (H,W)``. Returns new labels."""
+    R = len(models)
+    if R == 0 or iters <= 0:
+        return L
+    H, W = L.shape
+    dev = L.device
+    Lf = L.reshape(-1).clone()
+    Pf = P.reshape(3, -1)
+    cnt = torch.bincount(Lf + 1, minlength=R + 1)[1:]
+    take = (models.type == PLANE) & (cnt >= prm.s_min_plane)
+    if not bool(take.any()):
+        return L
+    _refit_planes(Lf, Pf, models, take)
+    fixed = (models.type == CYL) | ((models.type == PLANE) & ~take & (cnt >= prm.s_min))
+    dt = P.dtype
+    # model table in the points' dtype (residuals of sub-mm size at 1 m are fine in float32)
+    mn, md = models.n.to(dt), models.d.to(dt)
+    ms = (prm.k_px * models.s).to(dt)
+    tk = torch.cat([take, torch.zeros(1, dtype=torch.bool, device=dev)])  # index R = none
+    # first front: pixels with a 4-neighbour of another taking plane
+    Lt = torch.where(Lf >= 0, Lf, torch.full_like(Lf, R))
+    Lt = torch.where(tk[Lt], Lt, torch.full_like(Lt, -1)).view(H, W)
+    L2 = Lf.view(H, W)
+    front = torch.zeros(H, W, dtype=torch.bool, device=dev)
+    for a, b_, sa, sb in ((Lt[:, 1:], L2[:, :-1], (slice(None), slice(None, -1)), None),
+                          (Lt[:, :-1], L2[:, 1:], (slice(None), slice(1, None)), None),
+                          (Lt[1:, :], L2[:-1, :], (slice(None, -1), slice(None)), None),
+                          (Lt[:-1, :], L2[1:, :], (slice(1, None), slice(None)), None)):
+        front[sa] |= (a >= 0) & (a != b_)
+    cand = torch.nonzero(front.view(-1) & V.reshape(-1)).squeeze(1)
+    N = H * W
+    kp = prm.k_px
+    for it in range(iters):
+        own = Lf[cand]
+        movable = (own < 0) | ~fixed[own.clamp_min(0)]
+        cand, own = cand[movable], own[movable]
+        if cand.numel() == 0:
+            break
+        p = Pf[:, cand].T  # (N,3)
+        inv_r = 1.0 / p.norm(dim=1).clamp_min(1e-12)
+        s0 = kp * sig.reshape(-1)[cand]
+        z0 = p[:, 2]
+        j0 = jump.reshape(-1)[cand]
+
+        def score(lab):
+            l0 = lab.clamp_min(0)
+            nn = mn[l0]
+            dot = (nn * p).sum(1)
+            r = (dot + md[l0]).abs()
+            tol = torch.maximum(s0 * (dot.abs() * inv_r).clamp_min(0.2), ms[l0])
+            ok = (lab >= 0) & tk[torch.where(lab >= 0, lab, torch.full_like(lab, R))]
+            return torch.where(ok, r / tol, torch.full_like(r, float("inf")))
+
+        best = score(own)
+        best_l = own.clone()
+        rr, cc = cand // W, cand % W
+        for (dy, dx), inb in (((0, 1), cc < W - 1), ((0, -1), cc > 0), ((1, 0), rr < H - 1), ((-1, 0), rr > 0)):
+            nb = (cand + dy * W + dx).clamp(0, N - 1)
+            ln = Lf[nb]
+            ln = torch.where(inb & (ln != own) & ((Pf[2, nb] - z0).abs() <= j0), ln, torch.full_like(own, -1))
+            sc = score(ln)
+            better = (sc <= 1.0) & (sc < best)
+            best = torch.where(better, sc, best)
+            best_l = torch.where(better, ln, best_l)
+        ch = best_l != own
+        if not bool(ch.any()):
+            break
+        cc_ = cand[ch]
+        Lf[cc_] = best_l[ch]
+        # next front: the changed pixels' 4-neighbours
+        nxt = torch.cat([cc_ + 1, cc_ - 1, cc_ + W, cc_ - W]).clamp(0, N - 1)
+        cand = torch.unique(nxt)
+        cand = cand[V.reshape(-1)[cand]]
+    return Lf.view(H, W)
+
+
 def scaled_cell(cell: int, H: int, W: int) -> int:
     """Block size for an ``H x W`` image: ``cell`` is the size at 640x480, scaled with the square
     root of the pixel count, at least 4 (and at least 2 for tiny images)."""
@@ -478,6 +595,10 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
         # final refinement merge of touching plane segments (an id map, applied with the compaction)
         mlut = merge_segments(L, models, points[b].detach(), sigp, jump, noise, prm, first_new=n_cells) if R else None
         tick("merge_final")
+        if R and prm.reclaim_iters > 0:
+            L = torch.where(L >= 0, mlut[L.clamp_min(0)], L)
+            L = _reclaim(L, points[b].detach(), valid[b, 0], models, sigp, jump, prm, prm.reclaim_iters)
+            tick("reclaim")
         # size filter and compaction
         if R:
             cnt0 = torch.bincount((L + 1).view(-1), minlength=R + 1)[1:]
