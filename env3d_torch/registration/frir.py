@@ -82,6 +82,29 @@ def _compact(mask: Tensor, n_max: int) -> Tensor:
     return out
 
 
+def _box_count(m: Tensor, r: int) -> Tensor:
+    """``(B, H, W)`` bool -> ``(B, H, W)`` uint8 (int32 for ``r > 7``): number of True pixels in the ``(2r+1)^2`` window
+    around each pixel (outside the image counts as False); two passes of ``2r`` shifted adds."""
+    B, H, W = m.shape
+    u = F.pad(m.to(torch.uint8 if (2 * r + 1) ** 2 < 256 else torch.int32), (r, r, r, r))
+    h = u[:, :, 0:W].clone()
+    for k in range(1, 2 * r + 1):  # 2r shifted slices (window offsets, not pixels)
+        h += u[:, :, k:k + W]
+    out = h[:, 0:H].clone()
+    for k in range(1, 2 * r + 1):
+        out += h[:, k:k + H]
+    return out
+
+
+def _pack(idx: Tensor, pts: Tensor) -> tuple[Tensor, Tensor]:
+    """Move the filled slots (``idx >= 0``) of ``(B, n)`` / ``(B, n, 3)`` to the front (stable)
+    and cut the padding to the largest count of the batch."""
+    v = idx >= 0
+    k = int(v.sum(1).max()) if idx.numel() else 0
+    order = torch.argsort((~v).to(torch.uint8), dim=1, stable=True)[:, :k]
+    return idx.gather(1, order), pts.gather(1, order[..., None].expand(-1, -1, 3))
+
+
 def _window_offsets(r: int, W: int, device) -> tuple[Tensor, Tensor]:
     d = torch.arange(-r, r + 1, device=device)
     dy, dx = torch.meshgrid(d, d, indexing="ij")
@@ -155,40 +178,50 @@ def information_points(
     za, zb = depth_a[:, 0], depth_b[:, 0]
     rx, ry, rn = _rays_norm(K, H, W)
     # (6.10): ||a_i - b_i|| = |z_a - z_b| * ||ray_i|| for points on one pixel ray
-    both = (za > 0) & (zb > 0)
-    f = both & ((za - zb).abs() * rn > d_th)
-    f0 = (both & ~f).to(za.dtype)[:, None]
-    k = 2 * d_r + 1
-    # (6.11) as a count: separable box sum over the (2 d_r + 1)^2 window
-    w = F.avg_pool2d(F.avg_pool2d(f0, (1, k), stride=1, padding=(0, d_r), count_include_pad=True), (k, 1), stride=1,
-                     padding=(d_r, 0), count_include_pad=True)[:, 0] * (k * k)
-    E = f & (w > w_min) & (w < w_max)
+    with torch.no_grad():  # masks only (the points keep the graph, below)
+        both = (za > 0) & (zb > 0)
+        f = both & ((za - zb).abs_().mul_(rn) > d_th)
+        # (6.11) as a count of f = 0 pixels (valid in both frames) in the (2 d_r + 1)^2 window:
+        # separable uint8 box sum (exact integer counts; ~40x faster than avg_pool2d on one thread)
+        w = _box_count(both & ~f, d_r)
+        # (6.12) on integer counts: w > w_min <=> w > floor(w_min), w < w_max <=> w < ceil(w_max)
+        kk = (2 * d_r + 1) ** 2
+        lo, hi = math.floor(w_min), math.ceil(w_max)
+        E = f
+        if lo >= 0:
+            E = E & (w > lo) if lo < kk else torch.zeros_like(f)
+        if hi <= kk:
+            E = E & (w < hi) if hi > 0 else torch.zeros_like(f)
     e = _compact(E.reshape(B, -1), n_max)  # (B, n)
     ve = e >= 0
     ec = e.clamp_min(0)
+    n = e.shape[1]
+    # window pixels as flat indices into the zero-padded image (no bounds tests: outside = 0 = invalid)
     dy, dx = _window_offsets(d_r, W, depth_a.device)
-    uu = (ec % W)[..., None] + dx
-    vv = (ec // W)[..., None] + dy
-    inb = (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
-    nb = (vv.clamp(0, H - 1) * W + uu.clamp(0, W - 1)).reshape(B, -1)  # (B, n*k*k)
+    Wp = W + 2 * d_r
+    off_p = dy * Wp + dx  # (kk,) offsets in the padded image
+    off_u = dy * W + dx  # the same offsets in the image
+    pc = (ec // W + d_r) * Wp + (ec % W + d_r)
+    nbp = (pc[..., None] + off_p).reshape(B, -1)  # (B, n*kk)
 
     def side(z: Tensor) -> tuple[Tensor, Tensor]:
         zf = z.reshape(B, -1)
-        zn = zf.gather(1, nb).reshape(B, -1, k * k)
-        ok = inb & (zn > 0)
-        zc = zf.gather(1, ec)
-        zmin, amin = torch.where(ok, zn, torch.full_like(zn, float("inf"))).min(-1)
-        zmax = torch.where(ok, zn, torch.zeros_like(zn)).amax(-1)
-        front = (zmax - zc > d_th_t) & (zc > 0)  # e lies on the near side of a jump
-        back = (zc - zmin > d_th_t) | ((zc <= 0) & torch.isfinite(zmin))  # e behind a jump (or a hole)
-        has = ve & (front | back)
-        moved = nb.reshape(B, -1, k * k).gather(2, amin[..., None])[..., 0]
-        idx = torch.where(back & ~front, moved, ec)
-        idx = torch.where(has, idx, torch.full_like(idx, -1))
-        idx = _dedupe(idx)
-        ic = idx.clamp_min(0)
+        with torch.no_grad():
+            zd = z.detach()
+            zn = F.pad(zd, (d_r, d_r, d_r, d_r)).reshape(B, -1).gather(1, nbp).reshape(B, n, kk)
+            zc = zd.reshape(B, -1).gather(1, ec)
+            zmin, amin = torch.where(zn > 0, zn, torch.full_like(zn, float("inf"))).min(-1)
+            zmax = zn.amax(-1).clamp_min_(0)  # largest valid depth of the window (0 if none)
+            front = (zmax - zc > d_th_t) & (zc > 0)  # e lies on the near side of a jump
+            back = (zc - zmin > d_th_t) | ((zc <= 0) & torch.isfinite(zmin))  # e behind a jump (or a hole)
+            has = ve & (front | back)
+            moved = ec + off_u[amin]  # the nearest (front) pixel of the window
+            idx = torch.where(back & ~front, moved, ec)
+            idx = torch.where(has, idx, torch.full_like(idx, -1))
+            idx = _dedupe(idx)
+            ic = idx.clamp_min(0)
         zz = zf.gather(1, ic)
-        good = (idx >= 0) & (zz > 0)
+        good = (idx >= 0) & (zz.detach() > 0)
         idx = torch.where(good, idx, torch.full_like(idx, -1))
         zz = torch.where(good, zz, torch.zeros_like(zz))
         pts = torch.stack([zz * rx.reshape(B, -1).gather(1, ic), zz * ry.reshape(B, -1).gather(1, ic), zz], -1)
@@ -248,14 +281,23 @@ def frir_register(
     T0 = eye.clone() if init is None else init.to(dt)
     ia, ib, pa, pb = information_points(depth_a, depth_b, K, d_th=d_th, d_r=d_r, w_min=w_min, w_max=w_max,
                                         d_th_t=d_th_t, n_max=n_max)
+    # keep only the filled slots (stable, so the splat's tie-break and the sums see the same order)
+    ia, pa = _pack(ia, pa)
+    ib, pb = _pack(ib, pb)
     va, vb = ia >= 0, ib >= 0
     na, nbn = va.sum(1), vb.sum(1)
-    n = pa.shape[1]
+    n, m = pa.shape[1], pb.shape[1]
     ra = pa.norm(dim=-1)  # ||a_i||
+    ra_max = float(ra.max()) if n else 0.0
     fx, fy = K[:, 0, 0, None], K[:, 1, 1, None]
     cx, cy = K[:, 0, 2, None], K[:, 1, 2, None]
-    grid = torch.full((B, H * W + 1), -1, dtype=torch.int64, device=dev)  # last slot: dump
-    zlo = torch.where(va, pa[..., 2], torch.full_like(ra, float("inf"))).amin(1).clamp_min(0.3)
+    # index image of the moved I^B in A's camera, padded by r_max on every side (the padding
+    # stays -1, so windows need no bounds tests); last slot: dump for points outside the image
+    R = max(0, int(r_max))
+    Hp, Wp = H + 2 * R, W + 2 * R
+    grid = torch.full((B, Hp * Wp + 1), -1, dtype=torch.int32, device=dev)
+    zlo = torch.where(va, pa[..., 2], torch.full_like(ra, float("inf"))).amin(1).clamp_min(0.3) if n else \
+        torch.full((B,), 0.3, dtype=dt, device=dev)
     f_max = float(torch.maximum(fx, fy).max())
     dmt, dmr = v_max_t * frame_dt, v_max_r * frame_dt
     T = T0
@@ -264,9 +306,10 @@ def frir_register(
     n_corr = torch.zeros(B, dtype=torch.int64, device=dev)
     rmse = torch.zeros(B, dtype=dt, device=dev)
     active = (na >= min_info) & (nbn >= min_info)
-    ua = torch.round(fx * pa[..., 0] / pa[..., 2].clamp_min(1e-6) + cx)
-    vaa = torch.round(fy * pa[..., 1] / pa[..., 2].clamp_min(1e-6) + cy)
-    jj = torch.arange(n, device=dev).expand(B, n)
+    iac = ia.clamp_min(0)
+    base = (iac // W + R) * Wp + (iac % W + R)  # (B, n) padded-grid cell of a_i (its own pixel)
+    jj = torch.arange(m, device=dev, dtype=torch.int32).expand(B, m)
+    dump = torch.full_like(jj, -1)
     for it in range(max_iter):
         if not bool((active & ~converged).any()):
             break
@@ -277,22 +320,21 @@ def frir_register(
         u = torch.round(fx * bq[..., 0] / zs + cx)
         v = torch.round(fy * bq[..., 1] / zs + cy)
         ok_b = ok_b & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-        cell = torch.where(ok_b, v * W + u, torch.full_like(u, H * W)).long()
-        grid.scatter_reduce_(1, cell, torch.where(ok_b, jj, torch.full_like(jj, -1)), reduce="amax")
+        cell = torch.where(ok_b, (v + R) * Wp + (u + R), torch.full_like(u, Hp * Wp)).long()
+        grid.scatter_reduce_(1, cell, torch.where(ok_b, jj, dump), reduce="amax")
         # pixel radius that can hold points within the current bounds (6.6)-(6.8)
-        rho = dmt + 2 * float(ra.max() if n else 0) * math.sin(dmr / 2)
-        r = int(min(r_max, max(1, math.ceil(f_max * rho / float(zlo.min())))))
+        rho = dmt + 2 * ra_max * math.sin(dmr / 2)
+        r = int(min(R, max(1, math.ceil(f_max * rho / float(zlo.min())))))
         wy, wx = _window_offsets(r, W, dev)
-        uu = ua[..., None] + wx
-        vv = vaa[..., None] + wy
-        inb = (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H) & va[..., None]
-        cidx = torch.where(inb, vv * W + uu, torch.full_like(uu, H * W)).long().reshape(B, -1)
-        jw = grid.gather(1, cidx)  # (B, n * window): candidate j or -1
+        nw = wx.numel()
+        jw = grid.gather(1, (base[..., None] + (wy * Wp + wx)).reshape(B, -1))  # (B, n * window): j or -1
         grid.scatter_(1, cell, -1)  # reset the touched cells
         # compact list of (batch, i, j) hits -- the window is mostly empty
         hb, hs = (jw >= 0).nonzero(as_tuple=True)
-        hi = hs // wx.numel()
-        hj = jw[hb, hs]
+        hi = hs // nw
+        keep = va[hb, hi]
+        hb, hi, hs = hb[keep], hi[keep], hs[keep]
+        hj = jw[hb, hs].long()
         A_ = pa[hb, hi]
         Bj = bq[hb, hj]
         ra_i = ra[hb, hi]
@@ -300,9 +342,9 @@ def frir_register(
         chord = 2 * ra_i * math.sin(dmr / 2)
         cand = ((ra_i - Bj.norm(dim=-1)).abs() <= dmt) & (dist - dmt <= chord)  # (6.6), (6.7)-(6.8)
         hb, hi, hj, A_, Bj, dist = hb[cand], hi[cand], hj[cand], A_[cand], Bj[cand], dist[cand]
-        gi, gj = hb * n + hi, hb * n + hj
+        gi, gj = hb * n + hi, hb * m + hj
         cA = torch.bincount(gi, minlength=B * n)  # |C_i^A|
-        cB = torch.bincount(gj, minlength=B * n)  # |C_j^B|
+        cB = torch.bincount(gj, minlength=B * m)  # |C_j^B|
         wij = 1.0 / torch.minimum(cA[gi], cB[gj]).clamp_min(1).to(dt)  # (6.9)
         ncand = torch.bincount(hb, minlength=B)
         dT = _rigid_fit_segments(A_, Bj, wij, hb, B)
@@ -311,7 +353,7 @@ def frir_register(
         upd = rot + tn
         # an update larger than the motion bounds allow is not a solution (too few / collinear
         # candidates): stop there
-        plaus = (rot.detach() <= 2 * dmr + 1e-9) & (tn.detach() <= 2 * (dmt + float(ra.max() if n else 0) * dmr) + 1e-9)
+        plaus = (rot.detach() <= 2 * dmr + 1e-9) & (tn.detach() <= 2 * (dmt + ra_max * dmr) + 1e-9)
         step_ok = active & ~converged & (ncand >= min_corr) & plaus
         dT = torch.where(step_ok[:, None, None], dT, torch.eye(4, dtype=dt, device=dev).expand(B, 4, 4))
         T = dT @ T
