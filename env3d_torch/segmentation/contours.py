@@ -1,17 +1,47 @@
 """Segment contours: outer polygon with holes from a label mask (OpenCV ``findContours`` with
-``RETR_CCOMP`` + ``approxPolyDP``), lifted to 3-D on the segment's primitive."""
+``RETR_CCOMP`` + ``approxPolyDP``), lifted to 3-D on the segment's primitive; polygon areas and
+the exact visible area of a pixel region (Table 6.11's hull area error).
+
+``findContours`` traces the *centres* of the boundary pixels, so the traced polygon of a
+``w x h`` pixel rectangle spans only ``(w-1) x (h-1)`` pixels: half a pixel is lost all round
+(for a 150 px segment about 15 % of its area). ``mask_polygons`` therefore offsets the thinned
+polygons by ``edge_px = 0.5`` pixel onto the pixel edges (outer contour outwards, holes inwards,
+pyclipper's ``ClipperOffset`` with mitred corners), which makes the hull of a pixel rectangle exact.
+"""
 from __future__ import annotations
 
 import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["mask_polygons", "lift_plane", "lift_points"]
+__all__ = ["mask_polygons", "offset_polygon", "lift_plane", "lift_points", "polygon_area", "hull_area",
+           "footprint_area"]
 
 
-def mask_polygons(mask: np.ndarray, eps_px: float = 1.5, min_area_px: float = 4.0) -> tuple[np.ndarray | None, list[np.ndarray]]:
+def offset_polygon(poly: np.ndarray, delta: float, scale: float = 64.0) -> np.ndarray | None:
+    """Offset a simple pixel polygon ``(N,2)`` by ``delta`` pixels (> 0 outwards, < 0 inwards;
+    pyclipper, mitred joins). Returns the largest resulting polygon ``(M,2)`` float64, or ``None``
+    when nothing is left."""
+    import pyclipper
+
+    if delta == 0:
+        return np.asarray(poly, np.float64)
+    co = pyclipper.PyclipperOffset(2.0, 0.25 * scale)
+    co.AddPath(np.round(np.asarray(poly, np.float64) * scale).astype(np.int64).tolist(), pyclipper.JT_MITER,
+               pyclipper.ET_CLOSEDPOLYGON)
+    out = co.Execute(delta * scale)
+    if not out:
+        return None
+    best = max(out, key=lambda q: abs(pyclipper.Area(q)))
+    return np.asarray(best, np.float64) / scale
+
+
+def mask_polygons(mask: np.ndarray, eps_px: float = 1.5, min_area_px: float = 4.0,
+                  edge_px: float = 0.5) -> tuple[np.ndarray | None, list[np.ndarray]]:
     """Outer contour (largest) and its holes of a binary mask as ``(N,2)`` pixel ``(u, v)`` arrays,
-    thinned by Douglas-Peucker with tolerance ``eps_px`` pixels."""
+    thinned by Douglas-Peucker with tolerance ``eps_px`` pixels, then moved by ``edge_px`` pixels
+    from the boundary pixel centres onto the pixel edges (0 keeps the traced centres, integer
+    output). Holes smaller than ``min_area_px`` (traced area, px^2) are dropped."""
     import cv2
 
     m = np.ascontiguousarray(mask.astype(np.uint8))
@@ -31,7 +61,55 @@ def mask_polygons(mask: np.ndarray, eps_px: float = 1.5, min_area_px: float = 4.
         if len(c) >= 4 and cv2.contourArea(c) >= min_area_px:
             holes.append(cv2.approxPolyDP(c, eps_px, True)[:, 0, :])
         child = hier[child][0]
+    if edge_px:
+        p2 = offset_polygon(poly, edge_px)
+        poly = p2 if p2 is not None else poly.astype(np.float64)
+        holes = [q for q in (offset_polygon(h, -edge_px) for h in holes) if q is not None and len(q) >= 3]
     return poly, holes
+
+
+def polygon_area(poly: Tensor) -> Tensor:
+    """Area ``()`` of a planar 3-D polygon ``(N,3)`` (or a 2-D one ``(N,2)``) by Newell's formula,
+    ``|sum_i p_i x p_{i+1}| / 2``; same units squared. Differentiable."""
+    if poly.shape[0] < 3:
+        return poly.new_zeros(())
+    if poly.shape[1] == 2:
+        x, y = poly[:, 0], poly[:, 1]
+        return 0.5 * (x * y.roll(-1) - x.roll(-1) * y).sum().abs()
+    c = poly - poly.mean(0)  # centred: exact for planar polygons, better conditioned
+    return 0.5 * torch.linalg.vector_norm(torch.linalg.cross(c, c.roll(-1, 0)).sum(0))
+
+
+def hull_area(hull: Tensor | None, holes: list | None = None) -> Tensor | float:
+    """Area of a segment's hull polygon minus its holes (m^2 for the lifted 3-D hulls)."""
+    if hull is None:
+        return 0.0
+    a = polygon_area(hull)
+    for h in holes or []:
+        a = a - polygon_area(h)
+    return a
+
+
+def footprint_area(depth: Tensor, K: Tensor, normals: Tensor, mask: Tensor) -> Tensor:
+    """Visible surface area (m^2) of the pixels ``mask (H,W)``: the sum of the pixel footprints
+    ``z^2 / (fx fy) / |n . r|`` with the ray ``r = ((u-cx)/fx, (v-cy)/fy, 1)`` (z-component 1; with a
+    *unit* ray the footprint needs an extra factor ``cos`` of the ray to the optical axis). Exact for
+    a fronto-parallel plane, the midpoint rule of the area integral otherwise.
+
+    Args:
+        depth: ``(H,W)`` metres; K: ``(3,3)``; normals: ``(3,H,W)`` unit surface normals; mask:
+            ``(H,W)`` bool.
+    """
+    H, W = depth.shape
+    dt = depth.dtype
+    v, u = torch.meshgrid(torch.arange(H, dtype=dt, device=depth.device), torch.arange(W, dtype=dt, device=depth.device),
+                          indexing="ij")
+    x = (u - K[0, 2]) / K[0, 0]
+    y = (v - K[1, 2]) / K[1, 1]
+    ndr = (normals[0] * x + normals[1] * y + normals[2]).abs()
+    m = mask & (depth > 0) & (ndr > 1e-6)
+    a = depth * depth / (K[0, 0] * K[1, 1]) / torch.where(m, ndr, torch.ones_like(ndr))
+    return torch.where(m, a, torch.zeros_like(a)).sum()
 
 
 def _rays(uv: np.ndarray, K: Tensor, dtype, device) -> Tensor:

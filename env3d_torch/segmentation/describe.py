@@ -1,5 +1,12 @@
 """Segment description (6.56-6.59): class, pixel count, centroid, plane ``n, d`` / cylinder axis,
-origin, radius, height range, contour polygon with holes, dominant colour (HSV hue histogram)."""
+origin, radius, height range, contour polygon with holes, dominant colour (HSV hue histogram).
+
+Speed (issue #5): the pixels are sorted by label once (NumPy's stable sort is a radix sort for
+8/16-bit keys) and gathered in one ``index_select``; per segment only views of that buffer are
+used. The plane eigen-decompositions run as one batched ``eigh``, all plane contours are lifted in
+one ray-plane intersection, and the colour histograms of all segments are one ``bincount`` over
+``(segment, hue bin)``. Bounding boxes come from OpenCV (``boundingRect`` of the label mask).
+"""
 from __future__ import annotations
 
 import numpy as np
@@ -7,49 +14,134 @@ import torch
 from torch import Tensor
 
 from ..types import Segment, SurfaceClass
-from .contours import mask_polygons, lift_plane, lift_points
+from .contours import mask_polygons, lift_points, _rays
 
-__all__ = ["describe_frame", "dominant_color"]
+__all__ = ["describe_frame", "dominant_color", "dominant_colors", "rgb_to_hsv"]
 
 _CLS = {0: SurfaceClass.PLANE, 1: SurfaceClass.CYLINDER, 5: SurfaceClass.OTHER}
 
 
-def dominant_color(rgb: Tensor, n_bins: int = 18) -> Tensor:
-    """Dominant colour of ``rgb (N,3)`` in ``[0,1]``: the most populated hue bin, the mean
-    saturation of that bin, the mean value of all pixels, converted back to RGB ``(3,)``."""
-    r, g, b = rgb[:, 0], rgb[:, 1], rgb[:, 2]
-    mx, _ = rgb.max(1)
-    mn, _ = rgb.min(1)
+def rgb_to_hsv(rgb: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """HSV of ``rgb (3,...)`` in ``[0,1]``: hue in ``[0,1)`` (0 for grey), saturation, value, each
+    ``(...)``. On the CPU OpenCV's ``cvtColor`` converts 2-D images (float32), else torch ops."""
+    if rgb.device.type == "cpu" and rgb.dim() == 3 and rgb.shape[1] * rgb.shape[2] > 0:
+        import cv2
+
+        hsv = torch.from_numpy(_hsv_np(rgb))  # (H,W,3), H in degrees
+        h = (hsv[..., 0].to(rgb.dtype) / 360.0).clamp(0, 1 - 1e-7)
+        return h, hsv[..., 1].to(rgb.dtype), hsv[..., 2].to(rgb.dtype)
+    r, g, b = rgb[0], rgb[1], rgb[2]
+    mx = torch.maximum(torch.maximum(r, g), b)
+    mn = torch.minimum(torch.minimum(r, g), b)
     c = mx - mn
     safe = torch.where(c > 0, c, torch.ones_like(c))
     h = torch.where(mx == r, ((g - b) / safe) % 6, torch.where(mx == g, (b - r) / safe + 2, (r - g) / safe + 4)) / 6.0
     h = torch.where(c > 0, h, torch.zeros_like(h))
     s = torch.where(mx > 0, c / torch.where(mx > 0, mx, torch.ones_like(mx)), torch.zeros_like(mx))
-    v = mx
-    bins = (h * n_bins).long().clamp(0, n_bins - 1)
-    cnt = torch.bincount(bins, minlength=n_bins)
-    k = int(cnt.argmax())
-    sel = bins == k
-    H = (k + 0.5) / n_bins
-    S = s[sel].mean()
-    V = v.mean()
-    # HSV -> RGB
-    i = int(H * 6) % 6
-    f = H * 6 - int(H * 6)
+    return h, s, mx
+
+
+def _hsv_np(rgb: Tensor) -> np.ndarray:
+    """OpenCV HSV ``(H,W,3)`` float32 (hue in degrees) of a CPU ``rgb (3,H,W)``."""
+    import cv2
+
+    c = rgb.detach().to(torch.float32).contiguous().numpy()
+    return cv2.cvtColor(cv2.merge([c[0], c[1], c[2]]), cv2.COLOR_RGB2HSV)
+
+
+def _hsv_to_rgb(H: Tensor, S: Tensor, V: Tensor) -> Tensor:
+    """``(K,)`` HSV -> ``(K,3)`` RGB."""
+    h6 = H * 6
+    fl = torch.floor(h6)
+    i = fl.long() % 6
+    f = h6 - fl
     p, q, t = V * (1 - S), V * (1 - f * S), V * (1 - (1 - f) * S)
-    out = [(V, t, p), (q, V, p), (p, V, t), (p, q, V), (t, p, V), (V, p, q)][i]
-    return torch.stack([torch.as_tensor(x, dtype=rgb.dtype) for x in out])
+    tab = torch.stack([torch.stack([V, t, p], -1), torch.stack([q, V, p], -1), torch.stack([p, V, t], -1),
+                       torch.stack([p, q, V], -1), torch.stack([t, p, V], -1), torch.stack([V, p, q], -1)], 1)  # (K,6,3)
+    return tab[torch.arange(H.shape[0], device=H.device), i]
+
+
+def dominant_colors(rgb: Tensor, seg: Tensor, n_seg: int, n_bins: int = 18, counts: Tensor | None = None,
+                    hsv: tuple[Tensor, Tensor, Tensor] | None = None) -> Tensor:
+    """Dominant colour of every segment at once.
+
+    Args:
+        rgb: ``(3,N)`` colours in ``[0,1]`` of the labelled pixels.
+        seg: ``(N,)`` long segment index in ``[0, n_seg)``.
+        n_seg: number of segments; n_bins: hue histogram bins; counts: optional ``(n_seg,)``
+            pixel counts of the segments (else counted here); hsv: optional precomputed
+            :func:`rgb_to_hsv` of ``rgb`` (``rgb`` is then only used for its dtype).
+    Returns:
+        ``(n_seg,3)`` RGB: per segment the most populated hue bin (first on ties), the mean
+        saturation of that bin's pixels and the mean value of all its pixels. Rows of empty
+        segments are 0. Detached (a histogram mode has no useful gradient).
+    """
+    rgb = rgb.detach()
+    h, s, v = rgb_to_hsv(rgb) if hsv is None else hsv
+    bins = (h * n_bins).long().clamp(0, n_bins - 1)
+    flat = seg * n_bins + bins
+    cnt = torch.bincount(flat, minlength=n_seg * n_bins).view(n_seg, n_bins)
+    kb = cnt.argmax(1)
+    s_sum = torch.bincount(flat, weights=s, minlength=n_seg * n_bins).view(n_seg, n_bins)
+    n_k = cnt.gather(1, kb[:, None])[:, 0]
+    Sm = s_sum.gather(1, kb[:, None])[:, 0] / n_k.clamp_min(1)
+    n_all = torch.bincount(seg, minlength=n_seg) if counts is None else counts
+    Vm = torch.bincount(seg, weights=v, minlength=n_seg) / n_all.clamp_min(1)
+    Hc = (kb.to(Sm.dtype) + 0.5) / n_bins
+    return _hsv_to_rgb(Hc, Sm, Vm).to(rgb.dtype)
+
+
+def _dominant_colors_image(color: Tensor, key: np.ndarray, S: int, cnts: np.ndarray, n_bins: int = 18) -> Tensor:
+    """:func:`dominant_colors` of all labels of a CPU image ``color (3,H,W)`` at once; ``key (H*W,)``
+    = label + 1 (0 unlabelled), ``cnts (S+1,)`` its histogram. Returns ``(S,3)``."""
+    hsv = _hsv_np(color).reshape(-1, 3)
+    s, v = hsv[:, 1], hsv[:, 2]
+    bins = np.minimum((hsv[:, 0] * (n_bins / 360.0)).astype(np.int64), n_bins - 1)
+    flat = key.astype(np.int64) * n_bins + bins
+    nb = (S + 1) * n_bins
+    cnt = np.bincount(flat, minlength=nb).reshape(S + 1, n_bins)[1:]
+    kb = cnt.argmax(1)
+    s_sum = np.bincount(flat, weights=s, minlength=nb).reshape(S + 1, n_bins)[1:]
+    rows = np.arange(S)
+    Sm = s_sum[rows, kb] / np.maximum(cnt[rows, kb], 1)
+    Vm = np.bincount(key, weights=v, minlength=S + 1)[1:] / np.maximum(np.asarray(cnts[1:]), 1)
+    f = lambda a: torch.from_numpy(np.asarray(a, np.float64))  # noqa: E731
+    return _hsv_to_rgb(f((kb + 0.5) / n_bins), f(Sm), f(Vm)).to(device=color.device, dtype=color.dtype)
+
+
+def dominant_color(rgb: Tensor, n_bins: int = 18) -> Tensor:
+    """Dominant colour of ``rgb (N,3)`` in ``[0,1]``: the most populated hue bin, the mean
+    saturation of that bin, the mean value of all pixels, converted back to RGB ``(3,)``."""
+    seg = torch.zeros(rgb.shape[0], dtype=torch.long, device=rgb.device)
+    return dominant_colors(rgb.T, seg, 1, n_bins)[0]
 
 
 def _plane_pca3(pts3: Tensor, cen: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """Plane ``n . x + d = 0`` by PCA of ``pts3 (3,N)`` with centroid ``cen (3,)``; normal towards
     the camera; returns ``n (3,)``, ``d ()``, eigenvalues ``(3,)`` ascending. Differentiable."""
+    n, d, lam = _planes_from_cov(_cov3(pts3, cen)[None], cen[None])
+    return n[0], d[0], lam[0]
+
+
+def _cov3(pts3: Tensor, cen: Tensor) -> Tensor:
+    """Scatter ``(3,3)`` of ``pts3 (3,N)`` about ``cen (3,)`` (one BLAS product)."""
     D = pts3 - cen[:, None]
-    C = D @ D.T / pts3.shape[1]
+    return D @ D.T / pts3.shape[1]
+
+
+def _planes_from_cov(C: Tensor, cen: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Batched plane fits from scatters ``C (P,3,3)`` and centroids ``cen (P,3)``: normals ``(P,3)``
+    towards the camera, ``d (P,)``, eigenvalues ``(P,3)`` ascending. Differentiable."""
     lam, vec = torch.linalg.eigh(C)
-    n = vec[:, 0]
-    n = torch.where((n * cen).sum() > 0, -n, n)
-    return n, -(n * cen).sum(), lam
+    n = vec[..., 0]
+    n = torch.where(((n * cen).sum(-1) > 0)[:, None], -n, n)
+    return n, -(n * cen).sum(-1), lam
+
+
+def _label_keys(L: Tensor, S: int) -> np.ndarray:
+    """``labels + 1`` as the narrowest unsigned/signed NumPy integer array (fast radix sort)."""
+    dt = torch.uint8 if S < 255 else (torch.int16 if S < 32000 else torch.int32)
+    return (L.reshape(-1) + 1).to(dt).cpu().numpy()
 
 
 def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, hulls: bool = True,
@@ -57,79 +149,120 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
     """Records for one frame from a :class:`~.grg.FrameSeg`.
 
     Args:
-        fs: GRG result (labels ``(H,W)`` + models).
-        points: ``(3,H,W)`` points (may require grad: plane ``n, d``, centroids and cylinder
-            heights keep the graph).
-        K: ``(3,3)``; color: optional ``(3,H,W)``.
+        fs: GRG result (labels ``(H,W)`` + models; optional ``counts`` = pixel counts of label -1
+            and every label, ``rms``).
+        points: ``(3,H,W)`` points, metres (may require grad: plane ``n, d``, centroids, cylinder
+            heights and the plane hulls keep the graph).
+        K: ``(3,3)``; color: optional ``(3,H,W)`` in ``[0,1]``.
+        hulls: trace contours (``cv2.findContours`` + Douglas-Peucker ``eps_px`` pixels), holes of
+            at least ``min_hole_px`` pixels.
+    Returns:
+        :class:`~env3d_torch.types.Segment` records, in label order (empty labels skipped).
     """
     L = fs.labels
     H, W = L.shape
     S = int(fs.type.shape[0])
     if S == 0:
         return []
-    dt = points.dtype
-    Ln_all = L.cpu().numpy().reshape(-1)
-    # counting sort of the pixels by label (NumPy's stable sort is a radix sort for 16-bit keys)
-    key = (Ln_all + 1).astype(np.int16 if S < 32000 else np.int32)
-    order_np = np.argsort(key, kind="stable")
+    dt, dev = points.dtype, points.device
+    key = _label_keys(L, S)
+    # counting sort of the pixels by label; only the labelled ones are gathered
+    order = np.argsort(key, kind="stable")
     cnts = getattr(fs, "counts", None)  # pixel counts per label from the GRG stage (index -1 first)
     cnts = np.bincount(key, minlength=S + 1) if cnts is None else np.asarray(cnts)
-    st_np = np.cumsum(cnts) - cnts
-    starts = st_np[1:].tolist() + [int(cnts.sum())]
-    sel = torch.from_numpy(order_np.astype(np.int64)).to(L.device)
-    if hulls:  # bounding boxes of all labels at once (pixels of a label are in raster order)
-        nz = cnts[1:] > 0
-        s_nz = st_np[1:][nz]
-        cols_all = order_np % W
-        bb = np.zeros((S, 4), np.int64)
-        bb[nz, 0] = order_np[s_nz] // W
-        bb[nz, 1] = order_np[s_nz + cnts[1:][nz] - 1] // W + 1
-        bb[nz, 2] = np.minimum.reduceat(cols_all, s_nz) if s_nz.size else 0
-        bb[nz, 3] = np.maximum.reduceat(cols_all, s_nz) + 1 if s_nz.size else 0
-        bbox = bb.tolist()
-    Pf = points.reshape(3, -1)
-    Ln = L.cpu().numpy() if hulls else None
-    out = []
+    n_unl = int(cnts[0])
+    st = np.concatenate([[0], np.cumsum(cnts[1:])]).tolist()  # offsets into the labelled buffer
+    sel = torch.from_numpy(order[n_unl:].astype(np.int64)).to(dev)
+    pts_all = points.reshape(3, -1).index_select(1, sel)  # (3,Nl), label-sorted
+    types = fs.type.tolist()
+    rms = fs.rms.tolist() if hasattr(fs, "rms") else [None] * S
+    key2 = key.reshape(H, W) if hulls else None
+    recs, plane_C, plane_cen, plane_k = [], [], [], []
+    polys = {}  # k -> (list of (N,2) uv arrays)
     for k in range(S):
-        idx = sel[starts[k]: starts[k + 1]]
-        n_pix = int(idx.numel())
-        if n_pix == 0:
+        a, b = st[k], st[k + 1]
+        if b == a:
             continue
-        pts3 = Pf.index_select(1, idx)  # (3,N) contiguous: the PCA below is one BLAS product
+        pts3 = pts_all[:, a:b]  # a view
         cen = pts3.mean(1)
-        typ = int(fs.type[k])
-        extra = {"rms": float(fs.rms[k]) if hasattr(fs, "rms") else None}
+        typ = types[k]
+        params: dict = {}
         if typ == 0:
-            n, d, lam = _plane_pca3(pts3, cen)
-            params = {"normal": n, "d": d}
-            extra["plane_eig"] = lam.detach()
+            plane_C.append(_cov3(pts3, cen))
+            plane_cen.append(cen)
+            plane_k.append(k)
         elif typ == 1:
-            a = fs.n[k].to(dt)
+            ax = fs.n[k].to(dt)
             o = fs.o[k].to(dt)
-            hts = a @ (pts3 - o[:, None])
-            params = {"axis": a, "origin": o, "radius": fs.r[k].to(dt), "height": torch.stack([hts.min(), hts.max()])}
-        else:
-            params = {}
-        hull, holes = None, []
+            hts = ax @ (pts3 - o[:, None])
+            params = {"axis": ax, "origin": o, "radius": fs.r[k].to(dt), "height": torch.stack([hts.min(), hts.max()])}
         if hulls:
-            r0, r1, c0, c1 = bbox[k]
-            mask = np.zeros((r1 - r0 + 2, c1 - c0 + 2), np.uint8)
-            mask[1:-1, 1:-1] = Ln[r0:r1, c0:c1] == k
-            poly, hls = mask_polygons(mask, eps_px, min_area_px=min_hole_px)
+            m = key2 == (k + 1)
+            c0, r0, w, h = cv2_bbox(m)
+            crop = np.zeros((h + 2, w + 2), np.uint8)
+            crop[1:-1, 1:-1] = m[r0:r0 + h, c0:c0 + w]
+            poly, hls = mask_polygons(crop, eps_px, min_area_px=min_hole_px)
             if poly is not None:
                 off = np.array([c0 - 1, r0 - 1])
-                polys = [poly] + hls
-                sizes = [len(q) for q in polys]
-                uv = np.concatenate(polys) + off
-                if typ == 0:
-                    xyz = lift_plane(uv, K, params["normal"], params["d"])
-                else:
-                    xyz = lift_points(np.clip(uv, 0, [W - 1, H - 1]), points)
-                parts = list(torch.split(xyz, sizes))
-                hull, holes = parts[0], parts[1:]
-        col = None
-        if color is not None:
-            col = dominant_color(color.reshape(3, -1)[:, idx].T.detach())
-        out.append(Segment(id=k, cls=_CLS.get(typ, SurfaceClass.OTHER), n_pixels=n_pix, centroid=cen, params=params,
-                           hull=hull, holes=holes, color=col, extra=extra))
+                polys[k] = [q + off for q in [poly] + hls]
+        recs.append((k, b - a, cen, typ, params))
+    # planes: one batched eigen-decomposition
+    plane_of = {}
+    if plane_k:
+        n_p, d_p, lam_p = _planes_from_cov(torch.stack(plane_C), torch.stack(plane_cen))
+        plane_of = {k: j for j, k in enumerate(plane_k)}
+    # contours: planes by one ray-plane intersection, the rest from the point image
+    hull_of: dict = {}
+    if polys:
+        pk = [k for k in polys if k in plane_of]
+        if pk:
+            uv = np.concatenate([q for k in pk for q in polys[k]])
+            rep = torch.as_tensor(np.repeat([plane_of[k] for k in pk], [sum(len(q) for q in polys[k]) for k in pk]),
+                                  device=dev)
+            r = _rays(uv, K, dt, dev)
+            nn_, dd = n_p[rep], d_p[rep]
+            den = (r * nn_).sum(-1)
+            den = torch.where(den.abs() < 1e-9, torch.full_like(den, -1e-9), den)
+            xyz = r * (-dd / den)[:, None]
+            _split_into(hull_of, pk, polys, xyz)
+        ok = [k for k in polys if k not in plane_of]
+        if ok:
+            uv = np.concatenate([q for k in ok for q in polys[k]])
+            xyz = lift_points(np.clip(uv, 0, [W - 1, H - 1]), points)
+            _split_into(hull_of, ok, polys, xyz)
+    cols = None
+    if color is not None:
+        if color.device.type == "cpu":  # one image-wide OpenCV conversion + NumPy histograms, no gathers
+            cols = _dominant_colors_image(color, key, S, cnts)
+        else:
+            seg = torch.from_numpy(np.repeat(np.arange(S), cnts[1:])).to(dev)
+            cols = dominant_colors(color.reshape(3, -1).index_select(1, sel), seg, S,
+                                   counts=torch.from_numpy(np.asarray(cnts[1:], np.int64)).to(dev))
+    out = []
+    for k, n_pix, cen, typ, params in recs:
+        extra = {"rms": rms[k]}
+        if typ == 0:
+            j = plane_of[k]
+            params = {"normal": n_p[j], "d": d_p[j]}
+            extra["plane_eig"] = lam_p[j].detach()
+        hull, holes = hull_of.get(k, (None, []))
+        out.append(Segment(id=k, cls=_CLS.get(typ, SurfaceClass.OTHER), n_pixels=int(n_pix), centroid=cen, params=params,
+                           hull=hull, holes=holes, color=None if cols is None else cols[k], extra=extra))
     return out
+
+
+def cv2_bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
+    """Bounding box ``(x, y, w, h)`` of the non-zero pixels of a bool/uint8 mask (OpenCV)."""
+    import cv2
+
+    return cv2.boundingRect(mask.view(np.uint8))
+
+
+def _split_into(dst: dict, ks: list, polys: dict, xyz: Tensor) -> None:
+    sizes = [len(q) for k in ks for q in polys[k]]
+    parts = list(torch.split(xyz, sizes))
+    i = 0
+    for k in ks:
+        m = len(polys[k])
+        dst[k] = (parts[i], parts[i + 1: i + m])
+        i += m

@@ -17,12 +17,11 @@ def fit_circle_kasa(xy: Tensor, w: Tensor | None = None) -> tuple[Tensor, Tensor
     Returns centre ``(..., 2)`` and radius ``(...)``. Differentiable.
     """
     x, y = xy[..., 0], xy[..., 1]
-    if w is None:
-        w = torch.ones_like(x)
-    A = torch.stack([x, y, torch.ones_like(x)], -1) * w[..., None]
-    b = (x * x + y * y) * w
-    AtA = A.transpose(-1, -2) @ A
-    Atb = (A.transpose(-1, -2) @ b[..., None])[..., 0]
+    A = torch.cat([xy, torch.ones_like(x)[..., None]], -1)
+    b = x * x + y * y
+    AW = A if w is None else A * w[..., None]
+    AtA = AW.transpose(-1, -2) @ A
+    Atb = (AW.transpose(-1, -2) @ b[..., None])[..., 0]
     eye = torch.eye(3, dtype=xy.dtype, device=xy.device)
     sol = torch.linalg.solve(AtA + 1e-12 * eye, Atb)
     c = sol[..., :2] / 2
@@ -30,21 +29,23 @@ def fit_circle_kasa(xy: Tensor, w: Tensor | None = None) -> tuple[Tensor, Tensor
     return c, r
 
 
-def refine_circle(xy: Tensor, c: Tensor, r: Tensor, iters: int = 5, w: Tensor | None = None) -> tuple[Tensor, Tensor]:
-    """Geometric least-squares circle refit (Gauss-Newton on ``|xy - c| - r``). ``xy (N,2)``."""
-    if w is None:
-        w = torch.ones(xy.shape[0], dtype=xy.dtype, device=xy.device)
+def refine_circle(xy: Tensor, c: Tensor, r: Tensor, iters: int = 5, w: Tensor | None = None,
+                  step_tol: float = 0.0) -> tuple[Tensor, Tensor]:
+    """Geometric least-squares circle refit (Gauss-Newton on ``|xy - c| - r``). ``xy (N,2)``,
+    centre ``c (2,)``, radius ``r ()``, optional weights ``w (N,)``. Stops early once a step is
+    below ``step_tol`` (same units as ``xy``; 0 = always ``iters`` steps). Differentiable."""
+    ones = torch.ones(xy.shape[0], 1, dtype=xy.dtype, device=xy.device)
+    eye = 1e-12 * torch.eye(3, dtype=xy.dtype, device=xy.device)
     for _ in range(iters):
         d = xy - c
-        rho = (d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]).sqrt().clamp_min(1e-12)
-        res = rho - r
-        J = torch.cat([-(d / rho[:, None]), -torch.ones_like(rho)[:, None]], -1)  # d res / d(c, r)
-        JW = J * w[:, None]
-        H = JW.T @ J + 1e-12 * torch.eye(3, dtype=xy.dtype, device=xy.device)
-        g = JW.T @ res
-        step = torch.linalg.solve(H, g)
-        c = c - step[:2]
-        r = r - step[2]
+        rho = torch.linalg.vector_norm(d, dim=1).clamp_min(1e-12)
+        A = torch.cat([d / rho[:, None], ones], 1)  # = -d res / d(c, r)
+        AW = A if w is None else A * w[:, None]
+        step = torch.linalg.solve(AW.T @ A + eye, AW.T @ (rho - r))  # Gauss-Newton: (c, r) += step
+        c = c + step[:2]
+        r = r + step[2]
+        if step_tol > 0 and float(step.detach().abs().max()) < step_tol:
+            break
     return c, r
 
 
@@ -85,11 +86,13 @@ def ransac_circle(
     inl = (_dist(xy.detach(), c0) - r0).abs() < 2 * tol
     if int(inl.sum()) < 3:
         inl = torch.ones(N, dtype=torch.bool, device=dev)
-    ci, ri = fit_circle_kasa(xy[inl])
-    ci, ri = refine_circle(xy[inl], ci, ri, iters=4)
+    xi = xy[inl]
+    ci, ri = fit_circle_kasa(xi)
+    stol = 1e-4 * tol  # Gauss-Newton converges quadratically: stop at 1e-4 of the noise
+    ci, ri = refine_circle(xi, ci, ri, iters=4, step_tol=stol)
     inl = (_dist(xy.detach(), ci.detach()) - ri.detach()).abs() < 2.5 * tol
     if int(inl.sum()) >= 3:
-        ci, ri = refine_circle(xy[inl], ci, ri, iters=2)
+        ci, ri = refine_circle(xy[inl], ci, ri, iters=2, step_tol=stol)
     return ci, ri, inl
 
 
