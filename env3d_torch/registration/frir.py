@@ -196,19 +196,20 @@ def information_points(
     ve = e >= 0
     ec = e.clamp_min(0)
     n = e.shape[1]
-    # window pixels as flat indices into the zero-padded image (no bounds tests: outside = 0 = invalid)
+    # window pixels as flat indices (clamped; pixels outside the image are masked to depth 0 =
+    # invalid with a separable in-bounds test: no padded copy of the full images)
     dy, dx = _window_offsets(d_r, W, depth_a.device)
-    Wp = W + 2 * d_r
-    off_p = dy * Wp + dx  # (kk,) offsets in the padded image
-    off_u = dy * W + dx  # the same offsets in the image
-    pc = (ec // W + d_r) * Wp + (ec % W + d_r)
-    nbp = (pc[..., None] + off_p).reshape(B, -1)  # (B, n*kk)
+    off_u = dy * W + dx  # (kk,) flat offsets of the window
+    dd = torch.arange(-d_r, d_r + 1, device=depth_a.device)
+    ue, vq = (ec % W)[..., None] + dd, (ec // W)[..., None] + dd  # (B, n, k) window columns / rows
+    inb = (((vq >= 0) & (vq < H))[..., :, None] & ((ue >= 0) & (ue < W))[..., None, :]).reshape(B, n, kk)
+    nbf = (ec[..., None] + off_u).clamp_(0, H * W - 1).reshape(B, -1)  # (B, n*kk)
 
     def side(z: Tensor) -> tuple[Tensor, Tensor]:
         zf = z.reshape(B, -1)
         with torch.no_grad():
             zd = z.detach()
-            zn = F.pad(zd, (d_r, d_r, d_r, d_r)).reshape(B, -1).gather(1, nbp).reshape(B, n, kk)
+            zn = zd.reshape(B, -1).gather(1, nbf).reshape(B, n, kk).masked_fill_(~inb, 0.0)
             zc = zd.reshape(B, -1).gather(1, ec)
             zmin, amin = torch.where(zn > 0, zn, torch.full_like(zn, float("inf"))).min(-1)
             zmax = zn.amax(-1).clamp_min_(0)  # largest valid depth of the window (0 if none)
