@@ -156,8 +156,40 @@ def merge_cell_regions(Lc: Tensor, ms, cmu: Tensor, sig_c: Tensor, noise, prm, m
     return Lc
 
 
+def _gap_pairs(L: Tensor, gap: int) -> tuple[Tensor, Tensor]:
+    """Flat index pairs ``(pa, pb)`` of pixels ``k = 1..gap`` apart along a row or a column with
+    different labels, both ``>= 0``, and only unlabelled pixels (``< 0``) between them."""
+    H, W = L.shape
+    if gap <= 1:
+        dh = (L[:, 1:] != L[:, :-1]) & (L[:, 1:] >= 0) & (L[:, :-1] >= 0)
+        dv = (L[1:, :] != L[:-1, :]) & (L[1:, :] >= 0) & (L[:-1, :] >= 0)
+        ih = torch.nonzero(dh.reshape(-1)).squeeze(1)
+        iv = torch.nonzero(dv.reshape(-1)).squeeze(1)
+        a = torch.cat([(ih // (W - 1)) * W + ih % (W - 1), iv])
+        return a, torch.cat([a[: ih.numel()] + 1, iv + W])
+    free = L < 0
+    pas, pbs = [], []
+    idx = torch.arange(H * W, device=L.device).view(H, W)
+    for k in range(1, max(1, gap) + 1):
+        if k < W:
+            a, b = L[:, :-k], L[:, k:]
+            m = (a != b) & (a >= 0) & (b >= 0)
+            for j in range(1, k):
+                m &= free[:, j:W - k + j]
+            pas.append(idx[:, :-k][m])
+            pbs.append(idx[:, k:][m])
+        if k < H:
+            a, b = L[:-k, :], L[k:, :]
+            m = (a != b) & (a >= 0) & (b >= 0)
+            for j in range(1, k):
+                m &= free[j:H - k + j, :]
+            pas.append(idx[:-k, :][m])
+            pbs.append(idx[k:, :][m])
+    return torch.cat(pas), torch.cat(pbs)
+
+
 def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, noise, prm, first_new: int = 0,
-                   max_rounds: int = 4) -> Tensor:
+                   max_rounds: int = 4, gap: int = 1) -> Tensor:
     """Refinement (6.54-6.55) on the final pixel labels: touching *plane* segments from different
     stages (cell growing, the curved stage's small planes, the half-block re-split) merge when their
     planes agree within their uncertainty and the union is one plane within the noise (the tests of
@@ -165,8 +197,15 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
     pairs (both pixels fit the union plane) exceeds ``s_th``. Merged segments keep the lowest id; the
     model table is updated in place (moments summed, plane refitted), other ids are left unused.
 
+    The union passes as one plane also when it is not much worse than its worse part and the parts
+    are offset from each other by no more than the pixel tolerance: the extra residual of the union,
+    ``(RSS_u - RSS_a - RSS_b) / (n_a n_b / (n_a + n_b))`` (the mean squared offset of the two parts
+    across the union plane), is ``<= (k_px sigma)^2``. This admits one face that bends slightly over
+    its extent (scanner distortions larger than the local noise) and rejects steps and creases.
+
     Only pairs with at least one segment ``>= first_new`` are tested (the cell-stage segments
-    below it were already tested against each other by :func:`merge_cell_regions`).
+    below it were already tested against each other by :func:`merge_cell_regions`). ``gap``: segments
+    also touch across up to ``gap - 1`` unlabelled / invalid pixels (1 = 4-neighbours only).
 
     Args: ``L (H,W)`` labels, ``models`` the segment table, ``P (3,H,W)`` points, ``sig (H,W)`` noise
     bound, ``jump (H,W)`` depth-jump threshold (m). Returns the id map ``lut (R,)`` (old id -> merged
@@ -186,12 +225,7 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
     is_pl = models.type == PLANE
     # border pixel pairs between two plane segments, depth-continuous (computed once; later rounds
     # relabel the pairs through the id map ``lut``)
-    dh = (L[:, 1:] != L[:, :-1]) & (L[:, 1:] >= 0) & (L[:, :-1] >= 0)
-    dv = (L[1:, :] != L[:-1, :]) & (L[1:, :] >= 0) & (L[:-1, :] >= 0)
-    ih = torch.nonzero(dh.reshape(-1)).squeeze(1)
-    iv = torch.nonzero(dv.reshape(-1)).squeeze(1)
-    pa0 = torch.cat([(ih // (W - 1)) * W + ih % (W - 1), iv])
-    pb0 = torch.cat([(ih // (W - 1)) * W + ih % (W - 1) + 1, iv + W])
+    pa0, pb0 = _gap_pairs(L, gap)
     Lf = L.reshape(-1)
     zf = Pf[2]
     la0, lb0 = Lf[pa0], Lf[pb0]
@@ -220,7 +254,12 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
         usig = noise(mu[:, 2]) * cos_incidence(nrm, mu)
         worse = torch.minimum(torch.maximum(rrms[E0], rrms[E1]), prm.k_rms * usig)
         plane_ok = rms <= torch.maximum(prm.k_rms * usig, prm.k_merge * worse)
-        normal_ok = normal_ok | ((rms <= prm.k_rms * usig) & ((rn[E0] * rn[E1]).sum(-1).abs() >= math.cos(prm.alpha_th)))
+        # or: not much worse than the worse part, and the parts offset by no more than k_px sigma
+        na, nb = m0[E0], m0[E1]
+        extra = ((na + nb) * lam[:, 0] - na * rlam[E0, 0] - nb * rlam[E1, 0]) / (na * nb / (na + nb).clamp_min(1e-12)).clamp_min(1e-12)
+        offset_ok = (extra <= (prm.k_px * usig) ** 2) & (rms <= prm.k_merge * torch.maximum(rrms[E0], rrms[E1]))
+        plane_ok = plane_ok | offset_ok
+        normal_ok = normal_ok | ((plane_ok) & ((rn[E0] * rn[E1]).sum(-1).abs() >= math.cos(prm.alpha_th)))
         ep = ep & plane_ok & normal_ok  # the cheap edge tests first: pixel pairs of candidates only
         if not bool(ep.any()):
             break
@@ -248,6 +287,12 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
             cworst = torch.zeros(nc, dtype=torch.float64, device=dev).scatter_reduce_(0, comp_t, rrms, "amax", include_self=True)
             csize = torch.bincount(comp_t, minlength=nc)
             cok = (csize > 1) & (clam[:, 0].sqrt() <= torch.maximum(prm.k_rms * csig, prm.k_merge * torch.minimum(cworst, prm.k_rms * csig)))
+            # the offset test of the pairs on the whole component (extra residual over its parts)
+            crss = torch.zeros(nc, dtype=torch.float64, device=dev).index_add_(0, comp_t, m0 * rlam[:, 0])
+            cmax = torch.zeros(nc, dtype=torch.float64, device=dev).scatter_reduce_(0, comp_t, m0, "amax", include_self=True)
+            neff = ((c0 - cmax) * cmax / c0.clamp_min(1e-12)).clamp_min(1e-12)
+            cok = cok | ((csize > 1) & ((c0 * clam[:, 0] - crss) / neff <= (prm.k_px * csig) ** 2)
+                         & (clam[:, 0].sqrt() <= prm.k_merge * cworst))
             if bool(cok.all() | (csize <= 1).all()) or attempt == 1:
                 break
             # chains that are not one plane as a whole: keep the good components, and in the others

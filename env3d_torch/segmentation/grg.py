@@ -370,42 +370,11 @@ def _fill(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump: T
     return Lf.view(H, W)
 
 
-def _refit_planes(Lf: Tensor, Pf: Tensor, models: _Models, take: Tensor, step: int = 3) -> None:
-    """Refit the plane models ``take (R,)`` bool from their current pixels (flat labels ``Lf``,
-    points ``Pf (3,N)``; a regular subsample, every ``step``-th pixel); moments by ``index_add``,
-    the model table is updated in place."""
-    R = len(models)
-    Ls = Lf[::step]
-    sel = torch.nonzero((Ls >= 0) & take[Ls.clamp_min(0)]).squeeze(1)
-    if sel.numel() == 0:
-        return
-    lab = Ls[sel]
-    p = Pf[:, ::step][:, sel].to(torch.float64)
-    dev = Lf.device
-    ones = torch.ones_like(p[0])
-    pp = torch.stack([ones, p[0], p[1], p[2], p[0] * p[0], p[0] * p[1], p[0] * p[2], p[1] * p[1], p[1] * p[2], p[2] * p[2]], 1)
-    q = torch.zeros(R, 10, dtype=torch.float64, device=dev).index_add_(0, lab, pp)
-    m0, m1 = q[:, 0], q[:, 1:4]
-    m2 = q[:, [4, 5, 6, 5, 7, 8, 6, 8, 9]].view(R, 3, 3)
-    ok = take & (m0 >= 3)
-    nrm, d, mu, lam = plane_from_moments(m0, m1, m2)
-    k = ok[:, None]
-    models.n = torch.where(k, nrm, models.n)
-    models.d = torch.where(ok, d, models.d)
-    models.o = torch.where(k, mu, models.o)
-    models.s = torch.where(ok, lam[:, 0].sqrt(), models.s)
-    # moments in pixel units again (the subsample counts every step-th pixel)
-    models.m0 = torch.where(ok, m0 * step, models.m0)
-    models.m1 = torch.where(k, m1 * step, models.m1)
-    models.m2 = torch.where(ok[:, None, None], m2 * step, models.m2)
-
-
 def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump: Tensor, prm: GRGParams,
              iters: int = 8) -> Tensor:
     """Boundary reclamation: iterative label propagation restricted by the point-to-plane distance.
 
-    The plane segments (at least ``s_min_plane`` pixels) are refitted from their final pixels; then,
-    ring by ring, every pixel next to a plane segment other than its own (free, of an "other" or a
+    Ring by ring, every pixel next to a plane segment other than its own (free, of an "other" or a
     too small segment, or of another plane) takes the depth-continuous 4-neighbour plane that it
     fits best in noise units, ``|n.p + d| / (k_px max(sigma cos, rms)) <= 1``, when that beats its
     own plane. Border bands left unlabelled or given to a neighbour go back to the face they lie on;
@@ -418,28 +387,29 @@ def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump
     dev = L.device
     Lf = L.reshape(-1).clone()
     Pf = P.reshape(3, -1)
+    Vf = V.reshape(-1)
     cnt = torch.bincount(Lf + 1, minlength=R + 1)[1:]
     take = (models.type == PLANE) & (cnt >= prm.s_min_plane)
     if not bool(take.any()):
         return L
-    _refit_planes(Lf, Pf, models, take)
     fixed = (models.type == CYL) | ((models.type == PLANE) & ~take & (cnt >= prm.s_min))
     dt = P.dtype
     # model table in the points' dtype (residuals of sub-mm size at 1 m are fine in float32)
     mn, md = models.n.to(dt), models.d.to(dt)
     ms = (prm.k_px * models.s).to(dt)
     tk = torch.cat([take, torch.zeros(1, dtype=torch.bool, device=dev)])  # index R = none
-    # first front: pixels with a 4-neighbour of another taking plane
-    Lt = torch.where(Lf >= 0, Lf, torch.full_like(Lf, R))
-    Lt = torch.where(tk[Lt], Lt, torch.full_like(Lt, -1)).view(H, W)
+    mv = torch.cat([~fixed, torch.ones(1, dtype=torch.bool, device=dev)])  # movable pixels' labels
+    # first front: of every 4-neighbour pair with different labels, the movable side when the other
+    # side is a taking plane (two full-image comparisons, the rest on the pairs)
     L2 = Lf.view(H, W)
-    front = torch.zeros(H, W, dtype=torch.bool, device=dev)
-    for a, b_, sa, sb in ((Lt[:, 1:], L2[:, :-1], (slice(None), slice(None, -1)), None),
-                          (Lt[:, :-1], L2[:, 1:], (slice(None), slice(1, None)), None),
-                          (Lt[1:, :], L2[:-1, :], (slice(None, -1), slice(None)), None),
-                          (Lt[:-1, :], L2[1:, :], (slice(1, None), slice(None)), None)):
-        front[sa] |= (a >= 0) & (a != b_)
-    cand = torch.nonzero(front.view(-1) & V.reshape(-1)).squeeze(1)
+    ih = torch.nonzero((L2[:, 1:] != L2[:, :-1]).reshape(-1)).squeeze(1)
+    iv = torch.nonzero((L2[1:, :] != L2[:-1, :]).reshape(-1)).squeeze(1)
+    a = torch.cat([(ih // (W - 1)) * W + ih % (W - 1), iv])
+    b = torch.cat([a[: ih.numel()] + 1, iv + W])
+    la = torch.where(Lf[a] >= 0, Lf[a], torch.full_like(a, R))
+    lb = torch.where(Lf[b] >= 0, Lf[b], torch.full_like(b, R))
+    cand = torch.unique(torch.cat([a[tk[lb] & mv[la]], b[tk[la] & mv[lb]]]))
+    cand = cand[Vf[cand]]
     N = H * W
     kp = prm.k_px
     for it in range(iters):
@@ -592,13 +562,13 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
         L = _fill(L, points[b].detach(), valid[b, 0], models, sigp, jump, prm)
         tick("fill")
         R = len(models)
-        # final refinement merge of touching plane segments (an id map, applied with the compaction)
-        mlut = merge_segments(L, models, points[b].detach(), sigp, jump, noise, prm, first_new=n_cells) if R else None
-        tick("merge_final")
-        if R and prm.reclaim_iters > 0:
-            L = torch.where(L >= 0, mlut[L.clamp_min(0)], L)
+        if R:
+            # boundary reclamation (refits the planes from their pixels), then the final refinement
+            # merge of touching plane segments on the refitted faces, all pairs, across 1-pixel gaps
             L = _reclaim(L, points[b].detach(), valid[b, 0], models, sigp, jump, prm, prm.reclaim_iters)
             tick("reclaim")
+            mlut = merge_segments(L, models, points[b].detach(), sigp, jump, noise, prm, first_new=0 if prm.reclaim_iters > 0 else n_cells)
+            tick("merge_final")
         # size filter and compaction
         if R:
             cnt0 = torch.bincount((L + 1).view(-1), minlength=R + 1)[1:]
