@@ -34,25 +34,41 @@ def _down2(depth: Tensor, jump_th: float) -> Tensor:
     return torch.where(mx - mean <= jump_th * mean, mean, torch.zeros_like(mean))
 
 
+def _block_sum(x: Tensor, k: int) -> Tensor:
+    """Sum of each ``k x k`` block of ``(B, C, H, W)`` (remainder rows / columns dropped, like
+    ``avg_pool2d``): ``2 (k - 1)`` in-place adds of strided slices (~2x faster than
+    ``avg_pool2d`` on one CPU thread; works for any dtype)."""
+    h, w = x.shape[-2] // k, x.shape[-1] // k
+    r = x[..., 0:h * k:k, : w * k] + x[..., 1:h * k:k, : w * k]
+    for i in range(2, k):
+        r += x[..., i:h * k:k, : w * k]
+    c = r[..., 0::k] + r[..., 1::k]
+    for j in range(2, k):
+        c += r[..., j::k]
+    return c
+
+
 def _block_mean(depth: Tensor, k: int, jump_th: float) -> Tensor:
-    """Validity-aware ``k x k`` block mean of ``(B,1,H,W)`` depth (0 = invalid): three ``k x k``
-    average poolings (depth, validity, depth^2; ~2 ms per 640x480 frame on one CPU thread, on par
-    with a strided-slice sum/max and ~3.5x faster than two validity-aware 2x2 means). A block
+    """Validity-aware ``k x k`` block mean of ``(B,1,H,W)`` depth (0 = invalid): block sums of
+    depth, validity (uint8) and depth^2 (~0.7 ms per 640x480 frame on one CPU thread). A block
     whose depth standard deviation exceeds ``jump_th / 2`` times its mean (a block split evenly
     across a depth step of ``jump_th * mean`` has exactly that spread) takes the depth of its pixel
     ``(1, 1)`` instead (a real measurement, no phantom point between two surfaces)."""
-    kk = (k, k)
-    s = F.avg_pool2d(depth, kk)
-    c = F.avg_pool2d(torch.sign(depth.detach()), kk)  # share of valid pixels (depth > 0; never < 0)
-    q = F.avg_pool2d(depth.detach() * depth.detach(), kk)
-    cc = c.clamp_min(1.0 / (kk[0] * kk[1]))
+    if k == 1:
+        return depth
+    n = float(k * k)
+    dd = depth.detach()
+    s = _block_sum(depth, k) / n
+    c = _block_sum(dd.bool().view(torch.uint8), k).to(depth.dtype) / n  # share of valid pixels (depth > 0; never < 0)
+    q = _block_sum(dd * dd, k) / n
+    cc = c.clamp_min(1.0 / n)
     mean = s / cc
     md = mean.detach()
     var = q / cc - md * md
     ok = (c > 0) & (var <= (0.5 * jump_th) ** 2 * md * md)
     # a block across a depth step (or a steep slope at low resolution) keeps one real sample
     # (pixel (1, 1) of the block, 0.5 px from its centre) instead of a phantom mean
-    return torch.where(ok, mean, depth[:, :, 1::k, 1::k][..., :mean.shape[-2], :mean.shape[-1]] if k > 1 else depth)
+    return torch.where(ok, mean, depth[:, :, 1::k, 1::k][..., :mean.shape[-2], :mean.shape[-1]])
 
 
 PYRAMID_FIRST = ("subsample", "mean", "block", "sub_mean")
