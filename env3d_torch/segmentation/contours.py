@@ -44,10 +44,11 @@ def mask_polygons(mask: np.ndarray, eps_px: float = 1.5, min_area_px: float = 4.
     output). Holes smaller than ``min_area_px`` (traced area, px^2) are dropped."""
     import cv2
 
-    m = np.ascontiguousarray(mask.astype(np.uint8))
-    # a 3x3 closing removes the one-pixel noise holes (and speeds up the contour bookkeeping)
-    m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
-    cs, hier = cv2.findContours(m, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
+    # a 3x3 closing removes the one-pixel noise holes (and speeds up the contour bookkeeping); the
+    # zero pad + zero border keep it from growing the region at the mask's edges
+    m = cv2.copyMakeBorder(np.ascontiguousarray(mask.astype(np.uint8)), 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+    m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    cs, hier = cv2.findContours(m, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE, offset=(-1, -1))
     if not cs:
         return None, []
     hier = hier[0]

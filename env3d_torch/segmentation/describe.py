@@ -199,11 +199,9 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
         if hulls:
             m = key2 == (k + 1)
             c0, r0, w, h = cv2_bbox(m)
-            crop = np.zeros((h + 2, w + 2), np.uint8)
-            crop[1:-1, 1:-1] = m[r0:r0 + h, c0:c0 + w]
-            poly, hls = mask_polygons(crop, eps_px, min_area_px=min_hole_px)
+            poly, hls = mask_polygons(m[r0:r0 + h, c0:c0 + w], eps_px, min_area_px=min_hole_px)
             if poly is not None:
-                off = np.array([c0 - 1, r0 - 1])
+                off = np.array([c0, r0])
                 polys[k] = [q + off for q in [poly] + hls]
         recs.append((k, b - a, cen, typ, params))
     # planes: one batched eigen-decomposition

@@ -1,0 +1,234 @@
+"""Segment description (issue #5, speed + Table 6.11 hull area): batched plane fits / contour lifting /
+colour histograms, hulls on pixel edges, polygon and footprint areas, the circle Gauss-Newton, the
+baselines' plane hull areas."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from env3d_torch import Frames, segment
+from env3d_torch.segmentation.contours import (footprint_area, hull_area, mask_polygons, offset_polygon,
+                                               polygon_area)
+from env3d_torch.segmentation.describe import describe_frame, dominant_color, dominant_colors, rgb_to_hsv
+from env3d_torch.segmentation.grg import FrameSeg
+from env3d_torch.segmentation.ransac import fit_plane_pca, ransac_circle, refine_circle
+
+FX, FY, CX, CY = 500.0, 480.0, 79.5, 59.5
+H, W = 120, 160
+
+
+def _K(dt=torch.float64):
+    return torch.tensor([[FX, 0, CX], [0, FY, CY], [0, 0, 1]], dtype=dt)
+
+
+def _plane_points(n, d, dt=torch.float64):
+    """Point image ``(3,H,W)`` of the plane ``n . x + d = 0``."""
+    v, u = torch.meshgrid(torch.arange(H, dtype=dt), torch.arange(W, dtype=dt), indexing="ij")
+    r = torch.stack([(u - CX) / FX, (v - CY) / FY, torch.ones_like(u)])
+    n = torch.as_tensor(n, dtype=dt)
+    t = -d / (n[:, None, None] * r).sum(0)
+    return r * t, t
+
+
+def _frameseg(labels, types, n=None, d=None):
+    S = len(types)
+    e = torch.zeros(S, dtype=torch.float64)
+    n = torch.zeros(S, 3, dtype=torch.float64) if n is None else n
+    fs = FrameSeg(labels, torch.tensor(types, dtype=torch.long), n, e if d is None else d, torch.zeros(S, 3, dtype=torch.float64),
+                  e.clone(), {})
+    fs.rms = e.clone()
+    return fs
+
+
+# ----------------------------------------------------------------------------------- areas
+def test_footprint_area_fronto_parallel_rectangle_exact():
+    z = torch.full((H, W), 2.0, dtype=torch.float64)
+    m = torch.zeros(H, W, dtype=torch.bool)
+    m[20:70, 30:130] = True  # 100 x 50 px at 2 m
+    nrm = torch.zeros(3, H, W, dtype=torch.float64)
+    nrm[2] = -1
+    a = footprint_area(z, _K(), nrm, m)
+    exact = (100 * 2.0 / FX) * (50 * 2.0 / FY)
+    assert float(a) == pytest.approx(exact, rel=1e-12)
+    assert float(footprint_area(z, _K(), nrm, torch.zeros_like(m))) == 0.0
+
+
+def test_footprint_area_tilted_plane_matches_lifted_pixel_edges():
+    n = torch.tensor([0.3, -0.2, -1.0], dtype=torch.float64)
+    n = n / n.norm()
+    P, z = _plane_points(n, 1.5)
+    nrm = n[:, None, None].expand(3, H, W)
+    m = torch.zeros(H, W, dtype=torch.bool)
+    m[30:90, 40:120] = True
+    a = float(footprint_area(z, _K(), nrm, m))
+    # exact: the pixel-edge rectangle (u 39.5..119.5, v 29.5..89.5) lifted onto the plane
+    uv = np.array([[39.5, 29.5], [119.5, 29.5], [119.5, 89.5], [39.5, 89.5]])
+    from env3d_torch.segmentation.contours import lift_plane
+
+    exact = float(polygon_area(lift_plane(uv, _K(), n, torch.tensor(1.5, dtype=torch.float64))))
+    assert a == pytest.approx(exact, rel=1e-4)
+
+
+def test_polygon_area_3d_and_2d_and_gradcheck():
+    sq = torch.tensor([[0, 0], [2, 0], [2, 1], [0, 1]], dtype=torch.float64)
+    assert float(polygon_area(sq)) == pytest.approx(2.0)
+    R = torch.linalg.qr(torch.randn(3, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0)))[0]
+    p3 = torch.cat([sq, torch.zeros(4, 1, dtype=torch.float64)], 1) @ R.T + torch.tensor([0.3, -1.0, 2.0], dtype=torch.float64)
+    assert float(polygon_area(p3)) == pytest.approx(2.0, rel=1e-12)
+    hole = 0.25 * sq + 0.5
+    assert float(hull_area(p3, [torch.cat([hole, torch.zeros(4, 1, dtype=torch.float64)], 1) @ R.T])) == pytest.approx(2.0 - 0.125)
+    assert hull_area(None) == 0.0 and float(polygon_area(sq[:2])) == 0.0
+    assert torch.autograd.gradcheck(polygon_area, (p3.clone().requires_grad_(True),))
+
+
+def test_mask_polygons_on_pixel_edges():
+    m = np.zeros((60, 80), np.uint8)
+    m[10:40, 20:70] = 1  # 50 x 30 px
+    m[20:26, 30:42] = 0  # a 12 x 6 hole
+    p, holes = mask_polygons(m)
+    assert float(polygon_area(torch.tensor(p))) == pytest.approx(1500.0)
+    assert p[:, 0].min() == 19.5 and p[:, 0].max() == 69.5 and p[:, 1].min() == 9.5 and p[:, 1].max() == 39.5
+    assert len(holes) == 1  # 72 px: within the Douglas-Peucker tolerance (perimeter x eps / 2) ...
+    assert 72.0 - 36 * 1.5 / 2 <= float(polygon_area(torch.tensor(holes[0]))) <= 72.0
+    _, holes = mask_polygons(m, eps_px=0.4)  # ... and on its pixel edges up to the 4 corners the trace cuts
+    assert 69.0 <= float(polygon_area(torch.tensor(holes[0]))) <= 72.0
+    p0, _ = mask_polygons(m, edge_px=0)  # the traced pixel centres: half a pixel short all round
+    assert float(polygon_area(torch.tensor(p0.astype(np.float64)))) == pytest.approx(49 * 29)
+    assert offset_polygon(np.array([[0, 0], [1, 0], [1, 1], [0, 1]]), -1.0) is None
+
+
+def test_describe_frame_hull_area_exact_fronto_parallel_rectangle():
+    """A fronto-parallel 100 x 50 px rectangle at 2 m: the lifted hull encloses exactly its area."""
+    P, z = _plane_points([0, 0, -1.0], 2.0)
+    L = torch.full((H, W), -1, dtype=torch.long)
+    L[20:70, 30:130] = 0
+    fs = _frameseg(L, [0])
+    s = describe_frame(fs, P, _K())[0]
+    exact = (100 * 2.0 / FX) * (50 * 2.0 / FY)
+    assert float(hull_area(s.hull, s.holes)) == pytest.approx(exact, rel=1e-9)
+    assert torch.allclose(s.params["normal"], torch.tensor([0, 0, -1.0], dtype=torch.float64), atol=1e-9)
+    assert float(s.params["d"]) == pytest.approx(2.0) and s.n_pixels == 5000
+
+
+def test_segment_hull_area_of_a_board():
+    """End to end: a 0.4 x 0.3 m board 1 m in front of a wall; the GRG hull area within 2 %."""
+    from env3d_torch.segmentation.contours import hull_area as ha
+
+    z = torch.full((H, W), 3.0, dtype=torch.float64)
+    z[30:90, 40:120] = 1.0  # 80 x 60 px at 1 m
+    fr = Frames.from_depth(z[None].float(), _K(torch.float32)[None])
+    res = segment(fr)[0]
+    sid = int(torch.mode(res.labels[30:90, 40:120].reshape(-1)).values)
+    s = res.by_id(sid)
+    exact = (80 / FX) * (60 / FY)
+    assert int(s.cls) == 0 and float(ha(s.hull, s.holes)) == pytest.approx(exact, rel=0.02)
+
+
+# ------------------------------------------------------------------------------ description
+def test_describe_frame_planes_match_single_fits_and_keep_gradients():
+    n1 = torch.tensor([0.2, -0.1, -1.0], dtype=torch.float64)
+    n1 = n1 / n1.norm()
+    P1, _ = _plane_points(n1, 1.2)
+    P2, _ = _plane_points([0.0, 0.0, -1.0], 2.5)
+    P = torch.where(torch.arange(W)[None, None] < 80, P1, P2).clone().requires_grad_(True)
+    L = torch.where(torch.arange(W)[None] < 80, 0, 1).expand(H, W).clone()
+    L[:5] = -1
+    L[:, 100:104] = 2  # a label of type "other"
+    fs = _frameseg(L, [0, 0, 5])
+    segs = describe_frame(fs, P, _K(), hulls=False)
+    assert [s.id for s in segs] == [0, 1, 2] and [s.n_pixels for s in segs] == [int((L == k).sum()) for k in range(3)]
+    for s, (nn, d) in zip(segs[:2], ((n1, 1.2), (torch.tensor([0, 0, -1.0], dtype=torch.float64), 2.5))):
+        assert torch.allclose(s.params["normal"], nn, atol=1e-9) and float(s.params["d"].detach()) == pytest.approx(d, abs=1e-9)
+        pts = P.detach().reshape(3, -1)[:, (L == s.id).reshape(-1)].T
+        n_ref, d_ref, c_ref, _ = fit_plane_pca(pts)
+        assert torch.allclose(s.params["normal"], n_ref, atol=1e-9) and torch.allclose(s.centroid, c_ref, atol=1e-12)
+    assert segs[2].params == {} and segs[2].hull is None
+    loss = sum(s.params["d"] + s.centroid.sum() for s in segs[:2])
+    loss.backward()
+    assert P.grad is not None and torch.isfinite(P.grad).all() and float(P.grad.abs().sum()) > 0
+
+
+def test_describe_frame_empty_and_empty_labels():
+    L = torch.full((H, W), -1, dtype=torch.long)
+    P, _ = _plane_points([0, 0, -1.0], 2.0)
+    assert describe_frame(_frameseg(L, []), P, _K()) == []
+    L[10:20, 10:20] = 1  # label 0 has no pixels: skipped
+    segs = describe_frame(_frameseg(L, [0, 0]), P, _K(), color=torch.rand(3, H, W, dtype=torch.float64))
+    assert [s.id for s in segs] == [1] and segs[0].color.shape == (3,)
+
+
+# ----------------------------------------------------------------------------------- colour
+def test_rgb_to_hsv_opencv_matches_torch_formula():
+    g = torch.Generator().manual_seed(1)
+    rgb = torch.rand(3, 20, 30, generator=g)
+    h1, s1, v1 = rgb_to_hsv(rgb)  # OpenCV path (CPU image)
+    h2, s2, v2 = rgb_to_hsv(rgb.reshape(3, -1))  # torch formula
+    assert torch.allclose(h1.reshape(-1), h2, atol=1e-5) and torch.allclose(s1.reshape(-1), s2, atol=1e-5)
+    assert torch.allclose(v1.reshape(-1), v2)
+
+
+def test_dominant_colors_batched_equals_one_by_one_and_image_path():
+    g = torch.Generator().manual_seed(2)
+    base = torch.tensor([[0.8, 0.1, 0.1], [0.1, 0.7, 0.2], [0.2, 0.3, 0.9]])
+    L = torch.randint(-1, 3, (H, W), generator=g)
+    col = (base[L.clamp_min(0)].permute(2, 0, 1) + 0.05 * torch.rand(3, H, W, generator=g)).clamp(0, 1)
+    flat = L.reshape(-1)
+    rgb = col.reshape(3, -1)
+    sel = flat >= 0
+    batched = dominant_colors(rgb[:, sel], flat[sel], 3)
+    for k in range(3):
+        one = dominant_color(rgb[:, flat == k].T)
+        assert torch.allclose(batched[k], one, atol=1e-5)
+        assert float((batched[k] - base[k]).abs().max()) < 0.15  # hue bin centre, mean S and V
+    fs = _frameseg(L, [5, 5, 5])
+    P, _ = _plane_points([0, 0, -1.0], 2.0, torch.float32)
+    segs = describe_frame(fs, P, _K(torch.float32), color=col, hulls=False)
+    for s in segs:
+        assert torch.allclose(s.color, batched[s.id], atol=1e-5)
+
+
+# ----------------------------------------------------------------------------------- circle
+def test_refine_circle_early_stop_same_fit_and_gradcheck():
+    g = torch.Generator().manual_seed(0)
+    t = torch.rand(300, generator=g, dtype=torch.float64) * 3
+    xy = torch.stack([0.2 + 0.05 * t.cos(), -0.3 + 0.05 * t.sin()], 1) + 1e-3 * torch.randn(300, 2, generator=g, dtype=torch.float64)
+    c0, r0 = torch.tensor([0.21, -0.29], dtype=torch.float64), torch.tensor(0.045, dtype=torch.float64)
+    ca, ra = refine_circle(xy, c0, r0, iters=8)
+    cb, rb = refine_circle(xy, c0, r0, iters=8, step_tol=1e-9)
+    assert torch.allclose(ca, cb, atol=1e-9) and abs(float(ra - rb)) < 1e-9
+    assert torch.autograd.gradcheck(lambda p: torch.cat(refine_circle(p, c0, r0, iters=3, step_tol=1e-12)[:1] +
+                                                        (refine_circle(p, c0, r0, iters=3)[1][None],)),
+                                    (xy[:20].clone().requires_grad_(True),))
+    c, r, inl = ransac_circle(xy, 3e-3, generator=torch.Generator().manual_seed(0))
+    assert abs(float(r) - 0.05) < 1e-3 and float((c - torch.tensor([0.2, -0.3], dtype=torch.float64)).norm()) < 1e-3
+    assert int(inl.sum()) > 280
+
+
+# -------------------------------------------------------------------------------- baselines
+def test_baseline_hull_areas_on_a_plane():
+    pytest.importorskip("open3d")
+    from env3d_torch.segmentation.baselines import (alpha_shape_area, convex_hull_area, ers_segment,
+                                                     o3d_plane_loop, o3d_planar_patches)
+
+    xy = np.stack(np.meshgrid(np.linspace(0, 0.4, 41), np.linspace(0, 0.3, 31)), -1).reshape(-1, 2)
+    pts = np.c_[xy, np.full(len(xy), 1.0)]
+    n = np.array([0, 0, -1.0])
+    assert convex_hull_area(pts, n) == pytest.approx(0.12)
+    assert alpha_shape_area(pts, n, 0.05) == pytest.approx(0.12, rel=1e-6)
+    keep = ~((xy[:, 0] > 0.1) & (xy[:, 0] < 0.3) & (xy[:, 1] > 0.1) & (xy[:, 1] < 0.2))  # a 0.2 x 0.1 hole
+    assert alpha_shape_area(pts[keep], n, 0.02) == pytest.approx(0.12 - 0.21 * 0.11, rel=0.05)
+    assert convex_hull_area(pts[:2], n) == 0.0 and alpha_shape_area(pts[:2], n) == 0.0
+    P, _ = _plane_points([0, 0, -1.0], 2.0)
+    P = P.permute(1, 2, 0).numpy() + np.random.default_rng(0).normal(0, 0.002, (H, W, 3))  # (patches need noise)
+    V = np.ones((H, W), bool)
+    exact = (W * 2.0 / FX) * (H * 2.0 / FY)
+    for f, tol in ((o3d_plane_loop, 0.05), (ers_segment, 0.15), (o3d_planar_patches, 0.1)):
+        lab, planes = f(P, V, return_planes=True)
+        assert lab.shape == (H, W) and len(planes) >= 1
+        k = np.bincount(lab[lab >= 0]).argmax()
+        assert planes[k]["normal"][2] < -0.999 and planes[k]["d"] == pytest.approx(2.0, abs=0.01)  # towards the camera
+        assert planes[k]["area"] == pytest.approx(exact, rel=tol)
+        assert isinstance(f(P, V), np.ndarray)
