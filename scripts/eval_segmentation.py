@@ -3,6 +3,8 @@
 * synthetic labelled presets (kitchen/table/office/cupboard x near/far, structured-light noise):
   Hoover correct / over / under at T=0.8 (6.7), class micro/macro R, P, F on correctly segmented
   regions (6.9), planes found %, normal error mean/median vs. the Open3D baselines (6.11), times (6.12);
+  hull area error of Table 6.11 (:func:`hull_area_errors`) for GRG, ERS, the Open3D segment_plane
+  loop and detect_planar_patches;
 * ABW images 0-14 (SegComp): Hoover at T=0.8 and the sweep 0.51-0.95 beside published results.
 
 Prints tables and writes benchmarks/results/eval_segmentation.json.
@@ -42,7 +44,7 @@ def synthetic(H, W, seeds=(0,)):
     import env3d_torch
     from env3d_torch.data.synthetic import make_preset, render, structured_light_noise, gt_segments, PRESETS
     from env3d_torch.eval import hoover_compare
-    from env3d_torch.segmentation.baselines import o3d_plane_loop, ers_segment
+    from env3d_torch.segmentation.baselines import o3d_plane_loop, ers_segment, o3d_planar_patches
 
     rows = []
     conf = np.zeros((3, 3), np.int64)  # true (plane, cylinder, other) x predicted
@@ -82,19 +84,24 @@ def synthetic(H, W, seeds=(0,)):
                 P = (env3d_torch.unproject(fr) * fr.valid)[0].permute(1, 2, 0).numpy()
                 V = fr.valid[0, 0].numpy()
                 base = {}
-                for bname, f in (("open3d_plane_loop", o3d_plane_loop), ("ers", ers_segment)):
+                gt_area = _gt_areas(r, planes)
+                area = {"grg": hull_area_errors(gt_area, {g: _grg_area(res.by_id(s)) for g, s in pairs.items()
+                                                          if g in gt_area and int(res.by_id(s).cls) == 0})}
+                for bname, f in (("open3d_plane_loop", o3d_plane_loop), ("ers", ers_segment),
+                                 ("open3d_planar_patches", o3d_planar_patches)):
                     t0 = time.perf_counter()
-                    Lb = f(P, V)
+                    Lb, pl_b = f(P, V, return_planes=True)
                     tb = time.perf_counter() - t0
                     pb = dict(_match(inst, Lb, T=0.5))
                     base[bname] = {"planes_found": sum(g.id in pb for g in planes) / max(len(planes), 1), "time_s": tb}
+                    area[bname] = hull_area_errors(gt_area, {g: pl_b[s]["area"] for g, s in pb.items() if g in gt_area and s < len(pl_b)})
                 rows.append({"scene": f"{name} {view}", "gt_regions": c["gt_regions"], "correct": c["correct"], "over": c["over"],
                              "under": c["under"], "R": c["correct"] / max(c["gt_regions"], 1),
                              "planes_found": found / max(len(planes), 1),
                              "normal_err_mean": float(np.mean(errs)) if errs else None,
                              "normal_err_median": float(np.median(errs)) if errs else None,
                              "cyl_radius_err_mm": _cyl_err(res, gts, inst, L),
-                             "t_grg_s": t_grg, "t_planes_s": t_pl, "baselines": base})
+                             "t_grg_s": t_grg, "t_planes_s": t_pl, "baselines": base, "hull_area": area})
     R = np.diag(conf) / np.maximum(conf.sum(1), 1)
     Pm = np.diag(conf) / np.maximum(conf.sum(0), 1)
     present = conf.sum(1) > 0
@@ -102,6 +109,33 @@ def synthetic(H, W, seeds=(0,)):
     cls = {"confusion (true P,C,O x pred)": conf.tolist(), "R_mic": float(np.trace(conf) / max(conf.sum(), 1)),
            "R_mac": Rmac, "P_mac": Pmac, "F_mac": 2 * Pmac * Rmac / max(Pmac + Rmac, 1e-12)}
     return rows, cls
+
+
+def _gt_areas(r, planes) -> dict:
+    """Exact visible area (m^2) of every GT plane region: the sum of its pixel footprints
+    ``z^2 / (fx fy) / |n . r|`` (ray ``r`` with z-component 1) from the clean rendered depth and the
+    exact normals (:func:`env3d_torch.segmentation.contours.footprint_area`)."""
+    from env3d_torch.segmentation.contours import footprint_area
+
+    z, K, n, inst = r.depth[0, 0].double(), r.K[0].double(), r.normals[0].double(), r.instance[0]
+    return {g.id: float(footprint_area(z, K, n, inst == g.id)) for g in planes}
+
+
+def _grg_area(sg) -> float:
+    from env3d_torch.segmentation.contours import hull_area
+
+    return float(hull_area(sg.hull, sg.holes))
+
+
+def hull_area_errors(gt_area: dict, found: dict) -> dict:
+    """Table 6.11's hull area error over the correctly found planes (``found``: GT id -> the method's
+    hull area, m^2): relative error ``|A - A_gt| / A_gt`` (mean, median), absolute ``|A - A_gt|``
+    (mean, m^2, as the source reports it), signed relative mean (bias) and the number of planes."""
+    rel = [abs(a - gt_area[g]) / gt_area[g] for g, a in found.items() if gt_area[g] > 0]
+    sgn = [(a - gt_area[g]) / gt_area[g] for g, a in found.items() if gt_area[g] > 0]
+    ab = [abs(a - gt_area[g]) for g, a in found.items()]
+    return {"n": len(rel), "rel_mean": float(np.mean(rel)) if rel else None, "rel_median": float(np.median(rel)) if rel else None,
+            "rel_bias": float(np.mean(sgn)) if sgn else None, "abs_mean_m2": float(np.mean(ab)) if ab else None}
 
 
 def _cyl_err(res, gts, inst, L):
@@ -208,6 +242,18 @@ def cylinder_robustness(seeds=range(10), noise=1.5):
     return rows
 
 
+def _area_summary(rows, meths) -> dict:
+    """Plane-count weighted means over the scenes of the per-scene hull area errors."""
+    out = {}
+    for m_ in meths:
+        cs = [r["hull_area"][m_] for r in rows if r["hull_area"][m_]["n"]]
+        n = sum(c["n"] for c in cs)
+        w = lambda k: float(sum(c[k] * c["n"] for c in cs) / n) if n else None  # noqa: E731
+        out[m_] = {"n": n, "rel_mean": w("rel_mean"), "rel_bias": w("rel_bias"), "abs_mean_m2": w("abs_mean_m2"),
+                   "rel_median_of_scenes": float(np.median([c["rel_median"] for c in cs])) if cs else None}
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--H", type=int, default=480)
@@ -216,6 +262,7 @@ def main():
     ap.add_argument("--no-abw", action="store_true")
     ap.add_argument("--overlays-only", action="store_true")
     ap.add_argument("--no-cylinders", action="store_true")
+    ap.add_argument("--no-overlays", action="store_true")
     ap.add_argument("--out", default=str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "eval_segmentation.json"))
     A = ap.parse_args()
     import env3d_torch
@@ -238,6 +285,17 @@ def main():
                   f"{r['baselines']['open3d_plane_loop']['planes_found']:6.1%} {r['baselines']['ers']['planes_found']:6.1%} "
                   f"{r['t_grg_s']:6.2f} {r['t_planes_s']:6.2f}")
         print("classification:", json.dumps(cls))
+        print("hull area error (Table 6.11; correctly found planes, relative mean / median, abs mean m^2):")
+        meths = ("grg", "ers", "open3d_plane_loop", "open3d_planar_patches")
+        print(f"{'scene':16s} " + " ".join(f"{m_[:22]:>26s}" for m_ in meths))
+        for r in rows:
+            def cell(a):
+                if not a or a["n"] == 0:
+                    return f"{'-':>26s}"
+                return f"{a['rel_mean']:7.1%} {a['rel_median']:6.1%} {a['abs_mean_m2']:6.3f} n{a['n']:<2d}"
+            print(f"{r['scene']:16s} " + " ".join(f"{cell(r['hull_area'][m_]):>26s}" for m_ in meths))
+        out["hull_area_summary"] = _area_summary(rows, meths)
+        print("all scenes:", json.dumps(out["hull_area_summary"]))
     if not A.no_abw:
         root = env3d_torch.data_root() / "abw"
         if (root / "abw.test.0.range").exists():
@@ -258,7 +316,8 @@ def main():
             for r in cr:
                 e_ = "-" if r["r_err_mm"] is None else f"{r['r_err_mm']:.1f}"
                 print(f"  seed {r['seed']}: r {r['r']*100:.1f} cm at z {r['z']:.2f} m -> {r['cls']}, cover {r['cover']:.0%}, radius err {e_} mm")
-    out["overlays"] = overlays(img_dir)
+    if not A.no_overlays:
+        out["overlays"] = overlays(img_dir)
     pathlib.Path(A.out).parent.mkdir(parents=True, exist_ok=True)
     pathlib.Path(A.out).write_text(json.dumps(out, indent=1, default=float))
 
