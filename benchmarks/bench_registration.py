@@ -5,12 +5,14 @@ Usage (from the repo root):
     .venv/bin/python benchmarks/bench_registration.py [--reps 5] [--pairs 16]
 Uses TUM fr1_rpy frames when the data is present, else a synthetic kitchen sequence.
 Prints a table and writes benchmarks/results/registration.json.
-Timings: median of --reps runs; the shared 2-core CPU makes them noisy (2-4x pessimistic).
+Timings: median of --reps runs, wall clock and process CPU time (``time.process_time``; the
+shared 2-core CPU makes wall times noisy, 2-4x pessimistic; CPU time is less affected).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import resource
 import sys
@@ -44,14 +46,16 @@ def load(n: int):
     return fr.depth[:, 0].numpy(), fr.K[0].numpy(), "synthetic kitchen pan_tilt"
 
 
-def median_ms(f, reps: int, per: int) -> float:
+def median_ms(f, reps: int, per: int) -> tuple[float, float]:
+    """(wall, CPU) milliseconds per item: medians over ``reps`` runs of ``f`` (after one warm-up)."""
     f()
-    ts = []
+    ts, cs = [], []
     for _ in range(reps):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         f()
         ts.append(time.perf_counter() - t)
-    return float(np.median(ts) * 1e3 / per)
+        cs.append(time.process_time() - c)
+    return float(np.median(ts) * 1e3 / per), float(np.median(cs) * 1e3 / per)
 
 
 def peak_mb(f) -> float:
@@ -86,7 +90,10 @@ def main() -> None:
     args = ap.parse_args()
     Z, K, src = load(args.pairs)
     rows = []
-    methods = {"icp": dict(method="icp"), "frir": dict(method="frir"),
+    methods = {"icp (default)": dict(method="icp"),
+               "icp subsample (icp_subsample.yaml)": dict(method="icp", pyramid_first="subsample", curv_th=None,
+                                                           iterations=(3, 4, 6), degenerate_th=1e-3),
+               "frir": dict(method="frir"),
                "frir (bounds 0.5 m/s, 1.5 rad/s)": dict(method="frir", v_max_t=0.5, v_max_r=1.5),
                "frir+icp": dict(method="frir+icp", frir=dict(v_max_t=0.5, v_max_r=1.5))}
     for bs in (1, 4, 8, 16):
@@ -100,14 +107,15 @@ def main() -> None:
                     b = Frames.from_depth(Z[s + 1:e + 1], np.repeat(K[None], e - s, 0))
                     register(a, b, **kw)
 
-            ms = median_ms(run, args.reps, args.pairs)
+            ms, cpu = median_ms(run, args.reps, args.pairs)
             a = Frames.from_depth(Z[:bs], np.repeat(K[None], bs, 0))
             b = Frames.from_depth(Z[1:bs + 1], np.repeat(K[None], bs, 0))
-            ms_reg = median_ms(lambda: register(a, b, **kw), args.reps, bs)
+            ms_reg, cpu_reg = median_ms(lambda: register(a, b, **kw), args.reps, bs)
             rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
             tp = torch_peak_mb(lambda: register(a, b, **kw))
             rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
             rows.append(dict(method=name, batch=bs, ms_per_pair_incl_frames=ms, ms_per_pair_register=ms_reg,
+                             cpu_ms_per_pair_incl_frames=cpu, cpu_ms_per_pair_register=cpu_reg,
                              torch_peak_MB_per_batch=tp, torch_peak_MB_per_pair=tp / bs, maxrss_growth_MB=(rss1 - rss0) / 1024))
     # Open3D in the same run (the check's preprocessing: 1 cm voxels, hybrid normals, 40 iterations)
     import open3d as o3d
@@ -130,23 +138,27 @@ def main() -> None:
             for k in range(args.o3d_pairs):
                 fn(cloud(Z[k + 1]), cloud(Z[k]))
 
-        ms = median_ms(run_o3d, max(1, args.reps // 2), args.o3d_pairs)
+        ms, cpu = median_ms(run_o3d, max(1, args.reps // 2), args.o3d_pairs)
         rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         pk = peak_mb(lambda: fn(cloud(Z[1]), cloud(Z[0])))
         rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         rows.append(dict(method=name, batch=1, ms_per_pair_incl_frames=ms, ms_per_pair_register=ms,
+                         cpu_ms_per_pair_incl_frames=cpu, cpu_ms_per_pair_register=cpu,
                          torch_peak_MB_per_batch=float("nan"), torch_peak_MB_per_pair=float("nan"),
                          tracemalloc_peak_MB=pk, maxrss_growth_MB=(rss1 - rss0) / 1024))
-    print(f"\n## registration, 640x480 pairs ({src}), median of {args.reps} runs, torch threads during register: 1")
-    print("| method | batch | ms/pair (incl. Frames.from_depth) | ms/pair (register only) | peak torch MB / pair |")
-    print("|---|---|---|---|---|")
+    load = os.getloadavg()
+    print(f"\n## registration, 640x480 pairs ({src}), median of {args.reps} runs, torch threads during register: 1, load average {load[0]:.1f}")
+    print("| method | batch | wall ms/pair (incl. Frames.from_depth) | wall ms/pair (register only) | "
+          "CPU ms/pair (incl.) | CPU ms/pair (register only) | peak torch MB / pair |")
+    print("|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['method']} | {r['batch']} | {r['ms_per_pair_incl_frames']:.1f} | {r['ms_per_pair_register']:.1f} | "
-              f"{r['torch_peak_MB_per_pair']:.1f} |")
+              f"{r['cpu_ms_per_pair_incl_frames']:.1f} | {r['cpu_ms_per_pair_register']:.1f} | {r['torch_peak_MB_per_pair']:.1f} |")
+    print("(Open3D: CPU time is summed over its OpenMP threads; ours: register runs on 1 torch thread)")
     p = ROOT / "benchmarks" / "results" / "registration.json"
     p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(json.dumps({"source": src, "reps": args.reps, "pairs": args.pairs, "rows": rows,
-                             "note": "shared 2-core CPU, ~7 other engineers: timings noisy (2-4x pessimistic)"}, indent=1))
+    p.write_text(json.dumps({"source": src, "reps": args.reps, "pairs": args.pairs, "rows": rows, "loadavg": load,
+                             "note": "shared 2-core CPU, other engineers running: wall timings noisy (2-4x pessimistic); cpu_* = process CPU time"}, indent=1))
     print(f"wrote {p}")
 
 

@@ -97,6 +97,7 @@ METHODS = {
     "frir (source defaults)": dict(method="frir"),
     "frir (bounds 0.5 m/s, 1.5 rad/s)": dict(method="frir", v_max_t=0.5, v_max_r=1.5),
     "frir+icp": dict(method="frir+icp", frir=dict(v_max_t=0.5, v_max_r=1.5)),
+    "frir+icp (source bounds)": dict(method="frir+icp"),
     "icp fine (320x240 target, 4 levels)": dict(method="icp", **ICP_FINE),
     "frir+icp fine": dict(method="frir+icp", frir=dict(v_max_t=0.5, v_max_r=1.5), icp=ICP_FINE),
 }

@@ -203,6 +203,22 @@ def test_batch_equals_one_by_one(method):
         assert rb.n_corr[k] == r1.n_corr[0] and rb.degenerate[k] == r1.degenerate[0]
 
 
+def test_default_icp_batch_equals_one_by_one_block_level():
+    """The default (block-mean finest level, here 160x120 from 320x240) over a consecutive batch
+    (block level made once per frame) and a shuffled one equals pair-by-pair registration."""
+    fr, _ = _sequence(4, H=240, W=320, f=260.0)
+    a = Frames.from_depth(fr.depth[:-1], fr.K[:-1])
+    b = Frames.from_depth(fr.depth[1:], fr.K[1:])
+    rb = register(a, b)
+    perm = torch.tensor([1, 2, 0])
+    rp = register(Frames.from_depth(a.depth[perm], a.K[perm]), Frames.from_depth(b.depth[perm], b.K[perm]))
+    for k in range(3):
+        r1 = register(Frames.from_depth(a.depth[k:k + 1], a.K[k:k + 1]), Frames.from_depth(b.depth[k:k + 1], b.K[k:k + 1]))
+        assert torch.allclose(rb.T_ab[k], r1.T_ab[0], atol=1e-5)
+        assert torch.allclose(rp.T_ab[(perm == k).nonzero()[0, 0]], r1.T_ab[0], atol=1e-5)
+        assert rb.n_corr[k] == r1.n_corr[0] and not rb.degenerate[k]
+
+
 @pytest.mark.parametrize("method", ["icp", "frir", "frir+icp"])
 def test_standstill_is_identity(method):
     fa, _ = pair(pose())
@@ -337,6 +353,20 @@ def test_information_points():
     assert torch.all(pa[ia < 0] == 0)
     e0 = information_points(fa.depth, fa.depth, fa.K)[0]
     assert (e0 >= 0).sum() == 0  # standstill: empty differential image
+
+
+def test_edge_weight_box_count_exact():
+    """(6.11) edge weights are exact integer window counts (zeros outside the image), also at the
+    w_max = 17 boundary where a float box filter can round 17 down."""
+    from env3d_torch.registration.frir import _box_count
+
+    g = torch.Generator().manual_seed(0)
+    m = torch.rand(2, 13, 17, generator=g) < 0.6
+    for r in (1, 2, 3):
+        k = 2 * r + 1
+        pad = torch.nn.functional.pad(m.to(torch.int64), (r, r, r, r))
+        ref = sum(pad[:, i:i + 13, j:j + 17] for i in range(k) for j in range(k))
+        assert torch.equal(_box_count(m, r).to(torch.int64), ref)
 
 
 def test_frir_reduces_error_on_box_room():
