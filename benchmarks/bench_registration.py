@@ -146,8 +146,8 @@ def main() -> None:
                          cpu_ms_per_pair_incl_frames=cpu, cpu_ms_per_pair_register=cpu,
                          torch_peak_MB_per_batch=float("nan"), torch_peak_MB_per_pair=float("nan"),
                          tracemalloc_peak_MB=pk, maxrss_growth_MB=(rss1 - rss0) / 1024))
-    load = os.getloadavg()
-    print(f"\n## registration, 640x480 pairs ({src}), median of {args.reps} runs, torch threads during register: 1, load average {load[0]:.1f}")
+    loadavg = os.getloadavg()
+    print(f"\n## registration, 640x480 pairs ({src}), median of {args.reps} runs, torch threads during register: 1, load average {loadavg[0]:.1f}")
     print("| method | batch | wall ms/pair (incl. Frames.from_depth) | wall ms/pair (register only) | "
           "CPU ms/pair (incl.) | CPU ms/pair (register only) | peak torch MB / pair |")
     print("|---|---|---|---|---|---|---|")
@@ -157,7 +157,7 @@ def main() -> None:
     print("(Open3D: CPU time is summed over its OpenMP threads; ours: register runs on 1 torch thread)")
     p = ROOT / "benchmarks" / "results" / "registration.json"
     p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(json.dumps({"source": src, "reps": args.reps, "pairs": args.pairs, "rows": rows, "loadavg": load,
+    p.write_text(json.dumps({"source": src, "reps": args.reps, "pairs": args.pairs, "rows": rows, "loadavg": loadavg,
                              "note": "shared 2-core CPU, other engineers running: wall timings noisy (2-4x pessimistic); cpu_* = process CPU time"}, indent=1))
     print(f"wrote {p}")
 
