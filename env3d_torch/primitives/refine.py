@@ -43,7 +43,7 @@ from ..frames import Frames
 from ..types import SegmentationResult, Segment, SurfaceClass
 from .._checks import check_int, check_positive
 from .cylinder import angular_coverage, cylinder_residuals, fit_circle
-from .losses import KINECT_SIGMA, mad_scale, masked_mean, robust_rho, robust_weight
+from .losses import HUBER_K, KINECT_SIGMA, mad_scale, masked_mean, robust_rho, robust_weight
 from .plane import fit_plane, plane_residuals, tangent_basis, weighted_mean, weighted_scatter
 
 __all__ = ["refine_primitives", "gather_segment_points", "refine_planes", "refine_cylinders", "primitive_residuals"]
@@ -107,55 +107,66 @@ def _fetch_points(flat: Tensor, pix: Tensor) -> Tensor:
 
 
 def _select_pixels(labels: Tensor, seg_frame: Tensor, seg_label: Tensor, max_points: int, seed: int,
-                   valid: Tensor | None, all_from: int | None = None):
+                   valid: Tensor | None, all_from: int | None = None, need_sidx: bool = True):
     """Pixel selection of :func:`gather_segment_points` (integer work only).
 
     Returns ``pix (n,)`` flat pixel indices ``b*H*W + v*W + u`` of the selected points, their
     ``slot (n,)`` in the padded ``(S * N)`` layout (segment-major, raster order within), ``N``,
-    ``count (S,)``, ``sidx1 (B*H*W,)`` (segment index + 1 of every pixel, 0 = none) and, with
-    ``all_from``, ``(pix_all, seg_all)``: every pixel of the segments ``>= all_from`` (for
-    full-resolution statistics), taken from the same full-frame pass.
+    ``count (S,)``, ``sidx1 (B*H*W,)`` (segment index + 1 of every pixel, 0 = none; ``None`` unless
+    ``need_sidx``) and, with ``all_from``, ``(pix_all, seg_all)``: every pixel of the segments
+    ``>= all_from`` (for full-resolution statistics), taken from the same full-frame pass.
+
+    Full-frame work: one key image (``b * L + label + 1``, 0 = unlabelled or invalid; int32), one
+    ``bincount`` of it, one lookup of the per-key keep probability, one comparison with the fixed
+    random field and one ``nonzero``. Everything after that runs on the kept pixels only.
     """
     B, H, W = labels.shape
     dev = labels.device
     S = int(seg_frame.shape[0])
-    labels = labels.long()
     if S == 0:
         e = torch.zeros(0, dtype=torch.long, device=dev)
-        return e, e, 1, e, torch.zeros(B * H * W, dtype=torch.long, device=dev), (e, e)
-    # key of every pixel: b * (L + 1) + label + 1 (0 = unlabelled or invalid); table: key -> segment + 1
-    # (index_select rather than advanced indexing: ~10x faster for these full-frame lookups)
+        return e, e, 1, e, (torch.zeros(B * H * W, dtype=torch.long, device=dev) if need_sidx else None), (e, e)
     L = int(max(int(labels.max()), int(seg_label.max()))) + 2
+    kdt = torch.int32 if B * L < 2 ** 31 - 1 else torch.long
+    key = labels.to(kdt) if B == 1 else labels.to(kdt) + (torch.arange(B, device=dev, dtype=kdt) * L).view(B, 1, 1)
+    key = key.add_(1) if key is not labels else key + 1
+    key = key.clamp_min_(0)  # (labels below -1 count as unlabelled)
+    if valid is not None:
+        key = key.mul_(valid.reshape(B, H, W).to(dev))
+    key = key.reshape(-1)
+    # key -> segment + 1 (0 = not wanted)
+    skey = seg_frame.to(dev) * L + seg_label.to(dev) + 1
     table = torch.zeros(B * L, dtype=torch.long, device=dev)
-    table[seg_frame.to(dev) * L + seg_label.to(dev) + 1] = torch.arange(1, S + 1, device=dev)
-    key = labels.clamp_min(-1) if valid is None else torch.where(valid.reshape(B, H, W).to(dev), labels, -1)
-    key = key + 1 if B == 1 else key + (torch.arange(B, device=dev) * L + 1).view(B, 1, 1)
-    sidx1 = table.index_select(0, key.reshape(-1))  # (B*H*W,) segment index + 1 of every pixel, 0 = none
-    count = torch.bincount(sidx1, minlength=S + 1)[1:]
+    table[skey] = torch.arange(1, S + 1, device=dev)
+    kcnt = torch.bincount(key, minlength=B * L)
+    count = kcnt.index_select(0, skey)
     # subsample: keep a pixel when a fixed per-pixel random value < p_s (~1.2 * max_points kept per
     # segment), then cap by rank; decided on the full image without listing all segment pixels
     field = _random_field(H * W, int(seed), dev)
-    p = torch.cat([torch.zeros(1, dtype=field.dtype, device=dev),
-                   (1.2 * max_points / count.clamp_min(1).to(field.dtype)).clamp(max=1.0)])
+    p_s = (1.2 * max_points / count.clamp_min(1).to(field.dtype)).clamp(max=1.0)
+    p_key = torch.zeros(B * L, dtype=field.dtype, device=dev)
+    p_key[skey] = p_s
     if all_from is not None:
-        p_all = p.clone()
-        p_all[all_from + 1:] = 2.0  # every pixel of these segments passes the full-frame test
-        pix_k = torch.nonzero((field if B == 1 else field.repeat(B)) < p_all.index_select(0, sidx1)).squeeze(1)
-        s_k = sidx1.index_select(0, pix_k) - 1
+        p_all = p_key.clone()
+        p_all[skey[all_from:]] = 2.0  # every pixel of these segments passes the full-frame test
+    else:
+        p_all = p_key
+    fB = field if B == 1 else field.repeat(B)
+    pix_k = torch.nonzero(fB < p_all.index_select(0, key)).squeeze(1)
+    s_k = table.index_select(0, key.index_select(0, pix_k).long()) - 1
+    if all_from is not None:
         isall = s_k >= all_from
         alls = torch.nonzero(isall).squeeze(1)
         pix_all, seg_all = pix_k.index_select(0, alls), s_k.index_select(0, alls) - all_from
         # the subsample of those segments: the same field test, on their pixels only
-        keep = ~isall | (field.index_select(0, pix_k if B == 1 else pix_k % (H * W)) < p.index_select(0, s_k + 1))
+        keep = ~isall | (field.index_select(0, pix_k if B == 1 else pix_k % (H * W)) < p_s.index_select(0, s_k.clamp_min(0)))
         kk = torch.nonzero(keep).squeeze(1)
         pix_k, s_k = pix_k.index_select(0, kk), s_k.index_select(0, kk)
     else:
-        pix_k = torch.nonzero((field if B == 1 else field.repeat(B)) < p.index_select(0, sidx1)).squeeze(1)
-        s_k = sidx1.index_select(0, pix_k) - 1
         pix_all = seg_all = None
     # stable sort by segment (raster order within each); narrow keys sort several times faster
-    kdt = torch.uint8 if S < 256 else (torch.int16 if S < 32768 else torch.long)
-    order = torch.sort(s_k.to(kdt), stable=True).indices
+    sdt = torch.uint8 if S < 256 else (torch.int16 if S < 32768 else torch.long)
+    order = torch.sort(s_k.to(sdt), stable=True).indices
     pix_k, s_k = pix_k.index_select(0, order), s_k.index_select(0, order)
     kcount = torch.bincount(s_k, minlength=S)
     start = torch.cumsum(kcount, 0) - kcount
@@ -163,10 +174,25 @@ def _select_pixels(labels: Tensor, seg_frame: Tensor, seg_label: Tensor, max_poi
     sel = torch.nonzero(rank < max_points).squeeze(1)
     pix_k, s_k, rank = pix_k.index_select(0, sel), s_k.index_select(0, sel), rank.index_select(0, sel)
     N = max(int(min(max_points, int(kcount.max()) if kcount.numel() else 1)), 1)
+    sidx1 = table.index_select(0, key.long()) if need_sidx else None
     return pix_k, s_k * N + rank, N, count, sidx1, (pix_all, seg_all)
 
 
 _FIELD_CACHE: dict = {}
+_ROWS_CACHE: list = []
+
+
+def _rays_rows(rays: Tensor) -> Tensor:
+    """``(B, 3, H, W)`` pixel rays as ``(B*H*W, 3)`` rows (a row gather per point is 2x faster than
+    three channel gathers and a scatter). Remembered for the last ray tensor (by identity: the
+    cached rays of :func:`~env3d_torch.camera.pixel_rays`); with a graph to ``K`` a fresh copy."""
+    if rays.requires_grad:
+        return rays.permute(0, 2, 3, 1).reshape(-1, 3)
+    if _ROWS_CACHE and _ROWS_CACHE[0] is rays:
+        return _ROWS_CACHE[1]
+    rows = rays.permute(0, 2, 3, 1).reshape(-1, 3).contiguous()
+    _ROWS_CACHE[:] = [rays, rows]
+    return rows
 
 
 def _random_field(n: int, seed: int, device) -> Tensor:
@@ -386,8 +412,9 @@ def _plane_ray_fns(cos_min: float):
 
     A pixel's ray ``q = x / z`` (``q_z = 1``) meets the plane ``n . x + d = 0`` at depth
     ``1 / (m . q)``, so the ray residual (model depth minus observed depth) is
-    ``r = (1 - z s) / s_c`` with ``s = m . q`` and ``s_c = s`` clamped to
-    ``|s_c| >= cos_min |q| |m|`` (the incidence cosine clamp of the viewing ray). Exactly the
+    ``r = (1 - z s) / s_c`` with ``s = m . q`` and ``s_c = max(s, cos_min |q| |m|)`` (the
+    incidence cosine clamp of the viewing ray; ``s > 0`` for every point in front of a plane that
+    fits it). Exactly the
     residual of :func:`_plane_fns`; ``m`` is sign-free (``(n, d)`` and ``(-n, -d)`` give one ``m``).
     Jacobian ``dr/dm = -q / s^2`` (clamped rays: ``-z q / s_c``).
     """
@@ -399,8 +426,8 @@ def _plane_ray_fns(cos_min: float):
         q = torch.where(pos[..., None], x / z[..., None], torch.tensor([0.0, 0.0, 1.0], dtype=x.dtype, device=x.device))
         s = (q @ m[:, :, None])[..., 0]
         lim = cos_min * torch.sqrt((q * q).sum(-1) * (m * m).sum(-1, keepdim=True) + 1e-30)
-        clamped = s.abs() < lim
-        s_c = torch.where(clamped, torch.copysign(lim, s), s)
+        clamped = s < lim
+        s_c = torch.where(clamped, lim, s)
         r = (1 - z * s) / s_c
         if not need_jac:
             return r, None
@@ -444,40 +471,55 @@ def _plane_ray_irls(
     ``(m, converged (S,), scale (S,))``; without a graph it stops once all have converged.
     """
     S, dt, dev = x.shape[0], x.dtype, x.device
-    early_exit = not (torch.is_grad_enabled() and (x.requires_grad or m.requires_grad))
+    graph = torch.is_grad_enabled() and (x.requires_grad or m.requires_grad)
+    early_exit = not graph
     mf = (mask & active[:, None]).to(dt)
     z = torch.where(mask, x[..., 2], torch.ones_like(x[..., 2]))  # padding: a dummy ray at depth 1
-    qx = torch.where(mask, x[..., 0] / z, torch.zeros_like(z))
-    qy = torch.where(mask, x[..., 1] / z, torch.zeros_like(z))
+    iz = 1.0 / z
+    qx = x[..., 0] * iz  # (padding: x = 0 -> q = (0, 0, 1))
+    qy = x[..., 1] * iz
     one = torch.ones_like(z)
     feat = torch.stack([qx * qx, qx * qy, qy * qy, qx, qy, one], -1)  # (S, N, 6)
-    qn = torch.sqrt(qx * qx + qy * qy + 1)
-    iw = mf / _sigma_rel(x, sigma_model).square()  # (S, N) mask / sigma_rel^2
-    isrel = 1.0 / _sigma_rel(x, sigma_model)
+    lim0 = cos_min * torch.sqrt(feat[..., 0] + feat[..., 2] + 1)  # cos_min |q|
+    srel = _sigma_rel(x, sigma_model)
+    isrel = 1.0 / srel
+    iw = mf * isrel * isrel  # (S, N) mask / sigma_rel^2
     if mad_stride is None:  # about 128 points per segment for the MAD
         mad_stride = max(1, x.shape[1] // 128)
     m_mad = mask[:, ::mad_stride].contiguous()
     converged = torch.zeros(S, dtype=torch.bool, device=dev)
     sc = torch.full((S,), 1.0 if scale is None else float(scale), dtype=dt, device=dev)
     eye = torch.eye(3, dtype=dt, device=dev)
+    k = (HUBER_K if loss_k is None else loss_k) if loss == "huber" else None
     # feature index of H[i, j] (q = (qx, qy, 1)): [[0,1,3],[1,2,4],[3,4,5]]
     hidx = torch.tensor([[0, 1, 3], [1, 2, 4], [3, 4, 5]], device=dev)
+    buf = None if graph else torch.empty(S, 2, x.shape[1], dtype=dt, device=dev)
     for _ in range(iterations):
-        s = torch.addcmul(torch.addcmul(m[:, 2:3], qx, m[:, 0:1]), qy, m[:, 1:2])  # m . q
-        lim = qn * (cos_min * torch.sqrt((m * m).sum(-1, keepdim=True) + 1e-30))
-        s_c = torch.copysign(torch.maximum(s.abs(), lim), s)
+        s = torch.addcmul(torch.addcmul(m[:, 2:3], qx, m[:, 0:1]), qy, m[:, 1:2])  # m . q = 1 / (model depth)
+        # incidence clamp s >= cos_min |q| |m| (s > 0 for every point in front of a plane that fits them;
+        # a negative s, an outlier behind the camera's view of the plane, is clamped as well)
+        s_c = torch.maximum(s, lim0 * torch.sqrt((m * m).sum(-1, keepdim=True) + 1e-30))
         inv = 1.0 / s_c
-        r = torch.addcmul(inv, z, s * inv, value=-1.0)  # (1 - z s) / s_c
+        r = torch.addcmul(inv, z, s * inv, value=-1.0)  # (1 - z s) / s_c  (= 1/s - z unclamped)
         rn = r * isrel
         if scale is None:
             sc = mad_scale(rn[:, ::mad_stride].contiguous(), m_mad, floor=1e-6)
             if scale_cap is not None:
                 sc = sc.clamp(max=scale_cap)
         isc = 1.0 / sc[:, None]
-        w = robust_weight(rn * isc, loss, loss_k) * (iw * (isc * isc))
+        if k is not None:  # Huber: min(1, k sc / |rn|); the per-segment 1/sc^2 is applied to the moments
+            w = ((k * sc)[:, None] / rn.abs().clamp_min(1e-30)).clamp(max=1.0) * iw
+        else:
+            w = robust_weight(rn * isc, loss, loss_k) * iw
         f = inv * inv  # dr/dm = -f q (exact where the ray is not clamped; grazing rays are rare)
         wf = w * f
-        mom = torch.stack([wf * f, wf * r], 1) @ feat  # (S, 2, 6)
+        if buf is None:
+            A = torch.stack([wf * f, wf * r], 1)
+        else:  # no graph: write both rows in place
+            torch.mul(wf, f, out=buf[:, 0])
+            torch.mul(wf, r, out=buf[:, 1])
+            A = buf
+        mom = (A @ feat) * (isc * isc)[..., None]  # (S, 2, 6)
         Hm = mom[:, 0][:, hidx]  # (S, 3, 3)
         g = -mom[:, 1, 3:]  # (S, 3)
         diag = Hm.diagonal(dim1=-2, dim2=-1)
@@ -527,13 +569,13 @@ def refine_planes(
     """
     S = points.shape[0]
     active = torch.ones(S, dtype=torch.bool, device=points.device) if active is None else active
-    c = weighted_mean(points, mask=mask)
     n0 = _normalize(normal)
-    e0 = (n0 * c).sum(-1) + d
     kw = dict(loss=loss, loss_k=loss_k, scale=scale, sigma_model=sigma_model)
     if cos_min is not None:
-        return _refine_planes_ray(points, mask, n0, d, active, c, mode=mode, iterations=iterations, lr=lr,
+        return _refine_planes_ray(points, mask, n0, d, active, mode=mode, iterations=iterations, lr=lr,
                                   damping=damping, tol=tol, scale_cap=scale_cap, cos_min=cos_min, **kw)
+    c = weighted_mean(points, mask=mask)
+    e0 = (n0 * c).sum(-1) + d
     resjac, retract = _plane_fns(c, cos_min)
     if mode == "implicit":
         with torch.no_grad():
@@ -557,7 +599,7 @@ def refine_planes(
     return n, dd, {"converged": conv, "rms": rms, "scale": sc}
 
 
-def _refine_planes_ray(points, mask, n0, d, active, c, *, mode, iterations, lr, damping, tol, scale_cap, cos_min,
+def _refine_planes_ray(points, mask, n0, d, active, *, mode, iterations, lr, damping, tol, scale_cap, cos_min,
                        loss, loss_k, scale, sigma_model):
     """:func:`refine_planes` with ray residuals: IRLS on ``m = -n / d`` (see :func:`_plane_ray_irls`)."""
     dt = points.dtype
@@ -580,8 +622,9 @@ def _refine_planes_ray(points, mask, n0, d, active, c, *, mode, iterations, lr, 
     dd = 1.0 / mn
     n = torch.where(active[:, None], n, n0)
     dd = torch.where(active, dd, d)
-    r = plane_residuals(points, n, dd)
-    rms = torch.sqrt(masked_mean(r.detach() ** 2, mask))
+    with torch.no_grad():
+        r = (points.detach() @ n.detach()[:, :, None])[..., 0] + dd.detach()[:, None]
+        rms = torch.sqrt(masked_mean(r * r, mask))
     del dt
     return n, dd, {"converged": conv, "rms": rms, "scale": sc}
 
@@ -908,19 +951,27 @@ def refine_primitives(
         seg_label = torch.tensor([int(segmentation[b].segments[i].id) for b, i in allsegs], dtype=torch.long, device=dev)
         # only the selected pixels are unprojected (depth * ray, exactly as unproject(frames)): no full-frame pass
         pix_k, slot, N, count, _, (pix_all, seg_all) = _select_pixels(
-            labels_t, seg_frame, seg_label, max_points, seed, frames.valid, all_from=SP)
-        rays = pixel_rays(frames.K.to(dt), H, W).reshape(B, 3, H * W)
-        depth_flat = frames.depth.reshape(B, 1, H * W)
+            labels_t, seg_frame, seg_label, max_points, seed, frames.valid, all_from=SP, need_sidx=False)
+        rays_t = _rays_rows(pixel_rays(frames.K.to(dt), H, W))  # (B*H*W, 3)
+        depth_flat = frames.depth.reshape(-1)
 
         def fetch(pix):
-            return _fetch_points(depth_flat, pix) * _fetch_points(rays, pix)
+            return rays_t.index_select(0, pix) * depth_flat.index_select(0, pix)[:, None]
 
-        pts = frames.depth.new_zeros(S * N, 3).index_copy(0, slot, fetch(pix_k)).view(S, N, 3)
-        mask = torch.zeros(S * N, dtype=torch.bool, device=dev).index_fill_(0, slot, True).view(S, N)
+        # gather straight into the padded (S*N) layout: source pixel of every slot (padding: pixel 0, zeroed)
+        src = torch.zeros(S * N, dtype=torch.long, device=dev).index_copy_(0, slot, pix_k)
+        mask = torch.zeros(S * N, dtype=torch.bool, device=dev).index_fill_(0, slot, True)
+        dsel = depth_flat.index_select(0, src) * mask.to(dt)
+        pts = (rays_t.index_select(0, src) * dsel[:, None]).view(S, N, 3)
+        mask = mask.view(S, N)
         nfit = mask.sum(1)
-        # degeneracy of the point sets (collinear / too few)
+        # degeneracy of the point sets (collinear / too few): scatter about each segment's first point
         with torch.no_grad():
-            _, C = weighted_scatter(pts.detach(), mask=mask)
+            xd = pts.detach()
+            xr = (xd - xd[:, :1]) * mask[..., None].to(dt)
+            nf = nfit.clamp_min(1).to(dt)
+            cr = xr.sum(1) / nf[:, None]
+            C = (xr.transpose(1, 2) @ xr) / nf[:, None, None] - cr[:, :, None] * cr[:, None, :]
             ev = torch.linalg.eigvalsh(C)  # ascending
             collinear = ev[:, 1] < collinear_th * ev[:, 2].clamp_min(1e-30)
             few = nfit < min_points
@@ -1013,6 +1064,7 @@ def refine_primitives(
         if results_p is not None:
             n_r, d_r, info, good, act = results_p
             gl, cl, rl = good.tolist(), info["converged"].tolist(), info["rms"].tolist()
+            n_r, d_r = n_r.unbind(0), d_r.unbind(0)
             for j, (b, i) in enumerate(planes):
                 ex = {"converged": bool(cl[j] and gl[j]), "degenerate": not gl[j], "rms": float(rl[j]) if gl[j] else -1.0,
                       "n_fit": int(nfit_l[j])}
@@ -1025,6 +1077,7 @@ def refine_primitives(
         if results_c is not None:
             a_r, o_r, R_r, height, info, good, act, arc = results_c
             gl, cl, rl, al = good.tolist(), info["converged"].tolist(), info["rms"].tolist(), arc.tolist()
+            a_r, o_r, R_r, height = a_r.unbind(0), o_r.unbind(0), R_r.unbind(0), height.unbind(0)
             for j, (b, i) in enumerate(cyls):
                 ex = {"converged": bool(cl[j] and gl[j]), "degenerate": not gl[j], "rms": float(rl[j]) if gl[j] else -1.0,
                       "n_fit": int(nfit_l[SP + j]), "arc": float(al[j])}
