@@ -39,6 +39,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ._checks import check_K, check_int, check_points, check_positive
+from ._compile import min_pixels as _min_pixels
 from .neighborhood import _check_valid, _threads, pad_image, search_mask, shifted
 
 __all__ = ["normals", "normals_nnb", "normals_integral", "normals_pca", "orient_towards_camera", "METHODS"]
@@ -276,6 +277,178 @@ def _strip_pool():
     return _POOL[0][1]
 
 
+# --------------------------------------------------------------------------- NNB, compiled fast path
+# No-grad re-implementation of the pinhole NNB path for ``s_f == s_p`` on large frames, run through
+# torch.compile (inductor; see env3d_torch/_compile.py for the guards and the eager fallback).
+# Invalid pixels and the padding hold NaN, which fails every depth comparison, so the kernels need no
+# validity inputs. Masks leave the kernels as float 0/1 maps (inductor's bool stores are slow on CPU).
+_LANES = 16  # pixels per tile of the edge pass (one AVX-512 float vector)
+
+
+def _compose_masked(a, b, C, D, E, fx, fy, xu, yv, keepf):
+    """:func:`_compose_unit` with a float ``keepf`` mask; returns ``(n1, n2, nz, okf)`` (okf float)."""
+    t1 = E * b - D * a
+    t2 = E * a - C * b
+    t3 = C * D - E * E
+    n1 = fx * t1
+    n2 = fy * t2
+    nz = t3 - xu * t1 - yv * t2
+    nn2 = n1 * n1 + n2 * n2 + nz * nz
+    okf = torch.where(nn2 > 0, keepf, 0.0)
+    inv = -torch.copysign(torch.rsqrt(nn2.clamp_min(torch.finfo(nn2.dtype).tiny)) * okf, t3)
+    return n1 * inv, n2 * inv, nz * inv, okf
+
+
+def _nnb_dense_kernel(zs: Tensor, zc: Tensor, fx: Tensor, fy: Tensor, xu: Tensor, yv: Tensor,
+                      rr: int, s: int, z_th: float):
+    """Clean mask, ungated separable moments and unit normals of one frame.
+
+    ``zs`` ``(1,1,H+2rr,W+2rr)`` depth padded by ``rr`` (NaN where invalid or outside), ``zc`` its
+    ``(1,1,H,W)`` interior, ``xu``/``yv`` ``(1,1,H,W)`` maps ``u - cx``/``v - cy``. Returns
+    ``(n1, n2, n3, okf, needf)``: unit normal components (0 where not clean), ``okf`` clean and
+    non-degenerate, ``needf`` valid but not clean (the pixels the edge pass must evaluate).
+    """
+    m = rr // s
+    big = torch.finfo(zs.dtype).max / 4
+    nan = torch.isnan(zs)
+    zhi = torch.where(nan, big, zs)
+    zlo = torch.where(nan, big, -zs)
+    zp = torch.where(nan, 0.0, zs)
+    H, W = zc.shape[-2:]
+    hmax, hmin, hb = zhi[..., rr : rr + W], zlo[..., rr : rr + W], zp[..., rr : rr + W]
+    hr = hq = None
+    for i in range(1, m + 1):
+        o = i * s
+        hmax = torch.maximum(torch.maximum(hmax, zhi[..., rr + o : rr + o + W]), zhi[..., rr - o : rr - o + W])
+        hmin = torch.maximum(torch.maximum(hmin, zlo[..., rr + o : rr + o + W]), zlo[..., rr - o : rr - o + W])
+        zr_, zl_ = zp[..., rr + o : rr + o + W], zp[..., rr - o : rr - o + W]
+        d = zr_ - zl_
+        sm = zr_ + zl_
+        hr = d * o if hr is None else hr + d * o
+        hq = sm * (o * o) if hq is None else hq + sm * (o * o)
+        hb = hb + sm
+    c0 = slice(rr, rr + H)
+    vmax, vmin = hmax[..., c0, :], hmin[..., c0, :]
+    a, C = hr[..., c0, :], hq[..., c0, :]
+    b = D = E = None
+    for j in range(1, m + 1):
+        o = j * s
+        up, dn = slice(rr + o, rr + o + H), slice(rr - o, rr - o + H)
+        vmax = torch.maximum(torch.maximum(vmax, hmax[..., up, :]), hmax[..., dn, :])
+        vmin = torch.maximum(torch.maximum(vmin, hmin[..., up, :]), hmin[..., dn, :])
+        a = a + hr[..., up, :] + hr[..., dn, :]
+        C = C + hq[..., up, :] + hq[..., dn, :]
+        t = (hr[..., up, :] - hr[..., dn, :]) * o
+        E = t if E is None else E + t
+        t = (hb[..., up, :] - hb[..., dn, :]) * o
+        b = t if b is None else b + t
+        t = (hb[..., up, :] + hb[..., dn, :]) * (o * o)
+        D = t if D is None else D + t
+    cnan = torch.isnan(zc)
+    validf = torch.where(cnan, 0.0, 1.0)
+    z0 = torch.where(cnan, 0.0, zc)
+    cleanf = torch.where((vmax - z0 < z_th) & (z0 + vmin < z_th), validf, 0.0)
+    n1, n2, n3, okf = _compose_masked(a, b, C, D, E, fx, fy, xu, yv, cleanf)
+    return n1, n2, n3, okf, validf - cleanf
+
+
+def _nnb_patch_kernel(P: Tensor, xu: Tensor, yv: Tensor, fx: Tensor, fy: Tensor, rr: int, offs, z_th: float):
+    """Exact depth-gated NNB normals of tiles of ``_LANES`` consecutive pixels of one image row.
+
+    ``P`` ``(T, 2rr+1, _LANES+2rr)`` NaN-padded depth patches around the tiles, ``xu``/``yv``
+    ``(T, _LANES)``. Returns ``(T, 4, _LANES)``: unit normal and the float ok flag (gated offsets
+    span two directions and the normal is non-degenerate)."""
+    zp = P[:, rr, rr : rr + _LANES]
+    acc: list = [None] * 8
+    for du, dv in offs:
+        dz = P[:, rr + dv, rr + du : rr + du + _LANES] - zp
+        gm = dz.abs() < z_th
+        g = torch.where(gm, 1.0, 0.0)
+        gdz = torch.where(gm, dz, 0.0)
+        terms = (du * gdz, dv * gdz, (du * du) * gdz, (dv * dv) * gdz, (du * dv) * gdz,
+                 (du * du) * g, (dv * dv) * g, (du * dv) * g)
+        acc = [t if x is None else x + t for x, t in zip(acc, terms)]
+    a, b, C2, D2, E2, m20, m02, m11 = acc
+    z0 = torch.where(torch.isnan(zp), 0.0, zp)
+    keep = torch.where(m20 * m02 - m11 * m11 > 0.5, 1.0, 0.0)
+    n1, n2, n3, okf = _compose_masked(a, b, z0 * m20 + C2, z0 * m02 + D2, z0 * m11 + E2, fx, fy, xu, yv, keep)
+    return torch.stack([n1, n2, n3, okf], 1)
+
+
+@lru_cache(maxsize=8)
+def _pixel_maps(H: int, W: int, cx: float, cy: float, dtype, device) -> tuple[Tensor, Tensor]:
+    """Contiguous ``(1,1,H,W)`` maps ``u - cx`` and ``v - cy``."""
+    u = torch.arange(W, dtype=dtype, device=device) - cx
+    v = torch.arange(H, dtype=dtype, device=device) - cy
+    return u.view(1, 1, 1, W).expand(1, 1, H, W).contiguous(), v.view(1, 1, H, 1).expand(1, 1, H, W).contiguous()
+
+
+def _nnb_pinhole_compiled(z: Tensor, valid: Tensor, K: Tensor, offs, r: int, s: int, z_th: float):
+    """Compiled no-grad :func:`_nnb_pinhole` for ``s_f == s_p == s``: one dense kernel per frame
+    (clean mask + separable moments + normals) and one kernel over the 16-pixel tiles that hold
+    the other valid pixels (edges, holes, border), evaluated exactly with the depth gate.
+    Returns ``None`` when a kernel is unavailable (the caller then runs the eager path)."""
+    from ._compile import call_compiled
+
+    B, _, H, W = z.shape
+    dt, dev = z.dtype, z.device
+    rr = (r // s) * s
+    Hp, Wp = H + 2 * rr, W + 2 * rr
+    front = _LANES  # margin so that every tile's patch lies inside the flat buffer
+    L = front + Hp * Wp + _LANES
+    L += (-L) % _LANES
+    offs = tuple((int(du), int(dv)) for du, dv in offs)
+    N = z.new_empty(B, 3, H, W)
+    ok = torch.empty(B, 1, H, W, dtype=torch.bool, device=dev)
+    Kc = K.detach().to("cpu", torch.float64)
+    lane = torch.arange(_LANES, device=dev)
+    nan = float("nan")
+    for i in range(B):
+        fx, fy, cx, cy = (float(Kc[i, 0, 0]), float(Kc[i, 1, 1]), float(Kc[i, 0, 2]), float(Kc[i, 1, 2]))
+        xum, yvm = _pixel_maps(H, W, cx, cy, dt, dev)
+        fxt = torch.tensor(fx, dtype=dt, device=dev)
+        fyt = torch.tensor(fy, dtype=dt, device=dev)
+        Zf = torch.full((L,), nan, dtype=dt, device=dev)
+        zs = Zf[front : front + Hp * Wp].view(1, 1, Hp, Wp)
+        zc = zs[..., rr : rr + H, rr : rr + W]
+        zc.copy_(z[i : i + 1]).masked_fill_(~valid[i : i + 1], nan)
+        out = call_compiled("nnb_dense", (H, W, dt, dev, rr, s, z_th), _nnb_dense_kernel,
+                            zs, zc, fxt, fyt, xum, yvm, rr, s, z_th)
+        if out is None:
+            return None
+        n1, n2, n3, okf, needf = out
+        N[i, 0:1].copy_(n1[0])
+        N[i, 1:2].copy_(n2[0])
+        N[i, 2:3].copy_(n3[0])
+        torch.gt(okf[0], 0.5, out=ok[i])
+        idx = torch.nonzero(needf.view(-1)).squeeze(1)
+        if idx.numel() == 0:
+            continue
+        v = idx // W
+        zi = front + (v + rr) * Wp + (idx - v * W) + rr  # flat buffer position of each pixel
+        tl = zi // _LANES
+        tiles, inv = torch.unique_consecutive(tl, return_inverse=True)
+        ln = zi - tl * _LANES
+        nst = L - (2 * rr * Wp + _LANES + 2 * rr) + 1
+        Zv = Zf.as_strided((nst, 2 * rr + 1, _LANES + 2 * rr), (1, Wp, 1))
+        P = Zv[tiles * _LANES - (rr * Wp + rr)]  # (T, 2rr+1, LANES+2rr) patches
+        qq = tiles.view(-1, 1) * _LANES + lane - front
+        vq = qq // Wp
+        xq = (qq - vq * Wp - rr).to(dt) - cx
+        yq = (vq - rr).to(dt) - cy
+        torch._dynamo.maybe_mark_dynamic(P, 0)
+        torch._dynamo.maybe_mark_dynamic(xq, 0)
+        torch._dynamo.maybe_mark_dynamic(yq, 0)
+        res = call_compiled("nnb_patch", (dt, dev, rr, z_th, offs), _nnb_patch_kernel,
+                            P, xq, yq, fxt, fyt, rr, offs, z_th)
+        if res is None:
+            return None
+        vals = res[inv, :, ln]  # (M, 4)
+        N[i].view(3, -1)[:, idx] = vals[:, :3].t()
+        ok[i].view(-1)[idx] = vals[:, 3] > 0.5
+    return N, ok
+
+
 def _nnb_pinhole(z: Tensor, valid: Tensor, K: Tensor, offs, offs_t: Tensor, r: int, s_f: int, s_p: int, z_th: float,
                  strip_rows: int | None = None):
     """Unit NNB normals from depth with pinhole intrinsics (single-channel filters).
@@ -293,6 +466,11 @@ def _nnb_pinhole(z: Tensor, valid: Tensor, K: Tensor, offs, offs_t: Tensor, r: i
     """
     B, _, H, W = z.shape
     dt = z.dtype
+    grad = torch.is_grad_enabled() and (z.requires_grad or K.requires_grad)
+    if not grad and s_f == s_p and H * W >= _min_pixels() and H > 2 * r and W > 2 * r:
+        out = _nnb_pinhole_compiled(z.detach(), valid, K, offs, r, s_f, z_th)
+        if out is not None:
+            return out
     clean, rr = _clean_mask(z, valid, r, s_f, s_p, z_th)
     with torch.no_grad():
         idx = torch.nonzero((valid & ~clean).reshape(-1)).squeeze(1)
@@ -302,7 +480,6 @@ def _nnb_pinhole(z: Tensor, valid: Tensor, K: Tensor, offs, offs_t: Tensor, r: i
     cy = K[:, 1, 2].view(B, 1, 1, 1).to(dt)
     xu = torch.arange(W, device=z.device, dtype=dt).view(1, 1, 1, W) - cx
     yv = torch.arange(H, device=z.device, dtype=dt).view(1, 1, H, 1) - cy
-    grad = torch.is_grad_enabled() and (z.requires_grad or K.requires_grad)
     N = z.new_empty(B, 3, H, W) if s_f == s_p else z.new_zeros(B, 3, H, W)  # the strips write every pixel
     ok = clean.clone()
     if s_f == s_p:

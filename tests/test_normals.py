@@ -253,3 +253,65 @@ def test_import_forms():
     assert callable(f) and f is env3d_torch.normals
     # ... and the submodule stays importable
     assert importlib.import_module("env3d_torch.normals").normals is f
+
+
+def _scene_640x480(seed=0):
+    """A 640x480 frame with a tilted plane, a depth step, holes, speckle-like invalid pixels and
+    an invalid border strip (every branch of the compiled NNB path)."""
+    rng = np.random.default_rng(seed)
+    K = np.array([[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]])
+    z = plane_depth(N_TILT, 1.5, 480, 640, K) + rng.normal(0, 0.002, (480, 640))
+    z[:, 400:] += 0.3
+    z[100:140, 50:200] = 0
+    z[rng.random((480, 640)) < 0.03] = 0
+    z[:, :5] = 0
+    return z, K
+
+
+def test_compiled_fast_path_matches_eager(monkeypatch):
+    """The torch.compile fast path (no grad, frames >= 100k pixels) equals the eager path."""
+    from env3d_torch import _compile
+
+    z, K = _scene_640x480()
+    K2 = K.copy()
+    K2[0, 0], K2[0, 2] = 520.0, 322.0
+    fr = Frames.from_depth(torch.tensor(np.stack([z, z[::-1].copy()]), dtype=torch.float32),
+                           torch.tensor(np.stack([K, K2]), dtype=torch.float32))
+    monkeypatch.setenv("ENV3D_COMPILE", "1")
+    Nc, Vc = normals(fr)
+    if "nnb_dense" in _compile._FAILED or "nnb_patch" in _compile._FAILED:
+        pytest.skip("torch.compile is not available here (the eager fallback ran)")
+    monkeypatch.setenv("ENV3D_COMPILE", "0")
+    Ne, Ve = normals(fr)
+    assert torch.equal(Vc, Ve)
+    assert (Nc - Ne).abs().max() < 1e-5
+    assert Vc.float().mean() > 0.8 and torch.isfinite(Nc).all()
+    assert ((Nc == 0).all(1, keepdim=True) == ~Vc).all()
+
+
+def test_compile_failure_falls_back_to_eager(monkeypatch):
+    from env3d_torch import _compile
+
+    def broken(*a, **k):
+        raise RuntimeError("no compiler")
+
+    monkeypatch.setattr(torch, "compile", broken)
+    monkeypatch.setattr(_compile, "_FAILED", set())
+    monkeypatch.setattr(_compile, "_CACHE", {})
+    monkeypatch.setenv("ENV3D_COMPILE", "1")
+    with pytest.warns(RuntimeWarning, match="eager"):
+        assert _compile.call_compiled("k", 1, lambda x: x + 1, torch.ones(2)) is None
+    assert "k" in _compile._FAILED
+    assert _compile.call_compiled("k", 1, lambda x: x + 1, torch.ones(2)) is None  # no retry, no warning
+    monkeypatch.setenv("ENV3D_COMPILE", "0")
+    assert not _compile.compile_enabled()
+    # normals of a large frame still work (eager) when compiling fails
+    monkeypatch.setenv("ENV3D_COMPILE", "1")
+    monkeypatch.setenv("ENV3D_COMPILE_MIN_PIXELS", "1000")
+    z = plane_depth(N_TILT, 1.2)
+    fr = Frames.from_depth(torch.tensor(z, dtype=torch.float32)[None], torch.tensor(KM, dtype=torch.float32))
+    with pytest.warns(RuntimeWarning):
+        N, V = normals(fr)
+    monkeypatch.setenv("ENV3D_COMPILE", "0")
+    N0, V0 = normals(fr)
+    assert torch.equal(N, N0) and torch.equal(V, V0)
