@@ -172,6 +172,24 @@ def _cylinder_explains(pk: Tensor, a: Tensor, o: Tensor, r: Tensor, sig: Tensor,
     return float(((w * pk).sum(-1) < 0).to(torch.float64).mean()) >= prm.cyl_convex
 
 
+def _planes_explain_better(idx: Tensor, pk: Tensor, a: Tensor, o: Tensor, r: Tensor, Pf: Tensor, sigf: Tensor,
+                           H: int, W: int, prm, generator: torch.Generator, max_planes: int = 3) -> bool:
+    """Is the component ``idx`` (points ``pk (N,3)``) a crease of a few planes rather than the
+    cylinder ``(a, o, r)``? True when at most ``max_planes`` RANSAC planes (:func:`ransac_planes`)
+    cover ``cyl_share`` of it with a smaller residual sum of squares than the cylinder's on the
+    same pixels (the simpler, piecewise-planar explanation wins when it fits better)."""
+    pl = ransac_planes(idx, Pf, sigf, H, W, prm, generator, None, max_planes=max_planes)
+    if not pl:
+        return False
+    n_cov = sum(int(q.numel()) for q, _ in pl)
+    if n_cov < prm.cyl_share * idx.numel():
+        return False
+    rss_p = sum(float((q.numel()) * m[2] ** 2) for q, m in pl)
+    pts = torch.cat([Pf[:, q].T for q, _ in pl]).to(torch.float64)
+    rss_c = float(_cyl_residual(pts, a, o, r).pow(2).sum())
+    return rss_p < rss_c
+
+
 def _cyl_residual(pts: Tensor, a: Tensor, o: Tensor, r: Tensor) -> Tensor:
     q = pts - o
     al = q @ a
@@ -299,7 +317,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
                     cls = classify_normals(nn, prm.plane_ratio, prm.cyl_ratio)[0]
             if cls == 1:
                 a, o, r = fit if fit is not None else fit_cylinder(pk, nn, 2.0 * s_med, generator=gen)[:3]
-                if _cylinder_explains(pk, a, o, r, sigf[idx], s_med, prm):
+                if _cylinder_explains(pk, a, o, r, sigf[idx], s_med, prm) and not _planes_explain_better(idx, pk, a, o, r, Pf, sigf, H, W, prm, gen_r):
                     # absorb free pixels (incl. those next to depth jumps) around the component
                     rows, cols = idx // W, idx % W
                     r0, r1 = int(rows.min()) - 3, int(rows.max()) + 4

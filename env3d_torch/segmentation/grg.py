@@ -210,9 +210,11 @@ def _region_fit(Lc: Tensor, n: Tensor, s1: Tensor, s2: Tensor, R: int):
 
 
 # ------------------------------------------------------------------------------ cell stages
-def _grow_cells(Lc, planar, cn, cmu, cnrm, sig_c, ms, prm: GRGParams):
+def _grow_cells(Lc, planar, cn, cmu, cnrm, sig_c, ms, prm: GRGParams, cos_g: Tensor | None = None):
     """Parallel ring-by-ring growing of cell regions (step 3 of the module doc). The 4 neighbour
-    directions are handled as one stacked tensor; work is restricted to the free planar blocks."""
+    directions are handled as one stacked tensor; work is restricted to the free planar blocks.
+    ``cos_g (Hc,Wc)``: per-block cosine of the largest normal angle to the segment plane (the
+    block's own normal uncertainty, at most ``alpha_th``); without it ``cos(alpha_th)``."""
     R = int(Lc.max()) + 1
     cos_a = math.cos(prm.alpha_th)
     n, s1, s2 = ms
@@ -225,6 +227,7 @@ def _grow_cells(Lc, planar, cn, cmu, cnrm, sig_c, ms, prm: GRGParams):
     inb = torch.stack([cc < Wc - 1, cc > 0, rr < Hc - 1, rr > 0], 1)
     nb = nb.clamp(0, Hc * Wc - 1)
     mu_f, n_f, tol_f = cmu.reshape(-1, 3)[fidx], cnrm.reshape(-1, 3)[fidx], prm.k_px * sig_c.reshape(-1)[fidx]
+    ca_f = torch.full_like(tol_f, cos_a) if cos_g is None else cos_g.reshape(-1)[fidx]
     Lf = Lc.reshape(-1).clone()
     for it in range(prm.cell_iters):
         if it % 3 == 0:  # running mean: refit the segment planes every few rings
@@ -234,7 +237,7 @@ def _grow_cells(Lc, planar, cn, cmu, cnrm, sig_c, ms, prm: GRGParams):
         pl = pn[l0]  # (F,4,3)
         res = (pl[..., 0] * mu_f[:, None, 0] + pl[..., 1] * mu_f[:, None, 1] + pl[..., 2] * mu_f[:, None, 2] + pd[l0]).abs()
         cosang = pl[..., 0] * n_f[:, None, 0] + pl[..., 1] * n_f[:, None, 1] + pl[..., 2] * n_f[:, None, 2]
-        ok = (ln >= 0) & (res <= tol_f[:, None]) & (cosang > cos_a)
+        ok = (ln >= 0) & (res <= tol_f[:, None]) & (cosang > ca_f[:, None])
         res = torch.where(ok, res, torch.full_like(res, float("inf")))
         best, k = res.min(1)
         got = torch.isfinite(best)
@@ -243,7 +246,7 @@ def _grow_cells(Lc, planar, cn, cmu, cnrm, sig_c, ms, prm: GRGParams):
             break
         Lf[fidx[got]] = torch.gather(ln, 1, k[:, None])[:, 0][got]
         keep = ~got
-        fidx, nb, inb, mu_f, n_f, tol_f = fidx[keep], nb[keep], inb[keep], mu_f[keep], n_f[keep], tol_f[keep]
+        fidx, nb, inb, mu_f, n_f, tol_f, ca_f = fidx[keep], nb[keep], inb[keep], mu_f[keep], n_f[keep], tol_f[keep], ca_f[keep]
         if ng < 3 or fidx.numel() == 0:  # the rest is border work for the pixel stage
             break
     return Lf.view(Hc, Wc)
