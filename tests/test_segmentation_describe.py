@@ -88,12 +88,12 @@ def test_mask_polygons_on_pixel_edges():
     m = np.zeros((60, 80), np.uint8)
     m[10:40, 20:70] = 1  # 50 x 30 px
     m[20:26, 30:42] = 0  # a 12 x 6 hole
-    p, holes = mask_polygons(m)
-    assert float(polygon_area(torch.tensor(p))) == pytest.approx(1500.0)
+    p, holes = mask_polygons(m, edge_px=0.5)
+    assert float(polygon_area(torch.tensor(p))) == pytest.approx(1500.0)  # 50 x 30 px exactly
     assert p[:, 0].min() == 19.5 and p[:, 0].max() == 69.5 and p[:, 1].min() == 9.5 and p[:, 1].max() == 39.5
     assert len(holes) == 1  # 72 px: within the Douglas-Peucker tolerance (perimeter x eps / 2) ...
     assert 72.0 - 36 * 1.5 / 2 <= float(polygon_area(torch.tensor(holes[0]))) <= 72.0
-    _, holes = mask_polygons(m, eps_px=0.4)  # ... and on its pixel edges up to the 4 corners the trace cuts
+    _, holes = mask_polygons(m, eps_px=0.4, edge_px=0.5)  # ... and on its pixel edges up to the 4 corners the trace cuts
     assert 69.0 <= float(polygon_area(torch.tensor(holes[0]))) <= 72.0
     p0, _ = mask_polygons(m, edge_px=0)  # the traced pixel centres: half a pixel short all round
     assert float(polygon_area(torch.tensor(p0.astype(np.float64)))) == pytest.approx(49 * 29)
@@ -106,9 +106,11 @@ def test_describe_frame_hull_area_exact_fronto_parallel_rectangle():
     L = torch.full((H, W), -1, dtype=torch.long)
     L[20:70, 30:130] = 0
     fs = _frameseg(L, [0])
-    s = describe_frame(fs, P, _K())[0]
+    s = describe_frame(fs, P, _K(), edge_px=0.5)[0]
     exact = (100 * 2.0 / FX) * (50 * 2.0 / FY)
     assert float(hull_area(s.hull, s.holes)) == pytest.approx(exact, rel=1e-9)
+    s = describe_frame(fs, P, _K())[0]  # default: 0.25 px towards the edges (the measured unbiased offset)
+    assert float(hull_area(s.hull, s.holes)) == pytest.approx(exact * 99.5 * 49.5 / 5000, rel=1e-9)
     assert torch.allclose(s.params["normal"], torch.tensor([0, 0, -1.0], dtype=torch.float64), atol=1e-9)
     assert float(s.params["d"]) == pytest.approx(2.0) and s.n_pixels == 5000
 

@@ -5,8 +5,13 @@ the exact visible area of a pixel region (Table 6.11's hull area error).
 ``findContours`` traces the *centres* of the boundary pixels, so the traced polygon of a
 ``w x h`` pixel rectangle spans only ``(w-1) x (h-1)`` pixels: half a pixel is lost all round
 (for a 150 px segment about 15 % of its area). ``mask_polygons`` therefore offsets the thinned
-polygons by ``edge_px = 0.5`` pixel onto the pixel edges (outer contour outwards, holes inwards,
-pyclipper's ``ClipperOffset`` with mitred corners), which makes the hull of a pixel rectangle exact.
+polygons by ``edge_px`` pixels towards the pixel edges (outer contour outwards, holes inwards,
+pyclipper's ``ClipperOffset`` with mitred corners). ``edge_px = 0.5`` makes the hull of an
+axis-aligned pixel rectangle exact; for a 45 deg staircase the area-equivalent boundary lies only
+``0.5/sqrt(2) = 0.35`` px outside the traced centres, and the 3x3 closing and unlabelled interior
+pixels already enlarge a hull. The default ``0.25`` is the measured value at which the hulls of
+the synthetic presets are unbiased against the exact visible areas (signed median -0.1 %, was
+-0.9 % without the offset and +1.7 % with 0.5; ``docs/results_segmentation_speed.md``).
 """
 from __future__ import annotations
 
@@ -37,11 +42,11 @@ def offset_polygon(poly: np.ndarray, delta: float, scale: float = 64.0) -> np.nd
 
 
 def mask_polygons(mask: np.ndarray, eps_px: float = 1.5, min_area_px: float = 4.0,
-                  edge_px: float = 0.5) -> tuple[np.ndarray | None, list[np.ndarray]]:
+                  edge_px: float = 0.25) -> tuple[np.ndarray | None, list[np.ndarray]]:
     """Outer contour (largest) and its holes of a binary mask as ``(N,2)`` pixel ``(u, v)`` arrays,
     thinned by Douglas-Peucker with tolerance ``eps_px`` pixels, then moved by ``edge_px`` pixels
-    from the boundary pixel centres onto the pixel edges (0 keeps the traced centres, integer
-    output). Holes smaller than ``min_area_px`` (traced area, px^2) are dropped."""
+    from the boundary pixel centres towards the pixel edges (0.5 = onto the edges of axis-aligned
+    boundaries; 0 keeps the traced centres, integer output; see the module doc). Holes smaller than ``min_area_px`` (traced area, px^2) are dropped."""
     import cv2
 
     # a 3x3 closing removes the one-pixel noise holes (and speeds up the contour bookkeeping); the

@@ -145,7 +145,7 @@ def _label_keys(L: Tensor, S: int) -> np.ndarray:
 
 
 def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, hulls: bool = True,
-                   eps_px: float = 1.5, min_hole_px: float = 25.0) -> list[Segment]:
+                   eps_px: float = 1.5, min_hole_px: float = 25.0, edge_px: float = 0.25) -> list[Segment]:
     """Records for one frame from a :class:`~.grg.FrameSeg`.
 
     Args:
@@ -155,7 +155,8 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
             heights and the plane hulls keep the graph).
         K: ``(3,3)``; color: optional ``(3,H,W)`` in ``[0,1]``.
         hulls: trace contours (``cv2.findContours`` + Douglas-Peucker ``eps_px`` pixels), holes of
-            at least ``min_hole_px`` pixels.
+            at least ``min_hole_px`` pixels, moved ``edge_px`` pixels from the boundary pixel
+            centres towards the pixel edges (:func:`.contours.mask_polygons`).
     Returns:
         :class:`~env3d_torch.types.Segment` records, in label order (empty labels skipped).
     """
@@ -199,7 +200,7 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
         if hulls:
             m = key2 == (k + 1)
             c0, r0, w, h = cv2_bbox(m)
-            poly, hls = mask_polygons(m[r0:r0 + h, c0:c0 + w], eps_px, min_area_px=min_hole_px)
+            poly, hls = mask_polygons(m[r0:r0 + h, c0:c0 + w], eps_px, min_area_px=min_hole_px, edge_px=edge_px)
             if poly is not None:
                 off = np.array([c0, r0])
                 polys[k] = [q + off for q in [poly] + hls]
