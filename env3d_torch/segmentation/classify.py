@@ -13,6 +13,7 @@ Normal scatter ``M = 1/N sum n n^T`` with eigenvalues ``l1 <= l2 <= l3``:
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import torch
@@ -30,7 +31,7 @@ from torch import Tensor
 _FIT_MAX = 2048
 #: at most this many planes per frame are taken from complex components by sequential RANSAC
 _RANSAC_PLANES = 24
-__all__ = ["normal_scatter", "classify_normals", "leftovers", "fit_cylinder", "quadric_test", "ransac_planes"]
+__all__ = ["normal_scatter", "classify_normals", "leftovers", "fit_cylinder", "quadric_test", "ransac_planes", "merge_cylinder_strips"]
 
 
 def normal_scatter(normals: Tensor) -> tuple[Tensor, Tensor]:
@@ -443,6 +444,89 @@ def ransac_planes(idx: Tensor, Pf: Tensor, sigf: Tensor, H: int, W: int, prm, ge
         keep[comp_sel] = False
         rem = rem[keep[rem]]
     return out
+
+
+def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tensor, prm, max_groups: int = 8, max_angle: float = math.radians(60.0),
+                          min_pairs: int = 10) -> Tensor:
+    """Refinement of curved surfaces (6.54-6.55: "undoes the over-segmentation of curved surfaces"):
+    a wide cylinder at low noise comes out of the block stages as planar strips along its axis (each
+    strip is a plane within the noise). Touching plane segments whose normals differ by less than
+    ``alpha_th`` are grouped (connected components of the depth-continuous border graph, SciPy); a
+    group becomes one cylinder when a cylinder (axis = smallest-eigenvalue eigenvector of the strips'
+    normal scatter, seeded RANSAC circle + Gauss-Newton refit) explains it (the tests of the curved
+    stage: share, RMS, seen from outside) and its residual sum of squares is at most 1.2x that of the
+    strips' own planes (a crease of two planes is fitted far better by its planes).
+
+    ``L (H,W)`` labels (merged ids), ``P (3,H,W)``, ``sig``/``jump (H,W)``. Returns new labels; the new
+    cylinders are appended to ``models`` (the strips' ids are left unused)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from .graph import _gap_pairs
+    from .grg import PLANE, CYL
+
+    H, W = L.shape
+    R = len(models)
+    dev = L.device
+    if R < 2:
+        return L
+    Lf = L.reshape(-1)
+    Pf = P.reshape(3, -1)
+    pa, pb = _gap_pairs(L, 1)
+    la, lb = Lf[pa], Lf[pb]
+    pl = models.type == PLANE
+    m = pl[la] & pl[lb] & ((Pf[2, pa] - Pf[2, pb]).abs() <= jump.reshape(-1)[pa])
+    la, lb = la[m], lb[m]
+    if la.numel() == 0:
+        return L
+    lo, hi = torch.minimum(la, lb), torch.maximum(la, lb)
+    uk, cnt = torch.unique(lo * R + hi, return_counts=True)
+    E0, E1 = uk // R, uk % R
+    cosn = (models.n[E0] * models.n[E1]).sum(-1).abs()
+    acc = (cnt >= min_pairs) & (cosn >= math.cos(max_angle)) & (cosn < math.cos(math.radians(2.0)))
+    if not bool(acc.any()):
+        return L
+    A = coo_matrix((np.ones(int(acc.sum())), (E0[acc].cpu().numpy(), E1[acc].cpu().numpy())), shape=(R, R))
+    nc, comp = connected_components(A, directed=False)
+    comp_t = torch.from_numpy(comp.astype(np.int64)).to(dev)
+    csize = torch.bincount(comp_t, minlength=nc)
+    npx = torch.bincount(Lf[Lf >= 0], minlength=R).to(torch.float64)
+    cpx = torch.zeros(nc, dtype=torch.float64, device=dev).index_add_(0, comp_t, npx)
+    groups = torch.nonzero(csize >= 2).squeeze(1)
+    if groups.numel() == 0:
+        return L
+    groups = groups[torch.argsort(-cpx[groups])][:max_groups]
+    gen = torch.Generator().manual_seed(int(prm.seed) + 15485863)
+    Lout = Lf.clone()
+    zero = torch.zeros((), dtype=torch.float64, device=dev)
+    for g in groups.tolist():
+        mem = torch.nonzero(comp_t == g).squeeze(1)
+        if float(cpx[g]) < prm.s_min:
+            continue
+        idx = torch.nonzero(torch.isin(Lf, mem)).squeeze(1)
+        st = max(1, idx.numel() // 8192)
+        ids = idx[::st]
+        pk = Pf[:, ids].T.to(torch.float64)
+        sk = sig.reshape(-1)[ids].to(torch.float64)
+        s_med = float(sk.median())
+        w = npx[mem]
+        nm = models.n[mem]
+        M = (nm.T * w) @ nm
+        a = torch.linalg.eigh(M)[1][:, 0]
+        a, o, r, _ = fit_cylinder(pk, None, 2.0 * s_med, generator=gen, axis=a)
+        a, o, r = refine_cylinder(pk, a, o, r)
+        if not _cylinder_explains(pk, a, o, r, sk, s_med, prm):
+            continue
+        lab = Lf[ids]
+        rp = (models.n[lab] * pk).sum(-1) + models.d[lab]
+        rss_p = float((rp * rp).sum())
+        rc = _cyl_residual(pk, a, o, r)
+        if float((rc * rc).sum()) > 1.2 * rss_p:
+            continue
+        allp = Pf[:, idx].T.to(torch.float64)
+        sid = models.add(CYL, a, zero, o, r, *_moments(allp), s=rc.pow(2).mean().sqrt())
+        Lout[idx] = sid
+        models.m0[mem] = 0
+    return Lout.view(H, W)
 
 
 def refine_cylinder(pts: Tensor, a: Tensor, o: Tensor, r: Tensor, iters: int = 4) -> tuple[Tensor, Tensor, Tensor]:

@@ -538,7 +538,7 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
     Returns:
         one :class:`FrameSeg` per frame.
     """
-    from .classify import leftovers
+    from .classify import leftovers, merge_cylinder_strips
     from .graph import merge_segments
 
     B, _, H, W = points.shape
@@ -572,6 +572,12 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
             tick("reclaim")
             mlut = merge_segments(L, models, points[b].detach(), sigp, jump, noise, prm, first_new=0 if prm.reclaim_iters > 0 else n_cells)
             tick("merge_final")
+            if prm.classify:  # planar strips of one wide cylinder -> that cylinder
+                L = torch.where(L >= 0, mlut[L.clamp_min(0)], L)
+                L = merge_cylinder_strips(L, points[b].detach(), models, sigp, jump, prm)
+                R = len(models)
+                mlut = torch.arange(R, device=dev)
+                tick("cyl_strips")
         # size filter and compaction
         if R:
             cnt0 = torch.bincount((L + 1).view(-1), minlength=R + 1)[1:]
