@@ -28,6 +28,19 @@ HUBER_K = 1.345
 CAUCHY_C = 2.3849
 
 
+_CONST: dict = {}
+
+
+def _c(v: float, ref: Tensor) -> Tensor:
+    """``v`` as a cached 0-dim tensor of ``ref``'s dtype and device (an arithmetic op with a Python
+    float costs about twice a tensor-tensor op in eager PyTorch on the CPU)."""
+    key = (v, ref.dtype, ref.device)
+    t = _CONST.get(key)
+    if t is None:
+        t = _CONST[key] = torch.tensor(v, dtype=ref.dtype, device=ref.device)
+    return t
+
+
 def kinect_sigma(z: Tensor, coeff: float = KINECT_SIGMA) -> Tensor:
     """Depth noise standard deviation of a structured-light sensor, ``coeff * z**2``.
 
@@ -50,7 +63,8 @@ def robust_rho(u: Tensor, loss: str = "huber", k: float | None = None) -> Tensor
     if loss == "huber":
         k = HUBER_K if k is None else k
         a = u.abs()
-        return torch.where(a <= k, 0.5 * u * u, k * a - 0.5 * k * k)
+        c = a.clamp(max=k)  # c (a - c/2): a^2/2 below k, k a - k^2/2 above
+        return c * torch.addcmul(a, c, _c(-0.5, u))
     if loss == "cauchy":
         c = CAUCHY_C if k is None else k
         return 0.5 * c * c * torch.log1p((u / c) ** 2)
@@ -63,7 +77,7 @@ def robust_weight(u: Tensor, loss: str = "huber", k: float | None = None) -> Ten
     """IRLS weight ``w(u) = rho'(u) / u`` in ``(0, 1]`` for normalised residuals ``u``."""
     if loss == "huber":
         k = HUBER_K if k is None else k
-        return (k / u.abs().clamp_min(1e-30)).clamp(max=1.0)  # = 1 for |u| <= k, else k / |u|
+        return torch.div(_c(float(k), u), u.abs().clamp_min(1e-30)).clamp(max=1.0)  # = 1 for |u| <= k, else k / |u|
     if loss == "cauchy":
         c = CAUCHY_C if k is None else k
         return 1.0 / (1.0 + (u / c) ** 2)
@@ -104,4 +118,4 @@ def mad_scale(r: Tensor, mask: Tensor, floor: float = 0.0) -> Tensor:
     Returns:
         ``(...)`` scale, same units as ``r``.
     """
-    return (1.4826 * masked_median(r.abs(), mask)).clamp_min(floor)
+    return masked_median(r.abs(), mask).mul(_c(1.4826, r)).clamp_min(floor)

@@ -43,7 +43,7 @@ from ..frames import Frames
 from ..types import SegmentationResult, Segment, SurfaceClass
 from .._checks import check_int, check_positive
 from .cylinder import angular_coverage, cylinder_residuals, fit_circle
-from .losses import HUBER_K, KINECT_SIGMA, mad_scale, masked_mean, robust_rho, robust_weight
+from .losses import HUBER_K, KINECT_SIGMA, _c, mad_scale, masked_mean, robust_rho, robust_weight
 from .plane import fit_plane, plane_residuals, tangent_basis, weighted_mean, weighted_scatter
 
 __all__ = ["refine_primitives", "gather_segment_points", "refine_planes", "refine_cylinders", "primitive_residuals"]
@@ -248,64 +248,73 @@ def _robust_lm(
     problem has converged; with a graph it always runs ``iterations`` steps.
     """
     S = x.shape[0]
-    dt = x.dtype
+    dt, dev = x.dtype, x.device
     early_exit = not (torch.is_grad_enabled() and x.requires_grad)
     srel = _sigma_rel(x, sigma_model)
+    isrel = torch.reciprocal(srel)
     m = mask & active[:, None]
     mf = m.to(dt)
-    lam = torch.full((S,), damping, dtype=dt, device=x.device)
-    converged = torch.zeros(S, dtype=torch.bool, device=x.device)
-    sc = torch.ones(S, dtype=dt, device=x.device)
+    all_active = bool(active.all())
+    lam = torch.full((S,), damping, dtype=dt, device=dev)
+    converged = torch.zeros(S, dtype=torch.bool, device=dev)
+    sc = torch.ones(S, dtype=dt, device=dev)
+    # constants as 0-dim tensors: an arithmetic op with a Python float costs about twice a tensor op here
+    c_e12, c_e30, c_e6, c_e7 = _c(1e-12, x), _c(1e-30, x), _c(1e-6, x), _c(1e-7, x)
+    c_up, c_down, c_lr = _c(10.0, x), _c(0.3, x), _c(-float(lr), x)
+    m_mad = m[:, :mad_points]
     r, J = resjac(theta, x) if iterations else (None, None)
     eye = None
     for it in range(iterations):
         last = it == iterations - 1
-        rn = r / srel
         if scale is None:
             # MAD over the first mad_points entries (a random subsample, in raster order within the segment)
-            rs = rn.detach() if detach_weights else rn
-            sc = mad_scale(rs[:, :mad_points], m[:, :mad_points], floor=1e-6)
+            rn = r[:, :mad_points] * isrel[:, :mad_points]
+            sc = mad_scale(rn.detach() if detach_weights else rn, m_mad, floor=1e-6)
             if scale_cap is not None:  # a bad start inflates the MAD; the sensor bounds the noise
                 sc = sc.clamp(max=scale_cap)
         else:
-            sc = torch.full((S,), float(scale), dtype=dt, device=x.device)
-        sig = sc[:, None] * srel
-        u = r / sig
+            sc = torch.full((S,), float(scale), dtype=dt, device=dev)
+        isig = isrel * torch.reciprocal(sc).unsqueeze(1)  # 1 / sigma
+        u = r * isig
         w = robust_weight(u, loss, loss_k)
         if detach_weights:
             w = w.detach()
-        w = w * mf / (sig * sig)
-        Jw = J * w[..., None]
-        Hm = Jw.transpose(1, 2) @ J  # (S,P,P)
-        g = (Jw.transpose(1, 2) @ r[..., None])[..., 0]  # (S,P)
+        w = w * (mf * isig * isig)
+        Jw = J * w.unsqueeze(-1)
+        JwT = Jw.transpose(1, 2)
+        Hm = JwT @ J  # (S,P,P)
+        g = (JwT @ r.unsqueeze(-1)).squeeze(-1)  # (S,P)
         P = Hm.shape[-1]
         if eye is None:
-            eye = torch.eye(P, dtype=dt, device=x.device)
+            eye = torch.eye(P, dtype=dt, device=dev)
         diag = Hm.diagonal(dim1=-2, dim2=-1)
-        Hd = Hm + (lam[:, None] * diag + 1e-12 * diag.sum(-1, keepdim=True) + 1e-30)[..., None] * eye
-        Hd = torch.where(active[:, None, None], Hd, eye.expand_as(Hd))
-        g = torch.where(active[:, None], g, torch.zeros_like(g))
-        delta = -lr * torch.linalg.solve(Hd, g[..., None])[..., 0]
+        Hd = Hm + torch.diag_embed(torch.addcmul(diag.sum(-1, keepdim=True).mul(c_e12).add(c_e30), lam.unsqueeze(1), diag))
+        if not all_active:
+            Hd = torch.where(active[:, None, None], Hd, eye.expand_as(Hd))
+            g = torch.where(active[:, None], g, torch.zeros_like(g))
+        delta = torch.linalg.solve(Hd, g.unsqueeze(-1)).squeeze(-1).mul(c_lr)
         cand = retract(theta, delta)
         if recenter is not None:  # (a re-parametrisation of the same primitive: residuals unchanged)
             cand = recenter(cand, x, m)
         cost0 = (robust_rho(u.detach(), loss, loss_k) * mf).sum(1)
         # residuals and Jacobian at the candidate, reused by the next iteration when it is accepted
         r1, J1 = resjac(cand, x, need_jac=not last)
-        cost1 = (robust_rho((r1 / sig).detach(), loss, loss_k) * mf).sum(1)
+        cost1 = (robust_rho((r1 * isig).detach(), loss, loss_k) * mf).sum(1)
         # accept non-increasing steps; near convergence (|change| at rounding level) always accept, so the
         # unrolled map stays smooth (a flipping accept/reject decision would make its derivative jump)
-        acc = (cost1 <= cost0 + 1e-6 * cost0.abs() + 1e-30) & active & torch.isfinite(cost1)
-        if bool(acc.all()):  # (the common case; keeps the candidate tensors, and their cached bases)
+        acc = (cost1 <= torch.addcmul(cost0, cost0.abs(), c_e6).add(c_e30)) & torch.isfinite(cost1)
+        if not all_active:
+            acc = acc & active
+        if bool(acc.all()):  # (the common case; keeps the candidate tensors, and their cached frames)
             theta, r, J = cand, r1, J1
         else:
             theta = tuple(torch.where(acc.view(-1, *([1] * (c.dim() - 1))), c, t) for c, t in zip(cand, theta))
             if not last:
                 r = torch.where(acc[:, None], r1, r)
                 J = torch.where(acc[:, None, None], J1, J)
-        lam = torch.where(acc, (lam * 0.3).clamp_min(1e-7), (lam * 10).clamp_max(1e7))
+        lam = torch.where(acc, (lam * c_down).clamp_min(1e-7), (lam * c_up).clamp_max(1e7))
         step = delta.detach().abs().amax(-1)
-        tiny = (cost0 - cost1).abs() <= 1e-7 * cost0.abs().clamp_min(1e-30)
+        tiny = (cost0 - cost1).abs() <= cost0.abs().clamp_min(1e-30).mul(c_e7)
         converged = (step < tol) | tiny
         if early_exit and bool((converged | ~active).all()):
             break  # inference only (no graph): every problem has converged
@@ -356,7 +365,7 @@ def _implicit_step(theta, resjac, retract, x, mask, active, *, loss, loss_k, sca
 
 
 def _normalize(v: Tensor) -> Tensor:
-    return v / torch.sqrt((v * v).sum(-1, keepdim=True) + 1e-30)
+    return v * torch.rsqrt((v * v).sum(-1, keepdim=True).add(_c(1e-30, v)))
 
 
 # ----------------------------------------------------------------------------- planes
@@ -475,14 +484,14 @@ def _plane_ray_irls(
     early_exit = not graph
     mf = (mask & active[:, None]).to(dt)
     z = torch.where(mask, x[..., 2], torch.ones_like(x[..., 2]))  # padding: a dummy ray at depth 1
-    iz = 1.0 / z
+    iz = torch.reciprocal(z)
     qx = x[..., 0] * iz  # (padding: x = 0 -> q = (0, 0, 1))
     qy = x[..., 1] * iz
     one = torch.ones_like(z)
     feat = torch.stack([qx * qx, qx * qy, qy * qy, qx, qy, one], -1)  # (S, N, 6)
     lim0 = cos_min * torch.sqrt(feat[..., 0] + feat[..., 2] + 1)  # cos_min |q|
     srel = _sigma_rel(x, sigma_model)
-    isrel = 1.0 / srel
+    isrel = torch.reciprocal(srel)
     iw = mf * isrel * isrel  # (S, N) mask / sigma_rel^2
     if mad_stride is None:  # about 128 points per segment for the MAD
         mad_stride = max(1, x.shape[1] // 128)
@@ -494,21 +503,24 @@ def _plane_ray_irls(
     # feature index of H[i, j] (q = (qx, qy, 1)): [[0,1,3],[1,2,4],[3,4,5]]
     hidx = torch.tensor([[0, 1, 3], [1, 2, 4], [3, 4, 5]], device=dev)
     buf = None if graph else torch.empty(S, 2, x.shape[1], dtype=dt, device=dev)
+    all_active = bool(active.all())
+    c_e12, c_e30, c_lr = _c(1e-12, x), _c(1e-30, x), _c(-float(lr), x)
+    c_damp, c_k = _c(float(damping), x), (_c(float(k), x) if k is not None else None)
     for _ in range(iterations):
         s = torch.addcmul(torch.addcmul(m[:, 2:3], qx, m[:, 0:1]), qy, m[:, 1:2])  # m . q = 1 / (model depth)
         # incidence clamp s >= cos_min |q| |m| (s > 0 for every point in front of a plane that fits them;
         # a negative s, an outlier behind the camera's view of the plane, is clamped as well)
-        s_c = torch.maximum(s, lim0 * torch.sqrt((m * m).sum(-1, keepdim=True) + 1e-30))
-        inv = 1.0 / s_c
+        s_c = torch.maximum(s, lim0 * torch.sqrt((m * m).sum(-1, keepdim=True).add(c_e30)))
+        inv = torch.reciprocal(s_c)
         r = torch.addcmul(inv, z, s * inv, value=-1.0)  # (1 - z s) / s_c  (= 1/s - z unclamped)
         rn = r * isrel
         if scale is None:
             sc = mad_scale(rn[:, ::mad_stride].contiguous(), m_mad, floor=1e-6)
             if scale_cap is not None:
                 sc = sc.clamp(max=scale_cap)
-        isc = 1.0 / sc[:, None]
+        isc = torch.reciprocal(sc).unsqueeze(1)
         if k is not None:  # Huber: min(1, k sc / |rn|); the per-segment 1/sc^2 is applied to the moments
-            w = ((k * sc)[:, None] / rn.abs().clamp_min(1e-30)).clamp(max=1.0) * iw
+            w = torch.div(sc.mul(c_k).unsqueeze(1), rn.abs().clamp_min(1e-30)).clamp(max=1.0) * iw
         else:
             w = robust_weight(rn * isc, loss, loss_k) * iw
         f = inv * inv  # dr/dm = -f q (exact where the ray is not clamped; grazing rays are rare)
@@ -523,10 +535,11 @@ def _plane_ray_irls(
         Hm = mom[:, 0][:, hidx]  # (S, 3, 3)
         g = -mom[:, 1, 3:]  # (S, 3)
         diag = Hm.diagonal(dim1=-2, dim2=-1)
-        Hd = Hm + (damping * diag + 1e-12 * diag.sum(-1, keepdim=True) + 1e-30)[..., None] * eye
-        Hd = torch.where(active[:, None, None], Hd, eye.expand_as(Hd))
-        g = torch.where(active[:, None], g, torch.zeros_like(g))
-        delta = -lr * torch.linalg.solve(Hd, g[..., None])[..., 0]
+        Hd = Hm + torch.diag_embed(torch.addcmul(diag.sum(-1, keepdim=True).mul(c_e12).add(c_e30), c_damp, diag))
+        if not all_active:
+            Hd = torch.where(active[:, None, None], Hd, eye.expand_as(Hd))
+            g = torch.where(active[:, None], g, torch.zeros_like(g))
+        delta = torch.linalg.solve(Hd, g.unsqueeze(-1)).squeeze(-1).mul(c_lr)
         delta = torch.where((torch.isfinite(delta).all(-1) & active)[:, None], delta, torch.zeros_like(delta))
         m = m + delta
         converged = (delta.detach().norm(dim=-1) < tol * m.detach().norm(dim=-1)) | ~active
@@ -630,8 +643,8 @@ def _refine_planes_ray(points, mask, n0, d, active, *, mode, iterations, lr, dam
 
 
 # ----------------------------------------------------------------------------- cylinders
-def _cyl_fns(cos_min: float | None):
-    """Cylinder residual/Jacobian.
+def _cyl_fns(cos_min: float | None, a_ref: Tensor):
+    """Cylinder residual/Jacobian, retraction and re-centring (closures sharing caches).
 
     ``cos_min=None``: orthogonal distances ``||(I - a a^T)(x - o)|| - r``.
     Otherwise residuals along the viewing rays, in depth units: ``z_obs - z_model`` where
@@ -641,95 +654,105 @@ def _cyl_fns(cos_min: float | None):
     at 1.5 m), the ray fit does not. Rays that miss the current cylinder fall back to
     ``r_orth / cos_min``; the Jacobian's incidence factor is clamped at ``cos_min``.
     Jacobian by implicit differentiation of ``|(y - o)_perp|^2 = r^2`` at ``y = s * ray``.
-    """
 
+    The tangent basis ``(b1, b2)`` of an axis ``a`` is ``b1 = a x e / |a x e|``, ``b2 = a x b1``
+    with a helper axis ``e`` fixed per problem (the coordinate axis least aligned with the
+    initial axis ``a_ref``; refined axes turning more than ``max_turn`` are rejected, so ``a``
+    never comes near ``e``). Frames are remembered for the last two axis tensors (the LM evaluates
+    a candidate and retracts from it in the next step).
+    """
+    e = torch.zeros_like(a_ref).scatter_(-1, a_ref.detach().abs().argmin(-1, keepdim=True), 1.0)
+    frames: list = []
     cache: dict = {}
 
+    def frame(a):
+        # (S, 3, 3) with columns a, b1, b2
+        for t, F in frames:
+            if t is a:
+                return F
+        b1 = torch.linalg.cross(a, e)
+        b1 = b1 * torch.rsqrt((b1 * b1).sum(-1, keepdim=True).add(_c(1e-30, b1)))
+        F = torch.stack([a, b1, torch.linalg.cross(a, b1)], -1)
+        frames.append((a, F))
+        if len(frames) > 2:
+            frames.pop(0)
+        return F
+
     def rays(x):
-        # |x|, the unit viewing rays and their z, once per point tensor (independent of the parameters)
+        # [x; d] stacked for one matmul per evaluation, |x| and the rays' z (independent of the parameters)
         if cache.get("x") is not x:
             xn = torch.sqrt((x * x).sum(-1) + 1e-20)
-            cache["x"], cache["xn"], cache["d"] = x, xn, x / xn[..., None]
-        return cache["xn"], cache["d"]
+            d = x / xn[..., None]
+            cache["x"], cache["xn"], cache["dz"], cache["xd"] = x, xn, d[..., 2], torch.cat([x, d], 1)
+        return cache["xn"], cache["dz"], cache["xd"]
 
     def resjac(theta, x, need_jac=True):
-        # everything in the frame (a, b1, b2) with (b1, b2) = tangent_basis(a): the cross-section is a
-        # circle of radius R around oB = (o . b1, o . b2); a point's offset from the axis is x_B - oB
+        # everything in the frame (a, b1, b2): the cross-section is a circle of radius R around
+        # oB = (o . b1, o . b2); a point's offset from the axis is x_B - oB
         a, o, R = theta
-        Ba = _tangent_basis_cached(a)
-        F = torch.cat([a[:, :, None], Ba], -1)  # (S, 3, 3)
-        oF = (o[:, None] @ F)[:, 0]  # (S, 3): o . a, o . b1, o . b2
-        oa, oB = oF[:, :1], oF[:, None, 1:]
-        xF = x @ F  # (S, N, 3)
+        F = frame(a)
+        N = x.shape[1]
+        oF = o[:, None] @ F  # (S, 1, 3): o . a, o . b1, o . b2
+        oa, oB = oF[..., 0], oF[..., 1:]
+        if cos_min is None:
+            xF = x @ F
+        else:
+            xn, dz, xd = rays(x)
+            XF = xd @ F  # (S, 2N, 3): the points and their unit rays in the frame
+            xF, dF = XF[:, :N], XF[:, N:]
         t = xF[..., 0] - oa
         pB = xF[..., 1:] - oB  # (S, N, 2) offset from the axis
-        rho = torch.sqrt((pB * pB).sum(-1) + 1e-20)
+        rho = torch.sqrt((pB * pB).sum(-1).add(_c(1e-20, pB)))
         r_orth = rho - R[:, None]
         if cos_min is None:
             r = r_orth
+            hit_all = True
         else:
-            xn, d = rays(x)
-            dF = d @ F
             da, dB = dF[..., 0], dF[..., 1:]
-            # ray s * d meets the circle: A s^2 + Bq s + C = 0 in the cross-section
-            A = (dB * dB).sum(-1).clamp_min(1e-20)
-            Bq = -2 * (dB * oB).sum(-1)
+            # ray s * d meets the circle: A s^2 - 2 beta s + C = 0 in the cross-section
+            A = torch.addcmul(_c(1.0, da), da, da, value=-1.0).clamp_min(1e-20)  # |d_B|^2 (d is a unit vector)
+            beta = (dB * oB).sum(-1)
             C = (oB * oB).sum(-1) - (R * R)[:, None]
-            disc = Bq * Bq - 4 * A * C
+            disc = beta * beta - A * C
             hit = disc > 0
-            s_ = (-Bq - torch.sqrt(torch.where(hit, disc, torch.ones_like(disc)))) / (2 * A)
-            dz = d[..., 2]
-            r = torch.where(hit, (xn - s_) * dz, r_orth / cos_min)
+            hit_all = bool(hit.all())
+            s_ = (beta - torch.sqrt(disc if hit_all else torch.where(hit, disc, torch.ones_like(disc)))) / A
+            r = (xn - s_) * dz
+            if not hit_all:
+                r = torch.where(hit, r, r_orth / cos_min)
         if not need_jac:
             return r, None
-        qb = pB / rho[..., None]
-        J = torch.cat([-t[..., None] * qb, -qb, -torch.ones_like(rho)[..., None]], -1)  # orthogonal
+        if cos_min is None or not hit_all:
+            qb = pB / rho[..., None]
+            J = torch.cat([-t[..., None] * qb, -qb, -torch.ones_like(rho)[..., None]], -1)  # orthogonal
         if cos_min is not None:
             # ray: y = s d on the surface; implicit differentiation of |(y - o)_perp|^2 = R^2 at fixed pixel
             ty = s_ * da - oa
             qyb = s_[..., None] * dB - oB
             den = (qyb * dB).sum(-1)  # < 0 on the near side; |den| = R cos(incidence)
-            lim = (cos_min * R[:, None]).clamp_min(1e-12)
+            lim = R.unsqueeze(1).mul(_c(float(cos_min), R)).clamp_min(1e-12)
             den = torch.where(den.abs() < lim, -lim, den)
             fac = dz / den
             qf = qyb * fac[..., None]
             J_ray = torch.cat([-ty[..., None] * qf, -qf, -(R[:, None] * fac)[..., None]], -1)
-            J = torch.where(hit[..., None], J_ray, J / cos_min)
+            J = J_ray if hit_all else torch.where(hit[..., None], J_ray, J / cos_min)
         return r, J
 
-    return resjac
+    def retract(theta, delta):
+        a, o, R = theta
+        Ba = frame(a)[..., 1:]  # (S, 3, 2)
+        U = Ba @ delta[:, :4].reshape(-1, 2, 2).transpose(1, 2)  # columns: axis step, origin step
+        return _normalize(a + U[..., 0]), o + U[..., 1], R + delta[:, 4]
 
+    def recenter(theta, x, m):
+        """Slide the origin along the axis to the points' mean (same cylinder, better conditioning)."""
+        a, o, R = theta
+        if cache.get("xm") is not x:
+            cache["xm"], cache["xbar"] = x, weighted_mean(x, mask=m)
+        tm = ((cache["xbar"] - o) * a).sum(-1, keepdim=True)
+        return a, o + tm * a, R
 
-_TB_CACHE: list = []
-
-
-def _tangent_basis_cached(a: Tensor) -> Tensor:
-    """:func:`tangent_basis` of ``a``, remembered for the last few tensors (by identity): the LM
-    evaluates the residuals at a candidate and retracts from it in the next step."""
-    for t, b in _TB_CACHE:
-        if t is a:
-            return b
-    b = tangent_basis(a)
-    _TB_CACHE.append((a, b))
-    if len(_TB_CACHE) > 4:
-        _TB_CACHE.pop(0)
-    return b
-
-
-def _cyl_retract(theta, delta):
-    a, o, R = theta
-    Ba = _tangent_basis_cached(a)
-    a1 = _normalize(a + (Ba @ delta[:, 0:2, None])[..., 0])
-    o1 = o + (Ba @ delta[:, 2:4, None])[..., 0]
-    return a1, o1, R + delta[:, 4]
-
-
-def _cyl_recenter(theta, x, m):
-    """Slide the origin along the axis to the points' mean (same cylinder, better conditioning)."""
-    a, o, R = theta
-    t = (x @ a[:, :, None])[..., 0] - (o * a).sum(-1, keepdim=True)
-    tm = masked_mean(t, m)
-    return a, o + tm[:, None] * a, R
+    return resjac, retract, recenter
 
 
 def refine_cylinders(
@@ -768,12 +791,13 @@ def refine_cylinders(
     S = points.shape[0]
     active = torch.ones(S, dtype=torch.bool, device=points.device) if active is None else active
     a0 = _normalize(axis)
-    th0 = _cyl_recenter((a0, origin, radius), points if mode != "implicit" else points.detach(), mask)
-    _cyl_resjac = _cyl_fns(cos_min)
+    _cyl_resjac, _cyl_retract, _cyl_recenter = _cyl_fns(cos_min, a0)
+    x_fit = points if mode != "implicit" else points.detach()
+    th0 = _cyl_recenter((a0, origin, radius), x_fit, mask)
     kw = dict(loss=loss, loss_k=loss_k, scale=scale, sigma_model=sigma_model)
     if mode == "implicit":
         with torch.no_grad():
-            th, conv, sc = _robust_lm(tuple(t.detach() for t in th0), _cyl_resjac, _cyl_retract, points.detach(), mask,
+            th, conv, sc = _robust_lm(tuple(t.detach() for t in th0), _cyl_resjac, _cyl_retract, x_fit, mask,
                                       active, iterations=iterations, lr=lr, damping=damping, recenter=_cyl_recenter,
                                       detach_weights=True, tol=tol, scale_cap=scale_cap, **kw)
         if torch.is_grad_enabled() and points.requires_grad:
@@ -781,7 +805,6 @@ def refine_cylinders(
     else:
         th, conv, sc = _robust_lm(th0, _cyl_resjac, _cyl_retract, points, mask, active, iterations=iterations, lr=lr,
                                   damping=damping, recenter=_cyl_recenter, detach_weights=False, tol=tol, scale_cap=scale_cap, **kw)
-    _TB_CACHE.clear()
     a, o, R = th
     # keep the caller's origin convention: the point of the new axis closest to the input origin
     o = o + ((origin - o) * a).sum(-1, keepdim=True) * a
