@@ -126,25 +126,30 @@ def _select_pixels(labels: Tensor, seg_frame: Tensor, seg_label: Tensor, max_poi
     if S == 0:
         e = torch.zeros(0, dtype=torch.long, device=dev)
         return e, e, 1, e, (torch.zeros(B * H * W, dtype=torch.long, device=dev) if need_sidx else None), (e, e)
-    L = int(max(int(labels.max()), int(seg_label.max()))) + 2
-    kdt = torch.int32 if B * L < 2 ** 31 - 1 else torch.long
+    # one frame: key = label + 1, the number of keys follows from the bincount (no max pass)
+    L = int(seg_label.max()) + 2 if B == 1 else int(max(int(labels.max()), int(seg_label.max()))) + 2
+    kdt = torch.int32 if B * L < 2 ** 31 - 1 and labels.numel() < 2 ** 31 - 1 else torch.long
     key = labels.to(kdt) if B == 1 else labels.to(kdt) + (torch.arange(B, device=dev, dtype=kdt) * L).view(B, 1, 1)
     key = key.add_(1) if key is not labels else key + 1
-    key = key.clamp_min_(0)  # (labels below -1 count as unlabelled)
     if valid is not None:
         key = key.mul_(valid.reshape(B, H, W).to(dev))
     key = key.reshape(-1)
+    try:
+        kcnt = torch.bincount(key, minlength=B * L)
+    except RuntimeError:  # labels below -1: unlabelled
+        key = key.clamp_min_(0)
+        kcnt = torch.bincount(key, minlength=B * L)
+    NK = int(kcnt.shape[0])  # >= B * L
     # key -> segment + 1 (0 = not wanted)
     skey = seg_frame.to(dev) * L + seg_label.to(dev) + 1
-    table = torch.zeros(B * L, dtype=torch.long, device=dev)
+    table = torch.zeros(NK, dtype=torch.long, device=dev)
     table[skey] = torch.arange(1, S + 1, device=dev)
-    kcnt = torch.bincount(key, minlength=B * L)
     count = kcnt.index_select(0, skey)
     # subsample: keep a pixel when a fixed per-pixel random value < p_s (~1.2 * max_points kept per
     # segment), then cap by rank; decided on the full image without listing all segment pixels
     field = _random_field(H * W, int(seed), dev)
     p_s = (1.2 * max_points / count.clamp_min(1).to(field.dtype)).clamp(max=1.0)
-    p_key = torch.zeros(B * L, dtype=field.dtype, device=dev)
+    p_key = torch.zeros(NK, dtype=field.dtype, device=dev)
     p_key[skey] = p_s
     if all_from is not None:
         p_all = p_key.clone()
@@ -472,7 +477,7 @@ def _plane_ray_irls(
     Per iteration: one pass over the points for the residuals ``r = 1/s - z`` (``s = m . q``),
     the robust weights ``w`` and the weighted moments of the rays' features
     ``(qx^2, qx qy, qy^2, qx, qy, 1)`` under ``w f^2`` and ``w f r`` (``f = 1/s^2``), all in one
-    ``(S, 2, N) @ (S, N, 6)`` product. They give the ``3 x 3`` Gauss-Newton matrix
+    ``(S, 6, N) @ (S, N, 2)`` product. They give the ``3 x 3`` Gauss-Newton matrix
     ``sum w f^2 q q^T`` and the gradient ``-sum w f r q`` (``q = (qx, qy, 1)``). Inverse depth is
     linear in ``m`` (``1/z = m . q``), so the problem is nearly linear and needs no accept/reject
     test (a damped GN step, Marquardt ``damping`` relative to ``diag(H)``). The MAD scale is taken
@@ -488,11 +493,13 @@ def _plane_ray_irls(
     qx = x[..., 0] * iz  # (padding: x = 0 -> q = (0, 0, 1))
     qy = x[..., 1] * iz
     one = torch.ones_like(z)
-    feat = torch.stack([qx * qx, qx * qy, qy * qy, qx, qy, one], -1)  # (S, N, 6)
-    lim0 = cos_min * torch.sqrt(feat[..., 0] + feat[..., 2] + 1)  # cos_min |q|
+    # (S, 6, N): rows contiguous, so the moments contract along N (~2x faster than (S, N, 6))
+    lim0 = cos_min * torch.sqrt(qx * qx + qy * qy + 1)  # cos_min |q|
     srel = _sigma_rel(x, sigma_model)
     isrel = torch.reciprocal(srel)
     iw = mf * isrel * isrel  # (S, N) mask / sigma_rel^2
+    # the constant per-point weight mask / sigma_rel^2 is folded into the features
+    feat = torch.stack([qx * qx, qx * qy, qy * qy, qx, qy, one], 1) * iw.unsqueeze(1)
     if mad_stride is None:  # about 128 points per segment for the MAD
         mad_stride = max(1, x.shape[1] // 128)
     m_mad = mask[:, ::mad_stride].contiguous()
@@ -519,21 +526,24 @@ def _plane_ray_irls(
             if scale_cap is not None:
                 sc = sc.clamp(max=scale_cap)
         isc = torch.reciprocal(sc).unsqueeze(1)
-        if k is not None:  # Huber: min(1, k sc / |rn|); the per-segment 1/sc^2 is applied to the moments
-            w = torch.div(sc.mul(c_k).unsqueeze(1), rn.abs().clamp_min(1e-30)).clamp(max=1.0) * iw
-        else:
-            w = robust_weight(rn * isc, loss, loss_k) * iw
         f = inv * inv  # dr/dm = -f q (exact where the ray is not clamped; grazing rays are rare)
-        wf = w * f
+        if k is not None and buf is not None:  # Huber without a graph: in place (k sc / 0 = inf -> 1)
+            wf = torch.div(sc.mul(c_k).unsqueeze(1), rn.abs_()).clamp_(max=1.0).mul_(f)
+        else:
+            if k is not None:  # Huber: min(1, k sc / |rn|); the per-segment 1/sc^2 is applied to the moments
+                w = torch.div(sc.mul(c_k).unsqueeze(1), rn.abs().clamp_min(1e-30)).clamp(max=1.0)
+            else:
+                w = robust_weight(rn * isc, loss, loss_k)
+            wf = w * f
         if buf is None:
             A = torch.stack([wf * f, wf * r], 1)
         else:  # no graph: write both rows in place
             torch.mul(wf, f, out=buf[:, 0])
             torch.mul(wf, r, out=buf[:, 1])
             A = buf
-        mom = (A @ feat) * (isc * isc)[..., None]  # (S, 2, 6)
-        Hm = mom[:, 0][:, hidx]  # (S, 3, 3)
-        g = -mom[:, 1, 3:]  # (S, 3)
+        mom = (feat @ A.transpose(1, 2)) * (isc * isc).unsqueeze(-1)  # (S, 6, 2)
+        Hm = mom[:, :, 0][:, hidx]  # (S, 3, 3)
+        g = -mom[:, 3:, 1]  # (S, 3)
         diag = Hm.diagonal(dim1=-2, dim2=-1)
         Hd = Hm + torch.diag_embed(torch.addcmul(diag.sum(-1, keepdim=True).mul(c_e12).add(c_e30), c_damp, diag))
         if not all_active:
@@ -953,7 +963,7 @@ def refine_primitives(
         if tuple(lab.shape) != (H, W):
             raise ValueError(f"segmentation[{b}].labels must have shape ({H}, {W}), got {tuple(lab.shape)}")
         labels.append(lab.to(dev).long())
-    labels_t = torch.stack(labels) if B else torch.zeros(0, H, W, dtype=torch.long, device=dev)
+    labels_t = (labels[0].unsqueeze(0) if B == 1 else torch.stack(labels)) if B else torch.zeros(0, H, W, dtype=torch.long, device=dev)
 
     # ---- collect the segments to refine
     planes, cyls = [], []  # (b, index in res.segments)
