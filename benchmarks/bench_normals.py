@@ -7,6 +7,11 @@ Three parts, all medians of repeated runs in the same process:
 2. time vs cloud size, 40k-400k points (the TUM frame resized, nearest): must grow O(n);
 3. per-frame time of NNB at batch sizes 1, 4 and 8.
 
+NNB runs twice: the default (frames >= 100k pixels without autograd use the torch.compile fast
+path, see ``env3d_torch/_compile.py``) and eager (``ENV3D_COMPILE=0``). Every entry records the wall
+median and the median process CPU time (``time.process_time``, all threads): on the loaded shared
+CPU the CPU time is the steadier figure. The first (compiling) call is timed separately.
+
 Prints a table and writes ``benchmarks/results/normals.json``. The CPU is shared with other jobs
 while this runs: ``load_avg`` is recorded, and figures can be 2-4x pessimistic.
 
@@ -36,6 +41,33 @@ from env3d_torch import Frames, data_root  # noqa: E402
 from env3d_torch.normals import normals  # noqa: E402
 
 TUM_K = (517.3, 516.5, 318.6, 255.3)
+
+
+def eager(f):
+    """``f`` run with the compiled fast paths disabled (``ENV3D_COMPILE=0``)."""
+    def g():
+        old = os.environ.get("ENV3D_COMPILE")
+        os.environ["ENV3D_COMPILE"] = "0"
+        try:
+            return f()
+        finally:
+            if old is None:
+                del os.environ["ENV3D_COMPILE"]
+            else:
+                os.environ["ENV3D_COMPILE"] = old
+    return g
+
+
+def wall_cpu(f, n: int) -> tuple[float, float]:
+    """Median wall and median process CPU seconds of ``f()`` over ``n`` runs (after one warm-up)."""
+    f()
+    w, c = [], []
+    for _ in range(n):
+        c0, t0 = time.process_time(), time.perf_counter()
+        f()
+        w.append(time.perf_counter() - t0)
+        c.append(time.process_time() - c0)
+    return float(np.median(w)), float(np.median(c))
 
 
 def load_frame(index: int = 200) -> tuple[np.ndarray, np.ndarray, str]:
@@ -94,8 +126,12 @@ def main() -> None:
         finally:
             torch.set_num_threads(old)
 
+    t0 = time.perf_counter()
+    normals(fr, method="nnb")
+    res["nnb_first_call_s"] = time.perf_counter() - t0  # includes compiling (or loading the inductor cache)
     runs = {
         "nnb": lambda: normals(fr, method="nnb"),
+        "nnb eager (ENV3D_COMPILE=0)": eager(lambda: normals(fr, method="nnb")),
         "nnb (2 threads)": lambda: normals(fr, method="nnb", num_threads=2),
         "integral": lambda: normals(fr, method="integral"),
         "pca": lambda: normals(fr, method="pca"),
@@ -106,18 +142,22 @@ def main() -> None:
     slow = {"pca", "open3d estimate_normals KNN30", "nnb (2 threads)", "kornia depth_to_normals"}
     # interleaved rounds: every method sees the same (drifting) machine load
     times: dict = {k: [] for k in runs}
+    cpus: dict = {k: [] for k in runs}
     for f in runs.values():
         f()
     for i in range(reps):
         for k, f in runs.items():
             if k in slow and i >= max(3, A.o3d_reps):
                 continue
+            c = time.process_time()
             t = time.perf_counter()
             f()
             times[k].append(time.perf_counter() - t)
+            cpus[k].append(time.process_time() - c)
     rows = {k: float(np.median(v)) for k, v in times.items()}
     t_o3d = rows["open3d estimate_normals KNN30"]
-    res["frame_640x480"] = {k: {"ms": v * 1e3, "open3d_over_this": t_o3d / v} for k, v in rows.items()}
+    res["frame_640x480"] = {k: {"ms": v * 1e3, "cpu_ms": float(np.median(cpus[k])) * 1e3, "open3d_over_this": t_o3d / v}
+                            for k, v in rows.items()}
     res["n_points_valid"] = int((z > 0).sum())
 
     # ---- 2. time vs size (nearest-resized frame)
@@ -132,14 +172,16 @@ def main() -> None:
         frs = Frames.from_depth(zs[None], Ks[None])
         pcs = o3d_cloud(zs, Ks)
         row = {"H": h, "W": w, "n": h * w}
+        normals(frs, method="nnb")  # compile outside the timing
         row["nnb_ms"] = median_time(lambda: normals(frs, method="nnb"), reps) * 1e3
+        row["nnb_eager_ms"] = median_time(eager(lambda: normals(frs, method="nnb")), reps) * 1e3
         row["integral_ms"] = median_time(lambda: normals(frs, method="integral"), max(3, reps // 2)) * 1e3
         row["pca_ms"] = median_time(lambda: normals(frs, method="pca"), 3) * 1e3
         row["open3d_ms"] = median_time(lambda: pcs.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(30)), A.o3d_reps) * 1e3
         sweep.append(row)
     res["size_sweep"] = sweep
     ns = np.array([r["n"] for r in sweep], float)
-    for key in ("nnb_ms", "integral_ms", "pca_ms", "open3d_ms"):
+    for key in ("nnb_ms", "nnb_eager_ms", "integral_ms", "pca_ms", "open3d_ms"):
         ts = np.array([r[key] for r in sweep])
         res.setdefault("scaling_exponent", {})[key] = float(np.polyfit(np.log(ns), np.log(ts), 1)[0])
 
@@ -147,22 +189,29 @@ def main() -> None:
     batch = []
     for Bn in (1, 4, 8):
         frb = Frames.from_depth(np.repeat(z[None], Bn, 0), K[None])
-        t = median_time(lambda: normals(frb, method="nnb"), max(3, reps // 2))
-        batch.append({"B": Bn, "ms_per_frame": t * 1e3 / Bn})
+        t, c = wall_cpu(lambda: normals(frb, method="nnb"), max(3, reps // 2))
+        te, ce = wall_cpu(eager(lambda: normals(frb, method="nnb")), max(3, reps // 2))
+        batch.append({"B": Bn, "ms_per_frame": t * 1e3 / Bn, "cpu_ms_per_frame": c * 1e3 / Bn,
+                      "eager_ms_per_frame": te * 1e3 / Bn, "eager_cpu_ms_per_frame": ce * 1e3 / Bn})
     res["batch"] = batch
     res["load_avg_end"] = os.getloadavg()
 
     # ---- report
     print(f"normals benchmark on {src} ({res['n_points_valid']} valid points), load avg {res['load_avg_start'][0]:.1f}")
-    print(f"{'method':40s} {'ms':>9s} {'Open3D/this':>12s}")
+    print(f"first NNB call (compile or cache load): {res['nnb_first_call_s']:.1f} s")
+    print(f"{'method':40s} {'wall ms':>9s} {'CPU ms':>8s} {'Open3D/this':>12s}")
     for k, v in res["frame_640x480"].items():
-        print(f"{k:40s} {v['ms']:9.1f} {v['open3d_over_this']:12.1f}")
-    print("\nsize sweep (ms):")
-    print(f"{'H x W':>10s} {'points':>8s} {'nnb':>8s} {'integral':>9s} {'pca':>8s} {'open3d':>8s}")
+        print(f"{k:40s} {v['ms']:9.1f} {v['cpu_ms']:8.1f} {v['open3d_over_this']:12.1f}")
+    print("\nsize sweep (wall ms):")
+    print(f"{'H x W':>10s} {'points':>8s} {'nnb':>8s} {'eager':>8s} {'integral':>9s} {'pca':>8s} {'open3d':>8s}")
     for r in sweep:
-        print(f"{r['H']:4d}x{r['W']:<5d} {r['n']:8d} {r['nnb_ms']:8.1f} {r['integral_ms']:9.1f} {r['pca_ms']:8.1f} {r['open3d_ms']:8.1f}")
+        print(f"{r['H']:4d}x{r['W']:<5d} {r['n']:8d} {r['nnb_ms']:8.1f} {r['nnb_eager_ms']:8.1f} {r['integral_ms']:9.1f} "
+              f"{r['pca_ms']:8.1f} {r['open3d_ms']:8.1f}")
     print("log-log slope (1 = O(n)):", {k: round(v, 2) for k, v in res["scaling_exponent"].items()})
-    print("\nbatch:", ", ".join(f"B={b['B']}: {b['ms_per_frame']:.1f} ms/frame" for b in batch))
+    print("\nbatch (ms per frame, wall / CPU):")
+    for b in batch:
+        print(f"  B={b['B']}: nnb {b['ms_per_frame']:.1f} / {b['cpu_ms_per_frame']:.1f}, "
+              f"eager {b['eager_ms_per_frame']:.1f} / {b['eager_cpu_ms_per_frame']:.1f}")
     out = pathlib.Path(A.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=2))
