@@ -178,15 +178,26 @@ def _planes_explain_better(idx: Tensor, pk: Tensor, a: Tensor, o: Tensor, r: Ten
     """Is the component ``idx`` (points ``pk (N,3)``) a crease of a few planes rather than the
     cylinder ``(a, o, r)``? True when at most ``max_planes`` RANSAC planes (:func:`ransac_planes`)
     cover ``cyl_share`` of it with a smaller residual sum of squares than the cylinder's on the
-    same pixels (the simpler, piecewise-planar explanation wins when it fits better)."""
-    pl = ransac_planes(idx, Pf, sigf, H, W, prm, generator, None, max_planes=max_planes)
+    same pixels (the simpler, piecewise-planar explanation wins when it fits better). Runs on every
+    2nd row and column of the component (a 2x coarser grid keeps its 4-connectivity)."""
+    rows, cols = idx // W, idx % W
+    ev = (rows % 2 == 0) & (cols % 2 == 0)
+    H2, W2 = (H + 1) // 2, (W + 1) // 2
+    ids = (rows[ev] // 2) * W2 + cols[ev] // 2
+    if ids.numel() < 8:
+        return False
+    P2 = Pf.view(3, H, W)[:, ::2, ::2].reshape(3, -1)
+    s2 = sigf.view(H, W)[::2, ::2].reshape(-1)
+    sub = dataclasses.replace(prm, s_min_plane=max(3, prm.s_min_plane // 4))
+    need = int(math.ceil(prm.cyl_share * ids.numel()))
+    pl = ransac_planes(ids, P2, s2, H2, W2, sub, generator, None, n_hyp=64, n_score=512, max_planes=max_planes, need=need)
     if not pl:
         return False
     n_cov = sum(int(q.numel()) for q, _ in pl)
-    if n_cov < prm.cyl_share * idx.numel():
+    if n_cov < need:
         return False
     rss_p = sum(float((q.numel()) * m[2] ** 2) for q, m in pl)
-    pts = torch.cat([Pf[:, q].T for q, _ in pl]).to(torch.float64)
+    pts = torch.cat([P2[:, q].T for q, _ in pl]).to(torch.float64)
     rss_c = float(_cyl_residual(pts, a, o, r).pow(2).sum())
     return rss_p < rss_c
 
@@ -318,7 +329,12 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
                     cls = classify_normals(nn, prm.plane_ratio, prm.cyl_ratio)[0]
             if cls == 1:
                 a, o, r = fit if fit is not None else fit_cylinder(pk, nn, 2.0 * s_med, generator=gen)[:3]
-                if _cylinder_explains(pk, a, o, r, sigf[idx], s_med, prm) and not _planes_explain_better(idx, pk, a, o, r, Pf, sigf, H, W, prm, gen_r):
+                # a cylinder that leaves more than 3/4 of the noise may be a crease of planes: the
+                # piecewise-planar alternative is tried then (a crease fitted by a cylinder always
+                # leaves its curvature mismatch on top of the noise)
+                if _cylinder_explains(pk, a, o, r, sigf[idx], s_med, prm) and not (
+                        float(_cyl_residual(pk, a, o, r).pow(2).mean().sqrt()) > 0.75 * s_med
+                        and _planes_explain_better(idx, pk, a, o, r, Pf, sigf, H, W, prm, gen_r)):
                     # absorb free pixels (incl. those next to depth jumps) around the component
                     rows, cols = idx // W, idx % W
                     r0, r1 = int(rows.min()) - 3, int(rows.max()) + 4
@@ -376,7 +392,8 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
 
 
 def ransac_planes(idx: Tensor, Pf: Tensor, sigf: Tensor, H: int, W: int, prm, generator: torch.Generator,
-                  budget: list | None = None, n_hyp: int = 128, n_score: int = 1024, max_planes: int = 8):
+                  budget: list | None = None, n_hyp: int = 128, n_score: int = 1024, max_planes: int = 8,
+                  need: int = 0):
     """Sequential RANSAC planes in a complex component (what the block stages could not split).
 
     ``idx (N,)`` flat pixel indices, ``Pf (3,H*W)`` points, ``sigf (H*W,)`` float64 noise bound.
@@ -384,7 +401,9 @@ def ransac_planes(idx: Tensor, Pf: Tensor, sigf: Tensor, H: int, W: int, prm, ge
     inliers (``|n.p + d| <= k_px sigma cos``) are cut to their largest 4-connected set (OpenCV),
     the plane is refitted (PCA) and the set recollected; kept while it has ``s_min_plane`` pixels
     and an RMS within ``k_rms`` noise. Returns a list of ``(pixels (M,), (n (3,), d (), rms ()))``
-    (float64, detached); ``budget[0]`` (planes left for the frame) is decremented."""
+    (float64, detached); ``budget[0]`` (planes left for the frame) is decremented. ``need``: stop
+    early when the planes still allowed cannot cover ``need`` pixels in all (each no larger than the
+    last one found)."""
     import cv2
     from .cells import cos_incidence
     from .grg import plane_from_moments
@@ -392,29 +411,36 @@ def ransac_planes(idx: Tensor, Pf: Tensor, sigf: Tensor, H: int, W: int, prm, ge
     out = []
     rem = idx
     while rem.numel() >= prm.s_min_plane and len(out) < max_planes and (budget is None or budget[0] > 0):
-        p = Pf[:, rem].T.to(torch.float64)
-        N = p.shape[0]
+        N = rem.numel()
         tol0 = prm.k_px * sigf[rem]
         st = max(1, N // n_score)
-        ps, ts = p[::st], tol0[::st]
+        ps, ts = Pf[:, rem[::st]].T.to(torch.float64), tol0[::st]
         tri = torch.randint(0, N, (n_hyp, 3), generator=generator).to(rem.device)
-        a, b, c = p[tri[:, 0]], p[tri[:, 1]], p[tri[:, 2]]
+        pt = Pf[:, rem[tri.reshape(-1)]].T.to(torch.float64).view(n_hyp, 3, 3)
+        a, b, c = pt[:, 0], pt[:, 1], pt[:, 2]
         nh = torch.linalg.cross(b - a, c - a)
         nn = nh.norm(dim=1)
         good = nn > 1e-9
         nh = nh / nn.clamp_min(1e-30)[:, None]
         dh = -(nh * a).sum(1)
-        dot = ps @ nh.T  # (n, h)
-        ci = (dot.abs() / ps.norm(dim=1, keepdim=True).clamp_min(1e-12)).clamp_min(0.2)
-        score = ((dot + dh).abs() <= ts[:, None] * ci).sum(0)
+        # scored in the points' dtype, the incidence cosine per hypothesis at the mean viewing ray
+        ray = ps.mean(0)
+        ci = ((nh @ ray).abs() / ray.norm().clamp_min(1e-12)).clamp_min(0.2)
+        dt = Pf.dtype
+        dot = ps.to(dt) @ nh.T.to(dt)  # (n, h)
+        score = ((dot + dh.to(dt)).abs() <= ts.to(dt)[:, None] * ci.to(dt)[None, :]).sum(0)
         score = torch.where(good, score, torch.full_like(score, -1))
         h = int(score.argmax())
         if int(score[h]) * st < prm.s_min_plane:
             break
         n_, d_ = nh[h], dh[h]
         comp_sel = None
+        pd_ = Pf[:, rem].T  # the points' dtype for the inlier tests
+        inv_r = (pd_ * pd_).sum(1).rsqrt()
         for _ in range(2):  # inliers -> largest connected set -> refit
-            inl = ((p @ n_ + d_).abs() <= tol0 * cos_incidence(n_[None], p))
+            nd, dd = n_.to(pd_.dtype), d_.to(pd_.dtype)
+            dot = pd_ @ nd
+            inl = (dot + dd).abs() <= tol0.to(pd_.dtype) * (dot.abs() * inv_r).clamp_min(0.2)
             ii = rem[inl]
             if ii.numel() < prm.s_min_plane:
                 comp_sel = None
@@ -433,13 +459,15 @@ def ransac_planes(idx: Tensor, Pf: Tensor, sigf: Tensor, H: int, W: int, prm, ge
             n_, d_, rms = n_[0], d_[0], lam[0, 0].sqrt()
         if comp_sel is None or comp_sel.numel() < prm.s_min_plane:
             break
-        q = Pf[:, comp_sel].T.to(torch.float64)
-        s_med = float((sigf[comp_sel] * cos_incidence(n_[None], q)).median())
+        s_med = float(sigf[comp_sel].median() * cos_incidence(n_, mu[0]))
         if float(rms) > prm.k_rms * s_med:
             break
         out.append((comp_sel, (n_, d_, rms)))
         if budget is not None:
             budget[0] -= 1
+        covered = sum(int(q_.numel()) for q_, _ in out)
+        if need and need - covered > (max_planes - len(out)) * comp_sel.numel():
+            break
         keep = torch.ones(Pf.shape[1], dtype=torch.bool, device=rem.device)
         keep[comp_sel] = False
         rem = rem[keep[rem]]
@@ -447,11 +475,11 @@ def ransac_planes(idx: Tensor, Pf: Tensor, sigf: Tensor, H: int, W: int, prm, ge
 
 
 def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tensor, prm, max_groups: int = 8, max_angle: float = math.radians(60.0),
-                          min_pairs: int = 10) -> Tensor:
+                          min_pairs: int = 5) -> Tensor:
     """Refinement of curved surfaces (6.54-6.55: "undoes the over-segmentation of curved surfaces"):
     a wide cylinder at low noise comes out of the block stages as planar strips along its axis (each
     strip is a plane within the noise). Touching plane segments whose normals differ by less than
-    ``alpha_th`` are grouped (connected components of the depth-continuous border graph, SciPy); a
+    ``max_angle`` (the candidates; the cylinder test decides) are grouped (connected components of the depth-continuous border graph, SciPy); a
     group becomes one cylinder when a cylinder (axis = smallest-eigenvalue eigenvector of the strips'
     normal scatter, seeded RANSAC circle + Gauss-Newton refit) explains it (the tests of the curved
     stage: share, RMS, seen from outside) and its residual sum of squares is at most 1.2x that of the
@@ -471,10 +499,15 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
         return L
     Lf = L.reshape(-1)
     Pf = P.reshape(3, -1)
-    pa, pb = _gap_pairs(L, 1)
+    # the border graph on every 2nd row and column (candidate groups only; the fit decides)
+    Ls = L[::2, ::2].contiguous()
+    Ws = Ls.shape[1]
+    pa, pb = _gap_pairs(Ls, 1)
+    pa = (pa // Ws) * 2 * W + (pa % Ws) * 2
+    pb = (pb // Ws) * 2 * W + (pb % Ws) * 2
     la, lb = Lf[pa], Lf[pb]
     pl = models.type == PLANE
-    m = pl[la] & pl[lb] & ((Pf[2, pa] - Pf[2, pb]).abs() <= jump.reshape(-1)[pa])
+    m = pl[la] & pl[lb] & ((Pf[2, pa] - Pf[2, pb]).abs() <= 2 * jump.reshape(-1)[pa])
     la, lb = la[m], lb[m]
     if la.numel() == 0:
         return L

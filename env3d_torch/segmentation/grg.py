@@ -391,7 +391,7 @@ def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump
     Lf = L.reshape(-1).clone()
     Pf = P.reshape(3, -1)
     Vf = V.reshape(-1)
-    cnt = torch.bincount(Lf + 1, minlength=R + 1)[1:]
+    cnt = torch.bincount(L[::2, ::2].reshape(-1) + 1, minlength=R + 1)[1:] * 4  # sizes (a subsample is enough)
     take = (models.type == PLANE) & (cnt >= prm.s_min_plane)
     if not bool(take.any()):
         return L
@@ -422,7 +422,7 @@ def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump
         if cand.numel() == 0:
             break
         p = Pf[:, cand].T  # (N,3)
-        inv_r = 1.0 / p.norm(dim=1).clamp_min(1e-12)
+        inv_r = (p * p).sum(1).clamp_min(1e-24).rsqrt()
         s0 = kp * sig.reshape(-1)[cand]
         z0 = p[:, 2]
         j0 = jump.reshape(-1)[cand]
