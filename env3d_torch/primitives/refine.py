@@ -259,6 +259,7 @@ def _robust_lm(
     isrel = torch.reciprocal(srel)
     m = mask & active[:, None]
     mf = m.to(dt)
+    iw0 = mf * isrel * isrel  # mask / sigma_rel^2
     all_active = bool(active.all())
     lam = torch.full((S,), damping, dtype=dt, device=dev)
     converged = torch.zeros(S, dtype=torch.bool, device=dev)
@@ -279,12 +280,13 @@ def _robust_lm(
                 sc = sc.clamp(max=scale_cap)
         else:
             sc = torch.full((S,), float(scale), dtype=dt, device=dev)
-        isig = isrel * torch.reciprocal(sc).unsqueeze(1)  # 1 / sigma
+        isc = torch.reciprocal(sc).unsqueeze(1)
+        isig = isrel * isc  # 1 / sigma
         u = r * isig
         w = robust_weight(u, loss, loss_k)
         if detach_weights:
             w = w.detach()
-        w = w * (mf * isig * isig)
+        w = w * iw0 * (isc * isc)
         Jw = J * w.unsqueeze(-1)
         JwT = Jw.transpose(1, 2)
         Hm = JwT @ J  # (S,P,P)
@@ -301,13 +303,14 @@ def _robust_lm(
         cand = retract(theta, delta)
         if recenter is not None:  # (a re-parametrisation of the same primitive: residuals unchanged)
             cand = recenter(cand, x, m)
-        cost0 = (robust_rho(u.detach(), loss, loss_k) * mf).sum(1)
+        cost0 = torch.linalg.vecdot(robust_rho(u.detach(), loss, loss_k), mf)
         # residuals and Jacobian at the candidate, reused by the next iteration when it is accepted
         r1, J1 = resjac(cand, x, need_jac=not last)
-        cost1 = (robust_rho((r1 * isig).detach(), loss, loss_k) * mf).sum(1)
+        cost1 = torch.linalg.vecdot(robust_rho((r1 * isig).detach(), loss, loss_k), mf)
         # accept non-increasing steps; near convergence (|change| at rounding level) always accept, so the
         # unrolled map stays smooth (a flipping accept/reject decision would make its derivative jump)
-        acc = (cost1 <= torch.addcmul(cost0, cost0.abs(), c_e6).add(c_e30)) & torch.isfinite(cost1)
+        # (cost >= 0; a NaN or infinite candidate cost compares false)
+        acc = cost1 <= torch.addcmul(cost0, cost0, c_e6).add(c_e30)
         if not all_active:
             acc = acc & active
         if bool(acc.all()):  # (the common case; keeps the candidate tensors, and their cached frames)
@@ -319,7 +322,7 @@ def _robust_lm(
                 J = torch.where(acc[:, None, None], J1, J)
         lam = torch.where(acc, (lam * c_down).clamp_min(1e-7), (lam * c_up).clamp_max(1e7))
         step = delta.detach().abs().amax(-1)
-        tiny = (cost0 - cost1).abs() <= cost0.abs().clamp_min(1e-30).mul(c_e7)
+        tiny = (cost0 - cost1).abs() <= cost0.clamp_min(1e-30).mul(c_e7)
         converged = (step < tol) | tiny
         if early_exit and bool((converged | ~active).all()):
             break  # inference only (no graph): every problem has converged
@@ -702,50 +705,47 @@ def _cyl_fns(cos_min: float | None, a_ref: Tensor):
         a, o, R = theta
         F = frame(a)
         N = x.shape[1]
-        oF = o[:, None] @ F  # (S, 1, 3): o . a, o . b1, o . b2
+        oF = o.unsqueeze(1) @ F  # (S, 1, 3): o . a, o . b1, o . b2
         oa, oB = oF[..., 0], oF[..., 1:]
         if cos_min is None:
             xF = x @ F
+            hit_all = True
         else:
             xn, dz, xd = rays(x)
             XF = xd @ F  # (S, 2N, 3): the points and their unit rays in the frame
             xF, dF = XF[:, :N], XF[:, N:]
-        t = xF[..., 0] - oa
-        pB = xF[..., 1:] - oB  # (S, N, 2) offset from the axis
-        rho = torch.sqrt((pB * pB).sum(-1).add(_c(1e-20, pB)))
-        r_orth = rho - R[:, None]
-        if cos_min is None:
-            r = r_orth
-            hit_all = True
-        else:
             da, dB = dF[..., 0], dF[..., 1:]
             # ray s * d meets the circle: A s^2 - 2 beta s + C = 0 in the cross-section
             A = torch.addcmul(_c(1.0, da), da, da, value=-1.0).clamp_min(1e-20)  # |d_B|^2 (d is a unit vector)
             beta = (dB * oB).sum(-1)
-            C = (oB * oB).sum(-1) - (R * R)[:, None]
-            disc = beta * beta - A * C
+            C = (oB * oB).sum(-1) - (R * R).unsqueeze(1)
+            disc = torch.addcmul(beta * beta, A, C, value=-1.0)
             hit = disc > 0
             hit_all = bool(hit.all())
             s_ = (beta - torch.sqrt(disc if hit_all else torch.where(hit, disc, torch.ones_like(disc)))) / A
             r = (xn - s_) * dz
-            if not hit_all:
-                r = torch.where(hit, r, r_orth / cos_min)
+        if cos_min is None or not hit_all:  # orthogonal residuals (the fallback of rays that miss)
+            pB = xF[..., 1:] - oB  # (S, N, 2) offset from the axis
+            rho = torch.sqrt((pB * pB).sum(-1).add(_c(1e-20, pB)))
+            r_orth = rho - R.unsqueeze(1)
+            r = r_orth if cos_min is None else torch.where(hit, r, r_orth / cos_min)
         if not need_jac:
             return r, None
         if cos_min is None or not hit_all:
-            qb = pB / rho[..., None]
-            J = torch.cat([-t[..., None] * qb, -qb, -torch.ones_like(rho)[..., None]], -1)  # orthogonal
+            t = xF[..., 0] - oa
+            qb = pB / rho.unsqueeze(-1)
+            J = torch.cat([-t.unsqueeze(-1) * qb, -qb, -torch.ones_like(rho).unsqueeze(-1)], -1)  # orthogonal
         if cos_min is not None:
             # ray: y = s d on the surface; implicit differentiation of |(y - o)_perp|^2 = R^2 at fixed pixel
             ty = s_ * da - oa
-            qyb = s_[..., None] * dB - oB
+            qyb = s_.unsqueeze(-1) * dB - oB
             den = (qyb * dB).sum(-1)  # < 0 on the near side; |den| = R cos(incidence)
             lim = R.unsqueeze(1).mul(_c(float(cos_min), R)).clamp_min(1e-12)
             den = torch.where(den.abs() < lim, -lim, den)
             fac = dz / den
-            qf = qyb * fac[..., None]
-            J_ray = torch.cat([-ty[..., None] * qf, -qf, -(R[:, None] * fac)[..., None]], -1)
-            J = J_ray if hit_all else torch.where(hit[..., None], J_ray, J / cos_min)
+            qf = qyb * fac.unsqueeze(-1)
+            J_ray = torch.cat([ty.unsqueeze(-1) * qf, qf, (R.unsqueeze(1) * fac).unsqueeze(-1)], -1).neg()
+            J = J_ray if hit_all else torch.where(hit.unsqueeze(-1), J_ray, J / cos_min)
         return r, J
 
     def retract(theta, delta):
