@@ -310,6 +310,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
     gen = torch.Generator().manual_seed(int(prm.seed))
     gen_r = torch.Generator().manual_seed(int(prm.seed) + 104729)
     budget = [_RANSAC_PLANES]  # RANSAC planes per frame (a bound on the time)
+    rest = []
     zero = torch.zeros((), dtype=torch.float64, device=dev)
     for k in cand.tolist():
         idx = sel[cid == k]
@@ -381,6 +382,9 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
             if len(mc) or idx.numel() < m0[k]:
                 if idx.numel() < prm.s_min:
                     continue
+                if depth < 1:  # the rest once more through this stage (its pieces may be cylinders now)
+                    rest.append(idx)
+                    continue
                 pk = Pf[:, idx].T.to(torch.float64)
                 m0k, m1k, m2k = _moments(pk)
                 sid = models.add(OTHER, torch.zeros(3, dtype=torch.float64, device=dev), zero, pk.mean(0), zero, m0k, m1k, m2k)
@@ -388,6 +392,10 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
                 continue
         sid = models.add(OTHER, torch.zeros(3, dtype=torch.float64, device=dev), zero, pmu[k], zero, m0[k], m1[k], m2[k])
         Lf[idx] = sid
+    if rest:
+        Vr = torch.zeros(H * W, dtype=torch.bool, device=dev)
+        Vr[torch.cat(rest)] = True
+        return leftovers(Lf.view(H, W), P, Vr.view(H, W), models, noise, sig, jump, prm, b, depth=depth + 1)
     return Lf.view(H, W)
 
 
