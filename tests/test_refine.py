@@ -386,3 +386,58 @@ def test_plane_fast_path_matches_generic_lm():
     assert _ang(n_f[2], n_g[2]) < 1e-4
     assert all(_ang(n_f[i], n_true[i]) < 5e-3 for i in range(S))
     assert bool(info["converged"].all())
+
+
+# ----------------------------------------------------------------------------- documented entry points
+def test_entry_point_on_segment_output_keeps_records_and_graph():
+    """``env3d_torch.refine_primitives(frames, segment(frames))``: the same records as ``segment``
+    (ids, classes, sizes, labels), refined params, differentiable w.r.t. ``frames.depth``."""
+    import env3d_torch
+
+    fr, lab, prims = _scene(11, H=120, W=160)
+    seg = env3d_torch.segment(fr)
+    assert any(str(s.cls).lower().endswith(("plane", "cylinder")) for s in seg[0].segments)
+    for mode in ("unrolled", "implicit"):
+        zt = fr.depth.double().clone().requires_grad_(True)
+        frg = Frames.from_depth(zt, fr.K.double())
+        ref = env3d_torch.refine_primitives(frg, seg, iterations=10, mode=mode)
+        assert len(ref) == 1 and len(ref[0].segments) == len(seg[0].segments)
+        assert torch.equal(torch.as_tensor(ref[0].labels), torch.as_tensor(seg[0].labels))
+        for s0, s1 in zip(seg[0].segments, ref[0].segments):
+            assert (s0.id, str(s0.cls), s0.n_pixels) == (s1.id, str(s1.cls), s1.n_pixels)
+            assert set(s0.params) <= set(s1.params)
+            assert {"converged", "degenerate", "rms"} <= set(s1.extra) or SurfaceClass.parse(s1.cls) not in (SurfaceClass.PLANE, SurfaceClass.CYLINDER)
+        refined = [v for s in ref[0].segments if not s.extra.get("degenerate", True) for v in s.params.values()
+                   if torch.is_tensor(v) and v.requires_grad]
+        assert refined, mode
+        (g,) = torch.autograd.grad(sum(v.sum() for v in refined), zt)
+        assert torch.isfinite(g).all() and g.abs().sum() > 0, mode
+
+
+def test_pipeline_refine_stage_with_upstream_module_and_no_grad():
+    """The per-frame pipeline with the refine stage takes an nn.Module upstream: a loss on the refined
+    primitives reaches the module's parameter; under no_grad nothing keeps a graph."""
+    from env3d_torch.pipeline import Pipeline
+
+    fr, lab, prims = _scene(12, H=120, W=160)
+
+    class Scale(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.s = torch.nn.Parameter(torch.tensor(1.0))
+
+        def forward(self, d):
+            return d * self.s
+
+    up = Scale()
+    p = Pipeline(stages=["segmentation", "refine"], upstream=up, num_threads=1)
+    out = p.process(fr)
+    vals = [v for s in out[0].segmentation.segments if not s.extra.get("degenerate", True)
+            for k, v in s.params.items() if k in ("d", "radius") and torch.is_tensor(v) and v.requires_grad]
+    assert vals
+    sum(v.sum() for v in vals).backward()
+    assert up.s.grad is not None and torch.isfinite(up.s.grad) and up.s.grad.abs() > 0
+    with torch.no_grad():
+        out = Pipeline(stages=["segmentation", "refine"], upstream=up, num_threads=1).process(fr)
+    assert all(not torch.as_tensor(v).requires_grad for s in out[0].segmentation.segments for v in s.params.values()
+               if torch.is_tensor(v))

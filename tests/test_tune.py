@@ -17,6 +17,13 @@ def test_tune_improves_and_best_yaml_loads(tmp_path):
     best = rows[scores.index(max(scores))]
     assert abs(float(cfg.segmentation.alpha_th) - float(best["segmentation.alpha_th"])) < 1e-9
     assert (out / "result.json").is_file()
+    # `env3d run extra_config=DIR/best.yaml` runs with the tuned thresholds
+    run_out = tmp_path / "run"
+    rc = main(["run", "data=synthetic", "data.n_frames=2", "data.height=96", "data.width=128", "pipeline.batch_size=2",
+               f"extra_config={out / 'best.yaml'}", f"out={run_out}"])
+    assert rc == 0 and (run_out / "summary.json").is_file()
+    used = load_config([f"extra_config={run_out / 'config.yaml'}"]) if (run_out / "config.yaml").is_file() else cfg
+    assert abs(float(used.segmentation.alpha_th) - float(best["segmentation.alpha_th"])) < 1e-9
 
 
 def test_tune_rejects_unlabelled_data(tmp_path):
@@ -69,13 +76,13 @@ def test_soft_score_is_differentiable_and_tracks_decisions():
     dflt = dict(alpha_th=0.611, s_th=0.873, k_rms=2.0, k_px=3.0, s_min=150.0)
     th = {k: torch.tensor(v, dtype=torch.float64, requires_grad=True) for k, v in dflt.items()}
     s, per = soft_score(f, th, 1.0)
-    assert 0 < float(s) <= 1 and per.shape == (f.G,)
+    assert 0 < float(s.detach()) <= 1 and per.shape == (f.G,)
     s.backward()
     for k in SURROGATE_KEYS:
         g = th[k].grad
         assert g is not None and torch.isfinite(g) and float(g) != 0.0, k
     none = {k: torch.tensor(v, dtype=torch.float64) for k, v in dict(alpha_th=0.01, s_th=0.999, k_rms=0.3, k_px=0.3, s_min=150.0).items()}
-    assert float(soft_score(f, none, 1.0)[0]) < float(s)
+    assert float(soft_score(f, none, 1.0)[0]) < float(s.detach())
     with pytest.raises(ValueError, match="features"):
         tune_surrogate([], {"alpha_th": 0.3})
     with pytest.raises(ValueError, match="gt_labels"):
