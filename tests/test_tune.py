@@ -90,4 +90,4 @@ def test_soft_score_is_differentiable_and_tracks_decisions():
     # empty ground truth: zero score, no NaN
     f0 = scene_features(sc.frames, np.zeros_like(sc.gt_labels), sc.ignore_below)
     s0, _ = soft_score(f0, th, 1.0)
-    assert f0.G == 0 and float(s0) == 0.0
+    assert f0.G == 0 and float(s0.detach()) == 0.0
