@@ -367,3 +367,110 @@ def test_quadric_test_curvatures():
     assert abs(abs(float(k[0, 1])) - 10.0) < 0.5 and abs(float(k[0, 0])) < 0.2  # curvatures 1/r and 0
     assert _angle(t[0].numpy(), (0, 1, 0)) < 2.0  # zero-curvature direction = axis
     assert float(rss_p[1]) < 1e-20 and float(rss_q[1]) < 1e-20
+
+
+# ------------------------------------------------------- boundary reclamation, RANSAC, strips
+def _crease(noise=5e-4, half_deg=20.0, H=120, W=160, f=150.0):
+    a = math.radians(half_deg)
+    n1 = np.array([math.sin(a), 0, -math.cos(a)])
+    n2 = np.array([-math.sin(a), 0, -math.cos(a)])
+    p0 = np.array([0, 0, 1.5])
+    z, K, lab = _cast(H, W, f, [(n1, -n1 @ p0, lambda x: x[..., 0] <= 0, 0), (n2, -n2 @ p0, lambda x: x[..., 0] > 0, 1)], noise=noise)
+    return z, K, lab, (n1, -n1 @ p0), (n2, -n2 @ p0)
+
+
+def _models_of(planes):
+    from env3d_torch.segmentation.grg import _Models, PLANE
+
+    m = _Models(torch.device("cpu"))
+    f64 = lambda v: torch.as_tensor(v, dtype=torch.float64)  # noqa: E731
+    for n, d in planes:
+        m.add(PLANE, f64(n), f64(d), f64([0, 0, 1.5]), f64(0.0), f64(1000.0), f64([0, 0, 1500.0]), torch.eye(3, dtype=torch.float64), s=f64(5e-4))
+    return m
+
+
+def test_reclaim_gives_a_border_band_back_to_its_face():
+    from env3d_torch.segmentation.grg import _reclaim, GRGParams
+
+    z, K, lab, pl1, pl2 = _crease()
+    fr = _frames(z, K)
+    P = (env3d_torch.unproject(fr) * fr.valid)[0]
+    V = fr.valid[0, 0]
+    L = torch.from_numpy(lab.astype(np.int64))
+    truth = L.clone()
+    cols = torch.arange(L.shape[1])
+    band_b = (truth == 1) & (cols[None, :] < 85)  # 5 px of face 1 given to face 0
+    band_u = (truth == 0) & (cols[None, :] < 8)  # a free band at the image border
+    L[band_b] = 0
+    L[band_u] = -1
+    sig = torch.full_like(P[2], 5e-4)
+    jump = torch.full_like(P[2], 0.05)
+    out = _reclaim(L, P, V, _models_of([pl1, pl2]), sig, jump, GRGParams(), iters=8)
+    ok = V & (truth >= 0)
+    # exact ground truth: every pixel is back on its own face, except a 1-px ambiguity at the crease
+    wrong = (out != truth) & ok
+    assert int(wrong.sum()) <= L.shape[0], int(wrong.sum())
+    assert float((out[band_u & V] == 0).double().mean()) > 0.95  # (3-sigma outliers stay free)
+    assert float((out[band_b] == 1).double().mean()) > 0.95
+
+
+def test_reclaim_never_moves_pixels_that_fit_no_neighbour():
+    from env3d_torch.segmentation.grg import _reclaim, GRGParams
+
+    z, K, lab, pl1, pl2 = _crease()
+    fr = _frames(z, K)
+    P = (env3d_torch.unproject(fr) * fr.valid)[0]
+    L = torch.from_numpy(lab.astype(np.int64))
+    far = (n_ := np.asarray(pl1[0]), pl1[1] + 0.2)  # a plane 20 cm away from face 0: fits nothing
+    out = _reclaim(L.clone(), P, fr.valid[0, 0], _models_of([far, pl2]), torch.full_like(P[2], 5e-4), torch.full_like(P[2], 0.05),
+                   GRGParams(), iters=8)
+    assert bool((out[L == 1] == 1).all())  # face 1 keeps its pixels
+    assert not bool((out[L == 0] == 1).any())  # face 0 is not eaten by face 1
+
+
+def test_ransac_planes_split_a_crease_component_exactly():
+    from env3d_torch.segmentation.classify import ransac_planes
+    from env3d_torch.segmentation.grg import GRGParams
+
+    z, K, lab, pl1, pl2 = _crease(half_deg=30.0)
+    fr = _frames(z, K)
+    P = (env3d_torch.unproject(fr) * fr.valid)[0]
+    H, W = z.shape
+    idx = torch.nonzero(fr.valid[0, 0].reshape(-1)).squeeze(1)
+    sigf = torch.full((H * W,), 5e-4, dtype=torch.float64)
+    out = ransac_planes(idx, P.reshape(3, -1), sigf, H, W, GRGParams(), torch.Generator().manual_seed(0))
+    assert len(out) == 2
+    labf = torch.from_numpy(lab.reshape(-1))
+    for pix, (n, d, rms) in out:
+        k = int(torch.mode(labf[pix]).values)
+        nt, dt = (pl1, pl2)[k]
+        assert float((labf[pix] == k).double().mean()) > 0.97
+        assert pix.numel() > 0.9 * int((labf == k).sum())
+        assert _angle(n.numpy(), nt) < 1.0 and abs(abs(float(d)) - abs(dt)) < 3e-3
+        assert float(rms) < 1.5e-3
+
+
+def test_parallel_faces_a_step_apart_stay_apart():
+    # two parallel rectangles touching in the image, 12 mm apart in depth (a step, not a crease)
+    n = np.array([0.0, 0.0, -1.0])
+    left = (n, 1.2, lambda x: (x[..., 0] <= 0.0) & (np.abs(x[..., 1]) < 0.3), 0)
+    right = (n, 1.212, lambda x: (x[..., 0] > 0.0) & (np.abs(x[..., 1]) < 0.3), 1)
+    z, K, lab = _cast(120, 160, 150.0, [left, right, ((0, 0, -1.0), 3.0, None, 9)], noise=5e-4)
+    res = segment(_frames(z, K))[0]
+    s0, c0, p0 = _best(res.labels, lab == 0)
+    s1, c1, p1 = _best(res.labels, lab == 1)
+    assert s0 != s1 and min(c0, c1) > 0.85 and min(p0, p1) > 0.95
+
+
+def test_wide_cylinder_at_low_noise_is_one_cylinder_not_strips():
+    # a wide drum (r = 0.15 m) 1 m ahead: at low noise its blocks are planar strips along the axis
+    # (the block stages give ~8 strips; the strip refinement joins them and the silhouettes)
+    z, K, lab = _cast(240, 320, 300.0, planes=[((0, 0, -1.0), 2.2, None, 9)],
+                      cylinders=[((0, 1.0, 0), (0.0, 0.0, 1.0), 0.15, -0.25, 0.25, 1)], noise=5e-4)
+    res = segment(_frames(z, K))[0]
+    sid, cover, purity = _best(res.labels, lab == 1)
+    sg = res.by_id(sid)
+    assert sg.cls == SurfaceClass.CYLINDER, [(s.cls, s.n_pixels) for s in res.segments]
+    assert cover > 0.85 and purity > 0.95
+    assert abs(float(sg.params["radius"]) - 0.15) < 5e-3
+    assert _angle(sg.params["axis"].numpy(), (0, 1, 0)) < 2.0

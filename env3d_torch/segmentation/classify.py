@@ -515,7 +515,7 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
     pb = (pb // Ws) * 2 * W + (pb % Ws) * 2
     la, lb = Lf[pa], Lf[pb]
     pl = models.type == PLANE
-    m = pl[la] & pl[lb] & ((Pf[2, pa] - Pf[2, pb]).abs() <= 2 * jump.reshape(-1)[pa])
+    m = (Pf[2, pa] - Pf[2, pb]).abs() <= 2 * jump.reshape(-1)[pa]
     la, lb = la[m], lb[m]
     if la.numel() == 0:
         return L
@@ -523,7 +523,7 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
     uk, cnt = torch.unique(lo * R + hi, return_counts=True)
     E0, E1 = uk // R, uk % R
     cosn = (models.n[E0] * models.n[E1]).sum(-1).abs()
-    acc = (cnt >= min_pairs) & (cosn >= math.cos(max_angle)) & (cosn < math.cos(math.radians(2.0)))
+    acc = pl[E0] & pl[E1] & (cnt >= min_pairs) & (cosn >= math.cos(max_angle)) & (cosn < math.cos(math.radians(2.0)))
     if not bool(acc.any()):
         return L
     A = coo_matrix((np.ones(int(acc.sum())), (E0[acc].cpu().numpy(), E1[acc].cpu().numpy())), shape=(R, R))
@@ -563,6 +563,27 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
         rc = _cyl_residual(pk, a, o, r)
         if float((rc * rc).sum()) > 1.2 * rss_p:
             continue
+        # absorb the touching segments (silhouette strips, "other" slivers) that the cylinder
+        # explains (>= cyl_share of their pixels within k_px sigma), and free pixels around it
+        nbr = torch.unique(torch.cat([E1[torch.isin(E0, mem)], E0[torch.isin(E1, mem)]]))
+        nbr = nbr[~torch.isin(nbr, mem) & (npx[nbr] < cpx[g])]
+        grow = [idx]
+        for q in nbr.tolist():
+            qi = torch.nonzero(Lf == q).squeeze(1)
+            qr = _cyl_residual(Pf[:, qi].T.to(torch.float64), a, o, r)
+            if float((qr <= prm.k_px * sig.reshape(-1)[qi]).double().mean()) >= prm.cyl_share:
+                grow.append(qi)
+                models.m0[q] = 0
+        rows, cols = idx // W, idx % W
+        r0, r1 = max(int(rows.min()) - 3, 0), min(int(rows.max()) + 4, H)
+        c0, c1 = max(int(cols.min()) - 3, 0), min(int(cols.max()) + 4, W)
+        fr_ = torch.nonzero(L[r0:r1, c0:c1] < 0)
+        fi = (fr_[:, 0] + r0) * W + fr_[:, 1] + c0
+        fi = fi[Pf[2, fi] > 0]
+        if fi.numel():
+            fres = _cyl_residual(Pf[:, fi].T.to(torch.float64), a, o, r)
+            grow.append(fi[fres <= prm.k_px * sig.reshape(-1)[fi]])
+        idx = torch.cat(grow)
         allp = Pf[:, idx].T.to(torch.float64)
         sid = models.add(CYL, a, zero, o, r, *_moments(allp), s=rc.pow(2).mean().sqrt())
         Lout[idx] = sid
