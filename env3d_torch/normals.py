@@ -305,8 +305,9 @@ def _nnb_dense_kernel(zs: Tensor, zc: Tensor, fx: Tensor, fy: Tensor, xu: Tensor
 
     ``zs`` ``(1,1,H+2rr,W+2rr)`` depth padded by ``rr`` (NaN where invalid or outside), ``zc`` its
     ``(1,1,H,W)`` interior, ``xu``/``yv`` ``(1,1,H,W)`` maps ``u - cx``/``v - cy``. Returns
-    ``(n1, n2, n3, okf, needf)``: unit normal components (0 where not clean), ``okf`` clean and
-    non-degenerate, ``needf`` valid but not clean (the pixels the edge pass must evaluate).
+    ``(n1, n2, n3, okf, needf, tiles)``: unit normal components (0 where not clean), ``okf`` clean
+    and non-degenerate, ``needf`` valid but not clean (the pixels the edge pass must evaluate),
+    ``tiles`` ``(1,1,H,ceil(W/16))`` whether a 16-pixel row tile holds such a pixel.
     """
     m = rr // s
     big = torch.finfo(zs.dtype).max / 4
@@ -349,7 +350,10 @@ def _nnb_dense_kernel(zs: Tensor, zc: Tensor, fx: Tensor, fy: Tensor, xu: Tensor
     z0 = torch.where(cnan, 0.0, zc)
     cleanf = torch.where((vmax - z0 < z_th) & (z0 + vmin < z_th), validf, 0.0)
     n1, n2, n3, okf = _compose_masked(a, b, C, D, E, fx, fy, xu, yv, cleanf)
-    return n1, n2, n3, okf, validf - cleanf
+    needf = validf - cleanf
+    nk = -(-W // _LANES)
+    tiles = F.pad(needf, (0, nk * _LANES - W)).view(1, 1, H, nk, _LANES).amax(-1)
+    return n1, n2, n3, okf, needf, tiles
 
 
 def _nnb_patch_kernel(P: Tensor, xu: Tensor, yv: Tensor, fx: Tensor, fy: Tensor, rr: int, offs, z_th: float):
@@ -385,8 +389,9 @@ def _pixel_maps(H: int, W: int, cx: float, cy: float, dtype, device) -> tuple[Te
 
 def _nnb_pinhole_compiled(z: Tensor, valid: Tensor, K: Tensor, offs, r: int, s: int, z_th: float):
     """Compiled no-grad :func:`_nnb_pinhole` for ``s_f == s_p == s``: one dense kernel per frame
-    (clean mask + separable moments + normals) and one kernel over the 16-pixel tiles that hold
-    the other valid pixels (edges, holes, border), evaluated exactly with the depth gate.
+    (clean mask + separable moments + normals) and one kernel over the 16-pixel row tiles that
+    hold the other valid pixels (edges, holes, border), evaluated exactly with the depth gate
+    (only those pixels are written back).
     Returns ``None`` when a kernel is unavailable (the caller then runs the eager path)."""
     from ._compile import call_compiled
 
@@ -403,6 +408,9 @@ def _nnb_pinhole_compiled(z: Tensor, valid: Tensor, K: Tensor, offs, r: int, s: 
     Kc = K.detach().to("cpu", torch.float64)
     lane = torch.arange(_LANES, device=dev)
     nan = float("nan")
+    nan_t = torch.tensor(nan, dtype=dt, device=dev)
+    nk = -(-W // _LANES)
+    nst = L - (2 * rr * Wp + _LANES + 2 * rr) + 1
     for i in range(B):
         fx, fy, cx, cy = (float(Kc[i, 0, 0]), float(Kc[i, 1, 1]), float(Kc[i, 0, 2]), float(Kc[i, 1, 2]))
         xum, yvm = _pixel_maps(H, W, cx, cy, dt, dev)
@@ -411,31 +419,26 @@ def _nnb_pinhole_compiled(z: Tensor, valid: Tensor, K: Tensor, offs, r: int, s: 
         Zf = torch.full((L,), nan, dtype=dt, device=dev)
         zs = Zf[front : front + Hp * Wp].view(1, 1, Hp, Wp)
         zc = zs[..., rr : rr + H, rr : rr + W]
-        zc.copy_(z[i : i + 1]).masked_fill_(~valid[i : i + 1], nan)
+        torch.where(valid[i : i + 1], z[i : i + 1], nan_t, out=zc)
+        Zv = Zf.as_strided((nst, 2 * rr + 1, _LANES + 2 * rr), (1, Wp, 1))
         out = call_compiled("nnb_dense", (H, W, dt, dev, rr, s, z_th), _nnb_dense_kernel,
                             zs, zc, fxt, fyt, xum, yvm, rr, s, z_th)
         if out is None:
             return None
-        n1, n2, n3, okf, needf = out
+        n1, n2, n3, okf, needf, tflag = out
         N[i, 0:1].copy_(n1[0])
         N[i, 1:2].copy_(n2[0])
         N[i, 2:3].copy_(n3[0])
         torch.gt(okf[0], 0.5, out=ok[i])
-        idx = torch.nonzero(needf.view(-1)).squeeze(1)
-        if idx.numel() == 0:
+        tix = torch.nonzero(tflag.view(-1)).squeeze(1)  # row tiles (v, k) that hold edge pixels
+        if tix.numel() == 0:
             continue
-        v = idx // W
-        zi = front + (v + rr) * Wp + (idx - v * W) + rr  # flat buffer position of each pixel
-        tl = zi // _LANES
-        tiles, inv = torch.unique_consecutive(tl, return_inverse=True)
-        ln = zi - tl * _LANES
-        nst = L - (2 * rr * Wp + _LANES + 2 * rr) + 1
-        Zv = Zf.as_strided((nst, 2 * rr + 1, _LANES + 2 * rr), (1, Wp, 1))
-        P = Zv[tiles * _LANES - (rr * Wp + rr)]  # (T, 2rr+1, LANES+2rr) patches
-        qq = tiles.view(-1, 1) * _LANES + lane - front
-        vq = qq // Wp
-        xq = (qq - vq * Wp - rr).to(dt) - cx
-        yq = (vq - rr).to(dt) - cy
+        tv = tix // nk
+        tu0 = (tix - tv * nk) * _LANES  # first column of the tile
+        P = Zv[front + tv * Wp + tu0]  # (T, 2rr+1, LANES+2rr) patches (rows v-rr..v+rr)
+        uq = tu0.view(-1, 1) + lane  # (T, LANES) columns (>= W: junk lanes, never written)
+        xq = uq.to(dt) - cx
+        yq = (tv.to(dt).view(-1, 1) - cy).expand_as(xq).contiguous()
         torch._dynamo.maybe_mark_dynamic(P, 0)
         torch._dynamo.maybe_mark_dynamic(xq, 0)
         torch._dynamo.maybe_mark_dynamic(yq, 0)
@@ -443,9 +446,13 @@ def _nnb_pinhole_compiled(z: Tensor, valid: Tensor, K: Tensor, offs, r: int, s: 
                             P, xq, yq, fxt, fyt, rr, offs, z_th)
         if res is None:
             return None
-        vals = res[inv, :, ln]  # (M, 4)
-        N[i].view(3, -1)[:, idx] = vals[:, :3].t()
-        ok[i].view(-1)[idx] = vals[:, 3] > 0.5
+        inimg = uq < W
+        pix = tv.view(-1, 1) * W + uq.clamp(max=W - 1)  # (T, LANES) flat pixel index
+        sel = inimg & (needf.view(-1)[pix] > 0.5)
+        pix = pix[sel]
+        vals = res.permute(0, 2, 1)[sel]  # (M, 4)
+        N[i].view(3, -1)[:, pix] = vals[:, :3].t()
+        ok[i].view(-1)[pix] = vals[:, 3] > 0.5
     return N, ok
 
 
