@@ -649,7 +649,7 @@ def _refine_planes_ray(points, mask, n0, d, active, *, mode, iterations, lr, dam
     n = torch.where(active[:, None], n, n0)
     dd = torch.where(active, dd, d)
     with torch.no_grad():
-        r = (points.detach() @ n.detach()[:, :, None])[..., 0] + dd.detach()[:, None]
+        r = (points.detach() * n.detach().unsqueeze(1)).sum(-1) + dd.detach().unsqueeze(1)
         rms = torch.sqrt(masked_mean(r * r, mask))
     del dt
     return n, dd, {"converged": conv, "rms": rms, "scale": sc}
