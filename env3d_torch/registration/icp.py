@@ -34,33 +34,33 @@ def _down2(depth: Tensor, jump_th: float) -> Tensor:
     return torch.where(mx - mean <= jump_th * mean, mean, torch.zeros_like(mean))
 
 
-def _block_sum(x: Tensor, k: int) -> Tensor:
-    """Sum of each ``k x k`` block of ``(B, C, H, W)`` (remainder rows / columns dropped, like
-    ``avg_pool2d``): ``2 (k - 1)`` in-place adds of strided slices (~2x faster than
-    ``avg_pool2d`` on one CPU thread; works for any dtype)."""
-    h, w = x.shape[-2] // k, x.shape[-1] // k
-    r = x[..., 0:h * k:k, : w * k] + x[..., 1:h * k:k, : w * k]
-    for i in range(2, k):
-        r += x[..., i:h * k:k, : w * k]
-    c = r[..., 0::k] + r[..., 1::k]
-    for j in range(2, k):
-        c += r[..., j::k]
-    return c
-
-
 def _block_mean(depth: Tensor, k: int, jump_th: float) -> Tensor:
     """Validity-aware ``k x k`` block mean of ``(B,1,H,W)`` depth (0 = invalid): block sums of
-    depth, validity (uint8) and depth^2 (~0.7 ms per 640x480 frame on one CPU thread). A block
+    depth, validity and depth^2, accumulated over the ``k`` strided row slices (one read of the
+    image, no full-resolution temporaries; ~0.7 ms per 640x480 frame on one CPU thread). A block
     whose depth standard deviation exceeds ``jump_th / 2`` times its mean (a block split evenly
     across a depth step of ``jump_th * mean`` has exactly that spread) takes the depth of its pixel
     ``(1, 1)`` instead (a real measurement, no phantom point between two surfaces)."""
     if k == 1:
         return depth
     n = float(k * k)
-    dd = depth.detach()
-    s = _block_sum(depth, k) / n
-    c = _block_sum(dd.bool().view(torch.uint8), k).to(depth.dtype) / n  # share of valid pixels (depth > 0; never < 0)
-    q = _block_sum(dd * dd, k) / n
+    h, w = depth.shape[-2] // k, depth.shape[-1] // k
+    rows = [depth[..., i:h * k:k, : w * k] for i in range(k)]  # k strided views (B,1,h,w*k)
+    rs = rows[0] + rows[1]
+    with torch.no_grad():
+        r0 = rows[0].detach()
+        rq = r0 * r0
+        rc = r0.bool().to(torch.uint8)  # valid: depth > 0 (depth is never < 0)
+        for i in range(1, k):
+            ri = rows[i].detach()
+            rq.addcmul_(ri, ri)
+            rc += ri.bool()
+    for i in range(2, k):
+        rs += rows[i]
+    s = _block_sum_cols(rs, k) / n
+    with torch.no_grad():
+        c = _block_sum_cols(rc, k).to(depth.dtype) / n  # share of valid pixels
+        q = _block_sum_cols(rq, k) / n
     cc = c.clamp_min(1.0 / n)
     mean = s / cc
     md = mean.detach()
@@ -69,6 +69,28 @@ def _block_mean(depth: Tensor, k: int, jump_th: float) -> Tensor:
     # a block across a depth step (or a steep slope at low resolution) keeps one real sample
     # (pixel (1, 1) of the block, 0.5 px from its centre) instead of a phantom mean
     return torch.where(ok, mean, depth[:, :, 1::k, 1::k][..., :mean.shape[-2], :mean.shape[-1]])
+
+
+def _block_sum_cols(r: Tensor, k: int) -> Tensor:
+    """Sum of each run of ``k`` columns of ``(..., w*k)`` (the column pass of a block sum)."""
+    c = r[..., 0::k] + r[..., 1::k]
+    for j in range(2, k):
+        c += r[..., j::k]
+    return c
+
+
+def _same_bits(a: Tensor, b: Tensor) -> bool:
+    """``a`` and ``b`` hold bit-identical values (same shape and dtype): compared as int64 words
+    where the layout allows (~4x faster than ``torch.equal`` on float32 on one CPU thread; bitwise
+    identity is exactly what sharing a pyramid level needs)."""
+    if a.shape != b.shape or a.dtype != b.dtype:
+        return False
+    if a.dtype in (torch.float32, torch.float64) and a.shape[-1] * a.element_size() % 8 == 0:
+        try:
+            return torch.equal(a.view(torch.int64), b.view(torch.int64))
+        except RuntimeError:  # layout does not allow the view
+            pass
+    return torch.equal(a, b)
 
 
 PYRAMID_FIRST = ("subsample", "mean", "block", "sub_mean")
@@ -307,7 +329,7 @@ def icp_register(
     # share one pyramid and one set of normal maps; with an averaging finest level, also that
     # level is made once per frame (the full-resolution equality test costs ~0.6 ms per pair)
     if B > 1 and pyramid_first != "subsample" and not depth_a.requires_grad and not depth_b.requires_grad \
-            and torch.equal(K[1:], K[:-1]) and torch.equal(depth_b[:-1], depth_a[1:]):
+            and torch.equal(K[1:], K[:-1]) and _same_bits(depth_b[:-1], depth_a[1:]):
         fb, Kf = _finest_level(depth_b, K, finest_level, pyramid_first, jump_th)
         fa = torch.cat([_finest_level(depth_a[:1], K[:1], finest_level, pyramid_first, jump_th)[0], fb[:-1]])
     else:
@@ -316,7 +338,7 @@ def icp_register(
     if z_max is not None and z_max > 0:  # passthrough
         fa = torch.where(fa <= z_max, fa, torch.zeros_like(fa))
         fb = torch.where(fb <= z_max, fb, torch.zeros_like(fb))
-    shared = B > 1 and not depth_a.requires_grad and not depth_b.requires_grad and torch.equal(fb[:-1], fa[1:]) \
+    shared = B > 1 and not depth_a.requires_grad and not depth_b.requires_grad and _same_bits(fb[:-1], fa[1:]) \
         and torch.equal(K[1:], K[:-1])
     if shared:
         pyr_u = depth_pyramid(torch.cat([fa[:1], fb]), torch.cat([Kf[:1], Kf]), n_levels, 0, jump_th, "mean")
