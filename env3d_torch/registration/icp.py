@@ -205,27 +205,35 @@ def vertex_normal_maps(depth: Tensor, K: Tensor, jump_th: float = 0.05, curv_th:
     ny = bz * ax - bx * az
     nz = bx * ay - by * ax
     zc = z[c]
-    lim = (2 * jump_th) * zc
-    ok = (z[L] * z[Rr] * z[U] * z[D] * zc > 0) & (az.abs() < lim) & (bz.abs() < lim)
-    if curv_th is not None and curv_th > 0:
-        # second difference of inverse depth (linear in pixel coordinates on any plane, so a plane
-        # passes at every slope and resolution), relative: |z/z_l + z/z_r - 2| ~ |z_l + z_r - 2z| / z
-        with torch.no_grad():
-            zd = zc.detach()
-            cl = curv_th * zd ** (curv_pow - 1)
-            zs = [z[S].detach().clamp_min(1e-6) for S in (L, Rr, U, D)]
-            okc = ok & ((zd / zs[0] + zd / zs[1] - 2).abs() < cl) & ((zd / zs[2] + zd / zs[3] - 2).abs() < cl)
+    with torch.no_grad():  # masks (no gradient flows through comparisons)
+        zd = z.detach()
+        vd = zd > 0
+        zcd = zd[c]
+        lim = (2 * jump_th) * zcd
+        ok = vd[L] & vd[Rr] & vd[U] & vd[D] & vd[c] & (az.detach().abs() < lim) & (bz.detach().abs() < lim)
+        if curv_th is not None and curv_th > 0:
+            # second difference of inverse depth (linear in pixel coordinates on any plane, so a plane
+            # passes at every slope and resolution), relative: |z/z_l + z/z_r - 2| ~ |z_l + z_r - 2z| / z
+            # (where a neighbour is invalid the quotient is inf/nan and ``ok`` is already False)
+            cl = curv_th * (zcd * zcd if curv_pow == 3 else zcd ** (curv_pow - 1))
+            okc = ok & ((zcd / zd[L] + zcd / zd[Rr] - 2).abs_() < cl) & ((zcd / zd[U] + zcd / zd[D] - 2).abs_() < cl)
             # at low resolution most pixels are near a crease: the gate is skipped per image where
             # it would remove more than a quarter of the normals (640x480 input: ~5 % at 160x120,
             # 15-20 % at 80x60, 15-40 % at 40x30)
             keep = okc.sum((1, 2)) * 4 >= ok.sum((1, 2)) * 3
             ok = torch.where(keep[:, None, None], okc, ok)
     nn = torch.sqrt((nx * nx + ny * ny + nz * nz).clamp_min(1e-30))
-    ok = ok & (nn > 1e-15)
+    with torch.no_grad():
+        ok &= nn.detach() > 1e-15
+        flip = (nx * X[c] + ny * Y[c] + nz * zc).detach() > 0  # orient towards the camera
     s = torch.where(ok, 1 / nn.clamp_min(1e-30), torch.zeros_like(nn))
-    s = torch.where(nx * X[c] + ny * Y[c] + nz * zc > 0, -s, s)
+    s = torch.where(flip, -s, s)
     N = torch.zeros(B, 3, h, w, dtype=depth.dtype, device=depth.device)
-    N[:, :, 1:-1, 1:-1] = torch.stack([nx * s, ny * s, nz * s], 1)
+    if torch.is_grad_enabled() and s.requires_grad:
+        N[:, :, 1:-1, 1:-1] = torch.stack([nx * s, ny * s, nz * s], 1)
+    else:  # written in place (no stacked temporary)
+        for i, ni in enumerate((nx, ny, nz)):
+            torch.mul(ni, s, out=N[:, i, 1:-1, 1:-1])
     return P, N
 
 
