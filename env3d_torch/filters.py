@@ -494,18 +494,37 @@ def speckle_filter(
     s_min = check_int(s_min, "s_min", minimum=0)
     check_depth(depth)
     _check_K_for(depth, K)
-    res = _chunked(lambda d, k: speckle_filter(d, k, d_th=d_th, s_min=s_min, backend=backend), depth, K)
-    if res is not None:
-        return res
+    B, _, H, W = depth.shape
+    step = max(1, CHUNK_PIXELS // max(1, H * W))
+    if B > step and depth.device.type == "cpu":
+        # CPU frame chunks (see CHUNK_PIXELS); each chunk's mask is written straight into the
+        # batch mask and the batch is zeroed in one pass (no concatenation of per-chunk results)
+        removed = torch.empty((B, 1, H, W), dtype=torch.bool)
+        for i in range(0, B, step):
+            _speckle_removed(depth[i:i + step], K[i:i + step], d_th, s_min, backend, out=removed[i:i + step])
+        return _apply(depth, removed), removed
+    removed = _speckle_removed(depth, K, d_th, s_min, backend)
+    return _apply(depth, removed), removed
+
+
+def _speckle_removed(depth: Tensor, K: Tensor, d_th: float, s_min: int, backend: str,
+                     out: Tensor | None = None) -> Tensor:
+    """The speckle filter's ``(B,1,H,W)`` bool removal mask (written into ``out`` if given)."""
     lab, sizes, kind = _speckle_components(depth, K, d_th, backend)
     if kind == "numpy":
         small = sizes < s_min
         small[0] = False  # invalid pixels are not removed (they are 0 already)
+        if out is not None and out.device.type == "cpu" and out.is_contiguous():
+            np.take(small, lab, out=out.numpy()[:, 0], mode="clip")  # labels < len(small)
+            return out
         removed = torch.from_numpy(np.take(small, lab)).to(depth.device)[:, None]
     else:
         removed = (lab >= 0) & (sizes[lab.clamp_min(0)] < s_min)
         removed = removed[:, None]
-    return _apply(depth, removed), removed
+    if out is not None:
+        out.copy_(removed)
+        return out
+    return removed
 
 
 # --------------------------------------------------------------------------- statistical outlier
