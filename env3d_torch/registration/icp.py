@@ -50,11 +50,14 @@ def _block_mean(depth: Tensor, k: int, jump_th: float) -> Tensor:
     with torch.no_grad():
         r0 = rows[0].detach()
         rq = r0 * r0
-        rc = r0.bool().to(torch.uint8)  # valid: depth > 0 (depth is never < 0)
         for i in range(1, k):
             ri = rows[i].detach()
             rq.addcmul_(ri, ri)
-            rc += ri.bool()
+        # valid: depth > 0 (depth is never < 0); one contiguous bool pass, uint8 row sums
+        u = depth.detach().bool().view(torch.uint8)[..., : h * k, : w * k]
+        rc = u[..., 0::k, :] + u[..., 1::k, :]
+        for i in range(2, k):
+            rc += u[..., i::k, :]
     for i in range(2, k):
         rs += rows[i]
     s = _block_sum_cols(rs, k) / n
