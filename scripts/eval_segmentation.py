@@ -27,17 +27,42 @@ PUBLISHED_ABW_T08 = {"UE": 0.881, "UFPR": 0.855, "UB": 0.842, "PEAC": 0.842, "US
 
 
 def _match(gt: np.ndarray, seg: np.ndarray, T: float = 0.8):
-    """Pairs (gt id, seg id) of correctly detected regions (mutual overlap >= T)."""
+    """Pairs (gt id, seg id) of correctly detected regions (mutual overlap >= T; a segment's size is
+    counted on the GT-labelled pixels only, as in the Hoover comparison)."""
     out = []
-    for g in np.unique(gt[gt >= 0]):
+    lab = gt >= 0
+    for g in np.unique(gt[lab]):
         m = gt == g
         ids, cnt = np.unique(seg[m & (seg >= 0)], return_counts=True)
         if not len(ids):
             continue
         s = ids[cnt.argmax()]
-        if cnt.max() >= T * m.sum() and cnt.max() >= T * (seg == s).sum():
+        if cnt.max() >= T * m.sum() and cnt.max() >= T * ((seg == s) & lab).sum():
             out.append((int(g), int(s)))
     return out
+
+
+def gt_regions(r, valid: np.ndarray, s_min: int = 150) -> tuple[np.ndarray, dict]:
+    """GT regions of a rendered synthetic frame by the range-segmentation protocol (Hoover et al.;
+    SPEC 5: per-pixel classes incl. *edge*): a region is a 4-connected set of pixels of one instance
+    that have depth (``valid``, after the sensor noise model) and are not EDGE/CORNER (the crease
+    bands); regions with fewer than ``s_min`` pixels (the source's minimum segment) are not counted.
+    Returns the region image ``(H,W)`` (``-1`` none) and ``{region id: instance id}``."""
+    import cv2
+    from env3d_torch.types import SurfaceClass
+
+    inst = r.instance[0].numpy()
+    sc = r.surface_class[0].numpy()
+    keep = (inst >= 0) & valid & (sc != int(SurfaceClass.EDGE)) & (sc != int(SurfaceClass.CORNER))
+    reg = np.full(inst.shape, -1, np.int64)
+    of = {}
+    for g in np.unique(inst[keep]):
+        n, cc = cv2.connectedComponents((keep & (inst == g)).astype(np.uint8), connectivity=4)
+        cnt = np.bincount(cc.reshape(-1), minlength=n)
+        for k in np.nonzero(cnt[1:] >= s_min)[0] + 1:
+            of[len(of)] = int(g)
+            reg[cc == k] = len(of) - 1
+    return reg, of
 
 
 def synthetic(H, W, seeds=(0,)):
@@ -63,14 +88,26 @@ def synthetic(H, W, seeds=(0,)):
                 t_pl = time.perf_counter() - t0
                 inst = r.instance[0].numpy()
                 L = res.labels.numpy()
-                gt = np.where(inst >= 0, inst + 10, 0)
-                c = hoover_compare(gt, L, T=0.8)
+                # instance-level GT (every rendered pixel of an instance; the earlier definition)
+                c_inst = hoover_compare(np.where(inst >= 0, inst + 10, 0), L, T=0.8)
+                # the protocol's GT regions (gt_regions: visible, non-edge, connected, >= 150 px)
+                reg, reg_of = gt_regions(r, fr.valid[0, 0].numpy())
+                c = hoover_compare(np.where(reg >= 0, reg + 10, 0), L, T=0.8)
                 gts = {g.id: g for g in gt_segments(r, 0)}
                 # classification on correctly segmented regions
-                for g, s in _match(inst, L):
-                    tc = cls_idx.get(int(gts[g].cls), 2)
+                for g, s in _match(reg, L):
+                    tc = cls_idx.get(int(gts[reg_of[g]].cls), 2)
                     pc = cls_idx.get(int(res.by_id(s).cls), 2)
                     conf[tc, pc] += 1
+                # planes found / normal error on the GT plane regions
+                rpairs = dict(_match(reg, L, T=0.5))
+                rplanes = [g for g in reg_of if int(gts[reg_of[g]].cls) == 0]
+                rfound, rerrs = 0, []
+                for g in rplanes:
+                    if g in rpairs and int(res.by_id(rpairs[g]).cls) == 0:
+                        rfound += 1
+                        n1 = res.by_id(rpairs[g]).params["normal"].double()
+                        rerrs.append(math.acos(min(1.0, abs(float(n1 @ gts[reg_of[g]].params["normal"].double())))))
                 # planes: found and normal error
                 planes = [g for g in gts.values() if int(g.cls) == 0 and g.n_pixels >= 150]
                 found, errs = 0, []
@@ -96,10 +133,14 @@ def synthetic(H, W, seeds=(0,)):
                     base[bname] = {"planes_found": sum(g.id in pb for g in planes) / max(len(planes), 1), "time_s": tb}
                     area[bname] = hull_area_errors(gt_area, {g: pl_b[s]["area"] for g, s in pb.items() if g in gt_area and s < len(pl_b)})
                 rows.append({"scene": f"{name} {view}", "gt_regions": c["gt_regions"], "correct": c["correct"], "over": c["over"],
-                             "under": c["under"], "R": c["correct"] / max(c["gt_regions"], 1),
-                             "planes_found": found / max(len(planes), 1),
-                             "normal_err_mean": float(np.mean(errs)) if errs else None,
-                             "normal_err_median": float(np.median(errs)) if errs else None,
+                             "under": c["under"], "missed": c["missed"], "noise": c["noise"], "R": c["correct"] / max(c["gt_regions"], 1),
+                             "planes_found": rfound / max(len(rplanes), 1), "gt_planes": len(rplanes),
+                             "normal_err_mean": float(np.mean(rerrs)) if rerrs else None,
+                             "normal_err_median": float(np.median(rerrs)) if rerrs else None,
+                             "instance_gt": {"gt_regions": c_inst["gt_regions"], "correct": c_inst["correct"],
+                                             "R": c_inst["correct"] / max(c_inst["gt_regions"], 1),
+                                             "planes_found": found / max(len(planes), 1),
+                                             "normal_err_mean": float(np.mean(errs)) if errs else None},
                              "cyl_radius_err_mm": _cyl_err(res, gts, inst, L),
                              "t_grg_s": t_grg, "t_planes_s": t_pl, "baselines": base, "hull_area": area})
     R = np.diag(conf) / np.maximum(conf.sum(1), 1)
@@ -276,14 +317,24 @@ def main():
         rows, cls = synthetic(A.H, A.W)
         out["synthetic"] = rows
         out["classification"] = cls
-        print(f"{'scene':16s} {'GT':>4s} {'ok':>4s} {'over':>5s} {'under':>5s} {'R':>6s} {'planes':>7s} {'dn_mean':>8s} {'dn_med':>7s} "
-              f"{'o3d':>6s} {'ERS':>6s} {'t_grg':>6s} {'t_pl':>6s}")
+        print("GT regions: visible, non-edge, 4-connected, >= 150 px (gt_regions); R_inst / pl_inst: whole instances")
+        print(f"{'scene':16s} {'GT':>4s} {'ok':>4s} {'over':>5s} {'under':>5s} {'miss':>5s} {'noise':>5s} {'R':>6s} {'planes':>7s} {'dn_mean':>8s} {'dn_med':>7s} "
+              f"{'R_inst':>7s} {'pl_inst':>7s} {'o3d':>6s} {'ERS':>6s} {'t_grg':>6s} {'t_pl':>6s}")
         for r in rows:
             f = lambda x: "   -   " if x is None else f"{x:7.3f}"  # noqa: E731
-            print(f"{r['scene']:16s} {r['gt_regions']:4d} {r['correct']:4d} {r['over']:5d} {r['under']:5d} {r['R']:6.1%} "
+            print(f"{r['scene']:16s} {r['gt_regions']:4d} {r['correct']:4d} {r['over']:5d} {r['under']:5d} {r['missed']:5d} {r['noise']:5d} {r['R']:6.1%} "
                   f"{r['planes_found']:7.1%} {f(r['normal_err_mean'])} {f(r['normal_err_median'])} "
+                  f"{r['instance_gt']['R']:7.1%} {r['instance_gt']['planes_found']:7.1%} "
                   f"{r['baselines']['open3d_plane_loop']['planes_found']:6.1%} {r['baselines']['ers']['planes_found']:6.1%} "
                   f"{r['t_grg_s']:6.2f} {r['t_planes_s']:6.2f}")
+        tot_g = sum(r["gt_regions"] for r in rows)
+        tot_c = sum(r["correct"] for r in rows)
+        tot_p = sum(r["gt_planes"] for r in rows)
+        tot_f = sum(round(r["planes_found"] * r["gt_planes"]) for r in rows)
+        dn = [r["normal_err_mean"] for r in rows if r["normal_err_mean"] is not None]
+        out["synthetic_total"] = {"gt_regions": tot_g, "correct": tot_c, "R": tot_c / max(tot_g, 1), "gt_planes": tot_p,
+                                  "planes_found": tot_f / max(tot_p, 1), "normal_err_mean_of_scenes": float(np.mean(dn)) if dn else None}
+        print("all scenes:", json.dumps(out["synthetic_total"]))
         print("classification:", json.dumps(cls))
         print("hull area error (Table 6.11; correctly found planes, relative mean / median, abs mean m^2):")
         meths = ("grg", "ers", "open3d_plane_loop", "open3d_planar_patches")
