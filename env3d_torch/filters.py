@@ -307,11 +307,15 @@ def jump_edge_filter(depth: Tensor, K: Tensor, xi_th: float = XI_TH_DEFAULT) -> 
     xi_th = float(xi_th)
     if not (math.pi / 2 <= xi_th <= math.pi):
         raise ValueError(f"xi_th must be in [pi/2, pi] radians, got {xi_th}")
-    res = _chunked(lambda d, k: jump_edge_filter(d, k, xi_th=xi_th), depth, K)
-    if res is not None:
-        return res
+    B, _, H, W = depth.shape
     if xi_th >= math.pi:
         removed = torch.zeros_like(depth, dtype=torch.bool)
+    elif B > max(1, CHUNK_PIXELS // max(1, H * W)) and depth.device.type == "cpu":
+        # CPU frame chunks (see CHUNK_PIXELS): masks into the batch mask, one zeroing pass
+        step = max(1, CHUNK_PIXELS // max(1, H * W))
+        removed = torch.empty((B, 1, H, W), dtype=torch.bool)
+        for i in range(0, B, step):
+            removed[i:i + step] = _jump_edge_sin2(depth[i:i + step], K[i:i + step], s2_th=math.sin(xi_th) ** 2)
     else:
         removed = _jump_edge_sin2(depth, K, s2_th=math.sin(xi_th) ** 2)
     return _apply(depth, removed), removed
