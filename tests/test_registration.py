@@ -367,6 +367,13 @@ def test_edge_weight_box_count_exact():
         pad = torch.nn.functional.pad(m.to(torch.int64), (r, r, r, r))
         ref = sum(pad[:, i:i + 13, j:j + 17] for i in range(k) for j in range(k))
         assert torch.equal(_box_count(m, r).to(torch.int64), ref)
+    # (6.12) on counts: fractional bounds select the same integer range
+    fa, fb = pair(pose(0.0, 0.02, 0.0, 0.01, 0.0, 0.0))
+    for (a1, b1), (a2, b2) in ((((1, 17), (1.5, 16.5))), (((-1, 26), (-3, 30))), (((3, 10), (3.2, 9.7)))):
+        r1 = information_points(fa.depth, fb.depth, fa.K, w_min=a1, w_max=b1)
+        r2 = information_points(fa.depth, fb.depth, fa.K, w_min=a2, w_max=b2)
+        assert all(torch.equal(x, y) for x, y in zip(r1, r2))
+    assert (information_points(fa.depth, fb.depth, fa.K, w_min=5, w_max=6)[0] >= 0).sum() == 0  # empty range
 
 
 def test_frir_reduces_error_on_box_room():

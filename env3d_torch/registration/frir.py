@@ -179,19 +179,22 @@ def information_points(
     rx, ry, rn = _rays_norm(K, H, W)
     # (6.10): ||a_i - b_i|| = |z_a - z_b| * ||ray_i|| for points on one pixel ray
     with torch.no_grad():  # masks only (the points keep the graph, below)
-        both = (za > 0) & (zb > 0)
+        both = torch.minimum(za, zb) > 0  # valid in both frames (one comparison pass)
         f = both & ((za - zb).abs_().mul_(rn) > d_th)
         # (6.11) as a count of f = 0 pixels (valid in both frames) in the (2 d_r + 1)^2 window:
         # separable uint8 box sum (exact integer counts; ~40x faster than avg_pool2d on one thread)
         w = _box_count(both & ~f, d_r)
-        # (6.12) on integer counts: w > w_min <=> w > floor(w_min), w < w_max <=> w < ceil(w_max)
+        # (6.12) on integer counts: w_min < w < w_max <=> lo1 <= w <= hi1
         kk = (2 * d_r + 1) ** 2
-        lo, hi = math.floor(w_min), math.ceil(w_max)
-        E = f
-        if lo >= 0:
-            E = E & (w > lo) if lo < kk else torch.zeros_like(f)
-        if hi <= kk:
-            E = E & (w < hi) if hi > 0 else torch.zeros_like(f)
+        lo1, hi1 = max(math.floor(w_min) + 1, 0), min(math.ceil(w_max) - 1, kk)
+        if lo1 > hi1:
+            E = torch.zeros_like(f)
+        elif lo1 == 0 and hi1 == kk:
+            E = f
+        elif w.dtype == torch.uint8:  # one pass: uint8 wraps below lo1 to >= 256 - lo1 > hi1 - lo1
+            E = f & ((w - lo1) <= hi1 - lo1)
+        else:
+            E = f & (w >= lo1) & (w <= hi1)
     e = _compact(E.reshape(B, -1), n_max)  # (B, n)
     ve = e >= 0
     ec = e.clamp_min(0)
