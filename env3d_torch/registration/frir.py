@@ -208,31 +208,29 @@ def information_points(
     inb = (((vq >= 0) & (vq < H))[..., :, None] & ((ue >= 0) & (ue < W))[..., None, :]).reshape(B, n, kk)
     nbf = (ec[..., None] + off_u).clamp_(0, H * W - 1).reshape(B, -1)  # (B, n*kk)
 
-    def side(z: Tensor) -> tuple[Tensor, Tensor]:
-        zf = z.reshape(B, -1)
-        with torch.no_grad():
-            zd = z.detach()
-            zn = zd.reshape(B, -1).gather(1, nbf).reshape(B, n, kk).masked_fill_(~inb, 0.0)
-            zc = zd.reshape(B, -1).gather(1, ec)
-            zmin, amin = torch.where(zn > 0, zn, torch.full_like(zn, float("inf"))).min(-1)
-            zmax = zn.amax(-1).clamp_min_(0)  # largest valid depth of the window (0 if none)
-            front = (zmax - zc > d_th_t) & (zc > 0)  # e lies on the near side of a jump
-            back = (zc - zmin > d_th_t) | ((zc <= 0) & torch.isfinite(zmin))  # e behind a jump (or a hole)
-            has = ve & (front | back)
-            moved = ec + off_u[amin]  # the nearest (front) pixel of the window
-            idx = torch.where(back & ~front, moved, ec)
-            idx = torch.where(has, idx, torch.full_like(idx, -1))
-            idx = _dedupe(idx)
-            ic = idx.clamp_min(0)
-        zz = zf.gather(1, ic)
-        good = (idx >= 0) & (zz.detach() > 0)
-        idx = torch.where(good, idx, torch.full_like(idx, -1))
+    # both frames at once (a leading side axis of 2): the window tests of (6.13) for A and B
+    zfs = (za.reshape(B, -1), zb.reshape(B, -1))
+    with torch.no_grad():
+        zn = torch.stack([zf.detach().gather(1, nbf) for zf in zfs]).reshape(2, B, n, kk).masked_fill_(~inb, 0.0)
+        zc = torch.stack([zf.detach().gather(1, ec) for zf in zfs])  # (2, B, n)
+        zmin, amin = torch.where(zn > 0, zn, torch.full_like(zn, float("inf"))).min(-1)
+        zmax = zn.amax(-1).clamp_min_(0)  # largest valid depth of the window (0 if none)
+        front = (zmax - zc > d_th_t) & (zc > 0)  # e lies on the near side of a jump
+        back = (zc - zmin > d_th_t) | ((zc <= 0) & torch.isfinite(zmin))  # e behind a jump (or a hole)
+        has = ve & (front | back)
+        moved = ec + off_u[amin]  # the nearest (front) pixel of the window
+        idx = torch.where(back & ~front, moved, ec)
+        idx = torch.where(has, idx, torch.full_like(idx, -1))
+        idx = _dedupe(idx.reshape(2 * B, n)).reshape(2, B, n)
+        ic = idx.clamp_min(0)
+    out = []
+    for sd in range(2):
+        zz = zfs[sd].gather(1, ic[sd])  # keeps the graph to the depth
+        good = (idx[sd] >= 0) & (zz.detach() > 0)
         zz = torch.where(good, zz, torch.zeros_like(zz))
-        pts = torch.stack([zz * rx.reshape(B, -1).gather(1, ic), zz * ry.reshape(B, -1).gather(1, ic), zz], -1)
-        return idx, pts
-
-    ia, pa = side(za)
-    ib, pb = side(zb)
+        pts = torch.stack([zz * rx.reshape(B, -1).gather(1, ic[sd]), zz * ry.reshape(B, -1).gather(1, ic[sd]), zz], -1)
+        out.append((torch.where(good, idx[sd], torch.full_like(idx[sd], -1)), pts))
+    (ia, pa), (ib, pb) = out
     return ia, ib, pa, pb
 
 
