@@ -30,4 +30,4 @@ surrogate:
   lr: 0.15                # Adam learning rate on the logit coordinates of the search box
   temperature: 3.0        # sigmoid width factor at the first step (base widths: 0.03 rad, 0.03, 0.25 noise units, 25 px)
   final_temperature: 0.5  # ... at the last step (geometric schedule)
-  checkpoints: 3          # evenly spaced trajectory points scored by the real segmenter (the trials after trial 0)
+  checkpoints: 4          # evenly spaced trajectory points scored by the real segmenter (the trials after trial 0)

@@ -27,13 +27,21 @@ The soft decisions are sigmoids of (threshold - statistic) / temperature:
 ``share_ij = mean_k s((k_px - e_ijk) / t_d)``,
 ``merge_ij = planar_i planar_j s((alpha_th - angle_ij) / t_a)
 s((max(k_rms, k_merge max(rr_i, rr_j)) - ru_ij) / t_r) s((share_ij - s_th) / t_s)
-+ (1 - planar_i)(1 - planar_j) continuous_ij``.
++ (planar_i (1 - planar_j) + (1 - planar_i) planar_j) share_ij
++ (1 - planar_i)(1 - planar_j) continuous_ij`` (two planar blocks merge as segments; a non-planar
+block next to a planar one is grown into it pixel by pixel; two non-planar blocks join in the
+curved-surface stage).
 
 A soft Hoover correct rate scores them against the ground truth: a GT region ``g`` is correct
 when its internal block pairs merge (``in_g``, purity-weighted mean of ``merge`` over them; a
 square-grid graph stays connected above a bond share of about 0.5, so coverage is taken as
-``s((in_g - 0.6) / 0.08 t)``), no border pair to another region merges
-(``1 - leak_g = prod (1 - merge)``) and its expected segment size ``n_g in_g`` passes ``s_min``:
+``s((in_g - 0.6) / 0.08 t)``), it does not merge with a neighbouring region (``1 - leak_g =
+prod_h (1 - leak_gh)``, with ``leak_gh`` the same three soft tests on the two *regions*: the
+angle of their plane normals, the RMS of their union plane and the share of their border pixel
+pairs within ``k_px`` of it, as GRG's segment merge compares whole segments) and its expected
+segment size ``n_g in_g`` passes ``s_min``; two regions that are both non-planar (region plane
+RMS above ``k_rms``) with a depth-continuous border join too (GRG's curved-surface stage takes
+connected components of the pixels no plane explains):
 
 ``score = (1 / #GT regions) sum_g s((in_g - 0.6) / 0.08t) (1 - leak_g) s((n_g in_g - s_min) / t_m)``.
 
@@ -90,6 +98,15 @@ class SceneFeatures:
     rh: Tensor
     n_g: Tensor
     G: int
+    # region level (pairs of adjacent GT regions): what the segment merge of GRG tests
+    qa: Tensor | None = None  # (Q,) region index of each pair's first region
+    qb: Tensor | None = None  # (Q,) second region
+    q_angle: Tensor | None = None  # (Q,) angle between the regions' plane normals (rad)
+    q_ru: Tensor | None = None  # (Q,) RMS of the union plane in noise units
+    q_worse: Tensor | None = None  # (Q,) the worse region's RMS in noise units
+    q_e: Tensor | None = None  # (K,) border pixel pairs: distance to the union plane in noise units
+    q_k: Tensor | None = None  # (K,) pair index of each border pixel pair
+    g_rr: Tensor | None = None  # (G,) RMS of each region's plane fit in noise units
 
 
 def scene_features(frames, gt_labels: np.ndarray | Tensor, ignore_below: int = 10, *, cell: int = 10,
@@ -197,8 +214,61 @@ def scene_features(frames, gt_labels: np.ndarray | Tensor, ignore_below: int = 1
         cmap = torch.cumsum(used.long(), 0) - 1
         rr_c = rr.reshape(-1)[used]
         rg, rh = breg[i], breg[j]
+        reg_feats = _region_pairs(P, V, reg, G, noise, jump_k, fx) if G > 1 else {}
         return SceneFeatures(rr=rr_c, pi=cmap[i], pj=cmap[j], angle=angle, ru=ru, e=e, cont=cont,
-                             w=pur[i] * pur[j], same=rg == rh, rg=rg, rh=rh, n_g=n_g, G=G)
+                             w=pur[i] * pur[j], same=rg == rh, rg=rg, rh=rh, n_g=n_g, G=G, **reg_feats)
+
+
+def _region_pairs(P: Tensor, V: Tensor, reg: Tensor, G: int, noise, jump_k: float, fx: float) -> dict:
+    """Region-level statistics of the adjacent GT region pairs (the segment merge of GRG compares
+    whole segments: normal angle, union plane RMS, share of border pixel pairs on the union plane)."""
+    from ..segmentation.cells import cos_incidence, sym3_eig
+
+    H, W = reg.shape
+    X = P.permute(1, 2, 0).reshape(-1, 3)
+    rf = reg.reshape(-1)
+    ok = rf >= 0
+    idx, Xo = rf[ok], X[ok]
+    n = torch.zeros(G, dtype=torch.float64).index_add(0, idx, torch.ones_like(Xo[:, 0]))
+    s1 = torch.zeros(G, 3, dtype=torch.float64).index_add(0, idx, Xo)
+    s2 = torch.zeros(G, 9, dtype=torch.float64).index_add(0, idx, (Xo[:, :, None] * Xo[:, None, :]).reshape(-1, 9)).view(G, 3, 3)
+
+    def plane(nn, m1, m2):
+        mu = m1 / nn.clamp_min(1)[..., None]
+        C = m2 / nn.clamp_min(1)[..., None, None] - mu[..., :, None] * mu[..., None, :]
+        lam, v = sym3_eig(C)
+        sig = noise(mu[..., 2].clamp_min(1e-3)) * cos_incidence(v, mu)
+        return mu, v, lam[..., 0].clamp_min(0).sqrt(), sig
+
+    mu_g, n_gv, rms_g, sig_g = plane(n, s1, s2)
+    rr_g = rms_g / sig_g.clamp_min(1e-12)
+    # 4-neighbour pixel pairs across region borders (depth-continuous ones: a jump separates segments)
+    pa, pb = [], []
+    lin = torch.arange(H * W).view(H, W)
+    for a_, b_ in ((lin[:, :-1], lin[:, 1:]), (lin[:-1, :], lin[1:, :])):
+        a_, b_ = a_.reshape(-1), b_.reshape(-1)
+        m = (rf[a_] >= 0) & (rf[b_] >= 0) & (rf[a_] != rf[b_])
+        pa.append(a_[m])
+        pb.append(b_[m])
+    pa, pb = torch.cat(pa), torch.cat(pb)
+    za, zb = X[pa, 2], X[pb, 2]
+    sp_a, sp_b = noise(za.clamp_min(1e-3)), noise(zb.clamp_min(1e-3))
+    cont = (za - zb).abs() <= jump_k * torch.minimum(za, zb) / fx + 6.0 * torch.maximum(sp_a, sp_b)
+    pa, pb, sp_a, sp_b = pa[cont], pb[cont], sp_a[cont], sp_b[cont]
+    if pa.numel() == 0:
+        return {}
+    ga, gb = torch.minimum(rf[pa], rf[pb]), torch.maximum(rf[pa], rf[pb])
+    pkey, q_k = torch.unique(ga * G + gb, return_inverse=True)
+    qa, qb = pkey // G, pkey % G
+    mu_u, n_u, rms_u, _ = plane(n[qa] + n[qb], s1[qa] + s1[qb], s2[qa] + s2[qb])
+    sig_u = torch.maximum(sig_g[qa], sig_g[qb])
+    q_angle = torch.acos((n_gv[qa] * n_gv[qb]).sum(-1).abs().clamp(max=1.0))
+    tol = torch.maximum(torch.maximum(sp_a, sp_b), rms_u[q_k])
+    da = ((X[pa] - mu_u[q_k]) * n_u[q_k]).sum(-1).abs()
+    db = ((X[pb] - mu_u[q_k]) * n_u[q_k]).sum(-1).abs()
+    return dict(qa=qa, qb=qb, q_angle=q_angle, q_ru=rms_u / sig_u.clamp_min(1e-12),
+                q_worse=torch.maximum(rr_g[qa], rr_g[qb]), q_e=torch.maximum(da, db) / tol.clamp_min(1e-12), q_k=q_k,
+                g_rr=rr_g)
 
 
 def _k_merge_default() -> float:
@@ -229,8 +299,11 @@ def soft_score(f: SceneFeatures, th: dict[str, Tensor], temperature: float | Ten
     sm = torch.where(fin, sg((k_px - torch.where(fin, e, torch.zeros_like(e))) / (_TAU["k_px"] * t)), torch.zeros_like(e))
     share = sm.sum(1) / fin.to(dt).sum(1).clamp_min(1)
     ok_share = sg((share - th["s_th"]) / (_TAU["s_th"] * t))
-    merge = Pi * Pj * ok_ang * ok_fit * ok_share + (1 - Pi) * (1 - Pj) * f.cont.to(dt)
-    merge = merge.clamp(0.0, 1.0 - 1e-9)
+    curved = ((1 - Pi) * (1 - Pj) * f.cont.to(dt)).clamp(0.0, 1.0 - 1e-9)
+    # a non-planar block next to a planar one is taken over pixel by pixel (GRG's pixel stages grow
+    # plane segments by pixels within k_px noise units of the plane): the share of fitting border pairs
+    mixed = (Pi * (1 - Pj) + (1 - Pi) * Pj) * share
+    merge = (Pi * Pj * ok_ang * ok_fit * ok_share + mixed + curved).clamp(0.0, 1.0 - 1e-9)
     G = f.G
     if G == 0:
         z = th["alpha_th"] * 0
@@ -241,10 +314,23 @@ def soft_score(f: SceneFeatures, th: dict[str, Tensor], temperature: float | Ten
     num = torch.zeros(G, dtype=dt).index_add(0, f.rg, win * merge)
     den = torch.zeros(G, dtype=dt).index_add(0, f.rg, win)
     in_g = num / den.clamp_min(1e-12)
-    # leakage: any merge across a region border joins the two regions
-    wout = torch.where(same, torch.zeros_like(w), w)
-    lg = wout * torch.log1p(-merge)
-    log_keep = torch.zeros(G, dtype=dt).index_add(0, f.rg, lg).index_add(0, f.rh, lg)
+    # leakage: a merge of the region with a neighbour (region-level test of the GRG segment merge:
+    # normals within alpha_th, union plane within k_rms / k_merge, border share on the union plane > s_th)
+    log_keep = torch.zeros(G, dtype=dt)
+    if f.qa is not None and f.qa.numel():
+        Q = f.qa.shape[0]
+        q_fit_th = torch.maximum(k_rms.expand(Q), km * torch.minimum(f.q_worse.to(dt), k_rms.expand(Q)))
+        q_ok_fit = sg((q_fit_th - f.q_ru.to(dt)) / (_TAU["k_rms"] * t))
+        q_ok_ang = sg((th["alpha_th"] - f.q_angle.to(dt)) / (_TAU["alpha_th"] * t))
+        q_sm = sg((k_px - f.q_e.to(dt)) / (_TAU["k_px"] * t))
+        q_share = torch.zeros(Q, dtype=dt).index_add(0, f.q_k, q_sm) / torch.bincount(f.q_k, minlength=Q).to(dt).clamp_min(1)
+        q_ok_share = sg((q_share - th["s_th"]) / (_TAU["s_th"] * t))
+        # curved path: two non-planar regions with a depth-continuous border form one component
+        Pg = sg((k_rms - f.g_rr.to(dt)) / (_TAU["k_rms"] * t))
+        q_curved = (1 - Pg[f.qa]) * (1 - Pg[f.qb])
+        leak = (q_ok_ang * q_ok_fit * q_ok_share + q_curved).clamp(0.0, 1.0 - 1e-9)
+        lq = torch.log1p(-leak)
+        log_keep = log_keep.index_add(0, f.qa, lq).index_add(0, f.qb, lq)
     cover = sg((in_g - _COVER) / (0.08 * t))
     size_ok = sg((f.n_g.to(dt) * in_g - th["s_min"]) / (_TAU["s_min"] * t))
     correct = torch.where(den > 0, cover * torch.exp(log_keep) * size_ok, torch.zeros_like(in_g))
@@ -270,7 +356,7 @@ def tune_surrogate(
     lr: float = 0.15,
     temperature: float = 3.0,
     final_temperature: float = 0.5,
-    checkpoints: int = 3,
+    checkpoints: int = 4,
     hard_score: Callable[[dict[str, float]], float] | None = None,
     k_merge: float | None = None,
     dtype: torch.dtype = torch.float64,

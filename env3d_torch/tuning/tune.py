@@ -179,7 +179,7 @@ def _surrogate_trials(cfg: DictConfig, tune_sc, start: dict, space: dict, writer
                          steps=int(so.get("steps", 120)), lr=float(so.get("lr", 0.15)),
                          temperature=float(so.get("temperature", 3.0)),
                          final_temperature=float(so.get("final_temperature", 0.5)),
-                         checkpoints=int(so.get("checkpoints", 3)))
+                         checkpoints=int(so.get("checkpoints", 4)))
     if writer is not None:
         for h in res["history"]:
             writer.add_scalar("surrogate/soft_score", h["soft_score"], h["step"])
