@@ -3,8 +3,6 @@ colour histograms, hulls on pixel edges, polygon and footprint areas, the circle
 baselines' plane hull areas."""
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 import torch

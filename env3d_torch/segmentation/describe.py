@@ -25,8 +25,6 @@ def rgb_to_hsv(rgb: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """HSV of ``rgb (3,...)`` in ``[0,1]``: hue in ``[0,1)`` (0 for grey), saturation, value, each
     ``(...)``. On the CPU OpenCV's ``cvtColor`` converts 2-D images (float32), else torch ops."""
     if rgb.device.type == "cpu" and rgb.dim() == 3 and rgb.shape[1] * rgb.shape[2] > 0:
-        import cv2
-
         hsv = torch.from_numpy(_hsv_np(rgb))  # (H,W,3), H in degrees
         h = (hsv[..., 0].to(rgb.dtype) / 360.0).clamp(0, 1 - 1e-7)
         return h, hsv[..., 1].to(rgb.dtype), hsv[..., 2].to(rgb.dtype)
