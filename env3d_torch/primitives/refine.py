@@ -163,8 +163,8 @@ def _select_pixels(labels: Tensor, seg_frame: Tensor, seg_label: Tensor, max_poi
         isall = s_k >= all_from
         alls = torch.nonzero(isall).squeeze(1)
         pix_all, seg_all = pix_k.index_select(0, alls), s_k.index_select(0, alls) - all_from
-        # the subsample of those segments: the same field test, on their pixels only
-        keep = ~isall | (field.index_select(0, pix_k if B == 1 else pix_k % (H * W)) < p_s.index_select(0, s_k.clamp_min(0)))
+        # the subsample of those segments: the same field test, on the kept pixels (the others pass it already)
+        keep = field.index_select(0, pix_k if B == 1 else pix_k % (H * W)) < p_s.index_select(0, s_k)
         kk = torch.nonzero(keep).squeeze(1)
         pix_k, s_k = pix_k.index_select(0, kk), s_k.index_select(0, kk)
     else:
