@@ -189,7 +189,7 @@ def _gap_pairs(L: Tensor, gap: int) -> tuple[Tensor, Tensor]:
 
 
 def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, noise, prm, first_new: int = 0,
-                   max_rounds: int = 4, gap: int = 1) -> Tensor:
+                   max_rounds: int = 4, gap: int = 1, inner: int = 3) -> Tensor:
     """Refinement (6.54-6.55) on the final pixel labels: touching *plane* segments from different
     stages (cell growing, the curved stage's small planes, the half-block re-split) merge when their
     planes agree within their uncertainty and the union is one plane within the noise (the tests of
@@ -206,6 +206,9 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
     Only pairs with at least one segment ``>= first_new`` are tested (the cell-stage segments
     below it were already tested against each other by :func:`merge_cell_regions`). ``gap``: segments
     also touch across up to ``gap - 1`` unlabelled / invalid pixels (1 = 4-neighbours only).
+    ``inner``: a border pixel also counts as fitting when one of its ``inner`` same-segment pixels
+    further inside along the pair's direction fits (the border pixels themselves carry the scanner
+    artefacts that cut a face into fragments; the source judges borders by same-segment neighbours).
 
     Args: ``L (H,W)`` labels, ``models`` the segment table, ``P (3,H,W)`` points, ``sig (H,W)`` noise
     bound, ``jump (H,W)`` depth-jump threshold (m). Returns the id map ``lut (R,)`` (old id -> merged
@@ -269,6 +272,14 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
         tol = prm.k_px * torch.maximum(sig.reshape(-1)[pa], rms.to(Pf.dtype)[inv])
         ra = ((Pf[:, pa].T * nt[inv]).sum(-1) + dt_[inv]).abs() <= tol
         rb = ((Pf[:, pb].T * nt[inv]).sum(-1) + dt_[inv]).abs() <= tol
+        if inner:  # also judged up to ``inner`` pixels further inside each segment (see above)
+            st = pb - pa
+            for k_in in range(1, inner + 1):
+                qa, qb = (pa - k_in * st).clamp(0, H * W - 1), (pb + k_in * st).clamp(0, H * W - 1)
+                ok_a = Lf[qa] == Lf[pa]
+                ok_b = Lf[qb] == Lf[pb]
+                ra = ra | (ok_a & (((Pf[:, qa].T * nt[inv]).sum(-1) + dt_[inv]).abs() <= tol))
+                rb = rb | (ok_b & (((Pf[:, qb].T * nt[inv]).sum(-1) + dt_[inv]).abs() <= tol))
         smooth = torch.zeros(E0.shape[0], dtype=torch.float64, device=dev).index_add_(0, inv, (ra & rb).double())
         acc = ep & (smooth / cnt.double() > prm.s_th)
         if not bool(acc.any()):
