@@ -23,6 +23,11 @@ NNB (eq. 6.1, with the pairing of SPEC 4.2's note)
     ``s_f == s_p``), computed with strided shifts; the remaining pixels are evaluated exactly by
     gathers.
 
+Without autograd, frames of at least 100k pixels take a ``torch.compile`` (inductor) fast path of
+the pinhole NNB (``s_f == s_p``): one dense kernel (clean mask, moments, normals) and one kernel over
+16-pixel row tiles for the other pixels; same results as the eager code (see
+``_nnb_pinhole_compiled``; ``ENV3D_COMPILE=0`` disables it, any compile error falls back to eager).
+
 Every public function takes ``num_threads`` (default 1): torch's intra-op threads during the call,
 restored afterwards (``None`` leaves the setting). These passes are memory-bound; on the shared
 development CPU a second OpenMP thread that gets descheduled made every pass wait (5-20x slower).
