@@ -232,3 +232,27 @@ def test_baseline_hull_areas_on_a_plane():
         assert planes[k]["normal"][2] < -0.999 and planes[k]["d"] == pytest.approx(2.0, abs=0.01)  # towards the camera
         assert planes[k]["area"] == pytest.approx(exact, rel=tol)
         assert isinstance(f(P, V), np.ndarray)
+
+
+def test_describe_frame_mask_path_equals_sort_path(monkeypatch):
+    """A few labels are gathered by their masks, many by one label sort: the same records."""
+    import env3d_torch.segmentation.describe as D
+
+    g = torch.Generator().manual_seed(3)
+    P, _ = _plane_points([0.1, 0.2, -1.0], 2.0)
+    P = P + 1e-3 * torch.randn(P.shape, generator=g, dtype=torch.float64)
+    L = (torch.arange(H)[:, None] // 30) * 4 + torch.arange(W)[None] // 40  # 16 blocks
+    L[L == 5] = -1
+    col = torch.rand(3, H, W, generator=g, dtype=torch.float64)
+    for types in ([0, 5, 0, 0], [0] * 16):
+        fs = _frameseg(L.clamp_max(len(types) - 1) if len(types) < 16 else L, types)
+        recs = []
+        for few in (0, 64):
+            monkeypatch.setattr(D, "_FEW", few)
+            recs.append(describe_frame(fs, P, _K(), color=col))
+        for a, b in zip(*recs):
+            assert (a.id, a.n_pixels, a.cls) == (b.id, b.n_pixels, b.cls)
+            assert torch.equal(a.centroid, b.centroid) and torch.equal(a.color, b.color)
+            assert all(torch.allclose(a.params[k], b.params[k], atol=1e-12) for k in a.params)
+            assert torch.equal(a.hull, b.hull)
+        assert len(recs[0]) == len(recs[1]) == len(set(fs.labels[fs.labels >= 0].tolist()))

@@ -1,9 +1,10 @@
 """Segment description (6.56-6.59): class, pixel count, centroid, plane ``n, d`` / cylinder axis,
 origin, radius, height range, contour polygon with holes, dominant colour (HSV hue histogram).
 
-Speed (issue #5): the pixels are sorted by label once (NumPy's stable sort is a radix sort for
-8/16-bit keys) and gathered in one ``index_select``; per segment only views of that buffer are
-used. The plane eigen-decompositions run as one batched ``eigh``, all plane contours are lifted in
+Speed (issue #5): with more than ``_FEW`` labels the pixels are sorted by label once (NumPy's
+stable sort is a radix sort for 8/16-bit keys) and gathered in one ``index_select``, per segment
+only views of that buffer are used; with a few labels each is gathered by its mask
+(``np.flatnonzero``, the mask is needed for its contour anyway), which is cheaper than the sort. The plane eigen-decompositions run as one batched ``eigh``, all plane contours are lifted in
 one ray-plane intersection, and the colour histograms of all segments are one ``bincount`` over
 ``(segment, hue bin)``. Bounding boxes come from OpenCV (``boundingRect`` of the label mask).
 """
@@ -19,6 +20,7 @@ from .contours import mask_polygons, lift_points, _rays
 __all__ = ["describe_frame", "dominant_color", "dominant_colors", "rgb_to_hsv"]
 
 _CLS = {0: SurfaceClass.PLANE, 1: SurfaceClass.CYLINDER, 5: SurfaceClass.OTHER}
+_FEW = 12  # up to this many labels each is gathered by its mask (np.flatnonzero) instead of one sort
 
 
 def rgb_to_hsv(rgb: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -165,24 +167,32 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
         return []
     dt, dev = points.dtype, points.device
     key = _label_keys(L, S)
-    # counting sort of the pixels by label; only the labelled ones are gathered
-    order = np.argsort(key, kind="stable")
     cnts = getattr(fs, "counts", None)  # pixel counts per label from the GRG stage (index -1 first)
     cnts = np.bincount(key, minlength=S + 1) if cnts is None else np.asarray(cnts)
-    n_unl = int(cnts[0])
-    st = np.concatenate([[0], np.cumsum(cnts[1:])]).tolist()  # offsets into the labelled buffer
-    sel = torch.from_numpy(order[n_unl:].astype(np.int64)).to(dev)
-    pts_all = points.reshape(3, -1).index_select(1, sel)  # (3,Nl), label-sorted
+    key2 = key.reshape(H, W)
+    Pf = points.reshape(3, -1)
+    few = S <= _FEW
+    if not few:  # counting sort of the pixels by label; only the labelled ones are gathered
+        order = np.argsort(key, kind="stable")
+        st = np.concatenate([[0], np.cumsum(cnts[1:])]).tolist()  # offsets into the labelled buffer
+        sel = torch.from_numpy(order[int(cnts[0]):].astype(np.int64)).to(dev)
+        pts_all = Pf.index_select(1, sel)  # (3,Nl), label-sorted
+    sel_parts = []
     types = fs.type.tolist()
     rms = fs.rms.tolist() if hasattr(fs, "rms") else [None] * S
-    key2 = key.reshape(H, W) if hulls else None
     recs, plane_C, plane_cen, plane_k = [], [], [], []
     polys = {}  # k -> (list of (N,2) uv arrays)
     for k in range(S):
-        a, b = st[k], st[k + 1]
-        if b == a:
+        n_k = int(cnts[k + 1])
+        if n_k == 0:
             continue
-        pts3 = pts_all[:, a:b]  # a view
+        m = key2 == (k + 1) if (few or hulls) else None
+        if few:  # a few segments: their masks (needed for the contours anyway) instead of a sort
+            idx_k = torch.from_numpy(np.flatnonzero(m)).to(dev)
+            sel_parts.append(idx_k)
+            pts3 = Pf.index_select(1, idx_k)
+        else:
+            pts3 = pts_all[:, st[k]: st[k + 1]]  # a view
         cen = pts3.mean(1)
         typ = types[k]
         params: dict = {}
@@ -196,13 +206,14 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
             hts = ax @ (pts3 - o[:, None])
             params = {"axis": ax, "origin": o, "radius": fs.r[k].to(dt), "height": torch.stack([hts.min(), hts.max()])}
         if hulls:
-            m = key2 == (k + 1)
             c0, r0, w, h = cv2_bbox(m)
             poly, hls = mask_polygons(m[r0:r0 + h, c0:c0 + w], eps_px, min_area_px=min_hole_px, edge_px=edge_px)
             if poly is not None:
                 off = np.array([c0, r0])
                 polys[k] = [q + off for q in [poly] + hls]
-        recs.append((k, b - a, cen, typ, params))
+        recs.append((k, n_k, cen, typ, params))
+    if few:
+        sel = torch.cat(sel_parts) if sel_parts else torch.zeros(0, dtype=torch.long, device=dev)
     # planes: one batched eigen-decomposition
     plane_of = {}
     if plane_k:
