@@ -20,7 +20,7 @@ from .contours import mask_polygons, lift_points, _rays
 __all__ = ["describe_frame", "dominant_color", "dominant_colors", "rgb_to_hsv"]
 
 _CLS = {0: SurfaceClass.PLANE, 1: SurfaceClass.CYLINDER, 5: SurfaceClass.OTHER}
-_FEW = 12  # up to this many labels each is gathered by its mask (np.flatnonzero) instead of one sort
+_FEW = 16  # (break-even ~18-20 labels, measured) up to this many labels each is gathered by its mask (np.flatnonzero) instead of one sort
 
 
 def rgb_to_hsv(rgb: Tensor) -> tuple[Tensor, Tensor, Tensor]:
