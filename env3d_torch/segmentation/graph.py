@@ -260,7 +260,7 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
         # or: not much worse than the worse part, and the parts offset by no more than k_px sigma
         na, nb = m0[E0], m0[E1]
         extra = ((na + nb) * lam[:, 0] - na * rlam[E0, 0] - nb * rlam[E1, 0]) / (na * nb / (na + nb).clamp_min(1e-12)).clamp_min(1e-12)
-        offset_ok = (extra <= (prm.k_px * usig) ** 2) & (rms <= prm.k_merge * torch.maximum(rrms[E0], rrms[E1]))
+        offset_ok = (extra <= (prm.k_px * usig) ** 2) & (rms <= prm.k_merge * torch.minimum(torch.maximum(rrms[E0], rrms[E1]), 2 * prm.k_rms * usig))
         plane_ok = plane_ok | offset_ok
         normal_ok = normal_ok | ((plane_ok) & ((rn[E0] * rn[E1]).sum(-1).abs() >= math.cos(prm.alpha_th)))
         ep = ep & plane_ok & normal_ok  # the cheap edge tests first: pixel pairs of candidates only
@@ -303,7 +303,7 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
             cmax = torch.zeros(nc, dtype=torch.float64, device=dev).scatter_reduce_(0, comp_t, m0, "amax", include_self=True)
             neff = ((c0 - cmax) * cmax / c0.clamp_min(1e-12)).clamp_min(1e-12)
             cok = cok | ((csize > 1) & ((c0 * clam[:, 0] - crss) / neff <= (prm.k_px * csig) ** 2)
-                         & (clam[:, 0].sqrt() <= prm.k_merge * cworst))
+                         & (clam[:, 0].sqrt() <= prm.k_merge * torch.minimum(cworst, 2 * prm.k_rms * csig)))
             if bool(cok.all() | (csize <= 1).all()) or attempt == 1:
                 break
             # chains that are not one plane as a whole: keep the good components, and in the others
