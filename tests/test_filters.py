@@ -464,3 +464,25 @@ def test_real_tum_frame_structured_light():
     assert torch.equal(rm, fr.valid & (fr.depth > 5.0))
     _, rs = speckle_filter(fr.depth, fr.K)
     assert float(rs.sum()) / float(fr.valid.sum()) < 0.01
+
+
+def test_numpy_bool_passes_equal_torch_ops(monkeypatch):
+    """On CPU the bool passes of the jump-edge and speckle filters use NumPy views; the torch ops
+    (used on other devices) give the same masks."""
+    import env3d_torch.filters as F
+
+    g = torch.Generator().manual_seed(11)
+    B, H, W = 3, 20, 27
+    d = 1.0 + 2.0 * torch.rand(B, 1, H, W, generator=g)
+    d[torch.rand(d.shape, generator=g) < 0.1] = 0
+    d[:, :, 5:9, 5:12] = 1.2
+    K = torch.cat([_K(1, H, W, f=30.0 + 10 * i) for i in range(B)])
+    for dt in (torch.float32, torch.float64):
+        x, Kx = d.to(dt), K.to(dt)
+        np_res = [F.jump_edge_filter(x, Kx, xi) for xi in (2.6, 2.967, 3.1)] + [F.speckle_filter(x, Kx, dth, 4) for dth in (0.05, 0.3)]
+        with monkeypatch.context() as m:
+            m.setattr(F, "_np_ok", lambda *ts: False)
+            t_res = [F.jump_edge_filter(x, Kx, xi) for xi in (2.6, 2.967, 3.1)] + [F.speckle_filter(x, Kx, dth, 4) for dth in (0.05, 0.3)]
+        for (a0, a1), (b0, b1) in zip(np_res, t_res):
+            assert torch.equal(a0, b0) and torch.equal(a1, b1)
+        assert any(r[1].any() for r in np_res)
