@@ -316,7 +316,7 @@ def _nnb_dense_kernel(zs: Tensor, zc: Tensor, fx: Tensor, fy: Tensor, xu: Tensor
     """
     m = rr // s
     big = torch.finfo(zs.dtype).max / 4
-    nan = torch.isnan(zs)
+    nan = zs != zs  # isnan (vectorises in inductor; torch.isnan does not)
     zhi = torch.where(nan, big, zs)
     zlo = torch.where(nan, big, -zs)
     zp = torch.where(nan, 0.0, zs)
@@ -350,7 +350,7 @@ def _nnb_dense_kernel(zs: Tensor, zc: Tensor, fx: Tensor, fy: Tensor, xu: Tensor
         b = t if b is None else b + t
         t = (hb[..., up, :] + hb[..., dn, :]) * (o * o)
         D = t if D is None else D + t
-    cnan = torch.isnan(zc)
+    cnan = zc != zc
     validf = torch.where(cnan, 0.0, 1.0)
     z0 = torch.where(cnan, 0.0, zc)
     cleanf = torch.where((vmax - z0 < z_th) & (z0 + vmin < z_th), validf, 0.0)
@@ -378,7 +378,7 @@ def _nnb_patch_kernel(P: Tensor, xu: Tensor, yv: Tensor, fx: Tensor, fy: Tensor,
                  (du * du) * g, (dv * dv) * g, (du * dv) * g)
         acc = [t if x is None else x + t for x, t in zip(acc, terms)]
     a, b, C2, D2, E2, m20, m02, m11 = acc
-    z0 = torch.where(torch.isnan(zp), 0.0, zp)
+    z0 = torch.where(zp != zp, 0.0, zp)
     keep = torch.where(m20 * m02 - m11 * m11 > 0.5, 1.0, 0.0)
     n1, n2, n3, okf = _compose_masked(a, b, z0 * m20 + C2, z0 * m02 + D2, z0 * m11 + E2, fx, fy, xu, yv, keep)
     return torch.stack([n1, n2, n3, okf], 1)
