@@ -7,6 +7,9 @@ from the deliberately poor ``tune.start`` of ``configs/tune/default.yaml``:
   checkpoints scored by the real segmenter on the tuning scenes; wall time ``T`` (features +
   optimisation + hard checkpoint scores);
 * **random, equal time**: the random search of ``env3d tune`` (trial 0 = start) until ``T`` is used up;
+* **random, equal evaluations**: the random search with as many segmentations of the tuning scenes
+  as the surrogate used (the start + its checkpoints; the wall time of both is dominated by them, and
+  it does not depend on the machine's load);
 * **random, 20 trials**: the default sweep (reference; longer);
 * the source defaults of ``configs/segmentation/default.yaml`` (reference, no tuning).
 
@@ -73,19 +76,23 @@ def main() -> None:
         t0 = time.perf_counter()
         feats = surrogate_features(cfg, tune_sc)
         sur = tune_surrogate(feats, start, space, hard_score=lambda p: score_config(_apply(cfg, p), tune_sc)[0], **so)
+        s_start = score_config(_apply(cfg, start), tune_sc)[0]  # (env3d tune scores the start too)
         t_sur = time.perf_counter() - t0
         eq = random_search(cfg, tune_sc, start, space, seed, budget_s=t_sur)
+        ev = random_search(cfg, tune_sc, start, space, seed, trials=1 + len(sur["checkpoints"]))
         r20 = random_search(cfg, tune_sc, start, space, seed, trials=A.trials)
         dflt = {k: OmegaConf.select(cfg, k) for k in start}
         row = {
             "seed": seed,
-            "start": {"tune": score_config(_apply(cfg, start), tune_sc)[0], "holdout": hold_score(start)},
+            "start": {"tune": s_start, "holdout": hold_score(start)},
             "defaults": {"tune": score_config(_apply(cfg, dflt), tune_sc)[0], "holdout": hold_score(dflt), "params": dflt},
-            "surrogate": {"tune": sur["score"], "holdout": hold_score(sur["params"]), "seconds": t_sur,
-                          "hard_evals": len(sur["checkpoints"]), "soft_start": sur["soft_start"],
+            "surrogate": {"tune": max(sur["score"], s_start), "holdout": hold_score(sur["params"] if sur["score"] >= s_start else start),
+                          "seconds": t_sur, "hard_evals": 1 + len(sur["checkpoints"]), "soft_start": sur["soft_start"],
                           "soft_final": sur["soft_final"], "params": sur["params"]},
             "random_equal_time": {"tune": eq["score"], "holdout": hold_score(eq["params"]), "seconds": eq["seconds"],
                                   "hard_evals": eq["trials"], "params": eq["params"]},
+            "random_equal_evals": {"tune": ev["score"], "holdout": hold_score(ev["params"]), "seconds": ev["seconds"],
+                                   "hard_evals": ev["trials"], "params": ev["params"]},
             f"random_{A.trials}": {"tune": r20["score"], "holdout": hold_score(r20["params"]), "seconds": r20["seconds"],
                                    "hard_evals": r20["trials"], "params": r20["params"]},
         }
@@ -94,7 +101,7 @@ def main() -> None:
               f"random (equal time, {eq['trials']} trials) {row['random_equal_time']['tune']:.3f}/{row['random_equal_time']['holdout']:.3f}; "
               f"random {A.trials} {row[f'random_{A.trials}']['tune']:.3f}/{row[f'random_{A.trials}']['holdout']:.3f} in {r20['seconds']:.1f} s",
               flush=True)
-    keys = ["start", "defaults", "surrogate", "random_equal_time", f"random_{A.trials}"]
+    keys = ["start", "defaults", "surrogate", "random_equal_time", "random_equal_evals", f"random_{A.trials}"]
     print(f"\n{'method':22s} {'tune (mean)':>12s} {'held-out (mean)':>16s} {'seconds':>8s} {'hard evals':>11s}")
     summary = {}
     for k in keys:
