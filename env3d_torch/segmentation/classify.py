@@ -482,7 +482,7 @@ def ransac_planes(idx: Tensor, Pf: Tensor, sigf: Tensor, H: int, W: int, prm, ge
     return out
 
 
-def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tensor, prm, max_groups: int = 8, max_angle: float = math.radians(60.0),
+def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tensor, prm, max_groups: int = 4, max_angle: float = math.radians(60.0),
                           min_pairs: int = 5) -> Tensor:
     """Refinement of curved surfaces (6.54-6.55: "undoes the over-segmentation of curved surfaces"):
     a wide cylinder at low noise comes out of the block stages as planar strips along its axis (each
@@ -530,7 +530,8 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
     nc, comp = connected_components(A, directed=False)
     comp_t = torch.from_numpy(comp.astype(np.int64)).to(dev)
     csize = torch.bincount(comp_t, minlength=nc)
-    npx = torch.bincount(Lf[Lf >= 0], minlength=R).to(torch.float64)
+    Lsf = Ls.reshape(-1)
+    npx = torch.bincount(Lsf[Lsf >= 0], minlength=R).to(torch.float64) * 4  # sizes from the subsample
     cpx = torch.zeros(nc, dtype=torch.float64, device=dev).index_add_(0, comp_t, npx)
     groups = torch.nonzero(csize >= 2).squeeze(1)
     if groups.numel() == 0:
@@ -544,7 +545,7 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
         if float(cpx[g]) < prm.s_min:
             continue
         idx = torch.nonzero(torch.isin(Lf, mem)).squeeze(1)
-        st = max(1, idx.numel() // 8192)
+        st = max(1, idx.numel() // 4096)
         ids = idx[::st]
         pk = Pf[:, ids].T.to(torch.float64)
         sk = sig.reshape(-1)[ids].to(torch.float64)
@@ -568,8 +569,10 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
         nbr = torch.unique(torch.cat([E1[torch.isin(E0, mem)], E0[torch.isin(E1, mem)]]))
         nbr = nbr[~torch.isin(nbr, mem) & (npx[nbr] < cpx[g])]
         grow = [idx]
+        nsel = torch.nonzero(torch.isin(Lf, nbr)).squeeze(1) if nbr.numel() else nbr
+        nlab = Lf[nsel]
         for q in nbr.tolist():
-            qi = torch.nonzero(Lf == q).squeeze(1)
+            qi = nsel[nlab == q]
             qr = _cyl_residual(Pf[:, qi].T.to(torch.float64), a, o, r)
             if float((qr <= prm.k_px * sig.reshape(-1)[qi]).double().mean()) >= prm.cyl_share:
                 grow.append(qi)

@@ -427,26 +427,32 @@ def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump
         z0 = p[:, 2]
         j0 = jump.reshape(-1)[cand]
 
-        def score(lab):
-            l0 = lab.clamp_min(0)
-            nn = mn[l0]
-            dot = (nn * p).sum(1)
-            r = (dot + md[l0]).abs()
-            tol = torch.maximum(s0 * (dot.abs() * inv_r).clamp_min(0.2), ms[l0])
-            ok = (lab >= 0) & tk[torch.where(lab >= 0, lab, torch.full_like(lab, R))]
-            return torch.where(ok, r / tol, torch.full_like(r, float("inf")))
+        def score(lab, k):
+            """residual / tolerance of the points ``k`` to the taking planes ``lab``"""
+            nn = mn[lab]
+            pk = p[k]
+            dot = (nn * pk).sum(1)
+            r = (dot + md[lab]).abs()
+            return r / torch.maximum(s0[k] * (dot.abs() * inv_r[k]).clamp_min(0.2), ms[lab])
 
-        best = score(own)
+        best = torch.full((cand.numel(),), float("inf"), dtype=p.dtype, device=dev)
+        ko = torch.nonzero(tk[torch.where(own >= 0, own, torch.full_like(own, R))]).squeeze(1)
+        best[ko] = score(own[ko], ko)
         best_l = own.clone()
         rr, cc = cand // W, cand % W
         for (dy, dx), inb in (((0, 1), cc < W - 1), ((0, -1), cc > 0), ((1, 0), rr < H - 1), ((-1, 0), rr > 0)):
             nb = (cand + dy * W + dx).clamp(0, N - 1)
             ln = Lf[nb]
-            ln = torch.where(inb & (ln != own) & ((Pf[2, nb] - z0).abs() <= j0), ln, torch.full_like(own, -1))
-            sc = score(ln)
-            better = (sc <= 1.0) & (sc < best)
-            best = torch.where(better, sc, best)
-            best_l = torch.where(better, ln, best_l)
+            use = inb & (ln != own) & (ln >= 0) & ((Pf[2, nb] - z0).abs() <= j0)
+            use &= tk[torch.where(use, ln, torch.full_like(ln, R))]
+            k = torch.nonzero(use).squeeze(1)  # only the pairs that can change something
+            if k.numel() == 0:
+                continue
+            sc = score(ln[k], k)
+            better = (sc <= 1.0) & (sc < best[k])
+            kb = k[better]
+            best[kb] = sc[better]
+            best_l[kb] = ln[kb]
         ch = best_l != own
         if not bool(ch.any()):
             break
