@@ -174,7 +174,7 @@ def _cylinder_explains(pk: Tensor, a: Tensor, o: Tensor, r: Tensor, sig: Tensor,
 
 
 def _planes_explain_better(idx: Tensor, pk: Tensor, a: Tensor, o: Tensor, r: Tensor, Pf: Tensor, sigf: Tensor,
-                           H: int, W: int, prm, generator: torch.Generator, max_planes: int = 3) -> bool:
+                           H: int, W: int, prm, generator: torch.Generator, max_planes: int = 2) -> bool:
     """Is the component ``idx`` (points ``pk (N,3)``) a crease of a few planes rather than the
     cylinder ``(a, o, r)``? True when at most ``max_planes`` RANSAC planes (:func:`ransac_planes`)
     cover ``cyl_share`` of it with a smaller residual sum of squares than the cylinder's on the
@@ -483,7 +483,7 @@ def ransac_planes(idx: Tensor, Pf: Tensor, sigf: Tensor, H: int, W: int, prm, ge
 
 
 def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tensor, prm, max_groups: int = 4, max_angle: float = math.radians(60.0),
-                          min_pairs: int = 5) -> Tensor:
+                          min_pairs: int = 3) -> Tensor:
     """Refinement of curved surfaces (6.54-6.55: "undoes the over-segmentation of curved surfaces"):
     a wide cylinder at low noise comes out of the block stages as planar strips along its axis (each
     strip is a plane within the noise). Touching plane segments whose normals differ by less than
@@ -507,15 +507,16 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
         return L
     Lf = L.reshape(-1)
     Pf = P.reshape(3, -1)
-    # the border graph on every 2nd row and column (candidate groups only; the fit decides)
-    Ls = L[::2, ::2].contiguous()
+    # the border graph on every 3rd row and column (candidate groups only; the fit decides)
+    sub = 3
+    Ls = L[::sub, ::sub].contiguous()
     Ws = Ls.shape[1]
     pa, pb = _gap_pairs(Ls, 1)
-    pa = (pa // Ws) * 2 * W + (pa % Ws) * 2
-    pb = (pb // Ws) * 2 * W + (pb % Ws) * 2
+    pa = (pa // Ws) * sub * W + (pa % Ws) * sub
+    pb = (pb // Ws) * sub * W + (pb % Ws) * sub
     la, lb = Lf[pa], Lf[pb]
     pl = models.type == PLANE
-    m = (Pf[2, pa] - Pf[2, pb]).abs() <= 2 * jump.reshape(-1)[pa]
+    m = (Pf[2, pa] - Pf[2, pb]).abs() <= sub * jump.reshape(-1)[pa]
     la, lb = la[m], lb[m]
     if la.numel() == 0:
         return L
@@ -531,7 +532,7 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
     comp_t = torch.from_numpy(comp.astype(np.int64)).to(dev)
     csize = torch.bincount(comp_t, minlength=nc)
     Lsf = Ls.reshape(-1)
-    npx = torch.bincount(Lsf[Lsf >= 0], minlength=R).to(torch.float64) * 4  # sizes from the subsample
+    npx = torch.bincount(Lsf[Lsf >= 0], minlength=R).to(torch.float64) * sub * sub  # sizes from the subsample
     cpx = torch.zeros(nc, dtype=torch.float64, device=dev).index_add_(0, comp_t, npx)
     groups = torch.nonzero(csize >= 2).squeeze(1)
     if groups.numel() == 0:

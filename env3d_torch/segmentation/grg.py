@@ -438,21 +438,20 @@ def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump
         best = torch.full((cand.numel(),), float("inf"), dtype=p.dtype, device=dev)
         ko = torch.nonzero(tk[torch.where(own >= 0, own, torch.full_like(own, R))]).squeeze(1)
         best[ko] = score(own[ko], ko)
-        best_l = own.clone()
+        # the 4 neighbours at once (N,4); only the pairs that can change a label are scored
         rr, cc = cand // W, cand % W
-        for (dy, dx), inb in (((0, 1), cc < W - 1), ((0, -1), cc > 0), ((1, 0), rr < H - 1), ((-1, 0), rr > 0)):
-            nb = (cand + dy * W + dx).clamp(0, N - 1)
-            ln = Lf[nb]
-            use = inb & (ln != own) & (ln >= 0) & ((Pf[2, nb] - z0).abs() <= j0)
-            use &= tk[torch.where(use, ln, torch.full_like(ln, R))]
-            k = torch.nonzero(use).squeeze(1)  # only the pairs that can change something
-            if k.numel() == 0:
-                continue
-            sc = score(ln[k], k)
-            better = (sc <= 1.0) & (sc < best[k])
-            kb = k[better]
-            best[kb] = sc[better]
-            best_l[kb] = ln[kb]
+        nb = torch.stack([cand + 1, cand - 1, cand + W, cand - W], 1).clamp(0, N - 1)
+        inb = torch.stack([cc < W - 1, cc > 0, rr < H - 1, rr > 0], 1)
+        ln = Lf[nb]
+        use = inb & (ln != own[:, None]) & (ln >= 0) & ((Pf[2][nb] - z0[:, None]).abs() <= j0[:, None])
+        use &= tk[torch.where(use, ln, torch.full_like(ln, R))]
+        kk = torch.nonzero(use.view(-1)).squeeze(1)
+        sc4 = torch.full(use.shape, float("inf"), dtype=p.dtype, device=dev)
+        if kk.numel():
+            sc4.view(-1)[kk] = score(ln.view(-1)[kk], kk // 4)
+        bs, bj = sc4.min(1)
+        better = (bs <= 1.0) & (bs < best)
+        best_l = torch.where(better, torch.gather(ln, 1, bj[:, None])[:, 0], own)
         ch = best_l != own
         if not bool(ch.any()):
             break
