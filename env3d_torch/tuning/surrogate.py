@@ -431,6 +431,8 @@ def tune_surrogate(
         return torch.log(sc + 1e-300), sc
 
     opt = torch.optim.Adam(list(free.values()), lr=float(lr)) if free else None
+    if opt is None:  # nothing to relax: the start is the answer
+        steps = 0
     marks = sorted({max(1, round(steps * (q + 1) / checkpoints)) for q in range(checkpoints)}) if checkpoints and steps else []
     history = []
     with torch.no_grad():
