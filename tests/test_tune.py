@@ -16,7 +16,10 @@ def test_tune_improves_and_best_yaml_loads(tmp_path):
     cfg = load_config([f"extra_config={out / 'best.yaml'}"])
     best = rows[scores.index(max(scores))]
     assert abs(float(cfg.segmentation.alpha_th) - float(best["segmentation.alpha_th"])) < 1e-9
-    assert (out / "result.json").is_file()
+    import json
+
+    res = json.loads((out / "result.json").read_text())
+    assert res["holdout_score_best"] > res["holdout_score_start"]  # the gain holds on scenes not used for tuning
     # `env3d run extra_config=DIR/best.yaml` runs with the tuned thresholds
     run_out = tmp_path / "run"
     rc = main(["run", "data=synthetic", "data.n_frames=2", "data.height=96", "data.width=128", "pipeline.batch_size=2",
@@ -55,6 +58,7 @@ def test_surrogate_improves_soft_and_hard_score(tmp_path):
     assert max(hard) > hard[0]
     res = json.loads((out / "result.json").read_text())
     assert res["method"] == "surrogate" and res["tune_score_best"] >= res["tune_score_start"]
+    assert res["holdout_score_best"] >= res["holdout_score_start"]
     cfg = load_config([f"extra_config={out / 'best.yaml'}"])
     best = rows[hard.index(max(hard))]
     assert abs(float(cfg.segmentation.k_px) - float(best["segmentation.k_px"])) < 1e-9
