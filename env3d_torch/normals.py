@@ -461,8 +461,14 @@ def _nnb_pinhole_compiled(z: Tensor, valid: Tensor, K: Tensor, offs, r: int, s: 
     return N, ok
 
 
+def _check_compile(compile) -> bool | None:
+    if compile is not None and not isinstance(compile, bool):
+        raise TypeError(f"compile must be None, True or False, got {compile!r}")
+    return compile
+
+
 def _nnb_pinhole(z: Tensor, valid: Tensor, K: Tensor, offs, offs_t: Tensor, r: int, s_f: int, s_p: int, z_th: float,
-                 strip_rows: int | None = None):
+                 strip_rows: int | None = None, compile: bool | None = None):
     """Unit NNB normals from depth with pinhole intrinsics (single-channel filters).
 
     With rays ``r(u, v) = ((u - cx)/fx, (v - cy)/fy, 1)`` affine in the pixel, ``q_o - p`` is linear
@@ -479,7 +485,8 @@ def _nnb_pinhole(z: Tensor, valid: Tensor, K: Tensor, offs, offs_t: Tensor, r: i
     B, _, H, W = z.shape
     dt = z.dtype
     grad = torch.is_grad_enabled() and (z.requires_grad or K.requires_grad)
-    if not grad and s_f == s_p and H * W >= _min_pixels() and H > 2 * r and W > 2 * r:
+    if (compile is not False and not grad and s_f == s_p and H > 2 * r and W > 2 * r
+            and (compile is True or H * W >= _min_pixels())):
         out = _nnb_pinhole_compiled(z.detach(), valid, K, offs, r, s_f, z_th)
         if out is not None:
             return out
@@ -673,6 +680,7 @@ def normals_nnb(
     z_th: float = 0.05,
     K: Tensor | None = None,
     exact: bool = False,
+    compile: bool | None = None,
     num_threads: int | None = 1,
 ) -> tuple[Tensor, Tensor]:
     """NNB normals: consistently paired, area-weighted sum of neighbour cross products (eq. 6.1).
@@ -691,6 +699,12 @@ def normals_nnb(
         K: optional ``(B, 3, 3)`` intrinsics the points were unprojected with (zero skew): then the
             single-channel depth formulation is used (same result, about 3x less work).
         exact: evaluate every pixel with the dense gated loop (reference; slower).
+        compile: the ``torch.compile`` fast path of the pinhole formulation (same normals; only
+            without autograd and for ``s_f == s_p``): ``None`` (default) for frames of at least
+            100k pixels (``ENV3D_COMPILE_MIN_PIXELS``), ``True`` for any frame size, ``False``
+            never. The first call per shape compiles (~10 s with inductor's disk cache, up to a
+            minute cold), so it pays off for streams of frames, not for a few one-off calls.
+            ``ENV3D_COMPILE=0`` disables it everywhere.
 
     Returns:
         ``normals`` ``(B, 3, H, W)`` unit, towards the camera, 0 where undefined; ``valid``
@@ -700,6 +714,7 @@ def normals_nnb(
         valid = _check_common(points, valid)
         offs_t = search_mask(radius, s_f, s_p)
         z_th = check_positive(z_th, "z_th")
+        compile = _check_compile(compile)
         r = int(radius)
         offs = [tuple(o) for o in offs_t.tolist()]
         B, _, H, W = points.shape
@@ -714,7 +729,7 @@ def normals_nnb(
             U, V, ok = _nnb_dense(points, valid, offs, r, z_th)
             N = _cross(U, V)
         elif K is not None:
-            return _nnb_pinhole(points[:, 2:3], valid, K, offs, offs_t, r, int(s_f), int(s_p), z_th)
+            return _nnb_pinhole(points[:, 2:3], valid, K, offs, offs_t, r, int(s_f), int(s_p), z_th, compile=compile)
         else:
             U, V, ok = _nnb_generic(points, valid, offs, offs_t, r, int(s_f), int(s_p), z_th)
             N = _cross(U, V)
@@ -722,7 +737,7 @@ def normals_nnb(
 
 
 def _nnb_depth(depth: Tensor, valid: Tensor, K: Tensor, radius: int = 3, s_f: int = 1, s_p: int = 1,
-               z_th: float = 0.05) -> tuple[Tensor, Tensor]:
+               z_th: float = 0.05, compile: bool | None = None) -> tuple[Tensor, Tensor]:
     """:func:`normals_nnb` of ``unproject(depth, K)`` computed from the depth alone."""
     from ._checks import check_depth
 
@@ -739,7 +754,8 @@ def _nnb_depth(depth: Tensor, valid: Tensor, K: Tensor, radius: int = 3, s_f: in
 
         return normals_nnb(unproject_depth(depth, K), valid, radius, s_f, s_p, z_th)
     offs = [tuple(o) for o in offs_t.tolist()]
-    return _nnb_pinhole(depth, valid, K, offs, offs_t.to(depth.device), int(radius), int(s_f), int(s_p), z_th)
+    return _nnb_pinhole(depth, valid, K, offs, offs_t.to(depth.device), int(radius), int(s_f), int(s_p), z_th,
+                        compile=_check_compile(compile))
 
 
 def _scatter_rows(X: Tensor, idx: Tensor, rows: Tensor) -> Tensor:

@@ -281,12 +281,16 @@ def test_compiled_fast_path_matches_eager(monkeypatch):
     Nc, Vc = normals(fr)
     if "nnb_dense" in _compile._FAILED or "nnb_patch" in _compile._FAILED:
         pytest.skip("torch.compile is not available here (the eager fallback ran)")
-    monkeypatch.setenv("ENV3D_COMPILE", "0")
-    Ne, Ve = normals(fr)
+    Ne, Ve = normals(fr, compile=False)  # eager
     assert torch.equal(Vc, Ve)
     assert (Nc - Ne).abs().max() < 1e-5
     assert Vc.float().mean() > 0.8 and torch.isfinite(Nc).all()
     assert ((Nc == 0).all(1, keepdim=True) == ~Vc).all()
+    monkeypatch.setenv("ENV3D_COMPILE", "0")
+    N0, V0 = normals(fr)
+    assert torch.equal(N0, Ne) and torch.equal(V0, Ve)
+    with pytest.raises(TypeError, match="compile"):
+        normals(fr, compile="yes")
 
 
 def test_compile_failure_falls_back_to_eager(monkeypatch):

@@ -8,6 +8,7 @@ nnb:
   s_f: 1               # frame step, pixels (1 = every frame)
   s_p: 1               # point step along a frame, pixels (1 = every point: full 7x7 window)
   z_th: 0.05           # depth gate |z_q - z_p| < z_th, metres
+  compile: false       # torch.compile fast path (same normals): null = auto (no-grad frames >= 100k px, the function default), true = any size, false = eager. The pipeline computes normals only for a few preview PNGs, where the 10-60 s first compile costs more than it saves
 integral:
   window: 7            # smoothing box side, pixels (odd); support is (2*window-1)^2
   depth_change_factor: 0.02  # adjacent-pixel depth jump threshold relative to depth (PCL max_depth_change_factor)
