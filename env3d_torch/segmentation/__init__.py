@@ -129,7 +129,8 @@ def segment(frames, **overrides) -> list[SegmentationResult]:
             border pairs for a merge (6.55); ``d_th`` (cosine, 0.9) smooth normal pair (6.54,
             reference implementation); ``s_min`` (px, 150) minimum segment; ``s_min_plane`` (px, 30)
             minimum for a verified plane; ``cell`` (px, 8) block size; ``k_rms``/``k_px``/
-            ``k_merge``/``k_fill`` noise multiples; ``sigma_a`` (1/m, 1.425e-3), ``sigma_0`` (m, 2e-4)
+            ``k_merge``/``k_fill`` noise multiples; ``reclaim_iters`` (rings, 8) of the boundary
+            reclamation (0 = off); ``sigma_a`` (1/m, 1.425e-3), ``sigma_0`` (m, 2e-4)
             depth-noise model; ``jump_k`` depth-jump threshold in pixel footprints; ``mode``
             ("full" | "planes"), ``classify``, ``hulls``, ``colors``, ``return_normals``.
 

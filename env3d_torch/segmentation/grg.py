@@ -22,7 +22,12 @@ wavefront over 300k pixels (see :mod:`.reference`). Here the same ideas run as t
    segments of the 3x3 block neighbourhood, the one whose model it fits best (or none).
 6. **Curved surfaces** (:mod:`.classify`): the pixels no plane explains, cut at depth jumps,
    form connected components (OpenCV); each is a small plane, a cylinder (axis from the PCA of
-   its normals, radius by a seeded RANSAC circle + least squares) or "other".
+   its normals, radius by a seeded RANSAC circle + least squares), split by the plane stage at
+   half the block size and by sequential RANSAC planes, or "other".
+7. **Boundary reclamation** (:func:`_reclaim`): label propagation restricted by the
+   point-to-plane distance gives border bands back to the face they lie on; then the final
+   refinement merge (:func:`.graph.merge_segments`) and the cylinder-strip refinement
+   (:func:`.classify.merge_cylinder_strips`).
 """
 from __future__ import annotations
 
