@@ -516,11 +516,12 @@ def _plane_ray_irls(
     all_active = bool(active.all())
     c_e12, c_e30, c_lr = _c(1e-12, x), _c(1e-30, x), _c(-float(lr), x)
     c_damp, c_k = _c(float(damping), x), (_c(float(k), x) if k is not None else None)
+    c_tol = _c(float(tol), x)
     for _ in range(iterations):
         s = torch.addcmul(torch.addcmul(m[:, 2:3], qx, m[:, 0:1]), qy, m[:, 1:2])  # m . q = 1 / (model depth)
         # incidence clamp s >= cos_min |q| |m| (s > 0 for every point in front of a plane that fits them;
         # a negative s, an outlier behind the camera's view of the plane, is clamped as well)
-        s_c = torch.maximum(s, lim0 * torch.sqrt((m * m).sum(-1, keepdim=True).add(c_e30)))
+        s_c = torch.maximum(s, lim0 * torch.linalg.vector_norm(m, dim=-1, keepdim=True))
         inv = torch.reciprocal(s_c)
         r = torch.addcmul(inv, z, s * inv, value=-1.0)  # (1 - z s) / s_c  (= 1/s - z unclamped)
         rn = r * isrel
@@ -552,10 +553,12 @@ def _plane_ray_irls(
         if not all_active:
             Hd = torch.where(active[:, None, None], Hd, eye.expand_as(Hd))
             g = torch.where(active[:, None], g, torch.zeros_like(g))
-        delta = torch.linalg.solve(Hd, g.unsqueeze(-1)).squeeze(-1).mul(c_lr)
-        delta = torch.where((torch.isfinite(delta).all(-1) & active)[:, None], delta, torch.zeros_like(delta))
+        # (inactive problems solve eye @ delta = 0; non-finite step components are dropped)
+        delta = torch.nan_to_num(torch.linalg.solve(Hd, g.unsqueeze(-1)).squeeze(-1).mul(c_lr), nan=0.0, posinf=0.0, neginf=0.0)
         m = m + delta
-        converged = (delta.detach().norm(dim=-1) < tol * m.detach().norm(dim=-1)) | ~active
+        converged = torch.linalg.vector_norm(delta, dim=-1) < torch.linalg.vector_norm(m, dim=-1).mul(c_tol)
+        if not all_active:
+            converged = converged | ~active
         if early_exit and bool(converged.all()):
             break
     return m, converged, sc
