@@ -186,8 +186,8 @@ def _planes_explain_better(idx: Tensor, pk: Tensor, a: Tensor, o: Tensor, r: Ten
     ids = (rows[ev] // 2) * W2 + cols[ev] // 2
     if ids.numel() < 8:
         return False
-    P2 = Pf.view(3, H, W)[:, ::2, ::2].reshape(3, -1)
-    s2 = sigf.view(H, W)[::2, ::2].reshape(-1)
+    P2 = Pf.reshape(3, H, W)[:, ::2, ::2].reshape(3, -1)
+    s2 = sigf.reshape(H, W)[::2, ::2].reshape(-1)
     sub = dataclasses.replace(prm, s_min_plane=max(3, prm.s_min_plane // 4))
     need = int(math.ceil(prm.cyl_share * ids.numel()))
     pl = ransac_planes(ids, P2, s2, H2, W2, sub, generator, None, n_hyp=64, n_score=512, max_planes=max_planes, need=need)
