@@ -31,6 +31,8 @@ from torch import Tensor
 _FIT_MAX = 2048
 #: at most this many planes per frame are taken from complex components by sequential RANSAC
 _RANSAC_PLANES = 24
+#: ... and only in what is left of components of at most this many pixels (large complex surfaces stay "other")
+_RANSAC_MAX_PX = 32768
 __all__ = ["normal_scatter", "classify_normals", "leftovers", "fit_cylinder", "quadric_test", "ransac_planes", "merge_cylinder_strips"]
 
 
@@ -209,7 +211,8 @@ def _cyl_residual(pts: Tensor, a: Tensor, o: Tensor, r: Tensor) -> Tensor:
     return ((w * w) @ torch.ones(3, dtype=w.dtype, device=w.device)).sqrt().sub(r).abs()
 
 
-def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump: Tensor, prm, b: int, depth: int = 0) -> Tensor:
+def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump: Tensor, prm, b: int, depth: int = 0,
+              budget: list | None = None) -> Tensor:
     """Curved-surface stage on one frame: connected components of unlabelled pixels (cut at depth
     jumps) become small planes, cylinders or "other" segments (added to ``models``).
 
@@ -306,10 +309,11 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
     cand = torch.nonzero(big & ~planar & (areas >= prm.s_min)).squeeze(1)
     if cand.numel() == 0:
         return Lf.view(H, W)
-    cand = cand[torch.argsort(-areas[cand])][:64]
+    cand = cand[torch.argsort(-areas[cand])][:64 if depth == 0 else 16]
     gen = torch.Generator().manual_seed(int(prm.seed))
     gen_r = torch.Generator().manual_seed(int(prm.seed) + 104729)
-    budget = [_RANSAC_PLANES]  # RANSAC planes per frame (a bound on the time)
+    if budget is None:
+        budget = [_RANSAC_PLANES]  # RANSAC planes per frame, shared with the second pass (a bound on the time)
     rest = []
     zero = torch.zeros((), dtype=torch.float64, device=dev)
     for k in cand.tolist():
@@ -373,7 +377,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
                 Lf[idx[got]] = lab[got] + off
                 idx = idx[~got]
             # what the block stage left: planes by seeded sequential RANSAC (largest connected inlier set)
-            if idx.numel() >= prm.s_min_plane and budget[0] > 0:
+            if prm.s_min_plane <= idx.numel() <= _RANSAC_MAX_PX and budget[0] > 0:
                 for pidx_, pl in ransac_planes(idx, Pf, sigf, H, W, prm, gen_r, budget):
                     pk_ = Pf[:, pidx_].T.to(torch.float64)
                     sid = models.add(PLANE, pl[0], pl[1], pk_.mean(0), zero, *_moments(pk_), s=pl[2])
@@ -382,7 +386,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
             if len(mc) or idx.numel() < m0[k]:
                 if idx.numel() < prm.s_min:
                     continue
-                if depth < 1:  # the rest once more through this stage (its pieces may be cylinders now)
+                if depth < 1 and idx.numel() <= _RANSAC_MAX_PX:  # the rest once more through this stage (its pieces may be cylinders now)
                     rest.append(idx)
                     continue
                 pk = Pf[:, idx].T.to(torch.float64)
@@ -395,7 +399,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
     if rest:
         Vr = torch.zeros(H * W, dtype=torch.bool, device=dev)
         Vr[torch.cat(rest)] = True
-        return leftovers(Lf.view(H, W), P, Vr.view(H, W), models, noise, sig, jump, prm, b, depth=depth + 1)
+        return leftovers(Lf.view(H, W), P, Vr.view(H, W), models, noise, sig, jump, prm, b, depth=depth + 1, budget=budget)
     return Lf.view(H, W)
 
 
