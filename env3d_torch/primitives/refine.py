@@ -44,7 +44,7 @@ from ..types import SegmentationResult, Segment, SurfaceClass
 from .._checks import check_int, check_positive
 from .cylinder import angular_coverage, cylinder_residuals, fit_circle
 from .losses import HUBER_K, KINECT_SIGMA, _c, mad_scale, masked_mean, robust_rho, robust_weight
-from .plane import fit_plane, plane_residuals, tangent_basis, weighted_mean, weighted_scatter
+from .plane import fit_plane, plane_residuals, tangent_basis, weighted_mean
 
 __all__ = ["refine_primitives", "gather_segment_points", "refine_planes", "refine_cylinders", "primitive_residuals"]
 
