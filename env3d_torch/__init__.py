@@ -47,6 +47,7 @@ _LAZY = {
     "segment": ("env3d_torch.segmentation", "segment"),
     "refine_primitives": ("env3d_torch.primitives.refine", "refine_primitives"),
     "primitive_residuals": ("env3d_torch.primitives.refine", "primitive_residuals"),
+    "tune_surrogate": ("env3d_torch.tuning.surrogate", "tune_surrogate"),
     "Pipeline": ("env3d_torch.pipeline", "Pipeline"),
     "FrameOutput": ("env3d_torch.pipeline", "FrameOutput"),
     "render_scene": ("env3d_torch.data.synthetic", "render_scene"),
