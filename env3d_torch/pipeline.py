@@ -50,6 +50,16 @@ def _kw(cfg: Mapping | None, drop: tuple[str, ...] = ()) -> dict:
     return {k: v for k, v in dict(cfg).items() if k not in drop and not str(k).startswith("_")}
 
 
+class _Done:
+    """A finished job with the ``result()`` of a future (the ``overlap=False`` path)."""
+
+    def __init__(self, value: Any) -> None:
+        self.value = value
+
+    def result(self) -> Any:
+        return self.value
+
+
 class Pipeline:
     """Run frames through every enabled stage and keep the hybrid map.
 
@@ -67,6 +77,12 @@ class Pipeline:
             contention); 0 leaves torch's setting.
         upstream: optional ``torch.nn.Module`` applied to the depth ``(B,1,H,W)`` before
             everything (e.g. a learned depth correction); gradients flow through it when enabled.
+        overlap: run segmentation (and refinement) of a batch on a worker thread while the main
+            thread registers the batch and updates the point map (they only share the filtered
+            frames; the geometric-map update waits for both). Same results as ``False``; on two
+            or more cores the batch takes about ``max(registration + point map, segmentation)``
+            instead of their sum. The per-stage times are then each thread's own wall time, so
+            their sum exceeds the elapsed time.
 
         initial_pose: ``(4, 4)`` camera-to-world pose of the first frame (default identity).
 
@@ -91,6 +107,7 @@ class Pipeline:
         upstream: torch.nn.Module | None = None,
         initial_pose: np.ndarray | None = None,
         num_threads: int = 1,
+        overlap: bool = True,
     ) -> None:
         bad = [s for s in stages if s not in ALL_STAGES]
         if bad:
@@ -98,6 +115,10 @@ class Pipeline:
         if int(num_threads) < 0:
             raise ValueError(f"num_threads must be >= 0 (0 = leave torch's setting), got {num_threads}")
         self.num_threads = int(num_threads)
+        if not isinstance(overlap, bool):
+            raise TypeError(f"overlap must be a bool, got {type(overlap).__name__}")
+        self.overlap = overlap
+        self._worker = None
         if int(segment_every) < 1:
             raise ValueError(f"segment_every must be >= 1, got {segment_every}")
         self.stages = tuple(s for s in ALL_STAGES if s in stages)
@@ -144,7 +165,9 @@ class Pipeline:
 
     def timing_table(self) -> dict[str, float]:
         """Mean milliseconds per frame for every stage and the total (sub-timings such as
-        ``point_map.carve`` are part of their stage and not added again)."""
+        ``point_map.carve`` are part of their stage and not added again). With ``overlap`` the
+        segmentation runs beside registration and the point map, so ``total`` (the sum of the
+        stages) is more than the elapsed time; the runner reports the elapsed time separately."""
         n = max(self.n_frames, 1)
         out = {k: v / n for k, v in self.times.items()}
         out["total"] = sum(v for k, v in self.times.items() if "." not in k) / n
@@ -176,6 +199,18 @@ class Pipeline:
                 cfg = dict(self.filters_cfg)
                 cascade = cfg.pop("cascade", "structured_light")
                 frames, _ = filter_depth(frames, cascade=cascade, **cfg)
+
+        # segmentation needs only the filtered frames: start it first (on the worker with overlap)
+        seg_idx = [k for k in range(B) if (self.n_frames + k) % self.segment_every == 0] if "segmentation" in self.stages else []
+        seg_job = None
+        if seg_idx:
+            sub = frames[torch.tensor(seg_idx)] if len(seg_idx) < B else frames
+            if self.overlap:
+                seg_job = self._executor().submit(
+                    self._segment_job, sub, torch.is_grad_enabled(), torch.is_inference_mode_enabled()
+                )
+            else:
+                seg_job = _Done(self._segment_job(sub, torch.is_grad_enabled(), torch.is_inference_mode_enabled()))
 
         # registration of each frame against its predecessor, all pairs of the chunk at once
         rel = [np.eye(4) for _ in range(B)]
@@ -215,29 +250,18 @@ class Pipeline:
                 with torch.no_grad():
                     self._update_point_map(frames.detach(), outs)
 
-        if "segmentation" in self.stages:
-            from .segmentation import segment
-
-            idx = [k for k in range(B) if (self.n_frames + k) % self.segment_every == 0]
-            if idx:
-                sub = frames[torch.tensor(idx)] if len(idx) < B else frames
-                with self._timed("segmentation"):
-                    segs = segment(sub, **self.segmentation_cfg)
-                if "refine" in self.stages:
-                    from .primitives.refine import refine_primitives
-
-                    with self._timed("refine"):
-                        segs = refine_primitives(sub, segs, **self.refine_cfg)
-                for j, k in enumerate(idx):
-                    outs[k].segmentation = segs[j]
-                if self.geometric_map is not None:
-                    with self._timed("map"):
-                        for k in idx:
-                            self.geometric_map.insert(
-                                outs[k].segmentation.segments,
-                                torch.as_tensor(outs[k].T_wc, dtype=torch.float64),
-                                timestamp=outs[k].timestamp,
-                            )
+        if seg_job is not None:
+            segs = seg_job.result()  # waits for the worker; re-raises its exception
+            for j, k in enumerate(seg_idx):
+                outs[k].segmentation = segs[j]
+            if self.geometric_map is not None:
+                with self._timed("map"):
+                    for k in seg_idx:
+                        self.geometric_map.insert(
+                            outs[k].segmentation.segments,
+                            torch.as_tensor(outs[k].T_wc, dtype=torch.float64),
+                            timestamp=outs[k].timestamp,
+                        )
         if "transfer" in self.stages and self.geometric_map is not None:
             from .maps import encode_changes
 
@@ -254,6 +278,38 @@ class Pipeline:
         self._prev = frames[B - 1].detach()
         self.n_frames += B
         return outs
+
+    def _segment_job(self, sub: Frames, grad: bool, inference: bool) -> list:
+        """Segment (and refine) ``sub`` under the caller's autograd mode (thread-local)."""
+        from .segmentation import segment
+
+        with torch.inference_mode(inference), torch.set_grad_enabled(grad):
+            with self._timed("segmentation"):
+                segs = segment(sub, **self.segmentation_cfg)
+            if "refine" in self.stages:
+                from .primitives.refine import refine_primitives
+
+                with self._timed("refine"):
+                    segs = refine_primitives(sub, segs, **self.refine_cfg)
+        return segs
+
+    def _executor(self):
+        if self._worker is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="env3d-segment")
+        return self._worker
+
+    def close(self) -> None:
+        """Stop the segmentation worker thread (a new one starts on the next :meth:`process`)."""
+        if self._worker is not None:
+            self._worker.shutdown(wait=True)
+            self._worker = None
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["_worker"] = None
+        return state
 
     def _update_point_map(self, frames: Frames, outs: list[FrameOutput]) -> None:
         """Carve with every ``carve_every``-th frame (absolute index) and integrate the runs of

@@ -146,6 +146,7 @@ def build_pipeline(cfg: DictConfig, initial_pose=None) -> Pipeline:
         carve_every=int(p.get("carve_every", 1)),
         transfer_hz=float(p.get("transfer_hz", 2.0)),
         num_threads=int(p.get("num_threads", 1)),
+        overlap=bool(p.get("overlap", True)),
         initial_pose=initial_pose,
     )
 

@@ -71,6 +71,35 @@ def test_batch_equals_frame_by_frame(runs):
     assert [e.cls for e in a.geometric_map.entries] == [e.cls for e in b.geometric_map.entries]
 
 
+def test_overlap_gives_the_same_results(kitchen, runs):
+    """Segmentation on the worker thread (default) = segmentation inline: same poses, point map,
+    label images and geometric map."""
+    fr, gt = kitchen
+    a = runs[0]
+    assert a.overlap
+    b = _run(fr, gt, 3, overlap=False)
+    np.testing.assert_array_equal(np.stack(a.poses), np.stack(b.poses))
+    np.testing.assert_array_equal(a.point_map.keys.numpy(), b.point_map.keys.numpy())
+    assert [(e.cls, e.n_fused if hasattr(e, "n_fused") else None) for e in a.geometric_map.entries] == [
+        (e.cls, e.n_fused if hasattr(e, "n_fused") else None) for e in b.geometric_map.entries
+    ]
+    oa = a.process(fr[0:2])
+    ob = b.process(fr[0:2])
+    assert oa[0].segmentation is not None and ob[0].segmentation is not None
+    assert torch.equal(oa[0].segmentation.labels, ob[0].segmentation.labels)
+    a.close()
+    assert a._worker is None
+
+
+def test_overlap_worker_errors_propagate(kitchen):
+    fr, _ = kitchen
+    p = Pipeline(segmentation={"no_such_threshold": 1.0}, segment_every=1)
+    with pytest.raises(TypeError):
+        p.process(fr[0:2])
+    with pytest.raises(TypeError, match="overlap"):
+        Pipeline(overlap=1)
+
+
 def _box_scene(with_box: bool) -> Scene:
     prims = [Plane((0.0, 0.0, -1.0), 2.0)]  # wall at z = 2 m facing the camera
     if with_box:
