@@ -127,15 +127,9 @@ def test_removed_object_is_carved():
 def test_upstream_gets_gradients(kitchen):
     fr, gt = kitchen
 
-    class Scale(torch.nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.s = torch.nn.Parameter(torch.tensor(1.0))
+    from _modules import DepthScale
 
-        def forward(self, d):
-            return d * self.s
-
-    up = Scale()
+    up = DepthScale()
     n_before = torch.get_num_threads()
     p = Pipeline(stages=["filters", "registration", "point_map"], upstream=up, num_threads=1)
     p.process(fr[0:2])

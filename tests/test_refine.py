@@ -421,15 +421,9 @@ def test_pipeline_refine_stage_with_upstream_module_and_no_grad():
 
     fr, lab, prims = _scene(12, H=120, W=160)
 
-    class Scale(torch.nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.s = torch.nn.Parameter(torch.tensor(1.0))
+    from _modules import DepthScale
 
-        def forward(self, d):
-            return d * self.s
-
-    up = Scale()
+    up = DepthScale()
     p = Pipeline(stages=["segmentation", "refine"], upstream=up, num_threads=1)
     out = p.process(fr)
     vals = [v for s in out[0].segmentation.segments if not s.extra.get("degenerate", True)
