@@ -235,7 +235,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
     cut[:-1, :] |= jv
     free = V & (L < 0)
     M = free & ~cut
-    ncomp, comp, stats, _ = cv2.connectedComponentsWithStats(M.cpu().numpy().astype(np.uint8), connectivity=4)
+    ncomp, comp, stats, _ = cv2.connectedComponentsWithStats(M.cpu().contiguous().view(torch.uint8).numpy(), connectivity=4)
     if ncomp <= 1:
         return L
     areas_np = stats[1:, cv2.CC_STAT_AREA].astype(np.int64)
@@ -549,7 +549,9 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
         mem = torch.nonzero(comp_t == g).squeeze(1)
         if float(cpx[g]) < prm.s_min:
             continue
-        idx = torch.nonzero(torch.isin(Lf, mem)).squeeze(1)
+        inm = torch.zeros(R + 1, dtype=torch.bool, device=dev)
+        inm[mem + 1] = True  # membership by a lookup table (torch.isin sorts the whole image)
+        idx = torch.nonzero(inm[Lf + 1]).squeeze(1)
         st = max(1, idx.numel() // 4096)
         ids = idx[::st]
         pk = Pf[:, ids].T.to(torch.float64)
@@ -574,7 +576,12 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
         nbr = torch.unique(torch.cat([E1[torch.isin(E0, mem)], E0[torch.isin(E1, mem)]]))
         nbr = nbr[~torch.isin(nbr, mem) & (npx[nbr] < cpx[g])]
         grow = [idx]
-        nsel = torch.nonzero(torch.isin(Lf, nbr)).squeeze(1) if nbr.numel() else nbr
+        if nbr.numel():
+            inb_ = torch.zeros(R + 1, dtype=torch.bool, device=dev)
+            inb_[nbr + 1] = True
+            nsel = torch.nonzero(inb_[Lf + 1]).squeeze(1)
+        else:
+            nsel = nbr
         nlab = Lf[nsel]
         for q in nbr.tolist():
             qi = nsel[nlab == q]

@@ -81,15 +81,17 @@ def merge_cell_regions(Lc: Tensor, ms, cmu: Tensor, sig_c: Tensor, noise, prm, m
     from scipy.sparse.csgraph import connected_components
 
     n, s1, s2 = ms
+    pa, pb = _cell_border_pairs(Lc)  # once; later rounds keep the pairs still between two regions
     for _ in range(max_rounds):
         R = int(Lc.max()) + 1 if Lc.numel() else 0
         if R < 2:
             break
-        pa, pb = _cell_border_pairs(Lc)
-        if pa.numel() == 0:
-            break
         Lf = Lc.reshape(-1)
         la, lb = Lf[pa], Lf[pb]
+        m = la != lb
+        pa, pb, la, lb = pa[m], pb[m], la[m], lb[m]
+        if pa.numel() == 0:
+            break
         lo, hi = torch.minimum(la, lb), torch.maximum(la, lb)
         key = lo * R + hi
         uk, inv, cnt = torch.unique(key, return_inverse=True, return_counts=True)

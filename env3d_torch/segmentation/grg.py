@@ -270,8 +270,7 @@ def _pixel_borders(Lc: Tensor, models: _Models, Pp: Tensor, Vp: Tensor, sig_pad:
     nb = torch.stack([_shift(Lc, dy, dx, -1) for dy, dx in offs], -1)  # (Hc,Wc,5)
     border = (nb != Lc[..., None]).any(-1) & (nb >= 0).any(-1)
     K_ = nb.shape[-1]
-    Lp = Lc.repeat_interleave(c, 0).repeat_interleave(c, 1)
-    Lp = torch.where(Vp, Lp, torch.full_like(Lp, -1))
+    Lp = Lc[:, None, :, None].expand(Hc, c, Wc, c).reshape(Hc * c, Wp).masked_fill(~Vp, -1)
     idx = torch.nonzero(border.view(-1)).squeeze(1)
     if idx.numel() == 0 or len(models) == 0:
         return Lp
@@ -289,7 +288,7 @@ def _pixel_borders(Lc: Tensor, models: _Models, Pp: Tensor, Vp: Tensor, sig_pad:
     dx = torch.arange(c, device=Lc.device).repeat(c)
     pix = ((idx // Wc)[:, None] * c + dy[None]) * Wp + (idx % Wc)[:, None] * c + dx[None]  # (Nb,cc)
     Pf = Pp.reshape(3, -1)
-    p = torch.stack([Pf[0][pix], Pf[1][pix], Pf[2][pix]], 1)  # (Nb,3,cc)
+    p = Pf.index_select(1, pix.view(-1)).view(3, *pix.shape).transpose(0, 1)  # (Nb,3,cc)
     Vsel = Vp.reshape(-1)[pix]
     dt = p.dtype
     c0 = cand.clamp_min(0)
@@ -590,18 +589,24 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
                 tick("cyl_strips")
         # size filter and compaction
         if R:
-            cnt0 = torch.bincount((L + 1).view(-1), minlength=R + 1)[1:]
+            cpu = L.device.type == "cpu"
+            if cpu:  # NumPy's bincount / take are ~2x faster than torch's on the label image
+                Lp1 = (L + 1).numpy()
+                cnt0 = torch.from_numpy(np.bincount(Lp1.reshape(-1), minlength=R + 1)[1:])
+            else:
+                cnt0 = torch.bincount((L + 1).view(-1), minlength=R + 1)[1:]
             cnt = torch.zeros_like(cnt0).index_add_(0, mlut, cnt0)
             keep = (cnt >= prm.s_min) | ((models.type == PLANE) & (cnt >= prm.s_min_plane))
             newid = torch.cumsum(keep.long(), 0) - 1
             newid = torch.where(keep, newid, torch.full_like(newid, -1))
             lut = torch.cat([torch.full((1,), -1, dtype=torch.long, device=dev), newid[mlut]])
-            L = lut[L + 1]
+            L = torch.from_numpy(np.take(lut.numpy(), Lp1)) if cpu else lut[L + 1]
             kk = keep
             fs = FrameSeg(L, models.type[kk], models.n[kk], models.d[kk], models.o[kk], models.r[kk], {})
             fs.rms = models.s[kk]
             cnt_k = cnt[kk]
-            fs.counts = torch.cat([(L < 0).sum().reshape(1), cnt_k]).cpu().numpy()
+            n_free = L.numel() - int(cnt_k.sum())  # pixels of no kept segment
+            fs.counts = torch.cat([torch.tensor([n_free], dtype=cnt_k.dtype), cnt_k.cpu()]).numpy()
         else:
             e = torch.zeros(0, dtype=torch.float64, device=dev)
             fs = FrameSeg(L, torch.zeros(0, dtype=torch.long, device=dev), e.view(0, 3), e, e.view(0, 3), e, {})
