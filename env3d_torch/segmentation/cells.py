@@ -9,11 +9,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["CellStats", "cell_stats", "sigma_model", "box_moments", "sym3_eig", "NoiseModel", "estimate_noise"]
+__all__ = ["CellStats", "cell_stats", "sigma_model", "box_moments", "sym3_eig", "NoiseModel", "estimate_noise", "flat_nonzero", "lut_take"]
 
 
 def sym3_eig(C: Tensor) -> tuple[Tensor, Tensor]:
@@ -46,6 +47,22 @@ def sym3_eig(C: Tensor) -> tuple[Tensor, Tensor]:
     fallback[..., 2] = 1
     v = torch.where(nv > 0, v / nv.clamp_min(1e-300), fallback)
     return lam, v
+
+
+def flat_nonzero(mask: Tensor) -> Tensor:
+    """Flat indices ``(N,)`` int64 (ascending) of the ``True`` entries of a bool tensor; on the CPU by
+    NumPy (``np.flatnonzero`` is 2x faster than ``torch.nonzero`` on full images)."""
+    if mask.device.type == "cpu":
+        return torch.from_numpy(np.flatnonzero(mask.contiguous().numpy()))
+    return torch.nonzero(mask.reshape(-1)).squeeze(1)
+
+
+def lut_take(lut: Tensor, idx: Tensor) -> Tensor:
+    """``lut[idx]`` for a 1-D table and an index tensor of any shape; on the CPU by ``np.take``
+    (3x faster than torch's gather on full label images)."""
+    if lut.device.type == "cpu" and idx.device.type == "cpu":
+        return torch.from_numpy(np.take(lut.numpy(), idx.numpy()))
+    return lut[idx]
 
 
 def cos_incidence(n: Tensor, p: Tensor, floor: float = 0.2) -> Tensor:

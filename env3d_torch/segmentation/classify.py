@@ -258,6 +258,12 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
     sigf = torch.zeros(H * W, dtype=torch.float64, device=dev)
     sigf[sel] = sig.reshape(-1)[sel].to(torch.float64)
     m0, m1, m2 = _bin_moments(cid, pts, R)
+
+    def _pixels_of(k: int) -> Tensor:
+        """flat pixel indices (ascending) of component ``k`` (= ``sel[cid == k]``), from its bounding box"""
+        x, y, w, h = (int(v) for v in stats[k + 1, :4])
+        rr, cc = np.nonzero(comp[y:y + h, x:x + w] == k + 1)
+        return torch.from_numpy((rr + y) * W + (cc + x)).to(dev)
     pn, pd, pmu, lam = plane_from_moments(m0, m1, m2)
     rms = lam[:, 0].sqrt()
     from .cells import cos_incidence
@@ -280,7 +286,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
         chk = torch.nonzero(planar & curved).squeeze(1).tolist()[:16]
         g0 = torch.Generator().manual_seed(int(prm.seed) + 7919)
         for k in chk:
-            idx = sel[cid == k]
+            idx = _pixels_of(k)
             pk = P.reshape(3, -1)[:, idx].T.to(torch.float64)
             a, o, r, _ = fit_cylinder(pk, None, 2.0 * float(sigf[idx].median()), generator=g0, axis=t_q[k])
             crms = float(_cyl_residual(pk, a, o, r).pow(2).mean().sqrt())
@@ -317,7 +323,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
     rest = []
     zero = torch.zeros((), dtype=torch.float64, device=dev)
     for k in cand.tolist():
-        idx = sel[cid == k]
+        idx = _pixels_of(k)
         pk = Pf[:, idx].T.to(torch.float64)
         s_med = float(sigf[idx].median())
         if prm.classify:
@@ -503,6 +509,7 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
     from scipy.sparse.csgraph import connected_components
     from .graph import _gap_pairs
     from .grg import PLANE, CYL
+    from .cells import flat_nonzero, lut_take
 
     H, W = L.shape
     R = len(models)
@@ -551,7 +558,7 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
             continue
         inm = torch.zeros(R + 1, dtype=torch.bool, device=dev)
         inm[mem + 1] = True  # membership by a lookup table (torch.isin sorts the whole image)
-        idx = torch.nonzero(inm[Lf + 1]).squeeze(1)
+        idx = flat_nonzero(lut_take(inm, Lf + 1))
         st = max(1, idx.numel() // 4096)
         ids = idx[::st]
         pk = Pf[:, ids].T.to(torch.float64)
@@ -579,7 +586,7 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
         if nbr.numel():
             inb_ = torch.zeros(R + 1, dtype=torch.bool, device=dev)
             inb_[nbr + 1] = True
-            nsel = torch.nonzero(inb_[Lf + 1]).squeeze(1)
+            nsel = flat_nonzero(lut_take(inb_, Lf + 1))
         else:
             nsel = nbr
         nlab = Lf[nsel]

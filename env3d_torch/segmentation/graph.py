@@ -165,8 +165,10 @@ def _gap_pairs(L: Tensor, gap: int) -> tuple[Tensor, Tensor]:
     if gap <= 1:
         dh = (L[:, 1:] != L[:, :-1]) & (L[:, 1:] >= 0) & (L[:, :-1] >= 0)
         dv = (L[1:, :] != L[:-1, :]) & (L[1:, :] >= 0) & (L[:-1, :] >= 0)
-        ih = torch.nonzero(dh.reshape(-1)).squeeze(1)
-        iv = torch.nonzero(dv.reshape(-1)).squeeze(1)
+        from .cells import flat_nonzero
+
+        ih = flat_nonzero(dh)
+        iv = flat_nonzero(dv)
         a = torch.cat([(ih // (W - 1)) * W + ih % (W - 1), iv])
         return a, torch.cat([a[: ih.numel()] + 1, iv + W])
     free = L < 0

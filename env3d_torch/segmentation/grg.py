@@ -40,7 +40,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .cells import cell_stats, box_moments, sym3_eig, estimate_noise, cos_incidence
+from .cells import cell_stats, box_moments, sym3_eig, estimate_noise, cos_incidence, flat_nonzero, lut_take
 
 __all__ = ["GRGParams", "grg_frames", "fast_normals", "FrameSeg", "PLANE", "CYL", "OTHER"]
 
@@ -271,7 +271,7 @@ def _pixel_borders(Lc: Tensor, models: _Models, Pp: Tensor, Vp: Tensor, sig_pad:
     border = (nb != Lc[..., None]).any(-1) & (nb >= 0).any(-1)
     K_ = nb.shape[-1]
     Lp = Lc[:, None, :, None].expand(Hc, c, Wc, c).reshape(Hc * c, Wp).masked_fill(~Vp, -1)
-    idx = torch.nonzero(border.view(-1)).squeeze(1)
+    idx = flat_nonzero(border)
     if idx.numel() == 0 or len(models) == 0:
         return Lp
     cand = nb.view(-1, K_)[idx]  # (Nb,5)
@@ -343,7 +343,7 @@ def _fill(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump: T
     Lf = L.reshape(-1).clone()
     Pf = P.reshape(3, -1)
     zf = Pf[2]
-    cand = torch.nonzero(V.reshape(-1) & (Lf < 0)).squeeze(1)
+    cand = flat_nonzero(V.reshape(-1) & (Lf < 0))
     for _ in range(prm.fill_iters):
         if cand.numel() == 0:
             break
@@ -409,8 +409,8 @@ def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump
     # first front: of every 4-neighbour pair with different labels, the movable side when the other
     # side is a taking plane (two full-image comparisons, the rest on the pairs)
     L2 = Lf.view(H, W)
-    ih = torch.nonzero((L2[:, 1:] != L2[:, :-1]).reshape(-1)).squeeze(1)
-    iv = torch.nonzero((L2[1:, :] != L2[:-1, :]).reshape(-1)).squeeze(1)
+    ih = flat_nonzero(L2[:, 1:] != L2[:, :-1])
+    iv = flat_nonzero(L2[1:, :] != L2[:-1, :])
     a = torch.cat([(ih // (W - 1)) * W + ih % (W - 1), iv])
     b = torch.cat([a[: ih.numel()] + 1, iv + W])
     la = torch.where(Lf[a] >= 0, Lf[a], torch.full_like(a, R))
@@ -449,7 +449,7 @@ def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump
         ln = Lf[nb]
         use = inb & (ln != own[:, None]) & (ln >= 0) & ((Pf[2][nb] - z0[:, None]).abs() <= j0[:, None])
         use &= tk[torch.where(use, ln, torch.full_like(ln, R))]
-        kk = torch.nonzero(use.view(-1)).squeeze(1)
+        kk = flat_nonzero(use)
         sc4 = torch.full(use.shape, float("inf"), dtype=p.dtype, device=dev)
         if kk.numel():
             sc4.view(-1)[kk] = score(ln.view(-1)[kk], kk // 4)
@@ -466,6 +466,22 @@ def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump
         cand = torch.unique(nxt)
         cand = cand[V.reshape(-1)[cand]]
     return Lf.view(H, W)
+
+
+#: median (angle between touching homogeneous blocks / predicted normal error) up to which the
+#: predicted normal error is used as it is (ABW and the synthetic scenes: 1.5-2.6; Kinect 5-6.5)
+_NU_N_REF = 3.0
+
+
+def _normal_noise_scale(cs: Tensor, dn: Tensor, interior: Tensor, planar: Tensor) -> float:
+    """``max(1, median(angle / dn) / _NU_N_REF)`` over the 4-neighbour pairs of homogeneous blocks
+    (``cs (4,Hc,Wc)`` normal cosines to the neighbours, ``dn (Hc,Wc)`` predicted normal error in
+    rad); 1 with fewer than 50 pairs."""
+    nb_ok = torch.stack([_shift(planar, dy, dx, False) for dy, dx in _N4]) & interior[None]
+    if int(nb_ok.sum()) < 50:
+        return 1.0
+    r = torch.acos(cs[nb_ok].clamp(-1.0, 1.0)) / dn.expand_as(cs)[nb_ok].clamp_min(1e-12)
+    return max(1.0, float(r.median()) / _NU_N_REF)
 
 
 def scaled_cell(cell: int, H: int, W: int) -> int:
@@ -506,12 +522,16 @@ def plane_stage(P: Tensor, V: Tensor, prm: GRGParams, c: int, noise=None, tick=N
     # (delta_n = sigma / sqrt(n * lambda_mid)) of this block's normal (rejects curved surfaces
     # whose blocks are flat within the noise)
     dn = sig_c / (st.n[0] * st.lam[0][..., 1]).clamp_min(1e-18).sqrt()
-    th = (4.0 * dn).clamp(math.radians(3.0), math.radians(20.0))
-    cos_th = torch.cos(th)
     nrm0 = st.normal[0]
-    for dy, dx in _N4:
-        nb_n = _shift(nrm0.permute(2, 0, 1), dy, dx, 0.0).permute(1, 2, 0)
-        interior &= (nb_n * nrm0).sum(-1) >= cos_th
+    nrm_t = nrm0.permute(2, 0, 1)
+    cs = torch.stack([(_shift(nrm_t, dy, dx, 0.0).permute(1, 2, 0) * nrm0).sum(-1) for dy, dx in _N4])  # (4,Hc,Wc)
+    # normal-noise calibration (like the depth-noise scale nu): the median angle between touching
+    # homogeneous blocks in units of the predicted normal error is ~1.5-2.6 where the independent
+    # noise model holds (ABW, the synthetic scenes); spatially correlated sensor errors (Kinect:
+    # 5-6.5) tilt neighbouring blocks more, and the test then scales with the measured ratio
+    nu_n = _normal_noise_scale(cs, dn, interior, planar)
+    th = (4.0 * dn * nu_n if nu_n > 1.0 else 4.0 * dn).clamp(math.radians(3.0), math.radians(20.0))
+    interior &= (cs >= torch.cos(th)[None]).all(0)
     seeds, ns = ndimage.label(interior.cpu().numpy(), structure=[[0, 1, 0], [1, 1, 1], [0, 1, 0]])
     Lc = torch.from_numpy(seeds.astype(np.int64)).to(dev) - 1
     ms = _cell_moments(st, 0)
@@ -582,7 +602,7 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
             mlut = merge_segments(L, models, points[b].detach(), sigp, jump, noise, prm, first_new=0 if prm.reclaim_iters > 0 else n_cells)
             tick("merge_final")
             if prm.classify:  # planar strips of one wide cylinder -> that cylinder
-                L = torch.where(L >= 0, mlut[L.clamp_min(0)], L)
+                L = lut_take(torch.cat([torch.full((1,), -1, dtype=mlut.dtype, device=dev), mlut]), L + 1)
                 L = merge_cylinder_strips(L, points[b].detach(), models, sigp, jump, prm)
                 R = len(models)
                 mlut = torch.arange(R, device=dev)
