@@ -68,7 +68,7 @@ def lut_take(lut: Tensor, idx: Tensor) -> Tensor:
 def cos_incidence(n: Tensor, p: Tensor, floor: float = 0.2) -> Tensor:
     """``|n . p| / |p|`` (cosine between a surface normal and the viewing ray), at least ``floor``:
     depth noise ``sigma_z`` appears as ``sigma_z * cos`` perpendicular to a plane."""
-    return ((n * p).sum(-1).abs() / p.norm(dim=-1).clamp_min(1e-12)).clamp_min(floor)
+    return ((n * p).sum(-1).abs() / torch.linalg.vector_norm(p, dim=-1).clamp_min(1e-12)).clamp_min(floor)
 
 
 def sigma_model(z: Tensor, sigma_a: float, sigma_0: float) -> Tensor:

@@ -463,14 +463,14 @@ def ransac_planes(idx: Tensor, Pf: Tensor, sigf: Tensor, H: int, W: int, prm, ge
             if ii.numel() < prm.s_min_plane:
                 comp_sel = None
                 break
-            rr, cc = ii // W, ii % W
-            r0, c0 = int(rr.min()), int(cc.min())
-            m = np.zeros((int(rr.max()) - r0 + 1, int(cc.max()) - c0 + 1), np.uint8)
-            m[(rr - r0).cpu().numpy(), (cc - c0).cpu().numpy()] = 1
+            rr, cc = np.divmod(ii.cpu().numpy(), W)  # the inlier mask in its bounding box (NumPy / OpenCV)
+            rr, cc = rr - rr.min(), cc - cc.min()
+            m = np.zeros((int(rr.max()) + 1, int(cc.max()) + 1), np.uint8)
+            m[rr, cc] = 1
             nc, lab = cv2.connectedComponents(m, connectivity=4)
-            lab_t = torch.from_numpy(lab.astype(np.int64)).to(rem.device)[rr - r0, cc - c0]
-            big = int(torch.bincount(lab_t, minlength=nc)[1:].argmax()) + 1
-            comp_sel = ii[lab_t == big]
+            lab_p = lab[rr, cc]
+            big = int(np.bincount(lab_p, minlength=nc)[1:].argmax()) + 1
+            comp_sel = ii[torch.from_numpy(lab_p == big).to(rem.device)]
             q = Pf[:, comp_sel].T.to(torch.float64)
             n0 = torch.tensor(float(q.shape[0]), dtype=torch.float64, device=q.device)
             n_, d_, mu, lam = plane_from_moments(n0[None], q.sum(0)[None], (q.T @ q)[None])

@@ -163,8 +163,9 @@ def _gap_pairs(L: Tensor, gap: int) -> tuple[Tensor, Tensor]:
     different labels, both ``>= 0``, and only unlabelled pixels (``< 0``) between them."""
     H, W = L.shape
     if gap <= 1:
-        dh = (L[:, 1:] != L[:, :-1]) & (L[:, 1:] >= 0) & (L[:, :-1] >= 0)
-        dv = (L[1:, :] != L[:-1, :]) & (L[1:, :] >= 0) & (L[:-1, :] >= 0)
+        lv = L >= 0
+        dh = (L[:, 1:] != L[:, :-1]) & lv[:, 1:] & lv[:, :-1]
+        dv = (L[1:, :] != L[:-1, :]) & lv[1:, :] & lv[:-1, :]
         from .cells import flat_nonzero
 
         ih = flat_nonzero(dh)

@@ -1,0 +1,90 @@
+"""Speed-path helpers of the GRG segmentation: NumPy index helpers equal their torch forms, and the
+normal-noise calibration of the seed test (scale 1 under independent noise, > 1 under spatially
+correlated sensor errors, which then still seed a rippled plane in the block stage)."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from env3d_torch import Frames, SurfaceClass
+from env3d_torch.segmentation import segment
+from env3d_torch.segmentation import grg
+from env3d_torch.segmentation.cells import flat_nonzero, lut_take
+
+
+def test_flat_nonzero_and_lut_take_equal_torch():
+    g = torch.Generator().manual_seed(0)
+    for shape in ((0,), (7,), (13, 17), (3, 5, 4)):
+        m = torch.rand(shape, generator=g) > 0.6
+        assert torch.equal(flat_nonzero(m), torch.nonzero(m.reshape(-1)).squeeze(1))
+        assert flat_nonzero(m).dtype == torch.int64
+    m = torch.rand(20, 30, generator=g) > 0.5
+    assert torch.equal(flat_nonzero(m[:, 1:]), torch.nonzero(m[:, 1:].reshape(-1)).squeeze(1))  # non-contiguous view
+    lut = torch.randint(-1, 9, (12,), generator=g)
+    idx = torch.randint(0, 12, (6, 7), generator=g)
+    assert torch.equal(lut_take(lut, idx), lut[idx])
+    blut = lut > 3
+    assert torch.equal(lut_take(blut, idx), blut[idx])
+    assert lut_take(lut, torch.zeros(0, dtype=torch.long)).numel() == 0
+
+
+def test_normal_noise_scale_formula():
+    Hc, Wc = 12, 16
+    dn = torch.full((Hc, Wc), 0.01, dtype=torch.float64)
+    interior = torch.ones(Hc, Wc, dtype=torch.bool)
+    planar = torch.ones(Hc, Wc, dtype=torch.bool)
+    for ratio, want in ((1.0, 1.0), (2.9, 1.0), (6.0, 2.0), (9.0, 3.0)):
+        cs = torch.cos(torch.full((4, Hc, Wc), ratio * 0.01, dtype=torch.float64))
+        assert abs(grg._normal_noise_scale(cs, dn, interior, planar) - want) < 1e-6
+    # too few homogeneous pairs: no calibration
+    few = torch.zeros(Hc, Wc, dtype=torch.bool)
+    few[0, :5] = True
+    cs = torch.cos(torch.full((4, Hc, Wc), 0.09, dtype=torch.float64))
+    assert grg._normal_noise_scale(cs, dn, few, planar) == 1.0
+
+
+def _plane_frame(corr: float, H=240, W=320, f=260.0, z0=2.0, seed=0):
+    """A wall at ``z0`` (m), tilted by 20 deg about the vertical axis, seen by a structured-light
+    sensor model: disparity error of 0.05 px, spatially correlated over ``corr`` px (Gaussian
+    filtered white noise; 0 = none), quantised to 1/8 px."""
+    from scipy.ndimage import gaussian_filter
+
+    rng = np.random.default_rng(seed)
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    cx, cy = (W - 1) / 2, (H - 1) / 2
+    x, y = (u - cx) / f, (v - cy) / f
+    n = np.array([math.sin(math.radians(20.0)), 0.0, -math.cos(math.radians(20.0))])
+    z = (n @ np.array([0.0, 0.0, z0])) / (n[0] * x + n[1] * y + n[2])
+    fb = 0.075 * f  # baseline x focal length (m px)
+    e = gaussian_filter(rng.normal(size=z.shape), corr) if corr > 0 else rng.normal(size=z.shape)
+    disp = np.round((fb / z + 0.05 * e / e.std()) * 8) / 8
+    K = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
+    return Frames.from_depth(torch.from_numpy((fb / disp)[None].astype(np.float32)), torch.from_numpy(K[None].astype(np.float32)))
+
+
+def _scales(monkeypatch):
+    got = []
+    orig = grg._normal_noise_scale
+
+    def rec(*a):
+        got.append(orig(*a))
+        return got[-1]
+
+    monkeypatch.setattr(grg, "_normal_noise_scale", rec)
+    return got
+
+
+@pytest.mark.parametrize("corr", [0.0, 2.0])
+def test_wall_is_one_plane_and_the_normal_noise_scale_follows_the_noise(corr, monkeypatch):
+    got = _scales(monkeypatch)
+    res = segment(_plane_frame(corr))[0]
+    # independent noise: the predicted normal error holds (scale 1, the test unchanged); spatially
+    # correlated disparity errors tilt neighbouring blocks beyond it (scale > 1)
+    assert (got[0] == 1.0) if corr == 0 else (got[0] > 1.3)
+    lab = res.labels.numpy()
+    ids, cnt = np.unique(lab[lab >= 0], return_counts=True)
+    assert cnt.max() / lab.size > 0.95
+    assert res.by_id(int(ids[cnt.argmax()])).cls == SurfaceClass.PLANE
