@@ -249,7 +249,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
     R = ncomp - 1
     # all components at once: moments by bincount, plane fits by batched PCA
     compf = comp.reshape(-1)
-    sel_np = np.flatnonzero(np.concatenate([[False], big_np])[compf])
+    sel_np = np.flatnonzero(np.take(np.concatenate([[False], big_np]), compf))
     sel = torch.from_numpy(sel_np).to(dev)
     cid = torch.from_numpy(compf[sel_np].astype(np.int64) - 1).to(dev)
     # only the free pixels go to float64 (moments need it); the full image stays in its dtype

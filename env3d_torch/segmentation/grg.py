@@ -395,7 +395,11 @@ def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump
     Lf = L.reshape(-1).clone()
     Pf = P.reshape(3, -1)
     Vf = V.reshape(-1)
-    cnt = torch.bincount(L[::2, ::2].reshape(-1) + 1, minlength=R + 1)[1:] * 4  # sizes (a subsample is enough)
+    Ls = L[::2, ::2]  # sizes from a subsample (enough for the size tests)
+    if Ls.device.type == "cpu":
+        cnt = torch.from_numpy(np.bincount(Ls.numpy().reshape(-1) + 1, minlength=R + 1)[1:] * 4)
+    else:
+        cnt = torch.bincount(Ls.reshape(-1) + 1, minlength=R + 1)[1:] * 4
     take = (models.type == PLANE) & (cnt >= prm.s_min_plane)
     if not bool(take.any()):
         return L
