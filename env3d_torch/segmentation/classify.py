@@ -321,7 +321,11 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
     if budget is None:
         budget = [_RANSAC_PLANES]  # RANSAC planes per frame, shared with the second pass (a bound on the time)
     rest = []
+    split = []  # (component, pixels) for the half-block re-split
     zero = torch.zeros((), dtype=torch.float64, device=dev)
+    from .grg import scaled_cell
+
+    c_now = scaled_cell(prm.cell, H, W)
     for k in cand.tolist():
         idx = _pixels_of(k)
         pk = Pf[:, idx].T.to(torch.float64)
@@ -363,23 +367,52 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
                     Lf[bidx] = sid
                     continue
         # not one plane, not a cylinder: split it with the plane stage at half the block size
-        from .grg import scaled_cell
-
-        c_now = scaled_cell(prm.cell, H, W)
+        # not one plane, not a cylinder: split with the plane stage at half the block size (below,
+        # all such components of the frame in one pass)
         if c_now >= 4 and depth < 1:
-            rows, cols = idx // W, idx % W
-            r0, r1, c0, c1 = int(rows.min()), int(rows.max()) + 1, int(cols.min()), int(cols.max()) + 1
-            from .grg import plane_stage
+            split.append((k, idx))
+            continue
+        sid = models.add(OTHER, torch.zeros(3, dtype=torch.float64, device=dev), zero, pmu[k], zero, m0[k], m1[k], m2[k])
+        Lf[idx] = sid
+    if split:
+        from .grg import plane_stage
 
-            Vc = torch.zeros(r1 - r0, c1 - c0, dtype=torch.bool, device=dev)
-            Vc[rows - r0, cols - c0] = True
-            Pc = P[:, r0:r1, c0:c1] * Vc
-            sub = dataclasses.replace(prm, cell=max(2, c_now // 2))
-            Lc, mc, _, _, _ = plane_stage(Pc, Vc, sub, sub.cell, noise=None)  # noise of the crop itself
+        # one plane stage at half the block size for all of them: each component's bounding box is a
+        # tile of a mosaic, aligned to the block grid and one empty block apart (no block, seed,
+        # growth or border decision crosses tiles; the noise estimate is the tiles' joint one)
+        c2 = max(2, c_now // 2)
+        boxes = []
+        for _, q in split:
+            rr_, cc_ = q // W, q % W
+            boxes.append((int(rr_.min()), int(rr_.max()) + 1, int(cc_.min()), int(cc_.max()) + 1))
+        Wm = max(W, max(-(-(b1 - b0) // c2) * c2 + c2 for _, _, b0, b1 in boxes))
+        # shelf packing, tallest tiles first
+        tsz = [(-(-(a1 - a0) // c2) * c2 + c2, -(-(b1 - b0) // c2) * c2 + c2) for a0, a1, b0, b1 in boxes]
+        place, x, y, shelf = [None] * len(boxes), 0, 0, 0
+        for i in sorted(range(len(boxes)), key=lambda j: -tsz[j][0]):
+            th, tw = tsz[i]
+            if x + tw > Wm:
+                x, y, shelf = 0, y + shelf, 0
+            place[i] = (y, x)
+            x, shelf = x + tw, max(shelf, th)
+        Hm = y + shelf
+        Vc = torch.zeros(Hm, Wm, dtype=torch.bool, device=dev)
+        Pc = torch.zeros(3, Hm, Wm, dtype=P.dtype, device=dev)
+        tile_pix = []
+        for (k, q), (a0, a1, b0, b1), (ty, tx) in zip(split, boxes, place):
+            ry, rx = q // W - a0 + ty, q % W - b0 + tx
+            Vc[ry, rx] = True
+            Pc[:, ry, rx] = Pf[:, q]
+            tile_pix.append((ry, rx))
+        sub = dataclasses.replace(prm, cell=c2)
+        Lc, mc, _, _, _ = plane_stage(Pc, Vc, sub, c2, noise=None)
+        off = models.extend(mc) if len(mc) else 0
+        for (k, idx), (ry, rx) in zip(split, tile_pix):
+            got_any = False
             if len(mc):
-                off = models.extend(mc)
-                lab = Lc[rows - r0, cols - c0]
+                lab = Lc[ry, rx]
                 got = lab >= 0
+                got_any = bool(got.any())
                 Lf[idx[got]] = lab[got] + off
                 idx = idx[~got]
             # what the block stage left: planes by seeded sequential RANSAC (largest connected inlier set)
@@ -389,7 +422,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
                     sid = models.add(PLANE, pl[0], pl[1], pk_.mean(0), zero, *_moments(pk_), s=pl[2])
                     Lf[pidx_] = sid
                 idx = idx[Lf[idx] < 0]
-            if len(mc) or idx.numel() < m0[k]:
+            if got_any or idx.numel() < m0[k]:
                 if idx.numel() < prm.s_min:
                     continue
                 if depth < 1 and idx.numel() <= _RANSAC_MAX_PX:  # the rest once more through this stage (its pieces may be cylinders now)
@@ -400,8 +433,8 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
                 sid = models.add(OTHER, torch.zeros(3, dtype=torch.float64, device=dev), zero, pk.mean(0), zero, m0k, m1k, m2k)
                 Lf[idx] = sid
                 continue
-        sid = models.add(OTHER, torch.zeros(3, dtype=torch.float64, device=dev), zero, pmu[k], zero, m0[k], m1[k], m2[k])
-        Lf[idx] = sid
+            sid = models.add(OTHER, torch.zeros(3, dtype=torch.float64, device=dev), zero, pmu[k], zero, m0[k], m1[k], m2[k])
+            Lf[idx] = sid
     if rest:
         Vr = torch.zeros(H * W, dtype=torch.bool, device=dev)
         Vr[torch.cat(rest)] = True
