@@ -479,7 +479,7 @@ def ransac_planes(idx: Tensor, Pf: Tensor, sigf: Tensor, H: int, W: int, prm, ge
         ci = ((nh @ ray).abs() / ray.norm().clamp_min(1e-12)).clamp_min(0.2)
         dt = Pf.dtype
         dot = ps.to(dt) @ nh.T.to(dt)  # (n, h)
-        score = ((dot + dh.to(dt)).abs() <= ts.to(dt)[:, None] * ci.to(dt)[None, :]).sum(0)
+        score = torch.le(dot.add_(dh.to(dt)).abs_(), ts.to(dt)[:, None] * ci.to(dt)[None, :]).sum(0)  # in place: 2 fewer (n, h) buffers
         score = torch.where(good, score, torch.full_like(score, -1))
         h = int(score.argmax())
         if int(score[h]) * st < prm.s_min_plane:
