@@ -1,0 +1,67 @@
+"""CPU time of ``segment()`` per frame on real Kinect frames (TUM fr1_rpy) and on the scene-check frame.
+
+A/B against another checkout: ``--repo /tmp/segbase`` imports ``env3d_torch`` from there (run the
+two alternately, same minutes: the shared machine's speed drifts). ``time.process_time`` of the
+calling thread (``segment()`` runs one torch thread), median and min of ``--reps`` calls after one
+warm-up call; also the segment count and the labelled share. Writes
+``benchmarks/results/time_segmentation_tum.json`` (or ``--out``).
+
+    .venv/bin/python scripts/time_segmentation_tum.py [--repo DIR] [--reps 5] [--frames 0,15,30,45,200]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+a = argparse.ArgumentParser()
+a.add_argument("--repo", default=str(pathlib.Path(__file__).resolve().parents[1]))
+a.add_argument("--reps", type=int, default=5)
+a.add_argument("--frames", default="0,15,30,45,200")
+a.add_argument("--out", default=None)
+A = a.parse_args()
+sys.path.insert(0, A.repo)
+import env3d_torch as m  # noqa: E402
+from PIL import Image  # noqa: E402
+
+if not m.__file__.startswith(str(pathlib.Path(A.repo).resolve())):
+    raise SystemExit(f"env3d_torch imported from {m.__file__}, not {A.repo}")
+root = m.data_root() / "tum_fr1_rpy"
+if not root.exists():
+    raise SystemExit(f"no TUM data at {root}")
+lines = [ln.split() for ln in (root / "depth.txt").read_text().splitlines() if ln and not ln.startswith("#")]
+K = np.array([[517.3, 0, 318.6], [0, 516.5, 255.3], [0, 0, 1]], np.float32)
+frames = []
+sys.path.insert(1, str(pathlib.Path(__file__).resolve().parents[2] / "shared" / "checks"))
+try:  # the scene-check frame (the check's own scene generator)
+    from common import cylinder_scene  # noqa: E402
+
+    z, Kc, _, _ = cylinder_scene(np.random.default_rng(1), cyls=[(-0.25, 1.3, 0.05, 0.5), (0.35, 1.7, 0.035, 0.5)])
+    frames.append(("scene_check", m.Frames.from_depth(z[None], Kc[None])))
+except Exception:  # pragma: no cover - checks folder absent
+    pass
+for i in (int(x) for x in A.frames.split(",")):
+    z = np.asarray(Image.open(root / lines[i][1]), np.float32) / 5000.0
+    frames.append((f"tum{i}", m.Frames.from_depth(z[None], K[None])))
+rows = {}
+print(f"{'frame':12s} {'cpu ms med':>10s} {'min':>6s} {'segments':>8s} {'labelled':>8s}")
+for name, fr in frames:
+    m.segment(fr)
+    ts = []
+    for _ in range(A.reps):
+        t = time.process_time()
+        out = m.segment(fr)[0]
+        ts.append(time.process_time() - t)
+    lab = out.labels
+    rows[name] = {"cpu_ms_median": float(np.median(ts) * 1e3), "cpu_ms_min": float(min(ts) * 1e3),
+                  "segments": len(out.segments), "labelled": float((lab >= 0).float().mean())}
+    r = rows[name]
+    print(f"{name:12s} {r['cpu_ms_median']:10.0f} {r['cpu_ms_min']:6.0f} {r['segments']:8d} {r['labelled']:8.3f}", flush=True)
+out = pathlib.Path(A.out) if A.out else pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "time_segmentation_tum.json"
+out.parent.mkdir(parents=True, exist_ok=True)
+out.write_text(json.dumps({"repo": A.repo, "reps": A.reps, "rows": rows}, indent=1))
+print("wrote", out)
