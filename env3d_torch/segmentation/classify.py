@@ -456,14 +456,18 @@ def ransac_planes(idx: Tensor, Pf: Tensor, sigf: Tensor, H: int, W: int, prm, ge
     early when the planes still allowed cannot cover ``need`` pixels in all (each no larger than the
     last one found)."""
     import cv2
-    from .cells import cos_incidence
+    from .cells import cos_incidence, flat_nonzero
     from .grg import plane_from_moments
 
     out = []
     rem = idx
+    # the remaining pixels' points, noise bounds and inverse ranges, filtered as planes are taken
+    P3 = Pf[:, rem]
+    tol_r = prm.k_px * sigf[rem]
+    inv_rr = (P3.T * P3.T).sum(1).rsqrt()
     while rem.numel() >= prm.s_min_plane and len(out) < max_planes and (budget is None or budget[0] > 0):
         N = rem.numel()
-        tol0 = prm.k_px * sigf[rem]
+        tol0 = tol_r
         st = max(1, N // n_score)
         ps, ts = Pf[:, rem[::st]].T.to(torch.float64), tol0[::st]
         tri = torch.randint(0, N, (n_hyp, 3), generator=generator).to(rem.device)
@@ -486,13 +490,14 @@ def ransac_planes(idx: Tensor, Pf: Tensor, sigf: Tensor, H: int, W: int, prm, ge
             break
         n_, d_ = nh[h], dh[h]
         comp_sel = None
-        pd_ = Pf[:, rem].T  # the points' dtype for the inlier tests
-        inv_r = (pd_ * pd_).sum(1).rsqrt()
+        pd_ = P3.T  # the points' dtype for the inlier tests
+        inv_r = inv_rr
         for _ in range(2):  # inliers -> largest connected set -> refit
             nd, dd = n_.to(pd_.dtype), d_.to(pd_.dtype)
             dot = pd_ @ nd
             inl = (dot + dd).abs() <= tol0.to(pd_.dtype) * (dot.abs() * inv_r).clamp_min(0.2)
-            ii = rem[inl]
+            pos = flat_nonzero(inl)
+            ii = rem[pos]
             if ii.numel() < prm.s_min_plane:
                 comp_sel = None
                 break
@@ -503,7 +508,8 @@ def ransac_planes(idx: Tensor, Pf: Tensor, sigf: Tensor, H: int, W: int, prm, ge
             nc, lab = cv2.connectedComponents(m, connectivity=4)
             lab_p = lab[rr, cc]
             big = int(np.bincount(lab_p, minlength=nc)[1:].argmax()) + 1
-            comp_sel = ii[torch.from_numpy(lab_p == big).to(rem.device)]
+            in_big = torch.from_numpy(lab_p == big).to(rem.device)
+            comp_sel, pos_sel = ii[in_big], pos[in_big]
             q = Pf[:, comp_sel].T.to(torch.float64)
             n0 = torch.tensor(float(q.shape[0]), dtype=torch.float64, device=q.device)
             n_, d_, mu, lam = plane_from_moments(n0[None], q.sum(0)[None], (q.T @ q)[None])
@@ -519,9 +525,9 @@ def ransac_planes(idx: Tensor, Pf: Tensor, sigf: Tensor, H: int, W: int, prm, ge
         covered = sum(int(q_.numel()) for q_, _ in out)
         if need and need - covered > (max_planes - len(out)) * comp_sel.numel():
             break
-        keep = torch.ones(Pf.shape[1], dtype=torch.bool, device=rem.device)
-        keep[comp_sel] = False
-        rem = rem[keep[rem]]
+        keep = torch.ones(N, dtype=torch.bool, device=rem.device)
+        keep[pos_sel] = False
+        rem, P3, tol_r, inv_rr = rem[keep], P3[:, keep], tol_r[keep], inv_rr[keep]
     return out
 
 
