@@ -59,11 +59,11 @@ def classify_normals(normals: Tensor, plane_ratio: float = 0.02, cyl_ratio: floa
 
 
 def fit_cylinder(pts: Tensor, normals: Tensor | None, tol: float, generator: torch.Generator | None = None,
-                 axis: Tensor | None = None):
+                 axis: Tensor | None = None, inliers: bool = True):
     """Cylinder from points ``(N,3)`` and their normals ``(M,3)``: axis = smallest-eigenvalue
     eigenvector of the normals' scatter (or the given ``axis (3,)``), radius/origin by RANSAC circle
     + least squares on the points projected along the axis. Returns ``axis (3,), origin (3,),
-    radius (), inliers (N,)``."""
+    radius (), inliers (N,)`` (``None`` with ``inliers=False``: saves a pass over the points)."""
     from .ransac import ransac_circle
 
     if axis is None:
@@ -83,7 +83,7 @@ def fit_cylinder(pts: Tensor, normals: Tensor | None, tol: float, generator: tor
     xy = torch.stack([q[::st] @ e1, q[::st] @ e2], -1)
     cc, r, _ = ransac_circle(xy, tol, generator=generator)
     o = c0 + cc[0] * e1 + cc[1] * e2
-    inl = _cyl_residual(pts, a, o, r) < 2.5 * tol
+    inl = _cyl_residual(pts, a, o, r) < 2.5 * tol if inliers else None
     return a, o, r, inl
 
 
@@ -288,7 +288,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
         for k in chk:
             idx = _pixels_of(k)
             pk = P.reshape(3, -1)[:, idx].T.to(torch.float64)
-            a, o, r, _ = fit_cylinder(pk, None, 2.0 * float(sigf[idx].median()), generator=g0, axis=t_q[k])
+            a, o, r, _ = fit_cylinder(pk, None, 2.0 * float(sigf[idx].median()), generator=g0, axis=t_q[k], inliers=False)
             crms = float(_cyl_residual(pk, a, o, r).pow(2).mean().sqrt())
             if float(r) < 1.0 and crms < prm.curved_rms_ratio * float(rms[k]) and _cylinder_explains(pk, a, o, r, sigf[idx], float(sigf[idx].median()), prm):
                 planar[k] = False
@@ -337,13 +337,13 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
                 cls = 1
             elif bool(curved[k]):  # curved by the quadric test: axis from the curvatures
                 cls = 1
-                fit = fit_cylinder(pk, None, 2.0 * s_med, generator=gen, axis=t_q[k])[:3]
+                fit = fit_cylinder(pk, None, 2.0 * s_med, generator=gen, axis=t_q[k], inliers=False)[:3]
             else:
                 nn = _component_normals(Pf, comp_t, idx, H, W).to(torch.float64)
                 if nn.shape[0] >= 20:
                     cls = classify_normals(nn, prm.plane_ratio, prm.cyl_ratio)[0]
             if cls == 1:
-                a, o, r = fit if fit is not None else fit_cylinder(pk, nn, 2.0 * s_med, generator=gen)[:3]
+                a, o, r = fit if fit is not None else fit_cylinder(pk, nn, 2.0 * s_med, generator=gen, inliers=False)[:3]
                 # a cylinder that leaves more than 3/4 of the noise may be a crease of planes: the
                 # piecewise-planar alternative is tried then (a crease fitted by a cylinder always
                 # leaves its curvature mismatch on top of the noise)
@@ -607,7 +607,7 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
         nm = models.n[mem]
         M = (nm.T * w) @ nm
         a = torch.linalg.eigh(M)[1][:, 0]
-        a, o, r, _ = fit_cylinder(pk, None, 2.0 * s_med, generator=gen, axis=a)
+        a, o, r, _ = fit_cylinder(pk, None, 2.0 * s_med, generator=gen, axis=a, inliers=False)
         a, o, r = refine_cylinder(pk, a, o, r)
         if not _cylinder_explains(pk, a, o, r, sk, s_med, prm):
             continue
