@@ -590,6 +590,7 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
     groups = groups[torch.argsort(-cpx[groups])][:max_groups]
     gen = torch.Generator().manual_seed(int(prm.seed) + 15485863)
     Lout = Lf.clone()
+    Lf1 = Lf + 1  # shifted ids for the membership tables (index 0 = unlabelled)
     zero = torch.zeros((), dtype=torch.float64, device=dev)
     for g in groups.tolist():
         mem = torch.nonzero(comp_t == g).squeeze(1)
@@ -597,7 +598,7 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
             continue
         inm = torch.zeros(R + 1, dtype=torch.bool, device=dev)
         inm[mem + 1] = True  # membership by a lookup table (torch.isin sorts the whole image)
-        idx = flat_nonzero(lut_take(inm, Lf + 1))
+        idx = flat_nonzero(lut_take(inm, Lf1))
         st = max(1, idx.numel() // 4096)
         ids = idx[::st]
         pk = Pf[:, ids].T.to(torch.float64)
@@ -625,7 +626,7 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
         if nbr.numel():
             inb_ = torch.zeros(R + 1, dtype=torch.bool, device=dev)
             inb_[nbr + 1] = True
-            nsel = flat_nonzero(lut_take(inb_, Lf + 1))
+            nsel = flat_nonzero(lut_take(inb_, Lf1))
         else:
             nsel = nbr
         nlab = Lf[nsel]

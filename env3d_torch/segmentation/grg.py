@@ -361,10 +361,12 @@ def _fill(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump: T
         best_r = torch.full((ci.shape[0],), float("inf"), dtype=torch.float64, device=L.device)
         best_l = torch.full((ci.shape[0],), -1, dtype=torch.long, device=L.device)
         tol0 = sig.reshape(-1)[ci].to(torch.float64)
+        p_norm = torch.linalg.vector_norm(p, dim=-1).clamp_min(1e-12)  # = cos_incidence's, once for the 4 directions
         for k in range(4):
             lk = ln[:, k].clamp_min(0)
             res = _model_residual(models, lk, p)
-            ci_ = torch.where(models.type[lk] == PLANE, cos_incidence(models.n[lk], p), torch.ones_like(tol0))
+            cos_k = ((models.n[lk] * p).sum(-1).abs() / p_norm).clamp_min(0.2)
+            ci_ = torch.where(models.type[lk] == PLANE, cos_k, torch.ones_like(tol0))
             tol = prm.k_fill * prm.k_px * torch.maximum(tol0 * ci_, models.s[lk])
             ok = use[:, k] & (res <= tol) & (res < best_r)
             best_r = torch.where(ok, res, best_r)
