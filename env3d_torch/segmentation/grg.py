@@ -421,7 +421,10 @@ def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump
     b = torch.cat([a[: ih.numel()] + 1, iv + W])
     la = torch.where(Lf[a] >= 0, Lf[a], torch.full_like(a, R))
     lb = torch.where(Lf[b] >= 0, Lf[b], torch.full_like(b, R))
-    cand = torch.unique(torch.cat([a[tk[lb] & mv[la]], b[tk[la] & mv[lb]]]))
+    mk = torch.zeros(H * W, dtype=torch.bool, device=dev)  # sorted unique pixels (a mask: cheaper than torch.unique)
+    mk[a[tk[lb] & mv[la]]] = True
+    mk[b[tk[la] & mv[lb]]] = True
+    cand = flat_nonzero(mk)
     cand = cand[Vf[cand]]
     N = H * W
     kp = prm.k_px
