@@ -16,3 +16,17 @@ def median_time(f, n: int, warm: int = 1) -> float:
         f()
         ts.append(time.perf_counter() - t)
     return float(np.median(ts))
+
+
+def wall_cpu(f, n: int, warm: int = 1) -> tuple[float, float]:
+    """Median wall and median process-CPU seconds (``time.process_time``, all threads) of ``f()``
+    over ``n`` runs after ``warm`` warm-up calls."""
+    for _ in range(warm):
+        f()
+    w, c = [], []
+    for _ in range(n):
+        c0, t0 = time.process_time(), time.perf_counter()
+        f()
+        w.append(time.perf_counter() - t0)
+        c.append(time.process_time() - c0)
+    return float(np.median(w)), float(np.median(c))

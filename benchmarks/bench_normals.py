@@ -30,7 +30,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from _timing import median_time  # noqa: E402
+from _timing import median_time, wall_cpu  # noqa: E402
 import torch
 import torch.nn.functional as F
 
@@ -58,16 +58,6 @@ def eager(f):
     return g
 
 
-def wall_cpu(f, n: int) -> tuple[float, float]:
-    """Median wall and median process CPU seconds of ``f()`` over ``n`` runs (after one warm-up)."""
-    f()
-    w, c = [], []
-    for _ in range(n):
-        c0, t0 = time.process_time(), time.perf_counter()
-        f()
-        w.append(time.perf_counter() - t0)
-        c.append(time.process_time() - c0)
-    return float(np.median(w)), float(np.median(c))
 
 
 def load_frame(index: int = 200) -> tuple[np.ndarray, np.ndarray, str]:

@@ -16,7 +16,6 @@ import os
 import pathlib
 import resource
 import sys
-import time
 import tracemalloc
 
 import numpy as np
@@ -24,6 +23,8 @@ import torch
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+from _timing import wall_cpu  # noqa: E402
 
 from env3d_torch import Frames, data_root  # noqa: E402
 from env3d_torch.registration import register  # noqa: E402
@@ -48,14 +49,8 @@ def load(n: int):
 
 def median_ms(f, reps: int, per: int) -> tuple[float, float]:
     """(wall, CPU) milliseconds per item: medians over ``reps`` runs of ``f`` (after one warm-up)."""
-    f()
-    ts, cs = [], []
-    for _ in range(reps):
-        t, c = time.perf_counter(), time.process_time()
-        f()
-        ts.append(time.perf_counter() - t)
-        cs.append(time.process_time() - c)
-    return float(np.median(ts) * 1e3 / per), float(np.median(cs) * 1e3 / per)
+    w, c = wall_cpu(f, reps)
+    return w * 1e3 / per, c * 1e3 / per
 
 
 def peak_mb(f) -> float:

@@ -21,13 +21,12 @@ import argparse
 import json
 import pathlib
 import sys
-import time
 
 import numpy as np
 import torch
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from _timing import median_time as _median_s  # noqa: E402
+from _timing import median_time as _median_s, wall_cpu  # noqa: E402
 
 
 def median_time(f, reps, warm=1):
@@ -37,14 +36,7 @@ def median_time(f, reps, warm=1):
 
 def median_cpu(f, reps, warm=1):
     """Median CPU time of this process in ms (``time.process_time``)."""
-    for _ in range(warm):
-        f()
-    ts = []
-    for _ in range(reps):
-        t = time.process_time()
-        f()
-        ts.append(time.process_time() - t)
-    return float(np.median(ts)) * 1e3
+    return wall_cpu(f, reps, warm)[1] * 1e3
 
 
 def _scene_frame():
