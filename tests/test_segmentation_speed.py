@@ -88,3 +88,19 @@ def test_wall_is_one_plane_and_the_normal_noise_scale_follows_the_noise(corr, mo
     ids, cnt = np.unique(lab[lab >= 0], return_counts=True)
     assert cnt.max() / lab.size > 0.95
     assert res.by_id(int(ids[cnt.argmax()])).cls == SurfaceClass.PLANE
+
+
+@pytest.mark.parametrize("n", [40, 384, 385, 2048, 5000])
+def test_skipped_cylinder_fit_advances_the_generator_as_the_fit(n):
+    """A cylinder fit skipped by the quadric pre-test leaves the random stream where the fit would
+    have: the fits after it are unchanged (labels identical with and without the pre-test)."""
+    from env3d_torch.segmentation.classify import _skip_cylinder_fit, fit_cylinder
+
+    t = torch.rand(n, generator=torch.Generator().manual_seed(n), dtype=torch.float64) * 2.0
+    pts = torch.stack([0.1 * torch.cos(t), torch.linspace(-0.3, 0.3, n, dtype=torch.float64), 1.5 + 0.1 * torch.sin(t)], -1)
+    axis = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+    g1 = torch.Generator().manual_seed(7)
+    fit_cylinder(pts, None, 1e-3, generator=g1, axis=axis, inliers=False)
+    g2 = torch.Generator().manual_seed(7)
+    _skip_cylinder_fit(n, g2)
+    assert torch.equal(torch.randint(0, 1 << 30, (16,), generator=g1), torch.randint(0, 1 << 30, (16,), generator=g2))

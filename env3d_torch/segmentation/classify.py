@@ -204,6 +204,23 @@ def _planes_explain_better(idx: Tensor, pk: Tensor, a: Tensor, o: Tensor, r: Ten
     return rss_p < rss_c
 
 
+# Pre-test of the cylinder fits of the curved stage: a component whose best quadric (second-order
+# height field, already fitted for all components) leaves an RMS above this many noise bounds is
+# not fitted (measured: every cylinder that _cylinder_explains accepted on the ABW, TUM and
+# scene-check frames had a quadric RMS <= 2.3 noise bounds; 4 rejects ~30 % of the failing fits)
+_CYL_PRE_RMS = 4.0
+
+
+def _skip_cylinder_fit(n: int, gen: torch.Generator) -> None:
+    """Advance ``gen`` exactly as :func:`fit_cylinder` on ``n`` points would (the random draws of
+    its RANSAC circle), so that the fits after a skipped one see the same random numbers."""
+    st = -(-n // _FIT_MAX)
+    nxy = len(range(0, n, st))
+    torch.randint(0, nxy, (32, 3), generator=gen)
+    if nxy > 384:
+        torch.randint(0, nxy, (384,), generator=gen)
+
+
 def _cyl_residual(pts: Tensor, a: Tensor, o: Tensor, r: Tensor) -> Tensor:
     q = pts - o
     al = q @ a
@@ -279,6 +296,8 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
         # far cylinders at Kinect noise), and it gives the cylinder axis (zero-curvature direction).
         st_q = max(1, cid.numel() // 16384)  # a regular pixel subsample is enough for the test
         rss_p, rss_q, _, t_q = quadric_test(cid[::st_q], pts[:, ::st_q], R, pn, pmu)
+        # the quadric's RMS (m) per component: a cheap pre-test of the cylinder fits below
+        rms_q = (rss_q / torch.bincount(cid[::st_q], minlength=R).clamp_min(1)).sqrt()
         nq = (m0 / st_q).clamp_min(7)
         curved = big & (areas >= prm.s_min) & (rss_q < 0.64 * rss_p) & (nq * torch.log(rss_p.clamp_min(1e-30) / rss_q.clamp_min(1e-30)) > 3 * torch.log(nq))
         # a component flat within the noise can still be a small cylinder: if a cylinder explains it
@@ -337,11 +356,18 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
                 cls = 1
             elif bool(curved[k]):  # curved by the quadric test: axis from the curvatures
                 cls = 1
-                fit = fit_cylinder(pk, None, 2.0 * s_med, generator=gen, axis=t_q[k], inliers=False)[:3]
+                if float(rms_q[k]) > _CYL_PRE_RMS * s_med:
+                    _skip_cylinder_fit(pk.shape[0], gen)
+                    cls = 5
+                else:
+                    fit = fit_cylinder(pk, None, 2.0 * s_med, generator=gen, axis=t_q[k], inliers=False)[:3]
             else:
                 nn = _component_normals(Pf, comp_t, idx, H, W).to(torch.float64)
                 if nn.shape[0] >= 20:
                     cls = classify_normals(nn, prm.plane_ratio, prm.cyl_ratio)[0]
+                if cls == 1 and float(rms_q[k]) > _CYL_PRE_RMS * s_med:
+                    _skip_cylinder_fit(pk.shape[0], gen)
+                    cls = 5
             if cls == 1:
                 a, o, r = fit if fit is not None else fit_cylinder(pk, nn, 2.0 * s_med, generator=gen, inliers=False)[:3]
                 # a cylinder that leaves more than 3/4 of the noise may be a crease of planes: the
