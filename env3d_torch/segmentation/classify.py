@@ -573,7 +573,7 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from .graph import _gap_pairs
-    from .grg import PLANE, CYL
+    from .grg import PLANE, CYL, plane_from_moments
     from .cells import flat_nonzero, lut_take
 
     H, W = L.shape
@@ -634,6 +634,14 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
         nm = models.n[mem]
         M = (nm.T * w) @ nm
         a = torch.linalg.eigh(M)[1][:, 0]
+        # pre-test (as in the curved stage): the group's best quadric leaves more than _CYL_PRE_RMS
+        # noise bounds -> no cylinder fit (measured: accepted groups <= 1.6, rejected up to 38)
+        n0 = torch.tensor([float(pk.shape[0])], dtype=torch.float64, device=dev)
+        pn_, _, pmu_, _ = plane_from_moments(n0, pk.sum(0)[None], (pk.T @ pk)[None])
+        _, rq_, _, _ = quadric_test(torch.zeros(pk.shape[0], dtype=torch.long, device=dev), pk.T, 1, pn_, pmu_)
+        if float((rq_[0] / pk.shape[0]).sqrt()) > _CYL_PRE_RMS * s_med:
+            _skip_cylinder_fit(pk.shape[0], gen)
+            continue
         a, o, r, _ = fit_cylinder(pk, None, 2.0 * s_med, generator=gen, axis=a, inliers=False)
         a, o, r = refine_cylinder(pk, a, o, r)
         if not _cylinder_explains(pk, a, o, r, sk, s_med, prm):
