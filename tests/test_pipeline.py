@@ -51,7 +51,16 @@ def test_synthetic_sequence_poses_maps(kitchen, runs):
     X = unproject(fr[0:1])[0].reshape(3, -1)
     X = X[:, fr.valid[0].reshape(-1)]
     Xw = (torch.as_tensor(G[0][:3, :3], dtype=torch.float32) @ X + torch.as_tensor(G[0][:3, 3:], dtype=torch.float32)).T
-    assert pm.occupied(Xw).float().mean() > 0.85  # the first frame's surfaces (less what carving under pose error removed)
+    # the first frame's surfaces are in the map, less what carving under pose error removed. The
+    # kitchen's planes lie on whole centimetres (97 % of these points are within 0.05 mm of a voxel
+    # face), so a plain lookup measures the sign of sub-millimetre pose errors (ground-truth poses
+    # give 0.876); a half-voxel tolerance measures coverage.
+    h = 0.5 * pm.voxel
+    occ = pm.occupied(Xw)
+    for ax in range(3):
+        for s in (-h, h):
+            occ |= pm.occupied(Xw + torch.eye(3)[ax] * s)
+    assert occ.float().mean() > 0.97
     # geometric map: planes (walls, floor, counter) and the kitchen's cylinders (cans)
     classes = {e.cls for e in p.geometric_map.entries}
     assert SurfaceClass.PLANE in classes
