@@ -115,15 +115,10 @@ def main() -> None:
     # Open3D in the same run (the check's preprocessing: 1 cm voxels, hybrid normals, 40 iterations)
     import open3d as o3d
 
-    H, W = Z.shape[1:]
-    Ki = o3d.camera.PinholeCameraIntrinsic(W, H, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+    from scripts.eval_registration import o3d_cloud_maker
 
-    def cloud(z):
-        pc = o3d.geometry.PointCloud.create_from_depth_image(o3d.geometry.Image(z), Ki, depth_scale=1.0, depth_trunc=5.0)
-        pc = pc.voxel_down_sample(0.01)
-        pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(0.05, 30))
-        pc.orient_normals_towards_camera_location()
-        return pc
+    H, W = Z.shape[1:]
+    cloud = o3d_cloud_maker(K, H, W)
 
     reg = o3d.pipelines.registration
     crit = reg.ICPConvergenceCriteria(max_iteration=40)

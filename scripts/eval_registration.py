@@ -119,10 +119,11 @@ def run_ours(fr: Frames, kw: dict, chunk: int = 16, init: torch.Tensor | None = 
 
 # ----------------------------------------------------------------------------- Open3D peers
 
-def o3d_pairs(Z: np.ndarray, K: np.ndarray, pairs: list[int], rgb: dict | None = None) -> dict:
+def o3d_cloud_maker(K: np.ndarray, H: int, W: int):
+    """The Open3D peers' preprocessing of one float32 depth image (metres): a cloud with 1 cm
+    voxels and hybrid-radius normals (5 cm, 30 neighbours) oriented towards the camera."""
     import open3d as o3d
 
-    H, W = Z.shape[1:]
     Ki = o3d.camera.PinholeCameraIntrinsic(W, H, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
 
     def cloud(z):
@@ -131,6 +132,16 @@ def o3d_pairs(Z: np.ndarray, K: np.ndarray, pairs: list[int], rgb: dict | None =
         pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(0.05, 30))
         pc.orient_normals_towards_camera_location()
         return pc
+
+    return cloud
+
+
+def o3d_pairs(Z: np.ndarray, K: np.ndarray, pairs: list[int], rgb: dict | None = None) -> dict:
+    import open3d as o3d
+
+    H, W = Z.shape[1:]
+    Ki = o3d.camera.PinholeCameraIntrinsic(W, H, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+    cloud = o3d_cloud_maker(K, H, W)
 
     reg = o3d.pipelines.registration
     crit = reg.ICPConvergenceCriteria(max_iteration=40)
