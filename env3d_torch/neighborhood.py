@@ -23,7 +23,7 @@ from torch import Tensor
 
 from ._checks import check_int, check_points, check_positive, check_shape, check_tensor
 
-__all__ = ["search_mask", "ordered_neighbors", "shifted", "pad_image"]
+__all__ = ["gated_shifts", "search_mask", "ordered_neighbors", "shifted", "pad_image"]
 
 
 @lru_cache(maxsize=64)
@@ -72,6 +72,21 @@ def shifted(xp: Tensor, r: int, du: int, dv: int, H: int, W: int) -> Tensor:
     return xp[..., r + dv : r + dv + H, r + du : r + du + W]
 
 
+def gated_shifts(points: Tensor, valid: Tensor, offsets, r: int, z_th: float):
+    """Yield ``(du, dv, q, g)`` for every mask offset: ``q`` ``(B,3,H,W)`` the neighbour points at
+    ``(v + dv, u + du)`` (0 outside the image, a view that keeps the autograd graph) and ``g``
+    ``(B,1,H,W)`` bool: the neighbour exists, is valid and passes the depth gate
+    ``|z_q - z_p| < z_th`` (the validity of ``p`` itself is not included). ``r`` must be at least
+    the largest ``|du|, |dv|``."""
+    B, _, H, W = points.shape
+    Pp = pad_image(points, r)
+    Vp = pad_image(valid, r)
+    z = points[:, 2:3]
+    for du, dv in offsets:
+        q = shifted(Pp, r, du, dv, H, W)
+        yield du, dv, q, shifted(Vp, r, du, dv, H, W) & ((q[:, 2:3] - z).abs() < z_th)
+
+
 _threads = torch_threads  # shared context manager (env3d_torch/_threads.py)
 
 
@@ -118,15 +133,8 @@ def ordered_neighbors(
         valid = _check_valid(valid, points)
         z_th = check_positive(z_th, "z_th")
         offs = search_mask(radius, s_f, s_p)
-        B, _, H, W = points.shape
-        r = int(radius)
-        Pp = pad_image(points, r)
-        Vp = pad_image(valid, r)
-        z = points[:, 2:3]
         vals, nv = [], []
-        for du, dv in offs.tolist():
-            q = shifted(Pp, r, du, dv, H, W)
-            g = shifted(Vp, r, du, dv, H, W) & valid & ((q[:, 2:3] - z).abs() < z_th)
+        for _, _, q, g in gated_shifts(points, valid, offs.tolist(), int(radius), z_th):
             vals.append(q)
-            nv.append(g)
+            nv.append(g & valid)
         return offs.to(points.device), torch.stack(vals, 1), torch.stack(nv, 1)

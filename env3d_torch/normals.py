@@ -45,7 +45,7 @@ from torch import Tensor
 
 from ._checks import check_K, check_int, check_points, check_positive
 from ._compile import min_pixels as _min_pixels
-from .neighborhood import _check_valid, _threads, pad_image, search_mask, shifted
+from .neighborhood import _check_valid, _threads, gated_shifts, pad_image, search_mask, shifted
 
 __all__ = ["normals", "normals_nnb", "normals_integral", "normals_pca", "orient_towards_camera", "METHODS"]
 
@@ -575,16 +575,11 @@ def _nnb_pinhole(z: Tensor, valid: Tensor, K: Tensor, offs, offs_t: Tensor, r: i
 
 def _nnb_dense(points: Tensor, valid: Tensor, offs: list[tuple[int, int]], r: int, z_th: float):
     """Exact gated ``U, V`` sums and gated-offset determinant on the dense grid (reference)."""
-    B, _, H, W = points.shape
-    Pp = pad_image(points, r)
-    Vp = pad_image(valid, r)
     z = points[:, 2:3]
     U = torch.zeros_like(points)
     V = torch.zeros_like(points)
     m2 = [torch.zeros_like(z) for _ in range(3)]
-    for du, dv in offs:
-        q = shifted(Pp, r, du, dv, H, W)
-        g = shifted(Vp, r, du, dv, H, W) & ((q[:, 2:3] - z).abs() < z_th)
+    for du, dv, q, g in gated_shifts(points, valid, offs, r, z_th):
         d = torch.where(g, q - points, 0.0)
         gf = g.to(points.dtype)
         if du:
@@ -929,15 +924,10 @@ def normals_pca(
         min_neighbors = check_int(min_neighbors, "min_neighbors", 2)
         r = int(radius)
         B, _, H, W = points.shape
-        Pp = pad_image(points, r)
-        Vp = pad_image(valid, r)
-        z = points[:, 2:3]
-        cnt = torch.ones_like(z)
+        cnt = torch.ones_like(points[:, 2:3])
         s1 = torch.zeros_like(points)
         s2 = points.new_zeros(B, 6, H, W)
-        for du, dv in offs:
-            q = shifted(Pp, r, du, dv, H, W)
-            g = shifted(Vp, r, du, dv, H, W) & ((q[:, 2:3] - z).abs() < z_th)
+        for _, _, q, g in gated_shifts(points, valid, offs, r, z_th):
             d = torch.where(g, q - points, 0.0)
             cnt = cnt + g.to(points.dtype)
             s1 = s1 + d
