@@ -26,6 +26,8 @@ import torch
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+from _timing import package_at  # noqa: E402
 
 from env3d_torch import Frames, unproject  # noqa: E402
 from env3d_torch.primitives import refine_primitives  # noqa: E402
@@ -86,27 +88,8 @@ def tiled_scene(seed: int, H: int, W: int, tile: int, noise: float):
 
 
 def load_baseline(rev: str):
-    """``env3d_torch/primitives`` as of git revision ``rev``, imported as ``env3d_torch.primitives_<rev>``
-    (a temporary copy; it uses the current rest of the package)."""
-    import importlib.util
-    import subprocess
-    import tempfile
-
-    d = pathlib.Path(tempfile.mkdtemp()) / "primitives"
-    d.mkdir()
-    names = subprocess.run(["git", "ls-tree", "--name-only", f"{rev}:env3d_torch/primitives"], cwd=ROOT,
-                           capture_output=True, text=True, check=True).stdout.split()
-    for n in names:
-        if n.endswith(".py"):
-            txt = subprocess.run(["git", "show", f"{rev}:env3d_torch/primitives/{n}"], cwd=ROOT, capture_output=True,
-                                 text=True, check=True).stdout
-            (d / n).write_text(txt)
-    name = f"env3d_torch.primitives_{rev}"
-    spec = importlib.util.spec_from_file_location(name, d / "__init__.py", submodule_search_locations=[str(d)])
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    """``env3d_torch/primitives`` as of git revision ``rev`` (see ``_timing.package_at``)."""
+    return package_at(rev, "primitives")
 
 
 def main() -> None:

@@ -24,7 +24,7 @@ import torch
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from _timing import wall_cpu  # noqa: E402
+from _timing import package_at, wall_cpu  # noqa: E402
 
 from env3d_torch import Frames, data_root  # noqa: E402
 from env3d_torch.registration import register  # noqa: E402
@@ -82,6 +82,8 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--pairs", type=int, default=16)
     ap.add_argument("--o3d-pairs", type=int, default=4)
+    ap.add_argument("--baseline", default=None, metavar="REV",
+                    help="also time the FRIR rows with env3d_torch/registration of this git revision (e.g. 0cdf4ba)")
     args = ap.parse_args()
     Z, K, src = load(args.pairs)
     rows = []
@@ -91,11 +93,18 @@ def main() -> None:
                "frir": dict(method="frir"),
                "frir (bounds 0.5 m/s, 1.5 rad/s)": dict(method="frir", v_max_t=0.5, v_max_r=1.5),
                "frir+icp": dict(method="frir+icp", frir=dict(v_max_t=0.5, v_max_r=1.5))}
+    impls = {"": register}
+    if args.baseline:
+        impls[f"baseline {args.baseline}: "] = package_at(args.baseline, "registration").register
     for bs in (1, 4, 8, 16):
         if bs > args.pairs:
             continue
-        for name, kw in methods.items():
-            def run(bs=bs, kw=kw):
+        for (prefix, reg_fn), (name, kw) in ((i, m) for i in impls.items() for m in methods.items()):
+            if prefix and not name.startswith("frir"):
+                continue
+            name = prefix + name
+
+            def run(bs=bs, kw=kw, register=reg_fn):
                 for s in range(0, args.pairs, bs):
                     e = min(s + bs, args.pairs)
                     a = Frames.from_depth(Z[s:e], np.repeat(K[None], e - s, 0))
@@ -105,9 +114,9 @@ def main() -> None:
             ms, cpu = median_ms(run, args.reps, args.pairs)
             a = Frames.from_depth(Z[:bs], np.repeat(K[None], bs, 0))
             b = Frames.from_depth(Z[1:bs + 1], np.repeat(K[None], bs, 0))
-            ms_reg, cpu_reg = median_ms(lambda: register(a, b, **kw), args.reps, bs)
+            ms_reg, cpu_reg = median_ms(lambda: reg_fn(a, b, **kw), args.reps, bs)
             rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-            tp = torch_peak_mb(lambda: register(a, b, **kw))
+            tp = torch_peak_mb(lambda: reg_fn(a, b, **kw))
             rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
             rows.append(dict(method=name, batch=bs, ms_per_pair_incl_frames=ms, ms_per_pair_register=ms_reg,
                              cpu_ms_per_pair_incl_frames=cpu, cpu_ms_per_pair_register=cpu_reg,
