@@ -125,6 +125,10 @@ class Pipeline:
         self.filters_cfg = _kw(filters)
         self.registration_cfg = _kw(registration)
         self.segmentation_cfg = _kw(segmentation)
+        if self.segmentation_cfg.get("compile") is None:
+            # the pipeline segments every segment_every-th frame: the seconds of a first compile
+            # per process cost more than the ~7 ms per segmentation they save in a typical run
+            self.segmentation_cfg["compile"] = False
         self.refine_cfg = _kw(refine)
         self.map_cfg = _kw(map)
         self.segment_every = int(segment_every)

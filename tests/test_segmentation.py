@@ -256,6 +256,8 @@ def test_bad_input_raises_naming_the_argument():
         segment(fr, s_min="many")
     with pytest.raises(ValueError, match="mode"):
         segment(fr, mode="spheres")
+    with pytest.raises(TypeError, match="compile"):
+        segment(fr, compile="yes")
 
 
 @pytest.mark.parametrize("shape", [(1, 1, 48, 64), (2, 1, 31, 45)])
@@ -474,3 +476,24 @@ def test_wide_cylinder_at_low_noise_is_one_cylinder_not_strips():
     assert cover > 0.85 and purity > 0.95
     assert abs(float(sg.params["radius"]) - 0.15) < 5e-3
     assert _angle(sg.params["axis"].numpy(), (0, 1, 0)) < 2.0
+
+
+def test_compiled_block_statistics_match_eager_and_give_the_same_segments():
+    """The torch.compile fast path of the block statistics (frames >= 100k px) equals the eager
+    formulas to float rounding, and segment() gives the same labels with it (a 640x480 box scene)."""
+    from env3d_torch.camera import unproject
+    from env3d_torch.segmentation.cells import cell_prefix
+
+    z, K, _, _ = box_scene(H=480, W=640, f=600.0, noise=5e-4, seed=3)
+    fr = _frames(z, K)
+    P = (unproject(fr) * fr.valid).detach()
+    a = cell_prefix(P, fr.valid, 10, compile=True)
+    b = cell_prefix(P, fr.valid, 10, compile=False)
+    assert torch.equal(a[0].ok, b[0].ok) and torch.equal(a[0].n, b[0].n)
+    for x, y in ((a[0].mu, b[0].mu), (a[0].cov, b[0].cov), (a[0].lam, b[0].lam), (a[1], b[1]), (a[2], b[2])):
+        assert x.dtype == torch.float64 and torch.allclose(x, y, rtol=1e-4, atol=1e-6 * float(y.abs().max()))
+    ok = b[0].ok[0]
+    assert float((a[0].normal[0][ok] * b[0].normal[0][ok]).sum(-1).abs().min()) > 1 - 1e-6
+    la = segment(fr, compile=True)[0].labels
+    lb = segment(fr, compile=False)[0].labels
+    assert float((la == lb).double().mean()) > 0.999

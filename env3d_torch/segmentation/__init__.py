@@ -39,6 +39,10 @@ def _check(kw: dict) -> dict:
             if v not in ("full", "planes"):
                 raise ValueError(f"mode must be 'full' or 'planes', got {v!r}")
             continue
+        if k == "compile":
+            if v is not None and not isinstance(v, bool):
+                raise TypeError(f"compile must be None, True or False, got {v!r}")
+            continue
         if k in _BOOL:
             if not isinstance(v, bool):
                 raise TypeError(f"{k} must be a bool, got {type(v).__name__}")
@@ -132,7 +136,10 @@ def segment(frames, **overrides) -> list[SegmentationResult]:
             ``k_merge``/``k_fill`` noise multiples; ``reclaim_iters`` (rings, 8) of the boundary
             reclamation (0 = off); ``sigma_a`` (1/m, 1.425e-3), ``sigma_0`` (m, 2e-4)
             depth-noise model; ``jump_k`` depth-jump threshold in pixel footprints; ``mode``
-            ("full" | "planes"), ``classify``, ``hulls``, ``colors``, ``return_normals``.
+            ("full" | "planes"), ``classify``, ``hulls``, ``colors``, ``return_normals``;
+            ``compile`` (``None`` = the ``torch.compile`` fast path of the block statistics for
+            frames of >= 100k pixels, ``True``/``False`` force it; same results to float
+            rounding; the first call of a process per image size compiles, seconds).
 
     Returns:
         one :class:`~env3d_torch.types.SegmentationResult` per frame: ``labels (H,W)`` int64

@@ -211,3 +211,63 @@ def box_moments(st: CellStats) -> tuple[Tensor, Tensor, Tensor]:
     m = pooled[..., 1:4] / n.clamp_min(1e-12)[..., None]
     c = pooled[..., 4:].reshape(B, Hc, Wc, 3, 3) / n.clamp_min(1e-12)[..., None, None] - m[..., :, None] * m[..., None, :]
     return n, m, c
+
+
+# ------------------------------------------------------------------- compiled fast path (no grad)
+def _cell_prefix_kernel(P: Tensor, V: Tensor, cell: int, min_fill: float):
+    """The dense prefix of the plane stage on one frame, as one graph for ``torch.compile``:
+    :func:`cell_stats` of ``P (1,3,H,W)`` / ``V (1,1,H,W)``, :func:`box_moments` and the 3x3 eigen
+    solutions of the block neighbourhoods. Same formulas as the eager functions; the block sums are
+    reshape-sums (fused reductions) instead of pooling and small matrix products."""
+    Pp = _pad(P, cell)[0]
+    Vp = _pad(V, cell)[0]  # float (a bool -> float cast inside the graph defeats vectorisation)
+    _, Hp, Wp = Pp.shape
+    Hc, Wc = Hp // cell, Wp // cell
+    Pr = Pp.view(3, Hc, cell, Wc, cell)
+    Vr = Vp.view(1, Hc, cell, Wc, cell)
+    nf = Vr.sum((2, 4))  # (1,Hc,Wc) exact small integers
+    mu_f = (Pr * Vr).sum((2, 4)) / nf.clamp_min(1)
+    D = (Pr - mu_f[:, :, None, :, None]) * Vr
+    q = [(D[i] * D[j]).sum((1, 3)) for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))]
+    n = nf[0].to(torch.float64)
+    inv = 1.0 / n.clamp_min(1)
+    c00, c01, c02, c11, c12, c22 = (x.to(torch.float64) * inv for x in q)
+    cov = torch.stack([c00, c01, c02, c01, c11, c12, c02, c12, c22], -1).view(Hc, Wc, 3, 3)
+    ok = n >= min_fill * cell * cell
+    eye = torch.eye(3, dtype=cov.dtype, device=cov.device)
+    lam, nrm = sym3_eig(torch.where(ok[..., None, None], cov, eye))
+    mu = mu_f.to(torch.float64).permute(1, 2, 0)  # (Hc,Wc,3)
+    nrm = nrm * torch.where((nrm * mu).sum(-1, keepdim=True) > 0, -1.0, 1.0)
+    rms = lam[..., 0].clamp_min(0).sqrt()
+    st = CellStats(n=n[None], mu=mu[None], cov=cov[None], normal=nrm[None], rms=rms[None], lam=lam[None], ok=ok[None], cell=cell)
+    _, bmu, bcov = box_moments(st)
+    blam, bvec = sym3_eig(bcov)
+    return st.n, st.mu, st.cov, st.normal, st.rms, st.lam, st.ok, bmu, blam, bvec
+
+
+def cell_prefix(P: Tensor, V: Tensor, cell: int, min_fill: float = 0.75, compile: bool | None = None):
+    """:func:`cell_stats`, then :func:`box_moments` and :func:`sym3_eig` of the 3x3 block
+    neighbourhoods, for one frame.
+
+    Args:
+        P: ``(1,3,H,W)`` points (m), detached; V: ``(1,1,H,W)`` bool.
+        cell: block size (px). compile: ``None`` = the compiled (inductor) kernel for frames of at
+            least :func:`env3d_torch._compile.min_pixels` pixels, ``True``/``False`` force it.
+    Returns:
+        ``(st, bmu (1,Hc,Wc,3), blam (1,Hc,Wc,3), bvec (1,Hc,Wc,3))``, float64.
+    """
+    from .._compile import call_compiled, min_pixels
+
+    H, W = P.shape[-2:]
+    use = (H * W >= min_pixels()) if compile is None else bool(compile)
+    out = None
+    if use and not P.requires_grad:
+        out = call_compiled("grg_cells", (H, W, P.dtype, P.device.type, int(cell), float(min_fill)),
+                            _cell_prefix_kernel, P.contiguous(), V.to(P.dtype), int(cell), float(min_fill))
+    if out is not None:
+        n, mu, cov, nrm, rms, lam, ok, bmu, blam, bvec = out
+        return CellStats(n=n, mu=mu, cov=cov, normal=nrm, rms=rms, lam=lam, ok=ok, cell=int(cell)), bmu, blam, bvec
+    st = cell_stats(P, V, cell, min_fill)
+    _, bmu, bcov = box_moments(st)
+    blam, bvec = sym3_eig(bcov)
+    return st, bmu, blam, bvec

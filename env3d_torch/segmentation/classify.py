@@ -430,7 +430,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
             Vc[ry, rx] = True
             Pc[:, ry, rx] = Pf[:, q]
             tile_pix.append((ry, rx))
-        sub = dataclasses.replace(prm, cell=c2)
+        sub = dataclasses.replace(prm, cell=c2, compile=False)  # mosaic sizes vary: never compile per size
         Lc, mc, _, _, _ = plane_stage(Pc, Vc, sub, c2, noise=None)
         off = models.extend(mc) if len(mc) else 0
         for (k, idx), (ry, rx) in zip(split, tile_pix):

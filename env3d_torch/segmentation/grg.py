@@ -40,7 +40,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .cells import cell_stats, box_moments, sym3_eig, estimate_noise, cos_incidence, flat_nonzero, lut_take
+from .cells import cell_prefix, cell_stats, box_moments, sym3_eig, estimate_noise, cos_incidence, flat_nonzero, lut_take
 
 __all__ = ["GRGParams", "grg_frames", "fast_normals", "FrameSeg", "PLANE", "CYL", "OTHER"]
 
@@ -74,6 +74,7 @@ class GRGParams:
     curved_rms_ratio: float = 0.8
     classify: bool = True
     seed: int = 0
+    compile: bool | None = None
 
 
 # ------------------------------------------------------------------------------------- normals
@@ -510,9 +511,7 @@ def plane_stage(P: Tensor, V: Tensor, prm: GRGParams, c: int, noise=None, tick=N
     tick = tick or (lambda name: None)
     H, W = P.shape[-2:]
     dev = P.device
-    st = cell_stats(P[None], V[None, None], c)
-    _, bmu, bcov = box_moments(st)
-    blam, bvec = sym3_eig(bcov)
+    st, bmu, blam, bvec = cell_prefix(P[None], V[None, None], c, compile=prm.compile)
     brms = blam[..., 0].clamp_min(0).sqrt()
     Hc, Wc = st.n.shape[1:]
     Hp, Wp = Hc * c, Wc * c
