@@ -3,6 +3,8 @@ colour histograms, hulls on pixel edges, polygon and footprint areas, the circle
 baselines' plane hull areas."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -256,3 +258,64 @@ def test_describe_frame_mask_path_equals_sort_path(monkeypatch):
             assert all(torch.allclose(a.params[k], b.params[k], atol=1e-12) for k in a.params)
             assert torch.equal(a.hull, b.hull)
         assert len(recs[0]) == len(recs[1]) == len(set(fs.labels[fs.labels >= 0].tolist()))
+
+
+def _strip_points(n=800, width=0.03, length=0.5, z0=2.0, sigma_a=1.425e-3, seed=0):
+    """Points of a vertical strip facing the camera (normal (0,0,-1) tilted 20 deg about y) at
+    ``z0`` m, ``width`` m wide, with depth noise along the rays (structured-light model)."""
+    g = torch.Generator().manual_seed(seed)
+    a = math.radians(20.0)
+    nrm = torch.tensor([math.sin(a), 0.0, -math.cos(a)], dtype=torch.float64)
+    u = torch.tensor([math.cos(a), 0.0, math.sin(a)], dtype=torch.float64)
+    v = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+    c = torch.tensor([0.1, 0.0, z0], dtype=torch.float64)
+    s = (torch.rand(n, generator=g, dtype=torch.float64) - 0.5) * width
+    t = (torch.rand(n, generator=g, dtype=torch.float64) - 0.5) * length
+    q = c + s[:, None] * u + t[:, None] * v  # (n,3) on the plane
+    sig = sigma_a * q[:, 2] ** 2
+    p = q + (torch.randn(n, generator=g, dtype=torch.float64) * sig)[:, None] * q / q[:, 2:3]
+    return p, sig, nrm
+
+
+def test_errors_in_variables_plane_of_a_narrow_strip():
+    """A 3 cm strip at 2 m with Kinect noise (sigma 5.7 mm): PCA tilts the normal towards the strip's
+    narrow direction; the noise-aware fit (generalised eigenproblem with the ray-noise scatter)
+    recovers it, and a wrong noise scale changes nothing."""
+    from env3d_torch.segmentation.describe import _planes_from_cov
+
+    errs_pca, errs_eiv = [], []
+    for seed in range(5):
+        p, sig, n_gt = _strip_points(seed=seed)
+        cen = p.mean(0)
+        D = p - cen
+        C = (D.T @ D / p.shape[0])[None]
+        r = p / p[:, 2:3] * sig[:, None]
+        S = (r.T @ r / p.shape[0])[None]
+        n0 = _planes_from_cov(C, cen[None])[0][0]
+        n1, d1, _ = _planes_from_cov(C, cen[None], S)
+        n2 = _planes_from_cov(C, cen[None], 7.0 * S)[0][0]
+        assert torch.allclose(n1[0], n2, atol=1e-9)  # scale invariant
+        assert float((n1[0] * cen).sum()) < 0  # towards the camera
+        assert abs(float(d1[0] + n1[0] @ cen)) < 1e-12
+        errs_pca.append(math.acos(min(1.0, abs(float(n0 @ n_gt)))))
+        errs_eiv.append(math.acos(min(1.0, abs(float(n1[0] @ n_gt)))))
+    assert np.mean(errs_pca) > 0.2  # the strip is only ~1.5 noise widths wide: PCA fails
+    assert np.mean(errs_eiv) < 0.06 and np.mean(errs_eiv) < 0.25 * np.mean(errs_pca)
+
+
+def test_errors_in_variables_plane_gradcheck():
+    from env3d_torch.segmentation.describe import _planes_from_cov
+
+    p, sig, _ = _strip_points(n=20, width=0.2, seed=3)
+    p = p.clone().requires_grad_(True)
+
+    def f(q):
+        cen = q.mean(0)
+        D = q - cen
+        C = (D.T @ D / q.shape[0])[None]
+        r = q / q[:, 2:3] * (1.425e-3 * q[:, 2:3] ** 2)
+        S = (r.T @ r / q.shape[0])[None]
+        n, d, _ = _planes_from_cov(C, cen[None], S)
+        return torch.cat([n[0], d])
+
+    assert torch.autograd.gradcheck(f, (p,))

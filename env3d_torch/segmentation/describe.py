@@ -129,11 +129,34 @@ def _cov3(pts3: Tensor, cen: Tensor) -> Tensor:
     return D @ D.T / pts3.shape[1]
 
 
-def _planes_from_cov(C: Tensor, cen: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+def _planes_from_cov(C: Tensor, cen: Tensor, S: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """Batched plane fits from scatters ``C (P,3,3)`` and centroids ``cen (P,3)``: normals ``(P,3)``
-    towards the camera, ``d (P,)``, eigenvalues ``(P,3)`` ascending. Differentiable."""
+    towards the camera, ``d (P,)``, eigenvalues of ``C`` ``(P,3)`` ascending. Differentiable.
+
+    Without ``S`` the normal is the smallest-eigenvalue eigenvector of ``C`` (PCA). With the
+    expected noise scatter ``S (P,3,3)`` (``mean sigma_i^2 r_i r_i^T``, ``r_i = p_i / z_i``: depth noise
+    moves a point along its ray) it is the errors-in-variables plane: the ``n`` minimising
+    ``n^T C n / n^T S n`` (the residual variance in units of the noise it should have, a generalised
+    eigenproblem ``C n = t S n``, smallest ``t``). It does not depend on the scale of ``S`` (a
+    miscalibrated noise level changes nothing) and removes the tilt of PCA normals towards the
+    narrow direction of strips that are only a few noise widths wide."""
     lam, vec = torch.linalg.eigh(C)
     n = vec[..., 0]
+    if S is not None:
+        # smallest t of C n = t S n  <=>  largest eigenvalue of L^-1 S L^-T with C = L L^T
+        tr = torch.diagonal(C, dim1=-2, dim2=-1).sum(-1)
+        A = C + (1e-12 * tr.clamp_min(1e-30))[:, None, None] * torch.eye(3, dtype=C.dtype, device=C.device)
+        Lc, info = torch.linalg.cholesky_ex(A)
+        okc = (info == 0) & (torch.diagonal(S, dim1=-2, dim2=-1).sum(-1) > 0)
+        if bool(okc.any()):
+            Lc = torch.where(okc[:, None, None], Lc, torch.eye(3, dtype=C.dtype, device=C.device))
+            X = torch.linalg.solve_triangular(Lc, S, upper=False)  # L^-1 S
+            M = torch.linalg.solve_triangular(Lc, X.transpose(-1, -2), upper=False)  # L^-1 S L^-T
+            M = 0.5 * (M + M.transpose(-1, -2))
+            w = torch.linalg.eigh(M)[1][..., -1]
+            v = torch.linalg.solve_triangular(Lc.transpose(-1, -2), w[..., None], upper=True)[..., 0]  # L^-T w
+            v = v / torch.linalg.vector_norm(v, dim=-1, keepdim=True).clamp_min(1e-300)
+            n = torch.where(okc[:, None], v, n)
     n = torch.where(((n * cen).sum(-1) > 0)[:, None], -n, n)
     return n, -(n * cen).sum(-1), lam
 
@@ -177,10 +200,24 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
         st = np.concatenate([[0], np.cumsum(cnts[1:])]).tolist()  # offsets into the labelled buffer
         sel = torch.from_numpy(order[int(cnts[0]):].astype(np.int64)).to(dev)
         pts_all = Pf.index_select(1, sel)  # (3,Nl), label-sorted
+    # depth noise moves a point along its ray: p -> p + e p / z with e ~ N(0, sigma(z)^2). Its
+    # expected scatter, sum sigma^2 (p/z)(p/z)^T, is subtracted from a plane segment's scatter
+    # before the PCA (an unbiased scatter of the surface points). Without it, the normal of a
+    # narrow strip whose width is comparable to the noise (a table leg, a desk edge at 2 m of
+    # Kinect) tilts towards the strip's narrow direction; on well-conditioned segments the
+    # correction is negligible.
+    noise = getattr(fs, "noise", None)
+    Qf = None
+    if noise is not None and bool((fs.type == 0).any()):
+        zf = Pf[2]
+        sz = noise(zf.detach().clamp_min(1e-6)).to(dt)
+        Qf = Pf * (sz / zf.clamp_min(1e-6))[None]  # sigma(z) p / z, (3,H*W)
+        if not few:
+            Q_all = Qf.index_select(1, sel)
     sel_parts = []
     types = fs.type.tolist()
     rms = fs.rms.tolist() if hasattr(fs, "rms") else [None] * S
-    recs, plane_C, plane_cen, plane_k = [], [], [], []
+    recs, plane_C, plane_S, plane_cen, plane_k = [], [], [], [], []
     polys = {}  # k -> (list of (N,2) uv arrays)
     for k in range(S):
         n_k = int(cnts[k + 1])
@@ -198,6 +235,9 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
         params: dict = {}
         if typ == 0:
             plane_C.append(_cov3(pts3, cen))
+            if Qf is not None:
+                q3 = Qf.index_select(1, idx_k) if few else Q_all[:, st[k]: st[k + 1]]
+                plane_S.append(q3 @ q3.T / q3.shape[1])
             plane_cen.append(cen)
             plane_k.append(k)
         elif typ == 1:
@@ -217,7 +257,8 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
     # planes: one batched eigen-decomposition
     plane_of = {}
     if plane_k:
-        n_p, d_p, lam_p = _planes_from_cov(torch.stack(plane_C), torch.stack(plane_cen))
+        n_p, d_p, lam_p = _planes_from_cov(torch.stack(plane_C), torch.stack(plane_cen),
+                                           torch.stack(plane_S) if plane_S else None)
         plane_of = {k: j for j, k in enumerate(plane_k)}
     # contours: planes by one ray-plane intersection, the rest from the point image
     hull_of: dict = {}

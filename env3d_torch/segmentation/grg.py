@@ -119,6 +119,18 @@ def fast_normals(points: Tensor, valid: Tensor, r: int = 3) -> tuple[Tensor, Ten
 def plane_from_moments(n: Tensor, s1: Tensor, s2: Tensor):
     """Plane fits from counts ``(R,)``, sums ``(R,3)`` and raw second moments ``(R,3,3)``
     (float64). Returns normal ``(R,3)`` towards the camera, ``d (R,)``, centroid, eigenvalues."""
+    if n.device.type == "cpu" and not (n.requires_grad or s1.requires_grad or s2.requires_grad):
+        # the same formulas in NumPy: ~15 us per call instead of ~120 us of torch dispatch; this
+        # runs hundreds of times per frame (every RANSAC refit and region fit)
+        nn_ = np.maximum(n.numpy(), 1e-12)
+        mu = s1.numpy() / nn_[:, None]
+        C = s2.numpy() / nn_[:, None, None] - mu[:, :, None] * mu[:, None, :]
+        C = 0.5 * (C + C.transpose(0, 2, 1)) + 1e-18 * np.eye(3)
+        lam, vec = np.linalg.eigh(C)
+        nrm = vec[..., 0]
+        nrm = np.where((nrm * mu).sum(-1, keepdims=True) > 0, -nrm, nrm)
+        d = -(nrm * mu).sum(-1)
+        return torch.from_numpy(nrm), torch.from_numpy(d), torch.from_numpy(mu), torch.from_numpy(np.maximum(lam, 0))
     mu = s1 / n.clamp_min(1e-12)[:, None]
     C = s2 / n.clamp_min(1e-12)[:, None, None] - mu[:, :, None] * mu[:, None, :]
     C = 0.5 * (C + C.transpose(-1, -2)) + 1e-18 * torch.eye(3, dtype=C.dtype, device=C.device)
@@ -639,6 +651,7 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
             e = torch.zeros(0, dtype=torch.float64, device=dev)
             fs = FrameSeg(L, torch.zeros(0, dtype=torch.long, device=dev), e.view(0, 3), e, e.view(0, 3), e, {})
         tick("finish")
+        fs.noise = noise  # the frame's depth-noise model (describe: noise-corrected plane fits)
         fs.meta = {"noise_scale": nu, "noise_bins": (noise.zk.tolist(), noise.nuk.tolist()), "n_seeds": int(ns), "times_ms": tm}
         out.append(fs)
     return out
