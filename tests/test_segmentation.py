@@ -497,3 +497,38 @@ def test_compiled_block_statistics_match_eager_and_give_the_same_segments():
     la = segment(fr, compile=True)[0].labels
     lb = segment(fr, compile=False)[0].labels
     assert float((la == lb).double().mean()) > 0.999
+
+
+def test_ball_is_one_other_segment_not_planar_patches():
+    """A ball (r = 8 cm at 1 m, Kinect-like noise) on a floor in front of a wall: doubly curved, so
+    one "other" segment (the quadric explains it, its smaller curvature bends it far beyond the
+    noise and no 3 planes explain it better), not cut into planar patches; floor and wall stay planes."""
+    H, W, f = 240, 320, 260.0
+    r, K = _rays(H, W, f)
+    t = np.full((H, W), np.inf)
+    lab = np.full((H, W), -1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for n, d, k in (((0.0, -1.0, 0.0), 0.35, 0), ((0.0, 0.0, -1.0), 1.8, 1)):  # floor y = 0.35, wall z = 1.8
+            tt = -d / (r @ np.asarray(n))
+            better = (tt > 0) & np.isfinite(tt) & (tt < t)
+            t, lab = np.where(better, tt, t), np.where(better, k, lab)
+        c, rad = np.array([0.0, 0.27, 1.0]), 0.08
+        b = r @ c
+        disc = b * b - (r * r).sum(-1) * (c @ c - rad * rad)
+        tt = (b - np.sqrt(np.maximum(disc, 0))) / (r * r).sum(-1)
+        better = (disc > 0) & (tt > 0) & (tt < t)
+        t, lab = np.where(better, tt, t), np.where(better, 2, lab)
+    z = t * r[..., 2]
+    z = z + np.random.default_rng(0).normal(size=z.shape) * 1.425e-3 * z * z
+    res = segment(_frames(z.astype(np.float32), K))[0]
+    L = res.labels.numpy()
+    ball = lab == 2
+    ids, cnt = np.unique(L[ball & (L >= 0)], return_counts=True)
+    s = int(ids[cnt.argmax()])
+    assert cnt.max() >= 0.8 * ball.sum() and ((L == s) & ball).sum() >= 0.9 * (L == s).sum()
+    assert res.by_id(s).cls == SurfaceClass.OTHER
+    planes_on_ball = [i for i, c_ in zip(ids, cnt) if res.by_id(int(i)).cls == SurfaceClass.PLANE and c_ > 0.1 * ball.sum()]
+    assert not planes_on_ball
+    for k in (0, 1):
+        i, c_ = np.unique(L[lab == k], return_counts=True)
+        assert res.by_id(int(i[c_.argmax()])).cls == SurfaceClass.PLANE and c_.max() > 0.9 * (lab == k).sum()

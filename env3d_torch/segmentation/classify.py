@@ -120,7 +120,7 @@ def _bin_moments(cid: Tensor, pts: Tensor, R: int):
     return m0, m1, m2
 
 
-def quadric_test(cid: Tensor, pts: Tensor, R: int, pn: Tensor, pmu: Tensor):
+def quadric_test(cid: Tensor, pts: Tensor, R: int, pn: Tensor, pmu: Tensor, coef: bool = False):
     """Second-order surface test of point groups (principal curvatures, all groups at once).
 
     In the local frame of each group's plane (tangents ``e1, e2``, normal ``n``) the offsets
@@ -130,7 +130,8 @@ def quadric_test(cid: Tensor, pts: Tensor, R: int, pn: Tensor, pmu: Tensor):
 
     Returns ``rss_plane (R,)``, ``rss_quad (R,)`` (m^2), principal curvatures ``k (R,2)`` (1/m,
     ``|k[:,0]| <= |k[:,1]|``) and the direction of the smaller curvature ``t (R,3)`` (the axis of a
-    cylinder)."""
+    cylinder). With ``coef=True`` also ``(sol (R,6), e1 (R,3), e2 (R,3))``: the quadric's
+    coefficients ``(a, b, c, d, e, f)`` and the tangent frame (see :func:`quadric_residual`)."""
     dt, dev = pts.dtype, pts.device
     ex = torch.tensor([1.0, 0.0, 0.0], dtype=dt, device=dev).expand(R, 3)
     ey = torch.tensor([0.0, 1.0, 0.0], dtype=dt, device=dev).expand(R, 3)
@@ -156,7 +157,18 @@ def quadric_test(cid: Tensor, pts: Tensor, R: int, pn: Tensor, pmu: Tensor):
     kk = torch.gather(kk, 1, order)
     v0 = torch.gather(vv, 2, order[:, None, :].expand(R, 2, 2))[:, :, 0]
     t = v0[:, :1] * e1 + v0[:, 1:] * e2
+    if coef:
+        return ww, rss_q, kk, t, (sol, e1, e2)
     return ww, rss_q, kk, t
+
+
+def quadric_residual(pts: Tensor, sol: Tensor, e1: Tensor, e2: Tensor, n: Tensor, mu: Tensor) -> Tensor:
+    """Height residuals ``|w - (a u^2 + b uv + c v^2 + d u + e v + f)|`` ``(N,)`` of points
+    ``pts (N,3)`` to one quadric of :func:`quadric_test` (``sol (6,)``, tangents ``e1, e2``, plane
+    normal ``n`` and centroid ``mu``, all ``(3,)``)."""
+    q = pts - mu
+    u, v, w = q @ e1, q @ e2, q @ n
+    return (sol[0] * u * u + sol[1] * u * v + sol[2] * v * v + sol[3] * u + sol[4] * v + sol[5] - w).abs()
 
 
 def _cylinder_explains(pk: Tensor, a: Tensor, o: Tensor, r: Tensor, sig: Tensor, s_med: float, prm) -> bool:
@@ -175,13 +187,14 @@ def _cylinder_explains(pk: Tensor, a: Tensor, o: Tensor, r: Tensor, sig: Tensor,
     return float(((w * pk).sum(-1) < 0).to(torch.float64).mean()) >= prm.cyl_convex
 
 
-def _planes_explain_better(idx: Tensor, pk: Tensor, a: Tensor, o: Tensor, r: Tensor, Pf: Tensor, sigf: Tensor,
+def _planes_explain_better(idx: Tensor, residual, Pf: Tensor, sigf: Tensor,
                            H: int, W: int, prm, generator: torch.Generator, max_planes: int = 2) -> bool:
-    """Is the component ``idx`` (points ``pk (N,3)``) a crease of a few planes rather than the
-    cylinder ``(a, o, r)``? True when at most ``max_planes`` RANSAC planes (:func:`ransac_planes`)
-    cover ``cyl_share`` of it with a smaller residual sum of squares than the cylinder's on the
-    same pixels (the simpler, piecewise-planar explanation wins when it fits better). Runs on every
-    2nd row and column of the component (a 2x coarser grid keeps its 4-connectivity)."""
+    """Is the component ``idx`` a crease of a few planes rather than the curved model whose point
+    residuals ``residual(pts (M,3)) -> (M,)`` are given (a cylinder, a quadric)? True when at most
+    ``max_planes`` RANSAC planes (:func:`ransac_planes`) cover ``cyl_share`` of it with a smaller
+    residual sum of squares than the model's on the same pixels (the simpler, piecewise-planar
+    explanation wins when it fits better). Runs on every 2nd row and column of the component (a 2x
+    coarser grid keeps its 4-connectivity)."""
     rows, cols = idx // W, idx % W
     ev = (rows % 2 == 0) & (cols % 2 == 0)
     H2, W2 = (H + 1) // 2, (W + 1) // 2
@@ -200,7 +213,7 @@ def _planes_explain_better(idx: Tensor, pk: Tensor, a: Tensor, o: Tensor, r: Ten
         return False
     rss_p = sum(float((q.numel()) * m[2] ** 2) for q, m in pl)
     pts = torch.cat([P2[:, q].T for q, _ in pl]).to(torch.float64)
-    rss_c = float(_cyl_residual(pts, a, o, r).pow(2).sum())
+    rss_c = float(residual(pts).pow(2).sum())
     return rss_p < rss_c
 
 
@@ -209,6 +222,30 @@ def _planes_explain_better(idx: Tensor, pk: Tensor, a: Tensor, o: Tensor, r: Ten
 # not fitted (measured: every cylinder that _cylinder_explains accepted on the ABW, TUM and
 # scene-check frames had a quadric RMS <= 2.3 noise bounds; 4 rejects ~30 % of the failing fits)
 _CYL_PRE_RMS = 4.0
+
+
+def _doubly_curved(k: int, idx: Tensor, pk: Tensor, q_coef, k_q: Tensor, t_q: Tensor, pn: Tensor, pmu: Tensor,
+                   sigf: Tensor, s_med: float, Pf: Tensor, H: int, W: int, prm) -> bool:
+    """Is component ``k`` (pixels ``idx``, points ``pk (N,3)``) one doubly curved surface? Its
+    quadric (:func:`quadric_test`) explains it as a cylinder must (``cyl_share`` of the points
+    within ``k_px`` noise, inlier RMS within ``k_rms`` noise), its smaller principal curvature
+    bends it by more than ``k_px`` noise over its extent along that direction (sag
+    ``|k_min| L^2 / 8``; a cylinder or a plane does not), and at most 3 RANSAC planes do not
+    explain it better (a polyhedral corner or crease is planes)."""
+    sol, e1, e2 = q_coef
+    res = quadric_residual(pk, sol[k], e1[k], e2[k], pn[k], pmu[k])
+    sg = sigf[idx]
+    ok = res <= prm.k_px * sg
+    if int(ok.sum()) < prm.cyl_share * pk.shape[0] or float(res[ok].pow(2).mean().sqrt()) > prm.k_rms * s_med:
+        return False
+    t = t_q[k] / t_q[k].norm().clamp_min(1e-12)
+    ext = (pk - pmu[k]) @ t
+    sag = float(k_q[k, 0].abs()) * float(ext.max() - ext.min()) ** 2 / 8.0
+    if sag < prm.k_px * s_med:
+        return False
+    gen = torch.Generator().manual_seed(int(prm.seed) + 15485863 + int(k))  # its own draws: other fits unchanged
+    return not _planes_explain_better(idx, lambda q: quadric_residual(q, sol[k], e1[k], e2[k], pn[k], pmu[k]),
+                                      Pf, sigf, H, W, prm, gen, max_planes=3)
 
 
 def _skip_cylinder_fit(n: int, gen: torch.Generator) -> None:
@@ -295,7 +332,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
         # parameters) better than its plane. Noise-robust where difference normals are not (thin,
         # far cylinders at Kinect noise), and it gives the cylinder axis (zero-curvature direction).
         st_q = max(1, cid.numel() // 16384)  # a regular pixel subsample is enough for the test
-        rss_p, rss_q, _, t_q = quadric_test(cid[::st_q], pts[:, ::st_q], R, pn, pmu)
+        rss_p, rss_q, k_q, t_q, q_coef = quadric_test(cid[::st_q], pts[:, ::st_q], R, pn, pmu, coef=True)
         # the quadric's RMS (m) per component: a cheap pre-test of the cylinder fits below
         rms_q = (rss_q / torch.bincount(cid[::st_q], minlength=R).clamp_min(1)).sqrt()
         nq = (m0 / st_q).clamp_min(7)
@@ -375,7 +412,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
                 # leaves its curvature mismatch on top of the noise)
                 if _cylinder_explains(pk, a, o, r, sigf[idx], s_med, prm) and not (
                         float(_cyl_residual(pk, a, o, r).pow(2).mean().sqrt()) > 0.75 * s_med
-                        and _planes_explain_better(idx, pk, a, o, r, Pf, sigf, H, W, prm, gen_r)):
+                        and _planes_explain_better(idx, lambda q, a=a, o=o, r=r: _cyl_residual(q, a, o, r), Pf, sigf, H, W, prm, gen_r)):
                     # absorb free pixels (incl. those next to depth jumps) around the component
                     rows, cols = idx // W, idx % W
                     r0, r1 = int(rows.min()) - 3, int(rows.max()) + 4
@@ -392,7 +429,12 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
                     sid = models.add(CYL, a, zero, o, r, *_moments(allp), s=_cyl_residual(allp, a, o, r).pow(2).mean().sqrt())
                     Lf[bidx] = sid
                     continue
-        # not one plane, not a cylinder: split it with the plane stage at half the block size
+            # doubly curved (a ball, a bowl, a rounded object): "other" as one segment, not cut
+            # into planar patches by the re-split below
+            if bool(curved[k]) and _doubly_curved(k, idx, pk, q_coef, k_q, t_q, pn, pmu, sigf, s_med, Pf, H, W, prm):
+                sid = models.add(OTHER, torch.zeros(3, dtype=torch.float64, device=dev), zero, pmu[k], zero, m0[k], m1[k], m2[k])
+                Lf[idx] = sid
+                continue
         # not one plane, not a cylinder: split with the plane stage at half the block size (below,
         # all such components of the frame in one pass)
         if c_now >= 4 and depth < 1:
