@@ -200,20 +200,13 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
         st = np.concatenate([[0], np.cumsum(cnts[1:])]).tolist()  # offsets into the labelled buffer
         sel = torch.from_numpy(order[int(cnts[0]):].astype(np.int64)).to(dev)
         pts_all = Pf.index_select(1, sel)  # (3,Nl), label-sorted
-    # depth noise moves a point along its ray: p -> p + e p / z with e ~ N(0, sigma(z)^2). Its
-    # expected scatter, sum sigma^2 (p/z)(p/z)^T, is subtracted from a plane segment's scatter
-    # before the PCA (an unbiased scatter of the surface points). Without it, the normal of a
-    # narrow strip whose width is comparable to the noise (a table leg, a desk edge at 2 m of
-    # Kinect) tilts towards the strip's narrow direction; on well-conditioned segments the
-    # correction is negligible.
+    # depth noise moves a point along its ray: p -> p + e p / z with e ~ N(0, sigma(z)^2). The
+    # expected noise scatter of a plane segment, mean sigma^2 (p/z)(p/z)^T, makes its plane fit an
+    # errors-in-variables one (_planes_from_cov). Without it, the normal of a narrow strip whose
+    # width is comparable to the noise (a table leg, a desk edge at 2 m of Kinect) tilts towards the
+    # strip's narrow direction; on well-conditioned segments it changes little. The noise scatter
+    # is a property of the sensor model (no gradient).
     noise = getattr(fs, "noise", None)
-    Qf = None
-    if noise is not None and bool((fs.type == 0).any()):
-        zf = Pf[2]
-        sz = noise(zf.detach().clamp_min(1e-6)).to(dt)
-        Qf = Pf * (sz / zf.clamp_min(1e-6))[None]  # sigma(z) p / z, (3,H*W)
-        if not few:
-            Q_all = Qf.index_select(1, sel)
     sel_parts = []
     types = fs.type.tolist()
     rms = fs.rms.tolist() if hasattr(fs, "rms") else [None] * S
@@ -235,8 +228,10 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
         params: dict = {}
         if typ == 0:
             plane_C.append(_cov3(pts3, cen))
-            if Qf is not None:
-                q3 = Qf.index_select(1, idx_k) if few else Q_all[:, st[k]: st[k + 1]]
+            if noise is not None:
+                p3 = pts3.detach()[:, :: max(1, pts3.shape[1] // 4096)]  # an average: a regular subsample is enough
+                w3 = noise(p3[2].clamp_min(1e-6)).to(dt) / p3[2].clamp_min(1e-6)  # sigma(z) / z
+                q3 = p3 * w3[None]  # sigma(z) p / z: the noise step along each ray
                 plane_S.append(q3 @ q3.T / q3.shape[1])
             plane_cen.append(cen)
             plane_k.append(k)
