@@ -25,6 +25,7 @@ __all__ = ["compile_enabled", "call_compiled", "min_pixels"]
 
 _CACHE: dict[Hashable, Any] = {}
 _FAILED: set[str] = set()
+_SEEN: dict[Hashable, int] = {}
 
 #: frames smaller than this many pixels use the eager code (compiling costs seconds; small frames
 #: are cheap anyway and the tests use many small shapes). Override: ``ENV3D_COMPILE_MIN_PIXELS``.
@@ -50,7 +51,7 @@ def min_pixels() -> int:
 
 
 def call_compiled(name: str, key: Hashable, fn: Callable, *args, dynamic: bool = False,
-                  options: dict | None = None, **kwargs):
+                  options: dict | None = None, after: int = 1, **kwargs):
     """Run ``torch.compile(fn)(*args, **kwargs)``, or return ``None`` if that is not possible.
 
     Args:
@@ -59,12 +60,21 @@ def call_compiled(name: str, key: Hashable, fn: Callable, *args, dynamic: bool =
         fn: the function to compile (pure tensor code, no autograd needed).
         dynamic: passed to ``torch.compile``.
         options: inductor options passed to ``torch.compile``.
+        after: tiering: return ``None`` (the caller runs its eager code) for the first
+            ``after - 1`` calls with this ``(name, key)`` in the process, compile on the
+            ``after``-th. A kernel that saves milliseconds per call is not worth the seconds of a
+            first compile for one or two frames; a run of frames gets it from its ``after``-th frame.
     """
     if name in _FAILED or not compile_enabled():
         return None
     import torch
 
     full = (name, key)
+    if after > 1 and full not in _CACHE:
+        n = _SEEN.get(full, 0) + 1
+        _SEEN[full] = n
+        if n < after:
+            return None
     try:
         f = _CACHE.get(full)
         if f is None:

@@ -532,3 +532,22 @@ def test_ball_is_one_other_segment_not_planar_patches():
     for k in (0, 1):
         i, c_ = np.unique(L[lab == k], return_counts=True)
         assert res.by_id(int(i[c_.argmax()])).cls == SurfaceClass.PLANE and c_.max() > 0.9 * (lab == k).sum()
+
+
+def test_compile_tiering_keeps_one_off_calls_eager():
+    """compile=None: the first COMPILE_AFTER - 1 frames of one size run eager (no compile for a
+    one-off call), the COMPILE_AFTER-th compiles; compile=False never does."""
+    from env3d_torch import _compile
+    from env3d_torch.segmentation.cells import COMPILE_AFTER
+
+    z, K, _, _ = box_scene(H=320, W=400, f=400.0, noise=5e-4, seed=5)  # 128k px: a size no other test uses
+    fr = _frames(z, K)
+    key = lambda: [k for k in _compile._CACHE if k[0] == "grg_cells" and k[1][:2] == (320, 400)]  # noqa: E731
+    for _ in range(COMPILE_AFTER + 1):
+        segment(fr, compile=False)
+    assert not key()
+    ref = segment(fr, compile=False)[0].labels
+    for i in range(COMPILE_AFTER):
+        lab = segment(fr)[0].labels
+        assert bool(key()) == (i == COMPILE_AFTER - 1 and _compile.compile_enabled())
+        assert float((lab == ref).double().mean()) > 0.999

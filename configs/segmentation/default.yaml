@@ -22,7 +22,7 @@ cyl_convex: 0.95    # share of cylinder points whose radial direction faces the 
 curved_rms_ratio: 0.8  # a curved (quadric/cylinder) fit replaces the plane only if its RMS < this x the plane RMS; not in source
 classify: true       # false = planes only
 seed: 0              # RANSAC seed (torch.Generator)
-compile: null        # torch.compile fast path of the block statistics: null = auto (frames >= 100k px), true/false force it; same results to float rounding, the first call per image size compiles (seconds; the pipeline turns it off)
+compile: null        # torch.compile fast path of the block statistics (~7 ms less per 640x480 frame): null = auto (frames >= 100k px, from the 3rd frame of one size in a process), true = from the first frame, false = never; same results to float rounding; compiling costs 5-8 s once per process and size (the pipeline turns it off)
 mode: full           # "full" (planes, cylinders, other) or "planes"
 hulls: true          # contour polygons with holes
 colors: true         # dominant colour when the frames carry colour

@@ -138,8 +138,9 @@ def segment(frames, **overrides) -> list[SegmentationResult]:
             depth-noise model; ``jump_k`` depth-jump threshold in pixel footprints; ``mode``
             ("full" | "planes"), ``classify``, ``hulls``, ``colors``, ``return_normals``;
             ``compile`` (``None`` = the ``torch.compile`` fast path of the block statistics for
-            frames of >= 100k pixels, ``True``/``False`` force it; same results to float
-            rounding; the first call of a process per image size compiles, seconds).
+            frames of >= 100k pixels from the 3rd frame of one size in a process, ``True`` = from
+            the first frame, ``False`` = never; same results to float rounding; compiling costs
+            5-8 s once per process and frame size, 15-30 s without inductor's disk cache).
 
     Returns:
         one :class:`~env3d_torch.types.SegmentationResult` per frame: ``labels (H,W)`` int64

@@ -245,6 +245,12 @@ def _cell_prefix_kernel(P: Tensor, V: Tensor, cell: int, min_fill: float):
     return st.n, st.mu, st.cov, st.normal, st.rms, st.lam, st.ok, bmu, blam, bvec
 
 
+#: ``compile=None``: the compiled kernel from the COMPILE_AFTER-th frame of one size in a process
+#: (it saves ~7 ms per 640x480 frame; its first compile costs 5-8 s with inductor's disk cache,
+#: 15-30 s without): one-off calls stay eager, runs of frames get it
+COMPILE_AFTER = 3
+
+
 def cell_prefix(P: Tensor, V: Tensor, cell: int, min_fill: float = 0.75, compile: bool | None = None):
     """:func:`cell_stats`, then :func:`box_moments` and :func:`sym3_eig` of the 3x3 block
     neighbourhoods, for one frame.
@@ -252,7 +258,9 @@ def cell_prefix(P: Tensor, V: Tensor, cell: int, min_fill: float = 0.75, compile
     Args:
         P: ``(1,3,H,W)`` points (m), detached; V: ``(1,1,H,W)`` bool.
         cell: block size (px). compile: ``None`` = the compiled (inductor) kernel for frames of at
-            least :func:`env3d_torch._compile.min_pixels` pixels, ``True``/``False`` force it.
+            least :func:`env3d_torch._compile.min_pixels` pixels from the :data:`COMPILE_AFTER`-th
+            call with that frame size, ``True`` = compiled from the first call (any size),
+            ``False`` = eager.
     Returns:
         ``(st, bmu (1,Hc,Wc,3), blam (1,Hc,Wc,3), bvec (1,Hc,Wc,3))``, float64.
     """
@@ -263,7 +271,8 @@ def cell_prefix(P: Tensor, V: Tensor, cell: int, min_fill: float = 0.75, compile
     out = None
     if use and not P.requires_grad:
         out = call_compiled("grg_cells", (H, W, P.dtype, P.device.type, int(cell), float(min_fill)),
-                            _cell_prefix_kernel, P.contiguous(), V.to(P.dtype), int(cell), float(min_fill))
+                            _cell_prefix_kernel, P.contiguous(), V.to(P.dtype), int(cell), float(min_fill),
+                            after=1 if compile else COMPILE_AFTER)
     if out is not None:
         n, mu, cov, nrm, rms, lam, ok, bmu, blam, bvec = out
         return CellStats(n=n, mu=mu, cov=cov, normal=nrm, rms=rms, lam=lam, ok=ok, cell=int(cell)), bmu, blam, bvec
