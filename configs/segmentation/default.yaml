@@ -15,6 +15,7 @@ jump_k: 8.0          # pixel footprints (z/f); depth jump threshold is jump_k z/
 cell_iters: 8         # rings of parallel block growing (the pixel stages do the rest)
 fill_iters: 4        # rings of the final border fill
 reclaim_iters: 8     # rings of the boundary reclamation (pixels re-take the neighbour plane they fit best; 0 = off); not in source
+reclaim_refits: 2    # plane refits from the reclaimed pixels, each followed by another round of rings (0 = none); not in source
 plane_ratio: 0.02    # normal PCA: plane if l2/l3 < plane_ratio
 cyl_ratio: 0.5       # normal PCA: cylinder candidate if l1/l2 < cyl_ratio (the circle fit decides)
 cyl_share: 0.9      # share of a curved component a cylinder must explain within k_px noise; not in source

@@ -27,7 +27,7 @@ __all__ = ["segment", "GRGParams", "grg_segment", "DEFAULTS"]
 DEFAULTS: dict[str, Any] = {f.name: f.default for f in dataclasses.fields(GRGParams)}
 DEFAULTS.update({"mode": "full", "hulls": True, "colors": True, "return_normals": False, "eps_px": 1.5, "num_threads": 1})
 
-_INT = {"s_min", "s_min_plane", "cell", "cell_iters", "fill_iters", "reclaim_iters", "seed", "num_threads"}
+_INT = {"s_min", "s_min_plane", "cell", "cell_iters", "fill_iters", "reclaim_iters", "reclaim_refits", "seed", "num_threads"}
 _BOOL = {"classify", "hulls", "colors", "return_normals"}
 
 
@@ -58,7 +58,7 @@ def _check(kw: dict) -> dict:
     for k in ("k_rms", "k_px", "k_merge", "k_fill", "jump_k", "eps_px", "plane_ratio", "cyl_ratio"):
         if float(out[k]) <= 0:
             raise ValueError(f"{k} must be > 0, got {out[k]}")
-    for k in ("sigma_a", "sigma_0", "s_min", "s_min_plane", "cell_iters", "fill_iters", "reclaim_iters", "seed", "num_threads"):
+    for k in ("sigma_a", "sigma_0", "s_min", "s_min_plane", "cell_iters", "fill_iters", "reclaim_iters", "reclaim_refits", "seed", "num_threads"):
         if float(out[k]) < 0:
             raise ValueError(f"{k} must be >= 0, got {out[k]}")
     if int(out["cell"]) < 2:
@@ -130,7 +130,8 @@ def segment(frames, **overrides) -> list[SegmentationResult]:
             reference implementation); ``s_min`` (px, 150) minimum segment; ``s_min_plane`` (px, 30)
             minimum for a verified plane; ``cell`` (px, 8) block size; ``k_rms``/``k_px``/
             ``k_merge``/``k_fill`` noise multiples; ``reclaim_iters`` (rings, 8) of the boundary
-            reclamation (0 = off); ``sigma_a`` (1/m, 1.425e-3), ``sigma_0`` (m, 2e-4)
+            reclamation (0 = off); ``reclaim_refits`` (2) plane refits from the reclaimed pixels,
+            each followed by another reclamation; ``sigma_a`` (1/m, 1.425e-3), ``sigma_0`` (m, 2e-4)
             depth-noise model; ``jump_k`` depth-jump threshold in pixel footprints; ``mode``
             ("full" | "planes"), ``classify``, ``hulls``, ``colors``, ``return_normals``.
 

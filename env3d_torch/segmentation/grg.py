@@ -63,6 +63,7 @@ class GRGParams:
     k_fill: float = 3.0
     fill_iters: int = 4
     reclaim_iters: int = 8
+    reclaim_refits: int = 2
     sigma_a: float = 1.425e-3
     sigma_0: float = 2e-4
     jump_k: float = 8.0
@@ -379,41 +380,9 @@ def _fill(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump: T
     return Lf.view(H, W)
 
 
-def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump: Tensor, prm: GRGParams,
-             iters: int = 8) -> Tensor:
-    """Boundary reclamation: iterative label propagation restricted by the point-to-plane distance.
-
-    Ring by ring, every pixel next to a plane segment other than its own (free, of an "other" or a
-    too small segment, or of another plane) takes the depth-continuous 4-neighbour plane that it
-    fits best in noise units, ``|n.p + d| / (k_px max(sigma cos, rms)) <= 1``, when that beats its
-    own plane. Border bands left unlabelled or given to a neighbour go back to the face they lie on;
-    cylinder pixels stay. Only the pixels next to last ring's changes are revisited (a front).
-    ``L (H,W)`` labels, ``P (3,H,W)``, ``V (H,W)``, ``sig``/``jump (H,W)``. Returns new labels."""
-    R = len(models)
-    if R == 0 or iters <= 0:
-        return L
-    H, W = L.shape
-    dev = L.device
-    Lf = L.reshape(-1).clone()
-    Pf = P.reshape(3, -1)
-    Vf = V.reshape(-1)
-    Ls = L[::2, ::2]  # sizes from a subsample (enough for the size tests)
-    if Ls.device.type == "cpu":
-        cnt = torch.from_numpy(np.bincount(Ls.numpy().reshape(-1) + 1, minlength=R + 1)[1:] * 4)
-    else:
-        cnt = torch.bincount(Ls.reshape(-1) + 1, minlength=R + 1)[1:] * 4
-    take = (models.type == PLANE) & (cnt >= prm.s_min_plane)
-    if not bool(take.any()):
-        return L
-    fixed = (models.type == CYL) | ((models.type == PLANE) & ~take & (cnt >= prm.s_min))
-    dt = P.dtype
-    # model table in the points' dtype (residuals of sub-mm size at 1 m are fine in float32)
-    mn, md = models.n.to(dt), models.d.to(dt)
-    ms = (prm.k_px * models.s).to(dt)
-    tk = torch.cat([take, torch.zeros(1, dtype=torch.bool, device=dev)])  # index R = none
-    mv = torch.cat([~fixed, torch.ones(1, dtype=torch.bool, device=dev)])  # movable pixels' labels
-    # first front: of every 4-neighbour pair with different labels, the movable side when the other
-    # side is a taking plane (two full-image comparisons, the rest on the pairs)
+def _reclaim_front(Lf: Tensor, H: int, W: int, tk: Tensor, mv: Tensor, R: int, Vf: Tensor) -> Tensor:
+    """Front of the reclamation: of every 4-neighbour pair with different labels, the movable side
+    when the other side is a taking plane (two full-image comparisons, the rest on the pairs)."""
     L2 = Lf.view(H, W)
     ih = flat_nonzero(L2[:, 1:] != L2[:, :-1])
     iv = flat_nonzero(L2[1:, :] != L2[:-1, :])
@@ -421,14 +390,84 @@ def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump
     b = torch.cat([a[: ih.numel()] + 1, iv + W])
     la = torch.where(Lf[a] >= 0, Lf[a], torch.full_like(a, R))
     lb = torch.where(Lf[b] >= 0, Lf[b], torch.full_like(b, R))
-    mk = torch.zeros(H * W, dtype=torch.bool, device=dev)  # sorted unique pixels (a mask: cheaper than torch.unique)
+    mk = torch.zeros(H * W, dtype=torch.bool, device=Lf.device)  # sorted unique pixels (a mask: cheaper than torch.unique)
     mk[a[tk[lb] & mv[la]]] = True
     mk[b[tk[la] & mv[lb]]] = True
     cand = flat_nonzero(mk)
-    cand = cand[Vf[cand]]
+    return cand[Vf[cand]]
+
+
+class _SubMoments:
+    """Moment sums of the segments' pixels on every ``sub``-th row and column (float64, scaled by
+    ``sub^2``), kept up to date under label changes; refits the plane models from them (a plane
+    fit needs no more than a regular subsample)."""
+
+    def __init__(self, L: Tensor, P: Tensor, R: int, sub: int = 2):
+        H, W = L.shape
+        self.sub, self.W, self.R, self.P = sub, W, R, P.reshape(3, -1)
+        Ls = L[::sub, ::sub].reshape(-1)
+        Ps = P[:, ::sub, ::sub].reshape(3, -1)
+        if Ls.device.type == "cpu":
+            Ln = Ls.numpy()
+            sel = np.flatnonzero(Ln >= 0)
+            lab = Ln[sel]
+            Pn = Ps.numpy()[:, sel].astype(np.float64)
+            m0 = np.bincount(lab, minlength=R).astype(np.float64)
+            m1 = np.stack([np.bincount(lab, weights=Pn[i], minlength=R) for i in range(3)], -1)
+            m2 = np.zeros((R, 3, 3))
+            for i in range(3):
+                for j in range(i, 3):
+                    v = np.bincount(lab, weights=Pn[i] * Pn[j], minlength=R)
+                    m2[:, i, j] = v
+                    m2[:, j, i] = v
+            m0, m1, m2 = torch.from_numpy(m0), torch.from_numpy(m1), torch.from_numpy(m2)
+        else:
+            from .classify import _bin_moments
+
+            sel = torch.nonzero(Ls >= 0).squeeze(1)
+            m0, m1, m2 = _bin_moments(Ls[sel], Ps[:, sel].to(torch.float64), R)
+        f = float(sub * sub)
+        self.m0, self.m1, self.m2 = m0 * f, m1 * f, m2 * f
+
+    def move(self, idx: Tensor, old: Tensor, new: Tensor) -> None:
+        """Pixels ``idx`` (flat) changed their label from ``old`` to ``new`` (``-1`` = none)."""
+        on = ((idx // self.W) % self.sub == 0) & ((idx % self.W) % self.sub == 0)
+        if not bool(on.any()):
+            return
+        idx, old, new = idx[on], old[on], new[on]
+        p = self.P[:, idx].T.to(torch.float64)
+        f = float(self.sub * self.sub)
+        pp = (p[:, :, None] * p[:, None, :]).reshape(-1, 9)
+        for lab, sgn in ((old, -f), (new, f)):
+            k = lab >= 0
+            if bool(k.any()):
+                self.m0.index_add_(0, lab[k], torch.full((int(k.sum()),), sgn, dtype=torch.float64, device=p.device))
+                self.m1.index_add_(0, lab[k], sgn * p[k])
+                self.m2.view(-1, 9).index_add_(0, lab[k], sgn * pp[k])
+
+    def refit(self, models: _Models) -> None:
+        """Plane models (moment sums, ``n``, ``d``, centroid, RMS) from the sums, in place; segments
+        with fewer than 3 samples and non-plane models keep theirs."""
+        u = (models.type == PLANE) & (self.m0 >= 3 * self.sub * self.sub)
+        if not bool(u.any()):
+            return
+        nrm, d, mu, lam = plane_from_moments(self.m0, self.m1, self.m2)
+        models.m0 = torch.where(u, self.m0, models.m0)
+        models.m1 = torch.where(u[:, None], self.m1, models.m1)
+        models.m2 = torch.where(u[:, None, None], self.m2, models.m2)
+        models.n = torch.where(u[:, None], nrm, models.n)
+        models.d = torch.where(u, d, models.d)
+        models.o = torch.where(u[:, None], mu, models.o)
+        models.s = torch.where(u, lam[:, 0].sqrt(), models.s)
+
+
+def _rings_torch(Lf, cand, Pf, Vf, sig, jump, fixed, tk, mn, md, ms, kp, iters, H, W, R, log):
+    """The rings of :func:`_reclaim` (torch, any device): ``Lf`` is updated in place; returns the
+    number of label changes, appends ``(pixels, old, new)`` to ``log`` when it is a list."""
+    dev = Lf.device
     N = H * W
-    kp = prm.k_px
-    for it in range(iters):
+    n_ch = 0
+    for _ in range(iters):
         own = Lf[cand]
         movable = (own < 0) | ~fixed[own.clamp_min(0)]
         cand, own = cand[movable], own[movable]
@@ -436,15 +475,13 @@ def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump
             break
         p = Pf[:, cand].T  # (N,3)
         inv_r = (p * p).sum(1).clamp_min(1e-24).rsqrt()
-        s0 = kp * sig.reshape(-1)[cand]
+        s0 = kp * sig[cand]
         z0 = p[:, 2]
-        j0 = jump.reshape(-1)[cand]
+        j0 = jump[cand]
 
         def score(lab, k):
             """residual / tolerance of the points ``k`` to the taking planes ``lab``"""
-            nn = mn[lab]
-            pk = p[k]
-            dot = (nn * pk).sum(1)
+            dot = (mn[lab] * p[k]).sum(1)
             r = (dot + md[lab]).abs()
             return r / torch.maximum(s0[k] * (dot.abs() * inv_r[k]).clamp_min(0.2), ms[lab])
 
@@ -468,12 +505,134 @@ def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump
         ch = best_l != own
         if not bool(ch.any()):
             break
-        cc_ = cand[ch]
-        Lf[cc_] = best_l[ch]
-        # next front: the changed pixels' 4-neighbours
+        cc_, new = cand[ch], best_l[ch]
+        if log is not None:
+            log.append((cc_, own[ch], new))
+        Lf[cc_] = new
+        n_ch += int(cc_.numel())
+        # next front: the changed pixels' 4-neighbours of another label (a neighbour that now
+        # shares the changed pixel's label got no new offer from it)
         nxt = torch.cat([cc_ + 1, cc_ - 1, cc_ + W, cc_ - W]).clamp(0, N - 1)
+        nxt = nxt[(Lf[nxt] != new.repeat(4)) & Vf[nxt]]
         cand = torch.unique(nxt)
-        cand = cand[V.reshape(-1)[cand]]
+    return n_ch
+
+
+def _rings_np(Lf, cand, Pf, Vf, sig, jump, fixed, tk, mn, md, ms, kp, iters, H, W, R, log):
+    """:func:`_rings_torch` in NumPy on CPU tensors (the same operations; after the first ring
+    the fronts hold a few hundred pixels, where torch's per-operation overhead dominates)."""
+    L_ = Lf.numpy()  # shares memory: updated in place
+    cand = cand.numpy()
+    P_, V_, sg, jp = Pf.numpy(), Vf.numpy(), sig.numpy(), jump.numpy()
+    fx, tk_, mn_, md_, ms_ = fixed.numpy(), tk.numpy(), mn.numpy(), md.numpy(), ms.numpy()
+    z_ = P_[2]
+    N = H * W
+    n_ch = 0
+    for _ in range(iters):
+        own = L_[cand]
+        movable = (own < 0) | ~fx[np.maximum(own, 0)]
+        cand, own = cand[movable], own[movable]
+        if cand.size == 0:
+            break
+        p = P_[:, cand].T
+        inv_r = 1.0 / np.sqrt(np.maximum((p * p).sum(1), 1e-24))
+        s0 = kp * sg[cand]
+        j0 = jp[cand]
+
+        def score(lab, k):
+            dot = (mn_[lab] * p[k]).sum(1)
+            r = np.abs(dot + md_[lab])
+            return r / np.maximum(s0[k] * np.maximum(np.abs(dot) * inv_r[k], 0.2), ms_[lab])
+
+        best = np.full(cand.size, np.inf, dtype=p.dtype)
+        ko = np.flatnonzero(tk_[np.where(own >= 0, own, R)])
+        best[ko] = score(own[ko], ko)
+        rr, cc = np.divmod(cand, W)
+        nb = np.clip(np.stack([cand + 1, cand - 1, cand + W, cand - W], 1), 0, N - 1)
+        inb = np.stack([cc < W - 1, cc > 0, rr < H - 1, rr > 0], 1)
+        ln = L_[nb]
+        use = inb & (ln != own[:, None]) & (ln >= 0) & (np.abs(z_[nb] - p[:, 2:3]) <= j0[:, None])
+        use &= tk_[np.where(use, ln, R)]
+        kk = np.flatnonzero(use)
+        sc4 = np.full(use.shape, np.inf, dtype=p.dtype)
+        if kk.size:
+            sc4.reshape(-1)[kk] = score(ln.reshape(-1)[kk], kk // 4)
+        bj = sc4.argmin(1)
+        bs = sc4[np.arange(cand.size), bj]
+        better = (bs <= 1.0) & (bs < best)
+        best_l = np.where(better, ln[np.arange(cand.size), bj], own)
+        ch = best_l != own
+        if not ch.any():
+            break
+        cc_, new = cand[ch], best_l[ch]
+        if log is not None:
+            log.append((torch.from_numpy(cc_), torch.from_numpy(own[ch]), torch.from_numpy(new)))
+        L_[cc_] = new
+        n_ch += int(cc_.size)
+        nxt = np.clip(np.concatenate([cc_ + 1, cc_ - 1, cc_ + W, cc_ - W]), 0, N - 1)
+        nxt = nxt[(L_[nxt] != np.tile(new, 4)) & V_[nxt]]
+        cand = np.unique(nxt)
+    return n_ch
+
+
+def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump: Tensor, prm: GRGParams,
+             iters: int = 8, refits: int = 2) -> Tensor:
+    """Boundary reclamation: iterative label propagation restricted by the point-to-plane distance.
+
+    Ring by ring, every pixel next to a plane segment other than its own (free, of an "other" or a
+    too small segment, or of another plane) takes the depth-continuous 4-neighbour plane that it
+    fits best in noise units, ``|n.p + d| / (k_px max(sigma cos, rms)) <= 1``, when that beats its
+    own plane. Border bands left unlabelled or given to a neighbour go back to the face they lie on;
+    cylinder pixels stay. Only the pixels next to last ring's changes are revisited (a front).
+    Then, ``refits`` times, the planes are refitted from their pixels (the faces as reclaimed: a
+    plane that held a band of a neighbouring face moves back onto its own face, and its RMS, which
+    bounds its tolerance, drops) and the rings run again from all borders; the models are left
+    refitted (the final merge judges the segments as they are). ``iters`` rings per round.
+    ``L (H,W)`` labels, ``P (3,H,W)``, ``V (H,W)``, ``sig``/``jump (H,W)``. Returns new labels."""
+    R = len(models)
+    if R == 0 or iters <= 0:
+        return L
+    H, W = L.shape
+    dev = L.device
+    Lf = L.reshape(-1).clone()
+    Pf = P.reshape(3, -1)
+    Vf = V.reshape(-1)
+    Ls = L[::2, ::2]  # sizes from a subsample (enough for the size tests)
+    if Ls.device.type == "cpu":
+        cnt = torch.from_numpy(np.bincount(Ls.numpy().reshape(-1) + 1, minlength=R + 1)[1:] * 4)
+    else:
+        cnt = torch.bincount(Ls.reshape(-1) + 1, minlength=R + 1)[1:] * 4
+    take = (models.type == PLANE) & (cnt >= prm.s_min_plane)
+    if not bool(take.any()):
+        return L
+    fixed = (models.type == CYL) | ((models.type == PLANE) & ~take & (cnt >= prm.s_min))
+    dt = P.dtype
+    tk = torch.cat([take, torch.zeros(1, dtype=torch.bool, device=dev)])  # index R = none
+    mv = torch.cat([~fixed, torch.ones(1, dtype=torch.bool, device=dev)])  # movable pixels' labels
+    rings = _rings_np if dev.type == "cpu" else _rings_torch
+    sg, jp = sig.reshape(-1).contiguous(), jump.reshape(-1).to(dt).contiguous()
+    mom, log = None, None
+    for rnd in range(refits + 1):
+        if rnd:  # refit the planes from their pixels (the faces as reclaimed)
+            if mom is None:
+                mom = _SubMoments(Lf.view(H, W), P, R)
+            elif log:
+                mom.move(*[torch.cat(x) for x in zip(*log)])
+            log = []
+            mom.refit(models)
+        # model table in the points' dtype (residuals of sub-mm size at 1 m are fine in float32)
+        mn, md = models.n.to(dt), models.d.to(dt)
+        ms = (prm.k_px * models.s).to(dt)
+        cand = _reclaim_front(Lf, H, W, tk, mv, R, Vf)
+        n_ch = rings(Lf, cand, Pf, Vf, sg, jp, fixed, tk, mn, md, ms, prm.k_px, iters, H, W, R, log)
+        if rnd and n_ch == 0:
+            break
+    if refits:
+        if mom is None:
+            mom = _SubMoments(Lf.view(H, W), P, R)
+        elif log:
+            mom.move(*[torch.cat(x) for x in zip(*log)])
+        mom.refit(models)
     return Lf.view(H, W)
 
 
@@ -606,7 +765,7 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
         if R:
             # boundary reclamation (refits the planes from their pixels), then the final refinement
             # merge of touching plane segments on the refitted faces, all pairs, across 1-pixel gaps
-            L = _reclaim(L, points[b].detach(), valid[b, 0], models, sigp, jump, prm, prm.reclaim_iters)
+            L = _reclaim(L, points[b].detach(), valid[b, 0], models, sigp, jump, prm, prm.reclaim_iters, prm.reclaim_refits)
             tick("reclaim")
             mlut = merge_segments(L, models, points[b].detach(), sigp, jump, noise, prm, first_new=0 if prm.reclaim_iters > 0 else n_cells)
             tick("merge_final")
