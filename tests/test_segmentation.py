@@ -474,3 +474,42 @@ def test_wide_cylinder_at_low_noise_is_one_cylinder_not_strips():
     assert cover > 0.85 and purity > 0.95
     assert abs(float(sg.params["radius"]) - 0.15) < 5e-3
     assert _angle(sg.params["axis"].numpy(), (0, 1, 0)) < 2.0
+
+
+def test_reclaim_carves_a_face_hidden_in_a_neighbour_segment():
+    """A steep face between two frontal ones, all its pixels held by one frontal segment (no model of
+    its own): the reclamation's carving gives it a plane segment of its own; the frontal faces keep
+    theirs."""
+    from env3d_torch.segmentation.grg import _reclaim, GRGParams
+
+    t = math.radians(60.0)
+    n_s = np.array([-math.sin(t), 0, -math.cos(t)])  # the steep strip through the line x = 0, z = 1.5
+    p0 = np.array([0.0, 0.0, 1.5])
+    x1 = 0.15
+    z2 = 1.5 + x1 * math.tan(t)
+    planes = [((0, 0, -1.0), 1.5, lambda x: x[..., 0] <= 0, 0), (n_s, float(-n_s @ p0), lambda x: (x[..., 0] > 0) & (x[..., 0] <= x1), 1),
+              ((0, 0, -1.0), z2, lambda x: x[..., 0] > x1, 2)]
+    z, K, lab = _cast(120, 160, 150.0, planes, noise=5e-4)
+    fr = _frames(z, K)
+    P = (env3d_torch.unproject(fr) * fr.valid)[0]
+    V = fr.valid[0, 0]
+    truth = torch.from_numpy(lab.astype(np.int64))
+    L = truth.clone()
+    L[truth == 1] = 0  # the strip is held by face 0
+    L[truth == 2] = 1
+    models = _models_of([((0, 0, -1.0), 1.5), ((0, 0, -1.0), z2)])
+    sig = torch.full_like(P[2], 5e-4)
+    jump = torch.full_like(P[2], 1.0)
+    noise = lambda zz: torch.full_like(zz, 5e-4)  # noqa: E731
+    out = _reclaim(L, P, V, models, sig, jump, GRGParams(), iters=8, refits=2, carve=(noise, 150.0, 4))
+    strip = (truth == 1) & V
+    assert len(models) >= 3
+    ids, cnt = torch.unique(out[strip], return_counts=True)
+    s_id = int(ids[cnt.argmax()])
+    assert s_id >= 2 and float(cnt.max()) / float(strip.sum()) > 0.9  # one new segment holds the strip
+    assert float((out[(truth != 1) & V] == s_id).double().mean()) < 0.01  # ... and little else
+    assert abs(float(models.n[s_id] @ torch.as_tensor(n_s))) > math.cos(math.radians(3.0))  # on the strip's plane
+    assert float((out[(truth == 2) & V] == 1).double().mean()) > 0.95
+    # without carving the strip stays with face 0 or free
+    L2 = _reclaim(L, P, V, _models_of([((0, 0, -1.0), 1.5), ((0, 0, -1.0), z2)]), sig, jump, GRGParams(), iters=8, refits=2)
+    assert not bool((L2[strip] >= 2).any())

@@ -92,6 +92,17 @@ class NoiseModel:
         zk, nk = self.zk.to(z.dtype), self.nuk.to(z.dtype)
         if zk.numel() == 1:
             return nk[0]
+        if z.numel() > 4096 and not z.requires_grad:
+            # large inputs (noise images): the same interpolation as a sum of clamped ramps (a few
+            # elementwise passes instead of a search and gathers)
+            zl, nl = self.zk.tolist(), self.nuk.tolist()
+            out = torch.full_like(z, nl[0])
+            buf = torch.empty_like(z)
+            for j in range(len(zl) - 1):
+                if zl[j + 1] > zl[j]:
+                    torch.clamp(z, zl[j], zl[j + 1], out=buf)
+                    out.add_(buf.sub_(zl[j]).mul_((nl[j + 1] - nl[j]) / (zl[j + 1] - zl[j])))
+            return out
         i = torch.searchsorted(zk, z.contiguous()).clamp(1, zk.numel() - 1)
         z0, z1 = zk[i - 1], zk[i]
         w = ((z - z0) / (z1 - z0).clamp_min(1e-12)).clamp(0, 1)

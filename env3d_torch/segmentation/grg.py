@@ -576,7 +576,7 @@ def _rings_np(Lf, cand, Pf, Vf, sig, jump, fixed, tk, mn, md, ms, kp, iters, H, 
 
 
 def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump: Tensor, prm: GRGParams,
-             iters: int = 8, refits: int = 2) -> Tensor:
+             iters: int = 8, refits: int = 2, carve=None) -> Tensor:
     """Boundary reclamation: iterative label propagation restricted by the point-to-plane distance.
 
     Ring by ring, every pixel next to a plane segment other than its own (free, of an "other" or a
@@ -588,6 +588,8 @@ def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump
     plane that held a band of a neighbouring face moves back onto its own face, and its RMS, which
     bounds its tolerance, drops) and the rings run again from all borders; the models are left
     refitted (the final merge judges the segments as they are). ``iters`` rings per round.
+    ``carve = (noise, fx, cell)``: after the first refit, faces hidden in a segment (see
+    :func:`_carve`) become plane segments of their own, which take pixels from then on.
     ``L (H,W)`` labels, ``P (3,H,W)``, ``V (H,W)``, ``sig``/``jump (H,W)``. Returns new labels."""
     R = len(models)
     if R == 0 or iters <= 0:
@@ -620,6 +622,21 @@ def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump
                 mom.move(*[torch.cat(x) for x in zip(*log)])
             log = []
             mom.refit(models)
+            if rnd == 1 and carve is not None:  # faces hidden in a segment get their own plane
+                cv = _carve(Lf.view(H, W), P, models, sig, carve[0], prm, carve[1], carve[2], take)
+                if cv is not None:
+                    R2 = len(models)
+                    ext = torch.ones(R2 - R, dtype=torch.bool, device=dev)
+                    take = torch.cat([take, ext])
+                    fixed = torch.cat([fixed, ~ext])
+                    tk = torch.cat([take, torch.zeros(1, dtype=torch.bool, device=dev)])
+                    mv = torch.cat([~fixed, torch.ones(1, dtype=torch.bool, device=dev)])
+                    z = torch.zeros(R2 - R, dtype=torch.float64, device=dev)
+                    mom.m0, mom.m1, mom.m2 = torch.cat([mom.m0, z]), torch.cat([mom.m1, z[:, None].expand(-1, 3)]), torch.cat([mom.m2, z[:, None, None].expand(-1, 3, 3)])
+                    mom.R = R = R2
+                    Lf[cv[0]] = cv[2]
+                    mom.move(*cv)
+                    mom.refit(models)
         # model table in the points' dtype (residuals of sub-mm size at 1 m are fine in float32)
         mn, md = models.n.to(dt), models.d.to(dt)
         ms = (prm.k_px * models.s).to(dt)
@@ -634,6 +651,86 @@ def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump
             mom.move(*[torch.cat(x) for x in zip(*log)])
         mom.refit(models)
     return Lf.view(H, W)
+
+
+def _carve(L: Tensor, P: Tensor, models: _Models, sig: Tensor, noise, prm: GRGParams, fx: float, c: int,
+           take: Tensor, sub: int = 2):
+    """Faces hidden in a plane segment (a narrow face seen at a grazing angle, held by the plane it
+    creases with), found on every ``sub``-th row and column: connected sets of a taking segment's
+    pixels that lie on one side of its plane beyond ``k_rms`` pixel noise, at least half a block
+    wide (``c / 2`` pixel footprints: a line fixes no plane) and with ``s_min / 2`` pixels, are
+    fitted by a plane; a set that is one plane within the noise whose normal the merge would not
+    join to the segment's (apart by more than 3 predicted normal errors + 2 deg) becomes a plane
+    segment of its own (its subsampled pixels: the seed the reclamation grows).
+    Returns ``(pixels, old labels, new labels)`` (flat, full resolution) or ``None``."""
+    import cv2
+    from .cells import cos_incidence
+    from .classify import _bin_moments
+
+    H, W = L.shape
+    R = len(models)
+    Ls = L[::sub, ::sub]
+    Hs, Ws = Ls.shape
+    Lf = Ls.reshape(-1)
+    Pf = P[:, ::sub, ::sub].reshape(3, -1)
+    sel = flat_nonzero((Lf >= 0) & take[Lf.clamp_min(0)])
+    if sel.numel() == 0:
+        return None
+    lab = Lf[sel]
+    p = Pf[:, sel].T
+    dt = P.dtype
+    dot = (models.n.to(dt)[lab] * p).sum(1)
+    r = dot + models.d.to(dt)[lab]
+    ci = (dot.abs() * (p * p).sum(1).clamp_min(1e-24).rsqrt()).clamp_min(0.2)
+    out = r.abs() > prm.k_rms * sig[::sub, ::sub].reshape(-1)[sel] * ci
+    if not bool(out.any()):
+        return None
+    cid = torch.full((Hs * Ws,), -1, dtype=torch.long)
+    off = 0
+    for side in (r > 0, r < 0):
+        mk = np.zeros(Hs * Ws, np.uint8)
+        mk[sel[out & side].numpy()] = 1
+        nc, cc = cv2.connectedComponents(mk.reshape(Hs, Ws), connectivity=4)
+        ct = torch.from_numpy(cc.astype(np.int64)).view(-1)
+        m = ct > 0
+        cid[m] = ct[m] - 1 + off
+        off += nc - 1
+    cs = flat_nonzero(cid >= 0)
+    key = cid[cs] * R + Lf[cs]  # a component within one segment
+    uk, inv, cnt = torch.unique(key, return_inverse=True, return_counts=True)
+    big = cnt * sub * sub >= max(3 * sub * sub, prm.s_min // 2)
+    if not bool(big.any()):
+        return None
+    keep = big[inv]
+    cs, inv = cs[keep], inv[keep]
+    _, inv = torch.unique(inv, return_inverse=True)
+    uk = uk[big]
+    C = int(uk.numel())
+    f = float(sub * sub)
+    m0, m1, m2 = _bin_moments(inv, Pf[:, cs].to(torch.float64), C)
+    m0, m1, m2 = m0 * f, m1 * f, m2 * f
+    cn, cd, cmu, clam = plane_from_moments(m0, m1, m2)
+    seg = uk % R
+    csig = noise(cmu[:, 2]) * cos_incidence(cn, cmu)
+    crms = clam[:, 0].sqrt()
+    ok = (crms <= prm.k_rms * csig) & ((12.0 * clam[:, 1]).sqrt() >= 0.5 * c * cmu[:, 2] / fx)
+    rn, _, rmu, rlam = plane_from_moments(models.m0[seg], models.m1[seg], models.m2[seg])
+    rsig = noise(rmu[:, 2]) * cos_incidence(rn, rmu)
+    dn_s = rsig / (models.m0[seg] * rlam[:, 1]).clamp_min(1e-18).sqrt()
+    dn_c = csig / (m0 * clam[:, 1]).clamp_min(1e-18).sqrt()
+    th = 3.0 * (dn_s ** 2 + dn_c ** 2).sqrt() + math.radians(2.0)
+    ok &= (cn * rn).sum(-1).abs() < torch.cos(th)
+    if not bool(ok.any()):
+        return None
+    newid = torch.full((C,), -1, dtype=torch.long)
+    zero = torch.zeros((), dtype=torch.float64)
+    for j in torch.nonzero(ok).squeeze(1).tolist():
+        newid[j] = models.add(PLANE, cn[j], cd[j], cmu[j], zero, m0[j], m1[j], m2[j], s=crms[j])
+    nl = newid[inv]
+    g = nl >= 0
+    q = cs[g]
+    full = (q // Ws) * sub * W + (q % Ws) * sub
+    return full, Lf[q], nl[g]
 
 
 #: median (angle between touching homogeneous blocks / predicted normal error) up to which the
@@ -765,7 +862,8 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
         if R:
             # boundary reclamation (refits the planes from their pixels), then the final refinement
             # merge of touching plane segments on the refitted faces, all pairs, across 1-pixel gaps
-            L = _reclaim(L, points[b].detach(), valid[b, 0], models, sigp, jump, prm, prm.reclaim_iters, prm.reclaim_refits)
+            L = _reclaim(L, points[b].detach(), valid[b, 0], models, sigp, jump, prm, prm.reclaim_iters, prm.reclaim_refits,
+                         carve=(noise, float(K[b, 0, 0]), scaled_cell(prm.cell, H, W)))
             tick("reclaim")
             mlut = merge_segments(L, models, points[b].detach(), sigp, jump, noise, prm, first_new=0 if prm.reclaim_iters > 0 else n_cells)
             tick("merge_final")
