@@ -25,7 +25,9 @@ wavefront over 300k pixels (see :mod:`.reference`). Here the same ideas run as t
    its normals, radius by a seeded RANSAC circle + least squares), split by the plane stage at
    half the block size and by sequential RANSAC planes, or "other".
 7. **Boundary reclamation** (:func:`_reclaim`): label propagation restricted by the
-   point-to-plane distance gives border bands back to the face they lie on; then the final
+   point-to-plane distance gives border bands back to the face they lie on, in rounds between
+   which the planes are refitted from their pixels (faces hidden in a segment are carved out
+   after the first refit, :func:`_carve`); then the final
    refinement merge (:func:`.graph.merge_segments`) and the cylinder-strip refinement
    (:func:`.classify.merge_cylinder_strips`).
 """
