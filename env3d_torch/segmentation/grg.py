@@ -377,8 +377,13 @@ def _fill(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump: T
         got = best_l >= 0
         if not bool(got.any()):
             break
-        Lf[ci[got]] = best_l[got]
-        cand = cand[Lf[cand] < 0]
+        gi = ci[got]
+        Lf[gi] = best_l[got]
+        # next ring: only free pixels next to the ones just labelled (the models do not change, so
+        # every other free pixel would decide as in this ring)
+        nxt = torch.cat([gi - 1, gi + 1, gi - W, gi + W]).clamp(0, H * W - 1)
+        nxt = nxt[(Lf[nxt] < 0) & V.reshape(-1)[nxt]]
+        cand = torch.unique(nxt)
     return Lf.view(H, W)
 
 
