@@ -513,3 +513,36 @@ def test_reclaim_carves_a_face_hidden_in_a_neighbour_segment():
     # without carving the strip stays with face 0 or free
     L2 = _reclaim(L, P, V, _models_of([((0, 0, -1.0), 1.5), ((0, 0, -1.0), z2)]), sig, jump, GRGParams(), iters=8, refits=2)
     assert not bool((L2[strip] >= 2).any())
+
+
+def test_reclaim_crease_band_follows_the_side_of_the_crease():
+    """A 3-px band of face 1 held by face 0, whose plane has a wide tolerance (large RMS): the band's
+    pixels fit both planes, the scores favour the wide one; with the probe the side of the crease
+    (as seen from inside each face) gives them back to face 1."""
+    from env3d_torch.segmentation.grg import _reclaim, GRGParams
+
+    z, K, lab, pl1, pl2 = _crease()
+    fr = _frames(z, K)
+    P = (env3d_torch.unproject(fr) * fr.valid)[0]
+    V = fr.valid[0, 0]
+    truth = torch.from_numpy(lab.astype(np.int64))
+    cols = torch.arange(truth.shape[1])
+    first = int(cols[(truth == 1).any(0)].min())
+    band = (truth == 1) & (cols[None, :] < first + 3) & V
+    L = truth.clone()
+    L[band] = 0
+    sig = torch.full_like(P[2], 5e-4)
+    jump = torch.full_like(P[2], 0.05)
+
+    def models():
+        m = _models_of([pl1, pl2])
+        m.s[0] = 5e-3  # face 0: a wide tolerance
+        return m
+
+    plain = _reclaim(L, P, V, models(), sig, jump, GRGParams(), iters=8, refits=0)
+    side = _reclaim(L, P, V, models(), sig, jump, GRGParams(), iters=8, refits=0, probe=6)
+    back_plain = float((plain[band] == 1).double().mean())
+    back_side = float((side[band] == 1).double().mean())
+    assert back_side > 0.95, back_side
+    assert back_side > back_plain, (back_plain, back_side)
+    assert float((side[(truth == 0) & V] == 0).double().mean()) > 0.99  # face 0 keeps its own pixels

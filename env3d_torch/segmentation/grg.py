@@ -142,6 +142,9 @@ def _shift(x: Tensor, dy: int, dx: int, fill) -> Tensor:
 
 
 _N4 = ((0, 1), (0, -1), (1, 0), (-1, 0))
+#: row / column steps of the reclamation's neighbour order (+x, -x, +y, -y)
+_DR = np.array([0, 0, 1, -1])
+_DC = np.array([1, -1, 0, 0])
 
 
 @dataclass
@@ -468,7 +471,26 @@ class _SubMoments:
         models.s = torch.where(u, lam[:, 0].sqrt(), models.s)
 
 
-def _rings_torch(Lf, cand, Pf, Vf, sig, jump, fixed, tk, mn, md, ms, kp, iters, H, W, R, log):
+def _crease_side(xp, cross, a, b, mn, md, p, pa, pb):
+    """For pixels ``p (K,3)`` that fit both plane ``a (K,)`` (their own) and plane ``b (K,)`` (a
+    neighbour's offer): the plane through the camera centre and the two planes' intersection line
+    cuts the image at the crease; ``pa``/``pb (K,3)`` are points of ``a`` and ``b`` one probe further
+    inside each segment. Returns ``(decided, take_b)``: decided where the two probes lie on opposite
+    sides of that plane, and then ``take_b`` where ``p`` lies on ``b``'s side."""
+    na, nb = mn[a], mn[b]
+    u = cross(na, nb)
+    c = (na * nb).sum(1)
+    det = 1.0 - c * c
+    ok = det > 1e-12
+    det = xp.where(ok, det, xp.ones_like(det))
+    ha, hb = -md[a], -md[b]
+    x0 = ((ha - hb * c) / det)[:, None] * na + ((hb - ha * c) / det)[:, None] * nb  # a point of the line
+    m = cross(x0, u)
+    sp, sa, sb = (m * p).sum(1), (m * pa).sum(1), (m * pb).sum(1)
+    return ok & (sa * sb < 0), sp * sb > 0
+
+
+def _rings_torch(Lf, cand, Pf, Vf, sig, jump, fixed, tk, mn, md, ms, kp, iters, H, W, R, log, probe=0):
     """The rings of :func:`_reclaim` (torch, any device): ``Lf`` is updated in place; returns the
     number of label changes, appends ``(pixels, old, new)`` to ``log`` when it is a list."""
     dev = Lf.device
@@ -508,6 +530,20 @@ def _rings_torch(Lf, cand, Pf, Vf, sig, jump, fixed, tk, mn, md, ms, kp, iters, 
             sc4.view(-1)[kk] = score(ln.view(-1)[kk], kk // 4)
         bs, bj = sc4.min(1)
         better = (bs <= 1.0) & (bs < best)
+        amb = torch.nonzero((bs <= 1.0) & (best <= 1.0)).squeeze(1) if probe > 0 else bj[:0]
+        if amb.numel():  # both planes fit: the side of the crease decides (see _crease_side)
+            a_, k_ = own[amb], bj[amb]
+            b_ = ln[amb, k_]
+            dr = torch.as_tensor(_DR, device=dev)[k_]
+            dc = torch.as_tensor(_DC, device=dev)[k_]
+            ra, ca = rr[amb] - probe * dr, cc[amb] - probe * dc
+            rb, cb = rr[amb] + (probe + 1) * dr, cc[amb] + (probe + 1) * dc
+            ia, ib = (ra * W + ca).clamp(0, N - 1), (rb * W + cb).clamp(0, N - 1)
+            inside = (ra >= 0) & (ra < H) & (ca >= 0) & (ca < W) & (rb >= 0) & (rb < H) & (cb >= 0) & (cb < W)
+            inside &= (Lf[ia] == a_) & (Lf[ib] == b_)
+            dec, tb = _crease_side(torch, lambda x, y: torch.linalg.cross(x, y, dim=-1), a_, b_, mn, md, p[amb], Pf[:, ia].T, Pf[:, ib].T)
+            dec &= inside
+            better[amb[dec]] = tb[dec]
         best_l = torch.where(better, torch.gather(ln, 1, bj[:, None])[:, 0], own)
         ch = best_l != own
         if not bool(ch.any()):
@@ -525,7 +561,7 @@ def _rings_torch(Lf, cand, Pf, Vf, sig, jump, fixed, tk, mn, md, ms, kp, iters, 
     return n_ch
 
 
-def _rings_np(Lf, cand, Pf, Vf, sig, jump, fixed, tk, mn, md, ms, kp, iters, H, W, R, log):
+def _rings_np(Lf, cand, Pf, Vf, sig, jump, fixed, tk, mn, md, ms, kp, iters, H, W, R, log, probe=0):
     """:func:`_rings_torch` in NumPy on CPU tensors (the same operations; after the first ring
     the fronts hold a few hundred pixels, where torch's per-operation overhead dominates)."""
     L_ = Lf.numpy()  # shares memory: updated in place
@@ -567,6 +603,19 @@ def _rings_np(Lf, cand, Pf, Vf, sig, jump, fixed, tk, mn, md, ms, kp, iters, H, 
         bj = sc4.argmin(1)
         bs = sc4[np.arange(cand.size), bj]
         better = (bs <= 1.0) & (bs < best)
+        amb = np.flatnonzero((bs <= 1.0) & (best <= 1.0)) if probe > 0 else np.zeros(0, np.int64)
+        if amb.size:  # both planes fit: the side of the crease decides (see _crease_side)
+            a_, k_ = own[amb], bj[amb]
+            b_ = ln[amb, k_]
+            dr, dc = _DR[k_], _DC[k_]
+            ra, ca = rr[amb] - probe * dr, cc[amb] - probe * dc
+            rb, cb = rr[amb] + (probe + 1) * dr, cc[amb] + (probe + 1) * dc
+            ia, ib = np.clip(ra * W + ca, 0, N - 1), np.clip(rb * W + cb, 0, N - 1)
+            inside = (ra >= 0) & (ra < H) & (ca >= 0) & (ca < W) & (rb >= 0) & (rb < H) & (cb >= 0) & (cb < W)
+            inside &= (L_[ia] == a_) & (L_[ib] == b_)
+            dec, tb = _crease_side(np, np.cross, a_, b_, mn_, md_, p[amb], P_[:, ia].T, P_[:, ib].T)
+            dec &= inside
+            better[amb[dec]] = tb[dec]
         best_l = np.where(better, ln[np.arange(cand.size), bj], own)
         ch = best_l != own
         if not ch.any():
@@ -583,7 +632,7 @@ def _rings_np(Lf, cand, Pf, Vf, sig, jump, fixed, tk, mn, md, ms, kp, iters, H, 
 
 
 def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump: Tensor, prm: GRGParams,
-             iters: int = 8, refits: int = 2, carve=None) -> Tensor:
+             iters: int = 8, refits: int = 2, carve=None, probe: int = 0) -> Tensor:
     """Boundary reclamation: iterative label propagation restricted by the point-to-plane distance.
 
     Ring by ring, every pixel next to a plane segment other than its own (free, of an "other" or a
@@ -597,6 +646,10 @@ def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump
     refitted (the final merge judges the segments as they are). ``iters`` rings per round.
     ``carve = (noise, fx, cell)``: after the first refit, faces hidden in a segment (see
     :func:`_carve`) become plane segments of their own, which take pixels from then on.
+    ``probe > 0``: a pixel that fits both its own plane and the offered one (a crease band, where
+    the point-to-plane distance cannot tell) follows the side of the crease (:func:`_crease_side`),
+    judged from the pixels ``probe`` steps inside each segment along the offer's direction (when
+    both are still of their segment and lie on opposite sides); otherwise the scores decide.
     ``L (H,W)`` labels, ``P (3,H,W)``, ``V (H,W)``, ``sig``/``jump (H,W)``. Returns new labels."""
     R = len(models)
     if R == 0 or iters <= 0:
@@ -648,7 +701,7 @@ def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump
         mn, md = models.n.to(dt), models.d.to(dt)
         ms = (prm.k_px * models.s).to(dt)
         cand = _reclaim_front(Lf, H, W, tk, mv, R, Vf)
-        n_ch = rings(Lf, cand, Pf, Vf, sg, jp, fixed, tk, mn, md, ms, prm.k_px, iters, H, W, R, log)
+        n_ch = rings(Lf, cand, Pf, Vf, sg, jp, fixed, tk, mn, md, ms, prm.k_px, iters, H, W, R, log, probe)
         if rnd and n_ch == 0:
             break
     if refits:
@@ -870,7 +923,7 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
             # boundary reclamation (refits the planes from their pixels), then the final refinement
             # merge of touching plane segments on the refitted faces, all pairs, across 1-pixel gaps
             L = _reclaim(L, points[b].detach(), valid[b, 0], models, sigp, jump, prm, prm.reclaim_iters, prm.reclaim_refits,
-                         carve=(noise, float(K[b, 0, 0]), scaled_cell(prm.cell, H, W)))
+                         carve=(noise, float(K[b, 0, 0]), scaled_cell(prm.cell, H, W)), probe=scaled_cell(prm.cell, H, W))
             tick("reclaim")
             mlut = merge_segments(L, models, points[b].detach(), sigp, jump, noise, prm, first_new=0 if prm.reclaim_iters > 0 else n_cells)
             tick("merge_final")
