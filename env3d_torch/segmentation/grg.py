@@ -471,6 +471,14 @@ class _SubMoments:
         models.s = torch.where(u, lam[:, 0].sqrt(), models.s)
 
 
+def _cross_np(x, y):
+    """Row-wise cross product of ``(K,3)`` arrays (np.cross's axis handling costs more than the
+    arithmetic on the small arrays of a ring)."""
+    x0, x1, x2 = x[:, 0], x[:, 1], x[:, 2]
+    y0, y1, y2 = y[:, 0], y[:, 1], y[:, 2]
+    return np.stack([x1 * y2 - x2 * y1, x2 * y0 - x0 * y2, x0 * y1 - x1 * y0], 1)
+
+
 def _crease_side(xp, cross, a, b, mn, md, p, pa, pb):
     """For pixels ``p (K,3)`` that fit both plane ``a (K,)`` (their own) and plane ``b (K,)`` (a
     neighbour's offer): the plane through the camera centre and the two planes' intersection line
@@ -613,7 +621,7 @@ def _rings_np(Lf, cand, Pf, Vf, sig, jump, fixed, tk, mn, md, ms, kp, iters, H, 
             ia, ib = np.clip(ra * W + ca, 0, N - 1), np.clip(rb * W + cb, 0, N - 1)
             inside = (ra >= 0) & (ra < H) & (ca >= 0) & (ca < W) & (rb >= 0) & (rb < H) & (cb >= 0) & (cb < W)
             inside &= (L_[ia] == a_) & (L_[ib] == b_)
-            dec, tb = _crease_side(np, np.cross, a_, b_, mn_, md_, p[amb], P_[:, ia].T, P_[:, ib].T)
+            dec, tb = _crease_side(np, _cross_np, a_, b_, mn_, md_, p[amb], P_[:, ia].T, P_[:, ib].T)
             dec &= inside
             better[amb[dec]] = tb[dec]
         best_l = np.where(better, ln[np.arange(cand.size), bj], own)
