@@ -754,18 +754,36 @@ def _carve(L: Tensor, P: Tensor, models: _Models, sig: Tensor, noise, prm: GRGPa
     Hs, Ws = Ls.shape
     Lf = Ls.reshape(-1)
     Pf = P[:, ::sub, ::sub].reshape(3, -1)
-    sel = flat_nonzero((Lf >= 0) & take[Lf.clamp_min(0)])
-    if sel.numel() == 0:
-        return None
-    lab = Lf[sel]
-    p = Pf[:, sel].T
     dt = P.dtype
-    dot = (models.n.to(dt)[lab] * p).sum(1)
-    r = dot + models.d.to(dt)[lab]
-    ci = (dot.abs() * (p * p).sum(1).clamp_min(1e-24).rsqrt()).clamp_min(0.2)
-    out = r.abs() > prm.k_rms * sig[::sub, ::sub].reshape(-1)[sel] * ci
-    if not bool(out.any()):
-        return None
+    if L.device.type == "cpu":  # the same test in NumPy (one-dimensional table lookups, no (N,3) gathers)
+        Ln = Lf.numpy()
+        tk_n = np.concatenate([take.numpy(), [False]])
+        sel_n = np.flatnonzero(tk_n[np.where(Ln >= 0, Ln, R)])
+        if sel_n.size == 0:
+            return None
+        lab_n = Ln[sel_n]
+        Pn = Pf.numpy()
+        x, y, z_ = Pn[0][sel_n], Pn[1][sel_n], Pn[2][sel_n]
+        nn_ = models.n.to(dt).numpy()
+        dot = nn_[:, 0][lab_n] * x + nn_[:, 1][lab_n] * y + nn_[:, 2][lab_n] * z_
+        r = dot + models.d.to(dt).numpy()[lab_n]
+        ci = np.maximum(np.abs(dot) / np.sqrt(np.maximum(x * x + y * y + z_ * z_, 1e-24)), 0.2)
+        out = np.abs(r) > prm.k_rms * sig[::sub, ::sub].reshape(-1).numpy()[sel_n] * ci
+        if not out.any():
+            return None
+        sel, out, r = torch.from_numpy(sel_n), torch.from_numpy(out), torch.from_numpy(r)
+    else:
+        sel = flat_nonzero((Lf >= 0) & take[Lf.clamp_min(0)])
+        if sel.numel() == 0:
+            return None
+        lab = Lf[sel]
+        p = Pf[:, sel].T
+        dot = (models.n.to(dt)[lab] * p).sum(1)
+        r = dot + models.d.to(dt)[lab]
+        ci = (dot.abs() * (p * p).sum(1).clamp_min(1e-24).rsqrt()).clamp_min(0.2)
+        out = r.abs() > prm.k_rms * sig[::sub, ::sub].reshape(-1)[sel] * ci
+        if not bool(out.any()):
+            return None
     cid = torch.full((Hs * Ws,), -1, dtype=torch.long)
     off = 0
     for side in (r > 0, r < 0):
