@@ -652,6 +652,28 @@ def _rings_np(Lf, cand, Pf, Vf, sig, jump, fixed, tk, mn, md, ms, kp, iters, H, 
     return n_ch
 
 
+#: convergence tolerance of the reclamation's refit rounds: the largest share of its pixels any
+#: plane segment gained or lost in a round, below which no further refit round runs
+_REFIT_TOL = 0.02
+
+
+def _moved_share(log, cnt: Tensor, take: Tensor) -> float:
+    """Largest ``(pixels gained + lost) / size`` over the taking segments of the first ``len(cnt)``
+    labels, from a round's ``log`` of ``(pixels, old labels, new labels)``."""
+    if not log:
+        return 0.0
+    R0 = int(cnt.numel())
+    mv = torch.zeros(R0 + 1, dtype=torch.float64)
+    for _, old, new in log:
+        for lab in (old, new):
+            lab = torch.where((lab >= 0) & (lab < R0), lab, torch.full_like(lab, R0))
+            mv += torch.bincount(lab, minlength=R0 + 1).to(torch.float64)
+    tk0 = take[:R0]
+    if not bool(tk0.any()):
+        return 0.0
+    return float((mv[:R0][tk0] / cnt[tk0].to(torch.float64).clamp_min(1.0)).max())
+
+
 def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump: Tensor, prm: GRGParams,
              iters: int = 8, refits: int = 2, carve=None, probe: int = 0) -> Tensor:
     """Boundary reclamation: iterative label propagation restricted by the point-to-plane distance.
@@ -722,8 +744,16 @@ def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump
         mn, md = models.n.to(dt), models.d.to(dt)
         ms = (prm.k_px * models.s).to(dt)
         cand = _reclaim_front(Lf, H, W, tk, mv, R, Vf)
+        if rnd == 0 and refits:
+            log = []  # the first round's moves too (for the convergence test; the moments start afresh)
         n_ch = rings(Lf, cand, Pf, Vf, sg, jp, fixed, tk, mn, md, ms, prm.k_px, iters, H, W, R, log, probe)
         if rnd and n_ch == 0:
+            break
+        if refits and rnd < refits and _moved_share(log, cnt, take) < _REFIT_TOL:
+            # converged: no plane segment changed by more than _REFIT_TOL of its pixels, so a refit
+            # would move no plane by more than a small fraction of its noise
+            if rnd == 0:
+                return Lf.view(H, W)
             break
     if refits:
         if mom is None:
