@@ -737,6 +737,7 @@ def _carve(L: Tensor, P: Tensor, models: _Models, sig: Tensor, noise, prm: GRGPa
 
     H, W = L.shape
     R = len(models)
+    dev = L.device
     Ls = L[::sub, ::sub]
     Hs, Ws = Ls.shape
     Lf = Ls.reshape(-1)
@@ -753,13 +754,13 @@ def _carve(L: Tensor, P: Tensor, models: _Models, sig: Tensor, noise, prm: GRGPa
     out = r.abs() > prm.k_rms * sig[::sub, ::sub].reshape(-1)[sel] * ci
     if not bool(out.any()):
         return None
-    cid = torch.full((Hs * Ws,), -1, dtype=torch.long)
+    cid = torch.full((Hs * Ws,), -1, dtype=torch.long, device=dev)
     off = 0
     for side in (r > 0, r < 0):
         mk = np.zeros(Hs * Ws, np.uint8)
-        mk[sel[out & side].numpy()] = 1
+        mk[sel[out & side].cpu().numpy()] = 1  # components by OpenCV (host)
         nc, cc = cv2.connectedComponents(mk.reshape(Hs, Ws), connectivity=4)
-        ct = torch.from_numpy(cc.astype(np.int64)).view(-1)
+        ct = torch.from_numpy(cc.astype(np.int64)).view(-1).to(dev)
         m = ct > 0
         cid[m] = ct[m] - 1 + off
         off += nc - 1
@@ -790,8 +791,8 @@ def _carve(L: Tensor, P: Tensor, models: _Models, sig: Tensor, noise, prm: GRGPa
     ok &= (cn * rn).sum(-1).abs() < torch.cos(th)
     if not bool(ok.any()):
         return None
-    newid = torch.full((C,), -1, dtype=torch.long)
-    zero = torch.zeros((), dtype=torch.float64)
+    newid = torch.full((C,), -1, dtype=torch.long, device=dev)
+    zero = torch.zeros((), dtype=torch.float64, device=dev)
     for j in torch.nonzero(ok).squeeze(1).tolist():
         newid[j] = models.add(PLANE, cn[j], cd[j], cmu[j], zero, m0[j], m1[j], m2[j], s=crms[j])
     nl = newid[inv]
