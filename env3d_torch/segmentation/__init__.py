@@ -9,6 +9,7 @@ Entry point: :func:`segment` (``env3d_torch.segment``). Stages: :mod:`.cells` (b
 from __future__ import annotations
 
 import dataclasses
+import gc
 import math
 import time
 from typing import Any
@@ -158,6 +159,15 @@ def segment(frames, **overrides) -> list[SegmentationResult]:
     if not isinstance(frames, Frames):
         raise TypeError(f"frames must be env3d_torch.Frames, got {type(frames).__name__}")
     o = _check(overrides)
-    with _threads(o["num_threads"]):  # the unprojection too (a full-image op: 6x slower on 2 threads)
-        points = unproject(frames) * frames.valid
-        return grg_segment(points, frames.valid, frames.K, frames.color, **overrides)
+    # the stages create thousands of short-lived tensors and no reference cycles: the cyclic
+    # collector is paused during the call (its full passes over all live objects added 5-25 ms
+    # spikes to single frames), and runs again afterwards
+    gc_on = gc.isenabled()
+    gc.disable()
+    try:
+        with _threads(o["num_threads"]):  # the unprojection too (a full-image op: 6x slower on 2 threads)
+            points = unproject(frames) * frames.valid
+            return grg_segment(points, frames.valid, frames.K, frames.color, **overrides)
+    finally:
+        if gc_on:
+            gc.enable()
