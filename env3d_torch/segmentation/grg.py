@@ -717,6 +717,7 @@ def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump
     rings = _rings_np if dev.type == "cpu" else _rings_torch
     sg, jp = sig.reshape(-1).contiguous(), jump.reshape(-1).to(dt).contiguous()
     mom, log = None, None
+    converged = False  # the last rings moved no plane segment by more than _REFIT_TOL of its pixels
     for rnd in range(refits + 1):
         if rnd:  # refit the planes from their pixels (the faces as reclaimed)
             if mom is None:
@@ -725,6 +726,7 @@ def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump
                 mom.move(*[torch.cat(x) for x in zip(*log)])
             log = []
             mom.refit(models)
+            cv = None
             if rnd == 1 and carve is not None:  # faces hidden in a segment get their own plane
                 cv = _carve(Lf.view(H, W), P, models, sig, carve[0], prm, carve[1], carve[2], take)
                 if cv is not None:
@@ -740,6 +742,10 @@ def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump
                     Lf[cv[0]] = cv[2]
                     mom.move(*cv)
                     mom.refit(models)
+            if converged and cv is None:
+                # the refit moved no plane by more than a small fraction of its noise (no segment
+                # changed by more than _REFIT_TOL): the rings would move next to nothing
+                break
         # model table in the points' dtype (residuals of sub-mm size at 1 m are fine in float32)
         mn, md = models.n.to(dt), models.d.to(dt)
         ms = (prm.k_px * models.s).to(dt)
@@ -749,12 +755,7 @@ def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump
         n_ch = rings(Lf, cand, Pf, Vf, sg, jp, fixed, tk, mn, md, ms, prm.k_px, iters, H, W, R, log, probe)
         if rnd and n_ch == 0:
             break
-        if refits and rnd < refits and _moved_share(log, cnt, take) < _REFIT_TOL:
-            # converged: no plane segment changed by more than _REFIT_TOL of its pixels, so a refit
-            # would move no plane by more than a small fraction of its noise
-            if rnd == 0:
-                return Lf.view(H, W)
-            break
+        converged = bool(refits) and _moved_share(log, cnt, take) < _REFIT_TOL
     if refits:
         if mom is None:
             mom = _SubMoments(Lf.view(H, W), P, R)
