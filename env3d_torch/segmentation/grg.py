@@ -849,7 +849,10 @@ def _carve(L: Tensor, P: Tensor, models: _Models, sig: Tensor, noise, prm: GRGPa
     rsig = noise(rmu[:, 2]) * cos_incidence(rn, rmu)
     dn_s = rsig / (models.m0[seg] * rlam[:, 1]).clamp_min(1e-18).sqrt()
     dn_c = csig / (m0 * clam[:, 1]).clamp_min(1e-18).sqrt()
-    th = 3.0 * (dn_s ** 2 + dn_c ** 2).sqrt() + math.radians(2.0)
+    # predicted normal errors scaled like the seed test's (the frame's normal-noise calibration:
+    # 1 where the independent-noise model holds, > 1 for spatially correlated sensor errors)
+    nu_n = float(getattr(noise, "normal_scale", 1.0))
+    th = 3.0 * nu_n * (dn_s ** 2 + dn_c ** 2).sqrt() + math.radians(2.0)
     ok &= (cn * rn).sum(-1).abs() < torch.cos(th)
     if not bool(ok.any()):
         return None
@@ -924,6 +927,7 @@ def plane_stage(P: Tensor, V: Tensor, prm: GRGParams, c: int, noise=None, tick=N
     # noise model holds (ABW, the synthetic scenes); spatially correlated sensor errors (Kinect:
     # 5-6.5) tilt neighbouring blocks more, and the test then scales with the measured ratio
     nu_n = _normal_noise_scale(cs, dn, interior, planar)
+    noise.normal_scale = nu_n  # the frame's normal-noise calibration (also used by the carving)
     th = (4.0 * dn * nu_n if nu_n > 1.0 else 4.0 * dn).clamp(math.radians(3.0), math.radians(20.0))
     interior &= (cs >= torch.cos(th)[None]).all(0)
     seeds, ns = ndimage.label(interior.cpu().numpy(), structure=[[0, 1, 0], [1, 1, 1], [0, 1, 0]])
