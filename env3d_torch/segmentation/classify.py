@@ -325,6 +325,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
     s_c = noise(pmu[:, 2]) * cos_incidence(pn, pmu)
     planar = big & (rms <= prm.k_rms * s_c)
     cache = {}
+    known_rms = {}
     curved = torch.zeros(R, dtype=torch.bool, device=dev)
     if prm.classify:
         # second-order test on the points (principal curvatures): a component is curved when a
@@ -349,6 +350,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
             if float(r) < 1.0 and crms < prm.curved_rms_ratio * float(rms[k]) and _cylinder_explains(pk, a, o, r, sigf[idx], float(sigf[idx].median()), prm):
                 planar[k] = False
                 cache[k] = (None, (a, o, r))
+                known_rms[k] = crms  # explained, with this RMS (the loop below need not test it again)
     # planes: accept pixels within k_px sigma of their component plane
     res = pn[:, 0][cid] * pts[0] + pn[:, 1][cid] * pts[1] + pn[:, 2][cid] * pts[2] + pd[cid]
     inl = planar[cid] & (res.abs() <= prm.k_px * torch.maximum(sigf[sel], rms[cid]))
@@ -410,8 +412,9 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
                 # a cylinder that leaves more than 3/4 of the noise may be a crease of planes: the
                 # piecewise-planar alternative is tried then (a crease fitted by a cylinder always
                 # leaves its curvature mismatch on top of the noise)
-                if _cylinder_explains(pk, a, o, r, sigf[idx], s_med, prm) and not (
-                        float(_cyl_residual(pk, a, o, r).pow(2).mean().sqrt()) > 0.75 * s_med
+                c_rms = known_rms.get(k) if fit is not None else None
+                if (c_rms is not None or _cylinder_explains(pk, a, o, r, sigf[idx], s_med, prm)) and not (
+                        (c_rms if c_rms is not None else float(_cyl_residual(pk, a, o, r).pow(2).mean().sqrt())) > 0.75 * s_med
                         and _planes_explain_better(idx, lambda q, a=a, o=o, r=r: _cyl_residual(q, a, o, r), Pf, sigf, H, W, prm, gen_r)):
                     # absorb free pixels (incl. those next to depth jumps) around the component
                     rows, cols = idx // W, idx % W
