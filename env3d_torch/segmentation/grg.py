@@ -430,6 +430,7 @@ class _SubMoments:
         self.sub, self.W, self.R, self.P = sub, W, R, P.reshape(3, -1)
         Ls = L[::sub, ::sub].reshape(-1)
         Ps = P[:, ::sub, ::sub].reshape(3, -1)
+        self.Ps = Ps  # the subsampled points (shared with the carving)
         if Ls.device.type == "cpu":
             Ln = Ls.numpy()
             sel = np.flatnonzero(Ln >= 0)
@@ -728,7 +729,8 @@ def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump
             mom.refit(models)
             cv = None
             if rnd == 1 and carve is not None:  # faces hidden in a segment get their own plane
-                cv = _carve(Lf.view(H, W), P, models, sig, carve[0], prm, carve[1], carve[2], take)
+                cv = _carve(Lf.view(H, W), P, models, sig, carve[0], prm, carve[1], carve[2], take,
+                            Psub=mom.Ps if mom.sub == 2 else None)
                 if cv is not None:
                     R2 = len(models)
                     ext = torch.ones(R2 - R, dtype=torch.bool, device=dev)
@@ -766,7 +768,7 @@ def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump
 
 
 def _carve(L: Tensor, P: Tensor, models: _Models, sig: Tensor, noise, prm: GRGParams, fx: float, c: int,
-           take: Tensor, sub: int = 2):
+           take: Tensor, sub: int = 2, Psub: Tensor | None = None):
     """Faces hidden in a plane segment (a narrow face seen at a grazing angle, held by the plane it
     creases with), found on every ``sub``-th row and column: connected sets of a taking segment's
     pixels that lie on one side of its plane beyond ``k_rms`` pixel noise, at least half a block
@@ -785,7 +787,7 @@ def _carve(L: Tensor, P: Tensor, models: _Models, sig: Tensor, noise, prm: GRGPa
     Ls = L[::sub, ::sub]
     Hs, Ws = Ls.shape
     Lf = Ls.reshape(-1)
-    Pf = P[:, ::sub, ::sub].reshape(3, -1)
+    Pf = P[:, ::sub, ::sub].reshape(3, -1) if Psub is None else Psub  # ``Psub``: that subsample, precomputed
     dt = P.dtype
     if L.device.type == "cpu":  # the same test in NumPy (one-dimensional table lookups, no (N,3) gathers)
         Ln = Lf.numpy()
@@ -816,17 +818,17 @@ def _carve(L: Tensor, P: Tensor, models: _Models, sig: Tensor, noise, prm: GRGPa
         out = r.abs() > prm.k_rms * sig[::sub, ::sub].reshape(-1)[sel] * ci
         if not bool(out.any()):
             return None
-    cid = torch.full((Hs * Ws,), -1, dtype=torch.long, device=dev)
+    cid_n = np.full(Hs * Ws, -1, np.int64)  # components by OpenCV (host), written at the set pixels only
     off = 0
     for side in (r > 0, r < 0):
+        pos = sel[out & side].cpu().numpy()
         mk = np.zeros(Hs * Ws, np.uint8)
-        mk[sel[out & side].cpu().numpy()] = 1  # components by OpenCV (host)
+        mk[pos] = 1
         nc, cc = cv2.connectedComponents(mk.reshape(Hs, Ws), connectivity=4)
-        ct = torch.from_numpy(cc.astype(np.int64)).view(-1).to(dev)
-        m = ct > 0
-        cid[m] = ct[m] - 1 + off
+        cid_n[pos] = cc.reshape(-1)[pos].astype(np.int64) - 1 + off
         off += nc - 1
-    cs = flat_nonzero(cid >= 0)
+    cid = torch.from_numpy(cid_n).to(dev)
+    cs = torch.from_numpy(np.flatnonzero(cid_n >= 0)).to(dev)
     key = cid[cs] * R + Lf[cs]  # a component within one segment
     uk, inv, cnt = torch.unique(key, return_inverse=True, return_counts=True)
     big = cnt * sub * sub >= max(3 * sub * sub, prm.s_min // 2)
