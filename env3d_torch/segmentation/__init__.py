@@ -159,6 +159,9 @@ def segment(frames, **overrides) -> list[SegmentationResult]:
     if not isinstance(frames, Frames):
         raise TypeError(f"frames must be env3d_torch.Frames, got {type(frames).__name__}")
     o = _check(overrides)
+    from .._malloc import tune_malloc
+
+    tune_malloc()  # image-sized buffers reused from the heap, not re-mapped (env3d_torch/_malloc.py)
     # the stages create thousands of short-lived tensors and no reference cycles: the cyclic
     # collector is paused during the call (its full passes over all live objects added 5-25 ms
     # spikes to single frames), and runs again afterwards
