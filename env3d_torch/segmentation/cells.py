@@ -83,6 +83,9 @@ class NoiseModel:
     def __init__(self, zk: Tensor, nuk: Tensor, sigma_a: float, sigma_0: float):
         self.zk, self.nuk = zk, nuk
         self.sigma_a, self.sigma_0 = sigma_a, sigma_0
+        #: normal-noise calibration of the frame (set by the plane stage's seed test; 1 = the
+        #: independent-noise prediction of block normals holds)
+        self.normal_scale = 1.0
 
     @property
     def scale(self) -> float:
@@ -191,15 +194,18 @@ def cell_stats(points: Tensor, valid: Tensor, cell: int, min_fill: float = 0.75)
     n = nf.to(torch.float64)
     mu = mu_f.to(torch.float64)
     cov = (Dm @ Dm.transpose(-1, -2)).to(torch.float64) / n.clamp_min(1)[..., None, None]
+    return _cell_planes(n, mu.permute(0, 2, 3, 1), cov, cell, min_fill)
+
+
+def _cell_planes(n: Tensor, mu: Tensor, cov: Tensor, cell: int, min_fill: float) -> CellStats:
+    """Block planes from counts ``n (B,Hc,Wc)``, centroids ``mu (B,Hc,Wc,3)`` and centred scatters
+    ``cov (B,Hc,Wc,3,3)`` (float64): eigen solution, normal towards the camera, RMS residual."""
     ok = n >= min_fill * cell * cell
     eye = torch.eye(3, dtype=cov.dtype, device=cov.device)
-    cov_safe = torch.where(ok[..., None, None], cov, eye)
-    lam, nrm = sym3_eig(cov_safe)
-    mu_c = mu.permute(0, 2, 3, 1)
-    sgn = torch.where((nrm * mu_c).sum(-1, keepdim=True) > 0, -1.0, 1.0)
-    nrm = nrm * sgn
+    lam, nrm = sym3_eig(torch.where(ok[..., None, None], cov, eye))
+    nrm = nrm * torch.where((nrm * mu).sum(-1, keepdim=True) > 0, -1.0, 1.0)
     rms = lam[..., 0].clamp_min(0).sqrt()
-    return CellStats(n=n, mu=mu_c, cov=cov, normal=nrm, rms=rms, lam=lam, ok=ok, cell=cell)
+    return CellStats(n=n, mu=mu, cov=cov, normal=nrm, rms=rms, lam=lam, ok=ok, cell=cell)
 
 
 def box_moments(st: CellStats) -> tuple[Tensor, Tensor, Tensor]:
@@ -243,14 +249,8 @@ def _cell_prefix_kernel(P: Tensor, V: Tensor, cell: int, min_fill: float):
     n = nf[0].to(torch.float64)
     inv = 1.0 / n.clamp_min(1)
     c00, c01, c02, c11, c12, c22 = (x.to(torch.float64) * inv for x in q)
-    cov = torch.stack([c00, c01, c02, c01, c11, c12, c02, c12, c22], -1).view(Hc, Wc, 3, 3)
-    ok = n >= min_fill * cell * cell
-    eye = torch.eye(3, dtype=cov.dtype, device=cov.device)
-    lam, nrm = sym3_eig(torch.where(ok[..., None, None], cov, eye))
-    mu = mu_f.to(torch.float64).permute(1, 2, 0)  # (Hc,Wc,3)
-    nrm = nrm * torch.where((nrm * mu).sum(-1, keepdim=True) > 0, -1.0, 1.0)
-    rms = lam[..., 0].clamp_min(0).sqrt()
-    st = CellStats(n=n[None], mu=mu[None], cov=cov[None], normal=nrm[None], rms=rms[None], lam=lam[None], ok=ok[None], cell=cell)
+    cov = torch.stack([c00, c01, c02, c01, c11, c12, c02, c12, c22], -1).view(1, Hc, Wc, 3, 3)
+    st = _cell_planes(n[None], mu_f.to(torch.float64).permute(1, 2, 0)[None], cov, cell, min_fill)
     _, bmu, bcov = box_moments(st)
     blam, bvec = sym3_eig(bcov)
     return st.n, st.mu, st.cov, st.normal, st.rms, st.lam, st.ok, bmu, blam, bvec

@@ -108,7 +108,19 @@ def _moments(pts: Tensor):
 
 
 def _bin_moments(cid: Tensor, pts: Tensor, R: int):
-    """Per-component counts, sums and raw second moments by bincount (``pts (3,N)`` float64)."""
+    """Per-component counts, sums and raw second moments by bincount (``pts (3,N)`` float64).
+    On the CPU without autograd by NumPy's bincount (the same sums, faster on these sizes)."""
+    if pts.device.type == "cpu" and not pts.requires_grad:
+        lab, Pn = cid.numpy(), pts.numpy()
+        m0 = np.bincount(lab, minlength=R).astype(Pn.dtype)
+        m1 = np.stack([np.bincount(lab, weights=Pn[i], minlength=R) for i in range(3)], -1)
+        m2 = np.zeros((R, 3, 3), Pn.dtype)
+        for i in range(3):
+            for j in range(i, 3):
+                v = np.bincount(lab, weights=Pn[i] * Pn[j], minlength=R)
+                m2[:, i, j] = v
+                m2[:, j, i] = v
+        return torch.from_numpy(m0), torch.from_numpy(m1), torch.from_numpy(m2)
     m0 = torch.bincount(cid, minlength=R).to(pts.dtype)
     m1 = torch.stack([torch.bincount(cid, weights=pts[i], minlength=R) for i in range(3)], -1)
     m2 = torch.zeros(R, 3, 3, dtype=pts.dtype, device=pts.device)
@@ -171,16 +183,20 @@ def quadric_residual(pts: Tensor, sol: Tensor, e1: Tensor, e2: Tensor, n: Tensor
     return (sol[0] * u * u + sol[1] * u * v + sol[2] * v * v + sol[3] * u + sol[4] * v + sol[5] - w).abs()
 
 
+def _fits_within_noise(res: Tensor, sig: Tensor, s_med: float, prm, n_min: int = 0) -> bool:
+    """Does a curved model explain a component? Residuals ``res (N,)``: at least ``cyl_share`` of
+    the points (and ``n_min``) within ``k_px sigma`` (``sig (N,)``), their RMS within ``k_rms s_med``."""
+    ok = res <= prm.k_px * sig
+    if int(ok.sum()) < max(n_min, int(prm.cyl_share * res.shape[0])):
+        return False
+    return float(res[ok].pow(2).mean().sqrt()) <= prm.k_rms * s_med
+
+
 def _cylinder_explains(pk: Tensor, a: Tensor, o: Tensor, r: Tensor, sig: Tensor, s_med: float, prm) -> bool:
     """Does the cylinder ``(a, o, r)`` explain the component ``pk (N,3)``? Plausible radius, at least
     ``prm.cyl_share`` of the points within ``k_px sigma`` (``sig (N,)``) with an inlier RMS within
     ``k_rms`` noise, and seen from outside (``prm.cyl_convex`` of the radial directions face the camera)."""
-    res = _cyl_residual(pk, a, o, r)
-    ok = res <= prm.k_px * sig
-    ni = int(ok.sum())
-    if not (0.003 < float(r) < 2.0) or ni < max(prm.s_min, int(prm.cyl_share * pk.shape[0])):
-        return False
-    if float(res[ok].pow(2).mean().sqrt()) > prm.k_rms * s_med:
+    if not (0.003 < float(r) < 2.0) or not _fits_within_noise(_cyl_residual(pk, a, o, r), sig, s_med, prm, prm.s_min):
         return False
     q = pk - o
     w = q - (q @ a)[:, None] * a
@@ -233,10 +249,7 @@ def _doubly_curved(k: int, idx: Tensor, pk: Tensor, q_coef, k_q: Tensor, t_q: Te
     ``|k_min| L^2 / 8``; a cylinder or a plane does not), and at most 3 RANSAC planes do not
     explain it better (a polyhedral corner or crease is planes)."""
     sol, e1, e2 = q_coef
-    res = quadric_residual(pk, sol[k], e1[k], e2[k], pn[k], pmu[k])
-    sg = sigf[idx]
-    ok = res <= prm.k_px * sg
-    if int(ok.sum()) < prm.cyl_share * pk.shape[0] or float(res[ok].pow(2).mean().sqrt()) > prm.k_rms * s_med:
+    if not _fits_within_noise(quadric_residual(pk, sol[k], e1[k], e2[k], pn[k], pmu[k]), sigf[idx], s_med, prm):
         return False
     t = t_q[k] / t_q[k].norm().clamp_min(1e-12)
     ext = (pk - pmu[k]) @ t
@@ -324,8 +337,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
 
     s_c = noise(pmu[:, 2]) * cos_incidence(pn, pmu)
     planar = big & (rms <= prm.k_rms * s_c)
-    cache = {}
-    known_rms = {}
+    cache = {}  # component -> (normals, cylinder fit, its RMS) of the flat-but-curved pre-check
     curved = torch.zeros(R, dtype=torch.bool, device=dev)
     if prm.classify:
         # second-order test on the points (principal curvatures): a component is curved when a
@@ -349,8 +361,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
             crms = float(_cyl_residual(pk, a, o, r).pow(2).mean().sqrt())
             if float(r) < 1.0 and crms < prm.curved_rms_ratio * float(rms[k]) and _cylinder_explains(pk, a, o, r, sigf[idx], float(sigf[idx].median()), prm):
                 planar[k] = False
-                cache[k] = (None, (a, o, r))
-                known_rms[k] = crms  # explained, with this RMS (the loop below need not test it again)
+                cache[k] = (None, (a, o, r), crms)  # explained, with this RMS (not tested again below)
     # planes: accept pixels within k_px sigma of their component plane
     res = pn[:, 0][cid] * pts[0] + pn[:, 1][cid] * pts[1] + pn[:, 2][cid] * pts[2] + pd[cid]
     inl = planar[cid] & (res.abs() <= prm.k_px * torch.maximum(sigf[sel], rms[cid]))
@@ -389,7 +400,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
         pk = Pf[:, idx].T.to(torch.float64)
         s_med = float(sigf[idx].median())
         if prm.classify:
-            nn, fit = cache.get(k, (None, None))
+            nn, fit, c_rms = cache.get(k, (None, None, None))
             cls = 5
             if fit is not None:
                 cls = 1
@@ -412,7 +423,6 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
                 # a cylinder that leaves more than 3/4 of the noise may be a crease of planes: the
                 # piecewise-planar alternative is tried then (a crease fitted by a cylinder always
                 # leaves its curvature mismatch on top of the noise)
-                c_rms = known_rms.get(k) if fit is not None else None
                 if (c_rms is not None or _cylinder_explains(pk, a, o, r, sigf[idx], s_med, prm)) and not (
                         (c_rms if c_rms is not None else float(_cyl_residual(pk, a, o, r).pow(2).mean().sqrt())) > 0.75 * s_med
                         and _planes_explain_better(idx, lambda q, a=a, o=o, r=r: _cyl_residual(q, a, o, r), Pf, sigf, H, W, prm, gen_r)):

@@ -42,7 +42,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .cells import cell_prefix, cell_stats, box_moments, sym3_eig, estimate_noise, cos_incidence, flat_nonzero, lut_take
+from .cells import cell_prefix, estimate_noise, cos_incidence, flat_nonzero, lut_take
 
 __all__ = ["GRGParams", "grg_frames", "fast_normals", "FrameSeg", "PLANE", "CYL", "OTHER"]
 
@@ -431,25 +431,10 @@ class _SubMoments:
         Ls = L[::sub, ::sub].reshape(-1)
         Ps = P[:, ::sub, ::sub].reshape(3, -1)
         self.Ps = Ps  # the subsampled points (shared with the carving)
-        if Ls.device.type == "cpu":
-            Ln = Ls.numpy()
-            sel = np.flatnonzero(Ln >= 0)
-            lab = Ln[sel]
-            Pn = Ps.numpy()[:, sel].astype(np.float64)
-            m0 = np.bincount(lab, minlength=R).astype(np.float64)
-            m1 = np.stack([np.bincount(lab, weights=Pn[i], minlength=R) for i in range(3)], -1)
-            m2 = np.zeros((R, 3, 3))
-            for i in range(3):
-                for j in range(i, 3):
-                    v = np.bincount(lab, weights=Pn[i] * Pn[j], minlength=R)
-                    m2[:, i, j] = v
-                    m2[:, j, i] = v
-            m0, m1, m2 = torch.from_numpy(m0), torch.from_numpy(m1), torch.from_numpy(m2)
-        else:
-            from .classify import _bin_moments
+        from .classify import _bin_moments
 
-            sel = torch.nonzero(Ls >= 0).squeeze(1)
-            m0, m1, m2 = _bin_moments(Ls[sel], Ps[:, sel].to(torch.float64), R)
+        sel = flat_nonzero(Ls >= 0)
+        m0, m1, m2 = _bin_moments(Ls[sel], Ps[:, sel].to(torch.float64), R)
         f = float(sub * sub)
         self.m0, self.m1, self.m2 = m0 * f, m1 * f, m2 * f
 
@@ -789,35 +774,17 @@ def _carve(L: Tensor, P: Tensor, models: _Models, sig: Tensor, noise, prm: GRGPa
     Lf = Ls.reshape(-1)
     Pf = P[:, ::sub, ::sub].reshape(3, -1) if Psub is None else Psub  # ``Psub``: that subsample, precomputed
     dt = P.dtype
-    if L.device.type == "cpu":  # the same test in NumPy (one-dimensional table lookups, no (N,3) gathers)
-        Ln = Lf.numpy()
-        tk_n = np.concatenate([take.numpy(), [False]])
-        sel_n = np.flatnonzero(tk_n[np.where(Ln >= 0, Ln, R)])
-        if sel_n.size == 0:
-            return None
-        lab_n = Ln[sel_n]
-        Pn = Pf.numpy()
-        x, y, z_ = Pn[0][sel_n], Pn[1][sel_n], Pn[2][sel_n]
-        nn_ = models.n.to(dt).numpy()
-        dot = nn_[:, 0][lab_n] * x + nn_[:, 1][lab_n] * y + nn_[:, 2][lab_n] * z_
-        r = dot + models.d.to(dt).numpy()[lab_n]
-        ci = np.maximum(np.abs(dot) / np.sqrt(np.maximum(x * x + y * y + z_ * z_, 1e-24)), 0.2)
-        out = np.abs(r) > prm.k_rms * sig[::sub, ::sub].reshape(-1).numpy()[sel_n] * ci
-        if not out.any():
-            return None
-        sel, out, r = torch.from_numpy(sel_n), torch.from_numpy(out), torch.from_numpy(r)
-    else:
-        sel = flat_nonzero((Lf >= 0) & take[Lf.clamp_min(0)])
-        if sel.numel() == 0:
-            return None
-        lab = Lf[sel]
-        p = Pf[:, sel].T
-        dot = (models.n.to(dt)[lab] * p).sum(1)
-        r = dot + models.d.to(dt)[lab]
-        ci = (dot.abs() * (p * p).sum(1).clamp_min(1e-24).rsqrt()).clamp_min(0.2)
-        out = r.abs() > prm.k_rms * sig[::sub, ::sub].reshape(-1)[sel] * ci
-        if not bool(out.any()):
-            return None
+    sel = flat_nonzero((Lf >= 0) & take[Lf.clamp_min(0)])
+    if sel.numel() == 0:
+        return None
+    lab = Lf[sel]
+    p = Pf[:, sel].T
+    dot = (models.n.to(dt)[lab] * p).sum(1)
+    r = dot + models.d.to(dt)[lab]
+    ci = (dot.abs() * (p * p).sum(1).clamp_min(1e-24).rsqrt()).clamp_min(0.2)
+    out = r.abs() > prm.k_rms * sig[::sub, ::sub].reshape(-1)[sel] * ci
+    if not bool(out.any()):
+        return None
     cid_n = np.full(Hs * Ws, -1, np.int64)  # components by OpenCV (host), written at the set pixels only
     off = 0
     for side in (r > 0, r < 0):
@@ -853,7 +820,7 @@ def _carve(L: Tensor, P: Tensor, models: _Models, sig: Tensor, noise, prm: GRGPa
     dn_c = csig / (m0 * clam[:, 1]).clamp_min(1e-18).sqrt()
     # predicted normal errors scaled like the seed test's (the frame's normal-noise calibration:
     # 1 where the independent-noise model holds, > 1 for spatially correlated sensor errors)
-    nu_n = float(getattr(noise, "normal_scale", 1.0))
+    nu_n = float(getattr(noise, "normal_scale", 1.0))  # a plain callable noise: the uncalibrated 1
     th = 3.0 * nu_n * (dn_s ** 2 + dn_c ** 2).sqrt() + math.radians(2.0)
     ok &= (cn * rn).sum(-1).abs() < torch.cos(th)
     if not bool(ok.any()):
