@@ -624,21 +624,3 @@ def test_reclaim_crease_band_follows_the_side_of_the_crease():
     assert back_side > back_plain, (back_plain, back_side)
     assert float((side[(truth == 0) & V] == 0).double().mean()) > 0.99  # face 0 keeps its own pixels
 
-
-def test_segment_restores_the_garbage_collector_state():
-    import gc
-
-    z, K, _, _ = box_scene(H=32, W=40, f=40.0)
-    fr = _frames(z, K)
-    assert gc.isenabled()
-    segment(fr)
-    assert gc.isenabled()
-    with pytest.raises(ValueError):
-        segment(fr, alpha_th=-1.0)
-    assert gc.isenabled()
-    gc.disable()
-    try:
-        segment(fr)
-        assert not gc.isenabled()
-    finally:
-        gc.enable()

@@ -9,7 +9,6 @@ Entry point: :func:`segment` (``env3d_torch.segment``). Stages: :mod:`.cells` (b
 from __future__ import annotations
 
 import dataclasses
-import gc
 import math
 import time
 from typing import Any
@@ -162,15 +161,6 @@ def segment(frames, **overrides) -> list[SegmentationResult]:
     from .._malloc import tune_malloc
 
     tune_malloc()  # image-sized buffers reused from the heap, not re-mapped (env3d_torch/_malloc.py)
-    # the stages create thousands of short-lived tensors and no reference cycles: the cyclic
-    # collector is paused during the call (its full passes over all live objects added 5-25 ms
-    # spikes to single frames), and runs again afterwards
-    gc_on = gc.isenabled()
-    gc.disable()
-    try:
-        with _threads(o["num_threads"]):  # the unprojection too (a full-image op: 6x slower on 2 threads)
-            points = unproject(frames) * frames.valid
-            return grg_segment(points, frames.valid, frames.K, frames.color, **overrides)
-    finally:
-        if gc_on:
-            gc.enable()
+    with _threads(o["num_threads"]):  # the unprojection too (a full-image op: 6x slower on 2 threads)
+        points = unproject(frames) * frames.valid
+        return grg_segment(points, frames.valid, frames.K, frames.color, **overrides)
