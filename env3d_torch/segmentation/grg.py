@@ -649,15 +649,13 @@ def _moved_share(log, cnt: Tensor, take: Tensor) -> float:
     if not log:
         return 0.0
     R0 = int(cnt.numel())
-    mv = torch.zeros(R0 + 1, dtype=torch.float64)
-    for _, old, new in log:
-        for lab in (old, new):
-            lab = torch.where((lab >= 0) & (lab < R0), lab, torch.full_like(lab, R0))
-            mv += torch.bincount(lab, minlength=R0 + 1).to(torch.float64)
-    tk0 = take[:R0]
+    lab = torch.cat([x for _, old, new in log for x in (old, new)]).cpu().numpy()
+    lab = np.where((lab >= 0) & (lab < R0), lab, R0)
+    mv = torch.from_numpy(np.bincount(lab, minlength=R0 + 1).astype(np.float64))
+    tk0 = take[:R0].cpu()
     if not bool(tk0.any()):
         return 0.0
-    return float((mv[:R0][tk0] / cnt[tk0].to(torch.float64).clamp_min(1.0)).max())
+    return float((mv[:R0][tk0] / cnt.cpu()[tk0].to(torch.float64).clamp_min(1.0)).max())
 
 
 def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump: Tensor, prm: GRGParams,
