@@ -9,7 +9,7 @@
 
 Prints tables and writes benchmarks/results/eval_segmentation.json.
 
-    .venv/bin/python scripts/eval_segmentation.py [--no-synthetic] [--no-abw] [--H 240 --W 320]
+    .venv/bin/python scripts/eval_segmentation.py [--no-synthetic] [--no-abw] [--H 240 --W 320] [--set KEY=VALUE]
 """
 from __future__ import annotations
 
@@ -21,6 +21,9 @@ import time
 
 import numpy as np
 import torch
+
+#: keyword overrides of every segment() call (``--set key=value``)
+OVERRIDES: dict = {}
 
 PUBLISHED_ABW_T08 = {"UE": 0.881, "UFPR": 0.855, "UB": 0.842, "PEAC": 0.842, "USF": 0.835, "Holz&Behnke 2012": 0.801,
                      "Oehler 2011": 0.730, "WSU": 0.638}
@@ -81,10 +84,10 @@ def synthetic(H, W, seeds=(0,)):
                 depth = structured_light_noise(r.depth, torch.Generator().manual_seed(seed), normals=r.normals, points=r.points)
                 fr = r.frames(depth=depth)
                 t0 = time.perf_counter()
-                res = env3d_torch.segment(fr)[0]
+                res = env3d_torch.segment(fr, **OVERRIDES)[0]
                 t_grg = time.perf_counter() - t0
                 t0 = time.perf_counter()
-                env3d_torch.segment(fr, mode="planes")
+                env3d_torch.segment(fr, **{**OVERRIDES, "mode": "planes"})
                 t_pl = time.perf_counter() - t0
                 inst = r.instance[0].numpy()
                 L = res.labels.numpy()
@@ -204,7 +207,7 @@ def abw(root):
         K = np.array([[F, 0, 255], [0, C * F, 255], [0, 0, 1]], np.float32)
         fr = env3d_torch.Frames.from_depth(z[None], K[None])
         t0 = time.perf_counter()
-        L = env3d_torch.segment(fr)[0].labels.numpy()
+        L = env3d_torch.segment(fr, **OVERRIDES)[0].labels.numpy()
         times.append(time.perf_counter() - t0)
         for T in Ts:
             c = hoover_compare(G, L, T=T)
@@ -232,7 +235,7 @@ def overlays(out_dir: pathlib.Path) -> list:
     written = []
     rng = np.random.default_rng(0)
     for name, fr in jobs:
-        res = env3d_torch.segment(fr)[0]
+        res = env3d_torch.segment(fr, **OVERRIDES)[0]
         L = res.labels.numpy()
         d = fr.depth[0, 0].numpy()
         g = np.clip(d / max(float(d.max()), 1e-6) * 255, 0, 255).astype(np.uint8)
@@ -268,7 +271,7 @@ def cylinder_robustness(seeds=range(10), noise=1.5):
         rng = np.random.default_rng(seed)
         cyl = (rng.uniform(-0.4, 0.4), rng.uniform(1.2, 1.8), rng.uniform(0.03, 0.08), 0.45)
         z, K, lab, _ = cylinder_scene(rng, cyls=[cyl], box=False, noise=noise)
-        res = env3d_torch.segment(env3d_torch.Frames.from_depth(torch.as_tensor(z)[None], torch.as_tensor(K)[None]))[0]
+        res = env3d_torch.segment(env3d_torch.Frames.from_depth(torch.as_tensor(z)[None], torch.as_tensor(K)[None]), **OVERRIDES)[0]
         L = res.labels.numpy()
         gt = lab == 2
         ids, cnt = np.unique(L[gt & (L >= 0)], return_counts=True)
@@ -305,7 +308,14 @@ def main():
     ap.add_argument("--no-cylinders", action="store_true")
     ap.add_argument("--no-overlays", action="store_true")
     ap.add_argument("--out", default=str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "eval_segmentation.json"))
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a segment() keyword, e.g. --set reclaim_refits=0 (repeatable)")
     A = ap.parse_args()
+    import yaml
+
+    for kv in A.set:
+        k, v = kv.split("=", 1)
+        OVERRIDES[k] = yaml.safe_load(v)
     import env3d_torch
 
     out = {}

@@ -1,0 +1,78 @@
+"""Save the label images of ``segment()`` on a fixed set of frames, or compare them with a saved
+set: the check that a change is label-identical (ABW 0-14, the segmentation_scene check frame, TUM
+fr1_rpy 0/100/200, synthetic kitchen/cupboard near/far; ``compile=False``).
+
+Run it in two checkouts (the first one imports ``env3d_torch`` from the current directory):
+
+    .venv/bin/python scripts/compare_segment_labels.py --save /tmp/before.npz     # old checkout
+    .venv/bin/python scripts/compare_segment_labels.py --against /tmp/before.npz  # new checkout
+"""
+from __future__ import annotations
+
+import argparse
+import pathlib
+import sys
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(pathlib.Path.cwd()))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+
+
+def frames():
+    import env3d_torch
+    from env3d_torch import Frames
+    from env3d_torch.data.synthetic import make_preset, render, structured_light_noise
+    from PIL import Image
+
+    root = env3d_torch.data_root()
+    out = {}
+    if (root / "abw" / "abw.test.0.range").exists():
+        from diag_segmentation_abw import abw_frame
+
+        for i in range(15):
+            out[f"abw{i}"] = abw_frame(root / "abw", i)[0]
+    checks = pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "checks"
+    if (checks / "common.py").exists():
+        sys.path.insert(0, str(checks))
+        from common import cylinder_scene
+
+        z, K, _, _ = cylinder_scene(np.random.default_rng(1), cyls=[(-0.25, 1.3, 0.05, 0.5), (0.35, 1.7, 0.035, 0.5)])
+        out["scene_check"] = Frames.from_depth(z[None], K[None])
+    deps = sorted((root / "tum_fr1_rpy" / "depth").glob("*.png"))
+    Kt = np.array([[517.3, 0, 318.6], [0, 516.5, 255.3], [0, 0, 1]], np.float32)
+    for i in (0, 100, 200):
+        if i < len(deps):
+            out[f"tum{i}"] = Frames.from_depth((np.array(Image.open(deps[i])).astype(np.float32) / 5000)[None], Kt[None])
+    for name in ("kitchen", "cupboard"):
+        for view in ("near", "far"):
+            r = render(make_preset(name, view, seed=0), H=480, W=640)
+            d = structured_light_noise(r.depth, torch.Generator().manual_seed(0), normals=r.normals, points=r.points)
+            out[f"{name}_{view}"] = r.frames(depth=d)
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    g = ap.add_mutually_exclusive_group(required=True)
+    g.add_argument("--save")
+    g.add_argument("--against")
+    A = ap.parse_args()
+    from env3d_torch import segment
+    from env3d_torch.segmentation import DEFAULTS
+
+    kw = {"compile": False} if "compile" in DEFAULTS else {}  # older checkouts have no compile option
+    labels = {k: segment(f, **kw)[0].labels.numpy() for k, f in frames().items()}
+    if A.save:
+        np.savez_compressed(A.save, **labels)
+        print(f"saved {len(labels)} label images to {A.save}")
+        return
+    ref = np.load(A.against)
+    diff = {k: int((ref[k] != v).sum()) for k, v in labels.items() if k in ref}
+    bad = {k: n for k, n in diff.items() if n}
+    print(f"{len(diff)} frames compared; pixels differing: {bad or 'none'}")
+
+
+if __name__ == "__main__":
+    main()
