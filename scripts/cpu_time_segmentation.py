@@ -6,7 +6,7 @@ Run it in two checkouts (e.g. a ``git worktree`` of an older commit) alternately
 changes on the shared machine; writes ``benchmarks/results/cpu_time_segmentation.json`` when
 ``--out`` is given.
 
-    .venv/bin/python scripts/cpu_time_segmentation.py [--reps 7] [--out PATH]
+    .venv/bin/python scripts/cpu_time_segmentation.py [--reps 7] [--stages] [--out PATH]
 """
 from __future__ import annotations
 
@@ -55,22 +55,29 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--reps", type=int, default=7)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--stages", action="store_true", help="also the median wall ms of every GRG stage (meta['times_ms'])")
     A = ap.parse_args()
     from env3d_torch import segment
 
-    res = {}
+    res, stages = {}, {}
     for name, fr in frames().items():
         for _ in range(2):
             segment(fr)
-        ts = []
+        ts, st = [], {}
         for _ in range(A.reps):
             t0 = time.process_time()
-            segment(fr)
+            o = segment(fr)[0]
             ts.append(time.process_time() - t0)
+            for k, v in o.meta.get("times_ms", {}).items():
+                st.setdefault(k, []).append(v)
         res[name] = statistics.median(ts) * 1e3
+        stages[name] = {k: statistics.median(v) for k, v in st.items()}
     print(" | ".join(f"{k} {v:.0f} ms" for k, v in res.items()))
+    if A.stages:
+        for name, st in stages.items():
+            print(f"  {name}: " + ", ".join(f"{k} {v:.1f}" for k, v in st.items()))
     if A.out:
-        pathlib.Path(A.out).write_text(json.dumps({"cpu_ms_median": res, "reps": A.reps}, indent=1))
+        pathlib.Path(A.out).write_text(json.dumps({"cpu_ms_median": res, "stage_wall_ms_median": stages, "reps": A.reps}, indent=1))
 
 
 if __name__ == "__main__":
