@@ -772,21 +772,38 @@ def _carve(L: Tensor, P: Tensor, models: _Models, sig: Tensor, noise, prm: GRGPa
     Lf = Ls.reshape(-1)
     Pf = P[:, ::sub, ::sub].reshape(3, -1) if Psub is None else Psub  # ``Psub``: that subsample, precomputed
     dt = P.dtype
-    sel = flat_nonzero((Lf >= 0) & take[Lf.clamp_min(0)])
-    if sel.numel() == 0:
-        return None
-    lab = Lf[sel]
-    p = Pf[:, sel].T
-    dot = (models.n.to(dt)[lab] * p).sum(1)
-    r = dot + models.d.to(dt)[lab]
-    ci = (dot.abs() * (p * p).sum(1).clamp_min(1e-24).rsqrt()).clamp_min(0.2)
-    out = r.abs() > prm.k_rms * sig[::sub, ::sub].reshape(-1)[sel] * ci
-    if not bool(out.any()):
-        return None
+    sg = sig[::sub, ::sub].reshape(-1)
+    if dev.type == "cpu":  # NumPy: gathers from the small model table by label, no (N,3) copies
+        Ln = Lf.numpy()
+        seln = np.flatnonzero((Ln >= 0) & take.numpy()[np.maximum(Ln, 0)])
+        if seln.size == 0:
+            return None
+        lab_n = Ln[seln]
+        px, py, pz = (Pf[i].numpy()[seln] for i in range(3))
+        nt = models.n.to(dt).numpy()
+        dot = nt[lab_n, 0] * px + nt[lab_n, 1] * py + nt[lab_n, 2] * pz
+        r_n = dot + models.d.to(dt).numpy()[lab_n]
+        ci = np.maximum(np.abs(dot) / np.sqrt(np.maximum(px * px + py * py + pz * pz, 1e-24)), 0.2)
+        out_n = np.abs(r_n) > prm.k_rms * sg.numpy()[seln] * ci
+        if not out_n.any():
+            return None
+        sides = [seln[out_n & (r_n > 0)], seln[out_n & (r_n < 0)]]
+    else:
+        sel = flat_nonzero((Lf >= 0) & take[Lf.clamp_min(0)])
+        if sel.numel() == 0:
+            return None
+        lab = Lf[sel]
+        p = Pf[:, sel].T
+        dot = (models.n.to(dt)[lab] * p).sum(1)
+        r = dot + models.d.to(dt)[lab]
+        ci = (dot.abs() * (p * p).sum(1).clamp_min(1e-24).rsqrt()).clamp_min(0.2)
+        out = r.abs() > prm.k_rms * sg[sel] * ci
+        if not bool(out.any()):
+            return None
+        sides = [sel[out & (r > 0)].cpu().numpy(), sel[out & (r < 0)].cpu().numpy()]
     cid_n = np.full(Hs * Ws, -1, np.int64)  # components by OpenCV (host), written at the set pixels only
     off = 0
-    for side in (r > 0, r < 0):
-        pos = sel[out & side].cpu().numpy()
+    for pos in sides:
         mk = np.zeros(Hs * Ws, np.uint8)
         mk[pos] = 1
         nc, cc = cv2.connectedComponents(mk.reshape(Hs, Ws), connectivity=4)
