@@ -183,6 +183,27 @@ def test_planes_mode_has_no_cylinders():
     z, K, lab = can_scene()
     res = segment(_frames(z, K), mode="planes")[0]
     assert all(s.cls != SurfaceClass.CYLINDER for s in res.segments)
+    # the can is no plane: it stays unlabelled (planes only), not an "other" segment
+    assert all(s.cls == SurfaceClass.PLANE for s in res.segments)
+    assert (res.labels[torch.from_numpy(lab == 1)] < 0).float().mean() > 0.9
+
+
+def test_planes_mode_finds_the_box_faces_and_only_planes():
+    z, K, lab, truth = box_scene()
+    full = segment(_frames(z, K))[0]
+    res = segment(_frames(z, K), mode="planes")[0]
+    assert all(s.cls == SurfaceClass.PLANE for s in res.segments)
+    ids = {s.id for s in res.segments}
+    assert set(torch.unique(res.labels).tolist()) - {-1} == ids  # every label is a returned plane
+    for fid, (n, d) in truth.items():
+        sid, cover, purity = _best(res.labels, lab == fid)
+        assert cover > 0.85 and purity > 0.95, (fid, cover, purity)
+        sg = res.by_id(sid)
+        assert _angle(sg.params["normal"].numpy(), n) < 1.0 and abs(float(sg.params["d"]) - d) < 3e-3
+        # the same faces as the full mode, to a few pixels
+        fs, fc, _ = _best(full.labels, lab == fid)
+        assert abs(cover - fc) < 0.02
+    assert res.meta["params"]["mode"] == "planes"
 
 
 # ----------------------------------------------------------------------- batch / determinism

@@ -137,7 +137,8 @@ def segment(frames, **overrides) -> list[SegmentationResult]:
             reclamation (0 = off); ``reclaim_refits`` (2) plane refits from the reclaimed pixels,
             each followed by another reclamation; ``sigma_a`` (1/m, 1.425e-3), ``sigma_0`` (m, 2e-4)
             depth-noise model; ``jump_k`` depth-jump threshold in pixel footprints; ``mode``
-            ("full" | "planes"), ``classify``, ``hulls``, ``colors``, ``return_normals``;
+            ("full" | "planes": the planes-only fast path, no curved-surface stage, only plane
+            segments, the rest unlabelled), ``classify``, ``hulls``, ``colors``, ``return_normals``;
             ``compile`` (``None`` = the ``torch.compile`` fast path of the block statistics for
             frames of >= 100k pixels from the 3rd frame of one size in a process, ``True`` = from
             the first frame, ``False`` = never; same results to float rounding; compiling costs

@@ -33,7 +33,7 @@ _FIT_MAX = 2048
 _RANSAC_PLANES = 24
 #: ... and only in what is left of components of at most this many pixels (large complex surfaces stay "other")
 _RANSAC_MAX_PX = 32768
-__all__ = ["normal_scatter", "classify_normals", "leftovers", "fit_cylinder", "quadric_test", "ransac_planes", "merge_cylinder_strips"]
+__all__ = ["normal_scatter", "classify_normals", "leftovers", "leftover_planes", "fit_cylinder", "quadric_test", "ransac_planes", "merge_cylinder_strips"]
 
 
 def normal_scatter(normals: Tensor) -> tuple[Tensor, Tensor]:
@@ -285,17 +285,13 @@ def _cyl_residual(pts: Tensor, a: Tensor, o: Tensor, r: Tensor) -> Tensor:
     return ((w * w) @ torch.ones(3, dtype=w.dtype, device=w.device)).sqrt().sub(r).abs()
 
 
-def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump: Tensor, prm, b: int, depth: int = 0,
-              budget: list | None = None) -> Tensor:
-    """Curved-surface stage on one frame: connected components of unlabelled pixels (cut at depth
-    jumps) become small planes, cylinders or "other" segments (added to ``models``).
-
-    Args:
-        L: ``(H,W)`` labels; P: ``(3,H,W)`` points; V: ``(H,W)`` valid; noise: :class:`.cells.NoiseModel`;
-        sig, jump: ``(H,W)`` noise bound and depth-jump threshold (m). Returns the updated labels.
-    """
+def _free_components(L: Tensor, P: Tensor, V: Tensor, sig: Tensor, jump: Tensor, prm):
+    """Connected components (4-neighbourhood, OpenCV) of the unlabelled valid pixels of ``L (H,W)``,
+    cut at depth jumps. Returns ``None`` when none has ``s_min_plane`` pixels, else ``(free mask,
+    comp (H,W) int32 labels 1.., stats, areas (R,), big (R,), sel (M,) flat pixels of the big
+    components, cid (M,) their component, pts (3,M) float64, sigf (H*W,) float64 noise bound at
+    sel, moments m0, m1, m2)``."""
     import cv2
-    from .grg import PLANE, CYL, OTHER, plane_from_moments
 
     H, W = L.shape
     dev = L.device
@@ -311,27 +307,93 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
     M = free & ~cut
     ncomp, comp, stats, _ = cv2.connectedComponentsWithStats(M.cpu().contiguous().view(torch.uint8).numpy(), connectivity=4)
     if ncomp <= 1:
-        return L
+        return None
     areas_np = stats[1:, cv2.CC_STAT_AREA].astype(np.int64)
     big_np = areas_np >= prm.s_min_plane
     if not big_np.any():
-        return L
-    areas = torch.from_numpy(areas_np).to(dev)
-    big = torch.from_numpy(big_np).to(dev)
-    comp_t = torch.from_numpy(comp).to(dev).view(-1)
-    Lf = L.reshape(-1).clone()
-    R = ncomp - 1
-    # all components at once: moments by bincount, plane fits by batched PCA
+        return None
     compf = comp.reshape(-1)
     sel_np = np.flatnonzero(np.take(np.concatenate([[False], big_np]), compf))
     sel = torch.from_numpy(sel_np).to(dev)
     cid = torch.from_numpy(compf[sel_np].astype(np.int64) - 1).to(dev)
     # only the free pixels go to float64 (moments need it); the full image stays in its dtype
-    Pf = P.reshape(3, -1)
-    pts = Pf[:, sel].to(torch.float64)
+    pts = P.reshape(3, -1)[:, sel].to(torch.float64)
     sigf = torch.zeros(H * W, dtype=torch.float64, device=dev)
     sigf[sel] = sig.reshape(-1)[sel].to(torch.float64)
-    m0, m1, m2 = _bin_moments(cid, pts, R)
+    m0, m1, m2 = _bin_moments(cid, pts, ncomp - 1)
+    return (free, comp, stats, torch.from_numpy(areas_np).to(dev), torch.from_numpy(big_np).to(dev), sel, cid, pts, sigf,
+            m0, m1, m2)
+
+
+def _add_component_planes(Lf: Tensor, models, planar: Tensor, sel: Tensor, cid: Tensor, pts: Tensor, sigf: Tensor,
+                          pn, pd, pmu, rms, m0, m1, m2, prm) -> None:
+    """The ``planar (R,)`` components become plane models (added to ``models``); their pixels within
+    ``k_px`` noise (or the RMS) of the plane take the new labels in ``Lf (H*W,)`` (in place)."""
+    from .grg import PLANE
+
+    dev = Lf.device
+    res = pn[:, 0][cid] * pts[0] + pn[:, 1][cid] * pts[1] + pn[:, 2][cid] * pts[2] + pd[cid]
+    inl = planar[cid] & (res.abs() <= prm.k_px * torch.maximum(sigf[sel], rms[cid]))
+    pidx = torch.nonzero(planar).squeeze(1)
+    if pidx.numel() == 0:
+        return
+    R = planar.numel()
+    base = len(models)
+    newid = torch.full((R,), -1, dtype=torch.long, device=dev)
+    newid[pidx] = torch.arange(base, base + pidx.numel(), device=dev)
+    models.type = torch.cat([models.type, torch.full((pidx.numel(),), PLANE, dtype=torch.long, device=dev)])
+    models.n = torch.cat([models.n, pn[pidx]])
+    models.d = torch.cat([models.d, pd[pidx]])
+    models.o = torch.cat([models.o, pmu[pidx]])
+    models.r = torch.cat([models.r, torch.zeros(pidx.numel(), dtype=torch.float64, device=dev)])
+    models.m0 = torch.cat([models.m0, m0[pidx]])
+    models.m1 = torch.cat([models.m1, m1[pidx]])
+    models.m2 = torch.cat([models.m2, m2[pidx]])
+    models.s = torch.cat([models.s, rms[pidx]])
+    Lf[sel[inl]] = newid[cid[inl]]
+
+
+def leftover_planes(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump: Tensor, prm) -> Tensor:
+    """The planes-only counterpart of :func:`leftovers`: of the connected components of unlabelled
+    pixels (cut at depth jumps), those that are one plane within the noise become plane segments;
+    the rest stays unlabelled. Same arguments; returns the updated labels ``(H,W)``."""
+    from .grg import plane_from_moments
+    from .cells import cos_incidence
+
+    fc = _free_components(L, P, V, sig, jump, prm)
+    if fc is None:
+        return L
+    _, _, _, _, big, sel, cid, pts, sigf, m0, m1, m2 = fc
+    pn, pd, pmu, lam = plane_from_moments(m0, m1, m2)
+    rms = lam[:, 0].sqrt()
+    planar = big & (rms <= prm.k_rms * noise(pmu[:, 2]) * cos_incidence(pn, pmu))
+    Lf = L.reshape(-1).clone()
+    _add_component_planes(Lf, models, planar, sel, cid, pts, sigf, pn, pd, pmu, rms, m0, m1, m2, prm)
+    return Lf.view(L.shape)
+
+
+def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump: Tensor, prm, b: int, depth: int = 0,
+              budget: list | None = None) -> Tensor:
+    """Curved-surface stage on one frame: connected components of unlabelled pixels (cut at depth
+    jumps) become small planes, cylinders or "other" segments (added to ``models``).
+
+    Args:
+        L: ``(H,W)`` labels; P: ``(3,H,W)`` points; V: ``(H,W)`` valid; noise: :class:`.cells.NoiseModel`;
+        sig, jump: ``(H,W)`` noise bound and depth-jump threshold (m). Returns the updated labels.
+    """
+    from .grg import PLANE, CYL, OTHER, plane_from_moments
+
+    H, W = L.shape
+    dev = L.device
+    fc = _free_components(L, P, V, sig, jump, prm)
+    if fc is None:
+        return L
+    # all components at once: moments by bincount, plane fits by batched PCA
+    free, comp, stats, areas, big, sel, cid, pts, sigf, m0, m1, m2 = fc
+    comp_t = torch.from_numpy(comp).to(dev).view(-1)
+    Lf = L.reshape(-1).clone()
+    R = int(areas.numel())
+    Pf = P.reshape(3, -1)
 
     def _pixels_of(k: int) -> Tensor:
         """flat pixel indices (ascending) of component ``k`` (= ``sel[cid == k]``), from its bounding box"""
@@ -370,23 +432,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
                 planar[k] = False
                 cache[k] = (None, (a, o, r), crms)  # explained, with this RMS (not tested again below)
     # planes: accept pixels within k_px sigma of their component plane
-    res = pn[:, 0][cid] * pts[0] + pn[:, 1][cid] * pts[1] + pn[:, 2][cid] * pts[2] + pd[cid]
-    inl = planar[cid] & (res.abs() <= prm.k_px * torch.maximum(sigf[sel], rms[cid]))
-    pidx = torch.nonzero(planar).squeeze(1)
-    base = len(models)
-    if pidx.numel():
-        newid = torch.full((R,), -1, dtype=torch.long, device=dev)
-        newid[pidx] = torch.arange(base, base + pidx.numel(), device=dev)
-        models.type = torch.cat([models.type, torch.full((pidx.numel(),), PLANE, dtype=torch.long, device=dev)])
-        models.n = torch.cat([models.n, pn[pidx]])
-        models.d = torch.cat([models.d, pd[pidx]])
-        models.o = torch.cat([models.o, pmu[pidx]])
-        models.r = torch.cat([models.r, torch.zeros(pidx.numel(), dtype=torch.float64, device=dev)])
-        models.m0 = torch.cat([models.m0, m0[pidx]])
-        models.m1 = torch.cat([models.m1, m1[pidx]])
-        models.m2 = torch.cat([models.m2, m2[pidx]])
-        models.s = torch.cat([models.s, rms[pidx]])
-        Lf[sel[inl]] = newid[cid[inl]]
+    _add_component_planes(Lf, models, planar, sel, cid, pts, sigf, pn, pd, pmu, rms, m0, m1, m2, prm)
     # curved candidates: the few large non-planar components, one by one
     cand = torch.nonzero(big & ~planar & (areas >= prm.s_min)).squeeze(1)
     if cand.numel() == 0:

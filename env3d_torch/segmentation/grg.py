@@ -78,6 +78,10 @@ class GRGParams:
     classify: bool = True
     seed: int = 0
     compile: bool | None = None
+    #: "full" (planes, cylinders, other) or "planes": the planes-only fast path (no curved-surface
+    #: stage: what no plane explains stays unlabelled; no re-split of complex components, no
+    #: RANSAC planes; only plane segments are returned)
+    mode: str = "full"
 
 
 # ------------------------------------------------------------------------------------- normals
@@ -949,7 +953,7 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
     Returns:
         one :class:`FrameSeg` per frame.
     """
-    from .classify import leftovers, merge_cylinder_strips
+    from .classify import leftovers, leftover_planes, merge_cylinder_strips
     from .graph import merge_segments
 
     B, _, H, W = points.shape
@@ -971,7 +975,11 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
         sigp = sig_pad
         jump = prm.jump_k * zpix / float(K[b, 0, 0]) + 6.0 * sigp
         n_cells = len(models)
-        L = leftovers(L, points[b].detach(), valid[b, 0], models, noise, sigp, jump, prm, b)
+        planes_only = prm.mode == "planes"
+        if planes_only:  # what no plane explains: only its planar components become planes
+            L = leftover_planes(L, points[b].detach(), valid[b, 0], models, noise, sigp, jump, prm)
+        else:
+            L = leftovers(L, points[b].detach(), valid[b, 0], models, noise, sigp, jump, prm, b)
         tick("curved")
         L = _fill(L, points[b].detach(), valid[b, 0], models, sigp, jump, prm)
         tick("fill")
@@ -1000,6 +1008,8 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
                 cnt0 = torch.bincount((L + 1).view(-1), minlength=R + 1)[1:]
             cnt = torch.zeros_like(cnt0).index_add_(0, mlut, cnt0)
             keep = (cnt >= prm.s_min) | ((models.type == PLANE) & (cnt >= prm.s_min_plane))
+            if planes_only:
+                keep &= models.type == PLANE
             newid = torch.cumsum(keep.long(), 0) - 1
             newid = torch.where(keep, newid, torch.full_like(newid, -1))
             lut = torch.cat([torch.full((1,), -1, dtype=torch.long, device=dev), newid[mlut]])
