@@ -645,3 +645,50 @@ def test_reclaim_crease_band_follows_the_side_of_the_crease():
     assert back_side > back_plain, (back_plain, back_side)
     assert float((side[(truth == 0) & V] == 0).double().mean()) > 0.99  # face 0 keeps its own pixels
 
+
+
+@pytest.mark.parametrize("probe", [0, 4])
+def test_compiled_rings_and_front_equal_the_numpy_ones(probe):
+    """The numba rings / front of the reclamation (segmentation/rings.py) are the NumPy ones
+    (grg._rings_np / grg._reclaim_front) compiled: the same labels, change log and front, on a
+    crease with a shifted, noisy border, free pixels, a fixed segment and depth jumps."""
+    from env3d_torch.segmentation import rings as rk
+    from env3d_torch.segmentation.grg import _rings_np, _reclaim_front
+
+    if not rk.available():
+        pytest.skip("numba not importable")
+    z, K, lab, pl1, pl2 = _crease(noise=2e-3)
+    fr = _frames(z, K)
+    P = (env3d_torch.unproject(fr) * fr.valid)[0]
+    V = fr.valid[0, 0]
+    H, W = V.shape
+    g = torch.Generator().manual_seed(3)
+    L0 = torch.from_numpy(lab.astype(np.int64))
+    cols = torch.arange(W)
+    L0[(L0 == 1) & (cols[None, :] < 86)] = 0  # a band of face 1 held by face 0
+    L0[torch.rand(H, W, generator=g) < 0.05] = -1  # scattered free pixels
+    L0[:20, :20] = 2  # a fixed (cylinder-like) segment
+    m = _models_of([pl1, pl2, ((0, 0, -1.0), 1.0)])
+    R = len(m)
+    fixed = torch.tensor([False, False, True])
+    take = torch.tensor([True, True, False])
+    tk = torch.cat([take, torch.zeros(1, dtype=torch.bool)])
+    mv = torch.cat([~fixed, torch.ones(1, dtype=torch.bool)])
+    Pf, Vf = P.reshape(3, -1), V.reshape(-1)
+    sig = (torch.full((H * W,), 2e-3) * (1 + torch.rand(H * W, generator=g))).float()
+    jump = torch.full((H * W,), 0.05)
+    jump[torch.rand(H * W, generator=g) < 0.02] = 1e-6  # some depth jumps
+    mn, md = m.n.float(), m.d.float()
+    ms = (3.0 * m.s).float()
+    fa = _reclaim_front(L0.reshape(-1).clone(), H, W, tk, mv, R, Vf)
+    fb = rk.front_numba(L0.reshape(-1).clone(), H, W, tk, mv, R, Vf)
+    assert fa.numel() > 100 and torch.equal(fa, fb)
+    La, Lb = L0.reshape(-1).clone(), L0.reshape(-1).clone()
+    loga, logb = [], []
+    na = _rings_np(La, fa, Pf, Vf, sig, jump, fixed, tk, mn, md, ms, 3.0, 8, H, W, R, loga, probe)
+    nb = rk.rings_numba(Lb, fb, Pf, Vf, sig, jump, fixed, tk, mn, md, ms, 3.0, 8, H, W, R, logb, probe)
+    assert na == nb and na > 100
+    assert torch.equal(La, Lb)
+    for xa, xb in zip((torch.cat(x) for x in zip(*loga)), logb[0]):
+        assert torch.equal(xa, xb)
+    assert bool((Lb.view(H, W)[:20, :20] == 2).all())  # the fixed segment keeps its pixels

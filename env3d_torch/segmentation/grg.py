@@ -702,7 +702,11 @@ def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump
     dt = P.dtype
     tk = torch.cat([take, torch.zeros(1, dtype=torch.bool, device=dev)])  # index R = none
     mv = torch.cat([~fixed, torch.ones(1, dtype=torch.bool, device=dev)])  # movable pixels' labels
-    rings = _rings_np if dev.type == "cpu" else _rings_torch
+    rings, front = _rings_torch, _reclaim_front
+    if dev.type == "cpu":
+        from . import rings as _rk
+
+        rings, front = (_rk.rings_numba, _rk.front_numba) if _rk.available() else (_rings_np, _reclaim_front)
     sg, jp = sig.reshape(-1).contiguous(), jump.reshape(-1).to(dt).contiguous()
     mom, log = None, None
     converged = False  # the last rings moved no plane segment by more than _REFIT_TOL of its pixels
@@ -738,7 +742,7 @@ def _reclaim(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump
         # model table in the points' dtype (residuals of sub-mm size at 1 m are fine in float32)
         mn, md = models.n.to(dt), models.d.to(dt)
         ms = (prm.k_px * models.s).to(dt)
-        cand = _reclaim_front(Lf, H, W, tk, mv, R, Vf)
+        cand = front(Lf, H, W, tk, mv, R, Vf)
         if rnd == 0 and refits:
             log = []  # the first round's moves too (for the convergence test; the moments start afresh)
         n_ch = rings(Lf, cand, Pf, Vf, sg, jp, fixed, tk, mn, md, ms, prm.k_px, iters, H, W, R, log, probe)

@@ -1,0 +1,276 @@
+"""Compiled rings of the boundary reclamation (:func:`.grg._reclaim`), CPU.
+
+The reclamation is label propagation in rings: every front pixel scores its own plane and the planes
+of its depth-continuous 4-neighbours, all pixels of a ring decide on the labels the ring started with
+(a Jacobi step), then the next front is the changed pixels' neighbours. :func:`.grg._rings_np` does
+each ring with NumPy array operations; on Kinect frames the fronts hold 1-25 thousand pixels for all
+8 rings of the 3 rounds, and its ~60 array passes per ring (gathers from the image-sized arrays among
+them) cost 30-100 ms per frame. :func:`rings_numba` is the same computation as one compiled loop
+(numba, ``nopython``): the same operations in the same order and dtype, so the same labels (tested
+against :func:`.grg._rings_np`). It is used when numba imports; otherwise the NumPy rings run.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+try:  # numba is a dependency; without it (a broken install) the NumPy rings are used
+    import numba
+
+    _njit = numba.njit(cache=True, nogil=True)
+except Exception:  # pragma: no cover - only without a working numba
+    numba = None
+    _njit = None
+
+__all__ = ["rings_numba", "front_numba", "available"]
+
+
+def available() -> bool:
+    """Whether the compiled rings can run (numba imported)."""
+    return _njit is not None
+
+
+def _score(mn, md, ms, lab, px, py, pz, s0k, inv_rk, c02):
+    """``|n.p + d| / max(s0 max(|n.p| / |p|, 0.2), ms)`` of point ``p`` to plane ``lab`` (the
+    dtype of the inputs throughout)."""
+    dot = mn[lab, 0] * px + mn[lab, 1] * py + mn[lab, 2] * pz
+    r = abs(dot + md[lab])
+    ci = abs(dot) * inv_rk
+    if ci < c02:
+        ci = c02
+    den = s0k * ci
+    if den < ms[lab]:
+        den = ms[lab]
+    return r / den
+
+
+def _rings_kernel(L, cand, P, V, sg, jp, fixed, tk, mn, md, ms, consts, iters, H, W, R, probe):
+    """One call of the rings; ``L (N,)`` int64 is updated in place. ``consts`` = ``[k_px, 0.2,
+    1e-24, 1.0, 1e-12]`` in the points' dtype. Returns ``(n_changed, pixels, old, new)`` of all rings
+    (the rings' changes in order)."""
+    N = H * W
+    kp, c02, c24, one, c12 = consts[0], consts[1], consts[2], consts[3], consts[4]
+    inf = np.inf
+    dr4 = np.array([0, 0, 1, -1])
+    dc4 = np.array([1, -1, 0, 0])
+    log_px = np.empty(0, np.int64)
+    log_old = np.empty(0, np.int64)
+    log_new = np.empty(0, np.int64)
+    n_ch = 0
+    for _ in range(iters):
+        K = cand.size
+        keep = np.empty(K, np.int64)
+        nk = 0
+        for i in range(K):
+            o = L[cand[i]]
+            if o < 0 or not fixed[o]:
+                keep[nk] = cand[i]
+                nk += 1
+        if nk == 0:
+            break
+        cand = keep[:nk]
+        K = nk
+        newl = np.empty(K, np.int64)
+        own_a = np.empty(K, np.int64)
+        for i in range(K):
+            c = cand[i]
+            own = L[c]
+            own_a[i] = own
+            px, py, pz = P[0, c], P[1, c], P[2, c]
+            rsq = px * px + py * py + pz * pz
+            if rsq < c24:
+                rsq = c24
+            inv_r = one / np.sqrt(rsq)
+            s0 = kp * sg[c]
+            j0 = jp[c]
+            best = inf
+            if own >= 0 and tk[own]:
+                best = _score(mn, md, ms, own, px, py, pz, s0, inv_r, c02)
+            rr = c // W
+            cc = c - rr * W
+            bs = inf
+            bj = 0
+            bl = -1
+            for k in range(4):
+                if k == 0:
+                    inb = cc < W - 1
+                    nb = c + 1
+                elif k == 1:
+                    inb = cc > 0
+                    nb = c - 1
+                elif k == 2:
+                    inb = rr < H - 1
+                    nb = c + W
+                else:
+                    inb = rr > 0
+                    nb = c - W
+                if nb < 0:
+                    nb = 0
+                elif nb > N - 1:
+                    nb = N - 1
+                ln = L[nb]
+                if not inb or ln == own or ln < 0:
+                    continue
+                if not (abs(P[2, nb] - pz) <= j0) or not tk[ln]:
+                    continue
+                s = _score(mn, md, ms, ln, px, py, pz, s0, inv_r, c02)
+                if s < bs:  # the first of equal minima (argmin)
+                    bs = s
+                    bj = k
+                    bl = ln
+            better = (bs <= 1.0) and (bs < best)
+            if probe > 0 and bs <= 1.0 and best <= 1.0:
+                # both planes fit: the side of the crease decides (grg._crease_side)
+                a_ = own
+                b_ = bl
+                dr, dc = dr4[bj], dc4[bj]
+                ra, ca = rr - probe * dr, cc - probe * dc
+                rb, cb = rr + (probe + 1) * dr, cc + (probe + 1) * dc
+                ia = ra * W + ca
+                ib = rb * W + cb
+                if ia < 0:
+                    ia = 0
+                elif ia > N - 1:
+                    ia = N - 1
+                if ib < 0:
+                    ib = 0
+                elif ib > N - 1:
+                    ib = N - 1
+                inside = (ra >= 0) and (ra < H) and (ca >= 0) and (ca < W) and (rb >= 0) and (rb < H) and (cb >= 0) and (cb < W)
+                inside = inside and (L[ia] == a_) and (L[ib] == b_)
+                na0, na1, na2 = mn[a_, 0], mn[a_, 1], mn[a_, 2]
+                nb0, nb1, nb2 = mn[b_, 0], mn[b_, 1], mn[b_, 2]
+                u0 = na1 * nb2 - na2 * nb1
+                u1 = na2 * nb0 - na0 * nb2
+                u2 = na0 * nb1 - na1 * nb0
+                cs = na0 * nb0 + na1 * nb1 + na2 * nb2
+                det = one - cs * cs
+                ok = det > c12
+                if not ok:
+                    det = one
+                ha, hb = -md[a_], -md[b_]
+                fa = (ha - hb * cs) / det
+                fb = (hb - ha * cs) / det
+                x0 = fa * na0 + fb * nb0
+                x1 = fa * na1 + fb * nb1
+                x2 = fa * na2 + fb * nb2
+                m0 = x1 * u2 - x2 * u1
+                m1 = x2 * u0 - x0 * u2
+                m2 = x0 * u1 - x1 * u0
+                sp = m0 * px + m1 * py + m2 * pz
+                sa = m0 * P[0, ia] + m1 * P[1, ia] + m2 * P[2, ia]
+                sb = m0 * P[0, ib] + m1 * P[1, ib] + m2 * P[2, ib]
+                if ok and (sa * sb < 0) and inside:
+                    better = sp * sb > 0
+            newl[i] = bl if better else own
+        # apply (all decisions were taken on the ring's starting labels)
+        nc = 0
+        for i in range(K):
+            if newl[i] != own_a[i]:
+                nc += 1
+        if nc == 0:
+            break
+        chp = np.empty(nc, np.int64)
+        cho = np.empty(nc, np.int64)
+        chn = np.empty(nc, np.int64)
+        j = 0
+        for i in range(K):
+            if newl[i] != own_a[i]:
+                chp[j] = cand[i]
+                cho[j] = own_a[i]
+                chn[j] = newl[i]
+                j += 1
+        for j in range(nc):
+            L[chp[j]] = chn[j]
+        log_px = np.concatenate((log_px, chp))
+        log_old = np.concatenate((log_old, cho))
+        log_new = np.concatenate((log_new, chn))
+        n_ch += nc
+        # next front: the changed pixels' 4-neighbours (clipped) of another label, valid
+        nxt = np.empty(4 * nc, np.int64)
+        m = 0
+        for k in range(4):
+            off = 1 if k == 0 else (-1 if k == 1 else (W if k == 2 else -W))
+            for j in range(nc):
+                q = chp[j] + off
+                if q < 0:
+                    q = 0
+                elif q > N - 1:
+                    q = N - 1
+                if L[q] != chn[j] and V[q]:
+                    nxt[m] = q
+                    m += 1
+        cand = np.unique(nxt[:m])
+    return n_ch, log_px, log_old, log_new
+
+
+def _front_kernel(L, H, W, tk, mv, R, V):
+    """Pixels (ascending) of every 4-neighbour pair with different labels whose own label is
+    movable (``mv``) and whose neighbour's label takes (``tk``); label ``-1`` reads as ``R``."""
+    N = H * W
+    out = np.empty(N, np.int64)
+    m = 0
+    for p in range(N):
+        if not V[p]:
+            continue
+        lp = L[p]
+        ip = lp if lp >= 0 else R
+        if not mv[ip]:
+            continue
+        r = p // W
+        c = p - r * W
+        hit = False
+        for k in range(4):
+            if k == 0:
+                if c == W - 1:
+                    continue
+                q = p + 1
+            elif k == 1:
+                if c == 0:
+                    continue
+                q = p - 1
+            elif k == 2:
+                if r == H - 1:
+                    continue
+                q = p + W
+            else:
+                if r == 0:
+                    continue
+                q = p - W
+            lq = L[q]
+            if lq != lp and tk[lq if lq >= 0 else R]:
+                hit = True
+                break
+        if hit:
+            out[m] = p
+            m += 1
+    return out[:m]
+
+
+if _njit is not None:
+    _score = _njit(_score)
+    _rings_kernel = _njit(_rings_kernel)
+    _front_kernel = _njit(_front_kernel)
+
+
+def front_numba(Lf, H: int, W: int, tk, mv, R: int, Vf):
+    """:func:`.grg._reclaim_front` compiled (CPU tensors): one pass over the image."""
+    import torch
+
+    return torch.from_numpy(_front_kernel(Lf.numpy(), int(H), int(W), tk.numpy(), mv.numpy(), int(R), Vf.numpy()))
+
+
+def rings_numba(Lf, cand, Pf, Vf, sig, jump, fixed, tk, mn, md, ms, kp, iters, H, W, R, log, probe=0):
+    """:func:`.grg._rings_np` compiled (same arguments, CPU tensors; ``Lf`` updated in place)."""
+    import torch
+
+    L_ = Lf.numpy()
+    P_ = Pf.numpy()
+    dt = P_.dtype
+    consts = np.array([kp, 0.2, 1e-24, 1.0, 1e-12], dtype=dt)
+    n_ch, px, old, new = _rings_kernel(L_, cand.numpy().astype(np.int64), P_, Vf.numpy(), sig.numpy().astype(dt, copy=False),
+                                       jump.numpy().astype(dt, copy=False), fixed.numpy(), tk.numpy(),
+                                       mn.numpy().astype(dt, copy=False), md.numpy().astype(dt, copy=False),
+                                       ms.numpy().astype(dt, copy=False), consts, int(iters), int(H), int(W), int(R), int(probe))
+    if log is not None and px.size:
+        log.append((torch.from_numpy(px), torch.from_numpy(old), torch.from_numpy(new)))
+    return int(n_ch)
