@@ -692,3 +692,37 @@ def test_compiled_rings_and_front_equal_the_numpy_ones(probe):
     for xa, xb in zip((torch.cat(x) for x in zip(*loga)), logb[0]):
         assert torch.equal(xa, xb)
     assert bool((Lb.view(H, W)[:20, :20] == 2).all())  # the fixed segment keeps its pixels
+
+
+def test_compiled_fill_equals_the_torch_fill():
+    """segmentation/rings.fill_numba is grg._fill compiled: the same labels on a crease with free
+    bands, a cylinder model, an "other" model and depth jumps."""
+    from env3d_torch.segmentation import rings as rk
+    from env3d_torch.segmentation.grg import _fill, GRGParams, CYL, OTHER
+
+    if not rk.available():
+        pytest.skip("numba not importable")
+    z, K, lab, pl1, pl2 = _crease(noise=2e-3)
+    fr = _frames(z, K)
+    P = (env3d_torch.unproject(fr) * fr.valid)[0]
+    V = fr.valid[0, 0]
+    H, W = V.shape
+    g = torch.Generator().manual_seed(5)
+    L = torch.from_numpy(lab.astype(np.int64))
+    cols = torch.arange(W)
+    L[((cols[None, :] > 70) & (cols[None, :] < 90)).expand(H, W)] = -1  # a free band across the crease
+    L[torch.rand(H, W, generator=g) < 0.1] = -1
+    L[:15, :15] = 2
+    L[-15:, -15:] = 3
+    m = _models_of([pl1, pl2, ((0, 0, -1.0), 1.0), ((0, 0, -1.0), 1.0)])
+    f64 = lambda v: torch.as_tensor(v, dtype=torch.float64)  # noqa: E731
+    m.type[2], m.type[3] = CYL, OTHER
+    m.n[2], m.o[2], m.r[2] = f64([0, 1.0, 0]), f64([-0.3, 0, 1.6]), f64(0.2)
+    sig = (torch.full((H, W), 2e-3) * (1 + torch.rand(H, W, generator=g))).float()
+    jump = torch.full((H, W), 0.05)
+    jump[torch.rand(H, W, generator=g) < 0.02] = 1e-6
+    prm = GRGParams()
+    a = _fill(L, P, V, m, sig, jump, prm, compiled_off=True)
+    b = rk.fill_numba(L, P, V, m, sig, jump, prm)
+    assert int((a != L).sum()) > 500
+    assert torch.equal(a, b)

@@ -357,11 +357,18 @@ def _model_residual(models: _Models, lab: Tensor, p: Tensor) -> Tensor:
     return torch.where(t == OTHER, torch.full_like(out, float("inf")), out)
 
 
-def _fill(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump: Tensor, prm: GRGParams) -> Tensor:
+def _fill(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump: Tensor, prm: GRGParams,
+          compiled_off: bool = False) -> Tensor:
     """Final border fill: free valid pixels join a depth-continuous 4-neighbour segment whose model
-    they fit within ``k_fill * k_px`` noise units (smallest residual wins), ``fill_iters`` rings."""
+    they fit within ``k_fill * k_px`` noise units (smallest residual wins), ``fill_iters`` rings.
+    On the CPU the same rings run compiled (:func:`.rings.fill_numba`) unless ``compiled_off``."""
     if len(models) == 0 or prm.fill_iters <= 0:
         return L
+    if L.device.type == "cpu" and not compiled_off:
+        from . import rings as _rk
+
+        if _rk.available():  # the same rings, compiled (segmentation/rings.py)
+            return _rk.fill_numba(L, P, V, models, sig, jump, prm)
     H, W = L.shape
     Lf = L.reshape(-1).clone()
     Pf = P.reshape(3, -1)

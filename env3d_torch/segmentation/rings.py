@@ -21,7 +21,7 @@ except Exception:  # pragma: no cover - only without a working numba
     numba = None
     _njit = None
 
-__all__ = ["rings_numba", "front_numba", "available"]
+__all__ = ["rings_numba", "front_numba", "fill_numba", "available"]
 
 
 def available() -> bool:
@@ -246,7 +246,101 @@ def _front_kernel(L, H, W, tk, mv, R, V):
     return out[:m]
 
 
+def _fill_kernel(L, P, V, jump, sig, typ, n, d, o, r, s, kk, iters, H, W):
+    """The rings of :func:`.grg._fill` (``L (N,)`` int64 in place): free valid pixels join the
+    depth-continuous 4-neighbour model they fit within ``kk = k_fill k_px`` noise units (smallest
+    residual; planes with the incidence cosine); the points in float64 as there."""
+    N = H * W
+    cand = np.flatnonzero(V & (L < 0))
+    for _ in range(iters):
+        K = cand.size
+        if K == 0:
+            break
+        got_p = np.empty(K, np.int64)
+        got_l = np.empty(K, np.int64)
+        ng = 0
+        for i in range(K):
+            c = cand[i]
+            rr = c // W
+            cc = c - rr * W
+            x, y, z = np.float64(P[0, c]), np.float64(P[1, c]), np.float64(P[2, c])
+            pn = np.sqrt(x * x + y * y + z * z)
+            if pn < 1e-12:
+                pn = 1e-12
+            tol0 = np.float64(sig[c])
+            best_r = np.inf
+            best_l = -1
+            for k in range(4):
+                if k == 0:
+                    inb = cc > 0
+                    q = c - 1
+                elif k == 1:
+                    inb = cc < W - 1
+                    q = c + 1
+                elif k == 2:
+                    inb = rr > 0
+                    q = c - W
+                else:
+                    inb = rr < H - 1
+                    q = c + W
+                if q < 0:
+                    q = 0
+                elif q > N - 1:
+                    q = N - 1
+                lq = L[q]
+                if not inb or lq < 0 or not (abs(P[2, q] - P[2, c]) <= jump[c]):
+                    continue
+                nx, ny, nz = n[lq, 0], n[lq, 1], n[lq, 2]
+                t = typ[lq]
+                if t == 5:  # "other": no model
+                    continue
+                dot = nx * x + ny * y + nz * z
+                if t == 1:  # cylinder: distance to the axis minus the radius
+                    qx, qy, qz = x - o[lq, 0], y - o[lq, 1], z - o[lq, 2]
+                    a = nx * qx + ny * qy + nz * qz
+                    wx, wy, wz = qx - a * nx, qy - a * ny, qz - a * nz
+                    res = abs(np.sqrt(wx * wx + wy * wy + wz * wz) - r[lq])
+                    ci = 1.0
+                else:
+                    res = abs(dot + d[lq])
+                    ci = abs(dot) / pn
+                    if ci < 0.2:
+                        ci = 0.2
+                    if t != 0:
+                        ci = 1.0
+                tb = tol0 * ci
+                if tb < s[lq]:
+                    tb = s[lq]
+                if res <= kk * tb and res < best_r:
+                    best_r = res
+                    best_l = lq
+            if best_l >= 0:
+                got_p[ng] = c
+                got_l[ng] = best_l
+                ng += 1
+        if ng == 0:
+            break
+        for j in range(ng):
+            L[got_p[j]] = got_l[j]
+        nxt = np.empty(4 * ng, np.int64)
+        m = 0
+        for k in range(4):
+            off = -1 if k == 0 else (1 if k == 1 else (-W if k == 2 else W))
+            for j in range(ng):
+                q = got_p[j] + off
+                if q < 0:
+                    q = 0
+                elif q > N - 1:
+                    q = N - 1
+                if L[q] < 0 and V[q]:
+                    nxt[m] = q
+                    m += 1
+        cand = np.unique(nxt[:m])
+    return L
+
+
 if _njit is not None:
+    _fill_kernel = _njit(_fill_kernel)
     _score = _njit(_score)
     _rings_kernel = _njit(_rings_kernel)
     _front_kernel = _njit(_front_kernel)
@@ -274,3 +368,17 @@ def rings_numba(Lf, cand, Pf, Vf, sig, jump, fixed, tk, mn, md, ms, kp, iters, H
     if log is not None and px.size:
         log.append((torch.from_numpy(px), torch.from_numpy(old), torch.from_numpy(new)))
     return int(n_ch)
+
+
+def fill_numba(L, P, V, models, sig, jump, prm):
+    """:func:`.grg._fill` compiled (CPU tensors; same arguments and result)."""
+    import torch
+
+    H, W = L.shape
+    f64 = lambda t: t.detach().to(torch.float64).contiguous().numpy()  # noqa: E731
+    Lf = L.reshape(-1).clone()
+    _fill_kernel(Lf.numpy(), P.reshape(3, -1).contiguous().numpy(), V.reshape(-1).contiguous().numpy(),
+                 jump.reshape(-1).to(P.dtype).contiguous().numpy(), sig.reshape(-1).contiguous().numpy(),
+                 models.type.contiguous().numpy(), f64(models.n), f64(models.d), f64(models.o), f64(models.r), f64(models.s),
+                 float(prm.k_fill * prm.k_px), int(prm.fill_iters), int(H), int(W))
+    return Lf.view(H, W)
