@@ -726,3 +726,38 @@ def test_compiled_fill_equals_the_torch_fill():
     b = rk.fill_numba(L, P, V, m, sig, jump, prm)
     assert int((a != L).sum()) > 500
     assert torch.equal(a, b)
+
+
+def test_compiled_circle_and_cylinder_fits_equal_the_torch_ones():
+    """segmentation/fits_jit.py: the RANSAC circle (same draws) and the cylinder Gauss-Newton
+    refit agree with the torch versions (taken with autograd on) to float rounding, and are exact
+    on noise-free data."""
+    from env3d_torch.segmentation import fits_jit
+    from env3d_torch.segmentation.ransac import ransac_circle
+    from env3d_torch.segmentation.classify import refine_cylinder
+
+    if not fits_jit.available():
+        pytest.skip("numba not importable")
+    g = torch.Generator().manual_seed(0)
+    t = torch.rand(600, generator=g, dtype=torch.float64) * 3.0
+    xy = torch.stack([0.3 + 0.05 * torch.cos(t), -0.2 + 0.05 * torch.sin(t)], 1)
+    xy = xy + 5e-4 * torch.randn(xy.shape, generator=g, dtype=torch.float64)
+    xy[:60] += 0.02  # outliers
+    c1, r1, i1 = ransac_circle(xy, 1e-3, generator=torch.Generator().manual_seed(4))
+    c2, r2, i2 = ransac_circle(xy.clone().requires_grad_(True), 1e-3, generator=torch.Generator().manual_seed(4))
+    assert torch.allclose(c1, c2.detach(), atol=1e-12) and abs(float(r1) - float(r2.detach())) < 1e-12 and torch.equal(i1, i2)
+    assert abs(float(r1) - 0.05) < 5e-4 and float((c1 - torch.tensor([0.3, -0.2], dtype=torch.float64)).norm()) < 5e-4
+    # a cylinder: axis y, radius 4 cm, from a slightly wrong start
+    h = torch.rand(2000, generator=g, dtype=torch.float64) - 0.5
+    ang = torch.rand(2000, generator=g, dtype=torch.float64) * 2.0
+    pts = torch.stack([0.1 + 0.04 * torch.cos(ang), h, 1.2 + 0.04 * torch.sin(ang)], 1)
+    pts = pts + 3e-4 * torch.randn(pts.shape, generator=g, dtype=torch.float64)
+    a0 = torch.tensor([0.05, 1.0, 0.03], dtype=torch.float64)
+    a0 = a0 / a0.norm()
+    o0 = torch.tensor([0.105, 0.0, 1.195], dtype=torch.float64)
+    r0 = torch.tensor(0.045, dtype=torch.float64)
+    a1, o1, rr1 = refine_cylinder(pts, a0, o0, r0)
+    a2, o2, rr2 = refine_cylinder(pts.clone().requires_grad_(True), a0, o0, r0)
+    assert torch.allclose(a1, a2.detach(), atol=1e-10) and torch.allclose(o1, o2.detach(), atol=1e-10)
+    assert abs(float(rr1) - float(rr2.detach())) < 1e-10
+    assert abs(float(rr1) - 0.04) < 2e-4 and float(a1[1].abs()) > math.cos(math.radians(0.5))

@@ -70,11 +70,16 @@ def ransac_circle(
     if N < 3:
         raise ValueError("ransac_circle needs at least 3 points")
     idx = torch.randint(0, N, (n_hyp, 3), generator=generator, device="cpu").to(dev)
+    sel = torch.randint(0, N, (384,), generator=generator, device="cpu").to(dev) if N > 384 else None
+    if dev.type == "cpu" and not xy.requires_grad and xy.dtype == torch.float64:
+        from . import fits_jit
+
+        if fits_jit.available():  # the same fit as one compiled loop (fits_jit.py)
+            return fits_jit.ransac_circle_np(xy, idx, sel, tol)
     tri = xy.detach()[idx]  # (n_hyp,3,2)
     c, r = fit_circle_kasa(tri)
     sub = xy.detach()
-    if N > 384:
-        sel = torch.randint(0, N, (384,), generator=generator, device="cpu").to(dev)
+    if sel is not None:
         sub = sub[sel]
     dx = sub[None, :, 0] - c[:, None, 0]
     dy = sub[None, :, 1] - c[:, None, 1]

@@ -1,0 +1,197 @@
+"""Compiled (numba) circle and cylinder fits of the curved-surface stage, CPU, no autograd.
+
+:func:`.ransac.ransac_circle` after its random draws and :func:`.classify.refine_cylinder` are a
+few dozen tiny tensor operations each (3x3 / 5x5 normal equations, a handful of Gauss-Newton steps),
+where the per-operation overhead of torch is most of the time (~2 ms per cylinder). These are the
+same computations as plain loops: the same random draws (taken by the torch generator beforehand),
+the same steps and stopping rules; the values agree to float rounding (tested). The torch versions
+stay for other devices and for autograd.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .rings import _njit, available
+
+__all__ = ["ransac_circle_np", "refine_cylinder_np", "available"]
+
+
+def _kasa(x, y):
+    """Algebraic circle fit of points ``x, y (n,)``: centre ``(cx, cy)``, radius."""
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    for i in range(x.size):
+        xi, yi = x[i], y[i]
+        q = xi * xi + yi * yi
+        A[0, 0] += xi * xi
+        A[0, 1] += xi * yi
+        A[0, 2] += xi
+        A[1, 1] += yi * yi
+        A[1, 2] += yi
+        A[2, 2] += 1.0
+        b[0] += xi * q
+        b[1] += yi * q
+        b[2] += q
+    A[1, 0], A[2, 0], A[2, 1] = A[0, 1], A[0, 2], A[1, 2]
+    for k in range(3):
+        A[k, k] += 1e-12
+    s = np.linalg.solve(A, b)
+    cx, cy = s[0] / 2, s[1] / 2
+    rr = s[2] + cx * cx + cy * cy
+    if rr < 1e-18:
+        rr = 1e-18
+    return cx, cy, np.sqrt(rr)
+
+
+def _refine_circle(x, y, cx, cy, r, iters, step_tol):
+    """Gauss-Newton on ``|xy - c| - r`` (:func:`.ransac.refine_circle`)."""
+    for _ in range(iters):
+        A = np.zeros((3, 3))
+        b = np.zeros(3)
+        for i in range(x.size):
+            dx, dy = x[i] - cx, y[i] - cy
+            rho = np.sqrt(dx * dx + dy * dy)
+            if rho < 1e-12:
+                rho = 1e-12
+            a0, a1 = dx / rho, dy / rho
+            f = rho - r
+            A[0, 0] += a0 * a0
+            A[0, 1] += a0 * a1
+            A[0, 2] += a0
+            A[1, 1] += a1 * a1
+            A[1, 2] += a1
+            A[2, 2] += 1.0
+            b[0] += a0 * f
+            b[1] += a1 * f
+            b[2] += f
+        A[1, 0], A[2, 0], A[2, 1] = A[0, 1], A[0, 2], A[1, 2]
+        for k in range(3):
+            A[k, k] += 1e-12
+        st = np.linalg.solve(A, b)
+        cx += st[0]
+        cy += st[1]
+        r += st[2]
+        if step_tol > 0 and max(abs(st[0]), abs(st[1]), abs(st[2])) < step_tol:
+            break
+    return cx, cy, r
+
+
+def _ransac_circle_kernel(x, y, idx, sel, tol):
+    """:func:`.ransac.ransac_circle` after its draws: ``idx (h,3)`` hypothesis triples, ``sel`` the
+    scoring subsample (empty = all points). Returns ``cx, cy, r, inliers (N,)``."""
+    N = x.size
+    sx, sy = (x, y) if sel.size == 0 else (x[sel], y[sel])
+    best, best_s = 0, -np.inf
+    hc = np.empty((idx.shape[0], 3))
+    for h in range(idx.shape[0]):
+        tx = np.array([x[idx[h, 0]], x[idx[h, 1]], x[idx[h, 2]]])
+        ty = np.array([y[idx[h, 0]], y[idx[h, 1]], y[idx[h, 2]]])
+        cx, cy, r = _kasa(tx, ty)
+        hc[h, 0], hc[h, 1], hc[h, 2] = cx, cy, r
+        cnt = 0
+        for i in range(sx.size):
+            dx, dy = sx[i] - cx, sy[i] - cy
+            if abs(np.sqrt(dx * dx + dy * dy) - r) < tol:
+                cnt += 1
+        s = cnt - 1e-6 * r
+        if not np.isfinite(s):
+            s = -1.0
+        if s > best_s:  # the first maximum
+            best_s = s
+            best = h
+    cx, cy, r = hc[best, 0], hc[best, 1], hc[best, 2]
+    inl = np.empty(N, np.bool_)
+    for i in range(N):
+        dx, dy = x[i] - cx, y[i] - cy
+        inl[i] = abs(np.sqrt(dx * dx + dy * dy) - r) < 2 * tol
+    if inl.sum() < 3:
+        inl[:] = True
+    xi, yi = x[inl], y[inl]
+    cx, cy, r = _kasa(xi, yi)
+    stol = 1e-4 * tol
+    cx, cy, r = _refine_circle(xi, yi, cx, cy, r, 4, stol)
+    for i in range(N):
+        dx, dy = x[i] - cx, y[i] - cy
+        inl[i] = abs(np.sqrt(dx * dx + dy * dy) - r) < 2.5 * tol
+    if inl.sum() >= 3:
+        cx, cy, r = _refine_circle(x[inl], y[inl], cx, cy, r, 2, stol)
+    return cx, cy, r, inl
+
+
+def _refine_cylinder_kernel(pts, a, o, r, iters, step):
+    """:func:`.classify.refine_cylinder` on ``pts (N,3)``: the centroid of all points, the
+    Gauss-Newton steps on every ``step``-th one."""
+    tmp = np.array([1.0, 0.0, 0.0])
+    if abs(a[0]) > 0.9:
+        tmp = np.array([0.0, 1.0, 0.0])
+    c = np.zeros(3)
+    for i in range(pts.shape[0]):
+        c += pts[i]
+    c /= pts.shape[0]
+    a = a.copy()
+    o = o.copy()
+    for _ in range(iters):
+        e1 = np.cross(a, tmp)
+        e1 /= np.sqrt((e1 * e1).sum())
+        e2 = np.cross(a, e1)
+        Hm = np.zeros((5, 5))
+        g = np.zeros(5)
+        J = np.empty(5)
+        for i in range(0, pts.shape[0], step):
+            q = pts[i] - o
+            al = q[0] * a[0] + q[1] * a[1] + q[2] * a[2]
+            w = q - al * a
+            rho = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+            if rho < 1e-12:
+                rho = 1e-12
+            u = w / rho
+            ue1 = u[0] * e1[0] + u[1] * e1[1] + u[2] * e1[2]
+            ue2 = u[0] * e2[0] + u[1] * e2[1] + u[2] * e2[2]
+            J[0], J[1], J[2], J[3], J[4] = -al * ue1, -al * ue2, -ue1, -ue2, -1.0
+            f = rho - r
+            for p in range(5):
+                g[p] += J[p] * f
+                for s in range(5):
+                    Hm[p, s] += J[p] * J[s]
+        for p in range(5):
+            Hm[p, p] += 1e-9
+        st = -np.linalg.solve(Hm, g)
+        a = a + st[0] * e1 + st[1] * e2
+        a /= np.sqrt((a * a).sum())
+        o = o + st[2] * e1 + st[3] * e2
+        r = r + st[4]
+        if np.abs(st).max() < 1e-7:
+            break
+    o = o + ((c - o) * a).sum() * a
+    return a, o, r
+
+
+if _njit is not None:
+    _kasa = _njit(_kasa)
+    _refine_circle = _njit(_refine_circle)
+    _ransac_circle_kernel = _njit(_ransac_circle_kernel)
+    _refine_cylinder_kernel = _njit(_refine_cylinder_kernel)
+
+
+def ransac_circle_np(xy, idx, sel, tol: float):
+    """``xy (N,2)`` float64 CPU tensor, the draws ``idx (h,3)`` / ``sel (m,)`` (or None) as
+    :func:`.ransac.ransac_circle` takes them; returns its ``(centre (2,), radius (), inliers (N,))``."""
+    import torch
+
+    x = xy.detach().to(torch.float64)
+    X = np.ascontiguousarray(x[:, 0].numpy())
+    Y = np.ascontiguousarray(x[:, 1].numpy())
+    s = np.zeros(0, np.int64) if sel is None else sel.numpy().astype(np.int64)
+    cx, cy, r, inl = _ransac_circle_kernel(X, Y, idx.numpy().astype(np.int64), s, float(tol))
+    return (torch.tensor([cx, cy], dtype=xy.dtype), torch.tensor(r, dtype=xy.dtype), torch.from_numpy(inl))
+
+
+def refine_cylinder_np(pts, a, o, r, iters: int, step: int):
+    """:func:`.classify.refine_cylinder` compiled (float64 CPU tensors, no autograd)."""
+    import torch
+
+    a2, o2, r2 = _refine_cylinder_kernel(np.ascontiguousarray(pts.detach().to(torch.float64).numpy()),
+                                         a.detach().to(torch.float64).numpy(), o.detach().to(torch.float64).numpy(),
+                                         float(r), int(iters), int(step))
+    dt = pts.dtype
+    return torch.from_numpy(a2).to(dt), torch.from_numpy(o2).to(dt), torch.tensor(r2, dtype=dt)
