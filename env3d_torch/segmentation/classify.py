@@ -831,7 +831,7 @@ def refine_cylinder(pts: Tensor, a: Tensor, o: Tensor, r: Tensor, iters: int = 4
         a = a / a.norm()
         o = o + step[2] * e1 + step[3] * e2
         r = r + step[4]
-        if float(step.abs().max()) < 1e-7:
+        if float(step.detach().abs().max()) < 1e-7:
             break
     # keep the origin as the foot of the points' centroid on the axis
     o = o + ((c - o) @ a) * a
