@@ -761,3 +761,27 @@ def test_compiled_circle_and_cylinder_fits_equal_the_torch_ones():
     assert torch.allclose(a1, a2.detach(), atol=1e-10) and torch.allclose(o1, o2.detach(), atol=1e-10)
     assert abs(float(rr1) - float(rr2.detach())) < 1e-10
     assert abs(float(rr1) - 0.04) < 2e-4 and float(a1[1].abs()) > math.cos(math.radians(0.5))
+
+
+def test_compiled_free_mask_equals_the_torch_one():
+    from env3d_torch.segmentation import rings as rk
+
+    if not rk.available():
+        pytest.skip("numba not importable")
+    g = torch.Generator().manual_seed(2)
+    H, W = 40, 50
+    z = 1.0 + 0.01 * torch.randn(H, W, generator=g)
+    z[10:20, 10:30] += 0.3  # a step: depth jumps along its border
+    jump = torch.full((H, W), 0.05)
+    L = torch.where(torch.rand(H, W, generator=g) < 0.3, torch.zeros(H, W, dtype=torch.long), torch.full((H, W), -1))
+    V = torch.rand(H, W, generator=g) > 0.05
+    jh = (z[:, 1:] - z[:, :-1]).abs() > jump[:, 1:]
+    jv = (z[1:, :] - z[:-1, :]).abs() > jump[1:, :]
+    cut = torch.zeros(H, W, dtype=torch.bool)
+    cut[:, 1:] |= jh
+    cut[:, :-1] |= jh
+    cut[1:, :] |= jv
+    cut[:-1, :] |= jv
+    ref = (V & (L < 0) & ~cut).numpy()
+    got = rk.free_uncut_numba(z, jump, L, V).astype(bool)
+    assert cut.sum() > 20 and np.array_equal(ref, got)

@@ -296,16 +296,21 @@ def _free_components(L: Tensor, P: Tensor, V: Tensor, sig: Tensor, jump: Tensor,
     H, W = L.shape
     dev = L.device
     z = P[2]
-    jh = (z[:, 1:] - z[:, :-1]).abs() > jump[:, 1:]
-    jv = (z[1:, :] - z[:-1, :]).abs() > jump[1:, :]
-    cut = torch.zeros(H, W, dtype=torch.bool, device=dev)
-    cut[:, 1:] |= jh
-    cut[:, :-1] |= jh
-    cut[1:, :] |= jv
-    cut[:-1, :] |= jv
     free = V & (L < 0)
-    M = free & ~cut
-    ncomp, comp, stats, _ = cv2.connectedComponentsWithStats(M.cpu().contiguous().view(torch.uint8).numpy(), connectivity=4)
+    from . import rings as _rk
+
+    if dev.type == "cpu" and _rk.available():  # the same mask in one compiled pass
+        Mn = _rk.free_uncut_numba(z, jump, L, V)
+    else:
+        jh = (z[:, 1:] - z[:, :-1]).abs() > jump[:, 1:]
+        jv = (z[1:, :] - z[:-1, :]).abs() > jump[1:, :]
+        cut = torch.zeros(H, W, dtype=torch.bool, device=dev)
+        cut[:, 1:] |= jh
+        cut[:, :-1] |= jh
+        cut[1:, :] |= jv
+        cut[:-1, :] |= jv
+        Mn = (free & ~cut).cpu().contiguous().view(torch.uint8).numpy()
+    ncomp, comp, stats, _ = cv2.connectedComponentsWithStats(Mn, connectivity=4)
     if ncomp <= 1:
         return None
     areas_np = stats[1:, cv2.CC_STAT_AREA].astype(np.int64)

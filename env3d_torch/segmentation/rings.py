@@ -339,7 +339,31 @@ def _fill_kernel(L, P, V, jump, sig, typ, n, d, o, r, s, kk, iters, H, W):
     return L
 
 
+def _free_uncut_kernel(z, jump, L, V, H, W):
+    """uint8 mask of the valid unlabelled pixels of ``L`` that touch no depth jump: a 4-neighbour
+    pair is a jump where ``|z_p - z_q| > jump`` of its right / lower pixel (both pixels are cut)."""
+    N = H * W
+    out = np.zeros(N, np.uint8)
+    for p in range(N):
+        if not V[p] or L[p] >= 0:
+            continue
+        r = p // W
+        c = p - r * W
+        zp = z[p]
+        if c < W - 1 and abs(z[p + 1] - zp) > jump[p + 1]:
+            continue
+        if c > 0 and abs(zp - z[p - 1]) > jump[p]:
+            continue
+        if r < H - 1 and abs(z[p + W] - zp) > jump[p + W]:
+            continue
+        if r > 0 and abs(zp - z[p - W]) > jump[p]:
+            continue
+        out[p] = 1
+    return out
+
+
 if _njit is not None:
+    _free_uncut_kernel = _njit(_free_uncut_kernel)
     _fill_kernel = _njit(_fill_kernel)
     _score = _njit(_score)
     _rings_kernel = _njit(_rings_kernel)
@@ -382,3 +406,11 @@ def fill_numba(L, P, V, models, sig, jump, prm):
                  models.type.contiguous().numpy(), f64(models.n), f64(models.d), f64(models.o), f64(models.r), f64(models.s),
                  float(prm.k_fill * prm.k_px), int(prm.fill_iters), int(H), int(W))
     return Lf.view(H, W)
+
+
+def free_uncut_numba(z, jump, L, V):
+    """``(H,W)`` uint8 NumPy mask: valid, unlabelled and next to no depth jump (CPU tensors ``z``,
+    ``jump``, ``L``, ``V`` of shape ``(H,W)``); as :func:`.classify._free_components` builds it."""
+    H, W = L.shape
+    return _free_uncut_kernel(z.contiguous().reshape(-1).numpy(), jump.to(z.dtype).contiguous().reshape(-1).numpy(),
+                              L.contiguous().reshape(-1).numpy(), V.contiguous().reshape(-1).numpy(), int(H), int(W)).reshape(H, W)
