@@ -785,3 +785,18 @@ def test_compiled_free_mask_equals_the_torch_one():
     ref = (V & (L < 0) & ~cut).numpy()
     got = rk.free_uncut_numba(z, jump, L, V).astype(bool)
     assert cut.sum() > 20 and np.array_equal(ref, got)
+
+
+def test_bin_moments_compiled_numpy_and_torch_paths_agree():
+    from env3d_torch.segmentation.classify import _bin_moments
+
+    g = torch.Generator().manual_seed(1)
+    lab = torch.randint(0, 7, (5000,), generator=g).sort().values  # runs, as pixels in image order
+    lab[::13] = 3  # and scattered
+    pts = torch.randn(3, 5000, generator=g, dtype=torch.float64) + torch.tensor([0.0, 0.0, 2.0], dtype=torch.float64)[:, None]
+    a = _bin_moments(lab, pts, 8)  # CPU without autograd: compiled (or NumPy)
+    b = _bin_moments(lab, pts.clone().requires_grad_(True), 8)  # torch bincount
+    for x, y in zip(a, b):
+        assert x.shape == y.shape and torch.allclose(x, y.detach(), rtol=1e-12, atol=1e-9)
+    assert float(a[0][7]) == 0.0 and float(a[0].sum()) == 5000.0
+    assert torch.allclose(a[2][:, 0, 1], a[2][:, 1, 0])

@@ -112,6 +112,11 @@ def _bin_moments(cid: Tensor, pts: Tensor, R: int):
     On the CPU without autograd by NumPy's bincount (the same sums, faster on these sizes)."""
     if pts.device.type == "cpu" and not pts.requires_grad:
         lab, Pn = cid.numpy(), pts.numpy()
+        from . import rings as _rk
+
+        if _rk.available():  # one compiled pass, the sums in the order of the points
+            m0, m1, m2 = _rk.bin_moments_numba(lab, Pn, R)
+            return torch.from_numpy(m0), torch.from_numpy(m1), torch.from_numpy(m2)
         N = lab.size
         x, y, z = Pn
         F = np.stack([x, y, z, x * x, x * y, x * z, y * y, y * z, z * z])  # (9,N)

@@ -362,7 +362,34 @@ def _free_uncut_kernel(z, jump, L, V, H, W):
     return out
 
 
+def _bin_moments_kernel(lab, P, R):
+    """Per-label count, sums ``(R,3)`` and raw second moments ``(R,3,3)`` of ``P (3,N)`` float64,
+    summed in the order of the points (as ``np.bincount``)."""
+    m0 = np.zeros(R)
+    m1 = np.zeros((R, 3))
+    m2 = np.zeros((R, 3, 3))
+    for i in range(lab.size):
+        k = lab[i]
+        x, y, z = P[0, i], P[1, i], P[2, i]
+        m0[k] += 1.0
+        m1[k, 0] += x
+        m1[k, 1] += y
+        m1[k, 2] += z
+        m2[k, 0, 0] += x * x
+        m2[k, 0, 1] += x * y
+        m2[k, 0, 2] += x * z
+        m2[k, 1, 1] += y * y
+        m2[k, 1, 2] += y * z
+        m2[k, 2, 2] += z * z
+    for k in range(R):
+        m2[k, 1, 0] = m2[k, 0, 1]
+        m2[k, 2, 0] = m2[k, 0, 2]
+        m2[k, 2, 1] = m2[k, 1, 2]
+    return m0, m1, m2
+
+
 if _njit is not None:
+    _bin_moments_kernel = _njit(_bin_moments_kernel)
     _free_uncut_kernel = _njit(_free_uncut_kernel)
     _fill_kernel = _njit(_fill_kernel)
     _score = _njit(_score)
@@ -414,3 +441,9 @@ def free_uncut_numba(z, jump, L, V):
     H, W = L.shape
     return _free_uncut_kernel(z.contiguous().reshape(-1).numpy(), jump.to(z.dtype).contiguous().reshape(-1).numpy(),
                               L.contiguous().reshape(-1).numpy(), V.contiguous().reshape(-1).numpy(), int(H), int(W)).reshape(H, W)
+
+
+def bin_moments_numba(lab: np.ndarray, P: np.ndarray, R: int):
+    """:func:`.classify._bin_moments` on NumPy arrays (``lab (N,)`` int64 in ``[0, R)``, ``P (3,N)``
+    float64) in one compiled pass; returns NumPy ``m0 (R,)``, ``m1 (R,3)``, ``m2 (R,3,3)``."""
+    return _bin_moments_kernel(np.ascontiguousarray(lab, dtype=np.int64), np.ascontiguousarray(P, dtype=np.float64), int(R))
