@@ -800,3 +800,35 @@ def test_bin_moments_compiled_numpy_and_torch_paths_agree():
         assert x.shape == y.shape and torch.allclose(x, y.detach(), rtol=1e-12, atol=1e-9)
     assert float(a[0][7]) == 0.0 and float(a[0].sum()) == 5000.0
     assert torch.allclose(a[2][:, 0, 1], a[2][:, 1, 0])
+
+
+def test_compiled_sub_moments_and_carve_sides_equal_the_array_forms():
+    from env3d_torch.segmentation import rings as rk
+    from env3d_torch.segmentation.classify import _bin_moments
+
+    if not rk.available():
+        pytest.skip("numba not importable")
+    g = torch.Generator().manual_seed(4)
+    H, W, R = 30, 41, 5
+    L = torch.randint(-1, R, (H, W), generator=g)
+    P = (torch.randn(3, H, W, generator=g) * 0.1 + torch.tensor([0.0, 0.0, 1.5])[:, None, None]).float()
+    Ls, Ps = L[::2, ::2].reshape(-1), P[:, ::2, ::2].reshape(3, -1)
+    sel = Ls >= 0
+    ref = _bin_moments(Ls[sel], Ps[:, sel].double().requires_grad_(True), R)
+    got = rk.sub_moments_numba(L, P, 2, R)
+    for x, y in zip(got, ref):
+        assert torch.allclose(x, y.detach(), rtol=1e-12, atol=1e-12)
+    n = torch.nn.functional.normalize(torch.randn(R, 3, generator=g, dtype=torch.float64), dim=1)
+    d = -(n @ torch.tensor([0.0, 0.0, 1.5], dtype=torch.float64))
+    sg = torch.full((H // 2 + 1, W // 2 + 1), 0.02)[: L[::2, ::2].shape[0], : L[::2, ::2].shape[1]]
+    take = torch.tensor([True, True, False, True, True])
+    S2 = rk.carve_sides_numba(L[::2, ::2], P[:, ::2, ::2], sg, take, n, d, 2.0)
+    lab = L[::2, ::2]
+    p = P[:, ::2, ::2]
+    nt, dt = n.float()[lab.clamp_min(0)], d.float()[lab.clamp_min(0)]
+    dot = nt[..., 0] * p[0] + nt[..., 1] * p[1] + nt[..., 2] * p[2]
+    r = dot + dt
+    ci = (dot.abs() / (p * p).sum(0).clamp_min(1e-24).sqrt()).clamp_min(0.2)
+    out = (lab >= 0) & take[lab.clamp_min(0)] & (r.abs() > 2.0 * sg * ci)
+    assert out.sum() > 20
+    assert np.array_equal(S2[0].astype(bool), (out & (r > 0)).numpy()) and np.array_equal(S2[1].astype(bool), (out & (r < 0)).numpy())

@@ -443,9 +443,13 @@ class _SubMoments:
         Ps = P[:, ::sub, ::sub].reshape(3, -1)
         self.Ps = Ps  # the subsampled points (shared with the carving)
         from .classify import _bin_moments
+        from . import rings as _rk
 
-        sel = flat_nonzero(Ls >= 0)
-        m0, m1, m2 = _bin_moments(Ls[sel], Ps[:, sel].to(torch.float64), R)
+        if L.device.type == "cpu" and _rk.available():  # one compiled pass, no gathers
+            m0, m1, m2 = _rk.sub_moments_numba(L, P, sub, R)
+        else:
+            sel = flat_nonzero(Ls >= 0)
+            m0, m1, m2 = _bin_moments(Ls[sel], Ps[:, sel].to(torch.float64), R)
         f = float(sub * sub)
         self.m0, self.m1, self.m2 = m0 * f, m1 * f, m2 * f
 
@@ -788,7 +792,14 @@ def _carve(L: Tensor, P: Tensor, models: _Models, sig: Tensor, noise, prm: GRGPa
     Pf = P[:, ::sub, ::sub].reshape(3, -1) if Psub is None else Psub  # ``Psub``: that subsample, precomputed
     dt = P.dtype
     sg = sig[::sub, ::sub].reshape(-1)
-    if dev.type == "cpu":  # NumPy: gathers from the small model table by label, no (N,3) copies
+    from . import rings as _rk
+
+    if dev.type == "cpu" and _rk.available():  # the two side masks in one compiled pass
+        S2 = _rk.carve_sides_numba(Ls, Pf.view(3, Hs, Ws), sig[::sub, ::sub], take, models.n, models.d, prm.k_rms)
+        sides = [np.flatnonzero(S2[0]), np.flatnonzero(S2[1])]
+        if sides[0].size + sides[1].size == 0:
+            return None
+    elif dev.type == "cpu":  # NumPy: gathers from the small model table by label, no (N,3) copies
         Ln = Lf.numpy()
         seln = np.flatnonzero((Ln >= 0) & take.numpy()[np.maximum(Ln, 0)])
         if seln.size == 0:

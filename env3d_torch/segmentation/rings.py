@@ -210,14 +210,17 @@ def _front_kernel(L, H, W, tk, mv, R, V):
     out = np.empty(N, np.int64)
     m = 0
     for p in range(N):
+        lp = L[p]
+        r = p // W
+        c = p - r * W
+        # most pixels have their label all around (sequential reads only)
+        if (c == W - 1 or L[p + 1] == lp) and (c == 0 or L[p - 1] == lp) and (r == H - 1 or L[p + W] == lp) and (r == 0 or L[p - W] == lp):
+            continue
         if not V[p]:
             continue
-        lp = L[p]
         ip = lp if lp >= 0 else R
         if not mv[ip]:
             continue
-        r = p // W
-        c = p - r * W
         hit = False
         for k in range(4):
             if k == 0:
@@ -388,7 +391,67 @@ def _bin_moments_kernel(lab, P, R):
     return m0, m1, m2
 
 
+def _sub_moments_kernel(L, P, sub, R):
+    """:func:`_bin_moments_kernel` of the labelled pixels on every ``sub``-th row and column of
+    ``L (H,W)`` / ``P (3,H,W)`` (points converted to float64), in pixel order."""
+    H, W = L.shape
+    m0 = np.zeros(R)
+    m1 = np.zeros((R, 3))
+    m2 = np.zeros((R, 3, 3))
+    for r in range(0, H, sub):
+        for c in range(0, W, sub):
+            k = L[r, c]
+            if k < 0:
+                continue
+            x, y, z = np.float64(P[0, r, c]), np.float64(P[1, r, c]), np.float64(P[2, r, c])
+            m0[k] += 1.0
+            m1[k, 0] += x
+            m1[k, 1] += y
+            m1[k, 2] += z
+            m2[k, 0, 0] += x * x
+            m2[k, 0, 1] += x * y
+            m2[k, 0, 2] += x * z
+            m2[k, 1, 1] += y * y
+            m2[k, 1, 2] += y * z
+            m2[k, 2, 2] += z * z
+    for k in range(R):
+        m2[k, 1, 0] = m2[k, 0, 1]
+        m2[k, 2, 0] = m2[k, 0, 2]
+        m2[k, 2, 1] = m2[k, 1, 2]
+    return m0, m1, m2
+
+
+def _carve_sides_kernel(Ls, Ps, sg, take, n, d, k_rms, c02, c24):
+    """Masks ``(2,Hs,Ws)`` uint8 of the subsampled pixels of taking segments that lie beyond
+    ``k_rms`` pixel noise (with the incidence cosine) on the positive / negative side of their
+    plane (:func:`.grg._carve`); ``n``, ``d`` in the points' dtype."""
+    Hs, Ws = Ls.shape
+    out = np.zeros((2, Hs, Ws), np.uint8)
+    for r in range(Hs):
+        for c in range(Ws):
+            k = Ls[r, c]
+            if k < 0 or not take[k]:
+                continue
+            px, py, pz = Ps[0, r, c], Ps[1, r, c], Ps[2, r, c]
+            dot = n[k, 0] * px + n[k, 1] * py + n[k, 2] * pz
+            rr = dot + d[k]
+            q = px * px + py * py + pz * pz
+            if q < c24:
+                q = c24
+            ci = abs(dot) / np.sqrt(q)
+            if ci < c02:
+                ci = c02
+            if abs(rr) > k_rms * sg[r, c] * ci:
+                if rr > 0:
+                    out[0, r, c] = 1
+                elif rr < 0:
+                    out[1, r, c] = 1
+    return out
+
+
 if _njit is not None:
+    _sub_moments_kernel = _njit(_sub_moments_kernel)
+    _carve_sides_kernel = _njit(_carve_sides_kernel)
     _bin_moments_kernel = _njit(_bin_moments_kernel)
     _free_uncut_kernel = _njit(_free_uncut_kernel)
     _fill_kernel = _njit(_fill_kernel)
@@ -447,3 +510,22 @@ def bin_moments_numba(lab: np.ndarray, P: np.ndarray, R: int):
     """:func:`.classify._bin_moments` on NumPy arrays (``lab (N,)`` int64 in ``[0, R)``, ``P (3,N)``
     float64) in one compiled pass; returns NumPy ``m0 (R,)``, ``m1 (R,3)``, ``m2 (R,3,3)``."""
     return _bin_moments_kernel(np.ascontiguousarray(lab, dtype=np.int64), np.ascontiguousarray(P, dtype=np.float64), int(R))
+
+
+def sub_moments_numba(L, P, sub: int, R: int):
+    """Moment sums of the labelled pixels of ``L (H,W)`` on every ``sub``-th row and column
+    (``P (3,H,W)``, CPU tensors), float64 tensors ``m0 (R,)``, ``m1 (R,3)``, ``m2 (R,3,3)``."""
+    import torch
+
+    m0, m1, m2 = _sub_moments_kernel(L.contiguous().numpy(), P.contiguous().numpy(), int(sub), int(R))
+    return torch.from_numpy(m0), torch.from_numpy(m1), torch.from_numpy(m2)
+
+
+def carve_sides_numba(Ls, Ps, sg, take, n, d, k_rms: float):
+    """:func:`_carve_sides_kernel` on CPU tensors ``Ls (Hs,Ws)``, ``Ps (3,Hs,Ws)``, ``sg (Hs,Ws)``,
+    ``take (R,)``, ``n (R,3)``, ``d (R,)`` (both cast to the points' dtype); NumPy ``(2,Hs,Ws)``."""
+    dt = Ps.dtype
+    Pn = Ps.contiguous().numpy()
+    c = np.array([k_rms, 0.2, 1e-24], dtype=Pn.dtype)
+    return _carve_sides_kernel(Ls.contiguous().numpy(), Pn, sg.to(dt).contiguous().numpy(), take.contiguous().numpy(),
+                               n.to(dt).contiguous().numpy(), d.to(dt).contiguous().numpy(), c[0], c[1], c[2])
