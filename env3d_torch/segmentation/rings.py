@@ -43,6 +43,29 @@ def _score(mn, md, ms, lab, px, py, pz, s0k, inv_rk, c02):
     return r / den
 
 
+def _sorted_unique(q, m, seen):
+    """The distinct values of ``q[:m]`` ascending (values in ``[0, seen.size)``), through the zeroed
+    byte mask ``seen`` (left zeroed): a scan of the marked range instead of a sort."""
+    if m == 0:
+        return np.empty(0, np.int64)
+    lo, hi = q[0], q[0]
+    for j in range(m):
+        v = q[j]
+        seen[v] = 1
+        if v < lo:
+            lo = v
+        if v > hi:
+            hi = v
+    out = np.empty(m, np.int64)
+    k = 0
+    for v in range(lo, hi + 1):
+        if seen[v]:
+            seen[v] = 0
+            out[k] = v
+            k += 1
+    return out[:k]
+
+
 def _rings_kernel(L, cand, P, V, sg, jp, fixed, tk, mn, md, ms, consts, iters, H, W, R, probe):
     """One call of the rings; ``L (N,)`` int64 is updated in place. ``consts`` = ``[k_px, 0.2,
     1e-24, 1.0, 1e-12]`` in the points' dtype. Returns ``(n_changed, pixels, old, new)`` of all rings
@@ -52,6 +75,7 @@ def _rings_kernel(L, cand, P, V, sg, jp, fixed, tk, mn, md, ms, consts, iters, H
     inf = np.inf
     dr4 = np.array([0, 0, 1, -1])
     dc4 = np.array([1, -1, 0, 0])
+    seen = np.zeros(N, np.uint8)
     log_px = np.empty(0, np.int64)
     log_old = np.empty(0, np.int64)
     log_new = np.empty(0, np.int64)
@@ -199,7 +223,7 @@ def _rings_kernel(L, cand, P, V, sg, jp, fixed, tk, mn, md, ms, consts, iters, H
                 if L[q] != chn[j] and V[q]:
                     nxt[m] = q
                     m += 1
-        cand = np.unique(nxt[:m])
+        cand = _sorted_unique(nxt, m, seen)
     return n_ch, log_px, log_old, log_new
 
 
@@ -254,6 +278,7 @@ def _fill_kernel(L, P, V, jump, sig, typ, n, d, o, r, s, kk, iters, H, W):
     depth-continuous 4-neighbour model they fit within ``kk = k_fill k_px`` noise units (smallest
     residual; planes with the incidence cosine); the points in float64 as there."""
     N = H * W
+    seen = np.zeros(N, np.uint8)
     cand = np.flatnonzero(V & (L < 0))
     for _ in range(iters):
         K = cand.size
@@ -338,7 +363,7 @@ def _fill_kernel(L, P, V, jump, sig, typ, n, d, o, r, s, kk, iters, H, W):
                 if L[q] < 0 and V[q]:
                     nxt[m] = q
                     m += 1
-        cand = np.unique(nxt[:m])
+        cand = _sorted_unique(nxt, m, seen)
     return L
 
 
@@ -450,6 +475,7 @@ def _carve_sides_kernel(Ls, Ps, sg, take, n, d, k_rms, c02, c24):
 
 
 if _njit is not None:
+    _sorted_unique = _njit(_sorted_unique)
     _sub_moments_kernel = _njit(_sub_moments_kernel)
     _carve_sides_kernel = _njit(_carve_sides_kernel)
     _bin_moments_kernel = _njit(_bin_moments_kernel)
