@@ -832,3 +832,35 @@ def test_compiled_sub_moments_and_carve_sides_equal_the_array_forms():
     out = (lab >= 0) & take[lab.clamp_min(0)] & (r.abs() > 2.0 * sg * ci)
     assert out.sum() > 20
     assert np.array_equal(S2[0].astype(bool), (out & (r > 0)).numpy()) and np.array_equal(S2[1].astype(bool), (out & (r < 0)).numpy())
+
+
+def test_compiled_pixel_borders_equal_the_torch_ones(monkeypatch):
+    """grg._pixel_borders through rings.pixel_borders_numba and through the torch ops (numba
+    switched off): the same pixel labels on block labels with planes, a cylinder and "other"."""
+    from env3d_torch.segmentation import rings as rk
+    from env3d_torch.segmentation.grg import _pixel_borders, GRGParams, CYL, OTHER
+
+    if not rk.available():
+        pytest.skip("numba not importable")
+    z, K, lab, pl1, pl2 = _crease(noise=2e-3)
+    fr = _frames(z, K)
+    P = (env3d_torch.unproject(fr) * fr.valid)[0]
+    V = fr.valid[0, 0].clone()
+    V[torch.rand(V.shape, generator=torch.Generator().manual_seed(1)) < 0.05] = False
+    c = 8
+    Hc, Wc = P.shape[1] // c, P.shape[2] // c
+    Lc = torch.from_numpy(lab.astype(np.int64))[c // 2::c, c // 2::c][:Hc, :Wc].clone()
+    Lc[2:4, 2:5] = 2
+    Lc[-3:, :3] = 3
+    Lc[5, 5] = -1
+    m = _models_of([pl1, pl2, ((0, 0, -1.0), 1.0), ((0, 0, -1.0), 1.0)])
+    f64 = lambda v: torch.as_tensor(v, dtype=torch.float64)  # noqa: E731
+    m.type[2], m.type[3] = CYL, OTHER
+    m.n[2], m.o[2], m.r[2] = f64([0, 1.0, 0]), f64([-0.3, 0, 1.6]), f64(0.2)
+    Pp, Vp = P[:, : Hc * c, : Wc * c], V[: Hc * c, : Wc * c]
+    sig = (torch.full(Vp.shape, 2e-3) * (1 + torch.rand(Vp.shape, generator=torch.Generator().manual_seed(2)))).float()
+    a = _pixel_borders(Lc, m, Pp, Vp, sig, c, GRGParams())
+    monkeypatch.setattr(rk, "available", lambda: False)
+    b = _pixel_borders(Lc, m, Pp, Vp, sig, c, GRGParams())
+    assert a.shape == b.shape and torch.equal(a, b)
+    assert int((a != Lc.repeat_interleave(c, 0).repeat_interleave(c, 1)).sum()) > 200  # the borders did decide

@@ -288,6 +288,11 @@ def _pixel_borders(Lc: Tensor, models: _Models, Pp: Tensor, Vp: Tensor, sig_pad:
     ``Pp (3,Hp,Wp)`` points, ``Vp (Hp,Wp)`` validity, ``sig_pad (Hp,Wp)`` noise bound.
     """
     Hc, Wc = Lc.shape
+    if Lc.device.type == "cpu" and len(models):
+        from . import rings as _rk
+
+        if _rk.available():  # the same decisions in one compiled pass over the blocks
+            return _rk.pixel_borders_numba(Lc, models, Pp, Vp, sig_pad, c, prm.k_px)
     Wp = Wc * c
     offs = [(0, 0), (0, 1), (0, -1), (1, 0), (-1, 0)]
     nb = torch.stack([_shift(Lc, dy, dx, -1) for dy, dx in offs], -1)  # (Hc,Wc,5)

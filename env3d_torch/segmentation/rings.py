@@ -474,7 +474,94 @@ def _carve_sides_kernel(Ls, Ps, sg, take, n, d, k_rms, c02, c24):
     return out
 
 
+def _pixel_borders_kernel(Lc, P, V, sg, c, typ, n, d, o, r, s, kpx, c02, c12):
+    """:func:`.grg._pixel_borders`: pixel labels ``(Hc c, Wc c)`` from the block labels ``Lc``;
+    in a border block (a 4-neighbour block of another label, some label >= 0) every valid pixel
+    takes the model of the distinct block labels around it (descending: ties go to the larger)
+    with the smallest residual within ``k_px max(sigma cos, rms)`` (planes; cylinders without the
+    cosine; "other" never), else -1. ``P (3,Hp,Wp)``, ``n/d/o/r/s`` in the points' dtype, ``sg``
+    and ``kpx`` in the noise bound's."""
+    Hc, Wc = Lc.shape
+    Hp, Wp = Hc * c, Wc * c
+    out = np.empty((Hp, Wp), np.int64)
+    cand = np.empty(5, np.int64)
+    for bi in range(Hc):
+        for bj in range(Wc):
+            l0 = Lc[bi, bj]
+            nbs = (l0,
+                   Lc[bi, bj + 1] if bj + 1 < Wc else -1,
+                   Lc[bi, bj - 1] if bj > 0 else -1,
+                   Lc[bi + 1, bj] if bi + 1 < Hc else -1,
+                   Lc[bi - 1, bj] if bi > 0 else -1)
+            border = False
+            anyp = False
+            for v in nbs:
+                if v != l0:
+                    border = True
+                if v >= 0:
+                    anyp = True
+            if not (border and anyp):
+                for u in range(bi * c, bi * c + c):
+                    for w in range(bj * c, bj * c + c):
+                        out[u, w] = l0 if V[u, w] else -1
+                continue
+            # distinct labels >= 0, descending
+            k = 0
+            for v in nbs:
+                if v < 0:
+                    continue
+                dup = False
+                for t in range(k):
+                    if cand[t] == v:
+                        dup = True
+                if not dup:
+                    cand[k] = v
+                    k += 1
+            for a in range(1, k):  # insertion sort, descending
+                v = cand[a]
+                b = a - 1
+                while b >= 0 and cand[b] < v:
+                    cand[b + 1] = cand[b]
+                    b -= 1
+                cand[b + 1] = v
+            for u in range(bi * c, bi * c + c):
+                for w in range(bj * c, bj * c + c):
+                    x, y, z = P[0, u, w], P[1, u, w], P[2, u, w]
+                    nrm = np.sqrt(x * x + y * y + z * z)
+                    if nrm < c12:
+                        nrm = c12
+                    best = np.inf
+                    bl = -1
+                    for t in range(k):
+                        q = cand[t]
+                        tq = typ[q]
+                        if tq == 5:
+                            continue
+                        n0, n1, n2 = n[q, 0], n[q, 1], n[q, 2]
+                        ndot = n0 * x + n1 * y + n2 * z
+                        if tq == 1:
+                            qx, qy, qz = x - o[q, 0], y - o[q, 1], z - o[q, 2]
+                            al = n0 * qx + n1 * qy + n2 * qz
+                            rx, ry, rz = qx - al * n0, qy - al * n1, qz - al * n2
+                            res = abs(np.sqrt(rx * rx + ry * ry + rz * rz) - r[q])
+                        else:
+                            res = abs(ndot + d[q])
+                        sgi = sg[u, w]
+                        if tq == 0:
+                            ci = abs(ndot) / nrm
+                            if ci < c02:
+                                ci = c02
+                            sgi = sgi * ci
+                        tb = sgi if sgi > s[q] else s[q]
+                        if not (res > kpx * tb) and res < best:
+                            best = res
+                            bl = q
+                    out[u, w] = bl if (bl >= 0 and V[u, w]) else -1
+    return out
+
+
 if _njit is not None:
+    _pixel_borders_kernel = _njit(_pixel_borders_kernel)
     _sorted_unique = _njit(_sorted_unique)
     _sub_moments_kernel = _njit(_sub_moments_kernel)
     _carve_sides_kernel = _njit(_carve_sides_kernel)
@@ -555,3 +642,17 @@ def carve_sides_numba(Ls, Ps, sg, take, n, d, k_rms: float):
     c = np.array([k_rms, 0.2, 1e-24], dtype=Pn.dtype)
     return _carve_sides_kernel(Ls.contiguous().numpy(), Pn, sg.to(dt).contiguous().numpy(), take.contiguous().numpy(),
                                n.to(dt).contiguous().numpy(), d.to(dt).contiguous().numpy(), c[0], c[1], c[2])
+
+
+def pixel_borders_numba(Lc, models, Pp, Vp, sig_pad, c: int, k_px: float):
+    """:func:`.grg._pixel_borders` compiled (CPU tensors); returns ``(Hp,Wp)`` int64."""
+    import torch
+
+    dt = Pp.dtype
+    sg = sig_pad.contiguous().numpy() if torch.is_tensor(sig_pad) else np.asarray(sig_pad)
+    nd = lambda t: t.to(dt).contiguous().numpy()  # noqa: E731
+    cs = np.array([0.2, 1e-12], dtype=Pp.contiguous().numpy().dtype)
+    out = _pixel_borders_kernel(Lc.contiguous().numpy(), Pp.contiguous().numpy(), Vp.contiguous().numpy(), sg, int(c),
+                                models.type.contiguous().numpy(), nd(models.n), nd(models.d), nd(models.o), nd(models.r), nd(models.s),
+                                np.array([k_px], dtype=sg.dtype)[0], cs[0], cs[1])
+    return torch.from_numpy(out)
