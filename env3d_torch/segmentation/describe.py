@@ -228,11 +228,8 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
         params: dict = {}
         if typ == 0:
             plane_C.append(_cov3(pts3, cen))
-            if noise is not None:
-                p3 = pts3.detach()[:, :: max(1, pts3.shape[1] // 4096)]  # an average: a regular subsample is enough
-                w3 = noise(p3[2].clamp_min(1e-6)).to(dt) / p3[2].clamp_min(1e-6)  # sigma(z) / z
-                q3 = p3 * w3[None]  # sigma(z) p / z: the noise step along each ray
-                plane_S.append(q3 @ q3.T / q3.shape[1])
+            if noise is not None:  # an average: a regular subsample is enough (noise scatters below, batched)
+                plane_S.append(pts3.detach()[:, :: max(1, pts3.shape[1] // 4096)])
             plane_cen.append(cen)
             plane_k.append(k)
         elif typ == 1:
@@ -249,6 +246,11 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
         recs.append((k, n_k, cen, typ, params))
     if few:
         sel = torch.cat(sel_parts) if sel_parts else torch.zeros(0, dtype=torch.long, device=dev)
+    if plane_S:  # noise scatters mean sigma(z)^2 (p/z)(p/z)^T, one noise-model call for all planes
+        zs = torch.cat([p3[2] for p3 in plane_S]).clamp_min(1e-6)
+        w_all = torch.split(noise(zs).to(dt) / zs, [p3.shape[1] for p3 in plane_S])  # sigma(z) / z
+        qs = [p3 * w3[None] for p3, w3 in zip(plane_S, w_all)]  # sigma(z) p / z: the noise step along each ray
+        plane_S = [q3 @ q3.T / q3.shape[1] for q3 in qs]
     # planes: one batched eigen-decomposition
     plane_of = {}
     if plane_k:
