@@ -126,7 +126,9 @@ def _refine_cylinder_kernel(pts, a, o, r, iters, step):
         tmp = np.array([0.0, 1.0, 0.0])
     c = np.zeros(3)
     for i in range(pts.shape[0]):
-        c += pts[i]
+        c[0] += pts[i, 0]
+        c[1] += pts[i, 1]
+        c[2] += pts[i, 2]
     c /= pts.shape[0]
     a = a.copy()
     o = o.copy()
@@ -137,22 +139,27 @@ def _refine_cylinder_kernel(pts, a, o, r, iters, step):
         Hm = np.zeros((5, 5))
         g = np.zeros(5)
         J = np.empty(5)
-        for i in range(0, pts.shape[0], step):
-            q = pts[i] - o
-            al = q[0] * a[0] + q[1] * a[1] + q[2] * a[2]
-            w = q - al * a
-            rho = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+        a0, a1, a2 = a[0], a[1], a[2]
+        o0, o1, o2 = o[0], o[1], o[2]
+        for i in range(0, pts.shape[0], step):  # scalars only: no per-point arrays
+            q0, q1, q2 = pts[i, 0] - o0, pts[i, 1] - o1, pts[i, 2] - o2
+            al = q0 * a0 + q1 * a1 + q2 * a2
+            w0, w1, w2 = q0 - al * a0, q1 - al * a1, q2 - al * a2
+            rho = np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
             if rho < 1e-12:
                 rho = 1e-12
-            u = w / rho
-            ue1 = u[0] * e1[0] + u[1] * e1[1] + u[2] * e1[2]
-            ue2 = u[0] * e2[0] + u[1] * e2[1] + u[2] * e2[2]
+            u0, u1, u2 = w0 / rho, w1 / rho, w2 / rho
+            ue1 = u0 * e1[0] + u1 * e1[1] + u2 * e1[2]
+            ue2 = u0 * e2[0] + u1 * e2[1] + u2 * e2[2]
             J[0], J[1], J[2], J[3], J[4] = -al * ue1, -al * ue2, -ue1, -ue2, -1.0
             f = rho - r
             for p in range(5):
                 g[p] += J[p] * f
-                for s in range(5):
+                for s in range(p, 5):
                     Hm[p, s] += J[p] * J[s]
+        for p in range(5):
+            for s in range(p):
+                Hm[p, s] = Hm[s, p]
         for p in range(5):
             Hm[p, p] += 1e-9
         st = -np.linalg.solve(Hm, g)
