@@ -167,10 +167,15 @@ def quadric_test(cid: Tensor, pts: Tensor, R: int, pn: Tensor, pmu: Tensor, coef
     u = (q * e1[cid]).sum(-1)
     v = (q * e2[cid]).sum(-1)
     w = (q * pn[cid]).sum(-1)
-    X = torch.stack([u * u, u * v, v * v, u, v, torch.ones_like(u)], -1)  # (N,6)
-    A = torch.zeros(R, 36, dtype=dt, device=dev).index_add_(0, cid, (X[:, :, None] * X[:, None, :]).reshape(-1, 36)).view(R, 6, 6)
-    bv = torch.zeros(R, 6, dtype=dt, device=dev).index_add_(0, cid, X * w[:, None])
-    ww = torch.zeros(R, dtype=dt, device=dev).index_add_(0, cid, w * w)
+    from . import rings as _rk
+
+    if dev.type == "cpu" and dt == torch.float64 and not (pts.requires_grad or pn.requires_grad or pmu.requires_grad) and _rk.available():
+        A, bv, ww = _rk.quadric_moments_numba(cid, u, v, w, R)  # the same sums, one compiled pass
+    else:
+        X = torch.stack([u * u, u * v, v * v, u, v, torch.ones_like(u)], -1)  # (N,6)
+        A = torch.zeros(R, 36, dtype=dt, device=dev).index_add_(0, cid, (X[:, :, None] * X[:, None, :]).reshape(-1, 36)).view(R, 6, 6)
+        bv = torch.zeros(R, 6, dtype=dt, device=dev).index_add_(0, cid, X * w[:, None])
+        ww = torch.zeros(R, dtype=dt, device=dev).index_add_(0, cid, w * w)
     sc = torch.diagonal(A, dim1=-2, dim2=-1).clamp_min(1e-30).sqrt()  # column scaling (u^2 ~ 1e-3 m^2)
     As = A / (sc[:, :, None] * sc[:, None, :]) + 1e-9 * torch.eye(6, dtype=dt, device=dev)
     sol = torch.linalg.solve(As, (bv / sc)[..., None])[..., 0] / sc

@@ -560,7 +560,28 @@ def _pixel_borders_kernel(Lc, P, V, sg, c, typ, n, d, o, r, s, kpx, c02, c12):
     return out
 
 
+def _quadric_moments_kernel(cid, u, v, w, R):
+    """Per-group normal equations of the quadric fit (:func:`.classify.quadric_test`): with
+    ``X = (u^2, uv, v^2, u, v, 1)``, ``A = sum X X^T (R,6,6)``, ``b = sum X w (R,6)``, ``sum w^2 (R,)``,
+    summed in point order."""
+    A = np.zeros((R, 6, 6))
+    b = np.zeros((R, 6))
+    ww = np.zeros(R)
+    X = np.empty(6)
+    for i in range(cid.size):
+        k = cid[i]
+        uu, vv, wi = u[i], v[i], w[i]
+        X[0], X[1], X[2], X[3], X[4], X[5] = uu * uu, uu * vv, vv * vv, uu, vv, 1.0
+        for p in range(6):
+            b[k, p] += X[p] * wi
+            for q in range(6):
+                A[k, p, q] += X[p] * X[q]
+        ww[k] += wi * wi
+    return A, b, ww
+
+
 if _njit is not None:
+    _quadric_moments_kernel = _njit(_quadric_moments_kernel)
     _pixel_borders_kernel = _njit(_pixel_borders_kernel)
     _sorted_unique = _njit(_sorted_unique)
     _sub_moments_kernel = _njit(_sub_moments_kernel)
@@ -656,3 +677,13 @@ def pixel_borders_numba(Lc, models, Pp, Vp, sig_pad, c: int, k_px: float):
                                 models.type.contiguous().numpy(), nd(models.n), nd(models.d), nd(models.o), nd(models.r), nd(models.s),
                                 np.array([k_px], dtype=sg.dtype)[0], cs[0], cs[1])
     return torch.from_numpy(out)
+
+
+def quadric_moments_numba(cid, u, v, w, R: int):
+    """:func:`_quadric_moments_kernel` on float64 CPU tensors; returns tensors ``A (R,6,6)``,
+    ``b (R,6)``, ``ww (R,)``."""
+    import torch
+
+    A, b, ww = _quadric_moments_kernel(cid.contiguous().numpy(), u.contiguous().numpy(), v.contiguous().numpy(),
+                                       w.contiguous().numpy(), int(R))
+    return torch.from_numpy(A), torch.from_numpy(b), torch.from_numpy(ww)
