@@ -94,17 +94,24 @@ def dominant_colors(rgb: Tensor, seg: Tensor, n_seg: int, n_bins: int = 18, coun
 def _dominant_colors_image(color: Tensor, key: np.ndarray, S: int, cnts: np.ndarray, n_bins: int = 18) -> Tensor:
     """:func:`dominant_colors` of all labels of a CPU image ``color (3,H,W)`` at once; ``key (H*W,)``
     = label + 1 (0 unlabelled), ``cnts (S+1,)`` its histogram. Returns ``(S,3)``."""
+    from . import rings as _rk
+
     hsv = _hsv_np(color).reshape(-1, 3)
-    s, v = hsv[:, 1], hsv[:, 2]
-    bins = np.minimum((hsv[:, 0] * (n_bins / 360.0)).astype(np.int64), n_bins - 1)
-    flat = key.astype(np.int64) * n_bins + bins
-    nb = (S + 1) * n_bins
-    cnt = np.bincount(flat, minlength=nb).reshape(S + 1, n_bins)[1:]
+    if _rk.available():  # the three histograms in one compiled pass over the labelled pixels
+        cnt, s_sum, v_sum = _rk.hue_histograms_numba(key, hsv, S, n_bins)
+        cnt, s_sum, v_sum = cnt[1:], s_sum[1:], v_sum[1:]
+    else:
+        s, v = hsv[:, 1], hsv[:, 2]
+        bins = np.minimum((hsv[:, 0] * (n_bins / 360.0)).astype(np.int64), n_bins - 1)
+        flat = key.astype(np.int64) * n_bins + bins
+        nb = (S + 1) * n_bins
+        cnt = np.bincount(flat, minlength=nb).reshape(S + 1, n_bins)[1:]
+        s_sum = np.bincount(flat, weights=s, minlength=nb).reshape(S + 1, n_bins)[1:]
+        v_sum = np.bincount(key, weights=v, minlength=S + 1)[1:]
     kb = cnt.argmax(1)
-    s_sum = np.bincount(flat, weights=s, minlength=nb).reshape(S + 1, n_bins)[1:]
     rows = np.arange(S)
     Sm = s_sum[rows, kb] / np.maximum(cnt[rows, kb], 1)
-    Vm = np.bincount(key, weights=v, minlength=S + 1)[1:] / np.maximum(np.asarray(cnts[1:]), 1)
+    Vm = v_sum / np.maximum(np.asarray(cnts[1:]), 1)
     f = lambda a: torch.from_numpy(np.asarray(a, np.float64))  # noqa: E731
     return _hsv_to_rgb(f((kb + 0.5) / n_bins), f(Sm), f(Vm)).to(device=color.device, dtype=color.dtype)
 

@@ -580,7 +580,28 @@ def _quadric_moments_kernel(cid, u, v, w, R):
     return A, b, ww
 
 
+def _hue_histograms_kernel(key, hsv, S, n_bins):
+    """Per label ``1..S`` of ``key (N,)`` (0 = none): hue-bin counts ``(S+1,n_bins)``, saturation
+    sums per bin and value sums ``(S+1,)`` of ``hsv (N,3)`` (hue in degrees), in pixel order."""
+    cnt = np.zeros((S + 1, n_bins), np.int64)
+    s_sum = np.zeros((S + 1, n_bins))
+    v_sum = np.zeros(S + 1)
+    f = n_bins / 360.0
+    for i in range(key.size):
+        k = key[i]
+        if k == 0:
+            continue
+        b = np.int64(hsv[i, 0] * f)
+        if b > n_bins - 1:
+            b = n_bins - 1
+        cnt[k, b] += 1
+        s_sum[k, b] += hsv[i, 1]
+        v_sum[k] += hsv[i, 2]
+    return cnt, s_sum, v_sum
+
+
 if _njit is not None:
+    _hue_histograms_kernel = _njit(_hue_histograms_kernel)
     _quadric_moments_kernel = _njit(_quadric_moments_kernel)
     _pixel_borders_kernel = _njit(_pixel_borders_kernel)
     _sorted_unique = _njit(_sorted_unique)
@@ -687,3 +708,8 @@ def quadric_moments_numba(cid, u, v, w, R: int):
     A, b, ww = _quadric_moments_kernel(cid.contiguous().numpy(), u.contiguous().numpy(), v.contiguous().numpy(),
                                        w.contiguous().numpy(), int(R))
     return torch.from_numpy(A), torch.from_numpy(b), torch.from_numpy(ww)
+
+
+def hue_histograms_numba(key: np.ndarray, hsv: np.ndarray, S: int, n_bins: int):
+    """:func:`_hue_histograms_kernel` (NumPy in and out)."""
+    return _hue_histograms_kernel(np.ascontiguousarray(key), np.ascontiguousarray(hsv), int(S), int(n_bins))
