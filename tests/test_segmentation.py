@@ -868,3 +868,26 @@ def test_compiled_pixel_borders_equal_the_torch_ones(monkeypatch):
     b = _pixel_borders(Lc, m, Pp, Vp, sig, c, GRGParams())
     assert a.shape == b.shape and torch.equal(a, b)
     assert int((a != Lc.repeat_interleave(c, 0).repeat_interleave(c, 1)).sum()) > 200  # the borders did decide
+
+
+@pytest.mark.parametrize("scene", ["box", "can"])
+def test_segment_without_numba_gives_the_same_result(scene, monkeypatch):
+    """The compiled CPU kernels (segmentation/rings.py, fits_jit.py) against the array code they
+    replace: segment() with numba switched off gives the same labels, classes and parameters."""
+    from env3d_torch.segmentation import rings as rk, fits_jit
+
+    if not rk.available():
+        pytest.skip("numba not importable")
+    z, K = (box_scene()[:2] if scene == "box" else can_scene()[:2])
+    col = np.random.default_rng(0).random((3,) + z.shape).astype(np.float32)
+    fr = Frames.from_depth(torch.from_numpy(z)[None], torch.from_numpy(K)[None], color=torch.from_numpy(col)[None])
+    a = segment(fr)[0]
+    monkeypatch.setattr(rk, "available", lambda: False)
+    monkeypatch.setattr(fits_jit, "available", lambda: False)
+    b = segment(fr)[0]
+    assert torch.equal(a.labels, b.labels) and len(a.segments) == len(b.segments) > 0
+    for sa, sb in zip(a.segments, b.segments):
+        assert sa.cls == sb.cls and sa.n_pixels == sb.n_pixels
+        for k in sa.params:
+            assert torch.allclose(torch.as_tensor(sa.params[k]), torch.as_tensor(sb.params[k]), atol=1e-5), k
+        assert torch.allclose(sa.color, sb.color, atol=1e-6)
