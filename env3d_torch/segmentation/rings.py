@@ -8,18 +8,30 @@ each ring with NumPy array operations; on Kinect frames the fronts hold 1-25 tho
 them) cost 30-100 ms per frame. :func:`rings_numba` is the same computation as one compiled loop
 (numba, ``nopython``): the same operations in the same order and dtype, so the same labels (tested
 against :func:`.grg._rings_np`). It is used when numba imports; otherwise the NumPy rings run.
+
+The other kernels here are the same kind of one-pass replacements of array code on the CPU (the
+fill, the free-component mask, moment sums, pixel borders, carving masks, quadric normal equations,
+colour histograms); each is tested equal to the code it replaces. The kernels are compiled on first
+use and cached next to this file (numba ``cache=True``): the first ``segment()`` call after an
+install takes ~20 s once, later processes load the cache in well under a second.
+``ENV3D_NUMBA=0`` switches them off.
 """
 from __future__ import annotations
 
 import numpy as np
 
-try:  # numba is a dependency; without it (a broken install) the NumPy rings are used
-    import numba
+import os
 
-    _njit = numba.njit(cache=True, nogil=True)
-except Exception:  # pragma: no cover - only without a working numba
-    numba = None
-    _njit = None
+_njit = None
+numba = None
+if os.environ.get("ENV3D_NUMBA", "1") != "0":  # ENV3D_NUMBA=0: the array code everywhere
+    try:  # numba is a dependency; without it (a broken install) the array code is used
+        import numba
+
+        _njit = numba.njit(cache=True, nogil=True)
+    except Exception:  # pragma: no cover - only without a working numba
+        numba = None
+        _njit = None
 
 __all__ = ["rings_numba", "front_numba", "fill_numba", "available"]
 
