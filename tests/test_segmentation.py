@@ -891,3 +891,7 @@ def test_segment_without_numba_gives_the_same_result(scene, monkeypatch):
         for k in sa.params:
             assert torch.allclose(torch.as_tensor(sa.params[k]), torch.as_tensor(sb.params[k]), atol=1e-5), k
         assert torch.allclose(sa.color, sb.color, atol=1e-6)
+        assert (sa.hull is None) == (sb.hull is None)
+        if sa.hull is not None:
+            assert sa.hull.shape == sb.hull.shape and torch.allclose(sa.hull, sb.hull, atol=1e-5)
+            assert len(sa.holes) == len(sb.holes)

@@ -201,8 +201,19 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
     cnts = np.bincount(key, minlength=S + 1) if cnts is None else np.asarray(cnts)
     key2 = key.reshape(H, W)
     Pf = points.reshape(3, -1)
-    few = S <= _FEW
-    if not few:  # counting sort of the pixels by label; only the labelled ones are gathered
+    from . import rings as _rk
+
+    boxes = None
+    if dev.type == "cpu" and _rk.available():  # pixels grouped by label + bounding boxes, one compiled pass
+        order, st_, boxes = _rk.label_index_numba(key, S, W)
+        few = False
+        st = st_.tolist()
+        sel = torch.from_numpy(order)
+        pts_all = Pf.index_select(1, sel)  # (3,Nl), label-sorted
+        boxes = boxes.tolist()
+    else:
+        few = S <= _FEW
+    if not few and boxes is None:  # counting sort of the pixels by label; only the labelled ones are gathered
         order = np.argsort(key, kind="stable")
         st = np.concatenate([[0], np.cumsum(cnts[1:])]).tolist()  # offsets into the labelled buffer
         sel = torch.from_numpy(order[int(cnts[0]):].astype(np.int64)).to(dev)
@@ -223,7 +234,7 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
         n_k = int(cnts[k + 1])
         if n_k == 0:
             continue
-        m = key2 == (k + 1) if (few or hulls) else None
+        m = key2 == (k + 1) if (few or (hulls and boxes is None)) else None
         if few:  # a few segments: their masks (needed for the contours anyway) instead of a sort
             idx_k = torch.from_numpy(np.flatnonzero(m)).to(dev)
             sel_parts.append(idx_k)
@@ -245,8 +256,13 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
             hts = ax @ (pts3 - o[:, None])
             params = {"axis": ax, "origin": o, "radius": fs.r[k].to(dt), "height": torch.stack([hts.min(), hts.max()])}
         if hulls:
-            c0, r0, w, h = cv2_bbox(m)
-            poly, hls = mask_polygons(m[r0:r0 + h, c0:c0 + w], eps_px, min_area_px=min_hole_px, edge_px=edge_px)
+            if boxes is not None:  # the mask in its bounding box only
+                c0, r0, w, h = boxes[k]
+                mb = key2[r0:r0 + h, c0:c0 + w] == (k + 1)
+            else:
+                c0, r0, w, h = cv2_bbox(m)
+                mb = m[r0:r0 + h, c0:c0 + w]
+            poly, hls = mask_polygons(mb, eps_px, min_area_px=min_hole_px, edge_px=edge_px)
             if poly is not None:
                 off = np.array([c0, r0])
                 polys[k] = [q + off for q in [poly] + hls]

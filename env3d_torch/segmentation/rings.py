@@ -612,7 +612,50 @@ def _hue_histograms_kernel(key, hsv, S, n_bins):
     return cnt, s_sum, v_sum
 
 
+def _label_index_kernel(key, S, W):
+    """Counting sort of the labelled pixels of ``key (N,)`` (label + 1, 0 = none): the pixel
+    indices grouped by label (ascending within each, = a stable argsort without label 0), the
+    offsets ``(S+1,)`` into it and every label's bounding box ``(S, 4)`` = ``(x, y, w, h)``
+    (``cv2.boundingRect``; zeros for empty labels)."""
+    cnt = np.zeros(S + 1, np.int64)
+    for i in range(key.size):
+        cnt[key[i]] += 1
+    off = np.zeros(S + 1, np.int64)
+    for k in range(1, S):
+        off[k] = off[k - 1] + cnt[k]
+    off[S] = off[S - 1] + cnt[S] if S > 0 else 0
+    order = np.empty(key.size - cnt[0], np.int64)
+    pos = off[:S].copy()
+    r0 = np.full(S, 1 << 30, np.int64)
+    c0 = np.full(S, 1 << 30, np.int64)
+    r1 = np.full(S, -1, np.int64)
+    c1 = np.full(S, -1, np.int64)
+    for i in range(key.size):
+        k = key[i]
+        if k == 0:
+            continue
+        k -= 1
+        order[pos[k]] = i
+        pos[k] += 1
+        r = i // W
+        c = i - r * W
+        if r < r0[k]:
+            r0[k] = r
+        if r > r1[k]:
+            r1[k] = r
+        if c < c0[k]:
+            c0[k] = c
+        if c > c1[k]:
+            c1[k] = c
+    box = np.zeros((S, 4), np.int64)
+    for k in range(S):
+        if r1[k] >= 0:
+            box[k, 0], box[k, 1], box[k, 2], box[k, 3] = c0[k], r0[k], c1[k] - c0[k] + 1, r1[k] - r0[k] + 1
+    return order, off, box
+
+
 if _njit is not None:
+    _label_index_kernel = _njit(_label_index_kernel)
     _hue_histograms_kernel = _njit(_hue_histograms_kernel)
     _quadric_moments_kernel = _njit(_quadric_moments_kernel)
     _pixel_borders_kernel = _njit(_pixel_borders_kernel)
@@ -725,3 +768,8 @@ def quadric_moments_numba(cid, u, v, w, R: int):
 def hue_histograms_numba(key: np.ndarray, hsv: np.ndarray, S: int, n_bins: int):
     """:func:`_hue_histograms_kernel` (NumPy in and out)."""
     return _hue_histograms_kernel(np.ascontiguousarray(key), np.ascontiguousarray(hsv), int(S), int(n_bins))
+
+
+def label_index_numba(key: np.ndarray, S: int, W: int):
+    """:func:`_label_index_kernel` (NumPy in and out): ``order``, ``offsets (S+1,)``, ``boxes (S,4)``."""
+    return _label_index_kernel(np.ascontiguousarray(key), int(S), int(W))
