@@ -327,12 +327,15 @@ def _free_components(L: Tensor, P: Tensor, V: Tensor, sig: Tensor, jump: Tensor,
     big_np = areas_np >= prm.s_min_plane
     if not big_np.any():
         return None
-    compf = comp.reshape(-1)
-    sel_np = np.flatnonzero(np.take(np.concatenate([[False], big_np]), compf))
-    sel = torch.from_numpy(sel_np).to(dev)
-    cid = torch.from_numpy(compf[sel_np].astype(np.int64) - 1).to(dev)
-    # only the free pixels go to float64 (moments need it); the full image stays in its dtype
-    pts = P.reshape(3, -1)[:, sel].to(torch.float64)
+    if dev.type == "cpu" and _rk.available():  # one compiled pass
+        sel, cid, pts = _rk.gather_components_numba(comp, big_np, P)
+    else:
+        compf = comp.reshape(-1)
+        sel_np = np.flatnonzero(np.take(np.concatenate([[False], big_np]), compf))
+        sel = torch.from_numpy(sel_np).to(dev)
+        cid = torch.from_numpy(compf[sel_np].astype(np.int64) - 1).to(dev)
+        # only the free pixels go to float64 (moments need it); the full image stays in its dtype
+        pts = P.reshape(3, -1)[:, sel].to(torch.float64)
     sigf = torch.zeros(H * W, dtype=torch.float64, device=dev)
     sigf[sel] = sig.reshape(-1)[sel].to(torch.float64)
     m0, m1, m2 = _bin_moments(cid, pts, ncomp - 1)

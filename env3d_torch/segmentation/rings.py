@@ -630,23 +630,23 @@ def _label_index_kernel(key, S, W):
     c0 = np.full(S, 1 << 30, np.int64)
     r1 = np.full(S, -1, np.int64)
     c1 = np.full(S, -1, np.int64)
-    for i in range(key.size):
-        k = key[i]
-        if k == 0:
-            continue
-        k -= 1
-        order[pos[k]] = i
-        pos[k] += 1
-        r = i // W
-        c = i - r * W
-        if r < r0[k]:
-            r0[k] = r
-        if r > r1[k]:
+    H = key.size // W
+    for r in range(H):
+        for c in range(W):
+            i = r * W + c
+            k = key[i]
+            if k == 0:
+                continue
+            k -= 1
+            order[pos[k]] = i
+            pos[k] += 1
+            if r < r0[k]:
+                r0[k] = r
             r1[k] = r
-        if c < c0[k]:
-            c0[k] = c
-        if c > c1[k]:
-            c1[k] = c
+            if c < c0[k]:
+                c0[k] = c
+            if c > c1[k]:
+                c1[k] = c
     box = np.zeros((S, 4), np.int64)
     for k in range(S):
         if r1[k] >= 0:
@@ -654,7 +654,32 @@ def _label_index_kernel(key, S, W):
     return order, off, box
 
 
+def _gather_components_kernel(comp, big, P):
+    """Pixels (ascending) of the components ``comp (N,)`` (1.., 0 none) with ``big[comp - 1]``,
+    their component ids (0-based) and points ``(3,M)`` as float64."""
+    m = 0
+    for i in range(comp.size):
+        k = comp[i]
+        if k > 0 and big[k - 1]:
+            m += 1
+    sel = np.empty(m, np.int64)
+    cid = np.empty(m, np.int64)
+    pts = np.empty((3, m))
+    j = 0
+    for i in range(comp.size):
+        k = comp[i]
+        if k > 0 and big[k - 1]:
+            sel[j] = i
+            cid[j] = k - 1
+            pts[0, j] = P[0, i]
+            pts[1, j] = P[1, i]
+            pts[2, j] = P[2, i]
+            j += 1
+    return sel, cid, pts
+
+
 if _njit is not None:
+    _gather_components_kernel = _njit(_gather_components_kernel)
     _label_index_kernel = _njit(_label_index_kernel)
     _hue_histograms_kernel = _njit(_hue_histograms_kernel)
     _quadric_moments_kernel = _njit(_quadric_moments_kernel)
@@ -773,3 +798,12 @@ def hue_histograms_numba(key: np.ndarray, hsv: np.ndarray, S: int, n_bins: int):
 def label_index_numba(key: np.ndarray, S: int, W: int):
     """:func:`_label_index_kernel` (NumPy in and out): ``order``, ``offsets (S+1,)``, ``boxes (S,4)``."""
     return _label_index_kernel(np.ascontiguousarray(key), int(S), int(W))
+
+
+def gather_components_numba(comp: np.ndarray, big: np.ndarray, P):
+    """:func:`_gather_components_kernel` (``comp`` NumPy int32 ``(H,W)``, ``big`` bool, ``P (3,H,W)``
+    CPU tensor): tensors ``sel``, ``cid``, ``pts (3,M)`` float64."""
+    import torch
+
+    sel, cid, pts = _gather_components_kernel(comp.reshape(-1), big, P.reshape(3, -1).contiguous().numpy())
+    return torch.from_numpy(sel), torch.from_numpy(cid), torch.from_numpy(pts)
