@@ -651,6 +651,15 @@ def test_reclaim_crease_band_follows_the_side_of_the_crease():
 
 
 
+def _crease_points(seed: int, noise: float = 2e-3):
+    """The noisy crease as points: ``P (3,H,W)``, ``V (H,W)``, the GT labels ``(H,W)`` int64, the two
+    planes and a seeded generator (the compiled-kernel tests' common scene)."""
+    z, K, lab, pl1, pl2 = _crease(noise=noise)
+    fr = _frames(z, K)
+    P = (env3d_torch.unproject(fr) * fr.valid)[0]
+    return P, fr.valid[0, 0].clone(), torch.from_numpy(lab.astype(np.int64)), pl1, pl2, torch.Generator().manual_seed(seed)
+
+
 @pytest.mark.parametrize("probe", [0, 4])
 def test_compiled_rings_and_front_equal_the_numpy_ones(probe):
     """The numba rings / front of the reclamation (segmentation/rings.py) are the NumPy ones
@@ -661,13 +670,8 @@ def test_compiled_rings_and_front_equal_the_numpy_ones(probe):
 
     if not rk.available():
         pytest.skip("numba not importable")
-    z, K, lab, pl1, pl2 = _crease(noise=2e-3)
-    fr = _frames(z, K)
-    P = (env3d_torch.unproject(fr) * fr.valid)[0]
-    V = fr.valid[0, 0]
+    P, V, L0, pl1, pl2, g = _crease_points(3)
     H, W = V.shape
-    g = torch.Generator().manual_seed(3)
-    L0 = torch.from_numpy(lab.astype(np.int64))
     cols = torch.arange(W)
     L0[(L0 == 1) & (cols[None, :] < 86)] = 0  # a band of face 1 held by face 0
     L0[torch.rand(H, W, generator=g) < 0.05] = -1  # scattered free pixels
@@ -706,13 +710,8 @@ def test_compiled_fill_equals_the_torch_fill():
 
     if not rk.available():
         pytest.skip("numba not importable")
-    z, K, lab, pl1, pl2 = _crease(noise=2e-3)
-    fr = _frames(z, K)
-    P = (env3d_torch.unproject(fr) * fr.valid)[0]
-    V = fr.valid[0, 0]
+    P, V, L, pl1, pl2, g = _crease_points(5)
     H, W = V.shape
-    g = torch.Generator().manual_seed(5)
-    L = torch.from_numpy(lab.astype(np.int64))
     cols = torch.arange(W)
     L[((cols[None, :] > 70) & (cols[None, :] < 90)).expand(H, W)] = -1  # a free band across the crease
     L[torch.rand(H, W, generator=g) < 0.1] = -1

@@ -16,26 +16,37 @@ from .rings import _njit, available
 __all__ = ["ransac_circle_np", "refine_cylinder_np", "available"]
 
 
+def _add_row3(A, b, a0, a1, f):
+    """Adds the least-squares row ``(a0, a1, 1) . s = f`` to the upper normal matrix ``A (3,3)`` and
+    the right-hand side ``b (3,)``."""
+    A[0, 0] += a0 * a0
+    A[0, 1] += a0 * a1
+    A[0, 2] += a0
+    A[1, 1] += a1 * a1
+    A[1, 2] += a1
+    A[2, 2] += 1.0
+    b[0] += a0 * f
+    b[1] += a1 * f
+    b[2] += f
+
+
+def _solve3(A, b):
+    """Solution of the normal equations from :func:`_add_row3` (lower triangle mirrored, ``1e-12``
+    ridge as the torch fits)."""
+    A[1, 0], A[2, 0], A[2, 1] = A[0, 1], A[0, 2], A[1, 2]
+    for k in range(3):
+        A[k, k] += 1e-12
+    return np.linalg.solve(A, b)
+
+
 def _kasa(x, y):
     """Algebraic circle fit of points ``x, y (n,)``: centre ``(cx, cy)``, radius."""
     A = np.zeros((3, 3))
     b = np.zeros(3)
     for i in range(x.size):
         xi, yi = x[i], y[i]
-        q = xi * xi + yi * yi
-        A[0, 0] += xi * xi
-        A[0, 1] += xi * yi
-        A[0, 2] += xi
-        A[1, 1] += yi * yi
-        A[1, 2] += yi
-        A[2, 2] += 1.0
-        b[0] += xi * q
-        b[1] += yi * q
-        b[2] += q
-    A[1, 0], A[2, 0], A[2, 1] = A[0, 1], A[0, 2], A[1, 2]
-    for k in range(3):
-        A[k, k] += 1e-12
-    s = np.linalg.solve(A, b)
+        _add_row3(A, b, xi, yi, xi * xi + yi * yi)
+    s = _solve3(A, b)
     cx, cy = s[0] / 2, s[1] / 2
     rr = s[2] + cx * cx + cy * cy
     if rr < 1e-18:
@@ -53,21 +64,8 @@ def _refine_circle(x, y, cx, cy, r, iters, step_tol):
             rho = np.sqrt(dx * dx + dy * dy)
             if rho < 1e-12:
                 rho = 1e-12
-            a0, a1 = dx / rho, dy / rho
-            f = rho - r
-            A[0, 0] += a0 * a0
-            A[0, 1] += a0 * a1
-            A[0, 2] += a0
-            A[1, 1] += a1 * a1
-            A[1, 2] += a1
-            A[2, 2] += 1.0
-            b[0] += a0 * f
-            b[1] += a1 * f
-            b[2] += f
-        A[1, 0], A[2, 0], A[2, 1] = A[0, 1], A[0, 2], A[1, 2]
-        for k in range(3):
-            A[k, k] += 1e-12
-        st = np.linalg.solve(A, b)
+            _add_row3(A, b, dx / rho, dy / rho, rho - r)
+        st = _solve3(A, b)
         cx += st[0]
         cy += st[1]
         r += st[2]
@@ -174,6 +172,8 @@ def _refine_cylinder_kernel(pts, a, o, r, iters, step):
 
 
 if _njit is not None:
+    _add_row3 = _njit(_add_row3)
+    _solve3 = _njit(_solve3)
     _kasa = _njit(_kasa)
     _refine_circle = _njit(_refine_circle)
     _ransac_circle_kernel = _njit(_ransac_circle_kernel)

@@ -402,6 +402,28 @@ def _free_uncut_kernel(z, jump, L, V, H, W):
     return out
 
 
+def _add_point(m0, m1, m2, k, x, y, z):
+    """Adds the float64 point ``(x, y, z)`` to the count, sum and upper second moments of label ``k``."""
+    m0[k] += 1.0
+    m1[k, 0] += x
+    m1[k, 1] += y
+    m1[k, 2] += z
+    m2[k, 0, 0] += x * x
+    m2[k, 0, 1] += x * y
+    m2[k, 0, 2] += x * z
+    m2[k, 1, 1] += y * y
+    m2[k, 1, 2] += y * z
+    m2[k, 2, 2] += z * z
+
+
+def _symmetrize(m2):
+    """Lower triangles of the ``(R,3,3)`` second moments from the upper ones, in place."""
+    for k in range(m2.shape[0]):
+        m2[k, 1, 0] = m2[k, 0, 1]
+        m2[k, 2, 0] = m2[k, 0, 2]
+        m2[k, 2, 1] = m2[k, 1, 2]
+
+
 def _bin_moments_kernel(lab, P, R):
     """Per-label count, sums ``(R,3)`` and raw second moments ``(R,3,3)`` of ``P (3,N)`` float64,
     summed in the order of the points (as ``np.bincount``)."""
@@ -409,22 +431,8 @@ def _bin_moments_kernel(lab, P, R):
     m1 = np.zeros((R, 3))
     m2 = np.zeros((R, 3, 3))
     for i in range(lab.size):
-        k = lab[i]
-        x, y, z = P[0, i], P[1, i], P[2, i]
-        m0[k] += 1.0
-        m1[k, 0] += x
-        m1[k, 1] += y
-        m1[k, 2] += z
-        m2[k, 0, 0] += x * x
-        m2[k, 0, 1] += x * y
-        m2[k, 0, 2] += x * z
-        m2[k, 1, 1] += y * y
-        m2[k, 1, 2] += y * z
-        m2[k, 2, 2] += z * z
-    for k in range(R):
-        m2[k, 1, 0] = m2[k, 0, 1]
-        m2[k, 2, 0] = m2[k, 0, 2]
-        m2[k, 2, 1] = m2[k, 1, 2]
+        _add_point(m0, m1, m2, lab[i], P[0, i], P[1, i], P[2, i])
+    _symmetrize(m2)
     return m0, m1, m2
 
 
@@ -440,21 +448,8 @@ def _sub_moments_kernel(L, P, sub, R):
             k = L[r, c]
             if k < 0:
                 continue
-            x, y, z = np.float64(P[0, r, c]), np.float64(P[1, r, c]), np.float64(P[2, r, c])
-            m0[k] += 1.0
-            m1[k, 0] += x
-            m1[k, 1] += y
-            m1[k, 2] += z
-            m2[k, 0, 0] += x * x
-            m2[k, 0, 1] += x * y
-            m2[k, 0, 2] += x * z
-            m2[k, 1, 1] += y * y
-            m2[k, 1, 2] += y * z
-            m2[k, 2, 2] += z * z
-    for k in range(R):
-        m2[k, 1, 0] = m2[k, 0, 1]
-        m2[k, 2, 0] = m2[k, 0, 2]
-        m2[k, 2, 1] = m2[k, 1, 2]
+            _add_point(m0, m1, m2, k, np.float64(P[0, r, c]), np.float64(P[1, r, c]), np.float64(P[2, r, c]))
+    _symmetrize(m2)
     return m0, m1, m2
 
 
@@ -679,6 +674,8 @@ def _gather_components_kernel(comp, big, P):
 
 
 if _njit is not None:
+    _add_point = _njit(_add_point)
+    _symmetrize = _njit(_symmetrize)
     _gather_components_kernel = _njit(_gather_components_kernel)
     _label_index_kernel = _njit(_label_index_kernel)
     _hue_histograms_kernel = _njit(_hue_histograms_kernel)
