@@ -179,19 +179,22 @@ def test_bent_surface_is_not_one_plane():
         assert _angle(res.by_id(s).params["normal"].numpy(), n) < 1.5
 
 
-def test_planes_mode_has_no_cylinders():
+@pytest.mark.parametrize("resplit", [True, False])
+def test_planes_mode_has_no_cylinders(resplit):
     z, K, lab = can_scene()
-    res = segment(_frames(z, K), mode="planes")[0]
+    res = segment(_frames(z, K), mode="planes", resplit=resplit)[0]
     assert all(s.cls != SurfaceClass.CYLINDER for s in res.segments)
-    # the can is no plane: it stays unlabelled (planes only), not an "other" segment
     assert all(s.cls == SurfaceClass.PLANE for s in res.segments)
-    assert (res.labels[torch.from_numpy(lab == 1)] < 0).float().mean() > 0.9
+    if not resplit:  # the can is no plane: it stays unlabelled, not an "other" segment
+        assert (res.labels[torch.from_numpy(lab == 1)] < 0).float().mean() > 0.9
+    # (with the re-split, planar facets of the can within the noise may come out as planes)
 
 
-def test_planes_mode_finds_the_box_faces_and_only_planes():
+@pytest.mark.parametrize("resplit", [True, False])
+def test_planes_mode_finds_the_box_faces_and_only_planes(resplit):
     z, K, lab, truth = box_scene()
     full = segment(_frames(z, K))[0]
-    res = segment(_frames(z, K), mode="planes")[0]
+    res = segment(_frames(z, K), mode="planes", resplit=resplit)[0]
     assert all(s.cls == SurfaceClass.PLANE for s in res.segments)
     ids = {s.id for s in res.segments}
     assert set(torch.unique(res.labels).tolist()) - {-1} == ids  # every label is a returned plane

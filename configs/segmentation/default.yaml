@@ -24,7 +24,8 @@ curved_rms_ratio: 0.8  # a curved (quadric/cylinder) fit replaces the plane only
 classify: true       # false = planes only
 seed: 0              # RANSAC seed (torch.Generator)
 compile: null        # torch.compile fast path of the block statistics (~7 ms less per 640x480 frame): null = auto (frames >= 100k px, from the 3rd frame of one size in a process), true = from the first frame, false = never; same results to float rounding; compiling costs 5-8 s once per process and size (the pipeline turns it off)
-mode: full           # "full" (planes, cylinders, other) or "planes" (fast path: no curved-surface stage, no re-split or RANSAC planes; only plane segments, the rest unlabelled)
+mode: full           # "full" (planes, cylinders, other) or "planes" (no cylinder / curved classification; only plane segments, the rest unlabelled)
+resplit: true        # curved stage: re-split components that are no plane / cylinder at half the block size, then RANSAC planes (false: faster, loses small planes; fastest with mode=planes); not in source
 hulls: true          # contour polygons with holes
 colors: true         # dominant colour when the frames carry colour
 return_normals: false  # also return per-pixel normals (B,3,H,W) (costs ~10 ms per frame)

@@ -28,7 +28,7 @@ DEFAULTS: dict[str, Any] = {f.name: f.default for f in dataclasses.fields(GRGPar
 DEFAULTS.update({"mode": "full", "hulls": True, "colors": True, "return_normals": False, "eps_px": 1.5, "num_threads": 1})
 
 _INT = {"s_min", "s_min_plane", "cell", "cell_iters", "fill_iters", "reclaim_iters", "reclaim_refits", "seed", "num_threads"}
-_BOOL = {"classify", "hulls", "colors", "return_normals"}
+_BOOL = {"classify", "resplit", "hulls", "colors", "return_normals"}
 
 
 def _check(kw: dict) -> dict:
@@ -137,8 +137,10 @@ def segment(frames, **overrides) -> list[SegmentationResult]:
             reclamation (0 = off); ``reclaim_refits`` (2) plane refits from the reclaimed pixels,
             each followed by another reclamation; ``sigma_a`` (1/m, 1.425e-3), ``sigma_0`` (m, 2e-4)
             depth-noise model; ``jump_k`` depth-jump threshold in pixel footprints; ``mode``
-            ("full" | "planes": the planes-only fast path, no curved-surface stage, only plane
-            segments, the rest unlabelled), ``classify``, ``hulls``, ``colors``, ``return_normals``;
+            ("full" | "planes": no cylinder / curved classification, only plane segments, the rest
+            unlabelled), ``resplit`` (True; False skips the half-block re-split and RANSAC planes of
+            complex components: with ``mode="planes"`` the fastest path, fewer small planes),
+            ``classify``, ``hulls``, ``colors``, ``return_normals``;
             ``compile`` (``None`` = the ``torch.compile`` fast path of the block statistics for
             frames of >= 100k pixels from the 3rd frame of one size in a process, ``True`` = from
             the first frame, ``False`` = never; same results to float rounding; compiling costs

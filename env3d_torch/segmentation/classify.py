@@ -521,7 +521,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
                 continue
         # not one plane, not a cylinder: split with the plane stage at half the block size (below,
         # all such components of the frame in one pass)
-        if c_now >= 4 and depth < 1:
+        if c_now >= 4 and depth < 1 and prm.resplit:
             split.append((k, idx))
             continue
         sid = models.add(OTHER, torch.zeros(3, dtype=torch.float64, device=dev), zero, pmu[k], zero, m0[k], m1[k], m2[k])

@@ -78,10 +78,13 @@ class GRGParams:
     classify: bool = True
     seed: int = 0
     compile: bool | None = None
-    #: "full" (planes, cylinders, other) or "planes": the planes-only fast path (no curved-surface
-    #: stage: what no plane explains stays unlabelled; no re-split of complex components, no
-    #: RANSAC planes; only plane segments are returned)
+    #: "full" (planes, cylinders, other) or "planes" (no cylinder / curved-surface classification;
+    #: only plane segments are returned, the rest stays unlabelled)
     mode: str = "full"
+    #: components of the curved stage that are no plane (and no cylinder) are re-split at half the
+    #: block size, then by sequential RANSAC planes (False: skipped; with ``mode="planes"`` the
+    #: fastest path, which loses the small planes those steps find)
+    resplit: bool = True
 
 
 # ------------------------------------------------------------------------------------- normals
@@ -1003,7 +1006,7 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
         jump = prm.jump_k * zpix / float(K[b, 0, 0]) + 6.0 * sigp
         n_cells = len(models)
         planes_only = prm.mode == "planes"
-        if planes_only:  # what no plane explains: only its planar components become planes
+        if planes_only and not prm.resplit:  # what no plane explains: only its planar components become planes
             L = leftover_planes(L, points[b].detach(), valid[b, 0], models, noise, sigp, jump, prm)
         else:
             L = leftovers(L, points[b].detach(), valid[b, 0], models, noise, sigp, jump, prm, b)
