@@ -7,7 +7,8 @@ when the checks are there. Besides wall time (what the check measures) the CPU t
 thread (``time.process_time``) is reported: on the shared machine it is the steadier figure.
 
 Tables:
-* methods: GRG full / planes only / no hulls / B=8 per frame, Open3D and kornia peers;
+* methods: GRG full / planes only (with and without the re-split) / no hulls / B=8 per frame,
+  Open3D and kornia peers;
 * stages: median per-stage wall times of ``segment()`` (``meta["times_ms"]`` of the GRG stages,
   ``meta["time_ms"]["describe"]``), and the description parts (contours, colour);
 * normals: the per-pixel normals the segmenter could use (``env3d_torch.normals`` NNB, the
@@ -85,6 +86,7 @@ def main():
     seg = env3d_torch.segment
     rows, cpu = {}, {}
     for name, f, n in (("GRG full (B=1)", lambda: seg(fr), A.reps), ("GRG planes only (B=1)", lambda: seg(fr, mode="planes"), A.reps),
+                       ("GRG planes only, no re-split (B=1)", lambda: seg(fr, mode="planes", resplit=False), A.reps),
                        ("GRG full, no hulls (B=1)", lambda: seg(fr, hulls=False), A.reps),
                        ("GRG full + colour (B=1)", lambda: seg(frc), A.reps)):
         rows[name] = median_time(f, n)
