@@ -6,7 +6,7 @@ calling thread (``segment()`` runs one torch thread), median and min of ``--reps
 warm-up call; also the segment count and the labelled share. Writes
 ``benchmarks/results/time_segmentation_tum.json`` (or ``--out``).
 
-    .venv/bin/python scripts/time_segmentation_tum.py [--repo DIR] [--reps 5] [--frames 0,15,30,45,200]
+    .venv/bin/python scripts/time_segmentation_tum.py [--repo DIR] [--reps 5] [--frames 0,15,30,45,200] [--set mode=planes]
 """
 from __future__ import annotations
 
@@ -23,7 +23,11 @@ a.add_argument("--repo", default=str(pathlib.Path(__file__).resolve().parents[1]
 a.add_argument("--reps", type=int, default=5)
 a.add_argument("--frames", default="0,15,30,45,200")
 a.add_argument("--out", default=None)
+a.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a segment() keyword, e.g. --set mode=planes")
 A = a.parse_args()
+import yaml  # noqa: E402
+
+KW = {k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in A.set)}
 sys.path.insert(0, A.repo)
 import env3d_torch as m  # noqa: E402
 from PIL import Image  # noqa: E402
@@ -50,11 +54,11 @@ for i in (int(x) for x in A.frames.split(",")):
 rows = {}
 print(f"{'frame':12s} {'cpu ms med':>10s} {'min':>6s} {'segments':>8s} {'labelled':>8s}")
 for name, fr in frames:
-    m.segment(fr)
+    m.segment(fr, **KW)
     ts = []
     for _ in range(A.reps):
         t = time.process_time()
-        out = m.segment(fr)[0]
+        out = m.segment(fr, **KW)[0]
         ts.append(time.process_time() - t)
     lab = out.labels
     rows[name] = {"cpu_ms_median": float(np.median(ts) * 1e3), "cpu_ms_min": float(min(ts) * 1e3),
@@ -63,5 +67,5 @@ for name, fr in frames:
     print(f"{name:12s} {r['cpu_ms_median']:10.0f} {r['cpu_ms_min']:6.0f} {r['segments']:8d} {r['labelled']:8.3f}", flush=True)
 out = pathlib.Path(A.out) if A.out else pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "time_segmentation_tum.json"
 out.parent.mkdir(parents=True, exist_ok=True)
-out.write_text(json.dumps({"repo": A.repo, "reps": A.reps, "rows": rows}, indent=1))
+out.write_text(json.dumps({"repo": A.repo, "reps": A.reps, "overrides": KW, "rows": rows}, indent=1))
 print("wrote", out)
