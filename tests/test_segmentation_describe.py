@@ -319,3 +319,39 @@ def test_errors_in_variables_plane_gradcheck():
         return torch.cat([n[0], d])
 
     assert torch.autograd.gradcheck(f, (p,))
+
+
+def test_trimmed_plane_of_a_strip_with_a_foreign_band():
+    """The 3 cm strip at 2 m plus 30 points of another surface along one edge, 5-10 noise widths
+    behind it (a band of a neighbouring face, the floor at a leg's foot): they tilt the plain
+    (errors-in-variables) fit by > 0.2 rad; the trimmed fit (pixels beyond 3 noise units left out)
+    recovers the strip's normal, stays differentiable, and changes nothing on the clean strip."""
+    from env3d_torch.segmentation.describe import _planes_from_cov, _trimmed_planes
+
+    sig_of = lambda z: 1.425e-3 * z * z  # noqa: E731
+
+    def fits(p):
+        P = p.T.contiguous().requires_grad_(True)
+        cen = P.mean(1)
+        D = P - cen[:, None]
+        C = (D @ D.T / P.shape[1])[None]
+        r = P.detach() / P.detach()[2:3] * sig_of(P.detach()[2:3])
+        S = (r @ r.T / P.shape[1])[None]
+        n0, d0, _ = _planes_from_cov(C, cen[None], S)
+        N = P.shape[1]
+        n1, d1 = _trimmed_planes(P, np.array([0]), np.array([N]), C, cen[None], S, n0, d0, sig_of, 3.0)
+        return P, n0[0], n1[0], d1[0]
+
+    ang = lambda a, b: math.acos(min(1.0, abs(float(a.detach() @ b))))  # noqa: E731
+    for seed in range(5):
+        p, _, n_gt = _strip_points(seed=seed)
+        g = torch.Generator().manual_seed(100 + seed)
+        q = p[p[:, 0].argsort()[-30:]].clone()  # the 30 points of the strip's +x edge, moved behind it
+        q = q + (-(5 + 5 * torch.rand(30, generator=g, dtype=torch.float64)) * sig_of(q[:, 2]))[:, None] * q / q[:, 2:3]
+        P, n0, n1, d1 = fits(torch.cat([p, q]))
+        assert ang(n0, n_gt) > 0.2 and ang(n1, n_gt) < 0.03
+        assert float((n1.detach() * P.detach()[:, :800].mean(1)).sum() + d1.detach()) == pytest.approx(0.0, abs=2e-3)  # d through the strip
+        (n1.sum() + d1).backward()
+        assert torch.isfinite(P.grad).all() and float(P.grad.abs().max()) > 0
+        _, n0c, n1c, _ = fits(p)
+        assert ang(n1c, n0c.detach()) < 0.02  # a clean strip: (almost) the plain fit

@@ -112,7 +112,7 @@ def grg_segment(points: torch.Tensor, valid: torch.Tensor, K: torch.Tensor, colo
         out = []
         for b, f in enumerate(fs):
             segs = describe_frame(f, points[b], K[b].to(points.dtype), color[b] if (color is not None and o["colors"]) else None,
-                                  hulls=o["hulls"], eps_px=float(o["eps_px"]))
+                                  hulls=o["hulls"], eps_px=float(o["eps_px"]), k_fit=float(prm.k_fit))
             meta = dict(f.meta)
             meta["params"] = {k: o[k] for k in DEFAULTS}
             out.append(SegmentationResult(labels=f.labels, segments=segs, normals=None if nrm is None else nrm[b], meta=meta))

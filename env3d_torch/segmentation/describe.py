@@ -10,6 +10,8 @@ one ray-plane intersection, and the colour histograms of all segments are one ``
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 from torch import Tensor
@@ -161,6 +163,60 @@ def _planes_from_cov(C: Tensor, cen: Tensor, S: Tensor | None = None) -> tuple[T
     return n, -(n * cen).sum(-1), lam
 
 
+def _trimmed_planes(X: Tensor, lo: np.ndarray, hi: np.ndarray, C: Tensor, cen: Tensor, S: Tensor | None, n: Tensor,
+                    d: Tensor, noise, k: float, iters: int = 2) -> tuple[Tensor, Tensor]:
+    """Plane fits of ``P`` segments without the pixels far off their plane (a trimmed fit).
+
+    ``X (3,M)`` points (metres, may carry gradients), segment ``j`` holding ``X[:, lo[j]:hi[j]]``;
+    ``C (P,3,3)`` / ``cen (P,3)`` their scatters and centroids, ``S`` the noise scatters of
+    :func:`_planes_from_cov`, ``n (P,3)``, ``d (P,)`` their fits, ``noise`` the depth-noise bound
+    ``sigma(z)`` (m; a :class:`.cells.NoiseModel` or a callable). ``iters`` times: pixels farther
+    than ``k max(sigma cos, rms)`` from the current plane (``rms = sqrt(n^T C n)`` of the current
+    inliers, ``cos`` the incidence cosine, >= 0.2; the segmentation's own pixel tolerance with
+    ``k = k_px``) are left out and the plane is refitted from the rest: the outliers' moments are
+    subtracted from ``C`` (the inlier set is detached, the fit stays differentiable; ``S`` is kept).
+    A border band of a neighbouring face or a few floor pixels at a leg's foot, a few per cent of a
+    narrow strip's pixels, tilt its plane by tenths of a radian. Returns ``n (P,3)``, ``d (P,)``;
+    segments left with fewer than 3 inliers keep their plain fit."""
+    from .rings import plane_outliers
+
+    P = int(cen.shape[0])
+    if P == 0 or X.shape[1] == 0:
+        return n, d
+    dev, dt = C.device, C.dtype
+    Xn = X.detach().cpu().numpy()
+    Nf = torch.as_tensor(hi - lo, dtype=dt, device=dev)
+    Cin, out, act = C, None, np.arange(P)
+    for _ in range(iters):
+        nd = n.detach()
+        rms = torch.einsum("pi,pij,pj->p", nd, Cin.detach(), nd).clamp_min(0).sqrt()
+        o_ = plane_outliers(Xn, noise, lo[act], hi[act], nd.cpu().numpy()[act], d.detach().cpu().numpy()[act], rms.cpu().numpy()[act], k)
+        if out is None:
+            out = o_
+        else:  # only the segments whose plane moved were tested again
+            for j in act.tolist():
+                out[lo[j]:hi[j]] = o_[lo[j]:hi[j]]
+        io = np.flatnonzero(out)
+        if io.size == 0:
+            break
+        so = torch.from_numpy(np.searchsorted(lo, io, side="right") - 1).to(dev)
+        D = X[:, torch.from_numpy(io).to(dev)].to(dt) - cen[so].T  # about the centroid (no cancellation)
+        no = torch.zeros(P, dtype=dt, device=dev).index_add_(0, so, torch.ones(so.numel(), dtype=dt, device=dev))
+        Nin = Nf - no
+        ok = Nin >= 3
+        s1 = torch.zeros(P, 3, dtype=dt, device=dev).index_add(0, so, D.T)
+        s2 = torch.zeros(P, 9, dtype=dt, device=dev).index_add(0, so, (D.T[:, :, None] * D.T[:, None, :]).reshape(-1, 9)).view(P, 3, 3)
+        Ni = Nin.clamp_min(1.0)
+        delta = -s1 / Ni[:, None]  # inlier centroid - centroid
+        Cin = torch.where(ok[:, None, None], (Nf[:, None, None] * C - s2) / Ni[:, None, None] - delta[:, :, None] * delta[:, None, :], C)
+        n, d, _ = _planes_from_cov(Cin, torch.where(ok[:, None], cen + delta, cen), S)
+        # next round: the segments whose plane turned by more than 1 mrad (the others keep their inliers)
+        act = np.flatnonzero(((n.detach() * nd).sum(1).abs() < math.cos(1e-3)).cpu().numpy())
+        if act.size == 0:
+            break
+    return n, d
+
+
 def _label_keys(L: Tensor, S: int) -> np.ndarray:
     """``labels + 1`` as the narrowest unsigned/signed NumPy integer array (fast radix sort)."""
     dt = torch.uint8 if S < 255 else (torch.int16 if S < 32000 else torch.int32)
@@ -168,7 +224,7 @@ def _label_keys(L: Tensor, S: int) -> np.ndarray:
 
 
 def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, hulls: bool = True,
-                   eps_px: float = 1.5, min_hole_px: float = 25.0, edge_px: float = 0.25) -> list[Segment]:
+                   eps_px: float = 1.5, min_hole_px: float = 25.0, edge_px: float = 0.25, k_fit: float = 0.0) -> list[Segment]:
     """Records for one frame from a :class:`~.grg.FrameSeg`.
 
     Args:
@@ -180,6 +236,9 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
         hulls: trace contours (``cv2.findContours`` + Douglas-Peucker ``eps_px`` pixels), holes of
             at least ``min_hole_px`` pixels, moved ``edge_px`` pixels from the boundary pixel
             centres towards the pixel edges (:func:`.contours.mask_polygons`).
+        k_fit: robust plane fits (:func:`_trimmed_planes`): pixels farther than ``k_fit`` noise units
+            (``max(sigma cos, rms)``) from their segment's plane do not enter its reported plane
+            (0 = plain fit of all pixels; needs ``fs.noise``, the depth-noise model).
     Returns:
         :class:`~env3d_torch.types.Segment` records, in label order (empty labels skipped).
     """
@@ -210,7 +269,7 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
     sel_parts = []
     types = fs.type.tolist()
     rms = fs.rms.tolist() if hasattr(fs, "rms") else [None] * S
-    recs, plane_C, plane_S, plane_cen, plane_k = [], [], [], [], []
+    recs, plane_C, plane_S, plane_cen, plane_k, plane_pts = [], [], [], [], [], []
     polys = {}  # k -> (list of (N,2) uv arrays)
     for k in range(S):
         n_k = int(cnts[k + 1])
@@ -235,6 +294,7 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
                 plane_S.append(q3 @ q3.T / q3.shape[1])
             plane_cen.append(cen)
             plane_k.append(k)
+            plane_pts.append(pts3)
         elif typ == 1:
             ax = fs.n[k].to(dt)
             o = fs.o[k].to(dt)
@@ -252,8 +312,17 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
     # planes: one batched eigen-decomposition
     plane_of = {}
     if plane_k:
-        n_p, d_p, lam_p = _planes_from_cov(torch.stack(plane_C), torch.stack(plane_cen),
-                                           torch.stack(plane_S) if plane_S else None)
+        C_all, cen_all = torch.stack(plane_C), torch.stack(plane_cen)
+        S_all = torch.stack(plane_S) if plane_S else None
+        n_p, d_p, lam_p = _planes_from_cov(C_all, cen_all, S_all)
+        if k_fit > 0 and noise is not None:  # robust refit without the pixels far off the plane
+            if few:
+                X = torch.cat(plane_pts, 1)
+                hi_ = np.cumsum([int(q.shape[1]) for q in plane_pts])
+                lo_ = hi_ - np.array([int(q.shape[1]) for q in plane_pts])
+            else:  # the label-sorted buffer: the plane segments' slices
+                X, lo_, hi_ = pts_all, np.array([st[k] for k in plane_k]), np.array([st[k + 1] for k in plane_k])
+            n_p, d_p = _trimmed_planes(X, lo_, hi_, C_all, cen_all, S_all, n_p, d_p, noise, k_fit)
         plane_of = {k: j for j, k in enumerate(plane_k)}
     # contours: planes by one ray-plane intersection, the rest from the point image
     hull_of: dict = {}

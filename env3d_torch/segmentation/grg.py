@@ -63,6 +63,7 @@ class GRGParams:
     k_px: float = 3.0
     k_merge: float = 1.2
     k_fill: float = 3.0
+    k_fit: float = 3.0
     fill_iters: int = 4
     reclaim_iters: int = 8
     reclaim_refits: int = 2

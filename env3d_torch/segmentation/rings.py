@@ -21,7 +21,7 @@ except Exception:  # pragma: no cover - only without a working numba
     numba = None
     _njit = None
 
-__all__ = ["rings_numba", "front_numba", "fill_numba", "available"]
+__all__ = ["rings_numba", "front_numba", "fill_numba", "plane_outliers", "available"]
 
 
 def available() -> bool:
@@ -474,7 +474,54 @@ def _carve_sides_kernel(Ls, Ps, sg, take, n, d, k_rms, c02, c24):
     return out
 
 
+def _plane_outliers_kernel(X, sg, zk, nuk, s_a, s_0, lo, hi, n, d, rms, k, c02, c24):
+    """Mask ``(M,)`` uint8 over the points ``X (3,M)``: ``1`` where a point lies farther than
+    ``k max(sigma cos, rms)`` from the plane ``n (S,3)``, ``d (S,)``, ``rms (S,)`` of its segment
+    (segment ``j`` holds ``X[:, lo[j]:hi[j]]``; ``cos`` the incidence cosine, at least ``c02``). The
+    noise bound ``sigma`` is ``sg (M,)`` when given (``sg.size == M``), else the noise model
+    ``nu(z) (s_0 + s_a z^2)`` with ``nu`` piecewise linear through ``(zk, nuk)`` (clamped at the
+    ends, as :class:`.cells.NoiseModel`); float64 arithmetic."""
+    M = X.shape[1]
+    out = np.zeros(M, np.uint8)
+    K = zk.size
+    own = sg.size == M
+    kk, c2 = k * k, c02 * c02
+    for j in range(lo.size):
+        nx, ny, nz, dj, rj2 = n[j, 0], n[j, 1], n[j, 2], d[j], rms[j] * rms[j]
+        for i in range(lo[j], hi[j]):
+            px, py, pz = np.float64(X[0, i]), np.float64(X[1, i]), np.float64(X[2, i])
+            if own:
+                s = np.float64(sg[i])
+            else:
+                nu = nuk[0]
+                if K > 1:
+                    if pz >= zk[K - 1]:
+                        nu = nuk[K - 1]
+                    elif pz > zk[0]:
+                        b = 1
+                        while zk[b] < pz:
+                            b += 1
+                        nu = nuk[b - 1] + (nuk[b] - nuk[b - 1]) * (pz - zk[b - 1]) / (zk[b] - zk[b - 1])
+                s = nu * (s_0 + s_a * pz * pz)
+            # |n.p + d| > k max(s max(|n.p| / |p|, c02), rms), squared and times |p|^2: no root, no division
+            dot = nx * px + ny * py + nz * pz
+            rr = dot + dj
+            qq = px * px + py * py + pz * pz
+            if qq < c24:
+                qq = c24
+            cq = dot * dot
+            if cq < c2 * qq:
+                cq = c2 * qq
+            t = s * s * cq
+            if t < rj2 * qq:
+                t = rj2 * qq
+            if rr * rr * qq > kk * t:
+                out[i] = 1
+    return out
+
+
 if _njit is not None:
+    _plane_outliers_kernel = _njit(_plane_outliers_kernel)
     _sorted_unique = _njit(_sorted_unique)
     _sub_moments_kernel = _njit(_sub_moments_kernel)
     _carve_sides_kernel = _njit(_carve_sides_kernel)
@@ -555,3 +602,31 @@ def carve_sides_numba(Ls, Ps, sg, take, n, d, k_rms: float):
     c = np.array([k_rms, 0.2, 1e-24], dtype=Pn.dtype)
     return _carve_sides_kernel(Ls.contiguous().numpy(), Pn, sg.to(dt).contiguous().numpy(), take.contiguous().numpy(),
                                n.to(dt).contiguous().numpy(), d.to(dt).contiguous().numpy(), c[0], c[1], c[2])
+
+
+def plane_outliers(X: np.ndarray, noise, lo: np.ndarray, hi: np.ndarray, n: np.ndarray, d: np.ndarray, rms: np.ndarray,
+                   k: float) -> np.ndarray:
+    """:func:`_plane_outliers_kernel` on NumPy arrays (compiled with numba, else the same test as
+    NumPy array operations); ``noise``: a :class:`.cells.NoiseModel` (evaluated in the kernel) or
+    any callable ``sigma(z)`` on tensors. Returns the ``(M,)`` bool mask of the points far off
+    their segment's plane."""
+    import torch
+
+    f64 = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
+    lo, hi = np.ascontiguousarray(lo, dtype=np.int64), np.ascontiguousarray(hi, dtype=np.int64)
+    model = all(hasattr(noise, a) for a in ("zk", "nuk", "sigma_a", "sigma_0"))
+    sg = np.zeros(0, np.float64) if model else noise(torch.from_numpy(np.ascontiguousarray(X[2])).clamp_min(1e-6)).double().numpy()
+    if _njit is not None:
+        zk, nuk = (f64(noise.zk.cpu().numpy()), f64(noise.nuk.cpu().numpy())) if model else (np.zeros(1), np.ones(1))
+        sa, s0 = (float(noise.sigma_a), float(noise.sigma_0)) if model else (0.0, 0.0)
+        return _plane_outliers_kernel(np.ascontiguousarray(X), sg, zk, nuk, sa, s0, lo, hi, f64(n), f64(d), f64(rms),
+                                      float(k), 0.2, 1e-24).view(bool)
+    if model:
+        sg = noise(torch.from_numpy(np.ascontiguousarray(X[2])).clamp_min(1e-6)).double().numpy()
+    out = np.zeros(X.shape[1], bool)
+    for j in range(lo.size):
+        p = X[:, lo[j]:hi[j]].astype(np.float64)
+        dot = n[j] @ p
+        ci = np.maximum(np.abs(dot) / np.sqrt(np.maximum((p * p).sum(0), 1e-24)), 0.2)
+        out[lo[j]:hi[j]] = np.abs(dot + d[j]) > k * np.maximum(sg[lo[j]:hi[j]] * ci, rms[j])
+    return out
