@@ -832,3 +832,53 @@ def test_compiled_sub_moments_and_carve_sides_equal_the_array_forms():
     out = (lab >= 0) & take[lab.clamp_min(0)] & (r.abs() > 2.0 * sg * ci)
     assert out.sum() > 20
     assert np.array_equal(S2[0].astype(bool), (out & (r > 0)).numpy()) and np.array_equal(S2[1].astype(bool), (out & (r < 0)).numpy())
+
+
+def _strip_scene(seed=0, z0=2.0, width=0.02, height=0.4, f=500.0, H=160, W=120):
+    """A vertical strip facing the camera (normal tilted 20 deg about y) ``width`` m wide at ``z0``
+    m, Kinect depth noise (``1.425e-3 z^2``, along the rays). Returns depth, K, label, normal, d."""
+    a = math.radians(20.0)
+    n = np.array([math.sin(a), 0.0, -math.cos(a)])
+    u = np.array([math.cos(a), 0.0, math.sin(a)])
+    c = np.array([0.0, 0.0, z0])
+    inside = lambda x: (np.abs((x - c) @ u) <= width / 2) & (np.abs(x[..., 1]) <= height / 2)  # noqa: E731
+    z, K, lab = _cast(H, W, f, [(n, -n @ c, inside, 0)])
+    rng = np.random.default_rng(seed)
+    z = np.where(z > 0, z + rng.normal(0.0, 1.0, z.shape) * 1.425e-3 * z.astype(np.float64) ** 2, 0.0).astype(np.float32)
+    return z, K, lab, n, -n @ c
+
+
+def test_errors_in_variables_plane_from_moments_and_ransac_planes_on_a_narrow_strip():
+    """A 2 cm strip at 2 m with Kinect noise (sigma 5.7 mm, the strip ~1 noise width wide): the
+    PCA normal of its moments tilts towards the strip's narrow direction; the errors-in-variables
+    normal (rank-one ray noise, n ~ C^-1 mu) recovers it (NumPy and torch paths alike), and the
+    RANSAC planes of the strip use it. On a wide clean plane both agree."""
+    from env3d_torch.segmentation.classify import ransac_planes
+    from env3d_torch.segmentation.grg import GRGParams, plane_from_moments
+
+    e_pca, e_eiv = [], []
+    for seed in range(4):
+        z, K, lab, n_gt, d_gt = _strip_scene(seed=seed)
+        fr = _frames(z, K)
+        H, W = z.shape
+        P = (env3d_torch.unproject(fr) * fr.valid)[0].reshape(3, -1)
+        idx = torch.nonzero(fr.valid[0, 0].reshape(-1) & torch.from_numpy(lab.reshape(-1) == 0)).squeeze(1)
+        q = P[:, idx].T.to(torch.float64)
+        m = (torch.tensor([float(q.shape[0])], dtype=torch.float64), q.sum(0)[None], (q.T @ q)[None])
+        n0 = plane_from_moments(*m)[0][0]
+        n1, d1, _, lam1 = plane_from_moments(*m, eiv=True)
+        n2 = plane_from_moments(*(t.clone().requires_grad_(True) for t in m), eiv=True)[0][0]  # the torch path
+        assert torch.allclose(n1[0], n2.detach(), atol=1e-9)
+        assert float(lam1[0, 0]) == pytest.approx(float(n1[0] @ (m[2][0] / m[0][0] - torch.outer(m[1][0], m[1][0]) / m[0][0] ** 2) @ n1[0]), rel=1e-6)
+        e_pca.append(_angle(n0.numpy(), n_gt))
+        e_eiv.append(_angle(n1[0].numpy(), n_gt))
+        sigf = (1.425e-3 * P[2].to(torch.float64) ** 2)
+        out = ransac_planes(idx, P, sigf, H, W, GRGParams(), torch.Generator().manual_seed(seed))
+        assert len(out) >= 1 and out[0][0].numel() > 0.8 * idx.numel()
+        assert _angle(out[0][1][0].numpy(), n_gt) < 6.0
+    assert np.mean(e_pca) > 20.0 and np.mean(e_eiv) < 4.0  # degrees
+    # a wide clean plane: the same normal
+    z, K, lab, n_gt, _ = _strip_scene(width=0.6)
+    q = (env3d_torch.unproject(_frames(z, K)))[0].reshape(3, -1)[:, torch.from_numpy(lab.reshape(-1) == 0)].T.to(torch.float64)
+    m = (torch.tensor([float(q.shape[0])], dtype=torch.float64), q.sum(0)[None], (q.T @ q)[None])
+    assert _angle(plane_from_moments(*m)[0][0].numpy(), plane_from_moments(*m, eiv=True)[0][0].numpy()) < 0.5

@@ -594,7 +594,8 @@ def ransac_planes(idx: Tensor, Pf: Tensor, sigf: Tensor, H: int, W: int, prm, ge
     ``idx (N,)`` flat pixel indices, ``Pf (3,H*W)`` points, ``sigf (H*W,)`` float64 noise bound.
     Repeatedly: ``n_hyp`` seeded 3-point hypotheses scored on a regular subsample; the best one's
     inliers (``|n.p + d| <= k_px sigma cos``) are cut to their largest 4-connected set (OpenCV),
-    the plane is refitted (PCA) and the set recollected; kept while it has ``s_min_plane`` pixels
+    the plane is refitted (errors-in-variables: :func:`.grg.plane_from_moments` with ``eiv``) and the
+    set recollected; kept while it has ``s_min_plane`` pixels
     and an RMS within ``k_rms`` noise. Returns a list of ``(pixels (M,), (n (3,), d (), rms ()))``
     (float64, detached); ``budget[0]`` (planes left for the frame) is decremented. ``need``: stop
     early when the planes still allowed cannot cover ``need`` pixels in all (each no larger than the
@@ -656,7 +657,9 @@ def ransac_planes(idx: Tensor, Pf: Tensor, sigf: Tensor, H: int, W: int, prm, ge
             comp_sel, pos_sel = ii[in_big], pos[in_big]
             q = Pf[:, comp_sel].T.to(torch.float64)
             n0 = torch.tensor(float(q.shape[0]), dtype=torch.float64, device=q.device)
-            n_, d_, mu, lam = plane_from_moments(n0[None], q.sum(0)[None], (q.T @ q)[None])
+            # errors-in-variables normal: a RANSAC plane is often a narrow face of a complex
+            # component (a shelf front, a leg), whose PCA normal the depth noise tilts
+            n_, d_, mu, lam = plane_from_moments(n0[None], q.sum(0)[None], (q.T @ q)[None], eiv=True)
             n_, d_, rms = n_[0], d_[0], lam[0, 0].sqrt()
         if comp_sel is None or comp_sel.numel() < prm.s_min_plane:
             break

@@ -124,9 +124,18 @@ def fast_normals(points: Tensor, valid: Tensor, r: int = 3) -> tuple[Tensor, Ten
 
 
 # ------------------------------------------------------------------------------------ helpers
-def plane_from_moments(n: Tensor, s1: Tensor, s2: Tensor):
+def plane_from_moments(n: Tensor, s1: Tensor, s2: Tensor, eiv: bool = False):
     """Plane fits from counts ``(R,)``, sums ``(R,3)`` and raw second moments ``(R,3,3)``
-    (float64). Returns normal ``(R,3)`` towards the camera, ``d (R,)``, centroid, eigenvalues."""
+    (float64). Returns normal ``(R,3)`` towards the camera, ``d (R,)``, centroid, eigenvalues.
+
+    ``eiv``: errors-in-variables normals for depth noise, which moves every point along its ray
+    (nearly the same ray, the centroid's ``mu``, for a compact segment): the noise scatter is then
+    rank one, ``S ~ mu mu^T``, and the ``n`` minimising ``n^T C n / n^T S n`` (see
+    :func:`.describe._planes_from_cov`) is ``n ~ C^-1 mu``, exact for a noisy plane (``C n* =
+    sigma^2 mu (mu . n*)`` when the true scatter has ``n*`` in its null space) and independent of
+    the noise level. PCA tilts the plane of a strip only a few noise widths wide (a shelf front, a
+    table leg at 2-3 m of Kinect) towards its narrow direction, by up to 90 deg. The first
+    eigenvalue is then replaced by the residual variance ``n^T C n`` about that plane."""
     if n.device.type == "cpu" and not (n.requires_grad or s1.requires_grad or s2.requires_grad):
         # the same formulas in NumPy: ~15 us per call instead of ~120 us of torch dispatch; this
         # runs hundreds of times per frame (every RANSAC refit and region fit)
@@ -136,6 +145,13 @@ def plane_from_moments(n: Tensor, s1: Tensor, s2: Tensor):
         C = 0.5 * (C + C.transpose(0, 2, 1)) + 1e-18 * np.eye(3)
         lam, vec = np.linalg.eigh(C)
         nrm = vec[..., 0]
+        if eiv:
+            x = np.linalg.solve(C + (1e-9 * np.trace(C, axis1=1, axis2=2))[:, None, None] * np.eye(3), mu[..., None])[..., 0]
+            xn = np.linalg.norm(x, axis=-1)
+            ok = np.isfinite(xn) & (xn > 0) & (n.numpy() >= 3)
+            nrm = np.where(ok[:, None], x / np.where(ok, xn, 1.0)[:, None], nrm)
+            lam = lam.copy()
+            lam[:, 0] = np.where(ok, np.einsum("ri,rij,rj->r", nrm, C, nrm), lam[:, 0])
         nrm = np.where((nrm * mu).sum(-1, keepdims=True) > 0, -nrm, nrm)
         d = -(nrm * mu).sum(-1)
         return torch.from_numpy(nrm), torch.from_numpy(d), torch.from_numpy(mu), torch.from_numpy(np.maximum(lam, 0))
@@ -144,6 +160,14 @@ def plane_from_moments(n: Tensor, s1: Tensor, s2: Tensor):
     C = 0.5 * (C + C.transpose(-1, -2)) + 1e-18 * torch.eye(3, dtype=C.dtype, device=C.device)
     lam, vec = torch.linalg.eigh(C)
     nrm = vec[..., 0]
+    if eiv:
+        tr = torch.diagonal(C, dim1=-2, dim2=-1).sum(-1)
+        x, info = torch.linalg.solve_ex(C + (1e-9 * tr)[:, None, None] * torch.eye(3, dtype=C.dtype, device=C.device), mu[..., None])
+        x = x[..., 0]
+        xn = torch.linalg.vector_norm(x, dim=-1)
+        ok = (info == 0) & torch.isfinite(xn) & (xn > 0) & (n >= 3)
+        nrm = torch.where(ok[:, None], x / torch.where(ok, xn, torch.ones_like(xn))[:, None], nrm)
+        lam = torch.cat([torch.where(ok, torch.einsum("ri,rij,rj->r", nrm, C, nrm), lam[:, 0])[:, None], lam[:, 1:]], 1)
     nrm = torch.where(((nrm * mu).sum(-1, keepdim=True) > 0), -nrm, nrm)
     d = -(nrm * mu).sum(-1)
     return nrm, d, mu, lam.clamp_min(0)
