@@ -882,3 +882,39 @@ def test_errors_in_variables_plane_from_moments_and_ransac_planes_on_a_narrow_st
     q = (env3d_torch.unproject(_frames(z, K)))[0].reshape(3, -1)[:, torch.from_numpy(lab.reshape(-1) == 0)].T.to(torch.float64)
     m = (torch.tensor([float(q.shape[0])], dtype=torch.float64), q.sum(0)[None], (q.T @ q)[None])
     assert _angle(plane_from_moments(*m)[0][0].numpy(), plane_from_moments(*m, eiv=True)[0][0].numpy()) < 0.5
+
+
+def test_carving_finds_a_narrow_frontal_edge_held_by_a_grazing_panel():
+    """The 2 cm front edge of a side panel seen at a grazing angle, at 2 m with Kinect noise (sigma
+    5.7 mm: the edge is ~1 noise width wide), all its pixels held by the panel's segment: the carving
+    fits the edge by an errors-in-variables plane, which is frontal (the PCA plane of so narrow a
+    strip turns towards the panel's normal, and the merge's normal test then rejected the set: no
+    carving, measured), so the edge becomes a plane segment of its own."""
+    from env3d_torch.segmentation.grg import _carve, _Models, GRGParams, PLANE, plane_from_moments
+
+    xs, z0, th, f = -0.3, 2.0, 0.02, 500.0
+    planes = [((1.0, 0, 0), -xs, lambda x: (x[..., 2] >= z0) & (x[..., 2] <= 2.6) & (np.abs(x[..., 1]) < 0.2), 0),  # panel x = xs
+              ((0, 0, -1.0), z0, lambda x: (x[..., 0] >= xs - th) & (x[..., 0] <= xs) & (np.abs(x[..., 1]) < 0.2), 1),  # its edge
+              ((0, 0, -1.0), 3.0, None, 2)]  # the wall behind
+    for seed in range(3):
+        z, K, lab = _cast(160, 200, f, planes)
+        rng = np.random.default_rng(seed)
+        z = np.where(z > 0, z + rng.normal(0, 1, z.shape) * 1.425e-3 * z.astype(np.float64) ** 2, 0).astype(np.float32)
+        fr = _frames(z, K)
+        P = (env3d_torch.unproject(fr) * fr.valid)[0]
+        V = fr.valid[0, 0]
+        truth = torch.from_numpy(lab.astype(np.int64))
+        L = torch.where(V, torch.where(truth == 2, 1, torch.zeros_like(truth)), torch.full_like(truth, -1))  # edge held by the panel
+        models = _Models(torch.device("cpu"))
+        for k in (0, 1):
+            q = P[:, L == k].T.to(torch.float64)
+            m = (torch.tensor(float(q.shape[0]), dtype=torch.float64), q.sum(0), q.T @ q)
+            n, d, mu, lam = plane_from_moments(m[0][None], m[1][None], m[2][None])
+            models.add(PLANE, n[0], d[0], mu[0], torch.zeros((), dtype=torch.float64), *m, s=lam[0, 0].sqrt())
+        cv = _carve(L, P, models, 1.425e-3 * P[2] ** 2, lambda zz: 1.425e-3 * zz * zz, GRGParams(), f, 8, torch.ones(2, dtype=torch.bool))
+        assert cv is not None and len(models) == 3
+        pix, old, new = cv
+        edge_sub = int(((truth == 1) & V)[::2, ::2].sum())
+        assert bool((new == 2).all()) and bool((old == 0).all())
+        assert float((truth.reshape(-1)[pix] == 1).double().mean()) > 0.95 and pix.numel() > 0.6 * edge_sub
+        assert _angle(models.n[2].numpy(), [0, 0, -1.0]) < 25.0  # frontal (the panel's normal is 90 deg away)

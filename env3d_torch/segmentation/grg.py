@@ -800,8 +800,8 @@ def _carve(L: Tensor, P: Tensor, models: _Models, sig: Tensor, noise, prm: GRGPa
     creases with), found on every ``sub``-th row and column: connected sets of a taking segment's
     pixels that lie on one side of its plane beyond ``k_rms`` pixel noise, at least half a block
     wide (``c / 2`` pixel footprints: a line fixes no plane) and with ``s_min / 2`` pixels, are
-    fitted by a plane; a set that is one plane within the noise whose normal the merge would not
-    join to the segment's (apart by more than 3 predicted normal errors + 2 deg) becomes a plane
+    fitted by a plane (errors-in-variables, as the segment's here); a set that is one plane within
+    the noise whose normal the merge would not join to the segment's (apart by more than 3 predicted normal errors + 2 deg) becomes a plane
     segment of its own (its subsampled pixels: the seed the reclamation grows).
     Returns ``(pixels, old labels, new labels)`` (flat, full resolution) or ``None``."""
     import cv2
@@ -875,12 +875,14 @@ def _carve(L: Tensor, P: Tensor, models: _Models, sig: Tensor, noise, prm: GRGPa
     f = float(sub * sub)
     m0, m1, m2 = _bin_moments(inv, Pf[:, cs].to(torch.float64), C)
     m0, m1, m2 = m0 * f, m1 * f, m2 * f
-    cn, cd, cmu, clam = plane_from_moments(m0, m1, m2)
+    # errors-in-variables planes (plane_from_moments, eiv): a hidden face is narrow (seen at a
+    # grazing angle), and the depth noise tilts its PCA normal towards the segment's
+    cn, cd, cmu, clam = plane_from_moments(m0, m1, m2, eiv=True)
     seg = uk % R
     csig = noise(cmu[:, 2]) * cos_incidence(cn, cmu)
     crms = clam[:, 0].sqrt()
     ok = (crms <= prm.k_rms * csig) & ((12.0 * clam[:, 1]).sqrt() >= 0.5 * c * cmu[:, 2] / fx)
-    rn, _, rmu, rlam = plane_from_moments(models.m0[seg], models.m1[seg], models.m2[seg])
+    rn, _, rmu, rlam = plane_from_moments(models.m0[seg], models.m1[seg], models.m2[seg], eiv=True)
     rsig = noise(rmu[:, 2]) * cos_incidence(rn, rmu)
     dn_s = rsig / (models.m0[seg] * rlam[:, 1]).clamp_min(1e-18).sqrt()
     dn_c = csig / (m0 * clam[:, 1]).clamp_min(1e-18).sqrt()
