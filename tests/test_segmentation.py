@@ -852,11 +852,11 @@ def test_errors_in_variables_plane_from_moments_and_ransac_planes_on_a_narrow_st
     """A 2 cm strip at 2 m with Kinect noise (sigma 5.7 mm, the strip ~1 noise width wide): the
     PCA normal of its moments tilts towards the strip's narrow direction; the errors-in-variables
     normal (rank-one ray noise, n ~ C^-1 mu) recovers it (NumPy and torch paths alike), and the
-    RANSAC planes of the strip use it. On a wide clean plane both agree."""
+    RANSAC planes of the strip use it (not with ``eiv_var = 0``). On a wide clean plane both agree."""
     from env3d_torch.segmentation.classify import ransac_planes
     from env3d_torch.segmentation.grg import GRGParams, plane_from_moments
 
-    e_pca, e_eiv = [], []
+    e_pca, e_eiv, e_r0 = [], [], []
     for seed in range(4):
         z, K, lab, n_gt, d_gt = _strip_scene(seed=seed)
         fr = _frames(z, K)
@@ -876,7 +876,11 @@ def test_errors_in_variables_plane_from_moments_and_ransac_planes_on_a_narrow_st
         out = ransac_planes(idx, P, sigf, H, W, GRGParams(), torch.Generator().manual_seed(seed))
         assert len(out) >= 1 and out[0][0].numel() > 0.8 * idx.numel()
         assert _angle(out[0][1][0].numpy(), n_gt) < 6.0
+        # eiv_var = 0: PCA refits (the strip's narrow variance is ~1 noise variance, far below 50)
+        out0 = ransac_planes(idx, P, sigf, H, W, GRGParams(eiv_var=0.0), torch.Generator().manual_seed(seed))
+        e_r0.append(_angle(out0[0][1][0].numpy(), n_gt) if out0 else 90.0)
     assert np.mean(e_pca) > 20.0 and np.mean(e_eiv) < 4.0  # degrees
+    assert np.mean(e_r0) > 20.0
     # a wide clean plane: the same normal
     z, K, lab, n_gt, _ = _strip_scene(width=0.6)
     q = (env3d_torch.unproject(_frames(z, K)))[0].reshape(3, -1)[:, torch.from_numpy(lab.reshape(-1) == 0)].T.to(torch.float64)

@@ -594,8 +594,9 @@ def ransac_planes(idx: Tensor, Pf: Tensor, sigf: Tensor, H: int, W: int, prm, ge
     ``idx (N,)`` flat pixel indices, ``Pf (3,H*W)`` points, ``sigf (H*W,)`` float64 noise bound.
     Repeatedly: ``n_hyp`` seeded 3-point hypotheses scored on a regular subsample; the best one's
     inliers (``|n.p + d| <= k_px sigma cos``) are cut to their largest 4-connected set (OpenCV),
-    the plane is refitted (errors-in-variables: :func:`.grg.plane_from_moments` with ``eiv``) and the
-    set recollected; kept while it has ``s_min_plane`` pixels
+    the plane is refitted (PCA; errors-in-variables, :func:`.grg.plane_from_moments` with ``eiv``,
+    when its narrow in-plane variance is below ``eiv_var`` squared noise bounds) and the set
+    recollected; kept while it has ``s_min_plane`` pixels
     and an RMS within ``k_rms`` noise. Returns a list of ``(pixels (M,), (n (3,), d (), rms ()))``
     (float64, detached); ``budget[0]`` (planes left for the frame) is decremented. ``need``: stop
     early when the planes still allowed cannot cover ``need`` pixels in all (each no larger than the
@@ -657,9 +658,13 @@ def ransac_planes(idx: Tensor, Pf: Tensor, sigf: Tensor, H: int, W: int, prm, ge
             comp_sel, pos_sel = ii[in_big], pos[in_big]
             q = Pf[:, comp_sel].T.to(torch.float64)
             n0 = torch.tensor(float(q.shape[0]), dtype=torch.float64, device=q.device)
-            # errors-in-variables normal: a RANSAC plane is often a narrow face of a complex
-            # component (a shelf front, a leg), whose PCA normal the depth noise tilts
-            n_, d_, mu, lam = plane_from_moments(n0[None], q.sum(0)[None], (q.T @ q)[None], eiv=True)
+            mom = (n0[None], q.sum(0)[None], (q.T @ q)[None])
+            n_, d_, mu, lam = plane_from_moments(*mom)
+            # a RANSAC plane is often a narrow face of a complex component (a shelf front, a leg):
+            # when its narrow in-plane variance is below eiv_var noise variances, the depth noise
+            # tilts its PCA normal and the errors-in-variables one is used
+            if float(lam[0, 1]) < prm.eiv_var * float(sigf[comp_sel].median()) ** 2:
+                n_, d_, mu, lam = plane_from_moments(*mom, eiv=True)
             n_, d_, rms = n_[0], d_[0], lam[0, 0].sqrt()
         if comp_sel is None or comp_sel.numel() < prm.s_min_plane:
             break
