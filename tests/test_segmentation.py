@@ -897,3 +897,93 @@ def test_segment_without_numba_gives_the_same_result(scene, monkeypatch):
         if sa.hull is not None:
             assert sa.hull.shape == sb.hull.shape and torch.allclose(sa.hull, sb.hull, atol=1e-5)
             assert len(sa.holes) == len(sb.holes)
+
+
+def _strip_scene(seed=0, z0=2.0, width=0.02, height=0.4, f=500.0, H=160, W=120):
+    """A vertical strip facing the camera (normal tilted 20 deg about y) ``width`` m wide at ``z0``
+    m, Kinect depth noise (``1.425e-3 z^2``, along the rays). Returns depth, K, label, normal, d."""
+    a = math.radians(20.0)
+    n = np.array([math.sin(a), 0.0, -math.cos(a)])
+    u = np.array([math.cos(a), 0.0, math.sin(a)])
+    c = np.array([0.0, 0.0, z0])
+    inside = lambda x: (np.abs((x - c) @ u) <= width / 2) & (np.abs(x[..., 1]) <= height / 2)  # noqa: E731
+    z, K, lab = _cast(H, W, f, [(n, -n @ c, inside, 0)])
+    rng = np.random.default_rng(seed)
+    z = np.where(z > 0, z + rng.normal(0.0, 1.0, z.shape) * 1.425e-3 * z.astype(np.float64) ** 2, 0.0).astype(np.float32)
+    return z, K, lab, n, -n @ c
+
+
+def test_errors_in_variables_plane_from_moments_and_ransac_planes_on_a_narrow_strip():
+    """A 2 cm strip at 2 m with Kinect noise (sigma 5.7 mm, the strip ~1 noise width wide): the
+    PCA normal of its moments tilts towards the strip's narrow direction; the errors-in-variables
+    normal (rank-one ray noise, n ~ C^-1 mu) recovers it (NumPy and torch paths alike), and the
+    RANSAC planes of the strip use it (not with ``eiv_var = 0``). On a wide clean plane both agree."""
+    from env3d_torch.segmentation.classify import ransac_planes
+    from env3d_torch.segmentation.grg import GRGParams, plane_from_moments
+
+    e_pca, e_eiv, e_r0 = [], [], []
+    for seed in range(4):
+        z, K, lab, n_gt, d_gt = _strip_scene(seed=seed)
+        fr = _frames(z, K)
+        H, W = z.shape
+        P = (env3d_torch.unproject(fr) * fr.valid)[0].reshape(3, -1)
+        idx = torch.nonzero(fr.valid[0, 0].reshape(-1) & torch.from_numpy(lab.reshape(-1) == 0)).squeeze(1)
+        q = P[:, idx].T.to(torch.float64)
+        m = (torch.tensor([float(q.shape[0])], dtype=torch.float64), q.sum(0)[None], (q.T @ q)[None])
+        n0 = plane_from_moments(*m)[0][0]
+        n1, d1, _, lam1 = plane_from_moments(*m, eiv=True)
+        n2 = plane_from_moments(*(t.clone().requires_grad_(True) for t in m), eiv=True)[0][0]  # the torch path
+        assert torch.allclose(n1[0], n2.detach(), atol=1e-9)
+        assert float(lam1[0, 0]) == pytest.approx(float(n1[0] @ (m[2][0] / m[0][0] - torch.outer(m[1][0], m[1][0]) / m[0][0] ** 2) @ n1[0]), rel=1e-6)
+        e_pca.append(_angle(n0.numpy(), n_gt))
+        e_eiv.append(_angle(n1[0].numpy(), n_gt))
+        sigf = (1.425e-3 * P[2].to(torch.float64) ** 2)
+        out = ransac_planes(idx, P, sigf, H, W, GRGParams(), torch.Generator().manual_seed(seed))
+        assert len(out) >= 1 and out[0][0].numel() > 0.8 * idx.numel()
+        assert _angle(out[0][1][0].numpy(), n_gt) < 6.0
+        # eiv_var = 0: PCA refits (the strip's narrow variance is ~1 noise variance, far below 50)
+        out0 = ransac_planes(idx, P, sigf, H, W, GRGParams(eiv_var=0.0), torch.Generator().manual_seed(seed))
+        e_r0.append(_angle(out0[0][1][0].numpy(), n_gt) if out0 else 90.0)
+    assert np.mean(e_pca) > 20.0 and np.mean(e_eiv) < 4.0  # degrees
+    assert np.mean(e_r0) > 20.0
+    # a wide clean plane: the same normal
+    z, K, lab, n_gt, _ = _strip_scene(width=0.6)
+    q = (env3d_torch.unproject(_frames(z, K)))[0].reshape(3, -1)[:, torch.from_numpy(lab.reshape(-1) == 0)].T.to(torch.float64)
+    m = (torch.tensor([float(q.shape[0])], dtype=torch.float64), q.sum(0)[None], (q.T @ q)[None])
+    assert _angle(plane_from_moments(*m)[0][0].numpy(), plane_from_moments(*m, eiv=True)[0][0].numpy()) < 0.5
+
+
+def test_carving_finds_a_narrow_frontal_edge_held_by_a_grazing_panel():
+    """The 2 cm front edge of a side panel seen at a grazing angle, at 2 m with Kinect noise (sigma
+    5.7 mm: the edge is ~1 noise width wide), all its pixels held by the panel's segment: the carving
+    fits the edge by an errors-in-variables plane, which is frontal (the PCA plane of so narrow a
+    strip turns towards the panel's normal, and the merge's normal test then rejected the set: no
+    carving, measured), so the edge becomes a plane segment of its own."""
+    from env3d_torch.segmentation.grg import _carve, _Models, GRGParams, PLANE, plane_from_moments
+
+    xs, z0, th, f = -0.3, 2.0, 0.02, 500.0
+    planes = [((1.0, 0, 0), -xs, lambda x: (x[..., 2] >= z0) & (x[..., 2] <= 2.6) & (np.abs(x[..., 1]) < 0.2), 0),  # panel x = xs
+              ((0, 0, -1.0), z0, lambda x: (x[..., 0] >= xs - th) & (x[..., 0] <= xs) & (np.abs(x[..., 1]) < 0.2), 1),  # its edge
+              ((0, 0, -1.0), 3.0, None, 2)]  # the wall behind
+    for seed in range(3):
+        z, K, lab = _cast(160, 200, f, planes)
+        rng = np.random.default_rng(seed)
+        z = np.where(z > 0, z + rng.normal(0, 1, z.shape) * 1.425e-3 * z.astype(np.float64) ** 2, 0).astype(np.float32)
+        fr = _frames(z, K)
+        P = (env3d_torch.unproject(fr) * fr.valid)[0]
+        V = fr.valid[0, 0]
+        truth = torch.from_numpy(lab.astype(np.int64))
+        L = torch.where(V, torch.where(truth == 2, 1, torch.zeros_like(truth)), torch.full_like(truth, -1))  # edge held by the panel
+        models = _Models(torch.device("cpu"))
+        for k in (0, 1):
+            q = P[:, L == k].T.to(torch.float64)
+            m = (torch.tensor(float(q.shape[0]), dtype=torch.float64), q.sum(0), q.T @ q)
+            n, d, mu, lam = plane_from_moments(m[0][None], m[1][None], m[2][None])
+            models.add(PLANE, n[0], d[0], mu[0], torch.zeros((), dtype=torch.float64), *m, s=lam[0, 0].sqrt())
+        cv = _carve(L, P, models, 1.425e-3 * P[2] ** 2, lambda zz: 1.425e-3 * zz * zz, GRGParams(), f, 8, torch.ones(2, dtype=torch.bool))
+        assert cv is not None and len(models) == 3
+        pix, old, new = cv
+        edge_sub = int(((truth == 1) & V)[::2, ::2].sum())
+        assert bool((new == 2).all()) and bool((old == 0).all())
+        assert float((truth.reshape(-1)[pix] == 1).double().mean()) > 0.95 and pix.numel() > 0.6 * edge_sub
+        assert _angle(models.n[2].numpy(), [0, 0, -1.0]) < 25.0  # frontal (the panel's normal is 90 deg away)

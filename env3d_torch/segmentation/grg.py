@@ -63,6 +63,8 @@ class GRGParams:
     k_px: float = 3.0
     k_merge: float = 1.2
     k_fill: float = 3.0
+    k_fit: float = 3.0
+    eiv_var: float = 50.0
     fill_iters: int = 4
     reclaim_iters: int = 8
     reclaim_refits: int = 2
@@ -126,9 +128,18 @@ def fast_normals(points: Tensor, valid: Tensor, r: int = 3) -> tuple[Tensor, Ten
 
 
 # ------------------------------------------------------------------------------------ helpers
-def plane_from_moments(n: Tensor, s1: Tensor, s2: Tensor):
+def plane_from_moments(n: Tensor, s1: Tensor, s2: Tensor, eiv: bool = False):
     """Plane fits from counts ``(R,)``, sums ``(R,3)`` and raw second moments ``(R,3,3)``
-    (float64). Returns normal ``(R,3)`` towards the camera, ``d (R,)``, centroid, eigenvalues."""
+    (float64). Returns normal ``(R,3)`` towards the camera, ``d (R,)``, centroid, eigenvalues.
+
+    ``eiv``: errors-in-variables normals for depth noise, which moves every point along its ray
+    (nearly the same ray, the centroid's ``mu``, for a compact segment): the noise scatter is then
+    rank one, ``S ~ mu mu^T``, and the ``n`` minimising ``n^T C n / n^T S n`` (see
+    :func:`.describe._planes_from_cov`) is ``n ~ C^-1 mu``, exact for a noisy plane (``C n* =
+    sigma^2 mu (mu . n*)`` when the true scatter has ``n*`` in its null space) and independent of
+    the noise level. PCA tilts the plane of a strip only a few noise widths wide (a shelf front, a
+    table leg at 2-3 m of Kinect) towards its narrow direction, by up to 90 deg. The first
+    eigenvalue is then replaced by the residual variance ``n^T C n`` about that plane."""
     if n.device.type == "cpu" and not (n.requires_grad or s1.requires_grad or s2.requires_grad):
         # the same formulas in NumPy: ~15 us per call instead of ~120 us of torch dispatch; this
         # runs hundreds of times per frame (every RANSAC refit and region fit)
@@ -138,6 +149,13 @@ def plane_from_moments(n: Tensor, s1: Tensor, s2: Tensor):
         C = 0.5 * (C + C.transpose(0, 2, 1)) + 1e-18 * np.eye(3)
         lam, vec = np.linalg.eigh(C)
         nrm = vec[..., 0]
+        if eiv:
+            x = np.linalg.solve(C + (1e-9 * np.trace(C, axis1=1, axis2=2))[:, None, None] * np.eye(3), mu[..., None])[..., 0]
+            xn = np.linalg.norm(x, axis=-1)
+            ok = np.isfinite(xn) & (xn > 0) & (n.numpy() >= 3)
+            nrm = np.where(ok[:, None], x / np.where(ok, xn, 1.0)[:, None], nrm)
+            lam = lam.copy()
+            lam[:, 0] = np.where(ok, np.einsum("ri,rij,rj->r", nrm, C, nrm), lam[:, 0])
         nrm = np.where((nrm * mu).sum(-1, keepdims=True) > 0, -nrm, nrm)
         d = -(nrm * mu).sum(-1)
         return torch.from_numpy(nrm), torch.from_numpy(d), torch.from_numpy(mu), torch.from_numpy(np.maximum(lam, 0))
@@ -146,6 +164,14 @@ def plane_from_moments(n: Tensor, s1: Tensor, s2: Tensor):
     C = 0.5 * (C + C.transpose(-1, -2)) + 1e-18 * torch.eye(3, dtype=C.dtype, device=C.device)
     lam, vec = torch.linalg.eigh(C)
     nrm = vec[..., 0]
+    if eiv:
+        tr = torch.diagonal(C, dim1=-2, dim2=-1).sum(-1)
+        x, info = torch.linalg.solve_ex(C + (1e-9 * tr)[:, None, None] * torch.eye(3, dtype=C.dtype, device=C.device), mu[..., None])
+        x = x[..., 0]
+        xn = torch.linalg.vector_norm(x, dim=-1)
+        ok = (info == 0) & torch.isfinite(xn) & (xn > 0) & (n >= 3)
+        nrm = torch.where(ok[:, None], x / torch.where(ok, xn, torch.ones_like(xn))[:, None], nrm)
+        lam = torch.cat([torch.where(ok, torch.einsum("ri,rij,rj->r", nrm, C, nrm), lam[:, 0])[:, None], lam[:, 1:]], 1)
     nrm = torch.where(((nrm * mu).sum(-1, keepdim=True) > 0), -nrm, nrm)
     d = -(nrm * mu).sum(-1)
     return nrm, d, mu, lam.clamp_min(0)
@@ -783,8 +809,8 @@ def _carve(L: Tensor, P: Tensor, models: _Models, sig: Tensor, noise, prm: GRGPa
     creases with), found on every ``sub``-th row and column: connected sets of a taking segment's
     pixels that lie on one side of its plane beyond ``k_rms`` pixel noise, at least half a block
     wide (``c / 2`` pixel footprints: a line fixes no plane) and with ``s_min / 2`` pixels, are
-    fitted by a plane; a set that is one plane within the noise whose normal the merge would not
-    join to the segment's (apart by more than 3 predicted normal errors + 2 deg) becomes a plane
+    fitted by a plane (errors-in-variables, as the segment's here); a set that is one plane within
+    the noise whose normal the merge would not join to the segment's (apart by more than 3 predicted normal errors + 2 deg) becomes a plane
     segment of its own (its subsampled pixels: the seed the reclamation grows).
     Returns ``(pixels, old labels, new labels)`` (flat, full resolution) or ``None``."""
     import cv2
@@ -858,12 +884,14 @@ def _carve(L: Tensor, P: Tensor, models: _Models, sig: Tensor, noise, prm: GRGPa
     f = float(sub * sub)
     m0, m1, m2 = _bin_moments(inv, Pf[:, cs].to(torch.float64), C)
     m0, m1, m2 = m0 * f, m1 * f, m2 * f
-    cn, cd, cmu, clam = plane_from_moments(m0, m1, m2)
+    # errors-in-variables planes (plane_from_moments, eiv): a hidden face is narrow (seen at a
+    # grazing angle), and the depth noise tilts its PCA normal towards the segment's
+    cn, cd, cmu, clam = plane_from_moments(m0, m1, m2, eiv=True)
     seg = uk % R
     csig = noise(cmu[:, 2]) * cos_incidence(cn, cmu)
     crms = clam[:, 0].sqrt()
     ok = (crms <= prm.k_rms * csig) & ((12.0 * clam[:, 1]).sqrt() >= 0.5 * c * cmu[:, 2] / fx)
-    rn, _, rmu, rlam = plane_from_moments(models.m0[seg], models.m1[seg], models.m2[seg])
+    rn, _, rmu, rlam = plane_from_moments(models.m0[seg], models.m1[seg], models.m2[seg], eiv=True)
     rsig = noise(rmu[:, 2]) * cos_incidence(rn, rmu)
     dn_s = rsig / (models.m0[seg] * rlam[:, 1]).clamp_min(1e-18).sqrt()
     dn_c = csig / (m0 * clam[:, 1]).clamp_min(1e-18).sqrt()
