@@ -497,6 +497,10 @@ def _plane_outliers_kernel(X, sg, zk, nuk, s_a, s_0, lo, hi, n, d, rms, k, c02, 
         nx, ny, nz, dj, rj2 = n[j, 0], n[j, 1], n[j, 2], d[j], rms[j] * rms[j]
         for i in range(lo[j], hi[j]):
             px, py, pz = np.float64(X[0, i]), np.float64(X[1, i]), np.float64(X[2, i])
+            dot = nx * px + ny * py + nz * pz
+            rr = dot + dj
+            if rr * rr <= kk * rj2:  # within k rms: never an outlier (the bound is max(sigma cos, rms))
+                continue
             if own:
                 s = np.float64(sg[i])
             else:
@@ -511,8 +515,6 @@ def _plane_outliers_kernel(X, sg, zk, nuk, s_a, s_0, lo, hi, n, d, rms, k, c02, 
                         nu = nuk[b - 1] + (nuk[b] - nuk[b - 1]) * (pz - zk[b - 1]) / (zk[b] - zk[b - 1])
                 s = nu * (s_0 + s_a * pz * pz)
             # |n.p + d| > k max(s max(|n.p| / |p|, c02), rms), squared and times |p|^2: no root, no division
-            dot = nx * px + ny * py + nz * pz
-            rr = dot + dj
             qq = px * px + py * py + pz * pz
             if qq < c24:
                 qq = c24
