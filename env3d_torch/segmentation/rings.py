@@ -245,43 +245,34 @@ def _front_kernel(L, H, W, tk, mv, R, V):
     N = H * W
     out = np.empty(N, np.int64)
     m = 0
-    for p in range(N):
-        lp = L[p]
-        r = p // W
-        c = p - r * W
-        # most pixels have their label all around (sequential reads only)
-        if (c == W - 1 or L[p + 1] == lp) and (c == 0 or L[p - 1] == lp) and (r == H - 1 or L[p + W] == lp) and (r == 0 or L[p - W] == lp):
-            continue
-        if not V[p]:
-            continue
-        ip = lp if lp >= 0 else R
-        if not mv[ip]:
-            continue
-        hit = False
-        for k in range(4):
-            if k == 0:
-                if c == W - 1:
-                    continue
-                q = p + 1
-            elif k == 1:
-                if c == 0:
-                    continue
-                q = p - 1
-            elif k == 2:
-                if r == H - 1:
-                    continue
-                q = p + W
-            else:
-                if r == 0:
-                    continue
-                q = p - W
-            lq = L[q]
-            if lq != lp and tk[lq if lq >= 0 else R]:
-                hit = True
-                break
-        if hit:
-            out[m] = p
-            m += 1
+    for r in range(H):
+        row = r * W
+        for c in range(W):  # rows and columns: no per-pixel division
+            p = row + c
+            lp = L[p]
+            # most pixels have their label all around (sequential reads only)
+            if (c == W - 1 or L[p + 1] == lp) and (c == 0 or L[p - 1] == lp) and (r == H - 1 or L[p + W] == lp) and (r == 0 or L[p - W] == lp):
+                continue
+            if not V[p]:
+                continue
+            if not mv[lp if lp >= 0 else R]:
+                continue
+            hit = False
+            if c < W - 1:
+                lq = L[p + 1]
+                hit = lq != lp and tk[lq if lq >= 0 else R]
+            if not hit and c > 0:
+                lq = L[p - 1]
+                hit = lq != lp and tk[lq if lq >= 0 else R]
+            if not hit and r < H - 1:
+                lq = L[p + W]
+                hit = lq != lp and tk[lq if lq >= 0 else R]
+            if not hit and r > 0:
+                lq = L[p - W]
+                hit = lq != lp and tk[lq if lq >= 0 else R]
+            if hit:
+                out[m] = p
+                m += 1
     return out[:m]
 
 
