@@ -705,7 +705,7 @@ def test_compiled_rings_and_front_equal_the_numpy_ones(probe):
     assert bool((Lb.view(H, W)[:20, :20] == 2).all())  # the fixed segment keeps its pixels
 
 
-def test_compiled_fill_equals_the_torch_fill():
+def test_compiled_fill_equals_the_torch_fill(monkeypatch):
     """segmentation/rings.fill_numba is grg._fill compiled: the same labels on a crease with free
     bands, a cylinder model, an "other" model and depth jumps."""
     from env3d_torch.segmentation import rings as rk
@@ -728,8 +728,9 @@ def test_compiled_fill_equals_the_torch_fill():
     jump = torch.full((H, W), 0.05)
     jump[torch.rand(H, W, generator=g) < 0.02] = 1e-6
     prm = GRGParams()
-    a = _fill(L, P, V, m, sig, jump, prm, compiled_off=True)
     b = rk.fill_numba(L, P, V, m, sig, jump, prm)
+    monkeypatch.setattr(rk, "available", lambda: False)  # _fill's torch rings
+    a = _fill(L, P, V, m, sig, jump, prm)
     assert int((a != L).sum()) > 500
     assert torch.equal(a, b)
 

@@ -109,30 +109,14 @@ def _moments(pts: Tensor):
 
 def _bin_moments(cid: Tensor, pts: Tensor, R: int):
     """Per-component counts, sums and raw second moments by bincount (``pts (3,N)`` float64).
-    On the CPU without autograd by NumPy's bincount (the same sums, faster on these sizes)."""
+    On the CPU without autograd in one compiled pass (:func:`.rings.bin_moments_numba`, the sums
+    in the order of the points, as bincount)."""
     if pts.device.type == "cpu" and not pts.requires_grad:
-        lab, Pn = cid.numpy(), pts.numpy()
         from . import rings as _rk
 
-        if _rk.available():  # one compiled pass, the sums in the order of the points
-            m0, m1, m2 = _rk.bin_moments_numba(lab, Pn, R)
+        if _rk.available():
+            m0, m1, m2 = _rk.bin_moments_numba(cid.numpy(), pts.numpy(), R)
             return torch.from_numpy(m0), torch.from_numpy(m1), torch.from_numpy(m2)
-        N = lab.size
-        x, y, z = Pn
-        F = np.stack([x, y, z, x * x, x * y, x * z, y * y, y * z, z * z])  # (9,N)
-        st = np.flatnonzero(np.concatenate([[True], lab[1:] != lab[:-1]])) if N else np.zeros(0, np.int64)
-        if 0 < st.size * 8 <= N:
-            # pixels in image order: labels come in runs; sum the runs first (one pass), then
-            # the few run sums per label (the same sums, in another order of addition)
-            F = np.add.reduceat(F, st, axis=1)
-            m0 = np.bincount(lab[st], weights=np.diff(st, append=N).astype(Pn.dtype), minlength=R)
-            lab = lab[st]
-        else:
-            m0 = np.bincount(lab, minlength=R).astype(Pn.dtype)
-        m = np.stack([np.bincount(lab, weights=F[i], minlength=R) for i in range(9)], -1)  # (R,9)
-        m1 = np.ascontiguousarray(m[:, :3])
-        m2 = m[:, [3, 4, 5, 4, 6, 7, 5, 7, 8]].reshape(R, 3, 3)
-        return torch.from_numpy(m0), torch.from_numpy(m1), torch.from_numpy(m2)
     m0 = torch.bincount(cid, minlength=R).to(pts.dtype)
     m1 = torch.stack([torch.bincount(cid, weights=pts[i], minlength=R) for i in range(3)], -1)
     m2 = torch.zeros(R, 3, 3, dtype=pts.dtype, device=pts.device)

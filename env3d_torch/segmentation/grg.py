@@ -391,14 +391,13 @@ def _model_residual(models: _Models, lab: Tensor, p: Tensor) -> Tensor:
     return torch.where(t == OTHER, torch.full_like(out, float("inf")), out)
 
 
-def _fill(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump: Tensor, prm: GRGParams,
-          compiled_off: bool = False) -> Tensor:
+def _fill(L: Tensor, P: Tensor, V: Tensor, models: _Models, sig: Tensor, jump: Tensor, prm: GRGParams) -> Tensor:
     """Final border fill: free valid pixels join a depth-continuous 4-neighbour segment whose model
     they fit within ``k_fill * k_px`` noise units (smallest residual wins), ``fill_iters`` rings.
-    On the CPU the same rings run compiled (:func:`.rings.fill_numba`) unless ``compiled_off``."""
+    On the CPU the same rings run compiled (:func:`.rings.fill_numba`) when numba is available."""
     if len(models) == 0 or prm.fill_iters <= 0:
         return L
-    if L.device.type == "cpu" and not compiled_off:
+    if L.device.type == "cpu":
         from . import rings as _rk
 
         if _rk.available():  # the same rings, compiled (segmentation/rings.py)
@@ -825,29 +824,14 @@ def _carve(L: Tensor, P: Tensor, models: _Models, sig: Tensor, noise, prm: GRGPa
     Lf = Ls.reshape(-1)
     Pf = P[:, ::sub, ::sub].reshape(3, -1) if Psub is None else Psub  # ``Psub``: that subsample, precomputed
     dt = P.dtype
-    sg = sig[::sub, ::sub].reshape(-1)
+    sg = sig[::sub, ::sub]
     from . import rings as _rk
 
     if dev.type == "cpu" and _rk.available():  # the two side masks in one compiled pass
-        S2 = _rk.carve_sides_numba(Ls, Pf.view(3, Hs, Ws), sig[::sub, ::sub], take, models.n, models.d, prm.k_rms)
+        S2 = _rk.carve_sides_numba(Ls, Pf.view(3, Hs, Ws), sg, take, models.n, models.d, prm.k_rms)
         sides = [np.flatnonzero(S2[0]), np.flatnonzero(S2[1])]
         if sides[0].size + sides[1].size == 0:
             return None
-    elif dev.type == "cpu":  # NumPy: gathers from the small model table by label, no (N,3) copies
-        Ln = Lf.numpy()
-        seln = np.flatnonzero((Ln >= 0) & take.numpy()[np.maximum(Ln, 0)])
-        if seln.size == 0:
-            return None
-        lab_n = Ln[seln]
-        px, py, pz = (Pf[i].numpy()[seln] for i in range(3))
-        nt = models.n.to(dt).numpy()
-        dot = nt[lab_n, 0] * px + nt[lab_n, 1] * py + nt[lab_n, 2] * pz
-        r_n = dot + models.d.to(dt).numpy()[lab_n]
-        ci = np.maximum(np.abs(dot) / np.sqrt(np.maximum(px * px + py * py + pz * pz, 1e-24)), 0.2)
-        out_n = np.abs(r_n) > prm.k_rms * sg.numpy()[seln] * ci
-        if not out_n.any():
-            return None
-        sides = [seln[out_n & (r_n > 0)], seln[out_n & (r_n < 0)]]
     else:
         sel = flat_nonzero((Lf >= 0) & take[Lf.clamp_min(0)])
         if sel.numel() == 0:
@@ -857,7 +841,7 @@ def _carve(L: Tensor, P: Tensor, models: _Models, sig: Tensor, noise, prm: GRGPa
         dot = (models.n.to(dt)[lab] * p).sum(1)
         r = dot + models.d.to(dt)[lab]
         ci = (dot.abs() * (p * p).sum(1).clamp_min(1e-24).rsqrt()).clamp_min(0.2)
-        out = r.abs() > prm.k_rms * sg[sel] * ci
+        out = r.abs() > prm.k_rms * sg.reshape(-1)[sel] * ci
         if not bool(out.any()):
             return None
         sides = [sel[out & (r > 0)].cpu().numpy(), sel[out & (r < 0)].cpu().numpy()]
