@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .rings import _njit, available
+from .rings import available, jit_all
 
 __all__ = ["ransac_circle_np", "refine_cylinder_np", "available"]
 
@@ -171,13 +171,7 @@ def _refine_cylinder_kernel(pts, a, o, r, iters, step):
     return a, o, r
 
 
-if _njit is not None:
-    _add_row3 = _njit(_add_row3)
-    _solve3 = _njit(_solve3)
-    _kasa = _njit(_kasa)
-    _refine_circle = _njit(_refine_circle)
-    _ransac_circle_kernel = _njit(_ransac_circle_kernel)
-    _refine_cylinder_kernel = _njit(_refine_cylinder_kernel)
+jit_all(globals(), ("_add_row3", "_solve3", "_kasa", "_refine_circle", "_ransac_circle_kernel", "_refine_cylinder_kernel"))
 
 
 def ransac_circle_np(xy, idx, sel, tol: float):

@@ -78,6 +78,27 @@ def _sorted_unique(q, m, seen):
     return out[:k]
 
 
+def _next_front(px, new, n, L, V, W, seen, free_only):
+    """The next ring's front (ascending, distinct): the valid 4-neighbours (indices clipped to the
+    image, as the array code) of the ``n`` pixels ``px`` just given the labels ``new``, that are
+    free (``free_only``) or else hold another label than the one just given."""
+    N = L.size
+    nxt = np.empty(4 * n, np.int64)
+    m = 0
+    for k in range(4):
+        off = 1 if k == 0 else (-1 if k == 1 else (W if k == 2 else -W))
+        for j in range(n):
+            q = px[j] + off
+            if q < 0:
+                q = 0
+            elif q > N - 1:
+                q = N - 1
+            if V[q] and (L[q] < 0 if free_only else L[q] != new[j]):
+                nxt[m] = q
+                m += 1
+    return _sorted_unique(nxt, m, seen)
+
+
 def _rings_kernel(L, cand, P, V, sg, jp, fixed, tk, mn, md, ms, consts, iters, H, W, R, probe):
     """One call of the rings; ``L (N,)`` int64 is updated in place. ``consts`` = ``[k_px, 0.2,
     1e-24, 1.0, 1e-12]`` in the points' dtype. Returns ``(n_changed, pixels, old, new)`` of all rings
@@ -221,21 +242,8 @@ def _rings_kernel(L, cand, P, V, sg, jp, fixed, tk, mn, md, ms, consts, iters, H
         log_old = np.concatenate((log_old, cho))
         log_new = np.concatenate((log_new, chn))
         n_ch += nc
-        # next front: the changed pixels' 4-neighbours (clipped) of another label, valid
-        nxt = np.empty(4 * nc, np.int64)
-        m = 0
-        for k in range(4):
-            off = 1 if k == 0 else (-1 if k == 1 else (W if k == 2 else -W))
-            for j in range(nc):
-                q = chp[j] + off
-                if q < 0:
-                    q = 0
-                elif q > N - 1:
-                    q = N - 1
-                if L[q] != chn[j] and V[q]:
-                    nxt[m] = q
-                    m += 1
-        cand = _sorted_unique(nxt, m, seen)
+        # next front: the changed pixels' 4-neighbours of another label
+        cand = _next_front(chp, chn, nc, L, V, W, seen, False)
     return n_ch, log_px, log_old, log_new
 
 
@@ -353,20 +361,7 @@ def _fill_kernel(L, P, V, jump, sig, typ, n, d, o, r, s, kk, iters, H, W):
             break
         for j in range(ng):
             L[got_p[j]] = got_l[j]
-        nxt = np.empty(4 * ng, np.int64)
-        m = 0
-        for k in range(4):
-            off = -1 if k == 0 else (1 if k == 1 else (-W if k == 2 else W))
-            for j in range(ng):
-                q = got_p[j] + off
-                if q < 0:
-                    q = 0
-                elif q > N - 1:
-                    q = N - 1
-                if L[q] < 0 and V[q]:
-                    nxt[m] = q
-                    m += 1
-        cand = _sorted_unique(nxt, m, seen)
+        cand = _next_front(got_p, got_l, ng, L, V, W, seen, True)  # the free neighbours
     return L
 
 
@@ -712,24 +707,19 @@ def _gather_components_kernel(comp, big, P):
     return sel, cid, pts
 
 
-if _njit is not None:
-    _plane_outliers_kernel = _njit(_plane_outliers_kernel)
-    _add_point = _njit(_add_point)
-    _symmetrize = _njit(_symmetrize)
-    _gather_components_kernel = _njit(_gather_components_kernel)
-    _label_index_kernel = _njit(_label_index_kernel)
-    _hue_histograms_kernel = _njit(_hue_histograms_kernel)
-    _quadric_moments_kernel = _njit(_quadric_moments_kernel)
-    _pixel_borders_kernel = _njit(_pixel_borders_kernel)
-    _sorted_unique = _njit(_sorted_unique)
-    _sub_moments_kernel = _njit(_sub_moments_kernel)
-    _carve_sides_kernel = _njit(_carve_sides_kernel)
-    _bin_moments_kernel = _njit(_bin_moments_kernel)
-    _free_uncut_kernel = _njit(_free_uncut_kernel)
-    _fill_kernel = _njit(_fill_kernel)
-    _score = _njit(_score)
-    _rings_kernel = _njit(_rings_kernel)
-    _front_kernel = _njit(_front_kernel)
+def jit_all(namespace: dict, names) -> None:
+    """Replaces the functions ``names`` of a module ``namespace`` (its ``globals()``) by their numba
+    compilations (cached, nogil); nothing without numba."""
+    if _njit is not None:
+        for name in names:
+            namespace[name] = _njit(namespace[name])
+
+
+jit_all(globals(), (
+    "_plane_outliers_kernel", "_add_point", "_symmetrize", "_gather_components_kernel", "_label_index_kernel",
+    "_hue_histograms_kernel", "_quadric_moments_kernel", "_pixel_borders_kernel", "_next_front", "_sorted_unique",
+    "_sub_moments_kernel", "_carve_sides_kernel", "_bin_moments_kernel", "_free_uncut_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
+))
 
 
 def front_numba(Lf, H: int, W: int, tk, mv, R: int, Vf):
