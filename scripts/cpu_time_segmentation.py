@@ -1,9 +1,10 @@
 """CPU time of ``env3d_torch.segment`` per frame (median of repeated runs, ``time.process_time``, one
-torch thread) on three frames: the ``segmentation_scene`` check frame (seed 1), the kitchen-near
+torch thread; the minimum too) on three frames: the ``segmentation_scene`` check frame (seed 1), the kitchen-near
 synthetic preset (640x480, structured-light noise) and ABW image 4 (512x512).
 
 Run it in two checkouts (e.g. a ``git worktree`` of an older commit) alternately to compare
-changes on the shared machine; writes ``benchmarks/results/cpu_time_segmentation.json`` when
+changes on the shared machine (it imports ``env3d_torch`` from the current directory, so this copy
+of the script can be run from the other checkout's root); writes ``benchmarks/results/cpu_time_segmentation.json`` when
 ``--out`` is given.
 
     .venv/bin/python scripts/cpu_time_segmentation.py [--reps 7] [--stages] [--out PATH]
@@ -59,7 +60,7 @@ def main():
     A = ap.parse_args()
     from env3d_torch import segment
 
-    res, stages = {}, {}
+    res, mins, stages = {}, {}, {}
     for name, fr in frames().items():
         for _ in range(2):
             segment(fr)
@@ -71,13 +72,14 @@ def main():
             for k, v in o.meta.get("times_ms", {}).items():
                 st.setdefault(k, []).append(v)
         res[name] = statistics.median(ts) * 1e3
+        mins[name] = min(ts) * 1e3
         stages[name] = {k: statistics.median(v) for k, v in st.items()}
-    print(" | ".join(f"{k} {v:.0f} ms" for k, v in res.items()))
+    print(" | ".join(f"{k} {v:.0f} ms (min {mins[k]:.0f})" for k, v in res.items()))
     if A.stages:
         for name, st in stages.items():
             print(f"  {name}: " + ", ".join(f"{k} {v:.1f}" for k, v in st.items()))
     if A.out:
-        pathlib.Path(A.out).write_text(json.dumps({"cpu_ms_median": res, "stage_wall_ms_median": stages, "reps": A.reps}, indent=1))
+        pathlib.Path(A.out).write_text(json.dumps({"cpu_ms_median": res, "cpu_ms_min": mins, "stage_wall_ms_median": stages, "reps": A.reps}, indent=1))
 
 
 if __name__ == "__main__":

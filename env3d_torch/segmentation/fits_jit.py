@@ -2,7 +2,7 @@
 
 :func:`.ransac.ransac_circle` after its random draws and :func:`.classify.refine_cylinder` are a
 few dozen tiny tensor operations each (3x3 / 5x5 normal equations, a handful of Gauss-Newton steps),
-where the per-operation overhead of torch is most of the time (~2 ms per cylinder). These are the
+where the per-operation overhead of torch is most of the time. These are the
 same computations as plain loops: the same random draws (taken by the torch generator beforehand),
 the same steps and stopping rules; the values agree to float rounding (tested). The torch versions
 stay for other devices and for autograd.

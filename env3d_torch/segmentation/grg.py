@@ -472,7 +472,6 @@ class _SubMoments:
     def __init__(self, L: Tensor, P: Tensor, R: int, sub: int = 2):
         H, W = L.shape
         self.sub, self.W, self.R, self.P = sub, W, R, P.reshape(3, -1)
-        Ls = L[::sub, ::sub].reshape(-1)
         Ps = P[:, ::sub, ::sub].reshape(3, -1)
         self.Ps = Ps  # the subsampled points (shared with the carving)
         from .classify import _bin_moments
@@ -481,6 +480,7 @@ class _SubMoments:
         if L.device.type == "cpu" and _rk.available():  # one compiled pass, no gathers
             m0, m1, m2 = _rk.sub_moments_numba(L, P, sub, R)
         else:
+            Ls = L[::sub, ::sub].reshape(-1)
             sel = flat_nonzero(Ls >= 0)
             m0, m1, m2 = _bin_moments(Ls[sel], Ps[:, sel].to(torch.float64), R)
         f = float(sub * sub)

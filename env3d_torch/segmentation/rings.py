@@ -3,9 +3,10 @@
 The reclamation is label propagation in rings: every front pixel scores its own plane and the planes
 of its depth-continuous 4-neighbours, all pixels of a ring decide on the labels the ring started with
 (a Jacobi step), then the next front is the changed pixels' neighbours. :func:`.grg._rings_np` does
-each ring with NumPy array operations; on Kinect frames the fronts hold 1-25 thousand pixels for all
-8 rings of the 3 rounds, and its ~60 array passes per ring (gathers from the image-sized arrays among
-them) cost 30-100 ms per frame. :func:`rings_numba` is the same computation as one compiled loop
+each ring with NumPy array operations, ~60 array passes per ring (gathers from the image-sized
+arrays among them); with the plane refits the reclamation runs 3 rounds of up to 8 rings (the
+stage took 38-49 ms on the kitchen preset, 17-18 ms compiled: ``scripts/cpu_time_segmentation.py
+--stages``, docs/results_segmentation_speed.md round 6). :func:`rings_numba` is the same computation as one compiled loop
 (numba, ``nopython``): the same operations in the same order and dtype, so the same labels (tested
 against :func:`.grg._rings_np`). It is used when numba imports; otherwise the NumPy rings run.
 
@@ -13,7 +14,7 @@ The other kernels here are the same kind of one-pass replacements of array code 
 fill, the free-component mask, moment sums, pixel borders, carving masks, quadric normal equations,
 colour histograms); each is tested equal to the code it replaces. The kernels are compiled on first
 use and cached next to this file (numba ``cache=True``): the first ``segment()`` call after an
-install takes ~20 s once, later processes load the cache in well under a second.
+install compiles them once (``scripts/time_numba_compile.py``), later processes load the cache.
 ``ENV3D_NUMBA=0`` switches them off.
 """
 from __future__ import annotations
