@@ -251,7 +251,7 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
         E0, E1 = uk // R, uk % R
         ep = (models.m0[E0] > 0) & (models.m0[E1] > 0)
         m0, m1, m2 = models.m0, models.m1, models.m2
-        rn, _, rmu, rlam = plane_from_moments(m0, m1, m2)
+        rn, rd, rmu, rlam = plane_from_moments(m0, m1, m2)
         rrms = rlam[:, 0].sqrt()
         rsig = noise(rmu[:, 2]) * cos_incidence(rn, rmu)
         dn = rsig / (m0 * rlam[:, 1]).clamp_min(1e-18).sqrt()
@@ -287,6 +287,11 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
                 rb = rb | (ok_b & (((Pf[:, qb].T * nt[inv]).sum(-1) + dt_[inv]).abs() <= tol))
         smooth = torch.zeros(E0.shape[0], dtype=torch.float64, device=dev).index_add_(0, inv, (ra & rb).double())
         acc = ep & (smooth / cnt.double() > prm.s_th)
+        if prm.k_step > 0 and bool(acc.any()):  # parallel faces a step apart stay apart (border_step)
+            acc &= ~border_step(Pf, Lf, lut, pa, pb, inv, E0.shape[0], rn, rd, H * W, inner,
+                                prm.k_step * torch.maximum(usig, torch.maximum(rrms[E0], rrms[E1])))
+            if not bool(acc.any()):
+                break
         if not bool(acc.any()):
             break
         score = rms / (prm.k_rms * usig).clamp_min(1e-12)
@@ -331,3 +336,43 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
         models.m0 = torch.where(gone, torch.zeros_like(models.m0), models.m0)  # merged away: unused
         lut = target[lut]
     return lut
+
+
+def border_step(Pf: Tensor, Lf: Tensor, lut: Tensor, pa: Tensor, pb: Tensor, inv: Tensor, E: int, rn: Tensor, rd: Tensor,
+                N: int, inner: int, tol: Tensor) -> Tensor:
+    """Step test of touching plane segments at their border: ``(E,)`` True where the two parts are
+    offset by more than ``tol (E,)`` (m) where they meet.
+
+    For every border pixel pair ``(pa, pb)`` (``pa`` of segment ``A = lut[Lf[pa]]``, ``pb`` of ``B``;
+    edge ``inv``), the points one to ``inner`` pixels inside each segment along the pair's direction
+    (those still of the segment) are measured against the *other* part's plane (``rn``, ``rd`` by
+    merged id, normals towards the camera): ``s_AB`` = mean signed distance of B's border band to
+    plane A, ``s_BA`` that of A's band to plane B. Where the surface is continuous, both bands lie
+    on both planes up to the noise (a slightly bent face: its parts' planes meet at the border; a
+    crease: both distances have the same sign and cancel); where B stands a step ``delta`` in front
+    of A, ``s_AB = +delta`` and ``s_BA = -delta``. The step is ``(s_AB - s_BA) / 2``, a mean over the
+    whole border (its noise ``sigma / sqrt(pixels)`` is far below the per-pixel noise: a 2 cm step
+    is ~3 pixel noise widths at 2 m of Kinect, and the parts' union can still be one plane within
+    the noise)."""
+    la = lut[Lf[pa]]
+    lb = lut[Lf[pb]]
+    flip = la > lb  # per pair, A = the edge's lower id (the step's sign follows the orientation)
+    st = pb - pa
+    dt = Pf.dtype
+    s_hl = torch.zeros(E, dtype=torch.float64, device=Lf.device)  # higher id's band to the lower's plane
+    s_lh = torch.zeros_like(s_hl)
+    c_hl = torch.zeros_like(s_hl)
+    c_lh = torch.zeros_like(s_hl)
+    na, nb = rn.to(dt)[la], rn.to(dt)[lb]
+    da, db = rd.to(dt)[la], rd.to(dt)[lb]
+    for k in range(1, max(1, inner) + 1):
+        qa, qb = (pa - k * st).clamp(0, N - 1), (pb + k * st).clamp(0, N - 1)
+        ok_a = (Lf[qa] == Lf[pa]).double()
+        ok_b = (Lf[qb] == Lf[pb]).double()
+        r_ab = ((Pf[:, qb].T * na).sum(-1) + da).double() * ok_b  # B's band to plane A
+        r_ba = ((Pf[:, qa].T * nb).sum(-1) + db).double() * ok_a  # A's band to plane B
+        s_hl.index_add_(0, inv, torch.where(flip, r_ba, r_ab))
+        c_hl.index_add_(0, inv, torch.where(flip, ok_a, ok_b))
+        s_lh.index_add_(0, inv, torch.where(flip, r_ab, r_ba))
+        c_lh.index_add_(0, inv, torch.where(flip, ok_b, ok_a))
+    return ((s_hl / c_hl.clamp_min(1)) - (s_lh / c_lh.clamp_min(1))).abs() * 0.5 > tol

@@ -65,6 +65,7 @@ class GRGParams:
     k_fill: float = 3.0
     k_fit: float = 3.0
     eiv_var: float = 50.0
+    k_step: float = 2.0
     fill_iters: int = 4
     reclaim_iters: int = 8
     reclaim_refits: int = 2

@@ -1,0 +1,123 @@
+"""Per-region diagnosis of GRG on the synthetic presets (Hoover T=0.8, the GT regions of
+``scripts/eval_segmentation.py``: visible, non-edge, 4-connected, >= 150 px).
+
+For every GT region: its instance, primitive kind, class, size, mean depth and incidence cosine, the
+best-overlap segment (class), both overlap fractions, the unlabelled pixels, the GT regions the best
+segment spills into and the other segments holding its pixels. Status: ``ok`` (correct at T),
+``plane`` (found as a plane at 0.5 but not correct), ``under`` (the best segment holds most of the
+region but also other regions), ``over`` (the region is cut into several segments), ``missed``.
+
+Usage: .venv/bin/python scripts/diag_segmentation_synthetic.py [--scenes "kitchen far,cupboard far"] [--all] [--set KEY=VALUE]
+"""
+from __future__ import annotations
+
+import argparse
+import pathlib
+import sys
+
+import numpy as np
+import torch
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "scripts"))
+
+import env3d_torch  # noqa: E402
+from env3d_torch.data.synthetic import make_preset, render, structured_light_noise, gt_segments, PRESETS  # noqa: E402
+from eval_segmentation import gt_regions  # noqa: E402
+
+
+def frame(name: str, view: str, seed: int = 0, H: int = 480, W: int = 640):
+    """The eval script's frame: rendered preset with structured-light noise (same seeds)."""
+    r = render(make_preset(name, view, seed=seed), H=H, W=W)
+    depth = structured_light_noise(r.depth, torch.Generator().manual_seed(seed), normals=r.normals, points=r.points)
+    return r, r.frames(depth=depth)
+
+
+def diagnose(r, fr, res, T: float = 0.8):
+    reg, reg_of = gt_regions(r, fr.valid[0, 0].numpy())
+    L = res.labels.numpy()
+    gts = {g.id: g for g in gt_segments(r, 0)}
+    lab = reg >= 0
+    P = r.points[0].numpy()
+    Nn = r.normals[0].numpy()
+    seg_size = {int(a): int(b) for a, b in zip(*np.unique(L[lab & (L >= 0)], return_counts=True))}
+    rows = []
+    for g in sorted(reg_of):
+        m = reg == g
+        gs = int(m.sum())
+        s = L[m]
+        ids, cnt = np.unique(s[s >= 0], return_counts=True)
+        best, o = (int(ids[cnt.argmax()]), int(cnt.max())) if ids.size else (-1, 0)
+        of_g = o / gs
+        of_s = o / seg_size[best] if best >= 0 else 0.0
+        spill = {}
+        if best >= 0:
+            gl, gc = np.unique(reg[(L == best) & lab & ~m], return_counts=True)
+            spill = {int(a): int(b) for a, b in zip(gl, gc) if b >= 10}
+        takers = {int(a): int(b) for a, b in zip(ids, cnt) if a != best and b >= 10}
+        inst = reg_of[g]
+        gt = gts[inst]
+        z = float(P[2][m].mean())
+        p = P[:, m]
+        cosi = float(np.abs((Nn[:, m] * p).sum(0) / np.linalg.norm(p, axis=0)).mean())
+        ok = of_g >= T and of_s >= T
+        cls = str(res.by_id(best).cls) if best >= 0 else "-"
+        if ok:
+            st = "ok"
+        elif of_g >= T:
+            st = "under"
+        elif of_g >= 0.5 and of_s >= 0.5:
+            st = "half"
+        elif best >= 0 and of_s < 0.5 and of_g >= 0.5:
+            st = "under"
+        elif best >= 0 and len(takers) >= 1 and of_g < T:
+            st = "over" if of_s >= 0.5 else "under/over"
+        else:
+            st = "missed"
+        rows.append(dict(g=g, inst=inst, kind=gt.extra["kind"], cls=str(gt.cls), size=gs, n_inst=gt.n_pixels, z=z, cos=cosi,
+                         best=best, seg_cls=cls, of_g=of_g, of_s=of_s, unl=int((s < 0).sum()), spill=spill, takers=takers,
+                         status=st))
+    return rows, reg, reg_of
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--scenes", default=",".join(f"{n} far" for n in PRESETS))
+    ap.add_argument("--all", action="store_true", help="print correct regions too")
+    ap.add_argument("--T", type=float, default=0.8)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--dump", default=None, help="folder for label / GT region images (.npy)")
+    A = ap.parse_args()
+    import yaml
+
+    ov = {}
+    for kv in A.set:
+        k, v = kv.split("=", 1)
+        ov[k] = yaml.safe_load(v)
+    for sc in A.scenes.split(","):
+        name, view = sc.strip().split()
+        r, fr = frame(name, view)
+        res = env3d_torch.segment(fr, **ov)[0]
+        rows, reg, reg_of = diagnose(r, fr, res, A.T)
+        n_ok = sum(x["status"] == "ok" for x in rows)
+        print(f"== {name} {view}: {n_ok}/{len(rows)} correct; segments {len(res.segments)}")
+        print(f"{'g':>3s} {'inst':>4s} {'kind':>9s} {'cls':>9s} {'px':>6s} {'inst_px':>7s} {'z':>5s} {'cos':>5s} {'seg':>4s} {'segcls':>9s} "
+              f"{'of_g':>5s} {'of_s':>5s} {'unl':>5s} status  spill(g:px) / takers(seg:px)")
+        for x in rows:
+            if x["status"] == "ok" and not A.all:
+                continue
+            print(f"{x['g']:3d} {x['inst']:4d} {x['kind']:>9s} {x['cls'][:9]:>9s} {x['size']:6d} {x['n_inst']:7d} {x['z']:5.2f} {x['cos']:5.2f} "
+                  f"{x['best']:4d} {x['seg_cls'][:9]:>9s} {x['of_g']:5.2f} {x['of_s']:5.2f} {x['unl']:5d} {x['status']:7s} "
+                  f"{x['spill']} / {x['takers']}")
+        if A.dump:
+            d = pathlib.Path(A.dump)
+            d.mkdir(parents=True, exist_ok=True)
+            np.save(d / f"{name}_{view}_labels.npy", res.labels.numpy())
+            np.save(d / f"{name}_{view}_reg.npy", reg)
+            np.save(d / f"{name}_{view}_inst.npy", r.instance[0].numpy())
+            np.save(d / f"{name}_{view}_depth.npy", fr.depth[0, 0].numpy())
+
+
+if __name__ == "__main__":
+    main()
