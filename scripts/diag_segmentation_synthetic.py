@@ -63,6 +63,10 @@ def diagnose(r, fr, res, T: float = 0.8):
         cosi = float(np.abs((Nn[:, m] * p).sum(0) / np.linalg.norm(p, axis=0)).mean())
         ok = of_g >= T and of_s >= T
         cls = str(res.by_id(best).cls) if best >= 0 else "-"
+        dn = None  # normal error (rad) of a GT plane found as a plane (overlap >= 0.5 both ways)
+        if best >= 0 and int(gt.cls) == 0 and cls == "plane" and of_g >= 0.5 and of_s >= 0.5:
+            n1 = res.by_id(best).params["normal"].double()
+            dn = float(np.arccos(min(1.0, abs(float(n1 @ gt.params["normal"].double())))))
         if ok:
             st = "ok"
         elif of_g >= T:
@@ -77,7 +81,7 @@ def diagnose(r, fr, res, T: float = 0.8):
             st = "missed"
         rows.append(dict(g=g, inst=inst, kind=gt.extra["kind"], cls=str(gt.cls), size=gs, n_inst=gt.n_pixels, z=z, cos=cosi,
                          best=best, seg_cls=cls, of_g=of_g, of_s=of_s, unl=int((s < 0).sum()), spill=spill, takers=takers,
-                         status=st))
+                         status=st, dn=dn))
     return rows, reg, reg_of
 
 
@@ -86,6 +90,7 @@ def main():
     ap.add_argument("--scenes", default=",".join(f"{n} far" for n in PRESETS))
     ap.add_argument("--all", action="store_true", help="print correct regions too")
     ap.add_argument("--T", type=float, default=0.8)
+    ap.add_argument("--dn", type=float, default=0.05, help="also print correct regions with a normal error above this (rad)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--dump", default=None, help="folder for label / GT region images (.npy)")
     A = ap.parse_args()
@@ -103,12 +108,12 @@ def main():
         n_ok = sum(x["status"] == "ok" for x in rows)
         print(f"== {name} {view}: {n_ok}/{len(rows)} correct; segments {len(res.segments)}")
         print(f"{'g':>3s} {'inst':>4s} {'kind':>9s} {'cls':>9s} {'px':>6s} {'inst_px':>7s} {'z':>5s} {'cos':>5s} {'seg':>4s} {'segcls':>9s} "
-              f"{'of_g':>5s} {'of_s':>5s} {'unl':>5s} status  spill(g:px) / takers(seg:px)")
+              f"{'of_g':>5s} {'of_s':>5s} {'unl':>5s} {'dn':>6s} status  spill(g:px) / takers(seg:px)")
         for x in rows:
-            if x["status"] == "ok" and not A.all:
+            if x["status"] == "ok" and not A.all and not (x["dn"] or 0) > A.dn:
                 continue
             print(f"{x['g']:3d} {x['inst']:4d} {x['kind']:>9s} {x['cls'][:9]:>9s} {x['size']:6d} {x['n_inst']:7d} {x['z']:5.2f} {x['cos']:5.2f} "
-                  f"{x['best']:4d} {x['seg_cls'][:9]:>9s} {x['of_g']:5.2f} {x['of_s']:5.2f} {x['unl']:5d} {x['status']:7s} "
+                  f"{x['best']:4d} {x['seg_cls'][:9]:>9s} {x['of_g']:5.2f} {x['of_s']:5.2f} {x['unl']:5d} {'-' if x['dn'] is None else format(x['dn'], '.3f'):>6s} {x['status']:7s} "
                   f"{x['spill']} / {x['takers']}")
         if A.dump:
             d = pathlib.Path(A.dump)

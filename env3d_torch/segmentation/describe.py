@@ -224,6 +224,67 @@ def _trimmed_planes(X: Tensor, lo: np.ndarray, hi: np.ndarray, C: Tensor, cen: T
     return n, d
 
 
+#: at most this many concentration steps (refit on the kept share, re-select) of :func:`_strip_planes`
+_STRIP_ITERS = 8
+
+
+def _strip_planes(X: Tensor, lo: np.ndarray, hi: np.ndarray, S: Tensor | None, n: Tensor, d: Tensor, lam: Tensor,
+                  cen: Tensor, noise, keep: float, strip_var: float, iters: int = _STRIP_ITERS) -> tuple[Tensor, Tensor]:
+    """Least-trimmed plane fits of the *strips* among ``P`` plane segments (``X``, ``lo``, ``hi``,
+    ``S``, ``n``, ``d`` as in :func:`_trimmed_planes`; ``lam (P,3)`` the eigenvalues of their
+    scatters, ``cen (P,3)`` centroids).
+
+    A strip (a table leg, a desk or shelf front at 2-3 m of Kinect: its narrow in-plane variance
+    ``lam[:, 1]`` below ``strip_var`` squared noise bounds ``sigma(z)^2`` at its centroid) often
+    holds a band of the face it creases with, seen at a grazing angle (a leg's side face: 20 % of
+    its pixels, up to a leg's depth behind its plane). That band lies within the pixel tolerance of
+    the plane it tilts, so the trimmed fit keeps it (22-25 deg on the legs of the synthetic table
+    far view). Here the plane is refitted to the ``keep`` share of the strip's pixels nearest to it
+    (residual in units of ``sigma cos``), re-selected from the new plane, until the set stops
+    changing (at most ``iters`` times; least trimmed squares' concentration steps). The final fit
+    is differentiable w.r.t. the kept points; errors-in-variables with ``S``. Other segments keep
+    their planes."""
+    P = int(n.shape[0])
+    if P == 0 or keep >= 1.0 or strip_var <= 0:
+        return n, d
+    zc = cen[:, 2].detach().clamp_min(1e-6)
+    sg = noise(zc)
+    sg = sg if isinstance(sg, Tensor) else torch.full_like(zc, float(sg))
+    cand = np.flatnonzero(((lam[:, 1].detach() < strip_var * sg.to(lam.dtype) ** 2) & torch.as_tensor(hi - lo >= 20, device=lam.device)).cpu().numpy())
+    if cand.size == 0:
+        return n, d
+    n_out, d_out = list(n.unbind(0)), list(d.unbind(0))
+    for j in cand.tolist():
+        Xj = X[:, int(lo[j]):int(hi[j])]
+        Xd = Xj.detach()
+        sz = noise(Xd[2].clamp_min(1e-6))
+        sz = sz if isinstance(sz, Tensor) else torch.full_like(Xd[2], float(sz))
+        inv_r = (Xd * Xd).sum(0).clamp_min(1e-24).rsqrt()
+        nj, dj = n[j].detach(), d[j].detach()
+        Sj = None if S is None else S[j:j + 1]
+        kept = None
+        for _ in range(iters):
+            dot = nj @ Xd
+            q = (dot + dj).abs() / (sz * (dot.abs() * inv_r).clamp_min(0.2))
+            k_ = max(3, int(math.ceil(keep * q.numel())))
+            thr = torch.kthvalue(q, k_).values
+            new = q <= thr
+            if kept is not None and bool((new == kept).all()):
+                break
+            kept = new
+            Xk = Xd[:, kept]
+            ck = Xk.mean(1)
+            nj, dj, _ = _planes_from_cov(_cov3(Xk, ck)[None], ck[None], Sj)
+            nj, dj = nj[0], dj[0]
+        if kept is None:
+            continue
+        Xk = Xj[:, kept]
+        ck = Xk.mean(1)
+        nf, df, _ = _planes_from_cov(_cov3(Xk, ck)[None], ck[None], Sj)
+        n_out[j], d_out[j] = nf[0], df[0]
+    return torch.stack(n_out), torch.stack(d_out)
+
+
 def _label_keys(L: Tensor, S: int) -> np.ndarray:
     """``labels + 1`` as the narrowest unsigned/signed NumPy integer array (fast radix sort)."""
     dt = torch.uint8 if S < 255 else (torch.int16 if S < 32000 else torch.int32)
@@ -348,6 +409,9 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
             else:  # the label-sorted buffer: the plane segments' slices
                 X, lo_, hi_ = pts_all, np.array([st[k] for k in plane_k]), np.array([st[k + 1] for k in plane_k])
             n_p, d_p = _trimmed_planes(X, lo_, hi_, C_all, cen_all, S_all, n_p, d_p, noise, k_fit)
+            prm = getattr(fs, "prm", None)  # the segmentation's thresholds (GRGParams), when given
+            if prm is not None and float(getattr(prm, "strip_keep", 1.0)) < 1.0:
+                n_p, d_p = _strip_planes(X, lo_, hi_, S_all, n_p, d_p, lam_p, cen_all, noise, float(prm.strip_keep), float(prm.eiv_var))
         plane_of = {k: j for j, k in enumerate(plane_k)}
     # contours: planes by one ray-plane intersection, the rest from the point image
     hull_of: dict = {}

@@ -287,11 +287,13 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
                 rb = rb | (ok_b & (((Pf[:, qb].T * nt[inv]).sum(-1) + dt_[inv]).abs() <= tol))
         smooth = torch.zeros(E0.shape[0], dtype=torch.float64, device=dev).index_add_(0, inv, (ra & rb).double())
         acc = ep & (smooth / cnt.double() > prm.s_th)
+        stepped = None
         if prm.k_step > 0 and bool(acc.any()):  # parallel faces a step apart stay apart (border_step)
-            acc &= ~border_step(Pf, Lf, lut, pa, pb, inv, E0.shape[0], rn, rd, H * W, inner,
-                                prm.k_step * torch.maximum(usig, torch.maximum(rrms[E0], rrms[E1])))
-            if not bool(acc.any()):
-                break
+            stepped = acc & border_step(Pf, Lf, lut, pa, pb, inv, E0.shape[0], rn, rd, H * W, inner,
+                                        prm.k_step * torch.maximum(usig, torch.maximum(rrms[E0], rrms[E1])))
+            acc &= ~stepped
+            if not bool(stepped.any()):
+                stepped = None
         if not bool(acc.any()):
             break
         score = rms / (prm.k_rms * usig).clamp_min(1e-12)
@@ -314,6 +316,9 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
             neff = ((c0 - cmax) * cmax / c0.clamp_min(1e-12)).clamp_min(1e-12)
             cok = cok | ((csize > 1) & ((c0 * clam[:, 0] - crss) / neff <= (prm.k_px * csig) ** 2)
                          & (clam[:, 0].sqrt() <= prm.k_merge * torch.minimum(cworst, 2 * prm.k_rms * csig)))
+            if stepped is not None:  # a chain must not join two segments a step apart
+                inner_step = stepped & (comp_t[E0] == comp_t[E1])
+                cok[comp_t[E0[inner_step]]] = False
             if bool(cok.all() | (csize <= 1).all()) or attempt == 1:
                 break
             # chains that are not one plane as a whole: keep the good components, and in the others
@@ -375,4 +380,6 @@ def border_step(Pf: Tensor, Lf: Tensor, lut: Tensor, pa: Tensor, pb: Tensor, inv
         c_hl.index_add_(0, inv, torch.where(flip, ok_a, ok_b))
         s_lh.index_add_(0, inv, torch.where(flip, r_ab, r_ba))
         c_lh.index_add_(0, inv, torch.where(flip, ok_b, ok_a))
-    return ((s_hl / c_hl.clamp_min(1)) - (s_lh / c_lh.clamp_min(1))).abs() * 0.5 > tol
+    a, b = s_hl / c_hl.clamp_min(1), s_lh / c_lh.clamp_min(1)
+    # a step: the bands lie on opposite sides of each other's plane (a crease gives one sign)
+    return (a * b < 0) & ((a - b).abs() * 0.5 > tol)

@@ -65,7 +65,8 @@ class GRGParams:
     k_fill: float = 3.0
     k_fit: float = 3.0
     eiv_var: float = 50.0
-    k_step: float = 2.0
+    k_step: float = 2.5
+    strip_keep: float = 0.7
     fill_iters: int = 4
     reclaim_iters: int = 8
     reclaim_refits: int = 2
@@ -1068,6 +1069,7 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
             fs = FrameSeg(L, torch.zeros(0, dtype=torch.long, device=dev), e.view(0, 3), e, e.view(0, 3), e, {})
         tick("finish")
         fs.noise = noise  # the frame's depth-noise model (describe: noise-corrected plane fits)
+        fs.prm = prm  # the thresholds (describe: trimmed fits of strips)
         fs.meta = {"noise_scale": nu, "noise_bins": (noise.zk.tolist(), noise.nuk.tolist()), "n_seeds": int(ns), "times_ms": tm}
         out.append(fs)
     return out
