@@ -988,3 +988,81 @@ def test_carving_finds_a_narrow_frontal_edge_held_by_a_grazing_panel():
         assert bool((new == 2).all()) and bool((old == 0).all())
         assert float((truth.reshape(-1)[pix] == 1).double().mean()) > 0.95 and pix.numel() > 0.6 * edge_sub
         assert _angle(models.n[2].numpy(), [0, 0, -1.0]) < 25.0  # frontal (the panel's normal is 90 deg away)
+
+
+def _planes_as_models(L, P, ids):
+    """A model table with the plain plane fits of the label sets ``ids`` of ``L`` (float64 moments)."""
+    from env3d_torch.segmentation.grg import _Models, PLANE, plane_from_moments
+
+    models = _Models(torch.device("cpu"))
+    for k in ids:
+        q = P[:, L == k].T.to(torch.float64)
+        m = (torch.tensor(float(q.shape[0]), dtype=torch.float64), q.sum(0), q.T @ q)
+        n, d, mu, lam = plane_from_moments(m[0][None], m[1][None], m[2][None])
+        models.add(PLANE, n[0], d[0], mu[0], torch.zeros((), dtype=torch.float64), *m, s=lam[0, 0].sqrt())
+    return models
+
+
+def _kinect(z, seed):
+    rng = np.random.default_rng(seed)
+    return np.where(z > 0, z + rng.normal(0, 1, z.shape) * 1.425e-3 * z.astype(np.float64) ** 2, 0).astype(np.float32)
+
+
+def test_final_merge_keeps_parallel_faces_a_step_apart_at_kinect_noise():
+    """A door 2 cm in front of the carcass beside it, at 2 m with Kinect noise (sigma 5.7 mm: the
+    step is 3.5 pixel noise widths, and the union of the two faces is still one plane within the
+    noise): the final merge joined them before (``k_step = 0``, measured); the border step test
+    keeps them apart. Two parts of one plane, and the same faces without a step, still merge."""
+    from env3d_torch.segmentation.graph import merge_segments
+    from env3d_torch.segmentation.grg import GRGParams
+
+    f = 500.0
+    noise = lambda zz: 1.425e-3 * zz * zz  # noqa: E731
+    for step, seed in ((0.02, 0), (0.02, 1), (0.0, 2)):
+        door = ((0, 0, -1.0), 2.0, lambda x: (x[..., 0] <= 0.12) & (np.abs(x[..., 1]) < 0.25), 0)
+        carcass = ((0, 0, -1.0), 2.0 + step, lambda x: (x[..., 0] > 0.12) & (np.abs(x[..., 1]) < 0.25), 1)
+        z, K, lab = _cast(160, 200, f, [door, carcass, ((0, 0, -1.0), 3.0, None, 2)])
+        fr = _frames(_kinect(z, seed), K)
+        P = (env3d_torch.unproject(fr) * fr.valid)[0]
+        V = fr.valid[0, 0]
+        L = torch.where(V, torch.from_numpy(lab.astype(np.int64)), torch.full(V.shape, -1, dtype=torch.long))
+        sig = noise(P[2])
+        jump = 8.0 * P[2] / f + 6.0 * sig
+        merged = {}
+        for ks in (0.0, 2.5):
+            lut = merge_segments(L, _planes_as_models(L, P, (0, 1, 2)), P, sig, jump, noise, GRGParams(k_step=ks))
+            merged[ks] = int(lut[0]) == int(lut[1])
+        if step > 0:
+            assert merged[0.0] and not merged[2.5], merged  # joined without the test, apart with it
+        else:
+            assert merged[0.0] and merged[2.5], merged  # one plane: merges either way
+
+
+def test_strip_plane_is_not_tilted_by_a_grazing_side_face():
+    """A table leg (5 x 5 cm) at 2.5 m with Kinect noise, its segment holding the leg's front face
+    and its side face seen at a grazing angle (cos ~0.2, ~20 % of the pixels, up to 5 cm behind
+    the front plane, most within the pixel tolerance of the tilted plane): the trimmed fit keeps
+    the band and tilts by ~23 deg (``strip_keep = 1``, measured); the least-trimmed fit of strips
+    (``strip_keep = 0.7``) by 4-8 deg."""
+    from env3d_torch.segmentation.describe import describe_frame
+    from env3d_torch.segmentation.grg import FrameSeg, GRGParams
+
+    f, x0, z0, w = 500.0, 0.45, 2.5, 0.05
+    front = ((0, 0, -1.0), z0, lambda x: (np.abs(x[..., 0] - x0) <= w / 2) & (np.abs(x[..., 1]) < 0.35), 0)
+    side = ((-1.0, 0, 0), x0 - w / 2, lambda x: (x[..., 2] >= z0) & (x[..., 2] <= z0 + w) & (np.abs(x[..., 1]) < 0.35), 0)
+    noise = lambda zz: 1.425e-3 * zz * zz  # noqa: E731
+    errs = {1.0: [], 0.7: []}
+    for seed in range(3):
+        z, K, lab = _cast(160, 240, f, [front, side, ((0, 0, -1.0), 3.2, None, 1)])
+        fr = _frames(_kinect(z, seed), K)
+        P = (env3d_torch.unproject(fr) * fr.valid)[0]
+        V = fr.valid[0, 0]
+        L = torch.where(V & torch.from_numpy(lab == 0), 0, -1)
+        e = torch.zeros(1, dtype=torch.float64)
+        for keep in errs:
+            fs = FrameSeg(L, torch.zeros(1, dtype=torch.long), torch.tensor([[0, 0, -1.0]], dtype=torch.float64), e, e.view(1, 1).expand(1, 3), e, {})
+            fs.noise = noise
+            fs.prm = GRGParams(strip_keep=keep)
+            seg = describe_frame(fs, P, torch.from_numpy(K), hulls=False, k_fit=3.0)[0]
+            errs[keep].append(_angle(seg.params["normal"].numpy(), [0, 0, -1.0]))
+    assert np.mean(errs[1.0]) > 15.0 and max(errs[0.7]) < 10.0 and np.mean(errs[0.7]) < 0.35 * np.mean(errs[1.0]), errs

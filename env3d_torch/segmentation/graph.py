@@ -208,6 +208,12 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
     across the union plane), is ``<= (k_px sigma)^2``. This admits one face that bends slightly over
     its extent (scanner distortions larger than the local noise) and rejects steps and creases.
 
+    With ``prm.k_step > 0`` a pair whose parts are a step apart where they meet does not merge even
+    when its union is one plane within the noise (:func:`border_step`, the step beyond ``k_step
+    max(sigma cos, rms_a, rms_b)``): a door 2 cm before its carcass, a table top's front face above
+    the legs' front faces at 2-3 m of Kinect (3-4 pixel noise widths, so the union's RMS stays within
+    ``k_rms`` noise). A chain of accepted pairs may still join them (the chain test as before).
+
     Only pairs with at least one segment ``>= first_new`` are tested (the cell-stage segments
     below it were already tested against each other by :func:`merge_cell_regions`). ``gap``: segments
     also touch across up to ``gap - 1`` unlabelled / invalid pixels (1 = 4-neighbours only).
@@ -287,13 +293,9 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
                 rb = rb | (ok_b & (((Pf[:, qb].T * nt[inv]).sum(-1) + dt_[inv]).abs() <= tol))
         smooth = torch.zeros(E0.shape[0], dtype=torch.float64, device=dev).index_add_(0, inv, (ra & rb).double())
         acc = ep & (smooth / cnt.double() > prm.s_th)
-        stepped = None
         if prm.k_step > 0 and bool(acc.any()):  # parallel faces a step apart stay apart (border_step)
-            stepped = acc & border_step(Pf, Lf, lut, pa, pb, inv, E0.shape[0], rn, rd, H * W, inner,
-                                        prm.k_step * torch.maximum(usig, torch.maximum(rrms[E0], rrms[E1])))
-            acc &= ~stepped
-            if not bool(stepped.any()):
-                stepped = None
+            acc &= ~border_step(Pf, Lf, lut, pa, pb, inv, E0.shape[0], rn, rd, H * W, inner,
+                                prm.k_step * torch.maximum(usig, torch.maximum(rrms[E0], rrms[E1])))
         if not bool(acc.any()):
             break
         score = rms / (prm.k_rms * usig).clamp_min(1e-12)
@@ -316,9 +318,6 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
             neff = ((c0 - cmax) * cmax / c0.clamp_min(1e-12)).clamp_min(1e-12)
             cok = cok | ((csize > 1) & ((c0 * clam[:, 0] - crss) / neff <= (prm.k_px * csig) ** 2)
                          & (clam[:, 0].sqrt() <= prm.k_merge * torch.minimum(cworst, 2 * prm.k_rms * csig)))
-            if stepped is not None:  # a chain must not join two segments a step apart
-                inner_step = stepped & (comp_t[E0] == comp_t[E1])
-                cok[comp_t[E0[inner_step]]] = False
             if bool(cok.all() | (csize <= 1).all()) or attempt == 1:
                 break
             # chains that are not one plane as a whole: keep the good components, and in the others
@@ -358,7 +357,10 @@ def border_step(Pf: Tensor, Lf: Tensor, lut: Tensor, pa: Tensor, pb: Tensor, inv
     of A, ``s_AB = +delta`` and ``s_BA = -delta``. The step is ``(s_AB - s_BA) / 2``, a mean over the
     whole border (its noise ``sigma / sqrt(pixels)`` is far below the per-pixel noise: a 2 cm step
     is ~3 pixel noise widths at 2 m of Kinect, and the parts' union can still be one plane within
-    the noise)."""
+    the noise). A step needs the two distances of opposite signs (a crease gives one sign, and so
+    does a narrow strip whose plane is tilted about its long axis); ``(s_AB - s_BA) / 2`` is
+    compared with ``tol``. Border bands: ``1..inner`` pixels inside (the border pixels themselves
+    were assigned to the plane they fit better, which biases them towards the other face)."""
     la = lut[Lf[pa]]
     lb = lut[Lf[pb]]
     flip = la > lb  # per pair, A = the edge's lower id (the step's sign follows the orientation)
