@@ -12,7 +12,8 @@ k_fill: 3.0          # factor on k_px for the final border fill
 k_fit: 3.0           # noise multiples (of max(sigma_eff cos, rms)); reported plane n, d refitted without the segment's pixels beyond this distance (2 rounds; 0 = fit all pixels); not in source
 eiv_var: 50.0        # squared noise bounds (sigma_eff^2); a RANSAC plane whose narrow in-plane variance is below this (a strip < ~25 noise widths wide) takes the errors-in-variables normal (depth noise along the rays), else PCA; 0 = never; not in source
 k_step: 2.5          # noise multiples (of max(sigma_eff cos, the parts' rms)); touching plane segments offset by more than this where they meet (border bands 1-3 px inside each, measured against the other's plane) do not merge: parallel faces a step apart (a door 2 cm before a carcass: ~3 pixel noise widths at 2 m); 0 = off; not in source
-strip_keep: 0.7      # share (0-1]; the reported plane of a strip (narrow in-plane variance < eiv_var squared noise bounds: a leg, a shelf front) is fitted to this share of its pixels nearest to it, reselected until stable (least trimmed squares; a grazing side-face band no longer tilts it); 1 = off; not in source
+strip_keep: 0.7      # share (0-1]; the reported plane of a strip (see strip_var: a table leg, a shelf front) is fitted to this share of its pixels nearest to it, reselected until stable (least trimmed squares; a grazing side-face band no longer tilts it); 1 = off; not in source
+strip_var: 10.0      # squared noise bounds (sigma_eff(z)^2 at the centroid); a plane segment whose narrow in-plane variance is below this (narrower than ~11 noise widths) is a strip for strip_keep; not in source
 sigma_a: 1.425e-3    # 1/m; depth noise model sigma(z) = sigma_0 + sigma_a z^2 (Kinect, Khoshelham)
 sigma_0: 2.0e-4      # m; depth noise floor (quantisation)
 jump_k: 8.0          # pixel footprints (z/f); depth jump threshold is jump_k z/f + 6 sigma_eff(z)

@@ -224,8 +224,29 @@ def _trimmed_planes(X: Tensor, lo: np.ndarray, hi: np.ndarray, C: Tensor, cen: T
     return n, d
 
 
+def _planes_np(C: np.ndarray, c: np.ndarray, S: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_planes_from_cov` in NumPy (detached, batched): scatters ``C (m,3,3)``, centroids
+    ``c (m,3)``, noise scatters ``S (m,3,3)`` or ``None``. Returns normals towards the camera and ``d``."""
+    nrm = np.linalg.eigh(C)[1][..., 0]
+    if S is not None:
+        tr = np.trace(C, axis1=1, axis2=2)
+        A = C + (1e-12 * np.maximum(tr, 1e-30))[:, None, None] * np.eye(3)
+        ok = (np.trace(S, axis1=1, axis2=2) > 0) & np.all(np.linalg.eigvalsh(A) > 0, axis=1)
+        if ok.any():
+            Li = np.linalg.inv(np.linalg.cholesky(np.where(ok[:, None, None], A, np.eye(3))))
+            M = Li @ S @ Li.transpose(0, 2, 1)
+            w = np.linalg.eigh(0.5 * (M + M.transpose(0, 2, 1)))[1][..., -1]
+            v = (Li.transpose(0, 2, 1) @ w[..., None])[..., 0]
+            v = v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-300)
+            nrm = np.where(ok[:, None], v, nrm)
+    nrm = np.where(((nrm * c).sum(1) > 0)[:, None], -nrm, nrm)
+    return nrm, -(nrm * c).sum(1)
+
+
 #: at most this many concentration steps (refit on the kept share, re-select) of :func:`_strip_planes`
 _STRIP_ITERS = 8
+#: the concentration steps run on a regular subsample of at most ~this many points per strip
+_STRIP_PTS = 2048
 
 
 def _strip_planes(X: Tensor, lo: np.ndarray, hi: np.ndarray, S: Tensor | None, n: Tensor, d: Tensor, lam: Tensor,
@@ -240,49 +261,77 @@ def _strip_planes(X: Tensor, lo: np.ndarray, hi: np.ndarray, S: Tensor | None, n
     its pixels, up to a leg's depth behind its plane). That band lies within the pixel tolerance of
     the plane it tilts, so the trimmed fit keeps it (22-25 deg on the legs of the synthetic table
     far view). Here the plane is refitted to the ``keep`` share of the strip's pixels nearest to it
-    (residual in units of ``sigma cos``), re-selected from the new plane, until the set stops
-    changing (at most ``iters`` times; least trimmed squares' concentration steps). The final fit
-    is differentiable w.r.t. the kept points; errors-in-variables with ``S``. Other segments keep
-    their planes."""
+    (residual in units of ``sigma cos``), re-selected from the new plane, until the sets stop
+    changing (at most ``iters`` times; least trimmed squares' concentration steps, all strips of
+    the frame at once, detached, in NumPy). The final fit of the kept pixels is differentiable;
+    errors-in-variables with ``S``. Other segments keep their planes."""
     P = int(n.shape[0])
     if P == 0 or keep >= 1.0 or strip_var <= 0:
         return n, d
     zc = cen[:, 2].detach().clamp_min(1e-6)
     sg = noise(zc)
     sg = sg if isinstance(sg, Tensor) else torch.full_like(zc, float(sg))
-    cand = np.flatnonzero(((lam[:, 1].detach() < strip_var * sg.to(lam.dtype) ** 2) & torch.as_tensor(hi - lo >= 20, device=lam.device)).cpu().numpy())
+    cand = np.flatnonzero(((lam[:, 1].detach() < strip_var * sg.to(lam.dtype) ** 2).cpu().numpy()) & (hi - lo >= 20))
     if cand.size == 0:
         return n, d
-    n_out, d_out = list(n.unbind(0)), list(d.unbind(0))
-    for j in cand.tolist():
-        Xj = X[:, int(lo[j]):int(hi[j])]
-        Xd = Xj.detach()
-        sz = noise(Xd[2].clamp_min(1e-6))
-        sz = sz if isinstance(sz, Tensor) else torch.full_like(Xd[2], float(sz))
-        inv_r = (Xd * Xd).sum(0).clamp_min(1e-24).rsqrt()
-        nj, dj = n[j].detach(), d[j].detach()
-        Sj = None if S is None else S[j:j + 1]
-        kept = None
-        for _ in range(iters):
-            dot = nj @ Xd
-            q = (dot + dj).abs() / (sz * (dot.abs() * inv_r).clamp_min(0.2))
-            k_ = max(3, int(math.ceil(keep * q.numel())))
-            thr = torch.kthvalue(q, k_).values
-            new = q <= thr
-            if kept is not None and bool((new == kept).all()):
-                break
-            kept = new
-            Xk = Xd[:, kept]
-            ck = Xk.mean(1)
-            nj, dj, _ = _planes_from_cov(_cov3(Xk, ck)[None], ck[None], Sj)
-            nj, dj = nj[0], dj[0]
-        if kept is None:
-            continue
-        Xk = Xj[:, kept]
-        ck = Xk.mean(1)
-        nf, df, _ = _planes_from_cov(_cov3(Xk, ck)[None], ck[None], Sj)
-        n_out[j], d_out[j] = nf[0], df[0]
-    return torch.stack(n_out), torch.stack(d_out)
+    m = int(cand.size)
+    Sn = None if S is None else S.detach()[torch.from_numpy(cand).to(S.device)].cpu().numpy().astype(np.float64)
+    nj = n.detach()[torch.from_numpy(cand).to(n.device)].cpu().numpy().astype(np.float64)
+    dj = d.detach()[torch.from_numpy(cand).to(d.device)].cpu().numpy().astype(np.float64)
+
+    def strip_points(step: np.ndarray):
+        """every ``step[j]``-th point of strip ``j`` (contiguous per strip): indices into X, strip
+        of each, starts, counts, the points (float64), noise bounds and inverse ranges"""
+        idx = [np.arange(lo[j], hi[j], st_) for j, st_ in zip(cand.tolist(), step.tolist())]
+        cnt = np.array([len(q) for q in idx], np.int64)
+        pidx = np.concatenate(idx)
+        Xd = X.detach()[:, torch.from_numpy(pidx).to(X.device)].cpu().numpy().astype(np.float64)
+        sz = noise(torch.from_numpy(np.maximum(Xd[2], 1e-6)))
+        sz = sz.numpy() if isinstance(sz, Tensor) else np.full(Xd.shape[1], float(sz))
+        inv_r = 1.0 / np.sqrt(np.maximum((Xd * Xd).sum(0), 1e-24))
+        return pidx, np.repeat(np.arange(m), cnt), np.concatenate([[0], np.cumsum(cnt)[:-1]]), cnt, Xd, sz, inv_r
+
+    def select(nj, dj, seg, start, cnt, Xd, sz, inv_r):
+        """the ``keep`` share of each strip's points nearest to its plane (residual / sigma cos)"""
+        dot = (nj[seg] * Xd.T).sum(1)
+        q = np.abs(dot + dj[seg]) / (sz * np.maximum(np.abs(dot) * inv_r, 0.2))
+        k_ = np.minimum(cnt, np.maximum(3, np.ceil(keep * cnt).astype(np.int64)))
+        thr = np.array([np.partition(q[a:a + c_], kk - 1)[kk - 1] for a, c_, kk in zip(start.tolist(), cnt.tolist(), k_.tolist())])
+        return q <= thr[seg]
+
+    # the concentration steps on a regular subsample of <= _STRIP_PTS points per strip
+    full = (hi - lo)[cand].astype(np.int64)
+    _, seg, start, cnt, Xd, sz, inv_r = strip_points(np.maximum(1, full // _STRIP_PTS))
+    F = np.concatenate([np.ones((1, Xd.shape[1])), Xd, (Xd[:, None, :] * Xd[None, :, :]).reshape(9, -1)], 0).T  # (N,13) moments
+    kept = None
+    for _ in range(iters):
+        new = select(nj, dj, seg, start, cnt, Xd, sz, inv_r)
+        if kept is not None and np.array_equal(new, kept):
+            break
+        kept = new
+        mo = np.add.reduceat(F * kept[:, None], start, axis=0)  # (m,13): strips are contiguous
+        c = mo[:, 1:4] / mo[:, :1]
+        C = mo[:, 4:].reshape(m, 3, 3) / mo[:, :1, None] - c[:, :, None] * c[:, None, :]
+        nj, dj = _planes_np(0.5 * (C + C.transpose(0, 2, 1)), c, Sn)
+    if kept is None:
+        return n, d
+    # the final selection on all of the strips' pixels
+    pidx, seg, start, cnt, Xd, sz, inv_r = strip_points(np.ones(m, np.int64))
+    kept = select(nj, dj, seg, start, cnt, Xd, sz, inv_r)
+    # the final fits of the kept pixels (differentiable w.r.t. the points)
+    kp = torch.from_numpy(pidx[kept]).to(X.device)
+    ks = torch.from_numpy(seg[kept]).to(X.device)
+    Xk = X[:, kp]
+    dt = X.dtype
+    m0 = torch.zeros(m, dtype=dt, device=X.device).index_add_(0, ks, torch.ones(ks.numel(), dtype=dt, device=X.device))
+    ck = torch.zeros(m, 3, dtype=dt, device=X.device).index_add(0, ks, Xk.T) / m0[:, None]
+    Dk = Xk.T - ck[ks]
+    Ck = torch.zeros(m, 9, dtype=dt, device=X.device).index_add(0, ks, (Dk[:, :, None] * Dk[:, None, :]).reshape(-1, 9)).view(m, 3, 3) / m0[:, None, None]
+    ci = torch.from_numpy(cand).to(n.device)
+    nf, df, _ = _planes_from_cov(Ck.to(n.dtype), ck.to(n.dtype), None if S is None else S[ci])
+    n = n.index_copy(0, ci, nf)
+    d = d.index_copy(0, ci, df)
+    return n, d
 
 
 def _label_keys(L: Tensor, S: int) -> np.ndarray:
@@ -411,7 +460,7 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
             n_p, d_p = _trimmed_planes(X, lo_, hi_, C_all, cen_all, S_all, n_p, d_p, noise, k_fit)
             prm = getattr(fs, "prm", None)  # the segmentation's thresholds (GRGParams), when given
             if prm is not None and float(getattr(prm, "strip_keep", 1.0)) < 1.0:
-                n_p, d_p = _strip_planes(X, lo_, hi_, S_all, n_p, d_p, lam_p, cen_all, noise, float(prm.strip_keep), float(prm.eiv_var))
+                n_p, d_p = _strip_planes(X, lo_, hi_, S_all, n_p, d_p, lam_p, cen_all, noise, float(prm.strip_keep), float(prm.strip_var))
         plane_of = {k: j for j, k in enumerate(plane_k)}
     # contours: planes by one ray-plane intersection, the rest from the point image
     hull_of: dict = {}

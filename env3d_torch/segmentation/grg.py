@@ -67,6 +67,7 @@ class GRGParams:
     eiv_var: float = 50.0
     k_step: float = 2.5
     strip_keep: float = 0.7
+    strip_var: float = 10.0
     fill_iters: int = 4
     reclaim_iters: int = 8
     reclaim_refits: int = 2
