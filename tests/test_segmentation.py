@@ -770,6 +770,52 @@ def test_compiled_circle_and_cylinder_fits_equal_the_torch_ones():
     assert abs(float(rr1) - 0.04) < 2e-4 and float(a1[1].abs()) > math.cos(math.radians(0.5))
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_compiled_ransac_planes_equal_the_torch_ones(dtype, monkeypatch):
+    """classify._ransac_planes_np (the compiled rounds of fits_jit.py) against the tensor code of
+    ransac_planes: the same draws give the same planes (pixels, n, d, rms) on a staircase of three
+    noisy faces with outliers, in both point dtypes, also with ``need`` / ``budget`` stops; the
+    planes are the true faces."""
+    from env3d_torch.segmentation import fits_jit
+    from env3d_torch.segmentation.classify import ransac_planes
+    from env3d_torch.segmentation.grg import GRGParams
+
+    if not fits_jit.available():
+        pytest.skip("numba not importable")
+    H, W, f = 90, 120, 300.0
+    g = torch.Generator().manual_seed(3)
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
+    x, y = (u - W / 2) / f, (v - H / 2) / f
+    faces = [((0.0, 0.0, -1.0), 1.2), ((0.3, 0.0, -1.0), 1.35), ((-0.2, 0.25, -1.0), 1.1)]
+    z = torch.zeros(H, W, dtype=torch.float64)
+    for k, (nv, dd) in enumerate(faces):  # vertical bands; on the ray r = (x, y, 1): n.r z + d = 0
+        n = torch.tensor(nv, dtype=torch.float64)
+        n = n / n.norm()
+        band = (u >= k * W // 3) & (u < (k + 1) * W // 3)
+        z = torch.where(band, dd / -(n[0] * x + n[1] * y + n[2]), z)
+    z = z * (1 + 1e-3 * torch.randn(H, W, generator=g, dtype=torch.float64))
+    z[torch.rand(H, W, generator=g) < 0.03] *= 1.1  # outliers
+    Pf = torch.stack([x * z, y * z, z]).reshape(3, -1).to(dtype)
+    sigf = torch.full((H * W,), 2e-3, dtype=torch.float64)
+    idx = torch.arange(H * W)
+    prm = GRGParams()
+    for kw in ({}, {"need": H * W}, {"budget": [2]}, {"n_hyp": 64, "n_score": 512}):
+        kw_a = {k: (list(v) if k == "budget" else v) for k, v in kw.items()}
+        a = ransac_planes(idx, Pf, sigf, H, W, prm, torch.Generator().manual_seed(7), **kw_a)
+        monkeypatch.setattr(fits_jit, "available", lambda: False)
+        b = ransac_planes(idx, Pf, sigf, H, W, prm, torch.Generator().manual_seed(7), **kw)
+        monkeypatch.undo()
+        assert len(a) == len(b) >= (2 if "budget" in kw else 3)
+        for (pa, (na, da, ra)), (pb, (nb, db, rb)) in zip(a, b):
+            assert torch.equal(pa, pb)
+            assert torch.allclose(na, nb, atol=1e-9) and abs(float(da - db)) < 1e-9 and abs(float(ra - rb)) < 1e-9
+    # the planes found are the three faces (n towards the camera, n.x + d = 0)
+    for nv, dd in faces:
+        n = torch.tensor(nv, dtype=torch.float64)
+        n = n / n.norm()
+        assert any(float(nf @ n) > math.cos(math.radians(2.0)) and abs(float(df) - dd) < 0.02 for _, (nf, df, _) in a)
+
+
 def test_compiled_free_mask_equals_the_torch_one():
     from env3d_torch.segmentation import rings as rk
 

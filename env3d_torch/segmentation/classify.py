@@ -594,9 +594,12 @@ def ransac_planes(idx: Tensor, Pf: Tensor, sigf: Tensor, H: int, W: int, prm, ge
     early when the planes still allowed cannot cover ``need`` pixels in all (each no larger than the
     last one found)."""
     import cv2
+    from . import fits_jit
     from .cells import cos_incidence, flat_nonzero
     from .grg import plane_from_moments
 
+    if idx.device.type == "cpu" and fits_jit.available():
+        return _ransac_planes_np(idx, Pf, sigf, W, prm, generator, budget, n_hyp, n_score, max_planes, need)
     out = []
     rem = idx
     # the remaining pixels' points, noise bounds and inverse ranges, filtered as planes are taken
@@ -672,6 +675,58 @@ def ransac_planes(idx: Tensor, Pf: Tensor, sigf: Tensor, H: int, W: int, prm, ge
         keep = torch.ones(N, dtype=torch.bool, device=rem.device)
         keep[pos_sel] = False
         rem, P3, tol_r, inv_rr = rem[keep], P3[:, keep], tol_r[keep], inv_rr[keep]
+    return out
+
+
+def _ransac_planes_np(idx: Tensor, Pf: Tensor, sigf: Tensor, W: int, prm, generator: torch.Generator,
+                      budget: list | None, n_hyp: int, n_score: int, max_planes: int, need: int):
+    """:func:`ransac_planes` on the CPU with the compiled rounds (:mod:`.fits_jit`): the same draws
+    (the torch generator), the same hypotheses, scores, inlier tests, connected sets (OpenCV) and
+    refits, to float rounding."""
+    import cv2
+    from . import fits_jit as fj
+
+    out = []
+    Pn = Pf.detach().numpy()
+    sn = sigf.detach().to(torch.float64).numpy()
+    rem = idx.numpy()
+    P3 = np.ascontiguousarray(Pn[:, rem])
+    tol_r = prm.k_px * sn[rem]
+    inv_rr = torch.from_numpy(P3.T.copy()).pow(2).sum(1).rsqrt().numpy()  # torch's rsqrt (same values as the tensor path)
+    while rem.size >= prm.s_min_plane and len(out) < max_planes and (budget is None or budget[0] > 0):
+        N = rem.size
+        st = max(1, N // n_score)
+        tri = torch.randint(0, N, (n_hyp, 3), generator=generator).numpy()
+        h, sc, n_, d_ = fj._plane_hyp_kernel(P3, tri, st, tol_r)
+        if sc * st < prm.s_min_plane:
+            break
+        comp = None
+        for _ in range(2):  # inliers -> largest connected set -> refit
+            pos, rr, cc, m = fj._plane_inliers_kernel(P3, tol_r, inv_rr, n_, float(d_), rem, W)
+            if pos.size < prm.s_min_plane:
+                comp = None
+                break
+            nc, lab = cv2.connectedComponents(m, connectivity=4)
+            comp, pos_sel, m0, s1, s2, med = fj._largest_set_kernel(lab, nc, rr, cc, pos, rem, Pn, sn)
+            n_, d_, mu0, lam = fj._plane_fit_kernel(m0, s1, s2, False)
+            if float(lam[1]) < prm.eiv_var * med ** 2:  # see ransac_planes
+                n_, d_, mu0, lam = fj._plane_fit_kernel(m0, s1, s2, True)
+            rms = float(np.sqrt(lam[0]))
+        if comp is None or comp.size < prm.s_min_plane:
+            break
+        ci = max(abs(float(n_ @ mu0)) / max(float(np.linalg.norm(mu0)), 1e-12), 0.2)
+        if rms > prm.k_rms * med * ci:
+            break
+        out.append((torch.from_numpy(comp), (torch.from_numpy(n_.copy()), torch.tensor(d_, dtype=torch.float64),
+                                             torch.tensor(rms, dtype=torch.float64))))
+        if budget is not None:
+            budget[0] -= 1
+        covered = sum(int(q_.numel()) for q_, _ in out)
+        if need and need - covered > (max_planes - len(out)) * comp.size:
+            break
+        keep = np.ones(N, np.bool_)
+        keep[pos_sel] = False
+        rem, P3, tol_r, inv_rr = rem[keep], np.ascontiguousarray(P3[:, keep]), tol_r[keep], inv_rr[keep]
     return out
 
 

@@ -196,3 +196,168 @@ def refine_cylinder_np(pts, a, o, r, iters: int, step: int):
                                          float(r), int(iters), int(step))
     dt = pts.dtype
     return torch.from_numpy(a2).to(dt), torch.from_numpy(o2).to(dt), torch.tensor(r2, dtype=dt)
+
+
+# ------------------------------------------------------------------ sequential RANSAC planes
+def _plane_hyp_kernel(P3, tri, st, tol):
+    """One round of :func:`.classify.ransac_planes` after its draws: the ``tri (h,3)`` 3-point plane
+    hypotheses of the points ``P3 (3,N)`` (float64), scored on every ``st``-th point in the points'
+    dtype (inlier when ``|n.p + d| <= tol cos``, ``cos`` the incidence at the subsample's mean ray,
+    at least 0.2). Returns the first best hypothesis ``h``, its score (-1: degenerate), ``n (3,)``,
+    ``d``."""
+    nh_ = tri.shape[0]
+    N = P3.shape[1]
+    nh = np.zeros((nh_, 3))
+    dh = np.zeros(nh_)
+    good = np.zeros(nh_, np.bool_)
+    for h in range(nh_):
+        i, j, k = tri[h, 0], tri[h, 1], tri[h, 2]
+        ax, ay, az = np.float64(P3[0, i]), np.float64(P3[1, i]), np.float64(P3[2, i])
+        ux, uy, uz = P3[0, j] - ax, P3[1, j] - ay, P3[2, j] - az
+        vx, vy, vz = P3[0, k] - ax, P3[1, k] - ay, P3[2, k] - az
+        cx, cy, cz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+        nn = np.sqrt(cx * cx + cy * cy + cz * cz)
+        good[h] = nn > 1e-9
+        nn = max(nn, 1e-30)
+        nh[h, 0], nh[h, 1], nh[h, 2] = cx / nn, cy / nn, cz / nn
+        dh[h] = -(nh[h, 0] * ax + nh[h, 1] * ay + nh[h, 2] * az)
+    rx, ry, rz, m = 0.0, 0.0, 0.0, 0
+    for i in range(0, N, st):
+        rx += P3[0, i]
+        ry += P3[1, i]
+        rz += P3[2, i]
+        m += 1
+    rx, ry, rz = rx / m, ry / m, rz / m
+    rn = max(np.sqrt(rx * rx + ry * ry + rz * rz), 1e-12)
+    n_dt = nh.astype(P3.dtype)
+    d_dt = dh.astype(P3.dtype)
+    t_dt = tol.astype(P3.dtype)
+    best, best_s = 0, -2
+    for h in range(nh_):
+        c = max(abs(nh[h, 0] * rx + nh[h, 1] * ry + nh[h, 2] * rz) / rn, 0.2)
+        c_dt = np.array([c]).astype(P3.dtype)[0]
+        n0, n1, n2, d0 = n_dt[h, 0], n_dt[h, 1], n_dt[h, 2], d_dt[h]
+        cnt = 0
+        for i in range(0, N, st):
+            dot = P3[0, i] * n0 + P3[1, i] * n1 + P3[2, i] * n2
+            if abs(dot + d0) <= t_dt[i] * c_dt:
+                cnt += 1
+        s = cnt if good[h] else -1
+        if s > best_s:  # the first maximum
+            best_s, best = s, h
+    return best, best_s, nh[best].copy(), dh[best]
+
+
+def _plane_inliers_kernel(P3, tol, inv_r, n, d, rem, W):
+    """Inliers of the plane ``n, d`` among ``P3 (3,N)`` (``|n.p + d| <= tol max(|n.p| inv_r, 0.2)``
+    in the points' dtype) and their mask in its bounding box. Returns ``pos (M,)`` (into ``P3``),
+    the mask's row / column of each ``rr, cc (M,)`` and the ``uint8`` mask."""
+    N = P3.shape[1]
+    n_dt = n.astype(P3.dtype)
+    d_dt = np.array([d]).astype(P3.dtype)[0]
+    t_dt = tol.astype(P3.dtype)
+    lo = np.array([0.2]).astype(P3.dtype)[0]
+    pos = np.empty(N, np.int64)
+    M = 0
+    for i in range(N):
+        dot = P3[0, i] * n_dt[0] + P3[1, i] * n_dt[1] + P3[2, i] * n_dt[2]
+        if abs(dot + d_dt) <= t_dt[i] * max(abs(dot) * inv_r[i], lo):
+            pos[M] = i
+            M += 1
+    pos = pos[:M]
+    rr = np.empty(M, np.int64)
+    cc = np.empty(M, np.int64)
+    r0, c0, r1, c1 = 1 << 62, 1 << 62, -1, -1
+    for t in range(M):
+        q = rem[pos[t]]
+        rr[t], cc[t] = q // W, q % W
+        r0, r1 = min(r0, rr[t]), max(r1, rr[t])
+        c0, c1 = min(c0, cc[t]), max(c1, cc[t])
+    if M == 0:
+        return pos, rr, cc, np.zeros((1, 1), np.uint8)
+    mask = np.zeros((r1 - r0 + 1, c1 - c0 + 1), np.uint8)
+    for t in range(M):
+        rr[t] -= r0
+        cc[t] -= c0
+        mask[rr[t], cc[t]] = 1
+    return pos, rr, cc, mask
+
+
+def _largest_set_kernel(lab, nc, rr, cc, pos, rem, Pf, sigf):
+    """The largest connected set of the inliers (``lab`` the component image of their mask, ``nc``
+    components incl. the background): its pixels ``rem[pos]`` and positions, the float64 moments
+    (count, sum ``(3,)``, raw second moments ``(3,3)``) of its points ``Pf (3,HW)`` and the median
+    (the lower middle value, as torch's) of its noise bounds ``sigf``."""
+    M = pos.size
+    cnt = np.zeros(nc, np.int64)
+    lp = np.empty(M, np.int64)
+    for t in range(M):
+        lp[t] = lab[rr[t], cc[t]]
+        cnt[lp[t]] += 1
+    big, bc = 1, -1
+    for k in range(1, nc):
+        if cnt[k] > bc:
+            bc, big = cnt[k], k
+    m = cnt[big]
+    pos_sel = np.empty(m, np.int64)
+    comp = np.empty(m, np.int64)
+    s1 = np.zeros(3)
+    s2 = np.zeros((3, 3))
+    sg = np.empty(m)
+    j = 0
+    for t in range(M):
+        if lp[t] == big:
+            q = rem[pos[t]]
+            pos_sel[j], comp[j] = pos[t], q
+            x, y, z = np.float64(Pf[0, q]), np.float64(Pf[1, q]), np.float64(Pf[2, q])
+            s1[0] += x
+            s1[1] += y
+            s1[2] += z
+            s2[0, 0] += x * x
+            s2[0, 1] += x * y
+            s2[0, 2] += x * z
+            s2[1, 1] += y * y
+            s2[1, 2] += y * z
+            s2[2, 2] += z * z
+            sg[j] = sigf[q]
+            j += 1
+    s2[1, 0], s2[2, 0], s2[2, 1] = s2[0, 1], s2[0, 2], s2[1, 2]
+    med = np.sort(sg)[(m - 1) // 2] if m > 0 else 0.0
+    return comp, pos_sel, float(m), s1, s2, med
+
+
+def _plane_fit_kernel(n, s1, s2, eiv):
+    """:func:`.grg.plane_from_moments_np` of one plane: count ``n``, sums ``s1 (3,)``, raw second
+    moments ``s2 (3,3)`` -> ``normal (3,)``, ``d``, centroid ``(3,)``, eigenvalues ``(3,)``."""
+    nn_ = max(n, 1e-12)
+    mu = s1 / nn_
+    C = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            C[i, j] = s2[i, j] / nn_ - mu[i] * mu[j]
+    C = 0.5 * (C + C.T)
+    for i in range(3):
+        C[i, i] += 1e-18
+    lam, vec = np.linalg.eigh(C)
+    nrm = vec[:, 0].copy()
+    if eiv:
+        tr = C[0, 0] + C[1, 1] + C[2, 2]
+        A = C.copy()
+        for i in range(3):
+            A[i, i] += 1e-9 * tr
+        x = np.linalg.solve(A, mu.copy())
+        xn = np.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2])
+        if np.isfinite(xn) and xn > 0 and n >= 3:
+            nrm = x / xn
+            q = 0.0
+            for i in range(3):
+                for j in range(3):
+                    q += nrm[i] * C[i, j] * nrm[j]
+            lam[0] = q
+    if nrm[0] * mu[0] + nrm[1] * mu[1] + nrm[2] * mu[2] > 0:
+        nrm = -nrm
+    d = -(nrm[0] * mu[0] + nrm[1] * mu[1] + nrm[2] * mu[2])
+    return nrm, d, mu, np.maximum(lam, 0.0)
+
+
+jit_all(globals(), ("_plane_hyp_kernel", "_plane_inliers_kernel", "_largest_set_kernel", "_plane_fit_kernel"))

@@ -128,6 +128,27 @@ def fast_normals(points: Tensor, valid: Tensor, r: int = 3) -> tuple[Tensor, Ten
 
 
 # ------------------------------------------------------------------------------------ helpers
+def plane_from_moments_np(n: np.ndarray, s1: np.ndarray, s2: np.ndarray, eiv: bool = False):
+    """:func:`plane_from_moments` on NumPy arrays ``n (R,)``, ``s1 (R,3)``, ``s2 (R,3,3)`` (float64):
+    ``normal (R,3)``, ``d (R,)``, centroid ``(R,3)``, eigenvalues ``(R,3)``."""
+    nn_ = np.maximum(n, 1e-12)
+    mu = s1 / nn_[:, None]
+    C = s2 / nn_[:, None, None] - mu[:, :, None] * mu[:, None, :]
+    C = 0.5 * (C + C.transpose(0, 2, 1)) + 1e-18 * np.eye(3)
+    lam, vec = np.linalg.eigh(C)
+    nrm = vec[..., 0]
+    if eiv:
+        x = np.linalg.solve(C + (1e-9 * np.trace(C, axis1=1, axis2=2))[:, None, None] * np.eye(3), mu[..., None])[..., 0]
+        xn = np.linalg.norm(x, axis=-1)
+        ok = np.isfinite(xn) & (xn > 0) & (n >= 3)
+        nrm = np.where(ok[:, None], x / np.where(ok, xn, 1.0)[:, None], nrm)
+        lam = lam.copy()
+        lam[:, 0] = np.where(ok, np.einsum("ri,rij,rj->r", nrm, C, nrm), lam[:, 0])
+    nrm = np.where((nrm * mu).sum(-1, keepdims=True) > 0, -nrm, nrm)
+    d = -(nrm * mu).sum(-1)
+    return nrm, d, mu, np.maximum(lam, 0)
+
+
 def plane_from_moments(n: Tensor, s1: Tensor, s2: Tensor, eiv: bool = False):
     """Plane fits from counts ``(R,)``, sums ``(R,3)`` and raw second moments ``(R,3,3)``
     (float64). Returns normal ``(R,3)`` towards the camera, ``d (R,)``, centroid, eigenvalues.
@@ -143,22 +164,7 @@ def plane_from_moments(n: Tensor, s1: Tensor, s2: Tensor, eiv: bool = False):
     if n.device.type == "cpu" and not (n.requires_grad or s1.requires_grad or s2.requires_grad):
         # the same formulas in NumPy: ~15 us per call instead of ~120 us of torch dispatch; this
         # runs hundreds of times per frame (every RANSAC refit and region fit)
-        nn_ = np.maximum(n.numpy(), 1e-12)
-        mu = s1.numpy() / nn_[:, None]
-        C = s2.numpy() / nn_[:, None, None] - mu[:, :, None] * mu[:, None, :]
-        C = 0.5 * (C + C.transpose(0, 2, 1)) + 1e-18 * np.eye(3)
-        lam, vec = np.linalg.eigh(C)
-        nrm = vec[..., 0]
-        if eiv:
-            x = np.linalg.solve(C + (1e-9 * np.trace(C, axis1=1, axis2=2))[:, None, None] * np.eye(3), mu[..., None])[..., 0]
-            xn = np.linalg.norm(x, axis=-1)
-            ok = np.isfinite(xn) & (xn > 0) & (n.numpy() >= 3)
-            nrm = np.where(ok[:, None], x / np.where(ok, xn, 1.0)[:, None], nrm)
-            lam = lam.copy()
-            lam[:, 0] = np.where(ok, np.einsum("ri,rij,rj->r", nrm, C, nrm), lam[:, 0])
-        nrm = np.where((nrm * mu).sum(-1, keepdims=True) > 0, -nrm, nrm)
-        d = -(nrm * mu).sum(-1)
-        return torch.from_numpy(nrm), torch.from_numpy(d), torch.from_numpy(mu), torch.from_numpy(np.maximum(lam, 0))
+        return tuple(torch.from_numpy(a) for a in plane_from_moments_np(n.numpy(), s1.numpy(), s2.numpy(), eiv))
     mu = s1 / n.clamp_min(1e-12)[:, None]
     C = s2 / n.clamp_min(1e-12)[:, None, None] - mu[:, :, None] * mu[:, None, :]
     C = 0.5 * (C + C.transpose(-1, -2)) + 1e-18 * torch.eye(3, dtype=C.dtype, device=C.device)
