@@ -816,6 +816,44 @@ def test_compiled_ransac_planes_equal_the_torch_ones(dtype, monkeypatch):
         assert any(float(nf @ n) > math.cos(math.radians(2.0)) and abs(float(df) - dd) < 0.02 for _, (nf, df, _) in a)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_compiled_block_prefix_equals_the_tensor_statistics(dtype):
+    """rings.cell_prefix_numba (block moments, block planes, 3x3 neighbourhood moments and their
+    eigen solutions) against cells.cell_stats / box_moments / sym3_eig on a curved noisy surface with
+    holes and a frame size that is no multiple of the block: the same valid blocks, values to float
+    rounding (the tensor form centres in the points' dtype), the same NaN pattern of empty blocks."""
+    from env3d_torch.segmentation import rings as rk
+    from env3d_torch.segmentation.cells import cell_stats, box_moments, sym3_eig
+
+    if not rk.available():
+        pytest.skip("numba not importable")
+    g = torch.Generator().manual_seed(2)
+    H, W, c = 93, 130, 5
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
+    z = 1.4 + 0.2 * torch.sin(u / 17) + 0.1 * (v / H) ** 2 + 1e-3 * torch.randn(H, W, generator=g, dtype=torch.float64)
+    P = torch.stack([(u - W / 2) / 300 * z, (v - H / 2) / 300 * z, z])[None].to(dtype)
+    V = torch.rand(1, 1, H, W, generator=g) > 0.15
+    V[..., :20, :30] = False  # empty blocks
+    st, bmu, blam, bvec = rk.cell_prefix_numba(P, V, c, 0.75)
+    ref = cell_stats(P, V, c, 0.75)
+    _, rmu, rcov = box_moments(ref)
+    rlam, rvec = sym3_eig(rcov)
+    tol = 1e-12 if dtype == torch.float64 else 2e-6
+    assert torch.equal(st.n, ref.n) and torch.equal(st.ok, ref.ok) and int((~st.ok).sum()) > 20
+    ok = st.ok
+    for a, b, t in ((st.mu, ref.mu, tol), (st.cov, ref.cov, tol * 1e-4), (st.lam, ref.lam, tol * 1e-4), (st.rms, ref.rms, tol * 0.1)):
+        assert torch.allclose(a[ok], b[ok], atol=t, rtol=0), (float((a[ok] - b[ok]).abs().max()), t)
+    assert float((st.normal[ok] * ref.normal[ok]).sum(-1).min()) > 1 - 1e-6
+    fin = torch.isfinite(rlam).all(-1)
+    assert torch.equal(torch.isfinite(blam).all(-1), fin)
+    assert torch.allclose(bmu, rmu, atol=tol), float((bmu - rmu).abs().max())
+    # the neighbourhood scatter is a difference of raw moments: the float32 centroids of the tensor
+    # form leave ~1e-8 m^2 in it (the compiled sums are float64)
+    btol = 1e-14 if dtype == torch.float64 else 5e-8
+    assert torch.allclose(blam[fin], rlam[fin], atol=btol, rtol=0), float((blam[fin] - rlam[fin]).abs().max())
+    assert float((bvec[fin] * rvec[fin]).sum(-1).abs().min()) > 1 - 1e-5
+
+
 def test_compiled_free_mask_equals_the_torch_one():
     from env3d_torch.segmentation import rings as rk
 

@@ -287,6 +287,10 @@ def cell_prefix(P: Tensor, V: Tensor, cell: int, min_fill: float = 0.75, compile
     if out is not None:
         n, mu, cov, nrm, rms, lam, ok, bmu, blam, bvec = out
         return CellStats(n=n, mu=mu, cov=cov, normal=nrm, rms=rms, lam=lam, ok=ok, cell=int(cell)), bmu, blam, bvec
+    from . import rings as _rk
+
+    if P.device.type == "cpu" and _rk.available():  # the same statistics in two compiled passes (float64 sums)
+        return _rk.cell_prefix_numba(P.detach(), V.bool(), int(cell), float(min_fill))
     st = cell_stats(P, V, cell, min_fill)
     _, bmu, bcov = box_moments(st)
     blam, bvec = sym3_eig(bcov)

@@ -708,6 +708,138 @@ def _gather_components_kernel(comp, big, P):
     return sel, cid, pts
 
 
+def _cell_moments_kernel(P, V, c, Hc, Wc):
+    """Per-block moments of :func:`.cells.cell_stats` in one pass: ``P (3,Hc*c,Wc*c)`` points,
+    ``V`` bool of the same size; pixel counts ``(Hc,Wc)``, centroids ``(Hc,Wc,3)`` and centred
+    scatters / n ``(Hc,Wc,3,3)``, float64 (the sums in float64, the centring by the block's mean)."""
+    n = np.zeros((Hc, Wc))
+    mu = np.zeros((Hc, Wc, 3))
+    cov = np.zeros((Hc, Wc, 3, 3))
+    for bi in range(Hc):
+        for bj in range(Wc):
+            k = 0
+            sx, sy, sz = 0.0, 0.0, 0.0
+            for i in range(bi * c, bi * c + c):
+                for j in range(bj * c, bj * c + c):
+                    if V[i, j]:
+                        sx += P[0, i, j]
+                        sy += P[1, i, j]
+                        sz += P[2, i, j]
+                        k += 1
+            if k == 0:
+                continue
+            mx, my, mz = sx / k, sy / k, sz / k
+            cxx, cxy, cxz, cyy, cyz, czz = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+            for i in range(bi * c, bi * c + c):
+                for j in range(bj * c, bj * c + c):
+                    if V[i, j]:
+                        dx, dy, dz = P[0, i, j] - mx, P[1, i, j] - my, P[2, i, j] - mz
+                        cxx += dx * dx
+                        cxy += dx * dy
+                        cxz += dx * dz
+                        cyy += dy * dy
+                        cyz += dy * dz
+                        czz += dz * dz
+            n[bi, bj] = k
+            mu[bi, bj, 0], mu[bi, bj, 1], mu[bi, bj, 2] = mx, my, mz
+            cv = cov[bi, bj]
+            cv[0, 0], cv[0, 1], cv[0, 2] = cxx / k, cxy / k, cxz / k
+            cv[1, 0], cv[1, 1], cv[1, 2] = cxy / k, cyy / k, cyz / k
+            cv[2, 0], cv[2, 1], cv[2, 2] = cxz / k, cyz / k, czz / k
+    return n, mu, cov
+
+
+def _sym3(a00, a01, a02, a11, a12, a22, lam, vec):
+    """:func:`.cells.sym3_eig` of one symmetric 3x3 matrix: eigenvalues ascending into ``lam (3,)``,
+    the smallest one's eigenvector into ``vec (3,)`` (the same closed form)."""
+    q = (a00 + a11 + a22) / 3
+    p1 = a01 * a01 + a02 * a02 + a12 * a12
+    b00, b11, b22 = a00 - q, a11 - q, a22 - q
+    p2 = b00 * b00 + b11 * b11 + b22 * b22 + 2 * p1
+    p = np.sqrt(max(p2 / 6, 1e-300))
+    det = b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02)
+    den = 2 * p ** 3
+    if den == 0.0:  # as the tensor form: 0/0 = nan (a multiple of I), +-inf -> +-1
+        r = np.nan if det == 0.0 else (1.0 if det > 0 else -1.0)
+    else:
+        r = min(max(det / den, -1.0), 1.0)
+    phi = np.arccos(r) / 3
+    lmax = q + 2 * p * np.cos(phi)
+    lmin = q + 2 * p * np.cos(phi + 2 * np.pi / 3)
+    lam[0], lam[1], lam[2] = lmin, 3 * q - lmax - lmin, lmax
+    r00, r11, r22 = a00 - lmin, a11 - lmin, a22 - lmin
+    # cross products of the rows of (A - lmin I)
+    c01x, c01y, c01z = a01 * a12 - a02 * r11, a02 * a01 - r00 * a12, r00 * r11 - a01 * a01
+    c02x, c02y, c02z = a01 * r22 - a02 * a12, a02 * a02 - r00 * r22, r00 * a12 - a01 * a02
+    c12x, c12y, c12z = r11 * r22 - a12 * a12, a12 * a02 - a01 * r22, a01 * a12 - r11 * a02
+    n01 = c01x * c01x + c01y * c01y + c01z * c01z
+    n02 = c02x * c02x + c02y * c02y + c02z * c02z
+    n12 = c12x * c12x + c12y * c12y + c12z * c12z
+    if n01 >= n02 and n01 >= n12:
+        vx, vy, vz = c01x, c01y, c01z
+    elif n02 >= n12:
+        vx, vy, vz = c02x, c02y, c02z
+    else:
+        vx, vy, vz = c12x, c12y, c12z
+    nv = np.sqrt(vx * vx + vy * vy + vz * vz)
+    if nv > 0:
+        vec[0], vec[1], vec[2] = vx / nv, vy / nv, vz / nv
+    else:
+        vec[0], vec[1], vec[2] = 0.0, 0.0, 1.0
+
+
+def _cell_planes_kernel(n, mu, cov, n_min):
+    """:func:`.cells._cell_planes`, :func:`.cells.box_moments` and the eigen solutions of the 3x3
+    block neighbourhoods in one pass over the block grid (``n (Hc,Wc)``, ``mu (Hc,Wc,3)``, ``cov
+    (Hc,Wc,3,3)``, float64; ``n_min`` = the minimum count of a block that counts)."""
+    Hc, Wc = n.shape
+    ok = np.zeros((Hc, Wc), np.bool_)
+    nrm = np.zeros((Hc, Wc, 3))
+    lam = np.zeros((Hc, Wc, 3))
+    rms = np.zeros((Hc, Wc))
+    S = np.zeros((Hc, Wc, 10))  # the blocks' raw moments (count, sums, second moments), ok blocks only
+    for i in range(Hc):
+        for j in range(Wc):
+            ok[i, j] = n[i, j] >= n_min
+            C = cov[i, j]
+            if ok[i, j]:
+                _sym3(C[0, 0], C[0, 1], C[0, 2], C[1, 1], C[1, 2], C[2, 2], lam[i, j], nrm[i, j])
+            else:
+                _sym3(1.0, 0.0, 0.0, 1.0, 0.0, 1.0, lam[i, j], nrm[i, j])
+            m = mu[i, j]
+            if nrm[i, j, 0] * m[0] + nrm[i, j, 1] * m[1] + nrm[i, j, 2] * m[2] > 0:
+                nrm[i, j, 0], nrm[i, j, 1], nrm[i, j, 2] = -nrm[i, j, 0], -nrm[i, j, 1], -nrm[i, j, 2]
+            rms[i, j] = np.sqrt(max(lam[i, j, 0], 0.0))
+            w = n[i, j] if ok[i, j] else 0.0
+            S[i, j, 0] = w
+            for a in range(3):
+                S[i, j, 1 + a] = m[a] * w
+            t = 4
+            for a in range(3):
+                for b in range(a, 3):  # the upper triangle: 00 01 02 11 12 22
+                    S[i, j, t] = (C[a, b] + m[a] * m[b]) * w
+                    t += 1
+    bmu = np.zeros((Hc, Wc, 3))
+    blam = np.zeros((Hc, Wc, 3))
+    bvec = np.zeros((Hc, Wc, 3))
+    acc = np.zeros(10)
+    for i in range(Hc):
+        for j in range(Wc):
+            acc[:] = 0.0
+            for di in range(-1, 2):
+                for dj in range(-1, 2):
+                    y, x = i + di, j + dj
+                    if 0 <= y < Hc and 0 <= x < Wc:
+                        for t in range(10):
+                            acc[t] += S[y, x, t]
+            nb = max(acc[0], 1e-12)
+            mx, my, mz = acc[1] / nb, acc[2] / nb, acc[3] / nb
+            bmu[i, j, 0], bmu[i, j, 1], bmu[i, j, 2] = mx, my, mz
+            _sym3(acc[4] / nb - mx * mx, acc[5] / nb - mx * my, acc[6] / nb - mx * mz, acc[7] / nb - my * my,
+                  acc[8] / nb - my * mz, acc[9] / nb - mz * mz, blam[i, j], bvec[i, j])
+    return ok, nrm, lam, rms, bmu, blam, bvec
+
+
 def jit_all(namespace: dict, names) -> None:
     """Replaces the functions ``names`` of a module ``namespace`` (its ``globals()``) by their numba
     compilations (cached, nogil); nothing without numba."""
@@ -717,10 +849,39 @@ def jit_all(namespace: dict, names) -> None:
 
 
 jit_all(globals(), (
-    "_plane_outliers_kernel", "_add_point", "_symmetrize", "_gather_components_kernel", "_label_index_kernel",
+    "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel", "_add_point", "_symmetrize", "_gather_components_kernel", "_label_index_kernel",
     "_hue_histograms_kernel", "_quadric_moments_kernel", "_pixel_borders_kernel", "_next_front", "_sorted_unique",
     "_sub_moments_kernel", "_carve_sides_kernel", "_bin_moments_kernel", "_free_uncut_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
 ))
+
+
+def cell_prefix_numba(P, V, c: int, min_fill: float):
+    """:func:`.cells.cell_prefix` on the CPU, compiled: ``(st, bmu, blam, bvec)`` from
+    ``P (1,3,H,W)`` / ``V (1,1,H,W)``."""
+    import torch
+    from .cells import CellStats
+
+    n, mu, cov = cell_moments_numba(P, V, c)
+    ok, nrm, lam, rms, bmu, blam, bvec = _cell_planes_kernel(n[0].numpy(), mu[0].numpy(), cov[0].numpy(), min_fill * c * c)
+    t = lambda a: torch.from_numpy(a)[None]  # noqa: E731
+    st = CellStats(n=n, mu=mu, cov=cov, normal=t(nrm), rms=t(rms), lam=t(lam), ok=t(ok), cell=int(c))
+    return st, t(bmu), t(blam), t(bvec)
+
+
+def cell_moments_numba(P, V, c: int):
+    """Block counts ``(1,Hc,Wc)``, centroids ``(1,Hc,Wc,3)`` and centred scatters / n
+    ``(1,Hc,Wc,3,3)`` (float64 CPU tensors) of ``P (1,3,H,W)`` / ``V (1,1,H,W)`` in ``c x c`` blocks
+    (the image zero-padded to whole blocks, as :func:`.cells.cell_stats`)."""
+    import torch
+
+    H, W = P.shape[-2:]
+    Hc, Wc = -(-H // c), -(-W // c)
+    Pn = np.zeros((3, Hc * c, Wc * c), P.numpy().dtype)
+    Pn[:, :H, :W] = P[0].numpy()
+    Vn = np.zeros((Hc * c, Wc * c), np.bool_)
+    Vn[:H, :W] = V[0, 0].numpy()
+    n, mu, cov = _cell_moments_kernel(Pn, Vn, int(c), Hc, Wc)
+    return torch.from_numpy(n)[None], torch.from_numpy(mu)[None], torch.from_numpy(cov)[None]
 
 
 def front_numba(Lf, H: int, W: int, tk, mv, R: int, Vf):
