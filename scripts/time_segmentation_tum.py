@@ -6,7 +6,7 @@ calling thread (``segment()`` runs one torch thread), median and min of ``--reps
 warm-up call; also the segment count and the labelled share. Writes
 ``benchmarks/results/time_segmentation_tum.json`` (or ``--out``).
 
-    .venv/bin/python scripts/time_segmentation_tum.py [--repo DIR] [--reps 5] [--frames 0,15,30,45,200] [--set mode=planes]
+    .venv/bin/python scripts/time_segmentation_tum.py [--repo DIR] [--reps 5] [--frames 0,15,30,45,200] [--set mode=planes] [--stages]
 """
 from __future__ import annotations
 
@@ -23,6 +23,7 @@ a.add_argument("--repo", default=str(pathlib.Path(__file__).resolve().parents[1]
 a.add_argument("--reps", type=int, default=5)
 a.add_argument("--frames", default="0,15,30,45,200")
 a.add_argument("--out", default=None)
+a.add_argument("--stages", action="store_true", help="also the median wall ms of every GRG stage (meta['times_ms'])")
 a.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a segment() keyword, e.g. --set mode=planes")
 A = a.parse_args()
 import yaml  # noqa: E402
@@ -55,16 +56,21 @@ rows = {}
 print(f"{'frame':12s} {'cpu ms med':>10s} {'min':>6s} {'segments':>8s} {'labelled':>8s}")
 for name, fr in frames:
     m.segment(fr, **KW)
-    ts = []
+    ts, stg = [], {}
     for _ in range(A.reps):
         t = time.process_time()
         out = m.segment(fr, **KW)[0]
         ts.append(time.process_time() - t)
+        for k, v in out.meta.get("times_ms", {}).items():
+            stg.setdefault(k, []).append(v)
     lab = out.labels
     rows[name] = {"cpu_ms_median": float(np.median(ts) * 1e3), "cpu_ms_min": float(min(ts) * 1e3),
-                  "segments": len(out.segments), "labelled": float((lab >= 0).float().mean())}
+                  "segments": len(out.segments), "labelled": float((lab >= 0).float().mean()),
+                  "stage_wall_ms_median": {k: float(np.median(v)) for k, v in stg.items()}}
     r = rows[name]
     print(f"{name:12s} {r['cpu_ms_median']:10.0f} {r['cpu_ms_min']:6.0f} {r['segments']:8d} {r['labelled']:8.3f}", flush=True)
+    if A.stages:
+        print("    " + ", ".join(f"{k} {v:.1f}" for k, v in r["stage_wall_ms_median"].items()), flush=True)
 out = pathlib.Path(A.out) if A.out else pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "time_segmentation_tum.json"
 out.parent.mkdir(parents=True, exist_ok=True)
 out.write_text(json.dumps({"repo": A.repo, "reps": A.reps, "overrides": KW, "rows": rows}, indent=1))
