@@ -854,6 +854,40 @@ def test_compiled_block_prefix_equals_the_tensor_statistics(dtype):
     assert float((bvec[fin] * rvec[fin]).sum(-1).abs().min()) > 1 - 1e-5
 
 
+def test_compiled_cell_growing_and_region_sums_equal_the_torch_ones(monkeypatch):
+    """grg._grow_cells / grg._region_fit with the compiled rings and region sums (rings.py) against
+    their tensor code: the same block labels after growing seeds over a two-plane crease with noise,
+    the same region moments bit for bit."""
+    from env3d_torch.segmentation import rings as rk
+    from env3d_torch.segmentation import grg
+    from env3d_torch.segmentation.cells import cell_stats, cos_incidence
+
+    if not rk.available():
+        pytest.skip("numba not importable")
+    P, V, gt, _, _, g = _crease_points(6)
+    st = cell_stats(P[None], V[None, None], 5)
+    ms = grg._cell_moments(st, 0)
+    Hc, Wc = st.n.shape[1:]
+    Lc = torch.full((Hc, Wc), -1, dtype=torch.long)
+    Lc[2:4, 2:4] = 0  # two seeds, one per face
+    Lc[2:4, Wc - 4:Wc - 2] = 1
+    sig_c = torch.full((Hc, Wc), 2e-3, dtype=torch.float64) * cos_incidence(st.normal[0], st.mu[0])
+    planar = st.ok[0] & (st.rms[0] <= 2.0 * sig_c)
+    prm = grg.GRGParams()
+    a = grg._grow_cells(Lc, planar, st.n[0], st.mu[0], st.normal[0], sig_c, ms, prm)
+    ra = grg._region_fit(a, *ms, 2)
+    monkeypatch.setattr(rk, "available", lambda: False)
+    b = grg._grow_cells(Lc, planar, st.n[0], st.mu[0], st.normal[0], sig_c, ms, prm)
+    rb = grg._region_fit(b, *ms, 2)
+    assert torch.equal(a, b)
+    grown = a >= 0
+    assert int(grown.sum()) > 150  # 8 rings around each 2x2 seed
+    gt_c = gt[2::5, 2::5][:Hc, :Wc]  # the GT face at the block centres
+    assert float((a[grown] == gt_c[grown]).double().mean()) > 0.95  # each face grew from its own seed
+    for x, y in zip(ra, rb):
+        assert torch.equal(x, y)
+
+
 def test_compiled_free_mask_equals_the_torch_one():
     from env3d_torch.segmentation import rings as rk
 

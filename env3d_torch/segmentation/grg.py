@@ -262,9 +262,18 @@ def _cell_moments(st, b: int):
 
 def _region_fit(Lc: Tensor, n: Tensor, s1: Tensor, s2: Tensor, R: int):
     """Summed moments and plane fits of cell regions ``Lc (Hc,Wc)`` in [-1, R)."""
+    dev = Lc.device
+    if dev.type == "cpu":
+        from . import rings as _rk
+
+        if _rk.available():  # the same sums in one compiled pass (block order, as index_add_)
+            a, b, c = _rk._region_moments_kernel(Lc.reshape(-1).numpy(), n.reshape(-1).numpy(), s1.reshape(-1, 3).numpy(),
+                                                 s2.reshape(-1, 9).numpy(), int(R))
+            m0, m1, m2 = torch.from_numpy(a), torch.from_numpy(b), torch.from_numpy(c).view(R, 3, 3)
+            nrm, d, mu, lam = plane_from_moments(m0, m1, m2)
+            return m0, m1, m2, nrm, d, mu, lam
     sel = Lc >= 0
     lab = Lc[sel]
-    dev = Lc.device
     m0 = torch.zeros(R, dtype=torch.float64, device=dev).index_add_(0, lab, n[sel])
     m1 = torch.zeros(R, 3, dtype=torch.float64, device=dev).index_add_(0, lab, s1[sel])
     m2 = torch.zeros(R, 9, dtype=torch.float64, device=dev).index_add_(0, lab, s2[sel].reshape(-1, 9)).view(R, 3, 3)
@@ -292,6 +301,20 @@ def _grow_cells(Lc, planar, cn, cmu, cnrm, sig_c, ms, prm: GRGParams, cos_g: Ten
     mu_f, n_f, tol_f = cmu.reshape(-1, 3)[fidx], cnrm.reshape(-1, 3)[fidx], prm.k_px * sig_c.reshape(-1)[fidx]
     ca_f = torch.full_like(tol_f, cos_a) if cos_g is None else cos_g.reshape(-1)[fidx]
     Lf = Lc.reshape(-1).clone()
+    if Lc.device.type == "cpu" and cos_g is None:
+        from . import rings as _rk
+
+        if _rk.available():  # the same rings compiled, between the refits
+            ca_n = np.full(fidx.numel(), cos_a)
+            args = [a.contiguous().numpy() for a in (fidx, nb, inb, mu_f, n_f, tol_f)] + [ca_n]
+            Ln = Lf.numpy()
+            for it in range(0, prm.cell_iters, 3):
+                _, _, _, pn, pd, _, _ = _region_fit(Lf.view(Hc, Wc), n, s1, s2, R)
+                alive, stop = _rk._grow_rings_kernel(Ln, *args, pn.numpy(), pd.numpy(), min(3, prm.cell_iters - it))
+                if stop:
+                    break
+                args = [a[alive] for a in args]
+            return Lf.view(Hc, Wc)
     for it in range(prm.cell_iters):
         if it % 3 == 0:  # running mean: refit the segment planes every few rings
             _, _, _, pn, pd, _, _ = _region_fit(Lf.view(Hc, Wc), n, s1, s2, R)

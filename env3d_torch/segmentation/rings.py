@@ -840,6 +840,69 @@ def _cell_planes_kernel(n, mu, cov, n_min):
     return ok, nrm, lam, rms, bmu, blam, bvec
 
 
+def _grow_rings_kernel(Lf, fidx, nb, inb, mu_f, n_f, tol_f, ca_f, pn, pd, rings):
+    """Up to ``rings`` rings of :func:`.grg._grow_cells` with fixed segment planes ``pn (R,3)``,
+    ``pd (R,)``: every free candidate block ``fidx`` (4-neighbours ``nb``, in the image ``inb``)
+    joins the neighbouring segment whose plane its centroid fits best (``|n.mu + d| <= tol``, normal
+    cosine ``> ca``; the first of equal minima), decided on the ring's starting labels; ``Lf`` is
+    updated in place. Returns the candidates left (a mask over ``fidx``) and whether growing stops
+    (a ring with fewer than 3 joins or no candidates left)."""
+    F = fidx.size
+    alive = np.ones(F, np.bool_)
+    newl = np.empty(F, np.int64)
+    n_alive = F
+    for _ in range(rings):
+        ng = 0
+        for i in range(F):
+            newl[i] = -1
+            if not alive[i]:
+                continue
+            best = np.inf
+            bl = -1
+            for k in range(4):
+                if not inb[i, k]:
+                    continue
+                ln = Lf[nb[i, k]]
+                if ln < 0:
+                    continue
+                res = abs(pn[ln, 0] * mu_f[i, 0] + pn[ln, 1] * mu_f[i, 1] + pn[ln, 2] * mu_f[i, 2] + pd[ln])
+                cosang = pn[ln, 0] * n_f[i, 0] + pn[ln, 1] * n_f[i, 1] + pn[ln, 2] * n_f[i, 2]
+                if res <= tol_f[i] and cosang > ca_f[i] and res < best:
+                    best = res
+                    bl = ln
+            if bl >= 0:
+                newl[i] = bl
+                ng += 1
+        if ng == 0:
+            return alive, True
+        for i in range(F):
+            if newl[i] >= 0:
+                Lf[fidx[i]] = newl[i]
+                alive[i] = False
+        n_alive -= ng
+        if ng < 3 or n_alive == 0:
+            return alive, True
+    return alive, False
+
+
+def _region_moments_kernel(L, n, s1, s2, R):
+    """Summed block moments of the regions ``L (N,)`` in ``[-1, R)``: ``n (N,)``, ``s1 (N,3)``,
+    ``s2 (N,9)`` -> ``(R,)``, ``(R,3)``, ``(R,9)``, accumulated in block order (as ``index_add_``)."""
+    m0 = np.zeros(R)
+    m1 = np.zeros((R, 3))
+    m2 = np.zeros((R, 9))
+    for i in range(L.size):
+        k = L[i]
+        if k < 0:
+            continue
+        m0[k] += n[i]
+        for a in range(3):
+            m1[k, a] += s1[i, a]
+        for a in range(9):
+            m2[k, a] += s2[i, a]
+    return m0, m1, m2
+
+
 def jit_all(namespace: dict, names) -> None:
     """Replaces the functions ``names`` of a module ``namespace`` (its ``globals()``) by their numba
     compilations (cached, nogil); nothing without numba."""
@@ -849,7 +912,7 @@ def jit_all(namespace: dict, names) -> None:
 
 
 jit_all(globals(), (
-    "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel", "_add_point", "_symmetrize", "_gather_components_kernel", "_label_index_kernel",
+    "_region_moments_kernel", "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel", "_add_point", "_symmetrize", "_gather_components_kernel", "_label_index_kernel",
     "_hue_histograms_kernel", "_quadric_moments_kernel", "_pixel_borders_kernel", "_next_front", "_sorted_unique",
     "_sub_moments_kernel", "_carve_sides_kernel", "_bin_moments_kernel", "_free_uncut_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
 ))
