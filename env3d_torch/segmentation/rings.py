@@ -709,43 +709,52 @@ def _gather_components_kernel(comp, big, P):
 
 
 def _cell_moments_kernel(P, V, c, Hc, Wc):
-    """Per-block moments of :func:`.cells.cell_stats` in one pass: ``P (3,Hc*c,Wc*c)`` points,
-    ``V`` bool of the same size; pixel counts ``(Hc,Wc)``, centroids ``(Hc,Wc,3)`` and centred
-    scatters / n ``(Hc,Wc,3,3)``, float64 (the sums in float64, the centring by the block's mean)."""
+    """Per-block moments of :func:`.cells.cell_stats`: ``P (3,Hc*c,Wc*c)`` points, ``V`` bool of the
+    same size; pixel counts ``(Hc,Wc)``, centroids ``(Hc,Wc,3)`` and centred scatters / n
+    ``(Hc,Wc,3,3)``, float64 (sums in float64, centred on the block's mean). Row-major passes over
+    each band of ``c`` rows: the sums, then the centred products."""
     n = np.zeros((Hc, Wc))
     mu = np.zeros((Hc, Wc, 3))
     cov = np.zeros((Hc, Wc, 3, 3))
+    W = Wc * c
+    acc = np.zeros((Wc, 6))
     for bi in range(Hc):
+        r0 = bi * c
+        cnt = n[bi]
+        m = mu[bi]
+        for i in range(r0, r0 + c):
+            for j in range(W):
+                if V[i, j]:
+                    bj = j // c
+                    cnt[bj] += 1.0
+                    m[bj, 0] += P[0, i, j]
+                    m[bj, 1] += P[1, i, j]
+                    m[bj, 2] += P[2, i, j]
         for bj in range(Wc):
-            k = 0
-            sx, sy, sz = 0.0, 0.0, 0.0
-            for i in range(bi * c, bi * c + c):
-                for j in range(bj * c, bj * c + c):
-                    if V[i, j]:
-                        sx += P[0, i, j]
-                        sy += P[1, i, j]
-                        sz += P[2, i, j]
-                        k += 1
+            k = max(cnt[bj], 1.0)
+            m[bj, 0] /= k
+            m[bj, 1] /= k
+            m[bj, 2] /= k
+        acc[:] = 0.0
+        for i in range(r0, r0 + c):
+            for j in range(W):
+                if V[i, j]:
+                    bj = j // c
+                    dx, dy, dz = P[0, i, j] - m[bj, 0], P[1, i, j] - m[bj, 1], P[2, i, j] - m[bj, 2]
+                    acc[bj, 0] += dx * dx
+                    acc[bj, 1] += dx * dy
+                    acc[bj, 2] += dx * dz
+                    acc[bj, 3] += dy * dy
+                    acc[bj, 4] += dy * dz
+                    acc[bj, 5] += dz * dz
+        for bj in range(Wc):
+            k = cnt[bj]
             if k == 0:
                 continue
-            mx, my, mz = sx / k, sy / k, sz / k
-            cxx, cxy, cxz, cyy, cyz, czz = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
-            for i in range(bi * c, bi * c + c):
-                for j in range(bj * c, bj * c + c):
-                    if V[i, j]:
-                        dx, dy, dz = P[0, i, j] - mx, P[1, i, j] - my, P[2, i, j] - mz
-                        cxx += dx * dx
-                        cxy += dx * dy
-                        cxz += dx * dz
-                        cyy += dy * dy
-                        cyz += dy * dz
-                        czz += dz * dz
-            n[bi, bj] = k
-            mu[bi, bj, 0], mu[bi, bj, 1], mu[bi, bj, 2] = mx, my, mz
             cv = cov[bi, bj]
-            cv[0, 0], cv[0, 1], cv[0, 2] = cxx / k, cxy / k, cxz / k
-            cv[1, 0], cv[1, 1], cv[1, 2] = cxy / k, cyy / k, cyz / k
-            cv[2, 0], cv[2, 1], cv[2, 2] = cxz / k, cyz / k, czz / k
+            cv[0, 0], cv[0, 1], cv[0, 2] = acc[bj, 0] / k, acc[bj, 1] / k, acc[bj, 2] / k
+            cv[1, 0], cv[1, 1], cv[1, 2] = acc[bj, 1] / k, acc[bj, 3] / k, acc[bj, 4] / k
+            cv[2, 0], cv[2, 1], cv[2, 2] = acc[bj, 2] / k, acc[bj, 4] / k, acc[bj, 5] / k
     return n, mu, cov
 
 
@@ -939,10 +948,13 @@ def cell_moments_numba(P, V, c: int):
 
     H, W = P.shape[-2:]
     Hc, Wc = -(-H // c), -(-W // c)
-    Pn = np.zeros((3, Hc * c, Wc * c), P.numpy().dtype)
-    Pn[:, :H, :W] = P[0].numpy()
-    Vn = np.zeros((Hc * c, Wc * c), np.bool_)
-    Vn[:H, :W] = V[0, 0].numpy()
+    if H == Hc * c and W == Wc * c:  # whole blocks: no padded copy
+        Pn, Vn = np.ascontiguousarray(P[0].numpy()), np.ascontiguousarray(V[0, 0].numpy())
+    else:
+        Pn = np.zeros((3, Hc * c, Wc * c), P.numpy().dtype)
+        Pn[:, :H, :W] = P[0].numpy()
+        Vn = np.zeros((Hc * c, Wc * c), np.bool_)
+        Vn[:H, :W] = V[0, 0].numpy()
     n, mu, cov = _cell_moments_kernel(Pn, Vn, int(c), Hc, Wc)
     return torch.from_numpy(n)[None], torch.from_numpy(mu)[None], torch.from_numpy(cov)[None]
 
