@@ -918,6 +918,40 @@ def test_compiled_cell_growing_and_region_sums_equal_the_torch_ones(monkeypatch)
         assert torch.equal(x, y)
 
 
+def test_compiled_smooth_pairs_equal_the_torch_ones():
+    """graph.merge_segments' smooth-border count: the compiled pass (rings._smooth_pairs_kernel)
+    equals graph._smooth_pairs on the border pairs of a noisy crease and of a coplanar split, with
+    the inner probing on and off."""
+    from env3d_torch.segmentation import rings as rk
+    from env3d_torch.segmentation.graph import _smooth_pairs, _gap_pairs
+
+    if not rk.available():
+        pytest.skip("numba not importable")
+    P, V, L, pl1, pl2, g = _crease_points(8)
+    H, W = V.shape
+    L = L.clone()
+    L[: H // 2][L[: H // 2] == 0] = 2  # face 0 split in two segments (a coplanar border)
+    L[torch.rand(H, W, generator=g) < 0.05] = -1
+    pa, pb = _gap_pairs(L, 1)
+    Lf, Pf = L.reshape(-1), P.reshape(3, -1).clone()
+    art = pa[(torch.rand(pa.numel(), generator=g) < 0.3)]
+    Pf[2, art] += 0.05  # border artefacts: only the pixels further inside fit
+    lo, hi = torch.minimum(Lf[pa], Lf[pb]), torch.maximum(Lf[pa], Lf[pb])
+    uk, inv = torch.unique(lo * 3 + hi, return_inverse=True)
+    E = int(uk.numel())
+    n0 = torch.tensor(pl1[0], dtype=torch.float64)
+    nt = torch.stack([n0 / n0.norm()] * E).float()  # every edge tested against face 0's plane
+    dt_ = torch.full((E,), float(pl1[1]) / float(n0.norm()), dtype=torch.float32)
+    rms = torch.full((E,), 1e-3, dtype=torch.float64)
+    sig = (torch.full((H, W), 2e-3) * (1 + torch.rand(H, W, generator=g))).float()
+    for inner in (0, 3):
+        a = _smooth_pairs(pa, pb, inv, Pf, Lf, sig, nt, dt_, rms, 3.0, inner, E, H * W)
+        b = rk._smooth_pairs_kernel(pa.numpy(), pb.numpy(), inv.numpy(), Pf.numpy(), Lf.numpy(), sig.reshape(-1).numpy(),
+                                    nt.numpy(), dt_.numpy(), rms.float().numpy(), np.float32(3.0), inner, E)
+        assert torch.equal(a, torch.from_numpy(b)) and float(a.sum()) > 10
+    assert float(a.sum()) > float(_smooth_pairs(pa, pb, inv, Pf, Lf, sig, nt, dt_, rms, 3.0, 0, E, H * W).sum())
+
+
 def test_compiled_free_mask_equals_the_torch_one():
     from env3d_torch.segmentation import rings as rk
 

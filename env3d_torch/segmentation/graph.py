@@ -193,6 +193,25 @@ def _gap_pairs(L: Tensor, gap: int) -> tuple[Tensor, Tensor]:
     return torch.cat(pas), torch.cat(pbs)
 
 
+def _smooth_pairs(pa: Tensor, pb: Tensor, inv: Tensor, Pf: Tensor, Lf: Tensor, sig: Tensor, nt: Tensor, dt_: Tensor, rms: Tensor,
+                  k_px: float, inner: int, E: int, N: int) -> Tensor:
+    """Smooth border pixel pairs per edge ``(E,)`` float64 of :func:`merge_segments`: both pixels of a
+    pair ``(pa, pb)`` of edge ``inv`` fit the union plane ``nt, dt_`` within ``k_px max(sig, rms)``,
+    each also through one of its ``inner`` same-segment pixels further inside along the pair."""
+    tol = k_px * torch.maximum(sig.reshape(-1)[pa], rms.to(Pf.dtype)[inv])
+    ra = ((Pf[:, pa].T * nt[inv]).sum(-1) + dt_[inv]).abs() <= tol
+    rb = ((Pf[:, pb].T * nt[inv]).sum(-1) + dt_[inv]).abs() <= tol
+    if inner:  # also judged up to ``inner`` pixels further inside each segment (see merge_segments)
+        st = pb - pa
+        for k_in in range(1, inner + 1):
+            qa, qb = (pa - k_in * st).clamp(0, N - 1), (pb + k_in * st).clamp(0, N - 1)
+            ok_a = Lf[qa] == Lf[pa]
+            ok_b = Lf[qb] == Lf[pb]
+            ra = ra | (ok_a & (((Pf[:, qa].T * nt[inv]).sum(-1) + dt_[inv]).abs() <= tol))
+            rb = rb | (ok_b & (((Pf[:, qb].T * nt[inv]).sum(-1) + dt_[inv]).abs() <= tol))
+    return torch.zeros(E, dtype=torch.float64, device=Pf.device).index_add_(0, inv, (ra & rb).double())
+
+
 def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, noise, prm, first_new: int = 0,
                    max_rounds: int = 4, gap: int = 1, inner: int = 3) -> Tensor:
     """Refinement (6.54-6.55) on the final pixel labels: touching *plane* segments from different
@@ -274,19 +293,17 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
         keep = ep[inv]
         pa, pb, inv = pa0[keep], pb0[keep], inv[keep]
         nt, dt_ = nrm.to(Pf.dtype), d.to(Pf.dtype)
-        tol = prm.k_px * torch.maximum(sig.reshape(-1)[pa], rms.to(Pf.dtype)[inv])
-        ra = ((Pf[:, pa].T * nt[inv]).sum(-1) + dt_[inv]).abs() <= tol
-        rb = ((Pf[:, pb].T * nt[inv]).sum(-1) + dt_[inv]).abs() <= tol
-        if inner:  # also judged up to ``inner`` pixels further inside each segment (see above)
-            st = pb - pa
-            for k_in in range(1, inner + 1):
-                qa, qb = (pa - k_in * st).clamp(0, H * W - 1), (pb + k_in * st).clamp(0, H * W - 1)
-                ok_a = Lf[qa] == Lf[pa]
-                ok_b = Lf[qb] == Lf[pb]
-                ra = ra | (ok_a & (((Pf[:, qa].T * nt[inv]).sum(-1) + dt_[inv]).abs() <= tol))
-                rb = rb | (ok_b & (((Pf[:, qb].T * nt[inv]).sum(-1) + dt_[inv]).abs() <= tol))
-        smooth = torch.zeros(E0.shape[0], dtype=torch.float64, device=dev).index_add_(0, inv, (ra & rb).double())
+        from . import rings as _rk
+
+        if dev.type == "cpu" and _rk.available() and sig.dtype == Pf.dtype:  # the same tests, one compiled pass
+            kp = np.array([prm.k_px], dtype=Pf.numpy().dtype)[0]
+            smooth = torch.from_numpy(_rk._smooth_pairs_kernel(
+                pa.numpy(), pb.numpy(), inv.numpy(), Pf.numpy(), Lf.numpy(), sig.reshape(-1).numpy(), nt.numpy(), dt_.numpy(),
+                rms.to(Pf.dtype).numpy(), kp, int(inner), int(E0.shape[0])))
+        else:
+            smooth = _smooth_pairs(pa, pb, inv, Pf, Lf, sig, nt, dt_, rms, prm.k_px, inner, int(E0.shape[0]), H * W)
         acc = ep & (smooth / cnt.double() > prm.s_th)
+
         if not bool(acc.any()):
             break
         score = rms / (prm.k_rms * usig).clamp_min(1e-12)

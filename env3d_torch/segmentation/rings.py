@@ -912,6 +912,34 @@ def _region_moments_kernel(L, n, s1, s2, R):
     return m0, m1, m2
 
 
+def _smooth_pairs_kernel(pa, pb, inv, P, L, sg, nt, dt_, rms, kp, inner, E):
+    """The smooth-border count of :func:`.graph.merge_segments`: for every border pixel pair
+    ``(pa, pb)`` of edge ``inv``, both pixels fit the union plane ``nt[inv], dt_[inv]`` within
+    ``kp max(sg, rms)`` (points' dtype), each also through one of its ``inner`` same-segment pixels
+    further inside along the pair's direction. Returns the count per edge ``(E,)`` float64."""
+    N = L.size
+    out = np.zeros(E)
+    for i in range(pa.size):
+        a, b, e = pa[i], pb[i], inv[i]
+        n0, n1, n2, d0 = nt[e, 0], nt[e, 1], nt[e, 2], dt_[e]
+        tol = kp * max(sg[a], rms[e])
+        ra = abs(P[0, a] * n0 + P[1, a] * n1 + P[2, a] * n2 + d0) <= tol
+        rb = abs(P[0, b] * n0 + P[1, b] * n1 + P[2, b] * n2 + d0) <= tol
+        st = b - a
+        for k in range(1, inner + 1):
+            if ra and rb:
+                break
+            qa = min(max(a - k * st, 0), N - 1)
+            qb = min(max(b + k * st, 0), N - 1)
+            if not ra and L[qa] == L[a]:
+                ra = abs(P[0, qa] * n0 + P[1, qa] * n1 + P[2, qa] * n2 + d0) <= tol
+            if not rb and L[qb] == L[b]:
+                rb = abs(P[0, qb] * n0 + P[1, qb] * n1 + P[2, qb] * n2 + d0) <= tol
+        if ra and rb:
+            out[e] += 1.0
+    return out
+
+
 def jit_all(namespace: dict, names) -> None:
     """Replaces the functions ``names`` of a module ``namespace`` (its ``globals()``) by their numba
     compilations (cached, nogil); nothing without numba."""
@@ -921,7 +949,7 @@ def jit_all(namespace: dict, names) -> None:
 
 
 jit_all(globals(), (
-    "_region_moments_kernel", "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel", "_add_point", "_symmetrize", "_gather_components_kernel", "_label_index_kernel",
+    "_smooth_pairs_kernel", "_region_moments_kernel", "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel", "_add_point", "_symmetrize", "_gather_components_kernel", "_label_index_kernel",
     "_hue_histograms_kernel", "_quadric_moments_kernel", "_pixel_borders_kernel", "_next_front", "_sorted_unique",
     "_sub_moments_kernel", "_carve_sides_kernel", "_bin_moments_kernel", "_free_uncut_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
 ))
