@@ -952,6 +952,38 @@ def test_compiled_smooth_pairs_equal_the_torch_ones():
     assert float(a.sum()) > float(_smooth_pairs(pa, pb, inv, Pf, Lf, sig, nt, dt_, rms, 3.0, 0, E, H * W).sum())
 
 
+@pytest.mark.parametrize("eiv", [False, True])
+def test_compiled_plane_fits_equal_numpy_eigh(eiv, monkeypatch):
+    """grg.plane_from_moments_np compiled (closed-form eigen solution, fits_jit._planes_fit_kernel)
+    against NumPy's eigh on flat, elongated, far and degenerate (empty, a single point) moment sums:
+    the same normals (both facing the camera), d, centroids and eigenvalues to float rounding."""
+    from env3d_torch.segmentation import fits_jit, grg
+
+    if not fits_jit.available():
+        pytest.skip("numba not importable")
+    rng = np.random.default_rng(5)
+    scales = [(1.0, 0.5, 0.002), (2.0, 0.02, 0.001), (0.3, 0.3, 0.3), (0.05, 0.01, 0.0005)]
+    n, s1, s2 = [], [], []
+    for k in range(40):
+        q = rng.normal(size=(200, 3)) * np.array(scales[k % 4])
+        A, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        q = q @ A.T + np.array([0.3, -0.2, 1.0 + 0.1 * k])
+        n.append(200.0), s1.append(q.sum(0)), s2.append(q.T @ q)
+    n += [0.0, 1.0]
+    s1 += [np.zeros(3), np.array([0.1, 0.2, 1.5])]
+    s2 += [np.zeros((3, 3)), np.outer([0.1, 0.2, 1.5], [0.1, 0.2, 1.5])]
+    n, s1, s2 = np.array(n), np.stack(s1), np.stack(s2)
+    a = grg.plane_from_moments_np(n, s1, s2, eiv)
+    monkeypatch.setattr(fits_jit, "available", lambda: False)
+    b = grg.plane_from_moments_np(n, s1, s2, eiv)
+    # the closed form loses a few more digits than LAPACK on elongated segments far away (raw
+    # moments of ~5 m points, lambda_min ~1e-6 m^2): 1e-9 in the normal, physically nothing
+    for x, y, t in zip(a, b, (1e-8, 1e-8, 1e-12, 1e-11)):
+        assert np.allclose(x[:40], y[:40], atol=t, rtol=0), float(np.abs(x[:40] - y[:40]).max())
+    assert np.all(np.isfinite(a[0])) and np.allclose(np.linalg.norm(a[0], axis=1), 1.0)
+    assert np.allclose(a[0][40], b[0][40]) and np.allclose(a[3][40:], b[3][40:])  # degenerate: as LAPACK
+
+
 def test_compiled_free_mask_equals_the_torch_one():
     from env3d_torch.segmentation import rings as rk
 

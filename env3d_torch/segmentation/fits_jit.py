@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .rings import available, jit_all
+from .rings import available, jit_all, _sym3
 
 __all__ = ["ransac_circle_np", "refine_cylinder_np", "available"]
 
@@ -326,38 +326,74 @@ def _largest_set_kernel(lab, nc, rr, cc, pos, rem, Pf, sigf):
     return comp, pos_sel, float(m), s1, s2, med
 
 
-def _plane_fit_kernel(n, s1, s2, eiv):
-    """:func:`.grg.plane_from_moments_np` of one plane: count ``n``, sums ``s1 (3,)``, raw second
-    moments ``s2 (3,3)`` -> ``normal (3,)``, ``d``, centroid ``(3,)``, eigenvalues ``(3,)``."""
+def _plane_fit_into(n, s1, s2, eiv, nrm, mu, lam):
+    """One plane of :func:`.grg.plane_from_moments_np` into ``nrm, mu, lam (3,)``: count ``n``, sums
+    ``s1 (3,)``, raw second moments ``s2 (3,3)``; returns ``d``. The eigen solution is the closed
+    form of :func:`.cells.sym3_eig` (a multiple of the identity: ``e_x``, as LAPACK), the
+    errors-in-variables solve by cofactors."""
     nn_ = max(n, 1e-12)
-    mu = s1 / nn_
+    for i in range(3):
+        mu[i] = s1[i] / nn_
     C = np.empty((3, 3))
     for i in range(3):
         for j in range(3):
             C[i, j] = s2[i, j] / nn_ - mu[i] * mu[j]
-    C = 0.5 * (C + C.T)
     for i in range(3):
+        for j in range(i + 1, 3):
+            C[i, j] = C[j, i] = 0.5 * (C[i, j] + C[j, i])
         C[i, i] += 1e-18
-    lam, vec = np.linalg.eigh(C)
-    nrm = vec[:, 0].copy()
+    a00, a01, a02, a11, a12, a22 = C[0, 0], C[0, 1], C[0, 2], C[1, 1], C[1, 2], C[2, 2]
+    q = (a00 + a11 + a22) / 3
+    if a01 == 0.0 and a02 == 0.0 and a12 == 0.0 and a00 == a11 and a11 == a22:
+        lam[0], lam[1], lam[2] = q, q, q
+        nrm[0], nrm[1], nrm[2] = 1.0, 0.0, 0.0
+    else:
+        _sym3(a00, a01, a02, a11, a12, a22, lam, nrm)
     if eiv:
-        tr = C[0, 0] + C[1, 1] + C[2, 2]
-        A = C.copy()
-        for i in range(3):
-            A[i, i] += 1e-9 * tr
-        x = np.linalg.solve(A, mu.copy())
-        xn = np.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2])
-        if np.isfinite(xn) and xn > 0 and n >= 3:
-            nrm = x / xn
-            q = 0.0
-            for i in range(3):
-                for j in range(3):
-                    q += nrm[i] * C[i, j] * nrm[j]
-            lam[0] = q
+        tr = a00 + a11 + a22
+        b00, b11, b22 = a00 + 1e-9 * tr, a11 + 1e-9 * tr, a22 + 1e-9 * tr
+        c00 = b11 * b22 - a12 * a12
+        c01 = a02 * a12 - a01 * b22
+        c02 = a01 * a12 - a02 * b11
+        c11 = b00 * b22 - a02 * a02
+        c12 = a01 * a02 - b00 * a12
+        c22 = b00 * b11 - a01 * a01
+        det = b00 * c00 + a01 * c01 + a02 * c02
+        if det != 0.0:
+            x0 = (c00 * mu[0] + c01 * mu[1] + c02 * mu[2]) / det
+            x1 = (c01 * mu[0] + c11 * mu[1] + c12 * mu[2]) / det
+            x2 = (c02 * mu[0] + c12 * mu[1] + c22 * mu[2]) / det
+            xn = np.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+            if np.isfinite(xn) and xn > 0 and n >= 3:
+                nrm[0], nrm[1], nrm[2] = x0 / xn, x1 / xn, x2 / xn
+                qf = 0.0
+                for i in range(3):
+                    for j in range(3):
+                        qf += nrm[i] * C[i, j] * nrm[j]
+                lam[0] = qf
     if nrm[0] * mu[0] + nrm[1] * mu[1] + nrm[2] * mu[2] > 0:
-        nrm = -nrm
-    d = -(nrm[0] * mu[0] + nrm[1] * mu[1] + nrm[2] * mu[2])
-    return nrm, d, mu, np.maximum(lam, 0.0)
+        nrm[0], nrm[1], nrm[2] = -nrm[0], -nrm[1], -nrm[2]
+    for i in range(3):
+        lam[i] = max(lam[i], 0.0)
+    return -(nrm[0] * mu[0] + nrm[1] * mu[1] + nrm[2] * mu[2])
 
 
-jit_all(globals(), ("_plane_hyp_kernel", "_plane_inliers_kernel", "_largest_set_kernel", "_plane_fit_kernel"))
+def _plane_fit_kernel(n, s1, s2, eiv):
+    """:func:`.grg.plane_from_moments_np` of one plane: count ``n``, sums ``s1 (3,)``, raw second
+    moments ``s2 (3,3)`` -> ``normal (3,)``, ``d``, centroid ``(3,)``, eigenvalues ``(3,)``."""
+    nrm, mu, lam = np.zeros(3), np.zeros(3), np.zeros(3)
+    d = _plane_fit_into(n, s1, s2, eiv, nrm, mu, lam)
+    return nrm, d, mu, lam
+
+
+def _planes_fit_kernel(n, s1, s2, eiv):
+    """:func:`.grg.plane_from_moments_np` compiled: ``n (R,)``, ``s1 (R,3)``, ``s2 (R,3,3)``."""
+    R = n.size
+    nrm, mu, lam, d = np.zeros((R, 3)), np.zeros((R, 3)), np.zeros((R, 3)), np.zeros(R)
+    for r in range(R):
+        d[r] = _plane_fit_into(n[r], s1[r], s2[r], eiv, nrm[r], mu[r], lam[r])
+    return nrm, d, mu, lam
+
+
+jit_all(globals(), ("_plane_hyp_kernel", "_plane_inliers_kernel", "_largest_set_kernel", "_plane_fit_into", "_plane_fit_kernel",
+                    "_planes_fit_kernel"))

@@ -130,7 +130,14 @@ def fast_normals(points: Tensor, valid: Tensor, r: int = 3) -> tuple[Tensor, Ten
 # ------------------------------------------------------------------------------------ helpers
 def plane_from_moments_np(n: np.ndarray, s1: np.ndarray, s2: np.ndarray, eiv: bool = False):
     """:func:`plane_from_moments` on NumPy arrays ``n (R,)``, ``s1 (R,3)``, ``s2 (R,3,3)`` (float64):
-    ``normal (R,3)``, ``d (R,)``, centroid ``(R,3)``, eigenvalues ``(R,3)``."""
+    ``normal (R,3)``, ``d (R,)``, centroid ``(R,3)``, eigenvalues ``(R,3)``. Compiled (numba, the
+    closed-form eigen solution of :func:`.cells.sym3_eig`) when available, else NumPy's ``eigh``."""
+    from . import fits_jit
+
+    if fits_jit.available():
+        nrm, d, mu, lam = fits_jit._planes_fit_kernel(np.ascontiguousarray(n, np.float64), np.ascontiguousarray(s1, np.float64),
+                                                      np.ascontiguousarray(s2, np.float64), bool(eiv))
+        return nrm, d, mu, lam
     nn_ = np.maximum(n, 1e-12)
     mu = s1 / nn_[:, None]
     C = s2 / nn_[:, None, None] - mu[:, :, None] * mu[:, None, :]
