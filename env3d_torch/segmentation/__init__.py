@@ -26,7 +26,7 @@ __all__ = ["segment", "GRGParams", "grg_segment", "DEFAULTS"]
 #: ``configs/segmentation/default.yaml`` has exactly these keys)
 DEFAULTS: dict[str, Any] = {f.name: f.default for f in dataclasses.fields(GRGParams)}
 DEFAULTS.update({"mode": "full", "hulls": True, "colors": True, "return_normals": False, "eps_px": 1.5, "num_threads": 1,
-                 "workers": 0})
+                 "workers": 1})
 
 _INT = {"s_min", "s_min_plane", "cell", "cell_iters", "fill_iters", "reclaim_iters", "reclaim_refits", "seed", "num_threads",
         "workers"}
@@ -183,10 +183,11 @@ def segment(frames, **overrides) -> list[SegmentationResult]:
             frames of >= 100k pixels from the 3rd frame of one size in a process, ``True`` = from
             the first frame, ``False`` = never; same results to float rounding; compiling costs
             5-8 s once per process and frame size, 15-30 s without inductor's disk cache);
-            ``workers`` (0 = one per CPU core, at most B; 1 = one frame after the other): threads
-            that segment the frames of a batch in parallel on the CPU, with the same results as
-            the frames one by one (compiled block statistics by numba instead of ``torch.compile``,
-            which is not thread-safe).
+            ``workers`` (1 = one frame after the other; 0 = one thread per CPU core, at most B; n):
+            threads that segment the frames of a batch in parallel on the CPU, with the same
+            results as the frames one by one (compiled block statistics by numba instead of
+            ``torch.compile``, which is not thread-safe). Off by default: a caller that already
+            runs segment() beside other work (the pipeline) would oversubscribe the cores.
 
     Returns:
         one :class:`~env3d_torch.types.SegmentationResult` per frame: ``labels (H,W)`` int64
