@@ -226,6 +226,36 @@ def test_batch_equals_one_by_one_and_is_deterministic():
                 assert torch.allclose(sa.params[k], sb.params[k])
 
 
+def test_frames_in_parallel_threads_give_the_sequential_results():
+    """``workers``: the frames of a batch segmented in threads give exactly the results of one
+    thread (labels, classes, parameters, hulls, colours) and the same gradients to the depth."""
+    z1, K1, _, _ = box_scene()
+    z2, K2, _ = can_scene()
+    z3, K3, _, _ = box_scene(noise=1e-3, seed=1)
+    zs, Ks = np.stack([z1, z2, z3]), np.stack([K1, K2, K3])
+    col = torch.from_numpy(np.random.default_rng(0).random((3, 3) + z1.shape).astype(np.float32))
+    res = {}
+    for w in (1, 3):
+        depth = torch.from_numpy(zs.astype(np.float64))[:, None].requires_grad_(True)
+        fr = Frames(depth=depth, K=torch.from_numpy(Ks.astype(np.float64)), valid=depth.detach() > 0, color=col.double())
+        out = segment(fr, workers=w)
+        loss = sum(sg.params["d"] + sg.params["normal"].sum() for r in out for sg in r.segments if sg.cls == SurfaceClass.PLANE)
+        loss.backward()
+        res[w] = (out, depth.grad.clone())
+    (a, ga), (b, gb) = res[1], res[3]
+    assert torch.equal(ga, gb) and ga.abs().sum() > 0
+    for ra, rb in zip(a, b):
+        assert torch.equal(ra.labels, rb.labels) and len(ra.segments) == len(rb.segments) > 0
+        for sa, sb in zip(ra.segments, rb.segments):
+            assert sa.cls == sb.cls and sa.n_pixels == sb.n_pixels and torch.equal(sa.color, sb.color)
+            for k in sa.params:
+                assert torch.equal(sa.params[k], sb.params[k]), k
+            assert (sa.hull is None) == (sb.hull is None) and (sa.hull is None or torch.equal(sa.hull, sb.hull))
+    for bad, err in ((-1, ValueError), (1.5, TypeError), (True, TypeError)):
+        with pytest.raises(err, match="workers"):
+            segment(Frames.from_depth(torch.from_numpy(z1)[None, None], torch.from_numpy(K1)[None]), workers=bad)
+
+
 def test_float64_and_gradients_flow_to_depth():
     z, K, lab, truth = box_scene(H=60, W=80, f=75.0)
     depth = torch.from_numpy(z.astype(np.float64))[None, None].requires_grad_(True)
@@ -768,6 +798,211 @@ def test_compiled_circle_and_cylinder_fits_equal_the_torch_ones():
     assert torch.allclose(a1, a2.detach(), atol=1e-10) and torch.allclose(o1, o2.detach(), atol=1e-10)
     assert abs(float(rr1) - float(rr2.detach())) < 1e-10
     assert abs(float(rr1) - 0.04) < 2e-4 and float(a1[1].abs()) > math.cos(math.radians(0.5))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_compiled_ransac_planes_equal_the_torch_ones(dtype, monkeypatch):
+    """classify._ransac_planes_np (the compiled rounds of fits_jit.py) against the tensor code of
+    ransac_planes: the same draws give the same planes (pixels, n, d, rms) on a staircase of three
+    noisy faces with outliers, in both point dtypes, also with ``need`` / ``budget`` stops; the
+    planes are the true faces."""
+    from env3d_torch.segmentation import fits_jit
+    from env3d_torch.segmentation.classify import ransac_planes
+    from env3d_torch.segmentation.grg import GRGParams
+
+    if not fits_jit.available():
+        pytest.skip("numba not importable")
+    H, W, f = 90, 120, 300.0
+    g = torch.Generator().manual_seed(3)
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
+    x, y = (u - W / 2) / f, (v - H / 2) / f
+    faces = [((0.0, 0.0, -1.0), 1.2), ((0.3, 0.0, -1.0), 1.35), ((-0.2, 0.25, -1.0), 1.1)]
+    z = torch.zeros(H, W, dtype=torch.float64)
+    for k, (nv, dd) in enumerate(faces):  # vertical bands; on the ray r = (x, y, 1): n.r z + d = 0
+        n = torch.tensor(nv, dtype=torch.float64)
+        n = n / n.norm()
+        band = (u >= k * W // 3) & (u < (k + 1) * W // 3)
+        z = torch.where(band, dd / -(n[0] * x + n[1] * y + n[2]), z)
+    z = z * (1 + 1e-3 * torch.randn(H, W, generator=g, dtype=torch.float64))
+    z[torch.rand(H, W, generator=g) < 0.03] *= 1.1  # outliers
+    Pf = torch.stack([x * z, y * z, z]).reshape(3, -1).to(dtype)
+    sigf = torch.full((H * W,), 2e-3, dtype=torch.float64)
+    idx = torch.arange(H * W)
+    prm = GRGParams()
+    for kw in ({}, {"need": H * W}, {"budget": [2]}, {"n_hyp": 64, "n_score": 512}):
+        kw_a = {k: (list(v) if k == "budget" else v) for k, v in kw.items()}
+        a = ransac_planes(idx, Pf, sigf, H, W, prm, torch.Generator().manual_seed(7), **kw_a)
+        monkeypatch.setattr(fits_jit, "available", lambda: False)
+        b = ransac_planes(idx, Pf, sigf, H, W, prm, torch.Generator().manual_seed(7), **kw)
+        monkeypatch.undo()
+        assert len(a) == len(b) >= (2 if "budget" in kw else 3)
+        for (pa, (na, da, ra)), (pb, (nb, db, rb)) in zip(a, b):
+            assert torch.equal(pa, pb)
+            assert torch.allclose(na, nb, atol=1e-9) and abs(float(da - db)) < 1e-9 and abs(float(ra - rb)) < 1e-9
+    # the planes found are the three faces (n towards the camera, n.x + d = 0)
+    for nv, dd in faces:
+        n = torch.tensor(nv, dtype=torch.float64)
+        n = n / n.norm()
+        assert any(float(nf @ n) > math.cos(math.radians(2.0)) and abs(float(df) - dd) < 0.02 for _, (nf, df, _) in a)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_compiled_block_prefix_equals_the_tensor_statistics(dtype):
+    """rings.cell_prefix_numba (block moments, block planes, 3x3 neighbourhood moments and their
+    eigen solutions) against cells.cell_stats / box_moments / sym3_eig on a curved noisy surface with
+    holes and a frame size that is no multiple of the block: the same valid blocks, values to float
+    rounding (the tensor form centres in the points' dtype), the same NaN pattern of empty blocks."""
+    from env3d_torch.segmentation import rings as rk
+    from env3d_torch.segmentation.cells import cell_stats, box_moments, sym3_eig
+
+    if not rk.available():
+        pytest.skip("numba not importable")
+    g = torch.Generator().manual_seed(2)
+    H, W, c = 93, 130, 5
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
+    z = 1.4 + 0.2 * torch.sin(u / 17) + 0.1 * (v / H) ** 2 + 1e-3 * torch.randn(H, W, generator=g, dtype=torch.float64)
+    P = torch.stack([(u - W / 2) / 300 * z, (v - H / 2) / 300 * z, z])[None].to(dtype)
+    V = torch.rand(1, 1, H, W, generator=g) > 0.15
+    V[..., :20, :30] = False  # empty blocks
+    st, bmu, blam, bvec = rk.cell_prefix_numba(P, V, c, 0.75)
+    ref = cell_stats(P, V, c, 0.75)
+    _, rmu, rcov = box_moments(ref)
+    rlam, rvec = sym3_eig(rcov)
+    tol = 1e-12 if dtype == torch.float64 else 2e-6
+    assert torch.equal(st.n, ref.n) and torch.equal(st.ok, ref.ok) and int((~st.ok).sum()) > 20
+    ok = st.ok
+    for a, b, t in ((st.mu, ref.mu, tol), (st.cov, ref.cov, tol * 1e-4), (st.lam, ref.lam, tol * 1e-4), (st.rms, ref.rms, tol * 0.1)):
+        assert torch.allclose(a[ok], b[ok], atol=t, rtol=0), (float((a[ok] - b[ok]).abs().max()), t)
+    assert float((st.normal[ok] * ref.normal[ok]).sum(-1).min()) > 1 - 1e-6
+    fin = torch.isfinite(rlam).all(-1)
+    assert torch.equal(torch.isfinite(blam).all(-1), fin)
+    assert torch.allclose(bmu, rmu, atol=tol), float((bmu - rmu).abs().max())
+    # the neighbourhood scatter is a difference of raw moments: the float32 centroids of the tensor
+    # form leave ~1e-8 m^2 in it (the compiled sums are float64)
+    btol = 1e-14 if dtype == torch.float64 else 5e-8
+    assert torch.allclose(blam[fin], rlam[fin], atol=btol, rtol=0), float((blam[fin] - rlam[fin]).abs().max())
+    assert float((bvec[fin] * rvec[fin]).sum(-1).abs().min()) > 1 - 1e-5
+
+
+def test_compiled_cell_growing_and_region_sums_equal_the_torch_ones(monkeypatch):
+    """grg._grow_cells / grg._region_fit with the compiled rings and region sums (rings.py) against
+    their tensor code: the same block labels after growing seeds over a two-plane crease with noise,
+    the same region moments bit for bit."""
+    from env3d_torch.segmentation import rings as rk
+    from env3d_torch.segmentation import grg
+    from env3d_torch.segmentation.cells import cell_stats, cos_incidence
+
+    if not rk.available():
+        pytest.skip("numba not importable")
+    P, V, gt, _, _, g = _crease_points(6)
+    st = cell_stats(P[None], V[None, None], 5)
+    ms = grg._cell_moments(st, 0)
+    Hc, Wc = st.n.shape[1:]
+    Lc = torch.full((Hc, Wc), -1, dtype=torch.long)
+    Lc[2:4, 2:4] = 0  # two seeds, one per face
+    Lc[2:4, Wc - 4:Wc - 2] = 1
+    sig_c = torch.full((Hc, Wc), 2e-3, dtype=torch.float64) * cos_incidence(st.normal[0], st.mu[0])
+    planar = st.ok[0] & (st.rms[0] <= 2.0 * sig_c)
+    prm = grg.GRGParams()
+    a = grg._grow_cells(Lc, planar, st.n[0], st.mu[0], st.normal[0], sig_c, ms, prm)
+    ra = grg._region_fit(a, *ms, 2)
+    monkeypatch.setattr(rk, "available", lambda: False)
+    b = grg._grow_cells(Lc, planar, st.n[0], st.mu[0], st.normal[0], sig_c, ms, prm)
+    rb = grg._region_fit(b, *ms, 2)
+    assert torch.equal(a, b)
+    grown = a >= 0
+    assert int(grown.sum()) > 150  # 8 rings around each 2x2 seed
+    gt_c = gt[2::5, 2::5][:Hc, :Wc]  # the GT face at the block centres
+    assert float((a[grown] == gt_c[grown]).double().mean()) > 0.95  # each face grew from its own seed
+    for x, y in zip(ra, rb):
+        assert torch.equal(x, y)
+
+
+def test_compiled_smooth_pairs_equal_the_torch_ones():
+    """graph.merge_segments' smooth-border count: the compiled pass (rings._smooth_pairs_kernel)
+    equals graph._smooth_pairs on the border pairs of a noisy crease and of a coplanar split, with
+    the inner probing on and off."""
+    from env3d_torch.segmentation import rings as rk
+    from env3d_torch.segmentation.graph import _smooth_pairs, _gap_pairs
+
+    if not rk.available():
+        pytest.skip("numba not importable")
+    P, V, L, pl1, pl2, g = _crease_points(8)
+    H, W = V.shape
+    L = L.clone()
+    L[: H // 2][L[: H // 2] == 0] = 2  # face 0 split in two segments (a coplanar border)
+    L[torch.rand(H, W, generator=g) < 0.05] = -1
+    pa, pb = _gap_pairs(L, 1)
+    Lf, Pf = L.reshape(-1), P.reshape(3, -1).clone()
+    art = pa[(torch.rand(pa.numel(), generator=g) < 0.3)]
+    Pf[2, art] += 0.05  # border artefacts: only the pixels further inside fit
+    lo, hi = torch.minimum(Lf[pa], Lf[pb]), torch.maximum(Lf[pa], Lf[pb])
+    uk, inv = torch.unique(lo * 3 + hi, return_inverse=True)
+    E = int(uk.numel())
+    n0 = torch.tensor(pl1[0], dtype=torch.float64)
+    nt = torch.stack([n0 / n0.norm()] * E).float()  # every edge tested against face 0's plane
+    dt_ = torch.full((E,), float(pl1[1]) / float(n0.norm()), dtype=torch.float32)
+    rms = torch.full((E,), 1e-3, dtype=torch.float64)
+    sig = (torch.full((H, W), 2e-3) * (1 + torch.rand(H, W, generator=g))).float()
+    for inner in (0, 3):
+        a = _smooth_pairs(pa, pb, inv, Pf, Lf, sig, nt, dt_, rms, 3.0, inner, E, H * W)
+        b = rk._smooth_pairs_kernel(pa.numpy(), pb.numpy(), inv.numpy(), Pf.numpy(), Lf.numpy(), sig.reshape(-1).numpy(),
+                                    nt.numpy(), dt_.numpy(), rms.float().numpy(), np.float32(3.0), inner, E)
+        assert torch.equal(a, torch.from_numpy(b)) and float(a.sum()) > 10
+    assert float(a.sum()) > float(_smooth_pairs(pa, pb, inv, Pf, Lf, sig, nt, dt_, rms, 3.0, 0, E, H * W).sum())
+
+
+@pytest.mark.parametrize("eiv", [False, True])
+def test_compiled_plane_fits_equal_numpy_eigh(eiv, monkeypatch):
+    """grg.plane_from_moments_np compiled (closed-form eigen solution, fits_jit._planes_fit_kernel)
+    against NumPy's eigh on flat, elongated, far and degenerate (empty, a single point) moment sums:
+    the same normals (both facing the camera), d, centroids and eigenvalues to float rounding."""
+    from env3d_torch.segmentation import fits_jit, grg
+
+    if not fits_jit.available():
+        pytest.skip("numba not importable")
+    rng = np.random.default_rng(5)
+    scales = [(1.0, 0.5, 0.002), (2.0, 0.02, 0.001), (0.3, 0.3, 0.3), (0.05, 0.01, 0.0005)]
+    n, s1, s2 = [], [], []
+    for k in range(40):
+        q = rng.normal(size=(200, 3)) * np.array(scales[k % 4])
+        A, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        q = q @ A.T + np.array([0.3, -0.2, 1.0 + 0.1 * k])
+        n.append(200.0), s1.append(q.sum(0)), s2.append(q.T @ q)
+    n += [0.0, 1.0]
+    s1 += [np.zeros(3), np.array([0.1, 0.2, 1.5])]
+    s2 += [np.zeros((3, 3)), np.outer([0.1, 0.2, 1.5], [0.1, 0.2, 1.5])]
+    n, s1, s2 = np.array(n), np.stack(s1), np.stack(s2)
+    a = grg.plane_from_moments_np(n, s1, s2, eiv)
+    monkeypatch.setattr(fits_jit, "available", lambda: False)
+    b = grg.plane_from_moments_np(n, s1, s2, eiv)
+    # the closed form loses a few more digits than LAPACK on elongated segments far away (raw
+    # moments of ~5 m points, lambda_min ~1e-6 m^2): 1e-9 in the normal, physically nothing
+    for x, y, t in zip(a, b, (1e-8, 1e-8, 1e-12, 1e-11)):
+        assert np.allclose(x[:40], y[:40], atol=t, rtol=0), float(np.abs(x[:40] - y[:40]).max())
+    assert np.all(np.isfinite(a[0])) and np.allclose(np.linalg.norm(a[0], axis=1), 1.0)
+    assert np.allclose(a[0][40], b[0][40]) and np.allclose(a[3][40:], b[3][40:])  # degenerate: as LAPACK
+
+
+@pytest.mark.parametrize("spread", [1.0, 3.0])
+def test_noise_model_order_statistics_numpy_equals_torch(spread, monkeypatch):
+    """cells.estimate_noise: the NumPy quantiles / lower medians of CPU frames equal the torch ones
+    (one depth bin when the scales agree, four when they do not)."""
+    from env3d_torch.segmentation import cells
+
+    g = torch.Generator().manual_seed(1)
+    H, W = 240, 320
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
+    z = 1.0 + 2.0 * v / H
+    noise = cells.sigma_model(z, 1.425e-3, 2e-4) * (1 + (spread - 1) * (v / H) ** 2)
+    zz = (z + noise * torch.randn(H, W, generator=g, dtype=torch.float64)).float()
+    P = torch.stack([(u - W / 2) / 300 * zz, (v - H / 2) / 300 * zz, zz])[None]
+    st = cells.cell_stats(P, torch.ones(1, 1, H, W, dtype=torch.bool), 8)
+    a = cells.estimate_noise(st, 0, 1.425e-3, 2e-4)
+    monkeypatch.setattr(cells, "_NP_STATS", False)
+    b = cells.estimate_noise(st, 0, 1.425e-3, 2e-4)
+    assert torch.equal(a.zk, b.zk) and torch.equal(a.nuk, b.nuk)
+    assert a.zk.numel() == (1 if spread == 1.0 else 4)
 
 
 def test_compiled_free_mask_equals_the_torch_one():
