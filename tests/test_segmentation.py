@@ -251,6 +251,10 @@ def test_frames_in_parallel_threads_give_the_sequential_results():
             for k in sa.params:
                 assert torch.equal(sa.params[k], sb.params[k]), k
             assert (sa.hull is None) == (sb.hull is None) and (sa.hull is None or torch.equal(sa.hull, sb.hull))
+    one = Frames.from_depth(torch.from_numpy(z1)[None, None], torch.from_numpy(K1)[None])
+    for k, v in (("k_step", -1.0), ("strip_var", -0.5), ("strip_keep", 0.0), ("strip_keep", 1.5)):
+        with pytest.raises(ValueError, match=k):
+            segment(one, **{k: v})
     for bad, err in ((-1, ValueError), (1.5, TypeError), (True, TypeError)):
         with pytest.raises(err, match="workers"):
             segment(Frames.from_depth(torch.from_numpy(z1)[None, None], torch.from_numpy(K1)[None]), workers=bad)

@@ -68,6 +68,11 @@ def _check(kw: dict) -> dict:
               "workers"):
         if float(out[k]) < 0:
             raise ValueError(f"{k} must be >= 0, got {out[k]}")
+    for k in ("k_step", "strip_var", "k_fit", "eiv_var"):
+        if float(out[k]) < 0:
+            raise ValueError(f"{k} must be >= 0 (0 = off), got {out[k]}")
+    if not 0.0 < float(out["strip_keep"]) <= 1.0:
+        raise ValueError(f"strip_keep must lie in (0, 1] (1 = off), got {out['strip_keep']}")
     if int(out["cell"]) < 2:
         raise ValueError(f"cell must be >= 2 pixels, got {out['cell']}")
     if float(out["sigma_a"]) == 0 and float(out["sigma_0"]) == 0:
