@@ -93,8 +93,6 @@ def main():
         cpu[name] = median_cpu(f, n)
     rows["GRG full per frame (B=8)"] = median_time(lambda: seg(fr8), max(1, A.reps // 2)) / 8
     cpu["GRG full per frame (B=8)"] = median_cpu(lambda: seg(fr8), max(1, A.reps // 2)) / 8
-    # frames in parallel threads (one per core); CPU time counts every thread, so only the wall time
-    rows["GRG full per frame (B=8, workers=0)"] = median_time(lambda: seg(fr8, workers=0), max(1, A.reps // 2)) / 8
     frs = _scene_frame()
     if frs is not None:
         rows["GRG full, check scene (B=1)"] = median_time(lambda: seg(frs), A.reps)

@@ -226,38 +226,14 @@ def test_batch_equals_one_by_one_and_is_deterministic():
                 assert torch.allclose(sa.params[k], sb.params[k])
 
 
-def test_frames_in_parallel_threads_give_the_sequential_results():
-    """``workers``: the frames of a batch segmented in threads give exactly the results of one
-    thread (labels, classes, parameters, hulls, colours) and the same gradients to the depth."""
+def test_accuracy_keys_reject_out_of_range_values():
+    """The keys of the accuracy rounds (k_step, strip_var, strip_keep) name themselves in a
+    ValueError when out of range."""
     z1, K1, _, _ = box_scene()
-    z2, K2, _ = can_scene()
-    z3, K3, _, _ = box_scene(noise=1e-3, seed=1)
-    zs, Ks = np.stack([z1, z2, z3]), np.stack([K1, K2, K3])
-    col = torch.from_numpy(np.random.default_rng(0).random((3, 3) + z1.shape).astype(np.float32))
-    res = {}
-    for w in (1, 3):
-        depth = torch.from_numpy(zs.astype(np.float64))[:, None].requires_grad_(True)
-        fr = Frames(depth=depth, K=torch.from_numpy(Ks.astype(np.float64)), valid=depth.detach() > 0, color=col.double())
-        out = segment(fr, workers=w)
-        loss = sum(sg.params["d"] + sg.params["normal"].sum() for r in out for sg in r.segments if sg.cls == SurfaceClass.PLANE)
-        loss.backward()
-        res[w] = (out, depth.grad.clone())
-    (a, ga), (b, gb) = res[1], res[3]
-    assert torch.equal(ga, gb) and ga.abs().sum() > 0
-    for ra, rb in zip(a, b):
-        assert torch.equal(ra.labels, rb.labels) and len(ra.segments) == len(rb.segments) > 0
-        for sa, sb in zip(ra.segments, rb.segments):
-            assert sa.cls == sb.cls and sa.n_pixels == sb.n_pixels and torch.equal(sa.color, sb.color)
-            for k in sa.params:
-                assert torch.equal(sa.params[k], sb.params[k]), k
-            assert (sa.hull is None) == (sb.hull is None) and (sa.hull is None or torch.equal(sa.hull, sb.hull))
     one = Frames.from_depth(torch.from_numpy(z1)[None, None], torch.from_numpy(K1)[None])
-    for k, v in (("k_step", -1.0), ("strip_var", -0.5), ("strip_keep", 0.0), ("strip_keep", 1.5)):
+    for k, v in (("k_step", -1.0), ("strip_var", -0.5), ("strip_keep", 0.0), ("strip_keep", 1.5), ("k_fit", -1.0), ("eiv_var", -2.0)):
         with pytest.raises(ValueError, match=k):
             segment(one, **{k: v})
-    for bad, err in ((-1, ValueError), (1.5, TypeError), (True, TypeError)):
-        with pytest.raises(err, match="workers"):
-            segment(Frames.from_depth(torch.from_numpy(z1)[None, None], torch.from_numpy(K1)[None]), workers=bad)
 
 
 def test_float64_and_gradients_flow_to_depth():

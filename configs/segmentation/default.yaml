@@ -36,4 +36,3 @@ colors: true         # dominant colour when the frames carry colour
 return_normals: false  # also return per-pixel normals (B,3,H,W) (costs ~10 ms per frame)
 eps_px: 1.5          # px; Douglas-Peucker tolerance of the contour polygons
 num_threads: 1       # torch intra-op threads while segmenting (0 = leave torch's setting)
-workers: 1           # threads that segment the frames of a batch in parallel (1 = sequential, 0 = one per CPU core, at most B); same results as one by one; not in source

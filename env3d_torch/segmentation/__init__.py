@@ -25,11 +25,9 @@ __all__ = ["segment", "GRGParams", "grg_segment", "DEFAULTS"]
 #: keyword arguments of :func:`segment` and their defaults (the hydra group
 #: ``configs/segmentation/default.yaml`` has exactly these keys)
 DEFAULTS: dict[str, Any] = {f.name: f.default for f in dataclasses.fields(GRGParams)}
-DEFAULTS.update({"mode": "full", "hulls": True, "colors": True, "return_normals": False, "eps_px": 1.5, "num_threads": 1,
-                 "workers": 1})
+DEFAULTS.update({"mode": "full", "hulls": True, "colors": True, "return_normals": False, "eps_px": 1.5, "num_threads": 1})
 
-_INT = {"s_min", "s_min_plane", "cell", "cell_iters", "fill_iters", "reclaim_iters", "reclaim_refits", "seed", "num_threads",
-        "workers"}
+_INT = {"s_min", "s_min_plane", "cell", "cell_iters", "fill_iters", "reclaim_iters", "reclaim_refits", "seed", "num_threads"}
 _BOOL = {"classify", "resplit", "hulls", "colors", "return_normals"}
 
 
@@ -64,8 +62,7 @@ def _check(kw: dict) -> dict:
     for k in ("k_rms", "k_px", "k_merge", "k_fill", "jump_k", "eps_px", "plane_ratio", "cyl_ratio"):
         if float(out[k]) <= 0:
             raise ValueError(f"{k} must be > 0, got {out[k]}")
-    for k in ("sigma_a", "sigma_0", "s_min", "s_min_plane", "cell_iters", "fill_iters", "reclaim_iters", "reclaim_refits", "seed", "num_threads",
-              "workers"):
+    for k in ("sigma_a", "sigma_0", "s_min", "s_min_plane", "cell_iters", "fill_iters", "reclaim_iters", "reclaim_refits", "seed", "num_threads"):
         if float(out[k]) < 0:
             raise ValueError(f"{k} must be >= 0, got {out[k]}")
     for k in ("k_step", "strip_var", "k_fit", "eiv_var"):
@@ -83,17 +80,6 @@ def _check(kw: dict) -> dict:
 
 
 _threads = torch_threads  # shared context manager (env3d_torch/_threads.py)
-
-
-def _workers(workers: int, B: int, device: torch.device) -> int:
-    """Threads that segment the frames of a batch: ``workers`` (0 = one per CPU core), at most ``B``;
-    1 off the CPU (a GPU runs one frame's kernels at a time anyway)."""
-    import os
-
-    if device.type != "cpu" or B < 2:
-        return 1
-    n = workers if workers > 0 else (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
-    return max(1, min(int(n), B))
 
 
 def grg_segment(points: torch.Tensor, valid: torch.Tensor, K: torch.Tensor, color: torch.Tensor | None = None,
@@ -116,25 +102,9 @@ def grg_segment(points: torch.Tensor, valid: torch.Tensor, K: torch.Tensor, colo
         prm.classify = False
     # the stages are many small tensor ops: intra-op threading costs more than it gains,
     # and on a shared CPU it is much slower (measured, docs/results_segmentation.md)
-    workers = _workers(o["workers"], B, points.device)
     with _threads(o["num_threads"]):
         t0 = time.perf_counter()
-        if workers > 1:
-            # frames in parallel threads (the kernels, OpenCV and torch release the GIL); every frame
-            # draws from its own seeded generators, so the results are those of the frames one by
-            # one. torch.compile is not thread-safe: the block statistics take the numba path.
-            from concurrent.futures import ThreadPoolExecutor
-
-            prm_t = dataclasses.replace(prm, compile=False)
-            Kd = K.to(points.dtype)
-
-            def _grg(b):
-                return grg_frames(points[b:b + 1], valid[b:b + 1], Kd[b:b + 1], prm_t)[0]
-
-            with ThreadPoolExecutor(workers) as ex:
-                fs = list(ex.map(_grg, range(B)))
-        else:
-            fs = grg_frames(points, valid, K.to(points.dtype), prm)
+        fs = grg_frames(points, valid, K.to(points.dtype), prm)
         t1 = time.perf_counter()
         nrm = None
         if o["return_normals"]:
@@ -144,18 +114,10 @@ def grg_segment(points: torch.Tensor, valid: torch.Tensor, K: torch.Tensor, colo
                 nrm = _normals(points.detach() * valid, method="nnb", num_threads=None)[0]
             except Exception:  # pragma: no cover - only if the normals stage is unavailable
                 nrm = fast_normals(points.detach(), valid, max(2, prm.cell // 2))[0]
-        def _describe(b):
-            f = fs[b]
-            return describe_frame(f, points[b], K[b].to(points.dtype), color[b] if (color is not None and o["colors"]) else None,
-                                  hulls=o["hulls"], eps_px=float(o["eps_px"]), k_fit=float(prm.k_fit))
-
-        if workers > 1:
-            with ThreadPoolExecutor(workers) as ex:
-                segs_all = list(ex.map(_describe, range(B)))
-        else:
-            segs_all = [_describe(b) for b in range(B)]
         out = []
-        for b, (f, segs) in enumerate(zip(fs, segs_all)):
+        for b, f in enumerate(fs):
+            segs = describe_frame(f, points[b], K[b].to(points.dtype), color[b] if (color is not None and o["colors"]) else None,
+                                  hulls=o["hulls"], eps_px=float(o["eps_px"]), k_fit=float(prm.k_fit))
             meta = dict(f.meta)
             meta["params"] = {k: o[k] for k in DEFAULTS}
             out.append(SegmentationResult(labels=f.labels, segments=segs, normals=None if nrm is None else nrm[b], meta=meta))
@@ -187,12 +149,7 @@ def segment(frames, **overrides) -> list[SegmentationResult]:
             ``compile`` (``None`` = the ``torch.compile`` fast path of the block statistics for
             frames of >= 100k pixels from the 3rd frame of one size in a process, ``True`` = from
             the first frame, ``False`` = never; same results to float rounding; compiling costs
-            5-8 s once per process and frame size, 15-30 s without inductor's disk cache);
-            ``workers`` (1 = one frame after the other; 0 = one thread per CPU core, at most B; n):
-            threads that segment the frames of a batch in parallel on the CPU, with the same
-            results as the frames one by one (compiled block statistics by numba instead of
-            ``torch.compile``, which is not thread-safe). Off by default: a caller that already
-            runs segment() beside other work (the pipeline) would oversubscribe the cores.
+            5-8 s once per process and frame size, 15-30 s without inductor's disk cache).
 
     Returns:
         one :class:`~env3d_torch.types.SegmentationResult` per frame: ``labels (H,W)`` int64
