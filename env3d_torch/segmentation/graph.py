@@ -246,6 +246,7 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
     """
     from .grg import plane_from_moments, PLANE
     from .cells import cos_incidence
+    from . import rings as _rk
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
@@ -299,8 +300,6 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
         keep = ep[inv]
         pa, pb, inv = pa0[keep], pb0[keep], inv[keep]
         nt, dt_ = nrm.to(Pf.dtype), d.to(Pf.dtype)
-        from . import rings as _rk
-
         if dev.type == "cpu" and _rk.available() and sig.dtype == Pf.dtype:  # the same tests, one compiled pass
             kp = np.array([prm.k_px], dtype=Pf.numpy().dtype)[0]
             smooth = torch.from_numpy(_rk._smooth_pairs_kernel(
