@@ -933,9 +933,9 @@ def test_compiled_smooth_pairs_equal_the_torch_ones():
 
 
 @pytest.mark.parametrize("eiv", [False, True])
-def test_compiled_plane_fits_equal_numpy_eigh(eiv, monkeypatch):
-    """grg.plane_from_moments_np compiled (closed-form eigen solution, fits_jit._planes_fit_kernel)
-    against NumPy's eigh on flat, elongated, far and degenerate (empty, a single point) moment sums:
+def test_compiled_plane_fits_equal_the_eigh_ones(eiv, monkeypatch):
+    """grg.plane_from_moments compiled (closed-form eigen solution, fits_jit._planes_fit_kernel)
+    against its tensor code (LAPACK's eigh) on flat, elongated, far and degenerate (empty, a single point) moment sums:
     the same normals (both facing the camera), d, centroids and eigenvalues to float rounding."""
     from env3d_torch.segmentation import fits_jit, grg
 
@@ -952,10 +952,10 @@ def test_compiled_plane_fits_equal_numpy_eigh(eiv, monkeypatch):
     n += [0.0, 1.0]
     s1 += [np.zeros(3), np.array([0.1, 0.2, 1.5])]
     s2 += [np.zeros((3, 3)), np.outer([0.1, 0.2, 1.5], [0.1, 0.2, 1.5])]
-    n, s1, s2 = np.array(n), np.stack(s1), np.stack(s2)
-    a = grg.plane_from_moments_np(n, s1, s2, eiv)
+    n, s1, s2 = (torch.from_numpy(np.asarray(x, np.float64)) for x in (n, np.stack(s1), np.stack(s2)))
+    a = [x.numpy() for x in grg.plane_from_moments(n, s1, s2, eiv)]
     monkeypatch.setattr(fits_jit, "available", lambda: False)
-    b = grg.plane_from_moments_np(n, s1, s2, eiv)
+    b = [x.numpy() for x in grg.plane_from_moments(n, s1, s2, eiv)]
     # the closed form loses a few more digits than LAPACK on elongated segments far away (raw
     # moments of ~5 m points, lambda_min ~1e-6 m^2): 1e-9 in the normal, physically nothing
     for x, y, t in zip(a, b, (1e-8, 1e-8, 1e-12, 1e-11)):

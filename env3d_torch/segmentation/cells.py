@@ -134,7 +134,7 @@ def estimate_noise(st: "CellStats", b: int, sigma_a: float, sigma_0: float, q: f
     cos_i = ((st.normal[b][ok] * mu).sum(-1).abs() / mu.norm(dim=-1).clamp_min(1e-12)).clamp_min(0.2)
     ratio = st.rms[b][ok] / (sigma_model(z, sigma_a, sigma_0) * cos_i)
     nb = n_bins if z.numel() >= 40 * n_bins else 1
-    if z.device.type == "cpu" and _NP_STATS:  # the same order statistics in NumPy (a few small sorts: ~5x less overhead)
+    if z.device.type == "cpu" and _NP_STATS:  # the same order statistics in NumPy (a few small sorts, less dispatch)
         zn, rn = z.numpy(), ratio.numpy()
 
         def lo_median(x):  # torch.median: the lower of the two middle values

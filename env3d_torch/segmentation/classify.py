@@ -868,15 +868,15 @@ def refine_cylinder(pts: Tensor, a: Tensor, o: Tensor, r: Tensor, iters: int = 4
     tmp = torch.tensor([1.0, 0.0, 0.0], dtype=pts.dtype, device=pts.device)
     if float(a[0].abs()) > 0.9:
         tmp = torch.tensor([0.0, 1.0, 0.0], dtype=pts.dtype, device=pts.device)
-    step = -(-pts.shape[0] // (2 * _FIT_MAX))  # a regular subsample of at most 2 _FIT_MAX points
+    stride = -(-pts.shape[0] // (2 * _FIT_MAX))  # a regular subsample of at most 2 _FIT_MAX points
     if pts.device.type == "cpu" and pts.dtype == torch.float64 and not (pts.requires_grad or a.requires_grad or o.requires_grad
                                                                         or torch.is_tensor(r) and r.requires_grad):
         from . import fits_jit
 
         if fits_jit.available():  # the same steps as one compiled loop (fits_jit.py)
-            return fits_jit.refine_cylinder_np(pts, a, o, r, iters, step)
+            return fits_jit.refine_cylinder_np(pts, a, o, r, iters, stride)
     c = pts.mean(0)
-    pts = pts[::step]
+    pts = pts[::stride]
     for _ in range(iters):
         e1 = torch.linalg.cross(a, tmp)
         e1 = e1 / e1.norm()

@@ -224,25 +224,6 @@ def _trimmed_planes(X: Tensor, lo: np.ndarray, hi: np.ndarray, C: Tensor, cen: T
     return n, d
 
 
-def _planes_np(C: np.ndarray, c: np.ndarray, S: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`_planes_from_cov` in NumPy (detached, batched): scatters ``C (m,3,3)``, centroids
-    ``c (m,3)``, noise scatters ``S (m,3,3)`` or ``None``. Returns normals towards the camera and ``d``."""
-    nrm = np.linalg.eigh(C)[1][..., 0]
-    if S is not None:
-        tr = np.trace(C, axis1=1, axis2=2)
-        A = C + (1e-12 * np.maximum(tr, 1e-30))[:, None, None] * np.eye(3)
-        ok = (np.trace(S, axis1=1, axis2=2) > 0) & np.all(np.linalg.eigvalsh(A) > 0, axis=1)
-        if ok.any():
-            Li = np.linalg.inv(np.linalg.cholesky(np.where(ok[:, None, None], A, np.eye(3))))
-            M = Li @ S @ Li.transpose(0, 2, 1)
-            w = np.linalg.eigh(0.5 * (M + M.transpose(0, 2, 1)))[1][..., -1]
-            v = (Li.transpose(0, 2, 1) @ w[..., None])[..., 0]
-            v = v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-300)
-            nrm = np.where(ok[:, None], v, nrm)
-    nrm = np.where(((nrm * c).sum(1) > 0)[:, None], -nrm, nrm)
-    return nrm, -(nrm * c).sum(1)
-
-
 #: at most this many concentration steps (refit on the kept share, re-select) of :func:`_strip_planes`
 _STRIP_ITERS = 8
 #: the concentration steps run on a regular subsample of at most ~this many points per strip
@@ -263,7 +244,7 @@ def _strip_planes(X: Tensor, lo: np.ndarray, hi: np.ndarray, S: Tensor | None, n
     far view). Here the plane is refitted to the ``keep`` share of the strip's pixels nearest to it
     (residual in units of ``sigma cos``), re-selected from the new plane, until the sets stop
     changing (at most ``iters`` times; least trimmed squares' concentration steps, all strips of
-    the frame at once, detached, in NumPy). The final fit of the kept pixels is differentiable;
+    the frame at once, detached, on the CPU). The final fit of the kept pixels is differentiable;
     errors-in-variables with ``S``. Other segments keep their planes."""
     P = int(n.shape[0])
     if P == 0 or keep >= 1.0 or strip_var <= 0:
@@ -275,7 +256,7 @@ def _strip_planes(X: Tensor, lo: np.ndarray, hi: np.ndarray, S: Tensor | None, n
     if cand.size == 0:
         return n, d
     m = int(cand.size)
-    Sn = None if S is None else S.detach()[torch.from_numpy(cand).to(S.device)].cpu().numpy().astype(np.float64)
+    St = None if S is None else S.detach()[torch.from_numpy(cand).to(S.device)].cpu().to(torch.float64)
     nj = n.detach()[torch.from_numpy(cand).to(n.device)].cpu().numpy().astype(np.float64)
     dj = d.detach()[torch.from_numpy(cand).to(d.device)].cpu().numpy().astype(np.float64)
 
@@ -312,7 +293,8 @@ def _strip_planes(X: Tensor, lo: np.ndarray, hi: np.ndarray, S: Tensor | None, n
         mo = np.add.reduceat(F * kept[:, None], start, axis=0)  # (m,13): strips are contiguous
         c = mo[:, 1:4] / mo[:, :1]
         C = mo[:, 4:].reshape(m, 3, 3) / mo[:, :1, None] - c[:, :, None] * c[:, None, :]
-        nj, dj = _planes_np(0.5 * (C + C.transpose(0, 2, 1)), c, Sn)
+        nt_, dt_, _ = _planes_from_cov(torch.from_numpy(0.5 * (C + C.transpose(0, 2, 1))), torch.from_numpy(c), St)
+        nj, dj = nt_.numpy(), dt_.numpy()
     if kept is None:
         return n, d
     # the final selection on all of the strips' pixels

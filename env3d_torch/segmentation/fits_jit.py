@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .rings import available, jit_all, _sym3
+from .rings import available, jit_all, _add_point, _sym3, _symmetrize
 
 __all__ = ["ransac_circle_np", "refine_cylinder_np", "available"]
 
@@ -301,33 +301,23 @@ def _largest_set_kernel(lab, nc, rr, cc, pos, rem, Pf, sigf):
     m = cnt[big]
     pos_sel = np.empty(m, np.int64)
     comp = np.empty(m, np.int64)
-    s1 = np.zeros(3)
-    s2 = np.zeros((3, 3))
+    m0, s1, s2 = np.zeros(1), np.zeros((1, 3)), np.zeros((1, 3, 3))
     sg = np.empty(m)
     j = 0
     for t in range(M):
         if lp[t] == big:
             q = rem[pos[t]]
             pos_sel[j], comp[j] = pos[t], q
-            x, y, z = np.float64(Pf[0, q]), np.float64(Pf[1, q]), np.float64(Pf[2, q])
-            s1[0] += x
-            s1[1] += y
-            s1[2] += z
-            s2[0, 0] += x * x
-            s2[0, 1] += x * y
-            s2[0, 2] += x * z
-            s2[1, 1] += y * y
-            s2[1, 2] += y * z
-            s2[2, 2] += z * z
+            _add_point(m0, s1, s2, 0, np.float64(Pf[0, q]), np.float64(Pf[1, q]), np.float64(Pf[2, q]))
             sg[j] = sigf[q]
             j += 1
-    s2[1, 0], s2[2, 0], s2[2, 1] = s2[0, 1], s2[0, 2], s2[1, 2]
+    _symmetrize(s2)
     med = np.sort(sg)[(m - 1) // 2] if m > 0 else 0.0
-    return comp, pos_sel, float(m), s1, s2, med
+    return comp, pos_sel, float(m), s1[0], s2[0], med
 
 
 def _plane_fit_into(n, s1, s2, eiv, nrm, mu, lam):
-    """One plane of :func:`.grg.plane_from_moments_np` into ``nrm, mu, lam (3,)``: count ``n``, sums
+    """One plane of :func:`.grg.plane_from_moments` into ``nrm, mu, lam (3,)``: count ``n``, sums
     ``s1 (3,)``, raw second moments ``s2 (3,3)``; returns ``d``. The eigen solution is the closed
     form of :func:`.cells.sym3_eig` (a multiple of the identity: ``e_x``, as LAPACK), the
     errors-in-variables solve by cofactors."""
@@ -379,7 +369,7 @@ def _plane_fit_into(n, s1, s2, eiv, nrm, mu, lam):
 
 
 def _plane_fit_kernel(n, s1, s2, eiv):
-    """:func:`.grg.plane_from_moments_np` of one plane: count ``n``, sums ``s1 (3,)``, raw second
+    """:func:`.grg.plane_from_moments` of one plane: count ``n``, sums ``s1 (3,)``, raw second
     moments ``s2 (3,3)`` -> ``normal (3,)``, ``d``, centroid ``(3,)``, eigenvalues ``(3,)``."""
     nrm, mu, lam = np.zeros(3), np.zeros(3), np.zeros(3)
     d = _plane_fit_into(n, s1, s2, eiv, nrm, mu, lam)
@@ -387,7 +377,7 @@ def _plane_fit_kernel(n, s1, s2, eiv):
 
 
 def _planes_fit_kernel(n, s1, s2, eiv):
-    """:func:`.grg.plane_from_moments_np` compiled: ``n (R,)``, ``s1 (R,3)``, ``s2 (R,3,3)``."""
+    """:func:`.grg.plane_from_moments` compiled: ``n (R,)``, ``s1 (R,3)``, ``s2 (R,3,3)``."""
     R = n.size
     nrm, mu, lam, d = np.zeros((R, 3)), np.zeros((R, 3)), np.zeros((R, 3)), np.zeros(R)
     for r in range(R):

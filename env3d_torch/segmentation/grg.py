@@ -131,34 +131,6 @@ def fast_normals(points: Tensor, valid: Tensor, r: int = 3) -> tuple[Tensor, Ten
 
 
 # ------------------------------------------------------------------------------------ helpers
-def plane_from_moments_np(n: np.ndarray, s1: np.ndarray, s2: np.ndarray, eiv: bool = False):
-    """:func:`plane_from_moments` on NumPy arrays ``n (R,)``, ``s1 (R,3)``, ``s2 (R,3,3)`` (float64):
-    ``normal (R,3)``, ``d (R,)``, centroid ``(R,3)``, eigenvalues ``(R,3)``. Compiled (numba, the
-    closed-form eigen solution of :func:`.cells.sym3_eig`) when available, else NumPy's ``eigh``."""
-    from . import fits_jit
-
-    if fits_jit.available():
-        nrm, d, mu, lam = fits_jit._planes_fit_kernel(np.ascontiguousarray(n, np.float64), np.ascontiguousarray(s1, np.float64),
-                                                      np.ascontiguousarray(s2, np.float64), bool(eiv))
-        return nrm, d, mu, lam
-    nn_ = np.maximum(n, 1e-12)
-    mu = s1 / nn_[:, None]
-    C = s2 / nn_[:, None, None] - mu[:, :, None] * mu[:, None, :]
-    C = 0.5 * (C + C.transpose(0, 2, 1)) + 1e-18 * np.eye(3)
-    lam, vec = np.linalg.eigh(C)
-    nrm = vec[..., 0]
-    if eiv:
-        x = np.linalg.solve(C + (1e-9 * np.trace(C, axis1=1, axis2=2))[:, None, None] * np.eye(3), mu[..., None])[..., 0]
-        xn = np.linalg.norm(x, axis=-1)
-        ok = np.isfinite(xn) & (xn > 0) & (n >= 3)
-        nrm = np.where(ok[:, None], x / np.where(ok, xn, 1.0)[:, None], nrm)
-        lam = lam.copy()
-        lam[:, 0] = np.where(ok, np.einsum("ri,rij,rj->r", nrm, C, nrm), lam[:, 0])
-    nrm = np.where((nrm * mu).sum(-1, keepdims=True) > 0, -nrm, nrm)
-    d = -(nrm * mu).sum(-1)
-    return nrm, d, mu, np.maximum(lam, 0)
-
-
 def plane_from_moments(n: Tensor, s1: Tensor, s2: Tensor, eiv: bool = False):
     """Plane fits from counts ``(R,)``, sums ``(R,3)`` and raw second moments ``(R,3,3)``
     (float64). Returns normal ``(R,3)`` towards the camera, ``d (R,)``, centroid, eigenvalues.
@@ -172,9 +144,11 @@ def plane_from_moments(n: Tensor, s1: Tensor, s2: Tensor, eiv: bool = False):
     table leg at 2-3 m of Kinect) towards its narrow direction, by up to 90 deg. The first
     eigenvalue is then replaced by the residual variance ``n^T C n`` about that plane."""
     if n.device.type == "cpu" and not (n.requires_grad or s1.requires_grad or s2.requires_grad):
-        # the same formulas in NumPy: ~15 us per call instead of ~120 us of torch dispatch; this
-        # runs hundreds of times per frame (every RANSAC refit and region fit)
-        return tuple(torch.from_numpy(a) for a in plane_from_moments_np(n.numpy(), s1.numpy(), s2.numpy(), eiv))
+        from . import fits_jit
+
+        if fits_jit.available():  # the same fits compiled (closed-form eigen solution of cells.sym3_eig)
+            f = lambda t: np.ascontiguousarray(t.numpy(), np.float64)  # noqa: E731
+            return tuple(torch.from_numpy(a) for a in fits_jit._planes_fit_kernel(f(n), f(s1), f(s2), bool(eiv)))
     mu = s1 / n.clamp_min(1e-12)[:, None]
     C = s2 / n.clamp_min(1e-12)[:, None, None] - mu[:, :, None] * mu[:, None, :]
     C = 0.5 * (C + C.transpose(-1, -2)) + 1e-18 * torch.eye(3, dtype=C.dtype, device=C.device)
@@ -315,8 +289,7 @@ def _grow_cells(Lc, planar, cn, cmu, cnrm, sig_c, ms, prm: GRGParams, cos_g: Ten
         from . import rings as _rk
 
         if _rk.available():  # the same rings compiled, between the refits
-            ca_n = np.full(fidx.numel(), cos_a)
-            args = [a.contiguous().numpy() for a in (fidx, nb, inb, mu_f, n_f, tol_f)] + [ca_n]
+            args = [a.contiguous().numpy() for a in (fidx, nb, inb, mu_f, n_f, tol_f, ca_f)]
             Ln = Lf.numpy()
             for it in range(0, prm.cell_iters, 3):
                 _, _, _, pn, pd, _, _ = _region_fit(Lf.view(Hc, Wc), n, s1, s2, R)
