@@ -964,27 +964,6 @@ def test_compiled_plane_fits_equal_the_eigh_ones(eiv, monkeypatch):
     assert np.allclose(a[0][40], b[0][40]) and np.allclose(a[3][40:], b[3][40:])  # degenerate: as LAPACK
 
 
-@pytest.mark.parametrize("spread", [1.0, 3.0])
-def test_noise_model_order_statistics_numpy_equals_torch(spread, monkeypatch):
-    """cells.estimate_noise: the NumPy quantiles / lower medians of CPU frames equal the torch ones
-    (one depth bin when the scales agree, four when they do not)."""
-    from env3d_torch.segmentation import cells
-
-    g = torch.Generator().manual_seed(1)
-    H, W = 240, 320
-    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
-    z = 1.0 + 2.0 * v / H
-    noise = cells.sigma_model(z, 1.425e-3, 2e-4) * (1 + (spread - 1) * (v / H) ** 2)
-    zz = (z + noise * torch.randn(H, W, generator=g, dtype=torch.float64)).float()
-    P = torch.stack([(u - W / 2) / 300 * zz, (v - H / 2) / 300 * zz, zz])[None]
-    st = cells.cell_stats(P, torch.ones(1, 1, H, W, dtype=torch.bool), 8)
-    a = cells.estimate_noise(st, 0, 1.425e-3, 2e-4)
-    monkeypatch.setattr(cells, "_NP_STATS", False)
-    b = cells.estimate_noise(st, 0, 1.425e-3, 2e-4)
-    assert torch.equal(a.zk, b.zk) and torch.equal(a.nuk, b.nuk)
-    assert a.zk.numel() == (1 if spread == 1.0 else 4)
-
-
 def test_compiled_free_mask_equals_the_torch_one():
     from env3d_torch.segmentation import rings as rk
 

@@ -115,10 +115,6 @@ class NoiseModel:
         return self.nu(z) * sigma_model(z, self.sigma_a, self.sigma_0)
 
 
-#: CPU frames: the noise model's quantiles and medians by NumPy (the torch code stays for other devices)
-_NP_STATS = True
-
-
 def estimate_noise(st: "CellStats", b: int, sigma_a: float, sigma_0: float, q: float = 0.6, n_bins: int = 4,
                    lo: float = 0.05, hi: float = 4.0) -> NoiseModel:
     """Noise model of frame ``b``: in each depth-quantile bin of the filled blocks, the ``q``-quantile
@@ -134,22 +130,6 @@ def estimate_noise(st: "CellStats", b: int, sigma_a: float, sigma_0: float, q: f
     cos_i = ((st.normal[b][ok] * mu).sum(-1).abs() / mu.norm(dim=-1).clamp_min(1e-12)).clamp_min(0.2)
     ratio = st.rms[b][ok] / (sigma_model(z, sigma_a, sigma_0) * cos_i)
     nb = n_bins if z.numel() >= 40 * n_bins else 1
-    if z.device.type == "cpu" and _NP_STATS:  # the same order statistics in NumPy (a few small sorts, less dispatch)
-        zn, rn = z.numpy(), ratio.numpy()
-
-        def lo_median(x):  # torch.median: the lower of the two middle values
-            return np.partition(x, (x.size - 1) // 2)[(x.size - 1) // 2]
-
-        one = lambda v: torch.tensor([float(v)], dtype=torch.float64, device=dev)  # noqa: E731
-        simple = (one(lo_median(zn)), one(np.clip(np.quantile(rn, q), lo, hi)))
-        if nb == 1:
-            return NoiseModel(*simple, sigma_a, sigma_0)
-        o = np.argsort(zn, kind="stable")
-        czs, crs = np.array_split(zn[o], nb), np.array_split(rn[o], nb)
-        nuk_n = np.clip(np.array([np.quantile(c, q) for c in crs]), lo, hi)
-        if float(nuk_n.max() / nuk_n.min()) < 1.3:
-            return NoiseModel(*simple, sigma_a, sigma_0)
-        return NoiseModel(torch.from_numpy(np.array([lo_median(c) for c in czs])).to(dev), torch.from_numpy(nuk_n).to(dev), sigma_a, sigma_0)
     if nb == 1:
         return NoiseModel(z.median().reshape(1), torch.quantile(ratio, q).clamp(lo, hi).reshape(1), sigma_a, sigma_0)
     zs, order = torch.sort(z)
