@@ -23,7 +23,7 @@ a.add_argument("--repo", default=str(pathlib.Path(__file__).resolve().parents[1]
 a.add_argument("--reps", type=int, default=5)
 a.add_argument("--frames", default="0,15,30,45,200")
 a.add_argument("--out", default=None)
-a.add_argument("--stages", action="store_true", help="also the median wall ms of every GRG stage (meta['times_ms'])")
+a.add_argument("--stages", action="store_true", help="also the median wall ms of every GRG stage (meta['times_ms']) and of the description")
 a.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a segment() keyword, e.g. --set mode=planes")
 A = a.parse_args()
 import yaml  # noqa: E402
@@ -63,6 +63,7 @@ for name, fr in frames:
         ts.append(time.process_time() - t)
         for k, v in out.meta.get("times_ms", {}).items():
             stg.setdefault(k, []).append(v)
+        stg.setdefault("describe", []).append(out.meta["time_ms"]["describe"])
     lab = out.labels
     rows[name] = {"cpu_ms_median": float(np.median(ts) * 1e3), "cpu_ms_min": float(min(ts) * 1e3),
                   "segments": len(out.segments), "labelled": float((lab >= 0).float().mean()),
