@@ -15,25 +15,20 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
-import statistics
 import sys
-import time
 
 import numpy as np
 import torch
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from _timing import median_time  # noqa: E402
 
 
 def med_ms(f, reps: int) -> float:
-    f()
-    ts = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        f()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts) * 1e3
+    """Median wall ms of ``f()`` (after one warm-up call)."""
+    return median_time(f, reps) * 1e3
 
 
 def surface(H: int, W: int, seed: int = 0):
