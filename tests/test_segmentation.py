@@ -1260,3 +1260,75 @@ def test_strip_plane_is_not_tilted_by_a_grazing_side_face():
             seg = describe_frame(fs, P, torch.from_numpy(K), hulls=False, k_fit=3.0)[0]
             errs[keep].append(_angle(seg.params["normal"].numpy(), [0, 0, -1.0]))
     assert np.mean(errs[1.0]) > 15.0 and max(errs[0.7]) < 10.0 and np.mean(errs[0.7]) < 0.35 * np.mean(errs[1.0]), errs
+
+
+def test_edge_components_number_the_components_as_scipy(monkeypatch):
+    """rings.edge_components (compiled union-find on the CPU) gives scipy's connected components,
+    numbered alike (by each component's lowest node), on random graphs with isolated nodes, repeated
+    edges and chains; the fallback (scipy) gives the same."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from env3d_torch.segmentation import rings as rk
+
+    rng = np.random.default_rng(0)
+    for R, E in ((1, 0), (5, 0), (12, 6), (40, 30), (200, 150), (200, 400)):
+        e0 = torch.from_numpy(rng.integers(0, R, E)).long()
+        e1 = torch.from_numpy(rng.integers(0, R, E)).long()
+        if E:
+            e0[: E // 3] = e1[: E // 3]  # self loops ...
+            e1[E // 3: E // 2] = e0[E // 3: E // 2] + 1  # ... and chains
+            e1.clamp_(max=R - 1)
+        nc_ref, comp_ref = connected_components(coo_matrix((np.ones(E), (e0.numpy(), e1.numpy())), shape=(R, R)), directed=False)
+        nc, comp = rk.edge_components(e0, e1, R)
+        assert nc == nc_ref and comp.dtype == torch.int64 and np.array_equal(comp.numpy(), comp_ref)
+        monkeypatch.setattr(rk, "available", lambda: False)
+        nc2, comp2 = rk.edge_components(e0, e1, R)
+        monkeypatch.undo()
+        assert nc2 == nc and torch.equal(comp2, comp)
+
+
+def test_compiled_border_step_and_final_merge_equal_the_tensor_code(monkeypatch):
+    """graph.border_step's compiled band sums (rings._border_step_kernel) and graph.merge_segments'
+    compiled round (the pairs mapped through their original edges, pairs of edge -1 skipped) give
+    the tensor code's results: a door 2 cm before its carcass at 2 m (Kinect noise) is a step, two
+    parts of one plane are none, and the merge's id map is the same."""
+    from env3d_torch.segmentation import rings as rk
+    from env3d_torch.segmentation.graph import border_step, merge_segments, _gap_pairs
+    from env3d_torch.segmentation.grg import GRGParams
+
+    if not rk.available():
+        pytest.skip("numba not importable")
+    f = 500.0
+    noise = lambda zz: 1.425e-3 * zz * zz  # noqa: E731
+    door = ((0, 0, -1.0), 2.0, lambda x: (x[..., 0] <= 0.12) & (np.abs(x[..., 1]) < 0.25), 0)
+    carcass = ((0, 0, -1.0), 2.02, lambda x: (x[..., 0] > 0.12) & (np.abs(x[..., 1]) < 0.25), 1)
+    z, K, lab = _cast(160, 200, f, [door, carcass, ((0, 0, -1.0), 3.0, None, 2)])
+    fr = _frames(_kinect(z, 0), K)
+    P = (env3d_torch.unproject(fr) * fr.valid)[0]
+    V = fr.valid[0, 0]
+    L = torch.where(V, torch.from_numpy(lab.astype(np.int64)), torch.full(V.shape, -1, dtype=torch.long))
+    L[:, :50][L[:, :50] == 2] = 3  # the wall in two parts: one plane
+    models = _planes_as_models(L, P, (0, 1, 2, 3))
+    Pf, Lf = P.reshape(3, -1), L.reshape(-1)
+    pa, pb = _gap_pairs(L, 1)
+    lo, hi = torch.minimum(Lf[pa], Lf[pb]), torch.maximum(Lf[pa], Lf[pb])
+    uk, inv = torch.unique(lo * 4 + hi, return_inverse=True)
+    E = int(uk.numel())
+    inv = torch.where(torch.rand(inv.shape, generator=torch.Generator().manual_seed(0)) < 0.1, torch.full_like(inv, -1), inv)
+    lut = torch.arange(4)
+    tol = torch.full((E,), 2.5 * float(noise(torch.tensor(2.0))), dtype=torch.float64)
+    a = border_step(Pf, Lf, lut, pa, pb, inv, E, models.n, models.d, Pf.shape[1], 3, tol)
+    monkeypatch.setattr(rk, "available", lambda: False)
+    b = border_step(Pf, Lf, lut, pa, pb, inv, E, models.n, models.d, Pf.shape[1], 3, tol)
+    monkeypatch.undo()
+    assert torch.equal(a, b)
+    edges = {(int(k) // 4, int(k) % 4): bool(s) for k, s in zip(uk, a)}
+    assert edges[(0, 1)] and not edges[(2, 3)]  # the door's step; the wall's two parts are one face
+    sig = noise(P[2])
+    jump = 8.0 * P[2] / f + 6.0 * sig
+    luts = []
+    for avail in (True, False):
+        monkeypatch.setattr(rk, "available", lambda avail=avail: avail)
+        luts.append(merge_segments(L, _planes_as_models(L, P, (0, 1, 2, 3)), P, sig, jump, noise, GRGParams()))
+    assert torch.equal(luts[0], luts[1])
+    assert int(luts[0][2]) == int(luts[0][3]) and int(luts[0][0]) != int(luts[0][1])

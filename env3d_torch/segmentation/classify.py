@@ -743,8 +743,7 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
 
     ``L (H,W)`` labels (merged ids), ``P (3,H,W)``, ``sig``/``jump (H,W)``. Returns new labels; the new
     cylinders are appended to ``models`` (the strips' ids are left unused)."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
+    from .rings import edge_components
     from .graph import _gap_pairs
     from .grg import PLANE, CYL, plane_from_moments
     from .cells import flat_nonzero, lut_take
@@ -776,9 +775,7 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
     acc = pl[E0] & pl[E1] & (cnt >= min_pairs) & (cosn >= math.cos(max_angle)) & (cosn < math.cos(math.radians(2.0)))
     if not bool(acc.any()):
         return L
-    A = coo_matrix((np.ones(int(acc.sum())), (E0[acc].cpu().numpy(), E1[acc].cpu().numpy())), shape=(R, R))
-    nc, comp = connected_components(A, directed=False)
-    comp_t = torch.from_numpy(comp.astype(np.int64)).to(dev)
+    nc, comp_t = edge_components(E0[acc], E1[acc], R)
     csize = torch.bincount(comp_t, minlength=nc)
     Lsf = Ls.reshape(-1)
     npx = torch.bincount(Lsf[Lsf >= 0], minlength=R).to(torch.float64) * sub * sub  # sizes from the subsample

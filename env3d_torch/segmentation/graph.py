@@ -77,8 +77,7 @@ def merge_cell_regions(Lc: Tensor, ms, cmu: Tensor, sig_c: Tensor, noise, prm, m
     ``> s_th``) are merged; repeated to a fixed point. Returns relabelled ``Lc`` (consecutive ids).
     """
     from .grg import _region_fit, plane_from_moments
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
+    from .rings import edge_components
 
     n, s1, s2 = ms
     pa, pb = _cell_border_pairs(Lc)  # once; later rounds keep the pairs still between two regions
@@ -129,11 +128,8 @@ def merge_cell_regions(Lc: Tensor, ms, cmu: Tensor, sig_c: Tensor, noise, prm, m
             break
         score = rms / (prm.k_rms * sig).clamp_min(1e-12)
         for attempt in range(2):
-            A = coo_matrix((np.ones(int(acc.sum())), (E0[acc].cpu().numpy(), E1[acc].cpu().numpy())), shape=(R, R))
-            _, comp = connected_components(A, directed=False)
-            comp_t = torch.from_numpy(comp.astype(np.int64)).to(Lc.device)
+            nc, comp_t = edge_components(E0[acc], E1[acc], R)
             # chains of accepted pairs must still be one plane: components that are not keep their parts
-            nc = int(comp_t.max()) + 1
             c0 = torch.zeros(nc, dtype=torch.float64, device=Lc.device).index_add_(0, comp_t, m0)
             c1 = torch.zeros(nc, 3, dtype=torch.float64, device=Lc.device).index_add_(0, comp_t, m1)
             c2 = torch.zeros(nc, 3, 3, dtype=torch.float64, device=Lc.device).index_add_(0, comp_t, m2)
@@ -247,8 +243,8 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
     from .grg import plane_from_moments, PLANE
     from .cells import cos_incidence
     from . import rings as _rk
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
+    from .rings import edge_components
+    from .cells import lut_take
 
     H, W = L.shape
     R = len(models)
@@ -266,14 +262,23 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
     m = (torch.maximum(la0, lb0) >= first_new) & is_pl[la0] & is_pl[lb0] & ((zf[pa0] - zf[pb0]).abs() <= jump.reshape(-1)[pa0])
     pa0, pb0, la0, lb0 = pa0[m], pb0[m], la0[m], lb0[m]
     lut = torch.arange(R, device=dev)
+    if pa0.numel() == 0:
+        return lut
+    # the pairs' edges between the original segments (later rounds work on these few edges and map
+    # every pair through its original edge: the pairs themselves are gathered once per round)
+    uo, inv_o, cnt_o = torch.unique(torch.minimum(la0, lb0) * R + torch.maximum(la0, lb0), return_inverse=True, return_counts=True)
+    O0, O1 = uo // R, uo % R
+    compiled = dev.type == "cpu" and _rk.available() and sig.dtype == Pf.dtype
     for _ in range(max_rounds):
-        la, lb = lut[la0], lut[lb0]
-        m = la != lb
-        pa0, pb0, la0, lb0, la, lb = pa0[m], pb0[m], la0[m], lb0[m], la[m], lb[m]
-        if pa0.numel() == 0:
+        a_o, b_o = lut[O0], lut[O1]
+        live = a_o != b_o  # original edges still between two merged segments
+        if not bool(live.any()):
             break
-        lo, hi = torch.minimum(la, lb), torch.maximum(la, lb)
-        uk, inv, cnt = torch.unique(lo * R + hi, return_inverse=True, return_counts=True)
+        lo, hi = torch.minimum(a_o, b_o), torch.maximum(a_o, b_o)
+        uk, inv_e = torch.unique(torch.where(live, lo * R + hi, torch.full_like(lo, -1)), return_inverse=True)
+        if not bool(live.all()):  # key -1 (the dead edges) is the first
+            uk, inv_e = uk[1:], inv_e - 1
+        cnt = torch.zeros(uk.shape[0], dtype=cnt_o.dtype, device=dev).index_add_(0, inv_e.clamp_min(0)[live], cnt_o[live])
         E0, E1 = uk // R, uk % R
         ep = (models.m0[E0] > 0) & (models.m0[E1] > 0)
         m0, m1, m2 = models.m0, models.m1, models.m2
@@ -297,15 +302,19 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
         ep = ep & plane_ok & normal_ok  # the cheap edge tests first: pixel pairs of candidates only
         if not bool(ep.any()):
             break
-        keep = ep[inv]
-        pa, pb, inv = pa0[keep], pb0[keep], inv[keep]
+        # every pair's edge in this round, -1 where its edge is merged or failed the edge tests
+        e_o = torch.where(live & ep[inv_e.clamp_min(0)], inv_e, torch.full_like(inv_e, -1))
         nt, dt_ = nrm.to(Pf.dtype), d.to(Pf.dtype)
-        if dev.type == "cpu" and _rk.available() and sig.dtype == Pf.dtype:  # the same tests, one compiled pass
+        if compiled:  # the same tests, one compiled pass over all pairs (those of edge -1 skipped)
+            pa, pb, inv = pa0, pb0, lut_take(e_o, inv_o)
             kp = np.array([prm.k_px], dtype=Pf.numpy().dtype)[0]
             smooth = torch.from_numpy(_rk._smooth_pairs_kernel(
                 pa.numpy(), pb.numpy(), inv.numpy(), Pf.numpy(), Lf.numpy(), sig.reshape(-1).numpy(), nt.numpy(), dt_.numpy(),
                 rms.to(Pf.dtype).numpy(), kp, int(inner), int(E0.shape[0])))
         else:
+            inv = e_o[inv_o]
+            keep = inv >= 0
+            pa, pb, inv = pa0[keep], pb0[keep], inv[keep]
             smooth = _smooth_pairs(pa, pb, inv, Pf, Lf, sig, nt, dt_, rms, prm.k_px, inner, int(E0.shape[0]), H * W)
         acc = ep & (smooth / cnt.double() > prm.s_th)
         if prm.k_step > 0 and bool(acc.any()):  # parallel faces a step apart stay apart (border_step)
@@ -315,10 +324,7 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
             break
         score = rms / (prm.k_rms * usig).clamp_min(1e-12)
         for attempt in range(2):
-            A = coo_matrix((np.ones(int(acc.sum())), (E0[acc].cpu().numpy(), E1[acc].cpu().numpy())), shape=(R, R))
-            _, comp = connected_components(A, directed=False)
-            comp_t = torch.from_numpy(comp.astype(np.int64)).to(dev)
-            nc = int(comp_t.max()) + 1
+            nc, comp_t = edge_components(E0[acc], E1[acc], R)
             c0 = torch.zeros(nc, dtype=torch.float64, device=dev).index_add_(0, comp_t, m0)
             c1 = torch.zeros(nc, 3, dtype=torch.float64, device=dev).index_add_(0, comp_t, m1)
             c2 = torch.zeros(nc, 3, 3, dtype=torch.float64, device=dev).index_add_(0, comp_t, m2)
@@ -376,6 +382,17 @@ def border_step(Pf: Tensor, Lf: Tensor, lut: Tensor, pa: Tensor, pb: Tensor, inv
     does a narrow strip whose plane is tilted about its long axis); ``(s_AB - s_BA) / 2`` is
     compared with ``tol``. Border bands: ``1..inner`` pixels inside (the border pixels themselves
     were assigned to the plane they fit better, which biases them towards the other face)."""
+    from . import rings as _rk
+
+    if Pf.device.type == "cpu" and _rk.available():  # the same sums, one compiled pass
+        s_hl, c_hl, s_lh, c_lh = (torch.from_numpy(x) for x in _rk._border_step_kernel(
+            Pf.contiguous().numpy(), Lf.contiguous().numpy(), lut.contiguous().numpy(), pa.numpy(), pb.numpy(), inv.numpy(), int(E),
+            rn.to(Pf.dtype).contiguous().numpy(), rd.to(Pf.dtype).contiguous().numpy(), int(max(1, inner))))
+        a, b = s_hl / c_hl.clamp_min(1), s_lh / c_lh.clamp_min(1)
+        return (a * b < 0) & ((a - b).abs() * 0.5 > tol)
+    keep = inv >= 0  # pairs of edge -1 are not tested
+    if not bool(keep.all()):
+        pa, pb, inv = pa[keep], pb[keep], inv[keep]
     la = lut[Lf[pa]]
     lb = lut[Lf[pb]]
     flip = la > lb  # per pair, A = the edge's lower id (the step's sign follows the orientation)

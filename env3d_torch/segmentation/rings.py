@@ -916,11 +916,14 @@ def _smooth_pairs_kernel(pa, pb, inv, P, L, sg, nt, dt_, rms, kp, inner, E):
     """The smooth-border count of :func:`.graph.merge_segments`: for every border pixel pair
     ``(pa, pb)`` of edge ``inv``, both pixels fit the union plane ``nt[inv], dt_[inv]`` within
     ``kp max(sg, rms)`` (points' dtype), each also through one of its ``inner`` same-segment pixels
-    further inside along the pair's direction. Returns the count per edge ``(E,)`` float64."""
+    further inside along the pair's direction. Returns the count per edge ``(E,)`` float64; pairs
+    of edge ``-1`` are skipped."""
     N = L.size
     out = np.zeros(E)
     for i in range(pa.size):
         a, b, e = pa[i], pb[i], inv[i]
+        if e < 0:
+            continue
         n0, n1, n2, d0 = nt[e, 0], nt[e, 1], nt[e, 2], dt_[e]
         tol = kp * max(sg[a], rms[e])
         ra = abs(P[0, a] * n0 + P[1, a] * n1 + P[2, a] * n2 + d0) <= tol
@@ -940,6 +943,80 @@ def _smooth_pairs_kernel(pa, pb, inv, P, L, sg, nt, dt_, rms, kp, inner, E):
     return out
 
 
+def _edge_components_kernel(E0, E1, R):
+    """Connected components of the undirected graph on ``R`` nodes with edges ``(E0[i], E1[i])``
+    (union-find, the lower root wins): ``(count, comp (R,) int64)``, numbered in the order of each
+    component's lowest node (as scipy.sparse.csgraph.connected_components numbers them)."""
+    par = np.arange(R)
+    for i in range(E0.size):
+        a, b = E0[i], E1[i]
+        while par[a] != a:
+            par[a] = par[par[a]]
+            a = par[a]
+        while par[b] != b:
+            par[b] = par[par[b]]
+            b = par[b]
+        if a < b:
+            par[b] = a
+        elif b < a:
+            par[a] = b
+    comp = np.empty(R, np.int64)
+    nc = 0
+    for i in range(R):  # a root is its component's lowest node: it comes first
+        r = i
+        while par[r] != r:
+            r = par[r]
+        if r == i:
+            comp[i] = nc
+            nc += 1
+        else:
+            comp[i] = comp[r]
+    return nc, comp
+
+
+def _border_step_kernel(P, L, lut, pa, pb, inv, E, na_, da_, inner):
+    """The band sums of :func:`.graph.border_step` in one pass: ``(s_hl, c_hl, s_lh, c_lh)`` (E,)
+    float64 (residuals in the points' dtype, summed in float64 in the torch code's order: band
+    ``k`` of all pairs before band ``k + 1``; pairs of edge ``-1`` skipped). ``lut`` maps the labels
+    ``L`` to merged ids, ``na_ (R,3)``/``da_ (R,)`` are the planes by merged id in the points' dtype."""
+    N = L.size
+    s_hl = np.zeros(E)
+    s_lh = np.zeros(E)
+    c_hl = np.zeros(E)
+    c_lh = np.zeros(E)
+    for k in range(1, inner + 1):
+        for i in range(pa.size):
+            e = inv[i]
+            if e < 0:
+                continue
+            a, b = pa[i], pb[i]
+            st = b - a
+            qa = min(max(a - k * st, 0), N - 1)
+            qb = min(max(b + k * st, 0), N - 1)
+            A, B = lut[L[a]], lut[L[b]]
+            ok_a = L[qa] == L[a]
+            ok_b = L[qb] == L[b]
+            r_ab = 0.0
+            r_ba = 0.0
+            if ok_b:
+                r_ab = np.float64(P[0, qb] * na_[A, 0] + P[1, qb] * na_[A, 1] + P[2, qb] * na_[A, 2] + da_[A])
+            if ok_a:
+                r_ba = np.float64(P[0, qa] * na_[B, 0] + P[1, qa] * na_[B, 1] + P[2, qa] * na_[B, 2] + da_[B])
+            fa = 1.0 if ok_a else 0.0
+            fb = 1.0 if ok_b else 0.0
+            if A > B:  # flip: the higher id's band is A's
+                s_hl[e] += r_ba
+                c_hl[e] += fa
+                s_lh[e] += r_ab
+                c_lh[e] += fb
+            else:
+                s_hl[e] += r_ab
+                c_hl[e] += fb
+                s_lh[e] += r_ba
+                c_lh[e] += fa
+    return s_hl, c_hl, s_lh, c_lh
+
+
 def jit_all(namespace: dict, names) -> None:
     """Replaces the functions ``names`` of a module ``namespace`` (its ``globals()``) by their numba
     compilations (cached, nogil); nothing without numba."""
@@ -949,10 +1026,28 @@ def jit_all(namespace: dict, names) -> None:
 
 
 jit_all(globals(), (
-    "_smooth_pairs_kernel", "_region_moments_kernel", "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel", "_add_point", "_symmetrize", "_gather_components_kernel", "_label_index_kernel",
+    "_edge_components_kernel", "_border_step_kernel", "_smooth_pairs_kernel", "_region_moments_kernel", "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel", "_add_point", "_symmetrize", "_gather_components_kernel", "_label_index_kernel",
     "_hue_histograms_kernel", "_quadric_moments_kernel", "_pixel_borders_kernel", "_next_front", "_sorted_unique",
     "_sub_moments_kernel", "_carve_sides_kernel", "_bin_moments_kernel", "_free_uncut_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
 ))
+
+
+def edge_components(E0, E1, R: int):
+    """``(count, comp (R,) int64 tensor)``: connected components of the graph on ``R`` nodes with
+    edges ``E0[i] - E1[i]`` (int64 tensors), numbered by each component's lowest node. Compiled
+    union-find on the CPU; scipy's ``connected_components`` otherwise (same numbering)."""
+    import torch
+
+    dev = E0.device
+    if dev.type == "cpu" and available():
+        nc, comp = _edge_components_kernel(E0.contiguous().numpy(), E1.contiguous().numpy(), int(R))
+        return int(nc), torch.from_numpy(comp)
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    A = coo_matrix((np.ones(int(E0.numel())), (E0.cpu().numpy(), E1.cpu().numpy())), shape=(R, R))
+    nc, comp = connected_components(A, directed=False)
+    return int(nc), torch.from_numpy(comp.astype(np.int64)).to(dev)
 
 
 def cell_prefix_numba(P, V, c: int, min_fill: float):
