@@ -1262,6 +1262,29 @@ def test_strip_plane_is_not_tilted_by_a_grazing_side_face():
     assert np.mean(errs[1.0]) > 15.0 and max(errs[0.7]) < 10.0 and np.mean(errs[0.7]) < 0.35 * np.mean(errs[1.0]), errs
 
 
+def test_compiled_noise_model_equals_the_tensor_one():
+    """NoiseModel's compiled path for the segment tables' small float64 inputs (rings._noise_kernel)
+    gives the tensor interpolation's values bit for bit: one bin, several bins, a degenerate bin,
+    depths outside the bins and at a bin edge."""
+    from env3d_torch.segmentation.cells import NoiseModel
+    from env3d_torch.segmentation import rings as rk
+
+    if not rk.available():
+        pytest.skip("numba not importable")
+    g = torch.Generator().manual_seed(0)
+    for K in (1, 2, 4):
+        zk = torch.sort(torch.rand(K, generator=g, dtype=torch.float64) * 3 + 0.5)[0]
+        if K == 4:
+            zk[2] = zk[1]
+        nm = NoiseModel(zk, torch.rand(K, generator=g, dtype=torch.float64) + 0.5, 1.425e-3, 2e-4)
+        for shape in ((7,), (3, 5), (4096,)):
+            z = torch.rand(shape, generator=g, dtype=torch.float64) * 5
+            z.view(-1)[0] = float(zk[0])
+            a = nm(z)
+            assert a.shape == z.shape and a.dtype == torch.float64
+            assert torch.equal(a, nm.nu(z) * (nm.sigma_0 + nm.sigma_a * z * z))
+
+
 def test_edge_components_number_the_components_as_scipy(monkeypatch):
     """rings.edge_components (compiled union-find on the CPU) gives scipy's connected components,
     numbered alike (by each component's lowest node), on random graphs with isolated nodes, repeated
@@ -1332,3 +1355,9 @@ def test_compiled_border_step_and_final_merge_equal_the_tensor_code(monkeypatch)
         luts.append(merge_segments(L, _planes_as_models(L, P, (0, 1, 2, 3)), P, sig, jump, noise, GRGParams()))
     assert torch.equal(luts[0], luts[1])
     assert int(luts[0][2]) == int(luts[0][3]) and int(luts[0][0]) != int(luts[0][1])
+    # the compiled pair selection (rings._plane_pairs_kernel) = _gap_pairs and the merge's filter
+    for is_pl, first_new in ((torch.ones(4, dtype=torch.bool), 0), (torch.tensor([True, False, True, True]), 3)):
+        qa, qb = rk._plane_pairs_kernel(Lf.numpy(), Pf[2].numpy(), jump.reshape(-1).numpy(), is_pl.numpy(), first_new, *L.shape)
+        la, lb = Lf[pa], Lf[pb]
+        m = (torch.maximum(la, lb) >= first_new) & is_pl[la] & is_pl[lb] & ((Pf[2][pa] - Pf[2][pb]).abs() <= jump.reshape(-1)[pa])
+        assert np.array_equal(qa, pa[m].numpy()) and np.array_equal(qb, pb[m].numpy()) and qa.size > 20

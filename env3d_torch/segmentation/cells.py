@@ -112,6 +112,15 @@ class NoiseModel:
         return nk[i - 1] * (1 - w) + nk[i] * w
 
     def __call__(self, z: Tensor) -> Tensor:
+        if (z.dtype == torch.float64 and z.device.type == "cpu" and 0 < z.numel() <= 4096 and not z.requires_grad
+                and self.zk.dtype == torch.float64 and self.nuk.dtype == torch.float64):
+            from . import rings as _rk
+
+            if _rk.available():  # the segment tables' many small calls: the same operations compiled
+                zc = z.contiguous()
+                out = _rk._noise_kernel(zc.reshape(-1).numpy(), self.zk.contiguous().numpy(), self.nuk.contiguous().numpy(),
+                                        float(self.sigma_a), float(self.sigma_0))
+                return torch.from_numpy(out).view(z.shape)
         return self.nu(z) * sigma_model(z, self.sigma_a, self.sigma_0)
 
 

@@ -255,12 +255,19 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
     is_pl = models.type == PLANE
     # border pixel pairs between two plane segments, depth-continuous (computed once; later rounds
     # relabel the pairs through the id map ``lut``)
-    pa0, pb0 = _gap_pairs(L, gap)
     Lf = L.reshape(-1)
     zf = Pf[2]
-    la0, lb0 = Lf[pa0], Lf[pb0]
-    m = (torch.maximum(la0, lb0) >= first_new) & is_pl[la0] & is_pl[lb0] & ((zf[pa0] - zf[pb0]).abs() <= jump.reshape(-1)[pa0])
-    pa0, pb0, la0, lb0 = pa0[m], pb0[m], la0[m], lb0[m]
+    compiled = dev.type == "cpu" and _rk.available() and sig.dtype == Pf.dtype
+    if compiled and gap <= 1:  # the same pairs, one compiled pass
+        pa0, pb0 = (torch.from_numpy(x) for x in _rk._plane_pairs_kernel(
+            Lf.contiguous().numpy(), zf.contiguous().numpy(), jump.reshape(-1).contiguous().numpy(), is_pl.contiguous().numpy(),
+            int(first_new), H, W))
+        la0, lb0 = Lf[pa0], Lf[pb0]
+    else:
+        pa0, pb0 = _gap_pairs(L, gap)
+        la0, lb0 = Lf[pa0], Lf[pb0]
+        m = (torch.maximum(la0, lb0) >= first_new) & is_pl[la0] & is_pl[lb0] & ((zf[pa0] - zf[pb0]).abs() <= jump.reshape(-1)[pa0])
+        pa0, pb0, la0, lb0 = pa0[m], pb0[m], la0[m], lb0[m]
     lut = torch.arange(R, device=dev)
     if pa0.numel() == 0:
         return lut
@@ -268,7 +275,6 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
     # every pair through its original edge: the pairs themselves are gathered once per round)
     uo, inv_o, cnt_o = torch.unique(torch.minimum(la0, lb0) * R + torch.maximum(la0, lb0), return_inverse=True, return_counts=True)
     O0, O1 = uo // R, uo % R
-    compiled = dev.type == "cpu" and _rk.available() and sig.dtype == Pf.dtype
     for _ in range(max_rounds):
         a_o, b_o = lut[O0], lut[O1]
         live = a_o != b_o  # original edges still between two merged segments

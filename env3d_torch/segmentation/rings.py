@@ -1017,6 +1017,65 @@ def _border_step_kernel(P, L, lut, pa, pb, inv, E, na_, da_, inner):
     return s_hl, c_hl, s_lh, c_lh
 
 
+def _noise_kernel(z, zk, nk, sa, s0):
+    """:meth:`.cells.NoiseModel.__call__` on a float64 array ``z`` (the same operations in the same
+    order: ``nu(z)`` piecewise linear between the bins ``zk``/``nk``, times ``s0 + sa z^2``)."""
+    K = zk.size
+    out = np.empty(z.size)
+    for j in range(z.size):
+        x = z[j]
+        if K == 1:
+            nu = nk[0]
+        else:
+            i = K
+            for t in range(K):  # searchsorted (left): the first bin edge >= x
+                if zk[t] >= x:
+                    i = t
+                    break
+            if i < 1:
+                i = 1
+            elif i > K - 1:
+                i = K - 1
+            z0, z1 = zk[i - 1], zk[i]
+            dz = z1 - z0
+            if dz < 1e-12:
+                dz = 1e-12
+            w = (x - z0) / dz
+            if w < 0.0:
+                w = 0.0
+            elif w > 1.0:
+                w = 1.0
+            nu = nk[i - 1] * (1.0 - w) + nk[i] * w
+        out[j] = nu * ((sa * x) * x + s0)
+    return out
+
+
+def _plane_pairs_kernel(L, z, jump, is_pl, first_new, H, W):
+    """The border pairs of :func:`.graph.merge_segments` in one pass: 4-neighbour pixel pairs
+    ``(pa, pb)`` (all horizontal pairs row by row, then all vertical ones: the order of
+    :func:`.graph._gap_pairs`) with two different labels ``>= 0``, both plane segments (``is_pl``),
+    one of them ``>= first_new``, and depth-continuous (``|z_a - z_b| <= jump_a``)."""
+    N = H * W
+    pa = np.empty(2 * N, np.int64)
+    pb = np.empty(2 * N, np.int64)
+    m = 0
+    for r in range(H):
+        for c in range(W - 1):
+            a = r * W + c
+            la, lb = L[a], L[a + 1]
+            if la != lb and la >= 0 and lb >= 0 and max(la, lb) >= first_new and is_pl[la] and is_pl[lb] and abs(z[a] - z[a + 1]) <= jump[a]:
+                pa[m] = a
+                pb[m] = a + 1
+                m += 1
+    for a in range(N - W):
+        la, lb = L[a], L[a + W]
+        if la != lb and la >= 0 and lb >= 0 and max(la, lb) >= first_new and is_pl[la] and is_pl[lb] and abs(z[a] - z[a + W]) <= jump[a]:
+            pa[m] = a
+            pb[m] = a + W
+            m += 1
+    return pa[:m].copy(), pb[:m].copy()
+
+
 def jit_all(namespace: dict, names) -> None:
     """Replaces the functions ``names`` of a module ``namespace`` (its ``globals()``) by their numba
     compilations (cached, nogil); nothing without numba."""
@@ -1026,7 +1085,7 @@ def jit_all(namespace: dict, names) -> None:
 
 
 jit_all(globals(), (
-    "_edge_components_kernel", "_border_step_kernel", "_smooth_pairs_kernel", "_region_moments_kernel", "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel", "_add_point", "_symmetrize", "_gather_components_kernel", "_label_index_kernel",
+    "_plane_pairs_kernel", "_noise_kernel", "_edge_components_kernel", "_border_step_kernel", "_smooth_pairs_kernel", "_region_moments_kernel", "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel", "_add_point", "_symmetrize", "_gather_components_kernel", "_label_index_kernel",
     "_hue_histograms_kernel", "_quadric_moments_kernel", "_pixel_borders_kernel", "_next_front", "_sorted_unique",
     "_sub_moments_kernel", "_carve_sides_kernel", "_bin_moments_kernel", "_free_uncut_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
 ))
