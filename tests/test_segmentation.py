@@ -1361,3 +1361,32 @@ def test_compiled_border_step_and_final_merge_equal_the_tensor_code(monkeypatch)
         la, lb = Lf[pa], Lf[pb]
         m = (torch.maximum(la, lb) >= first_new) & is_pl[la] & is_pl[lb] & ((Pf[2][pa] - Pf[2][pb]).abs() <= jump.reshape(-1)[pa])
         assert np.array_equal(qa, pa[m].numpy()) and np.array_equal(qb, pb[m].numpy()) and qa.size > 20
+
+
+def test_compiled_cell_merge_equals_the_tensor_rounds(monkeypatch):
+    """graph.merge_cell_regions compiled (fits_jit._cell_merge_kernel: the rounds, edge tests,
+    chain test, mutual-best pairs and relabelling in one pass) gives the tensor rounds' block labels
+    on the cell grids of a noisy synthetic kitchen (near and far: many regions and merges)."""
+    from env3d_torch.segmentation import graph, fits_jit
+    from env3d_torch.data.synthetic import make_preset, render, structured_light_noise
+
+    if not fits_jit.available():
+        pytest.skip("numba not importable")
+    orig = graph.merge_cell_regions
+    seen = []
+
+    def both(Lc, ms, cmu, sig_c, noise, prm, max_rounds=8):
+        a = orig(Lc, ms, cmu, sig_c, noise, prm, max_rounds)
+        with monkeypatch.context() as mp:
+            mp.setattr(fits_jit, "available", lambda: False)
+            b = orig(Lc, ms, cmu, sig_c, noise, prm, max_rounds)
+        assert a.dtype == b.dtype == torch.int64 and torch.equal(a, b)
+        seen.append((int(Lc.max()) + 1, int(a.max()) + 1))
+        return a
+
+    monkeypatch.setattr(graph, "merge_cell_regions", both)
+    for view in ("near", "far"):
+        r = render(make_preset("kitchen", view, seed=0), H=240, W=320)
+        depth = structured_light_noise(r.depth, torch.Generator().manual_seed(0), normals=r.normals, points=r.points)
+        segment(r.frames(depth=depth))
+    assert seen and sum(a - b for a, b in seen) > 5  # regions were merged

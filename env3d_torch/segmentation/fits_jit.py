@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .rings import available, jit_all, _add_point, _sym3, _symmetrize
+from .rings import available, jit_all, _add_point, _sym3, _symmetrize, _region_moments_kernel, _noise_kernel, _edge_components_kernel
 
 __all__ = ["ransac_circle_np", "refine_cylinder_np", "available"]
 
@@ -385,5 +385,188 @@ def _planes_fit_kernel(n, s1, s2, eiv):
     return nrm, d, mu, lam
 
 
+def _sigma_ci(mu, nrm, zk, nuk, sa, s0):
+    """``noise(mu_z) * cos_incidence(nrm, mu)`` per row of ``mu``/``nrm (R,3)`` (the tensor code's
+    operations: :class:`.cells.NoiseModel`, :func:`.cells.cos_incidence` with floor 0.2)."""
+    R = mu.shape[0]
+    z = np.empty(R)
+    for r in range(R):
+        z[r] = mu[r, 2]
+    sg = _noise_kernel(z, zk, nuk, sa, s0)
+    for r in range(R):
+        dot = nrm[r, 0] * mu[r, 0] + nrm[r, 1] * mu[r, 1] + nrm[r, 2] * mu[r, 2]
+        nr = np.sqrt(mu[r, 0] * mu[r, 0] + mu[r, 1] * mu[r, 1] + mu[r, 2] * mu[r, 2])
+        if nr < 1e-12:
+            nr = 1e-12
+        ci = abs(dot) / nr
+        if ci < 0.2:
+            ci = 0.2
+        sg[r] = sg[r] * ci
+    return sg
+
+
+def _cell_merge_kernel(Lc, n, s1, s2, cmu, sgc, pa, pb, zk, nuk, sa, s0, alpha_th, k_rms, k_merge, k_px, s_th, max_rounds):
+    """:func:`.graph.merge_cell_regions` compiled: the same rounds, tests and relabelling on the
+    flat block labels ``Lc (M,)`` (a relabelled copy is returned), block moments ``n (M,)``,
+    ``s1 (M,3)``, ``s2 (M,9)``, block centroids ``cmu (M,3)``, noise bounds ``sgc (M,)``, the
+    initial border block pairs ``pa``/``pb``, the noise model's bins and the thresholds."""
+    L = Lc.copy()
+    c2deg = 2.0 * np.pi / 180.0
+    cos_a = np.cos(alpha_th)
+    inf = np.inf
+    for _ in range(max_rounds):
+        R = 0
+        for i in range(L.size):
+            if L[i] + 1 > R:
+                R = L[i] + 1
+        if R < 2:
+            break
+        P = 0
+        for j in range(pa.size):  # the pairs still between two regions (in order)
+            if L[pa[j]] != L[pb[j]]:
+                pa[P] = pa[j]
+                pb[P] = pb[j]
+                P += 1
+        pa = pa[:P].copy()
+        pb = pb[:P].copy()
+        if P == 0:
+            break
+        key = np.empty(P, np.int64)
+        for j in range(P):
+            la, lb = L[pa[j]], L[pb[j]]
+            key[j] = min(la, lb) * R + max(la, lb)
+        uk = np.unique(key)
+        inv = np.searchsorted(uk, key)
+        E = uk.size
+        cnt = np.zeros(E)
+        for j in range(P):
+            cnt[inv[j]] += 1.0
+        E0 = uk // R
+        E1 = uk % R
+        m0, m1, m2 = _region_moments_kernel(L, n, s1, s2, R)
+        m2 = m2.reshape(R, 3, 3)
+        rn, _rd, rmu, rlam = _planes_fit_kernel(m0, m1, m2, False)
+        rrms = np.sqrt(rlam[:, 0])
+        rsig = _sigma_ci(rmu, rn, zk, nuk, sa, s0)
+        dn = np.empty(R)
+        for r in range(R):
+            v = m0[r] * rlam[r, 1]
+            if v < 1e-18:
+                v = 1e-18
+            dn[r] = rsig[r] / np.sqrt(v)
+        um0 = np.empty(E)
+        um1 = np.empty((E, 3))
+        um2 = np.empty((E, 3, 3))
+        for e in range(E):
+            a, b = E0[e], E1[e]
+            um0[e] = m0[a] + m0[b]
+            for i in range(3):
+                um1[e, i] = m1[a, i] + m1[b, i]
+                for j in range(3):
+                    um2[e, i, j] = m2[a, i, j] + m2[b, i, j]
+        nrm, d, mu, lam = _planes_fit_kernel(um0, um1, um2, False)
+        rms = np.sqrt(lam[:, 0])
+        sig = _sigma_ci(mu, nrm, zk, nuk, sa, s0)
+        acc = np.zeros(E, np.bool_)
+        for e in range(E):
+            a, b = E0[e], E1[e]
+            th = 3.0 * np.sqrt(dn[a] * dn[a] + dn[b] * dn[b]) + c2deg
+            if th > alpha_th:
+                th = alpha_th
+            cs = rn[a, 0] * rn[b, 0] + rn[a, 1] * rn[b, 1] + rn[a, 2] * rn[b, 2]
+            normal_ok = cs >= np.cos(th)
+            worse = min(max(rrms[a], rrms[b]), k_rms * sig[e])
+            plane_ok = rms[e] <= max(k_rms * sig[e], k_merge * worse)
+            normal_ok = normal_ok or ((rms[e] <= k_rms * sig[e]) and (abs(cs) >= cos_a))
+            acc[e] = plane_ok and normal_ok
+        smooth = np.zeros(E)
+        for j in range(P):
+            e = inv[j]
+            qa, qb = pa[j], pb[j]
+            tol_a = k_px * max(sgc[qa], rms[e])
+            tol_b = k_px * max(sgc[qb], rms[e])
+            ra = abs(cmu[qa, 0] * nrm[e, 0] + cmu[qa, 1] * nrm[e, 1] + cmu[qa, 2] * nrm[e, 2] + d[e]) <= tol_a
+            rb = abs(cmu[qb, 0] * nrm[e, 0] + cmu[qb, 1] * nrm[e, 1] + cmu[qb, 2] * nrm[e, 2] + d[e]) <= tol_b
+            if ra and rb:
+                smooth[e] += 1.0
+        any_acc = False
+        for e in range(E):
+            acc[e] = acc[e] and (smooth[e] / cnt[e] > s_th)
+            any_acc = any_acc or acc[e]
+        if not any_acc:
+            break
+        score = np.empty(E)
+        for e in range(E):
+            den = k_rms * sig[e]
+            if den < 1e-12:
+                den = 1e-12
+            score[e] = rms[e] / den
+        nc = 0
+        comp = np.zeros(R, np.int64)
+        cok = np.zeros(0, np.bool_)
+        for attempt in range(2):
+            nc, comp = _edge_components_kernel(E0[acc], E1[acc], R)
+            c0 = np.zeros(nc)
+            c1 = np.zeros((nc, 3))
+            c2 = np.zeros((nc, 3, 3))
+            cworst = np.zeros(nc)
+            csize = np.zeros(nc, np.int64)
+            for r in range(R):  # node order (as index_add_ / scatter_reduce_)
+                k = comp[r]
+                c0[k] += m0[r]
+                for i in range(3):
+                    c1[k, i] += m1[r, i]
+                    for j in range(3):
+                        c2[k, i, j] += m2[r, i, j]
+                if rrms[r] > cworst[k]:
+                    cworst[k] = rrms[r]
+                csize[k] += 1
+            cn_, _cd, cmu_, clam = _planes_fit_kernel(c0, c1, c2, False)
+            csig = _sigma_ci(cmu_, cn_, zk, nuk, sa, s0)
+            cok = np.empty(nc, np.bool_)
+            all_ok = True
+            for k in range(nc):
+                cok[k] = np.sqrt(clam[k, 0]) <= max(k_rms * csig[k], k_merge * min(cworst[k], k_rms * csig[k]))
+                all_ok = all_ok and cok[k]
+            if all_ok or attempt == 1:
+                break
+            # in the components that are not one plane as a whole, only the mutually best pairs
+            best = np.full(R, inf)
+            sc = np.full(E, inf)
+            for e in range(E):
+                k = comp[E0[e]]
+                if acc[e] and (not cok[k]) and csize[k] > 1:
+                    sc[e] = score[e]
+            for e in range(E):
+                if sc[e] < best[E0[e]]:
+                    best[E0[e]] = sc[e]
+            for e in range(E):
+                if sc[e] < best[E1[e]]:
+                    best[E1[e]] = sc[e]
+            for e in range(E):
+                k = comp[E0[e]]
+                in_bad = (not cok[k]) and csize[k] > 1
+                if in_bad:
+                    acc[e] = sc[e] <= best[E0[e]] and sc[e] <= best[E1[e]] and np.isfinite(sc[e])
+        any_ok = False
+        all_ok = True
+        for k in range(nc):
+            any_ok = any_ok or cok[k]
+            all_ok = all_ok and cok[k]
+        if not all_ok:
+            if not any_ok:
+                break
+            # keep the good components' merges; regions of bad components keep their own id
+            newid = np.empty(R, np.int64)
+            for r in range(R):
+                newid[r] = comp[r] if cok[comp[r]] else nc + r
+            u = np.unique(newid)
+            comp = np.searchsorted(u, newid)
+        for i in range(L.size):
+            if L[i] >= 0:
+                L[i] = comp[L[i]]
+    return L
+
+
 jit_all(globals(), ("_plane_hyp_kernel", "_plane_inliers_kernel", "_largest_set_kernel", "_plane_fit_into", "_plane_fit_kernel",
-                    "_planes_fit_kernel"))
+                    "_planes_fit_kernel", "_sigma_ci", "_cell_merge_kernel"))

@@ -79,8 +79,21 @@ def merge_cell_regions(Lc: Tensor, ms, cmu: Tensor, sig_c: Tensor, noise, prm, m
     from .grg import _region_fit, plane_from_moments
     from .rings import edge_components
 
+    from . import fits_jit
+    from .cells import NoiseModel
+
     n, s1, s2 = ms
     pa, pb = _cell_border_pairs(Lc)  # once; later rounds keep the pairs still between two regions
+    if (Lc.device.type == "cpu" and fits_jit.available() and isinstance(noise, NoiseModel) and noise.zk.dtype == torch.float64
+            and noise.nuk.dtype == torch.float64 and cmu.dtype == torch.float64 and sig_c.dtype == torch.float64):
+        # the same rounds compiled (fits_jit._cell_merge_kernel): a few dozen small tensor
+        # operations per round are most of this stage's time in torch
+        f = lambda t, *sh: np.ascontiguousarray(t.detach().reshape(*sh).numpy(), np.float64)  # noqa: E731
+        out = fits_jit._cell_merge_kernel(
+            Lc.contiguous().reshape(-1).numpy(), f(n, -1), f(s1, -1, 3), f(s2, -1, 9), f(cmu, -1, 3), f(sig_c, -1),
+            pa.numpy().copy(), pb.numpy().copy(), f(noise.zk, -1), f(noise.nuk, -1), float(noise.sigma_a), float(noise.sigma_0),
+            float(prm.alpha_th), float(prm.k_rms), float(prm.k_merge), float(prm.k_px), float(prm.s_th), int(max_rounds))
+        return torch.from_numpy(out).view(Lc.shape)
     for _ in range(max_rounds):
         R = int(Lc.max()) + 1 if Lc.numel() else 0
         if R < 2:
