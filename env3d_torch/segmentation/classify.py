@@ -205,21 +205,27 @@ def _cylinder_explains(pk: Tensor, a: Tensor, o: Tensor, r: Tensor, sig: Tensor,
 
 
 def _planes_explain_better(idx: Tensor, residual, Pf: Tensor, sigf: Tensor,
-                           H: int, W: int, prm, generator: torch.Generator, max_planes: int = 2) -> bool:
+                           H: int, W: int, prm, generator: torch.Generator, max_planes: int = 2, half: dict | None = None) -> bool:
     """Is the component ``idx`` a crease of a few planes rather than the curved model whose point
     residuals ``residual(pts (M,3)) -> (M,)`` are given (a cylinder, a quadric)? True when at most
     ``max_planes`` RANSAC planes (:func:`ransac_planes`) cover ``cyl_share`` of it with a smaller
     residual sum of squares than the model's on the same pixels (the simpler, piecewise-planar
     explanation wins when it fits better). Runs on every 2nd row and column of the component (a 2x
-    coarser grid keeps its 4-connectivity)."""
+    coarser grid keeps its 4-connectivity). ``half``: a dict that keeps that grid's points and
+    noise bounds for the next call on the same ``Pf``/``sigf`` (the caller's per-frame cache)."""
     rows, cols = idx // W, idx % W
     ev = (rows % 2 == 0) & (cols % 2 == 0)
     H2, W2 = (H + 1) // 2, (W + 1) // 2
     ids = (rows[ev] // 2) * W2 + cols[ev] // 2
     if ids.numel() < 8:
         return False
-    P2 = Pf.reshape(3, H, W)[:, ::2, ::2].reshape(3, -1)
-    s2 = sigf.reshape(H, W)[::2, ::2].reshape(-1)
+    if half is not None and "P2" in half:
+        P2, s2 = half["P2"], half["s2"]
+    else:
+        P2 = Pf.reshape(3, H, W)[:, ::2, ::2].reshape(3, -1)
+        s2 = sigf.reshape(H, W)[::2, ::2].reshape(-1)
+        if half is not None:
+            half["P2"], half["s2"] = P2, s2
     sub = dataclasses.replace(prm, s_min_plane=max(3, prm.s_min_plane // 4))
     need = int(math.ceil(prm.cyl_share * ids.numel()))
     pl = ransac_planes(ids, P2, s2, H2, W2, sub, generator, None, n_hyp=64, n_score=512, max_planes=max_planes, need=need)
@@ -242,7 +248,7 @@ _CYL_PRE_RMS = 4.0
 
 
 def _doubly_curved(k: int, idx: Tensor, pk: Tensor, q_coef, k_q: Tensor, t_q: Tensor, pn: Tensor, pmu: Tensor,
-                   sigf: Tensor, s_med: float, Pf: Tensor, H: int, W: int, prm) -> bool:
+                   sigf: Tensor, s_med: float, Pf: Tensor, H: int, W: int, prm, half: dict | None = None) -> bool:
     """Is component ``k`` (pixels ``idx``, points ``pk (N,3)``) one doubly curved surface? Its
     quadric (:func:`quadric_test`) explains it as a cylinder must (``cyl_share`` of the points
     within ``k_px`` noise, inlier RMS within ``k_rms`` noise), its smaller principal curvature
@@ -259,7 +265,7 @@ def _doubly_curved(k: int, idx: Tensor, pk: Tensor, q_coef, k_q: Tensor, t_q: Te
         return False
     gen = torch.Generator().manual_seed(int(prm.seed) + 15485863 + int(k))  # its own draws: other fits unchanged
     return not _planes_explain_better(idx, lambda q: quadric_residual(q, sol[k], e1[k], e2[k], pn[k], pmu[k]),
-                                      Pf, sigf, H, W, prm, gen, max_planes=3)
+                                      Pf, sigf, H, W, prm, gen, max_planes=3, half=half)
 
 
 def _skip_cylinder_fit(n: int, gen: torch.Generator) -> None:
@@ -446,6 +452,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
         budget = [_RANSAC_PLANES]  # RANSAC planes per frame, shared with the second pass (a bound on the time)
     rest = []
     split = []  # (component, pixels) for the half-block re-split
+    half = {}  # the 2x coarser grid of _planes_explain_better, built once per call
     zero = torch.zeros((), dtype=torch.float64, device=dev)
     from .grg import scaled_cell
 
@@ -480,7 +487,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
                 # leaves its curvature mismatch on top of the noise)
                 if (c_rms is not None or _cylinder_explains(pk, a, o, r, sigf[idx], s_med, prm)) and not (
                         (c_rms if c_rms is not None else float(_cyl_residual(pk, a, o, r).pow(2).mean().sqrt())) > 0.75 * s_med
-                        and _planes_explain_better(idx, lambda q, a=a, o=o, r=r: _cyl_residual(q, a, o, r), Pf, sigf, H, W, prm, gen_r)):
+                        and _planes_explain_better(idx, lambda q, a=a, o=o, r=r: _cyl_residual(q, a, o, r), Pf, sigf, H, W, prm, gen_r, half=half)):
                     # absorb free pixels (incl. those next to depth jumps) around the component
                     rows, cols = idx // W, idx % W
                     r0, r1 = int(rows.min()) - 3, int(rows.max()) + 4
@@ -499,7 +506,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
                     continue
             # doubly curved (a ball, a bowl, a rounded object): "other" as one segment, not cut
             # into planar patches by the re-split below
-            if bool(curved[k]) and _doubly_curved(k, idx, pk, q_coef, k_q, t_q, pn, pmu, sigf, s_med, Pf, H, W, prm):
+            if bool(curved[k]) and _doubly_curved(k, idx, pk, q_coef, k_q, t_q, pn, pmu, sigf, s_med, Pf, H, W, prm, half=half):
                 sid = models.add(OTHER, torch.zeros(3, dtype=torch.float64, device=dev), zero, pmu[k], zero, m0[k], m1[k], m2[k])
                 Lf[idx] = sid
                 continue
