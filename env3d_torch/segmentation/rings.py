@@ -56,38 +56,17 @@ def _score(mn, md, ms, lab, px, py, pz, s0k, inv_rk, c02):
     return r / den
 
 
-def _sorted_unique(q, m, seen):
-    """The distinct values of ``q[:m]`` ascending (values in ``[0, seen.size)``), through the zeroed
-    byte mask ``seen`` (left zeroed): a scan of the marked range instead of a sort."""
-    if m == 0:
-        return np.empty(0, np.int64)
-    lo, hi = q[0], q[0]
-    for j in range(m):
-        v = q[j]
-        seen[v] = 1
-        if v < lo:
-            lo = v
-        if v > hi:
-            hi = v
-    out = np.empty(m, np.int64)
-    k = 0
-    for v in range(lo, hi + 1):
-        if seen[v]:
-            seen[v] = 0
-            out[k] = v
-            k += 1
-    return out[:k]
-
-
-def _next_front(px, new, n, L, V, W, seen, free_only):
+def _next_front(px, new, n, L, V, W, free_only):
     """The next ring's front (ascending, distinct): the valid 4-neighbours (indices clipped to the
-    image, as the array code) of the ``n`` pixels ``px`` just given the labels ``new``, that are
-    free (``free_only``) or else hold another label than the one just given."""
+    image, as the array code) of the ``n`` pixels ``px`` (ascending) just given the labels ``new``,
+    that are free (``free_only``) or else hold another label than the one just given. Each
+    neighbour offset gives an ascending list; the four are merged (no sort, no image-sized scan)."""
     N = L.size
-    nxt = np.empty(4 * n, np.int64)
-    m = 0
+    lists = np.empty((4, n), np.int64)
+    cnts = np.zeros(4, np.int64)
     for k in range(4):
         off = 1 if k == 0 else (-1 if k == 1 else (W if k == 2 else -W))
+        m = 0
         for j in range(n):
             q = px[j] + off
             if q < 0:
@@ -95,9 +74,30 @@ def _next_front(px, new, n, L, V, W, seen, free_only):
             elif q > N - 1:
                 q = N - 1
             if V[q] and (L[q] < 0 if free_only else L[q] != new[j]):
-                nxt[m] = q
+                lists[k, m] = q
                 m += 1
-    return _sorted_unique(nxt, m, seen)
+        cnts[k] = m
+    out = np.empty(cnts.sum(), np.int64)
+    pos = np.zeros(4, np.int64)
+    o = 0
+    last = -1
+    while True:
+        best = -1
+        bv = 0
+        for k in range(4):
+            if pos[k] < cnts[k]:
+                v = lists[k, pos[k]]
+                if best < 0 or v < bv:
+                    best = k
+                    bv = v
+        if best < 0:
+            break
+        pos[best] += 1
+        if bv != last:  # the merged sequence is non-decreasing: repeats are adjacent
+            out[o] = bv
+            o += 1
+            last = bv
+    return out[:o]
 
 
 def _rings_kernel(L, cand, P, V, sg, jp, fixed, tk, mn, md, ms, consts, iters, H, W, R, probe):
@@ -109,7 +109,6 @@ def _rings_kernel(L, cand, P, V, sg, jp, fixed, tk, mn, md, ms, consts, iters, H
     inf = np.inf
     dr4 = np.array([0, 0, 1, -1])
     dc4 = np.array([1, -1, 0, 0])
-    seen = np.zeros(N, np.uint8)
     log_px = np.empty(0, np.int64)
     log_old = np.empty(0, np.int64)
     log_new = np.empty(0, np.int64)
@@ -244,7 +243,7 @@ def _rings_kernel(L, cand, P, V, sg, jp, fixed, tk, mn, md, ms, consts, iters, H
         log_new = np.concatenate((log_new, chn))
         n_ch += nc
         # next front: the changed pixels' 4-neighbours of another label
-        cand = _next_front(chp, chn, nc, L, V, W, seen, False)
+        cand = _next_front(chp, chn, nc, L, V, W, False)
     return n_ch, log_px, log_old, log_new
 
 
@@ -290,7 +289,6 @@ def _fill_kernel(L, P, V, jump, sig, typ, n, d, o, r, s, kk, iters, H, W):
     depth-continuous 4-neighbour model they fit within ``kk = k_fill k_px`` noise units (smallest
     residual; planes with the incidence cosine); the points in float64 as there."""
     N = H * W
-    seen = np.zeros(N, np.uint8)
     cand = np.flatnonzero(V & (L < 0))
     for _ in range(iters):
         K = cand.size
@@ -362,7 +360,7 @@ def _fill_kernel(L, P, V, jump, sig, typ, n, d, o, r, s, kk, iters, H, W):
             break
         for j in range(ng):
             L[got_p[j]] = got_l[j]
-        cand = _next_front(got_p, got_l, ng, L, V, W, seen, True)  # the free neighbours
+        cand = _next_front(got_p, got_l, ng, L, V, W, True)  # the free neighbours
     return L
 
 
@@ -1086,7 +1084,7 @@ def jit_all(namespace: dict, names) -> None:
 
 jit_all(globals(), (
     "_plane_pairs_kernel", "_noise_kernel", "_edge_components_kernel", "_border_step_kernel", "_smooth_pairs_kernel", "_region_moments_kernel", "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel", "_add_point", "_symmetrize", "_gather_components_kernel", "_label_index_kernel",
-    "_hue_histograms_kernel", "_quadric_moments_kernel", "_pixel_borders_kernel", "_next_front", "_sorted_unique",
+    "_hue_histograms_kernel", "_quadric_moments_kernel", "_pixel_borders_kernel", "_next_front",
     "_sub_moments_kernel", "_carve_sides_kernel", "_bin_moments_kernel", "_free_uncut_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
 ))
 
