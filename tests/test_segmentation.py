@@ -1035,6 +1035,36 @@ def test_compiled_sub_moments_and_carve_sides_equal_the_array_forms():
     assert np.array_equal(S2[0].astype(bool), (out & (r > 0)).numpy()) and np.array_equal(S2[1].astype(bool), (out & (r < 0)).numpy())
 
 
+def test_compiled_sub_moment_moves_equal_the_tensor_ones(monkeypatch):
+    """grg._SubMoments.move compiled (rings._sub_move_kernel) gives the tensor code's moment sums
+    bit for bit: random label changes (to and from unlabelled) of pixels on and off the subsample
+    grid, applied twice."""
+    from env3d_torch.segmentation import rings as rk
+    from env3d_torch.segmentation.grg import _SubMoments
+
+    if not rk.available():
+        pytest.skip("numba not importable")
+    g = torch.Generator().manual_seed(5)
+    H, W, R = 31, 40, 6
+    L = torch.randint(-1, R, (H, W), generator=g)
+    P = (torch.randn(3, H, W, generator=g) * 0.1 + torch.tensor([0.0, 0.0, 1.5])[:, None, None]).float()
+    ms = []
+    for avail in (True, False):
+        monkeypatch.setattr(rk, "available", lambda avail=avail: avail)
+        m = _SubMoments(L, P, R)
+        g2 = torch.Generator().manual_seed(6)
+        for _ in range(2):
+            idx = torch.randperm(H * W, generator=g2)[:300]
+            old = L.reshape(-1)[idx]
+            new = torch.randint(-1, R, (300,), generator=g2)
+            m.move(idx, old, new)
+        ms.append((m.m0.clone(), m.m1.clone(), m.m2.clone()))
+    monkeypatch.undo()
+    for x, y in zip(*ms):
+        assert x.dtype == torch.float64 and torch.equal(x, y)
+    assert not torch.equal(ms[0][0], _SubMoments(L, P, R).m0)  # the moves changed the sums
+
+
 def test_compiled_pixel_borders_equal_the_torch_ones(monkeypatch):
     """grg._pixel_borders through rings.pixel_borders_numba and through the torch ops (numba
     switched off): the same pixel labels on block labels with planes, a cylinder and "other"."""

@@ -500,6 +500,14 @@ class _SubMoments:
 
     def move(self, idx: Tensor, old: Tensor, new: Tensor) -> None:
         """Pixels ``idx`` (flat) changed their label from ``old`` to ``new`` (``-1`` = none)."""
+        from . import rings as _rk
+
+        if idx.device.type == "cpu" and _rk.available() and self.m2.is_contiguous() and self.m1.is_contiguous():
+            # the same sums in one compiled pass, in place (same order: departures, then arrivals)
+            _rk._sub_move_kernel(idx.contiguous().numpy(), old.contiguous().numpy(), new.contiguous().numpy(), self.P.numpy(),
+                                 int(self.W), int(self.sub), float(self.sub * self.sub), self.m0.numpy(), self.m1.numpy(),
+                                 self.m2.view(-1, 9).numpy())
+            return
         on = ((idx // self.W) % self.sub == 0) & ((idx % self.W) % self.sub == 0)
         if not bool(on.any()):
             return

@@ -1074,6 +1074,37 @@ def _plane_pairs_kernel(L, z, jump, is_pl, first_new, H, W):
     return pa[:m].copy(), pb[:m].copy()
 
 
+def _sub_move_kernel(idx, old, new, P, W, sub, f, m0, m1, m2):
+    """:meth:`.grg._SubMoments.move` in one pass, in place on ``m0 (R,)``, ``m1 (R,3)``, ``m2 (R,9)``
+    (float64): the pixels ``idx`` on the ``sub`` grid leave their ``old`` label (``-f`` times their
+    moments) and join the ``new`` one (``+f``), in the tensor code's order (all departures, then
+    all arrivals)."""
+    for pass_ in range(2):
+        lab_a = old if pass_ == 0 else new
+        sgn = -f if pass_ == 0 else f
+        for i in range(idx.size):
+            q = idx[i]
+            if (q // W) % sub != 0 or (q % W) % sub != 0:
+                continue
+            k = lab_a[i]
+            if k < 0:
+                continue
+            x, y, z = np.float64(P[0, q]), np.float64(P[1, q]), np.float64(P[2, q])
+            m0[k] += sgn
+            m1[k, 0] += sgn * x
+            m1[k, 1] += sgn * y
+            m1[k, 2] += sgn * z
+            m2[k, 0] += sgn * (x * x)
+            m2[k, 1] += sgn * (x * y)
+            m2[k, 2] += sgn * (x * z)
+            m2[k, 3] += sgn * (y * x)
+            m2[k, 4] += sgn * (y * y)
+            m2[k, 5] += sgn * (y * z)
+            m2[k, 6] += sgn * (z * x)
+            m2[k, 7] += sgn * (z * y)
+            m2[k, 8] += sgn * (z * z)
+
+
 def jit_all(namespace: dict, names) -> None:
     """Replaces the functions ``names`` of a module ``namespace`` (its ``globals()``) by their numba
     compilations (cached, nogil); nothing without numba."""
@@ -1083,7 +1114,7 @@ def jit_all(namespace: dict, names) -> None:
 
 
 jit_all(globals(), (
-    "_plane_pairs_kernel", "_noise_kernel", "_edge_components_kernel", "_border_step_kernel", "_smooth_pairs_kernel", "_region_moments_kernel", "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel", "_add_point", "_symmetrize", "_gather_components_kernel", "_label_index_kernel",
+    "_sub_move_kernel", "_plane_pairs_kernel", "_noise_kernel", "_edge_components_kernel", "_border_step_kernel", "_smooth_pairs_kernel", "_region_moments_kernel", "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel", "_add_point", "_symmetrize", "_gather_components_kernel", "_label_index_kernel",
     "_hue_histograms_kernel", "_quadric_moments_kernel", "_pixel_borders_kernel", "_next_front",
     "_sub_moments_kernel", "_carve_sides_kernel", "_bin_moments_kernel", "_free_uncut_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
 ))
