@@ -1420,3 +1420,37 @@ def test_compiled_cell_merge_equals_the_tensor_rounds(monkeypatch):
         depth = structured_light_noise(r.depth, torch.Generator().manual_seed(0), normals=r.normals, points=r.points)
         segment(r.frames(depth=depth))
     assert seen and sum(a - b for a, b in seen) > 5  # regions were merged
+
+
+def test_model_table_rows_added_later_equal_the_eager_table():
+    """grg._Models: rows added on the CPU (kept as numbers, appended at the next field access) give
+    the table of the eager concatenation (the non-CPU path): the same values and dtypes, the
+    argument's value at the time of the call, in-place writes through a field kept, ``extend`` and
+    ``len`` counting the pending rows."""
+    from env3d_torch.segmentation.grg import _Models, PLANE, CYL, _MODEL_FIELDS
+
+    g = torch.Generator().manual_seed(0)
+    f64 = lambda *s: torch.randn(*s, generator=g, dtype=torch.float64)  # noqa: E731
+    rows = [(PLANE if i % 2 else CYL, f64(3), f64(()), f64(3), f64(()), f64(()).abs(), f64(3), f64(3, 3), f64(()).abs()) for i in range(5)]
+    lazy, eager = _Models(torch.device("cpu")), _Models(torch.device("cpu"))
+    for i, row in enumerate(rows):
+        n = row[1].clone()
+        assert lazy.add(row[0], n, *row[2:]) == i
+        n.zero_()  # a later change of the argument does not reach the table
+    for row in rows:  # the eager concatenation by hand (add's path off the CPU)
+        t = eager._t
+        t["type"] = torch.cat([t["type"], torch.tensor([row[0]])])
+        for k, v in zip(_MODEL_FIELDS[1:], row[1:]):
+            t[k] = torch.cat([t[k], v.reshape(1, *t[k].shape[1:])])
+    assert len(lazy) == 5 and len(lazy._pending) == 5
+    for k in _MODEL_FIELDS:
+        a, b = getattr(lazy, k), eager._t[k]
+        assert a.dtype == b.dtype and a.shape == b.shape and torch.equal(a, b), k
+    assert not lazy._pending
+    lazy.m0[1] = 7.0  # in place through the field
+    lazy.add(PLANE, *rows[0][1:])
+    assert float(lazy.m0[1]) == 7.0 and len(lazy) == 6
+    other = _Models(torch.device("cpu"))
+    other.add(CYL, *rows[2][1:])
+    assert lazy.extend(other) == 6 and len(lazy) == 7 and int(lazy.type[6]) == CYL
+    assert torch.equal(lazy.n[6], rows[2][1]) and torch.equal(lazy.n[5], rows[0][1])

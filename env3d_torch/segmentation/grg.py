@@ -201,39 +201,83 @@ class FrameSeg:
     meta: dict
 
 
+_MODEL_FIELDS = ("type", "n", "d", "o", "r", "m0", "m1", "m2", "s")
+_MODEL_SHAPES = ((), (3,), (), (3,), (), (), (3,), (3, 3), ())
+
+
 class _Models:
-    """Per-frame table of segment models (float64) with moment sums for refits and merges."""
+    """Per-frame table of segment models (float64) with moment sums for refits and merges.
+
+    Fields (tensors, one row per segment): ``type (R,)`` int64, ``n (R,3)``, ``d (R,)``, ``o (R,3)``,
+    ``r (R,)``, ``m0 (R,)``, ``m1 (R,3)``, ``m2 (R,3,3)``, ``s (R,)``. On the CPU, :meth:`add` keeps
+    the new rows' values as Python numbers and appends them all at the next access of a field (one
+    concatenation per field instead of nine per added row: the curved stage adds dozens)."""
 
     def __init__(self, dev):
         z = lambda *s: torch.zeros(*s, dtype=torch.float64, device=dev)  # noqa: E731
         self.dev = dev
-        self.type = torch.zeros(0, dtype=torch.long, device=dev)
-        self.n, self.d, self.o, self.r = z(0, 3), z(0), z(0, 3), z(0)
-        self.m0, self.m1, self.m2 = z(0), z(0, 3), z(0, 3, 3)
-        self.s = z(0)  # RMS residual of the segment's own fit (m)
+        self._t = {"type": torch.zeros(0, dtype=torch.long, device=dev), "n": z(0, 3), "d": z(0), "o": z(0, 3), "r": z(0),
+                   "m0": z(0), "m1": z(0, 3), "m2": z(0, 3, 3),
+                   "s": z(0)}  # s: RMS residual of the segment's own fit (m)
+        self._pending = []  # rows added but not yet appended (lists of Python numbers per field)
+
+    def _flush(self) -> None:
+        rows, self._pending = self._pending, []
+        for j, k in enumerate(_MODEL_FIELDS):
+            t = self._t[k]
+            new = torch.tensor([r[j] for r in rows], dtype=t.dtype, device=t.device).view(len(rows), *_MODEL_SHAPES[j])
+            self._t[k] = torch.cat([t, new])
 
     def __len__(self):
-        return int(self.type.shape[0])
+        return int(self._t["type"].shape[0]) + len(self._pending)
 
     def extend(self, other: "_Models") -> int:
         """Append another table; returns the id offset of its entries."""
         off = len(self)
-        for k in ("type", "n", "d", "o", "r", "m0", "m1", "m2", "s"):
+        for k in _MODEL_FIELDS:
             setattr(self, k, torch.cat([getattr(self, k), getattr(other, k)]))
         return off
 
     def add(self, typ, n, d, o, r, m0, m1, m2, s=None) -> int:
         s = torch.zeros((), dtype=torch.float64, device=self.dev) if s is None else s
-        self.s = torch.cat([self.s, torch.as_tensor(s, dtype=torch.float64, device=self.dev).reshape(1)])
-        self.type = torch.cat([self.type, torch.tensor([typ], dtype=torch.long, device=self.dev)])
-        self.n = torch.cat([self.n, n.reshape(1, 3)])
-        self.d = torch.cat([self.d, d.reshape(1)])
-        self.o = torch.cat([self.o, o.reshape(1, 3)])
-        self.r = torch.cat([self.r, r.reshape(1)])
-        self.m0 = torch.cat([self.m0, m0.reshape(1)])
-        self.m1 = torch.cat([self.m1, m1.reshape(1, 3)])
-        self.m2 = torch.cat([self.m2, m2.reshape(1, 3, 3)])
+        vals = (n, d, o, r, m0, m1, m2, s)
+        if torch.device(self.dev).type == "cpu" and not any(isinstance(v, Tensor) and v.requires_grad for v in vals):
+            # the values now (later changes of the arguments do not reach the table), appended later
+            f = lambda v, sh: torch.as_tensor(v, dtype=torch.float64).reshape(sh).tolist()  # noqa: E731
+            self._pending.append([int(typ)] + [f(v, sh) for v, sh in zip(vals, _MODEL_SHAPES[1:])])
+            return len(self) - 1
+        if self._pending:
+            self._flush()
+        t = self._t
+        t["s"] = torch.cat([t["s"], torch.as_tensor(s, dtype=torch.float64, device=self.dev).reshape(1)])
+        t["type"] = torch.cat([t["type"], torch.tensor([typ], dtype=torch.long, device=self.dev)])
+        t["n"] = torch.cat([t["n"], n.reshape(1, 3)])
+        t["d"] = torch.cat([t["d"], d.reshape(1)])
+        t["o"] = torch.cat([t["o"], o.reshape(1, 3)])
+        t["r"] = torch.cat([t["r"], r.reshape(1)])
+        t["m0"] = torch.cat([t["m0"], m0.reshape(1)])
+        t["m1"] = torch.cat([t["m1"], m1.reshape(1, 3)])
+        t["m2"] = torch.cat([t["m2"], m2.reshape(1, 3, 3)])
         return len(self) - 1
+
+
+def _model_field(k: str):
+    def get(self):
+        if self._pending:
+            self._flush()
+        return self._t[k]
+
+    def put(self, v):
+        if self._pending:
+            self._flush()
+        self._t[k] = v
+
+    return property(get, put, doc=f"the ``{k}`` column of the table")
+
+
+for _k in _MODEL_FIELDS:
+    setattr(_Models, _k, _model_field(_k))
+del _k
 
 
 def _cell_moments(st, b: int):
