@@ -1454,3 +1454,35 @@ def test_model_table_rows_added_later_equal_the_eager_table():
     other.add(CYL, *rows[2][1:])
     assert lazy.extend(other) == 6 and len(lazy) == 7 and int(lazy.type[6]) == CYL
     assert torch.equal(lazy.n[6], rows[2][1]) and torch.equal(lazy.n[5], rows[0][1])
+
+
+def test_compiled_largest_inlier_set_is_opencvs():
+    """fits_jit._largest_set_kernel (union-find over the inliers) picks the set that OpenCV's
+    4-connected components and the largest-label rule pick: random sparse and dense inlier masks,
+    and masks of equal-sized sets (the first in raster order wins)."""
+    import cv2
+    from env3d_torch.segmentation import fits_jit as fj
+
+    if not fj.available():
+        pytest.skip("numba not importable")
+    rng = np.random.default_rng(0)
+    W = 37
+    masks = [rng.random((23, W)) < p for p in (0.3, 0.5, 0.6, 0.8)]
+    tie = np.zeros((9, W), bool)
+    tie[1:4, 2:6] = tie[5:8, 20:24] = tie[1:4, 30:34] = True  # three 12-pixel sets
+    masks.append(tie)
+    for mk in masks:
+        rr, cc = np.nonzero(mk)
+        rem = (rr * W + cc).astype(np.int64)  # raster order
+        pos = np.arange(rem.size, dtype=np.int64)
+        Pf = rng.random((3, mk.size)).astype(np.float32)
+        sg = rng.random(mk.size)
+        comp, pos_sel, m0, s1, s2, med = fj._largest_set_kernel(rr.astype(np.int64), cc.astype(np.int64), mk.shape[0], W, pos, rem, Pf, sg)
+        nc, lab = cv2.connectedComponents(mk.astype(np.uint8), connectivity=4)
+        cnt = np.bincount(lab[rr, cc], minlength=nc)
+        big = 1 + int(np.argmax(cnt[1:]))  # the first of equal maxima
+        want = rem[lab[rr, cc] == big]
+        assert np.array_equal(comp, want) and m0 == want.size
+        assert np.allclose(s1, Pf[:, want].astype(np.float64).sum(1))
+        assert med == np.sort(sg[want])[(want.size - 1) // 2]
+    assert np.array_equal(comp, np.flatnonzero(tie.reshape(-1) & (np.arange(tie.size) // W < 4) & (np.arange(tie.size) % W < 6)))

@@ -688,9 +688,8 @@ def ransac_planes(idx: Tensor, Pf: Tensor, sigf: Tensor, H: int, W: int, prm, ge
 def _ransac_planes_np(idx: Tensor, Pf: Tensor, sigf: Tensor, W: int, prm, generator: torch.Generator,
                       budget: list | None, n_hyp: int, n_score: int, max_planes: int, need: int):
     """:func:`ransac_planes` on the CPU with the compiled rounds (:mod:`.fits_jit`): the same draws
-    (the torch generator), the same hypotheses, scores, inlier tests, connected sets (OpenCV) and
-    refits, to float rounding."""
-    import cv2
+    (the torch generator), the same hypotheses, scores, inlier tests, connected sets (a compiled
+    union-find that numbers and picks them as OpenCV's labels do) and refits, to float rounding."""
     from . import fits_jit as fj
 
     out = []
@@ -709,12 +708,11 @@ def _ransac_planes_np(idx: Tensor, Pf: Tensor, sigf: Tensor, W: int, prm, genera
             break
         comp = None
         for _ in range(2):  # inliers -> largest connected set -> refit
-            pos, rr, cc, m = fj._plane_inliers_kernel(P3, tol_r, inv_rr, n_, float(d_), rem, W)
+            pos, rr, cc, bh, bw = fj._plane_inliers_kernel(P3, tol_r, inv_rr, n_, float(d_), rem, W)
             if pos.size < prm.s_min_plane:
                 comp = None
                 break
-            nc, lab = cv2.connectedComponents(m, connectivity=4)
-            comp, pos_sel, m0, s1, s2, med = fj._largest_set_kernel(lab, nc, rr, cc, pos, rem, Pn, sn)
+            comp, pos_sel, m0, s1, s2, med = fj._largest_set_kernel(rr, cc, bh, bw, pos, rem, Pn, sn)
             n_, d_, mu0, lam = fj._plane_fit_kernel(m0, s1, s2, False)
             if float(lam[1]) < prm.eiv_var * med ** 2:  # see ransac_planes
                 n_, d_, mu0, lam = fj._plane_fit_kernel(m0, s1, s2, True)

@@ -250,8 +250,8 @@ def _plane_hyp_kernel(P3, tri, st, tol):
 
 def _plane_inliers_kernel(P3, tol, inv_r, n, d, rem, W):
     """Inliers of the plane ``n, d`` among ``P3 (3,N)`` (``|n.p + d| <= tol max(|n.p| inv_r, 0.2)``
-    in the points' dtype) and their mask in its bounding box. Returns ``pos (M,)`` (into ``P3``),
-    the mask's row / column of each ``rr, cc (M,)`` and the ``uint8`` mask."""
+    in the points' dtype) and their positions in their bounding box. Returns ``pos (M,)`` (into
+    ``P3``), the box row / column of each ``rr, cc (M,)`` and the box size ``h, w``."""
     N = P3.shape[1]
     n_dt = n.astype(P3.dtype)
     d_dt = np.array([d]).astype(P3.dtype)[0]
@@ -274,31 +274,53 @@ def _plane_inliers_kernel(P3, tol, inv_r, n, d, rem, W):
         r0, r1 = min(r0, rr[t]), max(r1, rr[t])
         c0, c1 = min(c0, cc[t]), max(c1, cc[t])
     if M == 0:
-        return pos, rr, cc, np.zeros((1, 1), np.uint8)
-    mask = np.zeros((r1 - r0 + 1, c1 - c0 + 1), np.uint8)
+        return pos, rr, cc, 1, 1
     for t in range(M):
         rr[t] -= r0
         cc[t] -= c0
-        mask[rr[t], cc[t]] = 1
-    return pos, rr, cc, mask
+    return pos, rr, cc, r1 - r0 + 1, c1 - c0 + 1
 
 
-def _largest_set_kernel(lab, nc, rr, cc, pos, rem, Pf, sigf):
-    """The largest connected set of the inliers (``lab`` the component image of their mask, ``nc``
-    components incl. the background): its pixels ``rem[pos]`` and positions, the float64 moments
-    (count, sum ``(3,)``, raw second moments ``(3,3)``) of its points ``Pf (3,HW)`` and the median
-    (the lower middle value, as torch's) of its noise bounds ``sigf``."""
+def _uf_root(par, a):
+    while par[a] != a:
+        par[a] = par[par[a]]
+        a = par[a]
+    return a
+
+
+def _largest_set_kernel(rr, cc, h, w, pos, rem, Pf, sigf):
+    """The largest 4-connected set of the inliers at box positions ``rr, cc`` (``h x w`` box; the
+    inliers in raster order, as ``rem`` is ascending): its pixels ``rem[pos]`` and positions, the
+    float64 moments (count, sum ``(3,)``, raw second moments ``(3,3)``) of its points ``Pf (3,HW)``
+    and the median (the lower middle value, as torch's) of its noise bounds ``sigf``. The sets come
+    from a union-find over the inliers (the lower index is the root: a set's root is its first
+    pixel in raster order); equal sizes go to the set whose first pixel comes first, as with
+    OpenCV's connected components, whose labels follow that order."""
     M = pos.size
-    cnt = np.zeros(nc, np.int64)
+    img = np.full((h, w), -1, np.int64)
+    for t in range(M):
+        img[rr[t], cc[t]] = t
+    par = np.arange(M)
+    for t in range(M):
+        r, c = rr[t], cc[t]
+        for k in range(2):  # the left and the upper neighbour (earlier in raster order)
+            u = img[r, c - 1] if (k == 0 and c > 0) else (img[r - 1, c] if (k == 1 and r > 0) else -1)
+            if u >= 0:
+                a, b = _uf_root(par, t), _uf_root(par, u)
+                if a < b:
+                    par[b] = a
+                elif b < a:
+                    par[a] = b
+    cnt = np.zeros(M, np.int64)
     lp = np.empty(M, np.int64)
     for t in range(M):
-        lp[t] = lab[rr[t], cc[t]]
+        lp[t] = _uf_root(par, t)
         cnt[lp[t]] += 1
-    big, bc = 1, -1
-    for k in range(1, nc):
-        if cnt[k] > bc:
-            bc, big = cnt[k], k
-    m = cnt[big]
+    big, bc = -1, -1
+    for t in range(M):  # roots in raster order: the first of equal sizes wins
+        if lp[t] == t and cnt[t] > bc:
+            bc, big = cnt[t], t
+    m = cnt[big] if big >= 0 else 0
     pos_sel = np.empty(m, np.int64)
     comp = np.empty(m, np.int64)
     m0, s1, s2 = np.zeros(1), np.zeros((1, 3)), np.zeros((1, 3, 3))
@@ -568,5 +590,5 @@ def _cell_merge_kernel(Lc, n, s1, s2, cmu, sgc, pa, pb, zk, nuk, sa, s0, alpha_t
     return L
 
 
-jit_all(globals(), ("_plane_hyp_kernel", "_plane_inliers_kernel", "_largest_set_kernel", "_plane_fit_into", "_plane_fit_kernel",
+jit_all(globals(), ("_plane_hyp_kernel", "_plane_inliers_kernel", "_uf_root", "_largest_set_kernel", "_plane_fit_into", "_plane_fit_kernel",
                     "_planes_fit_kernel", "_sigma_ci", "_cell_merge_kernel"))
