@@ -1313,6 +1313,9 @@ def test_compiled_noise_model_equals_the_tensor_one():
             a = nm(z)
             assert a.shape == z.shape and a.dtype == torch.float64
             assert torch.equal(a, nm.nu(z) * (nm.sigma_0 + nm.sigma_a * z * z))
+        z = torch.rand(5000, generator=g, dtype=torch.float64) * 5  # the tensor code's large-input form
+        big = rk._noise_kernel(z.numpy(), nm.zk.numpy(), nm.nuk.numpy(), nm.sigma_a, nm.sigma_0, True)
+        assert torch.equal(torch.from_numpy(big), nm(z))
 
 
 def test_edge_components_number_the_components_as_scipy(monkeypatch):
@@ -1486,3 +1489,39 @@ def test_compiled_largest_inlier_set_is_opencvs():
         assert np.allclose(s1, Pf[:, want].astype(np.float64).sum(1))
         assert med == np.sort(sg[want])[(want.size - 1) // 2]
     assert np.array_equal(comp, np.flatnonzero(tie.reshape(-1) & (np.arange(tie.size) // W < 4) & (np.arange(tie.size) % W < 6)))
+
+
+def test_compiled_final_merge_equals_the_tensor_rounds(monkeypatch):
+    """graph.merge_segments compiled (fits_jit._final_merge_kernel: edge tests, smooth and step
+    tests of the border pairs, chain test, mutual-best pairs, model updates) gives the tensor
+    rounds' id map and model table (to float rounding: the compiled square roots are correctly
+    rounded, torch's may differ in the last bit) on the synthetic kitchen and cupboard, near and
+    far, in the full and the planes-only mode."""
+    from env3d_torch.segmentation import graph, fits_jit
+    from env3d_torch.segmentation.grg import _Models, _MODEL_FIELDS
+    from env3d_torch.data.synthetic import make_preset, render, structured_light_noise
+
+    if not fits_jit.available():
+        pytest.skip("numba not importable")
+    orig = graph.merge_segments
+    merged = []
+
+    def both(L, models, P, sig, jump, noise, prm, **kw):
+        twin = _Models(models.dev)
+        for k in _MODEL_FIELDS:
+            setattr(twin, k, getattr(models, k).clone())
+        a = orig(L, models, P, sig, jump, noise, prm, **kw)
+        b = orig(L, twin, P, sig, jump, lambda z: noise(z), prm, **kw)  # not a NoiseModel: the tensor rounds
+        assert a.dtype == b.dtype == torch.int64 and torch.equal(a, b)
+        for k in _MODEL_FIELDS:
+            x, y = getattr(models, k), getattr(twin, k)
+            assert x.shape == y.shape and torch.allclose(x, y, rtol=1e-12, atol=1e-15), k
+        merged.append(int((a != torch.arange(a.numel())).sum()))
+        return a
+
+    monkeypatch.setattr(graph, "merge_segments", both)
+    for name, view, mode in (("kitchen", "near", "full"), ("kitchen", "far", "planes"), ("cupboard", "far", "full")):
+        r = render(make_preset(name, view, seed=0), H=240, W=320)
+        depth = structured_light_noise(r.depth, torch.Generator().manual_seed(0), normals=r.normals, points=r.points)
+        segment(r.frames(depth=depth), mode=mode)
+    assert len(merged) == 3 and sum(merged) > 3  # segments were merged

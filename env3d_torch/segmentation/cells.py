@@ -119,7 +119,7 @@ class NoiseModel:
             if _rk.available():  # the segment tables' many small calls: the same operations compiled
                 zc = z.contiguous()
                 out = _rk._noise_kernel(zc.reshape(-1).numpy(), self.zk.contiguous().numpy(), self.nuk.contiguous().numpy(),
-                                        float(self.sigma_a), float(self.sigma_0))
+                                        float(self.sigma_a), float(self.sigma_0), False)
                 return torch.from_numpy(out).view(z.shape)
         return self.nu(z) * sigma_model(z, self.sigma_a, self.sigma_0)
 

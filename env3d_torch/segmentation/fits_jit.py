@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .rings import available, jit_all, _add_point, _sym3, _symmetrize, _region_moments_kernel, _noise_kernel, _edge_components_kernel
+from .rings import (available, jit_all, _add_point, _sym3, _symmetrize, _region_moments_kernel, _noise_kernel, _edge_components_kernel,
+                    _smooth_pairs_kernel, _border_step_kernel)
 
 __all__ = ["ransac_circle_np", "refine_cylinder_np", "available"]
 
@@ -414,7 +415,7 @@ def _sigma_ci(mu, nrm, zk, nuk, sa, s0):
     z = np.empty(R)
     for r in range(R):
         z[r] = mu[r, 2]
-    sg = _noise_kernel(z, zk, nuk, sa, s0)
+    sg = _noise_kernel(z, zk, nuk, sa, s0, R > 4096)
     for r in range(R):
         dot = nrm[r, 0] * mu[r, 0] + nrm[r, 1] * mu[r, 1] + nrm[r, 2] * mu[r, 2]
         nr = np.sqrt(mu[r, 0] * mu[r, 0] + mu[r, 1] * mu[r, 1] + mu[r, 2] * mu[r, 2])
@@ -590,5 +591,224 @@ def _cell_merge_kernel(Lc, n, s1, s2, cmu, sgc, pa, pb, zk, nuk, sa, s0, alpha_t
     return L
 
 
+def _final_merge_kernel(pa, pb, inv_o, O0, O1, cnt_o, P, L, sg, m0, m1, m2, mn, md, mo, ms, zk, nuk, sa, s0, alpha_th,
+                        k_rms, k_merge, k_px, kp_dt, s_th, k_step, inner, max_rounds):
+    """The rounds of :func:`.graph.merge_segments` compiled: border pixel pairs ``pa``/``pb`` of the
+    original edges ``inv_o`` (``O0``/``O1`` the edges' segments, ``cnt_o`` their pair counts),
+    points ``P (3,N)``, labels ``L (N,)`` and noise bounds ``sg (N,)`` in the points' dtype, the
+    model table's moment sums ``m0 (R,)`` (a copy), ``m1 (R,3)``, ``m2 (R,3,3)`` and planes ``mn``,
+    ``md``, ``mo``, ``ms`` (updated in place, as the tensor code does), the noise model's bins and
+    the thresholds (``kp_dt`` = ``k_px`` in the points' dtype). Returns the id map ``lut (R,)``."""
+    R = m0.size
+    lut = np.arange(R)
+    c2deg = 2.0 * np.pi / 180.0
+    cos_a = np.cos(alpha_th)
+    inf = np.inf
+    EO = O0.size
+    for _ in range(max_rounds):
+        key = np.empty(EO, np.int64)
+        n_live = 0
+        for e in range(EO):
+            a, b = lut[O0[e]], lut[O1[e]]
+            if a != b:
+                key[e] = min(a, b) * R + max(a, b)
+                n_live += 1
+            else:
+                key[e] = -1
+        if n_live == 0:
+            break
+        uk_all = np.unique(key)
+        uk = uk_all[1:] if uk_all[0] < 0 else uk_all
+        E = uk.size
+        inv_e = np.full(EO, -1, np.int64)
+        cnt = np.zeros(E, np.int64)
+        for e in range(EO):
+            if key[e] >= 0:
+                inv_e[e] = np.searchsorted(uk, key[e])
+                cnt[inv_e[e]] += cnt_o[e]
+        E0 = uk // R
+        E1 = uk % R
+        rn, rd, rmu, rlam = _planes_fit_kernel(m0, m1, m2, False)
+        rrms = np.sqrt(rlam[:, 0])
+        rsig = _sigma_ci(rmu, rn, zk, nuk, sa, s0)
+        dn = np.empty(R)
+        for r in range(R):
+            v = m0[r] * rlam[r, 1]
+            if v < 1e-18:
+                v = 1e-18
+            dn[r] = rsig[r] / np.sqrt(v)
+        um0 = np.empty(E)
+        um1 = np.empty((E, 3))
+        um2 = np.empty((E, 3, 3))
+        for e in range(E):
+            a, b = E0[e], E1[e]
+            um0[e] = m0[a] + m0[b]
+            for i in range(3):
+                um1[e, i] = m1[a, i] + m1[b, i]
+                for j in range(3):
+                    um2[e, i, j] = m2[a, i, j] + m2[b, i, j]
+        nrm, d, mu, lam = _planes_fit_kernel(um0, um1, um2, False)
+        rms = np.sqrt(lam[:, 0])
+        usig = _sigma_ci(mu, nrm, zk, nuk, sa, s0)
+        ep = np.zeros(E, np.bool_)
+        any_ep = False
+        for e in range(E):
+            a, b = E0[e], E1[e]
+            th = 3.0 * np.sqrt(dn[a] * dn[a] + dn[b] * dn[b]) + c2deg
+            if th > alpha_th:
+                th = alpha_th
+            cs = abs(rn[a, 0] * rn[b, 0] + rn[a, 1] * rn[b, 1] + rn[a, 2] * rn[b, 2])
+            normal_ok = cs >= np.cos(th)
+            ks = k_rms * usig[e]
+            rw = max(rrms[a], rrms[b])
+            worse = min(rw, ks)
+            plane_ok = rms[e] <= max(ks, k_merge * worse)
+            na, nb = m0[a], m0[b]
+            den = na * nb / max(na + nb, 1e-12)
+            if den < 1e-12:
+                den = 1e-12
+            extra = ((na + nb) * lam[e, 0] - na * rlam[a, 0] - nb * rlam[b, 0]) / den
+            kpu = k_px * usig[e]
+            offset_ok = (extra <= kpu * kpu) and (rms[e] <= k_merge * min(rw, (2 * k_rms) * usig[e]))
+            plane_ok = plane_ok or offset_ok
+            normal_ok = normal_ok or (plane_ok and cs >= cos_a)
+            ep[e] = (m0[a] > 0) and (m0[b] > 0) and plane_ok and normal_ok
+            any_ep = any_ep or ep[e]
+        if not any_ep:
+            break
+        e_o = np.full(EO, -1, np.int64)
+        for e in range(EO):
+            if inv_e[e] >= 0 and ep[inv_e[e]]:
+                e_o[e] = inv_e[e]
+        inv = np.empty(pa.size, np.int64)
+        for j in range(pa.size):
+            inv[j] = e_o[inv_o[j]]
+        nt = nrm.astype(P.dtype)
+        dt_ = d.astype(P.dtype)
+        smooth = _smooth_pairs_kernel(pa, pb, inv, P, L, sg, nt, dt_, rms.astype(P.dtype), kp_dt, inner, E)
+        acc = np.zeros(E, np.bool_)
+        any_acc = False
+        for e in range(E):
+            acc[e] = ep[e] and (smooth[e] / np.float64(cnt[e]) > s_th)
+            any_acc = any_acc or acc[e]
+        if k_step > 0 and any_acc:  # parallel faces a step apart stay apart (graph.border_step)
+            s_hl, c_hl, s_lh, c_lh = _border_step_kernel(P, L, lut, pa, pb, inv, E, rn.astype(P.dtype), rd.astype(P.dtype), max(1, inner))
+            any_acc = False
+            for e in range(E):
+                x = s_hl[e] / max(c_hl[e], 1.0)
+                y = s_lh[e] / max(c_lh[e], 1.0)
+                tol = k_step * max(usig[e], max(rrms[E0[e]], rrms[E1[e]]))
+                if (x * y < 0) and (abs(x - y) * 0.5 > tol):
+                    acc[e] = False
+                any_acc = any_acc or acc[e]
+        if not any_acc:
+            break
+        score = np.empty(E)
+        for e in range(E):
+            den = k_rms * usig[e]
+            if den < 1e-12:
+                den = 1e-12
+            score[e] = rms[e] / den
+        nc = 0
+        comp = np.zeros(R, np.int64)
+        cok = np.zeros(0, np.bool_)
+        c0 = np.zeros(0)
+        c1 = np.zeros((0, 3))
+        c2 = np.zeros((0, 3, 3))
+        cn_ = np.zeros((0, 3))
+        cd_ = np.zeros(0)
+        cmu_ = np.zeros((0, 3))
+        clam = np.zeros((0, 3))
+        for attempt in range(2):
+            nc, comp = _edge_components_kernel(E0[acc], E1[acc], R)
+            c0 = np.zeros(nc)
+            c1 = np.zeros((nc, 3))
+            c2 = np.zeros((nc, 3, 3))
+            cworst = np.zeros(nc)
+            crss = np.zeros(nc)
+            cmax = np.zeros(nc)
+            csize = np.zeros(nc, np.int64)
+            for r in range(R):  # node order (as index_add_ / scatter_reduce_)
+                k = comp[r]
+                c0[k] += m0[r]
+                for i in range(3):
+                    c1[k, i] += m1[r, i]
+                    for j in range(3):
+                        c2[k, i, j] += m2[r, i, j]
+                if rrms[r] > cworst[k]:
+                    cworst[k] = rrms[r]
+                crss[k] += m0[r] * rlam[r, 0]
+                if m0[r] > cmax[k]:
+                    cmax[k] = m0[r]
+                csize[k] += 1
+            cn_, cd_, cmu_, clam = _planes_fit_kernel(c0, c1, c2, False)
+            csig = _sigma_ci(cmu_, cn_, zk, nuk, sa, s0)
+            cok = np.empty(nc, np.bool_)
+            all_ok = True
+            all_single = True
+            for k in range(nc):
+                crms = np.sqrt(clam[k, 0])
+                ks = k_rms * csig[k]
+                ok = (csize[k] > 1) and (crms <= max(ks, k_merge * min(cworst[k], ks)))
+                ne = (c0[k] - cmax[k]) * cmax[k] / max(c0[k], 1e-12)
+                if ne < 1e-12:
+                    ne = 1e-12
+                kpc = k_px * csig[k]
+                ok = ok or ((csize[k] > 1) and ((c0[k] * clam[k, 0] - crss[k]) / ne <= kpc * kpc)
+                            and (crms <= k_merge * min(cworst[k], (2 * k_rms) * csig[k])))
+                cok[k] = ok
+                all_ok = all_ok and ok
+                all_single = all_single and csize[k] <= 1
+            if all_ok or all_single or attempt == 1:
+                break
+            # chains that are not one plane as a whole: in them only the mutually best pairs
+            best = np.full(R, inf)
+            sc = np.full(E, inf)
+            for e in range(E):
+                k = comp[E0[e]]
+                if acc[e] and (not cok[k]) and csize[k] > 1:
+                    sc[e] = score[e]
+            for e in range(E):
+                if sc[e] < best[E0[e]]:
+                    best[E0[e]] = sc[e]
+            for e in range(E):
+                if sc[e] < best[E1[e]]:
+                    best[E1[e]] = sc[e]
+            for e in range(E):
+                k = comp[E0[e]]
+                if (not cok[k]) and csize[k] > 1:
+                    acc[e] = sc[e] <= best[E0[e]] and sc[e] <= best[E1[e]] and np.isfinite(sc[e])
+        any_ok = False
+        for k in range(nc):
+            any_ok = any_ok or cok[k]
+        if not any_ok:
+            break
+        rep = np.full(nc, R, np.int64)
+        for r in range(R):
+            if r < rep[comp[r]]:
+                rep[comp[r]] = r
+        target = np.empty(R, np.int64)
+        for r in range(R):
+            target[r] = rep[comp[r]] if cok[comp[r]] else r
+        for k in range(nc):
+            if cok[k]:
+                t = rep[k]
+                m0[t] = c0[k]
+                for i in range(3):
+                    m1[t, i] = c1[k, i]
+                    mn[t, i] = cn_[k, i]
+                    mo[t, i] = cmu_[k, i]
+                    for j in range(3):
+                        m2[t, i, j] = c2[k, i, j]
+                md[t] = cd_[k]
+                ms[t] = np.sqrt(clam[k, 0])
+        for r in range(R):
+            if target[r] != r:
+                m0[r] = 0.0  # merged away: unused
+        for r in range(R):
+            lut[r] = target[lut[r]]
+    return lut
+
+
 jit_all(globals(), ("_plane_hyp_kernel", "_plane_inliers_kernel", "_uf_root", "_largest_set_kernel", "_plane_fit_into", "_plane_fit_kernel",
-                    "_planes_fit_kernel", "_sigma_ci", "_cell_merge_kernel"))
+                    "_planes_fit_kernel", "_sigma_ci", "_cell_merge_kernel", "_final_merge_kernel"))

@@ -288,6 +288,24 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
     # every pair through its original edge: the pairs themselves are gathered once per round)
     uo, inv_o, cnt_o = torch.unique(torch.minimum(la0, lb0) * R + torch.maximum(la0, lb0), return_inverse=True, return_counts=True)
     O0, O1 = uo // R, uo % R
+    from . import fits_jit
+    from .cells import NoiseModel
+
+    tbl = (models.m0, models.m1, models.m2, models.n, models.d, models.o, models.s)
+    if (compiled and fits_jit.available() and isinstance(noise, NoiseModel) and noise.zk.dtype == torch.float64
+            and noise.nuk.dtype == torch.float64 and all(t.dtype == torch.float64 and t.is_contiguous() for t in tbl)):
+        # the same rounds compiled (fits_jit._final_merge_kernel); the table is updated in place as
+        # below (the moment counts ``m0`` as a new tensor)
+        m0c = models.m0.clone()
+        kp = np.array([prm.k_px], dtype=Pf.numpy().dtype)[0]
+        lut = fits_jit._final_merge_kernel(
+            pa0.numpy(), pb0.numpy(), inv_o.numpy(), O0.numpy(), O1.numpy(), cnt_o.numpy(), Pf.contiguous().numpy(),
+            Lf.contiguous().numpy(), sig.reshape(-1).contiguous().numpy(), m0c.numpy(), models.m1.numpy(), models.m2.numpy(),
+            models.n.numpy(), models.d.numpy(), models.o.numpy(), models.s.numpy(), noise.zk.contiguous().numpy(),
+            noise.nuk.contiguous().numpy(), float(noise.sigma_a), float(noise.sigma_0), float(prm.alpha_th), float(prm.k_rms),
+            float(prm.k_merge), float(prm.k_px), kp, float(prm.s_th), float(prm.k_step), int(inner), int(max_rounds))
+        models.m0 = m0c
+        return torch.from_numpy(lut)
     for _ in range(max_rounds):
         a_o, b_o = lut[O0], lut[O1]
         live = a_o != b_o  # original edges still between two merged segments

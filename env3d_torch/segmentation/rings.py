@@ -1015,15 +1015,27 @@ def _border_step_kernel(P, L, lut, pa, pb, inv, E, na_, da_, inner):
     return s_hl, c_hl, s_lh, c_lh
 
 
-def _noise_kernel(z, zk, nk, sa, s0):
+def _noise_kernel(z, zk, nk, sa, s0, large):
     """:meth:`.cells.NoiseModel.__call__` on a float64 array ``z`` (the same operations in the same
-    order: ``nu(z)`` piecewise linear between the bins ``zk``/``nk``, times ``s0 + sa z^2``)."""
+    order: ``nu(z)`` piecewise linear between the bins ``zk``/``nk``, times ``s0 + sa z^2``).
+    ``large``: ``nu`` as the tensor code computes it for more than 4096 values (a sum of clamped
+    ramps), else by the bin search."""
     K = zk.size
     out = np.empty(z.size)
     for j in range(z.size):
         x = z[j]
         if K == 1:
             nu = nk[0]
+        elif large:
+            nu = nk[0]
+            for t in range(K - 1):
+                if zk[t + 1] > zk[t]:
+                    c = x
+                    if c < zk[t]:
+                        c = zk[t]
+                    if c > zk[t + 1]:
+                        c = zk[t + 1]
+                    nu = nu + (c - zk[t]) * ((nk[t + 1] - nk[t]) / (zk[t + 1] - zk[t]))
         else:
             i = K
             for t in range(K):  # searchsorted (left): the first bin edge >= x
@@ -1046,7 +1058,6 @@ def _noise_kernel(z, zk, nk, sa, s0):
             nu = nk[i - 1] * (1.0 - w) + nk[i] * w
         out[j] = nu * ((sa * x) * x + s0)
     return out
-
 
 def _plane_pairs_kernel(L, z, jump, is_pl, first_new, H, W):
     """The border pairs of :func:`.graph.merge_segments` in one pass: 4-neighbour pixel pairs
