@@ -1525,3 +1525,22 @@ def test_compiled_final_merge_equals_the_tensor_rounds(monkeypatch):
         depth = structured_light_noise(r.depth, torch.Generator().manual_seed(0), normals=r.normals, points=r.points)
         segment(r.frames(depth=depth), mode=mode)
     assert len(merged) == 3 and sum(merged) > 3  # segments were merged
+
+
+def test_compiled_component_statistics_are_opencvs():
+    """rings._cc_stats_kernel gives cv2.connectedComponentsWithStats' statistics (left, top, width,
+    height, area of every label incl. the background) for cv2.connectedComponents' labels, which
+    are those of connectedComponentsWithStats."""
+    import cv2
+    from env3d_torch.segmentation import rings as rk
+
+    if not rk.available():
+        pytest.skip("numba not importable")
+    rng = np.random.default_rng(0)
+    for p, sh in ((0.5, (48, 64)), (0.6, (120, 97)), (0.7, (31, 40))):
+        m = cv2.morphologyEx((rng.random(sh) < p).astype(np.uint8), cv2.MORPH_OPEN, np.ones((2, 2), np.uint8))
+        n1, l1, st1, _ = cv2.connectedComponentsWithStats(m, connectivity=4)
+        n2, l2 = cv2.connectedComponents(m, connectivity=4)
+        assert n1 == n2 > 2 and np.array_equal(l1, l2)
+        st2 = rk._cc_stats_kernel(l2, int(n2))
+        assert st2.dtype == np.int32 and np.array_equal(st1, st2)

@@ -310,7 +310,11 @@ def _free_components(L: Tensor, P: Tensor, V: Tensor, sig: Tensor, jump: Tensor,
         cut[1:, :] |= jv
         cut[:-1, :] |= jv
         Mn = (free & ~cut).cpu().contiguous().view(torch.uint8).numpy()
-    ncomp, comp, stats, _ = cv2.connectedComponentsWithStats(Mn, connectivity=4)
+    if dev.type == "cpu" and _rk.available():  # labels by OpenCV, their statistics in one compiled pass
+        ncomp, comp = cv2.connectedComponents(Mn, connectivity=4)
+        stats = _rk._cc_stats_kernel(comp, int(ncomp))
+    else:
+        ncomp, comp, stats, _ = cv2.connectedComponentsWithStats(Mn, connectivity=4)
     if ncomp <= 1:
         return None
     areas_np = stats[1:, cv2.CC_STAT_AREA].astype(np.int64)

@@ -1116,6 +1116,36 @@ def _sub_move_kernel(idx, old, new, P, W, sub, f, m0, m1, m2):
             m2[k, 8] += sgn * (z * z)
 
 
+def _cc_stats_kernel(lab, n):
+    """OpenCV's connected-component statistics of a label image ``lab (H,W)`` int32 with ``n``
+    labels: ``(n,5)`` int32 rows ``[left, top, width, height, area]`` (``cv2.CC_STAT_*`` order),
+    one pass instead of ``connectedComponentsWithStats``."""
+    H, W = lab.shape
+    x0 = np.full(n, W, np.int64)
+    y0 = np.full(n, H, np.int64)
+    x1 = np.full(n, -1, np.int64)
+    y1 = np.full(n, -1, np.int64)
+    area = np.zeros(n, np.int64)
+    for r in range(H):
+        for c in range(W):
+            k = lab[r, c]
+            area[k] += 1
+            if c < x0[k]:
+                x0[k] = c
+            if c > x1[k]:
+                x1[k] = c
+            if r < y0[k]:
+                y0[k] = r
+            y1[k] = r
+    out = np.zeros((n, 5), np.int32)
+    for k in range(n):
+        if area[k] > 0:
+            out[k, 0], out[k, 1] = x0[k], y0[k]
+            out[k, 2], out[k, 3] = x1[k] - x0[k] + 1, y1[k] - y0[k] + 1
+        out[k, 4] = area[k]
+    return out
+
+
 def jit_all(namespace: dict, names) -> None:
     """Replaces the functions ``names`` of a module ``namespace`` (its ``globals()``) by their numba
     compilations (cached, nogil); nothing without numba."""
@@ -1125,7 +1155,7 @@ def jit_all(namespace: dict, names) -> None:
 
 
 jit_all(globals(), (
-    "_sub_move_kernel", "_plane_pairs_kernel", "_noise_kernel", "_edge_components_kernel", "_border_step_kernel", "_smooth_pairs_kernel", "_region_moments_kernel", "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel", "_add_point", "_symmetrize", "_gather_components_kernel", "_label_index_kernel",
+    "_cc_stats_kernel", "_sub_move_kernel", "_plane_pairs_kernel", "_noise_kernel", "_edge_components_kernel", "_border_step_kernel", "_smooth_pairs_kernel", "_region_moments_kernel", "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel", "_add_point", "_symmetrize", "_gather_components_kernel", "_label_index_kernel",
     "_hue_histograms_kernel", "_quadric_moments_kernel", "_pixel_borders_kernel", "_next_front",
     "_sub_moments_kernel", "_carve_sides_kernel", "_bin_moments_kernel", "_free_uncut_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
 ))
