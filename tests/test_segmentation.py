@@ -1544,3 +1544,25 @@ def test_compiled_component_statistics_are_opencvs():
         assert n1 == n2 > 2 and np.array_equal(l1, l2)
         st2 = rk._cc_stats_kernel(l2, int(n2))
         assert st2.dtype == np.int32 and np.array_equal(st1, st2)
+
+
+def test_compiled_component_normals_equal_the_tensor_ones(monkeypatch):
+    """classify._component_normals compiled (rings._component_normals_kernel) gives the tensor
+    code's normals (float32 points, to float rounding) and the same pixel selection: a noisy crease
+    cut into two components, pixels near the image border and the component borders included."""
+    from env3d_torch.segmentation import rings as rk
+    from env3d_torch.segmentation.classify import _component_normals
+
+    if not rk.available():
+        pytest.skip("numba not importable")
+    P, V, L, pl1, pl2, g = _crease_points(9)
+    H, W = V.shape
+    comp = (L + 1).reshape(-1).to(torch.int32)
+    idx = torch.nonzero(comp == 1).squeeze(1)
+    a = _component_normals(P.reshape(3, -1), comp, idx, H, W)
+    monkeypatch.setattr(rk, "available", lambda: False)
+    b = _component_normals(P.reshape(3, -1), comp, idx, H, W).to(torch.float64)
+    assert a.dtype == torch.float64 and a.shape == b.shape and a.shape[0] > 100
+    assert torch.allclose(a, b, atol=1e-6)
+    n1 = torch.tensor(pl1[0], dtype=torch.float64)
+    assert float((a @ (n1 / n1.norm())).abs().median()) > 0.9  # the face's normal

@@ -88,7 +88,15 @@ def fit_cylinder(pts: Tensor, normals: Tensor | None, tol: float, generator: tor
 
 
 def _component_normals(P: Tensor, comp: Tensor, idx: Tensor, H: int, W: int, r: int = 3) -> Tensor:
-    """Normals at pixels ``idx`` of one component from differences over ``r`` pixels inside it."""
+    """Normals at pixels ``idx`` of one component from differences over ``r`` pixels inside it
+    (points' dtype; on the CPU in one compiled pass, :func:`.rings._component_normals_kernel`,
+    returned as float64, the same values to float rounding)."""
+    if P.device.type == "cpu" and not P.requires_grad:
+        from . import rings as _rk
+
+        if _rk.available():
+            return torch.from_numpy(_rk._component_normals_kernel(P.contiguous().numpy(), comp.contiguous().numpy(),
+                                                                  idx.contiguous().numpy(), int(H), int(W), int(r)))
     cid = comp[idx]
     rr, cc = idx // W, idx % W
     ok = (cc >= r) & (cc < W - r) & (rr >= r) & (rr < H - r)

@@ -1146,6 +1146,38 @@ def _cc_stats_kernel(lab, n):
     return out
 
 
+def _component_normals_kernel(P, comp, idx, H, W, r):
+    """:func:`.classify._component_normals` in one pass: float64 normals ``(M,3)`` (towards the
+    camera) at the pixels ``idx`` whose 4 neighbours ``r`` pixels away lie inside the image and in
+    the same component of ``comp (H*W,)``, from the point differences ``dv x du`` (points' dtype,
+    normalised in it)."""
+    out = np.empty((idx.size, 3))
+    m = 0
+    tiny = np.array([1e-20]).astype(P.dtype)[0]
+    for t in range(idx.size):
+        q = idx[t]
+        rr, cc = q // W, q % W
+        if cc < r or cc >= W - r or rr < r or rr >= H - r:
+            continue
+        c = comp[q]
+        if comp[q - r] != c or comp[q + r] != c or comp[q - r * W] != c or comp[q + r * W] != c:
+            continue
+        du0, du1, du2 = P[0, q + r] - P[0, q - r], P[1, q + r] - P[1, q - r], P[2, q + r] - P[2, q - r]
+        dv0, dv1, dv2 = P[0, q + r * W] - P[0, q - r * W], P[1, q + r * W] - P[1, q - r * W], P[2, q + r * W] - P[2, q - r * W]
+        n0 = dv1 * du2 - dv2 * du1
+        n1 = dv2 * du0 - dv0 * du2
+        n2 = dv0 * du1 - dv1 * du0
+        nr = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+        if nr < tiny:
+            nr = tiny
+        n0, n1, n2 = n0 / nr, n1 / nr, n2 / nr
+        if n0 * P[0, q] + n1 * P[1, q] + n2 * P[2, q] > 0:
+            n0, n1, n2 = -n0, -n1, -n2
+        out[m, 0], out[m, 1], out[m, 2] = n0, n1, n2
+        m += 1
+    return out[:m].copy()
+
+
 def jit_all(namespace: dict, names) -> None:
     """Replaces the functions ``names`` of a module ``namespace`` (its ``globals()``) by their numba
     compilations (cached, nogil); nothing without numba."""
@@ -1155,7 +1187,7 @@ def jit_all(namespace: dict, names) -> None:
 
 
 jit_all(globals(), (
-    "_cc_stats_kernel", "_sub_move_kernel", "_plane_pairs_kernel", "_noise_kernel", "_edge_components_kernel", "_border_step_kernel", "_smooth_pairs_kernel", "_region_moments_kernel", "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel", "_add_point", "_symmetrize", "_gather_components_kernel", "_label_index_kernel",
+    "_component_normals_kernel", "_cc_stats_kernel", "_sub_move_kernel", "_plane_pairs_kernel", "_noise_kernel", "_edge_components_kernel", "_border_step_kernel", "_smooth_pairs_kernel", "_region_moments_kernel", "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel", "_add_point", "_symmetrize", "_gather_components_kernel", "_label_index_kernel",
     "_hue_histograms_kernel", "_quadric_moments_kernel", "_pixel_borders_kernel", "_next_front",
     "_sub_moments_kernel", "_carve_sides_kernel", "_bin_moments_kernel", "_free_uncut_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
 ))
