@@ -1566,3 +1566,31 @@ def test_compiled_component_normals_equal_the_tensor_ones(monkeypatch):
     assert torch.allclose(a, b, atol=1e-6)
     n1 = torch.tensor(pl1[0], dtype=torch.float64)
     assert float((a @ (n1 / n1.norm())).abs().median()) > 0.9  # the face's normal
+
+
+def test_compiled_quadric_moments_equal_the_tensor_ones(monkeypatch):
+    """classify.quadric_test's normal equations compiled (rings._quadric_uvw_moments_kernel, the
+    local coordinates on the fly) give the tensor code's fit: a cylinder patch and a plane patch
+    (curvatures, residual sums and the axis direction to float rounding)."""
+    from env3d_torch.segmentation import rings as rk
+    from env3d_torch.segmentation.classify import quadric_test
+    from env3d_torch.segmentation.grg import plane_from_moments
+    from env3d_torch.segmentation.classify import _bin_moments
+
+    if not rk.available():
+        pytest.skip("numba not importable")
+    g = torch.Generator().manual_seed(3)
+    t = torch.rand(400, generator=g, dtype=torch.float64) * 1.2 - 0.6
+    h = torch.rand(400, generator=g, dtype=torch.float64) * 0.3
+    cyl = torch.stack([0.1 * torch.sin(t), h, 1.5 - 0.1 * torch.cos(t)])  # radius 10 cm, axis y
+    pla = torch.stack([t * 0.2, h, 1.2 + 0.1 * t])
+    pts = torch.cat([cyl, pla], 1) + 1e-4 * torch.randn(3, 800, generator=g, dtype=torch.float64)
+    cid = torch.cat([torch.zeros(400, dtype=torch.long), torch.ones(400, dtype=torch.long)])
+    pn, _, pmu, _ = plane_from_moments(*_bin_moments(cid, pts, 2))
+    a = quadric_test(cid, pts, 2, pn, pmu)
+    monkeypatch.setattr(rk, "available", lambda: False)
+    b = quadric_test(cid, pts, 2, pn, pmu)
+    for x, y in zip(a, b):
+        assert torch.allclose(x, y, rtol=1e-7, atol=1e-12)
+    assert abs(float(a[2][0, 1].abs()) - 10.0) < 1.0 and float(a[2][1].abs().max()) < 1.0  # 1/r on the cylinder, ~0 on the plane
+    assert abs(float(a[3][0, 1])) > 0.99  # the cylinder's zero-curvature direction: its axis (y)

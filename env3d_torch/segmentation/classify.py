@@ -155,15 +155,17 @@ def quadric_test(cid: Tensor, pts: Tensor, R: int, pn: Tensor, pmu: Tensor, coef
     e1 = torch.linalg.cross(pn, tmp)
     e1 = e1 / e1.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     e2 = torch.linalg.cross(pn, e1)
-    q = pts.T - pmu[cid]
-    u = (q * e1[cid]).sum(-1)
-    v = (q * e2[cid]).sum(-1)
-    w = (q * pn[cid]).sum(-1)
     from . import rings as _rk
 
     if dev.type == "cpu" and dt == torch.float64 and not (pts.requires_grad or pn.requires_grad or pmu.requires_grad) and _rk.available():
-        A, bv, ww = _rk.quadric_moments_numba(cid, u, v, w, R)  # the same sums, one compiled pass
+        f = lambda t: np.ascontiguousarray(t.numpy(), np.float64)  # noqa: E731
+        A, bv, ww = (torch.from_numpy(x) for x in _rk._quadric_uvw_moments_kernel(  # the same sums, one compiled pass
+            cid.contiguous().numpy(), f(pts), f(pmu), f(e1), f(e2), f(pn), int(R)))
     else:
+        q = pts.T - pmu[cid]
+        u = (q * e1[cid]).sum(-1)
+        v = (q * e2[cid]).sum(-1)
+        w = (q * pn[cid]).sum(-1)
         X = torch.stack([u * u, u * v, v * v, u, v, torch.ones_like(u)], -1)  # (N,6)
         A = torch.zeros(R, 36, dtype=dt, device=dev).index_add_(0, cid, (X[:, :, None] * X[:, None, :]).reshape(-1, 36)).view(R, 6, 6)
         bv = torch.zeros(R, 6, dtype=dt, device=dev).index_add_(0, cid, X * w[:, None])

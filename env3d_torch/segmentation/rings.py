@@ -600,26 +600,6 @@ def _pixel_borders_kernel(Lc, P, V, sg, c, typ, n, d, o, r, s, kpx, c02, c12):
     return out
 
 
-def _quadric_moments_kernel(cid, u, v, w, R):
-    """Per-group normal equations of the quadric fit (:func:`.classify.quadric_test`): with
-    ``X = (u^2, uv, v^2, u, v, 1)``, ``A = sum X X^T (R,6,6)``, ``b = sum X w (R,6)``, ``sum w^2 (R,)``,
-    summed in point order."""
-    A = np.zeros((R, 6, 6))
-    b = np.zeros((R, 6))
-    ww = np.zeros(R)
-    X = np.empty(6)
-    for i in range(cid.size):
-        k = cid[i]
-        uu, vv, wi = u[i], v[i], w[i]
-        X[0], X[1], X[2], X[3], X[4], X[5] = uu * uu, uu * vv, vv * vv, uu, vv, 1.0
-        for p in range(6):
-            b[k, p] += X[p] * wi
-            for q in range(6):
-                A[k, p, q] += X[p] * X[q]
-        ww[k] += wi * wi
-    return A, b, ww
-
-
 def _hue_histograms_kernel(key, hsv, S, n_bins):
     """Per label ``1..S`` of ``key (N,)`` (0 = none): hue-bin counts ``(S+1,n_bins)``, saturation
     sums per bin and value sums ``(S+1,)`` of ``hsv (N,3)`` (hue in degrees), in pixel order."""
@@ -1178,6 +1158,31 @@ def _component_normals_kernel(P, comp, idx, H, W, r):
     return out[:m].copy()
 
 
+def _quadric_uvw_moments_kernel(cid, pts, pmu, e1, e2, pn, R):
+    """Per-group normal equations of the quadric fit (:func:`.classify.quadric_test`): with
+    ``X = (u^2, uv, v^2, u, v, 1)``, ``A = sum X X^T (R,6,6)``, ``b = sum X w (R,6)``, ``sum w^2 (R,)``,
+    summed in point order; the local coordinates computed on the fly: for point
+    ``p = pts[:, i]`` of group ``k``, ``q = p - pmu[k]``, ``u = q.e1[k]``, ``v = q.e2[k]``,
+    ``w = q.pn[k]`` (float64, summed as the tensor code's row sums)."""
+    A = np.zeros((R, 6, 6))
+    b = np.zeros((R, 6))
+    ww = np.zeros(R)
+    X = np.empty(6)
+    for i in range(cid.size):
+        k = cid[i]
+        q0, q1, q2 = pts[0, i] - pmu[k, 0], pts[1, i] - pmu[k, 1], pts[2, i] - pmu[k, 2]
+        uu = q0 * e1[k, 0] + q1 * e1[k, 1] + q2 * e1[k, 2]
+        vv = q0 * e2[k, 0] + q1 * e2[k, 1] + q2 * e2[k, 2]
+        wi = q0 * pn[k, 0] + q1 * pn[k, 1] + q2 * pn[k, 2]
+        X[0], X[1], X[2], X[3], X[4], X[5] = uu * uu, uu * vv, vv * vv, uu, vv, 1.0
+        for p in range(6):
+            b[k, p] += X[p] * wi
+            for q in range(6):
+                A[k, p, q] += X[p] * X[q]
+        ww[k] += wi * wi
+    return A, b, ww
+
+
 def jit_all(namespace: dict, names) -> None:
     """Replaces the functions ``names`` of a module ``namespace`` (its ``globals()``) by their numba
     compilations (cached, nogil); nothing without numba."""
@@ -1187,8 +1192,8 @@ def jit_all(namespace: dict, names) -> None:
 
 
 jit_all(globals(), (
-    "_component_normals_kernel", "_cc_stats_kernel", "_sub_move_kernel", "_plane_pairs_kernel", "_noise_kernel", "_edge_components_kernel", "_border_step_kernel", "_smooth_pairs_kernel", "_region_moments_kernel", "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel", "_add_point", "_symmetrize", "_gather_components_kernel", "_label_index_kernel",
-    "_hue_histograms_kernel", "_quadric_moments_kernel", "_pixel_borders_kernel", "_next_front",
+    "_quadric_uvw_moments_kernel", "_component_normals_kernel", "_cc_stats_kernel", "_sub_move_kernel", "_plane_pairs_kernel", "_noise_kernel", "_edge_components_kernel", "_border_step_kernel", "_smooth_pairs_kernel", "_region_moments_kernel", "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel", "_add_point", "_symmetrize", "_gather_components_kernel", "_label_index_kernel",
+    "_hue_histograms_kernel", "_pixel_borders_kernel", "_next_front",
     "_sub_moments_kernel", "_carve_sides_kernel", "_bin_moments_kernel", "_free_uncut_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
 ))
 
@@ -1326,16 +1331,6 @@ def pixel_borders_numba(Lc, models, Pp, Vp, sig_pad, c: int, k_px: float):
                                 models.type.contiguous().numpy(), nd(models.n), nd(models.d), nd(models.o), nd(models.r), nd(models.s),
                                 np.array([k_px], dtype=sg.dtype)[0], cs[0], cs[1])
     return torch.from_numpy(out)
-
-
-def quadric_moments_numba(cid, u, v, w, R: int):
-    """:func:`_quadric_moments_kernel` on float64 CPU tensors; returns tensors ``A (R,6,6)``,
-    ``b (R,6)``, ``ww (R,)``."""
-    import torch
-
-    A, b, ww = _quadric_moments_kernel(cid.contiguous().numpy(), u.contiguous().numpy(), v.contiguous().numpy(),
-                                       w.contiguous().numpy(), int(R))
-    return torch.from_numpy(A), torch.from_numpy(b), torch.from_numpy(ww)
 
 
 def hue_histograms_numba(key: np.ndarray, hsv: np.ndarray, S: int, n_bins: int):
