@@ -233,16 +233,24 @@ def _plane_hyp_kernel(P3, tri, st, tol):
     n_dt = nh.astype(P3.dtype)
     d_dt = dh.astype(P3.dtype)
     t_dt = tol.astype(P3.dtype)
+    # the scored subsample as contiguous columns (the same values: the counting loop vectorises)
+    xs = np.empty(m, P3.dtype)
+    ys = np.empty(m, P3.dtype)
+    zs = np.empty(m, P3.dtype)
+    ts = np.empty(m, P3.dtype)
+    j = 0
+    for i in range(0, N, st):
+        xs[j], ys[j], zs[j], ts[j] = P3[0, i], P3[1, i], P3[2, i], t_dt[i]
+        j += 1
     best, best_s = 0, -2
     for h in range(nh_):
         c = max(abs(nh[h, 0] * rx + nh[h, 1] * ry + nh[h, 2] * rz) / rn, 0.2)
         c_dt = np.array([c]).astype(P3.dtype)[0]
         n0, n1, n2, d0 = n_dt[h, 0], n_dt[h, 1], n_dt[h, 2], d_dt[h]
         cnt = 0
-        for i in range(0, N, st):
-            dot = P3[0, i] * n0 + P3[1, i] * n1 + P3[2, i] * n2
-            if abs(dot + d0) <= t_dt[i] * c_dt:
-                cnt += 1
+        for i in range(m):
+            dot = xs[i] * n0 + ys[i] * n1 + zs[i] * n2
+            cnt += abs(dot + d0) <= ts[i] * c_dt
         s = cnt if good[h] else -1
         if s > best_s:  # the first maximum
             best_s, best = s, h
