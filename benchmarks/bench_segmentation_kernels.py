@@ -4,7 +4,13 @@
 * ``plane_from_moments`` (``fits_jit._planes_fit_kernel``) for 1 / 100 / 1000 regions;
 * ``ransac_planes`` (``classify._ransac_planes_np``) on a noisy three-face staircase of 160x120 px;
 * the block statistics ``cell_prefix`` with ``compile=False`` (``rings.cell_prefix_numba``) on a
-  640x480 frame at blocks of 10 px and on a 710x640 mosaic at 5 px (the re-split's size on TUM).
+  640x480 frame at blocks of 10 px and on a 710x640 mosaic at 5 px (the re-split's size on TUM);
+* the refinement merges on the inputs they get in ``segment()`` of a TUM fr1_rpy frame (or the
+  synthetic kitchen without the data): the cell stage's ``merge_cell_regions``
+  (``fits_jit._cell_merge_kernel``) and the final ``merge_segments`` (``fits_jit._final_merge_kernel``),
+  against their tensor rounds (the per-pair kernels and plane fits compiled in both);
+* the reclamation's rings (``rings._rings_kernel``) on the same frame's first reclamation call,
+  against the NumPy rings (``grg._rings_np``).
 
 Prints a table (ms per call, ratio) and writes ``benchmarks/results/segmentation_kernels.json``.
 
@@ -38,6 +44,29 @@ def surface(H: int, W: int, seed: int = 0):
     z = 1.5 + 0.3 * torch.sin(u / 50) + 1e-3 * torch.randn(H, W, generator=g)
     P = torch.stack([(u - W / 2) / 500 * z, (v - H / 2) / 500 * z, z])[None]
     return P, torch.rand(1, 1, H, W, generator=g) > 0.1
+
+
+def _frame():
+    """TUM fr1_rpy frame 0 as ``Frames`` (the synthetic kitchen, near view, without the data)."""
+    import env3d_torch
+
+    root = env3d_torch.data_root() / "tum_fr1_rpy"
+    if (root / "depth.txt").exists():
+        from PIL import Image
+
+        lines = [ln.split() for ln in (root / "depth.txt").read_text().splitlines() if ln and not ln.startswith("#")]
+        z = np.asarray(Image.open(root / lines[0][1]), np.float32) / 5000.0
+        K = np.array([[517.3, 0, 318.6], [0, 516.5, 255.3], [0, 0, 1]], np.float32)
+        return env3d_torch.Frames.from_depth(z[None], K[None])
+    from env3d_torch.data.synthetic import make_preset, render, structured_light_noise
+
+    r = render(make_preset("kitchen", "near", seed=0), H=480, W=640)
+    return r.frames(depth=structured_light_noise(r.depth, torch.Generator().manual_seed(0), normals=r.normals, points=r.points))
+
+
+def _pair(fa, fb, reps: int) -> dict:
+    a, b = med_ms(fa, reps), med_ms(fb, reps)
+    return {"compiled_ms": a, "tensor_ms": b, "ratio": b / a}
 
 
 def main():
@@ -95,6 +124,56 @@ def main():
     for (Hh, Ww, c) in ((480, 640, 10), (710, 640, 5)):
         P, V = surface(Hh, Ww)
         both(f"cell_prefix eager, {Hh}x{Ww}, {c} px blocks", lambda: cells.cell_prefix(P, V, c, compile=False), [rings])
+
+    # the merges and rings on the inputs segment() gives them on a real frame
+    from env3d_torch.segmentation import graph
+
+    fr = _frame()
+    got = {}
+    orig_c, orig_m, orig_r = graph.merge_cell_regions, graph.merge_segments, rings.rings_numba
+
+    def snap(x):
+        """a copy of an argument as it was at the call (the calls change labels and models in place)"""
+        if isinstance(x, torch.Tensor):
+            return x.clone()
+        if isinstance(x, grg._Models):
+            t = grg._Models(x.dev)
+            for f_ in grg._MODEL_FIELDS:
+                setattr(t, f_, getattr(x, f_).clone())
+            return t
+        return x
+
+    def cap(name, fn):
+        def g(*a, **k):
+            if name not in got:
+                got[name] = (tuple(snap(x) for x in a), {kk: snap(v) for kk, v in k.items()})
+            return fn(*a, **k)
+        return g
+
+    graph.merge_cell_regions, graph.merge_segments = cap("cell", orig_c), cap("final", orig_m)
+    rings.rings_numba = cap("rings", orig_r)
+    try:
+        import env3d_torch
+
+        env3d_torch.segment(fr)
+    finally:
+        graph.merge_cell_regions, graph.merge_segments, rings.rings_numba = orig_c, orig_m, orig_r
+    a, k = got["cell"]
+    plain = lambda z, nm=a[4]: nm(z)  # noqa: E731  (not a NoiseModel: the tensor rounds)
+    rows["merge_cell_regions, a 640x480 frame's blocks"] = _pair(
+        lambda: graph.merge_cell_regions(*a, **k), lambda: graph.merge_cell_regions(*a[:4], plain, *a[5:], **k), A.reps)
+    a, k = got["final"]
+    models = a[1]
+
+    def fresh():
+        return snap(models)
+
+    plain = lambda z, nm=a[5]: nm(z)  # noqa: E731
+    rows["merge_segments, a 640x480 frame's segments"] = _pair(
+        lambda: graph.merge_segments(a[0], fresh(), *a[2:], **k), lambda: graph.merge_segments(a[0], fresh(), *a[2:5], plain, *a[6:], **k), A.reps)
+    a, k = got["rings"]
+    rows["reclamation rings (first call), a 640x480 frame"] = _pair(
+        lambda: rings.rings_numba(a[0].clone(), *a[1:16], None, *a[17:], **k), lambda: grg._rings_np(a[0].clone(), *a[1:16], None, *a[17:], **k), A.reps)
 
     print(f"{'call':58s} {'compiled ms':>11s} {'tensor ms':>10s} {'ratio':>6s}")
     for k, r in rows.items():

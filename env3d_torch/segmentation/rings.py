@@ -785,6 +785,12 @@ def _cell_planes_kernel(n, mu, cov, n_min):
     lam = np.zeros((Hc, Wc, 3))
     rms = np.zeros((Hc, Wc))
     S = np.zeros((Hc, Wc, 10))  # the blocks' raw moments (count, sums, second moments), ok blocks only
+    # the eigen solutions of the two constant cases, once (a re-split mosaic is mostly empty blocks):
+    # the unit scatter of a block that does not count and the zero scatter of an empty neighbourhood
+    lam_i, vec_i = np.zeros(3), np.zeros(3)
+    _sym3(1.0, 0.0, 0.0, 1.0, 0.0, 1.0, lam_i, vec_i)
+    lam_z, vec_z = np.zeros(3), np.zeros(3)
+    _sym3(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, lam_z, vec_z)
     for i in range(Hc):
         for j in range(Wc):
             ok[i, j] = n[i, j] >= n_min
@@ -792,7 +798,8 @@ def _cell_planes_kernel(n, mu, cov, n_min):
             if ok[i, j]:
                 _sym3(C[0, 0], C[0, 1], C[0, 2], C[1, 1], C[1, 2], C[2, 2], lam[i, j], nrm[i, j])
             else:
-                _sym3(1.0, 0.0, 0.0, 1.0, 0.0, 1.0, lam[i, j], nrm[i, j])
+                lam[i, j, :] = lam_i
+                nrm[i, j, :] = vec_i
             m = mu[i, j]
             if nrm[i, j, 0] * m[0] + nrm[i, j, 1] * m[1] + nrm[i, j, 2] * m[2] > 0:
                 nrm[i, j, 0], nrm[i, j, 1], nrm[i, j, 2] = -nrm[i, j, 0], -nrm[i, j, 1], -nrm[i, j, 2]
@@ -822,6 +829,15 @@ def _cell_planes_kernel(n, mu, cov, n_min):
             nb = max(acc[0], 1e-12)
             mx, my, mz = acc[1] / nb, acc[2] / nb, acc[3] / nb
             bmu[i, j, 0], bmu[i, j, 1], bmu[i, j, 2] = mx, my, mz
+            empty = True
+            for t in range(10):
+                if acc[t] != 0.0:
+                    empty = False
+                    break
+            if empty:  # all inputs of the eigen solution are zeros (see above)
+                blam[i, j, :] = lam_z
+                bvec[i, j, :] = vec_z
+                continue
             _sym3(acc[4] / nb - mx * mx, acc[5] / nb - mx * my, acc[6] / nb - mx * mz, acc[7] / nb - my * my,
                   acc[8] / nb - my * mz, acc[9] / nb - mz * mz, blam[i, j], bvec[i, j])
     return ok, nrm, lam, rms, bmu, blam, bvec
