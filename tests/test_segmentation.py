@@ -572,11 +572,21 @@ def test_ball_is_one_other_segment_not_planar_patches():
         assert res.by_id(int(i[c_.argmax()])).cls == SurfaceClass.PLANE and c_.max() > 0.9 * (lab == k).sum()
 
 
-def test_compile_tiering_keeps_one_off_calls_eager():
-    """compile=None: the first COMPILE_AFTER - 1 frames of one size run eager (no compile for a
-    one-off call), the COMPILE_AFTER-th compiles; compile=False never does."""
+def test_compile_tiering_keeps_one_off_calls_eager(monkeypatch):
+    """compile=None without the numba kernels: the first COMPILE_AFTER - 1 frames of one size run
+    eager (no compile for a one-off call), the COMPILE_AFTER-th compiles; compile=False never does.
+    With numba on the CPU, compile=None never compiles (the numba block statistics)."""
     from env3d_torch import _compile
+    from env3d_torch.segmentation import rings as rk
     from env3d_torch.segmentation.cells import COMPILE_AFTER
+
+    if rk.available():
+        z, K, _, _ = box_scene(H=330, W=400, f=400.0, noise=5e-4, seed=5)  # 132k px: a size no other test uses
+        fr = _frames(z, K)
+        for _ in range(COMPILE_AFTER + 1):
+            segment(fr)
+        assert not [k for k in _compile._CACHE if k[0] == "grg_cells" and k[1][:2] == (330, 400)]
+    monkeypatch.setattr(rk, "available", lambda: False)
 
     z, K, _, _ = box_scene(H=320, W=400, f=400.0, noise=5e-4, seed=5)  # 128k px: a size no other test uses
     fr = _frames(z, K)

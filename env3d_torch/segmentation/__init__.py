@@ -146,10 +146,12 @@ def segment(frames, **overrides) -> list[SegmentationResult]:
             unlabelled), ``resplit`` (True; False skips the half-block re-split and RANSAC planes of
             complex components: with ``mode="planes"`` the fastest path, fewer small planes),
             ``classify``, ``hulls``, ``colors``, ``return_normals``;
-            ``compile`` (``None`` = the ``torch.compile`` fast path of the block statistics for
-            frames of >= 100k pixels from the 3rd frame of one size in a process, ``True`` = from
-            the first frame, ``False`` = never; same results to float rounding; compiling costs
-            5-8 s once per process and frame size, 15-30 s without inductor's disk cache).
+            ``compile`` (``None`` = on the CPU with numba the compiled numba block statistics,
+            as fast as the ``torch.compile`` kernel and without its compile; elsewhere that
+            kernel for frames of >= 100k pixels from the 3rd frame of one size in a process;
+            ``True`` = the ``torch.compile`` kernel from the first frame, ``False`` = never; same
+            results to float rounding; compiling costs 5-8 s once per process and frame size,
+            15-30 s without inductor's disk cache).
 
     Returns:
         one :class:`~env3d_torch.types.SegmentationResult` per frame: ``labels (H,W)`` int64

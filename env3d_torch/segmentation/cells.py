@@ -277,17 +277,23 @@ def cell_prefix(P: Tensor, V: Tensor, cell: int, min_fill: float = 0.75, compile
 
     Args:
         P: ``(1,3,H,W)`` points (m), detached; V: ``(1,1,H,W)`` bool.
-        cell: block size (px). compile: ``None`` = the compiled (inductor) kernel for frames of at
-            least :func:`env3d_torch._compile.min_pixels` pixels from the :data:`COMPILE_AFTER`-th
-            call with that frame size, ``True`` = compiled from the first call (any size),
-            ``False`` = eager.
+        cell: block size (px). compile: ``None`` = on the CPU with numba the compiled numba
+            passes (:func:`.rings.cell_prefix_numba`: as fast as the inductor kernel, measured by
+            ``benchmarks/bench_segmentation_kernels.py``, and no 5-8 s compile per frame size);
+            otherwise the compiled (inductor) kernel for frames of at least
+            :func:`env3d_torch._compile.min_pixels` pixels from the :data:`COMPILE_AFTER`-th call
+            with that frame size; ``True`` = the inductor kernel from the first call (any size),
+            ``False`` = eager (numba on the CPU when available).
     Returns:
         ``(st, bmu (1,Hc,Wc,3), blam (1,Hc,Wc,3), bvec (1,Hc,Wc,3))``, float64.
     """
     from .._compile import call_compiled, min_pixels
 
+    from . import rings as _rk
+
     H, W = P.shape[-2:]
-    use = (H * W >= min_pixels()) if compile is None else bool(compile)
+    numba_cpu = P.device.type == "cpu" and _rk.available()
+    use = (H * W >= min_pixels() and not numba_cpu) if compile is None else bool(compile)
     out = None
     if use and not P.requires_grad:
         out = call_compiled("grg_cells", (H, W, P.dtype, P.device.type, int(cell), float(min_fill)),
@@ -296,9 +302,7 @@ def cell_prefix(P: Tensor, V: Tensor, cell: int, min_fill: float = 0.75, compile
     if out is not None:
         n, mu, cov, nrm, rms, lam, ok, bmu, blam, bvec = out
         return CellStats(n=n, mu=mu, cov=cov, normal=nrm, rms=rms, lam=lam, ok=ok, cell=int(cell)), bmu, blam, bvec
-    from . import rings as _rk
-
-    if P.device.type == "cpu" and _rk.available():  # the same statistics in two compiled passes (float64 sums)
+    if numba_cpu:  # the same statistics in two compiled passes (float64 sums)
         return _rk.cell_prefix_numba(P.detach(), V.bool(), int(cell), float(min_fill))
     st = cell_stats(P, V, cell, min_fill)
     _, bmu, bcov = box_moments(st)
