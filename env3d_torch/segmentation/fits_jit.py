@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from .rings import (available, jit_all, _add_point, _sym3, _symmetrize, _region_moments_kernel, _noise_kernel, _edge_components_kernel,
-                    _smooth_pairs_kernel, _border_step_kernel)
+                    _smooth_pairs_kernel, _border_step_kernel, _unique_sorted, _find_sorted)
 
 __all__ = ["ransac_circle_np", "refine_cylinder_np", "available"]
 
@@ -466,8 +466,10 @@ def _cell_merge_kernel(Lc, n, s1, s2, cmu, sgc, pa, pb, zk, nuk, sa, s0, alpha_t
         for j in range(P):
             la, lb = L[pa[j]], L[pb[j]]
             key[j] = min(la, lb) * R + max(la, lb)
-        uk = np.unique(key)
-        inv = np.searchsorted(uk, key)
+        uk = _unique_sorted(key)
+        inv = np.empty(P, np.int64)
+        for j in range(P):
+            inv[j] = _find_sorted(uk, key[j])
         E = uk.size
         cnt = np.zeros(E)
         for j in range(P):
@@ -591,8 +593,10 @@ def _cell_merge_kernel(Lc, n, s1, s2, cmu, sgc, pa, pb, zk, nuk, sa, s0, alpha_t
             newid = np.empty(R, np.int64)
             for r in range(R):
                 newid[r] = comp[r] if cok[comp[r]] else nc + r
-            u = np.unique(newid)
-            comp = np.searchsorted(u, newid)
+            u = _unique_sorted(newid)
+            comp = np.empty(R, np.int64)
+            for r in range(R):
+                comp[r] = _find_sorted(u, newid[r])
         for i in range(L.size):
             if L[i] >= 0:
                 L[i] = comp[L[i]]
@@ -625,14 +629,14 @@ def _final_merge_kernel(pa, pb, inv_o, O0, O1, cnt_o, P, L, sg, m0, m1, m2, mn, 
                 key[e] = -1
         if n_live == 0:
             break
-        uk_all = np.unique(key)
+        uk_all = _unique_sorted(key)
         uk = uk_all[1:] if uk_all[0] < 0 else uk_all
         E = uk.size
         inv_e = np.full(EO, -1, np.int64)
         cnt = np.zeros(E, np.int64)
         for e in range(EO):
             if key[e] >= 0:
-                inv_e[e] = np.searchsorted(uk, key[e])
+                inv_e[e] = _find_sorted(uk, key[e])
                 cnt[inv_e[e]] += cnt_o[e]
         E0 = uk // R
         E1 = uk % R

@@ -1199,6 +1199,56 @@ def _quadric_uvw_moments_kernel(cid, pts, pmu, e1, e2, pn, R):
     return A, b, ww
 
 
+def _unique_sorted(x):
+    """The distinct values of the int64 array ``x`` in ascending order (``np.unique``'s result;
+    a bottom-up merge sort: quick to compile, these arrays are small)."""
+    n = x.size
+    a = x.copy()
+    b = np.empty(n, np.int64)
+    w = 1
+    while w < n:
+        for lo in range(0, n, 2 * w):
+            mid = min(lo + w, n)
+            hi = min(lo + 2 * w, n)
+            i, j, k = lo, mid, lo
+            while i < mid and j < hi:
+                if a[j] < a[i]:
+                    b[k] = a[j]
+                    j += 1
+                else:
+                    b[k] = a[i]
+                    i += 1
+                k += 1
+            while i < mid:
+                b[k] = a[i]
+                i += 1
+                k += 1
+            while j < hi:
+                b[k] = a[j]
+                j += 1
+                k += 1
+        a, b = b, a
+        w *= 2
+    m = 0
+    for i in range(n):
+        if i == 0 or a[i] != a[m - 1]:
+            a[m] = a[i]
+            m += 1
+    return a[:m].copy()
+
+
+def _find_sorted(u, v):
+    """The index of ``v`` in the ascending distinct array ``u`` (``np.searchsorted``, left)."""
+    lo, hi = 0, u.size
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if u[mid] < v:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
 def jit_all(namespace: dict, names) -> None:
     """Replaces the functions ``names`` of a module ``namespace`` (its ``globals()``) by their numba
     compilations (cached, nogil); nothing without numba."""
@@ -1208,7 +1258,7 @@ def jit_all(namespace: dict, names) -> None:
 
 
 jit_all(globals(), (
-    "_quadric_uvw_moments_kernel", "_component_normals_kernel", "_cc_stats_kernel", "_sub_move_kernel", "_plane_pairs_kernel", "_noise_kernel", "_edge_components_kernel", "_border_step_kernel", "_smooth_pairs_kernel", "_region_moments_kernel", "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel", "_add_point", "_symmetrize", "_gather_components_kernel", "_label_index_kernel",
+    "_unique_sorted", "_find_sorted", "_quadric_uvw_moments_kernel", "_component_normals_kernel", "_cc_stats_kernel", "_sub_move_kernel", "_plane_pairs_kernel", "_noise_kernel", "_edge_components_kernel", "_border_step_kernel", "_smooth_pairs_kernel", "_region_moments_kernel", "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel", "_add_point", "_symmetrize", "_gather_components_kernel", "_label_index_kernel",
     "_hue_histograms_kernel", "_pixel_borders_kernel", "_next_front",
     "_sub_moments_kernel", "_carve_sides_kernel", "_bin_moments_kernel", "_free_uncut_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
 ))
