@@ -7,7 +7,8 @@ when the checks are there. Besides wall time (what the check measures) the CPU t
 thread (``time.process_time``) is reported: on the shared machine it is the steadier figure.
 
 Tables:
-* methods: GRG full / planes only (with and without the re-split) / no hulls / B=8 per frame,
+* methods: GRG full / planes only (with and without the re-split) / no hulls / B=8 per frame
+  (also B=1 and B=8 in alternating rounds),
   Open3D and kornia peers;
 * stages: median per-stage wall times of ``segment()`` (``meta["times_ms"]`` of the GRG stages,
   ``meta["time_ms"]["describe"]``), and the description parts (contours, colour);
@@ -19,6 +20,7 @@ Tables:
 from __future__ import annotations
 
 import argparse
+import time
 import json
 import pathlib
 import sys
@@ -93,6 +95,21 @@ def main():
         cpu[name] = median_cpu(f, n)
     rows["GRG full per frame (B=8)"] = median_time(lambda: seg(fr8), max(1, A.reps // 2)) / 8
     cpu["GRG full per frame (B=8)"] = median_cpu(lambda: seg(fr8), max(1, A.reps // 2)) / 8
+    # B=1 and B=8 in alternating rounds (8 single frames, then one batch of 8): the same minutes,
+    # so the machine's drift does not enter the comparison
+    w1, w8, c1, c8 = [], [], [], []
+    for _ in range(A.reps):
+        c0, t0 = time.process_time(), time.perf_counter()
+        for _ in range(8):
+            seg(fr)
+        w1.append((time.perf_counter() - t0) / 8)
+        c1.append((time.process_time() - c0) / 8)
+        c0, t0 = time.process_time(), time.perf_counter()
+        seg(fr8)
+        w8.append((time.perf_counter() - t0) / 8)
+        c8.append((time.process_time() - c0) / 8)
+    rows["GRG full (B=1), alternating with B=8"], cpu["GRG full (B=1), alternating with B=8"] = float(np.median(w1)) * 1e3, float(np.median(c1)) * 1e3
+    rows["GRG full per frame (B=8), alternating"], cpu["GRG full per frame (B=8), alternating"] = float(np.median(w8)) * 1e3, float(np.median(c8)) * 1e3
     frs = _scene_frame()
     if frs is not None:
         rows["GRG full, check scene (B=1)"] = median_time(lambda: seg(frs), A.reps)

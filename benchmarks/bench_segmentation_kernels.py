@@ -10,7 +10,9 @@
   (``fits_jit._cell_merge_kernel``) and the final ``merge_segments`` (``fits_jit._final_merge_kernel``),
   against their tensor rounds (the per-pair kernels and plane fits compiled in both);
 * the reclamation's rings (``rings._rings_kernel``) on the same frame's first reclamation call,
-  against the NumPy rings (``grg._rings_np``).
+  against the NumPy rings (``grg._rings_np``);
+* the numba block statistics against the ``torch.compile`` (inductor) kernel, 640x480 (the compile
+  itself not timed; skipped where compiling is off).
 
 Prints a table (ms per call, ratio) and writes ``benchmarks/results/segmentation_kernels.json``.
 
@@ -124,6 +126,15 @@ def main():
     for (Hh, Ww, c) in ((480, 640, 10), (710, 640, 5)):
         P, V = surface(Hh, Ww)
         both(f"cell_prefix eager, {Hh}x{Ww}, {c} px blocks", lambda: cells.cell_prefix(P, V, c, compile=False), [rings])
+
+    # the numba block statistics against the inductor kernel (compile=True, compiled before timing)
+    P, V = surface(480, 640)
+    from env3d_torch import _compile
+
+    if _compile.compile_enabled():
+        cells.cell_prefix(P, V, 10, compile=True)
+        rows["cell_prefix 640x480, numba vs inductor (tensor column)"] = _pair(
+            lambda: cells.cell_prefix(P, V, 10, compile=False), lambda: cells.cell_prefix(P, V, 10, compile=True), A.reps)
 
     # the merges and rings on the inputs segment() gives them on a real frame
     from env3d_torch.segmentation import graph
