@@ -1013,16 +1013,23 @@ def test_bin_moments_compiled_numpy_and_torch_paths_agree():
     assert torch.allclose(a[2][:, 0, 1], a[2][:, 1, 0])
 
 
+def _random_labels_points(seed: int, H: int, W: int, R: int):
+    """Random labels in ``[-1, R)`` ``(H,W)``, float32 points ``(3,H,W)`` scattered around 1.5 m, and
+    the seeded generator that drew them (the moment kernels' tests)."""
+    g = torch.Generator().manual_seed(seed)
+    L = torch.randint(-1, R, (H, W), generator=g)
+    P = (torch.randn(3, H, W, generator=g) * 0.1 + torch.tensor([0.0, 0.0, 1.5])[:, None, None]).float()
+    return L, P, g
+
+
 def test_compiled_sub_moments_and_carve_sides_equal_the_array_forms():
     from env3d_torch.segmentation import rings as rk
     from env3d_torch.segmentation.classify import _bin_moments
 
     if not rk.available():
         pytest.skip("numba not importable")
-    g = torch.Generator().manual_seed(4)
     H, W, R = 30, 41, 5
-    L = torch.randint(-1, R, (H, W), generator=g)
-    P = (torch.randn(3, H, W, generator=g) * 0.1 + torch.tensor([0.0, 0.0, 1.5])[:, None, None]).float()
+    L, P, g = _random_labels_points(4, H, W, R)
     Ls, Ps = L[::2, ::2].reshape(-1), P[:, ::2, ::2].reshape(3, -1)
     sel = Ls >= 0
     ref = _bin_moments(Ls[sel], Ps[:, sel].double().requires_grad_(True), R)
@@ -1054,10 +1061,8 @@ def test_compiled_sub_moment_moves_equal_the_tensor_ones(monkeypatch):
 
     if not rk.available():
         pytest.skip("numba not importable")
-    g = torch.Generator().manual_seed(5)
     H, W, R = 31, 40, 6
-    L = torch.randint(-1, R, (H, W), generator=g)
-    P = (torch.randn(3, H, W, generator=g) * 0.1 + torch.tensor([0.0, 0.0, 1.5])[:, None, None]).float()
+    L, P, _ = _random_labels_points(5, H, W, R)
     ms = []
     for avail in (True, False):
         monkeypatch.setattr(rk, "available", lambda avail=avail: avail)

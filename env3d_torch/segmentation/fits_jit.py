@@ -436,6 +436,104 @@ def _sigma_ci(mu, nrm, zk, nuk, sa, s0):
     return sg
 
 
+def _part_fits(m0, m1, m2, zk, nuk, sa, s0):
+    """The segments' own plane fits for a merge round: ``rn, rd, rmu, rlam`` of
+    :func:`_planes_fit_kernel`, their RMS, and the predicted normal errors ``dn = sigma cos /
+    sqrt(max(n lambda_mid, 1e-18))`` (the tensor code's operations)."""
+    R = m0.size
+    rn, rd, rmu, rlam = _planes_fit_kernel(m0, m1, m2, False)
+    rrms = np.sqrt(rlam[:, 0])
+    rsig = _sigma_ci(rmu, rn, zk, nuk, sa, s0)
+    dn = np.empty(R)
+    for r in range(R):
+        v = m0[r] * rlam[r, 1]
+        if v < 1e-18:
+            v = 1e-18
+        dn[r] = rsig[r] / np.sqrt(v)
+    return rn, rd, rmu, rlam, rrms, dn
+
+
+def _union_fits(m0, m1, m2, E0, E1, zk, nuk, sa, s0):
+    """Plane fits of the unions of the edges' two parts (summed moments): ``nrm, d, mu, lam``, the
+    RMS and the noise bound ``sigma cos``."""
+    E = E0.size
+    um0 = np.empty(E)
+    um1 = np.empty((E, 3))
+    um2 = np.empty((E, 3, 3))
+    for e in range(E):
+        a, b = E0[e], E1[e]
+        um0[e] = m0[a] + m0[b]
+        for i in range(3):
+            um1[e, i] = m1[a, i] + m1[b, i]
+            for j in range(3):
+                um2[e, i, j] = m2[a, i, j] + m2[b, i, j]
+    nrm, d, mu, lam = _planes_fit_kernel(um0, um1, um2, False)
+    return nrm, d, mu, lam, np.sqrt(lam[:, 0]), _sigma_ci(mu, nrm, zk, nuk, sa, s0)
+
+
+def _component_sums(comp, nc, m0, m1, m2, rrms, rlam):
+    """Per component of the accepted edges, in node order (as ``index_add_`` /
+    ``scatter_reduce_``): summed moments ``c0, c1, c2``, the worst part RMS (at least 0), the size,
+    the parts' residual sums ``sum n lambda_min`` and the largest part's count (at least 0)."""
+    R = m0.size
+    c0 = np.zeros(nc)
+    c1 = np.zeros((nc, 3))
+    c2 = np.zeros((nc, 3, 3))
+    cworst = np.zeros(nc)
+    crss = np.zeros(nc)
+    cmax = np.zeros(nc)
+    csize = np.zeros(nc, np.int64)
+    for r in range(R):
+        k = comp[r]
+        c0[k] += m0[r]
+        for i in range(3):
+            c1[k, i] += m1[r, i]
+            for j in range(3):
+                c2[k, i, j] += m2[r, i, j]
+        if rrms[r] > cworst[k]:
+            cworst[k] = rrms[r]
+        crss[k] += m0[r] * rlam[r, 0]
+        if m0[r] > cmax[k]:
+            cmax[k] = m0[r]
+        csize[k] += 1
+    return c0, c1, c2, cworst, csize, crss, cmax
+
+
+def _merge_scores(rms, sig, k_rms):
+    """``rms / max(k_rms sig, 1e-12)`` per edge: the union's RMS in noise bounds (lower is better)."""
+    out = np.empty(rms.size)
+    for e in range(rms.size):
+        den = k_rms * sig[e]
+        if den < 1e-12:
+            den = 1e-12
+        out[e] = rms[e] / den
+    return out
+
+
+def _keep_mutual_best(acc, E0, E1, comp, cok, csize, score, R):
+    """In the components that are not one plane as a whole (``~cok`` with more than one part), keep
+    only the accepted edges that are the best-scoring accepted edge of both their nodes (in place;
+    :func:`.graph._mutual_best`)."""
+    E = E0.size
+    inf = np.inf
+    best = np.full(R, inf)
+    sc = np.full(E, inf)
+    for e in range(E):
+        k = comp[E0[e]]
+        if acc[e] and (not cok[k]) and csize[k] > 1:
+            sc[e] = score[e]
+    for e in range(E):
+        if sc[e] < best[E0[e]]:
+            best[E0[e]] = sc[e]
+    for e in range(E):
+        if sc[e] < best[E1[e]]:
+            best[E1[e]] = sc[e]
+    for e in range(E):
+        k = comp[E0[e]]
+        if (not cok[k]) and csize[k] > 1:
+            acc[e] = sc[e] <= best[E0[e]] and sc[e] <= best[E1[e]] and np.isfinite(sc[e])
+
+
 def _cell_merge_kernel(Lc, n, s1, s2, cmu, sgc, pa, pb, zk, nuk, sa, s0, alpha_th, k_rms, k_merge, k_px, s_th, max_rounds):
     """:func:`.graph.merge_cell_regions` compiled: the same rounds, tests and relabelling on the
     flat block labels ``Lc (M,)`` (a relabelled copy is returned), block moments ``n (M,)``,
@@ -444,7 +542,6 @@ def _cell_merge_kernel(Lc, n, s1, s2, cmu, sgc, pa, pb, zk, nuk, sa, s0, alpha_t
     L = Lc.copy()
     c2deg = 2.0 * np.pi / 180.0
     cos_a = np.cos(alpha_th)
-    inf = np.inf
     for _ in range(max_rounds):
         R = 0
         for i in range(L.size):
@@ -478,28 +575,8 @@ def _cell_merge_kernel(Lc, n, s1, s2, cmu, sgc, pa, pb, zk, nuk, sa, s0, alpha_t
         E1 = uk % R
         m0, m1, m2 = _region_moments_kernel(L, n, s1, s2, R)
         m2 = m2.reshape(R, 3, 3)
-        rn, _rd, rmu, rlam = _planes_fit_kernel(m0, m1, m2, False)
-        rrms = np.sqrt(rlam[:, 0])
-        rsig = _sigma_ci(rmu, rn, zk, nuk, sa, s0)
-        dn = np.empty(R)
-        for r in range(R):
-            v = m0[r] * rlam[r, 1]
-            if v < 1e-18:
-                v = 1e-18
-            dn[r] = rsig[r] / np.sqrt(v)
-        um0 = np.empty(E)
-        um1 = np.empty((E, 3))
-        um2 = np.empty((E, 3, 3))
-        for e in range(E):
-            a, b = E0[e], E1[e]
-            um0[e] = m0[a] + m0[b]
-            for i in range(3):
-                um1[e, i] = m1[a, i] + m1[b, i]
-                for j in range(3):
-                    um2[e, i, j] = m2[a, i, j] + m2[b, i, j]
-        nrm, d, mu, lam = _planes_fit_kernel(um0, um1, um2, False)
-        rms = np.sqrt(lam[:, 0])
-        sig = _sigma_ci(mu, nrm, zk, nuk, sa, s0)
+        rn, _rd, rmu, rlam, rrms, dn = _part_fits(m0, m1, m2, zk, nuk, sa, s0)
+        nrm, d, mu, lam, rms, sig = _union_fits(m0, m1, m2, E0, E1, zk, nuk, sa, s0)
         acc = np.zeros(E, np.bool_)
         for e in range(E):
             a, b = E0[e], E1[e]
@@ -528,32 +605,13 @@ def _cell_merge_kernel(Lc, n, s1, s2, cmu, sgc, pa, pb, zk, nuk, sa, s0, alpha_t
             any_acc = any_acc or acc[e]
         if not any_acc:
             break
-        score = np.empty(E)
-        for e in range(E):
-            den = k_rms * sig[e]
-            if den < 1e-12:
-                den = 1e-12
-            score[e] = rms[e] / den
+        score = _merge_scores(rms, sig, k_rms)
         nc = 0
         comp = np.zeros(R, np.int64)
         cok = np.zeros(0, np.bool_)
         for attempt in range(2):
             nc, comp = _edge_components_kernel(E0[acc], E1[acc], R)
-            c0 = np.zeros(nc)
-            c1 = np.zeros((nc, 3))
-            c2 = np.zeros((nc, 3, 3))
-            cworst = np.zeros(nc)
-            csize = np.zeros(nc, np.int64)
-            for r in range(R):  # node order (as index_add_ / scatter_reduce_)
-                k = comp[r]
-                c0[k] += m0[r]
-                for i in range(3):
-                    c1[k, i] += m1[r, i]
-                    for j in range(3):
-                        c2[k, i, j] += m2[r, i, j]
-                if rrms[r] > cworst[k]:
-                    cworst[k] = rrms[r]
-                csize[k] += 1
+            c0, c1, c2, cworst, csize, _crss, _cmax = _component_sums(comp, nc, m0, m1, m2, rrms, rlam)
             cn_, _cd, cmu_, clam = _planes_fit_kernel(c0, c1, c2, False)
             csig = _sigma_ci(cmu_, cn_, zk, nuk, sa, s0)
             cok = np.empty(nc, np.bool_)
@@ -564,23 +622,7 @@ def _cell_merge_kernel(Lc, n, s1, s2, cmu, sgc, pa, pb, zk, nuk, sa, s0, alpha_t
             if all_ok or attempt == 1:
                 break
             # in the components that are not one plane as a whole, only the mutually best pairs
-            best = np.full(R, inf)
-            sc = np.full(E, inf)
-            for e in range(E):
-                k = comp[E0[e]]
-                if acc[e] and (not cok[k]) and csize[k] > 1:
-                    sc[e] = score[e]
-            for e in range(E):
-                if sc[e] < best[E0[e]]:
-                    best[E0[e]] = sc[e]
-            for e in range(E):
-                if sc[e] < best[E1[e]]:
-                    best[E1[e]] = sc[e]
-            for e in range(E):
-                k = comp[E0[e]]
-                in_bad = (not cok[k]) and csize[k] > 1
-                if in_bad:
-                    acc[e] = sc[e] <= best[E0[e]] and sc[e] <= best[E1[e]] and np.isfinite(sc[e])
+            _keep_mutual_best(acc, E0, E1, comp, cok, csize, score, R)
         any_ok = False
         all_ok = True
         for k in range(nc):
@@ -615,7 +657,6 @@ def _final_merge_kernel(pa, pb, inv_o, O0, O1, cnt_o, P, L, sg, m0, m1, m2, mn, 
     lut = np.arange(R)
     c2deg = 2.0 * np.pi / 180.0
     cos_a = np.cos(alpha_th)
-    inf = np.inf
     EO = O0.size
     for _ in range(max_rounds):
         key = np.empty(EO, np.int64)
@@ -640,28 +681,8 @@ def _final_merge_kernel(pa, pb, inv_o, O0, O1, cnt_o, P, L, sg, m0, m1, m2, mn, 
                 cnt[inv_e[e]] += cnt_o[e]
         E0 = uk // R
         E1 = uk % R
-        rn, rd, rmu, rlam = _planes_fit_kernel(m0, m1, m2, False)
-        rrms = np.sqrt(rlam[:, 0])
-        rsig = _sigma_ci(rmu, rn, zk, nuk, sa, s0)
-        dn = np.empty(R)
-        for r in range(R):
-            v = m0[r] * rlam[r, 1]
-            if v < 1e-18:
-                v = 1e-18
-            dn[r] = rsig[r] / np.sqrt(v)
-        um0 = np.empty(E)
-        um1 = np.empty((E, 3))
-        um2 = np.empty((E, 3, 3))
-        for e in range(E):
-            a, b = E0[e], E1[e]
-            um0[e] = m0[a] + m0[b]
-            for i in range(3):
-                um1[e, i] = m1[a, i] + m1[b, i]
-                for j in range(3):
-                    um2[e, i, j] = m2[a, i, j] + m2[b, i, j]
-        nrm, d, mu, lam = _planes_fit_kernel(um0, um1, um2, False)
-        rms = np.sqrt(lam[:, 0])
-        usig = _sigma_ci(mu, nrm, zk, nuk, sa, s0)
+        rn, rd, rmu, rlam, rrms, dn = _part_fits(m0, m1, m2, zk, nuk, sa, s0)
+        nrm, d, mu, lam, rms, usig = _union_fits(m0, m1, m2, E0, E1, zk, nuk, sa, s0)
         ep = np.zeros(E, np.bool_)
         any_ep = False
         for e in range(E):
@@ -715,12 +736,7 @@ def _final_merge_kernel(pa, pb, inv_o, O0, O1, cnt_o, P, L, sg, m0, m1, m2, mn, 
                 any_acc = any_acc or acc[e]
         if not any_acc:
             break
-        score = np.empty(E)
-        for e in range(E):
-            den = k_rms * usig[e]
-            if den < 1e-12:
-                den = 1e-12
-            score[e] = rms[e] / den
+        score = _merge_scores(rms, usig, k_rms)
         nc = 0
         comp = np.zeros(R, np.int64)
         cok = np.zeros(0, np.bool_)
@@ -733,26 +749,7 @@ def _final_merge_kernel(pa, pb, inv_o, O0, O1, cnt_o, P, L, sg, m0, m1, m2, mn, 
         clam = np.zeros((0, 3))
         for attempt in range(2):
             nc, comp = _edge_components_kernel(E0[acc], E1[acc], R)
-            c0 = np.zeros(nc)
-            c1 = np.zeros((nc, 3))
-            c2 = np.zeros((nc, 3, 3))
-            cworst = np.zeros(nc)
-            crss = np.zeros(nc)
-            cmax = np.zeros(nc)
-            csize = np.zeros(nc, np.int64)
-            for r in range(R):  # node order (as index_add_ / scatter_reduce_)
-                k = comp[r]
-                c0[k] += m0[r]
-                for i in range(3):
-                    c1[k, i] += m1[r, i]
-                    for j in range(3):
-                        c2[k, i, j] += m2[r, i, j]
-                if rrms[r] > cworst[k]:
-                    cworst[k] = rrms[r]
-                crss[k] += m0[r] * rlam[r, 0]
-                if m0[r] > cmax[k]:
-                    cmax[k] = m0[r]
-                csize[k] += 1
+            c0, c1, c2, cworst, csize, crss, cmax = _component_sums(comp, nc, m0, m1, m2, rrms, rlam)
             cn_, cd_, cmu_, clam = _planes_fit_kernel(c0, c1, c2, False)
             csig = _sigma_ci(cmu_, cn_, zk, nuk, sa, s0)
             cok = np.empty(nc, np.bool_)
@@ -774,22 +771,7 @@ def _final_merge_kernel(pa, pb, inv_o, O0, O1, cnt_o, P, L, sg, m0, m1, m2, mn, 
             if all_ok or all_single or attempt == 1:
                 break
             # chains that are not one plane as a whole: in them only the mutually best pairs
-            best = np.full(R, inf)
-            sc = np.full(E, inf)
-            for e in range(E):
-                k = comp[E0[e]]
-                if acc[e] and (not cok[k]) and csize[k] > 1:
-                    sc[e] = score[e]
-            for e in range(E):
-                if sc[e] < best[E0[e]]:
-                    best[E0[e]] = sc[e]
-            for e in range(E):
-                if sc[e] < best[E1[e]]:
-                    best[E1[e]] = sc[e]
-            for e in range(E):
-                k = comp[E0[e]]
-                if (not cok[k]) and csize[k] > 1:
-                    acc[e] = sc[e] <= best[E0[e]] and sc[e] <= best[E1[e]] and np.isfinite(sc[e])
+            _keep_mutual_best(acc, E0, E1, comp, cok, csize, score, R)
         any_ok = False
         for k in range(nc):
             any_ok = any_ok or cok[k]
@@ -823,4 +805,5 @@ def _final_merge_kernel(pa, pb, inv_o, O0, O1, cnt_o, P, L, sg, m0, m1, m2, mn, 
 
 
 jit_all(globals(), ("_plane_hyp_kernel", "_plane_inliers_kernel", "_uf_root", "_largest_set_kernel", "_plane_fit_into", "_plane_fit_kernel",
-                    "_planes_fit_kernel", "_sigma_ci", "_cell_merge_kernel", "_final_merge_kernel"))
+                    "_planes_fit_kernel", "_sigma_ci", "_part_fits", "_union_fits", "_component_sums", "_merge_scores", "_keep_mutual_best",
+                    "_cell_merge_kernel", "_final_merge_kernel"))
