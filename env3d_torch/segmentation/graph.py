@@ -76,11 +76,10 @@ def merge_cell_regions(Lc: Tensor, ms, cmu: Tensor, sig_c: Tensor, noise, prm, m
     the noise and whose border cell pairs are smooth (both cells fit the union plane; share
     ``> s_th``) are merged; repeated to a fixed point. Returns relabelled ``Lc`` (consecutive ids).
     """
-    from .grg import _region_fit, plane_from_moments
-    from .rings import edge_components
-
     from . import fits_jit
     from .cells import NoiseModel
+    from .grg import _region_fit, plane_from_moments
+    from .rings import edge_components
 
     n, s1, s2 = ms
     pa, pb = _cell_border_pairs(Lc)  # once; later rounds keep the pairs still between two regions
@@ -257,7 +256,8 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
     from .cells import cos_incidence
     from . import rings as _rk
     from .rings import edge_components
-    from .cells import lut_take
+    from .cells import lut_take, NoiseModel
+    from . import fits_jit
 
     H, W = L.shape
     R = len(models)
@@ -288,9 +288,6 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
     # every pair through its original edge: the pairs themselves are gathered once per round)
     uo, inv_o, cnt_o = torch.unique(torch.minimum(la0, lb0) * R + torch.maximum(la0, lb0), return_inverse=True, return_counts=True)
     O0, O1 = uo // R, uo % R
-    from . import fits_jit
-    from .cells import NoiseModel
-
     tbl = (models.m0, models.m1, models.m2, models.n, models.d, models.o, models.s)
     if (compiled and fits_jit.available() and isinstance(noise, NoiseModel) and noise.zk.dtype == torch.float64
             and noise.nuk.dtype == torch.float64 and all(t.dtype == torch.float64 and t.is_contiguous() for t in tbl)):
