@@ -1610,15 +1610,3 @@ def test_compiled_quadric_moments_equal_the_tensor_ones(monkeypatch):
     assert abs(float(a[2][0, 1].abs()) - 10.0) < 1.0 and float(a[2][1].abs().max()) < 1.0  # 1/r on the cylinder, ~0 on the plane
     assert abs(float(a[3][0, 1])) > 0.99  # the cylinder's zero-curvature direction: its axis (y)
 
-
-def test_compiled_unique_and_search_are_numpys():
-    """rings._unique_sorted / _find_sorted (the merge kernels' edge keys) give np.unique and
-    np.searchsorted's results: random keys with repeats, one key, sorted and reversed input."""
-    from env3d_torch.segmentation import rings as rk
-
-    rng = np.random.default_rng(1)
-    for x in (rng.integers(0, 40, 300), rng.integers(-5, 5, 17), np.array([7]), np.arange(50), np.arange(50)[::-1].copy()):
-        x = x.astype(np.int64)
-        u = rk._unique_sorted(x)
-        assert np.array_equal(u, np.unique(x))
-        assert [rk._find_sorted(u, v) for v in x] == np.searchsorted(u, x).tolist()

@@ -288,7 +288,6 @@ def cell_prefix(P: Tensor, V: Tensor, cell: int, min_fill: float = 0.75, compile
         ``(st, bmu (1,Hc,Wc,3), blam (1,Hc,Wc,3), bvec (1,Hc,Wc,3))``, float64.
     """
     from .._compile import call_compiled, min_pixels
-
     from . import rings as _rk
 
     H, W = P.shape[-2:]

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from .rings import (available, jit_all, _add_point, _sym3, _symmetrize, _region_moments_kernel, _noise_kernel, _edge_components_kernel,
-                    _smooth_pairs_kernel, _border_step_kernel, _unique_sorted, _find_sorted)
+                    _smooth_pairs_kernel, _border_step_kernel, _uf_root)
 
 __all__ = ["ransac_circle_np", "refine_cylinder_np", "available"]
 
@@ -290,13 +290,6 @@ def _plane_inliers_kernel(P3, tol, inv_r, n, d, rem, W):
     return pos, rr, cc, r1 - r0 + 1, c1 - c0 + 1
 
 
-def _uf_root(par, a):
-    while par[a] != a:
-        par[a] = par[par[a]]
-        a = par[a]
-    return a
-
-
 def _largest_set_kernel(rr, cc, h, w, pos, rem, Pf, sigf):
     """The largest 4-connected set of the inliers at box positions ``rr, cc`` (``h x w`` box; the
     inliers in raster order, as ``rem`` is ascending): its pixels ``rem[pos]`` and positions, the
@@ -534,6 +527,42 @@ def _keep_mutual_best(acc, E0, E1, comp, cok, csize, score, R):
             acc[e] = sc[e] <= best[E0[e]] and sc[e] <= best[E1[e]] and np.isfinite(sc[e])
 
 
+def _chain_test(acc, E0, E1, R, m0, m1, m2, rrms, rlam, score, zk, nuk, sa, s0, k_rms, k_merge, k_px, final):
+    """The components of the accepted edges ``acc`` (updated in place) and which of them are one
+    plane as a whole: the union within ``k_rms`` noise or not much worse than its worst part
+    (``k_merge``); with ``final`` (:func:`.graph.merge_segments`) only components of two or more
+    parts, which also pass by the offset test over their parts. When some fail, only the mutually
+    best pairs are kept in those and the test runs once more. Returns ``nc, comp, cok`` and the
+    components' moments ``c0, c1, c2`` and plane fits ``cn, cd, cmu, clam``."""
+    for attempt in range(2):
+        nc, comp = _edge_components_kernel(E0[acc], E1[acc], R)
+        c0, c1, c2, cworst, csize, crss, cmax = _component_sums(comp, nc, m0, m1, m2, rrms, rlam)
+        cn_, cd_, cmu_, clam = _planes_fit_kernel(c0, c1, c2, False)
+        csig = _sigma_ci(cmu_, cn_, zk, nuk, sa, s0)
+        cok = np.empty(nc, np.bool_)
+        all_ok = True
+        all_single = True
+        for k in range(nc):
+            crms = np.sqrt(clam[k, 0])
+            ks = k_rms * csig[k]
+            ok = crms <= max(ks, k_merge * min(cworst[k], ks))
+            if final:
+                ne = (c0[k] - cmax[k]) * cmax[k] / max(c0[k], 1e-12)
+                if ne < 1e-12:
+                    ne = 1e-12
+                kpc = k_px * csig[k]
+                ok = (csize[k] > 1) and (ok or (((c0[k] * clam[k, 0] - crss[k]) / ne <= kpc * kpc)
+                                                and (crms <= k_merge * min(cworst[k], (2 * k_rms) * csig[k]))))
+                all_single = all_single and csize[k] <= 1
+            cok[k] = ok
+            all_ok = all_ok and ok
+        if all_ok or (final and all_single) or attempt == 1:
+            return nc, comp, cok, c0, c1, c2, cn_, cd_, cmu_, clam
+        # in the components that are not one plane as a whole, only the mutually best pairs
+        _keep_mutual_best(acc, E0, E1, comp, cok, csize, score, R)
+    raise RuntimeError("unreachable")
+
+
 def _cell_merge_kernel(Lc, n, s1, s2, cmu, sgc, pa, pb, zk, nuk, sa, s0, alpha_th, k_rms, k_merge, k_px, s_th, max_rounds):
     """:func:`.graph.merge_cell_regions` compiled: the same rounds, tests and relabelling on the
     flat block labels ``Lc (M,)`` (a relabelled copy is returned), block moments ``n (M,)``,
@@ -563,10 +592,8 @@ def _cell_merge_kernel(Lc, n, s1, s2, cmu, sgc, pa, pb, zk, nuk, sa, s0, alpha_t
         for j in range(P):
             la, lb = L[pa[j]], L[pb[j]]
             key[j] = min(la, lb) * R + max(la, lb)
-        uk = _unique_sorted(key)
-        inv = np.empty(P, np.int64)
-        for j in range(P):
-            inv[j] = _find_sorted(uk, key[j])
+        uk = np.unique(key)
+        inv = np.searchsorted(uk, key)
         E = uk.size
         cnt = np.zeros(E)
         for j in range(P):
@@ -605,24 +632,8 @@ def _cell_merge_kernel(Lc, n, s1, s2, cmu, sgc, pa, pb, zk, nuk, sa, s0, alpha_t
             any_acc = any_acc or acc[e]
         if not any_acc:
             break
-        score = _merge_scores(rms, sig, k_rms)
-        nc = 0
-        comp = np.zeros(R, np.int64)
-        cok = np.zeros(0, np.bool_)
-        for attempt in range(2):
-            nc, comp = _edge_components_kernel(E0[acc], E1[acc], R)
-            c0, c1, c2, cworst, csize, _crss, _cmax = _component_sums(comp, nc, m0, m1, m2, rrms, rlam)
-            cn_, _cd, cmu_, clam = _planes_fit_kernel(c0, c1, c2, False)
-            csig = _sigma_ci(cmu_, cn_, zk, nuk, sa, s0)
-            cok = np.empty(nc, np.bool_)
-            all_ok = True
-            for k in range(nc):
-                cok[k] = np.sqrt(clam[k, 0]) <= max(k_rms * csig[k], k_merge * min(cworst[k], k_rms * csig[k]))
-                all_ok = all_ok and cok[k]
-            if all_ok or attempt == 1:
-                break
-            # in the components that are not one plane as a whole, only the mutually best pairs
-            _keep_mutual_best(acc, E0, E1, comp, cok, csize, score, R)
+        nc, comp, cok, _, _, _, _, _, _, _ = _chain_test(acc, E0, E1, R, m0, m1, m2, rrms, rlam, _merge_scores(rms, sig, k_rms),
+                                                         zk, nuk, sa, s0, k_rms, k_merge, k_px, False)
         any_ok = False
         all_ok = True
         for k in range(nc):
@@ -635,10 +646,7 @@ def _cell_merge_kernel(Lc, n, s1, s2, cmu, sgc, pa, pb, zk, nuk, sa, s0, alpha_t
             newid = np.empty(R, np.int64)
             for r in range(R):
                 newid[r] = comp[r] if cok[comp[r]] else nc + r
-            u = _unique_sorted(newid)
-            comp = np.empty(R, np.int64)
-            for r in range(R):
-                comp[r] = _find_sorted(u, newid[r])
+            comp = np.searchsorted(np.unique(newid), newid)
         for i in range(L.size):
             if L[i] >= 0:
                 L[i] = comp[L[i]]
@@ -670,14 +678,14 @@ def _final_merge_kernel(pa, pb, inv_o, O0, O1, cnt_o, P, L, sg, m0, m1, m2, mn, 
                 key[e] = -1
         if n_live == 0:
             break
-        uk_all = _unique_sorted(key)
+        uk_all = np.unique(key)
         uk = uk_all[1:] if uk_all[0] < 0 else uk_all
         E = uk.size
         inv_e = np.full(EO, -1, np.int64)
         cnt = np.zeros(E, np.int64)
         for e in range(EO):
             if key[e] >= 0:
-                inv_e[e] = _find_sorted(uk, key[e])
+                inv_e[e] = np.searchsorted(uk, key[e])
                 cnt[inv_e[e]] += cnt_o[e]
         E0 = uk // R
         E1 = uk % R
@@ -736,42 +744,9 @@ def _final_merge_kernel(pa, pb, inv_o, O0, O1, cnt_o, P, L, sg, m0, m1, m2, mn, 
                 any_acc = any_acc or acc[e]
         if not any_acc:
             break
-        score = _merge_scores(rms, usig, k_rms)
-        nc = 0
-        comp = np.zeros(R, np.int64)
-        cok = np.zeros(0, np.bool_)
-        c0 = np.zeros(0)
-        c1 = np.zeros((0, 3))
-        c2 = np.zeros((0, 3, 3))
-        cn_ = np.zeros((0, 3))
-        cd_ = np.zeros(0)
-        cmu_ = np.zeros((0, 3))
-        clam = np.zeros((0, 3))
-        for attempt in range(2):
-            nc, comp = _edge_components_kernel(E0[acc], E1[acc], R)
-            c0, c1, c2, cworst, csize, crss, cmax = _component_sums(comp, nc, m0, m1, m2, rrms, rlam)
-            cn_, cd_, cmu_, clam = _planes_fit_kernel(c0, c1, c2, False)
-            csig = _sigma_ci(cmu_, cn_, zk, nuk, sa, s0)
-            cok = np.empty(nc, np.bool_)
-            all_ok = True
-            all_single = True
-            for k in range(nc):
-                crms = np.sqrt(clam[k, 0])
-                ks = k_rms * csig[k]
-                ok = (csize[k] > 1) and (crms <= max(ks, k_merge * min(cworst[k], ks)))
-                ne = (c0[k] - cmax[k]) * cmax[k] / max(c0[k], 1e-12)
-                if ne < 1e-12:
-                    ne = 1e-12
-                kpc = k_px * csig[k]
-                ok = ok or ((csize[k] > 1) and ((c0[k] * clam[k, 0] - crss[k]) / ne <= kpc * kpc)
-                            and (crms <= k_merge * min(cworst[k], (2 * k_rms) * csig[k])))
-                cok[k] = ok
-                all_ok = all_ok and ok
-                all_single = all_single and csize[k] <= 1
-            if all_ok or all_single or attempt == 1:
-                break
-            # chains that are not one plane as a whole: in them only the mutually best pairs
-            _keep_mutual_best(acc, E0, E1, comp, cok, csize, score, R)
+        nc, comp, cok, c0, c1, c2, cn_, cd_, cmu_, clam = _chain_test(acc, E0, E1, R, m0, m1, m2, rrms, rlam,
+                                                                      _merge_scores(rms, usig, k_rms), zk, nuk, sa, s0,
+                                                                      k_rms, k_merge, k_px, True)
         any_ok = False
         for k in range(nc):
             any_ok = any_ok or cok[k]
@@ -804,6 +779,6 @@ def _final_merge_kernel(pa, pb, inv_o, O0, O1, cnt_o, P, L, sg, m0, m1, m2, mn, 
     return lut
 
 
-jit_all(globals(), ("_plane_hyp_kernel", "_plane_inliers_kernel", "_uf_root", "_largest_set_kernel", "_plane_fit_into", "_plane_fit_kernel",
-                    "_planes_fit_kernel", "_sigma_ci", "_part_fits", "_union_fits", "_component_sums", "_merge_scores", "_keep_mutual_best",
+jit_all(globals(), ("_plane_hyp_kernel", "_plane_inliers_kernel", "_largest_set_kernel", "_plane_fit_into", "_plane_fit_kernel",
+                    "_planes_fit_kernel", "_sigma_ci", "_part_fits", "_union_fits", "_component_sums", "_merge_scores", "_keep_mutual_best", "_chain_test",
                     "_cell_merge_kernel", "_final_merge_kernel"))

@@ -422,32 +422,31 @@ def border_step(Pf: Tensor, Lf: Tensor, lut: Tensor, pa: Tensor, pb: Tensor, inv
         s_hl, c_hl, s_lh, c_lh = (torch.from_numpy(x) for x in _rk._border_step_kernel(
             Pf.contiguous().numpy(), Lf.contiguous().numpy(), lut.contiguous().numpy(), pa.numpy(), pb.numpy(), inv.numpy(), int(E),
             rn.to(Pf.dtype).contiguous().numpy(), rd.to(Pf.dtype).contiguous().numpy(), int(max(1, inner))))
-        a, b = s_hl / c_hl.clamp_min(1), s_lh / c_lh.clamp_min(1)
-        return (a * b < 0) & ((a - b).abs() * 0.5 > tol)
-    keep = inv >= 0  # pairs of edge -1 are not tested
-    if not bool(keep.all()):
-        pa, pb, inv = pa[keep], pb[keep], inv[keep]
-    la = lut[Lf[pa]]
-    lb = lut[Lf[pb]]
-    flip = la > lb  # per pair, A = the edge's lower id (the step's sign follows the orientation)
-    st = pb - pa
-    dt = Pf.dtype
-    s_hl = torch.zeros(E, dtype=torch.float64, device=Lf.device)  # higher id's band to the lower's plane
-    s_lh = torch.zeros_like(s_hl)
-    c_hl = torch.zeros_like(s_hl)
-    c_lh = torch.zeros_like(s_hl)
-    na, nb = rn.to(dt)[la], rn.to(dt)[lb]
-    da, db = rd.to(dt)[la], rd.to(dt)[lb]
-    for k in range(1, max(1, inner) + 1):
-        qa, qb = (pa - k * st).clamp(0, N - 1), (pb + k * st).clamp(0, N - 1)
-        ok_a = (Lf[qa] == Lf[pa]).double()
-        ok_b = (Lf[qb] == Lf[pb]).double()
-        r_ab = ((Pf[:, qb].T * na).sum(-1) + da).double() * ok_b  # B's band to plane A
-        r_ba = ((Pf[:, qa].T * nb).sum(-1) + db).double() * ok_a  # A's band to plane B
-        s_hl.index_add_(0, inv, torch.where(flip, r_ba, r_ab))
-        c_hl.index_add_(0, inv, torch.where(flip, ok_a, ok_b))
-        s_lh.index_add_(0, inv, torch.where(flip, r_ab, r_ba))
-        c_lh.index_add_(0, inv, torch.where(flip, ok_b, ok_a))
+    else:
+        keep = inv >= 0  # pairs of edge -1 are not tested
+        if not bool(keep.all()):
+            pa, pb, inv = pa[keep], pb[keep], inv[keep]
+        la = lut[Lf[pa]]
+        lb = lut[Lf[pb]]
+        flip = la > lb  # per pair, A = the edge's lower id (the step's sign follows the orientation)
+        st = pb - pa
+        dt = Pf.dtype
+        s_hl = torch.zeros(E, dtype=torch.float64, device=Lf.device)  # higher id's band to the lower's plane
+        s_lh = torch.zeros_like(s_hl)
+        c_hl = torch.zeros_like(s_hl)
+        c_lh = torch.zeros_like(s_hl)
+        na, nb = rn.to(dt)[la], rn.to(dt)[lb]
+        da, db = rd.to(dt)[la], rd.to(dt)[lb]
+        for k in range(1, max(1, inner) + 1):
+            qa, qb = (pa - k * st).clamp(0, N - 1), (pb + k * st).clamp(0, N - 1)
+            ok_a = (Lf[qa] == Lf[pa]).double()
+            ok_b = (Lf[qb] == Lf[pb]).double()
+            r_ab = ((Pf[:, qb].T * na).sum(-1) + da).double() * ok_b  # B's band to plane A
+            r_ba = ((Pf[:, qa].T * nb).sum(-1) + db).double() * ok_a  # A's band to plane B
+            s_hl.index_add_(0, inv, torch.where(flip, r_ba, r_ab))
+            c_hl.index_add_(0, inv, torch.where(flip, ok_a, ok_b))
+            s_lh.index_add_(0, inv, torch.where(flip, r_ab, r_ba))
+            c_lh.index_add_(0, inv, torch.where(flip, ok_b, ok_a))
     a, b = s_hl / c_hl.clamp_min(1), s_lh / c_lh.clamp_min(1)
     # a step: the bands lie on opposite sides of each other's plane (a crease gives one sign)
     return (a * b < 0) & ((a - b).abs() * 0.5 > tol)

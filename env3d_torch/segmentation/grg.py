@@ -249,15 +249,9 @@ class _Models:
         if self._pending:
             self._flush()
         t = self._t
-        t["s"] = torch.cat([t["s"], torch.as_tensor(s, dtype=torch.float64, device=self.dev).reshape(1)])
         t["type"] = torch.cat([t["type"], torch.tensor([typ], dtype=torch.long, device=self.dev)])
-        t["n"] = torch.cat([t["n"], n.reshape(1, 3)])
-        t["d"] = torch.cat([t["d"], d.reshape(1)])
-        t["o"] = torch.cat([t["o"], o.reshape(1, 3)])
-        t["r"] = torch.cat([t["r"], r.reshape(1)])
-        t["m0"] = torch.cat([t["m0"], m0.reshape(1)])
-        t["m1"] = torch.cat([t["m1"], m1.reshape(1, 3)])
-        t["m2"] = torch.cat([t["m2"], m2.reshape(1, 3, 3)])
+        for k, v, sh in zip(_MODEL_FIELDS[1:], vals, _MODEL_SHAPES[1:]):
+            t[k] = torch.cat([t[k], torch.as_tensor(v, dtype=torch.float64, device=self.dev).reshape(1, *sh)])
         return len(self) - 1
 
 

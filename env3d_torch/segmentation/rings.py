@@ -829,12 +829,7 @@ def _cell_planes_kernel(n, mu, cov, n_min):
             nb = max(acc[0], 1e-12)
             mx, my, mz = acc[1] / nb, acc[2] / nb, acc[3] / nb
             bmu[i, j, 0], bmu[i, j, 1], bmu[i, j, 2] = mx, my, mz
-            empty = True
-            for t in range(10):
-                if acc[t] != 0.0:
-                    empty = False
-                    break
-            if empty:  # all inputs of the eigen solution are zeros (see above)
+            if acc[0] == 0.0:  # no block that counts: every sum is zero, and so are the eigen solution's inputs
                 blam[i, j, :] = lam_z
                 bvec[i, j, :] = vec_z
                 continue
@@ -937,19 +932,21 @@ def _smooth_pairs_kernel(pa, pb, inv, P, L, sg, nt, dt_, rms, kp, inner, E):
     return out
 
 
+def _uf_root(par, a):
+    """The root of ``a`` in the union-find forest ``par`` (path halving)."""
+    while par[a] != a:
+        par[a] = par[par[a]]
+        a = par[a]
+    return a
+
+
 def _edge_components_kernel(E0, E1, R):
     """Connected components of the undirected graph on ``R`` nodes with edges ``(E0[i], E1[i])``
     (union-find, the lower root wins): ``(count, comp (R,) int64)``, numbered in the order of each
     component's lowest node (as scipy.sparse.csgraph.connected_components numbers them)."""
     par = np.arange(R)
     for i in range(E0.size):
-        a, b = E0[i], E1[i]
-        while par[a] != a:
-            par[a] = par[par[a]]
-            a = par[a]
-        while par[b] != b:
-            par[b] = par[par[b]]
-            b = par[b]
+        a, b = _uf_root(par, E0[i]), _uf_root(par, E1[i])
         if a < b:
             par[b] = a
         elif b < a:
@@ -1054,6 +1051,7 @@ def _noise_kernel(z, zk, nk, sa, s0, large):
             nu = nk[i - 1] * (1.0 - w) + nk[i] * w
         out[j] = nu * ((sa * x) * x + s0)
     return out
+
 
 def _plane_pairs_kernel(L, z, jump, is_pl, first_new, H, W):
     """The border pairs of :func:`.graph.merge_segments` in one pass: 4-neighbour pixel pairs
@@ -1199,56 +1197,6 @@ def _quadric_uvw_moments_kernel(cid, pts, pmu, e1, e2, pn, R):
     return A, b, ww
 
 
-def _unique_sorted(x):
-    """The distinct values of the int64 array ``x`` in ascending order (``np.unique``'s result;
-    a bottom-up merge sort: quick to compile, these arrays are small)."""
-    n = x.size
-    a = x.copy()
-    b = np.empty(n, np.int64)
-    w = 1
-    while w < n:
-        for lo in range(0, n, 2 * w):
-            mid = min(lo + w, n)
-            hi = min(lo + 2 * w, n)
-            i, j, k = lo, mid, lo
-            while i < mid and j < hi:
-                if a[j] < a[i]:
-                    b[k] = a[j]
-                    j += 1
-                else:
-                    b[k] = a[i]
-                    i += 1
-                k += 1
-            while i < mid:
-                b[k] = a[i]
-                i += 1
-                k += 1
-            while j < hi:
-                b[k] = a[j]
-                j += 1
-                k += 1
-        a, b = b, a
-        w *= 2
-    m = 0
-    for i in range(n):
-        if i == 0 or a[i] != a[m - 1]:
-            a[m] = a[i]
-            m += 1
-    return a[:m].copy()
-
-
-def _find_sorted(u, v):
-    """The index of ``v`` in the ascending distinct array ``u`` (``np.searchsorted``, left)."""
-    lo, hi = 0, u.size
-    while lo < hi:
-        mid = (lo + hi) // 2
-        if u[mid] < v:
-            lo = mid + 1
-        else:
-            hi = mid
-    return lo
-
-
 def jit_all(namespace: dict, names) -> None:
     """Replaces the functions ``names`` of a module ``namespace`` (its ``globals()``) by their numba
     compilations (cached, nogil); nothing without numba."""
@@ -1258,7 +1206,7 @@ def jit_all(namespace: dict, names) -> None:
 
 
 jit_all(globals(), (
-    "_unique_sorted", "_find_sorted", "_quadric_uvw_moments_kernel", "_component_normals_kernel", "_cc_stats_kernel", "_sub_move_kernel", "_plane_pairs_kernel", "_noise_kernel", "_edge_components_kernel", "_border_step_kernel", "_smooth_pairs_kernel", "_region_moments_kernel", "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel", "_add_point", "_symmetrize", "_gather_components_kernel", "_label_index_kernel",
+    "_quadric_uvw_moments_kernel", "_component_normals_kernel", "_cc_stats_kernel", "_sub_move_kernel", "_plane_pairs_kernel", "_noise_kernel", "_uf_root", "_edge_components_kernel", "_border_step_kernel", "_smooth_pairs_kernel", "_region_moments_kernel", "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel", "_add_point", "_symmetrize", "_gather_components_kernel", "_label_index_kernel",
     "_hue_histograms_kernel", "_pixel_borders_kernel", "_next_front",
     "_sub_moments_kernel", "_carve_sides_kernel", "_bin_moments_kernel", "_free_uncut_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
 ))
