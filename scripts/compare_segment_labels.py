@@ -1,6 +1,9 @@
 """Save the label images of ``segment()`` on a fixed set of frames, or compare them with a saved
 set: the check that a change is label-identical (ABW 0-14, the segmentation_scene check frame, TUM
-fr1_rpy 0/100/200, synthetic kitchen/cupboard near/far; ``compile=False``).
+fr1_rpy 0/100/200, synthetic kitchen/cupboard near/far; ``compile=False``). The segment records are
+saved and compared too: the largest difference of the centroids and parameters (plane normal, d;
+cylinder axis, origin, radius, height) and of the hull vertices (metres), and how many hulls differ
+in their vertex count.
 
 Run it in two checkouts (the first one imports ``env3d_torch`` from the current directory):
 
@@ -63,15 +66,33 @@ def main():
     from env3d_torch.segmentation import DEFAULTS
 
     kw = {"compile": False} if "compile" in DEFAULTS else {}  # older checkouts have no compile option
-    labels = {k: segment(f, **kw)[0].labels.numpy() for k, f in frames().items()}
+    labels, recs = {}, {}
+    for k, f in frames().items():
+        r = segment(f, **kw)[0]
+        labels[k] = r.labels.numpy()
+        for s in r.segments:
+            vals = [s.centroid.detach().reshape(-1)] + [torch.as_tensor(s.params[q]).detach().reshape(-1) for q in sorted(s.params)]
+            recs[f"rec/{k}/{s.id}"] = torch.cat([v.double() for v in vals]).numpy()
+            for j, h in enumerate([s.hull] + list(s.holes or [])):
+                if h is not None:
+                    recs[f"hull/{k}/{s.id}/{j}"] = h.detach().double().numpy()
     if A.save:
-        np.savez_compressed(A.save, **labels)
-        print(f"saved {len(labels)} label images to {A.save}")
+        np.savez_compressed(A.save, **labels, **recs)
+        print(f"saved {len(labels)} label images and {sum(q.startswith('rec/') for q in recs)} segment records to {A.save}")
         return
     ref = np.load(A.against)
     diff = {k: int((ref[k] != v).sum()) for k, v in labels.items() if k in ref}
     bad = {k: n for k, n in diff.items() if n}
     print(f"{len(diff)} frames compared; pixels differing: {bad or 'none'}")
+    have = [q for q in recs if q in ref.files]
+    if not have:
+        return
+    d_rec = max((float(np.abs(ref[q] - recs[q]).max()) for q in have if q.startswith("rec/") and ref[q].shape == recs[q].shape), default=0.0)
+    d_hull = max((float(np.abs(ref[q] - recs[q]).max()) for q in have if q.startswith("hull/") and ref[q].shape == recs[q].shape), default=0.0)
+    n_shape = sum(ref[q].shape != recs[q].shape for q in have)
+    missing = len({q for q in ref.files if "/" in q} ^ set(recs))
+    print(f"records: largest parameter difference {d_rec:.3g}, hull vertex difference {d_hull:.3g} m; "
+          f"{n_shape} with another vertex count, {missing} present on one side only")
 
 
 if __name__ == "__main__":

@@ -1307,6 +1307,47 @@ def test_strip_plane_is_not_tilted_by_a_grazing_side_face():
     assert np.mean(errs[1.0]) > 15.0 and max(errs[0.7]) < 10.0 and np.mean(errs[0.7]) < 0.35 * np.mean(errs[1.0]), errs
 
 
+
+def test_compiled_strip_steps_equal_the_array_loop(monkeypatch):
+    """describe._strip_planes' concentration steps compiled (fits_jit._strip_steps_kernel, strip by
+    strip) against the NumPy / torch loop over all strips: on a grazing leg scene with Kinect noise
+    and a wall (a strip and a non-strip), errors-in-variables and PCA, the reported planes agree to
+    1e-9 (the same kept pixels), and stay differentiable."""
+    from env3d_torch.segmentation import fits_jit
+    from env3d_torch.segmentation.describe import _planes_from_cov, _strip_planes
+
+    if not fits_jit.available():
+        pytest.skip("numba not importable")
+    f, x0, z0, w = 500.0, 0.45, 2.5, 0.05
+    front = ((0, 0, -1.0), z0, lambda x: (np.abs(x[..., 0] - x0) <= w / 2) & (np.abs(x[..., 1]) < 0.35), 0)
+    side = ((-1.0, 0, 0), x0 - w / 2, lambda x: (x[..., 2] >= z0) & (x[..., 2] <= z0 + w) & (np.abs(x[..., 1]) < 0.35), 0)
+    noise = lambda zz: 1.425e-3 * zz * zz  # noqa: E731
+    z, K, lab = _cast(160, 240, f, [front, side, ((0, 0, -1.0), 3.2, None, 1)])
+    fr = _frames(_kinect(z, 0), K)
+    P = (env3d_torch.unproject(fr) * fr.valid)[0].double()
+    V = fr.valid[0, 0].numpy()
+    parts = [torch.from_numpy(np.flatnonzero(V & (lab == j))) for j in (0, 1)]
+    X = torch.cat([P.reshape(3, -1)[:, q] for q in parts], 1).requires_grad_(True)
+    hi = np.cumsum([len(q) for q in parts])
+    lo = hi - np.array([len(q) for q in parts])
+    cen = torch.stack([X[:, a:b].mean(1) for a, b in zip(lo, hi)])
+    C = torch.stack([(X[:, a:b] - c[:, None]) @ (X[:, a:b] - c[:, None]).T / (b - a) for a, b, c in zip(lo, hi, cen)])
+    for eiv in (True, False):
+        S = None
+        if eiv:
+            q = [X.detach()[:, a:b] * (noise(X.detach()[2, a:b]) / X.detach()[2, a:b])[None] for a, b in zip(lo, hi)]
+            S = torch.stack([qq @ qq.T / qq.shape[1] for qq in q])
+        n, d, lam = _planes_from_cov(C, cen, S)
+        got = _strip_planes(X, lo, hi, S, n, d, lam, cen, noise, 0.7, 10.0)
+        with monkeypatch.context() as mp:
+            mp.setattr(fits_jit, "available", lambda: False)
+            ref = _strip_planes(X, lo, hi, S, n, d, lam, cen, noise, 0.7, 10.0)
+        assert torch.allclose(got[0], ref[0], atol=1e-9, rtol=0) and torch.allclose(got[1], ref[1], atol=1e-9, rtol=0)
+        assert not torch.equal(got[0][0], n[0])  # the leg is a strip: its plane was refitted
+        assert torch.equal(got[0][1], n[1])  # the wall is none
+        g, = torch.autograd.grad(got[1][0], X, retain_graph=True)
+        assert torch.isfinite(g).all() and g.abs().sum() > 0
+
 def test_compiled_noise_model_equals_the_tensor_one():
     """NoiseModel's compiled path for the segment tables' small float64 inputs (rings._noise_kernel)
     gives the tensor interpolation's values bit for bit: one bin, several bins, a degenerate bin,

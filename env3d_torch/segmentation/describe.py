@@ -283,20 +283,28 @@ def _strip_planes(X: Tensor, lo: np.ndarray, hi: np.ndarray, S: Tensor | None, n
     # the concentration steps on a regular subsample of <= _STRIP_PTS points per strip
     full = (hi - lo)[cand].astype(np.int64)
     _, seg, start, cnt, Xd, sz, inv_r = strip_points(np.maximum(1, full // _STRIP_PTS))
-    F = np.concatenate([np.ones((1, Xd.shape[1])), Xd, (Xd[:, None, :] * Xd[None, :, :]).reshape(9, -1)], 0).T  # (N,13) moments
-    kept = None
-    for _ in range(iters):
-        new = select(nj, dj, seg, start, cnt, Xd, sz, inv_r)
-        if kept is not None and np.array_equal(new, kept):
-            break
-        kept = new
-        mo = np.add.reduceat(F * kept[:, None], start, axis=0)  # (m,13): strips are contiguous
-        c = mo[:, 1:4] / mo[:, :1]
-        C = mo[:, 4:].reshape(m, 3, 3) / mo[:, :1, None] - c[:, :, None] * c[:, None, :]
-        nt_, dt_, _ = _planes_from_cov(torch.from_numpy(0.5 * (C + C.transpose(0, 2, 1))), torch.from_numpy(c), St)
-        nj, dj = nt_.numpy(), dt_.numpy()
-    if kept is None:
+    if iters <= 0:
         return n, d
+    from . import fits_jit
+
+    if fits_jit.available():  # strip by strip in one compiled loop (the same steps)
+        nj, dj = np.ascontiguousarray(nj), np.ascontiguousarray(dj)
+        fits_jit._strip_steps_kernel(Xd, np.ascontiguousarray(sz, np.float64), inv_r, start, cnt, nj, dj,
+                                     np.zeros((m, 3, 3)) if St is None else np.ascontiguousarray(St.numpy()), St is not None,
+                                     float(keep), int(iters))
+    else:
+        F = np.concatenate([np.ones((1, Xd.shape[1])), Xd, (Xd[:, None, :] * Xd[None, :, :]).reshape(9, -1)], 0).T  # (N,13) moments
+        kept = None
+        for _ in range(iters):
+            new = select(nj, dj, seg, start, cnt, Xd, sz, inv_r)
+            if kept is not None and np.array_equal(new, kept):
+                break
+            kept = new
+            mo = np.add.reduceat(F * kept[:, None], start, axis=0)  # (m,13): strips are contiguous
+            c = mo[:, 1:4] / mo[:, :1]
+            C = mo[:, 4:].reshape(m, 3, 3) / mo[:, :1, None] - c[:, :, None] * c[:, None, :]
+            nt_, dt_, _ = _planes_from_cov(torch.from_numpy(0.5 * (C + C.transpose(0, 2, 1))), torch.from_numpy(c), St)
+            nj, dj = nt_.numpy(), dt_.numpy()
     # the final selection on all of the strips' pixels
     pidx, seg, start, cnt, Xd, sz, inv_r = strip_points(np.ones(m, np.int64))
     kept = select(nj, dj, seg, start, cnt, Xd, sz, inv_r)

@@ -779,6 +779,125 @@ def _final_merge_kernel(pa, pb, inv_o, O0, O1, cnt_o, P, L, sg, m0, m1, m2, mn, 
     return lut
 
 
+
+def _cov_plane_into(C, cen, S, has_s, nrm):
+    """:func:`.describe._planes_from_cov` of one plane: scatter ``C (3,3)`` (symmetric), centroid
+    ``cen (3,)``, noise scatter ``S (3,3)`` (``has_s``: errors-in-variables, else PCA) -> normal into
+    ``nrm (3,)`` towards the camera; returns ``d``. LAPACK ``eigh`` as torch; the Cholesky factor
+    and the triangular solves of the 3x3 generalised problem by hand."""
+    lam, vec = np.linalg.eigh(C)
+    for i in range(3):
+        nrm[i] = vec[i, 0]
+    if has_s and S[0, 0] + S[1, 1] + S[2, 2] > 0:
+        tr = C[0, 0] + C[1, 1] + C[2, 2]
+        A = C.copy()
+        e = 1e-12 * max(tr, 1e-30)
+        for i in range(3):
+            A[i, i] += e
+        Lc = np.zeros((3, 3))
+        ok = True
+        for j in range(3):  # A = Lc Lc^T
+            v = A[j, j]
+            for k in range(j):
+                v -= Lc[j, k] * Lc[j, k]
+            if not v > 0:
+                ok = False
+                break
+            Lc[j, j] = np.sqrt(v)
+            for i in range(j + 1, 3):
+                w = A[i, j]
+                for k in range(j):
+                    w -= Lc[i, k] * Lc[j, k]
+                Lc[i, j] = w / Lc[j, j]
+        if ok:
+            X = np.zeros((3, 3))  # Lc^-1 S (forward substitution, column by column)
+            for c in range(3):
+                for i in range(3):
+                    w = S[i, c]
+                    for k in range(i):
+                        w -= Lc[i, k] * X[k, c]
+                    X[i, c] = w / Lc[i, i]
+            M = np.zeros((3, 3))  # Lc^-1 X^T
+            for c in range(3):
+                for i in range(3):
+                    w = X[c, i]
+                    for k in range(i):
+                        w -= Lc[i, k] * M[k, c]
+                    M[i, c] = w / Lc[i, i]
+            for i in range(3):
+                for j in range(i + 1, 3):
+                    M[i, j] = M[j, i] = 0.5 * (M[i, j] + M[j, i])
+            wv = np.linalg.eigh(M)[1][:, 2]
+            v = np.zeros(3)  # Lc^-T w (back substitution)
+            for i in range(2, -1, -1):
+                w = wv[i]
+                for k in range(i + 1, 3):
+                    w -= Lc[k, i] * v[k]
+                v[i] = w / Lc[i, i]
+            vn = max(np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]), 1e-300)
+            for i in range(3):
+                nrm[i] = v[i] / vn
+    if nrm[0] * cen[0] + nrm[1] * cen[1] + nrm[2] * cen[2] > 0:
+        for i in range(3):
+            nrm[i] = -nrm[i]
+    return -(nrm[0] * cen[0] + nrm[1] * cen[1] + nrm[2] * cen[2])
+
+
+def _strip_steps_kernel(Xd, sz, inv_r, start, cnt, nj, dj, St, has_s, keep, iters):
+    """The concentration steps of :func:`.describe._strip_planes`, strip by strip: strip ``j`` holds
+    the points ``Xd[:, start[j]:start[j] + cnt[j]]`` (float64, noise bounds ``sz``, inverse ranges
+    ``inv_r``), its plane ``nj[j], dj[j]`` (updated in place). Up to ``iters`` times: keep the
+    ``ceil(keep cnt)`` (>= 3) points with the smallest ``|n.x + d| / (sigma max(|n.x| / |x|, 0.2))``
+    (ties at the threshold kept), stop when the set repeats, else refit the plane to the kept points
+    (:func:`_cov_plane_into`, with the noise scatter ``St[j]`` when ``has_s``)."""
+    m = cnt.size
+    nrm = np.zeros(3)
+    cen = np.zeros(3)
+    C = np.zeros((3, 3))
+    for j in range(m):
+        a, c = start[j], cnt[j]
+        kk = min(c, max(3, int(np.ceil(keep * c))))
+        q = np.empty(c)
+        kept = np.zeros(c, np.bool_)
+        new = np.zeros(c, np.bool_)
+        for it in range(iters):
+            n0, n1, n2, d0 = nj[j, 0], nj[j, 1], nj[j, 2], dj[j]
+            for i in range(c):
+                x0, x1, x2 = Xd[0, a + i], Xd[1, a + i], Xd[2, a + i]
+                dot = n0 * x0 + n1 * x1 + n2 * x2
+                q[i] = abs(dot + d0) / (sz[a + i] * max(abs(dot) * inv_r[a + i], 0.2))
+            thr = np.partition(q, kk - 1)[kk - 1]
+            same = it > 0
+            for i in range(c):
+                new[i] = q[i] <= thr
+                if new[i] != kept[i]:
+                    same = False
+            if same:
+                break
+            kept[:] = new
+            m0 = 0.0
+            s1 = np.zeros(3)
+            s2 = np.zeros((3, 3))
+            for i in range(c):
+                if kept[i]:
+                    m0 += 1.0
+                    for u in range(3):
+                        s1[u] += Xd[u, a + i]
+                        for v in range(3):
+                            s2[u, v] += Xd[u, a + i] * Xd[v, a + i]
+            for u in range(3):
+                cen[u] = s1[u] / m0
+            for u in range(3):
+                for v in range(3):
+                    C[u, v] = s2[u, v] / m0 - cen[u] * cen[v]
+            for u in range(3):
+                for v in range(u + 1, 3):
+                    C[u, v] = C[v, u] = 0.5 * (C[u, v] + C[v, u])
+            dj[j] = _cov_plane_into(C, cen, St[j], has_s, nrm)
+            for u in range(3):
+                nj[j, u] = nrm[u]
+
+
 jit_all(globals(), ("_plane_hyp_kernel", "_plane_inliers_kernel", "_largest_set_kernel", "_plane_fit_into", "_plane_fit_kernel",
                     "_planes_fit_kernel", "_sigma_ci", "_part_fits", "_union_fits", "_component_sums", "_merge_scores", "_keep_mutual_best", "_chain_test",
-                    "_cell_merge_kernel", "_final_merge_kernel"))
+                    "_cell_merge_kernel", "_final_merge_kernel", "_cov_plane_into", "_strip_steps_kernel"))
