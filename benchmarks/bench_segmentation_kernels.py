@@ -11,6 +11,9 @@
   against their tensor rounds (the per-pair kernels and plane fits compiled in both);
 * the reclamation's rings (``rings._rings_kernel``) on the same frame's first reclamation call,
   against the NumPy rings (``grg._rings_np``);
+* the description's least-trimmed strip planes (``describe._strip_planes``) on the same frame's
+  plane segments: the compiled concentration steps (``fits_jit._strip_steps_kernel``) against the
+  NumPy / torch loop;
 * the numba block statistics against the ``torch.compile`` (inductor) kernel, 640x480 (the compile
   itself not timed; skipped where compiling is off).
 
@@ -141,7 +144,9 @@ def main():
 
     fr = _frame()
     got = {}
-    orig_c, orig_m, orig_r = graph.merge_cell_regions, graph.merge_segments, rings.rings_numba
+    from env3d_torch.segmentation import describe, fits_jit
+
+    orig_c, orig_m, orig_r, orig_s = graph.merge_cell_regions, graph.merge_segments, rings.rings_numba, describe._strip_planes
 
     def snap(x):
         """a copy of an argument as it was at the call (the calls change labels and models in place)"""
@@ -163,12 +168,14 @@ def main():
 
     graph.merge_cell_regions, graph.merge_segments = cap("cell", orig_c), cap("final", orig_m)
     rings.rings_numba = cap("rings", orig_r)
+    describe._strip_planes = cap("strips", orig_s)
     try:
         import env3d_torch
 
         env3d_torch.segment(fr)
     finally:
         graph.merge_cell_regions, graph.merge_segments, rings.rings_numba = orig_c, orig_m, orig_r
+        describe._strip_planes = orig_s
     a, k = got["cell"]
     plain = lambda z, nm=a[4]: nm(z)  # noqa: E731  (not a NoiseModel: the tensor rounds)
     rows["merge_cell_regions, a 640x480 frame's blocks"] = _pair(
@@ -185,6 +192,16 @@ def main():
     a, k = got["rings"]
     rows["reclamation rings (first call), a 640x480 frame"] = _pair(
         lambda: rings.rings_numba(a[0].clone(), *a[1:16], None, *a[17:], **k), lambda: grg._rings_np(a[0].clone(), *a[1:16], None, *a[17:], **k), A.reps)
+    a, k = got["strips"]
+
+    def array_loop():
+        avail = fits_jit.available
+        fits_jit.available = lambda: False
+        try:
+            return orig_s(*a, **k)
+        finally:
+            fits_jit.available = avail
+    rows["strip planes (least trimmed), a 640x480 frame's planes"] = _pair(lambda: orig_s(*a, **k), array_loop, A.reps)
 
     print(f"{'call':58s} {'compiled ms':>11s} {'tensor ms':>10s} {'ratio':>6s}")
     for k, r in rows.items():
