@@ -998,6 +998,49 @@ def test_compiled_free_mask_equals_the_torch_one():
     assert cut.sum() > 20 and np.array_equal(ref, got)
 
 
+
+def test_compiled_free_components_and_component_planes_equal_the_tensor_path(monkeypatch):
+    """classify._free_components (its compiled gather of the components' pixels, points and noise
+    bounds) and _add_component_planes (its compiled inlier test) against the tensor code, through
+    leftover_planes on a frame with unlabelled planar patches, a curved patch and depth jumps: the
+    same component tables, noise image, labels and added planes."""
+    from env3d_torch.segmentation import classify as cl, grg, rings as rk
+    from env3d_torch.segmentation.cells import NoiseModel
+
+    if not rk.available():
+        pytest.skip("numba not importable")
+    g = torch.Generator().manual_seed(3)
+    H, W, f = 60, 80, 100.0
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
+    z = 1.5 + 0.002 * u  # a slanted plane
+    z[5:25, 5:35] = 1.2  # a box face in front (depth jumps around it)
+    z[35:55, 45:75] = 1.0 + 0.002 * ((u[35:55, 45:75] - 60) ** 2)  # a curved patch
+    z = z + 0.001 * torch.randn(H, W, generator=g)
+    P = torch.stack([(u - W / 2) * z / f, (v - H / 2) * z / f, z])
+    V = torch.rand(H, W, generator=g) > 0.02
+    L = torch.full((H, W), -1, dtype=torch.long)
+    L[:, :3] = 0  # one labelled strip
+    sigp = (2e-4 + 1.425e-3 * z * z).expand(H, W)[:, :W]
+    jump = 8.0 * z / f + 6.0 * sigp
+    prm = grg.GRGParams(s_min_plane=30)
+    noise = NoiseModel(torch.tensor([1.0], dtype=torch.float64), torch.tensor([1.0], dtype=torch.float64), 1.425e-3, 2e-4)
+
+    def run():
+        m = grg._Models(torch.device("cpu"))
+        fc = cl._free_components(L, P, V, sigp, jump, prm)
+        lab = cl.leftover_planes(L, P, V, m, noise, sigp, jump, prm)
+        return fc, lab, m
+
+    fa, la, ma = run()
+    with monkeypatch.context() as mp:
+        mp.setattr(rk, "available", lambda: False)
+        fb, lb, mb = run()
+    assert fa is not None and int(fa[4].sum()) >= 2  # at least two big components
+    for x, y in zip(fa[3:], fb[3:]):  # areas, big, sel, cid, pts, sigf, moments
+        assert x.dtype == y.dtype and torch.equal(x, y)
+    assert torch.equal(la, lb) and int((la > 0).sum()) > 400  # the box face became a plane
+    assert len(ma) == len(mb) >= 1 and torch.equal(ma.n, mb.n) and torch.equal(ma.d, mb.d)
+
 def test_bin_moments_compiled_numpy_and_torch_paths_agree():
     from env3d_torch.segmentation.classify import _bin_moments
 

@@ -332,7 +332,7 @@ def _free_components(L: Tensor, P: Tensor, V: Tensor, sig: Tensor, jump: Tensor,
     if not big_np.any():
         return None
     if dev.type == "cpu" and _rk.available():  # one compiled pass
-        sel, cid, pts = _rk.gather_components_numba(comp, big_np, P)
+        sel, cid, pts, sigf = _rk.gather_components_numba(comp, big_np, P, sig)
     else:
         compf = comp.reshape(-1)
         sel_np = np.flatnonzero(np.take(np.concatenate([[False], big_np]), compf))
@@ -340,8 +340,8 @@ def _free_components(L: Tensor, P: Tensor, V: Tensor, sig: Tensor, jump: Tensor,
         cid = torch.from_numpy(compf[sel_np].astype(np.int64) - 1).to(dev)
         # only the free pixels go to float64 (moments need it); the full image stays in its dtype
         pts = P.reshape(3, -1)[:, sel].to(torch.float64)
-    sigf = torch.zeros(H * W, dtype=torch.float64, device=dev)
-    sigf[sel] = sig.reshape(-1)[sel].to(torch.float64)
+        sigf = torch.zeros(H * W, dtype=torch.float64, device=dev)
+        sigf[sel] = sig.reshape(-1)[sel].to(torch.float64)
     m0, m1, m2 = _bin_moments(cid, pts, ncomp - 1)
     return (free, comp, stats, torch.from_numpy(areas_np).to(dev), torch.from_numpy(big_np).to(dev), sel, cid, pts, sigf,
             m0, m1, m2)
@@ -354,8 +354,13 @@ def _add_component_planes(Lf: Tensor, models, planar: Tensor, sel: Tensor, cid: 
     from .grg import PLANE
 
     dev = Lf.device
-    res = pn[:, 0][cid] * pts[0] + pn[:, 1][cid] * pts[1] + pn[:, 2][cid] * pts[2] + pd[cid]
-    inl = planar[cid] & (res.abs() <= prm.k_px * torch.maximum(sigf[sel], rms[cid]))
+    from . import rings as _rk
+
+    if dev.type == "cpu" and _rk.available() and pts.dtype == torch.float64 and pn.dtype == torch.float64:
+        inl = _rk.component_inliers_numba(cid, pts, sel, sigf, pn, pd, planar, rms, prm.k_px)  # one compiled pass
+    else:
+        res = pn[:, 0][cid] * pts[0] + pn[:, 1][cid] * pts[1] + pn[:, 2][cid] * pts[2] + pd[cid]
+        inl = planar[cid] & (res.abs() <= prm.k_px * torch.maximum(sigf[sel], rms[cid]))
     pidx = torch.nonzero(planar).squeeze(1)
     if pidx.numel() == 0:
         return

@@ -662,9 +662,10 @@ def _label_index_kernel(key, S, W):
     return order, off, box
 
 
-def _gather_components_kernel(comp, big, P):
+def _gather_components_kernel(comp, big, P, sig):
     """Pixels (ascending) of the components ``comp (N,)`` (1.., 0 none) with ``big[comp - 1]``,
-    their component ids (0-based) and points ``(3,M)`` as float64."""
+    their component ids (0-based), points ``(3,M)`` as float64 and the image ``(N,)`` float64 of
+    the noise bound ``sig (N,)`` at those pixels (0 elsewhere)."""
     m = 0
     for i in range(comp.size):
         k = comp[i]
@@ -673,6 +674,7 @@ def _gather_components_kernel(comp, big, P):
     sel = np.empty(m, np.int64)
     cid = np.empty(m, np.int64)
     pts = np.empty((3, m))
+    sigf = np.zeros(comp.size)
     j = 0
     for i in range(comp.size):
         k = comp[i]
@@ -682,8 +684,25 @@ def _gather_components_kernel(comp, big, P):
             pts[0, j] = P[0, i]
             pts[1, j] = P[1, i]
             pts[2, j] = P[2, i]
+            sigf[i] = np.float64(sig[i])
             j += 1
-    return sel, cid, pts
+    return sel, cid, pts, sigf
+
+
+def _component_inliers_kernel(cid, pts, sel, sigf, pn, pd, planar, rms, k_px):
+    """:func:`.classify._add_component_planes`' inlier mask ``(M,)`` (bool): the points ``pts (3,M)``
+    of components ``cid (M,)`` (pixels ``sel``) that are ``planar`` and lie within ``k_px
+    max(sigma, rms)`` of their component's plane ``pn (R,3)``, ``pd (R,)`` (the tensor code's
+    operations in its order)."""
+    M = cid.size
+    out = np.zeros(M, np.bool_)
+    for j in range(M):
+        k = cid[j]
+        if not planar[k]:
+            continue
+        res = pn[k, 0] * pts[0, j] + pn[k, 1] * pts[1, j] + pn[k, 2] * pts[2, j] + pd[k]
+        out[j] = abs(res) <= k_px * max(sigf[sel[j]], rms[k])
+    return out
 
 
 def _cell_moments_kernel(P, V, c, Hc, Wc):
@@ -1206,7 +1225,7 @@ def jit_all(namespace: dict, names) -> None:
 
 
 jit_all(globals(), (
-    "_quadric_uvw_moments_kernel", "_component_normals_kernel", "_cc_stats_kernel", "_sub_move_kernel", "_plane_pairs_kernel", "_noise_kernel", "_uf_root", "_edge_components_kernel", "_border_step_kernel", "_smooth_pairs_kernel", "_region_moments_kernel", "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel", "_add_point", "_symmetrize", "_gather_components_kernel", "_label_index_kernel",
+    "_quadric_uvw_moments_kernel", "_component_normals_kernel", "_cc_stats_kernel", "_sub_move_kernel", "_plane_pairs_kernel", "_noise_kernel", "_uf_root", "_edge_components_kernel", "_border_step_kernel", "_smooth_pairs_kernel", "_region_moments_kernel", "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel", "_add_point", "_symmetrize", "_gather_components_kernel", "_component_inliers_kernel", "_label_index_kernel",
     "_hue_histograms_kernel", "_pixel_borders_kernel", "_next_front",
     "_sub_moments_kernel", "_carve_sides_kernel", "_bin_moments_kernel", "_free_uncut_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
 ))
@@ -1357,13 +1376,23 @@ def label_index_numba(key: np.ndarray, S: int, W: int):
     return _label_index_kernel(np.ascontiguousarray(key), int(S), int(W))
 
 
-def gather_components_numba(comp: np.ndarray, big: np.ndarray, P):
+def gather_components_numba(comp: np.ndarray, big: np.ndarray, P, sig):
     """:func:`_gather_components_kernel` (``comp`` NumPy int32 ``(H,W)``, ``big`` bool, ``P (3,H,W)``
-    CPU tensor): tensors ``sel``, ``cid``, ``pts (3,M)`` float64."""
+    and ``sig (H,W)`` CPU tensors): tensors ``sel``, ``cid``, ``pts (3,M)`` float64, ``sigf (H*W,)``
+    float64."""
     import torch
 
-    sel, cid, pts = _gather_components_kernel(comp.reshape(-1), big, P.reshape(3, -1).contiguous().numpy())
-    return torch.from_numpy(sel), torch.from_numpy(cid), torch.from_numpy(pts)
+    sel, cid, pts, sigf = _gather_components_kernel(comp.reshape(-1), big, P.reshape(3, -1).contiguous().numpy(),
+                                                    sig.contiguous().reshape(-1).numpy())
+    return torch.from_numpy(sel), torch.from_numpy(cid), torch.from_numpy(pts), torch.from_numpy(sigf)
+
+
+def component_inliers_numba(cid, pts, sel, sigf, pn, pd, planar, rms, k_px: float):
+    """:func:`_component_inliers_kernel` on CPU tensors; returns the ``(M,)`` bool tensor."""
+    import torch
+
+    f = lambda t: np.ascontiguousarray(t.numpy())  # noqa: E731
+    return torch.from_numpy(_component_inliers_kernel(f(cid), f(pts), f(sel), f(sigf), f(pn), f(pd), f(planar), f(rms), float(k_px)))
 
 
 def plane_outliers(X: np.ndarray, noise, lo: np.ndarray, hi: np.ndarray, n: np.ndarray, d: np.ndarray, rms: np.ndarray,
