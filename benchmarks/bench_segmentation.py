@@ -8,7 +8,8 @@ thread (``time.process_time``) is reported: on the shared machine it is the stea
 
 Tables:
 * methods: GRG full / planes only (with and without the re-split) / no hulls / B=8 per frame
-  (also B=1 and B=8 in alternating rounds),
+  (also B=1, B=8 and B=8 with ``workers=2`` in alternating rounds; the worker processes' CPU time
+  is not the calling thread's, so that row has wall time only),
   Open3D and kornia peers;
 * stages: median per-stage wall times of ``segment()`` (``meta["times_ms"]`` of the GRG stages,
   ``meta["time_ms"]["describe"]``), and the description parts (contours, colour);
@@ -97,7 +98,8 @@ def main():
     cpu["GRG full per frame (B=8)"] = median_cpu(lambda: seg(fr8), max(1, A.reps // 2)) / 8
     # B=1 and B=8 in alternating rounds (8 single frames, then one batch of 8): the same minutes,
     # so the machine's drift does not enter the comparison
-    w1, w8, c1, c8 = [], [], [], []
+    w1, w8, c1, c8, ww = [], [], [], [], []
+    seg(fr8, workers=2)  # forks the worker pool once
     for _ in range(A.reps):
         c0, t0 = time.process_time(), time.perf_counter()
         for _ in range(8):
@@ -108,8 +110,12 @@ def main():
         seg(fr8)
         w8.append((time.perf_counter() - t0) / 8)
         c8.append((time.process_time() - c0) / 8)
+        t0 = time.perf_counter()
+        seg(fr8, workers=2)
+        ww.append((time.perf_counter() - t0) / 8)
     rows["GRG full (B=1), alternating with B=8"], cpu["GRG full (B=1), alternating with B=8"] = float(np.median(w1)) * 1e3, float(np.median(c1)) * 1e3
     rows["GRG full per frame (B=8), alternating"], cpu["GRG full per frame (B=8), alternating"] = float(np.median(w8)) * 1e3, float(np.median(c8)) * 1e3
+    rows["GRG full per frame (B=8, workers=2), alternating"] = float(np.median(ww)) * 1e3
     frs = _scene_frame()
     if frs is not None:
         rows["GRG full, check scene (B=1)"] = median_time(lambda: seg(frs), A.reps)

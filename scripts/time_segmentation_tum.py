@@ -6,7 +6,10 @@ calling thread (``segment()`` runs one torch thread), median and min of ``--reps
 warm-up call; also the segment count and the labelled share. Writes
 ``benchmarks/results/time_segmentation_tum.json`` (or ``--out``).
 
-    .venv/bin/python scripts/time_segmentation_tum.py [--repo DIR] [--reps 5] [--frames 0,15,30,45,200] [--set mode=planes] [--stages]
+    .venv/bin/python scripts/time_segmentation_tum.py [--repo DIR] [--reps 5] [--frames 0,15,30,45,200] [--set mode=planes] [--stages] [--workers 2]
+
+``--workers N``: also the TUM frames as one batch, in the calling process and with ``workers=N``,
+in alternating rounds: wall ms per frame (the worker processes' CPU time is not the caller's).
 """
 from __future__ import annotations
 
@@ -24,6 +27,7 @@ a.add_argument("--reps", type=int, default=5)
 a.add_argument("--frames", default="0,15,30,45,200")
 a.add_argument("--out", default=None)
 a.add_argument("--stages", action="store_true", help="also the median wall ms of every GRG stage (meta['times_ms']) and of the description")
+a.add_argument("--workers", type=int, default=0, help="also time the TUM frames as one batch in the caller and with workers=N (wall)")
 a.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a segment() keyword, e.g. --set mode=planes")
 A = a.parse_args()
 import yaml  # noqa: E402
@@ -72,7 +76,25 @@ for name, fr in frames:
     print(f"{name:12s} {r['cpu_ms_median']:10.0f} {r['cpu_ms_min']:6.0f} {r['segments']:8d} {r['labelled']:8.3f}", flush=True)
     if A.stages:
         print("    " + ", ".join(f"{k} {v:.1f}" for k, v in r["stage_wall_ms_median"].items()), flush=True)
+batch = {}
+if A.workers:
+    tum = [fr for name, fr in frames if name.startswith("tum")]
+    fb = m.Frames.cat(tum)
+    m.segment(fb, **KW)
+    m.segment(fb, **KW, workers=A.workers)  # forks the worker pool once
+    w_in, w_w = [], []
+    for _ in range(A.reps):
+        t = time.perf_counter()
+        m.segment(fb, **KW)
+        w_in.append((time.perf_counter() - t) / len(tum))
+        t = time.perf_counter()
+        m.segment(fb, **KW, workers=A.workers)
+        w_w.append((time.perf_counter() - t) / len(tum))
+    batch = {"frames": len(tum), "workers": A.workers, "wall_ms_per_frame_caller": float(np.median(w_in) * 1e3),
+             "wall_ms_per_frame_workers": float(np.median(w_w) * 1e3)}
+    print(f"batch of {len(tum)} TUM frames, wall ms per frame: in the caller {batch['wall_ms_per_frame_caller']:.0f}, "
+          f"workers={A.workers} {batch['wall_ms_per_frame_workers']:.0f}", flush=True)
 out = pathlib.Path(A.out) if A.out else pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "time_segmentation_tum.json"
 out.parent.mkdir(parents=True, exist_ok=True)
-out.write_text(json.dumps({"repo": A.repo, "reps": A.reps, "overrides": KW, "rows": rows}, indent=1))
+out.write_text(json.dumps({"repo": A.repo, "reps": A.reps, "overrides": KW, "rows": rows, "batch": batch}, indent=1))
 print("wrote", out)

@@ -25,9 +25,11 @@ __all__ = ["segment", "GRGParams", "grg_segment", "DEFAULTS"]
 #: keyword arguments of :func:`segment` and their defaults (the hydra group
 #: ``configs/segmentation/default.yaml`` has exactly these keys)
 DEFAULTS: dict[str, Any] = {f.name: f.default for f in dataclasses.fields(GRGParams)}
-DEFAULTS.update({"mode": "full", "hulls": True, "colors": True, "return_normals": False, "eps_px": 1.5, "num_threads": 1})
+DEFAULTS.update({"mode": "full", "hulls": True, "colors": True, "return_normals": False, "eps_px": 1.5, "num_threads": 1,
+                 "workers": 1})
 
-_INT = {"s_min", "s_min_plane", "cell", "cell_iters", "fill_iters", "reclaim_iters", "reclaim_refits", "seed", "num_threads"}
+_INT = {"s_min", "s_min_plane", "cell", "cell_iters", "fill_iters", "reclaim_iters", "reclaim_refits", "seed", "num_threads",
+        "workers"}
 _BOOL = {"classify", "resplit", "hulls", "colors", "return_normals"}
 
 
@@ -62,7 +64,8 @@ def _check(kw: dict) -> dict:
     for k in ("k_rms", "k_px", "k_merge", "k_fill", "jump_k", "eps_px", "plane_ratio", "cyl_ratio"):
         if float(out[k]) <= 0:
             raise ValueError(f"{k} must be > 0, got {out[k]}")
-    for k in ("sigma_a", "sigma_0", "s_min", "s_min_plane", "cell_iters", "fill_iters", "reclaim_iters", "reclaim_refits", "seed", "num_threads"):
+    for k in ("sigma_a", "sigma_0", "s_min", "s_min_plane", "cell_iters", "fill_iters", "reclaim_iters", "reclaim_refits", "seed", "num_threads",
+              "workers"):
         if float(out[k]) < 0:
             raise ValueError(f"{k} must be >= 0, got {out[k]}")
     for k in ("k_step", "strip_var", "k_fit", "eiv_var"):
@@ -96,6 +99,16 @@ def grg_segment(points: torch.Tensor, valid: torch.Tensor, K: torch.Tensor, colo
         raise TypeError(f"valid must be a bool tensor, got {valid.dtype}")
     check_K(K, batch=B)
     o = _check(overrides)
+    from .. import _workers
+
+    w = _workers.resolve_workers(o["workers"], B)
+    if (w > 1 and points.device.type == "cpu" and _workers.parallel_available()
+            and not (points.requires_grad or (color is not None and color.requires_grad))):
+        # frames in parallel processes (the caller among them); every frame is independent, so
+        # the results are those of one frame after another
+        kw = dict(overrides, workers=1)
+        parts = [((points[b:b + 1], valid[b:b + 1], K[b:b + 1], None if color is None else color[b:b + 1]), kw) for b in range(B)]
+        return [r[0] for r in _workers.run_parts(grg_segment, parts, w)]
     fields = {f.name for f in dataclasses.fields(GRGParams)}
     prm = GRGParams(**{k: v for k, v in o.items() if k in fields})
     if o["mode"] == "planes":
@@ -146,6 +159,10 @@ def segment(frames, **overrides) -> list[SegmentationResult]:
             unlabelled), ``resplit`` (True; False skips the half-block re-split and RANSAC planes of
             complex components: with ``mode="planes"`` the fastest path, fewer small planes),
             ``classify``, ``hulls``, ``colors``, ``return_normals``;
+            ``workers`` (1): processes for the frames of a batch, the caller among them (0 = one
+            per CPU core; Linux ``fork``, CPU, inputs without gradients, else the caller runs
+            every frame; the same results as one frame after another; see
+            :mod:`env3d_torch._workers`);
             ``compile`` (``None`` = on the CPU with numba the compiled numba block statistics,
             as fast as the ``torch.compile`` kernel and without its compile; elsewhere that
             kernel for frames of >= 100k pixels from the 3rd frame of one size in a process;
