@@ -340,21 +340,28 @@ def _largest_set_kernel(rr, cc, h, w, pos, rem, Pf, sigf):
     return comp, pos_sel, float(m), s1[0], s2[0], med
 
 
-def _plane_fit_into(n, s1, s2, eiv, nrm, mu, lam):
-    """One plane of :func:`.grg.plane_from_moments` into ``nrm, mu, lam (3,)``: count ``n``, sums
-    ``s1 (3,)``, raw second moments ``s2 (3,3)``; returns ``d``. The eigen solution is the closed
-    form of :func:`.cells.sym3_eig` (a multiple of the identity: ``e_x``, as LAPACK), the
-    errors-in-variables solve by cofactors."""
+def _centred_scatter(n, s1, s2, mu, C):
+    """Centroid ``mu (3,)`` and symmetrised scatter ``C (3,3)`` (per point, about ``mu``) of count
+    ``n``, sums ``s1 (3,)`` and raw second moments ``s2 (3,3)``, in place."""
     nn_ = max(n, 1e-12)
     for i in range(3):
         mu[i] = s1[i] / nn_
-    C = np.empty((3, 3))
     for i in range(3):
         for j in range(3):
             C[i, j] = s2[i, j] / nn_ - mu[i] * mu[j]
     for i in range(3):
         for j in range(i + 1, 3):
             C[i, j] = C[j, i] = 0.5 * (C[i, j] + C[j, i])
+
+
+def _plane_fit_into(n, s1, s2, eiv, nrm, mu, lam):
+    """One plane of :func:`.grg.plane_from_moments` into ``nrm, mu, lam (3,)``: count ``n``, sums
+    ``s1 (3,)``, raw second moments ``s2 (3,3)``; returns ``d``. The eigen solution is the closed
+    form of :func:`.cells.sym3_eig` (a multiple of the identity: ``e_x``, as LAPACK), the
+    errors-in-variables solve by cofactors."""
+    C = np.empty((3, 3))
+    _centred_scatter(n, s1, s2, mu, C)
+    for i in range(3):
         C[i, i] += 1e-18
     a00, a01, a02, a11, a12, a22 = C[0, 0], C[0, 1], C[0, 2], C[1, 1], C[1, 2], C[2, 2]
     q = (a00 + a11 + a22) / 3
@@ -780,6 +787,19 @@ def _final_merge_kernel(pa, pb, inv_o, O0, O1, cnt_o, P, L, sg, m0, m1, m2, mn, 
 
 
 
+def _lower_solve3(Lc, B):
+    """``Lc^-1 B`` for a lower-triangular ``Lc (3,3)`` and ``B (3,3)`` (forward substitution,
+    column by column)."""
+    X = np.zeros((3, 3))
+    for c in range(3):
+        for i in range(3):
+            w = B[i, c]
+            for k in range(i):
+                w -= Lc[i, k] * X[k, c]
+            X[i, c] = w / Lc[i, i]
+    return X
+
+
 def _cov_plane_into(C, cen, S, has_s, nrm):
     """:func:`.describe._planes_from_cov` of one plane: scatter ``C (3,3)`` (symmetric), centroid
     ``cen (3,)``, noise scatter ``S (3,3)`` (``has_s``: errors-in-variables, else PCA) -> normal into
@@ -810,20 +830,7 @@ def _cov_plane_into(C, cen, S, has_s, nrm):
                     w -= Lc[i, k] * Lc[j, k]
                 Lc[i, j] = w / Lc[j, j]
         if ok:
-            X = np.zeros((3, 3))  # Lc^-1 S (forward substitution, column by column)
-            for c in range(3):
-                for i in range(3):
-                    w = S[i, c]
-                    for k in range(i):
-                        w -= Lc[i, k] * X[k, c]
-                    X[i, c] = w / Lc[i, i]
-            M = np.zeros((3, 3))  # Lc^-1 X^T
-            for c in range(3):
-                for i in range(3):
-                    w = X[c, i]
-                    for k in range(i):
-                        w -= Lc[i, k] * M[k, c]
-                    M[i, c] = w / Lc[i, i]
+            M = _lower_solve3(Lc, _lower_solve3(Lc, S).T.copy())  # Lc^-1 S Lc^-T
             for i in range(3):
                 for j in range(i + 1, 3):
                     M[i, j] = M[j, i] = 0.5 * (M[i, j] + M[j, i])
@@ -885,19 +892,12 @@ def _strip_steps_kernel(Xd, sz, inv_r, start, cnt, nj, dj, St, has_s, keep, iter
                         s1[u] += Xd[u, a + i]
                         for v in range(3):
                             s2[u, v] += Xd[u, a + i] * Xd[v, a + i]
-            for u in range(3):
-                cen[u] = s1[u] / m0
-            for u in range(3):
-                for v in range(3):
-                    C[u, v] = s2[u, v] / m0 - cen[u] * cen[v]
-            for u in range(3):
-                for v in range(u + 1, 3):
-                    C[u, v] = C[v, u] = 0.5 * (C[u, v] + C[v, u])
+            _centred_scatter(m0, s1, s2, cen, C)
             dj[j] = _cov_plane_into(C, cen, St[j], has_s, nrm)
             for u in range(3):
                 nj[j, u] = nrm[u]
 
 
-jit_all(globals(), ("_plane_hyp_kernel", "_plane_inliers_kernel", "_largest_set_kernel", "_plane_fit_into", "_plane_fit_kernel",
+jit_all(globals(), ("_plane_hyp_kernel", "_plane_inliers_kernel", "_largest_set_kernel", "_centred_scatter", "_plane_fit_into", "_plane_fit_kernel",
                     "_planes_fit_kernel", "_sigma_ci", "_part_fits", "_union_fits", "_component_sums", "_merge_scores", "_keep_mutual_best", "_chain_test",
-                    "_cell_merge_kernel", "_final_merge_kernel", "_cov_plane_into", "_strip_steps_kernel"))
+                    "_cell_merge_kernel", "_final_merge_kernel", "_lower_solve3", "_cov_plane_into", "_strip_steps_kernel"))
