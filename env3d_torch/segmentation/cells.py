@@ -121,6 +121,13 @@ class NoiseModel:
                 out = _rk._noise_kernel(zc.reshape(-1).numpy(), self.zk.contiguous().numpy(), self.nuk.contiguous().numpy(),
                                         float(self.sigma_a), float(self.sigma_0), False)
                 return torch.from_numpy(out).view(z.shape)
+        if z.dtype == torch.float32 and z.device.type == "cpu" and z.numel() > 4096 and not z.requires_grad:
+            from . import rings as _rk
+
+            if _rk.available():  # noise images: the tensor code's float32 operations in one compiled pass
+                out = _rk._noise_image_kernel(z.contiguous().reshape(-1).numpy(), self.zk.double().contiguous().numpy(),
+                                              self.nuk.double().contiguous().numpy(), float(self.sigma_a), float(self.sigma_0))
+                return torch.from_numpy(out).view(z.shape)
         return self.nu(z) * sigma_model(z, self.sigma_a, self.sigma_0)
 
 

@@ -1072,6 +1072,39 @@ def _noise_kernel(z, zk, nk, sa, s0, large):
     return out
 
 
+
+def _noise_image_kernel(z, zk, nk, sa, s0):
+    """:meth:`.cells.NoiseModel.__call__` on a large float32 array ``z`` (a noise image), as the
+    tensor code computes it for more than 4096 values, operation by operation in float32: ``nu``
+    starts at ``nk[0]`` and adds each bin's clamped ramp ``(clamp(z, zk_t, zk_t+1) - zk_t) *
+    slope_t`` (bounds and slope rounded to float32, as torch does with Python scalars), then
+    ``nu * (s0 + (sa * z) * z)``."""
+    K = zk.size
+    f = np.float32
+    lo = np.empty(K, np.float32)
+    for t in range(K):
+        lo[t] = f(zk[t])
+    sl = np.zeros(K, np.float32)
+    for t in range(K - 1):
+        if zk[t + 1] > zk[t]:
+            sl[t] = f((nk[t + 1] - nk[t]) / (zk[t + 1] - zk[t]))
+    n0, sa32, s032 = f(nk[0]), f(sa), f(s0)
+    out = np.empty(z.size, np.float32)
+    for j in range(z.size):
+        x = z[j]
+        nu = n0
+        if K > 1:
+            for t in range(K - 1):
+                if zk[t + 1] > zk[t]:
+                    c = x
+                    if c < lo[t]:
+                        c = lo[t]
+                    if c > lo[t + 1]:
+                        c = lo[t + 1]
+                    nu = f(nu + f(f(c - lo[t]) * sl[t]))
+        out[j] = f(nu * f(s032 + f(f(sa32 * x) * x)))
+    return out
+
 def _plane_pairs_kernel(L, z, jump, is_pl, first_new, H, W):
     """The border pairs of :func:`.graph.merge_segments` in one pass: 4-neighbour pixel pairs
     ``(pa, pb)`` (all horizontal pairs row by row, then all vertical ones: the order of
@@ -1225,7 +1258,7 @@ def jit_all(namespace: dict, names) -> None:
 
 
 jit_all(globals(), (
-    "_quadric_uvw_moments_kernel", "_component_normals_kernel", "_cc_stats_kernel", "_sub_move_kernel", "_plane_pairs_kernel", "_noise_kernel", "_uf_root", "_edge_components_kernel", "_border_step_kernel", "_smooth_pairs_kernel", "_region_moments_kernel", "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel", "_add_point", "_symmetrize", "_gather_components_kernel", "_component_inliers_kernel", "_label_index_kernel",
+    "_quadric_uvw_moments_kernel", "_component_normals_kernel", "_cc_stats_kernel", "_sub_move_kernel", "_plane_pairs_kernel", "_noise_kernel", "_noise_image_kernel", "_uf_root", "_edge_components_kernel", "_border_step_kernel", "_smooth_pairs_kernel", "_region_moments_kernel", "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel", "_add_point", "_symmetrize", "_gather_components_kernel", "_component_inliers_kernel", "_label_index_kernel",
     "_hue_histograms_kernel", "_pixel_borders_kernel", "_next_front",
     "_sub_moments_kernel", "_carve_sides_kernel", "_bin_moments_kernel", "_free_uncut_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
 ))
