@@ -28,7 +28,7 @@ cyl_convex: 0.95    # share of cylinder points whose radial direction faces the 
 curved_rms_ratio: 0.8  # a curved (quadric/cylinder) fit replaces the plane only if its RMS < this x the plane RMS; not in source
 classify: true       # false = planes only
 seed: 0              # RANSAC seed (torch.Generator)
-compile: null        # torch.compile kernel of the block statistics: null = auto (on the CPU with numba the numba kernel, as fast and with no compile; elsewhere frames >= 100k px from the 3rd frame of one size in a process), true = from the first frame, false = never; same results to float rounding; compiling costs 5-8 s once per process and size (the pipeline turns it off)
+compile: null        # torch.compile kernel of the block statistics: null = auto (on the CPU with numba the numba kernel: no compile, within ~1-2 ms of the compiled one at 640x480; elsewhere frames >= 100k px from the 3rd frame of one size in a process), true = from the first frame, false = never; same results to float rounding; compiling costs 5-8 s once per process and size (the pipeline turns it off)
 mode: full           # "full" (planes, cylinders, other) or "planes" (no cylinder / curved classification; only plane segments, the rest unlabelled)
 resplit: true        # curved stage: re-split components that are no plane / cylinder at half the block size, then RANSAC planes (false: faster, loses small planes; fastest with mode=planes); not in source
 hulls: true          # contour polygons with holes

@@ -164,7 +164,7 @@ def segment(frames, **overrides) -> list[SegmentationResult]:
             every frame; the same results as one frame after another; see
             :mod:`env3d_torch._workers`);
             ``compile`` (``None`` = on the CPU with numba the compiled numba block statistics,
-            as fast as the ``torch.compile`` kernel and without its compile; elsewhere that
+            within ~1-2 ms of the ``torch.compile`` kernel per 640x480 frame and without its compile; elsewhere that
             kernel for frames of >= 100k pixels from the 3rd frame of one size in a process;
             ``True`` = the ``torch.compile`` kernel from the first frame, ``False`` = never; same
             results to float rounding; compiling costs 5-8 s once per process and frame size,
