@@ -19,8 +19,8 @@ the results are the same as one frame after another.
   narrowest integer type that holds them), so a frame's inputs (~4 MB at 640x480) and results cost
   a few ms, not one shared-memory file per small tensor.
 
-Where ``fork`` is not available, where an input carries gradients, or off the CPU, the caller runs
-every frame itself (:func:`parallel_available`).
+Where ``fork`` is not available, off the main thread, where an input carries gradients, or off
+the CPU, the caller runs every frame itself (:func:`parallel_available`).
 """
 from __future__ import annotations
 
@@ -30,6 +30,7 @@ import multiprocessing as mp
 import os
 import pickle
 import sys
+import threading
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
@@ -41,8 +42,11 @@ _POOLS: dict[int, ProcessPoolExecutor] = {}
 
 
 def parallel_available() -> bool:
-    """Can frames run in forked worker processes here (Linux with the ``fork`` start method)?"""
-    return sys.platform.startswith("linux") and "fork" in mp.get_all_start_methods()
+    """Can frames run in forked worker processes here: Linux with the ``fork`` start method, and
+    called from the main thread (a fork from another thread, while the main thread may hold a lock
+    the child would need, is not risked; e.g. the pipeline segments on a worker thread)?"""
+    return (sys.platform.startswith("linux") and "fork" in mp.get_all_start_methods()
+            and threading.current_thread() is threading.main_thread())
 
 
 def resolve_workers(workers: int, batch: int) -> int:

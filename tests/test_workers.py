@@ -35,6 +35,16 @@ def test_resolve_workers():
     assert 1 <= _workers.resolve_workers(0, 64) <= 64  # one per core
 
 
+def test_parallel_only_from_the_main_thread():
+    import threading
+
+    got = []
+    t = threading.Thread(target=lambda: got.append(_workers.parallel_available()))
+    t.start()
+    t.join()
+    assert got == [False]
+
+
 def _frames(B=2):
     from env3d_torch.data.synthetic import make_preset, render
 

@@ -36,4 +36,4 @@ colors: true         # dominant colour when the frames carry colour
 return_normals: false  # also return per-pixel normals (B,3,H,W) (costs ~10 ms per frame)
 eps_px: 1.5          # px; Douglas-Peucker tolerance of the contour polygons
 num_threads: 1       # torch intra-op threads while segmenting (0 = leave torch's setting)
-workers: 1           # processes for the frames of a batch (the caller is one of them; 0 = one per CPU core); CPU, Linux (fork), inputs without gradients, else the caller runs every frame; the same results as one frame after another; the pool is forked at the first use (~0.1-2 s) and kept
+workers: 1           # processes for the frames of a batch (the caller is one of them; 0 = one per CPU core); CPU, Linux (fork), the main thread, inputs without gradients, else the caller runs every frame; the same results as one frame after another; the pool is forked at the first use (~0.1-2 s) and kept

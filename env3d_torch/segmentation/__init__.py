@@ -160,7 +160,7 @@ def segment(frames, **overrides) -> list[SegmentationResult]:
             complex components: with ``mode="planes"`` the fastest path, fewer small planes),
             ``classify``, ``hulls``, ``colors``, ``return_normals``;
             ``workers`` (1): processes for the frames of a batch, the caller among them (0 = one
-            per CPU core; Linux ``fork``, CPU, inputs without gradients, else the caller runs
+            per CPU core; Linux ``fork``, the main thread, CPU, inputs without gradients, else the caller runs
             every frame; the same results as one frame after another; see
             :mod:`env3d_torch._workers`);
             ``compile`` (``None`` = on the CPU with numba the compiled numba block statistics,
