@@ -1,16 +1,17 @@
 """Frame-parallel worker processes for batched CPU stages (``segment(..., workers=N)``).
 
 The per-frame stages of the segmentation are many small operations whose Python glue holds the
-GIL, so threads gain little (a scratch run on two cores); processes run frames truly in parallel. Frames are independent (every random draw is seeded per frame), so
-the results are the same as one frame after another.
+GIL, so threads gain little (a scratch run on two cores); processes run frames truly in
+parallel. Frames are independent (every random draw is seeded per frame), so the results are the
+same as one frame after another.
 
 * **One persistent pool per size**, forked at its first use (Linux ``fork``: the children inherit
   the imported modules and compiled numba kernels, and the calling script needs no ``__main__``
   guard, which ``spawn`` would). Its processes start with one torch thread, set *before* any torch
   op: a forked child that enters the OpenMP pool its parent had started hangs (seen on this machine).
 * **OpenCV's thread pool does not survive a fork** either (``cv2.setNumThreads`` in a child hangs,
-  seen on this machine): the pool is forked while OpenCV runs single-threaded in the parent, and the parent's
-  OpenCV thread count is restored afterwards.
+  seen on this machine): the pool is forked while OpenCV runs single-threaded in the parent, and
+  the parent's OpenCV thread count is restored afterwards.
 * **The calling process works too**: the workers take frames from the end of the batch, the
   caller from its start, until they meet (:func:`run_parts`).
 * **Transfer** in both directions is one ``pickle`` of NumPy arrays: tensors are converted to
