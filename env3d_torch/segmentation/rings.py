@@ -1033,21 +1033,14 @@ def _noise_kernel(z, zk, nk, sa, s0, large):
     ``large``: ``nu`` as the tensor code computes it for more than 4096 values (a sum of clamped
     ramps), else by the bin search."""
     K = zk.size
+    ok, sl = _ramp_slopes(zk, nk)
     out = np.empty(z.size)
     for j in range(z.size):
         x = z[j]
         if K == 1:
             nu = nk[0]
         elif large:
-            nu = nk[0]
-            for t in range(K - 1):
-                if zk[t + 1] > zk[t]:
-                    c = x
-                    if c < zk[t]:
-                        c = zk[t]
-                    if c > zk[t + 1]:
-                        c = zk[t + 1]
-                    nu = nu + (c - zk[t]) * ((nk[t + 1] - nk[t]) / (zk[t + 1] - zk[t]))
+            nu = _nu_ramps(x, zk, sl, ok, nk[0])
         else:
             i = K
             for t in range(K):  # searchsorted (left): the first bin edge >= x
@@ -1079,31 +1072,44 @@ def _noise_image_kernel(z, zk, nk, sa, s0):
     starts at ``nk[0]`` and adds each bin's clamped ramp ``(clamp(z, zk_t, zk_t+1) - zk_t) *
     slope_t`` (bounds and slope rounded to float32, as torch does with Python scalars), then
     ``nu * (s0 + (sa * z) * z)``."""
-    K = zk.size
     f = np.float32
-    lo = np.empty(K, np.float32)
-    for t in range(K):
-        lo[t] = f(zk[t])
-    sl = np.zeros(K, np.float32)
-    for t in range(K - 1):
-        if zk[t + 1] > zk[t]:
-            sl[t] = f((nk[t + 1] - nk[t]) / (zk[t + 1] - zk[t]))
+    ok, sl64 = _ramp_slopes(zk, nk)
+    lo, sl = zk.astype(np.float32), sl64.astype(np.float32)
     n0, sa32, s032 = f(nk[0]), f(sa), f(s0)
     out = np.empty(z.size, np.float32)
     for j in range(z.size):
         x = z[j]
-        nu = n0
-        if K > 1:
-            for t in range(K - 1):
-                if zk[t + 1] > zk[t]:
-                    c = x
-                    if c < lo[t]:
-                        c = lo[t]
-                    if c > lo[t + 1]:
-                        c = lo[t + 1]
-                    nu = f(nu + f(f(c - lo[t]) * sl[t]))
+        nu = _nu_ramps(x, lo, sl, ok, n0)  # float32 operands: float32 arithmetic
         out[j] = f(nu * f(s032 + f(f(sa32 * x) * x)))
     return out
+
+
+def _ramp_slopes(zk, nk):
+    """The bins of :meth:`.cells.NoiseModel.nu`'s large-input form: ``ok[t]`` where bin ``t`` is not
+    degenerate, its slope ``sl[t] = (nk[t+1] - nk[t]) / (zk[t+1] - zk[t])`` (float64)."""
+    K = zk.size
+    ok = np.zeros(K, np.bool_)
+    sl = np.zeros(K)
+    for t in range(K - 1):
+        if zk[t + 1] > zk[t]:
+            ok[t] = True
+            sl[t] = (nk[t + 1] - nk[t]) / (zk[t + 1] - zk[t])
+    return ok, sl
+
+
+def _nu_ramps(x, lo, sl, ok, n0):
+    """``nu(x)`` as a sum of clamped ramps: ``n0 + sum_t (clamp(x, lo_t, lo_t+1) - lo_t) sl_t`` over
+    the bins ``ok``, in the dtype of the operands (float64 or float32)."""
+    nu = n0
+    for t in range(lo.size - 1):
+        if ok[t]:
+            c = x
+            if c < lo[t]:
+                c = lo[t]
+            if c > lo[t + 1]:
+                c = lo[t + 1]
+            nu = nu + (c - lo[t]) * sl[t]
+    return nu
 
 def _plane_pairs_kernel(L, z, jump, is_pl, first_new, H, W):
     """The border pairs of :func:`.graph.merge_segments` in one pass: 4-neighbour pixel pairs
@@ -1258,7 +1264,7 @@ def jit_all(namespace: dict, names) -> None:
 
 
 jit_all(globals(), (
-    "_quadric_uvw_moments_kernel", "_component_normals_kernel", "_cc_stats_kernel", "_sub_move_kernel", "_plane_pairs_kernel", "_noise_kernel", "_noise_image_kernel", "_uf_root", "_edge_components_kernel", "_border_step_kernel", "_smooth_pairs_kernel", "_region_moments_kernel", "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel", "_add_point", "_symmetrize", "_gather_components_kernel", "_component_inliers_kernel", "_label_index_kernel",
+    "_quadric_uvw_moments_kernel", "_component_normals_kernel", "_cc_stats_kernel", "_sub_move_kernel", "_plane_pairs_kernel", "_ramp_slopes", "_nu_ramps", "_noise_kernel", "_noise_image_kernel", "_uf_root", "_edge_components_kernel", "_border_step_kernel", "_smooth_pairs_kernel", "_region_moments_kernel", "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel", "_add_point", "_symmetrize", "_gather_components_kernel", "_component_inliers_kernel", "_label_index_kernel",
     "_hue_histograms_kernel", "_pixel_borders_kernel", "_next_front",
     "_sub_moments_kernel", "_carve_sides_kernel", "_bin_moments_kernel", "_free_uncut_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
 ))
