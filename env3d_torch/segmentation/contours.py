@@ -32,17 +32,13 @@ def offset_polygon(poly: np.ndarray, delta: float, scale: float = 64.0) -> np.nd
     if delta == 0:
         return np.asarray(poly, np.float64)
     co = pyclipper.PyclipperOffset(2.0, 0.25 * scale)
-    a = np.asarray(poly)
-    if a.dtype.kind in "iu" and float(scale).is_integer():  # traced pixel coordinates: exact integer scaling
-        q = (a.astype(np.int64) * int(scale)).tolist()
-    else:
-        q = np.round(a.astype(np.float64) * scale).astype(np.int64).tolist()
-    co.AddPath(q, pyclipper.JT_MITER, pyclipper.ET_CLOSEDPOLYGON)
+    co.AddPath(np.round(np.asarray(poly, np.float64) * scale).astype(np.int64).tolist(), pyclipper.JT_MITER,
+               pyclipper.ET_CLOSEDPOLYGON)
     out = co.Execute(delta * scale)
     if not out:
         return None
-    best = out[0] if len(out) == 1 else max(out, key=lambda q: abs(pyclipper.Area(q)))
-    return np.array(best, np.float64) / scale
+    best = max(out, key=lambda q: abs(pyclipper.Area(q)))
+    return np.asarray(best, np.float64) / scale
 
 
 def mask_polygons(mask: np.ndarray, eps_px: float = 1.5, min_area_px: float = 4.0,
