@@ -91,6 +91,14 @@ class NoiseModel:
     def scale(self) -> float:
         return float(self.nuk.median())
 
+    def kernel_args(self):
+        """``(zk, nuk, sigma_a, sigma_0)`` as the compiled kernels take them (contiguous float64
+        NumPy bins, Python floats), or ``None`` when the bins are not float64 CPU tensors (the
+        kernels then do not reproduce the tensor code)."""
+        if not all(t.dtype == torch.float64 and t.device.type == "cpu" for t in (self.zk, self.nuk)):
+            return None
+        return self.zk.contiguous().numpy(), self.nuk.contiguous().numpy(), float(self.sigma_a), float(self.sigma_0)
+
     def nu(self, z: Tensor) -> Tensor:
         zk, nk = self.zk.to(z.dtype), self.nuk.to(z.dtype)
         if zk.numel() == 1:
@@ -112,14 +120,12 @@ class NoiseModel:
         return nk[i - 1] * (1 - w) + nk[i] * w
 
     def __call__(self, z: Tensor) -> Tensor:
-        if (z.dtype == torch.float64 and z.device.type == "cpu" and 0 < z.numel() <= 4096 and not z.requires_grad
-                and self.zk.dtype == torch.float64 and self.nuk.dtype == torch.float64):
+        if z.dtype == torch.float64 and z.device.type == "cpu" and 0 < z.numel() <= 4096 and not z.requires_grad:
             from . import rings as _rk
 
-            if _rk.available():  # the segment tables' many small calls: the same operations compiled
-                zc = z.contiguous()
-                out = _rk._noise_kernel(zc.reshape(-1).numpy(), self.zk.contiguous().numpy(), self.nuk.contiguous().numpy(),
-                                        float(self.sigma_a), float(self.sigma_0), False)
+            args = self.kernel_args()
+            if args is not None and _rk.available():  # the segment tables' many small calls: the same operations compiled
+                out = _rk._noise_kernel(z.contiguous().reshape(-1).numpy(), *args, False)
                 return torch.from_numpy(out).view(z.shape)
         if z.dtype == torch.float32 and z.device.type == "cpu" and z.numel() > 4096 and not z.requires_grad:
             from . import rings as _rk
@@ -285,8 +291,8 @@ def cell_prefix(P: Tensor, V: Tensor, cell: int, min_fill: float = 0.75, compile
     Args:
         P: ``(1,3,H,W)`` points (m), detached; V: ``(1,1,H,W)`` bool.
         cell: block size (px). compile: ``None`` = on the CPU with numba the compiled numba
-            passes (:func:`.rings.cell_prefix_numba`: as fast as the inductor kernel, measured by
-            ``benchmarks/bench_segmentation_kernels.py``, and no 5-8 s compile per frame size);
+            passes (:func:`.rings.cell_prefix_numba`: within ~1-2 ms of the inductor kernel at
+            640x480, ``benchmarks/bench_segmentation_kernels.py``, and no 5-8 s compile per frame size);
             otherwise the compiled (inductor) kernel for frames of at least
             :func:`env3d_torch._compile.min_pixels` pixels from the :data:`COMPILE_AFTER`-th call
             with that frame size; ``True`` = the inductor kernel from the first call (any size),

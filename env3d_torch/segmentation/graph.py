@@ -71,26 +71,34 @@ def _mutual_best(E0: Tensor, E1: Tensor, acc: Tensor, score: Tensor, R: int) -> 
     return acc & (sc <= best[E0]) & (sc <= best[E1]) & torch.isfinite(sc)
 
 
+def _noise_kernel_args(noise):
+    """The compiled merges' noise-model arguments (:meth:`.cells.NoiseModel.kernel_args`), or
+    ``None`` for another noise callable (the tensor rounds then run)."""
+    from .cells import NoiseModel
+
+    return noise.kernel_args() if isinstance(noise, NoiseModel) else None
+
+
 def merge_cell_regions(Lc: Tensor, ms, cmu: Tensor, sig_c: Tensor, noise, prm, max_rounds: int = 8) -> Tensor:
     """Refinement (6.54-6.55) on the cell grid: touching regions whose union is one plane within
     the noise and whose border cell pairs are smooth (both cells fit the union plane; share
     ``> s_th``) are merged; repeated to a fixed point. Returns relabelled ``Lc`` (consecutive ids).
     """
     from . import fits_jit
-    from .cells import NoiseModel
     from .grg import _region_fit, plane_from_moments
     from .rings import edge_components
 
     n, s1, s2 = ms
     pa, pb = _cell_border_pairs(Lc)  # once; later rounds keep the pairs still between two regions
-    if (Lc.device.type == "cpu" and fits_jit.available() and isinstance(noise, NoiseModel) and noise.zk.dtype == torch.float64
-            and noise.nuk.dtype == torch.float64 and cmu.dtype == torch.float64 and sig_c.dtype == torch.float64):
+    nargs = _noise_kernel_args(noise)
+    if (Lc.device.type == "cpu" and fits_jit.available() and nargs is not None and cmu.dtype == torch.float64
+            and sig_c.dtype == torch.float64):
         # the same rounds compiled (fits_jit._cell_merge_kernel): a few dozen small tensor
         # operations per round are most of this stage's time in torch
         f = lambda t, *sh: np.ascontiguousarray(t.detach().reshape(*sh).numpy(), np.float64)  # noqa: E731
         out = fits_jit._cell_merge_kernel(
             Lc.contiguous().reshape(-1).numpy(), f(n, -1), f(s1, -1, 3), f(s2, -1, 9), f(cmu, -1, 3), f(sig_c, -1),
-            pa.numpy().copy(), pb.numpy().copy(), f(noise.zk, -1), f(noise.nuk, -1), float(noise.sigma_a), float(noise.sigma_0),
+            pa.numpy().copy(), pb.numpy().copy(), *nargs,
             float(prm.alpha_th), float(prm.k_rms), float(prm.k_merge), float(prm.k_px), float(prm.s_th), int(max_rounds))
         return torch.from_numpy(out).view(Lc.shape)
     for _ in range(max_rounds):
@@ -253,10 +261,8 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
     id; apply it as ``lut[L]`` on the labelled pixels).
     """
     from .grg import plane_from_moments, PLANE
-    from .cells import cos_incidence
+    from .cells import cos_incidence, lut_take
     from . import rings as _rk
-    from .rings import edge_components
-    from .cells import lut_take, NoiseModel
     from . import fits_jit
 
     H, W = L.shape
@@ -289,8 +295,8 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
     uo, inv_o, cnt_o = torch.unique(torch.minimum(la0, lb0) * R + torch.maximum(la0, lb0), return_inverse=True, return_counts=True)
     O0, O1 = uo // R, uo % R
     tbl = (models.m0, models.m1, models.m2, models.n, models.d, models.o, models.s)
-    if (compiled and fits_jit.available() and isinstance(noise, NoiseModel) and noise.zk.dtype == torch.float64
-            and noise.nuk.dtype == torch.float64 and all(t.dtype == torch.float64 and t.is_contiguous() for t in tbl)):
+    nargs = _noise_kernel_args(noise)
+    if compiled and fits_jit.available() and nargs is not None and all(t.dtype == torch.float64 and t.is_contiguous() for t in tbl):
         # the same rounds compiled (fits_jit._final_merge_kernel); the table is updated in place as
         # below (the moment counts ``m0`` as a new tensor)
         m0c = models.m0.clone()
@@ -298,8 +304,7 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
         lut = fits_jit._final_merge_kernel(
             pa0.numpy(), pb0.numpy(), inv_o.numpy(), O0.numpy(), O1.numpy(), cnt_o.numpy(), Pf.contiguous().numpy(),
             Lf.contiguous().numpy(), sig.reshape(-1).contiguous().numpy(), m0c.numpy(), models.m1.numpy(), models.m2.numpy(),
-            models.n.numpy(), models.d.numpy(), models.o.numpy(), models.s.numpy(), noise.zk.contiguous().numpy(),
-            noise.nuk.contiguous().numpy(), float(noise.sigma_a), float(noise.sigma_0), float(prm.alpha_th), float(prm.k_rms),
+            models.n.numpy(), models.d.numpy(), models.o.numpy(), models.s.numpy(), *nargs, float(prm.alpha_th), float(prm.k_rms),
             float(prm.k_merge), float(prm.k_px), kp, float(prm.s_th), float(prm.k_step), int(inner), int(max_rounds))
         models.m0 = m0c
         return torch.from_numpy(lut)
@@ -358,7 +363,7 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
             break
         score = rms / (prm.k_rms * usig).clamp_min(1e-12)
         for attempt in range(2):
-            nc, comp_t = edge_components(E0[acc], E1[acc], R)
+            nc, comp_t = _rk.edge_components(E0[acc], E1[acc], R)
             c0 = torch.zeros(nc, dtype=torch.float64, device=dev).index_add_(0, comp_t, m0)
             c1 = torch.zeros(nc, 3, dtype=torch.float64, device=dev).index_add_(0, comp_t, m1)
             c2 = torch.zeros(nc, 3, 3, dtype=torch.float64, device=dev).index_add_(0, comp_t, m2)
