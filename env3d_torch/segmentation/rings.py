@@ -1065,7 +1065,6 @@ def _noise_kernel(z, zk, nk, sa, s0, large):
     return out
 
 
-
 def _noise_image_kernel(z, zk, nk, sa, s0):
     """:meth:`.cells.NoiseModel.__call__` on a large float32 array ``z`` (a noise image), as the
     tensor code computes it for more than 4096 values, operation by operation in float32: ``nu``
@@ -1110,6 +1109,7 @@ def _nu_ramps(x, lo, sl, ok, n0):
                 c = lo[t + 1]
             nu = nu + (c - lo[t]) * sl[t]
     return nu
+
 
 def _plane_pairs_kernel(L, z, jump, is_pl, first_new, H, W):
     """The border pairs of :func:`.graph.merge_segments` in one pass: 4-neighbour pixel pairs
@@ -1264,9 +1264,13 @@ def jit_all(namespace: dict, names) -> None:
 
 
 jit_all(globals(), (
-    "_quadric_uvw_moments_kernel", "_component_normals_kernel", "_cc_stats_kernel", "_sub_move_kernel", "_plane_pairs_kernel", "_ramp_slopes", "_nu_ramps", "_noise_kernel", "_noise_image_kernel", "_uf_root", "_edge_components_kernel", "_border_step_kernel", "_smooth_pairs_kernel", "_region_moments_kernel", "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel", "_add_point", "_symmetrize", "_gather_components_kernel", "_component_inliers_kernel", "_label_index_kernel",
-    "_hue_histograms_kernel", "_pixel_borders_kernel", "_next_front",
-    "_sub_moments_kernel", "_carve_sides_kernel", "_bin_moments_kernel", "_free_uncut_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
+    "_quadric_uvw_moments_kernel", "_component_normals_kernel", "_cc_stats_kernel", "_sub_move_kernel",
+    "_plane_pairs_kernel", "_ramp_slopes", "_nu_ramps", "_noise_kernel", "_noise_image_kernel", "_uf_root",
+    "_edge_components_kernel", "_border_step_kernel", "_smooth_pairs_kernel", "_region_moments_kernel",
+    "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel",
+    "_add_point", "_symmetrize", "_gather_components_kernel", "_component_inliers_kernel", "_label_index_kernel",
+    "_hue_histograms_kernel", "_pixel_borders_kernel", "_next_front", "_sub_moments_kernel", "_carve_sides_kernel",
+    "_bin_moments_kernel", "_free_uncut_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
 ))
 
 
