@@ -12,7 +12,8 @@ Tables:
   is not the calling thread's, so that row has wall time only),
   Open3D and kornia peers;
 * stages: median per-stage wall times of ``segment()`` (``meta["times_ms"]`` of the GRG stages,
-  ``meta["time_ms"]["describe"]``), and the description parts (contours, colour);
+  ``meta["time_ms"]["describe"]``), and the description parts (contours, their pyclipper edge
+  offset, colour);
 * normals: the per-pixel normals the segmenter could use (``env3d_torch.normals`` NNB, the
   private ``grg.fast_normals``) against the block statistics it does use (``cells.cell_stats``).
 
@@ -163,10 +164,11 @@ def main():
         Kk = frc.K[0]
         desc = {"describe, no hulls": median_cpu(lambda: describe_frame(fs, Pk[0], Kk, hulls=False), A.reps * 4),
                 "describe, hulls": median_cpu(lambda: describe_frame(fs, Pk[0], Kk), A.reps * 4),
+                "describe, hulls, no edge offset": median_cpu(lambda: describe_frame(fs, Pk[0], Kk, edge_px=0.0), A.reps * 4),
                 "describe, hulls + colour": median_cpu(lambda: describe_frame(fs, Pk[0], Kk, color=frc.color[0]), A.reps * 4)}
         print(f"\ndescription of the kitchen frame ({int(fs.type.shape[0])} segments), median cpu ms")
         for k, v in desc.items():
-            print(f"  {k:26s} {v:7.2f}")
+            print(f"  {k:32s} {v:7.2f}")
         # normals the segmenter could use vs. the block statistics it uses
         Pd, Vd = Pk.detach(), frc.valid
         from env3d_torch.normals import normals as proj_normals

@@ -16,8 +16,8 @@ same as one frame after another.
   caller from its start, until they meet (:func:`run_parts`).
 * **Transfer** in both directions is one ``pickle`` of NumPy arrays: tensors are converted to
   arrays and back (with their dtype; large int64 arrays such as label images travel in the
-  narrowest integer type that holds them), so a frame's inputs (~4 MB at 640x480) and results cost
-  a few ms, not one shared-memory file per small tensor.
+  narrowest integer type that holds them): one pickle per frame each way (~4 MB of inputs at
+  640x480), not one shared-memory file per small tensor.
 
 Where ``fork`` is not available, off the main thread, where an input carries gradients, or off
 the CPU, the caller runs every frame itself (:func:`parallel_available`).
