@@ -30,7 +30,7 @@ DEFAULTS.update({"mode": "full", "hulls": True, "colors": True, "return_normals"
 
 _INT = {"s_min", "s_min_plane", "cell", "cell_iters", "fill_iters", "reclaim_iters", "reclaim_refits", "seed", "num_threads",
         "workers"}
-_BOOL = {"classify", "resplit", "hulls", "colors", "return_normals"}
+_BOOL = {"classify", "resplit", "connected", "hulls", "colors", "return_normals"}
 
 
 def _check(kw: dict) -> dict:
@@ -158,7 +158,9 @@ def segment(frames, **overrides) -> list[SegmentationResult]:
             ("full" | "planes": no cylinder / curved classification, only plane segments, the rest
             unlabelled), ``resplit`` (True; False skips the half-block re-split and RANSAC planes of
             complex components: with ``mode="planes"`` the fastest path, fewer small planes),
-            ``classify``, ``hulls``, ``colors``, ``return_normals``;
+            ``connected`` (True: every segment is one 4-connected region; a segment left in
+            several pieces becomes one segment per piece of at least ``s_min`` pixels, smaller
+            pieces are unlabelled; :mod:`.connectivity`), ``classify``, ``hulls``, ``colors``, ``return_normals``;
             ``workers`` (1): processes for the frames of a batch, the caller among them (0 = one
             per CPU core; Linux ``fork``, the main thread, CPU, inputs without gradients, else the caller runs
             every frame; the same results as one frame after another; see

@@ -90,6 +90,9 @@ class GRGParams:
     #: block size, then by sequential RANSAC planes (False: skipped; with ``mode="planes"`` the
     #: fastest path, which loses the small planes those steps find)
     resplit: bool = True
+    #: segments are 4-connected regions (as region growing makes them): a segment left in several
+    #: pieces becomes one segment per piece of at least its minimum size; smaller pieces are unlabelled
+    connected: bool = True
 
 
 # ------------------------------------------------------------------------------------- normals
@@ -1114,10 +1117,22 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
             newid = torch.where(keep, newid, torch.full_like(newid, -1))
             lut = torch.cat([torch.full((1,), -1, dtype=torch.long, device=dev), newid[mlut]])
             L = torch.from_numpy(np.take(lut.numpy(), Lp1)) if cpu else lut[L + 1]
-            kk = keep
+            kk = torch.nonzero(keep).squeeze(1)
+            cnt_k = cnt[kk]
+            if prm.connected and kk.numel():  # one segment per 4-connected piece (connectivity.py)
+                from .connectivity import split_disconnected
+
+                typ_k = models.type[kk]
+                min_px = torch.where(typ_k == PLANE, min(prm.s_min, prm.s_min_plane), prm.s_min)
+                L, parent = split_disconnected(L, min_px)
+                if parent.numel() != kk.numel() or bool((parent != torch.arange(kk.numel(), device=dev)).any()):
+                    kk = kk[parent]
+                    if cpu:
+                        cnt_k = torch.from_numpy(np.bincount((L + 1).numpy().reshape(-1), minlength=kk.numel() + 1)[1:])
+                    else:
+                        cnt_k = torch.bincount((L + 1).view(-1), minlength=kk.numel() + 1)[1:]
             fs = FrameSeg(L, models.type[kk], models.n[kk], models.d[kk], models.o[kk], models.r[kk], {})
             fs.rms = models.s[kk]
-            cnt_k = cnt[kk]
             n_free = L.numel() - int(cnt_k.sum())  # pixels of no kept segment
             fs.counts = torch.cat([torch.tensor([n_free], dtype=cnt_k.dtype), cnt_k.cpu()]).numpy()
         else:

@@ -1,0 +1,172 @@
+"""Segments as 4-connected regions (env3d_torch/segmentation/connectivity.py, ``connected=``)."""
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from env3d_torch import Frames
+from env3d_torch.segmentation import segment
+from env3d_torch.segmentation.connectivity import same_label_components, split_disconnected
+from env3d_torch.types import SurfaceClass
+from test_segmentation import _angle, _cast, _frames
+
+
+def _pieces_per_label(L: np.ndarray) -> dict:
+    """{label: sorted piece sizes} by OpenCV on every label's own mask (the reference)."""
+    out = {}
+    for s in np.unique(L[L >= 0]):
+        n, _, st, _ = cv2.connectedComponentsWithStats((L == s).astype(np.uint8), connectivity=4)
+        out[int(s)] = sorted(st[1:, 4].tolist(), reverse=True)
+    return out
+
+
+def test_split_gives_every_piece_its_own_id_and_drops_small_ones():
+    L = np.full((20, 30), -1, np.int64)
+    L[0:10, 0:10] = 0  # segment 0: 100 px ...
+    L[12:20, 0:10] = 0  # ... and 80 px (apart by two free rows) ...
+    L[0:2, 20:22] = 0  # ... and 4 px
+    L[0:20, 12:18] = 1  # segment 1: one piece of 120 px
+    L[10:12, 0:10] = 2  # segment 2 between the two large pieces of 0: 20 px, touching both
+    new, parent = split_disconnected(torch.from_numpy(L), torch.tensor([50, 50, 10]))
+    N = new.numpy()
+    assert new.dtype == torch.int64 and new.shape == (20, 30)
+    assert parent.tolist() == [0, 0, 1, 2]  # the pieces of a segment in a row, largest first
+    assert (N[0:10, 0:10] == 0).all() and (N[12:20, 0:10] == 1).all()
+    assert (N[0:2, 20:22] == -1).all()  # 4 px < 50: unlabelled
+    assert (N[0:20, 12:18] == 2).all() and (N[10:12, 0:10] == 3).all()
+    assert (N[L < 0] == -1).all()
+
+
+def test_split_of_connected_segments_returns_the_input():
+    L = torch.full((8, 8), -1, dtype=torch.int64)
+    L[:, :4] = 0
+    L[:, 4:] = 1
+    new, parent = split_disconnected(L, torch.tensor([1, 1]))
+    assert new is L and parent.tolist() == [0, 1]
+    empty, p0 = split_disconnected(torch.full((5, 6), -1, dtype=torch.int64), torch.zeros(0, dtype=torch.long))
+    assert (empty == -1).all() and p0.numel() == 0
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_split_equals_per_label_components(seed):
+    rng = np.random.default_rng(seed)
+    # blocky random labels (pieces of every size, many segments in several pieces)
+    L = np.repeat(np.repeat(rng.integers(-1, 6, (12, 16)), 4, 0), 5, 1)
+    L[rng.random(L.shape) < 0.05] = -1
+    ref = _pieces_per_label(L)
+    min_px = torch.tensor([1, 5, 10, 20, 1, 40])
+    new, parent = split_disconnected(torch.from_numpy(L), min_px)
+    N = new.numpy()
+    got = {}
+    for j, s in enumerate(parent.tolist()):
+        got.setdefault(s, []).append(int((N == j).sum()))
+    for s, sizes in ref.items():
+        want = [z for z in sizes if z >= int(min_px[s])]
+        assert got.get(s, []) == want, (s, got.get(s), want)
+    # every new segment is one 4-connected piece, inside its parent's pixels
+    n, cc = same_label_components(N)
+    assert n - 1 == parent.numel()
+    for j, s in enumerate(parent.tolist()):
+        assert (L[N == j] == s).all()
+
+
+def test_same_label_components_separate_touching_segments():
+    L = np.array([[0, 0, 1, 1], [0, -1, -1, 1], [0, 0, 0, 0]], np.int64)
+    n, cc = same_label_components(L)
+    assert n == 3  # background + the 0s (one piece through the bottom row) + the 1s
+    assert cc[0, 0] == cc[2, 3] and cc[0, 2] == cc[1, 3] and cc[0, 0] != cc[0, 2] and cc[1, 1] == 0
+
+
+def test_split_bad_input_names_the_argument():
+    L = torch.zeros(4, 4, dtype=torch.int64)
+    with pytest.raises(TypeError, match="labels"):
+        split_disconnected(L.float(), torch.tensor([1]))
+    with pytest.raises(ValueError, match="labels"):
+        split_disconnected(L[None], torch.tensor([1]))
+    with pytest.raises(TypeError, match="min_px"):
+        split_disconnected(L, torch.tensor([1.0]))
+    with pytest.raises(ValueError, match="min_px"):
+        split_disconnected(L, torch.tensor([[1]]))
+    with pytest.raises(ValueError, match="min_px"):
+        split_disconnected(L + 1, torch.tensor([1]))  # id 1 has no entry
+    with pytest.raises(TypeError, match="connected"):
+        segment(_frames(*_pole_scene(0.004)[:2]), connected="yes")
+
+
+def _pole_scene(width: float):
+    """A wall at 2 m behind a vertical pole of ``width`` m at 1 m (1 px at 150 px/m for < 6.7 mm)."""
+    wall = ((0, 0, -1.0), 2.0, None, 0)
+    pole = ((0, 0, -1.0), 1.0, lambda x: np.abs(x[..., 0] - 0.003) < width / 2, 1)
+    return _cast(120, 160, 150.0, [wall, pole], noise=5e-4)
+
+
+def test_wall_behind_a_thin_pole_is_two_segments_with_their_planes():
+    z, K, lab = _pole_scene(0.004)
+    assert (lab == 1).any(0).sum() == 1  # the pole is one pixel column
+    wall = lab == 0
+    joined = segment(_frames(z, K), connected=False)[0]
+    Lj = joined.labels.numpy()
+    ids = np.unique(Lj[wall & (Lj >= 0)])
+    assert len(ids) == 1  # without the split: one segment, in two pieces
+    assert same_label_components(np.where(Lj == ids[0], 0, -1))[0] == 3
+    res = segment(_frames(z, K))[0]
+    L = res.labels.numpy()
+    left, right = wall & (np.arange(160)[None] < 80), wall & (np.arange(160)[None] > 80)
+    halves = []
+    for part in (left, right):
+        ids, cnt = np.unique(L[part & (L >= 0)], return_counts=True)
+        sid = int(ids[cnt.argmax()])
+        assert cnt.max() > 0.95 * part.sum() and ((L == sid) & ~part).sum() == 0
+        sg = res.by_id(sid)
+        assert sg.cls == SurfaceClass.PLANE and sg.n_pixels == int((L == sid).sum())
+        assert _angle(sg.params["normal"].numpy(), (0, 0, -1)) < 1.0 and abs(float(sg.params["d"]) - 2.0) < 3e-3
+        xs = sg.hull[:, 0].numpy()
+        assert (xs < 0.01).all() if part is left else (xs > -0.005).all()  # each hull in its own half
+        halves.append(sid)
+    assert halves[0] != halves[1]
+    # every segment is one 4-connected piece
+    n, _ = same_label_components(L)
+    assert n - 1 == len(res.segments) == int(L.max()) + 1
+
+
+def test_connected_segments_batch_equals_one_by_one():
+    z1, K, _ = _pole_scene(0.004)
+    z2, _, _ = _pole_scene(0.02)
+    fr = Frames.from_depth(torch.from_numpy(np.stack([z1, z2])), torch.from_numpy(np.stack([K, K])))
+    both = segment(fr)
+    for b, z in enumerate((z1, z2)):
+        one = segment(_frames(z, K))[0]
+        assert torch.equal(both[b].labels, one.labels)
+        assert [s.n_pixels for s in both[b].segments] == [s.n_pixels for s in one.segments]
+        for s1, s2 in zip(both[b].segments, one.segments):
+            assert torch.allclose(s1.params["normal"], s2.params["normal"]) and math.isclose(float(s1.params["d"]), float(s2.params["d"]))
+
+
+def test_abw_image_14_strips_apart_from_their_plane_are_regions_of_their_own():
+    """ABW 14: two thin strips of the background plane (GT regions 24, 25, rows 10-16) lie apart from
+    the plane's large region; as pieces of that segment they missed the Hoover test (T = 0.8)."""
+    from env3d_torch import data_root
+    from env3d_torch.data import readers
+    from env3d_torch.eval import hoover_compare
+
+    root = data_root() / "abw"
+    if not (root / "abw.test.14.range").exists():
+        pytest.skip(f"data missing: {root / 'abw.test.14.range'}")
+    fr, gt = readers.read_abw(root, indices=[14])
+    G = gt[0].numpy()
+    got = {}
+    for c in (False, True):
+        L = segment(fr, connected=c)[0].labels.numpy()
+        got[c] = hoover_compare(G, L, T=0.8)["correct"]
+        if c:
+            n, _ = same_label_components(L)
+            assert n - 1 == int(L.max()) + 1  # every segment one piece
+            for g in (24, 25):
+                ids, cnt = np.unique(L[G == g], return_counts=True)
+                sid = ids[cnt.argmax()]
+                assert sid >= 0 and cnt.max() >= 0.8 * (G == g).sum() and cnt.max() >= 0.8 * ((L == sid) & (G >= 10)).sum()
+    assert got[True] == got[False] + 2
