@@ -24,7 +24,7 @@ def _pieces_per_label(L: np.ndarray) -> dict:
     return out
 
 
-def test_split_gives_every_piece_its_own_id_and_drops_small_ones():
+def test_split_gives_every_large_piece_its_own_id_and_keeps_small_ones():
     L = np.full((20, 30), -1, np.int64)
     L[0:10, 0:10] = 0  # segment 0: 100 px ...
     L[12:20, 0:10] = 0  # ... and 80 px (apart by two free rows) ...
@@ -36,7 +36,7 @@ def test_split_gives_every_piece_its_own_id_and_drops_small_ones():
     assert new.dtype == torch.int64 and new.shape == (20, 30)
     assert parent.tolist() == [0, 0, 1, 2]  # the pieces of a segment in a row, largest first
     assert (N[0:10, 0:10] == 0).all() and (N[12:20, 0:10] == 1).all()
-    assert (N[0:2, 20:22] == -1).all()  # 4 px < 50: unlabelled
+    assert (N[0:2, 20:22] == 0).all()  # 4 px < 50: stays with the segment's largest piece
     assert (N[0:20, 12:18] == 2).all() and (N[10:12, 0:10] == 3).all()
     assert (N[L < 0] == -1).all()
 
@@ -65,13 +65,18 @@ def test_split_equals_per_label_components(seed):
     for j, s in enumerate(parent.tolist()):
         got.setdefault(s, []).append(int((N == j).sum()))
     for s, sizes in ref.items():
-        want = [z for z in sizes if z >= int(min_px[s])]
+        big = [z for z in sizes[1:] if z >= int(min_px[s])]
+        want = [sizes[0] + sum(z for z in sizes[1:] if z < int(min_px[s]))] + big  # small pieces join the largest
         assert got.get(s, []) == want, (s, got.get(s), want)
-    # every new segment is one 4-connected piece, inside its parent's pixels
-    n, cc = same_label_components(N)
-    assert n - 1 == parent.numel()
+    assert ((N >= 0) == (L >= 0)).all()  # no pixel loses its segment
     for j, s in enumerate(parent.tolist()):
-        assert (L[N == j] == s).all()
+        assert (L[N == j] == s).all()  # inside the parent's pixels
+    # a new segment in several pieces: its largest piece + pieces below its parent's minimum
+    n, cc = same_label_components(N)
+    for j, s in enumerate(parent.tolist()):
+        sz = sorted(np.bincount(cc[N == j]).tolist(), reverse=True)
+        sz = [z for z in sz if z > 0]
+        assert all(z < int(min_px[s]) for z in sz[1:]), (j, sz)
 
 
 def test_same_label_components_separate_touching_segments():
@@ -163,8 +168,10 @@ def test_abw_image_14_strips_apart_from_their_plane_are_regions_of_their_own():
         L = segment(fr, connected=c)[0].labels.numpy()
         got[c] = hoover_compare(G, L, T=0.8)["correct"]
         if c:
-            n, _ = same_label_components(L)
-            assert n - 1 == int(L.max()) + 1  # every segment one piece
+            n, cc = same_label_components(L)
+            for j in range(int(L.max()) + 1):  # one piece of >= s_min (150) per segment at most
+                sz = np.sort(np.bincount(cc[L == j]))[::-1]
+                assert (sz[1:] < 150).all(), (j, sz[:3])
             for g in (24, 25):
                 ids, cnt = np.unique(L[G == g], return_counts=True)
                 sid = ids[cnt.argmax()]

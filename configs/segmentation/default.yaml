@@ -30,7 +30,7 @@ classify: true       # false = planes only
 seed: 0              # RANSAC seed (torch.Generator)
 compile: null        # torch.compile kernel of the block statistics: null = auto (on the CPU with numba the numba kernel: no compile, within ~1-2 ms of the compiled one at 640x480; elsewhere frames >= 100k px from the 3rd frame of one size in a process), true = from the first frame, false = never; same results to float rounding; compiling costs 5-8 s once per process and size (the pipeline turns it off)
 mode: full           # "full" (planes, cylinders, other) or "planes" (no cylinder / curved classification; only plane segments, the rest unlabelled)
-connected: true      # every segment one 4-connected region (as region growing makes them; the range-segmentation protocol counts connected regions): a segment left in several pieces (coplanar parts joined across a gap, a plane on both sides of an occluder) becomes one segment per piece of >= s_min px (planes: min(s_min, s_min_plane)); smaller pieces unlabelled
+connected: true      # every segment one 4-connected region (as region growing makes them; the range-segmentation protocol counts connected regions): a segment left in several pieces (coplanar parts joined across a gap, a plane on both sides of an occluder) becomes one segment per piece of >= s_min px (planes: min(s_min, s_min_plane)); smaller pieces stay with its largest piece; not in source
 resplit: true        # curved stage: re-split components that are no plane / cylinder at half the block size, then RANSAC planes (false: faster, loses small planes; fastest with mode=planes); not in source
 hulls: true          # contour polygons with holes
 colors: true         # dominant colour when the frames carry colour

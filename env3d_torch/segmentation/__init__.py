@@ -158,9 +158,9 @@ def segment(frames, **overrides) -> list[SegmentationResult]:
             ("full" | "planes": no cylinder / curved classification, only plane segments, the rest
             unlabelled), ``resplit`` (True; False skips the half-block re-split and RANSAC planes of
             complex components: with ``mode="planes"`` the fastest path, fewer small planes),
-            ``connected`` (True: every segment is one 4-connected region; a segment left in
-            several pieces becomes one segment per piece of at least ``s_min`` pixels, smaller
-            pieces are unlabelled; :mod:`.connectivity`), ``classify``, ``hulls``, ``colors``, ``return_normals``;
+            ``connected`` (True: a segment left in several 4-connected pieces of at least
+            ``s_min`` pixels becomes one segment per such piece, smaller pieces stay with its
+            largest piece; :mod:`.connectivity`), ``classify``, ``hulls``, ``colors``, ``return_normals``;
             ``workers`` (1): processes for the frames of a batch, the caller among them (0 = one
             per CPU core; Linux ``fork``, the main thread, CPU, inputs without gradients, else the caller runs
             every frame; the same results as one frame after another; see

@@ -4,7 +4,7 @@ Region growing (Algorithm 9) yields connected regions, and the range-segmentatio
 (Hoover et al.) counts connected regions. The parallel stages can leave a segment in several
 pieces: the final merge joins coplanar segments across one-pixel gaps, and one plane seen on both
 sides of an occluder is one model. :func:`split_disconnected` gives every piece of at least the
-segment's minimum size a label of its own and unlabels the smaller pieces.
+segment's minimum size a label of its own; smaller pieces stay with the segment's largest piece.
 
 The components are OpenCV's (``cv2.connectedComponents``) on a grid of twice the resolution: the
 even nodes are the labelled pixels, the odd nodes between two of them are set when both carry the
@@ -106,13 +106,14 @@ def split_disconnected(labels: Tensor, min_px: Tensor) -> tuple[Tensor, Tensor]:
 
     Args:
         labels: ``(H,W)`` int64 segment ids ``0..S-1``, ``-1`` none.
-        min_px: ``(S,)`` integer minimum piece size per segment (pixels); smaller pieces, the
-            largest one included, become ``-1``.
+        min_px: ``(S,)`` integer minimum piece size per segment (pixels): the largest piece
+            and every piece of at least this size become segments; a smaller piece stays with the
+            largest piece of its segment (no pixel loses its segment).
     Returns:
         ``(new_labels, parent)``: ``new_labels (H,W)`` int64 with ids ``0..S'-1`` in the order of
         the segments (the pieces of one segment consecutive, largest first), ``parent (S',)``
-        int64 the segment every new id came from. Where no segment is split and no piece is too
-        small, ``new_labels`` is ``labels`` and ``parent`` is ``arange(S)``.
+        int64 the segment every new id came from. Where no segment is split, ``new_labels`` is
+        ``labels`` and ``parent`` is ``arange(S)``.
     """
     if not isinstance(labels, Tensor) or labels.dtype != torch.int64:
         raise TypeError(f"labels must be an int64 tensor, got {getattr(labels, 'dtype', type(labels).__name__)}")
@@ -130,19 +131,22 @@ def split_disconnected(labels: Tensor, min_px: Tensor) -> tuple[Tensor, Tensor]:
         return labels, torch.arange(S, device=dev)
     n, cc, lab, size = _pieces(np.ascontiguousarray(L))
     comp = np.flatnonzero(lab >= 0)
-    keep = size[comp] >= min_px.cpu().numpy()[lab[comp]]
-    pieces = np.bincount(lab[comp], minlength=S)
-    if keep.all() and (pieces <= 1).all():
+    comp = comp[np.lexsort((-size[comp], lab[comp]))]  # by segment, then largest first
+    seg = lab[comp]
+    first = np.ones(comp.size, bool)
+    first[1:] = seg[1:] != seg[:-1]  # the largest piece of its segment
+    own = first | (size[comp] >= min_px.cpu().numpy()[seg])  # a segment of its own
+    if own.sum() == S:  # no segment has two pieces of min_px: unchanged
         return labels, torch.arange(S, device=dev)
-    comp = comp[keep]
-    order = np.lexsort((-size[comp], lab[comp]))  # by segment, then largest first
-    comp = comp[order]
+    ids = np.cumsum(own) - 1
+    # a small piece joins its segment's largest piece (the last "own" id before it is that one)
+    head = np.maximum.accumulate(np.where(first, np.arange(comp.size), 0))
+    ids = np.where(own, ids, ids[head])
     new_of = np.full(n, -1, np.int64)
-    new_of[comp] = np.arange(comp.size)
+    new_of[comp] = ids
     H, W = L.shape
     out = _relabel_kernel(cc, new_of, H, W) if _rk.available() else new_of[cc[0::2, 0::2]]
-    out = torch.from_numpy(out).to(dev)
-    return out, torch.from_numpy(lab[comp]).to(dev)
+    return torch.from_numpy(out).to(dev), torch.from_numpy(seg[own]).to(dev)
 
 
 _rk.jit_all(globals(), ("_grid_kernel", "_piece_kernel", "_relabel_kernel"))

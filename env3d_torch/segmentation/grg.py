@@ -91,7 +91,8 @@ class GRGParams:
     #: fastest path, which loses the small planes those steps find)
     resplit: bool = True
     #: segments are 4-connected regions (as region growing makes them): a segment left in several
-    #: pieces becomes one segment per piece of at least its minimum size; smaller pieces are unlabelled
+    #: pieces of at least its minimum size becomes one segment per such piece; smaller pieces stay
+    #: with its largest piece
     connected: bool = True
 
 
