@@ -14,6 +14,8 @@
 * the description's least-trimmed strip planes (``describe._strip_planes``) on the same frame's
   plane segments: the compiled concentration steps (``fits_jit._strip_steps_kernel``) against the
   NumPy / torch loop;
+* the split of a frame's segments into their 4-connected pieces (``connectivity.split_disconnected``:
+  OpenCV's components on the doubled grid, the grid and the piece counts compiled against NumPy);
 * the numba block statistics against the ``torch.compile`` (inductor) kernel, 640x480 (the compile
   itself not timed; skipped where compiling is off).
 
@@ -202,6 +204,15 @@ def main():
         finally:
             fits_jit.available = avail
     rows["strip planes (least trimmed), a 640x480 frame's planes"] = _pair(lambda: orig_s(*a, **k), array_loop, A.reps)
+
+    # the split of segments into their connected pieces, on the frame's labels as they are before it
+    from env3d_torch.segmentation import connectivity
+
+    import env3d_torch
+
+    L0 = env3d_torch.segment(fr, connected=False)[0].labels
+    mp = torch.full((int(L0.max()) + 1,), 150, dtype=torch.long)
+    both("connected pieces (split_disconnected), a 640x480 frame's labels", lambda: connectivity.split_disconnected(L0, mp), [rings])
 
     print(f"{'call':58s} {'compiled ms':>11s} {'tensor ms':>10s} {'ratio':>6s}")
     for k, r in rows.items():
