@@ -112,8 +112,9 @@ def split_disconnected(labels: Tensor, min_px: Tensor) -> tuple[Tensor, Tensor]:
     Returns:
         ``(new_labels, parent)``: ``new_labels (H,W)`` int64 with ids ``0..S'-1`` in the order of
         the segments (the pieces of one segment consecutive, largest first), ``parent (S',)``
-        int64 the segment every new id came from. Where no segment is split, ``new_labels`` is
-        ``labels`` and ``parent`` is ``arange(S)``.
+        int64 the segment every new id came from (a segment without pixels gets none). Where no
+        segment is split and every segment has pixels, ``new_labels`` is ``labels`` and
+        ``parent`` is ``arange(S)``.
     """
     if not isinstance(labels, Tensor) or labels.dtype != torch.int64:
         raise TypeError(f"labels must be an int64 tensor, got {getattr(labels, 'dtype', type(labels).__name__)}")
@@ -125,11 +126,11 @@ def split_disconnected(labels: Tensor, min_px: Tensor) -> tuple[Tensor, Tensor]:
     S = int(min_px.shape[0])
     dev = labels.device
     L = labels.detach().cpu().numpy()
-    if L.size and int(L.max()) >= S:
-        raise ValueError(f"labels hold ids up to {int(L.max())}, but min_px has {S} entries")
-    if S == 0 or not (L >= 0).any():
+    if L.size == 0:
         return labels, torch.arange(S, device=dev)
     n, cc, lab, size = _pieces(np.ascontiguousarray(L))
+    if int(lab.max()) >= S:
+        raise ValueError(f"labels hold ids up to {int(lab.max())}, but min_px has {S} entries")
     comp = np.flatnonzero(lab >= 0)
     comp = comp[np.lexsort((-size[comp], lab[comp]))]  # by segment, then largest first
     seg = lab[comp]
