@@ -1415,6 +1415,19 @@ def test_compiled_noise_image_equals_the_tensor_one(monkeypatch):
             mp.setattr(rk, "available", lambda: False)
             ref = nm(z)
         assert got.dtype == torch.float32 and got.shape == z.shape and torch.equal(got, ref)
+    # smooth depth (the bin search's usual case), NaN / inf, and knots out of order (the ramp sums)
+    zk = torch.tensor([0.8, 1.5, 2.2, 3.0], dtype=torch.float64)
+    for knots in (zk, zk[[0, 2, 1, 3]]):
+        nm = NoiseModel(knots, torch.tensor([1.2, 0.9, 1.7, 2.1], dtype=torch.float64), 1.425e-3, 2e-4)
+        z = torch.linspace(0.0, 4.0, 160 * 120).view(120, 160).float()
+        z[5, :3] = torch.tensor([float("nan"), float("inf"), -float("inf")])
+        got = nm(z)
+        with monkeypatch.context() as mp:
+            mp.setattr(rk, "available", lambda: False)
+            ref = nm(z)
+        assert torch.equal(torch.isnan(got), torch.isnan(ref))
+        assert torch.equal(got.nan_to_num(7.0), ref.nan_to_num(7.0))
+
 
 def test_compiled_noise_model_equals_the_tensor_one():
     """NoiseModel's compiled path for the segment tables' small float64 inputs (rings._noise_kernel)
@@ -1438,8 +1451,12 @@ def test_compiled_noise_model_equals_the_tensor_one():
             assert a.shape == z.shape and a.dtype == torch.float64
             assert torch.equal(a, nm.nu(z) * (nm.sigma_0 + nm.sigma_a * z * z))
         z = torch.rand(5000, generator=g, dtype=torch.float64) * 5  # the tensor code's large-input form
+        z[:K] = zk
         big = rk._noise_kernel(z.numpy(), nm.zk.numpy(), nm.nuk.numpy(), nm.sigma_a, nm.sigma_0, True)
         assert torch.equal(torch.from_numpy(big), nm(z))
+        zs, _ = torch.sort(z)  # ascending depths (the bin search's usual case)
+        big = rk._noise_kernel(zs.numpy(), nm.zk.numpy(), nm.nuk.numpy(), nm.sigma_a, nm.sigma_0, True)
+        assert torch.equal(torch.from_numpy(big), nm(zs))
 
 
 def test_edge_components_number_the_components_as_scipy(monkeypatch):
