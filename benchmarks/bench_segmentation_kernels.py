@@ -14,8 +14,6 @@
 * the description's least-trimmed strip planes (``describe._strip_planes``) on the same frame's
   plane segments: the compiled concentration steps (``fits_jit._strip_steps_kernel``) against the
   NumPy / torch loop;
-* a noise image: the frame's ``cells.NoiseModel`` on its 640x480 float32 depth
-  (``rings._noise_image_kernel``, one bin search per pixel) against the tensor code;
 * the split of a frame's segments into their 4-connected pieces (``connectivity.split_disconnected``:
   OpenCV's components on the doubled grid, the grid and the piece counts compiled against NumPy);
 * the numba block statistics against the ``torch.compile`` (inductor) kernel, 640x480 (the compile
@@ -208,12 +206,6 @@ def main():
     rows["strip planes (least trimmed), a 640x480 frame's planes"] = _pair(lambda: orig_s(*a, **k), array_loop, A.reps)
 
     import env3d_torch
-
-    # a noise image: the frame's noise model on its float32 depth (rings._noise_image_kernel)
-    zimg = fr.depth[0, 0].contiguous()
-    nm_f = env3d_torch.segment(fr)[0].meta["noise_bins"]
-    nm = cells.NoiseModel(torch.tensor(nm_f[0], dtype=torch.float64), torch.tensor(nm_f[1], dtype=torch.float64), 1.425e-3, 2e-4)
-    both("noise image (NoiseModel), a 640x480 float32 depth", lambda: nm(zimg), [rings])
 
     # the split of segments into their connected pieces, on the frame's labels as they are before it
     from env3d_torch.segmentation import connectivity

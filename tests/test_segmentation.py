@@ -1392,43 +1392,6 @@ def test_compiled_strip_steps_equal_the_array_loop(monkeypatch):
         assert torch.isfinite(g).all() and g.abs().sum() > 0
 
 
-def test_compiled_noise_image_equals_the_tensor_one(monkeypatch):
-    """NoiseModel on float32 noise images (> 4096 values; rings._noise_image_kernel) gives the
-    tensor code's float32 values bit for bit: one bin, several bins, a degenerate bin, zeros,
-    depths outside the bins and on the bin edges."""
-    from env3d_torch.segmentation.cells import NoiseModel
-    from env3d_torch.segmentation import rings as rk
-
-    if not rk.available():
-        pytest.skip("numba not importable")
-    g = torch.Generator().manual_seed(5)
-    for K in (1, 2, 4, 5):
-        zk = torch.sort(torch.rand(K, generator=g, dtype=torch.float64) * 3 + 0.5)[0]
-        if K >= 4:
-            zk[2] = zk[1]
-        nm = NoiseModel(zk, torch.rand(K, generator=g, dtype=torch.float64) + 0.5, 1.425e-3, 2e-4)
-        z = torch.rand(120, 160, generator=g) * 5
-        z[0, :20] = 0.0
-        z.view(-1)[100:100 + K] = zk.float()
-        got = nm(z)
-        with monkeypatch.context() as mp:
-            mp.setattr(rk, "available", lambda: False)
-            ref = nm(z)
-        assert got.dtype == torch.float32 and got.shape == z.shape and torch.equal(got, ref)
-    # smooth depth (the bin search's usual case), NaN / inf, and knots out of order (the ramp sums)
-    zk = torch.tensor([0.8, 1.5, 2.2, 3.0], dtype=torch.float64)
-    for knots in (zk, zk[[0, 2, 1, 3]]):
-        nm = NoiseModel(knots, torch.tensor([1.2, 0.9, 1.7, 2.1], dtype=torch.float64), 1.425e-3, 2e-4)
-        z = torch.linspace(0.0, 4.0, 160 * 120).view(120, 160).float()
-        z[5, :3] = torch.tensor([float("nan"), float("inf"), -float("inf")])
-        got = nm(z)
-        with monkeypatch.context() as mp:
-            mp.setattr(rk, "available", lambda: False)
-            ref = nm(z)
-        assert torch.equal(torch.isnan(got), torch.isnan(ref))
-        assert torch.equal(got.nan_to_num(7.0), ref.nan_to_num(7.0))
-
-
 def test_compiled_noise_model_equals_the_tensor_one():
     """NoiseModel's compiled path for the segment tables' small float64 inputs (rings._noise_kernel)
     gives the tensor interpolation's values bit for bit: one bin, several bins, a degenerate bin,

@@ -127,13 +127,6 @@ class NoiseModel:
             if args is not None and _rk.available():  # the segment tables' many small calls: the same operations compiled
                 out = _rk._noise_kernel(z.contiguous().reshape(-1).numpy(), *args, False)
                 return torch.from_numpy(out).view(z.shape)
-        if z.dtype == torch.float32 and z.device.type == "cpu" and z.numel() > 4096 and not z.requires_grad:
-            from . import rings as _rk
-
-            if _rk.available():  # noise images: the tensor code's float32 operations in one compiled pass
-                out = _rk._noise_image_kernel(z.contiguous().reshape(-1).numpy(), self.zk.double().contiguous().numpy(),
-                                              self.nuk.double().contiguous().numpy(), float(self.sigma_a), float(self.sigma_0))
-                return torch.from_numpy(out).view(z.shape)
         return self.nu(z) * sigma_model(z, self.sigma_a, self.sigma_0)
 
 

@@ -1065,66 +1065,6 @@ def _noise_kernel(z, zk, nk, sa, s0, large):
     return out
 
 
-def _noise_image_kernel(z, zk, nk, sa, s0):
-    """:meth:`.cells.NoiseModel.__call__` on a large float32 array ``z`` (a noise image), as the
-    tensor code computes it for more than 4096 values, operation by operation in float32: ``nu``
-    starts at ``nk[0]`` and adds each bin's clamped ramp ``(clamp(z, zk_t, zk_t+1) - zk_t) *
-    slope_t`` (bounds and slope rounded to float32, as torch does with Python scalars), then
-    ``nu * (s0 + (sa * z) * z)``. With ascending bin edges the ramp sum is taken from its prefix
-    sums (:func:`_ramp_prefix`) after one bin search per value, bit for bit the same."""
-    f = np.float32
-    ok, sl64 = _ramp_slopes(zk, nk)
-    lo, sl = zk.astype(np.float32), sl64.astype(np.float32)
-    n0, sa32, s032 = f(nk[0]), f(sa), f(s0)
-    out = np.empty(z.size, np.float32)
-    pre = _ramp_prefix(lo, sl, ok, n0)
-    K = lo.size
-    if not _ascending(lo):
-        for j in range(z.size):
-            x = z[j]
-            nu = _nu_ramps(x, lo, sl, ok, n0)  # float32 operands: float32 arithmetic
-            out[j] = f(nu * f(s032 + f(f(sa32 * x) * x)))
-        return out
-    for j in range(z.size):  # the prefix form (_ramp_prefix), written out: a helper call per value made the pass 2-3x slower
-        x = z[j]
-        if x != x:
-            nu = x
-        else:
-            t = 0
-            while t < K - 1 and x > lo[t + 1]:
-                t += 1
-            if t < K - 1 and ok[t] and x > lo[t]:
-                nu = pre[t] + (x - lo[t]) * sl[t]
-            else:
-                nu = pre[t]
-        out[j] = f(nu * f(s032 + f(f(sa32 * x) * x)))
-    return out
-
-
-def _ascending(lo) -> bool:
-    """Whether the bin edges ``lo`` never decrease."""
-    for t in range(lo.size - 1):
-        if lo[t + 1] < lo[t]:
-            return False
-    return True
-
-
-def _ramp_prefix(lo, sl, ok, n0):
-    """``pre[t]``: :func:`_nu_ramps` of a value at the edge ``lo[t]``, i.e. ``n0`` plus the full ramps
-    ``(lo[u+1] - lo[u]) sl[u]`` of the bins ``u < t``, added in the same order and dtype. For
-    ascending edges, ``_nu_ramps(x)`` is then ``pre[t] + (x - lo[t]) sl[t]`` in ``x``'s bin ``t`` (the
-    bins above add ``(lo - lo) sl = 0``, which leaves the sum unchanged), bit for bit: one bin search
-    per value instead of a clamped ramp per bin (:func:`_noise_image_kernel`)."""
-    K = lo.size
-    pre = np.empty(K, lo.dtype)
-    acc = n0
-    for t in range(K):
-        pre[t] = acc
-        if t < K - 1 and ok[t]:
-            acc = acc + (lo[t + 1] - lo[t]) * sl[t]
-    return pre
-
-
 def _ramp_slopes(zk, nk):
     """The bins of :meth:`.cells.NoiseModel.nu`'s large-input form: ``ok[t]`` where bin ``t`` is not
     degenerate, its slope ``sl[t] = (nk[t+1] - nk[t]) / (zk[t+1] - zk[t])`` (float64)."""
@@ -1307,7 +1247,7 @@ def jit_all(namespace: dict, names) -> None:
 
 jit_all(globals(), (
     "_quadric_uvw_moments_kernel", "_component_normals_kernel", "_cc_stats_kernel", "_sub_move_kernel",
-    "_plane_pairs_kernel", "_ramp_slopes", "_nu_ramps", "_ascending", "_ramp_prefix", "_noise_kernel", "_noise_image_kernel", "_uf_root",
+    "_plane_pairs_kernel", "_ramp_slopes", "_nu_ramps", "_noise_kernel", "_uf_root",
     "_edge_components_kernel", "_border_step_kernel", "_smooth_pairs_kernel", "_region_moments_kernel",
     "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel",
     "_add_point", "_symmetrize", "_gather_components_kernel", "_component_inliers_kernel", "_label_index_kernel",
