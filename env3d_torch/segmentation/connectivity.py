@@ -75,7 +75,10 @@ def _pieces(labels: np.ndarray):
         g[0::2, 0::2] = v
         g[0::2, 1::2] = v[:, :-1] & (labels[:, :-1] == labels[:, 1:])
         g[1::2, 0::2] = v[:-1] & (labels[:-1] == labels[1:])
-    n, cc = cv2.connectedComponents(g, connectivity=4, ltype=cv2.CV_32S)
+    # 8-connectivity gives the same components on this grid (two diagonal grid neighbours are two
+    # links that share a pixel, or a pixel and an always-empty odd-odd node) and OpenCV's 8-connected
+    # labelling is the faster one
+    n, cc = cv2.connectedComponents(g, connectivity=8, ltype=cv2.CV_32S)
     if _rk.available():
         lab, size = _piece_kernel(labels, cc, int(n))
     else:
