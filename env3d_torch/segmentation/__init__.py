@@ -115,28 +115,29 @@ def grg_segment(points: torch.Tensor, valid: torch.Tensor, K: torch.Tensor, colo
         prm.classify = False
     # the stages are many small tensor ops: intra-op threading costs more than it gains,
     # and on a shared CPU it is much slower (measured, docs/results_segmentation.md)
+    Kd = K.to(points.dtype)
+    out = []
     with _threads(o["num_threads"]):
-        t0 = time.perf_counter()
-        fs = grg_frames(points, valid, K.to(points.dtype), prm)
-        t1 = time.perf_counter()
-        nrm = None
-        if o["return_normals"]:
-            try:  # the project's NNB normals (env3d_torch.normals), else the private box-filter ones
-                from ..normals import normals as _normals
+        # frame by frame, each described right after its stages (its images still in the cache:
+        # a batch costs per frame what a single frame costs)
+        for b in range(B):
+            t0 = time.perf_counter()
+            f = grg_frames(points[b:b + 1], valid[b:b + 1], Kd[b:b + 1], prm)[0]
+            t1 = time.perf_counter()
+            nrm = None
+            if o["return_normals"]:
+                try:  # the project's NNB normals (env3d_torch.normals), else the private box-filter ones
+                    from ..normals import normals as _normals
 
-                nrm = _normals(points.detach() * valid, method="nnb", num_threads=None)[0]
-            except Exception:  # pragma: no cover - only if the normals stage is unavailable
-                nrm = fast_normals(points.detach(), valid, max(2, prm.cell // 2))[0]
-        out = []
-        for b, f in enumerate(fs):
-            segs = describe_frame(f, points[b], K[b].to(points.dtype), color[b] if (color is not None and o["colors"]) else None,
+                    nrm = _normals(points[b:b + 1].detach() * valid[b:b + 1], method="nnb", num_threads=None)[0][0]
+                except Exception:  # pragma: no cover - only if the normals stage is unavailable
+                    nrm = fast_normals(points[b:b + 1].detach(), valid[b:b + 1], max(2, prm.cell // 2))[0][0]
+            segs = describe_frame(f, points[b], Kd[b], color[b] if (color is not None and o["colors"]) else None,
                                   hulls=o["hulls"], eps_px=float(o["eps_px"]), k_fit=float(prm.k_fit))
             meta = dict(f.meta)
             meta["params"] = {k: o[k] for k in DEFAULTS}
-            out.append(SegmentationResult(labels=f.labels, segments=segs, normals=None if nrm is None else nrm[b], meta=meta))
-        t2 = time.perf_counter()
-    for r in out:
-        r.meta["time_ms"] = {"grg": (t1 - t0) * 1e3 / B, "describe": (t2 - t1) * 1e3 / B}
+            meta["time_ms"] = {"grg": (t1 - t0) * 1e3, "describe": (time.perf_counter() - t1) * 1e3}
+            out.append(SegmentationResult(labels=f.labels, segments=segs, normals=nrm, meta=meta))
     return out
 
 
