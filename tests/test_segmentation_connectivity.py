@@ -51,6 +51,18 @@ def test_split_of_connected_segments_returns_the_input():
     assert (empty == -1).all() and p0.numel() == 0
 
 
+def test_split_with_an_empty_segment_and_the_counts():
+    L = torch.full((10, 12), -1, dtype=torch.int64)
+    L[:, :4] = 0
+    L[:, 8:] = 0  # segment 0 in two pieces of 40 px; segment 1 has no pixels; segment 2 one piece
+    L[0, 5] = 2
+    new, parent, cnt = split_disconnected(L, torch.tensor([10, 10, 1]), return_counts=True)
+    assert parent.tolist() == [0, 0, 2]
+    assert cnt.tolist() == torch.bincount(new[new >= 0]).tolist() == [40, 40, 1]
+    _, p2, c2 = split_disconnected(L[:, :6].contiguous(), torch.tensor([10, 10, 1]), return_counts=True)
+    assert p2.tolist() == [0, 2] and c2.tolist() == [40, 1]  # the empty segment gets no id
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_split_equals_per_label_components(seed):
     rng = np.random.default_rng(seed)

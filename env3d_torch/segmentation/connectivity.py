@@ -104,7 +104,7 @@ def same_label_components(labels: np.ndarray) -> tuple[int, np.ndarray]:
     return n, np.ascontiguousarray(cc[0::2, 0::2])
 
 
-def split_disconnected(labels: Tensor, min_px: Tensor) -> tuple[Tensor, Tensor]:
+def split_disconnected(labels: Tensor, min_px: Tensor, return_counts: bool = False):
     """One segment per 4-connected piece.
 
     Args:
@@ -117,7 +117,8 @@ def split_disconnected(labels: Tensor, min_px: Tensor) -> tuple[Tensor, Tensor]:
         the segments (the pieces of one segment consecutive, largest first), ``parent (S',)``
         int64 the segment every new id came from (a segment without pixels gets none). Where no
         segment is split and every segment has pixels, ``new_labels`` is ``labels`` and
-        ``parent`` is ``arange(S)``.
+        ``parent`` is ``arange(S)``. ``return_counts``: also the pixel count ``(S',)`` int64 of
+        every new id (from the pieces' sizes, no extra pass over the image).
     """
     if not isinstance(labels, Tensor) or labels.dtype != torch.int64:
         raise TypeError(f"labels must be an int64 tensor, got {getattr(labels, 'dtype', type(labels).__name__)}")
@@ -129,8 +130,13 @@ def split_disconnected(labels: Tensor, min_px: Tensor) -> tuple[Tensor, Tensor]:
     S = int(min_px.shape[0])
     dev = labels.device
     L = labels.detach().cpu().numpy()
+
+    def result(lbl, parent, counts):
+        parent = torch.from_numpy(parent).to(dev)
+        return (lbl, parent, torch.from_numpy(counts).to(dev)) if return_counts else (lbl, parent)
+
     if L.size == 0:
-        return labels, torch.arange(S, device=dev)
+        return result(labels, np.arange(S), np.zeros(S, np.int64))
     n, cc, lab, size = _pieces(np.ascontiguousarray(L))
     if int(lab.max()) >= S:
         raise ValueError(f"labels hold ids up to {int(lab.max())}, but min_px has {S} entries")
@@ -140,17 +146,18 @@ def split_disconnected(labels: Tensor, min_px: Tensor) -> tuple[Tensor, Tensor]:
     first = np.ones(comp.size, bool)
     first[1:] = seg[1:] != seg[:-1]  # the largest piece of its segment
     own = first | (size[comp] >= min_px.cpu().numpy()[seg])  # a segment of its own
-    if own.sum() == S:  # no segment has two pieces of min_px: unchanged
-        return labels, torch.arange(S, device=dev)
     ids = np.cumsum(own) - 1
     # a small piece joins its segment's largest piece (the last "own" id before it is that one)
     head = np.maximum.accumulate(np.where(first, np.arange(comp.size), 0))
     ids = np.where(own, ids, ids[head])
+    counts = np.bincount(ids, weights=size[comp], minlength=int(own.sum())).astype(np.int64)
+    if int(first.sum()) == S and not (own & ~first).any():  # every segment present, none split: unchanged
+        return result(labels, np.arange(S), counts)
     new_of = np.full(n, -1, np.int64)
     new_of[comp] = ids
     H, W = L.shape
     out = _relabel_kernel(cc, new_of, H, W) if _rk.available() else new_of[cc[0::2, 0::2]]
-    return torch.from_numpy(out).to(dev), torch.from_numpy(seg[own]).to(dev)
+    return result(torch.from_numpy(out).to(dev), seg[own], counts)
 
 
 _rk.jit_all(globals(), ("_grid_kernel", "_piece_kernel", "_relabel_kernel"))

@@ -1125,13 +1125,8 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
 
                 typ_k = models.type[kk]
                 min_px = torch.where(typ_k == PLANE, min(prm.s_min, prm.s_min_plane), prm.s_min)
-                L, parent = split_disconnected(L, min_px)
-                if parent.numel() != kk.numel() or bool((parent != torch.arange(kk.numel(), device=dev)).any()):
-                    kk = kk[parent]
-                    if cpu:
-                        cnt_k = torch.from_numpy(np.bincount((L + 1).numpy().reshape(-1), minlength=kk.numel() + 1)[1:])
-                    else:
-                        cnt_k = torch.bincount((L + 1).view(-1), minlength=kk.numel() + 1)[1:]
+                L, parent, cnt_k = split_disconnected(L, min_px, return_counts=True)
+                kk = kk[parent]
             fs = FrameSeg(L, models.type[kk], models.n[kk], models.d[kk], models.o[kk], models.r[kk], {})
             fs.rms = models.s[kk]
             n_free = L.numel() - int(cnt_k.sum())  # pixels of no kept segment
