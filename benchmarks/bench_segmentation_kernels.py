@@ -14,6 +14,9 @@
 * the description's least-trimmed strip planes (``describe._strip_planes``) on the same frame's
   plane segments: the compiled concentration steps (``fits_jit._strip_steps_kernel``) against the
   NumPy / torch loop;
+* the curved stage's free components (``classify._free_components``: the compiled mask,
+  statistics and gather) and their planes' inlier test (``classify._add_component_planes``,
+  ``rings._component_inliers_kernel``) against the array code, on the same frame's first call;
 * the split of a frame's segments into their 4-connected pieces (``connectivity.split_disconnected``:
   OpenCV's components on the doubled grid, the grid and the piece counts compiled against NumPy);
 * the numba block statistics against the ``torch.compile`` (inductor) kernel, 640x480 (the compile
@@ -149,6 +152,7 @@ def main():
     from env3d_torch.segmentation import describe, fits_jit
 
     orig_c, orig_m, orig_r, orig_s = graph.merge_cell_regions, graph.merge_segments, rings.rings_numba, describe._strip_planes
+    orig_fc, orig_cp = classify._free_components, classify._add_component_planes
 
     def snap(x):
         """a copy of an argument as it was at the call (the calls change labels and models in place)"""
@@ -171,6 +175,7 @@ def main():
     graph.merge_cell_regions, graph.merge_segments = cap("cell", orig_c), cap("final", orig_m)
     rings.rings_numba = cap("rings", orig_r)
     describe._strip_planes = cap("strips", orig_s)
+    classify._free_components, classify._add_component_planes = cap("free", orig_fc), cap("cplanes", orig_cp)
     try:
         import env3d_torch
 
@@ -178,6 +183,7 @@ def main():
     finally:
         graph.merge_cell_regions, graph.merge_segments, rings.rings_numba = orig_c, orig_m, orig_r
         describe._strip_planes = orig_s
+        classify._free_components, classify._add_component_planes = orig_fc, orig_cp
     a, k = got["cell"]
     plain = lambda z, nm=a[4]: nm(z)  # noqa: E731  (not a NoiseModel: the tensor rounds)
     rows["merge_cell_regions, a 640x480 frame's blocks"] = _pair(
@@ -204,6 +210,13 @@ def main():
         finally:
             fits_jit.available = avail
     rows["strip planes (least trimmed), a 640x480 frame's planes"] = _pair(lambda: orig_s(*a, **k), array_loop, A.reps)
+    # the curved stage's free components (mask, labels, statistics, gathered pixels and noise
+    # bounds) and their planes' inlier test, on the frame's first curved-stage call
+    a, k = got["free"]
+    both("curved stage: free components, a 640x480 frame", lambda: classify._free_components(*a, **k), [rings])
+    a, k = got["cplanes"]
+    both("curved stage: component planes' inliers, a 640x480 frame",
+         lambda: classify._add_component_planes(a[0].clone(), snap(a[1]), *a[2:], **k), [rings])
 
     import env3d_torch
 
