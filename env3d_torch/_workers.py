@@ -1,8 +1,7 @@
 """Frame-parallel worker processes for batched CPU stages (``segment(..., workers=N)``).
 
 The per-frame stages of the segmentation are many small operations whose Python glue holds the
-GIL, so threads gain little (a scratch run on two cores); processes run frames truly in
-parallel. Frames are independent (every random draw is seeded per frame), so the results are the
+GIL, so threads would wait on each other; processes run frames truly in parallel. Frames are independent (every random draw is seeded per frame), so the results are the
 same as one frame after another.
 
 * **One persistent pool per size**, forked at its first use (Linux ``fork``: the children inherit

@@ -1080,7 +1080,7 @@ def _ramp_slopes(zk, nk):
 
 def _nu_ramps(x, lo, sl, ok, n0):
     """``nu(x)`` as a sum of clamped ramps: ``n0 + sum_t (clamp(x, lo_t, lo_t+1) - lo_t) sl_t`` over
-    the bins ``ok``, in the dtype of the operands (float64 or float32)."""
+    the bins ``ok`` (float64, as the tensor code for more than 4096 values)."""
     nu = n0
     for t in range(lo.size - 1):
         if ok[t]:
