@@ -28,9 +28,9 @@ DEFAULTS: dict[str, Any] = {f.name: f.default for f in dataclasses.fields(GRGPar
 DEFAULTS.update({"mode": "full", "hulls": True, "colors": True, "return_normals": False, "eps_px": 1.5, "num_threads": 1,
                  "workers": 1})
 
-_INT = {"s_min", "s_min_plane", "cell", "cell_iters", "fill_iters", "reclaim_iters", "reclaim_refits", "seed", "num_threads",
+_INT = {"s_min", "s_min_plane", "cell", "layer_radius", "cell_iters", "fill_iters", "reclaim_iters", "reclaim_refits", "seed", "num_threads",
         "workers"}
-_BOOL = {"classify", "resplit", "connected", "hulls", "colors", "return_normals"}
+_BOOL = {"classify", "resplit", "connected", "layers", "hulls", "colors", "return_normals"}
 
 
 def _check(kw: dict) -> dict:
@@ -64,6 +64,10 @@ def _check(kw: dict) -> dict:
     for k in ("k_rms", "k_px", "k_merge", "k_fill", "jump_k", "eps_px", "plane_ratio", "cyl_ratio"):
         if float(out[k]) <= 0:
             raise ValueError(f"{k} must be > 0, got {out[k]}")
+    if float(out["layer_sep"]) <= 0:
+        raise ValueError(f"layer_sep must be > 0, got {out['layer_sep']}")
+    if not 1 <= int(out["layer_radius"]) <= 10:
+        raise ValueError(f"layer_radius must lie in [1, 10] pixels, got {out['layer_radius']}")
     for k in ("sigma_a", "sigma_0", "s_min", "s_min_plane", "cell_iters", "fill_iters", "reclaim_iters", "reclaim_refits", "seed", "num_threads",
               "workers"):
         if float(out[k]) < 0:
@@ -161,7 +165,10 @@ def segment(frames, **overrides) -> list[SegmentationResult]:
             complex components: with ``mode="planes"`` the fastest path, fewer small planes),
             ``connected`` (True: a segment left in several 4-connected pieces of at least
             ``s_min`` pixels becomes one segment per such piece, smaller pieces stay with its
-            largest piece; :mod:`.connectivity`), ``classify``, ``hulls``, ``colors``, ``return_normals``;
+            largest piece; :mod:`.connectivity`), ``layers`` (True: a plane segment whose
+            smoothed residual field is bimodal, two faces a step apart, is split; ``layer_sep``
+            (4.5) the separation it needs, ``layer_radius`` (px, 2) the smoothing window;
+            :mod:`.layers`), ``classify``, ``hulls``, ``colors``, ``return_normals``;
             ``workers`` (1): processes for the frames of a batch, the caller among them (0 = one
             per CPU core; Linux ``fork``, the main thread, CPU, inputs without gradients, else the caller runs
             every frame; the same results as one frame after another; see

@@ -94,6 +94,13 @@ class GRGParams:
     #: pieces of at least its minimum size becomes one segment per such piece; smaller pieces stay
     #: with its largest piece
     connected: bool = True
+    #: plane segments that hold two faces a step apart (doors before a carcass at 2-3 m) are split
+    #: where the smoothed residual field is bimodal (:mod:`.layers`)
+    layers: bool = True
+    #: separation of the two sides (distance / RMS in the smoothed field) a layer split needs
+    layer_sep: float = 4.5
+    #: px; radius of the same-segment window that smooths the points for the layer split
+    layer_radius: int = 2
 
 
 # ------------------------------------------------------------------------------------- normals
@@ -1102,6 +1109,14 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
                 R = len(models)
                 mlut = torch.arange(R, device=dev)
                 tick("cyl_strips")
+        if R and prm.layers:  # plane segments holding two faces a step apart (layers.py)
+            from .layers import split_layers
+
+            L = lut_take(torch.cat([torch.full((1,), -1, dtype=mlut.dtype, device=dev), mlut]), L + 1)
+            L = split_layers(L, points[b].detach(), models, sigp, prm)
+            R = len(models)
+            mlut = torch.arange(R, device=dev)
+            tick("layers")
         # size filter and compaction
         if R:
             cpu = L.device.type == "cpu"

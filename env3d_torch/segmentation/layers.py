@@ -1,0 +1,520 @@
+"""Layer split: plane segments that hold two faces a step apart (GRG post-stage).
+
+Every test of the earlier stages compares single pixels (or blocks) with a plane in units of
+the pixel noise. Two parallel faces a small step apart -- cupboard doors 2 cm before the
+carcass, seen at 2.3 m where the Kinect's depth noise is ~8 mm -- lie within that tolerance of
+one plane, and the stages join them. Over a whole face the step is nevertheless obvious: the
+mean of ``m`` pixels has ``1/sqrt(m)`` of the pixel noise. This stage looks for it in the
+*smoothed* residual field of each plane segment:
+
+1. ``p_bar`` = the mean of the points of the same segment in a ``(2r+1)^2`` window (``r =
+   layer_radius``), which averages the noise down by ~``2r+1`` and keeps a step sharp;
+2. the signed distances ``v = n . p_bar + d`` to the segment's plane are split in two by Otsu's
+   threshold (each side at least ``s_min_plane`` pixels);
+3. two-plane refinement: planes ``A`` and ``B`` are fitted (PCA) to the raw points of each side,
+   every pixel goes to the plane its ``p_bar`` is nearer to, up to ``_ITERS`` rounds;
+4. the split is kept when the two sides are two surfaces, not the two halves of one noisy or
+   slightly bent one:
+
+   * separation ``D = dl / sqrt((s_A^2 + s_B^2) / 2) >= layer_sep``, with ``dl`` the mean
+     distance of one side's ``p_bar`` from the other side's plane (the smaller of the two) and
+     ``s_A``, ``s_B`` the RMS distances of each side's ``p_bar`` from its own plane. For one
+     plane with Gaussian noise, Otsu's split gives ``D ~ 2.65`` whatever the noise level
+     (``2 * 0.798 / 0.603``); a bend gives ``D`` of ~3-4 (the measured maxima on ABW and TUM
+     segments are in ``docs/results_segmentation.md``, ninth round);
+   * effect size ``dl >= k_step * median(sigma_eff max(cos, 0.2))`` in the segment, the same
+     step in pixel-noise units that keeps the final merge from joining parallel faces
+     (:func:`.graph.merge_segments`), so a split face is not one the merge would have joined.
+
+The far side ``B`` becomes a new plane segment, both sides are refitted from their pixels, and
+the two are examined again (``passes`` times in all: a third face). The connectivity step
+(:mod:`.connectivity`) then makes separate segments of the pieces (the four doors of one
+layer). ``layers=False`` switches the stage off.
+
+The per-segment work is one compiled pass (numba) on the CPU; :func:`_decide_torch` is the same
+computation in torch (other devices, or without numba), tested against it.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from . import rings as _rk
+
+__all__ = ["split_layers", "same_label_box_mean"]
+
+#: rounds of the two-plane refinement
+_ITERS = 4
+
+
+# --------------------------------------------------------------------------------------------
+# compiled kernels (numba; the Python bodies are also the reference of the tests)
+
+
+def _box_kernel(L, P, elig, r):
+    """Same-label box mean ``(3,H,W)`` of ``P (3,H,W)`` over ``(2r+1)^2`` windows at the pixels
+    of eligible labels (0 elsewhere)."""
+    H, W = L.shape
+    out = np.zeros((3, H, W))
+    for i in range(H):
+        for j in range(W):
+            lab = L[i, j]
+            if lab < 0 or not elig[lab]:
+                continue
+            s0 = 0.0
+            s1 = 0.0
+            s2 = 0.0
+            c = 0
+            for ii in range(max(i - r, 0), min(i + r + 1, H)):
+                for jj in range(max(j - r, 0), min(j + r + 1, W)):
+                    if L[ii, jj] == lab:
+                        s0 += P[0, ii, jj]
+                        s1 += P[1, ii, jj]
+                        s2 += P[2, ii, jj]
+                        c += 1
+            out[0, i, j] = s0 / c
+            out[1, i, j] = s1 / c
+            out[2, i, j] = s2 / c
+    return out
+
+
+def _fit_pca(P, inB, cls, out):
+    """Plane (``out[:3]`` normal towards the camera, ``out[3]`` = d) of the points ``P[:, t] (3,n)``
+    with ``inB[t] == cls``; returns their count (no fit below 3)."""
+    m = 0
+    sx = 0.0
+    sy = 0.0
+    sz = 0.0
+    for t in range(inB.size):
+        if inB[t] == cls:
+            sx += P[0, t]
+            sy += P[1, t]
+            sz += P[2, t]
+            m += 1
+    if m < 3:
+        return m
+    mx, my, mz = sx / m, sy / m, sz / m
+    c00 = 0.0
+    c01 = 0.0
+    c02 = 0.0
+    c11 = 0.0
+    c12 = 0.0
+    c22 = 0.0
+    for t in range(inB.size):
+        if inB[t] == cls:
+            x, y, z = P[0, t] - mx, P[1, t] - my, P[2, t] - mz
+            c00 += x * x
+            c01 += x * y
+            c02 += x * z
+            c11 += y * y
+            c12 += y * z
+            c22 += z * z
+    lam = np.empty(3)
+    vec = np.empty(3)
+    _sym3(c00 / m, c01 / m, c02 / m, c11 / m, c12 / m, c22 / m, lam, vec)
+    if vec[0] * mx + vec[1] * my + vec[2] * mz > 0:
+        vec[0], vec[1], vec[2] = -vec[0], -vec[1], -vec[2]
+    out[0], out[1], out[2] = vec[0], vec[1], vec[2]
+    out[3] = -(vec[0] * mx + vec[1] * my + vec[2] * mz)
+    return m
+
+
+def _window_mean(L, P, lab, i, j, r, H, W, out):
+    """Same-label window mean of ``P (3,H,W)`` at pixel ``(i, j)`` of label ``lab`` into ``out (3,)``."""
+    s0 = 0.0
+    s1 = 0.0
+    s2 = 0.0
+    c = 0
+    for ii in range(max(i - r, 0), min(i + r + 1, H)):
+        for jj in range(max(j - r, 0), min(j + r + 1, W)):
+            if L[ii, jj] == lab:
+                s0 += P[0, ii, jj]
+                s1 += P[1, ii, jj]
+                s2 += P[2, ii, jj]
+                c += 1
+    out[0], out[1], out[2] = s0 / c, s1 / c, s2 / c
+
+
+def _otsu_hist(v, n_min, nbins):
+    """Otsu's threshold of ``v`` on ``nbins`` equal bins between its extremes, both sides at least
+    ``n_min`` values; ``nan`` when no split qualifies. A value goes to the far side when ``> thr``."""
+    n = v.size
+    lo = v.min()
+    hi = v.max()
+    if not hi > lo:
+        return np.nan
+    w = (hi - lo) / nbins
+    hc = np.zeros(nbins, np.int64)
+    hs = np.zeros(nbins)
+    for t in range(n):
+        k = int((v[t] - lo) / w)
+        if k >= nbins:
+            k = nbins - 1
+        hc[k] += 1
+        hs[k] += v[t]
+    tot = 0.0
+    for k in range(nbins):
+        tot += hs[k]
+    best = -1.0
+    kb = -1
+    na = 0
+    c1 = 0.0
+    for k in range(nbins - 1):
+        na += hc[k]
+        c1 += hs[k]
+        if na < n_min or n - na < n_min:
+            continue
+        ma = c1 / na
+        mb = (tot - c1) / (n - na)
+        bt = na * (n - na) * (ma - mb) * (ma - mb)
+        if bt > best:
+            best = bt
+            kb = k
+    if kb < 0:
+        return np.nan
+    return lo + (kb + 1) * w
+
+
+def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbins, out_B, stats):
+    """The layer test of every eligible segment (module doc) on the pixels of every ``sub``-th row
+    and column (``n_min`` counts those), then the far-side pixels of the accepted splits, all
+    pixels, into ``out_B (H*W,)``. ``stats (R,4)`` = D, dl, the noise scale (the mean of
+    ``sigma_eff max(cos, 0.2)``), accepted (1/0). ``L (H,W)``, ``P (3,H,W)``, ``sg (H,W)``."""
+    H, W = L.shape
+    R = elig.size
+    cnt = np.zeros(R + 1, np.int64)
+    for i in range(0, H, sub):
+        for j in range(0, W, sub):
+            lab = L[i, j]
+            if lab >= 0 and elig[lab]:
+                cnt[lab + 1] += 1
+    st = np.cumsum(cnt)
+    M = st[R]
+    order = np.empty(M, np.int64)
+    pos = st[:R].copy()
+    for i in range(0, H, sub):
+        for j in range(0, W, sub):
+            lab = L[i, j]
+            if lab >= 0 and elig[lab]:
+                order[pos[lab]] = i * W + j
+                pos[lab] += 1
+    Pb = np.empty((3, M))  # window means of the samples
+    Pr = np.empty((3, M))  # their raw points
+    sc = np.empty(M)
+    q = np.empty(3)
+    for t in range(M):
+        i, j = order[t] // W, order[t] % W
+        lab = L[i, j]
+        _window_mean(L, P, lab, i, j, r, H, W, q)
+        Pb[0, t], Pb[1, t], Pb[2, t] = q[0], q[1], q[2]
+        x, y, z = P[0, i, j], P[1, i, j], P[2, i, j]
+        Pr[0, t], Pr[1, t], Pr[2, t] = x, y, z
+        rr = np.sqrt(x * x + y * y + z * z)
+        ci = abs(nn[lab, 0] * x + nn[lab, 1] * y + nn[lab, 2] * z) / rr if rr > 0 else 1.0
+        sc[t] = sg[i, j] * max(ci, 0.2)
+    pa = np.zeros(4)
+    pb = np.zeros(4)
+    planes = np.zeros((R, 8))
+    for k in range(R):
+        a, b = st[k], st[k + 1]
+        n = b - a
+        if not elig[k] or n < 2 * n_min:
+            continue
+        v = np.empty(n)
+        for t in range(n):
+            v[t] = nn[k, 0] * Pb[0, a + t] + nn[k, 1] * Pb[1, a + t] + nn[k, 2] * Pb[2, a + t] + dd[k]
+        thr = _otsu_hist(v, n_min, nbins)
+        if not thr == thr:
+            continue
+        inB = v > thr
+        ok = True
+        for it in range(iters):
+            if _fit_pca(Pr[:, a:b], inB, False, pa) < n_min or _fit_pca(Pr[:, a:b], inB, True, pb) < n_min:
+                ok = False
+                break
+            changed = False
+            for t in range(n):
+                x, y, z = Pb[0, a + t], Pb[1, a + t], Pb[2, a + t]
+                nb = abs(pb[0] * x + pb[1] * y + pb[2] * z + pb[3]) < abs(pa[0] * x + pa[1] * y + pa[2] * z + pa[3])
+                if nb != inB[t]:
+                    inB[t] = nb
+                    changed = True
+            if not changed:
+                break
+        if not ok or _fit_pca(Pr[:, a:b], inB, False, pa) < n_min or _fit_pca(Pr[:, a:b], inB, True, pb) < n_min:
+            continue
+        sA = 0.0
+        sB = 0.0
+        mAB = 0.0  # mean distance of B's window means from plane A
+        mBA = 0.0
+        nA = 0
+        nB = 0
+        scale = 0.0
+        rA = 0.0  # raw RMS of each side about its plane
+        rB = 0.0
+        for t in range(n):
+            x, y, z = Pb[0, a + t], Pb[1, a + t], Pb[2, a + t]
+            eA = pa[0] * x + pa[1] * y + pa[2] * z + pa[3]
+            eB = pb[0] * x + pb[1] * y + pb[2] * z + pb[3]
+            if inB[t]:
+                sB += eB * eB
+                mAB += eA
+                nB += 1
+            else:
+                sA += eA * eA
+                mBA += eB
+                nA += 1
+            scale += sc[a + t]
+            x, y, z = Pr[0, a + t], Pr[1, a + t], Pr[2, a + t]
+            if inB[t]:
+                e = pb[0] * x + pb[1] * y + pb[2] * z + pb[3]
+                rB += e * e
+            else:
+                e = pa[0] * x + pa[1] * y + pa[2] * z + pa[3]
+                rA += e * e
+        rA = np.sqrt(rA / nA)
+        rB = np.sqrt(rB / nB)
+        sA = np.sqrt(sA / nA)
+        sB = np.sqrt(sB / nB)
+        dl = min(abs(mAB / nB), abs(mBA / nA))
+        D = dl / max(np.sqrt(0.5 * (sA * sA + sB * sB)), 1e-300)
+        scale = max(scale / n, rA, rB)
+        stats[k, 0] = D
+        stats[k, 1] = dl
+        stats[k, 2] = scale
+        if D >= sep and dl >= k_step * scale:
+            stats[k, 3] = 1.0
+            planes[k, :4] = pa
+            planes[k, 4:] = pb
+    # every pixel of an accepted segment goes to the plane its window mean is nearer to
+    for i in range(H):
+        for j in range(W):
+            lab = L[i, j]
+            if lab < 0 or stats[lab, 3] == 0.0:
+                continue
+            _window_mean(L, P, lab, i, j, r, H, W, q)
+            e = planes[lab]
+            eA = e[0] * q[0] + e[1] * q[1] + e[2] * q[2] + e[3]
+            eB = e[4] * q[0] + e[5] * q[1] + e[6] * q[2] + e[7]
+            out_B[i * W + j] = abs(eB) < abs(eA)
+
+
+_sym3 = _rk._sym3
+if _rk.available():
+    _box_kernel = _rk._njit(_box_kernel)
+    _fit_pca = _rk._njit(_fit_pca)
+    _window_mean = _rk._njit(_window_mean)
+    _otsu_hist = _rk._njit(_otsu_hist)
+    _decide_kernel = _rk._njit(_decide_kernel)
+
+
+# --------------------------------------------------------------------------------------------
+# torch forms (any device)
+
+
+def same_label_box_mean(L: Tensor, P: Tensor, elig: Tensor, r: int) -> Tensor:
+    """Mean of the points of the same label in the ``(2r+1)^2`` window of every pixel.
+
+    Args:
+        L: ``(H,W)`` int64 labels (``-1`` none). P: ``(3,H,W)`` points (m). elig: ``(R,)`` bool,
+        the labels to smooth. r: window radius (px).
+    Returns:
+        ``(3,H,W)`` float64: the means at the pixels of eligible labels, 0 elsewhere.
+    """
+    H, W = L.shape
+    if L.device.type == "cpu" and _rk.available():
+        return torch.from_numpy(_box_kernel(L.contiguous().numpy(), np.ascontiguousarray(P.to(torch.float64).numpy()),
+                                            elig.contiguous().numpy(), int(r)))
+    Pd = P.to(torch.float64)
+    on = (L >= 0) & elig[L.clamp_min(0)]
+    s = torch.zeros(3, H, W, dtype=torch.float64, device=L.device)
+    c = torch.zeros(H, W, dtype=torch.float64, device=L.device)
+    Lp = torch.nn.functional.pad(L[None, None].to(torch.float64), (r, r, r, r), value=-2.0)[0, 0]
+    Pp = torch.nn.functional.pad(Pd[None], (r, r, r, r))[0]
+    for dy in range(-r, r + 1):
+        for dx in range(-r, r + 1):
+            Ls = Lp[r + dy: r + dy + H, r + dx: r + dx + W]
+            m = (Ls == L.to(torch.float64)) & on
+            s += Pp[:, r + dy: r + dy + H, r + dx: r + dx + W] * m
+            c += m
+    return torch.where(on, s / c.clamp_min(1.0), torch.zeros((), dtype=torch.float64, device=L.device))
+
+
+def _fit_torch(p: Tensor) -> Tensor:
+    """PCA plane ``(4,)`` (normal towards the camera, d) of points ``p (3,m)`` float64."""
+    mu = p.mean(1)
+    q = p - mu[:, None]
+    lam, vec = torch.linalg.eigh(q @ q.T / p.shape[1])
+    n = vec[:, 0]
+    n = torch.where((n @ mu) > 0, -n, n)
+    return torch.cat([n, -(n @ mu)[None]])
+
+
+def _otsu_torch(v: Tensor, n_min: int, nbins: int) -> float:
+    """:func:`_otsu_hist` in torch."""
+    n = v.numel()
+    lo, hi = float(v.min()), float(v.max())
+    if not hi > lo:
+        return float("nan")
+    w = (hi - lo) / nbins
+    k = ((v - lo) / w).long().clamp_max(nbins - 1)
+    hc = torch.bincount(k, minlength=nbins)
+    hs = torch.zeros(nbins, dtype=v.dtype, device=v.device).index_add_(0, k, v)
+    na = torch.cumsum(hc, 0)[:-1]
+    c1 = torch.cumsum(hs, 0)[:-1]
+    naf = na.to(v.dtype)
+    ma = c1 / naf.clamp_min(1)
+    mb = (hs.sum() - c1) / (n - naf).clamp_min(1)
+    bt = naf * (n - naf) * (ma - mb) ** 2
+    okn = (na >= n_min) & (n - na >= n_min)
+    if not bool(okn.any()):
+        return float("nan")
+    kb = int(torch.argmax(torch.where(okn, bt, torch.full_like(bt, -1.0))))
+    return lo + (kb + 1) * w
+
+
+def _decide_torch(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbins):
+    """:func:`_decide_kernel` in torch (a loop over the segments). Returns ``(out_B (H*W,) bool,
+    stats (R,4))``."""
+    dev = L.device
+    H, W = L.shape
+    R = elig.numel()
+    out_B = torch.zeros(H * W, dtype=torch.bool, device=dev)
+    stats = torch.zeros(R, 4, dtype=torch.float64, device=dev)
+    Pb_all = same_label_box_mean(L, P, elig, r).reshape(3, -1)
+    Pf = P.reshape(3, -1).to(torch.float64)
+    Lf = L.reshape(-1)
+    grid = torch.zeros(H, W, dtype=torch.bool, device=dev)
+    grid[::sub, ::sub] = True
+    on = grid.reshape(-1) & (Lf >= 0) & elig[Lf.clamp_min(0)]
+    sel = torch.nonzero(on).squeeze(1)
+    srt = torch.sort(Lf[sel], stable=True)
+    order = sel[srt.indices]
+    st = torch.searchsorted(srt.values, torch.arange(R + 1, device=dev)).tolist()
+    for k in torch.nonzero(elig).squeeze(1).tolist():
+        idx = order[st[k]:st[k + 1]]
+        n = idx.numel()
+        if n < 2 * n_min:
+            continue
+        pb, p = Pb_all[:, idx], Pf[:, idx]
+        v = nn[k] @ pb + dd[k]
+        thr = _otsu_torch(v, n_min, nbins)
+        if thr != thr:
+            continue
+        inB = v > thr
+        ok = True
+        for _ in range(iters):
+            if int((~inB).sum()) < n_min or int(inB.sum()) < n_min:
+                ok = False
+                break
+            pa_, pb_ = _fit_torch(p[:, ~inB]), _fit_torch(p[:, inB])
+            nb = (pb_[:3] @ pb + pb_[3]).abs() < (pa_[:3] @ pb + pa_[3]).abs()
+            if bool((nb == inB).all()):
+                break
+            inB = nb
+        if not ok or int((~inB).sum()) < n_min or int(inB.sum()) < n_min:
+            continue
+        pa_, pb_ = _fit_torch(p[:, ~inB]), _fit_torch(p[:, inB])
+        eA, eB = pa_[:3] @ pb + pa_[3], pb_[:3] @ pb + pb_[3]
+        sA, sB = eA[~inB].pow(2).mean().sqrt(), eB[inB].pow(2).mean().sqrt()
+        dl = torch.minimum(eA[inB].mean().abs(), eB[~inB].mean().abs())
+        D = dl / torch.sqrt(0.5 * (sA * sA + sB * sB)).clamp_min(1e-300)
+        rr = torch.linalg.vector_norm(p, dim=0)
+        ci = torch.where(rr > 0, (nn[k] @ p).abs() / torch.where(rr > 0, rr, torch.ones_like(rr)), torch.ones_like(rr))
+        scale = (sg.reshape(-1)[idx].to(torch.float64) * ci.clamp_min(0.2)).mean()
+        rA = (pa_[:3] @ p[:, ~inB] + pa_[3]).pow(2).mean().sqrt()
+        rB = (pb_[:3] @ p[:, inB] + pb_[3]).pow(2).mean().sqrt()
+        scale = torch.maximum(scale, torch.maximum(rA, rB))
+        acc = bool(D >= sep) and bool(dl >= k_step * scale)
+        stats[k] = torch.stack([D, dl, scale, torch.tensor(float(acc), dtype=torch.float64, device=dev)])
+        if acc:
+            px = torch.nonzero(Lf == k).squeeze(1)
+            q = Pb_all[:, px]
+            out_B[px] = (pb_[:3] @ q + pb_[3]).abs() < (pa_[:3] @ q + pa_[3]).abs()
+    return out_B, stats
+
+
+#: every sub-th row and column decides (the statistics are over thousands of pixels)
+_SUB = 2
+#: bins of the Otsu threshold
+_NBINS = 256
+
+
+def _decide(L, P, sg, elig, nn, dd, n_min, sep, k_step, r):
+    """The split decisions of one round: ``(out_B (H*W,) bool, stats (R,4))`` (compiled on the CPU)."""
+    n_sub = max(3, -(-int(n_min) // (_SUB * _SUB)))  # the minimum side, counted on the samples
+    if L.device.type == "cpu" and _rk.available():
+        H, W = L.shape
+        out_B = np.zeros(H * W, np.bool_)
+        stats = np.zeros((elig.numel(), 4))
+        _decide_kernel(L.contiguous().numpy(), np.ascontiguousarray(P.to(torch.float64).numpy()),
+                       np.ascontiguousarray(sg.to(torch.float64).numpy()), elig.contiguous().numpy(),
+                       np.ascontiguousarray(nn.numpy()), np.ascontiguousarray(dd.numpy()), n_sub, _ITERS,
+                       float(sep), float(k_step), int(r), _SUB, _NBINS, out_B, stats)
+        return torch.from_numpy(out_B), torch.from_numpy(stats)
+    return _decide_torch(L, P, sg, elig, nn, dd, n_sub, _ITERS, float(sep), float(k_step), int(r), _SUB, _NBINS)
+
+
+def split_layers(L: Tensor, P: Tensor, models, sig: Tensor, prm, passes: int = 3, log: list | None = None) -> Tensor:
+    """Split plane segments that hold faces a step apart (module doc).
+
+    Args:
+        L: ``(H,W)`` int64 labels, every label a row of ``models`` (``-1`` none).
+        P: ``(3,H,W)`` points (m); sig: ``(H,W)`` per-pixel depth noise ``sigma_eff`` (m).
+        models: the frame's model table (:class:`.grg._Models`); new plane rows are appended and
+            the split segments refitted in place.
+        prm: thresholds (``s_min_plane``, ``k_step``, ``layer_sep``, ``layer_radius``).
+        passes: rounds (each examines the segments split in the round before).
+        log: if a list, every round appends its ``stats (R,4)`` (D, dl, noise scale, accepted).
+    Returns:
+        new labels ``(H,W)``.
+    """
+    from .grg import PLANE, plane_from_moments
+    from .classify import _bin_moments
+
+    H, W = L.shape
+    dev = L.device
+    n_min = int(prm.s_min_plane)
+    Pd = P.reshape(3, -1).to(torch.float64).contiguous()
+    sg = sig.reshape(-1).to(torch.float64).contiguous()
+    Lf = L.reshape(-1).clone()
+    todo = None
+    for _ in range(passes):
+        R = len(models)
+        cnt = torch.bincount(Lf + 1, minlength=R + 1)[1:]
+        elig = (models.type == PLANE) & (cnt >= 2 * n_min)
+        if todo is not None:
+            elig &= todo
+        if not bool(elig.any()):
+            break
+        out_B, stats = _decide(Lf.view(H, W), Pd.view(3, H, W), sg.view(H, W), elig, models.n.to(torch.float64),
+                               models.d.to(torch.float64), n_min, float(prm.layer_sep), float(prm.k_step), int(prm.layer_radius))
+        if log is not None:
+            log.append(stats)
+        parents = torch.nonzero(stats[:, 3] > 0).squeeze(1).to(dev)
+        if parents.numel() == 0:
+            break
+        # the far sides become new plane rows R, R+1, ... (in the order of their parents)
+        child = torch.full((R,), -1, dtype=torch.long, device=dev)
+        child[parents] = torch.arange(R, R + parents.numel(), device=dev)
+        mv = torch.nonzero(out_B.to(dev)).squeeze(1)
+        Lf[mv] = child[Lf[mv]]
+        for f in ("type", "n", "d", "o", "r", "m0", "m1", "m2", "s"):
+            t = getattr(models, f)
+            setattr(models, f, torch.cat([t, t[parents]]))
+        ids = torch.cat([parents, child[parents]])
+        R2 = len(models)
+        isin = torch.zeros(R2 + 1, dtype=torch.bool, device=dev)
+        isin[ids + 1] = True
+        sel = torch.nonzero(isin[Lf + 1]).squeeze(1)
+        m0, m1, m2 = _bin_moments(Lf[sel], Pd[:, sel].contiguous(), R2)
+        nrm, d, mu, lam = plane_from_moments(m0[ids], m1[ids], m2[ids])
+        for f, v in (("m0", m0[ids]), ("m1", m1[ids]), ("m2", m2[ids]), ("n", nrm), ("d", d), ("o", mu),
+                     ("s", lam[:, 0].sqrt())):
+            t = getattr(models, f).clone()
+            t[ids] = v.to(t.dtype)
+            setattr(models, f, t)
+        todo = torch.zeros(R2, dtype=torch.bool, device=dev)
+        todo[ids] = True
+    return Lf.view(H, W)
