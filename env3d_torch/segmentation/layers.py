@@ -79,45 +79,43 @@ def _box_kernel(L, P, elig, r):
     return out
 
 
-def _fit_pca(P, inB, cls, out):
-    """Plane (``out[:3]`` normal towards the camera, ``out[3]`` = d) of the points ``P[:, t] (3,n)``
-    with ``inB[t] == cls``; returns their count (no fit below 3)."""
-    m = 0
-    sx = 0.0
-    sy = 0.0
-    sz = 0.0
-    for t in range(inB.size):
-        if inB[t] == cls:
-            sx += P[0, t]
-            sy += P[1, t]
-            sz += P[2, t]
-            m += 1
-    if m < 3:
-        return m
+def _plane_from_sums(m, sx, sy, sz, sxx, sxy, sxz, syy, syz, szz, out):
+    """PCA plane (``out[:3]`` normal towards the camera, ``out[3]`` = d) from the count and raw
+    sums of ``m`` points."""
     mx, my, mz = sx / m, sy / m, sz / m
-    c00 = 0.0
-    c01 = 0.0
-    c02 = 0.0
-    c11 = 0.0
-    c12 = 0.0
-    c22 = 0.0
-    for t in range(inB.size):
-        if inB[t] == cls:
-            x, y, z = P[0, t] - mx, P[1, t] - my, P[2, t] - mz
-            c00 += x * x
-            c01 += x * y
-            c02 += x * z
-            c11 += y * y
-            c12 += y * z
-            c22 += z * z
     lam = np.empty(3)
     vec = np.empty(3)
-    _sym3(c00 / m, c01 / m, c02 / m, c11 / m, c12 / m, c22 / m, lam, vec)
+    _sym3(sxx / m - mx * mx, sxy / m - mx * my, sxz / m - mx * mz, syy / m - my * my, syz / m - my * mz,
+          szz / m - mz * mz, lam, vec)
     if vec[0] * mx + vec[1] * my + vec[2] * mz > 0:
         vec[0], vec[1], vec[2] = -vec[0], -vec[1], -vec[2]
     out[0], out[1], out[2] = vec[0], vec[1], vec[2]
     out[3] = -(vec[0] * mx + vec[1] * my + vec[2] * mz)
-    return m
+
+
+def _fit_two(P, inB, pa, pb):
+    """PCA planes of the points ``P (3,n)`` with ``inB`` False (into ``pa``) and True (``pb``),
+    one pass (raw moments in float64: centred sums of cm-sized faces at metres are exact to
+    ~1e-10 relative); returns the two counts (no fit below 3 points)."""
+    s = np.zeros((2, 10))
+    for t in range(inB.size):
+        c = 1 if inB[t] else 0
+        x, y, z = P[0, t], P[1, t], P[2, t]
+        s[c, 0] += 1.0
+        s[c, 1] += x
+        s[c, 2] += y
+        s[c, 3] += z
+        s[c, 4] += x * x
+        s[c, 5] += x * y
+        s[c, 6] += x * z
+        s[c, 7] += y * y
+        s[c, 8] += y * z
+        s[c, 9] += z * z
+    for c in range(2):
+        if s[c, 0] >= 3:
+            _plane_from_sums(s[c, 0], s[c, 1], s[c, 2], s[c, 3], s[c, 4], s[c, 5], s[c, 6], s[c, 7], s[c, 8], s[c, 9],
+                             pa if c == 0 else pb)
+    return int(s[0, 0]), int(s[1, 0])
 
 
 def _window_mean(L, P, lab, i, j, r, H, W, out):
@@ -191,28 +189,25 @@ def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nb
                 cnt[lab + 1] += 1
     st = np.cumsum(cnt)
     M = st[R]
-    order = np.empty(M, np.int64)
     pos = st[:R].copy()
+    Pb = np.empty((3, M))  # window means of the samples, grouped by label
+    Pr = np.empty((3, M))  # their raw points
+    sc = np.empty(M)  # their noise scale sigma_eff max(cos, 0.2)
+    q = np.empty(3)
     for i in range(0, H, sub):
         for j in range(0, W, sub):
             lab = L[i, j]
-            if lab >= 0 and elig[lab]:
-                order[pos[lab]] = i * W + j
-                pos[lab] += 1
-    Pb = np.empty((3, M))  # window means of the samples
-    Pr = np.empty((3, M))  # their raw points
-    sc = np.empty(M)
-    q = np.empty(3)
-    for t in range(M):
-        i, j = order[t] // W, order[t] % W
-        lab = L[i, j]
-        _window_mean(L, P, lab, i, j, r, H, W, q)
-        Pb[0, t], Pb[1, t], Pb[2, t] = q[0], q[1], q[2]
-        x, y, z = P[0, i, j], P[1, i, j], P[2, i, j]
-        Pr[0, t], Pr[1, t], Pr[2, t] = x, y, z
-        rr = np.sqrt(x * x + y * y + z * z)
-        ci = abs(nn[lab, 0] * x + nn[lab, 1] * y + nn[lab, 2] * z) / rr if rr > 0 else 1.0
-        sc[t] = sg[i, j] * max(ci, 0.2)
+            if lab < 0 or not elig[lab]:
+                continue
+            t = pos[lab]
+            pos[lab] += 1
+            _window_mean(L, P, lab, i, j, r, H, W, q)
+            Pb[0, t], Pb[1, t], Pb[2, t] = q[0], q[1], q[2]
+            x, y, z = P[0, i, j], P[1, i, j], P[2, i, j]
+            Pr[0, t], Pr[1, t], Pr[2, t] = x, y, z
+            rr = np.sqrt(x * x + y * y + z * z)
+            ci = abs(nn[lab, 0] * x + nn[lab, 1] * y + nn[lab, 2] * z) / rr if rr > 0 else 1.0
+            sc[t] = sg[i, j] * max(ci, 0.2)
     pa = np.zeros(4)
     pb = np.zeros(4)
     planes = np.zeros((R, 8))
@@ -230,7 +225,8 @@ def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nb
         inB = v > thr
         ok = True
         for it in range(iters):
-            if _fit_pca(Pr[:, a:b], inB, False, pa) < n_min or _fit_pca(Pr[:, a:b], inB, True, pb) < n_min:
+            na_, nb_ = _fit_two(Pr[:, a:b], inB, pa, pb)
+            if na_ < n_min or nb_ < n_min:
                 ok = False
                 break
             changed = False
@@ -242,7 +238,10 @@ def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nb
                     changed = True
             if not changed:
                 break
-        if not ok or _fit_pca(Pr[:, a:b], inB, False, pa) < n_min or _fit_pca(Pr[:, a:b], inB, True, pb) < n_min:
+        if not ok:
+            continue
+        na_, nb_ = _fit_two(Pr[:, a:b], inB, pa, pb)
+        if na_ < n_min or nb_ < n_min:
             continue
         sA = 0.0
         sB = 0.0
@@ -303,7 +302,8 @@ def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nb
 _sym3 = _rk._sym3
 if _rk.available():
     _box_kernel = _rk._njit(_box_kernel)
-    _fit_pca = _rk._njit(_fit_pca)
+    _plane_from_sums = _rk._njit(_plane_from_sums)
+    _fit_two = _rk._njit(_fit_two)
     _window_mean = _rk._njit(_window_mean)
     _otsu_hist = _rk._njit(_otsu_hist)
     _decide_kernel = _rk._njit(_decide_kernel)
@@ -403,6 +403,9 @@ def _decide_torch(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbi
         if thr != thr:
             continue
         inB = v > thr
+        rr = torch.linalg.vector_norm(p, dim=0)
+        ci = torch.where(rr > 0, (nn[k] @ p).abs() / torch.where(rr > 0, rr, torch.ones_like(rr)), torch.ones_like(rr))
+        scale = (sg.reshape(-1)[idx].to(torch.float64) * ci.clamp_min(0.2)).mean()
         ok = True
         for _ in range(iters):
             if int((~inB).sum()) < n_min or int(inB.sum()) < n_min:
@@ -420,9 +423,6 @@ def _decide_torch(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbi
         sA, sB = eA[~inB].pow(2).mean().sqrt(), eB[inB].pow(2).mean().sqrt()
         dl = torch.minimum(eA[inB].mean().abs(), eB[~inB].mean().abs())
         D = dl / torch.sqrt(0.5 * (sA * sA + sB * sB)).clamp_min(1e-300)
-        rr = torch.linalg.vector_norm(p, dim=0)
-        ci = torch.where(rr > 0, (nn[k] @ p).abs() / torch.where(rr > 0, rr, torch.ones_like(rr)), torch.ones_like(rr))
-        scale = (sg.reshape(-1)[idx].to(torch.float64) * ci.clamp_min(0.2)).mean()
         rA = (pa_[:3] @ p[:, ~inB] + pa_[3]).pow(2).mean().sqrt()
         rB = (pb_[:3] @ p[:, inB] + pb_[3]).pow(2).mean().sqrt()
         scale = torch.maximum(scale, torch.maximum(rA, rB))
@@ -448,8 +448,9 @@ def _decide(L, P, sg, elig, nn, dd, n_min, sep, k_step, r):
         H, W = L.shape
         out_B = np.zeros(H * W, np.bool_)
         stats = np.zeros((elig.numel(), 4))
-        _decide_kernel(L.contiguous().numpy(), np.ascontiguousarray(P.to(torch.float64).numpy()),
-                       np.ascontiguousarray(sg.to(torch.float64).numpy()), elig.contiguous().numpy(),
+        # the points and noise in their own dtype (float32 halves the memory the passes read)
+        _decide_kernel(L.contiguous().numpy(), np.ascontiguousarray(P.numpy()), np.ascontiguousarray(sg.numpy()),
+                       elig.contiguous().numpy(),
                        np.ascontiguousarray(nn.numpy()), np.ascontiguousarray(dd.numpy()), n_sub, _ITERS,
                        float(sep), float(k_step), int(r), _SUB, _NBINS, out_B, stats)
         return torch.from_numpy(out_B), torch.from_numpy(stats)
@@ -476,8 +477,8 @@ def split_layers(L: Tensor, P: Tensor, models, sig: Tensor, prm, passes: int = 3
     H, W = L.shape
     dev = L.device
     n_min = int(prm.s_min_plane)
-    Pd = P.reshape(3, -1).to(torch.float64).contiguous()
-    sg = sig.reshape(-1).to(torch.float64).contiguous()
+    Pd = P.reshape(3, -1).contiguous()
+    sg = sig.reshape(-1).to(P.dtype).contiguous()
     Lf = L.reshape(-1).clone()
     todo = None
     for _ in range(passes):
@@ -508,7 +509,7 @@ def split_layers(L: Tensor, P: Tensor, models, sig: Tensor, prm, passes: int = 3
         isin = torch.zeros(R2 + 1, dtype=torch.bool, device=dev)
         isin[ids + 1] = True
         sel = torch.nonzero(isin[Lf + 1]).squeeze(1)
-        m0, m1, m2 = _bin_moments(Lf[sel], Pd[:, sel].contiguous(), R2)
+        m0, m1, m2 = _bin_moments(Lf[sel], Pd[:, sel].to(torch.float64).contiguous(), R2)
         nrm, d, mu, lam = plane_from_moments(m0[ids], m1[ids], m2[ids])
         for f, v in (("m0", m0[ids]), ("m1", m1[ids]), ("m2", m2[ids]), ("n", nrm), ("d", d), ("o", mu),
                      ("s", lam[:, 0].sqrt())):
