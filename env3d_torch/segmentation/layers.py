@@ -20,11 +20,14 @@ mean of ``m`` pixels has ``1/sqrt(m)`` of the pixel noise. This stage looks for 
      distance of one side's ``p_bar`` from the other side's plane (the smaller of the two) and
      ``s_A``, ``s_B`` the RMS distances of each side's ``p_bar`` from its own plane. For one
      plane with Gaussian noise, Otsu's split gives ``D ~ 2.65`` whatever the noise level
-     (``2 * 0.798 / 0.603``); a bend gives ``D`` of ~3-4 (the measured maxima on ABW and TUM
-     segments are in ``docs/results_segmentation.md``, ninth round);
-   * effect size ``dl >= k_step * median(sigma_eff max(cos, 0.2))`` in the segment, the same
-     step in pixel-noise units that keeps the final merge from joining parallel faces
-     (:func:`.graph.merge_segments`), so a split face is not one the merge would have joined.
+     (``2 * 0.798 / 0.603``); a smoothly bent face saturates at ~3.7 (tests); the segments not
+     split on ABW, TUM fr1_rpy and the synthetic presets have 99 % quantiles of 3.4-4.4
+     (``scripts/diag_layers.py``);
+   * effect size ``dl >= k_step * max(mean(sigma_eff max(cos, 0.2)), rms_A, rms_B)``, with
+     ``rms_A``, ``rms_B`` the raw points' RMS about each side's plane: the step in noise widths
+     that keeps the final merge from joining parallel faces (:func:`.graph.merge_segments`), so
+     a split face is not one the merge would have joined (a 2 cm step at 2.3 m, 2.5 Kinect
+     noise widths, is at that limit).
 
 The far side ``B`` becomes a new plane segment, both sides are refitted from their pixels, and
 the two are examined again (``passes`` times in all: a third face). The connectivity step
@@ -177,8 +180,8 @@ def _otsu_hist(v, n_min, nbins):
 def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbins, out_B, stats):
     """The layer test of every eligible segment (module doc) on the pixels of every ``sub``-th row
     and column (``n_min`` counts those), then the far-side pixels of the accepted splits, all
-    pixels, into ``out_B (H*W,)``. ``stats (R,4)`` = D, dl, the noise scale (the mean of
-    ``sigma_eff max(cos, 0.2)``), accepted (1/0). ``L (H,W)``, ``P (3,H,W)``, ``sg (H,W)``."""
+    pixels, into ``out_B (H*W,)``. ``stats (R,4)`` = D, dl, the noise scale (the larger of the
+    mean of ``sigma_eff max(cos, 0.2)`` and the two sides' RMS), accepted (1/0). ``L (H,W)``, ``P (3,H,W)``, ``sg (H,W)``."""
     H, W = L.shape
     R = elig.size
     cnt = np.zeros(R + 1, np.int64)
