@@ -49,8 +49,10 @@ def _collect(frames_iter) -> dict:
                                  "split": bool(acc)})
     D = np.array([r["D"] for r in rows if not r["split"]])
     q = {f"q{int(x * 100)}": float(np.quantile(D, x)) for x in (0.5, 0.9, 0.99)} if D.size else {}
+    un = [r for r in rows if not r["split"]]
+    top = max(un, key=lambda r: r["D"]) if un else None
     return {"examined": len(rows), "not_split_D": dict(q, max=float(D.max()) if D.size else None),
-            "splits": [r for r in rows if r["split"]]}
+            "max_not_split": top, "splits": [r for r in rows if r["split"]]}
 
 
 def _abw():
@@ -107,6 +109,9 @@ def main():
         sp = "; ".join(f"{r['frame']}: {r['D']:.1f}, {r['dl_mm']:.1f}/{r['scale_mm']:.1f}" for r in s["splits"])
         print(f"{name:24s} {s['examined']:8d} {q.get('q50', 0):6.2f} {q.get('q90', 0):6.2f} {q.get('q99', 0):6.2f} "
               f"{q['max'] or 0:6.2f}  {sp}")
+        t = s["max_not_split"]
+        if t:
+            print(f"{'':24s} largest D not split: {t['frame']}: {t['D']:.2f}, step {t['dl_mm']:.1f} / scale {t['scale_mm']:.1f} mm")
     pathlib.Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     pathlib.Path(a.out).write_text(json.dumps(out, indent=1))
     print("wrote", a.out)

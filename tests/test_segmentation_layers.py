@@ -123,6 +123,34 @@ def test_compiled_and_torch_decisions_agree():
     assert (out_c.reshape(H, W) == (lab == 1)).mean() > 0.99
 
 
+def test_compiled_and_torch_decisions_agree_on_several_segments():
+    if not ly._rk.available():
+        pytest.skip("numba is not available")
+    z, K, lab = door_scene(step=0.04, seed=2)
+    L, P, models, sig = _one_segment(z, K)
+    H, W = L.shape
+    L = L.clone()
+    L[:, W // 2:] = 1  # two segments holding half the door each ...
+    L[: H // 5] = 2  # ... and a strip of wall only
+    L[(torch.from_numpy(z) == 0)] = -1
+    for k in (1, 2):
+        m = (L == k).reshape(-1)
+        p = P.reshape(3, -1)[:, m]
+        m0, m1, m2 = _bin_moments(torch.zeros(p.shape[1], dtype=torch.long), p.contiguous(), 1)
+        n, d, mu, lam = plane_from_moments(m0, m1, m2)
+        models.add(PLANE, n[0], d[0], mu[0], 0.0, m0[0], m1[0], m2[0], s=lam[0, 0].sqrt())
+    prm = GRGParams()
+    elig = torch.ones(3, dtype=torch.bool)
+    out_t, st_t = ly._decide_torch(L, P, sig, elig, models.n, models.d, 38, ly._ITERS, prm.layer_sep, prm.k_step,
+                                   prm.layer_radius, ly._SUB, ly._NBINS)
+    out_c, st_c = np.zeros(H * W, np.bool_), np.zeros((3, 4))
+    ly._decide_kernel(L.numpy(), P.numpy(), sig.numpy(), elig.numpy(), models.n.numpy(), models.d.numpy(), 38, ly._ITERS,
+                      prm.layer_sep, prm.k_step, prm.layer_radius, ly._SUB, ly._NBINS, out_c, st_c)
+    assert st_c[:, 3].tolist() == [1.0, 1.0, 0.0], st_c  # the halves split, the wall strip does not
+    np.testing.assert_allclose(st_t.numpy(), st_c, rtol=1e-6, atol=1e-12)
+    assert (out_t.numpy() == out_c).mean() > 0.9999
+
+
 def test_same_label_box_mean_against_a_direct_loop():
     g = torch.Generator().manual_seed(0)
     L = torch.randint(-1, 3, (9, 11), generator=g)

@@ -48,7 +48,7 @@ from . import rings as _rk
 __all__ = ["split_layers", "same_label_box_mean"]
 
 #: rounds of the two-plane refinement
-_ITERS = 4
+_ITERS = 10
 
 
 # --------------------------------------------------------------------------------------------
@@ -344,97 +344,117 @@ def same_label_box_mean(L: Tensor, P: Tensor, elig: Tensor, r: int) -> Tensor:
     return torch.where(on, s / c.clamp_min(1.0), torch.zeros((), dtype=torch.float64, device=L.device))
 
 
-def _fit_torch(p: Tensor) -> Tensor:
-    """PCA plane ``(4,)`` (normal towards the camera, d) of points ``p (3,m)`` float64."""
-    mu = p.mean(1)
-    q = p - mu[:, None]
-    lam, vec = torch.linalg.eigh(q @ q.T / p.shape[1])
-    n = vec[:, 0]
-    n = torch.where((n @ mu) > 0, -n, n)
-    return torch.cat([n, -(n @ mu)[None]])
-
-
-def _otsu_torch(v: Tensor, n_min: int, nbins: int) -> float:
-    """:func:`_otsu_hist` in torch."""
-    n = v.numel()
-    lo, hi = float(v.min()), float(v.max())
-    if not hi > lo:
-        return float("nan")
-    w = (hi - lo) / nbins
-    k = ((v - lo) / w).long().clamp_max(nbins - 1)
-    hc = torch.bincount(k, minlength=nbins)
-    hs = torch.zeros(nbins, dtype=v.dtype, device=v.device).index_add_(0, k, v)
-    na = torch.cumsum(hc, 0)[:-1]
-    c1 = torch.cumsum(hs, 0)[:-1]
-    naf = na.to(v.dtype)
-    ma = c1 / naf.clamp_min(1)
-    mb = (hs.sum() - c1) / (n - naf).clamp_min(1)
-    bt = naf * (n - naf) * (ma - mb) ** 2
-    okn = (na >= n_min) & (n - na >= n_min)
-    if not bool(okn.any()):
-        return float("nan")
-    kb = int(torch.argmax(torch.where(okn, bt, torch.full_like(bt, -1.0))))
-    return lo + (kb + 1) * w
+def _planes_two(Pr: Tensor, g2: Tensor, R2: int) -> tuple[Tensor, Tensor]:
+    """PCA planes ``(R2,4)`` (normal towards the camera, d) and counts ``(R2,)`` of the points
+    ``Pr (3,M)`` float64 grouped by ``g2 (M,)`` (``-1`` = none), from raw moments as
+    :func:`_fit_two`."""
+    k = g2 >= 0
+    g, p = g2[k], Pr[:, k]
+    m = torch.zeros(R2, dtype=p.dtype, device=p.device).index_add_(0, g, torch.ones_like(g, dtype=p.dtype))
+    s1 = torch.zeros(R2, 3, dtype=p.dtype, device=p.device).index_add_(0, g, p.T)
+    s2 = torch.zeros(R2, 9, dtype=p.dtype, device=p.device).index_add_(0, g, (p.T[:, :, None] * p.T[:, None, :]).reshape(-1, 9))
+    mc = m.clamp_min(1.0)
+    mu = s1 / mc[:, None]
+    C = s2.view(-1, 3, 3) / mc[:, None, None] - mu[:, :, None] * mu[:, None, :]
+    C = torch.where((m >= 3)[:, None, None], C, torch.eye(3, dtype=p.dtype, device=p.device))
+    n = torch.linalg.eigh(0.5 * (C + C.transpose(1, 2)))[1][:, :, 0]
+    n = torch.where(((n * mu).sum(1) > 0)[:, None], -n, n)
+    return torch.cat([n, -(n * mu).sum(1, keepdim=True)], 1), m.long()
 
 
 def _decide_torch(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbins):
-    """:func:`_decide_kernel` in torch (a loop over the segments). Returns ``(out_B (H*W,) bool,
-    stats (R,4))``."""
+    """:func:`_decide_kernel` in torch, all segments at once (any device). Returns ``(out_B (H*W,)
+    bool, stats (R,4))``."""
     dev = L.device
+    f64 = torch.float64
     H, W = L.shape
     R = elig.numel()
     out_B = torch.zeros(H * W, dtype=torch.bool, device=dev)
-    stats = torch.zeros(R, 4, dtype=torch.float64, device=dev)
+    stats = torch.zeros(R, 4, dtype=f64, device=dev)
     Pb_all = same_label_box_mean(L, P, elig, r).reshape(3, -1)
-    Pf = P.reshape(3, -1).to(torch.float64)
     Lf = L.reshape(-1)
     grid = torch.zeros(H, W, dtype=torch.bool, device=dev)
     grid[::sub, ::sub] = True
     on = grid.reshape(-1) & (Lf >= 0) & elig[Lf.clamp_min(0)]
     sel = torch.nonzero(on).squeeze(1)
-    srt = torch.sort(Lf[sel], stable=True)
-    order = sel[srt.indices]
-    st = torch.searchsorted(srt.values, torch.arange(R + 1, device=dev)).tolist()
-    for k in torch.nonzero(elig).squeeze(1).tolist():
-        idx = order[st[k]:st[k + 1]]
-        n = idx.numel()
-        if n < 2 * n_min:
-            continue
-        pb, p = Pb_all[:, idx], Pf[:, idx]
-        v = nn[k] @ pb + dd[k]
-        thr = _otsu_torch(v, n_min, nbins)
-        if thr != thr:
-            continue
-        inB = v > thr
-        rr = torch.linalg.vector_norm(p, dim=0)
-        ci = torch.where(rr > 0, (nn[k] @ p).abs() / torch.where(rr > 0, rr, torch.ones_like(rr)), torch.ones_like(rr))
-        scale = (sg.reshape(-1)[idx].to(torch.float64) * ci.clamp_min(0.2)).mean()
-        ok = True
-        for _ in range(iters):
-            if int((~inB).sum()) < n_min or int(inB.sum()) < n_min:
-                ok = False
-                break
-            pa_, pb_ = _fit_torch(p[:, ~inB]), _fit_torch(p[:, inB])
-            nb = (pb_[:3] @ pb + pb_[3]).abs() < (pa_[:3] @ pb + pa_[3]).abs()
-            if bool((nb == inB).all()):
-                break
-            inB = nb
-        if not ok or int((~inB).sum()) < n_min or int(inB.sum()) < n_min:
-            continue
-        pa_, pb_ = _fit_torch(p[:, ~inB]), _fit_torch(p[:, inB])
-        eA, eB = pa_[:3] @ pb + pa_[3], pb_[:3] @ pb + pb_[3]
-        sA, sB = eA[~inB].pow(2).mean().sqrt(), eB[inB].pow(2).mean().sqrt()
-        dl = torch.minimum(eA[inB].mean().abs(), eB[~inB].mean().abs())
-        D = dl / torch.sqrt(0.5 * (sA * sA + sB * sB)).clamp_min(1e-300)
-        rA = (pa_[:3] @ p[:, ~inB] + pa_[3]).pow(2).mean().sqrt()
-        rB = (pb_[:3] @ p[:, inB] + pb_[3]).pow(2).mean().sqrt()
-        scale = torch.maximum(scale, torch.maximum(rA, rB))
-        acc = bool(D >= sep) and bool(dl >= k_step * scale)
-        stats[k] = torch.stack([D, dl, scale, torch.tensor(float(acc), dtype=torch.float64, device=dev)])
-        if acc:
-            px = torch.nonzero(Lf == k).squeeze(1)
-            q = Pb_all[:, px]
-            out_B[px] = (pb_[:3] @ q + pb_[3]).abs() < (pa_[:3] @ q + pa_[3]).abs()
+    g = Lf[sel]
+    cnt = torch.bincount(g, minlength=R)
+    act = elig & (cnt >= 2 * n_min)
+    keep = act[g]
+    sel, g = sel[keep], g[keep]
+    if sel.numel() == 0:
+        return out_B, stats
+    Pb = Pb_all[:, sel]
+    Pr = P.reshape(3, -1)[:, sel].to(f64)
+    rr = torch.linalg.vector_norm(Pr, dim=0)
+    ci = torch.where(rr > 0, (nn[g] * Pr.T).sum(1).abs() / torch.where(rr > 0, rr, torch.ones_like(rr)), torch.ones_like(rr))
+    sc = sg.reshape(-1)[sel].to(f64) * ci.clamp_min(0.2)
+    v = (nn[g] * Pb.T).sum(1) + dd[g]
+    # Otsu's threshold per segment on nbins equal bins between its extremes
+    inf = torch.full((R,), float("inf"), dtype=f64, device=dev)
+    lo = inf.scatter_reduce(0, g, v, "amin")
+    hi = (-inf).scatter_reduce(0, g, v, "amax")
+    act &= hi > lo
+    w = torch.where(act, (hi - lo) / nbins, torch.ones_like(lo))
+    kb_ = ((v - lo[g]) / w[g]).long().clamp(0, nbins - 1)
+    hc = torch.zeros(R * nbins, dtype=torch.long, device=dev).index_add_(0, g * nbins + kb_, torch.ones_like(kb_)).view(R, nbins)
+    hs = torch.zeros(R * nbins, dtype=f64, device=dev).index_add_(0, g * nbins + kb_, v).view(R, nbins)
+    na = torch.cumsum(hc, 1)[:, :-1]
+    c1 = torch.cumsum(hs, 1)[:, :-1]
+    n = cnt[:, None]
+    naf = na.to(f64)
+    ma = c1 / naf.clamp_min(1)
+    mb = (hs.sum(1, keepdim=True) - c1) / (n - naf).clamp_min(1)
+    bt = naf * (n - naf) * (ma - mb) ** 2
+    okn = (na >= n_min) & (n - na >= n_min)
+    bt = torch.where(okn, bt, torch.full_like(bt, -1.0))
+    kb = torch.argmax(bt, 1)
+    act &= okn.any(1)
+    thr = lo + (kb + 1).to(f64) * w
+    inB = v > thr[g]
+    live = act.clone()  # refining
+    failed = torch.zeros(R, dtype=torch.bool, device=dev)
+    for _ in range(iters):
+        g2 = torch.where(live[g], 2 * g + inB.long(), torch.full_like(g, -1))
+        pl, m2 = _planes_two(Pr, g2, 2 * R)
+        small = (m2.view(R, 2) < n_min).any(1) & live
+        failed |= small
+        live &= ~small
+        pa, pb = pl[0::2], pl[1::2]
+        eA = (pa[g, :3] * Pb.T).sum(1) + pa[g, 3]
+        eB = (pb[g, :3] * Pb.T).sum(1) + pb[g, 3]
+        nb = torch.where(live[g], eB.abs() < eA.abs(), inB)
+        changed = torch.zeros(R, dtype=torch.bool, device=dev).index_put_((g,), nb != inB, accumulate=True)
+        inB = nb
+        live &= changed
+        if not bool(live.any()):
+            break
+    act &= ~failed
+    g2 = torch.where(act[g], 2 * g + inB.long(), torch.full_like(g, -1))
+    pl, m2 = _planes_two(Pr, g2, 2 * R)
+    act &= (m2.view(R, 2) >= n_min).all(1)
+    pa, pb = pl[0::2], pl[1::2]
+    eA = (pa[g, :3] * Pb.T).sum(1) + pa[g, 3]
+    eB = (pb[g, :3] * Pb.T).sum(1) + pb[g, 3]
+    rA_ = (pa[g, :3] * Pr.T).sum(1) + pa[g, 3]
+    rB_ = (pb[g, :3] * Pr.T).sum(1) + pb[g, 3]
+
+    def gsum(x, mask):
+        return torch.zeros(R, dtype=f64, device=dev).index_add_(0, g, torch.where(mask, x, torch.zeros_like(x)))
+
+    nA, nB = gsum(torch.ones_like(v), ~inB).clamp_min(1), gsum(torch.ones_like(v), inB).clamp_min(1)
+    sA, sB = (gsum(eA * eA, ~inB) / nA).sqrt(), (gsum(eB * eB, inB) / nB).sqrt()
+    rA, rB = (gsum(rA_ * rA_, ~inB) / nA).sqrt(), (gsum(rB_ * rB_, inB) / nB).sqrt()
+    dl = torch.minimum((gsum(eA, inB) / nB).abs(), (gsum(eB, ~inB) / nA).abs())
+    D = dl / torch.sqrt(0.5 * (sA * sA + sB * sB)).clamp_min(1e-300)
+    scale = torch.maximum(gsum(sc, torch.ones_like(inB)) / cnt.clamp_min(1).to(f64), torch.maximum(rA, rB))
+    acc = act & (D >= sep) & (dl >= k_step * scale)
+    z = torch.zeros_like(D)
+    stats = torch.stack([torch.where(act, D, z), torch.where(act, dl, z), torch.where(act, scale, z), acc.to(f64)], 1)
+    px = torch.nonzero((Lf >= 0) & acc[Lf.clamp_min(0)]).squeeze(1)
+    if px.numel():
+        q, lab = Pb_all[:, px], Lf[px]
+        out_B[px] = ((pb[lab, :3] * q.T).sum(1) + pb[lab, 3]).abs() < ((pa[lab, :3] * q.T).sum(1) + pa[lab, 3]).abs()
     return out_B, stats
 
 
