@@ -12,7 +12,9 @@ mean of ``m`` pixels has ``1/sqrt(m)`` of the pixel noise. This stage looks for 
 2. the signed distances ``v = n . p_bar + d`` to the segment's plane are split in two by Otsu's
    threshold (each side at least ``s_min_plane`` pixels);
 3. two-plane refinement: planes ``A`` and ``B`` are fitted (PCA) to the raw points of each side,
-   every pixel goes to the plane its ``p_bar`` is nearer to, up to ``_ITERS`` rounds;
+   every pixel goes to the plane its ``p_bar`` is nearer to, up to ``_ITERS`` rounds (a segment
+   whose Otsu sides lie less than ``_PRE k_step`` noise widths apart skips it: an ordinary plane's
+   sides are ~0.3 widths apart, two faces ``k_step`` widths apart about half a step);
 4. the split is kept when the two sides are two surfaces, not the two halves of one noisy or
    slightly bent one:
 
@@ -177,7 +179,7 @@ def _otsu_hist(v, n_min, nbins):
     return lo + (kb + 1) * w
 
 
-def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbins, out_B, stats):
+def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbins, pre, out_B, stats):
     """The layer test of every eligible segment (module doc) on the pixels of every ``sub``-th row
     and column (``n_min`` counts those), then the far-side pixels of the accepted splits, all
     pixels, into ``out_B (H*W,)``. ``stats (R,4)`` = D, dl, the noise scale (the larger of the
@@ -226,6 +228,35 @@ def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nb
         if not thr == thr:
             continue
         inB = v > thr
+        # Otsu's split about the segment's own plane: the sides' distance d0 and separation D0.
+        # Two faces k_step noise widths apart are >= ~half a step apart here already; a segment
+        # whose d0 is below _PRE k_step noise widths (every ordinary plane: ~0.3) is no layer pair
+        # and skips the refinement (its stats: D0, d0, the mean noise scale)
+        s0 = 0.0
+        s1 = 0.0
+        q0 = 0.0
+        q1 = 0.0
+        n1 = 0
+        scs = 0.0
+        for t in range(n):
+            scs += sc[a + t]
+            if inB[t]:
+                s1 += v[t]
+                q1 += v[t] * v[t]
+                n1 += 1
+            else:
+                s0 += v[t]
+                q0 += v[t] * v[t]
+        n0 = n - n1
+        m0 = s0 / n0
+        m1 = s1 / n1
+        d0 = m1 - m0
+        sw = np.sqrt(max((q0 - n0 * m0 * m0 + q1 - n1 * m1 * m1) / n, 0.0))
+        if d0 < pre * k_step * scs / n:
+            stats[k, 0] = d0 / max(sw, 1e-300)
+            stats[k, 1] = d0
+            stats[k, 2] = scs / n
+            continue
         ok = True
         for it in range(iters):
             na_, nb_ = _fit_two(Pr[:, a:b], inB, pa, pb)
@@ -362,7 +393,7 @@ def _planes_two(Pr: Tensor, g2: Tensor, R2: int) -> tuple[Tensor, Tensor]:
     return torch.cat([n, -(n * mu).sum(1, keepdim=True)], 1), m.long()
 
 
-def _decide_torch(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbins):
+def _decide_torch(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbins, pre):
     """:func:`_decide_kernel` in torch, all segments at once (any device). Returns ``(out_B (H*W,)
     bool, stats (R,4))``."""
     dev = L.device
@@ -412,6 +443,18 @@ def _decide_torch(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbi
     act &= okn.any(1)
     thr = lo + (kb + 1).to(f64) * w
     inB = v > thr[g]
+
+    def gsum(x, mask):
+        return torch.zeros(R, dtype=f64, device=dev).index_add_(0, g, torch.where(mask, x, torch.zeros_like(x)))
+
+    one = torch.ones_like(v)
+    n1, n0 = gsum(one, inB), gsum(one, ~inB)
+    m1, m0 = gsum(v, inB) / n1.clamp_min(1), gsum(v, ~inB) / n0.clamp_min(1)
+    d0 = m1 - m0
+    sw = ((gsum(v * v, ~inB) - n0 * m0 * m0 + gsum(v * v, inB) - n1 * m1 * m1) / cnt.clamp_min(1)).clamp_min(0).sqrt()
+    scale0 = gsum(sc, torch.ones_like(inB)) / cnt.clamp_min(1).to(f64)
+    pre_skip = act & (d0 < pre * k_step * scale0)  # see _decide_kernel
+    act &= ~pre_skip
     live = act.clone()  # refining
     failed = torch.zeros(R, dtype=torch.bool, device=dev)
     for _ in range(iters):
@@ -439,9 +482,6 @@ def _decide_torch(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbi
     rA_ = (pa[g, :3] * Pr.T).sum(1) + pa[g, 3]
     rB_ = (pb[g, :3] * Pr.T).sum(1) + pb[g, 3]
 
-    def gsum(x, mask):
-        return torch.zeros(R, dtype=f64, device=dev).index_add_(0, g, torch.where(mask, x, torch.zeros_like(x)))
-
     nA, nB = gsum(torch.ones_like(v), ~inB).clamp_min(1), gsum(torch.ones_like(v), inB).clamp_min(1)
     sA, sB = (gsum(eA * eA, ~inB) / nA).sqrt(), (gsum(eB * eB, inB) / nB).sqrt()
     rA, rB = (gsum(rA_ * rA_, ~inB) / nA).sqrt(), (gsum(rB_ * rB_, inB) / nB).sqrt()
@@ -450,7 +490,9 @@ def _decide_torch(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbi
     scale = torch.maximum(gsum(sc, torch.ones_like(inB)) / cnt.clamp_min(1).to(f64), torch.maximum(rA, rB))
     acc = act & (D >= sep) & (dl >= k_step * scale)
     z = torch.zeros_like(D)
-    stats = torch.stack([torch.where(act, D, z), torch.where(act, dl, z), torch.where(act, scale, z), acc.to(f64)], 1)
+    stats = torch.stack([torch.where(act, D, torch.where(pre_skip, d0 / sw.clamp_min(1e-300), z)),
+                         torch.where(act, dl, torch.where(pre_skip, d0, z)),
+                         torch.where(act, scale, torch.where(pre_skip, scale0, z)), acc.to(f64)], 1)
     px = torch.nonzero((Lf >= 0) & acc[Lf.clamp_min(0)]).squeeze(1)
     if px.numel():
         q, lab = Pb_all[:, px], Lf[px]
@@ -462,6 +504,8 @@ def _decide_torch(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbi
 _SUB = 2
 #: bins of the Otsu threshold
 _NBINS = 256
+#: segments whose Otsu sides lie less than this share of k_step noise widths apart skip the refinement
+_PRE = 0.25
 
 
 def _decide(L, P, sg, elig, nn, dd, n_min, sep, k_step, r):
@@ -475,9 +519,9 @@ def _decide(L, P, sg, elig, nn, dd, n_min, sep, k_step, r):
         _decide_kernel(L.contiguous().numpy(), np.ascontiguousarray(P.numpy()), np.ascontiguousarray(sg.numpy()),
                        elig.contiguous().numpy(),
                        np.ascontiguousarray(nn.numpy()), np.ascontiguousarray(dd.numpy()), n_sub, _ITERS,
-                       float(sep), float(k_step), int(r), _SUB, _NBINS, out_B, stats)
+                       float(sep), float(k_step), int(r), _SUB, _NBINS, _PRE, out_B, stats)
         return torch.from_numpy(out_B), torch.from_numpy(stats)
-    return _decide_torch(L, P, sg, elig, nn, dd, n_sub, _ITERS, float(sep), float(k_step), int(r), _SUB, _NBINS)
+    return _decide_torch(L, P, sg, elig, nn, dd, n_sub, _ITERS, float(sep), float(k_step), int(r), _SUB, _NBINS, _PRE)
 
 
 def split_layers(L: Tensor, P: Tensor, models, sig: Tensor, prm, passes: int = 3, log: list | None = None) -> Tensor:
