@@ -227,6 +227,23 @@ def main():
     mp = torch.full((int(L0.max()) + 1,), 150, dtype=torch.long)
     both("connected pieces (split_disconnected), a 640x480 frame's labels", lambda: connectivity.split_disconnected(L0, mp), [rings])
 
+    # the layer split's decisions (its first round) on the frame's labels as they are before it
+    from env3d_torch.segmentation import layers
+
+    orig_d, got_d = layers._decide, {}
+
+    def cap_d(*a, **k):
+        got_d.setdefault("a", (tuple(snap(x) for x in a), k))
+        return orig_d(*a, **k)
+
+    layers._decide = cap_d
+    try:
+        env3d_torch.segment(fr)
+    finally:
+        layers._decide = orig_d
+    a, k = got_d["a"]
+    both("layer split decisions (first round), a 640x480 frame", lambda: layers._decide(*a, **k), [rings])
+
     print(f"{'call':58s} {'compiled ms':>11s} {'tensor ms':>10s} {'ratio':>6s}")
     for k, r in rows.items():
         print(f"{k:58s} {r['compiled_ms']:11.3f} {r['tensor_ms']:10.3f} {r['ratio']:6.1f}")
