@@ -215,3 +215,28 @@ def test_bad_layer_arguments(kw, err):
     z, K, _ = door_scene()
     with pytest.raises(err, match=next(iter(kw))):
         segment(_frames(z, K), **kw)
+
+
+def test_real_kinect_frames_split_little():
+    """TUM fr1_rpy (real Kinect, an office desk): the layer split only takes small pieces off a few
+    segments (no large real face is split; skips without the data)."""
+    from PIL import Image
+
+    from env3d_torch import Frames, data_root
+
+    root = data_root() / "tum_fr1_rpy"
+    if not (root / "depth.txt").exists():
+        pytest.skip(f"data missing: {root / 'depth.txt'}")
+    lines = [ln.split() for ln in (root / "depth.txt").read_text().splitlines() if ln and not ln.startswith("#")]
+    K = np.array([[517.3, 0, 318.6], [0, 516.5, 255.3], [0, 0, 1]], np.float32)
+    for i in (0, 150, 420):  # 150 and 420 hold splits (scripts/diag_layers.py)
+        fr = Frames.from_depth((np.asarray(Image.open(root / lines[i][1]), np.float32) / 5000.0)[None], K[None])
+        a = segment(fr, layers=False)[0].labels.numpy()
+        b = segment(fr)[0].labels.numpy()
+        assert ((a >= 0) == (b >= 0)).all()  # no pixel gains or loses a segment
+        new = 0  # pixels of the segments split off: every segment of b but the largest from one of a
+        for s in np.unique(a[a >= 0]):
+            sizes = np.unique(b[a == s], return_counts=True)[1]
+            new += int(sizes.sum() - sizes.max())
+        assert new <= 0.02 * int((b >= 0).sum()), (i, new)
+        assert len(np.unique(b[b >= 0])) - len(np.unique(a[a >= 0])) <= 3
