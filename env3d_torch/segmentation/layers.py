@@ -54,34 +54,7 @@ _ITERS = 10
 
 
 # --------------------------------------------------------------------------------------------
-# compiled kernels (numba; the Python bodies are also the reference of the tests)
-
-
-def _box_kernel(L, P, elig, r):
-    """Same-label box mean ``(3,H,W)`` of ``P (3,H,W)`` over ``(2r+1)^2`` windows at the pixels
-    of eligible labels (0 elsewhere)."""
-    H, W = L.shape
-    out = np.zeros((3, H, W))
-    for i in range(H):
-        for j in range(W):
-            lab = L[i, j]
-            if lab < 0 or not elig[lab]:
-                continue
-            s0 = 0.0
-            s1 = 0.0
-            s2 = 0.0
-            c = 0
-            for ii in range(max(i - r, 0), min(i + r + 1, H)):
-                for jj in range(max(j - r, 0), min(j + r + 1, W)):
-                    if L[ii, jj] == lab:
-                        s0 += P[0, ii, jj]
-                        s1 += P[1, ii, jj]
-                        s2 += P[2, ii, jj]
-                        c += 1
-            out[0, i, j] = s0 / c
-            out[1, i, j] = s1 / c
-            out[2, i, j] = s2 / c
-    return out
+# compiled kernels (numba; :func:`_decide_torch` and :func:`same_label_box_mean` are their torch forms)
 
 
 def _plane_from_sums(m, sx, sy, sz, sxx, sxy, sxz, syy, syz, szz, out):
@@ -137,6 +110,22 @@ def _window_mean(L, P, lab, i, j, r, H, W, out):
                 s2 += P[2, ii, jj]
                 c += 1
     out[0], out[1], out[2] = s0 / c, s1 / c, s2 / c
+
+
+def _box_kernel(L, P, elig, r):
+    """Same-label box mean ``(3,H,W)`` of ``P (3,H,W)`` over ``(2r+1)^2`` windows at the pixels
+    of eligible labels (0 elsewhere)."""
+    H, W = L.shape
+    out = np.zeros((3, H, W))
+    q = np.empty(3)
+    for i in range(H):
+        for j in range(W):
+            lab = L[i, j]
+            if lab < 0 or not elig[lab]:
+                continue
+            _window_mean(L, P, lab, i, j, r, H, W, q)
+            out[0, i, j], out[1, i, j], out[2, i, j] = q[0], q[1], q[2]
+    return out
 
 
 def _otsu_hist(v, n_min, nbins):
@@ -335,10 +324,10 @@ def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nb
 
 _sym3 = _rk._sym3
 if _rk.available():
+    _window_mean = _rk._njit(_window_mean)
     _box_kernel = _rk._njit(_box_kernel)
     _plane_from_sums = _rk._njit(_plane_from_sums)
     _fit_two = _rk._njit(_fit_two)
-    _window_mean = _rk._njit(_window_mean)
     _otsu_hist = _rk._njit(_otsu_hist)
     _decide_kernel = _rk._njit(_decide_kernel)
 
