@@ -3,7 +3,8 @@
 For every plane segment the split examined: the separation ``D`` of its two sides in the smoothed
 residual field and the step ``dl`` against the noise scale; prints the quantiles of ``D`` of the
 segments that were not split and every accepted split, per data set (ABW images 0-14, TUM fr1_rpy
-frames, the synthetic presets with structured-light noise). Writes JSON.
+frames, PCL's organized clouds with CAPE's and Open3D's sample frames, the synthetic presets with
+structured-light noise). Writes JSON.
 
     python scripts/diag_layers.py [--out benchmarks/results/diag_layers.json]
 """
@@ -79,6 +80,21 @@ def _tum():
         yield f"tum{i}", env3d_torch.Frames.from_depth(z[None], K[None])
 
 
+def _other_real():
+    """The other real frames of the data folder: PCL's organized Kinect clouds, CAPE's example, the
+    first Open3D RGB-D frame."""
+    from env3d_torch.data import readers
+
+    root = env3d_torch.data_root()
+    for f in sorted((root / "pcl_organized").glob("*.pcd")):
+        yield f.name, readers.read_pcl_organized(f)
+    if (root / "cape_example").is_dir():
+        yield "cape_example 0", readers.read_cape(root / "cape_example", 0)
+    if (root / "open3d_rgbd").is_dir():
+        fr = readers.read_open3d_rgbd(root / "open3d_rgbd", max_frames=1)[0]
+        yield "open3d_rgbd 0", fr
+
+
 def _synthetic():
     from env3d_torch.data.synthetic import PRESETS, make_preset, render, structured_light_noise
 
@@ -101,6 +117,8 @@ def main():
         sets.insert(0, ("abw_0_14", _abw))
     if (root / "tum_fr1_rpy").is_dir():
         sets.insert(1, ("tum_fr1_rpy_every_30th", _tum))
+    if (root / "pcl_organized").is_dir():
+        sets.insert(-1, ("pcl_cape_open3d_frames", _other_real))
     print(f"{'data':24s} {'examined':>8s} {'D q50':>6s} {'q90':>6s} {'q99':>6s} {'max':>6s}  splits (frame: D, step mm / scale mm)")
     for name, gen in sets:
         s = _collect(gen())
