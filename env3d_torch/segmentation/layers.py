@@ -23,8 +23,8 @@ mean of ``m`` pixels has ``1/sqrt(m)`` of the pixel noise. This stage looks for 
      ``s_A``, ``s_B`` the RMS distances of each side's ``p_bar`` from its own plane. For one
      plane with Gaussian noise, Otsu's split gives ``D ~ 2.65`` whatever the noise level
      (``2 * 0.798 / 0.603``); a smoothly bent face saturates at ~3.7 (tests); the segments not
-     split on ABW, TUM fr1_rpy and the synthetic presets have 99 % quantiles of 3.4-4.4
-     (``scripts/diag_layers.py``);
+     split on ABW, TUM fr1_rpy, other real Kinect frames and the synthetic presets have 99 %
+     quantiles of 3.6-4.4 and maxima of 4.3-5.5 (``scripts/diag_layers.py``);
    * effect size ``dl >= k_step * max(mean(sigma_eff max(cos, 0.2)), rms_A, rms_B)``, with
      ``rms_A``, ``rms_B`` the raw points' RMS about each side's plane: the step in noise widths
      that keeps the final merge from joining parallel faces (:func:`.graph.merge_segments`), so
