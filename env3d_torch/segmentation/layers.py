@@ -71,29 +71,28 @@ def _plane_from_sums(m, sx, sy, sz, sxx, sxy, sxz, syy, syz, szz, out):
     out[3] = -(vec[0] * mx + vec[1] * my + vec[2] * mz)
 
 
-def _fit_two(P, inB, pa, pb):
-    """PCA planes of the points ``P (3,n)`` with ``inB`` False (into ``pa``) and True (``pb``),
-    one pass (raw moments in float64: centred sums of cm-sized faces at metres are exact to
-    ~1e-10 relative); returns the two counts (no fit below 3 points)."""
-    s = np.zeros((2, 10))
-    for t in range(inB.size):
-        c = 1 if inB[t] else 0
-        x, y, z = P[0, t], P[1, t], P[2, t]
-        s[c, 0] += 1.0
-        s[c, 1] += x
-        s[c, 2] += y
-        s[c, 3] += z
-        s[c, 4] += x * x
-        s[c, 5] += x * y
-        s[c, 6] += x * z
-        s[c, 7] += y * y
-        s[c, 8] += y * z
-        s[c, 9] += z * z
+def _add_point10(S, c, x, y, z):
+    """Adds point ``(x, y, z)`` to row ``c`` of the raw moment sums ``S (2,10)`` (count, sums,
+    the 6 second moments)."""
+    S[c, 0] += 1.0
+    S[c, 1] += x
+    S[c, 2] += y
+    S[c, 3] += z
+    S[c, 4] += x * x
+    S[c, 5] += x * y
+    S[c, 6] += x * z
+    S[c, 7] += y * y
+    S[c, 8] += y * z
+    S[c, 9] += z * z
+
+
+def _planes_from_S(S, pa, pb):
+    """PCA planes of the two rows of ``S`` (:func:`_add_point10`) into ``pa`` and ``pb`` (raw
+    moments in float64: the centred sums of cm-sized faces at metres keep ~1e-10 relative)."""
     for c in range(2):
-        if s[c, 0] >= 3:
-            _plane_from_sums(s[c, 0], s[c, 1], s[c, 2], s[c, 3], s[c, 4], s[c, 5], s[c, 6], s[c, 7], s[c, 8], s[c, 9],
+        if S[c, 0] >= 3:
+            _plane_from_sums(S[c, 0], S[c, 1], S[c, 2], S[c, 3], S[c, 4], S[c, 5], S[c, 6], S[c, 7], S[c, 8], S[c, 9],
                              pa if c == 0 else pb)
-    return int(s[0, 0]), int(s[1, 0])
 
 
 def _window_mean(L, P, lab, i, j, r, H, W, out):
@@ -246,12 +245,18 @@ def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nb
             stats[k, 1] = d0
             stats[k, 2] = scs / n
             continue
+        # refinement: each pass assigns the pixels to the nearer plane and sums the new sides'
+        # moments (the next fit), so the planes always come from the current sides
+        S = np.zeros((2, 10))
+        for t in range(n):
+            _add_point10(S, 1 if inB[t] else 0, Pr[0, a + t], Pr[1, a + t], Pr[2, a + t])
         ok = True
         for it in range(iters):
-            na_, nb_ = _fit_two(Pr[:, a:b], inB, pa, pb)
-            if na_ < n_min or nb_ < n_min:
+            if S[0, 0] < n_min or S[1, 0] < n_min:
                 ok = False
                 break
+            _planes_from_S(S, pa, pb)
+            S[:, :] = 0.0
             changed = False
             for t in range(n):
                 x, y, z = Pb[0, a + t], Pb[1, a + t], Pb[2, a + t]
@@ -259,13 +264,12 @@ def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nb
                 if nb != inB[t]:
                     inB[t] = nb
                     changed = True
+                _add_point10(S, 1 if nb else 0, Pr[0, a + t], Pr[1, a + t], Pr[2, a + t])
             if not changed:
                 break
-        if not ok:
+        if not ok or S[0, 0] < n_min or S[1, 0] < n_min:
             continue
-        na_, nb_ = _fit_two(Pr[:, a:b], inB, pa, pb)
-        if na_ < n_min or nb_ < n_min:
-            continue
+        _planes_from_S(S, pa, pb)
         sA = 0.0
         sB = 0.0
         mAB = 0.0  # mean distance of B's window means from plane A
@@ -327,7 +331,8 @@ if _rk.available():
     _window_mean = _rk._njit(_window_mean)
     _box_kernel = _rk._njit(_box_kernel)
     _plane_from_sums = _rk._njit(_plane_from_sums)
-    _fit_two = _rk._njit(_fit_two)
+    _add_point10 = _rk._njit(_add_point10)
+    _planes_from_S = _rk._njit(_planes_from_S)
     _otsu_hist = _rk._njit(_otsu_hist)
     _decide_kernel = _rk._njit(_decide_kernel)
 
@@ -367,7 +372,7 @@ def same_label_box_mean(L: Tensor, P: Tensor, elig: Tensor, r: int) -> Tensor:
 def _planes_two(Pr: Tensor, g2: Tensor, R2: int) -> tuple[Tensor, Tensor]:
     """PCA planes ``(R2,4)`` (normal towards the camera, d) and counts ``(R2,)`` of the points
     ``Pr (3,M)`` float64 grouped by ``g2 (M,)`` (``-1`` = none), from raw moments as
-    :func:`_fit_two`."""
+    :func:`_planes_from_S`."""
     k = g2 >= 0
     g, p = g2[k], Pr[:, k]
     m = torch.zeros(R2, dtype=p.dtype, device=p.device).index_add_(0, g, torch.ones_like(g, dtype=p.dtype))
