@@ -240,3 +240,24 @@ def test_real_kinect_frames_split_little():
             new += int(sizes.sum() - sizes.max())
         assert new <= 0.02 * int((b >= 0).sum()), (i, new)
         assert len(np.unique(b[b >= 0])) - len(np.unique(a[a >= 0])) <= 3
+
+
+def test_split_layers_and_box_mean_bad_input():
+    z, K, _ = door_scene()
+    L, P, models, sig = _one_segment(z, K)
+    with pytest.raises(TypeError, match="L must be an int64"):
+        ly.split_layers(L.int(), P, models, sig, GRGParams())
+    with pytest.raises(ValueError, match="P must have shape"):
+        ly.split_layers(L, P[:2], models, sig, GRGParams())
+    with pytest.raises(ValueError, match="sig must have shape"):
+        ly.split_layers(L, P, models, sig[:-1], GRGParams())
+    with pytest.raises(ValueError, match="models has 1 rows"):
+        ly.split_layers(L + 1, P, models, sig, GRGParams())
+    with pytest.raises(TypeError, match="elig must be a bool"):
+        ly.same_label_box_mean(L, P, torch.ones(1), 2)
+    with pytest.raises(ValueError, match="elig has 1 entries"):
+        ly.same_label_box_mean(L + 1, P, torch.ones(1, dtype=torch.bool), 2)
+    # no plane segment large enough: the labels come back unchanged
+    small = torch.full_like(L, -1)
+    small[:10, :10] = 0
+    assert torch.equal(ly.split_layers(small, P, models, sig, GRGParams()), small)

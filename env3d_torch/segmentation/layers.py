@@ -45,6 +45,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .._checks import check_shape
 from . import rings as _rk
 
 __all__ = ["split_layers", "same_label_box_mean"]
@@ -341,6 +342,13 @@ if _rk.available():
 # torch forms (any device)
 
 
+def _check_labels(L) -> None:
+    if not isinstance(L, Tensor) or L.dtype != torch.int64:
+        raise TypeError(f"L must be an int64 tensor, got {getattr(L, 'dtype', type(L).__name__)}")
+    if L.dim() != 2:
+        raise ValueError(f"L must have shape (H, W), got {tuple(L.shape)}")
+
+
 def same_label_box_mean(L: Tensor, P: Tensor, elig: Tensor, r: int) -> Tensor:
     """Mean of the points of the same label in the ``(2r+1)^2`` window of every pixel.
 
@@ -350,7 +358,16 @@ def same_label_box_mean(L: Tensor, P: Tensor, elig: Tensor, r: int) -> Tensor:
     Returns:
         ``(3,H,W)`` float64: the means at the pixels of eligible labels, 0 elsewhere.
     """
+    _check_labels(L)
     H, W = L.shape
+    check_shape(P, "P", (3, H, W))
+    check_shape(elig, "elig", (None,))
+    if elig.dtype != torch.bool:
+        raise TypeError(f"elig must be a bool tensor, got {elig.dtype}")
+    if L.numel() and int(L.max()) >= elig.numel():
+        raise ValueError(f"L holds labels up to {int(L.max())}, but elig has {elig.numel()} entries")
+    if int(r) < 0:
+        raise ValueError(f"r must be >= 0, got {r}")
     if L.device.type == "cpu" and _rk.available():
         return torch.from_numpy(_box_kernel(L.contiguous().numpy(), np.ascontiguousarray(P.to(torch.float64).numpy()),
                                             elig.contiguous().numpy(), int(r)))
@@ -535,7 +552,14 @@ def split_layers(L: Tensor, P: Tensor, models, sig: Tensor, prm, passes: int = 3
     from .grg import PLANE, plane_from_moments
     from .classify import _bin_moments
 
+    _check_labels(L)
     H, W = L.shape
+    check_shape(P, "P", (3, H, W))
+    check_shape(sig, "sig", (H, W))
+    if not P.dtype.is_floating_point:
+        raise TypeError(f"P must be a floating-point tensor, got {P.dtype}")
+    if L.numel() and int(L.max()) >= len(models):
+        raise ValueError(f"L holds labels up to {int(L.max())}, but models has {len(models)} rows")
     dev = L.device
     n_min = int(prm.s_min_plane)
     Pd = P.reshape(3, -1).contiguous()
