@@ -110,12 +110,12 @@ def test_compiled_and_torch_decisions_agree():
     L, P, models, sig = _one_segment(z, K)
     prm = GRGParams()
     args = (L, P, sig, torch.ones(1, dtype=torch.bool), models.n, models.d, 38, ly._ITERS, prm.layer_sep, prm.k_step,
-            prm.layer_radius, ly._SUB, ly._NBINS, ly._PRE)
+            prm.layer_radius, ly._SUB, ly._NBINS, ly._PRE, ly._MAX_SAMPLES)
     out_t, st_t = ly._decide_torch(*args)
     H, W = L.shape
     out_c, st_c = np.zeros(H * W, np.bool_), np.zeros((1, 4))
     ly._decide_kernel(L.numpy(), P.numpy(), sig.numpy(), np.ones(1, np.bool_), models.n.numpy(), models.d.numpy(), 38,
-                      ly._ITERS, prm.layer_sep, prm.k_step, prm.layer_radius, ly._SUB, ly._NBINS, ly._PRE, out_c, st_c)
+                      ly._ITERS, prm.layer_sep, prm.k_step, prm.layer_radius, ly._SUB, ly._NBINS, ly._PRE, ly._MAX_SAMPLES, out_c, st_c)
     assert st_c[0, 3] == 1.0 and float(st_t[0, 3]) == 1.0
     np.testing.assert_allclose(st_t.numpy(), st_c, rtol=1e-6)
     assert (out_t.numpy() == out_c).mean() > 0.9999
@@ -142,10 +142,10 @@ def test_compiled_and_torch_decisions_agree_on_several_segments():
     prm = GRGParams()
     elig = torch.ones(3, dtype=torch.bool)
     out_t, st_t = ly._decide_torch(L, P, sig, elig, models.n, models.d, 38, ly._ITERS, prm.layer_sep, prm.k_step,
-                                   prm.layer_radius, ly._SUB, ly._NBINS, ly._PRE)
+                                   prm.layer_radius, ly._SUB, ly._NBINS, ly._PRE, ly._MAX_SAMPLES)
     out_c, st_c = np.zeros(H * W, np.bool_), np.zeros((3, 4))
     ly._decide_kernel(L.numpy(), P.numpy(), sig.numpy(), elig.numpy(), models.n.numpy(), models.d.numpy(), 38, ly._ITERS,
-                      prm.layer_sep, prm.k_step, prm.layer_radius, ly._SUB, ly._NBINS, ly._PRE, out_c, st_c)
+                      prm.layer_sep, prm.k_step, prm.layer_radius, ly._SUB, ly._NBINS, ly._PRE, ly._MAX_SAMPLES, out_c, st_c)
     assert st_c[:, 3].tolist() == [1.0, 1.0, 0.0], st_c  # the halves split, the wall strip does not
     np.testing.assert_allclose(st_t.numpy(), st_c, rtol=1e-6, atol=1e-12)
     assert (out_t.numpy() == out_c).mean() > 0.9999

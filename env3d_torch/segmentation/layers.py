@@ -36,7 +36,8 @@ the two are examined again (``passes`` times in all: a third face). The connecti
 (:mod:`.connectivity`) then makes separate segments of the pieces (the four doors of one
 layer). ``layers=False`` switches the stage off.
 
-The per-segment work is one compiled pass (numba) on the CPU; :func:`_decide_torch` is the same
+Decisions run on every second row and column (a segment with more than ``_MAX_SAMPLES`` such
+samples keeps every stride-th). The per-segment work is one compiled pass (numba) on the CPU; :func:`_decide_torch` is the same
 computation in torch (other devices, or without numba), tested against it.
 """
 from __future__ import annotations
@@ -168,9 +169,10 @@ def _otsu_hist(v, n_min, nbins):
     return lo + (kb + 1) * w
 
 
-def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbins, pre, out_B, stats):
+def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbins, pre, max_s, out_B, stats):
     """The layer test of every eligible segment (module doc) on the pixels of every ``sub``-th row
-    and column (``n_min`` counts those), then the far-side pixels of the accepted splits, all
+    and column (``n_min`` counts those; a segment with more than ``max_s`` of them keeps every
+    stride-th, ``n_min`` scaled alike), then the far-side pixels of the accepted splits, all
     pixels, into ``out_B (H*W,)``. ``stats (R,4)`` = D, dl, the noise scale (the larger of the
     mean of ``sigma_eff max(cos, 0.2)`` and the two sides' RMS), accepted (1/0). ``L (H,W)``, ``P (3,H,W)``, ``sg (H,W)``."""
     H, W = L.shape
@@ -181,9 +183,16 @@ def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nb
             lab = L[i, j]
             if lab >= 0 and elig[lab]:
                 cnt[lab + 1] += 1
+    # a segment with more than max_s samples keeps every stride-th of them (in raster order)
+    stride = np.ones(R, np.int64)
+    for k in range(R):
+        if cnt[k + 1] > max_s:
+            stride[k] = (cnt[k + 1] + max_s - 1) // max_s
+            cnt[k + 1] = (cnt[k + 1] + stride[k] - 1) // stride[k]
     st = np.cumsum(cnt)
     M = st[R]
     pos = st[:R].copy()
+    ordc = np.zeros(R, np.int64)
     Pb = np.empty((3, M))  # window means of the samples, grouped by label
     Pr = np.empty((3, M))  # their raw points
     sc = np.empty(M)  # their noise scale sigma_eff max(cos, 0.2)
@@ -192,6 +201,10 @@ def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nb
         for j in range(0, W, sub):
             lab = L[i, j]
             if lab < 0 or not elig[lab]:
+                continue
+            o = ordc[lab]
+            ordc[lab] += 1
+            if o % stride[lab] != 0:
                 continue
             t = pos[lab]
             pos[lab] += 1
@@ -205,9 +218,11 @@ def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nb
     pa = np.zeros(4)
     pb = np.zeros(4)
     planes = np.zeros((R, 8))
+    n_all = n_min
     for k in range(R):
         a, b = st[k], st[k + 1]
         n = b - a
+        n_min = max(3, (n_all + stride[k] - 1) // stride[k])  # the minimum side on the kept samples
         if not elig[k] or n < 2 * n_min:
             continue
         v = np.empty(n)
@@ -404,7 +419,7 @@ def _planes_two(Pr: Tensor, g2: Tensor, R2: int) -> tuple[Tensor, Tensor]:
     return torch.cat([n, -(n * mu).sum(1, keepdim=True)], 1), m.long()
 
 
-def _decide_torch(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbins, pre):
+def _decide_torch(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbins, pre, max_s):
     """:func:`_decide_kernel` in torch, all segments at once (any device). Returns ``(out_B (H*W,)
     bool, stats (R,4))``."""
     dev = L.device
@@ -421,6 +436,15 @@ def _decide_torch(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbi
     sel = torch.nonzero(on).squeeze(1)
     g = Lf[sel]
     cnt = torch.bincount(g, minlength=R)
+    stride = torch.where(cnt > max_s, (cnt + max_s - 1) // max_s, torch.ones_like(cnt))  # see _decide_kernel
+    srt = torch.sort(g, stable=True)
+    start = torch.cumsum(cnt, 0) - cnt
+    ordinal = torch.empty_like(g)
+    ordinal[srt.indices] = torch.arange(g.numel(), device=dev) - start[srt.values]
+    kp = ordinal % stride[g] == 0
+    sel, g = sel[kp], g[kp]
+    cnt = torch.bincount(g, minlength=R)
+    n_min = torch.clamp((n_min + stride - 1) // stride, min=3)  # per segment, on the kept samples
     act = elig & (cnt >= 2 * n_min)
     keep = act[g]
     sel, g = sel[keep], g[keep]
@@ -448,7 +472,7 @@ def _decide_torch(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbi
     ma = c1 / naf.clamp_min(1)
     mb = (hs.sum(1, keepdim=True) - c1) / (n - naf).clamp_min(1)
     bt = naf * (n - naf) * (ma - mb) ** 2
-    okn = (na >= n_min) & (n - na >= n_min)
+    okn = (na >= n_min[:, None]) & (n - na >= n_min[:, None])
     bt = torch.where(okn, bt, torch.full_like(bt, -1.0))
     kb = torch.argmax(bt, 1)
     act &= okn.any(1)
@@ -471,7 +495,7 @@ def _decide_torch(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbi
     for _ in range(iters):
         g2 = torch.where(live[g], 2 * g + inB.long(), torch.full_like(g, -1))
         pl, m2 = _planes_two(Pr, g2, 2 * R)
-        small = (m2.view(R, 2) < n_min).any(1) & live
+        small = (m2.view(R, 2) < n_min[:, None]).any(1) & live
         failed |= small
         live &= ~small
         pa, pb = pl[0::2], pl[1::2]
@@ -486,7 +510,7 @@ def _decide_torch(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbi
     act &= ~failed
     g2 = torch.where(act[g], 2 * g + inB.long(), torch.full_like(g, -1))
     pl, m2 = _planes_two(Pr, g2, 2 * R)
-    act &= (m2.view(R, 2) >= n_min).all(1)
+    act &= (m2.view(R, 2) >= n_min[:, None]).all(1)
     pa, pb = pl[0::2], pl[1::2]
     eA = (pa[g, :3] * Pb.T).sum(1) + pa[g, 3]
     eB = (pb[g, :3] * Pb.T).sum(1) + pb[g, 3]
@@ -517,6 +541,9 @@ _SUB = 2
 _NBINS = 256
 #: segments whose Otsu sides lie less than this share of k_step noise widths apart skip the refinement
 _PRE = 0.25
+#: samples a segment decides on at most (a larger one keeps every stride-th: its statistics are
+#: still over thousands of samples; Otsu's split does not find a side of a few hundred pixels in it)
+_MAX_SAMPLES = 8000
 
 
 def _decide(L, P, sg, elig, nn, dd, n_min, sep, k_step, r):
@@ -530,9 +557,9 @@ def _decide(L, P, sg, elig, nn, dd, n_min, sep, k_step, r):
         _decide_kernel(L.contiguous().numpy(), np.ascontiguousarray(P.numpy()), np.ascontiguousarray(sg.numpy()),
                        elig.contiguous().numpy(),
                        np.ascontiguousarray(nn.numpy()), np.ascontiguousarray(dd.numpy()), n_sub, _ITERS,
-                       float(sep), float(k_step), int(r), _SUB, _NBINS, _PRE, out_B, stats)
+                       float(sep), float(k_step), int(r), _SUB, _NBINS, _PRE, _MAX_SAMPLES, out_B, stats)
         return torch.from_numpy(out_B), torch.from_numpy(stats)
-    return _decide_torch(L, P, sg, elig, nn, dd, n_sub, _ITERS, float(sep), float(k_step), int(r), _SUB, _NBINS, _PRE)
+    return _decide_torch(L, P, sg, elig, nn, dd, n_sub, _ITERS, float(sep), float(k_step), int(r), _SUB, _NBINS, _PRE, _MAX_SAMPLES)
 
 
 def split_layers(L: Tensor, P: Tensor, models, sig: Tensor, prm, passes: int = 3, log: list | None = None) -> Tensor:
