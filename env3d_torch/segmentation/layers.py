@@ -37,8 +37,9 @@ the two are examined again (``passes`` times in all: a third face). The connecti
 layer). ``layers=False`` switches the stage off.
 
 Decisions run on every second row and column (a segment with more than ``_MAX_SAMPLES`` such
-samples keeps every stride-th). The per-segment work is one compiled pass (numba) on the CPU; :func:`_decide_torch` is the same
-computation in torch (other devices, or without numba), tested against it.
+samples keeps every stride-th). The per-segment work is one compiled pass (numba) on the CPU;
+:func:`_decide_torch` is the same computation in torch (other devices, or without numba),
+tested against it.
 """
 from __future__ import annotations
 
