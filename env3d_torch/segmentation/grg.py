@@ -1112,7 +1112,8 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
         if R and prm.layers:  # plane segments holding two faces a step apart (layers.py)
             from .layers import split_layers
 
-            L = lut_take(torch.cat([torch.full((1,), -1, dtype=mlut.dtype, device=dev), mlut]), L + 1)
+            if not torch.equal(mlut, torch.arange(R, device=dev)):  # the final merge's table, unless applied already
+                L = lut_take(torch.cat([torch.full((1,), -1, dtype=mlut.dtype, device=dev), mlut]), L + 1)
             L = split_layers(L, points[b].detach(), models, sigp, prm)
             R = len(models)
             mlut = torch.arange(R, device=dev)

@@ -49,6 +49,8 @@ from torch import Tensor
 
 from .._checks import check_shape
 from . import rings as _rk
+from .fits_jit import _plane_fit_into
+from .rings import _add_point, _symmetrize, jit_all
 
 __all__ = ["split_layers", "same_label_box_mean"]
 
@@ -60,42 +62,19 @@ _ITERS = 10
 # compiled kernels (numba; :func:`_decide_torch` and :func:`same_label_box_mean` are their torch forms)
 
 
-def _plane_from_sums(m, sx, sy, sz, sxx, sxy, sxz, syy, syz, szz, out):
-    """PCA plane (``out[:3]`` normal towards the camera, ``out[3]`` = d) from the count and raw
-    sums of ``m`` points."""
-    mx, my, mz = sx / m, sy / m, sz / m
+def _fit_sides(m0, m1, m2, pa, pb):
+    """Planes of the two sides (rows 0 and 1 of the moment sums :func:`.rings._add_point` builds)
+    into ``pa`` and ``pb`` (``normal (3)`` towards the camera, ``d``): the fit of
+    :func:`.grg.plane_from_moments` (:func:`.fits_jit._plane_fit_into`)."""
+    _symmetrize(m2)
+    nrm = np.empty(3)
+    mu = np.empty(3)
     lam = np.empty(3)
-    vec = np.empty(3)
-    _sym3(sxx / m - mx * mx, sxy / m - mx * my, sxz / m - mx * mz, syy / m - my * my, syz / m - my * mz,
-          szz / m - mz * mz, lam, vec)
-    if vec[0] * mx + vec[1] * my + vec[2] * mz > 0:
-        vec[0], vec[1], vec[2] = -vec[0], -vec[1], -vec[2]
-    out[0], out[1], out[2] = vec[0], vec[1], vec[2]
-    out[3] = -(vec[0] * mx + vec[1] * my + vec[2] * mz)
-
-
-def _add_point10(S, c, x, y, z):
-    """Adds point ``(x, y, z)`` to row ``c`` of the raw moment sums ``S (2,10)`` (count, sums,
-    the 6 second moments)."""
-    S[c, 0] += 1.0
-    S[c, 1] += x
-    S[c, 2] += y
-    S[c, 3] += z
-    S[c, 4] += x * x
-    S[c, 5] += x * y
-    S[c, 6] += x * z
-    S[c, 7] += y * y
-    S[c, 8] += y * z
-    S[c, 9] += z * z
-
-
-def _planes_from_S(S, pa, pb):
-    """PCA planes of the two rows of ``S`` (:func:`_add_point10`) into ``pa`` and ``pb`` (raw
-    moments in float64: the centred sums of cm-sized faces at metres keep ~1e-10 relative)."""
     for c in range(2):
-        if S[c, 0] >= 3:
-            _plane_from_sums(S[c, 0], S[c, 1], S[c, 2], S[c, 3], S[c, 4], S[c, 5], S[c, 6], S[c, 7], S[c, 8], S[c, 9],
-                             pa if c == 0 else pb)
+        if m0[c] >= 3:
+            out = pa if c == 0 else pb
+            out[3] = _plane_fit_into(m0[c], m1[c], m2[c], False, nrm, mu, lam)
+            out[0], out[1], out[2] = nrm[0], nrm[1], nrm[2]
 
 
 def _window_mean(L, P, lab, i, j, r, H, W, out):
@@ -264,16 +243,20 @@ def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nb
             continue
         # refinement: each pass assigns the pixels to the nearer plane and sums the new sides'
         # moments (the next fit), so the planes always come from the current sides
-        S = np.zeros((2, 10))
+        m0 = np.zeros(2)
+        m1 = np.zeros((2, 3))
+        m2 = np.zeros((2, 3, 3))
         for t in range(n):
-            _add_point10(S, 1 if inB[t] else 0, Pr[0, a + t], Pr[1, a + t], Pr[2, a + t])
+            _add_point(m0, m1, m2, 1 if inB[t] else 0, Pr[0, a + t], Pr[1, a + t], Pr[2, a + t])
         ok = True
         for it in range(iters):
-            if S[0, 0] < n_min or S[1, 0] < n_min:
+            if m0[0] < n_min or m0[1] < n_min:
                 ok = False
                 break
-            _planes_from_S(S, pa, pb)
-            S[:, :] = 0.0
+            _fit_sides(m0, m1, m2, pa, pb)
+            m0[:] = 0.0
+            m1[:, :] = 0.0
+            m2[:, :, :] = 0.0
             changed = False
             for t in range(n):
                 x, y, z = Pb[0, a + t], Pb[1, a + t], Pb[2, a + t]
@@ -281,12 +264,12 @@ def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nb
                 if nb != inB[t]:
                     inB[t] = nb
                     changed = True
-                _add_point10(S, 1 if nb else 0, Pr[0, a + t], Pr[1, a + t], Pr[2, a + t])
+                _add_point(m0, m1, m2, 1 if nb else 0, Pr[0, a + t], Pr[1, a + t], Pr[2, a + t])
             if not changed:
                 break
-        if not ok or S[0, 0] < n_min or S[1, 0] < n_min:
+        if not ok or m0[0] < n_min or m0[1] < n_min:
             continue
-        _planes_from_S(S, pa, pb)
+        _fit_sides(m0, m1, m2, pa, pb)
         sA = 0.0
         sB = 0.0
         mAB = 0.0  # mean distance of B's window means from plane A
@@ -343,15 +326,7 @@ def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nb
             out_B[i * W + j] = abs(eB) < abs(eA)
 
 
-_sym3 = _rk._sym3
-if _rk.available():
-    _window_mean = _rk._njit(_window_mean)
-    _box_kernel = _rk._njit(_box_kernel)
-    _plane_from_sums = _rk._njit(_plane_from_sums)
-    _add_point10 = _rk._njit(_add_point10)
-    _planes_from_S = _rk._njit(_planes_from_S)
-    _otsu_hist = _rk._njit(_otsu_hist)
-    _decide_kernel = _rk._njit(_decide_kernel)
+jit_all(globals(), ("_fit_sides", "_window_mean", "_box_kernel", "_otsu_hist", "_decide_kernel"))
 
 
 # --------------------------------------------------------------------------------------------
@@ -403,21 +378,15 @@ def same_label_box_mean(L: Tensor, P: Tensor, elig: Tensor, r: int) -> Tensor:
 
 
 def _planes_two(Pr: Tensor, g2: Tensor, R2: int) -> tuple[Tensor, Tensor]:
-    """PCA planes ``(R2,4)`` (normal towards the camera, d) and counts ``(R2,)`` of the points
-    ``Pr (3,M)`` float64 grouped by ``g2 (M,)`` (``-1`` = none), from raw moments as
-    :func:`_planes_from_S`."""
+    """Planes ``(R2,4)`` (normal towards the camera, d; :func:`.grg.plane_from_moments`) and
+    counts ``(R2,)`` of the points ``Pr (3,M)`` float64 grouped by ``g2 (M,)`` (``-1`` = none)."""
+    from .classify import _bin_moments
+    from .grg import plane_from_moments
+
     k = g2 >= 0
-    g, p = g2[k], Pr[:, k]
-    m = torch.zeros(R2, dtype=p.dtype, device=p.device).index_add_(0, g, torch.ones_like(g, dtype=p.dtype))
-    s1 = torch.zeros(R2, 3, dtype=p.dtype, device=p.device).index_add_(0, g, p.T)
-    s2 = torch.zeros(R2, 9, dtype=p.dtype, device=p.device).index_add_(0, g, (p.T[:, :, None] * p.T[:, None, :]).reshape(-1, 9))
-    mc = m.clamp_min(1.0)
-    mu = s1 / mc[:, None]
-    C = s2.view(-1, 3, 3) / mc[:, None, None] - mu[:, :, None] * mu[:, None, :]
-    C = torch.where((m >= 3)[:, None, None], C, torch.eye(3, dtype=p.dtype, device=p.device))
-    n = torch.linalg.eigh(0.5 * (C + C.transpose(1, 2)))[1][:, :, 0]
-    n = torch.where(((n * mu).sum(1) > 0)[:, None], -n, n)
-    return torch.cat([n, -(n * mu).sum(1, keepdim=True)], 1), m.long()
+    m0, m1, m2 = _bin_moments(g2[k], Pr[:, k].contiguous(), R2)
+    n, d, _, _ = plane_from_moments(m0, m1, m2)
+    return torch.cat([n, d[:, None]], 1), m0.round().long()
 
 
 def _decide_torch(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbins, pre, max_s):
