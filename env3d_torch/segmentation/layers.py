@@ -13,8 +13,8 @@ mean of ``m`` pixels has ``1/sqrt(m)`` of the pixel noise. This stage looks for 
    threshold (each side at least ``s_min_plane`` pixels);
 3. two-plane refinement: planes ``A`` and ``B`` are fitted (PCA) to the raw points of each side,
    every pixel goes to the plane its ``p_bar`` is nearer to, up to ``_ITERS`` rounds (a segment
-   whose Otsu sides lie less than ``_PRE k_step`` noise widths apart skips it: an ordinary plane's
-   sides are ~0.3 widths apart, two faces ``k_step`` widths apart about half a step);
+   whose Otsu sides lie less than ``_PRE k_step`` noise widths apart skips it: with Gaussian noise
+   the sides are ~1.6 / 5 = 0.3 widths apart, two faces ``k_step`` widths apart about half a step);
 4. the split is kept when the two sides are two surfaces, not the two halves of one noisy or
    slightly bent one:
 
@@ -22,7 +22,7 @@ mean of ``m`` pixels has ``1/sqrt(m)`` of the pixel noise. This stage looks for 
      distance of one side's ``p_bar`` from the other side's plane (the smaller of the two) and
      ``s_A``, ``s_B`` the RMS distances of each side's ``p_bar`` from its own plane. For one
      plane with Gaussian noise, Otsu's split gives ``D ~ 2.65`` whatever the noise level
-     (``2 * 0.798 / 0.603``); a smoothly bent face saturates at ~3.7 (tests); the segments not
+     (``2 * 0.798 / 0.603``); a wall bowed by 2.5 cm stays below ``layer_sep`` (tests); the segments not
      split on ABW, TUM fr1_rpy, other real Kinect frames and the synthetic presets have 99 %
      quantiles of 3.6-4.4 and maxima of 4.3-5.5 (``scripts/diag_layers.py``);
    * effect size ``dl >= k_step * max(mean(sigma_eff max(cos, 0.2)), rms_A, rms_B)``, with
