@@ -45,27 +45,16 @@ def _match(gt: np.ndarray, seg: np.ndarray, T: float = 0.8):
     return out
 
 
-def gt_regions(r, valid: np.ndarray, s_min: int = 150) -> tuple[np.ndarray, dict]:
+def gt_regions(r, valid: np.ndarray, s_min: int = 150, connect: str = "visible") -> tuple[np.ndarray, dict]:
     """GT regions of a rendered synthetic frame by the range-segmentation protocol (Hoover et al.;
-    SPEC 5: per-pixel classes incl. *edge*): a region is a 4-connected set of pixels of one instance
-    that have depth (``valid``, after the sensor noise model) and are not EDGE/CORNER (the crease
-    bands); regions with fewer than ``s_min`` pixels (the source's minimum segment) are not counted.
-    Returns the region image ``(H,W)`` (``-1`` none) and ``{region id: instance id}``."""
-    import cv2
-    from env3d_torch.types import SurfaceClass
+    SPEC 5: per-pixel classes incl. *edge*): :func:`env3d_torch.data.synthetic.gt_regions` (visible
+    non-edge pixels of one instance; ``connect="visible"``: one region per connected visible patch,
+    ``"core"``: per connected piece after removing the crease bands). Returns the region image
+    ``(H,W)`` (``-1`` none) and ``{region id: instance id}``."""
+    from env3d_torch.data.synthetic import gt_regions as _gt
 
-    inst = r.instance[0].numpy()
-    sc = r.surface_class[0].numpy()
-    keep = (inst >= 0) & valid & (sc != int(SurfaceClass.EDGE)) & (sc != int(SurfaceClass.CORNER))
-    reg = np.full(inst.shape, -1, np.int64)
-    of = {}
-    for g in np.unique(inst[keep]):
-        n, cc = cv2.connectedComponents((keep & (inst == g)).astype(np.uint8), connectivity=4)
-        cnt = np.bincount(cc.reshape(-1), minlength=n)
-        for k in np.nonzero(cnt[1:] >= s_min)[0] + 1:
-            of[len(of)] = int(g)
-            reg[cc == k] = len(of) - 1
-    return reg, of
+    reg, of = _gt(r, 0, torch.as_tensor(valid), s_min=s_min, connect=connect)
+    return reg.numpy(), of
 
 
 def synthetic(H, W, seeds=(0,)):
@@ -93,10 +82,16 @@ def synthetic(H, W, seeds=(0,)):
                 L = res.labels.numpy()
                 # instance-level GT (every rendered pixel of an instance; the earlier definition)
                 c_inst = hoover_compare(np.where(inst >= 0, inst + 10, 0), L, T=0.8)
-                # the protocol's GT regions (gt_regions: visible, non-edge, connected, >= 150 px)
+                # the protocol's GT regions (gt_regions: connected visible patches of one instance,
+                # scored without the crease bands, >= 150 px); "core": pieces after removing the bands
                 reg, reg_of = gt_regions(r, fr.valid[0, 0].numpy())
                 c = hoover_compare(np.where(reg >= 0, reg + 10, 0), L, T=0.8)
                 gts = {g.id: g for g in gt_segments(r, 0)}
+                reg_c, reg_c_of = gt_regions(r, fr.valid[0, 0].numpy(), connect="core")
+                c_core = hoover_compare(np.where(reg_c >= 0, reg_c + 10, 0), L, T=0.8)
+                cpairs = dict(_match(reg_c, L, T=0.5))
+                cplanes = [g for g in reg_c_of if int(gts[reg_c_of[g]].cls) == 0]
+                cfound = sum(1 for g in cplanes if g in cpairs and int(res.by_id(cpairs[g]).cls) == 0)
                 # classification on correctly segmented regions
                 for g, s in _match(reg, L):
                     tc = cls_idx.get(int(gts[reg_of[g]].cls), 2)
@@ -140,6 +135,9 @@ def synthetic(H, W, seeds=(0,)):
                              "planes_found": rfound / max(len(rplanes), 1), "gt_planes": len(rplanes),
                              "normal_err_mean": float(np.mean(rerrs)) if rerrs else None,
                              "normal_err_median": float(np.median(rerrs)) if rerrs else None,
+                             "core_gt": {"gt_regions": c_core["gt_regions"], "correct": c_core["correct"],
+                                         "R": c_core["correct"] / max(c_core["gt_regions"], 1), "gt_planes": len(cplanes),
+                                         "planes_found": cfound / max(len(cplanes), 1)},
                              "instance_gt": {"gt_regions": c_inst["gt_regions"], "correct": c_inst["correct"],
                                              "R": c_inst["correct"] / max(c_inst["gt_regions"], 1),
                                              "planes_found": found / max(len(planes), 1),
@@ -327,13 +325,15 @@ def main():
         rows, cls = synthetic(A.H, A.W)
         out["synthetic"] = rows
         out["classification"] = cls
-        print("GT regions: visible, non-edge, 4-connected, >= 150 px (gt_regions); R_inst / pl_inst: whole instances")
+        print("GT regions: connected visible patches of one instance, scored without the crease bands, >= 150 px (gt_regions);")
+        print("  core: pieces after removing the bands (GT_c / R_core / pl_core); R_inst / pl_inst: whole instances")
         print(f"{'scene':16s} {'GT':>4s} {'ok':>4s} {'over':>5s} {'under':>5s} {'miss':>5s} {'noise':>5s} {'R':>6s} {'planes':>7s} {'dn_mean':>8s} {'dn_med':>7s} "
-              f"{'R_inst':>7s} {'pl_inst':>7s} {'o3d':>6s} {'ERS':>6s} {'t_grg':>6s} {'t_pl':>6s}")
+              f"{'GT_c':>4s} {'R_core':>7s} {'pl_core':>7s} {'R_inst':>7s} {'pl_inst':>7s} {'o3d':>6s} {'ERS':>6s} {'t_grg':>6s} {'t_pl':>6s}")
         for r in rows:
             f = lambda x: "   -   " if x is None else f"{x:7.3f}"  # noqa: E731
             print(f"{r['scene']:16s} {r['gt_regions']:4d} {r['correct']:4d} {r['over']:5d} {r['under']:5d} {r['missed']:5d} {r['noise']:5d} {r['R']:6.1%} "
                   f"{r['planes_found']:7.1%} {f(r['normal_err_mean'])} {f(r['normal_err_median'])} "
+                  f"{r['core_gt']['gt_regions']:4d} {r['core_gt']['R']:7.1%} {r['core_gt']['planes_found']:7.1%} "
                   f"{r['instance_gt']['R']:7.1%} {r['instance_gt']['planes_found']:7.1%} "
                   f"{r['baselines']['open3d_plane_loop']['planes_found']:6.1%} {r['baselines']['ers']['planes_found']:6.1%} "
                   f"{r['t_grg_s']:6.2f} {r['t_planes_s']:6.2f}")
@@ -342,8 +342,15 @@ def main():
         tot_p = sum(r["gt_planes"] for r in rows)
         tot_f = sum(round(r["planes_found"] * r["gt_planes"]) for r in rows)
         dn = [r["normal_err_mean"] for r in rows if r["normal_err_mean"] is not None]
+        cg = sum(r["core_gt"]["gt_regions"] for r in rows)
+        cc_ = sum(r["core_gt"]["correct"] for r in rows)
+        cp = sum(r["core_gt"]["gt_planes"] for r in rows)
+        cf = sum(round(r["core_gt"]["planes_found"] * r["core_gt"]["gt_planes"]) for r in rows)
         out["synthetic_total"] = {"gt_regions": tot_g, "correct": tot_c, "R": tot_c / max(tot_g, 1), "gt_planes": tot_p,
-                                  "planes_found": tot_f / max(tot_p, 1), "normal_err_mean_of_scenes": float(np.mean(dn)) if dn else None}
+                                  "planes_found_n": tot_f, "planes_found": tot_f / max(tot_p, 1),
+                                  "normal_err_mean_of_scenes": float(np.mean(dn)) if dn else None,
+                                  "core_gt": {"gt_regions": cg, "correct": cc_, "R": cc_ / max(cg, 1), "gt_planes": cp,
+                                              "planes_found_n": cf, "planes_found": cf / max(cp, 1)}}
         print("all scenes:", json.dumps(out["synthetic_total"]))
         print("classification:", json.dumps(cls))
         print("hull area error (Table 6.11; correctly found planes, relative mean / median, abs mean m^2):")

@@ -488,3 +488,80 @@ def test_gt_segments():
             assert s.params["height"].shape == (2,) and float(s.params["radius"]) > 0
     with pytest.raises(ValueError, match="b"):
         gt_segments(r, 3)
+
+
+def _pattern_rendered():
+    """A rendered frame whose labels are replaced by a hand-made pattern (20x30): instance 0 is two
+    blocks joined by a 2-px neck of EDGE pixels; instance 1 two blocks apart (instance 2 between)."""
+    import dataclasses
+
+    r = render(make_preset("table", "near", 0, H=20, W=30))
+    inst = torch.full((1, 20, 30), -1, dtype=torch.long)
+    sc = torch.full((1, 20, 30), int(SurfaceClass.PLANE), dtype=torch.long)
+    inst[0, 0:8, 0:10] = 0
+    inst[0, 0:8, 12:22] = 0
+    inst[0, 3:5, 10:12] = 0  # the neck
+    sc[0, 3:5, 10:12] = int(SurfaceClass.EDGE)
+    inst[0, 10:20, 0:10] = 1
+    inst[0, 10:20, 10:14] = 2
+    inst[0, 10:20, 14:24] = 1
+    valid = torch.ones(1, 1, 20, 30, dtype=torch.bool)
+    return dataclasses.replace(r, instance=inst, surface_class=sc, valid=valid)
+
+
+def test_gt_regions_visible_and_core():
+    from env3d_torch.data.synthetic import gt_regions
+
+    r = _pattern_rendered()
+    reg, of = gt_regions(r, 0, s_min=20)
+    assert reg.shape == (20, 30) and reg.dtype == torch.int64
+    assert sorted(of.values()) == [0, 1, 1, 2]  # instance 0: one patch (joined by the neck)
+    assert (reg[3:5, 10:12] == -1).all()  # the crease band is not scored
+    assert int((reg == [k for k, g in of.items() if g == 0][0]).sum()) == 160
+    reg_c, of_c = gt_regions(r, 0, s_min=20, connect="core")
+    assert sorted(of_c.values()) == [0, 0, 1, 1, 2]  # without the band: two pieces
+    # the core regions partition the visible ones (same scored pixels)
+    assert torch.equal(reg >= 0, reg_c >= 0)
+    for k in of_c:
+        assert len(torch.unique(reg[reg_c == k])) == 1
+    reg_s, of_s = gt_regions(r, 0, s_min=81, connect="core")  # 80-px pieces dropped
+    assert sorted(of_s.values()) == [1, 1]
+    v = torch.ones(20, 30, dtype=torch.bool)
+    v[:, 11] = False  # no depth in the neck's second column: the patches are apart
+    assert sorted(gt_regions(r, 0, valid=v, s_min=20)[1].values()) == [0, 0, 1, 1, 2]
+
+
+def test_gt_regions_preset_invariants():
+    from env3d_torch.data.synthetic import gt_regions
+
+    r = render(make_preset("cupboard", "near", 0, H=240, W=320))
+    reg, of = gt_regions(r, 0, s_min=40)
+    reg_c, of_c = gt_regions(r, 0, s_min=40, connect="core")
+    inst, sc = r.instance[0], r.surface_class[0]
+    for rg, o in ((reg, of), (reg_c, of_c)):
+        assert not bool(((sc[rg >= 0] == int(SurfaceClass.EDGE)) | (sc[rg >= 0] == int(SurfaceClass.CORNER))).any())
+        for k, g in o.items():
+            m = rg == k
+            assert int(m.sum()) >= 40 and bool((inst[m] == g).all())
+    assert len(of) < len(of_c)  # the side panels' inner faces: one patch each, several pieces without the bands
+    for k in of_c:  # every core piece lies in one visible patch (never split, never dropped)
+        u = torch.unique(reg[reg_c == k])
+        assert len(u) == 1 and int(u) >= 0 and of[int(u)] == of_c[k]
+
+
+def test_gt_regions_bad_input():
+    from env3d_torch.data.synthetic import gt_regions
+
+    r = _pattern_rendered()
+    with pytest.raises(TypeError, match="rendered"):
+        gt_regions("x")
+    with pytest.raises(ValueError, match="b"):
+        gt_regions(r, 1)
+    with pytest.raises(ValueError, match="connect"):
+        gt_regions(r, connect="edges")
+    with pytest.raises(ValueError, match="valid"):
+        gt_regions(r, valid=torch.ones(3, 3, dtype=torch.bool))
+    with pytest.raises(TypeError, match="valid"):
+        gt_regions(r, valid=torch.ones(20, 30))
+    with pytest.raises(ValueError, match="s_min"):
+        gt_regions(r, s_min=0)

@@ -29,7 +29,7 @@ from .trajectories import trajectory, so3_exp, TRAJECTORY_KINDS  # noqa: F401
 __all__ = [
     "Rect", "Plane", "Box", "Cylinder", "Sphere", "Scene", "Rendered", "render", "render_scene", "make_preset",
     "PRESETS", "VIEWS", "structured_light_noise", "tof_sensor", "trajectory", "render_sequence", "default_K",
-    "look_at", "rot_x", "rot_y", "rot_z", "camera_pose", "gt_segments", "so3_exp", "TRAJECTORY_KINDS", "KINECT_SIGMA_COEF",
+    "look_at", "rot_x", "rot_y", "rot_z", "camera_pose", "gt_segments", "gt_regions", "so3_exp", "TRAJECTORY_KINDS", "KINECT_SIGMA_COEF",
 ]
 
 PRESETS = ("kitchen", "table", "office", "cupboard")
@@ -224,6 +224,73 @@ def gt_segments(rendered: Rendered, b: int = 0) -> list:
         out.append(Segment(id=int(i), cls=e["cls"], n_pixels=int(e["n_pixels"]), centroid=pts[:, m].mean(1),
                            params=params, extra={"group": e["group"], "kind": e["kind"]}))
     return out
+
+
+GT_CONNECT = ("visible", "core")
+
+
+def gt_regions(rendered: Rendered, b: int = 0, valid: Tensor | None = None, s_min: int = 150,
+               connect: str = "visible") -> tuple[Tensor, dict]:
+    """Ground-truth regions of frame ``b`` for the range-segmentation comparison (Hoover et al. 1996).
+
+    A region is the pixels of one instance that have depth (``valid``: the noisy frame's validity,
+    default the rendered one) and are not EDGE / CORNER (the crease bands, which the comparison does
+    not score). Which pixels form one region:
+
+    * ``connect="visible"`` (default): one 4-connected visible patch of the instance, connectivity
+      taken over all its pixels with depth, the crease bands included; the bands are removed after.
+      A face seen as one connected surface is one region, as a person counting a scene's segments
+      sees it (the source's Table 6.7 counts segments per scene), even where only a strip narrower
+      than two bands joins its parts (a cupboard side panel's inner face in front of a shelf).
+    * ``connect="core"``: the 4-connected components of the instance after removing the bands: such a
+      face counts as several regions.
+
+    Regions with fewer than ``s_min`` scored pixels are not counted (the source's minimum segment).
+
+    Args:
+        rendered: the :func:`render` result. b: frame index. valid: optional ``(H,W)`` /
+            ``(1,H,W)`` bool. s_min: px. connect: ``"visible"`` or ``"core"``.
+    Returns:
+        ``(H,W)`` int64 region image (``-1`` = none; ids ``0..R-1`` in instance order) and
+        ``{region id: instance id}``.
+    """
+    import cv2
+    import numpy as np
+
+    from ..types import SurfaceClass
+
+    if not isinstance(rendered, Rendered):
+        raise TypeError(f"rendered must be a Rendered, got {type(rendered).__name__}")
+    b = check_int(b, "b", 0)
+    if b >= rendered.B:
+        raise ValueError(f"b must be < {rendered.B}, got {b}")
+    s_min = check_int(s_min, "s_min", 1)
+    if connect not in GT_CONNECT:
+        raise ValueError(f"connect must be one of {GT_CONNECT}, got {connect!r}")
+    inst = rendered.instance[b].cpu().numpy()
+    H, W = inst.shape
+    if valid is None:
+        vis = rendered.valid[b, 0].cpu().numpy()
+    else:
+        if not isinstance(valid, Tensor) or valid.dtype != torch.bool:
+            raise TypeError("valid must be a bool tensor")
+        if valid.numel() != H * W:
+            raise ValueError(f"valid must have {H}x{W} elements, got shape {tuple(valid.shape)}")
+        vis = valid.reshape(H, W).cpu().numpy()
+    sc = rendered.surface_class[b].cpu().numpy()
+    seen = (inst >= 0) & vis
+    keep = seen & (sc != int(SurfaceClass.EDGE)) & (sc != int(SurfaceClass.CORNER))
+    reg = np.full((H, W), -1, np.int64)
+    of: dict = {}
+    for g in np.unique(inst[keep]):  # one OpenCV labelling per instance (the pixels are not looped over)
+        mg = inst == g
+        n, cc = cv2.connectedComponents(((seen if connect == "visible" else keep) & mg).astype(np.uint8), connectivity=4)
+        cc = np.where(keep & mg, cc, 0)
+        cnt = np.bincount(cc.reshape(-1), minlength=n)
+        for k in np.nonzero(cnt[1:] >= s_min)[0] + 1:
+            of[len(of)] = int(g)
+            reg[cc == k] = len(of) - 1
+    return torch.from_numpy(reg).to(rendered.instance.device), of
 
 
 def render_sequence(
