@@ -9,6 +9,8 @@ Run it in two checkouts (the first one imports ``env3d_torch`` from the current 
 
     .venv/bin/python scripts/compare_segment_labels.py --save /tmp/before.npz     # old checkout
     .venv/bin/python scripts/compare_segment_labels.py --against /tmp/before.npz  # new checkout
+
+``--set KEY=VALUE`` (repeatable) passes a ``segment()`` keyword, e.g. ``--set mode=planes``.
 """
 from __future__ import annotations
 
@@ -61,11 +63,14 @@ def main():
     g = ap.add_mutually_exclusive_group(required=True)
     g.add_argument("--save")
     g.add_argument("--against")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a segment() keyword, e.g. --set mode=planes")
     A = ap.parse_args()
+    import yaml
     from env3d_torch import segment
     from env3d_torch.segmentation import DEFAULTS
 
     kw = {"compile": False} if "compile" in DEFAULTS else {}  # older checkouts have no compile option
+    kw.update({k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in A.set)})
     labels, recs = {}, {}
     for k, f in frames().items():
         r = segment(f, **kw)[0]

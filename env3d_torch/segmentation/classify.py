@@ -478,9 +478,9 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
     c_now = scaled_cell(prm.cell, H, W)
     for k in cand.tolist():
         idx = _pixels_of(k)
-        pk = Pf[:, idx].T.to(torch.float64)
-        s_med = float(sigf[idx].median())
-        if prm.classify:
+        if prm.classify:  # (the points and the noise level only for the curved-surface tests)
+            pk = Pf[:, idx].T.to(torch.float64)
+            s_med = float(sigf[idx].median())
             nn, fit, c_rms = cache.get(k, (None, None, None))
             cls = 5
             if fit is not None:
