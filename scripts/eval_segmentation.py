@@ -9,7 +9,7 @@
 
 Prints tables and writes benchmarks/results/eval_segmentation.json.
 
-    .venv/bin/python scripts/eval_segmentation.py [--no-synthetic] [--no-abw] [--H 240 --W 320] [--set KEY=VALUE]
+    .venv/bin/python scripts/eval_segmentation.py [--no-synthetic] [--no-abw] [--H 240 --W 320] [--seeds 0,1,2] [--set KEY=VALUE]
 """
 from __future__ import annotations
 
@@ -130,7 +130,7 @@ def synthetic(H, W, seeds=(0,)):
                     pb = dict(_match(inst, Lb, T=0.5))
                     base[bname] = {"planes_found": sum(g.id in pb for g in planes) / max(len(planes), 1), "time_s": tb}
                     area[bname] = hull_area_errors(gt_area, {g: pl_b[s]["area"] for g, s in pb.items() if g in gt_area and s < len(pl_b)})
-                rows.append({"scene": f"{name} {view}", "gt_regions": c["gt_regions"], "correct": c["correct"], "over": c["over"],
+                rows.append({"scene": f"{name} {view}" + (f" s{seed}" if len(seeds) > 1 else ""), "seed": seed, "gt_regions": c["gt_regions"], "correct": c["correct"], "over": c["over"],
                              "under": c["under"], "missed": c["missed"], "noise": c["noise"], "R": c["correct"] / max(c["gt_regions"], 1),
                              "planes_found": rfound / max(len(rplanes), 1), "gt_planes": len(rplanes),
                              "normal_err_mean": float(np.mean(rerrs)) if rerrs else None,
@@ -301,6 +301,7 @@ def main():
     ap.add_argument("--H", type=int, default=480)
     ap.add_argument("--W", type=int, default=640)
     ap.add_argument("--no-synthetic", action="store_true")
+    ap.add_argument("--seeds", default="0", help="comma-separated scene seeds of the synthetic presets (default 0; e.g. 0,1,2)")
     ap.add_argument("--no-abw", action="store_true")
     ap.add_argument("--overlays-only", action="store_true")
     ap.add_argument("--no-cylinders", action="store_true")
@@ -322,7 +323,7 @@ def main():
         print(json.dumps(overlays(img_dir), indent=1))
         return
     if not A.no_synthetic:
-        rows, cls = synthetic(A.H, A.W)
+        rows, cls = synthetic(A.H, A.W, seeds=tuple(int(x) for x in A.seeds.split(",")))
         out["synthetic"] = rows
         out["classification"] = cls
         print("GT regions: connected visible patches of one instance, scored without the crease bands, >= 150 px (gt_regions);")
