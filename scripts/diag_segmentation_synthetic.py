@@ -1,13 +1,15 @@
 """Per-region diagnosis of GRG on the synthetic presets (Hoover T=0.8, the GT regions of
-``scripts/eval_segmentation.py``: visible, non-edge, 4-connected, >= 150 px).
+``scripts/eval_segmentation.py``: :func:`env3d_torch.data.synthetic.gt_regions`, ``--connect visible``
+(default) or ``core``; ``--seed`` the presets' layout seed).
 
 For every GT region: its instance, primitive kind, class, size, mean depth and incidence cosine, the
-best-overlap segment (class), both overlap fractions, the unlabelled pixels, the GT regions the best
+frame's noise bound ``sigma_eff`` at that depth (mm), the GT plane's ``d`` (m), the
+best-overlap segment (class, RMS in mm), both overlap fractions, the unlabelled pixels, the GT regions the best
 segment spills into and the other segments holding its pixels. Status: ``ok`` (correct at T),
 ``plane`` (found as a plane at 0.5 but not correct), ``under`` (the best segment holds most of the
 region but also other regions), ``over`` (the region is cut into several segments), ``missed``.
 
-Usage: .venv/bin/python scripts/diag_segmentation_synthetic.py [--scenes "kitchen far,cupboard far"] [--all] [--set KEY=VALUE]
+Usage: .venv/bin/python scripts/diag_segmentation_synthetic.py [--scenes "kitchen far,cupboard far"] [--seed 0] [--connect visible] [--all] [--set KEY=VALUE]
 """
 from __future__ import annotations
 
@@ -34,8 +36,12 @@ def frame(name: str, view: str, seed: int = 0, H: int = 480, W: int = 640):
     return r, r.frames(depth=depth)
 
 
-def diagnose(r, fr, res, T: float = 0.8):
-    reg, reg_of = gt_regions(r, fr.valid[0, 0].numpy())
+def diagnose(r, fr, res, T: float = 0.8, connect: str = "visible"):
+    from env3d_torch.segmentation.cells import sigma_model
+
+    reg, reg_of = gt_regions(r, fr.valid[0, 0].numpy(), connect=connect)
+    zk, nuk = (np.asarray(v, np.float64) for v in res.meta["noise_bins"])
+    prm = res.meta["params"]
     L = res.labels.numpy()
     gts = {g.id: g for g in gt_segments(r, 0)}
     lab = reg >= 0
@@ -79,8 +85,11 @@ def diagnose(r, fr, res, T: float = 0.8):
             st = "over" if of_s >= 0.5 else "under/over"
         else:
             st = "missed"
+        sig = float(np.interp(z, zk, nuk)) * float(sigma_model(torch.tensor(z), prm["sigma_a"], prm["sigma_0"]))
+        seg_rms = res.by_id(best).extra.get("rms") if best >= 0 else None
         rows.append(dict(g=g, inst=inst, kind=gt.extra["kind"], cls=str(gt.cls), size=gs, n_inst=gt.n_pixels, z=z, cos=cosi,
-                         best=best, seg_cls=cls, of_g=of_g, of_s=of_s, unl=int((s < 0).sum()), spill=spill, takers=takers,
+                         sig_mm=sig * 1e3, gt_d=float(gt.params["d"]) if "d" in gt.params else None,
+                         seg_rms_mm=None if seg_rms is None else float(seg_rms) * 1e3, best=best, seg_cls=cls, of_g=of_g, of_s=of_s, unl=int((s < 0).sum()), spill=spill, takers=takers,
                          status=st, dn=dn))
     return rows, reg, reg_of
 
@@ -90,6 +99,8 @@ def main():
     ap.add_argument("--scenes", default=",".join(f"{n} far" for n in PRESETS))
     ap.add_argument("--all", action="store_true", help="print correct regions too")
     ap.add_argument("--T", type=float, default=0.8)
+    ap.add_argument("--seed", type=int, default=0, help="the presets' layout (and noise) seed, as eval_segmentation.py --seeds")
+    ap.add_argument("--connect", default="visible", choices=("visible", "core"), help="the GT region definition (gt_regions)")
     ap.add_argument("--dn", type=float, default=0.05, help="also print correct regions with a normal error above this (rad)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--dump", default=None, help="folder for label / GT region images (.npy)")
@@ -102,18 +113,19 @@ def main():
         ov[k] = yaml.safe_load(v)
     for sc in A.scenes.split(","):
         name, view = sc.strip().split()
-        r, fr = frame(name, view)
+        r, fr = frame(name, view, A.seed)
         res = env3d_torch.segment(fr, **ov)[0]
-        rows, reg, reg_of = diagnose(r, fr, res, A.T)
+        rows, reg, reg_of = diagnose(r, fr, res, A.T, A.connect)
         n_ok = sum(x["status"] == "ok" for x in rows)
         print(f"== {name} {view}: {n_ok}/{len(rows)} correct; segments {len(res.segments)}")
-        print(f"{'g':>3s} {'inst':>4s} {'kind':>9s} {'cls':>9s} {'px':>6s} {'inst_px':>7s} {'z':>5s} {'cos':>5s} {'seg':>4s} {'segcls':>9s} "
+        print(f"{'g':>3s} {'inst':>4s} {'kind':>9s} {'cls':>9s} {'px':>6s} {'inst_px':>7s} {'z':>5s} {'cos':>5s} {'sig':>5s} {'gt_d':>6s} {'seg':>4s} {'segcls':>9s} {'rms':>5s} "
               f"{'of_g':>5s} {'of_s':>5s} {'unl':>5s} {'dn':>6s} status  spill(g:px) / takers(seg:px)")
         for x in rows:
             if x["status"] == "ok" and not A.all and not (x["dn"] or 0) > A.dn:
                 continue
+            f_ = lambda v, w, p: f"{'-':>{w}s}" if v is None else f"{v:{w}.{p}f}"  # noqa: E731
             print(f"{x['g']:3d} {x['inst']:4d} {x['kind']:>9s} {x['cls'][:9]:>9s} {x['size']:6d} {x['n_inst']:7d} {x['z']:5.2f} {x['cos']:5.2f} "
-                  f"{x['best']:4d} {x['seg_cls'][:9]:>9s} {x['of_g']:5.2f} {x['of_s']:5.2f} {x['unl']:5d} {'-' if x['dn'] is None else format(x['dn'], '.3f'):>6s} {x['status']:7s} "
+                  f"{x['sig_mm']:5.1f} {f_(x['gt_d'], 6, 3)} {x['best']:4d} {x['seg_cls'][:9]:>9s} {f_(x['seg_rms_mm'], 5, 1)} {x['of_g']:5.2f} {x['of_s']:5.2f} {x['unl']:5d} {'-' if x['dn'] is None else format(x['dn'], '.3f'):>6s} {x['status']:7s} "
                   f"{x['spill']} / {x['takers']}")
         if A.dump:
             d = pathlib.Path(A.dump)

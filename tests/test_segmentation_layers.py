@@ -115,7 +115,8 @@ def test_compiled_and_torch_decisions_agree():
     H, W = L.shape
     out_c, st_c = np.zeros(H * W, np.bool_), np.zeros((1, 4))
     ly._decide_kernel(L.numpy(), P.numpy(), sig.numpy(), np.ones(1, np.bool_), models.n.numpy(), models.d.numpy(), 38,
-                      ly._ITERS, prm.layer_sep, prm.k_step, prm.layer_radius, ly._SUB, ly._NBINS, ly._PRE, ly._MAX_SAMPLES, out_c, st_c)
+                      ly._ITERS, prm.layer_sep, prm.k_step, prm.layer_radius, ly._SUB, ly._NBINS, ly._PRE, ly._MAX_SAMPLES, True,
+                      out_c, st_c)
     assert st_c[0, 3] == 1.0 and float(st_t[0, 3]) == 1.0
     np.testing.assert_allclose(st_t.numpy(), st_c, rtol=1e-6)
     assert (out_t.numpy() == out_c).mean() > 0.9999
@@ -145,7 +146,7 @@ def test_compiled_and_torch_decisions_agree_on_several_segments():
                                    prm.layer_radius, ly._SUB, ly._NBINS, ly._PRE, ly._MAX_SAMPLES)
     out_c, st_c = np.zeros(H * W, np.bool_), np.zeros((3, 4))
     ly._decide_kernel(L.numpy(), P.numpy(), sig.numpy(), elig.numpy(), models.n.numpy(), models.d.numpy(), 38, ly._ITERS,
-                      prm.layer_sep, prm.k_step, prm.layer_radius, ly._SUB, ly._NBINS, ly._PRE, ly._MAX_SAMPLES, out_c, st_c)
+                      prm.layer_sep, prm.k_step, prm.layer_radius, ly._SUB, ly._NBINS, ly._PRE, ly._MAX_SAMPLES, True, out_c, st_c)
     assert st_c[:, 3].tolist() == [1.0, 1.0, 0.0], st_c  # the halves split, the wall strip does not
     np.testing.assert_allclose(st_t.numpy(), st_c, rtol=1e-6, atol=1e-12)
     assert (out_t.numpy() == out_c).mean() > 0.9999
@@ -261,3 +262,59 @@ def test_split_layers_and_box_mean_bad_input():
     small = torch.full_like(L, -1)
     small[:10, :10] = 0
     assert torch.equal(ly.split_layers(small, P, models, sig, GRGParams()), small)
+
+
+def apron_leg_scene(step=0.025, z0=1.85, seed=0, H=480, W=640, f=525.0):
+    """A table's front: an apron (1.24 x 0.04 m) facing the camera at ``z0`` and a leg (0.05 x
+    0.7 m) ``step`` behind it below its left end, Kinect noise. Labels: 1 apron, 2 leg."""
+    apron = lambda x: (np.abs(x[..., 0]) < 0.62) & (np.abs(x[..., 1]) < 0.02)  # noqa: E731
+    leg = lambda x: (x[..., 0] > -0.6) & (x[..., 0] < -0.55) & (x[..., 1] >= 0.02) & (x[..., 1] < 0.72)  # noqa: E731
+    z, K, lab = _cast(H, W, f, planes=[((0, 0, -1.0), z0, apron, 1), ((0, 0, -1.0), z0 + step, leg, 2)])
+    return _kinect(z, seed), K, lab
+
+
+@pytest.mark.parametrize("parallel", [True, False])
+def test_a_thin_leg_below_its_apron_needs_the_parallel_candidate(monkeypatch, parallel):
+    # two thin strips at right angles: each strip's own plane is free to tilt about its long axis,
+    # so the free two-plane split mixes the leg's upper half with the apron; the parallel
+    # candidate (common normal from the strips' tangents, parallel planes) separates them
+    monkeypatch.setattr(ly, "_PARALLEL", parallel)
+    z, K, lab = apron_leg_scene()
+    L, P, models, sig = _one_segment(z, K, mask=lab > 0)
+    log = []
+    out = ly.split_layers(L, P, models, sig, GRGParams(), log=log)
+    v = out[torch.from_numpy(lab > 0)]
+    if not parallel:
+        assert torch.equal(out, L) and float(log[0][0, 3]) == 0.0
+        return
+    assert float(log[0][0, 3]) == 1.0 and float(log[0][0, 0]) >= GRGParams().layer_sep
+    ids = torch.unique(v)
+    assert ids.numel() == 2
+    a, b = (torch.mode(out[torch.from_numpy(lab == k)]).values for k in (1, 2))
+    assert a != b
+    agree = ((out == a) & torch.from_numpy(lab == 1)).sum() + ((out == b) & torch.from_numpy(lab == 2)).sum()
+    assert float(agree) / int((lab > 0).sum()) > 0.97
+    # the step the decision measured: the faces' 2.5 cm (the sides' parallel planes)
+    assert abs(float(log[0][0, 1]) - 0.025) < 0.004
+
+
+def test_compiled_and_torch_parallel_candidates_agree():
+    if not ly._rk.available():
+        pytest.skip("numba is not available")
+    z, K, lab = apron_leg_scene(seed=3)
+    L, P, models, sig = _one_segment(z, K, mask=lab > 0)
+    H, W = L.shape
+    prm = GRGParams()
+    args = (L, P, sig, torch.ones(1, dtype=torch.bool), models.n, models.d, 38, ly._ITERS, prm.layer_sep, prm.k_step,
+            prm.layer_radius, ly._SUB, ly._NBINS, ly._PRE, ly._MAX_SAMPLES)
+    out_t, st_t = ly._decide_torch(*args, True)
+    out_c, st_c = np.zeros(H * W, np.bool_), np.zeros((1, 4))
+    ly._decide_kernel(L.numpy(), P.numpy(), sig.numpy(), np.ones(1, np.bool_), models.n.numpy(), models.d.numpy(), 38,
+                      ly._ITERS, prm.layer_sep, prm.k_step, prm.layer_radius, ly._SUB, ly._NBINS, ly._PRE, ly._MAX_SAMPLES, True,
+                      out_c, st_c)
+    assert st_c[0, 3] == 1.0 and float(st_t[0, 3]) == 1.0
+    np.testing.assert_allclose(st_t.numpy(), st_c, rtol=1e-6)
+    assert (out_t.numpy() == out_c).mean() > 0.9999
+    # without the candidate neither splits
+    out_f, st_f = ly._decide_torch(*args, False)
+    assert float(st_f[0, 3]) == 0.0 and not bool(out_f.any())

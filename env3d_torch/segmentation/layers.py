@@ -50,11 +50,12 @@ from torch import Tensor
 from .._checks import check_shape
 from . import rings as _rk
 from .fits_jit import _plane_fit_into
-from .rings import _add_point, _symmetrize, jit_all
+from .rings import _add_point, _sym3, _symmetrize, jit_all
 
 __all__ = ["split_layers", "same_label_box_mean"]
 
-#: rounds of the two-plane refinement
+#: rounds of the two-plane refinement (both candidates: fewer rounds leave unconverged splits that
+#: pass by chance, e.g. one of ABW image 0 at 4 rounds)
 _ITERS = 10
 
 
@@ -75,6 +76,186 @@ def _fit_sides(m0, m1, m2, pa, pb):
             out = pa if c == 0 else pb
             out[3] = _plane_fit_into(m0[c], m1[c], m2[c], False, nrm, mu, lam)
             out[0], out[1], out[2] = nrm[0], nrm[1], nrm[2]
+
+
+def _fit_parallel(m0, m1, m2, pa, pb):
+    """Two parallel planes of the two sides (rows 0 and 1 of the moment sums): the normal of the
+    pooled within-side scatter (towards the camera), each side's ``d`` through its centroid; into
+    ``pa`` and ``pb`` as :func:`_fit_sides`."""
+    _symmetrize(m2)
+    C = np.zeros((3, 3))
+    mu = np.zeros((2, 3))
+    for c in range(2):
+        nn_ = max(m0[c], 1e-12)
+        for i in range(3):
+            mu[c, i] = m1[c, i] / nn_
+        for i in range(3):
+            for j in range(3):
+                C[i, j] += m2[c, i, j] - nn_ * mu[c, i] * mu[c, j]
+    for i in range(3):
+        C[i, i] += 1e-18
+    lam = np.empty(3)
+    nrm = np.empty(3)
+    _sym3(C[0, 0], 0.5 * (C[0, 1] + C[1, 0]), 0.5 * (C[0, 2] + C[2, 0]), C[1, 1], 0.5 * (C[1, 2] + C[2, 1]), C[2, 2], lam, nrm)
+    if nrm[0] * mu[0, 0] + nrm[1] * mu[0, 1] + nrm[2] * mu[0, 2] > 0:
+        nrm[0], nrm[1], nrm[2] = -nrm[0], -nrm[1], -nrm[2]
+    for c in range(2):
+        out = pa if c == 0 else pb
+        out[0], out[1], out[2] = nrm[0], nrm[1], nrm[2]
+        out[3] = -(nrm[0] * mu[c, 0] + nrm[1] * mu[c, 1] + nrm[2] * mu[c, 2])
+
+
+def _two_planes(Pb, Pr, sc, a, n, inB, n_min, iters, parallel, pa, pb):
+    """Two-plane refinement of one segment's samples ``a .. a+n`` from the split ``inB (n,)``
+    (updated in place): every round fits the sides' planes (:func:`_fit_sides`, or
+    :func:`_fit_parallel` with ``parallel``) and moves every sample to the plane its window mean
+    is nearer to. Returns ``(ok, D, dl, scale)`` (module doc; ``ok`` false when a side falls below
+    ``n_min``) with the final planes in ``pa``, ``pb``."""
+    m0 = np.zeros(2)
+    m1 = np.zeros((2, 3))
+    m2 = np.zeros((2, 3, 3))
+    for t in range(n):
+        _add_point(m0, m1, m2, 1 if inB[t] else 0, Pr[0, a + t], Pr[1, a + t], Pr[2, a + t])
+    for it in range(iters):
+        if m0[0] < n_min or m0[1] < n_min:
+            return False, 0.0, 0.0, 0.0
+        if parallel:
+            _fit_parallel(m0, m1, m2, pa, pb)
+        else:
+            _fit_sides(m0, m1, m2, pa, pb)
+        m0[:] = 0.0
+        m1[:, :] = 0.0
+        m2[:, :, :] = 0.0
+        changed = False
+        for t in range(n):
+            x, y, z = Pb[0, a + t], Pb[1, a + t], Pb[2, a + t]
+            nb = abs(pb[0] * x + pb[1] * y + pb[2] * z + pb[3]) < abs(pa[0] * x + pa[1] * y + pa[2] * z + pa[3])
+            if nb != inB[t]:
+                inB[t] = nb
+                changed = True
+            _add_point(m0, m1, m2, 1 if nb else 0, Pr[0, a + t], Pr[1, a + t], Pr[2, a + t])
+        if not changed:
+            break
+    if m0[0] < n_min or m0[1] < n_min:
+        return False, 0.0, 0.0, 0.0
+    if parallel:
+        _fit_parallel(m0, m1, m2, pa, pb)
+    else:
+        _fit_sides(m0, m1, m2, pa, pb)
+    sA = 0.0
+    sB = 0.0
+    mAB = 0.0  # mean distance of B's window means from plane A
+    mBA = 0.0
+    nA = 0
+    nB = 0
+    scale = 0.0
+    rA = 0.0  # raw RMS of each side about its plane
+    rB = 0.0
+    for t in range(n):
+        x, y, z = Pb[0, a + t], Pb[1, a + t], Pb[2, a + t]
+        eA = pa[0] * x + pa[1] * y + pa[2] * z + pa[3]
+        eB = pb[0] * x + pb[1] * y + pb[2] * z + pb[3]
+        if inB[t]:
+            sB += eB * eB
+            mAB += eA
+            nB += 1
+        else:
+            sA += eA * eA
+            mBA += eB
+            nA += 1
+        scale += sc[a + t]
+        x, y, z = Pr[0, a + t], Pr[1, a + t], Pr[2, a + t]
+        if inB[t]:
+            e = pb[0] * x + pb[1] * y + pb[2] * z + pb[3]
+            rB += e * e
+        else:
+            e = pa[0] * x + pa[1] * y + pa[2] * z + pa[3]
+            rA += e * e
+    rA = np.sqrt(rA / nA)
+    rB = np.sqrt(rB / nB)
+    sA = np.sqrt(sA / nA)
+    sB = np.sqrt(sB / nB)
+    dl = min(abs(mAB / nB), abs(mBA / nA))
+    D = dl / max(np.sqrt(0.5 * (sA * sA + sB * sB)), 1e-300)
+    scale = max(scale / n, rA, rB)
+    return True, D, dl, scale
+
+
+def _tangent_split(L, P, lab, si, sj, sidx, Pb, Pr, a, n, r, sub, n_min, nbins, inB):
+    """The parallel candidate's initial split (module doc): the faces' common normal from the
+    differences of same-label window means one sample apart along rows and columns (tangent to
+    the faces; the differences across a step are dropped by a robust 3-sigma rule, three rounds),
+    then Otsu's threshold of the window means' distances along it, into ``inB (n,)``. Returns
+    ``(ok, d0)``: false when there are too few differences or no Otsu split; ``d0`` the distance
+    of the two sides' means along the normal."""
+    H, W = L.shape
+    dv = np.empty((3, 2 * n))
+    m = 0
+    q = np.empty(3)
+    for t in range(n):
+        i, j = si[a + t], sj[a + t]
+        for k in range(2):
+            i2 = i + (sub if k == 1 else 0)
+            j2 = j + (sub if k == 0 else 0)
+            if i2 < H and j2 < W and L[i2, j2] == lab:
+                u2 = sidx[i2 * W + j2]
+                if u2 >= 0:  # a sample of the segment: its window mean is there already
+                    q[0], q[1], q[2] = Pb[0, u2], Pb[1, u2], Pb[2, u2]
+                else:
+                    _window_mean(L, P, lab, i2, j2, r, H, W, q)
+                dv[0, m] = q[0] - Pb[0, a + t]
+                dv[1, m] = q[1] - Pb[1, a + t]
+                dv[2, m] = q[2] - Pb[2, a + t]
+                m += 1
+    if m < 2 * n_min:
+        return False, 0.0
+    keep = np.ones(m, np.bool_)
+    ad = np.empty(m)
+    lam = np.empty(3)
+    nrm = np.empty(3)
+    for _ in range(3):
+        c00 = c01 = c02 = c11 = c12 = c22 = 0.0
+        for u in range(m):
+            if keep[u]:
+                x, y, z = dv[0, u], dv[1, u], dv[2, u]
+                c00 += x * x
+                c01 += x * y
+                c02 += x * z
+                c11 += y * y
+                c12 += y * z
+                c22 += z * z
+        _sym3(c00, c01, c02, c11, c12, c22, lam, nrm)
+        nk = 0
+        for u in range(m):
+            ad[u] = abs(nrm[0] * dv[0, u] + nrm[1] * dv[1, u] + nrm[2] * dv[2, u])
+            if keep[u]:
+                nk += 1
+        kept = np.empty(nk)
+        c = 0
+        for u in range(m):
+            if keep[u]:
+                kept[c] = ad[u]
+                c += 1
+        lim = 3.0 * 1.4826 * np.median(kept)
+        for u in range(m):
+            keep[u] = ad[u] <= lim
+    v = np.empty(n)
+    for t in range(n):
+        v[t] = nrm[0] * Pb[0, a + t] + nrm[1] * Pb[1, a + t] + nrm[2] * Pb[2, a + t]
+    thr = _otsu_hist(v, n_min, nbins)
+    if not thr == thr:
+        return False, 0.0
+    s0 = 0.0
+    s1 = 0.0
+    n1 = 0
+    for t in range(n):
+        inB[t] = v[t] > thr
+        if inB[t]:
+            s1 += v[t]
+            n1 += 1
+        else:
+            s0 += v[t]
+    return True, s1 / n1 - s0 / (n - n1)
 
 
 def _window_mean(L, P, lab, i, j, r, H, W, out):
@@ -149,7 +330,7 @@ def _otsu_hist(v, n_min, nbins):
     return lo + (kb + 1) * w
 
 
-def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbins, pre, max_s, out_B, stats):
+def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbins, pre, max_s, parallel, out_B, stats):
     """The layer test of every eligible segment (module doc) on the pixels of every ``sub``-th row
     and column (``n_min`` counts those; a segment with more than ``max_s`` of them keeps every
     stride-th, ``n_min`` scaled alike), then the far-side pixels of the accepted splits, all
@@ -176,6 +357,9 @@ def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nb
     Pb = np.empty((3, M))  # window means of the samples, grouped by label
     Pr = np.empty((3, M))  # their raw points
     sc = np.empty(M)  # their noise scale sigma_eff max(cos, 0.2)
+    si = np.empty(M, np.int64)  # their pixel
+    sj = np.empty(M, np.int64)
+    sidx = np.full(H * W if parallel else 1, -1, np.int64)  # the sample at a pixel (-1 none)
     q = np.empty(3)
     for i in range(0, H, sub):
         for j in range(0, W, sub):
@@ -192,6 +376,9 @@ def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nb
             Pb[0, t], Pb[1, t], Pb[2, t] = q[0], q[1], q[2]
             x, y, z = P[0, i, j], P[1, i, j], P[2, i, j]
             Pr[0, t], Pr[1, t], Pr[2, t] = x, y, z
+            si[t], sj[t] = i, j
+            if parallel:
+                sidx[i * W + j] = t
             rr = np.sqrt(x * x + y * y + z * z)
             ci = abs(nn[lab, 0] * x + nn[lab, 1] * y + nn[lab, 2] * z) / rr if rr > 0 else 1.0
             sc[t] = sg[i, j] * max(ci, 0.2)
@@ -241,78 +428,34 @@ def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nb
             stats[k, 1] = d0
             stats[k, 2] = scs / n
             continue
-        # refinement: each pass assigns the pixels to the nearer plane and sums the new sides'
-        # moments (the next fit), so the planes always come from the current sides
-        m0 = np.zeros(2)
-        m1 = np.zeros((2, 3))
-        m2 = np.zeros((2, 3, 3))
-        for t in range(n):
-            _add_point(m0, m1, m2, 1 if inB[t] else 0, Pr[0, a + t], Pr[1, a + t], Pr[2, a + t])
-        ok = True
-        for it in range(iters):
-            if m0[0] < n_min or m0[1] < n_min:
-                ok = False
-                break
-            _fit_sides(m0, m1, m2, pa, pb)
-            m0[:] = 0.0
-            m1[:, :] = 0.0
-            m2[:, :, :] = 0.0
-            changed = False
-            for t in range(n):
-                x, y, z = Pb[0, a + t], Pb[1, a + t], Pb[2, a + t]
-                nb = abs(pb[0] * x + pb[1] * y + pb[2] * z + pb[3]) < abs(pa[0] * x + pa[1] * y + pa[2] * z + pa[3])
-                if nb != inB[t]:
-                    inB[t] = nb
-                    changed = True
-                _add_point(m0, m1, m2, 1 if nb else 0, Pr[0, a + t], Pr[1, a + t], Pr[2, a + t])
-            if not changed:
-                break
-        if not ok or m0[0] < n_min or m0[1] < n_min:
-            continue
-        _fit_sides(m0, m1, m2, pa, pb)
-        sA = 0.0
-        sB = 0.0
-        mAB = 0.0  # mean distance of B's window means from plane A
-        mBA = 0.0
-        nA = 0
-        nB = 0
-        scale = 0.0
-        rA = 0.0  # raw RMS of each side about its plane
-        rB = 0.0
-        for t in range(n):
-            x, y, z = Pb[0, a + t], Pb[1, a + t], Pb[2, a + t]
-            eA = pa[0] * x + pa[1] * y + pa[2] * z + pa[3]
-            eB = pb[0] * x + pb[1] * y + pb[2] * z + pb[3]
-            if inB[t]:
-                sB += eB * eB
-                mAB += eA
-                nB += 1
-            else:
-                sA += eA * eA
-                mBA += eB
-                nA += 1
-            scale += sc[a + t]
-            x, y, z = Pr[0, a + t], Pr[1, a + t], Pr[2, a + t]
-            if inB[t]:
-                e = pb[0] * x + pb[1] * y + pb[2] * z + pb[3]
-                rB += e * e
-            else:
-                e = pa[0] * x + pa[1] * y + pa[2] * z + pa[3]
-                rA += e * e
-        rA = np.sqrt(rA / nA)
-        rB = np.sqrt(rB / nB)
-        sA = np.sqrt(sA / nA)
-        sB = np.sqrt(sB / nB)
-        dl = min(abs(mAB / nB), abs(mBA / nA))
-        D = dl / max(np.sqrt(0.5 * (sA * sA + sB * sB)), 1e-300)
-        scale = max(scale / n, rA, rB)
-        stats[k, 0] = D
-        stats[k, 1] = dl
-        stats[k, 2] = scale
-        if D >= sep and dl >= k_step * scale:
+        # refinement from Otsu's split about the segment's plane, free planes (two faces at any angle)
+        ok, D, dl, scale = _two_planes(Pb, Pr, sc, a, n, inB, n_min, iters, False, pa, pb)
+        if ok:
+            stats[k, 0] = D
+            stats[k, 1] = dl
+            stats[k, 2] = scale
+        if ok and D >= sep and dl >= k_step * scale:
             stats[k, 3] = 1.0
             planes[k, :4] = pa
             planes[k, 4:] = pb
+            continue
+        # the parallel candidate: thin faces (a table leg below its apron) fit free planes badly
+        # (each strip's plane tilts about its long axis and the nearer-plane test fails along the
+        # other strip), so where a side of the free split is a strip, the split starts again on
+        # the faces' common normal and fits parallel planes (with the first candidate's
+        # prefilter: sides less than _PRE k_step noise widths apart along that normal are one face)
+        if not parallel:
+            continue
+        ok_t, d0t = _tangent_split(L, P, k, si, sj, sidx, Pb, Pr, a, n, r, sub, n_min, nbins, inB)
+        if ok_t and d0t >= pre * k_step * scs / n:
+            ok2, D2, dl2, scale2 = _two_planes(Pb, Pr, sc, a, n, inB, n_min, iters, True, pa, pb)
+            if ok2 and D2 >= sep and dl2 >= k_step * scale2:
+                stats[k, 0] = D2
+                stats[k, 1] = dl2
+                stats[k, 2] = scale2
+                stats[k, 3] = 1.0
+                planes[k, :4] = pa
+                planes[k, 4:] = pb
     # every pixel of an accepted segment goes to the plane its window mean is nearer to
     for i in range(H):
         for j in range(W):
@@ -326,7 +469,8 @@ def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nb
             out_B[i * W + j] = abs(eB) < abs(eA)
 
 
-jit_all(globals(), ("_fit_sides", "_window_mean", "_box_kernel", "_otsu_hist", "_decide_kernel"))
+jit_all(globals(), ("_fit_sides", "_fit_parallel", "_two_planes", "_tangent_split", "_window_mean", "_box_kernel", "_otsu_hist",
+                    "_decide_kernel"))
 
 
 # --------------------------------------------------------------------------------------------
@@ -389,7 +533,25 @@ def _planes_two(Pr: Tensor, g2: Tensor, R2: int) -> tuple[Tensor, Tensor]:
     return torch.cat([n, d[:, None]], 1), m0.round().long()
 
 
-def _decide_torch(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbins, pre, max_s):
+def _planes_parallel(Pr: Tensor, g2: Tensor, R2: int) -> tuple[Tensor, Tensor]:
+    """:func:`_fit_parallel` for the pairs of groups ``2k, 2k+1`` of ``g2 (M,)`` (``-1`` none):
+    planes ``(R2,4)`` (the pair's pooled normal towards the camera, each group's d) and counts
+    ``(R2,)``."""
+    from .cells import sym3_eig
+    from .classify import _bin_moments
+
+    k = g2 >= 0
+    m0, m1, m2 = _bin_moments(g2[k], Pr[:, k].contiguous(), R2)
+    mu = m1 / m0.clamp_min(1e-12)[:, None]
+    C = (m2 - m0.clamp_min(1e-12)[:, None, None] * mu[:, :, None] * mu[:, None, :]).view(-1, 2, 3, 3).sum(1)
+    C = 0.5 * (C + C.transpose(-1, -2)) + 1e-18 * torch.eye(3, dtype=C.dtype, device=C.device)
+    nrm = sym3_eig(C)[1]
+    nrm = torch.where(((nrm * mu[0::2]).sum(1) > 0)[:, None], -nrm, nrm)
+    nr2 = nrm.repeat_interleave(2, 0)
+    return torch.cat([nr2, -(nr2 * mu).sum(1, keepdim=True)], 1), m0.round().long()
+
+
+def _decide_torch(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbins, pre, max_s, parallel=True):
     """:func:`_decide_kernel` in torch, all segments at once (any device). Returns ``(out_B (H*W,)
     bool, stats (R,4))``."""
     dev = L.device
@@ -425,33 +587,72 @@ def _decide_torch(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbi
     rr = torch.linalg.vector_norm(Pr, dim=0)
     ci = torch.where(rr > 0, (nn[g] * Pr.T).sum(1).abs() / torch.where(rr > 0, rr, torch.ones_like(rr)), torch.ones_like(rr))
     sc = sg.reshape(-1)[sel].to(f64) * ci.clamp_min(0.2)
-    v = (nn[g] * Pb.T).sum(1) + dd[g]
-    # Otsu's threshold per segment on nbins equal bins between its extremes
     inf = torch.full((R,), float("inf"), dtype=f64, device=dev)
-    lo = inf.scatter_reduce(0, g, v, "amin")
-    hi = (-inf).scatter_reduce(0, g, v, "amax")
-    act &= hi > lo
-    w = torch.where(act, (hi - lo) / nbins, torch.ones_like(lo))
-    kb_ = ((v - lo[g]) / w[g]).long().clamp(0, nbins - 1)
-    hc = torch.zeros(R * nbins, dtype=torch.long, device=dev).index_add_(0, g * nbins + kb_, torch.ones_like(kb_)).view(R, nbins)
-    hs = torch.zeros(R * nbins, dtype=f64, device=dev).index_add_(0, g * nbins + kb_, v).view(R, nbins)
-    na = torch.cumsum(hc, 1)[:, :-1]
-    c1 = torch.cumsum(hs, 1)[:, :-1]
-    n = cnt[:, None]
-    naf = na.to(f64)
-    ma = c1 / naf.clamp_min(1)
-    mb = (hs.sum(1, keepdim=True) - c1) / (n - naf).clamp_min(1)
-    bt = naf * (n - naf) * (ma - mb) ** 2
-    okn = (na >= n_min[:, None]) & (n - na >= n_min[:, None])
-    bt = torch.where(okn, bt, torch.full_like(bt, -1.0))
-    kb = torch.argmax(bt, 1)
-    act &= okn.any(1)
-    thr = lo + (kb + 1).to(f64) * w
-    inB = v > thr[g]
+
+    def otsu(v, act):
+        """Otsu's threshold per segment on nbins equal bins between its extremes (``_otsu_hist``):
+        ``(thr (R,), act & a split exists)``."""
+        lo = inf.scatter_reduce(0, g, v, "amin")
+        hi = (-inf).scatter_reduce(0, g, v, "amax")
+        act = act & (hi > lo)
+        w = torch.where(act, (hi - lo) / nbins, torch.ones_like(lo))
+        kb_ = ((v - lo[g]) / w[g]).long().clamp(0, nbins - 1)
+        hc = torch.zeros(R * nbins, dtype=torch.long, device=dev).index_add_(0, g * nbins + kb_, torch.ones_like(kb_)).view(R, nbins)
+        hs = torch.zeros(R * nbins, dtype=f64, device=dev).index_add_(0, g * nbins + kb_, v).view(R, nbins)
+        na = torch.cumsum(hc, 1)[:, :-1]
+        c1 = torch.cumsum(hs, 1)[:, :-1]
+        n = cnt[:, None]
+        naf = na.to(f64)
+        ma = c1 / naf.clamp_min(1)
+        mb = (hs.sum(1, keepdim=True) - c1) / (n - naf).clamp_min(1)
+        bt = naf * (n - naf) * (ma - mb) ** 2
+        okn = (na >= n_min[:, None]) & (n - na >= n_min[:, None])
+        bt = torch.where(okn, bt, torch.full_like(bt, -1.0))
+        kb = torch.argmax(bt, 1)
+        return lo + (kb + 1).to(f64) * w, act & okn.any(1)
 
     def gsum(x, mask):
         return torch.zeros(R, dtype=f64, device=dev).index_add_(0, g, torch.where(mask, x, torch.zeros_like(x)))
 
+    def two_planes(inB, act, fit, rounds):
+        """:func:`_two_planes` for the segments ``act``: ``(ok, D, dl, scale, pa, pb, inB)``."""
+        live = act.clone()  # refining
+        failed = torch.zeros(R, dtype=torch.bool, device=dev)
+        for _ in range(rounds):
+            g2 = torch.where(live[g], 2 * g + inB.long(), torch.full_like(g, -1))
+            pl, m2 = fit(Pr, g2, 2 * R)
+            small = (m2.view(R, 2) < n_min[:, None]).any(1) & live
+            failed |= small
+            live &= ~small
+            pa, pb = pl[0::2], pl[1::2]
+            eA = (pa[g, :3] * Pb.T).sum(1) + pa[g, 3]
+            eB = (pb[g, :3] * Pb.T).sum(1) + pb[g, 3]
+            nb = torch.where(live[g], eB.abs() < eA.abs(), inB)
+            changed = torch.zeros(R, dtype=torch.bool, device=dev).index_put_((g,), nb != inB, accumulate=True)
+            inB = nb
+            live &= changed
+            if not bool(live.any()):
+                break
+        ok = act & ~failed
+        g2 = torch.where(ok[g], 2 * g + inB.long(), torch.full_like(g, -1))
+        pl, m2 = fit(Pr, g2, 2 * R)
+        ok &= (m2.view(R, 2) >= n_min[:, None]).all(1)
+        pa, pb = pl[0::2], pl[1::2]
+        eA = (pa[g, :3] * Pb.T).sum(1) + pa[g, 3]
+        eB = (pb[g, :3] * Pb.T).sum(1) + pb[g, 3]
+        rA_ = (pa[g, :3] * Pr.T).sum(1) + pa[g, 3]
+        rB_ = (pb[g, :3] * Pr.T).sum(1) + pb[g, 3]
+        nA, nB = gsum(torch.ones_like(eA), ~inB).clamp_min(1), gsum(torch.ones_like(eA), inB).clamp_min(1)
+        sA, sB = (gsum(eA * eA, ~inB) / nA).sqrt(), (gsum(eB * eB, inB) / nB).sqrt()
+        rA, rB = (gsum(rA_ * rA_, ~inB) / nA).sqrt(), (gsum(rB_ * rB_, inB) / nB).sqrt()
+        dl = torch.minimum((gsum(eA, inB) / nB).abs(), (gsum(eB, ~inB) / nA).abs())
+        D = dl / torch.sqrt(0.5 * (sA * sA + sB * sB)).clamp_min(1e-300)
+        scale = torch.maximum(gsum(sc, torch.ones_like(inB)) / cnt.clamp_min(1).to(f64), torch.maximum(rA, rB))
+        return ok, D, dl, scale, pa, pb, inB
+
+    v = (nn[g] * Pb.T).sum(1) + dd[g]
+    thr, act = otsu(v, act)
+    inB = v > thr[g]
     one = torch.ones_like(v)
     n1, n0 = gsum(one, inB), gsum(one, ~inB)
     m1, m0 = gsum(v, inB) / n1.clamp_min(1), gsum(v, ~inB) / n0.clamp_min(1)
@@ -460,44 +661,61 @@ def _decide_torch(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbi
     scale0 = gsum(sc, torch.ones_like(inB)) / cnt.clamp_min(1).to(f64)
     pre_skip = act & (d0 < pre * k_step * scale0)  # see _decide_kernel
     act &= ~pre_skip
-    live = act.clone()  # refining
-    failed = torch.zeros(R, dtype=torch.bool, device=dev)
-    for _ in range(iters):
-        g2 = torch.where(live[g], 2 * g + inB.long(), torch.full_like(g, -1))
-        pl, m2 = _planes_two(Pr, g2, 2 * R)
-        small = (m2.view(R, 2) < n_min[:, None]).any(1) & live
-        failed |= small
-        live &= ~small
-        pa, pb = pl[0::2], pl[1::2]
-        eA = (pa[g, :3] * Pb.T).sum(1) + pa[g, 3]
-        eB = (pb[g, :3] * Pb.T).sum(1) + pb[g, 3]
-        nb = torch.where(live[g], eB.abs() < eA.abs(), inB)
-        changed = torch.zeros(R, dtype=torch.bool, device=dev).index_put_((g,), nb != inB, accumulate=True)
-        inB = nb
-        live &= changed
-        if not bool(live.any()):
-            break
-    act &= ~failed
-    g2 = torch.where(act[g], 2 * g + inB.long(), torch.full_like(g, -1))
-    pl, m2 = _planes_two(Pr, g2, 2 * R)
-    act &= (m2.view(R, 2) >= n_min[:, None]).all(1)
-    pa, pb = pl[0::2], pl[1::2]
-    eA = (pa[g, :3] * Pb.T).sum(1) + pa[g, 3]
-    eB = (pb[g, :3] * Pb.T).sum(1) + pb[g, 3]
-    rA_ = (pa[g, :3] * Pr.T).sum(1) + pa[g, 3]
-    rB_ = (pb[g, :3] * Pr.T).sum(1) + pb[g, 3]
-
-    nA, nB = gsum(torch.ones_like(v), ~inB).clamp_min(1), gsum(torch.ones_like(v), inB).clamp_min(1)
-    sA, sB = (gsum(eA * eA, ~inB) / nA).sqrt(), (gsum(eB * eB, inB) / nB).sqrt()
-    rA, rB = (gsum(rA_ * rA_, ~inB) / nA).sqrt(), (gsum(rB_ * rB_, inB) / nB).sqrt()
-    dl = torch.minimum((gsum(eA, inB) / nB).abs(), (gsum(eB, ~inB) / nA).abs())
-    D = dl / torch.sqrt(0.5 * (sA * sA + sB * sB)).clamp_min(1e-300)
-    scale = torch.maximum(gsum(sc, torch.ones_like(inB)) / cnt.clamp_min(1).to(f64), torch.maximum(rA, rB))
-    acc = act & (D >= sep) & (dl >= k_step * scale)
+    ok, D, dl, scale, pa, pb, _ = two_planes(inB, act, _planes_two, iters)
+    acc = ok & (D >= sep) & (dl >= k_step * scale)
     z = torch.zeros_like(D)
-    stats = torch.stack([torch.where(act, D, torch.where(pre_skip, d0 / sw.clamp_min(1e-300), z)),
-                         torch.where(act, dl, torch.where(pre_skip, d0, z)),
-                         torch.where(act, scale, torch.where(pre_skip, scale0, z)), acc.to(f64)], 1)
+    stats = torch.stack([torch.where(ok, D, torch.where(pre_skip, d0 / sw.clamp_min(1e-300), z)),
+                         torch.where(ok, dl, torch.where(pre_skip, d0, z)),
+                         torch.where(ok, scale, torch.where(pre_skip, scale0, z)), acc.to(f64)], 1)
+    cand = act & ~acc
+    if parallel and bool(cand.any()):  # the parallel candidate (_tangent_split, then parallel planes)
+        from .cells import sym3_eig
+
+        t_of = torch.nonzero(cand[g]).squeeze(1)  # the candidates' samples (index in sel)
+        g_c = g[t_of]
+        sel_c = sel[t_of]
+        dv, gd = [], []
+        for dy, dx in ((0, sub), (sub, 0)):  # the kernel's order per sample: right, then down
+            rr_, cc_ = sel_c // W + dy, sel_c % W + dx
+            okn = (rr_ < H) & (cc_ < W)
+            nb_ = torch.where(okn, rr_ * W + cc_, torch.zeros_like(rr_))
+            okn &= Lf[nb_] == g_c
+            dv.append(Pb_all[:, nb_[okn]] - Pb[:, t_of[okn]])
+            gd.append(g_c[okn])
+        dv, gd = torch.cat(dv, 1).to(f64), torch.cat(gd)
+        md = torch.bincount(gd, minlength=R)
+        cand &= md >= 2 * n_min
+        keep_d = cand[gd]
+        nrm = torch.zeros(R, 3, dtype=f64, device=dev)
+        for _ in range(3):
+            o = torch.stack([dv[0] * dv[0], dv[0] * dv[1], dv[0] * dv[2], dv[1] * dv[1], dv[1] * dv[2], dv[2] * dv[2]], 1)
+            cs = torch.zeros(R, 6, dtype=f64, device=dev).index_add_(0, gd, torch.where(keep_d[:, None], o, torch.zeros_like(o)))
+            C = torch.stack([cs[:, [0, 1, 2]], cs[:, [1, 3, 4]], cs[:, [2, 4, 5]]], 1)
+            nrm = sym3_eig(C)[1]
+            ad = (nrm[gd] * dv.T).sum(1).abs()
+            # per-segment median of the kept |n . diff| (numpy's: the mean of the two middle values)
+            key = torch.where(keep_d, ad, torch.full_like(ad, float("inf")))
+            o1 = torch.argsort(key, stable=True)
+            o2 = o1[torch.argsort(gd[o1], stable=True)]
+            srt_v = key[o2]
+            st_d = torch.cumsum(md, 0) - md
+            nk = torch.bincount(gd[keep_d], minlength=R)
+            lo_i = (st_d + (nk - 1).clamp_min(0) // 2).clamp(max=max(srt_v.numel() - 1, 0))
+            hi_i = (st_d + nk // 2).clamp(max=max(srt_v.numel() - 1, 0))
+            med = 0.5 * (srt_v[lo_i] + srt_v[hi_i]) if srt_v.numel() else torch.zeros(R, dtype=f64, device=dev)
+            keep_d = cand[gd] & (ad <= (3.0 * 1.4826 * med)[gd])
+        v2 = (nrm[g] * Pb.T).sum(1)
+        thr2, cand = otsu(v2, cand)
+        inB2 = torch.where(cand[g], v2 > thr2[g], inB)
+        d0t = gsum(v2, inB2) / gsum(one, inB2).clamp_min(1) - gsum(v2, ~inB2) / gsum(one, ~inB2).clamp_min(1)
+        cand &= d0t >= pre * k_step * scale0  # the first candidate's prefilter
+        ok2, D2, dl2, sc2, pa2, pb2, _ = two_planes(inB2, cand, _planes_parallel, iters)
+        acc2 = ok2 & (D2 >= sep) & (dl2 >= k_step * sc2)
+        if bool(acc2.any()):
+            stats[acc2] = torch.stack([D2, dl2, sc2, torch.ones_like(D2)], 1)[acc2]
+            pa = torch.where(acc2[:, None], pa2, pa)
+            pb = torch.where(acc2[:, None], pb2, pb)
+            acc |= acc2
     px = torch.nonzero((Lf >= 0) & acc[Lf.clamp_min(0)]).squeeze(1)
     if px.numel():
         q, lab = Pb_all[:, px], Lf[px]
@@ -511,6 +729,8 @@ _SUB = 2
 _NBINS = 256
 #: segments whose Otsu sides lie less than this share of k_step noise widths apart skip the refinement
 _PRE = 0.25
+#: the parallel candidate (module doc) for segments the free two-plane split does not separate
+_PARALLEL = True
 #: samples a segment decides on at most (a larger one keeps every stride-th: its statistics are
 #: still over thousands of samples; Otsu's split does not find a side of a few hundred pixels in it)
 _MAX_SAMPLES = 8000
@@ -527,9 +747,10 @@ def _decide(L, P, sg, elig, nn, dd, n_min, sep, k_step, r):
         _decide_kernel(L.contiguous().numpy(), np.ascontiguousarray(P.numpy()), np.ascontiguousarray(sg.numpy()),
                        elig.contiguous().numpy(),
                        np.ascontiguousarray(nn.numpy()), np.ascontiguousarray(dd.numpy()), n_sub, _ITERS,
-                       float(sep), float(k_step), int(r), _SUB, _NBINS, _PRE, _MAX_SAMPLES, out_B, stats)
+                       float(sep), float(k_step), int(r), _SUB, _NBINS, _PRE, _MAX_SAMPLES, bool(_PARALLEL), out_B, stats)
         return torch.from_numpy(out_B), torch.from_numpy(stats)
-    return _decide_torch(L, P, sg, elig, nn, dd, n_sub, _ITERS, float(sep), float(k_step), int(r), _SUB, _NBINS, _PRE, _MAX_SAMPLES)
+    return _decide_torch(L, P, sg, elig, nn, dd, n_sub, _ITERS, float(sep), float(k_step), int(r), _SUB, _NBINS, _PRE, _MAX_SAMPLES,
+                         bool(_PARALLEL))
 
 
 def split_layers(L: Tensor, P: Tensor, models, sig: Tensor, prm, passes: int = 3, log: list | None = None) -> Tensor:
