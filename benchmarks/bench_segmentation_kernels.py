@@ -243,6 +243,12 @@ def main():
         layers._decide = orig_d
     a, k = got_d["a"]
     both("layer split decisions (first round), a 640x480 frame", lambda: layers._decide(*a, **k), [rings])
+    par = layers._PARALLEL
+    layers._PARALLEL = False  # the same without the parallel candidate (the cost of that candidate)
+    try:
+        both("layer split decisions, no parallel candidate", lambda: layers._decide(*a, **k), [rings])
+    finally:
+        layers._PARALLEL = par
 
     print(f"{'call':58s} {'compiled ms':>11s} {'tensor ms':>10s} {'ratio':>6s}")
     for k, r in rows.items():

@@ -31,6 +31,23 @@ mean of ``m`` pixels has ``1/sqrt(m)`` of the pixel noise. This stage looks for 
      a split face is not one the merge would have joined (a 2 cm step at 2.3 m, 2.5 Kinect
      noise widths, is at that limit).
 
+**The parallel candidate.** Two thin faces at right angles -- a table leg 2.5 cm behind its
+apron, a 4 cm strip above a 5 cm strip -- defeat step 3: each strip's own plane is free to
+tilt about its long axis, the plane extrapolated along the other strip crosses it, and the
+nearer-plane test cuts the leg in half (table far: ``D`` 3.2-5.0 and a step of 9-11 mm). A segment
+the free split does not separate (past the prefilter) is tried once more:
+
+a. the faces' common normal from the differences of same-label window means one sample apart
+   along rows and columns (tangent to the faces; the differences across the step are dropped by
+   a robust 3-sigma rule on their median, three rounds);
+b. Otsu's threshold of the window means' distances along that normal (and the prefilter again);
+c. the two-plane refinement with *parallel* planes (the pooled within-side scatter's normal, a
+   ``d`` per side), the same tests. Table far's legs: ``D`` 7.9-11.0, steps 22-23 mm. ABW and
+   the other real frames gain no split; TUM fr1_rpy two small pieces in the desk clutter
+   (``scripts/diag_layers.py``). Only segments of at most ``_PAR_SAMPLES`` samples (16k px) try
+   it: the large segments of a Kinect frame reach it too and cost most (TUM frame 0's first
+   round of decisions: 15.0 -> 22.9 ms compiled, ``benchmarks/bench_segmentation_kernels.py``).
+
 The far side ``B`` becomes a new plane segment, both sides are refitted from their pixels, and
 the two are examined again (``passes`` times in all: a third face). The connectivity step
 (:mod:`.connectivity`) then makes separate segments of the pieces (the four doors of one
@@ -444,7 +461,7 @@ def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nb
         # other strip), so where a side of the free split is a strip, the split starts again on
         # the faces' common normal and fits parallel planes (with the first candidate's
         # prefilter: sides less than _PRE k_step noise widths apart along that normal are one face)
-        if not parallel:
+        if not parallel or n > _PAR_SAMPLES:
             continue
         ok_t, d0t = _tangent_split(L, P, k, si, sj, sidx, Pb, Pr, a, n, r, sub, n_min, nbins, inB)
         if ok_t and d0t >= pre * k_step * scs / n:
@@ -667,7 +684,7 @@ def _decide_torch(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbi
     stats = torch.stack([torch.where(ok, D, torch.where(pre_skip, d0 / sw.clamp_min(1e-300), z)),
                          torch.where(ok, dl, torch.where(pre_skip, d0, z)),
                          torch.where(ok, scale, torch.where(pre_skip, scale0, z)), acc.to(f64)], 1)
-    cand = act & ~acc
+    cand = act & ~acc & (cnt <= _PAR_SAMPLES)
     if parallel and bool(cand.any()):  # the parallel candidate (_tangent_split, then parallel planes)
         from .cells import sym3_eig
 
@@ -731,6 +748,8 @@ _NBINS = 256
 _PRE = 0.25
 #: the parallel candidate (module doc) for segments the free two-plane split does not separate
 _PARALLEL = True
+#: ... with at most this many samples (thin faces; the large segments of a Kinect frame cost most)
+_PAR_SAMPLES = 4000
 #: samples a segment decides on at most (a larger one keeps every stride-th: its statistics are
 #: still over thousands of samples; Otsu's split does not find a side of a few hundred pixels in it)
 _MAX_SAMPLES = 8000
