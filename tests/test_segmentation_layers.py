@@ -103,20 +103,26 @@ def test_a_bent_surface_is_not_split():
         assert float(log[0][0, 0]) < GRGParams().layer_sep
 
 
+def _both_forms(L, P, sig, models, parallel=True):
+    """The torch form's and the compiled pass's decisions on one segment: ``(out_t, st_t, out_c, st_c)``."""
+    H, W = L.shape
+    prm = GRGParams()
+    args = (L, P, sig, torch.ones(1, dtype=torch.bool), models.n, models.d, 38, ly._ITERS, prm.layer_sep, prm.k_step,
+            prm.layer_radius, ly._SUB, ly._NBINS, ly._PRE, ly._MAX_SAMPLES)
+    out_t, st_t = ly._decide_torch(*args, parallel)
+    out_c, st_c = np.zeros(H * W, np.bool_), np.zeros((1, 4))
+    ly._decide_kernel(L.numpy(), P.numpy(), sig.numpy(), np.ones(1, np.bool_), models.n.numpy(), models.d.numpy(), *args[6:],
+                      parallel, out_c, st_c)
+    return out_t, st_t, out_c, st_c
+
+
 def test_compiled_and_torch_decisions_agree():
     if not ly._rk.available():
         pytest.skip("numba is not available")
     z, K, lab = door_scene(step=0.03, seed=1)
     L, P, models, sig = _one_segment(z, K)
-    prm = GRGParams()
-    args = (L, P, sig, torch.ones(1, dtype=torch.bool), models.n, models.d, 38, ly._ITERS, prm.layer_sep, prm.k_step,
-            prm.layer_radius, ly._SUB, ly._NBINS, ly._PRE, ly._MAX_SAMPLES)
-    out_t, st_t = ly._decide_torch(*args)
     H, W = L.shape
-    out_c, st_c = np.zeros(H * W, np.bool_), np.zeros((1, 4))
-    ly._decide_kernel(L.numpy(), P.numpy(), sig.numpy(), np.ones(1, np.bool_), models.n.numpy(), models.d.numpy(), 38,
-                      ly._ITERS, prm.layer_sep, prm.k_step, prm.layer_radius, ly._SUB, ly._NBINS, ly._PRE, ly._MAX_SAMPLES, True,
-                      out_c, st_c)
+    out_t, st_t, out_c, st_c = _both_forms(L, P, sig, models)
     assert st_c[0, 3] == 1.0 and float(st_t[0, 3]) == 1.0
     np.testing.assert_allclose(st_t.numpy(), st_c, rtol=1e-6)
     assert (out_t.numpy() == out_c).mean() > 0.9999
@@ -303,18 +309,10 @@ def test_compiled_and_torch_parallel_candidates_agree():
         pytest.skip("numba is not available")
     z, K, lab = apron_leg_scene(seed=3)
     L, P, models, sig = _one_segment(z, K, mask=lab > 0)
-    H, W = L.shape
-    prm = GRGParams()
-    args = (L, P, sig, torch.ones(1, dtype=torch.bool), models.n, models.d, 38, ly._ITERS, prm.layer_sep, prm.k_step,
-            prm.layer_radius, ly._SUB, ly._NBINS, ly._PRE, ly._MAX_SAMPLES)
-    out_t, st_t = ly._decide_torch(*args, True)
-    out_c, st_c = np.zeros(H * W, np.bool_), np.zeros((1, 4))
-    ly._decide_kernel(L.numpy(), P.numpy(), sig.numpy(), np.ones(1, np.bool_), models.n.numpy(), models.d.numpy(), 38,
-                      ly._ITERS, prm.layer_sep, prm.k_step, prm.layer_radius, ly._SUB, ly._NBINS, ly._PRE, ly._MAX_SAMPLES, True,
-                      out_c, st_c)
+    out_t, st_t, out_c, st_c = _both_forms(L, P, sig, models)
     assert st_c[0, 3] == 1.0 and float(st_t[0, 3]) == 1.0
     np.testing.assert_allclose(st_t.numpy(), st_c, rtol=1e-6)
     assert (out_t.numpy() == out_c).mean() > 0.9999
     # without the candidate neither splits
-    out_f, st_f = ly._decide_torch(*args, False)
-    assert float(st_f[0, 3]) == 0.0 and not bool(out_f.any())
+    out_t, st_t, out_c, st_c = _both_forms(L, P, sig, models, parallel=False)
+    assert float(st_t[0, 3]) == 0.0 and st_c[0, 3] == 0.0 and not bool(out_t.any()) and not out_c.any()

@@ -122,6 +122,14 @@ def _fit_parallel(m0, m1, m2, pa, pb):
         out[3] = -(nrm[0] * mu[c, 0] + nrm[1] * mu[c, 1] + nrm[2] * mu[c, 2])
 
 
+def _fit_two(m0, m1, m2, parallel, pa, pb):
+    """:func:`_fit_parallel` with ``parallel``, else :func:`_fit_sides`."""
+    if parallel:
+        _fit_parallel(m0, m1, m2, pa, pb)
+    else:
+        _fit_sides(m0, m1, m2, pa, pb)
+
+
 def _two_planes(Pb, Pr, sc, a, n, inB, n_min, iters, parallel, pa, pb):
     """Two-plane refinement of one segment's samples ``a .. a+n`` from the split ``inB (n,)``
     (updated in place): every round fits the sides' planes (:func:`_fit_sides`, or
@@ -136,10 +144,7 @@ def _two_planes(Pb, Pr, sc, a, n, inB, n_min, iters, parallel, pa, pb):
     for it in range(iters):
         if m0[0] < n_min or m0[1] < n_min:
             return False, 0.0, 0.0, 0.0
-        if parallel:
-            _fit_parallel(m0, m1, m2, pa, pb)
-        else:
-            _fit_sides(m0, m1, m2, pa, pb)
+        _fit_two(m0, m1, m2, parallel, pa, pb)
         m0[:] = 0.0
         m1[:, :] = 0.0
         m2[:, :, :] = 0.0
@@ -155,10 +160,7 @@ def _two_planes(Pb, Pr, sc, a, n, inB, n_min, iters, parallel, pa, pb):
             break
     if m0[0] < n_min or m0[1] < n_min:
         return False, 0.0, 0.0, 0.0
-    if parallel:
-        _fit_parallel(m0, m1, m2, pa, pb)
-    else:
-        _fit_sides(m0, m1, m2, pa, pb)
+    _fit_two(m0, m1, m2, parallel, pa, pb)
     sA = 0.0
     sB = 0.0
     mAB = 0.0  # mean distance of B's window means from plane A
@@ -486,7 +488,7 @@ def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nb
             out_B[i * W + j] = abs(eB) < abs(eA)
 
 
-jit_all(globals(), ("_fit_sides", "_fit_parallel", "_two_planes", "_tangent_split", "_window_mean", "_box_kernel", "_otsu_hist",
+jit_all(globals(), ("_fit_sides", "_fit_parallel", "_fit_two", "_two_planes", "_tangent_split", "_window_mean", "_box_kernel", "_otsu_hist",
                     "_decide_kernel"))
 
 
