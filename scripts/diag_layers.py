@@ -2,7 +2,8 @@
 
 For every plane segment the split examined: the separation ``D`` of its two sides in the smoothed
 residual field and the step ``dl`` against the noise scale; prints the quantiles of ``D`` of the
-segments that were not split and every accepted split, per data set (ABW images 0-14, TUM fr1_rpy
+segments that were not split (also of the parallel candidate's ``D`` where it was tried) and every
+accepted split, per data set (ABW images 0-14, TUM fr1_rpy
 frames, PCL's organized clouds with CAPE's and Open3D's sample frames, the synthetic presets with
 structured-light noise). Writes JSON.
 
@@ -45,14 +46,17 @@ def _collect(frames_iter) -> dict:
         for lg in _LOG:
             for p, st in enumerate(lg):
                 for k in torch.nonzero(st[:, 0] > 0).squeeze(1).tolist():
-                    D, dl, sc, acc = st[k].tolist()
+                    D, dl, sc, acc, Dp = st[k].tolist()
                     rows.append({"frame": name, "round": p, "seg": k, "D": D, "dl_mm": dl * 1e3, "scale_mm": sc * 1e3,
-                                 "split": bool(acc)})
+                                 "split": bool(acc), "D_parallel": Dp})
     D = np.array([r["D"] for r in rows if not r["split"]])
     q = {f"q{int(x * 100)}": float(np.quantile(D, x)) for x in (0.5, 0.9, 0.99)} if D.size else {}
     un = [r for r in rows if not r["split"]]
     top = max(un, key=lambda r: r["D"]) if un else None
+    Dp = np.array([r["D_parallel"] for r in rows if not r["split"] and r["D_parallel"] > 0])
+    qp = {f"q{int(x * 100)}": float(np.quantile(Dp, x)) for x in (0.5, 0.9, 0.99)} if Dp.size else {}
     return {"examined": len(rows), "not_split_D": dict(q, max=float(D.max()) if D.size else None),
+            "parallel_tried_not_split": int(Dp.size), "parallel_not_split_D": dict(qp, max=float(Dp.max()) if Dp.size else None),
             "max_not_split": top, "splits": [r for r in rows if r["split"]]}
 
 
@@ -127,6 +131,10 @@ def main():
         sp = "; ".join(f"{r['frame']}: {r['D']:.1f}, {r['dl_mm']:.1f}/{r['scale_mm']:.1f}" for r in s["splits"])
         print(f"{name:24s} {s['examined']:8d} {q.get('q50', 0):6.2f} {q.get('q90', 0):6.2f} {q.get('q99', 0):6.2f} "
               f"{q['max'] or 0:6.2f}  {sp}")
+        qp = s["parallel_not_split_D"]
+        if s["parallel_tried_not_split"]:
+            print(f"{'':24s} parallel candidate, tried and not split: {s['parallel_tried_not_split']}, D q50 {qp['q50']:.2f} "
+                  f"q90 {qp['q90']:.2f} q99 {qp['q99']:.2f} max {qp['max']:.2f}")
         t = s["max_not_split"]
         if t:
             print(f"{'':24s} largest D not split: {t['frame']}: {t['D']:.2f}, step {t['dl_mm']:.1f} / scale {t['scale_mm']:.1f} mm")

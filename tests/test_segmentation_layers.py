@@ -68,7 +68,7 @@ def test_a_step_below_k_step_noise_widths_stays_one_plane():
         L, P, models, sig = _one_segment(z, K)
         out = ly.split_layers(L, P, models, sig, GRGParams(), log=log)
         assert torch.equal(out, L) and len(models) == 1
-        D, dl, scale, acc = log[0][0].tolist()
+        D, dl, scale, acc = log[0][0, :4].tolist()
         assert acc == 0 and dl < GRGParams().k_step * scale
         assert abs(dl - step) < 0.2 * step  # the step is measured
         assert D > GRGParams().layer_sep
@@ -110,7 +110,7 @@ def _both_forms(L, P, sig, models, parallel=True):
     args = (L, P, sig, torch.ones(1, dtype=torch.bool), models.n, models.d, 38, ly._ITERS, prm.layer_sep, prm.k_step,
             prm.layer_radius, ly._SUB, ly._NBINS, ly._PRE, ly._MAX_SAMPLES)
     out_t, st_t = ly._decide_torch(*args, parallel)
-    out_c, st_c = np.zeros(H * W, np.bool_), np.zeros((1, 4))
+    out_c, st_c = np.zeros(H * W, np.bool_), np.zeros((1, 5))
     ly._decide_kernel(L.numpy(), P.numpy(), sig.numpy(), np.ones(1, np.bool_), models.n.numpy(), models.d.numpy(), *args[6:],
                       parallel, out_c, st_c)
     return out_t, st_t, out_c, st_c
@@ -150,7 +150,7 @@ def test_compiled_and_torch_decisions_agree_on_several_segments():
     elig = torch.ones(3, dtype=torch.bool)
     out_t, st_t = ly._decide_torch(L, P, sig, elig, models.n, models.d, 38, ly._ITERS, prm.layer_sep, prm.k_step,
                                    prm.layer_radius, ly._SUB, ly._NBINS, ly._PRE, ly._MAX_SAMPLES)
-    out_c, st_c = np.zeros(H * W, np.bool_), np.zeros((3, 4))
+    out_c, st_c = np.zeros(H * W, np.bool_), np.zeros((3, 5))
     ly._decide_kernel(L.numpy(), P.numpy(), sig.numpy(), elig.numpy(), models.n.numpy(), models.d.numpy(), 38, ly._ITERS,
                       prm.layer_sep, prm.k_step, prm.layer_radius, ly._SUB, ly._NBINS, ly._PRE, ly._MAX_SAMPLES, True, out_c, st_c)
     assert st_c[:, 3].tolist() == [1.0, 1.0, 0.0], st_c  # the halves split, the wall strip does not

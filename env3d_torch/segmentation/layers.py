@@ -353,8 +353,9 @@ def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nb
     """The layer test of every eligible segment (module doc) on the pixels of every ``sub``-th row
     and column (``n_min`` counts those; a segment with more than ``max_s`` of them keeps every
     stride-th, ``n_min`` scaled alike), then the far-side pixels of the accepted splits, all
-    pixels, into ``out_B (H*W,)``. ``stats (R,4)`` = D, dl, the noise scale (the larger of the
-    mean of ``sigma_eff max(cos, 0.2)`` and the two sides' RMS), accepted (1/0). ``L (H,W)``, ``P (3,H,W)``, ``sg (H,W)``."""
+    pixels, into ``out_B (H*W,)``. ``stats (R,5)`` = D, dl, the noise scale (the larger of the
+    mean of ``sigma_eff max(cos, 0.2)`` and the two sides' RMS), accepted (1/0), and the parallel
+    candidate's D where its refinement ran (else 0). ``L (H,W)``, ``P (3,H,W)``, ``sg (H,W)``."""
     H, W = L.shape
     R = elig.size
     cnt = np.zeros(R + 1, np.int64)
@@ -468,6 +469,8 @@ def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nb
         ok_t, d0t = _tangent_split(L, P, k, si, sj, sidx, Pb, Pr, a, n, r, sub, n_min, nbins, inB)
         if ok_t and d0t >= pre * k_step * scs / n:
             ok2, D2, dl2, scale2 = _two_planes(Pb, Pr, sc, a, n, inB, n_min, iters, True, pa, pb)
+            if ok2:
+                stats[k, 4] = D2
             if ok2 and D2 >= sep and dl2 >= k_step * scale2:
                 stats[k, 0] = D2
                 stats[k, 1] = dl2
@@ -572,13 +575,13 @@ def _planes_parallel(Pr: Tensor, g2: Tensor, R2: int) -> tuple[Tensor, Tensor]:
 
 def _decide_torch(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbins, pre, max_s, parallel=True):
     """:func:`_decide_kernel` in torch, all segments at once (any device). Returns ``(out_B (H*W,)
-    bool, stats (R,4))``."""
+    bool, stats (R,5))``."""
     dev = L.device
     f64 = torch.float64
     H, W = L.shape
     R = elig.numel()
     out_B = torch.zeros(H * W, dtype=torch.bool, device=dev)
-    stats = torch.zeros(R, 4, dtype=f64, device=dev)
+    stats = torch.zeros(R, 5, dtype=f64, device=dev)
     Pb_all = same_label_box_mean(L, P, elig, r).reshape(3, -1)
     Lf = L.reshape(-1)
     grid = torch.zeros(H, W, dtype=torch.bool, device=dev)
@@ -685,7 +688,7 @@ def _decide_torch(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbi
     z = torch.zeros_like(D)
     stats = torch.stack([torch.where(ok, D, torch.where(pre_skip, d0 / sw.clamp_min(1e-300), z)),
                          torch.where(ok, dl, torch.where(pre_skip, d0, z)),
-                         torch.where(ok, scale, torch.where(pre_skip, scale0, z)), acc.to(f64)], 1)
+                         torch.where(ok, scale, torch.where(pre_skip, scale0, z)), acc.to(f64), z], 1)
     cand = act & ~acc & (cnt <= _PAR_SAMPLES)
     if parallel and bool(cand.any()):  # the parallel candidate (_tangent_split, then parallel planes)
         from .cells import sym3_eig
@@ -730,8 +733,9 @@ def _decide_torch(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbi
         cand &= d0t >= pre * k_step * scale0  # the first candidate's prefilter
         ok2, D2, dl2, sc2, pa2, pb2, _ = two_planes(inB2, cand, _planes_parallel, iters)
         acc2 = ok2 & (D2 >= sep) & (dl2 >= k_step * sc2)
+        stats[:, 4] = torch.where(ok2, D2, stats[:, 4])
         if bool(acc2.any()):
-            stats[acc2] = torch.stack([D2, dl2, sc2, torch.ones_like(D2)], 1)[acc2]
+            stats[acc2] = torch.stack([D2, dl2, sc2, torch.ones_like(D2), D2], 1)[acc2]
             pa = torch.where(acc2[:, None], pa2, pa)
             pb = torch.where(acc2[:, None], pb2, pb)
             acc |= acc2
@@ -758,12 +762,12 @@ _MAX_SAMPLES = 8000
 
 
 def _decide(L, P, sg, elig, nn, dd, n_min, sep, k_step, r):
-    """The split decisions of one round: ``(out_B (H*W,) bool, stats (R,4))`` (compiled on the CPU)."""
+    """The split decisions of one round: ``(out_B (H*W,) bool, stats (R,5))`` (compiled on the CPU)."""
     n_sub = max(3, -(-int(n_min) // (_SUB * _SUB)))  # the minimum side, counted on the samples
     if L.device.type == "cpu" and _rk.available():
         H, W = L.shape
         out_B = np.zeros(H * W, np.bool_)
-        stats = np.zeros((elig.numel(), 4))
+        stats = np.zeros((elig.numel(), 5))
         # the points and noise in their own dtype (float32 halves the memory the passes read)
         _decide_kernel(L.contiguous().numpy(), np.ascontiguousarray(P.numpy()), np.ascontiguousarray(sg.numpy()),
                        elig.contiguous().numpy(),
@@ -784,7 +788,8 @@ def split_layers(L: Tensor, P: Tensor, models, sig: Tensor, prm, passes: int = 3
             the split segments refitted in place.
         prm: thresholds (``s_min_plane``, ``k_step``, ``layer_sep``, ``layer_radius``).
         passes: rounds (each examines the segments split in the round before).
-        log: if a list, every round appends its ``stats (R,4)`` (D, dl, noise scale, accepted).
+        log: if a list, every round appends its ``stats (R,5)`` (D, dl, noise scale, accepted, the
+            parallel candidate's D or 0).
     Returns:
         new labels ``(H,W)``.
     """
