@@ -34,7 +34,7 @@ mean of ``m`` pixels has ``1/sqrt(m)`` of the pixel noise. This stage looks for 
 **The parallel candidate.** Two thin faces at right angles -- a table leg 2.5 cm behind its
 apron, a 4 cm strip above a 5 cm strip -- defeat step 3: each strip's own plane is free to
 tilt about its long axis, the plane extrapolated along the other strip crosses it, and the
-nearer-plane test cuts the leg in half (table far: ``D`` 3.2-5.0 and a step of 9-11 mm). A segment
+nearer-plane test cuts the leg in half. A segment
 the free split does not separate (past the prefilter) is tried once more:
 
 a. the faces' common normal from the differences of same-label window means one sample apart
@@ -42,7 +42,7 @@ a. the faces' common normal from the differences of same-label window means one 
    a robust 3-sigma rule on their median, three rounds);
 b. Otsu's threshold of the window means' distances along that normal (and the prefilter again);
 c. the two-plane refinement with *parallel* planes (the pooled within-side scatter's normal, a
-   ``d`` per side), the same tests. Table far's legs: ``D`` 7.9-11.0, steps 22-23 mm. ABW and
+   ``d`` per side), the same tests. Table far's legs split (seed 0: ``D`` 7.9, step 22.6 mm). ABW and
    the other real frames gain no split; TUM fr1_rpy two small pieces in the desk clutter
    (``scripts/diag_layers.py``). Only segments of at most ``_PAR_SAMPLES`` samples (16k px) try
    it: the large segments of a Kinect frame reach it too and cost most (TUM frame 0's first
