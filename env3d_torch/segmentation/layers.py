@@ -45,7 +45,7 @@ c. the two-plane refinement with *parallel* planes (the pooled within-side scatt
    ``d`` per side), the same tests. Table far's legs split (seed 0: ``D`` 7.9, step 22.6 mm). ABW and
    the other real frames gain no split; TUM fr1_rpy two small pieces in the desk clutter
    (``scripts/diag_layers.py``). Only segments of at most ``_PAR_SAMPLES`` samples (16k px) try
-   it: the large segments of a Kinect frame reach it too and cost most (TUM frame 0's first
+   it: ~40 segments of a Kinect frame reach it, and the large ones cost most (TUM frame 0's first
    round of decisions: 15.0 -> 22.9 ms compiled, ``benchmarks/bench_segmentation_kernels.py``).
 
 The far side ``B`` becomes a new plane segment, both sides are refitted from their pixels, and
