@@ -104,14 +104,17 @@ def test_a_bent_surface_is_not_split():
 
 
 def _both_forms(L, P, sig, models, parallel=True):
-    """The torch form's and the compiled pass's decisions on one segment: ``(out_t, st_t, out_c, st_c)``."""
+    """The torch form's and the compiled pass's decisions on every segment of ``models``:
+    ``(out_t, st_t, out_c, st_c)``."""
     H, W = L.shape
+    R = len(models)
     prm = GRGParams()
-    args = (L, P, sig, torch.ones(1, dtype=torch.bool), models.n, models.d, 38, ly._ITERS, prm.layer_sep, prm.k_step,
+    elig = torch.ones(R, dtype=torch.bool)
+    args = (L, P, sig, elig, models.n, models.d, 38, ly._ITERS, prm.layer_sep, prm.k_step,
             prm.layer_radius, ly._SUB, ly._NBINS, ly._PRE, ly._MAX_SAMPLES)
     out_t, st_t = ly._decide_torch(*args, parallel)
-    out_c, st_c = np.zeros(H * W, np.bool_), np.zeros((1, 5))
-    ly._decide_kernel(L.numpy(), P.numpy(), sig.numpy(), np.ones(1, np.bool_), models.n.numpy(), models.d.numpy(), *args[6:],
+    out_c, st_c = np.zeros(H * W, np.bool_), np.zeros((R, 5))
+    ly._decide_kernel(L.numpy(), P.numpy(), sig.numpy(), elig.numpy(), models.n.numpy(), models.d.numpy(), *args[6:],
                       parallel, out_c, st_c)
     return out_t, st_t, out_c, st_c
 
@@ -146,13 +149,7 @@ def test_compiled_and_torch_decisions_agree_on_several_segments():
         m0, m1, m2 = _bin_moments(torch.zeros(p.shape[1], dtype=torch.long), p.contiguous(), 1)
         n, d, mu, lam = plane_from_moments(m0, m1, m2)
         models.add(PLANE, n[0], d[0], mu[0], 0.0, m0[0], m1[0], m2[0], s=lam[0, 0].sqrt())
-    prm = GRGParams()
-    elig = torch.ones(3, dtype=torch.bool)
-    out_t, st_t = ly._decide_torch(L, P, sig, elig, models.n, models.d, 38, ly._ITERS, prm.layer_sep, prm.k_step,
-                                   prm.layer_radius, ly._SUB, ly._NBINS, ly._PRE, ly._MAX_SAMPLES)
-    out_c, st_c = np.zeros(H * W, np.bool_), np.zeros((3, 5))
-    ly._decide_kernel(L.numpy(), P.numpy(), sig.numpy(), elig.numpy(), models.n.numpy(), models.d.numpy(), 38, ly._ITERS,
-                      prm.layer_sep, prm.k_step, prm.layer_radius, ly._SUB, ly._NBINS, ly._PRE, ly._MAX_SAMPLES, True, out_c, st_c)
+    out_t, st_t, out_c, st_c = _both_forms(L, P, sig, models)
     assert st_c[:, 3].tolist() == [1.0, 1.0, 0.0], st_c  # the halves split, the wall strip does not
     np.testing.assert_allclose(st_t.numpy(), st_c, rtol=1e-6, atol=1e-12)
     assert (out_t.numpy() == out_c).mean() > 0.9999
