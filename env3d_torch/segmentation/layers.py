@@ -66,7 +66,7 @@ from torch import Tensor
 
 from .._checks import check_shape
 from . import rings as _rk
-from .fits_jit import _plane_fit_into
+from .fits_jit import _centred_scatter, _plane_fit_into
 from .rings import _add_point, _sym3, _symmetrize, jit_all
 
 __all__ = ["split_layers", "same_label_box_mean"]
@@ -101,19 +101,16 @@ def _fit_parallel(m0, m1, m2, pa, pb):
     ``pa`` and ``pb`` as :func:`_fit_sides`."""
     _symmetrize(m2)
     C = np.zeros((3, 3))
+    Cc = np.empty((3, 3))
     mu = np.zeros((2, 3))
     for c in range(2):
-        nn_ = max(m0[c], 1e-12)
-        for i in range(3):
-            mu[c, i] = m1[c, i] / nn_
-        for i in range(3):
-            for j in range(3):
-                C[i, j] += m2[c, i, j] - nn_ * mu[c, i] * mu[c, j]
+        _centred_scatter(m0[c], m1[c], m2[c], mu[c], Cc)  # per point: the sum is m0 times it
+        C += max(m0[c], 1e-12) * Cc
     for i in range(3):
         C[i, i] += 1e-18
     lam = np.empty(3)
     nrm = np.empty(3)
-    _sym3(C[0, 0], 0.5 * (C[0, 1] + C[1, 0]), 0.5 * (C[0, 2] + C[2, 0]), C[1, 1], 0.5 * (C[1, 2] + C[2, 1]), C[2, 2], lam, nrm)
+    _sym3(C[0, 0], C[0, 1], C[0, 2], C[1, 1], C[1, 2], C[2, 2], lam, nrm)
     if nrm[0] * mu[0, 0] + nrm[1] * mu[0, 1] + nrm[2] * mu[0, 2] > 0:
         nrm[0], nrm[1], nrm[2] = -nrm[0], -nrm[1], -nrm[2]
     for c in range(2):
