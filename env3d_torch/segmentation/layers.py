@@ -197,7 +197,7 @@ def _two_planes(Pb, Pr, sc, a, n, inB, n_min, iters, parallel, pa, pb):
     return True, D, dl, scale
 
 
-def _tangent_split(L, P, lab, si, sj, sidx, Pb, Pr, a, n, r, sub, n_min, nbins, inB):
+def _tangent_split(L, P, lab, si, sj, sidx, Pb, a, n, r, sub, n_min, nbins, inB):
     """The parallel candidate's initial split (module doc): the faces' common normal from the
     differences of same-label window means one sample apart along rows and columns (tangent to
     the faces; the differences across a step are dropped by a robust 3-sigma rule, three rounds),
@@ -241,18 +241,9 @@ def _tangent_split(L, P, lab, si, sj, sidx, Pb, Pr, a, n, r, sub, n_min, nbins, 
                 c12 += y * z
                 c22 += z * z
         _sym3(c00, c01, c02, c11, c12, c22, lam, nrm)
-        nk = 0
         for u in range(m):
             ad[u] = abs(nrm[0] * dv[0, u] + nrm[1] * dv[1, u] + nrm[2] * dv[2, u])
-            if keep[u]:
-                nk += 1
-        kept = np.empty(nk)
-        c = 0
-        for u in range(m):
-            if keep[u]:
-                kept[c] = ad[u]
-                c += 1
-        lim = 3.0 * 1.4826 * np.median(kept)
+        lim = 3.0 * 1.4826 * np.median(ad[keep])
         for u in range(m):
             keep[u] = ad[u] <= lim
     v = np.empty(n)
@@ -458,12 +449,13 @@ def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nb
             continue
         # the parallel candidate: thin faces (a table leg below its apron) fit free planes badly
         # (each strip's plane tilts about its long axis and the nearer-plane test fails along the
-        # other strip), so where a side of the free split is a strip, the split starts again on
-        # the faces' common normal and fits parallel planes (with the first candidate's
-        # prefilter: sides less than _PRE k_step noise widths apart along that normal are one face)
+        # other strip), so a segment of at most _PAR_SAMPLES samples that the free split does not
+        # separate starts again on the faces' common normal and fits parallel planes (with the
+        # first candidate's prefilter: sides less than _PRE k_step noise widths apart along that
+        # normal are one face)
         if not parallel or n > _PAR_SAMPLES:
             continue
-        ok_t, d0t = _tangent_split(L, P, k, si, sj, sidx, Pb, Pr, a, n, r, sub, n_min, nbins, inB)
+        ok_t, d0t = _tangent_split(L, P, k, si, sj, sidx, Pb, a, n, r, sub, n_min, nbins, inB)
         if ok_t and d0t >= pre * k_step * scs / n:
             ok2, D2, dl2, scale2 = _two_planes(Pb, Pr, sc, a, n, inB, n_min, iters, True, pa, pb)
             if ok2:
@@ -705,9 +697,9 @@ def _decide_torch(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbi
         md = torch.bincount(gd, minlength=R)
         cand &= md >= 2 * n_min
         keep_d = cand[gd]
-        nrm = torch.zeros(R, 3, dtype=f64, device=dev)
+        o = torch.stack([dv[0] * dv[0], dv[0] * dv[1], dv[0] * dv[2], dv[1] * dv[1], dv[1] * dv[2], dv[2] * dv[2]], 1)
+        st_d = torch.cumsum(md, 0) - md  # each segment's first difference in the segment-sorted order
         for _ in range(3):
-            o = torch.stack([dv[0] * dv[0], dv[0] * dv[1], dv[0] * dv[2], dv[1] * dv[1], dv[1] * dv[2], dv[2] * dv[2]], 1)
             cs = torch.zeros(R, 6, dtype=f64, device=dev).index_add_(0, gd, torch.where(keep_d[:, None], o, torch.zeros_like(o)))
             C = torch.stack([cs[:, [0, 1, 2]], cs[:, [1, 3, 4]], cs[:, [2, 4, 5]]], 1)
             nrm = sym3_eig(C)[1]
@@ -717,7 +709,6 @@ def _decide_torch(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nbi
             o1 = torch.argsort(key, stable=True)
             o2 = o1[torch.argsort(gd[o1], stable=True)]
             srt_v = key[o2]
-            st_d = torch.cumsum(md, 0) - md
             nk = torch.bincount(gd[keep_d], minlength=R)
             lo_i = (st_d + (nk - 1).clamp_min(0) // 2).clamp(max=max(srt_v.numel() - 1, 0))
             hi_i = (st_d + nk // 2).clamp(max=max(srt_v.numel() - 1, 0))
