@@ -49,14 +49,15 @@ def _collect(frames_iter) -> dict:
                     D, dl, sc, acc, Dp = st[k].tolist()
                     rows.append({"frame": name, "round": p, "seg": k, "D": D, "dl_mm": dl * 1e3, "scale_mm": sc * 1e3,
                                  "split": bool(acc), "D_parallel": Dp})
-    D = np.array([r["D"] for r in rows if not r["split"]])
-    q = {f"q{int(x * 100)}": float(np.quantile(D, x)) for x in (0.5, 0.9, 0.99)} if D.size else {}
+    def quantiles(v: np.ndarray) -> dict:
+        q = {f"q{int(x * 100)}": float(np.quantile(v, x)) for x in (0.5, 0.9, 0.99)} if v.size else {}
+        return dict(q, max=float(v.max()) if v.size else None)
+
     un = [r for r in rows if not r["split"]]
     top = max(un, key=lambda r: r["D"]) if un else None
-    Dp = np.array([r["D_parallel"] for r in rows if not r["split"] and r["D_parallel"] > 0])
-    qp = {f"q{int(x * 100)}": float(np.quantile(Dp, x)) for x in (0.5, 0.9, 0.99)} if Dp.size else {}
-    return {"examined": len(rows), "not_split_D": dict(q, max=float(D.max()) if D.size else None),
-            "parallel_tried_not_split": int(Dp.size), "parallel_not_split_D": dict(qp, max=float(Dp.max()) if Dp.size else None),
+    Dp = np.array([r["D_parallel"] for r in un if r["D_parallel"] > 0])
+    return {"examined": len(rows), "not_split_D": quantiles(np.array([r["D"] for r in un])),
+            "parallel_tried_not_split": int(Dp.size), "parallel_not_split_D": quantiles(Dp),
             "max_not_split": top, "splits": [r for r in rows if r["split"]]}
 
 

@@ -57,6 +57,19 @@ def gt_regions(r, valid: np.ndarray, s_min: int = 150, connect: str = "visible")
     return reg.numpy(), of
 
 
+def _planes_found(reg: np.ndarray, reg_of: dict, L: np.ndarray, res, gts: dict) -> tuple[int, int, list]:
+    """GT plane regions found as planes (overlap >= 0.5 both ways, a plane segment): ``(found,
+    GT plane regions, normal errors (rad) of the found ones)``."""
+    pairs = dict(_match(reg, L, T=0.5))
+    planes = [g for g in reg_of if int(gts[reg_of[g]].cls) == 0]
+    errs = []
+    for g in planes:
+        if g in pairs and int(res.by_id(pairs[g]).cls) == 0:
+            n1 = res.by_id(pairs[g]).params["normal"].double()
+            errs.append(math.acos(min(1.0, abs(float(n1 @ gts[reg_of[g]].params["normal"].double())))))
+    return len(errs), len(planes), errs
+
+
 def synthetic(H, W, seeds=(0,)):
     import env3d_torch
     from env3d_torch.data.synthetic import make_preset, render, structured_light_noise, gt_segments, PRESETS
@@ -89,23 +102,14 @@ def synthetic(H, W, seeds=(0,)):
                 gts = {g.id: g for g in gt_segments(r, 0)}
                 reg_c, reg_c_of = gt_regions(r, fr.valid[0, 0].numpy(), connect="core")
                 c_core = hoover_compare(np.where(reg_c >= 0, reg_c + 10, 0), L, T=0.8)
-                cpairs = dict(_match(reg_c, L, T=0.5))
-                cplanes = [g for g in reg_c_of if int(gts[reg_c_of[g]].cls) == 0]
-                cfound = sum(1 for g in cplanes if g in cpairs and int(res.by_id(cpairs[g]).cls) == 0)
+                cfound, cplanes, _ = _planes_found(reg_c, reg_c_of, L, res, gts)
                 # classification on correctly segmented regions
                 for g, s in _match(reg, L):
                     tc = cls_idx.get(int(gts[reg_of[g]].cls), 2)
                     pc = cls_idx.get(int(res.by_id(s).cls), 2)
                     conf[tc, pc] += 1
                 # planes found / normal error on the GT plane regions
-                rpairs = dict(_match(reg, L, T=0.5))
-                rplanes = [g for g in reg_of if int(gts[reg_of[g]].cls) == 0]
-                rfound, rerrs = 0, []
-                for g in rplanes:
-                    if g in rpairs and int(res.by_id(rpairs[g]).cls) == 0:
-                        rfound += 1
-                        n1 = res.by_id(rpairs[g]).params["normal"].double()
-                        rerrs.append(math.acos(min(1.0, abs(float(n1 @ gts[reg_of[g]].params["normal"].double())))))
+                rfound, rplanes, rerrs = _planes_found(reg, reg_of, L, res, gts)
                 # planes: found and normal error
                 planes = [g for g in gts.values() if int(g.cls) == 0 and g.n_pixels >= 150]
                 found, errs = 0, []
@@ -132,12 +136,12 @@ def synthetic(H, W, seeds=(0,)):
                     area[bname] = hull_area_errors(gt_area, {g: pl_b[s]["area"] for g, s in pb.items() if g in gt_area and s < len(pl_b)})
                 rows.append({"scene": f"{name} {view}" + (f" s{seed}" if len(seeds) > 1 else ""), "seed": seed, "gt_regions": c["gt_regions"], "correct": c["correct"], "over": c["over"],
                              "under": c["under"], "missed": c["missed"], "noise": c["noise"], "R": c["correct"] / max(c["gt_regions"], 1),
-                             "planes_found": rfound / max(len(rplanes), 1), "gt_planes": len(rplanes),
+                             "planes_found": rfound / max(rplanes, 1), "planes_found_n": rfound, "gt_planes": rplanes,
                              "normal_err_mean": float(np.mean(rerrs)) if rerrs else None,
                              "normal_err_median": float(np.median(rerrs)) if rerrs else None,
                              "core_gt": {"gt_regions": c_core["gt_regions"], "correct": c_core["correct"],
-                                         "R": c_core["correct"] / max(c_core["gt_regions"], 1), "gt_planes": len(cplanes),
-                                         "planes_found": cfound / max(len(cplanes), 1)},
+                                         "R": c_core["correct"] / max(c_core["gt_regions"], 1), "gt_planes": cplanes,
+                                         "planes_found_n": cfound, "planes_found": cfound / max(cplanes, 1)},
                              "instance_gt": {"gt_regions": c_inst["gt_regions"], "correct": c_inst["correct"],
                                              "R": c_inst["correct"] / max(c_inst["gt_regions"], 1),
                                              "planes_found": found / max(len(planes), 1),
@@ -341,12 +345,12 @@ def main():
         tot_g = sum(r["gt_regions"] for r in rows)
         tot_c = sum(r["correct"] for r in rows)
         tot_p = sum(r["gt_planes"] for r in rows)
-        tot_f = sum(round(r["planes_found"] * r["gt_planes"]) for r in rows)
+        tot_f = sum(r["planes_found_n"] for r in rows)
         dn = [r["normal_err_mean"] for r in rows if r["normal_err_mean"] is not None]
         cg = sum(r["core_gt"]["gt_regions"] for r in rows)
         cc_ = sum(r["core_gt"]["correct"] for r in rows)
         cp = sum(r["core_gt"]["gt_planes"] for r in rows)
-        cf = sum(round(r["core_gt"]["planes_found"] * r["core_gt"]["gt_planes"]) for r in rows)
+        cf = sum(r["core_gt"]["planes_found_n"] for r in rows)
         out["synthetic_total"] = {"gt_regions": tot_g, "correct": tot_c, "R": tot_c / max(tot_g, 1), "gt_planes": tot_p,
                                   "planes_found_n": tot_f, "planes_found": tot_f / max(tot_p, 1),
                                   "normal_err_mean_of_scenes": float(np.mean(dn)) if dn else None,
