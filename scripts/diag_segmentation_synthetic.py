@@ -37,11 +37,11 @@ def frame(name: str, view: str, seed: int = 0, H: int = 480, W: int = 640):
 
 
 def diagnose(r, fr, res, T: float = 0.8, connect: str = "visible"):
-    from env3d_torch.segmentation.cells import sigma_model
+    from env3d_torch.segmentation.cells import NoiseModel
 
     reg, reg_of = gt_regions(r, fr.valid[0, 0].numpy(), connect=connect)
-    zk, nuk = (np.asarray(v, np.float64) for v in res.meta["noise_bins"])
     prm = res.meta["params"]
+    noise = NoiseModel(*(torch.tensor(v, dtype=torch.float64) for v in res.meta["noise_bins"]), prm["sigma_a"], prm["sigma_0"])
     L = res.labels.numpy()
     gts = {g.id: g for g in gt_segments(r, 0)}
     lab = reg >= 0
@@ -85,7 +85,7 @@ def diagnose(r, fr, res, T: float = 0.8, connect: str = "visible"):
             st = "over" if of_s >= 0.5 else "under/over"
         else:
             st = "missed"
-        sig = float(np.interp(z, zk, nuk)) * float(sigma_model(torch.tensor(z), prm["sigma_a"], prm["sigma_0"]))
+        sig = float(noise(torch.tensor([z], dtype=torch.float64))[0])  # the frame's sigma_eff at the region's depth
         seg_rms = res.by_id(best).extra.get("rms") if best >= 0 else None
         rows.append(dict(g=g, inst=inst, kind=gt.extra["kind"], cls=str(gt.cls), size=gs, n_inst=gt.n_pixels, z=z, cos=cosi,
                          sig_mm=sig * 1e3, gt_d=float(gt.params["d"]) if "d" in gt.params else None,
