@@ -13,6 +13,7 @@ from env3d_torch.segmentation.classify import _bin_moments
 from test_segmentation import _angle, _best, _cast, _frames
 
 SIG_A, SIG_0 = 1.425e-3, 2e-4  # the default Kinect noise model
+needs_numba = pytest.mark.skipif(not ly._rk.available(), reason="numba is not available")
 
 
 def _kinect(z: np.ndarray, seed: int) -> np.ndarray:
@@ -119,9 +120,8 @@ def _both_forms(L, P, sig, models, parallel=True):
     return out_t, st_t, out_c, st_c
 
 
+@needs_numba
 def test_compiled_and_torch_decisions_agree():
-    if not ly._rk.available():
-        pytest.skip("numba is not available")
     z, K, lab = door_scene(step=0.03, seed=1)
     L, P, models, sig = _one_segment(z, K)
     H, W = L.shape
@@ -133,9 +133,8 @@ def test_compiled_and_torch_decisions_agree():
     assert (out_c.reshape(H, W) == (lab == 1)).mean() > 0.99
 
 
+@needs_numba
 def test_compiled_and_torch_decisions_agree_on_several_segments():
-    if not ly._rk.available():
-        pytest.skip("numba is not available")
     z, K, lab = door_scene(step=0.04, seed=2)
     L, P, models, sig = _one_segment(z, K)
     H, W = L.shape
@@ -301,9 +300,8 @@ def test_a_thin_leg_below_its_apron_needs_the_parallel_candidate(monkeypatch, pa
     assert abs(float(log[0][0, 1]) - 0.025) < 0.004
 
 
+@needs_numba
 def test_compiled_and_torch_parallel_candidates_agree():
-    if not ly._rk.available():
-        pytest.skip("numba is not available")
     z, K, lab = apron_leg_scene(seed=3)
     L, P, models, sig = _one_segment(z, K, mask=lab > 0)
     out_t, st_t, out_c, st_c = _both_forms(L, P, sig, models)
