@@ -9,7 +9,7 @@ segment spills into and the other segments holding its pixels. Status: ``ok`` (c
 ``plane`` (found as a plane at 0.5 but not correct), ``under`` (the best segment holds most of the
 region but also other regions), ``over`` (the region is cut into several segments), ``missed``.
 
-Usage: .venv/bin/python scripts/diag_segmentation_synthetic.py [--scenes "kitchen far,cupboard far"] [--seed 0] [--connect visible] [--all] [--set KEY=VALUE]
+Usage: .venv/bin/python scripts/diag_segmentation_synthetic.py [--scenes "kitchen far,cupboard far"] [--seed 0] [--connect visible] [--min-extent 2] [--all] [--set KEY=VALUE]
 """
 from __future__ import annotations
 
@@ -101,12 +101,15 @@ def main():
     ap.add_argument("--T", type=float, default=0.8)
     ap.add_argument("--seed", type=int, default=0, help="the presets' layout (and noise) seed, as eval_segmentation.py --seeds")
     ap.add_argument("--connect", default="visible", choices=("visible", "core"), help="the GT region definition (gt_regions)")
+    ap.add_argument("--min-extent", type=int, default=2, help="GT regions: visible patches spanning this many rows and columns (eval_segmentation.py --min-extent)")
     ap.add_argument("--dn", type=float, default=0.05, help="also print correct regions with a normal error above this (rad)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--dump", default=None, help="folder for label / GT region images (.npy)")
     A = ap.parse_args()
     import yaml
+    import eval_segmentation
 
+    eval_segmentation.MIN_EXTENT[0] = A.min_extent
     ov = {}
     for kv in A.set:
         k, v = kv.split("=", 1)

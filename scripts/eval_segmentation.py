@@ -45,15 +45,20 @@ def _match(gt: np.ndarray, seg: np.ndarray, T: float = 0.8):
     return out
 
 
+#: the visible patch of a GT region must span this many image rows and columns (``--min-extent``; gt_regions)
+MIN_EXTENT = [2]
+
+
 def gt_regions(r, valid: np.ndarray, s_min: int = 150, connect: str = "visible") -> tuple[np.ndarray, dict]:
     """GT regions of a rendered synthetic frame by the range-segmentation protocol (Hoover et al.;
     SPEC 5: per-pixel classes incl. *edge*): :func:`env3d_torch.data.synthetic.gt_regions` (visible
     non-edge pixels of one instance; ``connect="visible"``: one region per connected visible patch,
-    ``"core"``: per connected piece after removing the crease bands). Returns the region image
-    ``(H,W)`` (``-1`` none) and ``{region id: instance id}``."""
+    ``"core"``: per connected piece after removing the crease bands; regions of visible patches spanning fewer than
+    ``MIN_EXTENT`` rows or columns are not counted). Returns the region image ``(H,W)`` (``-1`` none)
+    and ``{region id: instance id}``."""
     from env3d_torch.data.synthetic import gt_regions as _gt
 
-    reg, of = _gt(r, 0, torch.as_tensor(valid), s_min=s_min, connect=connect)
+    reg, of = _gt(r, 0, torch.as_tensor(valid), s_min=s_min, connect=connect, min_extent=MIN_EXTENT[0])
     return reg.numpy(), of
 
 
@@ -306,6 +311,8 @@ def main():
     ap.add_argument("--W", type=int, default=640)
     ap.add_argument("--no-synthetic", action="store_true")
     ap.add_argument("--seeds", default="0", help="comma-separated scene seeds of the synthetic presets (default 0; e.g. 0,1,2)")
+    ap.add_argument("--min-extent", type=int, default=2,
+                    help="GT regions lie in visible patches spanning this many rows and columns (1: also the one-row patches, which fix no plane)")
     ap.add_argument("--no-abw", action="store_true")
     ap.add_argument("--overlays-only", action="store_true")
     ap.add_argument("--no-cylinders", action="store_true")
@@ -321,7 +328,8 @@ def main():
         OVERRIDES[k] = yaml.safe_load(v)
     import env3d_torch
 
-    out = {}
+    MIN_EXTENT[0] = A.min_extent
+    out = {"gt_min_extent": A.min_extent}
     img_dir = pathlib.Path(__file__).resolve().parents[1] / "docs" / "img"
     if A.overlays_only:
         print(json.dumps(overlays(img_dir), indent=1))
@@ -330,7 +338,8 @@ def main():
         rows, cls = synthetic(A.H, A.W, seeds=tuple(int(x) for x in A.seeds.split(",")))
         out["synthetic"] = rows
         out["classification"] = cls
-        print("GT regions: connected visible patches of one instance, scored without the crease bands, >= 150 px (gt_regions);")
+        print("GT regions: connected visible patches of one instance, scored without the crease bands, >= 150 px, "
+              f"in visible patches of >= {A.min_extent} rows and columns (gt_regions);")
         print("  core: pieces after removing the bands (GT_c / R_core / pl_core); R_inst / pl_inst: whole instances")
         print(f"{'scene':16s} {'GT':>4s} {'ok':>4s} {'over':>5s} {'under':>5s} {'miss':>5s} {'noise':>5s} {'R':>6s} {'planes':>7s} {'dn_mean':>8s} {'dn_med':>7s} "
               f"{'GT_c':>4s} {'R_core':>7s} {'pl_core':>7s} {'R_inst':>7s} {'pl_inst':>7s} {'o3d':>6s} {'ERS':>6s} {'t_grg':>6s} {'t_pl':>6s}")

@@ -492,7 +492,8 @@ def test_gt_segments():
 
 def _pattern_rendered():
     """A rendered frame whose labels are replaced by a hand-made pattern (20x30): instance 0 is two
-    blocks joined by a 2-px neck of EDGE pixels; instance 1 two blocks apart (instance 2 between)."""
+    blocks joined by a 2-px neck of EDGE pixels; instance 1 two blocks apart (instance 2 between);
+    instance 3 one pixel row (26 px), instance 4 one pixel column (20 px)."""
     import dataclasses
 
     r = render(make_preset("table", "near", 0, H=20, W=30))
@@ -505,6 +506,8 @@ def _pattern_rendered():
     inst[0, 10:20, 0:10] = 1
     inst[0, 10:20, 10:14] = 2
     inst[0, 10:20, 14:24] = 1
+    inst[0, 9, 0:26] = 3
+    inst[0, 0:20, 28] = 4
     valid = torch.ones(1, 1, 20, 30, dtype=torch.bool)
     return dataclasses.replace(r, instance=inst, surface_class=sc, valid=valid)
 
@@ -529,6 +532,27 @@ def test_gt_regions_visible_and_core():
     v = torch.ones(20, 30, dtype=torch.bool)
     v[:, 11] = False  # no depth in the neck's second column: the patches are apart
     assert sorted(gt_regions(r, 0, valid=v, s_min=20)[1].values()) == [0, 0, 1, 1, 2]
+
+
+def test_gt_regions_min_extent():
+    import dataclasses
+
+    from env3d_torch.data.synthetic import gt_regions
+
+    r = _pattern_rendered()
+    # one row / one column of pixels fixes no plane: not counted by default, counted with min_extent=1
+    assert 3 not in gt_regions(r, 0, s_min=20)[1].values() and 4 not in gt_regions(r, 0, s_min=20)[1].values()
+    reg1, of1 = gt_regions(r, 0, s_min=20, min_extent=1)
+    assert sorted(of1.values()) == [0, 1, 1, 2, 3, 4]
+    assert int((reg1 == [k for k, g in of1.items() if g == 3][0]).sum()) == 26
+    inst = r.instance.clone()
+    inst[0, 8, 0:26] = 3  # a patch of two rows: counted
+    assert 3 in gt_regions(dataclasses.replace(r, instance=inst), 0, s_min=20)[1].values()
+    assert 3 not in gt_regions(dataclasses.replace(r, instance=inst), 0, s_min=20, min_extent=3)[1].values()
+    sc = r.surface_class.clone()
+    sc[0, 8, 0:26] = int(SurfaceClass.EDGE)  # ... also when only one of its rows is scored (the other a band)
+    reg, of = gt_regions(dataclasses.replace(r, instance=inst, surface_class=sc), 0, s_min=20)
+    assert 3 in of.values() and int((reg == [k for k, g in of.items() if g == 3][0]).sum()) == 26
 
 
 def test_gt_regions_preset_invariants():
@@ -565,3 +589,5 @@ def test_gt_regions_bad_input():
         gt_regions(r, valid=torch.ones(20, 30))
     with pytest.raises(ValueError, match="s_min"):
         gt_regions(r, s_min=0)
+    with pytest.raises(ValueError, match="min_extent"):
+        gt_regions(r, min_extent=0)

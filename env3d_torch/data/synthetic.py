@@ -230,7 +230,7 @@ GT_CONNECT = ("visible", "core")
 
 
 def gt_regions(rendered: Rendered, b: int = 0, valid: Tensor | None = None, s_min: int = 150,
-               connect: str = "visible") -> tuple[Tensor, dict]:
+               connect: str = "visible", min_extent: int = 2) -> tuple[Tensor, dict]:
     """Ground-truth regions of frame ``b`` for the range-segmentation comparison (Hoover et al. 1996).
 
     A region is the pixels of one instance that have depth (``valid``: the noisy frame's validity,
@@ -245,11 +245,15 @@ def gt_regions(rendered: Rendered, b: int = 0, valid: Tensor | None = None, s_mi
     * ``connect="core"``: the 4-connected components of the instance after removing the bands: such a
       face counts as several regions.
 
-    Regions with fewer than ``s_min`` scored pixels are not counted (the source's minimum segment).
+    Regions with fewer than ``s_min`` scored pixels are not counted (the source's minimum segment),
+    nor regions of a visible patch (the instance's 4-connected pixels with depth, the bands included)
+    that spans fewer than ``min_extent`` image rows or columns. The points of one image row (or
+    column) lie on one fan of rays, which meets a face in one line: such a patch (a wall seen as one
+    row at the image border) does not determine its plane. ``min_extent=1`` counts them.
 
     Args:
         rendered: the :func:`render` result. b: frame index. valid: optional ``(H,W)`` /
-            ``(1,H,W)`` bool. s_min: px. connect: ``"visible"`` or ``"core"``.
+            ``(1,H,W)`` bool. s_min: px. connect: ``"visible"`` or ``"core"``. min_extent: px, >= 1.
     Returns:
         ``(H,W)`` int64 region image (``-1`` = none; ids ``0..R-1`` in instance order) and
         ``{region id: instance id}``.
@@ -265,6 +269,7 @@ def gt_regions(rendered: Rendered, b: int = 0, valid: Tensor | None = None, s_mi
     if b >= rendered.B:
         raise ValueError(f"b must be < {rendered.B}, got {b}")
     s_min = check_int(s_min, "s_min", 1)
+    min_extent = check_int(min_extent, "min_extent", 1)
     if connect not in GT_CONNECT:
         raise ValueError(f"connect must be one of {GT_CONNECT}, got {connect!r}")
     inst = rendered.instance[b].cpu().numpy()
@@ -284,8 +289,13 @@ def gt_regions(rendered: Rendered, b: int = 0, valid: Tensor | None = None, s_mi
     of: dict = {}
     for g in np.unique(inst[keep]):  # one OpenCV labelling per instance (the pixels are not looped over)
         mg = inst == g
-        n, cc = cv2.connectedComponents(((seen if connect == "visible" else keep) & mg).astype(np.uint8), connectivity=4)
-        cc = np.where(keep & mg, cc, 0)
+        n_v, cc_v, st, _ = cv2.connectedComponentsWithStats((seen & mg).astype(np.uint8), connectivity=4)  # visible patches
+        thin = np.nonzero((st[1:, cv2.CC_STAT_WIDTH] < min_extent) | (st[1:, cv2.CC_STAT_HEIGHT] < min_extent))[0] + 1
+        if connect == "visible":
+            n, cc = n_v, cc_v
+        else:
+            n, cc = cv2.connectedComponents((keep & mg).astype(np.uint8), connectivity=4)
+        cc = np.where(keep & mg & ~np.isin(cc_v, thin), cc, 0)
         cnt = np.bincount(cc.reshape(-1), minlength=n)
         for k in np.nonzero(cnt[1:] >= s_min)[0] + 1:
             of[len(of)] = int(g)
