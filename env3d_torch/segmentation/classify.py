@@ -479,7 +479,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
     for k in cand.tolist():
         idx = _pixels_of(k)
         if prm.classify:  # (the points and the noise level only for the curved-surface tests)
-            pk = Pf[:, idx].T.to(torch.float64)
+            pk = Pf.index_select(1, idx).T.to(torch.float64)
             s_med = float(sigf[idx].median())
             nn, fit, c_rms = cache.get(k, (None, None, None))
             cls = 5
@@ -514,11 +514,11 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
                     r0, c0, r1, c1 = max(r0, 0), max(c0, 0), min(r1, H), min(c1, W)
                     sub = torch.nonzero(free[r0:r1, c0:c1])
                     bidx = (sub[:, 0] + r0) * W + sub[:, 1] + c0
-                    bp = Pf[:, bidx].T.to(torch.float64)
+                    bp = Pf.index_select(1, bidx).T.to(torch.float64)
                     bres = _cyl_residual(bp, a, o, r)
                     bidx = bidx[bres <= prm.k_px * sig.reshape(-1)[bidx].to(torch.float64)]
                     bidx = bidx[Lf[bidx] < 0]
-                    allp = Pf[:, bidx].T.to(torch.float64)
+                    allp = Pf.index_select(1, bidx).T.to(torch.float64)
                     a, o, r = refine_cylinder(allp, a, o, r)
                     sid = models.add(CYL, a, zero, o, r, *_moments(allp), s=_cyl_residual(allp, a, o, r).pow(2).mean().sqrt())
                     Lf[bidx] = sid
@@ -558,21 +558,25 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
             place[i] = (y, x)
             x, shelf = x + tw, max(shelf, th)
         Hm = y + shelf
-        Vc = torch.zeros(Hm, Wm, dtype=torch.bool, device=dev)
-        Pc = torch.zeros(3, Hm, Wm, dtype=P.dtype, device=dev)
-        tile_pix = []
-        for (k, q), (a0, a1, b0, b1), (ty, tx) in zip(split, boxes, place):
-            ry, rx = q // W - a0 + ty, q % W - b0 + tx
-            Vc[ry, rx] = True
-            Pc[:, ry, rx] = Pf[:, q]
-            tile_pix.append((ry, rx))
+        # every tile's pixels at once: their mosaic positions (flat), then one scatter of points and validity
+        qs = torch.cat([q for _, q in split])
+        ln = [int(q.numel()) for _, q in split]
+        shift = torch.tensor([(ty - a0) * Wm + (tx - b0) for (a0, _, b0, _), (ty, tx) in zip(boxes, place)], dtype=qs.dtype, device=dev)
+        mpos = (qs // W) * Wm + qs % W + torch.repeat_interleave(shift, torch.tensor(ln, device=dev))
+        Vc = torch.zeros(Hm * Wm, dtype=torch.bool, device=dev)
+        Pc = torch.zeros(3, Hm * Wm, dtype=P.dtype, device=dev)
+        Vc[mpos] = True
+        Pc.index_copy_(1, mpos, Pf.index_select(1, qs))  # (index_select / index_copy_: ~2x faster than [:, idx])
+        Vc, Pc = Vc.view(Hm, Wm), Pc.view(3, Hm, Wm)
+        tile_pix = torch.split(mpos, ln)  # each tile's flat mosaic positions
         sub = dataclasses.replace(prm, cell=c2, compile=False)  # mosaic sizes vary: never compile per size
         Lc, mc, _, _, _ = plane_stage(Pc, Vc, sub, c2, noise=None)
         off = models.extend(mc) if len(mc) else 0
-        for (k, idx), (ry, rx) in zip(split, tile_pix):
+        Lcf = Lc.reshape(-1)
+        for (k, idx), tp in zip(split, tile_pix):
             got_any = False
             if len(mc):
-                lab = Lc[ry, rx]
+                lab = Lcf[tp]
                 got = lab >= 0
                 got_any = bool(got.any())
                 Lf[idx[got]] = lab[got] + off
@@ -580,7 +584,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
             # what the block stage left: planes by seeded sequential RANSAC (largest connected inlier set)
             if prm.s_min_plane <= idx.numel() <= _RANSAC_MAX_PX and budget[0] > 0:
                 for pidx_, pl in ransac_planes(idx, Pf, sigf, H, W, prm, gen_r, budget):
-                    pk_ = Pf[:, pidx_].T.to(torch.float64)
+                    pk_ = Pf.index_select(1, pidx_).T.to(torch.float64)
                     sid = models.add(PLANE, pl[0], pl[1], pk_.mean(0), zero, *_moments(pk_), s=pl[2])
                     Lf[pidx_] = sid
                 idx = idx[Lf[idx] < 0]
@@ -590,7 +594,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
                 if depth < 1 and idx.numel() <= _RANSAC_MAX_PX:  # the rest once more through this stage (its pieces may be cylinders now)
                     rest.append(idx)
                     continue
-                pk = Pf[:, idx].T.to(torch.float64)
+                pk = Pf.index_select(1, idx).T.to(torch.float64)
                 m0k, m1k, m2k = _moments(pk)
                 sid = models.add(OTHER, torch.zeros(3, dtype=torch.float64, device=dev), zero, pk.mean(0), zero, m0k, m1k, m2k)
                 Lf[idx] = sid
@@ -629,7 +633,7 @@ def ransac_planes(idx: Tensor, Pf: Tensor, sigf: Tensor, H: int, W: int, prm, ge
     out = []
     rem = idx
     # the remaining pixels' points, noise bounds and inverse ranges, filtered as planes are taken
-    P3 = Pf[:, rem]
+    P3 = Pf.index_select(1, rem)
     tol_r = prm.k_px * sigf[rem]
     inv_rr = (P3.T * P3.T).sum(1).rsqrt()
     while rem.numel() >= prm.s_min_plane and len(out) < max_planes and (budget is None or budget[0] > 0):
@@ -677,7 +681,7 @@ def ransac_planes(idx: Tensor, Pf: Tensor, sigf: Tensor, H: int, W: int, prm, ge
             big = int(np.bincount(lab_p, minlength=nc)[1:].argmax()) + 1
             in_big = torch.from_numpy(lab_p == big).to(rem.device)
             comp_sel, pos_sel = ii[in_big], pos[in_big]
-            q = Pf[:, comp_sel].T.to(torch.float64)
+            q = Pf.index_select(1, comp_sel).T.to(torch.float64)
             n0 = torch.tensor(float(q.shape[0]), dtype=torch.float64, device=q.device)
             mom = (n0[None], q.sum(0)[None], (q.T @ q)[None])
             n_, d_, mu, lam = plane_from_moments(*mom)
@@ -821,7 +825,7 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
         idx = flat_nonzero(lut_take(inm, Lf1))
         st = max(1, idx.numel() // 4096)
         ids = idx[::st]
-        pk = Pf[:, ids].T.to(torch.float64)
+        pk = Pf.index_select(1, ids).T.to(torch.float64)
         sk = sig.reshape(-1)[ids].to(torch.float64)
         s_med = float(sk.median())
         w = npx[mem]
@@ -860,7 +864,7 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
         nlab = Lf[nsel]
         for q in nbr.tolist():
             qi = nsel[nlab == q]
-            qr = _cyl_residual(Pf[:, qi].T.to(torch.float64), a, o, r)
+            qr = _cyl_residual(Pf.index_select(1, qi).T.to(torch.float64), a, o, r)
             if float((qr <= prm.k_px * sig.reshape(-1)[qi]).double().mean()) >= prm.cyl_share:
                 grow.append(qi)
                 models.m0[q] = 0
@@ -871,10 +875,10 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
         fi = (fr_[:, 0] + r0) * W + fr_[:, 1] + c0
         fi = fi[Pf[2, fi] > 0]
         if fi.numel():
-            fres = _cyl_residual(Pf[:, fi].T.to(torch.float64), a, o, r)
+            fres = _cyl_residual(Pf.index_select(1, fi).T.to(torch.float64), a, o, r)
             grow.append(fi[fres <= prm.k_px * sig.reshape(-1)[fi]])
         idx = torch.cat(grow)
-        allp = Pf[:, idx].T.to(torch.float64)
+        allp = Pf.index_select(1, idx).T.to(torch.float64)
         sid = models.add(CYL, a, zero, o, r, *_moments(allp), s=rc.pow(2).mean().sqrt())
         Lout[idx] = sid
         models.m0[mem] = 0

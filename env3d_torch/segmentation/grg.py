@@ -253,9 +253,21 @@ class _Models:
         s = torch.zeros((), dtype=torch.float64, device=self.dev) if s is None else s
         vals = (n, d, o, r, m0, m1, m2, s)
         if torch.device(self.dev).type == "cpu" and not any(isinstance(v, Tensor) and v.requires_grad for v in vals):
-            # the values now (later changes of the arguments do not reach the table), appended later
-            f = lambda v, sh: torch.as_tensor(v, dtype=torch.float64).reshape(sh).tolist()  # noqa: E731
-            self._pending.append([int(typ)] + [f(v, sh) for v, sh in zip(vals, _MODEL_SHAPES[1:])])
+            # the values now (later changes of the arguments do not reach the table), appended later:
+            # one concatenation and one conversion to Python numbers for all eight
+            flat = torch.cat([torch.as_tensor(v, dtype=torch.float64).reshape(-1) for v in vals]).tolist()
+            row, o = [int(typ)], 0
+            for sh in _MODEL_SHAPES[1:]:
+                if sh == ():
+                    row.append(flat[o])
+                    o += 1
+                elif sh == (3,):
+                    row.append(flat[o:o + 3])
+                    o += 3
+                else:
+                    row.append([flat[o:o + 3], flat[o + 3:o + 6], flat[o + 6:o + 9]])
+                    o += 9
+            self._pending.append(row)
             return len(self) - 1
         if self._pending:
             self._flush()
