@@ -1,9 +1,8 @@
-"""CPU time of ``segment()`` per frame on real Kinect frames (TUM fr1_rpy) and on the scene-check frame.
+"""CPU and wall time of ``segment()`` per frame on real Kinect frames (TUM fr1_rpy) and on the scene-check frame.
 
 A/B against another checkout: ``--repo /tmp/segbase`` imports ``env3d_torch`` from there (run the
 two alternately, same minutes: the shared machine's speed drifts). ``time.process_time`` of the
-calling thread (``segment()`` runs one torch thread), median and min of ``--reps`` calls after one
-warm-up call; also the segment count and the labelled share. Writes
+process (``segment()`` runs one torch thread) and the wall time, median and min of ``--reps`` calls after one warm-up call; also the segment count and the labelled share. Writes
 ``benchmarks/results/time_segmentation_tum.json`` (or ``--out``).
 
     .venv/bin/python scripts/time_segmentation_tum.py [--repo DIR] [--reps 5] [--frames 0,15,30,45,200] [--set mode=planes] [--stages] [--workers 2]
@@ -57,23 +56,26 @@ for i in (int(x) for x in A.frames.split(",")):
     z = np.asarray(Image.open(root / lines[i][1]), np.float32) / 5000.0
     frames.append((f"tum{i}", m.Frames.from_depth(z[None], K[None])))
 rows = {}
-print(f"{'frame':12s} {'cpu ms med':>10s} {'min':>6s} {'segments':>8s} {'labelled':>8s}")
+print(f"{'frame':12s} {'cpu ms med':>10s} {'min':>6s} {'wall ms med':>11s} {'min':>6s} {'segments':>8s} {'labelled':>8s}")
 for name, fr in frames:
     m.segment(fr, **KW)
-    ts, stg = [], {}
+    ts, tw, stg = [], [], {}
     for _ in range(A.reps):
-        t = time.process_time()
+        t, t_w = time.process_time(), time.perf_counter()
         out = m.segment(fr, **KW)[0]
         ts.append(time.process_time() - t)
+        tw.append(time.perf_counter() - t_w)
         for k, v in out.meta.get("times_ms", {}).items():
             stg.setdefault(k, []).append(v)
         stg.setdefault("describe", []).append(out.meta["time_ms"]["describe"])
     lab = out.labels
     rows[name] = {"cpu_ms_median": float(np.median(ts) * 1e3), "cpu_ms_min": float(min(ts) * 1e3),
+                  "wall_ms_median": float(np.median(tw) * 1e3), "wall_ms_min": float(min(tw) * 1e3),
                   "segments": len(out.segments), "labelled": float((lab >= 0).float().mean()),
                   "stage_wall_ms_median": {k: float(np.median(v)) for k, v in stg.items()}}
     r = rows[name]
-    print(f"{name:12s} {r['cpu_ms_median']:10.0f} {r['cpu_ms_min']:6.0f} {r['segments']:8d} {r['labelled']:8.3f}", flush=True)
+    print(f"{name:12s} {r['cpu_ms_median']:10.0f} {r['cpu_ms_min']:6.0f} {r['wall_ms_median']:11.0f} {r['wall_ms_min']:6.0f} "
+          f"{r['segments']:8d} {r['labelled']:8.3f}", flush=True)
     if A.stages:
         print("    " + ", ".join(f"{k} {v:.1f}" for k, v in r["stage_wall_ms_median"].items()), flush=True)
 batch = {}
