@@ -1699,3 +1699,51 @@ def test_compiled_quadric_moments_equal_the_tensor_ones(monkeypatch):
     assert abs(float(a[2][0, 1].abs()) - 10.0) < 1.0 and float(a[2][1].abs().max()) < 1.0  # 1/r on the cylinder, ~0 on the plane
     assert abs(float(a[3][0, 1])) > 0.99  # the cylinder's zero-curvature direction: its axis (y)
 
+
+
+def test_strip_merge_spans_arc_and_normals():
+    """The strip merge's geometric consistency helpers: the points' arc about an axis and the strips'
+    normal span perpendicular to it, on exact cylinder geometry (radial normals span the arc)."""
+    from env3d_torch.segmentation.classify import _arc_span, _strip_normals_span
+
+    a = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+    o = torch.tensor([0.2, 0.0, 1.5], dtype=torch.float64)
+    t = torch.linspace(-math.radians(60), math.radians(60), 2001, dtype=torch.float64) + 3.0  # across +-180 deg
+    h = torch.linspace(-0.2, 0.2, 2001, dtype=torch.float64)
+    pts = o + torch.stack([0.3 * torch.cos(t), h, 0.3 * torch.sin(t)], 1)
+    assert abs(_arc_span(pts, a * 2.0, o) - 0.96 * math.radians(120)) < math.radians(0.5)  # 2-98 % of 120 deg
+    ts = torch.tensor([-50.0, -10.0, 30.0, 50.0], dtype=torch.float64).deg2rad() + 3.0  # four strips' radial normals
+    nrm = torch.stack([torch.cos(ts), 0.1 * torch.ones_like(ts), torch.sin(ts)], 1)  # a tilt along the axis is ignored
+    assert abs(_strip_normals_span(nrm, a) - math.radians(100)) < 1e-9
+
+
+def test_piecewise_planar_box_face_is_no_cylinder():
+    """Office far, layout seed 2: a box face on the desk with a sliver of its grazing top face is one
+    component of the curved stage; one plane covers it but for a remainder too small for a second
+    plane, so the piecewise-planar explanation wins (it was one "cylinder" of both faces)."""
+    from env3d_torch.data.synthetic import make_preset, render, structured_light_noise
+
+    r = render(make_preset("office", "far", seed=2), H=480, W=640)
+    depth = structured_light_noise(r.depth, torch.Generator().manual_seed(2), normals=r.normals, points=r.points)
+    res = segment(r.frames(depth=depth))[0]
+    face = r.instance[0] == 42
+    sid, cover, purity = _best(res.labels, face)
+    assert res.by_id(sid).cls == SurfaceClass.PLANE and cover > 0.6, (res.by_id(sid).cls, cover)
+    held = torch.unique(res.labels[face & (res.labels >= 0)])
+    assert all(res.by_id(int(s)).cls != SurfaceClass.CYLINDER for s in held)
+
+
+def test_real_crease_is_no_wide_cylinder():
+    """TUM fr1_rpy frame 390 (real Kinect): three planar strips of a crease were merged into a 1.8 m
+    "cylinder" whose points cover 10 deg about its axis while the strips' normals turn 84 deg; the
+    strip merge's span test rejects it (skips without the data)."""
+    from PIL import Image
+
+    root = env3d_torch.data_root() / "tum_fr1_rpy"
+    if not (root / "depth.txt").exists():
+        pytest.skip(f"data missing: {root / 'depth.txt'}")
+    lines = [ln.split() for ln in (root / "depth.txt").read_text().splitlines() if ln and not ln.startswith("#")]
+    K = np.array([[517.3, 0, 318.6], [0, 516.5, 255.3], [0, 0, 1]], np.float32)
+    fr = Frames.from_depth((np.asarray(Image.open(root / lines[390][1]), np.float32) / 5000.0)[None], K[None])
+    res = segment(fr)[0]
+    assert all(float(s.params["radius"]) < 1.0 for s in res.segments if s.cls == SurfaceClass.CYLINDER)

@@ -237,7 +237,9 @@ def _planes_explain_better(idx: Tensor, residual, Pf: Tensor, sigf: Tensor,
         if half is not None:
             half["P2"], half["s2"] = P2, s2
     sub = dataclasses.replace(prm, s_min_plane=max(3, prm.s_min_plane // 4))
-    need = int(math.ceil(prm.cyl_share * ids.numel()))
+    # the planes must cover cyl_share of it, or all of it but a remainder too small for a plane
+    # segment of its own (a box face with a sliver of its grazing top: no second plane to find)
+    need = min(int(math.ceil(prm.cyl_share * ids.numel())), ids.numel() - sub.s_min_plane + 1)
     pl = ransac_planes(ids, P2, s2, H2, W2, sub, generator, None, n_hyp=64, n_score=512, max_planes=max_planes, need=need)
     if not pl:
         return False
@@ -758,6 +760,44 @@ def _ransac_planes_np(idx: Tensor, Pf: Tensor, sigf: Tensor, W: int, prm, genera
     return out
 
 
+#: slack (rad) of the strips' normal span against the points' arc about the fitted axis
+#: (:func:`merge_cylinder_strips`; the strips' normal noise). Measured on the cylinders the strip
+#: merge makes in the synthetic presets (seeds 0-2): the normals span 12-45 deg *less* than the arc;
+#: a crease of three planes on TUM fr1_rpy frame 390 fitted by a 1.8 m cylinder: 74 deg more.
+_STRIP_SPAN_TOL = math.radians(10.0)
+
+
+def _perp_basis(a: Tensor) -> tuple[Tensor, Tensor]:
+    """Two unit vectors ``(3,)`` perpendicular to the unit axis ``a`` and to each other."""
+    tmp = torch.tensor([0.0, 1.0, 0.0] if float(a[0].abs()) > 0.9 else [1.0, 0.0, 0.0], dtype=a.dtype, device=a.device)
+    e1 = torch.linalg.cross(a, tmp)
+    e1 = e1 / e1.norm().clamp_min(1e-30)
+    return e1, torch.linalg.cross(a, e1)
+
+
+def _arc_span(pts: Tensor, a: Tensor, o: Tensor) -> float:
+    """Angle (rad) the points ``(N,3)`` cover about the axis ``(a, o)``: the 2-98 % quantile range
+    of their azimuths, measured from their mean direction (no wrap-around below 180 deg)."""
+    a = a / a.norm().clamp_min(1e-30)
+    e1, e2 = _perp_basis(a)
+    q = pts - o
+    x, y = q @ e1, q @ e2
+    u = torch.stack([x, y], 1)
+    u = u / u.norm(dim=1, keepdim=True).clamp_min(1e-30)
+    m = u.mean(0)
+    ang = torch.atan2(y, x) - torch.atan2(m[1], m[0])
+    ang = torch.remainder(ang + math.pi, 2 * math.pi) - math.pi
+    return float(torch.quantile(ang, 0.98) - torch.quantile(ang, 0.02))
+
+
+def _strip_normals_span(nrm: Tensor, a: Tensor) -> float:
+    """Largest angle (rad) between the strips' normals ``(S,3)`` projected perpendicular to the axis."""
+    a = a / a.norm().clamp_min(1e-30)
+    p = nrm - (nrm @ a)[:, None] * a
+    p = p / p.norm(dim=1, keepdim=True).clamp_min(1e-30)
+    return float(torch.acos((p @ p.T).clamp(-1.0, 1.0)).max())
+
+
 def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tensor, prm, max_groups: int = 4, max_angle: float = math.radians(60.0),
                           min_pairs: int = 3) -> Tensor:
     """Refinement of curved surfaces (6.54-6.55: "undoes the over-segmentation of curved surfaces"):
@@ -766,8 +806,11 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
     ``max_angle`` (the candidates; the cylinder test decides) are grouped (connected components of the depth-continuous border graph, SciPy); a
     group becomes one cylinder when a cylinder (axis = smallest-eigenvalue eigenvector of the strips'
     normal scatter, seeded RANSAC circle + Gauss-Newton refit) explains it (the tests of the curved
-    stage: share, RMS, seen from outside) and its residual sum of squares is at most 1.2x that of the
-    strips' own planes (a crease of two planes is fitted far better by its planes).
+    stage: share, RMS, seen from outside), its residual sum of squares is at most 1.2x that of the
+    strips' own planes (a crease of two planes is fitted far better by its planes) and the strips'
+    normals turn about the axis by no more than the points go round it (each strip's normal is the
+    radial direction at its place, plus ``_STRIP_SPAN_TOL``; a crease fitted by a wide, flat
+    cylinder fails this).
 
     ``L (H,W)`` labels (merged ids), ``P (3,H,W)``, ``sig``/``jump (H,W)``. Returns new labels; the new
     cylinders are appended to ``models`` (the strips' ids are left unused)."""
@@ -850,6 +893,8 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
         rc = _cyl_residual(pk, a, o, r)
         if float((rc * rc).sum()) > 1.2 * rss_p:
             continue
+        if _strip_normals_span(nm, a) > _arc_span(pk, a, o) + _STRIP_SPAN_TOL:
+            continue  # the strips turn more than the points go round the axis: no cylinder
         # absorb the touching segments (silhouette strips, "other" slivers) that the cylinder
         # explains (>= cyl_share of their pixels within k_px sigma), and free pixels around it
         nbr = torch.unique(torch.cat([E1[torch.isin(E0, mem)], E0[torch.isin(E1, mem)]]))
