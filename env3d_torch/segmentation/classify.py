@@ -239,7 +239,7 @@ def _planes_explain_better(idx: Tensor, residual, Pf: Tensor, sigf: Tensor,
     sub = dataclasses.replace(prm, s_min_plane=max(3, prm.s_min_plane // 4))
     # the planes must cover cyl_share of it, or all of it but a remainder too small for a plane
     # segment of its own (a box face with a sliver of its grazing top: no second plane to find)
-    need = min(int(math.ceil(prm.cyl_share * ids.numel())), ids.numel() - sub.s_min_plane + 1)
+    need = max(1, min(int(math.ceil(prm.cyl_share * ids.numel())), ids.numel() - sub.s_min_plane + 1))
     pl = ransac_planes(ids, P2, s2, H2, W2, sub, generator, None, n_hyp=64, n_score=512, max_planes=max_planes, need=need)
     if not pl:
         return False
