@@ -2,7 +2,7 @@
 
 For every group of planar strips that reaches the span test (a cylinder explained it and its
 residuals passed), prints the frame, the angle the group's points cover about the fitted axis
-(``_arc_span``), the angle its strips' normals turn about it (``_strip_normals_span``) and whether
+(``primitives.cylinder.angular_coverage``, 2-98 %), the angle its strips' normals turn about it (``_strip_normals_span``) and whether
 the group is kept as a cylinder (normals <= arc + ``_STRIP_SPAN_TOL``). Frames: the synthetic
 presets (near and far, ``--seeds``) and every ``--tum-step``-th TUM fr1_rpy frame (when present).
 
@@ -16,14 +16,16 @@ import pathlib
 import sys
 
 import numpy as np
-import torch
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "scripts"))
 
 import env3d_torch  # noqa: E402
-from env3d_torch.data.synthetic import PRESETS, make_preset, render, structured_light_noise  # noqa: E402
+from env3d_torch.data.synthetic import PRESETS  # noqa: E402
+import env3d_torch.primitives.cylinder as cylinder  # noqa: E402
 from env3d_torch.segmentation import classify  # noqa: E402
+from diag_segmentation_synthetic import frame  # noqa: E402
 
 
 def main():
@@ -32,18 +34,18 @@ def main():
     ap.add_argument("--tum-step", type=int, default=30)
     A = ap.parse_args()
     rows, cur, pend = [], [""], {}
-    arc0, nrm0 = classify._arc_span, classify._strip_normals_span
+    arc0, nrm0 = cylinder.angular_coverage, classify._strip_normals_span
 
-    def arc(*a):  # called right after the normals' span (same group)
-        v = arc0(*a)
-        rows.append((cur[0], v, pend.pop("n")))
+    def arc(*a, **k):  # called right after the normals' span (same group)
+        v = arc0(*a, **k)
+        rows.append((cur[0], float(v), pend.pop("n")))
         return v
 
     def nrm(*a):
         pend["n"] = nrm0(*a)
         return pend["n"]
 
-    classify._arc_span, classify._strip_normals_span = arc, nrm
+    cylinder.angular_coverage, classify._strip_normals_span = arc, nrm
     frames = []
     for seed in (int(s) for s in A.seeds.split(",") if s):
         for name in PRESETS:
@@ -55,10 +57,8 @@ def main():
         lines = [ln.split() for ln in (root / "depth.txt").read_text().splitlines() if ln and not ln.startswith("#")]
         tum = [(i, root / lines[i][1]) for i in range(0, len(lines), A.tum_step)]
     for label, seed, name, view in frames:
-        r = render(make_preset(name, view, seed=seed), H=480, W=640)
-        depth = structured_light_noise(r.depth, torch.Generator().manual_seed(seed), normals=r.normals, points=r.points)
         cur[0] = label
-        env3d_torch.segment(r.frames(depth=depth))
+        env3d_torch.segment(frame(name, view, seed)[1])
     if tum:
         from PIL import Image
 

@@ -23,7 +23,6 @@ import sys
 import time
 
 import numpy as np
-import torch
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -31,8 +30,9 @@ sys.path.insert(0, str(ROOT / "scripts"))
 
 import env3d_torch  # noqa: E402
 import eval_segmentation as ev  # noqa: E402
-from env3d_torch.data.synthetic import PRESETS, gt_segments, make_preset, render, structured_light_noise  # noqa: E402
+from env3d_torch.data.synthetic import PRESETS, gt_segments  # noqa: E402
 from env3d_torch.eval import hoover_compare  # noqa: E402
+from diag_segmentation_synthetic import frame  # noqa: E402
 
 VARIANTS = {
     "defaults": {},
@@ -51,9 +51,7 @@ def synthetic_seed0(kw: dict) -> dict:
     tot = {"gt_regions": 0, "correct": 0, "gt_planes": 0, "planes_found": 0}
     for name in PRESETS:
         for view in ("near", "far"):
-            r = render(make_preset(name, view, seed=0), H=480, W=640)
-            depth = structured_light_noise(r.depth, torch.Generator().manual_seed(0), normals=r.normals, points=r.points)
-            fr = r.frames(depth=depth)
+            r, fr = frame(name, view, 0)
             res = env3d_torch.segment(fr, **kw)[0]
             L = res.labels.numpy()
             reg, reg_of = ev.gt_regions(r, fr.valid[0, 0].numpy())

@@ -435,3 +435,25 @@ def test_pipeline_refine_stage_with_upstream_module_and_no_grad():
         out = Pipeline(stages=["segmentation", "refine"], upstream=up, num_threads=1).process(fr)
     assert all(not torch.as_tensor(v).requires_grad for s in out[0].segmentation.segments for v in s.params.values()
                if torch.is_tensor(v))
+
+
+def test_angular_coverage_trim_masks_and_bad_input():
+    from env3d_torch.primitives.cylinder import angular_coverage
+
+    a = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    o = torch.zeros(3, dtype=torch.float64)
+    t = torch.linspace(-1.0, 1.0, 101, dtype=torch.float64)  # an arc of 2 rad ...
+    t = torch.cat([t, torch.tensor([2.5, -2.5], dtype=torch.float64)])  # ... and two stray points
+    pts = torch.stack([torch.cos(t), torch.sin(t), torch.zeros_like(t)], 1)
+    assert abs(float(angular_coverage(pts, a, o)) - 5.0) < 1e-9  # max - min sees the strays
+    assert abs(float(angular_coverage(pts, 3.0 * a, o, trim=0.02)) - 2.0 * 0.96 * 103 / 102) < 0.05  # trimmed: the arc
+    # batched with a mask = each set alone
+    P = torch.stack([pts, pts.flip(0)])
+    m = torch.ones(2, 103, dtype=torch.bool)
+    m[1, :40] = False
+    got = angular_coverage(P, a.expand(2, 3), o.expand(2, 3), m, trim=0.02)
+    assert torch.allclose(got[0], angular_coverage(pts, a, o, trim=0.02))
+    assert torch.allclose(got[1], angular_coverage(pts.flip(0)[40:], a, o, trim=0.02))
+    assert float(angular_coverage(P, a.expand(2, 3), o.expand(2, 3), torch.zeros(2, 103, dtype=torch.bool), trim=0.02).abs().sum()) == 0.0
+    with pytest.raises(ValueError, match="trim"):
+        angular_coverage(pts, a, o, trim=0.5)

@@ -1702,16 +1702,18 @@ def test_compiled_quadric_moments_equal_the_tensor_ones(monkeypatch):
 
 
 def test_strip_merge_spans_arc_and_normals():
-    """The strip merge's geometric consistency helpers: the points' arc about an axis and the strips'
-    normal span perpendicular to it, on exact cylinder geometry (radial normals span the arc)."""
-    from env3d_torch.segmentation.classify import _arc_span, _strip_normals_span
+    """The strip merge's geometric consistency test: the points' arc about an axis (trimmed
+    ``angular_coverage``) and the strips' normal span perpendicular to it, on exact cylinder
+    geometry (radial normals span the arc)."""
+    from env3d_torch.primitives.cylinder import angular_coverage
+    from env3d_torch.segmentation.classify import _strip_normals_span
 
     a = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
     o = torch.tensor([0.2, 0.0, 1.5], dtype=torch.float64)
     t = torch.linspace(-math.radians(60), math.radians(60), 2001, dtype=torch.float64) + 3.0  # across +-180 deg
     h = torch.linspace(-0.2, 0.2, 2001, dtype=torch.float64)
     pts = o + torch.stack([0.3 * torch.cos(t), h, 0.3 * torch.sin(t)], 1)
-    assert abs(_arc_span(pts, a * 2.0, o) - 0.96 * math.radians(120)) < math.radians(0.5)  # 2-98 % of 120 deg
+    assert abs(float(angular_coverage(pts, a * 2.0, o, trim=0.02)) - 0.96 * math.radians(120)) < math.radians(0.5)  # 2-98 % of 120 deg
     ts = torch.tensor([-50.0, -10.0, 30.0, 50.0], dtype=torch.float64).deg2rad() + 3.0  # four strips' radial normals
     nrm = torch.stack([torch.cos(ts), 0.1 * torch.ones_like(ts), torch.sin(ts)], 1)  # a tilt along the axis is ignored
     assert abs(_strip_normals_span(nrm, a) - math.radians(100)) < 1e-9

@@ -68,13 +68,18 @@ def cylinder_residuals(points: Tensor, axis: Tensor, origin: Tensor, radius: Ten
     return torch.sqrt((q * q).sum(-1) + eps * eps) - radius[..., None]
 
 
-def angular_coverage(points: Tensor, axis: Tensor, origin: Tensor, mask: Tensor | None = None) -> Tensor:
+def angular_coverage(points: Tensor, axis: Tensor, origin: Tensor, mask: Tensor | None = None,
+                     trim: float = 0.0) -> Tensor:
     """Angle ``(...)`` (radians, in ``[0, 2 pi]``) of the arc the points span around the axis.
 
     Measured from the mean direction: ``max - min`` of the signed angles to it (a full ring gives
-    ~ ``2 pi``). Not differentiable in a useful sense; for degeneracy tests.
+    ~ ``2 pi``); with ``trim > 0`` the range between the ``trim`` and ``1 - trim`` quantiles
+    instead (robust to a few stray points). The axis need not be unit length. Not differentiable
+    in a useful sense; for degeneracy tests.
     """
-    B = tangent_basis(axis)
+    if not 0.0 <= float(trim) < 0.5:
+        raise ValueError(f"trim must lie in [0, 0.5), got {trim}")
+    B = tangent_basis(axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-30))
     p = points - origin[..., None, :]
     uv = p @ B  # (..., N, 2)
     uv = uv / uv.norm(dim=-1, keepdim=True).clamp_min(1e-30)
@@ -84,6 +89,10 @@ def angular_coverage(points: Tensor, axis: Tensor, origin: Tensor, mask: Tensor 
     cosv = (uv * mean[..., None, :]).sum(-1)
     sinv = uv[..., 0] * mean[..., None, 1] - uv[..., 1] * mean[..., None, 0]
     ang = torch.atan2(sinv, cosv)
+    if trim > 0:  # quantiles of the masked angles (NaN = not in the mask)
+        am = torch.where(m, ang, torch.full_like(ang, float("nan")))
+        span = torch.nanquantile(am, 1.0 - trim, dim=-1) - torch.nanquantile(am, trim, dim=-1)
+        return torch.where(m.any(-1), span.clamp_min(0), torch.zeros_like(span))
     big = torch.full_like(ang, 10.0)
     amax = torch.where(m, ang, -big).amax(-1)
     amin = torch.where(m, ang, big).amin(-1)

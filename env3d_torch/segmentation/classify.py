@@ -568,7 +568,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
         Vc = torch.zeros(Hm * Wm, dtype=torch.bool, device=dev)
         Pc = torch.zeros(3, Hm * Wm, dtype=P.dtype, device=dev)
         Vc[mpos] = True
-        Pc.index_copy_(1, mpos, Pf.index_select(1, qs))  # (index_select / index_copy_: ~2x faster than [:, idx])
+        Pc.index_copy_(1, mpos, Pf.index_select(1, qs))
         Vc, Pc = Vc.view(Hm, Wm), Pc.view(3, Hm, Wm)
         tile_pix = torch.split(mpos, ln)  # each tile's flat mosaic positions
         sub = dataclasses.replace(prm, cell=c2, compile=False)  # mosaic sizes vary: never compile per size
@@ -761,33 +761,11 @@ def _ransac_planes_np(idx: Tensor, Pf: Tensor, sigf: Tensor, W: int, prm, genera
 
 
 #: slack (rad) of the strips' normal span against the points' arc about the fitted axis
-#: (:func:`merge_cylinder_strips`; the strips' normal noise). Measured on the cylinders the strip
-#: merge makes in the synthetic presets (seeds 0-2): the normals span 12-45 deg *less* than the arc;
-#: a crease of three planes on TUM fr1_rpy frame 390 fitted by a 1.8 m cylinder: 74 deg more.
+#: (:func:`merge_cylinder_strips`; the strips' normal noise). ``scripts/diag_cylinder_strips.py``:
+#: the groups the strip merge makes in the synthetic presets (seeds 0-2) turn their normals 10-48
+#: deg *less* than their arc; a crease of three planes on TUM fr1_rpy frame 390 fitted by a 1.8 m
+#: cylinder, 74 deg more.
 _STRIP_SPAN_TOL = math.radians(10.0)
-
-
-def _perp_basis(a: Tensor) -> tuple[Tensor, Tensor]:
-    """Two unit vectors ``(3,)`` perpendicular to the unit axis ``a`` and to each other."""
-    tmp = torch.tensor([0.0, 1.0, 0.0] if float(a[0].abs()) > 0.9 else [1.0, 0.0, 0.0], dtype=a.dtype, device=a.device)
-    e1 = torch.linalg.cross(a, tmp)
-    e1 = e1 / e1.norm().clamp_min(1e-30)
-    return e1, torch.linalg.cross(a, e1)
-
-
-def _arc_span(pts: Tensor, a: Tensor, o: Tensor) -> float:
-    """Angle (rad) the points ``(N,3)`` cover about the axis ``(a, o)``: the 2-98 % quantile range
-    of their azimuths, measured from their mean direction (no wrap-around below 180 deg)."""
-    a = a / a.norm().clamp_min(1e-30)
-    e1, e2 = _perp_basis(a)
-    q = pts - o
-    x, y = q @ e1, q @ e2
-    u = torch.stack([x, y], 1)
-    u = u / u.norm(dim=1, keepdim=True).clamp_min(1e-30)
-    m = u.mean(0)
-    ang = torch.atan2(y, x) - torch.atan2(m[1], m[0])
-    ang = torch.remainder(ang + math.pi, 2 * math.pi) - math.pi
-    return float(torch.quantile(ang, 0.98) - torch.quantile(ang, 0.02))
 
 
 def _strip_normals_span(nrm: Tensor, a: Tensor) -> float:
@@ -814,6 +792,7 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
 
     ``L (H,W)`` labels (merged ids), ``P (3,H,W)``, ``sig``/``jump (H,W)``. Returns new labels; the new
     cylinders are appended to ``models`` (the strips' ids are left unused)."""
+    from ..primitives.cylinder import angular_coverage
     from .rings import edge_components
     from .graph import _gap_pairs
     from .grg import PLANE, CYL, plane_from_moments
@@ -893,8 +872,8 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
         rc = _cyl_residual(pk, a, o, r)
         if float((rc * rc).sum()) > 1.2 * rss_p:
             continue
-        if _strip_normals_span(nm, a) > _arc_span(pk, a, o) + _STRIP_SPAN_TOL:
-            continue  # the strips turn more than the points go round the axis: no cylinder
+        if _strip_normals_span(nm, a) > float(angular_coverage(pk, a, o, trim=0.02)) + _STRIP_SPAN_TOL:
+            continue  # the strips turn more than the points go round the axis (2-98 % of them): no cylinder
         # absorb the touching segments (silhouette strips, "other" slivers) that the cylinder
         # explains (>= cyl_share of their pixels within k_px sigma), and free pixels around it
         nbr = torch.unique(torch.cat([E1[torch.isin(E0, mem)], E0[torch.isin(E1, mem)]]))

@@ -214,6 +214,7 @@ class FrameSeg:
 
 _MODEL_FIELDS = ("type", "n", "d", "o", "r", "m0", "m1", "m2", "s")
 _MODEL_SHAPES = ((), (3,), (), (3,), (), (), (3,), (3, 3), ())
+_MODEL_OFFSETS = tuple(np.cumsum([0] + [int(np.prod(sh)) for sh in _MODEL_SHAPES[1:]]).tolist())  # of the float fields, flat
 
 
 class _Models:
@@ -255,18 +256,11 @@ class _Models:
         if torch.device(self.dev).type == "cpu" and not any(isinstance(v, Tensor) and v.requires_grad for v in vals):
             # the values now (later changes of the arguments do not reach the table), appended later:
             # one concatenation and one conversion to Python numbers for all eight
+            # (each field flat; _flush gives the rows their shapes)
             flat = torch.cat([torch.as_tensor(v, dtype=torch.float64).reshape(-1) for v in vals]).tolist()
-            row, o = [int(typ)], 0
-            for sh in _MODEL_SHAPES[1:]:
-                if sh == ():
-                    row.append(flat[o])
-                    o += 1
-                elif sh == (3,):
-                    row.append(flat[o:o + 3])
-                    o += 3
-                else:
-                    row.append([flat[o:o + 3], flat[o + 3:o + 6], flat[o + 6:o + 9]])
-                    o += 9
+            row = [int(typ)]
+            for lo, hi, sh in zip(_MODEL_OFFSETS[:-1], _MODEL_OFFSETS[1:], _MODEL_SHAPES[1:]):
+                row.append(flat[lo] if sh == () else flat[lo:hi])
             self._pending.append(row)
             return len(self) - 1
         if self._pending:
