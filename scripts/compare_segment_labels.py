@@ -1,9 +1,10 @@
 """Save the label images of ``segment()`` on a fixed set of frames, or compare them with a saved
 set: the check that a change is label-identical (ABW 0-14, the segmentation_scene check frame, TUM
-fr1_rpy 0/100/200, synthetic kitchen/cupboard near/far; ``compile=False``). The segment records are
+fr1_rpy 0/100/200/390, the PCL organised clouds, synthetic kitchen/cupboard near/far;
+``compile=False``). The segment records are
 saved and compared too: the largest difference of the centroids and parameters (plane normal, d;
-cylinder axis, origin, radius, height) and of the hull vertices (metres), and how many hulls differ
-in their vertex count.
+cylinder axis, origin, radius, height) and of the hull vertices (metres), how many hulls differ
+in their vertex count, and the cylinders (pixels, radius) found on one side only.
 
 Run it in two checkouts (the first one imports ``env3d_torch`` from the current directory):
 
@@ -47,9 +48,12 @@ def frames():
         out["scene_check"] = Frames.from_depth(z[None], K[None])
     deps = sorted((root / "tum_fr1_rpy" / "depth").glob("*.png"))
     Kt = np.array([[517.3, 0, 318.6], [0, 516.5, 255.3], [0, 0, 1]], np.float32)
-    for i in (0, 100, 200):
+    for i in (0, 100, 200, 390):
         if i < len(deps):
             out[f"tum{i}"] = Frames.from_depth((np.array(Image.open(deps[i])).astype(np.float32) / 5000)[None], Kt[None])
+    Kp = torch.tensor([[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]])  # the PCL organised clouds (as eval_segmentation's overlay)
+    for pcd in sorted((root / "pcl_organized").glob("*.pcd")):
+        out[f"pcl_{pcd.stem}"] = Frames.from_files([pcd], Kp)
     for name in ("kitchen", "cupboard"):
         for view in ("near", "far"):
             r = render(make_preset(name, view, seed=0), H=480, W=640)
@@ -66,7 +70,7 @@ def main():
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a segment() keyword, e.g. --set mode=planes")
     A = ap.parse_args()
     import yaml
-    from env3d_torch import segment
+    from env3d_torch import SurfaceClass, segment
     from env3d_torch.segmentation import DEFAULTS
 
     kw = {"compile": False} if "compile" in DEFAULTS else {}  # older checkouts have no compile option
@@ -78,6 +82,8 @@ def main():
         for s in r.segments:
             vals = [s.centroid.detach().reshape(-1)] + [torch.as_tensor(s.params[q]).detach().reshape(-1) for q in sorted(s.params)]
             recs[f"rec/{k}/{s.id}"] = torch.cat([v.double() for v in vals]).numpy()
+            if s.cls == SurfaceClass.CYLINDER:  # pixels and radius of every cylinder (listed when they differ)
+                recs[f"cyl/{k}/{s.id}"] = np.array([s.n_pixels, float(s.params["radius"])])
             for j, h in enumerate([s.hull] + list(s.holes or [])):
                 if h is not None:
                     recs[f"hull/{k}/{s.id}/{j}"] = h.detach().double().numpy()
@@ -98,6 +104,12 @@ def main():
     missing = len({q for q in ref.files if "/" in q} ^ set(recs))
     print(f"records: largest parameter difference {d_rec:.3g}, hull vertex difference {d_hull:.3g} m; "
           f"{n_shape} with another vertex count, {missing} present on one side only")
+    cyl = lambda src: {tuple(np.round(src[q], 4)) + (q.split("/")[1],) for q in src if q.startswith("cyl/")}  # noqa: E731
+    was, now = cyl({q: ref[q] for q in ref.files}), cyl(recs)
+    if any(q.startswith("cyl/") for q in ref.files):  # (older saves have no cylinder list)
+        for tag, part in (("only before", was - now), ("only now", now - was)):
+            for n, r, k in sorted(part, key=lambda t: (t[2], -t[0])):
+                print(f"cylinder {tag}: {k}, {int(n)} px, r = {r:.3f} m")
 
 
 if __name__ == "__main__":

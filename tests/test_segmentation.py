@@ -1736,7 +1736,7 @@ def test_piecewise_planar_box_face_is_no_cylinder():
 
 
 def test_real_crease_is_no_wide_cylinder():
-    """TUM fr1_rpy frame 390 (real Kinect): three planar strips of a crease were merged into a 1.8 m
+    """TUM fr1_rpy frame 390 (real Kinect): planar strips of a crease were merged into a 1.8 m
     "cylinder" whose points cover 10 deg about its axis while the strips' normals turn 84 deg; the
     strip merge's span test rejects it (skips without the data)."""
     from PIL import Image
