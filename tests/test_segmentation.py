@@ -1749,3 +1749,51 @@ def test_real_crease_is_no_wide_cylinder():
     fr = Frames.from_depth((np.asarray(Image.open(root / lines[390][1]), np.float32) / 5000.0)[None], K[None])
     res = segment(fr)[0]
     assert all(float(s.params["radius"]) < 1.0 for s in res.segments if s.cls == SurfaceClass.CYLINDER)
+
+
+def test_cylinder_whose_refit_runs_flat_is_no_cylinder(monkeypatch):
+    """The curved stage refits an accepted cylinder over all its pixels; a refit that leaves the
+    plausible radii (a nearly flat patch: the radius runs off to tens of metres, as on TUM frame
+    100) is no cylinder. Forced here by a refit that returns 1000x the radius."""
+    from env3d_torch.segmentation import classify
+
+    z, K, lab = can_scene()
+    orig = classify.refine_cylinder
+    calls = []
+
+    def far(pts, a, o, r, iters=4):
+        a2, o2, r2 = orig(pts, a, o, r, iters)
+        calls.append(float(r2))
+        return a2, o2, r2 * 1000
+
+    monkeypatch.setattr(classify, "refine_cylinder", far)
+    res = segment(_frames(z, K))[0]
+    assert calls  # the refit was reached
+    assert all(float(s.params["radius"]) < 2.0 for s in res.segments if s.cls == SurfaceClass.CYLINDER)
+    can = torch.as_tensor(lab == 1)
+    held = torch.unique(res.labels[can & (res.labels >= 0)])
+    assert all(res.by_id(int(s)).cls != SurfaceClass.CYLINDER for s in held)
+
+
+@pytest.mark.parametrize("frame", ["tum100", "pcl_five_people"])
+def test_real_flat_patch_is_no_huge_cylinder(frame):
+    """Real Kinect frames where the curved stage's refit ran a cylinder off to r = 55 m (TUM fr1_rpy
+    100, 526 px) and 73 m (PCL ``five_people``, 742 px): no cylinder beyond the plausible radii
+    (skips without the data)."""
+    from PIL import Image
+
+    root = env3d_torch.data_root()
+    if frame == "tum100":
+        d = root / "tum_fr1_rpy"
+        if not (d / "depth.txt").exists():
+            pytest.skip(f"data missing: {d / 'depth.txt'}")
+        lines = [ln.split() for ln in (d / "depth.txt").read_text().splitlines() if ln and not ln.startswith("#")]
+        K = np.array([[517.3, 0, 318.6], [0, 516.5, 255.3], [0, 0, 1]], np.float32)
+        fr = Frames.from_depth((np.asarray(Image.open(d / lines[100][1]), np.float32) / 5000.0)[None], K[None])
+    else:
+        pcd = root / "pcl_organized" / "five_people.pcd"
+        if not pcd.exists():
+            pytest.skip(f"data missing: {pcd}")
+        fr = Frames.from_files([pcd], torch.tensor([[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]]))
+    res = segment(fr)[0]
+    assert all(float(s.params["radius"]) < 2.0 for s in res.segments if s.cls == SurfaceClass.CYLINDER)

@@ -33,6 +33,9 @@ _FIT_MAX = 2048
 _RANSAC_PLANES = 24
 #: ... and only in what is left of components of at most this many pixels (large complex surfaces stay "other")
 _RANSAC_MAX_PX = 32768
+#: plausible cylinder radii (m): a fit outside them is no cylinder (below: thinner than a Kinect pixel
+#: footprint resolves; above: a surface this flat over a segment is a plane within the noise)
+_CYL_R_MIN, _CYL_R_MAX = 0.003, 2.0
 __all__ = ["normal_scatter", "classify_normals", "leftovers", "leftover_planes", "fit_cylinder", "quadric_test", "ransac_planes", "merge_cylinder_strips"]
 
 
@@ -207,7 +210,7 @@ def _cylinder_explains(pk: Tensor, a: Tensor, o: Tensor, r: Tensor, sig: Tensor,
     """Does the cylinder ``(a, o, r)`` explain the component ``pk (N,3)``? Plausible radius, at least
     ``prm.cyl_share`` of the points within ``k_px sigma`` (``sig (N,)``) with an inlier RMS within
     ``k_rms`` noise, and seen from outside (``prm.cyl_convex`` of the radial directions face the camera)."""
-    if not (0.003 < float(r) < 2.0) or not _fits_within_noise(_cyl_residual(pk, a, o, r), sig, s_med, prm, prm.s_min):
+    if not (_CYL_R_MIN < float(r) < _CYL_R_MAX) or not _fits_within_noise(_cyl_residual(pk, a, o, r), sig, s_med, prm, prm.s_min):
         return False
     q = pk - o
     w = q - (q @ a)[:, None] * a
@@ -521,10 +524,14 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
                     bidx = bidx[bres <= prm.k_px * sig.reshape(-1)[bidx].to(torch.float64)]
                     bidx = bidx[Lf[bidx] < 0]
                     allp = Pf.index_select(1, bidx).T.to(torch.float64)
-                    a, o, r = refine_cylinder(allp, a, o, r)
-                    sid = models.add(CYL, a, zero, o, r, *_moments(allp), s=_cyl_residual(allp, a, o, r).pow(2).mean().sqrt())
-                    Lf[bidx] = sid
-                    continue
+                    a2, o2, r2 = refine_cylinder(allp, a, o, r)
+                    # the refit over all its pixels can leave the plausible radii (a nearly flat patch:
+                    # the radius runs off to tens of metres): then there is no evidence of a cylinder,
+                    # and the component goes on as a non-cylinder (re-split into planes below)
+                    if _CYL_R_MIN < float(r2) < _CYL_R_MAX:
+                        sid = models.add(CYL, a2, zero, o2, r2, *_moments(allp), s=_cyl_residual(allp, a2, o2, r2).pow(2).mean().sqrt())
+                        Lf[bidx] = sid
+                        continue
             # doubly curved (a ball, a bowl, a rounded object): "other" as one segment, not cut
             # into planar patches by the re-split below
             if bool(curved[k]) and _doubly_curved(k, idx, pk, q_coef, k_q, t_q, pn, pmu, sigf, s_med, Pf, H, W, prm, half=half):
