@@ -1797,3 +1797,45 @@ def test_real_flat_patch_is_no_huge_cylinder(frame):
         fr = Frames.from_files([pcd], torch.tensor([[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]]))
     res = segment(fr)[0]
     assert all(float(s.params["radius"]) < 2.0 for s in res.segments if s.cls == SurfaceClass.CYLINDER)
+
+
+def test_cylinder_sagitta_test_exact_arcs():
+    """``classify._bulges``: the visible arc's sagitta ``r (1 - cos(arc/2))`` (2-98 % of the points,
+    at most a half turn) against ``cyl_sagitta`` noise bounds, on exact arcs."""
+    from types import SimpleNamespace
+
+    from env3d_torch.segmentation.classify import _bulges
+
+    a = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+    o = torch.tensor([0.1, 0.0, 2.0], dtype=torch.float64)
+
+    def arc(r, deg, n=4001):
+        t = torch.linspace(-math.radians(deg) / 2, math.radians(deg) / 2, n, dtype=torch.float64) - math.pi / 2
+        h = torch.linspace(-0.1, 0.1, n, dtype=torch.float64)
+        return o + torch.stack([r * torch.cos(t), h, r * torch.sin(t)], 1)
+
+    prm = SimpleNamespace(cyl_sagitta=2.0)
+    pk = arc(0.3, 24.0)  # sagitta of 96 % of 24 deg: 0.3 (1 - cos 11.52 deg) = 6.0 mm
+    sag = 0.3 * (1 - math.cos(math.radians(0.96 * 24.0) / 2))
+    assert _bulges(pk, a, o, 0.3, sag / 2.0 * 0.99, prm)
+    assert not _bulges(pk, a, o, 0.3, sag / 2.0 * 1.01, prm)
+    assert _bulges(pk, a, o, 0.3, 1.0, SimpleNamespace(cyl_sagitta=0.0))  # 0 = off
+    # more than a half turn: the sagitta is the radius
+    assert _bulges(arc(0.05, 300.0), a, o, 0.05, 0.0249, prm) and not _bulges(arc(0.05, 300.0), a, o, 0.05, 0.0251, prm)
+
+
+def test_grazing_shelf_edge_is_no_cylinder():
+    """Cupboard far, layout seed 2: a grazing shelf top (cos 0.18) and its 2-row front edge were
+    merged from planar strips into one r = 0.5 m "cylinder" whose 24 deg arc bulges 1.2 noise
+    bounds; the sagitta test keeps them planes, and the front edge is found."""
+    from env3d_torch.data.synthetic import make_preset, render, structured_light_noise
+
+    r = render(make_preset("cupboard", "far", seed=2), H=480, W=640)
+    depth = structured_light_noise(r.depth, torch.Generator().manual_seed(2), normals=r.normals, points=r.points)
+    res = segment(r.frames(depth=depth))[0]
+    for inst in (28, 30):
+        face = r.instance[0] == inst
+        held = torch.unique(res.labels[face & (res.labels >= 0)])
+        assert held.numel() and all(res.by_id(int(s)).cls == SurfaceClass.PLANE for s in held), inst
+    sid, cover, purity = _best(res.labels, r.instance[0] == 30)
+    assert cover > 0.8 and purity > 0.8, (cover, purity)

@@ -72,7 +72,7 @@ def _check(kw: dict) -> dict:
               "workers"):
         if float(out[k]) < 0:
             raise ValueError(f"{k} must be >= 0, got {out[k]}")
-    for k in ("k_step", "strip_var", "k_fit", "eiv_var"):
+    for k in ("k_step", "strip_var", "k_fit", "eiv_var", "cyl_sagitta"):
         if float(out[k]) < 0:
             raise ValueError(f"{k} must be >= 0 (0 = off), got {out[k]}")
     if not 0.0 < float(out["strip_keep"]) <= 1.0:

@@ -197,6 +197,20 @@ def quadric_residual(pts: Tensor, sol: Tensor, e1: Tensor, e2: Tensor, n: Tensor
     return (sol[0] * u * u + sol[1] * u * v + sol[2] * v * v + sol[3] * u + sol[4] * v + sol[5] - w).abs()
 
 
+def _bulges(pk: Tensor, a: Tensor, o: Tensor, r, s_med: float, prm) -> bool:
+    """Is the cylinder ``(a, o, r)`` told from a plane on the points ``pk (N,3)``? Its visible arc
+    (2-98 % of the points about the axis, at most a half turn) must bulge at least
+    ``prm.cyl_sagitta`` noise bounds ``s_med`` (m) beyond its chord: the sagitta
+    ``r (1 - cos(arc / 2))``. A flatter arc is a plane within the noise (a grazing crease of two
+    planes, a large radius fitted to a nearly flat patch)."""
+    if prm.cyl_sagitta <= 0:
+        return True
+    from ..primitives.cylinder import angular_coverage
+
+    arc = min(float(angular_coverage(pk, a, o, trim=0.02)), math.pi)
+    return float(r) * (1.0 - math.cos(arc / 2)) >= prm.cyl_sagitta * s_med
+
+
 def _fits_within_noise(res: Tensor, sig: Tensor, s_med: float, prm, n_min: int = 0) -> bool:
     """Does a curved model explain a component? Residuals ``res (N,)``: at least ``cyl_share`` of
     the points (and ``n_min``) within ``k_px sigma`` (``sig (N,)``), their RMS within ``k_rms s_med``."""
@@ -528,7 +542,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
                     # the refit over all its pixels can leave the plausible radii (a nearly flat patch:
                     # the radius runs off to tens of metres): then there is no evidence of a cylinder,
                     # and the component goes on as a non-cylinder (re-split into planes below)
-                    if _CYL_R_MIN < float(r2) < _CYL_R_MAX:
+                    if _CYL_R_MIN < float(r2) < _CYL_R_MAX and _bulges(allp, a2, o2, r2, s_med, prm):
                         sid = models.add(CYL, a2, zero, o2, r2, *_moments(allp), s=_cyl_residual(allp, a2, o2, r2).pow(2).mean().sqrt())
                         Lf[bidx] = sid
                         continue
@@ -881,6 +895,8 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
             continue
         if _strip_normals_span(nm, a) > float(angular_coverage(pk, a, o, trim=0.02)) + _STRIP_SPAN_TOL:
             continue  # the strips turn more than the points go round the axis (2-98 % of them): no cylinder
+        if not _bulges(pk, a, o, r, s_med, prm):
+            continue  # the arc is flat within the noise: the strips stay planes
         # absorb the touching segments (silhouette strips, "other" slivers) that the cylinder
         # explains (>= cyl_share of their pixels within k_px sigma), and free pixels around it
         nbr = torch.unique(torch.cat([E1[torch.isin(E0, mem)], E0[torch.isin(E1, mem)]]))

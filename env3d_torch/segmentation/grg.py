@@ -79,6 +79,7 @@ class GRGParams:
     cyl_ratio: float = 0.5
     cyl_share: float = 0.9
     cyl_convex: float = 0.95
+    cyl_sagitta: float = 2.0
     curved_rms_ratio: float = 0.8
     classify: bool = True
     seed: int = 0

@@ -1,0 +1,89 @@
+"""The cylinder sagitta test on real and synthetic frames (``classify._bulges``, ``cyl_sagitta``).
+
+Every cylinder hypothesis that reaches the test (in the curved stage after its refit, in the strip
+merge after the span test) is listed with its radius, the arc its points cover about the axis
+(2-98 %), the sagitta of that arc ``r (1 - cos(arc / 2))`` in noise bounds, and whether it is kept
+(sagitta >= ``cyl_sagitta`` noise bounds). On the synthetic presets (``--seeds``) the hypothesis is
+matched to the ground truth: the kind of the instance that holds most of its pixels, and that share.
+TUM fr1_rpy: every ``--tum-step``-th frame (when present).
+
+    .venv/bin/python scripts/diag_cylinder_sagitta.py [--seeds 0,1,2] [--tum-step 30]
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import pathlib
+import sys
+
+import numpy as np
+import torch
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "scripts"))
+
+import env3d_torch  # noqa: E402
+from env3d_torch.data.synthetic import PRESETS, gt_segments  # noqa: E402
+from env3d_torch.primitives.cylinder import angular_coverage  # noqa: E402
+from env3d_torch.segmentation import classify  # noqa: E402
+from diag_segmentation_synthetic import frame  # noqa: E402
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--tum-step", type=int, default=30)
+    A = ap.parse_args()
+    rows, cur = [], {}
+    orig = classify._bulges
+
+    def hook(pk, a, o, r, s_med, prm):
+        kept = orig(pk, a, o, r, s_med, prm)
+        arc = min(float(angular_coverage(pk, a, o, trim=0.02)), math.pi)
+        sag = float(r) * (1.0 - math.cos(arc / 2))
+        gt = ""
+        if cur.get("inst") is not None:  # the hypothesis' pixels (its points projected) -> GT instance
+            K, inst, kinds = cur["K"], cur["inst"], cur["kinds"]
+            p = pk.detach().numpy()
+            u = np.rint(K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2]).astype(int).clip(0, inst.shape[1] - 1)
+            v = np.rint(K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]).astype(int).clip(0, inst.shape[0] - 1)
+            ids, cnt = np.unique(inst[v, u], return_counts=True)
+            gt = f"{kinds.get(int(ids[cnt.argmax()]), 'none')} {cnt.max() / cnt.sum():.2f}"
+        rows.append((cur["label"], pk.shape[0], float(r), math.degrees(arc), sag / s_med, kept, gt))
+        return kept
+
+    classify._bulges = hook
+    for seed in (int(s) for s in A.seeds.split(",") if s):
+        for name in PRESETS:
+            for view in ("near", "far"):
+                r, fr = frame(name, view, seed)
+                H, W = fr.depth.shape[-2:]
+                cur.update(label=f"{name} {view} s{seed}", K=fr.K[0].double().numpy(), inst=r.instance[0].reshape(H, W).numpy(),
+                           kinds={g.id: g.extra["kind"] for g in gt_segments(r, 0)})
+                env3d_torch.segment(fr)
+    root = env3d_torch.data_root() / "tum_fr1_rpy"
+    n_tum = 0
+    if (root / "depth.txt").exists() and A.tum_step > 0:
+        from PIL import Image
+
+        lines = [ln.split() for ln in (root / "depth.txt").read_text().splitlines() if ln and not ln.startswith("#")]
+        K = np.array([[517.3, 0, 318.6], [0, 516.5, 255.3], [0, 0, 1]], np.float32)
+        for i in range(0, len(lines), A.tum_step):
+            cur.update(label=f"tum {i}", inst=None)
+            z = np.asarray(Image.open(root / lines[i][1]), np.float32) / 5000.0
+            env3d_torch.segment(env3d_torch.Frames.from_depth(z[None], K[None]))
+            n_tum += 1
+    th = env3d_torch.segmentation.DEFAULTS["cyl_sagitta"]
+    print(f"{'frame':22s} {'points':>6s} {'r m':>7s} {'arc deg':>7s} {'sagitta/noise':>13s}  kept (>= {th:g})  GT kind (share)")
+    for label, n, r, arc, ratio, kept, gt in rows:
+        print(f"{label:22s} {n:6d} {r:7.3f} {arc:7.1f} {ratio:13.2f}  {'yes' if kept else 'no ':3s}  {gt}")
+    syn = [q for q in rows if q[6]]
+    cyl = [q[4] for q in syn if q[6].startswith("cylinder")]
+    print(f"{len(rows)} hypotheses ({len(syn)} synthetic, {len(rows) - len(syn)} on {n_tum} TUM frames); "
+          f"synthetic cylinders: sagitta/noise {min(cyl, default=float('nan')):.2f}-{max(cyl, default=float('nan')):.2f}")
+
+
+if __name__ == "__main__":
+    torch.set_num_threads(1)
+    main()
