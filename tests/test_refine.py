@@ -455,5 +455,9 @@ def test_angular_coverage_trim_masks_and_bad_input():
     assert torch.allclose(got[0], angular_coverage(pts, a, o, trim=0.02))
     assert torch.allclose(got[1], angular_coverage(pts.flip(0)[40:], a, o, trim=0.02))
     assert float(angular_coverage(P, a.expand(2, 3), o.expand(2, 3), torch.zeros(2, 103, dtype=torch.bool), trim=0.02).abs().sum()) == 0.0
+    # unmasked batch = one by one; no points: no arc
+    assert torch.allclose(angular_coverage(P, a.expand(2, 3), o.expand(2, 3), trim=0.02),
+                          torch.stack([angular_coverage(q, a, o, trim=0.02) for q in P]))
+    assert angular_coverage(P[:, :0], a.expand(2, 3), o.expand(2, 3), trim=0.02).tolist() == [0.0, 0.0]
     with pytest.raises(ValueError, match="trim"):
         angular_coverage(pts, a, o, trim=0.5)

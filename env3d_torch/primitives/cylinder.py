@@ -89,6 +89,11 @@ def angular_coverage(points: Tensor, axis: Tensor, origin: Tensor, mask: Tensor 
     cosv = (uv * mean[..., None, :]).sum(-1)
     sinv = uv[..., 0] * mean[..., None, 1] - uv[..., 1] * mean[..., None, 0]
     ang = torch.atan2(sinv, cosv)
+    if trim > 0 and ang.shape[-1] == 0:  # no points: no arc (as without trim)
+        return ang.new_zeros(ang.shape[:-1])
+    if trim > 0 and mask is None:  # both quantiles in one call
+        q = torch.quantile(ang, torch.tensor([trim, 1.0 - trim], dtype=ang.dtype, device=ang.device), dim=-1)
+        return (q[1] - q[0]).clamp_min(0)
     if trim > 0:  # quantiles of the masked angles (NaN = not in the mask)
         am = torch.where(m, ang, torch.full_like(ang, float("nan")))
         span = torch.nanquantile(am, 1.0 - trim, dim=-1) - torch.nanquantile(am, trim, dim=-1)

@@ -207,7 +207,8 @@ def _bulges(pk: Tensor, a: Tensor, o: Tensor, r, s_med: float, prm) -> bool:
         return True
     from ..primitives.cylinder import angular_coverage
 
-    arc = min(float(angular_coverage(pk, a, o, trim=0.02)), math.pi)
+    step = max(1, pk.shape[0] // _FIT_MAX)  # quantiles of a regular subsample
+    arc = min(float(angular_coverage(pk[::step], a, o, trim=0.02)), math.pi)
     return float(r) * (1.0 - math.cos(arc / 2)) >= prm.cyl_sagitta * s_med
 
 
