@@ -75,7 +75,7 @@ def test_soft_score_is_differentiable_and_tracks_decisions():
     from env3d_torch.tuning.tune import _synthetic_scene
 
     sc = _synthetic_scene("table/near", 96, 128, 3)
-    f = scene_features(sc.frames, sc.gt_labels, sc.ignore_below)
+    f = scene_features(sc.frames, sc.feature_labels, sc.ignore_below)  # the region graph: whole instances
     assert f.G > 0 and f.e.shape[0] == f.angle.shape[0] > 0
     dflt = dict(alpha_th=0.611, s_th=0.873, k_rms=2.0, k_px=3.0, s_min=150.0)
     th = {k: torch.tensor(v, dtype=torch.float64, requires_grad=True) for k, v in dflt.items()}
@@ -95,3 +95,25 @@ def test_soft_score_is_differentiable_and_tracks_decisions():
     f0 = scene_features(sc.frames, np.zeros_like(sc.gt_labels), sc.ignore_below)
     s0, _ = soft_score(f0, th, 1.0)
     assert f0.G == 0 and float(s0.detach()) == 0.0
+
+
+def test_synthetic_tune_scene_scores_the_evaluation_regions():
+    """The synthetic tuning scenes score against ``gt_regions`` (as ``eval_segmentation.py``): crease
+    bands and patches below the scaled minimum are ignored; the surrogate's graph keeps whole instances."""
+    import numpy as np
+    import torch
+
+    from env3d_torch.data import synthetic as syn
+    from env3d_torch.types import SurfaceClass
+    from env3d_torch.tuning.tune import _synthetic_scene
+
+    sc = _synthetic_scene("table/near", 96, 128, 3)
+    r = syn.render(syn.make_preset("table", view="near", seed=3), K=syn.default_K(96, 128), H=96, W=128)
+    reg, _ = syn.gt_regions(r, 0, valid=sc.frames.valid[0, 0], s_min=round(150 * 96 * 128 / (640 * 480)))
+    reg = reg.numpy()
+    assert np.array_equal(sc.gt_labels, np.where(reg >= 0, reg + 10, 0))
+    band = np.isin(r.surface_class[0].numpy(), [int(SurfaceClass.EDGE), int(SurfaceClass.CORNER)])
+    assert band.any() and (sc.gt_labels[band] < sc.ignore_below).all()
+    inst = r.instance[0].numpy()
+    assert np.array_equal(sc.feature_labels, np.where(inst >= 0, inst + 10, 0))
+    assert sc.frames.depth.shape == (1, 1, 96, 128) and torch.isfinite(sc.frames.depth).all()

@@ -35,6 +35,10 @@ class LabelledScene:
     frames: object  # Frames with B = 1
     gt_labels: np.ndarray  # (H, W) int64 region ids; ignore_below marks unlabelled pixels
     ignore_below: int
+    #: (H, W) int64 labels the surrogate's region graph is built from (``None``: ``gt_labels``). The
+    #: synthetic scenes score against the evaluation's regions, whose crease bands are ignored, so
+    #: neighbouring regions do not touch there; the graph takes the whole instances (bands included)
+    feature_labels: np.ndarray | None = None
 
 
 def _synthetic_scene(spec: str, H: int, W: int, seed: int) -> LabelledScene:
@@ -46,12 +50,16 @@ def _synthetic_scene(spec: str, H: int, W: int, seed: int) -> LabelledScene:
     K = syn.default_K(H, W)
     r = syn.render(scene, K=K, H=H, W=W)
     g = torch.Generator().manual_seed(seed)
-    depth = syn.structured_light_noise(r.depth, generator=g)
-    inst = r.instance[0].cpu().numpy().astype(np.int64)
-    # Hoover ground truth: instance ids shifted to >= 10; no-hit pixels are ignored
-    gt = np.where(inst >= 0, inst + 10, 0)
+    depth = syn.structured_light_noise(r.depth, generator=g, normals=r.normals, points=r.points)
     fr = Frames.from_depth(depth, r.K)
-    return LabelledScene(f"{preset}/{view}", fr, gt, 10)
+    # Hoover ground truth: the evaluation's regions (gt_regions: visible patches of one instance
+    # without the crease bands, >= 150 px at 640x480, scaled with the pixel count) shifted to ids
+    # >= 10; the rest (bands, no hit, small patches) is ignored
+    reg, _ = syn.gt_regions(r, 0, valid=fr.valid[0, 0], s_min=max(1, round(150 * H * W / (640 * 480))))
+    reg = reg.cpu().numpy().astype(np.int64)
+    gt = np.where(reg >= 0, reg + 10, 0)
+    inst = r.instance[0].cpu().numpy().astype(np.int64)
+    return LabelledScene(f"{preset}/{view}", fr, gt, 10, feature_labels=np.where(inst >= 0, inst + 10, 0))
 
 
 def _abw_scene(path, i: int) -> LabelledScene:
@@ -155,7 +163,8 @@ def surrogate_features(cfg: DictConfig, scenes: list[LabelledScene]) -> list:
     kw = {k: float(seg[k]) for k in ("sigma_a", "sigma_0", "jump_k") if k in seg}
     if "cell" in seg:
         kw["cell"] = int(seg["cell"])
-    return [scene_features(sc.frames, sc.gt_labels, sc.ignore_below, **kw) for sc in scenes]
+    return [scene_features(sc.frames, sc.gt_labels if sc.feature_labels is None else sc.feature_labels, sc.ignore_below, **kw)
+            for sc in scenes]
 
 
 def _surrogate_trials(cfg: DictConfig, tune_sc, start: dict, space: dict, writer) -> tuple[list, dict]:
