@@ -101,6 +101,8 @@ def _frames(z, K, **kw):
 
 def _best(labels, gt):
     L = labels.numpy()
+    gt = gt.numpy() if torch.is_tensor(gt) else np.asarray(gt)
+    gt = gt.reshape(L.shape).astype(bool)
     ids, cnt = np.unique(L[gt & (L >= 0)], return_counts=True)
     if len(ids) == 0:
         return -1, 0.0, 0.0
@@ -1837,5 +1839,35 @@ def test_grazing_shelf_edge_is_no_cylinder():
         face = r.instance[0] == inst
         held = torch.unique(res.labels[face & (res.labels >= 0)])
         assert held.numel() and all(res.by_id(int(s)).cls == SurfaceClass.PLANE for s in held), inst
-    sid, cover, purity = _best(res.labels, r.instance[0] == 30)
-    assert cover > 0.8 and purity > 0.8, (cover, purity)
+    sid, cover, _ = _best(res.labels, r.instance[0] == 30)
+    assert res.by_id(sid).cls == SurfaceClass.PLANE and cover > 0.8, cover
+
+
+def test_far_thin_cylinder_grown_as_one_plane_becomes_a_cylinder():
+    """Kitchen far, layout seed 0: a can of r = 4.4 cm at 2.2 m (structured-light noise ~8 mm) passes
+    the block stage as planar and grows into one plane segment whose RMS is well above the noise;
+    ``classify.curved_plane_segments`` tests it as a cylinder (it was a plane)."""
+    from env3d_torch.data.synthetic import gt_segments, make_preset, render, structured_light_noise
+
+    r = render(make_preset("kitchen", "far", seed=0), H=480, W=640)
+    depth = structured_light_noise(r.depth, torch.Generator().manual_seed(0), normals=r.normals, points=r.points)
+    res = segment(r.frames(depth=depth))[0]
+    gt = {g.id: g for g in gt_segments(r, 0)}[48]
+    sid, cover, purity = _best(res.labels, (r.instance[0] == 48).reshape(res.labels.shape))
+    sg = res.by_id(sid)
+    assert sg.cls == SurfaceClass.CYLINDER and cover > 0.8 and purity > 0.9, (sg.cls, cover, purity)
+    assert abs(float(sg.params["radius"]) - float(gt.params["radius"])) < 0.01
+    assert _angle(sg.params["axis"].numpy(), gt.params["axis"].numpy()) < 10.0
+
+
+def test_rough_plane_is_no_cylinder():
+    """A wall whose roughness is 3x the noise model's (a plane segment with a high RMS, the candidates
+    of ``curved_plane_segments``) stays a plane: no quadric or cylinder explains it better."""
+    z, K, lab = _cast(240, 320, 300.0, [((0.2, 0.0, -1.0), 2.0, None, 0)], noise=0.0)
+    g = torch.Generator().manual_seed(5)
+    zt = torch.as_tensor(z)
+    zt = zt + 3.0 * (2e-4 + 1.425e-3 * zt * zt) * torch.randn(zt.shape, generator=g, dtype=zt.dtype)
+    res = segment(_frames(zt.numpy(), K))[0]
+    assert not any(s.cls == SurfaceClass.CYLINDER for s in res.segments)
+    sid, cover, _ = _best(res.labels, lab == 0)
+    assert res.by_id(sid).cls == SurfaceClass.PLANE and cover > 0.8

@@ -117,3 +117,32 @@ def test_synthetic_tune_scene_scores_the_evaluation_regions():
     inst = r.instance[0].numpy()
     assert np.array_equal(sc.feature_labels, np.where(inst >= 0, inst + 10, 0))
     assert sc.frames.depth.shape == (1, 1, 96, 128) and torch.isfinite(sc.frames.depth).all()
+
+
+def test_surrogate_region_of_one_pixel_gives_finite_scores():
+    """A GT region of which one pixel kept its depth in the noisy frame (seen on a tuning scene set)
+    has no plane: its statistics stay finite, and so do the soft score and its gradients (they were
+    NaN, and the Adam steps turned every threshold into NaN)."""
+    import numpy as np
+    import torch
+
+    from env3d_torch import Frames
+    from env3d_torch.tuning.surrogate import SURROGATE_KEYS, scene_features, soft_score
+    from env3d_torch.tuning.tune import _synthetic_scene
+
+    sc = _synthetic_scene("table/near", 96, 128, 3)
+    lab = sc.feature_labels.copy()
+    ids, cnt = np.unique(lab[lab >= 10], return_counts=True)
+    gone = int(ids[np.argsort(cnt)[len(cnt) // 2]])  # a mid-sized region
+    depth = sc.frames.depth.clone()
+    lost = lab == gone
+    lost[np.unravel_index(np.flatnonzero(lost & (depth[0, 0].numpy() > 0))[0], lost.shape)] = False  # one pixel keeps its depth
+    depth[0, 0][torch.from_numpy(lost)] = 0.0
+    fr = Frames.from_depth(depth, sc.frames.K)
+    f = scene_features(fr, lab, sc.ignore_below)
+    assert torch.isfinite(f.g_rr).all() and torch.isfinite(f.q_worse).all() and torch.isfinite(f.q_angle).all()
+    th = {k: torch.tensor(v, dtype=torch.float64, requires_grad=True)
+          for k, v in dict(alpha_th=0.611, s_th=0.873, k_rms=2.0, k_px=3.0, s_min=40.0).items()}
+    s, _ = soft_score(f, th, 1.0)
+    s.backward()
+    assert torch.isfinite(s) and all(torch.isfinite(th[k].grad) for k in SURROGATE_KEYS)

@@ -275,6 +275,9 @@ def _planes_explain_better(idx: Tensor, residual, Pf: Tensor, sigf: Tensor,
 # not fitted (measured: every cylinder that _cylinder_explains accepted on the ABW, TUM and
 # scene-check frames had a quadric RMS <= 2.3 noise bounds; 4 rejects ~30 % of the failing fits)
 _CYL_PRE_RMS = 4.0
+#: ... and (curved_plane_segments) a plane segment whose quadric leaves more than this share of the
+#: plane's residual sum of squares (RMS ratio 0.9) is not fitted
+_QUAD_PRE_RSS = 0.81
 
 
 def _doubly_curved(k: int, idx: Tensor, pk: Tensor, q_coef, k_q: Tensor, t_q: Tensor, pn: Tensor, pmu: Tensor,
@@ -974,3 +977,93 @@ def refine_cylinder(pts: Tensor, a: Tensor, o: Tensor, r: Tensor, iters: int = 4
     # keep the origin as the foot of the points' centroid on the axis
     o = o + ((c - o) @ a) * a
     return a, o, r
+
+
+def curved_plane_segments(L: Tensor, P: Tensor, models, sig: Tensor, noise, prm, ratio: float = 1.25, max_cand: int = 8) -> Tensor:
+    """Plane segments that are one cylinder each (a thin cylinder far away: its blocks pass as planar
+    within the noise, and the block stage grows it into one plane segment whose residual is well above
+    the noise). Candidates: plane segments of ``s_min`` to ``_RANSAC_MAX_PX`` pixels whose RMS exceeds
+    ``ratio`` times the expected noise ``sigma_eff(z) cos`` (at most ``max_cand``, the largest ratios
+    first). A candidate becomes a cylinder when it passes the curved stage's tests: a cylinder about
+    the quadric's zero-curvature direction (:func:`quadric_test`; its RMS within ``_CYL_PRE_RMS``
+    noise bounds) that explains it (share, RMS, seen from outside, plausible radius), whose arc
+    bulges beyond the noise (:func:`_bulges`) and whose RMS is below ``curved_rms_ratio`` times the
+    plane's (with two parameters more over >= ``s_min`` points, always significant by BIC).
+
+    ``L (H,W)`` labels, ``P (3,H,W)``, ``sig (H,W)`` noise bounds (m), ``noise``: the frame's
+    :class:`.cells.NoiseModel`. Returns new labels; each new cylinder is appended to ``models`` (the
+    plane's id is left unused)."""
+    from .grg import PLANE, CYL, plane_from_moments
+    from .cells import cos_incidence, flat_nonzero, lut_take
+
+    R = len(models)
+    if R == 0 or max_cand <= 0:
+        return L
+    dev = L.device
+    Lf = L.reshape(-1)
+    Pf = P.reshape(3, -1)
+    Lf1 = Lf + 1  # shifted ids (index 0 = unlabelled)
+    cnt = torch.from_numpy(np.bincount(Lf1.numpy(), minlength=R + 1)[1:R + 1]) if dev.type == "cpu" else torch.bincount(Lf1, minlength=R + 1)[1:R + 1]
+    cand = (models.type == PLANE) & (cnt >= prm.s_min) & (cnt <= _RANSAC_MAX_PX)
+    if not bool(cand.any()):
+        return L
+    # pre-selection by the model's fit RMS against the noise at its centroid (moments of the model
+    # table); the tests below measure both on the segment's pixels
+    ci = torch.nonzero(cand).squeeze(1)
+    mu = models.m1[ci] / models.m0[ci].clamp_min(1)[:, None]
+    q = models.s[ci] / (noise(mu[:, 2].clamp_min(1e-3)) * cos_incidence(models.n[ci], mu)).clamp_min(1e-12)
+    keep = q > 0.9 * ratio
+    ci, q = ci[keep], q[keep]
+    if ci.numel() == 0:
+        return L
+    ci = ci[torch.argsort(-q)][:max_cand]
+    C = int(ci.numel())
+    # the candidates' pixels in one pass (a lookup table of candidate numbers), grouped by candidate
+    tab = torch.full((R + 1,), -1, dtype=torch.long, device=dev)
+    tab[ci + 1] = torch.arange(C, device=dev)
+    cl = lut_take(tab, Lf1)
+    idx = flat_nonzero(cl >= 0)
+    cid = cl[idx]
+    order = torch.argsort(cid, stable=True)
+    idx, cid = idx[order], cid[order]
+    pts = Pf.index_select(1, idx).to(torch.float64)  # (3,N)
+    m0, m1, m2 = _bin_moments(cid, pts, C)
+    pn, _, pmu, lam = plane_from_moments(m0, m1, m2)
+    p_rms = lam[:, 0].clamp_min(0).sqrt()
+    sg = sig.reshape(-1)[idx].to(torch.float64)
+    parts = torch.split(torch.arange(idx.numel(), device=dev), torch.bincount(cid, minlength=C).tolist())
+    s_med = torch.stack([sg[pp].median() for pp in parts])
+    rss_p, rss_q, _, t_q = quadric_test(cid, pts, C, pn, pmu)
+    # cheap pre-tests before the cylinder fits: the plane leaves more than `ratio` noise bounds; the
+    # quadric takes 10 % off its RMS (a flat but rough segment does not; a half-turn cylinder, which
+    # a quadric follows only roughly, does: 0.65-0.84 on the synthetic far cylinders) and leaves at
+    # most _CYL_PRE_RMS noise bounds
+    go = ((p_rms > ratio * s_med * cos_incidence(pn, pmu)) & (rss_q <= _QUAD_PRE_RSS * rss_p)
+          & ((rss_q / m0.clamp_min(1)).sqrt() <= _CYL_PRE_RMS * s_med))
+    gen = torch.Generator().manual_seed(int(prm.seed) + 32452843)
+    gen_r = torch.Generator().manual_seed(int(prm.seed) + 49979687)
+    H, W = L.shape
+    sigf, half = None, {}
+    Lout = Lf.clone()
+    zero = torch.zeros((), dtype=torch.float64, device=dev)
+    for j in torch.nonzero(go).squeeze(1).tolist():
+        pp = parts[j]
+        pk, sk, sm = pts[:, pp].T, sg[pp], float(s_med[j])
+        a, o, r, _ = fit_cylinder(pk, None, 2.0 * sm, generator=gen, axis=t_q[j], inliers=False)
+        a, o, r = refine_cylinder(pk, a, o, r)
+        if not _cylinder_explains(pk, a, o, r, sk, sm, prm) or not _bulges(pk, a, o, r, sm, prm):
+            continue
+        c_rms = float(_cyl_residual(pk, a, o, r).pow(2).mean().sqrt())
+        if c_rms >= prm.curved_rms_ratio * float(p_rms[j]):
+            continue
+        # as in the curved stage: a cylinder that leaves more than 3/4 of the noise may be a crease
+        # of planes (a box face with a sliver of its grazing top); the piecewise-planar one then wins
+        if c_rms > 0.75 * sm:
+            if sigf is None:
+                sigf = sig.reshape(-1).to(torch.float64)
+            if _planes_explain_better(idx[pp], lambda q, a=a, o=o, r=r: _cyl_residual(q, a, o, r), Pf, sigf, H, W, prm, gen_r, half=half):
+                continue
+        sid = models.add(CYL, a, zero, o, r, m0[j], m1[j], m2[j], s=torch.tensor(c_rms, dtype=torch.float64, device=dev))
+        Lout[idx[pp]] = sid
+        models.m0[int(ci[j])] = 0
+    return Lout.view_as(L)

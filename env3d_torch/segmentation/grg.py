@@ -1071,7 +1071,7 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
     Returns:
         one :class:`FrameSeg` per frame.
     """
-    from .classify import leftovers, leftover_planes, merge_cylinder_strips
+    from .classify import leftovers, leftover_planes, merge_cylinder_strips, curved_plane_segments
     from .graph import merge_segments
 
     B, _, H, W = points.shape
@@ -1113,6 +1113,7 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
             if prm.classify:  # planar strips of one wide cylinder -> that cylinder
                 L = lut_take(torch.cat([torch.full((1,), -1, dtype=mlut.dtype, device=dev), mlut]), L + 1)
                 L = merge_cylinder_strips(L, points[b].detach(), models, sigp, jump, prm)
+                L = curved_plane_segments(L, points[b].detach(), models, sigp, noise, prm)  # a far cylinder grown as one plane
                 R = len(models)
                 mlut = torch.arange(R, device=dev)
                 tick("cyl_strips")

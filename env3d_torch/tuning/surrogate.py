@@ -237,6 +237,11 @@ def _region_pairs(P: Tensor, V: Tensor, reg: Tensor, G: int, noise, jump_k: floa
         mu = m1 / nn.clamp_min(1)[..., None]
         C = m2 / nn.clamp_min(1)[..., None, None] - mu[..., :, None] * mu[..., None, :]
         lam, v = sym3_eig(C)
+        # fewer than 3 points with depth (a region the noisy frame lost): no plane; rms 0 and the
+        # viewing axis instead of the solver's NaN (a zero scatter)
+        few = (nn < 3)[..., None]
+        lam = torch.where(few, torch.zeros_like(lam), lam)
+        v = torch.where(few, torch.tensor([0.0, 0.0, 1.0], dtype=v.dtype).expand_as(v), v)
         sig = noise(mu[..., 2].clamp_min(1e-3)) * cos_incidence(v, mu)
         return mu, v, lam[..., 0].clamp_min(0).sqrt(), sig
 
