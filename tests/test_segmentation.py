@@ -1871,3 +1871,25 @@ def test_rough_plane_is_no_cylinder():
     assert not any(s.cls == SurfaceClass.CYLINDER for s in res.segments)
     sid, cover, _ = _best(res.labels, lab == 0)
     assert res.by_id(sid).cls == SurfaceClass.PLANE and cover > 0.8
+
+
+def test_sphere_fit_exact_and_far_ball_is_no_cylinder():
+    """``classify.sphere_fit`` recovers an exact sphere; on table far (layout seeds 0 and 1) a ball of
+    r ~ 4 cm at 2.3 m, which a cylinder explains within the Kinect noise, is fitted clearly better by a
+    sphere and is no cylinder (it was one on both seeds)."""
+    from env3d_torch.data.synthetic import gt_segments, make_preset, render, structured_light_noise
+    from env3d_torch.segmentation.classify import sphere_fit
+
+    g = torch.Generator().manual_seed(0)
+    d = torch.randn(500, 3, generator=g, dtype=torch.float64)
+    d = d[d[:, 2] < 0]  # the half facing the camera
+    c, R, rms = sphere_fit(torch.tensor([0.1, -0.2, 2.0], dtype=torch.float64) + 0.05 * d / d.norm(dim=1, keepdim=True))
+    assert torch.allclose(c, torch.tensor([0.1, -0.2, 2.0], dtype=torch.float64), atol=1e-9) and abs(float(R) - 0.05) < 1e-9 and float(rms) < 1e-9
+    for seed in (0, 1):
+        r = render(make_preset("table", "far", seed=seed), H=480, W=640)
+        depth = structured_light_noise(r.depth, torch.Generator().manual_seed(seed), normals=r.normals, points=r.points)
+        res = segment(r.frames(depth=depth))[0]
+        ball = [q.id for q in gt_segments(r, 0) if q.extra["kind"] == "sphere"]
+        assert len(ball) == 1
+        held = torch.unique(res.labels[(r.instance[0] == ball[0]) & (res.labels >= 0)])
+        assert held.numel() and all(res.by_id(int(s)).cls != SurfaceClass.CYLINDER for s in held), seed

@@ -212,6 +212,28 @@ def _bulges(pk: Tensor, a: Tensor, o: Tensor, r, s_med: float, prm) -> bool:
     return float(r) * (1.0 - math.cos(arc / 2)) >= prm.cyl_sagitta * s_med
 
 
+def sphere_fit(pts: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Algebraic least-squares sphere through ``pts (N,3)`` (``|p|^2 = 2 c.p + k``, on centred
+    points). Returns ``center (3,)``, ``radius ()`` and the RMS of the radial residuals
+    ``| |p - c| - R |`` (m)."""
+    c0 = pts.mean(0)
+    q = pts - c0
+    A = torch.cat([2.0 * q, torch.ones_like(q[:, :1])], 1)
+    sol = torch.linalg.lstsq(A, (q * q).sum(1, keepdim=True)).solution[:, 0]
+    c = sol[:3]
+    R = (sol[3] + c @ c).clamp_min(0).sqrt()
+    return c0 + c, R, ((q - c).norm(dim=1) - R).pow(2).mean().sqrt()
+
+
+def _sphere_fits_better(pk: Tensor, a: Tensor, o: Tensor, r, prm) -> bool:
+    """Does a sphere (:func:`sphere_fit`, one parameter fewer) explain the points ``pk (N,3)``
+    clearly better than the cylinder ``(a, o, r)``: its RMS below ``curved_rms_ratio`` times the
+    cylinder's (a ball far away, which a cylinder explains within the noise)? Measured on the
+    synthetic presets (scripts/diag_cylinder_sagitta.py): balls 0.45-0.68, the cylinders >= 1.17."""
+    c_rms = float(_cyl_residual(pk, a, o, r).pow(2).mean().sqrt())
+    return float(sphere_fit(pk)[2]) < prm.curved_rms_ratio * c_rms
+
+
 def _fits_within_noise(res: Tensor, sig: Tensor, s_med: float, prm, n_min: int = 0) -> bool:
     """Does a curved model explain a component? Residuals ``res (N,)``: at least ``cyl_share`` of
     the points (and ``n_min``) within ``k_px sigma`` (``sig (N,)``), their RMS within ``k_rms s_med``."""
@@ -527,9 +549,12 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
                 # a cylinder that leaves more than 3/4 of the noise may be a crease of planes: the
                 # piecewise-planar alternative is tried then (a crease fitted by a cylinder always
                 # leaves its curvature mismatch on top of the noise)
+                # ... and a ball that a cylinder explains within the noise (far away, at Kinect
+                # noise) is fitted clearly better by a sphere
                 if (c_rms is not None or _cylinder_explains(pk, a, o, r, sigf[idx], s_med, prm)) and not (
                         (c_rms if c_rms is not None else float(_cyl_residual(pk, a, o, r).pow(2).mean().sqrt())) > 0.75 * s_med
-                        and _planes_explain_better(idx, lambda q, a=a, o=o, r=r: _cyl_residual(q, a, o, r), Pf, sigf, H, W, prm, gen_r, half=half)):
+                        and _planes_explain_better(idx, lambda q, a=a, o=o, r=r: _cyl_residual(q, a, o, r), Pf, sigf, H, W, prm, gen_r, half=half)) \
+                        and not _sphere_fits_better(pk, a, o, r, prm):
                     # absorb free pixels (incl. those next to depth jumps) around the component
                     rows, cols = idx // W, idx % W
                     r0, r1 = int(rows.min()) - 3, int(rows.max()) + 4
@@ -1054,7 +1079,7 @@ def curved_plane_segments(L: Tensor, P: Tensor, models, sig: Tensor, noise, prm,
         if not _cylinder_explains(pk, a, o, r, sk, sm, prm) or not _bulges(pk, a, o, r, sm, prm):
             continue
         c_rms = float(_cyl_residual(pk, a, o, r).pow(2).mean().sqrt())
-        if c_rms >= prm.curved_rms_ratio * float(p_rms[j]):
+        if c_rms >= prm.curved_rms_ratio * float(p_rms[j]) or _sphere_fits_better(pk, a, o, r, prm):
             continue
         # as in the curved stage: a cylinder that leaves more than 3/4 of the noise may be a crease
         # of planes (a box face with a sliver of its grazing top); the piecewise-planar one then wins
