@@ -25,7 +25,7 @@ plane_ratio: 0.02    # normal PCA: plane if l2/l3 < plane_ratio
 cyl_ratio: 0.5       # normal PCA: cylinder candidate if l1/l2 < cyl_ratio (the circle fit decides)
 cyl_share: 0.9      # share of a curved component a cylinder must explain within k_px noise; not in source
 cyl_convex: 0.95    # share of cylinder points whose radial direction faces the camera (only the outside is visible); not in source
-cyl_sagitta: 2.0    # noise multiples (sigma_eff); a cylinder's visible arc must bulge this far beyond its chord (sagitta r (1 - cos(arc/2)), arc 2-98 % of its points, at most r): a flatter one is a plane within the noise (synthetic cylinders: >= 3.3; scripts/diag_cylinder_sagitta.py); not in source
+cyl_sagitta: 2.0    # noise multiples (sigma_eff); a cylinder's visible arc must bulge this far beyond its chord (sagitta r (1 - cos(arc/2)), arc 2-98 % of its points, at most r): a flatter one is a plane within the noise (synthetic cylinder hypotheses: 2.5-43, the false one of a grazing shelf edge 1.2; scripts/diag_cylinder_tests.py); not in source
 curved_rms_ratio: 0.8  # a curved (quadric/cylinder) fit replaces the plane only if its RMS < this x the plane RMS; not in source
 classify: true       # false = planes only
 seed: 0              # RANSAC seed (torch.Generator)

@@ -229,7 +229,9 @@ def _sphere_fits_better(pk: Tensor, a: Tensor, o: Tensor, r, prm) -> bool:
     """Does a sphere (:func:`sphere_fit`, one parameter fewer) explain the points ``pk (N,3)``
     clearly better than the cylinder ``(a, o, r)``: its RMS below ``curved_rms_ratio`` times the
     cylinder's (a ball far away, which a cylinder explains within the noise)? Measured on the
-    synthetic presets (scripts/diag_cylinder_sagitta.py): balls 0.45-0.68, the cylinders >= 1.17."""
+    synthetic presets, seeds 0-2 (scripts/diag_cylinder_tests.py): balls 0.45-0.68; the cylinder
+    hypotheses on cylinders >= 1.17, but for two small ones with a wrong radius (0.2 and 0.9 m)
+    at 0.58 and 0.79."""
     c_rms = float(_cyl_residual(pk, a, o, r).pow(2).mean().sqrt())
     return float(sphere_fit(pk)[2]) < prm.curved_rms_ratio * c_rms
 

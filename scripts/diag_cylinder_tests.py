@@ -1,13 +1,18 @@
-"""The cylinder sagitta test on real and synthetic frames (``classify._bulges``, ``cyl_sagitta``).
+"""Two cylinder tests on real and synthetic frames: the sagitta (``classify._bulges``,
+``cyl_sagitta``) and the sphere alternative (``classify._sphere_fits_better``).
 
-Every cylinder hypothesis that reaches the test (in the curved stage after its refit, in the strip
-merge after the span test) is listed with its radius, the arc its points cover about the axis
-(2-98 %), the sagitta of that arc ``r (1 - cos(arc / 2))`` in noise bounds, and whether it is kept
-(sagitta >= ``cyl_sagitta`` noise bounds). On the synthetic presets (``--seeds``) the hypothesis is
-matched to the ground truth: the kind of the instance that holds most of its pixels, and that share.
-TUM fr1_rpy: every ``--tum-step``-th frame (when present).
+* **Sagitta**: every cylinder hypothesis that reaches the test (the curved stage after its refit,
+  the strip merge after the span test, ``curved_plane_segments``) is listed with its radius, the arc
+  its points cover about the axis (2-98 %), the sagitta of that arc ``r (1 - cos(arc / 2))`` in
+  noise bounds, and whether it is kept (sagitta >= ``cyl_sagitta`` noise bounds).
+* **Sphere**: every hypothesis that reaches the sphere test, with the RMS of a sphere fit over that
+  of the cylinder (rejected as a cylinder below ``curved_rms_ratio``).
 
-    .venv/bin/python scripts/diag_cylinder_sagitta.py [--seeds 0,1,2] [--tum-step 30]
+On the synthetic presets (``--seeds``) each hypothesis is matched to the ground truth: the kind of
+the instance that holds most of its points, and that share. TUM fr1_rpy: every ``--tum-step``-th
+frame (when present).
+
+    .venv/bin/python scripts/diag_cylinder_tests.py [--seeds 0,1,2] [--tum-step 30]
 """
 from __future__ import annotations
 
@@ -35,25 +40,33 @@ def main():
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--tum-step", type=int, default=30)
     A = ap.parse_args()
-    rows, cur = [], {}
-    orig = classify._bulges
+    rows, sph, cur = [], [], {}
+    orig, orig_s = classify._bulges, classify._sphere_fits_better
+
+    def gt_of(pk) -> str:
+        if cur.get("inst") is None:
+            return ""
+        K, inst, kinds = cur["K"], cur["inst"], cur["kinds"]  # the hypothesis' points projected -> GT instance
+        p = pk.detach().numpy()
+        u = np.rint(K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2]).astype(int).clip(0, inst.shape[1] - 1)
+        v = np.rint(K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]).astype(int).clip(0, inst.shape[0] - 1)
+        ids, cnt = np.unique(inst[v, u], return_counts=True)
+        return f"{kinds.get(int(ids[cnt.argmax()]), 'none')} {cnt.max() / cnt.sum():.2f}"
 
     def hook(pk, a, o, r, s_med, prm):
         kept = orig(pk, a, o, r, s_med, prm)
         arc = min(float(angular_coverage(pk, a, o, trim=0.02)), math.pi)
         sag = float(r) * (1.0 - math.cos(arc / 2))
-        gt = ""
-        if cur.get("inst") is not None:  # the hypothesis' pixels (its points projected) -> GT instance
-            K, inst, kinds = cur["K"], cur["inst"], cur["kinds"]
-            p = pk.detach().numpy()
-            u = np.rint(K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2]).astype(int).clip(0, inst.shape[1] - 1)
-            v = np.rint(K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]).astype(int).clip(0, inst.shape[0] - 1)
-            ids, cnt = np.unique(inst[v, u], return_counts=True)
-            gt = f"{kinds.get(int(ids[cnt.argmax()]), 'none')} {cnt.max() / cnt.sum():.2f}"
-        rows.append((cur["label"], pk.shape[0], float(r), math.degrees(arc), sag / s_med, kept, gt))
+        rows.append((cur["label"], pk.shape[0], float(r), math.degrees(arc), sag / s_med, kept, gt_of(pk)))
         return kept
 
-    classify._bulges = hook
+    def hook_s(pk, a, o, r, prm):
+        out = orig_s(pk, a, o, r, prm)
+        c_rms = float(classify._cyl_residual(pk, a, o, r).pow(2).mean().sqrt())
+        sph.append((cur["label"], pk.shape[0], float(r), float(classify.sphere_fit(pk)[2]) / max(c_rms, 1e-12), out, gt_of(pk)))
+        return out
+
+    classify._bulges, classify._sphere_fits_better = hook, hook_s
     for seed in (int(s) for s in A.seeds.split(",") if s):
         for name in PRESETS:
             for view in ("near", "far"):
@@ -82,6 +95,14 @@ def main():
     cyl = [q[4] for q in syn if q[6].startswith("cylinder")]
     print(f"{len(rows)} hypotheses ({len(syn)} synthetic, {len(rows) - len(syn)} on {n_tum} TUM frames); "
           f"synthetic cylinders: sagitta/noise {min(cyl, default=float('nan')):.2f}-{max(cyl, default=float('nan')):.2f}")
+    rr = env3d_torch.segmentation.DEFAULTS["curved_rms_ratio"]
+    print(f"\n{'frame':22s} {'points':>6s} {'r m':>7s} {'sphere/cyl RMS':>14s}  sphere wins (< {rr:g})  GT kind (share)")
+    for label, n, r, q, out, gt in sph:
+        print(f"{label:22s} {n:6d} {r:7.3f} {q:14.2f}  {'yes' if out else 'no ':3s}  {gt}")
+    for kind in ("cylinder", "sphere"):
+        v = [q[3] for q in sph if q[5].startswith(kind)]
+        print(f"synthetic {kind} hypotheses at the sphere test: {len(v)}, sphere/cylinder RMS "
+              f"{min(v, default=float('nan')):.2f}-{max(v, default=float('nan')):.2f}")
 
 
 if __name__ == "__main__":
