@@ -42,6 +42,8 @@ VARIANTS = {
     "hulls=false": {"hulls": False},
     "mode=planes": {"mode": "planes"},
     "mode=planes resplit=false": {"mode": "planes", "resplit": False},
+    # every optional stage off (planes only, no re-split, reclamation, layer split or hull polygons)
+    "planes, all optional stages off": {"mode": "planes", "resplit": False, "reclaim_iters": 0, "layers": False, "hulls": False},
     "defaults (again)": {},  # the spread of the timing itself
 }
 
