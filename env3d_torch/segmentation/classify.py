@@ -36,7 +36,8 @@ _RANSAC_MAX_PX = 32768
 #: plausible cylinder radii (m): a fit outside them is no cylinder (below: thinner than a Kinect pixel
 #: footprint resolves; above: a surface this flat over a segment is a plane within the noise)
 _CYL_R_MIN, _CYL_R_MAX = 0.003, 2.0
-__all__ = ["normal_scatter", "classify_normals", "leftovers", "leftover_planes", "fit_cylinder", "quadric_test", "ransac_planes", "merge_cylinder_strips"]
+__all__ = ["normal_scatter", "classify_normals", "leftovers", "leftover_planes", "fit_cylinder", "quadric_test", "ransac_planes", "merge_cylinder_strips",
+           "curved_plane_segments", "sphere_fit"]
 
 
 def normal_scatter(normals: Tensor) -> tuple[Tensor, Tensor]:
@@ -1011,11 +1012,14 @@ def curved_plane_segments(L: Tensor, P: Tensor, models, sig: Tensor, noise, prm,
     within the noise, and the block stage grows it into one plane segment whose residual is well above
     the noise). Candidates: plane segments of ``s_min`` to ``_RANSAC_MAX_PX`` pixels whose RMS exceeds
     ``ratio`` times the expected noise ``sigma_eff(z) cos`` (at most ``max_cand``, the largest ratios
-    first). A candidate becomes a cylinder when it passes the curved stage's tests: a cylinder about
-    the quadric's zero-curvature direction (:func:`quadric_test`; its RMS within ``_CYL_PRE_RMS``
-    noise bounds) that explains it (share, RMS, seen from outside, plausible radius), whose arc
-    bulges beyond the noise (:func:`_bulges`) and whose RMS is below ``curved_rms_ratio`` times the
-    plane's (with two parameters more over >= ``s_min`` points, always significant by BIC).
+    first), pre-tested all at once: the quadric (:func:`quadric_test`) takes 10 % off the plane's RMS
+    and leaves at most ``_CYL_PRE_RMS`` noise bounds. A candidate becomes a cylinder when it passes
+    the curved stage's tests: a cylinder about the quadric's zero-curvature direction explains it
+    (share, RMS, seen from outside, plausible radius), its arc bulges beyond the noise
+    (:func:`_bulges`), its RMS is below ``curved_rms_ratio`` times the plane's (with two parameters
+    more over >= ``s_min`` points, always significant by BIC), no sphere fits clearly better
+    (:func:`_sphere_fits_better`) and, when it leaves more than 3/4 of the noise, a few planes do not
+    explain it better (:func:`_planes_explain_better`).
 
     ``L (H,W)`` labels, ``P (3,H,W)``, ``sig (H,W)`` noise bounds (m), ``noise``: the frame's
     :class:`.cells.NoiseModel`. Returns new labels; each new cylinder is appended to ``models`` (the
@@ -1063,8 +1067,7 @@ def curved_plane_segments(L: Tensor, P: Tensor, models, sig: Tensor, noise, prm,
     rss_p, rss_q, _, t_q = quadric_test(cid, pts, C, pn, pmu)
     # cheap pre-tests before the cylinder fits: the plane leaves more than `ratio` noise bounds; the
     # quadric takes 10 % off its RMS (a flat but rough segment does not; a half-turn cylinder, which
-    # a quadric follows only roughly, does: 0.65-0.84 on the synthetic far cylinders) and leaves at
-    # most _CYL_PRE_RMS noise bounds
+    # a quadric follows only roughly, does) and leaves at most _CYL_PRE_RMS noise bounds
     go = ((p_rms > ratio * s_med * cos_incidence(pn, pmu)) & (rss_q <= _QUAD_PRE_RSS * rss_p)
           & ((rss_q / m0.clamp_min(1)).sqrt() <= _CYL_PRE_RMS * s_med))
     gen = torch.Generator().manual_seed(int(prm.seed) + 32452843)

@@ -241,7 +241,7 @@ def _region_pairs(P: Tensor, V: Tensor, reg: Tensor, G: int, noise, jump_k: floa
         # viewing axis instead of the solver's NaN (a zero scatter)
         few = (nn < 3)[..., None]
         lam = torch.where(few, torch.zeros_like(lam), lam)
-        v = torch.where(few, torch.tensor([0.0, 0.0, 1.0], dtype=v.dtype).expand_as(v), v)
+        v = torch.where(few, torch.tensor([0.0, 0.0, 1.0], dtype=v.dtype, device=v.device).expand_as(v), v)
         sig = noise(mu[..., 2].clamp_min(1e-3)) * cos_incidence(v, mu)
         return mu, v, lam[..., 0].clamp_min(0).sqrt(), sig
 
