@@ -1,5 +1,11 @@
-"""Two cylinder tests on real and synthetic frames: the sagitta (``classify._bulges``,
-``cyl_sagitta``) and the sphere alternative (``classify._sphere_fits_better``).
+"""Three cylinder tests on real and synthetic frames: the strip merge's span test
+(``classify.merge_cylinder_strips``), the sagitta (``classify._bulges``, ``cyl_sagitta``) and the
+sphere alternative (``classify._sphere_fits_better``).
+
+* **Span**: for every group of planar strips that reaches the span test (a cylinder explained it and
+  its residuals passed), the angle the group's points cover about the fitted axis
+  (``primitives.cylinder.angular_coverage``, 2-98 %), the angle its strips' normals turn about it
+  (``_strip_normals_span``) and whether the group is kept (normals <= arc + ``_STRIP_SPAN_TOL``).
 
 * **Sagitta**: every cylinder hypothesis that reaches the test (the curved stage after its refit,
   the strip merge after the span test, ``curved_plane_segments``) is listed with its radius, the arc
@@ -13,6 +19,8 @@ the instance that holds most of its points, and that share. TUM fr1_rpy: every `
 frame (when present).
 
     .venv/bin/python scripts/diag_cylinder_tests.py [--seeds 0,1,2] [--tum-step 30]
+
+(was two scripts: ``diag_cylinder_strips.py``, the span test, is part of this one.)
 """
 from __future__ import annotations
 
@@ -29,8 +37,8 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "scripts"))
 
 import env3d_torch  # noqa: E402
+import env3d_torch.primitives.cylinder as cylinder  # noqa: E402
 from env3d_torch.data.synthetic import PRESETS, gt_segments  # noqa: E402
-from env3d_torch.primitives.cylinder import angular_coverage  # noqa: E402
 from env3d_torch.segmentation import classify  # noqa: E402
 from diag_segmentation_synthetic import frame  # noqa: E402
 
@@ -40,8 +48,20 @@ def main():
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--tum-step", type=int, default=30)
     A = ap.parse_args()
-    rows, sph, cur = [], [], {}
+    rows, sph, spans, cur, pend = [], [], [], {}, {}
     orig, orig_s = classify._bulges, classify._sphere_fits_better
+    arc0, nrm0 = cylinder.angular_coverage, classify._strip_normals_span
+
+    def arc_hook(*a, **k):  # the span test calls it right after the normals' span (same group)
+        v = arc0(*a, **k)
+        n = pend.pop("n", None)
+        if n is not None:
+            spans.append((cur["label"], float(v), n))
+        return v
+
+    def nrm_hook(*a):
+        pend["n"] = nrm0(*a)
+        return pend["n"]
 
     def gt_of(pk) -> str:
         if cur.get("inst") is None:
@@ -55,7 +75,7 @@ def main():
 
     def hook(pk, a, o, r, s_med, prm):
         kept = orig(pk, a, o, r, s_med, prm)
-        arc = min(float(angular_coverage(pk, a, o, trim=0.02)), math.pi)
+        arc = min(float(arc0(pk, a, o, trim=0.02)), math.pi)
         sag = float(r) * (1.0 - math.cos(arc / 2))
         rows.append((cur["label"], pk.shape[0], float(r), math.degrees(arc), sag / s_med, kept, gt_of(pk)))
         return kept
@@ -67,6 +87,8 @@ def main():
         return out
 
     classify._bulges, classify._sphere_fits_better = hook, hook_s
+    cylinder.angular_coverage, classify._strip_normals_span = arc_hook, nrm_hook
+    n_syn = 0
     for seed in (int(s) for s in A.seeds.split(",") if s):
         for name in PRESETS:
             for view in ("near", "far"):
@@ -75,6 +97,7 @@ def main():
                 cur.update(label=f"{name} {view} s{seed}", K=fr.K[0].double().numpy(), inst=r.instance[0].reshape(H, W).numpy(),
                            kinds={g.id: g.extra["kind"] for g in gt_segments(r, 0)})
                 env3d_torch.segment(fr)
+                n_syn += 1
     root = env3d_torch.data_root() / "tum_fr1_rpy"
     n_tum = 0
     if (root / "depth.txt").exists() and A.tum_step > 0:
@@ -87,6 +110,11 @@ def main():
             z = np.asarray(Image.open(root / lines[i][1]), np.float32) / 5000.0
             env3d_torch.segment(env3d_torch.Frames.from_depth(z[None], K[None]))
             n_tum += 1
+    tol = math.degrees(classify._STRIP_SPAN_TOL)
+    print(f"{'frame':22s} {'arc deg':>8s} {'normals deg':>11s}  kept (normals <= arc + {tol:.0f})")
+    for label, a, n in spans:
+        print(f"{label:22s} {math.degrees(a):8.1f} {math.degrees(n):11.1f}  {'yes' if n <= a + classify._STRIP_SPAN_TOL else 'no'}")
+    print(f"{len(spans)} groups at the span test on {n_syn} synthetic and {n_tum} TUM frames\n")
     th = env3d_torch.segmentation.DEFAULTS["cyl_sagitta"]
     print(f"{'frame':22s} {'points':>6s} {'r m':>7s} {'arc deg':>7s} {'sagitta/noise':>13s}  kept (>= {th:g})  GT kind (share)")
     for label, n, r, arc, ratio, kept, gt in rows:

@@ -814,7 +814,7 @@ def _ransac_planes_np(idx: Tensor, Pf: Tensor, sigf: Tensor, W: int, prm, genera
 
 
 #: slack (rad) of the strips' normal span against the points' arc about the fitted axis
-#: (:func:`merge_cylinder_strips`; the strips' normal noise). ``scripts/diag_cylinder_strips.py``:
+#: (:func:`merge_cylinder_strips`; the strips' normal noise). ``scripts/diag_cylinder_tests.py``:
 #: the groups the strip merge makes in the synthetic presets (seeds 0-2) turn their normals 10-48
 #: deg *less* than their arc; a crease on TUM fr1_rpy frame 390 fitted by a 1.8 m cylinder, 74 deg
 #: more.
