@@ -1,6 +1,7 @@
-"""Three cylinder tests on real and synthetic frames: the strip merge's span test
-(``classify.merge_cylinder_strips``), the sagitta (``classify._bulges``, ``cyl_sagitta``) and the
-sphere alternative (``classify._sphere_fits_better``).
+"""Four cylinder tests on real and synthetic frames: the strip merge's span test
+(``classify.merge_cylinder_strips``), the sagitta (``classify._bulges``, ``cyl_sagitta``), the
+sphere alternative (``classify._sphere_fits_better``) and the circular-profile test of
+``curved_plane_segments`` (``classify._profile_fits``).
 
 * **Span**: for every group of planar strips that reaches the span test (a cylinder explained it and
   its residuals passed), the angle the group's points cover about the fitted axis
@@ -13,6 +14,8 @@ sphere alternative (``classify._sphere_fits_better``).
   noise bounds, and whether it is kept (sagitta >= ``cyl_sagitta`` noise bounds).
 * **Sphere**: every hypothesis that reaches the sphere test, with the RMS of a sphere fit over that
   of the cylinder (rejected as a cylinder below ``curved_rms_ratio``).
+* **Profile**: every hypothesis that reaches the profile test, with its ``_profile_chi2`` (the radial
+  residuals' bin means along the arc; rejected above ``_PROFILE_CHI2``).
 
 On the synthetic presets (``--seeds``) each hypothesis is matched to the ground truth: the kind of
 the instance that holds most of its points, and that share. TUM fr1_rpy: every ``--tum-step``-th
@@ -48,8 +51,8 @@ def main():
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--tum-step", type=int, default=30)
     A = ap.parse_args()
-    rows, sph, spans, cur, pend = [], [], [], {}, {}
-    orig, orig_s = classify._bulges, classify._sphere_fits_better
+    rows, sph, spans, prof, cur, pend = [], [], [], [], {}, {}
+    orig, orig_s, orig_p = classify._bulges, classify._sphere_fits_better, classify._profile_fits
     arc0, nrm0 = cylinder.angular_coverage, classify._strip_normals_span
 
     def arc_hook(*a, **k):  # the span test calls it right after the normals' span (same group)
@@ -86,7 +89,12 @@ def main():
         sph.append((cur["label"], pk.shape[0], float(r), float(classify.sphere_fit(pk)[2]) / max(c_rms, 1e-12), out, gt_of(pk)))
         return out
 
-    classify._bulges, classify._sphere_fits_better = hook, hook_s
+    def hook_p(pk, a, o, r):
+        out = orig_p(pk, a, o, r)
+        prof.append((cur["label"], pk.shape[0], float(r), classify._profile_chi2(pk, a, o, r), out, gt_of(pk)))
+        return out
+
+    classify._bulges, classify._sphere_fits_better, classify._profile_fits = hook, hook_s, hook_p
     cylinder.angular_coverage, classify._strip_normals_span = arc_hook, nrm_hook
     n_syn = 0
     for seed in (int(s) for s in A.seeds.split(",") if s):
@@ -131,6 +139,13 @@ def main():
         v = [q[3] for q in sph if q[5].startswith(kind)]
         print(f"synthetic {kind} hypotheses at the sphere test: {len(v)}, sphere/cylinder RMS "
               f"{min(v, default=float('nan')):.2f}-{max(v, default=float('nan')):.2f}")
+    print(f"\n{'frame':22s} {'points':>6s} {'r m':>7s} {'profile chi2':>12s}  circle (<= {classify._PROFILE_CHI2:g})  GT kind (share)")
+    for label, n, r, c2, out, gt in prof:
+        print(f"{label:22s} {n:6d} {r:7.3f} {c2:12.1f}  {'yes' if out else 'no ':3s}  {gt}")
+    for kind in ("cylinder", "box_face", "sphere"):
+        v = [q[3] for q in prof if q[5].startswith(kind)]
+        print(f"synthetic {kind} hypotheses at the profile test: {len(v)}, chi2 "
+              f"{min(v, default=float('nan')):.1f}-{max(v, default=float('nan')):.1f}")
 
 
 if __name__ == "__main__":

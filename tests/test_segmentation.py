@@ -1893,3 +1893,55 @@ def test_sphere_fit_exact_and_far_ball_is_no_cylinder():
         assert len(ball) == 1
         held = torch.unique(res.labels[(r.instance[0] == ball[0]) & (res.labels >= 0)])
         assert held.numel() and all(res.by_id(int(s)).cls != SurfaceClass.CYLINDER for s in held), seed
+
+
+def test_profile_chi2_circle_against_a_square_corner():
+    """``classify._profile_chi2`` on exact geometry with 3 mm noise: an arc of a circle leaves no
+    pattern along the arc (chi^2 ~ its 8 degrees of freedom); the corner of a square leg (two faces
+    at 90 deg, 2 cm each) fitted by its best cylinder leaves a systematic one (far above the limit)."""
+    from env3d_torch.segmentation.classify import _PROFILE_CHI2, _profile_chi2, refine_cylinder
+
+    g = torch.Generator().manual_seed(3)
+    a = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+    o = torch.tensor([0.0, 0.0, 2.0], dtype=torch.float64)
+    n = 3000
+    h = torch.rand(n, generator=g, dtype=torch.float64) * 0.3
+    t = (torch.rand(n, generator=g, dtype=torch.float64) - 0.5) * math.radians(150) - math.pi / 2  # facing the camera
+    circ = o + torch.stack([0.03 * torch.cos(t), h, 0.03 * torch.sin(t)], 1)
+    circ = circ + 0.003 * torch.randn(n, 3, generator=g, dtype=torch.float64)
+    a1, o1, r1 = refine_cylinder(circ, a, o, torch.tensor(0.03, dtype=torch.float64))
+    assert _profile_chi2(circ, a1, o1, r1) < 30.0
+    s = (torch.rand(n, generator=g, dtype=torch.float64) - 0.5) * 0.04  # along the two faces
+    left = s < 0
+    x = torch.where(left, s, s) / math.sqrt(2)
+    z = torch.where(left, -s, s) / math.sqrt(2)  # a right-angle edge pointing at the camera
+    sq = torch.stack([x, h, 2.0 - 0.02 + z], 1) + 0.003 * torch.randn(n, 3, generator=g, dtype=torch.float64)
+    a2, o2, r2 = refine_cylinder(sq, a, o, torch.tensor(0.03, dtype=torch.float64))
+    assert _profile_chi2(sq, a2, o2, r2) > _PROFILE_CHI2
+    assert _profile_chi2(circ[:20], a1, o1, r1) == 0.0  # too few points for 8 bins
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_far_cans_are_cylinders_and_square_legs_are_not(seed):
+    """Table far (cans of r ~ 4 cm and square legs at ~2 m, structured-light noise): the retest of rough
+    plane segments (``curved_plane_segments``: the noise-aware convexity and the circular-profile
+    test) makes cans cylinders (seed 2: three that were planes) and never a box face: the segment
+    holding most of a box face (>= 150 px) is no cylinder."""
+    from env3d_torch.data.synthetic import gt_segments, make_preset, render, structured_light_noise
+
+    r = render(make_preset("table", "far", seed=seed), H=480, W=640)
+    depth = structured_light_noise(r.depth, torch.Generator().manual_seed(seed), normals=r.normals, points=r.points)
+    res = segment(r.frames(depth=depth))[0]
+    gts = gt_segments(r, 0)
+    inst = r.instance[0].reshape(res.labels.shape)
+    for g in gts:
+        if g.extra["kind"] == "box_face" and int((inst == g.id).sum()) >= 150:
+            sid, _, _ = _best(res.labels, inst == g.id)
+            assert sid < 0 or res.by_id(sid).cls != SurfaceClass.CYLINDER, (seed, g.id)
+    if seed == 2:
+        for gid in (33, 39, 45):
+            g = next(q for q in gts if q.id == gid)
+            sid, cover, _ = _best(res.labels, inst == gid)
+            sg = res.by_id(sid)
+            assert sg.cls == SurfaceClass.CYLINDER and cover > 0.7, (gid, sg.cls, cover)
+            assert abs(float(sg.params["radius"]) - float(g.params["radius"])) < 0.01, gid

@@ -237,6 +237,45 @@ def _sphere_fits_better(pk: Tensor, a: Tensor, o: Tensor, r, prm) -> bool:
     return float(sphere_fit(pk)[2]) < prm.curved_rms_ratio * c_rms
 
 
+def _profile_chi2(pk: Tensor, a: Tensor, o: Tensor, r, nbins: int = 8) -> float:
+    """Lack of fit of a circular cross-section: the radial residuals of the points ``pk (N,3)`` to the
+    cylinder ``(a, o, r)``, in ``nbins`` bins of equal count along the arc (angles about the axis),
+    give ``chi^2 = sum_b n_b mean_b^2 / s^2`` with ``s`` the residuals' own standard deviation
+    (``nbins`` degrees of freedom for a circle; a polygonal profile leaves a systematic pattern along
+    the arc). ``0`` when a bin would hold fewer than 5 points."""
+    from ..primitives.plane import tangent_basis
+
+    B = tangent_basis(a / a.norm())
+    q = pk - o
+    w = q - (q @ a)[:, None] * a
+    res = w.norm(dim=1) - r
+    uv = w @ B
+    mean = uv.mean(0)
+    ang = torch.atan2(uv[:, 1] * mean[0] - uv[:, 0] * mean[1], uv @ mean)  # about the mean direction
+    if res.numel() < 5 * nbins:
+        return 0.0
+    parts = torch.tensor_split(res[torch.argsort(ang)], nbins)
+    n_b = torch.tensor([float(p_.numel()) for p_ in parts], dtype=res.dtype, device=res.device)
+    mb = torch.stack([p_.mean() for p_ in parts])
+    sd = float(res.std())
+    return float((mb * mb * n_b).sum()) / max(sd * sd, 1e-30)
+
+
+#: :func:`_profile_chi2` above this = no circle. Measured (``scripts/diag_cylinder_tests.py``, the
+#: hypotheses of ``curved_plane_segments``, synthetic seeds 0-2): cylinders 2-55 (the two above 26,
+#: the 0.1 % tail of chi^2 with 8 degrees of freedom, are segments mixing a can with other surfaces;
+#: correlated noise and the fitted parameters widen the tail), box faces (square table legs, box
+#: edges) 252-389
+_PROFILE_CHI2 = 100.0
+
+
+def _profile_fits(pk: Tensor, a: Tensor, o: Tensor, r) -> bool:
+    """Is the cylinder's cross-section a circle (:func:`_profile_chi2` <= ``_PROFILE_CHI2``), not
+    another convex profile (a square table leg seen edge-on, which a cylinder explains within the
+    Kinect noise at 2 m)?"""
+    return _profile_chi2(pk, a, o, r) <= _PROFILE_CHI2
+
+
 def _fits_within_noise(res: Tensor, sig: Tensor, s_med: float, prm, n_min: int = 0) -> bool:
     """Does a curved model explain a component? Residuals ``res (N,)``: at least ``cyl_share`` of
     the points (and ``n_min``) within ``k_px sigma`` (``sig (N,)``), their RMS within ``k_rms s_med``."""
@@ -246,7 +285,7 @@ def _fits_within_noise(res: Tensor, sig: Tensor, s_med: float, prm, n_min: int =
     return float(res[ok].pow(2).mean().sqrt()) <= prm.k_rms * s_med
 
 
-def _cylinder_explains(pk: Tensor, a: Tensor, o: Tensor, r: Tensor, sig: Tensor, s_med: float, prm) -> bool:
+def _cylinder_explains(pk: Tensor, a: Tensor, o: Tensor, r: Tensor, sig: Tensor, s_med: float, prm, silhouette: bool = False) -> bool:
     """Does the cylinder ``(a, o, r)`` explain the component ``pk (N,3)``? Plausible radius, at least
     ``prm.cyl_share`` of the points within ``k_px sigma`` (``sig (N,)``) with an inlier RMS within
     ``k_rms`` noise, and seen from outside (``prm.cyl_convex`` of the radial directions face the camera)."""
@@ -254,6 +293,10 @@ def _cylinder_explains(pk: Tensor, a: Tensor, o: Tensor, r: Tensor, sig: Tensor,
         return False
     q = pk - o
     w = q - (q @ a)[:, None] * a
+    if silhouette:
+        tol = min(0.5, s_med / max(float(r), 1e-9))
+        cosv = (w * pk).sum(-1) / (w.norm(dim=-1) * pk.norm(dim=-1)).clamp_min(1e-12)
+        return float((cosv < tol).to(torch.float64).mean()) >= prm.cyl_convex
     return float(((w * pk).sum(-1) < 0).to(torch.float64).mean()) >= prm.cyl_convex
 
 
@@ -1015,8 +1058,11 @@ def curved_plane_segments(L: Tensor, P: Tensor, models, sig: Tensor, noise, prm,
     first), pre-tested all at once: the quadric (:func:`quadric_test`) takes 10 % off the plane's RMS
     and leaves at most ``_CYL_PRE_RMS`` noise bounds. A candidate becomes a cylinder when it passes
     the curved stage's tests: a cylinder about the quadric's zero-curvature direction explains it
-    (share, RMS, seen from outside, plausible radius), its arc bulges beyond the noise
-    (:func:`_bulges`), its RMS is below ``curved_rms_ratio`` times the plane's (with two parameters
+    (share, RMS, plausible radius, seen from outside: here with the silhouette tolerance of
+    :func:`_cylinder_explains`, since a far thin cylinder's fitted origin is off by a noise bound),
+    its cross-section is a circle (:func:`_profile_fits`: with that tolerance a square table leg
+    seen edge-on would pass), its arc bulges beyond the noise (:func:`_bulges`), its RMS is below
+    ``curved_rms_ratio`` times the plane's (with two parameters
     more over >= ``s_min`` points, always significant by BIC), no sphere fits clearly better
     (:func:`_sphere_fits_better`) and, when it leaves more than 3/4 of the noise, a few planes do not
     explain it better (:func:`_planes_explain_better`).
@@ -1081,7 +1127,8 @@ def curved_plane_segments(L: Tensor, P: Tensor, models, sig: Tensor, noise, prm,
         pk, sk, sm = pts[:, pp].T, sg[pp], float(s_med[j])
         a, o, r, _ = fit_cylinder(pk, None, 2.0 * sm, generator=gen, axis=t_q[j], inliers=False)
         a, o, r = refine_cylinder(pk, a, o, r)
-        if not _cylinder_explains(pk, a, o, r, sk, sm, prm) or not _bulges(pk, a, o, r, sm, prm):
+        if not _cylinder_explains(pk, a, o, r, sk, sm, prm, silhouette=True) or not _bulges(pk, a, o, r, sm, prm) \
+                or not _profile_fits(pk, a, o, r):
             continue
         c_rms = float(_cyl_residual(pk, a, o, r).pow(2).mean().sqrt())
         if c_rms >= prm.curved_rms_ratio * float(p_rms[j]) or _sphere_fits_better(pk, a, o, r, prm):
