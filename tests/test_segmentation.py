@@ -1945,3 +1945,18 @@ def test_far_cans_are_cylinders_and_square_legs_are_not(seed):
             sg = res.by_id(sid)
             assert sg.cls == SurfaceClass.CYLINDER and cover > 0.7, (gid, sg.cls, cover)
             assert abs(float(sg.params["radius"]) - float(g.params["radius"])) < 0.01, gid
+
+
+@pytest.mark.parametrize("seed", [0, 2])
+def test_far_ball_grown_as_one_plane_is_other(seed):
+    """Table far: a ball of r ~ 4 cm at 2.3 m that the block stage grew as one plane segment; the
+    retest of rough plane segments finds a sphere that explains it clearly better than a cylinder
+    (and so than the plane): "other", as the curved stage's doubly curved surfaces (it was a plane)."""
+    from env3d_torch.data.synthetic import gt_segments, make_preset, render, structured_light_noise
+
+    r = render(make_preset("table", "far", seed=seed), H=480, W=640)
+    depth = structured_light_noise(r.depth, torch.Generator().manual_seed(seed), normals=r.normals, points=r.points)
+    res = segment(r.frames(depth=depth))[0]
+    ball = next(q.id for q in gt_segments(r, 0) if q.extra["kind"] == "sphere")
+    sid, cover, _ = _best(res.labels, r.instance[0] == ball)
+    assert res.by_id(sid).cls == SurfaceClass.OTHER and cover > 0.7, (res.by_id(sid).cls, cover)

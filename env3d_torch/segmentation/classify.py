@@ -1070,7 +1070,7 @@ def curved_plane_segments(L: Tensor, P: Tensor, models, sig: Tensor, noise, prm,
     ``L (H,W)`` labels, ``P (3,H,W)``, ``sig (H,W)`` noise bounds (m), ``noise``: the frame's
     :class:`.cells.NoiseModel`. Returns new labels; each new cylinder is appended to ``models`` (the
     plane's id is left unused)."""
-    from .grg import PLANE, CYL, plane_from_moments
+    from .grg import PLANE, CYL, OTHER, plane_from_moments
     from .cells import cos_incidence, flat_nonzero, lut_take
 
     R = len(models)
@@ -1131,7 +1131,16 @@ def curved_plane_segments(L: Tensor, P: Tensor, models, sig: Tensor, noise, prm,
                 or not _profile_fits(pk, a, o, r):
             continue
         c_rms = float(_cyl_residual(pk, a, o, r).pow(2).mean().sqrt())
-        if c_rms >= prm.curved_rms_ratio * float(p_rms[j]) or _sphere_fits_better(pk, a, o, r, prm):
+        if c_rms >= prm.curved_rms_ratio * float(p_rms[j]):
+            continue
+        if _sphere_fits_better(pk, a, o, r, prm):
+            # a ball (doubly curved): "other", as the curved stage's doubly curved components, when
+            # its sphere explains it within the noise (RMS <= k_rms noise bounds, plausible radius)
+            _, R_s, s_rms = sphere_fit(pk)
+            if float(s_rms) <= prm.k_rms * sm and _CYL_R_MIN < float(R_s) < _CYL_R_MAX:
+                sid = models.add(OTHER, torch.zeros(3, dtype=torch.float64, device=dev), zero, m1[j] / m0[j], zero, m0[j], m1[j], m2[j])
+                Lout[idx[pp]] = sid
+                models.m0[int(ci[j])] = 0
             continue
         # as in the curved stage: a cylinder that leaves more than 3/4 of the noise may be a crease
         # of planes (a box face with a sliver of its grazing top); the piecewise-planar one then wins
