@@ -1925,8 +1925,9 @@ def test_profile_chi2_circle_against_a_square_corner():
 def test_far_cans_are_cylinders_and_square_legs_are_not(seed):
     """Table far (cans of r ~ 4 cm and square legs at ~2 m, structured-light noise): the retest of rough
     plane segments (``curved_plane_segments``: the noise-aware convexity and the circular-profile
-    test) makes cans cylinders (seed 2: three that were planes) and never a box face: the segment
-    holding most of a box face (>= 150 px) is no cylinder."""
+    test, a convexity share of at most ``cyl_share``) makes cans cylinders (seed 0: two, seed 2: three
+    that were planes) and never a box face: the segment holding most of a box face (>= 150 px) is no
+    cylinder."""
     from env3d_torch.data.synthetic import gt_segments, make_preset, render, structured_light_noise
 
     r = render(make_preset("table", "far", seed=seed), H=480, W=640)
@@ -1938,13 +1939,12 @@ def test_far_cans_are_cylinders_and_square_legs_are_not(seed):
         if g.extra["kind"] == "box_face" and int((inst == g.id).sum()) >= 150:
             sid, _, _ = _best(res.labels, inst == g.id)
             assert sid < 0 or res.by_id(sid).cls != SurfaceClass.CYLINDER, (seed, g.id)
-    if seed == 2:
-        for gid in (33, 39, 45):
-            g = next(q for q in gts if q.id == gid)
-            sid, cover, _ = _best(res.labels, inst == gid)
-            sg = res.by_id(sid)
-            assert sg.cls == SurfaceClass.CYLINDER and cover > 0.7, (gid, sg.cls, cover)
-            assert abs(float(sg.params["radius"]) - float(g.params["radius"])) < 0.01, gid
+    for gid in {0: (33, 36), 1: (), 2: (33, 39, 45)}[seed]:
+        g = next(q for q in gts if q.id == gid)
+        sid, cover, _ = _best(res.labels, inst == gid)
+        sg = res.by_id(sid)
+        assert sg.cls == SurfaceClass.CYLINDER and cover > 0.7, (gid, sg.cls, cover)
+        assert abs(float(sg.params["radius"]) - float(g.params["radius"])) < 0.01, gid
 
 
 @pytest.mark.parametrize("seed", [0, 2])

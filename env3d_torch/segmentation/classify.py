@@ -262,8 +262,8 @@ def _profile_chi2(pk: Tensor, a: Tensor, o: Tensor, r, nbins: int = 8) -> float:
 
 
 #: :func:`_profile_chi2` above this = no circle. Measured (``scripts/diag_cylinder_tests.py``, the
-#: hypotheses of ``curved_plane_segments``, synthetic seeds 0-2): cylinders 2-55 (the two above 26,
-#: the 0.1 % tail of chi^2 with 8 degrees of freedom, are segments mixing a can with other surfaces;
+#: hypotheses of ``curved_plane_segments``, synthetic seeds 0-2): cylinders 2-56 (the three above 26,
+#: the 0.1 % tail of chi^2 with 8 degrees of freedom, are segments of 69-86 % can and other surfaces;
 #: correlated noise and the fitted parameters widen the tail), box faces (square table legs, box
 #: edges) 252-389
 _PROFILE_CHI2 = 100.0
@@ -288,7 +288,11 @@ def _fits_within_noise(res: Tensor, sig: Tensor, s_med: float, prm, n_min: int =
 def _cylinder_explains(pk: Tensor, a: Tensor, o: Tensor, r: Tensor, sig: Tensor, s_med: float, prm, silhouette: bool = False) -> bool:
     """Does the cylinder ``(a, o, r)`` explain the component ``pk (N,3)``? Plausible radius, at least
     ``prm.cyl_share`` of the points within ``k_px sigma`` (``sig (N,)``) with an inlier RMS within
-    ``k_rms`` noise, and seen from outside (``prm.cyl_convex`` of the radial directions face the camera)."""
+    ``k_rms`` noise, and seen from outside (``prm.cyl_convex`` of the radial directions face the camera).
+    With ``silhouette=True`` a radial direction up to ``asin(s_med / r)`` behind the silhouette counts
+    as facing (the angle a noise bound turns it there), and the share needed is at most
+    ``prm.cyl_share``: a whole plane segment retested as a cylinder may hold a rim of the surface
+    around it, as much as the fit may leave."""
     if not (_CYL_R_MIN < float(r) < _CYL_R_MAX) or not _fits_within_noise(_cyl_residual(pk, a, o, r), sig, s_med, prm, prm.s_min):
         return False
     q = pk - o
@@ -296,7 +300,7 @@ def _cylinder_explains(pk: Tensor, a: Tensor, o: Tensor, r: Tensor, sig: Tensor,
     if silhouette:
         tol = min(0.5, s_med / max(float(r), 1e-9))
         cosv = (w * pk).sum(-1) / (w.norm(dim=-1) * pk.norm(dim=-1)).clamp_min(1e-12)
-        return float((cosv < tol).to(torch.float64).mean()) >= prm.cyl_convex
+        return float((cosv < tol).to(torch.float64).mean()) >= min(prm.cyl_convex, prm.cyl_share)
     return float(((w * pk).sum(-1) < 0).to(torch.float64).mean()) >= prm.cyl_convex
 
 
