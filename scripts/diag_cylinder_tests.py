@@ -83,10 +83,9 @@ def main():
         rows.append((cur["label"], pk.shape[0], float(r), math.degrees(arc), sag / s_med, kept, gt_of(pk)))
         return kept
 
-    def hook_s(pk, a, o, r, prm):
-        out = orig_s(pk, a, o, r, prm)
-        c_rms = float(classify._cyl_residual(pk, a, o, r).pow(2).mean().sqrt())
-        sph.append((cur["label"], pk.shape[0], float(r), float(classify.sphere_fit(pk)[2]) / max(c_rms, 1e-12), out, gt_of(pk)))
+    def hook_s(pk, c_rms, prm):
+        out = orig_s(pk, c_rms, prm)
+        sph.append((cur["label"], pk.shape[0], float(classify.sphere_fit(pk)[2]) / max(c_rms, 1e-12), out is not None, gt_of(pk)))
         return out
 
     def hook_p(pk, a, o, r):
@@ -132,11 +131,11 @@ def main():
     print(f"{len(rows)} hypotheses ({len(syn)} synthetic, {len(rows) - len(syn)} on {n_tum} TUM frames); "
           f"synthetic cylinders: sagitta/noise {min(cyl, default=float('nan')):.2f}-{max(cyl, default=float('nan')):.2f}")
     rr = env3d_torch.segmentation.DEFAULTS["curved_rms_ratio"]
-    print(f"\n{'frame':22s} {'points':>6s} {'r m':>7s} {'sphere/cyl RMS':>14s}  sphere wins (< {rr:g})  GT kind (share)")
-    for label, n, r, q, out, gt in sph:
-        print(f"{label:22s} {n:6d} {r:7.3f} {q:14.2f}  {'yes' if out else 'no ':3s}  {gt}")
+    print(f"\n{'frame':22s} {'points':>6s} {'sphere/cyl RMS':>14s}  sphere wins (< {rr:g})  GT kind (share)")
+    for label, n, q, out, gt in sph:
+        print(f"{label:22s} {n:6d} {q:14.2f}  {'yes' if out else 'no ':3s}  {gt}")
     for kind in ("cylinder", "sphere"):
-        v = [q[3] for q in sph if q[5].startswith(kind)]
+        v = [q[2] for q in sph if q[4].startswith(kind)]
         print(f"synthetic {kind} hypotheses at the sphere test: {len(v)}, sphere/cylinder RMS "
               f"{min(v, default=float('nan')):.2f}-{max(v, default=float('nan')):.2f}")
     print(f"\n{'frame':22s} {'points':>6s} {'r m':>7s} {'profile chi2':>12s}  circle (<= {classify._PROFILE_CHI2:g})  GT kind (share)")

@@ -461,3 +461,9 @@ def test_angular_coverage_trim_masks_and_bad_input():
     assert angular_coverage(P[:, :0], a.expand(2, 3), o.expand(2, 3), trim=0.02).tolist() == [0.0, 0.0]
     with pytest.raises(ValueError, match="trim"):
         angular_coverage(pts, a, o, trim=0.5)
+    # the signed angles behind it: about the mean direction, batched = one by one
+    from env3d_torch.primitives.cylinder import arc_angles
+
+    ang = arc_angles(pts[:101], a, o)
+    assert ang.shape == (101,) and abs(float(ang.max() - ang.min()) - 2.0) < 1e-9 and abs(float(ang.mean())) < 1e-9
+    assert torch.allclose(arc_angles(P, a.expand(2, 3), o.expand(2, 3), m)[1, 40:], arc_angles(pts.flip(0)[40:], a, o))

@@ -1912,9 +1912,8 @@ def test_profile_chi2_circle_against_a_square_corner():
     a1, o1, r1 = refine_cylinder(circ, a, o, torch.tensor(0.03, dtype=torch.float64))
     assert _profile_chi2(circ, a1, o1, r1) < 30.0
     s = (torch.rand(n, generator=g, dtype=torch.float64) - 0.5) * 0.04  # along the two faces
-    left = s < 0
-    x = torch.where(left, s, s) / math.sqrt(2)
-    z = torch.where(left, -s, s) / math.sqrt(2)  # a right-angle edge pointing at the camera
+    x = s / math.sqrt(2)
+    z = s.abs() / math.sqrt(2)  # a right-angle edge pointing at the camera
     sq = torch.stack([x, h, 2.0 - 0.02 + z], 1) + 0.003 * torch.randn(n, 3, generator=g, dtype=torch.float64)
     a2, o2, r2 = refine_cylinder(sq, a, o, torch.tensor(0.03, dtype=torch.float64))
     assert _profile_chi2(sq, a2, o2, r2) > _PROFILE_CHI2

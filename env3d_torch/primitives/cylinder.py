@@ -68,6 +68,22 @@ def cylinder_residuals(points: Tensor, axis: Tensor, origin: Tensor, radius: Ten
     return torch.sqrt((q * q).sum(-1) + eps * eps) - radius[..., None]
 
 
+def arc_angles(points: Tensor, axis: Tensor, origin: Tensor, mask: Tensor | None = None) -> Tensor:
+    """Signed angles ``(..., N)`` (radians, in ``(-pi, pi]``) of ``points (..., N, 3)`` about the axis
+    (need not be unit length) through ``origin``, measured from the mean direction of the points (of
+    the ``mask`` ones when given). Not differentiable in a useful sense."""
+    B = tangent_basis(axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-30))
+    p = points - origin[..., None, :]
+    uv = p @ B  # (..., N, 2)
+    uv = uv / uv.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+    m = mask if mask is not None else torch.ones(points.shape[:-1], dtype=torch.bool, device=points.device)
+    mean = (uv * m[..., None].to(uv.dtype)).sum(-2)
+    mean = mean / mean.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+    cosv = (uv * mean[..., None, :]).sum(-1)
+    sinv = uv[..., 0] * mean[..., None, 1] - uv[..., 1] * mean[..., None, 0]
+    return torch.atan2(sinv, cosv)
+
+
 def angular_coverage(points: Tensor, axis: Tensor, origin: Tensor, mask: Tensor | None = None,
                      trim: float = 0.0) -> Tensor:
     """Angle ``(...)`` (radians, in ``[0, 2 pi]``) of the arc the points span around the axis.
@@ -79,16 +95,8 @@ def angular_coverage(points: Tensor, axis: Tensor, origin: Tensor, mask: Tensor 
     """
     if not 0.0 <= float(trim) < 0.5:
         raise ValueError(f"trim must lie in [0, 0.5), got {trim}")
-    B = tangent_basis(axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-30))
-    p = points - origin[..., None, :]
-    uv = p @ B  # (..., N, 2)
-    uv = uv / uv.norm(dim=-1, keepdim=True).clamp_min(1e-30)
     m = mask if mask is not None else torch.ones(points.shape[:-1], dtype=torch.bool, device=points.device)
-    mean = (uv * m[..., None].to(uv.dtype)).sum(-2)
-    mean = mean / mean.norm(dim=-1, keepdim=True).clamp_min(1e-30)
-    cosv = (uv * mean[..., None, :]).sum(-1)
-    sinv = uv[..., 0] * mean[..., None, 1] - uv[..., 1] * mean[..., None, 0]
-    ang = torch.atan2(sinv, cosv)
+    ang = arc_angles(points, axis, origin, mask)
     if trim > 0 and ang.shape[-1] == 0:  # no points: no arc (as without trim)
         return ang.new_zeros(ang.shape[:-1])
     if trim > 0 and mask is None:  # both quantiles in one call

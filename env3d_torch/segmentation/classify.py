@@ -226,15 +226,16 @@ def sphere_fit(pts: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     return c0 + c, R, ((q - c).norm(dim=1) - R).pow(2).mean().sqrt()
 
 
-def _sphere_fits_better(pk: Tensor, a: Tensor, o: Tensor, r, prm) -> bool:
+def _sphere_fits_better(pk: Tensor, c_rms: float, prm):
     """Does a sphere (:func:`sphere_fit`, one parameter fewer) explain the points ``pk (N,3)``
-    clearly better than the cylinder ``(a, o, r)``: its RMS below ``curved_rms_ratio`` times the
-    cylinder's (a ball far away, which a cylinder explains within the noise)? Measured on the
-    synthetic presets, seeds 0-2 (scripts/diag_cylinder_tests.py): balls 0.45-0.68; the cylinder
-    hypotheses on cylinders >= 1.17, but for two small ones with a wrong radius (0.2 and 0.9 m)
-    at 0.58 and 0.79."""
-    c_rms = float(_cyl_residual(pk, a, o, r).pow(2).mean().sqrt())
-    return float(sphere_fit(pk)[2]) < prm.curved_rms_ratio * c_rms
+    clearly better than a cylinder of RMS ``c_rms`` (m): its RMS below ``curved_rms_ratio`` times
+    the cylinder's (a ball far away, which a cylinder explains within the noise)? Returns the
+    sphere ``(center, radius, rms)`` when it does, else ``None``. Measured on the synthetic presets,
+    seeds 0-2 (scripts/diag_cylinder_tests.py): balls 0.45-0.68; the cylinder hypotheses on
+    cylinders >= 1.17 but for three: two small ones on near cylinders (215 and 264 points, 0.79 and
+    0.58) and a segment of 82 % can (0.74)."""
+    sph = sphere_fit(pk)
+    return sph if float(sph[2]) < prm.curved_rms_ratio * c_rms else None
 
 
 def _profile_chi2(pk: Tensor, a: Tensor, o: Tensor, r, nbins: int = 8) -> float:
@@ -243,18 +244,12 @@ def _profile_chi2(pk: Tensor, a: Tensor, o: Tensor, r, nbins: int = 8) -> float:
     give ``chi^2 = sum_b n_b mean_b^2 / s^2`` with ``s`` the residuals' own standard deviation
     (``nbins`` degrees of freedom for a circle; a polygonal profile leaves a systematic pattern along
     the arc). ``0`` when a bin would hold fewer than 5 points."""
-    from ..primitives.plane import tangent_basis
+    from ..primitives.cylinder import arc_angles, cylinder_residuals
 
-    B = tangent_basis(a / a.norm())
-    q = pk - o
-    w = q - (q @ a)[:, None] * a
-    res = w.norm(dim=1) - r
-    uv = w @ B
-    mean = uv.mean(0)
-    ang = torch.atan2(uv[:, 1] * mean[0] - uv[:, 0] * mean[1], uv @ mean)  # about the mean direction
-    if res.numel() < 5 * nbins:
+    if pk.shape[0] < 5 * nbins:
         return 0.0
-    parts = torch.tensor_split(res[torch.argsort(ang)], nbins)
+    res = cylinder_residuals(pk, a, o, torch.as_tensor(r, dtype=pk.dtype, device=pk.device))  # signed
+    parts = torch.tensor_split(res[torch.argsort(arc_angles(pk, a, o))], nbins)
     n_b = torch.tensor([float(p_.numel()) for p_ in parts], dtype=res.dtype, device=res.device)
     mb = torch.stack([p_.mean() for p_ in parts])
     sd = float(res.std())
@@ -262,10 +257,10 @@ def _profile_chi2(pk: Tensor, a: Tensor, o: Tensor, r, nbins: int = 8) -> float:
 
 
 #: :func:`_profile_chi2` above this = no circle. Measured (``scripts/diag_cylinder_tests.py``, the
-#: hypotheses of ``curved_plane_segments``, synthetic seeds 0-2): cylinders 2-56 (the three above 26,
+#: hypotheses of ``curved_plane_segments``, synthetic seeds 0-2): cylinders 2-55 (the three above 26,
 #: the 0.1 % tail of chi^2 with 8 degrees of freedom, are segments of 69-86 % can and other surfaces;
 #: correlated noise and the fitted parameters widen the tail), box faces (square table legs, box
-#: edges) 252-389
+#: edges) 252-390
 _PROFILE_CHI2 = 100.0
 
 
@@ -601,10 +596,13 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
                 # leaves its curvature mismatch on top of the noise)
                 # ... and a ball that a cylinder explains within the noise (far away, at Kinect
                 # noise) is fitted clearly better by a sphere
-                if (c_rms is not None or _cylinder_explains(pk, a, o, r, sigf[idx], s_med, prm)) and not (
-                        (c_rms if c_rms is not None else float(_cyl_residual(pk, a, o, r).pow(2).mean().sqrt())) > 0.75 * s_med
-                        and _planes_explain_better(idx, lambda q, a=a, o=o, r=r: _cyl_residual(q, a, o, r), Pf, sigf, H, W, prm, gen_r, half=half)) \
-                        and not _sphere_fits_better(pk, a, o, r, prm):
+                ok = c_rms is not None or _cylinder_explains(pk, a, o, r, sigf[idx], s_med, prm)
+                if ok:
+                    crms = c_rms if c_rms is not None else float(_cyl_residual(pk, a, o, r).pow(2).mean().sqrt())
+                    ok = not (crms > 0.75 * s_med and _planes_explain_better(
+                        idx, lambda q, a=a, o=o, r=r: _cyl_residual(q, a, o, r), Pf, sigf, H, W, prm, gen_r, half=half)
+                    ) and _sphere_fits_better(pk, crms, prm) is None
+                if ok:
                     # absorb free pixels (incl. those next to depth jumps) around the component
                     rows, cols = idx // W, idx % W
                     r0, r1 = int(rows.min()) - 3, int(rows.max()) + 4
@@ -1137,10 +1135,11 @@ def curved_plane_segments(L: Tensor, P: Tensor, models, sig: Tensor, noise, prm,
         c_rms = float(_cyl_residual(pk, a, o, r).pow(2).mean().sqrt())
         if c_rms >= prm.curved_rms_ratio * float(p_rms[j]):
             continue
-        if _sphere_fits_better(pk, a, o, r, prm):
+        sph = _sphere_fits_better(pk, c_rms, prm)
+        if sph is not None:
             # a ball (doubly curved): "other", as the curved stage's doubly curved components, when
             # its sphere explains it within the noise (RMS <= k_rms noise bounds, plausible radius)
-            _, R_s, s_rms = sphere_fit(pk)
+            _, R_s, s_rms = sph
             if float(s_rms) <= prm.k_rms * sm and _CYL_R_MIN < float(R_s) < _CYL_R_MAX:
                 sid = models.add(OTHER, torch.zeros(3, dtype=torch.float64, device=dev), zero, m1[j] / m0[j], zero, m0[j], m1[j], m2[j])
                 Lout[idx[pp]] = sid
