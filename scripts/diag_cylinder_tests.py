@@ -15,7 +15,9 @@ sphere alternative (``classify._sphere_fits_better``) and the circular-profile t
 * **Sphere**: every hypothesis that reaches the sphere test, with the RMS of a sphere fit over that
   of the cylinder (rejected as a cylinder below ``curved_rms_ratio``).
 * **Profile**: every hypothesis that reaches the profile test, with its ``_profile_chi2`` (the radial
-  residuals' bin means along the arc; rejected above ``_PROFILE_CHI2``).
+  residuals' bin means along the arc; rejected above ``_PROFILE_CHI2``) and the share of its radial
+  directions that face the camera by the plain rule (``cyl_convex``; this stage uses the
+  noise-aware one).
 
 On the synthetic presets (``--seeds``) each hypothesis is matched to the ground truth: the kind of
 the instance that holds most of its points, and that share. TUM fr1_rpy: every ``--tum-step``-th
@@ -90,7 +92,10 @@ def main():
 
     def hook_p(pk, a, o, r):
         out = orig_p(pk, a, o, r)
-        prof.append((cur["label"], pk.shape[0], float(r), classify._profile_chi2(pk, a, o, r), out, gt_of(pk)))
+        q = pk - o
+        w = q - (q @ a)[:, None] * a
+        conv = float(((w * pk).sum(-1) < 0).double().mean())  # the plain convexity share (cyl_convex rule)
+        prof.append((cur["label"], pk.shape[0], float(r), classify._profile_chi2(pk, a, o, r), out, gt_of(pk), conv))
         return out
 
     classify._bulges, classify._sphere_fits_better, classify._profile_fits = hook, hook_s, hook_p
@@ -138,9 +143,9 @@ def main():
         v = [q[2] for q in sph if q[4].startswith(kind)]
         print(f"synthetic {kind} hypotheses at the sphere test: {len(v)}, sphere/cylinder RMS "
               f"{min(v, default=float('nan')):.2f}-{max(v, default=float('nan')):.2f}")
-    print(f"\n{'frame':22s} {'points':>6s} {'r m':>7s} {'profile chi2':>12s}  circle (<= {classify._PROFILE_CHI2:g})  GT kind (share)")
-    for label, n, r, c2, out, gt in prof:
-        print(f"{label:22s} {n:6d} {r:7.3f} {c2:12.1f}  {'yes' if out else 'no ':3s}  {gt}")
+    print(f"\n{'frame':22s} {'points':>6s} {'r m':>7s} {'plain convex':>12s} {'profile chi2':>12s}  circle (<= {classify._PROFILE_CHI2:g})  GT kind (share)")
+    for label, n, r, c2, out, gt, conv in prof:
+        print(f"{label:22s} {n:6d} {r:7.3f} {conv:12.3f} {c2:12.1f}  {'yes' if out else 'no ':3s}  {gt}")
     for kind in ("cylinder", "box_face", "sphere"):
         v = [q[3] for q in prof if q[5].startswith(kind)]
         print(f"synthetic {kind} hypotheses at the profile test: {len(v)}, chi2 "
