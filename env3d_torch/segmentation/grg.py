@@ -215,7 +215,6 @@ class FrameSeg:
 
 _MODEL_FIELDS = ("type", "n", "d", "o", "r", "m0", "m1", "m2", "s")
 _MODEL_SHAPES = ((), (3,), (), (3,), (), (), (3,), (3, 3), ())
-_MODEL_OFFSETS = tuple(np.cumsum([0] + [int(np.prod(sh)) for sh in _MODEL_SHAPES[1:]]).tolist())  # of the float fields, flat
 
 
 class _Models:
@@ -229,6 +228,7 @@ class _Models:
     def __init__(self, dev):
         z = lambda *s: torch.zeros(*s, dtype=torch.float64, device=dev)  # noqa: E731
         self.dev = dev
+        self._cpu = torch.device(dev).type == "cpu"
         self._t = {"type": torch.zeros(0, dtype=torch.long, device=dev), "n": z(0, 3), "d": z(0), "o": z(0, 3), "r": z(0),
                    "m0": z(0), "m1": z(0, 3), "m2": z(0, 3, 3),
                    "s": z(0)}  # s: RMS residual of the segment's own fit (m)
@@ -252,20 +252,26 @@ class _Models:
         return off
 
     def add(self, typ, n, d, o, r, m0, m1, m2, s=None) -> int:
-        s = torch.zeros((), dtype=torch.float64, device=self.dev) if s is None else s
-        vals = (n, d, o, r, m0, m1, m2, s)
-        if torch.device(self.dev).type == "cpu" and not any(isinstance(v, Tensor) and v.requires_grad for v in vals):
-            # the values now (later changes of the arguments do not reach the table), appended later:
-            # one concatenation and one conversion to Python numbers for all eight
-            # (each field flat; _flush gives the rows their shapes)
-            flat = torch.cat([torch.as_tensor(v, dtype=torch.float64).reshape(-1) for v in vals]).tolist()
+        vals = (n, d, o, r, m0, m1, m2, 0.0 if s is None else s)
+        if self._cpu and not any(isinstance(v, Tensor) and v.requires_grad for v in vals):
+            # the values now (later changes of the arguments do not reach the table) as Python
+            # numbers (exact: float32 values are doubles too), appended later (_flush gives the
+            # rows their shapes); ``tolist`` per value costs a tenth of a torch concatenation
             row = [int(typ)]
-            for lo, hi, sh in zip(_MODEL_OFFSETS[:-1], _MODEL_OFFSETS[1:], _MODEL_SHAPES[1:]):
-                row.append(flat[lo] if sh == () else flat[lo:hi])
+            for v, sh in zip(vals, _MODEL_SHAPES[1:]):
+                x = v.tolist() if isinstance(v, (Tensor, np.ndarray)) else float(v)
+                if sh == ():
+                    row.append(float(x if not isinstance(x, list) else x[0]))
+                elif len(sh) == 1:
+                    row.append([float(a) for a in x])
+                else:
+                    row.append([float(a) for q in x for a in (q if isinstance(q, list) else [q])])
             self._pending.append(row)
             return len(self) - 1
         if self._pending:
             self._flush()
+        s = torch.zeros((), dtype=torch.float64, device=self.dev) if s is None else s
+        vals = vals[:-1] + (s,)
         t = self._t
         t["type"] = torch.cat([t["type"], torch.tensor([typ], dtype=torch.long, device=self.dev)])
         for k, v, sh in zip(_MODEL_FIELDS[1:], vals, _MODEL_SHAPES[1:]):
