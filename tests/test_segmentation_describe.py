@@ -355,3 +355,42 @@ def test_trimmed_plane_of_a_strip_with_a_foreign_band():
         assert torch.isfinite(P.grad).all() and float(P.grad.abs().max()) > 0
         _, n0c, n1c, _ = fits(p)
         assert ang(n1c, n0c.detach()) < 0.02  # a clean strip: (almost) the plain fit
+
+
+def test_compiled_segment_moments_equal_the_tensor_fits():
+    """describe_frame's compiled centroids and plane scatters (CPU, no gradients) are the per-segment
+    mean and scatter of the label-sorted points: empty segments stay zero, scatters only where asked."""
+    from env3d_torch.segmentation import rings as rk
+    from env3d_torch.segmentation.describe import _cov3
+
+    if not rk.available():
+        pytest.skip("numba not importable")
+    g = torch.Generator().manual_seed(5)
+    cnt = [40, 0, 7, 1, 300]
+    X = torch.randn(3, sum(cnt), generator=g, dtype=torch.float64) * torch.tensor([[0.5], [0.2], [2.0]], dtype=torch.float64)
+    st = np.concatenate([[0], np.cumsum(cnt)]).astype(np.int64)
+    cov = np.array([True, True, False, True, True])
+    cen, C = rk.describe_moments_numba(X.numpy(), st, cov)
+    assert cen.shape == (5, 3) and C.shape == (5, 3, 3)
+    for k in range(5):
+        q = X[:, st[k]:st[k + 1]]
+        if q.shape[1] == 0:
+            assert (cen[k] == 0).all() and (C[k] == 0).all()
+            continue
+        assert np.allclose(cen[k], q.mean(1).numpy(), rtol=0, atol=1e-12)
+        if cov[k]:
+            assert np.allclose(C[k], _cov3(q, q.mean(1)).numpy(), rtol=0, atol=1e-12)
+        else:
+            assert (C[k] == 0).all()
+    # float32 points: float64 sums, the same values to float32 rounding
+    cen32, C32 = rk.describe_moments_numba(X.float().numpy(), st, cov)
+    assert np.allclose(cen32, cen, atol=1e-6) and np.allclose(C32, C, atol=1e-5)
+
+
+def test_offset_polygon_integer_and_float_input_agree():
+    """Integer polygons (traced contours) are scaled exactly; the same offset as their float form."""
+    sq = np.array([[0, 0], [10, 0], [10, 4], [0, 4]], np.int32)
+    a, b = offset_polygon(sq, 0.25), offset_polygon(sq.astype(np.float64), 0.25)
+    assert np.array_equal(a, b)
+    assert polygon_area(torch.from_numpy(a)) == pytest.approx(10.5 * 4.5)
+    assert offset_polygon(sq, -3.0) is None  # shrunk away

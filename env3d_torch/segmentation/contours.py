@@ -31,13 +31,15 @@ def offset_polygon(poly: np.ndarray, delta: float, scale: float = 64.0) -> np.nd
 
     if delta == 0:
         return np.asarray(poly, np.float64)
+    p = np.asarray(poly)
+    # integer pixel polygons (traced contours) scale exactly; others are rounded to the 1/scale grid
+    ip = p.astype(np.int64) * int(scale) if (p.dtype.kind in "iu" and float(scale).is_integer()) else np.round(p.astype(np.float64) * scale).astype(np.int64)
     co = pyclipper.PyclipperOffset(2.0, 0.25 * scale)
-    co.AddPath(np.round(np.asarray(poly, np.float64) * scale).astype(np.int64).tolist(), pyclipper.JT_MITER,
-               pyclipper.ET_CLOSEDPOLYGON)
+    co.AddPath(ip.tolist(), pyclipper.JT_MITER, pyclipper.ET_CLOSEDPOLYGON)
     out = co.Execute(delta * scale)
     if not out:
         return None
-    best = max(out, key=lambda q: abs(pyclipper.Area(q)))
+    best = out[0] if len(out) == 1 else max(out, key=lambda q: abs(pyclipper.Area(q)))
     return np.asarray(best, np.float64) / scale
 
 
@@ -51,13 +53,14 @@ def mask_polygons(mask: np.ndarray, eps_px: float = 1.5, min_area_px: float = 4.
 
     # a 3x3 closing removes the one-pixel noise holes (and speeds up the contour bookkeeping); the
     # zero pad + zero border keep it from growing the region at the mask's edges
-    m = cv2.copyMakeBorder(np.ascontiguousarray(mask.astype(np.uint8)), 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+    m8 = mask.view(np.uint8) if (mask.dtype == np.bool_ and mask.flags.c_contiguous) else np.ascontiguousarray(mask.astype(np.uint8))
+    m = cv2.copyMakeBorder(m8, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
     m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0)
     cs, hier = cv2.findContours(m, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE, offset=(-1, -1))
     if not cs:
         return None, []
     hier = hier[0]
-    outer = [i for i in range(len(cs)) if hier[i][3] < 0]
+    outer = np.flatnonzero(hier[:, 3] < 0).tolist()
     best = outer[0] if len(outer) == 1 else max(outer, key=lambda i: cv2.contourArea(cs[i]))
     poly = cv2.approxPolyDP(cs[best], eps_px, True)[:, 0, :]
     holes = []

@@ -324,6 +324,47 @@ def _strip_planes(X: Tensor, lo: np.ndarray, hi: np.ndarray, S: Tensor | None, n
     return n, d
 
 
+def _segment_moments_kernel(X, st, cov):
+    """Centroids ``(S,3)`` and, where ``cov[k]``, scatters ``(S,3,3)`` (about the centroid, per
+    point) of the segments ``X[:, st[k]:st[k+1]]`` of the label-sorted points ``X (3,N)``; float64
+    sums in one compiled pass per segment (two for a scatter)."""
+    S = st.size - 1
+    cen = np.zeros((S, 3))
+    C = np.zeros((S, 3, 3))
+    for k in range(S):
+        a = st[k]
+        b = st[k + 1]
+        if b <= a:
+            continue
+        s0 = 0.0
+        s1 = 0.0
+        s2 = 0.0
+        for t in range(a, b):
+            s0 += X[0, t]
+            s1 += X[1, t]
+            s2 += X[2, t]
+        n = b - a
+        m0, m1, m2 = s0 / n, s1 / n, s2 / n
+        cen[k, 0], cen[k, 1], cen[k, 2] = m0, m1, m2
+        if not cov[k]:
+            continue
+        c00 = c01 = c02 = c11 = c12 = c22 = 0.0
+        for t in range(a, b):
+            d0 = X[0, t] - m0
+            d1 = X[1, t] - m1
+            d2 = X[2, t] - m2
+            c00 += d0 * d0
+            c01 += d0 * d1
+            c02 += d0 * d2
+            c11 += d1 * d1
+            c12 += d1 * d2
+            c22 += d2 * d2
+        C[k, 0, 0], C[k, 0, 1], C[k, 0, 2] = c00 / n, c01 / n, c02 / n
+        C[k, 1, 0], C[k, 1, 1], C[k, 1, 2] = c01 / n, c11 / n, c12 / n
+        C[k, 2, 0], C[k, 2, 1], C[k, 2, 2] = c02 / n, c12 / n, c22 / n
+    return cen, C
+
+
 def _label_keys(L: Tensor, S: int) -> np.ndarray:
     """``labels + 1`` as the narrowest unsigned/signed NumPy integer array (fast radix sort)."""
     dt = torch.uint8 if S < 255 else (torch.int16 if S < 32000 else torch.int32)
@@ -386,6 +427,10 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
     noise = getattr(fs, "noise", None)
     sel_parts = []
     types = fs.type.tolist()
+    mom = None
+    if boxes is not None and not points.requires_grad:  # every centroid and plane scatter in one compiled pass
+        cen_np, C_np = _rk.describe_moments_numba(pts_all.numpy(), st_, np.asarray(types) == 0)
+        mom = (torch.from_numpy(cen_np).to(dt), torch.from_numpy(C_np).to(dt))
     rms = fs.rms.tolist() if hasattr(fs, "rms") else [None] * S
     recs, plane_C, plane_S, plane_cen, plane_k, plane_pts = [], [], [], [], [], []
     polys = {}  # k -> (list of (N,2) uv arrays)
@@ -400,11 +445,11 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
             pts3 = Pf.index_select(1, idx_k)
         else:
             pts3 = pts_all[:, st[k]: st[k + 1]]  # a view
-        cen = pts3.mean(1)
+        cen = pts3.mean(1) if mom is None else mom[0][k]
         typ = types[k]
         params: dict = {}
         if typ == 0:
-            plane_C.append(_cov3(pts3, cen))
+            plane_C.append(_cov3(pts3, cen) if mom is None else mom[1][k])
             if noise is not None:  # an average: a regular subsample is enough (noise scatters below, batched)
                 plane_S.append(pts3.detach()[:, :: max(1, pts3.shape[1] // 4096)])
             plane_cen.append(cen)
@@ -507,3 +552,8 @@ def _split_into(dst: dict, ks: list, polys: dict, xyz: Tensor) -> None:
         m = len(polys[k])
         dst[k] = (parts[i], parts[i + 1: i + m])
         i += m
+
+
+from .rings import jit_all as _jit_all  # noqa: E402
+
+_jit_all(globals(), ("_segment_moments_kernel",))
