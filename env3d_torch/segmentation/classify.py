@@ -512,11 +512,21 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
     R = int(areas.numel())
     Pf = P.reshape(3, -1)
 
-    def _pixels_of(k: int) -> Tensor:
-        """flat pixel indices (ascending) of component ``k`` (= ``sel[cid == k]``), from its bounding box"""
-        x, y, w, h = (int(v) for v in stats[k + 1, :4])
-        rr, cc = np.nonzero(comp[y:y + h, x:x + w] == k + 1)
-        return torch.from_numpy((rr + y) * W + (cc + x)).to(dev)
+    from . import rings as _rk
+
+    if dev.type == "cpu" and _rk.available():  # the big components' pixels grouped by component, one compiled pass
+        order, offs, _ = _rk.label_index_numba(cid.numpy() + 1, R, max(1, cid.numel()))
+        sel_g = sel.numpy()[order]
+
+        def _pixels_of(k: int) -> Tensor:
+            """flat pixel indices (ascending) of component ``k`` (= ``sel[cid == k]``)"""
+            return torch.from_numpy(sel_g[offs[k]:offs[k + 1]])
+    else:
+        def _pixels_of(k: int) -> Tensor:
+            """flat pixel indices (ascending) of component ``k`` (= ``sel[cid == k]``), from its bounding box"""
+            x, y, w, h = (int(v) for v in stats[k + 1, :4])
+            rr, cc = np.nonzero(comp[y:y + h, x:x + w] == k + 1)
+            return torch.from_numpy((rr + y) * W + (cc + x)).to(dev)
     pn, pd, pmu, lam = plane_from_moments(m0, m1, m2)
     rms = lam[:, 0].sqrt()
     from .cells import cos_incidence
