@@ -189,3 +189,23 @@ def test_abw_image_14_strips_apart_from_their_plane_are_regions_of_their_own():
                 sid = ids[cnt.argmax()]
                 assert sid >= 0 and cnt.max() >= 0.8 * (G == g).sum() and cnt.max() >= 0.8 * ((L == sid) & (G >= 10)).sum()
     assert got[True] == got[False] + 2
+
+
+def test_compiled_labelling_equals_the_opencv_grid(monkeypatch):
+    """The compiled two-pass labelling and OpenCV's doubled grid: the same components, numbered
+    alike (raster order of their first pixels), with the same labels and sizes; also on a
+    checkerboard (every pixel its own component: more provisional ids than the first table holds)."""
+    from env3d_torch.segmentation import connectivity as cn, rings as rk
+
+    if not rk.available():
+        pytest.skip("numba not importable")
+    rng = np.random.default_rng(4)
+    cases = [rng.integers(-1, 3, (37, 53)) for _ in range(20)]
+    cases += [(np.indices((24, 31)).sum(0) % 2).astype(np.int64), np.full((6, 5), -1), rng.integers(0, 2, (1, 9)),
+              rng.integers(0, 2, (9, 1))]
+    got = [cn._pieces(np.ascontiguousarray(L, np.int64)) for L in cases]
+    monkeypatch.setattr(rk, "available", lambda: False)
+    for L, (n, comp, lab, size) in zip(cases, got):
+        n2, comp2, lab2, size2 = cn._pieces(np.ascontiguousarray(L, np.int64))
+        assert n == n2 and np.array_equal(comp, comp2) and np.array_equal(lab, lab2) and np.array_equal(size, size2)
+    assert got[20][0] == 24 * 31 + 1  # the checkerboard: every pixel a component

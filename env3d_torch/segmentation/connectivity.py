@@ -6,9 +6,12 @@ pieces: the final merge joins coplanar segments across one-pixel gaps, and one p
 sides of an occluder is one model. :func:`split_disconnected` gives every piece of at least the
 segment's minimum size a label of its own; smaller pieces stay with the segment's largest piece.
 
-The components are OpenCV's (``cv2.connectedComponents``) on a grid of twice the resolution: the
-even nodes are the labelled pixels, the odd nodes between two of them are set when both carry the
-same label, so a 4-connected component of that grid is a 4-connected set of pixels of one label.
+On the CPU with numba the components come from a compiled two-pass labelling (provisional ids in
+raster order joined by a union-find; twice as fast as OpenCV here). Without numba they are
+OpenCV's (``cv2.connectedComponents``) on a grid of twice the resolution: the even nodes are the
+labelled pixels, the odd nodes between two of them are set when both carry the same label, so a
+4-connected component of that grid is a 4-connected set of pixels of one label. Both number the
+components in the raster order of their first pixels (tested equal).
 """
 from __future__ import annotations
 
@@ -22,72 +25,105 @@ from . import rings as _rk
 __all__ = ["same_label_components", "split_disconnected"]
 
 
-def _grid_kernel(L, g):
-    """The doubled grid of :func:`same_label_components` (``g (2H-1,2W-1)`` uint8, zeroed)."""
+def _relabel_kernel(comp, new_of, H, W):
+    """``new_of`` of the components ``comp (H,W)``: the ``(H,W)`` int64 label image."""
+    out = np.empty((H, W), np.int64)
+    for y in range(H):
+        for x in range(W):
+            out[y, x] = new_of[comp[y, x]]
+    return out
+
+
+def _uf_find(parent, i):
+    while parent[i] != i:
+        parent[i] = parent[parent[i]]
+        i = parent[i]
+    return i
+
+
+def _uf_pieces_kernel(L):
+    """The components of :func:`_pieces` by a two-pass labelling (4-neighbours of one label):
+    provisional ids in raster order, joined in a union-find whose roots are the smallest ids, then
+    numbered by root. Returns ``(n, comp (H,W) int32 ids 1..n-1 in the raster order of their first
+    pixels, 0 unlabelled; lab (n,), size (n,))``: OpenCV's numbering of the doubled grid."""
     H, W = L.shape
+    prov = np.zeros((H, W), np.int32)
+    parent = np.zeros(H * W // 2 + 2, np.int32)
+    m = 1
     for y in range(H):
         for x in range(W):
             a = L[y, x]
             if a < 0:
                 continue
-            g[2 * y, 2 * x] = 1
-            if x + 1 < W and L[y, x + 1] == a:
-                g[2 * y, 2 * x + 1] = 1
-            if y + 1 < H and L[y + 1, x] == a:
-                g[2 * y + 1, 2 * x] = 1
-
-
-def _piece_kernel(L, cc, n):
-    """Label and pixel count of every component of the doubled grid ``cc`` (its even nodes)."""
-    H, W = L.shape
+            left = prov[y, x - 1] if (x > 0 and L[y, x - 1] == a) else 0
+            up = prov[y - 1, x] if (y > 0 and L[y - 1, x] == a) else 0
+            if left == 0 and up == 0:
+                if m >= parent.size:  # (a checkerboard of labels needs more provisional ids)
+                    grown = np.zeros(2 * parent.size, np.int32)
+                    grown[:parent.size] = parent
+                    parent = grown
+                parent[m] = m
+                prov[y, x] = m
+                m += 1
+            elif up == 0:
+                prov[y, x] = left
+            elif left == 0 or left == up:
+                prov[y, x] = up
+            else:
+                ra = _uf_find(parent, left)
+                rb = _uf_find(parent, up)
+                if ra < rb:
+                    parent[rb] = ra
+                elif rb < ra:
+                    parent[ra] = rb
+                prov[y, x] = left
+    final = np.zeros(m, np.int32)
+    n = 1
+    for q in range(1, m):  # roots are the smallest ids of their sets: ascending order resolves all
+        r = _uf_find(parent, q)
+        if r == q:
+            final[q] = n
+            n += 1
+        else:
+            final[q] = final[r]
+    comp = np.zeros((H, W), np.int32)
     lab = np.full(n, -1, np.int64)
     size = np.zeros(n, np.int64)
     for y in range(H):
         for x in range(W):
-            a = L[y, x]
-            if a >= 0:
-                c = cc[2 * y, 2 * x]
-                lab[c] = a
+            q = prov[y, x]
+            if q > 0:
+                c = final[q]
+                comp[y, x] = c
+                lab[c] = L[y, x]
                 size[c] += 1
-    return lab, size
-
-
-def _relabel_kernel(cc, new_of, H, W):
-    """``new_of`` of the even nodes of ``cc``: the ``(H,W)`` int64 label image."""
-    out = np.empty((H, W), np.int64)
-    for y in range(H):
-        for x in range(W):
-            out[y, x] = new_of[cc[2 * y, 2 * x]]
-    return out
+    return n, comp, lab, size
 
 
 def _pieces(labels: np.ndarray):
-    """``(n, cc, lab, size)``: OpenCV's components of the doubled grid, every component's label
-    and pixel count (``lab[0] = -1``: the unlabelled pixels and links)."""
+    """``(n, comp, lab, size)``: the 4-connected same-label components, ``comp (H,W)`` int32 ids
+    ``1..n-1`` in the raster order of their first pixels (0 unlabelled), every component's label
+    and pixel count (``lab[0] = -1``). Compiled two-pass labelling on the CPU with numba, else
+    OpenCV on a grid of twice the resolution (module doc; the same numbering)."""
     import cv2
 
+    if _rk.available():
+        return _uf_pieces_kernel(labels)
     H, W = labels.shape
     g = np.zeros((2 * H - 1, 2 * W - 1), np.uint8)
-    if _rk.available():
-        _grid_kernel(labels, g)
-    else:
-        v = labels >= 0
-        g[0::2, 0::2] = v
-        g[0::2, 1::2] = v[:, :-1] & (labels[:, :-1] == labels[:, 1:])
-        g[1::2, 0::2] = v[:-1] & (labels[:-1] == labels[1:])
+    v = labels >= 0
+    g[0::2, 0::2] = v
+    g[0::2, 1::2] = v[:, :-1] & (labels[:, :-1] == labels[:, 1:])
+    g[1::2, 0::2] = v[:-1] & (labels[:-1] == labels[1:])
     # 8-connectivity gives the same components on this grid (two diagonal grid neighbours are two
     # links that share a pixel, or a pixel and an always-empty odd-odd node) and OpenCV's 8-connected
     # labelling is the faster one
     n, cc = cv2.connectedComponents(g, connectivity=8, ltype=cv2.CV_32S)
-    if _rk.available():
-        lab, size = _piece_kernel(labels, cc, int(n))
-    else:
-        c = cc[0::2, 0::2]
-        v = labels >= 0
-        lab = np.full(n, -1, np.int64)
-        lab[c[v]] = labels[v]
-        size = np.bincount(c[v], minlength=n)
-    return int(n), cc, lab, size
+    c = np.ascontiguousarray(cc[0::2, 0::2])
+    lab = np.full(n, -1, np.int64)
+    lab[c[v]] = labels[v]
+    size = np.bincount(c[v], minlength=n)
+    return int(n), c, lab, size
 
 
 def same_label_components(labels: np.ndarray) -> tuple[int, np.ndarray]:
@@ -100,8 +136,8 @@ def same_label_components(labels: np.ndarray) -> tuple[int, np.ndarray]:
         pixels of one component share one label.
     """
     labels = np.ascontiguousarray(labels, dtype=np.int64)
-    n, cc, _, _ = _pieces(labels)
-    return n, np.ascontiguousarray(cc[0::2, 0::2])
+    n, comp, _, _ = _pieces(labels)
+    return int(n), comp
 
 
 def split_disconnected(labels: Tensor, min_px: Tensor, return_counts: bool = False):
@@ -156,8 +192,8 @@ def split_disconnected(labels: Tensor, min_px: Tensor, return_counts: bool = Fal
     new_of = np.full(n, -1, np.int64)
     new_of[comp] = ids
     H, W = L.shape
-    out = _relabel_kernel(cc, new_of, H, W) if _rk.available() else new_of[cc[0::2, 0::2]]
+    out = _relabel_kernel(cc, new_of, H, W) if _rk.available() else new_of[cc]
     return result(torch.from_numpy(out).to(dev), seg[own], counts)
 
 
-_rk.jit_all(globals(), ("_grid_kernel", "_piece_kernel", "_relabel_kernel"))
+_rk.jit_all(globals(), ("_relabel_kernel", "_uf_find", "_uf_pieces_kernel"))
