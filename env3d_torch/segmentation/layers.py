@@ -214,7 +214,7 @@ def _tangent_split(L, P, lab, si, sj, sidx, Pb, a, n, r, sub, n_min, nbins, inB)
             i2 = i + (sub if k == 1 else 0)
             j2 = j + (sub if k == 0 else 0)
             if i2 < H and j2 < W and L[i2, j2] == lab:
-                u2 = sidx[i2 * W + j2]
+                u2 = sidx[(i2 // sub) * ((W + sub - 1) // sub) + j2 // sub]
                 if u2 >= 0:  # a sample of the segment: its window mean is there already
                     q[0], q[1], q[2] = Pb[0, u2], Pb[1, u2], Pb[2, u2]
                 else:
@@ -367,7 +367,8 @@ def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nb
     sc = np.empty(M)  # their noise scale sigma_eff max(cos, 0.2)
     si = np.empty(M, np.int64)  # their pixel
     sj = np.empty(M, np.int64)
-    sidx = np.full(H * W if parallel else 1, -1, np.int64)  # the sample at a pixel (-1 none)
+    Ws = (W + sub - 1) // sub
+    sidx = np.full(((H + sub - 1) // sub) * Ws if parallel else 1, -1, np.int64)  # the sample at a grid node (-1 none)
     q = np.empty(3)
     for i in range(0, H, sub):
         for j in range(0, W, sub):
@@ -386,7 +387,7 @@ def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nb
             Pr[0, t], Pr[1, t], Pr[2, t] = x, y, z
             si[t], sj[t] = i, j
             if parallel:
-                sidx[i * W + j] = t
+                sidx[(i // sub) * Ws + j // sub] = t
             rr = np.sqrt(x * x + y * y + z * z)
             ci = abs(nn[lab, 0] * x + nn[lab, 1] * y + nn[lab, 2] * z) / rr if rr > 0 else 1.0
             sc[t] = sg[i, j] * max(ci, 0.2)
