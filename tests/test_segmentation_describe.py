@@ -394,3 +394,45 @@ def test_offset_polygon_integer_and_float_input_agree():
     assert np.array_equal(a, b)
     assert polygon_area(torch.from_numpy(a)) == pytest.approx(10.5 * 4.5)
     assert offset_polygon(sq, -3.0) is None  # shrunk away
+
+
+def test_compiled_noise_scatters_equal_the_tensor_formula():
+    """The planes' noise scatters ``mean (w p)(w p)^T`` of the compiled path (describe_frame on the
+    CPU without gradients) equal the tensor formula, group by group; an empty group stays zero."""
+    from env3d_torch.segmentation import rings as rk
+    from env3d_torch.segmentation.describe import _noise_scatter_kernel
+
+    if not rk.available():
+        pytest.skip("numba not importable")
+    g = torch.Generator().manual_seed(6)
+    X = torch.rand(3, 500, generator=g, dtype=torch.float64) + torch.tensor([[0.0], [0.0], [1.0]], dtype=torch.float64)
+    w = 1e-3 * X[2] ** 2 / X[2]
+    offs = np.array([0, 120, 120, 499, 500], np.int64)
+    S = _noise_scatter_kernel(X.numpy(), w.numpy(), offs)
+    for j in range(4):
+        q = X[:, offs[j]:offs[j + 1]] * w[offs[j]:offs[j + 1]]
+        ref = q @ q.T / q.shape[1] if q.shape[1] else torch.zeros(3, 3, dtype=torch.float64)
+        assert np.allclose(S[j], ref.numpy(), rtol=1e-12, atol=0)
+
+
+def test_describe_frame_compiled_and_tensor_paths_agree():
+    """A noisy two-plane frame with a noise model: the compiled moments (no gradients) and the
+    tensor path (points with gradients) give the same planes and centroids to float rounding."""
+    from env3d_torch.segmentation.cells import NoiseModel
+
+    g = torch.Generator().manual_seed(8)
+    P1, _ = _plane_points([0.2, -0.1, -1.0], 1.2)
+    P2, _ = _plane_points([0.0, 0.3, -1.0], 2.5)
+    P = torch.where(torch.arange(W)[None, None] < 70, P1, P2)
+    P = P * (1 + 2e-3 * torch.randn(1, H, W, generator=g, dtype=torch.float64))
+    L = torch.where(torch.arange(W)[None] < 70, 0, 1).expand(H, W).clone()
+    fs = _frameseg(L, [0, 0])
+    fs.noise = NoiseModel(torch.tensor([1.0], dtype=torch.float64), torch.tensor([1.0], dtype=torch.float64), 1.425e-3, 2e-4)
+    a = describe_frame(fs, P, _K(), hulls=True, k_fit=2.5)
+    b = describe_frame(fs, P.clone().requires_grad_(True), _K(), hulls=True, k_fit=2.5)
+    assert len(a) == len(b) == 2
+    for sa, sb in zip(a, b):
+        assert torch.allclose(sa.centroid, sb.centroid.detach(), atol=1e-12)
+        assert torch.allclose(sa.params["normal"], sb.params["normal"].detach(), atol=1e-9)
+        assert float(sa.params["d"]) == pytest.approx(float(sb.params["d"]), abs=1e-9)
+        assert torch.allclose(sa.hull, sb.hull.detach(), atol=1e-9)

@@ -365,6 +365,34 @@ def _segment_moments_kernel(X, st, cov):
     return cen, C
 
 
+def _noise_scatter_kernel(X, w, offs):
+    """``(P,3,3)``: the mean of ``(w p)(w p)^T`` over each group ``offs[j]:offs[j+1]`` of the points
+    ``X (3,M)`` with weights ``w (M,)`` (the planes' noise scatters, :func:`_planes_from_cov`)."""
+    P = offs.size - 1
+    S = np.zeros((P, 3, 3))
+    for j in range(P):
+        a = offs[j]
+        b = offs[j + 1]
+        if b <= a:
+            continue
+        c00 = c01 = c02 = c11 = c12 = c22 = 0.0
+        for t in range(a, b):
+            q0 = X[0, t] * w[t]
+            q1 = X[1, t] * w[t]
+            q2 = X[2, t] * w[t]
+            c00 += q0 * q0
+            c01 += q0 * q1
+            c02 += q0 * q2
+            c11 += q1 * q1
+            c12 += q1 * q2
+            c22 += q2 * q2
+        n = b - a
+        S[j, 0, 0], S[j, 0, 1], S[j, 0, 2] = c00 / n, c01 / n, c02 / n
+        S[j, 1, 0], S[j, 1, 1], S[j, 1, 2] = c01 / n, c11 / n, c12 / n
+        S[j, 2, 0], S[j, 2, 1], S[j, 2, 2] = c02 / n, c12 / n, c22 / n
+    return S
+
+
 def _label_keys(L: Tensor, S: int) -> np.ndarray:
     """``labels + 1`` as the narrowest unsigned/signed NumPy integer array (fast radix sort)."""
     dt = torch.uint8 if S < 255 else (torch.int16 if S < 32000 else torch.int32)
@@ -450,7 +478,7 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
         params: dict = {}
         if typ == 0:
             plane_C.append(_cov3(pts3, cen) if mom is None else mom[1][k])
-            if noise is not None:  # an average: a regular subsample is enough (noise scatters below, batched)
+            if noise is not None and mom is None:  # an average: a regular subsample is enough (noise scatters below, batched)
                 plane_S.append(pts3.detach()[:, :: max(1, pts3.shape[1] // 4096)])
             plane_cen.append(cen)
             plane_k.append(k)
@@ -479,6 +507,18 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
         w_all = torch.split(noise(zs).to(dt) / zs, [p3.shape[1] for p3 in plane_S])  # sigma(z) / z
         qs = [p3 * w3[None] for p3, w3 in zip(plane_S, w_all)]  # sigma(z) p / z: the noise step along each ray
         plane_S = [q3 @ q3.T / q3.shape[1] for q3 in qs]
+    elif mom is not None and noise is not None and plane_k:  # the same subsamples and scatters, compiled (float64)
+        sub = np.concatenate([np.arange(st[k], st[k + 1], max(1, (st[k + 1] - st[k]) // 4096)) for k in plane_k])
+        cnt_s = np.array([len(range(st[k], st[k + 1], max(1, (st[k + 1] - st[k]) // 4096))) for k in plane_k])
+        Xs = pts_all.numpy()[:, sub].astype(np.float64)
+        zs = np.maximum(Xs[2], 1e-6)
+        args = noise.kernel_args() if hasattr(noise, "kernel_args") else None
+        if args is not None:
+            sg = _rk._noise_kernel(zs, *args, zs.size > 4096)
+        else:
+            sg = np.asarray(noise(torch.from_numpy(zs)), np.float64).reshape(-1)
+        offs = np.concatenate([[0], np.cumsum(cnt_s)]).astype(np.int64)
+        plane_S = list(torch.from_numpy(_noise_scatter_kernel(Xs, sg / zs, offs)).to(dt))
     # planes: one batched eigen-decomposition
     plane_of = {}
     if plane_k:
@@ -556,4 +596,4 @@ def _split_into(dst: dict, ks: list, polys: dict, xyz: Tensor) -> None:
 
 from .rings import jit_all as _jit_all  # noqa: E402
 
-_jit_all(globals(), ("_segment_moments_kernel",))
+_jit_all(globals(), ("_segment_moments_kernel", "_noise_scatter_kernel"))
