@@ -1,0 +1,100 @@
+"""Where the time of ``segment()`` goes on Kinect frames: a cProfile of TUM fr1_rpy frames
+0/15/30/45/200 (640x480), the self time per frame grouped into compiled numba kernels, torch
+built-ins, NumPy, OpenCV, the project's Python (its own lines, including the tensor operators they
+issue, which cProfile does not list as calls) and other Python; then the project functions with
+the most self time. cProfile adds a few microseconds per call, so the Python shares are somewhat
+inflated; use ``scripts/time_segmentation_tum.py`` for wall times.
+
+    ENV3D_DATA=../shared/data .venv/bin/python scripts/profile_segmentation_tum.py [--reps 2] [--top 25] [--out PATH]
+"""
+from __future__ import annotations
+
+import argparse
+import cProfile
+import json
+import pathlib
+import pstats
+import sys
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+_CV2 = ("findContours", "connectedComponents", "approxPolyDP", "morphologyEx", "copyMakeBorder", "contourArea",
+        "boundingRect", "cvtColor", "calcHist")
+
+
+def group(fn: str, name: str) -> str:
+    """The category of a cProfile entry (file, function name)."""
+    if fn == "~":
+        if "torch" in name:
+            return "torch built-ins"
+        if "numpy" in name or "ndarray" in name:
+            return "NumPy built-ins"
+        if any(c in name for c in _CV2) or "cv2" in name:
+            return "OpenCV"
+        return "other built-ins"
+    if "env3d_torch" in fn:
+        return "compiled kernels" if "kernel" in name else "project Python"
+    if "/torch/" in fn:
+        return "torch Python"
+    if "/numpy/" in fn:
+        return "NumPy Python"
+    return "other Python"
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--reps", type=int, default=2)
+    ap.add_argument("--top", type=int, default=25)
+    ap.add_argument("--out", default=None)
+    A = ap.parse_args()
+    import env3d_torch
+    from env3d_torch import Frames
+    from PIL import Image
+
+    root = env3d_torch.data_root() / "tum_fr1_rpy"
+    deps = sorted((root / "depth").glob("*.png"))
+    if not deps:
+        print(f"no TUM frames under {root}")
+        return
+    K = np.array([[517.3, 0, 318.6], [0, 516.5, 255.3], [0, 0, 1]], np.float32)
+    frames = [Frames.from_depth((np.asarray(Image.open(deps[i]), np.float32) / 5000.0)[None], K[None]) for i in (0, 15, 30, 45, 200)]
+    for f in frames:  # compile / warm up
+        env3d_torch.segment(f)
+    pr = cProfile.Profile()
+    pr.enable()
+    for _ in range(A.reps):
+        for f in frames:
+            env3d_torch.segment(f)
+    pr.disable()
+    n = A.reps * len(frames)
+    stats = pstats.Stats(pr).stats
+    groups: dict = {}
+    funcs = []
+    for (fn, _, name), (_, nc, tt, ct, _) in stats.items():
+        g = groups.setdefault(group(fn, name), [0, 0.0])
+        g[0] += nc
+        g[1] += tt
+        if "env3d_torch" in fn:
+            funcs.append((tt, ct, nc, fn.split("env3d_torch/")[-1] + ":" + name))
+    total = sum(v[1] for v in groups.values())
+    print(f"self time per frame, {n} frames (cProfile): total {total * 1e3 / n:.1f} ms")
+    print(f"{'group':18s} {'calls/frame':>11s} {'ms/frame':>9s} {'share':>6s}")
+    rows = {}
+    for g, (c, t) in sorted(groups.items(), key=lambda kv: -kv[1][1]):
+        rows[g] = {"calls_per_frame": c / n, "ms_per_frame": t * 1e3 / n, "share": t / total}
+        print(f"{g:18s} {c / n:11.0f} {t * 1e3 / n:9.1f} {t / total:6.1%}")
+    print(f"\nproject functions by self time (ms/frame self, cumulative, calls/frame):")
+    top = []
+    for tt, ct, nc, name in sorted(funcs, reverse=True)[:A.top]:
+        top.append({"function": name, "self_ms": tt * 1e3 / n, "cum_ms": ct * 1e3 / n, "calls": nc / n})
+        print(f"  {tt * 1e3 / n:7.2f} {ct * 1e3 / n:8.2f} {nc / n:7.0f}  {name}")
+    if A.out:
+        pathlib.Path(A.out).write_text(json.dumps({"frames": [0, 15, 30, 45, 200], "reps": A.reps, "groups": rows, "top": top}, indent=1))
+        print("wrote", A.out)
+
+
+if __name__ == "__main__":
+    main()
