@@ -95,7 +95,10 @@ def main():
         print(f"{stage:14s} {row['base']['median_ms_per_frame']:9.2f} {row['now']['median_ms_per_frame']:9.2f} "
               f"{row['base']['min_ms_per_frame']:9.2f} {row['now']['min_ms_per_frame']:9.2f}")
     if A.out:
-        pathlib.Path(A.out).write_text(json.dumps({"base": str(base), "reps": A.reps, "stages": out}, indent=1))
+        import subprocess
+
+        rev = lambda d: subprocess.run(["git", "-C", str(d), "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()  # noqa: E731
+        pathlib.Path(A.out).write_text(json.dumps({"base": rev(base) or str(base), "now": rev(ROOT), "reps": A.reps, "stages": out}, indent=1))
         print("wrote", A.out)
 
 

@@ -830,7 +830,7 @@ def _ransac_planes_np(idx: Tensor, Pf: Tensor, sigf: Tensor, W: int, prm, genera
     sn = sigf.detach().to(torch.float64).numpy()
     rem = idx.numpy()
     P3 = np.ascontiguousarray(Pn[:, rem])
-    tol_r = prm.k_px * sn[rem]
+    tol_r = (prm.k_px * sn[rem]).astype(P3.dtype)  # the kernels test in the points' dtype
     inv_rr = torch.from_numpy(P3.T.copy()).pow(2).sum(1).rsqrt().numpy()  # torch's rsqrt (same values as the tensor path)
     while rem.size >= prm.s_min_plane and len(out) < max_planes and (budget is None or budget[0] > 0):
         N = rem.size

@@ -203,7 +203,7 @@ def refine_cylinder_np(pts, a, o, r, iters: int, step: int):
 def _plane_hyp_kernel(P3, tri, st, tol):
     """One round of :func:`.classify.ransac_planes` after its draws: the ``tri (h,3)`` 3-point plane
     hypotheses of the points ``P3 (3,N)`` (float64), scored on every ``st``-th point in the points'
-    dtype (inlier when ``|n.p + d| <= tol cos``, ``cos`` the incidence at the subsample's mean ray,
+    dtype (``tol (N,)`` in that dtype too; inlier when ``|n.p + d| <= tol cos``, ``cos`` the incidence at the subsample's mean ray,
     at least 0.2). Returns the first best hypothesis ``h``, its score (-1: degenerate), ``n (3,)``,
     ``d``."""
     nh_ = tri.shape[0]
@@ -232,7 +232,7 @@ def _plane_hyp_kernel(P3, tri, st, tol):
     rn = max(np.sqrt(rx * rx + ry * ry + rz * rz), 1e-12)
     n_dt = nh.astype(P3.dtype)
     d_dt = dh.astype(P3.dtype)
-    t_dt = tol.astype(P3.dtype)
+    t_dt = tol  # in the points' dtype (the caller converts once)
     # the scored subsample as contiguous columns (the same values: the counting loop vectorises)
     xs = np.empty(m, P3.dtype)
     ys = np.empty(m, P3.dtype)
@@ -259,12 +259,12 @@ def _plane_hyp_kernel(P3, tri, st, tol):
 
 def _plane_inliers_kernel(P3, tol, inv_r, n, d, rem, W):
     """Inliers of the plane ``n, d`` among ``P3 (3,N)`` (``|n.p + d| <= tol max(|n.p| inv_r, 0.2)``
-    in the points' dtype) and their positions in their bounding box. Returns ``pos (M,)`` (into
+    in the points' dtype, ``tol`` and ``inv_r (N,)`` in it too) and their positions in their bounding box. Returns ``pos (M,)`` (into
     ``P3``), the box row / column of each ``rr, cc (M,)`` and the box size ``h, w``."""
     N = P3.shape[1]
     n_dt = n.astype(P3.dtype)
     d_dt = np.array([d]).astype(P3.dtype)[0]
-    t_dt = tol.astype(P3.dtype)
+    t_dt = tol  # in the points' dtype (the caller converts once)
     lo = np.array([0.2]).astype(P3.dtype)[0]
     pos = np.empty(N, np.int64)
     M = 0
