@@ -42,22 +42,18 @@ def main():
     ap.add_argument("--out", default=None)
     A = ap.parse_args()
     import env3d_torch
-    from env3d_torch import Frames
     from env3d_torch.segmentation import connectivity as cn_new, describe as de_new
-    from PIL import Image
+    from profile_segmentation_tum import tum_frames
 
     base = pathlib.Path(A.base).resolve()
     ct_old = _load(base, "contours", "contours_ab_base")
     de_old = _load(base, "describe", "describe_ab_base")
     de_old.mask_polygons = ct_old.mask_polygons  # the base's describe with the base's contours
     cn_old = _load(base, "connectivity", "connectivity_ab_base")
-    root = env3d_torch.data_root() / "tum_fr1_rpy"
-    deps = sorted((root / "depth").glob("*.png"))
-    if not deps:
-        print(f"no TUM frames under {root}")
+    frames = tum_frames()
+    if not frames:
+        print(f"no TUM frames under {env3d_torch.data_root() / 'tum_fr1_rpy'}")
         return
-    K = np.array([[517.3, 0, 318.6], [0, 516.5, 255.3], [0, 0, 1]], np.float32)
-    frames = [Frames.from_depth((np.asarray(Image.open(deps[i]), np.float32) / 5000.0)[None], K[None]) for i in (0, 15, 30, 45, 200)]
     caps = {"describe": [], "connectivity": []}
     f_de, f_cn = de_new.describe_frame, cn_new.split_disconnected
 

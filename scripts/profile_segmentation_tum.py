@@ -44,6 +44,20 @@ def group(fn: str, name: str) -> str:
     return "other Python"
 
 
+def tum_frames(ids=(0, 15, 30, 45, 200)) -> list:
+    """TUM fr1_rpy depth frames ``ids`` as :class:`env3d_torch.Frames` (fr1 intrinsics), ``[]``
+    when the data is absent."""
+    import env3d_torch
+    from env3d_torch import Frames
+    from PIL import Image
+
+    deps = sorted((env3d_torch.data_root() / "tum_fr1_rpy" / "depth").glob("*.png"))
+    if not deps:
+        return []
+    K = np.array([[517.3, 0, 318.6], [0, 516.5, 255.3], [0, 0, 1]], np.float32)
+    return [Frames.from_depth((np.asarray(Image.open(deps[i]), np.float32) / 5000.0)[None], K[None]) for i in ids]
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--reps", type=int, default=2)
@@ -51,16 +65,11 @@ def main():
     ap.add_argument("--out", default=None)
     A = ap.parse_args()
     import env3d_torch
-    from env3d_torch import Frames
-    from PIL import Image
 
-    root = env3d_torch.data_root() / "tum_fr1_rpy"
-    deps = sorted((root / "depth").glob("*.png"))
-    if not deps:
-        print(f"no TUM frames under {root}")
+    frames = tum_frames()
+    if not frames:
+        print(f"no TUM frames under {env3d_torch.data_root() / 'tum_fr1_rpy'}")
         return
-    K = np.array([[517.3, 0, 318.6], [0, 516.5, 255.3], [0, 0, 1]], np.float32)
-    frames = [Frames.from_depth((np.asarray(Image.open(deps[i]), np.float32) / 5000.0)[None], K[None]) for i in (0, 15, 30, 45, 200)]
     for f in frames:  # compile / warm up
         env3d_torch.segment(f)
     pr = cProfile.Profile()

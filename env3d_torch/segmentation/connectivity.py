@@ -21,6 +21,7 @@ from torch import Tensor
 
 from .._checks import check_shape
 from . import rings as _rk
+from .rings import _uf_root
 
 __all__ = ["same_label_components", "split_disconnected"]
 
@@ -32,13 +33,6 @@ def _relabel_kernel(comp, new_of, H, W):
         for x in range(W):
             out[y, x] = new_of[comp[y, x]]
     return out
-
-
-def _uf_find(parent, i):
-    while parent[i] != i:
-        parent[i] = parent[parent[i]]
-        i = parent[i]
-    return i
 
 
 def _uf_pieces_kernel(L):
@@ -70,8 +64,8 @@ def _uf_pieces_kernel(L):
             elif left == 0 or left == up:
                 prov[y, x] = up
             else:
-                ra = _uf_find(parent, left)
-                rb = _uf_find(parent, up)
+                ra = _uf_root(parent, left)
+                rb = _uf_root(parent, up)
                 if ra < rb:
                     parent[rb] = ra
                 elif rb < ra:
@@ -80,7 +74,7 @@ def _uf_pieces_kernel(L):
     final = np.zeros(m, np.int32)
     n = 1
     for q in range(1, m):  # roots are the smallest ids of their sets: ascending order resolves all
-        r = _uf_find(parent, q)
+        r = _uf_root(parent, q)
         if r == q:
             final[q] = n
             n += 1
@@ -196,4 +190,4 @@ def split_disconnected(labels: Tensor, min_px: Tensor, return_counts: bool = Fal
     return result(torch.from_numpy(out).to(dev), seg[own], counts)
 
 
-_rk.jit_all(globals(), ("_relabel_kernel", "_uf_find", "_uf_pieces_kernel"))
+_rk.jit_all(globals(), ("_relabel_kernel", "_uf_pieces_kernel"))

@@ -324,6 +324,28 @@ def _strip_planes(X: Tensor, lo: np.ndarray, hi: np.ndarray, S: Tensor | None, n
     return n, d
 
 
+def _mean_outer_into(C, k, X, a, b, m0, m1, m2, w, weighted):
+    """``C[k] =`` the mean of ``q q^T`` over the points ``t = a .. b-1`` of ``X (3,N)``, ``q = X[:, t] - m``
+    (times ``w[t]`` when ``weighted``); float64 sums."""
+    c00 = c01 = c02 = c11 = c12 = c22 = 0.0
+    for t in range(a, b):
+        q0 = X[0, t] - m0
+        q1 = X[1, t] - m1
+        q2 = X[2, t] - m2
+        if weighted:
+            q0, q1, q2 = q0 * w[t], q1 * w[t], q2 * w[t]
+        c00 += q0 * q0
+        c01 += q0 * q1
+        c02 += q0 * q2
+        c11 += q1 * q1
+        c12 += q1 * q2
+        c22 += q2 * q2
+    n = b - a
+    C[k, 0, 0], C[k, 0, 1], C[k, 0, 2] = c00 / n, c01 / n, c02 / n
+    C[k, 1, 0], C[k, 1, 1], C[k, 1, 2] = c01 / n, c11 / n, c12 / n
+    C[k, 2, 0], C[k, 2, 1], C[k, 2, 2] = c02 / n, c12 / n, c22 / n
+
+
 def _segment_moments_kernel(X, st, cov):
     """Centroids ``(S,3)`` and, where ``cov[k]``, scatters ``(S,3,3)`` (about the centroid, per
     point) of the segments ``X[:, st[k]:st[k+1]]`` of the label-sorted points ``X (3,N)``; float64
@@ -348,20 +370,7 @@ def _segment_moments_kernel(X, st, cov):
         cen[k, 0], cen[k, 1], cen[k, 2] = m0, m1, m2
         if not cov[k]:
             continue
-        c00 = c01 = c02 = c11 = c12 = c22 = 0.0
-        for t in range(a, b):
-            d0 = X[0, t] - m0
-            d1 = X[1, t] - m1
-            d2 = X[2, t] - m2
-            c00 += d0 * d0
-            c01 += d0 * d1
-            c02 += d0 * d2
-            c11 += d1 * d1
-            c12 += d1 * d2
-            c22 += d2 * d2
-        C[k, 0, 0], C[k, 0, 1], C[k, 0, 2] = c00 / n, c01 / n, c02 / n
-        C[k, 1, 0], C[k, 1, 1], C[k, 1, 2] = c01 / n, c11 / n, c12 / n
-        C[k, 2, 0], C[k, 2, 1], C[k, 2, 2] = c02 / n, c12 / n, c22 / n
+        _mean_outer_into(C, k, X, a, b, m0, m1, m2, X[0], False)
     return cen, C
 
 
@@ -375,21 +384,7 @@ def _noise_scatter_kernel(X, w, offs):
         b = offs[j + 1]
         if b <= a:
             continue
-        c00 = c01 = c02 = c11 = c12 = c22 = 0.0
-        for t in range(a, b):
-            q0 = X[0, t] * w[t]
-            q1 = X[1, t] * w[t]
-            q2 = X[2, t] * w[t]
-            c00 += q0 * q0
-            c01 += q0 * q1
-            c02 += q0 * q2
-            c11 += q1 * q1
-            c12 += q1 * q2
-            c22 += q2 * q2
-        n = b - a
-        S[j, 0, 0], S[j, 0, 1], S[j, 0, 2] = c00 / n, c01 / n, c02 / n
-        S[j, 1, 0], S[j, 1, 1], S[j, 1, 2] = c01 / n, c11 / n, c12 / n
-        S[j, 2, 0], S[j, 2, 1], S[j, 2, 2] = c02 / n, c12 / n, c22 / n
+        _mean_outer_into(S, j, X, a, b, 0.0, 0.0, 0.0, w, True)
     return S
 
 
@@ -596,4 +591,4 @@ def _split_into(dst: dict, ks: list, polys: dict, xyz: Tensor) -> None:
 
 from .rings import jit_all as _jit_all  # noqa: E402
 
-_jit_all(globals(), ("_segment_moments_kernel", "_noise_scatter_kernel"))
+_jit_all(globals(), ("_mean_outer_into", "_segment_moments_kernel", "_noise_scatter_kernel"))
