@@ -434,5 +434,5 @@ def test_describe_frame_compiled_and_tensor_paths_agree():
     for sa, sb in zip(a, b):
         assert torch.allclose(sa.centroid, sb.centroid.detach(), atol=1e-12)
         assert torch.allclose(sa.params["normal"], sb.params["normal"].detach(), atol=1e-9)
-        assert float(sa.params["d"]) == pytest.approx(float(sb.params["d"]), abs=1e-9)
+        assert float(sa.params["d"]) == pytest.approx(float(sb.params["d"].detach()), abs=1e-9)
         assert torch.allclose(sa.hull, sb.hull.detach(), atol=1e-9)
