@@ -361,7 +361,7 @@ def test_compiled_segment_moments_equal_the_tensor_fits():
     """describe_frame's compiled centroids and plane scatters (CPU, no gradients) are the per-segment
     mean and scatter of the label-sorted points: empty segments stay zero, scatters only where asked."""
     from env3d_torch.segmentation import rings as rk
-    from env3d_torch.segmentation.describe import _cov3
+    from env3d_torch.segmentation.describe import _cov3, segment_moments
 
     if not rk.available():
         pytest.skip("numba not importable")
@@ -370,7 +370,7 @@ def test_compiled_segment_moments_equal_the_tensor_fits():
     X = torch.randn(3, sum(cnt), generator=g, dtype=torch.float64) * torch.tensor([[0.5], [0.2], [2.0]], dtype=torch.float64)
     st = np.concatenate([[0], np.cumsum(cnt)]).astype(np.int64)
     cov = np.array([True, True, False, True, True])
-    cen, C = rk.describe_moments_numba(X.numpy(), st, cov)
+    cen, C = segment_moments(X.numpy(), st, cov)
     assert cen.shape == (5, 3) and C.shape == (5, 3, 3)
     for k in range(5):
         q = X[:, st[k]:st[k + 1]]
@@ -383,7 +383,7 @@ def test_compiled_segment_moments_equal_the_tensor_fits():
         else:
             assert (C[k] == 0).all()
     # float32 points: float64 sums, the same values to float32 rounding
-    cen32, C32 = rk.describe_moments_numba(X.float().numpy(), st, cov)
+    cen32, C32 = segment_moments(X.float().numpy(), st, cov)
     assert np.allclose(cen32, cen, atol=1e-6) and np.allclose(C32, C, atol=1e-5)
 
 

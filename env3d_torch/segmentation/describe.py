@@ -388,6 +388,12 @@ def _noise_scatter_kernel(X, w, offs):
     return S
 
 
+def segment_moments(X: np.ndarray, st: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Centroids ``(S,3)`` and, where ``cov (S,)`` is set, scatters ``(S,3,3)`` of the label-sorted
+    points ``X (3,N)`` (segment ``k`` = ``X[:, st[k]:st[k+1]]``; float64; compiled, numba only)."""
+    return _segment_moments_kernel(np.ascontiguousarray(X), np.ascontiguousarray(st, np.int64), np.ascontiguousarray(cov, np.bool_))
+
+
 def _label_keys(L: Tensor, S: int) -> np.ndarray:
     """``labels + 1`` as the narrowest unsigned/signed NumPy integer array (fast radix sort)."""
     dt = torch.uint8 if S < 255 else (torch.int16 if S < 32000 else torch.int32)
@@ -452,7 +458,7 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
     types = fs.type.tolist()
     mom = None
     if boxes is not None and not points.requires_grad:  # every centroid and plane scatter in one compiled pass
-        cen_np, C_np = _rk.describe_moments_numba(pts_all.numpy(), st_, np.asarray(types) == 0)
+        cen_np, C_np = segment_moments(pts_all.numpy(), st_, np.asarray(types) == 0)
         mom = (torch.from_numpy(cen_np).to(dt), torch.from_numpy(C_np).to(dt))
     rms = fs.rms.tolist() if hasattr(fs, "rms") else [None] * S
     recs, plane_C, plane_S, plane_cen, plane_k, plane_pts = [], [], [], [], [], []
@@ -503,8 +509,8 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
         qs = [p3 * w3[None] for p3, w3 in zip(plane_S, w_all)]  # sigma(z) p / z: the noise step along each ray
         plane_S = [q3 @ q3.T / q3.shape[1] for q3 in qs]
     elif mom is not None and noise is not None and plane_k:  # the same subsamples and scatters, compiled (float64)
-        sub = np.concatenate([np.arange(st[k], st[k + 1], max(1, (st[k + 1] - st[k]) // 4096)) for k in plane_k])
-        cnt_s = np.array([len(range(st[k], st[k + 1], max(1, (st[k + 1] - st[k]) // 4096))) for k in plane_k])
+        subs = [np.arange(st[k], st[k + 1], max(1, (st[k + 1] - st[k]) // 4096)) for k in plane_k]
+        sub, cnt_s = np.concatenate(subs), np.array([q.size for q in subs])
         Xs = pts_all.numpy()[:, sub].astype(np.float64)
         zs = np.maximum(Xs[2], 1e-6)
         args = noise.kernel_args() if hasattr(noise, "kernel_args") else None

@@ -1401,13 +1401,6 @@ def label_index_numba(key: np.ndarray, S: int, W: int):
     return _label_index_kernel(np.ascontiguousarray(key), int(S), int(W))
 
 
-def describe_moments_numba(X: np.ndarray, st: np.ndarray, cov: np.ndarray):
-    """:func:`.describe._segment_moments_kernel` (NumPy in and out; ``cov (S,)`` bool)."""
-    from .describe import _segment_moments_kernel
-
-    return _segment_moments_kernel(np.ascontiguousarray(X), np.ascontiguousarray(st, np.int64), np.ascontiguousarray(cov, np.bool_))
-
-
 def gather_components_numba(comp: np.ndarray, big: np.ndarray, P, sig):
     """:func:`_gather_components_kernel` (``comp`` NumPy int32 ``(H,W)``, ``big`` bool, ``P (3,H,W)``
     and ``sig (H,W)`` CPU tensors): tensors ``sel``, ``cid``, ``pts (3,M)`` float64, ``sigf (H*W,)``
