@@ -3,7 +3,7 @@ set: the check that a change is label-identical (ABW 0-14, the segmentation_scen
 fr1_rpy 0/100/200/390, the PCL organised clouds, synthetic kitchen/cupboard near/far;
 ``compile=False``). The segment records are
 saved and compared too: the largest difference of the centroids and parameters (plane normal, d;
-cylinder axis, origin, radius, height) and of the hull vertices (metres), how many hulls differ
+cylinder axis, origin, radius, height; and how many records differ by more than 1e-5) and of the hull vertices (metres), how many hulls differ
 in their vertex count, and the cylinders (pixels, radius) found on one side only.
 
 Run it in two checkouts (the first one imports ``env3d_torch`` from the current directory):
@@ -98,11 +98,13 @@ def main():
     have = [q for q in recs if q in ref.files]
     if not have:
         return
-    d_rec = max((float(np.abs(ref[q] - recs[q]).max()) for q in have if q.startswith("rec/") and ref[q].shape == recs[q].shape), default=0.0)
+    d_each = [float(np.abs(ref[q] - recs[q]).max()) for q in have if q.startswith("rec/") and ref[q].shape == recs[q].shape]
+    d_rec = max(d_each, default=0.0)
     d_hull = max((float(np.abs(ref[q] - recs[q]).max()) for q in have if q.startswith("hull/") and ref[q].shape == recs[q].shape), default=0.0)
     n_shape = sum(ref[q].shape != recs[q].shape for q in have)
     missing = len({q for q in ref.files if "/" in q} ^ set(recs))
-    print(f"records: largest parameter difference {d_rec:.3g}, hull vertex difference {d_hull:.3g} m; "
+    print(f"records: largest parameter difference {d_rec:.3g} ({sum(d > 1e-5 for d in d_each)} of {len(d_each)} above 1e-5), "
+          f"hull vertex difference {d_hull:.3g} m; "
           f"{n_shape} with another vertex count, {missing} present on one side only")
     cyl = lambda src: {tuple(np.round(src[q], 4)) + (q.split("/")[1],) for q in src if q.startswith("cyl/")}  # noqa: E731
     was, now = cyl({q: ref[q] for q in ref.files}), cyl(recs)
