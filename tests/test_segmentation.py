@@ -792,6 +792,47 @@ def test_compiled_circle_and_cylinder_fits_equal_the_torch_ones():
     assert abs(float(rr1) - 0.04) < 2e-4 and float(a1[1].abs()) > math.cos(math.radians(0.5))
 
 
+@pytest.mark.parametrize("silhouette", [False, True])
+def test_compiled_cylinder_test_equals_the_tensor_one(silhouette, monkeypatch):
+    """classify._cylinder_explains_rms compiled (fits_jit._cylinder_explains_kernel) against its
+    tensor path: the same verdict and the RMS of all distances (the tensor formula) to float
+    rounding, on a noisy can seen from the camera (explained), the same can seen from behind (its
+    radial directions face away), a wrong radius, too few points within the noise and a radius
+    outside the plausible range; float32 noise bounds as the stage passes them."""
+    from env3d_torch.segmentation import fits_jit
+    from env3d_torch.segmentation.classify import _cylinder_explains_rms, _cyl_residual
+    from env3d_torch.segmentation.grg import GRGParams
+
+    if not fits_jit.available():
+        pytest.skip("numba not importable")
+    g = torch.Generator().manual_seed(5)
+    n = 3000
+    ang = math.pi / 2 + (torch.rand(n, generator=g, dtype=torch.float64) - 0.5) * 2.4  # the front, facing the camera at z<0
+    h = torch.rand(n, generator=g, dtype=torch.float64) - 0.5
+    r0 = 0.05
+    front = torch.stack([0.1 + r0 * torch.cos(ang), h, 1.5 - r0 * torch.sin(ang)], 1)
+    front = front + 1e-3 * torch.randn(front.shape, generator=g, dtype=torch.float64)
+    back = front * torch.tensor([1.0, 1.0, -1.0], dtype=torch.float64) + torch.tensor([0.0, 0.0, 3.0], dtype=torch.float64)
+    a = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+    o = torch.tensor([0.1, 0.0, 1.5], dtype=torch.float64)
+    sig = torch.full((n,), 1e-3, dtype=torch.float32)
+    prm = GRGParams()
+    cases = [(front, r0, True), (back, r0, False), (front, r0 + 0.01, False), (front[:100], r0, False), (front, 5.0, False)]
+    for pk, r, want in cases:
+        rt = torch.tensor(r, dtype=torch.float64)
+        ok_c, rms_c = _cylinder_explains_rms(pk, a, o, rt, sig[: pk.shape[0]], 1e-3, prm, silhouette=silhouette)
+        monkeypatch.setattr(fits_jit, "available", lambda: False)
+        ok_t, _ = _cylinder_explains_rms(pk, a, o, rt, sig[: pk.shape[0]], 1e-3, prm, silhouette=silhouette)
+        monkeypatch.undo()
+        assert ok_c == ok_t
+        if not (silhouette and pk is back):  # seen from behind, the silhouette rule may accept the rim
+            assert ok_c == want
+        if r < 1.0:
+            assert abs(rms_c - float(_cyl_residual(pk, a, o, rt).pow(2).mean().sqrt())) < 1e-12
+        else:
+            assert rms_c is None
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_compiled_ransac_planes_equal_the_torch_ones(dtype, monkeypatch):
     """classify._ransac_planes_np (the compiled rounds of fits_jit.py) against the tensor code of

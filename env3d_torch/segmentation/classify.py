@@ -288,15 +288,37 @@ def _cylinder_explains(pk: Tensor, a: Tensor, o: Tensor, r: Tensor, sig: Tensor,
     as facing (the angle a noise bound turns it there), and the share needed is at most
     ``prm.cyl_share``: a whole plane segment retested as a cylinder may hold a rim of the surface
     around it, as much as the fit may leave."""
-    if not (_CYL_R_MIN < float(r) < _CYL_R_MAX) or not _fits_within_noise(_cyl_residual(pk, a, o, r), sig, s_med, prm, prm.s_min):
-        return False
+    return _cylinder_explains_rms(pk, a, o, r, sig, s_med, prm, silhouette)[0]
+
+
+def _cylinder_explains_rms(pk: Tensor, a: Tensor, o: Tensor, r: Tensor, sig: Tensor, s_med: float, prm,
+                           silhouette: bool = False) -> tuple[bool, float | None]:
+    """:func:`_cylinder_explains` and the RMS of the distances of all of ``pk`` to the cylinder
+    (``None`` where the radius test fails first, or where the tensor path stopped before it). On
+    the CPU without autograd in one compiled pass (:func:`.fits_jit._cylinder_explains_kernel`, the
+    same tests to float rounding)."""
+    if not (_CYL_R_MIN < float(r) < _CYL_R_MAX):
+        return False, None
+    from . import fits_jit as _fj
+
+    if pk.device.type == "cpu" and _fj.available() and not (pk.requires_grad or a.requires_grad or o.requires_grad or r.requires_grad):
+        sg = sig.detach().numpy()
+        tol = min(0.5, s_med / max(float(r), 1e-9)) if silhouette else 0.0
+        need = min(prm.cyl_convex, prm.cyl_share) if silhouette else prm.cyl_convex
+        ok, rms = _fj._cylinder_explains_kernel(pk.detach().numpy(), a.detach().numpy(), o.detach().numpy(), float(r), sg,
+                                                sg.dtype.type(prm.k_px), float(prm.cyl_share), int(prm.s_min),
+                                                float(prm.k_rms * s_med), bool(silhouette), float(tol), float(need))
+        return bool(ok), float(rms)
+    res = _cyl_residual(pk, a, o, r)
+    if not _fits_within_noise(res, sig, s_med, prm, prm.s_min):
+        return False, None
     q = pk - o
     w = q - (q @ a)[:, None] * a
     if silhouette:
         tol = min(0.5, s_med / max(float(r), 1e-9))
         cosv = (w * pk).sum(-1) / (w.norm(dim=-1) * pk.norm(dim=-1)).clamp_min(1e-12)
-        return float((cosv < tol).to(torch.float64).mean()) >= min(prm.cyl_convex, prm.cyl_share)
-    return float(((w * pk).sum(-1) < 0).to(torch.float64).mean()) >= prm.cyl_convex
+        return float((cosv < tol).to(torch.float64).mean()) >= min(prm.cyl_convex, prm.cyl_share), None
+    return float(((w * pk).sum(-1) < 0).to(torch.float64).mean()) >= prm.cyl_convex, None
 
 
 def _planes_explain_better(idx: Tensor, residual, Pf: Tensor, sigf: Tensor,
@@ -554,8 +576,10 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
             idx = _pixels_of(k)
             pk = P.reshape(3, -1)[:, idx].T.to(torch.float64)
             a, o, r, _ = fit_cylinder(pk, None, 2.0 * float(sigf[idx].median()), generator=g0, axis=t_q[k], inliers=False)
-            crms = float(_cyl_residual(pk, a, o, r).pow(2).mean().sqrt())
-            if float(r) < 1.0 and crms < prm.curved_rms_ratio * float(rms[k]) and _cylinder_explains(pk, a, o, r, sigf[idx], float(sigf[idx].median()), prm):
+            ok_e, crms = _cylinder_explains_rms(pk, a, o, r, sigf[idx], float(sigf[idx].median()), prm)
+            if crms is None:
+                crms = float(_cyl_residual(pk, a, o, r).pow(2).mean().sqrt())
+            if float(r) < 1.0 and crms < prm.curved_rms_ratio * float(rms[k]) and ok_e:
                 planar[k] = False
                 cache[k] = (None, (a, o, r), crms)  # explained, with this RMS (not tested again below)
     # planes: accept pixels within k_px sigma of their component plane
@@ -606,9 +630,9 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
                 # leaves its curvature mismatch on top of the noise)
                 # ... and a ball that a cylinder explains within the noise (far away, at Kinect
                 # noise) is fitted clearly better by a sphere
-                ok = c_rms is not None or _cylinder_explains(pk, a, o, r, sigf[idx], s_med, prm)
+                ok, e_rms = (True, c_rms) if c_rms is not None else _cylinder_explains_rms(pk, a, o, r, sigf[idx], s_med, prm)
                 if ok:
-                    crms = c_rms if c_rms is not None else float(_cyl_residual(pk, a, o, r).pow(2).mean().sqrt())
+                    crms = e_rms if e_rms is not None else float(_cyl_residual(pk, a, o, r).pow(2).mean().sqrt())
                     ok = not (crms > 0.75 * s_med and _planes_explain_better(
                         idx, lambda q, a=a, o=o, r=r: _cyl_residual(q, a, o, r), Pf, sigf, H, W, prm, gen_r, half=half)
                     ) and _sphere_fits_better(pk, crms, prm) is None
@@ -1139,10 +1163,10 @@ def curved_plane_segments(L: Tensor, P: Tensor, models, sig: Tensor, noise, prm,
         pk, sk, sm = pts[:, pp].T, sg[pp], float(s_med[j])
         a, o, r, _ = fit_cylinder(pk, None, 2.0 * sm, generator=gen, axis=t_q[j], inliers=False)
         a, o, r = refine_cylinder(pk, a, o, r)
-        if not _cylinder_explains(pk, a, o, r, sk, sm, prm, silhouette=True) or not _bulges(pk, a, o, r, sm, prm) \
-                or not _profile_fits(pk, a, o, r):
+        ok_e, e_rms = _cylinder_explains_rms(pk, a, o, r, sk, sm, prm, silhouette=True)
+        if not ok_e or not _bulges(pk, a, o, r, sm, prm) or not _profile_fits(pk, a, o, r):
             continue
-        c_rms = float(_cyl_residual(pk, a, o, r).pow(2).mean().sqrt())
+        c_rms = e_rms if e_rms is not None else float(_cyl_residual(pk, a, o, r).pow(2).mean().sqrt())
         if c_rms >= prm.curved_rms_ratio * float(p_rms[j]):
             continue
         sph = _sphere_fits_better(pk, c_rms, prm)

@@ -172,7 +172,58 @@ def _refine_cylinder_kernel(pts, a, o, r, iters, step):
     return a, o, r
 
 
-jit_all(globals(), ("_add_row3", "_solve3", "_kasa", "_refine_circle", "_ransac_circle_kernel", "_refine_cylinder_kernel"))
+def _cylinder_explains_kernel(pk, a, o, r, sig, kp, share, n_min, rms_max, silhouette, tol, need):
+    """:func:`.classify._cylinder_explains` after its radius test, one pass over ``pk (N,3)``
+    (float64) with the noise bounds ``sig (N,)`` (their dtype; ``kp`` in it, as the tensor code
+    multiplies): the distances ``| |w| - r |`` (``w`` the part of ``pk - o`` across the axis ``a``),
+    the share and RMS within ``kp sig``, then the share of radial directions facing the camera
+    (``w . p < 0``; with ``silhouette``, ``cos(w, p) < tol``) against ``need``. Returns
+    ``(explains, rms)``, ``rms`` of all the distances (the RMS the callers compare next)."""
+    N = pk.shape[0]
+    res = np.empty(N)
+    dots = np.empty(N)
+    ws = np.empty(N)
+    s_in = 0.0
+    s_all = 0.0
+    n_in = 0
+    for i in range(N):
+        q0 = pk[i, 0] - o[0]
+        q1 = pk[i, 1] - o[1]
+        q2 = pk[i, 2] - o[2]
+        al = q0 * a[0] + q1 * a[1] + q2 * a[2]
+        w0 = q0 - al * a[0]
+        w1 = q1 - al * a[1]
+        w2 = q2 - al * a[2]
+        ww = w0 * w0 + w1 * w1 + w2 * w2
+        e = abs(np.sqrt(ww) - r)
+        res[i] = e
+        ws[i] = ww
+        dots[i] = w0 * pk[i, 0] + w1 * pk[i, 1] + w2 * pk[i, 2]
+        s_all += e * e
+        if e <= kp * sig[i]:
+            s_in += e * e
+            n_in += 1
+    rms = np.sqrt(s_all / N) if N > 0 else 0.0
+    if n_in < max(n_min, int(share * N)) or n_in == 0:
+        return False, rms
+    if np.sqrt(s_in / n_in) > rms_max:
+        return False, rms
+    m = 0
+    for i in range(N):
+        if silhouette:
+            pp = pk[i, 0] * pk[i, 0] + pk[i, 1] * pk[i, 1] + pk[i, 2] * pk[i, 2]
+            den = np.sqrt(ws[i]) * np.sqrt(pp)
+            if den < 1e-12:
+                den = 1e-12
+            if dots[i] / den < tol:
+                m += 1
+        elif dots[i] < 0:
+            m += 1
+    return m / N >= need, rms
+
+
+jit_all(globals(), ("_add_row3", "_solve3", "_kasa", "_refine_circle", "_ransac_circle_kernel", "_refine_cylinder_kernel",
+                    "_cylinder_explains_kernel"))
 
 
 def ransac_circle_np(xy, idx, sel, tol: float):
