@@ -792,6 +792,38 @@ def test_compiled_circle_and_cylinder_fits_equal_the_torch_ones():
     assert abs(float(rr1) - 0.04) < 2e-4 and float(a1[1].abs()) > math.cos(math.radians(0.5))
 
 
+@pytest.mark.parametrize("n", [300, 5000])
+def test_compiled_cylinder_fit_equals_the_tensor_one(n, monkeypatch):
+    """classify.fit_cylinder compiled (fits_jit._fit_cylinder_kernel, taken with ``inliers=False``)
+    against its tensor path: the same axis, origin and radius to float rounding from the same
+    generator, which is left in the same state (the later fits draw the same numbers); about a
+    given (not unit) axis and about the axis of the normals; the fit is the true can."""
+    from env3d_torch.segmentation import fits_jit
+    from env3d_torch.segmentation.classify import fit_cylinder
+
+    if not fits_jit.available():
+        pytest.skip("numba not importable")
+    g = torch.Generator().manual_seed(9)
+    ang = math.pi / 2 + (torch.rand(n, generator=g, dtype=torch.float64) - 0.5) * 2.0
+    h = torch.rand(n, generator=g, dtype=torch.float64) - 0.5
+    radial = torch.stack([torch.cos(ang), torch.zeros(n, dtype=torch.float64), -torch.sin(ang)], 1)
+    pts = torch.tensor([0.1, 0.0, 1.5], dtype=torch.float64) + 0.04 * radial + h[:, None] * torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+    pts = pts + 5e-4 * torch.randn(pts.shape, generator=g, dtype=torch.float64)
+    nrm = radial + 0.02 * torch.randn(radial.shape, generator=g, dtype=torch.float64)
+    for normals, axis in ((None, torch.tensor([0.001, 2.0, -0.0005], dtype=torch.float64)), (nrm, None)):
+        g1, g2 = torch.Generator().manual_seed(4), torch.Generator().manual_seed(4)
+        a1, o1, r1, i1 = fit_cylinder(pts, normals, 1e-3, generator=g1, axis=axis, inliers=False)
+        monkeypatch.setattr(fits_jit, "available", lambda: False)
+        a2, o2, r2, _ = fit_cylinder(pts, normals, 1e-3, generator=g2, axis=axis, inliers=False)
+        monkeypatch.undo()
+        assert i1 is None
+        assert torch.allclose(a1, a2, atol=1e-12) and torch.allclose(o1, o2, atol=1e-10) and abs(float(r1 - r2)) < 1e-10
+        assert torch.equal(torch.randint(0, 1000, (5,), generator=g1), torch.randint(0, 1000, (5,), generator=g2))
+        assert abs(float(r1) - 0.04) < 1e-3 and abs(float(a1[1])) > math.cos(math.radians(2.0))  # before the refit
+        w = (o1 - torch.tensor([0.1, 0.0, 1.5], dtype=torch.float64)) * torch.tensor([1.0, 0.0, 1.0], dtype=torch.float64)
+        assert float(w.norm()) < 2e-3
+
+
 @pytest.mark.parametrize("silhouette", [False, True])
 def test_compiled_cylinder_test_equals_the_tensor_one(silhouette, monkeypatch):
     """classify._cylinder_explains_rms compiled (fits_jit._cylinder_explains_kernel) against its

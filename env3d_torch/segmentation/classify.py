@@ -74,6 +74,20 @@ def fit_cylinder(pts: Tensor, normals: Tensor | None, tol: float, generator: tor
         lam, vec = normal_scatter(normals)
         a = vec[:, 0]
     else:
+        a = axis
+    n = pts.shape[0]
+    st = -(-n // _FIT_MAX)  # the circle from at most _FIT_MAX points (a regular subsample)
+    nxy = len(range(0, n, st))
+    from . import fits_jit as _fj
+
+    if (not inliers and nxy >= 3 and pts.device.type == "cpu" and pts.dtype == torch.float64 and _fj.available()
+            and not (pts.requires_grad or a.requires_grad)):
+        # the same fit in one compiled pass (the circle's draws first, as ransac_circle takes them)
+        idx = torch.randint(0, nxy, (32, 3), generator=generator)
+        sel = torch.randint(0, nxy, (384,), generator=generator).numpy() if nxy > 384 else np.zeros(0, np.int64)
+        a_, o_, r_ = _fj._fit_cylinder_kernel(pts.numpy(), a.detach().to(torch.float64).numpy(), axis is None, st, idx.numpy(), sel, float(tol))
+        return torch.from_numpy(a_), torch.from_numpy(o_), torch.tensor(r_, dtype=torch.float64), None
+    if axis is not None:
         a = axis / axis.norm()
     tmp = torch.tensor([1.0, 0.0, 0.0], dtype=pts.dtype, device=pts.device)
     if float(a[0].abs()) > 0.9:
@@ -83,7 +97,6 @@ def fit_cylinder(pts: Tensor, normals: Tensor | None, tol: float, generator: tor
     e2 = torch.linalg.cross(a, e1)
     c0 = pts.mean(0)
     q = pts - c0
-    st = -(-pts.shape[0] // _FIT_MAX)  # the circle from at most _FIT_MAX points (a regular subsample)
     xy = torch.stack([q[::st] @ e1, q[::st] @ e2], -1)
     cc, r, _ = ransac_circle(xy, tol, generator=generator)
     o = c0 + cc[0] * e1 + cc[1] * e2

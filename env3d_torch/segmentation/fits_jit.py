@@ -172,6 +172,38 @@ def _refine_cylinder_kernel(pts, a, o, r, iters, step):
     return a, o, r
 
 
+def _fit_cylinder_kernel(pts, ax, unit, st, idx, sel, tol):
+    """:func:`.classify.fit_cylinder` on ``pts (N,3)`` about the axis direction ``ax (3,)`` (a unit
+    vector already with ``unit``, else normalised) after
+    its circle's draws (``idx``, ``sel`` as :func:`_ransac_circle_kernel` takes them): the unit
+    axis, a basis across it, the points about their centroid projected on it (every ``st``-th),
+    the RANSAC circle there, its centre back in 3-D. Returns ``(a (3,), o (3,), r)``."""
+    N = pts.shape[0]
+    nrm = 1.0 if unit else np.sqrt(ax[0] * ax[0] + ax[1] * ax[1] + ax[2] * ax[2])
+    a = np.array([ax[0] / nrm, ax[1] / nrm, ax[2] / nrm])
+    t0, t1, t2 = (0.0, 1.0, 0.0) if abs(a[0]) > 0.9 else (1.0, 0.0, 0.0)
+    e1 = np.array([a[1] * t2 - a[2] * t1, a[2] * t0 - a[0] * t2, a[0] * t1 - a[1] * t0])
+    n1 = np.sqrt(e1[0] * e1[0] + e1[1] * e1[1] + e1[2] * e1[2])
+    e1 /= n1
+    e2 = np.array([a[1] * e1[2] - a[2] * e1[1], a[2] * e1[0] - a[0] * e1[2], a[0] * e1[1] - a[1] * e1[0]])
+    c0 = np.zeros(3)
+    for i in range(N):
+        for u in range(3):
+            c0[u] += pts[i, u]
+    c0 /= N
+    m = (N + st - 1) // st
+    x = np.empty(m)
+    y = np.empty(m)
+    for j in range(m):
+        i = j * st
+        q0, q1, q2 = pts[i, 0] - c0[0], pts[i, 1] - c0[1], pts[i, 2] - c0[2]
+        x[j] = q0 * e1[0] + q1 * e1[1] + q2 * e1[2]
+        y[j] = q0 * e2[0] + q1 * e2[1] + q2 * e2[2]
+    cx, cy, r, _ = _ransac_circle_kernel(x, y, idx, sel, tol)
+    o = np.array([c0[0] + cx * e1[0] + cy * e2[0], c0[1] + cx * e1[1] + cy * e2[1], c0[2] + cx * e1[2] + cy * e2[2]])
+    return a, o, r
+
+
 def _cylinder_explains_kernel(pk, a, o, r, sig, kp, share, n_min, rms_max, silhouette, tol, need):
     """:func:`.classify._cylinder_explains` after its radius test, one pass over ``pk (N,3)``
     (float64) with the noise bounds ``sig (N,)`` (their dtype; ``kp`` in it, as the tensor code
@@ -223,7 +255,7 @@ def _cylinder_explains_kernel(pk, a, o, r, sig, kp, share, n_min, rms_max, silho
 
 
 jit_all(globals(), ("_add_row3", "_solve3", "_kasa", "_refine_circle", "_ransac_circle_kernel", "_refine_cylinder_kernel",
-                    "_cylinder_explains_kernel"))
+                    "_cylinder_explains_kernel", "_fit_cylinder_kernel"))
 
 
 def ransac_circle_np(xy, idx, sel, tol: float):
