@@ -4,15 +4,21 @@ checkout's (a ``git worktree`` of an older commit), on the inputs the stage rece
 (the machine's drift, which swamps whole-frame comparisons on the shared CPU, hits both alike).
 
 Stages: ``describe`` (``describe.describe_frame`` with that checkout's ``contours.py``),
-``connectivity`` (``connectivity.split_disconnected``). The other checkout's modules are loaded
-into this package under new names, so both versions share everything else. Prints the median and
-the minimum per frame of both and writes JSON.
+``connectivity`` (``connectivity.split_disconnected``), ``curved`` (``classify.leftovers``, the
+curved-surface stage with its re-split), ``cyl_strips`` (``classify.merge_cylinder_strips`` and
+``classify.curved_plane_segments``, timed together). The other checkout's modules are loaded into
+this package under new names, so both versions share everything else (the compiled kernels of
+``fits_jit.py`` / ``rings.py`` included: a change there is timed on both sides). The stages that
+change their arguments (the model table, the labels) get a fresh copy of the captured inputs for
+every call, made outside the timed region. Prints the median and the minimum per frame of both
+and writes JSON.
 
-    ENV3D_DATA=../shared/data .venv/bin/python scripts/ab_stage_timing.py --base /tmp/wt [--reps 12] [--out PATH]
+    ENV3D_DATA=../shared/data .venv/bin/python scripts/ab_stage_timing.py --base /tmp/wt [--reps 12] [--stages curved,describe] [--out PATH]
 """
 from __future__ import annotations
 
 import argparse
+import copy
 import importlib.util
 import json
 import pathlib
@@ -40,9 +46,10 @@ def main():
     ap.add_argument("--base", required=True, help="root of the other checkout")
     ap.add_argument("--reps", type=int, default=12)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--stages", default="describe,connectivity,curved,cyl_strips")
     A = ap.parse_args()
     import env3d_torch
-    from env3d_torch.segmentation import connectivity as cn_new, describe as de_new
+    from env3d_torch.segmentation import classify as cl_new, connectivity as cn_new, describe as de_new
     from profile_segmentation_tum import tum_frames
 
     base = pathlib.Path(A.base).resolve()
@@ -50,43 +57,59 @@ def main():
     de_old = _load(base, "describe", "describe_ab_base")
     de_old.mask_polygons = ct_old.mask_polygons  # the base's describe with the base's contours
     cn_old = _load(base, "connectivity", "connectivity_ab_base")
+    cl_old = _load(base, "classify", "classify_ab_base")
     frames = tum_frames()
     if not frames:
         print(f"no TUM frames under {env3d_torch.data_root() / 'tum_fr1_rpy'}")
         return
-    caps = {"describe": [], "connectivity": []}
-    f_de, f_cn = de_new.describe_frame, cn_new.split_disconnected
+    # stage -> (module of this checkout, its function names, the base's module, inputs changed by the call)
+    spec = {"describe": (de_new, ["describe_frame"], de_old, False), "connectivity": (cn_new, ["split_disconnected"], cn_old, False),
+            "curved": (cl_new, ["leftovers"], cl_old, True),
+            "cyl_strips": (cl_new, ["merge_cylinder_strips", "curved_plane_segments"], cl_old, True)}
+    stages = [x for x in A.stages.split(",") if x]
+    caps = {st: [] for st in stages}
+    saved = []
+    for st in stages:
+        mod, names, _, mut = spec[st]
+        for nm in names:
+            f0 = getattr(mod, nm)
 
-    def cap_de(*a, **k):
-        caps["describe"].append((a, k))
-        return f_de(*a, **k)
+            def cap(*a, _f=f0, _st=st, _nm=nm, _mut=mut, **k):
+                if _f.__name__ == "leftovers" and k.get("depth", 0) > 0:  # the recursion is part of the top call
+                    return _f(*a, **k)
+                caps[_st].append((_nm, copy.deepcopy((a, k)) if _mut else (a, k)))
+                return _f(*a, **k)
 
-    def cap_cn(*a, **k):
-        caps["connectivity"].append((a, k))
-        return f_cn(*a, **k)
-
-    de_new.describe_frame, cn_new.split_disconnected = cap_de, cap_cn
+            saved.append((mod, nm, f0))
+            setattr(mod, nm, cap)
     try:
         for f in frames:
             env3d_torch.segment(f)
     finally:
-        de_new.describe_frame, cn_new.split_disconnected = f_de, f_cn
-    pairs = {"describe": (de_old.describe_frame, f_de), "connectivity": (cn_old.split_disconnected, f_cn)}
+        for mod, nm, f0 in saved:
+            setattr(mod, nm, f0)
     out = {}
     print(f"{'stage':14s} {'base med':>9s} {'now med':>9s} {'base min':>9s} {'now min':>9s}  ms per frame (TUM 0/15/30/45/200)")
-    for stage, (old, new) in pairs.items():
+    for stage in stages:
+        mod, _, mod_old, mut = spec[stage]
         calls = caps[stage]
-        for fn in (old, new):  # compile / warm up
-            for a, k in calls:
-                fn(*a, **k)
+        fns = {"base": lambda nm, a, k: getattr(mod_old, nm)(*a, **k), "now": lambda nm, a, k: getattr(mod, nm)(*a, **k)}
+        fresh = (lambda ak: copy.deepcopy(ak)) if mut else (lambda ak: ak)
+        for tag in fns:  # compile / warm up
+            for nm, ak in calls:
+                a, k = fresh(ak)
+                fns[tag](nm, a, k)
         t = {"base": np.zeros((A.reps, len(calls))), "now": np.zeros((A.reps, len(calls)))}
         for r in range(A.reps):
-            for j, (a, k) in enumerate(calls):
-                for tag, fn in ((("base", old), ("now", new)) if (r + j) % 2 == 0 else (("now", new), ("base", old))):
+            for j, (nm, ak) in enumerate(calls):
+                for tag in (("base", "now") if (r + j) % 2 == 0 else ("now", "base")):
+                    a, k = fresh(ak)
                     t0 = time.perf_counter()
-                    fn(*a, **k)
+                    fns[tag](nm, a, k)
                     t[tag][r, j] = (time.perf_counter() - t0) * 1e3
-        row = {tag: {"median_ms_per_frame": float(np.median(v, 0).mean()), "min_ms_per_frame": float(v.min(0).mean())} for tag, v in t.items()}
+        # per frame: the calls of one frame are summed (cyl_strips: two functions per frame)
+        nf = len(frames)
+        row = {tag: {"median_ms_per_frame": float(np.median(v, 0).sum() / nf), "min_ms_per_frame": float(v.min(0).sum() / nf)} for tag, v in t.items()}
         out[stage] = row
         print(f"{stage:14s} {row['base']['median_ms_per_frame']:9.2f} {row['now']['median_ms_per_frame']:9.2f} "
               f"{row['base']['min_ms_per_frame']:9.2f} {row['now']['min_ms_per_frame']:9.2f}")

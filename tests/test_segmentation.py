@@ -792,6 +792,34 @@ def test_compiled_circle_and_cylinder_fits_equal_the_torch_ones():
     assert abs(float(rr1) - 0.04) < 2e-4 and float(a1[1].abs()) > math.cos(math.radians(0.5))
 
 
+def test_compiled_arc_span_equals_angular_coverage():
+    """classify._arc_span compiled (fits_jit._arc_span_kernel) against
+    primitives.cylinder.angular_coverage with the same trim: the same span to float rounding about
+    axes along a coordinate axis (tied helper axes), tilted and not of unit length, for arcs of a
+    few degrees up to a full turn and 2 points; the span of a known arc is its angle less the trim."""
+    from env3d_torch.segmentation import fits_jit
+    from env3d_torch.segmentation.classify import _arc_span
+    from env3d_torch.primitives.cylinder import angular_coverage
+    from env3d_torch.primitives.plane import tangent_basis
+
+    if not fits_jit.available():
+        pytest.skip("numba not importable")
+    g = torch.Generator().manual_seed(2)
+    o = torch.tensor([0.2, -0.1, 1.4], dtype=torch.float64)
+    for ax in ([0.0, 1.0, 0.0], [0.0, 0.0, 3.0], [0.3, 0.9, -0.2], [1.0, 1.0, 1.0]):
+        a = torch.tensor(ax, dtype=torch.float64)
+        B = tangent_basis(a / a.norm())
+        for span, n in ((0.1, 500), (1.5, 2000), (2 * math.pi, 3000), (1.0, 2)):
+            t = (torch.rand(n, generator=g, dtype=torch.float64) - 0.5) * span
+            h = torch.rand(n, generator=g, dtype=torch.float64)
+            pts = o + 0.05 * (torch.cos(t)[:, None] * B[:, 0] + torch.sin(t)[:, None] * B[:, 1]) + h[:, None] * a
+            want = float(angular_coverage(pts, a, o, trim=0.02))
+            got = _arc_span(pts, a, o, 0.02)
+            assert abs(got - want) < 1e-12
+            if span < 3 and n > 2:
+                assert abs(got - 0.96 * span) < 0.05 * span
+
+
 @pytest.mark.parametrize("n", [300, 5000])
 def test_compiled_cylinder_fit_equals_the_tensor_one(n, monkeypatch):
     """classify.fit_cylinder compiled (fits_jit._fit_cylinder_kernel, taken with ``inliers=False``)

@@ -211,6 +211,20 @@ def quadric_residual(pts: Tensor, sol: Tensor, e1: Tensor, e2: Tensor, n: Tensor
     return (sol[0] * u * u + sol[1] * u * v + sol[2] * v * v + sol[3] * u + sol[4] * v + sol[5] - w).abs()
 
 
+def _arc_span(pk: Tensor, a: Tensor, o: Tensor, trim: float) -> float:
+    """``angular_coverage(pk, a, o, trim=trim)`` (radians) of ``pk (N,3)``; on the CPU without
+    autograd in one compiled pass (:func:`.fits_jit._arc_span_kernel`, the same angles and
+    quantiles to float rounding)."""
+    from . import fits_jit as _fj
+
+    if (pk.device.type == "cpu" and pk.dtype == torch.float64 and _fj.available() and 0.0 < trim < 0.5
+            and not (pk.requires_grad or a.requires_grad or o.requires_grad)):
+        return float(_fj._arc_span_kernel(pk.numpy(), a.detach().to(torch.float64).numpy(), o.detach().to(torch.float64).numpy(), float(trim)))
+    from ..primitives.cylinder import angular_coverage
+
+    return float(angular_coverage(pk, a, o, trim=trim))
+
+
 def _bulges(pk: Tensor, a: Tensor, o: Tensor, r, s_med: float, prm) -> bool:
     """Is the cylinder ``(a, o, r)`` told from a plane on the points ``pk (N,3)``? Its visible arc
     (2-98 % of the points about the axis, at most a half turn) must bulge at least
@@ -219,10 +233,8 @@ def _bulges(pk: Tensor, a: Tensor, o: Tensor, r, s_med: float, prm) -> bool:
     planes, a large radius fitted to a nearly flat patch)."""
     if prm.cyl_sagitta <= 0:
         return True
-    from ..primitives.cylinder import angular_coverage
-
     step = max(1, pk.shape[0] // _FIT_MAX)  # quantiles of a regular subsample
-    arc = min(float(angular_coverage(pk[::step], a, o, trim=0.02)), math.pi)
+    arc = min(_arc_span(pk[::step], a, o, 0.02), math.pi)
     return float(r) * (1.0 - math.cos(arc / 2)) >= prm.cyl_sagitta * s_med
 
 
@@ -937,7 +949,6 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
 
     ``L (H,W)`` labels (merged ids), ``P (3,H,W)``, ``sig``/``jump (H,W)``. Returns new labels; the new
     cylinders are appended to ``models`` (the strips' ids are left unused)."""
-    from ..primitives.cylinder import angular_coverage
     from .rings import edge_components
     from .graph import _gap_pairs
     from .grg import PLANE, CYL, plane_from_moments
@@ -1017,7 +1028,7 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
         rc = _cyl_residual(pk, a, o, r)
         if float((rc * rc).sum()) > 1.2 * rss_p:
             continue
-        if _strip_normals_span(nm, a) > float(angular_coverage(pk, a, o, trim=0.02)) + _STRIP_SPAN_TOL:
+        if _strip_normals_span(nm, a) > _arc_span(pk, a, o, 0.02) + _STRIP_SPAN_TOL:
             continue  # the strips turn more than the points go round the axis (2-98 % of them): no cylinder
         if not _bulges(pk, a, o, r, s_med, prm):
             continue  # the arc is flat within the noise: the strips stay planes

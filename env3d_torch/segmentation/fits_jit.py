@@ -204,6 +204,59 @@ def _fit_cylinder_kernel(pts, ax, unit, st, idx, sel, tol):
     return a, o, r
 
 
+def _lerp(a, b, w):
+    """``a + w (b - a)`` as torch.lerp evaluates it (from the nearer end)."""
+    return a + w * (b - a) if w < 0.5 else b - (b - a) * (1.0 - w)
+
+
+def _arc_span_kernel(pts, ax, o, trim):
+    """:func:`..primitives.cylinder.angular_coverage` with ``trim`` (no mask) of ``pts (N,3)``
+    about the axis ``ax`` through ``o``: the signed angles from the points' mean direction (the
+    same tangent basis), then the span between the ``trim`` and ``1 - trim`` quantiles (linear
+    interpolation, as torch.quantile)."""
+    N = pts.shape[0]
+    if N == 0:
+        return 0.0
+    nv = max(np.sqrt(ax[0] * ax[0] + ax[1] * ax[1] + ax[2] * ax[2]), 1e-30)
+    v0, v1, v2 = ax[0] / nv, ax[1] / nv, ax[2] / nv
+    k = 0  # the coordinate axis least aligned with v (the first of equal minima)
+    if abs(v1) < abs(v0):
+        k = 1
+    if abs(v2) < (abs(v0) if k == 0 else abs(v1)):
+        k = 2
+    e0, e1, e2 = (1.0 if k == 0 else 0.0), (1.0 if k == 1 else 0.0), (1.0 if k == 2 else 0.0)
+    b0, b1, b2 = v1 * e2 - v2 * e1, v2 * e0 - v0 * e2, v0 * e1 - v1 * e0
+    nb = max(np.sqrt(b0 * b0 + b1 * b1 + b2 * b2), 1e-30)
+    b0, b1, b2 = b0 / nb, b1 / nb, b2 / nb
+    c0, c1, c2 = v1 * b2 - v2 * b1, v2 * b0 - v0 * b2, v0 * b1 - v1 * b0
+    u = np.empty(N)
+    w = np.empty(N)
+    su = 0.0
+    sw = 0.0
+    for i in range(N):
+        p0, p1, p2 = pts[i, 0] - o[0], pts[i, 1] - o[1], pts[i, 2] - o[2]
+        x = p0 * b0 + p1 * b1 + p2 * b2
+        y = p0 * c0 + p1 * c1 + p2 * c2
+        nr = max(np.sqrt(x * x + y * y), 1e-30)
+        u[i] = x / nr
+        w[i] = y / nr
+        su += u[i]
+        sw += w[i]
+    nm = max(np.sqrt(su * su + sw * sw), 1e-30)
+    m0, m1 = su / nm, sw / nm
+    ang = np.empty(N)
+    for i in range(N):
+        ang[i] = np.arctan2(u[i] * m1 - w[i] * m0, u[i] * m0 + w[i] * m1)
+    ang.sort()
+    q = np.empty(2)
+    for t in range(2):
+        pos = (trim if t == 0 else 1.0 - trim) * (N - 1)
+        lo = int(np.floor(pos))
+        hi = min(lo + 1, N - 1)
+        q[t] = _lerp(ang[lo], ang[hi], pos - lo)
+    return max(q[1] - q[0], 0.0)
+
+
 def _cylinder_explains_kernel(pk, a, o, r, sig, kp, share, n_min, rms_max, silhouette, tol, need):
     """:func:`.classify._cylinder_explains` after its radius test, one pass over ``pk (N,3)``
     (float64) with the noise bounds ``sig (N,)`` (their dtype; ``kp`` in it, as the tensor code
@@ -255,7 +308,7 @@ def _cylinder_explains_kernel(pk, a, o, r, sig, kp, share, n_min, rms_max, silho
 
 
 jit_all(globals(), ("_add_row3", "_solve3", "_kasa", "_refine_circle", "_ransac_circle_kernel", "_refine_cylinder_kernel",
-                    "_cylinder_explains_kernel", "_fit_cylinder_kernel"))
+                    "_cylinder_explains_kernel", "_fit_cylinder_kernel", "_lerp", "_arc_span_kernel"))
 
 
 def ransac_circle_np(xy, idx, sel, tol: float):
