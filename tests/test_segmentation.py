@@ -792,6 +792,46 @@ def test_compiled_circle_and_cylinder_fits_equal_the_torch_ones():
     assert abs(float(rr1) - 0.04) < 2e-4 and float(a1[1].abs()) > math.cos(math.radians(0.5))
 
 
+def test_compiled_quadric_residual_and_noise_test_equal_the_tensor_ones(monkeypatch):
+    """classify.quadric_residual and classify._fits_within_noise compiled (fits_jit) against their
+    tensor paths: the same residuals to float rounding on a noisy paraboloid patch (and zero
+    noise-free residuals of its own quadric), the same verdicts on the share and RMS tests (passing,
+    too few within the noise, RMS too large, ``n_min``), float32 and float64 noise bounds."""
+    from env3d_torch.segmentation import fits_jit
+    from env3d_torch.segmentation.classify import quadric_residual, _fits_within_noise
+    from env3d_torch.segmentation.grg import GRGParams
+
+    if not fits_jit.available():
+        pytest.skip("numba not importable")
+    g = torch.Generator().manual_seed(8)
+    n = 4000
+    uv = (torch.rand(n, 2, generator=g, dtype=torch.float64) - 0.5) * 0.3
+    sol = torch.tensor([2.0, 0.5, 1.5, 0.01, -0.02, 0.003], dtype=torch.float64)
+    e1 = torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64)
+    e2 = torch.tensor([0.0, 0.8, 0.6], dtype=torch.float64)
+    nn = torch.linalg.cross(e1, e2)
+    mu = torch.tensor([0.1, 0.2, 1.6], dtype=torch.float64)
+    u, v = uv[:, 0], uv[:, 1]
+    w = sol[0] * u * u + sol[1] * u * v + sol[2] * v * v + sol[3] * u + sol[4] * v + sol[5]
+    exact = mu + u[:, None] * e1 + v[:, None] * e2 + w[:, None] * nn
+    pts = exact + 1e-3 * torch.randn(exact.shape, generator=g, dtype=torch.float64)
+    assert float(quadric_residual(exact, sol, e1, e2, nn, mu).max()) < 1e-12
+    r_c = quadric_residual(pts, sol, e1, e2, nn, mu)
+    monkeypatch.setattr(fits_jit, "available", lambda: False)
+    r_t = quadric_residual(pts, sol, e1, e2, nn, mu)
+    monkeypatch.undo()
+    assert torch.allclose(r_c, r_t, rtol=0, atol=1e-14)
+    prm = GRGParams()
+    for sig_v, s_med, n_min, want in ((1e-3, 1e-3, 0, True), (2e-4, 1e-3, 0, False), (1e-3, 2e-4, 0, False), (1e-3, 1e-3, n + 1, False)):
+        for dt in (torch.float32, torch.float64):
+            sig = torch.full((n,), sig_v, dtype=dt)
+            got = _fits_within_noise(r_t, sig, s_med, prm, n_min)
+            monkeypatch.setattr(fits_jit, "available", lambda: False)
+            ref = _fits_within_noise(r_t, sig, s_med, prm, n_min)
+            monkeypatch.undo()
+            assert got == ref == want
+
+
 def test_compiled_arc_span_equals_angular_coverage():
     """classify._arc_span compiled (fits_jit._arc_span_kernel) against
     primitives.cylinder.angular_coverage with the same trim: the same span to float rounding about

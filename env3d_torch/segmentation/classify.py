@@ -206,6 +206,12 @@ def quadric_residual(pts: Tensor, sol: Tensor, e1: Tensor, e2: Tensor, n: Tensor
     """Height residuals ``|w - (a u^2 + b uv + c v^2 + d u + e v + f)|`` ``(N,)`` of points
     ``pts (N,3)`` to one quadric of :func:`quadric_test` (``sol (6,)``, tangents ``e1, e2``, plane
     normal ``n`` and centroid ``mu``, all ``(3,)``)."""
+    from . import fits_jit as _fj
+
+    if (pts.device.type == "cpu" and pts.dtype == torch.float64 and _fj.available()
+            and not any(t.requires_grad for t in (pts, sol, e1, e2, n, mu))):  # one compiled pass, the same values
+        f = lambda t: t.detach().to(torch.float64).numpy()  # noqa: E731
+        return torch.from_numpy(_fj._quadric_residual_kernel(pts.numpy(), f(sol), f(e1), f(e2), f(n), f(mu)))
     q = pts - mu
     u, v, w = q @ e1, q @ e2, q @ n
     return (sol[0] * u * u + sol[1] * u * v + sol[2] * v * v + sol[3] * u + sol[4] * v + sol[5] - w).abs()
@@ -299,6 +305,12 @@ def _profile_fits(pk: Tensor, a: Tensor, o: Tensor, r) -> bool:
 def _fits_within_noise(res: Tensor, sig: Tensor, s_med: float, prm, n_min: int = 0) -> bool:
     """Does a curved model explain a component? Residuals ``res (N,)``: at least ``cyl_share`` of
     the points (and ``n_min``) within ``k_px sigma`` (``sig (N,)``), their RMS within ``k_rms s_med``."""
+    from . import fits_jit as _fj
+
+    if res.device.type == "cpu" and _fj.available() and not (res.requires_grad or sig.requires_grad):  # one compiled pass
+        sg = sig.numpy()
+        return bool(_fj._within_noise_kernel(res.numpy(), sg, sg.dtype.type(prm.k_px), float(prm.cyl_share), int(n_min),
+                                             float(prm.k_rms * s_med)))
     ok = res <= prm.k_px * sig
     if int(ok.sum()) < max(n_min, int(prm.cyl_share * res.shape[0])):
         return False

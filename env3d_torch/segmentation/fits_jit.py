@@ -204,6 +204,36 @@ def _fit_cylinder_kernel(pts, ax, unit, st, idx, sel, tol):
     return a, o, r
 
 
+def _quadric_residual_kernel(pk, sol, e1, e2, n, mu):
+    """:func:`.classify.quadric_residual` of ``pk (N,3)``: ``|quadric(u, v) - w|`` in the tangent
+    frame ``e1, e2, n`` about ``mu`` (the tensor formula's order of operations)."""
+    N = pk.shape[0]
+    out = np.empty(N)
+    for i in range(N):
+        q0, q1, q2 = pk[i, 0] - mu[0], pk[i, 1] - mu[1], pk[i, 2] - mu[2]
+        u = q0 * e1[0] + q1 * e1[1] + q2 * e1[2]
+        v = q0 * e2[0] + q1 * e2[1] + q2 * e2[2]
+        w = q0 * n[0] + q1 * n[1] + q2 * n[2]
+        out[i] = abs(sol[0] * u * u + sol[1] * u * v + sol[2] * v * v + sol[3] * u + sol[4] * v + sol[5] - w)
+    return out
+
+
+def _within_noise_kernel(res, sig, kp, share, n_min, rms_max):
+    """:func:`.classify._fits_within_noise`: at least ``max(n_min, int(share N))`` of the
+    distances ``res (N,)`` within ``kp sig`` (``sig``'s dtype, as the tensor code multiplies), and
+    their RMS within ``rms_max``."""
+    N = res.size
+    s = 0.0
+    m = 0
+    for i in range(N):
+        if res[i] <= kp * sig[i]:
+            s += res[i] * res[i]
+            m += 1
+    if m < max(n_min, int(share * N)) or m == 0:
+        return False
+    return np.sqrt(s / m) <= rms_max
+
+
 def _lerp(a, b, w):
     """``a + w (b - a)`` as torch.lerp evaluates it (from the nearer end)."""
     return a + w * (b - a) if w < 0.5 else b - (b - a) * (1.0 - w)
@@ -308,7 +338,8 @@ def _cylinder_explains_kernel(pk, a, o, r, sig, kp, share, n_min, rms_max, silho
 
 
 jit_all(globals(), ("_add_row3", "_solve3", "_kasa", "_refine_circle", "_ransac_circle_kernel", "_refine_cylinder_kernel",
-                    "_cylinder_explains_kernel", "_fit_cylinder_kernel", "_lerp", "_arc_span_kernel"))
+                    "_cylinder_explains_kernel", "_fit_cylinder_kernel", "_lerp", "_arc_span_kernel",
+                    "_quadric_residual_kernel", "_within_noise_kernel"))
 
 
 def ransac_circle_np(xy, idx, sel, tol: float):
