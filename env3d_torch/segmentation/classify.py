@@ -923,9 +923,7 @@ def _ransac_planes_np(idx: Tensor, Pf: Tensor, sigf: Tensor, W: int, prm, genera
         covered = sum(int(q_.numel()) for q_, _ in out)
         if need and need - covered > (max_planes - len(out)) * comp.size:
             break
-        keep = np.ones(N, np.bool_)
-        keep[pos_sel] = False
-        rem, P3, tol_r, inv_rr = rem[keep], np.ascontiguousarray(P3[:, keep]), tol_r[keep], inv_rr[keep]
+        rem, P3, tol_r, inv_rr = fj._drop_kernel(rem, P3, tol_r, inv_rr, pos_sel)
     return out
 
 

@@ -424,6 +424,33 @@ def _plane_hyp_kernel(P3, tri, st, tol):
     return best, best_s, nh[best].copy(), dh[best]
 
 
+def _drop_kernel(rem, P3, tol_r, inv_rr, pos_sel):
+    """The remaining points of the sequential RANSAC planes without the positions ``pos_sel``
+    (those of the plane just taken): ``rem (N,)``, ``P3 (3,N)``, ``tol_r (N,)``, ``inv_rr (N,)``
+    compacted in their order (as boolean-mask indexing)."""
+    N = rem.size
+    keep = np.ones(N, np.bool_)
+    for i in range(pos_sel.size):
+        keep[pos_sel[i]] = False
+    m = 0
+    for i in range(N):
+        if keep[i]:
+            m += 1
+    rem2 = np.empty(m, rem.dtype)
+    P2 = np.empty((3, m), P3.dtype)
+    t2 = np.empty(m, tol_r.dtype)
+    i2 = np.empty(m, inv_rr.dtype)
+    j = 0
+    for i in range(N):
+        if keep[i]:
+            rem2[j] = rem[i]
+            P2[0, j], P2[1, j], P2[2, j] = P3[0, i], P3[1, i], P3[2, i]
+            t2[j] = tol_r[i]
+            i2[j] = inv_rr[i]
+            j += 1
+    return rem2, P2, t2, i2
+
+
 def _plane_inliers_kernel(P3, tol, inv_r, n, d, rem, W):
     """Inliers of the plane ``n, d`` among ``P3 (3,N)`` (``|n.p + d| <= tol max(|n.p| inv_r, 0.2)``
     in the points' dtype, ``tol`` and ``inv_r (N,)`` in it too) and their positions in their bounding box. Returns ``pos (M,)`` (into
@@ -1065,6 +1092,6 @@ def _strip_steps_kernel(Xd, sz, inv_r, start, cnt, nj, dj, St, has_s, keep, iter
                 nj[j, u] = nrm[u]
 
 
-jit_all(globals(), ("_plane_hyp_kernel", "_plane_inliers_kernel", "_largest_set_kernel", "_centred_scatter", "_plane_fit_into", "_plane_fit_kernel",
+jit_all(globals(), ("_plane_hyp_kernel", "_drop_kernel", "_plane_inliers_kernel", "_largest_set_kernel", "_centred_scatter", "_plane_fit_into", "_plane_fit_kernel",
                     "_planes_fit_kernel", "_sigma_ci", "_part_fits", "_union_fits", "_component_sums", "_merge_scores", "_keep_mutual_best", "_chain_test",
                     "_cell_merge_kernel", "_final_merge_kernel", "_lower_solve3", "_cov_plane_into", "_strip_steps_kernel"))
