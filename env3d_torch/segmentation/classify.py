@@ -549,13 +549,15 @@ def leftover_planes(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor,
 
 
 def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump: Tensor, prm, b: int, depth: int = 0,
-              budget: list | None = None) -> Tensor:
+              budget: list | None = None, half: dict | None = None) -> Tensor:
     """Curved-surface stage on one frame: connected components of unlabelled pixels (cut at depth
     jumps) become small planes, cylinders or "other" segments (added to ``models``).
 
     Args:
         L: ``(H,W)`` labels; P: ``(3,H,W)`` points; V: ``(H,W)`` valid; noise: :class:`.cells.NoiseModel`;
-        sig, jump: ``(H,W)`` noise bound and depth-jump threshold (m). Returns the updated labels.
+        sig, jump: ``(H,W)`` noise bound and depth-jump threshold (m). ``depth``, ``budget``, ``half``:
+        the second pass's level, the frame's RANSAC budget and coarse grid (internal). Returns the
+        updated labels.
     """
     from .grg import PLANE, CYL, OTHER, plane_from_moments
 
@@ -632,7 +634,9 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
         budget = [_RANSAC_PLANES]  # RANSAC planes per frame, shared with the second pass (a bound on the time)
     rest = []
     split = []  # (component, pixels) for the half-block re-split
-    half = {}  # the 2x coarser grid of _planes_explain_better, built once per call
+    # the 2x coarser grid of _planes_explain_better, built once per frame: the second pass's
+    # pixels are pixels of this pass's big components, whose noise bounds it holds already
+    half = {} if half is None else half
     zero = torch.zeros((), dtype=torch.float64, device=dev)
     from .grg import scaled_cell
 
@@ -775,7 +779,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
     if rest:
         Vr = torch.zeros(H * W, dtype=torch.bool, device=dev)
         Vr[torch.cat(rest)] = True
-        return leftovers(Lf.view(H, W), P, Vr.view(H, W), models, noise, sig, jump, prm, b, depth=depth + 1, budget=budget)
+        return leftovers(Lf.view(H, W), P, Vr.view(H, W), models, noise, sig, jump, prm, b, depth=depth + 1, budget=budget, half=half)
     return Lf.view(H, W)
 
 
