@@ -979,6 +979,49 @@ def test_compiled_ransac_planes_equal_the_torch_ones(dtype, monkeypatch):
         assert any(float(nf @ n) > math.cos(math.radians(2.0)) and abs(float(df) - dd) < 0.02 for _, (nf, df, _) in a)
 
 
+@pytest.mark.parametrize("size", [(120, 160, 5), (300, 400, 4)])
+def test_compiled_seed_blocks_equal_the_tensor_tests(size):
+    """grg._seed_blocks (the block tests before the seed labelling: noise bounds, planar and interior
+    blocks, the normal-noise scale, the homogeneous-normal test) compiled
+    (rings._seed_blocks_kernel) against its tensor form, on block statistics of two planes, a rough
+    part, holes and noise, with one and with four noise bins, below and above 4096 blocks (the noise
+    model's two forms): the same planar and interior blocks, the same scale, the bounds to float
+    rounding; seeds on the planes only."""
+    from env3d_torch.segmentation import rings as rk
+    from env3d_torch.segmentation.cells import cell_prefix, NoiseModel
+    from env3d_torch.segmentation.grg import GRGParams, _seed_blocks
+
+    if not rk.available():
+        pytest.skip("numba not importable")
+    H, W, c = size
+    g = torch.Generator().manual_seed(6)
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
+    x, y = (u - W / 2) / 300, (v - H / 2) / 300
+    z = torch.where(u < W / 3, 1.2 / (1 - 0.5 * x), torch.full_like(x, 1.5))  # two planes, the right third rough (1 cm)
+    z = z * (1 + 1.5e-3 * torch.randn(H, W, generator=g, dtype=torch.float64)) + 0.01 * torch.randn(H, W, generator=g, dtype=torch.float64) * (u > 2 * W / 3)
+    P = torch.stack([x * z, y * z, z])[None]
+    V = torch.rand(1, 1, H, W, generator=g) > 0.1
+    V[..., : H // 5, : W // 6] = False
+    st, bmu, blam, bvec = cell_prefix(P, V, c, compile=False)
+    prm = GRGParams()
+    bins = (torch.tensor([1.3], dtype=torch.float64), torch.tensor([1.4], dtype=torch.float64))
+    for zk, nuk in (bins, (torch.tensor([1.2, 1.4, 1.6, 1.8], dtype=torch.float64), torch.tensor([1.0, 1.3, 0.9, 1.6], dtype=torch.float64))):
+        nm_t = NoiseModel(zk, nuk, prm.sigma_a, prm.sigma_0)
+        sig_t, pl_t, in_t = _seed_blocks(st, bmu, blam, bvec, nm_t, prm)
+        from env3d_torch.segmentation.grg import _NU_N_REF
+
+        sig_c, pl_c, in_c, nu_c = rk._seed_blocks_kernel(*(t[0].contiguous().numpy() for t in (st.mu, st.normal, st.ok, st.rms, st.n, st.lam, bmu, blam, bvec)),
+                                                         *nm_t.kernel_args(), float(prm.k_rms), float(_NU_N_REF), math.radians(3.0), math.radians(20.0))
+        assert np.array_equal(pl_c, pl_t.numpy()) and np.array_equal(in_c, in_t.numpy())
+        assert float(nu_c) == float(nm_t.normal_scale)
+        fin = np.isfinite(sig_t.numpy())
+        assert np.array_equal(np.isfinite(sig_c), fin) and np.allclose(sig_c[fin], sig_t.numpy()[fin], rtol=1e-14, atol=0)
+        Hc, Wc = in_c.shape
+        cols = (np.arange(Wc) + 0.5) * c
+        assert in_c[:, cols < W / 3 - c].sum() > 10 and in_c[:, cols > 2 * W / 3 + c].sum() == 0
+        assert pl_c.sum() > in_c.sum() > 0
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_compiled_block_prefix_equals_the_tensor_statistics(dtype):
     """rings.cell_prefix_numba (block moments, block planes, 3x3 neighbourhood moments and their

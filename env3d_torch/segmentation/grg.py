@@ -1002,25 +1002,11 @@ def scaled_cell(cell: int, H: int, W: int) -> int:
     return max(min(4, cell), c, 2)
 
 
-def plane_stage(P: Tensor, V: Tensor, prm: GRGParams, c: int, noise=None, tick=None):
-    """Stages 1-5 on one frame (or a crop): cells, seeds, parallel growing, refinement merges,
-    pixel borders. ``P (3,H,W)``, ``V (H,W)``. Returns labels ``(H,W)``, the model table, the
-    noise model, the number of seeds and the per-pixel noise bound ``(H,W)``."""
-    from scipy import ndimage
-    from .graph import merge_cell_regions
-
-    tick = tick or (lambda name: None)
-    H, W = P.shape[-2:]
-    dev = P.device
-    st, bmu, blam, bvec = cell_prefix(P[None], V[None, None], c, compile=prm.compile)
+def _seed_blocks(st, bmu: Tensor, blam: Tensor, bvec: Tensor, noise, prm: GRGParams):
+    """The block tests of :func:`plane_stage` before its seed labelling, tensor form (any device;
+    :func:`.rings._seed_blocks_kernel` is the same compiled): ``(sig_c, planar, interior)``
+    ``(Hc,Wc)``; sets ``noise.normal_scale``."""
     brms = blam[..., 0].clamp_min(0).sqrt()
-    Hc, Wc = st.n.shape[1:]
-    Hp, Wp = Hc * c, Wc * c
-    Pp = F.pad(P, (0, Wp - W, 0, Hp - H))
-    Vp = F.pad(V, (0, Wp - W, 0, Hp - H))
-    tick("cells")
-    if noise is None:
-        noise = estimate_noise(st, 0, prm.sigma_a, prm.sigma_0)
     zc = st.mu[0][..., 2]
     sig_c = noise(zc) * cos_incidence(st.normal[0], st.mu[0])
     planar = st.ok[0] & (st.rms[0] <= prm.k_rms * sig_c)
@@ -1042,6 +1028,41 @@ def plane_stage(P: Tensor, V: Tensor, prm: GRGParams, c: int, noise=None, tick=N
     noise.normal_scale = nu_n  # the frame's normal-noise calibration (also used by the carving)
     th = (4.0 * dn * nu_n if nu_n > 1.0 else 4.0 * dn).clamp(math.radians(3.0), math.radians(20.0))
     interior &= (cs >= torch.cos(th)[None]).all(0)
+    return sig_c, planar, interior
+
+
+def plane_stage(P: Tensor, V: Tensor, prm: GRGParams, c: int, noise=None, tick=None):
+    """Stages 1-5 on one frame (or a crop): cells, seeds, parallel growing, refinement merges,
+    pixel borders. ``P (3,H,W)``, ``V (H,W)``. Returns labels ``(H,W)``, the model table, the
+    noise model, the number of seeds and the per-pixel noise bound ``(H,W)``."""
+    from scipy import ndimage
+    from .graph import merge_cell_regions
+
+    tick = tick or (lambda name: None)
+    H, W = P.shape[-2:]
+    dev = P.device
+    st, bmu, blam, bvec = cell_prefix(P[None], V[None, None], c, compile=prm.compile)
+    Hc, Wc = st.n.shape[1:]
+    Hp, Wp = Hc * c, Wc * c
+    Pp = F.pad(P, (0, Wp - W, 0, Hp - H))
+    Vp = F.pad(V, (0, Wp - W, 0, Hp - H))
+    tick("cells")
+    if noise is None:
+        noise = estimate_noise(st, 0, prm.sigma_a, prm.sigma_0)
+    from . import rings as _rk
+
+    args = noise.kernel_args() if hasattr(noise, "kernel_args") else None
+    if dev.type == "cpu" and _rk.available() and args is not None and st.mu.dtype == torch.float64:
+        # the block tests below (noise bounds, planar and interior blocks, the normal-noise scale,
+        # the homogeneous-normal test) in one compiled call: the same operations, to float rounding
+        f = lambda t: t[0].contiguous().numpy()  # noqa: E731
+        sig_c, planar, interior, nu_n = _rk._seed_blocks_kernel(
+            f(st.mu), f(st.normal), f(st.ok), f(st.rms), f(st.n), f(st.lam), f(bmu), f(blam), f(bvec), *args,
+            float(prm.k_rms), float(_NU_N_REF), math.radians(3.0), math.radians(20.0))
+        sig_c, planar, interior = torch.from_numpy(sig_c), torch.from_numpy(planar), torch.from_numpy(interior)
+        noise.normal_scale = float(nu_n)
+    else:
+        sig_c, planar, interior = _seed_blocks(st, bmu, blam, bvec, noise, prm)
     seeds, ns = ndimage.label(interior.cpu().numpy(), structure=[[0, 1, 0], [1, 1, 1], [0, 1, 0]])
     Lc = torch.from_numpy(seeds.astype(np.int64)).to(dev) - 1
     ms = _cell_moments(st, 0)

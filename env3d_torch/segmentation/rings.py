@@ -1065,6 +1065,111 @@ def _noise_kernel(z, zk, nk, sa, s0, large):
     return out
 
 
+def _cos_inc(n0, n1, n2, p0, p1, p2):
+    """:func:`.cells.cos_incidence` of one normal and point (NaN stays NaN, as ``clamp_min``)."""
+    nr = np.sqrt(p0 * p0 + p1 * p1 + p2 * p2)
+    if nr < 1e-12:
+        nr = 1e-12
+    c = abs(n0 * p0 + n1 * p1 + n2 * p2) / nr
+    if c < 0.2:
+        c = 0.2
+    return c
+
+
+def _seed_blocks_kernel(mu, nrm, ok, rms, n, lam, bmu, blam, bvec, zk, nk, sa, s0, k_rms, nu_ref, th_lo, th_hi):
+    """The block tests of :func:`.grg.plane_stage` before its seed labelling, one pass per step
+    over the ``(Hc,Wc)`` blocks (float64 statistics of :func:`.cells.cell_prefix`; the noise model's
+    bins ``zk``/``nk``, ``sa``, ``s0``): the noise bound ``sig_c`` of every block (noise at its
+    centroid times the incidence cosine), planar blocks (RMS within ``k_rms sig_c``), interior
+    blocks (planar, all 8 neighbours planar, the 3x3 neighbourhood's plane within the noise too),
+    the frame's normal-noise scale (median angle to the planar 4-neighbours of interior blocks in
+    units of the predicted normal error ``dn``, over ``nu_ref``, at least 1; 1 below 50 pairs) and
+    the interior blocks whose 4-neighbour normals all lie within ``4 dn`` (times the scale, clamped
+    to ``[th_lo, th_hi]`` rad). The tensor code's operations in its order; NaN blocks (empty)
+    compare false as there. Returns ``(sig_c, planar, interior, scale)``."""
+    Hc, Wc = ok.shape
+    M = Hc * Wc
+    zc = np.empty(M)
+    zb = np.empty(M)
+    for i in range(Hc):
+        for j in range(Wc):
+            zc[i * Wc + j] = mu[i, j, 2]
+            zb[i * Wc + j] = bmu[i, j, 2]
+    nzc = _noise_kernel(zc, zk, nk, sa, s0, M > 4096)
+    nzb = _noise_kernel(zb, zk, nk, sa, s0, M > 4096)
+    sig_c = np.empty((Hc, Wc))
+    planar = np.zeros((Hc, Wc), np.bool_)
+    bq = np.zeros((Hc, Wc), np.bool_)
+    dn = np.empty((Hc, Wc))
+    for i in range(Hc):
+        for j in range(Wc):
+            sc = nzc[i * Wc + j] * _cos_inc(nrm[i, j, 0], nrm[i, j, 1], nrm[i, j, 2], mu[i, j, 0], mu[i, j, 1], mu[i, j, 2])
+            sig_c[i, j] = sc
+            planar[i, j] = ok[i, j] and rms[i, j] <= k_rms * sc
+            sb = nzb[i * Wc + j] * _cos_inc(bvec[i, j, 0], bvec[i, j, 1], bvec[i, j, 2], bmu[i, j, 0], bmu[i, j, 1], bmu[i, j, 2])
+            br = blam[i, j, 0]
+            if br < 0.0:
+                br = 0.0
+            bq[i, j] = np.sqrt(br) <= k_rms * sb
+            v = n[i, j] * lam[i, j, 1]
+            if v < 1e-18:
+                v = 1e-18
+            dn[i, j] = sc / np.sqrt(v)
+    interior = np.zeros((Hc, Wc), np.bool_)
+    for i in range(Hc):
+        for j in range(Wc):
+            if not (planar[i, j] and bq[i, j]) or i == 0 or j == 0 or i == Hc - 1 or j == Wc - 1:
+                continue
+            allp = True
+            for di in range(-1, 2):
+                for dj in range(-1, 2):
+                    if not planar[i + di, j + dj]:
+                        allp = False
+            interior[i, j] = allp
+    # normal cosines to the 4-neighbours (+x, -x, +y, -y; 0 outside the grid)
+    cs = np.zeros((4, Hc, Wc))
+    r = np.empty(4 * M)
+    m = 0
+    for k in range(4):
+        dy = 0 if k < 2 else (1 if k == 2 else -1)
+        dx = (1 if k == 0 else -1) if k < 2 else 0
+        for i in range(Hc):
+            for j in range(Wc):
+                i2, j2 = i + dy, j + dx
+                if i2 < 0 or i2 >= Hc or j2 < 0 or j2 >= Wc:
+                    continue
+                c = nrm[i2, j2, 0] * nrm[i, j, 0] + nrm[i2, j2, 1] * nrm[i, j, 1] + nrm[i2, j2, 2] * nrm[i, j, 2]
+                cs[k, i, j] = c
+                if planar[i2, j2] and interior[i, j]:
+                    if c < -1.0:
+                        c = -1.0
+                    elif c > 1.0:
+                        c = 1.0
+                    d = dn[i, j]
+                    if d < 1e-12:
+                        d = 1e-12
+                    r[m] = np.arccos(c) / d
+                    m += 1
+    scale = 1.0
+    if m >= 50:
+        rs = np.sort(r[:m])
+        scale = max(1.0, rs[(m - 1) // 2] / nu_ref)  # the lower median, as torch.median
+    for i in range(Hc):
+        for j in range(Wc):
+            if not interior[i, j]:
+                continue
+            th = 4.0 * dn[i, j] * scale if scale > 1.0 else 4.0 * dn[i, j]
+            if th < th_lo:
+                th = th_lo
+            if th > th_hi:
+                th = th_hi
+            ct = np.cos(th)
+            for k in range(4):
+                if not cs[k, i, j] >= ct:
+                    interior[i, j] = False
+    return sig_c, planar, interior, scale
+
+
 def _ramp_slopes(zk, nk):
     """The bins of :meth:`.cells.NoiseModel.nu`'s large-input form: ``ok[t]`` where bin ``t`` is not
     degenerate, its slope ``sl[t] = (nk[t+1] - nk[t]) / (zk[t+1] - zk[t])`` (float64)."""
@@ -1253,6 +1358,7 @@ jit_all(globals(), (
     "_add_point", "_symmetrize", "_gather_components_kernel", "_component_inliers_kernel", "_label_index_kernel",
     "_hue_histograms_kernel", "_pixel_borders_kernel", "_next_front", "_sub_moments_kernel", "_carve_sides_kernel",
     "_bin_moments_kernel", "_free_uncut_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
+    "_cos_inc", "_seed_blocks_kernel",
 ))
 
 
