@@ -22,7 +22,9 @@ import copy
 import importlib.util
 import json
 import pathlib
+import shutil
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -31,10 +33,17 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
+_TMP = tempfile.mkdtemp(prefix="ab_stage_")
+
+
 def _load(base: pathlib.Path, mod: str, alias: str):
-    """``env3d_torch/segmentation/<mod>.py`` of the checkout ``base`` as ``env3d_torch.segmentation.<alias>``."""
+    """``env3d_torch/segmentation/<mod>.py`` of the checkout ``base`` as ``env3d_torch.segmentation.<alias>``,
+    from a copy in a temporary folder (numba caches the kernels next to the file under the module's
+    new name: in the checkout itself that cache would break its normal imports)."""
     name = f"env3d_torch.segmentation.{alias}"
-    spec = importlib.util.spec_from_file_location(name, base / "env3d_torch" / "segmentation" / f"{mod}.py")
+    src = pathlib.Path(_TMP) / f"{alias}.py"
+    shutil.copyfile(base / "env3d_torch" / "segmentation" / f"{mod}.py", src)
+    spec = importlib.util.spec_from_file_location(name, src)
     m = importlib.util.module_from_spec(spec)
     sys.modules[name] = m
     spec.loader.exec_module(m)
