@@ -405,9 +405,11 @@ def test_quadric_test_curvatures():
     assert abs(abs(float(k[0, 1])) - 10.0) < 0.5 and abs(float(k[0, 0])) < 0.2  # curvatures 1/r and 0
     assert _angle(t[0].numpy(), (0, 1, 0)) < 2.0  # zero-curvature direction = axis
     assert float(rss_p[1]) < 1e-20 and float(rss_q[1]) < 1e-20
-    # the compiled normal equations (CPU, no autograd) and the torch ones (autograd on) agree
-    out_g = quadric_test(cid, pts.clone().requires_grad_(True), 2, pn, pmu)
-    for x, y in zip((rss_p, rss_q, k, t), out_g):
+    # the compiled test (CPU, no autograd: rings._quadric_test_kernel) and the tensor one (autograd
+    # on) agree, the quadric's coefficients and tangent frames too
+    out_c = quadric_test(cid, pts, 2, pn, pmu, coef=True)
+    out_g = quadric_test(cid, pts.clone().requires_grad_(True), 2, pn, pmu, coef=True)
+    for x, y in zip(out_c[:4] + out_c[4], out_g[:4] + out_g[4]):
         assert torch.allclose(x, y.detach(), rtol=1e-9, atol=1e-12)
 
 

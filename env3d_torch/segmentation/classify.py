@@ -166,27 +166,28 @@ def quadric_test(cid: Tensor, pts: Tensor, R: int, pn: Tensor, pmu: Tensor, coef
     cylinder). With ``coef=True`` also ``(sol (R,6), e1 (R,3), e2 (R,3))``: the quadric's
     coefficients ``(a, b, c, d, e, f)`` and the tangent frame (see :func:`quadric_residual`)."""
     dt, dev = pts.dtype, pts.device
+    from . import rings as _rk
+
+    if (dev.type == "cpu" and dt == torch.float64 and R > 0 and _rk.available()
+            and not (pts.requires_grad or pn.requires_grad or pmu.requires_grad)):  # the whole test compiled
+        f = lambda t: np.ascontiguousarray(t.numpy(), np.float64)  # noqa: E731
+        ww, rss_q, kk, t, sol, e1, e2 = (torch.from_numpy(x) for x in _rk._quadric_test_kernel(
+            cid.contiguous().numpy(), f(pts), f(pn), f(pmu), int(R)))
+        return (ww, rss_q, kk, t, (sol, e1, e2)) if coef else (ww, rss_q, kk, t)
     ex = torch.tensor([1.0, 0.0, 0.0], dtype=dt, device=dev).expand(R, 3)
     ey = torch.tensor([0.0, 1.0, 0.0], dtype=dt, device=dev).expand(R, 3)
     tmp = torch.where((pn[:, :1].abs() > 0.9), ey, ex)
     e1 = torch.linalg.cross(pn, tmp)
     e1 = e1 / e1.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     e2 = torch.linalg.cross(pn, e1)
-    from . import rings as _rk
-
-    if dev.type == "cpu" and dt == torch.float64 and not (pts.requires_grad or pn.requires_grad or pmu.requires_grad) and _rk.available():
-        f = lambda t: np.ascontiguousarray(t.numpy(), np.float64)  # noqa: E731
-        A, bv, ww = (torch.from_numpy(x) for x in _rk._quadric_uvw_moments_kernel(  # the same sums, one compiled pass
-            cid.contiguous().numpy(), f(pts), f(pmu), f(e1), f(e2), f(pn), int(R)))
-    else:
-        q = pts.T - pmu[cid]
-        u = (q * e1[cid]).sum(-1)
-        v = (q * e2[cid]).sum(-1)
-        w = (q * pn[cid]).sum(-1)
-        X = torch.stack([u * u, u * v, v * v, u, v, torch.ones_like(u)], -1)  # (N,6)
-        A = torch.zeros(R, 36, dtype=dt, device=dev).index_add_(0, cid, (X[:, :, None] * X[:, None, :]).reshape(-1, 36)).view(R, 6, 6)
-        bv = torch.zeros(R, 6, dtype=dt, device=dev).index_add_(0, cid, X * w[:, None])
-        ww = torch.zeros(R, dtype=dt, device=dev).index_add_(0, cid, w * w)
+    q = pts.T - pmu[cid]
+    u = (q * e1[cid]).sum(-1)
+    v = (q * e2[cid]).sum(-1)
+    w = (q * pn[cid]).sum(-1)
+    X = torch.stack([u * u, u * v, v * v, u, v, torch.ones_like(u)], -1)  # (N,6)
+    A = torch.zeros(R, 36, dtype=dt, device=dev).index_add_(0, cid, (X[:, :, None] * X[:, None, :]).reshape(-1, 36)).view(R, 6, 6)
+    bv = torch.zeros(R, 6, dtype=dt, device=dev).index_add_(0, cid, X * w[:, None])
+    ww = torch.zeros(R, dtype=dt, device=dev).index_add_(0, cid, w * w)
     sc = torch.diagonal(A, dim1=-2, dim2=-1).clamp_min(1e-30).sqrt()  # column scaling (u^2 ~ 1e-3 m^2)
     As = A / (sc[:, :, None] * sc[:, None, :]) + 1e-9 * torch.eye(6, dtype=dt, device=dev)
     sol = torch.linalg.solve(As, (bv / sc)[..., None])[..., 0] / sc

@@ -1342,6 +1342,62 @@ def _quadric_uvw_moments_kernel(cid, pts, pmu, e1, e2, pn, R):
     return A, b, ww
 
 
+def _quadric_test_kernel(cid, pts, pn, pmu, R):
+    """:func:`.classify.quadric_test` compiled: the tangent frames of the groups' planes, the normal
+    equations (:func:`_quadric_uvw_moments_kernel`), the column-scaled solve with its ``1e-9``
+    ridge (LAPACK ``gesv``, as torch), the residual sums and the principal curvatures (``eigh`` of
+    the 2x2 Hessians, ordered by magnitude, the first one's direction in 3-D). Returns ``(ww,
+    rss_q, k (R,2), t (R,3), sol (R,6), e1 (R,3), e2 (R,3))``."""
+    e1 = np.empty((R, 3))
+    e2 = np.empty((R, 3))
+    for k in range(R):
+        n0, n1, n2 = pn[k, 0], pn[k, 1], pn[k, 2]
+        t0, t1, t2 = (0.0, 1.0, 0.0) if abs(n0) > 0.9 else (1.0, 0.0, 0.0)
+        a0, a1, a2 = n1 * t2 - n2 * t1, n2 * t0 - n0 * t2, n0 * t1 - n1 * t0
+        nr = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+        if nr < 1e-12:
+            nr = 1e-12
+        a0, a1, a2 = a0 / nr, a1 / nr, a2 / nr
+        e1[k, 0], e1[k, 1], e1[k, 2] = a0, a1, a2
+        e2[k, 0], e2[k, 1], e2[k, 2] = n1 * a2 - n2 * a1, n2 * a0 - n0 * a2, n0 * a1 - n1 * a0
+    A, bv, ww = _quadric_uvw_moments_kernel(cid, pts, pmu, e1, e2, pn, R)
+    sol = np.empty((R, 6))
+    rss = np.empty(R)
+    kk = np.empty((R, 2))
+    t = np.empty((R, 3))
+    As = np.empty((6, 6))
+    bs = np.empty(6)
+    sc = np.empty(6)
+    H2 = np.empty((2, 2))
+    for k in range(R):
+        for p in range(6):
+            d = A[k, p, p]
+            if d < 1e-30:
+                d = 1e-30
+            sc[p] = np.sqrt(d)
+        for p in range(6):
+            for q in range(6):
+                As[p, q] = A[k, p, q] / (sc[p] * sc[q]) + (1e-9 if p == q else 0.0)
+            bs[p] = bv[k, p] / sc[p]
+        x = np.linalg.solve(As, bs)
+        r = ww[k]
+        for p in range(6):
+            sol[k, p] = x[p] / sc[p]
+        s_ = 0.0
+        for p in range(6):
+            s_ += sol[k, p] * bv[k, p]
+        r = r - s_
+        rss[k] = r if r > 0.0 else 0.0
+        H2[0, 0], H2[0, 1], H2[1, 0], H2[1, 1] = 2 * sol[k, 0], sol[k, 1], sol[k, 1], 2 * sol[k, 2]
+        lam, vec = np.linalg.eigh(H2)
+        i0, i1 = (1, 0) if abs(lam[1]) < abs(lam[0]) else (0, 1)
+        kk[k, 0], kk[k, 1] = lam[i0], lam[i1]
+        v0, v1 = vec[0, i0], vec[1, i0]
+        for u in range(3):
+            t[k, u] = v0 * e1[k, u] + v1 * e2[k, u]
+    return ww, rss, kk, t, sol, e1, e2
+
+
 def jit_all(namespace: dict, names) -> None:
     """Replaces the functions ``names`` of a module ``namespace`` (its ``globals()``) by their numba
     compilations (cached, nogil); nothing without numba."""
@@ -1358,7 +1414,7 @@ jit_all(globals(), (
     "_add_point", "_symmetrize", "_gather_components_kernel", "_component_inliers_kernel", "_label_index_kernel",
     "_hue_histograms_kernel", "_pixel_borders_kernel", "_next_front", "_sub_moments_kernel", "_carve_sides_kernel",
     "_bin_moments_kernel", "_free_uncut_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
-    "_cos_inc", "_seed_blocks_kernel",
+    "_cos_inc", "_seed_blocks_kernel", "_quadric_test_kernel",
 ))
 
 
