@@ -834,6 +834,25 @@ def test_compiled_quadric_residual_and_noise_test_equal_the_tensor_ones(monkeypa
             assert got == ref == want
 
 
+def test_pixels_in_equals_the_table_lookup(monkeypatch):
+    """cells.pixels_in compiled against ``flat_nonzero(lut_take(...))``: the same ascending pixels of
+    the labels in the table, on a label image with unlabelled pixels (table index 0), and none."""
+    from env3d_torch.segmentation import rings as rk
+    from env3d_torch.segmentation.cells import pixels_in, flat_nonzero, lut_take
+
+    g = torch.Generator().manual_seed(1)
+    lab = torch.randint(0, 40, (60, 80), generator=g)
+    for ids in ([3, 7, 0], [], list(range(40))):
+        lut = torch.zeros(40, dtype=torch.bool)
+        lut[ids] = True
+        got = pixels_in(lut, lab)
+        want = flat_nonzero(lut_take(lut, lab))
+        assert torch.equal(got, want) and got.dtype == torch.int64
+        assert torch.equal(got, torch.nonzero(torch.isin(lab.reshape(-1), torch.tensor(ids, dtype=torch.long))).squeeze(1))
+    monkeypatch.setattr(rk, "available", lambda: False)
+    assert torch.equal(pixels_in(lut, lab), want)
+
+
 def test_compiled_arc_span_equals_angular_coverage():
     """classify._arc_span compiled (fits_jit._arc_span_kernel) against
     primitives.cylinder.angular_coverage with the same trim: the same span to float rounding about

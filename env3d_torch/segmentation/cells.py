@@ -57,6 +57,17 @@ def flat_nonzero(mask: Tensor) -> Tensor:
     return torch.nonzero(mask.reshape(-1)).squeeze(1)
 
 
+def pixels_in(lut: Tensor, lab: Tensor) -> Tensor:
+    """``flat_nonzero(lut_take(lut, lab))``: ascending flat indices ``(N,)`` of the entries of
+    ``lab`` (int64) whose table entry ``lut`` (bool, 1-D) is true; on the CPU in one compiled pass."""
+    if lut.device.type == "cpu" and lab.device.type == "cpu":
+        from . import rings as _rk
+
+        if _rk.available():
+            return torch.from_numpy(_rk._pixels_in_kernel(lab.contiguous().numpy(), lut.contiguous().numpy()))
+    return flat_nonzero(lut_take(lut, lab))
+
+
 def lut_take(lut: Tensor, idx: Tensor) -> Tensor:
     """``lut[idx]`` for a 1-D table and an index tensor of any shape; on the CPU by ``np.take``
     (3x faster than torch's gather on full label images)."""

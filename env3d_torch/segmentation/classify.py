@@ -967,7 +967,7 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
     from .rings import edge_components
     from .graph import _gap_pairs
     from .grg import PLANE, CYL, plane_from_moments
-    from .cells import flat_nonzero, lut_take
+    from .cells import pixels_in
 
     H, W = L.shape
     R = len(models)
@@ -1015,7 +1015,7 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
             continue
         inm = torch.zeros(R + 1, dtype=torch.bool, device=dev)
         inm[mem + 1] = True  # membership by a lookup table (torch.isin sorts the whole image)
-        idx = flat_nonzero(lut_take(inm, Lf1))
+        idx = pixels_in(inm, Lf1)
         st = max(1, idx.numel() // 4096)
         ids = idx[::st]
         pk = Pf.index_select(1, ids).T.to(torch.float64)
@@ -1055,7 +1055,7 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
         if nbr.numel():
             inb_ = torch.zeros(R + 1, dtype=torch.bool, device=dev)
             inb_[nbr + 1] = True
-            nsel = flat_nonzero(lut_take(inb_, Lf1))
+            nsel = pixels_in(inb_, Lf1)
         else:
             nsel = nbr
         nlab = Lf[nsel]

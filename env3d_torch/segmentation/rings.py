@@ -1398,6 +1398,23 @@ def _quadric_test_kernel(cid, pts, pn, pmu, R):
     return ww, rss, kk, t, sol, e1, e2
 
 
+def _pixels_in_kernel(lab, lut):
+    """Ascending flat indices of the entries of ``lab`` (int64, any shape, flattened) with
+    ``lut[lab]`` true (``np.flatnonzero(np.take(lut, lab))`` in one pass and a fill)."""
+    L = lab.reshape(-1)
+    m = 0
+    for i in range(L.size):
+        if lut[L[i]]:
+            m += 1
+    out = np.empty(m, np.int64)
+    j = 0
+    for i in range(L.size):
+        if lut[L[i]]:
+            out[j] = i
+            j += 1
+    return out
+
+
 def jit_all(namespace: dict, names) -> None:
     """Replaces the functions ``names`` of a module ``namespace`` (its ``globals()``) by their numba
     compilations (cached, nogil); nothing without numba."""
@@ -1414,7 +1431,7 @@ jit_all(globals(), (
     "_add_point", "_symmetrize", "_gather_components_kernel", "_component_inliers_kernel", "_label_index_kernel",
     "_hue_histograms_kernel", "_pixel_borders_kernel", "_next_front", "_sub_moments_kernel", "_carve_sides_kernel",
     "_bin_moments_kernel", "_free_uncut_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
-    "_cos_inc", "_seed_blocks_kernel", "_quadric_test_kernel",
+    "_cos_inc", "_seed_blocks_kernel", "_quadric_test_kernel", "_pixels_in_kernel",
 ))
 
 
