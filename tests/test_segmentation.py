@@ -834,6 +834,37 @@ def test_compiled_quadric_residual_and_noise_test_equal_the_tensor_ones(monkeypa
             assert got == ref == want
 
 
+@pytest.mark.parametrize("share", [0.05, 0.6])
+def test_sparse_free_components_equal_the_full_image_ones(share):
+    """classify._free_components from the valid pixels alone (rings._sparse_components_kernel, the
+    second curved pass) against the full-image passes (OpenCV's labels): the same component image,
+    numbering, areas, boxes, big components, pixels, points, noise bounds and moments, on random
+    labels, holes, depth jumps and valid masks of 5 % and 60 % of the pixels."""
+    from env3d_torch.segmentation import rings as rk
+    from env3d_torch.segmentation.classify import _free_components
+    from env3d_torch.segmentation.grg import GRGParams
+
+    if not rk.available():
+        pytest.skip("numba not importable")
+    g = torch.Generator().manual_seed(4)
+    H, W = 90, 120
+    z = 1.0 + 0.5 * (torch.rand(H, W, generator=g) > 0.97).float() + 0.001 * torch.rand(H, W, generator=g)
+    P = torch.stack([torch.rand(H, W, generator=g), torch.rand(H, W, generator=g), z])
+    L = torch.where(torch.rand(H, W, generator=g) < 0.3, torch.randint(0, 5, (H, W), generator=g), torch.full((H, W), -1))
+    blobs = torch.nn.functional.max_pool2d((torch.rand(1, 1, H, W, generator=g) < share / 6).float(), 7, 1, 3)[0, 0] > 0
+    V = blobs if share < 0.1 else torch.rand(H, W, generator=g) < share
+    sig = torch.full((H, W), 2e-3)
+    jump = torch.full((H, W), 0.05)
+    prm = GRGParams(s_min_plane=20)
+    a = _free_components(L, P, V, sig, jump, prm, sparse=True)
+    b = _free_components(L, P, V, sig, jump, prm, sparse=False)
+    assert (a is None) == (b is None) and a is not None
+    assert np.array_equal(a[1], b[1]) and int(a[1].max()) > 3
+    assert np.array_equal(a[2][1:], b[2][1:])
+    for x, y in zip(a[3:], b[3:]):
+        assert torch.equal(x, y)
+
+
 def test_pixels_in_equals_the_table_lookup(monkeypatch):
     """cells.pixels_in compiled against ``flat_nonzero(lut_take(...))``: the same ascending pixels of
     the labels in the table, on a label image with unlabelled pixels (table index 0), and none."""

@@ -1415,6 +1415,109 @@ def _pixels_in_kernel(lab, lut):
     return out
 
 
+def _sparse_components_kernel(pix, z, jump, L, H, W, P, sig, n_big):
+    """:func:`.classify._free_components` for a sparse valid mask given as its pixels ``pix``
+    (ascending flat indices): the pixels of ``pix`` that are unlabelled in ``L`` and next to no depth
+    jump (as :func:`_free_uncut_kernel`), their 4-connected components numbered in raster order of
+    their first pixel (as OpenCV's labels; a union-find over the sorted pixels), the components'
+    statistics (``[left, top, width, height, area]``, row 0 the background: not filled), then the
+    pixels of the components of at least ``n_big`` pixels as :func:`_gather_components_kernel`.
+    Returns ``(n labels incl. background, comp (H*W,) int32, stats (n,5) int32, sel, cid, pts (3,M),
+    sigf (H*W,))``."""
+    N = H * W
+    K = pix.size
+    keep = np.empty(K, np.int64)
+    m = 0
+    for t in range(K):
+        p = pix[t]
+        if L[p] >= 0:
+            continue
+        r = p // W
+        c = p - r * W
+        zp = z[p]
+        if c < W - 1 and abs(z[p + 1] - zp) > jump[p + 1]:
+            continue
+        if c > 0 and abs(zp - z[p - 1]) > jump[p]:
+            continue
+        if r < H - 1 and abs(z[p + W] - zp) > jump[p + W]:
+            continue
+        if r > 0 and abs(zp - z[p - W]) > jump[p]:
+            continue
+        keep[m] = p
+        m += 1
+    q = keep[:m]
+    par = np.arange(m)
+    for t in range(m):
+        p = q[t]
+        c = p % W
+        for nb in (p - 1, p - W):
+            if nb < 0 or (nb == p - 1 and c == 0):
+                continue
+            u = np.searchsorted(q[:t], nb)
+            if u < t and q[u] == nb:
+                a, b = _uf_root(par, t), _uf_root(par, u)
+                if a != b:
+                    if a < b:
+                        par[b] = a
+                    else:
+                        par[a] = b
+    lab = np.zeros(m, np.int64)
+    root_id = np.zeros(m, np.int64)
+    n = 1
+    for t in range(m):
+        rt = _uf_root(par, t)
+        if root_id[rt] == 0:
+            root_id[rt] = n
+            n += 1
+        lab[t] = root_id[rt]
+    comp = np.zeros(N, np.int32)
+    stats = np.zeros((n, 5), np.int32)
+    x0 = np.full(n, W, np.int64)
+    y0 = np.full(n, H, np.int64)
+    x1 = np.full(n, -1, np.int64)
+    y1 = np.full(n, -1, np.int64)
+    area = np.zeros(n, np.int64)
+    for t in range(m):
+        p, k = q[t], lab[t]
+        comp[p] = k
+        r = p // W
+        c = p - r * W
+        area[k] += 1
+        if c < x0[k]:
+            x0[k] = c
+        if c > x1[k]:
+            x1[k] = c
+        if r < y0[k]:
+            y0[k] = r
+        y1[k] = r
+    big = np.zeros(n, np.bool_)
+    nb_ = 0
+    for k in range(1, n):
+        stats[k, 0], stats[k, 1] = x0[k], y0[k]
+        stats[k, 2], stats[k, 3] = x1[k] - x0[k] + 1, y1[k] - y0[k] + 1
+        stats[k, 4] = area[k]
+        if area[k] >= n_big:
+            big[k] = True
+            nb_ += area[k]
+    sel = np.empty(nb_, np.int64)
+    cid = np.empty(nb_, np.int64)
+    pts = np.empty((3, nb_))
+    sigf = np.zeros(N)
+    j = 0
+    for t in range(m):
+        k = lab[t]
+        if big[k]:
+            p = q[t]
+            sel[j] = p
+            cid[j] = k - 1
+            pts[0, j] = P[0, p]
+            pts[1, j] = P[1, p]
+            pts[2, j] = P[2, p]
+            sigf[p] = np.float64(sig[p])
+            j += 1
+    return n, comp, stats, sel, cid, pts, sigf
+
+
 def jit_all(namespace: dict, names) -> None:
     """Replaces the functions ``names`` of a module ``namespace`` (its ``globals()``) by their numba
     compilations (cached, nogil); nothing without numba."""
@@ -1432,6 +1535,7 @@ jit_all(globals(), (
     "_hue_histograms_kernel", "_pixel_borders_kernel", "_next_front", "_sub_moments_kernel", "_carve_sides_kernel",
     "_bin_moments_kernel", "_free_uncut_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
     "_cos_inc", "_seed_blocks_kernel", "_quadric_test_kernel", "_pixels_in_kernel",
+    "_sparse_components_kernel",
 ))
 
 
