@@ -1336,9 +1336,13 @@ def _quadric_uvw_moments_kernel(cid, pts, pmu, e1, e2, pn, R):
         X[0], X[1], X[2], X[3], X[4], X[5] = uu * uu, uu * vv, vv * vv, uu, vv, 1.0
         for p in range(6):
             b[k, p] += X[p] * wi
-            for q in range(6):
+            for q in range(p, 6):  # the upper triangle (X[p] X[q] == X[q] X[p] exactly), mirrored below
                 A[k, p, q] += X[p] * X[q]
         ww[k] += wi * wi
+    for k in range(R):
+        for p in range(6):
+            for q in range(p):
+                A[k, p, q] = A[k, q, p]
     return A, b, ww
 
 
