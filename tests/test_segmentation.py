@@ -1031,6 +1031,37 @@ def test_compiled_ransac_planes_equal_the_torch_ones(dtype, monkeypatch):
         assert any(float(nf @ n) > math.cos(math.radians(2.0)) and abs(float(df) - dd) < 0.02 for _, (nf, df, _) in a)
 
 
+def test_compiled_noise_estimate_equals_the_tensor_one(monkeypatch):
+    """cells.estimate_noise compiled (rings._estimate_noise_kernel) against its tensor path: the same
+    bins (depths and scales, exactly) for few blocks (one bin), a depth ramp whose noise grows
+    faster than the model (four bins), a uniform scale (four bins collapse to one) and no filled
+    block (the unit model)."""
+    from env3d_torch.segmentation import rings as rk
+    from env3d_torch.segmentation.cells import cell_prefix, estimate_noise
+    from env3d_torch.segmentation.grg import GRGParams
+
+    if not rk.available():
+        pytest.skip("numba not importable")
+    prm = GRGParams()
+    g = torch.Generator().manual_seed(12)
+    seen = set()
+    for H, W, extra in ((40, 50, 0.0), (240, 320, 3.0), (240, 320, 0.0), (40, 50, None)):
+        v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
+        z = 0.8 + 2.5 * v / H  # a floor-like ramp of depths
+        sz = (prm.sigma_0 + prm.sigma_a * z * z) * (1.0 + (extra or 0.0) * (v / H) ** 2)
+        z = z + sz * torch.randn(H, W, generator=g, dtype=torch.float64)
+        P = torch.stack([(u - W / 2) / 300 * z, (v - H / 2) / 300 * z, z])[None]
+        V = torch.ones(1, 1, H, W, dtype=torch.bool) if extra is not None else torch.zeros(1, 1, H, W, dtype=torch.bool)
+        st = cell_prefix(P, V, 5, compile=False)[0]
+        a = estimate_noise(st, 0, prm.sigma_a, prm.sigma_0)
+        monkeypatch.setattr(rk, "available", lambda: False)
+        b = estimate_noise(st, 0, prm.sigma_a, prm.sigma_0)
+        monkeypatch.undo()
+        assert torch.equal(a.zk, b.zk) and torch.equal(a.nuk, b.nuk)
+        seen.add(a.zk.numel())
+    assert seen == {1, 4}
+
+
 @pytest.mark.parametrize("size", [(120, 160, 5), (300, 400, 4)])
 def test_compiled_seed_blocks_equal_the_tensor_tests(size):
     """grg._seed_blocks (the block tests before the seed labelling: noise bounds, planar and interior

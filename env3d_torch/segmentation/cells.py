@@ -155,6 +155,11 @@ def estimate_noise(st: "CellStats", b: int, sigma_a: float, sigma_0: float, q: f
     # the plane residual is perpendicular; depth noise projects onto the normal by |cos(incidence)|
     cos_i = ((st.normal[b][ok] * mu).sum(-1).abs() / mu.norm(dim=-1).clamp_min(1e-12)).clamp_min(0.2)
     ratio = st.rms[b][ok] / (sigma_model(z, sigma_a, sigma_0) * cos_i)
+    from . import rings as _rk
+
+    if dev.type == "cpu" and z.dtype == torch.float64 and _rk.available():  # the bins in one compiled call
+        zk, nuk = _rk._estimate_noise_kernel(z.contiguous().numpy(), ratio.contiguous().numpy(), float(q), int(n_bins), float(lo), float(hi))
+        return NoiseModel(torch.from_numpy(zk), torch.from_numpy(nuk), sigma_a, sigma_0)
     nb = n_bins if z.numel() >= 40 * n_bins else 1
     if nb == 1:
         return NoiseModel(z.median().reshape(1), torch.quantile(ratio, q).clamp(lo, hi).reshape(1), sigma_a, sigma_0)

@@ -1085,8 +1085,8 @@ def _seed_blocks_kernel(mu, nrm, ok, rms, n, lam, bmu, blam, bvec, zk, nk, sa, s
     the frame's normal-noise scale (median angle to the planar 4-neighbours of interior blocks in
     units of the predicted normal error ``dn``, over ``nu_ref``, at least 1; 1 below 50 pairs) and
     the interior blocks whose 4-neighbour normals all lie within ``4 dn`` (times the scale, clamped
-    to ``[th_lo, th_hi]`` rad). The tensor code's operations in its order; NaN blocks (empty)
-    compare false as there. Returns ``(sig_c, planar, interior, scale)``."""
+    to ``[th_lo, th_hi]`` rad). The tensor code's operations in its order (torch's vector norm
+    rounds differently in the last bit); NaN blocks (empty) compare false as there. Returns ``(sig_c, planar, interior, scale)``."""
     Hc, Wc = ok.shape
     M = Hc * Wc
     zc = np.empty(M)
@@ -1522,6 +1522,47 @@ def _sparse_components_kernel(pix, z, jump, L, H, W, P, sig, n_big):
     return n, comp, stats, sel, cid, pts, sigf
 
 
+def _quantile_sorted(x, q):
+    """``torch.quantile(x, q)`` (linear interpolation) of the ascending array ``x``."""
+    pos = q * (x.size - 1)
+    lo = int(np.floor(pos))
+    hi = int(np.ceil(pos))
+    w = pos - lo
+    a, b = x[lo], x[hi]
+    return a + w * (b - a) if w < 0.5 else b - (b - a) * (1.0 - w)
+
+
+def _estimate_noise_kernel(z, ratio, q, n_bins, lo, hi):
+    """:func:`.cells.estimate_noise` after its ratios: the filled blocks' depths ``z (M,)`` and noise
+    ratios ``rms / (sigma_model(z) cos_i)`` ``(M,)`` sorted by depth into ``n_bins`` chunks (as
+    ``torch.tensor_split``; one bin below ``40 n_bins`` blocks), each bin's median depth (the lower
+    median, as torch) and ``q``-quantile of the ratios (clamped to ``[lo, hi]``); one bin when their
+    spread is below 1.3x. Returns ``(zk, nuk)`` (empty without blocks)."""
+    M = z.size
+    if M == 0:
+        return np.empty(0), np.empty(0)
+    nb = n_bins if M >= 40 * n_bins else 1
+    one_z = np.sort(z)[(M - 1) // 2]
+    one_r = min(max(_quantile_sorted(np.sort(ratio), q), lo), hi)
+    if nb == 1:
+        return np.array([one_z]), np.array([one_r])
+    order = np.argsort(z, kind="mergesort")
+    zs = z[order]
+    rs = ratio[order]
+    zk = np.empty(nb)
+    nuk = np.empty(nb)
+    base, extra = M // nb, M % nb
+    a = 0
+    for k in range(nb):
+        m = base + (1 if k < extra else 0)
+        zk[k] = zs[a + (m - 1) // 2]  # zs is sorted: the chunk's lower median
+        nuk[k] = min(max(_quantile_sorted(np.sort(rs[a:a + m]), q), lo), hi)
+        a += m
+    if nuk.max() / nuk.min() < 1.3:
+        return np.array([one_z]), np.array([one_r])
+    return zk, nuk
+
+
 def jit_all(namespace: dict, names) -> None:
     """Replaces the functions ``names`` of a module ``namespace`` (its ``globals()``) by their numba
     compilations (cached, nogil); nothing without numba."""
@@ -1539,7 +1580,7 @@ jit_all(globals(), (
     "_hue_histograms_kernel", "_pixel_borders_kernel", "_next_front", "_sub_moments_kernel", "_carve_sides_kernel",
     "_bin_moments_kernel", "_free_uncut_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
     "_cos_inc", "_seed_blocks_kernel", "_quadric_test_kernel", "_pixels_in_kernel",
-    "_sparse_components_kernel",
+    "_sparse_components_kernel", "_quantile_sorted", "_estimate_noise_kernel",
 ))
 
 
