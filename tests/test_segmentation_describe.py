@@ -415,6 +415,33 @@ def test_compiled_noise_scatters_equal_the_tensor_formula():
         assert np.allclose(S[j], ref.numpy(), rtol=1e-12, atol=0)
 
 
+@pytest.mark.parametrize("sizes", [(120, 0, 379, 1), (9000, 300, 1200)])
+def test_fused_plane_noise_scatters_equal_the_gathered_ones(sizes):
+    """describe._plane_noise_scatters_kernel (the subsamples read in place) against the route it
+    replaces: the same regular subsamples (every ``n // 4096``-th point) gathered as float64, the
+    noise model's compiled weights ``sigma(z) / z`` (its ramp form when the subsamples hold more
+    than 4096 values) and _noise_scatter_kernel; exactly equal, with float32 points and two noise bins."""
+    from env3d_torch.segmentation import rings as rk
+    from env3d_torch.segmentation.describe import _noise_scatter_kernel, _plane_noise_scatters_kernel
+
+    if not rk.available():
+        pytest.skip("numba not importable")
+    g = torch.Generator().manual_seed(3)
+    st = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    X = (torch.rand(3, int(st[-1]), generator=g) + torch.tensor([[0.0], [0.0], [0.8]])).numpy()
+    planes = np.array([k for k in range(len(sizes)) if sizes[k] > 0], np.int64)
+    zk, nk = np.array([1.0, 1.6]), np.array([1.2, 0.9])
+    sa, s0 = 1.425e-3, 2e-4
+    S = _plane_noise_scatters_kernel(X, st, planes, zk, nk, sa, s0)
+    subs = [np.arange(st[k], st[k + 1], max(1, (st[k + 1] - st[k]) // 4096)) for k in planes]
+    sub = np.concatenate(subs)
+    Xs = X[:, sub].astype(np.float64)
+    zs = np.maximum(Xs[2], 1e-6)
+    sg = rk._noise_kernel(zs, zk, nk, sa, s0, zs.size > 4096)
+    offs = np.concatenate([[0], np.cumsum([q.size for q in subs])]).astype(np.int64)
+    assert np.array_equal(S, _noise_scatter_kernel(Xs, sg / zs, offs))
+
+
 def test_describe_frame_compiled_and_tensor_paths_agree():
     """A noisy two-plane frame with a noise model: the compiled moments (no gradients) and the
     tensor path (points with gradients) give the same planes and centroids to float rounding."""

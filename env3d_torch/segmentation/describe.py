@@ -388,6 +388,47 @@ def _noise_scatter_kernel(X, w, offs):
     return S
 
 
+def _plane_noise_scatters_kernel(X, st, planes, zk, nk, sa, s0):
+    """The planes' noise scatters of :func:`describe_frame` from the label-sorted points ``X (3,N)``
+    (segment ``k`` = ``X[:, st[k]:st[k+1]]``): for each segment of ``planes``, over every
+    ``max(1, n // 4096)``-th of its points (float64), the mean of ``(w p)(w p)^T`` with
+    ``w = sigma(z) / z``, ``z = max(p_z, 1e-6)`` (the noise model's bins ``zk``/``nk``, ``sa``, ``s0``;
+    its form for more than 4096 values when the subsamples hold more); :func:`_noise_scatter_kernel`
+    of :func:`.rings._noise_kernel`'s weights without gathering the subsamples."""
+    P = planes.size
+    tot = 0
+    for j in range(P):
+        a, b = st[planes[j]], st[planes[j] + 1]
+        step = max(1, (b - a) // 4096)
+        tot += (b - a + step - 1) // step
+    large = tot > 4096
+    ok, sl = _ramp_slopes(zk, nk)
+    S = np.zeros((P, 3, 3))
+    for j in range(P):
+        a, b = st[planes[j]], st[planes[j] + 1]
+        if b <= a:
+            continue
+        step = max(1, (b - a) // 4096)
+        c00 = c01 = c02 = c11 = c12 = c22 = 0.0
+        n = 0
+        for t in range(a, b, step):
+            x0, x1, x2 = np.float64(X[0, t]), np.float64(X[1, t]), np.float64(X[2, t])
+            z = x2 if x2 > 1e-6 else 1e-6
+            w = _noise_at(z, zk, nk, sa, s0, large, ok, sl) / z
+            q0, q1, q2 = (x0 - 0.0) * w, (x1 - 0.0) * w, (x2 - 0.0) * w
+            c00 += q0 * q0
+            c01 += q0 * q1
+            c02 += q0 * q2
+            c11 += q1 * q1
+            c12 += q1 * q2
+            c22 += q2 * q2
+            n += 1
+        S[j, 0, 0], S[j, 0, 1], S[j, 0, 2] = c00 / n, c01 / n, c02 / n
+        S[j, 1, 0], S[j, 1, 1], S[j, 1, 2] = c01 / n, c11 / n, c12 / n
+        S[j, 2, 0], S[j, 2, 1], S[j, 2, 2] = c02 / n, c12 / n, c22 / n
+    return S
+
+
 def segment_moments(X: np.ndarray, st: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Centroids ``(S,3)`` and, where ``cov (S,)`` is set, scatters ``(S,3,3)`` of the label-sorted
     points ``X (3,N)`` (segment ``k`` = ``X[:, st[k]:st[k+1]]``; float64; compiled, numba only)."""
@@ -508,6 +549,10 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
         w_all = torch.split(noise(zs).to(dt) / zs, [p3.shape[1] for p3 in plane_S])  # sigma(z) / z
         qs = [p3 * w3[None] for p3, w3 in zip(plane_S, w_all)]  # sigma(z) p / z: the noise step along each ray
         plane_S = [q3 @ q3.T / q3.shape[1] for q3 in qs]
+    elif mom is not None and noise is not None and plane_k and hasattr(noise, "kernel_args") and noise.kernel_args() is not None:
+        # the same subsamples, weights and scatters in one compiled pass over the sorted points
+        plane_S = list(torch.from_numpy(_plane_noise_scatters_kernel(pts_all.numpy(), np.asarray(st_, np.int64),
+                                                                     np.asarray(plane_k, np.int64), *noise.kernel_args())).to(dt))
     elif mom is not None and noise is not None and plane_k:  # the same subsamples and scatters, compiled (float64)
         subs = [np.arange(st[k], st[k + 1], max(1, (st[k + 1] - st[k]) // 4096)) for k in plane_k]
         sub, cnt_s = np.concatenate(subs), np.array([q.size for q in subs])
@@ -595,6 +640,6 @@ def _split_into(dst: dict, ks: list, polys: dict, xyz: Tensor) -> None:
         i += m
 
 
-from .rings import jit_all as _jit_all  # noqa: E402
+from .rings import jit_all as _jit_all, _noise_at, _ramp_slopes  # noqa: E402,F401  (the kernels call the compiled helpers)
 
-_jit_all(globals(), ("_mean_outer_into", "_segment_moments_kernel", "_noise_scatter_kernel"))
+_jit_all(globals(), ("_mean_outer_into", "_segment_moments_kernel", "_noise_scatter_kernel", "_plane_noise_scatters_kernel"))

@@ -1027,41 +1027,46 @@ def _border_step_kernel(P, L, lut, pa, pb, inv, E, na_, da_, inner):
     return s_hl, c_hl, s_lh, c_lh
 
 
+def _noise_at(x, zk, nk, sa, s0, large, ok, sl):
+    """:meth:`.cells.NoiseModel.__call__` at one float64 depth ``x`` (:func:`_noise_kernel`; ``ok``,
+    ``sl`` from :func:`_ramp_slopes`)."""
+    K = zk.size
+    if K == 1:
+        nu = nk[0]
+    elif large:
+        nu = _nu_ramps(x, zk, sl, ok, nk[0])
+    else:
+        i = K
+        for t in range(K):  # searchsorted (left): the first bin edge >= x
+            if zk[t] >= x:
+                i = t
+                break
+        if i < 1:
+            i = 1
+        elif i > K - 1:
+            i = K - 1
+        z0, z1 = zk[i - 1], zk[i]
+        dz = z1 - z0
+        if dz < 1e-12:
+            dz = 1e-12
+        w = (x - z0) / dz
+        if w < 0.0:
+            w = 0.0
+        elif w > 1.0:
+            w = 1.0
+        nu = nk[i - 1] * (1.0 - w) + nk[i] * w
+    return nu * ((sa * x) * x + s0)
+
+
 def _noise_kernel(z, zk, nk, sa, s0, large):
     """:meth:`.cells.NoiseModel.__call__` on a float64 array ``z`` (the same operations in the same
     order: ``nu(z)`` piecewise linear between the bins ``zk``/``nk``, times ``s0 + sa z^2``).
     ``large``: ``nu`` as the tensor code computes it for more than 4096 values (a sum of clamped
     ramps), else by the bin search."""
-    K = zk.size
     ok, sl = _ramp_slopes(zk, nk)
     out = np.empty(z.size)
     for j in range(z.size):
-        x = z[j]
-        if K == 1:
-            nu = nk[0]
-        elif large:
-            nu = _nu_ramps(x, zk, sl, ok, nk[0])
-        else:
-            i = K
-            for t in range(K):  # searchsorted (left): the first bin edge >= x
-                if zk[t] >= x:
-                    i = t
-                    break
-            if i < 1:
-                i = 1
-            elif i > K - 1:
-                i = K - 1
-            z0, z1 = zk[i - 1], zk[i]
-            dz = z1 - z0
-            if dz < 1e-12:
-                dz = 1e-12
-            w = (x - z0) / dz
-            if w < 0.0:
-                w = 0.0
-            elif w > 1.0:
-                w = 1.0
-            nu = nk[i - 1] * (1.0 - w) + nk[i] * w
-        out[j] = nu * ((sa * x) * x + s0)
+        out[j] = _noise_at(z[j], zk, nk, sa, s0, large, ok, sl)
     return out
 
 
@@ -1573,7 +1578,7 @@ def jit_all(namespace: dict, names) -> None:
 
 jit_all(globals(), (
     "_quadric_uvw_moments_kernel", "_component_normals_kernel", "_cc_stats_kernel", "_sub_move_kernel",
-    "_plane_pairs_kernel", "_ramp_slopes", "_nu_ramps", "_noise_kernel", "_uf_root",
+    "_plane_pairs_kernel", "_ramp_slopes", "_nu_ramps", "_noise_at", "_noise_kernel", "_uf_root",
     "_edge_components_kernel", "_border_step_kernel", "_smooth_pairs_kernel", "_region_moments_kernel",
     "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel",
     "_add_point", "_symmetrize", "_gather_components_kernel", "_component_inliers_kernel", "_label_index_kernel",
