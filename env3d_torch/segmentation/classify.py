@@ -913,7 +913,7 @@ def _ransac_planes_np(idx: Tensor, Pf: Tensor, sigf: Tensor, W: int, prm, genera
     rem = idx.numpy()
     P3 = np.ascontiguousarray(Pn[:, rem])
     tol_r = (prm.k_px * sn[rem]).astype(P3.dtype)  # the kernels test in the points' dtype
-    inv_rr = torch.from_numpy(P3.T.copy()).pow(2).sum(1).rsqrt().numpy()  # torch's rsqrt (same values as the tensor path)
+    inv_rr = torch.from_numpy(P3).pow(2).sum(0).rsqrt().numpy()  # torch's rsqrt (same values as the tensor path's row sums)
     while rem.size >= prm.s_min_plane and len(out) < max_planes and (budget is None or budget[0] > 0):
         N = rem.size
         st = max(1, N // n_score)
