@@ -1068,8 +1068,8 @@ def test_compiled_seed_blocks_equal_the_tensor_tests(size):
     blocks, the normal-noise scale, the homogeneous-normal test) compiled
     (rings._seed_blocks_kernel) against its tensor form, on block statistics of two planes, a rough
     part, holes and noise, with one and with four noise bins, below and above 4096 blocks (the noise
-    model's two forms): the same planar and interior blocks, the same scale, the bounds to float
-    rounding; seeds on the planes only."""
+    model's two forms): the same planar and interior blocks, the same scale and bounds (exactly);
+    seeds on the planes only."""
     from env3d_torch.segmentation import rings as rk
     from env3d_torch.segmentation.cells import cell_prefix, NoiseModel
     from env3d_torch.segmentation.grg import GRGParams, _seed_blocks
@@ -1094,11 +1094,12 @@ def test_compiled_seed_blocks_equal_the_tensor_tests(size):
         from env3d_torch.segmentation.grg import _NU_N_REF
 
         sig_c, pl_c, in_c, nu_c = rk._seed_blocks_kernel(*(t[0].contiguous().numpy() for t in (st.mu, st.normal, st.ok, st.rms, st.n, st.lam, bmu, blam, bvec)),
+                                                         st.mu[0].norm(dim=-1).numpy(), bmu[0].norm(dim=-1).numpy(),
                                                          *nm_t.kernel_args(), float(prm.k_rms), float(_NU_N_REF), math.radians(3.0), math.radians(20.0))
         assert np.array_equal(pl_c, pl_t.numpy()) and np.array_equal(in_c, in_t.numpy())
         assert float(nu_c) == float(nm_t.normal_scale)
         fin = np.isfinite(sig_t.numpy())
-        assert np.array_equal(np.isfinite(sig_c), fin) and np.allclose(sig_c[fin], sig_t.numpy()[fin], rtol=1e-14, atol=0)
+        assert np.array_equal(np.isfinite(sig_c), fin) and np.array_equal(sig_c[fin], sig_t.numpy()[fin])
         Hc, Wc = in_c.shape
         cols = (np.arange(Wc) + 0.5) * c
         assert in_c[:, cols < W / 3 - c].sum() > 10 and in_c[:, cols > 2 * W / 3 + c].sum() == 0

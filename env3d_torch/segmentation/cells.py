@@ -145,8 +145,19 @@ def estimate_noise(st: "CellStats", b: int, sigma_a: float, sigma_0: float, q: f
                    lo: float = 0.05, hi: float = 4.0) -> NoiseModel:
     """Noise model of frame ``b``: in each depth-quantile bin of the filled blocks, the ``q``-quantile
     of ``rms / sigma_model(z)`` (planar blocks dominate the low quantiles)."""
-    ok = st.ok[b] & (st.n[b] > 0)
     dev = st.n.device
+    from . import rings as _rk
+
+    if dev.type == "cpu" and st.mu.dtype == torch.float64 and _rk.available():  # the same steps in one compiled call
+        f = lambda t: t[b].contiguous().numpy()  # noqa: E731
+        nr = st.mu[b].norm(dim=-1)  # torch's norms (its rounding), as below
+        zk, nuk = _rk._estimate_noise_kernel(f(st.mu), f(st.normal), f(st.rms), f(st.n), f(st.ok), nr.numpy(), float(sigma_a),
+                                             float(sigma_0), float(q), int(n_bins), float(lo), float(hi))
+        if zk.size == 0:
+            one = torch.ones(1, dtype=torch.float64, device=dev)
+            return NoiseModel(one, one, sigma_a, sigma_0)
+        return NoiseModel(torch.from_numpy(zk), torch.from_numpy(nuk), sigma_a, sigma_0)
+    ok = st.ok[b] & (st.n[b] > 0)
     if not bool(ok.any()):
         one = torch.ones(1, dtype=torch.float64, device=dev)
         return NoiseModel(one, one, sigma_a, sigma_0)
@@ -155,11 +166,6 @@ def estimate_noise(st: "CellStats", b: int, sigma_a: float, sigma_0: float, q: f
     # the plane residual is perpendicular; depth noise projects onto the normal by |cos(incidence)|
     cos_i = ((st.normal[b][ok] * mu).sum(-1).abs() / mu.norm(dim=-1).clamp_min(1e-12)).clamp_min(0.2)
     ratio = st.rms[b][ok] / (sigma_model(z, sigma_a, sigma_0) * cos_i)
-    from . import rings as _rk
-
-    if dev.type == "cpu" and z.dtype == torch.float64 and _rk.available():  # the bins in one compiled call
-        zk, nuk = _rk._estimate_noise_kernel(z.contiguous().numpy(), ratio.contiguous().numpy(), float(q), int(n_bins), float(lo), float(hi))
-        return NoiseModel(torch.from_numpy(zk), torch.from_numpy(nuk), sigma_a, sigma_0)
     nb = n_bins if z.numel() >= 40 * n_bins else 1
     if nb == 1:
         return NoiseModel(z.median().reshape(1), torch.quantile(ratio, q).clamp(lo, hi).reshape(1), sigma_a, sigma_0)

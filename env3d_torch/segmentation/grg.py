@@ -1053,11 +1053,12 @@ def plane_stage(P: Tensor, V: Tensor, prm: GRGParams, c: int, noise=None, tick=N
 
     args = noise.kernel_args() if hasattr(noise, "kernel_args") else None
     if dev.type == "cpu" and _rk.available() and args is not None and st.mu.dtype == torch.float64:
-        # the block tests below (noise bounds, planar and interior blocks, the normal-noise scale,
-        # the homogeneous-normal test) in one compiled call: the same operations, to float rounding
+        # the block tests of _seed_blocks (noise bounds, planar and interior blocks, the normal-noise
+        # scale, the homogeneous-normal test) in one compiled call: the same operations
         f = lambda t: t[0].contiguous().numpy()  # noqa: E731
         sig_c, planar, interior, nu_n = _rk._seed_blocks_kernel(
-            f(st.mu), f(st.normal), f(st.ok), f(st.rms), f(st.n), f(st.lam), f(bmu), f(blam), f(bvec), *args,
+            f(st.mu), f(st.normal), f(st.ok), f(st.rms), f(st.n), f(st.lam), f(bmu), f(blam), f(bvec),
+            st.mu[0].norm(dim=-1).numpy(), bmu[0].norm(dim=-1).numpy(), *args,  # torch's norms (its rounding)
             float(prm.k_rms), float(_NU_N_REF), math.radians(3.0), math.radians(20.0))
         sig_c, planar, interior = torch.from_numpy(sig_c), torch.from_numpy(planar), torch.from_numpy(interior)
         noise.normal_scale = float(nu_n)

@@ -1070,9 +1070,9 @@ def _noise_kernel(z, zk, nk, sa, s0, large):
     return out
 
 
-def _cos_inc(n0, n1, n2, p0, p1, p2):
-    """:func:`.cells.cos_incidence` of one normal and point (NaN stays NaN, as ``clamp_min``)."""
-    nr = np.sqrt(p0 * p0 + p1 * p1 + p2 * p2)
+def _cos_inc(n0, n1, n2, p0, p1, p2, nr):
+    """:func:`.cells.cos_incidence` of one normal and point with the point's norm ``nr`` (as torch
+    computes it; NaN stays NaN, as ``clamp_min``)."""
     if nr < 1e-12:
         nr = 1e-12
     c = abs(n0 * p0 + n1 * p1 + n2 * p2) / nr
@@ -1081,7 +1081,7 @@ def _cos_inc(n0, n1, n2, p0, p1, p2):
     return c
 
 
-def _seed_blocks_kernel(mu, nrm, ok, rms, n, lam, bmu, blam, bvec, zk, nk, sa, s0, k_rms, nu_ref, th_lo, th_hi):
+def _seed_blocks_kernel(mu, nrm, ok, rms, n, lam, bmu, blam, bvec, nr, nbr, zk, nk, sa, s0, k_rms, nu_ref, th_lo, th_hi):
     """The block tests of :func:`.grg.plane_stage` before its seed labelling, one pass per step
     over the ``(Hc,Wc)`` blocks (float64 statistics of :func:`.cells.cell_prefix`; the noise model's
     bins ``zk``/``nk``, ``sa``, ``s0``): the noise bound ``sig_c`` of every block (noise at its
@@ -1090,8 +1090,8 @@ def _seed_blocks_kernel(mu, nrm, ok, rms, n, lam, bmu, blam, bvec, zk, nk, sa, s
     the frame's normal-noise scale (median angle to the planar 4-neighbours of interior blocks in
     units of the predicted normal error ``dn``, over ``nu_ref``, at least 1; 1 below 50 pairs) and
     the interior blocks whose 4-neighbour normals all lie within ``4 dn`` (times the scale, clamped
-    to ``[th_lo, th_hi]`` rad). The tensor code's operations in its order (torch's vector norm
-    rounds differently in the last bit); NaN blocks (empty) compare false as there. Returns ``(sig_c, planar, interior, scale)``."""
+    to ``[th_lo, th_hi]`` rad). ``nr``, ``nbr``: the norms of ``mu`` and ``bmu`` as torch computes
+    them. The tensor code's operations in its order; NaN blocks (empty) compare false as there. Returns ``(sig_c, planar, interior, scale)``."""
     Hc, Wc = ok.shape
     M = Hc * Wc
     zc = np.empty(M)
@@ -1108,10 +1108,10 @@ def _seed_blocks_kernel(mu, nrm, ok, rms, n, lam, bmu, blam, bvec, zk, nk, sa, s
     dn = np.empty((Hc, Wc))
     for i in range(Hc):
         for j in range(Wc):
-            sc = nzc[i * Wc + j] * _cos_inc(nrm[i, j, 0], nrm[i, j, 1], nrm[i, j, 2], mu[i, j, 0], mu[i, j, 1], mu[i, j, 2])
+            sc = nzc[i * Wc + j] * _cos_inc(nrm[i, j, 0], nrm[i, j, 1], nrm[i, j, 2], mu[i, j, 0], mu[i, j, 1], mu[i, j, 2], nr[i, j])
             sig_c[i, j] = sc
             planar[i, j] = ok[i, j] and rms[i, j] <= k_rms * sc
-            sb = nzb[i * Wc + j] * _cos_inc(bvec[i, j, 0], bvec[i, j, 1], bvec[i, j, 2], bmu[i, j, 0], bmu[i, j, 1], bmu[i, j, 2])
+            sb = nzb[i * Wc + j] * _cos_inc(bvec[i, j, 0], bvec[i, j, 1], bvec[i, j, 2], bmu[i, j, 0], bmu[i, j, 1], bmu[i, j, 2], nbr[i, j])
             br = blam[i, j, 0]
             if br < 0.0:
                 br = 0.0
@@ -1157,8 +1157,8 @@ def _seed_blocks_kernel(mu, nrm, ok, rms, n, lam, bmu, blam, bvec, zk, nk, sa, s
                     m += 1
     scale = 1.0
     if m >= 50:
-        rs = np.sort(r[:m])
-        scale = max(1.0, rs[(m - 1) // 2] / nu_ref)  # the lower median, as torch.median
+        h = (m - 1) // 2
+        scale = max(1.0, np.partition(r[:m], h)[h] / nu_ref)  # the lower median, as torch.median
     for i in range(Hc):
         for j in range(Wc):
             if not interior[i, j]:
@@ -1537,12 +1537,36 @@ def _quantile_sorted(x, q):
     return a + w * (b - a) if w < 0.5 else b - (b - a) * (1.0 - w)
 
 
-def _estimate_noise_kernel(z, ratio, q, n_bins, lo, hi):
-    """:func:`.cells.estimate_noise` after its ratios: the filled blocks' depths ``z (M,)`` and noise
-    ratios ``rms / (sigma_model(z) cos_i)`` ``(M,)`` sorted by depth into ``n_bins`` chunks (as
-    ``torch.tensor_split``; one bin below ``40 n_bins`` blocks), each bin's median depth (the lower
-    median, as torch) and ``q``-quantile of the ratios (clamped to ``[lo, hi]``); one bin when their
-    spread is below 1.3x. Returns ``(zk, nuk)`` (empty without blocks)."""
+def _estimate_noise_kernel(mu, nrm, rms, n, ok, nr, sa, s0, q, n_bins, lo, hi):
+    """:func:`.cells.estimate_noise` of one frame's ``(Hc,Wc)`` block statistics (float64; ``nr``
+    the centroids' norms as torch computes them): the ratios ``rms / (sigma_model(z) cos_i)`` of the
+    filled blocks (the tensor code's operations in its order), then :func:`_noise_bins`."""
+    Hc, Wc = ok.shape
+    M = 0
+    for i in range(Hc):
+        for j in range(Wc):
+            if ok[i, j] and n[i, j] > 0:
+                M += 1
+    z = np.empty(M)
+    ratio = np.empty(M)
+    t = 0
+    for i in range(Hc):
+        for j in range(Wc):
+            if ok[i, j] and n[i, j] > 0:
+                zz = mu[i, j, 2]
+                ci = _cos_inc(nrm[i, j, 0], nrm[i, j, 1], nrm[i, j, 2], mu[i, j, 0], mu[i, j, 1], mu[i, j, 2], nr[i, j])
+                z[t] = zz
+                ratio[t] = rms[i, j] / ((s0 + sa * zz * zz) * ci)
+                t += 1
+    return _noise_bins(z, ratio, q, n_bins, lo, hi)
+
+
+def _noise_bins(z, ratio, q, n_bins, lo, hi):
+    """The bins of :func:`.cells.estimate_noise` from the filled blocks' depths ``z (M,)`` and noise
+    ratios ``(M,)``: sorted by depth into ``n_bins`` chunks (as ``torch.tensor_split``; one bin below
+    ``40 n_bins`` blocks), each bin's median depth (the lower median, as torch) and ``q``-quantile
+    of the ratios (clamped to ``[lo, hi]``); one bin when their spread is below 1.3x. Returns
+    ``(zk, nuk)`` (empty without blocks)."""
     M = z.size
     if M == 0:
         return np.empty(0), np.empty(0)
@@ -1585,7 +1609,7 @@ jit_all(globals(), (
     "_hue_histograms_kernel", "_pixel_borders_kernel", "_next_front", "_sub_moments_kernel", "_carve_sides_kernel",
     "_bin_moments_kernel", "_free_uncut_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
     "_cos_inc", "_seed_blocks_kernel", "_quadric_test_kernel", "_pixels_in_kernel",
-    "_sparse_components_kernel", "_quantile_sorted", "_estimate_noise_kernel",
+    "_sparse_components_kernel", "_quantile_sorted", "_noise_bins", "_estimate_noise_kernel",
 ))
 
 
