@@ -66,19 +66,30 @@ def _plane_frame(corr: float, H=240, W=320, f=260.0, z0=2.0, seed=0):
 
 
 def _scales(monkeypatch):
+    """The normal-noise scales the plane stages of ``segment()`` set (the frame's first)."""
     got = []
-    orig = grg._normal_noise_scale
+    orig = grg.plane_stage
 
-    def rec(*a):
-        got.append(orig(*a))
-        return got[-1]
+    def rec(*a, **k):
+        out = orig(*a, **k)
+        got.append(out[2].normal_scale)
+        return out
 
-    monkeypatch.setattr(grg, "_normal_noise_scale", rec)
+    monkeypatch.setattr(grg, "plane_stage", rec)
     return got
 
 
+@pytest.mark.parametrize("compiled", [True, False])
 @pytest.mark.parametrize("corr", [0.0, 2.0])
-def test_wall_is_one_plane_and_the_normal_noise_scale_follows_the_noise(corr, monkeypatch):
+def test_wall_is_one_plane_and_the_normal_noise_scale_follows_the_noise(corr, compiled, monkeypatch):
+    """Both forms of the seed blocks' tests (rings._seed_blocks_kernel and grg._seed_blocks)."""
+    from env3d_torch.segmentation import rings
+    from env3d_torch.segmentation.cells import NoiseModel
+
+    if compiled and not rings.available():
+        pytest.skip("numba not importable")
+    if not compiled:  # no kernel arguments of the noise model: the tensor forms
+        monkeypatch.setattr(NoiseModel, "kernel_args", lambda self: None)
     got = _scales(monkeypatch)
     res = segment(_plane_frame(corr))[0]
     # independent noise: the predicted normal error holds (scale 1, the test unchanged); spatially
