@@ -392,18 +392,27 @@ def _plane_noise_scatters_kernel(X, st, planes, zk, nk, sa, s0):
     """The planes' noise scatters of :func:`describe_frame` from the label-sorted points ``X (3,N)``
     (segment ``k`` = ``X[:, st[k]:st[k+1]]``): for each segment of ``planes``, over every
     ``max(1, n // 4096)``-th of its points (float64), the mean of ``(w p)(w p)^T`` with
-    ``w = sigma(z) / z``, ``z = max(p_z, 1e-6)`` (the noise model's bins ``zk``/``nk``, ``sa``, ``s0``;
-    its form for more than 4096 values when the subsamples hold more); :func:`_noise_scatter_kernel`
-    of :func:`.rings._noise_kernel`'s weights without gathering the subsamples."""
+    ``w = sigma(z) / z``, ``z = max(p_z, 1e-6)`` (the noise model's bins ``zk``/``nk``, ``sa``, ``s0``,
+    :func:`.rings._noise_kernel`: its form for more than 4096 values when the subsamples hold
+    more). :func:`_noise_scatter_kernel` of the gathered subsamples, without gathering them."""
     P = planes.size
     tot = 0
     for j in range(P):
         a, b = st[planes[j]], st[planes[j] + 1]
         step = max(1, (b - a) // 4096)
         tot += (b - a + step - 1) // step
-    large = tot > 4096
-    ok, sl = _ramp_slopes(zk, nk)
+    zs = np.empty(tot)
+    i = 0
+    for j in range(P):
+        a, b = st[planes[j]], st[planes[j] + 1]
+        step = max(1, (b - a) // 4096)
+        for t in range(a, b, step):
+            z = np.float64(X[2, t])
+            zs[i] = z if z > 1e-6 else 1e-6
+            i += 1
+    sg = _noise_kernel(zs, zk, nk, sa, s0, tot > 4096)  # one call: its loop stays branch-free
     S = np.zeros((P, 3, 3))
+    i = 0
     for j in range(P):
         a, b = st[planes[j]], st[planes[j] + 1]
         if b <= a:
@@ -412,10 +421,8 @@ def _plane_noise_scatters_kernel(X, st, planes, zk, nk, sa, s0):
         c00 = c01 = c02 = c11 = c12 = c22 = 0.0
         n = 0
         for t in range(a, b, step):
-            x0, x1, x2 = np.float64(X[0, t]), np.float64(X[1, t]), np.float64(X[2, t])
-            z = x2 if x2 > 1e-6 else 1e-6
-            w = _noise_at(z, zk, nk, sa, s0, large, ok, sl) / z
-            q0, q1, q2 = (x0 - 0.0) * w, (x1 - 0.0) * w, (x2 - 0.0) * w
+            w = sg[i] / zs[i]
+            q0, q1, q2 = (np.float64(X[0, t]) - 0.0) * w, (np.float64(X[1, t]) - 0.0) * w, (np.float64(X[2, t]) - 0.0) * w
             c00 += q0 * q0
             c01 += q0 * q1
             c02 += q0 * q2
@@ -423,6 +430,7 @@ def _plane_noise_scatters_kernel(X, st, planes, zk, nk, sa, s0):
             c12 += q1 * q2
             c22 += q2 * q2
             n += 1
+            i += 1
         S[j, 0, 0], S[j, 0, 1], S[j, 0, 2] = c00 / n, c01 / n, c02 / n
         S[j, 1, 0], S[j, 1, 1], S[j, 1, 2] = c01 / n, c11 / n, c12 / n
         S[j, 2, 0], S[j, 2, 1], S[j, 2, 2] = c02 / n, c12 / n, c22 / n
@@ -640,6 +648,6 @@ def _split_into(dst: dict, ks: list, polys: dict, xyz: Tensor) -> None:
         i += m
 
 
-from .rings import jit_all as _jit_all, _noise_at, _ramp_slopes  # noqa: E402,F401  (the kernels call the compiled helpers)
+from .rings import jit_all as _jit_all, _noise_kernel  # noqa: E402  (the kernels call the compiled noise kernel)
 
 _jit_all(globals(), ("_mean_outer_into", "_segment_moments_kernel", "_noise_scatter_kernel", "_plane_noise_scatters_kernel"))

@@ -30,6 +30,7 @@ if os.environ.get("ENV3D_NUMBA", "1") != "0":  # ENV3D_NUMBA=0: the array code e
         import numba
 
         _njit = numba.njit(cache=True, nogil=True)
+        _njit_inline = numba.njit(cache=True, nogil=True, inline="always")
     except Exception:  # pragma: no cover - only without a working numba
         numba = None
         _njit = None
@@ -1592,12 +1593,22 @@ def _noise_bins(z, ratio, q, n_bins, lo, hi):
     return zk, nuk
 
 
+#: helpers compiled into their callers (numba ``inline="always"``): the noise model per value, which
+#: the noise kernels call per pixel or point. As separately compiled functions (every array argument
+#: passed as a structure, no inlining by LLVM) the noise kernel took 12x as long; the other helpers
+#: showed no gain and inlining costs compile time (``docs/results_segmentation_speed.md`` round 14).
+#: The same operations, the same results.
+INLINE = frozenset({"_noise_at", "_nu_ramps"})
+
+
 def jit_all(namespace: dict, names) -> None:
     """Replaces the functions ``names`` of a module ``namespace`` (its ``globals()``) by their numba
-    compilations (cached, nogil); nothing without numba."""
+    compilations (cached, nogil; the helpers of :data:`INLINE` inlined into their callers); nothing
+    without numba."""
     if _njit is not None:
         for name in names:
-            namespace[name] = _njit(namespace[name])
+            jit = _njit_inline if name in INLINE else _njit
+            namespace[name] = jit(namespace[name])
 
 
 jit_all(globals(), (
