@@ -331,10 +331,10 @@ def _cylinder_explains(pk: Tensor, a: Tensor, o: Tensor, r: Tensor, sig: Tensor,
 
 def _cylinder_explains_rms(pk: Tensor, a: Tensor, o: Tensor, r: Tensor, sig: Tensor, s_med: float, prm,
                            silhouette: bool = False) -> tuple[bool, float | None]:
-    """:func:`_cylinder_explains` and the RMS of the distances of all of ``pk`` to the cylinder
-    (``None`` where the radius test fails first, or where the tensor path stopped before it). On
+    """:func:`_cylinder_explains` and the RMS of the distances of all of ``pk`` to the cylinder. On
     the CPU without autograd in one compiled pass (:func:`.fits_jit._cylinder_explains_kernel`, the
-    same tests to float rounding)."""
+    same tests to float rounding) that gives the RMS too; ``None`` for it where the radius test fails
+    and from the tensor path (the caller computes it where it needs it)."""
     if not (_CYL_R_MIN < float(r) < _CYL_R_MAX):
         return False, None
     from . import fits_jit as _fj

@@ -394,7 +394,7 @@ def _plane_noise_scatters_kernel(X, st, planes, zk, nk, sa, s0):
     ``max(1, n // 4096)``-th of its points (float64), the mean of ``(w p)(w p)^T`` with
     ``w = sigma(z) / z``, ``z = max(p_z, 1e-6)`` (the noise model's bins ``zk``/``nk``, ``sa``, ``s0``,
     :func:`.rings._noise_kernel`: its form for more than 4096 values when the subsamples hold
-    more). :func:`_noise_scatter_kernel` of the gathered subsamples, without gathering them."""
+    more). :func:`_noise_scatter_kernel` of the gathered subsamples, without gathering the points."""
     P = planes.size
     tot = 0
     for j in range(P):
