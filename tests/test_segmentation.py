@@ -835,11 +835,12 @@ def test_compiled_quadric_residual_and_noise_test_equal_the_tensor_ones(monkeypa
 
 
 @pytest.mark.parametrize("share", [0.05, 0.6])
-def test_sparse_free_components_equal_the_full_image_ones(share):
-    """classify._free_components from the valid pixels alone (rings._sparse_components_kernel, the
-    second curved pass) against the full-image passes (OpenCV's labels): the same component image,
-    numbering, areas, boxes, big components, pixels, points, noise bounds and moments, on random
-    labels, holes, depth jumps and valid masks of 5 % and 60 % of the pixels."""
+def test_compiled_free_components_equal_the_opencv_path(share, monkeypatch):
+    """classify._free_components in one compiled pass over the valid pixels
+    (rings._free_components_kernel) against OpenCV's labels and the tensor code (the path without
+    numba): the same component image, numbering, areas, boxes, big components, pixels, points,
+    noise bounds and moments, on random labels, holes, depth jumps and valid masks of 5 % (the
+    second curved pass) and 60 % of the pixels."""
     from env3d_torch.segmentation import rings as rk
     from env3d_torch.segmentation.classify import _free_components
     from env3d_torch.segmentation.grg import GRGParams
@@ -856,8 +857,10 @@ def test_sparse_free_components_equal_the_full_image_ones(share):
     sig = torch.full((H, W), 2e-3)
     jump = torch.full((H, W), 0.05)
     prm = GRGParams(s_min_plane=20)
-    a = _free_components(L, P, V, sig, jump, prm, sparse=True)
-    b = _free_components(L, P, V, sig, jump, prm, sparse=False)
+    a = _free_components(L, P, V, sig, jump, prm)
+    monkeypatch.setattr(rk, "available", lambda: False)
+    b = _free_components(L, P, V, sig, jump, prm)
+    monkeypatch.undo()
     assert (a is None) == (b is None) and a is not None
     assert np.array_equal(a[1], b[1]) and int(a[1].max()) > 3
     assert np.array_equal(a[2][1:], b[2][1:])
@@ -1264,7 +1267,10 @@ def test_compiled_free_mask_equals_the_torch_one():
     cut[1:, :] |= jv
     cut[:-1, :] |= jv
     ref = (V & (L < 0) & ~cut).numpy()
-    got = rk.free_uncut_numba(z, jump, L, V).astype(bool)
+    pix = np.flatnonzero(V.numpy())
+    comp = rk._free_components_kernel(pix, z.reshape(-1).numpy(), jump.reshape(-1).numpy(), L.reshape(-1).numpy(), H, W,
+                                      torch.zeros(3, H * W).numpy(), torch.zeros(H * W).numpy(), 1)[1]
+    got = comp.reshape(H, W) > 0  # every free pixel next to no jump is in a component
     assert cut.sum() > 20 and np.array_equal(ref, got)
 
 
@@ -1902,9 +1908,9 @@ def test_compiled_final_merge_equals_the_tensor_rounds(monkeypatch):
 
 
 def test_compiled_component_statistics_are_opencvs():
-    """rings._cc_stats_kernel gives cv2.connectedComponentsWithStats' statistics (left, top, width,
-    height, area of every label incl. the background) for cv2.connectedComponents' labels, which
-    are those of connectedComponentsWithStats."""
+    """rings._free_components_kernel gives cv2.connectedComponentsWithStats' labels and statistics
+    (left, top, width, height, area of every component; the background row is not filled), and
+    cv2.connectedComponents' labels are those of connectedComponentsWithStats."""
     import cv2
     from env3d_torch.segmentation import rings as rk
 
@@ -1916,8 +1922,12 @@ def test_compiled_component_statistics_are_opencvs():
         n1, l1, st1, _ = cv2.connectedComponentsWithStats(m, connectivity=4)
         n2, l2 = cv2.connectedComponents(m, connectivity=4)
         assert n1 == n2 > 2 and np.array_equal(l1, l2)
-        st2 = rk._cc_stats_kernel(l2, int(n2))
-        assert st2.dtype == np.int32 and np.array_equal(st1, st2)
+        H, W = sh
+        n3, l3, st2 = rk._free_components_kernel(np.flatnonzero(m), np.zeros(H * W, np.float32), np.ones(H * W, np.float32),
+                                                 np.full(H * W, -1, np.int64), H, W, np.zeros((3, H * W), np.float32),
+                                                 np.zeros(H * W, np.float32), 1)[:3]
+        assert n3 == n1 and np.array_equal(l3.reshape(sh), l1)
+        assert st2.dtype == np.int32 and np.array_equal(st1[1:], st2[1:])
 
 
 def test_compiled_component_normals_equal_the_tensor_ones(monkeypatch):

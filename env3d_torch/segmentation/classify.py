@@ -445,14 +445,14 @@ def _cyl_residual(pts: Tensor, a: Tensor, o: Tensor, r: Tensor) -> Tensor:
     return ((w * w) @ torch.ones(3, dtype=w.dtype, device=w.device)).sqrt().sub(r).abs()
 
 
-def _free_components(L: Tensor, P: Tensor, V: Tensor, sig: Tensor, jump: Tensor, prm, sparse: bool | None = None):
-    """Connected components (4-neighbourhood, OpenCV) of the unlabelled valid pixels of ``L (H,W)``,
-    cut at depth jumps. Returns ``None`` when none has ``s_min_plane`` pixels, else ``(free mask,
+def _free_components(L: Tensor, P: Tensor, V: Tensor, sig: Tensor, jump: Tensor, prm):
+    """Connected components (4-neighbourhood) of the unlabelled valid pixels of ``L (H,W)``, cut at
+    depth jumps. Returns ``None`` when none has ``s_min_plane`` pixels, else ``(free mask,
     comp (H,W) int32 labels 1.., stats, areas (R,), big (R,), sel (M,) flat pixels of the big
     components, cid (M,) their component, pts (3,M) float64, sigf (H*W,) float64 noise bound at
-    sel, moments m0, m1, m2)``. On the CPU a sparse ``V`` (under 1/8 of the pixels, or ``sparse=True``)
-    is labelled from its pixels alone (:func:`.rings._sparse_components_kernel`: the same components,
-    numbering and results; the background row of ``stats`` is not filled), else in full-image passes."""
+    sel, moments m0, m1, m2)``. On the CPU with numba in one compiled pass over the valid pixels
+    (:func:`.rings._free_components_kernel`: OpenCV's components and numbering; the background row
+    of ``stats`` is not filled), else by OpenCV and tensor code."""
     import cv2
 
     H, W = L.shape
@@ -462,52 +462,40 @@ def _free_components(L: Tensor, P: Tensor, V: Tensor, sig: Tensor, jump: Tensor,
     from . import rings as _rk
 
     if dev.type == "cpu" and _rk.available():
-        pix = np.flatnonzero(V.contiguous().numpy())
-        if (pix.size * 8 < H * W) if sparse is None else sparse:  # a sparse mask (the second pass): the same components from its pixels alone
-            ncomp, comp, stats, sel, cid, pts, sigf = _rk._sparse_components_kernel(
-                pix, z.contiguous().reshape(-1).numpy(), jump.to(z.dtype).contiguous().reshape(-1).numpy(),
-                L.contiguous().reshape(-1).numpy(), int(H), int(W), P.reshape(3, -1).contiguous().numpy(),
-                sig.contiguous().reshape(-1).numpy(), int(prm.s_min_plane))
-            if ncomp <= 1 or sel.size == 0:
-                return None
-            areas_np = stats[1:, cv2.CC_STAT_AREA].astype(np.int64)
-            sel, cid, pts, sigf = (torch.from_numpy(x) for x in (sel, cid, pts, sigf))
-            m0, m1, m2 = _bin_moments(cid, pts, ncomp - 1)
-            return (free, comp.reshape(H, W), stats, torch.from_numpy(areas_np), torch.from_numpy(areas_np >= prm.s_min_plane),
-                    sel, cid, pts, sigf, m0, m1, m2)
-    if dev.type == "cpu" and _rk.available():  # the same mask in one compiled pass
-        Mn = _rk.free_uncut_numba(z, jump, L, V)
-    else:
-        jh = (z[:, 1:] - z[:, :-1]).abs() > jump[:, 1:]
-        jv = (z[1:, :] - z[:-1, :]).abs() > jump[1:, :]
-        cut = torch.zeros(H, W, dtype=torch.bool, device=dev)
-        cut[:, 1:] |= jh
-        cut[:, :-1] |= jh
-        cut[1:, :] |= jv
-        cut[:-1, :] |= jv
-        Mn = (free & ~cut).cpu().contiguous().view(torch.uint8).numpy()
-    if dev.type == "cpu" and _rk.available():  # labels by OpenCV, their statistics in one compiled pass
-        ncomp, comp = cv2.connectedComponents(Mn, connectivity=4)
-        stats = _rk._cc_stats_kernel(comp, int(ncomp))
-    else:
-        ncomp, comp, stats, _ = cv2.connectedComponentsWithStats(Mn, connectivity=4)
+        ncomp, comp, stats, sel, cid, pts, sigf = _rk._free_components_kernel(
+            np.flatnonzero(V.contiguous().numpy()), z.contiguous().reshape(-1).numpy(), jump.to(z.dtype).contiguous().reshape(-1).numpy(),
+            L.contiguous().reshape(-1).numpy(), int(H), int(W), P.reshape(3, -1).contiguous().numpy(),
+            sig.contiguous().reshape(-1).numpy(), int(prm.s_min_plane))
+        if ncomp <= 1 or sel.size == 0:
+            return None
+        areas_np = stats[1:, cv2.CC_STAT_AREA].astype(np.int64)
+        sel, cid, pts, sigf = (torch.from_numpy(x) for x in (sel, cid, pts, sigf))
+        m0, m1, m2 = _bin_moments(cid, pts, ncomp - 1)
+        return (free, comp.reshape(H, W), stats, torch.from_numpy(areas_np), torch.from_numpy(areas_np >= prm.s_min_plane),
+                sel, cid, pts, sigf, m0, m1, m2)
+    jh = (z[:, 1:] - z[:, :-1]).abs() > jump[:, 1:]
+    jv = (z[1:, :] - z[:-1, :]).abs() > jump[1:, :]
+    cut = torch.zeros(H, W, dtype=torch.bool, device=dev)
+    cut[:, 1:] |= jh
+    cut[:, :-1] |= jh
+    cut[1:, :] |= jv
+    cut[:-1, :] |= jv
+    Mn = (free & ~cut).cpu().contiguous().view(torch.uint8).numpy()
+    ncomp, comp, stats, _ = cv2.connectedComponentsWithStats(Mn, connectivity=4)
     if ncomp <= 1:
         return None
     areas_np = stats[1:, cv2.CC_STAT_AREA].astype(np.int64)
     big_np = areas_np >= prm.s_min_plane
     if not big_np.any():
         return None
-    if dev.type == "cpu" and _rk.available():  # one compiled pass
-        sel, cid, pts, sigf = _rk.gather_components_numba(comp, big_np, P, sig)
-    else:
-        compf = comp.reshape(-1)
-        sel_np = np.flatnonzero(np.take(np.concatenate([[False], big_np]), compf))
-        sel = torch.from_numpy(sel_np).to(dev)
-        cid = torch.from_numpy(compf[sel_np].astype(np.int64) - 1).to(dev)
-        # only the free pixels go to float64 (moments need it); the full image stays in its dtype
-        pts = P.reshape(3, -1)[:, sel].to(torch.float64)
-        sigf = torch.zeros(H * W, dtype=torch.float64, device=dev)
-        sigf[sel] = sig.reshape(-1)[sel].to(torch.float64)
+    compf = comp.reshape(-1)
+    sel_np = np.flatnonzero(np.take(np.concatenate([[False], big_np]), compf))
+    sel = torch.from_numpy(sel_np).to(dev)
+    cid = torch.from_numpy(compf[sel_np].astype(np.int64) - 1).to(dev)
+    # only the free pixels go to float64 (moments need it); the full image stays in its dtype
+    pts = P.reshape(3, -1)[:, sel].to(torch.float64)
+    sigf = torch.zeros(H * W, dtype=torch.float64, device=dev)
+    sigf[sel] = sig.reshape(-1)[sel].to(torch.float64)
     m0, m1, m2 = _bin_moments(cid, pts, ncomp - 1)
     return (free, comp, stats, torch.from_numpy(areas_np).to(dev), torch.from_numpy(big_np).to(dev), sel, cid, pts, sigf,
             m0, m1, m2)

@@ -365,29 +365,6 @@ def _fill_kernel(L, P, V, jump, sig, typ, n, d, o, r, s, kk, iters, H, W):
     return L
 
 
-def _free_uncut_kernel(z, jump, L, V, H, W):
-    """uint8 mask of the valid unlabelled pixels of ``L`` that touch no depth jump: a 4-neighbour
-    pair is a jump where ``|z_p - z_q| > jump`` of its right / lower pixel (both pixels are cut)."""
-    N = H * W
-    out = np.zeros(N, np.uint8)
-    for p in range(N):
-        if not V[p] or L[p] >= 0:
-            continue
-        r = p // W
-        c = p - r * W
-        zp = z[p]
-        if c < W - 1 and abs(z[p + 1] - zp) > jump[p + 1]:
-            continue
-        if c > 0 and abs(zp - z[p - 1]) > jump[p]:
-            continue
-        if r < H - 1 and abs(z[p + W] - zp) > jump[p + W]:
-            continue
-        if r > 0 and abs(zp - z[p - W]) > jump[p]:
-            continue
-        out[p] = 1
-    return out
-
-
 def _add_point(m0, m1, m2, k, x, y, z):
     """Adds the float64 point ``(x, y, z)`` to the count, sum and upper second moments of label ``k``."""
     m0[k] += 1.0
@@ -661,33 +638,6 @@ def _label_index_kernel(key, S, W):
         if r1[k] >= 0:
             box[k, 0], box[k, 1], box[k, 2], box[k, 3] = c0[k], r0[k], c1[k] - c0[k] + 1, r1[k] - r0[k] + 1
     return order, off, box
-
-
-def _gather_components_kernel(comp, big, P, sig):
-    """Pixels (ascending) of the components ``comp (N,)`` (1.., 0 none) with ``big[comp - 1]``,
-    their component ids (0-based), points ``(3,M)`` as float64 and the image ``(N,)`` float64 of
-    the noise bound ``sig (N,)`` at those pixels (0 elsewhere)."""
-    m = 0
-    for i in range(comp.size):
-        k = comp[i]
-        if k > 0 and big[k - 1]:
-            m += 1
-    sel = np.empty(m, np.int64)
-    cid = np.empty(m, np.int64)
-    pts = np.empty((3, m))
-    sigf = np.zeros(comp.size)
-    j = 0
-    for i in range(comp.size):
-        k = comp[i]
-        if k > 0 and big[k - 1]:
-            sel[j] = i
-            cid[j] = k - 1
-            pts[0, j] = P[0, i]
-            pts[1, j] = P[1, i]
-            pts[2, j] = P[2, i]
-            sigf[i] = np.float64(sig[i])
-            j += 1
-    return sel, cid, pts, sigf
 
 
 def _component_inliers_kernel(cid, pts, sel, sigf, pn, pd, planar, rms, k_px):
@@ -1261,36 +1211,6 @@ def _sub_move_kernel(idx, old, new, P, W, sub, f, m0, m1, m2):
             m2[k, 8] += sgn * (z * z)
 
 
-def _cc_stats_kernel(lab, n):
-    """OpenCV's connected-component statistics of a label image ``lab (H,W)`` int32 with ``n``
-    labels: ``(n,5)`` int32 rows ``[left, top, width, height, area]`` (``cv2.CC_STAT_*`` order),
-    one pass instead of ``connectedComponentsWithStats``."""
-    H, W = lab.shape
-    x0 = np.full(n, W, np.int64)
-    y0 = np.full(n, H, np.int64)
-    x1 = np.full(n, -1, np.int64)
-    y1 = np.full(n, -1, np.int64)
-    area = np.zeros(n, np.int64)
-    for r in range(H):
-        for c in range(W):
-            k = lab[r, c]
-            area[k] += 1
-            if c < x0[k]:
-                x0[k] = c
-            if c > x1[k]:
-                x1[k] = c
-            if r < y0[k]:
-                y0[k] = r
-            y1[k] = r
-    out = np.zeros((n, 5), np.int32)
-    for k in range(n):
-        if area[k] > 0:
-            out[k, 0], out[k, 1] = x0[k], y0[k]
-            out[k, 2], out[k, 3] = x1[k] - x0[k] + 1, y1[k] - y0[k] + 1
-        out[k, 4] = area[k]
-    return out
-
-
 def _component_normals_kernel(P, comp, idx, H, W, r):
     """:func:`.classify._component_normals` in one pass: float64 normals ``(M,3)`` (towards the
     camera) at the pixels ``idx`` whose 4 neighbours ``r`` pixels away lie inside the image and in
@@ -1425,15 +1345,16 @@ def _pixels_in_kernel(lab, lut):
     return out
 
 
-def _sparse_components_kernel(pix, z, jump, L, H, W, P, sig, n_big):
-    """:func:`.classify._free_components` for a sparse valid mask given as its pixels ``pix``
-    (ascending flat indices): the pixels of ``pix`` that are unlabelled in ``L`` and next to no depth
-    jump (as :func:`_free_uncut_kernel`), their 4-connected components numbered in raster order of
-    their first pixel (as OpenCV's labels; a union-find over the sorted pixels), the components'
-    statistics (``[left, top, width, height, area]``, row 0 the background: not filled), then the
-    pixels of the components of at least ``n_big`` pixels as :func:`_gather_components_kernel`.
-    Returns ``(n labels incl. background, comp (H*W,) int32, stats (n,5) int32, sel, cid, pts (3,M),
-    sigf (H*W,))``."""
+def _free_components_kernel(pix, z, jump, L, H, W, P, sig, n_big):
+    """:func:`.classify._free_components` from the valid pixels ``pix`` (ascending flat indices):
+    those unlabelled in ``L`` and next to no depth jump (a 4-neighbour pair is a jump where
+    ``|z_p - z_q| > jump`` of its right / lower pixel; both pixels are cut), their 4-connected
+    components numbered in raster order of their first pixel (as OpenCV's labels; a union-find over
+    the pixels), the components' statistics (``[left, top, width, height, area]`` in
+    ``cv2.CC_STAT_*`` order; row 0, the background, not filled), then the pixels (ascending) of the
+    components of at least ``n_big`` pixels, their component ids (0-based), points as float64 and
+    the image of their noise bounds (0 elsewhere). Returns ``(n labels incl. background, comp (H*W,)
+    int32, stats (n,5) int32, sel, cid, pts (3,M), sigf (H*W,))``."""
     N = H * W
     K = pix.size
     keep = np.empty(K, np.int64)
@@ -1456,6 +1377,9 @@ def _sparse_components_kernel(pix, z, jump, L, H, W, P, sig, n_big):
         keep[m] = p
         m += 1
     q = keep[:m]
+    at = np.full(N, -1, np.int64)  # pixel -> its position in q
+    for t in range(m):
+        at[q[t]] = t
     par = np.arange(m)
     for t in range(m):
         p = q[t]
@@ -1463,8 +1387,8 @@ def _sparse_components_kernel(pix, z, jump, L, H, W, P, sig, n_big):
         for nb in (p - 1, p - W):
             if nb < 0 or (nb == p - 1 and c == 0):
                 continue
-            u = np.searchsorted(q[:t], nb)
-            if u < t and q[u] == nb:
+            u = at[nb]
+            if u >= 0:
                 a, b = _uf_root(par, t), _uf_root(par, u)
                 if a != b:
                     if a < b:
@@ -1612,15 +1536,15 @@ def jit_all(namespace: dict, names) -> None:
 
 
 jit_all(globals(), (
-    "_quadric_uvw_moments_kernel", "_component_normals_kernel", "_cc_stats_kernel", "_sub_move_kernel",
+    "_quadric_uvw_moments_kernel", "_component_normals_kernel", "_sub_move_kernel",
     "_plane_pairs_kernel", "_ramp_slopes", "_nu_ramps", "_noise_at", "_noise_kernel", "_uf_root",
     "_edge_components_kernel", "_border_step_kernel", "_smooth_pairs_kernel", "_region_moments_kernel",
     "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel",
-    "_add_point", "_symmetrize", "_gather_components_kernel", "_component_inliers_kernel", "_label_index_kernel",
+    "_add_point", "_symmetrize", "_component_inliers_kernel", "_label_index_kernel",
     "_hue_histograms_kernel", "_pixel_borders_kernel", "_next_front", "_sub_moments_kernel", "_carve_sides_kernel",
-    "_bin_moments_kernel", "_free_uncut_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
+    "_bin_moments_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
     "_cos_inc", "_seed_blocks_kernel", "_quadric_test_kernel", "_pixels_in_kernel",
-    "_sparse_components_kernel", "_quantile_sorted", "_noise_bins", "_estimate_noise_kernel",
+    "_free_components_kernel", "_quantile_sorted", "_noise_bins", "_estimate_noise_kernel",
 ))
 
 
@@ -1712,14 +1636,6 @@ def fill_numba(L, P, V, models, sig, jump, prm):
     return Lf.view(H, W)
 
 
-def free_uncut_numba(z, jump, L, V):
-    """``(H,W)`` uint8 NumPy mask: valid, unlabelled and next to no depth jump (CPU tensors ``z``,
-    ``jump``, ``L``, ``V`` of shape ``(H,W)``); as :func:`.classify._free_components` builds it."""
-    H, W = L.shape
-    return _free_uncut_kernel(z.contiguous().reshape(-1).numpy(), jump.to(z.dtype).contiguous().reshape(-1).numpy(),
-                              L.contiguous().reshape(-1).numpy(), V.contiguous().reshape(-1).numpy(), int(H), int(W)).reshape(H, W)
-
-
 def bin_moments_numba(lab: np.ndarray, P: np.ndarray, R: int):
     """:func:`.classify._bin_moments` on NumPy arrays (``lab (N,)`` int64 in ``[0, R)``, ``P (3,N)``
     float64) in one compiled pass; returns NumPy ``m0 (R,)``, ``m1 (R,3)``, ``m2 (R,3,3)``."""
@@ -1767,17 +1683,6 @@ def hue_histograms_numba(key: np.ndarray, hsv: np.ndarray, S: int, n_bins: int):
 def label_index_numba(key: np.ndarray, S: int, W: int):
     """:func:`_label_index_kernel` (NumPy in and out): ``order``, ``offsets (S+1,)``, ``boxes (S,4)``."""
     return _label_index_kernel(np.ascontiguousarray(key), int(S), int(W))
-
-
-def gather_components_numba(comp: np.ndarray, big: np.ndarray, P, sig):
-    """:func:`_gather_components_kernel` (``comp`` NumPy int32 ``(H,W)``, ``big`` bool, ``P (3,H,W)``
-    and ``sig (H,W)`` CPU tensors): tensors ``sel``, ``cid``, ``pts (3,M)`` float64, ``sigf (H*W,)``
-    float64."""
-    import torch
-
-    sel, cid, pts, sigf = _gather_components_kernel(comp.reshape(-1), big, P.reshape(3, -1).contiguous().numpy(),
-                                                    sig.contiguous().reshape(-1).numpy())
-    return torch.from_numpy(sel), torch.from_numpy(cid), torch.from_numpy(pts), torch.from_numpy(sigf)
 
 
 def component_inliers_numba(cid, pts, sel, sigf, pn, pd, planar, rms, k_px: float):
