@@ -390,51 +390,31 @@ def _noise_scatter_kernel(X, w, offs):
 
 def _plane_noise_scatters_kernel(X, st, planes, zk, nk, sa, s0):
     """The planes' noise scatters of :func:`describe_frame` from the label-sorted points ``X (3,N)``
-    (segment ``k`` = ``X[:, st[k]:st[k+1]]``): for each segment of ``planes``, over every
-    ``max(1, n // 4096)``-th of its points (float64), the mean of ``(w p)(w p)^T`` with
-    ``w = sigma(z) / z``, ``z = max(p_z, 1e-6)`` (the noise model's bins ``zk``/``nk``, ``sa``, ``s0``,
-    :func:`.rings._noise_kernel`: its form for more than 4096 values when the subsamples hold
-    more). :func:`_noise_scatter_kernel` of the gathered subsamples, without gathering the points."""
+    (segment ``k`` = ``X[:, st[k]:st[k+1]]``): every ``max(1, n // 4096)``-th point of each segment
+    of ``planes`` gathered as float64, their weights ``sigma(z) / z`` (``z = max(p_z, 1e-6)``; the
+    noise model's bins ``zk``/``nk``, ``sa``, ``s0``: :func:`.rings._noise_kernel` in one call, in its
+    form for more than 4096 values when the subsamples hold more), then
+    :func:`_noise_scatter_kernel` (the NumPy gathers of the subsamples, compiled)."""
     P = planes.size
-    tot = 0
+    offs = np.zeros(P + 1, np.int64)
     for j in range(P):
         a, b = st[planes[j]], st[planes[j] + 1]
-        step = max(1, (b - a) // 4096)
-        tot += (b - a + step - 1) // step
-    zs = np.empty(tot)
+        offs[j + 1] = offs[j] + (b - a + max(1, (b - a) // 4096) - 1) // max(1, (b - a) // 4096)
+    M = offs[P]
+    Xs = np.empty((3, M))
+    zs = np.empty(M)
     i = 0
     for j in range(P):
         a, b = st[planes[j]], st[planes[j] + 1]
-        step = max(1, (b - a) // 4096)
-        for t in range(a, b, step):
-            z = np.float64(X[2, t])
-            zs[i] = z if z > 1e-6 else 1e-6
+        for t in range(a, b, max(1, (b - a) // 4096)):
+            x0, x1, x2 = np.float64(X[0, t]), np.float64(X[1, t]), np.float64(X[2, t])
+            Xs[0, i], Xs[1, i], Xs[2, i] = x0, x1, x2
+            zs[i] = x2 if x2 > 1e-6 else 1e-6
             i += 1
-    sg = _noise_kernel(zs, zk, nk, sa, s0, tot > 4096)  # one call: its loop stays branch-free
-    S = np.zeros((P, 3, 3))
-    i = 0
-    for j in range(P):
-        a, b = st[planes[j]], st[planes[j] + 1]
-        if b <= a:
-            continue
-        step = max(1, (b - a) // 4096)
-        c00 = c01 = c02 = c11 = c12 = c22 = 0.0
-        n = 0
-        for t in range(a, b, step):
-            w = sg[i] / zs[i]
-            q0, q1, q2 = (np.float64(X[0, t]) - 0.0) * w, (np.float64(X[1, t]) - 0.0) * w, (np.float64(X[2, t]) - 0.0) * w
-            c00 += q0 * q0
-            c01 += q0 * q1
-            c02 += q0 * q2
-            c11 += q1 * q1
-            c12 += q1 * q2
-            c22 += q2 * q2
-            n += 1
-            i += 1
-        S[j, 0, 0], S[j, 0, 1], S[j, 0, 2] = c00 / n, c01 / n, c02 / n
-        S[j, 1, 0], S[j, 1, 1], S[j, 1, 2] = c01 / n, c11 / n, c12 / n
-        S[j, 2, 0], S[j, 2, 1], S[j, 2, 2] = c02 / n, c12 / n, c22 / n
-    return S
+    w = _noise_kernel(zs, zk, nk, sa, s0, M > 4096)  # one call: its simple loop, branch-free
+    for i in range(M):
+        w[i] = w[i] / zs[i]
+    return _noise_scatter_kernel(Xs, w, offs)
 
 
 def segment_moments(X: np.ndarray, st: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
