@@ -1519,9 +1519,9 @@ def _noise_bins(z, ratio, q, n_bins, lo, hi):
 
 #: helpers compiled into their callers (numba ``inline="always"``): the noise model per value, which
 #: the noise kernels call per pixel or point. As separately compiled functions (every array argument
-#: passed as a structure, no inlining by LLVM) the noise kernel took 12x as long; the other helpers
-#: showed no gain and inlining costs compile time (``docs/results_segmentation_speed.md`` round 14).
-#: The same operations, the same results.
+#: passed as a structure, no inlining by LLVM) the noise kernel took ~7x as long
+#: (``benchmarks/bench_numba_patterns.py``); the other helpers showed no gain and inlining costs
+#: compile time (``docs/results_segmentation_speed.md`` round 14). The same operations and results.
 INLINE = frozenset({"_noise_at", "_nu_ramps"})
 
 
