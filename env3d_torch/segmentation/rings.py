@@ -15,6 +15,8 @@ fill, the free-component mask, moment sums, pixel borders, carving masks, quadri
 colour histograms); each is tested equal to the code it replaces. The kernels are compiled on first
 use and cached next to this file (numba ``cache=True``): the first ``segment()`` call after an
 install compiles them once (``scripts/time_numba_compile.py``), later processes load the cache.
+The cache key is the hash of all kernel files (:data:`KERNEL_FILES`, :mod:`._numba_cache`): a kernel compiles
+again when a helper it calls from another file changes.
 ``ENV3D_NUMBA=0`` switches them off.
 """
 from __future__ import annotations
@@ -23,12 +25,18 @@ import numpy as np
 
 import os
 
+#: the files of this folder that define compiled functions (:func:`jit_all`); their numba cache is
+#: keyed by all of them together (:mod:`._numba_cache`)
+KERNEL_FILES = ("rings.py", "fits_jit.py", "layers.py", "describe.py", "connectivity.py")
 _njit = None
 numba = None
 if os.environ.get("ENV3D_NUMBA", "1") != "0":  # ENV3D_NUMBA=0: the array code everywhere
     try:  # numba is a dependency; without it (a broken install) the array code is used
         import numba
 
+        from ._numba_cache import install as _install_cache_keys
+
+        _install_cache_keys(os.path.dirname(os.path.abspath(__file__)), KERNEL_FILES)  # one cache key for all of them
         _njit = numba.njit(cache=True, nogil=True)
         _njit_inline = numba.njit(cache=True, nogil=True, inline="always")
     except Exception:  # pragma: no cover - only without a working numba
