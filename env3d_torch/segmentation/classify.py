@@ -763,9 +763,8 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
                 idx = idx[~got]
             # what the block stage left: planes by seeded sequential RANSAC (largest connected inlier set)
             if prm.s_min_plane <= idx.numel() <= _RANSAC_MAX_PX and budget[0] > 0:
-                for pidx_, pl in ransac_planes(idx, Pf, sigf, H, W, prm, gen_r, budget):
-                    pk_ = Pf.index_select(1, pidx_).T.to(torch.float64)
-                    sid = models.add(PLANE, pl[0], pl[1], pk_.mean(0), zero, *_moments(pk_), s=pl[2])
+                for pidx_, pl, (c0_, c1_, c2_, cen_) in ransac_planes(idx, Pf, sigf, H, W, prm, gen_r, budget, moments=True):
+                    sid = models.add(PLANE, pl[0], pl[1], cen_, zero, c0_, c1_, c2_, s=pl[2])
                     Lf[pidx_] = sid
                 idx = idx[Lf[idx] < 0]
             if got_any or idx.numel() < m0[k]:
@@ -790,7 +789,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
 
 def ransac_planes(idx: Tensor, Pf: Tensor, sigf: Tensor, H: int, W: int, prm, generator: torch.Generator,
                   budget: list | None = None, n_hyp: int = 128, n_score: int = 1024, max_planes: int = 8,
-                  need: int = 0):
+                  need: int = 0, moments: bool = False):
     """Sequential RANSAC planes in a complex component (what the block stages could not split).
 
     ``idx (N,)`` flat pixel indices, ``Pf (3,H*W)`` points, ``sigf (H*W,)`` float64 noise bound.
@@ -802,14 +801,15 @@ def ransac_planes(idx: Tensor, Pf: Tensor, sigf: Tensor, H: int, W: int, prm, ge
     and an RMS within ``k_rms`` noise. Returns a list of ``(pixels (M,), (n (3,), d (), rms ()))``
     (float64, detached); ``budget[0]`` (planes left for the frame) is decremented. ``need``: stop
     early when the planes still allowed cannot cover ``need`` pixels in all (each no larger than the
-    last one found)."""
+    last one found). ``moments``: every item also carries the moment sums of its pixels' points
+    (float64), ``(count (), sum (3,), raw second moments (3,3), centroid (3,))``, from the last refit."""
     import cv2
     from . import fits_jit
     from .cells import cos_incidence, flat_nonzero
     from .grg import plane_from_moments
 
     if idx.device.type == "cpu" and fits_jit.available():
-        return _ransac_planes_np(idx, Pf, sigf, W, prm, generator, budget, n_hyp, n_score, max_planes, need)
+        return _ransac_planes_np(idx, Pf, sigf, W, prm, generator, budget, n_hyp, n_score, max_planes, need, moments)
     out = []
     rem = idx
     # the remaining pixels' points, noise bounds and inverse ranges, filtered as planes are taken
@@ -876,10 +876,10 @@ def ransac_planes(idx: Tensor, Pf: Tensor, sigf: Tensor, H: int, W: int, prm, ge
         s_med = float(sigf[comp_sel].median() * cos_incidence(n_, mu[0]))
         if float(rms) > prm.k_rms * s_med:
             break
-        out.append((comp_sel, (n_, d_, rms)))
+        out.append((comp_sel, (n_, d_, rms)) + (((mom[0][0], mom[1][0], mom[2][0], q.mean(0)),) if moments else ()))
         if budget is not None:
             budget[0] -= 1
-        covered = sum(int(q_.numel()) for q_, _ in out)
+        covered = sum(int(q_[0].numel()) for q_ in out)
         if need and need - covered > (max_planes - len(out)) * comp_sel.numel():
             break
         keep = torch.ones(N, dtype=torch.bool, device=rem.device)
@@ -889,7 +889,7 @@ def ransac_planes(idx: Tensor, Pf: Tensor, sigf: Tensor, H: int, W: int, prm, ge
 
 
 def _ransac_planes_np(idx: Tensor, Pf: Tensor, sigf: Tensor, W: int, prm, generator: torch.Generator,
-                      budget: list | None, n_hyp: int, n_score: int, max_planes: int, need: int):
+                      budget: list | None, n_hyp: int, n_score: int, max_planes: int, need: int, moments: bool = False):
     """:func:`ransac_planes` on the CPU with the compiled rounds (:mod:`.fits_jit`): the same draws
     (the torch generator), the same hypotheses, scores, inlier tests, connected sets (a compiled
     union-find that numbers and picks them as OpenCV's labels do) and refits, to float rounding."""
@@ -925,11 +925,15 @@ def _ransac_planes_np(idx: Tensor, Pf: Tensor, sigf: Tensor, W: int, prm, genera
         ci = max(abs(float(n_ @ mu0)) / max(float(np.linalg.norm(mu0)), 1e-12), 0.2)
         if rms > prm.k_rms * med * ci:
             break
-        out.append((torch.from_numpy(comp), (torch.from_numpy(n_.copy()), torch.tensor(d_, dtype=torch.float64),
-                                             torch.tensor(rms, dtype=torch.float64))))
+        item = (torch.from_numpy(comp), (torch.from_numpy(n_.copy()), torch.tensor(d_, dtype=torch.float64),
+                                         torch.tensor(rms, dtype=torch.float64)))
+        if moments:  # the last refit's sums (the kernel's, in the order of the pixels)
+            s1_, s2_ = torch.from_numpy(s1.copy()), torch.from_numpy(s2.copy())
+            item = item + ((torch.tensor(float(m0), dtype=torch.float64), s1_, s2_, s1_ / float(m0)),)
+        out.append(item)
         if budget is not None:
             budget[0] -= 1
-        covered = sum(int(q_.numel()) for q_, _ in out)
+        covered = sum(int(q_[0].numel()) for q_ in out)
         if need and need - covered > (max_planes - len(out)) * comp.size:
             break
         rem, P3, tol_r, inv_rr = fj._drop_kernel(rem, P3, tol_r, inv_rr, pos_sel)
