@@ -1032,6 +1032,20 @@ def test_compiled_ransac_planes_equal_the_torch_ones(dtype, monkeypatch):
         n = torch.tensor(nv, dtype=torch.float64)
         n = n / n.norm()
         assert any(float(nf @ n) > math.cos(math.radians(2.0)) and abs(float(df) - dd) < 0.02 for _, (nf, df, _) in a)
+    # moments=True: the same planes, each with the moment sums of its pixels' points (both paths)
+    for numba_path in (True, False):
+        if not numba_path:
+            monkeypatch.setattr(fits_jit, "available", lambda: False)
+        c = ransac_planes(idx, Pf, sigf, H, W, prm, torch.Generator().manual_seed(7), moments=True)
+        monkeypatch.undo()
+        assert len(c) == len(a)
+        for (pc, prc, (m0, m1, m2, cen)), (pa, pra) in zip(c, a):
+            assert torch.equal(pc, pa) and all(torch.allclose(x, y, atol=1e-9) for x, y in zip(prc, pra))
+            q = Pf[:, pc].T.to(torch.float64)
+            assert m0.dtype == m1.dtype == m2.dtype == cen.dtype == torch.float64
+            assert float(m0) == q.shape[0] and m1.shape == (3,) and m2.shape == (3, 3)
+            assert torch.allclose(m1, q.sum(0), rtol=1e-12) and torch.allclose(m2, q.T @ q, rtol=1e-12)
+            assert torch.allclose(cen, q.mean(0), rtol=1e-12)
 
 
 def test_compiled_noise_estimate_equals_the_tensor_one(monkeypatch):
