@@ -906,22 +906,13 @@ def _ransac_planes_np(idx: Tensor, Pf: Tensor, sigf: Tensor, W: int, prm, genera
         N = rem.size
         st = max(1, N // n_score)
         tri = torch.randint(0, N, (n_hyp, 3), generator=generator).numpy()
-        h, sc, n_, d_ = fj._plane_hyp_kernel(P3, tri, st, tol_r)
-        if sc * st < prm.s_min_plane:
+        # the hypotheses, then twice: inliers -> largest connected set -> refit (errors-in-variables
+        # for a narrow face, see ransac_planes), in one compiled call
+        status, comp, pos_sel, n_, d_, mu0, lam, med, m0, s1, s2 = fj._ransac_round_kernel(
+            P3, tri, st, tol_r, inv_rr, rem, W, Pn, sn, int(prm.s_min_plane), float(prm.eiv_var))
+        if status < 2:
             break
-        comp = None
-        for _ in range(2):  # inliers -> largest connected set -> refit
-            pos, rr, cc, bh, bw = fj._plane_inliers_kernel(P3, tol_r, inv_rr, n_, float(d_), rem, W)
-            if pos.size < prm.s_min_plane:
-                comp = None
-                break
-            comp, pos_sel, m0, s1, s2, med = fj._largest_set_kernel(rr, cc, bh, bw, pos, rem, Pn, sn)
-            n_, d_, mu0, lam = fj._plane_fit_kernel(m0, s1, s2, False)
-            if float(lam[1]) < prm.eiv_var * med ** 2:  # see ransac_planes
-                n_, d_, mu0, lam = fj._plane_fit_kernel(m0, s1, s2, True)
-            rms = float(np.sqrt(lam[0]))
-        if comp is None or comp.size < prm.s_min_plane:
-            break
+        rms = float(np.sqrt(lam[0]))
         ci = max(abs(float(n_ @ mu0)) / max(float(np.linalg.norm(mu0)), 1e-12), 0.2)
         if rms > prm.k_rms * med * ci:
             break

@@ -451,6 +451,38 @@ def _drop_kernel(rem, P3, tol_r, inv_rr, pos_sel):
     return rem2, P2, t2, i2
 
 
+def _ransac_round_kernel(P3, tri, st, tol_r, inv_rr, rem, W, Pf, sigf, s_min, eiv_var):
+    """One plane of :func:`.classify._ransac_planes_np` after its draws ``tri``: the hypotheses
+    (:func:`_plane_hyp_kernel`), then twice the inliers, their largest connected set and its refit
+    (errors-in-variables when its narrow in-plane variance is below ``eiv_var`` squared median noise
+    bounds). The same calls in the same order as the Python loop did, in one call. Returns ``(status,
+    comp, pos_sel, normal (3,), d, centroid (3,), eigenvalues (3,), median noise bound, count, sums
+    (3,), raw second moments (3,3))``; ``status`` 0 when the best hypothesis explains fewer than
+    ``s_min`` pixels (the loop stops), 1 when the inliers or the set fall below ``s_min``, 2 for a
+    plane (its tests against the noise follow in the caller)."""
+    h, sc, n_, d_ = _plane_hyp_kernel(P3, tri, st, tol_r)
+    e3 = np.zeros(3)
+    e33 = np.zeros((3, 3))
+    ei = np.zeros(0, np.int64)
+    if sc * st < s_min:
+        return 0, ei, ei, e3, 0.0, e3, e3, 0.0, 0.0, e3, e33
+    d = float(d_)
+    comp, pos_sel = ei, ei
+    mu0, lam, s1, s2 = e3, e3, e3, e33
+    m0, med = 0.0, 0.0
+    for _ in range(2):  # inliers -> largest connected set -> refit
+        pos, rr, cc, bh, bw = _plane_inliers_kernel(P3, tol_r, inv_rr, n_, d, rem, W)
+        if pos.size < s_min:
+            return 1, ei, ei, e3, 0.0, e3, e3, 0.0, 0.0, e3, e33
+        comp, pos_sel, m0, s1, s2, med = _largest_set_kernel(rr, cc, bh, bw, pos, rem, Pf, sigf)
+        n_, d, mu0, lam = _plane_fit_kernel(m0, s1, s2, False)
+        if lam[1] < eiv_var * (med * med):
+            n_, d, mu0, lam = _plane_fit_kernel(m0, s1, s2, True)
+    if comp.size < s_min:
+        return 1, ei, ei, e3, 0.0, e3, e3, 0.0, 0.0, e3, e33
+    return 2, comp, pos_sel, n_, d, mu0, lam, med, m0, s1, s2
+
+
 def _plane_inliers_kernel(P3, tol, inv_r, n, d, rem, W):
     """Inliers of the plane ``n, d`` among ``P3 (3,N)`` (``|n.p + d| <= tol max(|n.p| inv_r, 0.2)``
     in the points' dtype, ``tol`` and ``inv_r (N,)`` in it too) and their positions in their bounding box. Returns ``pos (M,)`` (into
@@ -1092,6 +1124,6 @@ def _strip_steps_kernel(Xd, sz, inv_r, start, cnt, nj, dj, St, has_s, keep, iter
                 nj[j, u] = nrm[u]
 
 
-jit_all(globals(), ("_plane_hyp_kernel", "_drop_kernel", "_plane_inliers_kernel", "_largest_set_kernel", "_centred_scatter", "_plane_fit_into", "_plane_fit_kernel",
+jit_all(globals(), ("_plane_hyp_kernel", "_drop_kernel", "_ransac_round_kernel", "_plane_inliers_kernel", "_largest_set_kernel", "_centred_scatter", "_plane_fit_into", "_plane_fit_kernel",
                     "_planes_fit_kernel", "_sigma_ci", "_part_fits", "_union_fits", "_component_sums", "_merge_scores", "_keep_mutual_best", "_chain_test",
                     "_cell_merge_kernel", "_final_merge_kernel", "_lower_solve3", "_cov_plane_into", "_strip_steps_kernel"))
