@@ -22,6 +22,8 @@ from torch import Tensor
 __all__ = ["mask_polygons", "offset_polygon", "lift_plane", "lift_points", "polygon_area", "hull_area",
            "footprint_area"]
 
+_K3 = np.ones((3, 3), np.uint8)  # the 3x3 closing's structuring element
+
 
 def offset_polygon(poly: np.ndarray, delta: float, scale: float = 64.0) -> np.ndarray | None:
     """Offset a simple pixel polygon ``(N,2)`` by ``delta`` pixels (> 0 outwards, < 0 inwards;
@@ -40,7 +42,7 @@ def offset_polygon(poly: np.ndarray, delta: float, scale: float = 64.0) -> np.nd
     if not out:
         return None
     best = out[0] if len(out) == 1 else max(out, key=lambda q: abs(pyclipper.Area(q)))
-    return np.asarray(best, np.float64) / scale
+    return np.array(best, np.float64) / scale
 
 
 def mask_polygons(mask: np.ndarray, eps_px: float = 1.5, min_area_px: float = 4.0,
@@ -55,21 +57,24 @@ def mask_polygons(mask: np.ndarray, eps_px: float = 1.5, min_area_px: float = 4.
     # zero pad + zero border keep it from growing the region at the mask's edges
     m8 = mask.view(np.uint8) if (mask.dtype == np.bool_ and mask.flags.c_contiguous) else np.ascontiguousarray(mask.astype(np.uint8))
     m = cv2.copyMakeBorder(m8, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
-    m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, _K3, borderType=cv2.BORDER_CONSTANT, borderValue=0)
     cs, hier = cv2.findContours(m, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE, offset=(-1, -1))
     if not cs:
         return None, []
-    hier = hier[0]
-    outer = np.flatnonzero(hier[:, 3] < 0).tolist()
-    best = outer[0] if len(outer) == 1 else max(outer, key=lambda i: cv2.contourArea(cs[i]))
-    poly = cv2.approxPolyDP(cs[best], eps_px, True)[:, 0, :]
     holes = []
-    child = hier[best][2]
-    while child >= 0:  # the holes of the chosen outer contour (siblings linked by 'next')
-        c = cs[child]
-        if len(c) >= 4 and cv2.contourArea(c) >= min_area_px:
-            holes.append(cv2.approxPolyDP(c, eps_px, True)[:, 0, :])
-        child = hier[child][0]
+    if len(cs) == 1:  # one outer contour, no hole (about half of a Kinect frame's segments)
+        poly = cv2.approxPolyDP(cs[0], eps_px, True)[:, 0, :]
+    else:
+        hier = hier[0]
+        outer = np.flatnonzero(hier[:, 3] < 0).tolist()
+        best = outer[0] if len(outer) == 1 else max(outer, key=lambda i: cv2.contourArea(cs[i]))
+        poly = cv2.approxPolyDP(cs[best], eps_px, True)[:, 0, :]
+        child = hier[best][2]
+        while child >= 0:  # the holes of the chosen outer contour (siblings linked by 'next')
+            c = cs[child]
+            if len(c) >= 4 and cv2.contourArea(c) >= min_area_px:
+                holes.append(cv2.approxPolyDP(c, eps_px, True)[:, 0, :])
+            child = hier[child][0]
     if edge_px:
         p2 = offset_polygon(poly, edge_px)
         poly = p2 if p2 is not None else poly.astype(np.float64)
