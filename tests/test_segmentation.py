@@ -522,7 +522,7 @@ def test_wide_cylinder_at_low_noise_is_one_cylinder_not_strips():
 
 def test_compiled_block_statistics_match_eager_and_give_the_same_segments():
     """The torch.compile fast path of the block statistics (frames >= 100k px) equals the eager
-    formulas to float rounding, and segment() gives the same labels with it (a 640x480 box scene)."""
+    formulas to float64 rounding, and segment() gives the same labels with it (a 640x480 box scene)."""
     from env3d_torch.camera import unproject
     from env3d_torch.segmentation.cells import cell_prefix
 
@@ -533,12 +533,12 @@ def test_compiled_block_statistics_match_eager_and_give_the_same_segments():
     b = cell_prefix(P, fr.valid, 10, compile=False)
     assert torch.equal(a[0].ok, b[0].ok) and torch.equal(a[0].n, b[0].n)
     for x, y in ((a[0].mu, b[0].mu), (a[0].cov, b[0].cov), (a[0].lam, b[0].lam), (a[1], b[1]), (a[2], b[2])):
-        assert x.dtype == torch.float64 and torch.allclose(x, y, rtol=1e-4, atol=1e-6 * float(y.abs().max()))
+        assert x.dtype == torch.float64 and torch.allclose(x, y, rtol=1e-9, atol=1e-12 * float(y.abs().max()))
     ok = b[0].ok[0]
     assert float((a[0].normal[0][ok] * b[0].normal[0][ok]).sum(-1).abs().min()) > 1 - 1e-6
     la = segment(fr, compile=True)[0].labels
     lb = segment(fr, compile=False)[0].labels
-    assert float((la == lb).double().mean()) > 0.999
+    assert torch.equal(la, lb)
 
 
 def test_ball_is_one_other_segment_not_planar_patches():
@@ -1127,8 +1127,8 @@ def test_compiled_seed_blocks_equal_the_tensor_tests(size):
 def test_compiled_block_prefix_equals_the_tensor_statistics(dtype):
     """rings.cell_prefix_numba (block moments, block planes, 3x3 neighbourhood moments and their
     eigen solutions) against cells.cell_stats / box_moments / sym3_eig on a curved noisy surface with
-    holes and a frame size that is no multiple of the block: the same valid blocks, values to float
-    rounding (the tensor form centres in the points' dtype), the same NaN pattern of empty blocks."""
+    holes and a frame size that is no multiple of the block: the same valid blocks, values to float64
+    rounding for either input dtype (both forms sum in float64), the same NaN pattern of empty blocks."""
     from env3d_torch.segmentation import rings as rk
     from env3d_torch.segmentation.cells import cell_stats, box_moments, sym3_eig
 
@@ -1145,7 +1145,7 @@ def test_compiled_block_prefix_equals_the_tensor_statistics(dtype):
     ref = cell_stats(P, V, c, 0.75)
     _, rmu, rcov = box_moments(ref)
     rlam, rvec = sym3_eig(rcov)
-    tol = 1e-12 if dtype == torch.float64 else 2e-6
+    tol = 1e-12
     assert torch.equal(st.n, ref.n) and torch.equal(st.ok, ref.ok) and int((~st.ok).sum()) > 20
     ok = st.ok
     for a, b, t in ((st.mu, ref.mu, tol), (st.cov, ref.cov, tol * 1e-4), (st.lam, ref.lam, tol * 1e-4), (st.rms, ref.rms, tol * 0.1)):
@@ -1154,9 +1154,7 @@ def test_compiled_block_prefix_equals_the_tensor_statistics(dtype):
     fin = torch.isfinite(rlam).all(-1)
     assert torch.equal(torch.isfinite(blam).all(-1), fin)
     assert torch.allclose(bmu, rmu, atol=tol), float((bmu - rmu).abs().max())
-    # the neighbourhood scatter is a difference of raw moments: the float32 centroids of the tensor
-    # form leave ~1e-8 m^2 in it (the compiled sums are float64)
-    btol = 1e-14 if dtype == torch.float64 else 5e-8
+    btol = 1e-14
     assert torch.allclose(blam[fin], rlam[fin], atol=btol, rtol=0), float((blam[fin] - rlam[fin]).abs().max())
     assert float((bvec[fin] * rvec[fin]).sum(-1).abs().min()) > 1 - 1e-5
 
@@ -1470,6 +1468,27 @@ def test_segment_without_numba_gives_the_same_result(scene, monkeypatch):
         if sa.hull is not None:
             assert sa.hull.shape == sb.hull.shape and torch.allclose(sa.hull, sb.hull, atol=1e-5)
             assert len(sa.holes) == len(sb.holes)
+
+
+def test_segment_without_numba_equals_the_kernels_on_a_real_cloud(monkeypatch):
+    """The PCL ``office1`` cloud, where the tensor path's float32 block sums used to flip block
+    decisions of the re-split (164k px in other segments): with the float64 sums of cells.cell_stats
+    the array code (what a GPU runs) gives the kernels' labels and classes (skips without the data)."""
+    from env3d_torch.segmentation import rings as rk, fits_jit
+
+    if not rk.available():
+        pytest.skip("numba not importable")
+    pcd = env3d_torch.data_root() / "pcl_organized" / "office1.pcd"
+    if not pcd.exists():
+        pytest.skip(f"data missing: {pcd}")
+    fr = Frames.from_files([pcd], torch.tensor([[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]]))
+    a = segment(fr)[0]
+    monkeypatch.setattr(rk, "available", lambda: False)
+    monkeypatch.setattr(fits_jit, "available", lambda: False)
+    b = segment(fr)[0]
+    assert len(a.segments) > 20
+    assert torch.equal(a.labels, b.labels)
+    assert [(s.id, s.cls) for s in a.segments] == [(s.id, s.cls) for s in b.segments]
 
 
 def _strip_scene(seed=0, z0=2.0, width=0.02, height=0.4, f=500.0, H=160, W=120):

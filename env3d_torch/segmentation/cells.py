@@ -216,7 +216,10 @@ def cell_stats(points: Tensor, valid: Tensor, cell: int, min_fill: float = 0.75)
         cell: block size in pixels.
         min_fill: minimum share of valid pixels for a block to count.
     """
-    P = _pad(points.detach(), cell)
+    # float64 throughout: a block's centred scatter from float32 sums loses ~1e-3 of a millimetre
+    # RMS (the scatter is a small difference of large moments), which flips block decisions against
+    # the compiled path (rings._cell_moments_kernel, float64 sums) on the CPU
+    P = _pad(points.detach().to(torch.float64), cell)
     V = _pad(valid.to(P.dtype), cell)
     B, _, Hp, Wp = P.shape
     Hc, Wc = Hp // cell, Wp // cell
@@ -226,11 +229,11 @@ def cell_stats(points: Tensor, valid: Tensor, cell: int, min_fill: float = 0.75)
     nf = (F.avg_pool2d(V, cell)[:, 0] * (cell * cell)).round()  # (B,Hc,Wc)
     s1 = F.avg_pool2d(P * V, cell) * (cell * cell)  # (B,3,Hc,Wc)
     mu_f = s1 / nf.clamp_min(1)[:, None]
-    D = (Pr - mu_f[:, :, :, None, :, None]) * Vr  # centred in the input dtype (stable)
+    D = (Pr - mu_f[:, :, :, None, :, None]) * Vr  # centred on the block mean
     Dm = D.permute(0, 2, 4, 1, 3, 5).reshape(B, Hc, Wc, 3, cell * cell)
-    n = nf.to(torch.float64)
-    mu = mu_f.to(torch.float64)
-    cov = (Dm @ Dm.transpose(-1, -2)).to(torch.float64) / n.clamp_min(1)[..., None, None]
+    n = nf
+    mu = mu_f
+    cov = (Dm @ Dm.transpose(-1, -2)) / n.clamp_min(1)[..., None, None]
     return _cell_planes(n, mu.permute(0, 2, 3, 1), cov, cell, min_fill)
 
 
@@ -273,8 +276,8 @@ def _cell_prefix_kernel(P: Tensor, V: Tensor, cell: int, min_fill: float):
     :func:`cell_stats` of ``P (1,3,H,W)`` / ``V (1,1,H,W)``, :func:`box_moments` and the 3x3 eigen
     solutions of the block neighbourhoods. Same formulas as the eager functions; the block sums are
     reshape-sums (fused reductions) instead of pooling and small matrix products."""
-    Pp = _pad(P, cell)[0]
-    Vp = _pad(V, cell)[0]  # float (a bool -> float cast inside the graph defeats vectorisation)
+    Pp = _pad(P.to(torch.float64), cell)[0]  # float64 sums, as cell_stats and the numba passes
+    Vp = _pad(V.to(torch.float64), cell)[0]  # float (a bool -> float cast inside the graph defeats vectorisation)
     _, Hp, Wp = Pp.shape
     Hc, Wc = Hp // cell, Wp // cell
     Pr = Pp.view(3, Hc, cell, Wc, cell)
@@ -283,11 +286,11 @@ def _cell_prefix_kernel(P: Tensor, V: Tensor, cell: int, min_fill: float):
     mu_f = (Pr * Vr).sum((2, 4)) / nf.clamp_min(1)
     D = (Pr - mu_f[:, :, None, :, None]) * Vr
     q = [(D[i] * D[j]).sum((1, 3)) for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))]
-    n = nf[0].to(torch.float64)
+    n = nf[0]
     inv = 1.0 / n.clamp_min(1)
-    c00, c01, c02, c11, c12, c22 = (x.to(torch.float64) * inv for x in q)
+    c00, c01, c02, c11, c12, c22 = (x * inv for x in q)
     cov = torch.stack([c00, c01, c02, c01, c11, c12, c02, c12, c22], -1).view(1, Hc, Wc, 3, 3)
-    st = _cell_planes(n[None], mu_f.to(torch.float64).permute(1, 2, 0)[None], cov, cell, min_fill)
+    st = _cell_planes(n[None], mu_f.permute(1, 2, 0)[None], cov, cell, min_fill)
     _, bmu, bcov = box_moments(st)
     blam, bvec = sym3_eig(bcov)
     return st.n, st.mu, st.cov, st.normal, st.rms, st.lam, st.ok, bmu, blam, bvec
