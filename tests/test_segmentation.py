@@ -2206,6 +2206,40 @@ def test_sphere_fit_exact_and_far_ball_is_no_cylinder():
         assert held.numel() and all(res.by_id(int(s)).cls != SurfaceClass.CYLINDER for s in held), seed
 
 
+def test_compiled_sphere_fit_and_normal_ratios_equal_the_torch_ones(monkeypatch):
+    """fits_jit._sphere_fit_kernel (normal equations) and _normal_ratios_kernel (closed-form 3x3
+    eigenvalues) against the torch forms of classify.sphere_fit (QR least squares) and
+    classify_normals (LAPACK eigh): noisy caps of a ball and of a cylinder, a noisy plane's normals
+    and a cylinder's; the values to float rounding, the same classes."""
+    from env3d_torch.segmentation import classify as C, fits_jit
+
+    if not fits_jit.available():
+        pytest.skip("numba not importable")
+    g = torch.Generator().manual_seed(5)
+    d = torch.randn(3000, 3, generator=g, dtype=torch.float64)
+    d = d[d[:, 2] < -0.3]
+    caps = [torch.tensor([0.2, 0.1, 1.8], dtype=torch.float64) + 0.06 * d / d.norm(dim=1, keepdim=True)
+            + 1e-3 * torch.randn(d.shape[0], 3, generator=g, dtype=torch.float64)]
+    t = torch.rand(2000, generator=g, dtype=torch.float64) * 2.0 - 1.0
+    h = torch.rand(2000, generator=g, dtype=torch.float64) * 0.3
+    caps.append(torch.stack([0.05 * torch.sin(t), h, 1.5 - 0.05 * torch.cos(t)], 1)
+                + 5e-4 * torch.randn(2000, 3, generator=g, dtype=torch.float64))
+    nrm = [torch.nn.functional.normalize(torch.tensor([0.1, -0.2, -1.0], dtype=torch.float64)
+                                         + 0.02 * torch.randn(800, 3, generator=g, dtype=torch.float64), dim=1),
+           torch.stack([torch.sin(t), 0.01 * torch.randn(2000, generator=g, dtype=torch.float64), -torch.cos(t)], 1)]
+    a = [C.sphere_fit(p) for p in caps] + [C.classify_normals(n) for n in nrm]
+    monkeypatch.setattr(fits_jit, "available", lambda: False)
+    b = [C.sphere_fit(p) for p in caps] + [C.classify_normals(n) for n in nrm]
+    for (c1, r1, e1), (c2, r2, e2) in zip(a[:2], b[:2]):
+        assert torch.allclose(c1, c2, atol=1e-10) and abs(float(r1) - float(r2)) < 1e-10
+        assert abs(float(e1) - float(e2)) < 1e-10 * max(float(e2), 1e-6)
+    assert float(a[0][2]) < 1.5e-3 and abs(float(a[0][1]) - 0.06) < 1e-3  # the ball's cap is a sphere
+    assert [x[0] for x in a[2:]] == [x[0] for x in b[2:]] == [0, 1]  # plane, cylinder
+    for (_, ia), (_, ib) in zip(a[2:], b[2:]):
+        for k in ("ratio_plane", "ratio_cyl"):
+            assert abs(ia[k] - ib[k]) <= 1e-9 * max(abs(ib[k]), 1e-3), (k, ia[k], ib[k])
+
+
 def test_profile_chi2_circle_against_a_square_corner():
     """``classify._profile_chi2`` on exact geometry with 3 mm noise: an arc of a circle leaves no
     pattern along the arc (chi^2 ~ its 8 degrees of freedom); the corner of a square leg (two faces

@@ -50,10 +50,17 @@ def classify_normals(normals: Tensor, plane_ratio: float = 0.02, cyl_ratio: floa
     """Class from the normals' PCA: 0 plane, 1 cylinder, 5 other; plus the eigenvalue ratios."""
     if normals.shape[0] < 3:
         return 5, {}
-    lam, _ = normal_scatter(normals)
-    lam = lam.clamp_min(0)
-    r_plane = float(lam[1] / lam[2].clamp_min(1e-12))
-    r_cyl = float(lam[0] / lam[1].clamp_min(1e-12))
+    from . import fits_jit as _fj
+
+    if normals.device.type == "cpu" and normals.dtype == torch.float64 and not normals.requires_grad and _fj.available():
+        # the same ratios in one compiled call (closed-form 3x3 eigenvalues; LAPACK's call overhead
+        # was most of the time of this test)
+        r_plane, r_cyl = _fj._normal_ratios_kernel(normals.contiguous().numpy())
+    else:
+        lam, _ = normal_scatter(normals)
+        lam = lam.clamp_min(0)
+        r_plane = float(lam[1] / lam[2].clamp_min(1e-12))
+        r_cyl = float(lam[0] / lam[1].clamp_min(1e-12))
     info = {"ratio_plane": r_plane, "ratio_cyl": r_cyl}
     if r_plane < plane_ratio:
         return 0, info
@@ -248,7 +255,13 @@ def _bulges(pk: Tensor, a: Tensor, o: Tensor, r, s_med: float, prm) -> bool:
 def sphere_fit(pts: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """Algebraic least-squares sphere through ``pts (N,3)`` (``|p|^2 = 2 c.p + k``, on centred
     points). Returns ``center (3,)``, ``radius ()`` and the RMS of the radial residuals
-    ``| |p - c| - R |`` (m)."""
+    ``| |p - c| - R |`` (m). On the CPU (float64, no autograd) one compiled pass
+    (:func:`.fits_jit._sphere_fit_kernel`, the normal equations: the same fit to float rounding)."""
+    from . import fits_jit as _fj
+
+    if pts.device.type == "cpu" and pts.dtype == torch.float64 and not pts.requires_grad and pts.shape[0] >= 4 and _fj.available():
+        c, R, rms = _fj._sphere_fit_kernel(pts.contiguous().numpy())
+        return torch.from_numpy(c), torch.tensor(R, dtype=torch.float64), torch.tensor(rms, dtype=torch.float64)
     c0 = pts.mean(0)
     q = pts - c0
     A = torch.cat([2.0 * q, torch.ones_like(q[:, :1])], 1)

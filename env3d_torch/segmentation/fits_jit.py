@@ -483,6 +483,94 @@ def _ransac_round_kernel(P3, tri, st, tol_r, inv_rr, rem, W, Pf, sigf, s_min, ei
     return 2, comp, pos_sel, n_, d, mu0, lam, med, m0, s1, s2
 
 
+def _sphere_fit_kernel(P):
+    """:func:`.classify.sphere_fit` of ``P (N,3)`` float64: the algebraic least-squares sphere
+    ``|q|^2 = 2 c.q + k`` on the centred points ``q`` by its 4x4 normal equations (Gaussian
+    elimination with partial pivoting; torch solves the same problem by QR: the values agree to
+    float rounding). Returns ``(center (3,), radius, rms of the radial residuals)``."""
+    n = P.shape[0]
+    c0 = np.zeros(3)
+    for i in range(n):
+        for a in range(3):
+            c0[a] += P[i, a]
+    for a in range(3):
+        c0[a] /= n
+    M = np.zeros((4, 5))  # [A^T A | A^T b], A = (2q, 1), b = |q|^2
+    for i in range(n):
+        q0, q1, q2 = P[i, 0] - c0[0], P[i, 1] - c0[1], P[i, 2] - c0[2]
+        row0, row1, row2 = 2.0 * q0, 2.0 * q1, 2.0 * q2
+        b = q0 * q0 + q1 * q1 + q2 * q2
+        M[0, 0] += row0 * row0
+        M[0, 1] += row0 * row1
+        M[0, 2] += row0 * row2
+        M[0, 3] += row0
+        M[0, 4] += row0 * b
+        M[1, 1] += row1 * row1
+        M[1, 2] += row1 * row2
+        M[1, 3] += row1
+        M[1, 4] += row1 * b
+        M[2, 2] += row2 * row2
+        M[2, 3] += row2
+        M[2, 4] += row2 * b
+        M[3, 4] += b
+    M[3, 3] = float(n)
+    for a in range(4):
+        for b_ in range(a):
+            M[a, b_] = M[b_, a]
+    for k in range(4):  # elimination with partial pivoting
+        piv = k
+        for r_ in range(k + 1, 4):
+            if abs(M[r_, k]) > abs(M[piv, k]):
+                piv = r_
+        if piv != k:
+            for c_ in range(5):
+                M[k, c_], M[piv, c_] = M[piv, c_], M[k, c_]
+        if M[k, k] == 0.0:
+            continue
+        for r_ in range(k + 1, 4):
+            f = M[r_, k] / M[k, k]
+            for c_ in range(k, 5):
+                M[r_, c_] -= f * M[k, c_]
+    sol = np.zeros(4)
+    for k in range(3, -1, -1):
+        acc = M[k, 4]
+        for c_ in range(k + 1, 4):
+            acc -= M[k, c_] * sol[c_]
+        sol[k] = acc / M[k, k] if M[k, k] != 0.0 else 0.0
+    cx, cy, cz = sol[0], sol[1], sol[2]
+    R = np.sqrt(max(sol[3] + cx * cx + cy * cy + cz * cz, 0.0))
+    ss = 0.0
+    for i in range(n):
+        dx, dy, dz = P[i, 0] - c0[0] - cx, P[i, 1] - c0[1] - cy, P[i, 2] - c0[2] - cz
+        e = np.sqrt(dx * dx + dy * dy + dz * dz) - R
+        ss += e * e
+    center = np.empty(3)
+    center[0], center[1], center[2] = c0[0] + cx, c0[1] + cy, c0[2] + cz
+    return center, R, np.sqrt(ss / n)
+
+
+def _normal_ratios_kernel(N):
+    """The eigenvalue ratios of :func:`.classify.classify_normals` for normals ``N (n,3)`` float64:
+    ``(lam1 / lam2, lam0 / lam1)`` of ``1/n sum n n^T`` (ascending eigenvalues by the closed form
+    :func:`.rings._sym3`, clamped at 0; denominators at least ``1e-12``)."""
+    n = N.shape[0]
+    s00 = s01 = s02 = s11 = s12 = s22 = 0.0
+    for i in range(n):
+        x, y, z = N[i, 0], N[i, 1], N[i, 2]
+        s00 += x * x
+        s01 += x * y
+        s02 += x * z
+        s11 += y * y
+        s12 += y * z
+        s22 += z * z
+    f = 1.0 / max(n, 1)
+    lam = np.empty(3)
+    vec = np.empty(3)
+    _sym3(s00 * f, s01 * f, s02 * f, s11 * f, s12 * f, s22 * f, lam, vec)
+    l0, l1, l2 = max(lam[0], 0.0), max(lam[1], 0.0), max(lam[2], 0.0)
+    return l1 / max(l2, 1e-12), l0 / max(l1, 1e-12)
+
+
 def _plane_inliers_kernel(P3, tol, inv_r, n, d, rem, W):
     """Inliers of the plane ``n, d`` among ``P3 (3,N)`` (``|n.p + d| <= tol max(|n.p| inv_r, 0.2)``
     in the points' dtype, ``tol`` and ``inv_r (N,)`` in it too) and their positions in their bounding box. Returns ``pos (M,)`` (into
@@ -1124,6 +1212,6 @@ def _strip_steps_kernel(Xd, sz, inv_r, start, cnt, nj, dj, St, has_s, keep, iter
                 nj[j, u] = nrm[u]
 
 
-jit_all(globals(), ("_plane_hyp_kernel", "_drop_kernel", "_ransac_round_kernel", "_plane_inliers_kernel", "_largest_set_kernel", "_centred_scatter", "_plane_fit_into", "_plane_fit_kernel",
+jit_all(globals(), ("_plane_hyp_kernel", "_drop_kernel", "_ransac_round_kernel", "_sphere_fit_kernel", "_normal_ratios_kernel", "_plane_inliers_kernel", "_largest_set_kernel", "_centred_scatter", "_plane_fit_into", "_plane_fit_kernel",
                     "_planes_fit_kernel", "_sigma_ci", "_part_fits", "_union_fits", "_component_sums", "_merge_scores", "_keep_mutual_best", "_chain_test",
                     "_cell_merge_kernel", "_final_merge_kernel", "_lower_solve3", "_cov_plane_into", "_strip_steps_kernel"))
