@@ -34,17 +34,12 @@ _WORKER = textwrap.dedent("""
     repo, frames_s, kw, cpu = sys.argv[1], sys.argv[2], json.loads(sys.argv[3]), int(sys.argv[4])
     if cpu >= 0 and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {cpu})  # both workers on one core: neither gets the other core's neighbours
-    import numpy as np
     sys.path.insert(0, repo)
     import env3d_torch as m
-    from PIL import Image
     if not m.__file__.startswith(repo):
         raise SystemExit(f"env3d_torch imported from {m.__file__}, not {repo}")
-    root = m.data_root() / "tum_fr1_rpy"
-    lines = [ln.split() for ln in (root / "depth.txt").read_text().splitlines() if ln and not ln.startswith("#")]
-    K = np.array([[517.3, 0, 318.6], [0, 516.5, 255.3], [0, 0, 1]], np.float32)
-    frs = [m.Frames.from_depth((np.asarray(Image.open(root / lines[int(i)][1]), np.float32) / 5000.0)[None], K[None])
-           for i in frames_s.split(",")]
+    seq = m.TumSequence(m.data_root() / "tum_fr1_rpy")  # depth / 5000, the fr1 intrinsics
+    frs = [seq[int(i)] for i in frames_s.split(",")]
     for f in frs:
         m.segment(f, **kw)
     print("ready", flush=True)

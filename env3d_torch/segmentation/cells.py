@@ -273,11 +273,11 @@ def box_moments(st: CellStats) -> tuple[Tensor, Tensor, Tensor]:
 # ------------------------------------------------------------------- compiled fast path (no grad)
 def _cell_prefix_kernel(P: Tensor, V: Tensor, cell: int, min_fill: float):
     """The dense prefix of the plane stage on one frame, as one graph for ``torch.compile``:
-    :func:`cell_stats` of ``P (1,3,H,W)`` / ``V (1,1,H,W)``, :func:`box_moments` and the 3x3 eigen
+    :func:`cell_stats` of ``P (1,3,H,W)`` / ``V (1,1,H,W)`` float64 0/1, :func:`box_moments` and the 3x3 eigen
     solutions of the block neighbourhoods. Same formulas as the eager functions; the block sums are
     reshape-sums (fused reductions) instead of pooling and small matrix products."""
     Pp = _pad(P.to(torch.float64), cell)[0]  # float64 sums, as cell_stats and the numba passes
-    Vp = _pad(V.to(torch.float64), cell)[0]  # float (a bool -> float cast inside the graph defeats vectorisation)
+    Vp = _pad(V, cell)[0]  # float64 (a bool -> float cast inside the graph defeats vectorisation)
     _, Hp, Wp = Pp.shape
     Hc, Wc = Hp // cell, Wp // cell
     Pr = Pp.view(3, Hc, cell, Wc, cell)
@@ -327,7 +327,7 @@ def cell_prefix(P: Tensor, V: Tensor, cell: int, min_fill: float = 0.75, compile
     out = None
     if use and not P.requires_grad:
         out = call_compiled("grg_cells", (H, W, P.dtype, P.device.type, int(cell), float(min_fill)),
-                            _cell_prefix_kernel, P.contiguous(), V.to(P.dtype), int(cell), float(min_fill),
+                            _cell_prefix_kernel, P.contiguous(), V.to(torch.float64), int(cell), float(min_fill),
                             after=1 if compile else COMPILE_AFTER)
     if out is not None:
         n, mu, cov, nrm, rms, lam, ok, bmu, blam, bvec = out

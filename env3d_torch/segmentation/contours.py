@@ -42,7 +42,7 @@ def offset_polygon(poly: np.ndarray, delta: float, scale: float = 64.0) -> np.nd
     if not out:
         return None
     best = out[0] if len(out) == 1 else max(out, key=lambda q: abs(pyclipper.Area(q)))
-    return np.array(best, np.float64) / scale
+    return np.asarray(best, np.float64) / scale
 
 
 def mask_polygons(mask: np.ndarray, eps_px: float = 1.5, min_area_px: float = 4.0,
@@ -61,20 +61,17 @@ def mask_polygons(mask: np.ndarray, eps_px: float = 1.5, min_area_px: float = 4.
     cs, hier = cv2.findContours(m, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE, offset=(-1, -1))
     if not cs:
         return None, []
+    hier = hier[0]
+    outer = np.flatnonzero(hier[:, 3] < 0).tolist()
+    best = outer[0] if len(outer) == 1 else max(outer, key=lambda i: cv2.contourArea(cs[i]))
+    poly = cv2.approxPolyDP(cs[best], eps_px, True)[:, 0, :]
     holes = []
-    if len(cs) == 1:  # one outer contour, no hole (about half of a Kinect frame's segments)
-        poly = cv2.approxPolyDP(cs[0], eps_px, True)[:, 0, :]
-    else:
-        hier = hier[0]
-        outer = np.flatnonzero(hier[:, 3] < 0).tolist()
-        best = outer[0] if len(outer) == 1 else max(outer, key=lambda i: cv2.contourArea(cs[i]))
-        poly = cv2.approxPolyDP(cs[best], eps_px, True)[:, 0, :]
-        child = hier[best][2]
-        while child >= 0:  # the holes of the chosen outer contour (siblings linked by 'next')
-            c = cs[child]
-            if len(c) >= 4 and cv2.contourArea(c) >= min_area_px:
-                holes.append(cv2.approxPolyDP(c, eps_px, True)[:, 0, :])
-            child = hier[child][0]
+    child = hier[best][2]
+    while child >= 0:  # the holes of the chosen outer contour (siblings linked by 'next')
+        c = cs[child]
+        if len(c) >= 4 and cv2.contourArea(c) >= min_area_px:
+            holes.append(cv2.approxPolyDP(c, eps_px, True)[:, 0, :])
+        child = hier[child][0]
     if edge_px:
         p2 = offset_polygon(poly, edge_px)
         poly = p2 if p2 is not None else poly.astype(np.float64)

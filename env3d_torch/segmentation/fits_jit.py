@@ -461,112 +461,71 @@ def _ransac_round_kernel(P3, tri, st, tol_r, inv_rr, rem, W, Pf, sigf, s_min, ei
     ``s_min`` pixels (the loop stops), 1 when the inliers or the set fall below ``s_min``, 2 for a
     plane (its tests against the noise follow in the caller)."""
     h, sc, n_, d_ = _plane_hyp_kernel(P3, tri, st, tol_r)
-    e3 = np.zeros(3)
-    e33 = np.zeros((3, 3))
-    ei = np.zeros(0, np.int64)
-    if sc * st < s_min:
-        return 0, ei, ei, e3, 0.0, e3, e3, 0.0, 0.0, e3, e33
+    status = 0 if sc * st < s_min else 2
     d = float(d_)
-    comp, pos_sel = ei, ei
-    mu0, lam, s1, s2 = e3, e3, e3, e33
+    comp = pos_sel = np.zeros(0, np.int64)
+    mu0, lam, s1, s2 = np.zeros(3), np.zeros(3), np.zeros(3), np.zeros((3, 3))
     m0, med = 0.0, 0.0
-    for _ in range(2):  # inliers -> largest connected set -> refit
+    for _ in range(2 if status else 0):  # inliers -> largest connected set -> refit
         pos, rr, cc, bh, bw = _plane_inliers_kernel(P3, tol_r, inv_rr, n_, d, rem, W)
         if pos.size < s_min:
-            return 1, ei, ei, e3, 0.0, e3, e3, 0.0, 0.0, e3, e33
+            status = 1
+            break
         comp, pos_sel, m0, s1, s2, med = _largest_set_kernel(rr, cc, bh, bw, pos, rem, Pf, sigf)
         n_, d, mu0, lam = _plane_fit_kernel(m0, s1, s2, False)
         if lam[1] < eiv_var * (med * med):
             n_, d, mu0, lam = _plane_fit_kernel(m0, s1, s2, True)
-    if comp.size < s_min:
-        return 1, ei, ei, e3, 0.0, e3, e3, 0.0, 0.0, e3, e33
-    return 2, comp, pos_sel, n_, d, mu0, lam, med, m0, s1, s2
+    if status == 2 and comp.size < s_min:
+        status = 1
+    return status, comp, pos_sel, n_, d, mu0, lam, med, m0, s1, s2
 
 
 def _sphere_fit_kernel(P):
     """:func:`.classify.sphere_fit` of ``P (N,3)`` float64: the algebraic least-squares sphere
-    ``|q|^2 = 2 c.q + k`` on the centred points ``q`` by its 4x4 normal equations (Gaussian
-    elimination with partial pivoting; torch solves the same problem by QR: the values agree to
+    ``|q|^2 = 2 c.q + k`` on the centred points ``q``, solved on its 4x4 normal equations by
+    ``np.linalg.lstsq`` (torch solves the same problem by QR on the points: the values agree to
     float rounding). Returns ``(center (3,), radius, rms of the radial residuals)``."""
     n = P.shape[0]
     c0 = np.zeros(3)
     for i in range(n):
         for a in range(3):
             c0[a] += P[i, a]
-    for a in range(3):
-        c0[a] /= n
-    M = np.zeros((4, 5))  # [A^T A | A^T b], A = (2q, 1), b = |q|^2
+    c0 /= n
+    M = np.zeros((4, 4))  # A^T A and A^T b, A = (2q, 1), b = |q|^2 (upper triangle, mirrored)
+    r = np.zeros(4)
+    row = np.ones(4)
     for i in range(n):
-        q0, q1, q2 = P[i, 0] - c0[0], P[i, 1] - c0[1], P[i, 2] - c0[2]
-        row0, row1, row2 = 2.0 * q0, 2.0 * q1, 2.0 * q2
-        b = q0 * q0 + q1 * q1 + q2 * q2
-        M[0, 0] += row0 * row0
-        M[0, 1] += row0 * row1
-        M[0, 2] += row0 * row2
-        M[0, 3] += row0
-        M[0, 4] += row0 * b
-        M[1, 1] += row1 * row1
-        M[1, 2] += row1 * row2
-        M[1, 3] += row1
-        M[1, 4] += row1 * b
-        M[2, 2] += row2 * row2
-        M[2, 3] += row2
-        M[2, 4] += row2 * b
-        M[3, 4] += b
-    M[3, 3] = float(n)
+        for a in range(3):
+            row[a] = 2.0 * (P[i, a] - c0[a])
+        b = 0.25 * (row[0] * row[0] + row[1] * row[1] + row[2] * row[2])
+        for a in range(4):
+            r[a] += row[a] * b
+            for c in range(a, 4):
+                M[a, c] += row[a] * row[c]
     for a in range(4):
-        for b_ in range(a):
-            M[a, b_] = M[b_, a]
-    for k in range(4):  # elimination with partial pivoting
-        piv = k
-        for r_ in range(k + 1, 4):
-            if abs(M[r_, k]) > abs(M[piv, k]):
-                piv = r_
-        if piv != k:
-            for c_ in range(5):
-                M[k, c_], M[piv, c_] = M[piv, c_], M[k, c_]
-        if M[k, k] == 0.0:
-            continue
-        for r_ in range(k + 1, 4):
-            f = M[r_, k] / M[k, k]
-            for c_ in range(k, 5):
-                M[r_, c_] -= f * M[k, c_]
-    sol = np.zeros(4)
-    for k in range(3, -1, -1):
-        acc = M[k, 4]
-        for c_ in range(k + 1, 4):
-            acc -= M[k, c_] * sol[c_]
-        sol[k] = acc / M[k, k] if M[k, k] != 0.0 else 0.0
-    cx, cy, cz = sol[0], sol[1], sol[2]
-    R = np.sqrt(max(sol[3] + cx * cx + cy * cy + cz * cz, 0.0))
+        for c in range(a):
+            M[a, c] = M[c, a]
+    sol = np.linalg.lstsq(M, r)[0]
+    R = np.sqrt(max(sol[3] + sol[0] * sol[0] + sol[1] * sol[1] + sol[2] * sol[2], 0.0))
     ss = 0.0
     for i in range(n):
-        dx, dy, dz = P[i, 0] - c0[0] - cx, P[i, 1] - c0[1] - cy, P[i, 2] - c0[2] - cz
+        dx, dy, dz = P[i, 0] - c0[0] - sol[0], P[i, 1] - c0[1] - sol[1], P[i, 2] - c0[2] - sol[2]
         e = np.sqrt(dx * dx + dy * dy + dz * dz) - R
         ss += e * e
-    center = np.empty(3)
-    center[0], center[1], center[2] = c0[0] + cx, c0[1] + cy, c0[2] + cz
-    return center, R, np.sqrt(ss / n)
+    return c0 + sol[:3], R, np.sqrt(ss / n)
 
 
 def _normal_ratios_kernel(N):
     """The eigenvalue ratios of :func:`.classify.classify_normals` for normals ``N (n,3)`` float64:
     ``(lam1 / lam2, lam0 / lam1)`` of ``1/n sum n n^T`` (ascending eigenvalues by the closed form
     :func:`.rings._sym3`, clamped at 0; denominators at least ``1e-12``)."""
-    n = N.shape[0]
-    s00 = s01 = s02 = s11 = s12 = s22 = 0.0
-    for i in range(n):
-        x, y, z = N[i, 0], N[i, 1], N[i, 2]
-        s00 += x * x
-        s01 += x * y
-        s02 += x * z
-        s11 += y * y
-        s12 += y * z
-        s22 += z * z
-    f = 1.0 / max(n, 1)
+    m0, m1, m2 = np.zeros(1), np.zeros((1, 3)), np.zeros((1, 3, 3))
+    for i in range(N.shape[0]):
+        _add_point(m0, m1, m2, 0, N[i, 0], N[i, 1], N[i, 2])
+    S = m2[0] / max(m0[0], 1.0)
     lam = np.empty(3)
     vec = np.empty(3)
-    _sym3(s00 * f, s01 * f, s02 * f, s11 * f, s12 * f, s22 * f, lam, vec)
+    _sym3(S[0, 0], S[0, 1], S[0, 2], S[1, 1], S[1, 2], S[2, 2], lam, vec)
     l0, l1, l2 = max(lam[0], 0.0), max(lam[1], 0.0), max(lam[2], 0.0)
     return l1 / max(l2, 1e-12), l0 / max(l1, 1e-12)
 
