@@ -311,3 +311,25 @@ def test_compiled_and_torch_parallel_candidates_agree():
     # without the candidate neither splits
     out_t, st_t, out_c, st_c = _both_forms(L, P, sig, models, parallel=False)
     assert float(st_t[0, 3]) == 0.0 and st_c[0, 3] == 0.0 and not bool(out_t.any()) and not out_c.any()
+
+
+@needs_numba
+def test_moving_a_point_between_moment_sums_equals_summing_anew():
+    """``rings._move_point`` (the two-plane refinement's update of the sides' moments by the samples
+    that change sides) gives the sums of a fresh accumulation of the new split."""
+    rng = np.random.default_rng(3)
+    P = rng.normal(2.0, 0.5, (3, 200))
+    side = rng.random(200) < 0.4
+    new = side.copy()
+    new[rng.choice(200, 37, replace=False)] ^= True
+    m0, m1, m2 = np.zeros(2), np.zeros((2, 3)), np.zeros((2, 3, 3))
+    for t in range(200):
+        ly._rk._add_point(m0, m1, m2, int(side[t]), *P[:, t])
+    for t in np.nonzero(new != side)[0]:
+        ly._rk._move_point(m0, m1, m2, int(side[t]), int(new[t]), *P[:, t])
+    f0, f1, f2 = np.zeros(2), np.zeros((2, 3)), np.zeros((2, 3, 3))
+    for t in range(200):
+        ly._rk._add_point(f0, f1, f2, int(new[t]), *P[:, t])
+    np.testing.assert_array_equal(m0, f0)
+    np.testing.assert_allclose(m1, f1, rtol=1e-13)
+    np.testing.assert_allclose(m2, f2, rtol=1e-13)

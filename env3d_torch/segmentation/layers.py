@@ -67,7 +67,7 @@ from torch import Tensor
 from .._checks import check_shape
 from . import rings as _rk
 from .fits_jit import _centred_scatter, _plane_fit_into
-from .rings import _add_point, _sym3, _symmetrize, jit_all
+from .rings import _add_point, _move_point, _sym3, _symmetrize, jit_all
 
 __all__ = ["split_layers", "same_label_box_mean"]
 
@@ -131,7 +131,7 @@ def _two_planes(Pb, Pr, sc, a, n, inB, n_min, iters, parallel, pa, pb):
     """Two-plane refinement of one segment's samples ``a .. a+n`` from the split ``inB (n,)``
     (updated in place): every round fits the sides' planes (:func:`_fit_sides`, or
     :func:`_fit_parallel` with ``parallel``) and moves every sample to the plane its window mean
-    is nearer to. Returns ``(ok, D, dl, scale)`` (module doc; ``ok`` false when a side falls below
+    is nearer to (the sides' moment sums are updated by the samples that move, not summed anew). Returns ``(ok, D, dl, scale)`` (module doc; ``ok`` false when a side falls below
     ``n_min``) with the final planes in ``pa``, ``pb``."""
     m0 = np.zeros(2)
     m1 = np.zeros((2, 3))
@@ -142,17 +142,14 @@ def _two_planes(Pb, Pr, sc, a, n, inB, n_min, iters, parallel, pa, pb):
         if m0[0] < n_min or m0[1] < n_min:
             return False, 0.0, 0.0, 0.0
         _fit_two(m0, m1, m2, parallel, pa, pb)
-        m0[:] = 0.0
-        m1[:, :] = 0.0
-        m2[:, :, :] = 0.0
         changed = False
         for t in range(n):
             x, y, z = Pb[0, a + t], Pb[1, a + t], Pb[2, a + t]
             nb = abs(pb[0] * x + pb[1] * y + pb[2] * z + pb[3]) < abs(pa[0] * x + pa[1] * y + pa[2] * z + pa[3])
-            if nb != inB[t]:
+            if nb != inB[t]:  # only a sample that changes sides moves its moments
                 inB[t] = nb
                 changed = True
-            _add_point(m0, m1, m2, 1 if nb else 0, Pr[0, a + t], Pr[1, a + t], Pr[2, a + t])
+                _move_point(m0, m1, m2, 0 if nb else 1, 1 if nb else 0, Pr[0, a + t], Pr[1, a + t], Pr[2, a + t])
         if not changed:
             break
     if m0[0] < n_min or m0[1] < n_min:
@@ -281,18 +278,53 @@ def _window_mean(L, P, lab, i, j, r, H, W, out):
     out[0], out[1], out[2] = s0 / c, s1 / c, s2 / c
 
 
+def _window_mean_row(L, P, lab, i, j, r, H, W, cs, tag, out):
+    """:func:`_window_mean` for pixels visited along row ``i`` in ascending ``j``: the window's
+    column sums of label ``lab`` are kept in ``cs (W,4)`` (sums, count) with ``tag (W,)`` naming
+    the label each column was summed for, so a window that shifts along the row sums only its new
+    columns. The caller sets ``tag`` to ``-2`` at the start of every row."""
+    i0 = max(i - r, 0)
+    i1 = min(i + r + 1, H)
+    w0 = 0.0
+    w1 = 0.0
+    w2 = 0.0
+    wc = 0.0
+    for jj in range(max(j - r, 0), min(j + r + 1, W)):
+        if tag[jj] != lab:
+            c0 = 0.0
+            c1 = 0.0
+            c2 = 0.0
+            cn = 0.0
+            for ii in range(i0, i1):
+                if L[ii, jj] == lab:
+                    c0 += P[0, ii, jj]
+                    c1 += P[1, ii, jj]
+                    c2 += P[2, ii, jj]
+                    cn += 1.0
+            cs[jj, 0], cs[jj, 1], cs[jj, 2], cs[jj, 3] = c0, c1, c2, cn
+            tag[jj] = lab
+        w0 += cs[jj, 0]
+        w1 += cs[jj, 1]
+        w2 += cs[jj, 2]
+        wc += cs[jj, 3]
+    out[0], out[1], out[2] = w0 / wc, w1 / wc, w2 / wc
+
+
 def _box_kernel(L, P, elig, r):
     """Same-label box mean ``(3,H,W)`` of ``P (3,H,W)`` over ``(2r+1)^2`` windows at the pixels
     of eligible labels (0 elsewhere)."""
     H, W = L.shape
     out = np.zeros((3, H, W))
     q = np.empty(3)
+    cs = np.empty((W, 4))
+    tag = np.empty(W, np.int64)
     for i in range(H):
+        tag[:] = -2
         for j in range(W):
             lab = L[i, j]
             if lab < 0 or not elig[lab]:
                 continue
-            _window_mean(L, P, lab, i, j, r, H, W, q)
+            _window_mean_row(L, P, lab, i, j, r, H, W, cs, tag, q)
             out[0, i, j], out[1, i, j], out[2, i, j] = q[0], q[1], q[2]
     return out
 
@@ -370,7 +402,10 @@ def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nb
     Ws = (W + sub - 1) // sub
     sidx = np.full(((H + sub - 1) // sub) * Ws if parallel else 1, -1, np.int64)  # the sample at a grid node (-1 none)
     q = np.empty(3)
+    cs = np.empty((W, 4))
+    tag = np.empty(W, np.int64)
     for i in range(0, H, sub):
+        tag[:] = -2
         for j in range(0, W, sub):
             lab = L[i, j]
             if lab < 0 or not elig[lab]:
@@ -381,7 +416,7 @@ def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nb
                 continue
             t = pos[lab]
             pos[lab] += 1
-            _window_mean(L, P, lab, i, j, r, H, W, q)
+            _window_mean_row(L, P, lab, i, j, r, H, W, cs, tag, q)
             Pb[0, t], Pb[1, t], Pb[2, t] = q[0], q[1], q[2]
             x, y, z = P[0, i, j], P[1, i, j], P[2, i, j]
             Pr[0, t], Pr[1, t], Pr[2, t] = x, y, z
@@ -470,18 +505,19 @@ def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nb
                 planes[k, 4:] = pb
     # every pixel of an accepted segment goes to the plane its window mean is nearer to
     for i in range(H):
+        tag[:] = -2
         for j in range(W):
             lab = L[i, j]
             if lab < 0 or stats[lab, 3] == 0.0:
                 continue
-            _window_mean(L, P, lab, i, j, r, H, W, q)
+            _window_mean_row(L, P, lab, i, j, r, H, W, cs, tag, q)
             e = planes[lab]
             eA = e[0] * q[0] + e[1] * q[1] + e[2] * q[2] + e[3]
             eB = e[4] * q[0] + e[5] * q[1] + e[6] * q[2] + e[7]
             out_B[i * W + j] = abs(eB) < abs(eA)
 
 
-jit_all(globals(), ("_fit_sides", "_fit_parallel", "_fit_two", "_two_planes", "_tangent_split", "_window_mean", "_box_kernel", "_otsu_hist",
+jit_all(globals(), ("_fit_sides", "_fit_parallel", "_fit_two", "_two_planes", "_tangent_split", "_window_mean", "_window_mean_row", "_box_kernel", "_otsu_hist",
                     "_decide_kernel"))
 
 

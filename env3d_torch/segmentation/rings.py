@@ -387,6 +387,22 @@ def _add_point(m0, m1, m2, k, x, y, z):
     m2[k, 2, 2] += z * z
 
 
+def _move_point(m0, m1, m2, k0, k1, x, y, z):
+    """Moves the float64 point ``(x, y, z)`` from label ``k0`` to label ``k1`` of the moment sums
+    :func:`_add_point` builds."""
+    m0[k0] -= 1.0
+    m1[k0, 0] -= x
+    m1[k0, 1] -= y
+    m1[k0, 2] -= z
+    m2[k0, 0, 0] -= x * x
+    m2[k0, 0, 1] -= x * y
+    m2[k0, 0, 2] -= x * z
+    m2[k0, 1, 1] -= y * y
+    m2[k0, 1, 2] -= y * z
+    m2[k0, 2, 2] -= z * z
+    _add_point(m0, m1, m2, k1, x, y, z)
+
+
 def _symmetrize(m2):
     """Lower triangles of the ``(R,3,3)`` second moments from the upper ones, in place."""
     for k in range(m2.shape[0]):
@@ -1548,7 +1564,7 @@ jit_all(globals(), (
     "_plane_pairs_kernel", "_ramp_slopes", "_nu_ramps", "_noise_at", "_noise_kernel", "_uf_root",
     "_edge_components_kernel", "_border_step_kernel", "_smooth_pairs_kernel", "_region_moments_kernel",
     "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel",
-    "_add_point", "_symmetrize", "_component_inliers_kernel", "_label_index_kernel",
+    "_add_point", "_move_point", "_symmetrize", "_component_inliers_kernel", "_label_index_kernel",
     "_hue_histograms_kernel", "_pixel_borders_kernel", "_next_front", "_sub_moments_kernel", "_carve_sides_kernel",
     "_bin_moments_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
     "_cos_inc", "_seed_blocks_kernel", "_quadric_test_kernel", "_pixels_in_kernel",
