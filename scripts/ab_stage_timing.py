@@ -6,7 +6,8 @@ checkout's (a ``git worktree`` of an older commit), on the inputs the stage rece
 Stages: ``describe`` (``describe.describe_frame`` with that checkout's ``contours.py``),
 ``connectivity`` (``connectivity.split_disconnected``), ``curved`` (``classify.leftovers``, the
 curved-surface stage with its re-split), ``cyl_strips`` (``classify.merge_cylinder_strips`` and
-``classify.curved_plane_segments``, timed together). The other checkout's modules are loaded into
+``classify.curved_plane_segments``, timed together), ``layers`` (``layers.split_layers``, the layer
+split with that checkout's ``layers.py`` and its kernels). The other checkout's modules are loaded into
 this package under new names, so both versions share everything else (the compiled kernels of
 ``fits_jit.py`` / ``rings.py`` included: a change there is timed on both sides). The stages that
 change their arguments (the model table, the labels) get a fresh copy of the captured inputs for
@@ -58,7 +59,7 @@ def main():
     ap.add_argument("--stages", default="describe,connectivity,curved,cyl_strips")
     A = ap.parse_args()
     import env3d_torch
-    from env3d_torch.segmentation import classify as cl_new, connectivity as cn_new, describe as de_new
+    from env3d_torch.segmentation import classify as cl_new, connectivity as cn_new, describe as de_new, layers as ly_new
     from profile_segmentation_tum import tum_frames
 
     base = pathlib.Path(A.base).resolve()
@@ -67,6 +68,7 @@ def main():
     de_old.mask_polygons = ct_old.mask_polygons  # the base's describe with the base's contours
     cn_old = _load(base, "connectivity", "connectivity_ab_base")
     cl_old = _load(base, "classify", "classify_ab_base")
+    ly_old = _load(base, "layers", "layers_ab_base")
     frames = tum_frames()
     if not frames:
         print(f"no TUM frames under {env3d_torch.data_root() / 'tum_fr1_rpy'}")
@@ -74,7 +76,8 @@ def main():
     # stage -> (module of this checkout, its function names, the base's module, inputs changed by the call)
     spec = {"describe": (de_new, ["describe_frame"], de_old, False), "connectivity": (cn_new, ["split_disconnected"], cn_old, False),
             "curved": (cl_new, ["leftovers"], cl_old, True),
-            "cyl_strips": (cl_new, ["merge_cylinder_strips", "curved_plane_segments"], cl_old, True)}
+            "cyl_strips": (cl_new, ["merge_cylinder_strips", "curved_plane_segments"], cl_old, True),
+            "layers": (ly_new, ["split_layers"], ly_old, True)}
     stages = [x for x in A.stages.split(",") if x]
     caps = {st: [] for st in stages}
     saved = []
