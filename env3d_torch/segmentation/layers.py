@@ -54,7 +54,11 @@ the two are examined again (``passes`` times in all: a third face). The connecti
 layer). ``layers=False`` switches the stage off.
 
 Decisions run on every second row and column (a segment with more than ``_MAX_SAMPLES`` such
-samples keeps every stride-th). The per-segment work is one compiled pass (numba) on the CPU;
+samples keeps every stride-th; every third row and column loses the far views' layer splits:
+planes found 96.3 % instead of 97.1 %, ``docs/results_segmentation_speed.md`` round 16). Along a
+row the window means keep their columns' same-label sums, so a shifted window adds only its new
+columns; the two-plane refinement moves only the moments of the samples that change sides. The
+per-segment work is one compiled pass (numba) on the CPU;
 :func:`_decide_torch` is the same computation in torch (other devices, or without numba),
 tested against it.
 """
