@@ -135,8 +135,9 @@ def _two_planes(Pb, Pr, sc, a, n, inB, n_min, iters, parallel, pa, pb):
     """Two-plane refinement of one segment's samples ``a .. a+n`` from the split ``inB (n,)``
     (updated in place): every round fits the sides' planes (:func:`_fit_sides`, or
     :func:`_fit_parallel` with ``parallel``) and moves every sample to the plane its window mean
-    is nearer to (the sides' moment sums are updated by the samples that move, not summed anew). Returns ``(ok, D, dl, scale)`` (module doc; ``ok`` false when a side falls below
-    ``n_min``) with the final planes in ``pa``, ``pb``."""
+    is nearer to (the sides' moment sums are updated by the samples that move, not summed anew).
+    Returns ``(ok, D, dl, scale)`` (module doc; ``ok`` false when a side falls below ``n_min``)
+    with the final planes in ``pa``, ``pb``."""
     m0 = np.zeros(2)
     m1 = np.zeros((2, 3))
     m2 = np.zeros((2, 3, 3))
