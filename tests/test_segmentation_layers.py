@@ -333,3 +333,28 @@ def test_moving_a_point_between_moment_sums_equals_summing_anew():
     np.testing.assert_array_equal(m0, f0)
     np.testing.assert_allclose(m1, f1, rtol=1e-13)
     np.testing.assert_allclose(m2, f2, rtol=1e-13)
+
+
+@needs_numba
+@pytest.mark.parametrize("step", [1, 2, 3])
+def test_window_means_along_a_row_equal_the_direct_windows(step):
+    """``_window_mean_row`` (column sums kept along a row, the decisions' samples every ``step``-th
+    pixel, labels changing within the windows) gives the direct same-label window means."""
+    rng = np.random.default_rng(step)
+    L = rng.integers(-1, 3, (13, 17)).astype(np.int64)
+    L[3:10, 4:14] = 1
+    P = rng.normal(2.0, 0.5, (3, 13, 17)).astype(np.float32)
+    H, W = L.shape
+    cs, tag = np.empty((W, 4)), np.empty(W, np.int64)
+    q, ref = np.empty(3), np.empty(3)
+    n = 0
+    for i in range(0, H, step):
+        tag[:] = -2
+        for j in range(0, W, step):
+            if L[i, j] < 0:
+                continue
+            ly._window_mean_row(L, P, L[i, j], i, j, 2, H, W, cs, tag, q)
+            ly._window_mean(L, P, L[i, j], i, j, 2, H, W, ref)
+            np.testing.assert_allclose(q, ref, rtol=1e-12)
+            n += 1
+    assert n > 20
