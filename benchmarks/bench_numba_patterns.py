@@ -1,4 +1,4 @@
-"""Two numba patterns behind round 14 of ``docs/results_segmentation_speed.md``, timed on the
+"""Three numba patterns behind rounds 14 and 16 of ``docs/results_segmentation_speed.md``, timed on the
 project's own functions (compiled here without numba's cache, so both variants are fresh):
 
 1. **A per-value helper called, not inlined.** :func:`env3d_torch.segmentation.rings._noise_kernel`
@@ -10,6 +10,12 @@ project's own functions (compiled here without numba's cache, so both variants a
    against :func:`env3d_torch.segmentation.describe._plane_noise_scatters_kernel` (the depths
    gathered first, one call of the noise kernel, then the accumulation), on 60 segments of 200-20k
    points (260k subsampled points). The results are checked equal.
+3. **Small shared accumulation helpers called, not inlined.** The cylinder refinement's
+   Gauss-Newton loop (:func:`env3d_torch.segmentation.fits_jit._refine_cylinder_kernel`, 6000
+   points, 20 steps) with its normal-equation helpers ``_add_normal_equations`` / ``_mirror_upper``
+   compiled as separate functions against inlined (as ``rings.INLINE`` does); and the moment sums
+   (``rings._bin_moments_kernel``, 300k points, 60 labels) with ``_add_point`` -> ``_add_signed``
+   called against inlined. The results are checked equal.
 
 Prints the median of ``--reps`` calls each and writes ``benchmarks/results/numba_patterns.json``.
 
@@ -102,6 +108,37 @@ def main():
     rows["noise scatters, noise model inside the loop (60 planes, 260k points)"] = median_time(lambda: in_loop(*args), A.reps)
     rows["noise scatters, depths first (describe._plane_noise_scatters_kernel)"] = median_time(
         lambda: describe._plane_noise_scatters_kernel(*args), A.reps)
+    # 3. small accumulation helpers called or inlined (fresh compilations of the same sources)
+    from env3d_torch.segmentation import fits_jit
+
+    def rebuild(fn, inline: str, **helpers):
+        """``fn`` compiled afresh with the named helpers compiled with ``inline``."""
+        g = dict(fn.py_func.__globals__)
+        for name, h in helpers.items():
+            g[name] = numba.njit(nogil=True, inline=inline)(h)
+        return numba.njit(nogil=True)(type(fn.py_func)(fn.py_func.__code__, g))
+
+    th, hh = rng.uniform(-1.2, 1.2, 6000), rng.uniform(0, 0.5, 6000)
+    cyl = np.stack([0.05 * np.sin(th), hh, 1.5 - 0.05 * np.cos(th)], 1) + rng.normal(0, 1e-3, (6000, 3))
+    a0 = np.array([0.05, 1.0, 0.02]) / np.linalg.norm([0.05, 1.0, 0.02])
+    o0 = np.array([0.01, 0.0, 1.52])
+    lab = rng.integers(0, 60, 300000)
+    Pm = rng.normal(2.0, 0.5, (3, 300000))
+    ne = {"_add_normal_equations": fits_jit._add_normal_equations.py_func, "_mirror_upper": fits_jit._mirror_upper.py_func}
+    for inline in ("never", "always"):
+        add_signed = numba.njit(nogil=True, inline=inline)(rings._add_signed.py_func)
+        add_point = numba.njit(nogil=True, inline=inline)(type(rings._add_point.py_func)(
+            rings._add_point.py_func.__code__, dict(rings._add_point.py_func.__globals__, _add_signed=add_signed)))
+        refine = rebuild(fits_jit._refine_cylinder_kernel, inline, **ne)
+        binm = numba.njit(nogil=True)(type(rings._bin_moments_kernel.py_func)(
+            rings._bin_moments_kernel.py_func.__code__, dict(rings._bin_moments_kernel.py_func.__globals__, _add_point=add_point)))
+        ra, rb = refine(cyl, a0, o0, 0.045, 20, 1), fits_jit._refine_cylinder_kernel(cyl, a0, o0, 0.045, 20, 1)
+        assert all(np.array_equal(x, y) for x, y in zip(ra, rb))
+        assert all(np.array_equal(x, y) for x, y in zip(binm(lab, Pm, 60), rings._bin_moments_kernel(lab, Pm, 60)))
+        word = "called" if inline == "never" else "inlined"
+        rows[f"cylinder refinement, normal-equation helpers {word} (6000 points)"] = median_time(
+            lambda: refine(cyl, a0, o0, 0.045, 20, 1), A.reps)
+        rows[f"moment sums, accumulation helper {word} (300k points)"] = median_time(lambda: binm(lab, Pm, 60), A.reps)
     print(f"{'variant':72s} {'ms':>7s}")
     for k, v in rows.items():
         print(f"{k:72s} {v * 1e3:7.2f}")

@@ -17,6 +17,22 @@ from .rings import (available, jit_all, _add_point, _sym3, _symmetrize, _region_
 __all__ = ["ransac_circle_np", "refine_cylinder_np", "available"]
 
 
+def _add_normal_equations(M, g, J, f):
+    """Adds one row ``J (n,)`` with residual ``f`` to the least-squares normal equations: ``g +=
+    J f`` and the upper triangle of ``M (n,n) += J J^T`` (:func:`_mirror_upper` fills the lower)."""
+    n = J.shape[0]
+    for p in range(n):
+        g[p] += J[p] * f
+        for s in range(p, n):
+            M[p, s] += J[p] * J[s]
+
+
+def _mirror_upper(M):
+    """The lower triangle of the square ``M`` from its upper one, in place."""
+    for p in range(M.shape[0]):
+        for s in range(p):
+            M[p, s] = M[s, p]
+
 def _add_row3(A, b, a0, a1, f):
     """Adds the least-squares row ``(a0, a1, 1) . s = f`` to the upper normal matrix ``A (3,3)`` and
     the right-hand side ``b (3,)``."""
@@ -151,14 +167,8 @@ def _refine_cylinder_kernel(pts, a, o, r, iters, step):
             ue1 = u0 * e1[0] + u1 * e1[1] + u2 * e1[2]
             ue2 = u0 * e2[0] + u1 * e2[1] + u2 * e2[2]
             J[0], J[1], J[2], J[3], J[4] = -al * ue1, -al * ue2, -ue1, -ue2, -1.0
-            f = rho - r
-            for p in range(5):
-                g[p] += J[p] * f
-                for s in range(p, 5):
-                    Hm[p, s] += J[p] * J[s]
-        for p in range(5):
-            for s in range(p):
-                Hm[p, s] = Hm[s, p]
+            _add_normal_equations(Hm, g, J, rho - r)
+        _mirror_upper(Hm)
         for p in range(5):
             Hm[p, p] += 1e-9
         st = -np.linalg.solve(Hm, g)
@@ -497,14 +507,8 @@ def _sphere_fit_kernel(P):
     for i in range(n):
         for a in range(3):
             row[a] = 2.0 * (P[i, a] - c0[a])
-        b = 0.25 * (row[0] * row[0] + row[1] * row[1] + row[2] * row[2])
-        for a in range(4):
-            r[a] += row[a] * b
-            for c in range(a, 4):
-                M[a, c] += row[a] * row[c]
-    for a in range(4):
-        for c in range(a):
-            M[a, c] = M[c, a]
+        _add_normal_equations(M, r, row, 0.25 * (row[0] * row[0] + row[1] * row[1] + row[2] * row[2]))
+    _mirror_upper(M)
     sol = np.linalg.lstsq(M, r)[0]
     R = np.sqrt(max(sol[3] + sol[0] * sol[0] + sol[1] * sol[1] + sol[2] * sol[2], 0.0))
     ss = 0.0
@@ -1171,6 +1175,6 @@ def _strip_steps_kernel(Xd, sz, inv_r, start, cnt, nj, dj, St, has_s, keep, iter
                 nj[j, u] = nrm[u]
 
 
-jit_all(globals(), ("_plane_hyp_kernel", "_drop_kernel", "_ransac_round_kernel", "_sphere_fit_kernel", "_normal_ratios_kernel", "_plane_inliers_kernel", "_largest_set_kernel", "_centred_scatter", "_plane_fit_into", "_plane_fit_kernel",
+jit_all(globals(), ("_add_normal_equations", "_mirror_upper", "_plane_hyp_kernel", "_drop_kernel", "_ransac_round_kernel", "_sphere_fit_kernel", "_normal_ratios_kernel", "_plane_inliers_kernel", "_largest_set_kernel", "_centred_scatter", "_plane_fit_into", "_plane_fit_kernel",
                     "_planes_fit_kernel", "_sigma_ci", "_part_fits", "_union_fits", "_component_sums", "_merge_scores", "_keep_mutual_best", "_chain_test",
                     "_cell_merge_kernel", "_final_merge_kernel", "_lower_solve3", "_cov_plane_into", "_strip_steps_kernel"))

@@ -373,34 +373,32 @@ def _fill_kernel(L, P, V, jump, sig, typ, n, d, o, r, s, kk, iters, H, W):
     return L
 
 
+def _add_signed(m0, m1, m2, k, x, y, z, w):
+    """Adds (``w = 1.0``) or removes (``w = -1.0``) the float64 point ``(x, y, z)`` to / from the
+    count, sum and upper second moments of label ``k`` (the products first, so both are exact
+    counterparts)."""
+    m0[k] += w
+    m1[k, 0] += w * x
+    m1[k, 1] += w * y
+    m1[k, 2] += w * z
+    m2[k, 0, 0] += w * (x * x)
+    m2[k, 0, 1] += w * (x * y)
+    m2[k, 0, 2] += w * (x * z)
+    m2[k, 1, 1] += w * (y * y)
+    m2[k, 1, 2] += w * (y * z)
+    m2[k, 2, 2] += w * (z * z)
+
+
 def _add_point(m0, m1, m2, k, x, y, z):
     """Adds the float64 point ``(x, y, z)`` to the count, sum and upper second moments of label ``k``."""
-    m0[k] += 1.0
-    m1[k, 0] += x
-    m1[k, 1] += y
-    m1[k, 2] += z
-    m2[k, 0, 0] += x * x
-    m2[k, 0, 1] += x * y
-    m2[k, 0, 2] += x * z
-    m2[k, 1, 1] += y * y
-    m2[k, 1, 2] += y * z
-    m2[k, 2, 2] += z * z
+    _add_signed(m0, m1, m2, k, x, y, z, 1.0)
 
 
 def _move_point(m0, m1, m2, k0, k1, x, y, z):
     """Moves the float64 point ``(x, y, z)`` from label ``k0`` to label ``k1`` of the moment sums
     :func:`_add_point` builds."""
-    m0[k0] -= 1.0
-    m1[k0, 0] -= x
-    m1[k0, 1] -= y
-    m1[k0, 2] -= z
-    m2[k0, 0, 0] -= x * x
-    m2[k0, 0, 1] -= x * y
-    m2[k0, 0, 2] -= x * z
-    m2[k0, 1, 1] -= y * y
-    m2[k0, 1, 2] -= y * z
-    m2[k0, 2, 2] -= z * z
-    _add_point(m0, m1, m2, k1, x, y, z)
+    _add_signed(m0, m1, m2, k0, x, y, z, -1.0)
+    _add_signed(m0, m1, m2, k1, x, y, z, 1.0)
 
 
 def _symmetrize(m2):
@@ -1542,11 +1540,13 @@ def _noise_bins(z, ratio, q, n_bins, lo, hi):
 
 
 #: helpers compiled into their callers (numba ``inline="always"``): the noise model per value, which
-#: the noise kernels call per pixel or point. As separately compiled functions (every array argument
-#: passed as a structure, no inlining by LLVM) the noise kernel took ~7x as long
+#: the noise kernels call per pixel or point, and the small accumulations shared by several kernels
+#: (the moment sums' signed add, the least-squares normal equations of the sphere and cylinder
+#: fits). As separately compiled functions (every array argument passed as a structure, no inlining
+#: by LLVM) the noise kernel took ~7x as long, the cylinder refinement ~2x, the moment sums up to 2x
 #: (``benchmarks/bench_numba_patterns.py``); the other helpers showed no gain and inlining costs
-#: compile time (``docs/results_segmentation_speed.md`` round 14). The same operations and results.
-INLINE = frozenset({"_noise_at", "_nu_ramps"})
+#: compile time (``docs/results_segmentation_speed.md`` rounds 14 and 16). The same operations and results.
+INLINE = frozenset({"_noise_at", "_nu_ramps", "_add_signed", "_add_normal_equations", "_mirror_upper"})
 
 
 def jit_all(namespace: dict, names) -> None:
@@ -1564,7 +1564,7 @@ jit_all(globals(), (
     "_plane_pairs_kernel", "_ramp_slopes", "_nu_ramps", "_noise_at", "_noise_kernel", "_uf_root",
     "_edge_components_kernel", "_border_step_kernel", "_smooth_pairs_kernel", "_region_moments_kernel",
     "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel",
-    "_add_point", "_move_point", "_symmetrize", "_component_inliers_kernel", "_label_index_kernel",
+    "_add_signed", "_add_point", "_move_point", "_symmetrize", "_component_inliers_kernel", "_label_index_kernel",
     "_hue_histograms_kernel", "_pixel_borders_kernel", "_next_front", "_sub_moments_kernel", "_carve_sides_kernel",
     "_bin_moments_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
     "_cos_inc", "_seed_blocks_kernel", "_quadric_test_kernel", "_pixels_in_kernel",
