@@ -231,10 +231,8 @@ def cell_stats(points: Tensor, valid: Tensor, cell: int, min_fill: float = 0.75)
     mu_f = s1 / nf.clamp_min(1)[:, None]
     D = (Pr - mu_f[:, :, :, None, :, None]) * Vr  # centred on the block mean
     Dm = D.permute(0, 2, 4, 1, 3, 5).reshape(B, Hc, Wc, 3, cell * cell)
-    n = nf
-    mu = mu_f
-    cov = (Dm @ Dm.transpose(-1, -2)) / n.clamp_min(1)[..., None, None]
-    return _cell_planes(n, mu.permute(0, 2, 3, 1), cov, cell, min_fill)
+    cov = (Dm @ Dm.transpose(-1, -2)) / nf.clamp_min(1)[..., None, None]
+    return _cell_planes(nf, mu_f.permute(0, 2, 3, 1), cov, cell, min_fill)
 
 
 def _cell_planes(n: Tensor, mu: Tensor, cov: Tensor, cell: int, min_fill: float) -> CellStats:

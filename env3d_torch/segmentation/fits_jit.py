@@ -470,7 +470,7 @@ def _ransac_round_kernel(P3, tri, st, tol_r, inv_rr, rem, W, Pf, sigf, s_min, ei
     (3,), raw second moments (3,3))``; ``status`` 0 when the best hypothesis explains fewer than
     ``s_min`` pixels (the loop stops), 1 when the inliers or the set fall below ``s_min``, 2 for a
     plane (its tests against the noise follow in the caller)."""
-    h, sc, n_, d_ = _plane_hyp_kernel(P3, tri, st, tol_r)
+    _, sc, n_, d_ = _plane_hyp_kernel(P3, tri, st, tol_r)
     status = 0 if sc * st < s_min else 2
     d = float(d_)
     comp = pos_sel = np.zeros(0, np.int64)
