@@ -6,6 +6,11 @@ the most self time. cProfile adds a few microseconds per call, so the Python sha
 inflated; use ``scripts/time_segmentation_tum.py`` for wall times.
 
     ENV3D_DATA=../shared/data .venv/bin/python scripts/profile_segmentation_tum.py [--reps 2] [--top 25] [--out PATH]
+        [--callees leftovers,_reclaim,describe_frame]
+
+``--callees NAMES``: for each named project function, its cumulative time per frame split into its
+direct callees (the time of their calls from it, cumulative) and its own lines (the rest: its
+Python and the tensor operators it issues inline).
 """
 from __future__ import annotations
 
@@ -44,6 +49,32 @@ def group(fn: str, name: str) -> str:
     return "other Python"
 
 
+def callee_split(stats: dict, name: str, n: int, top: int = 25) -> dict:
+    """The cumulative time per frame (ms) of the project function ``name`` (all its definitions,
+    recursion counted once: its callers other than itself) and the cumulative time of each direct
+    callee's calls from it; prints the table. ``stats``: ``pstats.Stats(...).stats``; ``n`` frames."""
+    keys = [k for k in stats if "env3d_torch" in k[0] and k[2] == name]
+    if not keys:
+        print(f"\n{name}: not found in the profile")
+        return {}
+    # its cumulative time: cProfile's cumulative of the function (recursive calls included once)
+    cum = sum(stats[k][3] for k in keys)
+    parts: dict = {}
+    for g, (_, _, _, _, callers) in stats.items():
+        if g in keys:
+            continue
+        for k in keys:
+            if k in callers:
+                label = (g[0].split("env3d_torch/")[-1] + ":" + g[2]) if g[0] != "~" else g[2]
+                parts[label] = parts.get(label, 0.0) + callers[k][3]
+    own = cum - sum(parts.values())
+    print(f"\n{name}: {cum * 1e3 / n:.1f} ms per frame (cumulative); its own lines {own * 1e3 / n:.1f} ms; direct callees:")
+    rows = sorted(parts.items(), key=lambda kv: -kv[1])
+    for label, t in rows[:top]:
+        print(f"  {t * 1e3 / n:7.2f}  {label}")
+    return {"cum_ms": cum * 1e3 / n, "own_ms": own * 1e3 / n, "callees_ms": {k: v * 1e3 / n for k, v in rows}}
+
+
 def tum_frames(ids=(0, 15, 30, 45, 200)) -> list:
     """TUM fr1_rpy depth frames ``ids`` as :class:`env3d_torch.Frames` (fr1 intrinsics), ``[]``
     when the data is absent."""
@@ -63,6 +94,7 @@ def main():
     ap.add_argument("--reps", type=int, default=2)
     ap.add_argument("--top", type=int, default=25)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--callees", default="", help="comma-separated project function names: their time split into direct callees")
     A = ap.parse_args()
     import env3d_torch
 
@@ -100,8 +132,12 @@ def main():
     for tt, ct, nc, name in sorted(funcs, reverse=True)[:A.top]:
         top.append({"function": name, "self_ms": tt * 1e3 / n, "cum_ms": ct * 1e3 / n, "calls": nc / n})
         print(f"  {tt * 1e3 / n:7.2f} {ct * 1e3 / n:8.2f} {nc / n:7.0f}  {name}")
+    split = {}
+    for want in [w for w in A.callees.split(",") if w]:
+        split[want] = callee_split(stats, want, n, A.top)
     if A.out:
-        pathlib.Path(A.out).write_text(json.dumps({"frames": [0, 15, 30, 45, 200], "reps": A.reps, "groups": rows, "top": top}, indent=1))
+        pathlib.Path(A.out).write_text(json.dumps({"frames": [0, 15, 30, 45, 200], "reps": A.reps, "groups": rows, "top": top,
+                                                   "callees": split}, indent=1))
         print("wrote", A.out)
 
 
