@@ -33,24 +33,11 @@ def _mirror_upper(M):
         for s in range(p):
             M[p, s] = M[s, p]
 
-def _add_row3(A, b, a0, a1, f):
-    """Adds the least-squares row ``(a0, a1, 1) . s = f`` to the upper normal matrix ``A (3,3)`` and
-    the right-hand side ``b (3,)``."""
-    A[0, 0] += a0 * a0
-    A[0, 1] += a0 * a1
-    A[0, 2] += a0
-    A[1, 1] += a1 * a1
-    A[1, 2] += a1
-    A[2, 2] += 1.0
-    b[0] += a0 * f
-    b[1] += a1 * f
-    b[2] += f
-
 
 def _solve3(A, b):
-    """Solution of the normal equations from :func:`_add_row3` (lower triangle mirrored, ``1e-12``
-    ridge as the torch fits)."""
-    A[1, 0], A[2, 0], A[2, 1] = A[0, 1], A[0, 2], A[1, 2]
+    """Solution of the 3x3 normal equations from :func:`_add_normal_equations` (lower triangle
+    mirrored, ``1e-12`` ridge as the torch fits)."""
+    _mirror_upper(A)
     for k in range(3):
         A[k, k] += 1e-12
     return np.linalg.solve(A, b)
@@ -60,9 +47,11 @@ def _kasa(x, y):
     """Algebraic circle fit of points ``x, y (n,)``: centre ``(cx, cy)``, radius."""
     A = np.zeros((3, 3))
     b = np.zeros(3)
+    J = np.ones(3)  # the row (x, y, 1)
     for i in range(x.size):
         xi, yi = x[i], y[i]
-        _add_row3(A, b, xi, yi, xi * xi + yi * yi)
+        J[0], J[1] = xi, yi
+        _add_normal_equations(A, b, J, xi * xi + yi * yi)
     s = _solve3(A, b)
     cx, cy = s[0] / 2, s[1] / 2
     rr = s[2] + cx * cx + cy * cy
@@ -73,6 +62,7 @@ def _kasa(x, y):
 
 def _refine_circle(x, y, cx, cy, r, iters, step_tol):
     """Gauss-Newton on ``|xy - c| - r`` (:func:`.ransac.refine_circle`)."""
+    J = np.ones(3)  # the row (dx / rho, dy / rho, 1)
     for _ in range(iters):
         A = np.zeros((3, 3))
         b = np.zeros(3)
@@ -81,7 +71,8 @@ def _refine_circle(x, y, cx, cy, r, iters, step_tol):
             rho = np.sqrt(dx * dx + dy * dy)
             if rho < 1e-12:
                 rho = 1e-12
-            _add_row3(A, b, dx / rho, dy / rho, rho - r)
+            J[0], J[1] = dx / rho, dy / rho
+            _add_normal_equations(A, b, J, rho - r)
         st = _solve3(A, b)
         cx += st[0]
         cy += st[1]
@@ -347,7 +338,7 @@ def _cylinder_explains_kernel(pk, a, o, r, sig, kp, share, n_min, rms_max, silho
     return m / N >= need, rms
 
 
-jit_all(globals(), ("_add_row3", "_solve3", "_kasa", "_refine_circle", "_ransac_circle_kernel", "_refine_cylinder_kernel",
+jit_all(globals(), ("_solve3", "_kasa", "_refine_circle", "_ransac_circle_kernel", "_refine_cylinder_kernel",
                     "_cylinder_explains_kernel", "_fit_cylinder_kernel", "_lerp", "_arc_span_kernel",
                     "_quadric_residual_kernel", "_within_noise_kernel"))
 
