@@ -50,14 +50,14 @@ def group(fn: str, name: str) -> str:
 
 
 def callee_split(stats: dict, name: str, n: int, top: int = 25) -> dict:
-    """The cumulative time per frame (ms) of the project function ``name`` (all its definitions,
-    recursion counted once: its callers other than itself) and the cumulative time of each direct
-    callee's calls from it; prints the table. ``stats``: ``pstats.Stats(...).stats``; ``n`` frames."""
+    """The cumulative time per frame (ms) of the project function ``name`` (all its definitions;
+    cProfile counts a recursive call's time once) and the cumulative time of each direct callee's
+    calls from it (its recursive calls are not a callee); prints the table. ``stats``:
+    ``pstats.Stats(...).stats``; ``n`` frames."""
     keys = [k for k in stats if "env3d_torch" in k[0] and k[2] == name]
     if not keys:
         print(f"\n{name}: not found in the profile")
         return {}
-    # its cumulative time: cProfile's cumulative of the function (recursive calls included once)
     cum = sum(stats[k][3] for k in keys)
     parts: dict = {}
     for g, (_, _, _, _, callers) in stats.items():
