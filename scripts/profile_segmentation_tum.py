@@ -6,7 +6,7 @@ the most self time. cProfile adds a few microseconds per call, so the Python sha
 inflated; use ``scripts/time_segmentation_tum.py`` for wall times.
 
     ENV3D_DATA=../shared/data .venv/bin/python scripts/profile_segmentation_tum.py [--reps 2] [--top 25] [--out PATH]
-        [--callees leftovers,_reclaim,describe_frame]
+        [--callees leftovers,_reclaim,describe_frame] [--set mode=planes]
 
 ``--callees NAMES``: for each named project function, its cumulative time per frame split into its
 direct callees (the time of their calls from it, cumulative) and its own lines (the rest: its
@@ -95,20 +95,25 @@ def main():
     ap.add_argument("--top", type=int, default=25)
     ap.add_argument("--out", default=None)
     ap.add_argument("--callees", default="", help="comma-separated project function names: their time split into direct callees")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a segment() keyword, e.g. --set mode=planes")
     A = ap.parse_args()
     import env3d_torch
+
+    import yaml
+
+    kw = {k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in A.set)}  # as time_segmentation_tum.py
 
     frames = tum_frames()
     if not frames:
         print(f"no TUM frames under {env3d_torch.data_root() / 'tum_fr1_rpy'}")
         return
     for f in frames:  # compile / warm up
-        env3d_torch.segment(f)
+        env3d_torch.segment(f, **kw)
     pr = cProfile.Profile()
     pr.enable()
     for _ in range(A.reps):
         for f in frames:
-            env3d_torch.segment(f)
+            env3d_torch.segment(f, **kw)
     pr.disable()
     n = A.reps * len(frames)
     stats = pstats.Stats(pr).stats
@@ -137,7 +142,7 @@ def main():
         split[want] = callee_split(stats, want, n, A.top)
     if A.out:
         pathlib.Path(A.out).write_text(json.dumps({"frames": [0, 15, 30, 45, 200], "reps": A.reps, "groups": rows, "top": top,
-                                                   "callees": split}, indent=1))
+                                                   "callees": split, "overrides": kw}, indent=1))
         print("wrote", A.out)
 
 
