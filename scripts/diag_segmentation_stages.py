@@ -10,7 +10,7 @@ Instances: ``r.instance`` ids of the rendered scene (``diag_segmentation_synthet
 GT regions with their instances). The stages are observed by wrapping the module functions; a
 stage whose function is not found is skipped.
 
-Usage: .venv/bin/python scripts/diag_segmentation_stages.py --scene "kitchen far" [--watch 7,19,25] [--set KEY=VALUE]
+Usage: .venv/bin/python scripts/diag_segmentation_stages.py --scene "kitchen far" [--seed 0] [--watch 7,19,25] [--set KEY=VALUE]
 """
 from __future__ import annotations
 
@@ -35,6 +35,7 @@ def main():
     ap.add_argument("--scene", default="kitchen far")
     ap.add_argument("--watch", default="", help="comma-separated instance ids: only segments holding one of them")
     ap.add_argument("--min-px", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=0, help="the preset's layout and noise seed (as eval_segmentation.py --seeds)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     A = ap.parse_args()
     import yaml
@@ -44,7 +45,7 @@ def main():
         k, v = kv.split("=", 1)
         ov[k] = yaml.safe_load(v)
     name, view = A.scene.split()
-    r, fr = frame(name, view)
+    r, fr = frame(name, view, A.seed)
     inst = r.instance[0].numpy()
     H, W = inst.shape
     watch = {int(x) for x in A.watch.split(",") if x.strip()}
