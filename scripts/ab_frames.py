@@ -68,17 +68,17 @@ def _call(p: subprocess.Popen, i: int) -> list:
 
 
 def main():
-    import yaml
+    from _overrides import add_set_argument, parse_sets
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--base", required=True, help="root of the 'before' checkout")
     ap.add_argument("--reps", type=int, default=8)
     ap.add_argument("--frames", default="0,15,30,45,200")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a segment() keyword, e.g. --set mode=planes")
+    add_set_argument(ap)
     ap.add_argument("--cpu", type=int, default=0, help="pin both workers to this core (-1: no pinning)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "ab_frames.json"))
     A = ap.parse_args()
-    kw = {k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in A.set)}
+    kw = parse_sets(A.set)
     names = A.frames.split(",")
     a = _start(A.base, A.frames, kw, A.cpu)
     b = _start(str(ROOT), A.frames, kw, A.cpu)

@@ -20,6 +20,8 @@ import pathlib
 import sys
 
 import numpy as np
+
+from _overrides import add_set_argument, parse_sets  # (scripts/, on the path as the running script's folder)
 import torch
 
 sys.path.insert(0, str(pathlib.Path.cwd()))
@@ -67,14 +69,13 @@ def main():
     g = ap.add_mutually_exclusive_group(required=True)
     g.add_argument("--save")
     g.add_argument("--against")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a segment() keyword, e.g. --set mode=planes")
+    add_set_argument(ap)
     A = ap.parse_args()
-    import yaml
     from env3d_torch import SurfaceClass, segment
     from env3d_torch.segmentation import DEFAULTS
 
     kw = {"compile": False} if "compile" in DEFAULTS else {}  # older checkouts have no compile option
-    kw.update({k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in A.set)})
+    kw.update(parse_sets(A.set))
     labels, recs = {}, {}
     for k, f in frames().items():
         r = segment(f, **kw)[0]

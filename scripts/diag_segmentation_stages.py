@@ -19,6 +19,8 @@ import pathlib
 import sys
 
 import numpy as np
+
+from _overrides import add_set_argument, parse_sets  # (scripts/, on the path as the running script's folder)
 import torch
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -36,14 +38,9 @@ def main():
     ap.add_argument("--watch", default="", help="comma-separated instance ids: only segments holding one of them")
     ap.add_argument("--min-px", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0, help="the preset's layout and noise seed (as eval_segmentation.py --seeds)")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    add_set_argument(ap)
     A = ap.parse_args()
-    import yaml
-
-    ov = {}
-    for kv in A.set:
-        k, v = kv.split("=", 1)
-        ov[k] = yaml.safe_load(v)
+    ov = parse_sets(A.set)
     name, view = A.scene.split()
     r, fr = frame(name, view, A.seed)
     inst = r.instance[0].numpy()

@@ -18,6 +18,8 @@ import pathlib
 import sys
 
 import numpy as np
+
+from _overrides import add_set_argument, parse_sets  # (scripts/, on the path as the running script's folder)
 import torch
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -103,17 +105,13 @@ def main():
     ap.add_argument("--connect", default="visible", choices=("visible", "core"), help="the GT region definition (gt_regions)")
     ap.add_argument("--min-extent", type=int, default=2, help="GT regions: visible patches spanning this many rows and columns (eval_segmentation.py --min-extent)")
     ap.add_argument("--dn", type=float, default=0.05, help="also print correct regions with a normal error above this (rad)")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    add_set_argument(ap)
     ap.add_argument("--dump", default=None, help="folder for label / GT region images (.npy)")
     A = ap.parse_args()
-    import yaml
     import eval_segmentation
 
     eval_segmentation.MIN_EXTENT[0] = A.min_extent
-    ov = {}
-    for kv in A.set:
-        k, v = kv.split("=", 1)
-        ov[k] = yaml.safe_load(v)
+    ov = parse_sets(A.set)
     for sc in A.scenes.split(","):
         name, view = sc.strip().split()
         r, fr = frame(name, view, A.seed)

@@ -20,6 +20,8 @@ import pathlib
 import time
 
 import numpy as np
+
+from _overrides import add_set_argument, parse_sets  # (scripts/, on the path as the running script's folder)
 import torch
 
 #: keyword overrides of every segment() call (``--set key=value``)
@@ -318,14 +320,9 @@ def main():
     ap.add_argument("--no-cylinders", action="store_true")
     ap.add_argument("--no-overlays", action="store_true")
     ap.add_argument("--out", default=str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "eval_segmentation.json"))
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="override a segment() keyword, e.g. --set reclaim_refits=0 (repeatable)")
+    add_set_argument(ap, "override a segment() keyword, e.g. --set reclaim_refits=0 (repeatable)")
     A = ap.parse_args()
-    import yaml
-
-    for kv in A.set:
-        k, v = kv.split("=", 1)
-        OVERRIDES[k] = yaml.safe_load(v)
+    OVERRIDES.update(parse_sets(A.set))
     import env3d_torch
 
     MIN_EXTENT[0] = A.min_extent

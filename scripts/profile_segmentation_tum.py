@@ -23,6 +23,8 @@ import sys
 
 import numpy as np
 
+from _overrides import add_set_argument, parse_sets  # (scripts/, on the path as the running script's folder)
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -95,13 +97,10 @@ def main():
     ap.add_argument("--top", type=int, default=25)
     ap.add_argument("--out", default=None)
     ap.add_argument("--callees", default="", help="comma-separated project function names: their time split into direct callees")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a segment() keyword, e.g. --set mode=planes")
+    add_set_argument(ap)
     A = ap.parse_args()
+    kw = parse_sets(A.set)
     import env3d_torch
-
-    import yaml
-
-    kw = {k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in A.set)}  # as time_segmentation_tum.py
 
     frames = tum_frames()
     if not frames:

@@ -20,6 +20,8 @@ import time
 
 import numpy as np
 
+from _overrides import add_set_argument, parse_sets  # noqa: E402  (scripts/, the running script's folder)
+
 a = argparse.ArgumentParser()
 a.add_argument("--repo", default=str(pathlib.Path(__file__).resolve().parents[1]))
 a.add_argument("--reps", type=int, default=5)
@@ -27,11 +29,9 @@ a.add_argument("--frames", default="0,15,30,45,200")
 a.add_argument("--out", default=None)
 a.add_argument("--stages", action="store_true", help="also the median wall ms of every GRG stage (meta['times_ms']) and of the description")
 a.add_argument("--workers", type=int, default=0, help="also time the TUM frames as one batch in the caller and with workers=N (wall)")
-a.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a segment() keyword, e.g. --set mode=planes")
+add_set_argument(a)
 A = a.parse_args()
-import yaml  # noqa: E402
-
-KW = {k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in A.set)}
+KW = parse_sets(A.set)
 sys.path.insert(0, A.repo)
 import env3d_torch as m  # noqa: E402
 from PIL import Image  # noqa: E402
