@@ -6,7 +6,9 @@ is the top-left crop of the 640x480 view, and the check then passes ``K / 4`` wi
 script prints the ground-truth labels of that crop and what ``segment`` finds there; then it
 renders the same scene at 640x480, subsamples it by 4 (which is what ``K / 4`` describes) and
 runs the check's gradient test on it: a loss on the refined cylinder radii, backpropagated to
-the depth.
+the depth. First it runs the check's other part as the check does: ten noisy 640x480 scenes with
+one cylinder each, the mean radius error of ``segment`` (closed form) against
+``refine_primitives`` (the check needs 30 % lower in at least 8 scenes).
 
 Usage: .venv/bin/python scripts/check_refine_gradient.py [--checks ../shared/checks] [--seed-base 0]
 Needs the project checks folder (for its scene generator); exits 0 with a message without it.
@@ -46,6 +48,38 @@ def _gradient(z: np.ndarray, K: np.ndarray) -> dict:
     return out
 
 
+def _radius_error(res, lab: np.ndarray, cyls) -> list:
+    """The check's radius errors (m): for every GT cylinder, the segment holding most of its pixels,
+    when that segment is a cylinder."""
+    errs = []
+    labels = res.labels.detach().cpu().numpy()
+    for k, (_, _, rad, _) in enumerate(cyls):
+        ids, cnt = np.unique(labels[(lab == 2 + k) & (labels >= 0)], return_counts=True)
+        if not len(ids):
+            continue
+        sg = next((s_ for s_ in res.segments if int(s_.id) == ids[cnt.argmax()]), None)
+        if sg is None or "cyl" not in str(sg.cls).lower():
+            continue
+        errs.append(abs(float(torch.as_tensor(sg.params["radius"]).detach().reshape(-1)[0]) - rad))
+    return errs
+
+
+def radius_scenes(cylinder_scene, seed_base: int, n: int = 10) -> dict:
+    """The check's noisy scenes: closed-form (``segment``) and refined radius errors (mm)."""
+    before, after = [], []
+    for seed in range(n):
+        rng = np.random.default_rng(seed_base + seed)
+        cyls = [(rng.uniform(-0.4, 0.4), rng.uniform(1.2, 1.8), rng.uniform(0.03, 0.08), 0.45)]
+        z, K, lab, _ = cylinder_scene(rng, cyls=cyls, box=False, noise=1.5)
+        fr = Frames.from_depth(z[None], K[None])
+        seg = segment(fr)
+        ref = refine_primitives(fr, seg, iterations=10)
+        before += _radius_error(seg[0], lab, cyls)
+        after += _radius_error(ref[0], lab, cyls)
+    b, r = float(np.mean(before)) * 1e3, float(np.mean(after)) * 1e3
+    return {"scenes": n, "refined_scenes": len(after), "closed_form_mm": b, "refined_mm": r, "gain": 1.0 - r / max(b, 1e-12)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checks", default=str(ROOT.parent / "shared" / "checks"))
@@ -58,6 +92,9 @@ def main() -> None:
     sys.path.insert(0, a.checks)
     from common import cylinder_scene  # the check's own scene generator
 
+    radii = radius_scenes(cylinder_scene, a.seed_base)
+    print(f"the check's {radii['scenes']} noisy scenes: cylinders refined in {radii['refined_scenes']}; mean radius error "
+          f"closed-form {radii['closed_form_mm']:.2f} mm -> refined {radii['refined_mm']:.2f} mm ({radii['gain']:.0%} lower)")
     cyls = [(0.0, 1.2, 0.06, 0.45)]
     # 1) as the check renders it: a 160x120 crop of the 640x480 camera, passed with K / 4
     rng = np.random.default_rng(a.seed_base + 99)
@@ -79,7 +116,7 @@ def main() -> None:
         print(f"  GT labels {r['gt_labels']} (0 floor, 1 wall, 2 cylinder)")
         print(f"  segment() classes {r['segments']}; cylinders {r['cylinders']}; depth grad norm {r['grad_norm']}")
     pathlib.Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-    pathlib.Path(a.out).write_text(json.dumps({"as_check": as_check, "consistent": consistent}, indent=1))
+    pathlib.Path(a.out).write_text(json.dumps({"radius_scenes": radii, "as_check": as_check, "consistent": consistent}, indent=1))
     print(f"wrote {a.out}")
 
 

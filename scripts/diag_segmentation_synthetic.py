@@ -9,7 +9,7 @@ segment spills into and the other segments holding its pixels. Status: ``ok`` (c
 ``plane`` (found as a plane at 0.5 but not correct), ``under`` (the best segment holds most of the
 region but also other regions), ``over`` (the region is cut into several segments), ``missed``.
 
-Usage: .venv/bin/python scripts/diag_segmentation_synthetic.py [--scenes "kitchen far,cupboard far"] [--seed 0] [--connect visible] [--min-extent 2] [--all] [--set KEY=VALUE]
+Usage: .venv/bin/python scripts/diag_segmentation_synthetic.py [--scenes "kitchen far,cupboard far"] [--seed 0] [--connect visible] [--min-extent 2] [--all] [--detail] [--set KEY=VALUE]
 """
 from __future__ import annotations
 
@@ -96,6 +96,36 @@ def diagnose(r, fr, res, T: float = 0.8, connect: str = "visible"):
     return rows, reg, reg_of
 
 
+def region_detail(res, reg: np.ndarray, g: int, gt, min_px: int = 10) -> list[str]:
+    """Lines on GT region ``g``: every segment holding at least ``min_px`` of its pixels (its
+    class, pixels in the region / in all, its plane's angle to the GT normal and ``d``, the RMS of its
+    GRG model, which the 4-connected pieces of one split segment share), then the 4-neighbour
+    pixel pairs between every two of them (0: the two do not touch)."""
+    L = res.labels.numpy()
+    m = reg == g
+    ids, cnt = np.unique(L[m & (L >= 0)], return_counts=True)
+    keep = [(int(a), int(b)) for a, b in zip(ids, cnt) if b >= min_px]
+    out = []
+    ng = gt.params["normal"].double().numpy() if "normal" in gt.params else None
+    for k, c in keep:
+        sg = res.by_id(k)
+        rms = sg.extra.get("rms")
+        txt = f"    seg {k:3d} {str(sg.cls)[:9]:>9s}: {c} of its {int((L == k).sum())} px"
+        if "normal" in sg.params and ng is not None:
+            ang = np.degrees(np.arccos(min(1.0, abs(float(sg.params["normal"].double().numpy() @ ng)))))
+            txt += f", {ang:.2f} deg from the GT normal, d {float(sg.params['d']):.4f} m (GT {float(gt.params['d']):.4f})"
+        if rms is not None:
+            txt += f", model RMS {float(rms) * 1e3:.2f} mm"
+        out.append(txt)
+    for i in range(len(keep)):
+        for j in range(i + 1, len(keep)):
+            a, b = keep[i][0], keep[j][0]
+            n = int(((L[:, :-1] == a) & (L[:, 1:] == b)).sum() + ((L[:, :-1] == b) & (L[:, 1:] == a)).sum()
+                    + ((L[:-1] == a) & (L[1:] == b)).sum() + ((L[:-1] == b) & (L[1:] == a)).sum())
+            out.append(f"    seg {a} - seg {b}: {n} 4-neighbour pixel pairs")
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--scenes", default=",".join(f"{n} far" for n in PRESETS))
@@ -107,6 +137,8 @@ def main():
     ap.add_argument("--dn", type=float, default=0.05, help="also print correct regions with a normal error above this (rad)")
     add_set_argument(ap)
     ap.add_argument("--dump", default=None, help="folder for label / GT region images (.npy)")
+    ap.add_argument("--detail", action="store_true", help="for every printed region that is not correct: the segments holding "
+                    "its pixels (plane angle to the GT normal, d, RMS) and whether they touch")
     A = ap.parse_args()
     import eval_segmentation
 
@@ -117,6 +149,7 @@ def main():
         r, fr = frame(name, view, A.seed)
         res = env3d_torch.segment(fr, **ov)[0]
         rows, reg, reg_of = diagnose(r, fr, res, A.T, A.connect)
+        gts = {gt.id: gt for gt in gt_segments(r, 0)}
         n_ok = sum(x["status"] == "ok" for x in rows)
         print(f"== {name} {view}: {n_ok}/{len(rows)} correct; segments {len(res.segments)}")
         print(f"{'g':>3s} {'inst':>4s} {'kind':>9s} {'cls':>9s} {'px':>6s} {'inst_px':>7s} {'z':>5s} {'cos':>5s} {'sig':>5s} {'gt_d':>6s} {'seg':>4s} {'segcls':>9s} {'rms':>5s} "
@@ -128,6 +161,8 @@ def main():
             print(f"{x['g']:3d} {x['inst']:4d} {x['kind']:>9s} {x['cls'][:9]:>9s} {x['size']:6d} {x['n_inst']:7d} {x['z']:5.2f} {x['cos']:5.2f} "
                   f"{x['sig_mm']:5.1f} {f_(x['gt_d'], 6, 3)} {x['best']:4d} {x['seg_cls'][:9]:>9s} {f_(x['seg_rms_mm'], 5, 1)} {x['of_g']:5.2f} {x['of_s']:5.2f} {x['unl']:5d} {'-' if x['dn'] is None else format(x['dn'], '.3f'):>6s} {x['status']:7s} "
                   f"{x['spill']} / {x['takers']}")
+            if A.detail and x["status"] != "ok":
+                print("\n".join(region_detail(res, reg, x["g"], gts[x["inst"]])))
         if A.dump:
             d = pathlib.Path(A.dump)
             d.mkdir(parents=True, exist_ok=True)
