@@ -5,7 +5,15 @@ two alternately, same minutes: the shared machine's speed drifts). ``time.proces
 process (``segment()`` runs one torch thread) and the wall time, median and min of ``--reps`` calls after one warm-up call; also the segment count and the labelled share. Writes
 ``benchmarks/results/time_segmentation_tum.json`` (or ``--out``).
 
-    .venv/bin/python scripts/time_segmentation_tum.py [--repo DIR] [--reps 5] [--frames 0,15,30,45,200] [--set mode=planes] [--stages] [--workers 2]
+    .venv/bin/python scripts/time_segmentation_tum.py [--repo DIR] [--reps 5] [--frames 0,15,30,45,200] [--set mode=planes] [--stages] [--workers 2] [--subsample 1,2]
+
+``--subsample 1,2``: every N-th row and column of every frame for each N given (K scaled alike;
+``s_min`` and the other pixel counts are not scaled; frame ``tum0/2`` is frame 0 at N = 2, timed
+right after ``tum0``). With several N, also the least-squares split of the TUM frames' wall time
+into a part proportional to the pixel count and one proportional to the segment count
+(``wall ms = a * pixels / (640*480) + b * segments``): how much of a frame is per-pixel work and
+how much per-segment work; the same split of every stage's time goes into the JSON (and is printed
+with ``--stages``).
 
 ``--workers N``: also the TUM frames as one batch, in the calling process and with ``workers=N``,
 in alternating rounds: wall ms per frame (the worker processes' CPU time is not the caller's).
@@ -29,8 +37,15 @@ a.add_argument("--frames", default="0,15,30,45,200")
 a.add_argument("--out", default=None)
 a.add_argument("--stages", action="store_true", help="also the median wall ms of every GRG stage (meta['times_ms']) and of the description")
 a.add_argument("--workers", type=int, default=0, help="also time the TUM frames as one batch in the caller and with workers=N (wall)")
+a.add_argument("--subsample", default="1", help="comma-separated N: every N-th row and column of the frames (K scaled alike)")
 add_set_argument(a)
 A = a.parse_args()
+try:
+    SUBS = [int(x) for x in A.subsample.split(",")]
+except ValueError:
+    raise SystemExit(f"--subsample must be comma-separated integers, got {A.subsample!r}")
+if not SUBS or min(SUBS) < 1:
+    raise SystemExit(f"--subsample values must be >= 1, got {A.subsample!r}")
 KW = parse_sets(A.set)
 sys.path.insert(0, A.repo)
 import env3d_torch as m  # noqa: E402
@@ -44,19 +59,34 @@ if not root.exists():
 lines = [ln.split() for ln in (root / "depth.txt").read_text().splitlines() if ln and not ln.startswith("#")]
 K = np.array([[517.3, 0, 318.6], [0, 516.5, 255.3], [0, 0, 1]], np.float32)
 frames = []
+
+
+def _sub(z: np.ndarray, K_: np.ndarray, n: int):
+    """Every ``n``-th row and column; pixel u' = u / n, so fx, fy, cx, cy scale by 1/n."""
+    if n == 1:
+        return z, K_
+    K2 = np.array(K_, np.float32, copy=True)
+    K2[:2] /= n
+    return np.ascontiguousarray(z[::n, ::n]), K2
+
+
 sys.path.insert(1, str(pathlib.Path(__file__).resolve().parents[2] / "shared" / "checks"))
 try:  # the scene-check frame (the check's own scene generator)
     from common import cylinder_scene  # noqa: E402
 
     z, Kc, _, _ = cylinder_scene(np.random.default_rng(1), cyls=[(-0.25, 1.3, 0.05, 0.5), (0.35, 1.7, 0.035, 0.5)])
-    frames.append(("scene_check", m.Frames.from_depth(z[None], Kc[None])))
+    for n in SUBS:
+        zs, Ks = _sub(z, Kc, n)
+        frames.append(("scene_check" + (f"/{n}" if n > 1 else ""), m.Frames.from_depth(zs[None], Ks[None])))
 except Exception:  # pragma: no cover - checks folder absent
     pass
 for i in (int(x) for x in A.frames.split(",")):
     z = np.asarray(Image.open(root / lines[i][1]), np.float32) / 5000.0
-    frames.append((f"tum{i}", m.Frames.from_depth(z[None], K[None])))
+    for n in SUBS:
+        zs, Ks = _sub(z, K, n)
+        frames.append((f"tum{i}" + (f"/{n}" if n > 1 else ""), m.Frames.from_depth(zs[None], Ks[None])))
 rows = {}
-print(f"{'frame':12s} {'cpu ms med':>10s} {'min':>6s} {'wall ms med':>11s} {'min':>6s} {'segments':>8s} {'labelled':>8s}")
+print(f"{'frame':14s} {'cpu ms med':>10s} {'min':>6s} {'wall ms med':>11s} {'min':>6s} {'segments':>8s} {'labelled':>8s}")
 for name, fr in frames:
     m.segment(fr, **KW)
     ts, tw, stg = [], [], {}
@@ -74,13 +104,31 @@ for name, fr in frames:
                   "segments": len(out.segments), "labelled": float((lab >= 0).float().mean()),
                   "stage_wall_ms_median": {k: float(np.median(v)) for k, v in stg.items()}}
     r = rows[name]
-    print(f"{name:12s} {r['cpu_ms_median']:10.0f} {r['cpu_ms_min']:6.0f} {r['wall_ms_median']:11.0f} {r['wall_ms_min']:6.0f} "
+    print(f"{name:14s} {r['cpu_ms_median']:10.0f} {r['cpu_ms_min']:6.0f} {r['wall_ms_median']:11.0f} {r['wall_ms_min']:6.0f} "
           f"{r['segments']:8d} {r['labelled']:8.3f}", flush=True)
     if A.stages:
         print("    " + ", ".join(f"{k} {v:.1f}" for k, v in r["stage_wall_ms_median"].items()), flush=True)
+fit = {}
+if len(SUBS) > 1:
+    tum_rows = [(r, fr) for (name, fr), r in zip(frames, rows.values()) if name.startswith("tum")]
+    X = np.array([[fr.depth.shape[-2] * fr.depth.shape[-1] / (640 * 480), r["segments"]] for r, fr in tum_rows], np.float64)
+    y = np.array([r["wall_ms_median"] for r, _ in tum_rows])
+    coef = np.linalg.lstsq(X, y, rcond=None)[0]
+    fit = {"ms_per_640x480_pixels": float(coef[0]), "ms_per_segment": float(coef[1]),
+           "rms_residual_ms": float(np.sqrt(np.mean((X @ coef - y) ** 2))), "rows": len(y)}
+    print(f"least squares over {len(y)} TUM rows: wall ms = {coef[0]:.1f} * pixels/(640*480) + {coef[1]:.2f} * segments "
+          f"(rms residual {fit['rms_residual_ms']:.1f} ms)", flush=True)
+    fit["stages"] = {}
+    for k in tum_rows[0][0]["stage_wall_ms_median"]:  # the same split of every stage's median wall time
+        ys = np.array([r["stage_wall_ms_median"].get(k, 0.0) for r, _ in tum_rows])
+        ck = np.linalg.lstsq(X, ys, rcond=None)[0]
+        fit["stages"][k] = {"ms_per_640x480_pixels": float(ck[0]), "ms_per_segment": float(ck[1])}
+    if A.stages:
+        print("    per stage (ms per 640x480 pixels, ms per segment): "
+              + ", ".join(f"{k} {v['ms_per_640x480_pixels']:.1f} / {v['ms_per_segment']:.2f}" for k, v in fit["stages"].items()), flush=True)
 batch = {}
 if A.workers:
-    tum = [fr for name, fr in frames if name.startswith("tum")]
+    tum = [fr for name, fr in frames if name.startswith("tum") and "/" not in name]
     fb = m.Frames.cat(tum)
     m.segment(fb, **KW)
     m.segment(fb, **KW, workers=A.workers)  # forks the worker pool once
@@ -98,5 +146,5 @@ if A.workers:
           f"workers={A.workers} {batch['wall_ms_per_frame_workers']:.0f}", flush=True)
 out = pathlib.Path(A.out) if A.out else pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "time_segmentation_tum.json"
 out.parent.mkdir(parents=True, exist_ok=True)
-out.write_text(json.dumps({"repo": A.repo, "reps": A.reps, "overrides": KW, "rows": rows, "batch": batch}, indent=1))
+out.write_text(json.dumps({"repo": A.repo, "reps": A.reps, "subsample": SUBS, "overrides": KW, "rows": rows, "fit": fit, "batch": batch}, indent=1))
 print("wrote", out)
