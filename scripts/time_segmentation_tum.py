@@ -44,8 +44,8 @@ try:
     SUBS = [int(x) for x in A.subsample.split(",")]
 except ValueError:
     raise SystemExit(f"--subsample must be comma-separated integers, got {A.subsample!r}")
-if not SUBS or min(SUBS) < 1:
-    raise SystemExit(f"--subsample values must be >= 1, got {A.subsample!r}")
+if not SUBS or min(SUBS) < 1 or len(set(SUBS)) < len(SUBS):
+    raise SystemExit(f"--subsample values must be distinct and >= 1, got {A.subsample!r}")
 KW = parse_sets(A.set)
 sys.path.insert(0, A.repo)
 import env3d_torch as m  # noqa: E402
@@ -109,20 +109,17 @@ for name, fr in frames:
     if A.stages:
         print("    " + ", ".join(f"{k} {v:.1f}" for k, v in r["stage_wall_ms_median"].items()), flush=True)
 fit = {}
-if len(SUBS) > 1:
+if len(SUBS) > 1:  # one least-squares solve: the frame's wall time and every stage's, as columns
     tum_rows = [(r, fr) for (name, fr), r in zip(frames, rows.values()) if name.startswith("tum")]
+    stages = list(tum_rows[0][0]["stage_wall_ms_median"])
     X = np.array([[fr.depth.shape[-2] * fr.depth.shape[-1] / (640 * 480), r["segments"]] for r, fr in tum_rows], np.float64)
-    y = np.array([r["wall_ms_median"] for r, _ in tum_rows])
-    coef = np.linalg.lstsq(X, y, rcond=None)[0]
-    fit = {"ms_per_640x480_pixels": float(coef[0]), "ms_per_segment": float(coef[1]),
-           "rms_residual_ms": float(np.sqrt(np.mean((X @ coef - y) ** 2))), "rows": len(y)}
-    print(f"least squares over {len(y)} TUM rows: wall ms = {coef[0]:.1f} * pixels/(640*480) + {coef[1]:.2f} * segments "
+    Y = np.array([[r["wall_ms_median"]] + [r["stage_wall_ms_median"].get(k, 0.0) for k in stages] for r, _ in tum_rows])
+    C = np.linalg.lstsq(X, Y, rcond=None)[0]  # (2, 1 + stages)
+    fit = {"ms_per_640x480_pixels": float(C[0, 0]), "ms_per_segment": float(C[1, 0]),
+           "rms_residual_ms": float(np.sqrt(np.mean((X @ C[:, 0] - Y[:, 0]) ** 2))), "rows": len(Y),
+           "stages": {k: {"ms_per_640x480_pixels": float(C[0, j + 1]), "ms_per_segment": float(C[1, j + 1])} for j, k in enumerate(stages)}}
+    print(f"least squares over {len(Y)} TUM rows: wall ms = {C[0, 0]:.1f} * pixels/(640*480) + {C[1, 0]:.2f} * segments "
           f"(rms residual {fit['rms_residual_ms']:.1f} ms)", flush=True)
-    fit["stages"] = {}
-    for k in tum_rows[0][0]["stage_wall_ms_median"]:  # the same split of every stage's median wall time
-        ys = np.array([r["stage_wall_ms_median"].get(k, 0.0) for r, _ in tum_rows])
-        ck = np.linalg.lstsq(X, ys, rcond=None)[0]
-        fit["stages"][k] = {"ms_per_640x480_pixels": float(ck[0]), "ms_per_segment": float(ck[1])}
     if A.stages:
         print("    per stage (ms per 640x480 pixels, ms per segment): "
               + ", ".join(f"{k} {v['ms_per_640x480_pixels']:.1f} / {v['ms_per_segment']:.2f}" for k, v in fit["stages"].items()), flush=True)
