@@ -115,3 +115,32 @@ def test_skipped_cylinder_fit_advances_the_generator_as_the_fit(n):
     g2 = torch.Generator().manual_seed(7)
     _skip_cylinder_fit(n, g2)
     assert torch.equal(torch.randint(0, 1 << 30, (16,), generator=g1), torch.randint(0, 1 << 30, (16,), generator=g2))
+
+
+@pytest.mark.parametrize("H,W", [(240, 320), (236, 318)])
+def test_plane_stage_same_for_contiguous_and_strided_inputs_and_leaves_them_unchanged(H, W):
+    """``plane_stage`` uses the frame's own buffers when it is whole blocks (no padded copy): the
+    labels and models equal those of a strided (non-contiguous) copy of the same frame, which takes
+    the padded path, and the inputs are not modified (also for frames of partial blocks)."""
+    import dataclasses
+
+    from env3d_torch.camera import unproject
+    from env3d_torch.segmentation import DEFAULTS
+    from env3d_torch.segmentation.grg import GRGParams
+
+    fr = _plane_frame(0.0, H=H, W=W)
+    P = (unproject(fr) * fr.valid)[0].contiguous()
+    V = fr.valid[0, 0].contiguous()
+    fields = {f.name for f in dataclasses.fields(GRGParams)}
+    prm = GRGParams(**{k: v for k, v in DEFAULTS.items() if k in fields})
+    P0, V0 = P.clone(), V.clone()
+    L1, m1, _, ns1, s1 = grg.plane_stage(P, V, prm, 10)
+    assert torch.equal(P, P0) and torch.equal(V, V0)
+    Ps = P.transpose(1, 2).contiguous().transpose(1, 2)  # same values, strided
+    Vs = V.t().contiguous().t()
+    assert not Ps.is_contiguous() and not Vs.is_contiguous()
+    L2, m2, _, ns2, s2 = grg.plane_stage(Ps, Vs, prm, 10)
+    assert ns1 == ns2 and len(m1) == len(m2) > 0
+    assert torch.equal(L1, L2) and torch.equal(s1, s2)
+    assert torch.equal(m1.n, m2.n) and torch.equal(m1.d, m2.d)
+    assert L1.shape == (H, W) and L1.dtype == torch.int64 and L1.is_contiguous()

@@ -1044,8 +1044,11 @@ def plane_stage(P: Tensor, V: Tensor, prm: GRGParams, c: int, noise=None, tick=N
     st, bmu, blam, bvec = cell_prefix(P[None], V[None, None], c, compile=prm.compile)
     Hc, Wc = st.n.shape[1:]
     Hp, Wp = Hc * c, Wc * c
-    Pp = F.pad(P, (0, Wp - W, 0, Hp - H))
-    Vp = F.pad(V, (0, Wp - W, 0, Hp - H))
+    if Hp == H and Wp == W and P.is_contiguous() and V.is_contiguous():  # whole blocks: no padded copy
+        Pp, Vp = P, V
+    else:
+        Pp = F.pad(P, (0, Wp - W, 0, Hp - H))
+        Vp = F.pad(V, (0, Wp - W, 0, Hp - H))
     tick("cells")
     if noise is None:
         noise = estimate_noise(st, 0, prm.sigma_a, prm.sigma_0)
