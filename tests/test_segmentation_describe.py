@@ -463,3 +463,25 @@ def test_describe_frame_compiled_and_tensor_paths_agree():
         assert torch.allclose(sa.params["normal"], sb.params["normal"].detach(), atol=1e-9)
         assert float(sa.params["d"]) == pytest.approx(float(sb.params["d"].detach()), abs=1e-9)
         assert torch.allclose(sa.hull, sb.hull.detach(), atol=1e-9)
+
+
+def test_offset_polygon_returns_clippers_vertices_as_float64_pixels():
+    """The result is Clipper's own offset polygon (on the 1/64 px grid), ``(M,2)`` float64 pixels,
+    also when the offset leaves several pieces (the largest is returned)."""
+    import pyclipper
+
+    rng = np.random.default_rng(4)
+    t = np.sort(rng.uniform(0, 2 * np.pi, 40))
+    blob = np.stack([60 + 25 * np.cos(t) * (1 + 0.3 * np.sin(5 * t)), 50 + 20 * np.sin(t)], 1).astype(np.int32)
+    # two squares joined by a 1-px neck: shrinking by 1 px leaves two pieces
+    dumbbell = np.array([[0, 0], [10, 0], [10, 4], [14, 4], [14, 0], [30, 0], [30, 16], [14, 16], [14, 5],
+                         [10, 5], [10, 10], [0, 10]], np.int32)
+    for poly, delta in ((blob, 0.25), (blob, -0.25), (dumbbell, -1.0)):
+        co = pyclipper.PyclipperOffset(2.0, 0.25 * 64)
+        co.AddPath((poly.astype(np.int64) * 64).tolist(), pyclipper.JT_MITER, pyclipper.ET_CLOSEDPOLYGON)
+        ref = co.Execute(delta * 64)
+        want = max(ref, key=lambda q: abs(pyclipper.Area(q)))
+        got = offset_polygon(poly, delta)
+        assert got.dtype == np.float64 and got.shape == (len(want), 2)
+        assert np.array_equal(got, np.asarray(want, np.float64) / 64)
+    assert len(ref) == 2  # the dumbbell case did split
