@@ -117,12 +117,14 @@ def region_detail(res, reg: np.ndarray, g: int, gt, min_px: int = 10) -> list[st
         if rms is not None:
             txt += f", model RMS {float(rms) * 1e3:.2f} mm"
         out.append(txt)
+    from env3d_torch.segmentation.graph import segment_graph
+
+    gr = segment_graph(res.labels.reshape(-1), *L.shape)  # the library's adjacency: pairs per touching segment pair
+    pairs = {(int(e[0]), int(e[1])): int(c) for e, c in zip(gr["edges"], gr["count"])}
     for i in range(len(keep)):
         for j in range(i + 1, len(keep)):
             a, b = keep[i][0], keep[j][0]
-            n = int(((L[:, :-1] == a) & (L[:, 1:] == b)).sum() + ((L[:, :-1] == b) & (L[:, 1:] == a)).sum()
-                    + ((L[:-1] == a) & (L[1:] == b)).sum() + ((L[:-1] == b) & (L[1:] == a)).sum())
-            out.append(f"    seg {a} - seg {b}: {n} 4-neighbour pixel pairs")
+            out.append(f"    seg {a} - seg {b}: {pairs.get((min(a, b), max(a, b)), 0)} 4-neighbour pixel pairs")
     return out
 
 

@@ -122,17 +122,13 @@ def test_plane_stage_same_for_contiguous_and_strided_inputs_and_leaves_them_unch
     """``plane_stage`` uses the frame's own buffers when it is whole blocks (no padded copy): the
     labels and models equal those of a strided (non-contiguous) copy of the same frame, which takes
     the padded path, and the inputs are not modified (also for frames of partial blocks)."""
-    import dataclasses
-
     from env3d_torch.camera import unproject
-    from env3d_torch.segmentation import DEFAULTS
     from env3d_torch.segmentation.grg import GRGParams
 
     fr = _plane_frame(0.0, H=H, W=W)
     P = (unproject(fr) * fr.valid)[0].contiguous()
     V = fr.valid[0, 0].contiguous()
-    fields = {f.name for f in dataclasses.fields(GRGParams)}
-    prm = GRGParams(**{k: v for k, v in DEFAULTS.items() if k in fields})
+    prm = GRGParams()  # the defaults (segmentation.DEFAULTS are its field defaults)
     P0, V0 = P.clone(), V.clone()
     L1, m1, _, ns1, s1 = grg.plane_stage(P, V, prm, 10)
     assert torch.equal(P, P0) and torch.equal(V, V0)
