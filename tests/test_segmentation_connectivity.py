@@ -209,3 +209,94 @@ def test_compiled_labelling_equals_the_opencv_grid(monkeypatch):
         n2, comp2, lab2, size2 = cn._pieces(np.ascontiguousarray(L, np.int64))
         assert n == n2 and np.array_equal(comp, comp2) and np.array_equal(lab, lab2) and np.array_equal(size, size2)
     assert got[20][0] == 24 * 31 + 1  # the checkerboard: every pixel a component
+
+
+def _wall_bridge(z: np.ndarray, L: np.ndarray, f: float = 150.0, sigma: float = 1e-3, **kw):
+    """A :class:`PlaneBridge` for the segments of ``L`` on the plane z = 2 m (normal (0, 0, -1), d = 2)
+    viewed by a pinhole camera (``f`` px, principal point at the image centre); segment 1, if any,
+    is the plane z = 2.02 m (a face 2 cm behind)."""
+    from env3d_torch.segmentation.connectivity import PlaneBridge
+
+    H, W = z.shape
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    P = np.stack([(u - W / 2) / f * z, (v - H / 2) / f * z, z])
+    S = int(L.max()) + 1
+    opts = dict(k=3.0, gap=2, rms_ratio=1.1)
+    opts.update(kw)
+    return PlaneBridge(P, z > 0, np.full((H, W), sigma), np.tile([0.0, 0.0, -1.0], (S, 1)),
+                       np.array([2.0, 2.02, 2.0][:S]), np.full(S, sigma), np.ones(S, bool), np.ones(S, bool),
+                       np.zeros((S, 3)), np.zeros(S), **opts)
+
+
+def test_bridge_keeps_a_face_seen_past_an_occluders_end_together():
+    """One plane in two pieces of 200 px, apart by a 2-row strip of another segment that covers the
+    face but for a one-pixel column at its end (GT: one face, the cupboard side panel past a shelf)."""
+    H, W = 22, 20
+    z = np.full((H, W), 2.0)
+    L = np.full((H, W), 0, np.int64)
+    L[10:12, :] = 2  # the occluder's pixels (segment 2) ...
+    z[10:12, 1:] = 1.5  # ... half a metre in front, but for column 0: the face itself, labelled 2
+    B = _wall_bridge(z, L)
+    B.normal[2], B.d[2] = (0.0, 0.0, -1.0), 1.5
+    new, parent = split_disconnected(torch.from_numpy(L), torch.tensor([50, 50, 10]), bridge=B)
+    N = new.numpy()
+    assert parent.tolist() == [0, 2] and (N[L == 0] == 0).all() and (N[L == 2] == 1).all()
+    assert (N[10:12, 0] == 1).all()  # the gap's pixels keep their segment
+    three = L.copy()
+    three[12] = 2  # a 3-row strip: wider than bridge_gap (2 px)
+    z3 = z.copy()
+    z3[12, 1:] = 1.5
+    B3 = _wall_bridge(z3, three)
+    B3.normal[2], B3.d[2] = (0.0, 0.0, -1.0), 1.5
+    assert split_disconnected(torch.from_numpy(three), torch.tensor([50, 50, 10]), bridge=B3)[1].tolist() == [0, 0, 2]
+    B3.gap = 3
+    assert split_disconnected(torch.from_numpy(three), torch.tensor([50, 50, 10]), bridge=B3)[1].tolist() == [0, 2]
+    plain, p0 = split_disconnected(torch.from_numpy(L), torch.tensor([50, 50, 10]))
+    assert p0.tolist() == [0, 0, 2]  # without the bridge: two pieces
+    off = split_disconnected(torch.from_numpy(L), torch.tensor([50, 50, 10]), bridge=_wall_bridge(np.where(L == 2, 1.5, 2.0), L))[1]
+    assert off.tolist() == [0, 0, 2]  # the occluder everywhere: no on-plane path
+
+
+@pytest.mark.parametrize("case", ["wide", "behind", "angle", "unlabelled"])
+def test_bridge_crosses_only_narrow_on_plane_gaps_between_coplanar_pieces(case):
+    H, W = 30, 20
+    z = np.full((H, W), 2.0)
+    L = np.zeros((H, W), np.int64)
+    rows = slice(12, 18) if case == "wide" else slice(14, 16)  # a 6-row or a 2-row gap
+    L[rows] = -1  # unlabelled gap pixels on the plane ...
+    if case == "behind":  # ... or pixels of a face 2 cm behind (doors before a carcass)
+        L[rows] = 1
+        z[rows] = 2.02
+    B = _wall_bridge(z, L, sigma=2e-3)
+    if case == "angle":  # the lower piece tilted by 30 deg about the gap's line: two faces in one model
+        v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+        zz = 2.0 + np.tan(np.radians(30.0)) * np.clip(v - 15, 0, None) / 150.0 * 2.0
+        B = _wall_bridge(zz, L, sigma=2e-3)
+    new, parent = split_disconnected(torch.from_numpy(L), torch.tensor([50, 50]), bridge=B)
+    joined = parent.tolist().count(0) == 1
+    assert joined == (case == "unlabelled"), parent.tolist()
+    if case == "unlabelled":
+        assert (new.numpy()[L < 0] == -1).all()  # the gap stays unlabelled
+
+
+def test_segment_keeps_cupboard_side_panels_seen_past_the_shelves_as_one_segment():
+    """Cupboard far (seed 2, structured-light noise): the shelves hide the side panels' inner faces
+    but for a strip of a pixel or two at their ends. The bridge keeps each panel one segment: more
+    GT regions correct (Hoover, T = 0.8) than with ``bridge_gap=0``, none lost, the same planes."""
+    from env3d_torch.data.synthetic import gt_regions, make_preset, render, structured_light_noise
+    from env3d_torch.eval import hoover_compare
+
+    r = render(make_preset("cupboard", "far", seed=2), H=480, W=640)
+    depth = structured_light_noise(r.depth, torch.Generator().manual_seed(2), normals=r.normals, points=r.points)
+    fr = r.frames(depth=depth)
+    reg, _ = gt_regions(r, 0, fr.valid[0, 0])
+    got = {}
+    for gap in (0, 2):
+        res = segment(fr, bridge_gap=gap)[0]
+        got[gap] = hoover_compare(reg.numpy(), res.labels.numpy(), T=0.8, ignore_below=0)
+        if gap:
+            panels = [s for s in res.segments if s.cls == SurfaceClass.PLANE and abs(float(s.params["normal"][0])) > 0.99]
+            assert len(panels) == 2, [s.n_pixels for s in panels]  # the two side panels, one segment each
+            assert all(s.n_pixels > 6000 for s in panels)
+    assert got[2]["correct"] >= got[0]["correct"] + 4, (got[0], got[2])
+    assert got[2]["over"] == 0 and got[2]["under"] <= got[0]["under"]

@@ -28,7 +28,7 @@ DEFAULTS: dict[str, Any] = {f.name: f.default for f in dataclasses.fields(GRGPar
 DEFAULTS.update({"mode": "full", "hulls": True, "colors": True, "return_normals": False, "eps_px": 1.5, "num_threads": 1,
                  "workers": 1})
 
-_INT = {"s_min", "s_min_plane", "cell", "layer_radius", "cell_iters", "fill_iters", "reclaim_iters", "reclaim_refits", "seed", "num_threads",
+_INT = {"s_min", "s_min_plane", "cell", "layer_radius", "bridge_gap", "cell_iters", "fill_iters", "reclaim_iters", "reclaim_refits", "seed", "num_threads",
         "workers"}
 _BOOL = {"classify", "resplit", "connected", "layers", "hulls", "colors", "return_normals"}
 
@@ -64,6 +64,10 @@ def _check(kw: dict) -> dict:
     for k in ("k_rms", "k_px", "k_merge", "k_fill", "jump_k", "eps_px", "plane_ratio", "cyl_ratio"):
         if float(out[k]) <= 0:
             raise ValueError(f"{k} must be > 0, got {out[k]}")
+    if not 0 <= int(out["bridge_gap"]) <= 10:
+        raise ValueError(f"bridge_gap must lie in [0, 10] pixels, got {out['bridge_gap']}")
+    if float(out["bridge_rms"]) < 1:
+        raise ValueError(f"bridge_rms must be >= 1, got {out['bridge_rms']}")
     if float(out["layer_sep"]) <= 0:
         raise ValueError(f"layer_sep must be > 0, got {out['layer_sep']}")
     if not 1 <= int(out["layer_radius"]) <= 10:
@@ -165,7 +169,10 @@ def segment(frames, **overrides) -> list[SegmentationResult]:
             complex components: with ``mode="planes"`` the fastest path, fewer small planes),
             ``connected`` (True: a segment left in several 4-connected pieces of at least
             ``s_min`` pixels becomes one segment per such piece, smaller pieces stay with its
-            largest piece; :mod:`.connectivity`), ``layers`` (True: a plane segment whose
+            largest piece; :mod:`.connectivity`; ``bridge_gap`` (px, 2) two pieces of one plane
+            stay one segment where an on-plane path across a gap at most ``bridge_gap`` px wide
+            links them and one plane fits both, ``bridge_rms`` (1.1) the bound of that
+            joint fit's RMS over the pieces' pooled RMS; 0 = off), ``layers`` (True: a plane segment whose
             smoothed residual field is bimodal, two faces a step apart, is split; ``layer_sep``
             (4.5) the separation it needs, ``layer_radius`` (px, 2) the smoothing window;
             :mod:`.layers`), ``classify``, ``hulls``, ``colors``, ``return_normals``;

@@ -15,6 +15,8 @@ components in the raster order of their first pixels (tested equal).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 from torch import Tensor
@@ -23,7 +25,7 @@ from .._checks import check_shape
 from . import rings as _rk
 from .rings import _uf_root
 
-__all__ = ["same_label_components", "split_disconnected"]
+__all__ = ["PlaneBridge", "same_label_components", "split_disconnected"]
 
 
 def _relabel_kernel(comp, new_of, H, W):
@@ -134,7 +136,132 @@ def same_label_components(labels: np.ndarray) -> tuple[int, np.ndarray]:
     return int(n), comp
 
 
-def split_disconnected(labels: Tensor, min_px: Tensor, return_counts: bool = False):
+@dataclass
+class PlaneBridge:
+    """What :func:`split_disconnected` needs to keep the pieces of one plane segment together where
+    the plane continues across a narrow gap (:func:`_bridged_groups`). NumPy arrays; ``S`` segments
+    of the label image, ``(H,W)`` its size.
+
+    Attributes:
+        points: ``(3,H,W)`` camera-frame points (m). valid: ``(H,W)`` bool.
+        sigma: ``(H,W)`` depth noise bound per pixel (m).
+        normal: ``(S,3)`` unit normals (cylinders: the axis); d: ``(S,)`` plane offsets (m),
+            ``n . x + d = 0``; rms: ``(S,)`` model RMS (m).
+        plane: ``(S,)`` bool, the segments that may be joined; fitted: ``(S,)`` bool, the segments
+            with a model (plane or cylinder); origin ``(S,3)``, radius ``(S,)`` (m; 0: no cylinder).
+        k: noise units of the on-plane test (``k_px``); gap: px, how far a gap pixel may lie from
+            each of the two pieces (``bridge_gap``); rms_ratio: the coplanarity test's bound
+            (``bridge_rms``).
+    """
+
+    points: np.ndarray
+    valid: np.ndarray
+    sigma: np.ndarray
+    normal: np.ndarray
+    d: np.ndarray
+    rms: np.ndarray
+    plane: np.ndarray
+    fitted: np.ndarray
+    origin: np.ndarray
+    radius: np.ndarray
+    k: float
+    gap: int
+    rms_ratio: float
+
+
+def _bridged_groups(L: np.ndarray, cc: np.ndarray, seg: int, pieces: np.ndarray, bridge: PlaneBridge) -> np.ndarray:
+    """Which of the pieces ``pieces`` (component ids of ``cc``) of the plane segment ``seg`` one
+    surface joins across a narrow gap. Two pieces are joined when a 4-connected path of gap pixels
+    links them, every gap pixel valid, within ``g = bridge.gap`` px (Chebyshev) of *both* pieces
+    and on the segment's plane: ``|n . x + d| <= k max(rms, sigma cos)`` (``k = bridge.k``, the
+    noise bound of the fill) and, for a pixel of another segment, within one noise unit of its own
+    model's fit (the surfaces meet there; a parallel face a step behind fits its own plane better by
+    the step). So only gaps up to ``g`` px wide are crossed, never a corridor along another
+    surface. The two pieces must also be one plane (:func:`_coplanar` with
+    ``bridge.rms_ratio``). Returns a group id per piece (joined pieces share one)."""
+    import cv2
+
+    g = int(bridge.gap)
+    H, W = L.shape
+    grp = np.arange(pieces.size)
+    box = []
+    for p in pieces:
+        ys, xs = np.nonzero(cc == p)
+        box.append((max(int(ys.min()) - g, 0), min(int(ys.max()) + g + 1, H), max(int(xs.min()) - g, 0),
+                    min(int(xs.max()) + g + 1, W)))
+    se = np.ones((2 * g + 1, 2 * g + 1), np.uint8)
+    moms: dict = {}
+
+    def mom(i):  # the point moments of piece i (float64)
+        if i not in moms:
+            q = bridge.points[:, cc == pieces[i]].astype(np.float64)
+            moms[i] = (q.shape[1], q.sum(1), q @ q.T)
+        return moms[i]
+
+    for i in range(pieces.size):
+        for j in range(i + 1, pieces.size):
+            bi, bj = box[i], box[j]
+            if grp[i] == grp[j] or bi[0] >= bj[1] or bj[0] >= bi[1] or bi[2] >= bj[3] or bj[2] >= bi[3]:
+                continue  # joined already, or more than 2g px apart
+            y0, y1, x0, x1 = min(bi[0], bj[0]), max(bi[1], bj[1]), min(bi[2], bj[2]), max(bi[3], bj[3])
+            cs = cc[y0:y1, x0:x1]
+            mi, mj = (cs == pieces[i]).view(np.uint8), (cs == pieces[j]).view(np.uint8)
+            gap = (cv2.dilate(mi, se) > 0) & (cv2.dilate(mj, se) > 0) & (mi == 0) & (mj == 0)
+            if not gap.any():
+                continue
+            gap &= bridge.valid[y0:y1, x0:x1]
+            ys, xs = np.nonzero(gap)
+            q = bridge.points[:, y0 + ys, x0 + xs].astype(np.float64)
+            n = bridge.normal[seg]
+            r = n @ q
+            cos = np.maximum(np.abs(r) / np.maximum(np.sqrt((q * q).sum(0)), 1e-12), 0.2)
+            res = np.abs(r + bridge.d[seg])
+            tol = bridge.k * np.maximum(bridge.sigma[y0 + ys, x0 + xs] * cos, bridge.rms[seg])
+            ok = res <= tol
+            t = L[y0 + ys, x0 + xs]
+            oth = ok & (t >= 0) & (t != seg)
+            if oth.any():
+                to, qo = t[oth], q[:, oth]
+                nt = bridge.normal[to].T
+                ro = np.abs((nt * qo).sum(0) + bridge.d[to])
+                cyl = bridge.radius[to] > 0
+                if cyl.any():
+                    w = qo[:, cyl] - bridge.origin[to[cyl]].T
+                    a = (nt[:, cyl] * w).sum(0)
+                    ro[cyl] = np.abs(np.sqrt(np.maximum((w * w).sum(0) - a * a, 0.0)) - bridge.radius[to[cyl]])
+                ro[~bridge.fitted[to]] = np.inf
+                ok[oth] = res[oth] <= ro + tol[oth] / bridge.k
+            if not ok.any():
+                continue
+            k = (mi > 0) | (mj > 0)
+            k[ys[ok], xs[ok]] = True
+            _, comp = cv2.connectedComponents(k.view(np.uint8), connectivity=4)
+            if comp[mi > 0][0] == comp[mj > 0][0] and _coplanar(mom(i), mom(j), bridge.rms_ratio):
+                grp[grp == grp[j]] = grp[i]
+    return grp
+
+
+def _plane_ms(m: tuple) -> float:
+    """Mean squared distance to the least-squares plane of the moments ``(N, sum x, sum x x^T)``."""
+    n, s1, s2 = m
+    c = s1 / n
+    return max(float(np.linalg.eigvalsh(s2 / n - np.outer(c, c))[0]), 0.0)
+
+
+def _coplanar(a: tuple, b: tuple, ratio: float) -> bool:
+    """Two pieces ``a, b`` (point moments) are one plane: the RMS of their joint plane fit is at most
+    ``ratio`` times their pooled RMS (two faces at an angle or a step apart fit one plane worse). A
+    pooled RMS below ``_RMS_FLOOR`` counts as that (noise-free data)."""
+    joint = _plane_ms((a[0] + b[0], a[1] + b[1], a[2] + b[2]))
+    pooled = (a[0] * _plane_ms(a) + b[0] * _plane_ms(b)) / (a[0] + b[0])
+    return joint <= ratio * ratio * max(pooled, _RMS_FLOOR ** 2)
+
+
+_RMS_FLOOR = 1e-4  # m; the smallest pooled RMS of the coplanarity test (well below any depth sensor's noise)
+
+
+def split_disconnected(labels: Tensor, min_px: Tensor, return_counts: bool = False,
+                       bridge: PlaneBridge | None = None):
     """One segment per 4-connected piece.
 
     Args:
@@ -149,6 +276,11 @@ def split_disconnected(labels: Tensor, min_px: Tensor, return_counts: bool = Fal
         segment is split and every segment has pixels, ``new_labels`` is ``labels`` and
         ``parent`` is ``arange(S)``. ``return_counts``: also the pixel count ``(S',)`` int64 of
         every new id (from the pieces' sizes, no extra pass over the image).
+        ``bridge``: optional :class:`PlaneBridge`; two pieces of at least the minimum size of one
+        plane segment then stay one segment where the plane continues across a gap of a few
+        pixels between them (a face seen past the end of an occluder in front of it, a one-pixel
+        gap of unlabelled pixels; :func:`_bridged_groups`). Such a segment is connected through
+        the gap's pixels, which keep their labels.
     """
     if not isinstance(labels, Tensor) or labels.dtype != torch.int64:
         raise TypeError(f"labels must be an int64 tensor, got {getattr(labels, 'dtype', type(labels).__name__)}")
@@ -176,10 +308,20 @@ def split_disconnected(labels: Tensor, min_px: Tensor, return_counts: bool = Fal
     first = np.ones(comp.size, bool)
     first[1:] = seg[1:] != seg[:-1]  # the largest piece of its segment
     own = first | (size[comp] >= min_px.cpu().numpy()[seg])  # a segment of its own
+    # a small piece joins its segment's largest piece (the last "first" before it is that one)
+    target = np.maximum.accumulate(np.where(first, np.arange(comp.size), 0))
+    if bridge is not None and (own & ~first).any():  # pieces of one plane that one surface joins
+        for s_ in np.unique(seg[own & ~first]):
+            if not bridge.plane[s_]:
+                continue
+            at = np.flatnonzero((seg == s_) & own)
+            grp = _bridged_groups(L, cc, int(s_), comp[at], bridge)
+            _, lead = np.unique(grp, return_index=True)
+            lead_of = at[lead][np.searchsorted(np.unique(grp), grp)]
+            own[at] = at == lead_of  # a joined piece goes with its group's largest piece
+            target[at] = lead_of
     ids = np.cumsum(own) - 1
-    # a small piece joins its segment's largest piece (the last "own" id before it is that one)
-    head = np.maximum.accumulate(np.where(first, np.arange(comp.size), 0))
-    ids = np.where(own, ids, ids[head])
+    ids = np.where(own, ids, ids[target])
     counts = np.bincount(ids, weights=size[comp], minlength=int(own.sum())).astype(np.int64)
     if int(first.sum()) == S and not (own & ~first).any():  # every segment present, none split: unchanged
         return result(labels, np.arange(S), counts)

@@ -95,6 +95,14 @@ class GRGParams:
     #: pieces of at least its minimum size becomes one segment per such piece; smaller pieces stay
     #: with its largest piece
     connected: bool = True
+    #: px; pieces of one plane segment stay one segment where the plane continues between them: a
+    #: path of valid pixels on the plane (within ``k_px`` noise units), each at most this far from
+    #: both pieces, so across a gap at most this wide (a face seen past an occluder's end, a
+    #: one-pixel gap); 0: off
+    bridge_gap: int = 2
+    #: two pieces are joined only when one plane fits them both: the RMS of their joint plane fit at
+    #: most this times their pooled RMS
+    bridge_rms: float = 1.1
     #: plane segments that hold two faces a step apart (doors before a carcass at 2-3 m) are split
     #: where the smoothed residual field is bimodal (:mod:`.layers`)
     layers: bool = True
@@ -1180,7 +1188,16 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
 
                 typ_k = models.type[kk]
                 min_px = torch.where(typ_k == PLANE, min(prm.s_min, prm.s_min_plane), prm.s_min)
-                L, parent, cnt_k = split_disconnected(L, min_px, return_counts=True)
+                bridge = None
+                if prm.bridge_gap > 0 and L.device.type == "cpu":  # pieces of one plane across narrow gaps
+                    from .connectivity import PlaneBridge
+
+                    bridge = PlaneBridge(points[b].detach().numpy(), valid[b, 0].numpy(), sigp.numpy(), models.n[kk].numpy(),
+                                         models.d[kk].numpy(), models.s[kk].numpy(), (typ_k == PLANE).numpy(),
+                                         (typ_k != OTHER).numpy(), models.o[kk].numpy(),
+                                         torch.where(typ_k == CYL, models.r[kk], 0.0).numpy(), prm.k_px, prm.bridge_gap,
+                                         prm.bridge_rms)
+                L, parent, cnt_k = split_disconnected(L, min_px, return_counts=True, bridge=bridge)
                 kk = kk[parent]
             fs = FrameSeg(L, models.type[kk], models.n[kk], models.d[kk], models.o[kk], models.r[kk], {})
             fs.rms = models.s[kk]
