@@ -241,20 +241,36 @@ def _bridged_groups(L: np.ndarray, cc: np.ndarray, seg: int, pieces: np.ndarray,
     return grp
 
 
-def _plane_ms(m: tuple) -> float:
-    """Mean squared distance to the least-squares plane of the moments ``(N, sum x, sum x x^T)``."""
+def _plane_fit(m: tuple) -> tuple[float, np.ndarray, np.ndarray]:
+    """The least-squares plane of the moments ``(N, sum x, sum x x^T)``: ``(mean squared distance,
+    unit normal (3,), centroid (3,))``."""
     n, s1, s2 = m
     c = s1 / n
-    return max(float(np.linalg.eigvalsh(s2 / n - np.outer(c, c))[0]), 0.0)
+    w, v = np.linalg.eigh(s2 / n - np.outer(c, c))
+    return max(float(w[0]), 0.0), v[:, 0], c
+
+
+def _ms_to(m: tuple, nrm: np.ndarray, c: np.ndarray) -> float:
+    """Mean squared distance of the points with moments ``m`` to the plane through ``c`` with normal ``nrm``."""
+    n, s1, s2 = m
+    mu = s1 / n
+    return max(float(nrm @ (s2 / n - np.outer(mu, mu)) @ nrm), 0.0) + float(nrm @ (mu - c)) ** 2
 
 
 def _coplanar(a: tuple, b: tuple, ratio: float) -> bool:
     """Two pieces ``a, b`` (point moments) are one plane: the RMS of their joint plane fit is at most
-    ``ratio`` times their pooled RMS (two faces at an angle or a step apart fit one plane worse). A
-    pooled RMS below ``_RMS_FLOOR`` counts as that (noise-free data)."""
-    joint = _plane_ms((a[0] + b[0], a[1] + b[1], a[2] + b[2]))
-    pooled = (a[0] * _plane_ms(a) + b[0] * _plane_ms(b)) / (a[0] + b[0])
-    return joint <= ratio * ratio * max(pooled, _RMS_FLOOR ** 2)
+    ``ratio`` times their pooled RMS, and each piece's RMS about the joint plane at most ``ratio``
+    times the larger of its own fit's RMS and the joint fit's (two faces at an angle or a step apart
+    fit one plane worse; a small piece at an angle hardly moves the joint fit but lies off it). RMS
+    values below ``_RMS_FLOOR`` count as that (noise-free data)."""
+    msa, _, _ = _plane_fit(a)
+    msb, _, _ = _plane_fit(b)
+    joint, nj, cj = _plane_fit((a[0] + b[0], a[1] + b[1], a[2] + b[2]))
+    f2, r2 = _RMS_FLOOR ** 2, ratio * ratio
+    pooled = (a[0] * msa + b[0] * msb) / (a[0] + b[0])
+    if joint > r2 * max(pooled, f2):
+        return False
+    return all(_ms_to(m, nj, cj) <= r2 * max(ms, joint, f2) for m, ms in ((a, msa), (b, msb)))
 
 
 _RMS_FLOOR = 1e-4  # m; the smallest pooled RMS of the coplanarity test (well below any depth sensor's noise)
