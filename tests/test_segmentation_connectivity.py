@@ -300,3 +300,27 @@ def test_segment_keeps_cupboard_side_panels_seen_past_the_shelves_as_one_segment
             assert all(s.n_pixels > 6000 for s in panels)
     assert got[2]["correct"] >= got[0]["correct"] + 4, (got[0], got[2])
     assert got[2]["over"] == 0 and got[2]["under"] <= got[0]["under"]
+
+
+def test_piece_stats_compiled_equal_numpy(monkeypatch):
+    """The pieces' boxes and point moments of the bridge: one compiled pass and the NumPy form agree."""
+    from env3d_torch.segmentation import connectivity as cn, rings as rk
+
+    if not rk.available():
+        pytest.skip("numba not importable")
+    rng = np.random.default_rng(5)
+    L = np.repeat(np.repeat(rng.integers(-1, 4, (9, 11)), 3, 0), 4, 1)
+    n, cc, _, size = cn._pieces(np.ascontiguousarray(L, np.int64))
+    P = rng.normal(size=(3,) + L.shape).astype(np.float32)
+    pieces = np.flatnonzero(size > 0)[1::2]
+    box, mom = cn._piece_stats(cc, pieces, n, P)
+    monkeypatch.setattr(rk, "available", lambda: False)
+    box2, mom2 = cn._piece_stats(cc, pieces, n, P)
+    assert np.array_equal(box, box2)
+    for p, (a, b) in zip(pieces, zip(mom, mom2)):
+        ys, xs = np.nonzero(cc == p)
+        assert tuple(box[list(pieces).index(p)]) == (ys.min(), ys.max(), xs.min(), xs.max())
+        q = P[:, ys, xs].astype(np.float64)
+        assert a[0] == b[0] == ys.size
+        for u, v, w in ((a[1], b[1], q.sum(1)), (a[2], b[2], q @ q.T)):
+            assert np.allclose(u, w) and np.allclose(v, w)

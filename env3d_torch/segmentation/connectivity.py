@@ -169,47 +169,108 @@ class PlaneBridge:
     rms_ratio: float
 
 
-def _bridged_groups(L: np.ndarray, cc: np.ndarray, seg: int, pieces: np.ndarray, bridge: PlaneBridge) -> np.ndarray:
-    """Which of the pieces ``pieces`` (component ids of ``cc``) of the plane segment ``seg`` one
-    surface joins across a narrow gap. Two pieces are joined when a 4-connected path of gap pixels
-    links them, every gap pixel valid, within ``g = bridge.gap`` px (Chebyshev) of *both* pieces
-    and on the segment's plane: ``|n . x + d| <= k max(rms, sigma cos)`` (``k = bridge.k``, the
-    noise bound of the fill) and, for a pixel of another segment, within one noise unit of its own
-    model's fit (the surfaces meet there; a parallel face a step behind fits its own plane better by
-    the step). So only gaps up to ``g`` px wide are crossed, never a corridor along another
-    surface. The two pieces must also be one plane (:func:`_coplanar` with
-    ``bridge.rms_ratio``). Returns a group id per piece (joined pieces share one)."""
+def _piece_stats_kernel(cc, lut, P, k):
+    """One pass over the image: for the components with ``lut[c] >= 0`` their bounding box
+    ``(k,4)`` int64 (rows ``y0..y1``, columns ``x0..x1``, inclusive) and point moments ``(k,10)``
+    float64 (``N, sum x, y, z, sum xx, xy, xz, yy, yz, zz``) of ``P (3,H,W)``."""
+    H, W = cc.shape
+    box = np.empty((k, 4), np.int64)
+    box[:, 0] = H
+    box[:, 1] = -1
+    box[:, 2] = W
+    box[:, 3] = -1
+    m = np.zeros((k, 10), np.float64)
+    for y in range(H):
+        for x in range(W):
+            i = lut[cc[y, x]]
+            if i < 0:
+                continue
+            box[i, 0] = min(box[i, 0], y)
+            box[i, 1] = max(box[i, 1], y)
+            box[i, 2] = min(box[i, 2], x)
+            box[i, 3] = max(box[i, 3], x)
+            px, py, pz = np.float64(P[0, y, x]), np.float64(P[1, y, x]), np.float64(P[2, y, x])
+            m[i, 0] += 1.0
+            m[i, 1] += px
+            m[i, 2] += py
+            m[i, 3] += pz
+            m[i, 4] += px * px
+            m[i, 5] += px * py
+            m[i, 6] += px * pz
+            m[i, 7] += py * py
+            m[i, 8] += py * pz
+            m[i, 9] += pz * pz
+    return box, m
+
+
+def _piece_stats(cc: np.ndarray, pieces: np.ndarray, n: int, P: np.ndarray) -> tuple[np.ndarray, list]:
+    """Bounding boxes ``(k,4)`` (``y0, y1, x0, x1`` inclusive) and point moments ``(N, sum x (3,),
+    sum x x^T (3,3))`` of the components ``pieces`` (ids of ``cc``, ``n`` components in all; ``P
+    (3,H,W)`` points), in one pass over the image (compiled with numba, else NumPy)."""
+    k = pieces.size
+    lut = np.full(n, -1, np.int64)
+    lut[pieces] = np.arange(k)
+    if _rk.available():
+        box, m = _piece_stats_kernel(cc, lut, np.ascontiguousarray(P), k)
+    else:
+        H, W = cc.shape
+        sel = lut[cc.reshape(-1)]
+        idx = np.flatnonzero(sel >= 0)
+        i = sel[idx]
+        ys, xs = idx // W, idx % W
+        box = np.stack([np.full(k, H), np.full(k, -1), np.full(k, W), np.full(k, -1)], 1)
+        np.minimum.at(box[:, 0], i, ys)
+        np.maximum.at(box[:, 1], i, ys)
+        np.minimum.at(box[:, 2], i, xs)
+        np.maximum.at(box[:, 3], i, xs)
+        q = P.reshape(3, -1)[:, idx].astype(np.float64)
+        cols = [np.ones(idx.size), q[0], q[1], q[2], q[0] * q[0], q[0] * q[1], q[0] * q[2], q[1] * q[1], q[1] * q[2], q[2] * q[2]]
+        m = np.stack([np.bincount(i, weights=c, minlength=k) for c in cols], 1)
+    moms = []
+    for r in m:
+        s2 = np.array([[r[4], r[5], r[6]], [r[5], r[7], r[8]], [r[6], r[8], r[9]]])
+        moms.append((r[0], r[1:4].copy(), s2))
+    return box, moms
+
+
+def _bridged_groups(L: np.ndarray, cc: np.ndarray, seg: int, pieces: np.ndarray, boxes: np.ndarray, moms: list,
+                    bridge: PlaneBridge) -> np.ndarray:
+    """Which of the pieces ``pieces`` (component ids of ``cc``; ``boxes``, ``moms`` their
+    :func:`_piece_stats`) of the plane segment ``seg`` one surface joins across a narrow gap. Two pieces are joined when
+    a 4-connected path of gap pixels links them, every gap pixel valid, within ``g = bridge.gap``
+    px (Chebyshev) of *both* pieces and on the segment's plane: ``|n . x + d| <= k max(rms, sigma
+    cos)`` (``k = bridge.k``, the noise bound of the fill) and, for a pixel of another segment,
+    within one noise unit of its own model's fit (the surfaces meet there; a parallel face a step
+    behind fits its own plane better by the step). So only gaps up to ``g`` px wide are crossed,
+    never a corridor along another surface. The two pieces must also be one plane
+    (:func:`_coplanar` with ``bridge.rms_ratio``). Returns a group id per piece (joined pieces
+    share one)."""
     import cv2
 
     g = int(bridge.gap)
     H, W = L.shape
     grp = np.arange(pieces.size)
-    box = []
-    for p in pieces:
-        ys, xs = np.nonzero(cc == p)
-        box.append((max(int(ys.min()) - g, 0), min(int(ys.max()) + g + 1, H), max(int(xs.min()) - g, 0),
-                    min(int(xs.max()) + g + 1, W)))
+    box = [(int(b[0]) - g, int(b[1]) + g + 1, int(b[2]) - g, int(b[3]) + g + 1) for b in boxes]
     se = np.ones((2 * g + 1, 2 * g + 1), np.uint8)
-    moms: dict = {}
-
-    def mom(i):  # the point moments of piece i (float64)
-        if i not in moms:
-            q = bridge.points[:, cc == pieces[i]].astype(np.float64)
-            moms[i] = (q.shape[1], q.sum(1), q @ q.T)
-        return moms[i]
 
     for i in range(pieces.size):
         for j in range(i + 1, pieces.size):
             bi, bj = box[i], box[j]
-            if grp[i] == grp[j] or bi[0] >= bj[1] or bj[0] >= bi[1] or bi[2] >= bj[3] or bj[2] >= bi[3]:
+            # the gap pixels lie within g of both pieces: in the overlap of their widened boxes
+            gy0, gy1, gx0, gx1 = max(bi[0], bj[0]), min(bi[1], bj[1]), max(bi[2], bj[2]), min(bi[3], bj[3])
+            if grp[i] == grp[j] or gy0 >= gy1 or gx0 >= gx1:
                 continue  # joined already, or more than 2g px apart
-            y0, y1, x0, x1 = min(bi[0], bj[0]), max(bi[1], bj[1]), min(bi[2], bj[2]), max(bi[3], bj[3])
+            # the crop: that overlap and the pieces' pixels within g + 1 of it (their dilation, the
+            # pixels next to a gap pixel)
+            y0, y1, x0, x1 = max(gy0 - g - 1, 0), min(gy1 + g + 1, H), max(gx0 - g - 1, 0), min(gx1 + g + 1, W)
             cs = cc[y0:y1, x0:x1]
             mi, mj = (cs == pieces[i]).view(np.uint8), (cs == pieces[j]).view(np.uint8)
+            if not mi.any() or not mj.any():
+                continue
             gap = (cv2.dilate(mi, se) > 0) & (cv2.dilate(mj, se) > 0) & (mi == 0) & (mj == 0)
+            gap &= bridge.valid[y0:y1, x0:x1]
             if not gap.any():
                 continue
-            gap &= bridge.valid[y0:y1, x0:x1]
             ys, xs = np.nonzero(gap)
             q = bridge.points[:, y0 + ys, x0 + xs].astype(np.float64)
             n = bridge.normal[seg]
@@ -236,41 +297,32 @@ def _bridged_groups(L: np.ndarray, cc: np.ndarray, seg: int, pieces: np.ndarray,
             k = (mi > 0) | (mj > 0)
             k[ys[ok], xs[ok]] = True
             _, comp = cv2.connectedComponents(k.view(np.uint8), connectivity=4)
-            if comp[mi > 0][0] == comp[mj > 0][0] and _coplanar(mom(i), mom(j), bridge.rms_ratio):
+            if np.intersect1d(comp[mi > 0], comp[mj > 0]).size and _coplanar(moms[i], moms[j], bridge.rms_ratio):
                 grp[grp == grp[j]] = grp[i]
     return grp
 
 
-def _plane_fit(m: tuple) -> tuple[float, np.ndarray, np.ndarray]:
-    """The least-squares plane of the moments ``(N, sum x, sum x x^T)``: ``(mean squared distance,
-    unit normal (3,), centroid (3,))``."""
-    n, s1, s2 = m
-    c = s1 / n
-    w, v = np.linalg.eigh(s2 / n - np.outer(c, c))
-    return max(float(w[0]), 0.0), v[:, 0], c
-
-
-def _ms_to(m: tuple, nrm: np.ndarray, c: np.ndarray) -> float:
-    """Mean squared distance of the points with moments ``m`` to the plane through ``c`` with normal ``nrm``."""
-    n, s1, s2 = m
-    mu = s1 / n
-    return max(float(nrm @ (s2 / n - np.outer(mu, mu)) @ nrm), 0.0) + float(nrm @ (mu - c)) ** 2
-
-
 def _coplanar(a: tuple, b: tuple, ratio: float) -> bool:
-    """Two pieces ``a, b`` (point moments) are one plane: the RMS of their joint plane fit is at most
-    ``ratio`` times their pooled RMS, and each piece's RMS about the joint plane at most ``ratio``
-    times the larger of its own fit's RMS and the joint fit's (two faces at an angle or a step apart
-    fit one plane worse; a small piece at an angle hardly moves the joint fit but lies off it). RMS
-    values below ``_RMS_FLOOR`` count as that (noise-free data)."""
-    msa, _, _ = _plane_fit(a)
-    msb, _, _ = _plane_fit(b)
-    joint, nj, cj = _plane_fit((a[0] + b[0], a[1] + b[1], a[2] + b[2]))
+    """Two pieces ``a, b`` (point moments ``(N, sum x, sum x x^T)``) are one plane: the RMS of their
+    joint least-squares plane fit is at most ``ratio`` times their pooled RMS, and each piece's RMS
+    about the joint plane at most ``ratio`` times the larger of its own fit's RMS and the joint
+    fit's (two faces at an angle or a step apart fit one plane worse; a small piece at an angle
+    hardly moves the joint fit but lies off it). RMS values below ``_RMS_FLOOR`` count as that
+    (noise-free data)."""
+    ms = [(m[0], m[1] / m[0], m[2] / m[0]) for m in (a, b, (a[0] + b[0], a[1] + b[1], a[2] + b[2]))]
+    cov = np.stack([s2 - np.outer(mu, mu) for _, mu, s2 in ms])
+    w, v = np.linalg.eigh(cov)  # the three fits in one call
+    msa, msb, joint = np.maximum(w[:, 0], 0.0)
+    nj, cj = v[2][:, 0], ms[2][1]
     f2, r2 = _RMS_FLOOR ** 2, ratio * ratio
     pooled = (a[0] * msa + b[0] * msb) / (a[0] + b[0])
     if joint > r2 * max(pooled, f2):
         return False
-    return all(_ms_to(m, nj, cj) <= r2 * max(ms, joint, f2) for m, ms in ((a, msa), (b, msb)))
+    for k, own in ((0, msa), (1, msb)):  # mean squared distance of the piece to the joint plane
+        about = float(nj @ cov[k] @ nj) + float(nj @ (ms[k][1] - cj)) ** 2
+        if about > r2 * max(own, joint, f2):
+            return False
+    return True
 
 
 _RMS_FLOOR = 1e-4  # m; the smallest pooled RMS of the coplanarity test (well below any depth sensor's noise)
@@ -327,11 +379,14 @@ def split_disconnected(labels: Tensor, min_px: Tensor, return_counts: bool = Fal
     # a small piece joins its segment's largest piece (the last "first" before it is that one)
     target = np.maximum.accumulate(np.where(first, np.arange(comp.size), 0))
     if bridge is not None and (own & ~first).any():  # pieces of one plane that one surface joins
-        for s_ in np.unique(seg[own & ~first]):
-            if not bridge.plane[s_]:
-                continue
-            at = np.flatnonzero((seg == s_) & own)
-            grp = _bridged_groups(L, cc, int(s_), comp[at], bridge)
+        segs = [int(s_) for s_ in np.unique(seg[own & ~first]) if bridge.plane[s_]]
+        ats = [np.flatnonzero((seg == s_) & own) for s_ in segs]
+        if segs:
+            boxes, moms = _piece_stats(cc, comp[np.concatenate(ats)], n, bridge.points)
+        o = 0
+        for s_, at in zip(segs, ats):
+            grp = _bridged_groups(L, cc, s_, comp[at], boxes[o:o + at.size], moms[o:o + at.size], bridge)
+            o += at.size
             _, lead = np.unique(grp, return_index=True)
             lead_of = at[lead][np.searchsorted(np.unique(grp), grp)]
             own[at] = at == lead_of  # a joined piece goes with its group's largest piece
@@ -348,4 +403,4 @@ def split_disconnected(labels: Tensor, min_px: Tensor, return_counts: bool = Fal
     return result(torch.from_numpy(out).to(dev), seg[own], counts)
 
 
-_rk.jit_all(globals(), ("_relabel_kernel", "_uf_pieces_kernel"))
+_rk.jit_all(globals(), ("_relabel_kernel", "_uf_pieces_kernel", "_piece_stats_kernel"))
