@@ -233,18 +233,18 @@ def _piece_stats(cc: np.ndarray, pieces: np.ndarray, n: int, P: np.ndarray) -> t
     return box, moms
 
 
-def _bridged_groups(L: np.ndarray, cc: np.ndarray, seg: int, pieces: np.ndarray, boxes: np.ndarray, moms: list,
+def _bridged_groups(L: np.ndarray, cc: np.ndarray, segs: np.ndarray, pieces: np.ndarray, boxes: np.ndarray, moms: list,
                     bridge: PlaneBridge) -> np.ndarray:
-    """Which of the pieces ``pieces`` (component ids of ``cc``; ``boxes``, ``moms`` their
-    :func:`_piece_stats`) of the plane segment ``seg`` one surface joins across a narrow gap. Two pieces are joined when
-    a 4-connected path of gap pixels links them, every gap pixel valid, within ``g = bridge.gap``
-    px (Chebyshev) of *both* pieces and on the segment's plane: ``|n . x + d| <= k max(rms, sigma
-    cos)`` (``k = bridge.k``, the noise bound of the fill) and, for a pixel of another segment,
-    within one noise unit of its own model's fit (the surfaces meet there; a parallel face a step
-    behind fits its own plane better by the step). So only gaps up to ``g`` px wide are crossed,
-    never a corridor along another surface. The two pieces must also be one plane
-    (:func:`_coplanar` with ``bridge.rms_ratio``). Returns a group id per piece (joined pieces
-    share one)."""
+    """Which pieces ``pieces`` (component ids of ``cc``, of the plane segments ``segs``, one entry
+    per piece; ``boxes``, ``moms`` their :func:`_piece_stats`) one surface joins across a narrow
+    gap. Two pieces of one segment are joined when a 4-connected path of gap pixels links them,
+    every gap pixel valid, within ``g = bridge.gap`` px (Chebyshev) of *both* pieces and on the
+    segment's plane: ``|n . x + d| <= k max(rms, sigma cos)`` (``k = bridge.k``, the noise bound of
+    the fill) and, for a pixel of another segment, within one noise unit of its own model's fit
+    (the surfaces meet there; a parallel face a step behind fits its own plane better by the
+    step). So only gaps up to ``g`` px wide are crossed, never a corridor along another surface.
+    The two pieces must also be one plane (:func:`_coplanar_pairs` with ``bridge.rms_ratio``).
+    Returns a group id per piece (joined pieces share one, the index of one of them)."""
     import cv2
 
     g = int(bridge.gap)
@@ -253,76 +253,99 @@ def _bridged_groups(L: np.ndarray, cc: np.ndarray, seg: int, pieces: np.ndarray,
     box = [(int(b[0]) - g, int(b[1]) + g + 1, int(b[2]) - g, int(b[3]) + g + 1) for b in boxes]
     se = np.ones((2 * g + 1, 2 * g + 1), np.uint8)
 
-    for i in range(pieces.size):
-        for j in range(i + 1, pieces.size):
-            bi, bj = box[i], box[j]
-            # the gap pixels lie within g of both pieces: in the overlap of their widened boxes
-            gy0, gy1, gx0, gx1 = max(bi[0], bj[0]), min(bi[1], bj[1]), max(bi[2], bj[2]), min(bi[3], bj[3])
-            if grp[i] == grp[j] or gy0 >= gy1 or gx0 >= gx1:
-                continue  # joined already, or more than 2g px apart
-            # the crop: that overlap and the pieces' pixels within g + 1 of it (their dilation, the
-            # pixels next to a gap pixel)
-            y0, y1, x0, x1 = max(gy0 - g - 1, 0), min(gy1 + g + 1, H), max(gx0 - g - 1, 0), min(gx1 + g + 1, W)
-            cs = cc[y0:y1, x0:x1]
-            mi, mj = (cs == pieces[i]).view(np.uint8), (cs == pieces[j]).view(np.uint8)
-            if not mi.any() or not mj.any():
-                continue
-            gap = (cv2.dilate(mi, se) > 0) & (cv2.dilate(mj, se) > 0) & (mi == 0) & (mj == 0)
-            gap &= bridge.valid[y0:y1, x0:x1]
-            if not gap.any():
-                continue
-            ys, xs = np.nonzero(gap)
-            q = bridge.points[:, y0 + ys, x0 + xs].astype(np.float64)
-            n = bridge.normal[seg]
-            r = n @ q
-            cos = np.maximum(np.abs(r) / np.maximum(np.sqrt((q * q).sum(0)), 1e-12), 0.2)
-            res = np.abs(r + bridge.d[seg])
-            tol = bridge.k * np.maximum(bridge.sigma[y0 + ys, x0 + xs] * cos, bridge.rms[seg])
-            ok = res <= tol
-            t = L[y0 + ys, x0 + xs]
-            oth = ok & (t >= 0) & (t != seg)
-            if oth.any():
-                to, qo = t[oth], q[:, oth]
-                nt = bridge.normal[to].T
-                ro = np.abs((nt * qo).sum(0) + bridge.d[to])
-                cyl = bridge.radius[to] > 0
-                if cyl.any():
-                    w = qo[:, cyl] - bridge.origin[to[cyl]].T
-                    a = (nt[:, cyl] * w).sum(0)
-                    ro[cyl] = np.abs(np.sqrt(np.maximum((w * w).sum(0) - a * a, 0.0)) - bridge.radius[to[cyl]])
-                ro[~bridge.fitted[to]] = np.inf
-                ok[oth] = res[oth] <= ro + tol[oth] / bridge.k
-            if not ok.any():
-                continue
-            k = (mi > 0) | (mj > 0)
-            k[ys[ok], xs[ok]] = True
-            _, comp = cv2.connectedComponents(k.view(np.uint8), connectivity=4)
-            if np.intersect1d(comp[mi > 0], comp[mj > 0]).size and _coplanar(moms[i], moms[j], bridge.rms_ratio):
-                grp[grp == grp[j]] = grp[i]
+    # candidate pairs: two pieces of one segment whose widened boxes overlap (the gap pixels lie
+    # within g of both pieces); of those, the coplanar ones (all their plane fits in one call)
+    bx = np.asarray(box).reshape(-1, 4)
+    I, J = np.triu_indices(pieces.size, 1)
+    cand = (segs[I] == segs[J]) & (np.maximum(bx[I, 0], bx[J, 0]) < np.minimum(bx[I, 1], bx[J, 1])) \
+        & (np.maximum(bx[I, 2], bx[J, 2]) < np.minimum(bx[I, 3], bx[J, 3]))
+    pairs = list(zip(I[cand].tolist(), J[cand].tolist()))
+    if not pairs:
+        return grp
+    flat = _coplanar_pairs(moms, pairs, bridge.rms_ratio)
+    for (i, j), ok_ij in zip(pairs, flat):
+        if not ok_ij or grp[i] == grp[j]:
+            continue  # not one plane, or joined already
+        bi, bj = box[i], box[j]
+        gy0, gy1, gx0, gx1 = max(bi[0], bj[0]), min(bi[1], bj[1]), max(bi[2], bj[2]), min(bi[3], bj[3])
+        # the crop: that overlap and the pieces' pixels within g + 1 of it (their dilation, the
+        # pixels next to a gap pixel)
+        y0, y1, x0, x1 = max(gy0 - g - 1, 0), min(gy1 + g + 1, H), max(gx0 - g - 1, 0), min(gx1 + g + 1, W)
+        cs = cc[y0:y1, x0:x1]
+        mi, mj = (cs == pieces[i]).view(np.uint8), (cs == pieces[j]).view(np.uint8)
+        if not mi.any() or not mj.any():
+            continue
+        gap = (cv2.dilate(mi, se) > 0) & (cv2.dilate(mj, se) > 0) & (mi == 0) & (mj == 0)
+        gap &= bridge.valid[y0:y1, x0:x1]
+        if not gap.any():
+            continue
+        seg = int(segs[i])
+        ys, xs = np.nonzero(gap)
+        q = bridge.points[:, y0 + ys, x0 + xs].astype(np.float64)
+        n = bridge.normal[seg]
+        r = n @ q
+        cos = np.maximum(np.abs(r) / np.maximum(np.sqrt((q * q).sum(0)), 1e-12), 0.2)
+        res = np.abs(r + bridge.d[seg])
+        tol = bridge.k * np.maximum(bridge.sigma[y0 + ys, x0 + xs] * cos, bridge.rms[seg])
+        ok = res <= tol
+        t = L[y0 + ys, x0 + xs]
+        oth = ok & (t >= 0) & (t != seg)
+        if oth.any():
+            to, qo = t[oth], q[:, oth]
+            nt = bridge.normal[to].T
+            ro = np.abs((nt * qo).sum(0) + bridge.d[to])
+            cyl = bridge.radius[to] > 0
+            if cyl.any():
+                w = qo[:, cyl] - bridge.origin[to[cyl]].T
+                a = (nt[:, cyl] * w).sum(0)
+                ro[cyl] = np.abs(np.sqrt(np.maximum((w * w).sum(0) - a * a, 0.0)) - bridge.radius[to[cyl]])
+            ro[~bridge.fitted[to]] = np.inf
+            ok[oth] = res[oth] <= ro + tol[oth] / bridge.k
+        if not ok.any():
+            continue
+        k = (mi > 0) | (mj > 0)
+        k[ys[ok], xs[ok]] = True
+        _, comp = cv2.connectedComponents(k.view(np.uint8), connectivity=4)
+        hit = np.zeros(int(comp.max()) + 1, bool)
+        hit[comp[mi > 0]] = True
+        if hit[comp[mj > 0]].any():  # one component holds pixels of both pieces
+            grp[grp == grp[j]] = grp[i]
     return grp
 
 
-def _coplanar(a: tuple, b: tuple, ratio: float) -> bool:
-    """Two pieces ``a, b`` (point moments ``(N, sum x, sum x x^T)``) are one plane: the RMS of their
-    joint least-squares plane fit is at most ``ratio`` times their pooled RMS, and each piece's RMS
-    about the joint plane at most ``ratio`` times the larger of its own fit's RMS and the joint
-    fit's (two faces at an angle or a step apart fit one plane worse; a small piece at an angle
-    hardly moves the joint fit but lies off it). RMS values below ``_RMS_FLOOR`` count as that
-    (noise-free data)."""
-    ms = [(m[0], m[1] / m[0], m[2] / m[0]) for m in (a, b, (a[0] + b[0], a[1] + b[1], a[2] + b[2]))]
-    cov = np.stack([s2 - np.outer(mu, mu) for _, mu, s2 in ms])
-    w, v = np.linalg.eigh(cov)  # the three fits in one call
-    msa, msb, joint = np.maximum(w[:, 0], 0.0)
-    nj, cj = v[2][:, 0], ms[2][1]
+def _coplanar_pairs(moms: list, pairs: list, ratio: float) -> np.ndarray:
+    """For each pair ``(i, j)`` of pieces (point moments ``moms[i] = (N, sum x, sum x x^T)``):
+    are they one plane? The RMS of their joint least-squares plane fit is at most ``ratio`` times
+    their pooled RMS, and each piece's RMS about the joint plane at most ``ratio`` times the larger
+    of its own fit's RMS and the joint fit's (two faces at an angle or a step apart fit one plane
+    worse; a small piece at an angle hardly moves the joint fit but lies off it). RMS values below
+    ``_RMS_FLOOR`` count as that (noise-free data). All fits in one batched ``eigh``. Returns
+    ``(len(pairs),)`` bool."""
+    N = np.array([m[0] for m in moms], np.float64)
+    S1 = np.stack([m[1] for m in moms])
+    S2 = np.stack([m[2] for m in moms])
+    I = np.array([p[0] for p in pairs])
+    J = np.array([p[1] for p in pairs])
+
+    def cov(n, s1, s2):
+        mu = s1 / n[:, None]
+        return s2 / n[:, None, None] - mu[:, :, None] * mu[:, None, :], mu
+
+    ci, mi = cov(N[I], S1[I], S2[I])
+    cj, mj = cov(N[J], S1[J], S2[J])
+    ck, mk = cov(N[I] + N[J], S1[I] + S1[J], S2[I] + S2[J])
+    w, v = np.linalg.eigh(np.concatenate([ci, cj, ck]))
+    P = len(pairs)
+    ms = np.maximum(w[:, 0], 0.0)
+    msi, msj, joint = ms[:P], ms[P:2 * P], ms[2 * P:]
+    nk = v[2 * P:, :, 0]  # the joint planes' normals
     f2, r2 = _RMS_FLOOR ** 2, ratio * ratio
-    pooled = (a[0] * msa + b[0] * msb) / (a[0] + b[0])
-    if joint > r2 * max(pooled, f2):
-        return False
-    for k, own in ((0, msa), (1, msb)):  # mean squared distance of the piece to the joint plane
-        about = float(nj @ cov[k] @ nj) + float(nj @ (ms[k][1] - cj)) ** 2
-        if about > r2 * max(own, joint, f2):
-            return False
-    return True
+    pooled = (N[I] * msi + N[J] * msj) / (N[I] + N[J])
+    ok = joint <= r2 * np.maximum(pooled, f2)
+    for c, mu, own in ((ci, mi, msi), (cj, mj, msj)):  # each piece's mean squared distance to the joint plane
+        about = np.einsum("pa,pab,pb->p", nk, c, nk) + np.einsum("pa,pa->p", nk, mu - mk) ** 2
+        ok &= about <= r2 * np.maximum(np.maximum(own, joint), f2)
+    return ok
 
 
 _RMS_FLOOR = 1e-4  # m; the smallest pooled RMS of the coplanarity test (well below any depth sensor's noise)
@@ -379,16 +402,17 @@ def split_disconnected(labels: Tensor, min_px: Tensor, return_counts: bool = Fal
     # a small piece joins its segment's largest piece (the last "first" before it is that one)
     target = np.maximum.accumulate(np.where(first, np.arange(comp.size), 0))
     if bridge is not None and (own & ~first).any():  # pieces of one plane that one surface joins
-        segs = [int(s_) for s_ in np.unique(seg[own & ~first]) if bridge.plane[s_]]
-        ats = [np.flatnonzero((seg == s_) & own) for s_ in segs]
-        if segs:
-            boxes, moms = _piece_stats(cc, comp[np.concatenate(ats)], n, bridge.points)
-        o = 0
-        for s_, at in zip(segs, ats):
-            grp = _bridged_groups(L, cc, s_, comp[at], boxes[o:o + at.size], moms[o:o + at.size], bridge)
-            o += at.size
-            _, lead = np.unique(grp, return_index=True)
-            lead_of = at[lead][np.searchsorted(np.unique(grp), grp)]
+        many = np.unique(seg[own & ~first])  # the plane segments with several pieces of their own
+        many = many[bridge.plane[many]]
+        at = np.flatnonzero(own & np.isin(seg, many))
+        if at.size:
+            boxes, moms = _piece_stats(cc, comp[at], n, bridge.points)
+            grp = _bridged_groups(L, cc, seg[at], comp[at], boxes, moms, bridge)
+            lead = np.full(grp.size, -1)
+            for k_ in range(grp.size):  # a group's lead: its first (largest) piece; pieces in segment order
+                if lead[grp[k_]] < 0:
+                    lead[grp[k_]] = k_
+            lead_of = at[lead[grp]]
             own[at] = at == lead_of  # a joined piece goes with its group's largest piece
             target[at] = lead_of
     ids = np.cumsum(own) - 1
