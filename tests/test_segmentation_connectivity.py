@@ -300,6 +300,15 @@ def test_segment_keeps_cupboard_side_panels_seen_past_the_shelves_as_one_segment
             assert all(s.n_pixels > 6000 for s in panels)
     assert got[2]["correct"] >= got[0]["correct"] + 4, (got[0], got[2])
     assert got[2]["over"] == 0 and got[2]["under"] <= got[0]["under"]
+    # a batch with another view gives each frame's result of its own
+    r0 = render(make_preset("cupboard", "near", seed=2), H=480, W=640)
+    d0 = structured_light_noise(r0.depth, torch.Generator().manual_seed(2), normals=r0.normals, points=r0.points)
+    fr0 = r0.frames(depth=d0)
+    both = segment(Frames.from_depth(torch.cat([fr.depth, fr0.depth]), torch.cat([fr.K, fr0.K])))
+    for one, res_b in zip((fr, fr0), both):
+        res1 = segment(Frames.from_depth(one.depth, one.K))[0]
+        assert torch.equal(res1.labels, res_b.labels)
+        assert [s.n_pixels for s in res1.segments] == [s.n_pixels for s in res_b.segments]
 
 
 def test_piece_stats_compiled_equal_numpy(monkeypatch):

@@ -1189,13 +1189,15 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
                 typ_k = models.type[kk]
                 min_px = torch.where(typ_k == PLANE, min(prm.s_min, prm.s_min_plane), prm.s_min)
                 bridge = None
-                if prm.bridge_gap > 0 and L.device.type == "cpu":  # pieces of one plane across narrow gaps
+                if prm.bridge_gap > 0:  # pieces of one plane across narrow gaps (NumPy / OpenCV, on the CPU)
                     from .connectivity import PlaneBridge
 
-                    bridge = PlaneBridge(points[b].detach().numpy(), valid[b, 0].numpy(), sigp.numpy(), models.n[kk].numpy(),
-                                         models.d[kk].numpy(), models.s[kk].numpy(), (typ_k == PLANE).numpy(),
-                                         (typ_k != OTHER).numpy(), models.o[kk].numpy(),
-                                         torch.where(typ_k == CYL, models.r[kk], 0.0).numpy(), prm.k_px, prm.bridge_gap,
+                    def npy(t):
+                        return t.detach().cpu().numpy()
+
+                    bridge = PlaneBridge(npy(points[b]), npy(valid[b, 0]), npy(sigp), npy(models.n[kk]), npy(models.d[kk]),
+                                         npy(models.s[kk]), npy(typ_k == PLANE), npy(typ_k != OTHER), npy(models.o[kk]),
+                                         npy(torch.where(typ_k == CYL, models.r[kk], 0.0)), prm.k_px, prm.bridge_gap,
                                          prm.bridge_rms)
                 L, parent, cnt_k = split_disconnected(L, min_px, return_counts=True, bridge=bridge)
                 kk = kk[parent]
