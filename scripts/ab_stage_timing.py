@@ -11,8 +11,9 @@ split with that checkout's ``layers.py`` and its kernels). The other checkout's 
 this package under new names, so both versions share everything else (the compiled kernels of
 ``fits_jit.py`` / ``rings.py`` included: a change there is timed on both sides). The stages that
 change their arguments (the model table, the labels) get a fresh copy of the captured inputs for
-every call, made outside the timed region. Prints the median and the minimum per frame of both
-and writes JSON.
+every call, made outside the timed region. Keywords that the base's function does not accept are
+left out of its calls (``split_disconnected``'s ``bridge``: the base is then the split without
+it). Prints the median and the minimum per frame of both and writes JSON.
 
     ENV3D_DATA=../shared/data .venv/bin/python scripts/ab_stage_timing.py --base /tmp/wt [--reps 12] [--stages curved,describe] [--out PATH]
 """
@@ -49,6 +50,17 @@ def _load(base: pathlib.Path, mod: str, alias: str):
     sys.modules[name] = m
     spec.loader.exec_module(m)
     return m
+
+
+def _known(f, k: dict) -> dict:
+    """The keyword arguments of ``k`` that ``f`` accepts: the base's version of a stage gets the
+    captured call without keywords added since (e.g. ``split_disconnected``'s ``bridge``)."""
+    import inspect
+
+    ps = inspect.signature(f).parameters
+    if any(p.kind == p.VAR_KEYWORD for p in ps.values()):
+        return k
+    return {n: v for n, v in k.items() if n in ps}
 
 
 def main():
@@ -105,7 +117,8 @@ def main():
     for stage in stages:
         mod, _, mod_old, mut = spec[stage]
         calls = caps[stage]
-        fns = {"base": lambda nm, a, k: getattr(mod_old, nm)(*a, **k), "now": lambda nm, a, k: getattr(mod, nm)(*a, **k)}
+        fns = {"base": lambda nm, a, k: getattr(mod_old, nm)(*a, **_known(getattr(mod_old, nm), k)),
+               "now": lambda nm, a, k: getattr(mod, nm)(*a, **k)}
         fresh = (lambda ak: copy.deepcopy(ak)) if mut else (lambda ak: ak)
         for tag in fns:  # compile / warm up
             for nm, ak in calls:
