@@ -333,3 +333,11 @@ def test_piece_stats_compiled_equal_numpy(monkeypatch):
         assert a[0] == b[0] == ys.size
         for u, v, w in ((a[1], b[1], q.sum(1)), (a[2], b[2], q @ q.T)):
             assert np.allclose(u, w) and np.allclose(v, w)
+
+
+@pytest.mark.parametrize("kw, err", [({"bridge_gap": -1}, ValueError), ({"bridge_gap": 11}, ValueError),
+                                      ({"bridge_gap": 1.5}, TypeError), ({"bridge_rms": 0.9}, ValueError),
+                                      ({"bridge_rms": "1"}, TypeError), ({"bridge_rms": float("nan")}, ValueError)])
+def test_bad_bridge_arguments(kw, err):
+    with pytest.raises(err, match=next(iter(kw))):
+        segment(_frames(*_pole_scene(0.004)[:2]), **kw)
