@@ -5,6 +5,11 @@ Region growing (Algorithm 9) yields connected regions, and the range-segmentatio
 pieces: the final merge joins coplanar segments across one-pixel gaps, and one plane seen on both
 sides of an occluder is one model. :func:`split_disconnected` gives every piece of at least the
 segment's minimum size a label of its own; smaller pieces stay with the segment's largest piece.
+With a :class:`PlaneBridge`, two pieces of one plane segment stay together where the plane itself
+continues across a gap of a few pixels between them and one plane fits both: a face seen past the
+end of an occluder in front of it (a cupboard's side panel past its shelves), a table top between
+the small gaps around the objects on it. A face a step behind the gap or at an angle to the plane
+does not join them.
 
 On the CPU with numba the components come from a compiled two-pass labelling (provisional ids in
 raster order joined by a union-find; twice as fast as OpenCV here). Without numba they are
