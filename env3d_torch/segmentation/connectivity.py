@@ -28,7 +28,7 @@ from torch import Tensor
 
 from .._checks import check_shape
 from . import rings as _rk
-from .rings import _uf_root
+from .rings import _add_point, _symmetrize, _uf_root
 
 __all__ = ["PlaneBridge", "same_label_components", "split_disconnected"]
 
@@ -176,15 +176,18 @@ class PlaneBridge:
 
 def _piece_stats_kernel(cc, lut, P, k):
     """One pass over the image: for the components with ``lut[c] >= 0`` their bounding box
-    ``(k,4)`` int64 (rows ``y0..y1``, columns ``x0..x1``, inclusive) and point moments ``(k,10)``
-    float64 (``N, sum x, y, z, sum xx, xy, xz, yy, yz, zz``) of ``P (3,H,W)``."""
+    ``(k,4)`` int64 (rows ``y0..y1``, columns ``x0..x1``, inclusive) and the count, sums ``(k,3)``
+    and raw second moments ``(k,3,3)`` of their points ``P (3,H,W)`` in float64
+    (:func:`.rings._add_point`)."""
     H, W = cc.shape
     box = np.empty((k, 4), np.int64)
     box[:, 0] = H
     box[:, 1] = -1
     box[:, 2] = W
     box[:, 3] = -1
-    m = np.zeros((k, 10), np.float64)
+    m0 = np.zeros(k)
+    m1 = np.zeros((k, 3))
+    m2 = np.zeros((k, 3, 3))
     for y in range(H):
         for x in range(W):
             i = lut[cc[y, x]]
@@ -194,30 +197,24 @@ def _piece_stats_kernel(cc, lut, P, k):
             box[i, 1] = max(box[i, 1], y)
             box[i, 2] = min(box[i, 2], x)
             box[i, 3] = max(box[i, 3], x)
-            px, py, pz = np.float64(P[0, y, x]), np.float64(P[1, y, x]), np.float64(P[2, y, x])
-            m[i, 0] += 1.0
-            m[i, 1] += px
-            m[i, 2] += py
-            m[i, 3] += pz
-            m[i, 4] += px * px
-            m[i, 5] += px * py
-            m[i, 6] += px * pz
-            m[i, 7] += py * py
-            m[i, 8] += py * pz
-            m[i, 9] += pz * pz
-    return box, m
+            _add_point(m0, m1, m2, i, np.float64(P[0, y, x]), np.float64(P[1, y, x]), np.float64(P[2, y, x]))
+    _symmetrize(m2)
+    return box, m0, m1, m2
 
 
 def _piece_stats(cc: np.ndarray, pieces: np.ndarray, n: int, P: np.ndarray) -> tuple[np.ndarray, list]:
     """Bounding boxes ``(k,4)`` (``y0, y1, x0, x1`` inclusive) and point moments ``(N, sum x (3,),
     sum x x^T (3,3))`` of the components ``pieces`` (ids of ``cc``, ``n`` components in all; ``P
-    (3,H,W)`` points), in one pass over the image (compiled with numba, else NumPy)."""
+    (3,H,W)`` points), in one pass over the image (compiled with numba, else NumPy and
+    :func:`.classify._bin_moments`)."""
     k = pieces.size
     lut = np.full(n, -1, np.int64)
     lut[pieces] = np.arange(k)
     if _rk.available():
-        box, m = _piece_stats_kernel(cc, lut, np.ascontiguousarray(P), k)
+        box, m0, m1, m2 = _piece_stats_kernel(cc, lut, np.ascontiguousarray(P), k)
     else:
+        from .classify import _bin_moments
+
         H, W = cc.shape
         sel = lut[cc.reshape(-1)]
         idx = np.flatnonzero(sel >= 0)
@@ -228,14 +225,9 @@ def _piece_stats(cc: np.ndarray, pieces: np.ndarray, n: int, P: np.ndarray) -> t
         np.maximum.at(box[:, 1], i, ys)
         np.minimum.at(box[:, 2], i, xs)
         np.maximum.at(box[:, 3], i, xs)
-        q = P.reshape(3, -1)[:, idx].astype(np.float64)
-        cols = [np.ones(idx.size), q[0], q[1], q[2], q[0] * q[0], q[0] * q[1], q[0] * q[2], q[1] * q[1], q[1] * q[2], q[2] * q[2]]
-        m = np.stack([np.bincount(i, weights=c, minlength=k) for c in cols], 1)
-    moms = []
-    for r in m:
-        s2 = np.array([[r[4], r[5], r[6]], [r[5], r[7], r[8]], [r[6], r[8], r[9]]])
-        moms.append((r[0], r[1:4].copy(), s2))
-    return box, moms
+        q = torch.from_numpy(np.ascontiguousarray(P.reshape(3, -1)[:, idx], dtype=np.float64))
+        m0, m1, m2 = (t.numpy() for t in _bin_moments(torch.from_numpy(i), q, k))
+    return box, [(m0[j], m1[j], m2[j]) for j in range(k)]
 
 
 def _bridged_groups(L: np.ndarray, cc: np.ndarray, segs: np.ndarray, pieces: np.ndarray, boxes: np.ndarray, moms: list,
