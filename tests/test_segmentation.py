@@ -2304,3 +2304,18 @@ def test_far_ball_grown_as_one_plane_is_other(seed):
     ball = next(q.id for q in gt_segments(r, 0) if q.extra["kind"] == "sphere")
     sid, cover, _ = _best(res.labels, r.instance[0] == ball)
     assert res.by_id(sid).cls == SurfaceClass.OTHER and cover > 0.7, (res.by_id(sid).cls, cover)
+
+
+def test_segment_docstring_gives_the_defaults():
+    """Every ``name`` (unit, value) default that ``segment()``'s docstring quotes is the default of
+    :data:`DEFAULTS` (the docstring had gone stale for ``s_min_plane`` and ``cell``)."""
+    import re
+
+    doc = " ".join(segment.__doc__.split())
+    quoted = re.findall(r"``(\w+)`` \((?:[^(),]*?, )?(-?[0-9][0-9.e-]*)\b", doc)
+    checked = 0
+    for name, value in quoted:
+        if name in DEFAULTS and not isinstance(DEFAULTS[name], bool) and isinstance(DEFAULTS[name], (int, float)):
+            assert math.isclose(float(value), float(DEFAULTS[name]), rel_tol=1e-9), (name, value, DEFAULTS[name])
+            checked += 1
+    assert checked >= 12, quoted

@@ -341,3 +341,4 @@ def test_piece_stats_compiled_equal_numpy(monkeypatch):
 def test_bad_bridge_arguments(kw, err):
     with pytest.raises(err, match=next(iter(kw))):
         segment(_frames(*_pole_scene(0.004)[:2]), **kw)
+

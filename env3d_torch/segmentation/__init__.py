@@ -158,8 +158,8 @@ def segment(frames, **overrides) -> list[SegmentationResult]:
         **overrides: thresholds, see :data:`DEFAULTS` and ``configs/segmentation/default.yaml``:
             ``alpha_th`` (rad, 0.611) mean-normal angle (6.53); ``s_th`` (share, 0.873) of smooth
             border pairs for a merge (6.55); ``d_th`` (cosine, 0.9) smooth normal pair (6.54,
-            reference implementation); ``s_min`` (px, 150) minimum segment; ``s_min_plane`` (px, 30)
-            minimum for a verified plane; ``cell`` (px, 8) block size; ``k_rms``/``k_px``/
+            reference implementation); ``s_min`` (px, 150) minimum segment; ``s_min_plane`` (px, 150)
+            minimum for a verified plane; ``cell`` (px, 10 at 640x480, scaled with the image) block size; ``k_rms``/``k_px``/
             ``k_merge``/``k_fill`` noise multiples; ``reclaim_iters`` (rings, 8) of the boundary
             reclamation (0 = off); ``reclaim_refits`` (2) plane refits from the reclaimed pixels,
             each followed by another reclamation; ``sigma_a`` (1/m, 1.425e-3), ``sigma_0`` (m, 2e-4)
