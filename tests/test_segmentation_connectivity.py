@@ -221,11 +221,14 @@ def _wall_bridge(z: np.ndarray, L: np.ndarray, f: float = 150.0, sigma: float = 
     v, u = np.mgrid[0:H, 0:W].astype(np.float64)
     P = np.stack([(u - W / 2) / f * z, (v - H / 2) / f * z, z])
     S = int(L.max()) + 1
+    from env3d_torch.segmentation.grg import PLANE, _Models
+
+    models = _Models("cpu")
+    for d in [2.0, 2.02, 2.0][:S]:
+        models.add(PLANE, torch.tensor([0.0, 0.0, -1.0]), d, torch.zeros(3), 0.0, 0.0, torch.zeros(3), torch.zeros(3, 3), s=sigma)
     opts = dict(k=3.0, gap=2, rms_ratio=1.1)
     opts.update(kw)
-    return PlaneBridge(P, z > 0, np.full((H, W), sigma), np.tile([0.0, 0.0, -1.0], (S, 1)),
-                       np.array([2.0, 2.02, 2.0][:S]), np.full(S, sigma), np.ones(S, bool), np.ones(S, bool),
-                       np.zeros((S, 3)), np.zeros(S), **opts)
+    return PlaneBridge(P, z > 0, np.full((H, W), sigma), models, **opts)
 
 
 def test_bridge_keeps_a_face_seen_past_an_occluders_end_together():
@@ -237,7 +240,7 @@ def test_bridge_keeps_a_face_seen_past_an_occluders_end_together():
     L[10:12, :] = 2  # the occluder's pixels (segment 2) ...
     z[10:12, 1:] = 1.5  # ... half a metre in front, but for column 0: the face itself, labelled 2
     B = _wall_bridge(z, L)
-    B.normal[2], B.d[2] = (0.0, 0.0, -1.0), 1.5
+    B.models.d[2] = 1.5
     new, parent = split_disconnected(torch.from_numpy(L), torch.tensor([50, 50, 10]), bridge=B)
     N = new.numpy()
     assert parent.tolist() == [0, 2] and (N[L == 0] == 0).all() and (N[L == 2] == 1).all()
@@ -247,7 +250,7 @@ def test_bridge_keeps_a_face_seen_past_an_occluders_end_together():
     z3 = z.copy()
     z3[12, 1:] = 1.5
     B3 = _wall_bridge(z3, three)
-    B3.normal[2], B3.d[2] = (0.0, 0.0, -1.0), 1.5
+    B3.models.d[2] = 1.5
     assert split_disconnected(torch.from_numpy(three), torch.tensor([50, 50, 10]), bridge=B3)[1].tolist() == [0, 0, 2]
     B3.gap = 3
     assert split_disconnected(torch.from_numpy(three), torch.tensor([50, 50, 10]), bridge=B3)[1].tolist() == [0, 2]
@@ -322,9 +325,11 @@ def test_piece_stats_compiled_equal_numpy(monkeypatch):
     n, cc, _, size = cn._pieces(np.ascontiguousarray(L, np.int64))
     P = rng.normal(size=(3,) + L.shape).astype(np.float32)
     pieces = np.flatnonzero(size > 0)[1::2]
-    box, mom = cn._piece_stats(cc, pieces, n, P)
+    box, *m = cn._piece_stats(cc, pieces, n, P)
+    mom = list(zip(*m))
     monkeypatch.setattr(rk, "available", lambda: False)
-    box2, mom2 = cn._piece_stats(cc, pieces, n, P)
+    box2, *m2 = cn._piece_stats(cc, pieces, n, P)
+    mom2 = list(zip(*m2))
     assert np.array_equal(box, box2)
     for p, (a, b) in zip(pieces, zip(mom, mom2)):
         ys, xs = np.nonzero(cc == p)

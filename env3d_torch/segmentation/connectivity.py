@@ -21,6 +21,7 @@ components in the raster order of their first pixels (tested equal).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -144,16 +145,16 @@ def same_label_components(labels: np.ndarray) -> tuple[int, np.ndarray]:
 @dataclass
 class PlaneBridge:
     """What :func:`split_disconnected` needs to keep the pieces of one plane segment together where
-    the plane continues across a narrow gap (:func:`_bridged_groups`). NumPy arrays; ``S`` segments
-    of the label image, ``(H,W)`` its size.
+    the plane continues across a narrow gap (:func:`_bridged_groups`). ``S`` segments of the label
+    image, ``(H,W)`` its size.
 
     Attributes:
-        points: ``(3,H,W)`` camera-frame points (m). valid: ``(H,W)`` bool.
+        points: ``(3,H,W)`` NumPy camera-frame points (m). valid: ``(H,W)`` bool.
         sigma: ``(H,W)`` depth noise bound per pixel (m).
-        normal: ``(S,3)`` unit normals (cylinders: the axis); d: ``(S,)`` plane offsets (m),
-            ``n . x + d = 0``; rms: ``(S,)`` model RMS (m).
-        plane: ``(S,)`` bool, the segments that may be joined; fitted: ``(S,)`` bool, the segments
-            with a model (plane or cylinder); origin ``(S,3)``, radius ``(S,)`` (m; 0: no cylinder).
+        models: the segments' model table on the CPU, row ``i`` for label ``i``
+            (:meth:`.grg._Models.rows`): ``type``, ``n``, ``d``, ``o``, ``r`` (the residuals of
+            :func:`.grg._model_residual`) and ``s``, the model RMS (m). Only plane segments are
+            joined.
         k: noise units of the on-plane test (``k_px``); gap: px, how far a gap pixel may lie from
             each of the two pieces (``bridge_gap``); rms_ratio: the coplanarity test's bound
             (``bridge_rms``).
@@ -162,13 +163,7 @@ class PlaneBridge:
     points: np.ndarray
     valid: np.ndarray
     sigma: np.ndarray
-    normal: np.ndarray
-    d: np.ndarray
-    rms: np.ndarray
-    plane: np.ndarray
-    fitted: np.ndarray
-    origin: np.ndarray
-    radius: np.ndarray
+    models: Any
     k: float
     gap: int
     rms_ratio: float
@@ -202,11 +197,11 @@ def _piece_stats_kernel(cc, lut, P, k):
     return box, m0, m1, m2
 
 
-def _piece_stats(cc: np.ndarray, pieces: np.ndarray, n: int, P: np.ndarray) -> tuple[np.ndarray, list]:
-    """Bounding boxes ``(k,4)`` (``y0, y1, x0, x1`` inclusive) and point moments ``(N, sum x (3,),
-    sum x x^T (3,3))`` of the components ``pieces`` (ids of ``cc``, ``n`` components in all; ``P
-    (3,H,W)`` points), in one pass over the image (compiled with numba, else NumPy and
-    :func:`.classify._bin_moments`)."""
+def _piece_stats(cc: np.ndarray, pieces: np.ndarray, n: int, P: np.ndarray):
+    """Bounding boxes ``(k,4)`` (``y0, y1, x0, x1`` inclusive), point counts ``(k,)``, sums
+    ``(k,3)`` and raw second moments ``(k,3,3)`` (float64) of the components ``pieces`` (ids of
+    ``cc``, ``n`` components in all; ``P (3,H,W)`` points), in one pass over the image (compiled
+    with numba, else NumPy and :func:`.classify._bin_moments`)."""
     k = pieces.size
     lut = np.full(n, -1, np.int64)
     lut[pieces] = np.arange(k)
@@ -227,44 +222,47 @@ def _piece_stats(cc: np.ndarray, pieces: np.ndarray, n: int, P: np.ndarray) -> t
         np.maximum.at(box[:, 3], i, xs)
         q = torch.from_numpy(np.ascontiguousarray(P.reshape(3, -1)[:, idx], dtype=np.float64))
         m0, m1, m2 = (t.numpy() for t in _bin_moments(torch.from_numpy(i), q, k))
-    return box, [(m0[j], m1[j], m2[j]) for j in range(k)]
+    return box, m0, m1, m2
 
 
-def _bridged_groups(L: np.ndarray, cc: np.ndarray, segs: np.ndarray, pieces: np.ndarray, boxes: np.ndarray, moms: list,
+def _bridged_groups(L: np.ndarray, cc: np.ndarray, segs: np.ndarray, pieces: np.ndarray, boxes: np.ndarray, moments: tuple,
                     bridge: PlaneBridge) -> np.ndarray:
     """Which pieces ``pieces`` (component ids of ``cc``, of the plane segments ``segs``, one entry
-    per piece; ``boxes``, ``moms`` their :func:`_piece_stats`) one surface joins across a narrow
-    gap. Two pieces of one segment are joined when a 4-connected path of gap pixels links them,
-    every gap pixel valid, within ``g = bridge.gap`` px (Chebyshev) of *both* pieces and on the
-    segment's plane: ``|n . x + d| <= k max(rms, sigma cos)`` (``k = bridge.k``, the noise bound of
-    the fill) and, for a pixel of another segment, within one noise unit of its own model's fit
-    (the surfaces meet there; a parallel face a step behind fits its own plane better by the
-    step). So only gaps up to ``g`` px wide are crossed, never a corridor along another surface.
-    The two pieces must also be one plane (:func:`_coplanar_pairs` with ``bridge.rms_ratio``).
-    Returns a group id per piece (joined pieces share one, the index of one of them)."""
+    per piece; ``boxes`` and ``moments = (m0, m1, m2)`` their :func:`_piece_stats`) one surface
+    joins across a narrow gap. Two pieces of one segment are joined when a 4-connected path of gap
+    pixels links them, every gap pixel valid, within ``g = bridge.gap`` px (Chebyshev) of *both*
+    pieces and on the segment's plane: ``|n . x + d| <= k max(rms, sigma cos)`` (``k = bridge.k``,
+    the noise bound of the fill) and, for a pixel of another segment, within one noise unit of its
+    own model's fit (:func:`.grg._model_residual`: the surfaces meet there; a parallel face a step
+    behind fits its own plane better by the step). So only gaps up to ``g`` px wide are crossed,
+    never a corridor along another surface. The two pieces must also be one plane
+    (:func:`_coplanar_pairs` with ``bridge.rms_ratio``). Returns a group id per piece (joined
+    pieces share one, the index of one of them)."""
     import cv2
+
+    from .cells import cos_incidence
+    from .grg import _model_residual
 
     g = int(bridge.gap)
     H, W = L.shape
+    M = bridge.models
     grp = np.arange(pieces.size)
-    box = [(int(b[0]) - g, int(b[1]) + g + 1, int(b[2]) - g, int(b[3]) + g + 1) for b in boxes]
+    box = boxes + np.array([-g, g + 1, -g, g + 1])  # widened by g, end-exclusive
     se = np.ones((2 * g + 1, 2 * g + 1), np.uint8)
-
     # candidate pairs: two pieces of one segment whose widened boxes overlap (the gap pixels lie
     # within g of both pieces); of those, the coplanar ones (all their plane fits in one call)
-    bx = np.asarray(box).reshape(-1, 4)
     I, J = np.triu_indices(pieces.size, 1)
-    cand = (segs[I] == segs[J]) & (np.maximum(bx[I, 0], bx[J, 0]) < np.minimum(bx[I, 1], bx[J, 1])) \
-        & (np.maximum(bx[I, 2], bx[J, 2]) < np.minimum(bx[I, 3], bx[J, 3]))
-    pairs = list(zip(I[cand].tolist(), J[cand].tolist()))
-    if not pairs:
+    lo = np.maximum(box[I], box[J])
+    hi = np.minimum(box[I], box[J])
+    cand = (segs[I] == segs[J]) & (lo[:, 0] < hi[:, 1]) & (lo[:, 2] < hi[:, 3])
+    I, J = I[cand], J[cand]
+    if not I.size:
         return grp
-    flat = _coplanar_pairs(moms, pairs, bridge.rms_ratio)
-    for (i, j), ok_ij in zip(pairs, flat):
+    flat = _coplanar_pairs(moments, I, J, bridge.rms_ratio)
+    for i, j, ok_ij in zip(I.tolist(), J.tolist(), flat.tolist()):
         if not ok_ij or grp[i] == grp[j]:
             continue  # not one plane, or joined already
-        bi, bj = box[i], box[j]
-        gy0, gy1, gx0, gx1 = max(bi[0], bj[0]), min(bi[1], bj[1]), max(bi[2], bj[2]), min(bi[3], bj[3])
+        gy0, gy1, gx0, gx1 = max(box[i, 0], box[j, 0]), min(box[i, 1], box[j, 1]), max(box[i, 2], box[j, 2]), min(box[i, 3], box[j, 3])
         # the crop: that overlap and the pieces' pixels within g + 1 of it (their dilation, the
         # pixels next to a gap pixel)
         y0, y1, x0, x1 = max(gy0 - g - 1, 0), min(gy1 + g + 1, H), max(gx0 - g - 1, 0), min(gx1 + g + 1, W)
@@ -276,28 +274,18 @@ def _bridged_groups(L: np.ndarray, cc: np.ndarray, segs: np.ndarray, pieces: np.
         gap &= bridge.valid[y0:y1, x0:x1]
         if not gap.any():
             continue
-        seg = int(segs[i])
         ys, xs = np.nonzero(gap)
-        q = bridge.points[:, y0 + ys, x0 + xs].astype(np.float64)
-        n = bridge.normal[seg]
-        r = n @ q
-        cos = np.maximum(np.abs(r) / np.maximum(np.sqrt((q * q).sum(0)), 1e-12), 0.2)
-        res = np.abs(r + bridge.d[seg])
-        tol = bridge.k * np.maximum(bridge.sigma[y0 + ys, x0 + xs] * cos, bridge.rms[seg])
+        q = torch.from_numpy(np.ascontiguousarray(bridge.points[:, y0 + ys, x0 + xs].T, dtype=np.float64))
+        own = torch.full((q.shape[0],), int(segs[i]), dtype=torch.long)
+        res = _model_residual(M, own, q)
+        sig = torch.from_numpy(bridge.sigma[y0 + ys, x0 + xs]).to(torch.float64)
+        tol = bridge.k * torch.maximum(sig * cos_incidence(M.n[own], q), M.s[own])
         ok = res <= tol
-        t = L[y0 + ys, x0 + xs]
-        oth = ok & (t >= 0) & (t != seg)
-        if oth.any():
-            to, qo = t[oth], q[:, oth]
-            nt = bridge.normal[to].T
-            ro = np.abs((nt * qo).sum(0) + bridge.d[to])
-            cyl = bridge.radius[to] > 0
-            if cyl.any():
-                w = qo[:, cyl] - bridge.origin[to[cyl]].T
-                a = (nt[:, cyl] * w).sum(0)
-                ro[cyl] = np.abs(np.sqrt(np.maximum((w * w).sum(0) - a * a, 0.0)) - bridge.radius[to[cyl]])
-            ro[~bridge.fitted[to]] = np.inf
-            ok[oth] = res[oth] <= ro + tol[oth] / bridge.k
+        t = torch.from_numpy(L[y0 + ys, x0 + xs])
+        oth = ok & (t >= 0) & (t != own)
+        if bool(oth.any()):  # (a segment without a model fits nothing: residual inf)
+            ok[oth] = res[oth] <= _model_residual(M, t[oth], q[oth]) + tol[oth] / bridge.k
+        ok = ok.numpy()
         if not ok.any():
             continue
         k = (mi > 0) | (mj > 0)
@@ -310,37 +298,32 @@ def _bridged_groups(L: np.ndarray, cc: np.ndarray, segs: np.ndarray, pieces: np.
     return grp
 
 
-def _coplanar_pairs(moms: list, pairs: list, ratio: float) -> np.ndarray:
-    """For each pair ``(i, j)`` of pieces (point moments ``moms[i] = (N, sum x, sum x x^T)``):
-    are they one plane? The RMS of their joint least-squares plane fit is at most ``ratio`` times
-    their pooled RMS, and each piece's RMS about the joint plane at most ``ratio`` times the larger
-    of its own fit's RMS and the joint fit's (two faces at an angle or a step apart fit one plane
-    worse; a small piece at an angle hardly moves the joint fit but lies off it). RMS values below
-    ``_RMS_FLOOR`` count as that (noise-free data). All fits in one batched ``eigh``. Returns
-    ``(len(pairs),)`` bool."""
-    N = np.array([m[0] for m in moms], np.float64)
-    S1 = np.stack([m[1] for m in moms])
-    S2 = np.stack([m[2] for m in moms])
-    I = np.array([p[0] for p in pairs])
-    J = np.array([p[1] for p in pairs])
+def _coplanar_pairs(moments: tuple, I: np.ndarray, J: np.ndarray, ratio: float) -> np.ndarray:
+    """For each pair ``(I[p], J[p])`` of pieces (point counts, sums and raw second moments
+    ``moments = (m0 (k,), m1 (k,3), m2 (k,3,3))``): are they one plane? The RMS of their joint
+    least-squares plane fit is at most ``ratio`` times their pooled RMS, and each piece's RMS about
+    the joint plane at most ``ratio`` times the larger of its own fit's RMS and the joint fit's
+    (two faces at an angle or a step apart fit one plane worse; a small piece at an angle hardly
+    moves the joint fit but lies off it). RMS values below ``_RMS_FLOOR`` count as that
+    (noise-free data). All fits in one call of :func:`.grg.plane_from_moments`. Returns
+    ``(len(I),)`` bool."""
+    from .grg import plane_from_moments
 
-    def cov(n, s1, s2):
-        mu = s1 / n[:, None]
-        return s2 / n[:, None, None] - mu[:, :, None] * mu[:, None, :], mu
-
-    ci, mi = cov(N[I], S1[I], S2[I])
-    cj, mj = cov(N[J], S1[J], S2[J])
-    ck, mk = cov(N[I] + N[J], S1[I] + S1[J], S2[I] + S2[J])
-    w, v = np.linalg.eigh(np.concatenate([ci, cj, ck]))
-    P = len(pairs)
-    ms = np.maximum(w[:, 0], 0.0)
+    m0, m1, m2 = moments
+    N = np.concatenate([m0[I], m0[J], m0[I] + m0[J]])
+    S1 = np.concatenate([m1[I], m1[J], m1[I] + m1[J]])
+    S2 = np.concatenate([m2[I], m2[J], m2[I] + m2[J]])
+    nrm, d, _, lam = (t.numpy() for t in plane_from_moments(*(torch.from_numpy(np.ascontiguousarray(a)) for a in (N, S1, S2))))
+    P = I.size
+    ms = lam[:, 0]  # mean squared distance to each fit's plane
     msi, msj, joint = ms[:P], ms[P:2 * P], ms[2 * P:]
-    nk = v[2 * P:, :, 0]  # the joint planes' normals
+    nk, dk = nrm[2 * P:], d[2 * P:]  # the joint planes
     f2, r2 = _RMS_FLOOR ** 2, ratio * ratio
-    pooled = (N[I] * msi + N[J] * msj) / (N[I] + N[J])
+    pooled = (N[:P] * msi + N[P:2 * P] * msj) / N[2 * P:]
     ok = joint <= r2 * np.maximum(pooled, f2)
-    for c, mu, own in ((ci, mi, msi), (cj, mj, msj)):  # each piece's mean squared distance to the joint plane
-        about = np.einsum("pa,pab,pb->p", nk, c, nk) + np.einsum("pa,pa->p", nk, mu - mk) ** 2
+    for sl, own in ((slice(0, P), msi), (slice(P, 2 * P), msj)):  # each piece's mean squared distance to the joint plane
+        n_, s1, s2 = N[sl], S1[sl], S2[sl]
+        about = (np.einsum("pa,pab,pb->p", nk, s2, nk) + 2.0 * dk * np.einsum("pa,pa->p", nk, s1)) / n_ + dk * dk
         ok &= about <= r2 * np.maximum(np.maximum(own, joint), f2)
     return ok
 
@@ -400,15 +383,15 @@ def split_disconnected(labels: Tensor, min_px: Tensor, return_counts: bool = Fal
     target = np.maximum.accumulate(np.where(first, np.arange(comp.size), 0))
     if bridge is not None and (own & ~first).any():  # pieces of one plane that one surface joins
         many = np.unique(seg[own & ~first])  # the plane segments with several pieces of their own
-        many = many[bridge.plane[many]]
+        from .grg import PLANE
+
+        many = many[(bridge.models.type[torch.from_numpy(many)] == PLANE).numpy()]
         at = np.flatnonzero(own & np.isin(seg, many))
         if at.size:
-            boxes, moms = _piece_stats(cc, comp[at], n, bridge.points)
-            grp = _bridged_groups(L, cc, seg[at], comp[at], boxes, moms, bridge)
-            lead = np.full(grp.size, -1)
-            for k_ in range(grp.size):  # a group's lead: its first (largest) piece; pieces in segment order
-                if lead[grp[k_]] < 0:
-                    lead[grp[k_]] = k_
+            box, m0, m1, m2 = _piece_stats(cc, comp[at], n, bridge.points)
+            grp = _bridged_groups(L, cc, seg[at], comp[at], box, (m0, m1, m2), bridge)
+            lead = np.full(grp.size, grp.size)
+            np.minimum.at(lead, grp, np.arange(grp.size))  # a group's lead: its first (largest) piece
             lead_of = at[lead[grp]]
             own[at] = at == lead_of  # a joined piece goes with its group's largest piece
             target[at] = lead_of

@@ -259,6 +259,14 @@ class _Models:
             setattr(self, k, torch.cat([getattr(self, k), getattr(other, k)]))
         return off
 
+    def rows(self, idx: Tensor, device=None) -> "_Models":
+        """A new table of the rows ``idx`` (in that order), on ``device`` (default: this table's)."""
+        dev = self.dev if device is None else device
+        out = _Models(dev)
+        for k in _MODEL_FIELDS:
+            out._t[k] = getattr(self, k)[idx].to(dev)
+        return out
+
     def add(self, typ, n, d, o, r, m0, m1, m2, s=None) -> int:
         vals = (n, d, o, r, m0, m1, m2, 0.0 if s is None else s)
         if self._cpu and not any(isinstance(v, Tensor) and v.requires_grad for v in vals):
@@ -1195,10 +1203,8 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
                     def npy(t):
                         return t.detach().cpu().numpy()
 
-                    bridge = PlaneBridge(npy(points[b]), npy(valid[b, 0]), npy(sigp), npy(models.n[kk]), npy(models.d[kk]),
-                                         npy(models.s[kk]), npy(typ_k == PLANE), npy(typ_k != OTHER), npy(models.o[kk]),
-                                         npy(torch.where(typ_k == CYL, models.r[kk], 0.0)), prm.k_px, prm.bridge_gap,
-                                         prm.bridge_rms)
+                    bridge = PlaneBridge(npy(points[b]), npy(valid[b, 0]), npy(sigp), models.rows(kk, "cpu"), prm.k_px,
+                                         prm.bridge_gap, prm.bridge_rms)
                 L, parent, cnt_k = split_disconnected(L, min_px, return_counts=True, bridge=bridge)
                 kk = kk[parent]
             fs = FrameSeg(L, models.type[kk], models.n[kk], models.d[kk], models.o[kk], models.r[kk], {})
