@@ -7,9 +7,8 @@ sides of an occluder is one model. :func:`split_disconnected` gives every piece 
 segment's minimum size a label of its own; smaller pieces stay with the segment's largest piece.
 With a :class:`PlaneBridge`, two pieces of one plane segment stay together where the plane itself
 continues across a gap of a few pixels between them and one plane fits both: a face seen past the
-end of an occluder in front of it (a cupboard's side panel past its shelves), a table top between
-the small gaps around the objects on it. A face a step behind the gap or at an angle to the plane
-does not join them.
+end of an occluder in front of it (a cupboard's side panel past its shelves), a one-pixel gap of
+unlabelled pixels. A face a step behind the gap or at an angle to the plane does not join them.
 
 On the CPU with numba the components come from a compiled two-pass labelling (provisional ids in
 raster order joined by a union-find; twice as fast as OpenCV here). Without numba they are
@@ -255,41 +254,43 @@ def _bridged_groups(L: np.ndarray, cc: np.ndarray, segs: np.ndarray, pieces: np.
     lo = np.maximum(box[I], box[J])
     hi = np.minimum(box[I], box[J])
     cand = (segs[I] == segs[J]) & (lo[:, 0] < hi[:, 1]) & (lo[:, 2] < hi[:, 3])
-    I, J = I[cand], J[cand]
+    I, J, lo, hi = I[cand], J[cand], lo[cand], hi[cand]
     if not I.size:
         return grp
     flat = _coplanar_pairs(moments, I, J, bridge.rms_ratio)
-    for i, j, ok_ij in zip(I.tolist(), J.tolist(), flat.tolist()):
-        if not ok_ij or grp[i] == grp[j]:
-            continue  # not one plane, or joined already
-        gy0, gy1, gx0, gx1 = max(box[i, 0], box[j, 0]), min(box[i, 1], box[j, 1]), max(box[i, 2], box[j, 2]), min(box[i, 3], box[j, 3])
-        # the crop: that overlap and the pieces' pixels within g + 1 of it (their dilation, the
-        # pixels next to a gap pixel)
+    I, J, lo, hi = I[flat], J[flat], lo[flat], hi[flat]
+    # every coplanar pair's crop and gap pixels (the overlap of their widened boxes, and the pieces'
+    # pixels within g + 1 of it: their dilation, the pixels next to a gap pixel) ...
+    crops = []
+    for i, j, (gy0, _, gx0, _), (_, gy1, _, gx1) in zip(I.tolist(), J.tolist(), lo.tolist(), hi.tolist()):
         y0, y1, x0, x1 = max(gy0 - g - 1, 0), min(gy1 + g + 1, H), max(gx0 - g - 1, 0), min(gx1 + g + 1, W)
         cs = cc[y0:y1, x0:x1]
         mi, mj = (cs == pieces[i]).view(np.uint8), (cs == pieces[j]).view(np.uint8)
-        if not mi.any() or not mj.any():
-            continue
-        gap = (cv2.dilate(mi, se) > 0) & (cv2.dilate(mj, se) > 0) & (mi == 0) & (mj == 0)
-        gap &= bridge.valid[y0:y1, x0:x1]
-        if not gap.any():
-            continue
+        gap = (cv2.dilate(mi, se) > 0) & (cv2.dilate(mj, se) > 0) & (mi == 0) & (mj == 0) & bridge.valid[y0:y1, x0:x1]
         ys, xs = np.nonzero(gap)
-        q = torch.from_numpy(np.ascontiguousarray(bridge.points[:, y0 + ys, x0 + xs].T, dtype=np.float64))
-        own = torch.full((q.shape[0],), int(segs[i]), dtype=torch.long)
-        res = _model_residual(M, own, q)
-        sig = torch.from_numpy(bridge.sigma[y0 + ys, x0 + xs]).to(torch.float64)
-        tol = bridge.k * torch.maximum(sig * cos_incidence(M.n[own], q), M.s[own])
-        ok = res <= tol
-        t = torch.from_numpy(L[y0 + ys, x0 + xs])
-        oth = ok & (t >= 0) & (t != own)
-        if bool(oth.any()):  # (a segment without a model fits nothing: residual inf)
-            ok[oth] = res[oth] <= _model_residual(M, t[oth], q[oth]) + tol[oth] / bridge.k
-        ok = ok.numpy()
-        if not ok.any():
-            continue
+        if ys.size:
+            crops.append((i, j, mi, mj, ys, xs, y0 + ys, x0 + xs))
+    if not crops:
+        return grp
+    # ... then the on-plane tests of all gap pixels at once
+    gy = np.concatenate([c[6] for c in crops])
+    gx = np.concatenate([c[7] for c in crops])
+    q = torch.from_numpy(np.ascontiguousarray(bridge.points[:, gy, gx].T, dtype=np.float64))
+    own = torch.from_numpy(np.repeat(segs[[c[0] for c in crops]], [c[4].size for c in crops]))
+    res = _model_residual(M, own, q)
+    sig = torch.from_numpy(bridge.sigma[gy, gx]).to(torch.float64)
+    tol = bridge.k * torch.maximum(sig * cos_incidence(M.n[own], q), M.s[own])
+    ok = res <= tol
+    t = torch.from_numpy(L[gy, gx])
+    oth = ok & (t >= 0) & (t != own)
+    if bool(oth.any()):  # (a segment without a model fits nothing: residual inf)
+        ok[oth] = res[oth] <= _model_residual(M, t[oth], q[oth]) + tol[oth] / bridge.k
+    ok = np.split(ok.numpy(), np.cumsum([c[4].size for c in crops])[:-1])
+    for (i, j, mi, mj, ys, xs, _, _), okc in zip(crops, ok):
+        if grp[i] == grp[j] or not okc.any():
+            continue  # joined already, or no gap pixel on the plane
         k = (mi > 0) | (mj > 0)
-        k[ys[ok], xs[ok]] = True
+        k[ys[okc], xs[okc]] = True
         _, comp = cv2.connectedComponents(k.view(np.uint8), connectivity=4)
         hit = np.zeros(int(comp.max()) + 1, bool)
         hit[comp[mi > 0]] = True
