@@ -199,8 +199,22 @@ def _cyl_err(res, gts, inst, L):
     return out
 
 
-def abw(root):
+def abw_frame(root, i: int):
+    """ABW test image ``i``: ``(Frames, GT labels (H,W) int64)``; the range image converted to depth
+    (m) with the image's calibration (two scanner settings) and its pinhole ``K``."""
     from PIL import Image
+    import env3d_torch
+
+    R = np.array(Image.open(root / f"abw.test.{i}.range")).astype(np.float64)
+    G = np.array(Image.open(root / f"abw.test.{i}.gt-seg")).astype(np.int64)
+    OFF, SCAL, F, C = (785.410786, 0.773545, 1610.981722, 1.4508) if i in (0, 19, 21, 25, 27, 28, 29) else (
+        771.016866, 0.791686, 1586.072821, 1.4508)
+    z = np.where(R > 0, (R / SCAL + OFF) / 1000.0, 0.0).astype(np.float32)
+    K = np.array([[F, 0, 255], [0, C * F, 255], [0, 0, 1]], np.float32)
+    return env3d_torch.Frames.from_depth(z[None], K[None]), G
+
+
+def abw(root):
     import env3d_torch
     from env3d_torch.eval import hoover_compare
 
@@ -208,13 +222,7 @@ def abw(root):
     tot = {T: dict(gt_regions=0, correct=0, over=0, under=0, missed=0, noise=0) for T in Ts}
     times = []
     for i in range(15):
-        R = np.array(Image.open(root / f"abw.test.{i}.range")).astype(np.float64)
-        G = np.array(Image.open(root / f"abw.test.{i}.gt-seg")).astype(np.int64)
-        OFF, SCAL, F, C = (785.410786, 0.773545, 1610.981722, 1.4508) if i in (0, 19, 21, 25, 27, 28, 29) else (
-            771.016866, 0.791686, 1586.072821, 1.4508)
-        z = np.where(R > 0, (R / SCAL + OFF) / 1000.0, 0.0).astype(np.float32)
-        K = np.array([[F, 0, 255], [0, C * F, 255], [0, 0, 1]], np.float32)
-        fr = env3d_torch.Frames.from_depth(z[None], K[None])
+        fr, G = abw_frame(root, i)
         t0 = time.perf_counter()
         L = env3d_torch.segment(fr, **OVERRIDES)[0].labels.numpy()
         times.append(time.perf_counter() - t0)
