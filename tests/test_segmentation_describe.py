@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -98,6 +99,35 @@ def test_mask_polygons_on_pixel_edges():
     p0, _ = mask_polygons(m, edge_px=0)  # the traced pixel centres: half a pixel short all round
     assert float(polygon_area(torch.tensor(p0.astype(np.float64)))) == pytest.approx(49 * 29)
     assert offset_polygon(np.array([[0, 0], [1, 0], [1, 1], [0, 1]]), -1.0) is None
+
+
+def test_mask_polygons_default_edge_traces_twice_the_resolution():
+    """edge_px = 0.25 (the default) traces the mask at twice the resolution: for axis-aligned
+    boundaries exactly the 1/4 px offset of the traced centres (outer contour out, hole into the
+    hole); on a blob the area agrees with the offset polygon's to a fraction of its perimeter."""
+    m = np.zeros((60, 80), np.uint8)
+    m[10:40, 20:70] = 1  # 50 x 30 px
+    m[20:26, 30:42] = 0  # a 12 x 6 hole
+    p, holes = mask_polygons(m)
+    assert p.dtype == np.float64
+    assert p[:, 0].min() == 19.75 and p[:, 0].max() == 69.25 and p[:, 1].min() == 9.75 and p[:, 1].max() == 39.25
+    assert float(polygon_area(torch.tensor(p))) == pytest.approx(49.5 * 29.5)
+    assert len(holes) == 1
+    h = holes[0]  # the traced hole (bordering pixel centres 29..42, 19..26) moved 1/4 px into the hole
+    assert h[:, 0].min() == 29.25 and h[:, 0].max() == 41.75 and h[:, 1].min() == 19.25 and h[:, 1].max() == 25.75
+    # its area: at most the moved rectangle's, at least that less the thinning's corner cuts
+    assert 12.5 * 6.5 - 38 * 1.5 / 2 <= float(polygon_area(torch.tensor(h))) <= 12.5 * 6.5
+    ref, _ = mask_polygons(m, edge_px=0.2500001)  # the polygon offset of the coarse trace: the same outer contour
+    assert float(polygon_area(torch.tensor(ref))) == pytest.approx(49.5 * 29.5, abs=1e-3)
+    yy, xx = np.mgrid[0:100, 0:120]
+    blob = ((((xx - 60) / 35.0) ** 2 + ((yy - 50) / 22.0) ** 2) < 1 + 0.2 * np.sin(7 * np.arctan2(yy - 50, xx - 60))).astype(np.uint8)
+    a2 = float(polygon_area(torch.tensor(mask_polygons(blob)[0])))
+    a1 = float(polygon_area(torch.tensor(mask_polygons(blob, edge_px=0.2500001)[0])))
+    perim = float(cv2.arcLength(mask_polygons(blob, edge_px=0)[0].astype(np.float32).reshape(-1, 1, 2), True))
+    assert abs(a2 - a1) <= 0.1 * perim  # within a tenth of a pixel along the boundary
+    assert a2 > float(polygon_area(torch.tensor(mask_polygons(blob, edge_px=0)[0].astype(np.float64))))  # outside the centres
+    # holes below min_area_px (px^2 of the moved hole polygon) are dropped
+    assert mask_polygons(m, min_area_px=12.5 * 6.5 + 1)[1] == []
 
 
 def test_describe_frame_hull_area_exact_fronto_parallel_rectangle():

@@ -12,6 +12,16 @@ axis-aligned pixel rectangle exact; for a 45 deg staircase the area-equivalent b
 pixels already enlarge a hull. The default ``0.25`` is the measured value at which the hulls of
 the synthetic presets are unbiased against the exact visible areas (signed median -0.1 %, was
 -0.9 % without the offset and +1.7 % with 0.5; ``docs/results_segmentation_speed.md``).
+
+That default needs no polygon offset: the mask is traced at twice the resolution
+(``cv2.resize``, nearest neighbour). Pixel ``u`` becomes the fine pixels ``2u`` and ``2u + 1``,
+whose centres lie at ``u - 1/4`` and ``u + 1/4``, so the fine trace runs through the original
+boundary pixel centres moved 1/4 px towards the pixel edges: outer contours outwards, holes into
+the hole, convex and concave corners mitred. For axis-aligned boundaries that is exactly the
+offset polygon. The thinning runs on the fine trace with the same tolerance in original pixels,
+so thinned staircases can differ from the offset of the thinned coarse trace by a fraction of a
+pixel; the hull areas of the synthetic presets agree within 0.1 percentage points
+(``docs/results_segmentation_speed.md``, round 22). Other ``edge_px`` values use the offset.
 """
 from __future__ import annotations
 
@@ -50,7 +60,10 @@ def mask_polygons(mask: np.ndarray, eps_px: float = 1.5, min_area_px: float = 4.
     """Outer contour (largest) and its holes of a binary mask as ``(N,2)`` pixel ``(u, v)`` arrays,
     thinned by Douglas-Peucker with tolerance ``eps_px`` pixels, then moved by ``edge_px`` pixels
     from the boundary pixel centres towards the pixel edges (0.5 = onto the edges of axis-aligned
-    boundaries; 0 keeps the traced centres, integer output; see the module doc). Holes smaller than ``min_area_px`` (traced area, px^2) are dropped."""
+    boundaries; 0 keeps the traced centres, integer output; 0.25, the default, traces the mask at
+    twice the resolution instead of offsetting, see the module doc). Holes smaller than
+    ``min_area_px`` (px^2; the area of the traced hole polygon, with ``edge_px=0.25`` of the one
+    already moved into the hole) are dropped."""
     import cv2
 
     # a 3x3 closing removes the one-pixel noise holes (and speeds up the contour bookkeeping); the
@@ -58,20 +71,26 @@ def mask_polygons(mask: np.ndarray, eps_px: float = 1.5, min_area_px: float = 4.
     m8 = mask.view(np.uint8) if (mask.dtype == np.bool_ and mask.flags.c_contiguous) else np.ascontiguousarray(mask.astype(np.uint8))
     m = cv2.copyMakeBorder(m8, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
     m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, _K3, borderType=cv2.BORDER_CONSTANT, borderValue=0)
-    cs, hier = cv2.findContours(m, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE, offset=(-1, -1))
+    f = 2 if edge_px == 0.25 else 1  # 1/4 px: the trace at twice the resolution (module doc)
+    if f == 2:
+        m = cv2.resize(m, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST)
+    cs, hier = cv2.findContours(m, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE, offset=(-f, -f))
     if not cs:
         return None, []
     hier = hier[0]
     outer = np.flatnonzero(hier[:, 3] < 0).tolist()
     best = outer[0] if len(outer) == 1 else max(outer, key=lambda i: cv2.contourArea(cs[i]))
-    poly = cv2.approxPolyDP(cs[best], eps_px, True)[:, 0, :]
+    eps = f * eps_px
+    poly = cv2.approxPolyDP(cs[best], eps, True)[:, 0, :]
     holes = []
     child = hier[best][2]
     while child >= 0:  # the holes of the chosen outer contour (siblings linked by 'next')
         c = cs[child]
-        if len(c) >= 4 and cv2.contourArea(c) >= min_area_px:
-            holes.append(cv2.approxPolyDP(c, eps_px, True)[:, 0, :])
+        if len(c) >= 4 and cv2.contourArea(c) >= f * f * min_area_px:
+            holes.append(cv2.approxPolyDP(c, eps, True)[:, 0, :])
         child = hier[child][0]
+    if f == 2:  # fine pixel j -> original pixel coordinate j / 2 - 1/4
+        return poly * 0.5 - 0.25, [h * 0.5 - 0.25 for h in holes if len(h) >= 3]
     if edge_px:
         p2 = offset_polygon(poly, edge_px)
         poly = p2 if p2 is not None else poly.astype(np.float64)
