@@ -4,7 +4,8 @@ fr1_rpy 0/100/200/390, the PCL organised clouds, synthetic kitchen/cupboard near
 ``compile=False``). The segment records are
 saved and compared too: the largest difference of the centroids and parameters (plane normal, d;
 cylinder axis, origin, radius, height; and how many records differ by more than 1e-5) and of the hull vertices (metres), how many hulls differ
-in their vertex count, and the cylinders (pixels, radius) found on one side only.
+in their vertex count, the relative differences of the hulls' enclosed areas (outer polygon less
+holes; independent of the vertex order), and the cylinders (pixels, radius) found on one side only.
 
 Run it in two checkouts (the first one imports ``env3d_torch`` from the current directory):
 
@@ -107,6 +108,24 @@ def main():
     print(f"records: largest parameter difference {d_rec:.3g} ({sum(d > 1e-5 for d in d_each)} of {len(d_each)} above 1e-5), "
           f"hull vertex difference {d_hull:.3g} m; "
           f"{n_shape} with another vertex count, {missing} present on one side only")
+    # the hulls' enclosed areas (outer polygon less its holes, m^2), which do not depend on the
+    # vertex order: the relative difference per record present on both sides
+    def net_areas(src: dict) -> dict:
+        out: dict = {}
+        for q in src:
+            if q.startswith("hull/"):
+                _, k, sid, j = q.split("/")
+                a = float(polygon_area(torch.from_numpy(np.asarray(src[q], np.float64))))
+                out[(k, sid)] = out.get((k, sid), 0.0) + (a if j == "0" else -a)
+        return out
+
+    from env3d_torch.segmentation.contours import polygon_area
+
+    a_ref, a_now = net_areas({q: ref[q] for q in ref.files}), net_areas(recs)
+    rel = np.array([abs(a_now[q] - a_ref[q]) / max(abs(a_ref[q]), 1e-12) for q in a_ref if q in a_now])
+    if rel.size:
+        print(f"hull areas (outer less holes) of {rel.size} segments: relative difference median {np.median(rel):.2e}, "
+              f"95th percentile {np.percentile(rel, 95):.2e}, largest {rel.max():.2e}")
     cyl = lambda src: {tuple(np.round(src[q], 4)) + (q.split("/")[1],) for q in src if q.startswith("cyl/")}  # noqa: E731
     was, now = cyl({q: ref[q] for q in ref.files}), cyl(recs)
     if any(q.startswith("cyl/") for q in ref.files):  # (older saves have no cylinder list)
