@@ -387,6 +387,53 @@ def test_trimmed_plane_of_a_strip_with_a_foreign_band():
         assert ang(n1c, n0c.detach()) < 0.02  # a clean strip: (almost) the plain fit
 
 
+def test_compiled_plane_fits_equal_the_tensor_fits(monkeypatch):
+    """Without gradients on the CPU the plane fits run compiled in float64 (_planes_from_cov,
+    _trimmed_planes): the same normals, offsets and eigenvalues as the tensor path, PCA and
+    errors-in-variables, rows without a noise scatter, in the inputs' dtype; with gradients the
+    tensor path runs (the graph is kept)."""
+    from env3d_torch.segmentation import describe as de
+
+    g = torch.Generator().manual_seed(11)
+    A = torch.randn(40, 3, 3, generator=g, dtype=torch.float64)
+    C = A @ A.transpose(1, 2)
+    C[:, 2, 2] *= 1e-4  # plane-like scatters
+    cen = torch.randn(40, 3, generator=g, dtype=torch.float64)
+    cen[:, 2] = cen[:, 2].abs() + 1.0
+    B = torch.randn(40, 3, 3, generator=g, dtype=torch.float64)
+    S = 1e-6 * B @ B.transpose(1, 2)
+    S[:4] = 0  # no noise scatter: the PCA normal
+    got = [de._planes_from_cov(C, cen, S), de._planes_from_cov(C, cen), de._planes_from_cov(C.float(), cen.float(), S.float())]
+    monkeypatch.setattr(de, "_COMPILED_FITS", False)
+    want = [de._planes_from_cov(C, cen, S), de._planes_from_cov(C, cen), de._planes_from_cov(C.float(), cen.float(), S.float())]
+    for a, b, tol in zip(got, want, (1e-12, 1e-12, 1e-4)):
+        for x, y in zip(a, b):
+            assert x.dtype == y.dtype and x.shape == y.shape
+            assert torch.allclose(x, y, atol=tol, rtol=0)
+    # the trimmed fit of a strip with a foreign band: compiled (no gradients) = tensor path
+    sig_of = lambda z: 1.425e-3 * z * z  # noqa: E731
+    p, _, _ = _strip_points(seed=2)
+    q = p[p[:, 0].argsort()[-30:]].clone()
+    q = q - (7 * sig_of(q[:, 2]))[:, None] * q / q[:, 2:3]
+    P = torch.cat([p, q]).T.contiguous()
+    cen1 = P.mean(1)
+    D = P - cen1[:, None]
+    C1 = (D @ D.T / P.shape[1])[None]
+    r = P / P[2:3] * sig_of(P[2:3])
+    S1 = (r @ r.T / P.shape[1])[None]
+    lo, hi = np.array([0]), np.array([P.shape[1]])
+    n0, d0, _ = de._planes_from_cov(C1, cen1[None], S1)
+    outs = []
+    for compiled in (True, False):
+        monkeypatch.setattr(de, "_COMPILED_FITS", compiled)
+        outs.append(de._trimmed_planes(P, lo, hi, C1, cen1[None], S1, n0, d0, sig_of, 3.0))
+    assert torch.allclose(outs[0][0], outs[1][0], atol=1e-10) and torch.allclose(outs[0][1], outs[1][1], atol=1e-10)
+    monkeypatch.setattr(de, "_COMPILED_FITS", True)
+    Pg = P.clone().requires_grad_(True)
+    n1, d1, _ = de._planes_from_cov(C1 + 0 * Pg.sum(), cen1[None], S1)  # a graph through C: the tensor path
+    assert n1.requires_grad and d1.requires_grad
+
+
 def test_compiled_segment_moments_equal_the_tensor_fits():
     """describe_frame's compiled centroids and plane scatters (CPU, no gradients) are the per-segment
     mean and scatter of the label-sorted points: empty segments stay zero, scatters only where asked."""

@@ -4,7 +4,8 @@ origin, radius, height range, contour polygon with holes, dominant colour (HSV h
 Speed (issue #5): with more than ``_FEW`` labels the pixels are sorted by label once (NumPy's
 stable sort is a radix sort for 8/16-bit keys) and gathered in one ``index_select``, per segment
 only views of that buffer are used; with a few labels each is gathered by its mask
-(``np.flatnonzero``, the mask is needed for its contour anyway), which is cheaper than the sort. The plane eigen-decompositions run as one batched ``eigh``, all plane contours are lifted in
+(``np.flatnonzero``, the mask is needed for its contour anyway), which is cheaper than the sort. The plane eigen-decompositions run as one batched ``eigh`` (without gradients on the CPU the
+plane fits, the trimmed refits included, run compiled in float64: :func:`_planes_from_cov`), all plane contours are lifted in
 one ray-plane intersection, and the colour histograms of all segments are one ``bincount`` over
 ``(segment, hue bin)``. Bounding boxes come from OpenCV (``boundingRect`` of the label mask).
 """
@@ -22,6 +23,8 @@ from .contours import mask_polygons, lift_points, _rays
 __all__ = ["describe_frame", "dominant_color", "dominant_colors", "rgb_to_hsv"]
 
 _CLS = {0: SurfaceClass.PLANE, 1: SurfaceClass.CYLINDER, 5: SurfaceClass.OTHER}
+#: plane fits without gradients compiled on the CPU (:func:`_planes_from_cov`; False: torch throughout)
+_COMPILED_FITS = True
 _FEW = 16  # (break-even ~18-20 labels, measured) up to this many labels each is gathered by its mask (np.flatnonzero) instead of one sort
 
 
@@ -148,7 +151,20 @@ def _planes_from_cov(C: Tensor, cen: Tensor, S: Tensor | None = None) -> tuple[T
     ``n^T C n / n^T S n`` (the residual variance in units of the noise it should have, a generalised
     eigenproblem ``C n = t S n``, smallest ``t``). It does not depend on the scale of ``S`` (a
     miscalibrated noise level changes nothing) and removes the tilt of PCA normals towards the
-    narrow direction of strips that are only a few noise widths wide."""
+    narrow direction of strips that are only a few noise widths wide.
+
+    Without gradients on the CPU (numba) the same steps run compiled in float64
+    (:func:`.fits_jit._cov_planes_kernel`; the results in ``C``'s dtype): a batch of small
+    ``linalg`` calls costs more in torch's dispatch than in the arithmetic."""
+    if (_COMPILED_FITS and C.device.type == "cpu" and C.shape[0] and not (C.requires_grad or cen.requires_grad
+                                                                            or (S is not None and S.requires_grad))):
+        from . import fits_jit
+
+        if fits_jit.available():
+            f64 = lambda t: np.ascontiguousarray(t.detach().numpy(), dtype=np.float64)  # noqa: E731
+            n, d, lam = fits_jit._cov_planes_kernel(f64(C), f64(cen), f64(S) if S is not None else np.zeros((C.shape[0], 3, 3)),
+                                                    S is not None)
+            return (torch.from_numpy(n).to(C.dtype), torch.from_numpy(d).to(C.dtype), torch.from_numpy(lam).to(C.dtype))
     lam, vec = torch.linalg.eigh(C)
     n = vec[..., 0]
     if S is not None:
@@ -191,6 +207,9 @@ def _trimmed_planes(X: Tensor, lo: np.ndarray, hi: np.ndarray, C: Tensor, cen: T
     if P == 0 or X.shape[1] == 0:
         return n, d
     dev, dt = C.device, C.dtype
+    if (_COMPILED_FITS and dev.type == "cpu" and _rk_available()
+            and not any(t is not None and t.requires_grad for t in (X, C, cen, S, n, d))):
+        return _trimmed_planes_np(X, lo, hi, C, cen, S, n, d, noise, k, iters)
     Xn = X.detach().cpu().numpy()
     Nf = torch.as_tensor(hi - lo, dtype=dt, device=dev)
     Cin, out, act = C, None, np.arange(P)
@@ -222,6 +241,78 @@ def _trimmed_planes(X: Tensor, lo: np.ndarray, hi: np.ndarray, C: Tensor, cen: T
         if act.size == 0:
             break
     return n, d
+
+
+def _rk_available() -> bool:
+    from . import rings
+
+    return rings.available()
+
+
+def _outlier_sums_kernel(X, io, so, cen, P):
+    """Counts ``(P,)``, sums ``(P,3)`` and summed outer products ``(P,3,3)`` (float64) of the points
+    ``X[:, io]`` about their segment's centroid ``cen[so]`` (``so`` the segment of each), in the
+    order of ``io``."""
+    no = np.zeros(P)
+    s1 = np.zeros((P, 3))
+    s2 = np.zeros((P, 3, 3))
+    q = np.zeros(3)
+    for t in range(io.size):
+        j = so[t]
+        for a in range(3):
+            q[a] = np.float64(X[a, io[t]]) - cen[j, a]
+        no[j] += 1.0
+        for a in range(3):
+            s1[j, a] += q[a]
+            for b in range(3):
+                s2[j, a, b] += q[a] * q[b]
+    return no, s1, s2
+
+
+def _trimmed_planes_np(X: Tensor, lo: np.ndarray, hi: np.ndarray, C: Tensor, cen: Tensor, S: Tensor | None, n: Tensor,
+                       d: Tensor, noise, k: float, iters: int) -> tuple[Tensor, Tensor]:
+    """:func:`_trimmed_planes` without gradients on the CPU: the same rounds in float64 with the
+    compiled outlier test, moment sums and plane fits (:func:`.fits_jit._cov_planes_kernel`);
+    results in ``C``'s dtype."""
+    from . import fits_jit
+    from .rings import plane_outliers
+
+    P = int(cen.shape[0])
+    Xn = X.detach().numpy()
+    C64 = np.ascontiguousarray(C.numpy(), dtype=np.float64)
+    cen64 = np.ascontiguousarray(cen.numpy(), dtype=np.float64)
+    S64 = np.ascontiguousarray(S.numpy(), dtype=np.float64) if S is not None else np.zeros((P, 3, 3))
+    n64 = np.ascontiguousarray(n.detach().numpy(), dtype=np.float64)
+    d64 = np.ascontiguousarray(d.detach().numpy(), dtype=np.float64)
+    Nf = (hi - lo).astype(np.float64)
+    Cin, out, act = C64, None, np.arange(P)
+    for _ in range(iters):
+        nd = n64
+        rms = np.sqrt(np.maximum(np.einsum("pi,pij,pj->p", nd, Cin, nd), 0.0))
+        o_ = plane_outliers(Xn, noise, lo[act], hi[act], nd[act], d64[act], rms[act], k)
+        if out is None:
+            out = o_
+        else:  # only the segments whose plane moved were tested again
+            for j in act.tolist():
+                out[lo[j]:hi[j]] = o_[lo[j]:hi[j]]
+        io = np.flatnonzero(out)
+        if io.size == 0:
+            break
+        so = np.searchsorted(lo, io, side="right") - 1
+        no, s1, s2 = _outlier_sums_kernel(Xn, io, so, cen64, P)
+        Nin = Nf - no
+        ok = Nin >= 3
+        Ni = np.maximum(Nin, 1.0)
+        delta = -s1 / Ni[:, None]  # inlier centroid - centroid
+        Cin = np.where(ok[:, None, None], (Nf[:, None, None] * C64 - s2) / Ni[:, None, None] - delta[:, :, None] * delta[:, None, :], C64)
+        n64, d64, _ = fits_jit._cov_planes_kernel(np.ascontiguousarray(Cin), np.ascontiguousarray(np.where(ok[:, None], cen64 + delta, cen64)),
+                                                  S64, S is not None)
+        # next round: the segments whose plane turned by more than 1 mrad (the others keep their inliers)
+        act = np.flatnonzero(np.abs((n64 * nd).sum(1)) < math.cos(1e-3))
+        if act.size == 0:
+            break
+    dt = C.dtype
+    return torch.from_numpy(n64).to(dt), torch.from_numpy(d64).to(dt)
 
 
 #: at most this many concentration steps (refit on the kept share, re-select) of :func:`_strip_planes`
@@ -630,4 +721,5 @@ def _split_into(dst: dict, ks: list, polys: dict, xyz: Tensor) -> None:
 
 from .rings import jit_all as _jit_all, _noise_kernel  # noqa: E402  (the kernels call the compiled noise kernel)
 
-_jit_all(globals(), ("_mean_outer_into", "_segment_moments_kernel", "_noise_scatter_kernel", "_plane_noise_scatters_kernel"))
+_jit_all(globals(), ("_mean_outer_into", "_segment_moments_kernel", "_noise_scatter_kernel", "_plane_noise_scatters_kernel",
+                     "_outlier_sums_kernel"))

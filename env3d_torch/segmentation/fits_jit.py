@@ -1068,14 +1068,16 @@ def _lower_solve3(Lc, B):
     return X
 
 
-def _cov_plane_into(C, cen, S, has_s, nrm):
+def _cov_plane_into(C, cen, S, has_s, nrm, lam_out):
     """:func:`.describe._planes_from_cov` of one plane: scatter ``C (3,3)`` (symmetric), centroid
     ``cen (3,)``, noise scatter ``S (3,3)`` (``has_s``: errors-in-variables, else PCA) -> normal into
-    ``nrm (3,)`` towards the camera; returns ``d``. LAPACK ``eigh`` as torch; the Cholesky factor
-    and the triangular solves of the 3x3 generalised problem by hand."""
+    ``nrm (3,)`` towards the camera and the eigenvalues of ``C`` (ascending) into ``lam_out (3,)``;
+    returns ``d``. LAPACK ``eigh`` as torch; the Cholesky factor and the triangular solves of the
+    3x3 generalised problem by hand."""
     lam, vec = np.linalg.eigh(C)
     for i in range(3):
         nrm[i] = vec[i, 0]
+        lam_out[i] = lam[i]
     if has_s and S[0, 0] + S[1, 1] + S[2, 2] > 0:
         tr = C[0, 0] + C[1, 1] + C[2, 2]
         A = C.copy()
@@ -1127,6 +1129,7 @@ def _strip_steps_kernel(Xd, sz, inv_r, start, cnt, nj, dj, St, has_s, keep, iter
     (:func:`_cov_plane_into`, with the noise scatter ``St[j]`` when ``has_s``)."""
     m = cnt.size
     nrm = np.zeros(3)
+    lam_j = np.zeros(3)
     cen = np.zeros(3)
     C = np.zeros((3, 3))
     for j in range(m):
@@ -1161,11 +1164,38 @@ def _strip_steps_kernel(Xd, sz, inv_r, start, cnt, nj, dj, St, has_s, keep, iter
                         for v in range(3):
                             s2[u, v] += Xd[u, a + i] * Xd[v, a + i]
             _centred_scatter(m0, s1, s2, cen, C)
-            dj[j] = _cov_plane_into(C, cen, St[j], has_s, nrm)
+            dj[j] = _cov_plane_into(C, cen, St[j], has_s, nrm, lam_j)
             for u in range(3):
                 nj[j, u] = nrm[u]
 
 
+def _cov_planes_kernel(C, cen, S, has_s):
+    """:func:`.describe._planes_from_cov` of ``P`` planes (:func:`_cov_plane_into` each): scatters
+    ``C (P,3,3)``, centroids ``cen (P,3)``, noise scatters ``S (P,3,3)`` (used when ``has_s``), all
+    float64. Returns ``n (P,3)``, ``d (P,)``, the eigenvalues of ``C`` ``(P,3)`` ascending."""
+    P = C.shape[0]
+    n = np.zeros((P, 3))
+    d = np.zeros(P)
+    lam = np.zeros((P, 3))
+    nrm = np.zeros(3)
+    lp = np.zeros(3)
+    Cp = np.zeros((3, 3))
+    Sp = np.zeros((3, 3))
+    cp = np.zeros(3)
+    for p in range(P):
+        for i in range(3):
+            cp[i] = cen[p, i]
+            for j in range(3):
+                Cp[i, j] = C[p, i, j]
+                Sp[i, j] = S[p, i, j] if has_s else 0.0
+        d[p] = _cov_plane_into(Cp, cp, Sp, has_s, nrm, lp)
+        for i in range(3):
+            n[p, i] = nrm[i]
+            lam[p, i] = lp[i]
+    return n, d, lam
+
+
 jit_all(globals(), ("_add_normal_equations", "_mirror_upper", "_plane_hyp_kernel", "_drop_kernel", "_ransac_round_kernel", "_sphere_fit_kernel", "_normal_ratios_kernel", "_plane_inliers_kernel", "_largest_set_kernel", "_centred_scatter", "_plane_fit_into", "_plane_fit_kernel",
                     "_planes_fit_kernel", "_sigma_ci", "_part_fits", "_union_fits", "_component_sums", "_merge_scores", "_keep_mutual_best", "_chain_test",
-                    "_cell_merge_kernel", "_final_merge_kernel", "_lower_solve3", "_cov_plane_into", "_strip_steps_kernel"))
+                    "_cell_merge_kernel", "_final_merge_kernel", "_lower_solve3", "_cov_plane_into", "_strip_steps_kernel",
+                    "_cov_planes_kernel"))
