@@ -12,7 +12,7 @@ import torch
 from env3d_torch import Frames, SurfaceClass
 from env3d_torch.segmentation import segment
 from env3d_torch.segmentation import grg
-from env3d_torch.segmentation.cells import flat_nonzero, lut_take
+from env3d_torch.segmentation.cells import flat_nonzero, lut_take, unique_keys
 
 
 def test_flat_nonzero_and_lut_take_equal_torch():
@@ -29,6 +29,22 @@ def test_flat_nonzero_and_lut_take_equal_torch():
     blut = lut > 3
     assert torch.equal(lut_take(blut, idx), blut[idx])
     assert lut_take(lut, torch.zeros(0, dtype=torch.long)).numel() == 0
+
+
+def test_unique_keys_equal_torch_unique():
+    """The bincount form of torch.unique for keys in [0, K): the same sorted keys, inverse and counts
+    (int64), for small and large ranges, empty input, 2-D keys and keys outside the range (torch's)."""
+    g = torch.Generator().manual_seed(0)
+    for n, K in ((1000, 50), (100000, 10000), (10, 10 ** 7), (0, 5)):
+        k = torch.randint(0, K, (n,), generator=g)
+        got, want = unique_keys(k, K, True, True), torch.unique(k, return_inverse=True, return_counts=True)
+        assert all(torch.equal(a, b) and a.dtype == b.dtype for a, b in zip(got, want))
+        assert torch.equal(unique_keys(k, K), torch.unique(k))
+    k = torch.randint(0, 30, (4, 7), generator=g)
+    got, want = unique_keys(k, 30, return_inverse=True), torch.unique(k, return_inverse=True)
+    assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1]) and got[1].shape == (4, 7)
+    k = torch.tensor([3, -1, 2, 9])  # outside [0, 5): torch's result
+    assert all(torch.equal(a, b) for a, b in zip(unique_keys(k, 5, True, True), torch.unique(k, return_inverse=True, return_counts=True)))
 
 
 def test_normal_noise_scale_formula():

@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["CellStats", "cell_stats", "sigma_model", "box_moments", "sym3_eig", "NoiseModel", "estimate_noise", "flat_nonzero", "lut_take"]
+__all__ = ["CellStats", "cell_stats", "sigma_model", "box_moments", "sym3_eig", "NoiseModel", "estimate_noise", "flat_nonzero", "lut_take", "unique_keys"]
 
 
 def sym3_eig(C: Tensor) -> tuple[Tensor, Tensor]:
@@ -55,6 +55,28 @@ def flat_nonzero(mask: Tensor) -> Tensor:
     if mask.device.type == "cpu":
         return torch.from_numpy(np.flatnonzero(mask.contiguous().numpy()))
     return torch.nonzero(mask.reshape(-1)).squeeze(1)
+
+
+def unique_keys(key: Tensor, K: int, return_inverse: bool = False, return_counts: bool = False):
+    """``torch.unique(key, sorted=True, return_inverse=..., return_counts=...)`` of int64 keys in
+    ``[0, K)`` (e.g. label pairs ``lo * R + hi``). On the CPU, when ``K`` is at most
+    ``max(2^16, 4 len(key))``, by one ``np.bincount`` instead of a sort (the same values: sorted
+    unique keys, each key's index among them, their counts); otherwise, or for keys outside the
+    range, torch's."""
+    if key.device.type == "cpu" and key.dtype == torch.int64 and 0 < K <= max(1 << 16, 4 * key.numel()):
+        k = key.contiguous().numpy().reshape(-1)
+        if k.size and 0 <= k.min() and k.max() < K:
+            cnt = np.bincount(k, minlength=K)
+            uk = np.flatnonzero(cnt)
+            out = [torch.from_numpy(uk)]
+            if return_inverse:
+                lut = np.zeros(K, np.int64)
+                lut[uk] = np.arange(uk.size)
+                out.append(torch.from_numpy(lut[k]).view(key.shape))
+            if return_counts:
+                out.append(torch.from_numpy(cnt[uk]))
+            return out[0] if len(out) == 1 else tuple(out)
+    return torch.unique(key, return_inverse=return_inverse, return_counts=return_counts)
 
 
 def pixels_in(lut: Tensor, lab: Tensor) -> Tensor:

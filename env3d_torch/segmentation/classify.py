@@ -979,7 +979,7 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
     from .rings import edge_components
     from .graph import _gap_pairs
     from .grg import PLANE, CYL, plane_from_moments
-    from .cells import pixels_in
+    from .cells import pixels_in, unique_keys
 
     H, W = L.shape
     R = len(models)
@@ -1002,7 +1002,7 @@ def merge_cylinder_strips(L: Tensor, P: Tensor, models, sig: Tensor, jump: Tenso
     if la.numel() == 0:
         return L
     lo, hi = torch.minimum(la, lb), torch.maximum(la, lb)
-    uk, cnt = torch.unique(lo * R + hi, return_counts=True)
+    uk, cnt = unique_keys(lo * R + hi, R * R, return_counts=True)
     E0, E1 = uk // R, uk % R
     cosn = (models.n[E0] * models.n[E1]).sum(-1).abs()
     acc = pl[E0] & pl[E1] & (cnt >= min_pairs) & (cosn >= math.cos(max_angle)) & (cosn < math.cos(math.radians(2.0)))

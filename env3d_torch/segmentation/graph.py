@@ -261,7 +261,7 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
     id; apply it as ``lut[L]`` on the labelled pixels).
     """
     from .grg import plane_from_moments, PLANE
-    from .cells import cos_incidence, lut_take
+    from .cells import cos_incidence, lut_take, unique_keys
     from . import rings as _rk
     from . import fits_jit
 
@@ -292,7 +292,7 @@ def merge_segments(L: Tensor, models, P: Tensor, sig: Tensor, jump: Tensor, nois
         return lut
     # the pairs' edges between the original segments (later rounds work on these few edges and map
     # every pair through its original edge: the pairs themselves are gathered once per round)
-    uo, inv_o, cnt_o = torch.unique(torch.minimum(la0, lb0) * R + torch.maximum(la0, lb0), return_inverse=True, return_counts=True)
+    uo, inv_o, cnt_o = unique_keys(torch.minimum(la0, lb0) * R + torch.maximum(la0, lb0), R * R, return_inverse=True, return_counts=True)
     O0, O1 = uo // R, uo % R
     tbl = (models.m0, models.m1, models.m2, models.n, models.d, models.o, models.s)
     nargs = _noise_kernel_args(noise)

@@ -42,7 +42,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .cells import cell_prefix, estimate_noise, cos_incidence, flat_nonzero, lut_take
+from .cells import cell_prefix, estimate_noise, cos_incidence, flat_nonzero, lut_take, unique_keys
 
 __all__ = ["GRGParams", "grg_frames", "fast_normals", "FrameSeg", "PLANE", "CYL", "OTHER"]
 
@@ -954,13 +954,13 @@ def _carve(L: Tensor, P: Tensor, models: _Models, sig: Tensor, noise, prm: GRGPa
     cid = torch.from_numpy(cid_n).to(dev)
     cs = torch.from_numpy(np.flatnonzero(cid_n >= 0)).to(dev)
     key = cid[cs] * R + Lf[cs]  # a component within one segment
-    uk, inv, cnt = torch.unique(key, return_inverse=True, return_counts=True)
+    uk, inv, cnt = unique_keys(key, off * R, return_inverse=True, return_counts=True)
     big = cnt * sub * sub >= max(3 * sub * sub, prm.s_min // 2)
     if not bool(big.any()):
         return None
     keep = big[inv]
     cs, inv = cs[keep], inv[keep]
-    _, inv = torch.unique(inv, return_inverse=True)
+    _, inv = unique_keys(inv, int(big.numel()), return_inverse=True)
     uk = uk[big]
     C = int(uk.numel())
     f = float(sub * sub)
