@@ -824,6 +824,7 @@ def split_layers(L: Tensor, P: Tensor, models, sig: Tensor, prm, passes: int = 3
         new labels ``(H,W)``.
     """
     from .grg import PLANE, plane_from_moments
+    from .cells import pixels_in
     from .classify import _bin_moments
 
     _check_labels(L)
@@ -842,7 +843,10 @@ def split_layers(L: Tensor, P: Tensor, models, sig: Tensor, prm, passes: int = 3
     todo = None
     for _ in range(passes):
         R = len(models)
-        cnt = torch.bincount(Lf + 1, minlength=R + 1)[1:]
+        if dev.type == "cpu":  # NumPy's bincount is several times faster than torch's on a label image
+            cnt = torch.from_numpy(np.bincount((Lf + 1).numpy(), minlength=R + 1)[1:])
+        else:
+            cnt = torch.bincount(Lf + 1, minlength=R + 1)[1:]
         elig = (models.type == PLANE) & (cnt >= 2 * n_min)
         if todo is not None:
             elig &= todo
@@ -867,7 +871,7 @@ def split_layers(L: Tensor, P: Tensor, models, sig: Tensor, prm, passes: int = 3
         R2 = len(models)
         isin = torch.zeros(R2 + 1, dtype=torch.bool, device=dev)
         isin[ids + 1] = True
-        sel = torch.nonzero(isin[Lf + 1]).squeeze(1)
+        sel = pixels_in(isin, Lf + 1)  # (ascending)
         m0, m1, m2 = _bin_moments(Lf[sel], Pd[:, sel].to(torch.float64).contiguous(), R2)
         nrm, d, mu, lam = plane_from_moments(m0[ids], m1[ids], m2[ids])
         for f, v in (("m0", m0[ids]), ("m1", m1[ids]), ("m2", m2[ids]), ("n", nrm), ("d", d), ("o", mu),
