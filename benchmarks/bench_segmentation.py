@@ -12,7 +12,7 @@ Tables:
   is not the calling thread's, so that row has wall time only),
   Open3D and kornia peers;
 * stages: median per-stage wall times of ``segment()`` (``meta["times_ms"]`` of the GRG stages,
-  ``meta["time_ms"]["describe"]``), and the description parts (contours, their pyclipper edge
+  ``meta["time_ms"]["describe"]``), and the description parts (contours, with and without their 1/4 px edge
   offset, colour);
 * normals: the per-pixel normals the segmenter could use (``env3d_torch.normals`` NNB, the
   private ``grg.fast_normals``) against the block statistics it does use (``cells.cell_stats``).

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from env3d_torch import Frames, segment
-from env3d_torch.segmentation.contours import (footprint_area, hull_area, mask_polygons, offset_polygon,
+from env3d_torch.segmentation.contours import (footprint_area, hull_area, lift_points, mask_polygons, offset_polygon,
                                                polygon_area)
 from env3d_torch.segmentation.describe import describe_frame, dominant_color, dominant_colors, rgb_to_hsv
 from env3d_torch.segmentation.grg import FrameSeg
@@ -128,6 +128,34 @@ def test_mask_polygons_default_edge_traces_twice_the_resolution():
     assert a2 > float(polygon_area(torch.tensor(mask_polygons(blob, edge_px=0)[0].astype(np.float64))))  # outside the centres
     # holes below min_area_px (px^2 of the moved hole polygon) are dropped
     assert mask_polygons(m, min_area_px=12.5 * 6.5 + 1)[1] == []
+
+
+def test_non_plane_hull_vertices_are_points_of_their_segment():
+    """The hull of a segment without a plane (an "other" segment, a cylinder) is lifted from the
+    point image: every vertex takes the point of a pixel of its own segment, also on the left and
+    top edges (the 1/4 px edge offset puts those vertices left of / above the boundary pixels) and
+    where the mask's closing filled a notch, never the camera centre of a pixel without depth nor
+    a point of the neighbouring segment."""
+    P, _ = _plane_points([0.1, -0.2, -1.0], 1.5)
+    z0 = P[2].clone()
+    L = torch.full((H, W), -1, dtype=torch.long)
+    L[30:80, 40:110] = 0  # "other"
+    L[30:80, 110:130] = 1  # a plane right of it
+    L[50, 40] = -1  # a one-pixel notch on the left edge (the closing fills it)
+    P = torch.where((L >= 0)[None], P, torch.zeros_like(P))  # no depth outside the segments
+    P[:, 30:80, 110:130] *= 1.2  # the plane lies behind
+    P[:, 50, 40] = 0.0  # the notch pixel has no depth
+    fs = _frameseg(L, [5, 0], n=torch.tensor([[0.0, 0.0, -1.0], [0.0, 0.0, -1.0]], dtype=torch.float64),
+                   d=torch.tensor([0.0, 1.8], dtype=torch.float64))
+    s = describe_frame(fs, P, _K())[0]
+    assert s.hull is not None and s.hull.shape[0] >= 4
+    seg_pts = P[:, L == 0].T
+    d = torch.cdist(s.hull, seg_pts).min(1).values
+    assert float(d.max()) == 0.0  # every vertex is a point of the segment
+    assert bool((s.hull[:, 2] > 0).all())
+    # the rounding of lift_points alone: to the nearest pixel, clipped to the image
+    q = lift_points(np.array([[39.75, 29.75], [-0.4, 200.0]]), P)
+    assert torch.equal(q[0], P[:, 30, 40]) and torch.equal(q[1], P[:, H - 1, 0])
 
 
 def test_describe_frame_hull_area_exact_fronto_parallel_rectangle():

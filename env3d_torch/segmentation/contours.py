@@ -157,8 +157,30 @@ def lift_plane(uv: np.ndarray, K: Tensor, normal: Tensor, d: Tensor) -> Tensor:
     return r * (-d / den)[:, None]
 
 
-def lift_points(uv: np.ndarray, points: Tensor) -> Tensor:
-    """3-D points of pixels ``uv (N,2)`` from a ``(3,H,W)`` point image."""
-    u = torch.as_tensor(uv[:, 0], dtype=torch.long, device=points.device)
-    v = torch.as_tensor(uv[:, 1], dtype=torch.long, device=points.device)
-    return points[:, v, u].T
+def lift_points(uv: np.ndarray, points: Tensor, labels: np.ndarray | None = None, ids: np.ndarray | None = None) -> Tensor:
+    """3-D points ``(N,3)`` of the pixels nearest to ``uv (N,2)`` (pixel coordinates, rounded and
+    clipped to the image) from a ``(3,H,W)`` point image.
+
+    With ``labels (H,W)`` and ``ids (N,)``: each vertex takes the point of the nearest pixel of label
+    ``ids[i]`` in the 3x3 neighbourhood of its rounded pixel (that pixel when it is of the label; the
+    rounded pixel when none is). A contour vertex of a segment lies up to half a pixel outside its
+    pixels (the edge offset), and the mask's closing adds pixels of other segments or without depth:
+    their points are not the segment's (a point without depth is the camera centre)."""
+    H, W = points.shape[-2:]
+    uv = np.asarray(uv, np.float64).reshape(-1, 2)
+    u = np.clip(np.rint(uv[:, 0]), 0, W - 1).astype(np.int64)
+    v = np.clip(np.rint(uv[:, 1]), 0, H - 1).astype(np.int64)
+    if labels is not None and uv.shape[0]:
+        ids = np.asarray(ids).reshape(-1)
+        best = np.where(labels[v, u] == ids, 0.0, np.inf)  # the rounded pixel first
+        bu, bv = u.copy(), v.copy()
+        for dv in (-1, 0, 1):
+            for du in (-1, 0, 1):
+                uu, vv = np.clip(u + du, 0, W - 1), np.clip(v + dv, 0, H - 1)
+                d = (uu - uv[:, 0]) ** 2 + (vv - uv[:, 1]) ** 2
+                take = (labels[vv, uu] == ids) & (d < best)
+                bu, bv, best = np.where(take, uu, bu), np.where(take, vv, bv), np.where(take, d, best)
+        u, v = bu, bv
+    ut = torch.as_tensor(u, dtype=torch.long, device=points.device)
+    vt = torch.as_tensor(v, dtype=torch.long, device=points.device)
+    return points[:, vt, ut].T

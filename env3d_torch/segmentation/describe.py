@@ -679,7 +679,8 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
         ok = [k for k in polys if k not in plane_of]
         if ok:
             uv = np.concatenate([q for k in ok for q in polys[k]])
-            xyz = lift_points(np.clip(uv, 0, [W - 1, H - 1]), points)
+            ids = np.repeat([k + 1 for k in ok], [sum(len(q) for q in polys[k]) for k in ok])  # (the keys of key2)
+            xyz = lift_points(uv, points, key2, ids)  # each vertex on a pixel of its own segment
             _split_into(hull_of, ok, polys, xyz)
     cols = None
     if color is not None:
