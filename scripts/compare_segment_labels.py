@@ -126,6 +126,12 @@ def main():
     if rel.size:
         print(f"hull areas (outer less holes) of {rel.size} segments: relative difference median {np.median(rel):.2e}, "
               f"95th percentile {np.percentile(rel, 95):.2e}, largest {rel.max():.2e}")
+    def at_origin(src: dict) -> tuple[int, int]:  # hull vertices without depth (the camera centre), and their segments
+        segs = {tuple(q.split("/")[1:3]) for q in src if q.startswith("hull/") and bool((np.asarray(src[q])[:, 2] <= 0).any())}
+        return sum(int((np.asarray(src[q])[:, 2] <= 0).sum()) for q in src if q.startswith("hull/")), len(segs)
+
+    (v0, s0), (v1, s1) = at_origin({q: ref[q] for q in ref.files}), at_origin(recs)
+    print(f"hull vertices at the camera centre (no depth): before {v0} in {s0} segments, now {v1} in {s1}")
     cyl = lambda src: {tuple(np.round(src[q], 4)) + (q.split("/")[1],) for q in src if q.startswith("cyl/")}  # noqa: E731
     was, now = cyl({q: ref[q] for q in ref.files}), cyl(recs)
     if any(q.startswith("cyl/") for q in ref.files):  # (older saves have no cylinder list)
