@@ -8,7 +8,7 @@ thread (``time.process_time``) is reported: on the shared machine it is the stea
 
 Tables:
 * methods: GRG full / planes only (with and without the re-split) / no hulls / B=8 per frame
-  (also B=1, B=8 and B=8 with ``workers=2`` in alternating rounds; the worker processes' CPU time
+  (also B=1, B=8 and B=8 with ``workers=2`` in alternating rounds, B=1 and B=8 in turn first; the worker processes' CPU time
   is not the calling thread's, so that row has wall time only),
   Open3D and kornia peers;
 * stages: median per-stage wall times of ``segment()`` (``meta["times_ms"]`` of the GRG stages,
@@ -97,20 +97,27 @@ def main():
         cpu[name] = median_cpu(f, n)
     rows["GRG full per frame (B=8)"] = median_time(lambda: seg(fr8), max(1, A.reps // 2)) / 8
     cpu["GRG full per frame (B=8)"] = median_cpu(lambda: seg(fr8), max(1, A.reps // 2)) / 8
-    # B=1 and B=8 in alternating rounds (8 single frames, then one batch of 8): the same minutes,
-    # so the machine's drift does not enter the comparison
+    # B=1 and B=8 in alternating rounds (8 single frames and one batch of 8, every other round the
+    # batch first): the same minutes, so the machine's drift does not enter the comparison
     w1, w8, c1, c8, ww = [], [], [], [], []
     seg(fr8, workers=2)  # forks the worker pool once
-    for _ in range(A.reps):
+
+    def singles():
         c0, t0 = time.process_time(), time.perf_counter()
         for _ in range(8):
             seg(fr)
         w1.append((time.perf_counter() - t0) / 8)
         c1.append((time.process_time() - c0) / 8)
+
+    def batch():
         c0, t0 = time.process_time(), time.perf_counter()
         seg(fr8)
         w8.append((time.perf_counter() - t0) / 8)
         c8.append((time.process_time() - c0) / 8)
+
+    for rnd in range(A.reps):
+        for f in ((singles, batch) if rnd % 2 == 0 else (batch, singles)):
+            f()
         t0 = time.perf_counter()
         seg(fr8, workers=2)
         ww.append((time.perf_counter() - t0) / 8)

@@ -15,7 +15,8 @@ For every group of joined pieces, every piece but the largest is compared with t
 
 On TUM fr1_rpy (no GT) every ``--step``-th frame. Prints one row per join and a summary (right /
 wrong joins on the presets; on TUM the joins whose ``about/own`` or ``angle`` exceed the largest
-value among the presets' right joins), and writes ``benchmarks/results/diag_bridge_joins.json``
+value among the presets' right joins; per data set the joins that a bound on the sensor's noise,
+``about <= 1.1 max(own RMS, sigma cos)``, would drop), and writes ``benchmarks/results/diag_bridge_joins.json``
 (or ``--out``).
 
     ENV3D_DATA=../shared/data .venv/bin/python scripts/diag_bridge_joins.py [--seeds 0,1,2] [--step 40] [--set KEY=VALUE]
@@ -161,6 +162,10 @@ def main() -> None:
         lim = {c: max(j[c] for j in right) for c in ("angle_deg", "about_over_own", "about_over_sig")}
         summary["right_max"] = lim
         summary["tum_beyond_right_max"] = {c: sum(j[c] > v for j in rows["tum"]) for c, v in lim.items()}
+    # the joins that a per-piece bound on the sensor's noise instead of the joint fit's RMS would
+    # drop: the piece's RMS about the joint plane above 1.1 times both its own RMS and sigma cos
+    for part in ("synthetic", "abw", "tum"):
+        summary[part + "_dropped_by_noise_bound"] = sum(j["about_over_own"] > 1.1 and j["about_over_sig"] > 1.1 for j in rows[part])
     for part in ("synthetic", "abw", "tum"):
         if rows[part]:
             summary[part + "_median"] = {c: float(np.median([j[c] for j in rows[part]])) for c in cols}
