@@ -201,8 +201,6 @@ def _trimmed_planes(X: Tensor, lo: np.ndarray, hi: np.ndarray, C: Tensor, cen: T
     A border band of a neighbouring face or a few floor pixels at a leg's foot, a few per cent of a
     narrow strip's pixels, tilt its plane by tenths of a radian. Returns ``n (P,3)``, ``d (P,)``;
     segments left with fewer than 3 inliers keep their plain fit."""
-    from .rings import plane_outliers
-
     P = int(cen.shape[0])
     if P == 0 or X.shape[1] == 0:
         return n, d
@@ -216,12 +214,7 @@ def _trimmed_planes(X: Tensor, lo: np.ndarray, hi: np.ndarray, C: Tensor, cen: T
     for _ in range(iters):
         nd = n.detach()
         rms = torch.einsum("pi,pij,pj->p", nd, Cin.detach(), nd).clamp_min(0).sqrt()
-        o_ = plane_outliers(Xn, noise, lo[act], hi[act], nd.cpu().numpy()[act], d.detach().cpu().numpy()[act], rms.cpu().numpy()[act], k)
-        if out is None:
-            out = o_
-        else:  # only the segments whose plane moved were tested again
-            for j in act.tolist():
-                out[lo[j]:hi[j]] = o_[lo[j]:hi[j]]
+        out = _update_outliers(out, Xn, noise, lo, hi, act, nd.cpu().numpy(), d.detach().cpu().numpy(), rms.cpu().numpy(), k)
         io = np.flatnonzero(out)
         if io.size == 0:
             break
@@ -241,6 +234,21 @@ def _trimmed_planes(X: Tensor, lo: np.ndarray, hi: np.ndarray, C: Tensor, cen: T
         if act.size == 0:
             break
     return n, d
+
+
+def _update_outliers(out, Xn: np.ndarray, noise, lo: np.ndarray, hi: np.ndarray, act: np.ndarray, n: np.ndarray, d: np.ndarray,
+                     rms: np.ndarray, k: float) -> np.ndarray:
+    """One round's outlier test (:func:`.rings.plane_outliers`) of the segments ``act`` (planes
+    ``n (P,3)``, ``d (P,)``, ``rms (P,)``; segment ``j`` holds ``Xn[:, lo[j]:hi[j]]``), merged
+    into the mask of the round before (``out``; ``None`` in the first round)."""
+    from .rings import plane_outliers
+
+    o_ = plane_outliers(Xn, noise, lo[act], hi[act], n[act], d[act], rms[act], k)
+    if out is None:
+        return o_
+    for j in act.tolist():  # only the segments whose plane moved were tested again
+        out[lo[j]:hi[j]] = o_[lo[j]:hi[j]]
+    return out
 
 
 def _rk_available() -> bool:
@@ -275,7 +283,6 @@ def _trimmed_planes_np(X: Tensor, lo: np.ndarray, hi: np.ndarray, C: Tensor, cen
     compiled outlier test, moment sums and plane fits (:func:`.fits_jit._cov_planes_kernel`);
     results in ``C``'s dtype."""
     from . import fits_jit
-    from .rings import plane_outliers
 
     P = int(cen.shape[0])
     Xn = X.detach().numpy()
@@ -289,12 +296,7 @@ def _trimmed_planes_np(X: Tensor, lo: np.ndarray, hi: np.ndarray, C: Tensor, cen
     for _ in range(iters):
         nd = n64
         rms = np.sqrt(np.maximum(np.einsum("pi,pij,pj->p", nd, Cin, nd), 0.0))
-        o_ = plane_outliers(Xn, noise, lo[act], hi[act], nd[act], d64[act], rms[act], k)
-        if out is None:
-            out = o_
-        else:  # only the segments whose plane moved were tested again
-            for j in act.tolist():
-                out[lo[j]:hi[j]] = o_[lo[j]:hi[j]]
+        out = _update_outliers(out, Xn, noise, lo, hi, act, nd, d64, rms, k)
         io = np.flatnonzero(out)
         if io.size == 0:
             break
