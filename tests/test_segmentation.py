@@ -150,6 +150,35 @@ def test_can_is_one_cylinder_with_radius_and_axis():
     assert h.shape == (2,) and float(h[1] - h[0]) > 0.2
 
 
+def test_cylinder_hull_lies_on_the_cylinder():
+    """A can's hull is lifted onto its cylinder (rays intersected with it, the silhouette vertices
+    radially onto it): every vertex at the radius from the axis, on the camera's side, and near
+    the segment's own points."""
+    z, K, lab = can_scene()
+    fr = _frames(z, K)
+    res = segment(fr)[0]
+    sid, _, _ = _best(res.labels, lab == 1)
+    sg = res.by_id(sid)
+    assert sg.cls == SurfaceClass.CYLINDER and sg.hull is not None and sg.hull.shape[0] >= 4
+    a, o, r = sg.params["axis"].double(), sg.params["origin"].double(), float(sg.params["radius"])
+    h = sg.hull.double()
+    q = h - o
+    dist = torch.linalg.vector_norm(q - (q @ a)[:, None] * a, dim=-1)
+    assert torch.allclose(dist, torch.full_like(dist, r), atol=1e-6)
+    assert bool((h[:, 2] > 0).all()) and float(torch.linalg.vector_norm(h, dim=-1).max()) < float(torch.linalg.vector_norm(o)) + 0.2
+    pts = (env3d_torch.unproject(fr) * fr.valid)[0].reshape(3, -1)[:, (res.labels == sid).reshape(-1)].T.double()
+    assert float(torch.cdist(h, pts).min(1).values.max()) < 0.01  # within 1 cm of the can's points
+    # lift_cylinder itself: a ray through the axis meets the surface at the radius in front of it
+    from env3d_torch.segmentation.contours import lift_cylinder
+
+    K0 = torch.tensor([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]], dtype=torch.float64)
+    p = lift_cylinder(np.array([[50.0, 50.0], [95.0, 50.0]]), K0, torch.tensor([[0.0, 1, 0]] * 2, dtype=torch.float64),
+                      torch.tensor([[0.0, 0, 2]] * 2, dtype=torch.float64), torch.tensor([0.1, 0.1], dtype=torch.float64))
+    assert torch.allclose(p[0], torch.tensor([0.0, 0, 1.9], dtype=torch.float64), atol=1e-12)
+    q1 = p[1] - torch.tensor([0.0, 0, 2], dtype=torch.float64)
+    assert abs(float(torch.hypot(q1[0], q1[2])) - 0.1) < 1e-12  # the ray misses: radially onto the surface
+
+
 def test_two_coplanar_touching_rectangles_merge():
     # two rectangles of one plane (tilted), touching along x = 0; a far wall behind
     n = np.array([0.0, -0.3, -1.0])

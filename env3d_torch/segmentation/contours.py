@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["mask_polygons", "offset_polygon", "lift_plane", "lift_points", "polygon_area", "hull_area",
+__all__ = ["mask_polygons", "offset_polygon", "lift_plane", "lift_cylinder", "lift_points", "polygon_area", "hull_area",
            "footprint_area"]
 
 _K3 = np.ones((3, 3), np.uint8)  # the 3x3 closing's structuring element
@@ -155,6 +155,32 @@ def lift_plane(uv: np.ndarray, K: Tensor, normal: Tensor, d: Tensor) -> Tensor:
     den = r @ normal
     den = torch.where(den.abs() < 1e-9, torch.full_like(den, -1e-9), den)
     return r * (-d / den)[:, None]
+
+
+def lift_cylinder(uv: np.ndarray, K: Tensor, axis: Tensor, origin: Tensor, radius: Tensor) -> Tensor:
+    """Intersect the pixel rays of ``uv (N,2)`` with cylinders (unit ``axis (N,3)``, ``origin
+    (N,3)`` on the axis, ``radius (N,)``; one per ray) -> ``(N,3)``, the nearer intersection (the
+    face the camera sees). A ray that misses its cylinder (a vertex on the silhouette, moved
+    outwards by the hull's edge offset) takes the point of the surface nearest to the ray's closest
+    approach to the axis. Differentiable in the cylinder parameters."""
+    r = _rays(uv, K, axis.dtype, axis.device)  # (N,3), z-component 1
+    ra = (r * axis).sum(-1, keepdim=True)
+    oa = (origin * axis).sum(-1, keepdim=True)
+    w = r - ra * axis  # the rays' and the origins' components across the axis
+    q = origin - oa * axis
+    A = (w * w).sum(-1).clamp_min(1e-18)
+    B = (w * q).sum(-1)
+    C = (q * q).sum(-1) - radius * radius
+    disc = B * B - A * C
+    sq = disc.clamp_min(0).sqrt()
+    t = (B - sq) / A  # the nearer root; at the closest approach when it misses
+    t = torch.where(t > 0, t, (B + sq) / A)  # (a camera inside the cylinder: the root in front of it)
+    p = t[:, None] * r
+    po = p - origin
+    perp = po - (po * axis).sum(-1, keepdim=True) * axis
+    pn = torch.linalg.vector_norm(perp, dim=-1, keepdim=True).clamp_min(1e-12)
+    on = p - perp + radius[:, None] * perp / pn  # radially onto the surface (the intersection itself when there is one)
+    return torch.where((disc >= 0)[:, None], p, on)
 
 
 def lift_points(uv: np.ndarray, points: Tensor, labels: np.ndarray | None = None, ids: np.ndarray | None = None) -> Tensor:

@@ -18,7 +18,7 @@ import torch
 from torch import Tensor
 
 from ..types import Segment, SurfaceClass
-from .contours import mask_polygons, lift_points, _rays
+from .contours import mask_polygons, lift_cylinder, lift_points, _rays
 
 __all__ = ["describe_frame", "dominant_color", "dominant_colors", "rgb_to_hsv"]
 
@@ -534,7 +534,10 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
         K: ``(3,3)``; color: optional ``(3,H,W)`` in ``[0,1]``.
         hulls: trace contours (``cv2.findContours`` + Douglas-Peucker ``eps_px`` pixels), holes of
             at least ``min_hole_px`` pixels, moved ``edge_px`` pixels from the boundary pixel
-            centres towards the pixel edges (:func:`.contours.mask_polygons`).
+            centres towards the pixel edges (:func:`.contours.mask_polygons`), lifted to 3-D on the
+            primitive: the vertices' rays intersected with the plane (:func:`.contours.lift_plane`)
+            or the cylinder (:func:`.contours.lift_cylinder`); an "other" segment's vertices are
+            points of its own pixels (:func:`.contours.lift_points`).
         k_fit: robust plane fits (:func:`_trimmed_planes`): pixels farther than ``k_fit`` noise units
             (``max(sigma cos, rms)``) from their segment's plane do not enter its reported plane
             (0 = plain fit of all pixels; needs ``fs.noise``, the depth-noise model).
@@ -678,8 +681,14 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
             den = torch.where(den.abs() < 1e-9, torch.full_like(den, -1e-9), den)
             xyz = r * (-dd / den)[:, None]
             _split_into(hull_of, pk, polys, xyz)
-        ok = [k for k in polys if k not in plane_of]
-        if ok:
+        ck = [k for k in polys if k not in plane_of and types[k] == 1]
+        if ck:  # cylinders: the rays intersected with the cylinder
+            uv = np.concatenate([q for k in ck for q in polys[k]])
+            rep = torch.as_tensor(np.repeat(ck, [sum(len(q) for q in polys[k]) for k in ck]), device=dev)
+            xyz = lift_cylinder(uv, K, fs.n[rep].to(dt), fs.o[rep].to(dt), fs.r[rep].to(dt))
+            _split_into(hull_of, ck, polys, xyz)
+        ok = [k for k in polys if k not in plane_of and types[k] != 1]
+        if ok:  # no primitive: from the point image
             uv = np.concatenate([q for k in ok for q in polys[k]])
             ids = np.repeat([k + 1 for k in ok], [sum(len(q) for q in polys[k]) for k in ok])  # (the keys of key2)
             xyz = lift_points(uv, points, key2, ids)  # each vertex on a pixel of its own segment
