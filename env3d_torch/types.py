@@ -50,7 +50,9 @@ class Segment:
             towards the camera; cylinders ``{"axis": (3,) unit, "origin": (3,) point on the axis,
             "radius": (), "height": (2,) min/max of (x - origin) . axis}``. Tensors (they keep the
             autograd graph when the depth required grad).
-        hull: ``(N, 3)`` outer contour polygon lifted onto the primitive, or ``None``.
+        hull: ``(N, 3)`` outer contour polygon (metres, camera frame) lifted onto the primitive
+            (planes and cylinders: the vertices' rays intersected with it; an "other" segment's
+            vertices are points of its own pixels), or ``None``.
         holes: list of ``(M, 3)`` hole polygons.
         color: ``(3,)`` RGB in ``[0,1]`` (dominant hue), or ``None`` without colour.
         extra: free-form diagnostics (eigenvalue ratios, fit residuals, ...).
