@@ -179,6 +179,24 @@ def test_cylinder_hull_lies_on_the_cylinder():
     assert abs(float(torch.hypot(q1[0], q1[2])) - 0.1) < 1e-12  # the ray misses: radially onto the surface
 
 
+def test_lift_cylinder_gradcheck():
+    """lift_cylinder is differentiable in the cylinder's axis, origin and radius (float64), for a ray
+    that meets the cylinder and one that misses it."""
+    from env3d_torch.segmentation.contours import lift_cylinder
+
+    K0 = torch.tensor([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]], dtype=torch.float64)
+    uv = np.array([[52.0, 40.0], [56.5, 60.0]])  # inside the silhouette, and just outside it
+
+    def f(a, o, r):
+        a = a / torch.linalg.vector_norm(a, dim=-1, keepdim=True)
+        return lift_cylinder(uv, K0, a, o, r)
+
+    a = torch.tensor([[0.05, 1.0, 0.02]] * 2, dtype=torch.float64, requires_grad=True)
+    o = torch.tensor([[0.0, 0.0, 2.0]] * 2, dtype=torch.float64, requires_grad=True)
+    r = torch.tensor([0.1, 0.1], dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(f, (a, o, r))
+
+
 def test_two_coplanar_touching_rectangles_merge():
     # two rectangles of one plane (tilted), touching along x = 0; a far wall behind
     n = np.array([0.0, -0.3, -1.0])
