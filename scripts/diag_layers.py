@@ -62,16 +62,11 @@ def _collect(frames_iter) -> dict:
 
 
 def _abw():
-    from PIL import Image
+    from env3d_torch.data.readers import read_abw
 
     root = env3d_torch.data_root() / "abw"
     for i in range(15):
-        R = np.array(Image.open(root / f"abw.test.{i}.range")).astype(np.float64)
-        OFF, SCAL, F, C = (785.410786, 0.773545, 1610.981722, 1.4508) if i in (0, 19, 21, 25, 27, 28, 29) else (
-            771.016866, 0.791686, 1586.072821, 1.4508)
-        z = np.where(R > 0, (R / SCAL + OFF) / 1000.0, 0.0).astype(np.float32)
-        K = np.array([[F, 0, 255], [0, C * F, 255], [0, 0, 1]], np.float32)
-        yield f"abw{i}", env3d_torch.Frames.from_depth(z[None], K[None])
+        yield f"abw{i}", read_abw(root / f"abw.test.{i}.range")[0]
 
 
 def _tum():

@@ -13,21 +13,18 @@ import sys
 import pathlib
 
 import numpy as np
-import torch
-from PIL import Image
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 import env3d_torch  # noqa: E402
-from env3d_torch import Frames, segment  # noqa: E402
+from env3d_torch import segment  # noqa: E402
 
 
 def abw_frame(base: pathlib.Path, i: int):
-    R = np.array(Image.open(base / f"abw.test.{i}.range")).astype(np.float64)
-    G = np.array(Image.open(base / f"abw.test.{i}.gt-seg")).astype(np.int64)
-    OFF, SCAL, F, C = (785.410786, 0.773545, 1610.981722, 1.4508) if i in (0, 19, 21, 25, 27, 28, 29) else (771.016866, 0.791686, 1586.072821, 1.4508)
-    z = np.where(R > 0, (R / SCAL + OFF) / 1000.0, 0.0).astype(np.float32)
-    K = np.array([[F, 0, 255], [0, C * F, 255], [0, 0, 1]], np.float32)
-    return Frames.from_depth(torch.from_numpy(z[None]), torch.from_numpy(K[None])), G
+    """ABW test image ``i``: ``(Frames, GT labels (H,W) int64)`` (the library's reader)."""
+    from env3d_torch.data.readers import read_abw
+
+    fr, G = read_abw(pathlib.Path(base) / f"abw.test.{i}.range")
+    return fr, G[0].numpy()
 
 
 def diagnose(G: np.ndarray, S: np.ndarray, T: float = 0.8):

@@ -200,18 +200,12 @@ def _cyl_err(res, gts, inst, L):
 
 
 def abw_frame(root, i: int):
-    """ABW test image ``i``: ``(Frames, GT labels (H,W) int64)``; the range image converted to depth
-    (m) with the image's calibration (two scanner settings) and its pinhole ``K``."""
-    from PIL import Image
-    import env3d_torch
+    """ABW test image ``i``: ``(Frames, GT labels (H,W) int64)`` by the library's reader
+    (:func:`env3d_torch.data.readers.read_abw`: the image's calibration, metres, its pinhole ``K``)."""
+    from env3d_torch.data.readers import read_abw
 
-    R = np.array(Image.open(root / f"abw.test.{i}.range")).astype(np.float64)
-    G = np.array(Image.open(root / f"abw.test.{i}.gt-seg")).astype(np.int64)
-    OFF, SCAL, F, C = (785.410786, 0.773545, 1610.981722, 1.4508) if i in (0, 19, 21, 25, 27, 28, 29) else (
-        771.016866, 0.791686, 1586.072821, 1.4508)
-    z = np.where(R > 0, (R / SCAL + OFF) / 1000.0, 0.0).astype(np.float32)
-    K = np.array([[F, 0, 255], [0, C * F, 255], [0, 0, 1]], np.float32)
-    return env3d_torch.Frames.from_depth(z[None], K[None]), G
+    fr, G = read_abw(pathlib.Path(root) / f"abw.test.{i}.range")
+    return fr, G[0].numpy()
 
 
 def abw(root):
