@@ -480,25 +480,6 @@ def _models_of(planes):
     return m
 
 
-def test_model_table_add_rows_equals_add_one_by_one():
-    """_Models.add_rows of k rows gives the ids and the table of k add() calls (float32 values too)."""
-    from env3d_torch.segmentation.grg import _Models, PLANE
-
-    g = torch.Generator().manual_seed(3)
-    k = 5
-    vals = [torch.randn(k, *sh, generator=g, dtype=torch.float64) for sh in ((3,), (), (3,), (), (), (3,), (3, 3), ())]
-    vals[0] = vals[0].float()  # mixed dtypes, as the callers pass
-    a, b = _Models(torch.device("cpu")), _Models(torch.device("cpu"))
-    for m in (a, b):
-        m.add(PLANE, *(v[0] for v in vals[:7]), s=vals[7][0])  # an existing row first
-    ids_a = [a.add(PLANE, *(v[i] for v in vals[:7]), s=vals[7][i]) for i in range(k)]
-    ids_b = b.add_rows(PLANE, *vals)
-    assert ids_b.tolist() == ids_a == list(range(1, k + 1))
-    for f in ("type", "n", "d", "o", "r", "m0", "m1", "m2", "s"):
-        assert torch.equal(getattr(a, f), getattr(b, f)), f
-    assert b.add_rows(PLANE, *(v[:0] for v in vals)).numel() == 0 and len(b) == k + 1
-
-
 def test_reclaim_gives_a_border_band_back_to_its_face():
     from env3d_torch.segmentation.grg import _reclaim, GRGParams
 

@@ -267,23 +267,6 @@ class _Models:
             out._t[k] = getattr(self, k)[idx].to(dev)
         return out
 
-    def add_rows(self, typ: int, n: Tensor, d: Tensor, o: Tensor, r: Tensor, m0: Tensor, m1: Tensor, m2: Tensor,
-                 s: Tensor) -> Tensor:
-        """:meth:`add` of ``k`` rows of one type at once (``n (k,3)``, ``d (k,)``, ``o (k,3)``, ``r (k,)``,
-        ``m0 (k,)``, ``m1 (k,3)``, ``m2 (k,3,3)``, ``s (k,)``), in order; returns their ids ``(k,)``."""
-        k = int(d.shape[0])
-        first = len(self)
-        if k == 0:
-            return torch.zeros(0, dtype=torch.long, device=d.device)
-        if self._cpu and not any(v.requires_grad for v in (n, d, o, r, m0, m1, m2, s)):
-            cols = [v.detach().to(torch.float64).reshape(k, -1).tolist() for v in (n, d, o, r, m0, m1, m2, s)]
-            for i in range(k):  # the rows as add() keeps them (Python numbers, appended at the next access)
-                self._pending.append([int(typ)] + [c[i] if len(c[i]) > 1 else c[i][0] for c in cols])
-        else:
-            for i in range(k):
-                self.add(typ, n[i], d[i], o[i], r[i], m0[i], m1[i], m2[i], s=s[i])
-        return torch.arange(first, first + k, device=d.device)
-
     def add(self, typ, n, d, o, r, m0, m1, m2, s=None) -> int:
         vals = (n, d, o, r, m0, m1, m2, 0.0 if s is None else s)
         if self._cpu and not any(isinstance(v, Tensor) and v.requires_grad for v in vals):
@@ -1002,9 +985,9 @@ def _carve(L: Tensor, P: Tensor, models: _Models, sig: Tensor, noise, prm: GRGPa
     if not bool(ok.any()):
         return None
     newid = torch.full((C,), -1, dtype=torch.long, device=dev)
-    j = torch.nonzero(ok).squeeze(1)
-    newid[j] = models.add_rows(PLANE, cn[j], cd[j], cmu[j], torch.zeros(j.numel(), dtype=torch.float64, device=dev), m0[j], m1[j],
-                               m2[j], crms[j])
+    zero = torch.zeros((), dtype=torch.float64, device=dev)
+    for j in torch.nonzero(ok).squeeze(1).tolist():
+        newid[j] = models.add(PLANE, cn[j], cd[j], cmu[j], zero, m0[j], m1[j], m2[j], s=crms[j])
     nl = newid[inv]
     g = nl >= 0
     q = cs[g]
