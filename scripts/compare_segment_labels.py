@@ -110,6 +110,8 @@ def main():
           f"{n_shape} with another vertex count, {missing} present on one side only")
     # the hulls' enclosed areas (outer polygon less its holes, m^2), which do not depend on the
     # vertex order: the relative difference per record present on both sides
+    from env3d_torch.segmentation.contours import polygon_area
+
     def net_areas(src: dict) -> dict:
         out: dict = {}
         for q in src:
@@ -118,8 +120,6 @@ def main():
                 a = float(polygon_area(torch.from_numpy(np.asarray(src[q], np.float64))))
                 out[(k, sid)] = out.get((k, sid), 0.0) + (a if j == "0" else -a)
         return out
-
-    from env3d_torch.segmentation.contours import polygon_area
 
     a_ref, a_now = net_areas({q: ref[q] for q in ref.files}), net_areas(recs)
     rel = np.array([abs(a_now[q] - a_ref[q]) / max(abs(a_ref[q]), 1e-12) for q in a_ref if q in a_now])

@@ -42,12 +42,14 @@ from env3d_torch.segmentation import connectivity as _co  # noqa: E402
 from env3d_torch.segmentation.grg import plane_from_moments  # noqa: E402
 
 _JOINS: list = []  # filled by the wrapped _bridged_groups: one dict per joined small piece
+_CC: dict = {}  # ... and the frame's component image (the pieces' ids), for the GT check
 _orig = _co._bridged_groups
 
 
 def _recording(L, cc, segs, pieces, boxes, moments, bridge):
     """:func:`connectivity._bridged_groups`, recording every joined piece against its group's largest."""
     grp = _orig(L, cc, segs, pieces, boxes, moments, bridge)
+    _CC["cc"] = cc
     m0, m1, m2 = moments
     for g in np.unique(grp):
         mem = np.flatnonzero(grp == g)
@@ -79,9 +81,9 @@ def _recording(L, cc, segs, pieces, boxes, moments, bridge):
     return grp
 
 
-def _gt_check(joins: list, cc_holder: dict, inst: np.ndarray) -> None:
+def _gt_check(joins: list, inst: np.ndarray) -> None:
     """Mark each join right when both pieces' majority GT instance is the same."""
-    cc = cc_holder["cc"]
+    cc = _CC["cc"]
     for j in joins:
         a = inst[cc == j["piece"]]
         b = inst[cc == j["big"]]
@@ -98,13 +100,7 @@ def main() -> None:
     add_set_argument(a)
     A = a.parse_args()
     kw = parse_sets(A.set)
-    holder: dict = {}
-
-    def rec(L, cc, *rest):
-        holder["cc"] = cc
-        return _recording(L, cc, *rest)
-
-    _co._bridged_groups = rec
+    _co._bridged_groups = _recording
     from env3d_torch.data.synthetic import make_preset, render, structured_light_noise, PRESETS
 
     rows = {"synthetic": [], "abw": [], "tum": []}
@@ -114,10 +110,9 @@ def main() -> None:
                 r = render(make_preset(name, view, seed=seed), H=480, W=640)
                 depth = structured_light_noise(r.depth, torch.Generator().manual_seed(seed), normals=r.normals, points=r.points)
                 _JOINS.clear()
-                holder.clear()
                 env3d_torch.segment(r.frames(depth=depth), **kw)
                 if _JOINS:
-                    _gt_check(_JOINS, holder, r.instance[0].numpy())
+                    _gt_check(_JOINS, r.instance[0].numpy())
                 for j in _JOINS:
                     rows["synthetic"].append({"frame": f"{name} {view} s{seed}", **j})
     abw_root = env3d_torch.data_root() / "abw"
@@ -128,10 +123,9 @@ def main() -> None:
         for i in range(15):
             fr, G = abw_frame(abw_root, i)
             _JOINS.clear()
-            holder.clear()
             env3d_torch.segment(fr, **kw)
             if _JOINS:
-                _gt_check(_JOINS, holder, np.where(G >= 10, G, -1))
+                _gt_check(_JOINS, np.where(G >= 10, G, -1))
             for j in _JOINS:
                 rows["abw"].append({"frame": f"abw{i}", **j})
     root = env3d_torch.data_root() / "tum_fr1_rpy"

@@ -205,7 +205,9 @@ def _trimmed_planes(X: Tensor, lo: np.ndarray, hi: np.ndarray, C: Tensor, cen: T
     if P == 0 or X.shape[1] == 0:
         return n, d
     dev, dt = C.device, C.dtype
-    if (_COMPILED_FITS and dev.type == "cpu" and _rk_available()
+    from . import rings as _rk
+
+    if (_COMPILED_FITS and dev.type == "cpu" and _rk.available()
             and not any(t is not None and t.requires_grad for t in (X, C, cen, S, n, d))):
         return _trimmed_planes_np(X, lo, hi, C, cen, S, n, d, noise, k, iters)
     Xn = X.detach().cpu().numpy()
@@ -249,12 +251,6 @@ def _update_outliers(out, Xn: np.ndarray, noise, lo: np.ndarray, hi: np.ndarray,
     for j in act.tolist():  # only the segments whose plane moved were tested again
         out[lo[j]:hi[j]] = o_[lo[j]:hi[j]]
     return out
-
-
-def _rk_available() -> bool:
-    from . import rings
-
-    return rings.available()
 
 
 def _outlier_sums_kernel(X, io, so, cen, P):

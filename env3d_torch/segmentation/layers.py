@@ -843,7 +843,7 @@ def split_layers(L: Tensor, P: Tensor, models, sig: Tensor, prm, passes: int = 3
     todo = None
     for _ in range(passes):
         R = len(models)
-        if dev.type == "cpu":  # NumPy's bincount is several times faster than torch's on a label image
+        if dev.type == "cpu":  # NumPy's bincount on the label image (as grg_frames' size filter)
             cnt = torch.from_numpy(np.bincount((Lf + 1).numpy(), minlength=R + 1)[1:])
         else:
             cnt = torch.bincount(Lf + 1, minlength=R + 1)[1:]
