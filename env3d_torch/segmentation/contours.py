@@ -21,7 +21,9 @@ the hole, convex and concave corners mitred. For axis-aligned boundaries that is
 offset polygon. The thinning runs on the fine trace with the same tolerance in original pixels,
 so thinned staircases can differ from the offset of the thinned coarse trace by a fraction of a
 pixel; the hull areas of the synthetic presets agree within 0.1 percentage points
-(``docs/results_segmentation_speed.md``, round 22). Other ``edge_px`` values use the offset.
+(``docs/results_segmentation_speed.md``, round 22). The trace costs per pixel of the mask's box,
+the offset per polygon: the trace is the cheaper one for many small segments (Kinect frames), the
+dearer one for a few large ones. Other ``edge_px`` values use the offset.
 """
 from __future__ import annotations
 
