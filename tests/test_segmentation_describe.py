@@ -130,6 +130,53 @@ def test_mask_polygons_default_edge_traces_twice_the_resolution():
     assert mask_polygons(m, min_area_px=12.5 * 6.5 + 1)[1] == []
 
 
+def test_mask_polygons_derived_fine_trace_equals_the_2x_trace(monkeypatch):
+    """Large masks derive the contours of the 2x trace from their own trace (numba): the polygons
+    and holes are the same arrays as the 2x trace's, on random masks with holes, spikes, diagonal
+    links and lone pixels, for several tolerances and hole sizes; and the derived chains are
+    cv2's 2x chains point for point (start, order, CHAIN_APPROX_SIMPLE compression), with twice
+    the contour areas exact."""
+    from env3d_torch.segmentation import contours as ct, rings as rk
+
+    if not rk.available():
+        pytest.skip("numba not available: only the 2x trace runs")
+
+    def poly(mask, fine, **kw):
+        monkeypatch.setattr(ct, "_FINE_FROM_PX", 0 if fine else 10 ** 12)
+        return mask_polygons(mask, **kw)
+
+    rng = np.random.default_rng(7)
+    n_holes = 0
+    for _ in range(600):
+        H_, W_ = (int(v) for v in rng.integers(1, 50, 2))
+        m = rng.random((H_, W_)) < rng.uniform(0.1, 0.97)
+        if rng.random() < 0.6:
+            m = cv2.GaussianBlur(m.astype(np.float32) * 255, (5, 5), 0) > rng.uniform(30, 220)
+        kw = dict(eps_px=float(rng.choice([0.5, 1.5, 3.0])), min_area_px=float(rng.choice([0.0, 4.0, 10.0])))
+        p1, h1 = poly(m, True, **kw)
+        p2, h2 = poly(m, False, **kw)
+        assert (p1 is None) == (p2 is None)
+        if p1 is not None:
+            assert p1.dtype == p2.dtype and np.array_equal(p1, p2)
+        assert len(h1) == len(h2) and all(np.array_equal(a, b) for a, b in zip(h1, h2))
+        n_holes += len(h1)
+        # the chains themselves, against cv2's trace of the 2x image
+        mm = cv2.morphologyEx(cv2.copyMakeBorder(m.astype(np.uint8), 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0), cv2.MORPH_CLOSE,
+                              np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0)
+        cs, hier = cv2.findContours(mm, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+        if not cs:
+            continue
+        chains, offs, area2, ok = rk._fine_chains_kernel(np.concatenate(cs).reshape(-1, 2), np.array([len(c) for c in cs], np.int64),
+                                                         hier[0], -2)
+        assert ok
+        c2, hier2 = cv2.findContours(cv2.resize(mm, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST), cv2.RETR_CCOMP,
+                                     cv2.CHAIN_APPROX_SIMPLE, offset=(-2, -2))
+        assert len(c2) == len(cs) and np.array_equal(hier2, hier)
+        for k, c in enumerate(c2):
+            assert np.array_equal(chains[offs[k]:offs[k + 1]], c[:, 0, :])
+            assert area2[k] == 2 * cv2.contourArea(c)
+    assert n_holes > 50  # the random masks did hold holes
+
 def test_non_plane_hull_vertices_are_points_of_their_segment():
     """The hull of a segment without a plane (an "other" segment, a cylinder) is lifted from the
     point image: every vertex takes the point of a pixel of its own segment, also on the left and

@@ -24,6 +24,15 @@ pixel; the hull areas of the synthetic presets agree within 0.1 percentage point
 (``docs/results_segmentation_speed.md``, round 22). The trace costs per pixel of the mask's box,
 the offset per polygon: the trace is the cheaper one for many small segments (Kinect frames), the
 dearer one for a few large ones. Other ``edge_px`` values use the offset.
+
+A large mask is not traced at twice the resolution; the contours of that trace are derived from
+the mask's own trace instead (``CHAIN_APPROX_NONE``; :func:`.rings._fine_chains_kernel`, numba).
+Each boundary pixel of the coarse chain becomes the run of its 2x2 fine pixels that the fine
+border following visits: from the corner given by the step into the pixel to the corner given by
+the step out of it. The fine chain then starts where the fine trace starts and is compressed as
+``CHAIN_APPROX_SIMPLE`` compresses it. The polygons are the same as those of the 2x trace (tests
+on random masks and on the masks of real frames), and the cost is that of a trace at the mask's
+own resolution.
 """
 from __future__ import annotations
 
@@ -35,6 +44,10 @@ __all__ = ["mask_polygons", "offset_polygon", "lift_plane", "lift_cylinder", "li
            "footprint_area"]
 
 _K3 = np.ones((3, 3), np.uint8)  # the 3x3 closing's structuring element
+#: masks of at least this many pixels (padded box) derive the 2x trace's contours from their own
+#: trace (numba); smaller ones trace at 2x, which costs less there (the derivation's fixed cost;
+#: ``benchmarks/bench_hull_trace.py``). Both give the same polygons.
+_FINE_FROM_PX = 8000
 
 
 def offset_polygon(poly: np.ndarray, delta: float, scale: float = 64.0) -> np.ndarray | None:
@@ -75,6 +88,12 @@ def mask_polygons(mask: np.ndarray, eps_px: float = 1.5, min_area_px: float = 4.
     m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, _K3, borderType=cv2.BORDER_CONSTANT, borderValue=0)
     f = 2 if edge_px == 0.25 else 1  # 1/4 px: the trace at twice the resolution (module doc)
     if f == 2:
+        from . import rings as _rk
+
+        if m.size >= _FINE_FROM_PX and _rk.available():  # the fine trace's contours from the coarse trace (module doc)
+            got = _fine_polygons(m, eps_px, min_area_px)
+            if got is not None:
+                return got
         m = cv2.resize(m, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST)
     cs, hier = cv2.findContours(m, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE, offset=(-f, -f))
     if not cs:
@@ -98,6 +117,38 @@ def mask_polygons(mask: np.ndarray, eps_px: float = 1.5, min_area_px: float = 4.
         poly = p2 if p2 is not None else poly.astype(np.float64)
         holes = [q for q in (offset_polygon(h, -edge_px) for h in holes) if q is not None and len(q) >= 3]
     return poly, holes
+
+
+def _fine_polygons(m: np.ndarray, eps_px: float, min_area_px: float):
+    """:func:`mask_polygons` with ``edge_px = 0.25`` from the closed, padded mask ``m`` traced at
+    its own resolution: the contours of the trace at twice the resolution are derived from that
+    trace (:func:`.rings._fine_chains_kernel`), then thinned and selected as there. ``None`` when a
+    chain could not be derived (the caller traces at twice the resolution then)."""
+    import cv2
+    from . import rings as _rk
+
+    cs, hier = cv2.findContours(m, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    if not cs:
+        return None, []
+    hier = hier[0]
+    chains, offs, area2, ok = _rk._fine_chains_kernel(np.concatenate(cs).reshape(-1, 2), np.fromiter(map(len, cs), np.int64, len(cs)),
+                                                      hier, -2)
+    if not ok:
+        return None
+
+    def chain(i):
+        return chains[offs[i]:offs[i + 1]].reshape(-1, 1, 2)
+
+    outer = np.flatnonzero(hier[:, 3] < 0).tolist()
+    best = outer[0] if len(outer) == 1 else max(outer, key=lambda i: area2[i])  # (the first of equal areas)
+    poly = cv2.approxPolyDP(chain(best), 2 * eps_px, True)[:, 0, :]
+    holes = []
+    child = hier[best][2]
+    while child >= 0:
+        if offs[child + 1] - offs[child] >= 4 and 0.5 * area2[child] >= 4 * min_area_px:
+            holes.append(cv2.approxPolyDP(chain(child), 2 * eps_px, True)[:, 0, :])
+        child = hier[child][0]
+    return poly * 0.5 - 0.25, [h * 0.5 - 0.25 for h in holes if len(h) >= 3]
 
 
 def polygon_area(poly: Tensor) -> Tensor:

@@ -1549,6 +1549,99 @@ def _noise_bins(z, ratio, q, n_bins, lo, hi):
 INLINE = frozenset({"_noise_at", "_nu_ramps", "_add_signed", "_add_normal_equations", "_mirror_upper"})
 
 
+#: the fine (2x) pixels of a traced pixel: its four sub-pixel offsets ``(x, y)`` in the order the
+#: border following of the 2x image visits them (top-left, bottom-left, bottom-right, top-right)
+_FINE_CORNER = np.array([[0, 0], [0, 1], [1, 1], [1, 0]], np.int64)
+#: ... the corner its visit starts at, by the direction the coarse chain comes in (0 right, 1 up
+#: right, 2 up, 3 up left, 4 left, 5 down left, 6 down, 7 down right; image y down) ...
+_FINE_START = np.array([1, 1, 2, 2, 3, 3, 0, 0], np.int64)
+#: ... and the corner it ends at, by the direction the coarse chain goes on
+_FINE_END = np.array([2, 3, 3, 0, 0, 1, 1, 2], np.int64)
+#: the direction code of a step ``(dx, dy)``, at ``[dy + 1, dx + 1]``
+_STEP_CODE = np.array([[3, 2, 1], [4, -1, 0], [5, 6, 7]], np.int64)
+
+
+def _fine_chains_kernel(pts, lens, hier, shift):
+    """The contours ``cv2.findContours(..., RETR_CCOMP, CHAIN_APPROX_SIMPLE)`` gives for the image
+    at twice the resolution (nearest neighbour), from the ones it gives at the original resolution
+    with ``CHAIN_APPROX_NONE``: ``pts (M,2)`` int32 the concatenated coarse chains ``(x, y)``,
+    ``lens (K,)`` their lengths, ``hier (K,4)`` the trace's hierarchy (a contour with a parent is
+    a hole border). Every coarse chain pixel
+    becomes the run of its fine sub-pixels from the corner that its incoming step gives to the one
+    that its outgoing step gives (:data:`_FINE_START`, :data:`_FINE_END`; all four and the first
+    again at a diagonal reversal, all four for a lone pixel); the fine chain starts where the
+    fine trace starts (an outer border at the top-left sub-pixel of its first pixel, a hole at the
+    top-right one) and keeps the points where its direction changes (the start always), as
+    ``CHAIN_APPROX_SIMPLE``. ``shift`` is added to every fine point (the trace's offset). Returns
+    ``(chains (Q,2) int32, offsets (K+1,), twice the areas (K,) int64 (the shoelace sum,
+    ``cv2.contourArea`` x 2 exactly), ok)``; ``ok`` false when a start was not found (never seen:
+    ``tests/test_segmentation_describe.py`` checks the chains against the 2x trace)."""
+    K = lens.size
+    M = pts.shape[0]
+    starts = np.zeros(K + 1, np.int64)
+    for k in range(K):
+        starts[k + 1] = starts[k] + lens[k]
+    buf = np.empty((5 * M + 4, 2), np.int64)
+    out = np.empty((5 * M + 4 * K, 2), np.int32)
+    offs = np.zeros(K + 1, np.int64)
+    area2 = np.zeros(K, np.int64)
+    o = 0
+    for k in range(K):
+        a, b = starts[k], starts[k + 1]
+        n = b - a
+        m = 0
+        if n == 1:
+            for t in range(4):
+                buf[m, 0] = 2 * pts[a, 0] + _FINE_CORNER[t, 0]
+                buf[m, 1] = 2 * pts[a, 1] + _FINE_CORNER[t, 1]
+                m += 1
+        else:
+            for i in range(n):
+                p = a + i
+                q = a + (i - 1 if i > 0 else n - 1)
+                r = a + (i + 1 if i < n - 1 else 0)
+                c_in = _STEP_CODE[pts[p, 1] - pts[q, 1] + 1, pts[p, 0] - pts[q, 0] + 1]
+                c_out = _STEP_CODE[pts[r, 1] - pts[p, 1] + 1, pts[r, 0] - pts[p, 0] + 1]
+                s0 = _FINE_START[c_in]
+                e0 = _FINE_END[c_out]
+                cnt = (e0 - s0) % 4 + 1
+                if e0 == s0:
+                    cnt = 5
+                for t in range(cnt):
+                    cc = (s0 + t) % 4
+                    buf[m, 0] = 2 * pts[p, 0] + _FINE_CORNER[cc, 0]
+                    buf[m, 1] = 2 * pts[p, 1] + _FINE_CORNER[cc, 1]
+                    m += 1
+        sx = 2 * pts[a, 0] + (1 if hier[k, 3] >= 0 else 0)
+        sy = 2 * pts[a, 1]
+        j0 = -1
+        for t in range(m):
+            if buf[t, 0] == sx and buf[t, 1] == sy:
+                j0 = t
+                break
+        if j0 < 0:
+            return out[:0], offs, area2, False
+        o0 = o
+        for t in range(m):
+            i = (j0 + t) % m
+            keep = t == 0 or m <= 2
+            if not keep:
+                ip = (j0 + t - 1) % m
+                iq = (j0 + t + 1) % m
+                keep = (buf[i, 0] - buf[ip, 0] != buf[iq, 0] - buf[i, 0]) or (buf[i, 1] - buf[ip, 1] != buf[iq, 1] - buf[i, 1])
+            if keep:
+                out[o, 0] = buf[i, 0] + shift
+                out[o, 1] = buf[i, 1] + shift
+                o += 1
+        acc = 0
+        for t in range(o0, o):
+            u = t + 1 if t + 1 < o else o0
+            acc += np.int64(out[t, 0]) * np.int64(out[u, 1]) - np.int64(out[u, 0]) * np.int64(out[t, 1])
+        area2[k] = acc if acc >= 0 else -acc
+        offs[k + 1] = o
+    return out[:o], offs, area2, True
+
+
 def jit_all(namespace: dict, names) -> None:
     """Replaces the functions ``names`` of a module ``namespace`` (its ``globals()``) by their numba
     compilations (cached, nogil; the helpers of :data:`INLINE` inlined into their callers); nothing
@@ -1568,7 +1661,7 @@ jit_all(globals(), (
     "_hue_histograms_kernel", "_pixel_borders_kernel", "_next_front", "_sub_moments_kernel", "_carve_sides_kernel",
     "_bin_moments_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
     "_cos_inc", "_seed_blocks_kernel", "_quadric_test_kernel", "_pixels_in_kernel",
-    "_free_components_kernel", "_quantile_sorted", "_noise_bins", "_estimate_noise_kernel",
+    "_free_components_kernel", "_quantile_sorted", "_noise_bins", "_estimate_noise_kernel", "_fine_chains_kernel",
 ))
 
 
