@@ -1,11 +1,13 @@
-"""The cost of the 1/4 px hull trace (``contours.mask_polygons``, default ``edge_px = 0.25``) per
-mask, by the size of the mask's box: the trace at twice the resolution (``cv2.resize`` +
-``findContours``) against the 2x trace's contours derived from the mask's own trace
-(``rings._fine_chains_kernel``), on the masks the description traces in ``segment()``. The masks
-come from TUM fr1_rpy frames 0/15/30/45/200, the kitchen preset (near, seed 0) and the
-segmentation_scene check's frame (seed 1, when ``../shared/checks`` is present). Both paths must
+"""The cost of the 1/4 px hull trace (default ``edge_px = 0.25``) of the description's masks.
+
+Per mask (``contours.mask_polygons``), by the size of the mask's box: the trace at twice the
+resolution (``cv2.resize`` + ``findContours``) against the 2x trace's contours derived from the
+mask's own trace (``rings._fine_chains_kernel``); per frame, also all masks in one mosaic
+(``contours.label_polygons``, what ``describe_frame`` calls). The masks are those ``segment()``
+traces on TUM fr1_rpy frames 0/15/30/45/200, the kitchen preset (near, seed 0) and the
+segmentation_scene check's frame (seed 1, when ``../shared/checks`` is present). All paths must
 give the same polygons; the script counts the masks where they differ (0 expected). One thread,
-median of ``--reps`` calls per mask, both paths alternated mask by mask. Writes JSON.
+median of ``--reps`` calls, the paths alternated. Writes JSON.
 
     ENV3D_DATA=../shared/data .venv/bin/python benchmarks/bench_hull_trace.py [--reps 7] [--out PATH]
 """
@@ -49,21 +51,28 @@ def _frames() -> dict:
     return sets
 
 
-def _masks(frames) -> list:
-    """The (mask, args, kwargs) of every ``mask_polygons`` call of the description."""
-    got, orig = [], describe.mask_polygons
+def _calls(frames) -> list:
+    """The arguments ``(key, boxes, ids, eps_px, min_area_px)`` of the description's
+    ``label_polygons`` call on each frame."""
+    got, orig = [], describe.label_polygons
 
-    def cap(mask, *a, **k):
-        got.append((mask.copy(), a, k))
-        return orig(mask, *a, **k)
+    def cap(key, boxes, ids, *a):
+        got.append((key.copy(), [list(b) for b in boxes], list(ids)) + tuple(a))
+        return orig(key, boxes, ids, *a)
 
-    describe.mask_polygons = cap
+    describe.label_polygons = cap
     try:
         for fr in frames:
             m.segment(fr)
     finally:
-        describe.mask_polygons = orig
+        describe.label_polygons = orig
     return got
+
+
+def _masks(call) -> list:
+    """The (mask, args, kwargs) of ``mask_polygons`` for each label of one call."""
+    key, boxes, ids, eps, amin = call
+    return [(key[r0:r0 + h, c0:c0 + w] == (k + 1), (eps,), {"min_area_px": amin}) for k in ids for c0, r0, w, h in [boxes[k]]]
 
 
 def _same(x, y) -> bool:
@@ -100,7 +109,8 @@ def main():
     out = {"threshold_px": thr, "sets": {}}
     print(f"{'set':12s} {'box px':>18s} {'masks':>6s} {'2x trace us':>12s} {'derived us':>11s}")
     for name, frames in _frames().items():
-        masks = _masks(frames)
+        calls = _calls(frames)
+        masks = [x for c in calls for x in _masks(c)]
         rows = []
         for mk, a, k in masks:
             derived(mk, *a, **k)
@@ -115,6 +125,20 @@ def main():
                 t_t.append(t2 - t1)
             rows.append((int((mk.shape[0] + 2) * (mk.shape[1] + 2)), float(np.median(t_t)) * 1e6, float(np.median(t_d)) * 1e6))
         differ = sum(not _same(derived(mk, *a, **k), traced(mk, *a, **k)) for mk, a, k in masks)
+        t_b, t_s = [], []  # per frame: all labels in one mosaic against the masks one by one (switched)
+        for _ in range(A.reps):
+            for c in calls:
+                t0 = time.perf_counter()
+                contours.label_polygons(*c)
+                t1 = time.perf_counter()
+                for mk, a, k in _masks(c):
+                    contours.mask_polygons(mk, *a, **k)
+                t2 = time.perf_counter()
+                t_b.append(t1 - t0)
+                t_s.append(t2 - t1)
+        for c in calls:
+            got = contours.label_polygons(*c)
+            differ += sum(not _same(got[kk], traced(mk, *a, **k)) for kk, (mk, a, k) in zip(c[2], _masks(c)))
         bins = []
         for lo, hi in zip(_BINS[:-1], _BINS[1:]):
             sel = [r for r in rows if lo <= r[0] < hi]
@@ -124,9 +148,11 @@ def main():
                 print(f"{name:12s} {f'[{lo}, {hi})':>18s} {len(sel):6d} {bins[-1]['traced_us']:12.1f} {bins[-1]['derived_us']:11.1f}")
         n = len(frames)
         per = dict(traced=sum(r[1] for r in rows) / n / 1e3, derived=sum(r[2] for r in rows) / n / 1e3,
-                   switched=sum(r[2] if r[0] >= thr else r[1] for r in rows) / n / 1e3)
+                   switched=sum(r[2] if r[0] >= thr else r[1] for r in rows) / n / 1e3,
+                   switched_loop=float(np.median(t_s)) * 1e3, mosaic=float(np.median(t_b)) * 1e3)
         print(f"{name:12s} per frame ms: 2x trace {per['traced']:.2f}, derived {per['derived']:.2f}, "
-              f"switched at {thr} px {per['switched']:.2f}; masks whose polygons differ: {differ}")
+              f"switched at {thr} px {per['switched']:.2f} (as a loop {per['switched_loop']:.2f}), one mosaic {per['mosaic']:.2f}; "
+              f"masks whose polygons differ: {differ}")
         out["sets"][name] = dict(frames=n, masks=len(masks), differ=differ, bins=bins, per_frame_ms=per)
     p = pathlib.Path(A.out)
     p.parent.mkdir(parents=True, exist_ok=True)

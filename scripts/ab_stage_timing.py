@@ -77,7 +77,9 @@ def main():
     base = pathlib.Path(A.base).resolve()
     ct_old = _load(base, "contours", "contours_ab_base")
     de_old = _load(base, "describe", "describe_ab_base")
-    de_old.mask_polygons = ct_old.mask_polygons  # the base's describe with the base's contours
+    for name in ("mask_polygons", "label_polygons"):  # the base's describe with the base's contours
+        if hasattr(ct_old, name):
+            setattr(de_old, name, getattr(ct_old, name))
     cn_old = _load(base, "connectivity", "connectivity_ab_base")
     cl_old = _load(base, "classify", "classify_ab_base")
     ly_old = _load(base, "layers", "layers_ab_base")

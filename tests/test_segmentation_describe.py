@@ -167,7 +167,7 @@ def test_mask_polygons_derived_fine_trace_equals_the_2x_trace(monkeypatch):
         if not cs:
             continue
         chains, offs, area2, ok = rk._fine_chains_kernel(np.concatenate(cs).reshape(-1, 2), np.array([len(c) for c in cs], np.int64),
-                                                         hier[0], -2)
+                                                         hier[0], np.full((len(cs), 2), -2, np.int64))
         assert ok
         c2, hier2 = cv2.findContours(cv2.resize(mm, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST), cv2.RETR_CCOMP,
                                      cv2.CHAIN_APPROX_SIMPLE, offset=(-2, -2))
@@ -176,6 +176,51 @@ def test_mask_polygons_derived_fine_trace_equals_the_2x_trace(monkeypatch):
             assert np.array_equal(chains[offs[k]:offs[k + 1]], c[:, 0, :])
             assert area2[k] == 2 * cv2.contourArea(c)
     assert n_holes > 50  # the random masks did hold holes
+
+def test_label_polygons_equal_mask_polygons_per_label(monkeypatch):
+    """All labels' hulls in one mosaic trace: for every label the same outer polygon and holes as
+    mask_polygons of its own box mask, on random label images with many labels, pieces, holes and
+    one-pixel specks (so the masks' closings and traces must not reach across tiles); labels
+    without pixels in their box give (None, []); the NumPy fallback (no numba) gives the same."""
+    from env3d_torch.segmentation import contours as ct, rings as rk
+
+    rng = np.random.default_rng(3)
+    n = 0
+    for trial in range(120):
+        H_, W_ = (int(v) for v in rng.integers(10, 100, 2))
+        S_ = int(rng.integers(1, 12))
+        key = np.kron(rng.integers(0, S_ + 1, (H_ // 4 + 1, W_ // 4 + 1)), np.ones((4, 4), np.int64))[:H_, :W_]
+        key = np.where(rng.random((H_, W_)) < 0.15, rng.integers(0, S_ + 1, (H_, W_)), key)
+        boxes, ids = [], []
+        for k in range(S_):
+            rr, cc = np.nonzero(key == k + 1)
+            if rr.size == 0:
+                boxes.append((0, 0, 1, 1))  # an empty box: no contour
+            else:
+                boxes.append((int(cc.min()), int(rr.min()), int(np.ptp(cc)) + 1, int(np.ptp(rr)) + 1))
+            ids.append(k)
+        got = ct.label_polygons(key, boxes, ids, 1.5, 4.0)
+        assert sorted(got) == ids
+        for k in ids:
+            c0, r0, w, h = boxes[k]
+            p1, h1 = got[k]
+            p2, h2 = mask_polygons(key[r0:r0 + h, c0:c0 + w] == k + 1, 1.5, min_area_px=4.0)
+            assert (p1 is None) == (p2 is None)
+            if p1 is not None:
+                assert np.array_equal(p1, p2)
+                n += 1
+            assert len(h1) == len(h2) and all(np.array_equal(a, b) for a, b in zip(h1, h2))
+        if trial < 10:  # the fallback without numba: one mask at a time
+            monkeypatch.setattr(rk, "available", lambda: False)
+            fb = ct.label_polygons(key, boxes, ids, 1.5, 4.0)
+            monkeypatch.undo()
+            for k in ids:
+                assert (fb[k][0] is None) == (got[k][0] is None)
+                if fb[k][0] is not None:
+                    assert np.array_equal(fb[k][0], got[k][0])
+    assert n > 300
+    assert ct.label_polygons(np.zeros((4, 4), np.int64), [], []) == {}
+
 
 def test_non_plane_hull_vertices_are_points_of_their_segment():
     """The hull of a segment without a plane (an "other" segment, a cylinder) is lifted from the

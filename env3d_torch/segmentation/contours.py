@@ -40,7 +40,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["mask_polygons", "offset_polygon", "lift_plane", "lift_cylinder", "lift_points", "polygon_area", "hull_area",
+__all__ = ["mask_polygons", "label_polygons", "offset_polygon", "lift_plane", "lift_cylinder", "lift_points", "polygon_area", "hull_area",
            "footprint_area"]
 
 _K3 = np.ones((3, 3), np.uint8)  # the 3x3 closing's structuring element
@@ -119,36 +119,114 @@ def mask_polygons(mask: np.ndarray, eps_px: float = 1.5, min_area_px: float = 4.
     return poly, holes
 
 
+def _fine_chains(cs, hier: np.ndarray, shifts: np.ndarray):
+    """The 2x trace's chains of the coarse contours ``cs`` (``findContours`` with
+    ``CHAIN_APPROX_NONE``; ``hier (K,4)``), each moved by ``shifts (K,2)``:
+    ``(chains (Q,2) int32, offsets (K+1,), twice the areas (K,))``, or ``None`` when one could not
+    be derived (:func:`.rings._fine_chains_kernel`)."""
+    from . import rings as _rk
+
+    chains, offs, area2, ok = _rk._fine_chains_kernel(np.concatenate(cs).reshape(-1, 2), np.fromiter(map(len, cs), np.int64, len(cs)),
+                                                      hier, shifts)
+    return (chains, offs, area2) if ok else None
+
+
+def _thinned(fine, hier: np.ndarray, outer: list, eps_px: float, min_area_px: float):
+    """What :func:`mask_polygons` returns (``edge_px = 0.25``) from the fine chains ``fine`` of one
+    mask (:func:`_fine_chains`) whose outer contours are ``outer`` (in the trace's order): the
+    largest outer contour (the first of equal areas) and its holes of at least ``min_area_px``
+    (4 points or more in the fine chain), thinned with ``2 eps_px`` fine pixels, in pixels."""
+    import cv2
+
+    chains, offs, area2 = fine
+
+    def chain(i):
+        return chains[offs[i]:offs[i + 1]].reshape(-1, 1, 2)
+
+    best = outer[0] if len(outer) == 1 else max(outer, key=lambda i: area2[i])
+    poly = cv2.approxPolyDP(chain(best), 2 * eps_px, True)[:, 0, :]
+    holes = []
+    child = hier[best][2]
+    while child >= 0:  # the holes of the chosen outer contour (siblings linked by 'next')
+        if offs[child + 1] - offs[child] >= 4 and 0.5 * area2[child] >= 4 * min_area_px:
+            holes.append(cv2.approxPolyDP(chain(child), 2 * eps_px, True)[:, 0, :])
+        child = hier[child][0]
+    return poly * 0.5 - 0.25, [h * 0.5 - 0.25 for h in holes if len(h) >= 3]
+
+
 def _fine_polygons(m: np.ndarray, eps_px: float, min_area_px: float):
     """:func:`mask_polygons` with ``edge_px = 0.25`` from the closed, padded mask ``m`` traced at
     its own resolution: the contours of the trace at twice the resolution are derived from that
-    trace (:func:`.rings._fine_chains_kernel`), then thinned and selected as there. ``None`` when a
-    chain could not be derived (the caller traces at twice the resolution then)."""
+    trace (:func:`_fine_chains`), then thinned and selected as there. ``None`` when a chain could
+    not be derived (the caller traces at twice the resolution then)."""
     import cv2
-    from . import rings as _rk
 
     cs, hier = cv2.findContours(m, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
     if not cs:
         return None, []
     hier = hier[0]
-    chains, offs, area2, ok = _rk._fine_chains_kernel(np.concatenate(cs).reshape(-1, 2), np.fromiter(map(len, cs), np.int64, len(cs)),
-                                                      hier, -2)
-    if not ok:
+    fine = _fine_chains(cs, hier, np.full((len(cs), 2), -2, np.int64))
+    if fine is None:
         return None
+    return _thinned(fine, hier, np.flatnonzero(hier[:, 3] < 0).tolist(), eps_px, min_area_px)
 
-    def chain(i):
-        return chains[offs[i]:offs[i + 1]].reshape(-1, 1, 2)
 
-    outer = np.flatnonzero(hier[:, 3] < 0).tolist()
-    best = outer[0] if len(outer) == 1 else max(outer, key=lambda i: area2[i])  # (the first of equal areas)
-    poly = cv2.approxPolyDP(chain(best), 2 * eps_px, True)[:, 0, :]
-    holes = []
-    child = hier[best][2]
-    while child >= 0:
-        if offs[child + 1] - offs[child] >= 4 and 0.5 * area2[child] >= 4 * min_area_px:
-            holes.append(cv2.approxPolyDP(chain(child), 2 * eps_px, True)[:, 0, :])
-        child = hier[child][0]
-    return poly * 0.5 - 0.25, [h * 0.5 - 0.25 for h in holes if len(h) >= 3]
+def label_polygons(key: np.ndarray, boxes, ids, eps_px: float = 1.5, min_area_px: float = 4.0) -> dict:
+    """:func:`mask_polygons` (``edge_px = 0.25``) of the masks ``key[box] == k + 1`` of many labels
+    at once: ``{k: (outer, holes)}`` in the coordinates of each label's box, the same arrays as
+    ``mask_polygons(key[r0:r0 + h, c0:c0 + w] == k + 1, eps_px, min_area_px)``.
+
+    Args:
+        key: ``(H,W)`` integer label image (``k + 1`` for label ``k``).
+        boxes: ``boxes[k] = (c0, r0, w, h)``, the box of label ``k`` (pixels).
+        ids: the labels to trace.
+
+    The masks are packed into one mosaic, each in a slot one pixel larger all round than its
+    padded box, so that the 3x3 closing and the trace of one mask never reach another
+    (foreground pixels of two masks lie at least 3 px apart). One closing and one trace at the
+    mosaic's own resolution serve all masks; the contours of the 2x trace are derived
+    (:func:`_fine_chains`) and assigned to their mask by their first point. A trace is local to
+    its border, so each mask gets the contours it gets alone, in the same order. Without numba,
+    or where a chain cannot be derived, each mask goes through :func:`mask_polygons`.
+    """
+    import cv2
+    from . import rings as _rk
+
+    ids = [int(k) for k in ids]
+    if not ids:
+        return {}
+    bx = np.array([boxes[k] for k in ids], np.int64).reshape(-1, 4)
+    if not _rk.available():
+        return {k: mask_polygons(key[r0:r0 + h, c0:c0 + w] == (k + 1), eps_px, min_area_px) for k, (c0, r0, w, h) in zip(ids, bx.tolist())}
+    sh, sw = bx[:, 3] + 3, bx[:, 2] + 3  # slot: the box, its 1 px pad all round, a 1 px gap
+    Wm = max(int(key.shape[1]) + 3, int(sw.max()))
+    pos = np.zeros((len(ids), 2), np.int64)
+    x = y = shelf = 0
+    for t, (h_, w_) in enumerate(zip(sh.tolist(), sw.tolist())):  # shelves, in label order
+        if x + w_ > Wm:
+            x, y, shelf = 0, y + shelf, 0
+        pos[t] = (y, x)
+        x, shelf = x + w_, max(shelf, h_)
+    mos = _rk._pack_masks_kernel(np.ascontiguousarray(key), bx, np.array(ids, np.int64), pos, y + shelf, Wm)
+    mos = cv2.morphologyEx(mos, cv2.MORPH_CLOSE, _K3, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    cs, hier = cv2.findContours(mos, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    out = {k: (None, []) for k in ids}
+    if not cs:
+        return out
+    hier = hier[0]
+    first = np.array([c[0, 0] for c in cs], np.int64)  # (x, y) of each contour's start
+    inside = ((first[:, None, 1] >= pos[None, :, 0]) & (first[:, None, 1] < pos[None, :, 0] + sh[None])
+              & (first[:, None, 0] >= pos[None, :, 1]) & (first[:, None, 0] < pos[None, :, 1] + sw[None]))
+    tile = inside.argmax(1)
+    fine = _fine_chains(cs, hier, -2 * (pos[tile][:, ::-1] + 1))  # fine points in each box's own frame
+    if fine is None:
+        return {k: mask_polygons(key[r0:r0 + h, c0:c0 + w] == (k + 1), eps_px, min_area_px) for k, (c0, r0, w, h) in zip(ids, bx.tolist())}
+    outer: dict = {}
+    for i in np.flatnonzero(hier[:, 3] < 0).tolist():
+        outer.setdefault(int(tile[i]), []).append(i)
+    for t, o in outer.items():
+        out[ids[t]] = _thinned(fine, hier, o, eps_px, min_area_px)
+    return out
 
 
 def polygon_area(poly: Tensor) -> Tensor:

@@ -18,7 +18,7 @@ import torch
 from torch import Tensor
 
 from ..types import Segment, SurfaceClass
-from .contours import mask_polygons, lift_cylinder, lift_points, _rays
+from .contours import label_polygons, mask_polygons, lift_cylinder, lift_points, _rays
 
 __all__ = ["describe_frame", "dominant_color", "dominant_colors", "rgb_to_hsv"]
 
@@ -584,6 +584,9 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
     rms = fs.rms.tolist() if hasattr(fs, "rms") else [None] * S
     recs, plane_C, plane_S, plane_cen, plane_k, plane_pts = [], [], [], [], [], []
     polys = {}  # k -> (list of (N,2) uv arrays)
+    traced = None  # every label's contours in one trace (contours.label_polygons: the same polygons)
+    if hulls and boxes is not None and edge_px == 0.25:
+        traced = label_polygons(key2, boxes, [k for k in range(S) if int(cnts[k + 1]) > 0], eps_px, min_hole_px)
     for k in range(S):
         n_k = int(cnts[k + 1])
         if n_k == 0:
@@ -611,13 +614,17 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
             hts = ax @ (pts3 - o[:, None])
             params = {"axis": ax, "origin": o, "radius": fs.r[k].to(dt), "height": torch.stack([hts.min(), hts.max()])}
         if hulls:
-            if boxes is not None:  # the mask in its bounding box only
+            if traced is not None:
                 c0, r0, w, h = boxes[k]
-                mb = key2[r0:r0 + h, c0:c0 + w] == (k + 1)
+                poly, hls = traced[k]
             else:
-                c0, r0, w, h = cv2_bbox(m)
-                mb = m[r0:r0 + h, c0:c0 + w]
-            poly, hls = mask_polygons(mb, eps_px, min_area_px=min_hole_px, edge_px=edge_px)
+                if boxes is not None:  # the mask in its bounding box only
+                    c0, r0, w, h = boxes[k]
+                    mb = key2[r0:r0 + h, c0:c0 + w] == (k + 1)
+                else:
+                    c0, r0, w, h = cv2_bbox(m)
+                    mb = m[r0:r0 + h, c0:c0 + w]
+                poly, hls = mask_polygons(mb, eps_px, min_area_px=min_hole_px, edge_px=edge_px)
             if poly is not None:
                 off = np.array([c0, r0])
                 polys[k] = [q + off for q in [poly] + hls]

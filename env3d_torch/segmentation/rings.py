@@ -1561,7 +1561,7 @@ _FINE_END = np.array([2, 3, 3, 0, 0, 1, 1, 2], np.int64)
 _STEP_CODE = np.array([[3, 2, 1], [4, -1, 0], [5, 6, 7]], np.int64)
 
 
-def _fine_chains_kernel(pts, lens, hier, shift):
+def _fine_chains_kernel(pts, lens, hier, shifts):
     """The contours ``cv2.findContours(..., RETR_CCOMP, CHAIN_APPROX_SIMPLE)`` gives for the image
     at twice the resolution (nearest neighbour), from the ones it gives at the original resolution
     with ``CHAIN_APPROX_NONE``: ``pts (M,2)`` int32 the concatenated coarse chains ``(x, y)``,
@@ -1572,7 +1572,8 @@ def _fine_chains_kernel(pts, lens, hier, shift):
     again at a diagonal reversal, all four for a lone pixel); the fine chain starts where the
     fine trace starts (an outer border at the top-left sub-pixel of its first pixel, a hole at the
     top-right one) and keeps the points where its direction changes (the start always), as
-    ``CHAIN_APPROX_SIMPLE``. ``shift`` is added to every fine point (the trace's offset). Returns
+    ``CHAIN_APPROX_SIMPLE``. ``shifts (K,2)`` is added to the fine points of each contour (the
+    trace's offset; a mosaic tile's origin). Returns
     ``(chains (Q,2) int32, offsets (K+1,), twice the areas (K,) int64 (the shoelace sum,
     ``cv2.contourArea`` x 2 exactly), ok)``; ``ok`` false when a start was not found (never seen:
     ``tests/test_segmentation_describe.py`` checks the chains against the 2x trace)."""
@@ -1630,8 +1631,8 @@ def _fine_chains_kernel(pts, lens, hier, shift):
                 iq = (j0 + t + 1) % m
                 keep = (buf[i, 0] - buf[ip, 0] != buf[iq, 0] - buf[i, 0]) or (buf[i, 1] - buf[ip, 1] != buf[iq, 1] - buf[i, 1])
             if keep:
-                out[o, 0] = buf[i, 0] + shift
-                out[o, 1] = buf[i, 1] + shift
+                out[o, 0] = buf[i, 0] + shifts[k, 0]
+                out[o, 1] = buf[i, 1] + shifts[k, 1]
                 o += 1
         acc = 0
         for t in range(o0, o):
@@ -1640,6 +1641,23 @@ def _fine_chains_kernel(pts, lens, hier, shift):
         area2[k] = acc if acc >= 0 else -acc
         offs[k + 1] = o
     return out[:o], offs, area2, True
+
+
+def _pack_masks_kernel(key, boxes, ids, pos, Hm, Wm):
+    """The mosaic of :func:`.contours.label_polygons`: ``(Hm, Wm)`` uint8, 1 where the box
+    ``boxes[t] = (c0, r0, w, h)`` of the label image ``key (H,W)`` holds ``ids[t] + 1``, each box
+    at ``pos[t] + 1`` (``(row, column)`` of its slot)."""
+    out = np.zeros((Hm, Wm), np.uint8)
+    for t in range(ids.size):
+        c0, r0, w, h = boxes[t, 0], boxes[t, 1], boxes[t, 2], boxes[t, 3]
+        v = ids[t] + 1
+        y0, x0 = pos[t, 0] + 1, pos[t, 1] + 1
+        for i in range(h):
+            src = key[r0 + i, c0:c0 + w]
+            dst = out[y0 + i, x0:x0 + w]
+            for j in range(w):  # branch-free (vectorised)
+                dst[j] = np.uint8(src[j] == v)
+    return out
 
 
 def jit_all(namespace: dict, names) -> None:
@@ -1662,6 +1680,7 @@ jit_all(globals(), (
     "_bin_moments_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
     "_cos_inc", "_seed_blocks_kernel", "_quadric_test_kernel", "_pixels_in_kernel",
     "_free_components_kernel", "_quantile_sorted", "_noise_bins", "_estimate_noise_kernel", "_fine_chains_kernel",
+    "_pack_masks_kernel",
 ))
 
 
