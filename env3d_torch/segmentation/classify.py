@@ -458,6 +458,18 @@ def _cyl_residual(pts: Tensor, a: Tensor, o: Tensor, r: Tensor) -> Tensor:
     return ((w * w) @ torch.ones(3, dtype=w.dtype, device=w.device)).sqrt().sub(r).abs()
 
 
+def _points_median(Pf: Tensor, sigf: Tensor, idx: Tensor) -> tuple[Tensor, float]:
+    """``(Pf[:, idx].T (n,3) float64, float(sigf[idx].median()))``: a component's points and its
+    median noise bound (``Pf (3,N)``, ``sigf (N,)`` float64, ``idx (n,)`` non-empty). One compiled
+    call on the CPU (:func:`.rings._points_median_kernel`; the same values and memory layout)."""
+    from . import rings as _rk
+
+    if idx.device.type == "cpu" and _rk.available() and not Pf.requires_grad:
+        pk, med = _rk._points_median_kernel(Pf.numpy(), sigf.numpy(), idx.numpy())
+        return torch.from_numpy(pk).T, float(med)
+    return Pf.index_select(1, idx).T.to(torch.float64), float(sigf[idx].median())
+
+
 def _free_components(L: Tensor, P: Tensor, V: Tensor, sig: Tensor, jump: Tensor, prm):
     """Connected components (4-neighbourhood) of the unlabelled valid pixels of ``L (H,W)``, cut at
     depth jumps. Returns ``None`` when none has ``s_min_plane`` pixels, else ``(free mask,
@@ -631,9 +643,9 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
         g0 = torch.Generator().manual_seed(int(prm.seed) + 7919)
         for k in chk:
             idx = _pixels_of(k)
-            pk = P.reshape(3, -1)[:, idx].T.to(torch.float64)
-            a, o, r, _ = fit_cylinder(pk, None, 2.0 * float(sigf[idx].median()), generator=g0, axis=t_q[k], inliers=False)
-            ok_e, crms = _cylinder_explains_rms(pk, a, o, r, sigf[idx], float(sigf[idx].median()), prm)
+            pk, s_k = _points_median(Pf, sigf, idx)
+            a, o, r, _ = fit_cylinder(pk, None, 2.0 * s_k, generator=g0, axis=t_q[k], inliers=False)
+            ok_e, crms = _cylinder_explains_rms(pk, a, o, r, sigf[idx], s_k, prm)
             if crms is None:
                 crms = float(_cyl_residual(pk, a, o, r).pow(2).mean().sqrt())
             if float(r) < 1.0 and crms < prm.curved_rms_ratio * float(rms[k]) and ok_e:
@@ -662,8 +674,7 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
     for k in cand.tolist():
         idx = _pixels_of(k)
         if prm.classify:  # (the points and the noise level only for the curved-surface tests)
-            pk = Pf.index_select(1, idx).T.to(torch.float64)
-            s_med = float(sigf[idx].median())
+            pk, s_med = _points_median(Pf, sigf, idx)
             nn, fit, c_rms = cache.get(k, (None, None, None))
             cls = 5
             if fit is not None:

@@ -508,8 +508,13 @@ def _decide_kernel(L, P, sg, elig, nn, dd, n_min, iters, sep, k_step, r, sub, nb
                 stats[k, 3] = 1.0
                 planes[k, :4] = pa
                 planes[k, 4:] = pb
-    # every pixel of an accepted segment goes to the plane its window mean is nearer to
-    for i in range(H):
+    # every pixel of an accepted segment goes to the plane its window mean is nearer to (no pass
+    # when none is accepted, as in most rounds)
+    n_acc = 0
+    for k in range(R):
+        if stats[k, 3] != 0.0:
+            n_acc += 1
+    for i in range(H if n_acc else 0):
         tag[:] = -2
         for j in range(W):
             lab = L[i, j]

@@ -1660,6 +1660,22 @@ def _pack_masks_kernel(key, boxes, ids, pos, Hm, Wm):
     return out
 
 
+def _points_median_kernel(P, sig, idx):
+    """The points ``P[:, idx]`` of ``P (3,N)`` as float64 ``(3,n)`` and the lower median of
+    ``sig[idx]`` (the value ``torch.median`` returns; ``n`` >= 1)."""
+    n = idx.size
+    out = np.empty((3, n))
+    v = np.empty(n)
+    for t in range(n):
+        p = idx[t]
+        out[0, t] = P[0, p]
+        out[1, t] = P[1, p]
+        out[2, t] = P[2, p]
+        v[t] = sig[p]
+    h = (n - 1) // 2
+    return out, np.partition(v, h)[h]
+
+
 def jit_all(namespace: dict, names) -> None:
     """Replaces the functions ``names`` of a module ``namespace`` (its ``globals()``) by their numba
     compilations (cached, nogil; the helpers of :data:`INLINE` inlined into their callers); nothing
@@ -1680,7 +1696,7 @@ jit_all(globals(), (
     "_bin_moments_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
     "_cos_inc", "_seed_blocks_kernel", "_quadric_test_kernel", "_pixels_in_kernel",
     "_free_components_kernel", "_quantile_sorted", "_noise_bins", "_estimate_noise_kernel", "_fine_chains_kernel",
-    "_pack_masks_kernel",
+    "_pack_masks_kernel", "_points_median_kernel",
 ))
 
 
