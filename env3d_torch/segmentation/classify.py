@@ -470,14 +470,16 @@ def _points_median(Pf: Tensor, sigf: Tensor, idx: Tensor) -> tuple[Tensor, float
     return Pf.index_select(1, idx).T.to(torch.float64), float(sigf[idx].median())
 
 
-def _free_components(L: Tensor, P: Tensor, V: Tensor, sig: Tensor, jump: Tensor, prm):
+def _free_components(L: Tensor, P: Tensor, V: Tensor, sig: Tensor, jump: Tensor, prm, pix: np.ndarray | None = None):
     """Connected components (4-neighbourhood) of the unlabelled valid pixels of ``L (H,W)``, cut at
     depth jumps. Returns ``None`` when none has ``s_min_plane`` pixels, else ``(free mask,
     comp (H,W) int32 labels 1.., stats, areas (R,), big (R,), sel (M,) flat pixels of the big
     components, cid (M,) their component, pts (3,M) float64, sigf (H*W,) float64 noise bound at
     sel, moments m0, m1, m2)``. On the CPU with numba in one compiled pass over the valid pixels
     (:func:`.rings._free_components_kernel`: OpenCV's components and numbering; the background row
-    of ``stats`` is not filled), else by OpenCV and tensor code."""
+    of ``stats`` is not filled), else by OpenCV and tensor code. ``pix``: the flat indices of the
+    valid pixels of ``V``, ascending, when the caller has them (the compiled pass then does not
+    search ``V`` for them)."""
     import cv2
 
     H, W = L.shape
@@ -488,7 +490,7 @@ def _free_components(L: Tensor, P: Tensor, V: Tensor, sig: Tensor, jump: Tensor,
 
     if dev.type == "cpu" and _rk.available():
         ncomp, comp, stats, sel, cid, pts, sigf = _rk._free_components_kernel(
-            np.flatnonzero(V.contiguous().numpy()), z.contiguous().reshape(-1).numpy(), jump.to(z.dtype).contiguous().reshape(-1).numpy(),
+            np.flatnonzero(V.contiguous().numpy()) if pix is None else pix, z.contiguous().reshape(-1).numpy(), jump.to(z.dtype).contiguous().reshape(-1).numpy(),
             L.contiguous().reshape(-1).numpy(), int(H), int(W), P.reshape(3, -1).contiguous().numpy(),
             sig.contiguous().reshape(-1).numpy(), int(prm.s_min_plane))
         if ncomp <= 1 or sel.size == 0:
@@ -579,27 +581,28 @@ def leftover_planes(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor,
 
 
 def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump: Tensor, prm, b: int, depth: int = 0,
-              budget: list | None = None, half: dict | None = None) -> Tensor:
+              budget: list | None = None, half: dict | None = None, pix: np.ndarray | None = None) -> Tensor:
     """Curved-surface stage on one frame: connected components of unlabelled pixels (cut at depth
     jumps) become small planes, cylinders or "other" segments (added to ``models``).
 
     Args:
         L: ``(H,W)`` labels; P: ``(3,H,W)`` points; V: ``(H,W)`` valid; noise: :class:`.cells.NoiseModel`;
-        sig, jump: ``(H,W)`` noise bound and depth-jump threshold (m). ``depth``, ``budget``, ``half``:
-        the second pass's level, the frame's RANSAC budget and coarse grid (internal). Returns the
-        updated labels.
+        sig, jump: ``(H,W)`` noise bound and depth-jump threshold (m). ``depth``, ``budget``, ``half``,
+        ``pix``: the second pass's level, the frame's RANSAC budget and coarse grid, and the valid
+        pixels of ``V`` (internal; the second pass updates the first pass's private copy of the
+        labels in place). Returns the updated labels.
     """
     from .grg import PLANE, CYL, OTHER, plane_from_moments
 
     H, W = L.shape
     dev = L.device
-    fc = _free_components(L, P, V, sig, jump, prm)
+    fc = _free_components(L, P, V, sig, jump, prm, pix=pix)
     if fc is None:
         return L
     # all components at once: moments by bincount, plane fits by batched PCA
     free, comp, stats, areas, big, sel, cid, pts, sigf, m0, m1, m2 = fc
     comp_t = torch.from_numpy(comp).to(dev).view(-1)
-    Lf = L.reshape(-1).clone()
+    Lf = L.reshape(-1).clone() if depth == 0 else L.reshape(-1)  # (the second pass: the first pass's own copy)
     R = int(areas.numel())
     Pf = P.reshape(3, -1)
 
@@ -805,9 +808,11 @@ def leftovers(L: Tensor, P: Tensor, V: Tensor, models, noise, sig: Tensor, jump:
             sid = models.add(OTHER, torch.zeros(3, dtype=torch.float64, device=dev), zero, pmu[k], zero, m0[k], m1[k], m2[k])
             Lf[idx] = sid
     if rest:
+        allr = torch.cat(rest)
         Vr = torch.zeros(H * W, dtype=torch.bool, device=dev)
-        Vr[torch.cat(rest)] = True
-        return leftovers(Lf.view(H, W), P, Vr.view(H, W), models, noise, sig, jump, prm, b, depth=depth + 1, budget=budget, half=half)
+        Vr[allr] = True
+        return leftovers(Lf.view(H, W), P, Vr.view(H, W), models, noise, sig, jump, prm, b, depth=depth + 1, budget=budget, half=half,
+                         pix=np.unique(allr.numpy()) if dev.type == "cpu" else None)
     return Lf.view(H, W)
 
 
