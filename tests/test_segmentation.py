@@ -1778,6 +1778,30 @@ def test_compiled_noise_model_equals_the_tensor_one():
         assert torch.equal(torch.from_numpy(big), nm(zs))
 
 
+def test_compiled_noise_images_equal_the_tensor_ones():
+    """NoiseModel on noise images (more than 4096 depths, float32 as the point images or float64)
+    runs rings._noise_image_kernel: bit for bit the tensor code's ramps and noise bound in the
+    input's dtype (one bin, several bins, a repeated bin, zero depths, depths outside the bins)."""
+    from env3d_torch.segmentation.cells import NoiseModel, sigma_model
+    from env3d_torch.segmentation import rings as rk
+
+    if not rk.available():
+        pytest.skip("numba not importable")
+    g = torch.Generator().manual_seed(1)
+    for K in (1, 2, 3, 4):
+        zk = torch.sort(torch.rand(K, generator=g, dtype=torch.float64) * 4 + 0.3)[0]
+        if K == 4:
+            zk[2] = zk[1]
+        nm = NoiseModel(zk, torch.rand(K, generator=g, dtype=torch.float64) * 2 + 0.5, 1.425e-3, 2e-4)
+        for dt in (torch.float32, torch.float64):
+            z = (torch.rand(120, 90, generator=g, dtype=torch.float64) * 7).to(dt)
+            z[::5, ::3] = 0
+            z.view(-1)[:K] = zk.to(dt)
+            a = nm(z)
+            assert a.shape == z.shape and a.dtype == dt
+            assert torch.equal(a, nm.nu(z) * sigma_model(z, nm.sigma_a, nm.sigma_0))
+
+
 def test_edge_components_number_the_components_as_scipy(monkeypatch):
     """rings.edge_components (compiled union-find on the CPU) gives scipy's connected components,
     numbered alike (by each component's lowest node), on random graphs with isolated nodes, repeated

@@ -160,7 +160,24 @@ class NoiseModel:
             if args is not None and _rk.available():  # the segment tables' many small calls: the same operations compiled
                 out = _rk._noise_kernel(z.contiguous().reshape(-1).numpy(), *args, False)
                 return torch.from_numpy(out).view(z.shape)
+        if z.numel() > 4096 and z.device.type == "cpu" and z.dtype in (torch.float32, torch.float64) and not z.requires_grad:
+            from . import rings as _rk
+
+            if _rk.available():  # noise images: the tensor code's operations in one compiled pass
+                return self._image(z, _rk)
         return self.nu(z) * sigma_model(z, self.sigma_a, self.sigma_0)
+
+    def _image(self, z: Tensor, _rk) -> Tensor:
+        """``self(z)`` for a large CPU ``z`` by :func:`.rings._noise_image_kernel`: the ramps of
+        :meth:`nu` and the noise bound with their scalars in ``z``'s dtype, as the tensor ops
+        round them (the same values)."""
+        dt = np.float32 if z.dtype == torch.float32 else np.float64
+        zl, nl = self.zk.tolist(), self.nuk.tolist()
+        ramps = [(zl[j], zl[j + 1], (nl[j + 1] - nl[j]) / (zl[j + 1] - zl[j])) for j in range(len(zl) - 1) if zl[j + 1] > zl[j]]
+        lo, hi, sl = (np.array([r[i] for r in ramps], dt) for i in range(3))
+        c = np.array([nl[0], self.sigma_a, self.sigma_0], dt)  # (one bin: nu is that bin's value)
+        out = _rk._noise_image_kernel(z.contiguous().reshape(-1).numpy(), lo, hi, sl, c)
+        return torch.from_numpy(out).view(z.shape)
 
 
 def estimate_noise(st: "CellStats", b: int, sigma_a: float, sigma_0: float, q: float = 0.6, n_bins: int = 4,

@@ -1676,6 +1676,27 @@ def _points_median_kernel(P, sig, idx):
     return out, np.partition(v, h)[h]
 
 
+def _noise_image_kernel(z, lo, hi, sl, c):
+    """:meth:`.cells.NoiseModel.__call__` of a large ``z (N,)`` (its ramp form of ``nu``), in one
+    pass and in ``z``'s dtype, operation by operation as the tensor code: ``nu = c[0]`` plus, per
+    ramp ``j``, ``(clamp(z, lo[j], hi[j]) - lo[j]) * sl[j]``; then ``nu * (c[2] + (c[1] z) z)``
+    (``c = [nu_0, sigma_a, sigma_0]``; all arrays of ``z``'s dtype)."""
+    n = z.size
+    out = np.empty_like(z)
+    c0, c1, c2 = c[0], c[1], c[2]
+    for i in range(n):
+        out[i] = c0
+    for j in range(lo.size):  # one pass per ramp (vectorised), as the tensor code
+        a, b, w = lo[j], hi[j], sl[j]
+        for i in range(n):
+            t = min(max(z[i], a), b)
+            out[i] = out[i] + (t - a) * w
+    for i in range(n):
+        zz = z[i]
+        out[i] = out[i] * (c2 + (c1 * zz) * zz)
+    return out
+
+
 def jit_all(namespace: dict, names) -> None:
     """Replaces the functions ``names`` of a module ``namespace`` (its ``globals()``) by their numba
     compilations (cached, nogil; the helpers of :data:`INLINE` inlined into their callers); nothing
@@ -1696,7 +1717,7 @@ jit_all(globals(), (
     "_bin_moments_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
     "_cos_inc", "_seed_blocks_kernel", "_quadric_test_kernel", "_pixels_in_kernel",
     "_free_components_kernel", "_quantile_sorted", "_noise_bins", "_estimate_noise_kernel", "_fine_chains_kernel",
-    "_pack_masks_kernel", "_points_median_kernel",
+    "_pack_masks_kernel", "_points_median_kernel", "_noise_image_kernel",
 ))
 
 
