@@ -32,7 +32,8 @@ border following visits: from the corner given by the step into the pixel to the
 the step out of it. The fine chain then starts where the fine trace starts and is compressed as
 ``CHAIN_APPROX_SIMPLE`` compresses it. The polygons are the same as those of the 2x trace (tests
 on random masks and on the masks of real frames), and the cost is that of a trace at the mask's
-own resolution.
+own resolution. ``label_polygons`` does this for all labels of a frame at once: their box masks
+packed into one mosaic, one closing and one trace for all (what the description calls).
 """
 from __future__ import annotations
 
