@@ -928,9 +928,9 @@ def _ransac_planes_np(idx: Tensor, Pf: Tensor, sigf: Tensor, W: int, prm, genera
     Pn = Pf.detach().numpy()
     sn = sigf.detach().to(torch.float64).numpy()
     rem = idx.numpy()
-    P3 = np.ascontiguousarray(Pn[:, rem])
-    tol_r = (prm.k_px * sn[rem]).astype(P3.dtype)  # the kernels test in the points' dtype
-    inv_rr = torch.from_numpy(P3).pow(2).sum(0).rsqrt().numpy()  # torch's rsqrt (same values as the tensor path's row sums)
+    # the points, tolerances (in the points' dtype: the kernels test in it) and inverse ranges
+    # (torch's rsqrt of the row sums, as the tensor path), in one compiled pass
+    P3, tol_r, inv_rr = fj._ransac_points_kernel(Pn, sn, rem, float(prm.k_px), Pn.dtype.type(1.0))
     while rem.size >= prm.s_min_plane and len(out) < max_planes and (budget is None or budget[0] > 0):
         N = rem.size
         st = max(1, N // n_score)
@@ -942,7 +942,7 @@ def _ransac_planes_np(idx: Tensor, Pf: Tensor, sigf: Tensor, W: int, prm, genera
         if status < 2:
             break
         rms = float(np.sqrt(lam[0]))
-        ci = max(abs(float(n_ @ mu0)) / max(float(np.linalg.norm(mu0)), 1e-12), 0.2)
+        ci = max(abs(float(n_ @ mu0)) / max(math.sqrt(float(mu0.dot(mu0))), 1e-12), 0.2)  # (np.linalg.norm computes it so)
         if rms > prm.k_rms * med * ci:
             break
         item = (torch.from_numpy(comp), (torch.from_numpy(n_.copy()), torch.tensor(d_, dtype=torch.float64),

@@ -425,6 +425,25 @@ def _plane_hyp_kernel(P3, tri, st, tol):
     return best, best_s, nh[best].copy(), dh[best]
 
 
+def _ransac_points_kernel(Pn, sn, rem, kp, one):
+    """The sequential RANSAC planes' point table (:func:`.classify._ransac_planes_np`) of the
+    pixels ``rem (N,)``: their points ``P3 (3,N)`` in ``Pn``'s dtype, the inlier tolerances
+    ``kp sn[rem]`` (float64 products rounded to that dtype) and the inverse ranges
+    ``one / sqrt((x x + y y) + z z)`` in that dtype (``one`` a 1 of it): the values NumPy's
+    gather and torch's ``pow(2).sum(0).rsqrt()`` give."""
+    N = rem.size
+    P3 = np.empty((3, N), Pn.dtype)
+    tol = np.empty(N, Pn.dtype)
+    inv = np.empty(N, Pn.dtype)
+    for i in range(N):
+        p = rem[i]
+        x, y, z = Pn[0, p], Pn[1, p], Pn[2, p]
+        P3[0, i], P3[1, i], P3[2, i] = x, y, z
+        tol[i] = kp * sn[p]
+        inv[i] = one / np.sqrt(x * x + y * y + z * z)
+    return P3, tol, inv
+
+
 def _drop_kernel(rem, P3, tol_r, inv_rr, pos_sel):
     """The remaining points of the sequential RANSAC planes without the positions ``pos_sel``
     (those of the plane just taken): ``rem (N,)``, ``P3 (3,N)``, ``tol_r (N,)``, ``inv_rr (N,)``
@@ -1195,7 +1214,7 @@ def _cov_planes_kernel(C, cen, S, has_s):
     return n, d, lam
 
 
-jit_all(globals(), ("_add_normal_equations", "_mirror_upper", "_plane_hyp_kernel", "_drop_kernel", "_ransac_round_kernel", "_sphere_fit_kernel", "_normal_ratios_kernel", "_plane_inliers_kernel", "_largest_set_kernel", "_centred_scatter", "_plane_fit_into", "_plane_fit_kernel",
+jit_all(globals(), ("_add_normal_equations", "_mirror_upper", "_plane_hyp_kernel", "_ransac_points_kernel", "_drop_kernel", "_ransac_round_kernel", "_sphere_fit_kernel", "_normal_ratios_kernel", "_plane_inliers_kernel", "_largest_set_kernel", "_centred_scatter", "_plane_fit_into", "_plane_fit_kernel",
                     "_planes_fit_kernel", "_sigma_ci", "_part_fits", "_union_fits", "_component_sums", "_merge_scores", "_keep_mutual_best", "_chain_test",
                     "_cell_merge_kernel", "_final_merge_kernel", "_lower_solve3", "_cov_plane_into", "_strip_steps_kernel",
                     "_cov_planes_kernel"))
