@@ -1566,14 +1566,14 @@ def _fine_chains_kernel(pts, lens, hier, shifts):
     at twice the resolution (nearest neighbour), from the ones it gives at the original resolution
     with ``CHAIN_APPROX_NONE``: ``pts (M,2)`` int32 the concatenated coarse chains ``(x, y)``,
     ``lens (K,)`` their lengths, ``hier (K,4)`` the trace's hierarchy (a contour with a parent is
-    a hole border). Every coarse chain pixel
-    becomes the run of its fine sub-pixels from the corner that its incoming step gives to the one
-    that its outgoing step gives (:data:`_FINE_START`, :data:`_FINE_END`; all four and the first
-    again at a diagonal reversal, all four for a lone pixel); the fine chain starts where the
-    fine trace starts (an outer border at the top-left sub-pixel of its first pixel, a hole at the
-    top-right one) and keeps the points where its direction changes (the start always), as
-    ``CHAIN_APPROX_SIMPLE``. ``shifts (K,2)`` is added to the fine points of each contour (the
-    trace's offset; a mosaic tile's origin). Returns
+    a hole border). Every coarse chain pixel becomes the run of its fine sub-pixels from the
+    corner that its incoming step gives to the one that its outgoing step gives
+    (:data:`_FINE_START`, :data:`_FINE_END`; all four and the first again at a diagonal reversal,
+    all four for a lone pixel); the fine chain starts where the fine trace starts (an outer border
+    at the top-left sub-pixel of its first pixel, a hole at the top-right one) and keeps the
+    points where its direction changes (the start always), as ``CHAIN_APPROX_SIMPLE``.
+    ``shifts (K,2)`` is added to the fine points of each contour (the trace's offset; a mosaic
+    tile's origin). Returns
     ``(chains (Q,2) int32, offsets (K+1,), twice the areas (K,) int64 (the shoelace sum,
     ``cv2.contourArea`` x 2 exactly), ok)``; ``ok`` false when a start was not found (never seen:
     ``tests/test_segmentation_describe.py`` checks the chains against the 2x trace)."""
