@@ -100,19 +100,10 @@ def mask_polygons(mask: np.ndarray, eps_px: float = 1.5, min_area_px: float = 4.
     if not cs:
         return None, []
     hier = hier[0]
-    outer = np.flatnonzero(hier[:, 3] < 0).tolist()
-    best = outer[0] if len(outer) == 1 else max(outer, key=lambda i: cv2.contourArea(cs[i]))
-    eps = f * eps_px
-    poly = cv2.approxPolyDP(cs[best], eps, True)[:, 0, :]
-    holes = []
-    child = hier[best][2]
-    while child >= 0:  # the holes of the chosen outer contour (siblings linked by 'next')
-        c = cs[child]
-        if len(c) >= 4 and cv2.contourArea(c) >= f * f * min_area_px:
-            holes.append(cv2.approxPolyDP(c, eps, True)[:, 0, :])
-        child = hier[child][0]
-    if f == 2:  # fine pixel j -> original pixel coordinate j / 2 - 1/4
-        return poly * 0.5 - 0.25, [h * 0.5 - 0.25 for h in holes if len(h) >= 3]
+    poly, holes = _pick(lambda i: cs[i], lambda i: cv2.contourArea(cs[i]), lambda i: len(cs[i]), hier,
+                        np.flatnonzero(hier[:, 3] < 0).tolist(), f * eps_px, f * f * min_area_px)
+    if f == 2:
+        return _from_fine(poly, holes)
     if edge_px:
         p2 = offset_polygon(poly, edge_px)
         poly = p2 if p2 is not None else poly.astype(np.float64)
@@ -132,27 +123,39 @@ def _fine_chains(cs, hier: np.ndarray, shifts: np.ndarray):
     return (chains, offs, area2) if ok else None
 
 
-def _thinned(fine, hier: np.ndarray, outer: list, eps_px: float, min_area_px: float):
-    """What :func:`mask_polygons` returns (``edge_px = 0.25``) from the fine chains ``fine`` of one
-    mask (:func:`_fine_chains`) whose outer contours are ``outer`` (in the trace's order): the
-    largest outer contour (the first of equal areas) and its holes of at least ``min_area_px``
-    (4 points or more in the fine chain), thinned with ``2 eps_px`` fine pixels, in pixels."""
+def _pick(chain, area, size, hier: np.ndarray, outer: list, eps: float, min_area: float):
+    """The polygons of one mask's trace: the largest of its outer contours ``outer`` (in the
+    trace's order; the first of equal areas) and that contour's holes of at least ``min_area``
+    with 4 points or more, thinned by Douglas-Peucker with tolerance ``eps`` (all in the trace's
+    pixels). ``chain(i)``, ``area(i)``, ``size(i)``: contour ``i`` as ``(N,1,2)`` int32, its area
+    and its point count; ``hier (K,4)``: the trace's hierarchy."""
     import cv2
 
-    chains, offs, area2 = fine
-
-    def chain(i):
-        return chains[offs[i]:offs[i + 1]].reshape(-1, 1, 2)
-
-    best = outer[0] if len(outer) == 1 else max(outer, key=lambda i: area2[i])
-    poly = cv2.approxPolyDP(chain(best), 2 * eps_px, True)[:, 0, :]
+    best = outer[0] if len(outer) == 1 else max(outer, key=area)
+    poly = cv2.approxPolyDP(chain(best), eps, True)[:, 0, :]
     holes = []
     child = hier[best][2]
     while child >= 0:  # the holes of the chosen outer contour (siblings linked by 'next')
-        if offs[child + 1] - offs[child] >= 4 and 0.5 * area2[child] >= 4 * min_area_px:
-            holes.append(cv2.approxPolyDP(chain(child), 2 * eps_px, True)[:, 0, :])
+        if size(child) >= 4 and area(child) >= min_area:
+            holes.append(cv2.approxPolyDP(chain(child), eps, True)[:, 0, :])
         child = hier[child][0]
+    return poly, holes
+
+
+def _from_fine(poly: np.ndarray, holes: list):
+    """Polygons of the 2x trace in original pixels (fine pixel ``j`` -> ``j / 2 - 1/4``); holes of
+    fewer than 3 thinned points are dropped."""
     return poly * 0.5 - 0.25, [h * 0.5 - 0.25 for h in holes if len(h) >= 3]
+
+
+def _thinned(fine, hier: np.ndarray, outer: list, eps_px: float, min_area_px: float):
+    """What :func:`mask_polygons` returns (``edge_px = 0.25``) from the fine chains ``fine`` of one
+    mask (:func:`_fine_chains`) whose outer contours are ``outer``: :func:`_pick` on them with the
+    2x trace's tolerance and hole area, in original pixels."""
+    chains, offs, area2 = fine
+    poly, holes = _pick(lambda i: chains[offs[i]:offs[i + 1]].reshape(-1, 1, 2), lambda i: 0.5 * area2[i],
+                        lambda i: offs[i + 1] - offs[i], hier, outer, 2 * eps_px, 4 * min_area_px)
+    return _from_fine(poly, holes)
 
 
 def _fine_polygons(m: np.ndarray, eps_px: float, min_area_px: float):
@@ -197,8 +200,12 @@ def label_polygons(key: np.ndarray, boxes, ids, eps_px: float = 1.5, min_area_px
     if not ids:
         return {}
     bx = np.array([boxes[k] for k in ids], np.int64).reshape(-1, 4)
-    if not _rk.available():
+
+    def one_by_one():
         return {k: mask_polygons(key[r0:r0 + h, c0:c0 + w] == (k + 1), eps_px, min_area_px) for k, (c0, r0, w, h) in zip(ids, bx.tolist())}
+
+    if not _rk.available():
+        return one_by_one()
     sh, sw = bx[:, 3] + 3, bx[:, 2] + 3  # slot: the box, its 1 px pad all round, a 1 px gap
     Wm = max(int(key.shape[1]) + 3, int(sw.max()))
     pos = np.zeros((len(ids), 2), np.int64)
@@ -221,7 +228,7 @@ def label_polygons(key: np.ndarray, boxes, ids, eps_px: float = 1.5, min_area_px
     tile = inside.argmax(1)
     fine = _fine_chains(cs, hier, -2 * (pos[tile][:, ::-1] + 1))  # fine points in each box's own frame
     if fine is None:
-        return {k: mask_polygons(key[r0:r0 + h, c0:c0 + w] == (k + 1), eps_px, min_area_px) for k, (c0, r0, w, h) in zip(ids, bx.tolist())}
+        return one_by_one()
     outer: dict = {}
     for i in np.flatnonzero(hier[:, 3] < 0).tolist():
         outer.setdefault(int(tile[i]), []).append(i)
@@ -282,9 +289,10 @@ def _rays(uv: np.ndarray, K: Tensor, dtype, device) -> Tensor:
 
 
 def lift_plane(uv: np.ndarray, K: Tensor, normal: Tensor, d: Tensor) -> Tensor:
-    """Intersect the pixel rays of ``uv (N,2)`` with the plane ``n . x + d = 0`` -> ``(N,3)``."""
+    """Intersect the pixel rays of ``uv (N,2)`` with the plane ``n . x + d = 0`` -> ``(N,3)``:
+    one plane (``normal (3,)``, ``d ()``) or one per ray (``(N,3)``, ``(N,)``)."""
     r = _rays(uv, K, normal.dtype, normal.device)
-    den = r @ normal
+    den = (r * normal).sum(-1)
     den = torch.where(den.abs() < 1e-9, torch.full_like(den, -1e-9), den)
     return r * (-d / den)[:, None]
 

@@ -18,7 +18,7 @@ import torch
 from torch import Tensor
 
 from ..types import Segment, SurfaceClass
-from .contours import label_polygons, mask_polygons, lift_cylinder, lift_points, _rays
+from .contours import label_polygons, mask_polygons, lift_cylinder, lift_plane, lift_points
 
 __all__ = ["describe_frame", "dominant_color", "dominant_colors", "rgb_to_hsv"]
 
@@ -674,28 +674,19 @@ def describe_frame(fs, points: Tensor, K: Tensor, color: Tensor | None = None, h
     hull_of: dict = {}
     if polys:
         pk = [k for k in polys if k in plane_of]
-        if pk:
-            uv = np.concatenate([q for k in pk for q in polys[k]])
-            rep = torch.as_tensor(np.repeat([plane_of[k] for k in pk], [sum(len(q) for q in polys[k]) for k in pk]),
-                                  device=dev)
-            r = _rays(uv, K, dt, dev)
-            nn_, dd = n_p[rep], d_p[rep]
-            den = (r * nn_).sum(-1)
-            den = torch.where(den.abs() < 1e-9, torch.full_like(den, -1e-9), den)
-            xyz = r * (-dd / den)[:, None]
-            _split_into(hull_of, pk, polys, xyz)
+        if pk:  # planes: the rays intersected with the plane
+            uv, rep = _vertices(pk, polys, [plane_of[k] for k in pk])
+            rep = torch.as_tensor(rep, device=dev)
+            _split_into(hull_of, pk, polys, lift_plane(uv, K, n_p[rep], d_p[rep]))
         ck = [k for k in polys if k not in plane_of and types[k] == 1]
         if ck:  # cylinders: the rays intersected with the cylinder
-            uv = np.concatenate([q for k in ck for q in polys[k]])
-            rep = torch.as_tensor(np.repeat(ck, [sum(len(q) for q in polys[k]) for k in ck]), device=dev)
-            xyz = lift_cylinder(uv, K, fs.n[rep].to(dt), fs.o[rep].to(dt), fs.r[rep].to(dt))
-            _split_into(hull_of, ck, polys, xyz)
+            uv, rep = _vertices(ck, polys, ck)
+            rep = torch.as_tensor(rep, device=dev)
+            _split_into(hull_of, ck, polys, lift_cylinder(uv, K, fs.n[rep].to(dt), fs.o[rep].to(dt), fs.r[rep].to(dt)))
         ok = [k for k in polys if k not in plane_of and types[k] != 1]
-        if ok:  # no primitive: from the point image
-            uv = np.concatenate([q for k in ok for q in polys[k]])
-            ids = np.repeat([k + 1 for k in ok], [sum(len(q) for q in polys[k]) for k in ok])  # (the keys of key2)
-            xyz = lift_points(uv, points, key2, ids)  # each vertex on a pixel of its own segment
-            _split_into(hull_of, ok, polys, xyz)
+        if ok:  # no primitive: from the point image, each vertex on a pixel of its own segment
+            uv, ids = _vertices(ok, polys, [k + 1 for k in ok])  # (the keys of key2)
+            _split_into(hull_of, ok, polys, lift_points(uv, points, key2, ids))
     cols = None
     if color is not None:
         if color.device.type == "cpu":  # one image-wide OpenCV conversion + NumPy histograms, no gathers
@@ -722,6 +713,13 @@ def cv2_bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
     import cv2
 
     return cv2.boundingRect(mask.view(np.uint8))
+
+
+def _vertices(ks: list, polys: dict, owner: list) -> tuple[np.ndarray, np.ndarray]:
+    """All polygon vertices of the segments ``ks`` (outer contour, then holes, segment by segment)
+    as ``(V,2)`` pixel coordinates, and ``owner[i]`` repeated for each vertex of ``ks[i]``."""
+    uv = np.concatenate([q for k in ks for q in polys[k]])
+    return uv, np.repeat(owner, [sum(len(q) for q in polys[k]) for k in ks])
 
 
 def _split_into(dst: dict, ks: list, polys: dict, xyz: Tensor) -> None:
