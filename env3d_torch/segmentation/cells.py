@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["CellStats", "cell_stats", "sigma_model", "box_moments", "sym3_eig", "NoiseModel", "estimate_noise", "flat_nonzero", "lut_take", "unique_keys"]
+__all__ = ["CellStats", "cell_stats", "sigma_model", "box_moments", "sym3_eig", "NoiseModel", "estimate_noise", "flat_nonzero", "lut_take", "unique_keys", "label_counts"]
 
 
 def sym3_eig(C: Tensor) -> tuple[Tensor, Tensor]:
@@ -77,6 +77,14 @@ def unique_keys(key: Tensor, K: int, return_inverse: bool = False, return_counts
                 out.append(torch.from_numpy(cnt[uk]))
             return out[0] if len(out) == 1 else tuple(out)
     return torch.unique(key, return_inverse=return_inverse, return_counts=return_counts)
+
+
+def label_counts(lab1: Tensor, R: int) -> Tensor:
+    """Pixels per label ``(R,)`` int64 of the shifted labels ``lab1`` (label + 1; 0 = none): on the
+    CPU NumPy's ``bincount`` (about twice as fast as torch's on a label image), else torch's."""
+    if lab1.device.type == "cpu":
+        return torch.from_numpy(np.bincount(lab1.contiguous().numpy().reshape(-1), minlength=R + 1)[1:R + 1])
+    return torch.bincount(lab1.reshape(-1), minlength=R + 1)[1:R + 1]
 
 
 def pixels_in(lut: Tensor, lab: Tensor) -> Tensor:

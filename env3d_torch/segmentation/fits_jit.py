@@ -1196,21 +1196,8 @@ def _cov_planes_kernel(C, cen, S, has_s):
     n = np.zeros((P, 3))
     d = np.zeros(P)
     lam = np.zeros((P, 3))
-    nrm = np.zeros(3)
-    lp = np.zeros(3)
-    Cp = np.zeros((3, 3))
-    Sp = np.zeros((3, 3))
-    cp = np.zeros(3)
-    for p in range(P):
-        for i in range(3):
-            cp[i] = cen[p, i]
-            for j in range(3):
-                Cp[i, j] = C[p, i, j]
-                Sp[i, j] = S[p, i, j] if has_s else 0.0
-        d[p] = _cov_plane_into(Cp, cp, Sp, has_s, nrm, lp)
-        for i in range(3):
-            n[p, i] = nrm[i]
-            lam[p, i] = lp[i]
+    for p in range(P):  # (row views: _cov_plane_into reads C, cen, S and writes n[p], lam[p])
+        d[p] = _cov_plane_into(C[p], cen[p], S[p], has_s, n[p], lam[p])
     return n, d, lam
 
 

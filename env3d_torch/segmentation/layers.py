@@ -829,7 +829,7 @@ def split_layers(L: Tensor, P: Tensor, models, sig: Tensor, prm, passes: int = 3
         new labels ``(H,W)``.
     """
     from .grg import PLANE, plane_from_moments
-    from .cells import pixels_in
+    from .cells import label_counts, pixels_in
     from .classify import _bin_moments
 
     _check_labels(L)
@@ -848,10 +848,7 @@ def split_layers(L: Tensor, P: Tensor, models, sig: Tensor, prm, passes: int = 3
     todo = None
     for _ in range(passes):
         R = len(models)
-        if dev.type == "cpu":  # NumPy's bincount on the label image (as grg_frames' size filter)
-            cnt = torch.from_numpy(np.bincount((Lf + 1).numpy(), minlength=R + 1)[1:])
-        else:
-            cnt = torch.bincount(Lf + 1, minlength=R + 1)[1:]
+        cnt = label_counts(Lf + 1, R)
         elig = (models.type == PLANE) & (cnt >= 2 * n_min)
         if todo is not None:
             elig &= todo
