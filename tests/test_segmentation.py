@@ -1204,6 +1204,35 @@ def test_compiled_block_prefix_equals_the_tensor_statistics(dtype):
     btol = 1e-14
     assert torch.allclose(blam[fin], rlam[fin], atol=btol, rtol=0), float((blam[fin] - rlam[fin]).abs().max())
     assert float((bvec[fin] * rvec[fin]).sum(-1).abs().min()) > 1 - 1e-5
+    # the raw block moments the compiled pass hands to grg._cell_moments: its tensor formula's
+    # values bit for bit (zero where a block does not count)
+    from dataclasses import replace
+    from env3d_torch.segmentation.grg import _cell_moments
+
+    assert st.raw is not None
+    for a, b in zip(_cell_moments(st, 0), _cell_moments(replace(st, raw=None), 0)):
+        assert a.shape == b.shape and a.dtype == b.dtype and torch.equal(a, b)
+        assert torch.equal(torch.signbit(a), torch.signbit(b))
+
+
+def test_compiled_cell_border_pairs_equal_the_tensor_ones(monkeypatch):
+    """graph._cell_border_pairs compiled (rings._cell_border_pairs_kernel) against its tensor code:
+    the same pairs in the same order on random block label grids with free blocks, one row or
+    column, and a single block."""
+    from env3d_torch.segmentation import rings as rk
+    from env3d_torch.segmentation.graph import _cell_border_pairs
+
+    if not rk.available():
+        pytest.skip("numba not importable")
+    g = torch.Generator().manual_seed(5)
+    grids = [torch.randint(-1, k, (h, w), generator=g) for h, w, k in ((17, 23, 4), (1, 9, 3), (9, 1, 3), (1, 1, 2), (40, 31, 12))]
+    grids.append(torch.full((6, 7), 2, dtype=torch.long))
+    got = [_cell_border_pairs(Lc) for Lc in grids]
+    monkeypatch.setattr(rk, "available", lambda: False)
+    for Lc, (a, b) in zip(grids, got):
+        ra, rb = _cell_border_pairs(Lc)
+        assert a.dtype == ra.dtype == torch.int64 and torch.equal(a, ra) and torch.equal(b, rb)
+    assert sum(int(a.numel()) for a, _ in got) > 100
 
 
 def test_compiled_cell_growing_and_region_sums_equal_the_torch_ones(monkeypatch):

@@ -189,15 +189,16 @@ class NoiseModel:
 
 
 def estimate_noise(st: "CellStats", b: int, sigma_a: float, sigma_0: float, q: float = 0.6, n_bins: int = 4,
-                   lo: float = 0.05, hi: float = 4.0) -> NoiseModel:
+                   lo: float = 0.05, hi: float = 4.0, mu_norm: Tensor | None = None) -> NoiseModel:
     """Noise model of frame ``b``: in each depth-quantile bin of the filled blocks, the ``q``-quantile
-    of ``rms / sigma_model(z)`` (planar blocks dominate the low quantiles)."""
+    of ``rms / sigma_model(z)`` (planar blocks dominate the low quantiles). ``mu_norm``: the
+    caller's ``st.mu[b].norm(dim=-1)`` ``(Hc,Wc)``, when it has them (the compiled path uses them)."""
     dev = st.n.device
     from . import rings as _rk
 
     if dev.type == "cpu" and st.mu.dtype == torch.float64 and _rk.available():  # the same steps in one compiled call
         f = lambda t: t[b].contiguous().numpy()  # noqa: E731
-        nr = st.mu[b].norm(dim=-1)  # torch's norms (its rounding), as below
+        nr = st.mu[b].norm(dim=-1) if mu_norm is None else mu_norm  # torch's norms (its rounding), as below
         zk, nuk = _rk._estimate_noise_kernel(f(st.mu), f(st.normal), f(st.rms), f(st.n), f(st.ok), nr.numpy(), float(sigma_a),
                                              float(sigma_0), float(q), int(n_bins), float(lo), float(hi))
         if zk.size == 0:
@@ -233,7 +234,9 @@ class CellStats:
     Attributes:
         n: pixel counts; mu: ``(...,3)`` centroids; cov: ``(...,3,3)`` centred scatter / n;
         normal: ``(...,3)`` plane normal towards the camera; rms: RMS plane residual (m);
-        lam: ``(...,3)`` eigenvalues ascending; ok: enough valid pixels.
+        lam: ``(...,3)`` eigenvalues ascending; ok: enough valid pixels. raw: ``None`` or the
+        blocks' raw moments ``(n ok, n mu (...,3), n (cov + mu mu^T) (...,3,3))``, zero where not
+        ``ok`` (:func:`.grg._cell_moments`; the compiled pass gives them).
     """
 
     n: Tensor
@@ -244,6 +247,7 @@ class CellStats:
     lam: Tensor
     ok: Tensor
     cell: int
+    raw: tuple | None = None
 
 
 def _pad(x: Tensor, cell: int) -> Tensor:

@@ -50,8 +50,15 @@ def segment_graph(L: Tensor, H: int, W: int, z: Tensor | None = None, jump: Tens
 
 
 def _cell_border_pairs(Lc: Tensor) -> tuple[Tensor, Tensor]:
-    """Flat indices of 4-neighbour cell pairs with different labels, both ``>= 0``."""
+    """Flat indices of 4-neighbour cell pairs with different labels, both ``>= 0`` (the row
+    pairs in raster order, then the column pairs; one compiled pass on the CPU with numba)."""
     Hc, Wc = Lc.shape
+    if Lc.device.type == "cpu" and Lc.dtype == torch.int64:
+        from . import rings as _rk
+
+        if _rk.available():
+            a, b = _rk._cell_border_pairs_kernel(Lc.contiguous().numpy())
+            return torch.from_numpy(a), torch.from_numpy(b)
     idx = torch.arange(Hc * Wc, device=Lc.device).view(Hc, Wc)
     a = torch.cat([idx[:, :-1].reshape(-1), idx[:-1, :].reshape(-1)])
     b = torch.cat([idx[:, 1:].reshape(-1), idx[1:, :].reshape(-1)])

@@ -315,7 +315,10 @@ del _k
 
 
 def _cell_moments(st, b: int):
-    """Raw moments of every cell of frame ``b``: n ``(Hc,Wc)``, s1 ``(Hc,Wc,3)``, s2 ``(Hc,Wc,3,3)``."""
+    """Raw moments of every cell of frame ``b``: n ``(Hc,Wc)``, s1 ``(Hc,Wc,3)``, s2 ``(Hc,Wc,3,3)``
+    (zero where not ``ok``; from ``st.raw`` when the compiled pass gave them: the same values)."""
+    if st.raw is not None:
+        return tuple(x[b] for x in st.raw)
     n = st.n[b] * st.ok[b]
     s1 = st.mu[b] * n[..., None]
     s2 = (st.cov[b] + st.mu[b][..., :, None] * st.mu[b][..., None, :]) * n[..., None, None]
@@ -1066,18 +1069,20 @@ def plane_stage(P: Tensor, V: Tensor, prm: GRGParams, c: int, noise=None, tick=N
         Pp = F.pad(P, (0, Wp - W, 0, Hp - H))
         Vp = F.pad(V, (0, Wp - W, 0, Hp - H))
     tick("cells")
-    if noise is None:
-        noise = estimate_noise(st, 0, prm.sigma_a, prm.sigma_0)
     from . import rings as _rk
 
+    fast = dev.type == "cpu" and _rk.available() and st.mu.dtype == torch.float64
+    mu_nr = st.mu[0].norm(dim=-1) if fast else None  # torch's norms (its rounding), for both compiled calls
+    if noise is None:
+        noise = estimate_noise(st, 0, prm.sigma_a, prm.sigma_0, mu_norm=mu_nr)
     args = noise.kernel_args() if hasattr(noise, "kernel_args") else None
-    if dev.type == "cpu" and _rk.available() and args is not None and st.mu.dtype == torch.float64:
+    if fast and args is not None:
         # the block tests of _seed_blocks (noise bounds, planar and interior blocks, the normal-noise
         # scale, the homogeneous-normal test) in one compiled call: the same operations
         f = lambda t: t[0].contiguous().numpy()  # noqa: E731
         sig_c, planar, interior, nu_n = _rk._seed_blocks_kernel(
             f(st.mu), f(st.normal), f(st.ok), f(st.rms), f(st.n), f(st.lam), f(bmu), f(blam), f(bvec),
-            st.mu[0].norm(dim=-1).numpy(), bmu[0].norm(dim=-1).numpy(), *args,  # torch's norms (its rounding)
+            mu_nr.numpy(), bmu[0].norm(dim=-1).numpy(), *args,  # torch's norms (its rounding)
             float(prm.k_rms), float(_NU_N_REF), math.radians(3.0), math.radians(20.0))
         sig_c, planar, interior = torch.from_numpy(sig_c), torch.from_numpy(planar), torch.from_numpy(interior)
         noise.normal_scale = float(nu_n)

@@ -777,6 +777,8 @@ def _cell_planes_kernel(n, mu, cov, n_min):
     lam = np.zeros((Hc, Wc, 3))
     rms = np.zeros((Hc, Wc))
     S = np.zeros((Hc, Wc, 10))  # the blocks' raw moments (count, sums, second moments), ok blocks only
+    s1 = np.zeros((Hc, Wc, 3))  # ... and as grg._cell_moments' full sums (the same values)
+    s2 = np.zeros((Hc, Wc, 3, 3))
     # the eigen solutions of the two constant cases, once (a re-split mosaic is mostly empty blocks):
     # the unit scatter of a block that does not count and the zero scatter of an empty neighbourhood
     lam_i, vec_i = np.zeros(3), np.zeros(3)
@@ -802,8 +804,11 @@ def _cell_planes_kernel(n, mu, cov, n_min):
                 S[i, j, 1 + a] = m[a] * w
             t = 4
             for a in range(3):
+                s1[i, j, a] = S[i, j, 1 + a]
                 for b in range(a, 3):  # the upper triangle: 00 01 02 11 12 22
                     S[i, j, t] = (C[a, b] + m[a] * m[b]) * w
+                    s2[i, j, a, b] = S[i, j, t]
+                    s2[i, j, b, a] = S[i, j, t]  # (C is symmetric: the same value)
                     t += 1
     bmu = np.zeros((Hc, Wc, 3))
     blam = np.zeros((Hc, Wc, 3))
@@ -815,7 +820,9 @@ def _cell_planes_kernel(n, mu, cov, n_min):
             for di in range(-1, 2):
                 for dj in range(-1, 2):
                     y, x = i + di, j + dj
-                    if 0 <= y < Hc and 0 <= x < Wc:
+                    # a block that does not count adds zeros (skipped: the same sums; most blocks
+                    # of a re-split mosaic are empty)
+                    if 0 <= y < Hc and 0 <= x < Wc and S[y, x, 0] != 0.0:
                         for t in range(10):
                             acc[t] += S[y, x, t]
             nb = max(acc[0], 1e-12)
@@ -827,7 +834,30 @@ def _cell_planes_kernel(n, mu, cov, n_min):
                 continue
             _sym3(acc[4] / nb - mx * mx, acc[5] / nb - mx * my, acc[6] / nb - mx * mz, acc[7] / nb - my * my,
                   acc[8] / nb - my * mz, acc[9] / nb - mz * mz, blam[i, j], bvec[i, j])
-    return ok, nrm, lam, rms, bmu, blam, bvec
+    return ok, nrm, lam, rms, bmu, blam, bvec, S[:, :, 0].copy(), s1, s2
+
+
+def _cell_border_pairs_kernel(Lc):
+    """:func:`.graph._cell_border_pairs` of the block labels ``Lc (Hc,Wc)``: the flat indices of the
+    4-neighbour pairs of different labels, both ``>= 0``, in its order (the row pairs ``(p, p+1)``
+    in raster order, then the column pairs ``(p, p+Wc)``). Returns ``(a, b)`` int64."""
+    Hc, Wc = Lc.shape
+    a = np.empty(2 * Hc * Wc, np.int64)
+    b = np.empty(2 * Hc * Wc, np.int64)
+    m = 0
+    for i in range(Hc):
+        for j in range(Wc - 1):
+            la, lb = Lc[i, j], Lc[i, j + 1]
+            if la != lb and la >= 0 and lb >= 0:
+                a[m], b[m] = i * Wc + j, i * Wc + j + 1
+                m += 1
+    for i in range(Hc - 1):
+        for j in range(Wc):
+            la, lb = Lc[i, j], Lc[i + 1, j]
+            if la != lb and la >= 0 and lb >= 0:
+                a[m], b[m] = i * Wc + j, (i + 1) * Wc + j
+                m += 1
+    return a[:m].copy(), b[:m].copy()
 
 
 def _grow_rings_kernel(Lf, fidx, nb, inb, mu_f, n_f, tol_f, ca_f, pn, pd, rings):
@@ -1518,12 +1548,10 @@ def _noise_bins(z, ratio, q, n_bins, lo, hi):
     if M == 0:
         return np.empty(0), np.empty(0)
     nb = n_bins if M >= 40 * n_bins else 1
-    one_z = np.sort(z)[(M - 1) // 2]
-    one_r = min(max(_quantile_sorted(np.sort(ratio), q), lo), hi)
     if nb == 1:
-        return np.array([one_z]), np.array([one_r])
+        return np.array([np.sort(z)[(M - 1) // 2]]), np.array([min(max(_quantile_sorted(np.sort(ratio), q), lo), hi)])
     order = np.argsort(z, kind="mergesort")
-    zs = z[order]
+    zs = z[order]  # (the sorted depths: np.sort's values)
     rs = ratio[order]
     zk = np.empty(nb)
     nuk = np.empty(nb)
@@ -1534,8 +1562,8 @@ def _noise_bins(z, ratio, q, n_bins, lo, hi):
         zk[k] = zs[a + (m - 1) // 2]  # zs is sorted: the chunk's lower median
         nuk[k] = min(max(_quantile_sorted(np.sort(rs[a:a + m]), q), lo), hi)
         a += m
-    if nuk.max() / nuk.min() < 1.3:
-        return np.array([one_z]), np.array([one_r])
+    if nuk.max() / nuk.min() < 1.3:  # one bin (the ratios' quantile only now: most frames keep the bins)
+        return np.array([zs[(M - 1) // 2]]), np.array([min(max(_quantile_sorted(np.sort(ratio), q), lo), hi)])
     return zk, nuk
 
 
@@ -1711,7 +1739,7 @@ jit_all(globals(), (
     "_quadric_uvw_moments_kernel", "_component_normals_kernel", "_sub_move_kernel",
     "_plane_pairs_kernel", "_ramp_slopes", "_nu_ramps", "_noise_at", "_noise_kernel", "_uf_root",
     "_edge_components_kernel", "_border_step_kernel", "_smooth_pairs_kernel", "_region_moments_kernel",
-    "_grow_rings_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel",
+    "_grow_rings_kernel", "_cell_border_pairs_kernel", "_sym3", "_cell_planes_kernel", "_cell_moments_kernel", "_plane_outliers_kernel",
     "_add_signed", "_add_point", "_move_point", "_symmetrize", "_component_inliers_kernel", "_label_index_kernel",
     "_hue_histograms_kernel", "_pixel_borders_kernel", "_next_front", "_sub_moments_kernel", "_carve_sides_kernel",
     "_bin_moments_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
@@ -1746,9 +1774,10 @@ def cell_prefix_numba(P, V, c: int, min_fill: float):
     from .cells import CellStats
 
     n, mu, cov = cell_moments_numba(P, V, c)
-    ok, nrm, lam, rms, bmu, blam, bvec = _cell_planes_kernel(n[0].numpy(), mu[0].numpy(), cov[0].numpy(), min_fill * c * c)
+    ok, nrm, lam, rms, bmu, blam, bvec, r0, r1, r2 = _cell_planes_kernel(n[0].numpy(), mu[0].numpy(), cov[0].numpy(), min_fill * c * c)
     t = lambda a: torch.from_numpy(a)[None]  # noqa: E731
-    st = CellStats(n=n, mu=mu, cov=cov, normal=t(nrm), rms=t(rms), lam=t(lam), ok=t(ok), cell=int(c))
+    st = CellStats(n=n, mu=mu, cov=cov, normal=t(nrm), rms=t(rms), lam=t(lam), ok=t(ok), cell=int(c),
+                   raw=(t(r0), t(r1), t(r2)))
     return st, t(bmu), t(blam), t(bvec)
 
 
