@@ -460,6 +460,40 @@ def test_quadric_test_curvatures():
         assert torch.allclose(x, y.detach(), rtol=1e-9, atol=1e-12)
 
 
+def test_compiled_quadric_test_with_empty_groups():
+    """rings._quadric_test_kernel solves a group without points once and reuses it: every output
+    of a table with empty groups between, before and after filled ones is, bit for bit, what the
+    kernel gives for each group on its own (a table of one group), and empty groups get the
+    zero fit with the first tangent as their direction."""
+    from env3d_torch.segmentation import rings as rk
+
+    if not rk.available():
+        pytest.skip("numba not importable")
+    g = np.random.default_rng(4)
+    R = 9
+    filled = [1, 4, 5, 8]
+    cid = np.repeat(np.array(filled), 300)
+    pts = g.normal(size=(3, cid.size)) * [[0.2], [0.2], [0.01]] + [[0.0], [0.0], [1.5]]
+    pts[2] += 0.5 * pts[0] ** 2 * (cid % 2)
+    pn = g.normal(size=(R, 3))
+    pn[:, 2] = -np.abs(pn[:, 2]) - 3.0
+    pn /= np.linalg.norm(pn, axis=1, keepdims=True)
+    pmu = g.normal(size=(R, 3)) * 0.01 + [0.0, 0.0, 1.5]
+    for k in filled:
+        pmu[k] = pts[:, cid == k].mean(1)
+    out = rk._quadric_test_kernel(cid, np.ascontiguousarray(pts), pn, pmu, R)
+    for k in range(R):
+        m = cid == k
+        one = rk._quadric_test_kernel(np.zeros(int(m.sum()), np.int64), np.ascontiguousarray(pts[:, m]), pn[k:k + 1].copy(),
+                                      pmu[k:k + 1].copy(), 1)
+        for a, b in zip(out, one):
+            assert np.array_equal(a[k], b[0])
+    empty = [k for k in range(R) if k not in filled]
+    assert np.all(out[4][empty] == 0) and np.all(out[1][empty] == 0) and np.all(out[2][empty] == 0)
+    assert np.allclose(np.abs((out[3][empty] * out[5][empty]).sum(1)), 1.0)
+    assert np.all(out[1][filled] > 0)
+
+
 # ------------------------------------------------------- boundary reclamation, RANSAC, strips
 def _crease(noise=5e-4, half_deg=20.0, H=120, W=160, f=150.0):
     a = math.radians(half_deg)

@@ -1351,7 +1351,21 @@ def _quadric_test_kernel(cid, pts, pn, pmu, R):
     bs = np.empty(6)
     sc = np.empty(6)
     H2 = np.empty((2, 2))
+    # a group without points (the curved stage passes the points of its large components only, but
+    # all components) has zero sums: the same solve and eigen problem for each, solved once
+    e_sol = np.zeros(6)
+    e_rss, e_k0, e_k1, e_v0, e_v1 = 0.0, 0.0, 0.0, 0.0, 0.0
+    have_e = False
     for k in range(R):
+        empty = A[k, 5, 5] == 0.0  # (the count: the constant column's square)
+        if empty and have_e:
+            for p in range(6):
+                sol[k, p] = e_sol[p]
+            rss[k] = e_rss
+            kk[k, 0], kk[k, 1] = e_k0, e_k1
+            for u in range(3):
+                t[k, u] = e_v0 * e1[k, u] + e_v1 * e2[k, u]
+            continue
         for p in range(6):
             d = A[k, p, p]
             if d < 1e-30:
@@ -1377,6 +1391,11 @@ def _quadric_test_kernel(cid, pts, pn, pmu, R):
         v0, v1 = vec[0, i0], vec[1, i0]
         for u in range(3):
             t[k, u] = v0 * e1[k, u] + v1 * e2[k, u]
+        if empty:
+            for p in range(6):
+                e_sol[p] = sol[k, p]
+            e_rss, e_k0, e_k1, e_v0, e_v1 = rss[k], kk[k, 0], kk[k, 1], v0, v1
+            have_e = True
     return ww, rss, kk, t, sol, e1, e2
 
 
@@ -1429,17 +1448,21 @@ def _free_components_kernel(pix, z, jump, L, H, W, P, sig, n_big):
         keep[m] = p
         m += 1
     q = keep[:m]
-    at = np.full(N, -1, np.int64)  # pixel -> its position in q
-    for t in range(m):
-        at[q[t]] = t
     par = np.arange(m)
+    up = 0  # q is ascending: the position of the pixel above (p - W) only moves forward
     for t in range(m):
         p = q[t]
         c = p % W
-        for nb in (p - 1, p - W):
-            if nb < 0 or (nb == p - 1 and c == 0):
-                continue
-            u = at[nb]
+        for k in range(2):  # the left, then the upper neighbour, where it is in q
+            u = -1
+            if k == 0:
+                if c > 0 and t > 0 and q[t - 1] == p - 1:
+                    u = t - 1
+            elif p >= W:
+                while up < t and q[up] < p - W:
+                    up += 1
+                if up < t and q[up] == p - W:
+                    u = up
             if u >= 0:
                 a, b = _uf_root(par, t), _uf_root(par, u)
                 if a != b:
