@@ -686,20 +686,19 @@ def _cell_moments_kernel(P, V, c, Hc, Wc):
     n = np.zeros((Hc, Wc))
     mu = np.zeros((Hc, Wc, 3))
     cov = np.zeros((Hc, Wc, 3, 3))
-    W = Wc * c
     acc = np.zeros((Wc, 6))
     for bi in range(Hc):
         r0 = bi * c
         cnt = n[bi]
         m = mu[bi]
         for i in range(r0, r0 + c):
-            for j in range(W):
-                if V[i, j]:
-                    bj = j // c
-                    cnt[bj] += 1.0
-                    m[bj, 0] += P[0, i, j]
-                    m[bj, 1] += P[1, i, j]
-                    m[bj, 2] += P[2, i, j]
+            for bj in range(Wc):  # block by block along the row (no per-pixel division)
+                for j in range(bj * c, bj * c + c):
+                    if V[i, j]:
+                        cnt[bj] += 1.0
+                        m[bj, 0] += P[0, i, j]
+                        m[bj, 1] += P[1, i, j]
+                        m[bj, 2] += P[2, i, j]
         for bj in range(Wc):
             k = max(cnt[bj], 1.0)
             m[bj, 0] /= k
@@ -707,16 +706,17 @@ def _cell_moments_kernel(P, V, c, Hc, Wc):
             m[bj, 2] /= k
         acc[:] = 0.0
         for i in range(r0, r0 + c):
-            for j in range(W):
-                if V[i, j]:
-                    bj = j // c
-                    dx, dy, dz = P[0, i, j] - m[bj, 0], P[1, i, j] - m[bj, 1], P[2, i, j] - m[bj, 2]
-                    acc[bj, 0] += dx * dx
-                    acc[bj, 1] += dx * dy
-                    acc[bj, 2] += dx * dz
-                    acc[bj, 3] += dy * dy
-                    acc[bj, 4] += dy * dz
-                    acc[bj, 5] += dz * dz
+            for bj in range(Wc):
+                mx, my, mz = m[bj, 0], m[bj, 1], m[bj, 2]
+                for j in range(bj * c, bj * c + c):
+                    if V[i, j]:
+                        dx, dy, dz = P[0, i, j] - mx, P[1, i, j] - my, P[2, i, j] - mz
+                        acc[bj, 0] += dx * dx
+                        acc[bj, 1] += dx * dy
+                        acc[bj, 2] += dx * dz
+                        acc[bj, 3] += dy * dy
+                        acc[bj, 4] += dy * dz
+                        acc[bj, 5] += dz * dz
         for bj in range(Wc):
             k = cnt[bj]
             if k == 0:
@@ -1429,12 +1429,15 @@ def _free_components_kernel(pix, z, jump, L, H, W, P, sig, n_big):
     N = H * W
     K = pix.size
     keep = np.empty(K, np.int64)
+    kr = np.empty(K, np.int64)  # the kept pixels' rows (pix is ascending: the row only moves forward)
     m = 0
+    r = 0
     for t in range(K):
         p = pix[t]
         if L[p] >= 0:
             continue
-        r = p // W
+        while p >= (r + 1) * W:
+            r += 1
         c = p - r * W
         zp = z[p]
         if c < W - 1 and abs(z[p + 1] - zp) > jump[p + 1]:
@@ -1446,13 +1449,14 @@ def _free_components_kernel(pix, z, jump, L, H, W, P, sig, n_big):
         if r > 0 and abs(zp - z[p - W]) > jump[p]:
             continue
         keep[m] = p
+        kr[m] = r
         m += 1
     q = keep[:m]
     par = np.arange(m)
     up = 0  # q is ascending: the position of the pixel above (p - W) only moves forward
     for t in range(m):
         p = q[t]
-        c = p % W
+        c = p - kr[t] * W
         for k in range(2):  # the left, then the upper neighbour, where it is in q
             u = -1
             if k == 0:
@@ -1489,7 +1493,7 @@ def _free_components_kernel(pix, z, jump, L, H, W, P, sig, n_big):
     for t in range(m):
         p, k = q[t], lab[t]
         comp[p] = k
-        r = p // W
+        r = kr[t]
         c = p - r * W
         area[k] += 1
         if c < x0[k]:
