@@ -514,6 +514,29 @@ def _models_of(planes):
     return m
 
 
+def test_model_table_add_rows_equals_adding_one_by_one():
+    """grg._Models.add_rows (a batch of rows of one type) gives the table and the ids that one
+    add() per row gives, after rows added one by one before it (pending) and with one after it."""
+    from env3d_torch.segmentation.grg import _Models, PLANE, CYL
+
+    g = torch.Generator().manual_seed(3)
+    r = lambda *s: torch.randn(*s, generator=g, dtype=torch.float64)  # noqa: E731
+    M = 5
+    n, d, o, rr, m0, m1, m2, s = r(M, 3), r(M), r(M, 3), r(M), r(M).abs() * 100, r(M, 3), r(M, 3, 3), r(M).abs()
+    a, b = _Models(torch.device("cpu")), _Models(torch.device("cpu"))
+    first = [r(3), r(()), r(3), r(()), r(()), r(3), r(3, 3), r(())]
+    for t in (a, b):
+        t.add(CYL, *first[:7], s=first[7])
+    ids_a = torch.tensor([a.add(PLANE, n[i], d[i], o[i], rr[i], m0[i], m1[i], m2[i], s=s[i]) for i in range(M)])
+    ids_b = b.add_rows(PLANE, n, d, o, rr, m0, m1, m2, s)
+    for t in (a, b):
+        t.add(CYL, *first[:7], s=first[7])
+    assert torch.equal(ids_a, ids_b) and ids_b.tolist() == [1, 2, 3, 4, 5] and len(a) == len(b) == 7
+    for k in ("type", "n", "d", "o", "r", "m0", "m1", "m2", "s"):
+        x, y = getattr(a, k), getattr(b, k)
+        assert x.dtype == y.dtype and torch.equal(x, y), k
+
+
 def test_reclaim_gives_a_border_band_back_to_its_face():
     from env3d_torch.segmentation.grg import _reclaim, GRGParams
 

@@ -546,18 +546,9 @@ def _add_component_planes(Lf: Tensor, models, planar: Tensor, sel: Tensor, cid: 
     if pidx.numel() == 0:
         return
     R = planar.numel()
-    base = len(models)
     newid = torch.full((R,), -1, dtype=torch.long, device=dev)
-    newid[pidx] = torch.arange(base, base + pidx.numel(), device=dev)
-    models.type = torch.cat([models.type, torch.full((pidx.numel(),), PLANE, dtype=torch.long, device=dev)])
-    models.n = torch.cat([models.n, pn[pidx]])
-    models.d = torch.cat([models.d, pd[pidx]])
-    models.o = torch.cat([models.o, pmu[pidx]])
-    models.r = torch.cat([models.r, torch.zeros(pidx.numel(), dtype=torch.float64, device=dev)])
-    models.m0 = torch.cat([models.m0, m0[pidx]])
-    models.m1 = torch.cat([models.m1, m1[pidx]])
-    models.m2 = torch.cat([models.m2, m2[pidx]])
-    models.s = torch.cat([models.s, rms[pidx]])
+    newid[pidx] = models.add_rows(PLANE, pn[pidx], pd[pidx], pmu[pidx], torch.zeros(pidx.numel(), dtype=torch.float64, device=dev),
+                                  m0[pidx], m1[pidx], m2[pidx], rms[pidx])
     Lf[sel[inl]] = newid[cid[inl]]
 
 

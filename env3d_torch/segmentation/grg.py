@@ -259,6 +259,19 @@ class _Models:
             setattr(self, k, torch.cat([getattr(self, k), getattr(other, k)]))
         return off
 
+    def add_rows(self, typ: int, n: Tensor, d: Tensor, o: Tensor, r: Tensor, m0: Tensor, m1: Tensor, m2: Tensor,
+                 s: Tensor) -> Tensor:
+        """Append ``M`` rows of one type at once (``n, o, m1 (M,3)``, ``d, r, m0, s (M,)``, ``m2
+        (M,3,3)``, float64; the values as :meth:`add` stores them); returns their ids ``(M,)``."""
+        off = len(self)
+        vals = (n, d, o, r, m0, m1, m2, s)
+        M = int(n.shape[0])
+        for k, v, sh in zip(_MODEL_FIELDS, (torch.full((M,), int(typ), dtype=torch.long, device=self.dev),) + vals,
+                            _MODEL_SHAPES):
+            t = getattr(self, k)  # (flushes rows added one by one before)
+            self._t[k] = torch.cat([t, v.to(t.dtype).reshape(M, *sh)])
+        return torch.arange(off, off + M, device=self.dev)
+
     def rows(self, idx: Tensor, device=None) -> "_Models":
         """A new table of the rows ``idx`` (in that order), on ``device`` (default: this table's)."""
         dev = self.dev if device is None else device
@@ -988,9 +1001,9 @@ def _carve(L: Tensor, P: Tensor, models: _Models, sig: Tensor, noise, prm: GRGPa
     if not bool(ok.any()):
         return None
     newid = torch.full((C,), -1, dtype=torch.long, device=dev)
-    zero = torch.zeros((), dtype=torch.float64, device=dev)
-    for j in torch.nonzero(ok).squeeze(1).tolist():
-        newid[j] = models.add(PLANE, cn[j], cd[j], cmu[j], zero, m0[j], m1[j], m2[j], s=crms[j])
+    j = torch.nonzero(ok).squeeze(1)
+    newid[j] = models.add_rows(PLANE, cn[j], cd[j], cmu[j], torch.zeros(j.numel(), dtype=torch.float64, device=dev),
+                               m0[j], m1[j], m2[j], crms[j])
     nl = newid[inv]
     g = nl >= 0
     q = cs[g]
