@@ -686,19 +686,20 @@ def _cell_moments_kernel(P, V, c, Hc, Wc):
     n = np.zeros((Hc, Wc))
     mu = np.zeros((Hc, Wc, 3))
     cov = np.zeros((Hc, Wc, 3, 3))
+    W = Wc * c
     acc = np.zeros((Wc, 6))
     for bi in range(Hc):
         r0 = bi * c
         cnt = n[bi]
         m = mu[bi]
         for i in range(r0, r0 + c):
-            for bj in range(Wc):  # block by block along the row (no per-pixel division)
-                for j in range(bj * c, bj * c + c):
-                    if V[i, j]:
-                        cnt[bj] += 1.0
-                        m[bj, 0] += P[0, i, j]
-                        m[bj, 1] += P[1, i, j]
-                        m[bj, 2] += P[2, i, j]
+            for j in range(W):
+                if V[i, j]:
+                    bj = j // c
+                    cnt[bj] += 1.0
+                    m[bj, 0] += P[0, i, j]
+                    m[bj, 1] += P[1, i, j]
+                    m[bj, 2] += P[2, i, j]
         for bj in range(Wc):
             k = max(cnt[bj], 1.0)
             m[bj, 0] /= k
@@ -706,17 +707,16 @@ def _cell_moments_kernel(P, V, c, Hc, Wc):
             m[bj, 2] /= k
         acc[:] = 0.0
         for i in range(r0, r0 + c):
-            for bj in range(Wc):
-                mx, my, mz = m[bj, 0], m[bj, 1], m[bj, 2]
-                for j in range(bj * c, bj * c + c):
-                    if V[i, j]:
-                        dx, dy, dz = P[0, i, j] - mx, P[1, i, j] - my, P[2, i, j] - mz
-                        acc[bj, 0] += dx * dx
-                        acc[bj, 1] += dx * dy
-                        acc[bj, 2] += dx * dz
-                        acc[bj, 3] += dy * dy
-                        acc[bj, 4] += dy * dz
-                        acc[bj, 5] += dz * dz
+            for j in range(W):
+                if V[i, j]:
+                    bj = j // c
+                    dx, dy, dz = P[0, i, j] - m[bj, 0], P[1, i, j] - m[bj, 1], P[2, i, j] - m[bj, 2]
+                    acc[bj, 0] += dx * dx
+                    acc[bj, 1] += dx * dy
+                    acc[bj, 2] += dx * dz
+                    acc[bj, 3] += dy * dy
+                    acc[bj, 4] += dy * dz
+                    acc[bj, 5] += dz * dz
         for bj in range(Wc):
             k = cnt[bj]
             if k == 0:
