@@ -1403,17 +1403,13 @@ def _pixels_in_kernel(lab, lut):
     """Ascending flat indices of the entries of ``lab`` (int64, any shape, flattened) with
     ``lut[lab]`` true (``np.flatnonzero(np.take(lut, lab))`` in one pass and a fill)."""
     L = lab.reshape(-1)
-    m = 0
-    for i in range(L.size):
-        if lut[L[i]]:
-            m += 1
-    out = np.empty(m, np.int64)
+    out = np.empty(L.size, np.int64)  # one pass into a buffer of the image's size, then the hits
     j = 0
     for i in range(L.size):
         if lut[L[i]]:
             out[j] = i
             j += 1
-    return out
+    return out[:j].copy()
 
 
 def _free_components_kernel(pix, z, jump, L, H, W, P, sig, n_big):
