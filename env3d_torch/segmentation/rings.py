@@ -298,7 +298,13 @@ def _fill_kernel(L, P, V, jump, sig, typ, n, d, o, r, s, kk, iters, H, W):
     depth-continuous 4-neighbour model they fit within ``kk = k_fill k_px`` noise units (smallest
     residual; planes with the incidence cosine); the points in float64 as there."""
     N = H * W
-    cand = np.flatnonzero(V & (L < 0))
+    cand = np.empty(N, np.int64)  # the free valid pixels, ascending (one pass)
+    K = 0
+    for i in range(N):
+        if V[i] and L[i] < 0:
+            cand[K] = i
+            K += 1
+    cand = cand[:K]
     for _ in range(iters):
         K = cand.size
         if K == 0:
