@@ -1567,6 +1567,12 @@ def _estimate_noise_kernel(mu, nrm, rms, n, ok, nr, sa, s0, q, n_bins, lo, hi):
     return _noise_bins(z, ratio, q, n_bins, lo, hi)
 
 
+def _one_noise_bin(z_med, ratio, q, lo, hi):
+    """:func:`_noise_bins`' one-bin model: the median depth ``z_med`` and the ``q``-quantile of all
+    the ratios, clamped to ``[lo, hi]``."""
+    return np.array([z_med]), np.array([min(max(_quantile_sorted(np.sort(ratio), q), lo), hi)])
+
+
 def _noise_bins(z, ratio, q, n_bins, lo, hi):
     """The bins of :func:`.cells.estimate_noise` from the filled blocks' depths ``z (M,)`` and noise
     ratios ``(M,)``: sorted by depth into ``n_bins`` chunks (as ``torch.tensor_split``; one bin below
@@ -1578,7 +1584,7 @@ def _noise_bins(z, ratio, q, n_bins, lo, hi):
         return np.empty(0), np.empty(0)
     nb = n_bins if M >= 40 * n_bins else 1
     if nb == 1:
-        return np.array([np.sort(z)[(M - 1) // 2]]), np.array([min(max(_quantile_sorted(np.sort(ratio), q), lo), hi)])
+        return _one_noise_bin(np.sort(z)[(M - 1) // 2], ratio, q, lo, hi)
     order = np.argsort(z, kind="mergesort")
     zs = z[order]  # (the sorted depths: np.sort's values)
     rs = ratio[order]
@@ -1591,8 +1597,8 @@ def _noise_bins(z, ratio, q, n_bins, lo, hi):
         zk[k] = zs[a + (m - 1) // 2]  # zs is sorted: the chunk's lower median
         nuk[k] = min(max(_quantile_sorted(np.sort(rs[a:a + m]), q), lo), hi)
         a += m
-    if nuk.max() / nuk.min() < 1.3:  # one bin (the ratios' quantile only now: most frames keep the bins)
-        return np.array([zs[(M - 1) // 2]]), np.array([min(max(_quantile_sorted(np.sort(ratio), q), lo), hi)])
+    if nuk.max() / nuk.min() < 1.3:  # one bin (its ratio quantile only now: most frames keep the bins)
+        return _one_noise_bin(zs[(M - 1) // 2], ratio, q, lo, hi)
     return zk, nuk
 
 
@@ -1773,7 +1779,7 @@ jit_all(globals(), (
     "_hue_histograms_kernel", "_pixel_borders_kernel", "_next_front", "_sub_moments_kernel", "_carve_sides_kernel",
     "_bin_moments_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
     "_cos_inc", "_seed_blocks_kernel", "_quadric_test_kernel", "_pixels_in_kernel",
-    "_free_components_kernel", "_quantile_sorted", "_noise_bins", "_estimate_noise_kernel", "_fine_chains_kernel",
+    "_free_components_kernel", "_quantile_sorted", "_one_noise_bin", "_noise_bins", "_estimate_noise_kernel", "_fine_chains_kernel",
     "_pack_masks_kernel", "_points_median_kernel", "_noise_image_kernel",
 ))
 
