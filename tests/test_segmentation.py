@@ -972,6 +972,48 @@ def test_compiled_free_components_equal_the_opencv_path(share, monkeypatch):
         assert torch.equal(x, y)
 
 
+def test_label_sizes_and_relabel_equal_the_shifted_table_code(monkeypatch):
+    """cells.label_sizes and cells.relabel (compiled, no shifted copy) against ``label_counts(L + 1)``
+    and ``lut_take([-1, table], L + 1)`` and against their own fallbacks without numba: the same
+    int64 values on random label images with free pixels, labels beyond ``R`` left out of the
+    sizes, tables with ``-1`` entries, a 1-D and an empty image; a label beyond the table is an
+    IndexError on both paths."""
+    from env3d_torch.segmentation import rings as rk
+    from env3d_torch.segmentation.cells import label_sizes, relabel, label_counts, lut_take
+
+    g = torch.Generator().manual_seed(11)
+    imgs = [torch.randint(-1, 9, (37, 53), generator=g), torch.randint(-1, 4, (101,), generator=g),
+            torch.full((4, 5), -1, dtype=torch.long), torch.zeros((0, 3), dtype=torch.long)]
+    tabs = [torch.randint(-1, 20, (9,), generator=g), torch.arange(9).flip(0)]
+
+    def run():
+        out = []
+        for L in imgs:
+            for R in (9, 5):
+                out.append(label_sizes(L, R))
+            for t in tabs:
+                out.append(relabel(L, t))
+        return out
+
+    got = run()
+    want = []
+    for L in imgs:
+        for R in (9, 5):
+            want.append(label_counts(L + 1, R))
+        for t in tabs:
+            want.append(lut_take(torch.cat([torch.tensor([-1]), t]), L + 1))
+    monkeypatch.setattr(rk, "available", lambda: False)
+    fb = run()
+    for a, b, c in zip(got, want, fb):
+        assert a.dtype == b.dtype == c.dtype == torch.int64 and a.shape == b.shape == c.shape
+        assert torch.equal(a, b) and torch.equal(c, b)
+    monkeypatch.undo()
+    for avail in (True, False):
+        monkeypatch.setattr(rk, "available", lambda v=avail: v and rk._njit is not None)
+        with pytest.raises(IndexError):
+            relabel(torch.tensor([0, 3, 9]), tabs[0])
+
+
 def test_pixels_in_equals_the_table_lookup(monkeypatch):
     """cells.pixels_in compiled against ``flat_nonzero(lut_take(...))``: the same ascending pixels of
     the labels in the table, on a label image with unlabelled pixels (table index 0), and none."""

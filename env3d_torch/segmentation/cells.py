@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["CellStats", "cell_stats", "sigma_model", "box_moments", "sym3_eig", "NoiseModel", "estimate_noise", "flat_nonzero", "lut_take", "unique_keys", "label_counts"]
+__all__ = ["CellStats", "cell_stats", "sigma_model", "box_moments", "sym3_eig", "NoiseModel", "estimate_noise", "flat_nonzero", "lut_take", "unique_keys", "label_counts", "label_sizes", "relabel"]
 
 
 def sym3_eig(C: Tensor) -> tuple[Tensor, Tensor]:
@@ -85,6 +85,29 @@ def label_counts(lab1: Tensor, R: int) -> Tensor:
     if lab1.device.type == "cpu":
         return torch.from_numpy(np.bincount(lab1.contiguous().numpy().reshape(-1), minlength=R + 1)[1:R + 1])
     return torch.bincount(lab1.reshape(-1), minlength=R + 1)[1:R + 1]
+
+
+def label_sizes(L: Tensor, R: int) -> Tensor:
+    """Pixels per label ``(R,)`` int64 of the labels ``L`` (int64, ``-1`` none; labels ``>= R`` not
+    counted): :func:`label_counts` of ``L + 1``, on the CPU in one compiled pass (no shifted copy)."""
+    if L.device.type == "cpu" and L.dtype == torch.int64:
+        from . import rings as _rk
+
+        if _rk.available():
+            return torch.from_numpy(_rk._label_sizes_kernel(L.contiguous().numpy(), int(R)))
+    return label_counts(L + 1, R)
+
+
+def relabel(L: Tensor, table: Tensor) -> Tensor:
+    """New labels ``table[L]`` of the labels ``L`` (int64, ``-1`` none, which stays ``-1``; every
+    label below ``table``'s size); ``table (R,)`` int64 (entries may be ``-1``). ``lut_take`` of
+    ``[-1, table]`` at ``L + 1``, on the CPU in one compiled pass (no shifted copy)."""
+    if L.device.type == "cpu" and table.device.type == "cpu" and L.dtype == torch.int64 and table.dtype == torch.int64:
+        from . import rings as _rk
+
+        if _rk.available():
+            return torch.from_numpy(_rk._remap_kernel(L.contiguous().numpy(), table.contiguous().numpy()))
+    return lut_take(torch.cat([torch.full((1,), -1, dtype=table.dtype, device=table.device), table]), L + 1)
 
 
 def pixels_in(lut: Tensor, lab: Tensor) -> Tensor:

@@ -1165,7 +1165,7 @@ def curved_plane_segments(L: Tensor, P: Tensor, models, sig: Tensor, noise, prm,
     :class:`.cells.NoiseModel`. Returns new labels; each new cylinder is appended to ``models`` (the
     plane's id is left unused)."""
     from .grg import PLANE, CYL, OTHER, plane_from_moments
-    from .cells import cos_incidence, flat_nonzero, label_counts, lut_take
+    from .cells import cos_incidence, flat_nonzero, label_sizes, lut_take
 
     R = len(models)
     if R == 0 or max_cand <= 0:
@@ -1174,7 +1174,7 @@ def curved_plane_segments(L: Tensor, P: Tensor, models, sig: Tensor, noise, prm,
     Lf = L.reshape(-1)
     Pf = P.reshape(3, -1)
     Lf1 = Lf + 1  # shifted ids (index 0 = unlabelled)
-    cnt = label_counts(Lf1, R)
+    cnt = label_sizes(Lf, R)
     cand = (models.type == PLANE) & (cnt >= prm.s_min) & (cnt <= _RANSAC_MAX_PX)
     if not bool(cand.any()):
         return L

@@ -42,7 +42,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .cells import cell_prefix, estimate_noise, cos_incidence, flat_nonzero, lut_take, unique_keys
+from .cells import cell_prefix, estimate_noise, cos_incidence, flat_nonzero, label_sizes, relabel, unique_keys
 
 __all__ = ["GRGParams", "grg_frames", "fast_normals", "FrameSeg", "PLANE", "CYL", "OTHER"]
 
@@ -1176,7 +1176,7 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
             mlut = merge_segments(L, models, points[b].detach(), sigp, jump, noise, prm, first_new=0 if prm.reclaim_iters > 0 else n_cells)
             tick("merge_final")
             if prm.classify:  # planar strips of one wide cylinder -> that cylinder
-                L = lut_take(torch.cat([torch.full((1,), -1, dtype=mlut.dtype, device=dev), mlut]), L + 1)
+                L = relabel(L, mlut)
                 L = merge_cylinder_strips(L, points[b].detach(), models, sigp, jump, prm)
                 L = curved_plane_segments(L, points[b].detach(), models, sigp, noise, prm)  # a far cylinder grown as one plane
                 R = len(models)
@@ -1186,27 +1186,21 @@ def grg_frames(points: Tensor, valid: Tensor, K: Tensor, prm: GRGParams) -> list
             from .layers import split_layers
 
             if not torch.equal(mlut, torch.arange(R, device=dev)):  # the final merge's table, unless applied already
-                L = lut_take(torch.cat([torch.full((1,), -1, dtype=mlut.dtype, device=dev), mlut]), L + 1)
+                L = relabel(L, mlut)
             L = split_layers(L, points[b].detach(), models, sigp, prm)
             R = len(models)
             mlut = torch.arange(R, device=dev)
             tick("layers")
         # size filter and compaction
         if R:
-            cpu = L.device.type == "cpu"
-            if cpu:  # NumPy's bincount / take are ~2x faster than torch's on the label image
-                Lp1 = (L + 1).numpy()
-                cnt0 = torch.from_numpy(np.bincount(Lp1.reshape(-1), minlength=R + 1)[1:])
-            else:
-                cnt0 = torch.bincount((L + 1).view(-1), minlength=R + 1)[1:]
+            cnt0 = label_sizes(L, R)
             cnt = torch.zeros_like(cnt0).index_add_(0, mlut, cnt0)
             keep = (cnt >= prm.s_min) | ((models.type == PLANE) & (cnt >= prm.s_min_plane))
             if planes_only:
                 keep &= models.type == PLANE
             newid = torch.cumsum(keep.long(), 0) - 1
             newid = torch.where(keep, newid, torch.full_like(newid, -1))
-            lut = torch.cat([torch.full((1,), -1, dtype=torch.long, device=dev), newid[mlut]])
-            L = torch.from_numpy(np.take(lut.numpy(), Lp1)) if cpu else lut[L + 1]
+            L = relabel(L, newid[mlut])
             kk = torch.nonzero(keep).squeeze(1)
             cnt_k = cnt[kk]
             if prm.connected and kk.numel():  # one segment per 4-connected piece (connectivity.py)

@@ -829,7 +829,7 @@ def split_layers(L: Tensor, P: Tensor, models, sig: Tensor, prm, passes: int = 3
         new labels ``(H,W)``.
     """
     from .grg import PLANE, plane_from_moments
-    from .cells import label_counts, pixels_in
+    from .cells import label_sizes, pixels_in
     from .classify import _bin_moments
 
     _check_labels(L)
@@ -848,7 +848,7 @@ def split_layers(L: Tensor, P: Tensor, models, sig: Tensor, prm, passes: int = 3
     todo = None
     for _ in range(passes):
         R = len(models)
-        cnt = label_counts(Lf + 1, R)
+        cnt = label_sizes(Lf, R)
         elig = (models.type == PLANE) & (cnt >= 2 * n_min)
         if todo is not None:
             elig &= todo

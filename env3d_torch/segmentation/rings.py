@@ -1418,6 +1418,32 @@ def _pixels_in_kernel(lab, lut):
     return out[:j].copy()
 
 
+def _label_sizes_kernel(L, R):
+    """Pixels per label ``(R,)`` int64 of the labels ``L`` (int64, any shape, flattened; ``-1`` and
+    labels ``>= R`` not counted), in one pass."""
+    Lf = L.reshape(-1)
+    out = np.zeros(R, np.int64)
+    for i in range(Lf.size):
+        k = Lf[i]
+        if 0 <= k < R:
+            out[k] += 1
+    return out
+
+
+def _remap_kernel(L, table):
+    """``table[L]`` (``-1`` stays ``-1``) of the labels ``L`` (int64, any shape; every label
+    ``>= 0`` below ``table``'s size), in one pass; the result has ``L``'s shape."""
+    Lf = L.reshape(-1)
+    out = np.empty(Lf.size, np.int64)
+    n = table.size
+    for i in range(Lf.size):
+        k = Lf[i]
+        if k >= n:
+            raise IndexError("a label beyond the table")
+        out[i] = table[k] if k >= 0 else -1
+    return out.reshape(L.shape)
+
+
 def _free_components_kernel(pix, z, jump, L, H, W, P, sig, n_big):
     """:func:`.classify._free_components` from the valid pixels ``pix`` (ascending flat indices):
     those unlabelled in ``L`` and next to no depth jump (a 4-neighbour pair is a jump where
@@ -1779,7 +1805,7 @@ jit_all(globals(), (
     "_hue_histograms_kernel", "_pixel_borders_kernel", "_next_front", "_sub_moments_kernel", "_carve_sides_kernel",
     "_bin_moments_kernel", "_fill_kernel", "_score", "_rings_kernel", "_front_kernel",
     "_cos_inc", "_seed_blocks_kernel", "_quadric_test_kernel", "_pixels_in_kernel",
-    "_free_components_kernel", "_quantile_sorted", "_one_noise_bin", "_noise_bins", "_estimate_noise_kernel", "_fine_chains_kernel",
+    "_label_sizes_kernel", "_remap_kernel", "_free_components_kernel", "_quantile_sorted", "_one_noise_bin", "_noise_bins", "_estimate_noise_kernel", "_fine_chains_kernel",
     "_pack_masks_kernel", "_points_median_kernel", "_noise_image_kernel",
 ))
 
