@@ -973,13 +973,13 @@ def test_compiled_free_components_equal_the_opencv_path(share, monkeypatch):
 
 
 def test_label_sizes_and_relabel_equal_the_shifted_table_code(monkeypatch):
-    """cells.label_sizes and cells.relabel (compiled, no shifted copy) against ``label_counts(L + 1)``
-    and ``lut_take([-1, table], L + 1)`` and against their own fallbacks without numba: the same
+    """cells.label_sizes and cells.relabel (compiled, no shifted copy) against the ``bincount`` of
+    ``L + 1`` and ``lut_take([-1, table], L + 1)`` and against their own fallbacks without numba: the same
     int64 values on random label images with free pixels, labels beyond ``R`` left out of the
     sizes, tables with ``-1`` entries, a 1-D and an empty image; a label beyond the table is an
     IndexError on both paths."""
     from env3d_torch.segmentation import rings as rk
-    from env3d_torch.segmentation.cells import label_sizes, relabel, label_counts, lut_take
+    from env3d_torch.segmentation.cells import label_sizes, relabel, lut_take
 
     g = torch.Generator().manual_seed(11)
     imgs = [torch.randint(-1, 9, (37, 53), generator=g), torch.randint(-1, 4, (101,), generator=g),
@@ -999,7 +999,7 @@ def test_label_sizes_and_relabel_equal_the_shifted_table_code(monkeypatch):
     want = []
     for L in imgs:
         for R in (9, 5):
-            want.append(label_counts(L + 1, R))
+            want.append(torch.from_numpy(np.bincount((L + 1).reshape(-1).numpy(), minlength=R + 1)[1:R + 1]))
         for t in tabs:
             want.append(lut_take(torch.cat([torch.tensor([-1]), t]), L + 1))
     monkeypatch.setattr(rk, "available", lambda: False)

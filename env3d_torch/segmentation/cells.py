@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["CellStats", "cell_stats", "sigma_model", "box_moments", "sym3_eig", "NoiseModel", "estimate_noise", "flat_nonzero", "lut_take", "unique_keys", "label_counts", "label_sizes", "relabel"]
+__all__ = ["CellStats", "cell_stats", "sigma_model", "box_moments", "sym3_eig", "NoiseModel", "estimate_noise", "flat_nonzero", "lut_take", "unique_keys", "label_sizes", "relabel"]
 
 
 def sym3_eig(C: Tensor) -> tuple[Tensor, Tensor]:
@@ -79,23 +79,17 @@ def unique_keys(key: Tensor, K: int, return_inverse: bool = False, return_counts
     return torch.unique(key, return_inverse=return_inverse, return_counts=return_counts)
 
 
-def label_counts(lab1: Tensor, R: int) -> Tensor:
-    """Pixels per label ``(R,)`` int64 of the shifted labels ``lab1`` (label + 1; 0 = none): on the
-    CPU NumPy's ``bincount`` (about twice as fast as torch's on a label image), else torch's."""
-    if lab1.device.type == "cpu":
-        return torch.from_numpy(np.bincount(lab1.contiguous().numpy().reshape(-1), minlength=R + 1)[1:R + 1])
-    return torch.bincount(lab1.reshape(-1), minlength=R + 1)[1:R + 1]
-
-
 def label_sizes(L: Tensor, R: int) -> Tensor:
     """Pixels per label ``(R,)`` int64 of the labels ``L`` (int64, ``-1`` none; labels ``>= R`` not
-    counted): :func:`label_counts` of ``L + 1``, on the CPU in one compiled pass (no shifted copy)."""
-    if L.device.type == "cpu" and L.dtype == torch.int64:
+    counted): on the CPU one compiled pass (no shifted copy), else the ``bincount`` of ``L + 1``
+    (NumPy's on the CPU: about twice as fast as torch's on a label image)."""
+    if L.device.type == "cpu":
         from . import rings as _rk
 
-        if _rk.available():
+        if _rk.available() and L.dtype == torch.int64:
             return torch.from_numpy(_rk._label_sizes_kernel(L.contiguous().numpy(), int(R)))
-    return label_counts(L + 1, R)
+        return torch.from_numpy(np.bincount((L + 1).contiguous().numpy().reshape(-1), minlength=R + 1)[1:R + 1])
+    return torch.bincount((L + 1).reshape(-1), minlength=R + 1)[1:R + 1]
 
 
 def relabel(L: Tensor, table: Tensor) -> Tensor:

@@ -1165,7 +1165,7 @@ def curved_plane_segments(L: Tensor, P: Tensor, models, sig: Tensor, noise, prm,
     :class:`.cells.NoiseModel`. Returns new labels; each new cylinder is appended to ``models`` (the
     plane's id is left unused)."""
     from .grg import PLANE, CYL, OTHER, plane_from_moments
-    from .cells import cos_incidence, flat_nonzero, label_sizes, lut_take
+    from .cells import cos_incidence, flat_nonzero, label_sizes, relabel
 
     R = len(models)
     if R == 0 or max_cand <= 0:
@@ -1173,7 +1173,6 @@ def curved_plane_segments(L: Tensor, P: Tensor, models, sig: Tensor, noise, prm,
     dev = L.device
     Lf = L.reshape(-1)
     Pf = P.reshape(3, -1)
-    Lf1 = Lf + 1  # shifted ids (index 0 = unlabelled)
     cnt = label_sizes(Lf, R)
     cand = (models.type == PLANE) & (cnt >= prm.s_min) & (cnt <= _RANSAC_MAX_PX)
     if not bool(cand.any()):
@@ -1190,9 +1189,9 @@ def curved_plane_segments(L: Tensor, P: Tensor, models, sig: Tensor, noise, prm,
     ci = ci[torch.argsort(-q)][:max_cand]
     C = int(ci.numel())
     # the candidates' pixels in one pass (a lookup table of candidate numbers), grouped by candidate
-    tab = torch.full((R + 1,), -1, dtype=torch.long, device=dev)
-    tab[ci + 1] = torch.arange(C, device=dev)
-    cl = lut_take(tab, Lf1)
+    tab = torch.full((R,), -1, dtype=torch.long, device=dev)
+    tab[ci] = torch.arange(C, device=dev)
+    cl = relabel(Lf, tab)
     idx = flat_nonzero(cl >= 0)
     cid = cl[idx]
     order = torch.argsort(cid, stable=True)
