@@ -38,10 +38,7 @@ _WORKER = textwrap.dedent("""
     import env3d_torch as m
     if not m.__file__.startswith(repo):
         raise SystemExit(f"env3d_torch imported from {m.__file__}, not {repo}")
-    from PIL import Image
-    root = m.data_root() / "tum_fr1_rpy"
-    lines = [ln.split() for ln in (root / "depth.txt").read_text().splitlines() if ln and not ln.startswith("#")]
-    K = np.array([[517.3, 0, 318.6], [0, 516.5, 255.3], [0, 0, 1]], np.float32)
+    seq = m.TumSequence(m.data_root() / "tum_fr1_rpy")  # depth / 5000, the fr1 intrinsics (as ab_frames.py)
     rec, orig = {}, {}
     def cp(x):
         return x.copy() if isinstance(x, np.ndarray) else x
@@ -55,8 +52,7 @@ _WORKER = textwrap.dedent("""
             return _f(*a)
         setattr(mod, name, spy)
     for i in frames:
-        z = np.asarray(Image.open(root / lines[i][1]), np.float32) / 5000.0
-        m.segment(m.Frames.from_depth(z[None], K[None]))
+        m.segment(seq[i])
     for spec in kernels:
         mod_name, name = spec.split(".")
         setattr(importlib.import_module("env3d_torch.segmentation." + mod_name), name, orig[spec])
